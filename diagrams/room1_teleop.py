@@ -1,0 +1,132 @@
+"""Drive a robot through Room1 with a vision-based safety filter between you and the robot.
+
+    python -m diagrams.room1_teleop                 # interactive: open the printed Meshcat URL
+    python -m diagrams.room1_teleop --headless --policy forward --duration 10 --out out/run
+
+Interactive mode runs in real time until stopped (Ctrl-C). Keys in the Meshcat page: arrows or
+W/S to drive, A/D to strafe, Left/Right to turn, Space to stop. `--config FILE` reads a YAML
+`TeleopConfig` (see nerfcbf_drake/config.py); flags given on the command line override it.
+"""
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+
+from nerfcbf_drake.config import POLICIES, PREDICTORS, load_config
+from nerfcbf_drake.dynamics import MODELS
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="YAML file with a TeleopConfig")
+    p.add_argument("--headless", action="store_true", default=None,
+                   help="no Meshcat, no real-time pacing")
+    p.add_argument("--duration", type=float, help="seconds of simulated time (default: forever)")
+    p.add_argument("--dynamics", choices=sorted(MODELS))
+    p.add_argument("--policy", choices=POLICIES)
+    p.add_argument("--predictor", choices=PREDICTORS)
+    p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
+    p.add_argument("--alpha", type=float, help="CBF rate in (0, 1)")
+    p.add_argument("--beta", type=float, help="velocity weight of the double-integrator CBF")
+    p.add_argument("--batch-size", dest="batch_size", type=int, help="candidates per batch")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--scene", help="room file: OBJ, PLY, glTF/GLB or SDF (default: Room1)")
+    p.add_argument("--start", type=float, nargs=4, metavar=("X", "Y", "Z", "YAW"),
+                   help="start pose (default: the scene's, ~2.5 m from a wall, facing it)")
+    p.add_argument("--out", help="directory for metrics.json and log.csv")
+    p.add_argument("--realtime-rate", dest="realtime_rate", type=float)
+    return p.parse_args(argv)
+
+
+def config_from_args(args):
+    config = load_config(args.config)
+    for key in ("headless", "duration", "dynamics", "policy", "predictor", "seed", "scene",
+                "out", "realtime_rate"):
+        value = getattr(args, key)
+        if value is not None:
+            setattr(config, key, value)
+    if args.start is not None:
+        config.start = list(args.start)
+    for key in ("d_c", "alpha", "beta", "batch_size"):
+        value = getattr(args, key)
+        if value is not None:
+            setattr(config.cbf, key, value)
+    return config.validate()
+
+
+def run(config, meshcat=None, on_started=None):
+    """Builds and simulates the diagram; returns (metrics dict, TeleopSystems)."""
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.evaluation import compute_metrics, write_run_outputs
+
+    diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
+    simulator = Simulator(diagram, create_context(diagram, systems))
+    simulator.set_target_realtime_rate(0.0 if config.headless else config.realtime_rate)
+    simulator.Initialize()
+    if on_started is not None:
+        on_started(systems)
+    wall_start = time.perf_counter()
+    try:
+        if math.isfinite(config.duration):
+            simulator.AdvanceTo(config.duration)
+        else:
+            while True:  # Until Ctrl-C.
+                simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
+    except KeyboardInterrupt:
+        print("\nstopped")
+    wall_s = time.perf_counter() - wall_start
+    sim_s = simulator.get_context().get_time()
+    extra = {
+        "dynamics": config.dynamics, "policy": config.policy, "predictor": config.predictor,
+        "d_c": config.cbf.d_c, "alpha": config.cbf.alpha, "beta": config.cbf.beta,
+        "batch_size": config.cbf.batch_size, "seed": config.seed, "scene": systems.scene.name,
+        "start": [float(v) for v in systems.start_state[:4]],
+        "sim_seconds": sim_s, "wall_seconds": wall_s,
+        "real_time_factor": sim_s / wall_s if wall_s > 0 else math.inf,
+    }
+    if not systems.logger.rows:
+        return extra, systems
+    if config.out:
+        metrics = write_run_outputs(config.out, systems.logger, extra)
+    else:
+        metrics = compute_metrics(systems.logger.table())
+        metrics.update(extra)
+    return metrics, systems
+
+
+def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        config = config_from_args(parse_args(argv))
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    meshcat = None
+    if not config.headless:
+        from pydrake.geometry import Meshcat
+
+        meshcat = Meshcat()
+        print(f"Meshcat is at {meshcat.web_url()} (open it in a browser)", flush=True)
+    try:
+        metrics, _ = run(config, meshcat)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summary = {k: metrics[k] for k in ("collided", "min_true_depth_m", "min_true_clearance_m",
+                                        "max_intervention", "intervened_steps",
+                                        "infeasible_steps", "steps", "step_ms_median",
+                                        "real_time_factor") if k in metrics}
+    print(json.dumps(summary, indent=2))
+    if config.out:
+        print(f"wrote {config.out}/metrics.json and {config.out}/log.csv")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Builders that wire the teleop safety-filter loop into a Drake Diagram.
+
+    nominal policy --u0--> VisualCbfFilter --u--> plant --pose--> SceneGraph (room)
+                               ^   ^                                   |
+          state estimate ------+   +------ depth (RgbdSensor) <--------+
+
+The ground-truth evaluator and the step logger watch the loop and never feed control.
+"""
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams, SceneGraph
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import RgbdSensor
+
+from nerfcbf_drake.camera import RENDERER_NAME, X_BC, cbf_camera_config, display_camera_config
+from nerfcbf_drake.evaluation import GroundTruthEvaluator, StepLogger
+from nerfcbf_drake.plants import make_plant
+from nerfcbf_drake.policies import ConstantPolicy, ScriptedPolicy, TeleopPolicy, forward_policy
+from nerfcbf_drake.predictors import GroundTruthPredictor
+from nerfcbf_drake.safety_filter import VisualCbfFilter
+from nerfcbf_drake.scene import add_scene_geometry, default_start_pose, load_scene
+
+
+@dataclass
+class TeleopSystems:
+    """Handles to the systems of a built teleop diagram."""
+
+    scene: object
+    scene_graph: SceneGraph
+    plant: object
+    policy: object
+    safety_filter: VisualCbfFilter
+    cbf_sensor: RgbdSensor
+    display_sensor: RgbdSensor
+    evaluator: GroundTruthEvaluator
+    logger: StepLogger
+    start_state: np.ndarray
+    visualizer: object = None
+
+
+def make_predictor(name, scene, camera_config):
+    """The foresight model named `name`."""
+    if name == "ground-truth":
+        return GroundTruthPredictor(scene, camera_config)
+    raise ValueError(f"unknown predictor '{name}'")
+
+
+def make_policy(config, model, meshcat):
+    if config.policy == "forward":
+        return forward_policy(model, config.forward_magnitude)
+    if config.policy == "scripted":
+        return ScriptedPolicy(model, config.script)
+    if config.policy == "stop":
+        return ConstantPolicy(model, np.zeros(model.command_size), name="stop_policy")
+    if config.policy == "teleop":
+        if meshcat is None:
+            raise ValueError("policy 'teleop' needs Meshcat; use --policy forward (or scripted) "
+                             "with --headless")
+        return TeleopPolicy(model, meshcat)
+    raise ValueError(f"unknown policy '{config.policy}'")
+
+
+def add_rgbd_sensor(builder, scene_graph, plant, camera_config, name):
+    """Mounts an RgbdSensor on the robot body (optical centre at the body origin)."""
+    sensor = builder.AddSystem(RgbdSensor(
+        plant.body_frame_id, X_BC, camera_config.color_camera(), camera_config.depth_camera()))
+    sensor.set_name(name)
+    builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+    return sensor
+
+
+def build_teleop_diagram(config, meshcat=None, scene=None):
+    """Builds the safety-filter loop described by a validated `TeleopConfig`.
+
+    Args:
+        config: the run configuration.
+        meshcat: a Meshcat instance for the view and teleop keys, or None (headless).
+        scene: an already loaded `Scene` (saves re-reading the file); default from config.
+
+    Returns:
+        (diagram, TeleopSystems).
+    """
+    config.validate()
+    scene = scene or load_scene(config.scene or None)
+    builder = DiagramBuilder()
+    scene_graph = builder.AddSystem(SceneGraph())
+    scene_graph.set_name("scene_graph")
+    scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    add_scene_geometry(scene_graph, scene, builder=builder)
+
+    start_pose = np.asarray(config.start if config.start else default_start_pose(scene),
+                            dtype=np.float64)
+    plant = make_plant(config.dynamics, config.limits, scene_graph=scene_graph)
+    start_state = np.zeros(plant.model.state_size)
+    start_state[:4] = start_pose
+    builder.AddSystem(plant)
+    builder.Connect(plant.GetOutputPort("geometry_pose"),
+                    scene_graph.get_source_pose_port(plant.source_id))
+
+    cbf_camera = cbf_camera_config()
+    cbf_sensor = add_rgbd_sensor(builder, scene_graph, plant, cbf_camera, "cbf_camera")
+    display_sensor = add_rgbd_sensor(builder, scene_graph, plant, display_camera_config(),
+                                     "display_camera")
+
+    policy = builder.AddSystem(make_policy(config, plant.model, meshcat))
+    builder.Connect(plant.GetOutputPort("state"), policy.GetInputPort("state"))
+
+    cbf_config = dataclasses.replace(config.cbf, seed=config.seed)
+    predictor = make_predictor(config.predictor, scene, cbf_camera)
+    safety_filter = builder.AddSystem(VisualCbfFilter(plant.model, predictor, cbf_config))
+    builder.Connect(cbf_sensor.depth_image_32F_output_port(),
+                    safety_filter.GetInputPort("depth_image"))
+    builder.Connect(policy.GetOutputPort("command"), safety_filter.GetInputPort("nominal_command"))
+    # Ground-truth foresight goes with the true state; a learned map brings its own estimate.
+    builder.Connect(plant.GetOutputPort("state"), safety_filter.GetInputPort("state_estimate"))
+    builder.Connect(safety_filter.GetOutputPort("command"), plant.GetInputPort("command"))
+
+    evaluator = builder.AddSystem(
+        GroundTruthEvaluator(scene, cbf_camera.depth_max, plant.model.state_size))
+    builder.Connect(cbf_sensor.depth_image_32F_output_port(), evaluator.GetInputPort("depth_image"))
+    builder.Connect(plant.GetOutputPort("state"), evaluator.GetInputPort("state"))
+
+    logger = builder.AddSystem(StepLogger(plant.model))
+    builder.Connect(plant.GetOutputPort("state"), logger.GetInputPort("state"))
+    builder.Connect(policy.GetOutputPort("command"), logger.GetInputPort("nominal_command"))
+    builder.Connect(safety_filter.GetOutputPort("command"), logger.GetInputPort("command"))
+    builder.Connect(safety_filter.GetOutputPort("diagnostics"), logger.GetInputPort("diagnostics"))
+    builder.Connect(evaluator.GetOutputPort("truth"), logger.GetInputPort("truth"))
+
+    systems = TeleopSystems(scene=scene, scene_graph=scene_graph, plant=plant, policy=policy,
+                            safety_filter=safety_filter, cbf_sensor=cbf_sensor,
+                            display_sensor=display_sensor, evaluator=evaluator, logger=logger,
+                            start_state=start_state)
+    if meshcat is not None:
+        from nerfcbf_drake.visualization import add_meshcat_views
+
+        systems.visualizer = add_meshcat_views(builder, meshcat, systems)
+    diagram = builder.Build()
+    diagram.set_name("room1_teleop")
+    return diagram, systems
+
+
+def create_context(diagram, systems):
+    """A default context with the plant at its start state."""
+    context = diagram.CreateDefaultContext()
+    systems.plant.set_state(systems.plant.GetMyMutableContextFromRoot(context),
+                            systems.start_state)
+    return context

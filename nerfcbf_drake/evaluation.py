@@ -1,0 +1,142 @@
+"""Ground truth and run logs: how safe the robot really was, never fed back to control.
+
+  * `GroundTruthEvaluator` reads the true depth image (Drake's render of the real room) and the
+    true plant state, and reports the true minimum depth and the true Euclidean clearance from
+    the robot's body to the room mesh.
+  * `StepLogger` records one row per control step (after the filter has decided, before the
+    robot moves) and turns the rows into `metrics.json` and `log.csv`.
+"""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+
+from nerfcbf_drake.cbf import min_depth
+from nerfcbf_drake.mesh_distance import MeshDistance
+from nerfcbf_drake.plants import BODY_RADIUS
+from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES, depth_image_to_array
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
+
+TRUTH_NAMES = ("true_min_depth", "true_clearance")
+FAR_DEPTH_M = 0.5  # meters; "far from obstacles" for the no-intervention-when-far metric.
+
+
+class GroundTruthEvaluator(LeafSystem):
+    """Outputs `truth` = [true min depth (m), true clearance (m)] for the current state.
+
+    Args:
+        scene: the `scene.Scene` (its triangles give the true clearance).
+        depth_max: the sensor's far range; +inf pixels count as this far.
+        state_size: size of the plant state (the first three entries are the position).
+        body_radius: the robot body's radius; clearance is distance to the mesh minus this.
+    """
+
+    def __init__(self, scene, depth_max, state_size, body_radius=BODY_RADIUS):
+        super().__init__()
+        self.set_name("ground_truth_evaluator")
+        self._distance = MeshDistance(scene.vertices, scene.triangles)
+        self._depth_max = depth_max
+        self._body_radius = body_radius
+        self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareVectorInputPort("state", state_size)
+        self.DeclareVectorOutputPort("truth", len(TRUTH_NAMES), self._calc)
+
+    def clearance(self, position):
+        return float(self._distance.distance(np.asarray(position)[None, :3])[0]
+                     - self._body_radius)
+
+    def _calc(self, context, output):
+        depth = depth_image_to_array(self.get_input_port(0).Eval(context))
+        x = self.get_input_port(1).Eval(context)
+        # The true image has no NaN pixels; any NaN would be a renderer fault, so count it as 0.
+        true_min = float(min_depth(np.nan_to_num(depth, nan=0.0), self._depth_max)[0])
+        output.SetFromVector([true_min, self.clearance(x[:3])])
+
+
+class StepLogger(LeafSystem):
+    """Records a row per control step: state, nominal and filtered command, diagnostics, truth.
+
+    The rows live in `self.rows` (a plain list: logging is a side effect, not system state).
+    """
+
+    def __init__(self, model, period=CONTROL_PERIOD_S):
+        super().__init__()
+        self.set_name("step_logger")
+        self.model = model
+        self.period = period
+        self.rows = []
+        self.DeclareVectorInputPort("state", model.state_size)
+        self.DeclareVectorInputPort("nominal_command", model.command_size)
+        self.DeclareVectorInputPort("command", model.command_size)
+        self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
+        self.DeclareVectorInputPort("truth", len(TRUTH_NAMES))
+        # Between the filter's decision and the robot's move.
+        offset = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)
+        self.DeclarePeriodicPublishEvent(period, offset, self._record)
+
+    def columns(self):
+        m = self.model
+        return (["t"] + list(m.state_names) + [f"nominal_{n}" for n in m.command_names]
+                + [f"command_{n}" for n in m.command_names] + list(DIAGNOSTIC_NAMES)
+                + list(TRUTH_NAMES))
+
+    def _record(self, context):
+        t = round(context.get_time() / self.period) * self.period
+        values = [np.atleast_1d(self.get_input_port(i).Eval(context)) for i in range(5)]
+        self.rows.append(np.concatenate([[t]] + values))
+
+    def table(self):
+        """All rows as a dict column name -> array."""
+        data = np.array(self.rows) if self.rows else np.zeros((0, len(self.columns())))
+        return {name: data[:, i] for i, name in enumerate(self.columns())}
+
+    def write_csv(self, path):
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(self.columns())
+            for row in self.rows:
+                writer.writerow([f"{v:.6g}" for v in row])
+
+
+def compute_metrics(table, far_depth=FAR_DEPTH_M):
+    """Summary metrics of a run from `StepLogger.table()`."""
+    steps = len(table["t"])
+    if steps == 0:
+        raise ValueError("the run logged no control steps")
+    intervention = table["intervention"]
+    step_ms = table["compute_ms"]
+    far = table["true_min_depth"] > far_depth
+    return {
+        "collided": bool(np.any(table["true_clearance"] <= 0.0)),
+        "min_true_clearance_m": float(np.min(table["true_clearance"])),
+        "min_true_depth_m": float(np.min(table["true_min_depth"])),
+        "final_true_depth_m": float(table["true_min_depth"][-1]),
+        "final_true_clearance_m": float(table["true_clearance"][-1]),
+        "max_intervention": float(np.max(intervention)),
+        "mean_intervention": float(np.mean(intervention)),
+        "max_intervention_while_far": float(np.max(intervention[far])) if np.any(far) else 0.0,
+        "far_depth_m": far_depth,
+        "intervened_steps": int(np.sum(table["intervened"] > 0.5)),
+        "infeasible_steps": int(np.sum(table["infeasible"] > 0.5)),
+        "steps": steps,
+        "step_ms_median": float(np.median(step_ms)),
+        "step_ms_p95": float(np.percentile(step_ms, 95)),
+        "max_candidates": int(np.max(table["candidates"])),
+    }
+
+
+def write_run_outputs(out_dir, logger, extra=None):
+    """Writes `metrics.json` and `log.csv` into `out_dir`; returns the metrics dict."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics = compute_metrics(logger.table())
+    metrics.update(extra or {})
+    with open(out_dir / "metrics.json", "w") as f:
+        json.dump(metrics, f, indent=2, sort_keys=True)
+    logger.write_csv(out_dir / "log.csv")
+    return metrics

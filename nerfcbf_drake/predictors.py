@@ -1,0 +1,41 @@
+"""Visual foresight: predicting the depth image the robot would see at candidate poses.
+
+The safety filter asks an `ObservationPredictor` for depth images at a batch of candidate
+camera poses. `GroundTruthPredictor` renders the true room with Drake: a "perfect map" and the
+upper bound any learned map (the NeRF predictor) is measured against.
+"""
+
+import abc
+
+import numpy as np
+
+from nerfcbf_drake.rendering import SceneRenderer
+
+
+class ObservationPredictor(abc.ABC):
+    """Batched foresight: camera poses X_WC (N, 4, 4) -> z-depth images (N, h, w).
+
+    Implementations must return float32 z-depth in meters at `camera_config`'s resolution, with
+    the sensor's conventions: +inf where nothing is in range, 0 where the surface is nearer than
+    the near range, NaN only where the prediction is genuinely undefined.
+    """
+
+    camera_config = None
+
+    @abc.abstractmethod
+    def predict_depth(self, X_WC):
+        """Returns (N, h, w) float32 depth images for camera poses X_WC (N, 4, 4)."""
+
+    def update(self, color, depth, X_WC):
+        """Optional hook: a learned map may fold in the latest frame. Default: nothing."""
+
+
+class GroundTruthPredictor(ObservationPredictor):
+    """Renders the true scene at the candidate poses (Drake VTK, private SceneGraph)."""
+
+    def __init__(self, scene, camera_config):
+        self.camera_config = camera_config
+        self._renderer = SceneRenderer(scene, camera_config)
+
+    def predict_depth(self, X_WC):
+        return self._renderer.render_depth(np.asarray(X_WC))

@@ -1,0 +1,92 @@
+"""`VisualCbfFilter`: the visual-foresight CBF safety filter as a Drake LeafSystem.
+
+At each tick's "filter" phase (see `timing`) it reads the current depth image, the nominal
+command and the state estimate, runs `cbf.VisualCbf.solve`, and stores the filtered command and
+the step's diagnostics in its discrete state, so the plant applies it over the coming period.
+
+Ports:
+  input  `depth_image`      ImageDepth32F at the predictor's camera resolution;
+  input  `nominal_command`  the command the human (or policy) asked for;
+  input  `state_estimate`   the plant state as the robot believes it (never ground truth
+                            unless the diagram deliberately wires it so);
+  output `command`          the filtered command;
+  output `diagnostics`      vector named by `DIAGNOSTIC_NAMES`.
+"""
+
+import logging
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+
+from nerfcbf_drake.cbf import VisualCbf
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
+
+LOGGER = logging.getLogger(__name__)
+
+DIAGNOSTIC_NAMES = (
+    "h",  # barrier at the current image.
+    "h_next",  # predicted barrier after the chosen command.
+    "intervention",  # ||u - u0||.
+    "intervened",  # 1 when u != u0.
+    "infeasible",  # 1 when no candidate was certified safe (fallback applied).
+    "candidates",  # predicted images this step, nominal included.
+    "compute_ms",  # wall-clock time of the filter step.
+    "min_depth",  # minimum depth of the current image (meters; NaN if unusable).
+)
+
+
+def depth_image_to_array(image):
+    """ImageDepth32F -> (h, w) float32 array (a copy)."""
+    return np.array(image.data, dtype=np.float32, copy=True)[:, :, 0]
+
+
+class VisualCbfFilter(LeafSystem):
+    """Filters the nominal command with a discrete-time visual CBF.
+
+    Args:
+        model: the plant's `dynamics.PlanarModel` (for f(x, u) and braking).
+        predictor: an `ObservationPredictor` for foresight.
+        config: a `cbf.CbfConfig`.
+        period, offset: the discrete update's timing in seconds.
+    """
+
+    def __init__(self, model, predictor, config=None, period=CONTROL_PERIOD_S,
+                 offset=FILTER_OFFSET_S):
+        super().__init__()
+        self.set_name("visual_cbf_filter")
+        self.cbf = VisualCbf(model, predictor, config, dt=period)
+        self.model = model
+        self.period = period
+        self._camera_shape = predictor.camera_config.shape
+        self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareVectorInputPort("nominal_command", model.command_size)
+        self.DeclareVectorInputPort("state_estimate", model.state_size)
+        self._command_index = self.DeclareDiscreteState(model.command_size)
+        diagnostics0 = np.zeros(len(DIAGNOSTIC_NAMES))
+        diagnostics0[DIAGNOSTIC_NAMES.index("min_depth")] = np.nan
+        self._diagnostics_index = self.DeclareDiscreteState(BasicVector(diagnostics0))
+        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
+        self.DeclareStateOutputPort("command", self._command_index)
+        self.DeclareStateOutputPort("diagnostics", self._diagnostics_index)
+
+    def _update(self, context, discrete_state):
+        depth = depth_image_to_array(self.get_input_port(0).Eval(context))
+        if depth.shape != self._camera_shape:
+            # h_t and h_t+1 must come from images of the same camera (the paper's code mixed
+            # a 1200x680 current image with 120x68 predictions).
+            raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]} but the "
+                             f"predictor renders {self._camera_shape[1]}x{self._camera_shape[0]}")
+        u0 = self.get_input_port(1).Eval(context)
+        state = self.get_input_port(2).Eval(context)
+        step_index = int(round((context.get_time() - FILTER_OFFSET_S) / self.period))
+        result = self.cbf.solve(depth, u0, state, step_index=step_index)
+        if result.infeasible:
+            LOGGER.warning("t=%.2f s: no safe command found (h=%.3f); applying fallback %s "
+                           "(predicted h=%.3f)", context.get_time(), result.h,
+                           np.round(result.command, 3), result.h_next)
+        discrete_state.set_value(self._command_index, result.command)
+        discrete_state.set_value(self._diagnostics_index, np.array([
+            result.h, result.h_next, result.intervention, float(result.intervened),
+            float(result.infeasible), result.candidates, result.compute_ms, result.min_depth]))

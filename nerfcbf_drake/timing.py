@@ -1,0 +1,19 @@
+"""The control tick: one period, three phases in a fixed order.
+
+Every 100 ms tick t_k runs, in this order:
+  1. estimate (t_k + 0 ms): the estimator (e.g. NerfSlam) reads the image of the current pose
+     x_k and the command applied over the last period, and stores its pose estimate;
+  2. filter (t_k + 1 ms): the safety filter reads the image, the estimate and the nominal
+     command, and stores the filtered command u_k;
+  3. move (t_k + 2 ms): the plant steps x_{k+1} = f(x_k, u_k).
+
+Drake evaluates all discrete updates that share a time against the state before any of them, so
+three systems updating at the same instant would each see the others' previous values and add
+a sample of delay. Staggering the phases by a millisecond makes the command applied over
+[t_k, t_k+1) the one computed from the image at t_k, with no extra delay.
+"""
+
+CONTROL_PERIOD_S = 0.1  # seconds; the paper's 10 Hz.
+ESTIMATE_OFFSET_S = 0.0  # seconds after the tick.
+FILTER_OFFSET_S = 0.001  # seconds after the tick.
+PLANT_OFFSET_S = 0.002  # seconds after the tick.
