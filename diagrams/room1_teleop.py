@@ -15,7 +15,7 @@ import math
 import sys
 import time
 
-from nerfcbf_drake.config import POLICIES, PREDICTORS, load_config
+from nerfcbf_drake.config import CONTROLLERS, POLICIES, PREDICTORS, load_config
 from nerfcbf_drake.dynamics import MODELS
 
 
@@ -29,6 +29,8 @@ def parse_args(argv=None):
     p.add_argument("--dynamics", choices=sorted(MODELS))
     p.add_argument("--policy", choices=POLICIES)
     p.add_argument("--predictor", choices=PREDICTORS)
+    p.add_argument("--controller", choices=CONTROLLERS,
+                   help="safety system between the policy and the plant")
     p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
     p.add_argument("--alpha", type=float, help="CBF rate in (0, 1)")
     p.add_argument("--beta", type=float, help="velocity weight of the double-integrator CBF")
@@ -44,8 +46,8 @@ def parse_args(argv=None):
 
 def config_from_args(args):
     config = load_config(args.config)
-    for key in ("headless", "duration", "dynamics", "policy", "predictor", "seed", "scene",
-                "out", "realtime_rate"):
+    for key in ("headless", "duration", "dynamics", "policy", "predictor", "controller", "seed",
+                "scene", "out", "realtime_rate"):
         value = getattr(args, key)
         if value is not None:
             setattr(config, key, value)
@@ -84,6 +86,7 @@ def run(config, meshcat=None, on_started=None):
     sim_s = simulator.get_context().get_time()
     extra = {
         "dynamics": config.dynamics, "policy": config.policy, "predictor": config.predictor,
+        "controller": config.controller,
         "d_c": config.cbf.d_c, "alpha": config.cbf.alpha, "beta": config.cbf.beta,
         "batch_size": config.cbf.batch_size, "seed": config.seed, "scene": systems.scene.name,
         "start": [float(v) for v in systems.start_state[:4]],

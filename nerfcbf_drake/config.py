@@ -22,6 +22,8 @@ from nerfcbf_drake.policies import ScriptSegment
 
 POLICIES = ("teleop", "forward", "scripted", "stop")
 PREDICTORS = ("ground-truth",)
+# The system between the nominal policy and the plant. All share VisualCbfFilter's ports.
+CONTROLLERS = ("visual-cbf",)
 
 
 @dataclass
@@ -31,6 +33,7 @@ class TeleopConfig:
     dynamics: str = "single"  # single | double | dubins.
     policy: str = "teleop"  # teleop | forward | scripted | stop.
     predictor: str = "ground-truth"  # foresight used by the filter.
+    controller: str = "visual-cbf"  # the safety system (see CONTROLLERS).
     scene: str = ""  # mesh or SDF file; empty: the shipped Room1 stand-in.
     start: List[float] = field(default_factory=list)  # [x, y, z, yaw]; empty: scene default.
     duration: float = math.inf  # seconds of simulated time; inf runs until stopped.
@@ -51,6 +54,9 @@ class TeleopConfig:
         if self.predictor not in PREDICTORS:
             raise ValueError(f"unknown predictor '{self.predictor}'; choose one of "
                              f"{list(PREDICTORS)}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller '{self.controller}'; choose one of "
+                             f"{list(CONTROLLERS)}")
         if self.start and len(self.start) != 4:
             raise ValueError(f"start must be [x, y, z, yaw], got {self.start}")
         if not self.duration > 0:

@@ -32,7 +32,7 @@ class TeleopSystems:
     scene_graph: SceneGraph
     plant: object
     policy: object
-    safety_filter: VisualCbfFilter
+    safety_filter: object  # VisualCbfFilter or another controller with its ports.
     cbf_sensor: RgbdSensor
     display_sensor: RgbdSensor
     evaluator: GroundTruthEvaluator
@@ -46,6 +46,14 @@ def make_predictor(name, scene, camera_config):
     if name == "ground-truth":
         return GroundTruthPredictor(scene, camera_config)
     raise ValueError(f"unknown predictor '{name}'")
+
+
+def make_controller(config, model, predictor, scene):
+    """The safety system named by `config.controller`; all share VisualCbfFilter's ports."""
+    cbf_config = dataclasses.replace(config.cbf, seed=config.seed)
+    if config.controller == "visual-cbf":
+        return VisualCbfFilter(model, predictor, cbf_config)
+    raise ValueError(f"unknown controller '{config.controller}'")
 
 
 def make_policy(config, model, meshcat):
@@ -108,9 +116,8 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
     policy = builder.AddSystem(make_policy(config, plant.model, meshcat))
     builder.Connect(plant.GetOutputPort("state"), policy.GetInputPort("state"))
 
-    cbf_config = dataclasses.replace(config.cbf, seed=config.seed)
     predictor = make_predictor(config.predictor, scene, cbf_camera)
-    safety_filter = builder.AddSystem(VisualCbfFilter(plant.model, predictor, cbf_config))
+    safety_filter = builder.AddSystem(make_controller(config, plant.model, predictor, scene))
     builder.Connect(cbf_sensor.depth_image_32F_output_port(),
                     safety_filter.GetInputPort("depth_image"))
     builder.Connect(policy.GetOutputPort("command"), safety_filter.GetInputPort("nominal_command"))

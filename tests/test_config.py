@@ -1,0 +1,50 @@
+"""TeleopConfig: YAML loading with yaml_load_typed, validation, CLI overrides."""
+
+import pytest
+
+from diagrams.room1_teleop import config_from_args, parse_args
+from nerfcbf_drake.config import TeleopConfig, load_config
+
+
+def test_yaml_round_trip(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("dynamics: double\npolicy: forward\nduration: 3.5\n"
+                    "cbf: {d_c: 0.5, alpha: 0.25}\nlimits: {max_speed: 1.5}\n"
+                    "start: [1.0, 2.0, 0.5, 3.0]\n")
+    config = load_config(path).validate()
+    assert (config.dynamics, config.policy, config.duration) == ("double", "forward", 3.5)
+    assert (config.cbf.d_c, config.cbf.alpha, config.cbf.beta) == (0.5, 0.25, 1.0)
+    assert config.limits.max_speed == 1.5 and config.start == [1.0, 2.0, 0.5, 3.0]
+
+
+def test_unknown_key_is_named(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("dynamcs: double\n")
+    with pytest.raises(ValueError, match="dynamcs"):
+        load_config(path)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("dynamics", "hover", "unknown dynamics"), ("policy", "wander", "unknown policy"),
+    ("predictor", "oracle", "unknown predictor"), ("start", [1.0, 2.0], "start must be"),
+    ("duration", 0.0, "duration must be positive")])
+def test_bad_values_are_named(field, value, message):
+    config = TeleopConfig()
+    setattr(config, field, value)
+    with pytest.raises(ValueError, match=message):
+        config.validate()
+
+
+def test_scripted_policy_needs_a_script():
+    with pytest.raises(ValueError, match="script"):
+        TeleopConfig(policy="scripted").validate()
+
+
+def test_flags_override_the_config_file(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("dynamics: double\ncbf: {d_c: 0.5}\n")
+    config = config_from_args(parse_args(
+        ["--config", str(path), "--d-c", "0.9", "--headless", "--start", "1", "2", "3", "0.5",
+         "--batch-size", "20"]))
+    assert config.dynamics == "double" and config.cbf.d_c == 0.9 and config.headless
+    assert config.start == [1.0, 2.0, 3.0, 0.5] and config.cbf.batch_size == 20
