@@ -46,7 +46,10 @@ def main():
     cbf = VisualCbf(model, predictor, CbfConfig())
     start = np.asarray(default_start_pose(scene), dtype=float)
     heading = np.array([np.cos(start[3]), np.sin(start[3]), 0.0, 0.0])
-    wall_distance = float(predictor.predict_depth(planar_poses_to_X_WC(start[None]))[0].min())
+    # Distance to the wall straight ahead (the image centre; the floor is nearer at the bottom).
+    centre = predictor.predict_depth(planar_poses_to_X_WC(start[None]))[0][camera.height // 2,
+                                                                          camera.width // 2]
+    wall_distance = float(centre)
     near = start + heading * (wall_distance - 0.2)
     u0 = np.array([1.0, 0.0, 0.0])
     rng = np.random.default_rng(0)
