@@ -11,15 +11,16 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams, SceneGraph
+from pydrake.geometry import SceneGraph
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import RgbdSensor
 
-from nerfcbf_drake.camera import RENDERER_NAME, X_BC, cbf_camera_config, display_camera_config
+from nerfcbf_drake.camera import X_BC, cbf_camera_config, display_camera_config
 from nerfcbf_drake.evaluation import GroundTruthEvaluator, StepLogger
 from nerfcbf_drake.plants import make_plant
 from nerfcbf_drake.policies import ConstantPolicy, ScriptedPolicy, TeleopPolicy, forward_policy
 from nerfcbf_drake.predictors import GroundTruthPredictor
+from nerfcbf_drake.rendering import add_renderer
 from nerfcbf_drake.safety_filter import VisualCbfFilter
 from nerfcbf_drake.scene import add_scene_geometry, default_start_pose, load_scene
 
@@ -53,6 +54,10 @@ def make_controller(config, model, predictor, scene):
     cbf_config = dataclasses.replace(config.cbf, seed=config.seed)
     if config.controller == "visual-cbf":
         return VisualCbfFilter(model, predictor, cbf_config)
+    if config.controller in ("density-cbf", "nerf-navigation"):
+        from nerfcbf_drake.baselines import make_baseline_controller
+
+        return make_baseline_controller(config, model, predictor, scene)
     raise ValueError(f"unknown controller '{config.controller}'")
 
 
@@ -96,7 +101,7 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
     builder = DiagramBuilder()
     scene_graph = builder.AddSystem(SceneGraph())
     scene_graph.set_name("scene_graph")
-    scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    add_renderer(scene_graph)
     add_scene_geometry(scene_graph, scene, builder=builder)
 
     start_pose = np.asarray(config.start if config.start else default_start_pose(scene),

@@ -5,12 +5,17 @@ exploration scans and evaluation can render without touching the running diagram
 """
 
 import numpy as np
-from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams, SceneGraph
+from pydrake.geometry import MakeRenderEngineVtk, SceneGraph
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 
 from nerfcbf_drake.camera import RENDERER_NAME
-from nerfcbf_drake.scene import add_scene_geometry
+from nerfcbf_drake.scene import add_scene_geometry, scene_render_engine_params
+
+
+def add_renderer(scene_graph):
+    """Adds the VTK renderer every camera of the project uses (with the room's lights)."""
+    scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(scene_render_engine_params()))
 
 
 class SceneRenderer:
@@ -21,7 +26,7 @@ class SceneRenderer:
         self.camera_config = camera_config.validate()
         builder = DiagramBuilder()
         scene_graph = builder.AddSystem(SceneGraph())
-        scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        add_renderer(scene_graph)
         add_scene_geometry(scene_graph, scene, builder=builder, roles=("perception",))
         self._diagram = builder.Build()
         self._context = self._diagram.CreateDefaultContext()

@@ -1,0 +1,371 @@
+"""Scene loading: every supported format loads, renders where it should, and errors are clear."""
+
+import base64
+import json
+import shutil
+import struct
+
+import cv2
+import numpy as np
+import pytest
+
+from nerfcbf_drake.camera import display_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.scene import (
+    CACHE_ENV,
+    DEFAULT_SCENE_PATH,
+    SceneFormatError,
+    add_scene_geometry,
+    default_start_pose,
+    load_scene,
+)
+
+ORIGIN_FACING_X = planar_poses_to_X_WC([[0.0, 0.0, 0.0, 0.0]])  # Camera looks along +x.
+RED, BLUE = (230, 30, 30), (20, 40, 220)
+
+# A wall patch at x = 2 facing the camera: a red quad on the left (+y), a blue one on the
+# right, as (4 corners, colour) with CCW winding seen from the camera.
+QUADS = [
+    (np.array([[2, 1, -0.5], [2, 0, -0.5], [2, 0, 0.5], [2, 1, 0.5]], float), RED),
+    (np.array([[2, 0, -0.5], [2, -1, -0.5], [2, -1, 0.5], [2, 0, 0.5]], float), BLUE),
+]
+
+
+@pytest.fixture(autouse=True)
+def private_cache(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv(CACHE_ENV, str(cache))
+    return cache
+
+
+def _render(scene, poses=ORIGIN_FACING_X):
+    renderer = SceneRenderer(scene, display_camera_config())
+    return renderer.render_depth(poses)[0], renderer.render_color(poses)[0]
+
+
+def _assert_patch_rendered(scene, colours=True):
+    depth, colour = _render(scene)
+    h, w = depth.shape
+    assert depth[h // 2, w // 2] == pytest.approx(2.0, abs=1e-3)
+    if colours:
+        left, right = colour[h // 2, w // 2 - 40], colour[h // 2, w // 2 + 40]
+        np.testing.assert_allclose(left, RED, atol=25)
+        np.testing.assert_allclose(right, BLUE, atol=25)
+
+
+def _ply_rows():
+    vertices, faces = [], []
+    for corners, rgb in QUADS:
+        faces.append(list(range(len(vertices), len(vertices) + 4)))
+        vertices += [(*c, -1.0, 0.0, 0.0, *rgb) for c in corners]
+    return vertices, faces
+
+
+PLY_VERTEX_HEADER = ("property float x\nproperty float y\nproperty float z\n"
+                     "property float nx\nproperty float ny\nproperty float nz\n"
+                     "property uchar red\nproperty uchar green\nproperty uchar blue\n")
+
+
+def _write_ply_ascii(path):
+    vertices, faces = _ply_rows()
+    text = (f"ply\nformat ascii 1.0\ncomment test\nelement vertex {len(vertices)}\n"
+            f"{PLY_VERTEX_HEADER}element face {len(faces)}\n"
+            "property list uchar int vertex_indices\nend_header\n")
+    text += "".join(" ".join(f"{x:g}" for x in v) + "\n" for v in vertices)
+    text += "".join(f"{len(f)} " + " ".join(map(str, f)) + "\n" for f in faces)
+    path.write_text(text)
+    return path
+
+
+def _write_ply_binary(path, order="<", mixed=False):
+    """Replica's layout: float xyz, normals, uchar colours; quads (or a quad + 2 triangles)."""
+    vertices, faces = _ply_rows()
+    if mixed:  # The blue quad as two triangles, to exercise variable-length face lists.
+        faces = [faces[0], faces[1][:3], [faces[1][0], faces[1][2], faces[1][3]]]
+    fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
+    header = (f"ply\nformat {fmt} 1.0\nelement vertex {len(vertices)}\n{PLY_VERTEX_HEADER}"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    body = b"".join(struct.pack(order + "6f3B", *v) for v in vertices)
+    body += b"".join(struct.pack(order + "B", len(f)) + struct.pack(order + f"{len(f)}i", *f)
+                     for f in faces)
+    path.write_bytes(header.encode() + body)
+    return path
+
+
+def _gltf_doc(binary):
+    """A y-up glTF of the two quads (one primitive each, with normals); the node translation
+    moves them +0.5 m along glTF x, so the mesh data sits at x = 1.5."""
+    positions, indices = [], []
+    for corners, _ in QUADS:
+        base = len(positions)
+        # Drake (x, y, z) = glTF (x, -z, y), so glTF = (x, z, -y).
+        positions += [(c[0] - 0.5, c[2], -c[1]) for c in corners]
+        indices += [base, base + 1, base + 2, base, base + 2, base + 3]
+    pos = np.array(positions, np.float32)
+    nrm = np.tile(np.array([-1, 0, 0], np.float32), (len(pos), 1))
+    idx = np.array(indices, np.uint16)
+    blob = pos.tobytes() + nrm.tobytes() + idx.tobytes()
+    blob += b"\0" * (-len(blob) % 4)
+    doc = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"translation": [0.5, 0.0, 0.0], "children": [1]}, {"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1},
+                                    "indices": 2, "mode": 4}]}],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
+             "min": pos.min(0).tolist(), "max": pos.max(0).tolist()},
+            {"bufferView": 1, "componentType": 5126, "count": len(pos), "type": "VEC3"},
+            {"bufferView": 2, "componentType": 5123, "count": len(idx), "type": "SCALAR"},
+        ],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": pos.nbytes},
+            {"buffer": 0, "byteOffset": pos.nbytes, "byteLength": nrm.nbytes},
+            {"buffer": 0, "byteOffset": 2 * pos.nbytes, "byteLength": idx.nbytes},
+        ],
+        "buffers": [{"byteLength": len(blob)}],
+    }
+    if not binary:
+        doc["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
+                                    + base64.b64encode(blob).decode())
+    return doc, blob
+
+
+def _write_glb(path):
+    doc, blob = _gltf_doc(binary=True)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    chunks += struct.pack("<II", len(blob), 0x004E4942) + blob
+    path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks)
+    return path
+
+
+def _write_textured_obj(directory, normals):
+    """The patch as a textured OBJ (left half of the texture red, right half blue)."""
+    texture = np.zeros((8, 16, 3), np.uint8)
+    texture[:, :8], texture[:, 8:] = RED[::-1], BLUE[::-1]  # cv2 writes BGR.
+    cv2.imwrite(str(directory / "patch.png"), texture)
+    (directory / "patch.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd patch.png\n")
+    lines = ["mtllib patch.mtl", "usemtl m"]
+    lines += ["v 2 1 -0.5", "v 2 -1 -0.5", "v 2 -1 0.5", "v 2 1 0.5"]
+    lines += ["vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1"]
+    if normals:
+        lines += ["vn -1 0 0", "f 1/1/1 2/2/1 3/3/1", "f 1/1/1 3/3/1 4/4/1"]
+    else:
+        lines += ["f 1/1 2/2 3/3", "f 1/1 3/3 4/4"]
+    path = directory / ("patch.obj" if normals else "patch_no_normals.obj")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# The shipped scene.
+
+
+def test_default_scene_is_room1():
+    scene = load_scene()
+    assert scene.name == "room1" and scene.path == DEFAULT_SCENE_PATH
+    assert scene.render_path == DEFAULT_SCENE_PATH
+    assert scene.start_pose.shape == (4,)
+    assert scene.vertices.dtype == np.float64 and scene.triangles.dtype == np.int64
+    assert "standing_lamp" in scene.extra["objects"]
+    assert load_scene(DEFAULT_SCENE_PATH.parent).path == DEFAULT_SCENE_PATH  # A directory.
+
+
+def test_missing_default_scene_is_built(tmp_path, monkeypatch):
+    import nerfcbf_drake.scene as scene_module
+
+    target = tmp_path / "models" / "room1" / "room1.obj"
+    monkeypatch.setattr(scene_module, "DEFAULT_SCENE_PATH", target)
+    scene = load_scene()
+    assert target.is_file() and scene.path == target
+    assert (target.parent / "scene.json").is_file() and scene.start_pose is not None
+
+
+def test_default_start_pose_without_scene_json(tmp_path):
+    for name in ("room1.obj", "room1.mtl", "room1_atlas.png"):
+        shutil.copy(DEFAULT_SCENE_PATH.parent / name, tmp_path / name)
+    scene = load_scene(tmp_path / "room1.obj")
+    assert scene.start_pose is None
+    x, y, z, yaw = default_start_pose(scene)
+    lo, hi = scene.bounds
+    assert z == pytest.approx(lo[2] + 1.0)
+    assert np.isclose(np.cos(yaw) ** 2, 0, atol=1e-9) or np.isclose(np.sin(yaw) ** 2, 0,
+                                                                      atol=1e-9)
+    direction = np.round([np.cos(yaw), np.sin(yaw)]).astype(int)
+    axis = int(np.argmax(np.abs(direction)))
+    wall = hi[axis] if direction[axis] > 0 else lo[axis]
+    assert abs(wall - (x, y)[axis]) == pytest.approx(2.5, abs=1e-6)
+    depth = SceneRenderer(scene, display_camera_config()).render_depth(
+        planar_poses_to_X_WC([[x, y, z, yaw]]))[0]
+    assert depth[100, 240] == pytest.approx(2.5, abs=0.03)  # The wall straight ahead.
+
+
+# ---------------------------------------------------------------------------------------------
+# Formats.
+
+
+def test_obj_with_texture(tmp_path):
+    scene = load_scene(_write_textured_obj(tmp_path, normals=True))
+    assert scene.render_path == scene.path and scene.triangles.shape == (2, 3)
+    _assert_patch_rendered(scene)
+
+
+def test_obj_without_normals_gets_a_cached_copy(tmp_path, private_cache):
+    scene = load_scene(_write_textured_obj(tmp_path, normals=False))
+    assert scene.render_path.parent == private_cache
+    assert scene.extra["obj_had_normals"] is False
+    _assert_patch_rendered(scene)  # Texture still found through the rewritten material.
+
+
+@pytest.mark.parametrize("kind", ["ascii", "binary_le", "binary_be_mixed"])
+def test_ply_with_vertex_colours(tmp_path, private_cache, kind):
+    path = tmp_path / f"patch_{kind}.ply"
+    if kind == "ascii":
+        _write_ply_ascii(path)
+    elif kind == "binary_le":
+        _write_ply_binary(path)
+    else:
+        _write_ply_binary(path, order=">", mixed=True)
+    scene = load_scene(path)
+    assert scene.extra["format"] == "ply" and scene.extra["colors"]
+    assert scene.triangles.shape == (4, 3) and scene.vertices.shape == (8, 3)
+    np.testing.assert_allclose(scene.bounds[0], [2, -1, -0.5])
+    np.testing.assert_allclose(scene.bounds[1], [2, 1, 0.5])
+    assert scene.render_path.suffix == ".gltf" and scene.render_path.parent == private_cache
+    _assert_patch_rendered(scene)  # The vertex colours show up in Drake's colour render.
+    mtime = scene.render_path.stat().st_mtime_ns
+    assert load_scene(path).render_path.stat().st_mtime_ns == mtime  # Conversion reused.
+
+
+def test_ply_without_colours_renders_grey(tmp_path):
+    vertices, faces = _ply_rows()
+    text = (f"ply\nformat ascii 1.0\nelement vertex {len(vertices)}\nproperty double x\n"
+            "property double y\nproperty double z\nelement face 2\n"
+            "property list uchar uint vertex_index\nend_header\n")
+    text += "".join(f"{v[0]} {v[1]} {v[2]}\n" for v in vertices)
+    text += "".join(f"4 {' '.join(map(str, f))}\n" for f in faces)
+    (tmp_path / "grey.ply").write_text(text)
+    scene = load_scene(tmp_path / "grey.ply")
+    assert not scene.extra["colors"]
+    depth, colour = _render(scene)
+    assert depth[136, 240] == pytest.approx(2.0, abs=1e-3)
+    assert np.ptp(colour[136, 200].astype(int)) < 10 and colour[136, 200].mean() > 60
+
+
+@pytest.mark.parametrize("suffix", [".gltf", ".glb"])
+def test_gltf_and_glb(tmp_path, private_cache, suffix):
+    path = tmp_path / f"patch{suffix}"
+    if suffix == ".gltf":
+        path.write_text(json.dumps(_gltf_doc(binary=False)[0]))
+    else:
+        _write_glb(path)
+    scene = load_scene(path)
+    # The y-up file and its node transform come out in Drake's z-up frame.
+    expected = np.vstack([corners for corners, _ in QUADS])
+    np.testing.assert_allclose(scene.vertices, expected, atol=1e-6)
+    assert scene.triangles.shape == (4, 3)
+    if suffix == ".glb":
+        assert scene.render_path.suffix == ".gltf" and scene.render_path.parent == private_cache
+    else:
+        assert scene.render_path == path
+    _assert_patch_rendered(scene, colours=False)
+
+
+def test_sdf_with_primitives_and_meshes(tmp_path):
+    _write_textured_obj(tmp_path, normals=True)
+    _write_ply_binary(tmp_path / "patch.ply")
+    (tmp_path / "room.sdf").write_text("""<?xml version="1.0"?>
+<sdf version="1.9">
+  <model name="room">
+    <static>true</static>
+    <link name="patch">
+      <visual name="scan"><geometry><mesh><uri>patch.ply</uri></mesh></geometry></visual>
+    </link>
+    <link name="wall">
+      <pose>3 5 0 0 0 0</pose>
+      <visual name="box">
+        <geometry><box><size>0.2 4 3</size></box></geometry>
+        <material><diffuse>0.9 0.1 0.1 1</diffuse></material>
+      </visual>
+      <collision name="box"><geometry><box><size>0.2 4 3</size></box></geometry></collision>
+    </link>
+    <link name="decor">
+      <pose>0 -6 0 0 0 0</pose>
+      <visual name="textured"><geometry><mesh><uri>patch.obj</uri><scale>2 2 2</scale></mesh>
+      </geometry></visual>
+      <visual name="post"><pose>1 0 0 0 0 0</pose>
+        <geometry><cylinder><radius>0.1</radius><length>1</length></cylinder></geometry>
+      </visual>
+    </link>
+  </model>
+</sdf>
+""")
+    scene = load_scene(tmp_path / "room.sdf")
+    assert scene.extra["format"] == "sdf"
+    assert len(scene.extra["sdf_geometries"]) == 4  # Visuals only, not the collision.
+    lo, hi = scene.bounds
+    np.testing.assert_allclose(lo, [0.9, -8.0, -1.5], atol=1e-9)  # Cylinder, scaled OBJ.
+    np.testing.assert_allclose(hi, [4.0, 7.0, 1.5], atol=1e-9)  # Scaled OBJ (x), box.
+    _assert_patch_rendered(scene)  # The PLY mesh, converted for the renderer.
+    depth, colour = _render(scene, planar_poses_to_X_WC([[0.0, 5.0, 0.0, 0.0]]))
+    assert depth[136, 240] == pytest.approx(2.9, abs=1e-3)  # The box's near face.
+    r, g, b = colour[136, 240].astype(int)
+    # Its SDF material. (With a glTF in the scene VTK shades everything physically based,
+    # which desaturates Phong colours: (0.9, 0.1, 0.1) renders about (151, 77, 77).)
+    assert r > g + 50 and r > b + 50
+
+
+def test_add_scene_geometry_roles(tmp_path):
+    from pydrake.geometry import Role, SceneGraph
+
+    scene = load_scene(_write_textured_obj(tmp_path, normals=True))
+    scene_graph = SceneGraph()
+    add_scene_geometry(scene_graph, scene, roles=("illustration",))
+    inspector = scene_graph.model_inspector()
+    assert inspector.NumAnchoredGeometries() == 1
+    assert inspector.NumGeometriesWithRole(Role.kIllustration) == 1
+    assert inspector.NumGeometriesWithRole(Role.kPerception) == 0
+    with pytest.raises(ValueError, match="unknown geometry roles"):
+        add_scene_geometry(SceneGraph(), scene, roles=("proximity",))
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors.
+
+
+def test_missing_file():
+    with pytest.raises(FileNotFoundError, match="scene file not found: .*nope.obj"):
+        load_scene("/nonexistent/nope.obj")
+
+
+def test_directory_without_scene_json(tmp_path):
+    with pytest.raises(FileNotFoundError, match="scene.json"):
+        load_scene(tmp_path)
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("room.stl", b"solid x\n", r"unsupported scene format '\.stl'"),
+    ("empty.obj", b"", "is empty"),
+    ("points.obj", b"v 0 0 0\nv 1 0 0\n", "holds no triangles"),
+    ("bad.obj", b"v 0 0 zero\n", "corrupt at line 1"),
+    ("range.obj", b"v 0 0 0\nvn 0 0 1\nf 1 2 3\n", "face indices outside"),
+    ("bad.ply", b"hello\n", "does not start with 'ply'"),
+    ("cloud.ply", b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
+                  b"property float y\nproperty float z\nend_header\n0 0 0\n", "no faces"),
+    ("short.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+                  b"property float y\nproperty float z\nend_header\n\0\0\0\0", "truncated"),
+    ("odd.ply", b"ply\nformat binary_middle_endian 1.0\nend_header\n", "unsupported format"),
+    ("bad.gltf", b"{not json", "corrupt"),
+    ("bad.glb", b"GLTF0000000000000000", "magic"),
+    ("bad.sdf", b"<sdf version='1.9'><model name='m'><link name='l'>", "could not be parsed"),
+])
+def test_clear_errors(tmp_path, name, content, message):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(SceneFormatError, match=message) as info:
+        load_scene(path)
+    assert isinstance(info.value, ValueError)
+    assert name in str(info.value)
