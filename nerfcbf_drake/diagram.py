@@ -39,6 +39,7 @@ class TeleopSystems:
     evaluator: GroundTruthEvaluator
     logger: StepLogger
     start_state: np.ndarray
+    nominal_port: object = None  # The nominal each decision was made for (filter's output).
     visualizer: object = None
 
 
@@ -137,7 +138,12 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
 
     logger = builder.AddSystem(StepLogger(plant.model))
     builder.Connect(plant.GetOutputPort("state"), logger.GetInputPort("state"))
-    builder.Connect(policy.GetOutputPort("command"), logger.GetInputPort("nominal_command"))
+    # Log the nominal the controller decided on, not the policy's later value: a teleop key
+    # press between the decision and the log would otherwise pair u with the wrong u0.
+    nominal_port = (safety_filter.GetOutputPort("nominal_command")
+                    if safety_filter.HasOutputPort("nominal_command")
+                    else policy.GetOutputPort("command"))
+    builder.Connect(nominal_port, logger.GetInputPort("nominal_command"))
     builder.Connect(safety_filter.GetOutputPort("command"), logger.GetInputPort("command"))
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), logger.GetInputPort("diagnostics"))
     builder.Connect(evaluator.GetOutputPort("truth"), logger.GetInputPort("truth"))
@@ -145,7 +151,7 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
     systems = TeleopSystems(scene=scene, scene_graph=scene_graph, plant=plant, policy=policy,
                             safety_filter=safety_filter, cbf_sensor=cbf_sensor,
                             display_sensor=display_sensor, evaluator=evaluator, logger=logger,
-                            start_state=start_state)
+                            start_state=start_state, nominal_port=nominal_port)
     if meshcat is not None:
         from nerfcbf_drake.visualization import add_meshcat_views
 

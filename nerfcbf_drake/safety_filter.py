@@ -10,6 +10,9 @@ Ports:
   input  `state_estimate`   the plant state as the robot believes it (never ground truth
                             unless the diagram deliberately wires it so);
   output `command`          the filtered command;
+  output `nominal_command`  the nominal this tick's decision was made for (the policy may
+                            change between ticks, e.g. a key press; loggers and viewers read
+                            this so they never pair a command with the wrong nominal);
   output `diagnostics`      vector named by `DIAGNOSTIC_NAMES`.
 """
 
@@ -64,11 +67,13 @@ class VisualCbfFilter(LeafSystem):
         self.DeclareVectorInputPort("nominal_command", model.command_size)
         self.DeclareVectorInputPort("state_estimate", model.state_size)
         self._command_index = self.DeclareDiscreteState(model.command_size)
+        self._nominal_index = self.DeclareDiscreteState(model.command_size)
         diagnostics0 = np.zeros(len(DIAGNOSTIC_NAMES))
         diagnostics0[DIAGNOSTIC_NAMES.index("min_depth")] = np.nan
         self._diagnostics_index = self.DeclareDiscreteState(BasicVector(diagnostics0))
         self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
         self.DeclareStateOutputPort("command", self._command_index)
+        self.DeclareStateOutputPort("nominal_command", self._nominal_index)
         self.DeclareStateOutputPort("diagnostics", self._diagnostics_index)
 
     def _update(self, context, discrete_state):
@@ -87,6 +92,7 @@ class VisualCbfFilter(LeafSystem):
                            "(predicted h=%.3f)", context.get_time(), result.h,
                            np.round(result.command, 3), result.h_next)
         discrete_state.set_value(self._command_index, result.command)
+        discrete_state.set_value(self._nominal_index, u0)
         discrete_state.set_value(self._diagnostics_index, np.array([
             result.h, result.h_next, result.intervention, float(result.intervened),
             float(result.infeasible), result.candidates, result.compute_ms, result.min_depth]))

@@ -1,10 +1,516 @@
-"""Meshcat views of the teleop loop (first version: the room and the robot body)."""
+"""Meshcat views of the teleop loop: what the safety filter sees, decides and does.
 
-from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams, Role
+`add_meshcat_views` adds two systems to a teleop diagram:
+
+  * Drake's `MeshcatVisualizer` for the illustration role: the room and the robot body sphere,
+    published once per control tick (the plant only moves at ticks).
+  * `SafetyFilterViewer`, which publishes once per tick right after the filter has decided
+    (between `timing.FILTER_OFFSET_S` and `timing.PLANT_OFFSET_S`) and draws, under
+    `VIEW_PATH`:
+
+      robot/frustum        the CBF camera's view frustum (lines, translucent faces) and the
+                           d_c plane (the depth below which a pixel is unsafe), moving with
+                           the robot;
+      robot/h_gauge        the CBF value h as a vertical bar beside the robot, like the paper's
+                           Fig. 3: the white tick in the middle is h = 0; the fill runs down
+                           from it while h < 0 (safe margin) and up while h > 0, its length
+                           tanh(|h| / GAUGE_H_SCALE) of the half height; blue when the
+                           nominal command passed, red when the filter intervened, magenta
+                           when no safe command was found (fallback applied);
+      arrows/nominal       the nominal command (yellow, NOMINAL_ARROW_RAISE above) and
+      arrows/filtered      the filtered command (blue/red like the gauge), both from the
+                           robot, in the world frame: the commanded velocity for the single
+                           integrator and the Dubins car, the commanded acceleration for the
+                           double integrator (ARROW_SCALE meters per m/s or m/s^2; yaw rate
+                           is not drawn);
+      trail/pass/<k>       the robot's path, blue where the command passed unchanged and
+      trail/intervene/<k>  red where the filter intervened, in chunks of TRAIL_CHUNK_SEGMENTS
+                           segments so a tick re-sends one small mesh.
+
+    Three sliders in the "Open Controls" panel show the numbers (display only: the viewer
+    overwrites them every tick): h now, predicted h next, and the intervention |u - u0|.
+    (Short labels: the panel cuts labels at about 19 characters.)
+
+On initialization the viewer also hides Meshcat's grid and axes (the grid at z = 0 cuts
+through Replica's room, whose floor is at z = -1.4 m) and aims the view camera from behind and
+left of the robot, kept inside the room's bounds (rooms are closed: from outside one sees only
+walls).
+
+Meshcat calls happen in the constructor (the sliders, at build time) and in publish events,
+i.e. on the thread that builds and runs the simulator, which must be the thread that created
+the Meshcat instance. Headless runs never import this module.
+"""
+
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.geometry import (
+    Box,
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    Rgba,
+    Role,
+)
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from nerfcbf_drake.camera import R_BC, cbf_camera_config, planar_pose_to_X_WB
+from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
+
+VIEW_PATH = "/drake/safety_filter"  # Meshcat path of everything SafetyFilterViewer draws.
+VIEW_OFFSET_S = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)  # seconds after the tick.
+
+FRUSTUM_DEPTH = 0.6  # meters; how far the drawn frustum reaches (at least 1.2 d_c).
+TRAIL_WIDTH = 0.025  # meters; the trail is a ribbon (WebGL draws lines 1 px wide).
+TRAIL_CHUNK_SEGMENTS = 50  # segments per Meshcat object; bounds the per-tick message.
+TRAIL_MAX_SEGMENTS = 20000  # segments kept; older chunks are deleted (~33 min at 10 Hz).
+TRAIL_MIN_STEP = 0.002  # meters; shorter moves are merged into the next segment.
+GAUGE_OFFSET = (0.0, 0.22, 0.0)  # meters, body frame: the bar stands to the robot's left.
+GAUGE_HALF_HEIGHT = 0.3  # meters; full scale on either side of h = 0.
+GAUGE_WIDTH = 0.035  # meters.
+GAUGE_H_SCALE = 0.5  # meters of h; the fill is tanh(|h| / GAUGE_H_SCALE) of the half height.
+GAUGE_MIN_FILL = 0.004  # meters; h = 0 still shows a sliver of colour.
+ARROW_SCALE = 0.6  # meters of arrow per m/s (per m/s^2 for the double integrator).
+ARROW_WIDTH = 0.03  # meters; shaft width of the command arrows.
+ARROW_MIN_LENGTH = 0.005  # meters; shorter arrows are hidden.
+NOMINAL_ARROW_RAISE = 0.07  # meters; the nominal arrow runs this far above the filtered one.
+CAMERA_BEHIND = 1.4  # meters; initial view camera distance behind the robot.
+CAMERA_LEFT = 0.8  # meters; and to its left (command arrows point away from a camera
+# straight behind, which hides them).
+CAMERA_ABOVE = 1.0  # meters; and above it.
+CAMERA_AHEAD = 1.0  # meters; the view camera looks at this point ahead of the robot.
+CAMERA_WALL_MARGIN = 0.3  # meters; the view camera stays this far inside the room's bounds.
+ROOM_DEFAULT_COLOR = Rgba(0.8, 0.78, 0.74, 1.0)  # rooms without materials (test boxes).
+
+PASS_COLOR = Rgba(0.1, 0.4, 1.0, 1.0)  # blue: the nominal command passed unchanged.
+INTERVENE_COLOR = Rgba(0.95, 0.1, 0.05, 1.0)  # red: the filter changed the command.
+INFEASIBLE_COLOR = Rgba(0.8, 0.1, 0.85, 1.0)  # magenta: no safe command found, fallback.
+UNKNOWN_COLOR = Rgba(0.5, 0.5, 0.5, 1.0)  # grey: h is NaN (no decision yet).
+NOMINAL_COLOR = Rgba(1.0, 0.8, 0.0, 1.0)  # yellow.
+FRUSTUM_LINE_COLOR = Rgba(0.05, 0.05, 0.1, 1.0)
+FRUSTUM_FACE_COLOR = Rgba(0.3, 0.65, 1.0, 0.15)
+D_C_COLOR = Rgba(0.95, 0.1, 0.05, 1.0)
+GAUGE_BACK_COLOR = Rgba(0.2, 0.2, 0.2, 0.35)
+GAUGE_TICK_COLOR = Rgba(1.0, 1.0, 1.0, 1.0)
+
+# Slider label, diagnostic shown, slider range.
+SLIDERS = (
+    ("CBF h now", "h", (-3.0, 3.0)),
+    ("CBF h next (pred.)", "h_next", (-3.0, 3.0)),
+    ("Intervention |u-u0|", "intervention", (0.0, 5.0)),
+)
+SLIDER_STEP = 0.001
+
+# What the command arrows show for each plant.
+ARROW_QUANTITY = {"single": "velocity", "dubins": "velocity", "double": "acceleration"}
+
+
+def _rgba_list(rgba):
+    return [rgba.r(), rgba.g(), rgba.b(), rgba.a()]
+
+
+def frustum_corners_B(camera_config, depth):
+    """The four image corners at z-depth `depth`, in the body frame, shape (4, 3).
+
+    Order: top-left, top-right, bottom-right, bottom-left as seen in the image.
+    """
+    c = camera_config
+    corners_C = np.array([[(u - c.cx) / c.fx * depth, (v - c.cy) / c.fy * depth, depth]
+                          for u, v in ((0, 0), (c.width, 0), (c.width, c.height), (0, c.height))])
+    return corners_C @ R_BC.matrix().T
+
+
+def frustum_segments(camera_config, depth, d_c):
+    """Line segments of the frustum (apex to far corners, far rectangle) and the d_c rectangle.
+
+    Returns:
+        ((start, end), (dc_start, dc_end)): 3xN arrays in the body frame.
+    """
+    far = frustum_corners_B(camera_config, depth)
+    near = frustum_corners_B(camera_config, d_c)
+    ring = [(i, (i + 1) % 4) for i in range(4)]
+    start = np.vstack([np.zeros((4, 3)), far[[i for i, _ in ring]]])
+    end = np.vstack([far, far[[j for _, j in ring]]])
+    return (start.T.copy(), end.T.copy()), (near[[i for i, _ in ring]].T.copy(),
+                                            near[[j for _, j in ring]].T.copy())
+
+
+def frustum_faces(camera_config, depth):
+    """The four side faces of the frustum as a triangle mesh (vertices 3x5, faces 3x4)."""
+    vertices = np.vstack([np.zeros((1, 3)), frustum_corners_B(camera_config, depth)])
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]], dtype=np.int32)
+    return vertices.T.copy(), faces.T.copy()
+
+
+def arrow_mesh(vector, width):
+    """A 3D arrow from the origin along a planar world vector, as two crossed flat arrows.
+
+    Args:
+        vector: (2,) or (3,) arrow in meters (z ignored: commands are planar).
+        width: shaft width in meters; the head is 2.5x wider and up to 40% of the length.
+
+    Returns:
+        (vertices 3x14, faces 3x6), or None when the vector is too short to draw.
+    """
+    v = np.zeros(3)
+    v[:2] = np.asarray(vector, dtype=np.float64)[:2]
+    length = np.linalg.norm(v)
+    if length < ARROW_MIN_LENGTH:
+        return None
+    along = v / length
+    head = min(0.4 * length, 4.0 * width)
+    shaft = length - head
+    vertices, faces = [], []
+    for side in (np.array([-along[1], along[0], 0.0]), np.array([0.0, 0.0, 1.0])):
+        w, hw = 0.5 * width * side, 1.25 * width * side
+        k = len(vertices)
+        vertices += [w, shaft * along + w, shaft * along - w, -w,
+                     shaft * along + hw, v, shaft * along - hw]
+        faces += [[k, k + 1, k + 2], [k, k + 2, k + 3], [k + 4, k + 5, k + 6]]
+    return np.array(vertices).T.copy(), np.array(faces, dtype=np.int32).T.copy()
+
+
+def ribbon_mesh(starts, ends, width):
+    """Segments as crossed ribbons (a horizontal and a vertical strip each).
+
+    Args:
+        starts, ends: (N, 3) segment end points in meters.
+        width: ribbon width in meters.
+
+    Returns:
+        (vertices 3x8N, faces 3x4N).
+    """
+    starts, ends = np.atleast_2d(starts), np.atleast_2d(ends)
+    d = ends - starts
+    planar = np.linalg.norm(d[:, :2], axis=1, keepdims=True)
+    lateral = np.zeros_like(d)
+    lateral[:, 0], lateral[:, 1] = -d[:, 1], d[:, 0]
+    lateral = np.where(planar > 1e-12, lateral / np.maximum(planar, 1e-12), [[0.0, 1.0, 0.0]])
+    up = np.broadcast_to([0.0, 0.0, 1.0], d.shape)
+    quads = []
+    for offset in (0.5 * width * lateral, 0.5 * width * up):
+        quads.append(np.stack([starts + offset, ends + offset, ends - offset, starts - offset],
+                              axis=1))
+    vertices = np.concatenate(quads, axis=1).reshape(-1, 3)  # (N * 8, 3)
+    base = 8 * np.arange(len(starts))[:, None]
+    quad_faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    faces = (base[:, None, :] + quad_faces[None]).reshape(-1, 3)
+    return vertices.T.copy(), faces.T.astype(np.int32).copy()
+
+
+def command_vector_world(model, state, command):
+    """The planar world-frame vector an arrow shows for `command` at `state`.
+
+    Velocity (m/s) for the single integrator and the Dubins car, acceleration (m/s^2) for the
+    double integrator: in each case the body-frame command rotated by the yaw.
+    """
+    command = np.asarray(command, dtype=np.float64)
+    body = np.array([command[0], 0.0]) if model.name == "dubins" else command[:2]
+    c, s = np.cos(state[3]), np.sin(state[3])
+    return np.array([c * body[0] - s * body[1], s * body[0] + c * body[1]])
+
+
+def gauge_fill(h):
+    """Signed fill length (meters) of the h gauge: + up (unsafe side), - down; NaN for NaN."""
+    if np.isnan(h):
+        return np.nan
+    length = GAUGE_HALF_HEIGHT * np.tanh(abs(h) / GAUGE_H_SCALE) if np.isfinite(h) \
+        else GAUGE_HALF_HEIGHT
+    return float(np.copysign(max(length, GAUGE_MIN_FILL), h))
+
+
+def decision_color(intervened, infeasible, h=0.0):
+    """Colour of a decision: blue passed, red intervened, magenta infeasible, grey unknown."""
+    if np.isnan(h):
+        return UNKNOWN_COLOR
+    if infeasible:
+        return INFEASIBLE_COLOR
+    return INTERVENE_COLOR if intervened else PASS_COLOR
+
+
+class TrailPainter:
+    """The robot's path as blue/red ribbon chunks in Meshcat.
+
+    Segments accumulate per colour in an open chunk that is re-sent as one mesh when it
+    grows; a full chunk is left as it is and a new one opens, so a tick costs one small message
+    however long the trail gets. Beyond `max_segments` the oldest chunks are deleted.
+
+    Attributes:
+        segment_counts: {"pass": n, "intervene": n} segments drawn since the last reset.
+    """
+
+    KINDS = ("pass", "intervene")
+
+    def __init__(self, meshcat, path, width=TRAIL_WIDTH, chunk_segments=TRAIL_CHUNK_SEGMENTS,
+                 max_segments=TRAIL_MAX_SEGMENTS):
+        self._meshcat = meshcat
+        self.path = path
+        self._width = width
+        self._chunk_segments = chunk_segments
+        self._max_segments = max_segments
+        self.reset()
+
+    def reset(self):
+        """Forgets and deletes every segment."""
+        self._meshcat.Delete(self.path)
+        self._open = {kind: [] for kind in self.KINDS}  # Open chunk: list of (start, end).
+        self._chunk_index = {kind: 0 for kind in self.KINDS}
+        self._closed = deque()  # (path, segments) of full chunks, oldest first.
+        self._kept = 0  # Segments currently in Meshcat.
+        self.segment_counts = {kind: 0 for kind in self.KINDS}
+
+    def chunk_path(self, kind, index):
+        return f"{self.path}/{kind}/{index}"
+
+    def add(self, start, end, intervened):
+        """Draws the segment start -> end, red if `intervened` else blue."""
+        kind = "intervene" if intervened else "pass"
+        segments = self._open[kind]
+        segments.append((np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64)))
+        color = INTERVENE_COLOR if intervened else PASS_COLOR
+        path = self.chunk_path(kind, self._chunk_index[kind])
+        vertices, faces = ribbon_mesh(np.array([s for s, _ in segments]),
+                                      np.array([e for _, e in segments]), self._width)
+        self._meshcat.SetTriangleMesh(path, vertices, faces, color)
+        self.segment_counts[kind] += 1
+        self._kept += 1
+        if len(segments) >= self._chunk_segments:
+            self._closed.append((path, len(segments)))
+            self._open[kind] = []
+            self._chunk_index[kind] += 1
+        while self._kept > self._max_segments and self._closed:
+            old_path, n = self._closed.popleft()
+            self._meshcat.Delete(old_path)
+            self._kept -= n
+
+
+@dataclass
+class ViewFrame:
+    """What `SafetyFilterViewer` drew at its last tick (for tests and tools)."""
+
+    t: float
+    position: np.ndarray  # robot position, meters.
+    h: float
+    h_next: float
+    intervention: float
+    intervened: bool
+    infeasible: bool
+    gauge_fill: float  # signed bar length in meters (+ up: h > 0).
+    gauge_color: Rgba
+    nominal_vector: np.ndarray  # world-frame planar vector of the nominal arrow (m/s or m/s^2).
+    filtered_vector: np.ndarray
+    publish_ms: float  # wall-clock time of the tick's Meshcat calls.
+
+
+class SafetyFilterViewer(LeafSystem):
+    """Draws the safety filter's view in Meshcat once per control tick.
+
+    Args:
+        meshcat: the Meshcat instance (calls happen on the simulator's thread).
+        model: the plant's `dynamics.PlanarModel`.
+        camera_config: the CBF camera (`camera.CameraConfig`) whose frustum is drawn.
+        d_c: the CBF's minimum safe clearance in meters, drawn inside the frustum; None (or
+            not positive, e.g. the density CBF's d_c in 1/m) draws no d_c plane.
+        period, offset: publish timing in seconds; the default offset falls after the
+            filter's decision and before the plant moves.
+        set_camera: whether to aim the view camera at the robot when the simulation starts.
+        room_bounds: (lo, hi) corners of the room in meters; keeps that view camera inside
+            the room (rooms are closed meshes: from outside one sees only walls).
+
+    Ports:
+        input `state`            the plant state [x, y, z, yaw, ...];
+        input `nominal_command`  the nominal the filter decided on;
+        input `command`          the filtered command;
+        input `diagnostics`      the filter's diagnostics (`safety_filter.DIAGNOSTIC_NAMES`).
+
+    Attributes:
+        trail: the `TrailPainter`.
+        last: the `ViewFrame` drawn at the last tick (None before the first).
+    """
+
+    def __init__(self, meshcat, model, camera_config, d_c, period=CONTROL_PERIOD_S,
+                 offset=VIEW_OFFSET_S, set_camera=True, room_bounds=None, path=VIEW_PATH):
+        super().__init__()
+        self.set_name("safety_filter_viewer")
+        self._meshcat = meshcat
+        self.model = model
+        self._camera_config = camera_config
+        self._d_c = float(d_c) if d_c is not None and d_c > 0 else None
+        self._frustum_depth = max(FRUSTUM_DEPTH, 1.2 * (self._d_c or 0.0))
+        self._set_camera = set_camera
+        self._room_bounds = None if room_bounds is None else (
+            np.asarray(room_bounds[0], dtype=np.float64), np.asarray(room_bounds[1], np.float64))
+        self.path = path
+        self._diag = {name: i for i, name in enumerate(DIAGNOSTIC_NAMES)}
+        self.DeclareVectorInputPort("state", model.state_size)
+        self.DeclareVectorInputPort("nominal_command", model.command_size)
+        self.DeclareVectorInputPort("command", model.command_size)
+        self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
+        self.DeclareInitializationPublishEvent(self._initialize)
+        self.DeclarePeriodicPublishEvent(period, offset, self._draw)
+        self.trail = TrailPainter(meshcat, f"{path}/trail")
+        self.last = None
+        self._previous = None  # (position, intervened) at the previous tick.
+        for label, _, (lo, hi) in SLIDERS:
+            if label in meshcat.GetSliderNames():
+                meshcat.DeleteSlider(label)
+            meshcat.AddSlider(label, lo, hi, SLIDER_STEP, 0.0)
+
+    @property
+    def robot_path(self):
+        return f"{self.path}/robot"
+
+    @property
+    def gauge_path(self):
+        return f"{self.path}/robot/h_gauge"
+
+    def arrow_path(self, which):
+        return f"{self.path}/arrows/{which}"
+
+    def _initialize(self, context):
+        m = self._meshcat
+        m.Delete(self.path)
+        self.trail.reset()
+        self._previous = None
+        self.last = None
+        # The grid sits at z = 0, which cuts through rooms whose floor is elsewhere (Replica).
+        m.SetProperty("/Grid", "visible", False)
+        m.SetProperty("/Axes", "visible", False)
+        (start, end), (dc_start, dc_end) = frustum_segments(
+            self._camera_config, self._frustum_depth, self._d_c or 0.0)
+        m.SetLineSegments(f"{self.robot_path}/frustum/lines", start, end, 2.0, FRUSTUM_LINE_COLOR)
+        if self._d_c is not None:
+            m.SetLineSegments(f"{self.robot_path}/frustum/d_c", dc_start, dc_end, 2.0, D_C_COLOR)
+        vertices, faces = frustum_faces(self._camera_config, self._frustum_depth)
+        m.SetTriangleMesh(f"{self.robot_path}/frustum/faces", vertices, faces, FRUSTUM_FACE_COLOR)
+        m.SetTransform(self.gauge_path, RigidTransform(GAUGE_OFFSET))
+        m.SetObject(f"{self.gauge_path}/back",
+                    Box(GAUGE_WIDTH * 1.6, GAUGE_WIDTH * 1.6, 2 * GAUGE_HALF_HEIGHT),
+                    GAUGE_BACK_COLOR)
+        m.SetObject(f"{self.gauge_path}/zero", Box(GAUGE_WIDTH * 2.4, GAUGE_WIDTH * 2.4, 0.006),
+                    GAUGE_TICK_COLOR)
+        state = self.get_input_port(0).Eval(context)
+        m.SetTransform(self.robot_path, planar_pose_to_X_WB(state))
+        if self._set_camera:
+            m.SetCameraPose(*self.initial_camera_pose(state))
+
+    def initial_camera_pose(self, state):
+        """(camera position, target) behind and above the robot, inside the room's bounds."""
+        p = np.asarray(state[:3], dtype=np.float64)
+        forward = np.array([np.cos(state[3]), np.sin(state[3]), 0.0])
+        left = np.array([-forward[1], forward[0], 0.0])
+        camera = p - CAMERA_BEHIND * forward + CAMERA_LEFT * left + [0.0, 0.0, CAMERA_ABOVE]
+        if self._room_bounds is not None:
+            lo, hi = self._room_bounds[0] + CAMERA_WALL_MARGIN, self._room_bounds[1] - \
+                CAMERA_WALL_MARGIN
+            camera = np.clip(camera, np.minimum(lo, hi), np.maximum(lo, hi))
+        target = p + CAMERA_AHEAD * forward
+        if np.linalg.norm(camera - target) < 1e-3:
+            camera = target + [0.0, 0.0, CAMERA_ABOVE]
+        return camera, target
+
+    def _draw(self, context):
+        wall_start = time.perf_counter()
+        m = self._meshcat
+        state = self.get_input_port(0).Eval(context)
+        u0 = self.get_input_port(1).Eval(context)
+        u = self.get_input_port(2).Eval(context)
+        diagnostics = self.get_input_port(3).Eval(context)
+        h, h_next = diagnostics[self._diag["h"]], diagnostics[self._diag["h_next"]]
+        intervention = diagnostics[self._diag["intervention"]]
+        intervened = bool(diagnostics[self._diag["intervened"]] > 0.5)
+        infeasible = bool(diagnostics[self._diag["infeasible"]] > 0.5)
+        position = np.array(state[:3], dtype=np.float64)
+
+        m.SetTransform(self.robot_path, planar_pose_to_X_WB(state))
+
+        # Trail: the move from the previous tick's position to this one was driven by the
+        # previous tick's decision.
+        if self._previous is None:
+            self._previous = (position, intervened)
+        elif np.linalg.norm(position - self._previous[0]) >= TRAIL_MIN_STEP:
+            self.trail.add(self._previous[0], position, self._previous[1])
+            self._previous = (position, intervened)
+        else:
+            self._previous = (self._previous[0], intervened)
+
+        fill = gauge_fill(h)
+        color = decision_color(intervened, infeasible, h)
+        fill_path = f"{self.gauge_path}/fill"
+        if np.isnan(fill):
+            m.SetProperty(fill_path, "visible", False)
+        else:
+            m.SetObject(fill_path, Box(GAUGE_WIDTH, GAUGE_WIDTH, abs(fill)), color)
+            m.SetTransform(fill_path, RigidTransform([0.0, 0.0, 0.5 * fill]))
+            m.SetProperty(fill_path, "visible", True)
+
+        nominal_vector = command_vector_world(self.model, state, u0)
+        filtered_vector = command_vector_world(self.model, state, u)
+        for which, vector, raise_z, rgba in (
+                ("nominal", nominal_vector, NOMINAL_ARROW_RAISE, NOMINAL_COLOR),
+                ("filtered", filtered_vector, 0.0, color)):
+            path = self.arrow_path(which)
+            mesh = arrow_mesh(ARROW_SCALE * vector, ARROW_WIDTH)
+            if mesh is None:
+                m.SetProperty(path, "visible", False)
+                continue
+            m.SetTriangleMesh(f"{path}/arrow", mesh[0], mesh[1], rgba)
+            m.SetTransform(path, RigidTransform(position + [0.0, 0.0, raise_z]))
+            m.SetProperty(path, "visible", True)
+
+        for label, name, (lo, hi) in SLIDERS:
+            value = diagnostics[self._diag[name]]
+            if not np.isnan(value):  # +-inf shows as the end of the range.
+                m.SetSliderValue(label, float(np.clip(value, lo, hi)))
+        self.last = ViewFrame(
+            t=context.get_time(), position=position, h=float(h), h_next=float(h_next),
+            intervention=float(intervention), intervened=intervened, infeasible=infeasible,
+            gauge_fill=fill, gauge_color=color, nominal_vector=nominal_vector,
+            filtered_vector=filtered_vector,
+            publish_ms=1e3 * (time.perf_counter() - wall_start))
+
+
+@dataclass
+class MeshcatViews:
+    """The Meshcat systems `add_meshcat_views` added."""
+
+    visualizer: MeshcatVisualizer
+    safety_filter_viewer: SafetyFilterViewer
 
 
 def add_meshcat_views(builder, meshcat, systems):
-    """Adds the room/robot view to `builder`; returns the MeshcatVisualizer."""
+    """Adds the room/robot view and the `SafetyFilterViewer` to a teleop diagram's builder.
+
+    Args:
+        builder: the DiagramBuilder of `diagram.build_teleop_diagram`, before Build().
+        meshcat: the Meshcat instance.
+        systems: the `diagram.TeleopSystems` wired so far.
+
+    Returns:
+        MeshcatViews.
+    """
     params = MeshcatVisualizerParams()
     params.role = Role.kIllustration
-    return MeshcatVisualizer.AddToBuilder(builder, systems.scene_graph, meshcat, params)
+    # The plant moves only at ticks (t_k + PLANT_OFFSET_S); publishing at each tick (offset 0)
+    # shows the pose the filter is about to act from, in step with SafetyFilterViewer.
+    params.publish_period = CONTROL_PERIOD_S
+    params.default_color = ROOM_DEFAULT_COLOR
+    visualizer = MeshcatVisualizer.AddToBuilder(builder, systems.scene_graph, meshcat, params)
+    # The visual CBF (and the density-CBF baseline) carry their camera and d_c; other
+    # controllers with the same ports get the CBF camera and no d_c plane.
+    cbf = getattr(systems.safety_filter, "cbf", None)
+    camera_config = getattr(getattr(cbf, "predictor", None), "camera_config", None)
+    d_c = getattr(getattr(cbf, "config", None), "d_c", None)
+    viewer = builder.AddSystem(SafetyFilterViewer(
+        meshcat, systems.plant.model, camera_config or cbf_camera_config(), d_c,
+        room_bounds=systems.scene.bounds))
+    builder.Connect(systems.plant.GetOutputPort("state"), viewer.GetInputPort("state"))
+    builder.Connect(systems.nominal_port, viewer.GetInputPort("nominal_command"))
+    builder.Connect(systems.safety_filter.GetOutputPort("command"),
+                    viewer.GetInputPort("command"))
+    builder.Connect(systems.safety_filter.GetOutputPort("diagnostics"),
+                    viewer.GetInputPort("diagnostics"))
+    return MeshcatViews(visualizer=visualizer, safety_filter_viewer=viewer)

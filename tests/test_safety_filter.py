@@ -33,6 +33,7 @@ def run_one_step(system, depth, u0, state, t=FILTER_OFFSET_S + 1e-4):
     system.GetInputPort("state_estimate").FixValue(context, np.asarray(state, float))
     Simulator(system, context).AdvanceTo(t)
     diagnostics = dict(zip(DIAGNOSTIC_NAMES, system.GetOutputPort("diagnostics").Eval(context)))
+    diagnostics["nominal_used"] = system.GetOutputPort("nominal_command").Eval(context)
     return system.GetOutputPort("command").Eval(context), diagnostics
 
 
@@ -43,8 +44,9 @@ def test_ports_and_state():
     assert system.GetOutputPort("command").size() == 3
     assert system.GetOutputPort("diagnostics").size() == len(DIAGNOSTIC_NAMES)
     context = system.CreateDefaultContext()
-    assert context.num_discrete_state_groups() == 2
+    assert context.num_discrete_state_groups() == 3  # command, nominal used, diagnostics.
     np.testing.assert_array_equal(system.GetOutputPort("command").Eval(context), np.zeros(3))
+    assert system.GetOutputPort("nominal_command").size() == 3
 
 
 def test_filters_at_the_filter_phase_and_reports_diagnostics():
@@ -70,6 +72,7 @@ def test_safe_nominal_passes():
     depth = predictor.predict_depth(planar_poses_to_X_WC(state[None]))[0]
     command, d = run_one_step(system, depth, [0.7, 0.1, 0.2], state)
     np.testing.assert_allclose(command, [0.7, 0.1, 0.2])
+    np.testing.assert_allclose(d["nominal_used"], [0.7, 0.1, 0.2])
     assert d["intervened"] == 0.0 and d["candidates"] == 1
 
 

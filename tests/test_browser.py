@@ -1,0 +1,289 @@
+"""The Meshcat page in headless Chromium: the room is drawn and a teleop key moves the robot.
+
+Runs Debian's /usr/bin/chromium through Playwright for Python (never `playwright install`).
+Without Chromium or Playwright the tests skip, unless NERFCBF_REQUIRE_BROWSER=1 (CI), where
+they fail. Set NERFCBF_SCREENSHOT_DIR to keep the screenshots.
+
+  * `test_room_is_drawn_and_a_key_moves_the_robot`: the teleop diagram in this process (the
+    test thread owns Meshcat and steps the simulator, so timing is deterministic); pixel
+    checks on the screenshot; ArrowUp in the page, then the simulator advances and the robot
+    must move, in the plant and in the page's scene tree.
+  * `test_cli_teleop_key_moves_the_robot`: `python -m diagrams.room1_teleop --policy teleop`
+    as a user runs it (real time, until Ctrl-C); the test reads the printed URL, presses
+    ArrowUp in the page, waits for the robot to move there, stops the run with SIGINT and
+    checks the run's log.csv.
+"""
+
+import csv
+import json
+import os
+import queue
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = [
+    "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+]
+VIEWPORT = {"width": 1024, "height": 640}  # pixels.
+BOX_START = [-1.5, 0.0, 1.0, 0.0]  # x, y, z, yaw in the test box room (4.5 m from a wall).
+PAGE_TIMEOUT_MS = 20000  # milliseconds to wait for the page to connect and draw.
+CLI_TIMEOUT_S = 60.0  # seconds the CLI run may take to start, and to stop after Ctrl-C.
+FORWARD_BUTTON = "Forward (Up)"  # TeleopPolicy's button bound to ArrowUp.
+MIN_MOVE_M = 0.2  # meters; one ArrowUp press drives 0.5 m/s for 0.6 s = 0.3 m.
+
+
+def _fail_or_skip(reason):
+    if os.environ.get("NERFCBF_REQUIRE_BROWSER") == "1":
+        pytest.fail(f"{reason} (NERFCBF_REQUIRE_BROWSER=1)")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    """A persistent headless Chromium context with a fresh user-data dir."""
+    if not os.path.exists(CHROMIUM):
+        _fail_or_skip(f"{CHROMIUM} is missing (apt-get install chromium)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        _fail_or_skip("Playwright for Python is not installed (pip install playwright)")
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM,
+            args=CHROMIUM_FLAGS, headless=True, viewport=VIEWPORT)
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+def keep_screenshot(path):
+    target = os.environ.get("NERFCBF_SCREENSHOT_DIR")
+    if target:
+        os.makedirs(target, exist_ok=True)
+        shutil.copy(path, Path(target) / Path(path).name)
+
+
+# JavaScript helpers. `viewer.scene_tree.find` creates missing nodes, so walk `children`.
+JS_NODE = """(path) => {
+    let node = viewer.scene_tree;
+    for (const name of path) { node = node.children[name]; if (!node) return null; }
+    return node;
+}"""
+JS_HAS_MESH = f"""(path) => {{
+    const node = ({JS_NODE})(path);
+    if (!node) return false;
+    let meshes = 0;
+    node.object.traverse((o) => {{ if (o.isMesh && o.geometry) meshes += 1; }});
+    return meshes > 0;
+}}"""
+JS_POSITION = f"""(path) => {{
+    const node = ({JS_NODE})(path);
+    return node ? [node.object.position.x, node.object.position.y, node.object.position.z]
+                : null;
+}}"""
+# Meshcat renders on demand: a texture that finishes loading after the last scene message
+# stays undrawn until something marks the view dirty, so mark it before waiting two frames.
+JS_TWO_FRAMES = ("() => new Promise(r => { viewer.set_dirty(); "
+                 "requestAnimationFrame(() => requestAnimationFrame(r)); })")
+JS_CONNECTED = ("() => typeof viewer !== 'undefined' && viewer.connection !== undefined && "
+                "viewer.connection.readyState === 1")
+
+
+def open_meshcat(context, url, room_name):
+    """Opens the page and waits until it is connected and the room and robot are drawn."""
+    page = context.new_page()
+    page.goto(url)
+    page.wait_for_function(JS_CONNECTED, timeout=PAGE_TIMEOUT_MS)
+    for path in (["drake", "visualizer", room_name], ["drake", "visualizer", "robot_body"],
+                 ["drake", "safety_filter", "robot", "frustum"]):
+        page.wait_for_function(JS_HAS_MESH, arg=path, timeout=PAGE_TIMEOUT_MS)
+    page.evaluate(JS_TWO_FRAMES)
+    page.evaluate(JS_TWO_FRAMES)
+    return page
+
+
+def screenshot_rgb(page, path):
+    from PIL import Image  # Pillow comes with matplotlib, a dependency.
+
+    page.evaluate(JS_TWO_FRAMES)
+    page.screenshot(path=str(path))
+    return np.asarray(Image.open(path).convert("RGB"), dtype=np.int16)
+
+
+def screenshot_with_hidden(page, meshcat, path, png):
+    """A screenshot with the Meshcat subtree `path` hidden (shown again afterwards)."""
+    names = [name for name in path.split("/") if name]
+    meshcat.SetProperty(path, "visible", False)
+    page.wait_for_function(f"(path) => ({JS_NODE})(path).object.visible === false", arg=names)
+    try:
+        return screenshot_rgb(page, png)
+    finally:
+        meshcat.SetProperty(path, "visible", True)
+        page.wait_for_function(f"(path) => ({JS_NODE})(path).object.visible === true",
+                               arg=names)
+
+
+def blue_pixels(rgb):
+    """How many pixels of `rgb` (..., 3) are in the viewer's 'passed' blue (trail, gauge)."""
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return int(np.count_nonzero((b > r + 60) & (b > g + 30)))
+
+
+def robot_xy_in_page(page):
+    position = page.evaluate(JS_POSITION, ["drake", "visualizer", "robot_body"])
+    assert position is not None, "the robot body is not in the page's scene tree"
+    return np.array(position[:2])
+
+
+def js_moved_from(xy, distance):
+    """A page predicate: the robot body is more than `distance` meters from `xy`."""
+    return (f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
+            f"return Math.hypot(p[0] - ({xy[0]}), p[1] - ({xy[1]})) > {distance}; }}")
+
+
+@pytest.fixture
+def scene(box_room):
+    """(TeleopConfig fields, CLI arguments, scene name): Room1 when built, else a test box."""
+    from nerfcbf_drake.scene import DEFAULT_SCENE_PATH
+
+    if DEFAULT_SCENE_PATH.is_file():
+        return {}, [], DEFAULT_SCENE_PATH.stem
+    return ({"scene": str(box_room), "start": BOX_START},
+            ["--scene", str(box_room), "--start", *[str(v) for v in BOX_START]], box_room.stem)
+
+
+def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
+    from pydrake.geometry import Meshcat
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.visualization import VIEW_PATH
+
+    fields, _, scene_name = scene
+    meshcat = Meshcat()
+    config = TeleopConfig(policy="teleop", **fields)
+    diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
+    simulator = Simulator(diagram, create_context(diagram, systems))
+    simulator.Initialize()
+    simulator.AdvanceTo(0.3)
+    assert systems.scene.name == scene_name
+    page = open_meshcat(browser, meshcat.web_url(), scene_name)
+
+    room = screenshot_rgb(page, tmp_path / "meshcat_room.png")
+    keep_screenshot(tmp_path / "meshcat_room.png")
+    bare_room = screenshot_with_hidden(page, meshcat, VIEW_PATH, tmp_path / "meshcat_bare.png")
+    empty = screenshot_with_hidden(page, meshcat, "/drake", tmp_path / "meshcat_empty.png")
+    # The room covers most of the view (the camera starts inside it) and is shaded, not flat.
+    changed = np.abs(room - empty).sum(axis=-1) > 24
+    assert changed.mean() > 0.5, f"only {changed.mean():.0%} of the pixels show the scene"
+    assert room.mean(axis=-1).std() > 8.0, "the view is one flat colour"
+    # The safety-filter view (frustum, h gauge) is drawn on top, in the gauge's blue.
+    overlay = np.abs(room - bare_room).sum(axis=-1) > 24
+    assert overlay.sum() > 2000, f"the safety-filter view covers only {overlay.sum()} pixels"
+    assert blue_pixels(room[overlay]) > 100, "the blue h gauge is not visible"
+
+    # ArrowUp in the page (no focus needed): the Meshcat server counts a button click.
+    plant_context = systems.plant.GetMyContextFromRoot(simulator.get_context())
+    state_port = systems.plant.GetOutputPort("state")
+    before = state_port.Eval(plant_context).copy()
+    np.testing.assert_allclose(robot_xy_in_page(page), before[:2], atol=1e-6)
+    page.keyboard.press("ArrowUp")
+    deadline = time.monotonic() + 5.0
+    while meshcat.GetButtonClicks(FORWARD_BUTTON) < 1 and time.monotonic() < deadline:
+        page.wait_for_timeout(20)
+    assert meshcat.GetButtonClicks(FORWARD_BUTTON) >= 1, "the key press never reached Meshcat"
+    simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
+    after = state_port.Eval(plant_context).copy()
+    heading = np.array([np.cos(before[3]), np.sin(before[3])])
+    assert np.dot(after[:2] - before[:2], heading) > MIN_MOVE_M, (before, after)
+    table = systems.logger.table()
+    assert table["nominal_v_forward"].max() == pytest.approx(0.5)
+    # The page shows the move: the robot body and the viewer's robot frame.
+    page.wait_for_function(js_moved_from(before, MIN_MOVE_M), timeout=PAGE_TIMEOUT_MS)
+    np.testing.assert_allclose(robot_xy_in_page(page), after[:2], atol=1e-6)
+    np.testing.assert_allclose(
+        page.evaluate(JS_POSITION, ["drake", "safety_filter", "robot"])[:2], after[:2], atol=1e-6)
+    assert page.evaluate(JS_HAS_MESH, ["drake", "safety_filter", "trail", "pass", "0"])
+    screenshot_rgb(page, tmp_path / "meshcat_moved.png")
+    keep_screenshot(tmp_path / "meshcat_moved.png")
+    page.close()
+
+
+def _read_lines(stream, lines):
+    for line in stream:
+        lines.put(line)
+    lines.put(None)
+
+
+def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
+    _, scene_args, scene_name = scene
+    out = tmp_path / "run"
+    # No --duration: the interactive default, real time until Ctrl-C.
+    process = subprocess.Popen(
+        [sys.executable, "-u", "-m", "diagrams.room1_teleop", "--policy", "teleop",
+         *scene_args, "--out", str(out)],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines, output = queue.Queue(), []
+    threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True).start()
+    try:
+        url, deadline = None, time.monotonic() + CLI_TIMEOUT_S
+        while url is None and time.monotonic() < deadline:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            output.append(line)
+            match = re.search(r"Meshcat is at (\S+)", line)
+            url = match.group(1) if match else None
+        assert url, "no Meshcat URL printed:\n" + "".join(output)
+        page = open_meshcat(browser, url, scene_name)
+        xy_before = robot_xy_in_page(page)
+        for _ in range(3):  # Like a held key's auto-repeat: keeps driving.
+            page.keyboard.press("ArrowUp")
+            page.wait_for_timeout(300)
+        page.wait_for_function(js_moved_from(xy_before, MIN_MOVE_M), timeout=PAGE_TIMEOUT_MS)
+        page.close()
+        process.send_signal(signal.SIGINT)  # Ctrl-C: the run stops and writes its outputs.
+        process.wait(timeout=CLI_TIMEOUT_S)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    while True:
+        try:
+            line = lines.get(timeout=2.0)
+        except queue.Empty:
+            break
+        if line is None:
+            break
+        output.append(line)
+    assert process.returncode == 0, "".join(output)
+    assert any(line.strip() == "stopped" for line in output), "".join(output)
+    with open(out / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    xy = np.array([[float(r["x"]), float(r["y"])] for r in rows])
+    yaw0 = float(rows[0]["yaw"])
+    nominal = np.array([float(r["nominal_v_forward"]) for r in rows])
+    assert nominal.max() == pytest.approx(0.5), "the key never reached the policy"
+    assert np.dot(xy[-1] - xy[0], [np.cos(yaw0), np.sin(yaw0)]) > MIN_MOVE_M
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["collided"] is False
