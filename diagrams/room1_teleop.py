@@ -15,6 +15,8 @@ import math
 import sys
 import time
 
+import numpy as np
+
 from nerfcbf_drake.config import CONTROLLERS, POLICIES, PREDICTORS, load_config
 from nerfcbf_drake.dynamics import MODELS
 
@@ -82,6 +84,9 @@ def run(config, meshcat=None, on_started=None):
                 simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
     except KeyboardInterrupt:
         print("\nstopped")
+    finally:
+        if systems.slam is not None:
+            systems.slam.stop()  # Let the mapping thread finish its step before exit.
     wall_s = time.perf_counter() - wall_start
     sim_s = simulator.get_context().get_time()
     extra = {
@@ -93,6 +98,9 @@ def run(config, meshcat=None, on_started=None):
         "sim_seconds": sim_s, "wall_seconds": wall_s,
         "real_time_factor": sim_s / wall_s if wall_s > 0 else math.inf,
     }
+    if systems.slam is not None and systems.slam.update_ms:
+        extra["slam_update_ms_median"] = float(np.median(systems.slam.update_ms))
+        extra["map_version"] = int(systems.slam.core.map.version)
     if not systems.logger.rows:
         return extra, systems
     if config.out:

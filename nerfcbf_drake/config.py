@@ -21,9 +21,10 @@ from nerfcbf_drake.dynamics import MODELS, PlantLimits
 from nerfcbf_drake.policies import ScriptSegment
 
 POLICIES = ("teleop", "forward", "scripted", "stop")
-PREDICTORS = ("ground-truth",)
+PREDICTORS = ("ground-truth", "nerf")
+MAPPING_MODES = ("thread", "inline", "off")
 # The system between the nominal policy and the plant. All share VisualCbfFilter's ports.
-CONTROLLERS = ("visual-cbf",)
+CONTROLLERS = ("visual-cbf", "density-cbf", "nerf-navigation")  # baselines: baselines.py.
 
 
 @dataclass
@@ -32,7 +33,12 @@ class TeleopConfig:
 
     dynamics: str = "single"  # single | double | dubins.
     policy: str = "teleop"  # teleop | forward | scripted | stop.
-    predictor: str = "ground-truth"  # foresight used by the filter.
+    # Foresight: ground truth (renders the true room at the true state) or the NeRF map with
+    # live tracking. The NeRF becomes the default once it meets its real-time target
+    # (docs/nerf_map.md).
+    predictor: str = "ground-truth"
+    map: str = ""  # NeRF checkpoint; empty: the scene's shipped map, else build and cache one.
+    mapping: str = "thread"  # online mapping of the NeRF: thread | inline | off.
     controller: str = "visual-cbf"  # the safety system (see CONTROLLERS).
     scene: str = ""  # mesh or SDF file; empty: the shipped Room1 stand-in.
     start: List[float] = field(default_factory=list)  # [x, y, z, yaw]; empty: scene default.
@@ -57,6 +63,9 @@ class TeleopConfig:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller '{self.controller}'; choose one of "
                              f"{list(CONTROLLERS)}")
+        if self.mapping not in MAPPING_MODES:
+            raise ValueError(f"unknown mapping mode '{self.mapping}'; choose one of "
+                             f"{list(MAPPING_MODES)}")
         if self.start and len(self.start) != 4:
             raise ValueError(f"start must be [x, y, z, yaw], got {self.start}")
         if not self.duration > 0:

@@ -9,6 +9,7 @@ The ground-truth evaluator and the step logger watch the loop and never feed con
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import SceneGraph
@@ -39,14 +40,32 @@ class TeleopSystems:
     evaluator: GroundTruthEvaluator
     logger: StepLogger
     start_state: np.ndarray
+    slam: object = None  # NerfSlam when the NeRF predictor is used.
     nominal_port: object = None  # The nominal each decision was made for (filter's output).
     visualizer: object = None
 
 
-def make_predictor(name, scene, camera_config):
+def load_nerf_map(scene, map_path=""):
+    """The NeRF map for `scene`: `map_path`, else the map shipped beside the scene file, else
+    one built from an exploration scan and cached (with a progress bar; minutes)."""
+    from nerfcbf_drake.nerf import ensure_map, load_map
+
+    if map_path:
+        return load_map(map_path, scene=scene)
+    shipped = Path(scene.path).with_name(f"{scene.name}_map.pt")
+    if shipped.is_file():
+        return load_map(shipped, scene=scene)
+    return ensure_map(scene)
+
+
+def make_predictor(name, scene, camera_config, nerf_map=None):
     """The foresight model named `name`."""
     if name == "ground-truth":
         return GroundTruthPredictor(scene, camera_config)
+    if name == "nerf":
+        from nerfcbf_drake.nerf import NerfPredictor
+
+        return NerfPredictor(nerf_map, camera_config)
     raise ValueError(f"unknown predictor '{name}'")
 
 
@@ -122,14 +141,32 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
     policy = builder.AddSystem(make_policy(config, plant.model, meshcat))
     builder.Connect(plant.GetOutputPort("state"), policy.GetInputPort("state"))
 
-    predictor = make_predictor(config.predictor, scene, cbf_camera)
+    slam = None
+    if config.predictor == "nerf":
+        from nerfcbf_drake.nerf import NerfSlamCore
+        from nerfcbf_drake.nerf_slam import NerfSlam
+
+        nerf_map = load_nerf_map(scene, config.map)
+        predictor = make_predictor("nerf", scene, cbf_camera, nerf_map)
+        core = NerfSlamCore(nerf_map, cbf_camera, seed=config.seed)
+        slam = builder.AddSystem(NerfSlam(plant.model, core, start_state, config.mapping))
+        builder.Connect(cbf_sensor.color_image_output_port(), slam.GetInputPort("color_image"))
+        builder.Connect(cbf_sensor.depth_image_32F_output_port(),
+                        slam.GetInputPort("depth_image"))
+        estimate_port = slam.GetOutputPort("state_estimate")
+    else:
+        predictor = make_predictor(config.predictor, scene, cbf_camera)
+        # Ground-truth foresight goes with the true state.
+        estimate_port = plant.GetOutputPort("state")
     safety_filter = builder.AddSystem(make_controller(config, plant.model, predictor, scene))
     builder.Connect(cbf_sensor.depth_image_32F_output_port(),
                     safety_filter.GetInputPort("depth_image"))
     builder.Connect(policy.GetOutputPort("command"), safety_filter.GetInputPort("nominal_command"))
-    # Ground-truth foresight goes with the true state; a learned map brings its own estimate.
-    builder.Connect(plant.GetOutputPort("state"), safety_filter.GetInputPort("state_estimate"))
+    builder.Connect(estimate_port, safety_filter.GetInputPort("state_estimate"))
     builder.Connect(safety_filter.GetOutputPort("command"), plant.GetInputPort("command"))
+    if slam is not None:
+        builder.Connect(safety_filter.GetOutputPort("command"),
+                        slam.GetInputPort("applied_command"))
 
     evaluator = builder.AddSystem(
         GroundTruthEvaluator(scene, cbf_camera.depth_max, plant.model.state_size))
@@ -147,11 +184,12 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
     builder.Connect(safety_filter.GetOutputPort("command"), logger.GetInputPort("command"))
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), logger.GetInputPort("diagnostics"))
     builder.Connect(evaluator.GetOutputPort("truth"), logger.GetInputPort("truth"))
+    builder.Connect(estimate_port, logger.GetInputPort("state_estimate"))
 
     systems = TeleopSystems(scene=scene, scene_graph=scene_graph, plant=plant, policy=policy,
                             safety_filter=safety_filter, cbf_sensor=cbf_sensor,
                             display_sensor=display_sensor, evaluator=evaluator, logger=logger,
-                            start_state=start_state, nominal_port=nominal_port)
+                            start_state=start_state, slam=slam, nominal_port=nominal_port)
     if meshcat is not None:
         from nerfcbf_drake.visualization import add_meshcat_views
 
@@ -162,8 +200,11 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
 
 
 def create_context(diagram, systems):
-    """A default context with the plant at its start state."""
+    """A default context with the plant (and the estimator) at the start state."""
     context = diagram.CreateDefaultContext()
     systems.plant.set_state(systems.plant.GetMyMutableContextFromRoot(context),
                             systems.start_state)
+    if systems.slam is not None:
+        systems.slam.set_initial_estimate(systems.slam.GetMyMutableContextFromRoot(context),
+                                          systems.start_state)
     return context

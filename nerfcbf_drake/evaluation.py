@@ -75,6 +75,7 @@ class StepLogger(LeafSystem):
         self.DeclareVectorInputPort("command", model.command_size)
         self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
         self.DeclareVectorInputPort("truth", len(TRUTH_NAMES))
+        self.DeclareVectorInputPort("state_estimate", model.state_size)
         # Between the filter's decision and the robot's move.
         offset = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)
         self.DeclarePeriodicPublishEvent(period, offset, self._record)
@@ -83,11 +84,11 @@ class StepLogger(LeafSystem):
         m = self.model
         return (["t"] + list(m.state_names) + [f"nominal_{n}" for n in m.command_names]
                 + [f"command_{n}" for n in m.command_names] + list(DIAGNOSTIC_NAMES)
-                + list(TRUTH_NAMES))
+                + list(TRUTH_NAMES) + [f"est_{n}" for n in m.state_names])
 
     def _record(self, context):
         t = round(context.get_time() / self.period) * self.period
-        values = [np.atleast_1d(self.get_input_port(i).Eval(context)) for i in range(5)]
+        values = [np.atleast_1d(self.get_input_port(i).Eval(context)) for i in range(6)]
         self.rows.append(np.concatenate([[t]] + values))
 
     def table(self):
@@ -111,6 +112,8 @@ def compute_metrics(table, far_depth=FAR_DEPTH_M):
     intervention = table["intervention"]
     step_ms = table["compute_ms"]
     far = table["true_min_depth"] > far_depth
+    position_error = np.linalg.norm(
+        np.stack([table[f"est_{k}"] - table[k] for k in ("x", "y", "z")], axis=1), axis=1)
     return {
         "collided": bool(np.any(table["true_clearance"] <= 0.0)),
         "min_true_clearance_m": float(np.min(table["true_clearance"])),
@@ -127,6 +130,9 @@ def compute_metrics(table, far_depth=FAR_DEPTH_M):
         "step_ms_median": float(np.median(step_ms)),
         "step_ms_p95": float(np.percentile(step_ms, 95)),
         "max_candidates": int(np.max(table["candidates"])),
+        # Zero when the filter is handed the true state (ground-truth foresight).
+        "tracking_ate_rmse_m": float(np.sqrt(np.mean(position_error ** 2))),
+        "tracking_max_error_m": float(np.max(position_error)),
     }
 
 

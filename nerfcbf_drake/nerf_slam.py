@@ -1,0 +1,159 @@
+"""`NerfSlam`: NSUpdate (tracking + online mapping) on the NeRF map as a Drake LeafSystem.
+
+Every tick's "estimate" phase (see `timing`), the system predicts the robot's state with the
+plant model and the command applied over the last period (the motion model), tracks the
+camera against the map from the current RGB-D frame starting at that guess, and stores the
+tracked state as its discrete state. The safety filter reads that estimate; ground truth is
+only used to score it.
+
+Threading and timing model:
+  * Tracking runs inline in the discrete update (a few ms: Gauss-Newton on ~800 pixels, no
+    rendering), so the estimate is ready at +0 ms and the filter uses it at +1 ms.
+  * Keyframes (every few frames or after enough motion) are fused into the map inline
+    (projective TSDF fusion, a few ms).
+  * The volume-rendering refinement and the commit of a new renderer snapshot (~170 ms on
+    Room1) run on a worker thread (`mapping="thread"`, the default), or inline
+    (`mapping="inline"`, deterministic, slower), or not at all (`mapping="off"`). Tracking
+    and the predictor read only committed snapshots (`NerfMap.commit`), never a half-updated
+    grid.
+  * The heavy torch state (grids, optimiser, keyframes) lives in the `NerfSlamCore` member,
+    not in Drake's state, which Drake copies on every event; only the small estimate is state.
+
+The estimate starts at the configured start state: the pretrained map fixes the world frame,
+and the robot is told where it starts in it (as a SLAM system is initialised).
+
+Ports:
+  input  `color_image`       ImageRgba8U from the robot's camera;
+  input  `depth_image`       ImageDepth32F from the same camera;
+  input  `applied_command`   the command applied over the last period (the filter's output);
+  output `state_estimate`    the plant state estimate [x, y, z, yaw(, vx, vy)];
+  output `map`               a `MapHandle` to the shared `NerfMap` (read-only for consumers).
+"""
+
+import logging
+import threading
+import time
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
+
+from nerfcbf_drake.camera import R_BC, planar_poses_to_X_WC
+from nerfcbf_drake.safety_filter import depth_image_to_array
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
+
+LOGGER = logging.getLogger(__name__)
+MAPPING_MODES = ("thread", "inline", "off")
+
+
+def planar_pose_from_X_WC(X_WC):
+    """(4, 4) camera pose -> (x, y, z, yaw) of the body (camera at the body origin)."""
+    R_WB = np.asarray(X_WC)[:3, :3] @ R_BC.matrix().T
+    return np.array([X_WC[0, 3], X_WC[1, 3], X_WC[2, 3], np.arctan2(R_WB[1, 0], R_WB[0, 0])])
+
+
+class MapHandle:
+    """A reference to the live map on an abstract port; Drake's copies share the same map."""
+
+    def __init__(self, nerf_map=None):
+        self.map = nerf_map
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+class NerfSlam(LeafSystem):
+    """Tracks the robot against the NeRF map and keeps the map up to date.
+
+    Args:
+        model: the plant's `dynamics.PlanarModel` (the motion model).
+        core: a `nerf.NerfSlamCore` on the shared map.
+        initial_state: the state estimate before the first frame.
+        mapping: "thread", "inline" or "off" (see the module docstring).
+    """
+
+    def __init__(self, model, core, initial_state, mapping="thread", period=CONTROL_PERIOD_S,
+                 offset=ESTIMATE_OFFSET_S):
+        super().__init__()
+        if mapping not in MAPPING_MODES:
+            raise ValueError(f"unknown mapping mode '{mapping}'; choose one of {MAPPING_MODES}")
+        self.set_name("nerf_slam")
+        self.model = model
+        self.core = core
+        self.period = period
+        self.mapping = mapping
+        x0 = np.asarray(initial_state, dtype=np.float64)
+        if x0.shape != (model.state_size,):
+            raise ValueError(f"initial state must have {model.state_size} entries, got "
+                             f"{x0.shape}")
+        self.DeclareAbstractInputPort("color_image", AbstractValue.Make(ImageRgba8U()))
+        self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareVectorInputPort("applied_command", model.command_size)
+        self._estimate_index = self.DeclareDiscreteState(BasicVector(x0))
+        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
+        self.DeclareStateOutputPort("state_estimate", self._estimate_index)
+        self._map_handle = MapHandle(core.map)
+        self.DeclareAbstractOutputPort("map", lambda: AbstractValue.Make(self._map_handle),
+                                       self._calc_map)
+        self._offset = offset
+        self.update_ms = []  # Wall-clock time of each NSUpdate (tracking + fusion), for reports.
+        self._work = threading.Event()
+        self._stop = threading.Event()
+        self._worker = None
+
+    def set_initial_estimate(self, context, state):
+        context.SetDiscreteState(self._estimate_index, np.asarray(state, dtype=np.float64))
+
+    def _calc_map(self, context, output):
+        output.set_value(self._map_handle)
+
+    def _ensure_worker(self):
+        if self._worker is None and self.mapping == "thread":
+            self._worker = threading.Thread(target=self._mapping_loop, name="nerf-mapping",
+                                            daemon=True)
+            self._worker.start()
+
+    def _mapping_loop(self):
+        while not self._stop.is_set():
+            if not self._work.wait(timeout=0.5):
+                continue
+            self._work.clear()
+            try:
+                self.core.map_step()
+            except Exception:  # A failed refinement must not take the robot's estimator down.
+                LOGGER.exception("mapping step failed; the map keeps its last snapshot")
+
+    def stop(self):
+        """Stops the mapping thread (it is a daemon, so this is optional at exit)."""
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+            self._worker = None
+
+    def _update(self, context, discrete_state):
+        x_prev = context.get_discrete_state(self._estimate_index).get_value().copy()
+        first_tick = context.get_time() < self._offset + 0.5 * self.period
+        if first_tick:  # No command has acted yet: the estimate is the start state.
+            guess = x_prev
+        else:
+            u_prev = self.get_input_port(2).Eval(context)
+            guess = self.model.step(x_prev, u_prev, self.period)[0]
+        color = np.array(self.get_input_port(0).Eval(context).data, copy=True)[:, :, :3]
+        depth = depth_image_to_array(self.get_input_port(1).Eval(context))
+        X_guess = planar_poses_to_X_WC(guess[None, :4])[0]
+        start = time.perf_counter()
+        if self.mapping == "off":
+            X_WC = self.core.track(color, depth, X_guess)
+        else:
+            keyframes_before = self.core.keyframe_count
+            X_WC = self.core.process(color, depth, X_guess,
+                                     map_inline=self.mapping == "inline")
+            if self.mapping == "thread" and self.core.keyframe_count != keyframes_before:
+                self._ensure_worker()
+                self._work.set()
+        self.update_ms.append(1e3 * (time.perf_counter() - start))
+        estimate = guess.copy()
+        # The tracker measures the pose; the double integrator's velocity follows the model.
+        estimate[:4] = planar_pose_from_X_WC(X_WC)
+        discrete_state.set_value(self._estimate_index, estimate)
