@@ -1,0 +1,54 @@
+"""Builds the shipped Room1 map (or a map of any scene) and saves a versioned checkpoint.
+
+    python -m diagrams.build_room1_map [--scene PATH] [--out FILE] [--minutes M] [--seed S]
+
+Renders an exploration scan of the scene with Drake along a path planned from its free space,
+fuses and refines the neural map with a progress bar and periodic held-out depth L1 (against
+Drake's true depth), and writes the checkpoint (default: models/room1/room1_map.pt for the
+default scene, otherwise next to the scene file).
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from nerfcbf_drake.nerf.build import BuildConfig, build_map
+from nerfcbf_drake.nerf.checkpoint import save_map
+from nerfcbf_drake.scene import REPO_ROOT, load_scene
+
+DEFAULT_OUT = REPO_ROOT / "models" / "room1" / "room1_map.pt"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scene", default=None, help="scene file (default: shipped Room1)")
+    parser.add_argument("--out", default=None, help="checkpoint to write")
+    parser.add_argument("--minutes", type=float, default=BuildConfig.minutes,
+                        help="wall-clock budget of the whole build")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch / kernel threads (default: torch's choice, all cores)")
+    parser.add_argument("--train-threads", type=int, default=0,
+                        help="torch threads during refinement (default: same as --threads)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    scene = load_scene(args.scene)
+    if args.out:
+        out = Path(args.out)
+    elif args.scene is None:
+        out = DEFAULT_OUT
+    else:
+        out = Path(scene.path).with_name(f"{scene.name}_map.pt")
+    config = BuildConfig(minutes=args.minutes, train_threads=args.train_threads)
+    nerf_map = build_map(scene, config, seed=args.seed)
+    save_map(nerf_map, out)
+    summary = {k: v for k, v in nerf_map.metadata.items() if k != "heldout_history"}
+    print(json.dumps(summary, indent=1))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,138 @@
+"""Evaluates a map against ground truth and writes JSON.
+
+    python -m diagrams.evaluate_map [--map FILE] [--scene PATH] [--views N] [--out FILE]
+                                    [--tracking-seconds S] [--no-mapping] [--seed S]
+
+1. Held-out views: depth L1, hole fraction and min-depth error of the accelerated renderer
+   against Drake's TRUE depth (never against the map's own renders), at the CBF resolution.
+2. Tracking: a scripted run through the free space at 10 Hz; each frame is tracked from a
+   motion-model guess (previous estimate composed with the commanded motion, plus odometry
+   noise), with online mapping on keyframes; reports ATE RMSE against the true poses.
+3. Timings: NSPredict for 1 / 10 / 100 candidates, tracking ms per frame, mapping ms per
+   iteration.
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.nerf.build import robot_heights
+from nerfcbf_drake.nerf.checkpoint import load_map
+from nerfcbf_drake.nerf.evaluation import (ate_rmse, depth_metrics, heldout_poses,
+                                           tracking_trajectory)
+from nerfcbf_drake.nerf.predictor import NerfPredictor
+from nerfcbf_drake.nerf.slam import NerfSlamCore, se3_exp_left
+from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.scene import REPO_ROOT, load_scene
+
+DEFAULT_MAP = REPO_ROOT / "models" / "room1" / "room1_map.pt"
+ODOMETRY_NOISE_M = 0.005  # meters per tick in x and y, added to the motion-model guess.
+ODOMETRY_NOISE_RAD = 0.005  # radians of yaw per tick.
+
+
+def _median_ms(fn, repeats):
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def evaluate_heldout(nerf_map, scene, n_views, seed):
+    cam = cbf_camera_config()
+    X = heldout_poses(scene, n_views, seed=seed, heights=robot_heights(scene))
+    true = SceneRenderer(scene, cam).render_depth(X)
+    t = time.perf_counter()
+    pred = NerfPredictor(nerf_map, cam).predict_depth(X)
+    elapsed = time.perf_counter() - t
+    return {**depth_metrics(pred, true, cam), "render_ms_per_view": 1e3 * elapsed / len(X)}
+
+
+def evaluate_timings(nerf_map, scene, seed):
+    cam = cbf_camera_config()
+    predictor = NerfPredictor(nerf_map, cam)
+    out = {}
+    for n in (1, 10, 100):
+        X = heldout_poses(scene, n, seed=seed + n, heights=robot_heights(scene), min_clearance=0)
+        out[f"predict_{n}_ms"] = _median_ms(lambda: predictor.predict_depth(X), 10)
+    return out
+
+
+def evaluate_tracking(nerf_map, scene, seconds, mapping, seed):
+    cam = cbf_camera_config()
+    heights = robot_heights(scene)
+    poses = tracking_trajectory(scene, seconds, height=heights[0] if heights else None,
+                                seed=seed)
+    X_true = planar_poses_to_X_WC(poses)
+    renderer = SceneRenderer(scene, cam)
+    core = NerfSlamCore(nerf_map, cam)
+    rng = np.random.default_rng(seed)
+    estimates, track_s, map_s, map_iters = [X_true[0]], [], [], 0
+    for k in range(1, len(X_true)):
+        depth = renderer.render_depth(X_true[k:k + 1])[0]
+        color = renderer.render_color(X_true[k:k + 1])[0]
+        # Motion model: the commanded relative motion applied to the last estimate, + noise.
+        relative = X_true[k] @ np.linalg.inv(X_true[k - 1])
+        # The planar robot moves in x, y and yaw; its height is not commanded.
+        noise = np.r_[rng.normal(0, ODOMETRY_NOISE_M, 2), 0, 0, 0,
+                      rng.normal(0, ODOMETRY_NOISE_RAD)]
+        guess = se3_exp_left(noise) @ relative @ estimates[-1]
+        t = time.perf_counter()
+        estimate = core.track(color, depth, guess)
+        track_s.append(time.perf_counter() - t)
+        estimates.append(estimate)
+        core._frames_since_keyframe += 1
+        if mapping and core.should_add_keyframe(estimate):
+            t = time.perf_counter()
+            core.add_keyframe(color, depth, estimate)
+            core.map_step()
+            map_s.append(time.perf_counter() - t)
+            map_iters += core.mapping.iterations_per_call
+    errors = np.linalg.norm(np.asarray(estimates)[:, :3, 3] - X_true[:, :3, 3], axis=1)
+    return {
+        "frames": len(X_true), "seconds": seconds, "online_mapping": mapping,
+        "odometry_noise_m": ODOMETRY_NOISE_M, "odometry_noise_rad": ODOMETRY_NOISE_RAD,
+        "ate_rmse_m": ate_rmse(estimates, X_true), "max_position_error_m": float(errors.max()),
+        "track_ms_median": 1e3 * float(np.median(track_s)),
+        "track_ms_p95": 1e3 * float(np.percentile(track_s, 95)),
+        "keyframes": core.keyframe_count,
+        "map_update_ms_median": 1e3 * float(np.median(map_s)) if map_s else None,
+        "map_ms_per_iteration": (1e3 * float(np.sum(map_s)) / map_iters) if map_iters else None,
+    }
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--map", default=str(DEFAULT_MAP))
+    parser.add_argument("--scene", default=None)
+    parser.add_argument("--views", type=int, default=100)
+    parser.add_argument("--tracking-seconds", type=float, default=60.0)
+    parser.add_argument("--no-mapping", action="store_true")
+    parser.add_argument("--seed", type=int, default=2024)
+    parser.add_argument("--out", default="out/nerf_eval.json")
+    args = parser.parse_args(argv)
+    scene = load_scene(args.scene)
+    nerf_map = load_map(args.map, scene=scene)
+    result = {"map": args.map, "scene": scene.name, "threads": torch.get_num_threads(),
+              "map_metadata": {k: v for k, v in nerf_map.metadata.items()
+                               if k != "heldout_history"}}
+    result["heldout"] = evaluate_heldout(nerf_map, scene, args.views, args.seed)
+    result["timings"] = evaluate_timings(nerf_map, scene, args.seed)
+    if args.tracking_seconds > 0:
+        result["tracking"] = evaluate_tracking(nerf_map, scene, args.tracking_seconds,
+                                               not args.no_mapping, args.seed)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""Building a map for a scene: scan it with Drake, fuse, refine, validate, save.
+
+`build_map` is the pretraining of paper §III ("partly pre-trained to enable fast adaptation"):
+the same procedure maps any scene, so `ensure_map` can build and cache a map the first time a
+scene without one is used.
+"""
+
+import time
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from nerfcbf_drake.camera import cbf_camera_config
+from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
+from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
+from nerfcbf_drake.nerf.field import FieldConfig
+from nerfcbf_drake.nerf.map import NerfMap, file_sha256
+from nerfcbf_drake.nerf.scan import (ScanConfig, plan_scan_poses, render_frames,
+                                     scan_camera_config)
+from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
+from nerfcbf_drake.rendering import SceneRenderer
+
+
+@dataclass
+class BuildConfig:
+    """Everything `build_map` needs besides the scene."""
+
+    field: FieldConfig = dc_field(default_factory=FieldConfig)
+    scan: ScanConfig = dc_field(default_factory=ScanConfig)
+    train: TrainConfig = dc_field(default_factory=TrainConfig)
+    minutes: float = 6.0  # wall-clock budget for the whole build (scan + fit + checks).
+    max_iterations: int = 4000  # refinement steps at most (the time budget usually binds).
+    eval_every: int = 500  # refinement steps between held-out checks.
+    n_heldout: int = 24  # held-out views for the periodic check.
+    device: str = "cpu"
+    train_threads: int = 0  # torch threads for refinement (0: leave torch's setting).
+
+
+def robot_heights(scene):
+    """The robot camera's height in this scene (from its start pose), as a list."""
+    try:
+        from nerfcbf_drake.scene import default_start_pose
+        return [float(default_start_pose(scene)[2])]
+    except (ImportError, ValueError, RuntimeError, AttributeError):
+        return []
+
+
+def _heldout(scene, config, seed):
+    cam = cbf_camera_config()
+    X = heldout_poses(scene, config.n_heldout, seed=seed + 777, config=config.scan,
+                      heights=robot_heights(scene))
+    return X, SceneRenderer(scene, cam).render_depth(X), cam
+
+
+def build_map(scene, config=None, seed=0, progress=True):
+    """Scans `scene` with Drake and trains a map of it.
+
+    Args:
+        scene: nerfcbf_drake.scene.Scene.
+        config: BuildConfig.
+        seed: seeds the scan's yaw offsets, ray sampling and held-out views.
+        progress: show tqdm progress bars.
+
+    Returns:
+        NerfMap with metadata (timings, held-out depth L1 against Drake's true depth).
+    """
+    config = config or BuildConfig()
+    start = time.perf_counter()
+    torch.manual_seed(seed)
+    budget_s = 60.0 * config.minutes
+
+    poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=robot_heights(scene))
+    scan_cam = scan_camera_config(config.scan)
+    with tqdm(total=len(poses), desc="scan (Drake render)", disable=not progress) as bar:
+        depths, colors = render_frames(SceneRenderer(scene, scan_cam), poses, progress=bar)
+    t_scan = time.perf_counter() - start
+
+    nerf_map = NerfMap.for_scene(scene, config.field, device=config.device)
+    with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
+        fuse_frames(nerf_map.field, depths, poses, scan_cam,
+                    max_weight=config.train.max_fusion_weight, progress=bar)
+    t_fuse = time.perf_counter() - start - t_scan
+
+    X_held, true_held, cam = _heldout(scene, config, seed)
+    nerf_map.commit()
+    history = [{"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held,
+                                                cam)}]
+    frames = FrameSet(depths, colors, poses, scan_cam, device=config.device)
+    trainer = MapTrainer(nerf_map.field, config.train, seed=seed)
+    # Leave time for the final check and saving.
+    deadline = start + budget_s - 15.0
+    iteration = 0
+    # Refinement runs many small ops; on a loaded 2-core machine OpenMP barriers across two
+    # threads cost more than they gain, hence the option to train single-threaded.
+    saved_threads = torch.get_num_threads()
+    if config.train_threads:
+        torch.set_num_threads(config.train_threads)
+    with tqdm(total=config.max_iterations, desc="refine", disable=not progress) as bar:
+        while iteration < config.max_iterations and time.perf_counter() < deadline:
+            losses = trainer.step(frames)
+            iteration += 1
+            bar.update(1)
+            if iteration % config.eval_every == 0:
+                nerf_map.commit()
+                m = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
+                history.append({"iteration": iteration, **m})
+                bar.set_postfix(loss=f"{losses['loss']:.4f}",
+                                heldout_l1_cm=f"{100 * m['depth_l1']:.2f}")
+    torch.set_num_threads(saved_threads)
+    nerf_map.commit()
+    final = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
+    history.append({"iteration": iteration, **final})
+    nerf_map.metadata.update({
+        "seed": seed,
+        "scan_frames": int(len(poses)),
+        "scan_resolution": [scan_cam.width, scan_cam.height],
+        "iterations": iteration,
+        "time_scan_s": round(t_scan, 2),
+        "time_fuse_s": round(t_fuse, 2),
+        "time_total_s": round(time.perf_counter() - start, 2),
+        "heldout_depth_l1_m": final["depth_l1"],
+        "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
+        "heldout_history": history,
+        "torch_version": str(torch.__version__),
+        "threads": torch.get_num_threads(),
+    })
+    return nerf_map
+
+
+def default_cache_dir():
+    """~/.cache/nerfcbf_drake/maps (or $NERFCBF_CACHE_DIR/maps)."""
+    import os
+    root = os.environ.get("NERFCBF_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "nerfcbf_drake")
+    return Path(root) / "maps"
+
+
+def cached_map_path(scene, cache_dir=None):
+    """Where `ensure_map` keeps the map of a scene: named by its content hash."""
+    digest = file_sha256(scene.path)[:16]
+    return Path(cache_dir or default_cache_dir()) / f"{scene.name}_{digest}.pt"
+
+
+def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device="cpu"):
+    """Returns a map of `scene`, building and caching it first if none exists yet.
+
+    A cached map that fails validation (corrupt, old version) is rebuilt.
+    """
+    path = cached_map_path(scene, cache_dir)
+    if path.is_file():
+        try:
+            return load_map(path, scene=scene, device=device)
+        except MapCheckpointError as e:
+            if progress:
+                print(f"rebuilding map: {e}")
+    if progress:
+        print(f"no map for scene '{scene.name}' yet: building one into {path}")
+    nerf_map = build_map(scene, config, seed=seed, progress=progress)
+    save_map(nerf_map, path)
+    return load_map(path, scene=scene, device=device)

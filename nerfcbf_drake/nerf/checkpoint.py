@@ -1,0 +1,147 @@
+"""Versioned map checkpoints: save, load, validate.
+
+A checkpoint is a `torch.save` file holding only plain containers and tensors (so it loads with
+`weights_only=True`, no pickled code):
+
+    format: "nerfcbf_drake.nerf_map", version: FORMAT_VERSION,
+    field_config: dict (FieldConfig), origin / grid shapes,
+    state_dict: the field's tensors,
+    checksum: SHA-256 over the tensors' bytes (catches silent corruption),
+    scene: {name, file, sha256, bounds_lo, bounds_hi},
+    metadata: {training time, held-out depth L1, scan size, ...}.
+
+Loading raises `MapCheckpointError` with a message that says what is wrong and what to do:
+an unreadable or truncated file, another format, another version, a checksum mismatch, or a
+map built for another scene than the one given.
+"""
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+from nerfcbf_drake.nerf.map import NerfMap, scene_info
+
+FORMAT_NAME = "nerfcbf_drake.nerf_map"
+FORMAT_VERSION = 1
+
+
+class MapCheckpointError(RuntimeError):
+    """A map checkpoint cannot be used (corrupt, wrong version, or for another scene)."""
+
+
+def _checksum(state_dict):
+    h = hashlib.sha256()
+    for key in sorted(state_dict):
+        h.update(key.encode())
+        h.update(state_dict[key].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_map(nerf_map, path):
+    """Writes `nerf_map` to `path` (atomically: a crash never leaves half a checkpoint)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    field = nerf_map.field
+    state = {k: v.detach().cpu().clone() for k, v in field.state_dict().items()}
+    payload = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "field_config": dataclasses.asdict(field.config),
+        # The constructor's bounds (before padding) rebuild the exact same grid.
+        "construct_lo": field.construct_bounds[0],
+        "construct_hi": field.construct_bounds[1],
+        "grid_shape": list(field.grid_shape),
+        "state_dict": state,
+        "checksum": _checksum(state),
+        # JSON round trip: only plain types, so `weights_only` loading accepts the file.
+        "scene": json.loads(json.dumps(nerf_map.scene)),
+        "metadata": json.loads(json.dumps(nerf_map.metadata, default=str)),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def _read(path):
+    path = Path(path)
+    if not path.is_file():
+        raise MapCheckpointError(f"map checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for damaged zip/pickle data.
+        raise MapCheckpointError(
+            f"map checkpoint {path} is corrupt or not a map file ({type(e).__name__}: {e}); "
+            "rebuild it with `python -m diagrams.build_room1_map`") from e
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
+        raise MapCheckpointError(f"{path} is not a nerfcbf_drake map checkpoint")
+    version = payload.get("version")
+    if version != FORMAT_VERSION:
+        raise MapCheckpointError(
+            f"map checkpoint {path} has format version {version}, this code reads version "
+            f"{FORMAT_VERSION}; rebuild it with `python -m diagrams.build_room1_map`")
+    return payload
+
+
+def _check_scene(payload, scene, path):
+    if scene is None:
+        return
+    want = scene_info(scene)
+    have = payload.get("scene", {})
+    if have.get("sha256") and want["sha256"] and have["sha256"] != want["sha256"]:
+        raise MapCheckpointError(
+            f"map checkpoint {path} was built for scene '{have.get('name')}' "
+            f"({have.get('file')}, sha256 {have['sha256'][:12]}...), not for "
+            f"'{want['name']}' ({want['file']}, sha256 {want['sha256'][:12]}...); "
+            "build a map for this scene with `python -m diagrams.build_room1_map --scene PATH`")
+    if not have.get("sha256"):
+        lo_ok = np.allclose(have.get("bounds_lo", []), want["bounds_lo"], atol=1e-3)
+        hi_ok = np.allclose(have.get("bounds_hi", []), want["bounds_hi"], atol=1e-3)
+        if not (lo_ok and hi_ok):
+            raise MapCheckpointError(f"map checkpoint {path} covers other scene bounds")
+
+
+def load_map(path, scene=None, device="cpu"):
+    """Loads and validates a map checkpoint.
+
+    Args:
+        path: checkpoint file.
+        scene: if given, the map must have been built for this scene (content hash).
+        device: torch device for the loaded field.
+
+    Returns:
+        NerfMap.
+
+    Raises:
+        MapCheckpointError: unreadable, wrong format/version, corrupt tensors, other scene.
+    """
+    payload = _read(path)
+    _check_scene(payload, scene, path)
+    try:
+        names = {f.name for f in dataclasses.fields(FieldConfig)}
+        config = FieldConfig(**{k: v for k, v in payload["field_config"].items() if k in names})
+        field = SdfGridField(payload["construct_lo"], payload["construct_hi"], config)
+        state = payload["state_dict"]
+        if _checksum(state) != payload["checksum"]:
+            raise MapCheckpointError(
+                f"map checkpoint {path} is corrupt (tensor checksum mismatch); rebuild it")
+        if list(field.grid_shape) != list(payload["grid_shape"]):
+            raise MapCheckpointError(f"map checkpoint {path}: grid shape does not match config")
+        field.load_state_dict(state)
+    except MapCheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise MapCheckpointError(f"map checkpoint {path} is incomplete or malformed: {e}") from e
+    field.to(device)
+    return NerfMap(field, scene=payload.get("scene"), metadata=payload.get("metadata"))
+
+
+def read_metadata(path):
+    """(scene, metadata) dicts of a checkpoint, validated for format and version."""
+    payload = _read(path)
+    return payload.get("scene", {}), payload.get("metadata", {})

@@ -1,0 +1,213 @@
+"""Accelerated depth rendering: empty-space skipping + sphere tracing + closed-form band integration.
+
+The result is the same volume-rendering integral as `render.render_depth_full` (expected ray
+termination under the VolSDF density), computed with far fewer field evaluations:
+
+1. Empty-space skipping. A cell of the SDF grid is *active* when any of its 8 corner values is
+   below `band` (= `BAND_BETAS` * beta); since trilinear interpolation is a convex combination
+   of the corners, the SDF inside an inactive cell stays above band, and the NeuS opacity a
+   ray can collect there is below exp(-BAND_BETAS) (~1e-4): negligible. `skip[c]` holds the Chebyshev (L-inf)
+   distance in cells from cell c to the nearest active cell; a ray inside c can advance
+   (skip[c] - 1) voxels in any direction without touching an active cell.
+2. Sphere tracing inside active cells far from the surface: steps of `gain * (s - margin)`.
+3. Near the surface, fixed steps of ~2.5 beta (at most half a voxel). Every step, of either
+   kind, adds the segment's NeuS opacity and weight centroid in closed form assuming the SDF
+   linear along the segment, so no opacity is dropped and the quadrature is exact for planes
+   (see render.composite).
+4. The ray stops once its transmittance drops below `MIN_TRANSMITTANCE`.
+
+Two implementations of the same algorithm: the C kernel (ckernel.py, CPU, the default where a
+compiler exists) and a vectorised PyTorch one (any device; the CUDA path).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nerfcbf_drake.nerf import ckernel
+from nerfcbf_drake.nerf.render import (finalize_depth, pixel_rays_tensor, segment_alpha,
+                                        segment_fraction, world_rays)
+
+BAND_BETAS = 9.0  # Cells with SDF below this many beta somewhere are active.
+MIN_TRANSMITTANCE = 5e-3  # A ray stops once less than this fraction of it survives.
+SKIP_CAP = 24  # cells; largest empty-space distance stored (24 * 4 cm ~ 1 m jumps).
+
+
+@dataclass
+class FastRenderConfig:
+    """Step-size controls of the accelerated renderer."""
+
+    band_step_betas: float = 3.5  # near-surface step, in units of beta (at most half a voxel).
+    gain: float = 1.0  # sphere-tracing step = gain * (sdf - margin); < 1 tolerates |grad| > 1.
+    margin_betas: float = 0.0  # sphere tracing aims this many beta short of the surface.
+    max_step_voxels: float = 2.0  # longest step inside active cells, in voxels (thin parts).
+    backend: str = "auto"  # "auto" (C kernel on CPU if available, else torch), "c", "torch".
+
+
+def build_skip_grid(sdf, band, cap=SKIP_CAP):
+    """Chebyshev distance in cells to the nearest active cell.
+
+    Args:
+        sdf: (1, 1, nz, ny, nx) vertex SDF tensor.
+        band: SDF threshold (m) below which a cell is active.
+        cap: largest distance stored.
+
+    Returns:
+        (nz-1, ny-1, nx-1) uint8 tensor on sdf's device.
+    """
+    with torch.no_grad():
+        cell_min = -F.max_pool3d(-sdf, kernel_size=2, stride=1)
+        if sdf.device.type == "cpu" and ckernel.load_kernel() is not None:
+            active = (cell_min[0, 0] <= band).numpy()
+            return torch.from_numpy(ckernel.chessboard_distance_c(active, cap))
+        reached = (cell_min <= band).float()
+        dist = torch.full_like(reached, float(cap))
+        dist[reached > 0] = 0.0
+        for k in range(1, cap):
+            # Separable 3x3x3 max-dilation: one more ring of cells reached per pass.
+            reached = F.max_pool3d(reached, (3, 1, 1), 1, (1, 0, 0))
+            reached = F.max_pool3d(reached, (1, 3, 1), 1, (0, 1, 0))
+            reached = F.max_pool3d(reached, (1, 1, 3), 1, (0, 0, 1))
+            newly = (reached > 0) & (dist == cap)
+            if not newly.any():
+                break
+            dist[newly] = float(k)
+        return dist[0, 0].to(torch.uint8)
+
+
+class FastDepthRenderer:
+    """Renders expected z-depth images of a field at batches of camera poses, fast.
+
+    The renderer keeps a snapshot of the field's SDF and its skip grid; call `refresh()` after
+    the field changes (online mapping does this after each map update).
+    """
+
+    def __init__(self, field, config=None):
+        self.field = field
+        self.config = config or FastRenderConfig()
+        self.refresh()
+
+    @property
+    def backend(self):
+        """"c" or "torch": what `render` will use."""
+        choice = self.config.backend
+        if choice == "torch" or self.field.device.type != "cpu":
+            return "torch"
+        if choice == "c":
+            if ckernel.load_kernel() is None:
+                raise RuntimeError(f"C kernel unavailable: {ckernel.kernel_error()}")
+            return "c"
+        return "c" if ckernel.load_kernel() is not None else "torch"
+
+    def refresh(self):
+        """Snapshots the field's SDF and rebuilds the skip grid."""
+        fc = self.field.config
+        with torch.no_grad():
+            sdf = self.field.sdf.detach().clone()
+            self._skip = build_skip_grid(sdf, BAND_BETAS * fc.beta)
+            self._sdf = sdf
+            if self._sdf.device.type == "cpu":
+                self._sdf_np = self._sdf[0, 0].numpy()
+                self._skip_np = self._skip.numpy()
+        self._rays_cache = {}
+
+    def params(self, camera_config):
+        """The 14 kernel parameters (see ckernel's C source)."""
+        fc, c = self.field.config, self.config
+        origin = self.field.origin.detach().cpu().numpy().astype(np.float64)
+        band_step = min(c.band_step_betas * fc.beta, 0.5 * fc.voxel_size)
+        return np.array([origin[0], origin[1], origin[2], fc.voxel_size, fc.beta, fc.truncation,
+                         camera_config.near_clip, camera_config.depth_max * 1.05, band_step,
+                         c.gain, MIN_TRANSMITTANCE, c.margin_betas * fc.beta,
+                         c.max_step_voxels * fc.voxel_size, BAND_BETAS * fc.beta], np.float64)
+
+    def _rays(self, camera_config, device):
+        key = (camera_config.width, camera_config.height, camera_config.fx, camera_config.fy,
+               camera_config.cx, camera_config.cy, str(device))
+        if key not in self._rays_cache:
+            self._rays_cache[key] = pixel_rays_tensor(camera_config, device)
+        return self._rays_cache[key]
+
+    def render(self, X_WC, camera_config, num_threads=None):
+        """(N, 4, 4) poses -> (N, h, w) float32 depth (sensor conventions), and opacity.
+
+        Returns torch tensors on the field's device.
+        """
+        X = np.asarray(X_WC, np.float64) if not torch.is_tensor(X_WC) else X_WC
+        if X.ndim == 2:
+            X = X[None]
+        shape = (X.shape[0],) + camera_config.shape
+        if self.backend == "c":
+            rays = self._rays(camera_config, "cpu").numpy()
+            threads = num_threads or torch.get_num_threads()
+            X_np = X.detach().cpu().numpy() if torch.is_tensor(X) else X
+            depth, acc = ckernel.render_depth_c(self._sdf_np, self._skip_np,
+                                                self.params(camera_config), X_np, rays, threads)
+            depth, acc = torch.from_numpy(depth), torch.from_numpy(acc)
+        else:
+            depth, acc = self._render_torch(X, camera_config)
+        depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
+        return depth.reshape(shape), acc.reshape(shape)
+
+    # -- the same algorithm, vectorised over rays in PyTorch -----------------------------
+    def _sdf_at(self, pts):
+        return self.field.query_sdf_from(self._sdf, pts)
+
+    @torch.no_grad()
+    def _render_torch(self, X_WC, camera_config):
+        dev = self.field.device
+        X = torch.as_tensor(X_WC, dtype=torch.float32, device=dev)
+        p = [float(v) for v in self.params(camera_config)]
+        origin = torch.tensor(p[0:3], dtype=torch.float32, device=dev)
+        vox, beta, t_near, t_far = p[3], p[4], p[6], p[7]
+        band_step, gain, t_min, margin, max_step, band = p[8], p[9], p[10], p[11], p[12], p[13]
+        rays_c = self._rays(camera_config, dev)
+        origins, dirs = world_rays(X, rays_c)
+        n, npx = dirs.shape[:2]
+        o = (origins.expand(n, npx, 3).reshape(-1, 3) - origin)
+        d = dirs.reshape(-1, 3)
+        dn = d.norm(dim=1)
+        nz, ny, nx = self._sdf.shape[2:]
+        hi = torch.tensor([(nx - 1) * vox, (ny - 1) * vox, (nz - 1) * vox], device=dev)
+        inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+        ta, tb = (0.0 - o) * inv, (hi - o) * inv
+        t = torch.minimum(ta, tb).amax(dim=1).clamp_min(t_near)
+        t1 = torch.maximum(ta, tb).amin(dim=1).clamp_max(t_far)
+        T = torch.ones_like(t)
+        W = torch.zeros_like(t)
+        WT = torch.zeros_like(t)
+        skip_flat = self._skip.reshape(-1).long()
+        cell_dims = torch.tensor([nx - 2, ny - 2, nz - 2], device=dev)
+        active = torch.nonzero((t < t1)).squeeze(1)
+        while active.numel() > 0:
+            ta_, oa, da, dna, t1a = t[active], o[active], d[active], dn[active], t1[active]
+            pts = oa + ta_[:, None] * da
+            cell = torch.minimum((pts / vox).floor().long().clamp_min(0), cell_dims)
+            k = skip_flat[(cell[:, 2] * (ny - 1) + cell[:, 1]) * (nx - 1) + cell[:, 0]]
+            jump = k >= 2
+            t_new = ta_.clone()
+            t_new[jump] = ta_[jump] + (k[jump] - 1).float() * vox / dna[jump]
+            march = ~jump
+            if march.any():
+                idx = torch.nonzero(march).squeeze(1)
+                tm, om, dm, dnm = ta_[idx], oa[idx], da[idx], dna[idx]
+                s0 = self._sdf_at(om + tm[:, None] * dm + origin)
+                dl = (gain * (s0 - margin)).clamp(band_step, max_step)
+                tn = torch.minimum(tm + dl / dnm, t1a[idx])
+                dl = (tn - tm) * dnm
+                s1 = self._sdf_at(om + tn[:, None] * dm + origin)
+                # As the C kernel: segments entirely above the band collect no opacity.
+                alpha = segment_alpha(s0, s1, beta) * ((s0 < band) | (s1 < band)).float()
+                g = active[idx]
+                w = T[g] * alpha
+                W[g] += w
+                WT[g] += w * (tm + segment_fraction(s0, s1, beta) * (tn - tm))
+                T[g] *= 1.0 - alpha
+                t_new[idx] = tn
+            t[active] = t_new
+            keep = (t_new < t1a) & (T[active] > t_min)
+            active = active[keep]
+        depth = torch.where(W > 0, WT / W.clamp_min(1e-12), torch.full_like(W, float("inf")))
+        return depth.reshape(n, npx), W.reshape(n, npx)

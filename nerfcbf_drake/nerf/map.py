@@ -1,0 +1,97 @@
+"""`NerfMap`: the field plus what travels with it (scene identity, metadata, fast renderer).
+
+The map is the one object shared between the SLAM core (which trains it and tracks against
+it), the predictor (which renders it at candidate poses) and checkpoint I/O. Its renderer keeps
+a snapshot of the SDF; writers call `commit()` after changing the field so readers see a
+consistent map, never a half-updated one (see docs/nerf_map.md, threading).
+"""
+
+import hashlib
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+
+
+def file_sha256(path):
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def scene_info(scene):
+    """What identifies a scene in a checkpoint: name, file name, content hash, bounds."""
+    lo, hi = scene.bounds
+    path = Path(scene.path)
+    return {"name": scene.name, "file": path.name,
+            "sha256": file_sha256(path) if path.is_file() else "",
+            "bounds_lo": [float(v) for v in lo], "bounds_hi": [float(v) for v in hi]}
+
+
+class NerfMap:
+    """A trained (or training) neural implicit map of one scene."""
+
+    def __init__(self, field, scene=None, metadata=None, render_config=None):
+        """Args:
+            field: SdfGridField.
+            scene: dict from `scene_info` (or None for synthetic fields).
+            metadata: free-form dict (training time, held-out accuracy, ...).
+            render_config: FastRenderConfig of the accelerated renderer.
+        """
+        self.field = field
+        self.scene = scene or {}
+        self.metadata = dict(metadata or {})
+        self.render_config = render_config or FastRenderConfig()
+        self.lock = threading.RLock()  # Guards `commit` against concurrent renders.
+        self._renderer = None
+        self.version = 0  # Increments at every commit, so users can tell maps apart.
+
+    @classmethod
+    def for_scene(cls, scene, field_config=None, device="cpu"):
+        """An empty map sized to a scene's bounds."""
+        lo, hi = scene.bounds
+        return cls(SdfGridField(lo, hi, field_config or FieldConfig(), device=device),
+                   scene=scene_info(scene))
+
+    @property
+    def device(self):
+        return self.field.device
+
+    @property
+    def renderer(self):
+        with self.lock:
+            if self._renderer is None:
+                self._renderer = FastDepthRenderer(self.field, self.render_config)
+            return self._renderer
+
+    def commit(self):
+        """Publishes the field's current state to the renderer (after training steps)."""
+        renderer = FastDepthRenderer(self.field, self.render_config)  # Built outside the lock.
+        with self.lock:
+            self._renderer = renderer
+            self.version += 1
+
+    def render_depth(self, X_WC, camera_config, num_threads=None):
+        """(N, 4, 4) poses -> (N, h, w) float32 numpy z-depth (accelerated renderer)."""
+        renderer = self.renderer  # One consistent snapshot for the whole batch.
+        depth, _ = renderer.render(X_WC, camera_config, num_threads)
+        return depth.detach().cpu().numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def density(self, points):
+        """Density sigma (1/m) at (..., 3) world points (numpy or tensor) -> numpy."""
+        p = torch.as_tensor(np.asarray(points), dtype=torch.float32, device=self.device)
+        return self.field.query_density(p).cpu().numpy()
+
+    @torch.no_grad()
+    def sdf(self, points):
+        """Signed distance (m) at (..., 3) world points -> numpy."""
+        p = torch.as_tensor(np.asarray(points), dtype=torch.float32, device=self.device)
+        return self.field.query_sdf(p).cpu().numpy()

@@ -1,0 +1,49 @@
+"""NSPredict: the NeRF map behind the `ObservationPredictor` interface."""
+
+import numpy as np
+
+from nerfcbf_drake.camera import cbf_camera_config
+from nerfcbf_drake.predictors import ObservationPredictor
+
+
+class NerfPredictor(ObservationPredictor):
+    """Batched expected-depth renders of the map at candidate camera poses.
+
+    Depth follows the sensor's conventions: float32 z-depth in meters, +inf where the ray
+    meets nothing within range (or the map has no surface there), 0 nearer than depth_min.
+    """
+
+    def __init__(self, nerf_map, camera_config=None, slam=None, num_threads=None):
+        """Args:
+            nerf_map: NerfMap.
+            camera_config: resolution to render at (default: the paper's 120x68 CBF camera).
+            slam: optional NerfSlamCore; `update()` then feeds it frames as keyframes.
+            num_threads: renderer threads (default: torch's thread count).
+        """
+        self.map = nerf_map
+        self.camera_config = (camera_config or cbf_camera_config()).validate()
+        self.slam = slam
+        self.num_threads = num_threads
+
+    @classmethod
+    def from_checkpoint(cls, path, scene=None, camera_config=None, device="cpu"):
+        """A predictor on a saved map (validated against `scene` when given)."""
+        from nerfcbf_drake.nerf.checkpoint import load_map
+        return cls(load_map(path, scene=scene, device=device), camera_config)
+
+    def predict_depth(self, X_WC):
+        """(N, 4, 4) camera poses -> (N, h, w) float32 depth images."""
+        X = np.asarray(X_WC, dtype=np.float64)
+        if X.shape == (4, 4):
+            X = X[None]
+        if X.ndim != 3 or X.shape[1:] != (4, 4):
+            raise ValueError(f"camera poses must have shape (N, 4, 4), got {X.shape}")
+        if X.shape[0] == 0:
+            return np.zeros((0,) + self.camera_config.shape, np.float32)
+        return self.map.render_depth(X, self.camera_config, self.num_threads)
+
+    def update(self, color, depth, X_WC):
+        """Feeds a frame with its (estimated) pose to the SLAM core as a keyframe, if any."""
+        if self.slam is not None:
+            self.slam.add_keyframe(color, depth, X_WC)
+            self.slam.map_step()

@@ -1,0 +1,251 @@
+"""NSUpdate: camera tracking against the map and online mapping on keyframes.
+
+Tracking aligns the observed depth to the map's signed-distance field: back-projected pixels
+p_C = depth * ray, mapped to the world by the current pose estimate X_WC, should sit on the
+zero level set, so the residuals are r_i = sdf(X_WC p_C,i). Gauss-Newton on a left
+perturbation of the pose with Huber weights converges in a few iterations from the motion-model guess (x, y, yaw by default;
+any subset of the 6 DoF by configuration); the Jacobian rows
+are [grad s, p_W x grad s] with grad s from autograd through the trilinear lookup. This is the
+SDF-tracking formulation of Bylow et al. / KinectFusion-style point-to-implicit alignment; it
+needs no rendering, so a frame costs a few milliseconds.
+
+Colour is not used for tracking by default: Drake's default light is a head-light, so a
+surface's colour changes with the viewing direction and a view-independent colour residual
+would bias the pose (the option exists for scenes with other lighting).
+
+Online mapping fuses each keyframe's depth into the SDF (C kernel, ~5 ms) and runs a few
+volume-rendering refinement steps over a window of recent keyframes per `map_step` call.
+Tracking reads the last *committed* snapshot of the map, so a mapping step running on another
+thread never exposes a half-updated grid to the tracker or the predictor.
+"""
+
+import threading
+from dataclasses import dataclass, field as dc_field
+
+import numpy as np
+import torch
+
+from nerfcbf_drake.nerf.render import pixel_rays_tensor
+from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
+
+# Components of the world-frame twist (v, w) by name.
+DOF_INDEX = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
+
+
+@dataclass
+class TrackingConfig:
+    """Gauss-Newton tracking parameters."""
+
+    n_pixels: int = 800  # valid depth pixels sampled per frame.
+    iterations: int = 10  # Gauss-Newton iterations at most.
+    huber: float = 0.02  # meters; residuals beyond this get down-weighted.
+    band: float = 0.12  # meters; points whose |sdf| exceeds this are outliers/unmapped.
+    damping: float = 1e-6  # Levenberg damping relative to the normal matrix' diagonal.
+    prior: float = 1e-3  # pull toward the guess per point: holds DoFs the view cannot see.
+    # Which pose components to estimate, comma-separated from x, y, z, roll, pitch, yaw. The
+    # planar robot drives at a fixed height with a level camera, so by default the height
+    # stays at the motion model's value: a level camera sees the floor only at grazing
+    # angles, and estimating z from it adds noise without information.
+    dofs: str = "x,y,yaw"
+    converged_step: float = 1e-5  # stop when the update's norm (m, rad) drops below this.
+    min_points: int = 30  # fewer usable points than this: keep the guess.
+
+
+@dataclass
+class MappingConfig:
+    """Online mapping parameters."""
+
+    keyframe_every: int = 5  # frames between keyframes (NICE-SLAM: every 5 frames).
+    keyframe_translation: float = 0.3  # meters; also a keyframe after moving this far...
+    keyframe_rotation: float = 0.5  # radians; ...or turning this much.
+    window: int = 8  # most recent keyframes the refinement draws rays from.
+    iterations_per_call: int = 3  # refinement steps per map_step call.
+    fuse_keyframes: bool = True  # fuse keyframe depth into the SDF at once.
+    prior_weight: float = 8.0  # fusion weight the pretrained map counts for, per vertex.
+    train: TrainConfig = dc_field(default_factory=lambda: TrainConfig(rays_per_batch=1024))
+
+
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def se3_exp_left(xi):
+    """4x4 transform exp([v, w]) (left perturbation: applied in the world frame)."""
+    v, w = np.asarray(xi[:3], float), np.asarray(xi[3:], float)
+    theta = np.linalg.norm(w)
+    K = _skew(w)
+    if theta < 1e-9:
+        R, V = np.eye(3) + K, np.eye(3) + 0.5 * K
+    else:
+        a, b = np.sin(theta) / theta, (1 - np.cos(theta)) / theta ** 2
+        R = np.eye(3) + a * K + b * K @ K
+        V = np.eye(3) + b * K + (1 - a) / theta ** 2 * K @ K
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, V @ v
+    return T
+
+
+def _twist(X, X_ref):
+    """Small-motion twist (v, w) taking X_ref to X by a left perturbation (first order)."""
+    D = X @ np.linalg.inv(X_ref)
+    W = 0.5 * (D[:3, :3] - D[:3, :3].T)
+    return np.r_[D[:3, 3], W[2, 1], W[0, 2], W[1, 0]]
+
+
+class NerfSlamCore:
+    """Tracking + online mapping on a NerfMap (plain Python; the Drake system wraps it)."""
+
+    def __init__(self, nerf_map, camera_config, tracking=None, mapping=None, seed=0):
+        """Args:
+            nerf_map: NerfMap (shared with the predictor).
+            camera_config: intrinsics of the incoming frames.
+            tracking: TrackingConfig.
+            mapping: MappingConfig.
+            seed: pixel sampling seed.
+        """
+        self.map = nerf_map
+        self.camera_config = camera_config
+        self.tracking = tracking or TrackingConfig()
+        self.mapping = mapping or MappingConfig()
+        self._rng = np.random.default_rng(seed)
+        self._rays = pixel_rays_tensor(camera_config, nerf_map.device)
+        self._keyframes = None
+        self._trainer = None
+        self._weights = None
+        self._frames_since_keyframe = 0
+        self._last_keyframe_pose = None
+        self._map_lock = threading.Lock()  # One mapping step at a time.
+        self.frame_count = 0
+
+    # -- tracking ----------------------------------------------------------------------
+    def _sample_points(self, depth):
+        d = torch.as_tensor(np.asarray(depth, np.float32).reshape(-1))
+        valid = torch.nonzero(torch.isfinite(d) & (d > 0)).squeeze(1)
+        if valid.numel() == 0:
+            return None
+        n = min(self.tracking.n_pixels, valid.numel())
+        pick = valid[torch.as_tensor(self._rng.choice(valid.numel(), n, replace=False))]
+        dev = self.map.device
+        return (d[pick].to(dev)[:, None] * self._rays[pick.to(dev)]).double()
+
+    def track(self, color, depth, X_WC_guess):
+        """Estimates the camera pose of an RGB-D frame, starting from a motion-model guess.
+
+        Args:
+            color: (h, w, 3) uint8 image (unused by the default depth-only tracker).
+            depth: (h, w) float32 z-depth (inf / 0 invalid).
+            X_WC_guess: (4, 4) initial pose.
+
+        Returns:
+            (4, 4) float64 pose estimate X_WC.
+        """
+        del color  # See the module docstring: head-light colour is view-dependent.
+        c = self.tracking
+        X_guess = np.array(X_WC_guess, dtype=np.float64)
+        X = X_guess.copy()
+        p_C = self._sample_points(depth)
+        if p_C is None:
+            return X
+        snapshot = self.map.renderer  # A consistent, committed SDF.
+        field = self.map.field
+        dofs = [DOF_INDEX[name.strip()] for name in c.dofs.split(",")]
+        for _ in range(c.iterations):
+            R = torch.as_tensor(X[:3, :3], dtype=torch.float64, device=p_C.device)
+            t = torch.as_tensor(X[:3, 3], dtype=torch.float64, device=p_C.device)
+            p_W = (p_C @ R.T + t).float().requires_grad_(True)
+            s = field.query_sdf_from(snapshot._sdf, p_W)
+            (grad,) = torch.autograd.grad(s.sum(), p_W)
+            s, grad, p_W = s.detach().double(), grad.double(), p_W.detach().double()
+            use = (s.abs() < c.band) & (grad.norm(dim=1) > 0.2)
+            if int(use.sum()) < c.min_points:
+                break
+            s, grad, p_W = s[use], grad[use], p_W[use]
+            J = torch.cat([grad, torch.cross(p_W, grad, dim=1)], dim=1)[:, dofs]
+            w = torch.where(s.abs() <= c.huber, torch.ones_like(s), c.huber / s.abs())
+            H = (J * w[:, None]).T @ J
+            g = (J * w[:, None]).T @ s
+            # A weak prior toward the motion-model guess keeps DoFs that the view leaves
+            # unconstrained (sliding along a flat wall) where the motion model put them.
+            offset = _twist(X, X_guess)[dofs]
+            prior = c.prior * len(s)
+            eye = torch.eye(len(dofs), dtype=H.dtype, device=H.device)
+            H = H + c.damping * torch.diag(torch.diagonal(H)) + prior * eye
+            g = g + prior * torch.as_tensor(offset, dtype=H.dtype, device=H.device)
+            delta = -torch.linalg.solve(H, g).cpu().numpy()
+            xi = np.zeros(6)
+            xi[dofs] = delta
+            X = se3_exp_left(xi) @ X
+            if np.linalg.norm(delta) < c.converged_step:
+                break
+        return X
+
+    # -- mapping -----------------------------------------------------------------------
+    def should_add_keyframe(self, X_WC):
+        """Keyframe policy: every `keyframe_every` frames, or after enough motion."""
+        m = self.mapping
+        if self._last_keyframe_pose is None:
+            return True
+        if self._frames_since_keyframe >= m.keyframe_every:
+            return True
+        d = np.linalg.norm(X_WC[:3, 3] - self._last_keyframe_pose[:3, 3])
+        cos = (np.trace(self._last_keyframe_pose[:3, :3].T @ X_WC[:3, :3]) - 1) / 2
+        return d > m.keyframe_translation or np.arccos(np.clip(cos, -1, 1)) > m.keyframe_rotation
+
+    def add_keyframe(self, color, depth, X_WC):
+        """Stores a keyframe (and fuses its depth into the SDF when configured)."""
+        m = self.mapping
+        depth = np.asarray(depth, np.float32)
+        color = np.asarray(color, np.uint8)[..., :3]
+        with self._map_lock:
+            if self._keyframes is None:
+                self._keyframes = FrameSet(depth[None], color[None], np.asarray(X_WC)[None],
+                                           self.camera_config, device=self.map.device)
+            else:
+                self._keyframes.add(depth, color, X_WC)
+            if m.fuse_keyframes:
+                if self._weights is None:
+                    self._weights = torch.full(self.map.field.sdf.shape[2:], m.prior_weight,
+                                               device=self.map.device)
+                self._weights = fuse_frames(self.map.field, depth[None], np.asarray(X_WC)[None],
+                                            self.camera_config, weights=self._weights,
+                                            max_weight=m.train.max_fusion_weight)
+        self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
+        self._frames_since_keyframe = 0
+
+    @property
+    def keyframe_count(self):
+        return 0 if self._keyframes is None else len(self._keyframes)
+
+    def map_step(self, iterations=None, commit=True):
+        """Refines the map on the recent keyframes; returns the last loss terms (or None).
+
+        Safe to call from a worker thread: the renderer snapshot is swapped atomically at the
+        end (`NerfMap.commit`).
+        """
+        with self._map_lock:
+            if self._keyframes is None:
+                return None
+            if self._trainer is None:
+                self._trainer = MapTrainer(self.map.field, self.mapping.train)
+            n = len(self._keyframes)
+            window = list(range(max(0, n - self.mapping.window), n))
+            losses = None
+            for _ in range(iterations or self.mapping.iterations_per_call):
+                losses = self._trainer.step(self._keyframes, window)
+        if commit:
+            self.map.commit()
+        return losses
+
+    def process(self, color, depth, X_WC_guess, map_inline=True):
+        """One NSUpdate: track, then maybe add a keyframe and (inline) run a mapping step.
+
+        Returns the pose estimate (4, 4).
+        """
+        X = self.track(color, depth, X_WC_guess)
+        self.frame_count += 1
+        self._frames_since_keyframe += 1
+        if self.should_add_keyframe(X):
+            self.add_keyframe(color, depth, X)
+            if map_inline:
+                self.map_step()
+        return X

@@ -1,0 +1,263 @@
+"""Training the map from RGB-D frames: projective SDF fusion, then volume-rendering refinement.
+
+Stage 1 (`fuse_frames`) is the closed-form minimiser of the per-vertex SDF loss that
+NICE-SLAM / Co-SLAM-style training optimises by gradient descent: each grid vertex in front of
+or just behind an observed surface takes the weighted mean of its projective signed distances
+(observed depth minus the vertex's z-depth, truncated). It costs ~30 ms per frame here and puts
+the zero level set where it belongs in a single pass.
+
+Stage 2 (`MapTrainer`) optimises all parameters (SDF grid, colour grid, colour decoder) with
+Adam through the differentiable volume renderer (render.render_rays_train): an L1 depth loss
+on the rendered expected depth, an L1 colour loss, a truncated-SDF loss near the surface, a
+free-space loss in front of it and an eikonal regulariser on random vertices. The same trainer
+does online mapping on keyframes.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from nerfcbf_drake.nerf import ckernel
+from nerfcbf_drake.nerf.render import pixel_rays_tensor, render_rays_train
+
+
+@dataclass
+class TrainConfig:
+    """Refinement hyper-parameters."""
+
+    rays_per_batch: int = 2048
+    n_free: int = 6  # stratified samples in front of the surface band, per ray.
+    n_surface: int = 14  # stratified samples in the surface band, per ray.
+    surface_radius: float = 0.08  # meters (z) half-width of the surface band.
+    lr_sdf: float = 1e-3  # Adam step on SDF values (m).
+    lr_color: float = 3e-2
+    lr_decoder: float = 3e-3
+    w_depth: float = 1.0
+    w_color: float = 0.2
+    w_sdf: float = 2.0
+    w_free: float = 0.5
+    w_eikonal: float = 0.05
+    eikonal_points: int = 8192  # random vertices per step for the eikonal term.
+    max_fusion_weight: float = 64.0  # cap on the running-average weight of each vertex.
+
+
+def _to_tensor(x, device, dtype=torch.float32):
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+@torch.no_grad()
+def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64.0,
+                progress=None):
+    """Projective truncated-SDF fusion of depth frames into the field's SDF grid.
+
+    Args:
+        field: SdfGridField (modified in place).
+        depths: (N, h, w) z-depth images (inf / 0 invalid).
+        poses: (N, 4, 4) camera poses X_WC.
+        camera_config: intrinsics of the frames.
+        weights: optional (nz, ny, nx) running weights to continue from; returned updated.
+        max_weight: cap of the running weights (keeps the map adaptable online).
+        progress: optional tqdm-like object, `update(1)` per frame.
+
+    Returns:
+        (nz, ny, nx) weight tensor.
+    """
+    if field.device.type == "cpu" and ckernel.load_kernel() is not None:
+        return _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight,
+                              progress)
+    dev = field.device
+    trunc = field.config.truncation
+    points = field.vertex_points().reshape(-1, 3)
+    sdf = field.sdf.data.view(-1)
+    if weights is None:
+        weights = torch.zeros_like(sdf)
+    else:
+        weights = weights.view(-1)
+    c = camera_config
+    for depth, X in zip(depths, poses):
+        X = _to_tensor(X, dev)
+        D = _to_tensor(depth, dev)
+        p = (points - X[:3, 3]) @ X[:3, :3]  # World -> camera: R^T (p - t).
+        z = p[:, 2]
+        front = z > c.depth_min
+        zs = torch.where(front, z, torch.ones_like(z))
+        # Pixel centres sit at integer + 0.5 (CameraConfig.pixel_rays).
+        u = torch.floor(c.fx * p[:, 0] / zs + c.cx).long()
+        v = torch.floor(c.fy * p[:, 1] / zs + c.cy).long()
+        ok = front & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        idx = torch.nonzero(ok).squeeze(1)
+        d = D[v[idx], u[idx]]
+        seen = torch.isfinite(d) & (d > 0)
+        idx, d = idx[seen], d[seen]
+        phi = d - z[idx]
+        # Vertices far behind the surface are occluded: no information.
+        keep = phi > -trunc
+        idx, phi = idx[keep], phi[keep].clamp(max=trunc)
+        # Behind the surface the evidence fades out linearly (as the C kernel).
+        wn = torch.where(phi >= 0, torch.ones_like(phi), 1.0 + phi / trunc)
+        w_old = weights[idx]
+        sdf[idx] = (sdf[idx] * w_old + phi * wn) / (w_old + wn)
+        weights[idx] = (w_old + wn).clamp(max=max_weight)
+        if progress is not None:
+            progress.update(1)
+    return weights.view(field.sdf.shape[2:])
+
+
+def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, progress):
+    """The same fusion with the C kernel (visits only each frame's frustum box)."""
+    sdf = field.sdf.data[0, 0]
+    if weights is None:
+        weights = torch.zeros_like(sdf)
+    c = camera_config
+    origin = field.origin.cpu().numpy()
+    fp = [origin[0], origin[1], origin[2], field.config.voxel_size, field.config.truncation,
+          max_weight, c.fx, c.fy, c.cx, c.cy, c.depth_min]
+    sdf_np, w_np = sdf.numpy(), weights.numpy()  # Views: the kernel writes in place.
+    for depth, X in zip(depths, poses):
+        ckernel.fuse_depth_c(sdf_np, w_np, fp, np.asarray(depth), np.asarray(X),
+                             torch.get_num_threads())
+        if progress is not None:
+            progress.update(1)
+    return weights
+
+
+class FrameSet:
+    """RGB-D frames with poses, on the map's device, from which training rays are drawn."""
+
+    def __init__(self, depths, colors, poses, camera_config, device="cpu"):
+        self.camera_config = camera_config
+        self.device = torch.device(device)
+        self.depth = _to_tensor(depths, device).reshape(len(depths), -1)
+        self.color = _to_tensor(colors, device, torch.uint8).reshape(len(colors), -1, 3)
+        self.poses = _to_tensor(poses, device)
+        self.rays_c = pixel_rays_tensor(camera_config, device)
+
+    def __len__(self):
+        return self.depth.shape[0]
+
+    def add(self, depth, color, X_WC):
+        """Appends one frame."""
+        self.depth = torch.cat([self.depth, _to_tensor(depth, self.device).reshape(1, -1)])
+        self.color = torch.cat([self.color, _to_tensor(color, self.device, torch.uint8)
+                                .reshape(1, -1, 3)])
+        self.poses = torch.cat([self.poses, _to_tensor(X_WC, self.device)[None]])
+
+    def sample(self, n, generator=None, frames=None):
+        """n random rays -> origins (n,3), dirs (n,3), depth (n,), rgb (n,3) in [0, 1]."""
+        count = len(self) if frames is None else len(frames)
+        f = torch.randint(0, count, (n,), device=self.device, generator=generator)
+        if frames is not None:
+            f = torch.as_tensor(frames, device=self.device)[f]
+        pix = torch.randint(0, self.depth.shape[1], (n,), device=self.device,
+                            generator=generator)
+        X = self.poses[f]
+        dirs = torch.einsum("nij,nj->ni", X[:, :3, :3], self.rays_c[pix])
+        return (X[:, :3, 3], dirs, self.depth[f, pix],
+                self.color[f, pix].float() / 255.0)
+
+
+class LazyAdam:
+    """Adam that updates only the entries of dense grid parameters that received a gradient.
+
+    A training batch touches a few percent of the grid's vertices; dense Adam would still pay
+    ~10 passes over all ~4M entries per step (most of a step's time on this CPU) and keep
+    moving untouched vertices on stale momentum. Bias correction uses the global step count,
+    as TensorFlow's LazyAdam does.
+    """
+
+    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
+        self.params = list(params)
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.state = [(torch.zeros_like(p), torch.zeros_like(p)) for p in self.params]
+        self.steps = 0
+
+    def zero_grad(self):
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self):
+        self.steps += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1 ** self.steps, 1 - b2 ** self.steps
+        for p, (m, v) in zip(self.params, self.state):
+            if p.grad is None:
+                continue
+            g = p.grad.reshape(-1)
+            idx = torch.nonzero(g).squeeze(1)
+            if idx.numel() == 0:
+                continue
+            gi = g[idx]
+            mf, vf, pf = m.view(-1), v.view(-1), p.data.view(-1)
+            mi = mf[idx].mul_(b1).add_(gi, alpha=1 - b1)
+            vi = vf[idx].mul_(b2).addcmul_(gi, gi, value=1 - b2)
+            mf[idx], vf[idx] = mi, vi
+            pf[idx] -= self.lr * (mi / c1) / ((vi / c2).sqrt_() + self.eps)
+
+
+class MapTrainer:
+    """Adam on the field through the differentiable renderer (pretraining and online mapping)."""
+
+    def __init__(self, field, config=None, seed=0):
+        self.field = field
+        self.config = config or TrainConfig()
+        c = self.config
+        self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf),
+                                LazyAdam([field.color_grid], c.lr_color)]
+        self.optimizer = torch.optim.Adam(field.decoder.parameters(), lr=c.lr_decoder)
+        self.generator = torch.Generator(device=field.device)
+        self.generator.manual_seed(seed)
+
+    def step(self, frames, frame_indices=None):
+        """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
+        c, field = self.config, self.field
+        o, d, depth, rgb = frames.sample(c.rays_per_batch, self.generator, frame_indices)
+        cam = frames.camera_config
+        out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
+                                near=cam.depth_min, far=cam.depth_max)
+        valid = torch.isfinite(depth) & (depth > 0)
+        gt = torch.where(valid, depth, torch.zeros_like(depth))
+        loss_depth = ((out["depth"] - gt).abs() * valid).sum() / valid.sum().clamp_min(1)
+        loss_color = (out["color"] - rgb).abs().mean()
+        # SDF targets from the observed depth (z-units; truncated).
+        t, sdf = out["t"], out["sdf"]
+        phi = gt[:, None] - t
+        near_surface = valid[:, None] & (phi.abs() < c.surface_radius)
+        free = valid[:, None] & (phi > field.config.truncation)
+        loss_sdf = (((sdf - phi) ** 2) * near_surface).sum() / near_surface.sum().clamp_min(1)
+        trunc = field.config.truncation
+        loss_free = (((sdf - trunc).clamp(max=0.0) ** 2) * free).sum() / free.sum().clamp_min(1)
+        loss_eik = self._eikonal()
+        loss = (c.w_depth * loss_depth + c.w_color * loss_color + c.w_sdf * loss_sdf
+                + c.w_free * loss_free + c.w_eikonal * loss_eik)
+        self.optimizer.zero_grad(set_to_none=True)
+        for opt in self.grid_optimizers:
+            opt.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        for opt in self.grid_optimizers:
+            opt.step()
+        field.clamp_()
+        terms = {"loss": loss, "depth": loss_depth, "color": loss_color, "sdf": loss_sdf,
+                 "free": loss_free, "eikonal": loss_eik}
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    def _eikonal(self):
+        """(|grad sdf| - 1)^2 by central differences at random vertices near the surface."""
+        sdf = self.field.sdf[0, 0]
+        nz, ny, nx = sdf.shape
+        n = self.config.eikonal_points
+        g = self.generator
+        k = torch.randint(1, nz - 1, (n,), device=sdf.device, generator=g)
+        j = torch.randint(1, ny - 1, (n,), device=sdf.device, generator=g)
+        i = torch.randint(1, nx - 1, (n,), device=sdf.device, generator=g)
+        center = sdf[k, j, i]
+        trunc = self.field.config.truncation
+        band = center.detach().abs() < 0.5 * trunc
+        inv = 0.5 / self.field.config.voxel_size
+        gx = (sdf[k, j, i + 1] - sdf[k, j, i - 1]) * inv
+        gy = (sdf[k, j + 1, i] - sdf[k, j - 1, i]) * inv
+        gz = (sdf[k + 1, j, i] - sdf[k - 1, j, i]) * inv
+        norm = torch.sqrt(gx * gx + gy * gy + gz * gz + 1e-12)
+        return (((norm - 1.0) ** 2) * band).sum() / band.sum().clamp_min(1)

@@ -1,0 +1,78 @@
+"""Checkpoint round trip and validation errors."""
+
+import numpy as np
+import pytest
+import torch
+
+from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.nerf.checkpoint import (FORMAT_VERSION, MapCheckpointError, load_map,
+                                           read_metadata, save_map)
+from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene, write_box_room_obj
+from nerfcbf_drake.scene import load_scene
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "box_map.pt"
+    save_map(small_box_map(), path)
+    return path
+
+
+def test_round_trip_preserves_field_metadata_and_renders(saved):
+    original = small_box_map()
+    loaded = load_map(saved, scene=small_box_scene())
+    assert torch.equal(loaded.field.sdf, original.field.sdf)
+    assert torch.equal(loaded.field.color_grid, original.field.color_grid)
+    assert loaded.scene["sha256"] == original.scene["sha256"]
+    assert loaded.metadata["heldout_depth_l1_m"] == pytest.approx(
+        original.metadata["heldout_depth_l1_m"])
+    X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3]])
+    cam = cbf_camera_config()
+    np.testing.assert_array_equal(loaded.render_depth(X, cam), original.render_depth(X, cam))
+    scene, meta = read_metadata(saved)
+    assert scene["name"] == "box_room" and "time_total_s" in meta
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(MapCheckpointError, match="not found"):
+        load_map(tmp_path / "nope.pt")
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage"])
+def test_corrupt_file_is_reported(saved, tmp_path, damage):
+    data = saved.read_bytes()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(data[: len(data) // 2] if damage == "truncate" else b"\x00junk" * 100)
+    with pytest.raises(MapCheckpointError, match="corrupt"):
+        load_map(bad)
+
+
+def test_tampered_tensor_fails_checksum(saved, tmp_path):
+    payload = torch.load(saved, weights_only=True)
+    payload["state_dict"]["sdf"][0, 0, 3, 3, 3] += 0.01
+    bad = tmp_path / "tampered.pt"
+    torch.save(payload, bad)
+    with pytest.raises(MapCheckpointError, match="checksum"):
+        load_map(bad)
+
+
+def test_wrong_version_is_reported(saved, tmp_path):
+    payload = torch.load(saved, weights_only=True)
+    payload["version"] = FORMAT_VERSION + 1
+    bad = tmp_path / "future.pt"
+    torch.save(payload, bad)
+    with pytest.raises(MapCheckpointError, match="version"):
+        load_map(bad)
+
+
+def test_not_a_map_file(tmp_path):
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(MapCheckpointError, match="not a nerfcbf_drake map"):
+        load_map(other)
+
+
+def test_other_scene_is_rejected(saved, tmp_path):
+    other = load_scene(write_box_room_obj(tmp_path, room_hi=(2.2, 1.5, 2.5), name="wider"))
+    with pytest.raises(MapCheckpointError, match="built for scene 'box_room'"):
+        load_map(saved, scene=other)

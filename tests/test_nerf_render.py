@@ -1,0 +1,148 @@
+"""Renderer numerics: analytic fields, accelerated vs full volume render, backends, device."""
+
+import numpy as np
+import pytest
+import torch
+
+from nerfcbf_drake.camera import CameraConfig, cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.nerf import ckernel
+from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+from nerfcbf_drake.nerf.render import render_depth_full, render_depth_nice
+from nerfcbf_drake.nerf.synthetic import small_box_map
+
+SMALL_CAMERA = CameraConfig(width=40, height=24, fx=20.0, fy=20.0, cx=19.95, cy=11.95)
+
+
+def _plane_field(distance, device="cpu"):
+    """A wall x = distance (free space at x < distance) in a 4 x 3 x 2.5 m grid."""
+    field = SdfGridField([-2.0, -1.5, 0.0], [2.0, 1.5, 2.5], FieldConfig(), device=device)
+    with torch.no_grad():
+        p = field.vertex_points()
+        t = field.config.truncation
+        field.sdf.copy_((distance - p[..., 0]).clamp(-t, t)[None, None])
+    return field
+
+
+def _true_plane_depth(camera, X, distance, bounds=None):
+    """Analytic z-depth of the plane x = distance for a camera pose X_WC (inf outside bounds)."""
+    d = camera.pixel_rays() @ X[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (distance - X[0, 3]) / d[..., 0]
+        z = np.where(d[..., 0] > 0, z, np.inf)
+        if bounds is not None:
+            hit = X[:3, 3] + z[..., None] * d
+            inside = np.all((hit >= bounds[0] - 1e-6) & (hit <= bounds[1] + 1e-6), axis=-1)
+            z = np.where(inside, z, np.inf)
+    return z
+
+
+def _backends():
+    names = ["torch"]
+    if ckernel.load_kernel() is not None:
+        names.append("c")
+    return names
+
+
+@pytest.mark.parametrize("distance", [0.8, 1.37])
+def test_plane_renders_its_distance(distance):
+    field = _plane_field(distance)
+    # Head-on and oblique (yaw 0.5 rad), both from x = 0, 1 m up.
+    X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0], [0.0, 0.1, 1.2, 0.5]])
+    true = np.stack([_true_plane_depth(SMALL_CAMERA, x, distance, field.bounds()) for x in X])
+    full, _ = render_depth_full(field, X, SMALL_CAMERA)
+    np.testing.assert_allclose(full.numpy(), true, atol=1e-3)
+    for backend in _backends():
+        fast, _ = FastDepthRenderer(field, FastRenderConfig(backend=backend)).render(
+            X, SMALL_CAMERA)
+        np.testing.assert_allclose(fast.numpy(), true, atol=1e-3, err_msg=backend)
+
+
+def test_empty_map_and_rays_leaving_the_map_read_inf():
+    field = SdfGridField([-2.0, -1.5, 0.0], [2.0, 1.5, 2.5], FieldConfig())
+    X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])
+    for backend in _backends():
+        depth, acc = FastDepthRenderer(field, FastRenderConfig(backend=backend)).render(
+            X, SMALL_CAMERA)
+        assert depth.dtype == torch.float32
+        assert torch.isinf(depth).all() and (acc < 1e-3).all()
+    # Looking away from a wall at x = 1.5 (yaw pi): nothing in range.
+    wall = _plane_field(1.5)
+    back = planar_poses_to_X_WC([[0.0, 0.0, 1.0, np.pi]])
+    depth, _ = FastDepthRenderer(wall).render(back, SMALL_CAMERA)
+    assert torch.isinf(depth).all()
+    full, _ = render_depth_full(wall, back, SMALL_CAMERA)
+    assert torch.isinf(full).all()
+
+
+def test_beyond_depth_max_reads_inf():
+    camera = CameraConfig(width=40, height=24, fx=20.0, fy=20.0, cx=19.95, cy=11.95,
+                          depth_max=1.0, far_clip=2.0)
+    field = _plane_field(1.5)
+    X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])
+    depth, _ = FastDepthRenderer(field).render(X, camera)
+    assert torch.isinf(depth).all()
+
+
+def test_backends_agree_on_a_trained_map():
+    if ckernel.load_kernel() is None:
+        pytest.skip(f"C kernel unavailable: {ckernel.kernel_error()}")
+    field = small_box_map().field
+    X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3], [0.4, -0.6, 0.9, 2.5]])
+    cam = cbf_camera_config()
+    c, _ = FastDepthRenderer(field, FastRenderConfig(backend="c")).render(X, cam)
+    t, _ = FastDepthRenderer(field, FastRenderConfig(backend="torch")).render(X, cam)
+    finite = torch.isfinite(c) & torch.isfinite(t)
+    assert (torch.isfinite(c) == torch.isfinite(t)).float().mean() > 0.999
+    assert (c[finite] - t[finite]).abs().max() < 2e-3
+
+
+def test_accelerated_renderer_matches_full_volume_render():
+    """The accelerated renderer must agree with the full render within the accuracy targets."""
+    field = small_box_map().field
+    cam = cbf_camera_config()
+    X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0],
+                              [-1.2, 0.9, 0.7, -0.8]])
+    fast, _ = FastDepthRenderer(field).render(X, cam)
+    full, _ = render_depth_full(field, X, cam, step=0.003)
+    fast, full = fast.numpy(), full.numpy()
+    both = np.isfinite(fast) & np.isfinite(full)
+    assert (np.isfinite(fast) != np.isfinite(full)).mean() < 0.005
+    err = np.abs(fast[both] - full[both])
+    assert err.mean() < 0.005  # meters; the map's own accuracy target is 1.5 cm.
+    for a, b in zip(fast, full):
+        assert abs(np.min(a[np.isfinite(a)]) - np.min(b[np.isfinite(b)])) < 0.01
+
+
+def test_nice_baseline_renders_the_same_field():
+    field = _plane_field(1.37)
+    X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])
+    true = _true_plane_depth(SMALL_CAMERA, X[0], 1.37)
+    nice, _ = render_depth_nice(field, X, SMALL_CAMERA)
+    assert nice.shape == (1, 24, 40)
+    err = np.abs(nice.numpy()[0] - true)
+    assert np.median(err[np.isfinite(err)]) < 0.05
+
+
+def test_density_queries():
+    field = _plane_field(1.0)
+    points = torch.tensor([[0.0, 0.0, 1.0], [0.99, 0.0, 1.0], [1.2, 0.0, 1.0]])
+    sigma = field.query_density(points)
+    beta = field.config.beta
+    assert sigma[0] < 1e-3 / beta  # free space
+    assert sigma[2] > 0.99 / beta  # inside matter
+    assert sigma[0] < sigma[1] < sigma[2]
+
+
+def test_device_argument_is_respected():
+    field = SdfGridField([0, 0, 0], [1, 1, 1], FieldConfig(), device="cpu")
+    assert field.sdf.device.type == "cpu" and field.device.type == "cpu"
+    assert next(field.decoder.parameters()).device.type == "cpu"
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device here")
+    gpu = _plane_field(1.0, device="cuda")
+    assert gpu.sdf.is_cuda
+    renderer = FastDepthRenderer(gpu)
+    assert renderer.backend == "torch"
+    depth, _ = renderer.render(planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]]), SMALL_CAMERA)
+    assert depth.is_cuda

@@ -1,0 +1,74 @@
+"""Tracking recovers perturbed poses; online mapping updates and republishes the map."""
+
+import copy
+
+import numpy as np
+
+from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.nerf.map import NerfMap
+from nerfcbf_drake.nerf.slam import NerfSlamCore, se3_exp_left
+from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
+from nerfcbf_drake.rendering import SceneRenderer
+
+# Views that see at least two walls or furniture, so that every planar DoF is observable.
+POSES = [[-0.8, -0.6, 1.0, 0.6], [0.2, 0.5, 1.1, 2.4], [-1.0, 0.7, 0.9, -0.7],
+         [0.4, -0.8, 1.2, -2.6]]
+
+
+def _frames(poses):
+    cam = cbf_camera_config()
+    renderer = SceneRenderer(small_box_scene(), cam)
+    X = planar_poses_to_X_WC(poses)
+    return X, renderer.render_depth(X), renderer.render_color(X)
+
+
+def _pose_error(A, B):
+    cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
+    return np.linalg.norm(A[:3, 3] - B[:3, 3]), np.arccos(np.clip(cos, -1, 1))
+
+
+def test_se3_exp_small_and_large():
+    T = se3_exp_left([0.1, 0.0, 0.0, 0.0, 0.0, np.pi / 2])
+    np.testing.assert_allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(se3_exp_left(np.zeros(6)), np.eye(4))
+
+
+def test_tracking_recovers_a_perturbed_pose():
+    core = NerfSlamCore(small_box_map(), cbf_camera_config())
+    X, depth, color = _frames(POSES)
+    rng = np.random.default_rng(3)
+    for x, d, c in zip(X, depth, color):
+        # 3 cm in x and y, 2 degrees of yaw (the tracked DoFs; z is held by the robot).
+        xi = np.r_[rng.choice([-1, 1], 2) * 0.03, 0.0, 0.0, 0.0, rng.choice([-1, 1]) * 0.035]
+        guess = se3_exp_left(xi) @ x
+        estimate = core.track(c, d, guess)
+        dt, dr = _pose_error(estimate, x)
+        start, _ = _pose_error(guess, x)
+        assert dt < 0.01 and dr < np.radians(0.5), (start, dt, np.degrees(dr))
+
+
+def test_tracking_keeps_the_guess_without_depth():
+    core = NerfSlamCore(small_box_map(), cbf_camera_config())
+    X, _, color = _frames(POSES[:1])
+    empty = np.full((68, 120), np.inf, np.float32)
+    np.testing.assert_array_equal(core.track(color[0], empty, X[0]), X[0])
+
+
+def test_mapping_step_updates_and_commits():
+    base = small_box_map()
+    nerf_map = NerfMap(copy.deepcopy(base.field), scene=base.scene)
+    core = NerfSlamCore(nerf_map, cbf_camera_config())
+    X, depth, color = _frames(POSES)
+    assert core.map_step() is None  # No keyframes yet.
+    assert core.should_add_keyframe(X[0])
+    for x, d, c in zip(X, depth, color):
+        core.add_keyframe(c, d, x)
+    assert core.keyframe_count == 4
+    before = nerf_map.field.sdf.detach().clone()
+    version = nerf_map.version
+    losses = core.map_step(iterations=2)
+    assert set(losses) >= {"loss", "depth", "color"} and np.isfinite(losses["loss"])
+    assert nerf_map.version == version + 1
+    assert not np.array_equal(before.numpy(), nerf_map.field.sdf.detach().numpy())
+    # Right after a keyframe at this very pose, no new one is due.
+    assert not core.should_add_keyframe(X[-1])

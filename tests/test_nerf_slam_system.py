@@ -1,0 +1,95 @@
+"""NerfSlam as a Drake system in isolation, and the whole diagram with NeRF foresight."""
+
+import numpy as np
+import pytest
+from pydrake.common.value import AbstractValue
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
+
+from diagrams.room1_teleop import config_from_args, parse_args, run
+from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.dynamics import make_model
+from nerfcbf_drake.nerf.slam import NerfSlamCore
+from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
+from nerfcbf_drake.nerf_slam import MapHandle, NerfSlam, planar_pose_from_X_WC
+from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.timing import CONTROL_PERIOD_S
+
+TRUE_START = np.array([-0.8, -0.6, 1.0, 0.6])
+
+
+def images(renderer, pose):
+    X = planar_poses_to_X_WC(np.asarray(pose)[None])
+    depth, color = renderer.render_depth(X)[0], renderer.render_color(X)[0]
+    d = ImageDepth32F(depth.shape[1], depth.shape[0])
+    d.mutable_data[:] = depth[:, :, None]
+    c = ImageRgba8U(color.shape[1], color.shape[0])
+    c.mutable_data[:, :, :3] = color
+    c.mutable_data[:, :, 3] = 255
+    return AbstractValue.Make(c), AbstractValue.Make(d)
+
+
+@pytest.fixture(scope="module")
+def box():
+    camera = cbf_camera_config()
+    return small_box_map(), SceneRenderer(small_box_scene(), camera), camera
+
+
+def test_planar_pose_round_trip():
+    pose = np.array([1.0, -2.0, 0.3, 2.5])
+    np.testing.assert_allclose(planar_pose_from_X_WC(planar_poses_to_X_WC(pose[None])[0]), pose)
+
+
+def test_ports_and_tracking_with_the_motion_model(box):
+    nerf_map, renderer, camera = box
+    model = make_model("single")
+    # The estimate starts 3 cm and 2 degrees off; tracking pulls it onto the true pose.
+    start_guess = TRUE_START + np.array([0.03, -0.03, 0.0, 0.035])
+    system = NerfSlam(model, NerfSlamCore(nerf_map, camera), start_guess, mapping="off")
+    assert system.GetInputPort("applied_command").size() == 3
+    assert system.GetOutputPort("state_estimate").size() == 4
+    context = system.CreateDefaultContext()
+    assert isinstance(system.GetOutputPort("map").Eval(context), MapHandle)
+    assert system.GetOutputPort("map").Eval(context).map is nerf_map
+    color, depth = images(renderer, TRUE_START)
+    system.GetInputPort("color_image").FixValue(context, color)
+    system.GetInputPort("depth_image").FixValue(context, depth)
+    command = np.array([0.5, 0.0, 0.3])
+    system.GetInputPort("applied_command").FixValue(context, command)
+    simulator = Simulator(system, context)
+    simulator.AdvanceTo(0.5 * CONTROL_PERIOD_S)
+    estimate = system.GetOutputPort("state_estimate").Eval(context)
+    assert np.linalg.norm(estimate[:2] - TRUE_START[:2]) < 0.01
+    assert abs(estimate[3] - TRUE_START[3]) < np.radians(0.5)
+    # Next tick: the robot moved by the command; the guess comes from the motion model.
+    moved = model.step(TRUE_START, command, CONTROL_PERIOD_S)[0]
+    color, depth = images(renderer, moved)
+    system.GetInputPort("color_image").FixValue(context, color)
+    system.GetInputPort("depth_image").FixValue(context, depth)
+    simulator.AdvanceTo(1.5 * CONTROL_PERIOD_S)
+    estimate = system.GetOutputPort("state_estimate").Eval(context)
+    assert np.linalg.norm(estimate[:2] - moved[:2]) < 0.01
+    assert abs(estimate[3] - moved[3]) < np.radians(0.5)
+    assert len(system.update_ms) == 2
+
+
+def test_bad_arguments_are_named(box):
+    nerf_map, _, camera = box
+    core = NerfSlamCore(nerf_map, camera)
+    with pytest.raises(ValueError, match="mapping mode"):
+        NerfSlam(make_model("single"), core, TRUE_START, mapping="sometimes")
+    with pytest.raises(ValueError, match="initial state must have 6"):
+        NerfSlam(make_model("double"), core, TRUE_START)
+
+
+@pytest.mark.slow
+def test_headless_run_with_nerf_foresight_and_live_tracking():
+    config = config_from_args(parse_args(
+        ["--headless", "--predictor", "nerf", "--policy", "forward", "--duration", "3"]))
+    config.mapping = "inline"  # Deterministic for the test.
+    metrics, systems = run(config)
+    assert systems.slam is not None and metrics["predictor"] == "nerf"
+    assert metrics["steps"] == 30 and not metrics["collided"]
+    # The filter ran on the tracked pose: it is close to, but not exactly, the truth.
+    assert 0.0 < metrics["tracking_ate_rmse_m"] < 0.03
+    assert metrics["max_intervention_while_far"] == 0.0
