@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from nerfcbf_drake.camera import R_BC, CameraConfig
+from nerfcbf_drake.mesh_distance import MeshDistance
 
-CHUNK_TRIANGLES = 4096  # triangles per vectorised distance batch (memory bound).
 
 
 @dataclass
@@ -41,55 +41,8 @@ def scan_camera_config(config=None):
 
 
 def point_triangle_distance(points, vertices, triangles):
-    """Euclidean distance from each point to the nearest triangle.
-
-    Args:
-        points: (P, 3) query points.
-        vertices: (V, 3) mesh vertices.
-        triangles: (F, 3) vertex indices.
-
-    Returns:
-        (P,) distances in meters.
-    """
-    points = np.asarray(points, np.float64)
-    best = np.full(len(points), np.inf)
-    for start in range(0, len(triangles), CHUNK_TRIANGLES):
-        tri = vertices[triangles[start:start + CHUNK_TRIANGLES]]
-        best = np.minimum(best, _distance_chunk(points, tri).min(axis=1))
-    return best
-
-
-def _distance_chunk(p, tri):
-    """(P, 3) points x (F, 3, 3) triangles -> (P, F) distances (Ericson's closest point)."""
-    a, b, c = tri[:, 0][None], tri[:, 1][None], tri[:, 2][None]
-    p = p[:, None, :]
-    ab, ac = b - a, c - a
-    n = np.cross(ab, ac)
-    nn = np.maximum((n * n).sum(-1), 1e-20)
-    # Closest point on the triangle's plane, then clamp into the triangle via barycentrics.
-    ap = p - a
-    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
-    bp = p - b
-    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
-    cp = p - c
-    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = np.where(np.abs(va + vb + vc) < 1e-20, 1e-20, va + vb + vc)
-    v = vb / denom
-    w = vc / denom
-    closest = a + ab * v[..., None] + ac * w[..., None]
-    inside = (va >= 0) & (vb >= 0) & (vc >= 0)
-    dist = np.where(inside, np.linalg.norm(p - closest, axis=-1), np.inf)
-    # Outside the triangle the closest point lies on one of the edges.
-    for e0, e1 in ((a, b), (b, c), (c, a)):
-        e = e1 - e0
-        t = np.clip(((p - e0) * e).sum(-1) / np.maximum((e * e).sum(-1), 1e-20), 0.0, 1.0)
-        q = e0 + e * t[..., None]
-        dist = np.minimum(dist, np.linalg.norm(p - q, axis=-1))
-    del nn
-    return dist
+    """Euclidean distance (P,) from points (P, 3) to the nearest triangle of a mesh."""
+    return MeshDistance(vertices, triangles).distance(np.asarray(points, np.float64))
 
 
 def _largest_component(mask):
