@@ -109,9 +109,13 @@ class PlanarModel:
         """(N, S) -> (N, 4) [x, y, z, yaw]."""
         return np.atleast_2d(states)[:, :4]
 
-    def velocity_world(self, states, commands=None):
+    def velocity_world(self, states):
         """World-frame planar velocity (N, 2) carried by the state (zero for kinematic models)."""
         return np.zeros((np.atleast_2d(states).shape[0], 2))
+
+    def applied_velocity_world(self, states, commands):
+        """World-frame planar velocity (N, 2) at the start of a step under `commands`."""
+        raise NotImplementedError
 
 
 class SingleIntegratorModel(PlanarModel):
@@ -124,6 +128,10 @@ class SingleIntegratorModel(PlanarModel):
         commands[:, :2] = _clip_norm(commands[:, :2], self.limits.max_speed)
         commands[:, 2] = np.clip(commands[:, 2], -self.limits.max_yaw_rate, self.limits.max_yaw_rate)
         return commands
+
+    def applied_velocity_world(self, states, commands):
+        states, commands = self._check(states, commands)
+        return _rotate(states[:, 3], self.clip_command(commands)[:, :2])
 
     def step(self, states, commands, dt):
         states, commands = self._check(states, commands)
@@ -145,6 +153,11 @@ class DubinsCarModel(PlanarModel):
         commands[:, 0] = np.clip(commands[:, 0], -self.limits.max_speed, self.limits.max_speed)
         commands[:, 1] = np.clip(commands[:, 1], -self.limits.max_yaw_rate, self.limits.max_yaw_rate)
         return commands
+
+    def applied_velocity_world(self, states, commands):
+        states, commands = self._check(states, commands)
+        u = self.clip_command(commands)
+        return _rotate(states[:, 3], np.stack([u[:, 0], np.zeros_like(u[:, 0])], axis=-1))
 
     def step(self, states, commands, dt):
         states, commands = self._check(states, commands)
@@ -190,8 +203,11 @@ class DoubleIntegratorModel(PlanarModel):
         a_body = np.array([c * a_world[0] + s * a_world[1], -s * a_world[0] + c * a_world[1]])
         return self.clip_command(np.array([a_body[0], a_body[1], 0.0]))[0]
 
-    def velocity_world(self, states, commands=None):
+    def velocity_world(self, states):
         return np.atleast_2d(states)[:, 4:6].copy()
+
+    def applied_velocity_world(self, states, commands):
+        return self.velocity_world(states)
 
 
 MODELS = {

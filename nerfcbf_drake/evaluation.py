@@ -82,14 +82,17 @@ class StepLogger(LeafSystem):
 
     def columns(self):
         m = self.model
-        return (["t"] + list(m.state_names) + [f"nominal_{n}" for n in m.command_names]
+        return (["t"] + list(m.state_names) + ["vel_x", "vel_y"]
+                + [f"nominal_{n}" for n in m.command_names]
                 + [f"command_{n}" for n in m.command_names] + list(DIAGNOSTIC_NAMES)
                 + list(TRUTH_NAMES) + [f"est_{n}" for n in m.state_names])
 
     def _record(self, context):
         t = round(context.get_time() / self.period) * self.period
         values = [np.atleast_1d(self.get_input_port(i).Eval(context)) for i in range(6)]
-        self.rows.append(np.concatenate([[t]] + values))
+        # World-frame velocity over the coming step (the state's own for the double integrator).
+        velocity = self.model.applied_velocity_world(values[0], values[2])[0]
+        self.rows.append(np.concatenate([[t], values[0], velocity] + values[1:]))
 
     def table(self):
         """All rows as a dict column name -> array."""

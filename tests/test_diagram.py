@@ -57,7 +57,7 @@ def test_cli_writes_metrics_and_log(tmp_path, capsys):
     with open(out / "log.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == metrics["steps"] == 10
-    for column in ("t", "x", "y", "yaw", "nominal_v_forward", "command_v_forward", "h", "h_next",
+    for column in ("t", "x", "y", "yaw", "vel_x", "vel_y", "nominal_v_forward", "command_v_forward", "h", "h_next",
                    "intervention", "true_min_depth", "true_clearance", "candidates",
                    "compute_ms"):
         assert column in rows[0], column

@@ -88,3 +88,14 @@ def test_bad_input_is_named():
         make_model("quadrotor")
     with pytest.raises(ValueError, match="max_speed"):
         PlantLimits(max_speed=-1).validate()
+
+
+def test_applied_velocity_is_world_frame():
+    yaw = np.pi / 2
+    single, dubins, double = make_model("single"), make_model("dubins"), make_model("double")
+    np.testing.assert_allclose(
+        single.applied_velocity_world([0, 0, 0, yaw], [1.0, 0.5, 0.3]), [[-0.5, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(
+        dubins.applied_velocity_world([0, 0, 0, yaw], [1.0, 0.3]), [[0.0, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(
+        double.applied_velocity_world([0, 0, 0, yaw, 0.2, -0.1], [1.0, 0, 0]), [[0.2, -0.1]])
