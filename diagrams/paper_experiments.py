@@ -1,0 +1,49 @@
+"""Reproduce the paper's Section V experiments: figures, raw logs and REPORT.md.
+
+    python -m diagrams.paper_experiments                 # full run (<= 30 min on 2 cores)
+    python -m diagrams.paper_experiments --quick         # one short run of each (CI, ~1 min)
+    python -m diagrams.paper_experiments --out DIR --predictor ground-truth --seed 0
+
+Writes DIR/REPORT.md (our numbers beside the paper's claims, all safety numbers by ground
+truth), DIR/summary.json, DIR/figures/*.png (+ a video) and DIR/raw/<experiment>/<predictor>/
+run<k>/{metrics.json,log.csv}. Seeded: the same command gives the same numbers (timings aside).
+"""
+
+import argparse
+import logging
+import sys
+
+from nerfcbf_drake.config import PREDICTORS
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="one short run of each experiment")
+    p.add_argument("--out", default="out/paper", help="output directory (default: out/paper)")
+    p.add_argument("--predictor", choices=("ground-truth", "nerf"), default=None,
+                   help="foresight of the 'ours' rows (default: nerf when available, else "
+                        "ground-truth); ground-truth rows are always run as the reference")
+    p.add_argument("--seed", type=int, default=0, help="base seed (run k uses seed + k)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.predictor is not None and args.predictor not in PREDICTORS:
+        print(f"error: predictor '{args.predictor}' is not available in this checkout "
+              f"(available: {', '.join(PREDICTORS)})", file=sys.stderr)
+        return 2
+    from nerfcbf_drake.experiments import run_all
+
+    summary = run_all(args.out, quick=args.quick, predictor=args.predictor, seed=args.seed,
+                      show_progress=not args.no_progress)
+    print(f"wrote {args.out}/REPORT.md, {args.out}/summary.json and {args.out}/figures/ "
+          f"in {summary['wall_seconds']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
