@@ -1,6 +1,6 @@
 """Baselines the paper compares against: NeRF-Navigation adapted to teleop, and a density CBF.
 
-Both are Drake LeafSystems with `VisualCbfFilter`'s ports (inputs `depth_image`,
+Both are `safety_filter.SafetyController`s, with `VisualCbfFilter`'s ports (inputs `depth_image`,
 `nominal_command`, `state_estimate`; outputs `command`, `diagnostics` named by
 `safety_filter.DIAGNOSTIC_NAMES`), updating at the filter phase of the control tick, so the
 diagram, the step logger and the viewer work unchanged.
@@ -42,12 +42,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import BasicVector, LeafSystem
-from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.cbf import VisualCbf, min_depth
-from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES, VisualCbfFilter, depth_image_to_array
+from nerfcbf_drake.safety_filter import SafetyController, VisualCbfFilter
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 
@@ -733,7 +730,7 @@ class NerfNavigationPlanner:
         return self.model.clip_command(U[0])[0], info
 
 
-class NerfNavigationController(LeafSystem):
+class NerfNavigationController(SafetyController):
     """NeRF-Navigation as a LeafSystem with `VisualCbfFilter`'s ports and timing.
 
     The warm-start plan lives in the planner (a member, not Drake state, as heavy map state
@@ -746,29 +743,12 @@ class NerfNavigationController(LeafSystem):
 
     def __init__(self, model, planner, camera_config, cbf_config, period=CONTROL_PERIOD_S,
                  offset=FILTER_OFFSET_S):
-        super().__init__()
-        self.set_name("nerf_navigation")
-        self.model = model
+        super().__init__(model, "nerf_navigation", period, offset)
         self.planner = planner
-        self.period = period
         self._camera = camera_config
         self._cbf = cbf_config
-        self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
-        self.DeclareVectorInputPort("nominal_command", model.command_size)
-        self.DeclareVectorInputPort("state_estimate", model.state_size)
-        self._command_index = self.DeclareDiscreteState(model.command_size)
-        diagnostics0 = np.zeros(len(DIAGNOSTIC_NAMES))
-        diagnostics0[DIAGNOSTIC_NAMES.index("min_depth")] = np.nan
-        self._diagnostics_index = self.DeclareDiscreteState(BasicVector(diagnostics0))
-        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
-        self.DeclareStateOutputPort("command", self._command_index)
-        self.DeclareStateOutputPort("diagnostics", self._diagnostics_index)
 
-    def _update(self, context, discrete_state):
-        depth = depth_image_to_array(self.get_input_port(0).Eval(context))
-        u0 = np.asarray(self.get_input_port(1).Eval(context), dtype=np.float64)
-        state = np.asarray(self.get_input_port(2).Eval(context), dtype=np.float64)
-        step_index = int(round((context.get_time() - FILTER_OFFSET_S) / self.period))
+    def decide(self, depth, u0, state, step_index):
         if step_index == 0:
             self.planner.reset()
         start = time.perf_counter()
@@ -785,10 +765,9 @@ class NerfNavigationController(LeafSystem):
             u0 = np.zeros_like(u0)
         u0_exec = self.model.clip_command(u0)[0]
         intervention = float(np.linalg.norm(command - u0_exec))
-        discrete_state.set_value(self._command_index, command)
-        discrete_state.set_value(self._diagnostics_index, np.array([
+        return command, np.array([
             h, np.nan, intervention, float(intervention > 1e-9), float(flagged), iterations,
-            1e3 * (time.perf_counter() - start), observed]))
+            1e3 * (time.perf_counter() - start), observed])
 
 
 # ============================================================================================

@@ -34,7 +34,7 @@ class TeleopSystems:
     scene_graph: SceneGraph
     plant: object
     policy: object
-    safety_filter: object  # VisualCbfFilter or another controller with its ports.
+    safety_filter: object  # A safety_filter.SafetyController (the visual CBF or a baseline).
     cbf_sensor: RgbdSensor
     display_sensor: RgbdSensor
     evaluator: GroundTruthEvaluator
@@ -177,9 +177,7 @@ def build_teleop_diagram(config, meshcat=None, scene=None):
     builder.Connect(plant.GetOutputPort("state"), logger.GetInputPort("state"))
     # Log the nominal the controller decided on, not the policy's later value: a teleop key
     # press between the decision and the log would otherwise pair u with the wrong u0.
-    nominal_port = (safety_filter.GetOutputPort("nominal_command")
-                    if safety_filter.HasOutputPort("nominal_command")
-                    else policy.GetOutputPort("command"))
+    nominal_port = safety_filter.GetOutputPort("nominal_command")
     builder.Connect(nominal_port, logger.GetInputPort("nominal_command"))
     builder.Connect(safety_filter.GetOutputPort("command"), logger.GetInputPort("command"))
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), logger.GetInputPort("diagnostics"))

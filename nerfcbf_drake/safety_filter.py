@@ -45,24 +45,20 @@ def depth_image_to_array(image):
     return np.array(image.data, dtype=np.float32, copy=True)[:, :, 0]
 
 
-class VisualCbfFilter(LeafSystem):
-    """Filters the nominal command with a discrete-time visual CBF.
+class SafetyController(LeafSystem):
+    """The ports, state and timing every system between the policy and the plant shares.
 
-    Args:
-        model: the plant's `dynamics.PlanarModel` (for f(x, u) and braking).
-        predictor: an `ObservationPredictor` for foresight.
-        config: a `cbf.CbfConfig`.
-        period, offset: the discrete update's timing in seconds.
+    Subclasses implement `decide(depth, u0, state, step_index)`, returning the command and the
+    diagnostics vector (`DIAGNOSTIC_NAMES`); this base calls it in the tick's filter phase and
+    stores the command, the nominal it was decided for, and the diagnostics.
     """
 
-    def __init__(self, model, predictor, config=None, period=CONTROL_PERIOD_S,
-                 offset=FILTER_OFFSET_S):
+    def __init__(self, model, name, period=CONTROL_PERIOD_S, offset=FILTER_OFFSET_S):
         super().__init__()
-        self.set_name("visual_cbf_filter")
-        self.cbf = VisualCbf(model, predictor, config, dt=period)
+        self.set_name(name)
         self.model = model
         self.period = period
-        self._camera_shape = predictor.camera_config.shape
+        self._offset = offset
         self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self.DeclareVectorInputPort("nominal_command", model.command_size)
         self.DeclareVectorInputPort("state_estimate", model.state_size)
@@ -76,23 +72,48 @@ class VisualCbfFilter(LeafSystem):
         self.DeclareStateOutputPort("nominal_command", self._nominal_index)
         self.DeclareStateOutputPort("diagnostics", self._diagnostics_index)
 
+    def decide(self, depth, u0, state, step_index):
+        """Returns (command, diagnostics) for one tick."""
+        raise NotImplementedError
+
     def _update(self, context, discrete_state):
         depth = depth_image_to_array(self.get_input_port(0).Eval(context))
+        u0 = np.asarray(self.get_input_port(1).Eval(context), dtype=np.float64)
+        state = np.asarray(self.get_input_port(2).Eval(context), dtype=np.float64)
+        step_index = int(round((context.get_time() - self._offset) / self.period))
+        command, diagnostics = self.decide(depth, u0, state, step_index)
+        discrete_state.set_value(self._command_index, command)
+        discrete_state.set_value(self._nominal_index, u0)
+        discrete_state.set_value(self._diagnostics_index, diagnostics)
+
+
+class VisualCbfFilter(SafetyController):
+    """Filters the nominal command with a discrete-time visual CBF.
+
+    Args:
+        model: the plant's `dynamics.PlanarModel` (for f(x, u) and braking).
+        predictor: an `ObservationPredictor` for foresight.
+        config: a `cbf.CbfConfig`.
+        period, offset: the discrete update's timing in seconds.
+    """
+
+    def __init__(self, model, predictor, config=None, period=CONTROL_PERIOD_S,
+                 offset=FILTER_OFFSET_S):
+        super().__init__(model, "visual_cbf_filter", period, offset)
+        self.cbf = VisualCbf(model, predictor, config, dt=period)
+        self._camera_shape = predictor.camera_config.shape
+
+    def decide(self, depth, u0, state, step_index):
         if depth.shape != self._camera_shape:
             # h_t and h_t+1 must come from images of the same camera (the paper's code mixed
             # a 1200x680 current image with 120x68 predictions).
             raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]} but the "
                              f"predictor renders {self._camera_shape[1]}x{self._camera_shape[0]}")
-        u0 = self.get_input_port(1).Eval(context)
-        state = self.get_input_port(2).Eval(context)
-        step_index = int(round((context.get_time() - FILTER_OFFSET_S) / self.period))
         result = self.cbf.solve(depth, u0, state, step_index=step_index)
         if result.infeasible:
-            LOGGER.warning("t=%.2f s: no safe command found (h=%.3f); applying fallback %s "
-                           "(predicted h=%.3f)", context.get_time(), result.h,
+            LOGGER.warning("step %d: no safe command found (h=%.3f); applying fallback %s "
+                           "(predicted h=%.3f)", step_index, result.h,
                            np.round(result.command, 3), result.h_next)
-        discrete_state.set_value(self._command_index, result.command)
-        discrete_state.set_value(self._nominal_index, u0)
-        discrete_state.set_value(self._diagnostics_index, np.array([
+        return result.command, np.array([
             result.h, result.h_next, result.intervention, float(result.intervened),
-            float(result.infeasible), result.candidates, result.compute_ms, result.min_depth]))
+            float(result.infeasible), result.candidates, result.compute_ms, result.min_depth])
