@@ -86,6 +86,18 @@ def main(argv=None):
                  "speedup": float(np.median(nice) / np.median(fast))}
         result["predict"][str(n)] = entry
         rows.append((n, entry))
+    renderer = nerf_map.renderer
+    if renderer.backend == "c":
+        # Work per ray (skip jumps + marching steps, tile cone steps spread over the pixels).
+        from nerfcbf_drake.nerf import ckernel
+        X = candidate_poses(center, 10, np.random.default_rng(1))
+        steps = np.zeros((len(X), cam.width * cam.height), np.int32)
+        ckernel.render_depth_c(renderer._sdf_np, renderer._skip_np, renderer.params(cam), X,
+                               renderer._rays(cam, "cpu").numpy(), 1, steps=steps,
+                               image_shape=cam.shape, tile=renderer.config.tile,
+                               bundles=renderer._bundles(cam))
+        result["steps_per_ray_10_candidates"] = float(steps.mean())
+        result["tile"] = renderer.config.tile
     # Reference full volume render (one view): how much the acceleration saves.
     result["full_render_1_view_ms"] = float(np.median(_times(
         lambda: render_depth_full(nerf_map.field, X0, cam), 1)))
@@ -119,6 +131,9 @@ def main(argv=None):
     for n, e in rows:
         print(f"{n:>10} {e['nspredict_ms_median']:>13.1f} {e['nspredict_ms_p90']:>8.1f} "
               f"{e['nice_ms_median']:>14.1f} {e['speedup']:>8.1f}x")
+    if "steps_per_ray_10_candidates" in result:
+        print(f"steps per ray (10 candidates, {result['tile']}x{result['tile']} tiles): "
+              f"{result['steps_per_ray_10_candidates']:.1f}")
     print(f"full volume render, 1 view: {result['full_render_1_view_ms']:.0f} ms")
     print(f"tracking: {result['track_ms_median']:.1f} ms/frame; mapping: "
           f"{result['map_ms_per_iteration_1024_rays']:.1f} ms/iteration (1024 rays); "

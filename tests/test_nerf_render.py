@@ -114,6 +114,30 @@ def test_accelerated_renderer_matches_full_volume_render():
         assert abs(np.min(a[np.isfinite(a)]) - np.min(b[np.isfinite(b)])) < 0.01
 
 
+def test_tile_start_keeps_the_depths():
+    """The tiles' shared, cone-marched start depth must skip only empty space."""
+    field = small_box_map().field
+    cam = cbf_camera_config()
+    X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0]])
+    for backend in _backends():
+        per_ray, _ = FastDepthRenderer(field, FastRenderConfig(backend=backend, tile=1)).render(
+            X, cam)
+        tiled, _ = FastDepthRenderer(field, FastRenderConfig(backend=backend, tile=4)).render(
+            X, cam)
+        assert (torch.isfinite(per_ray) != torch.isfinite(tiled)).float().mean() < 1e-3
+        both = torch.isfinite(per_ray) & torch.isfinite(tiled)
+        assert (per_ray[both] - tiled[both]).abs().mean() < 2e-3, backend
+        for a, b in zip(per_ray, tiled):
+            assert abs(a[torch.isfinite(a)].min() - b[torch.isfinite(b)].min()) < 2e-3
+    if ckernel.load_kernel() is not None:
+        with pytest.raises(ValueError):  # Bundles of another tile size are refused.
+            renderer = FastDepthRenderer(field, FastRenderConfig(backend="c"))
+            ckernel.render_depth_c(renderer._sdf_np, renderer._skip_np, renderer.params(cam),
+                                   X, renderer._rays(cam, "cpu").numpy(), 1,
+                                   image_shape=cam.shape, tile=8,
+                                   bundles=renderer._bundles(cam))
+
+
 def test_nice_baseline_renders_the_same_field():
     field = _plane_field(1.37)
     X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])

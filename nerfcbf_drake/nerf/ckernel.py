@@ -53,13 +53,30 @@ static inline float sdf_at(const float *g, int nx, int ny, int nz,
 }
 
 /* Logistic CDF c = sigmoid(s / beta) and g = s * c - beta * softplus(s / beta), whose
-   differences give the centroid of the logistic weight over a segment; one expf, one log1pf. */
+   differences give the centroid of the logistic weight over a segment; one expf, one logf. */
 static inline void logistic_terms(float s, float beta, float inv_beta, float *c, float *g) {
   float u = s * inv_beta;
   float e = expf(-fabsf(u));
   float inv = 1.f / (1.f + e);
   *c = u >= 0.f ? inv : e * inv;
-  *g = s * (*c) - beta * ((u > 0.f ? u : 0.f) + log1pf(e));
+  /* logf(1 + e) rather than log1pf(e): glibc's logf is several times faster, and the
+     rounding of 1 + e (<= 6e-8) is the same as that of c itself. */
+  *g = s * (*c) - beta * ((u > 0.f ? u : 0.f) + logf(1.f + e));
+}
+
+/* The two halves of logistic_terms: c (one expf) for the opacity, and g (one logf) for the
+   centroid, which is only needed where a segment's weight matters. */
+static inline float logistic_c(float s, float inv_beta, float *e_out) {
+  float u = s * inv_beta;
+  float e = expf(-fabsf(u));
+  float inv = 1.f / (1.f + e);
+  *e_out = e;
+  return u >= 0.f ? inv : e * inv;
+}
+
+static inline float logistic_g(float s, float c, float e, float beta, float inv_beta) {
+  float u = s * inv_beta;
+  return s * c - beta * ((u > 0.f ? u : 0.f) + logf(1.f + e));
 }
 
 /* Chessboard (L-inf) distance in cells to the nearest nonzero cell of `active`, capped at
@@ -152,103 +169,269 @@ void fuse_depth(float *sdf, float *weight, int nx, int ny, int nz, const double 
 /* params: [0..2] origin, [3] voxel, [4] beta, [5] truncation, [6] t_near, [7] t_far,
            [8] band step (m), [9] step gain, [10] min transmittance, [11] approach margin (m),
            [12] max step in the active region (m), [13] band (m). */
+typedef struct {
+  const float *sdf;
+  const uint8_t *skip;
+  int nx, ny, nz, cx, cy, cz;
+  float vox, inv_vox, beta, inv_beta, trunc, t_near, t_far, band_step, gain, t_min, margin,
+      max_step, band, hi_x, hi_y, hi_z, ox, oy, oz;
+  int inactive_full_step;
+} Ctx;
+
+static void make_ctx(Ctx *c, const float *sdf, const uint8_t *skip, int nx, int ny, int nz,
+                     const double *params) {
+  c->ox = (float)params[0]; c->oy = (float)params[1]; c->oz = (float)params[2];
+  c->sdf = sdf; c->skip = skip; c->nx = nx; c->ny = ny; c->nz = nz;
+  c->cx = nx - 1; c->cy = ny - 1; c->cz = nz - 1;
+  c->vox = (float)params[3]; c->inv_vox = 1.f / c->vox;
+  c->beta = (float)params[4]; c->inv_beta = 1.f / c->beta;
+  c->trunc = (float)params[5]; c->t_near = (float)params[6]; c->t_far = (float)params[7];
+  c->band_step = (float)params[8]; c->gain = (float)params[9]; c->t_min = (float)params[10];
+  c->margin = (float)params[11]; c->max_step = (float)params[12]; c->band = (float)params[13];
+  c->inactive_full_step = c->gain * (c->band - c->margin) >= c->max_step;
+  c->hi_x = (nx - 1) * c->vox; c->hi_y = (ny - 1) * c->vox; c->hi_z = (nz - 1) * c->vox;
+}
+
+/* Skip-grid value of the cell holding grid point (x, y, z) (voxel units), clamped into the
+   grid. Clamping is conservative: a point inside the grid within L-inf distance r of (x, y, z)
+   is also within r of the clamped point. */
+static inline int skip_at(const Ctx *c, float x, float y, float z) {
+  int i = (int)x, j = (int)y, k = (int)z;
+  if (x < 0.f) i = 0; if (y < 0.f) j = 0; if (z < 0.f) k = 0;
+  if (i >= c->cx) i = c->cx - 1;
+  if (j >= c->cy) j = c->cy - 1;
+  if (k >= c->cz) k = c->cz - 1;
+  return c->skip[((size_t)k * c->cy + j) * c->cx + i];
+}
+
+/* One ray o + t d (grid-relative meters, t = z-depth) in flight. */
+typedef struct {
+  float px, py, pz, dx, dy, dz, dn, inv_dn, t, t1, T, W, WT, s, c0, e0, g0;
+  int have_s, have_terms, have_g, have_g0, steps, extra_steps;
+  long r;  /* output index */
+} Ray;
+
+static inline void ray_init(const Ctx *c, Ray *q, float px, float py, float pz, float dx,
+                            float dy, float dz, float t_start) {
+  q->px = px; q->py = py; q->pz = pz; q->dx = dx; q->dy = dy; q->dz = dz;
+  q->dn = sqrtf(dx * dx + dy * dy + dz * dz);
+  q->inv_dn = 1.f / q->dn;
+  /* Clip to the grid box: outside it the map is empty. */
+  float t0 = c->t_near, t1 = c->t_far;
+  float o3[3] = {px, py, pz}, d3[3] = {dx, dy, dz}, h3[3] = {c->hi_x, c->hi_y, c->hi_z};
+  for (int a = 0; a < 3; ++a) {
+    if (fabsf(d3[a]) < 1e-12f) {
+      if (o3[a] < 0.f || o3[a] > h3[a]) { t1 = -1.f; }
+    } else {
+      float ta = (0.f - o3[a]) / d3[a], tb = (h3[a] - o3[a]) / d3[a];
+      if (ta > tb) { float tmp = ta; ta = tb; tb = tmp; }
+      if (ta > t0) t0 = ta;
+      if (tb < t1) t1 = tb;
+    }
+  }
+  if (t_start > t0) t0 = t_start;
+  q->t = t0; q->t1 = t1;
+  q->T = 1.f; q->W = 0.f; q->WT = 0.f; q->s = 0.f; q->c0 = 0.f; q->e0 = 0.f; q->g0 = 0.f;
+  q->have_s = 0; q->have_terms = 0; q->have_g = 0; q->have_g0 = 0; q->steps = 0;
+}
+
+/* One step of a ray; returns 0 (and does nothing) once the ray is done. */
+static inline int ray_step(const Ctx *c, Ray *q) {
+  const float t = q->t;
+  if (!(t < q->t1 && q->T > c->t_min)) return 0;
+  const float inv_vox = c->inv_vox, beta = c->beta, inv_beta = c->inv_beta;
+  const float trunc = c->trunc, band = c->band;
+  const float px = q->px, py = q->py, pz = q->pz, dx = q->dx, dy = q->dy, dz = q->dz;
+  ++q->steps;
+  float x = (px + t * dx) * inv_vox, y = (py + t * dy) * inv_vox, z = (pz + t * dz) * inv_vox;
+  int cells = skip_at(c, x, y, z);
+  if (cells >= 2) {  /* No density within (cells - 1) voxels in any direction. */
+    q->t = t + (cells - 1) * c->vox * q->inv_dn;
+    q->have_s = 0;
+    return 1;
+  }
+  float s = q->s, dl;
+  /* In an inactive cell (cells == 1) every corner is above band, so s > band and, when
+     gain * (band - margin) >= max_step, the step is max_step whatever s is: s is then only
+     read (lazily) if the segment ends inside the band. */
+  int lazy = 0;
+  if (!q->have_s) {
+    if (cells == 1 && c->inactive_full_step) lazy = 1;
+    else s = sdf_at(c->sdf, c->nx, c->ny, c->nz, x, y, z, trunc);
+    q->have_terms = 0;
+  }
+  if (lazy) {
+    dl = c->max_step;
+  } else {
+    /* Far from the surface take sphere-tracing steps; in the band, fixed short steps. */
+    dl = c->gain * (s - c->margin);
+    if (dl < c->band_step) dl = c->band_step;
+    if (dl > c->max_step) dl = c->max_step;
+  }
+  float tn = t + dl * q->inv_dn;
+  if (tn > q->t1) { tn = q->t1; dl = (tn - t) * q->dn; }
+  float s1 = sdf_at(c->sdf, c->nx, c->ny, c->nz, (px + tn * dx) * inv_vox,
+                    (py + tn * dy) * inv_vox, (pz + tn * dz) * inv_vox, trunc);
+  /* Both ends above the band: the segment's opacity is below exp(-band / beta). */
+  if (s1 < band || (!lazy && s < band)) {
+    if (lazy) s = sdf_at(c->sdf, c->nx, c->ny, c->nz, x, y, z, trunc);
+    float c0 = q->c0, e0 = q->e0, e1;
+    if (!q->have_terms) c0 = logistic_c(s, inv_beta, &e0);
+    float c1 = logistic_c(s1, inv_beta, &e1);
+    float alpha = (c0 - c1) / (c0 > 1e-10f ? c0 : 1e-10f);
+    alpha = alpha < 0.f ? 0.f : (alpha > 1.f ? 1.f : alpha);
+    float w = q->T * alpha;
+    float frac = 0.5f, ds = s - s1;
+    /* The centroid moves WT by at most w * (tn - t): skip its logs where that is < 1e-8 m. */
+    q->have_g = 0;
+    if (w > 1e-7f && ds > 1e-4f * beta) {
+      float g0 = q->have_terms && q->have_g0 ? q->g0 : logistic_g(s, c0, e0, beta, inv_beta);
+      float g1 = logistic_g(s1, c1, e1, beta, inv_beta);
+      float mass = c0 - c1 > 1e-12f ? c0 - c1 : 1e-12f;
+      frac = (s - (g0 - g1) / mass) / ds;
+      frac = frac < 0.f ? 0.f : (frac > 1.f ? 1.f : frac);
+      q->g0 = g1;
+      q->have_g = 1;
+    }
+    q->have_g0 = q->have_g;
+    q->W += w;
+    q->WT += w * (t + frac * (tn - t));
+    q->T *= 1.f - alpha;
+    q->c0 = c1;
+    q->e0 = e1;
+    q->have_terms = 1;
+  } else {
+    q->have_terms = 0;
+    q->have_g0 = 0;
+  }
+  q->t = tn;
+  q->s = s1;
+  q->have_s = 1;
+  return 1;
+}
+
+/* Conservative common start depth of a bundle of rays o + t (dc + e), |e| <= rho, t = z-depth:
+   march the bundle's cone through the skip grid. At depth t the bundle lies within rho * t of
+   the axis point q(t) = o + t dc; a skip value k at q guarantees no active cell within L-inf
+   (k - 1) voxels of q, so every ray of the bundle may advance by
+   dt = ((k - 1) vox - rho (t + dt)) / |dc|, i.e. dt = ((k - 1) vox - rho t) / (|dc| + rho).
+   The march stops where that falls below a quarter voxel (or the bundle reaches t_far). */
+static inline float cone_start(const Ctx *c, float px, float py, float pz, float dx, float dy,
+                               float dz, float rho, float t, int *out_steps) {
+  const float vox = c->vox, inv_vox = c->inv_vox;
+  const float dn = sqrtf(dx * dx + dy * dy + dz * dz), inv_den = 1.f / (dn + rho);
+  const float min_dt = 0.25f * vox / dn;
+  int steps = 0;
+  while (t < c->t_far) {
+    ++steps;
+    int k = skip_at(c, (px + t * dx) * inv_vox, (py + t * dy) * inv_vox,
+                    (pz + t * dz) * inv_vox);
+    float dt = ((k - 1) * vox - rho * t) * inv_den;
+    if (dt < min_dt) break;
+    t += dt;
+  }
+  *out_steps += steps;
+  return t;
+}
+
+/* Renders n_poses x (height x width) rays; `rays` holds the camera-frame directions of the
+   pixels in row-major order (z = 1). Pixels are processed in tiles of tile x tile pixels
+   (tile <= 1: each ray on its own) whose bundle is first marched by cone_start; each
+   pixel's ray then starts at the tile's depth. Work units [u_begin, u_end) index
+   tile * n_poses + pose. out_steps (optional) receives the per-ray step count, the tile's
+   cone steps spread over its pixels. */
+/* Walks the rays of work units [u, u_end) in order; computes each tile's cone start. */
+typedef struct {
+  const Ctx *c;
+  const double *poses;
+  const float *rays, *tiles;
+  long u, u_end, n_poses, n_rays;
+  int width, tile, tw, idx, n_px, u0, v0, cols, cone_steps;
+  float px, py, pz, t_start;
+  const double *X;
+  long pose;
+} Cursor;
+
+static int next_ray(Cursor *k, Ray *q) {
+  while (k->idx >= k->n_px) {
+    if (k->u >= k->u_end) return 0;
+    /* Tile-major: consecutive units render one tile at every pose, and nearby candidate
+       poses read nearly the same grid cells, so they stay in cache. */
+    const long u = k->u++, tl = u / k->n_poses;
+    k->pose = u % k->n_poses;
+    k->X = k->poses + 16 * k->pose;
+    const int height = (int)(k->n_rays / k->width);
+    k->u0 = (int)(tl % k->tw) * k->tile;
+    k->v0 = (int)(tl / k->tw) * k->tile;
+    const int u1 = k->u0 + k->tile < k->width ? k->u0 + k->tile : k->width;
+    const int v1 = k->v0 + k->tile < height ? k->v0 + k->tile : height;
+    k->cols = u1 - k->u0;
+    k->n_px = (v1 - k->v0) * k->cols;
+    k->idx = 0;
+    const double *X = k->X;
+    k->px = (float)X[3] - k->c->ox; k->py = (float)X[7] - k->c->oy;
+    k->pz = (float)X[11] - k->c->oz;
+    k->t_start = k->c->t_near;
+    k->cone_steps = 0;
+    if (k->tiles) {
+      const float *b = k->tiles + 3 * tl;  /* axis (b0, b1, 1) and radius b2 */
+      float dx = (float)(X[0] * b[0] + X[1] * b[1] + X[2]);
+      float dy = (float)(X[4] * b[0] + X[5] * b[1] + X[6]);
+      float dz = (float)(X[8] * b[0] + X[9] * b[1] + X[10]);
+      k->t_start = cone_start(k->c, k->px, k->py, k->pz, dx, dy, dz, b[2], k->c->t_near,
+                              &k->cone_steps);
+    }
+  }
+  const int i = k->idx++;
+  const long ray = (long)(k->v0 + i / k->cols) * k->width + k->u0 + i % k->cols;
+  const float *rc = k->rays + 3 * ray;
+  const double *X = k->X;
+  float dx = (float)(X[0] * rc[0] + X[1] * rc[1] + X[2] * rc[2]);
+  float dy = (float)(X[4] * rc[0] + X[5] * rc[1] + X[6] * rc[2]);
+  float dz = (float)(X[8] * rc[0] + X[9] * rc[1] + X[10] * rc[2]);
+  ray_init(k->c, q, k->px, k->py, k->pz, dx, dy, dz, k->t_start);
+  q->r = k->pose * k->n_rays + ray;
+  q->extra_steps = (k->cone_steps + k->n_px - 1) / k->n_px;
+  return 1;
+}
+
+#define PACKET 8
+
+/* Renders n_poses x (height x width) rays; `rays` holds the camera-frame directions of the
+   pixels in row-major order (z = 1). Pixels are processed in tiles of tile x tile pixels.
+   With `tiles` (per tile: the mean camera ray's x, y and the largest distance of a pixel ray
+   from it), each tile's ray bundle is first marched by cone_start, and each pixel's ray
+   starts at that depth; with tiles == NULL every ray starts at t_near. Work units
+   [u_begin, u_end) index tile * n_poses + pose. out_steps (optional) receives the per-ray
+   step count, the tile's cone steps spread over its pixels.
+   PACKET rays are marched in round-robin: each step is a chain of dependent loads, and
+   interleaving independent rays lets the CPU overlap them. */
 void render_depth(const float *sdf, const uint8_t *skip, int nx, int ny, int nz,
                   const double *params, const double *poses, int n_poses,
-                  const float *rays, int n_rays, float *out_depth, float *out_acc,
-                  int *out_steps, long r_begin, long r_end) {
-  const float ox = (float)params[0], oy = (float)params[1], oz = (float)params[2];
-  const float vox = (float)params[3], inv_vox = 1.f / vox;
-  const float beta = (float)params[4], inv_beta = 1.f / beta;
-  const float trunc = (float)params[5];
-  const float t_near = (float)params[6], t_far = (float)params[7];
-  const float band_step = (float)params[8], gain = (float)params[9];
-  const float t_min = (float)params[10], margin = (float)params[11];
-  const float max_step = (float)params[12], band = (float)params[13];
-  const int cx = nx - 1, cy = ny - 1, cz = nz - 1;
-  const float hi_x = (nx - 1) * vox, hi_y = (ny - 1) * vox, hi_z = (nz - 1) * vox;
-  long total = (long)n_poses * n_rays;
-  if (r_end > total) r_end = total;
-  for (long r = r_begin; r < r_end; ++r) {
-    const double *X = poses + 16 * (r / n_rays);
-    const float *rc = rays + 3 * (r % n_rays);
-    /* Ray in grid coordinates (meters relative to the origin), parametrised by z-depth t. */
-    float dx = (float)(X[0] * rc[0] + X[1] * rc[1] + X[2] * rc[2]);
-    float dy = (float)(X[4] * rc[0] + X[5] * rc[1] + X[6] * rc[2]);
-    float dz = (float)(X[8] * rc[0] + X[9] * rc[1] + X[10] * rc[2]);
-    float px = (float)X[3] - ox, py = (float)X[7] - oy, pz = (float)X[11] - oz;
-    float dn = sqrtf(dx * dx + dy * dy + dz * dz), inv_dn = 1.f / dn;
-    /* Clip to the grid box: outside it the map is empty. */
-    float t0 = t_near, t1 = t_far;
-    float o3[3] = {px, py, pz}, d3[3] = {dx, dy, dz}, h3[3] = {hi_x, hi_y, hi_z};
-    for (int a = 0; a < 3; ++a) {
-      if (fabsf(d3[a]) < 1e-12f) {
-        if (o3[a] < 0.f || o3[a] > h3[a]) { t1 = -1.f; }
-      } else {
-        float ta = (0.f - o3[a]) / d3[a], tb = (h3[a] - o3[a]) / d3[a];
-        if (ta > tb) { float tmp = ta; ta = tb; tb = tmp; }
-        if (ta > t0) t0 = ta;
-        if (tb < t1) t1 = tb;
-      }
+                  const float *rays, int width, int height, int tile, const float *tiles,
+                  float *out_depth, float *out_acc, int *out_steps, long u_begin,
+                  long u_end) {
+  Ctx ctx;
+  make_ctx(&ctx, sdf, skip, nx, ny, nz, params);
+  if (tile < 1) tile = 1;
+  const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;
+  const long total = (long)n_poses * tw * th;
+  if (u_end > total) u_end = total;
+  Cursor cur = {&ctx, poses, rays, tiles, u_begin, u_end, n_poses, (long)width * height,
+                width, tile, tw, 0, 0, 0, 0, 1, 0, 0.f, 0.f, 0.f, 0.f, poses, 0};
+  Ray pk[PACKET];
+  int live[PACKET], n_live = 0;
+  for (int a = 0; a < PACKET; ++a) n_live += live[a] = next_ray(&cur, &pk[a]);
+  while (n_live > 0) {
+    for (int a = 0; a < PACKET; ++a) {
+      if (!live[a]) continue;
+      Ray *q = &pk[a];
+      if (ray_step(&ctx, q)) continue;
+      out_acc[q->r] = q->W;
+      if (out_steps) out_steps[q->r] = q->steps + q->extra_steps;
+      out_depth[q->r] = q->W > 0.f ? q->WT / q->W : INFINITY;
+      if (!(live[a] = next_ray(&cur, q))) --n_live;
     }
-    float T = 1.f, W = 0.f, WT = 0.f;
-    float t = t0, s = 0.f;
-    int have_s = 0, have_terms = 0, steps = 0;
-    float c0 = 0.f, g0 = 0.f;
-    while (t < t1 && T > t_min) {
-      ++steps;
-      float x = (px + t * dx) * inv_vox, y = (py + t * dy) * inv_vox, z = (pz + t * dz) * inv_vox;
-      int i = (int)x, j = (int)y, k = (int)z;
-      if (i < 0) i = 0; if (i >= cx) i = cx - 1;
-      if (j < 0) j = 0; if (j >= cy) j = cy - 1;
-      if (k < 0) k = 0; if (k >= cz) k = cz - 1;
-      int cells = skip[((size_t)k * cy + j) * cx + i];
-      if (cells >= 2) {  /* No density within (cells - 1) voxels in any direction. */
-        t += (cells - 1) * vox * inv_dn;
-        have_s = 0;
-        continue;
-      }
-      if (!have_s) {
-        s = sdf_at(sdf, nx, ny, nz, x, y, z, trunc);
-        have_terms = 0;
-      }
-      /* Far from the surface take sphere-tracing steps; in the band, fixed short steps. */
-      float dl = gain * (s - margin);
-      if (dl < band_step) dl = band_step;
-      if (dl > max_step) dl = max_step;
-      float tn = t + dl * inv_dn;
-      if (tn > t1) { tn = t1; dl = (tn - t) * dn; }
-      float s1 = sdf_at(sdf, nx, ny, nz, (px + tn * dx) * inv_vox, (py + tn * dy) * inv_vox,
-                        (pz + tn * dz) * inv_vox, trunc);
-      /* Both ends above the band: the segment's opacity is below exp(-band / beta). */
-      if (s < band || s1 < band) {
-        if (!have_terms) logistic_terms(s, beta, inv_beta, &c0, &g0);
-        float c1, g1;
-        logistic_terms(s1, beta, inv_beta, &c1, &g1);
-        float alpha = (c0 - c1) / (c0 > 1e-10f ? c0 : 1e-10f);
-        alpha = alpha < 0.f ? 0.f : (alpha > 1.f ? 1.f : alpha);
-        float frac = 0.5f, ds = s - s1;
-        if (ds > 1e-4f * beta) {
-          float mass = c0 - c1 > 1e-12f ? c0 - c1 : 1e-12f;
-          frac = (s - (g0 - g1) / mass) / ds;
-          frac = frac < 0.f ? 0.f : (frac > 1.f ? 1.f : frac);
-        }
-        float w = T * alpha;
-        W += w;
-        WT += w * (t + frac * (tn - t));
-        T *= 1.f - alpha;
-        c0 = c1;
-        g0 = g1;
-        have_terms = 1;
-      } else {
-        have_terms = 0;
-      }
-      t = tn;
-      s = s1;
-      have_s = 1;
-    }
-    out_acc[r] = W;
-    if (out_steps) out_steps[r] = steps;
-    out_depth[r] = W > 0.f ? WT / W : INFINITY;
   }
 }
 """
@@ -257,6 +440,7 @@ _lock = threading.Lock()
 _library = None
 _load_error = None
 _pools = {}
+_bundle_cache = {}
 
 
 def _pool(threads):
@@ -323,8 +507,8 @@ def load_kernel():
             lib.render_depth.argtypes = [
                 ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int,
                 ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_int,
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
-                ctypes.c_long]
+                ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
             lib.chessboard_distance.restype = None
             lib.chessboard_distance.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int,
                                                 ctypes.c_int, ctypes.c_int, ctypes.c_void_p]
@@ -343,7 +527,44 @@ def kernel_error():
     return _load_error
 
 
-def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None):
+def tile_bundles(rays, image_shape, tile):
+    """Per pixel tile, the ray bundle the C kernel cone-marches: (n_tiles, 3) float32 rows
+    (x, y of the tiles's mean camera ray (z = 1), the largest distance of one of its pixel
+    rays from that mean), tiles in row-major order.
+
+    Args:
+        rays: (h * w, 3) camera-frame ray directions with z = 1, row-major pixels.
+        image_shape: (h, w).
+        tile: tile side in pixels (edge tiles may be smaller).
+    """
+    h, w = image_shape
+    rc = np.asarray(rays, np.float64).reshape(h, w, 3)
+    # Cached per camera: renderers are rebuilt at every map commit, and the loop below takes
+    # ~15 ms, which the first prediction after a commit would otherwise pay.
+    key = (h, w, int(tile), rc.tobytes())
+    with _lock:
+        if key in _bundle_cache:
+            return _bundle_cache[key]
+    out = []
+    for v0 in range(0, h, tile):
+        for u0 in range(0, w, tile):
+            block = rc[v0:v0 + tile, u0:u0 + tile].reshape(-1, 3)
+            mean = block.mean(axis=0)
+            mean[2] = 1.0
+            rho = np.sqrt(((block - mean) ** 2).sum(axis=1)).max()
+            # Rounded up: the bundle radius must not be underestimated.
+            out.append((mean[0], mean[1], rho * 1.0001 + 1e-6))
+    out = np.asarray(out, np.float32)
+    out.flags.writeable = False
+    with _lock:
+        if len(_bundle_cache) >= 8:
+            _bundle_cache.clear()
+        _bundle_cache[key] = out
+    return out
+
+
+def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None, image_shape=None,
+                   tile=1, bundles=None):
     """Runs the C kernel.
 
     Args:
@@ -351,9 +572,13 @@ def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None):
         skip: (nz-1, ny-1, nx-1) uint8 numpy array, empty-space distance in cells.
         params: sequence of 14 floats (see the C source).
         poses: (N, 4, 4) float64 camera poses X_WC.
-        rays: (P, 3) float32 camera-frame ray directions with z = 1.
-        num_threads: OpenMP threads.
+        rays: (P, 3) float32 camera-frame ray directions with z = 1, row-major pixels.
+        num_threads: Python threads to split the work over (1: the calling thread only).
         steps: optional (N, P) int32 array that receives each ray's step count (profiling).
+        image_shape: (h, w) with h * w = P; needed for tile > 1 (default: one row).
+        tile: pixel tile size; each tile's ray bundle is cone-marched through the skip grid
+            once and its pixels start from that conservative depth (1: no tiles).
+        bundles: tile_bundles(rays, image_shape, tile), if already computed.
 
     Returns:
         depth (N, P) float32 (inf where nothing was hit), accumulated opacity (N, P) float32.
@@ -369,22 +594,32 @@ def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None):
     nz, ny, nx = sdf.shape
     assert skip.shape == (nz - 1, ny - 1, nx - 1) and params.shape == (14,)
     n, p = poses.shape[0], rays.shape[0]
+    h, w = image_shape if image_shape is not None else (1, p)
+    assert h * w == p
+    tile = max(1, int(tile))
+    if tile > 1 and bundles is None:
+        bundles = tile_bundles(rays, (h, w), tile)
+    bundles = None if tile == 1 else np.ascontiguousarray(bundles, np.float32)
+    n_tiles = (-(-w // tile)) * (-(-h // tile))
+    if bundles is not None and bundles.shape != (n_tiles, 3):
+        raise ValueError(f"bundles {bundles.shape} do not match {n_tiles} tiles of {tile} px")
     depth = np.empty((n, p), np.float32)
     acc = np.empty((n, p), np.float32)
-    total = n * p
+    units = n * n_tiles
 
     def run(begin, end):
         lib.render_depth(sdf.ctypes.data, skip.ctypes.data, nx, ny, nz, params.ctypes.data,
-                         poses.ctypes.data, n, rays.ctypes.data, p, depth.ctypes.data,
+                         poses.ctypes.data, n, rays.ctypes.data, w, h, tile,
+                         None if bundles is None else bundles.ctypes.data, depth.ctypes.data,
                          acc.ctypes.data, None if steps is None else steps.ctypes.data,
                          begin, end)
 
     threads = max(1, int(num_threads))
-    if threads == 1 or total < 4096:
-        run(0, total)
+    if threads == 1 or n * p < 4096:
+        run(0, units)
     else:
         # Several chunks per thread balance rays of unequal cost (near walls vs far).
-        bounds = np.linspace(0, total, 4 * threads + 1).astype(np.int64)
+        bounds = np.linspace(0, units, 4 * threads + 1).astype(np.int64)
         list(_pool(threads).map(run, bounds[:-1].tolist(), bounds[1:].tolist()))
     return depth, acc
 

@@ -16,6 +16,13 @@ termination under the VolSDF density), computed with far fewer field evaluations
    (see render.composite).
 4. The ray stops once its transmittance drops below `MIN_TRANSMITTANCE`.
 
+Before step 1, pixels are grouped in tiles of `FastRenderConfig.tile` x tile pixels. Each
+tile's ray bundle (its mean ray and the largest angular offset of a pixel ray from it) is
+marched once through the skip grid as a cone: at depth t the bundle lies within rho * t of the
+axis, so it may advance while the skip distance exceeds that radius. Every pixel of the tile
+then starts at that conservative depth (only inactive cells lie before it), which saves the
+per-pixel skip steps through the open room.
+
 Two implementations of the same algorithm: the C kernel (ckernel.py, CPU, the default where a
 compiler exists) and a vectorised PyTorch one (any device; the CUDA path).
 """
@@ -27,8 +34,8 @@ import torch
 import torch.nn.functional as F
 
 from nerfcbf_drake.nerf import ckernel
-from nerfcbf_drake.nerf.render import (finalize_depth, pixel_rays_tensor, segment_alpha,
-                                        segment_fraction, world_rays)
+from nerfcbf_drake.nerf.render import (HIT_OPACITY, finalize_depth, pixel_rays_tensor,
+                                        segment_alpha, segment_fraction, world_rays)
 
 BAND_BETAS = 9.0  # Cells with SDF below this many beta somewhere are active.
 MIN_TRANSMITTANCE = 5e-3  # A ray stops once less than this fraction of it survives.
@@ -44,6 +51,7 @@ class FastRenderConfig:
     margin_betas: float = 0.0  # sphere tracing aims this many beta short of the surface.
     max_step_voxels: float = 2.0  # longest step inside active cells, in voxels (thin parts).
     backend: str = "auto"  # "auto" (C kernel on CPU if available, else torch), "c", "torch".
+    tile: int = 4  # pixels per tile side sharing a cone-marched start depth (1: off).
 
 
 def build_skip_grid(sdf, band, cap=SKIP_CAP):
@@ -130,6 +138,61 @@ class FastDepthRenderer:
             self._rays_cache[key] = pixel_rays_tensor(camera_config, device)
         return self._rays_cache[key]
 
+    def _bundles(self, camera_config):
+        """The pixel tiles' ray bundles (ckernel.tile_bundles), or None without tiles."""
+        if self.config.tile <= 1:
+            return None
+        key = ("bundles", self.config.tile, camera_config.width, camera_config.height,
+               camera_config.fx, camera_config.fy, camera_config.cx, camera_config.cy)
+        if key not in self._rays_cache:
+            rays = self._rays(camera_config, "cpu").numpy()
+            self._rays_cache[key] = ckernel.tile_bundles(rays, camera_config.shape,
+                                                         self.config.tile)
+        return self._rays_cache[key]
+
+    def _tile_start_torch(self, X, o, camera_config, p):
+        """Per ray, its tile's conservative start depth (the C kernel's cone_start).
+
+        Args:
+            X: (N, 4, 4) float32 poses; o: (N, 3) camera centres relative to the grid origin.
+
+        Returns:
+            (N * h * w,) start depths, or None without tiles.
+        """
+        bundles = self._bundles(camera_config)
+        if bundles is None:
+            return None
+        dev = X.device
+        tile, (h, w) = self.config.tile, camera_config.shape
+        b = torch.tensor(bundles, device=dev)  # A copy: the cached array is read-only.
+        axis = torch.cat([b[:, :2], torch.ones_like(b[:, :1])], dim=1)
+        n, nt = X.shape[0], b.shape[0]
+        d = torch.einsum("nij,tj->nti", X[:, :3, :3], axis).reshape(-1, 3)
+        oo = o[:, None].expand(n, nt, 3).reshape(-1, 3)
+        rho = b[:, 2].repeat(n)
+        vox, t_near, t_far = p[3], p[6], p[7]
+        dn = d.norm(dim=1)
+        inv_den, min_dt = 1.0 / (dn + rho), 0.25 * vox / dn
+        nz, ny, nx = self._sdf.shape[2:]
+        cell_dims = torch.tensor([nx - 2, ny - 2, nz - 2], device=dev)
+        skip_flat = self._skip.reshape(-1).long()
+        t = torch.full((n * nt,), t_near, device=dev)
+        active = torch.arange(n * nt, device=dev)
+        while active.numel() > 0:
+            ta = t[active]
+            q = (oo[active] + ta[:, None] * d[active]) * (1.0 / vox)
+            cell = torch.minimum(q.floor().long().clamp_min(0), cell_dims)
+            k = skip_flat[(cell[:, 2] * (ny - 1) + cell[:, 1]) * (nx - 1) + cell[:, 0]]
+            dt = ((k - 1).float() * vox - rho[active] * ta) * inv_den[active]
+            go = dt >= min_dt[active]
+            active = active[go]
+            t[active] = ta[go] + dt[go]
+            active = active[t[active] < t_far]
+        v, u = torch.meshgrid(torch.arange(h, device=dev), torch.arange(w, device=dev),
+                              indexing="ij")
+        tile_of_pixel = ((v // tile) * (-(-w // tile)) + u // tile).reshape(-1)
+        return t.reshape(n, nt)[:, tile_of_pixel].reshape(-1)
+
     def render(self, X_WC, camera_config, num_threads=None):
         """(N, 4, 4) poses -> (N, h, w) float32 depth (sensor conventions), and opacity.
 
@@ -144,10 +207,18 @@ class FastDepthRenderer:
             threads = num_threads or torch.get_num_threads()
             X_np = X.detach().cpu().numpy() if torch.is_tensor(X) else X
             depth, acc = ckernel.render_depth_c(self._sdf_np, self._skip_np,
-                                                self.params(camera_config), X_np, rays, threads)
-            depth, acc = torch.from_numpy(depth), torch.from_numpy(acc)
-        else:
-            depth, acc = self._render_torch(X, camera_config)
+                                                self.params(camera_config), X_np, rays, threads,
+                                                image_shape=camera_config.shape,
+                                                tile=self.config.tile,
+                                                bundles=self._bundles(camera_config))
+            # render.finalize_depth's conventions, in place in numpy: on a loaded 2-core
+            # machine torch's threaded elementwise ops cost ~100 ms on 10 views.
+            with np.errstate(invalid="ignore"):
+                depth[(acc < HIT_OPACITY) | ~np.isfinite(depth)] = np.inf
+                depth[depth > camera_config.depth_max] = np.inf
+                depth[depth < camera_config.depth_min] = 0.0
+            return (torch.from_numpy(depth).reshape(shape), torch.from_numpy(acc).reshape(shape))
+        depth, acc = self._render_torch(X, camera_config)
         depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
         return depth.reshape(shape), acc.reshape(shape)
 
@@ -175,6 +246,9 @@ class FastDepthRenderer:
         ta, tb = (0.0 - o) * inv, (hi - o) * inv
         t = torch.minimum(ta, tb).amax(dim=1).clamp_min(t_near)
         t1 = torch.maximum(ta, tb).amin(dim=1).clamp_max(t_far)
+        t_tile = self._tile_start_torch(X, X[:, :3, 3] - origin, camera_config, p)
+        if t_tile is not None:
+            t = torch.maximum(t, t_tile)
         T = torch.ones_like(t)
         W = torch.zeros_like(t)
         WT = torch.zeros_like(t)
