@@ -13,7 +13,9 @@ Threading and timing model:
     (projective TSDF fusion, a few ms).
   * The volume-rendering refinement and the commit of a new renderer snapshot (~170 ms on
     Room1) run on a worker thread (`mapping="thread"`, the default), or inline
-    (`mapping="inline"`, deterministic, slower), or not at all (`mapping="off"`). Tracking
+    (`mapping="inline"`, deterministic, slower), or not at all (`mapping="off"`). The worker
+    runs at nice 10 (env NERFCBF_MAPPING_NICE; 0 disables): A/B on an idle 2-core machine, the
+    worst-case single-integrator loop's step median fell from ~36 ms to ~28 ms. Tracking
     and the predictor read only committed snapshots (`NerfMap.commit`), never a half-updated
     grid.
   * The heavy torch state (grids, optimiser, keyframes) lives in the `NerfSlamCore` member,
@@ -31,6 +33,7 @@ Ports:
 """
 
 import logging
+import os
 import threading
 import time
 
@@ -45,6 +48,7 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
 
 LOGGER = logging.getLogger(__name__)
 MAPPING_MODES = ("thread", "inline", "off")
+MAPPING_THREAD_NICE = int(os.environ.get("NERFCBF_MAPPING_NICE", "10"))  # 0 disables it.
 
 
 def planar_pose_from_X_WC(X_WC):
@@ -115,6 +119,13 @@ class NerfSlam(LeafSystem):
             self._worker.start()
 
     def _mapping_loop(self):
+        # Mapping is background work: on Linux a thread has its own nice value, so the control
+        # loop's tracking and rendering win the cores whenever both want them.
+        if MAPPING_THREAD_NICE and hasattr(os, "setpriority"):
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), MAPPING_THREAD_NICE)
+            except OSError:
+                pass
         while not self._stop.is_set():
             if not self._work.wait(timeout=0.5):
                 continue
