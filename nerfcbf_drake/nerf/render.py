@@ -124,18 +124,21 @@ def _box(field):
             torch.tensor(hi, dtype=torch.float32, device=dev))
 
 
+def _flat_world_rays(field, X_WC, camera_config):
+    """Every pixel ray of every pose: origins (N*h*w, 3), directions (N*h*w, 3), and N."""
+    X = _as_tensor_poses(field, X_WC)
+    origins, dirs = world_rays(X, pixel_rays_tensor(camera_config, field.device))
+    n, p = dirs.shape[:2]
+    return origins.expand(n, p, 3).reshape(-1, 3), dirs.reshape(-1, 3), n
+
+
 @torch.no_grad()
 def render_depth_full(field, X_WC, camera_config, step=0.003, chunk=512):
     """Reference renderer: uniform samples every `step` (in z, meters) over the grid box.
 
     Returns (N, h, w) float32 z-depth with the sensor conventions, and (N, h, w) opacity.
     """
-    X = _as_tensor_poses(field, X_WC)
-    rays_c = pixel_rays_tensor(camera_config, field.device)
-    origins, dirs = world_rays(X, rays_c)
-    n, p = dirs.shape[:2]
-    o = origins.expand(n, p, 3).reshape(-1, 3)
-    d = dirs.reshape(-1, 3)
+    o, d, n = _flat_world_rays(field, X_WC, camera_config)
     lo, hi = _box(field)
     t0, t1 = _ray_box(o, d, lo, hi, camera_config.near_clip, camera_config.depth_max * 1.05)
     depth = torch.full((o.shape[0],), float("inf"), device=field.device)
@@ -185,12 +188,7 @@ def render_depth_nice(field, X_WC, camera_config, n_uniform=32, n_importance=16)
     Samples span [near_clip, depth_max] like a renderer without empty-space knowledge.
     Returns (N, h, w) depth with the sensor conventions and (N, h, w) opacity.
     """
-    X = _as_tensor_poses(field, X_WC)
-    rays_c = pixel_rays_tensor(camera_config, field.device)
-    origins, dirs = world_rays(X, rays_c)
-    n, p = dirs.shape[:2]
-    o = origins.expand(n, p, 3).reshape(-1, 3)
-    d = dirs.reshape(-1, 3)
+    o, d, n = _flat_world_rays(field, X_WC, camera_config)
     near, far = camera_config.near_clip, camera_config.depth_max
     t = torch.linspace(near, far, n_uniform, device=field.device).expand(o.shape[0], n_uniform)
     sdf = field.query_sdf(o[:, None] + t[..., None] * d[:, None])
