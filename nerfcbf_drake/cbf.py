@@ -212,7 +212,8 @@ class VisualCbf:
                 compute_ms=1e3 * (time.perf_counter() - start), min_depth=observed_min)
 
         if not np.all(np.isfinite(u0)):
-            # A broken nominal command is never passed through: brake and say so.
+            # A broken nominal command is never passed through: brake and say so. A NaN
+            # nominal has no distance to anything, so the intervention is reported against 0.
             u0 = np.zeros_like(u0)
             return finish(u_brake, np.nan, 0, True)
         if not np.isfinite(h_now):
