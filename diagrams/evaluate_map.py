@@ -2,6 +2,7 @@
 
     python -m diagrams.evaluate_map [--map FILE] [--scene PATH] [--views N] [--out FILE]
                                     [--tracking-seconds S] [--no-mapping] [--seed S]
+                                    [--worst-case-seconds S] [--no-worst-case]
 
 1. Held-out views: depth L1, hole fraction and min-depth error of the accelerated renderer
    against Drake's TRUE depth (never against the map's own renders), at the CBF resolution.
@@ -10,6 +11,10 @@
    noise), with online mapping on keyframes; reports ATE RMSE against the true poses.
 3. Timings: NSPredict for 1 / 10 / 100 candidates, tracking ms per frame, mapping ms per
    iteration.
+4. Worst case: the paper's runs (forward at full magnitude into the wall the default start
+   pose faces, single and double integrator, ground-truth foresight); the map's depth at the
+   TRUE camera pose of every tick against Drake's true depth, per run and pooled, with the
+   signed min-depth error (pred - true; positive = the map thinks the wall is farther).
 """
 
 import argparse
@@ -24,7 +29,8 @@ from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.build import robot_heights
 from nerfcbf_drake.nerf.checkpoint import load_map
 from nerfcbf_drake.nerf.evaluation import (ate_rmse, depth_metrics, heldout_poses,
-                                           tracking_trajectory)
+                                           signed_min_depth_stats, tracking_trajectory,
+                                           worst_case_trajectories)
 from nerfcbf_drake.nerf.predictor import NerfPredictor
 from nerfcbf_drake.nerf.slam import NerfSlamCore, se3_exp_left
 from nerfcbf_drake.rendering import SceneRenderer
@@ -33,6 +39,8 @@ from nerfcbf_drake.scene import REPO_ROOT, load_scene
 DEFAULT_MAP = REPO_ROOT / "models" / "room1" / "room1_map.pt"
 ODOMETRY_NOISE_M = 0.005  # meters per tick in x and y, added to the motion-model guess.
 ODOMETRY_NOISE_RAD = 0.005  # radians of yaw per tick.
+WORST_CASE_DYNAMICS = ("single", "double")  # the paper's worst-case runs.
+MIN_DEPTH_TARGET_M = 0.03  # issue 3: |min-depth error| p95 along the worst-case runs.
 
 
 def _median_ms(fn, repeats):
@@ -53,6 +61,41 @@ def evaluate_heldout(nerf_map, scene, n_views, seed):
     pred = NerfPredictor(nerf_map, cam).predict_depth(X)
     elapsed = time.perf_counter() - t
     return {**depth_metrics(pred, true, cam), "render_ms_per_view": 1e3 * elapsed / len(X)}
+
+
+def _worst_case_metrics(pred, true, cam, X):
+    true_min = np.where(np.isfinite(true) & (true > 0), true, np.inf).min(axis=(1, 2))
+    # Once stopped at the wall the robot repeats one view: say how many views are distinct.
+    distinct = len(np.unique(np.round(X[:, :3].reshape(len(X), -1), 4), axis=0))
+    return {**depth_metrics(pred, true, cam), **signed_min_depth_stats(pred, true, cam),
+            "true_min_depth_m": float(true_min.min()), "n_distinct_poses": distinct}
+
+
+def evaluate_worst_case(nerf_map, scene, seconds=10.0, dynamics=WORST_CASE_DYNAMICS):
+    """The map along the worst-case runs, at the true poses (the run itself never sees the map).
+
+    Returns:
+        dict: one entry per dynamics and "pooled" (all ticks of all runs), each depth_metrics
+        plus the signed min-depth error percentiles and the run's true min depth, and
+        "target" (issue 3's 3 cm at the 95th percentile, pooled).
+    """
+    cam = cbf_camera_config()
+    renderer = SceneRenderer(scene, cam)
+    predictor = NerfPredictor(nerf_map, cam)
+    runs = worst_case_trajectories(scene, dynamics, duration=seconds)
+    out, preds, trues = {"seconds": seconds}, [], []
+    for name, X in runs.items():
+        true = renderer.render_depth(X)
+        pred = predictor.predict_depth(X)
+        out[name] = _worst_case_metrics(pred, true, cam, X)
+        preds.append(pred)
+        trues.append(true)
+    pooled = _worst_case_metrics(np.concatenate(preds), np.concatenate(trues), cam,
+                                 np.concatenate(list(runs.values())))
+    out["pooled"] = pooled
+    out["target"] = {"min_depth_err_p95_m": MIN_DEPTH_TARGET_M,
+                     "met": pooled["min_depth_err_p95"] <= MIN_DEPTH_TARGET_M}
+    return out
 
 
 def evaluate_timings(nerf_map, scene, seed):
@@ -115,6 +158,10 @@ def main(argv=None):
     parser.add_argument("--views", type=int, default=100)
     parser.add_argument("--tracking-seconds", type=float, default=60.0)
     parser.add_argument("--no-mapping", action="store_true")
+    parser.add_argument("--worst-case-seconds", type=float, default=10.0,
+                        help="length of each worst-case run (10 Hz ticks)")
+    parser.add_argument("--no-worst-case", action="store_true",
+                        help="skip the worst-case section (two closed-loop runs)")
     parser.add_argument("--seed", type=int, default=2024)
     parser.add_argument("--out", default="out/nerf_eval.json")
     args = parser.parse_args(argv)
@@ -124,6 +171,8 @@ def main(argv=None):
               "map_metadata": {k: v for k, v in nerf_map.metadata.items()
                                if k != "heldout_history"}}
     result["heldout"] = evaluate_heldout(nerf_map, scene, args.views, args.seed)
+    if not args.no_worst_case:
+        result["worst_case"] = evaluate_worst_case(nerf_map, scene, args.worst_case_seconds)
     result["timings"] = evaluate_timings(nerf_map, scene, args.seed)
     if args.tracking_seconds > 0:
         result["tracking"] = evaluate_tracking(nerf_map, scene, args.tracking_seconds,

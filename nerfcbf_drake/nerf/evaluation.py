@@ -1,10 +1,13 @@
-"""Accuracy of a map against ground truth: Drake's true depth at held-out camera poses.
+"""Accuracy of a map against ground truth: Drake's true depth at held-out camera poses and
+along the paper's worst-case runs.
 
 Metrics (all over pixels where the true depth is valid, i.e. finite and > 0):
 - depth L1 (m): mean |predicted - true|; a predicted "nothing" (+inf) counts as depth_max, so
   holes in the map are paid for, not hidden;
 - hole fraction: valid true pixels the map renders as +inf;
-- min-depth error (m): per view |min predicted - min true|, the quantity the CBF uses.
+- min-depth error (m): per view |min predicted - min true|, the quantity the CBF uses; its
+  signed form (predicted - true) is positive where the map puts the nearest obstacle farther
+  than it is, the unsafe direction.
 """
 
 import numpy as np
@@ -53,13 +56,8 @@ def depth_metrics(pred, true, camera_config):
     filled = np.where(np.isfinite(pred), pred, camera_config.depth_max)
     err = np.abs(filled - true)[valid]
     holes = (~np.isfinite(pred) & valid).sum() / max(valid.sum(), 1)
-    min_err = []
-    for p, t, v in zip(pred, true, valid):
-        if not v.any():
-            continue
-        p_min = np.min(np.where(np.isfinite(p), p, camera_config.depth_max))
-        min_err.append(abs(p_min - t[v].min()))
-    min_err = np.asarray(min_err) if min_err else np.zeros(1)
+    min_err = np.abs(min_depth_errors(pred, true, camera_config))
+    min_err = min_err if min_err.size else np.zeros(1)
     return {
         "depth_l1": float(err.mean()) if err.size else float("nan"),
         "depth_l1_median": float(np.median(err)) if err.size else float("nan"),
@@ -69,6 +67,75 @@ def depth_metrics(pred, true, camera_config):
         "min_depth_err_max": float(min_err.max()),
         "n_views": int(len(pred)),
     }
+
+
+def min_depth_errors(pred, true, camera_config):
+    """Signed per-view min-depth error (m): min predicted - min true depth.
+
+    Views without a valid true pixel are left out. The predicted minimum is over all pixels
+    (+inf or NaN read as depth_max), as the CBF takes it; the true one over valid pixels.
+    Positive: the map thinks the nearest obstacle is farther than it is (unsafe).
+
+    Returns:
+        (M,) float64, M <= N.
+    """
+    pred = np.asarray(pred, np.float64)
+    true = np.asarray(true, np.float64)
+    valid = np.isfinite(true) & (true > 0)
+    keep = valid.any(axis=(1, 2))
+    p_min = np.where(np.isfinite(pred), pred, camera_config.depth_max).min(axis=(1, 2),
+                                                                           initial=np.inf)
+    t_min = np.where(valid, true, np.inf).min(axis=(1, 2), initial=np.inf)
+    return (p_min - t_min)[keep]
+
+
+def signed_min_depth_stats(pred, true, camera_config):
+    """Percentiles of the signed min-depth error (pred - true, m; positive = unsafe)."""
+    err = min_depth_errors(pred, true, camera_config)
+    if not err.size:
+        return {}
+    return {
+        "signed_min_depth_err_min": float(err.min()),
+        "signed_min_depth_err_p5": float(np.percentile(err, 5)),
+        "signed_min_depth_err_median": float(np.median(err)),
+        "signed_min_depth_err_p95": float(np.percentile(err, 95)),
+        "signed_min_depth_err_max": float(err.max()),
+    }
+
+
+def worst_case_trajectories(scene, dynamics=("single", "double"), duration=10.0,
+                            magnitude=1.0, seed=0):
+    """True CBF-camera poses along the paper's worst-case runs, one run per dynamics model.
+
+    Each run is `python -m diagrams.room1_teleop --headless --policy forward`: from the
+    scene's default start pose, full `magnitude` (m/s, or m/s^2 when accelerating) straight
+    at the wall it faces, filtered by the visual CBF with ground-truth foresight (so the path
+    does not depend on the map under test). One pose per control tick, taken where the logger
+    records the state: the pose the CBF camera saw when the filter decided.
+
+    Returns:
+        dict dynamics name -> (N, 4, 4) X_WC, N = duration * 10 Hz.
+    """
+    # Imported here: the closed loop is needed only by this function, and nerf.build (which
+    # the diagram's NeRF path loads) imports this module.
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
+
+    out = {}
+    for name in dynamics:
+        config = TeleopConfig(dynamics=name, policy="forward", predictor="ground-truth",
+                              duration=duration, headless=True, seed=seed,
+                              forward_magnitude=magnitude)
+        diagram, systems = build_teleop_diagram(config, scene=scene)
+        simulator = Simulator(diagram, create_context(diagram, systems))
+        simulator.set_target_realtime_rate(0.0)
+        simulator.AdvanceTo(duration)
+        table = systems.logger.table()
+        poses = np.stack([table[k] for k in ("x", "y", "z", "yaw")], axis=1)
+        out[name] = planar_poses_to_X_WC(poses)
+    return out
 
 
 def tracking_trajectory(scene, seconds=60.0, rate_hz=10.0, speed=0.25, height=None, seed=0,
