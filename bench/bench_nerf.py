@@ -5,7 +5,9 @@
 NSPredict (the accelerated renderer behind NerfPredictor) and the naive NICE-SLAM-style
 renderer (32 uniform + 16 importance samples per ray) render the SAME field, at the same
 candidate poses, in the same run, at the CBF camera's 120x68; the table gives their median
-times and the ratio. Also: tracking ms per frame and mapping ms per refinement iteration.
+times and the ratio, for whole images and for the per-image minimum depth the filter asks
+for (`predict_min_depth`, branch and bound over pixel tiles, equal to the images' minimum),
+and the whole images with the scalar kernel where the AVX2 one exists. Also: tracking ms per frame and mapping ms per refinement iteration.
 The load average is recorded because other processes on a shared 2-core machine change
 the numbers.
 """
@@ -23,6 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC  # noqa: E402
+from nerfcbf_drake.nerf import ckernel  # noqa: E402
 from nerfcbf_drake.nerf.build import robot_heights  # noqa: E402
 from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
 from nerfcbf_drake.nerf.evaluation import heldout_poses  # noqa: E402
@@ -78,18 +81,30 @@ def main(argv=None):
     for n in (1, 10, 100):
         X = candidate_poses(center, n, rng)
         fast = _times(lambda: predictor.predict_depth(X), args.repeats)
+        # What the filter asks for: each image's minimum depth (exactly the full images' one).
+        query = _times(lambda: predictor.predict_min_depth(X), args.repeats)
         nice_repeats = max(1, args.repeats // (4 if n < 100 else 20))
         nice = _times(lambda: render_depth_nice(nerf_map.field, X, cam), nice_repeats)
         entry = {"nspredict_ms_median": float(np.median(fast)),
                  "nspredict_ms_p90": float(np.percentile(fast, 90)),
+                 "min_depth_query_ms_median": float(np.median(query)),
+                 "min_depth_query_ms_p90": float(np.percentile(query, 90)),
                  "nice_ms_median": float(np.median(nice)),
-                 "speedup": float(np.median(nice) / np.median(fast))}
+                 "speedup": float(np.median(nice) / np.median(fast)),
+                 "query_speedup": float(np.median(nice) / np.median(query))}
+        if ckernel.simd_available():
+            # The scalar kernel on the same poses: what the 8-lane AVX2 marcher buys.
+            os.environ["NERFCBF_SCALAR_KERNEL"] = "1"
+            try:
+                scalar = _times(lambda: predictor.predict_depth(X), max(3, args.repeats // 2))
+            finally:
+                del os.environ["NERFCBF_SCALAR_KERNEL"]
+            entry["scalar_kernel_ms_median"] = float(np.median(scalar))
         result["predict"][str(n)] = entry
         rows.append((n, entry))
     renderer = nerf_map.renderer
     if renderer.backend == "c":
         # Work per ray (skip jumps + marching steps, tile cone steps spread over the pixels).
-        from nerfcbf_drake.nerf import ckernel
         X = candidate_poses(center, 10, np.random.default_rng(1))
         steps = np.zeros((len(X), cam.width * cam.height), np.int32)
         ckernel.render_depth_c(renderer._sdf_np, renderer._skip_np, renderer.params(cam), X,
@@ -126,11 +141,16 @@ def main(argv=None):
 
     print(f"NSPredict at {cam.width}x{cam.height}, backend {result['renderer_backend']}, "
           f"{result['threads']} threads, load avg {result['load_average_before'][0]:.1f}")
-    print(f"{'candidates':>10} {'NSPredict ms':>13} {'p90 ms':>8} {'NICE-style ms':>14} "
-          f"{'speed-up':>9}")
+    print("images: whole depth images; min query: each image's minimum depth (what the CBF "
+          "uses, equal to the images' minimum); scalar: images with the scalar kernel")
+    print(f"{'candidates':>10} {'images ms':>10} {'p90':>7} {'min query ms':>13} {'p90':>7} "
+          f"{'scalar ms':>10} {'NICE-style ms':>14} {'speed-up':>9} {'query speed-up':>15}")
     for n, e in rows:
-        print(f"{n:>10} {e['nspredict_ms_median']:>13.1f} {e['nspredict_ms_p90']:>8.1f} "
-              f"{e['nice_ms_median']:>14.1f} {e['speedup']:>8.1f}x")
+        scalar = e.get("scalar_kernel_ms_median", float("nan"))
+        print(f"{n:>10} {e['nspredict_ms_median']:>10.1f} {e['nspredict_ms_p90']:>7.1f} "
+              f"{e['min_depth_query_ms_median']:>13.1f} {e['min_depth_query_ms_p90']:>7.1f} "
+              f"{scalar:>10.1f} {e['nice_ms_median']:>14.1f} {e['speedup']:>8.1f}x "
+              f"{e['query_speedup']:>14.1f}x")
     if "steps_per_ray_10_candidates" in result:
         print(f"steps per ray (10 candidates, {result['tile']}x{result['tile']} tiles): "
               f"{result['steps_per_ray_10_candidates']:.1f}")

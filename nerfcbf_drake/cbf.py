@@ -138,8 +138,10 @@ class VisualCbf:
         """
         next_states = self.model.step(state, commands, self.dt)
         X_WC = planar_poses_to_X_WC(self.model.planar_pose(next_states))
-        depth = self.predictor.predict_depth(X_WC)
-        h, _ = self.barrier_of_images(depth, next_states)
+        # Only each image's minimum enters h: predictors may find it without whole images.
+        mins = self.predictor.predict_min_depth(X_WC, self.config.max_invalid_fraction)
+        speeds = np.linalg.norm(self.model.velocity_world(next_states), axis=-1)
+        h = barrier(mins, speeds, self.config.d_c, self._beta)
         if depth_now is not None:
             h = np.where(self.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
         return h

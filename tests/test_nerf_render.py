@@ -1,5 +1,7 @@
 """Renderer numerics: analytic fields, accelerated vs full volume render, backends, device."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -170,3 +172,87 @@ def test_device_argument_is_respected():
     assert renderer.backend == "torch"
     depth, _ = renderer.render(planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]]), SMALL_CAMERA)
     assert depth.is_cuda
+
+
+def _needs_kernel():
+    if ckernel.load_kernel() is None:
+        pytest.skip(f"C kernel unavailable: {ckernel.kernel_error()}")
+
+
+def _image_min(depth, cam):
+    """cbf.min_depth of finalized images: what the filter reads from a full render."""
+    from nerfcbf_drake.cbf import min_depth
+    return min_depth(depth.numpy(), cam.depth_max)
+
+
+def test_simd_and_scalar_kernels_agree():
+    _needs_kernel()
+    if not ckernel.simd_available():
+        pytest.skip("no AVX2/FMA on this CPU: only the scalar kernel exists")
+    renderer = FastDepthRenderer(small_box_map().field, FastRenderConfig(backend="c"))
+    cam = cbf_camera_config()
+    X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0],
+                              [-1.2, 0.9, 0.7, -0.8]])
+    args = (renderer._sdf_np, renderer._skip_np, renderer.params(cam), X,
+            renderer._rays(cam, "cpu").numpy(), 1)
+    kw = dict(image_shape=cam.shape, tile=4)
+    steps_v, steps_s = (np.zeros((3, cam.width * cam.height), np.int32) for _ in range(2))
+    d_v, a_v = ckernel.render_depth_c(*args, steps=steps_v, simd=True, **kw)
+    d_s, a_s = ckernel.render_depth_c(*args, steps=steps_s, simd=False, **kw)
+    assert np.isfinite(d_v).mean() > 0.9  # The box room fills these views.
+    np.testing.assert_array_equal(np.isfinite(d_v), np.isfinite(d_s))
+    # Same algorithm; only the vectorised exp / log round differently.
+    np.testing.assert_allclose(d_v, d_s, atol=2e-4, rtol=0)
+    np.testing.assert_allclose(a_v, a_s, atol=1e-4, rtol=0)
+    assert np.abs(steps_v - steps_s).max() <= 1
+
+
+@pytest.mark.parametrize("simd", [False, True])
+def test_min_depth_query_equals_the_minimum_of_the_full_image(simd):
+    """The branch-and-bound minimum must be exactly the full image's minimum, inf and 0 cases
+    included, while rendering fewer rays."""
+    _needs_kernel()
+    if simd and not ckernel.simd_available():
+        pytest.skip("no AVX2/FMA on this CPU")
+    field = small_box_map().field
+    renderer = FastDepthRenderer(field, FastRenderConfig(backend="c"))
+    # A 2 cm near range, so that the view 4 mm from the wall (1.6 cm expected depth) reads 0.
+    cam = dataclasses.replace(cbf_camera_config(), depth_min=0.02).validate()
+    rng = np.random.default_rng(3)
+    poses = np.c_[rng.uniform(-1.3, 1.3, (30, 2)), rng.uniform(0.4, 1.6, 30),
+                  rng.uniform(-np.pi, np.pi, 30)]
+    lo, hi = (np.asarray(b, float) for b in field.bounds())
+    near = planar_poses_to_X_WC([[hi[0] - 0.3, 0.0, 1.0, 0.0]])
+    wall = _image_min(renderer.render(near, cam)[0], cam)[0]  # The +x wall, straight ahead.
+    poses = np.r_[poses, [[hi[0] - 0.3 + wall - 0.05, 0.0, 1.0, 0.0],  # 5 cm from the wall.
+                          [hi[0] + 0.6, 0.0, 1.0, 0.0],  # Outside the map, looking out.
+                          [hi[0] - 0.3 + wall - 0.004, 0.0, 1.0, 0.0]]]  # < depth_min: 0.
+    X = planar_poses_to_X_WC(poses)
+    os_env = {"NERFCBF_SCALAR_KERNEL": "" if simd else "1"}
+    mp = pytest.MonkeyPatch()
+    for k, v in os_env.items():
+        mp.setenv(k, v) if v else mp.delenv(k, raising=False)
+    try:
+        full, _ = renderer.render(X, cam)
+        expected = _image_min(full, cam)
+        got = renderer.render_min_depth(X, cam)
+        _, rays = ckernel.render_min_depth_c(
+            renderer._sdf_np, renderer._skip_np, renderer.params(cam), X,
+            renderer._rays(cam, "cpu").numpy(), 1, cam.shape, 4, cam.depth_min, cam.depth_max,
+            0.5, simd=simd)
+    finally:
+        mp.undo()
+    np.testing.assert_array_equal(got, expected.astype(np.float32).astype(np.float64))
+    assert 0.02 < expected[-3] < 0.08, expected[-3]
+    assert expected[-2] == cam.depth_max and expected[-1] == 0.0
+    assert rays.mean() < 0.8 * cam.width * cam.height  # It did prune.
+
+
+def test_predictor_min_depth_matches_its_images():
+    from nerfcbf_drake.nerf.predictor import NerfPredictor
+    predictor = NerfPredictor(small_box_map(), cbf_camera_config())
+    X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3], [0.4, -0.6, 0.9, 2.5]])
+    np.testing.assert_array_equal(
+        predictor.predict_min_depth(X),
+        _image_min(torch.from_numpy(predictor.predict_depth(X)), predictor.camera_config))
+    assert predictor.predict_min_depth(np.zeros((0, 4, 4))).shape == (0,)

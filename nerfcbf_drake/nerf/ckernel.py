@@ -30,6 +30,7 @@ _SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
 #include <stddef.h>
+#include <stdlib.h>
 
 /* Trilinear SDF at voxel coordinates (x, y, z); outside the grid reads `outside`. */
 static inline float sdf_at(const float *g, int nx, int ny, int nz,
@@ -334,14 +335,29 @@ static inline float cone_start(const Ctx *c, float px, float py, float pz, float
   return t;
 }
 
-/* Renders n_poses x (height x width) rays; `rays` holds the camera-frame directions of the
-   pixels in row-major order (z = 1). Pixels are processed in tiles of tile x tile pixels
-   (tile <= 1: each ray on its own) whose bundle is first marched by cone_start; each
-   pixel's ray then starts at the tile's depth. Work units [u_begin, u_end) index
-   tile * n_poses + pose. out_steps (optional) receives the per-ray step count, the tile's
-   cone steps spread over its pixels. */
-/* Walks the rays of work units [u, u_end) in order; computes each tile's cone start. */
+/* Where the marchers get rays from and where finished rays go: full images (Cursor) or the
+   per-pose minimum depth (MinCursor). */
+typedef struct Source {
+  int (*next)(struct Source *, Ray *);
+  /* cut != 0: the ray was abandoned (see `cut`), W and WT are partial. */
+  void (*finish)(struct Source *, long r, float W, float WT, int steps, int cut);
+  /* A ray whose depth can no longer fall below *cut may be abandoned: once it is at t and
+     its weights so far average WT / W, its depth is a mean of those and of points beyond t.
+     +inf for full images. */
+  const float *cut;
+} Source;
+
+static const float NO_CUT = INFINITY;
+
+/* Whether a ray at t with weights W, WT so far ends beyond `cut` whatever lies ahead. */
+static inline int beyond_cut(float t, float W, float WT, float cut) {
+  return t >= cut && WT >= cut * W;
+}
+
+/* Walks the rays of work units [u, u_end) in order (unit = tile * n_poses + pose); computes
+   each tile's cone start; writes each finished ray into the output images. */
 typedef struct {
+  Source src;
   const Ctx *c;
   const double *poses;
   const float *rays, *tiles;
@@ -350,9 +366,30 @@ typedef struct {
   float px, py, pz, t_start;
   const double *X;
   long pose;
+  float *out_depth, *out_acc;
+  int *out_steps;
 } Cursor;
 
-static int next_ray(Cursor *k, Ray *q) {
+/* The world-frame direction of camera ray rc at pose X (row-major 4x4). */
+static inline void rotate(const double *X, const float *rc, float *dx, float *dy, float *dz) {
+  *dx = (float)(X[0] * rc[0] + X[1] * rc[1] + X[2] * rc[2]);
+  *dy = (float)(X[4] * rc[0] + X[5] * rc[1] + X[6] * rc[2]);
+  *dz = (float)(X[8] * rc[0] + X[9] * rc[1] + X[10] * rc[2]);
+}
+
+/* The conservative start depth of tile `tl` at pose X (t_near without tile bundles). */
+static inline float tile_start(const Ctx *c, const double *X, const float *tiles, long tl,
+                               float px, float py, float pz, int *cone_steps) {
+  if (!tiles) return c->t_near;
+  const float *b = tiles + 3 * tl;  /* axis (b0, b1, 1) and radius b2 */
+  const float axis[3] = {b[0], b[1], 1.f};
+  float dx, dy, dz;
+  rotate(X, axis, &dx, &dy, &dz);
+  return cone_start(c, px, py, pz, dx, dy, dz, b[2], c->t_near, cone_steps);
+}
+
+static int next_ray(Source *src, Ray *q) {
+  Cursor *k = (Cursor *)src;
   while (k->idx >= k->n_px) {
     if (k->u >= k->u_end) return 0;
     /* Tile-major: consecutive units render one tile at every pose, and nearby candidate
@@ -371,31 +408,123 @@ static int next_ray(Cursor *k, Ray *q) {
     const double *X = k->X;
     k->px = (float)X[3] - k->c->ox; k->py = (float)X[7] - k->c->oy;
     k->pz = (float)X[11] - k->c->oz;
-    k->t_start = k->c->t_near;
     k->cone_steps = 0;
-    if (k->tiles) {
-      const float *b = k->tiles + 3 * tl;  /* axis (b0, b1, 1) and radius b2 */
-      float dx = (float)(X[0] * b[0] + X[1] * b[1] + X[2]);
-      float dy = (float)(X[4] * b[0] + X[5] * b[1] + X[6]);
-      float dz = (float)(X[8] * b[0] + X[9] * b[1] + X[10]);
-      k->t_start = cone_start(k->c, k->px, k->py, k->pz, dx, dy, dz, b[2], k->c->t_near,
-                              &k->cone_steps);
-    }
+    k->t_start = tile_start(k->c, X, k->tiles, tl, k->px, k->py, k->pz, &k->cone_steps);
   }
   const int i = k->idx++;
   const long ray = (long)(k->v0 + i / k->cols) * k->width + k->u0 + i % k->cols;
-  const float *rc = k->rays + 3 * ray;
-  const double *X = k->X;
-  float dx = (float)(X[0] * rc[0] + X[1] * rc[1] + X[2] * rc[2]);
-  float dy = (float)(X[4] * rc[0] + X[5] * rc[1] + X[6] * rc[2]);
-  float dz = (float)(X[8] * rc[0] + X[9] * rc[1] + X[10] * rc[2]);
+  float dx, dy, dz;
+  rotate(k->X, k->rays + 3 * ray, &dx, &dy, &dz);
   ray_init(k->c, q, k->px, k->py, k->pz, dx, dy, dz, k->t_start);
   q->r = k->pose * k->n_rays + ray;
   q->extra_steps = (k->cone_steps + k->n_px - 1) / k->n_px;
   return 1;
 }
 
+static void image_finish(Source *src, long r, float W, float WT, int steps, int cut) {
+  Cursor *k = (Cursor *)src;
+  (void)cut;  /* Never set: full images have no cut. */
+  k->out_acc[r] = W;
+  if (k->out_steps) k->out_steps[r] = steps;
+  k->out_depth[r] = W > 0.f ? WT / W : INFINITY;
+}
+
+/* The minimum depth of one pose's image, by branch and bound over its tiles. Every pixel of a
+   tile starts at the tile's cone start t0, and its expected depth is a weighted mean of
+   points beyond t0, so t0 bounds the tile's depths from below. Tiles are visited in order of
+   t0, and the first whose bound reaches the best depth found so far ends the search: the
+   result equals the minimum of the full image, with only the tiles that could hold it
+   rendered. */
+typedef struct {
+  float t0;
+  int tile;
+} TileBound;
+
+typedef struct {
+  Source src;
+  const Ctx *c;
+  const double *X;
+  const float *rays;
+  TileBound *order;
+  int n_tiles, next_tile, width, height, tile, tw, idx, n_px, u0, v0, cols;
+  float px, py, pz, t_start, best, cut, depth_min, depth_max, hit_opacity;
+  long rays_rendered;
+} MinCursor;
+
+static int min_next(Source *src, Ray *q) {
+  MinCursor *m = (MinCursor *)src;
+  while (m->idx >= m->n_px) {
+    if (m->next_tile >= m->n_tiles) return 0;
+    const TileBound tb = m->order[m->next_tile];
+    /* A depth below depth_min reads 0: such a tile bounds nothing. The margin covers the
+       rounding of WT / W (a mean of points >= t0 may round a few ulps below t0). */
+    const float bound = tb.t0 >= m->depth_min ? tb.t0 * (1.f - 1e-5f) : 0.f;
+    if (bound >= m->best) { m->next_tile = m->n_tiles; return 0; }
+    ++m->next_tile;
+    m->u0 = (tb.tile % m->tw) * m->tile;
+    m->v0 = (tb.tile / m->tw) * m->tile;
+    const int u1 = m->u0 + m->tile < m->width ? m->u0 + m->tile : m->width;
+    const int v1 = m->v0 + m->tile < m->height ? m->v0 + m->tile : m->height;
+    m->cols = u1 - m->u0;
+    m->n_px = (v1 - m->v0) * m->cols;
+    m->idx = 0;
+    m->t_start = tb.t0;
+  }
+  const int i = m->idx++;
+  const long ray = (long)(m->v0 + i / m->cols) * m->width + m->u0 + i % m->cols;
+  float dx, dy, dz;
+  rotate(m->X, m->rays + 3 * ray, &dx, &dy, &dz);
+  ray_init(m->c, q, m->px, m->py, m->pz, dx, dy, dz, m->t_start);
+  q->r = ray;
+  q->extra_steps = 0;
+  return 1;
+}
+
+/* The value the CBF takes from a pixel (cbf.min_depth of render.finalize_depth's image). */
+static void min_finish(Source *src, long r, float W, float WT, int steps, int cut) {
+  MinCursor *m = (MinCursor *)src;
+  (void)r; (void)steps;
+  ++m->rays_rendered;
+  if (cut) return;  /* Its depth is beyond the best one: it cannot be the minimum. */
+  float v = m->depth_max;
+  if (W >= m->hit_opacity && W > 0.f) {
+    const float d = WT / W;
+    if (d <= m->depth_max) v = d < m->depth_min ? 0.f : d;
+  }
+  if (v < m->best) {
+    m->best = v;
+    /* Slightly beyond the best depth, so that a mean rounded a few ulps low cannot hide a
+       ray that would tie it. */
+    m->cut = v * (1.f + 1e-5f);
+  }
+}
+
+static int cmp_bound(const void *a, const void *b) {
+  const float x = ((const TileBound *)a)->t0, y = ((const TileBound *)b)->t0;
+  return (x > y) - (x < y);
+}
+
 #define PACKET 8
+
+/* PACKET rays are marched in round-robin: each step is a chain of dependent loads, and
+   interleaving independent rays lets the CPU overlap them. */
+static void march_scalar(const Ctx *ctx, Source *src) {
+  Ray pk[PACKET];
+  int live[PACKET], n_live = 0;
+  for (int a = 0; a < PACKET; ++a) n_live += live[a] = src->next(src, &pk[a]);
+  while (n_live > 0) {
+    for (int a = 0; a < PACKET; ++a) {
+      if (!live[a]) continue;
+      Ray *q = &pk[a];
+      int cut = 0;
+      if (ray_step(ctx, q) && !(cut = beyond_cut(q->t, q->W, q->WT, *src->cut))) continue;
+      src->finish(src, q->r, q->W, q->WT, q->steps + q->extra_steps, cut);
+      if (!(live[a] = src->next(src, q))) --n_live;
+    }
+  }
+}
+
+static void march_v8(const Ctx *ctx, Source *src);
 
 /* Renders n_poses x (height x width) rays; `rays` holds the camera-frame directions of the
    pixels in row-major order (z = 1). Pixels are processed in tiles of tile x tile pixels.
@@ -403,37 +532,285 @@ static int next_ray(Cursor *k, Ray *q) {
    from it), each tile's ray bundle is first marched by cone_start, and each pixel's ray
    starts at that depth; with tiles == NULL every ray starts at t_near. Work units
    [u_begin, u_end) index tile * n_poses + pose. out_steps (optional) receives the per-ray
-   step count, the tile's cone steps spread over its pixels.
-   PACKET rays are marched in round-robin: each step is a chain of dependent loads, and
-   interleaving independent rays lets the CPU overlap them. */
+   step count, the tile's cone steps spread over its pixels. simd: 1 uses the 8-lane
+   marcher where it was compiled in (simd_lanes() == 8). */
 void render_depth(const float *sdf, const uint8_t *skip, int nx, int ny, int nz,
                   const double *params, const double *poses, int n_poses,
                   const float *rays, int width, int height, int tile, const float *tiles,
                   float *out_depth, float *out_acc, int *out_steps, long u_begin,
-                  long u_end) {
+                  long u_end, int simd) {
   Ctx ctx;
   make_ctx(&ctx, sdf, skip, nx, ny, nz, params);
   if (tile < 1) tile = 1;
   const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;
   const long total = (long)n_poses * tw * th;
   if (u_end > total) u_end = total;
-  Cursor cur = {&ctx, poses, rays, tiles, u_begin, u_end, n_poses, (long)width * height,
-                width, tile, tw, 0, 0, 0, 0, 1, 0, 0.f, 0.f, 0.f, 0.f, poses, 0};
-  Ray pk[PACKET];
-  int live[PACKET], n_live = 0;
-  for (int a = 0; a < PACKET; ++a) n_live += live[a] = next_ray(&cur, &pk[a]);
-  while (n_live > 0) {
-    for (int a = 0; a < PACKET; ++a) {
-      if (!live[a]) continue;
-      Ray *q = &pk[a];
-      if (ray_step(&ctx, q)) continue;
-      out_acc[q->r] = q->W;
-      if (out_steps) out_steps[q->r] = q->steps + q->extra_steps;
-      out_depth[q->r] = q->W > 0.f ? q->WT / q->W : INFINITY;
-      if (!(live[a] = next_ray(&cur, q))) --n_live;
+  Cursor cur = {{next_ray, image_finish, &NO_CUT}, &ctx, poses, rays, tiles, u_begin, u_end, n_poses,
+                (long)width * height, width, tile, tw, 0, 0, 0, 0, 1, 0, 0.f, 0.f, 0.f, 0.f,
+                poses, 0, out_depth, out_acc, out_steps};
+  if (simd) march_v8(&ctx, &cur.src); else march_scalar(&ctx, &cur.src);
+}
+
+/* out_min[p] for poses [p_begin, p_end): the minimum over the pose's image of the value the
+   CBF reads from a pixel (depth_max where nothing is hit or beyond depth_max, 0 nearer than
+   depth_min), equal to that of the full render_depth image. out_rays[p]: rays rendered. */
+void render_min_depth(const float *sdf, const uint8_t *skip, int nx, int ny, int nz,
+                      const double *params, const double *poses, const float *rays,
+                      int width, int height, int tile, const float *tiles, float depth_min,
+                      float depth_max, float hit_opacity, float *out_min, long *out_rays,
+                      long p_begin, long p_end, int simd) {
+  Ctx ctx;
+  make_ctx(&ctx, sdf, skip, nx, ny, nz, params);
+  if (tile < 1) tile = 1;
+  const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;
+  TileBound order[tw * th];
+  for (long p = p_begin; p < p_end; ++p) {
+    const double *X = poses + 16 * p;
+    MinCursor m = {{min_next, min_finish, NULL}, &ctx, X, rays, order, tw * th, 0, width,
+                   height, tile, tw, 0, 0, 0, 0, 0, 0.f, 0.f, 0.f, 0.f, depth_max, INFINITY,
+                   depth_min, depth_max, hit_opacity, 0};
+    m.src.cut = &m.cut;
+    m.px = (float)X[3] - ctx.ox; m.py = (float)X[7] - ctx.oy; m.pz = (float)X[11] - ctx.oz;
+    int cone_steps = 0;
+    for (int tl = 0; tl < tw * th; ++tl) {
+      order[tl].tile = tl;
+      order[tl].t0 = tile_start(&ctx, X, tiles, tl, m.px, m.py, m.pz, &cone_steps);
+    }
+    qsort(order, tw * th, sizeof(TileBound), cmp_bound);
+    if (simd) march_v8(&ctx, &m.src); else march_scalar(&ctx, &m.src);
+    out_min[p] = m.best;
+    if (out_rays) out_rays[p] = m.rays_rendered;
+  }
+}
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+
+/* ---- 8-lane AVX2 ray marcher: the same algorithm as ray_step, 8 rays per instruction. ----
+   Each lane holds one ray; a finished lane is refilled with the next ray at once, so the
+   lanes stay busy. Grid values are fetched with scalar loads (gathers are slower than that
+   on the Zen cores this was tuned on) and everything else runs in vector registers:
+   trilinear weights, the logistic terms (a Cephes-style exp and an atanh series for
+   log(1 + e), both within ~2 float ulps of libm over the range used) and the segment
+   quadrature. Results match the scalar kernel to float rounding. */
+int simd_lanes(void) { return 8; }
+
+static inline __m256 v8_exp_neg(__m256 x) {  /* exp(x) for x <= 0 (clamped at -87) */
+  x = _mm256_max_ps(x, _mm256_set1_ps(-87.f));
+  __m256 fx = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)),
+                              _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(0.693359375f), x);
+  r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(-2.12194440e-4f), r);
+  __m256 y = _mm256_set1_ps(1.9875691500e-4f);
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.3981999507e-3f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(8.3334519073e-3f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(4.1665795894e-2f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.6666665459e-1f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(5.0000001201e-1f));
+  y = _mm256_fmadd_ps(y, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.f)));
+  __m256i n = _mm256_cvtps_epi32(fx);
+  __m256i p2 = _mm256_slli_epi32(_mm256_add_epi32(n, _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(y, _mm256_castsi256_ps(p2));
+}
+
+static inline __m256 v8_log1p_unit(__m256 e) {  /* log(1 + e) for e in [0, 1] */
+  /* log(1 + e) = 2 atanh(z), z = e / (2 + e) <= 1/3: the series to z^15 is good to 1e-9. */
+  __m256 z = _mm256_div_ps(e, _mm256_add_ps(e, _mm256_set1_ps(2.f)));
+  __m256 z2 = _mm256_mul_ps(z, z);
+  __m256 p = _mm256_set1_ps(1.f / 15.f);
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f / 13.f));
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f / 11.f));
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f / 9.f));
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f / 7.f));
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f / 5.f));
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f / 3.f));
+  p = _mm256_fmadd_ps(p, z2, _mm256_set1_ps(1.f));
+  return _mm256_mul_ps(_mm256_add_ps(z, z), p);
+}
+
+static inline __m256 v8_lerp(__m256 a, __m256 b, __m256 f) {
+  return _mm256_fmadd_ps(f, _mm256_sub_ps(b, a), a);
+}
+
+/* Trilinear SDF at voxel coordinates for the lanes in `need` (others read `outside`). */
+static inline __m256 v8_sdf(const Ctx *c, __m256 x, __m256 y, __m256 z, int need) {
+  const __m256 zero = _mm256_setzero_ps();
+  const __m256 hx = _mm256_set1_ps((float)(c->nx - 1)), hy = _mm256_set1_ps((float)(c->ny - 1));
+  const __m256 hz = _mm256_set1_ps((float)(c->nz - 1));
+  __m256 in = _mm256_and_ps(
+      _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(x, zero, _CMP_GE_OQ),
+                                  _mm256_cmp_ps(y, zero, _CMP_GE_OQ)),
+                    _mm256_and_ps(_mm256_cmp_ps(z, zero, _CMP_GE_OQ),
+                                  _mm256_cmp_ps(x, hx, _CMP_LE_OQ))),
+      _mm256_and_ps(_mm256_cmp_ps(y, hy, _CMP_LE_OQ), _mm256_cmp_ps(z, hz, _CMP_LE_OQ)));
+  x = _mm256_min_ps(_mm256_max_ps(x, zero), hx);
+  y = _mm256_min_ps(_mm256_max_ps(y, zero), hy);
+  z = _mm256_min_ps(_mm256_max_ps(z, zero), hz);
+  __m256i i = _mm256_min_epi32(_mm256_cvttps_epi32(x), _mm256_set1_epi32(c->nx - 2));
+  __m256i j = _mm256_min_epi32(_mm256_cvttps_epi32(y), _mm256_set1_epi32(c->ny - 2));
+  __m256i k = _mm256_min_epi32(_mm256_cvttps_epi32(z), _mm256_set1_epi32(c->nz - 2));
+  __m256 fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(i));
+  __m256 fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(j));
+  __m256 fz = _mm256_sub_ps(z, _mm256_cvtepi32_ps(k));
+  __m256i base = _mm256_add_epi32(
+      _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(k, _mm256_set1_epi32(c->ny)), j),
+                         _mm256_set1_epi32(c->nx)), i);
+  int idx[8] __attribute__((aligned(32)));
+  float v[8][8] __attribute__((aligned(32)));
+  _mm256_store_si256((__m256i *)idx, base);
+  const size_t sy = (size_t)c->nx, sz = (size_t)c->nx * c->ny;
+  for (int l = 0; l < 8; ++l) {
+    if (!(need >> l & 1)) {
+      for (int a = 0; a < 8; ++a) v[a][l] = 0.f;
+      continue;
+    }
+    const float *p = c->sdf + (size_t)idx[l];
+    v[0][l] = p[0]; v[1][l] = p[1]; v[2][l] = p[sy]; v[3][l] = p[sy + 1];
+    v[4][l] = p[sz]; v[5][l] = p[sz + 1]; v[6][l] = p[sz + sy]; v[7][l] = p[sz + sy + 1];
+  }
+  __m256 c00 = v8_lerp(_mm256_load_ps(v[0]), _mm256_load_ps(v[1]), fx);
+  __m256 c10 = v8_lerp(_mm256_load_ps(v[2]), _mm256_load_ps(v[3]), fx);
+  __m256 c01 = v8_lerp(_mm256_load_ps(v[4]), _mm256_load_ps(v[5]), fx);
+  __m256 c11 = v8_lerp(_mm256_load_ps(v[6]), _mm256_load_ps(v[7]), fx);
+  __m256 s = v8_lerp(v8_lerp(c00, c10, fy), v8_lerp(c01, c11, fy), fz);
+  return _mm256_blendv_ps(_mm256_set1_ps(c->trunc), s, in);
+}
+
+typedef struct {
+  float ox[8], oy[8], oz[8], dx[8], dy[8], dz[8], inv_dn[8], t[8], t1[8], T[8], W[8], WT[8],
+      tp[8], sp[8], cp[8], gp[8], hp[8];
+} Lanes __attribute__((aligned(32)));
+
+static int v8_fill(Source *src, const Ctx *c, Lanes *L, int l, long *r, int *steps, int *extra) {
+  Ray q;
+  if (!src->next(src, &q)) {
+    L->ox[l] = L->oy[l] = L->oz[l] = L->dx[l] = L->dy[l] = L->dz[l] = 0.f;
+    L->t[l] = 1.f; L->t1[l] = 0.f; L->T[l] = 0.f; L->hp[l] = 0.f; L->inv_dn[l] = 0.f;
+    return 0;
+  }
+  const float iv = c->inv_vox;
+  L->ox[l] = q.px * iv; L->oy[l] = q.py * iv; L->oz[l] = q.pz * iv;
+  L->dx[l] = q.dx * iv; L->dy[l] = q.dy * iv; L->dz[l] = q.dz * iv;
+  L->inv_dn[l] = q.inv_dn; L->t[l] = q.t; L->t1[l] = q.t1;
+  L->T[l] = 1.f; L->W[l] = 0.f; L->WT[l] = 0.f; L->hp[l] = 0.f;
+  L->tp[l] = L->sp[l] = L->cp[l] = L->gp[l] = 0.f;
+  r[l] = q.r; steps[l] = 0; extra[l] = q.extra_steps;
+  return 1;
+}
+
+static void march_v8(const Ctx *c, Source *src) {
+  Lanes L;
+  long r[8];
+  int steps[8], extra[8], live = 0;
+  for (int l = 0; l < 8; ++l) live |= v8_fill(src, c, &L, l, r, steps, extra) << l;
+  const __m256 beta = _mm256_set1_ps(c->beta), inv_beta = _mm256_set1_ps(c->inv_beta);
+  const __m256 band = _mm256_set1_ps(c->band), zero = _mm256_setzero_ps();
+  const __m256 one = _mm256_set1_ps(1.f), half = _mm256_set1_ps(0.5f);
+  const __m256 sign = _mm256_set1_ps(-0.f);
+  const __m256i cxm = _mm256_set1_epi32(c->cx - 1), cym = _mm256_set1_epi32(c->cy - 1);
+  const __m256i czm = _mm256_set1_epi32(c->cz - 1);
+  const __m256 cxf = _mm256_set1_ps((float)(c->cx - 1)), cyf = _mm256_set1_ps((float)(c->cy - 1));
+  const __m256 czf = _mm256_set1_ps((float)(c->cz - 1));
+  while (live) {
+    const __m256 t = _mm256_load_ps(L.t);
+    const __m256 x = _mm256_fmadd_ps(t, _mm256_load_ps(L.dx), _mm256_load_ps(L.ox));
+    const __m256 y = _mm256_fmadd_ps(t, _mm256_load_ps(L.dy), _mm256_load_ps(L.oy));
+    const __m256 z = _mm256_fmadd_ps(t, _mm256_load_ps(L.dz), _mm256_load_ps(L.oz));
+    /* Skip grid: the cell holding the point, clamped into the grid (as skip_at). */
+    __m256i ci = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(x, zero), cxf)), cxm);
+    __m256i cj = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(y, zero), cyf)), cym);
+    __m256i ck = _mm256_min_epi32(_mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(z, zero), czf)), czm);
+    __m256i cell = _mm256_add_epi32(
+        _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(ck, _mm256_set1_epi32(c->cy)), cj),
+                           _mm256_set1_epi32(c->cx)), ci);
+    int cidx[8] __attribute__((aligned(32)));
+    float kf[8] __attribute__((aligned(32)));
+    _mm256_store_si256((__m256i *)cidx, cell);
+    int jump = 0, need = 0;
+    for (int l = 0; l < 8; ++l) {
+      int kk = c->skip[(size_t)cidx[l]];
+      kf[l] = (float)kk;
+      if (kk >= 2) jump |= 1 << l;
+    }
+    const __m256 hp = _mm256_load_ps(L.hp);
+    need = (_mm256_movemask_ps(hp) | ~jump) & live & 0xff;
+    __m256 s = _mm256_set1_ps(c->trunc), cc = one, g = zero;
+    if (need) {
+      s = v8_sdf(c, x, y, z, need);
+      /* Logistic terms of s: c = sigmoid(s / beta), g = s c - beta softplus(s / beta). */
+      const __m256 u = _mm256_mul_ps(s, inv_beta);
+      const __m256 e = v8_exp_neg(_mm256_or_ps(_mm256_andnot_ps(sign, u), sign));
+      const __m256 inv = _mm256_div_ps(one, _mm256_add_ps(one, e));
+      const __m256 pos = _mm256_cmp_ps(u, zero, _CMP_GE_OQ);
+      cc = _mm256_blendv_ps(_mm256_mul_ps(e, inv), inv, pos);
+      g = _mm256_fmsub_ps(s, cc, _mm256_mul_ps(beta, _mm256_add_ps(_mm256_max_ps(u, zero),
+                                                                     v8_log1p_unit(e))));
+      /* Segment from the previous sample to here, where there is one and it is in band. */
+      const __m256 sp = _mm256_load_ps(L.sp), cp = _mm256_load_ps(L.cp);
+      const __m256 opac = _mm256_and_ps(hp, _mm256_or_ps(_mm256_cmp_ps(s, band, _CMP_LT_OQ),
+                                                         _mm256_cmp_ps(sp, band, _CMP_LT_OQ)));
+      if (_mm256_movemask_ps(opac)) {
+        const __m256 tp = _mm256_load_ps(L.tp), gp = _mm256_load_ps(L.gp);
+        __m256 T = _mm256_load_ps(L.T);
+        __m256 alpha = _mm256_div_ps(_mm256_sub_ps(cp, cc),
+                                     _mm256_max_ps(cp, _mm256_set1_ps(1e-10f)));
+        alpha = _mm256_and_ps(_mm256_min_ps(_mm256_max_ps(alpha, zero), one), opac);
+        const __m256 w = _mm256_mul_ps(T, alpha);
+        const __m256 ds = _mm256_sub_ps(sp, s);
+        const __m256 mass = _mm256_max_ps(_mm256_sub_ps(cp, cc), _mm256_set1_ps(1e-12f));
+        __m256 frac = _mm256_div_ps(_mm256_sub_ps(sp, _mm256_div_ps(_mm256_sub_ps(gp, g), mass)), ds);
+        frac = _mm256_min_ps(_mm256_max_ps(frac, zero), one);
+        const __m256 ok = _mm256_and_ps(_mm256_cmp_ps(w, _mm256_set1_ps(1e-7f), _CMP_GT_OQ),
+                                        _mm256_cmp_ps(ds, _mm256_mul_ps(_mm256_set1_ps(1e-4f), beta), _CMP_GT_OQ));
+        frac = _mm256_blendv_ps(half, frac, ok);
+        _mm256_store_ps(L.W, _mm256_add_ps(_mm256_load_ps(L.W), w));
+        _mm256_store_ps(L.WT, _mm256_fmadd_ps(w, _mm256_fmadd_ps(frac, _mm256_sub_ps(t, tp), tp),
+                                              _mm256_load_ps(L.WT)));
+        _mm256_store_ps(L.T, _mm256_mul_ps(T, _mm256_sub_ps(one, alpha)));
+      }
+    }
+    /* Finished lanes: write out and refill. */
+    const __m256 T = _mm256_load_ps(L.T);
+    int done = _mm256_movemask_ps(_mm256_or_ps(_mm256_cmp_ps(t, _mm256_load_ps(L.t1), _CMP_GE_OQ),
+                                               _mm256_cmp_ps(T, _mm256_set1_ps(c->t_min), _CMP_LE_OQ)));
+    done &= live;
+    int cut = 0;
+    if (*src->cut < INFINITY) {  /* beyond_cut, for the lanes not done anyway */
+      const __m256 k = _mm256_set1_ps(*src->cut);
+      cut = _mm256_movemask_ps(_mm256_and_ps(
+          _mm256_cmp_ps(t, k, _CMP_GE_OQ),
+          _mm256_cmp_ps(_mm256_load_ps(L.WT), _mm256_mul_ps(k, _mm256_load_ps(L.W)), _CMP_GE_OQ)));
+      cut &= live & ~done;
+      done |= cut;
+    }
+    /* The next step from here: a jump over empty cells, or a sphere-tracing / band step. */
+    const __m256 inv_dn = _mm256_load_ps(L.inv_dn);
+    const __m256 jm = _mm256_castsi256_ps(_mm256_cmpgt_epi32(
+        _mm256_and_si256(_mm256_set1_epi32(jump), _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128)),
+        _mm256_setzero_si256()));
+    const __m256 t_jump = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(kf), one),
+                                                        _mm256_set1_ps(c->vox)), inv_dn, t);
+    __m256 dl = _mm256_mul_ps(_mm256_set1_ps(c->gain), _mm256_sub_ps(s, _mm256_set1_ps(c->margin)));
+    dl = _mm256_min_ps(_mm256_max_ps(dl, _mm256_set1_ps(c->band_step)), _mm256_set1_ps(c->max_step));
+    const __m256 t_march = _mm256_min_ps(_mm256_fmadd_ps(dl, inv_dn, t), _mm256_load_ps(L.t1));
+    _mm256_store_ps(L.t, _mm256_blendv_ps(t_march, t_jump, jm));
+    _mm256_store_ps(L.hp, _mm256_andnot_ps(jm, _mm256_castsi256_ps(_mm256_set1_epi32(-1))));
+    _mm256_store_ps(L.tp, t);
+    _mm256_store_ps(L.sp, s);
+    _mm256_store_ps(L.cp, cc);
+    _mm256_store_ps(L.gp, g);
+    for (int l = 0; l < 8; ++l) {
+      if (!(live >> l & 1)) continue;
+      if (!(done >> l & 1)) { ++steps[l]; continue; }
+      src->finish(src, r[l], L.W[l], L.WT[l], steps[l] + extra[l], cut >> l & 1);
+      if (!v8_fill(src, c, &L, l, r, steps, extra)) live &= ~(1 << l);
     }
   }
 }
+#else
+int simd_lanes(void) { return 1; }
+static void march_v8(const Ctx *c, Source *src) { march_scalar(c, src); }
+#endif
 """
 
 _lock = threading.Lock()
@@ -503,12 +880,15 @@ def load_kernel():
             if not path.is_file():
                 _compile(path)
             lib = ctypes.CDLL(str(path))
+            lib.simd_lanes.restype = ctypes.c_int
+            lib.simd_lanes.argtypes = []
+            vp, ci, cl, cf = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
             lib.render_depth.restype = None
-            lib.render_depth.argtypes = [
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int,
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_int,
-                ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
+            lib.render_depth.argtypes = [vp, vp, ci, ci, ci, vp, vp, ci, vp, ci, ci, ci, vp, vp,
+                                         vp, vp, cl, cl, ci]
+            lib.render_min_depth.restype = None
+            lib.render_min_depth.argtypes = [vp, vp, ci, ci, ci, vp, vp, vp, ci, ci, ci, vp, cf,
+                                             cf, cf, vp, vp, cl, cl, ci]
             lib.chessboard_distance.restype = None
             lib.chessboard_distance.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int,
                                                 ctypes.c_int, ctypes.c_int, ctypes.c_void_p]
@@ -563,8 +943,33 @@ def tile_bundles(rays, image_shape, tile):
     return out
 
 
+def simd_available():
+    """Whether the 8-lane AVX2 marcher was compiled in (x86-64 with AVX2 and FMA)."""
+    lib = load_kernel()
+    return lib is not None and lib.simd_lanes() == 8
+
+
+def _use_simd(lib, simd):
+    if simd is None:
+        simd = not os.environ.get("NERFCBF_SCALAR_KERNEL")
+    return int(bool(simd) and lib.simd_lanes() == 8)
+
+
+def _check_bundles(rays, image_shape, tile, bundles):
+    h, w = image_shape
+    if tile > 1 and bundles is None:
+        bundles = tile_bundles(rays, (h, w), tile)
+    if tile == 1:
+        return None
+    bundles = np.ascontiguousarray(bundles, np.float32)
+    n_tiles = (-(-w // tile)) * (-(-h // tile))
+    if bundles.shape != (n_tiles, 3):
+        raise ValueError(f"bundles {bundles.shape} do not match {n_tiles} tiles of {tile} px")
+    return bundles
+
+
 def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None, image_shape=None,
-                   tile=1, bundles=None):
+                   tile=1, bundles=None, simd=None):
     """Runs the C kernel.
 
     Args:
@@ -579,6 +984,8 @@ def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None, imag
         tile: pixel tile size; each tile's ray bundle is cone-marched through the skip grid
             once and its pixels start from that conservative depth (1: no tiles).
         bundles: tile_bundles(rays, image_shape, tile), if already computed.
+        simd: use the 8-lane AVX2 marcher (default: where compiled in, unless
+            NERFCBF_SCALAR_KERNEL=1); False runs the scalar one (same depths to rounding).
 
     Returns:
         depth (N, P) float32 (inf where nothing was hit), accumulated opacity (N, P) float32.
@@ -597,22 +1004,20 @@ def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None, imag
     h, w = image_shape if image_shape is not None else (1, p)
     assert h * w == p
     tile = max(1, int(tile))
-    if tile > 1 and bundles is None:
-        bundles = tile_bundles(rays, (h, w), tile)
-    bundles = None if tile == 1 else np.ascontiguousarray(bundles, np.float32)
+    bundles = _check_bundles(rays, (h, w), tile, bundles)
     n_tiles = (-(-w // tile)) * (-(-h // tile))
-    if bundles is not None and bundles.shape != (n_tiles, 3):
-        raise ValueError(f"bundles {bundles.shape} do not match {n_tiles} tiles of {tile} px")
     depth = np.empty((n, p), np.float32)
     acc = np.empty((n, p), np.float32)
     units = n * n_tiles
+
+    use_simd = _use_simd(lib, simd)
 
     def run(begin, end):
         lib.render_depth(sdf.ctypes.data, skip.ctypes.data, nx, ny, nz, params.ctypes.data,
                          poses.ctypes.data, n, rays.ctypes.data, w, h, tile,
                          None if bundles is None else bundles.ctypes.data, depth.ctypes.data,
                          acc.ctypes.data, None if steps is None else steps.ctypes.data,
-                         begin, end)
+                         begin, end, use_simd)
 
     threads = max(1, int(num_threads))
     if threads == 1 or n * p < 4096:
@@ -622,6 +1027,57 @@ def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None, imag
         bounds = np.linspace(0, units, 4 * threads + 1).astype(np.int64)
         list(_pool(threads).map(run, bounds[:-1].tolist(), bounds[1:].tolist()))
     return depth, acc
+
+
+def render_min_depth_c(sdf, skip, params, poses, rays, num_threads, image_shape, tile,
+                       depth_min, depth_max, hit_opacity, bundles=None, simd=None):
+    """Per pose, the minimum depth of its image, without rendering the whole image.
+
+    The value equals `cbf.min_depth` of the image `render_depth_c` + `render.finalize_depth`
+    would give (depth_max where nothing is hit or beyond depth_max, 0 nearer than
+    depth_min): tiles are rendered in order of their conservative start depth, which bounds
+    every depth in the tile from below, and the search stops at the first tile whose bound
+    reaches the best depth so far (see render_min_depth in the C source).
+
+    Args: as render_depth_c; tile > 1 is what makes the bounds useful.
+
+    Returns:
+        (N,) float32 minimum depths, (N,) int64 rays rendered per pose.
+    """
+    lib = load_kernel()
+    if lib is None:
+        raise RuntimeError(f"C render kernel unavailable: {_load_error}")
+    sdf = np.ascontiguousarray(sdf, np.float32)
+    skip = np.ascontiguousarray(skip, np.uint8)
+    params = np.ascontiguousarray(params, np.float64)
+    poses = np.ascontiguousarray(poses, np.float64)
+    rays = np.ascontiguousarray(rays, np.float32)
+    nz, ny, nx = sdf.shape
+    assert skip.shape == (nz - 1, ny - 1, nx - 1) and params.shape == (14,)
+    h, w = image_shape
+    assert h * w == rays.shape[0]
+    tile = max(1, int(tile))
+    bundles = _check_bundles(rays, (h, w), tile, bundles)
+    n = poses.shape[0]
+    mins = np.empty(n, np.float32)
+    counts = np.zeros(n, np.int64)
+    use_simd = _use_simd(lib, simd)
+
+    def run(begin, end):
+        lib.render_min_depth(sdf.ctypes.data, skip.ctypes.data, nx, ny, nz, params.ctypes.data,
+                             poses.ctypes.data, rays.ctypes.data, w, h, tile,
+                             None if bundles is None else bundles.ctypes.data, depth_min,
+                             depth_max, hit_opacity, mins.ctypes.data, counts.ctypes.data,
+                             begin, end, use_simd)
+
+    threads = max(1, min(int(num_threads), n))
+    if threads == 1:
+        run(0, n)
+    else:
+        # Whole poses per chunk; a few chunks per thread balance cheap and costly views.
+        bounds = np.unique(np.linspace(0, n, min(n, 3 * threads) + 1).astype(np.int64))
+        list(_pool(threads).map(run, bounds[:-1].tolist(), bounds[1:].tolist()))
+    return mins, counts
 
 
 def chessboard_distance_c(active, cap):

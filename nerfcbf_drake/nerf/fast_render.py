@@ -222,6 +222,32 @@ class FastDepthRenderer:
         depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
         return depth.reshape(shape), acc.reshape(shape)
 
+    def render_min_depth(self, X_WC, camera_config, num_threads=None):
+        """(N, 4, 4) poses -> (N,) float64 minimum depth of each image, as `cbf.min_depth`
+        reads the image `render` would give (depth_max where nothing is hit, 0 nearer than
+        depth_min), and exactly equal to it.
+
+        This is all the visual CBF needs from a candidate's image. The C kernel finds it by
+        branch and bound over pixel tiles: tiles are rendered in order of their conservative
+        start depth (a lower bound on every depth in the tile), the search stops at the first
+        tile whose bound reaches the best depth found, and a ray is abandoned once it can only
+        end beyond that depth. The torch backend renders the images and takes their minimum.
+        """
+        X = np.asarray(X_WC, np.float64) if not torch.is_tensor(X_WC) else X_WC
+        if X.ndim == 2:
+            X = X[None]
+        if self.backend == "c":
+            X_np = X.detach().cpu().numpy() if torch.is_tensor(X) else X
+            mins, _ = ckernel.render_min_depth_c(
+                self._sdf_np, self._skip_np, self.params(camera_config), X_np,
+                self._rays(camera_config, "cpu").numpy(), num_threads or torch.get_num_threads(),
+                camera_config.shape, self.config.tile, camera_config.depth_min,
+                camera_config.depth_max, HIT_OPACITY, bundles=self._bundles(camera_config))
+            return mins.astype(np.float64)
+        depth, _ = self.render(X, camera_config, num_threads)
+        flat = depth.reshape(depth.shape[0], -1).detach().cpu().numpy().astype(np.float64)
+        return np.minimum(flat, camera_config.depth_max).min(axis=1)
+
     # -- the same algorithm, vectorised over rays in PyTorch -----------------------------
     def _sdf_at(self, pts):
         return self.field.query_sdf_from(self._sdf, pts)

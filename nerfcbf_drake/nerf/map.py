@@ -84,6 +84,11 @@ class NerfMap:
         depth, _ = renderer.render(X_WC, camera_config, num_threads)
         return depth.detach().cpu().numpy().astype(np.float32)
 
+    def render_min_depth(self, X_WC, camera_config, num_threads=None):
+        """(N, 4, 4) poses -> (N,) minimum depth of each image (FastDepthRenderer), equal to
+        the minimum of `render_depth`'s images but without rendering them whole."""
+        return self.renderer.render_min_depth(X_WC, camera_config, num_threads)
+
     @torch.no_grad()
     def density(self, points):
         """Density sigma (1/m) at (..., 3) world points (numpy or tensor) -> numpy."""

@@ -31,16 +31,30 @@ class NerfPredictor(ObservationPredictor):
         from nerfcbf_drake.nerf.checkpoint import load_map
         return cls(load_map(path, scene=scene, device=device), camera_config)
 
-    def predict_depth(self, X_WC):
-        """(N, 4, 4) camera poses -> (N, h, w) float32 depth images."""
+    @staticmethod
+    def _poses(X_WC):
         X = np.asarray(X_WC, dtype=np.float64)
         if X.shape == (4, 4):
             X = X[None]
         if X.ndim != 3 or X.shape[1:] != (4, 4):
             raise ValueError(f"camera poses must have shape (N, 4, 4), got {X.shape}")
+        return X
+
+    def predict_depth(self, X_WC):
+        """(N, 4, 4) camera poses -> (N, h, w) float32 depth images."""
+        X = self._poses(X_WC)
         if X.shape[0] == 0:
             return np.zeros((0,) + self.camera_config.shape, np.float32)
         return self.map.render_depth(X, self.camera_config, self.num_threads)
+
+    def predict_min_depth(self, X_WC, max_invalid_fraction=0.5):
+        """(N,) minimum depth of each predicted image, without rendering the images whole
+        (`FastDepthRenderer.render_min_depth`; equal to the minimum of `predict_depth`).
+        Rendered images have no NaN pixels, so `max_invalid_fraction` never applies."""
+        X = self._poses(X_WC)
+        if X.shape[0] == 0:
+            return np.zeros(0)
+        return self.map.render_min_depth(X, self.camera_config, self.num_threads)
 
     def update(self, color, depth, X_WC):
         """Feeds a frame with its (estimated) pose to the SLAM core as a keyframe, if any."""
