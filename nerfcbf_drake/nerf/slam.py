@@ -47,6 +47,12 @@ class TrackingConfig:
     # stays at the motion model's value: a level camera sees the floor only at grazing
     # angles, and estimating z from it adds noise without information.
     dofs: str = "x,y,yaw"
+    # Directions of the pose the view barely constrains (sliding along a flat wall filling
+    # the image) keep the motion model's value: an eigenvalue of the normal matrix per point
+    # below this (1/m^2 of squared SDF gradient) counts as unconstrained. The map's small
+    # systematic errors otherwise push the estimate along such a direction a few mm per frame,
+    # and it drifts (measured: 9 cm in 7 s parked at a wall with the weak prior alone).
+    degenerate_eigen: float = 0.02
     converged_step: float = 1e-5  # stop when the update's norm (m, rad) drops below this.
     min_points: int = 30  # fewer usable points than this: keep the guess.
 
@@ -164,14 +170,19 @@ class NerfSlamCore:
             w = torch.where(s.abs() <= c.huber, torch.ones_like(s), c.huber / s.abs())
             H = (J * w[:, None]).T @ J
             g = (J * w[:, None]).T @ s
-            # A weak prior toward the motion-model guess keeps DoFs that the view leaves
-            # unconstrained (sliding along a flat wall) where the motion model put them.
-            offset = _twist(X, X_guess)[dofs]
+            # Unconstrained directions of the view (eigenvalues per point below the
+            # threshold) stay at the motion-model guess; a weak prior toward the guess
+            # regularises the rest.
+            eigenvalues, V = torch.linalg.eigh(H / len(s))
+            weak = V[:, eigenvalues < c.degenerate_eigen]
+            offset = torch.as_tensor(_twist(X, X_guess)[dofs], dtype=H.dtype, device=H.device)
             prior = c.prior * len(s)
             eye = torch.eye(len(dofs), dtype=H.dtype, device=H.device)
             H = H + c.damping * torch.diag(torch.diagonal(H)) + prior * eye
-            g = g + prior * torch.as_tensor(offset, dtype=H.dtype, device=H.device)
-            delta = -torch.linalg.solve(H, g).cpu().numpy()
+            g = g + prior * offset
+            step = -torch.linalg.solve(H, g)
+            to_guess = weak @ (weak.T @ offset)
+            delta = (step - weak @ (weak.T @ step) - to_guess).cpu().numpy()
             xi = np.zeros(6)
             xi[dofs] = delta
             X = se3_exp_left(xi) @ X
