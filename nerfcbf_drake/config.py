@@ -21,7 +21,7 @@ from nerfcbf_drake.dynamics import MODELS, PlantLimits
 from nerfcbf_drake.policies import ScriptSegment
 
 POLICIES = ("teleop", "forward", "scripted", "stop")
-PREDICTORS = ("ground-truth", "nerf")
+PREDICTORS = ("nerf", "ground-truth")
 MAPPING_MODES = ("thread", "inline", "off")
 # The system between the nominal policy and the plant. All share VisualCbfFilter's ports.
 CONTROLLERS = ("visual-cbf", "density-cbf", "nerf-navigation")  # baselines: baselines.py.
@@ -33,10 +33,10 @@ class TeleopConfig:
 
     dynamics: str = "single"  # single | double | dubins.
     policy: str = "teleop"  # teleop | forward | scripted | stop.
-    # Foresight: ground truth (renders the true room at the true state) or the NeRF map with
-    # live tracking. The NeRF becomes the default once it meets its real-time target
-    # (docs/nerf_map.md).
-    predictor: str = "ground-truth"
+    # Foresight: the NeRF map with live tracking (the robot's own map and pose), or ground
+    # truth (renders the true room at the true state: the reference a map is measured
+    # against).
+    predictor: str = "nerf"
     map: str = ""  # NeRF checkpoint; empty: the scene's shipped map, else build and cache one.
     mapping: str = "thread"  # online mapping of the NeRF: thread | inline | off.
     controller: str = "visual-cbf"  # the safety system (see CONTROLLERS).

@@ -164,8 +164,10 @@ def scene(box_room):
 
     if DEFAULT_SCENE_PATH.is_file():
         return {}, [], DEFAULT_SCENE_PATH.stem
-    return ({"scene": str(box_room), "start": BOX_START},
-            ["--scene", str(box_room), "--start", *[str(v) for v in BOX_START]], box_room.stem)
+    # The test box has no shipped map: ground-truth foresight, rather than a map build.
+    return ({"scene": str(box_room), "start": BOX_START, "predictor": "ground-truth"},
+            ["--scene", str(box_room), "--start", *[str(v) for v in BOX_START],
+             "--predictor", "ground-truth"], box_room.stem)
 
 
 def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):

@@ -13,9 +13,11 @@ REQUIRED_METRICS = ("collided", "min_true_clearance_m", "min_true_depth_m", "max
                     "step_ms_median", "step_ms_p95")
 
 
-def worst_case(dynamics, *extra):
+def worst_case(dynamics, *extra, predictor="ground-truth"):
+    """The paper's worst case: full speed at the wall ahead. Ground-truth foresight by
+    default, so these tests judge the filter itself, apart from any map's errors."""
     args = ["--headless", "--dynamics", dynamics, "--policy", "forward", "--duration", "10",
-            *extra]
+            "--predictor", predictor, *extra]
     metrics, systems = run(config_from_args(parse_args(args)))
     return metrics, systems.logger.table()
 
@@ -37,6 +39,23 @@ def test_paper_worst_case_is_safe_and_not_timid(dynamics):
     far = table["true_min_depth"] - 1.0 * speed > 0.5
     assert np.all(table["intervention"][far] == 0.0)
     assert np.any(table["intervention"] > 0.0)  # And it did have to intervene.
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dynamics", ["single", "double"])
+def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
+    """Issue 3's closed-loop target: the robot's own map and tracked pose in the loop, judged
+    by ground truth: no collision and min true depth >= d_c - 0.03 m."""
+    d_c = 0.1
+    metrics, table = worst_case(dynamics, predictor="nerf")
+    assert metrics["steps"] == 100 and metrics["predictor"] == "nerf"
+    assert not metrics["collided"]
+    assert metrics["min_true_depth_m"] >= d_c - 0.03
+    assert metrics["final_true_depth_m"] <= d_c + 0.15
+    # The filter ran on the tracked pose, which stayed near the truth (parked at a flat wall
+    # included, where sliding along it is unobservable).
+    est_err = np.hypot(table["est_x"] - table["x"], table["est_y"] - table["y"])
+    assert est_err.max() < 0.05, est_err.max()
 
 
 @pytest.mark.slow

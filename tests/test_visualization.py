@@ -271,7 +271,8 @@ def test_add_meshcat_views_in_the_teleop_diagram(meshcat, box_room):
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.diagram import build_teleop_diagram, create_context
 
-    config = TeleopConfig(policy="forward", scene=str(box_room), start=[-1.5, 0.0, 1.0, 0.0])
+    config = TeleopConfig(policy="forward", scene=str(box_room), start=[-1.5, 0.0, 1.0, 0.0],
+                          predictor="ground-truth")
     diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
     views = systems.visualizer
     assert isinstance(views, viz.MeshcatViews)
