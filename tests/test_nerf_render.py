@@ -256,3 +256,18 @@ def test_predictor_min_depth_matches_its_images():
         predictor.predict_min_depth(X),
         _image_min(torch.from_numpy(predictor.predict_depth(X)), predictor.camera_config))
     assert predictor.predict_min_depth(np.zeros((0, 4, 4))).shape == (0,)
+
+
+def test_min_depth_on_the_torch_backend():
+    """The torch (CUDA) path takes the minimum of whole images; it must agree with the C
+    kernel's branch and bound to the backends' usual tolerance."""
+    field = small_box_map().field
+    cam = SMALL_CAMERA  # The torch marcher is slow on CPU; a small image keeps this quick.
+    X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3], [0.4, -0.6, 0.9, 2.5],
+                              [3.0, 0.0, 1.0, 0.0]])  # The last one looks out of the map.
+    torch_min = FastDepthRenderer(field, FastRenderConfig(backend="torch")).render_min_depth(
+        X, cam)
+    assert torch_min.shape == (3,) and torch_min[2] == cam.depth_max
+    if ckernel.load_kernel() is not None:
+        c_min = FastDepthRenderer(field, FastRenderConfig(backend="c")).render_min_depth(X, cam)
+        np.testing.assert_allclose(torch_min, c_min, atol=2e-3)
