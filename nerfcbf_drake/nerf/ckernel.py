@@ -563,7 +563,12 @@ void render_min_depth(const float *sdf, const uint8_t *skip, int nx, int ny, int
   make_ctx(&ctx, sdf, skip, nx, ny, nz, params);
   if (tile < 1) tile = 1;
   const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;
-  TileBound order[tw * th];
+  /* On the heap: one tile per pixel of a large image would not fit a thread's stack. */
+  TileBound *order = (TileBound *)malloc(sizeof(TileBound) * (size_t)tw * th);
+  if (!order) {
+    for (long p = p_begin; p < p_end; ++p) out_min[p] = NAN;  /* Reported by the caller. */
+    return;
+  }
   for (long p = p_begin; p < p_end; ++p) {
     const double *X = poses + 16 * p;
     MinCursor m = {{min_next, min_finish, NULL}, &ctx, X, rays, order, tw * th, 0, width,
@@ -581,6 +586,7 @@ void render_min_depth(const float *sdf, const uint8_t *skip, int nx, int ny, int
     out_min[p] = m.best;
     if (out_rays) out_rays[p] = m.rays_rendered;
   }
+  free(order);
 }
 
 #if defined(__AVX2__) && defined(__FMA__)
@@ -1077,6 +1083,8 @@ def render_min_depth_c(sdf, skip, params, poses, rays, num_threads, image_shape,
         # Whole poses per chunk; a few chunks per thread balance cheap and costly views.
         bounds = np.unique(np.linspace(0, n, min(n, 3 * threads) + 1).astype(np.int64))
         list(_pool(threads).map(run, bounds[:-1].tolist(), bounds[1:].tolist()))
+    if n and np.isnan(mins).any():
+        raise MemoryError("render_min_depth could not allocate its tile list")
     return mins, counts
 
 
