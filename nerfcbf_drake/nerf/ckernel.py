@@ -961,6 +961,20 @@ def _use_simd(lib, simd):
     return int(bool(simd) and lib.simd_lanes() == 8)
 
 
+def _render_inputs(sdf, skip, params, poses, rays):
+    """The loaded kernel and the render arguments as contiguous arrays of the C types."""
+    lib = load_kernel()
+    if lib is None:
+        raise RuntimeError(f"C render kernel unavailable: {_load_error}")
+    sdf = np.ascontiguousarray(sdf, np.float32)
+    skip = np.ascontiguousarray(skip, np.uint8)
+    params = np.ascontiguousarray(params, np.float64)
+    nz, ny, nx = sdf.shape
+    assert skip.shape == (nz - 1, ny - 1, nx - 1) and params.shape == (14,)
+    return lib, (sdf, skip, params, np.ascontiguousarray(poses, np.float64),
+                 np.ascontiguousarray(rays, np.float32))
+
+
 def _check_bundles(rays, image_shape, tile, bundles):
     h, w = image_shape
     if tile > 1 and bundles is None:
@@ -996,16 +1010,8 @@ def render_depth_c(sdf, skip, params, poses, rays, num_threads, steps=None, imag
     Returns:
         depth (N, P) float32 (inf where nothing was hit), accumulated opacity (N, P) float32.
     """
-    lib = load_kernel()
-    if lib is None:
-        raise RuntimeError(f"C render kernel unavailable: {_load_error}")
-    sdf = np.ascontiguousarray(sdf, np.float32)
-    skip = np.ascontiguousarray(skip, np.uint8)
-    params = np.ascontiguousarray(params, np.float64)
-    poses = np.ascontiguousarray(poses, np.float64)
-    rays = np.ascontiguousarray(rays, np.float32)
+    lib, (sdf, skip, params, poses, rays) = _render_inputs(sdf, skip, params, poses, rays)
     nz, ny, nx = sdf.shape
-    assert skip.shape == (nz - 1, ny - 1, nx - 1) and params.shape == (14,)
     n, p = poses.shape[0], rays.shape[0]
     h, w = image_shape if image_shape is not None else (1, p)
     assert h * w == p
@@ -1050,16 +1056,8 @@ def render_min_depth_c(sdf, skip, params, poses, rays, num_threads, image_shape,
     Returns:
         (N,) float32 minimum depths, (N,) int64 rays rendered per pose.
     """
-    lib = load_kernel()
-    if lib is None:
-        raise RuntimeError(f"C render kernel unavailable: {_load_error}")
-    sdf = np.ascontiguousarray(sdf, np.float32)
-    skip = np.ascontiguousarray(skip, np.uint8)
-    params = np.ascontiguousarray(params, np.float64)
-    poses = np.ascontiguousarray(poses, np.float64)
-    rays = np.ascontiguousarray(rays, np.float32)
+    lib, (sdf, skip, params, poses, rays) = _render_inputs(sdf, skip, params, poses, rays)
     nz, ny, nx = sdf.shape
-    assert skip.shape == (nz - 1, ny - 1, nx - 1) and params.shape == (14,)
     h, w = image_shape
     assert h * w == rays.shape[0]
     tile = max(1, int(tile))
