@@ -32,6 +32,10 @@ def main(argv=None):
                         help="torch / kernel threads (default: torch's choice, all cores)")
     parser.add_argument("--train-threads", type=int, default=0,
                         help="torch threads during refinement (default: same as --threads)")
+    parser.add_argument("--voxel", type=float, default=None,
+                        help="SDF grid spacing in meters (default: the build's, 4 cm)")
+    parser.add_argument("--beta", type=float, default=None,
+                        help="logistic scale of the opacity in meters (default: the build's)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -43,6 +47,10 @@ def main(argv=None):
     else:
         out = Path(scene.path).with_name(f"{scene.name}_map.pt")
     config = BuildConfig(minutes=args.minutes, train_threads=args.train_threads)
+    if args.voxel is not None:
+        config.field.voxel_size = args.voxel
+    if args.beta is not None:
+        config.field.beta = args.beta
     nerf_map = build_map(scene, config, seed=args.seed)
     save_map(nerf_map, out)
     summary = {k: v for k, v in nerf_map.metadata.items() if k != "heldout_history"}

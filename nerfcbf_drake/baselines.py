@@ -50,18 +50,19 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 
 def _map_density_defaults():
-    """(beta, truncation) of the learned map's default `FieldConfig`, so that ground truth and
-    the map share one density scale; the values this module was written against otherwise."""
+    """(beta, truncation) of a built map's field (`nerf.build.build_field_config`, what
+    `build_room1_map` and the shipped map use), so that ground truth and the map share one
+    density scale; the values this module was written against otherwise."""
     try:
-        from nerfcbf_drake.nerf.field import FieldConfig
+        from nerfcbf_drake.nerf.build import build_field_config
 
-        config = FieldConfig()
+        config = build_field_config()
         return float(config.beta), float(config.truncation)
     except (ImportError, AttributeError):
         return 0.012, 0.16
 
 
-# Density model shared by the ground truth and the learned map (nerf.field's defaults).
+# Density model shared by the ground truth and the learned map (a built map's field).
 DENSITY_BETA, DENSITY_TRUNCATION = _map_density_defaults()  # meters, meters.
 GT_VOXEL = 0.02  # meters; spacing of the ground-truth SDF grid.
 GT_SLAB_HALF_HEIGHT = 0.04  # meters; the ground-truth grid covers z0 +- this (planar robots).

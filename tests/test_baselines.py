@@ -72,8 +72,10 @@ def test_density_values_inverse_and_agreement_with_the_map():
     np.testing.assert_allclose(b.sdf_to_density(s).numpy(),
                                field.sdf_to_density(s, beta).numpy(),
                                rtol=1e-5)
-    assert (field.FieldConfig().beta, field.FieldConfig().truncation) == (
-        beta, b.DENSITY_TRUNCATION)
+    from nerfcbf_drake.nerf.build import build_field_config
+
+    built = build_field_config()  # The shipped map's field, and any map build_room1_map makes.
+    assert (built.beta, built.truncation) == (beta, b.DENSITY_TRUNCATION)
 
 
 def test_grid_density_matches_analytic_wall_and_has_gradients():

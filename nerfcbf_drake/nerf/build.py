@@ -24,13 +24,35 @@ from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_fra
 from nerfcbf_drake.rendering import SceneRenderer
 
 
+def build_field_config():
+    """The field of a built map: FieldConfig's grid with a sharp beta = 3 mm.
+
+    With beta = 1 cm, a pixel ray passing within ~1-2 cm of a silhouette collects a partial
+    opacity, and its expected depth blends foreground and background (most of the held-out
+    error of the old map); at 3 mm that zone is a third as wide.
+    """
+    return FieldConfig(beta=0.003)
+
+
+def build_train_config():
+    """Refinement of a built map: TrainConfig plus the opacity loss and map-guided samples.
+
+    The opacity loss makes every ray opaque at its observed depth, which thin parts and
+    silhouettes otherwise never become (the training render only sees the surface band, so
+    a half-transparent leg costs no depth loss). The map-guided samples go where the map's
+    own first surface lies in front of the observed one, which keeps the opacity loss from
+    fattening silhouettes.
+    """
+    return TrainConfig(w_opacity=1.0, n_guided=8, guide_stop=0.9)
+
+
 @dataclass
 class BuildConfig:
     """Everything `build_map` needs besides the scene."""
 
-    field: FieldConfig = dc_field(default_factory=FieldConfig)
+    field: FieldConfig = dc_field(default_factory=build_field_config)
     scan: ScanConfig = dc_field(default_factory=ScanConfig)
-    train: TrainConfig = dc_field(default_factory=TrainConfig)
+    train: TrainConfig = dc_field(default_factory=build_train_config)
     minutes: float = 6.0  # wall-clock budget for the whole build (scan + fit + checks).
     max_iterations: int = 4000  # refinement steps at most (the time budget usually binds).
     eval_every: int = 500  # refinement steps between held-out checks.
@@ -98,17 +120,21 @@ def build_map(scene, config=None, seed=0, progress=True):
     saved_threads = torch.get_num_threads()
     if config.train_threads:
         torch.set_num_threads(config.train_threads)
+    t_refine0, t_checks = time.perf_counter(), 0.0
     with tqdm(total=config.max_iterations, desc="refine", disable=not progress) as bar:
         while iteration < config.max_iterations and time.perf_counter() < deadline:
             losses = trainer.step(frames)
             iteration += 1
             bar.update(1)
             if iteration % config.eval_every == 0:
+                t_check = time.perf_counter()
                 nerf_map.commit()
                 m = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
                 history.append({"iteration": iteration, **m})
                 bar.set_postfix(loss=f"{losses['loss']:.4f}",
                                 heldout_l1_cm=f"{100 * m['depth_l1']:.2f}")
+                t_checks += time.perf_counter() - t_check
+    t_refine = time.perf_counter() - t_refine0 - t_checks
     torch.set_num_threads(saved_threads)
     nerf_map.commit()
     final = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
@@ -120,6 +146,8 @@ def build_map(scene, config=None, seed=0, progress=True):
         "iterations": iteration,
         "time_scan_s": round(t_scan, 2),
         "time_fuse_s": round(t_fuse, 2),
+        "time_refine_s": round(t_refine, 2),
+        "time_checks_s": round(t_checks, 2),
         "time_total_s": round(time.perf_counter() - start, 2),
         "heldout_depth_l1_m": final["depth_l1"],
         "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],

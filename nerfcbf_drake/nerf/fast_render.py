@@ -253,18 +253,63 @@ class FastDepthRenderer:
         return self.field.query_sdf_from(self._sdf, pts)
 
     @torch.no_grad()
+    def render_rays(self, origins, dirs, camera_config, num_threads=1, stop_transmittance=None):
+        """Expected depth and opacity of arbitrary rays (no sensor conventions applied).
+
+        Args:
+            origins, dirs: (R, 3) world ray origins and directions; t is measured in units of
+                `dirs` (unit-z camera rays: t is the z-depth).
+            camera_config: for the near clip and the far range.
+            num_threads: C kernel threads.
+            stop_transmittance: rays stop once their transmittance falls below this (default
+                MIN_TRANSMITTANCE). With e.g. 0.9 the depth is that of the first 10% of
+                opacity: where the map's first surface along the ray begins.
+
+        Returns:
+            depth (R,) (inf where no opacity was collected), opacity (R,): torch tensors.
+        """
+        o = torch.as_tensor(origins, dtype=torch.float32)
+        d = torch.as_tensor(dirs, dtype=torch.float32)
+        params = self.params(camera_config)
+        if stop_transmittance is not None:
+            params[10] = stop_transmittance
+        if self.backend == "c":
+            n = o.shape[0]
+            X = np.zeros((n, 4, 4))
+            X[:, :3, 2] = d.detach().cpu().numpy()
+            X[:, :3, 3] = o.detach().cpu().numpy()
+            X[:, 3, 3] = 1.0
+            depth, acc = ckernel.render_depth_c(
+                self._sdf_np, self._skip_np, params, X,
+                np.array([[0.0, 0.0, 1.0]], np.float32), num_threads or 1, image_shape=(1, 1),
+                tile=1)
+            return torch.from_numpy(depth[:, 0]), torch.from_numpy(acc[:, 0])
+        dev = self.field.device
+        p = [float(v) for v in params]
+        origin = torch.tensor(p[0:3], dtype=torch.float32, device=dev)
+        return self._march_torch(o.to(dev) - origin, d.to(dev), p, None)
+
+    @torch.no_grad()
     def _render_torch(self, X_WC, camera_config):
         dev = self.field.device
         X = torch.as_tensor(X_WC, dtype=torch.float32, device=dev)
         p = [float(v) for v in self.params(camera_config)]
         origin = torch.tensor(p[0:3], dtype=torch.float32, device=dev)
-        vox, beta, t_near, t_far = p[3], p[4], p[6], p[7]
-        band_step, gain, t_min, margin, max_step, band = p[8], p[9], p[10], p[11], p[12], p[13]
         rays_c = self._rays(camera_config, dev)
         origins, dirs = world_rays(X, rays_c)
         n, npx = dirs.shape[:2]
         o = (origins.expand(n, npx, 3).reshape(-1, 3) - origin)
         d = dirs.reshape(-1, 3)
+        t_tile = self._tile_start_torch(X, X[:, :3, 3] - origin, camera_config, p)
+        depth, W = self._march_torch(o, d, p, t_tile)
+        return depth.reshape(n, npx), W.reshape(n, npx)
+
+    def _march_torch(self, o, d, p, t_start):
+        """Marches rays o + t d (o relative to the grid origin) -> expected depth, opacity."""
+        dev = self.field.device
+        origin = torch.tensor(p[0:3], dtype=torch.float32, device=dev)
+        vox, beta, t_near, t_far = p[3], p[4], p[6], p[7]
+        band_step, gain, t_min, margin, max_step, band = p[8], p[9], p[10], p[11], p[12], p[13]
         dn = d.norm(dim=1)
         nz, ny, nx = self._sdf.shape[2:]
         hi = torch.tensor([(nx - 1) * vox, (ny - 1) * vox, (nz - 1) * vox], device=dev)
@@ -272,9 +317,8 @@ class FastDepthRenderer:
         ta, tb = (0.0 - o) * inv, (hi - o) * inv
         t = torch.minimum(ta, tb).amax(dim=1).clamp_min(t_near)
         t1 = torch.maximum(ta, tb).amin(dim=1).clamp_max(t_far)
-        t_tile = self._tile_start_torch(X, X[:, :3, 3] - origin, camera_config, p)
-        if t_tile is not None:
-            t = torch.maximum(t, t_tile)
+        if t_start is not None:
+            t = torch.maximum(t, t_start)
         T = torch.ones_like(t)
         W = torch.zeros_like(t)
         WT = torch.zeros_like(t)
@@ -310,4 +354,4 @@ class FastDepthRenderer:
             keep = (t_new < t1a) & (T[active] > t_min)
             active = active[keep]
         depth = torch.where(W > 0, WT / W.clamp_min(1e-12), torch.full_like(W, float("inf")))
-        return depth.reshape(n, npx), W.reshape(n, npx)
+        return depth, W

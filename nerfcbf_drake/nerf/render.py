@@ -206,7 +206,8 @@ def render_depth_nice(field, X_WC, camera_config, n_uniform=32, n_importance=16)
 
 
 def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, radius=0.08,
-                      near=0.05, far=8.0, with_color=True):
+                      near=0.05, far=8.0, with_color=True, beta=None, guide_depth=None,
+                      n_guided=0):
     """Depth-guided stratified sampling and rendering of training rays.
 
     Args:
@@ -218,6 +219,12 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
         radius: half-width of the surface band in z (m).
         near, far: z-range for rays without a valid depth.
         with_color: also render colour.
+        beta: logistic scale (default: the field's).
+        guide_depth: (R,) depth the current map renders for these rays (or None). Where it
+            lies in front of the surface band (the map shows a surface that the frame does
+            not), `n_guided` extra samples go to [guide - radius, guide + radius], so the
+            losses see that surface; elsewhere they are extra free-space samples.
+        n_guided: number of those samples per ray.
 
     Returns:
         dict with depth (R,), acc (R,), color (R, 3) or None, t (R, K), sdf (R, K) samples.
@@ -232,10 +239,19 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
     t_free = near + u_free * (band_lo - near)[:, None]
     u_surf = (torch.arange(n_surface, device=dev) + torch.rand(r, n_surface, device=dev))
     t_surf = band_lo[:, None] + u_surf / n_surface * (surf + radius - band_lo)[:, None]
+    if n_guided > 0:
+        g = guide_depth if guide_depth is not None else torch.full_like(depth_gt, far)
+        g = g.to(dev)
+        ahead = valid & torch.isfinite(g) & (g < band_lo)
+        lo = torch.where(ahead, (g - radius).clamp_min(near), torch.full_like(g, near))
+        hi = torch.where(ahead, torch.minimum(g + radius, band_lo), band_lo)
+        u_g = (torch.arange(n_guided, device=dev) + torch.rand(r, n_guided, device=dev))
+        t_g = lo[:, None] + u_g / n_guided * (hi - lo)[:, None]
+        t_free = torch.sort(torch.cat([t_free, t_g], dim=1), dim=1).values
     t = torch.cat([t_free, t_surf], dim=1)
     pts = origins[:, None, :] + t[..., None] * dirs[:, None, :]
     sdf = field.query_sdf(pts)
-    w, tm, _ = composite(t, sdf, field.config.beta)
+    w, tm, _ = composite(t, sdf, field.config.beta if beta is None else beta)
     acc = w.sum(dim=1)
     depth = (w * tm).sum(dim=1) / acc.clamp_min(1e-6)
     color = None

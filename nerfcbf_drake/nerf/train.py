@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.nerf import ckernel
+from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.render import pixel_rays_tensor, render_rays_train
 
 
@@ -40,6 +41,11 @@ class TrainConfig:
     w_eikonal: float = 0.05
     eikonal_points: int = 8192  # random vertices per step for the eikonal term.
     max_fusion_weight: float = 64.0  # cap on the running-average weight of each vertex.
+    w_opacity: float = 0.0  # weight of the opacity loss: a ray must be opaque at its depth.
+    free_margin: float = 0.0  # free-space hinge (m); 0: the truncation.
+    n_guided: int = 0  # samples per ray around the depth the map itself renders (see below).
+    guide_refresh: int = 50  # steps between snapshots of the map used for that render.
+    guide_stop: float = 0.0  # the guide render stops at this transmittance (0: full render).
 
 
 def _to_tensor(x, device, dtype=torch.float32):
@@ -208,14 +214,30 @@ class MapTrainer:
         self.optimizer = torch.optim.Adam(field.decoder.parameters(), lr=c.lr_decoder)
         self.generator = torch.Generator(device=field.device)
         self.generator.manual_seed(seed)
+        self._guide = None
+        self._steps = 0
 
-    def step(self, frames, frame_indices=None):
-        """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
+    def step(self, frames, frame_indices=None, beta=None):
+        """One optimisation step on a random batch of rays; returns the loss terms (floats).
+
+        `beta` overrides the field's logistic scale for this step (annealing).
+        """
         c, field = self.config, self.field
         o, d, depth, rgb = frames.sample(c.rays_per_batch, self.generator, frame_indices)
         cam = frames.camera_config
+        guide = None
+        if c.n_guided > 0:
+            # Where the map renders a surface in front of the observed one (a fattened
+            # silhouette, a floater), a few samples go there: random free-space samples
+            # almost never meet a thin false surface.
+            if self._guide is None or self._steps % max(c.guide_refresh, 1) == 0:
+                self._guide = FastDepthRenderer(field, FastRenderConfig(tile=1))
+            guide, _ = self._guide.render_rays(o, d, cam,
+                                               stop_transmittance=c.guide_stop or None)
+        self._steps += 1
         out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
-                                near=cam.depth_min, far=cam.depth_max)
+                                near=cam.depth_min, far=cam.depth_max, beta=beta,
+                                guide_depth=guide, n_guided=c.n_guided)
         valid = torch.isfinite(depth) & (depth > 0)
         gt = torch.where(valid, depth, torch.zeros_like(depth))
         loss_depth = ((out["depth"] - gt).abs() * valid).sum() / valid.sum().clamp_min(1)
@@ -227,10 +249,14 @@ class MapTrainer:
         free = valid[:, None] & (phi > field.config.truncation)
         loss_sdf = (((sdf - phi) ** 2) * near_surface).sum() / near_surface.sum().clamp_min(1)
         trunc = field.config.truncation
-        loss_free = (((sdf - trunc).clamp(max=0.0) ** 2) * free).sum() / free.sum().clamp_min(1)
+        margin = c.free_margin if c.free_margin > 0 else trunc
+        loss_free = (((sdf - margin).clamp(max=0.0) ** 2) * free).sum() / free.sum().clamp_min(1)
         loss_eik = self._eikonal()
+        loss_opacity = ((1.0 - out["acc"]).clamp_min(0.0) * valid).sum() / valid.sum().clamp_min(1)
         loss = (c.w_depth * loss_depth + c.w_color * loss_color + c.w_sdf * loss_sdf
                 + c.w_free * loss_free + c.w_eikonal * loss_eik)
+        if c.w_opacity > 0:
+            loss = loss + c.w_opacity * loss_opacity
         self.optimizer.zero_grad(set_to_none=True)
         for opt in self.grid_optimizers:
             opt.zero_grad()
@@ -240,7 +266,7 @@ class MapTrainer:
             opt.step()
         field.clamp_()
         terms = {"loss": loss, "depth": loss_depth, "color": loss_color, "sdf": loss_sdf,
-                 "free": loss_free, "eikonal": loss_eik}
+                 "free": loss_free, "eikonal": loss_eik, "opacity": loss_opacity}
         return {k: float(v.detach()) for k, v in terms.items()}
 
     def _eikonal(self):
