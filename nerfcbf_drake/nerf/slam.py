@@ -49,9 +49,11 @@ class TrackingConfig:
     dofs: str = "x,y,yaw"
     # Directions of the pose the view barely constrains (sliding along a flat wall filling
     # the image) keep the motion model's value: an eigenvalue of the normal matrix per point
-    # below this (1/m^2 of squared SDF gradient) counts as unconstrained. The map's small
-    # systematic errors otherwise push the estimate along such a direction a few mm per frame,
-    # and it drifts (measured: 9 cm in 7 s parked at a wall with the weak prior alone).
+    # below this counts as unconstrained (translations: squared SDF gradient along the
+    # direction, at most 1; rotations, taken about the camera centre: times the squared lever
+    # arm in m^2). The map's small systematic errors otherwise push the estimate along such
+    # a direction a few mm per frame, and it drifts (measured: 9 cm in 7 s parked at a wall
+    # with the weak prior alone).
     degenerate_eigen: float = 0.02
     converged_step: float = 1e-5  # stop when the update's norm (m, rad) drops below this.
     min_points: int = 30  # fewer usable points than this: keep the guess.
@@ -166,7 +168,10 @@ class NerfSlamCore:
             if int(use.sum()) < c.min_points:
                 break
             s, grad, p_W = s[use], grad[use], p_W[use]
-            J = torch.cat([grad, torch.cross(p_W, grad, dim=1)], dim=1)[:, dofs]
+            # Rotations about the camera centre c (not the world origin): the eigenvalues
+            # below then mean the same wherever the world origin lies. A twist (v', w) about
+            # c is the world twist (v' + c x w, w).
+            J = torch.cat([grad, torch.cross(p_W - t, grad, dim=1)], dim=1)[:, dofs]
             w = torch.where(s.abs() <= c.huber, torch.ones_like(s), c.huber / s.abs())
             H = (J * w[:, None]).T @ J
             g = (J * w[:, None]).T @ s
@@ -175,7 +180,11 @@ class NerfSlamCore:
             # regularises the rest.
             eigenvalues, V = torch.linalg.eigh(H / len(s))
             weak = V[:, eigenvalues < c.degenerate_eigen]
-            offset = torch.as_tensor(_twist(X, X_guess)[dofs], dtype=H.dtype, device=H.device)
+            offset_world = _twist(X, X_guess)
+            centre = X[:3, 3]
+            offset = np.r_[offset_world[:3] - np.cross(centre, offset_world[3:]),
+                           offset_world[3:]]
+            offset = torch.as_tensor(offset[dofs], dtype=H.dtype, device=H.device)
             prior = c.prior * len(s)
             eye = torch.eye(len(dofs), dtype=H.dtype, device=H.device)
             H = H + c.damping * torch.diag(torch.diagonal(H)) + prior * eye
@@ -185,6 +194,7 @@ class NerfSlamCore:
             delta = (step - weak @ (weak.T @ step) - to_guess).cpu().numpy()
             xi = np.zeros(6)
             xi[dofs] = delta
+            xi[:3] += np.cross(centre, xi[3:])  # About the camera centre -> world twist.
             X = se3_exp_left(xi) @ X
             if np.linalg.norm(delta) < c.converged_step:
                 break
