@@ -140,6 +140,28 @@ def test_tile_start_keeps_the_depths():
                                    bundles=renderer._bundles(cam))
 
 
+def test_render_rays_matches_the_image_render():
+    """Arbitrary rays (the training guide) render as the same pixels of an image do."""
+    field = small_box_map().field
+    cam = cbf_camera_config()
+    X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4]])
+    rays = torch.as_tensor(cam.pixel_rays().reshape(-1, 3), dtype=torch.float32)
+    dirs = rays @ torch.as_tensor(X[0][:3, :3], dtype=torch.float32).T
+    origins = torch.as_tensor(X[0][:3, 3], dtype=torch.float32).expand_as(dirs)
+    for backend in _backends():
+        renderer = FastDepthRenderer(field, FastRenderConfig(backend=backend, tile=1))
+        image, image_acc = renderer.render(X, cam)
+        image, image_acc = image.reshape(-1)[::7], image_acc.reshape(-1)[::7]
+        depth, acc = renderer.render_rays(origins[::7], dirs[::7], cam)
+        hit = acc >= 0.5
+        assert torch.equal(hit, image_acc >= 0.5), backend
+        assert (depth[hit] - image[hit]).abs().max() < 1e-4, backend
+        # Stopping at 90% transmittance gives where the first surface begins: never behind.
+        first, first_acc = renderer.render_rays(origins[::7], dirs[::7], cam,
+                                                stop_transmittance=0.9)
+        assert (first_acc[hit] >= 0.1).all() and (first[hit] <= depth[hit] + 1e-4).all()
+
+
 def test_nice_baseline_renders_the_same_field():
     field = _plane_field(1.37)
     X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])

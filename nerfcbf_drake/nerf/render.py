@@ -206,8 +206,7 @@ def render_depth_nice(field, X_WC, camera_config, n_uniform=32, n_importance=16)
 
 
 def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, radius=0.08,
-                      near=0.05, far=8.0, with_color=True, beta=None, guide_depth=None,
-                      n_guided=0):
+                      near=0.05, far=8.0, with_color=True, guide_depth=None, n_guided=0):
     """Depth-guided stratified sampling and rendering of training rays.
 
     Args:
@@ -219,7 +218,6 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
         radius: half-width of the surface band in z (m).
         near, far: z-range for rays without a valid depth.
         with_color: also render colour.
-        beta: logistic scale (default: the field's).
         guide_depth: (R,) depth the current map renders for these rays (or None). Where it
             lies in front of the surface band (the map shows a surface that the frame does
             not), `n_guided` extra samples go to [guide - radius, guide + radius], so the
@@ -251,7 +249,7 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
     t = torch.cat([t_free, t_surf], dim=1)
     pts = origins[:, None, :] + t[..., None] * dirs[:, None, :]
     sdf = field.query_sdf(pts)
-    w, tm, _ = composite(t, sdf, field.config.beta if beta is None else beta)
+    w, tm, _ = composite(t, sdf, field.config.beta)
     acc = w.sum(dim=1)
     depth = (w * tm).sum(dim=1) / acc.clamp_min(1e-6)
     color = None

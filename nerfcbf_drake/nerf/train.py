@@ -9,8 +9,10 @@ the zero level set where it belongs in a single pass.
 Stage 2 (`MapTrainer`) optimises all parameters (SDF grid, colour grid, colour decoder) with
 Adam through the differentiable volume renderer (render.render_rays_train): an L1 depth loss
 on the rendered expected depth, an L1 colour loss, a truncated-SDF loss near the surface, a
-free-space loss in front of it and an eikonal regulariser on random vertices. The same trainer
-does online mapping on keyframes.
+free-space loss in front of it and an eikonal regulariser on random vertices; optionally
+(`w_opacity`, `n_guided`, on in the map build) an opacity loss and samples placed where the
+map's own first surface lies in front of the observed one. The same trainer does online
+mapping on keyframes.
 """
 
 from dataclasses import dataclass
@@ -42,8 +44,7 @@ class TrainConfig:
     eikonal_points: int = 8192  # random vertices per step for the eikonal term.
     max_fusion_weight: float = 64.0  # cap on the running-average weight of each vertex.
     w_opacity: float = 0.0  # weight of the opacity loss: a ray must be opaque at its depth.
-    free_margin: float = 0.0  # free-space hinge (m); 0: the truncation.
-    n_guided: int = 0  # samples per ray around the depth the map itself renders (see below).
+    n_guided: int = 0  # samples per ray where the map's own first surface lies (see step).
     guide_refresh: int = 50  # steps between snapshots of the map used for that render.
     guide_stop: float = 0.0  # the guide render stops at this transmittance (0: full render).
 
@@ -217,11 +218,8 @@ class MapTrainer:
         self._guide = None
         self._steps = 0
 
-    def step(self, frames, frame_indices=None, beta=None):
-        """One optimisation step on a random batch of rays; returns the loss terms (floats).
-
-        `beta` overrides the field's logistic scale for this step (annealing).
-        """
+    def step(self, frames, frame_indices=None):
+        """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
         c, field = self.config, self.field
         o, d, depth, rgb = frames.sample(c.rays_per_batch, self.generator, frame_indices)
         cam = frames.camera_config
@@ -236,7 +234,7 @@ class MapTrainer:
                                                stop_transmittance=c.guide_stop or None)
         self._steps += 1
         out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
-                                near=cam.depth_min, far=cam.depth_max, beta=beta,
+                                near=cam.depth_min, far=cam.depth_max,
                                 guide_depth=guide, n_guided=c.n_guided)
         valid = torch.isfinite(depth) & (depth > 0)
         gt = torch.where(valid, depth, torch.zeros_like(depth))
@@ -249,10 +247,12 @@ class MapTrainer:
         free = valid[:, None] & (phi > field.config.truncation)
         loss_sdf = (((sdf - phi) ** 2) * near_surface).sum() / near_surface.sum().clamp_min(1)
         trunc = field.config.truncation
-        margin = c.free_margin if c.free_margin > 0 else trunc
-        loss_free = (((sdf - margin).clamp(max=0.0) ** 2) * free).sum() / free.sum().clamp_min(1)
+        loss_free = (((sdf - trunc).clamp(max=0.0) ** 2) * free).sum() / free.sum().clamp_min(1)
         loss_eik = self._eikonal()
-        loss_opacity = ((1.0 - out["acc"]).clamp_min(0.0) * valid).sum() / valid.sum().clamp_min(1)
+        # Opacity: every valid ray must be opaque by the end of its surface band. The depth L1
+        # alone misses a half-transparent thin part: it only sees the band's own weights.
+        loss_opacity = (((1.0 - out["acc"]).clamp_min(0.0) * valid).sum()
+                        / valid.sum().clamp_min(1))
         loss = (c.w_depth * loss_depth + c.w_color * loss_color + c.w_sdf * loss_sdf
                 + c.w_free * loss_free + c.w_eikonal * loss_eik)
         if c.w_opacity > 0:
