@@ -30,7 +30,8 @@ def parse_args(argv=None):
     p.add_argument("--duration", type=float, help="seconds of simulated time (default: forever)")
     p.add_argument("--dynamics", choices=sorted(MODELS))
     p.add_argument("--policy", choices=POLICIES)
-    p.add_argument("--predictor", choices=PREDICTORS)
+    p.add_argument("--predictor", choices=PREDICTORS,
+                   help="foresight: the NeRF map with live tracking (default) or the true room")
     p.add_argument("--controller", choices=CONTROLLERS,
                    help="safety system between the policy and the plant")
     p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
