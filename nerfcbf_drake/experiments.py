@@ -799,8 +799,11 @@ def run_all(out_dir="out/paper", quick=False, predictor=None, seed=0, show_progr
                 f"sweep_alpha_{a:g}", "single", "visual-cbf", plan.sweep_runs, d_c=0.1,
                 alpha=a))
     # Density CBF: the paper's d_c values, then one set from a physical margin (ours): the
-    # density 0.10 m beyond the body radius, or as far as the SDF truncation allows.
-    margin_m = min(BODY_RADIUS + 0.10, DENSITY_TRUNCATION - 2.0 * DENSITY_BETA)
+    # density 0.10 m beyond the body radius, or as far as the SDF truncation allows, or at
+    # most 5 beta beyond the body: further out a sharp density (beta = 3 mm) is ~1e-14 /m,
+    # down in the map's free-space floor, and the level set means nothing.
+    margin_m = min(BODY_RADIUS + 0.10, DENSITY_TRUNCATION - 2.0 * DENSITY_BETA,
+                   BODY_RADIUS + 5.0 * DENSITY_BETA)
     margin_dc = -density_at_distance(margin_m)
     density_dcs = list(PAPER_DENSITY_DC) + [margin_dc]
     density_groups = {}
@@ -1220,9 +1223,9 @@ def write_report(s):
         "robot's body reaches the wall before the barrier can object. The last row (ours, not "
         f"the paper's) sets d_c = -σ({s['density_margin_m']:.2f} m) = "
         f"{s['density_margin_dc']:.3g} /m, the density "
-        f"{(s['density_margin_m'] - BODY_RADIUS) * 100:.0f} cm beyond the body radius (as far "
-        "as the truncation allows, at most 10 cm), to test whether the failure lies in the "
-        "density or in the choice of d_c.\n")
+        f"{(s['density_margin_m'] - BODY_RADIUS) * 100:.1f} cm beyond the body radius (at "
+        "most 10 cm, 5 β, or as far as the truncation allows), to test whether the failure "
+        "lies in the density or in the choice of d_c.\n")
     rows = []
     for dc in s["density_dcs"]:
         key = f"density_cbf_{dc:g}"
