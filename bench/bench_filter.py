@@ -21,14 +21,11 @@ from nerfcbf_drake.cbf import CbfConfig, VisualCbf
 from nerfcbf_drake.dynamics import make_model
 from nerfcbf_drake.predictors import GroundTruthPredictor
 from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.timing import sample_ms
 
 
 def timed(fn, repeats):
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        samples.append(1e3 * (time.perf_counter() - start))
+    samples = sample_ms(fn, repeats)
     return float(np.median(samples)), float(np.percentile(samples, 95))
 
 

@@ -35,19 +35,14 @@ from nerfcbf_drake.nerf.slam import NerfSlamCore  # noqa: E402
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig  # noqa: E402
 from nerfcbf_drake.rendering import SceneRenderer  # noqa: E402
 from nerfcbf_drake.scene import REPO_ROOT, load_scene  # noqa: E402
+from nerfcbf_drake.timing import sample_ms  # noqa: E402
 
 DEFAULT_MAP = REPO_ROOT / "models" / "room1" / "room1_map.pt"
 DT = 0.1  # seconds; one control period.
 
 
 def _times(fn, repeats):
-    fn()  # warm-up (kernel load, caches)
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return 1e3 * np.asarray(out)
+    return sample_ms(fn, repeats, warmup=True)
 
 
 def candidate_poses(center, n, rng):

@@ -35,6 +35,7 @@ from nerfcbf_drake.nerf.predictor import NerfPredictor
 from nerfcbf_drake.nerf.slam import NerfSlamCore, se3_exp_left
 from nerfcbf_drake.rendering import SceneRenderer
 from nerfcbf_drake.scene import REPO_ROOT, load_scene
+from nerfcbf_drake.timing import sample_ms
 
 DEFAULT_MAP = REPO_ROOT / "models" / "room1" / "room1_map.pt"
 ODOMETRY_NOISE_M = 0.005  # meters per tick in x and y, added to the motion-model guess.
@@ -44,13 +45,7 @@ MIN_DEPTH_TARGET_M = 0.03  # issue 3: |min-depth error| p95 along the worst-case
 
 
 def _median_ms(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+    return float(np.median(sample_ms(fn, repeats, warmup=True)))
 
 
 def evaluate_heldout(nerf_map, scene, n_views, seed):

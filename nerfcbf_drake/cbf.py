@@ -126,9 +126,13 @@ class VisualCbf:
 
     def barrier_of_images(self, depth, states):
         """h for depth images (N, h, w) seen from states (N, S)."""
-        speeds = np.linalg.norm(self.model.velocity_world(states), axis=-1)
         mins = min_depth(depth, self._depth_max, self.config.max_invalid_fraction)
-        return barrier(mins, speeds, self.config.d_c, self._beta), mins
+        return self.barrier_of_min_depths(mins, states), mins
+
+    def barrier_of_min_depths(self, mins, states):
+        """h from the images' minimum depths (N,) seen from states (N, S)."""
+        speeds = np.linalg.norm(self.model.velocity_world(states), axis=-1)
+        return barrier(mins, speeds, self.config.d_c, self._beta)
 
     def predict_barrier(self, state, commands, depth_now=None):
         """Predicted h after each command (N, C) from `state`.
@@ -140,8 +144,7 @@ class VisualCbf:
         X_WC = planar_poses_to_X_WC(self.model.planar_pose(next_states))
         # Only each image's minimum enters h: predictors may find it without whole images.
         mins = self.predictor.predict_min_depth(X_WC, self.config.max_invalid_fraction)
-        speeds = np.linalg.norm(self.model.velocity_world(next_states), axis=-1)
-        h = barrier(mins, speeds, self.config.d_c, self._beta)
+        h = self.barrier_of_min_depths(mins, next_states)
         if depth_now is not None:
             h = np.where(self.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
         return h

@@ -334,12 +334,10 @@ def measure_runtime(runner, repeats):
     from nerfcbf_drake.dynamics import make_model
     from nerfcbf_drake.rendering import SceneRenderer
 
+    from nerfcbf_drake.timing import sample_ms
+
     def timed(fn, n):
-        samples = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            samples.append(1e3 * (time.perf_counter() - t0))
+        samples = sample_ms(fn, n)
         return {"median_ms": float(np.median(samples)),
                 "p95_ms": float(np.percentile(samples, 95)), "n": n}
 

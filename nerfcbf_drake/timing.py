@@ -11,9 +11,33 @@ Drake evaluates all discrete updates that share a time against the state before 
 three systems updating at the same instant would each see the others' previous values and add
 a sample of delay. Staggering the phases by a millisecond makes the command applied over
 [t_k, t_k+1) the one computed from the image at t_k, with no extra delay.
+
+`sample_ms` is the wall-clock sampler the benchmarks and the runtime report share.
 """
+
+import time
+
+import numpy as np
 
 CONTROL_PERIOD_S = 0.1  # seconds; the paper's 10 Hz.
 ESTIMATE_OFFSET_S = 0.0  # seconds after the tick.
 FILTER_OFFSET_S = 0.001  # seconds after the tick.
 PLANT_OFFSET_S = 0.002  # seconds after the tick.
+
+
+def sample_ms(fn, repeats, warmup=False):
+    """Wall-clock times of `repeats` calls of fn() in milliseconds (for benchmarks).
+
+    With `warmup`, one untimed call first (kernel loads, caches).
+
+    Returns:
+        (repeats,) float64 array.
+    """
+    if warmup:
+        fn()
+    samples = np.empty(int(repeats))
+    for i in range(len(samples)):
+        start = time.perf_counter()
+        fn()
+        samples[i] = 1e3 * (time.perf_counter() - start)
+    return samples

@@ -230,7 +230,7 @@ def test_simd_and_scalar_kernels_agree():
 
 
 @pytest.mark.parametrize("simd", [False, True])
-def test_min_depth_query_equals_the_minimum_of_the_full_image(simd):
+def test_min_depth_query_equals_the_minimum_of_the_full_image(simd, monkeypatch):
     """The branch-and-bound minimum must be exactly the full image's minimum, inf and 0 cases
     included, while rendering fewer rays."""
     _needs_kernel()
@@ -250,20 +250,18 @@ def test_min_depth_query_equals_the_minimum_of_the_full_image(simd):
                           [hi[0] + 0.6, 0.0, 1.0, 0.0],  # Outside the map, looking out.
                           [hi[0] - 0.3 + wall - 0.004, 0.0, 1.0, 0.0]]]  # < depth_min: 0.
     X = planar_poses_to_X_WC(poses)
-    os_env = {"NERFCBF_SCALAR_KERNEL": "" if simd else "1"}
-    mp = pytest.MonkeyPatch()
-    for k, v in os_env.items():
-        mp.setenv(k, v) if v else mp.delenv(k, raising=False)
-    try:
-        full, _ = renderer.render(X, cam)
-        expected = _image_min(full, cam)
-        got = renderer.render_min_depth(X, cam)
-        _, rays = ckernel.render_min_depth_c(
-            renderer._sdf_np, renderer._skip_np, renderer.params(cam), X,
-            renderer._rays(cam, "cpu").numpy(), 1, cam.shape, 4, cam.depth_min, cam.depth_max,
-            0.5, simd=simd)
-    finally:
-        mp.undo()
+    # The renderer picks its kernel from the environment; the direct call below is explicit.
+    if simd:
+        monkeypatch.delenv("NERFCBF_SCALAR_KERNEL", raising=False)
+    else:
+        monkeypatch.setenv("NERFCBF_SCALAR_KERNEL", "1")
+    full, _ = renderer.render(X, cam)
+    expected = _image_min(full, cam)
+    got = renderer.render_min_depth(X, cam)
+    _, rays = ckernel.render_min_depth_c(
+        renderer._sdf_np, renderer._skip_np, renderer.params(cam), X,
+        renderer._rays(cam, "cpu").numpy(), 1, cam.shape, 4, cam.depth_min, cam.depth_max,
+        0.5, simd=simd)
     np.testing.assert_array_equal(got, expected.astype(np.float32).astype(np.float64))
     assert 0.02 < expected[-3] < 0.08, expected[-3]
     assert expected[-2] == cam.depth_max and expected[-1] == 0.0

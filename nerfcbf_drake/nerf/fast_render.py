@@ -85,6 +85,16 @@ def build_skip_grid(sdf, band, cap=SKIP_CAP):
         return dist[0, 0].to(torch.uint8)
 
 
+def _pose_batch(X_WC):
+    """Camera poses as an (N, 4, 4) batch: a tensor stays a tensor, anything else float64."""
+    X = X_WC if torch.is_tensor(X_WC) else np.asarray(X_WC, np.float64)
+    return X[None] if X.ndim == 2 else X
+
+
+def _numpy(X):
+    return X.detach().cpu().numpy() if torch.is_tensor(X) else X
+
+
 class FastDepthRenderer:
     """Renders expected z-depth images of a field at batches of camera poses, fast.
 
@@ -198,16 +208,14 @@ class FastDepthRenderer:
 
         Returns torch tensors on the field's device.
         """
-        X = np.asarray(X_WC, np.float64) if not torch.is_tensor(X_WC) else X_WC
-        if X.ndim == 2:
-            X = X[None]
+        X = _pose_batch(X_WC)
         shape = (X.shape[0],) + camera_config.shape
         if self.backend == "c":
             rays = self._rays(camera_config, "cpu").numpy()
             threads = num_threads or torch.get_num_threads()
-            X_np = X.detach().cpu().numpy() if torch.is_tensor(X) else X
             depth, acc = ckernel.render_depth_c(self._sdf_np, self._skip_np,
-                                                self.params(camera_config), X_np, rays, threads,
+                                                self.params(camera_config), _numpy(X), rays,
+                                                threads,
                                                 image_shape=camera_config.shape,
                                                 tile=self.config.tile,
                                                 bundles=self._bundles(camera_config))
@@ -233,13 +241,10 @@ class FastDepthRenderer:
         tile whose bound reaches the best depth found, and a ray is abandoned once it can only
         end beyond that depth. The torch backend renders the images and takes their minimum.
         """
-        X = np.asarray(X_WC, np.float64) if not torch.is_tensor(X_WC) else X_WC
-        if X.ndim == 2:
-            X = X[None]
+        X = _pose_batch(X_WC)
         if self.backend == "c":
-            X_np = X.detach().cpu().numpy() if torch.is_tensor(X) else X
             mins, _ = ckernel.render_min_depth_c(
-                self._sdf_np, self._skip_np, self.params(camera_config), X_np,
+                self._sdf_np, self._skip_np, self.params(camera_config), _numpy(X),
                 self._rays(camera_config, "cpu").numpy(), num_threads or torch.get_num_threads(),
                 camera_config.shape, self.config.tile, camera_config.depth_min,
                 camera_config.depth_max, HIT_OPACITY, bundles=self._bundles(camera_config))
