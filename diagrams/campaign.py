@@ -3,11 +3,19 @@
     python -m diagrams.campaign --quick --out /tmp/cq          # a couple of minutes
     python -m diagrams.campaign --episodes 2100 --predictor ground-truth --out out/campaign
     python -m diagrams.campaign --address 127.0.0.1:6379 ...   # on a running Ray cluster
+    python -m diagrams.campaign --suite full --out out/full    # a suite: its parts in turn
+    python -m diagrams.campaign --compare out/a out/b          # same rows, timings aside?
 
 Writes OUT/results.parquet (one row per episode, schema in docs/campaigns.md), OUT/REPORT.md
 and figures. Rerunning with the same --out resumes: finished episodes are skipped, failed
 ones run again. `--config FILE` reads a YAML `CampaignConfig` (nerfcbf_drake/campaign/
 config.py); flags given on the command line override it, and --quick's presets.
+
+`--suite NAME_OR_FILE` runs a suite (nerfcbf_drake/campaign/suite.py; shipped: full, paper)
+into OUT/<part>/ with OUT/REPORT.md over all parts; only --out, --workers, --address,
+--quick (one short episode per cell of each part), --no-progress and --html-replays apply.
+`--compare A B` compares two campaign (or suite) directories episode by episode, timings
+aside, and exits 1 if any row differs.
 """
 
 import argparse
@@ -17,9 +25,10 @@ import sys
 import time
 from pathlib import Path
 
-from nerfcbf_drake.campaign.config import FAMILIES, load_campaign_config
+from nerfcbf_drake.campaign.config import EXTRA_FAMILIES, FAMILIES, load_campaign_config
 from nerfcbf_drake.cache import check_writable
 from nerfcbf_drake.campaign.runner import check_settings
+from nerfcbf_drake.campaign.suite import shipped_suites
 from nerfcbf_drake.dynamics import MODELS
 from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.config import TeleopConfig
@@ -36,6 +45,14 @@ def parse_args(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n", 2)[2])
     p.add_argument("--config", help="YAML file with a CampaignConfig")
+    p.add_argument("--suite", metavar="NAME_OR_FILE",
+                   help="run a campaign suite (shipped: "
+                        f"{', '.join(shipped_suites())}; or a suite YAML file)")
+    p.add_argument("--compare", nargs=2, metavar=("A", "B"),
+                   help="compare two campaign or suite directories (timings aside)")
+    p.add_argument("--common-only", action="store_true",
+                   help="with --compare: only the episodes both hold (episode i is the same "
+                        "in a campaign of fewer episodes)")
     p.add_argument("--quick", action="store_true",
                    help=f"small preset: {QUICK['episodes']} ground-truth episodes of "
                         f"{QUICK['episode_seconds']:g} s (every family and plant)")
@@ -46,8 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--dynamics", action="append", choices=sorted(MODELS), help="repeatable")
     p.add_argument("--predictor", action="append", dest="predictors", choices=PREDICTORS.names,
                    help="repeatable; " + PREDICTORS.help_text())
-    p.add_argument("--families", action="append", choices=FAMILIES, metavar="FAMILY",
-                   help=f"nominal family (repeatable): {', '.join(FAMILIES)}")
+    p.add_argument("--families", action="append", choices=FAMILIES + EXTRA_FAMILIES,
+                   metavar="FAMILY", help=f"nominal family (repeatable): {', '.join(FAMILIES)}"
+                   f" (default: all), or {', '.join(EXTRA_FAMILIES)}")
     p.add_argument("--controller", choices=CONTROLLERS.names, help=CONTROLLERS.help_text())
     p.add_argument("--seed", type=int)
     p.add_argument("--out", help="campaign directory (resumed if it exists)")
@@ -108,20 +126,90 @@ def config_from_args(args):
     return config.validate()
 
 
+def check_scenes(scenes):
+    """Loads each scene once: a bad scene file is a one-line error now, not mid-campaign."""
+    from nerfcbf_drake.assets import shipped_scene_dir
+    from nerfcbf_drake.scene import load_scene
+
+    for path in scenes:
+        if not Path(path).exists() and shipped_scene_dir(path) is None:
+            raise FileNotFoundError(f"scene file {path} does not exist")
+        load_scene(path)
+
+
+# The flags a suite takes; every other campaign flag belongs in the suite's parts.
+SUITE_FLAGS = ("suite", "out", "workers", "address", "quick", "no_progress", "html_replays",
+               "compare", "common_only")
+
+
+def suite_main(args, argv):
+    from nerfcbf_drake.campaign.suite import load_suite, part_configs, run_suite
+
+    others = sorted(k for k, v in vars(args).items()
+                    if k not in SUITE_FLAGS and v is not None)
+    try:
+        if others:
+            raise ValueError(f"--suite takes only --out, --workers, --address, --quick, "
+                             f"--no-progress and --html-replays; the suite's parts set "
+                             f"{', '.join('--' + k.replace('_', '-') for k in others)}")
+        if not args.out:
+            raise ValueError("--suite needs --out DIR")
+        if args.workers is not None and args.workers < 0:
+            raise ValueError(f"--workers must be >= 0, got {args.workers}")
+        suite = load_suite(args.suite)
+        configs = part_configs(suite, args.out, args.workers, args.address, args.quick)
+        check_scenes(sorted({s for _, c in configs for s in c.scenes}))
+        check_writable(args.out, "suite directory (--out)")
+        for _, config in configs:  # Any part with other settings stops the suite now.
+            check_writable(config.out, f"part directory {config.out}")
+            check_settings(config, config.out)
+    except (ValueError, FileNotFoundError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    command = "python -m diagrams.campaign " + " ".join(shlex.quote(a) for a in argv)
+    start = time.perf_counter()
+    try:
+        report = run_suite(suite, args.out, workers=args.workers, address=args.address,
+                           quick=args.quick, progress=not args.no_progress, command=command,
+                           html_replays=args.html_replays)
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as e:
+        print(f"{e or 'interrupted'}; rerun the same command to resume", file=sys.stderr)
+        return 130
+    print(f"suite {args.suite}: {len(configs)} parts in {time.perf_counter() - start:.0f} s; "
+          f"wrote {report}")
+    return 0
+
+
+def compare_main(a, b, common_only=False):
+    from nerfcbf_drake.campaign.results import compare_dirs
+
+    try:
+        differences = compare_dirs(a, b, common_only=common_only)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for line in differences:
+        print(line)
+    print(f"{a} and {b}: " + (f"{len(differences)} differences" if differences else
+                              "every row agrees (timings aside)"))
+    return 1 if differences else 0
+
+
 @cli_main
 def main(argv=None):
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
+    if args.compare:
+        return compare_main(*args.compare, common_only=args.common_only)
+    if args.suite:
+        return suite_main(args, argv)
     try:
         config = config_from_args(args)
-        from nerfcbf_drake.assets import shipped_scene_dir
-        from nerfcbf_drake.scene import load_scene
-
-        for path in config.scenes:
-            if not Path(path).exists() and shipped_scene_dir(path) is None:
-                raise FileNotFoundError(f"scene file {path} does not exist")
-            load_scene(path)  # A bad scene file is a one-line error now, not mid-campaign.
+        check_scenes(config.scenes)
         check_writable(config.out, "campaign directory (--out)")
         check_settings(config, config.out)
     except (ValueError, FileNotFoundError, OSError) as e:

@@ -39,6 +39,17 @@ def test_shipped_assets_are_package_data():
     assert assets.room1_map_path().is_file()
 
 
+def test_shipped_campaign_suites_are_package_data():
+    from nerfcbf_drake.campaign.suite import SUITES_DIR, shipped_suites
+
+    patterns = _pyproject()["package-data"]["nerfcbf_drake.campaign"]
+    files = sorted(SUITES_DIR.glob("*"))
+    assert {"full", "paper"} <= set(shipped_suites())
+    for path in files:  # Anything in suites/ is a suite the wheel must carry.
+        rel = path.relative_to(SUITES_DIR.parent)
+        assert any(rel.match(pattern) for pattern in patterns), rel
+
+
 def _copy_checkout(dst):
     """The files a clean clone has (tracked, or not ignored), without build outputs."""
     import shutil
@@ -82,6 +93,9 @@ def test_non_editable_install_runs_from_anywhere_with_the_shipped_map(tmp_path):
     shipped = {f"nerfcbf_drake/models/{p.relative_to(REPO / 'models').as_posix()}"
                for p in (REPO / "models").rglob("*") if p.is_file() and p.suffix != ".pyc"}
     assert shipped - names == set()  # Every asset is in the wheel, map included.
+    suites = {f"nerfcbf_drake/campaign/suites/{p.name}"
+              for p in (REPO / "nerfcbf_drake" / "campaign" / "suites").glob("*.yaml")}
+    assert suites and suites - names == set()  # The shipped campaign suites too.
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)],
                    check=True, timeout=300)

@@ -18,14 +18,22 @@ import os
 from dataclasses import dataclass, field
 from typing import List
 
+import yaml
 from pydrake.common.yaml import yaml_load_typed
 
+from nerfcbf_drake.baselines.nerf_navigation import NerfNavConfig
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.dynamics import MODELS
+from nerfcbf_drake.errors import one_line
 from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS
 
-# Families of nominal commands (see generator.FAMILY_HELP), in report order.
+# Families of nominal commands (see generator.FAMILY_HELP), in report order: the default.
 FAMILIES = ("forward", "any", "reverse", "strafe", "spin-and-go", "adversarial", "teleop")
+# Families a campaign may name but does not run by default: `paper` is the paper's one
+# manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite.
+EXTRA_FAMILIES = ("paper",)
+# Controllers whose settings beyond `run` live in the campaign (`nerf_nav`).
+BASELINE_CONTROLLERS = ("nerf-navigation", "density-cbf")
 
 
 @dataclass
@@ -50,6 +58,8 @@ class CampaignConfig:
     # Shared by every episode. NeRF mapping runs inline, so an episode never depends on how
     # fast a mapping thread got CPU (the reason the paper experiments map inline too).
     run: TeleopConfig = field(default_factory=lambda: TeleopConfig(mapping="inline"))
+    # NeRF-Navigation's settings (controller nerf-navigation only; part of its identity then).
+    nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
 
     def validate(self):
         if self.episodes < 1:
@@ -62,8 +72,9 @@ class CampaignConfig:
         for p in self.predictors:
             PREDICTORS.check(p)
         for f in self.families:
-            if f not in FAMILIES:
-                raise ValueError(f"unknown family '{f}'; choose one of {list(FAMILIES)}")
+            if f not in FAMILIES + EXTRA_FAMILIES:
+                raise ValueError(f"unknown family '{f}'; choose one of "
+                                 f"{list(FAMILIES + EXTRA_FAMILIES)}")
         for name, values in (("scenes", self.scenes), ("dynamics", self.dynamics),
                              ("predictors", self.predictors), ("families", self.families)):
             if len(set(values)) != len(values):
@@ -98,5 +109,5 @@ def load_campaign_config(path=None):
     try:
         return yaml_load_typed(schema=CampaignConfig, filename=str(path),
                                defaults=CampaignConfig())
-    except RuntimeError as e:
-        raise ValueError(f"bad campaign config file {path}: {e}") from None
+    except (RuntimeError, yaml.YAMLError) as e:  # Wrong keys or types; broken YAML.
+        raise ValueError(f"bad campaign config file {path}: {one_line(e)}") from None

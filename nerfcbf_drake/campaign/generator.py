@@ -30,7 +30,7 @@ from typing import List, Optional
 import numpy as np
 
 from nerfcbf_drake import free_space
-from nerfcbf_drake.campaign.config import CampaignConfig
+from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
 from nerfcbf_drake.plants import BODY_RADIUS
 from nerfcbf_drake.policies import ScriptSegment
 
@@ -45,6 +45,10 @@ SPIN_S = (0.8, 2.0)  # s: spin-and-go's spin duration.
 TELEOP_PRESS_S = (0.3, 2.5)  # s: how long a synthetic key press lasts.
 TELEOP_GAP_S = (0.1, 0.8)  # s: a person's pause between releasing a key and the next press.
 START_TRIES = 200  # Rejection-sampling budget for one start pose.
+# paper: the scene's default start (Room1: the paper's, 2.5 m from the wall, facing it) moved
+# uniformly within these in x and y, and turned uniformly within this in yaw.
+PAPER_START_XY_M = 0.10
+PAPER_START_YAW_DEG = 5.0
 
 FAMILY_HELP = {
     "forward": "mostly forward (within 30 deg of straight ahead, inside the camera's view), "
@@ -59,6 +63,10 @@ FAMILY_HELP = {
                    "nominal only, never what the filter sees)",
     "teleop": "the real TeleopPolicy fed synthetic key presses (0.3-2.5 s, auto-repeat) and "
               "releases (0.1-0.8 s pauses): forward, back, strafe, turn, forward+turn",
+    "paper": f"the paper's manoeuvre: the scene's default start (Room1: 2.5 m from the wall, "
+             f"facing it) moved uniformly within +-{PAPER_START_XY_M:g} m in x and y and "
+             f"+-{PAPER_START_YAW_DEG:g} deg in yaw, then straight ahead at "
+             f"run.forward_magnitude (policy forward); not in the default families",
 }
 
 
@@ -201,6 +209,16 @@ def family_script(family: str, rng, duration: float, speed: float, start, free_s
     raise ValueError(f"unknown family '{family}'")
 
 
+def paper_start(scene, rng) -> List[float]:
+    """The `paper` family's start: the scene's default start pose, perturbed (module top)."""
+    from nerfcbf_drake.scene import default_start_pose
+
+    x, y, z, yaw = (float(v) for v in default_start_pose(scene))
+    dx, dy = rng.uniform(-PAPER_START_XY_M, PAPER_START_XY_M, 2)
+    dyaw = math.radians(rng.uniform(-PAPER_START_YAW_DEG, PAPER_START_YAW_DEG))
+    return [x + float(dx), y + float(dy), z, yaw + dyaw]
+
+
 class EpisodeGenerator:
     """Episode i of a campaign, on demand (see the module docstring).
 
@@ -237,10 +255,13 @@ class EpisodeGenerator:
         family_index = list(self.config.families).index(family)
         rng = np.random.default_rng([self.config.seed, scene_index, family_index, repetition])
         scene, _, free = self.scene(scene_index)
-        xy = free.sample(rng)
-        start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
-        policy, script = family_script(family, rng, self.config.episode_seconds,
-                                       self.config.speed, start, free)
+        if family == "paper":
+            start, policy, script = paper_start(scene, rng), "forward", []
+        else:
+            xy = free.sample(rng)
+            start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
+            policy, script = family_script(family, rng, self.config.episode_seconds,
+                                           self.config.speed, start, free)
         return EpisodeSpec(
             episode_id=i, scene=self.scenes[scene_index], scene_name=scene.name,
             dynamics=dynamics, predictor=predictor, family=family, repetition=repetition,
@@ -249,9 +270,20 @@ class EpisodeGenerator:
 
 
 def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""):
-    """The `TeleopConfig` of one episode: the campaign's shared `run` options plus the spec."""
+    """The `TeleopConfig` of one episode: the campaign's shared `run` options plus the spec.
+
+    For a baseline controller it is an `experiments.runner.ExperimentConfig` that also carries
+    the campaign's `nerf_nav` and the shared ground-truth density cache."""
+    run = config.run
+    if config.controller in BASELINE_CONTROLLERS:
+        from nerfcbf_drake.cache import cache_root
+        from nerfcbf_drake.experiments.runner import ExperimentConfig
+
+        run = ExperimentConfig(**{f.name: getattr(run, f.name)
+                                  for f in dataclasses.fields(type(run))},
+                               nerf_nav=config.nerf_nav, cache_dir=str(cache_root() / "density"))
     return dataclasses.replace(
-        config.run, dynamics=spec.dynamics, predictor=spec.predictor,
+        run, dynamics=spec.dynamics, predictor=spec.predictor,
         controller=config.controller, scene=str(spec.scene), start=list(spec.start),
         duration=config.episode_seconds, headless=True, seed=spec.seed, out=out or "",
         policy=spec.policy,

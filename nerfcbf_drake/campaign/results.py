@@ -204,3 +204,68 @@ def read_results(out_dir):
     names = [name for name, _, _ in COLUMNS]
     ordered = [store.rows[i] for i in sorted(store.rows)]
     return pa.table({n: [row.get(n) for row in ordered] for n in names}, schema=schema())
+
+
+# Columns that depend on the machine's load or the run, not on the episode.
+TIMING_COLUMNS = ("step_ms_p50", "step_ms_p95", "step_ms_p99", "step_ms_max",
+                  "sim_wall_seconds", "wall_seconds", "worker", "finished_at")
+
+
+def _same(a, b):
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
+
+
+def compare(a_rows, b_rows, ignore=TIMING_COLUMNS, common_only=False):
+    """Differences between two campaigns' results, episode by episode, timings aside.
+
+    Args:
+        a_rows, b_rows: results rows (dicts, as `read_results(dir).to_pylist()`).
+        ignore: columns not compared.
+        common_only: compare only the episodes both hold (episode i of a campaign is the same
+            whatever its episode count), else an episode in one only is a difference.
+
+    Returns:
+        [(episode_id, column, a value, b value)]: empty when every compared value is equal
+        (floats exactly; NaN equals NaN). A missing episode has column None.
+    """
+    a = {int(r["episode_id"]): r for r in a_rows}
+    b = {int(r["episode_id"]): r for r in b_rows}
+    out = []
+    if not common_only:
+        out += [(i, None, "present", "missing") for i in sorted(set(a) - set(b))]
+        out += [(i, None, "missing", "present") for i in sorted(set(b) - set(a))]
+    columns = [name for name, _, _ in COLUMNS if name not in ignore]
+    for i in sorted(set(a) & set(b)):
+        out += [(i, c, a[i].get(c), b[i].get(c)) for c in columns
+                if not _same(a[i].get(c), b[i].get(c))]
+    return out
+
+
+def compare_dirs(a_dir, b_dir, common_only=False):
+    """`compare` of two campaign directories, or of two suite directories part by part
+    (subdirectories holding a results table); returns one line per difference."""
+    a_dir, b_dir = Path(a_dir), Path(b_dir)
+    for d in (a_dir, b_dir):
+        if not d.is_dir():
+            raise FileNotFoundError(f"{d} is not a directory")
+
+    def campaigns(d):
+        if (d / TABLE).is_file() or (d / JOURNAL).is_file():
+            return {".": d}
+        return {p.name: p for p in sorted(d.iterdir())
+                if (p / TABLE).is_file() or (p / JOURNAL).is_file()}
+
+    a_parts, b_parts = campaigns(a_dir), campaigns(b_dir)
+    if not a_parts and not b_parts:
+        raise ValueError(f"neither {a_dir} nor {b_dir} holds a campaign results table")
+    lines = [f"part {name}: only in {a_dir}" for name in sorted(set(a_parts) - set(b_parts))]
+    lines += [f"part {name}: only in {b_dir}" for name in sorted(set(b_parts) - set(a_parts))]
+    for name in sorted(set(a_parts) & set(b_parts)):
+        differences = compare(read_results(a_parts[name]).to_pylist(),
+                              read_results(b_parts[name]).to_pylist(), common_only=common_only)
+        lines += [f"part {name}: episode {i}: " + (f"{va} in A, {vb} in B" if c is None else
+                                                   f"{c}: {va!r} vs {vb!r}")
+                  for i, c, va, vb in differences]
+    return lines

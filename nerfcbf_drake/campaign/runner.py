@@ -12,6 +12,7 @@
     and the table is written for everything that finished.
 """
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -21,7 +22,7 @@ from collections import deque
 from pathlib import Path
 from typing import Callable, Optional
 
-from nerfcbf_drake.campaign.config import CampaignConfig
+from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
 from nerfcbf_drake.campaign.generator import EpisodeGenerator, EpisodeSpec, teleop_config
 from nerfcbf_drake.campaign.results import ResultStore, episode_row, failed_row
 
@@ -44,13 +45,38 @@ def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: dict) -> dict:
     start = time.perf_counter()
     if spec.scene not in scenes:
         scenes[spec.scene] = load_scene(spec.scene or None)
-    metrics, systems = run_episode(teleop_config(config, spec), scene=scenes[spec.scene])
+    with deterministic_torch(config.controller in BASELINE_CONTROLLERS):
+        metrics, systems = run_episode(teleop_config(config, spec), scene=scenes[spec.scene])
     if metrics.get("status", "completed") == "interrupted":
         raise KeyboardInterrupt  # Ctrl-C (or SIGTERM) stops the campaign, not one episode.
     if not systems.logger.rows:
         raise RuntimeError("the episode logged no control steps")
     return episode_row(spec, config.controller, metrics, systems.logger.table(),
                        time.perf_counter() - start)
+
+
+@contextlib.contextmanager
+def deterministic_torch(enabled: bool = True, threads: int = 1):
+    """Within: torch on `threads` threads with deterministic algorithms, so an episode's float
+    summation order does not depend on the process (Ray worker or driver) it runs in; the
+    previous settings are restored after. The baselines optimise with torch, where the order
+    decided whether NeRF-Navigation went through the wall. Off (a no-op) for the visual CBF,
+    whose episodes must not change."""
+    if not enabled:
+        yield
+        return
+    import torch
+
+    old_threads = torch.get_num_threads()
+    old_deterministic = torch.are_deterministic_algorithms_enabled()
+    old_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old_threads)
+        torch.use_deterministic_algorithms(old_deterministic, warn_only=old_warn)
 
 
 class EpisodeWorker:
@@ -89,7 +115,10 @@ class EpisodeWorker:
 
 def _settings(config):
     d = dataclasses.asdict(config)
-    return {k: d[k] for k in IDENTITY_KEYS}
+    settings = {k: d[k] for k in IDENTITY_KEYS}
+    if config.controller == "nerf-navigation":  # Only then does `nerf_nav` change episodes.
+        settings["nerf_nav"] = d["nerf_nav"]
+    return settings
 
 
 def check_settings(config: CampaignConfig, out_dir) -> None:

@@ -1,0 +1,277 @@
+"""Campaign suites: a named list of campaign parts, run one after another, with one report.
+
+A suite is YAML loaded with `yaml_load_typed` (unknown keys are an error):
+
+    description: what the suite is for
+    parts:
+      - name: ground-truth          # OUT/ground-truth/ holds this part's campaign
+        description: one line for the report
+        scenes: [room1, office]     # any other key is a CampaignConfig key
+        episodes: 300
+        predictors: [ground-truth]
+
+`run_suite` runs part p into OUT/<p>/ exactly as `campaign.runner.run_campaign` runs a
+campaign (so each part resumes on its own: finished episodes are skipped, failed ones rerun,
+other settings are refused), writes the part's own REPORT.md and figures there, and rewrites
+OUT/REPORT.md, one summary row per part, after every part. Shipped suites are package data in
+nerfcbf_drake/campaign/suites/ (`SUITES_DIR`); `load_suite` takes one's name or any file.
+"""
+
+import dataclasses
+import math
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import yaml
+from pydrake.common.yaml import yaml_load_typed
+
+from nerfcbf_drake.campaign.config import CampaignConfig
+from nerfcbf_drake.errors import one_line
+
+SUITES_DIR = Path(__file__).resolve().parent / "suites"
+REPORT = "REPORT.md"
+QUICK_SECONDS = 3.0  # --quick: episodes at most this long...
+# ...and one per cell of each part: a smoke run of every part's settings, not its statistics.
+PART_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+@dataclass
+class SuitePart(CampaignConfig):
+    """One campaign of a suite: a `CampaignConfig` (its `out` comes from the suite's) and a
+    name, the directory under the suite's output it runs into."""
+
+    name: str = ""
+    description: str = ""  # one line for the suite report's settings column.
+
+
+@dataclass
+class SuiteConfig:
+    """A suite: its parts, run in order."""
+
+    description: str = ""
+    parts: List[SuitePart] = field(default_factory=list)
+
+
+def shipped_suites() -> List[str]:
+    """Names of the suites shipped with the package."""
+    return sorted(p.stem for p in SUITES_DIR.glob("*.yaml"))
+
+
+def suite_path(name_or_file) -> Path:
+    """The YAML file of a suite given by file name, or by the name of a shipped one."""
+    path = Path(name_or_file)
+    if path.is_file():
+        return path
+    shipped = SUITES_DIR / f"{name_or_file}.yaml"
+    if shipped.is_file():
+        return shipped
+    raise ValueError(f"unknown suite '{name_or_file}': not a file and not a shipped suite "
+                     f"({', '.join(shipped_suites())})")
+
+
+def load_suite(name_or_file) -> SuiteConfig:
+    """Reads and validates a suite; a bad file raises ValueError with one line naming it."""
+    path = suite_path(name_or_file)
+    try:
+        suite = yaml_load_typed(schema=SuiteConfig, filename=str(path), defaults=SuiteConfig())
+    except (RuntimeError, yaml.YAMLError) as e:  # Wrong keys or types; broken YAML.
+        raise ValueError(f"bad suite file {path}: {one_line(e)}") from None
+    try:
+        return validate_suite(suite)
+    except ValueError as e:
+        raise ValueError(f"suite file {path}: {one_line(e)}") from None
+
+
+def validate_suite(suite: SuiteConfig) -> SuiteConfig:
+    if not suite.parts:
+        raise ValueError("a suite needs at least one part under 'parts'")
+    seen = set()
+    default_out = CampaignConfig().out
+    for k, part in enumerate(suite.parts):
+        if not PART_NAME.match(part.name or ""):
+            raise ValueError(f"part {k}: name '{part.name}' must be non-empty letters, digits, "
+                             "'.', '_' or '-' (it names the part's directory)")
+        if part.name in seen:
+            raise ValueError(f"two parts are named '{part.name}'")
+        seen.add(part.name)
+        if part.out != default_out:
+            raise ValueError(f"part '{part.name}': 'out' is not a part key (a part runs into "
+                             "OUT/<name>/ of the suite's --out)")
+        try:
+            campaign_config(part, "unused").validate()
+        except ValueError as e:
+            raise ValueError(f"part '{part.name}': {one_line(e)}") from None
+    return suite
+
+
+def campaign_config(part: SuitePart, out_dir, workers: Optional[int] = None,
+                    address: Optional[str] = None, quick: bool = False) -> CampaignConfig:
+    """The `CampaignConfig` of `part` run into `out_dir`/<name> (`workers`, `address` override
+    the part's; `quick` keeps one episode per cell of at most QUICK_SECONDS)."""
+    values = {f.name: getattr(part, f.name) for f in dataclasses.fields(CampaignConfig)}
+    config = CampaignConfig(**values)
+    config.out = str(Path(out_dir) / part.name)
+    if workers is not None:
+        config.workers = workers
+    if address is not None:
+        config.address = address
+    if quick:
+        cells = (max(len(config.scenes), 1) * len(config.dynamics) * len(config.predictors)
+                 * len(config.families))
+        config.episodes = min(config.episodes, cells)
+        config.episode_seconds = min(config.episode_seconds, QUICK_SECONDS)
+    return config
+
+
+def part_configs(suite: SuiteConfig, out_dir, workers=None, address=None, quick=False):
+    """[(part, CampaignConfig)] of every part, validated."""
+    return [(part, campaign_config(part, out_dir, workers, address, quick).validate())
+            for part in suite.parts]
+
+
+def run_suite(suite: SuiteConfig, out_dir, workers: Optional[int] = None,
+              address: Optional[str] = None, quick: bool = False, progress: bool = True,
+              command: str = "", html_replays: bool = False, log=print,
+              episode_fn=None) -> Path:
+    """Runs (or resumes) every part in order; returns OUT/REPORT.md.
+
+    `episode_fn` replaces `runner.run_spec` (tests inject cheap episodes with it).
+
+    Every part's directory is checked (and its campaign.json written) before the first
+    episode runs, so a part with other settings than its directory's stops the suite at once.
+    An interrupted part (Ctrl-C) stops the suite after writing the reports: KeyboardInterrupt.
+    """
+    from nerfcbf_drake.campaign.report import write_report
+    from nerfcbf_drake.campaign.results import read_results
+    from nerfcbf_drake.campaign.runner import check_settings, run_campaign
+
+    out_dir = Path(out_dir)
+    configs = part_configs(suite, out_dir, workers, address, quick)
+    for _, config in configs:
+        Path(config.out).mkdir(parents=True, exist_ok=True)
+        check_settings(config, config.out)
+    walls = {}
+    for part, config in configs:
+        log(f"suite part '{part.name}': {config.episodes} episodes into {config.out}")
+        start = time.perf_counter()
+        run_campaign(config, progress=progress, episode_fn=episode_fn)
+        walls[part.name] = time.perf_counter() - start
+        rows = read_results(config.out).to_pylist()
+        write_report(config, rows, config.out,
+                     command=f"{command}  # part {part.name}" if command else "",
+                     wall_seconds=walls[part.name], html_replays=html_replays)
+        write_suite_report(suite, configs, out_dir, command=command, walls=walls)
+        if len(rows) < config.episodes:
+            # Every episode gets a row, ok or failed, unless the campaign was interrupted
+            # (Ctrl-C): then the suite stops too, with the reports of what finished.
+            raise KeyboardInterrupt(f"suite interrupted in part '{part.name}'")
+    return out_dir / REPORT
+
+
+def settings_text(part: SuitePart, config: CampaignConfig) -> str:
+    """The settings column of a part: its description, then what its episodes are."""
+    from nerfcbf_drake.campaign.config import FAMILIES
+
+    cbf = config.run.cbf
+    scenes = ", ".join(Path(s).stem for s in config.scenes) if config.scenes else "room1"
+    families = ("all 7 families" if list(config.families) == list(FAMILIES)
+                else "/".join(config.families))
+    text = (f"{config.controller}; {'/'.join(config.dynamics)}; "
+            f"{'/'.join(config.predictors)}; {scenes}; {families}; "
+            f"{config.episode_seconds:g} s; rig {config.run.rig}; d_c {cbf.d_c:g}, "
+            f"α {cbf.alpha:g}" + (f", β {cbf.beta:g}" if "double" in config.dynamics else ""))
+    if config.controller == "nerf-navigation":
+        text += (f"; {config.nerf_nav.first_iterations}/{config.nerf_nav.replan_iterations} "
+                 "iterations")
+    return f"{part.description}: {text}" if part.description else text
+
+
+def part_summary(rows) -> dict:
+    """A part's row of the suite report from its results rows (failed episodes apart)."""
+    import numpy as np
+
+    from nerfcbf_drake.campaign.report import clopper_pearson_upper
+
+    ok = [r for r in rows if r["status"] == "ok"]
+    n, k = len(ok), sum(bool(r["collided"]) for r in ok)
+
+    def col(name):
+        return np.array([r[name] for r in ok if r[name] is not None], dtype=float)
+
+    def stat(fn, name):
+        values = col(name)
+        values = values[np.isfinite(values)]
+        return float(fn(values)) if len(values) else math.nan
+
+    return {"episodes": n, "failed": len(rows) - n, "collisions": k,
+            "upper95": clopper_pearson_upper(k, n),
+            "min_clearance": stat(np.min, "min_true_clearance_m"),
+            "median_clearance": stat(np.median, "min_true_clearance_m"),
+            "min_depth": stat(np.min, "min_true_depth_m"),
+            "mean_intervention": stat(np.mean, "mean_intervention"),
+            "intervened_fraction": stat(np.mean, "intervened_fraction"),
+            "far_intervened_fraction": stat(np.mean, "far_intervened_fraction"),
+            "infeasible_steps": int(col("infeasible_steps").sum()) if n else 0,
+            "step_ms_p50": stat(np.median, "step_ms_p50"),
+            "step_ms_max": stat(np.max, "step_ms_max")}
+
+
+def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=None) -> Path:
+    """OUT/REPORT.md: one row per part (parts not run yet say so), with links to each part's
+    REPORT.md and figures. Reads each part's results table, so it is right after a resume."""
+    from nerfcbf_drake.campaign.report import _f, _pct
+    from nerfcbf_drake.campaign.results import TABLE, read_results
+
+    out_dir = Path(out_dir)
+    walls = walls or {}
+    lines = ["# Campaign suite report", ""]
+    if suite.description:
+        lines += [suite.description.strip(), ""]
+    if command:
+        lines += ["Made by:", "", "```bash", command, "```", ""]
+    lines += ["One row per part; each part is a campaign in its own directory with its own "
+              "REPORT.md (per cell: scene × plant × predictor × family) and figures. *n* is the "
+              "part's ok episodes; *collisions* are swept-path ones, scored by ground truth; the "
+              "bound is the two-sided 95 % Clopper-Pearson upper limit on the collision "
+              "probability. Clearance and depth are true ones (min over the part's episodes, "
+              "then the median episode's). *Intervened* is the mean over episodes of the "
+              "fraction of steps the filter changed the nominal; *far*: of those with true min "
+              "depth > 0.5 m. Step ms: the median episode's p50 and the worst step. Timings "
+              "(step ms, wall) depend on the machine's load; nothing else does.", ""]
+    header = ["part", "settings", "n", "collisions", "95 % upper", "min clearance (m): min / "
+              "median", "min true depth (m)", "mean ‖u−u0‖", "intervened", "intervened while "
+              "far", "infeasible steps", "step ms p50 / max", "failed", "wall s (this run)",
+              "report"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for part, config in configs:
+        part_dir = Path(config.out)
+        rel = os.path.relpath(part_dir, out_dir)
+        settings = settings_text(part, config)
+        if not (part_dir / TABLE).is_file():
+            lines.append(f"| {part.name} | {settings} | " + " | ".join(
+                ["not run yet"] + [""] * (len(header) - 4)) + " |")
+            continue
+        s = part_summary(read_results(part_dir).to_pylist())
+        links = f"[REPORT.md]({rel}/{REPORT})"
+        for fig in ("min_clearance.png", "step_time.png"):
+            if (part_dir / fig).is_file():
+                links += f", [{fig}]({rel}/{fig})"
+        wall = walls.get(part.name)
+        lines.append("| " + " | ".join([
+            part.name, settings, f"{s['episodes']} of {config.episodes}", str(s["collisions"]),
+            _pct(s["upper95"]), f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
+            _f(s["min_depth"]), _f(s["mean_intervention"]), _pct(s["intervened_fraction"]),
+            _pct(s["far_intervened_fraction"]), str(s["infeasible_steps"]),
+            f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}", str(s["failed"]),
+            f"{wall:.0f}" if wall is not None else "n/a", links]) + " |")
+    lines.append("")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / REPORT
+    tmp = path.with_name(f".{REPORT}.tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,324 @@
+"""Campaign suites (nerfcbf_drake/campaign/suite.py): loading and its errors, the shipped
+`full` and `paper` suites, a tiny suite end to end and its resume, the results comparison,
+the `paper` family's starts and the baselines' deterministic torch settings."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from nerfcbf_drake.campaign.config import FAMILIES, CampaignConfig, load_campaign_config
+from nerfcbf_drake.campaign.generator import (
+    PAPER_START_XY_M,
+    PAPER_START_YAW_DEG,
+    EpisodeGenerator,
+    teleop_config,
+)
+from nerfcbf_drake.campaign.report import clopper_pearson_upper
+from nerfcbf_drake.campaign.results import TIMING_COLUMNS, compare, compare_dirs, read_results
+from nerfcbf_drake.campaign.runner import _settings, deterministic_torch
+from nerfcbf_drake.campaign.suite import (
+    load_suite,
+    part_configs,
+    run_suite,
+    shipped_suites,
+)
+
+from tests.test_campaign import fake_row
+
+# The lead's ground-truth campaign (/work/campaigns/full_gt.yaml), which `full` must resume.
+FULL_GT_YAML = """\
+scenes: [room1, multiroom, corridor_poles, office]
+episodes: 3024
+predictors: [ground-truth]
+episode_seconds: 5.0
+seed: 0
+workers: 2
+out: /work/campaigns/full/ground-truth
+"""
+
+
+def _identity(config):
+    return json.loads(json.dumps(_settings(config)))
+
+
+def test_full_suite_resumes_the_ground_truth_campaign(tmp_path):
+    path = tmp_path / "full_gt.yaml"
+    path.write_text(FULL_GT_YAML)
+    gt = load_campaign_config(path).validate()
+    (part, gt_part), (nerf, nerf_part) = part_configs(load_suite("full"), tmp_path / "out")
+    assert (part.name, nerf.name) == ("ground-truth", "nerf")
+    assert _identity(gt_part) == _identity(gt)  # Same episodes: the campaign resumes.
+    assert gt_part.out == str(tmp_path / "out" / "ground-truth")
+    assert (gt_part.dynamics, gt_part.families) == (["single", "double", "dubins"],
+                                                    list(FAMILIES))
+    assert gt_part.run.mapping == "inline" and gt_part.controller == "visual-cbf"
+    # The NeRF part: same scenes, plants and families, 8 episodes per cell.
+    assert nerf_part.predictors == ["nerf"] and nerf_part.episodes == 672
+    cells = len(nerf_part.scenes) * len(nerf_part.dynamics) * len(nerf_part.families)
+    assert nerf_part.episodes == 8 * cells
+    for key in ("scenes", "dynamics", "families", "seed", "episode_seconds", "run"):
+        assert getattr(nerf_part, key) == getattr(gt_part, key), key
+
+
+def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
+    from nerfcbf_drake.experiments.paper import density_margin
+    from nerfcbf_drake.experiments.runner import ALPHA_SWEEP, DC_SWEEP, PAPER_DENSITY_DC, Plan
+
+    configs = {p.name: c for p, c in part_configs(load_suite("paper"), tmp_path)}
+    want = {("single", "visual-cbf", 0.1, 0.5), ("double", "visual-cbf", 0.1, 0.5)}
+    want |= {("single", "visual-cbf", dc, 0.5) for dc in DC_SWEEP}
+    want |= {("single", "visual-cbf", 0.1, a) for a in ALPHA_SWEEP}
+    want |= {("single", "density-cbf", dc, 0.5)
+             for dc in list(PAPER_DENSITY_DC) + [density_margin()[1]]}
+    got = {(c.dynamics[0], c.controller, c.run.cbf.d_c, c.run.cbf.alpha)
+           for c in configs.values() if c.controller != "nerf-navigation"}
+    assert got == want
+    nav = [c for c in configs.values() if c.controller == "nerf-navigation"]
+    assert sorted(c.dynamics[0] for c in nav) == ["double", "single"]
+    for c in nav:
+        assert (c.nerf_nav.first_iterations, c.nerf_nav.replan_iterations) == (
+            Plan().nav.first_iterations, Plan().nav.replan_iterations)
+    assert configs["di-cbf"].run.cbf.beta == 1.0
+    for c in configs.values():
+        assert c.episodes >= 50 and c.families == ["paper"] and len(c.dynamics) == 1
+        assert (c.run.rig, c.run.forward_magnitude, c.episode_seconds) == ("front", 1.0,
+                                                                           Plan().duration)
+        assert c.run.mapping == "inline"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("parts:\n  - name: a\n    episodez: 3\n", "episodez"),
+    ("parts: []\n", "at least one part"),
+    ("parts:\n  - episodes: 3\n", "part 0: name ''"),
+    ("parts:\n  - name: a/b\n", "name 'a/b'"),
+    ("parts:\n  - name: a\n  - name: a\n", "two parts are named 'a'"),
+    ("parts:\n  - name: a\n    families: [nope]\n", "part 'a': unknown family 'nope'"),
+    ("parts:\n  - name: a\n    out: /tmp/x\n", "'out' is not a part key"),
+    ("parts: {name: a\n", "bad suite file"),
+])
+def test_bad_suite_file_is_one_line_naming_it(tmp_path, text, message):
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError) as e:
+        load_suite(path)
+    assert message in str(e.value) and str(path) in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_cli_suite_errors_exit_2_with_one_line(tmp_path, capsys):
+    from diagrams.campaign import main
+
+    assert main(["--suite", "nope", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown suite 'nope'" in err and "full" in err and err.count("\n") == 1
+    assert main(["--suite", "full", "--episodes", "3", "--out", str(tmp_path / "o")]) == 2
+    assert "--episodes" in capsys.readouterr().err
+    assert set(shipped_suites()) >= {"full", "paper"}
+
+
+TINY = """\
+description: a tiny suite
+parts:
+  - name: first
+    scenes: [{scene}]
+    episodes: 3
+    dynamics: [single]
+    families: [forward]
+    episode_seconds: 1.0
+  - name: second
+    scenes: [{scene}]
+    episodes: 2
+    dynamics: [double]
+    families: [reverse, any]
+    episode_seconds: 1.0
+"""
+
+
+def test_tiny_suite_end_to_end_resumes_each_part(tmp_path):
+    from tests.test_campaign import write_room_with_block
+
+    scene = write_room_with_block(tmp_path / "room.obj")
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(scene=scene))
+    suite = load_suite(path)
+    calls = []
+
+    def episode(config, spec, scenes):
+        calls.append((config.out, spec.episode_id))
+        return fake_row(config, spec, collided=spec.episode_id == 1)
+
+    out = tmp_path / "out"
+    report = run_suite(suite, out, workers=0, progress=False, command="cmd", log=lambda m: None,
+                       episode_fn=episode)
+    assert sorted(calls) == sorted([(str(out / "first"), i) for i in range(3)]
+                                   + [(str(out / "second"), i) for i in range(2)])
+    assert [r["plant"] for r in read_results(out / "second").to_pylist()] == ["double"] * 2
+    text = report.read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| first")
+            or line.startswith("| second")]
+    assert len(rows) == 2
+    first = rows[0].split(" | ")
+    # n, collisions and the bound of each part: 1 collision in 3, 1 in 2.
+    assert first[2:5] == ["3 of 3", "1", f"{100 * clopper_pearson_upper(1, 3):.2f} %"]
+    assert rows[1].split(" | ")[2:5] == ["2 of 2", "1",
+                                         f"{100 * clopper_pearson_upper(1, 2):.2f} %"]
+    assert "[REPORT.md](first/REPORT.md)" in rows[0]
+    assert (out / "first" / "REPORT.md").is_file() and (out / "second" / "REPORT.md").is_file()
+    # Resume: nothing runs again; other settings in a part's directory are refused.
+    calls.clear()
+    run_suite(suite, out, workers=0, progress=False, log=lambda m: None, episode_fn=episode)
+    assert calls == []
+    path.write_text(TINY.format(scene=scene).replace("episodes: 2", "episodes: 4"))
+    with pytest.raises(ValueError, match="other settings"):
+        run_suite(load_suite(path), out, workers=0, progress=False, log=lambda m: None,
+                  episode_fn=episode)
+    assert calls == []  # Refused before any part ran.
+
+
+@pytest.mark.slow
+def test_quick_suite_of_real_episodes_through_the_cli(tmp_path):
+    """`--suite FILE --quick`: one short real episode per cell of each part."""
+    from diagrams.campaign import main
+    from tests.test_campaign import write_room_with_block
+
+    scene = write_room_with_block(tmp_path / "room.obj")
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(scene=scene).replace("episode_seconds: 1.0",
+                                                     "episode_seconds: 8.0"))
+    out = tmp_path / "out"
+    assert main(["--suite", str(path), "--out", str(out), "--workers", "0", "--quick",
+                 "--no-progress"]) == 0
+    first, second = (read_results(out / p).to_pylist() for p in ("first", "second"))
+    assert len(first) == 1 and len(second) == 2  # One per cell.
+    assert all(r["status"] == "ok" and r["sim_seconds"] == pytest.approx(3.0, abs=0.11)
+               for r in first + second)
+    assert "| first |" in (out / "REPORT.md").read_text()
+
+
+def test_compare_lists_differing_columns_timings_aside(tmp_path):
+    config = CampaignConfig(workers=0, dynamics=["single"], families=["forward"], episodes=3,
+                            out=str(tmp_path)).validate()
+    generator = EpisodeGenerator(config)
+    a = [fake_row(config, generator.spec(i)) for i in range(3)]
+    b = [dict(r) for r in a]
+    for r in b:  # Timings differ between runs; nothing else may.
+        r.update(wall_seconds=r["wall_seconds"] + 1.0, step_ms_max=99.0, worker="other:1")
+    assert compare(a, b) == []
+    b[1]["collided"] = True
+    b[2]["min_true_clearance_m"] = np.nextafter(a[2]["min_true_clearance_m"], 1.0)
+    diff = compare(a, b)
+    assert [(i, c) for i, c, _, _ in diff] == [(1, "collided"), (2, "min_true_clearance_m")]
+    assert compare(a[:2], a) == [(2, None, "missing", "present")]
+    assert compare(a[:2], a, common_only=True) == []
+    nan = [dict(r, first_collision_t=math.nan) for r in a]
+    assert compare(nan, [dict(r) for r in nan]) == []  # NaN equals NaN.
+    assert set(TIMING_COLUMNS) >= {"wall_seconds", "step_ms_p50", "finished_at"}
+
+
+def test_compare_dirs_of_two_suites_part_by_part(tmp_path):
+    import shutil
+
+    from nerfcbf_drake.campaign.results import ResultStore
+    from tests.test_campaign import write_room_with_block
+
+    scene = write_room_with_block(tmp_path / "room.obj")
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(scene=scene))
+    run_suite(load_suite(path), tmp_path / "a", workers=0, progress=False, log=lambda m: None,
+              episode_fn=lambda c, s, _: fake_row(c, s))
+    for name in ("b", "c"):
+        shutil.copytree(tmp_path / "a", tmp_path / name)
+    for part, episode in (("first", 0), ("second", 1)):  # c: one episode differs per part.
+        store = ResultStore(tmp_path / "c" / part)
+        store.add(dict(store.rows[episode], collided=True, wall_seconds=7.0))
+        store.close()
+    store = ResultStore(tmp_path / "b" / "first")  # b: a timing alone differs.
+    store.add(dict(store.rows[2], wall_seconds=7.0, step_ms_p95=1e3))
+    store.close()
+    assert compare_dirs(tmp_path / "a", tmp_path / "b") == []
+    assert compare_dirs(tmp_path / "a", tmp_path / "c") == [
+        "part first: episode 0: collided: False vs True",
+        "part second: episode 1: collided: False vs True"]
+    shutil.rmtree(tmp_path / "b" / "second")
+    assert compare_dirs(tmp_path / "a", tmp_path / "b") == [
+        f"part second: only in {tmp_path / 'a'}"]
+    from diagrams.campaign import main
+
+    assert main(["--compare", str(tmp_path / "a" / "first"), str(tmp_path / "b" / "first")]) == 0
+    assert main(["--compare", str(tmp_path / "a"), str(tmp_path / "c")]) == 1
+    assert main(["--compare", str(tmp_path / "a"), str(tmp_path / "nope")]) == 2
+
+
+def test_paper_family_starts_near_the_paper_start_facing_the_wall(tmp_path):
+    from nerfcbf_drake.scene import default_start_pose, load_scene
+
+    config = CampaignConfig(workers=0, dynamics=["single", "double"], families=["paper"],
+                            episodes=80, out=str(tmp_path), run=dataclasses.replace(
+                                CampaignConfig().run, rig="front")).validate()
+    generator = EpisodeGenerator(config)
+    specs = [generator.spec(i) for i in range(config.episodes)]
+    paper = default_start_pose(load_scene(None))
+    starts = np.array([s.start for s in specs])
+    offset = starts - paper
+    assert np.all(np.abs(offset[:, :2]) <= PAPER_START_XY_M)
+    assert np.all(np.abs(offset[:, 3]) <= math.radians(PAPER_START_YAW_DEG))
+    assert np.all(offset[:, 2] == 0.0)
+    # Spread over the ranges (uniform), not all at the nominal start.
+    assert np.ptp(offset[:, 0]) > PAPER_START_XY_M and np.ptp(offset[:, 3]) > math.radians(
+        PAPER_START_YAW_DEG)
+    # Both plants of one repetition share the start; the start depends on the seed.
+    np.testing.assert_array_equal(starts[0], starts[1])
+    assert not np.array_equal(starts[0], starts[2])
+    other = EpisodeGenerator(dataclasses.replace(config, seed=1)).spec(0)
+    assert other.start != specs[0].start
+    assert EpisodeGenerator(config).spec(5) == specs[5]  # Reproducible.
+    run = teleop_config(config, specs[3])
+    assert (run.policy, run.script, run.start) == ("forward", [], specs[3].start)
+    assert "paper" not in CampaignConfig().families  # Not a default family.
+
+
+def test_baselines_get_their_settings_and_deterministic_torch(tmp_path):
+    import torch
+
+    config = CampaignConfig(workers=0, dynamics=["single"], families=["paper"], episodes=1,
+                            controller="nerf-navigation", out=str(tmp_path)).validate()
+    config.nerf_nav.first_iterations = 123
+    run = teleop_config(config, EpisodeGenerator(config).spec(0))
+    assert run.nerf_nav.first_iterations == 123 and run.cache_dir
+    assert _settings(config)["nerf_nav"]["first_iterations"] == 123
+    assert "nerf_nav" not in _settings(dataclasses.replace(config, controller="visual-cbf"))
+    threads = torch.get_num_threads()
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    with deterministic_torch(False):
+        assert torch.get_num_threads() == threads
+    with deterministic_torch(True):
+        assert torch.get_num_threads() == 1 and torch.are_deterministic_algorithms_enabled()
+    assert torch.get_num_threads() == threads
+    assert torch.are_deterministic_algorithms_enabled() == deterministic
+
+
+def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
+    from tests.test_campaign import write_room_with_block
+
+    scene = write_room_with_block(tmp_path / "room.obj")
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(scene=scene))
+    calls = []
+
+    def interrupted(config, spec, scenes):
+        calls.append((config.out, spec.episode_id))
+        if spec.episode_id == 1:
+            raise KeyboardInterrupt
+        return fake_row(config, spec)
+
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt, match="part 'first'"):
+        run_suite(load_suite(path), out, workers=0, progress=False, log=lambda m: None,
+                  episode_fn=interrupted)
+    assert calls == [(str(out / "first"), 0), (str(out / "first"), 1)]  # second never ran.
+    assert len(read_results(out / "first")) == 1
+    text = (out / "REPORT.md").read_text()
+    assert "| first |" in text and "| second |" in text and "not run yet" in text
