@@ -58,6 +58,10 @@ def main(argv=None):
     parser.add_argument("--margin-delta", dest="margin_delta", type=float,
                         default=BuildConfig.margin_delta,
                         help="risk level of the calibrated min-depth margin (default 0.01)")
+    parser.add_argument("--margin-confidence", dest="margin_confidence", type=float,
+                        default=BuildConfig.margin_confidence,
+                        help="probability over calibration sets that the margin's risk is <= "
+                             "delta (default 0.95; 0: the marginal split-conformal rank)")
     parser.add_argument("--calibration-views", dest="calibration_views", type=int,
                         default=BuildConfig.calibration_views)
     parser.add_argument("--coverage-views", dest="coverage_views", type=int,
@@ -76,6 +80,8 @@ def main(argv=None):
                         f"{args.scan_radius}")
     if not 0.0 < args.margin_delta < 1.0:
         raise UserError(f"--margin-delta must lie in (0, 1), got {args.margin_delta}")
+    if not 0.0 <= args.margin_confidence < 1.0:
+        raise UserError(f"--margin-confidence must lie in [0, 1), got {args.margin_confidence}")
     if args.calibration_views < 1 or args.coverage_views < 0:
         raise UserError("--calibration-views must be >= 1 and --coverage-views >= 0")
     if args.threads:
@@ -89,6 +95,7 @@ def main(argv=None):
         out = Path(scene.path).with_name(f"{scene.name}_map.pt")
     config = BuildConfig(minutes=args.minutes, train_threads=args.train_threads,
                          margin_delta=args.margin_delta,
+                         margin_confidence=args.margin_confidence,
                          calibration_views=args.calibration_views,
                          coverage_views=args.coverage_views)
     config.scan.scan_radius = args.scan_radius

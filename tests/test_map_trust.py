@@ -8,7 +8,8 @@ import torch
 
 from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.build import build_field_config
-from nerfcbf_drake.nerf.calibration import (calibrate_margin, conformal_upper_bound, coverage,
+from nerfcbf_drake.nerf.calibration import (calibrate_margin, conformal_rank,
+                                            conformal_upper_bound, coverage,
                                             query_poses)
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY, NerfMap
@@ -20,13 +21,36 @@ from nerfcbf_drake.nerf.train import fuse_frames
 from nerfcbf_drake.rendering import SceneRenderer
 
 
-def test_conformal_bound_is_the_ceil_n_plus_1_quantile():
+def test_marginal_conformal_bound_is_the_ceil_n_plus_1_quantile():
     scores = np.random.default_rng(0).permutation(np.arange(1.0, 101.0))
-    assert conformal_upper_bound(scores, 0.1) == 91.0  # ceil(101 * 0.9) = 91.
-    assert conformal_upper_bound(scores, 0.01) == 100.0  # ceil(101 * 0.99) = 100.
-    assert conformal_upper_bound(scores[:50], 0.01) == np.inf  # 51 > 50: too few views.
+    assert conformal_upper_bound(scores, 0.1, None) == 91.0  # ceil(101 * 0.9) = 91.
+    assert conformal_upper_bound(scores, 0.01, None) == 100.0  # ceil(101 * 0.99) = 100.
+    assert conformal_upper_bound(scores[:50], 0.01, None) == np.inf  # 51 > 50: too few views.
     with pytest.raises(ValueError, match="delta"):
         conformal_upper_bound(scores, 0.0)
+    with pytest.raises(ValueError, match="confidence"):
+        conformal_upper_bound(scores, 0.1, 1.0)
+
+
+def test_calibration_conditional_rank_holds_its_confidence():
+    from scipy.stats import beta
+
+    # n = 1000, delta = 1 %, 95 %: the 996th score (the marginal rule takes the 991st).
+    assert conformal_rank(1000, 0.01, None) == 991
+    k = conformal_rank(1000, 0.01, 0.95)
+    assert k == 996
+    # k is the least rank whose coverage F(s_(k)) ~ Beta(k, n + 1 - k) falls short of 1 - delta
+    # with probability <= 5 %; k - 1 would not do.
+    assert beta.cdf(0.99, k, 1001 - k) <= 0.05 < beta.cdf(0.99, k - 1, 1002 - k)
+    assert conformal_rank(100, 0.01, 0.95) == 101  # Too few views: nothing certified.
+    # By simulation: over many calibration sets of uniform scores, the realised risk
+    # 1 - s_(k) exceeds delta in about 5 % of them (the marginal rank: about half).
+    rng = np.random.default_rng(3)
+    sets = np.sort(rng.random((4000, 1000)), axis=1)
+    risk_conditional = 1.0 - sets[:, k - 1]
+    risk_marginal = 1.0 - sets[:, 990]
+    assert (risk_conditional > 0.01).mean() <= 0.065
+    assert (risk_marginal > 0.01).mean() > 0.3
 
 
 def test_query_poses_are_level_at_the_height_and_clear():

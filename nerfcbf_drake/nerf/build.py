@@ -18,7 +18,8 @@ from tqdm import tqdm
 from nerfcbf_drake.cache import CACHE_ENV, cache_root, check_writable
 from nerfcbf_drake.camera import cbf_camera_config
 from nerfcbf_drake.errors import UserError
-from nerfcbf_drake.nerf.calibration import (DEFAULT_DELTA, DEFAULT_VIEWS, calibrate_margin,
+from nerfcbf_drake.nerf.calibration import (DEFAULT_CONFIDENCE, DEFAULT_DELTA, DEFAULT_VIEWS,
+                                             calibrate_margin,
                                             coverage)
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
 from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
@@ -70,6 +71,9 @@ class BuildConfig:
     # Calibrated min-depth margin (nerf.calibration): risk level, views to calibrate on, fresh
     # views to report its coverage on (0: skip the report).
     margin_delta: float = DEFAULT_DELTA
+    # Probability over calibration sets that the map's violation risk is <= margin_delta
+    # (calibration-conditional conformal); 0: the marginal split-conformal rank.
+    margin_confidence: float = DEFAULT_CONFIDENCE
     calibration_views: int = DEFAULT_VIEWS
     coverage_views: int = DEFAULT_VIEWS
 
@@ -191,7 +195,8 @@ def calibrate_map(nerf_map, scene, config=None):
                      scene.name)
         return None
     calibration = calibrate_margin(nerf_map, scene, heights[0], delta=config.margin_delta,
-                                   n_views=config.calibration_views)
+                                   n_views=config.calibration_views,
+                                   confidence=config.margin_confidence or None)
     if config.coverage_views:
         calibration["coverage"] = coverage(nerf_map, scene, heights[0],
                                            n_views=config.coverage_views)

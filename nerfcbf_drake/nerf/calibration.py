@@ -7,7 +7,15 @@ drawn like the filter's queries: the CBF camera, level, at the robot's height, a
 free-space positions (off the scan's viewpoints, down to `min_clearance` from the nearest
 surface) and yaws. By split conformal prediction, the k-th smallest score with
 k = ceil((n + 1)(1 - delta)) bounds the score of a fresh exchangeable view with probability at
-least 1 - delta (DESIGN.md §9). The margin is that bound, floored at 0 (a map that errs on the
+least 1 - delta (DESIGN.md §9) -- on average over calibration sets. One calibration set's
+realised violation rate scatters around delta (measured: 1.2 % and 1.7 % on 1000 fresh views of
+two freshly built maps at delta = 1 %), so by default the margin is calibration-conditional
+(training-conditional conformal, Vovk 2012): F(s_(k)) of the k-th smallest of n exchangeable
+continuous scores is Beta(k, n + 1 - k), and k is the smallest with
+P(F(s_(k)) < 1 - delta) <= 1 - confidence, so that with probability >= `confidence` over the
+calibration views this map's violation probability is at most delta (n = 1000, delta = 0.01,
+confidence = 0.95: k = 996 instead of 991). `confidence=None` gives the marginal rule.
+The margin is that bound, floored at 0 (a map that errs on the
 safe side earns no credit); the NeRF predictor reports min depth minus the margin
 (`NerfPredictor`), so h = d_c - min depth gets the margin added; ground-truth foresight has
 none. k > n (too few views for delta) gives an infinite margin: nothing certified.
@@ -27,6 +35,7 @@ from nerfcbf_drake.nerf.scan import ScanConfig, plan_viewpoints, point_triangle_
 from nerfcbf_drake.rendering import SceneRenderer
 
 DEFAULT_DELTA = 0.01
+DEFAULT_CONFIDENCE = 0.95  # Probability over calibration sets that the map's risk is <= delta.
 DEFAULT_VIEWS = 1000
 CALIBRATION_SEED = 2024  # Seeds of the calibration views and the fresh coverage views differ.
 COVERAGE_SEED = 4048
@@ -72,12 +81,29 @@ def min_depth_scores(nerf_map, scene, X_WC, camera_config=None, batch=200):
     return np.concatenate(scores)
 
 
-def conformal_upper_bound(scores, delta):
-    """The ceil((n + 1)(1 - delta))-th smallest score (+inf if that exceeds n)."""
+def conformal_rank(n, delta, confidence=DEFAULT_CONFIDENCE):
+    """The rank k (1-based) of the calibration score that bounds a fresh view's score.
+
+    confidence None: the marginal split-conformal rank ceil((n + 1)(1 - delta)). Otherwise the
+    calibration-conditional rank: the smallest k with BetaCDF(1 - delta; k, n + 1 - k) <=
+    1 - confidence. Either may exceed n (too few views): then nothing is certified."""
     if not 0.0 < delta < 1.0:
         raise ValueError(f"margin delta must lie in (0, 1), got {delta}")
+    if confidence is None:
+        return math.ceil((n + 1) * (1.0 - delta))
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"margin confidence must lie in (0, 1), got {confidence}")
+    from scipy.stats import beta
+
+    ks = np.arange(1, n + 1)
+    ok = np.nonzero(beta.cdf(1.0 - delta, ks, n + 1 - ks) <= 1.0 - confidence)[0]
+    return int(ks[ok[0]]) if len(ok) else n + 1
+
+
+def conformal_upper_bound(scores, delta, confidence=DEFAULT_CONFIDENCE):
+    """The `conformal_rank`-th smallest score (+inf if that rank exceeds n)."""
     scores = np.sort(np.asarray(scores, np.float64))
-    k = math.ceil((len(scores) + 1) * (1.0 - delta))
+    k = conformal_rank(len(scores), delta, confidence)
     return float(scores[k - 1]) if k <= len(scores) else float("inf")
 
 
@@ -87,7 +113,7 @@ def _score_stats(scores):
 
 
 def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAULT_VIEWS,
-                     seed=CALIBRATION_SEED, min_clearance=0.05):
+                     seed=CALIBRATION_SEED, min_clearance=0.05, confidence=DEFAULT_CONFIDENCE):
     """Calibrates the map's margin on n_views query-like views; stores it in the metadata.
 
     Returns:
@@ -95,8 +121,10 @@ def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAU
     """
     X = query_poses(scene, n_views, height, seed, min_clearance=min_clearance)
     scores = min_depth_scores(nerf_map, scene, X)
-    bound = conformal_upper_bound(scores, delta)
+    bound = conformal_upper_bound(scores, delta, confidence)
     calibration = {"margin_m": max(bound, 0.0), "conformal_bound_m": bound, "delta": delta,
+                   "confidence": confidence,
+                   "rank": conformal_rank(len(scores), delta, confidence),
                    "n_views": int(len(scores)), "seed": seed, "height_m": float(height),
                    "min_clearance_m": min_clearance,
                    **_score_stats(scores)}
