@@ -45,10 +45,13 @@ camera or a wrong pose never writes into the map. The safety filter reads `track
 brakes while it is 0.
 
 Staleness: on a healthy frame the map is rendered at the estimated pose and compared with the
-depth image (`tracking_health.stale_pixels`: beyond max(3 cm, 3 sigma(z))); a stale frame
-(at least `StalenessConfig.min_pixels` stale pixels) is logged when staleness starts and
-becomes the next keyframe at once, so online mapping fuses and refines on the changed part of
-the world first.
+depth image (`tracking_health.stale_pixels`: beyond max(3 cm, 3 sigma(z))); the stale pixels
+are the disagreement's regions (`tracking_health.stale_region`: no edge seams, components of
+at least `StalenessConfig.min_pixels` pixels). A stale frame is logged when staleness starts
+and becomes the next keyframe at once, so online mapping fuses and refines on the changed part
+of the world first; while the map stays stale, a further frame is forced only when its stale
+region grew (`StalenessConfig.regrow`: something new came into view), so a view that mapping
+cannot explain does not make every frame a keyframe.
 
 The map is not a port: the predictor and the baselines' density hold the same `NerfMap` object
 as `core.map` and read its committed snapshots (`NerfMap.commit`, `version`).
@@ -69,7 +72,8 @@ from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.safety_filter import depth_image_to_array
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
 from nerfcbf_drake.tracking_health import (SLAM_HEALTH_NAMES, StalenessConfig,
-                                           TrackingHealthMonitor, blank_frame, stale_pixels)
+                                           TrackingHealthMonitor, blank_frame, stale_pixels,
+                                           stale_region)
 
 LOGGER = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
@@ -136,6 +140,9 @@ class NerfSlam(LeafSystem):
         self.DeclareStateOutputPort("tracking_ok", self._ok_index)
         self.DeclareStateOutputPort("tracking_health", self._health_index)
         self._stale = False  # Whether the last judged frame was stale (logs the start).
+        # Smallest stale region (pixels) since the last keyframe forced by staleness; None:
+        # none forced in this stale spell.
+        self._stale_reference = None
         self.last_stale_mask = None  # (h, w) bool of the last checked frame, for the views.
         self.health_rows = []  # SLAM_HEALTH_NAMES per update, for reports and tests.
         self._offset = offset
@@ -183,6 +190,19 @@ class NerfSlam(LeafSystem):
                 LOGGER.warning("the mapping thread did not stop within %.0f s", STOP_TIMEOUT_S)
             self._worker = None
 
+    def _stale_view_is_new(self, n_stale):
+        """Whether a stale frame's region is news to mapping (see the module docstring):
+        the first of a stale spell, or grown by `regrow` over the smallest region since the
+        last forced keyframe. Records the forced one."""
+        reference = self._stale_reference if self._stale_reference is not None else 0
+        if self._stale_reference is not None:
+            reference = min(reference, n_stale)
+        new = self._stale_reference is None or (
+            n_stale >= self.staleness.regrow * reference
+            and n_stale - reference >= self.staleness.min_pixels)
+        self._stale_reference = n_stale if new else reference
+        return new
+
     def _update(self, context, discrete_state):
         x_prev = context.get_discrete_state(self._estimate_index).get_value().copy()
         first_tick = context.get_time() < self._offset + 0.5 * self.period
@@ -217,15 +237,18 @@ class NerfSlam(LeafSystem):
         n_stale = np.nan
         if self.health.frame_ok and self.staleness.enabled:
             rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
-            self.last_stale_mask = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
+            differ = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
+            self.last_stale_mask = stale_region(differ, self.staleness)
             n_stale = int(self.last_stale_mask.sum())
-            stale = n_stale >= self.staleness.min_pixels
+            stale = n_stale >= max(self.staleness.min_pixels, 1)
             if stale and not self._stale:
-                LOGGER.warning("t=%.2f s: the map is stale: %d pixels disagree with the depth "
-                               "image beyond the noise; mapping takes this frame first",
-                               time_s, n_stale)
+                LOGGER.warning("t=%.2f s: the map is stale: a region of %d pixels disagrees "
+                               "with the depth image beyond the noise; mapping takes this "
+                               "frame first", time_s, n_stale)
             self._stale = stale
-            self.core.force_keyframe = stale
+            if not stale:
+                self._stale_reference = None  # The spell ended: the next one is news.
+            self.core.force_keyframe = stale and self._stale_view_is_new(n_stale)
         if self.mapping != "off" and self.health.frame_ok:
             if self.core.after_tracking(color, depth, X_WC, map_inline=self.mapping == "inline"):
                 for color_port, depth_port, X_C0Ck in self._rig_ports:

@@ -15,9 +15,14 @@ A failing frame makes tracking unhealthy at once; it is healthy again only after
 `recover_frames` consecutive good frames (hysteresis: one lucky frame does not clear a fault).
 
 `StalenessConfig` says where the map disagrees with the current image beyond the noise: a pixel
-is stale when |observed − map rendered at the estimated pose| > max(`floor`, `sigmas` σ(z)),
-σ(z) the depth sensor's axial noise at the observed depth; the frame is stale when at least
-`min_pixels` pixels are.
+disagrees when |observed − map rendered at the estimated pose| > max(`floor`, `sigmas` σ(z)),
+σ(z) the depth sensor's axial noise at the observed depth. Disagreeing pixels count as stale
+only inside a region (`stale_region`): the mask opened by a `opening` × `opening` square
+(erosion then dilation), which removes what is thinner than that -- the one- or two-pixel
+seams along depth edges, where a 4 cm-voxel map at sub-voxel pose error puts the edge one
+pixel off, and isolated flying pixels -- and then only its 8-connected components of at least
+`min_pixels` pixels. The frame is stale when such a region exists (so at least `min_pixels`
+stale pixels): something the size of an object, not of an edge, disagrees.
 
 `SLAM_HEALTH_NAMES` names `NerfSlam`'s `tracking_health` output (and the log's `slam_*`
 columns).
@@ -27,6 +32,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional, Tuple
 
 import numpy as np
+from scipy import ndimage
 
 SLAM_HEALTH_NAMES = (
     "tracking_ok",  # 1 healthy, 0 not (after hysteresis).
@@ -77,7 +83,12 @@ class StalenessConfig:
 
     floor: float = 0.03  # m.
     sigmas: float = 3.0
-    min_pixels: int = 40  # of the 120x68 CBF image: ~0.5 %.
+    min_pixels: int = 40  # smallest stale region, of the 120x68 CBF image: ~0.5 %.
+    opening: int = 3  # px; disagreement thinner than this is an edge seam, not a region.
+    # A stale view is keyframed again only when its stale region grew to this many times
+    # (and by at least min_pixels over) the smallest region since its last stale keyframe:
+    # something new came into view. Otherwise mapping's own keyframe policy carries on.
+    regrow: float = 1.5
     enabled: bool = True
 
 
@@ -108,6 +119,23 @@ def stale_pixels(observed: np.ndarray, rendered: np.ndarray, config: StalenessCo
     with np.errstate(invalid="ignore"):
         differ = ~(np.abs(rendered - z) <= tolerance)  # NaN/inf in the render: differ.
     return valid & differ
+
+
+def stale_region(differ: np.ndarray, config: StalenessConfig) -> np.ndarray:
+    """The stale pixels of a disagreement mask (`stale_pixels`): its opening by a
+    `config.opening`-pixel square, keeping the 8-connected components of at least
+    `config.min_pixels` pixels (see the module docstring)."""
+    differ = np.asarray(differ, dtype=bool)
+    if config.opening > 1:
+        square = np.ones((config.opening, config.opening), dtype=bool)
+        differ = ndimage.binary_opening(differ, structure=square)
+    labels, n = ndimage.label(differ, structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return differ
+    sizes = np.bincount(labels.reshape(-1), minlength=n + 1)
+    keep = sizes >= config.min_pixels
+    keep[0] = False
+    return keep[labels]
 
 
 class TrackingHealthMonitor:

@@ -6,7 +6,9 @@ import shutil
 
 import numpy as np
 import pytest
+from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import Simulator
+from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.assets import room1_dir, room1_map_path
 from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
@@ -91,6 +93,39 @@ def test_the_monitor_flags_the_box_from_the_first_frame(changed_room1, caplog):
     # The stale pixels are the box's: most of the box is flagged, little else.
     assert (stale & box).sum() >= 0.7 * box.sum()
     assert (stale & ~box).sum() <= 0.1 * stale.sum()
+
+
+def test_a_stale_view_is_keyframed_once_until_its_stale_region_grows(changed_room1):
+    """The same stale view, frame after frame (no mapping: nothing is learnt): only the first
+    frame is forced to be a keyframe; a frame whose stale region grew by half (something new
+    in view) is forced again."""
+    camera = cbf_camera_config()
+    nerf_map = load_map(room1_map_path(), scene=changed_room1)
+    start = default_start_pose(changed_room1)
+    color, depth = images(SceneRenderer(changed_room1, camera), start)
+    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), start,
+                      mapping="off")
+    context = system.CreateDefaultContext()
+    system.GetInputPort("color_image").FixValue(context, color)
+    system.GetInputPort("depth_image").FixValue(context, depth)
+    system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+    simulator = Simulator(system, context)
+    forced, regions = [], []
+    for k in range(3):
+        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+        forced.append(system.core.force_keyframe)
+        regions.append(int(system.last_stale_mask.sum()))
+    assert forced == [True, False, False]
+    assert min(regions) >= system.staleness.min_pixels  # Stale all along.
+    # Something new, nearer than the room, beside the box: the region grows by > 60 %.
+    grown = depth.get_value().data.copy()
+    grown[5:35, 5:30, 0] = 0.6
+    d = ImageDepth32F(grown.shape[1], grown.shape[0])
+    d.mutable_data[:] = grown
+    system.GetInputPort("depth_image").FixValue(context, AbstractValue.Make(d))
+    simulator.AdvanceTo(3.5 * CONTROL_PERIOD_S)
+    assert system.last_stale_mask.sum() >= 1.5 * min(regions)
+    assert system.core.force_keyframe
 
 
 @pytest.mark.slow  # ~1 min on 2 loaded cores.

@@ -57,6 +57,14 @@ class FastRenderConfig:
     tile: int = 4  # pixels per tile side sharing a cone-marched start depth (1: off).
 
 
+def _cell_min(sdf):
+    """(nz, ny, nx) vertex SDF (numpy) -> (nz-1, ny-1, nx-1) minimum over each cell's 8
+    corners (exact: the same values as the max-pool of the negated grid)."""
+    m = np.minimum(sdf[:-1], sdf[1:])
+    m = np.minimum(m[:, :-1], m[:, 1:])
+    return np.minimum(m[:, :, :-1], m[:, :, 1:])
+
+
 def build_skip_grid(sdf, band, cap=SKIP_CAP):
     """Chebyshev distance in cells to the nearest active cell.
 
@@ -69,10 +77,10 @@ def build_skip_grid(sdf, band, cap=SKIP_CAP):
         (nz-1, ny-1, nx-1) uint8 tensor on sdf's device.
     """
     with torch.no_grad():
-        cell_min = -F.max_pool3d(-sdf, kernel_size=2, stride=1)
         if sdf.device.type == "cpu" and kernel.available():
-            active = (cell_min[0, 0] <= band).numpy()
+            active = _cell_min(sdf[0, 0].numpy()) <= band
             return torch.from_numpy(kernel.chessboard_distance(active, cap))
+        cell_min = -F.max_pool3d(-sdf, kernel_size=2, stride=1)
         reached = (cell_min <= band).float()
         dist = torch.full_like(reached, float(cap))
         dist[reached > 0] = 0.0
@@ -86,6 +94,70 @@ def build_skip_grid(sdf, band, cap=SKIP_CAP):
                 break
             dist[newly] = float(k)
         return dist[0, 0].to(torch.uint8)
+
+
+def _bounds(mask):
+    """Per axis, the (first, last) index where the 3-D bool array is set; None if nowhere."""
+    out = []
+    for axis in range(3):
+        rest = tuple(a for a in range(3) if a != axis)
+        hit = np.flatnonzero(mask.any(axis=rest))
+        if hit.size == 0:
+            return None
+        out.append((int(hit[0]), int(hit[-1])))
+    return out
+
+
+def _box(bounds, pad, shape):
+    """Slices of `bounds` widened by `pad` on each side and clipped to `shape`."""
+    return tuple(slice(max(lo - pad, 0), min(hi + pad, n - 1) + 1)
+                 for (lo, hi), n in zip(bounds, shape))
+
+
+def update_skip_grid(old_sdf, old_skip, sdf, band, cap=SKIP_CAP):
+    """The skip grid of `sdf` from that of an earlier snapshot, recomputing only the changed
+    region; equal to `build_skip_grid(sdf, band, cap)` (CPU, C kernel).
+
+    Only the cells touching a changed vertex can change activity. A cell whose activity
+    flipped changes the capped distance only of cells less than `cap` cells from it (beyond,
+    the distance through it is >= cap either way), and those cells' distances depend only on
+    active cells less than `cap` cells from them. So the distance transform runs on the
+    bounding box of the flipped cells widened by 2 (cap - 1) cells, and its inner part
+    (widened by cap - 1) replaces the old values; the rest is unchanged, exactly.
+
+    Args:
+        old_sdf, sdf: (nz, ny, nx) float32 numpy vertex SDFs, before and after.
+        old_skip: (nz-1, ny-1, nx-1) uint8 numpy skip grid of old_sdf (not modified).
+        band, cap: as `build_skip_grid`.
+
+    Returns:
+        (skip, cells): the new uint8 skip grid (`old_skip` itself when nothing flipped) and
+        how many cells the distance transform visited (0: none; the full grid's count: as
+        much work as a rebuild).
+    """
+    changed = old_sdf != sdf
+    bounds = _bounds(changed)
+    if bounds is None:
+        return old_skip, 0
+    cells_shape = old_skip.shape
+    # Cells touching a changed vertex v: v - 1 and v (per axis).
+    cells = tuple(slice(max(lo - 1, 0), min(hi, n - 1) + 1)
+                  for (lo, hi), n in zip(bounds, cells_shape))
+    vertices = tuple(slice(c.start, c.stop + 1) for c in cells)
+    active_now = _cell_min(sdf[vertices]) <= band
+    flipped = active_now != (old_skip[cells] == 0)
+    flip_bounds = _bounds(flipped)
+    if flip_bounds is None:
+        return old_skip, 0
+    flip_bounds = [(lo + c.start, hi + c.start) for (lo, hi), c in zip(flip_bounds, cells)]
+    inner = _box(flip_bounds, cap - 1, cells_shape)
+    outer = _box(flip_bounds, 2 * (cap - 1), cells_shape)
+    outer_vertices = tuple(slice(o.start, o.stop + 1) for o in outer)
+    distance = kernel.chessboard_distance(_cell_min(sdf[outer_vertices]) <= band, cap)
+    skip = old_skip.copy()
+    skip[inner] = distance[tuple(slice(i.start - o.start, i.stop - o.start)
+                                 for i, o in zip(inner, outer))]
+    return skip, int(distance.size)
 
 
 def solid_unobserved(sdf, observed, truncation):
@@ -118,11 +190,11 @@ class FastDepthRenderer:
     as the field holds it (what tracking aligns to).
     """
 
-    def __init__(self, field, config=None, observed=None):
+    def __init__(self, field, config=None, observed=None, previous=None):
         self.field = field
         self.config = config or FastRenderConfig()
         self.observed = observed
-        self.refresh()
+        self.refresh(previous)
 
     @property
     def backend(self):
@@ -136,13 +208,28 @@ class FastDepthRenderer:
             return "c"
         return "c" if kernel.available() else "torch"
 
-    def refresh(self):
-        """Snapshots the field's SDF and rebuilds the skip grid."""
+    def refresh(self, previous=None):
+        """Snapshots the field's SDF and rebuilds the skip grid.
+
+        With `previous` (an earlier snapshot of the same field, e.g. the map's last commit)
+        the skip grid is updated over the region that changed since (`update_skip_grid`:
+        the same grid as a rebuild, at a cost that follows the change)."""
         fc = self.field.config
+        band = BAND_BETAS * fc.beta
         with torch.no_grad():
             self.field_sdf = self.field.sdf.detach().clone()
             sdf = solid_unobserved(self.field_sdf, self.observed, fc.truncation)
-            self._skip = build_skip_grid(sdf, BAND_BETAS * fc.beta)
+            self.skip_cells = None  # Cells the skip update visited (None: a full rebuild).
+            if (previous is not None and getattr(previous, "_sdf_np", None) is not None
+                    and sdf.device.type == "cpu" and kernel.available()
+                    and previous._sdf.shape == sdf.shape and previous.band == band):
+                skip, self.skip_cells = update_skip_grid(previous._sdf_np, previous._skip_np,
+                                                         sdf[0, 0].numpy(), band)
+                self._skip = previous._skip if skip is previous._skip_np else \
+                    torch.from_numpy(skip)
+            else:
+                self._skip = build_skip_grid(sdf, band)
+            self.band = band
             self._sdf = sdf
             if self._sdf.device.type == "cpu":
                 self._sdf_np = self._sdf[0, 0].numpy()

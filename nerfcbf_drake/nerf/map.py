@@ -85,8 +85,10 @@ class NerfMap:
 
     def commit(self):
         """Publishes the field's current state to the renderer (after training steps)."""
-        # Built outside the lock.
-        renderer = FastDepthRenderer(self.field, self.render_config, self.observed)
+        # Built outside the lock, from the last snapshot: the skip grid is updated over what
+        # changed since (the same grid as a rebuild, see `fast_render.update_skip_grid`).
+        renderer = FastDepthRenderer(self.field, self.render_config, self.observed,
+                                     previous=self._renderer)
         with self.lock:
             self._renderer = renderer
             self.version += 1

@@ -122,6 +122,7 @@ class NerfSlamCore:
         self._keyframes = None
         self._trainer = None
         self._weights = None
+        self._weights_cover_observed = False  # Weights 0 exactly where nothing was observed.
         self._frames_since_keyframe = 0
         self._last_keyframe_pose = None
         self._map_lock = threading.Lock()  # One mapping step at a time.
@@ -255,6 +256,7 @@ class NerfSlamCore:
                 if self._weights is None:
                     self._weights = torch.full(self.map.field.sdf.shape[2:], m.prior_weight,
                                                device=self.map.device)
+                    self._weights_cover_observed = self.map.observed is not None
                     if self.map.observed is not None:
                         # Unobserved vertices hold no evidence (+truncation by default):
                         # the first frame that sees them sets their distance outright.
@@ -264,7 +266,14 @@ class NerfSlamCore:
                                             max_weight=m.train.max_fusion_weight)
             if self.map.observed is not None:
                 # What this keyframe saw is known from now on (renders: after the commit).
-                self.map.observe(depth[None], np.asarray(X_WC)[None], self.camera_config)
+                if m.fuse_keyframes and self._weights_cover_observed:
+                    # The vertices this fusion updated are those `observe` would mark (the
+                    # same kernel on the same frame; an unobserved vertex starts at weight 0
+                    # and gains > 0), so the fused weights say it without a second fusion.
+                    self.map.observed = self.map.observed.to(self.map.device) | \
+                        (self._weights > 0)
+                else:
+                    self.map.observe(depth[None], np.asarray(X_WC)[None], self.camera_config)
         if counts_for_policy:
             self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
             self._frames_since_keyframe = 0
