@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import json
 import os
+import tempfile
 import time
 
 import numpy as np
@@ -138,7 +139,7 @@ def main():
     args = p.parse_args()
     config = CampaignConfig(predictors=["nerf"], dynamics=["single"], families=["any"],
                             episodes=args.episode + 1, episode_seconds=args.seconds,
-                            workers=0, out="").validate()
+                            workers=0, out=tempfile.gettempdir()).validate()
     spec = EpisodeGenerator(config).spec(args.episode)
     scene = load_scene(spec.scene or None)
     load_before = os.getloadavg()
