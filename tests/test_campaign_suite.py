@@ -87,6 +87,9 @@ def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
         assert (c.run.rig, c.run.forward_magnitude, c.episode_seconds) == ("front", 1.0,
                                                                            Plan().duration)
         assert c.run.mapping == "inline"
+        # Rows are a function of the seed: no wall-clock step budget fires (within the
+        # episode timeout), however loaded the machine.
+        assert c.run.cbf.step_budget_ms >= 1000.0 * c.timeout_s
 
 
 @pytest.mark.parametrize("text, message", [
@@ -171,6 +174,10 @@ def test_tiny_suite_end_to_end_resumes_each_part(tmp_path):
     calls.clear()
     run_suite(suite, out, workers=0, progress=False, log=lambda m: None, episode_fn=episode)
     assert calls == []
+    resumed = [line.split(" | ") for line in (out / "REPORT.md").read_text().splitlines()
+               if line.startswith("| first") or line.startswith("| second")]
+    assert [r[2:4] for r in resumed] == [["3 of 3", "1"], ["2 of 2", "1"]]
+    assert [r[-2] for r in resumed] == ["n/a", "n/a"]  # Nothing ran: no wall time claimed.
     path.write_text(TINY.format(scene=scene).replace("episodes: 2", "episodes: 4"))
     with pytest.raises(ValueError, match="other settings"):
         run_suite(load_suite(path), out, workers=0, progress=False, log=lambda m: None,

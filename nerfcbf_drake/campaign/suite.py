@@ -157,13 +157,16 @@ def run_suite(suite: SuiteConfig, out_dir, workers: Optional[int] = None,
     walls = {}
     for part, config in configs:
         log(f"suite part '{part.name}': {config.episodes} episodes into {config.out}")
+        before = {r["episode_id"]: r["finished_at"] for r in read_results(config.out).to_pylist()}
         start = time.perf_counter()
         run_campaign(config, progress=progress, episode_fn=episode_fn)
-        walls[part.name] = time.perf_counter() - start
         rows = read_results(config.out).to_pylist()
+        if any(before.get(r["episode_id"]) != r["finished_at"] for r in rows):
+            # (A resumed part that ran nothing has no wall time of its own.)
+            walls[part.name] = time.perf_counter() - start
         write_report(config, rows, config.out,
                      command=f"{command}  # part {part.name}" if command else "",
-                     wall_seconds=walls[part.name], html_replays=html_replays)
+                     wall_seconds=walls.get(part.name), html_replays=html_replays)
         write_suite_report(suite, configs, out_dir, command=command, walls=walls)
         if len(rows) < config.episodes:
             # Every episode gets a row, ok or failed, unless the campaign was interrupted

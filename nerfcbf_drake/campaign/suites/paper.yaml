@@ -6,6 +6,9 @@
 #   python -m diagrams.campaign --suite paper --out out/paper_suite
 # NeRF-Navigation runs at the paper experiments' 500/50 Adam iterations (1/5 of the
 # published); the density CBF's last part is the margin d_c of experiments.paper.density_margin.
+# The filter's wall-clock step budget (CbfConfig.step_budget_ms, 2 s, a real-time guard that
+# brakes a step running longer) is lifted to an hour: on a loaded machine it fired from load
+# alone, so a part's rows depended on the machine, not only on the seed (docs/experiments.md).
 description: >-
   The paper's experiments (diagrams.paper_experiments' settings) as campaigns of 50 perturbed
   starts each: family `paper` (Room1's paper start moved uniformly within 0.1 m in x and y and
@@ -21,10 +24,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.5}
+      cbf: {d_c: 0.1, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: di-cbf
     description: visual CBF, double integrator
     dynamics: [double]
@@ -35,10 +39,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.5, beta: 1.0}
+      cbf: {d_c: 0.1, alpha: 0.5, beta: 1.0, step_budget_ms: 3.6e6}
   - name: nav-si
     description: NeRF-Navigation, single integrator
     dynamics: [single]
@@ -49,10 +54,12 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     nerf_nav: {first_iterations: 500, replan_iterations: 50}
     run:
       rig: front
       forward_magnitude: 1.0
+      cbf: {step_budget_ms: 3.6e6}
   - name: nav-di
     description: NeRF-Navigation, double integrator
     dynamics: [double]
@@ -63,10 +70,12 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     nerf_nav: {first_iterations: 500, replan_iterations: 50}
     run:
       rig: front
       forward_magnitude: 1.0
+      cbf: {step_budget_ms: 3.6e6}
   - name: density-cbf-20
     description: density CBF, d_c = -20.0 /m (paper)
     dynamics: [single]
@@ -77,10 +86,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -20.0, alpha: 0.5}
+      cbf: {d_c: -20.0, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: density-cbf-30
     description: density CBF, d_c = -30.0 /m (paper)
     dynamics: [single]
@@ -91,10 +101,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -30.0, alpha: 0.5}
+      cbf: {d_c: -30.0, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: density-cbf-40
     description: density CBF, d_c = -40.0 /m (paper)
     dynamics: [single]
@@ -105,10 +116,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -40.0, alpha: 0.5}
+      cbf: {d_c: -40.0, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: density-cbf-margin
     description: density CBF, d_c = density 1.5 cm beyond the body (ours)
     dynamics: [single]
@@ -119,10 +131,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -1.2976721549170142e-07, alpha: 0.5}
+      cbf: {d_c: -1.2976721549170142e-07, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: sweep-dc-0.5
     description: d_c sweep, d_c = 0.5 m
     dynamics: [single]
@@ -133,10 +146,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.5, alpha: 0.5}
+      cbf: {d_c: 0.5, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: sweep-dc-0.9
     description: d_c sweep, d_c = 0.9 m
     dynamics: [single]
@@ -147,10 +161,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.9, alpha: 0.5}
+      cbf: {d_c: 0.9, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: sweep-alpha-0.25
     description: alpha sweep, alpha = 0.25
     dynamics: [single]
@@ -161,10 +176,11 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.25}
+      cbf: {d_c: 0.1, alpha: 0.25, step_budget_ms: 3.6e6}
   - name: sweep-alpha-0.75
     description: alpha sweep, alpha = 0.75
     dynamics: [single]
@@ -175,7 +191,8 @@ parts:
     families: [paper]
     episode_seconds: 10.0
     seed: 0
+    timeout_s: 1800.0
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.75}
+      cbf: {d_c: 0.1, alpha: 0.75, step_budget_ms: 3.6e6}
