@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, List, Mapping, Optional, Tuple
 
 import numpy as np
-from pydrake.geometry import Meshcat, SceneGraph
+from pydrake.geometry import Meshcat, RenderEngine, SceneGraph
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.sensors import RgbdSensor
 
@@ -88,9 +88,10 @@ def load_nerf_map(scene: Scene, map_path: str = "", scan_radius: float = 0.0) ->
 
 
 def make_predictor(name: str, scene: Scene, camera_config: PinholeCameraConfig,
-                   nerf_map: Optional["NerfMap"] = None) -> ObservationPredictor:
+                   nerf_map: Optional["NerfMap"] = None,
+                   render_engine: Optional[RenderEngine] = None) -> ObservationPredictor:
     """The foresight model named `name` (see `registry.PREDICTORS`)."""
-    return PREDICTORS.create(name, scene, camera_config, nerf_map)
+    return PREDICTORS.create(name, scene, camera_config, nerf_map, render_engine)
 
 
 def make_controller(config: TeleopConfig, model: PlanarModel, predictor: ObservationPredictor,
@@ -236,13 +237,18 @@ def AddGroundTruthLogging(builder: DiagramBuilder, station: Diagram, scene: Scen
 
 
 def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None,
-                         scene: Optional[Scene] = None) -> Tuple[Diagram, TeleopSystems]:
+                         scene: Optional[Scene] = None,
+                         render_engine: Optional[RenderEngine] = None
+                         ) -> Tuple[Diagram, TeleopSystems]:
     """Builds the safety-filter loop described by a validated `TeleopConfig`.
 
     Args:
         config: the run configuration.
         meshcat: a Meshcat instance for the view and teleop keys, or None (headless).
         scene: an already loaded `Scene` (saves re-reading the file); default from config.
+        render_engine: `rendering.make_scene_render_engine(scene)`: the scene's meshes loaded
+            once, for the station and the ground-truth predictor (same images, less build
+            time when many episodes share a scene); None loads them for each.
 
     Returns:
         (diagram, TeleopSystems).
@@ -256,7 +262,7 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
                             dtype=np.float64)
     builder = DiagramBuilder()
     station = builder.AddSystem(MakeRoomStation(scene, config.dynamics, config.limits, cameras,
-                                                mounts=mounts))
+                                                mounts=mounts, render_engine=render_engine))
     plant = station_plant(station)
     model = plant.model
     start_state = np.zeros(model.state_size)
@@ -291,7 +297,8 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
         estimate_port = slam.GetOutputPort("state_estimate")
         tracking_ok = slam.GetOutputPort("tracking_ok")
     else:
-        predictor = make_predictor(config.predictor, scene, cbf_camera)
+        predictor = make_predictor(config.predictor, scene, cbf_camera,
+                                   render_engine=render_engine)
         # Ground-truth foresight goes with the true state, which needs no tracking health.
         estimate_port = station.GetOutputPort("state")
         tracking_ok = None

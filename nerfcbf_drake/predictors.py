@@ -57,11 +57,14 @@ class ObservationPredictor(abc.ABC):
 
 
 class GroundTruthPredictor(ObservationPredictor):
-    """Renders the true scene at the candidate poses (Drake VTK, private SceneGraph)."""
+    """Renders the true scene at the candidate poses (Drake VTK, private SceneGraph).
 
-    def __init__(self, scene, camera_config):
+    `render_engine`: `rendering.make_scene_render_engine(scene)` to reuse the scene's loaded
+    meshes (same images); None loads them here."""
+
+    def __init__(self, scene, camera_config, render_engine=None):
         self.camera_config = camera_config
-        self._renderer = SceneRenderer(scene, camera_config)
+        self._renderer = SceneRenderer(scene, camera_config, render_engine)
 
     def predict_depth(self, X_WC):
         return self._renderer.render_depth(np.asarray(X_WC))

@@ -166,13 +166,14 @@ POLICIES.add("key-script", "the teleop keys pressed and released by the config's
              "(synthetic teleop)", _key_script)
 
 # ------------------------------------------------------------------------------------------
-# Foresight models. Every factory takes (scene, camera_config, nerf_map=None) and returns a
-# `predictors.ObservationPredictor`.
+# Foresight models. Every factory takes (scene, camera_config, nerf_map=None,
+# render_engine=None) and returns a `predictors.ObservationPredictor`; render_engine is the
+# scene's loaded meshes (`rendering.make_scene_render_engine`) for a predictor that renders.
 
 PREDICTORS = Registry("predictor")
 
 
-def _nerf(scene, camera_config, nerf_map=None):
+def _nerf(scene, camera_config, nerf_map=None, render_engine=None):
     from nerfcbf_drake.nerf import NerfPredictor
 
     if nerf_map is None:
@@ -180,10 +181,10 @@ def _nerf(scene, camera_config, nerf_map=None):
     return NerfPredictor(nerf_map, camera_config)
 
 
-def _ground_truth(scene, camera_config, nerf_map=None):
+def _ground_truth(scene, camera_config, nerf_map=None, render_engine=None):
     from nerfcbf_drake.predictors import GroundTruthPredictor
 
-    return GroundTruthPredictor(scene, camera_config)
+    return GroundTruthPredictor(scene, camera_config, render_engine)
 
 
 PREDICTORS.add("nerf", "the NeRF map with live tracking (the robot's own map and pose)", _nerf)

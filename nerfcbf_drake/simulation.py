@@ -29,7 +29,7 @@ import numpy as np
 from nerfcbf_drake.errors import one_line
 
 if TYPE_CHECKING:  # The diagram is imported when an episode runs, not with this module.
-    from pydrake.geometry import Meshcat
+    from pydrake.geometry import Meshcat, RenderEngine
 
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.diagram import TeleopSystems
@@ -67,10 +67,13 @@ def terminate_as_interrupt():
 
 def run_episode(config: "TeleopConfig", meshcat: Optional["Meshcat"] = None,
                 on_started: Optional[Callable[["TeleopSystems"], None]] = None,
-                scene: Optional["Scene"] = None) -> Tuple[dict, "TeleopSystems"]:
+                scene: Optional["Scene"] = None,
+                render_engine: Optional["RenderEngine"] = None) -> Tuple[dict, "TeleopSystems"]:
     """Checks, builds and simulates the diagram; returns (metrics dict, TeleopSystems).
 
-    `scene`, an already loaded `scene.Scene`, saves re-reading `config.scene`.
+    `scene`, an already loaded `scene.Scene`, saves re-reading `config.scene`;
+    `render_engine`, `rendering.make_scene_render_engine(scene)`, saves loading its meshes
+    (see `diagram.build_teleop_diagram`).
 
     Raises:
         UserError: a bad start pose or `--out`, before anything is built.
@@ -91,7 +94,8 @@ def run_episode(config: "TeleopConfig", meshcat: Optional["Meshcat"] = None,
     if config.out:
         check_writable(config.out, "output directory (--out)")
 
-    diagram, systems = build_teleop_diagram(config, meshcat=meshcat, scene=scene)
+    diagram, systems = build_teleop_diagram(config, meshcat=meshcat, scene=scene,
+                                            render_engine=render_engine)
     if config.out:
         systems.logger.stream_to(Path(config.out) / ("log.csv" + PARTIAL_SUFFIX))
     simulator = Simulator(diagram, create_context(diagram, systems))

@@ -23,7 +23,7 @@ Ports (sizes for a plant with n states and m commands):
 
 from typing import Mapping, Optional, Sequence
 
-from pydrake.geometry import SceneGraph
+from pydrake.geometry import RenderEngine, SceneGraph
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.sensors import RgbdSensor
@@ -64,7 +64,8 @@ def MakeRoomStation(scene: Scene, dynamics: str = "single",
                     cameras: Optional[Mapping[str, PinholeCameraConfig]] = None,
                     initial_state: Optional[Sequence[float]] = None,
                     name: str = STATION_NAME,
-                    mounts: Optional[Mapping[str, RigidTransform]] = None) -> Diagram:
+                    mounts: Optional[Mapping[str, RigidTransform]] = None,
+                    render_engine: Optional[RenderEngine] = None) -> Diagram:
     """The room (SceneGraph, VTK renderer, the scene's geometry), the plant and its cameras.
 
     Args:
@@ -77,6 +78,8 @@ def MakeRoomStation(scene: Scene, dynamics: str = "single",
         name: the diagram's name.
         mounts: camera name -> X_BS, its pose on the body (a `rig.CameraRig`'s mounts); a
             camera not named here looks along +x from the body origin.
+        render_engine: `rendering.make_scene_render_engine(scene)`, the room's meshes loaded
+            once for many stations (same images); None loads them here.
 
     Returns:
         The station Diagram (ports in the module docstring). Its systems are reachable by
@@ -87,8 +90,11 @@ def MakeRoomStation(scene: Scene, dynamics: str = "single",
     builder = DiagramBuilder()
     scene_graph = builder.AddSystem(SceneGraph())
     scene_graph.set_name(SCENE_GRAPH_NAME)
-    add_renderer(scene_graph)
-    add_scene_geometry(scene_graph, scene)
+    add_renderer(scene_graph, render_engine)
+    # An engine that holds the room already renders it: the room's perception role here
+    # would register it a second time.
+    add_scene_geometry(scene_graph, scene, roles=("perception", "illustration")
+                       if render_engine is None else ("illustration",))
 
     # The plant keeps its own name ("single_plant", ...): it names its SceneGraph source, and
     # with it the robot's path in Meshcat.

@@ -74,3 +74,50 @@ def test_station_ports_carry_the_room_seen_from_the_robot(box_room):
     depth = station.GetOutputPort("a.depth_image").Eval(simulator.get_context())
     assert np.asarray(depth.data)[small.height // 2, small.width // 2, 0] == pytest.approx(
         2.4, abs=0.01)
+
+
+def test_stations_sharing_one_render_engine_see_what_a_fresh_station_sees(box_room):
+    """`rendering.make_scene_render_engine`: stations (and SceneRenderers) that clone one
+    engine holding the room render the same depth and colour images, bit for bit, as ones
+    that register the room themselves, in a textured scene (Room1) and a plain one; and a
+    clone rendered in one station leaves the others unchanged."""
+    from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
+    from nerfcbf_drake.rendering import SceneRenderer, make_scene_render_engine
+    from nerfcbf_drake.scene import default_start_pose
+
+    cam = PinholeCameraConfig(width=48, height=40, fx=24.0, fy=24.0, cx=23.95, cy=19.95)
+    for path in (None, box_room):
+        scene = load_scene(path)
+        engine = make_scene_render_engine(scene)
+        start = np.asarray(default_start_pose(scene))
+        poses = [start + [dx, dy, 0.0, yaw] for dx, dy, yaw in
+                 ((0.0, 0.0, 0.0), (0.3, -0.2, 1.0), (-0.4, 0.3, 2.5), (0.1, 0.4, -2.0))]
+
+        def images(render_engine):
+            station = MakeRoomStation(scene, "double", cameras={"a": cam},
+                                      initial_state=list(poses[0]) + [0.0, 0.0],
+                                      render_engine=render_engine)
+            out = []
+            for pose in poses:
+                context = station.CreateDefaultContext()
+                station_plant(station).set_state(
+                    station_plant(station).GetMyMutableContextFromRoot(context),
+                    np.r_[pose, 0.0, 0.0])
+                out.append((np.asarray(station.GetOutputPort("a.depth_image").Eval(
+                    context).data).copy(), np.asarray(station.GetOutputPort(
+                        "a.color_image").Eval(context).data).copy()))
+            return out
+
+        fresh = images(None)
+        assert all(np.isfinite(d).mean() > 0.5 and c[..., :3].std() > 0 for d, c in fresh)
+        assert not np.array_equal(fresh[0][0], fresh[1][0])  # The poses see different views.
+        for _ in range(2):  # Two stations cloned from one engine, one after the other.
+            for (d0, c0), (d1, c1) in zip(fresh, images(engine)):
+                np.testing.assert_array_equal(d1, d0)
+                np.testing.assert_array_equal(c1, c0)
+        X = planar_poses_to_X_WC(poses)
+        cbf = cbf_camera_config()
+        np.testing.assert_array_equal(SceneRenderer(scene, cbf, engine).render_depth(X),
+                                      SceneRenderer(scene, cbf).render_depth(X))
+        np.testing.assert_array_equal(SceneRenderer(scene, cam, engine).render_color(X),
+                                      SceneRenderer(scene, cam).render_color(X))
