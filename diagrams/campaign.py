@@ -34,6 +34,7 @@ from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.depth_noise import PRESETS
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, PREDICTORS, RIGS
+from nerfcbf_drake.scene import UP_AXES
 
 # --quick: every family and plant once with ground truth, 3 s episodes.
 QUICK = {"episodes": 21, "episode_seconds": 3.0, "predictors": ["ground-truth"],
@@ -59,6 +60,12 @@ def parse_args(argv=None):
     p.add_argument("--scene", action="append", dest="scenes", metavar="PATH",
                    help="scene file or shipped scene name (room1, multiroom, corridor_poles, "
                         "office; repeatable; default: Room1)")
+    p.add_argument("--scene-up", dest="scene_up", choices=UP_AXES,
+                   help="the scene files' up axis; y rotates y-up files into z-up (default: z; "
+                        "applies to every --scene)")
+    p.add_argument("--scan-radius", dest="scan_radius", type=float, metavar="M",
+                   help="meters from the start a map build explores for a scene with no map "
+                        "yet (predictor nerf; default 0: the scene's diagonal, at most 15 m)")
     p.add_argument("--episodes", type=int, help="episodes in total, dealt over the cells")
     p.add_argument("--dynamics", action="append", choices=sorted(MODELS), help="repeatable")
     p.add_argument("--predictor", action="append", dest="predictors", choices=PREDICTORS.names,
@@ -76,6 +83,9 @@ def parse_args(argv=None):
                    help="wall seconds before an episode counts as failed")
     p.add_argument("--start-margin", dest="start_margin", type=float,
                    help="true clearance of a start pose, m")
+    p.add_argument("--start-radius", dest="start_radius", type=float,
+                   help="start poses within this distance of the scene's default start, m "
+                        "(default 0: anywhere in its reachable free space)")
     p.add_argument("--speed", type=float, help="top nominal speed of the scripts, m/s")
     # Run options shared by every episode (TeleopConfig).
     p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
@@ -106,7 +116,7 @@ def config_from_args(args):
             setattr(config, key, value)
     for key in ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
                 "seed", "out", "address", "workers", "episode_seconds", "timeout_s",
-                "start_margin", "speed"):
+                "start_margin", "start_radius", "speed"):
         value = getattr(args, key)
         if value is not None:
             setattr(config, key, value)
@@ -114,7 +124,7 @@ def config_from_args(args):
         value = getattr(args, key)
         if value is not None:
             setattr(config.run.cbf, key, value)
-    for key in ("mapping", "map", "rig"):
+    for key in ("mapping", "map", "rig", "scene_up", "scan_radius"):
         value = getattr(args, key)
         if value is not None:
             setattr(config.run, key, value)
@@ -126,15 +136,16 @@ def config_from_args(args):
     return config.validate()
 
 
-def check_scenes(scenes):
-    """Loads each scene once: a bad scene file is a one-line error now, not mid-campaign."""
+def check_scenes(scenes, up="z"):
+    """Loads each scene once (with the up axis `up`): a bad scene file is a one-line error
+    now, not mid-campaign."""
     from nerfcbf_drake.assets import shipped_scene_dir
     from nerfcbf_drake.scene import load_scene
 
     for path in scenes:
         if not Path(path).exists() and shipped_scene_dir(path) is None:
             raise FileNotFoundError(f"scene file {path} does not exist")
-        load_scene(path)
+        load_scene(path, up=up)
 
 
 # The flags a suite takes; every other campaign flag belongs in the suite's parts.
@@ -158,7 +169,9 @@ def suite_main(args, argv):
             raise ValueError(f"--workers must be >= 0, got {args.workers}")
         suite = load_suite(args.suite)
         configs = part_configs(suite, args.out, args.workers, args.address, args.quick)
-        check_scenes(sorted({s for _, c in configs for s in c.scenes}))
+        for up in sorted({c.run.scene_up for _, c in configs}):
+            check_scenes(sorted({s for _, c in configs for s in c.scenes
+                                 if c.run.scene_up == up}), up)
         check_writable(args.out, "suite directory (--out)")
         for _, config in configs:  # Any part with other settings stops the suite now.
             check_writable(config.out, f"part directory {config.out}")
@@ -209,7 +222,7 @@ def main(argv=None):
         return suite_main(args, argv)
     try:
         config = config_from_args(args)
-        check_scenes(config.scenes)
+        check_scenes(config.scenes, config.run.scene_up)
         check_writable(config.out, "campaign directory (--out)")
         check_settings(config, config.out)
     except (ValueError, FileNotFoundError, OSError) as e:

@@ -4,6 +4,7 @@ Most tests inject a cheap `episode_fn` (no simulation) so they check the machine
 one runs real episodes in-process, and the Ray ones share one local Ray per module.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -102,6 +103,42 @@ def test_generator_is_reproducible_and_starts_in_the_connected_free_space(tmp_pa
     # About the room's free area minus the block's, at 0.25 m clearance from every wall.
     np.testing.assert_allclose(free.area_m2, (6 - 0.5) * (4 - 0.5) - (1.2 + 0.5) ** 2,
                                rtol=0.05)
+
+
+def test_starts_reproduce_the_committed_campaign_and_start_radius_limits_them(tmp_path):
+    """start_radius 0 (the default) keeps the starts of the committed 336-episode campaign over
+    the four shipped scenes, digit for digit; a radius keeps every start that close to the
+    scene's default start (planar distance; the jitter stays inside the fill's cells)."""
+    import pyarrow.parquet as pq
+
+    from nerfcbf_drake.scene import default_start_pose, load_scene
+
+    committed = os.path.join(os.path.dirname(__file__), "..", "docs", "campaign_results",
+                             "gt336_ring4tall")
+    settings = json.loads(open(os.path.join(committed, "campaign.json")).read())
+    keys = ("scenes", "episodes", "dynamics", "predictors", "families", "seed",
+            "episode_seconds", "start_margin", "speed")
+    config = CampaignConfig(**{k: settings[k] for k in keys}, out=str(tmp_path)).validate()
+    assert config.start_radius == 0.0
+    rows = pq.read_table(os.path.join(committed, "results.parquet")).to_pylist()
+    assert len(rows) == 336
+    gen = EpisodeGenerator(config)
+    for row in rows:
+        spec = gen.spec(row["episode_id"])
+        assert spec.start == [row["start_x"], row["start_y"], row["start_z"],
+                              row["start_yaw"]], row["episode_id"]
+        assert (spec.scene_name, spec.dynamics, spec.family) == (row["scene"], row["plant"],
+                                                                 row["family"])
+
+    near = EpisodeGenerator(CampaignConfig(**{**{k: settings[k] for k in keys},
+                                              "scenes": ["multiroom"]},
+                                           start_radius=1.5, out=str(tmp_path)).validate())
+    seed_xy = default_start_pose(load_scene("multiroom"))[:2]
+    starts = np.array([near.spec(i).start for i in range(60)])
+    far = np.array([[r["start_x"], r["start_y"]] for r in rows if r["scene"] == "multiroom"])
+    np.testing.assert_array_less(np.hypot(*(starts[:, :2] - seed_xy).T), 1.5 + 0.05)
+    assert np.hypot(*(far - seed_xy).T).max() > 3.0  # Without it they go further.
+    assert near.scene(0)[2].area_m2 < gen.scene(1)[2].area_m2
 
 
 def test_families_ask_for_what_they_say(tmp_path, block_room):
@@ -241,6 +278,48 @@ def test_resume_skips_finished_and_redoes_failed(tmp_path, block_room):
                      progress=False, episode_fn=flaky)
 
 
+def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_path):
+    """campaign.json from an older version lacks the settings added since: they are no change
+    while they hold their default now; a real change, or a new setting off its default, is
+    still refused (named with its dotted key)."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    from nerfcbf_drake.campaign.runner import SETTINGS_FILE, check_settings
+
+    committed = os.path.join(os.path.dirname(__file__), "..", "docs", "campaign_results",
+                             "gt336_ring4tall", SETTINGS_FILE)
+    old = json.loads(open(committed).read())
+    # As an older version wrote it: no start_radius, and two run keys (at their defaults) gone.
+    old.pop("start_radius", None)
+    del old["run"]["cbf"]["line_search_candidates"], old["run"]["scene_up"]
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / SETTINGS_FILE).write_text(json.dumps(old))
+
+    def config(**changes):
+        c = yaml_load_typed(schema=CampaignConfig, data=json.dumps(old),
+                            defaults=CampaignConfig(), allow_schema_with_no_yaml=True)
+        for key, value in changes.items():
+            target = c
+            *path, last = key.split(".")
+            for name in path:
+                target = getattr(target, name)
+            setattr(target, last, value)
+        return c.validate()
+
+    assert config().run.cbf.line_search_candidates == CampaignConfig().run.cbf.line_search_candidates
+    check_settings(config(), out)  # Resumes (and leaves the old file as it was).
+    assert json.loads((out / SETTINGS_FILE).read_text()) == old
+    check_settings(config(workers=1, timeout_s=20.0), out)  # Not identity settings.
+    for key, value, name in (("seed", 12, "seed"), ("run.cbf.d_c", 0.2, "run.cbf.d_c"),
+                             ("start_radius", 2.0, "start_radius"),
+                             ("run.cbf.line_search_candidates", 9,
+                              "run.cbf.line_search_candidates"),
+                             ("run.scene_up", "y", "run.scene_up")):
+        with pytest.raises(ValueError, match=rf"other settings \({name}\)"):
+            check_settings(config(**{key: value}), out)
+
+
 def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
     import pyarrow.parquet as pq
 
@@ -258,6 +337,63 @@ def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
     with open(os.path.join(config.out, "episodes.jsonl"), "a") as f:
         f.write('{"episode_id": 4, "stat')
     assert len(read_results(config.out).to_pylist()) == 3
+
+
+# ------------------------------------------------------------------------------------------
+# Warm workers.
+
+# Columns that time the run or name who ran it; every other column is the episode itself.
+TIMING_COLUMNS = {"wall_seconds", "sim_wall_seconds", "step_ms_p50", "step_ms_p95",
+                  "step_ms_p99", "step_ms_max", "worker", "finished_at"}
+
+
+def _episode(row):
+    return {k: v for k, v in row.items() if k not in TIMING_COLUMNS}
+
+
+def _uncached_row(config, spec):
+    """The episode as `room1_teleop` runs it: its own scene load, meshes registered anew."""
+    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.simulation import run_episode
+
+    metrics, systems = run_episode(teleop_config(config, spec),
+                                   scene=load_scene(spec.scene or None))
+    return episode_row(spec, config.controller, metrics, systems.logger.table(), 0.0)
+
+
+def _assert_same_episode(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], float) and math.isnan(a[key]):
+            assert math.isnan(b[key]), key
+        else:
+            assert a[key] == b[key], (key, a[key], b[key])
+
+
+def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
+    """An episode run by a worker that ran others before (other scenes and plants, the scene
+    meshes cached: `runner.SceneCache`) gives the row, timings aside, of the same episode run
+    alone by a fresh worker, and of it run with nothing cached (as room1_teleop does)."""
+    from nerfcbf_drake.campaign.runner import EpisodeWorker
+
+    config = _config(tmp_path, scenes=[block_room, ""], dynamics=["single", "double"],
+                     families=["any"], episodes=5)
+    gen = EpisodeGenerator(config)
+    specs = [gen.spec(i) for i in (0, 3, 2, 1, 4)]  # Scenes and plants interleaved.
+    warm = EpisodeWorker(config)
+    warm.warm()
+    rows = [warm.run(dataclasses.asdict(s)) for s in specs]
+    assert [r["status"] for r in rows] == ["ok"] * 5, [r["error"] for r in rows]
+    assert {(r["scene"], r["plant"]) for r in rows} == {
+        ("block_room", "single"), ("block_room", "double"), ("room1", "single"),
+        ("room1", "double")}
+    assert all(r["steps"] == 10 for r in rows)
+    for spec, row in zip(specs, rows):
+        _assert_same_episode(_episode(row), _episode(_uncached_row(config, spec)))
+    cold = EpisodeWorker(config).run(dataclasses.asdict(specs[-1]))
+    _assert_same_episode(_episode(cold), _episode(rows[-1]))
+    # The rows are sensitive to what they compare: another episode differs.
+    assert _episode(rows[0])["min_true_clearance_m"] != _episode(rows[4])["min_true_clearance_m"]
 
 
 # ------------------------------------------------------------------------------------------
@@ -355,6 +491,48 @@ def test_cli_config_file_and_flags_override(tmp_path):
     assert config.dynamics == ["double"]
     assert (config.run.cbf.d_c, config.run.cbf.alpha) == (0.2, 0.3)
     assert load_campaign_config(None).episodes == CampaignConfig().episodes
+
+
+def test_campaign_scenes_take_room1_teleops_scene_options(tmp_path, block_room):
+    """--scene-up (and run.scene_up in the YAML) and URDF scenes work for campaign scenes:
+    the block room written y-up, loaded with scene_up y, is the z-up room, so its episode
+    starts where the z-up file's does and sees the same clearances; read z-up, the file is
+    another (sideways) room."""
+    from diagrams.campaign import config_from_args, parse_args
+
+    text = open(block_room).read().splitlines()
+    yup = tmp_path / "block_room_yup.obj"  # World (x, y, z) is the file's (x, -z, y).
+    yup.write_text("\n".join(
+        f"v {float(x)} {float(z)} {-float(y)}" if line.startswith("v ") else line
+        for line in text for x, y, z in [line.split()[1:4] if line.startswith("v ") else
+                                          (0, 0, 0)]) + "\n")
+    urdf = tmp_path / "block_room.urdf"
+    urdf.write_text('<?xml version="1.0"?><robot name="room"><link name="base"><visual>'
+                    '<geometry><mesh filename="block_room.obj"/></geometry></visual></link>'
+                    '</robot>\n')
+    (tmp_path / "c.yaml").write_text("run: {scene_up: y}\n")
+    args = ["--workers", "0", "--episodes", "1", "--episode-seconds", "1", "--families",
+            "any", "--dynamics", "single"]
+    runs = {"z": ["--scene", block_room], "y": ["--scene", str(yup), "--scene-up", "y"],
+            "yaml": ["--config", str(tmp_path / "c.yaml"), "--scene", str(yup)],
+            "urdf": ["--scene", str(urdf)]}
+    rows = {}
+    for name, extra in runs.items():
+        config = config_from_args(parse_args(args + extra + ["--out", str(tmp_path / name)]))
+        assert config.run.scene_up == ("y" if name in ("y", "yaml") else "z")
+        run_campaign(config, progress=False)
+        (rows[name],) = read_results(config.out).to_pylist()
+        assert rows[name]["status"] == "ok", (name, rows[name]["error"])
+    start = [rows["z"][k] for k in ("start_x", "start_y", "start_z", "start_yaw")]
+    for name, row in rows.items():
+        np.testing.assert_allclose([row[k] for k in ("start_x", "start_y", "start_z",
+                                                     "start_yaw")], start, atol=1e-9)
+        np.testing.assert_allclose(row["min_true_clearance_m"],
+                                   rows["z"]["min_true_clearance_m"], atol=1e-6)
+    # Read z-up, the y-up file is a room on its side: its start lies elsewhere.
+    sideways = EpisodeGenerator(config_from_args(parse_args(
+        args + ["--scene", str(yup), "--out", str(tmp_path / "side")]))).spec(0)
+    assert not np.allclose(sideways.start[:3], start[:3], atol=1e-3)
 
 
 def test_cli_end_to_end_in_process(tmp_path):

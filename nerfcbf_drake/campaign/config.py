@@ -50,6 +50,9 @@ class CampaignConfig:
     episode_seconds: float = 8.0  # simulated seconds per episode.
     timeout_s: float = 300.0  # wall seconds an episode may take before it counts as failed.
     start_margin: float = 0.3  # meters of true clearance a start pose has at least.
+    # meters: starts lie within this planar distance of the scene's default start (a big
+    # scene's neighbourhood); 0: anywhere in the reachable free space.
+    start_radius: float = 0.0
     speed: float = 1.0  # m/s: the top nominal speed of the scripted families.
     out: str = "out/campaign"
     address: str = ""  # a Ray cluster to join ("auto", "HOST:PORT"); empty: start one here.
@@ -87,6 +90,9 @@ class CampaignConfig:
             raise ValueError(f"timeout_s must be positive, got {self.timeout_s}")
         if self.start_margin < 0:
             raise ValueError(f"start_margin must be >= 0, got {self.start_margin}")
+        if not (self.start_radius >= 0 and math.isfinite(self.start_radius)):
+            raise ValueError(f"start_radius must be >= 0 and finite (0: the whole reachable "
+                             f"free space), got {self.start_radius}")
         if not self.speed > 0:
             raise ValueError(f"speed must be positive, got {self.speed}")
         if self.workers < 0:

@@ -14,6 +14,8 @@ scene's default start height): a 5 cm grid of that plane keeps the points whose 
 clearance (exact distance to the mesh minus the body radius) is at least `start_margin`,
 flood-fills from the scene's default start (so nothing inside furniture or outside the walls),
 picks a cell uniformly, jitters within it and re-checks the exact clearance. Yaw is uniform.
+With `start_radius` > 0 the fill stops that far (in the plane) from the default start, so a big
+scene's starts lie in its neighbourhood (and the fill costs a room's, not the scene's).
 
 **Nominal families** (`FAMILY_HELP`): scripts of desired body velocities [forward, left,
 yaw_rate] held piecewise constant (`policies.VelocityScriptPolicy`; the double integrator
@@ -96,10 +98,13 @@ class FreeSpace(free_space.FreeSpace):
         mesh_distance: its `MeshDistance`.
         seed_pose: the pose the flood fill starts from ([x, y, z, yaw]; z is the height).
         margin: meters of true clearance required.
+        radius: meters from the seed the fill may reach (None: the whole bounding box).
     """
 
-    def __init__(self, scene, mesh_distance, seed_pose, margin, spacing=FREE_GRID_M):
-        super().__init__(scene, mesh_distance, seed_pose, margin, spacing=spacing)
+    def __init__(self, scene, mesh_distance, seed_pose, margin, spacing=FREE_GRID_M,
+                 radius=None):
+        super().__init__(scene, mesh_distance, seed_pose, margin, spacing=spacing,
+                         radius=radius)
 
     def sample(self, rng):
         """A uniform start (x, y) in the reachable free cells, with exact clearance >= margin."""
@@ -241,9 +246,10 @@ class EpisodeGenerator:
             from nerfcbf_drake.collision import scene_distance
             from nerfcbf_drake.scene import default_start_pose, load_scene
 
-            scene = load_scene(self.scenes[index] or None)
+            scene = load_scene(self.scenes[index] or None, up=self.config.run.scene_up)
             distance = scene_distance(scene)
-            free = FreeSpace(scene, distance, default_start_pose(scene), self.config.start_margin)
+            free = FreeSpace(scene, distance, default_start_pose(scene), self.config.start_margin,
+                             radius=self.config.start_radius or None)
             self._loaded[index] = (scene, distance, free)
         return self._loaded[index]
 

@@ -1,8 +1,10 @@
 """Runs a campaign's episodes on Ray (or in this process) and streams their rows to a store.
 
-  * An `EpisodeWorker` actor per worker keeps the scenes it has loaded (and their mesh
-    distances) warm between episodes; every episode builds its diagram and runs through
-    `simulation.run_episode`, so an episode here is the same as one from `room1_teleop`.
+  * An `EpisodeWorker` actor per worker keeps what is immutable per scene warm between
+    episodes (`SceneCache`: the loaded scene, its mesh distance, and its meshes loaded into a
+    VTK render engine that the station and the ground-truth predictor clone); every episode
+    builds its diagram and runs through `simulation.run_episode`, so an episode here is the
+    same as one from `room1_teleop`, and no per-episode state outlives its episode.
   * The driver keeps one episode in flight per actor and collects them with `ray.wait` as
     they finish (a tqdm bar shows episodes done, collisions so far and the ETA).
   * An episode that raises is recorded `failed` with its error by the worker; one whose
@@ -30,23 +32,55 @@ SETTINGS_FILE = "campaign.json"
 # Settings that change which episodes exist or what they mean; the rest (workers, address,
 # timeout, out) may change between a run and its resume.
 IDENTITY_KEYS = ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
-                 "seed", "episode_seconds", "start_margin", "speed", "run")
+                 "seed", "episode_seconds", "start_margin", "start_radius", "speed", "run")
 TABLE_EVERY_S = 10.0  # Rewrite results.parquet at most this often while running.
 POLL_S = 0.2  # ray.wait timeout: how often the driver checks for hung episodes.
 
 log = logging.getLogger(__name__)
 
 
-def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: dict) -> dict:
-    """Runs one episode; returns its results row. `scenes` caches loaded scenes by path."""
-    from nerfcbf_drake.scene import load_scene
+class SceneCache:
+    """What a worker keeps per scene between episodes, loaded on first use: the `Scene`
+    (its `MeshDistance` is cached with it, `collision.scene_distance`) and a render engine
+    holding its meshes (`rendering.make_scene_render_engine`). Both are immutable once
+    built: an episode reads them and clones the engine, so nothing of one episode reaches
+    the next.
+
+    Args:
+        scene_up: the scene files' up axis (`TeleopConfig.scene_up`).
+    """
+
+    def __init__(self, scene_up: str = "z"):
+        self.scene_up = scene_up
+        self._scenes = {}
+        self._engines = {}
+
+    def scene(self, path: str):
+        """The loaded scene of `path` ('' for the shipped Room1)."""
+        if path not in self._scenes:
+            from nerfcbf_drake.scene import load_scene
+
+            self._scenes[path] = load_scene(path or None, up=self.scene_up)
+        return self._scenes[path]
+
+    def render_engine(self, path: str):
+        """The render engine holding the meshes of scene `path`."""
+        if path not in self._engines:
+            from nerfcbf_drake.rendering import make_scene_render_engine
+
+            self._engines[path] = make_scene_render_engine(self.scene(path))
+        return self._engines[path]
+
+
+def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> dict:
+    """Runs one episode; returns its results row. `scenes` keeps what is immutable per scene."""
     from nerfcbf_drake.simulation import run_episode
 
     start = time.perf_counter()
-    if spec.scene not in scenes:
-        scenes[spec.scene] = load_scene(spec.scene or None)
     with deterministic_torch(config.controller in BASELINE_CONTROLLERS):
-        metrics, systems = run_episode(teleop_config(config, spec), scene=scenes[spec.scene])
+        metrics, systems = run_episode(teleop_config(config, spec),
+                                       scene=scenes.scene(spec.scene),
+                                       render_engine=scenes.render_engine(spec.scene))
     if metrics.get("status", "completed") == "interrupted":
         raise KeyboardInterrupt  # Ctrl-C (or SIGTERM) stops the campaign, not one episode.
     if not systems.logger.rows:
@@ -80,7 +114,8 @@ def deterministic_torch(enabled: bool = True, threads: int = 1):
 
 
 class EpisodeWorker:
-    """Runs episodes one at a time, keeping loaded scenes between them.
+    """Runs episodes one at a time, keeping each scene's immutable parts (`SceneCache`)
+    between them.
 
     Args:
         config: the campaign.
@@ -90,17 +125,16 @@ class EpisodeWorker:
     def __init__(self, config, episode_fn=None):
         self.config = config
         self.episode_fn = episode_fn or run_spec
-        self.scenes = {}
+        self.scenes = SceneCache(config.run.scene_up)
 
     def warm(self):
-        """Loads the campaign's scenes (and imports Drake) before the first episode."""
+        """Loads the campaign's scenes and their meshes (and imports Drake) before the first
+        episode."""
         if self.episode_fn is run_spec:
-            from nerfcbf_drake.scene import load_scene
             import nerfcbf_drake.simulation  # noqa: F401 (Drake and the diagram code)
 
             for path in self.config.scenes or [""]:
-                if path not in self.scenes:
-                    self.scenes[path] = load_scene(path or None)
+                self.scenes.render_engine(path)
         return os.getpid()
 
     def run(self, spec_fields):
@@ -121,13 +155,41 @@ def _settings(config):
     return settings
 
 
+def _changed_keys(old, new, default, prefix=""):
+    """Dotted names of the settings that differ between `old` (a campaign.json) and `new`.
+
+    A key that `old` lacks is no change when `new` holds its default there: a later version
+    added that setting, and the old campaign ran with what is now its default. A key that
+    `new` lacks (a setting since removed) is a change: what it did cannot be told."""
+    changed = []
+    for key in sorted(set(old) | set(new)):
+        name = prefix + key
+        if key not in old:
+            if not (isinstance(default, dict) and key in default and new[key] == default[key]):
+                changed.append(name)
+        elif key not in new:
+            changed.append(name)
+        elif isinstance(old[key], dict) and isinstance(new[key], dict):
+            changed += _changed_keys(old[key], new[key],
+                                     default.get(key) if isinstance(default, dict) else None,
+                                     name + ".")
+        elif old[key] != new[key]:
+            changed.append(name)
+    return changed
+
+
 def check_settings(config: CampaignConfig, out_dir) -> None:
-    """Writes campaign.json, or checks that a resumed campaign asks for the same episodes."""
+    """Writes campaign.json, or checks that a resumed campaign asks for the same episodes.
+
+    An older campaign.json that lacks a setting added since resumes when the setting has its
+    default value now (`_changed_keys`); any other difference is refused."""
     path = Path(out_dir) / SETTINGS_FILE
     settings = json.loads(json.dumps(_settings(config)))
     if path.is_file():
         old = json.loads(path.read_text())
-        changed = sorted(k for k in IDENTITY_KEYS if old.get(k) != settings.get(k))
+        default = json.loads(json.dumps(_settings(CampaignConfig())))
+        changed = _changed_keys({k: old[k] for k in IDENTITY_KEYS if k in old}, settings,
+                                default)
         if changed:
             raise ValueError(f"{out_dir} holds a campaign with other settings ({', '.join(changed)}"
                              "); use another --out or the same settings to resume")
