@@ -39,10 +39,13 @@ Ports:
                              monitor's tests and the map staleness of this frame).
 
 Tracking health: each frame is judged (blank frame, inlier fraction, residual against its
-running level, tracked pose against the motion model). A blank frame is not tracked (the
-estimate is the motion model's) and no unhealthy frame becomes a keyframe, so a blinded
-camera or a wrong pose never writes into the map. The safety filter reads `tracking_ok` and
-brakes while it is 0.
+running level, tracked pose against the motion model). A frame whose inlier fraction falls
+well below its running level is relocalised (`nerf.relocalise`: a grid of poses around the
+tracked one, then Gauss-Newton); a clearly better pose elsewhere replaces the tracked one and
+fails the frame ("tracking diverged", `tracking_health.TrackingHealthMonitor`). A blank frame
+is not tracked (the estimate is the motion model's) and no unhealthy frame becomes a
+keyframe, so a blinded camera or a wrong pose never writes into the map. The safety filter
+reads `tracking_ok` and brakes while it is 0.
 
 Staleness: on a healthy frame the map is rendered at the estimated pose and compared with the
 depth image (`tracking_health.stale_pixels`: beyond max(3 cm, 3 sigma(z))); the stale pixels
@@ -68,12 +71,13 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from nerfcbf_drake.camera import R_BC, planar_poses_to_X_WC
+from nerfcbf_drake.nerf.relocalise import RelocalisationConfig, relocalise
 from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.safety_filter import depth_image_to_array
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
-from nerfcbf_drake.tracking_health import (SLAM_HEALTH_NAMES, StalenessConfig,
-                                           TrackingHealthMonitor, blank_frame, stale_pixels,
-                                           stale_region)
+from nerfcbf_drake.tracking_health import (RELOCALISE_CODES, SLAM_HEALTH_NAMES,
+                                           StalenessConfig, TrackingHealthMonitor, blank_frame,
+                                           stale_pixels, stale_region)
 
 LOGGER = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
@@ -98,11 +102,13 @@ class NerfSlam(LeafSystem):
         staleness: a `tracking_health.StalenessConfig`.
         depth_sigma: the depth sensor's axial noise sigma(z) (m) for the staleness threshold,
             e.g. `depth_noise.DepthNoise.sigma`; None: a perfect sensor (the 3 cm floor).
+        relocalisation: a `nerf.relocalise.RelocalisationConfig` (the search around a
+            suspicious frame's tracked pose).
     """
 
     def __init__(self, model, core, initial_state, mapping="thread", period=CONTROL_PERIOD_S,
                  offset=ESTIMATE_OFFSET_S, rig_mounts=None, health=None, staleness=None,
-                 depth_sigma=None):
+                 depth_sigma=None, relocalisation=None):
         super().__init__()
         MAPPING_MODES.check(mapping)
         self.set_name("nerf_slam")
@@ -133,6 +139,8 @@ class NerfSlam(LeafSystem):
         self.health = TrackingHealthMonitor(health)
         self.staleness = staleness or StalenessConfig()
         self.depth_sigma = depth_sigma
+        self.relocalisation = relocalisation or RelocalisationConfig()
+        self.relocalisation.validate()
         self._ok_index = self.DeclareDiscreteState(BasicVector([1.0]))
         health0 = np.full(len(SLAM_HEALTH_NAMES), np.nan)
         health0[:2] = 1.0
@@ -221,12 +229,25 @@ class NerfSlam(LeafSystem):
             self.core.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": np.nan}
         else:
             X_WC = self.core.track(color, depth, X_guess)
+        verdict, divergence, relocalised_distance = "", "", np.nan
+        if (not blank and self.relocalisation.enabled and self.core.last_points is not None
+                and self.health.suspicious(self.core.last_fit["inlier_fraction"])):
+            X_R, fit_R = relocalise(self.core, self.core.last_points, X_WC, self.relocalisation)
+            relocalised_distance = float(np.linalg.norm(X_R[:3, 3] - X_WC[:3, 3]))
+            yaw_R = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_R)[3] -
+                                              planar_pose_from_X_WC(X_WC)[3]))))
+            verdict, divergence = self.health.relocalisation_verdict(
+                self.core.last_fit["inlier_fraction"], fit_R["inlier_fraction"],
+                relocalised_distance, yaw_R)
+            if verdict != "confirmed":  # The relocalised pose explains clearly more.
+                X_WC = X_R
+                self.core.last_fit = fit_R
         fit = self.core.last_fit
         motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
         yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
         was_ok = self.health.ok
         ok = self.health.update(valid_fraction, blank, fit["inlier_fraction"], fit["residual"],
-                                motion, yaw_error)
+                                motion, yaw_error, divergence)
         time_s = context.get_time()
         if was_ok and not ok:
             LOGGER.warning("t=%.2f s: tracking unhealthy (%s); the filter brakes until %d good "
@@ -267,7 +288,9 @@ class NerfSlam(LeafSystem):
         n_valid = valid_fraction * depth.size
         row = np.array([float(ok), float(self.health.frame_ok), valid_fraction,
                         fit["inlier_fraction"], fit["residual"], self.health.level, motion,
-                        yaw_error, n_stale, n_stale / n_valid if n_valid else np.nan])
+                        yaw_error, n_stale, n_stale / n_valid if n_valid else np.nan,
+                        self.health.inlier_level, RELOCALISE_CODES[verdict],
+                        relocalised_distance])
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
         discrete_state.set_value(self._health_index, row)

@@ -10,7 +10,19 @@
     above `residual_floor`), the alignment has slid into a wrong minimum;
   * motion model: the tracked pose against the motion model's prediction (previous estimate
     advanced with the applied command), beyond `motion_translation` or `motion_yaw`: the pose
-    jumped (a kidnap, wheel slip, a collision, a tracking divergence).
+    jumped (a kidnap, wheel slip, a collision, a tracking divergence);
+  * relocalisation: a frame whose inlier fraction falls more than `inlier_drop` below its own
+    running level (an exponential average over healthy frames, like the residual's) is
+    suspicious (`suspicious`), and the caller relocalises it (`nerf.relocalise`: a grid of
+    poses around the tracked one, then Gauss-Newton). `relocalisation_verdict` judges the
+    result: a pose more than `agree_translation` / `agree_yaw` away that explains at least
+    `relocalise_gain` more of the points is adopted, and the frame fails ("tracking
+    diverged": the tracker had settled in a wrong minimum, e.g. after a jump larger than its
+    outlier band, which the motion-model test cannot see because the wrong pose *is* the
+    motion model's); a relocalised pose that is not back to the normal level fails the frame
+    too ("lost"); a search that finds the tracked pose again confirms it (the map explains
+    less of this view, e.g. something new is in it: the staleness monitor's business, not a
+    tracking fault), and the frame is judged by the other tests alone.
 A failing frame makes tracking unhealthy at once; it is healthy again only after
 `recover_frames` consecutive good frames (hysteresis: one lucky frame does not clear a fault).
 
@@ -45,7 +57,11 @@ SLAM_HEALTH_NAMES = (
     "motion_yaw_error",  # tracked vs motion-model yaw (rad).
     "stale_pixels",  # pixels where the map disagrees with the image beyond the noise.
     "stale_fraction",  # the same as a fraction of the depth pixels with a return.
+    "inlier_level",  # the inlier fraction's running level over healthy frames.
+    "relocalised",  # 0 not tried, 1 confirmed the tracked pose, 2 adopted (diverged), 3 lost.
+    "relocalise_distance",  # relocalised vs tracked translation (m); NaN when not tried.
 )
+RELOCALISE_CODES = {"": 0.0, "confirmed": 1.0, "diverged": 2.0, "lost": 3.0}
 
 
 @dataclass
@@ -61,14 +77,19 @@ class TrackingHealthConfig:
     motion_translation: float = 0.08  # m per tick.
     motion_yaw: float = 0.15  # rad per tick.
     recover_frames: int = 3
+    inlier_drop: float = 0.15  # below the running inlier level by more: relocalise.
+    agree_translation: float = 0.03  # m: a relocalised pose this close confirms the tracked...
+    agree_yaw: float = 0.05  # rad: ...one.
+    relocalise_gain: float = 0.05  # inlier fraction a relocalised pose must gain to be adopted.
 
     def validate(self):
-        for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate"):
+        for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate", "inlier_drop",
+                     "relocalise_gain"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"tracking health {name} must be in [0, 1], got {value}")
         for name in ("inlier_threshold", "residual_ratio", "residual_floor",
-                     "motion_translation", "motion_yaw"):
+                     "motion_translation", "motion_yaw", "agree_translation", "agree_yaw"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"tracking health {name} must be > 0, got {value}")
@@ -147,16 +168,47 @@ class TrackingHealthMonitor:
         self.ok = True
         self.good_run = self.config.recover_frames
         self.level = np.nan  # running residual level (m); NaN until the first healthy frame.
+        self.inlier_level = np.nan  # running inlier fraction, likewise.
         self.reason = ""
         self.frames = 0
         self.bad_frames = 0
         self.frame_ok = True
 
-    def update(self, valid_fraction: float, blank: bool, inlier_fraction: float,
-               residual: float, motion_error: float, motion_yaw_error: float) -> bool:
-        """Judges one frame; returns `ok` after hysteresis and sets `reason` when not."""
+    def suspicious(self, inlier_fraction: float) -> bool:
+        """Whether the inlier fraction fell more than `inlier_drop` below its running level
+        (the caller should relocalise; no level yet: not suspicious)."""
+        return bool(np.isfinite(self.inlier_level) and
+                    not inlier_fraction >= self.inlier_level - self.config.inlier_drop)
+
+    def relocalisation_verdict(self, tracked_inliers: float, relocalised_inliers: float,
+                               translation: float, yaw: float) -> Tuple[str, str]:
+        """(verdict, reason) of a suspicious frame's relocalisation (module docstring).
+
+        A relocalised pose more than `agree_translation` / `agree_yaw` from the tracked one
+        that explains at least `relocalise_gain` more of the points replaces it and fails the
+        frame: "diverged" when its inlier fraction is back within `inlier_drop` of the
+        running level, "lost" when not. Otherwise "confirmed": the search found nothing
+        better than the tracked pose (reason "")."""
         c = self.config
-        reasons = []
+        better = relocalised_inliers >= tracked_inliers + c.relocalise_gain
+        elsewhere = translation > c.agree_translation or yaw > c.agree_yaw
+        if not (better and elsewhere):
+            return "confirmed", ""
+        level = self.inlier_level if np.isfinite(self.inlier_level) else 1.0
+        moved = (f"relocalised {100 * translation:.1f} cm / {yaw:.2f} rad away, inlier "
+                 f"fraction {tracked_inliers:.2f} -> {relocalised_inliers:.2f}")
+        if relocalised_inliers >= level - c.inlier_drop:
+            return "diverged", f"tracking diverged: {moved}"
+        return "lost", f"tracking lost: {moved}, below its level {level:.2f}"
+
+    def update(self, valid_fraction: float, blank: bool, inlier_fraction: float,
+               residual: float, motion_error: float, motion_yaw_error: float,
+               divergence: str = "") -> bool:
+        """Judges one frame; returns `ok` after hysteresis and sets `reason` when not.
+
+        `divergence`: a reason from `relocalisation_verdict` ("" when none) fails the frame."""
+        c = self.config
+        reasons = [divergence] if divergence and not blank else []
         if blank:
             reasons.append(f"blank frame ({100 * valid_fraction:.0f} % depth returns)")
         else:
@@ -177,6 +229,8 @@ class TrackingHealthMonitor:
         if frame_ok:
             self.level = residual if not np.isfinite(self.level) else \
                 (1 - c.level_rate) * self.level + c.level_rate * residual
+            self.inlier_level = inlier_fraction if not np.isfinite(self.inlier_level) else \
+                (1 - c.level_rate) * self.inlier_level + c.level_rate * inlier_fraction
             self.good_run += 1
             if not self.ok and self.good_run >= c.recover_frames:
                 self.ok = True

@@ -92,9 +92,9 @@ def drive(box, poses, blank=()):
     return np.array(ok), np.array(system.health_rows)
 
 
-def true_poses(n, jump_at=None, jump=(0.0, 0.2)):
+def true_poses(n, jump_at=None, jump=(0.0, 0.2), start=START):
     model = make_model("single")
-    poses = [START]
+    poses = [np.asarray(start, dtype=np.float64)]
     for k in range(1, n):
         pose = model.step(poses[-1], COMMAND, CONTROL_PERIOD_S)[0]
         if k == jump_at:
@@ -148,11 +148,6 @@ def test_filter_brakes_and_flags_while_tracking_is_unhealthy(box):
 
 
 @pytest.mark.slow  # ~50 s on 2 loaded cores (the box map's training included).
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect (issue 12 item 5): with the box map as planned since 5584590 the tracker "
-    "keeps the motion model after the 20 cm sideways teleport (floor, ceiling and side walls "
-    "still fit: inlier fraction 0.75 > 0.3), so the jump is not flagged; it was with the "
-    "intermediate 558-pose plan this test was written against"))
 def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, monkeypatch):
     """The teleop diagram with NeRF foresight and live tracking in the box room: the robot
     teleported 20 cm sideways between two ticks, later SLAM's depth blanked (all zero) for 3
@@ -197,3 +192,79 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
     np.testing.assert_array_equal(faults[12:15], 1.0)  # Blank: flagged on each tick...
     np.testing.assert_array_equal(speeds[12:15], 0.0)
     np.testing.assert_array_equal(faults[-3:], 0.0)  # ...and healthy 3 good frames later.
+
+
+def test_suspicious_frames_and_relocalisation_verdicts():
+    monitor = TrackingHealthMonitor(TrackingHealthConfig(inlier_drop=0.15))
+    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.98, residual=0.004,
+                motion_error=0.002, motion_yaw_error=0.001)
+    assert not monitor.suspicious(0.1)  # No running level yet: nothing to compare with.
+    monitor.update(**good)
+    np.testing.assert_allclose(monitor.inlier_level, 0.98)
+    assert not monitor.suspicious(0.84) and monitor.suspicious(0.82)
+    assert monitor.suspicious(np.nan)
+    # The search found the tracked pose again (or nothing better): no fault.
+    assert monitor.relocalisation_verdict(0.75, 0.76, 0.20, 0.0) == ("confirmed", "")
+    assert monitor.relocalisation_verdict(0.75, 0.99, 0.02, 0.01) == ("confirmed", "")
+    # Clearly better 20 cm away, back to the level: diverged; better but not back: lost.
+    verdict, reason = monitor.relocalisation_verdict(0.75, 0.99, 0.20, 0.0)
+    assert verdict == "diverged" and "relocalised 20.0 cm" in reason
+    verdict, reason = monitor.relocalisation_verdict(0.40, 0.60, 0.0, 0.1)
+    assert verdict == "lost" and "0.40 -> 0.60" in reason
+    assert not monitor.update(**good, divergence=reason) and monitor.reason.startswith(reason)
+    np.testing.assert_allclose(monitor.inlier_level, 0.98)  # A failed frame: level unchanged.
+    with pytest.raises(ValueError, match="inlier_drop"):
+        TrackingHealthMonitor(TrackingHealthConfig(inlier_drop=1.5))
+
+
+def test_relocalisation_recovers_a_jump_beyond_the_trackers_basin(box):
+    """A 20 cm sideways offset of the guess: Gauss-Newton stays near the guess (its outlier
+    band is 12 cm), the grid search + refinement lands on the true pose."""
+    from nerfcbf_drake.camera import planar_poses_to_X_WC
+    from nerfcbf_drake.nerf.relocalise import RelocalisationConfig, candidate_poses, relocalise
+
+    nerf_map, renderer, camera = box
+    core = NerfSlamCore(nerf_map, camera)
+    truth = np.array([-1.0, 0.0, 1.0, 0.0])
+    X_true = planar_poses_to_X_WC(truth[None])[0]
+    X_guess = planar_poses_to_X_WC((truth + [0.0, 0.2, 0.0, 0.0])[None])[0]
+    depth = renderer.render_depth(X_true[None])[0]
+    X_tracked = core.track(None, depth, X_guess)
+    tracked_error = np.linalg.norm(X_tracked[:3, 3] - X_true[:3, 3])
+    assert tracked_error > 0.1  # The defect: the tracker keeps (most of) the wrong guess.
+    X, fit = relocalise(core, core.last_points, X_tracked)
+    np.testing.assert_allclose(X[:3, 3], X_true[:3, 3], atol=0.02)
+    assert fit["inlier_fraction"] > core.last_fit["inlier_fraction"] + 0.1
+    # The grid: 7 x 7 offsets x 7 yaws by default, the tracked pose among them.
+    poses = candidate_poses(X_tracked, RelocalisationConfig())
+    assert len(poses) == 7 ** 3
+    assert np.min(np.abs(poses - X_tracked).reshape(len(poses), -1).max(axis=1)) < 1e-12
+    with pytest.raises(ValueError, match="step"):
+        RelocalisationConfig(step=0.0).validate()
+
+
+def test_jump_is_relocalised_on_its_own_tick(box):
+    """NerfSlam adopts the relocalised pose on the jump's tick (flagged), so the estimate is
+    right again at once, not only after the motion-model test's 3 recovery frames."""
+    # Facing the far wall: the floor, ceiling and side walls fit the sideways-jumped pose.
+    poses = true_poses(8, jump_at=4, jump=(0.0, 0.2), start=[-1.6, 0.0, 1.0, 0.0])
+    nerf_map, renderer, camera = box
+    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
+                      mapping="off")
+    context = system.CreateDefaultContext()
+    system.GetInputPort("applied_command").FixValue(context, COMMAND)
+    simulator = Simulator(system, context)
+    errors = []
+    for k, pose in enumerate(poses):
+        color, depth = images(renderer, pose)
+        system.GetInputPort("color_image").FixValue(context, color)
+        system.GetInputPort("depth_image").FixValue(context, depth)
+        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+        estimate = system.GetOutputPort("state_estimate").Eval(context)
+        errors.append(np.linalg.norm(estimate[:2] - pose[:2]))
+    rows = np.array(system.health_rows)
+    assert rows[4, HEALTH["frame_ok"]] == 0.0
+    np.testing.assert_array_less(np.array(errors), 0.02)  # Including the jump's tick.
+    np.testing.assert_array_equal(rows[:4, HEALTH["relocalised"]], 0.0)  # Not tried before.
+    assert rows[4, HEALTH["relocalised"]] == 2.0  # Diverged: the relocalised pose adopted.
+    assert rows[4, HEALTH["relocalise_distance"]] > 0.1

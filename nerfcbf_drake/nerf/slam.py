@@ -129,6 +129,7 @@ class NerfSlamCore:
         self.frame_count = 0
         # The last `track` call's fit: sampled points, inlier fraction, median inlier residual.
         self.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
+        self.last_points = None  # The last `track` call's sampled points (N, 3), camera frame.
         self.inlier_threshold = 0.05  # m; |sdf| below this after tracking: an inlier.
         self.force_keyframe = False  # The staleness monitor asks for the next frame.
 
@@ -158,23 +159,32 @@ class NerfSlamCore:
         X_guess = np.array(X_WC_guess, dtype=np.float64)
         X = X_guess.copy()
         p_C = self._sample_points(depth)
+        self.last_points = p_C
         self.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
         if p_C is None:
             return X
-        snapshot = self.map.renderer  # A consistent, committed SDF.
-        field = self.map.field
-        X = self._gauss_newton(p_C, X_guess, snapshot, field)
-        self._record_fit(p_C, X, snapshot, field)
+        X, self.last_fit = self.refine(p_C, X_guess)
         return X
 
-    def _record_fit(self, p_C, X, snapshot, field):
-        """How well the map explains the frame at the final pose (tracking health)."""
+    def refine(self, p_C, X_WC_guess):
+        """Gauss-Newton from `X_WC_guess` on camera-frame points `p_C` (N, 3) -> (X, fit);
+        `track`'s optimisation, also used by relocalisation (`nerf.relocalise`)."""
+        snapshot = self.map.renderer  # A consistent, committed SDF.
+        field = self.map.field
+        X = self._gauss_newton(p_C, np.array(X_WC_guess, dtype=np.float64), snapshot, field)
+        return X, self.fit(p_C, X, snapshot)
+
+    def fit(self, p_C, X, snapshot=None):
+        """How well the map explains the points at pose X (tracking health): their count, the
+        inlier fraction (|sdf| < `inlier_threshold`) and the inliers' median |sdf|."""
+        snapshot = snapshot or self.map.renderer
         R = torch.as_tensor(X[:3, :3], dtype=torch.float64, device=p_C.device)
         t = torch.as_tensor(X[:3, 3], dtype=torch.float64, device=p_C.device)
         with torch.no_grad():
-            s = field.query_sdf_from(snapshot.field_sdf, (p_C @ R.T + t).float()).abs().double()
+            s = self.map.field.query_sdf_from(snapshot.field_sdf,
+                                              (p_C @ R.T + t).float()).abs().double()
         inliers = s[s < self.inlier_threshold]
-        self.last_fit = {
+        return {
             "points": int(len(s)),
             "inlier_fraction": float(len(inliers)) / max(len(s), 1),
             "residual": float(inliers.median()) if len(inliers) else float("nan")}
