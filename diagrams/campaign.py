@@ -87,6 +87,9 @@ def parse_args(argv=None):
                    help="start poses within this distance of the scene's default start, m "
                         "(default 0: anywhere in its reachable free space)")
     p.add_argument("--speed", type=float, help="top nominal speed of the scripts, m/s")
+    p.add_argument("--boxes", type=int, nargs=2, metavar=("MIN", "MAX"),
+                   help="put MIN..MAX boxes into the scene per episode after mapping (one in "
+                        "the robot's way; the NeRF map is stale there; docs/campaigns.md)")
     # Run options shared by every episode (TeleopConfig).
     p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
     p.add_argument("--alpha", type=float, help="CBF rate in (0, 1)")
@@ -116,7 +119,7 @@ def config_from_args(args):
             setattr(config, key, value)
     for key in ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
                 "seed", "out", "address", "workers", "episode_seconds", "timeout_s",
-                "start_margin", "start_radius", "speed"):
+                "start_margin", "start_radius", "speed", "boxes"):
         value = getattr(args, key)
         if value is not None:
             setattr(config, key, value)
@@ -232,6 +235,11 @@ def main(argv=None):
     from nerfcbf_drake.campaign.results import read_results
     from nerfcbf_drake.campaign.runner import run_campaign
 
+    if config.boxes and "nerf" in config.predictors:
+        logging.getLogger("nerfcbf_drake.campaign").warning(
+            "boxes: %d-%d per episode are put into the scene after mapping; NeRF foresight "
+            "uses the map built before them (%s), which is stale where they stand",
+            config.boxes[0], config.boxes[1], config.run.map or "the scene's shipped map")
     start = time.perf_counter()
     try:
         run_campaign(config, progress=not args.no_progress)

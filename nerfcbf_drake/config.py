@@ -31,6 +31,7 @@ from nerfcbf_drake.errors import UserError, one_line
 from nerfcbf_drake.policies import ScriptSegment
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
 from nerfcbf_drake.rig import make_rig
+from nerfcbf_drake.scene_boxes import SceneBox
 
 SCRIPT_POLICIES = ("scripted", "velocity-script", "key-script")  # They play `script`.
 
@@ -70,6 +71,9 @@ class TeleopConfig:
     limits: PlantLimits = field(default_factory=PlantLimits)
     # The CBF camera's depth as a real sensor delivers it (depth_noise; default: Drake's render).
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    # Boxes added to the scene (the world changed since the map was built: the map is stale
+    # there; nerfcbf_drake.scene_boxes). Empty: the scene as its file describes it.
+    boxes: List[SceneBox] = field(default_factory=list)
 
     def validate(self):
         """Returns self; raises `UserError` naming the key and the value that is wrong."""
@@ -128,6 +132,8 @@ class TeleopConfig:
             except ValueError as e:
                 raise UserError(f"{key}: {one_line(e)}") from None
         self.depth_noise.validate()  # Its messages name depth_noise.<key>.
+        for i, box in enumerate(self.boxes):
+            box.validate(f"boxes[{i}]")
 
 
 def _numbers(config, prefix=""):

@@ -40,6 +40,7 @@ from nerfcbf_drake.registry import CONTROLLERS, POLICIES, PREDICTORS
 from nerfcbf_drake.rig import CameraRig, make_rig
 from nerfcbf_drake.safety_filter import SafetyController
 from nerfcbf_drake.scene import Scene, default_start_pose, load_scene
+from nerfcbf_drake.scene_boxes import scene_with_boxes
 from nerfcbf_drake.station import (CBF_CAMERA, DISPLAY_CAMERA, MakeRoomStation, default_cameras,
                                    station_camera, station_plant, station_scene_graph)
 
@@ -84,7 +85,10 @@ def load_nerf_map(scene: Scene, map_path: str = "", scan_radius: float = 0.0) ->
     shipped = Path(scene.path).with_name(f"{scene.name}_map.pt")
     if shipped.is_file():
         return load_map(shipped, scene=scene)
-    return ensure_map(scene, config=BuildConfig(scan=ScanConfig(scan_radius=scan_radius)))
+    # A scene with boxes added after mapping (scene_boxes) is mapped without them: that map
+    # is what the robot had before the world changed.
+    before = scene.extra.get("scene_before_boxes", scene)
+    return ensure_map(before, config=BuildConfig(scan=ScanConfig(scan_radius=scan_radius)))
 
 
 def make_predictor(name: str, scene: Scene, camera_config: PinholeCameraConfig,
@@ -254,7 +258,10 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
         (diagram, TeleopSystems).
     """
     config.validate()
-    scene = scene or load_scene(config.scene or None, up=config.scene_up)
+    loaded = scene or load_scene(config.scene or None, up=config.scene_up)
+    scene = scene_with_boxes(loaded, config.boxes)
+    if scene is not loaded:
+        render_engine = None  # An engine of the scene without the boxes would not show them.
     rig = make_rig(config.rig)
     cbf_camera = rig.camera
     cameras, mounts = rig_station_cameras(rig)

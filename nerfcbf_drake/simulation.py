@@ -86,9 +86,13 @@ def run_episode(config: "TeleopConfig", meshcat: Optional["Meshcat"] = None,
     from nerfcbf_drake.evaluation import PARTIAL_SUFFIX, compute_metrics, write_run_outputs
     from nerfcbf_drake.preflight import check_start_pose
     from nerfcbf_drake.scene import default_start_pose, load_scene
+    from nerfcbf_drake.scene_boxes import scene_with_boxes
 
     config.validate()
-    scene = scene or load_scene(config.scene or None, up=config.scene_up)
+    loaded = scene or load_scene(config.scene or None, up=config.scene_up)
+    scene = scene_with_boxes(loaded, config.boxes)
+    if scene is not loaded:
+        render_engine = None  # An engine of the scene without the boxes would not show them.
     check_start_pose(scene, config.start if config.start else default_start_pose(scene),
                      allow_unsafe=config.allow_unsafe_start)
     if config.out:

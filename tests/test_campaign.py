@@ -240,7 +240,9 @@ def test_velocity_script_tracks_velocities_and_key_script_plays_keys():
 def fake_row(config, spec, collided=False, clearance=0.3):
     n = 10
     table = {"compute_ms": np.linspace(1.0, 10.0, n), "intervened": np.r_[np.ones(2), np.zeros(8)],
-             "true_min_depth": np.full(n, 1.0)}
+             "true_min_depth": np.full(n, 1.0), "t": 0.1 * np.arange(n),
+             "infeasible": np.r_[np.zeros(n - 1), 1.0], "fault": np.zeros(n),
+             "x": 0.1 * np.arange(n), "y": np.zeros(n), "z": np.zeros(n)}
     metrics = {"collided": collided, "first_collision_t": 0.5 if collided else None,
                "min_true_clearance_m": -0.01 if collided else clearance,
                "tick_min_true_clearance_m": clearance, "min_true_depth_m": 0.2,

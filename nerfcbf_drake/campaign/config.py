@@ -7,6 +7,7 @@ Example YAML (every key optional; unknown keys are an error):
     dynamics: [single, double, dubins]
     predictors: [ground-truth]
     families: [forward, any, reverse]
+    boxes: [1, 3]             # 1 to 3 boxes per episode, put in after mapping (stale map)
     episode_seconds: 8.0
     run:                      # a TeleopConfig: options every episode shares
       cbf: {d_c: 0.1, alpha: 0.5}
@@ -28,6 +29,7 @@ from nerfcbf_drake.errors import one_line
 from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS
 
 # Families of nominal commands (see generator.FAMILY_HELP), in report order: the default.
+MAX_BOXES = 10  # Boxes per episode at most.
 FAMILIES = ("forward", "any", "reverse", "strafe", "spin-and-go", "adversarial", "teleop")
 # Families a campaign may name but does not run by default: `paper` is the paper's one
 # manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite.
@@ -56,6 +58,9 @@ class CampaignConfig:
     speed: float = 1.0  # m/s: the top nominal speed of the scripted families.
     out: str = "out/campaign"
     address: str = ""  # a Ray cluster to join ("auto", "HOST:PORT"); empty: start one here.
+    # [min, max] boxes put into the scene per episode after mapping (campaign.boxes): the
+    # world changed since the map was built. Empty: no boxes.
+    boxes: List[int] = field(default_factory=list)
     # Ray actors (episodes in flight), default one per core; 0: run in this process, no Ray.
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     # Shared by every episode. NeRF mapping runs inline, so an episode never depends on how
@@ -95,6 +100,13 @@ class CampaignConfig:
                              f"free space), got {self.start_radius}")
         if not self.speed > 0:
             raise ValueError(f"speed must be positive, got {self.speed}")
+        if self.boxes and (len(self.boxes) != 2 or not 1 <= self.boxes[0] <= self.boxes[1]
+                           or self.boxes[1] > MAX_BOXES):
+            raise ValueError(f"boxes must be [min, max] with 1 <= min <= max <= {MAX_BOXES} "
+                             f"(or empty: none), got {self.boxes}")
+        if self.run.boxes:
+            raise ValueError("run.boxes: a campaign draws each episode's boxes itself; use "
+                             "boxes: [min, max]")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
         if not self.out:

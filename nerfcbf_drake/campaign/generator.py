@@ -26,7 +26,7 @@ the real `TeleopPolicy` (`policies.KeyScriptPolicy`).
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import List, Optional
 
 import numpy as np
@@ -35,6 +35,7 @@ from nerfcbf_drake import free_space
 from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
 from nerfcbf_drake.plants import BODY_RADIUS
 from nerfcbf_drake.policies import ScriptSegment
+from nerfcbf_drake.scene_boxes import SceneBox
 
 FREE_GRID_M = 0.05  # Spacing of the free-space grid.
 SEGMENT_S = (1.0, 2.5)  # A person changes the command every 1 to 2.5 s.
@@ -87,6 +88,8 @@ class EpisodeSpec:
     start: List[float]  # [x, y, z, yaw].
     policy: str  # velocity-script | key-script.
     script: List[List[float]]  # [[start_s, c0, c1, c2], ...].
+    # Boxes put in after mapping (campaign.boxes): [{center, size, yaw, in_way}, ...].
+    boxes: List[dict] = field(default_factory=list)
 
 
 class FreeSpace(free_space.FreeSpace):
@@ -236,9 +239,19 @@ class EpisodeGenerator:
         self.cells = [(s, d, p, f) for s in range(len(self.scenes)) for d in config.dynamics
                       for p in config.predictors for f in config.families]
         self._loaded = {}
+        self._placers = {}
 
     def __len__(self):
         return self.config.episodes
+
+    def placer(self, index):
+        """The `boxes.BoxPlacer` of scene `index`, made once."""
+        if index not in self._placers:
+            from nerfcbf_drake.campaign.boxes import BoxPlacer
+
+            scene, _, free = self.scene(index)
+            self._placers[index] = BoxPlacer(scene, free, self.config.start_margin)
+        return self._placers[index]
 
     def scene(self, index):
         """(Scene, MeshDistance, FreeSpace) of scene `index`, loaded once."""
@@ -268,11 +281,24 @@ class EpisodeGenerator:
             start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
             policy, script = family_script(family, rng, self.config.episode_seconds,
                                            self.config.speed, start, free)
+        boxes = []
+        if self.config.boxes:
+            # Their own stream: the start and script are those of the campaign without boxes.
+            from nerfcbf_drake.campaign.boxes import BOX_STREAM
+
+            box_rng = np.random.default_rng(
+                [self.config.seed, scene_index, family_index, repetition, BOX_STREAM])
+            count = int(box_rng.integers(self.config.boxes[0], self.config.boxes[1] + 1))
+            # The paper's `forward` policy drives straight ahead at its magnitude.
+            path_script = (script if policy != "forward" else
+                           [[0.0, self.config.run.forward_magnitude, 0.0, 0.0]])
+            boxes = self.placer(scene_index).draw(box_rng, count, start, policy, path_script,
+                                                  self.config.episode_seconds)
         return EpisodeSpec(
             episode_id=i, scene=self.scenes[scene_index], scene_name=scene.name,
             dynamics=dynamics, predictor=predictor, family=family, repetition=repetition,
             seed=int((self.config.seed * 1_000_003 + i) % 2 ** 31), start=start, policy=policy,
-            script=[[float(v) for v in row] for row in script])
+            script=[[float(v) for v in row] for row in script], boxes=boxes)
 
 
 def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""):
@@ -293,4 +319,5 @@ def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] 
         controller=config.controller, scene=str(spec.scene), start=list(spec.start),
         duration=config.episode_seconds, headless=True, seed=spec.seed, out=out or "",
         policy=spec.policy,
-        script=[ScriptSegment(row[0], list(row[1:])) for row in spec.script]).validate()
+        script=[ScriptSegment(row[0], list(row[1:])) for row in spec.script],
+        boxes=[SceneBox(b["center"], b["size"], b["yaw"]) for b in spec.boxes]).validate()

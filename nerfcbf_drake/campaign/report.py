@@ -120,6 +120,49 @@ def write_replay_config(config, row, out_dir, generator=None):
     return path, command
 
 
+STOPPED_M = 0.02  # Travelled less than this in the last second: the robot ended stopped.
+
+
+def _ending_lines(ok):
+    """Per plant and predictor: the boxes met, and how the episodes ended (braked, stopped,
+    tracking lost)."""
+    if not ok:
+        return []
+    lines = ["## Boxes and how episodes ended", "",
+             "*Boxes*: mean boxes placed; *in way*: episodes with a box the body on the "
+             "nominal path would touch, and the collisions among them. *Ended braked*: the "
+             "last step braked (no certified candidate, or a fault); *stopped*: moved less "
+             f"than {100 * STOPPED_M:g} cm in the last second; *tracking lost*: episodes with "
+             "any step whose tracker health said not ok; *fault steps*: share of steps "
+             "braked on a fault (tracking, image, timing).", "",
+             "| plant | predictor | n | boxes | in way (collided) | ended braked | stopped | "
+             "tracking lost | fault steps | infeasible steps |", "|" + "---|" * 10]
+    groups = {}
+    for r in ok:
+        groups.setdefault((r["plant"], r["predictor"]), []).append(r)
+    groups[("all", "all")] = ok
+    for (plant, predictor), g in groups.items():
+        n = len(g)
+        steps = sum(r["steps"] or 0 for r in g)
+        in_way = [r for r in g if (r.get("boxes_in_way") or 0) > 0]
+
+        def share(count):
+            return f"{count} ({100.0 * count / n:.1f} %)"
+
+        stopped = sum(1 for r in g if r.get("last_second_travel_m") is not None
+                      and r["last_second_travel_m"] < STOPPED_M)
+        lines.append("| " + " | ".join([
+            plant, predictor, str(n), _f(float(np.mean([r.get("boxes") or 0 for r in g])), 2),
+            f"{len(in_way)} ({sum(bool(r['collided']) for r in in_way)})",
+            share(sum(bool(r.get("ended_braked")) for r in g)), share(stopped),
+            share(sum(1 for r in g if (r.get("tracking_lost_steps") or 0) > 0)),
+            _pct(sum(r.get("fault_steps") or 0 for r in g) / steps if steps else math.nan),
+            _pct(sum(r["infeasible_steps"] or 0 for r in g) / steps if steps else math.nan),
+        ]) + " |")
+    lines.append("")
+    return lines
+
+
 def _figures(rows, summary, out_dir):
     """min-clearance distribution per cell, and the step-time distribution; returns names."""
     import matplotlib
@@ -198,7 +241,10 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
                  f"{config.start_margin:g} m, top nominal speed {config.speed:g} m/s, "
                  f"d_c = {config.run.cbf.d_c:g} m, alpha = {config.run.cbf.alpha:g}, "
                  f"beta = {config.run.cbf.beta:g}, rig `{config.run.rig}`, depth noise "
-                 f"`{config.run.depth_noise.preset}`."
+                 f"`{config.run.depth_noise.preset}`, "
+                 + (f"boxes {config.boxes[0]}-{config.boxes[1]} per episode put in after "
+                    "mapping (the NeRF map is the one built before them: stale)."
+                    if config.boxes else "no boxes.")
                  + (f" Wall time {wall_seconds:.0f} s." if wall_seconds else ""))
     lines += ["", f"**All ok episodes: {k_all} collisions in {len(ok)}; 95 % upper bound on the "
               f"collision probability {_pct(clopper_pearson_upper(k_all, len(ok)))}.**", "",
@@ -230,6 +276,7 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     figures = _figures(rows, summary, out_dir)
     for name in figures:
         lines += [f"![{name}]({name})", ""]
+    lines += _ending_lines(ok)
     lines += ["## The worst episodes", "",
               "Least swept clearance first (collisions before near misses). Each reruns alone "
               "with its command (the YAML is the episode's full `TeleopConfig`).", ""]
@@ -247,11 +294,13 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
             replay = f" [Meshcat replay]({name})"
         verdict = (f"**collided** at t = {_f(row['first_collision_t'], 1)} s"
                    if row["collided"] else "no collision")
+        boxes = (f", {row['boxes']} boxes ({row.get('boxes_in_way') or 0} in the way)"
+                 if row.get("boxes") else "")
         lines += [f"- episode {row['episode_id']} ({row['scene']}, {row['plant']}, "
                   f"{row['predictor']}, {row['family']}): {verdict}, min clearance "
                   f"{_f(row['min_true_clearance_m'])} m, start "
                   f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, yaw "
-                  f"{_f(row['start_yaw'], 2)}){replay}", "", f"  `{command_line}`", ""]
+                  f"{_f(row['start_yaw'], 2)}){boxes}{replay}", "", f"  `{command_line}`", ""]
     if failed:
         lines += ["## Failed episodes", ""]
         lines += [f"- episode {r['episode_id']} ({r['plant']}, {r['predictor']}, {r['family']}): "

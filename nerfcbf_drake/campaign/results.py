@@ -36,6 +36,11 @@ COLUMNS = (
     ("start_y", "float64", "start pose y, m"),
     ("start_z", "float64", "start pose z, m"),
     ("start_yaw", "float64", "start yaw, rad"),
+    ("boxes", "int64", "boxes put into the scene after mapping (campaign.boxes; 0: none)"),
+    ("boxes_in_way", "int64", "of them, in the robot's way (the body on the nominal path "
+                              "would touch them)"),
+    ("boxes_json", "string", "the boxes, JSON: [{center, size, yaw, in_way}, ...] ('[]': "
+                             "none)"),
     ("status", "string", "ok, or failed (error says why: exception, timeout, crash)"),
     ("error", "string", "the failure's message ('' when ok)"),
     ("collided", "bool", "swept-path collision (the body sphere along the path between "
@@ -52,6 +57,13 @@ COLUMNS = (
     ("far_intervened_fraction", "float64", "fraction of the steps with true min depth > 0.5 m "
                                            "where the filter changed u0 (NaN if none)"),
     ("infeasible_steps", "int64", "steps where no candidate satisfied the CBF (braked)"),
+    ("fault_steps", "int64", "steps braked on a fault (tracking unhealthy, bad image, late "
+                             "frame, ...)"),
+    ("tracking_lost_steps", "int64", "steps where the tracker's health said not ok (0 with "
+                                     "ground-truth foresight)"),
+    ("ended_braked", "bool", "the last step braked (infeasible or a fault)"),
+    ("last_second_travel_m", "float64", "true path length of the last 1 s, m (near 0: the "
+                                        "robot ended stopped)"),
     ("steps", "int64", "control steps logged"),
     ("step_ms_p50", "float64", "filter step time, median, ms"),
     ("step_ms_p95", "float64", "filter step time, 95th percentile, ms"),
@@ -67,6 +79,7 @@ COLUMNS = (
     ("finished_at", "float64", "when the driver recorded the row, Unix seconds"),
 )
 FAR_DEPTH_M = 0.5  # As evaluation.FAR_DEPTH_M: "far from everything".
+LAST_SECOND_S = 1.0  # The window of `last_second_travel_m`.
 
 
 def schema():
@@ -86,7 +99,9 @@ def _base_row(spec):
             "plant": spec.dynamics, "predictor": spec.predictor, "family": spec.family,
             "repetition": spec.repetition, "seed": spec.seed,
             "start_x": spec.start[0], "start_y": spec.start[1], "start_z": spec.start[2],
-            "start_yaw": spec.start[3], "worker": worker_name()}
+            "start_yaw": spec.start[3], "boxes": len(spec.boxes),
+            "boxes_in_way": sum(bool(b.get("in_way")) for b in spec.boxes),
+            "boxes_json": json.dumps(spec.boxes), "worker": worker_name()}
 
 
 def failed_row(spec, controller, error, wall_seconds=math.nan):
@@ -103,6 +118,13 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
     step_ms = np.asarray(table["compute_ms"], float)
     intervened = np.asarray(table["intervened"], float) > 0.5
     far = np.asarray(table["true_min_depth"], float) > FAR_DEPTH_M
+    infeasible = np.asarray(table["infeasible"], float) > 0.5
+    fault = (np.asarray(table["fault"], float) > 0.5 if "fault" in table
+             else np.zeros(len(infeasible), bool))
+    health = np.asarray(table.get("slam_tracking_ok", np.full(len(infeasible), np.nan)), float)
+    t = np.asarray(table["t"], float)
+    xyz = np.stack([np.asarray(table[k], float) for k in ("x", "y", "z")], axis=1)
+    last = t >= t[-1] - LAST_SECOND_S - 1e-9
     row = {name: None for name, _, _ in COLUMNS}
     row.update(_base_row(spec))
     t_hit = metrics.get("first_collision_t")
@@ -119,6 +141,9 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         intervened_fraction=float(intervened.mean()),
         far_intervened_fraction=float(intervened[far].mean()) if far.any() else math.nan,
         infeasible_steps=int(metrics["infeasible_steps"]), steps=int(metrics["steps"]),
+        fault_steps=int(fault.sum()), tracking_lost_steps=int(np.sum(health < 0.5)),
+        ended_braked=bool(infeasible[-1] or fault[-1]),
+        last_second_travel_m=float(np.linalg.norm(np.diff(xyz[last], axis=0), axis=1).sum()),
         step_ms_p50=float(np.percentile(step_ms, 50)),
         step_ms_p95=float(np.percentile(step_ms, 95)),
         step_ms_p99=float(np.percentile(step_ms, 99)), step_ms_max=float(step_ms.max()),

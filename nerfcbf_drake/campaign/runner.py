@@ -20,7 +20,7 @@ import json
 import logging
 import os
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -32,11 +32,33 @@ SETTINGS_FILE = "campaign.json"
 # Settings that change which episodes exist or what they mean; the rest (workers, address,
 # timeout, out) may change between a run and its resume.
 IDENTITY_KEYS = ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
-                 "seed", "episode_seconds", "start_margin", "start_radius", "speed", "run")
+                 "seed", "episode_seconds", "start_margin", "start_radius", "speed", "run",
+                 "boxes")
+BOX_VARIANTS = 64  # Scenes with boxes a worker keeps (one per (scene, family, repetition)).
 TABLE_EVERY_S = 10.0  # Rewrite results.parquet at most this often while running.
 POLL_S = 0.2  # ray.wait timeout: how often the driver checks for hung episodes.
 
 log = logging.getLogger(__name__)
+
+
+class _StaleMapOnce(logging.Filter):
+    """Lets the first "map of an earlier version of this scene" warning of a worker through and
+    drops the repeats: with boxes every episode loads the room's map for a changed scene."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = False
+
+    def filter(self, record):
+        if "earlier version of this scene" not in record.getMessage():
+            return True
+        if self.seen:
+            return False
+        self.seen = True
+        return True
+
+
+_STALE_MAP_ONCE = _StaleMapOnce()
 
 
 class SceneCache:
@@ -54,6 +76,7 @@ class SceneCache:
         self.scene_up = scene_up
         self._scenes = {}
         self._engines = {}
+        self._variants = OrderedDict()  # (path, boxes JSON) -> (scene, engine), oldest first.
 
     def scene(self, path: str):
         """The loaded scene of `path` ('' for the shipped Room1)."""
@@ -71,16 +94,47 @@ class SceneCache:
             self._engines[path] = make_scene_render_engine(self.scene(path))
         return self._engines[path]
 
+    def with_boxes(self, path: str, boxes):
+        """(scene, render engine) of scene `path` with `boxes` added ([{center, size, yaw,
+        ...}, ...]): the scene copied with the boxes (`scene_boxes.add_boxes`) and the room's
+        engine cloned with the boxes registered into it (no mesh is loaded again). The last
+        BOX_VARIANTS are kept: the plants and predictors of one (scene, family, repetition)
+        meet the same boxes, within one round of the cells."""
+        key = (path, json.dumps([{k: b[k] for k in ("center", "size", "yaw")} for b in boxes],
+                                sort_keys=True))
+        if key not in self._variants:
+            from pydrake.geometry import GeometryId, PerceptionProperties
+
+            from nerfcbf_drake.scene_boxes import add_boxes
+
+            room = self.scene(path)
+            scene = add_boxes(room, json.loads(key[1]))
+            engine = self.render_engine(path).Clone()
+            for g in scene.geometries[len(room.geometries):]:
+                engine.RegisterVisual(GeometryId.get_new_id(), g.shape,
+                                      PerceptionProperties(g.perception), g.X_WG, False)
+            self._variants[key] = (scene, engine)
+            while len(self._variants) > BOX_VARIANTS:
+                self._variants.popitem(last=False)
+        self._variants.move_to_end(key)
+        return self._variants[key]
+
 
 def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> dict:
     """Runs one episode; returns its results row. `scenes` keeps what is immutable per scene."""
     from nerfcbf_drake.simulation import run_episode
 
     start = time.perf_counter()
+    if spec.boxes:
+        scene, engine = scenes.with_boxes(spec.scene, spec.boxes)
+        checkpoint_log = logging.getLogger("nerfcbf_drake.nerf.checkpoint")
+        if _STALE_MAP_ONCE not in checkpoint_log.filters:
+            checkpoint_log.addFilter(_STALE_MAP_ONCE)
+    else:
+        scene, engine = scenes.scene(spec.scene), scenes.render_engine(spec.scene)
     with deterministic_torch(config.controller in BASELINE_CONTROLLERS):
-        metrics, systems = run_episode(teleop_config(config, spec),
-                                       scene=scenes.scene(spec.scene),
-                                       render_engine=scenes.render_engine(spec.scene))
+        metrics, systems = run_episode(teleop_config(config, spec), scene=scene,
+                                       render_engine=engine)
     if metrics.get("status", "completed") == "interrupted":
         raise KeyboardInterrupt  # Ctrl-C (or SIGTERM) stops the campaign, not one episode.
     if not systems.logger.rows:
@@ -149,7 +203,12 @@ class EpisodeWorker:
 
 def _settings(config):
     d = dataclasses.asdict(config)
-    settings = {k: d[k] for k in IDENTITY_KEYS}
+    # A key at its "off" default is left out, so campaigns from before it existed resume.
+    if not d["boxes"]:
+        del d["boxes"]
+    if not d["run"]["boxes"]:
+        del d["run"]["boxes"]
+    settings = {k: d[k] for k in IDENTITY_KEYS if k in d}
     if config.controller == "nerf-navigation":  # Only then does `nerf_nav` change episodes.
         settings["nerf_nav"] = d["nerf_nav"]
     return settings

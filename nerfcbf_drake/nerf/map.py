@@ -11,6 +11,7 @@ space renders as occupied, `nerf.observed`) and the calibrated min-depth `margin
 """
 
 import hashlib
+import json
 import threading
 from pathlib import Path
 
@@ -35,12 +36,23 @@ def file_sha256(path):
 
 
 def scene_info(scene):
-    """What identifies a scene in a checkpoint: name, file name, content hash, bounds."""
+    """What identifies a scene in a checkpoint: name, file name, content hash, bounds.
+
+    Boxes added after the file (`scene_boxes.add_boxes`, listed in `scene.extra["boxes"]`)
+    are part of the content: the hash mixes them in and the file name says how many, so a map
+    of the room without them is one of an earlier version of this scene."""
     lo, hi = scene.bounds
     path = Path(scene.path)
-    return {"name": scene.name, "file": path.name,
+    info = {"name": scene.name, "file": path.name,
             "sha256": file_sha256(path) if path.is_file() else "",
             "bounds_lo": [float(v) for v in lo], "bounds_hi": [float(v) for v in hi]}
+    boxes = scene.extra.get("boxes") if isinstance(getattr(scene, "extra", None), dict) else None
+    if boxes:
+        h = hashlib.sha256(info["sha256"].encode())
+        h.update(json.dumps(boxes, sort_keys=True).encode())
+        info["sha256"] = h.hexdigest()
+        info["file"] = f"{path.name} + {len(boxes)} box{'es' if len(boxes) > 1 else ''}"
+    return info
 
 
 class NerfMap:

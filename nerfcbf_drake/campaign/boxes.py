@@ -1,0 +1,224 @@
+"""Where a campaign episode's boxes go: the world changed after the map was built.
+
+With `CampaignConfig.boxes = [lo, hi]` every episode gets `lo`..`hi` boxes (uniform count),
+drawn after its start and script from their own stream `default_rng([seed, scene, family,
+r, BOX_STREAM])`, so the starts and scripts are those of the same campaign without boxes, and
+every plant and predictor of one (scene, family, r) meets the same boxes.
+
+A box is upright and spans the robot's height band: its bottom BOTTOM_BELOW_ROBOT_M below
+the robot's height (the start height), its top TOP_ABOVE_ROBOT_M above it (both kept
+ROOM_GAP_M inside the floor and ceiling), footprint sides uniform in FOOTPRINT_M, yaw uniform,
+so a planar robot flying at that height can pass neither over nor under it. In Room1 (robot
+1.0 m above the floor, ceiling 2.75 m) a box is 0.5 to 1.9 m tall, from 0.1-0.7 m above the
+floor up to 1.2-2.0 m. It need not rest on the floor (Room1's rugs and furniture would leave
+few spots a floor-standing box fits; the issue's own box floats too): what the robot meets
+at its height is the same.
+
+  * The first box is *in the robot's way*: its centre lies AHEAD_M along the nominal path (the
+    episode's script played by a kinematic body, cut where that path would reach the room),
+    shifted sideways by at most LATERAL_M, and the body sphere on that path would touch it.
+    When the path is too short for that (a script that drives into a wall within a metre),
+    it is placed like the others and flagged `in_way: false`.
+  * The others are *elsewhere*: centred on a uniform cell of the room's reachable free space.
+    Every box is flagged `in_way` when the body on the nominal path would touch it.
+  * Every box is clear of the room (`clear_of_room`: no room triangle reaches into it), of the other boxes (footprints' circumcircles apart by
+    BOX_GAP_M), and of the start's margin: its footprint is at least start_margin + the body
+    radius from the start, so the start's true clearance stays >= start_margin.
+A box that fails a test is redrawn (PLACE_TRIES per box); a box that never fits is left out
+(the count drawn is then not reached; the results table lists the boxes placed).
+"""
+
+import math
+from typing import List, Optional, Sequence
+
+import numpy as np
+
+from nerfcbf_drake.plants import BODY_RADIUS
+from nerfcbf_drake.policies import TELEOP_SPEED, TELEOP_YAW_RATE
+from nerfcbf_drake.scene_boxes import SceneBox, footprint_distance
+
+BOX_STREAM = 0xB0E5  # The boxes' entry in the episode's seed sequence.
+FOOTPRINT_M = (0.2, 0.8)  # Footprint side lengths, m.
+TOP_ABOVE_ROBOT_M = (0.2, 1.0)  # Box top above the robot's height, m.
+AHEAD_M = (0.6, 3.0)  # Path length from the start to an in-way box's centre, m.
+LATERAL_M = 0.15  # An in-way box's centre lies at most this far beside the path, m.
+BOX_GAP_M = 0.05  # Between boxes' footprint circumcircles, m.
+BOTTOM_BELOW_ROBOT_M = (0.3, 0.9)  # Box bottom below the robot's height, m.
+ROOM_GAP_M = 0.05  # A box stays this far above the floor and below the ceiling, m.
+SURFACE_SPACING_M = 0.05  # Sample spacing of a box's faces for the room test.
+PATH_DT_S = 0.05  # Time step of the nominal path.
+PLACE_TRIES = 60  # Draws per box before it is left out.
+
+
+def nominal_path(policy: str, script: Sequence[Sequence[float]], start, duration: float,
+                 dt: float = PATH_DT_S) -> np.ndarray:
+    """(N, 2) planar positions of a kinematic body playing the episode's script from `start`.
+
+    A velocity script is [t, forward, left, yaw rate]; a key script's intents in {-1, 0, 1}
+    are scaled by the teleop keys' speeds. The plants' own dynamics (the double integrator's
+    lag, the Dubins car's missing sideways motion) are ignored: this is "where the nominal
+    goes", the same for every plant.
+    """
+    rows = sorted((list(map(float, r)) for r in script), key=lambda r: r[0])
+    scale = (np.array([TELEOP_SPEED, TELEOP_SPEED, TELEOP_YAW_RATE]) if policy == "key-script"
+             else np.ones(3))
+    times = np.array([r[0] for r in rows])
+    commands = np.array([r[1:4] for r in rows]) * scale
+    x, y, yaw = float(start[0]), float(start[1]), float(start[3])
+    out = [(x, y)]
+    for t in np.arange(0.0, duration, dt):
+        k = np.searchsorted(times, t + 1e-9, side="right") - 1
+        forward, left, rate = commands[k] if k >= 0 else (0.0, 0.0, 0.0)
+        c, s = math.cos(yaw), math.sin(yaw)
+        x += (c * forward - s * left) * dt
+        y += (s * forward + c * left) * dt
+        yaw += rate * dt
+        out.append((x, y))
+    return np.array(out)
+
+
+def _face_samples(box: SceneBox, spacing: float, z_ranges) -> np.ndarray:
+    """World points on the box's six faces, at most `spacing` apart, whose height lies in one
+    of `z_ranges` ([(lo, hi), ...], world z)."""
+    half = 0.5 * np.asarray(box.size, float)
+    axes = [np.linspace(-h, h, max(2, int(math.ceil(2 * h / spacing)) + 1)) for h in half]
+    points = []
+    for axis in range(3):
+        others = [a for a in range(3) if a != axis]
+        u, v = np.meshgrid(axes[others[0]], axes[others[1]], indexing="ij")
+        for sign in (-1.0, 1.0):
+            p = np.zeros((u.size, 3))
+            p[:, axis] = sign * half[axis]
+            p[:, others[0]], p[:, others[1]] = u.ravel(), v.ravel()
+            points.append(p)
+    X = box.X_WB
+    world = np.vstack(points) @ X.rotation().matrix().T + X.translation()
+    keep = np.zeros(len(world), dtype=bool)
+    for lo, hi in z_ranges:
+        keep |= (world[:, 2] >= lo - 1e-9) & (world[:, 2] <= hi + 1e-9)
+    return world[keep]
+
+
+def clear_of_room(box: SceneBox, mesh_distance, vertices,
+                  spacing: float = SURFACE_SPACING_M) -> bool:
+    """Whether no triangle of the room reaches into `box`: no room vertex inside it, and no
+    triangle crossing a face. The box is cut into horizontal slabs `spacing` thick; a slab
+    whose centre (on the box's axis) is farther from the mesh than the slab's circumradius is
+    clear; one whose centre is nearer than its inradius holds a mesh point (not clear); the
+    faces of the rest are sampled `spacing` apart and need every sample 0.75 `spacing` from
+    the mesh (a face point is within spacing / sqrt(2) of a sample; distance is 1-Lipschitz)."""
+    sx, sy, sz = (float(v) for v in box.size)
+    cx, cy, cz = (float(v) for v in box.center)
+    n = max(1, int(math.ceil(sz / spacing)))
+    edges = cz - 0.5 * sz + sz * np.arange(n + 1) / n
+    mids = 0.5 * (edges[:-1] + edges[1:])
+    d = mesh_distance.distance(np.stack([np.full(n, cx), np.full(n, cy), mids], axis=1))
+    thick = sz / n
+    inner = min(0.5 * sx, 0.5 * sy, 0.5 * thick)
+    if np.any(d < inner):
+        return False
+    unsure = d <= math.sqrt(0.25 * sx * sx + 0.25 * sy * sy + 0.25 * thick * thick)
+    if unsure.any():
+        samples = _face_samples(box, spacing, list(zip(edges[:-1][unsure], edges[1:][unsure])))
+        if len(samples) and mesh_distance.distance(samples).min() < 0.75 * spacing:
+            return False
+    c, s = math.cos(box.yaw), math.sin(box.yaw)
+    rel = np.asarray(vertices, float) - np.asarray(box.center, float)
+    local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1],
+                      rel[:, 2]], axis=1)
+    return not bool(np.all(np.abs(local) < 0.5 * np.asarray(box.size, float), axis=1).any())
+
+
+class BoxPlacer:
+    """Draws the boxes of episodes in one scene (see the module docstring).
+
+    Args:
+        scene: the `scene.Scene` (without boxes).
+        free_space: its `generator.FreeSpace` at the robot's height (start margin).
+        start_margin: meters of true clearance the start keeps.
+    """
+
+    def __init__(self, scene, free_space, start_margin: float):
+        self.scene = scene
+        self.free = free_space
+        self.mesh = free_space.mesh
+        self.start_margin = float(start_margin)
+        lo, hi = scene.bounds
+        self.floor_z, self.ceiling_z = float(lo[2]), float(hi[2])
+        self.z = free_space.z  # The robot's height.
+
+    def _random_box(self, rng, xy) -> Optional[SceneBox]:
+        sx, sy = rng.uniform(*FOOTPRINT_M, size=2)
+        top = min(self.z + rng.uniform(*TOP_ABOVE_ROBOT_M), self.ceiling_z - ROOM_GAP_M)
+        bottom = max(self.z - rng.uniform(*BOTTOM_BELOW_ROBOT_M), self.floor_z + ROOM_GAP_M)
+        if top <= self.z + BODY_RADIUS or bottom >= self.z - BODY_RADIUS:
+            return None  # A room too low for a box spanning the robot's height.
+        return SceneBox(center=[float(xy[0]), float(xy[1]), 0.5 * (top + bottom)],
+                        size=[float(sx), float(sy), float(top - bottom)],
+                        yaw=float(rng.uniform(-math.pi, math.pi)))
+
+    def _fits(self, box, start, placed) -> bool:
+        if footprint_distance(box, np.asarray(start[:2]))[0] < self.start_margin + BODY_RADIUS:
+            return False
+        r = 0.5 * math.hypot(*box.size[:2])
+        for other in placed:
+            gap = math.hypot(box.center[0] - other.center[0], box.center[1] - other.center[1])
+            if gap < r + 0.5 * math.hypot(*other.size[:2]) + BOX_GAP_M:
+                return False
+        return clear_of_room(box, self.mesh, self.scene.vertices)
+
+    def _reachable_path(self, path):
+        """The nominal path up to where the body would touch the room."""
+        z = np.full((len(path), 1), self.z)
+        clearance = self.mesh.distance(np.hstack([path, z])) - BODY_RADIUS
+        hit = np.flatnonzero(clearance <= 0.0)
+        return path[:hit[0]] if len(hit) else path
+
+    def _in_way_box(self, rng, start, path, placed) -> Optional[SceneBox]:
+        if len(path) < 2:
+            return None
+        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(steps)])
+        if arc[-1] < AHEAD_M[0]:
+            return None
+        for _ in range(PLACE_TRIES):
+            s = rng.uniform(AHEAD_M[0], min(AHEAD_M[1], arc[-1]))
+            k = min(int(np.searchsorted(arc, s)), len(path) - 1)
+            tangent = path[min(k + 1, len(path) - 1)] - path[max(k - 1, 0)]
+            norm = np.linalg.norm(tangent)
+            side = (np.array([-tangent[1], tangent[0]]) / norm if norm > 0 else np.zeros(2))
+            box = self._random_box(rng, path[k] + side * rng.uniform(-LATERAL_M, LATERAL_M))
+            if box is None:
+                return None
+            # In the way: the body on the nominal path (up to the box) would touch it.
+            if (footprint_distance(box, path[:k + 1]).min() <= BODY_RADIUS
+                    and self._fits(box, start, placed)):
+                return box
+        return None
+
+    def _elsewhere_box(self, rng, start, placed) -> Optional[SceneBox]:
+        for _ in range(PLACE_TRIES):
+            i, j = self.free.cells[rng.integers(len(self.free.cells))]
+            box = self._random_box(rng, (self.free.xs[i], self.free.ys[j]))
+            if box is None:
+                return None
+            if self._fits(box, start, placed):
+                return box
+        return None
+
+    def draw(self, rng, count: int, start, policy: str, script, duration: float) -> List[dict]:
+        """Up to `count` boxes: [{center, size, yaw, in_way}, ...] (the first one in the way
+        when the nominal path leaves room for it)."""
+        path = self._reachable_path(nominal_path(policy, script, start, duration))
+        placed, out = [], []
+        for n in range(count):
+            box = self._in_way_box(rng, start, path, placed) if n == 0 else None
+            if box is None:
+                box = self._elsewhere_box(rng, start, placed)
+            if box is None:
+                continue
+            placed.append(box)
+            # Any box the body on the nominal path would touch is in the way.
+            in_way = bool(len(path)) and footprint_distance(box, path).min() <= BODY_RADIUS
+            out.append({**box.as_dict(), "in_way": bool(in_way)})
+        return out
