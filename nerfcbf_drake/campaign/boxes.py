@@ -21,7 +21,8 @@ at its height is the same.
     it is placed like the others and flagged `in_way: false`.
   * The others are *elsewhere*: centred on a uniform cell of the room's reachable free space.
     Every box is flagged `in_way` when the body on the nominal path would touch it.
-  * Every box is clear of the room (`clear_of_room`: no room triangle reaches into it), of the other boxes (footprints' circumcircles apart by
+  * Every box is clear of the room (`clear_of_room`: no room triangle within ROOM_GAP_M of
+    it, an exact separating-axis test), of the other boxes (footprints' circumcircles apart by
     BOX_GAP_M), and of the start's margin: its footprint is at least start_margin + the body
     radius from the start, so the start's true clearance stays >= start_margin.
 A box that fails a test is redrawn (PLACE_TRIES per box); a box that never fits is left out
@@ -44,8 +45,7 @@ AHEAD_M = (0.6, 3.0)  # Path length from the start to an in-way box's centre, m.
 LATERAL_M = 0.15  # An in-way box's centre lies at most this far beside the path, m.
 BOX_GAP_M = 0.05  # Between boxes' footprint circumcircles, m.
 BOTTOM_BELOW_ROBOT_M = (0.3, 0.9)  # Box bottom below the robot's height, m.
-ROOM_GAP_M = 0.05  # A box stays this far above the floor and below the ceiling, m.
-SURFACE_SPACING_M = 0.05  # Sample spacing of a box's faces for the room test.
+ROOM_GAP_M = 0.05  # A box stays this far from the room's surfaces (floor, ceiling too), m.
 PATH_DT_S = 0.05  # Time step of the nominal path.
 PLACE_TRIES = 60  # Draws per box before it is left out.
 
@@ -77,56 +77,33 @@ def nominal_path(policy: str, script: Sequence[Sequence[float]], start, duration
     return np.array(out)
 
 
-def _face_samples(box: SceneBox, spacing: float, z_ranges) -> np.ndarray:
-    """World points on the box's six faces, at most `spacing` apart, whose height lies in one
-    of `z_ranges` ([(lo, hi), ...], world z)."""
-    half = 0.5 * np.asarray(box.size, float)
-    axes = [np.linspace(-h, h, max(2, int(math.ceil(2 * h / spacing)) + 1)) for h in half]
-    points = []
-    for axis in range(3):
-        others = [a for a in range(3) if a != axis]
-        u, v = np.meshgrid(axes[others[0]], axes[others[1]], indexing="ij")
-        for sign in (-1.0, 1.0):
-            p = np.zeros((u.size, 3))
-            p[:, axis] = sign * half[axis]
-            p[:, others[0]], p[:, others[1]] = u.ravel(), v.ravel()
-            points.append(p)
-    X = box.X_WB
-    world = np.vstack(points) @ X.rotation().matrix().T + X.translation()
-    keep = np.zeros(len(world), dtype=bool)
-    for lo, hi in z_ranges:
-        keep |= (world[:, 2] >= lo - 1e-9) & (world[:, 2] <= hi + 1e-9)
-    return world[keep]
-
-
-def clear_of_room(box: SceneBox, mesh_distance, vertices,
-                  spacing: float = SURFACE_SPACING_M) -> bool:
-    """Whether no triangle of the room reaches into `box`: no room vertex inside it, and no
-    triangle crossing a face. The box is cut into horizontal slabs `spacing` thick; a slab
-    whose centre (on the box's axis) is farther from the mesh than the slab's circumradius is
-    clear; one whose centre is nearer than its inradius holds a mesh point (not clear); the
-    faces of the rest are sampled `spacing` apart and need every sample 0.75 `spacing` from
-    the mesh (a face point is within spacing / sqrt(2) of a sample; distance is 1-Lipschitz)."""
-    sx, sy, sz = (float(v) for v in box.size)
-    cx, cy, cz = (float(v) for v in box.center)
-    n = max(1, int(math.ceil(sz / spacing)))
-    edges = cz - 0.5 * sz + sz * np.arange(n + 1) / n
-    mids = 0.5 * (edges[:-1] + edges[1:])
-    d = mesh_distance.distance(np.stack([np.full(n, cx), np.full(n, cy), mids], axis=1))
-    thick = sz / n
-    inner = min(0.5 * sx, 0.5 * sy, 0.5 * thick)
-    if np.any(d < inner):
-        return False
-    unsure = d <= math.sqrt(0.25 * sx * sx + 0.25 * sy * sy + 0.25 * thick * thick)
-    if unsure.any():
-        samples = _face_samples(box, spacing, list(zip(edges[:-1][unsure], edges[1:][unsure])))
-        if len(samples) and mesh_distance.distance(samples).min() < 0.75 * spacing:
-            return False
+def clear_of_room(box: SceneBox, vertices, triangles, gap: float = ROOM_GAP_M) -> bool:
+    """Whether no triangle of the room touches `box` grown by `gap` on every side: an exact
+    separating-axis test (the box's three axes, each triangle's normal and the nine cross
+    products of box axes and triangle edges), over the triangles whose bounding boxes reach
+    the grown box's."""
+    half = 0.5 * np.asarray(box.size, float) + gap
     c, s = math.cos(box.yaw), math.sin(box.yaw)
-    rel = np.asarray(vertices, float) - np.asarray(box.center, float)
-    local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1],
-                      rel[:, 2]], axis=1)
-    return not bool(np.all(np.abs(local) < 0.5 * np.asarray(box.size, float), axis=1).any())
+    R = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # World -> box frame.
+    reach = np.abs(R.T) @ half  # The grown box's world-axis half extents.
+    centre = np.asarray(box.center, float)
+    tri = np.asarray(vertices, float)[np.asarray(triangles)]  # (F, 3, 3).
+    near = np.all((tri.min(axis=1) <= centre + reach) & (tri.max(axis=1) >= centre - reach),
+                  axis=1)
+    if not near.any():
+        return True
+    local = (tri[near] - centre) @ R.T  # (F, 3 vertices, 3), the box axis-aligned at 0.
+    edges = np.roll(local, -1, axis=1) - local  # (F, 3, 3).
+    normal = np.cross(edges[:, 0], edges[:, 1])[:, None, :]
+    crossed = np.cross(np.eye(3)[None, :, None, :], edges[:, None, :, :]).reshape(-1, 9, 3)
+    axes = np.concatenate([np.broadcast_to(np.eye(3), (len(local), 3, 3)), normal, crossed],
+                          axis=1)  # (F, 13, 3).
+    projected = np.einsum("fak,fvk->fav", axes, local)  # (F, 13, 3 vertices).
+    radius = np.abs(axes) @ half  # (F, 13).
+    separated = ((projected.min(axis=2) > radius) | (projected.max(axis=2) < -radius))
+    degenerate = np.einsum("fak,fak->fa", axes, axes) < 1e-24  # Parallel edge: no axis.
+    separated &= ~degenerate
+    return bool(np.all(separated.any(axis=1)))
 
 
 class BoxPlacer:
@@ -165,7 +142,7 @@ class BoxPlacer:
             gap = math.hypot(box.center[0] - other.center[0], box.center[1] - other.center[1])
             if gap < r + 0.5 * math.hypot(*other.size[:2]) + BOX_GAP_M:
                 return False
-        return clear_of_room(box, self.mesh, self.scene.vertices)
+        return clear_of_room(box, self.scene.vertices, self.scene.triangles)
 
     def _reachable_path(self, path):
         """The nominal path up to where the body would touch the room."""
