@@ -77,6 +77,20 @@ def test_add_boxes_puts_a_box_in_the_rendered_world_and_the_ground_truth(block_r
     h, w = depth.shape
     np.testing.assert_allclose(depth[h // 2, w // 2], 1.3, atol=2e-3)
     np.testing.assert_allclose(before[h // 2, w // 2], 3.0, atol=2e-3)
+    # A campaign worker's variant: the room's render engine cloned with the box put in renders
+    # the same image as the scene registered from scratch.
+    from nerfcbf_drake.campaign.runner import SceneCache
+
+    cache = SceneCache()
+    cache._scenes[block_room] = room
+    raw = [{**box.as_dict(), "in_way": True}]
+    variant, engine = cache.with_boxes(block_room, raw)
+    assert cache.with_boxes(block_room, raw)[0] is variant  # Cached.
+    np.testing.assert_allclose(
+        SceneRenderer(variant, camera, render_engine=engine).render_depth(X)[0], depth)
+    np.testing.assert_allclose(
+        SceneRenderer(room, camera, render_engine=cache.render_engine(block_room)).render_depth(
+            X)[0], before)  # The room's own engine is left without the box.
     # The map's view of the scene: same file, another content (an earlier version).
     a, b = scene_info(room), scene_info(changed)
     assert a["sha256"] != b["sha256"] and b["file"] == "block_room.obj + 1 box"
