@@ -78,6 +78,9 @@ def parse_args(argv=None):
     p.add_argument("--out", help="campaign directory (resumed if it exists)")
     p.add_argument("--address", help="Ray cluster address (default: a private local Ray)")
     p.add_argument("--workers", type=int, help="parallel episodes (0: in this process)")
+    p.add_argument("--worker-episodes", dest="worker_episodes", type=int,
+                   help="episodes a Ray worker runs before a fresh process replaces it "
+                        "(default 50; 0: never)")
     p.add_argument("--episode-seconds", dest="episode_seconds", type=float)
     p.add_argument("--timeout", dest="timeout_s", type=float,
                    help="wall seconds before an episode counts as failed")
@@ -118,8 +121,8 @@ def config_from_args(args):
         for key, value in QUICK.items():
             setattr(config, key, value)
     for key in ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
-                "seed", "out", "address", "workers", "episode_seconds", "timeout_s",
-                "start_margin", "start_radius", "speed", "boxes"):
+                "seed", "out", "address", "workers", "worker_episodes", "episode_seconds",
+                "timeout_s", "start_margin", "start_radius", "speed", "boxes"):
         value = getattr(args, key)
         if value is not None:
             setattr(config, key, value)

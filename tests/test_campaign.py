@@ -605,6 +605,20 @@ def test_ray_records_raising_hanging_and_crashing_episodes_and_completes(
     assert time.perf_counter() - start < 120
 
 
+@pytest.mark.slow
+def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
+                                                        ray_pickles_this_module):
+    config = _config(tmp_path, episodes=6, workers=1, worker_episodes=2, scenes=[block_room])
+    run_campaign(config, progress=False,
+                 episode_fn=lambda c, s, scenes: {**fake_row(c, s), "worker": str(os.getpid())})
+    rows = sorted(read_results(config.out).to_pylist(), key=lambda r: r["episode_id"])
+    assert [r["status"] for r in rows] == ["ok"] * 6
+    pids = [r["worker"] for r in rows]
+    # One actor at a time, two episodes each: three processes, in order.
+    assert pids[0] == pids[1] != pids[2] == pids[3] != pids[4] == pids[5]
+    assert len(set(pids)) == 3
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -63,6 +63,11 @@ class CampaignConfig:
     boxes: List[int] = field(default_factory=list)
     # Ray actors (episodes in flight), default one per core; 0: run in this process, no Ray.
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    # Episodes a Ray worker runs before it is replaced by a fresh process (0: never). Drake
+    # keeps every diagram built from Python LeafSystems alive (pydrake's reference cycles; see
+    # docs/campaigns.md), ~25 MB per 5 s episode, so a long-lived worker grows until the
+    # machine runs out of memory; a fresh process frees it. Results do not depend on it.
+    worker_episodes: int = 50
     # Shared by every episode. NeRF mapping runs inline, so an episode never depends on how
     # fast a mapping thread got CPU (the reason the paper experiments map inline too).
     run: TeleopConfig = field(default_factory=lambda: TeleopConfig(mapping="inline"))
@@ -109,6 +114,9 @@ class CampaignConfig:
                              "boxes: [min, max]")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if self.worker_episodes < 0:
+            raise ValueError(f"worker_episodes must be >= 0 (0: never replace), got "
+                             f"{self.worker_episodes}")
         if not self.out:
             raise ValueError("out must name a directory")
         if not 0 <= self.seed < 2 ** 32:

@@ -37,6 +37,9 @@ IDENTITY_KEYS = ("scenes", "episodes", "dynamics", "predictors", "families", "co
 BOX_VARIANTS = 64  # Scenes with boxes a worker keeps (one per (scene, family, repetition)).
 TABLE_EVERY_S = 10.0  # Rewrite results.parquet at most this often while running.
 POLL_S = 0.2  # ray.wait timeout: how often the driver checks for hung episodes.
+# A worker's start (Ray process, imports, scenes) may take longer than one episode's timeout:
+# measured > 8 s on this machine at load 24.
+START_TIMEOUT_S = 600.0
 
 log = logging.getLogger(__name__)
 
@@ -350,7 +353,7 @@ def run_campaign(config: CampaignConfig, progress: bool = True,
 
 def _run_on_ray(config, generator, todo, record, episode_fn):
     import ray
-    from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
+    from ray.exceptions import RayError
 
     started_ray = _init_ray(config)
     remote_worker = ray.remote(num_cpus=1, max_restarts=0)(EpisodeWorker)
@@ -358,9 +361,11 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
     starting = {}  # warm() ref -> (slot, started at).
     idle = deque()
     inflight = {}  # run() ref -> (slot, spec, submitted at).
+    runs = [0] * config.workers  # Episodes the slot's current actor has finished.
 
     def start(slot):
         slots[slot] = remote_worker.remote(config, episode_fn)
+        runs[slot] = 0
         starting[slots[slot].warm.remote()] = (slot, time.monotonic())
 
     def replace(slot):
@@ -386,14 +391,20 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                     try:
                         ray.get(ref)
                         idle.append(slot)
-                    except (RayActorError, RayTaskError) as e:
+                    except RayError as e:
                         raise RuntimeError(f"a campaign worker failed to start: {e}") from None
                     continue
                 slot, spec, submitted = inflight.pop(ref)
                 try:
                     row = ray.get(ref)
-                    idle.append(slot)
-                except (RayActorError, RayTaskError, GetTimeoutError) as e:
+                    runs[slot] += 1
+                    if config.worker_episodes and runs[slot] >= config.worker_episodes:
+                        replace(slot)  # A fresh process: frees what Drake kept alive.
+                    else:
+                        idle.append(slot)
+                # Any Ray failure of this episode (actor died, out of memory, task error)
+                # fails the episode, not the campaign.
+                except RayError as e:
                     first = str(e).strip().splitlines()[0] if str(e).strip() else ""
                     row = failed_row(spec, config.controller,
                                      f"worker died: {type(e).__name__}: {first}",
@@ -401,10 +412,11 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                     replace(slot)
                 record(row)
             now = time.monotonic()
+            start_limit = max(config.timeout_s, START_TIMEOUT_S)
             for ref, (slot, since) in starting.items():
-                if now - since > config.timeout_s:
+                if now - since > start_limit:
                     raise RuntimeError(f"a campaign worker did not start within "
-                                       f"{config.timeout_s:g} s")
+                                       f"{start_limit:g} s")
             for ref, (slot, spec, submitted) in list(inflight.items()):
                 if now - submitted > config.timeout_s:
                     del inflight[ref]
