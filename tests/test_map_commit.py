@@ -60,6 +60,24 @@ def test_incremental_skip_grid_equals_the_rebuild_on_random_updates(seed):
     assert flips > 0  # The chain did exercise the recomputation.
 
 
+@pytest.mark.parametrize("cap", [3, 8])
+def test_a_local_change_recomputes_a_local_box(cap):
+    """A surface patch appearing and one carved away, far from the grid's other changes: the
+    update visits only the patches' boxes widened by 2 (cap - 1), and equals the rebuild."""
+    kernel_or_skip()
+    rng = np.random.default_rng(cap)
+    sdf = _random_sdf(rng, (40, 64, 72))
+    skip = _full(sdf, cap)
+    new = sdf.copy()
+    new[10:13, 20:24, 30:33] = -0.01  # Surface appears.
+    new[12:14, 22:25, 31:34] += 0.3  # Part of it, and whatever was there, carved away.
+    skip_new, cells = update_skip_grid(sdf, skip, new, BAND, cap)
+    np.testing.assert_array_equal(skip_new, _full(new, cap))
+    # The cells touching a changed vertex span 5 x 6 x 5; flips lie inside.
+    assert 0 < cells <= np.prod([n + 4 * (cap - 1) for n in (5, 6, 5)])
+    assert cells < 0.2 * skip.size
+
+
 def test_incremental_skip_grid_without_a_change_is_the_old_grid():
     kernel_or_skip()
     sdf = _random_sdf(np.random.default_rng(0), (10, 12, 14))

@@ -43,6 +43,8 @@ from nerfcbf_drake.nerf.render import (HIT_OPACITY, finalize_depth, pixel_rays_t
 BAND_BETAS = 9.0  # Cells with SDF below this many beta somewhere are active.
 MIN_TRANSMITTANCE = 5e-3  # A ray stops once less than this fraction of it survives.
 SKIP_CAP = 24  # cells; largest empty-space distance stored (24 * 4 cm ~ 1 m jumps).
+# `update_skip_grid` rebuilds the whole grid when its box would cover this share of it.
+FULL_REBUILD_FRACTION = 0.6
 
 
 @dataclass
@@ -152,6 +154,11 @@ def update_skip_grid(old_sdf, old_skip, sdf, band, cap=SKIP_CAP):
     flip_bounds = [(lo + c.start, hi + c.start) for (lo, hi), c in zip(flip_bounds, cells)]
     inner = _box(flip_bounds, cap - 1, cells_shape)
     outer = _box(flip_bounds, 2 * (cap - 1), cells_shape)
+    if np.prod([o.stop - o.start for o in outer]) >= FULL_REBUILD_FRACTION * old_skip.size:
+        # Flips spread over the view (a keyframe's fusion and refinement, usually): the box
+        # is most of the grid, and a rebuild saves the copy.
+        distance = kernel.chessboard_distance(_cell_min(sdf) <= band, cap)
+        return distance, int(distance.size)
     outer_vertices = tuple(slice(o.start, o.stop + 1) for o in outer)
     distance = kernel.chessboard_distance(_cell_min(sdf[outer_vertices]) <= band, cap)
     skip = old_skip.copy()
