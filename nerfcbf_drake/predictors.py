@@ -56,6 +56,21 @@ class ObservationPredictor(abc.ABC):
                          self.camera_config.depth_max, max_invalid_fraction)
 
 
+    def predict_group_min(self, X_WC, group, use_range, upper=None, max_invalid_fraction=0.5):
+        """(N / group,) minimum over each group of `group` consecutive poses (a rig's cameras
+        at one candidate) of `predict_min_range` (`use_range`) or `predict_min_depth`, and no
+        more than `upper` ((N / group,), optional): NaN where an image of the group is
+        unusable. A predictor that can use the group and the upper bound to render less
+        overrides it and must return the same numbers."""
+        X = np.asarray(X_WC, dtype=np.float64)
+        if group < 1 or len(X) % group:
+            raise ValueError(f"cannot split {len(X)} poses into groups of {group}")
+        per_pose = (self.predict_min_range if use_range else self.predict_min_depth)(
+            X, max_invalid_fraction)
+        mins = np.asarray(per_pose, dtype=np.float64).reshape(-1, group).min(axis=1)
+        return mins if upper is None else np.minimum(mins, upper)  # NaN stays NaN.
+
+
 class GroundTruthPredictor(ObservationPredictor):
     """Renders the true scene at the candidate poses (Drake VTK, private SceneGraph).
 

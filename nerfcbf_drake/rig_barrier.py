@@ -126,17 +126,42 @@ class RigBarrier(Barrier):
                              "poses")
         return mins.reshape(n, k)
 
+    def predict_rig_minima(self, next_states, upper=None):
+        """(N,) predicted minimum metric over the rig's cameras at each candidate, and no more
+        than `upper` ((N,), optional): one batched predictor call
+        (`ObservationPredictor.predict_group_min`), in which a candidate's cameras share
+        their best-so-far, starting from `upper`. NaN where a camera's image is unusable.
+        Equal to `predict_minima(next_states).min(axis=1)`, then min with `upper`."""
+        return self._rig_minima_at(self.candidate_X_WC(next_states), upper)
+
+    def _rig_minima_at(self, X, upper):
+        n, k = X.shape[:2]
+        mins = self.predictor.predict_group_min(X.reshape(n * k, 4, 4), k, self.use_range,
+                                                upper, self.max_invalid_fraction)
+        mins = np.asarray(mins, dtype=np.float64)
+        if mins.shape != (n,):
+            raise ValueError(f"predictor returned minima of shape {mins.shape} for {n} "
+                             f"candidates of {k} cameras")
+        return mins
+
     def predict(self, state, next_states, depth_now=None):
         next_states = np.atleast_2d(np.asarray(next_states, dtype=np.float64))
-        mins = self.predict_minima(next_states)
-        if depth_now is not None:
-            depth_now = check_rig_images(depth_now, self.rig)
-            bound = self.observed_bound(depth_now, state, next_states)
-            mins = np.minimum(mins, bound + OBSERVATION_SLACK)  # NaN stays NaN.
-        h = self._h(mins.min(axis=1), next_states)  # Any NaN camera: NaN -> h = +inf.
-        if depth_now is not None:
-            h = np.where(self.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
-        return h
+        if depth_now is None:
+            return self._h(self.predict_rig_minima(next_states), next_states)
+        depth_now = check_rig_images(depth_now, self.rig)
+        # The crossing check first: a refused candidate's h is +inf whatever its prediction,
+        # so it is not rendered. The cap, min over cameras of (nearest observed point +
+        # slack), bounds each candidate's minimum: the search starts from it.
+        crosses = self.crosses_observed_surface(depth_now, state, next_states)
+        upper = (self.observed_bound(depth_now, state, next_states)
+                 + OBSERVATION_SLACK).min(axis=1)
+        mins = np.zeros(len(next_states))  # Refused candidates: any value, +inf below.
+        keep = np.flatnonzero(~crosses)
+        if len(keep):
+            X = self.candidate_X_WC(next_states)  # All rows, then the kept ones.
+            mins[keep] = self._rig_minima_at(X[keep], upper[keep])
+        h = self._h(mins, next_states)  # Any NaN camera: NaN -> h = +inf.
+        return np.where(crosses, np.inf, h)
 
     # -- the observation cap over the rig --------------------------------------------------
     def observed_points_W(self, depth_now, state):

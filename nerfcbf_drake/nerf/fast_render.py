@@ -344,7 +344,7 @@ class FastDepthRenderer:
         depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
         return depth.reshape(shape), acc.reshape(shape)
 
-    def render_min_depth(self, X_WC, camera_config, num_threads=None):
+    def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) float64 minimum depth of each image, as `cbf.min_depth`
         reads the image `render` would give (depth_max where nothing is hit, 0 nearer than
         depth_min), and exactly equal to it.
@@ -354,53 +354,62 @@ class FastDepthRenderer:
         start depth (a lower bound on every depth in the tile), the search stops at the first
         tile whose bound reaches the best depth found, and a ray is abandoned once it can only
         end beyond that depth. The torch backend renders the images and takes their minimum.
-        """
-        X = _pose_batch(X_WC)
-        if self.backend == "c":
-            mins, _ = kernel.render_min_depth(
-                self._sdf_np, self._skip_np, self.march_settings(camera_config), _numpy(X),
-                self._rays(camera_config, "cpu").numpy(), num_threads or torch.get_num_threads(),
-                camera_config.shape, self.config.tile, camera_config.depth_min,
-                camera_config.depth_max, HIT_OPACITY, bundles=self._bundles(camera_config))
-            return mins.astype(np.float64)
-        depth, _ = self.render(X, camera_config, num_threads)
-        flat = depth.reshape(depth.shape[0], -1).detach().cpu().numpy().astype(np.float64)
-        return np.minimum(flat, camera_config.depth_max).min(axis=1)
 
-    def render_min_range(self, X_WC, camera_config, num_threads=None):
+        `group` > 1: (N / group,) minima, each over the images of `group` consecutive poses
+        (a rig's cameras at one candidate), searched together with one best-so-far. `bound`
+        ((N / group,)): each result is min(bound, the minimum), and the search starts from
+        the bound (`kernel.render_min_depth`).
+        """
+        return self._min_query(X_WC, camera_config, num_threads, False, group, bound)
+
+    def render_min_range(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) float64 minimum *range* (distance along the pixel ray) of
         each image, with render_min_depth's pixel rules (depth_max where nothing is hit, 0
-        nearer than depth_min, both read on the range).
+        nearer than depth_min, both read on the range); `group` and `bound` as there.
 
         The C kernel measures depth in units of the ray direction it is given: given unit-length
         pixel rays its t is the range. The tiles' cone bundles stay those of the unit-z rays:
         their start depths are z-depths, at most the ranges of the pixels, so they remain
-        conservative starts and lower bounds (the branch and bound stays exact). Each pose is
-        searched on its own: the best-so-far bound is not shared across a rig's cameras (that
-        needs the kernel to take an initial bound). The torch backend renders the images.
+        conservative starts and lower bounds (the branch and bound stays exact). The torch
+        backend renders the images.
         """
+        return self._min_query(X_WC, camera_config, num_threads, True, group, bound)
+
+    def _unit_rays(self, camera_config):
+        rays_z = self._rays(camera_config, "cpu").numpy()
+        key = ("unit", camera_config.width, camera_config.height, camera_config.fx,
+               camera_config.fy, camera_config.cx, camera_config.cy)
+        if key not in self._rays_cache:
+            unit = rays_z / np.linalg.norm(rays_z, axis=1, keepdims=True)
+            self._rays_cache[key] = np.ascontiguousarray(unit, np.float32)
+        return self._rays_cache[key]
+
+    def _min_query(self, X_WC, camera_config, num_threads, use_range, group, bound):
         X = _pose_batch(X_WC)
+        group = int(group)
+        if group < 1 or X.shape[0] % group:
+            raise ValueError(f"cannot split {X.shape[0]} poses into groups of {group}")
         if self.backend == "c":
-            rays_z = self._rays(camera_config, "cpu").numpy()
-            key = ("unit", camera_config.width, camera_config.height, camera_config.fx,
-                   camera_config.fy, camera_config.cx, camera_config.cy)
-            if key not in self._rays_cache:
-                unit = rays_z / np.linalg.norm(rays_z, axis=1, keepdims=True)
-                self._rays_cache[key] = np.ascontiguousarray(unit, np.float32)
+            rays = (self._unit_rays(camera_config) if use_range
+                    else self._rays(camera_config, "cpu").numpy())
             mins, _ = kernel.render_min_depth(
                 self._sdf_np, self._skip_np, self.march_settings(camera_config), _numpy(X),
-                self._rays_cache[key], num_threads or torch.get_num_threads(),
-                camera_config.shape, self.config.tile, camera_config.depth_min,
-                camera_config.depth_max, HIT_OPACITY, bundles=self._bundles(camera_config))
+                rays, num_threads or torch.get_num_threads(), camera_config.shape,
+                self.config.tile, camera_config.depth_min, camera_config.depth_max,
+                HIT_OPACITY, bundles=self._bundles(camera_config), group=group, bound=bound)
             return mins.astype(np.float64)
         depth, _ = self.render(X, camera_config, num_threads)
-        rays = self._rays(camera_config, "cpu").numpy()
-        factors = np.linalg.norm(rays, axis=1).astype(np.float64)
         flat = depth.reshape(depth.shape[0], -1).detach().cpu().numpy().astype(np.float64)
-        # render's pixel rules were applied on z-depth; re-apply them on the range.
-        flat = flat * factors[None]
-        flat[flat > camera_config.depth_max] = camera_config.depth_max
-        return flat.min(axis=1)
+        if use_range:
+            rays = self._rays(camera_config, "cpu").numpy()
+            # render's pixel rules were applied on z-depth; re-apply them on the range.
+            flat = flat * np.linalg.norm(rays, axis=1).astype(np.float64)[None]
+        mins = np.minimum(flat, camera_config.depth_max).min(axis=1)
+        mins = mins.reshape(-1, group).min(axis=1)
+        if bound is not None:
+            # The bound as the kernel reads it (float32).
+            mins = np.minimum(mins, np.asarray(bound, np.float32).astype(np.float64))
+        return mins
 
     # -- the same algorithm, vectorised over rays in PyTorch -----------------------------
     def _sdf_at(self, pts):

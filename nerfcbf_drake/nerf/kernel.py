@@ -231,8 +231,9 @@ def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1,
 
 def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads,
                      image_shape, tile, depth_min, depth_max, hit_opacity, bundles=None,
-                     isa=None):
-    """Per pose, the minimum depth of its image, without rendering the whole image.
+                     isa=None, group=1, bound=None):
+    """Per pose (or per group of poses), the minimum depth of its images, without rendering
+    the images whole.
 
     The value equals `cbf.min_depth` of the image `render_depth` + `render.finalize_depth`
     would give (depth_max where nothing is hit or beyond depth_max, 0 nearer than
@@ -240,15 +241,29 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     every depth in the tile from below, and the search stops at the first tile whose bound
     reaches the best depth so far (see render_min_depth in _kernel/march_impl.h).
 
+    With `group` > 1, consecutive poses [g * group, (g + 1) * group) (a rig's cameras at one
+    candidate) are searched together: one best-so-far over the tiles of all their images, so
+    a camera whose tiles cannot beat another camera's minimum renders nothing. With `bound`
+    ((N / group,)), the search of group g starts from bound[g]: the result is
+    min(bound[g], the group's minimum), exactly, and tiles and rays that can only reach
+    depths at or beyond the bound are skipped.
+
     Args: as render_depth; tile > 1 is what makes the bounds useful.
 
     Returns:
-        (N,) float32 minimum depths, (N,) int64 rays rendered per pose.
+        (N / group,) float32 minimum depths, (N / group,) int64 rays rendered per group.
     """
     ext = _require()
     sdf, skip, poses, rays, h, w, tile, bundles = _render_inputs(sdf, skip, poses, rays,
                                                                  image_shape, tile, bundles)
-    n = poses.shape[0]
+    group = int(group)
+    if group < 1 or poses.shape[0] % group:
+        raise ValueError(f"cannot split {poses.shape[0]} poses into groups of {group}")
+    n = poses.shape[0] // group
+    if bound is not None:
+        bound = np.ascontiguousarray(bound, np.float32)
+        if bound.shape != (n,):
+            raise ValueError(f"bound has shape {bound.shape}; expected ({n},), one per group")
     mins = np.empty(n, np.float32)
     counts = np.zeros(n, np.int64)
     isa = _isa(isa)
@@ -256,13 +271,14 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     def run(begin, end):
         ext.render_min_depth(sdf, skip, settings, poses, rays, w, h, tile, bundles,
                              float(depth_min), float(depth_max), float(hit_opacity), mins,
-                             out_rays=counts, begin=begin, end=end, isa=isa)
+                             out_rays=counts, begin=begin, end=end, isa=isa, group=group,
+                             bound=bound)
 
     threads = max(1, min(int(num_threads), n))
     if threads == 1:
         run(0, n)
     else:
-        # Whole poses per chunk; a few chunks per thread balance cheap and costly views.
+        # Whole groups per chunk; a few chunks per thread balance cheap and costly views.
         bounds = np.unique(np.linspace(0, n, min(n, 3 * threads) + 1).astype(np.int64))
         list(_pool(threads).map(run, bounds[:-1].tolist(), bounds[1:].tolist()))
     return mins, counts

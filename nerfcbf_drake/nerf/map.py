@@ -124,15 +124,16 @@ class NerfMap:
         depth, _ = renderer.render(X_WC, camera_config, num_threads)
         return depth.detach().cpu().numpy().astype(np.float32)
 
-    def render_min_depth(self, X_WC, camera_config, num_threads=None):
+    def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) minimum depth of each image (FastDepthRenderer), equal to
-        the minimum of `render_depth`'s images but without rendering them whole."""
-        return self.renderer.render_min_depth(X_WC, camera_config, num_threads)
+        the minimum of `render_depth`'s images but without rendering them whole; per group of
+        `group` poses, and no more than `bound`, as FastDepthRenderer.render_min_depth."""
+        return self.renderer.render_min_depth(X_WC, camera_config, num_threads, group, bound)
 
-    def render_min_range(self, X_WC, camera_config, num_threads=None):
+    def render_min_range(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) minimum range (distance along the ray) of each image
-        (FastDepthRenderer.render_min_range)."""
-        return self.renderer.render_min_range(X_WC, camera_config, num_threads)
+        (FastDepthRenderer.render_min_range; `group` and `bound` as there)."""
+        return self.renderer.render_min_range(X_WC, camera_config, num_threads, group, bound)
 
     @torch.no_grad()
     def density(self, points):

@@ -48,10 +48,11 @@ class NerfPredictor(ObservationPredictor):
         """Meters taken off each predicted depth (the map's calibrated margin by default)."""
         return self.map.margin if self._margin is None else self._margin
 
-    def _with_margin(self, depth, scale=1.0):
-        """depth - scale * margin, floored at 0, where depth < depth_max; the rest unchanged
-        (a non-decreasing map, so the minimum of an image commutes with it)."""
-        margin = scale * self.margin
+    def _with_margin(self, depth, scale=1.0, margin=None):
+        """depth - scale * margin (or the given `margin`), floored at 0, where
+        depth < depth_max; the rest unchanged (a non-decreasing map, so the minimum of an
+        image commutes with it)."""
+        margin = scale * self.margin if margin is None else margin
         if margin == 0.0:
             return depth
         in_range = depth < self.camera_config.depth_max
@@ -95,3 +96,30 @@ class NerfPredictor(ObservationPredictor):
         scale = float(np.max(range_factors(self.camera_config)))
         return self._with_margin(self.map.render_min_range(X, self.camera_config,
                                                            self.num_threads), scale)
+
+    def predict_group_min(self, X_WC, group, use_range, upper=None, max_invalid_fraction=0.5):
+        """`ObservationPredictor.predict_group_min` in one kernel search per group: the
+        group's cameras share one best-so-far, which starts from `upper` (plus the margin,
+        rounded up to float32, so that the margin-reduced result is min(upper, the minimum)
+        exactly), and tiles and rays that cannot beat it render nothing."""
+        X = self._poses(X_WC)
+        if group < 1 or len(X) % group:
+            raise ValueError(f"cannot split {len(X)} poses into groups of {group}")
+        if X.shape[0] == 0:
+            return np.zeros(0)
+        scale = float(np.max(range_factors(self.camera_config))) if use_range else 1.0
+        margin = scale * self.margin  # Read once: the bound and the result use one margin.
+        bound = None
+        if upper is not None:
+            upper = np.asarray(upper, dtype=np.float64)
+            # Any raw bound b with b - margin >= upper gives min(upper, result) exactly (the
+            # margin map is non-decreasing); float32 rounded up keeps b - margin >= upper.
+            wanted = upper + margin
+            bound = wanted.astype(np.float32)
+            low = bound.astype(np.float64) < wanted
+            bound[low] = np.nextafter(bound[low], np.float32(np.inf))
+            bound[np.isnan(upper)] = np.inf  # No bound; the result is NaN below, as upper.
+        render = self.map.render_min_range if use_range else self.map.render_min_depth
+        raw = render(X, self.camera_config, self.num_threads, group=group, bound=bound)
+        mins = self._with_margin(raw, margin=margin)
+        return mins if upper is None else np.minimum(mins, upper)

@@ -42,9 +42,10 @@ typedef struct {
 #define NSK_DECLARE(isa)                                                                    \
   void render_depth_##isa(const MarchParams *p, const RenderJob *job, float *out_depth,     \
                           float *out_acc, int32_t *out_steps, long u_begin, long u_end);    \
-  int render_min_depth_##isa(const MarchParams *p, const RenderJob *job, float depth_min,   \
-                             float depth_max, float hit_opacity, float *out_min,            \
-                             int64_t *out_rays, long p_begin, long p_end);                  \
+  int render_min_depth_##isa(const MarchParams *p, const RenderJob *job, int group,        \
+                             const float *bound, float depth_min, float depth_max,          \
+                             float hit_opacity, float *out_min, int64_t *out_rays,          \
+                             long g_begin, long g_end);                                     \
   void fuse_depth_##isa(float *sdf, float *weight, int nx, int ny, int nz,                  \
                         const FuseParams *fp, int width, int height, const float *depth,    \
                         const double *X);

@@ -404,12 +404,13 @@ static void image_finish(Source *src, long r, float W, float WT, int steps, int 
 typedef struct {
   float t0;
   int tile;
+  int pose;  /* within the pose group */
 } TileBound;
 
 typedef struct {
   Source src;
   const Ctx *c;
-  const double *X;
+  const double *X, *group_poses;
   const float *rays;
   TileBound *order;
   int n_tiles, next_tile, width, height, tile, tw, idx, n_px, u0, v0, cols;
@@ -427,6 +428,9 @@ static int min_next(Source *src, Ray *q) {
     const float bound = tb.t0 >= m->depth_min ? tb.t0 * (1.f - 1e-5f) : 0.f;
     if (bound >= m->best) { m->next_tile = m->n_tiles; return 0; }
     ++m->next_tile;
+    m->X = m->group_poses + 16 * tb.pose;
+    m->px = (float)m->X[3] - m->c->ox; m->py = (float)m->X[7] - m->c->oy;
+    m->pz = (float)m->X[11] - m->c->oz;
     m->u0 = (tb.tile % m->tw) * m->tile;
     m->v0 = (tb.tile / m->tw) * m->tile;
     const int u1 = m->u0 + m->tile < m->width ? m->u0 + m->tile : m->width;
@@ -747,37 +751,53 @@ void NSK_FN(render_depth)(const MarchParams *p, const RenderJob *job, float *out
   march(&ctx, &cur.src);
 }
 
-/* out_min[p] for poses [p_begin, p_end): the minimum over the pose's image of the value the
-   CBF reads from a pixel (depth_max where nothing is hit or beyond depth_max, 0 nearer than
-   depth_min), equal to that of the full render_depth image. out_rays[p]: rays rendered.
-   Returns 0, or -1 where the tile list could not be allocated. */
-int NSK_FN(render_min_depth)(const MarchParams *p, const RenderJob *job, float depth_min,
-                             float depth_max, float hit_opacity, float *out_min,
-                             int64_t *out_rays, long p_begin, long p_end) {
+/* out_min[g] for pose groups [g_begin, g_end) (group g: poses [g * group, (g + 1) * group)):
+   the minimum, over the images of the group's poses, of the value the CBF reads from a pixel
+   (depth_max where nothing is hit or beyond depth_max, 0 nearer than depth_min), equal to that
+   of the full render_depth images; or bound[g] where that minimum is not below it (bound NULL:
+   depth_max). One branch and bound runs over the tiles of all the group's images together, so
+   a camera whose tiles cannot beat the best depth of another (or the bound) renders nothing.
+   out_rays[g]: rays rendered. Returns 0, or -1 where the tile list could not be allocated. */
+int NSK_FN(render_min_depth)(const MarchParams *p, const RenderJob *job, int group,
+                             const float *bound, float depth_min, float depth_max,
+                             float hit_opacity, float *out_min, int64_t *out_rays,
+                             long g_begin, long g_end) {
   Ctx ctx;
   make_ctx(&ctx, p, job->sdf, job->skip, job->nx, job->ny, job->nz);
   const int width = job->width, height = job->height;
   const int tile = job->tile < 1 ? 1 : job->tile;
   const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;
+  const int n_tiles = tw * th;
+  if (group < 1) group = 1;
   /* On the heap: one tile per pixel of a large image would not fit a thread's stack. */
-  TileBound *order = (TileBound *)malloc(sizeof(TileBound) * (size_t)tw * th);
+  TileBound *order = (TileBound *)malloc(sizeof(TileBound) * (size_t)n_tiles * group);
   if (!order) return -1;
-  for (long pose = p_begin; pose < p_end; ++pose) {
-    const double *X = job->poses + 16 * pose;
-    MinCursor m = {{min_next, min_finish, NULL}, &ctx, X, job->rays, order, tw * th, 0, width,
-                   height, tile, tw, 0, 0, 0, 0, 0, 0.f, 0.f, 0.f, 0.f, depth_max, INFINITY,
-                   depth_min, depth_max, hit_opacity, 0};
+  for (long g = g_begin; g < g_end; ++g) {
+    const double *poses = job->poses + 16 * group * g;
+    /* A bound at or beyond depth_max bounds nothing: the search starts as without one. */
+    const float b = bound && bound[g] < depth_max ? bound[g] : depth_max;
+    MinCursor m = {{min_next, min_finish, NULL}, &ctx, poses, poses, job->rays, order,
+                   n_tiles * group, 0, width, height, tile, tw, 0, 0, 0, 0, 0, 0.f, 0.f, 0.f,
+                   0.f, b, INFINITY, depth_min, depth_max, hit_opacity, 0};
+    /* As after finding a ray of depth b (min_finish): rays that can only end beyond it stop. */
+    if (b < depth_max) m.cut = b * (1.f + 1e-5f);
     m.src.cut = &m.cut;
-    m.px = (float)X[3] - ctx.ox; m.py = (float)X[7] - ctx.oy; m.pz = (float)X[11] - ctx.oz;
     int cone_steps = 0;
-    for (int tl = 0; tl < tw * th; ++tl) {
-      order[tl].tile = tl;
-      order[tl].t0 = tile_start(&ctx, X, job->tiles, tl, m.px, m.py, m.pz, &cone_steps);
+    for (int k = 0; k < group; ++k) {
+      const double *X = poses + 16 * k;
+      const float px = (float)X[3] - ctx.ox, py = (float)X[7] - ctx.oy,
+                  pz = (float)X[11] - ctx.oz;
+      for (int tl = 0; tl < n_tiles; ++tl) {
+        TileBound *o = &order[k * n_tiles + tl];
+        o->tile = tl;
+        o->pose = k;
+        o->t0 = tile_start(&ctx, X, job->tiles, tl, px, py, pz, &cone_steps);
+      }
     }
-    qsort(order, tw * th, sizeof(TileBound), cmp_bound);
+    qsort(order, (size_t)n_tiles * group, sizeof(TileBound), cmp_bound);
     march(&ctx, &m.src);
-    out_min[pose] = m.best;
-    if (out_rays) out_rays[pose] = m.rays_rendered;
+    out_min[g] = m.best;
+    if (out_rays) out_rays[g] = m.rays_rendered;
   }
   free(order);
   return 0;

@@ -420,34 +420,43 @@ fail:
 PyDoc_STRVAR(render_min_depth_doc,
 "render_min_depth(sdf, skip, settings, poses, rays, width, height, tile, bundles,\n"
 "                 depth_min, depth_max, hit_opacity, out_min, out_rays=None, begin=0,\n"
-"                 end=-1, isa=None)\n"
+"                 end=-1, isa=None, group=1, bound=None)\n"
 "--\n\n"
-"For poses [begin, end) (end -1: all), the minimum over each pose's image of the value the\n"
-"CBF reads from a pixel (depth_max where nothing is hit or beyond depth_max, 0 nearer than\n"
-"depth_min), by branch and bound over the pixel tiles, into out_min ((N,) float32);\n"
-"out_rays ((N,) int64 or None) receives the rays rendered per pose. Arguments as\n"
-"render_depth. Raises MemoryError if the tile list cannot be allocated.");
+"For pose groups [begin, end) (end -1: all; group g holds poses [g * group, (g + 1) * group),\n"
+"N a multiple of group), the minimum over the group's images of the value the CBF reads from\n"
+"a pixel (depth_max where nothing is hit or beyond depth_max, 0 nearer than depth_min), by one\n"
+"branch and bound over the pixel tiles of the group's images, into out_min ((N / group,)\n"
+"float32); where bound ((N / group,) float32 or None) is given, bound[g] instead wherever the\n"
+"minimum is not below it (the search starts from it). out_rays ((N / group,) int64 or None)\n"
+"receives the rays rendered per group. Other arguments as render_depth. Raises MemoryError if\n"
+"the tile list cannot be allocated.");
 
 static PyObject *py_render_min_depth(PyObject *self, PyObject *args, PyObject *kw) {
   (void)self;
   static char *names[] = {"sdf", "skip", "settings", "poses", "rays", "width", "height",
                           "tile", "bundles", "depth_min", "depth_max", "hit_opacity",
-                          "out_min", "out_rays", "begin", "end", "isa", NULL};
+                          "out_min", "out_rays", "begin", "end", "isa", "group", "bound",
+                          NULL};
   PyObject *sdf, *skip, *settings, *poses, *rays, *bundles, *dmin_o, *dmax_o, *hit_o;
-  PyObject *out_min_o, *out_rays_o = Py_None;
-  int width, height, tile;
+  PyObject *out_min_o, *out_rays_o = Py_None, *bound_o = Py_None;
+  int width, height, tile, group = 1;
   Py_ssize_t begin = 0, end = -1;
   const char *isa = NULL;
-  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOiiiOOOOO|Onnz:render_min_depth", names,
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOiiiOOOOO|OnnziO:render_min_depth", names,
                                    &sdf, &skip, &settings, &poses, &rays, &width, &height,
                                    &tile, &bundles, &dmin_o, &dmax_o, &hit_o, &out_min_o,
-                                   &out_rays_o, &begin, &end, &isa))
+                                   &out_rays_o, &begin, &end, &isa, &group, &bound_o))
     return NULL;
+  if (group < 1) {
+    PyErr_Format(PyExc_ValueError, "render_min_depth: group must be >= 1, got %d", group);
+    return NULL;
+  }
   Args a = {"render_min_depth", {{0}}, 0};
   MarchParams p;
   RenderJob job;
   double depth_min, depth_max, hit_opacity;
   int64_t *out_rays = NULL;
+  const float *bound = NULL;
   const int avx2 = choose_avx2(a.fn, isa);
   if (avx2 < 0 || get_march_params(a.fn, settings, &p) < 0 ||
       get_number(a.fn, dmin_o, "depth_min", 0.0, 0, NAN, &depth_min) < 0 ||
@@ -455,28 +464,44 @@ static PyObject *py_render_min_depth(PyObject *self, PyObject *args, PyObject *k
       get_number(a.fn, hit_o, "hit_opacity", 0.0, 1, 1.0, &hit_opacity) < 0 ||
       get_render_job(&a, sdf, skip, poses, rays, width, height, tile, bundles, &job) < 0)
     goto fail;
-  const Py_ssize_t per_pose[1] = {job.n_poses};
+  if (job.n_poses % group != 0) {
+    PyErr_Format(PyExc_ValueError, "%s: %d poses do not split into groups of %d", a.fn,
+                 job.n_poses, group);
+    goto fail;
+  }
+  const Py_ssize_t n_groups = job.n_poses / group;
+  const Py_ssize_t per_group[1] = {n_groups};
   Py_buffer *out_min = get_array(&a, out_min_o, "out_min", 'f', 4, 1, 1);
-  if (!out_min || check_shape(&a, out_min, "out_min", per_pose) < 0) goto fail;
+  if (!out_min || check_shape(&a, out_min, "out_min", per_group) < 0) goto fail;
   if (out_rays_o != Py_None) {
     Py_buffer *r = get_array(&a, out_rays_o, "out_rays", 'i', 8, 1, 1);
-    if (!r || check_shape(&a, r, "out_rays", per_pose) < 0) goto fail;
+    if (!r || check_shape(&a, r, "out_rays", per_group) < 0) goto fail;
     out_rays = (int64_t *)r->buf;
   }
-  if (end == -1) end = job.n_poses;
-  if (check_range(a.fn, begin, end, job.n_poses, "poses") < 0) goto fail;
+  if (bound_o != Py_None) {
+    Py_buffer *b = get_array(&a, bound_o, "bound", 'f', 4, 1, 0);
+    if (!b || check_shape(&a, b, "bound", per_group) < 0) goto fail;
+    bound = (const float *)b->buf;
+    for (Py_ssize_t g = 0; g < n_groups; ++g)
+      if (isnan(bound[g])) {
+        PyErr_Format(PyExc_ValueError, "%s: bound[%zd] is NaN", a.fn, g);
+        goto fail;
+      }
+  }
+  if (end == -1) end = n_groups;
+  if (check_range(a.fn, begin, end, n_groups, "pose groups") < 0) goto fail;
   int status;
   Py_BEGIN_ALLOW_THREADS
 #ifdef NSK_HAVE_AVX2
   if (avx2)
-    status = render_min_depth_avx2(&p, &job, (float)depth_min, (float)depth_max,
-                                   (float)hit_opacity, (float *)out_min->buf, out_rays,
-                                   (long)begin, (long)end);
+    status = render_min_depth_avx2(&p, &job, group, bound, (float)depth_min,
+                                   (float)depth_max, (float)hit_opacity,
+                                   (float *)out_min->buf, out_rays, (long)begin, (long)end);
   else
 #endif
-    status = render_min_depth_scalar(&p, &job, (float)depth_min, (float)depth_max,
-                                     (float)hit_opacity, (float *)out_min->buf, out_rays,
-                                     (long)begin, (long)end);
+    status = render_min_depth_scalar(&p, &job, group, bound, (float)depth_min,
+                                     (float)depth_max, (float)hit_opacity,
+                                     (float *)out_min->buf, out_rays, (long)begin, (long)end);
   Py_END_ALLOW_THREADS
   release(&a);
   if (status != 0) return PyErr_NoMemory();
