@@ -8,8 +8,13 @@ i.e. what the filter pays per candidate batch) for 10 and 100 candidate commands
   * `front`: the paper's `VisualBarrier` on one 120x68 camera (the baseline);
   * each multi-camera rig (`RigBarrier`: candidates x cameras in one predictor call).
 Also the predictor call alone (10 candidates: `predict_min_depth` on 10 poses vs
-`predict_min_range` on 10 x K poses). Medians and 95th percentiles of wall-clock ms; ratios
-are to `front` with the same predictor and candidate count.
+`predict_min_range` on 10 x K poses, each camera searched on its own) and, for the rigs,
+`group_call_10`: the call `RigBarrier.predict` makes (`predict_group_min`: a candidate's
+cameras share one best-so-far, started from the observation cap), and `predict_{n}_unshared`:
+the barrier as it was before that (every camera of every candidate predicted on its own, then
+capped; the same h, bit for bit), the baseline of the shared bound in the same run. Medians
+and 95th percentiles of wall-clock ms; ratios are to `front` with the same predictor and
+candidate count (the `_unshared` rows to `front`'s `predict_{n}`).
 """
 
 import argparse
@@ -18,7 +23,7 @@ import json
 import numpy as np
 
 from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.barrier import VisualBarrier
+from nerfcbf_drake.barrier import OBSERVATION_SLACK, VisualBarrier
 from nerfcbf_drake.camera import planar_poses_to_X_WC
 from nerfcbf_drake.dynamics import make_model
 from nerfcbf_drake.registry import PREDICTORS
@@ -31,6 +36,15 @@ from nerfcbf_drake.timing import sample_ms
 def timed(fn, repeats):
     samples = sample_ms(fn, repeats)
     return {"median_ms": float(np.median(samples)), "p95_ms": float(np.percentile(samples, 95))}
+
+
+def unshared_predict(barrier, state, next_states, depth_now):
+    """`RigBarrier.predict` before the shared bound: N x K separate minima, capped, crossing
+    check (tests/test_rig_foresight.py checks it gives the same h)."""
+    mins = np.minimum(barrier.predict_minima(next_states),
+                      barrier.observed_bound(depth_now, state, next_states) + OBSERVATION_SLACK)
+    h = barrier._h(mins.min(axis=1), next_states)
+    return np.where(barrier.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
 
 
 def main():
@@ -74,6 +88,9 @@ def main():
                 barrier.predict(state, nxt, depth_now)  # Warm up.
                 row[f"predict_{n}"] = timed(lambda: barrier.predict(state, nxt, depth_now),
                                             args.repeats)
+                if rig_name != "front":
+                    row[f"predict_{n}_unshared"] = timed(
+                        lambda: unshared_predict(barrier, state, nxt, depth_now), args.repeats)
             nxt = model.step(state, commands[10], 0.1)
             if rig_name == "front":
                 X = planar_poses_to_X_WC(model.planar_pose(nxt))
@@ -82,10 +99,17 @@ def main():
                 X = rig.X_WC(model.planar_pose(nxt)).reshape(-1, 4, 4)
                 call = lambda: predictor.predict_min_range(X)  # noqa: E731
             row["predictor_call_10"] = timed(call, args.repeats)
+            if rig_name != "front":
+                upper = (barrier.observed_bound(depth_now, state, nxt)
+                         + OBSERVATION_SLACK).min(axis=1)
+                row["group_call_10"] = timed(lambda: predictor.predict_group_min(
+                    X, len(rig), True, upper), args.repeats)
             rows[rig_name] = row
         for rig_name, row in rows.items():
             for key, value in row.items():
-                value["ratio_to_front"] = value["median_ms"] / rows["front"][key]["median_ms"]
+                base = {"group_call_10": "predictor_call_10"}.get(
+                    key, key.replace("_unshared", ""))
+                value["ratio_to_front"] = value["median_ms"] / rows["front"][base]["median_ms"]
         results[predictor_name] = rows
         for rig_name, row in rows.items():
             print(f"{predictor_name:12s} {rig_name:10s} " + "  ".join(

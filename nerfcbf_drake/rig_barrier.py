@@ -82,6 +82,10 @@ class RigBarrier(Barrier):
             self.camera.shape)
         self.X_BC = rig.X_BC_matrices()
         self.last_min_camera = -1  # the camera holding the current image's minimum (-1: none).
+        # The search predicts several batches from one image and state per step: what depends
+        # on them alone is computed once (`_image_terms`).
+        self._terms_key = None
+        self._terms = None
 
     # -- the pixel metric ------------------------------------------------------------------
     def camera_minima(self, depth):
@@ -163,31 +167,65 @@ class RigBarrier(Barrier):
         h = self._h(mins, next_states)  # Any NaN camera: NaN -> h = +inf.
         return np.where(crosses, np.inf, h)
 
+    # -- what the current images give, once per image and state ------------------------------
+    def _image_terms(self, depth_now, state, window):
+        """The cap's points and the crossing check's per-camera images for `depth_now` at
+        `state`, computed once for an image and state (the search predicts several batches
+        per step from the same ones) and reused while both are equal."""
+        depth_now = np.asarray(depth_now, dtype=np.float64)
+        state = np.asarray(state, dtype=np.float64)
+        key = self._terms_key
+        if (key is not None and key[2] == window and key[0].shape == depth_now.shape
+                and key[1].shape == state.shape and np.array_equal(key[1], state)
+                and np.array_equal(key[0], depth_now, equal_nan=True)):
+            return self._terms
+        X_WC = self.candidate_X_WC(state[None])[0]
+        size = 2 * window + 1
+        nearest, patch_min, measured = [], [], []
+        for image in depth_now:
+            value = min_depth(image, self._depth_max, self.max_invalid_fraction)[0]
+            # An unusable image shows nothing to advance towards safely.
+            nearest.append(0.0 if np.isnan(value) else value)
+            # The nearest observed depth of each pixel's (2 window + 1)^2 patch (clipped at the
+            # image edge; NaN left out), and whether the patch holds any measurement at all.
+            finite = np.where(np.isnan(image), np.inf, image)
+            patch_min.append(minimum_filter(finite, size=size, mode="constant", cval=np.inf))
+            measured.append(maximum_filter(~np.isnan(image), size=size, mode="constant",
+                                           cval=False))
+        points_W = self._points_W(depth_now, X_WC)
+        if len(points_W) > OBSERVED_POINTS:
+            # The nearest points only: fewer points can only loosen the cap (it stays an upper
+            # bound), and with the rig all around, the nearest seen now stay in some view.
+            centre = self.model.planar_pose(state[None])[0, :3]
+            distance = np.linalg.norm(points_W - centre, axis=1)
+            points_W = points_W[np.argpartition(distance, OBSERVED_POINTS)[:OBSERVED_POINTS]]
+        self._terms = {"X_WC": X_WC, "nearest": nearest, "patch_min": patch_min,
+                       "measured": measured, "points_W": points_W}
+        self._terms_key = (depth_now.copy(), state.copy(), window)
+        return self._terms
+
     # -- the observation cap over the rig --------------------------------------------------
-    def observed_points_W(self, depth_now, state):
-        """(P, 3) world points of the current images: each camera's nearest pixel per
-        `OBSERVATION_TILE`-square tile (`barrier.observed_tile_points_C`)."""
+    def _points_W(self, depth_now, X_WC):
         cam = self.camera
-        X_WC = self.candidate_X_WC(np.asarray(state, dtype=np.float64)[None])[0]
         out = []
         for k, depth in enumerate(np.asarray(depth_now, dtype=np.float64)):
             points_C = observed_tile_points_C(depth, cam, self._depth_max)
             out.append(points_C @ X_WC[k, :3, :3].T + X_WC[k, :3, 3])
         return np.concatenate(out) if out else np.zeros((0, 3))
 
+    def observed_points_W(self, depth_now, state):
+        """(P, 3) world points of the current images: each camera's nearest pixel per
+        `OBSERVATION_TILE`-square tile (`barrier.observed_tile_points_C`)."""
+        X_WC = self.candidate_X_WC(np.asarray(state, dtype=np.float64)[None])[0]
+        return self._points_W(depth_now, X_WC)
+
     def observed_bound(self, depth_now, state, next_states):
         """(N, K) metric of the nearest currently observed point inside each candidate camera's
         view (+inf where none): what is seen now does not vanish after the move."""
-        points_W = self.observed_points_W(depth_now, state)
+        points_W = self._image_terms(depth_now, state, 2)["points_W"]
         n, k = len(next_states), len(self.rig)
         if len(points_W) == 0:
             return np.full((n, k), np.inf)
-        centre = self.model.planar_pose(np.asarray(state, dtype=np.float64)[None])[0, :3]
-        if len(points_W) > OBSERVED_POINTS:
-            # The nearest points only: fewer points can only loosen the cap (it stays an upper
-            # bound), and with the rig all around, the nearest seen now stay in some view.
-            distance = np.linalg.norm(points_W - centre, axis=1)
-            points_W = points_W[np.argpartition(distance, OBSERVED_POINTS)[:OBSERVED_POINTS]]
         cam = self.camera
         # Points in each candidate's body frame (one planar rotation), then in every camera
         # frame with one matrix product: (N * P, 3) @ (3, 3K).
@@ -214,8 +252,8 @@ class RigBarrier(Barrier):
         seen now by some rig camera, or heads where no current camera observes (see the
         module docstring; per camera the tests of `VisualBarrier.crosses_observed_surface`)."""
         cam = self.camera
-        depth_now = np.asarray(depth_now, dtype=np.float64)
-        X_WC = self.candidate_X_WC(np.asarray(state, dtype=np.float64)[None])[0]
+        terms = self._image_terms(depth_now, state, window)
+        X_WC = terms["X_WC"]
         delta_W = self.model.planar_pose(next_states)[:, :3] - X_WC[0, :3, 3]
         length = np.linalg.norm(delta_W, axis=1)
         moving = length > 1e-6
@@ -224,23 +262,14 @@ class RigBarrier(Barrier):
         for k in range(len(self.rig)):
             delta_C = (delta_W - (X_WC[k, :3, 3] - X_WC[0, :3, 3])) @ X_WC[k, :3, :3]
             ahead = delta_C[:, 2] > 1e-9
-            nearest = min_depth(depth_now[k], self._depth_max, self.max_invalid_fraction)[0]
-            if np.isnan(nearest):
-                nearest = 0.0  # An unusable image shows nothing to advance towards safely.
-            crosses |= ahead & (delta_C[:, 2] + self.margin >= nearest)
+            crosses |= ahead & (delta_C[:, 2] + self.margin >= terms["nearest"][k])
             z = np.where(ahead, delta_C[:, 2], 1.0)
             x_n, y_n = delta_C[:, 0] / z, delta_C[:, 1] / z
             u = np.floor(cam.fx * x_n + cam.cx).astype(np.int64)
             v = np.floor(cam.fy * y_n + cam.cy).astype(np.int64)
             visible = ahead & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
             observed |= visible
-            # The nearest observed depth of each pixel's (2 window + 1)^2 patch (clipped at the
-            # image edge; NaN left out), and whether the patch holds any measurement at all.
-            finite = np.where(np.isnan(depth_now[k]), np.inf, depth_now[k])
-            size = 2 * window + 1
-            patch_min = minimum_filter(finite, size=size, mode="constant", cval=np.inf)
-            measured = maximum_filter(~np.isnan(depth_now[k]), size=size, mode="constant",
-                                      cval=False)
+            patch_min, measured = terms["patch_min"][k], terms["measured"][k]
             i = np.flatnonzero(visible & ~crosses)
             vi, ui = v[i], u[i]
             observed_range = patch_min[vi, ui] * np.sqrt(1.0 + x_n[i] ** 2 + y_n[i] ** 2)

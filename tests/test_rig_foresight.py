@@ -123,7 +123,8 @@ def _unshared_predict(barrier, state, next_states, depth_now):
 @pytest.mark.parametrize("predictor_name", ["nerf", "ground-truth"])
 def test_rig_barrier_predict_equals_the_unshared_prediction(predictor_name):
     """Room1, states near the walls and in the open, candidates of every kind: the barrier
-    with the shared bound and the skipped crossing candidates gives the same h, bit for bit."""
+    with the shared bound, the skipped crossing candidates and the per-image terms computed
+    once (one barrier through changing images and states) gives the same h, bit for bit."""
     kernel_or_skip()
     from nerfcbf_drake.registry import PREDICTORS
     from nerfcbf_drake.scene import default_start_pose, load_scene
@@ -148,8 +149,12 @@ def test_rig_barrier_predict_equals_the_unshared_prediction(predictor_name):
             commands = model.clip_command(rng.normal(0.0, 1.5, (n, model.command_size)))
             next_states = model.step(state, commands, 0.1)
             got = barrier.predict(state, next_states, depth_now)
-            np.testing.assert_array_equal(got, _unshared_predict(barrier, state, next_states,
-                                                                 depth_now))
+            again = barrier.predict(state, next_states[::-1], depth_now)  # Terms reused.
+            # The reference on a fresh barrier: nothing cached from another image or state.
+            fresh = RigBarrier(model, predictor, CbfConfig(), RIG)
+            expected = _unshared_predict(fresh, state, next_states, depth_now)
+            np.testing.assert_array_equal(got, expected)
+            np.testing.assert_array_equal(again, expected[::-1])
             np.testing.assert_array_equal(barrier.predict(state, next_states),
                                           barrier._h(barrier.predict_minima(next_states)
                                                      .min(axis=1), next_states))
