@@ -83,14 +83,25 @@ def main():
                 barrier = RigBarrier(model, predictor, config, rig)
                 depth_now = predictor.predict_depth(rig.X_WC(state[None])[0])
             row = {}
+
+            def cold(fn):
+                # Each call pays what the first batch of a step pays: the rig barrier computes
+                # its per-image terms once per image and state, and would reuse them here.
+                def call():
+                    if rig_name != "front":
+                        barrier._terms_key = None
+                    return fn()
+                return call
+
             for n, u in commands.items():
                 nxt = model.step(state, u, 0.1)
                 barrier.predict(state, nxt, depth_now)  # Warm up.
-                row[f"predict_{n}"] = timed(lambda: barrier.predict(state, nxt, depth_now),
+                row[f"predict_{n}"] = timed(cold(lambda: barrier.predict(state, nxt, depth_now)),
                                             args.repeats)
                 if rig_name != "front":
                     row[f"predict_{n}_unshared"] = timed(
-                        lambda: unshared_predict(barrier, state, nxt, depth_now), args.repeats)
+                        cold(lambda: unshared_predict(barrier, state, nxt, depth_now)),
+                        args.repeats)
             nxt = model.step(state, commands[10], 0.1)
             if rig_name == "front":
                 X = planar_poses_to_X_WC(model.planar_pose(nxt))

@@ -282,14 +282,15 @@ static inline int ray_step(const Ctx *c, Ray *q) {
    the axis point q(t) = o + t dc; a skip value k at q guarantees no active cell within L-inf
    (k - 1) voxels of q, so every ray of the bundle may advance by
    dt = ((k - 1) vox - rho (t + dt)) / |dc|, i.e. dt = ((k - 1) vox - rho t) / (|dc| + rho).
-   The march stops where that falls below a quarter voxel (or the bundle reaches t_far). */
+   The march stops where that falls below a quarter voxel (or the bundle reaches t_far, or
+   t_stop: a caller that needs no start beyond t_stop gets some depth >= t_stop there). */
 static inline float cone_start(const Ctx *c, float px, float py, float pz, float dx, float dy,
-                               float dz, float rho, float t, int *out_steps) {
+                               float dz, float rho, float t, float t_stop, int *out_steps) {
   const float vox = c->vox, inv_vox = c->inv_vox;
   const float dn = sqrtf(dx * dx + dy * dy + dz * dz), inv_den = 1.f / (dn + rho);
   const float min_dt = 0.25f * vox / dn;
   int steps = 0;
-  while (t < c->t_far) {
+  while (t < c->t_far && t < t_stop) {
     ++steps;
     int k = skip_at(c, (px + t * dx) * inv_vox, (py + t * dy) * inv_vox,
                     (pz + t * dz) * inv_vox);
@@ -343,15 +344,16 @@ static inline void rotate(const double *X, const float *rc, float *dx, float *dy
   *dz = (float)(X[8] * rc[0] + X[9] * rc[1] + X[10] * rc[2]);
 }
 
-/* The conservative start depth of tile `tl` at pose X (t_near without tile bundles). */
+/* The conservative start depth of tile `tl` at pose X (t_near without tile bundles); where
+   it is at least t_stop, some depth >= t_stop (cone_start). */
 static inline float tile_start(const Ctx *c, const double *X, const float *tiles, long tl,
-                               float px, float py, float pz, int *cone_steps) {
+                               float px, float py, float pz, float t_stop, int *cone_steps) {
   if (!tiles) return c->t_near;
   const float *b = tiles + 3 * tl;  /* axis (b0, b1, 1) and radius b2 */
   const float axis[3] = {b[0], b[1], 1.f};
   float dx, dy, dz;
   rotate(X, axis, &dx, &dy, &dz);
-  return cone_start(c, px, py, pz, dx, dy, dz, b[2], c->t_near, cone_steps);
+  return cone_start(c, px, py, pz, dx, dy, dz, b[2], c->t_near, t_stop, cone_steps);
 }
 
 static int next_ray(Source *src, Ray *q) {
@@ -375,7 +377,8 @@ static int next_ray(Source *src, Ray *q) {
     k->px = (float)X[3] - k->c->ox; k->py = (float)X[7] - k->c->oy;
     k->pz = (float)X[11] - k->c->oz;
     k->cone_steps = 0;
-    k->t_start = tile_start(k->c, X, k->tiles, tl, k->px, k->py, k->pz, &k->cone_steps);
+    k->t_start = tile_start(k->c, X, k->tiles, tl, k->px, k->py, k->pz, INFINITY,
+                            &k->cone_steps);
   }
   const int i = k->idx++;
   const long ray = (long)(k->v0 + i / k->cols) * k->width + k->u0 + i % k->cols;
@@ -782,19 +785,26 @@ int NSK_FN(render_min_depth)(const MarchParams *p, const RenderJob *job, int gro
     /* As after finding a ray of depth b (min_finish): rays that can only end beyond it stop. */
     if (b < depth_max) m.cut = b * (1.f + 1e-5f);
     m.src.cut = &m.cut;
-    int cone_steps = 0;
+    /* A tile whose start is at least t_stop has a bound (min_next) at or beyond b >= best,
+       and never renders: its cone march stops there and it is not listed. Every listed tile
+       has its exact start, so the rays rendered are those of the full search. */
+    const float t_stop = 1.0001f * (b > depth_min ? b : depth_min);
+    int cone_steps = 0, listed = 0;
     for (int k = 0; k < group; ++k) {
       const double *X = poses + 16 * k;
       const float px = (float)X[3] - ctx.ox, py = (float)X[7] - ctx.oy,
                   pz = (float)X[11] - ctx.oz;
       for (int tl = 0; tl < n_tiles; ++tl) {
-        TileBound *o = &order[k * n_tiles + tl];
+        const float t0 = tile_start(&ctx, X, job->tiles, tl, px, py, pz, t_stop, &cone_steps);
+        if (t0 >= t_stop) continue;
+        TileBound *o = &order[listed++];
         o->tile = tl;
         o->pose = k;
-        o->t0 = tile_start(&ctx, X, job->tiles, tl, px, py, pz, &cone_steps);
+        o->t0 = t0;
       }
     }
-    qsort(order, (size_t)n_tiles * group, sizeof(TileBound), cmp_bound);
+    m.n_tiles = listed;
+    qsort(order, (size_t)listed, sizeof(TileBound), cmp_bound);
     march(&ctx, &m.src);
     out_min[g] = m.best;
     if (out_rays) out_rays[g] = m.rays_rendered;
