@@ -13,12 +13,16 @@ Also the predictor call alone (10 candidates: `predict_min_depth` on 10 poses vs
 cameras share one best-so-far, started from the observation cap), and `predict_{n}_unshared`:
 the barrier as it was before that (every camera of every candidate predicted on its own, then
 capped; the same h, bit for bit), the baseline of the shared bound in the same run. Medians
-and 95th percentiles of wall-clock ms; ratios are to `front` with the same predictor and
-candidate count (the `_unshared` rows to `front`'s `predict_{n}`).
+and 95th percentiles of wall-clock ms, and the median of this process's CPU time per call
+(all threads; on a shared machine it moves less with the load than wall time); ratios are to
+`front` with the same predictor and candidate count (the `_unshared` rows to `front`'s
+`predict_{n}`). Prints the load average before and after.
 """
 
 import argparse
 import json
+import os
+import time
 
 import numpy as np
 
@@ -35,7 +39,13 @@ from nerfcbf_drake.timing import sample_ms
 
 def timed(fn, repeats):
     samples = sample_ms(fn, repeats)
-    return {"median_ms": float(np.median(samples)), "p95_ms": float(np.percentile(samples, 95))}
+    cpu = np.empty(int(repeats))
+    for i in range(len(cpu)):  # This process's CPU time (all threads): less load-sensitive.
+        start = time.process_time()
+        fn()
+        cpu[i] = 1e3 * (time.process_time() - start)
+    return {"median_ms": float(np.median(samples)), "p95_ms": float(np.percentile(samples, 95)),
+            "cpu_median_ms": float(np.median(cpu))}
 
 
 def unshared_predict(barrier, state, next_states, depth_now):
@@ -53,6 +63,7 @@ def main():
     p.add_argument("--predictor", choices=("ground-truth", "nerf", "both"), default="both")
     p.add_argument("--json")
     args = p.parse_args()
+    print(f"load average before: {os.getloadavg()[0]:.1f}")
 
     scene = load_scene(None)
     model = make_model("single")
@@ -121,11 +132,15 @@ def main():
                 base = {"group_call_10": "predictor_call_10"}.get(
                     key, key.replace("_unshared", ""))
                 value["ratio_to_front"] = value["median_ms"] / rows["front"][base]["median_ms"]
+                value["cpu_ratio_to_front"] = (value["cpu_median_ms"]
+                                               / rows["front"][base]["cpu_median_ms"])
         results[predictor_name] = rows
         for rig_name, row in rows.items():
             print(f"{predictor_name:12s} {rig_name:10s} " + "  ".join(
-                f"{k} {v['median_ms']:7.1f} ms (p95 {v['p95_ms']:6.1f}, x{v['ratio_to_front']:.2f})"
+                f"{k} {v['median_ms']:7.1f} ms (p95 {v['p95_ms']:6.1f}, x{v['ratio_to_front']:.2f};"
+                f" cpu {v['cpu_median_ms']:.1f} ms, x{v['cpu_ratio_to_front']:.2f})"
                 for k, v in row.items()), flush=True)
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

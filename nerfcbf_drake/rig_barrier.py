@@ -11,7 +11,11 @@
     (too many NaN pixels) the rig's h is +inf: the direction that camera watches is unobserved,
     so nothing is certified.
   * foresight: one batched predictor call for all candidates x cameras
-    (`ObservationPredictor.predict_min_range` / `predict_min_depth` on N * K poses).
+    (`ObservationPredictor.predict_group_min` on N * K poses: per candidate the minimum over
+    its K cameras, no more than the observation cap). The NeRF predictor searches a
+    candidate's cameras together, with one best-so-far that starts from the cap; candidates
+    the crossing check refuses are not predicted at all (their h is +inf either way). The
+    values are those of N * K separate minima, capped.
   * the observation cap runs over the rig: the surface points seen now by any camera (the
     `OBSERVED_POINTS` nearest) bound each candidate camera that sees them
     (+ `barrier.OBSERVATION_SLACK`).
