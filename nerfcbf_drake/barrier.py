@@ -129,7 +129,9 @@ class Barrier:
         raise NotImplementedError
 
     def predict(self, state, next_states, depth_now):
-        """Predicted h (N,) at candidate next states (N, S) reached from `state`."""
+        """Predicted h (N,) at candidate next states (N, S); `state` is where the current
+        image `depth_now` was taken (the current state, or an older one for a late frame:
+        its surfaces are placed from there, and moves are checked from there)."""
         raise NotImplementedError
 
 

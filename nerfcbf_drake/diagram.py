@@ -33,6 +33,7 @@ from nerfcbf_drake.depth_noise import AddDepthSensorModel, DepthSensorModel
 from nerfcbf_drake.depth_validity import AddDepthValidity, DepthValidity
 from nerfcbf_drake.dynamics import PlanarModel
 from nerfcbf_drake.evaluation import GroundTruthEvaluator, StepLogger
+from nerfcbf_drake.frame_state import AddFrameStateHistory
 from nerfcbf_drake.nerf_slam import NerfSlam
 from nerfcbf_drake.plants import PlanarRobotPlant
 from nerfcbf_drake.predictors import ObservationPredictor
@@ -191,13 +192,17 @@ def AddSafetyFilter(builder: DiagramBuilder, station: Diagram, controller: Safet
                     camera: str = CBF_CAMERA,
                     depth_image: Optional[OutputPort] = None,
                     rig_depth_images: Optional[Mapping[str, OutputPort]] = None,
-                    tracking_ok: Optional[OutputPort] = None) -> SafetyController:
+                    tracking_ok: Optional[OutputPort] = None,
+                    frame_state: Optional[OutputPort] = None) -> SafetyController:
     """Adds `controller` between `nominal_command` and the station's `command` input; it reads
     `state_estimate` and `depth_image` (default: the station's `<camera>.depth_image`; a
     `DepthValidity`'s output with a real sensor). A rig controller (`RigCbfFilter`) also reads
     `rig_depth_images`: its input port name -> the depth image port of that rig camera.
     `tracking_ok` (`NerfSlam`'s output of that name) makes it brake, flagged, while tracking
-    is unhealthy; left unconnected (ground-truth state: nothing is tracked) it is healthy."""
+    is unhealthy; left unconnected (ground-truth state: nothing is tracked) it is healthy.
+    `frame_state` (the state at the tick the depth frame shows: `NerfSlam`'s
+    `frame_state_estimate` or a `FrameStateHistory`) goes to a controller that reads it (the
+    visual CBF filters); unconnected, the image shows the current state."""
     builder.AddSystem(controller)
     if depth_image is None:
         depth_image = station.GetOutputPort(f"{camera}.depth_image")
@@ -209,6 +214,8 @@ def AddSafetyFilter(builder: DiagramBuilder, station: Diagram, controller: Safet
     builder.Connect(state_estimate, controller.GetInputPort("state_estimate"))
     if tracking_ok is not None:
         builder.Connect(tracking_ok, controller.GetInputPort("tracking_ok"))
+    if frame_state is not None and controller.HasInputPort("frame_state"):
+        builder.Connect(frame_state, controller.GetInputPort("frame_state"))
     builder.Connect(controller.GetOutputPort("command"), station.GetInputPort("command"))
     return controller
 
@@ -279,6 +286,7 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
         builder, station.GetOutputPort(f"{CBF_CAMERA}.depth_image"), config, cbf_camera)
     rig_depth = {}  # The filter's input port of each further rig camera -> its depth.
     rig_sensed = {}  # Each further rig camera's name -> the depth SLAM reads.
+    rig_frame_time = {}  # Each further rig camera's name -> its sensor model's frame_time.
     for i, (rc, name) in enumerate(zip(rig.cameras[1:], rig_camera_names(rig)[1:]), start=1):
         # Each further camera gets its own sensor model (its own noise stream).
         sensed, port, sensor, validity = add_depth_sensing(
@@ -289,6 +297,8 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
                 system.set_name(f"{system.get_name()}_{rc.name}")
         rig_depth[f"depth_image_{rc.name}"] = port
         rig_sensed[rc.name] = sensed
+        if sensor is not None:
+            rig_frame_time[rc.name] = sensor.GetOutputPort("frame_time")
 
     policy = builder.AddSystem(make_policy(config, model, meshcat))
     builder.Connect(station.GetOutputPort("state"), policy.GetInputPort("state"))
@@ -303,17 +313,29 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
                            depth_sigma=None if depth_sensor is None else depth_sensor.noise.sigma)
         estimate_port = slam.GetOutputPort("state_estimate")
         tracking_ok = slam.GetOutputPort("tracking_ok")
+        frame_state = None
+        if depth_sensor is not None:  # Late or dropped frames: tracked at their own time.
+            builder.Connect(depth_sensor.GetOutputPort("frame_time"),
+                            slam.GetInputPort("frame_time"))
+            for name, port in rig_frame_time.items():
+                builder.Connect(port, slam.GetInputPort(f"frame_time_{name}"))
+            frame_state = slam.GetOutputPort("frame_state_estimate")
     else:
         predictor = make_predictor(config.predictor, scene, cbf_camera,
                                    render_engine=render_engine)
         # Ground-truth foresight goes with the true state, which needs no tracking health.
         estimate_port = station.GetOutputPort("state")
         tracking_ok = None
+        frame_state = None
+        if depth_sensor is not None:  # The true state at the tick the frame shows.
+            frame_state = AddFrameStateHistory(
+                builder, estimate_port, depth_sensor.GetOutputPort("frame_time")
+            ).GetOutputPort("frame_state")
     safety_filter = AddSafetyFilter(builder, station,
                                     make_controller(config, model, predictor, scene),
                                     policy.GetOutputPort("command"), estimate_port,
                                     depth_image=filter_depth, rig_depth_images=rig_depth,
-                                    tracking_ok=tracking_ok)
+                                    tracking_ok=tracking_ok, frame_state=frame_state)
     if slam is not None:
         builder.Connect(safety_filter.GetOutputPort("command"),
                         slam.GetInputPort("applied_command"))

@@ -21,6 +21,17 @@ Threading and timing model:
   * The heavy torch state (grids, optimiser, keyframes) lives in the `NerfSlamCore` member,
     not in Drake's state, which Drake copies on every event; only the small estimate is state.
 
+Late and dropped frames (`frame_time` connected): a frame showing tick j is tracked at tick
+j's time: the motion model runs from the last tracked frame's estimate (tick i) through the
+commands applied over ticks i..j-1, and the tracked estimate is then propagated to the current
+tick k with the commands of ticks j..k-1 (all applied commands are kept since the last
+tracked frame). Each frame is tracked once: a tick without a new frame (dropped, or the same
+late frame again) is dead reckoning (the motion model from the previous estimate), the health
+monitor is not updated and its row's frame entries are NaN. Keyframes and the staleness check
+use the frame's own pose. Without this the tracker aligned an old image at the current pose's
+guess: at 100 ms latency the estimate lagged one tick (10.5 cm tracking error measured), and
+keyframes were fused at the wrong pose.
+
 The estimate starts at the configured start state: the pretrained map fixes the world frame,
 and the robot is told where it starts in it (as a SLAM system is initialised).
 
@@ -28,11 +39,20 @@ Ports:
   input  `color_image`       ImageRgba8U from the robot's camera;
   input  `depth_image`       ImageDepth32F from the same camera;
   input  `applied_command`   the command applied over the last period (the filter's output);
+  input  `frame_time`        optional [t]: the tick time of the pose the depth frame shows
+                             (`depth_noise.DepthSensorModel`'s output of that name); late or
+                             dropped frames are then tracked at their own time (below).
+                             Unconnected: every frame shows the current tick;
   input  `color_image_<name>`, `depth_image_<name>`  each further camera of a rig (`rig_mounts`):
                              mapped, not tracked; each keyframe of the tracked camera adds
                              theirs at the tracked pose times their mount, so the online map
-                             learns what the rear and side cameras see;
-  output `state_estimate`    the plant state estimate [x, y, z, yaw(, vx, vy)];
+                             learns what the rear and side cameras see (with optional
+                             `frame_time_<name>`: only when it shows the tracked frame's tick);
+  output `state_estimate`    the plant state estimate [x, y, z, yaw(, vx, vy)] at the
+                             current tick;
+  output `frame_state_estimate`  the estimate at the tick the last tracked depth frame shows
+                             (= `state_estimate` without latency): where the filter's current
+                             image was taken (`safety_filter.CbfFilter`'s `frame_state`);
   output `tracking_ok`       [1.0] while tracking is healthy, [0.0] while not
                              (`tracking_health.TrackingHealthMonitor`, with hysteresis);
   output `tracking_health`   vector named by `tracking_health.SLAM_HEALTH_NAMES` (the
@@ -123,6 +143,7 @@ class NerfSlam(LeafSystem):
         self.DeclareAbstractInputPort("color_image", AbstractValue.Make(ImageRgba8U()))
         self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self.DeclareVectorInputPort("applied_command", model.command_size)
+        self._frame_time_port = self.DeclareVectorInputPort("frame_time", 1)
         # Further rig cameras: (name, X_C0Ck) their pose in the tracked camera's frame. They
         # are mapped, not tracked: each keyframe of the tracked camera adds theirs.
         self.rig_mounts = [(name, np.asarray(X, dtype=np.float64)) for name, X in
@@ -131,11 +152,19 @@ class NerfSlam(LeafSystem):
             (self.DeclareAbstractInputPort(f"color_image_{name}",
                                            AbstractValue.Make(ImageRgba8U())),
              self.DeclareAbstractInputPort(f"depth_image_{name}",
-                                           AbstractValue.Make(ImageDepth32F())), X)
+                                           AbstractValue.Make(ImageDepth32F())), X,
+             self.DeclareVectorInputPort(f"frame_time_{name}", 1))
             for name, X in self.rig_mounts]
         self._estimate_index = self.DeclareDiscreteState(BasicVector(x0))
         self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
         self.DeclareStateOutputPort("state_estimate", self._estimate_index)
+        self._frame_state_index = self.DeclareDiscreteState(BasicVector(x0))
+        self.DeclareStateOutputPort("frame_state_estimate", self._frame_state_index)
+        # Late frames: (tick, estimate) of the last tracked frame, the commands applied since
+        # (tick -> command over [tick, tick + 1]); plain Python state like the monitor's.
+        self._anchor = (0, x0.copy())
+        self._tracked_tick = -1
+        self._commands = {}
         self.health = TrackingHealthMonitor(health)
         self.staleness = staleness or StalenessConfig()
         self.depth_sigma = depth_sigma
@@ -160,7 +189,28 @@ class NerfSlam(LeafSystem):
         self._worker = None
 
     def set_initial_estimate(self, context, state):
-        context.SetDiscreteState(self._estimate_index, np.asarray(state, dtype=np.float64))
+        state = np.asarray(state, dtype=np.float64)
+        context.SetDiscreteState(self._estimate_index, state)
+        context.SetDiscreteState(self._frame_state_index, state)
+        self._anchor = (0, state.copy())
+        self._tracked_tick = -1
+        self._commands = {}
+
+    def _propagate(self, x, from_tick, to_tick):
+        """x at `from_tick` advanced with the applied commands of ticks from_tick..to_tick-1."""
+        for i in range(from_tick, to_tick):
+            u = self._commands.get(i)
+            x = self.model.step(x, np.zeros(self.model.command_size) if u is None else u,
+                                self.period)[0]
+        return x
+
+    @staticmethod
+    def _port_tick(port, context, period):
+        """The tick a `frame_time` port names (None: unconnected; -1: no frame yet)."""
+        if not port.HasValue(context):
+            return None
+        t = float(port.Eval(context)[0])
+        return int(round(t / period)) if np.isfinite(t) else -1
 
     def _ensure_worker(self):
         if self._worker is None and self.mapping == "thread":
@@ -213,12 +263,20 @@ class NerfSlam(LeafSystem):
 
     def _update(self, context, discrete_state):
         x_prev = context.get_discrete_state(self._estimate_index).get_value().copy()
+        tick = int(round((context.get_time() - self._offset) / self.period))
         first_tick = context.get_time() < self._offset + 0.5 * self.period
-        if first_tick:  # No command has acted yet: the estimate is the start state.
-            guess = x_prev
+        if not first_tick:  # The command applied over the last period moved tick-1 -> tick.
+            self._commands[tick - 1] = np.array(self.get_input_port(2).Eval(context), np.float64)
+        frame_tick = self._port_tick(self._frame_time_port, context, self.period)
+        if frame_tick is None:  # Every frame shows this tick: the motion model from x_prev.
+            frame_tick, base_tick, base = tick, (tick if first_tick else tick - 1), x_prev
+        elif frame_tick <= self._tracked_tick or frame_tick < 0 or frame_tick > tick:
+            self._dead_reckoning(context, discrete_state, x_prev, tick, first_tick)
+            return
         else:
-            u_prev = self.get_input_port(2).Eval(context)
-            guess = self.model.step(x_prev, u_prev, self.period)[0]
+            base_tick, base = self._anchor
+        # The motion model up to the frame's own tick.
+        guess = self._propagate(base, base_tick, frame_tick)
         color = np.array(self.get_input_port(0).Eval(context).data, copy=True)[:, :, :3]
         depth = depth_image_to_array(self.get_input_port(1).Eval(context))
         X_guess = planar_poses_to_X_WC(guess[None, :4])[0]
@@ -272,7 +330,10 @@ class NerfSlam(LeafSystem):
             self.core.force_keyframe = stale and self._stale_view_is_new(n_stale)
         if self.mapping != "off" and self.health.frame_ok:
             if self.core.after_tracking(color, depth, X_WC, map_inline=self.mapping == "inline"):
-                for color_port, depth_port, X_C0Ck in self._rig_ports:
+                for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
+                    if self._port_tick(time_port, context, self.period) not in (None,
+                                                                                frame_tick):
+                        continue  # That camera's frame shows another tick (dropped, late).
                     self.core.add_keyframe(
                         np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
                         depth_image_to_array(depth_port.Eval(context)), X_WC @ X_C0Ck,
@@ -281,10 +342,15 @@ class NerfSlam(LeafSystem):
                     self._ensure_worker()
                     self._work.set()
         self.update_ms.append(1e3 * (time.perf_counter() - start))
-        estimate = guess.copy()
+        x_frame = guess.copy()
         # The tracker measures the pose; the double integrator's velocity follows the model.
-        estimate[:4] = planar_pose_from_X_WC(X_WC)
+        x_frame[:4] = planar_pose_from_X_WC(X_WC)
+        self._anchor, self._tracked_tick = (frame_tick, x_frame.copy()), frame_tick
+        self._commands = {i: u for i, u in self._commands.items() if i >= frame_tick}
+        # ...then forward to this tick with the commands applied since the frame.
+        estimate = self._propagate(x_frame, frame_tick, tick)
         discrete_state.set_value(self._estimate_index, estimate)
+        discrete_state.set_value(self._frame_state_index, x_frame)
         n_valid = valid_fraction * depth.size
         row = np.array([float(ok), float(self.health.frame_ok), valid_fraction,
                         fit["inlier_fraction"], fit["residual"], self.health.level, motion,
@@ -293,4 +359,17 @@ class NerfSlam(LeafSystem):
                         relocalised_distance])
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
+        discrete_state.set_value(self._health_index, row)
+
+    def _dead_reckoning(self, context, discrete_state, x_prev, tick, first_tick):
+        """A tick without a new frame: the motion model carries the estimate; the monitor
+        keeps its verdict (the filter judges the frame's age, `depth_validity`)."""
+        estimate = x_prev if first_tick else self._propagate(x_prev, tick - 1, tick)
+        discrete_state.set_value(self._estimate_index, estimate)
+        row = np.full(len(SLAM_HEALTH_NAMES), np.nan)
+        row[0] = float(self.health.ok)
+        row[SLAM_HEALTH_NAMES.index("inlier_level")] = self.health.inlier_level
+        row[SLAM_HEALTH_NAMES.index("residual_level")] = self.health.level
+        self.health_rows.append(row)
+        discrete_state.set_value(self._ok_index, [float(self.health.ok)])
         discrete_state.set_value(self._health_index, row)

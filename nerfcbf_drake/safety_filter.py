@@ -15,6 +15,12 @@ Ports:
                             output of that name); below 0.5 the filter brakes and flags the
                             fault "tracking unhealthy". Unconnected: healthy (ground-truth
                             state needs no tracking);
+  input  `frame_state`      (`CbfFilter`) optional: the state estimate at the tick the depth
+                            image shows (`NerfSlam`'s `frame_state_estimate`, or
+                            `frame_state.FrameStateHistory`); a late or dropped frame's
+                            surfaces are then placed from where it was taken (observation
+                            cap, crossing check). Unconnected: the image shows the current
+                            state;
   output `command`          the filtered command;
   output `nominal_command`  the nominal this tick's decision was made for (the policy may
                             change between ticks, e.g. a key press; loggers and viewers read
@@ -136,6 +142,14 @@ class CbfFilter(SafetyController):
     def __init__(self, search, name, period=CONTROL_PERIOD_S, offset=FILTER_OFFSET_S):
         super().__init__(search.model, name, period, offset)
         self.cbf = search
+        self._frame_state_port = self.DeclareVectorInputPort("frame_state",
+                                                             search.model.state_size)
+        self._frame_state = None
+
+    def _decide_checked(self, context, depth):
+        self._frame_state = (np.asarray(self._frame_state_port.Eval(context), np.float64)
+                             if self._frame_state_port.HasValue(context) else None)
+        return super()._decide_checked(context, depth)
 
     def tracking_fault(self, depth, u0, state, step_index):
         return self._diagnose(self.cbf.solve(depth, u0, state, step_index=step_index,
@@ -144,8 +158,8 @@ class CbfFilter(SafetyController):
     def decide(self, depth, u0, state, step_index):
         # The barrier checks the image (size, dtype, axes) against its camera; faults brake
         # and are logged by the search.
-        return self._diagnose(self.cbf.solve(depth, u0, state, step_index=step_index),
-                              step_index)
+        return self._diagnose(self.cbf.solve(depth, u0, state, step_index=step_index,
+                                             frame_state=self._frame_state), step_index)
 
     @staticmethod
     def _diagnose(result, step_index):

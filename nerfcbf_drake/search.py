@@ -67,10 +67,15 @@ class CandidateSearch:
         self.config = config
         self.dt = dt
 
-    def predict_barrier(self, state, commands, depth_now=None):
-        """Predicted h after each command (N, C) from `state` (see `Barrier.predict`)."""
+    def predict_barrier(self, state, commands, depth_now=None, frame_state=None):
+        """Predicted h after each command (N, C) from `state` (see `Barrier.predict`).
+
+        `frame_state`: the state the current image `depth_now` was taken at, when older than
+        `state` (a late or dropped frame); the barrier places that image's surfaces from it
+        (observation cap, crossing check). None: the image shows `state`."""
         next_states = self.model.step(state, commands, self.dt)
-        return self.barrier.predict(state, next_states, depth_now)
+        return self.barrier.predict(state if frame_state is None else frame_state, next_states,
+                                    depth_now)
 
     def candidate_batch(self, rng, u0, u_brake, first):
         """One batch of candidate commands (the first opens with the line search)."""
@@ -89,12 +94,13 @@ class CandidateSearch:
             command = np.zeros(self.model.command_size)
         return command if np.all(np.isfinite(command)) else np.zeros(self.model.command_size)
 
-    def solve(self, depth, u0, state, step_index=0, tracking_ok=True):
+    def solve(self, depth, u0, state, step_index=0, tracking_ok=True, frame_state=None):
         """Filters nominal command `u0` given the current depth image and state estimate.
 
         `step_index` seeds this step's candidate draw so runs are reproducible regardless of how
         often the filter is evaluated. `tracking_ok=False` (the estimator says its estimate is
-        not to be trusted) brakes with the fault "tracking unhealthy".
+        not to be trusted) brakes with the fault "tracking unhealthy". `frame_state`: the
+        state estimate at the time the image shows (see `predict_barrier`; None: `state`).
         """
         start = time.perf_counter()
         cfg = self.config
@@ -139,7 +145,8 @@ class CandidateSearch:
         def predict(commands):
             nonlocal evaluated
             evaluated += len(commands)
-            h = np.asarray(self.predict_barrier(state, commands, depth), dtype=np.float64)
+            h = np.asarray(self.predict_barrier(state, commands, depth, frame_state),
+                           dtype=np.float64)
             if h.shape != (len(commands),):
                 raise ValueError(f"barrier returned shape {h.shape} for {len(commands)} "
                                  "candidates")
@@ -147,6 +154,10 @@ class CandidateSearch:
 
         if not np.all(np.isfinite(state)):
             return finish(u_brake, np.nan, True, "state estimate is not finite")
+        if frame_state is not None:
+            frame_state = np.asarray(frame_state, dtype=np.float64).reshape(-1)
+            if frame_state.size != state.size or not np.all(np.isfinite(frame_state)):
+                return finish(u_brake, np.nan, True, "frame state estimate is not finite")
         if not nominal_ok:
             return finish(u_brake, np.nan, True, "nominal command is not finite")
         if not tracking_ok:

@@ -214,14 +214,15 @@ def test_rig_filter_system_ports_and_min_camera():
     system = RigCbfFilter(model, WallPredictor(-0.25, rig.camera), rig)
     names = [system.get_input_port(i).get_name() for i in range(system.num_input_ports())]
     assert names == ["depth_image", "nominal_command", "state_estimate", "tracking_ok",
-                     "depth_image_left",
+                     "frame_state", "depth_image_left",
                      "depth_image_back", "depth_image_right"]
     context = system.CreateDefaultContext()
     state = np.array([0.0, 0.0, 1.0, 0.0])
-    for port, image in zip([0, 4, 5, 6], _rig_images(rig, -0.25, state)):
+    for port, image in zip(["depth_image", "depth_image_left", "depth_image_back",
+                            "depth_image_right"], _rig_images(rig, -0.25, state)):
         value = ImageDepth32F(rig.camera.width, rig.camera.height)
         value.mutable_data[:, :, 0] = image
-        system.get_input_port(port).FixValue(context, value)
+        system.GetInputPort(port).FixValue(context, value)
     system.get_input_port(1).FixValue(context, [-1.0, 0.0, 0.0])
     system.get_input_port(2).FixValue(context, state)
     update = system.EvalUniquePeriodicDiscreteUpdate(context)

@@ -268,3 +268,51 @@ def test_jump_is_relocalised_on_its_own_tick(box):
     np.testing.assert_array_equal(rows[:4, HEALTH["relocalised"]], 0.0)  # Not tried before.
     assert rows[4, HEALTH["relocalised"]] == 2.0  # Diverged: the relocalised pose adopted.
     assert rows[4, HEALTH["relocalise_distance"]] > 0.1
+
+
+def drive_late(box, poses, latency, connect_frame_time, drop=()):
+    """NerfSlam (mapping off) reading at tick k the frame of tick k - latency (none yet: an
+    all-zero frame at -inf); ticks in `drop` deliver no new frame (the previous one again).
+    Returns (estimate errors, frame-state errors, health rows)."""
+    nerf_map, renderer, camera = box
+    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
+                      mapping="off")
+    context = system.CreateDefaultContext()
+    system.GetInputPort("applied_command").FixValue(context, COMMAND)
+    simulator = Simulator(system, context)
+    errors, frame_errors, shown = [], [], -1
+    for k, pose in enumerate(poses):
+        if k - latency >= 0 and k not in drop:
+            shown = k - latency
+        color, depth = images(renderer, poses[max(shown, 0)])
+        if shown < 0:
+            depth.get_mutable_value().mutable_data[:] = 0.0
+        system.GetInputPort("color_image").FixValue(context, color)
+        system.GetInputPort("depth_image").FixValue(context, depth)
+        if connect_frame_time:
+            system.GetInputPort("frame_time").FixValue(
+                context, [shown * CONTROL_PERIOD_S if shown >= 0 else -np.inf])
+        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+        errors.append(np.linalg.norm(
+            system.GetOutputPort("state_estimate").Eval(context)[:2] - pose[:2]))
+        frame_errors.append(np.linalg.norm(
+            system.GetOutputPort("frame_state_estimate").Eval(context)[:2] -
+            poses[max(shown, 0)][:2]))
+    return np.array(errors), np.array(frame_errors), np.array(system.health_rows)
+
+
+def test_late_frames_are_tracked_at_their_own_time(box):
+    """Frames 2 ticks late (and one dropped): tracked at the frame's tick and propagated with
+    the commands since, the estimate stays within 1 cm; read as current (frame_time
+    unconnected) the tracker drags the estimate back towards the old pose."""
+    poses = true_poses(12)
+    errors, frame_errors, rows = drive_late(box, poses, 2, True, drop=(7,))
+    np.testing.assert_array_less(errors, 0.01)
+    np.testing.assert_array_less(frame_errors, 0.01)
+    # Ticks 0 and 1 (nothing delivered yet) and 7 (the dropped frame) are dead reckoning:
+    # no frame judged, the verdict kept.
+    judged = np.isfinite(rows[:, HEALTH["frame_ok"]])
+    np.testing.assert_array_equal(np.flatnonzero(~judged), [0, 1, 7])
+    np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
+    stale_errors, _, _ = drive_late(box, poses, 2, False)
+    assert stale_errors[4:].mean() > 0.03  # About the 6 cm the robot moved in 2 ticks.
