@@ -177,3 +177,43 @@ def test_group_query_errors():
                                 group=4, bound=np.ones(3, np.float32))
     with pytest.raises(ValueError, match="NaN"):
         renderer.render_min_range(X, cam, group=4, bound=np.array([1.0, np.nan]))
+
+
+def test_an_extension_built_before_groups_gives_the_same_minima(monkeypatch):
+    """A checkout whose compiled kernel predates pose groups (not rebuilt after a pull): the
+    grouped, bounded query falls back to per-pose searches with one WARNING, same numbers."""
+    kernel_or_skip()
+    nerf_map = _map("room1")
+    renderer, cam = nerf_map.renderer, RIG.camera
+    X = _random_rig_poses(nerf_map, 6, seed=9).reshape(-1, 4, 4)
+    bound = np.array([0.5, np.inf, 1.0, 0.05, 3.0, 2.0], np.float32)
+    expected = renderer.render_min_range(X, cam, group=4, bound=bound)
+    real = kernel._nskernel
+
+    class OldExtension:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        @staticmethod
+        def render_min_depth(*args, **kw):
+            """render_min_depth(sdf, ..., isa=None)"""
+            if "group" in kw or "bound" in kw:
+                raise TypeError("'group' is an invalid keyword argument")
+            return real.render_min_depth(*args, **kw)
+
+    warnings = []
+
+    class Log:
+        @staticmethod
+        def warning(message, *args):
+            warnings.append(message % args)
+
+    monkeypatch.setattr(kernel, "_nskernel", OldExtension())
+    monkeypatch.setattr(kernel, "_warned_groups", False)
+    monkeypatch.setattr(kernel, "_log", Log())
+    got = renderer.render_min_range(X, cam, group=4, bound=bound)
+    np.testing.assert_array_equal(renderer.render_min_range(X, cam, group=4, bound=bound), got)
+    np.testing.assert_array_equal(got, expected)
+    assert len(warnings) == 1 and "predates pose groups" in warnings[0], warnings
+    np.testing.assert_array_equal(renderer.render_min_range(X, cam),  # Plain calls still work.
+                                  renderer.render_min_range(X, cam, group=1))

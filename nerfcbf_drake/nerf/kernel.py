@@ -37,6 +37,7 @@ except ImportError as e:  # Not built: an install from source always builds it.
 _log = logging.getLogger(__name__)
 _lock = threading.Lock()
 _warned = False
+_warned_groups = False
 _pools = {}
 _bundle_cache = {}
 
@@ -264,6 +265,19 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
         bound = np.ascontiguousarray(bound, np.float32)
         if bound.shape != (n,):
             raise ValueError(f"bound has shape {bound.shape}; expected ({n},), one per group")
+        if np.any(np.isnan(bound)):
+            raise ValueError("bound holds NaN")
+    grouped = group > 1 or bound is not None
+    if grouped and not _has_groups(ext):
+        # An extension built before pose groups: the same numbers from per-pose searches.
+        per_pose, rays_per_pose = render_min_depth(
+            sdf, skip, settings, poses, rays, num_threads, (h, w), tile, depth_min, depth_max,
+            hit_opacity, bundles, isa)
+        mins = per_pose.reshape(n, group).min(axis=1)
+        if bound is not None:
+            mins = np.minimum(mins, bound)
+        return mins, rays_per_pose.reshape(n, group).sum(axis=1)
+    extra = {"group": group, "bound": bound} if grouped else {}
     mins = np.empty(n, np.float32)
     counts = np.zeros(n, np.int64)
     isa = _isa(isa)
@@ -271,8 +285,7 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     def run(begin, end):
         ext.render_min_depth(sdf, skip, settings, poses, rays, w, h, tile, bundles,
                              float(depth_min), float(depth_max), float(hit_opacity), mins,
-                             out_rays=counts, begin=begin, end=end, isa=isa, group=group,
-                             bound=bound)
+                             out_rays=counts, begin=begin, end=end, isa=isa, **extra)
 
     threads = max(1, min(int(num_threads), n))
     if threads == 1:
@@ -282,6 +295,22 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
         bounds = np.unique(np.linspace(0, n, min(n, 3 * threads) + 1).astype(np.int64))
         list(_pool(threads).map(run, bounds[:-1].tolist(), bounds[1:].tolist()))
     return mins, counts
+
+
+def _has_groups(ext):
+    """Whether the built extension's render_min_depth takes pose groups and bounds; the first
+    time it does not, one WARNING says to rebuild it (the callers then search pose by pose)."""
+    global _warned_groups
+    fn = ext.render_min_depth
+    if "group=" in (getattr(fn, "__text_signature__", None) or fn.__doc__ or ""):
+        return True
+    with _lock:
+        if not _warned_groups:
+            _warned_groups = True
+            _log.warning("the compiled render kernel predates pose groups: rig foresight "
+                         "searches each camera on its own (same values, slower). Rebuild it "
+                         "with `python setup.py build_ext --inplace` or reinstall the package.")
+    return False
 
 
 def chessboard_distance(active, cap):
