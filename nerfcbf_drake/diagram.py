@@ -73,6 +73,18 @@ class TeleopSystems:
     rig: Optional[CameraRig] = None  # The depth cameras the filter sees through.
 
 
+def nerf_map_source(scene: Scene, map_path: str = "") -> Path:
+    """The file `load_nerf_map` reads for `scene`: `map_path`, else the map shipped beside the
+    scene file if there is one, else the map cache's file for the scene (which a build
+    writes; `nerf.build.cached_map_path`)."""
+    from nerfcbf_drake.nerf.build import cached_map_path
+
+    if map_path:
+        return Path(map_path)
+    shipped = Path(scene.path).with_name(f"{scene.name}_map.pt")
+    return shipped if shipped.is_file() else cached_map_path(scene)
+
+
 def load_nerf_map(scene: Scene, map_path: str = "", scan_radius: float = 0.0) -> "NerfMap":
     """The NeRF map for `scene`: `map_path`, else the map shipped beside the scene file, else
     one built from an exploration scan out to `scan_radius` (0: the default) and cached (with

@@ -398,6 +398,74 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
     assert _episode(rows[0])["min_true_clearance_m"] != _episode(rows[4])["min_true_clearance_m"]
 
 
+@pytest.mark.slow
+def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map():
+    """NeRF episodes (Room1's shipped map, online mapping inline) too: the second episode run
+    after another in one worker gives the row of it run alone in a fresh one. (Online
+    mapping's ray samples come from a seeded generator: torch's global RNG, seeded at random
+    per process, made NeRF episodes differ between any two runs.)"""
+    from nerfcbf_drake.campaign.runner import EpisodeWorker
+    from nerfcbf_drake.config import TeleopConfig
+
+    config = CampaignConfig(episodes=2, episode_seconds=1.0, workers=0, predictors=["nerf"],
+                            dynamics=["double", "single"], families=["any"], out="unused",
+                            run=TeleopConfig(mapping="inline", rig="front")).validate()
+    gen = EpisodeGenerator(config)
+    warm = EpisodeWorker(config)
+    rows = [warm.run(dataclasses.asdict(gen.spec(i))) for i in (0, 1)]
+    assert [r["status"] for r in rows] == ["ok", "ok"], [r["error"] for r in rows]
+    assert all(r["tracking_ate_rmse_m"] > 0 for r in rows)  # The SLAM estimate drove.
+    cold = EpisodeWorker(config).run(dataclasses.asdict(gen.spec(1)))
+    _assert_same_episode(_episode(cold), _episode(rows[1]))
+
+
+def test_the_driver_makes_each_scenes_nerf_map_once_before_any_episode(
+        tmp_path, monkeypatch, capsys):
+    """With predictor nerf, `run_campaign` builds a missing map once per scene, before the
+    first episode (workers only load maps), with progress lines; a rerun builds nothing. The
+    build is a stub (an empty coarse map of the scene: a real build takes minutes)."""
+    import shutil
+
+    import nerfcbf_drake.nerf.build as build
+    from nerfcbf_drake.cache import CACHE_ENV
+    from nerfcbf_drake.nerf.field import FieldConfig
+    from nerfcbf_drake.nerf.map import NerfMap
+    from nerfcbf_drake.scene import load_scene
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+    scenes = [str(write_room_with_block(tmp_path / f"{name}.obj")) for name in ("box_a", "box_b")]
+    events = []
+
+    def fake_build(scene, config=None, seed=0, progress=True):
+        events.append(("build", scene.name))
+        return NerfMap.for_scene(scene, FieldConfig(voxel_size=0.25, color_voxel_size=0.5))
+
+    def episode(config, spec, scene_cache):
+        scene = load_scene(spec.scene)
+        events.append(("episode", scene.name, build.cached_map_path(scene).is_file()))
+        return fake_row(config, spec)
+
+    monkeypatch.setattr(build, "build_map", fake_build)
+    config = _config(tmp_path, scenes=scenes, predictors=["nerf"], episodes=4)
+    run_campaign(config, progress=True, episode_fn=episode)
+    assert events[:2] == [("build", "box_a"), ("build", "box_b")]
+    assert sorted(events[2:]) == [("episode", "box_a", True)] * 2 + [
+        ("episode", "box_b", True)] * 2
+    out = capsys.readouterr().out
+    assert "NeRF map 1/2, scene 'box_a'" in out and "(building it)" in out
+    assert "NeRF map 2/2, scene 'box_b': ready" in out
+    events.clear()
+    run_campaign(_config(tmp_path, scenes=scenes, predictors=["nerf"], episodes=4,
+                         out=str(tmp_path / "again")), progress=False, episode_fn=episode)
+    assert [e[0] for e in events] == ["episode"] * 4  # Cached: nothing built.
+    # Ground-truth campaigns need no map: nothing is built or loaded.
+    shutil.rmtree(tmp_path / "cache")
+    events.clear()
+    run_campaign(_config(tmp_path, scenes=scenes, episodes=2, out=str(tmp_path / "gt")),
+                 progress=False, episode_fn=episode)
+    assert [e[0] for e in events] == ["episode"] * 2
+
+
 # ------------------------------------------------------------------------------------------
 # Report.
 
@@ -617,6 +685,113 @@ def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
     # One actor at a time, two episodes each: three processes, in order.
     assert pids[0] == pids[1] != pids[2] == pids[3] != pids[4] == pids[5]
     assert len(set(pids)) == 3
+
+
+KILLER = """
+import os, signal, sys, time
+starts, victim = sys.argv[1], int(sys.argv[2])
+deadline = time.time() + 300
+while time.time() < deadline:
+    if os.path.exists(starts):
+        for line in open(starts).read().splitlines():
+            episode, pid = map(int, line.split())
+            if episode == victim:
+                time.sleep(0.1)  # Mid-episode: building or simulating (either takes longer).
+                os.kill(pid, signal.SIGKILL)
+                print(pid)
+                sys.exit(0)
+    time.sleep(0.05)
+sys.exit(1)
+"""
+
+
+def _announced_episode(config, spec, scenes):
+    """A real episode (`runner.run_spec`) that first notes its id and worker pid in a file."""
+    from nerfcbf_drake.campaign.runner import run_spec
+
+    with open(os.environ["CAMPAIGN_TEST_STARTS"], "a") as f:
+        f.write(f"{spec.episode_id} {os.getpid()}\n")
+    return run_spec(config, spec, scenes)
+
+
+def _journal(out):
+    with open(os.path.join(out, "episodes.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_episode_loses_nothing_and_its_episode_runs_again(
+        tmp_path, block_room, ray_pickles_this_module, monkeypatch):
+    """12 real episodes of 1 s on 2 Ray workers; another process SIGKILLs the worker running
+    episode 5 a tenth of a second into it. The campaign completes with an ok row for every episode:
+    episode 5's failure ("worker died ... run again") is journaled, then it runs again on a
+    fresh worker; every other episode ran exactly once; the table has one row per episode."""
+    starts = tmp_path / "starts.txt"
+    monkeypatch.setenv("CAMPAIGN_TEST_STARTS", str(starts))  # Ray workers inherit it.
+    config = _config(tmp_path, episodes=12, workers=2, scenes=[block_room],
+                     dynamics=["single", "double"], families=["forward", "any"])
+    killer = subprocess.Popen([sys.executable, "-c", KILLER, str(starts), "5"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        run_campaign(config, progress=False, episode_fn=_announced_episode)
+    finally:
+        killer.wait(timeout=30)
+    killed = int(killer.stdout.read())
+    ran = [tuple(map(int, line.split())) for line in starts.read_text().splitlines()]
+    assert (5, killed) in ran and [e for e, _ in ran].count(5) == 2
+    assert sorted(e for e, _ in ran if e != 5) == [i for i in range(12) if i != 5]
+    journal = _journal(config.out)
+    assert [r["episode_id"] for r in journal if r["status"] != "ok"] == [5]
+    (death,) = [r for r in journal if r["status"] != "ok"]
+    assert death["error"].startswith("worker died") and "run again" in death["error"]
+    assert sorted(r["episode_id"] for r in journal if r["status"] == "ok") == list(range(12))
+    rows = read_results(config.out).to_pylist()
+    assert [r["episode_id"] for r in rows] == list(range(12))
+    assert all(r["status"] == "ok" and r["steps"] == 10 for r in rows)
+    assert rows[5]["worker"].split(":")[1] != str(killed)
+
+
+@pytest.mark.slow
+def test_a_killed_driver_resumes_and_completes(tmp_path, block_room):
+    """SIGKILL of the campaign's driver process (and so its private Ray) after a few rows:
+    rerunning the same command skips what finished (those rows stay as written) and completes
+    the campaign, one ok row per episode."""
+    out = tmp_path / "c"
+    command = [sys.executable, "-m", "diagrams.campaign", "--scene", block_room,
+               "--episodes", "12", "--episode-seconds", "1", "--families", "forward",
+               "--dynamics", "single", "--dynamics", "double", "--workers", "2",
+               "--out", str(out), "--no-progress"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
+        + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+    driver = subprocess.Popen(command, env=env, start_new_session=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while not (out / "episodes.jsonl").is_file() or len(_journal(out)) < 3:
+            assert driver.poll() is None and time.time() < deadline, "no rows came"
+            time.sleep(0.1)
+        os.kill(driver.pid, 9)
+        driver.wait(timeout=30)
+    finally:
+        try:  # What the driver started (its Ray) shares its process group.
+            os.killpg(driver.pid, 9)
+        except ProcessLookupError:
+            pass
+    before = {r["episode_id"]: r for r in _journal(out) if r["status"] == "ok"}
+    assert 3 <= len(before) < 12
+    assert not (out / "REPORT.md").exists()
+    subprocess.run(command, env=env, check=True, timeout=600, stdout=subprocess.DEVNULL,
+                   start_new_session=True)
+    journal = _journal(out)
+    ok = [r["episode_id"] for r in journal if r["status"] == "ok"]
+    assert sorted(ok) == list(range(12))  # Each once: what had finished did not run again.
+    rows = {r["episode_id"]: r for r in read_results(out).to_pylist()}
+    assert sorted(rows) == list(range(12)) and all(r["status"] == "ok" for r in rows.values())
+    for i, row in before.items():
+        assert rows[i]["finished_at"] == row["finished_at"]
+        assert rows[i]["min_true_clearance_m"] == row["min_true_clearance_m"]
+    assert "95 % upper" in (out / "REPORT.md").read_text()
 
 
 def _free_port():

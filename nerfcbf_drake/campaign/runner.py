@@ -8,10 +8,15 @@
   * The driver keeps one episode in flight per actor and collects them with `ray.wait` as
     they finish (a tqdm bar shows episodes done, collisions so far and the ETA).
   * An episode that raises is recorded `failed` with its error by the worker; one whose
-    worker dies (crash, out of memory) or that runs past `timeout_s` is recorded `failed` by
-    the driver, which kills the actor and starts a fresh one; the campaign goes on.
+    worker dies (crash, out of memory, a kill) or that runs past `timeout_s` is recorded
+    `failed` by the driver, which kills the actor and starts a fresh one; the campaign goes
+    on. An episode whose worker died runs again once on the fresh worker
+    (`WORKER_DEATH_RETRIES`): its failed row stays in the journal and the rerun's row, the
+    last, is its row in the table.
   * Resume: episodes whose last row is ok are skipped, failed ones run again. Ctrl-C stops,
     and the table is written for everything that finished.
+  * With predictor nerf, the driver makes sure each scene's map exists before any worker
+    starts (`prepare_maps`), so workers load maps and never build them.
 """
 
 import contextlib
@@ -40,6 +45,10 @@ POLL_S = 0.2  # ray.wait timeout: how often the driver checks for hung episodes.
 # A worker's start (Ray process, imports, scenes) may take longer than one episode's timeout:
 # measured > 8 s on this machine at load 24.
 START_TIMEOUT_S = 600.0
+# An episode whose worker process dies (killed from outside, out of memory, a crash) runs
+# again on a fresh worker this many times in the same run; a hang (timeout) or an exception
+# does not (either would most likely repeat).
+WORKER_DEATH_RETRIES = 1
 
 log = logging.getLogger(__name__)
 
@@ -306,6 +315,44 @@ def _init_ray(config):
     return True
 
 
+def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
+    """With predictor nerf: makes sure every scene of the campaign has its NeRF map before any
+    worker starts, so workers only load maps and never build one (let alone several at once,
+    each for minutes on the same cores). Per scene, once: `run.map` if given (checked against
+    the scene), else the map shipped beside the scene, else the cached one, else one built here
+    from an exploration scan out to `run.scan_radius` and cached (`nerf.ensure_map`, with its
+    progress bars). Returns {scene path: where its map is}; {} without predictor nerf.
+
+    Raises:
+        RuntimeError: a built map could not be cached where the workers look for it.
+    """
+    if "nerf" not in config.predictors:
+        return {}
+    from nerfcbf_drake.diagram import load_nerf_map, nerf_map_source
+
+    scenes = SceneCache(config.run.scene_up)
+    paths = list(config.scenes) or [""]
+    found = {}
+    for k, path in enumerate(paths, start=1):
+        scene = scenes.scene(path)
+        source = nerf_map_source(scene, config.run.map)
+        if progress:
+            state = "building it" if not source.is_file() else "found"
+            print(f"NeRF map {k}/{len(paths)}, scene '{scene.name}': {source} ({state})",
+                  flush=True)
+        start = time.perf_counter()
+        load_nerf_map(scene, config.run.map, config.run.scan_radius)
+        if not source.is_file():
+            raise RuntimeError(f"the NeRF map built for scene '{scene.name}' could not be "
+                               f"cached at {source} (see the warnings); pass it as the map "
+                               "file (run.map, --map) or set a writable cache directory")
+        if progress:
+            print(f"NeRF map {k}/{len(paths)}, scene '{scene.name}': ready "
+                  f"({time.perf_counter() - start:.1f} s)", flush=True)
+        found[path] = str(source)
+    return found
+
+
 def run_campaign(config: CampaignConfig, progress: bool = True,
                  episode_fn: Optional[Callable] = None) -> ResultStore:
     """Runs (or resumes) a campaign; returns the `ResultStore` of its directory.
@@ -325,15 +372,19 @@ def run_campaign(config: CampaignConfig, progress: bool = True,
     bar = _Progress(len(todo), progress)
     last_table = time.monotonic()
 
-    def record(row):
+    def record(row, final=True):
+        """Journals a row; `final` False: a failure whose episode runs again (no bar tick)."""
         nonlocal last_table
         store.add(row)
-        bar.update(row)
+        if final:
+            bar.update(row)
         if time.monotonic() - last_table > TABLE_EVERY_S:
             store.write_table()
             last_table = time.monotonic()
 
     try:
+        if todo:
+            prepare_maps(config, progress)  # Before any worker: workers never build maps.
         if config.workers == 0:
             worker = EpisodeWorker(config, episode_fn)
             worker.warm()
@@ -362,6 +413,7 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
     idle = deque()
     inflight = {}  # run() ref -> (slot, spec, submitted at).
     runs = [0] * config.workers  # Episodes the slot's current actor has finished.
+    deaths = {}  # episode id -> how often its worker died under it.
 
     def start(slot):
         slots[slot] = remote_worker.remote(config, episode_fn)
@@ -406,10 +458,19 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                 # fails the episode, not the campaign.
                 except RayError as e:
                     first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+                    i = spec.episode_id
+                    deaths[i] = deaths.get(i, 0) + 1
+                    retry = deaths[i] <= WORKER_DEATH_RETRIES
                     row = failed_row(spec, config.controller,
-                                     f"worker died: {type(e).__name__}: {first}",
+                                     f"worker died: {type(e).__name__}: {first}"
+                                     + (" (run again)" if retry else
+                                        f" (on {deaths[i]} tries)"),
                                      time.monotonic() - submitted)
                     replace(slot)
+                    if retry:  # Journaled as failed, then redone on a fresh worker.
+                        record(row, final=False)
+                        todo.append(i)
+                        continue
                 record(row)
             now = time.monotonic()
             start_limit = max(config.timeout_s, START_TIMEOUT_S)
