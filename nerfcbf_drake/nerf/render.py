@@ -206,7 +206,8 @@ def render_depth_nice(field, X_WC, camera_config, n_uniform=32, n_importance=16)
 
 
 def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, radius=0.08,
-                      near=0.05, far=8.0, with_color=True, guide_depth=None, n_guided=0):
+                      near=0.05, far=8.0, with_color=True, guide_depth=None, n_guided=0,
+                      generator=None):
     """Depth-guided stratified sampling and rendering of training rays.
 
     Args:
@@ -223,6 +224,8 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
             not), `n_guided` extra samples go to [guide - radius, guide + radius], so the
             losses see that surface; elsewhere they are extra free-space samples.
         n_guided: number of those samples per ray.
+        generator: the torch.Generator of the stratified offsets; None: torch's global one
+            (which a process seeds at random unless someone calls torch.manual_seed).
 
     Returns:
         dict with depth (R,), acc (R,), color (R, 3) or None, t (R, K), sdf (R, K) samples.
@@ -233,9 +236,9 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
     surf = torch.where(valid, depth_gt, torch.full_like(depth_gt, far))
     band_lo = (surf - radius).clamp_min(near)
     # Stratified: one uniform random sample per bin.
-    u_free = (torch.arange(n_free, device=dev) + torch.rand(r, n_free, device=dev)) / n_free
+    u_free = (torch.arange(n_free, device=dev) + torch.rand(r, n_free, device=dev, generator=generator)) / n_free
     t_free = near + u_free * (band_lo - near)[:, None]
-    u_surf = (torch.arange(n_surface, device=dev) + torch.rand(r, n_surface, device=dev))
+    u_surf = (torch.arange(n_surface, device=dev) + torch.rand(r, n_surface, device=dev, generator=generator))
     t_surf = band_lo[:, None] + u_surf / n_surface * (surf + radius - band_lo)[:, None]
     if n_guided > 0:
         g = guide_depth if guide_depth is not None else torch.full_like(depth_gt, far)
@@ -243,7 +246,7 @@ def render_rays_train(field, origins, dirs, depth_gt, n_free=8, n_surface=16, ra
         ahead = valid & torch.isfinite(g) & (g < band_lo)
         lo = torch.where(ahead, (g - radius).clamp_min(near), torch.full_like(g, near))
         hi = torch.where(ahead, torch.minimum(g + radius, band_lo), band_lo)
-        u_g = (torch.arange(n_guided, device=dev) + torch.rand(r, n_guided, device=dev))
+        u_g = (torch.arange(n_guided, device=dev) + torch.rand(r, n_guided, device=dev, generator=generator))
         t_g = lo[:, None] + u_g / n_guided * (hi - lo)[:, None]
         t_free = torch.sort(torch.cat([t_free, t_g], dim=1), dim=1).values
     t = torch.cat([t_free, t_surf], dim=1)

@@ -303,7 +303,10 @@ class NerfSlamCore:
             if self._keyframes is None:
                 return None
             if self._trainer is None:
-                self._trainer = MapTrainer(self.map.field, self.mapping.train)
+                # Seeded ray samples: online mapping, and so a NeRF episode, is a function
+                # of its inputs, not of torch's (randomly seeded) global RNG.
+                self._trainer = MapTrainer(self.map.field, self.mapping.train,
+                                           seeded_ray_samples=True)
             n = len(self._keyframes)
             window = list(range(max(0, n - self.mapping.window), n))
             losses = None

@@ -208,8 +208,13 @@ class LazyAdam:
 class MapTrainer:
     """Adam on the field through the differentiable renderer (pretraining and online mapping)."""
 
-    def __init__(self, field, config=None, seed=0):
+    def __init__(self, field, config=None, seed=0, seeded_ray_samples=False):
+        """`seeded_ray_samples`: the renderer's stratified ray samples come from this
+        trainer's seeded generator too, not torch's global RNG (online mapping: an episode
+        must not depend on what the process drew before; the map build seeds the global RNG
+        itself and keeps it)."""
         self.field = field
+        self.seeded_ray_samples = seeded_ray_samples
         self.config = config or TrainConfig()
         c = self.config
         self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf),
@@ -237,7 +242,8 @@ class MapTrainer:
         self._steps += 1
         out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
                                 near=cam.depth_min, far=cam.depth_max,
-                                guide_depth=guide, n_guided=c.n_guided)
+                                guide_depth=guide, n_guided=c.n_guided,
+                                generator=self.generator if self.seeded_ray_samples else None)
         valid = torch.isfinite(depth) & (depth > 0)
         gt = torch.where(valid, depth, torch.zeros_like(depth))
         loss_depth = ((out["depth"] - gt).abs() * valid).sum() / valid.sum().clamp_min(1)
