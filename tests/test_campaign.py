@@ -399,24 +399,30 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
 
 
 @pytest.mark.slow
-def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map():
-    """NeRF episodes (Room1's shipped map, online mapping inline) too: the second episode run
-    after another in one worker gives the row of it run alone in a fresh one. (Online
+def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map(tmp_path):
+    """NeRF episodes (the tests' small box map, online mapping inline) too: an episode run
+    after others in one worker gives the row of it run alone in a fresh one. (Online
     mapping's ray samples come from a seeded generator: torch's global RNG, seeded at random
     per process, made NeRF episodes differ between any two runs.)"""
     from nerfcbf_drake.campaign.runner import EpisodeWorker
     from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.nerf.checkpoint import save_map
+    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
 
-    config = CampaignConfig(episodes=2, episode_seconds=1.0, workers=0, predictors=["nerf"],
-                            dynamics=["double", "single"], families=["any"], out="unused",
-                            run=TeleopConfig(mapping="inline", rig="front")).validate()
+    save_map(small_box_map(), tmp_path / "box_map.pt")
+    config = CampaignConfig(
+        scenes=[str(small_box_scene().path)], episodes=3, episode_seconds=1.0, workers=0,
+        predictors=["nerf"], dynamics=["single", "double"], families=["any"],
+        out=str(tmp_path / "unused"),
+        run=TeleopConfig(mapping="inline", rig="front", map=str(tmp_path / "box_map.pt"))
+    ).validate()
     gen = EpisodeGenerator(config)
     warm = EpisodeWorker(config)
-    rows = [warm.run(dataclasses.asdict(gen.spec(i))) for i in (0, 1)]
-    assert [r["status"] for r in rows] == ["ok", "ok"], [r["error"] for r in rows]
+    rows = [warm.run(dataclasses.asdict(gen.spec(i))) for i in (0, 1, 2)]
+    assert [r["status"] for r in rows] == ["ok"] * 3, [r["error"] for r in rows]
     assert all(r["tracking_ate_rmse_m"] > 0 for r in rows)  # The SLAM estimate drove.
-    cold = EpisodeWorker(config).run(dataclasses.asdict(gen.spec(1)))
-    _assert_same_episode(_episode(cold), _episode(rows[1]))
+    cold = EpisodeWorker(config).run(dataclasses.asdict(gen.spec(2)))
+    _assert_same_episode(_episode(cold), _episode(rows[2]))
 
 
 def test_the_driver_makes_each_scenes_nerf_map_once_before_any_episode(
