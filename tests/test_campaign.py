@@ -344,6 +344,10 @@ def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
 # ------------------------------------------------------------------------------------------
 # Warm workers.
 
+# The filter brakes a step that takes longer than its wall-clock budget (2 s): on a loaded
+# machine that makes rows depend on the load. Tests that compare rows lift it (an hour).
+NO_BUDGET_MS = 3.6e6
+
 # Columns that time the run or name who ran it; every other column is the episode itself.
 TIMING_COLUMNS = {"wall_seconds", "sim_wall_seconds", "step_ms_p50", "step_ms_p95",
                   "step_ms_p99", "step_ms_max", "worker", "finished_at"}
@@ -380,6 +384,7 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
 
     config = _config(tmp_path, scenes=[block_room, ""], dynamics=["single", "double"],
                      families=["any"], episodes=5)
+    config.run.cbf.step_budget_ms = NO_BUDGET_MS
     gen = EpisodeGenerator(config)
     specs = [gen.spec(i) for i in (0, 3, 2, 1, 4)]  # Scenes and plants interleaved.
     warm = EpisodeWorker(config)
@@ -415,7 +420,9 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map(tmp_path):
         predictors=["nerf"], dynamics=["single", "double"], families=["any"],
         out=str(tmp_path / "unused"),
         run=TeleopConfig(mapping="inline", rig="front", map=str(tmp_path / "box_map.pt"))
-    ).validate()
+    )
+    config.run.cbf.step_budget_ms = NO_BUDGET_MS
+    config.validate()
     gen = EpisodeGenerator(config)
     warm = EpisodeWorker(config)
     rows = [warm.run(dataclasses.asdict(gen.spec(i))) for i in (0, 1, 2)]
@@ -595,6 +602,7 @@ def test_campaign_scenes_take_room1_teleops_scene_options(tmp_path, block_room):
     rows = {}
     for name, extra in runs.items():
         config = config_from_args(parse_args(args + extra + ["--out", str(tmp_path / name)]))
+        config.run.cbf.step_budget_ms = NO_BUDGET_MS  # Rows compared: not load-dependent.
         assert config.run.scene_up == ("y" if name in ("y", "yaml") else "z")
         run_campaign(config, progress=False)
         (rows[name],) = read_results(config.out).to_pylist()
