@@ -76,6 +76,12 @@ of the world first; while the map stays stale, a further frame is forced only wh
 region grew (`StalenessConfig.regrow`: something new came into view), so a view that mapping
 cannot explain does not make every frame a keyframe.
 
+Online margin (`nerf.online_margin`): on each healthy frame the map's min depth at the tracked
+pose (the staleness render) is compared with the frame's (over its pixels with a return); the
+rolling bound of those live scores can only raise the margin in effect above the checkpoint's
+(`NerfMap.live_margin`, read by the predictor at once). A rise of 1 cm or more over the
+largest so far is logged; `tracking_health` carries the margin and the frame's score.
+
 The map is not a port: the predictor and the baselines' density hold the same `NerfMap` object
 as `core.map` and read its committed snapshots (`NerfMap.commit`, `version`).
 """
@@ -91,6 +97,9 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from nerfcbf_drake.camera import R_BC, planar_poses_to_X_WC
+from nerfcbf_drake.nerf.calibration import DEFAULT_CONFIDENCE, DEFAULT_DELTA
+from nerfcbf_drake.nerf.map import CALIBRATION_KEY
+from nerfcbf_drake.nerf.online_margin import OnlineMargin, OnlineMarginConfig, live_score
 from nerfcbf_drake.nerf.relocalise import RelocalisationConfig, relocalise
 from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.safety_filter import depth_image_to_array
@@ -124,11 +133,12 @@ class NerfSlam(LeafSystem):
             e.g. `depth_noise.DepthNoise.sigma`; None: a perfect sensor (the 3 cm floor).
         relocalisation: a `nerf.relocalise.RelocalisationConfig` (the search around a
             suspicious frame's tracked pose).
+        online_margin: a `nerf.online_margin.OnlineMarginConfig` (the live margin refresh).
     """
 
     def __init__(self, model, core, initial_state, mapping="thread", period=CONTROL_PERIOD_S,
                  offset=ESTIMATE_OFFSET_S, rig_mounts=None, health=None, staleness=None,
-                 depth_sigma=None, relocalisation=None):
+                 depth_sigma=None, relocalisation=None, online_margin=None):
         super().__init__()
         MAPPING_MODES.check(mapping)
         self.set_name("nerf_slam")
@@ -170,6 +180,11 @@ class NerfSlam(LeafSystem):
         self.depth_sigma = depth_sigma
         self.relocalisation = relocalisation or RelocalisationConfig()
         self.relocalisation.validate()
+        calibration = core.map.metadata.get(CALIBRATION_KEY, {})
+        self.margin = OnlineMargin(core.map.calibrated_margin, online_margin,
+                                   delta=calibration.get("delta", DEFAULT_DELTA),
+                                   confidence=calibration.get("confidence", DEFAULT_CONFIDENCE))
+        self._margin_logged = self.margin.max_margin
         self._ok_index = self.DeclareDiscreteState(BasicVector([1.0]))
         health0 = np.full(len(SLAM_HEALTH_NAMES), np.nan)
         health0[:2] = 1.0
@@ -313,9 +328,20 @@ class NerfSlam(LeafSystem):
                            self.health.config.recover_frames)
         elif ok and not was_ok:
             LOGGER.warning("t=%.2f s: tracking healthy again", time_s)
-        n_stale = np.nan
-        if self.health.frame_ok and self.staleness.enabled:
+        n_stale, score, rendered = np.nan, np.nan, None
+        refresh = self.health.frame_ok and self.margin.config.enabled
+        if refresh or (self.health.frame_ok and self.staleness.enabled):
             rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
+        if refresh:
+            score = live_score(rendered, depth, self.core.camera_config.depth_max)
+            self.core.map.live_margin = self.margin.update(score)
+            if self.margin.margin >= self._margin_logged + 0.01:
+                LOGGER.warning("t=%.2f s: the map's margin rises to %.1f cm (checkpoint %.1f "
+                               "cm): a live view's min depth was %.1f cm nearer than the map's",
+                               time_s, 100 * self.margin.margin,
+                               100 * self.margin.checkpoint_margin, 100 * score)
+                self._margin_logged = self.margin.margin
+        if self.health.frame_ok and self.staleness.enabled:
             differ = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
             self.last_stale_mask = stale_region(differ, self.staleness)
             n_stale = int(self.last_stale_mask.sum())
@@ -356,7 +382,7 @@ class NerfSlam(LeafSystem):
                         fit["inlier_fraction"], fit["residual"], self.health.level, motion,
                         yaw_error, n_stale, n_stale / n_valid if n_valid else np.nan,
                         self.health.inlier_level, RELOCALISE_CODES[verdict],
-                        relocalised_distance])
+                        relocalised_distance, self.core.map.margin, score])
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
         discrete_state.set_value(self._health_index, row)
@@ -370,6 +396,7 @@ class NerfSlam(LeafSystem):
         row[0] = float(self.health.ok)
         row[SLAM_HEALTH_NAMES.index("inlier_level")] = self.health.inlier_level
         row[SLAM_HEALTH_NAMES.index("residual_level")] = self.health.level
+        row[SLAM_HEALTH_NAMES.index("margin")] = self.core.map.margin
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(self.health.ok)])
         discrete_state.set_value(self._health_index, row)

@@ -60,6 +60,8 @@ SLAM_HEALTH_NAMES = (
     "inlier_level",  # the inlier fraction's running level over healthy frames.
     "relocalised",  # 0 not tried, 1 confirmed the tracked pose, 2 adopted (diverged), 3 lost.
     "relocalise_distance",  # relocalised vs tracked translation (m); NaN when not tried.
+    "margin",  # the map's min-depth margin in effect (m; `nerf.online_margin`).
+    "margin_score",  # this frame's live score: map min depth - observed min depth (m).
 )
 RELOCALISE_CODES = {"": 0.0, "confirmed": 1.0, "diverged": 2.0, "lost": 3.0}
 

@@ -316,3 +316,45 @@ def test_late_frames_are_tracked_at_their_own_time(box):
     np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
     stale_errors, _, _ = drive_late(box, poses, 2, False)
     assert stale_errors[4:].mean() > 0.03  # About the 6 cm the robot moved in 2 ticks.
+
+
+@pytest.mark.parametrize("error", [0.0, 0.06])
+def test_a_map_with_injected_error_raises_the_margin_online(box, tmp_path, error):
+    """A copy of the box map whose surfaces all lie `error` farther than they are (its SDF
+    lowered by that), with a checkpoint margin of 2 cm: the live scores (map min depth minus
+    the frame's) raise the margin in effect to about the error, and the predictor uses it;
+    the clean map's scores (~1 cm) leave the checkpoint's margin as it is."""
+    import torch
+
+    from nerfcbf_drake.nerf.checkpoint import load_map, save_map
+    from nerfcbf_drake.nerf.map import CALIBRATION_KEY
+    from nerfcbf_drake.nerf.predictor import NerfPredictor
+
+    nerf_map, renderer, camera = box
+    copy = load_map(save_map(nerf_map, tmp_path / "map.pt"), small_box_scene())
+    copy.metadata[CALIBRATION_KEY] = {"margin_m": 0.02, "delta": 0.01, "confidence": 0.95}
+    with torch.no_grad():
+        copy.field.sdf -= error
+    copy.commit()
+    poses = true_poses(6)
+    system = NerfSlam(make_model("single"), NerfSlamCore(copy, camera), poses[0], mapping="off")
+    context = system.CreateDefaultContext()
+    system.GetInputPort("applied_command").FixValue(context, COMMAND)
+    simulator = Simulator(system, context)
+    for k, pose in enumerate(poses):
+        color, depth = images(renderer, pose)
+        system.GetInputPort("color_image").FixValue(context, color)
+        system.GetInputPort("depth_image").FixValue(context, depth)
+        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+    rows = np.array(system.health_rows)
+    np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
+    scores = rows[:, HEALTH["margin_score"]]
+    # The envelope of the live scores (too few for a 1 % bound), never below 2 cm.
+    np.testing.assert_allclose(rows[:, HEALTH["margin"]],
+                               np.maximum(0.02, np.maximum.accumulate(scores)))
+    assert copy.calibrated_margin == 0.02
+    if error:
+        assert scores.min() > 0.03 and copy.margin > 0.04
+    else:
+        assert scores.max() < 0.02 and copy.margin == 0.02
+    assert NerfPredictor(copy, camera).margin == copy.margin

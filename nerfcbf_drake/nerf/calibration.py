@@ -135,7 +135,7 @@ def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAU
 def coverage(nerf_map, scene, height, n_views=DEFAULT_VIEWS, seed=COVERAGE_SEED,
              min_clearance=0.05, margin=None):
     """Violation rate of the margin on fresh views: the fraction whose score exceeds it."""
-    margin = nerf_map.margin if margin is None else margin
+    margin = nerf_map.calibrated_margin if margin is None else margin
     X = query_poses(scene, n_views, height, seed, min_clearance=min_clearance)
     scores = min_depth_scores(nerf_map, scene, X)
     violations = int((scores > margin).sum())

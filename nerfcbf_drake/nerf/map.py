@@ -75,6 +75,9 @@ class NerfMap:
         self.lock = threading.RLock()  # Guards `commit` against concurrent renders.
         self._renderer = None
         self.version = 0  # Increments at every commit, so users can tell maps apart.
+        # The margin refreshed online from live frames (`nerf.online_margin`); None: the
+        # checkpoint's calibrated margin.
+        self.live_margin = None
 
     @classmethod
     def for_scene(cls, scene, field_config=None, device="cpu"):
@@ -113,10 +116,16 @@ class NerfMap:
                                              self.observed)
 
     @property
-    def margin(self):
+    def calibrated_margin(self):
         """Calibrated upper bound (m) on how much farther the map puts the nearest surface of
         a view than it is (`nerf.calibration`); 0.0 for an uncalibrated map."""
         return float(self.metadata.get(CALIBRATION_KEY, {}).get("margin_m", 0.0))
+
+    @property
+    def margin(self):
+        """The margin in effect (m): the online one (`live_margin`, set by `NerfSlam` from
+        live frames, `nerf.online_margin`) once there is one, else `calibrated_margin`."""
+        return self.calibrated_margin if self.live_margin is None else float(self.live_margin)
 
     def render_depth(self, X_WC, camera_config, num_threads=None):
         """(N, 4, 4) poses -> (N, h, w) float32 numpy z-depth (accelerated renderer)."""
