@@ -280,6 +280,11 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     lines += ["## The worst episodes", "",
               "Least swept clearance first (collisions before near misses). Each reruns alone "
               "with its command (the YAML is the episode's full `TeleopConfig`).", ""]
+    if config.controller == "nerf-navigation":
+        lines += ["NeRF-Navigation's own settings (`nerf_nav`: "
+                  f"{config.nerf_nav.first_iterations}/{config.nerf_nav.replan_iterations} "
+                  "iterations here) are not part of a `TeleopConfig`: `room1_teleop` reruns "
+                  "these episodes with the default `NerfNavConfig`, not exactly.", ""]
     from nerfcbf_drake.campaign.generator import EpisodeGenerator
 
     generator = EpisodeGenerator(config)
