@@ -252,6 +252,7 @@ def test_compare_dirs_of_two_suites_part_by_part(tmp_path):
     shutil.rmtree(tmp_path / "b" / "second")
     assert compare_dirs(tmp_path / "a", tmp_path / "b") == [
         f"part second: only in {tmp_path / 'a'}"]
+    assert compare_dirs(tmp_path / "a", tmp_path / "b", common_only=True) == []
     from diagrams.campaign import main
 
     assert main(["--compare", str(tmp_path / "a" / "first"), str(tmp_path / "b" / "first")]) == 0

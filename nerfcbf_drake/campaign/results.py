@@ -270,7 +270,8 @@ def compare(a_rows, b_rows, ignore=TIMING_COLUMNS, common_only=False):
 
 def compare_dirs(a_dir, b_dir, common_only=False):
     """`compare` of two campaign directories, or of two suite directories part by part
-    (subdirectories holding a results table); returns one line per difference."""
+    (subdirectories holding a results table); returns one line per difference. With
+    `common_only`, only the parts and episodes both hold are compared."""
     a_dir, b_dir = Path(a_dir), Path(b_dir)
     for d in (a_dir, b_dir):
         if not d.is_dir():
@@ -285,8 +286,9 @@ def compare_dirs(a_dir, b_dir, common_only=False):
     a_parts, b_parts = campaigns(a_dir), campaigns(b_dir)
     if not a_parts and not b_parts:
         raise ValueError(f"neither {a_dir} nor {b_dir} holds a campaign results table")
-    lines = [f"part {name}: only in {a_dir}" for name in sorted(set(a_parts) - set(b_parts))]
-    lines += [f"part {name}: only in {b_dir}" for name in sorted(set(b_parts) - set(a_parts))]
+    lines = [] if common_only else (
+        [f"part {name}: only in {a_dir}" for name in sorted(set(a_parts) - set(b_parts))]
+        + [f"part {name}: only in {b_dir}" for name in sorted(set(b_parts) - set(a_parts))])
     for name in sorted(set(a_parts) & set(b_parts)):
         differences = compare(read_results(a_parts[name]).to_pylist(),
                               read_results(b_parts[name]).to_pylist(), common_only=common_only)
