@@ -81,6 +81,9 @@ def parse_args(argv=None):
     p.add_argument("--worker-episodes", dest="worker_episodes", type=int,
                    help="episodes a Ray worker runs before a fresh process replaces it "
                         "(default 50; 0: never)")
+    p.add_argument("--worker-memory-mb", dest="worker_memory_mb", type=float,
+                   help="replace a Ray worker whose resident memory exceeds this after an "
+                        "episode (default 3000; 0: no limit)")
     p.add_argument("--episode-seconds", dest="episode_seconds", type=float)
     p.add_argument("--timeout", dest="timeout_s", type=float,
                    help="wall seconds before an episode counts as failed")
@@ -121,7 +124,8 @@ def config_from_args(args):
         for key, value in QUICK.items():
             setattr(config, key, value)
     for key in ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
-                "seed", "out", "address", "workers", "worker_episodes", "episode_seconds",
+                "seed", "out", "address", "workers", "worker_episodes", "worker_memory_mb",
+                "episode_seconds",
                 "timeout_s", "start_margin", "start_radius", "speed", "boxes"):
         value = getattr(args, key)
         if value is not None:

@@ -701,6 +701,25 @@ def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
     assert len(set(pids)) == 3
 
 
+@pytest.mark.slow
+def test_ray_workers_over_the_memory_limit_are_replaced(tmp_path, block_room,
+                                                        ray_pickles_this_module):
+    # A 1 MB limit: every worker is over it after its first episode.
+    config = _config(tmp_path, episodes=3, workers=1, worker_memory_mb=1.0, scenes=[block_room])
+    run_campaign(config, progress=False,
+                 episode_fn=lambda c, s, scenes: {**fake_row(c, s), "worker": str(os.getpid())})
+    rows = read_results(config.out).to_pylist()
+    assert [r["status"] for r in rows] == ["ok"] * 3
+    assert len({r["worker"] for r in rows}) == 3
+    assert "_worker_rss_mb" not in rows[0]  # The driver's bookkeeping stays out of the table.
+
+
+def test_resident_memory_is_read():
+    from nerfcbf_drake.campaign.runner import resident_mb
+
+    assert resident_mb() is None or 1.0 < resident_mb() < 1e6
+
+
 KILLER = """
 import os, signal, sys, time
 starts, victim = sys.argv[1], int(sys.argv[2])

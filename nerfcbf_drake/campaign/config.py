@@ -68,6 +68,10 @@ class CampaignConfig:
     # docs/campaigns.md), ~25 MB per 5 s episode, so a long-lived worker grows until the
     # machine runs out of memory; a fresh process frees it. Results do not depend on it.
     worker_episodes: int = 50
+    # ... or as soon as its resident memory exceeds this many MB after an episode (0: no
+    # limit). A NeRF episode leaks its map's working copy with the diagram (~200 MB measured),
+    # so NeRF workers reach this first.
+    worker_memory_mb: float = 3000.0
     # Shared by every episode. NeRF mapping runs inline, so an episode never depends on how
     # fast a mapping thread got CPU (the reason the paper experiments map inline too).
     run: TeleopConfig = field(default_factory=lambda: TeleopConfig(mapping="inline"))
@@ -114,6 +118,9 @@ class CampaignConfig:
                              "boxes: [min, max]")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if not self.worker_memory_mb >= 0:
+            raise ValueError(f"worker_memory_mb must be >= 0 (0: no limit), got "
+                             f"{self.worker_memory_mb}")
         if self.worker_episodes < 0:
             raise ValueError(f"worker_episodes must be >= 0 (0: never replace), got "
                              f"{self.worker_episodes}")

@@ -41,6 +41,7 @@ IDENTITY_KEYS = ("scenes", "episodes", "dynamics", "predictors", "families", "co
                  "boxes")
 BOX_VARIANTS = 64  # Scenes with boxes a worker keeps (one per (scene, family, repetition)).
 TABLE_EVERY_S = 10.0  # Rewrite results.parquet at most this often while running.
+RSS_KEY = "_worker_rss_mb"  # Set on a row by the worker, taken off by the driver.
 POLL_S = 0.2  # ray.wait timeout: how often the driver checks for hung episodes.
 # A worker's start (Ray process, imports, scenes) may take longer than one episode's timeout:
 # measured > 8 s on this machine at load 24.
@@ -179,6 +180,15 @@ def deterministic_torch(enabled: bool = True, threads: int = 1):
         torch.use_deterministic_algorithms(old_deterministic, warn_only=old_warn)
 
 
+def resident_mb():
+    """This process's resident memory in MB (Linux /proc), or None where unknown."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class EpisodeWorker:
     """Runs episodes one at a time, keeping each scene's immutable parts (`SceneCache`)
     between them.
@@ -207,10 +217,11 @@ class EpisodeWorker:
         spec = EpisodeSpec(**spec_fields)
         start = time.perf_counter()
         try:
-            return self.episode_fn(self.config, spec, self.scenes)
+            row = self.episode_fn(self.config, spec, self.scenes)
         except Exception as e:  # noqa: BLE001 (any fault of one episode is recorded)
-            return failed_row(spec, self.config.controller, f"{type(e).__name__}: {e}",
-                              time.perf_counter() - start)
+            row = failed_row(spec, self.config.controller, f"{type(e).__name__}: {e}",
+                             time.perf_counter() - start)
+        return {**row, RSS_KEY: resident_mb()}  # The driver recycles a worker grown too big.
 
 
 def _settings(config):
@@ -389,7 +400,9 @@ def run_campaign(config: CampaignConfig, progress: bool = True,
             worker = EpisodeWorker(config, episode_fn)
             worker.warm()
             while todo:
-                record(worker.run(dataclasses.asdict(generator.spec(todo.popleft()))))
+                row = worker.run(dataclasses.asdict(generator.spec(todo.popleft())))
+                row.pop(RSS_KEY, None)
+                record(row)
         elif todo:
             _run_on_ray(config, generator, todo, record, episode_fn)
     except KeyboardInterrupt:
@@ -449,8 +462,11 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                 slot, spec, submitted = inflight.pop(ref)
                 try:
                     row = ray.get(ref)
+                    rss = row.pop(RSS_KEY, None)
                     runs[slot] += 1
-                    if config.worker_episodes and runs[slot] >= config.worker_episodes:
+                    if ((config.worker_episodes and runs[slot] >= config.worker_episodes) or
+                            (config.worker_memory_mb and rss is not None and
+                             rss > config.worker_memory_mb)):
                         replace(slot)  # A fresh process: frees what Drake kept alive.
                     else:
                         idle.append(slot)
