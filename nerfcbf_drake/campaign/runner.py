@@ -213,7 +213,9 @@ class EpisodeWorker:
                 self.scenes.render_engine(path)
         return os.getpid()
 
-    def run(self, spec_fields):
+    def run(self, spec_fields, report_memory=False):
+        """The episode's row; with `report_memory`, plus this process's resident MB under
+        RSS_KEY (the Ray driver takes it off and recycles a worker grown too big)."""
         spec = EpisodeSpec(**spec_fields)
         start = time.perf_counter()
         try:
@@ -221,7 +223,7 @@ class EpisodeWorker:
         except Exception as e:  # noqa: BLE001 (any fault of one episode is recorded)
             row = failed_row(spec, self.config.controller, f"{type(e).__name__}: {e}",
                              time.perf_counter() - start)
-        return {**row, RSS_KEY: resident_mb()}  # The driver recycles a worker grown too big.
+        return {**row, RSS_KEY: resident_mb()} if report_memory else row
 
 
 def _settings(config):
@@ -401,7 +403,6 @@ def run_campaign(config: CampaignConfig, progress: bool = True,
             worker.warm()
             while todo:
                 row = worker.run(dataclasses.asdict(generator.spec(todo.popleft())))
-                row.pop(RSS_KEY, None)
                 record(row)
         elif todo:
             _run_on_ray(config, generator, todo, record, episode_fn)
@@ -444,7 +445,7 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
             while idle and todo:
                 slot = idle.popleft()
                 spec = generator.spec(todo.popleft())
-                ref = slots[slot].run.remote(dataclasses.asdict(spec))
+                ref = slots[slot].run.remote(dataclasses.asdict(spec), report_memory=True)
                 inflight[ref] = (slot, spec, time.monotonic())
             waiting = list(inflight) + list(starting)
             if not waiting:
