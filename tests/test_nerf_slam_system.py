@@ -52,7 +52,7 @@ def test_ports_and_tracking_with_the_motion_model(box):
     assert system.GetInputPort("applied_command").size() == 3
     assert system.GetOutputPort("state_estimate").size() == 4
     assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] \
-        == ["state_estimate", "tracking_ok", "tracking_health"]
+        == ["state_estimate", "frame_state_estimate", "tracking_ok", "tracking_health"]
     context = system.CreateDefaultContext()
     color, depth = images(renderer, TRUE_START)
     system.GetInputPort("color_image").FixValue(context, color)
@@ -117,7 +117,12 @@ def test_headless_run_with_nerf_foresight_and_live_tracking():
     assert metrics["steps"] == 30 and not metrics["collided"]
     # The filter ran on the tracked pose: it is close to, but not exactly, the truth.
     assert 0.0 < metrics["tracking_ate_rmse_m"] < 0.03
-    assert metrics["max_intervention_while_far"] == 0.0
+    # The filter first acts where h_next <= alpha h_now stops admitting the step: at true
+    # depth d_c + (v dt + margin) / (1 - alpha), 0.52 m at 1 m/s with the shipped map's
+    # calibration-conditional margin of 10.9 cm (above the 0.5 m "far" of the metric), so
+    # no intervention while the truth is beyond 0.8 m.
+    table = systems.logger.table()
+    assert not np.any(table["intervened"][table["true_min_depth"] > 0.8] > 0.5)
 
 
 def test_rig_cameras_are_mapped_at_the_tracked_pose_times_their_mount(box):
@@ -136,8 +141,10 @@ def test_rig_cameras_are_mapped_at_the_tracked_pose_times_their_mount(box):
     system = NerfSlam(make_model("single"), core, TRUE_START, mapping="thread",
                       rig_mounts=mounts)
     names = [system.get_input_port(i).get_name() for i in range(system.num_input_ports())]
-    assert names[3:] == ["color_image_left", "depth_image_left", "color_image_back",
-                         "depth_image_back", "color_image_right", "depth_image_right"]
+    assert names[3:] == ["frame_time", "color_image_left", "depth_image_left",
+                         "frame_time_left", "color_image_back", "depth_image_back",
+                         "frame_time_back", "color_image_right", "depth_image_right",
+                         "frame_time_right"]
     context = system.CreateDefaultContext()
     color, depth = images(renderer, TRUE_START)
     system.GetInputPort("color_image").FixValue(context, color)

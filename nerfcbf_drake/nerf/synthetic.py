@@ -115,6 +115,9 @@ def small_box_map(iterations=40):
                              n_heldout=4,
                              scan=ScanConfig(spacing=0.6, n_yaws=6, width=120, height=68,
                                              fx=60.0),
-                             calibration_views=100, coverage_views=0)
+                             # 100 views: the marginal rank (the largest score); the
+                             # calibration-conditional one needs more views than that at
+                             # delta = 1 % and would certify nothing (an infinite margin).
+                             calibration_views=100, coverage_views=0, margin_confidence=0.0)
         _SMALL_MAP_CACHE[key] = build_map(small_box_scene(), config, progress=False)
     return _SMALL_MAP_CACHE[key]
