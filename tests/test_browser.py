@@ -241,7 +241,11 @@ def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
     process = subprocess.Popen(
         [sys.executable, "-u", "-m", "diagrams.room1_teleop", "--policy", "teleop",
          *scene_args, "--out", str(out)],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        # A test run started in the background inherits SIGINT ignored (POSIX job control),
+        # and Python then installs no Ctrl-C handler: give the child the default back, so
+        # the SIGINT below is the user's Ctrl-C.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     lines, output = queue.Queue(), []
     threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True).start()
     try:
