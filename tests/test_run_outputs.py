@@ -109,7 +109,10 @@ def start_long_run(out):
     proc = subprocess.Popen(
         [sys.executable, "-m", "diagrams.room1_teleop", *RUN, "--duration", "600",
          "--out", str(out)],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # A test run started in the background inherits SIGINT ignored: give the child the
+        # default back, so the test's SIGINT is a user's Ctrl-C.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     partial = out / ("log.csv" + PARTIAL_SUFFIX)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
