@@ -77,8 +77,9 @@ region grew (`StalenessConfig.regrow`: something new came into view), so a view 
 cannot explain does not make every frame a keyframe.
 
 Online margin (`nerf.online_margin`): on each healthy frame the map's min depth at the tracked
-pose (the staleness render) is compared with the frame's (over its pixels with a return); the
-rolling bound of those live scores can only raise the margin in effect above the checkpoint's
+pose (the staleness render) is compared with the frame's (over its pixels with a return, less
+those of its stale region seen in the map's free space: a new object is the world's change,
+not the map's error); the rolling bound of those live scores can only raise the margin in effect above the checkpoint's
 (`NerfMap.live_margin`, read by the predictor at once). A rise of 1 cm or more over the
 largest so far is logged; `tracking_health` carries the margin and the frame's score.
 
@@ -92,6 +93,7 @@ import threading
 import time
 
 import numpy as np
+from scipy import ndimage
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
@@ -303,6 +305,11 @@ class NerfSlam(LeafSystem):
         else:
             X_WC = self.core.track(color, depth, X_guess)
         verdict, divergence, relocalised_distance = "", "", np.nan
+        rendered = differ = stale_mask = new_object = None
+        if not blank and self.staleness.enabled:
+            # The map at the tracked pose: staleness, the margin's score and, first, the
+            # points that a new object explains (tracking_health: "new objects").
+            rendered, differ, stale_mask, new_object = self._staleness(depth, X_WC)
         if (not blank and self.relocalisation.enabled and self.core.last_points is not None
                 and self.health.suspicious(self.core.last_fit["inlier_fraction"])):
             X_R, fit_R = relocalise(self.core, self.core.last_points, X_WC, self.relocalisation)
@@ -315,6 +322,12 @@ class NerfSlam(LeafSystem):
             if verdict != "confirmed":  # The relocalised pose explains clearly more.
                 X_WC = X_R
                 self.core.last_fit = fit_R
+                if rendered is not None:  # Judged again at the adopted pose.
+                    rendered, differ, stale_mask, new_object = self._staleness(depth, X_WC)
+        if verdict in ("", "confirmed"):
+            # A pose that relocalisation confirmed (or that was never in doubt) is judged on
+            # the points the map should explain; a jump is relocalised first, on the raw fit.
+            self._discount_new_object(new_object, X_WC)
         fit = self.core.last_fit
         motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
         yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
@@ -328,23 +341,13 @@ class NerfSlam(LeafSystem):
                            self.health.config.recover_frames)
         elif ok and not was_ok:
             LOGGER.warning("t=%.2f s: tracking healthy again", time_s)
-        n_stale, score, rendered = np.nan, np.nan, None
+        n_stale, score = np.nan, np.nan
         refresh = self.health.frame_ok and self.margin.config.enabled
-        if refresh or (self.health.frame_ok and self.staleness.enabled):
+        if refresh and rendered is None:
             rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
-        if refresh:
-            score = live_score(rendered, depth, self.core.camera_config.depth_max)
-            self.core.map.live_margin = self.margin.update(score)
-            if self.margin.margin >= self._margin_logged + 0.01:
-                LOGGER.warning("t=%.2f s: the map's margin rises to %.1f cm (checkpoint %.1f "
-                               "cm): a live view's min depth was %.1f cm nearer than the map's",
-                               time_s, 100 * self.margin.margin,
-                               100 * self.margin.checkpoint_margin, 100 * score)
-                self._margin_logged = self.margin.margin
-        if self.health.frame_ok and self.staleness.enabled:
-            differ = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
-            self.last_stale_mask = stale_region(differ, self.staleness)
-            n_stale = int(self.last_stale_mask.sum())
+        if self.health.frame_ok and stale_mask is not None:
+            self.last_stale_mask = stale_mask
+            n_stale = int(stale_mask.sum())
             stale = n_stale >= max(self.staleness.min_pixels, 1)
             if stale and not self._stale:
                 LOGGER.warning("t=%.2f s: the map is stale: a region of %d pixels disagrees "
@@ -354,6 +357,17 @@ class NerfSlam(LeafSystem):
             if not stale:
                 self._stale_reference = None  # The spell ended: the next one is news.
             self.core.force_keyframe = stale and self._stale_view_is_new(n_stale)
+        if refresh:
+            # A new object is the world's change, not the map's error (online_margin).
+            ignore = new_object if self.margin.config.skip_new_objects else None
+            score = live_score(rendered, depth, self.core.camera_config.depth_max, ignore)
+            self.core.map.live_margin = self.margin.update(score)
+            if self.margin.margin >= self._margin_logged + 0.01:
+                LOGGER.warning("t=%.2f s: the map's margin rises to %.1f cm (checkpoint %.1f "
+                               "cm): a live view's min depth was %.1f cm nearer than the map's",
+                               time_s, 100 * self.margin.margin,
+                               100 * self.margin.checkpoint_margin, 100 * score)
+                self._margin_logged = self.margin.margin
         if self.mapping != "off" and self.health.frame_ok:
             if self.core.after_tracking(color, depth, X_WC, map_inline=self.mapping == "inline"):
                 for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
@@ -386,6 +400,40 @@ class NerfSlam(LeafSystem):
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
         discrete_state.set_value(self._health_index, row)
+
+    def _staleness(self, depth, X_WC):
+        """(rendered, disagreement, stale region, new object) of a frame at pose X_WC: the
+        map's depth there, `tracking_health.stale_pixels`, `stale_region`, and the pixels of
+        the whole disagreement connected to the region that show something where the map
+        holds free space (`NerfSlamCore.in_free_space`; None when there is no region)."""
+        rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
+        differ = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
+        region = stale_region(differ, self.staleness)
+        new_object = None
+        if region.sum() >= max(self.staleness.min_pixels, 1):
+            # The opening trims a region's rim; the object is the disagreement it is part of.
+            new_object = self.core.in_free_space(depth, X_WC, ndimage.binary_propagation(
+                region, mask=differ, structure=np.ones((3, 3), bool)))
+        return rendered, differ, region, new_object
+
+    def _discount_new_object(self, new_object, X_WC):
+        """Judges tracking on the points that the map should explain: the sampled points on
+        a new object (`_staleness`) are left out of the fit's inlier fraction when the rest
+        are at least `TrackingHealthConfig.min_explained_points` of the sample. An object
+        put down after mapping is no tracking fault (it took a correct pose's inlier
+        fraction to 0.21 and braked the robot for good). Only for a pose not in doubt or
+        confirmed by relocalisation: after a jump the old pose's view also shows surfaces in
+        the map's free space, and the raw fit is what sends that frame to relocalisation."""
+        pixels, points = self.core.last_pixels, self.core.last_points
+        if new_object is None or pixels is None or points is None or not len(pixels):
+            return
+        on_object = new_object.reshape(-1)[pixels]
+        rest = ~on_object
+        if not on_object.any() or rest.sum() < (self.health.config.min_explained_points
+                                                * len(pixels)):
+            return
+        fit = self.core.fit(points[np.flatnonzero(rest)], X_WC)
+        self.core.last_fit = {**fit, "new_object_points": int(on_object.sum())}
 
     def _dead_reckoning(self, context, discrete_state, x_prev, tick, first_tick):
         """A tick without a new frame: the motion model carries the estimate; the monitor

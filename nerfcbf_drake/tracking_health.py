@@ -5,6 +5,11 @@
     > 0), or the colour image is all black: a covered, unplugged or blinded camera;
   * inlier fraction: of the back-projected pixels sampled for tracking, the share whose SDF
     residual after the optimisation is below `inlier_threshold` (the map explains them);
+    points on a new object -- in the frame's stale region and where the map holds free space
+    (farther than its truncation from every mapped surface), e.g. a box put down after
+    mapping -- are left out while the rest are at least `min_explained_points` of the sample,
+    once the pose is not in doubt (not suspicious, or confirmed by relocalisation): the map
+    cannot explain the world's change;
   * residual: the median |SDF residual| of those inliers against its running level (an
     exponential average over healthy frames): above `residual_ratio` times the level (and
     above `residual_floor`), the alignment has slid into a wrong minimum;
@@ -83,10 +88,13 @@ class TrackingHealthConfig:
     agree_translation: float = 0.03  # m: a relocalised pose this close confirms the tracked...
     agree_yaw: float = 0.05  # rad: ...one.
     relocalise_gain: float = 0.05  # inlier fraction a relocalised pose must gain to be adopted.
+    # Points on a new object (seen where the map holds free space) are left out of the inlier
+    # fraction when the rest are at least this share of the sample (nerf_slam: new objects).
+    min_explained_points: float = 0.1
 
     def validate(self):
         for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate", "inlier_drop",
-                     "relocalise_gain"):
+                     "relocalise_gain", "min_explained_points"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"tracking health {name} must be in [0, 1], got {value}")

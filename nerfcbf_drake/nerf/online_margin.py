@@ -26,6 +26,16 @@ explicit opt-in and many scores.
 
 `NerfSlam` feeds it on every healthy frame and sets `NerfMap.live_margin`, which
 `NerfMap.margin` (and so `NerfPredictor`) returns from then on.
+
+What a live score measures is the map's surfaces being off, not the world having changed: the
+pixels of the frame's stale region (`tracking_health.stale_region`, with the disagreement
+connected to it) whose observed points lie farther than the field's truncation from every
+mapped surface -- an object standing in what the map holds as free space, e.g. a box put
+down after mapping -- are left out of the score (`skip_new_objects`). The filter's foresight
+predicts such an object from the live image while it is in view, and mapping takes the frame
+first. Scored in, one box raised the margin of the whole map to 0.4-0.9 m and froze the robot
+for the rest of the episode. A misplaced surface (observed within the truncation band of the
+map's one, as with a shifted or mis-refined map) is scored as before.
 """
 
 from collections import deque
@@ -45,6 +55,9 @@ class OnlineMarginConfig:
     window: int = 300  # live scores kept (30 s at 10 Hz).
     allow_lower: bool = False
     min_scores_to_lower: int = 1000
+    # Stale pixels seen in what the map holds as free space are left out of the score
+    # (module docstring).
+    skip_new_objects: bool = True
 
     def validate(self):
         if self.window < 1:
@@ -54,11 +67,15 @@ class OnlineMarginConfig:
                              f"{self.min_scores_to_lower}")
 
 
-def live_score(rendered: np.ndarray, observed: np.ndarray, depth_max: float) -> float:
+def live_score(rendered: np.ndarray, observed: np.ndarray, depth_max: float,
+               ignore: Optional[np.ndarray] = None) -> float:
     """Map min depth minus observed min depth over the pixels with a return (finite, > 0) in
-    `observed`, both capped at `depth_max` (NaN when no pixel has one)."""
+    `observed` and not in `ignore` (a bool mask, e.g. the frame's stale region), both capped
+    at `depth_max` (NaN when no pixel is left)."""
     observed = np.asarray(observed, np.float64)
     valid = np.isfinite(observed) & (observed > 0)
+    if ignore is not None:
+        valid &= ~np.asarray(ignore, dtype=bool)
     if not valid.any():
         return float("nan")
     rendered = np.asarray(rendered, np.float64)[valid]

@@ -130,6 +130,7 @@ class NerfSlamCore:
         # The last `track` call's fit: sampled points, inlier fraction, median inlier residual.
         self.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
         self.last_points = None  # The last `track` call's sampled points (N, 3), camera frame.
+        self.last_pixels = None  # ...and their flat pixel indices.
         self.inlier_threshold = 0.05  # m; |sdf| below this after tracking: an inlier.
         self.force_keyframe = False  # The staleness monitor asks for the next frame.
 
@@ -141,6 +142,7 @@ class NerfSlamCore:
             return None
         n = min(self.tracking.n_pixels, valid.numel())
         pick = valid[torch.as_tensor(self._rng.choice(valid.numel(), n, replace=False))]
+        self.last_pixels = pick.numpy()  # Flat pixel indices of the sampled points.
         dev = self.map.device
         return (d[pick].to(dev)[:, None] * self._rays[pick.to(dev)]).double()
 
@@ -188,6 +190,25 @@ class NerfSlamCore:
             "points": int(len(s)),
             "inlier_fraction": float(len(inliers)) / max(len(s), 1),
             "residual": float(inliers.median()) if len(inliers) else float("nan")}
+
+    def in_free_space(self, depth, X_WC, mask):
+        """Bool (h, w): the pixels of `mask` with a return (finite, > 0) whose back-projected
+        points at pose `X_WC` lie farther than the field's truncation from every surface of
+        the committed map: something seen where the map holds free space (a new object)."""
+        d = np.asarray(depth, np.float32).reshape(-1)
+        pick = np.flatnonzero(np.asarray(mask, bool).reshape(-1) & np.isfinite(d) & (d > 0))
+        out = np.zeros(d.shape, bool)
+        if pick.size:
+            snapshot = self.map.renderer
+            rays = self._rays[torch.as_tensor(pick).to(self._rays.device)]
+            p_C = torch.as_tensor(d[pick]).to(rays.device)[:, None] * rays
+            R = torch.as_tensor(X_WC[:3, :3], dtype=p_C.dtype, device=p_C.device)
+            t = torch.as_tensor(X_WC[:3, 3], dtype=p_C.dtype, device=p_C.device)
+            with torch.no_grad():
+                s = self.map.field.query_sdf_from(snapshot.field_sdf, p_C @ R.T + t)
+            far = self.map.field.config.truncation * (1.0 - 1e-3)
+            out[pick] = (s >= far).cpu().numpy()
+        return out.reshape(np.shape(depth))
 
     def _gauss_newton(self, p_C, X_guess, snapshot, field):
         c = self.tracking
