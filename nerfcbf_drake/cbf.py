@@ -35,6 +35,10 @@ class CbfConfig:
     # Wall-clock budget of one filter step (ms): a step that overruns it brakes and is flagged
     # (a watchdog, not a real-time target: generous enough for a loaded 2-core machine).
     step_budget_ms: float = 2000.0
+    # With a predictor that takes a margin off its depths (the NeRF map), the rate condition
+    # is on the predicted barrier: its reference is the prediction at the current state when
+    # that is worse than the observation and still safe (search.py: "robust reference").
+    robust_reference: bool = True
 
     def validate(self):
         """Checks every number (finite, in range); raises ValueError naming the key.

@@ -16,6 +16,18 @@ raises or returns the wrong shape, a step that overruns `step_budget_ms`. The br
 always finite. A malformed current image (wrong size, dtype or axes) is a wiring error and
 raises ValueError (`barrier.check_depth_image`).
 
+Robust reference (`CbfConfig.robust_reference`): when the barrier's predictor takes a margin m
+off its depths (the NeRF map's calibrated bound on its own error), a predicted h is a robust
+upper bound of the true one and the condition is h_pred(x_t+1) <= alpha * h_ref with
+h_ref = max(h(x_t), min(h_pred(x_t), 0)): the same prediction at the current state (no motion)
+when it is the worse and still safe. Safety is kept -- true h(x_t+1) <= h_pred(x_t+1) <=
+alpha * h_ref <= 0 -- and the margin enters the stopping distance once, not twice: against the
+observed h, even standing still predicts h + m (more with the rig's range scale), so the
+condition admitted nothing within (m + bias) / (1 - alpha) of d_c, and a double integrator
+resting near a surface (a step away from it means speed, which its barrier charges) found
+every candidate infeasible for the whole episode. Without a margin (ground-truth foresight)
+the condition is the paper's, on the observed h.
+
 The barrier (`barrier.Barrier`: h now from the observation, predicted h at candidate next
 states) is a separate piece: the visual CBF (`cbf.VisualCbf`) and the density CBF
 (`baselines.density_cbf`) are this search with different barriers.
@@ -76,6 +88,14 @@ class CandidateSearch:
         next_states = self.model.step(state, commands, self.dt)
         return self.barrier.predict(state if frame_state is None else frame_state, next_states,
                                     depth_now)
+
+    def prediction_margin(self) -> float:
+        """The margin (m) the barrier's predictor takes off its depths (0 without one)."""
+        margin = getattr(getattr(self.barrier, "predictor", None), "margin", 0.0)
+        try:
+            return float(margin) if margin is not None and np.isfinite(margin) else 0.0
+        except (TypeError, ValueError):
+            return 0.0
 
     def candidate_batch(self, rng, u0, u_brake, first):
         """One batch of candidate commands (the first opens with the line search)."""
@@ -166,7 +186,20 @@ class CandidateSearch:
             # Nothing can be certified from an unusable image.
             return finish(u_brake, np.inf, True, "current image is unusable")
 
-        threshold = cfg.alpha * h_now
+        h_ref = h_now
+        try:
+            if cfg.robust_reference and self.prediction_margin() > 0.0:
+                # The rate condition on the robust prediction (module docstring).
+                here = frame_state if frame_state is not None else state
+                h_here = float(np.asarray(self.barrier.predict(here, state[None], depth),
+                                          dtype=np.float64).reshape(-1)[0])
+                if np.isfinite(h_here):
+                    h_ref = max(h_now, min(h_here, 0.0))
+        except Exception as error:  # noqa: BLE001 -- any predictor fault brakes; the loop goes on.
+            LOGGER.debug("step %d: prediction failed", step_index, exc_info=True)
+            return finish(u_brake, np.nan, True,
+                          f"prediction failed ({type(error).__name__}: {error})")
+        threshold = cfg.alpha * h_ref
         try:
             h_nominal = predict(u0[None])[0]
             if overran():

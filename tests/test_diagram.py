@@ -53,16 +53,16 @@ def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
     assert not metrics["collided"]
     assert metrics["min_true_depth_m"] >= d_c - 0.03
     # It stops where the margin lets it: the rig's range barrier takes the calibrated margin
-    # off along the longest pixel ray, and the margin enters the stopping distance twice
-    # (docs/nerf_map.md), so the robot parks near d_c + 2 x that (0.48 m with the shipped
-    # map's 10.9 cm calibration-conditional margin), never much farther.
+    # off along the longest pixel ray, and with the robust reference (search.py) the margin
+    # enters the stopping distance once, so the robot parks near d_c + that (0.28 m with the
+    # shipped map's 10.9 cm calibration-conditional margin), never much farther.
     from nerfcbf_drake.diagram import load_nerf_map
     from nerfcbf_drake.rig import make_rig, range_factors
     from nerfcbf_drake.scene import load_scene
 
     margin = load_nerf_map(load_scene(None)).margin * float(range_factors(
         make_rig("ring4-tall").camera).max())
-    assert metrics["final_true_depth_m"] <= d_c + 2.0 * margin + 0.08
+    assert metrics["final_true_depth_m"] <= d_c + margin + 0.08
     # The filter ran on the tracked pose, which stayed near the truth (parked at a flat wall
     # included, where sliding along it is unobservable).
     est_err = np.hypot(table["est_x"] - table["x"], table["est_y"] - table["y"])
