@@ -191,6 +191,7 @@ class CandidateSearch:
             if cfg.robust_reference and self.prediction_margin() > 0.0:
                 # The rate condition on the robust prediction (module docstring).
                 here = frame_state if frame_state is not None else state
+                evaluated += 1
                 h_here = float(np.asarray(self.barrier.predict(here, state[None], depth),
                                           dtype=np.float64).reshape(-1)[0])
                 if np.isfinite(h_here):

@@ -533,3 +533,34 @@ def test_another_barrier_plugs_into_the_search():
     r = search.solve(None, [1.0, 0.0, 0.0], np.zeros(4))
     assert r.infeasible and r.fault == "" and r.h_next == np.inf and r.min_depth == 2.0
     np.testing.assert_array_equal(r.command, np.zeros(3))
+
+
+class MarginPredictor(ConstantDepthPredictor):
+    """A map-like predictor: the same depth everywhere with its margin already taken off."""
+
+    def __init__(self, value, margin):
+        super().__init__(value)
+        self.margin = margin
+
+
+@pytest.mark.parametrize("dynamics", ["single", "double"])
+def test_robust_reference_counts_a_maps_margin_once_and_stays_safe(dynamics):
+    """Observed 0.30 m (h = -0.2 at d_c 0.1); the map predicts 0.15 m everywhere after its
+    15 cm margin (h_pred = -0.05, standing still included). Against the observed h the
+    condition needs h_pred <= -0.1: nothing passes, the robot is frozen for good. With the
+    robust reference it needs h_pred <= alpha * h_pred(here) = -0.025: the nominal passes.
+    A prediction that is unsafe here (h_pred > 0) gives the reference 0: still refused."""
+    cfg = CbfConfig(d_c=0.1, alpha=0.5, beta=0.0)
+    state = np.zeros(make_model(dynamics).state_size)
+    u0 = np.zeros(3)
+    robust = VisualCbf(make_model(dynamics), MarginPredictor(0.15, 0.15), cfg)
+    r = robust.solve(image(0.3), u0, state)
+    assert not r.infeasible and not r.intervened and r.candidates == 2  # here + the nominal.
+    np.testing.assert_allclose([r.h, r.h_next], [-0.2, -0.05], atol=1e-6)
+    for cbf in (VisualCbf(make_model(dynamics), ConstantDepthPredictor(0.15), cfg),  # No margin.
+                VisualCbf(make_model(dynamics), MarginPredictor(0.15, 0.15),
+                          CbfConfig(d_c=0.1, alpha=0.5, beta=0.0, robust_reference=False))):
+        assert cbf.solve(image(0.3), u0, state).infeasible  # The paper's condition.
+    unsafe_here = VisualCbf(make_model(dynamics), MarginPredictor(0.05, 0.2), cfg)
+    r = unsafe_here.solve(image(0.3), u0, state)
+    assert r.infeasible and r.h_next > 0.0

@@ -358,3 +358,47 @@ def test_a_map_with_injected_error_raises_the_margin_online(box, tmp_path, error
     else:
         assert scores.max() < 0.02 and copy.margin == 0.02
     assert NerfPredictor(copy, camera).margin == copy.margin
+
+
+@pytest.mark.parametrize("skip_new_objects", [True, False])
+def test_a_box_put_down_after_mapping_is_neither_map_error_nor_a_tracking_fault(
+        box, tmp_path, skip_new_objects):
+    """The box room's map, then a 0.4 x 0.4 x 1.6 m box put down 0.9 m ahead of the robot:
+    the staleness monitor flags it, but it is the world's change, not the map's error: the
+    live margin stays at the checkpoint's 2 cm and tracking stays healthy with its inlier
+    fraction judged on the points the map should explain. Scoring the box in (the old rule,
+    `skip_new_objects=False`) raises the whole map's margin by decimetres."""
+    import torch  # noqa: F401 (the map copy below)
+
+    from nerfcbf_drake.nerf.checkpoint import load_map, save_map
+    from nerfcbf_drake.nerf.map import CALIBRATION_KEY
+    from nerfcbf_drake.nerf.online_margin import OnlineMarginConfig
+    from nerfcbf_drake.scene_boxes import SceneBox, add_boxes
+
+    nerf_map, _, camera = box
+    copy = load_map(save_map(nerf_map, tmp_path / "map.pt"), small_box_scene())
+    copy.metadata[CALIBRATION_KEY] = {"margin_m": 0.02, "delta": 0.01, "confidence": 0.95}
+    ahead = START[:2] + 0.9 * np.array([np.cos(START[3]), np.sin(START[3])])
+    changed = add_boxes(small_box_scene(), [SceneBox([ahead[0], ahead[1], 0.8],
+                                                     [0.4, 0.4, 1.6], float(START[3]))])
+    renderer = SceneRenderer(changed, camera)
+    poses = true_poses(8)
+    system = NerfSlam(make_model("single"), NerfSlamCore(copy, camera), poses[0],
+                      mapping="off",
+                      online_margin=OnlineMarginConfig(skip_new_objects=skip_new_objects))
+    context = system.CreateDefaultContext()
+    system.GetInputPort("applied_command").FixValue(context, COMMAND)
+    simulator = Simulator(system, context)
+    for k, pose in enumerate(poses):
+        color, depth = images(renderer, pose)
+        system.GetInputPort("color_image").FixValue(context, color)
+        system.GetInputPort("depth_image").FixValue(context, depth)
+        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+    rows = np.array(system.health_rows)
+    assert rows[:, HEALTH["stale_pixels"]].min() >= 200  # The box is seen, flagged stale.
+    np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
+    assert rows[:, HEALTH["inlier_fraction"]].min() > 0.9
+    if skip_new_objects:
+        assert copy.margin < 0.03, copy.margin
+    else:
+        assert copy.margin > 0.3, copy.margin
