@@ -253,6 +253,11 @@ def fake_row(config, spec, collided=False, clearance=0.3):
     return episode_row(spec, config.controller, metrics, table, 0.01)
 
 
+def pid_row(config, spec, scenes):
+    """A fake row tagged with the process that ran it (the worker recycling tests)."""
+    return {**fake_row(config, spec), "worker": str(os.getpid())}
+
+
 def test_resume_skips_finished_and_redoes_failed(tmp_path, block_room):
     calls, tries = [], []
 
@@ -692,7 +697,7 @@ def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
                                                         ray_pickles_this_module):
     config = _config(tmp_path, episodes=6, workers=1, worker_episodes=2, scenes=[block_room])
     run_campaign(config, progress=False,
-                 episode_fn=lambda c, s, scenes: {**fake_row(c, s), "worker": str(os.getpid())})
+                 episode_fn=pid_row)
     rows = sorted(read_results(config.out).to_pylist(), key=lambda r: r["episode_id"])
     assert [r["status"] for r in rows] == ["ok"] * 6
     pids = [r["worker"] for r in rows]
@@ -707,7 +712,7 @@ def test_ray_workers_over_the_memory_limit_are_replaced(tmp_path, block_room,
     # A 1 MB limit: every worker is over it after its first episode.
     config = _config(tmp_path, episodes=3, workers=1, worker_memory_mb=1.0, scenes=[block_room])
     run_campaign(config, progress=False,
-                 episode_fn=lambda c, s, scenes: {**fake_row(c, s), "worker": str(os.getpid())})
+                 episode_fn=pid_row)
     rows = read_results(config.out).to_pylist()
     assert [r["status"] for r in rows] == ["ok"] * 3
     assert len({r["worker"] for r in rows}) == 3

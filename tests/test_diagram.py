@@ -54,7 +54,7 @@ def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
     assert metrics["min_true_depth_m"] >= d_c - 0.03
     # It stops where the margin lets it: the rig's range barrier takes the calibrated margin
     # off along the longest pixel ray, and with the robust reference (search.py) the margin
-    # enters the stopping distance once, so the robot parks near d_c + that (0.28 m with the
+    # enters the stopping distance once, so the robot parks near d_c + that (0.30 m with the
     # shipped map's 10.9 cm calibration-conditional margin), never much farther.
     from nerfcbf_drake.diagram import load_nerf_map
     from nerfcbf_drake.rig import make_rig, range_factors

@@ -64,6 +64,18 @@ def changed_room1(tmp_path_factory):
     return load_scene(write_room1_with_box(tmp_path_factory.mktemp("room1_box")))
 
 
+def standing_slam(nerf_map, camera, start, color, depth):
+    """NerfSlam (mapping off) at `start`, standing still, fed the same frame on every tick:
+    (system, context)."""
+    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), start,
+                      mapping="off")
+    context = system.CreateDefaultContext()
+    system.GetInputPort("color_image").FixValue(context, color)
+    system.GetInputPort("depth_image").FixValue(context, depth)
+    system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+    return system, context
+
+
 def test_the_monitor_flags_the_box_from_the_first_frame(changed_room1, caplog):
     camera = cbf_camera_config()
     with caplog.at_level("WARNING"):
@@ -76,12 +88,7 @@ def test_the_monitor_flags_the_box_from_the_first_frame(changed_room1, caplog):
     now = depth.get_value().data[:, :, 0]
     box = now < before - 0.05  # Where the box hides the room, by ground truth.
     assert box.sum() > 100
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), start,
-                      mapping="off")
-    context = system.CreateDefaultContext()
-    system.GetInputPort("color_image").FixValue(context, color)
-    system.GetInputPort("depth_image").FixValue(context, depth)
-    system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+    system, context = standing_slam(nerf_map, camera, start, color, depth)
     with caplog.at_level("WARNING"):
         Simulator(system, context).AdvanceTo(0.5 * CONTROL_PERIOD_S)
     health = dict(zip(SLAM_HEALTH_NAMES, system.GetOutputPort("tracking_health").Eval(context)))
@@ -103,12 +110,7 @@ def test_a_stale_view_is_keyframed_once_until_its_stale_region_grows(changed_roo
     nerf_map = load_map(room1_map_path(), scene=changed_room1)
     start = default_start_pose(changed_room1)
     color, depth = images(SceneRenderer(changed_room1, camera), start)
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), start,
-                      mapping="off")
-    context = system.CreateDefaultContext()
-    system.GetInputPort("color_image").FixValue(context, color)
-    system.GetInputPort("depth_image").FixValue(context, depth)
-    system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+    system, context = standing_slam(nerf_map, camera, start, color, depth)
     simulator = Simulator(system, context)
     forced, regions = [], []
     for k in range(3):

@@ -68,16 +68,16 @@ def box():
     return small_box_map(), SceneRenderer(small_box_scene(), camera), camera
 
 
-def drive(box, poses, blank=()):
-    """Runs NerfSlam (mapping off) over true poses, the command COMMAND applied every tick;
-    frames in `blank` are all-zero depth and black colour. Returns the health rows."""
-    nerf_map, renderer, camera = box
+def run_slam(nerf_map, renderer, camera, poses, blank=(), **kwargs):
+    """Runs NerfSlam (mapping off; `kwargs` to its constructor) over true poses, the command
+    COMMAND applied every tick; frames in `blank` are all-zero depth and black colour.
+    Returns (system, [(tracking_ok, state_estimate) per tick])."""
     system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
-                      mapping="off")
+                      mapping="off", **kwargs)
     context = system.CreateDefaultContext()
     system.GetInputPort("applied_command").FixValue(context, COMMAND)
     simulator = Simulator(system, context)
-    ok = []
+    outputs = []
     for k, pose in enumerate(poses):
         color, depth = images(renderer, pose)
         if k in blank:
@@ -86,10 +86,27 @@ def drive(box, poses, blank=()):
         system.GetInputPort("color_image").FixValue(context, color)
         system.GetInputPort("depth_image").FixValue(context, depth)
         simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
-        ok.append(system.GetOutputPort("tracking_ok").Eval(context)[0])
         np.testing.assert_array_equal(system.GetOutputPort("tracking_health").Eval(context),
                                       system.health_rows[-1])
-    return np.array(ok), np.array(system.health_rows)
+        outputs.append((system.GetOutputPort("tracking_ok").Eval(context)[0],
+                        system.GetOutputPort("state_estimate").Eval(context).copy()))
+    return system, outputs
+
+
+def drive(box, poses, blank=()):
+    """`run_slam` on the box map; returns (tracking_ok per tick, the health rows)."""
+    system, outputs = run_slam(*box, poses, blank)
+    return np.array([ok for ok, _ in outputs]), np.array(system.health_rows)
+
+
+def map_with_margin(box, tmp_path, margin):
+    """A copy of the box map whose checkpoint margin is `margin` (m)."""
+    from nerfcbf_drake.nerf.checkpoint import load_map, save_map
+    from nerfcbf_drake.nerf.map import CALIBRATION_KEY
+
+    copy = load_map(save_map(box[0], tmp_path / "map.pt"), small_box_scene())
+    copy.metadata[CALIBRATION_KEY] = {"margin_m": margin, "delta": 0.01, "confidence": 0.95}
+    return copy
 
 
 def true_poses(n, jump_at=None, jump=(0.0, 0.2), start=START):
@@ -248,20 +265,9 @@ def test_jump_is_relocalised_on_its_own_tick(box):
     right again at once, not only after the motion-model test's 3 recovery frames."""
     # Facing the far wall: the floor, ceiling and side walls fit the sideways-jumped pose.
     poses = true_poses(8, jump_at=4, jump=(0.0, 0.2), start=[-1.6, 0.0, 1.0, 0.0])
-    nerf_map, renderer, camera = box
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
-                      mapping="off")
-    context = system.CreateDefaultContext()
-    system.GetInputPort("applied_command").FixValue(context, COMMAND)
-    simulator = Simulator(system, context)
-    errors = []
-    for k, pose in enumerate(poses):
-        color, depth = images(renderer, pose)
-        system.GetInputPort("color_image").FixValue(context, color)
-        system.GetInputPort("depth_image").FixValue(context, depth)
-        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
-        estimate = system.GetOutputPort("state_estimate").Eval(context)
-        errors.append(np.linalg.norm(estimate[:2] - pose[:2]))
+    system, outputs = run_slam(*box, poses)
+    errors = [np.linalg.norm(estimate[:2] - pose[:2]) for (_, estimate), pose in
+              zip(outputs, poses)]
     rows = np.array(system.health_rows)
     assert rows[4, HEALTH["frame_ok"]] == 0.0
     np.testing.assert_array_less(np.array(errors), 0.02)  # Including the jump's tick.
@@ -326,26 +332,14 @@ def test_a_map_with_injected_error_raises_the_margin_online(box, tmp_path, error
     the clean map's scores (~1 cm) leave the checkpoint's margin as it is."""
     import torch
 
-    from nerfcbf_drake.nerf.checkpoint import load_map, save_map
-    from nerfcbf_drake.nerf.map import CALIBRATION_KEY
     from nerfcbf_drake.nerf.predictor import NerfPredictor
 
-    nerf_map, renderer, camera = box
-    copy = load_map(save_map(nerf_map, tmp_path / "map.pt"), small_box_scene())
-    copy.metadata[CALIBRATION_KEY] = {"margin_m": 0.02, "delta": 0.01, "confidence": 0.95}
+    _, renderer, camera = box
+    copy = map_with_margin(box, tmp_path, 0.02)
     with torch.no_grad():
         copy.field.sdf -= error
     copy.commit()
-    poses = true_poses(6)
-    system = NerfSlam(make_model("single"), NerfSlamCore(copy, camera), poses[0], mapping="off")
-    context = system.CreateDefaultContext()
-    system.GetInputPort("applied_command").FixValue(context, COMMAND)
-    simulator = Simulator(system, context)
-    for k, pose in enumerate(poses):
-        color, depth = images(renderer, pose)
-        system.GetInputPort("color_image").FixValue(context, color)
-        system.GetInputPort("depth_image").FixValue(context, depth)
-        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+    system, _ = run_slam(copy, renderer, camera, true_poses(6))
     rows = np.array(system.health_rows)
     np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
     scores = rows[:, HEALTH["margin_score"]]
@@ -368,32 +362,16 @@ def test_a_box_put_down_after_mapping_is_neither_map_error_nor_a_tracking_fault(
     live margin stays at the checkpoint's 2 cm and tracking stays healthy with its inlier
     fraction judged on the points the map should explain. Scoring the box in (the old rule,
     `skip_new_objects=False`) raises the whole map's margin by decimetres."""
-    import torch  # noqa: F401 (the map copy below)
-
-    from nerfcbf_drake.nerf.checkpoint import load_map, save_map
-    from nerfcbf_drake.nerf.map import CALIBRATION_KEY
     from nerfcbf_drake.nerf.online_margin import OnlineMarginConfig
     from nerfcbf_drake.scene_boxes import SceneBox, add_boxes
 
-    nerf_map, _, camera = box
-    copy = load_map(save_map(nerf_map, tmp_path / "map.pt"), small_box_scene())
-    copy.metadata[CALIBRATION_KEY] = {"margin_m": 0.02, "delta": 0.01, "confidence": 0.95}
+    camera = box[2]
+    copy = map_with_margin(box, tmp_path, 0.02)
     ahead = START[:2] + 0.9 * np.array([np.cos(START[3]), np.sin(START[3])])
     changed = add_boxes(small_box_scene(), [SceneBox([ahead[0], ahead[1], 0.8],
                                                      [0.4, 0.4, 1.6], float(START[3]))])
-    renderer = SceneRenderer(changed, camera)
-    poses = true_poses(8)
-    system = NerfSlam(make_model("single"), NerfSlamCore(copy, camera), poses[0],
-                      mapping="off",
-                      online_margin=OnlineMarginConfig(skip_new_objects=skip_new_objects))
-    context = system.CreateDefaultContext()
-    system.GetInputPort("applied_command").FixValue(context, COMMAND)
-    simulator = Simulator(system, context)
-    for k, pose in enumerate(poses):
-        color, depth = images(renderer, pose)
-        system.GetInputPort("color_image").FixValue(context, color)
-        system.GetInputPort("depth_image").FixValue(context, depth)
-        simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
+    system, _ = run_slam(copy, SceneRenderer(changed, camera), camera, true_poses(8),
+                         online_margin=OnlineMarginConfig(skip_new_objects=skip_new_objects))
     rows = np.array(system.health_rows)
     assert rows[:, HEALTH["stale_pixels"]].min() >= 200  # The box is seen, flagged stale.
     np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
