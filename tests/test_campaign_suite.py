@@ -22,6 +22,7 @@ from nerfcbf_drake.campaign.runner import _settings, deterministic_torch
 from nerfcbf_drake.campaign.suite import (
     load_suite,
     part_configs,
+    paired_comparison,
     run_suite,
     shipped_suites,
 )
@@ -101,6 +102,8 @@ def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
     ("parts:\n  - name: a\n    families: [nope]\n", "part 'a': unknown family 'nope'"),
     ("parts:\n  - name: a\n    out: /tmp/x\n", "'out' is not a part key"),
     ("parts: {name: a\n", "bad suite file"),
+    ("parts:\n  - name: a\n    compare_with: b\n", "compare_with 'b' is not a part"),
+    ("parts:\n  - name: a\n    compare_with: a\n", "compare_with names the part itself"),
 ])
 def test_bad_suite_file_is_one_line_naming_it(tmp_path, text, message):
     path = tmp_path / "s.yaml"
@@ -330,3 +333,36 @@ def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
     assert len(read_results(out / "first")) == 1
     text = (out / "REPORT.md").read_text()
     assert "| first |" in text and "| second |" in text and "not run yet" in text
+
+
+def test_paired_comparison_pairs_identical_episodes_only(tmp_path):
+    """Part A against part B: only the episodes both ran identically (same id, cell, start,
+    seed, boxes; both ok) pair; the differences and their confidence half-width are the
+    per-pair ones; a suite with `compare_with` reports them."""
+    from tests.test_campaign import write_room_with_block
+
+    config = CampaignConfig(scenes=[str(write_room_with_block(tmp_path / "room.obj"))],
+                            episodes=4, dynamics=["single"], families=["forward"], workers=0)
+    gen = EpisodeGenerator(config)
+    a = [fake_row(config, gen.spec(i)) for i in range(4)]
+    b = [dict(r) for r in a]
+    for k, (ra, rb) in enumerate(zip(a, b)):
+        ra["mean_intervention"], rb["mean_intervention"] = 0.5 + 0.1 * k, 0.4
+    b[3]["start_x"] += 0.01  # Another start: not the same episode.
+    a[2]["status"] = "failed"  # Failed rows never pair.
+    c = paired_comparison(a, b)
+    assert c["n"] == 2 and c["collisions_a"] == c["collisions_b"] == 0
+    mean_a, mean_b, diff, half = c["metrics"]["mean_intervention"]
+    np.testing.assert_allclose([mean_a, mean_b, diff], [0.55, 0.4, 0.15])
+    np.testing.assert_allclose(half, 1.96 * np.std([0.1, 0.2], ddof=1) / np.sqrt(2))
+
+    path = tmp_path / "pair.yaml"
+    path.write_text(TINY.format(scene=config.scenes[0]).replace(
+        "  - name: second", "    compare_with: second\n  - name: second").replace(
+        "episodes: 2", "episodes: 3").replace("dynamics: [double]", "dynamics: [single]")
+        .replace("families: [reverse, any]", "families: [forward]"))
+    report = run_suite(load_suite(path), tmp_path / "out", workers=0, progress=False,
+                       log=lambda m: None, episode_fn=lambda c, s, scenes: fake_row(c, s))
+    text = report.read_text()
+    assert "### first (A) against second (B)" in text
+    assert "3 paired episodes; collisions: A 0, B 0." in text

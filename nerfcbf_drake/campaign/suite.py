@@ -1,6 +1,7 @@
 """Campaign suites: a named list of campaign parts, run one after another, with one report.
 
-A suite is YAML loaded with `yaml_load_typed` (unknown keys are an error):
+A suite is YAML loaded with `yaml_load_typed` (unknown keys are an error; `compare_with: NAME`
+makes the report compare a part with another episode by episode, `paired_comparison`):
 
     description: what the suite is for
     parts:
@@ -46,6 +47,9 @@ class SuitePart(CampaignConfig):
 
     name: str = ""
     description: str = ""  # one line for the suite report's settings column.
+    # Another part's name: the suite report compares this part with it episode by episode
+    # over the episodes both ran identically (same id, cell, start, seed and boxes).
+    compare_with: str = ""
 
 
 @dataclass
@@ -98,6 +102,8 @@ def validate_suite(suite: SuiteConfig) -> SuiteConfig:
         if part.name in seen:
             raise ValueError(f"two parts are named '{part.name}'")
         seen.add(part.name)
+        if part.compare_with == part.name:
+            raise ValueError(f"part '{part.name}': compare_with names the part itself")
         if part.out != default_out:
             raise ValueError(f"part '{part.name}': 'out' is not a part key (a part runs into "
                              "OUT/<name>/ of the suite's --out)")
@@ -105,6 +111,11 @@ def validate_suite(suite: SuiteConfig) -> SuiteConfig:
             campaign_config(part, "unused").validate()
         except ValueError as e:
             raise ValueError(f"part '{part.name}': {one_line(e)}") from None
+    names = [p.name for p in suite.parts]
+    for part in suite.parts:
+        if part.compare_with and part.compare_with not in names:
+            raise ValueError(f"part '{part.name}': compare_with '{part.compare_with}' is not a "
+                             f"part of the suite ({', '.join(names)})")
     return suite
 
 
@@ -223,6 +234,84 @@ def part_summary(rows) -> dict:
             "step_ms_max": stat(np.max, "step_ms_max")}
 
 
+# Episode fields that must agree for two parts' rows to be the same episode run two ways.
+PAIR_KEYS = ("episode_id", "scene", "plant", "predictor", "family", "controller", "seed",
+             "start_x", "start_y", "start_z", "start_yaw", "boxes_json")
+# (column, label, per-episode value) compared by `paired_comparison`.
+PAIRED_METRICS = (("mean_intervention", "mean ‖u−u0‖"),
+                  ("intervened_fraction", "intervened (fraction of steps)"),
+                  ("far_intervened_fraction", "intervened while far"),
+                  ("infeasible_steps", "infeasible steps"),
+                  ("fault_steps", "fault steps"),
+                  ("min_true_clearance_m", "min true clearance (m)"),
+                  ("min_true_depth_m", "min true depth (m)"))
+
+
+def paired_comparison(rows_a, rows_b) -> dict:
+    """Part A against part B over the episodes both ran identically (`PAIR_KEYS` equal, both
+    ok): per `PAIRED_METRICS` column the means of A and B and the mean difference A - B with
+    its 95 % confidence half-width (normal approximation over the pairs), plus each part's
+    collisions on those episodes. Keys: n, collisions_a, collisions_b, metrics {column:
+    (mean_a, mean_b, mean_diff, half_width)}."""
+    import numpy as np
+
+    def key(r):
+        return tuple(r.get(k) for k in PAIR_KEYS)
+
+    b_by_key = {key(r): r for r in rows_b if r["status"] == "ok"}
+    pairs = [(a, b_by_key[key(a)]) for a in rows_a
+             if a["status"] == "ok" and key(a) in b_by_key]
+    out = {"n": len(pairs), "collisions_a": sum(bool(a["collided"]) for a, _ in pairs),
+           "collisions_b": sum(bool(b["collided"]) for _, b in pairs), "metrics": {}}
+    for column, _ in PAIRED_METRICS:
+        values = np.array([(a[column], b[column]) for a, b in pairs
+                           if a.get(column) is not None and b.get(column) is not None],
+                          dtype=float).reshape(-1, 2)
+        values = values[np.all(np.isfinite(values), axis=1)]
+        if not len(values):
+            out["metrics"][column] = (math.nan,) * 4
+            continue
+        diff = values[:, 0] - values[:, 1]
+        half = (1.96 * float(diff.std(ddof=1)) / math.sqrt(len(diff))
+                if len(diff) > 1 else math.nan)
+        out["metrics"][column] = (float(values[:, 0].mean()), float(values[:, 1].mean()),
+                                  float(diff.mean()), half)
+    return out
+
+
+def _comparison_lines(suite, configs):
+    """The report's "Paired comparisons" section (empty without `compare_with`)."""
+    from nerfcbf_drake.campaign.report import _f
+    from nerfcbf_drake.campaign.results import TABLE, read_results
+
+    outs = {part.name: Path(config.out) for part, config in configs}
+    lines = []
+    for part in suite.parts:
+        if not part.compare_with:
+            continue
+        a_dir, b_dir = outs[part.name], outs[part.compare_with]
+        if not lines:
+            lines += ["## Paired comparisons", "",
+                      "Each pair: the same episode (same id, cell, start pose, seed and boxes) "
+                      "run by both parts; A − B is the mean per-episode difference with its "
+                      "95 % confidence half-width (normal approximation over the pairs).", ""]
+        title = f"### {part.name} (A) against {part.compare_with} (B)"
+        if not ((a_dir / TABLE).is_file() and (b_dir / TABLE).is_file()):
+            lines += [title, "", "Not run yet.", ""]
+            continue
+        c = paired_comparison(read_results(a_dir).to_pylist(),
+                              read_results(b_dir).to_pylist())
+        lines += [title, "", f"{c['n']} paired episodes; collisions: A {c['collisions_a']}, "
+                  f"B {c['collisions_b']}.", "", "| metric | A | B | A − B (95 %) |",
+                  "|---|---|---|---|"]
+        for column, label in PAIRED_METRICS:
+            mean_a, mean_b, diff, half = c["metrics"][column]
+            lines.append(f"| {label} | {_f(mean_a)} | {_f(mean_b)} | {_f(diff)} ± "
+                         f"{_f(half)} |")
+        lines.append("")
+    return lines
+
+
 def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=None) -> Path:
     """OUT/REPORT.md: one row per part (parts not run yet say so), with links to each part's
     REPORT.md and figures. Reads each part's results table, so it is right after a resume."""
@@ -272,6 +361,7 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
             f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}", str(s["failed"]),
             f"{wall:.0f}" if wall is not None else "n/a", links]) + " |")
     lines.append("")
+    lines += _comparison_lines(suite, configs)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / REPORT
     tmp = path.with_name(f".{REPORT}.tmp")

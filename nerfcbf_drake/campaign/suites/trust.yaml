@@ -33,6 +33,7 @@ parts:
     episodes: 315
     episode_seconds: 5.0
     seed: 0
+    compare_with: noise-none
     run: {mapping: 'off', depth_noise: {preset: d435}}
   - name: noise-none
     description: the same episodes with Drake's perfect depth (the noise parts' comparison)
