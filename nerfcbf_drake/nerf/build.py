@@ -5,6 +5,7 @@ the same procedure maps any scene, so `ensure_map` can build and cache a map the
 scene without one is used.
 """
 
+import dataclasses
 import logging
 import tempfile
 import time
@@ -76,7 +77,24 @@ class BuildConfig:
     margin_confidence: float = DEFAULT_CONFIDENCE
     calibration_views: int = DEFAULT_VIEWS
     coverage_views: int = DEFAULT_VIEWS
+    # What the build may hold (GiB): it sizes the grid (coarser voxels over a region that
+    # would not fit, `explored_field_config`) and the scan's frame budget (when
+    # `scan.max_frames` is 0) to fit. Room-sized scenes stay far below it.
+    memory_gib: float = 3.5
 
+
+# Peak bytes the build holds per SDF vertex: the grid, its gradient and LazyAdam's two
+# moments, the fusion weights and observed bits, the renderer's snapshot, its solid copy and
+# skip grid (twice during a commit), the trainer's guide renderer and the colour grid (8
+# channels at twice the spacing) with its gradient and moments.
+BYTES_PER_VERTEX = 64
+# Bytes the build holds besides the grid and frames: torch, Drake's renderer, the mesh.
+BASE_BYTES = 600 * 2 ** 20
+# The widest vertical half-angle of the robot's cameras (ring4-tall: atan(50 / 60) = 39.8
+# deg): a level camera at the robot's height sees nothing within depth_max above
+# height + depth_max * tan of it, so the grid stops there.
+VIEW_HALF_ANGLE = np.radians(40.0)
+MIN_FRAMES = 100  # A frame budget below this would not observe a region.
 
 def robot_heights(scene):
     """The robot camera's height in this scene (from its start pose), as a list."""
@@ -85,6 +103,83 @@ def robot_heights(scene):
         return [float(default_start_pose(scene)[2])]
     except (ImportError, ValueError, RuntimeError, AttributeError):
         return []
+
+
+def explored_bounds(scene, poses, sensor_range, heights=()):
+    """(lo, hi) the map of an exploration scan covers: the scan's viewpoints plus the sensor
+    range around them (in the plane), from the floor up to what a level robot camera at
+    `heights` can see within that range (`VIEW_HALF_ANGLE`), cut to the scene's bounds.
+
+    A scene that lies within that reach (a room) gets exactly its own bounds, as before."""
+    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
+    positions = np.asarray(poses)[:, :3, 3]
+    # The robot's own height where known (the scan's higher views add nothing the robot's
+    # cameras need), else the scan's highest viewpoint.
+    top = max(list(heights) or [positions[:, 2].max()]) + sensor_range * np.tan(VIEW_HALF_ANGLE)
+    want_lo = np.r_[positions[:, :2].min(0) - sensor_range, -np.inf]
+    want_hi = np.r_[positions[:, :2].max(0) + sensor_range, top]
+    return np.maximum(lo, want_lo), np.minimum(hi, want_hi)
+
+
+def grid_vertices(lo, hi, field_config):
+    """How many SDF vertices an `SdfGridField` over [lo, hi] with this config holds."""
+    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64) + 2 * field_config.padding
+    return int(np.prod(np.ceil(extent / field_config.voxel_size) + 1))
+
+
+def explored_field_config(field_config, lo, hi, max_vertices):
+    """`field_config`, or where its grid over [lo, hi] would hold more than `max_vertices`,
+    the same field at the smallest whole-centimetre voxel that fits, with the colour spacing,
+    truncation and padding scaled alike (so each stays the same number of voxels)."""
+    if grid_vertices(lo, hi, field_config) <= max_vertices:
+        return field_config
+    base = field_config.voxel_size
+    voxel = np.ceil(100 * base) / 100
+    while True:
+        scale = voxel / base
+        coarse = dataclasses.replace(
+            field_config, voxel_size=float(voxel),
+            color_voxel_size=float(field_config.color_voxel_size * scale),
+            truncation=float(field_config.truncation * scale),
+            padding=float(field_config.padding * scale))
+        if grid_vertices(lo, hi, coarse) <= max_vertices:
+            return coarse.validate()
+        voxel = round(voxel + 0.01, 2)
+
+
+def plan_build(scene, config, seed=0, progress=True):
+    """The scan poses and field config of a build within `config.memory_gib`.
+
+    The grid covers `explored_bounds`; it may take half the memory budget (coarser voxels
+    where the region is too large for the configured ones), and the frames what is left (the
+    scan's frame budget, unless `config.scan.max_frames` sets one).
+
+    Returns (poses (N, 4, 4), FieldConfig, (lo, hi) of the grid).
+    """
+    if not config.memory_gib > 0:
+        raise ValueError(f"memory_gib must be > 0, got {config.memory_gib}")
+    heights = robot_heights(scene)
+    scan_cam = scan_camera_config(config.scan)
+    budget = config.memory_gib * 2 ** 30
+    poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=heights,
+                            progress=progress)
+    lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
+    field_config = explored_field_config(config.field, lo, hi,
+                                         int(0.5 * budget / BYTES_PER_VERTEX))
+    if not config.scan.max_frames:
+        frame_bytes = scan_cam.width * scan_cam.height * (4 + 3)  # z-depth + RGB.
+        left = budget - BASE_BYTES - BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
+        max_frames = int(left // frame_bytes)
+        if max_frames < MIN_FRAMES:
+            raise ValueError(f"memory_gib {config.memory_gib} leaves room for {max(max_frames, 0)}"
+                             f" scan frames of scene '{scene.name}' (at least {MIN_FRAMES}): "
+                             "raise it or lower the scan radius")
+        if len(poses) > max_frames:
+            scan = dataclasses.replace(config.scan, max_frames=max_frames)
+            poses = plan_scan_poses(scene, scan, seed=seed, extra_heights=heights,
+                                    progress=progress)
+            lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
+    return poses, field_config, (lo, hi)
 
 
 def _heldout(scene, config, seed):
@@ -111,20 +206,24 @@ def build_map(scene, config=None, seed=0, progress=True):
     torch.manual_seed(seed)
     budget_s = 60.0 * config.minutes
 
-    poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=robot_heights(scene),
-                            progress=progress)
+    poses, field_config, (lo, hi) = plan_build(scene, config, seed, progress)
+    if progress and field_config is not config.field:
+        print(f"map grid: {lo.round(2)} .. {hi.round(2)} m at {100 * field_config.voxel_size:.0f}"
+              f" cm voxels (the configured {100 * config.field.voxel_size:.0f} cm would exceed "
+              f"half of memory_gib {config.memory_gib})")
     scan_cam = scan_camera_config(config.scan)
     with tqdm(total=len(poses), desc="scan (Drake render)", disable=not progress) as bar:
         depths, colors = render_frames(SceneRenderer(scene, scan_cam), poses, progress=bar)
     t_scan = time.perf_counter() - start
 
-    nerf_map = NerfMap.for_scene(scene, config.field, device=config.device)
+    nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
     with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
         weights = fuse_frames(nerf_map.field, depths, poses, scan_cam,
                               max_weight=config.train.max_fusion_weight, progress=bar)
     # The vertices fusion updated are the ones the scan observed (nerf.observed): the rest
     # renders as occupied from the first commit on.
     nerf_map.observed = weights > 0
+    del weights
     t_fuse = time.perf_counter() - start - t_scan
 
     X_held, true_held, cam = _heldout(scene, config, seed)
@@ -166,6 +265,8 @@ def build_map(scene, config=None, seed=0, progress=True):
     nerf_map.metadata.update({
         "seed": seed,
         "scan_frames": int(len(poses)),
+        "grid_bounds": [[float(v) for v in lo], [float(v) for v in hi]],
+        "grid_vertices": int(np.prod(nerf_map.field.grid_shape)),
         "scan_resolution": [scan_cam.width, scan_cam.height],
         "iterations": iteration,
         "time_scan_s": round(t_scan, 2),

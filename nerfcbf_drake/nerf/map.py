@@ -80,9 +80,10 @@ class NerfMap:
         self.live_margin = None
 
     @classmethod
-    def for_scene(cls, scene, field_config=None, device="cpu"):
-        """An empty map sized to a scene's bounds."""
-        lo, hi = scene.bounds
+    def for_scene(cls, scene, field_config=None, device="cpu", bounds=None):
+        """An empty map sized to a scene's bounds, or to `bounds` (lo, hi) within it (the
+        region an exploration scan covers, `nerf.build.explored_bounds`)."""
+        lo, hi = scene.bounds if bounds is None else bounds
         return cls(SdfGridField(lo, hi, field_config or FieldConfig(), device=device),
                    scene=scene_info(scene))
 

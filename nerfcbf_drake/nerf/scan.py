@@ -15,6 +15,7 @@ geometry is used only to plan where the camera may go; the map itself is trained
 rendered images alone.
 """
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,10 @@ class ScanConfig:
     height_band: float = 1.5  # meters above / below the start height that viewpoints span.
     reach_spacing: float = 0.1  # meters between the cells of the reachability flood fill.
     reach_margin: float = 0.05  # meters of true clearance (beyond the body) the fill keeps.
+    # Frames at most (0: no cap; the map build sets one from its memory budget). Over it,
+    # the viewpoint grid is replanned coarser (same heights, yaws and pitched share), so the
+    # frames still spread evenly over the explored region.
+    max_frames: int = 0
     width: int = 240  # scan image size; twice the CBF camera for detail.
     height: int = 136
     fx: float = 120.0
@@ -98,7 +103,8 @@ def reachable_free_space(scene, config=None, start=None, mesh_distance=None, pro
     return reach
 
 
-def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=False):
+def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=False,
+                    reach=None):
     """Free-space viewpoints (M, 3) for a scene, explored from the robot's start.
 
     Args:
@@ -108,11 +114,13 @@ def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=F
             (e.g. the robot's own height, where the map must be best).
         start: [x, y, z, ...] the exploration starts from (default: the scene's start pose).
         progress: show tqdm progress bars.
+        reach: the `reachable_free_space` from `start` if already filled (replanning).
     """
     c = config or ScanConfig()
     start = scan_start(scene) if start is None else np.asarray(start, dtype=np.float64)
     mesh = MeshDistance(scene.vertices, scene.triangles)
-    reach = reachable_free_space(scene, c, start, mesh, progress)
+    if reach is None:
+        reach = reachable_free_space(scene, c, start, mesh, progress)
     radius = reach.radius
     lo, hi = scene.bounds
     xs = np.arange(lo[0] + c.clearance, hi[0] - c.clearance + 1e-9, c.spacing)
@@ -170,10 +178,32 @@ def camera_pose(position, yaw, pitch=0.0):
 
 
 def plan_scan_poses(scene, config=None, seed=0, extra_heights=(), start=None, progress=False):
-    """Camera poses X_WC (N, 4, 4) covering the explored free space (see plan_viewpoints)."""
+    """Camera poses X_WC (N, 4, 4) covering the explored free space (see plan_viewpoints).
+
+    With `config.max_frames`, a plan over the budget is replanned on a coarser viewpoint grid
+    (spacing x sqrt(frames / budget), repeated until it fits), reusing the flood fill.
+    """
     c = config or ScanConfig()
+    if c.max_frames < 0:
+        raise ValueError(f"max_frames must be >= 0 (0: no cap), got {c.max_frames}")
+    start = scan_start(scene) if start is None else np.asarray(start, dtype=np.float64)
+    reach = reachable_free_space(scene, c, start, progress=progress)
+    poses = _poses_at(plan_viewpoints(scene, c, extra_heights, start, progress, reach), c, seed)
+    spacing = c.spacing
+    while c.max_frames and len(poses) > c.max_frames:
+        spacing *= 1.02 * np.sqrt(len(poses) / c.max_frames)
+        coarse = dataclasses.replace(c, spacing=spacing)
+        if progress:
+            print(f"scan plan: {len(poses)} frames > max_frames {c.max_frames}: viewpoint "
+                  f"spacing {c.spacing:.2f} -> {spacing:.2f} m")
+        poses = _poses_at(plan_viewpoints(scene, coarse, extra_heights, start, progress,
+                                          reach), coarse, seed)
+    return poses
+
+
+def _poses_at(points, c, seed):
+    """The scan's poses at viewpoints (M, 3): n_yaws each, plus the pitched share."""
     rng = np.random.default_rng(seed)
-    points = plan_viewpoints(scene, c, extra_heights, start, progress)
     poses = []
     for p in points:
         # A random yaw offset per viewpoint so directions interleave across the room.
@@ -187,11 +217,15 @@ def plan_scan_poses(scene, config=None, seed=0, extra_heights=(), start=None, pr
 
 def render_frames(renderer, poses, batch=64, progress=None):
     """Renders depth and colour at poses -> (depth (N,h,w) float32, color (N,h,w,3) uint8)."""
-    depths, colors = [], []
+    depths = colors = None  # Allocated once the first batch gives the image size: a list
+    # of batches plus their concatenation would hold every frame twice.
     for start in range(0, len(poses), batch):
         X = poses[start:start + batch]
-        depths.append(renderer.render_depth(X))
-        colors.append(renderer.render_color(X))
+        depth, color = renderer.render_depth(X), renderer.render_color(X)
+        if depths is None:
+            depths = np.empty((len(poses),) + depth.shape[1:], depth.dtype)
+            colors = np.empty((len(poses),) + color.shape[1:], color.dtype)
+        depths[start:start + len(X)], colors[start:start + len(X)] = depth, color
         if progress is not None:
             progress.update(len(X))
-    return np.concatenate(depths), np.concatenate(colors)
+    return depths, colors

@@ -1,0 +1,118 @@
+"""A map sized to what the robot explores (issue 13): its grid covers the scan's viewpoints
+plus the sensor range, up to what the robot's cameras can see, not the scene's bounding box;
+the scan's frames and the grid's voxels fit the build's memory budget; a room-sized scene
+builds as before."""
+
+import numpy as np
+import pytest
+
+from nerfcbf_drake.nerf.build import (BASE_BYTES, BYTES_PER_VERTEX, MIN_FRAMES, VIEW_HALF_ANGLE, BuildConfig,
+                                      build_field_config, explored_bounds,
+                                      explored_field_config, grid_vertices, plan_build,
+                                      robot_heights)
+from nerfcbf_drake.nerf.field import SdfGridField
+from nerfcbf_drake.nerf.map import NerfMap
+from nerfcbf_drake.nerf.scan import ScanConfig, plan_scan_poses
+from nerfcbf_drake.nerf.synthetic import write_box_room_obj
+from nerfcbf_drake.scene import load_scene
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory):
+    """A 60 m long, 3 m wide, 20 m tall empty corridor, explored from its middle."""
+    path = write_box_room_obj(tmp_path_factory.mktemp("corridor"), (-30.0, -1.5, 0.0),
+                              (30.0, 1.5, 20.0), boxes=[], name="corridor")
+    return load_scene(path)
+
+
+@pytest.fixture(scope="module")
+def hall(tmp_path_factory):
+    """A 40 x 40 m hall, 3 m tall, with one pillar."""
+    path = write_box_room_obj(tmp_path_factory.mktemp("hall"), (-20.0, -20.0, 0.0),
+                              (20.0, 20.0, 3.0),
+                              boxes=[((1.0, -0.5, 0.0), (2.0, 0.5, 3.0), (0.5, 0.5, 0.5))],
+                              name="hall")
+    return load_scene(path)
+
+
+@pytest.fixture(scope="module")
+def box_room(tmp_path_factory):
+    return load_scene(write_box_room_obj(tmp_path_factory.mktemp("box")))
+
+
+def test_grid_covers_the_viewpoints_plus_the_sensor_range_below_the_view_cap(corridor):
+    config = ScanConfig(scan_radius=4.0, n_heights=1)
+    poses = plan_scan_poses(corridor, config, start=[0.0, 0.0, 1.0, 0.0])
+    lo, hi = explored_bounds(corridor, poses, 3.0, heights=[1.0])
+    xy = poses[:, :2, 3]
+    np.testing.assert_allclose(lo[:2], np.maximum(xy.min(0) - 3.0, [-30.0, -1.5]))
+    np.testing.assert_allclose(hi[:2], np.minimum(xy.max(0) + 3.0, [30.0, 1.5]))
+    assert hi[0] < 8.0 and lo[0] > -8.0  # Not the 60 m of the bounding box.
+    np.testing.assert_allclose(lo[2], 0.0)  # The floor.
+    np.testing.assert_allclose(hi[2], 1.0 + 3.0 * np.tan(VIEW_HALF_ANGLE))  # Not the 20 m roof.
+    # Without a robot height, the highest viewpoint caps it.
+    _, hi2 = explored_bounds(corridor, poses, 3.0)
+    np.testing.assert_allclose(hi2[2], poses[:, 2, 3].max() + 3.0 * np.tan(VIEW_HALF_ANGLE))
+
+
+def test_a_room_within_reach_keeps_its_exact_bounds_and_build(box_room):
+    config = BuildConfig()
+    poses, field_config, (lo, hi) = plan_build(box_room, config, progress=False)
+    assert field_config is config.field
+    assert np.array_equal(lo, box_room.bounds[0]) and np.array_equal(hi, box_room.bounds[1])
+    np.testing.assert_array_equal(
+        poses, plan_scan_poses(box_room, config.scan, extra_heights=robot_heights(box_room)))
+    m = NerfMap.for_scene(box_room, field_config, bounds=(lo, hi))
+    assert m.field.grid_shape == SdfGridField(*box_room.bounds, field_config).grid_shape
+
+
+def test_field_config_coarsens_to_the_vertex_budget_keeping_ratios():
+    base = build_field_config()
+    lo, hi = np.zeros(3), np.array([40.0, 30.0, 8.0])
+    assert grid_vertices(lo, hi, base) > 100_000_000
+    coarse = explored_field_config(base, lo, hi, 20_000_000)
+    assert grid_vertices(lo, hi, coarse) <= 20_000_000
+    # The smallest whole centimetre that fits: one less would not.
+    finer = explored_field_config(base, lo, hi, grid_vertices(lo, hi, coarse) - 1)
+    assert finer.voxel_size == pytest.approx(coarse.voxel_size + 0.01)
+    scale = coarse.voxel_size / base.voxel_size
+    assert scale > 1
+    for name in ("color_voxel_size", "truncation", "padding"):
+        assert getattr(coarse, name) == pytest.approx(getattr(base, name) * scale)
+    assert coarse.beta == base.beta
+    assert explored_field_config(base, lo, lo + 1.0, 20_000_000) is base
+    # grid_vertices counts what SdfGridField allocates.
+    f = SdfGridField(lo, [3.0, 2.0, 1.0], coarse)
+    assert grid_vertices(lo, [3.0, 2.0, 1.0], coarse) == int(np.prod(f.grid_shape))
+
+
+def test_frame_budget_replans_a_coarser_grid_of_viewpoints(corridor):
+    config = ScanConfig(scan_radius=6.0, n_heights=1)
+    start = [0.0, 0.0, 1.0, 0.0]
+    full = plan_scan_poses(corridor, config, start=start)
+    capped = plan_scan_poses(corridor, ScanConfig(scan_radius=6.0, n_heights=1,
+                                                  max_frames=len(full) // 4), start=start)
+    assert len(full) // 8 < len(capped) <= len(full) // 4
+    # Still spread over the whole explored stretch, not its first quarter.
+    span = np.ptp(full[:, 0, 3]), np.ptp(capped[:, 0, 3])
+    assert span[1] > 0.8 * span[0], span
+    with pytest.raises(ValueError, match="max_frames"):
+        plan_scan_poses(corridor, ScanConfig(max_frames=-1), start=start)
+
+
+def test_build_plan_fits_the_memory_budget(hall):
+    config = BuildConfig(scan=ScanConfig(scan_radius=5.0), memory_gib=1.5)
+    poses, field_config, (lo, hi) = plan_build(hall, config, progress=False)
+    vertices = grid_vertices(lo, hi, field_config)
+    assert field_config.voxel_size > config.field.voxel_size
+    assert BYTES_PER_VERTEX * vertices <= 0.5 * 1.5 * 2 ** 30
+    frame_bytes = 240 * 136 * 7
+    assert (BASE_BYTES + BYTES_PER_VERTEX * vertices + frame_bytes * len(poses)
+            <= 1.5 * 2 ** 30)
+    full = plan_scan_poses(hall, config.scan, extra_heights=robot_heights(hall))
+    assert MIN_FRAMES <= len(poses) < len(full)
+    with pytest.raises(ValueError, match="memory_gib 0.7 leaves room"):
+        plan_build(hall, BuildConfig(scan=ScanConfig(scan_radius=5.0), memory_gib=0.7),
+                   progress=False)
+    with pytest.raises(ValueError, match="memory_gib"):
+        plan_build(hall, BuildConfig(memory_gib=0.0), progress=False)
