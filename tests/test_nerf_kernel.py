@@ -187,6 +187,54 @@ def test_fusion_builds_agree():
         np.testing.assert_allclose(sdf, grids[0][0], atol=1e-6)
 
 
+def test_no_return_pixels_are_free_up_to_free_depth_when_asked(monkeypatch):
+    """free_depth > 0: a pixel with no return (+inf) carves free space (+truncation) up to that
+    z-depth and no farther, in both builds and the torch fusion; 0 (the default) and pixels
+    nearer than depth_min (0) give no evidence."""
+    from nerfcbf_drake.nerf import train
+
+    kernel_or_skip()
+    X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])  # Looking along +x from x = 0.
+    depth = np.full((1,) + CAMERA.shape, np.inf, np.float32)
+    depth[:, :, :4] = 0.0  # Too near: no evidence either way.
+    config = FieldConfig(voxel_size=0.1, color_voxel_size=0.2, padding=0.0)
+
+    def fuse(isa, free_depth):
+        field = SdfGridField([-1.0, -3.0, -1.0], [5.0, 3.0, 3.0], config)
+        field.sdf.data.fill_(-0.05)
+        if isa == "torch":
+            with monkeypatch.context() as m:
+                m.setattr(train.kernel, "available", lambda: False)
+                w = train.fuse_frames(field, depth, X, CAMERA, free_depth=free_depth)
+        else:
+            w = torch.zeros_like(field.sdf.data[0, 0])
+            kernel.fuse_depth(field.sdf.data[0, 0].numpy(), w.numpy(), depth[0], X[0],
+                              origin=tuple(field.origin.numpy().astype(float)),
+                              voxel_size=0.1, truncation=config.truncation, max_weight=64.0,
+                              fx=CAMERA.fx, fy=CAMERA.fy, cx=CAMERA.cx, cy=CAMERA.cy,
+                              depth_min=CAMERA.depth_min, free_depth=free_depth, isa=isa)
+        return field.sdf.data[0, 0], w, field.vertex_points()[..., 0]
+
+    isas = ["scalar", "torch"] + (["avx2"] if kernel.simd_available() else [])
+    for isa in isas:
+        sdf_off, w_off, _ = fuse(isa, 0.0)
+        assert not (w_off > 0).any() and (sdf_off == -0.05).all(), isa
+    seen_scalar = None
+    for isa in isas:
+        sdf, w, x = fuse(isa, 2.0)
+        seen = w > 0
+        np.testing.assert_allclose(sdf[seen].numpy(), config.truncation, err_msg=isa)
+        assert (x[seen] <= 2.0 + 1e-6).all() and (x[seen] > 1.8).any(), isa
+        assert (sdf[~seen] == -0.05).all(), isa
+        seen_scalar = seen if seen_scalar is None else seen_scalar
+        np.testing.assert_array_equal(seen.numpy(), seen_scalar.numpy(), err_msg=isa)
+    with pytest.raises(ValueError, match="free_depth"):
+        kernel.fuse_depth(np.zeros((2, 2, 2), np.float32), np.zeros((2, 2, 2), np.float32),
+                          depth[0], X[0], origin=(0.0, 0.0, 0.0), voxel_size=0.1,
+                          truncation=0.1, max_weight=1.0, fx=1.0, fy=1.0, cx=0.0, cy=0.0,
+                          depth_min=0.01, free_depth=-1.0)
+
+
 def _python(code, **env):
     return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=120, env={**os.environ, **env})

@@ -11,6 +11,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -81,6 +82,11 @@ class BuildConfig:
     # would not fit, `explored_field_config`) and the scan's frame budget (when
     # `scan.max_frames` is 0) to fit. Room-sized scenes stay far below it.
     memory_gib: float = 3.5
+    # A scan pixel with no return (+inf: nothing within the sensor's range) is free space up
+    # to depth_max (True) or no evidence (False). None: True where the grid is cut out of a
+    # larger scene (outdoors the sky would otherwise stay unknown, i.e. solid, around every
+    # view), False for a scene within the scan's reach, whose build stays as it was.
+    free_no_return: Optional[bool] = None
 
 
 # Peak bytes the build holds per SDF vertex: the grid, its gradient and LazyAdam's two
@@ -217,9 +223,13 @@ def build_map(scene, config=None, seed=0, progress=True):
     t_scan = time.perf_counter() - start
 
     nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
+    cropped = not (np.array_equal(lo, scene.bounds[0]) and np.array_equal(hi, scene.bounds[1]))
+    free_no_return = cropped if config.free_no_return is None else config.free_no_return
     with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
         weights = fuse_frames(nerf_map.field, depths, poses, scan_cam,
-                              max_weight=config.train.max_fusion_weight, progress=bar)
+                              max_weight=config.train.max_fusion_weight, progress=bar,
+                              free_depth=(scan_cam.depth_max - field_config.truncation
+                                          if free_no_return else 0.0))
     # The vertices fusion updated are the ones the scan observed (nerf.observed): the rest
     # renders as occupied from the first commit on.
     nerf_map.observed = weights > 0
@@ -260,13 +270,14 @@ def build_map(scene, config=None, seed=0, progress=True):
     final = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
     history.append({"iteration": iteration, **final})
     t_calibration = time.perf_counter()
-    calibrate_map(nerf_map, scene, config)
+    calibrate_map(nerf_map, scene, config, progress)
     t_calibration = time.perf_counter() - t_calibration
     nerf_map.metadata.update({
         "seed": seed,
         "scan_frames": int(len(poses)),
         "grid_bounds": [[float(v) for v in lo], [float(v) for v in hi]],
         "grid_vertices": int(np.prod(nerf_map.field.grid_shape)),
+        "free_no_return": bool(free_no_return),
         "scan_resolution": [scan_cam.width, scan_cam.height],
         "iterations": iteration,
         "time_scan_s": round(t_scan, 2),
@@ -285,10 +296,10 @@ def build_map(scene, config=None, seed=0, progress=True):
     return nerf_map
 
 
-def calibrate_map(nerf_map, scene, config=None):
+def calibrate_map(nerf_map, scene, config=None, progress=False):
     """Calibrates the map's min-depth margin at the robot's height (`nerf.calibration`) and,
     with `config.coverage_views`, measures its coverage on fresh views; both go into the
-    metadata. Returns the calibration dict."""
+    metadata (`progress`: tqdm bars). Returns the calibration dict."""
     config = config or BuildConfig()
     heights = robot_heights(scene)
     if not heights:
@@ -297,10 +308,11 @@ def calibrate_map(nerf_map, scene, config=None):
         return None
     calibration = calibrate_margin(nerf_map, scene, heights[0], delta=config.margin_delta,
                                    n_views=config.calibration_views,
-                                   confidence=config.margin_confidence or None)
+                                   confidence=config.margin_confidence or None,
+                                   progress=progress)
     if config.coverage_views:
         calibration["coverage"] = coverage(nerf_map, scene, heights[0],
-                                           n_views=config.coverage_views)
+                                           n_views=config.coverage_views, progress=progress)
     return calibration
 
 

@@ -27,6 +27,7 @@ the violation rate actually achieved on fresh views (another seed).
 import math
 
 import numpy as np
+from tqdm import tqdm
 
 from nerfcbf_drake.barrier import min_depth
 from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
@@ -67,17 +68,21 @@ def query_poses(scene, n, height, seed, config=None, min_clearance=0.05):
     return planar_poses_to_X_WC(poses[:n])
 
 
-def min_depth_scores(nerf_map, scene, X_WC, camera_config=None, batch=200):
+def min_depth_scores(nerf_map, scene, X_WC, camera_config=None, batch=200, progress=False,
+                     desc="min-depth scores"):
     """Signed min-depth errors (n,): the map's min depth (as the filter queries it, before any
-    margin) minus the true one (Drake), both with the barrier's pixel rules."""
+    margin) minus the true one (Drake), both with the barrier's pixel rules (`progress`: a
+    tqdm bar named `desc`)."""
     cam = camera_config or cbf_camera_config()
     renderer = SceneRenderer(scene, cam)
     scores = []
-    for start in range(0, len(X_WC), batch):
-        X = X_WC[start:start + batch]
-        true = min_depth(renderer.render_depth(X), cam.depth_max)
-        pred = np.minimum(nerf_map.render_min_depth(X, cam), cam.depth_max)
-        scores.append(pred - true)
+    with tqdm(total=len(X_WC), desc=desc, disable=not progress) as bar:
+        for start in range(0, len(X_WC), batch):
+            X = X_WC[start:start + batch]
+            true = min_depth(renderer.render_depth(X), cam.depth_max)
+            pred = np.minimum(nerf_map.render_min_depth(X, cam), cam.depth_max)
+            scores.append(pred - true)
+            bar.update(len(X))
     return np.concatenate(scores)
 
 
@@ -113,14 +118,16 @@ def _score_stats(scores):
 
 
 def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAULT_VIEWS,
-                     seed=CALIBRATION_SEED, min_clearance=0.05, confidence=DEFAULT_CONFIDENCE):
-    """Calibrates the map's margin on n_views query-like views; stores it in the metadata.
+                     seed=CALIBRATION_SEED, min_clearance=0.05, confidence=DEFAULT_CONFIDENCE,
+                     progress=False):
+    """Calibrates the map's margin on n_views query-like views; stores it in the metadata
+    (`progress`: show a tqdm bar).
 
     Returns:
         the calibration dict (also `nerf_map.metadata[CALIBRATION_KEY]`).
     """
     X = query_poses(scene, n_views, height, seed, min_clearance=min_clearance)
-    scores = min_depth_scores(nerf_map, scene, X)
+    scores = min_depth_scores(nerf_map, scene, X, progress=progress, desc="calibrate margin")
     bound = conformal_upper_bound(scores, delta, confidence)
     calibration = {"margin_m": max(bound, 0.0), "conformal_bound_m": bound, "delta": delta,
                    "confidence": confidence,
@@ -133,11 +140,12 @@ def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAU
 
 
 def coverage(nerf_map, scene, height, n_views=DEFAULT_VIEWS, seed=COVERAGE_SEED,
-             min_clearance=0.05, margin=None):
-    """Violation rate of the margin on fresh views: the fraction whose score exceeds it."""
+             min_clearance=0.05, margin=None, progress=False):
+    """Violation rate of the margin on fresh views: the fraction whose score exceeds it
+    (`progress`: show a tqdm bar)."""
     margin = nerf_map.calibrated_margin if margin is None else margin
     X = query_poses(scene, n_views, height, seed, min_clearance=min_clearance)
-    scores = min_depth_scores(nerf_map, scene, X)
+    scores = min_depth_scores(nerf_map, scene, X, progress=progress, desc="margin coverage")
     violations = int((scores > margin).sum())
     return {"margin_m": margin, "n_views": int(len(scores)), "seed": seed,
             "violations": violations, "violation_rate": violations / len(scores),

@@ -323,13 +323,15 @@ def chessboard_distance(active, cap):
 
 
 def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx,
-               fy, cx, cy, depth_min, isa=None):
+               fy, cx, cy, depth_min, free_depth=0.0, isa=None):
     """Fuses one z-depth frame ((h, w); inf / 0 invalid) seen from X_WC into `sdf` and
     `weight` ((nz, ny, nx) C-contiguous float32 arrays, updated in place): the running mean
     of the truncated projective distances, weights capped at max_weight. fx, fy, cx, cy: the
-    frame's intrinsics (pixel centres at integer + 0.5)."""
+    frame's intrinsics (pixel centres at integer + 0.5). free_depth > 0: a pixel with no
+    return (+inf) is free space (+truncation) up to that z-depth."""
     ext = _require()
     ext.fuse_depth(sdf, weight, np.ascontiguousarray(depth, np.float32),
                    np.ascontiguousarray(X_WC, np.float64), origin=tuple(map(float, origin)),
                    voxel_size=voxel_size, truncation=truncation, max_weight=max_weight, fx=fx,
-                   fy=fy, cx=cx, cy=cy, depth_min=depth_min, isa=_isa(isa))
+                   fy=fy, cx=cx, cy=cy, depth_min=depth_min, free_depth=free_depth,
+                   isa=_isa(isa))

@@ -55,7 +55,7 @@ def _to_tensor(x, device, dtype=torch.float32):
 
 @torch.no_grad()
 def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64.0,
-                progress=None):
+                progress=None, free_depth=0.0):
     """Projective truncated-SDF fusion of depth frames into the field's SDF grid.
 
     Args:
@@ -66,13 +66,15 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
         weights: optional (nz, ny, nx) running weights to continue from; returned updated.
         max_weight: cap of the running weights (keeps the map adaptable online).
         progress: optional tqdm-like object, `update(1)` per frame.
+        free_depth: > 0: a pixel with no return (+inf, nothing within the sensor's range) is
+            free space up to this z-depth (0: no evidence, as a pixel nearer than depth_min).
 
     Returns:
         (nz, ny, nx) weight tensor.
     """
     if field.device.type == "cpu" and kernel.available():
         return _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight,
-                              progress)
+                              progress, free_depth)
     dev = field.device
     trunc = field.config.truncation
     points = field.vertex_points().reshape(-1, 3)
@@ -95,6 +97,9 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
         ok = front & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
         idx = torch.nonzero(ok).squeeze(1)
         d = D[v[idx], u[idx]]
+        if free_depth > 0:  # No return: free up to free_depth, i.e. phi clamps to +trunc.
+            d = torch.where((d == float("inf")) & (z[idx] <= free_depth),
+                            z[idx] + 2 * trunc, d)
         seen = torch.isfinite(d) & (d > 0)
         idx, d = idx[seen], d[seen]
         phi = d - z[idx]
@@ -111,7 +116,8 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
     return weights.view(field.sdf.shape[2:])
 
 
-def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, progress):
+def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, progress,
+                   free_depth=0.0):
     """The same fusion with the C kernel (visits only each frame's frustum box)."""
     sdf = field.sdf.data[0, 0]
     if weights is None:
@@ -125,7 +131,7 @@ def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, pro
                           voxel_size=float(field.config.voxel_size),
                           truncation=float(field.config.truncation),
                           max_weight=float(max_weight), fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy,
-                          depth_min=c.depth_min)
+                          depth_min=c.depth_min, free_depth=float(free_depth))
         if progress is not None:
             progress.update(1)
     return weights

@@ -24,6 +24,7 @@ typedef struct {
 /* Projective TSDF fusion settings (train.fuse_frames). */
 typedef struct {
   double origin[3], voxel_size, truncation, max_weight, fx, fy, cx, cy, depth_min;
+  double free_depth; /* > 0: a no-return (+inf) pixel is free space up to this z-depth */
 } FuseParams;
 
 /* One image render: n_poses x (height x width) rays, work units [u_begin, u_end) of

@@ -79,16 +79,20 @@ static inline int index_hi(double x, int n) {
 
 /* Projective truncated-SDF fusion of one depth frame into the vertex grid (running mean).
    X: camera pose X_WC, row-major 4x4. Only the vertices inside the axis-aligned box of the
-   camera frustum (to the farthest valid depth) are visited. */
+   camera frustum (to the farthest valid depth) are visited. With free_depth > 0, a pixel with
+   no return (+inf: nothing within the sensor's range) is evidence of free space up to
+   free_depth, which the frustum box then reaches too. */
 void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
                         const FuseParams *fp, int width, int height, const float *depth,
                         const double *X) {
   const double vox = fp->voxel_size, trunc = fp->truncation, max_w = fp->max_weight;
   const double fx = fp->fx, fy = fp->fy, cx = fp->cx, cy = fp->cy, dmin = fp->depth_min;
-  const double *o = fp->origin;
+  const double *o = fp->origin, free_depth = fp->free_depth;
   double far = 0.0;
-  for (int a = 0; a < width * height; ++a)
+  for (int a = 0; a < width * height; ++a) {
     if (isfinite(depth[a]) && depth[a] > far) far = depth[a];
+    if (free_depth > 0.0 && depth[a] == INFINITY && free_depth > far) far = free_depth;
+  }
   if (far <= 0.0) return;
   far += trunc;
   /* Frustum corners in the world -> index box. */
@@ -119,8 +123,10 @@ void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
         int u = (int)floor(fx * x / z + cx), v = (int)floor(fy * y / z + cy);
         if (u < 0 || u >= width || v < 0 || v >= height) continue;
         float d = depth[v * width + u];
-        if (!(isfinite(d) && d > 0.f)) continue;
-        double phi = d - z;
+        double phi;
+        if (isfinite(d) && d > 0.f) phi = d - z;
+        else if (d == INFINITY && z <= free_depth) phi = trunc;
+        else continue;
         if (phi <= -trunc) continue;
         if (phi > trunc) phi = trunc;
         size_t a = ((size_t)k * ny + j) * nx + i;
