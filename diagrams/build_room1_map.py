@@ -74,7 +74,19 @@ def main(argv=None):
     parser.add_argument("--scan-radius", type=float, default=0.0,
                         help="meters from the start the scan explores (default 0: the "
                              "scene's diagonal, at most 15 m)")
+    parser.add_argument("--max-frames", dest="max_frames", type=int, default=0,
+                        help="scan frames at most (default 0: what --memory-gib leaves after "
+                             "the grid; over it the viewpoint grid is planned coarser)")
+    parser.add_argument("--memory-gib", dest="memory_gib", type=float,
+                        default=BuildConfig.memory_gib,
+                        help="memory the build sizes its grid and frames to (default 3.5; a "
+                             "region too large for the voxel size gets coarser voxels)")
     args = parser.parse_args(argv)
+    if args.max_frames < 0:
+        raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got "
+                        f"{args.max_frames}")
+    if not (math.isfinite(args.memory_gib) and args.memory_gib > 0.0):
+        raise UserError(f"--memory-gib must be a finite number > 0, got {args.memory_gib}")
     if not (math.isfinite(args.scan_radius) and args.scan_radius >= 0.0):
         raise UserError(f"--scan-radius must be a finite number >= 0 (0: the default), got "
                         f"{args.scan_radius}")
@@ -97,8 +109,9 @@ def main(argv=None):
                          margin_delta=args.margin_delta,
                          margin_confidence=args.margin_confidence,
                          calibration_views=args.calibration_views,
-                         coverage_views=args.coverage_views)
+                         coverage_views=args.coverage_views, memory_gib=args.memory_gib)
     config.scan.scan_radius = args.scan_radius
+    config.scan.max_frames = args.max_frames
     if args.calibrate_only:
         return _calibrate_only(scene, Path(args.map) if args.map else DEFAULT_OUT,
                                Path(args.out) if args.out else None, config)

@@ -182,6 +182,10 @@ def test_other_clis_report_user_errors_in_one_line(tmp_path, capsys):
     one_error_line(capsys, "--margin-delta", "(0, 1)")
     assert build_room1_map.main(["--calibrate-only", "--map", str(tmp_path / "nope.pt")]) == 2
     one_error_line(capsys, "nope.pt", "not found")
+    assert build_room1_map.main(["--max-frames", "-3"]) == 2
+    one_error_line(capsys, "--max-frames", "-3")
+    assert build_room1_map.main(["--memory-gib", "nan"]) == 2
+    one_error_line(capsys, "--memory-gib", "nan")
     assert evaluate_map.main(["--map", str(tmp_path / "nope.pt"),
                               "--out", str(tmp_path / "eval.json")]) == 2
     one_error_line(capsys, "nope.pt", "not found")
