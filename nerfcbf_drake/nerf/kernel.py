@@ -330,8 +330,15 @@ def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_
     frame's intrinsics (pixel centres at integer + 0.5). free_depth > 0: a pixel with no
     return (+inf) is free space (+truncation) up to that z-depth."""
     ext = _require()
-    ext.fuse_depth(sdf, weight, np.ascontiguousarray(depth, np.float32),
-                   np.ascontiguousarray(X_WC, np.float64), origin=tuple(map(float, origin)),
-                   voxel_size=voxel_size, truncation=truncation, max_weight=max_weight, fx=fx,
-                   fy=fy, cx=cx, cy=cy, depth_min=depth_min, free_depth=free_depth,
-                   isa=_isa(isa))
+    # free_depth only when asked: an extension built before it existed still fuses as before.
+    extra = {"free_depth": free_depth} if free_depth else {}
+    try:
+        ext.fuse_depth(sdf, weight, np.ascontiguousarray(depth, np.float32),
+                       np.ascontiguousarray(X_WC, np.float64), origin=tuple(map(float, origin)),
+                       voxel_size=voxel_size, truncation=truncation, max_weight=max_weight,
+                       fx=fx, fy=fy, cx=cx, cy=cy, depth_min=depth_min, isa=_isa(isa), **extra)
+    except TypeError as e:
+        if extra and "free_depth" in str(e):
+            raise RuntimeError("the compiled kernel predates fuse_depth's free_depth: rebuild it "
+                               "(python setup.py build_ext --inplace)") from None
+        raise
