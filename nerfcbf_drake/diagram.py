@@ -18,6 +18,7 @@ The ground-truth evaluator, the step logger and the views watch the loop, read t
 render, and never feed control.
 """
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, List, Mapping, Optional, Tuple
@@ -48,6 +49,8 @@ from nerfcbf_drake.station import (CBF_CAMERA, DISPLAY_CAMERA, MakeRoomStation, 
 if TYPE_CHECKING:  # visualization is imported only when a Meshcat is given.
     from nerfcbf_drake.nerf import NerfMap
     from nerfcbf_drake.visualization import MeshcatViews
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -318,6 +321,12 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
     slam = None
     if config.predictor == "nerf":
         nerf_map = load_nerf_map(scene, config.map, config.scan_radius)
+        if not nerf_map.covers(start_pose[:3])[0]:
+            lo, hi = nerf_map.field.bounds()
+            _log.warning("the start (%.2f, %.2f) lies outside the NeRF map's region %s..%s "
+                         "(what its scan explored): its surroundings are unknown there",
+                         start_state[0], start_state[1], lo.round(2).tolist(),
+                         hi.round(2).tolist())
         predictor = make_predictor("nerf", scene, cbf_camera, nerf_map)
         slam = AddNerfSlam(builder, station, nerf_map, cbf_camera, start_state, config.mapping,
                            config.seed, depth_image=sensed_depth, rig=rig,

@@ -116,3 +116,13 @@ def test_build_plan_fits_the_memory_budget(hall):
                    progress=False)
     with pytest.raises(ValueError, match="memory_gib"):
         plan_build(hall, BuildConfig(memory_gib=0.0), progress=False)
+
+
+def test_map_covers_only_its_grid(corridor):
+    m = NerfMap.for_scene(corridor, build_field_config(), bounds=([-4.0, -1.5, 0.0],
+                                                                  [4.0, 1.5, 3.0]))
+    lo, hi = m.field.bounds()
+    inside = m.covers([[0.0, 0.0, 1.0], [lo[0] + 1e-3, 0.0, 1.0], [-10.0, 0.0, 1.0],
+                       [0.0, 0.0, 5.0]])
+    np.testing.assert_array_equal(inside, [True, True, False, False])
+    assert m.covers([0.0, 0.0, 1.0]).shape == (1,)

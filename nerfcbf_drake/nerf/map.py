@@ -91,6 +91,14 @@ class NerfMap:
     def device(self):
         return self.field.device
 
+    def covers(self, points) -> np.ndarray:
+        """(P,) bool: which world points (P, 3) lie inside the map's grid. A map built for a
+        large scene covers only what its scan explored (`nerf.build.explored_bounds`);
+        outside the grid nothing is known."""
+        lo, hi = self.field.bounds()
+        p = np.atleast_2d(np.asarray(points, np.float64))
+        return np.all((p >= lo) & (p <= hi), axis=1)
+
     @property
     def renderer(self):
         with self.lock:
