@@ -319,11 +319,27 @@ class NerfSlam(LeafSystem):
             verdict, divergence = self.health.relocalisation_verdict(
                 self.core.last_fit["inlier_fraction"], fit_R["inlier_fraction"],
                 relocalised_distance, yaw_R)
-            if verdict != "confirmed":  # The relocalised pose explains clearly more.
+            staleness_R = None
+            if verdict == "diverged" and stale_mask is not None:
+                # The relocalised pose must also make the map agree with the view better: on
+                # a view filled by something new (a box face) the search fits its points to
+                # some mapped wall elsewhere, where the map's render disagrees with the image.
+                staleness_R = self._staleness(depth, X_R)
+                n_R, n_T = int(staleness_R[2].sum()), int(stale_mask.sum())
+                n_returns = valid_fraction * depth.size
+                if n_R > n_T or n_R > 0.5 * n_returns:
+                    verdict = "lost"
+                    divergence = (f"tracking lost: a pose {100 * relocalised_distance:.1f} cm "
+                                  f"away explains the points, but the map there disagrees "
+                                  f"with {100 * n_R / max(n_returns, 1):.0f} % of the view")
+            if verdict == "diverged":  # The relocalised pose explains clearly more: adopted.
                 X_WC = X_R
                 self.core.last_fit = fit_R
-                if rendered is not None:  # Judged again at the adopted pose.
-                    rendered, differ, stale_mask, new_object = self._staleness(depth, X_WC)
+                if staleness_R is not None:  # Judged at the adopted pose.
+                    rendered, differ, stale_mask, new_object = staleness_R
+            # "lost": nothing explains the view (a new object fills it, or a kidnap beyond the
+            # search); the tracked pose stays (a lost search's best pose is no estimate) and
+            # the frame fails.
         if verdict in ("", "confirmed"):
             # A pose that relocalisation confirmed (or that was never in doubt) is judged on
             # the points the map should explain; a jump is relocalised first, on the raw fit.
@@ -332,8 +348,10 @@ class NerfSlam(LeafSystem):
         motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
         yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
         was_ok = self.health.ok
+        stale_fraction = (float(stale_mask.sum()) / (valid_fraction * depth.size)
+                          if stale_mask is not None and valid_fraction > 0 else 0.0)
         ok = self.health.update(valid_fraction, blank, fit["inlier_fraction"], fit["residual"],
-                                motion, yaw_error, divergence)
+                                motion, yaw_error, divergence, stale_fraction)
         time_s = context.get_time()
         if was_ok and not ok:
             LOGGER.warning("t=%.2f s: tracking unhealthy (%s); the filter brakes until %d good "

@@ -16,6 +16,9 @@
   * motion model: the tracked pose against the motion model's prediction (previous estimate
     advanced with the applied command), beyond `motion_translation` or `motion_yaw`: the pose
     jumped (a kidnap, wheel slip, a collision, a tracking divergence);
+  * stale view: the frame's stale region (below) holds more than `max_stale_fraction` of its
+    depth returns: the map agrees with almost none of the view (a new object filling it, or a
+    pose that only seems to fit), so neither the pose nor the map is to be trusted;
   * relocalisation: a frame whose inlier fraction falls more than `inlier_drop` below its own
     running level (an exponential average over healthy frames, like the residual's) is
     suspicious (`suspicious`), and the caller relocalises it (`nerf.relocalise`: a grid of
@@ -24,8 +27,11 @@
     `relocalise_gain` more of the points is adopted, and the frame fails ("tracking
     diverged": the tracker had settled in a wrong minimum, e.g. after a jump larger than its
     outlier band, which the motion-model test cannot see because the wrong pose *is* the
-    motion model's); a relocalised pose that is not back to the normal level fails the frame
-    too ("lost"); a search that finds the tracked pose again confirms it (the map explains
+    motion model's) -- provided the map rendered there also agrees with the view better than
+    at the tracked pose and over at least half of it (`NerfSlam`; on a view filled by a new
+    object the search fits its points to a mapped wall elsewhere); a relocalised pose that is
+    not back to the normal level, or fails that check, is not adopted and fails the frame
+    ("lost"); a search that finds the tracked pose again confirms it (the map explains
     less of this view, e.g. something new is in it: the staleness monitor's business, not a
     tracking fault), and the frame is judged by the other tests alone.
 A failing frame makes tracking unhealthy at once; it is healthy again only after
@@ -91,10 +97,13 @@ class TrackingHealthConfig:
     # Points on a new object (seen where the map holds free space) are left out of the inlier
     # fraction when the rest are at least this share of the sample (nerf_slam: new objects).
     min_explained_points: float = 0.1
+    # A frame whose stale region holds more than this share of its depth returns fails: the
+    # map agrees with almost none of the view, so neither the pose nor the map is to trust.
+    max_stale_fraction: float = 0.9
 
     def validate(self):
         for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate", "inlier_drop",
-                     "relocalise_gain", "min_explained_points"):
+                     "relocalise_gain", "min_explained_points", "max_stale_fraction"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"tracking health {name} must be in [0, 1], got {value}")
@@ -213,10 +222,11 @@ class TrackingHealthMonitor:
 
     def update(self, valid_fraction: float, blank: bool, inlier_fraction: float,
                residual: float, motion_error: float, motion_yaw_error: float,
-               divergence: str = "") -> bool:
+               divergence: str = "", stale_fraction: float = 0.0) -> bool:
         """Judges one frame; returns `ok` after hysteresis and sets `reason` when not.
 
-        `divergence`: a reason from `relocalisation_verdict` ("" when none) fails the frame."""
+        `divergence`: a reason from `relocalisation_verdict` ("" when none) fails the frame.
+        `stale_fraction`: the frame's stale region as a share of its depth returns."""
         c = self.config
         reasons = [divergence] if divergence and not blank else []
         if blank:
@@ -233,6 +243,9 @@ class TrackingHealthMonitor:
                 reasons.append(f"pose {100 * motion_error:.1f} cm from the motion model")
             if not motion_yaw_error <= c.motion_yaw:
                 reasons.append(f"yaw {motion_yaw_error:.2f} rad from the motion model")
+            if stale_fraction > c.max_stale_fraction:
+                reasons.append(f"the map disagrees with {100 * stale_fraction:.0f} % of the "
+                               "view")
         self.frames += 1
         frame_ok = not reasons
         self.frame_ok = frame_ok

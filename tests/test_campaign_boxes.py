@@ -300,3 +300,23 @@ def test_the_stale_map_warning_comes_once_per_worker(caplog):
         log.removeFilter(_STALE_MAP_ONCE)
     stale = [r for r in caplog.records if "earlier version" in r.getMessage()]
     assert len(stale) == 1 and "room1.obj + 1 box" in stale[0].getMessage()
+
+
+def test_a_box_filling_the_view_keeps_the_tracked_pose():
+    """Episode 111 of the `trust` suite's box part (Room1, the shipped map, mapping off, a box
+    in the way, single integrator, `teleop`): when the box's face filled the view, the
+    relocalisation search fitted its points to a mapped wall elsewhere and the estimate was
+    adopted there, 0.6-1.1 m off the truth, for the rest of the episode. A relocalised pose
+    is now adopted only where the map's render agrees with the view better than at the
+    tracked pose; the estimate stays on the truth and the robot, flagged, brakes."""
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.simulation import run_episode
+
+    config = CampaignConfig(predictors=["nerf"], boxes=[1, 3], episodes=315,
+                            episode_seconds=5.0, seed=0, run=TeleopConfig(mapping="off"))
+    spec = EpisodeGenerator(config).spec(111)
+    assert (spec.dynamics, spec.family, len(spec.boxes)) == ("single", "teleop", 1)
+    metrics, systems = run_episode(teleop_config(config, spec))
+    assert not metrics["collided"]
+    assert metrics["tracking_max_error_m"] < 0.05, metrics["tracking_max_error_m"]
+    assert metrics["fault_steps"] > 0  # The box filled the view: flagged, braked.
