@@ -11,7 +11,7 @@ and figures. Rerunning with the same --out resumes: finished episodes are skippe
 ones run again. `--config FILE` reads a YAML `CampaignConfig` (nerfcbf_drake/campaign/
 config.py); flags given on the command line override it, and --quick's presets.
 
-`--suite NAME_OR_FILE` runs a suite (nerfcbf_drake/campaign/suite.py; shipped: full, paper)
+`--suite NAME_OR_FILE` runs a suite (nerfcbf_drake/campaign/suite.py; shipped: full, paper, trust)
 into OUT/<part>/ with OUT/REPORT.md over all parts; only --out, --workers, --address,
 --quick (one short episode per cell of each part), --no-progress and --html-replays apply.
 `--compare A B` compares two campaign (or suite) directories episode by episode, timings
