@@ -349,9 +349,18 @@ def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
 # ------------------------------------------------------------------------------------------
 # Warm workers.
 
-# The filter brakes a step that takes longer than its wall-clock budget (2 s): on a loaded
-# machine that makes rows depend on the load. Tests that compare rows lift it (an hour).
-NO_BUDGET_MS = 3.6e6
+
+
+def test_a_campaign_lifts_the_filters_wall_clock_watchdog(tmp_path):
+    """Teleop brakes a step over 2 s of wall clock; a campaign must not (its rows would depend
+    on the machine's load: the committed full campaign's ground-truth rows that differ from a
+    quiet rerun each had a step over 2 s). YAML overrides keep it lifted."""
+    from nerfcbf_drake.campaign.config import CAMPAIGN_STEP_BUDGET_MS
+    from nerfcbf_drake.cbf import CbfConfig
+
+    assert CbfConfig().step_budget_ms == 2000.0
+    assert CampaignConfig().run.cbf.step_budget_ms == CAMPAIGN_STEP_BUDGET_MS >= 3.6e6
+    assert _config(tmp_path).run.cbf.step_budget_ms == CAMPAIGN_STEP_BUDGET_MS
 
 # Columns that time the run or name who ran it; every other column is the episode itself.
 TIMING_COLUMNS = {"wall_seconds", "sim_wall_seconds", "step_ms_p50", "step_ms_p95",
@@ -389,7 +398,6 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
 
     config = _config(tmp_path, scenes=[block_room, ""], dynamics=["single", "double"],
                      families=["any"], episodes=5)
-    config.run.cbf.step_budget_ms = NO_BUDGET_MS
     gen = EpisodeGenerator(config)
     specs = [gen.spec(i) for i in (0, 3, 2, 1, 4)]  # Scenes and plants interleaved.
     warm = EpisodeWorker(config)
@@ -426,7 +434,6 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map(tmp_path):
         out=str(tmp_path / "unused"),
         run=TeleopConfig(mapping="inline", rig="front", map=str(tmp_path / "box_map.pt"))
     )
-    config.run.cbf.step_budget_ms = NO_BUDGET_MS
     config.validate()
     gen = EpisodeGenerator(config)
     warm = EpisodeWorker(config)
@@ -607,7 +614,6 @@ def test_campaign_scenes_take_room1_teleops_scene_options(tmp_path, block_room):
     rows = {}
     for name, extra in runs.items():
         config = config_from_args(parse_args(args + extra + ["--out", str(tmp_path / name)]))
-        config.run.cbf.step_budget_ms = NO_BUDGET_MS  # Rows compared: not load-dependent.
         assert config.run.scene_up == ("y" if name in ("y", "yaml") else "z")
         run_campaign(config, progress=False)
         (rows[name],) = read_results(config.out).to_pylist()

@@ -23,10 +23,17 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from nerfcbf_drake.baselines.nerf_navigation import NerfNavConfig
+from nerfcbf_drake.cbf import CbfConfig
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.dynamics import MODELS
 from nerfcbf_drake.errors import one_line
 from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS
+
+# The filter's step watchdog in a campaign (ms; `CbfConfig.step_budget_ms`, 2 s in teleop):
+# an hour, i.e. never. At 2 s it braked steps of the committed full campaign's ground-truth
+# part that ran at load 20-50: 13 of its first 84 episodes differ from a rerun on a quieter
+# machine, each only where a step had taken over 2 s (docs/campaigns.md).
+CAMPAIGN_STEP_BUDGET_MS = 3.6e6
 
 # Families of nominal commands (see generator.FAMILY_HELP), in report order: the default.
 MAX_BOXES = 10  # Boxes per episode at most.
@@ -73,8 +80,11 @@ class CampaignConfig:
     # so NeRF workers reach this first.
     worker_memory_mb: float = 3000.0
     # Shared by every episode. NeRF mapping runs inline, so an episode never depends on how
-    # fast a mapping thread got CPU (the reason the paper experiments map inline too).
-    run: TeleopConfig = field(default_factory=lambda: TeleopConfig(mapping="inline"))
+    # fast a mapping thread got CPU (the reason the paper experiments map inline too); the
+    # filter's wall-clock step watchdog is lifted (CAMPAIGN_STEP_BUDGET_MS) for the same
+    # reason: a campaign scores the filter's decisions, its step times are reported.
+    run: TeleopConfig = field(default_factory=lambda: TeleopConfig(
+        mapping="inline", cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS)))
     # NeRF-Navigation's settings (controller nerf-navigation only; part of its identity then).
     nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
 
