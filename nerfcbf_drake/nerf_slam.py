@@ -327,7 +327,7 @@ class NerfSlam(LeafSystem):
                 staleness_R = self._staleness(depth, X_R)
                 n_R, n_T = int(staleness_R[2].sum()), int(stale_mask.sum())
                 n_returns = valid_fraction * depth.size
-                if n_R > n_T or n_R > 0.5 * n_returns:
+                if n_R > n_T or n_R > self.health.config.adopt_max_stale_fraction * n_returns:
                     verdict = "lost"
                     divergence = (f"tracking lost: a pose {100 * relocalised_distance:.1f} cm "
                                   f"away explains the points, but the map there disagrees "
@@ -352,6 +352,10 @@ class NerfSlam(LeafSystem):
                           if stale_mask is not None and valid_fraction > 0 else 0.0)
         ok = self.health.update(valid_fraction, blank, fit["inlier_fraction"], fit["residual"],
                                 motion, yaw_error, divergence, stale_fraction)
+        if self.health.fit_failed and not blank:
+            # A failed alignment is no measurement: the motion model carries the estimate
+            # (a box face filling the view let Gauss-Newton slide 0.5 m while flagged).
+            X_WC = X_guess
         time_s = context.get_time()
         if was_ok and not ok:
             LOGGER.warning("t=%.2f s: tracking unhealthy (%s); the filter brakes until %d good "

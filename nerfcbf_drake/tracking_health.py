@@ -27,8 +27,9 @@
     `relocalise_gain` more of the points is adopted, and the frame fails ("tracking
     diverged": the tracker had settled in a wrong minimum, e.g. after a jump larger than its
     outlier band, which the motion-model test cannot see because the wrong pose *is* the
-    motion model's) -- provided the map rendered there also agrees with the view better than
-    at the tracked pose and over at least half of it (`NerfSlam`; on a view filled by a new
+    motion model's) -- provided the map rendered there also agrees with the view at least as
+    well as at the tracked pose and almost everywhere (stale region at most
+    `adopt_max_stale_fraction` of the returns; `NerfSlam`: on a view half filled by a new
     object the search fits its points to a mapped wall elsewhere); a relocalised pose that is
     not back to the normal level, or fails that check, is not adopted and fails the frame
     ("lost"); a search that finds the tracked pose again confirms it (the map explains
@@ -96,14 +97,19 @@ class TrackingHealthConfig:
     relocalise_gain: float = 0.05  # inlier fraction a relocalised pose must gain to be adopted.
     # Points on a new object (seen where the map holds free space) are left out of the inlier
     # fraction when the rest are at least this share of the sample (nerf_slam: new objects).
-    min_explained_points: float = 0.1
+    min_explained_points: float = 0.5
     # A frame whose stale region holds more than this share of its depth returns fails: the
     # map agrees with almost none of the view, so neither the pose nor the map is to trust.
     max_stale_fraction: float = 0.9
+    # A relocalised pose is adopted only where the map's stale region holds at most this share
+    # of the view (and no more than at the tracked pose): a kidnap in an unchanged world fits
+    # almost everywhere; a pose that only fits a new object to a mapped wall does not.
+    adopt_max_stale_fraction: float = 0.1
 
     def validate(self):
         for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate", "inlier_drop",
-                     "relocalise_gain", "min_explained_points", "max_stale_fraction"):
+                     "relocalise_gain", "min_explained_points", "max_stale_fraction",
+                     "adopt_max_stale_fraction"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"tracking health {name} must be in [0, 1], got {value}")
@@ -192,6 +198,7 @@ class TrackingHealthMonitor:
         self.frames = 0
         self.bad_frames = 0
         self.frame_ok = True
+        self.fit_failed = False  # The last frame's alignment failed (update).
 
     def suspicious(self, inlier_fraction: float) -> bool:
         """Whether the inlier fraction fell more than `inlier_drop` below its running level
@@ -229,16 +236,19 @@ class TrackingHealthMonitor:
         `stale_fraction`: the frame's stale region as a share of its depth returns."""
         c = self.config
         reasons = [divergence] if divergence and not blank else []
+        fit_failed = bool(divergence.startswith("tracking lost")) if divergence else False
         if blank:
             reasons.append(f"blank frame ({100 * valid_fraction:.0f} % depth returns)")
         else:
             if not inlier_fraction >= c.min_inlier_fraction:
                 reasons.append(f"inlier fraction {inlier_fraction:.2f} < "
                                f"{c.min_inlier_fraction:g}")
+                fit_failed = True
             limit = max(c.residual_floor, c.residual_ratio * self.level) \
                 if np.isfinite(self.level) else c.residual_floor * c.residual_ratio
             if not residual <= limit:
                 reasons.append(f"residual {100 * residual:.1f} cm > {100 * limit:.1f} cm")
+                fit_failed = True
             if not motion_error <= c.motion_translation:
                 reasons.append(f"pose {100 * motion_error:.1f} cm from the motion model")
             if not motion_yaw_error <= c.motion_yaw:
@@ -246,6 +256,10 @@ class TrackingHealthMonitor:
             if stale_fraction > c.max_stale_fraction:
                 reasons.append(f"the map disagrees with {100 * stale_fraction:.0f} % of the "
                                "view")
+                fit_failed = True
+        # The alignment itself failed (not only the motion model's test): its pose is no
+        # measurement, and the caller keeps the motion model's (NerfSlam).
+        self.fit_failed = fit_failed
         self.frames += 1
         frame_ok = not reasons
         self.frame_ok = frame_ok
