@@ -2,6 +2,7 @@
 
     python -m diagrams.build_room1_map [--scene PATH] [--out FILE] [--minutes M] [--seed S]
                                        [--scan-radius M]
+                                       [--exclude-box CX CY CZ SX SY SZ [YAW]] ...
                                        [--margin-delta D]
     python -m diagrams.build_room1_map --calibrate-only [--map FILE] [--margin-delta D]
 
@@ -11,6 +12,11 @@ Drake's true depth), calibrates the map's min-depth margin (split conformal at l
 1 - delta on views like the filter's queries, coverage reported on fresh views) and writes the
 checkpoint (default: models/room1/room1_map.pt for the default scene, otherwise next to the
 scene file).
+
+`--exclude-box` (repeatable) leaves a world-frame box (centre, edge lengths in m, optional yaw
+about z in rad) out of the build, as if the robot had never looked there: every scan pixel
+whose ray enters it is no data (`nerf.scan.exclude_pixels`), and its vertices stay unobserved
+(occupied for the filter until online mapping sees them). The boxes go into the metadata.
 
 `--calibrate-only` recalibrates an existing map (default: the shipped one) without rebuilding
 its field; a map saved before the observed grid existed first gets one, carved by re-rendering
@@ -30,9 +36,11 @@ from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
 from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.errors import UserError
-from nerfcbf_drake.nerf.build import BuildConfig, build_map, calibrate_map, robot_heights
+from nerfcbf_drake.nerf.build import (BuildConfig, build_map, calibrate_map, robot_heights,
+                                      unobserve_boxes)
 from nerfcbf_drake.nerf.checkpoint import load_map, save_map
-from nerfcbf_drake.nerf.scan import plan_scan_poses, scan_camera_config
+from nerfcbf_drake.nerf.scan import (ExcludeBox, exclude_pixels, plan_scan_poses,
+                                     scan_camera_config)
 from nerfcbf_drake.rendering import SceneRenderer
 from nerfcbf_drake.scene import load_scene
 
@@ -81,12 +89,17 @@ def main(argv=None):
                         default=BuildConfig.memory_gib,
                         help="memory the build sizes its grid and frames to (default 3.5; a "
                              "region too large for the voxel size gets coarser voxels)")
+    parser.add_argument("--exclude-box", dest="exclude_boxes", action="append", nargs="+",
+                        type=float, default=[], metavar="V",
+                        help="leave a box out of the build: CX CY CZ SX SY SZ [YAW] (world "
+                             "frame, m, rad; repeatable)")
     args = parser.parse_args(argv)
     if args.max_frames < 0:
         raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got "
                         f"{args.max_frames}")
     if not (math.isfinite(args.memory_gib) and args.memory_gib > 0.0):
         raise UserError(f"--memory-gib must be a finite number > 0, got {args.memory_gib}")
+    boxes = parse_exclude_boxes(args.exclude_boxes)
     if not (math.isfinite(args.scan_radius) and args.scan_radius >= 0.0):
         raise UserError(f"--scan-radius must be a finite number >= 0 (0: the default), got "
                         f"{args.scan_radius}")
@@ -112,7 +125,11 @@ def main(argv=None):
                          coverage_views=args.coverage_views, memory_gib=args.memory_gib)
     config.scan.scan_radius = args.scan_radius
     config.scan.max_frames = args.max_frames
+    config.scan.exclude_boxes = boxes
     if args.calibrate_only:
+        if boxes:
+            raise UserError("--exclude-box applies to a build, not to --calibrate-only (the "
+                            "map keeps the boxes it was built with)")
         return _calibrate_only(scene, Path(args.map) if args.map else DEFAULT_OUT,
                                Path(args.out) if args.out else None, config)
     check_writable(out.parent, "output directory of --out")  # Before a build of minutes.
@@ -127,6 +144,23 @@ def main(argv=None):
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
 
 
+def parse_exclude_boxes(values):
+    """`--exclude-box` value lists -> ExcludeBox list; UserError naming a bad one."""
+    boxes = []
+    for k, v in enumerate(values):
+        if len(v) not in (6, 7):
+            raise UserError(f"--exclude-box #{k + 1} needs 6 or 7 numbers (CX CY CZ SX SY SZ "
+                            f"[YAW]), got {len(v)}: {' '.join(f'{x:g}' for x in v)}")
+        box = ExcludeBox(center=list(v[:3]), size=list(v[3:6]),
+                         yaw=float(v[6]) if len(v) == 7 else 0.0)
+        try:
+            box.check()
+        except ValueError as e:
+            raise UserError(f"--exclude-box #{k + 1}: {e}") from None
+        boxes.append(box)
+    return boxes
+
+
 def carve_from_own_scan(nerf_map, scene, config):
     """Gives a map without an observed grid the one its build would have carved: its scan
     re-rendered (same scan config, seed and robot height as `build_map`)."""
@@ -138,10 +172,15 @@ def carve_from_own_scan(nerf_map, scene, config):
                         "cannot re-create its observed grid; rebuild the map")
     scan_cam = scan_camera_config(config.scan)
     renderer = SceneRenderer(scene, scan_cam)
+    # The regions its build left out stay left out.
+    boxes = [ExcludeBox(**b) for b in nerf_map.metadata.get("exclude_boxes", [])]
     for start in range(0, len(poses), 64):  # In chunks: 3504 frames do not fit at once.
         X = poses[start:start + 64]
         depths = renderer.render_depth(X)
+        depths[exclude_pixels(depths, X, scan_cam, boxes)] = 0.0
         nerf_map.observe(depths, X, scan_cam)
+    if boxes:
+        unobserve_boxes(nerf_map, boxes)
     nerf_map.metadata["observed_fraction"] = float(nerf_map.observed.float().mean())
 
 

@@ -27,8 +27,8 @@ from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
 from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
 from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig
 from nerfcbf_drake.nerf.map import NerfMap, file_sha256
-from nerfcbf_drake.nerf.scan import (ScanConfig, plan_scan_poses, render_frames,
-                                     scan_camera_config)
+from nerfcbf_drake.nerf.scan import (ScanConfig, exclude_pixels, in_excluded_boxes,
+                                     plan_scan_poses, render_frames, scan_camera_config)
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
 from nerfcbf_drake.rendering import SceneRenderer
 
@@ -208,6 +208,7 @@ def build_map(scene, config=None, seed=0, progress=True):
         NerfMap with metadata (timings, held-out depth L1 against Drake's true depth).
     """
     config = config or BuildConfig()
+    check_exclude_boxes(config.scan.exclude_boxes)
     start = time.perf_counter()
     torch.manual_seed(seed)
     budget_s = 60.0 * config.minutes
@@ -220,6 +221,13 @@ def build_map(scene, config=None, seed=0, progress=True):
     scan_cam = scan_camera_config(config.scan)
     with tqdm(total=len(poses), desc="scan (Drake render)", disable=not progress) as bar:
         depths, colors = render_frames(SceneRenderer(scene, scan_cam), poses, progress=bar)
+    boxes = config.scan.exclude_boxes
+    excluded = None
+    if boxes:
+        # Regions left out of the map: the rays entering them are no data (never fused,
+        # never trained, colour included), as if the robot had never looked there.
+        excluded = exclude_pixels(depths, poses, scan_cam, boxes)
+        depths[excluded] = 0.0
     t_scan = time.perf_counter() - start
 
     nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
@@ -233,6 +241,10 @@ def build_map(scene, config=None, seed=0, progress=True):
     # The vertices fusion updated are the ones the scan observed (nerf.observed): the rest
     # renders as occupied from the first commit on.
     nerf_map.observed = weights > 0
+    if boxes:
+        # Fusion also updates vertices up to a truncation behind a surface and within a
+        # pixel's footprint of a ray: inside an excluded box none may count as observed.
+        unobserve_boxes(nerf_map, boxes)
     del weights
     t_fuse = time.perf_counter() - start - t_scan
 
@@ -240,7 +252,7 @@ def build_map(scene, config=None, seed=0, progress=True):
     nerf_map.commit()
     history = [{"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held,
                                                 cam)}]
-    frames = FrameSet(depths, colors, poses, scan_cam, device=config.device)
+    frames = FrameSet(depths, colors, poses, scan_cam, device=config.device, excluded=excluded)
     trainer = MapTrainer(nerf_map.field, config.train, seed=seed)
     # Leave time for the final check and saving.
     deadline = start + budget_s - 15.0
@@ -286,6 +298,8 @@ def build_map(scene, config=None, seed=0, progress=True):
         "time_checks_s": round(t_checks, 2),
         "time_calibration_s": round(t_calibration, 2),
         "observed_fraction": float(nerf_map.observed.float().mean()),
+        "exclude_boxes": [dataclasses.asdict(b) for b in boxes],
+        "excluded_pixel_fraction": float(excluded.mean()) if boxes else 0.0,
         "time_total_s": round(time.perf_counter() - start, 2),
         "heldout_depth_l1_m": final["depth_l1"],
         "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
@@ -294,6 +308,23 @@ def build_map(scene, config=None, seed=0, progress=True):
         "threads": torch.get_num_threads(),
     })
     return nerf_map
+
+
+def unobserve_boxes(nerf_map, boxes):
+    """Marks every vertex of the map's grid inside one of `boxes` unobserved (renders see it
+    after the next `commit`)."""
+    points = nerf_map.field.vertex_points().detach().cpu().numpy()
+    inside = torch.from_numpy(in_excluded_boxes(points, boxes))
+    nerf_map.observed = nerf_map.observed & ~inside.to(nerf_map.observed.device)
+
+
+def check_exclude_boxes(boxes):
+    """Validates a scan's exclude boxes; raises UserError naming the bad one."""
+    for k, box in enumerate(boxes):
+        try:
+            box.check()
+        except (ValueError, TypeError) as e:
+            raise UserError(f"scan.exclude_boxes[{k}]: {e}") from None
 
 
 def calibrate_map(nerf_map, scene, config=None, progress=False):

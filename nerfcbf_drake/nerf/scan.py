@@ -13,10 +13,18 @@ grows with the explored area, not with the bounding box (a 125 m monastery plans
 neighbourhood in seconds). Ground-truth
 geometry is used only to plan where the camera may go; the map itself is trained from the
 rendered images alone.
+
+`ScanConfig.exclude_boxes` leaves regions out of a scan, as if the robot had never looked
+there: every pixel whose ray (from the camera to its measured surface, or on for ever where
+there is no return) enters an excluded box is delivered as "no data" (`exclude_pixels`), so
+neither the region's surfaces, nor its free interior, nor what lies behind it along those rays
+is observed, fused or trained.
 """
 
 import dataclasses
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
+from typing import List
 
 import numpy as np
 
@@ -29,6 +37,41 @@ from nerfcbf_drake.mesh_distance import MeshDistance
 
 DEFAULT_MAX_SCAN_RADIUS = 15.0  # meters; the default scan radius is the diagonal, up to this.
 PLAN_CHUNK = 4096  # Viewpoints measured per progress update.
+
+
+@dataclass
+class ExcludeBox:
+    """A world-frame box left out of a scan: centre, edge lengths (m), yaw about z (rad)."""
+
+    center: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    size: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    yaw: float = 0.0
+
+    def check(self):
+        """Raises ValueError naming the bad value (3 finite centre coordinates, 3 sizes > 0,
+        a finite yaw)."""
+        center = list(self.center)
+        size = list(self.size)
+        if len(center) != 3 or not all(math.isfinite(float(v)) for v in center):
+            raise ValueError(f"exclude box center must be 3 finite numbers, got {center}")
+        if len(size) != 3 or not all(math.isfinite(float(v)) and float(v) > 0 for v in size):
+            raise ValueError(f"exclude box size must be 3 finite numbers > 0, got {size}")
+        if not math.isfinite(float(self.yaw)):
+            raise ValueError(f"exclude box yaw must be finite, got {self.yaw}")
+
+    def rotation(self):
+        """R_BW (3, 3): world vectors into the box frame."""
+        return _rotation_z(self.yaw).T
+
+    def to_local(self, points):
+        """World points (..., 3) -> the box frame (centre at 0, axes along its edges)."""
+        p = np.asarray(points, np.float64) - np.asarray(self.center, np.float64)
+        return p @ self.rotation().T
+
+    def contains(self, points):
+        """Whether world points (..., 3) lie inside the (closed) box."""
+        half = 0.5 * np.asarray(self.size, np.float64)
+        return np.all(np.abs(self.to_local(points)) <= half, axis=-1)
 
 
 @dataclass
@@ -53,6 +96,8 @@ class ScanConfig:
     width: int = 240  # scan image size; twice the CBF camera for detail.
     height: int = 136
     fx: float = 120.0
+    # Regions the scan never sees (rays entering them give no data; `exclude_pixels`).
+    exclude_boxes: List[ExcludeBox] = field(default_factory=list)
 
 
 def scan_camera_config(config=None):
@@ -213,6 +258,52 @@ def _poses_at(points, c, seed):
         if rng.uniform() < c.pitched_fraction:
             poses += [camera_pose(p, y, pitch) for y in yaws[::2] for pitch in (c.pitch, -c.pitch)]
     return np.stack(poses)
+
+
+def in_excluded_boxes(points, boxes):
+    """Whether world points (..., 3) lie in any of `boxes` (ExcludeBox list)."""
+    points = np.asarray(points, np.float64)
+    inside = np.zeros(points.shape[:-1], dtype=bool)
+    for box in boxes:
+        inside |= box.contains(points)
+    return inside
+
+
+def exclude_pixels(depths, poses, camera_config, boxes):
+    """Pixels (N, h, w) whose ray enters an excluded box on its way to the measured surface.
+
+    A pixel's ray runs from the camera centre to its measured depth; a pixel with no return
+    (0 or inf) runs on for ever (what it would have seen is unknown, so it is left out too).
+    The test is the slab method in each box's frame; a camera inside a box loses every pixel.
+    """
+    depths = np.asarray(depths)
+    excluded = np.zeros(depths.shape, dtype=bool)
+    if not boxes:
+        return excluded
+    # (h*w, 3), z = 1: the ray parameter is z-depth.
+    rays_c = camera_config.pixel_rays().reshape(-1, 3)
+    for k, (depth, X) in enumerate(zip(depths, np.asarray(poses))):
+        d = depth.reshape(-1).astype(np.float64)
+        t_end = np.where(np.isfinite(d) & (d > 0), d, np.inf)
+        dirs_w = rays_c @ X[:3, :3].T
+        hit = np.zeros(d.shape, dtype=bool)
+        for box in boxes:
+            o = box.to_local(X[:3, 3])
+            v = dirs_w @ box.rotation().T
+            half = 0.5 * np.asarray(box.size, np.float64)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1 = (-half - o) / v
+                t2 = (half - o) / v
+            # A ray parallel to a slab: inside it for all t, or never.
+            parallel = v == 0
+            inside_slab = np.abs(o) <= half
+            lo = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
+            hi = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
+            t_in = np.maximum(lo.max(axis=1), 0.0)
+            t_out = np.minimum(hi.min(axis=1), t_end)
+            hit |= t_in <= t_out
+        excluded[k] = hit.reshape(depth.shape)
+    return excluded
 
 
 def render_frames(renderer, poses, batch=64, progress=None):

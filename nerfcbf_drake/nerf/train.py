@@ -140,13 +140,21 @@ def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, pro
 class FrameSet:
     """RGB-D frames with poses, on the map's device, from which training rays are drawn."""
 
-    def __init__(self, depths, colors, poses, camera_config, device="cpu"):
+    def __init__(self, depths, colors, poses, camera_config, device="cpu", excluded=None):
+        """`excluded`: optional (N, h, w) bool, pixels no ray is ever drawn from (a region
+        left out of the scan: their colour must not train the field either)."""
         self.camera_config = camera_config
         self.device = torch.device(device)
         self.depth = _to_tensor(depths, device).reshape(len(depths), -1)
         self.color = _to_tensor(colors, device, torch.uint8).reshape(len(colors), -1, 3)
         self.poses = _to_tensor(poses, device)
         self.rays_c = pixel_rays_tensor(camera_config, device)
+        self.excluded = None
+        if excluded is not None and np.asarray(excluded).any():
+            self.excluded = torch.as_tensor(np.asarray(excluded, bool), device=self.device
+                                            ).reshape(len(depths), -1)
+            if bool(self.excluded.all()):
+                raise ValueError("every pixel of the frames is excluded: nothing to train on")
 
     def __len__(self):
         return self.depth.shape[0]
@@ -157,6 +165,8 @@ class FrameSet:
         self.color = torch.cat([self.color, _to_tensor(color, self.device, torch.uint8)
                                 .reshape(1, -1, 3)])
         self.poses = torch.cat([self.poses, _to_tensor(X_WC, self.device)[None]])
+        if self.excluded is not None:
+            self.excluded = torch.cat([self.excluded, torch.zeros_like(self.excluded[:1])])
 
     def sample(self, n, generator=None, frames=None):
         """n random rays -> origins (n,3), dirs (n,3), depth (n,), rgb (n,3) in [0, 1]."""
@@ -166,10 +176,25 @@ class FrameSet:
             f = torch.as_tensor(frames, device=self.device)[f]
         pix = torch.randint(0, self.depth.shape[1], (n,), device=self.device,
                             generator=generator)
+        if self.excluded is not None:
+            f, pix = self._redraw_excluded(f, pix, count, frames, generator)
         X = self.poses[f]
         dirs = torch.einsum("nij,nj->ni", X[:, :3, :3], self.rays_c[pix])
         return (X[:, :3, 3], dirs, self.depth[f, pix],
                 self.color[f, pix].float() / 255.0)
+
+
+    def _redraw_excluded(self, f, pix, count, frames, generator):
+        """Redraws the excluded pixels among (f, pix) until none is left (rejection)."""
+        for _ in range(1000):
+            bad = torch.nonzero(self.excluded[f, pix]).squeeze(1)
+            if len(bad) == 0:
+                return f, pix
+            k = torch.randint(0, count, (len(bad),), device=self.device, generator=generator)
+            f[bad] = k if frames is None else torch.as_tensor(frames, device=self.device)[k]
+            pix[bad] = torch.randint(0, self.depth.shape[1], (len(bad),), device=self.device,
+                                     generator=generator)
+        raise RuntimeError("could not draw training rays outside the excluded pixels")
 
 
 class LazyAdam:
