@@ -90,6 +90,27 @@ def test_a_build_leaves_the_region_unobserved_and_the_rest_as_it_was(maps):
     assert 0.0 < region.metadata["excluded_pixel_fraction"] < 0.5
 
 
+def test_a_camera_inside_the_left_out_region_sees_an_obstacle_at_the_lens(maps):
+    """A ray starting in unobserved (solid) space meets no surface crossing and would render
+    as free; a map with regions left out reads such views as blocked (depth 0), image, min
+    depth, min range and rig groups alike. A map without the boxes renders as before."""
+    full, region, _ = maps
+    cam = cbf_camera_config()
+    X = planar_poses_to_X_WC([[1.1, -0.2, 0.5, 0.0], [-1.0, -0.2, 0.5, 0.0]])  # In, out.
+    assert region.blocks_inside_unobserved and not full.blocks_inside_unobserved
+    raw = region.renderer.render(X, cam)[0].numpy()
+    assert np.isinf(raw[0]).mean() > 0.5  # Unmasked: "nothing there" from inside.
+    depth = region.render_depth(X, cam)
+    assert (depth[0] == 0.0).all()
+    np.testing.assert_array_equal(depth[1], raw[1])
+    mins = region.render_min_depth(X, cam)
+    assert mins[0] == 0.0 and mins[1] > 1.0
+    assert region.render_min_range(X, cam)[0] == 0.0
+    np.testing.assert_array_equal(region.render_min_depth(X, cam, group=2), [0.0])
+    np.testing.assert_array_equal(full.render_depth(X, cam),
+                                  full.renderer.render(X, cam)[0].numpy())
+
+
 def test_recarving_keeps_the_region_left_out(maps):
     """`--calibrate-only` on a map without an observed grid carves one from its own scan: for a
     map built with a region left out, the same grid as its build's."""

@@ -233,6 +233,10 @@ def build_map(scene, config=None, seed=0, progress=True):
     nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
     cropped = not (np.array_equal(lo, scene.bounds[0]) and np.array_equal(hi, scene.bounds[1]))
     free_no_return = cropped if config.free_no_return is None else config.free_no_return
+    if boxes:
+        # Recorded first: a map with regions left out reads views from inside unobserved
+        # space as blocked (`NerfMap.blocks_inside_unobserved`), in its checks too.
+        nerf_map.metadata["exclude_boxes"] = [dataclasses.asdict(b) for b in boxes]
     with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
         weights = fuse_frames(nerf_map.field, depths, poses, scan_cam,
                               max_weight=config.train.max_fusion_weight, progress=bar,
@@ -298,7 +302,6 @@ def build_map(scene, config=None, seed=0, progress=True):
         "time_checks_s": round(t_checks, 2),
         "time_calibration_s": round(t_calibration, 2),
         "observed_fraction": float(nerf_map.observed.float().mean()),
-        "exclude_boxes": [dataclasses.asdict(b) for b in boxes],
         "excluded_pixel_fraction": float(excluded.mean()) if boxes else 0.0,
         "time_total_s": round(time.perf_counter() - start, 2),
         "heldout_depth_l1_m": final["depth_l1"],

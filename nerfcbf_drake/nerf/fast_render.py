@@ -344,6 +344,15 @@ class FastDepthRenderer:
         depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
         return depth.reshape(shape), acc.reshape(shape)
 
+    def cameras_in_solid(self, X_WC):
+        """(N,) bool: whether each camera centre lies where the rendered snapshot is solid
+        (SDF < 0), e.g. in unobserved space. A ray that starts there meets no surface
+        crossing and renders as free; `NerfMap` reads such views as blocked instead."""
+        X = _numpy(_pose_batch(X_WC))
+        p = torch.as_tensor(np.asarray(X[:, :3, 3], np.float32), device=self._sdf.device)
+        with torch.no_grad():
+            return (self.field.query_sdf_from(self._sdf, p) < 0).cpu().numpy()
+
     def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) float64 minimum depth of each image, as `cbf.min_depth`
         reads the image `render` would give (depth_max where nothing is hit, 0 nearer than

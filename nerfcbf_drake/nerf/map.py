@@ -136,22 +136,48 @@ class NerfMap:
         live frames, `nerf.online_margin`) once there is one, else `calibrated_margin`."""
         return self.calibrated_margin if self.live_margin is None else float(self.live_margin)
 
+    @property
+    def blocks_inside_unobserved(self):
+        """Whether a camera inside unobserved space sees an obstacle at the lens (depth 0).
+
+        A ray starting in the solid that unobserved space renders as meets no surface
+        crossing and would read "free". Maps built with regions left out
+        (`ScanConfig.exclude_boxes`, recorded in the metadata) therefore read such views as
+        blocked (0, "nearer than depth_min"); other maps render as before."""
+        return bool(self.metadata.get("exclude_boxes")) and self.observed is not None
+
+    def _blocked(self, renderer, X_WC, group=1):
+        """(N / group,) bool: views (or rig groups) with a camera inside unobserved space."""
+        inside = renderer.cameras_in_solid(X_WC)
+        return inside.reshape(-1, group).any(axis=1)
+
     def render_depth(self, X_WC, camera_config, num_threads=None):
         """(N, 4, 4) poses -> (N, h, w) float32 numpy z-depth (accelerated renderer)."""
         renderer = self.renderer  # One consistent snapshot for the whole batch.
         depth, _ = renderer.render(X_WC, camera_config, num_threads)
-        return depth.detach().cpu().numpy().astype(np.float32)
+        depth = depth.detach().cpu().numpy().astype(np.float32)
+        if self.blocks_inside_unobserved:
+            depth[self._blocked(renderer, X_WC)] = 0.0
+        return depth
 
     def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) minimum depth of each image (FastDepthRenderer), equal to
         the minimum of `render_depth`'s images but without rendering them whole; per group of
         `group` poses, and no more than `bound`, as FastDepthRenderer.render_min_depth."""
-        return self.renderer.render_min_depth(X_WC, camera_config, num_threads, group, bound)
+        renderer = self.renderer
+        mins = renderer.render_min_depth(X_WC, camera_config, num_threads, group, bound)
+        if self.blocks_inside_unobserved:
+            mins = np.where(self._blocked(renderer, X_WC, group), 0.0, mins)
+        return mins
 
     def render_min_range(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) minimum range (distance along the ray) of each image
         (FastDepthRenderer.render_min_range; `group` and `bound` as there)."""
-        return self.renderer.render_min_range(X_WC, camera_config, num_threads, group, bound)
+        renderer = self.renderer
+        mins = renderer.render_min_range(X_WC, camera_config, num_threads, group, bound)
+        if self.blocks_inside_unobserved:
+            mins = np.where(self._blocked(renderer, X_WC, group), 0.0, mins)
+        return mins
 
     @torch.no_grad()
     def density(self, points):
