@@ -96,15 +96,17 @@ def test_a_camera_inside_the_left_out_region_sees_an_obstacle_at_the_lens(maps):
     depth, min range and rig groups alike. A map without the boxes renders as before."""
     full, region, _ = maps
     cam = cbf_camera_config()
-    X = planar_poses_to_X_WC([[1.1, -0.2, 0.5, 0.0], [-1.0, -0.2, 0.5, 0.0]])  # In, out.
+    # Above the table inside the region, and outside it.
+    X = planar_poses_to_X_WC([[1.1, -0.2, 1.0, 0.0], [-1.0, -0.2, 0.5, 0.0]])
     assert region.blocks_inside_unobserved and not full.blocks_inside_unobserved
     raw = region.renderer.render(X, cam)[0].numpy()
-    assert np.isinf(raw[0]).mean() > 0.5  # Unmasked: "nothing there" from inside.
+    assert raw[0].min() > 0.3  # Unmasked: nothing at the lens, the solid start unseen.
     depth = region.render_depth(X, cam)
     assert (depth[0] == 0.0).all()
     np.testing.assert_array_equal(depth[1], raw[1])
     mins = region.render_min_depth(X, cam)
-    assert mins[0] == 0.0 and mins[1] > 1.0
+    assert mins[0] == 0.0
+    assert mins[1] == region.renderer.render_min_depth(X[1:], cam)[0] > 0.5  # Unchanged.
     assert region.render_min_range(X, cam)[0] == 0.0
     np.testing.assert_array_equal(region.render_min_depth(X, cam, group=2), [0.0])
     np.testing.assert_array_equal(full.render_depth(X, cam),

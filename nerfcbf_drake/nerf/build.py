@@ -302,7 +302,6 @@ def build_map(scene, config=None, seed=0, progress=True):
         "time_checks_s": round(t_checks, 2),
         "time_calibration_s": round(t_calibration, 2),
         "observed_fraction": float(nerf_map.observed.float().mean()),
-        "excluded_pixel_fraction": float(excluded.mean()) if boxes else 0.0,
         "time_total_s": round(time.perf_counter() - start, 2),
         "heldout_depth_l1_m": final["depth_l1"],
         "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
@@ -310,6 +309,8 @@ def build_map(scene, config=None, seed=0, progress=True):
         "torch_version": str(torch.__version__),
         "threads": torch.get_num_threads(),
     })
+    if boxes:
+        nerf_map.metadata["excluded_pixel_fraction"] = float(excluded.mean())
     return nerf_map
 
 
