@@ -79,8 +79,8 @@ cannot explain does not make every frame a keyframe.
 Online margin (`nerf.online_margin`): on each healthy frame the map's min depth at the tracked
 pose (the staleness render) is compared with the frame's (over its pixels with a return, less
 those of its stale region seen in the map's free space: a new object is the world's change,
-not the map's error); the rolling bound of those live scores can only raise the margin in effect above the checkpoint's
-(`NerfMap.live_margin`, read by the predictor at once). A rise of 1 cm or more over the
+not the map's error); the rolling bound of those live scores can only raise the margin in
+effect above the checkpoint's (`NerfMap.live_margin`, read by the predictor at once). A rise of 1 cm or more over the
 largest so far is logged; `tracking_health` carries the margin and the frame's score.
 
 The map is not a port: the predictor and the baselines' density hold the same `NerfMap` object
@@ -305,11 +305,12 @@ class NerfSlam(LeafSystem):
         else:
             X_WC = self.core.track(color, depth, X_guess)
         verdict, divergence, relocalised_distance = "", "", np.nan
-        rendered = differ = stale_mask = new_object = None
+        rendered = stale_mask = new_object = None
+        n_returns = valid_fraction * depth.size
         if not blank and self.staleness.enabled:
             # The map at the tracked pose: staleness, the margin's score and, first, the
             # points that a new object explains (tracking_health: "new objects").
-            rendered, differ, stale_mask, new_object = self._staleness(depth, X_WC)
+            rendered, stale_mask, new_object = self._staleness(depth, X_WC)
         if (not blank and self.relocalisation.enabled and self.core.last_points is not None
                 and self.health.suspicious(self.core.last_fit["inlier_fraction"])):
             X_R, fit_R = relocalise(self.core, self.core.last_points, X_WC, self.relocalisation)
@@ -325,8 +326,7 @@ class NerfSlam(LeafSystem):
                 # a view filled by something new (a box face) the search fits its points to
                 # some mapped wall elsewhere, where the map's render disagrees with the image.
                 staleness_R = self._staleness(depth, X_R)
-                n_R, n_T = int(staleness_R[2].sum()), int(stale_mask.sum())
-                n_returns = valid_fraction * depth.size
+                n_R, n_T = int(staleness_R[1].sum()), int(stale_mask.sum())
                 if n_R > n_T or n_R > self.health.config.adopt_max_stale_fraction * n_returns:
                     verdict = "lost"
                     divergence = (f"tracking lost: a pose {100 * relocalised_distance:.1f} cm "
@@ -336,7 +336,7 @@ class NerfSlam(LeafSystem):
                 X_WC = X_R
                 self.core.last_fit = fit_R
                 if staleness_R is not None:  # Judged at the adopted pose.
-                    rendered, differ, stale_mask, new_object = staleness_R
+                    rendered, stale_mask, new_object = staleness_R
             # "lost": nothing explains the view (a new object fills it, or a kidnap beyond the
             # search); the tracked pose stays (a lost search's best pose is no estimate) and
             # the frame fails.
@@ -348,11 +348,11 @@ class NerfSlam(LeafSystem):
         motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
         yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
         was_ok = self.health.ok
-        stale_fraction = (float(stale_mask.sum()) / (valid_fraction * depth.size)
-                          if stale_mask is not None and valid_fraction > 0 else 0.0)
+        stale_fraction = (float(stale_mask.sum()) / n_returns
+                          if stale_mask is not None and n_returns > 0 else 0.0)
         ok = self.health.update(valid_fraction, blank, fit["inlier_fraction"], fit["residual"],
                                 motion, yaw_error, divergence, stale_fraction)
-        if self.health.fit_failed and not blank:
+        if (self.health.fit_failed or verdict == "lost") and not blank:
             # A failed alignment is no measurement: the motion model carries the estimate
             # (a box face filling the view let Gauss-Newton slide 0.5 m while flagged).
             X_WC = X_guess
@@ -424,10 +424,11 @@ class NerfSlam(LeafSystem):
         discrete_state.set_value(self._health_index, row)
 
     def _staleness(self, depth, X_WC):
-        """(rendered, disagreement, stale region, new object) of a frame at pose X_WC: the
-        map's depth there, `tracking_health.stale_pixels`, `stale_region`, and the pixels of
-        the whole disagreement connected to the region that show something where the map
-        holds free space (`NerfSlamCore.in_free_space`; None when there is no region)."""
+        """(rendered, stale region, new object) of a frame at pose X_WC: the map's depth
+        there, `tracking_health.stale_region` of its disagreement (`stale_pixels`), and the
+        pixels of the whole disagreement connected to the region that show something where
+        the map holds free space (`NerfSlamCore.in_free_space`; None when there is no
+        region)."""
         rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
         differ = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
         region = stale_region(differ, self.staleness)
@@ -436,7 +437,7 @@ class NerfSlam(LeafSystem):
             # The opening trims a region's rim; the object is the disagreement it is part of.
             new_object = self.core.in_free_space(depth, X_WC, ndimage.binary_propagation(
                 region, mask=differ, structure=np.ones((3, 3), bool)))
-        return rendered, differ, region, new_object
+        return rendered, region, new_object
 
     def _discount_new_object(self, new_object, X_WC):
         """Judges tracking on the points that the map should explain: the sampled points on

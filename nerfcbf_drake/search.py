@@ -186,8 +186,8 @@ class CandidateSearch:
             # Nothing can be certified from an unusable image.
             return finish(u_brake, np.inf, True, "current image is unusable")
 
-        h_ref = h_now
         try:
+            h_ref = h_now
             if cfg.robust_reference and self.prediction_margin() > 0.0:
                 # The rate condition on the robust prediction (module docstring).
                 here = frame_state if frame_state is not None else state
@@ -196,12 +196,7 @@ class CandidateSearch:
                                           dtype=np.float64).reshape(-1)[0])
                 if np.isfinite(h_here):
                     h_ref = max(h_now, min(h_here, 0.0))
-        except Exception as error:  # noqa: BLE001 -- any predictor fault brakes; the loop goes on.
-            LOGGER.debug("step %d: prediction failed", step_index, exc_info=True)
-            return finish(u_brake, np.nan, True,
-                          f"prediction failed ({type(error).__name__}: {error})")
-        threshold = cfg.alpha * h_ref
-        try:
+            threshold = cfg.alpha * h_ref
             h_nominal = predict(u0[None])[0]
             if overran():
                 return overrun_brake()

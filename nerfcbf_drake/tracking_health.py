@@ -236,7 +236,7 @@ class TrackingHealthMonitor:
         `stale_fraction`: the frame's stale region as a share of its depth returns."""
         c = self.config
         reasons = [divergence] if divergence and not blank else []
-        fit_failed = bool(divergence.startswith("tracking lost")) if divergence else False
+        fit_failed = False
         if blank:
             reasons.append(f"blank frame ({100 * valid_fraction:.0f} % depth returns)")
         else:
@@ -258,7 +258,8 @@ class TrackingHealthMonitor:
                                "view")
                 fit_failed = True
         # The alignment itself failed (not only the motion model's test): its pose is no
-        # measurement, and the caller keeps the motion model's (NerfSlam).
+        # measurement, and the caller keeps the motion model's (NerfSlam, which does the
+        # same for a "lost" relocalisation).
         self.fit_failed = fit_failed
         self.frames += 1
         frame_ok = not reasons

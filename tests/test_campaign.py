@@ -702,8 +702,7 @@ def test_ray_records_raising_hanging_and_crashing_episodes_and_completes(
 def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
                                                         ray_pickles_this_module):
     config = _config(tmp_path, episodes=6, workers=1, worker_episodes=2, scenes=[block_room])
-    run_campaign(config, progress=False,
-                 episode_fn=pid_row)
+    run_campaign(config, progress=False, episode_fn=pid_row)
     rows = sorted(read_results(config.out).to_pylist(), key=lambda r: r["episode_id"])
     assert [r["status"] for r in rows] == ["ok"] * 6
     pids = [r["worker"] for r in rows]
@@ -717,8 +716,7 @@ def test_ray_workers_over_the_memory_limit_are_replaced(tmp_path, block_room,
                                                         ray_pickles_this_module):
     # A 1 MB limit: every worker is over it after its first episode.
     config = _config(tmp_path, episodes=3, workers=1, worker_memory_mb=1.0, scenes=[block_room])
-    run_campaign(config, progress=False,
-                 episode_fn=pid_row)
+    run_campaign(config, progress=False, episode_fn=pid_row)
     rows = read_results(config.out).to_pylist()
     assert [r["status"] for r in rows] == ["ok"] * 3
     assert len({r["worker"] for r in rows}) == 3

@@ -237,7 +237,7 @@ def part_summary(rows) -> dict:
 # Episode fields that must agree for two parts' rows to be the same episode run two ways.
 PAIR_KEYS = ("episode_id", "scene", "plant", "predictor", "family", "controller", "seed",
              "start_x", "start_y", "start_z", "start_yaw", "boxes_json")
-# (column, label, per-episode value) compared by `paired_comparison`.
+# (results column, report label) of each metric `paired_comparison` compares.
 PAIRED_METRICS = (("mean_intervention", "mean ‖u−u0‖"),
                   ("intervened_fraction", "intervened (fraction of steps)"),
                   ("far_intervened_fraction", "intervened while far"),
