@@ -748,11 +748,16 @@ sys.exit(1)
 
 
 def _announced_episode(config, spec, scenes):
-    """A real episode (`runner.run_spec`) that first notes its id and worker pid in a file."""
+    """A real episode (`runner.run_spec`) that first notes its id and worker pid in a file.
+    The episode the killer waits for (CAMPAIGN_TEST_VICTIM) then holds a second before it
+    runs, so the kill lands in it: on an idle machine a warm 1 s episode can end before the
+    killer's 0.1 s wait does, and the kill then hit the worker's next episode."""
     from nerfcbf_drake.campaign.runner import run_spec
 
     with open(os.environ["CAMPAIGN_TEST_STARTS"], "a") as f:
         f.write(f"{spec.episode_id} {os.getpid()}\n")
+    if str(spec.episode_id) == os.environ.get("CAMPAIGN_TEST_VICTIM"):
+        time.sleep(1.0)
     return run_spec(config, spec, scenes)
 
 
@@ -770,6 +775,7 @@ def test_a_worker_killed_mid_episode_loses_nothing_and_its_episode_runs_again(
     fresh worker; every other episode ran exactly once; the table has one row per episode."""
     starts = tmp_path / "starts.txt"
     monkeypatch.setenv("CAMPAIGN_TEST_STARTS", str(starts))  # Ray workers inherit it.
+    monkeypatch.setenv("CAMPAIGN_TEST_VICTIM", "5")
     config = _config(tmp_path, episodes=12, workers=2, scenes=[block_room],
                      dynamics=["single", "double"], families=["forward", "any"])
     killer = subprocess.Popen([sys.executable, "-c", KILLER, str(starts), "5"],
