@@ -177,6 +177,8 @@ class NerfSlam(LeafSystem):
         self._anchor = (0, x0.copy())
         self._tracked_tick = -1
         self._commands = {}
+        # The pose of the last frame that verified its estimate (the start: given).
+        self._verified_X = planar_poses_to_X_WC(x0[None, :4])[0]
         self.health = TrackingHealthMonitor(health)
         self.staleness = staleness or StalenessConfig()
         self.depth_sigma = depth_sigma
@@ -212,6 +214,7 @@ class NerfSlam(LeafSystem):
         self._anchor = (0, state.copy())
         self._tracked_tick = -1
         self._commands = {}
+        self._verified_X = planar_poses_to_X_WC(state[None, :4])[0]
 
     def _propagate(self, x, from_tick, to_tick):
         """x at `from_tick` advanced with the applied commands of ticks from_tick..to_tick-1."""
@@ -305,15 +308,25 @@ class NerfSlam(LeafSystem):
         else:
             X_WC = self.core.track(color, depth, X_guess)
         verdict, divergence, relocalised_distance = "", "", np.nan
-        rendered = stale_mask = new_object = None
+        rendered = stale_mask = new_object = unexplored = None
         n_returns = valid_fraction * depth.size
         if not blank and self.staleness.enabled:
             # The map at the tracked pose: staleness, the margin's score and, first, the
             # points that a new object explains (tracking_health: "new objects").
             rendered, stale_mask, new_object = self._staleness(depth, X_WC)
-        if (not blank and self.relocalisation.enabled and self.core.last_points is not None
+        if not blank and self.core.map.observed is not None:
+            # What reaches space the map never observed is judged by nothing (exploration).
+            if rendered is None:
+                rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
+            unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
+        explored = self._judge_sample(X_WC, unexplored)
+        unverified = bool(not blank and explored is not None and explored.mean() <
+                          self.health.config.min_mapped_points)
+        if (not blank and not unverified and self.relocalisation.enabled
+                and self.core.last_points is not None
                 and self.health.suspicious(self.core.last_fit["inlier_fraction"])):
-            X_R, fit_R = relocalise(self.core, self.core.last_points, X_WC, self.relocalisation)
+            X_R, fit_R = relocalise(self.core, self._explored_points(explored), X_WC,
+                                    self.relocalisation)
             relocalised_distance = float(np.linalg.norm(X_R[:3, 3] - X_WC[:3, 3]))
             yaw_R = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_R)[3] -
                                               planar_pose_from_X_WC(X_WC)[3]))))
@@ -337,25 +350,36 @@ class NerfSlam(LeafSystem):
                 self.core.last_fit = fit_R
                 if staleness_R is not None:  # Judged at the adopted pose.
                     rendered, stale_mask, new_object = staleness_R
+                    if unexplored is not None:
+                        unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
             # "lost": nothing explains the view (a new object fills it, or a kidnap beyond the
             # search); the tracked pose stays (a lost search's best pose is no estimate) and
             # the frame fails.
-        if verdict in ("", "confirmed"):
+        if verdict in ("", "confirmed") and not unverified and new_object is not None:
             # A pose that relocalisation confirmed (or that was never in doubt) is judged on
             # the points the map should explain; a jump is relocalised first, on the raw fit.
-            self._discount_new_object(new_object, X_WC)
+            self._judge_sample(X_WC, unexplored, new_object)
         fit = self.core.last_fit
         motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
         yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
         was_ok = self.health.ok
-        stale_fraction = (float(stale_mask.sum()) / n_returns
-                          if stale_mask is not None and n_returns > 0 else 0.0)
+        judged_stale = stale_mask if unexplored is None or stale_mask is None else \
+            stale_mask & ~unexplored
+        stale_fraction = (float(judged_stale.sum()) / n_returns
+                          if judged_stale is not None and n_returns > 0 else 0.0)
+        reckoned = X_guess[:3, 3] - self._verified_X[:3, 3]
+        dead_reckoning = (float(np.linalg.norm(reckoned[:2])), abs(float(np.angle(np.exp(
+            1j * (guess[3] - planar_pose_from_X_WC(self._verified_X)[3]))))))
         ok = self.health.update(valid_fraction, blank, fit["inlier_fraction"], fit["residual"],
-                                motion, yaw_error, divergence, stale_fraction)
-        if (self.health.fit_failed or verdict == "lost") and not blank:
+                                motion, yaw_error, divergence, stale_fraction, unverified,
+                                dead_reckoning)
+        if (self.health.fit_failed or verdict == "lost" or unverified) and not blank:
             # A failed alignment is no measurement: the motion model carries the estimate
-            # (a box face filling the view let Gauss-Newton slide 0.5 m while flagged).
+            # (a box face filling the view let Gauss-Newton slide 0.5 m while flagged); an
+            # unverified view's few mapped points are none either.
             X_WC = X_guess
+        if self.health.frame_ok and not unverified and not blank:
+            self._verified_X = X_WC.copy()  # Dead reckoning counts from here.
         time_s = context.get_time()
         if was_ok and not ok:
             LOGGER.warning("t=%.2f s: tracking unhealthy (%s); the filter brakes until %d good "
@@ -364,7 +388,8 @@ class NerfSlam(LeafSystem):
         elif ok and not was_ok:
             LOGGER.warning("t=%.2f s: tracking healthy again", time_s)
         n_stale, score = np.nan, np.nan
-        refresh = self.health.frame_ok and self.margin.config.enabled
+        # The live margin scores the map at a verified pose only.
+        refresh = self.health.frame_ok and not unverified and self.margin.config.enabled
         if refresh and rendered is None:
             rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
         if self.health.frame_ok and stale_mask is not None:
@@ -418,7 +443,9 @@ class NerfSlam(LeafSystem):
                         fit["inlier_fraction"], fit["residual"], self.health.level, motion,
                         yaw_error, n_stale, n_stale / n_valid if n_valid else np.nan,
                         self.health.inlier_level, RELOCALISE_CODES[verdict],
-                        relocalised_distance, self.core.map.margin, score])
+                        relocalised_distance, self.core.map.margin, score,
+                        1.0 - explored.mean() if explored is not None and explored.size
+                        else np.nan, float(unverified)])
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
         discrete_state.set_value(self._health_index, row)
@@ -439,24 +466,44 @@ class NerfSlam(LeafSystem):
                 region, mask=differ, structure=np.ones((3, 3), bool)))
         return rendered, region, new_object
 
-    def _discount_new_object(self, new_object, X_WC):
-        """Judges tracking on the points that the map should explain: the sampled points on
-        a new object (`_staleness`) are left out of the fit's inlier fraction when the rest
-        are at least `TrackingHealthConfig.min_explained_points` of the sample. An object
-        put down after mapping is no tracking fault (it took a correct pose's inlier
-        fraction to 0.21 and braked the robot for good). Only for a pose not in doubt or
-        confirmed by relocalisation: after a jump the old pose's view also shows surfaces in
-        the map's free space, and the raw fit is what sends that frame to relocalisation."""
+    def _judge_sample(self, X_WC, unexplored, new_object=None):
+        """Judges tracking on the sampled points that the map should explain; returns which
+        of them lie in explored space (None: no observed grid, or no sample).
+
+        The points whose pixels reach unexplored space (`NerfSlamCore.unexplored_pixels`)
+        are always left out: the map knows nothing there, so they say nothing about the
+        pose (facing a region the build never saw took a correct pose's inlier fraction to
+        0.05 and braked the robot for good). The points on a new object (`_staleness`) are
+        left out when the rest are at least `TrackingHealthConfig.min_explained_points` of
+        the sample: an object put down after mapping is no tracking fault (it took a
+        correct pose's inlier fraction to 0.21). That second discount is only for a pose
+        not in doubt or confirmed by relocalisation (`new_object` given): after a jump the
+        old pose's view also shows surfaces in the map's free space, and the fit without it
+        is what sends that frame to relocalisation."""
         pixels, points = self.core.last_pixels, self.core.last_points
-        if new_object is None or pixels is None or points is None or not len(pixels):
-            return
-        on_object = new_object.reshape(-1)[pixels]
-        rest = ~on_object
-        if not on_object.any() or rest.sum() < (self.health.config.min_explained_points
-                                                * len(pixels)):
-            return
-        fit = self.core.fit(points[np.flatnonzero(rest)], X_WC)
-        self.core.last_fit = {**fit, "new_object_points": int(on_object.sum())}
+        if pixels is None or points is None or not len(pixels):
+            return None
+        keep = np.ones(len(pixels), bool) if unexplored is None else \
+            ~unexplored.reshape(-1)[pixels]
+        explored = None if unexplored is None else keep.copy()
+        extra = {} if unexplored is None else {"unexplored_points": int((~keep).sum())}
+        if new_object is not None:
+            on_object = new_object.reshape(-1)[pixels] & keep
+            if on_object.any() and (keep & ~on_object).sum() >= (
+                    self.health.config.min_explained_points * len(pixels)):
+                keep &= ~on_object
+                extra["new_object_points"] = int(on_object.sum())
+        if keep.all():
+            return explored
+        fit = self.core.fit(points[np.flatnonzero(keep)], X_WC) if keep.any() else \
+            {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
+        self.core.last_fit = {**fit, **extra}
+        return explored
+
+    def _explored_points(self, explored):
+        """The sampled points in explored space (all without an observed grid)."""
+        points = self.core.last_points
+        return points if explored is None else points[np.flatnonzero(explored)]
 
     def _dead_reckoning(self, context, discrete_state, x_prev, tick, first_tick):
         """A tick without a new frame: the motion model carries the estimate; the monitor

@@ -19,6 +19,14 @@
   * stale view: the frame's stale region (below) holds more than `max_stale_fraction` of its
     depth returns: the map agrees with almost none of the view (a new object filling it, or a
     pose that only seems to fit), so neither the pose nor the map is to be trusted;
+  * unexplored space: the sampled points whose pixels reach space the map never observed
+    (its render there ends at the boundary of unobserved space, `NerfSlamCore.
+    unexplored_pixels`: a region the build left out, or beyond what it explored) are left
+    out of every test; a view left with fewer than `min_mapped_points` of its sample is
+    unverified: the motion model carries the pose, and the frame passes while the dead
+    reckoning since the last verified frame stays within `dead_reckoning_translation` /
+    `dead_reckoning_yaw` (so mapping can take it as a keyframe and open the region), and
+    fails beyond. An unverified frame neither clears a fault nor moves the levels;
   * relocalisation: a frame whose inlier fraction falls more than `inlier_drop` below its own
     running level (an exponential average over healthy frames, like the residual's) is
     suspicious (`suspicious`), and the caller relocalises it (`nerf.relocalise`: a grid of
@@ -74,6 +82,8 @@ SLAM_HEALTH_NAMES = (
     "relocalise_distance",  # relocalised vs tracked translation (m); NaN when not tried.
     "margin",  # the map's min-depth margin in effect (m; `nerf.online_margin`).
     "margin_score",  # this frame's live score: map min depth - observed min depth (m).
+    "unexplored_fraction",  # sampled points reaching unobserved space; NaN: no observed grid.
+    "unverified",  # 1 when the view could not verify the pose (dead reckoning), 0 when it did.
 )
 RELOCALISE_CODES = {"": 0.0, "confirmed": 1.0, "diverged": 2.0, "lost": 3.0}
 
@@ -105,16 +115,26 @@ class TrackingHealthConfig:
     # of the view (and no more than at the tracked pose): a kidnap in an unchanged world fits
     # almost everywhere; a pose that only fits a new object to a mapped wall does not.
     adopt_max_stale_fraction: float = 0.1
+    # A view whose sampled points reach space the map never observed (`NerfSlamCore.
+    # unexplored_pixels`) is judged on the rest; with fewer than this share of the sample
+    # left it cannot verify the pose ("unverified"): the motion model carries the estimate,
+    # for at most `dead_reckoning_translation` / `dead_reckoning_yaw` since the last verified
+    # frame. Within that the frame passes (and may become a keyframe, so mapping explores
+    # the region); beyond, it fails.
+    min_mapped_points: float = 0.15
+    dead_reckoning_translation: float = 0.1  # m.
+    dead_reckoning_yaw: float = 0.15  # rad.
 
     def validate(self):
         for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate", "inlier_drop",
                      "relocalise_gain", "min_explained_points", "max_stale_fraction",
-                     "adopt_max_stale_fraction"):
+                     "adopt_max_stale_fraction", "min_mapped_points"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"tracking health {name} must be in [0, 1], got {value}")
         for name in ("inlier_threshold", "residual_ratio", "residual_floor",
-                     "motion_translation", "motion_yaw", "agree_translation", "agree_yaw"):
+                     "motion_translation", "motion_yaw", "agree_translation", "agree_yaw",
+                     "dead_reckoning_translation", "dead_reckoning_yaw"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"tracking health {name} must be > 0, got {value}")
@@ -199,6 +219,7 @@ class TrackingHealthMonitor:
         self.bad_frames = 0
         self.frame_ok = True
         self.fit_failed = False  # The last frame's alignment failed (update).
+        self.unverified = False  # The last frame could not verify the pose (update).
 
     def suspicious(self, inlier_fraction: float) -> bool:
         """Whether the inlier fraction fell more than `inlier_drop` below its running level
@@ -229,16 +250,27 @@ class TrackingHealthMonitor:
 
     def update(self, valid_fraction: float, blank: bool, inlier_fraction: float,
                residual: float, motion_error: float, motion_yaw_error: float,
-               divergence: str = "", stale_fraction: float = 0.0) -> bool:
+               divergence: str = "", stale_fraction: float = 0.0, unverified: bool = False,
+               dead_reckoning: Tuple[float, float] = (0.0, 0.0)) -> bool:
         """Judges one frame; returns `ok` after hysteresis and sets `reason` when not.
 
         `divergence`: a reason from `relocalisation_verdict` ("" when none) fails the frame.
-        `stale_fraction`: the frame's stale region as a share of its depth returns."""
+        `stale_fraction`: the frame's stale region as a share of its depth returns (less
+        what reaches unexplored space). `unverified`: too little of the view lies in mapped
+        space to judge the fit (`min_mapped_points`); the frame then passes while
+        `dead_reckoning` (m, rad: the motion model's pose against the last verified frame's)
+        is within its limits, and neither counts toward recovery nor moves the levels."""
         c = self.config
         reasons = [divergence] if divergence and not blank else []
         fit_failed = False
+        self.unverified = bool(unverified and not blank)
         if blank:
             reasons.append(f"blank frame ({100 * valid_fraction:.0f} % depth returns)")
+        elif self.unverified:
+            distance, yaw = dead_reckoning
+            if not (distance <= c.dead_reckoning_translation and yaw <= c.dead_reckoning_yaw):
+                reasons.append(f"view unverified (it reaches beyond the mapped space) after "
+                               f"{100 * distance:.1f} cm / {yaw:.2f} rad of dead reckoning")
         else:
             if not inlier_fraction >= c.min_inlier_fraction:
                 reasons.append(f"inlier fraction {inlier_fraction:.2f} < "
@@ -264,7 +296,9 @@ class TrackingHealthMonitor:
         self.frames += 1
         frame_ok = not reasons
         self.frame_ok = frame_ok
-        if frame_ok:
+        if frame_ok and self.unverified:
+            pass  # No evidence either way: the verdict and the levels stand.
+        elif frame_ok:
             self.level = residual if not np.isfinite(self.level) else \
                 (1 - c.level_rate) * self.level + c.level_rate * residual
             self.inlier_level = inlier_fraction if not np.isfinite(self.inlier_level) else \

@@ -126,6 +126,64 @@ def test_recarving_keeps_the_region_left_out(maps):
         region.observed = built
 
 
+def test_pixels_that_reach_the_left_out_region_are_unexplored_and_a_wrong_pose_is_not(maps):
+    """`NerfSlamCore.unexplored_pixels`: looking at the table region from x = -1, the pixels
+    whose render ends at the region's boundary (no nearer than the true return) are
+    unexplored, the walls beside it not; with the full map nothing is. A pose 20 cm off
+    (the true depth rendered from elsewhere) in the full map: its render meets mapped
+    surfaces first, so none of its pixels count as unexplored (a jump stays visible)."""
+    full, region, _ = maps
+    scene, cam = small_box_scene(), cbf_camera_config()
+    renderer = SceneRenderer(scene, cam)
+    X = planar_poses_to_X_WC([[-1.0, -0.2, 0.5, 0.0]])
+    depth = renderer.render_depth(X)[0]
+    core = NerfSlamCore(region, cam)
+    unexplored = core.unexplored_pixels(depth, region.render_depth(X, cam)[0], X[0])
+    centre = (cam.height // 2, cam.width // 2)
+    assert unexplored[centre]  # The table, behind the region's boundary.
+    assert 0.05 < unexplored.mean() < 0.9, unexplored.mean()
+    assert not unexplored[:, :3].any() and not unexplored[:, -3:].any()  # Side walls.
+    full_core = NerfSlamCore(full, cam)
+    assert not full_core.unexplored_pixels(depth, full.render_depth(X, cam)[0], X[0]).any()
+    wrong = planar_poses_to_X_WC([[-1.0, 0.0, 0.5, 0.0]])
+    assert not full_core.unexplored_pixels(depth, full.render_depth(wrong, cam)[0],
+                                           wrong[0]).any()
+
+
+def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(tmp_path):
+    """The box room with its whole far half (x > 0, the table and the far wall) left out of
+    the map, the robot at x = -1.2 facing it, forward at 1 m/s, NeRF foresight, live SLAM
+    with inline mapping, front camera: the tracked view reaches only unexplored space at
+    first. Before this rule the inlier fraction was 0.02, tracking unhealthy from the first
+    frame and the robot braked at x = -1.2 for good; now the first frame is unverified (the
+    motion model holds the pose the robot was given), becomes a keyframe that opens the
+    region, and the robot drives on into it (to x > 0.5, true clearance > 0, no fault)."""
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.nerf.checkpoint import save_map
+    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.tracking_health import SLAM_HEALTH_NAMES
+
+    far_half = ExcludeBox(center=[1.25, 0.0, 1.25], size=[2.5, 3.4, 2.8])
+    region, _ = _small_build([far_half])
+    observed_before = float(region.observed.float().mean())
+    config = TeleopConfig(policy="forward", scene=str(small_box_scene().path),
+                          map=str(save_map(region, tmp_path / "far_half.pt")),
+                          mapping="inline", rig="front", start=[-1.2, -0.2, 1.0, 0.0],
+                          dynamics="single", headless=True, duration=3.0)
+    metrics, systems = run_episode(config, scene=small_box_scene())
+    rows = np.array(systems.slam.health_rows)
+    name = {n: i for i, n in enumerate(SLAM_HEALTH_NAMES)}
+    assert rows[0, name["unexplored_fraction"]] > 0.9 and rows[0, name["unverified"]] == 1.0
+    np.testing.assert_array_equal(rows[:, name["tracking_ok"]], 1.0)
+    assert rows[-10:, name["unverified"]].max() == 0.0  # Verified again once mapped.
+    assert metrics["fault_steps"] == 0 and not metrics["collided"]
+    assert metrics["min_true_clearance_m"] > 0.0
+    assert metrics["tracking_max_error_m"] < 0.03
+    x = np.asarray(systems.logger.table()["x"])
+    assert x[-1] > 0.5, x[-1]  # Into the region (its boundary was at x = 0).
+    assert float(systems.slam.core.map.observed.float().mean()) > observed_before + 0.1
+
+
 def test_the_left_out_region_is_an_obstacle_until_online_mapping_sees_it(maps):
     """Looking +x at the table from x = -1: the full map predicts the table (~1.8 m), the map
     without the region its boundary (at or before x = 0.5, 1.5 m), never farther than the truth; once

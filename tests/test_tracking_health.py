@@ -47,6 +47,32 @@ def test_monitor_hysteresis_and_reasons():
         TrackingHealthMonitor(TrackingHealthConfig(recover_frames=0))
 
 
+def test_an_unverified_view_passes_within_its_dead_reckoning_and_proves_nothing():
+    """A view that reaches mostly unexplored space (`unverified`) passes while the dead
+    reckoning since the last verified frame is within its limits, fails beyond; it neither
+    moves the levels nor clears a fault."""
+    c = TrackingHealthConfig(recover_frames=2, dead_reckoning_translation=0.1,
+                             dead_reckoning_yaw=0.15)
+    monitor = TrackingHealthMonitor(c)
+    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.9, residual=0.004,
+                motion_error=0.002, motion_yaw_error=0.001)
+    unverified = {**good, "inlier_fraction": 0.0, "residual": np.nan, "motion_error": 0.5,
+                  "stale_fraction": 1.0, "unverified": True}
+    assert monitor.update(**good)
+    assert monitor.update(**unverified, dead_reckoning=(0.09, 0.1)) and monitor.frame_ok
+    assert monitor.unverified and monitor.inlier_level == 0.9 and monitor.level == 0.004
+    assert not monitor.update(**unverified, dead_reckoning=(0.11, 0.0))
+    assert "unverified" in monitor.reason and "11.0 cm" in monitor.reason
+    assert not monitor.update(**unverified, dead_reckoning=(0.0, 0.2))
+    # Unhealthy: unverified frames within the limits pass but do not recover it...
+    assert not monitor.update(**unverified, dead_reckoning=(0.0, 0.0)) and monitor.frame_ok
+    assert not monitor.update(**unverified, dead_reckoning=(0.0, 0.0))
+    assert not monitor.update(**good)  # ...two verified good frames do.
+    assert monitor.update(**good) and not monitor.unverified
+    with pytest.raises(ValueError, match="dead_reckoning_translation"):
+        TrackingHealthMonitor(TrackingHealthConfig(dead_reckoning_translation=0.0))
+
+
 def test_stale_pixels_threshold_scales_with_depth():
     observed = np.array([[1.0, 1.0, 3.0, np.inf, 0.0, 2.0]])
     rendered = np.array([[1.02, 1.05, 3.10, 1.0, 1.0, np.inf]])

@@ -344,6 +344,20 @@ class FastDepthRenderer:
         depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
         return depth.reshape(shape), acc.reshape(shape)
 
+    def observed_weight(self, points):
+        """(N,) trilinear share of observed SDF vertices around world points (N, 3) (a
+        tensor): 1 where all eight neighbours are observed (the snapshot's SDF there is a
+        measurement), less next to unobserved space, 0 deep inside it and outside the grid;
+        1 everywhere without an `observed` grid."""
+        points = torch.as_tensor(points)
+        if self.observed is None:
+            return torch.ones(points.shape[0], dtype=torch.float32, device=points.device)
+        if getattr(self, "_observed_grid", None) is None:
+            self._observed_grid = self.observed.to(self.field.device,
+                                                   torch.float32)[None, None]
+        with torch.no_grad():
+            return self.field.query_grid(self._observed_grid, points.float(), 0.0)
+
     def cameras_in_solid(self, X_WC):
         """(N,) bool: whether each camera centre lies where the rendered snapshot is solid
         (SDF < 0), e.g. in unobserved space. A ray that starts there meets no surface

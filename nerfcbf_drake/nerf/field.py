@@ -153,6 +153,12 @@ class SdfGridField(torch.nn.Module):
         return self._sample(sdf_grid, self.config.voxel_size, points,
                             self.config.truncation)[..., 0]
 
+    def query_grid(self, grid, points, pad_value):
+        """Trilinear lookup of a (1, 1, nz, ny, nx) grid on the SDF's vertices (e.g. the
+        observed grid as floats) at (..., 3) world points -> (...); outside reads
+        `pad_value`."""
+        return self._sample(grid, self.config.voxel_size, points, pad_value)[..., 0]
+
     def query_density(self, points):
         """Density sigma (1/m) at (..., 3) world points -> (...)."""
         return sdf_to_density(self.query_sdf(points), self.config.beta)

@@ -75,6 +75,11 @@ class MappingConfig:
     train: TrainConfig = dc_field(default_factory=lambda: TrainConfig(rays_per_batch=1024))
 
 
+# An observed weight (`FastDepthRenderer.observed_weight`) at least this: all eight vertices
+# around the point are observed.
+OBSERVED_FULL = 0.999
+
+
 def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
@@ -210,6 +215,34 @@ class NerfSlamCore:
             out[pick] = (s >= far).cpu().numpy()
         return out.reshape(np.shape(depth))
 
+    def unexplored_pixels(self, depth, rendered, X_WC):
+        """Bool (h, w): the pixels with a return that reach beyond what the map has seen:
+        the map's render at pose `X_WC` (`rendered`, the committed snapshot's depth) ends at
+        the boundary of unobserved space -- its hit point lies next to unobserved vertices
+        -- no nearer than a voxel before the return. The map can neither explain nor contradict
+        what these pixels show (a region the build never observed): they are exploration,
+        not a tracking fault or staleness. A render that meets a mapped surface first is not
+        unexplored, whatever lies behind it (a wrong pose shows its points there). None for a
+        map without an observed grid (every vertex counts as observed)."""
+        if self.map.observed is None:
+            return None
+        d = np.asarray(depth, np.float32).reshape(-1)
+        r = np.asarray(rendered, np.float32).reshape(-1)
+        voxel = self.map.field.config.voxel_size
+        with np.errstate(invalid="ignore"):
+            reach = np.isfinite(d) & (d > 0) & np.isfinite(r) & (d >= r - voxel)
+        pick = np.flatnonzero(reach)
+        out = np.zeros(d.shape, bool)
+        if pick.size:
+            snapshot = self.map.renderer
+            rays = self._rays[torch.as_tensor(pick).to(self._rays.device)]
+            hit_C = torch.as_tensor(r[pick]).to(rays.device)[:, None] * rays
+            R = torch.as_tensor(X_WC[:3, :3], dtype=hit_C.dtype, device=hit_C.device)
+            t = torch.as_tensor(X_WC[:3, 3], dtype=hit_C.dtype, device=hit_C.device)
+            weight = snapshot.observed_weight(hit_C @ R.T + t)
+            out[pick] = (weight < OBSERVED_FULL).cpu().numpy()
+        return out.reshape(np.shape(depth))
+
     def _gauss_newton(self, p_C, X_guess, snapshot, field):
         c = self.tracking
         X = X_guess.copy()
@@ -222,6 +255,11 @@ class NerfSlamCore:
             (grad,) = torch.autograd.grad(s.sum(), p_W)
             s, grad, p_W = s.detach().double(), grad.double(), p_W.detach().double()
             use = (s.abs() < c.band) & (grad.norm(dim=1) > 0.2)
+            if snapshot.observed is not None:
+                # Next to unobserved space the SDF holds the solid stand-in (-truncation),
+                # not a measurement: its zero crossing is the boundary of what the map has
+                # seen, no surface to align to.
+                use &= snapshot.observed_weight(p_W) >= OBSERVED_FULL
             if int(use.sum()) < c.min_points:
                 break
             s, grad, p_W = s[use], grad[use], p_W[use]
