@@ -64,6 +64,13 @@ COLUMNS = (
     ("ended_braked", "bool", "the last step braked (infeasible or a fault)"),
     ("last_second_travel_m", "float64", "true path length of the last 1 s, m (near 0: the "
                                         "robot ended stopped)"),
+    ("path_length_m", "float64", "true path length of the whole episode, m"),
+    ("end_x", "float64", "true pose x at the last logged step, m"),
+    ("end_y", "float64", "true pose y at the last logged step, m"),
+    ("end_yaw", "float64", "true yaw at the last logged step, rad"),
+    ("unverified_steps", "int64", "steps whose view the tracker could not verify (it reached "
+                                  "space the map never observed; dead reckoning); 0 with "
+                                  "ground-truth foresight"),
     ("steps", "int64", "control steps logged"),
     ("step_ms_p50", "float64", "filter step time, median, ms"),
     ("step_ms_p95", "float64", "filter step time, 95th percentile, ms"),
@@ -144,6 +151,11 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         fault_steps=int(fault.sum()), tracking_lost_steps=int(np.sum(health < 0.5)),
         ended_braked=bool(infeasible[-1] or fault[-1]),
         last_second_travel_m=float(np.linalg.norm(np.diff(xyz[last], axis=0), axis=1).sum()),
+        path_length_m=float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()),
+        end_x=float(xyz[-1, 0]), end_y=float(xyz[-1, 1]),
+        end_yaw=float(np.asarray(table["yaw"], float)[-1]),
+        unverified_steps=int(np.sum(np.asarray(table.get(
+            "slam_unverified", np.zeros(len(infeasible))), float) > 0.5)),
         step_ms_p50=float(np.percentile(step_ms, 50)),
         step_ms_p95=float(np.percentile(step_ms, 95)),
         step_ms_p99=float(np.percentile(step_ms, 99)), step_ms_max=float(step_ms.max()),
