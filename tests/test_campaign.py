@@ -242,7 +242,8 @@ def fake_row(config, spec, collided=False, clearance=0.3):
     table = {"compute_ms": np.linspace(1.0, 10.0, n), "intervened": np.r_[np.ones(2), np.zeros(8)],
              "true_min_depth": np.full(n, 1.0), "t": 0.1 * np.arange(n),
              "infeasible": np.r_[np.zeros(n - 1), 1.0], "fault": np.zeros(n),
-             "x": 0.1 * np.arange(n), "y": np.zeros(n), "z": np.zeros(n)}
+             "x": 0.1 * np.arange(n), "y": np.zeros(n), "z": np.zeros(n),
+             "yaw": np.zeros(n)}
     metrics = {"collided": collided, "first_collision_t": 0.5 if collided else None,
                "min_true_clearance_m": -0.01 if collided else clearance,
                "tick_min_true_clearance_m": clearance, "min_true_depth_m": 0.2,
@@ -251,6 +252,16 @@ def fake_row(config, spec, collided=False, clearance=0.3):
                "tracking_ate_rmse_m": 0.0, "tracking_max_error_m": 0.0, "sim_seconds": 1.0,
                "wall_seconds": 0.01}
     return episode_row(spec, config.controller, metrics, table, 0.01)
+
+
+def test_an_episode_row_says_how_far_the_robot_drove_and_where_it_ended(tmp_path, block_room):
+    """Liveness columns: the path's true length, the end pose and the unverified steps."""
+    config = _config(tmp_path, episodes=1, scenes=[block_room])
+    spec = EpisodeGenerator(config).spec(0)
+    row = fake_row(config, spec)
+    np.testing.assert_allclose([row["path_length_m"], row["end_x"], row["end_y"],
+                                row["end_yaw"]], [0.9, 0.9, 0.0, 0.0], atol=1e-12)
+    assert row["unverified_steps"] == 0
 
 
 def pid_row(config, spec, scenes):
