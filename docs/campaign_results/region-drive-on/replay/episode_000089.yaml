@@ -1,0 +1,44 @@
+dynamics: dubins
+policy: velocity-script
+predictor: nerf
+map: /work/maps/region/room1_region_map.pt
+scan_radius: 0.0
+mapping: inline
+controller: visual-cbf
+rig: ring4-tall
+scene: ''
+scene_up: z
+start: [-2.1067459196601885, -0.2754982865385941, -0.408, 1.6394397665031253]
+duration: 8.0
+headless: true
+realtime_rate: 1.0
+seed: 89
+out: ''
+allow_unsafe_start: false
+forward_magnitude: 1.0
+script:
+- start: 0.0
+  command: [-0.9976449640391912, 0.06858954532026697, 0.0]
+cbf:
+  d_c: 0.1
+  alpha: 0.5
+  beta: 1.0
+  batch_size: 10
+  max_batches: 5
+  candidate_std: 1.0
+  line_search_candidates: 5
+  max_invalid_fraction: 0.5
+  seed: 0
+  step_budget_ms: 3600000.0
+  robust_reference: true
+limits:
+  max_speed: 2.0
+  max_acceleration: 3.0
+  max_yaw_rate: 2.0
+depth_noise:
+  preset: none
+  frame_drop: 0.0
+  latency_ms: 0.0
+  max_frame_age_s: 0.25
+  near_margin_m: 0.05
+boxes: []
