@@ -1,4 +1,4 @@
-dynamics: single
+dynamics: dubins
 policy: velocity-script
 predictor: nerf
 map: ''
@@ -6,19 +6,19 @@ scan_radius: 0.0
 mapping: inline
 controller: visual-cbf
 rig: ring4-tall
-scene: corridor_poles
+scene: multiroom
 scene_up: z
-start: [0.4235637997105353, -0.7379094412968284, 1.0, -0.09146365466399597]
+start: [9.305606460120877, 1.07491982238327, 1.0, -0.7660974432445866]
 duration: 5.0
 headless: true
 realtime_rate: 1.0
-seed: 299
+seed: 40
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
 script:
 - start: 0.0
-  command: [-0.9958201150941398, -0.09133618326760916, 0.0]
+  command: [-0.4538082717457511, 0.8910993505188604, 0.0]
 cbf:
   d_c: 0.1
   alpha: 0.5
@@ -29,7 +29,8 @@ cbf:
   line_search_candidates: 5
   max_invalid_fraction: 0.5
   seed: 0
-  step_budget_ms: 2000.0
+  step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0
