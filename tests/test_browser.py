@@ -151,6 +151,13 @@ def robot_xy_in_page(page):
     return np.array(position[:2])
 
 
+def js_near(xy, distance):
+    """A page predicate: the robot body is within `distance` meters of `xy`."""
+    return (f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
+            f"return p !== null && Math.hypot(p[0] - ({xy[0]}), p[1] - ({xy[1]})) < "
+            f"{distance}; }}")
+
+
 def js_moved_from(xy, distance):
     """A page predicate: the robot body is more than `distance` meters from `xy`."""
     return (f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
@@ -361,6 +368,9 @@ def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(browser, box_roo
     assert clearance.min() > 0.0, f"true clearance reached {clearance.min():.3f} m"  # ... in time.
     # Stopped: the last second barely moves although the key is still held.
     assert np.linalg.norm(xy[-1] - xy[-11]) < 0.05
+    # The page shows where the robot stopped, once Meshcat's last updates have arrived (the
+    # clean-clone CI once read the page 0.19 m behind the simulation right after the run).
     page.wait_for_function(js_moved_from(xy0, 0.5), timeout=PAGE_TIMEOUT_MS)
+    page.wait_for_function(js_near(xy[-1], 0.06), timeout=PAGE_TIMEOUT_MS)
     np.testing.assert_allclose(robot_xy_in_page(page), xy[-1], atol=0.06)
     page.close()
