@@ -196,6 +196,15 @@ class NerfSlamCore:
             "inlier_fraction": float(len(inliers)) / max(len(s), 1),
             "residual": float(inliers.median()) if len(inliers) else float("nan")}
 
+    def _pixel_points_W(self, pick, z, X_WC):
+        """World points (P, 3) float32 of flat pixel indices `pick` at z-depths `z` (P,) seen
+        from pose `X_WC`."""
+        rays = self._rays[torch.as_tensor(pick).to(self._rays.device)]
+        p_C = torch.as_tensor(np.asarray(z, np.float32)).to(rays.device)[:, None] * rays
+        R = torch.as_tensor(X_WC[:3, :3], dtype=p_C.dtype, device=p_C.device)
+        t = torch.as_tensor(X_WC[:3, 3], dtype=p_C.dtype, device=p_C.device)
+        return p_C @ R.T + t
+
     def in_free_space(self, depth, X_WC, mask):
         """Bool (h, w): the pixels of `mask` with a return (finite, > 0) whose back-projected
         points at pose `X_WC` lie farther than the field's truncation from every surface of
@@ -205,12 +214,9 @@ class NerfSlamCore:
         out = np.zeros(d.shape, bool)
         if pick.size:
             snapshot = self.map.renderer
-            rays = self._rays[torch.as_tensor(pick).to(self._rays.device)]
-            p_C = torch.as_tensor(d[pick]).to(rays.device)[:, None] * rays
-            R = torch.as_tensor(X_WC[:3, :3], dtype=p_C.dtype, device=p_C.device)
-            t = torch.as_tensor(X_WC[:3, 3], dtype=p_C.dtype, device=p_C.device)
             with torch.no_grad():
-                s = self.map.field.query_sdf_from(snapshot.field_sdf, p_C @ R.T + t)
+                s = self.map.field.query_sdf_from(snapshot.field_sdf,
+                                                  self._pixel_points_W(pick, d[pick], X_WC))
             far = self.map.field.config.truncation * (1.0 - 1e-3)
             out[pick] = (s >= far).cpu().numpy()
         return out.reshape(np.shape(depth))
@@ -234,12 +240,8 @@ class NerfSlamCore:
         pick = np.flatnonzero(reach)
         out = np.zeros(d.shape, bool)
         if pick.size:
-            snapshot = self.map.renderer
-            rays = self._rays[torch.as_tensor(pick).to(self._rays.device)]
-            hit_C = torch.as_tensor(r[pick]).to(rays.device)[:, None] * rays
-            R = torch.as_tensor(X_WC[:3, :3], dtype=hit_C.dtype, device=hit_C.device)
-            t = torch.as_tensor(X_WC[:3, 3], dtype=hit_C.dtype, device=hit_C.device)
-            weight = snapshot.observed_weight(hit_C @ R.T + t)
+            weight = self.map.renderer.observed_weight(
+                self._pixel_points_W(pick, r[pick], X_WC))
             out[pick] = (weight < OBSERVED_FULL).cpu().numpy()
         return out.reshape(np.shape(depth))
 
