@@ -338,6 +338,35 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
             check_settings(config(**{key: value}), out)
 
 
+def test_a_nerf_navigation_campaign_resumes_and_refuses_other_nerf_nav_settings(tmp_path):
+    """nerf_nav is an identity setting of a nerf-navigation campaign only: the directory it
+    wrote resumes with the same settings (it was refused before: the check dropped the key it
+    had written), and another iteration count is refused by name."""
+    from nerfcbf_drake.campaign.runner import SETTINGS_FILE, check_settings
+
+    def config(**nav):
+        c = CampaignConfig(controller="nerf-navigation", scenes=["room1"], episodes=2,
+                           families=["paper"])
+        for key, value in nav.items():
+            setattr(c.nerf_nav, key, value)
+        return c.validate()
+
+    out = tmp_path / "nav"
+    out.mkdir()
+    check_settings(config(first_iterations=500), out)
+    written = json.loads((out / SETTINGS_FILE).read_text())
+    assert written["nerf_nav"]["first_iterations"] == 500
+    check_settings(config(first_iterations=500), out)  # The same settings resume.
+    with pytest.raises(ValueError, match=r"other settings \(nerf_nav.first_iterations\)"):
+        check_settings(config(first_iterations=400), out)
+    # A visual-CBF campaign writes no nerf_nav, so its nerf_nav defaults change nothing.
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    check_settings(CampaignConfig(scenes=["room1"], episodes=2).validate(), plain)
+    assert "nerf_nav" not in json.loads((plain / SETTINGS_FILE).read_text())
+    check_settings(CampaignConfig(scenes=["room1"], episodes=2).validate(), plain)
+
+
 def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
     import pyarrow.parquet as pq
 

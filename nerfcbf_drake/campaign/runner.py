@@ -271,9 +271,10 @@ def check_settings(config: CampaignConfig, out_dir) -> None:
     settings = json.loads(json.dumps(_settings(config)))
     if path.is_file():
         old = json.loads(path.read_text())
-        default = json.loads(json.dumps(_settings(CampaignConfig())))
-        changed = _changed_keys({k: old[k] for k in IDENTITY_KEYS if k in old}, settings,
-                                default)
+        # Every setting's default, nerf_nav's included (_settings drops it for other controllers).
+        default = json.loads(json.dumps(dataclasses.asdict(CampaignConfig())))
+        changed = _changed_keys({k: old[k] for k in IDENTITY_KEYS + ("nerf_nav",) if k in old},
+                                settings, default)
         if changed:
             raise ValueError(f"{out_dir} holds a campaign with other settings ({', '.join(changed)}"
                              "); use another --out or the same settings to resume")
