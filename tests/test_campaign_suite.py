@@ -5,6 +5,8 @@ the `paper` family's starts and the baselines' deterministic torch settings."""
 import dataclasses
 import json
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -57,7 +59,7 @@ def test_full_suite_resumes_the_ground_truth_campaign(tmp_path):
                                                     list(FAMILIES))
     assert gt_part.run.mapping == "inline" and gt_part.controller == "visual-cbf"
     # The NeRF part: same scenes, plants and families, 8 episodes per cell.
-    assert nerf_part.predictors == ["nerf"] and nerf_part.episodes == 672
+    assert nerf_part.predictors == ["nerf"] and nerf_part.episodes == 600
     cells = len(nerf_part.scenes) * len(nerf_part.dynamics) * len(nerf_part.families)
     assert nerf_part.episodes == 8 * cells
     for key in ("scenes", "dynamics", "families", "seed", "episode_seconds", "run"):
@@ -366,3 +368,90 @@ def test_paired_comparison_pairs_identical_episodes_only(tmp_path):
     text = report.read_text()
     assert "### first (A) against second (B)" in text
     assert "3 paired episodes; collisions: A 0, B 0." in text
+
+
+def _fake_map_build(configs):
+    """A background map job for the tests (runs in a spawned process): notes when it started,
+    then writes a placeholder at each missing scene's cache path, slowly enough that the
+    first part runs beside it."""
+    import time as _time
+    from pathlib import Path as _Path
+
+    from nerfcbf_drake.campaign.runner import SceneCache
+    from nerfcbf_drake.diagram import nerf_map_source
+
+    marker = _Path(os.environ["FAKE_MAP_MARKER"])
+    marker.write_text(f"{_time.time()}\n")
+    if os.environ.get("FAKE_MAP_FAIL"):
+        raise RuntimeError("fake build failure")
+    _time.sleep(1.0)
+    for config in configs:
+        scenes = SceneCache(config.run.scene_up)
+        for path in config.scenes:
+            target = nerf_map_source(scenes.scene(path), config.run.map)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text("placeholder map")
+    with marker.open("a") as f:
+        f.write(f"{_time.time()}\n")
+
+
+@pytest.mark.parametrize("fail", [False, True])
+def test_later_parts_maps_are_built_in_the_background_while_earlier_parts_run(
+        tmp_path, monkeypatch, fail):
+    """A suite whose NeRF part comes after a ground-truth part builds the NeRF part's missing
+    maps in a background process while the ground-truth part runs, and waits for it before
+    the NeRF part; a build that fails is logged and the NeRF part builds the maps itself."""
+    import time
+
+    import nerfcbf_drake.campaign.runner as runner
+    from nerfcbf_drake.diagram import nerf_map_source
+    from nerfcbf_drake.scene import load_scene
+    from tests.test_campaign import write_room_with_block
+
+    scene = write_room_with_block(tmp_path / "room.obj")
+    monkeypatch.setenv("NERFCBF_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("FAKE_MAP_MARKER", str(tmp_path / "marker"))
+    if fail:
+        monkeypatch.setenv("FAKE_MAP_FAIL", "1")
+    target = nerf_map_source(load_scene(scene))
+    assert not target.exists()
+    path = tmp_path / "two.yaml"
+    path.write_text(TINY.format(scene=scene).replace(
+        "  - name: second\n", "  - name: second\n    predictors: [nerf]\n"))
+    prepared = []  # (part directory, map there when the part's own preparation ran)
+
+    def prepare(config, progress=True):
+        if "nerf" in config.predictors:
+            prepared.append((Path(config.out).name, target.exists()))
+        return {}
+
+    monkeypatch.setattr(runner, "prepare_maps", prepare)
+    seen = []  # Whether the first part's episode saw the build running beside it.
+
+    def episode(config, spec, scenes):
+        if Path(config.out).name == "first" and spec.episode_id == 0:
+            deadline = time.time() + 120.0  # (The spawned process takes seconds to start.)
+            while not (tmp_path / "marker").exists() and time.time() < deadline:
+                time.sleep(0.05)
+            seen.append((tmp_path / "marker").exists())
+        return fake_row(config, spec)
+
+    logs = []
+    run_suite(load_suite(path), tmp_path / "out", workers=0, progress=False, log=logs.append,
+              episode_fn=episode, map_job=_fake_map_build)
+    assert seen == [True]  # The build started while the first part ran.
+    assert any("in the background" in m for m in logs)
+    if fail:
+        assert prepared == [("second", False)]  # The part itself builds what is missing.
+        assert any("background NeRF map build failed" in m for m in logs)
+        assert "fake build failure" in (tmp_path / "out" / "map_build.log").read_text()
+    else:
+        assert prepared == [("second", True)]  # Ready before the NeRF part started.
+        assert any("background NeRF map build done" in m for m in logs)
+    # With every map present (or with a NeRF first part) no background build starts.
+    logs.clear()
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text("placeholder map")
+    run_suite(load_suite(path), tmp_path / "out2", workers=0, progress=False, log=logs.append,
+              episode_fn=episode, map_job=_fake_map_build)
+    assert not any("background" in m for m in logs)

@@ -144,10 +144,104 @@ def part_configs(suite: SuiteConfig, out_dir, workers=None, address=None, quick=
             for part in suite.parts]
 
 
+MAP_LOG = "map_build.log"  # OUT/map_build.log: the background map build's output.
+
+
+def missing_maps(configs) -> List[CampaignConfig]:
+    """The NeRF parts among `configs` (CampaignConfigs) with a scene whose map does not exist
+    yet (neither `run.map`, nor shipped beside the scene, nor cached): what
+    `runner.prepare_maps` would build, for minutes per scene, before the part's first episode."""
+    from nerfcbf_drake.campaign.runner import SceneCache
+    from nerfcbf_drake.diagram import nerf_map_source
+
+    missing = []
+    for config in configs:
+        if "nerf" not in config.predictors:
+            continue
+        scenes = SceneCache(config.run.scene_up)
+        if any(not nerf_map_source(scenes.scene(path), config.run.map).is_file()
+               for path in (list(config.scenes) or [""])):
+            missing.append(config)
+    return missing
+
+
+def build_maps(configs) -> None:
+    """Builds (and caches) the maps of `configs` one scene after another
+    (`runner.prepare_maps`); the background map build's default job."""
+    from nerfcbf_drake.campaign.runner import prepare_maps
+
+    for config in configs:
+        prepare_maps(config, progress=True)
+
+
+def _background_build(job, configs, log_path):
+    """Runs `job(configs)` in a fresh process with its output (tqdm bars included, which
+    write to the file descriptors) in `log_path`; exits non-zero on any error."""
+    import sys
+    import traceback
+
+    with open(log_path, "a", buffering=1) as f:
+        os.dup2(f.fileno(), 1)
+        os.dup2(f.fileno(), 2)
+        sys.stdout = sys.stderr = f
+        try:
+            job(configs)
+        except BaseException:  # noqa: BLE001 -- recorded in the log; the suite falls back.
+            traceback.print_exc()
+            f.flush()
+            os._exit(1)
+        f.flush()
+        os._exit(0)
+
+
+class BackgroundMaps:
+    """Builds the NeRF maps a suite's later parts need while its earlier parts run.
+
+    The NeRF part would otherwise build them itself before its first episode, with the
+    workers waiting (17 minutes for the three test scenes of `full` on a fresh machine). The
+    build runs in its own process at the driver's priority; Ray's workers run 15 nice levels
+    below it (Ray's `worker_niceness`), so it gets about the core an idle machine would give
+    it, and its wall-clock budget buys about the same refinement. Before a NeRF part, `wait`
+    joins it; a build that failed is logged and the part builds what is missing itself
+    (`runner.prepare_maps`), so nothing depends on the background build succeeding.
+    """
+
+    def __init__(self, configs, log_path, job=build_maps):
+        import multiprocessing
+
+        self.log_path = Path(log_path)
+        self.process = multiprocessing.get_context("spawn").Process(
+            target=_background_build, args=(job, list(configs), str(self.log_path)),
+            name="nerf-map-build", daemon=True)
+        self.process.start()
+        self.started = time.perf_counter()
+        self.done = False
+
+    def wait(self, log=print) -> bool:
+        """Waits for the build; True if it succeeded."""
+        if not self.done:
+            if self.process.is_alive():
+                log(f"waiting for the background NeRF map build (log: {self.log_path})")
+            self.process.join()
+            self.done = True
+            if self.process.exitcode == 0:
+                log(f"background NeRF map build done "
+                    f"({time.perf_counter() - self.started:.0f} s after it started)")
+            else:
+                log(f"background NeRF map build failed (exit code {self.process.exitcode}; "
+                    f"see {self.log_path}): the part builds its maps itself")
+        return self.process.exitcode == 0
+
+    def stop(self):
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(5.0)
+
+
 def run_suite(suite: SuiteConfig, out_dir, workers: Optional[int] = None,
               address: Optional[str] = None, quick: bool = False, progress: bool = True,
               command: str = "", html_replays: bool = False, log=print,
-              episode_fn=None) -> Path:
+              episode_fn=None, background_maps: bool = True, map_job=build_maps) -> Path:
     """Runs (or resumes) every part in order; returns OUT/REPORT.md.
 
     `episode_fn` replaces `runner.run_spec` (tests inject cheap episodes with it).
@@ -155,18 +249,44 @@ def run_suite(suite: SuiteConfig, out_dir, workers: Optional[int] = None,
     Every part's directory is checked (and its campaign.json written) before the first
     episode runs, so a part with other settings than its directory's stops the suite at once.
     An interrupted part (Ctrl-C) stops the suite after writing the reports: KeyboardInterrupt.
+
+    With `background_maps`, the maps that NeRF parts after the first part lack are built in
+    the background while the parts before them run (`BackgroundMaps`, output in
+    OUT/map_build.log; `map_job` replaces its job in tests).
     """
-    from nerfcbf_drake.campaign.report import write_report
-    from nerfcbf_drake.campaign.results import read_results
-    from nerfcbf_drake.campaign.runner import check_settings, run_campaign
+    from nerfcbf_drake.campaign.runner import check_settings
 
     out_dir = Path(out_dir)
     configs = part_configs(suite, out_dir, workers, address, quick)
     for _, config in configs:
         Path(config.out).mkdir(parents=True, exist_ok=True)
         check_settings(config, config.out)
+    builder = None
+    if background_maps and configs and "nerf" not in configs[0][1].predictors:
+        # Waited for before the first NeRF part, so no part ever builds a map beside it.
+        later = missing_maps([c for _, c in configs])
+        if later:
+            builder = BackgroundMaps(later, out_dir / MAP_LOG, job=map_job)
+            log(f"building the NeRF maps of {len(later)} later part(s) in the background "
+                f"(log: {out_dir / MAP_LOG})")
+    try:
+        return _run_parts(suite, configs, out_dir, progress, command, html_replays, log,
+                          episode_fn, builder)
+    finally:
+        if builder is not None:
+            builder.stop()
+
+
+def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, episode_fn,
+               builder):
+    from nerfcbf_drake.campaign.report import write_report
+    from nerfcbf_drake.campaign.results import read_results
+    from nerfcbf_drake.campaign.runner import run_campaign
+
     walls = {}
     for part, config in configs:
+        if builder is not None and "nerf" in config.predictors:
+            builder.wait(log)
         log(f"suite part '{part.name}': {config.episodes} episodes into {config.out}")
         before = {r["episode_id"]: r["finished_at"] for r in read_results(config.out).to_pylist()}
         start = time.perf_counter()
