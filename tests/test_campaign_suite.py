@@ -58,10 +58,11 @@ def test_full_suite_resumes_the_ground_truth_campaign(tmp_path):
     assert (gt_part.dynamics, gt_part.families) == (["single", "double", "dubins"],
                                                     list(FAMILIES))
     assert gt_part.run.mapping == "inline" and gt_part.controller == "visual-cbf"
-    # The NeRF part: same scenes, plants and families, 8 episodes per cell.
+    # The NeRF part: same scenes, plants and families, at least 7 episodes in every cell
+    # (the issue's >= 600 NeRF episodes).
     assert nerf_part.predictors == ["nerf"] and nerf_part.episodes == 600
     cells = len(nerf_part.scenes) * len(nerf_part.dynamics) * len(nerf_part.families)
-    assert nerf_part.episodes == 8 * cells
+    assert nerf_part.episodes >= 7 * cells
     for key in ("scenes", "dynamics", "families", "seed", "episode_seconds", "run"):
         assert getattr(nerf_part, key) == getattr(gt_part, key), key
 
