@@ -1,0 +1,116 @@
+"""Sparse voxel blocks (nerfcbf_drake/nerf/blocks.py): the block grid of a dense map reads
+what the dense grid reads (vertices, trilinear queries and their gradients), allocates only
+near surfaces, and grows by allocation."""
+
+import numpy as np
+import pytest
+import torch
+
+from nerfcbf_drake.nerf.blocks import ALLOCATED, BLOCK, FREE, UNKNOWN, BlockGrid
+from nerfcbf_drake.nerf.fast_render import solid_unobserved
+from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+
+T = 0.12
+
+
+def sphere_room_field():
+    """A small dense map: a sphere of radius 0.5 m in a 2.3 x 1.9 x 1.5 m box, observed
+    everywhere except a slab (x > 1.6 m) never seen, like the map of a partial scan."""
+    field = SdfGridField([0.0, 0.0, 0.0], [2.3, 1.9, 1.5], FieldConfig(voxel_size=0.05,
+                                                                          padding=0.0,
+                                                                          truncation=T))
+    with torch.no_grad():
+        pts = field.vertex_points()
+        d = (pts - torch.tensor([0.9, 0.9, 0.7])).norm(dim=-1) - 0.5
+        field.sdf[0, 0] = d.clamp(-T, T)
+    observed = pts[..., 0] <= 1.6
+    return field, observed
+
+
+def test_a_dense_map_round_trips_and_only_blocks_near_surfaces_or_the_unknown_edge_allocate():
+    field, observed = sphere_room_field()
+    sdf = field.sdf.detach()[0, 0]
+    grid = BlockGrid.from_dense(sdf, observed, field.origin, 0.05, T)
+    nx, ny, nz = field.grid_shape
+    assert grid.shape == (nx, ny, nz)
+    dense, obs = grid.to_dense()
+    assert torch.equal(obs, observed)
+    assert torch.equal(dense[observed], sdf[observed])  # Observed vertices: bit for bit.
+    # Unobserved vertices read the solid stand-in, as the dense renderer makes them.
+    assert torch.equal(torch.where(obs, dense, torch.full_like(dense, -T)),
+                       solid_unobserved(field.sdf.detach(), observed, T)[0, 0])
+    # Per block: allocated iff it holds an observed vertex below +truncation, or both
+    # observed and unobserved vertices; free iff observed free only; unknown iff unobserved.
+    nbx, nby, nbz = grid.block_shape
+    for bz in range(nbz):
+        for by in range(nby):
+            for bx in range(nbx):
+                sl = (slice(BLOCK * bz, BLOCK * bz + BLOCK), slice(BLOCK * by, BLOCK * by + BLOCK),
+                      slice(BLOCK * bx, BLOCK * bx + BLOCK))
+                o, s = observed[sl], sdf[sl]
+                expect = (ALLOCATED if (o & (s < T)).any() or (o.any() and (~o).any())
+                          else FREE if o.all() else UNKNOWN)
+                assert grid.state[bz, by, bx] == expect, (bx, by, bz)
+    stats = grid.stats()
+    assert stats.allocated == int((grid.state == ALLOCATED).sum()) > 0
+    assert stats.free > 0 and stats.unknown > 0
+    assert stats.allocated + stats.free + stats.unknown == stats.blocks
+    assert stats.bytes < stats.dense_bytes
+
+
+def test_queries_and_their_gradients_match_the_dense_grid():
+    field, observed = sphere_room_field()
+    grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], observed, field.origin, 0.05, T)
+    gen = torch.Generator().manual_seed(0)
+    lo, hi = field.bounds()
+    # Points inside, on vertices and cell faces, and outside the grid.
+    pts = (torch.rand(20000, 3, generator=gen) * torch.tensor(hi - lo + 0.4, dtype=torch.float32)
+           + torch.tensor(lo - 0.2, dtype=torch.float32))
+    pts[:500] = field.vertex_points().reshape(-1, 3)[torch.randint(0, observed.numel(), (500,),
+                                                                   generator=gen)]
+    solid = solid_unobserved(field.sdf.detach(), observed, T).requires_grad_(True)
+    dense = field.query_sdf_from(solid, pts)
+    pool = grid.sdf.clone().requires_grad_(True)
+    sparse = grid.query(pts, pool=pool)
+    np.testing.assert_allclose(sparse.detach().numpy(), dense.detach().numpy(), atol=2e-6)
+    # Gradients: the same weights land on the same vertices.
+    w = torch.randn(len(pts), generator=gen)
+    (w * dense).sum().backward()
+    (w * sparse).sum().backward()
+    dense_from_pool = BlockGrid.from_dense(solid.grad[0, 0], torch.ones_like(observed),
+                                           field.origin, 0.05, 1e9)
+    grad_dense, _ = dense_from_pool.to_dense()
+    g = torch.zeros_like(grad_dense)
+    index = (grid.slot >= 0).nonzero(as_tuple=True)
+    blocks = torch.stack([index[2], index[1], index[0]], -1)
+    for (bx, by, bz), slot in zip(blocks.tolist(), grid.slot[index].tolist()):
+        g[BLOCK * bz:BLOCK * bz + BLOCK, BLOCK * by:BLOCK * by + BLOCK,
+          BLOCK * bx:BLOCK * bx + BLOCK] = pool.grad[slot][:g.shape[0] - BLOCK * bz,
+                                                           :g.shape[1] - BLOCK * by,
+                                                           :g.shape[2] - BLOCK * bx]
+    # Only observed vertices of allocated blocks carry a gradient in the pool (unobserved
+    # ones read the solid stand-in, as in the dense renderer).
+    allocated = torch.zeros_like(observed)
+    for (bx, by, bz) in blocks.tolist():
+        allocated[BLOCK * bz:BLOCK * bz + BLOCK, BLOCK * by:BLOCK * by + BLOCK,
+                  BLOCK * bx:BLOCK * bx + BLOCK] = True
+    mask = allocated & observed
+    np.testing.assert_allclose(g[mask].numpy(), grad_dense[mask].numpy(), rtol=1e-5, atol=1e-5)
+    assert torch.count_nonzero(g[~mask]) == 0
+
+
+def test_allocation_grows_the_pool_with_the_blocks_state():
+    grid = BlockGrid([0.0, 0.0, 0.0], 0.04, (40, 30, 20), T)
+    assert grid.allocated == 0
+    assert grid.query(torch.tensor([[0.5, 0.5, 0.4]])).item() == pytest.approx(-T)  # Unknown.
+    grid.state[0, 0, 1] = FREE
+    slots = grid.allocate([[1, 0, 0], [0, 0, 0], [1, 0, 0]])
+    assert grid.allocated == 2 and slots[0] == slots[2] != slots[1]
+    values, observed = grid.vertex_values(torch.tensor([[9, 1, 1], [1, 1, 1]]))
+    assert values.tolist() == [pytest.approx(T), pytest.approx(-T)]
+    assert observed.tolist() == [True, False]  # A free block starts observed, unknown not.
+    grid.sdf[slots[0], 1, 1, 1] = 0.01
+    assert grid.vertex_values(torch.tensor([[9, 1, 1]]))[0].item() == pytest.approx(0.01)
+    assert grid.allocate([[1, 0, 0]]).tolist() == [slots[0].item()]  # Already there.
+    assert grid.allocated == 2
+    assert grid.stats().bytes == grid.stats().blocks * 9 + 2 * BLOCK ** 3 * 5
