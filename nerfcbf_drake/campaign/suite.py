@@ -180,6 +180,11 @@ def _background_build(job, configs, log_path):
     import sys
     import traceback
 
+    import torch
+
+    # One core for the build, the rest for the workers running beside it: a second torch
+    # thread would only take a core from them (and its wall-clock budget buys no more).
+    torch.set_num_threads(1)
     with open(log_path, "a", buffering=1) as f:
         os.dup2(f.fileno(), 1)
         os.dup2(f.fileno(), 2)
@@ -199,9 +204,10 @@ class BackgroundMaps:
 
     The NeRF part would otherwise build them itself before its first episode, with the
     workers waiting (17 minutes for the three test scenes of `full` on a fresh machine). The
-    build runs in its own process at the driver's priority; Ray's workers run 15 nice levels
-    below it (Ray's `worker_niceness`), so it gets about the core an idle machine would give
-    it, and its wall-clock budget buys about the same refinement. Before a NeRF part, `wait`
+    build runs in its own process, on one torch thread, at the driver's priority; Ray's
+    workers run 15 nice levels below it (Ray's `worker_niceness`), so it gets one core about
+    as an idle machine would give it (its wall-clock budget buys about the same refinement)
+    and the workers the others. Before a NeRF part, `wait`
     joins it; a build that failed is logged and the part builds what is missing itself
     (`runner.prepare_maps`), so nothing depends on the background build succeeding.
     """
