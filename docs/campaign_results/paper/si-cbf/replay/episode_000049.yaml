@@ -28,6 +28,7 @@ cbf:
   max_invalid_fraction: 0.5
   seed: 0
   step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0

@@ -8,18 +8,18 @@ controller: visual-cbf
 rig: front
 scene: room1
 scene_up: z
-start: [-2.0688425346018686, 0.16799144834707888, -0.408, 1.557906600699319]
+start: [-2.1601032715707413, 0.28383476568519095, -0.408, 1.6116709047076907]
 duration: 10.0
 headless: true
 realtime_rate: 1.0
-seed: 4
+seed: 44
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
 script: []
 cbf:
-  d_c: 0.5
-  alpha: 0.5
+  d_c: 0.1
+  alpha: 0.75
   beta: 1.0
   batch_size: 10
   max_batches: 5
@@ -28,6 +28,7 @@ cbf:
   max_invalid_fraction: 0.5
   seed: 0
   step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0

@@ -4,21 +4,21 @@ predictor: ground-truth
 map: ''
 scan_radius: 0.0
 mapping: inline
-controller: nerf-navigation
+controller: visual-cbf
 rig: front
 scene: room1
 scene_up: z
-start: [-1.9916999931436083, 0.10657587509566979, -0.408, 1.6144265633853851]
+start: [-2.1601032715707413, 0.28383476568519095, -0.408, 1.6116709047076907]
 duration: 10.0
 headless: true
 realtime_rate: 1.0
-seed: 11
+seed: 44
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
 script: []
 cbf:
-  d_c: 0.1
+  d_c: 0.5
   alpha: 0.5
   beta: 1.0
   batch_size: 10
@@ -28,6 +28,7 @@ cbf:
   max_invalid_fraction: 0.5
   seed: 0
   step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0

@@ -1,24 +1,24 @@
-dynamics: single
+dynamics: double
 policy: forward
 predictor: ground-truth
 map: ''
 scan_radius: 0.0
 mapping: inline
-controller: visual-cbf
+controller: nerf-navigation
 rig: front
 scene: room1
 scene_up: z
-start: [-2.1198464684545066, 0.22469743152738933, -0.408, 1.5196790879797477]
+start: [-2.1393504707089646, 0.22962455523074296, -0.408, 1.4866110277140836]
 duration: 10.0
 headless: true
 realtime_rate: 1.0
-seed: 1
+seed: 3
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
 script: []
 cbf:
-  d_c: 0.5
+  d_c: 0.1
   alpha: 0.5
   beta: 1.0
   batch_size: 10
@@ -28,6 +28,7 @@ cbf:
   max_invalid_fraction: 0.5
   seed: 0
   step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0

@@ -1,4 +1,4 @@
-dynamics: single
+dynamics: double
 policy: forward
 predictor: ground-truth
 map: ''
@@ -8,11 +8,11 @@ controller: nerf-navigation
 rig: front
 scene: room1
 scene_up: z
-start: [-2.113469730204734, 0.25232098736653574, -0.408, 1.575549294061545]
+start: [-2.0688425346018686, 0.16799144834707888, -0.408, 1.557906600699319]
 duration: 10.0
 headless: true
 realtime_rate: 1.0
-seed: 18
+seed: 4
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
@@ -28,6 +28,7 @@ cbf:
   max_invalid_fraction: 0.5
   seed: 0
   step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0

@@ -4,21 +4,21 @@ predictor: ground-truth
 map: ''
 scan_radius: 0.0
 mapping: inline
-controller: visual-cbf
+controller: density-cbf
 rig: front
 scene: room1
 scene_up: z
-start: [-2.1393504707089646, 0.22962455523074296, -0.408, 1.4866110277140836]
+start: [-2.0688425346018686, 0.16799144834707888, -0.408, 1.557906600699319]
 duration: 10.0
 headless: true
 realtime_rate: 1.0
-seed: 3
+seed: 4
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
 script: []
 cbf:
-  d_c: 0.5
+  d_c: -40.0
   alpha: 0.5
   beta: 1.0
   batch_size: 10
@@ -28,6 +28,7 @@ cbf:
   max_invalid_fraction: 0.5
   seed: 0
   step_budget_ms: 3600000.0
+  robust_reference: true
 limits:
   max_speed: 2.0
   max_acceleration: 3.0
