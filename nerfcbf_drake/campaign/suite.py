@@ -207,9 +207,9 @@ class BackgroundMaps:
     build runs in its own process, on one torch thread, at the driver's priority; Ray's
     workers run 15 nice levels below it (Ray's `worker_niceness`), so it gets one core about
     as an idle machine would give it (its wall-clock budget buys about the same refinement)
-    and the workers the others. Before a NeRF part, `wait`
-    joins it; a build that failed is logged and the part builds what is missing itself
-    (`runner.prepare_maps`), so nothing depends on the background build succeeding.
+    and the workers the others. Before a NeRF part, `wait` joins it; a build that failed is
+    logged and the part builds what is missing itself (`runner.prepare_maps`), so nothing
+    depends on the background build succeeding.
     """
 
     def __init__(self, configs, log_path, job=build_maps):
