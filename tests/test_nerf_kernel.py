@@ -129,6 +129,31 @@ def test_other_entry_points_check_their_arguments(job):
                              out_min=mins, out_rays=np.zeros(len(mins), np.int32))
 
 
+@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 5, 1), (3, 1, 7), (6, 7, 8), (20, 17, 31),
+                                   (2, 40, 3)])
+def test_chessboard_distance_equals_the_dilation_reference(shape):
+    """The row-wise scan against repeated 3x3x3 dilations (the torch skip-grid path), on
+    random grids: empty, sparse and dense, caps 1 to 60, thin and flat shapes."""
+    kernel_or_skip()
+    import torch.nn.functional as F
+
+    def dilation(active, cap):
+        reached = torch.from_numpy(active.astype(np.float32))[None, None]
+        dist = torch.full_like(reached, float(cap))
+        dist[reached > 0] = 0.0
+        for k in range(1, cap):
+            reached = F.max_pool3d(reached, 3, 1, 1)
+            dist[(reached > 0) & (dist == cap)] = float(k)
+        return dist[0, 0].numpy().astype(np.uint8)
+
+    rng = np.random.default_rng(sum(shape))
+    for p in (0.0, 0.002, 0.03, 0.3):
+        for cap in (1, 3, 24, 60):
+            active = rng.random(shape) < p
+            np.testing.assert_array_equal(kernel.chessboard_distance(active, cap),
+                                          dilation(active, cap), err_msg=f"p={p} cap={cap}")
+
+
 def test_kernel_info_names_the_active_path(monkeypatch):
     kernel_or_skip()
     monkeypatch.delenv("NERFCBF_SCALAR_KERNEL", raising=False)

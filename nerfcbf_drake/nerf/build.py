@@ -92,8 +92,10 @@ class BuildConfig:
 # Peak bytes the build holds per SDF vertex: the grid, its gradient and LazyAdam's two
 # moments, the fusion weights and observed bits, the renderer's snapshot, its solid copy and
 # skip grid (twice during a commit), the trainer's guide renderer and the colour grid (8
-# channels at twice the spacing) with its gradient and moments.
-BYTES_PER_VERTEX = 64
+# channels at twice the spacing) with its gradient and moments. The sparse gradients'
+# accumulators (`nerf.sparse_grad`) stand in for the dense gradients and add a mark byte and
+# a 4-byte list entry per vertex of each grid (~6 bytes per SDF vertex).
+BYTES_PER_VERTEX = 70
 # Bytes the build holds besides the grid and frames: torch, Drake's renderer, the mesh.
 BASE_BYTES = 600 * 2 ** 20
 # The widest vertical half-angle of the robot's cameras (ring4-tall: atan(50 / 60) = 39.8

@@ -25,6 +25,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nerfcbf_drake.nerf import sparse_grad
+
 
 # Logistic scale of a built map's field (`nerf.build.build_field_config`, the shipped map):
 # sharp, so silhouettes do not blend. The baselines' ground-truth density uses it too, so
@@ -136,12 +138,27 @@ class SdfGridField(torch.nn.Module):
         shape = points.shape[:-1]
         extent = self.extent_of(grid, voxel_size)
         g = (points.reshape(1, 1, 1, -1, 3) - self.origin) / extent * 2.0 - 1.0
-        out = F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True)
+        sink = sparse_grad.active_sink()
+        if (sink is not None and torch.is_grad_enabled() and grid.requires_grad
+                and (grid is self.sdf or grid is self.color_grid)):
+            # Training: the grid's gradient is recorded sparsely (`nerf.sparse_grad`).
+            out = sparse_grad.sample(grid, g, sink)
+        else:
+            out = F.grid_sample(grid, g, mode="bilinear", padding_mode="border",
+                                align_corners=True)
         out = out.reshape(grid.shape[1], -1).t()
         if pad_value is not None:
             inside = (g.reshape(-1, 3).abs() <= 1.0).all(dim=-1, keepdim=True)
             out = torch.where(inside, out, torch.full_like(out, pad_value))
         return out.reshape(*shape, grid.shape[1])
+
+    def sdf_at_vertices(self, index):
+        """SDF values (M,) at flat vertex indices (M,) of the (nz, ny, nx) grid; within
+        `sparse_grad.collecting`, the gradient is recorded sparsely."""
+        sink = sparse_grad.active_sink()
+        if sink is not None and torch.is_grad_enabled() and self.sdf.requires_grad:
+            return sparse_grad.gather(self.sdf, index, sink)[:, 0]
+        return self.sdf.reshape(-1)[index]
 
     # -- queries -----------------------------------------------------------------------
     def query_sdf(self, points):

@@ -342,3 +342,32 @@ def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_
             raise RuntimeError("the compiled kernel predates fuse_depth's free_depth: rebuild it "
                                "(python setup.py build_ext --inplace)") from None
         raise
+
+
+def has_sparse_grad() -> bool:
+    """Whether the compiled kernel has the sparse-gradient functions (`nerf.sparse_grad`;
+    an extension built before them lacks them: training then keeps dense gradients)."""
+    return available() and hasattr(_nskernel, "sparse_adam")
+
+
+def grid_scatter(grad, mark, touched, count, g, grad_out, grid=None, grad_g=None) -> int:
+    """Adds the gradient of trilinear lookups at normalised coordinates g (N, 3) with output
+    gradient grad_out (N, C) into the accumulator grad (C, nz, ny, nx), listing newly reached
+    vertices in touched after its first `count`; with grid and grad_g (N, 3), also the
+    gradient in g. Returns the new count (see `sparse_grad.GridGradient`)."""
+    return _require().grid_scatter(grad, mark, touched, int(count), g, grad_out, grid, grad_g)
+
+
+def index_scatter(grad, mark, touched, count, index, values) -> int:
+    """Adds values (M, C) at flat vertex indices (M,) into the accumulator grad."""
+    return _require().index_scatter(grad, mark, touched, int(count),
+                                    np.ascontiguousarray(index, np.int64), values)
+
+
+def sparse_adam(param, m, v, grad, mark, touched, count, *, lr, beta1, beta2, bias1, bias2,
+                eps, lo=-np.inf, hi=np.inf) -> int:
+    """Adam on the listed vertices' non-zero accumulated gradient entries of param (each
+    clipped to [lo, hi]); clears the accumulator there. Returns the entries updated."""
+    return _require().sparse_adam(param, m, v, grad, mark, touched, int(count), lr=lr,
+                                  beta1=beta1, beta2=beta2, bias1=bias1, bias2=bias2, eps=eps,
+                                  lo=float(lo), hi=float(hi))

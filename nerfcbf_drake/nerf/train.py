@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from nerfcbf_drake.nerf import kernel
+from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.render import pixel_rays_tensor, render_rays_train
 
@@ -47,6 +47,9 @@ class TrainConfig:
     n_guided: int = 0  # samples per ray where the map's own first surface lies (see step).
     guide_refresh: int = 50  # steps between snapshots of the map used for that render.
     guide_stop: float = 0.0  # the guide render stops at this transmittance (0: full render).
+    # Record the grids' gradients sparsely (`nerf.sparse_grad`): the same losses, a step's
+    # cost following the batch instead of the grid's size. False: autograd's dense gradients.
+    sparse_grads: bool = True
 
 
 def _to_tensor(x, device, dtype=torch.float32):
@@ -203,12 +206,15 @@ class LazyAdam:
     A training batch touches a few percent of the grid's vertices; dense Adam would still pay
     ~10 passes over all ~4M entries per step (most of a step's time on this CPU) and keep
     moving untouched vertices on stale momentum. Bias correction uses the global step count,
-    as TensorFlow's LazyAdam does.
+    as TensorFlow's LazyAdam does. The gradient is the parameters' dense `.grad` or what a
+    `sparse_grad.GradSink` accumulated for them (`step(sink)`, C kernel); an entry whose
+    gradient is exactly zero is left alone either way. `clip` (lo, hi): each updated entry is
+    kept within it (the SDF's truncation band).
     """
 
-    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
+    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8, clip=None):
         self.params = list(params)
-        self.lr, self.betas, self.eps = lr, betas, eps
+        self.lr, self.betas, self.eps, self.clip = lr, betas, eps, clip
         self.state = [(torch.zeros_like(p), torch.zeros_like(p)) for p in self.params]
         self.steps = 0
 
@@ -217,14 +223,28 @@ class LazyAdam:
             p.grad = None
 
     @torch.no_grad()
-    def step(self):
+    def step(self, sink=None):
+        """One update; returns how many entries it changed."""
         self.steps += 1
         b1, b2 = self.betas
         c1, c2 = 1 - b1 ** self.steps, 1 - b2 ** self.steps
+        lo, hi = self.clip if self.clip is not None else (-np.inf, np.inf)
+        changed = 0
         for p, (m, v) in zip(self.params, self.state):
+            acc = sink.gradient(p, create=False) if sink is not None else None
+            if acc is not None and acc.count and p.grad is None:
+                changed += kernel.sparse_adam(
+                    p.data[0].numpy(), m[0].numpy(), v[0].numpy(), acc.grad, acc.mark,
+                    acc.touched, acc.count, lr=self.lr, beta1=b1, beta2=b2, bias1=c1,
+                    bias2=c2, eps=self.eps, lo=lo, hi=hi)
+                acc.count = 0
+                continue
             if p.grad is None:
                 continue
             g = p.grad.reshape(-1)
+            if acc is not None and acc.count:  # Both: the dense gradient plus the sink's.
+                g = g + torch.from_numpy(acc.dense()).reshape(-1)
+                acc.clear()
             idx = torch.nonzero(g).squeeze(1)
             if idx.numel() == 0:
                 continue
@@ -233,7 +253,9 @@ class LazyAdam:
             mi = mf[idx].mul_(b1).add_(gi, alpha=1 - b1)
             vi = vf[idx].mul_(b2).addcmul_(gi, gi, value=1 - b2)
             mf[idx], vf[idx] = mi, vi
-            pf[idx] -= self.lr * (mi / c1) / ((vi / c2).sqrt_() + self.eps)
+            pf[idx] = (pf[idx] - self.lr * (mi / c1) / ((vi / c2).sqrt_() + self.eps)).clamp_(lo, hi)
+            changed += int(idx.numel())
+        return changed
 
 
 class MapTrainer:
@@ -248,8 +270,13 @@ class MapTrainer:
         self.seeded_ray_samples = seeded_ray_samples
         self.config = config or TrainConfig()
         c = self.config
-        self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf),
+        trunc = field.config.truncation
+        self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf, clip=(-trunc, trunc)),
                                 LazyAdam([field.color_grid], c.lr_color)]
+        # Sparse grid gradients (`nerf.sparse_grad`) where the kernel has them; one sink, so
+        # its accumulators are allocated once.
+        self.sink = sparse_grad.GradSink() if (
+            c.sparse_grads and sparse_grad.available(field.device)) else None
         self.optimizer = torch.optim.Adam(field.decoder.parameters(), lr=c.lr_decoder)
         self.generator = torch.Generator(device=field.device)
         self.generator.manual_seed(seed)
@@ -271,6 +298,22 @@ class MapTrainer:
             guide, _ = self._guide.render_rays(o, d, cam,
                                                stop_transmittance=c.guide_stop or None)
         self._steps += 1
+        with sparse_grad.collecting(self.sink):  # None: autograd's dense gradients.
+            loss, terms = self._loss(o, d, depth, rgb, cam, guide)
+        self.optimizer.zero_grad(set_to_none=True)
+        for opt in self.grid_optimizers:
+            opt.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        for opt in self.grid_optimizers:
+            opt.step(self.sink)  # Each updated SDF entry stays within the truncation band.
+        if self.sink is None:
+            field.clamp_()  # As the dense path always did (the whole grid).
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    def _loss(self, o, d, depth, rgb, cam, guide):
+        """The training loss of a batch of rays and its terms."""
+        c, field = self.config, self.field
         out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
                                 near=cam.depth_min, far=cam.depth_max,
                                 guide_depth=guide, n_guided=c.n_guided,
@@ -296,17 +339,9 @@ class MapTrainer:
                 + c.w_free * loss_free + c.w_eikonal * loss_eik)
         if c.w_opacity > 0:
             loss = loss + c.w_opacity * loss_opacity
-        self.optimizer.zero_grad(set_to_none=True)
-        for opt in self.grid_optimizers:
-            opt.zero_grad()
-        loss.backward()
-        self.optimizer.step()
-        for opt in self.grid_optimizers:
-            opt.step()
-        field.clamp_()
         terms = {"loss": loss, "depth": loss_depth, "color": loss_color, "sdf": loss_sdf,
                  "free": loss_free, "eikonal": loss_eik, "opacity": loss_opacity}
-        return {k: float(v.detach()) for k, v in terms.items()}
+        return loss, terms
 
     def _eikonal(self):
         """(|grad sdf| - 1)^2 by central differences at random vertices near the surface."""
@@ -317,12 +352,16 @@ class MapTrainer:
         k = torch.randint(1, nz - 1, (n,), device=sdf.device, generator=g)
         j = torch.randint(1, ny - 1, (n,), device=sdf.device, generator=g)
         i = torch.randint(1, nx - 1, (n,), device=sdf.device, generator=g)
-        center = sdf[k, j, i]
+        # One lookup of the centres and their six neighbours (flat vertex indices).
+        flat = (k * ny + j) * nx + i
+        offsets = torch.tensor([0, 1, -1, nx, -nx, nx * ny, -nx * ny], device=sdf.device)
+        values = self.field.sdf_at_vertices((flat[None, :] + offsets[:, None]).reshape(-1))
+        center, xp, xm, yp, ym, zp, zm = values.reshape(7, n)
         trunc = self.field.config.truncation
         band = center.detach().abs() < 0.5 * trunc
         inv = 0.5 / self.field.config.voxel_size
-        gx = (sdf[k, j, i + 1] - sdf[k, j, i - 1]) * inv
-        gy = (sdf[k, j + 1, i] - sdf[k, j - 1, i]) * inv
-        gz = (sdf[k + 1, j, i] - sdf[k - 1, j, i]) * inv
+        gx = (xp - xm) * inv
+        gy = (yp - ym) * inv
+        gz = (zp - zm) * inv
         norm = torch.sqrt(gx * gx + gy * gy + gz * gz + 1e-12)
         return (((norm - 1.0) ** 2) * band).sum() / band.sum().clamp_min(1)

@@ -16,6 +16,7 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include "march.h"
@@ -590,34 +591,76 @@ fail:
 }
 
 /* Chessboard (L-inf) distance in cells to the nearest nonzero cell of `active`, capped at
-   `cap`: the classic two-pass raster scan over the 26-neighbourhood, exact for this metric.
-   Integer code: one build serves every CPU. */
-static void chessboard_distance(const uint8_t *active, int nx, int ny, int nz, int cap,
-                                uint8_t *out) {
-  size_t sy = (size_t)nx, sz = (size_t)nx * ny, n = sz * nz;
+   `cap`: the classic two-pass raster scan over the 26-neighbourhood, exact for this metric,
+   arranged by rows so that the compiler vectorises it. In scan order a cell's 13
+   predecessors are the 9 cells around it in the previous plane (final for this pass when
+   the plane starts: their 3x3 minimum is taken once per plane), the 3 in the previous row
+   (final when the row starts) and the previous cell of the row (a sequential sweep). The
+   result is the cell-by-cell scan's, at a fraction of the cost. Integer code: one build
+   serves every CPU. */
+static inline uint8_t inc_sat(uint8_t v) { return (uint8_t)(v + (v < 255)); }
+static inline uint8_t min_u8(uint8_t a, uint8_t b) { return a < b ? a : b; }
+
+/* out = min over the (up to) 3 entries of `row` around each i, of length n. */
+static void row_min3(const uint8_t *row, int n, uint8_t *out) {
+  if (n == 1) {
+    out[0] = row[0];
+    return;
+  }
+  out[0] = min_u8(row[0], row[1]);
+  for (int i = 1; i < n - 1; ++i) out[i] = min_u8(min_u8(row[i - 1], row[i]), row[i + 1]);
+  out[n - 1] = min_u8(row[n - 2], row[n - 1]);
+}
+
+static int chessboard_distance(const uint8_t *active, int nx, int ny, int nz, int cap,
+                               uint8_t *out) {
+  const size_t sy = (size_t)nx, sz = (size_t)nx * ny, n = sz * nz;
+  if (n == 0) return 0;
+  uint8_t *rows = (uint8_t *)malloc(sz);  /* previous plane, 3-minimum along each row */
+  uint8_t *plane = (uint8_t *)malloc(sz); /* ... and then along y: its 3x3 minimum */
+  uint8_t *tmp = (uint8_t *)malloc((size_t)nx);
+  if (!rows || !plane || !tmp) {
+    free(rows);
+    free(plane);
+    free(tmp);
+    return -1;
+  }
   for (size_t a = 0; a < n; ++a) out[a] = active[a] ? 0 : (uint8_t)cap;
   for (int pass = 0; pass < 2; ++pass) {
-    int step = pass == 0 ? 1 : -1;
-    int k0 = pass == 0 ? 0 : nz - 1, j0 = pass == 0 ? 0 : ny - 1, i0 = pass == 0 ? 0 : nx - 1;
-    for (int k = k0; k >= 0 && k < nz; k += step)
-      for (int j = j0; j >= 0 && j < ny; j += step)
-        for (int i = i0; i >= 0 && i < nx; i += step) {
-          size_t a = k * sz + j * sy + i;
-          int best = out[a];
-          if (best == 0) continue;
-          /* The 13 neighbours that precede this cell in the scan order. */
-          for (int dk = -1; dk <= 0; ++dk)
-            for (int dj = -1; dj <= 1; ++dj)
-              for (int di = -1; di <= 1; ++di) {
-                if (dk == 0 && (dj > 0 || (dj == 0 && di >= 0))) continue;
-                int kk = k + step * dk, jj = j + step * dj, ii = i + step * di;
-                if (kk < 0 || kk >= nz || jj < 0 || jj >= ny || ii < 0 || ii >= nx) continue;
-                int v = out[kk * sz + jj * sy + ii] + 1;
-                if (v < best) best = v;
-              }
-          out[a] = (uint8_t)best;
+    const int step = pass == 0 ? 1 : -1;
+    for (int kk = 0; kk < nz; ++kk) {
+      const int k = pass == 0 ? kk : nz - 1 - kk;
+      uint8_t *P = out + (size_t)k * sz;
+      if (kk > 0) {
+        const uint8_t *Q = out + (size_t)(k - step) * sz;
+        for (int j = 0; j < ny; ++j) row_min3(Q + j * sy, nx, rows + j * sy);
+        for (int j = 0; j < ny; ++j) {
+          const uint8_t *a = rows + (size_t)(j > 0 ? j - 1 : j) * sy;
+          const uint8_t *b = rows + (size_t)j * sy;
+          const uint8_t *c = rows + (size_t)(j < ny - 1 ? j + 1 : j) * sy;
+          uint8_t *d = plane + (size_t)j * sy;
+          for (int i = 0; i < nx; ++i) d[i] = min_u8(min_u8(a[i], b[i]), c[i]);
         }
+        for (size_t a = 0; a < sz; ++a) P[a] = min_u8(P[a], inc_sat(plane[a]));
+      }
+      for (int jj = 0; jj < ny; ++jj) {
+        const int j = pass == 0 ? jj : ny - 1 - jj;
+        uint8_t *R = P + (size_t)j * sy;
+        if (jj > 0) {
+          row_min3(P + (size_t)(j - step) * sy, nx, tmp);
+          for (int i = 0; i < nx; ++i) R[i] = min_u8(R[i], inc_sat(tmp[i]));
+        }
+        if (pass == 0)
+          for (int i = 1; i < nx; ++i) R[i] = min_u8(R[i], inc_sat(R[i - 1]));
+        else
+          for (int i = nx - 2; i >= 0; --i) R[i] = min_u8(R[i], inc_sat(R[i + 1]));
+      }
+    }
   }
+  free(rows);
+  free(plane);
+  free(tmp);
+  return 0;
 }
 
 PyDoc_STRVAR(chessboard_distance_doc,
@@ -648,11 +691,307 @@ static PyObject *py_chessboard_distance(PyObject *self, PyObject *args, PyObject
     goto fail;
   }
   const int nz = (int)active->shape[0], ny = (int)active->shape[1], nx = (int)active->shape[2];
+  int status;
   Py_BEGIN_ALLOW_THREADS
-  chessboard_distance((const uint8_t *)active->buf, nx, ny, nz, cap, (uint8_t *)out->buf);
+  status = chessboard_distance((const uint8_t *)active->buf, nx, ny, nz, cap,
+                               (uint8_t *)out->buf);
   Py_END_ALLOW_THREADS
+  if (status < 0) {
+    PyErr_NoMemory();
+    goto fail;
+  }
   release(&a);
   Py_RETURN_NONE;
+fail:
+  release(&a);
+  return NULL;
+}
+
+/* ---- sparse gradients of the field's grids (nerf.sparse_grad) ---------------------------
+   A training batch touches a few percent of a grid's vertices; autograd's dense gradient of
+   grid_sample costs the whole grid per step. These keep a persistent dense accumulator that
+   is zero except at the vertices listed in `touched` (each marked once in `mark`), so a
+   step's cost follows the batch. Single-threaded; the GIL is released. */
+
+/* Trilinear corners of a normalised coordinate g (x, y, z in [-1, 1]; align_corners=True,
+   border padding, as torch's grid_sample): flat vertex indices, weights, and the weights'
+   derivatives in g (zero along an axis where the border clips the coordinate). Returns 0
+   for a non-finite coordinate (no corners). */
+static int trilinear_corners(const float *g, const int n[3], int64_t idx[8], float w[8],
+                             float dw[8][3]) {
+  int lo[3], hi[3];
+  float f[3], scale[3];
+  for (int a = 0; a < 3; ++a) {
+    if (!isfinite(g[a])) return 0;
+    const float size = (float)(n[a] - 1);
+    const float raw = (g[a] + 1.0f) * 0.5f * size;
+    float u = raw < 0.0f ? 0.0f : (raw > size ? size : raw);
+    const float fl = floorf(u);
+    lo[a] = (int)fl;
+    hi[a] = lo[a] + 1 < n[a] ? lo[a] + 1 : lo[a]; /* far edge: weight 0 on a repeat */
+    f[a] = u - fl;
+    scale[a] = (raw > 0.0f && raw < size) ? 0.5f * size : 0.0f;
+  }
+  const int64_t sy = n[0], sz = (int64_t)n[0] * n[1];
+  for (int cz = 0; cz < 2; ++cz)
+    for (int cy = 0; cy < 2; ++cy)
+      for (int cx = 0; cx < 2; ++cx) {
+        const int k = (cz * 2 + cy) * 2 + cx;
+        const float wx = cx ? f[0] : 1.0f - f[0], wy = cy ? f[1] : 1.0f - f[1],
+                    wz = cz ? f[2] : 1.0f - f[2];
+        const float sx = cx ? 1.0f : -1.0f, sgy = cy ? 1.0f : -1.0f, sgz = cz ? 1.0f : -1.0f;
+        idx[k] = (cz ? hi[2] : lo[2]) * sz + (cy ? hi[1] : lo[1]) * sy + (cx ? hi[0] : lo[0]);
+        w[k] = wz * wy * wx;
+        dw[k][0] = wz * wy * sx * scale[0];
+        dw[k][1] = wz * sgy * wx * scale[1];
+        dw[k][2] = sgz * wy * wx * scale[2];
+      }
+  return 1;
+}
+
+/* Marks vertex v and lists it, the first time (a caller whose marks and list disagree
+   cannot make the list overrun its V entries). */
+static inline void touch(uint8_t *mark, int32_t *touched, Py_ssize_t *count, Py_ssize_t V,
+                         int64_t v) {
+  if (!mark[v] && *count < V) {
+    mark[v] = 1;
+    touched[(*count)++] = (int32_t)v;
+  }
+}
+
+static int check_count(const char *fn, Py_ssize_t count, Py_ssize_t V) {
+  if (count < 0 || count > V) {
+    PyErr_Format(PyExc_ValueError, "%s: count = %zd must be in [0, %zd] (the vertices)", fn,
+                 count, V);
+    return -1;
+  }
+  return 0;
+}
+
+PyDoc_STRVAR(grid_scatter_doc,
+"grid_scatter(grad, mark, touched, count, g, grad_out, grid=None, grad_g=None) -> count\n"
+"--\n\n"
+"Adds the gradient of trilinear lookups (grid_sample: bilinear, border, align_corners) of a\n"
+"(C, nz, ny, nx) grid at normalised coordinates g (N, 3) with output gradient grad_out\n"
+"(N, C) into the float32 accumulator grad (C, nz, ny, nx); each vertex first reached is\n"
+"marked in mark (nz, ny, nx) uint8 and appended to touched (nz*ny*nx,) int32 after its\n"
+"first `count` entries. With grid (its values) and grad_g (N, 3), also writes the\n"
+"gradient in g. Returns the new count.");
+
+static PyObject *py_grid_scatter(PyObject *self, PyObject *args, PyObject *kw) {
+  (void)self;
+  static char *names[] = {"grad", "mark", "touched", "count", "g", "grad_out", "grid",
+                          "grad_g", NULL};
+  PyObject *grad_o, *mark_o, *touched_o, *g_o, *go_o, *grid_o = Py_None, *gg_o = Py_None;
+  Py_ssize_t count;
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOnOO|OO:grid_scatter", names, &grad_o,
+                                   &mark_o, &touched_o, &count, &g_o, &go_o, &grid_o, &gg_o))
+    return NULL;
+  Args a = {"grid_scatter", {{0}}, 0};
+  Py_buffer *grad = get_array(&a, grad_o, "grad", 'f', 4, 4, 1);
+  if (!grad) goto fail;
+  const Py_ssize_t C = grad->shape[0];
+  const Py_ssize_t cells[3] = {grad->shape[1], grad->shape[2], grad->shape[3]};
+  const Py_ssize_t V = cells[0] * cells[1] * cells[2];
+  if (V > INT_MAX || V < 1 || C < 1) {
+    PyErr_Format(PyExc_ValueError, "%s: grad must have 1 to 2^31 vertices per channel", a.fn);
+    goto fail;
+  }
+  Py_buffer *mark = get_array(&a, mark_o, "mark", 'u', 1, 3, 1);
+  if (!mark || check_shape(&a, mark, "mark (grad's vertex shape)", cells) < 0) goto fail;
+  Py_buffer *touched = get_array(&a, touched_o, "touched", 'i', 4, 1, 1);
+  const Py_ssize_t nv[1] = {V};
+  if (!touched || check_shape(&a, touched, "touched (one entry per vertex)", nv) < 0) goto fail;
+  if (check_count(a.fn, count, V) < 0) goto fail;
+  Py_buffer *g = get_array(&a, g_o, "g", 'f', 4, 2, 0);
+  const Py_ssize_t g_shape[2] = {-1, 3};
+  if (!g || check_shape(&a, g, "g", g_shape) < 0) goto fail;
+  const Py_ssize_t N = g->shape[0];
+  Py_buffer *go = get_array(&a, go_o, "grad_out", 'f', 4, 2, 0);
+  const Py_ssize_t go_shape[2] = {N, C};
+  if (!go || check_shape(&a, go, "grad_out (N, C)", go_shape) < 0) goto fail;
+  const float *grid_v = NULL;
+  float *gg_v = NULL;
+  if (grid_o != Py_None || gg_o != Py_None) {
+    Py_buffer *grid = get_array(&a, grid_o, "grid", 'f', 4, 4, 0);
+    if (!grid || check_shape(&a, grid, "grid (grad's shape)", grad->shape) < 0) goto fail;
+    Py_buffer *gg = get_array(&a, gg_o, "grad_g", 'f', 4, 2, 1);
+    const Py_ssize_t gg_shape[2] = {N, 3};
+    if (!gg || check_shape(&a, gg, "grad_g (N, 3)", gg_shape) < 0) goto fail;
+    grid_v = (const float *)grid->buf;
+    gg_v = (float *)gg->buf;
+  }
+  float *acc = (float *)grad->buf;
+  uint8_t *mk = (uint8_t *)mark->buf;
+  int32_t *tl = (int32_t *)touched->buf;
+  const float *gv = (const float *)g->buf, *gov = (const float *)go->buf;
+  const int n[3] = {(int)cells[2], (int)cells[1], (int)cells[0]}; /* x, y, z counts */
+  Py_BEGIN_ALLOW_THREADS
+  int64_t idx[8];
+  float w[8], dw[8][3];
+  for (Py_ssize_t p = 0; p < N; ++p) {
+    const float *o = gov + p * C;
+    float d[3] = {0.0f, 0.0f, 0.0f};
+    if (trilinear_corners(gv + 3 * p, n, idx, w, dw)) {
+      for (int k = 0; k < 8; ++k) {
+        const int64_t v = idx[k];
+        float along = 0.0f;
+        for (Py_ssize_t c = 0; c < C; ++c) {
+          acc[c * V + v] += w[k] * o[c];
+          if (grid_v) along += grid_v[c * V + v] * o[c];
+        }
+        touch(mk, tl, &count, V, v);
+        if (grid_v)
+          for (int ax = 0; ax < 3; ++ax) d[ax] += along * dw[k][ax];
+      }
+    }
+    if (gg_v)
+      for (int ax = 0; ax < 3; ++ax) gg_v[3 * p + ax] = d[ax];
+  }
+  Py_END_ALLOW_THREADS
+  release(&a);
+  return PyLong_FromSsize_t(count);
+fail:
+  release(&a);
+  return NULL;
+}
+
+PyDoc_STRVAR(index_scatter_doc,
+"index_scatter(grad, mark, touched, count, index, values) -> count\n"
+"--\n\n"
+"Adds values (M, C) at flat vertex indices index (M,) int64 into the accumulator grad\n"
+"(C, nz, ny, nx), marking and listing vertices as grid_scatter does. Returns the new count.");
+
+static PyObject *py_index_scatter(PyObject *self, PyObject *args, PyObject *kw) {
+  (void)self;
+  static char *names[] = {"grad", "mark", "touched", "count", "index", "values", NULL};
+  PyObject *grad_o, *mark_o, *touched_o, *index_o, *values_o;
+  Py_ssize_t count;
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOnOO:index_scatter", names, &grad_o, &mark_o,
+                                   &touched_o, &count, &index_o, &values_o))
+    return NULL;
+  Args a = {"index_scatter", {{0}}, 0};
+  Py_buffer *grad = get_array(&a, grad_o, "grad", 'f', 4, 4, 1);
+  if (!grad) goto fail;
+  const Py_ssize_t C = grad->shape[0];
+  const Py_ssize_t cells[3] = {grad->shape[1], grad->shape[2], grad->shape[3]};
+  const Py_ssize_t V = cells[0] * cells[1] * cells[2];
+  if (V > INT_MAX || V < 1 || C < 1) {
+    PyErr_Format(PyExc_ValueError, "%s: grad must have 1 to 2^31 vertices per channel", a.fn);
+    goto fail;
+  }
+  Py_buffer *mark = get_array(&a, mark_o, "mark", 'u', 1, 3, 1);
+  if (!mark || check_shape(&a, mark, "mark (grad's vertex shape)", cells) < 0) goto fail;
+  Py_buffer *touched = get_array(&a, touched_o, "touched", 'i', 4, 1, 1);
+  const Py_ssize_t nv[1] = {V};
+  if (!touched || check_shape(&a, touched, "touched (one entry per vertex)", nv) < 0) goto fail;
+  if (check_count(a.fn, count, V) < 0) goto fail;
+  Py_buffer *index = get_array(&a, index_o, "index", 'i', 8, 1, 0);
+  if (!index) goto fail;
+  const Py_ssize_t M = index->shape[0];
+  Py_buffer *values = get_array(&a, values_o, "values", 'f', 4, 2, 0);
+  const Py_ssize_t v_shape[2] = {M, C};
+  if (!values || check_shape(&a, values, "values (M, C)", v_shape) < 0) goto fail;
+  const int64_t *ix = (const int64_t *)index->buf;
+  for (Py_ssize_t i = 0; i < M; ++i)
+    if (ix[i] < 0 || ix[i] >= V) {
+      PyErr_Format(PyExc_ValueError, "%s: index[%zd] = %lld is outside the %zd vertices", a.fn,
+                   i, (long long)ix[i], V);
+      goto fail;
+    }
+  float *acc = (float *)grad->buf;
+  uint8_t *mk = (uint8_t *)mark->buf;
+  int32_t *tl = (int32_t *)touched->buf;
+  const float *val = (const float *)values->buf;
+  Py_BEGIN_ALLOW_THREADS
+  for (Py_ssize_t i = 0; i < M; ++i) {
+    for (Py_ssize_t c = 0; c < C; ++c) acc[c * V + ix[i]] += val[i * C + c];
+    touch(mk, tl, &count, V, ix[i]);
+  }
+  Py_END_ALLOW_THREADS
+  release(&a);
+  return PyLong_FromSsize_t(count);
+fail:
+  release(&a);
+  return NULL;
+}
+
+PyDoc_STRVAR(sparse_adam_doc,
+"sparse_adam(param, m, v, grad, mark, touched, count, *, lr, beta1, beta2, bias1, bias2,\n"
+"            eps, lo=-inf, hi=inf) -> updated\n"
+"--\n\n"
+"Adam on the entries of param (C, nz, ny, nx) float32 at the first `count` vertices of\n"
+"touched whose accumulated gradient grad is non-zero (moments m, v; bias corrections\n"
+"bias1 = 1 - beta1^t, bias2 = 1 - beta2^t), each result clipped to [lo, hi]; clears those\n"
+"vertices' gradient and marks. Returns the number of entries updated.");
+
+static PyObject *py_sparse_adam(PyObject *self, PyObject *args, PyObject *kw) {
+  (void)self;
+  static char *names[] = {"param", "m", "v", "grad", "mark", "touched", "count", "lr",
+                          "beta1", "beta2", "bias1", "bias2", "eps", "lo", "hi", NULL};
+  PyObject *p_o, *m_o, *v_o, *grad_o, *mark_o, *touched_o;
+  Py_ssize_t count;
+  double lr, b1, b2, c1, c2, eps, lo = -INFINITY, hi = INFINITY;
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOOndddddd|dd:sparse_adam", names, &p_o,
+                                   &m_o, &v_o, &grad_o, &mark_o, &touched_o, &count, &lr, &b1,
+                                   &b2, &c1, &c2, &eps, &lo, &hi))
+    return NULL;
+  Args a = {"sparse_adam", {{0}}, 0};
+  if (!(c1 > 0.0) || !(c2 > 0.0) || !(lo <= hi)) {
+    PyErr_Format(PyExc_ValueError, "%s: bias1, bias2 must be > 0 and lo <= hi", a.fn);
+    return NULL;
+  }
+  Py_buffer *param = get_array(&a, p_o, "param", 'f', 4, 4, 1);
+  if (!param) goto fail;
+  Py_buffer *m = get_array(&a, m_o, "m", 'f', 4, 4, 1);
+  if (!m || check_shape(&a, m, "m (param's shape)", param->shape) < 0) goto fail;
+  Py_buffer *v = get_array(&a, v_o, "v", 'f', 4, 4, 1);
+  if (!v || check_shape(&a, v, "v (param's shape)", param->shape) < 0) goto fail;
+  Py_buffer *grad = get_array(&a, grad_o, "grad", 'f', 4, 4, 1);
+  if (!grad || check_shape(&a, grad, "grad (param's shape)", param->shape) < 0) goto fail;
+  const Py_ssize_t C = param->shape[0];
+  const Py_ssize_t cells[3] = {param->shape[1], param->shape[2], param->shape[3]};
+  const Py_ssize_t V = cells[0] * cells[1] * cells[2];
+  Py_buffer *mark = get_array(&a, mark_o, "mark", 'u', 1, 3, 1);
+  if (!mark || check_shape(&a, mark, "mark (param's vertex shape)", cells) < 0) goto fail;
+  Py_buffer *touched = get_array(&a, touched_o, "touched", 'i', 4, 1, 0);
+  const Py_ssize_t nv[1] = {V};
+  if (!touched || check_shape(&a, touched, "touched (one entry per vertex)", nv) < 0) goto fail;
+  if (check_count(a.fn, count, V) < 0) goto fail;
+  const int32_t *tl = (const int32_t *)touched->buf;
+  for (Py_ssize_t i = 0; i < count; ++i)
+    if (tl[i] < 0 || tl[i] >= V) {
+      PyErr_Format(PyExc_ValueError, "%s: touched[%zd] = %d is outside the %zd vertices", a.fn,
+                   i, (int)tl[i], V);
+      goto fail;
+    }
+  float *pv = (float *)param->buf, *mv = (float *)m->buf, *vv = (float *)v->buf,
+        *gv = (float *)grad->buf;
+  uint8_t *mk = (uint8_t *)mark->buf;
+  const float flr = (float)lr, fb1 = (float)b1, fb2 = (float)b2, fc1 = (float)c1,
+              fc2 = (float)c2, feps = (float)eps, flo = (float)lo, fhi = (float)hi;
+  Py_ssize_t updated = 0;
+  Py_BEGIN_ALLOW_THREADS
+  for (Py_ssize_t i = 0; i < count; ++i) {
+    const int64_t u = tl[i];
+    mk[u] = 0;
+    for (Py_ssize_t c = 0; c < C; ++c) {
+      const int64_t e = c * V + u;
+      const float g = gv[e];
+      if (g == 0.0f) continue;
+      gv[e] = 0.0f;
+      const float mi = mv[e] * fb1 + g * (1.0f - fb1);
+      const float vi = vv[e] * fb2 + (1.0f - fb2) * g * g;
+      mv[e] = mi;
+      vv[e] = vi;
+      float x = pv[e] - flr * (mi / fc1) / (sqrtf(vi / fc2) + feps);
+      pv[e] = x < flo ? flo : (x > fhi ? fhi : x);
+      ++updated;
+    }
+  }
+  Py_END_ALLOW_THREADS
+  release(&a);
+  return PyLong_FromSsize_t(updated);
 fail:
   release(&a);
   return NULL;
@@ -688,6 +1027,12 @@ static PyMethodDef methods[] = {
      fuse_depth_doc},
     {"chessboard_distance", (PyCFunction)(void (*)(void))py_chessboard_distance,
      METH_VARARGS | METH_KEYWORDS, chessboard_distance_doc},
+    {"grid_scatter", (PyCFunction)(void (*)(void))py_grid_scatter,
+     METH_VARARGS | METH_KEYWORDS, grid_scatter_doc},
+    {"index_scatter", (PyCFunction)(void (*)(void))py_index_scatter,
+     METH_VARARGS | METH_KEYWORDS, index_scatter_doc},
+    {"sparse_adam", (PyCFunction)(void (*)(void))py_sparse_adam,
+     METH_VARARGS | METH_KEYWORDS, sparse_adam_doc},
     {"kernel_info", py_kernel_info, METH_NOARGS, kernel_info_doc},
     {NULL, NULL, 0, NULL},
 };
