@@ -11,7 +11,7 @@ import torch
 from diagrams import build_room1_map, campaign, evaluate_map, paper_experiments
 from diagrams.room1_teleop import main
 from nerfcbf_drake.cache import CACHE_ENV, DEPRECATED_CACHE_ENV
-from nerfcbf_drake.nerf.checkpoint import save_map
+from nerfcbf_drake.nerf.checkpoint import read_payload, save_map
 from nerfcbf_drake.nerf.map import NerfMap
 from nerfcbf_drake.nerf.synthetic import write_box_room_obj
 from nerfcbf_drake.scene import load_scene
@@ -139,7 +139,7 @@ def test_map_checkpoint_errors(tmp_path, capsys, box_map, damage, needles):
         flipped[len(data) // 2] ^= 0x10
         path.write_bytes(bytes(flipped))
     elif damage == "beta":
-        payload = torch.load(box_map, weights_only=True)
+        payload = read_payload(box_map)
         payload["field_config"]["beta"] *= 2.0
         torch.save(payload, path)
     elif damage == "other scene":

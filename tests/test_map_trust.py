@@ -11,7 +11,8 @@ from nerfcbf_drake.nerf.build import build_field_config
 from nerfcbf_drake.nerf.calibration import (calibrate_margin, conformal_rank,
                                             conformal_upper_bound, coverage,
                                             query_poses)
-from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
+from nerfcbf_drake.nerf.checkpoint import (MapCheckpointError, load_map, read_payload,
+                                         save_map)
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY, NerfMap
 from nerfcbf_drake.nerf.predictor import NerfPredictor
 from nerfcbf_drake.nerf.scan import point_triangle_distance
@@ -79,12 +80,12 @@ def test_calibration_bounds_fresh_views_and_travels_in_the_checkpoint(tmp_path):
     loaded = load_map(path, scene=scene)
     assert loaded.margin == nerf_map.margin
     assert torch.equal(loaded.observed, nerf_map.observed)
-    payload = torch.load(path, weights_only=True)
+    payload = read_payload(path)
     payload["metadata"][CALIBRATION_KEY]["margin_m"] = 0.0  # Someone trusting the map more.
     torch.save(payload, tmp_path / "edited.pt")
     with pytest.raises(MapCheckpointError, match="checksum"):
         load_map(tmp_path / "edited.pt")
-    payload = torch.load(path, weights_only=True)
+    payload = read_payload(path)
     payload["observed"][0] ^= 0xFF  # Flipped observed bits (unknown space made free).
     torch.save(payload, tmp_path / "flipped.pt")
     with pytest.raises(MapCheckpointError, match="checksum"):

@@ -6,7 +6,7 @@ import torch
 
 from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.checkpoint import (FORMAT_VERSION, MapCheckpointError, load_map,
-                                           read_metadata, save_map)
+                                           read_metadata, read_payload, save_map)
 from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene, write_box_room_obj
 from nerfcbf_drake.scene import load_scene
 
@@ -48,7 +48,7 @@ def test_corrupt_file_is_reported(saved, tmp_path, damage):
 
 
 def test_tampered_tensor_fails_checksum(saved, tmp_path):
-    payload = torch.load(saved, weights_only=True)
+    payload = read_payload(saved)
     payload["state_dict"]["sdf"][0, 0, 3, 3, 3] += 0.01
     bad = tmp_path / "tampered.pt"
     torch.save(payload, bad)
@@ -63,7 +63,7 @@ def test_tampered_tensor_fails_checksum(saved, tmp_path):
     ("construct_lo", lambda lo: lo.__setitem__(0, lo[0] - 0.04)),
 ])
 def test_tampered_config_or_metadata_fails_checksum(saved, tmp_path, entry, edit):
-    payload = torch.load(saved, weights_only=True)
+    payload = read_payload(saved)
     edit(payload[entry])
     bad = tmp_path / "tampered.pt"
     torch.save(payload, bad)
@@ -94,7 +94,7 @@ def test_checkpoint_errors_are_user_errors():
 
 
 def test_wrong_version_is_reported(saved, tmp_path):
-    payload = torch.load(saved, weights_only=True)
+    payload = read_payload(saved)
     payload["version"] = FORMAT_VERSION + 1
     bad = tmp_path / "future.pt"
     torch.save(payload, bad)
@@ -132,3 +132,17 @@ def test_scene_with_disjoint_bounds_is_rejected(saved, tmp_path):
                                         room_hi=(12.0, 12.0, 2.5), boxes=[], name="far"))
     with pytest.raises(MapCheckpointError, match="does not overlap scene 'far'"):
         load_map(saved, scene=far)
+
+
+def test_saved_maps_are_compressed_and_plain_files_still_load(saved, tmp_path):
+    """save_map writes gzip (the SDF's saturated band compresses); a checkpoint written as a
+    plain torch file (before 2026-12-22: the shipped Room1 map) loads the same."""
+    data = saved.read_bytes()
+    assert data[:2] == b"\x1f\x8b"
+    plain = tmp_path / "plain.pt"
+    torch.save(read_payload(saved), plain)
+    assert plain.read_bytes()[:2] == b"PK" and plain.stat().st_size > 2 * len(data)
+    a, b = load_map(saved), load_map(plain)
+    for name, tensor in a.field.state_dict().items():
+        assert torch.equal(tensor, b.field.state_dict()[name])
+    assert torch.equal(a.observed, b.observed)

@@ -1,6 +1,7 @@
 """Versioned map checkpoints: save, load, validate.
 
-A checkpoint is a `torch.save` file holding only plain containers and tensors (so it loads with
+A checkpoint is a gzip-compressed `torch.save` file (an uncompressed one, as written before
+2026-12-22, loads too) holding only plain containers and tensors (so it loads with
 `weights_only=True`, no pickled code):
 
     format: "nerfcbf_drake.nerf_map", version: FORMAT_VERSION,
@@ -21,7 +22,9 @@ command-line tools print it as one line) and, as before, a `RuntimeError`.
 """
 
 import dataclasses
+import gzip
 import hashlib
+import io
 import json
 import logging
 from pathlib import Path
@@ -37,6 +40,7 @@ from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
 LOGGER = logging.getLogger(__name__)
 FORMAT_NAME = "nerfcbf_drake.nerf_map"
 FORMAT_VERSION = 2  # 2: the checksum covers the config and metadata too, not only tensors.
+GZIP_MAGIC = b"\x1f\x8b"
 
 
 class MapCheckpointError(UserError, RuntimeError):
@@ -80,10 +84,23 @@ def save_map(nerf_map, path):
     if nerf_map.observed is not None:
         payload["observed"], payload["observed_shape"] = pack_observed(nerf_map.observed)
     payload["checksum"] = _checksum(payload)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
+    # gzip around torch's (uncompressed) zip: the SDF sits at +-truncation over most of the
+    # grid, so the file shrinks ~3x (44 -> 14 MB for multiroom); loading reads either form.
+    tmp.write_bytes(gzip.compress(buffer.getvalue(), compresslevel=6, mtime=0))
     tmp.replace(path)
     return path
+
+
+def read_payload(path):
+    """The raw dict a checkpoint holds (compressed or not), unvalidated: for tools and tests
+    that inspect or edit a file; `load_map` is the way to use one."""
+    data = Path(path).read_bytes()
+    if data[:2] == GZIP_MAGIC:
+        data = gzip.decompress(data)
+    return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
 
 
 def _read(path):
@@ -94,8 +111,8 @@ def _read(path):
         raise MapCheckpointError(f"map checkpoint {path} is empty (corrupt); rebuild it with "
                                  "`python -m diagrams.build_room1_map`")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises several types for damaged zip/pickle data.
+        payload = read_payload(path)  # Compressed (saved since 2026-12-22) or plain torch.
+    except Exception as e:  # torch and gzip raise several types for damaged data.
         raise MapCheckpointError(
             f"map checkpoint {path} is corrupt or not a map file ({type(e).__name__}: {e}); "
             "rebuild it with `python -m diagrams.build_room1_map`") from e
