@@ -15,6 +15,7 @@ from nerfcbf_drake.plants import BODY_RADIUS
 from nerfcbf_drake.scene import default_start_pose, load_scene
 
 MAX_SCENE_BYTES = 1_000_000
+MAX_MAP_BYTES = 20_000_000
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
@@ -23,8 +24,9 @@ def test_scene_loads_by_name_and_starts_in_free_space(name):
     scene = load_scene(name)
     assert scene.path == shipped_scene_dir(name) / f"{name}.obj"
     assert load_scene(str(shipped_scene_dir(name))).path == scene.path  # By folder, too.
-    size = sum(p.stat().st_size for p in scene.path.parent.iterdir())
-    assert size < MAX_SCENE_BYTES, size
+    files = list(scene.path.parent.iterdir())
+    size = sum(p.stat().st_size for p in files if p.name != f"{name}_map.pt")
+    assert size < MAX_SCENE_BYTES, size  # The scene itself: mesh, atlas, sidecar.
     start = default_start_pose(scene)
     doc = json.loads((scene.path.parent / "scene.json").read_text())
     np.testing.assert_allclose(start, doc["start_pose"])
@@ -33,6 +35,23 @@ def test_scene_loads_by_name_and_starts_in_free_space(name):
     assert clearance >= 0.3, clearance  # The campaign's default start margin.
     lo, hi = scene.bounds
     assert np.all(start[:3] > lo) and np.all(start[:3] < hi)
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_each_scene_ships_its_map(name):
+    """Each test scene ships a NeRF map beside it (so a campaign on a fresh machine builds
+    none), compressed, for the scene as shipped."""
+    from nerfcbf_drake.diagram import nerf_map_source
+    from nerfcbf_drake.nerf.checkpoint import load_map
+    from nerfcbf_drake.nerf.map import scene_info
+
+    scene = load_scene(name)
+    path = nerf_map_source(scene)
+    assert path == scene.path.with_name(f"{name}_map.pt") and path.is_file()
+    assert path.read_bytes()[:2] == b"\x1f\x8b" and path.stat().st_size < MAX_MAP_BYTES
+    nerf_map = load_map(path, scene=scene)
+    assert nerf_map.scene["sha256"] == scene_info(scene)["sha256"]  # This scene's file.
+    assert nerf_map.observed is not None and nerf_map.calibrated_margin >= 0.0
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
