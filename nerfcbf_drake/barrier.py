@@ -102,16 +102,20 @@ def min_depth(depth, depth_max, max_invalid_fraction=0.5):
 
     Returns NaN for an unusable image (too many NaN pixels).
     """
-    depth = np.asarray(depth, dtype=np.float64)
+    depth = np.asarray(depth)
+    if not np.issubdtype(depth.dtype, np.floating):
+        depth = depth.astype(np.float64)
     if depth.ndim == 2:
         depth = depth[None]
     flat = depth.reshape(depth.shape[0], -1)
-    invalid = np.isnan(flat)
-    clean = np.where(invalid, np.inf, np.minimum(flat, depth_max))
-    clean = np.where(clean < 0.0, 0.0, clean)  # Negative depth is not physical: treat as 0.
-    result = clean.min(axis=1)
-    result = np.minimum(result, depth_max)
-    unusable = invalid.mean(axis=1) > max_invalid_fraction
+    # Two passes in the images' own dtype (the filter calls this on every candidate image):
+    # NaN counts, and the minimum ignoring NaN (all NaN: nothing in range, depth_max).
+    invalid = np.count_nonzero(np.isnan(flat), axis=1)
+    result = np.fmin.reduce(flat, axis=1).astype(np.float64)
+    result = np.where(np.isnan(result), depth_max, result)
+    # Negative depth is not physical: 0; nothing nearer than depth_max: depth_max.
+    result = np.minimum(np.maximum(result, 0.0), depth_max)
+    unusable = invalid / max(flat.shape[1], 1) > max_invalid_fraction
     return np.where(unusable, np.nan, result)
 
 

@@ -266,6 +266,32 @@ def test_min_depth_negative_pixels_batches_and_the_default_nan_limit():
     assert np.isnan(out[0]) and out[1] == 1.5  # Each image judged on its own pixels.
 
 
+def _min_depth_reference(depth, depth_max, max_invalid_fraction=0.5):
+    """The pixel rules written out element by element (min_depth's earlier form)."""
+    flat = np.asarray(depth, np.float64).reshape(len(depth), -1)
+    invalid = np.isnan(flat)
+    clean = np.where(invalid, np.inf, np.minimum(flat, depth_max))
+    clean = np.where(clean < 0.0, 0.0, clean)
+    result = np.minimum(clean.min(axis=1), depth_max)
+    return np.where(invalid.mean(axis=1) > max_invalid_fraction, np.nan, result)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_min_depth_equals_the_pixel_rules_on_random_batches(dtype):
+    """NaN, +-inf, 0 and negative pixels, all-NaN images, every NaN limit: the same numbers
+    as the element-wise rules (bit for bit), in either dtype."""
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        depth = (rng.random((int(rng.integers(1, 6)), 7, 9)) * 12 - 1).astype(dtype)
+        for p, value in ((rng.random(), np.nan), (0.1, np.inf), (0.05, -np.inf), (0.05, 0.0)):
+            depth[rng.random(depth.shape) < p] = value
+        if trial % 7 == 0:
+            depth[0] = np.nan
+        limit = float(rng.choice([0.0, 0.5, 1.0]))
+        np.testing.assert_array_equal(min_depth(depth, DEPTH_MAX, limit),
+                                      _min_depth_reference(depth, DEPTH_MAX, limit))
+
+
 class FixedMinimum(WallPredictor):
     def __init__(self, value):
         super().__init__(3.0)
