@@ -191,6 +191,19 @@ def _float32_shift(vertices, what):
 # Mesh files and their render copies.
 
 
+def obj_has_materials(path) -> bool:
+    """Whether an OBJ file names a material library (`mtllib`) that exists beside it (or at
+    the absolute path it gives): then Drake renders its materials."""
+    path = Path(path)
+    with path.open("r", encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if line.startswith("mtllib "):
+                mtl = Path(line.split(None, 1)[1].strip())
+                if (mtl if mtl.is_absolute() else path.parent / mtl).is_file():
+                    return True
+    return False
+
+
 def _mesh_geometry(filename, scale, X_WG, name, perception, illustration):
     """A SceneGeometry for a mesh file: its soup (trimesh) and the file Drake should render.
 
@@ -227,6 +240,12 @@ def _mesh_geometry(filename, scale, X_WG, name, perception, illustration):
         if not render.is_file():
             glb_render_copy(filename, render)
     extra = {"colors": mesh.colors is not None, "render_copy": render != filename}
+    if Path(render).suffix.lower() == ".obj" and obj_has_materials(render):
+        # Drake renders an OBJ's own materials and ignores a model file's colour for it,
+        # warning once per render engine that loads it (hundreds of lines in a campaign).
+        for props in (perception, illustration):
+            if props is not None and props.HasProperty("phong", "diffuse"):
+                props.RemoveProperty("phong", "diffuse")
     geometry = SceneGeometry(name, Mesh(str(render), scale), X_WG, perception, illustration,
                              vertices, mesh.triangles)
     return geometry, extra

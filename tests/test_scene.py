@@ -426,6 +426,31 @@ def test_urdf_visual_obj_without_normals(tmp_path, private_cache):
     _assert_patch_rendered(scene)
 
 
+def test_a_urdf_colour_on_an_obj_with_materials_is_dropped(tmp_path, private_cache):
+    """A URDF material colour on an OBJ that has its own materials is dropped from the
+    geometry's properties (Drake ignores it and warns per engine: hundreds of lines in a
+    monastery campaign); the OBJ's texture is what renders, as before. Without the MTL the
+    colour stays."""
+    obj = _write_textured_obj(tmp_path, normals=True)
+    urdf = tmp_path / "coloured.urdf"
+    urdf.write_text(f"""<?xml version="1.0"?>
+<robot name="room"><link name="base"><visual><origin rpy="0 0 0" xyz="0 0 0"/>
+<geometry><mesh filename="{obj.name}"/></geometry>
+<material name="white"><color rgba="1 1 1 1"/></material></visual></link></robot>
+""")
+    (geometry,) = load_scene(urdf).geometries
+    for props in (geometry.perception, geometry.illustration):
+        assert props is not None and not props.HasProperty("phong", "diffuse")
+    _assert_patch_rendered(load_scene(urdf))
+    (tmp_path / "patch.mtl").unlink()
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    shutil.copy(obj, plain / obj.name)
+    shutil.copy(urdf, plain / urdf.name)
+    (geometry,) = load_scene(plain / urdf.name).geometries
+    assert geometry.perception.HasProperty("phong", "diffuse")
+
+
 def test_stl_alone_and_in_a_urdf(tmp_path, private_cache):
     """STL (common in URDFs; Drake does not render it) is shown through a grey glTF copy."""
     import trimesh
