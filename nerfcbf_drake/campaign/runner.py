@@ -329,6 +329,17 @@ def _init_ray(config):
     return True
 
 
+def map_sources(config: CampaignConfig, scenes: Optional[SceneCache] = None) -> dict:
+    """{scene path: the map file a NeRF episode of `config` reads for it}: `run.map` if
+    given, else the map shipped beside the scene, else the map cache's file (which
+    `prepare_maps` builds when it is missing; `diagram.nerf_map_source`)."""
+    from nerfcbf_drake.diagram import nerf_map_source
+
+    scenes = scenes or SceneCache(config.run.scene_up)
+    return {path: nerf_map_source(scenes.scene(path), config.run.map)
+            for path in (list(config.scenes) or [""])}
+
+
 def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
     """With predictor nerf: makes sure every scene of the campaign has its NeRF map before any
     worker starts, so workers only load maps and never build one (let alone several at once,
@@ -342,14 +353,15 @@ def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
     """
     if "nerf" not in config.predictors:
         return {}
-    from nerfcbf_drake.diagram import load_nerf_map, nerf_map_source
+    from nerfcbf_drake.diagram import load_nerf_map
 
     scenes = SceneCache(config.run.scene_up)
-    paths = list(config.scenes) or [""]
+    sources = map_sources(config, scenes)
+    paths = list(sources)
     found = {}
     for k, path in enumerate(paths, start=1):
         scene = scenes.scene(path)
-        source = nerf_map_source(scene, config.run.map)
+        source = sources[path]
         if progress:
             state = "building it" if not source.is_file() else "found"
             print(f"NeRF map {k}/{len(paths)}, scene '{scene.name}': {source} ({state})",

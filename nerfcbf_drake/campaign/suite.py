@@ -151,18 +151,10 @@ def missing_maps(configs) -> List[CampaignConfig]:
     """The NeRF parts among `configs` (CampaignConfigs) with a scene whose map does not exist
     yet (neither `run.map`, nor shipped beside the scene, nor cached): what
     `runner.prepare_maps` would build, for minutes per scene, before the part's first episode."""
-    from nerfcbf_drake.campaign.runner import SceneCache
-    from nerfcbf_drake.diagram import nerf_map_source
+    from nerfcbf_drake.campaign.runner import map_sources
 
-    missing = []
-    for config in configs:
-        if "nerf" not in config.predictors:
-            continue
-        scenes = SceneCache(config.run.scene_up)
-        if any(not nerf_map_source(scenes.scene(path), config.run.map).is_file()
-               for path in (list(config.scenes) or [""])):
-            missing.append(config)
-    return missing
+    return [config for config in configs if "nerf" in config.predictors
+            and any(not source.is_file() for source in map_sources(config).values())]
 
 
 def build_maps(configs) -> None:

@@ -1,4 +1,4 @@
-dynamics: single
+dynamics: dubins
 policy: velocity-script
 predictor: nerf
 map: ''
@@ -6,19 +6,19 @@ scan_radius: 0.0
 mapping: inline
 controller: visual-cbf
 rig: ring4-tall
-scene: multiroom
+scene: corridor_poles
 scene_up: z
-start: [9.305606460120877, 1.07491982238327, 1.0, -0.7660974432445866]
+start: [0.4235637997105353, -0.7379094412968284, 1.0, -0.09146365466399597]
 duration: 5.0
 headless: true
 realtime_rate: 1.0
-seed: 26
+seed: 313
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
 script:
 - start: 0.0
-  command: [-0.4538082717457511, 0.8910993505188604, 0.0]
+  command: [-0.9958201150941398, -0.09133618326760916, 0.0]
 cbf:
   d_c: 0.1
   alpha: 0.5
