@@ -76,6 +76,7 @@ from nerfcbf_drake.scene_io import (
     check_soup,
     glb_render_copy,
     obj_faces_lack_normals,
+    obj_has_materials,
     mesh_gltf_copy,
     obj_render_copy,
     read_mesh,
@@ -189,19 +190,6 @@ def _float32_shift(vertices, what):
 
 # ============================================================================================
 # Mesh files and their render copies.
-
-
-def obj_has_materials(path) -> bool:
-    """Whether an OBJ file names a material library (`mtllib`) that exists beside it (or at
-    the absolute path it gives): then Drake renders its materials."""
-    path = Path(path)
-    with path.open("r", encoding="utf-8", errors="replace") as f:
-        for line in f:
-            if line.startswith("mtllib "):
-                mtl = Path(line.split(None, 1)[1].strip())
-                if (mtl if mtl.is_absolute() else path.parent / mtl).is_file():
-                    return True
-    return False
 
 
 def _mesh_geometry(filename, scale, X_WG, name, perception, illustration):

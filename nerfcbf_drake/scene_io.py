@@ -247,6 +247,19 @@ def _corner_has_normal(corner):
     return len(parts) == 3 and parts[2] != ""
 
 
+def obj_has_materials(path) -> bool:
+    """Whether an OBJ file names a material library (`mtllib`) that exists beside it (or at
+    the absolute path it gives): then Drake renders its materials."""
+    path = Path(path)
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if line.startswith("mtllib "):
+                mtl = Path(line.split(None, 1)[1].strip())
+                if (mtl if mtl.is_absolute() else path.parent / mtl).is_file():
+                    return True
+    return False
+
+
 def obj_faces_lack_normals(path) -> bool:
     """Whether some face of an OBJ has a corner without a normal (Drake refuses such a file)."""
     with open(path, encoding="utf-8", errors="replace") as f:

@@ -126,16 +126,11 @@ class _SampleSparse(torch.autograd.Function):
         channels = grid.shape[1]
         points = _numpy(g.reshape(-1, 3))
         go = np.ascontiguousarray(_numpy(grad_out).reshape(channels, -1).T)
-        grad_g = None
-        if ctx.needs_input_grad[1]:
-            out = np.empty_like(points)
-            acc.count = kernel.grid_scatter(acc.grad, acc.mark, acc.touched, acc.count, points,
-                                            go, _numpy(grid[0]), out)
-            grad_g = torch.from_numpy(out).reshape(g.shape)
-        else:
-            acc.count = kernel.grid_scatter(acc.grad, acc.mark, acc.touched, acc.count, points,
-                                            go)
-        return None, grad_g, None
+        # The gradient in g (where it is wanted) needs the grid's values at the corners.
+        out = np.empty_like(points) if ctx.needs_input_grad[1] else None
+        acc.count = kernel.grid_scatter(acc.grad, acc.mark, acc.touched, acc.count, points, go,
+                                        None if out is None else _numpy(grid[0]), out)
+        return None, None if out is None else torch.from_numpy(out).reshape(g.shape), None
 
 
 class _GatherSparse(torch.autograd.Function):

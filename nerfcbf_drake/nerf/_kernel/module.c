@@ -768,6 +768,41 @@ static int check_count(const char *fn, Py_ssize_t count, Py_ssize_t V) {
   return 0;
 }
 
+/* The accumulator arguments every sparse-gradient function takes: grad (C, nz, ny, nx)
+   float32, mark (nz, ny, nx) uint8, touched (nz*ny*nx,) int32 (written where
+   `touched_writable`) and count in [0, V]. */
+typedef struct {
+  Py_buffer *grad;
+  Py_ssize_t C, V, cells[3];
+  float *acc;
+  uint8_t *mark;
+  int32_t *touched;
+} Accumulator;
+
+static int get_accumulator(Args *a, PyObject *grad_o, PyObject *mark_o, PyObject *touched_o,
+                           Py_ssize_t count, int touched_writable, Accumulator *out) {
+  Py_buffer *grad = get_array(a, grad_o, "grad", 'f', 4, 4, 1);
+  if (!grad) return -1;
+  out->grad = grad;
+  out->C = grad->shape[0];
+  for (int d = 0; d < 3; ++d) out->cells[d] = grad->shape[d + 1];
+  out->V = out->cells[0] * out->cells[1] * out->cells[2];
+  if (out->V > INT_MAX || out->V < 1 || out->C < 1) {
+    PyErr_Format(PyExc_ValueError, "%s: grad must have 1 to 2^31 vertices per channel", a->fn);
+    return -1;
+  }
+  Py_buffer *mark = get_array(a, mark_o, "mark", 'u', 1, 3, 1);
+  if (!mark || check_shape(a, mark, "mark (grad's vertex shape)", out->cells) < 0) return -1;
+  Py_buffer *touched = get_array(a, touched_o, "touched", 'i', 4, 1, touched_writable);
+  const Py_ssize_t nv[1] = {out->V};
+  if (!touched || check_shape(a, touched, "touched (one entry per vertex)", nv) < 0) return -1;
+  if (check_count(a->fn, count, out->V) < 0) return -1;
+  out->acc = (float *)grad->buf;
+  out->mark = (uint8_t *)mark->buf;
+  out->touched = (int32_t *)touched->buf;
+  return 0;
+}
+
 PyDoc_STRVAR(grid_scatter_doc,
 "grid_scatter(grad, mark, touched, count, g, grad_out, grid=None, grad_g=None) -> count\n"
 "--\n\n"
@@ -788,21 +823,9 @@ static PyObject *py_grid_scatter(PyObject *self, PyObject *args, PyObject *kw) {
                                    &mark_o, &touched_o, &count, &g_o, &go_o, &grid_o, &gg_o))
     return NULL;
   Args a = {"grid_scatter", {{0}}, 0};
-  Py_buffer *grad = get_array(&a, grad_o, "grad", 'f', 4, 4, 1);
-  if (!grad) goto fail;
-  const Py_ssize_t C = grad->shape[0];
-  const Py_ssize_t cells[3] = {grad->shape[1], grad->shape[2], grad->shape[3]};
-  const Py_ssize_t V = cells[0] * cells[1] * cells[2];
-  if (V > INT_MAX || V < 1 || C < 1) {
-    PyErr_Format(PyExc_ValueError, "%s: grad must have 1 to 2^31 vertices per channel", a.fn);
-    goto fail;
-  }
-  Py_buffer *mark = get_array(&a, mark_o, "mark", 'u', 1, 3, 1);
-  if (!mark || check_shape(&a, mark, "mark (grad's vertex shape)", cells) < 0) goto fail;
-  Py_buffer *touched = get_array(&a, touched_o, "touched", 'i', 4, 1, 1);
-  const Py_ssize_t nv[1] = {V};
-  if (!touched || check_shape(&a, touched, "touched (one entry per vertex)", nv) < 0) goto fail;
-  if (check_count(a.fn, count, V) < 0) goto fail;
+  Accumulator acc;
+  if (get_accumulator(&a, grad_o, mark_o, touched_o, count, 1, &acc) < 0) goto fail;
+  const Py_ssize_t C = acc.C, V = acc.V;
   Py_buffer *g = get_array(&a, g_o, "g", 'f', 4, 2, 0);
   const Py_ssize_t g_shape[2] = {-1, 3};
   if (!g || check_shape(&a, g, "g", g_shape) < 0) goto fail;
@@ -814,18 +837,18 @@ static PyObject *py_grid_scatter(PyObject *self, PyObject *args, PyObject *kw) {
   float *gg_v = NULL;
   if (grid_o != Py_None || gg_o != Py_None) {
     Py_buffer *grid = get_array(&a, grid_o, "grid", 'f', 4, 4, 0);
-    if (!grid || check_shape(&a, grid, "grid (grad's shape)", grad->shape) < 0) goto fail;
+    if (!grid || check_shape(&a, grid, "grid (grad's shape)", acc.grad->shape) < 0) goto fail;
     Py_buffer *gg = get_array(&a, gg_o, "grad_g", 'f', 4, 2, 1);
     const Py_ssize_t gg_shape[2] = {N, 3};
     if (!gg || check_shape(&a, gg, "grad_g (N, 3)", gg_shape) < 0) goto fail;
     grid_v = (const float *)grid->buf;
     gg_v = (float *)gg->buf;
   }
-  float *acc = (float *)grad->buf;
-  uint8_t *mk = (uint8_t *)mark->buf;
-  int32_t *tl = (int32_t *)touched->buf;
+  float *sum = acc.acc;
+  uint8_t *mk = acc.mark;
+  int32_t *tl = acc.touched;
   const float *gv = (const float *)g->buf, *gov = (const float *)go->buf;
-  const int n[3] = {(int)cells[2], (int)cells[1], (int)cells[0]}; /* x, y, z counts */
+  const int n[3] = {(int)acc.cells[2], (int)acc.cells[1], (int)acc.cells[0]}; /* x, y, z */
   Py_BEGIN_ALLOW_THREADS
   int64_t idx[8];
   float w[8], dw[8][3];
@@ -837,7 +860,7 @@ static PyObject *py_grid_scatter(PyObject *self, PyObject *args, PyObject *kw) {
         const int64_t v = idx[k];
         float along = 0.0f;
         for (Py_ssize_t c = 0; c < C; ++c) {
-          acc[c * V + v] += w[k] * o[c];
+          sum[c * V + v] += w[k] * o[c];
           if (grid_v) along += grid_v[c * V + v] * o[c];
         }
         touch(mk, tl, &count, V, v);
@@ -871,21 +894,9 @@ static PyObject *py_index_scatter(PyObject *self, PyObject *args, PyObject *kw) 
                                    &touched_o, &count, &index_o, &values_o))
     return NULL;
   Args a = {"index_scatter", {{0}}, 0};
-  Py_buffer *grad = get_array(&a, grad_o, "grad", 'f', 4, 4, 1);
-  if (!grad) goto fail;
-  const Py_ssize_t C = grad->shape[0];
-  const Py_ssize_t cells[3] = {grad->shape[1], grad->shape[2], grad->shape[3]};
-  const Py_ssize_t V = cells[0] * cells[1] * cells[2];
-  if (V > INT_MAX || V < 1 || C < 1) {
-    PyErr_Format(PyExc_ValueError, "%s: grad must have 1 to 2^31 vertices per channel", a.fn);
-    goto fail;
-  }
-  Py_buffer *mark = get_array(&a, mark_o, "mark", 'u', 1, 3, 1);
-  if (!mark || check_shape(&a, mark, "mark (grad's vertex shape)", cells) < 0) goto fail;
-  Py_buffer *touched = get_array(&a, touched_o, "touched", 'i', 4, 1, 1);
-  const Py_ssize_t nv[1] = {V};
-  if (!touched || check_shape(&a, touched, "touched (one entry per vertex)", nv) < 0) goto fail;
-  if (check_count(a.fn, count, V) < 0) goto fail;
+  Accumulator acc;
+  if (get_accumulator(&a, grad_o, mark_o, touched_o, count, 1, &acc) < 0) goto fail;
+  const Py_ssize_t C = acc.C, V = acc.V;
   Py_buffer *index = get_array(&a, index_o, "index", 'i', 8, 1, 0);
   if (!index) goto fail;
   const Py_ssize_t M = index->shape[0];
@@ -899,13 +910,13 @@ static PyObject *py_index_scatter(PyObject *self, PyObject *args, PyObject *kw) 
                    i, (long long)ix[i], V);
       goto fail;
     }
-  float *acc = (float *)grad->buf;
-  uint8_t *mk = (uint8_t *)mark->buf;
-  int32_t *tl = (int32_t *)touched->buf;
+  float *sum = acc.acc;
+  uint8_t *mk = acc.mark;
+  int32_t *tl = acc.touched;
   const float *val = (const float *)values->buf;
   Py_BEGIN_ALLOW_THREADS
   for (Py_ssize_t i = 0; i < M; ++i) {
-    for (Py_ssize_t c = 0; c < C; ++c) acc[c * V + ix[i]] += val[i * C + c];
+    for (Py_ssize_t c = 0; c < C; ++c) sum[c * V + ix[i]] += val[i * C + c];
     touch(mk, tl, &count, V, ix[i]);
   }
   Py_END_ALLOW_THREADS
@@ -947,18 +958,12 @@ static PyObject *py_sparse_adam(PyObject *self, PyObject *args, PyObject *kw) {
   if (!m || check_shape(&a, m, "m (param's shape)", param->shape) < 0) goto fail;
   Py_buffer *v = get_array(&a, v_o, "v", 'f', 4, 4, 1);
   if (!v || check_shape(&a, v, "v (param's shape)", param->shape) < 0) goto fail;
-  Py_buffer *grad = get_array(&a, grad_o, "grad", 'f', 4, 4, 1);
-  if (!grad || check_shape(&a, grad, "grad (param's shape)", param->shape) < 0) goto fail;
-  const Py_ssize_t C = param->shape[0];
-  const Py_ssize_t cells[3] = {param->shape[1], param->shape[2], param->shape[3]};
-  const Py_ssize_t V = cells[0] * cells[1] * cells[2];
-  Py_buffer *mark = get_array(&a, mark_o, "mark", 'u', 1, 3, 1);
-  if (!mark || check_shape(&a, mark, "mark (param's vertex shape)", cells) < 0) goto fail;
-  Py_buffer *touched = get_array(&a, touched_o, "touched", 'i', 4, 1, 0);
-  const Py_ssize_t nv[1] = {V};
-  if (!touched || check_shape(&a, touched, "touched (one entry per vertex)", nv) < 0) goto fail;
-  if (check_count(a.fn, count, V) < 0) goto fail;
-  const int32_t *tl = (const int32_t *)touched->buf;
+  Accumulator acc;
+  if (get_accumulator(&a, grad_o, mark_o, touched_o, count, 0, &acc) < 0 ||
+      check_shape(&a, acc.grad, "grad (param's shape)", param->shape) < 0)
+    goto fail;
+  const Py_ssize_t C = acc.C, V = acc.V;
+  const int32_t *tl = acc.touched;
   for (Py_ssize_t i = 0; i < count; ++i)
     if (tl[i] < 0 || tl[i] >= V) {
       PyErr_Format(PyExc_ValueError, "%s: touched[%zd] = %d is outside the %zd vertices", a.fn,
@@ -966,8 +971,8 @@ static PyObject *py_sparse_adam(PyObject *self, PyObject *args, PyObject *kw) {
       goto fail;
     }
   float *pv = (float *)param->buf, *mv = (float *)m->buf, *vv = (float *)v->buf,
-        *gv = (float *)grad->buf;
-  uint8_t *mk = (uint8_t *)mark->buf;
+        *gv = acc.acc;
+  uint8_t *mk = acc.mark;
   const float flr = (float)lr, fb1 = (float)b1, fb2 = (float)b2, fc1 = (float)c1,
               fc2 = (float)c2, feps = (float)eps, flo = (float)lo, fhi = (float)hi;
   Py_ssize_t updated = 0;
