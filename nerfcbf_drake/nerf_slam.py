@@ -64,7 +64,13 @@ well below its running level is relocalised (`nerf.relocalise`: a grid of poses 
 tracked one, then Gauss-Newton); a clearly better pose elsewhere replaces the tracked one and
 fails the frame ("tracking diverged", `tracking_health.TrackingHealthMonitor`). A blank frame
 is not tracked (the estimate is the motion model's) and no unhealthy frame becomes a
-keyframe, so a blinded camera or a wrong pose never writes into the map. The safety filter
+keyframe, so a blinded camera or a wrong pose never writes into the map. A sparse view (some
+returns, too few to verify the pose: open sky) is not tracked either, and is unverified (dead
+reckoning within its limits). The odometry (the applied commands integrated through the
+model from the initial state, never corrected) bounds slow drift: a frame whose tracked motion
+over the last `TrackingHealthConfig.odometry_window` seconds differs from the odometry's
+beyond its bound fails, and its estimate takes the odometry's motion over that window; a
+tracked jump counts only where the view supports it (`_jump_supported`). The safety filter
 reads `tracking_ok` and brakes while it is 0.
 
 Staleness: on a healthy frame the map is rendered at the estimated pose and compared with the
@@ -107,8 +113,10 @@ from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.safety_filter import depth_image_to_array
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
 from nerfcbf_drake.tracking_health import (RELOCALISE_CODES, SLAM_HEALTH_NAMES,
-                                           StalenessConfig, TrackingHealthMonitor, blank_frame,
-                                           stale_pixels, stale_region)
+                                           StalenessConfig, TrackingHealthMonitor,
+                                           apply_planar_motion, blank_frame,
+                                           planar_motion_disagreement, stale_pixels,
+                                           stale_region)
 
 LOGGER = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
@@ -179,6 +187,7 @@ class NerfSlam(LeafSystem):
         self._commands = {}
         # The pose of the last frame that verified its estimate (the start: given).
         self._verified_X = planar_poses_to_X_WC(x0[None, :4])[0]
+        self._reset_odometry(x0)
         self.health = TrackingHealthMonitor(health)
         self.staleness = staleness or StalenessConfig()
         self.depth_sigma = depth_sigma
@@ -215,6 +224,43 @@ class NerfSlam(LeafSystem):
         self._tracked_tick = -1
         self._commands = {}
         self._verified_X = planar_poses_to_X_WC(state[None, :4])[0]
+        self._reset_odometry(state)
+
+    def _reset_odometry(self, state):
+        """The odometry starts at the given state (tick 0); the window at the first frame
+        (the initial state is a guess the first frame may correct)."""
+        self._odometry = (0, np.array(state, dtype=np.float64))
+        self._odometry_driven = (0.0, 0.0)  # Distance (m) and angle (rad) driven so far.
+        # (frame tick, estimate x y z yaw, odometry x y z yaw, distance, angle driven so far).
+        self._odometry_window = []
+        self._odometry_drifted = False  # The last frame failed the odometry test.
+
+    def _advance_odometry(self, frame_tick):
+        """The odometry's (x, y, z, yaw), distance and angle driven at `frame_tick`."""
+        odo_tick, last = self._odometry
+        distance, turned = self._odometry_driven
+        x = last
+        if frame_tick > odo_tick:
+            x = self._propagate(last, odo_tick, frame_tick)
+            self._odometry = (frame_tick, x)
+        distance += float(np.hypot(*(x[:2] - last[:2])))
+        turned += abs(float(np.angle(np.exp(1j * (x[3] - last[3])))))
+        self._odometry_driven = (distance, turned)
+        return x[:4].copy(), distance, turned
+
+    def _odometry_test(self, frame_tick, pose, odometry):
+        """(translation, yaw, distance, angle, window s) of `planar_motion_disagreement`
+        between the frame's pose and the odometry since the window's oldest frame, and that
+        frame; (None, None) when the test is off or the window holds no earlier frame."""
+        window = self.health.config.odometry_window
+        first = frame_tick - int(round(window / self.period))
+        old = next((entry for entry in self._odometry_window if entry[0] >= first), None)
+        if window <= 0 or old is None or old[0] >= frame_tick:
+            return None, None
+        odo_now, distance, turned = odometry
+        translation, yaw = planar_motion_disagreement(old[1], pose, old[2], odo_now)
+        return (translation, yaw, distance - old[3], turned - old[4],
+                (frame_tick - old[0]) * self.period), old
 
     def _propagate(self, x, from_tick, to_tick):
         """x at `from_tick` advanced with the applied commands of ticks from_tick..to_tick-1."""
@@ -301,8 +347,12 @@ class NerfSlam(LeafSystem):
         depth = depth_image_to_array(self.get_input_port(1).Eval(context))
         X_guess = planar_poses_to_X_WC(guess[None, :4])[0]
         start = time.perf_counter()
-        blank, valid_fraction = blank_frame(color, depth, self.health.config.min_valid_fraction)
-        if blank:  # Nothing to align: the motion model carries the estimate.
+        blank, valid_fraction = blank_frame(color, depth,
+                                            self.health.config.blank_valid_fraction)
+        # Some returns, too few to verify the pose (open sky): not tracked, unverified.
+        sparse = not blank and valid_fraction < self.health.config.min_valid_fraction
+        odometry = self._advance_odometry(frame_tick)
+        if blank or sparse:  # Nothing to align: the motion model carries the estimate.
             X_WC = X_guess
             self.core.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": np.nan}
         else:
@@ -310,18 +360,18 @@ class NerfSlam(LeafSystem):
         verdict, divergence, relocalised_distance = "", "", np.nan
         rendered = stale_mask = new_object = unexplored = None
         n_returns = valid_fraction * depth.size
-        if not blank and self.staleness.enabled:
+        if not (blank or sparse) and self.staleness.enabled:
             # The map at the tracked pose: staleness, the margin's score and, first, the
             # points that a new object explains (tracking_health: "new objects").
             rendered, stale_mask, new_object = self._staleness(depth, X_WC)
-        if not blank and self.core.map.observed is not None:
+        if not (blank or sparse) and self.core.map.observed is not None:
             # What reaches space the map never observed is judged by nothing (exploration).
             if rendered is None:
                 rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
             unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
-        explored = self._judge_sample(X_WC, unexplored)
-        unverified = bool(not blank and explored is not None and explored.mean() <
-                          self.health.config.min_mapped_points)
+        explored = None if sparse else self._judge_sample(X_WC, unexplored)
+        unverified = bool(sparse or (not blank and explored is not None and explored.mean() <
+                                     self.health.config.min_mapped_points))
         if (not blank and not unverified and self.relocalisation.enabled
                 and self.core.last_points is not None
                 and self.health.suspicious(self.core.last_fit["inlier_fraction"])):
@@ -370,13 +420,39 @@ class NerfSlam(LeafSystem):
         reckoned = X_guess[:3, 3] - self._verified_X[:3, 3]
         dead_reckoning = (float(np.linalg.norm(reckoned[:2])), abs(float(np.angle(np.exp(
             1j * (guess[3] - planar_pose_from_X_WC(self._verified_X)[3]))))))
+        c = self.health.config
+        # Slow drift (odometry agreement); a jump the motion test sees, or a relocalised
+        # pose, is the tracker's correction: the window starts again there -- unless the map
+        # explains the view at the motion model's pose about as well (`_jump_supported`: a
+        # slide along a direction the view barely constrains, not a kidnap), or right after
+        # a drift (the tracker pulling back to its drifted pose), which the window judges.
+        jump = not (motion <= c.motion_translation and yaw_error <= c.motion_yaw)
+        unsupported = (jump and verdict != "diverged" and not (blank or unverified)
+                       and not self._jump_supported(explored, X_WC, X_guess))
+        jumped = verdict == "diverged" or (jump and not unsupported and
+                                           not self._odometry_drifted)
+        judged = X_guess if unsupported else X_WC
+        odometry_error, window_start = (None, None) if (blank or unverified or jumped) else \
+            self._odometry_test(frame_tick, planar_pose_from_X_WC(judged), odometry)
         ok = self.health.update(valid_fraction, blank, fit["inlier_fraction"], fit["residual"],
                                 motion, yaw_error, divergence, stale_fraction, unverified,
-                                dead_reckoning)
-        if (self.health.fit_failed or verdict == "lost" or unverified) and not blank:
+                                dead_reckoning,
+                                unverified_why=(f"{100 * valid_fraction:.1f} % depth returns"
+                                                if sparse else
+                                                "it reaches beyond the mapped space"),
+                                odometry=odometry_error)
+        self._odometry_drifted = self.health.drifted
+        if self.health.drifted:
+            # The tracker slid away from the odometry: the window's odometry motion from its
+            # first frame's estimate is the estimate (drift bounded by the odometry's).
+            x, y, yaw = apply_planar_motion(window_start[1], window_start[2], odometry[0])
+            X_WC = planar_poses_to_X_WC(np.array([[x, y, guess[2], yaw]]))[0]
+        elif (self.health.fit_failed or verdict == "lost" or unverified or unsupported) \
+                and not blank:
             # A failed alignment is no measurement: the motion model carries the estimate
             # (a box face filling the view let Gauss-Newton slide 0.5 m while flagged); an
-            # unverified view's few mapped points are none either.
+            # unverified view's few mapped points are none either, nor is a jump the view
+            # does not support.
             X_WC = X_guess
         if self.health.frame_ok and not unverified and not blank:
             self._verified_X = X_WC.copy()  # Dead reckoning counts from here.
@@ -433,6 +509,11 @@ class NerfSlam(LeafSystem):
         # The tracker measures the pose; the double integrator's velocity follows the model.
         x_frame[:4] = planar_pose_from_X_WC(X_WC)
         self._anchor, self._tracked_tick = (frame_tick, x_frame.copy()), frame_tick
+        if jumped and not blank:
+            self._odometry_window = []
+        first = frame_tick - int(round(c.odometry_window / self.period))
+        self._odometry_window = [e for e in self._odometry_window if e[0] >= first] + [
+            (frame_tick, x_frame[:4].copy(), odometry[0], odometry[1], odometry[2])]
         self._commands = {i: u for i, u in self._commands.items() if i >= frame_tick}
         # ...then forward to this tick with the commands applied since the frame.
         estimate = self._propagate(x_frame, frame_tick, tick)
@@ -445,7 +526,9 @@ class NerfSlam(LeafSystem):
                         self.health.inlier_level, RELOCALISE_CODES[verdict],
                         relocalised_distance, self.core.map.margin, score,
                         1.0 - explored.mean() if explored is not None and explored.size
-                        else np.nan, float(unverified)])
+                        else np.nan, float(unverified)] +
+                       (list(odometry_error[:2]) if odometry_error is not None else
+                        [np.nan, np.nan]))
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
         discrete_state.set_value(self._health_index, row)
@@ -499,6 +582,20 @@ class NerfSlam(LeafSystem):
             {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
         self.core.last_fit = {**fit, **extra}
         return explored
+
+    def _jump_supported(self, explored, X_WC, X_guess):
+        """Whether the view supports a jump of the tracked pose away from the motion
+        model's: the map explains at least `relocalise_gain` more of the sampled points
+        (those in explored space) at the tracked pose than at the motion model's. A kidnap
+        within the tracker's basin does (a wall moved in the image); a slide along a
+        direction the view barely constrains does not (monastery episode 16: 8.3 cm in one
+        tick, 0.25 m off in all)."""
+        points = self._explored_points(explored)
+        if points is None or not len(points):
+            return True
+        gain = self.health.config.relocalise_gain
+        tracked = self.core.fit(points, X_WC)["inlier_fraction"]
+        return bool(tracked >= self.core.fit(points, X_guess)["inlier_fraction"] + gain)
 
     def _explored_points(self, explored):
         """The sampled points in explored space (all without an observed grid)."""

@@ -1,8 +1,15 @@
 """Tracking health and map staleness: when the SLAM estimate (or the map) must not be trusted.
 
 `TrackingHealthMonitor` judges each tracked frame by four tests:
-  * blank frame: fewer than `min_valid_fraction` of the depth pixels hold a return (finite,
-    > 0), or the colour image is all black: a covered, unplugged or blinded camera;
+  * blank frame: fewer than `blank_valid_fraction` of the depth pixels hold a measurement --
+    a return (finite, > 0) or +inf (nothing within the sensor's range, as Drake reports it;
+    0 and NaN are no data) -- or the colour image is all black: a covered, unplugged or
+    blinded camera (a fault);
+  * sparse view: fewer than `min_valid_fraction` of the pixels hold a return, the rest
+    measured (open sky, or open space beyond the sensor's range, outdoors; a real sensor
+    that reports nothing in range as 0, like the `depth_noise` presets, gives a blank frame
+    there instead): too little to verify the pose, so the frame is unverified (below), not a
+    fault;
   * inlier fraction: of the back-projected pixels sampled for tracking, the share whose SDF
     residual after the optimisation is below `inlier_threshold` (the map explains them);
     points on a new object -- in the frame's stale region and where the map holds free space
@@ -27,6 +34,16 @@
     reckoning since the last verified frame stays within `dead_reckoning_translation` /
     `dead_reckoning_yaw` (so mapping can take it as a keyframe and open the region), and
     fails beyond. An unverified frame neither clears a fault nor moves the levels;
+  * odometry agreement: the tracked motion over the last `odometry_window` seconds against
+    the odometry's (the applied commands integrated through the plant model, never corrected
+    by tracking) over the same frames: beyond `odometry_translation` / `odometry_yaw` plus
+    `odometry_rate` of the distance driven / angle turned, the estimate has drifted (a slow
+    slide along a direction the view barely constrains: each tick within the motion test,
+    0.2 rad of yaw in 2 s in all, in open outdoor scenes), and the frame fails; the estimate
+    then takes the odometry's motion over the window (`NerfSlam`), so a drift the map cannot
+    see is bounded by the odometry's. A frame that adopts a relocalised pose starts a new
+    window, and so does one that fails the motion test (a jump: kidnap or slip, which the
+    tracker is right about) where the view supports the jump (`NerfSlam._jump_supported`);
   * relocalisation: a frame whose inlier fraction falls more than `inlier_drop` below its own
     running level (an exponential average over healthy frames, like the residual's) is
     suspicious (`suspicious`), and the caller relocalises it (`nerf.relocalise`: a grid of
@@ -84,6 +101,8 @@ SLAM_HEALTH_NAMES = (
     "margin_score",  # this frame's live score: map min depth - observed min depth (m).
     "unexplored_fraction",  # sampled points reaching unobserved space; NaN: no observed grid.
     "unverified",  # 1 when the view could not verify the pose (dead reckoning), 0 when it did.
+    "odometry_error",  # tracked vs odometry translation over the window (m).
+    "odometry_yaw_error",  # likewise, yaw (rad).
 )
 RELOCALISE_CODES = {"": 0.0, "confirmed": 1.0, "diverged": 2.0, "lost": 3.0}
 
@@ -92,6 +111,9 @@ RELOCALISE_CODES = {"": 0.0, "confirmed": 1.0, "diverged": 2.0, "lost": 3.0}
 class TrackingHealthConfig:
     """Thresholds of `TrackingHealthMonitor` (see the module docstring)."""
 
+    # Fewer depth returns than this share of the pixels: blank (a fault). Fewer than
+    # `min_valid_fraction`: a sparse view, unverified (dead reckoning).
+    blank_valid_fraction: float = 0.002
     min_valid_fraction: float = 0.05
     inlier_threshold: float = 0.05  # m.
     min_inlier_fraction: float = 0.3
@@ -124,9 +146,25 @@ class TrackingHealthConfig:
     min_mapped_points: float = 0.15
     dead_reckoning_translation: float = 0.1  # m.
     dead_reckoning_yaw: float = 0.15  # rad.
+    # Odometry agreement (module docstring): over the last `odometry_window` seconds (0: off)
+    # the tracked motion may differ from the odometry's by the floors plus `odometry_rate` of
+    # the distance driven / angle turned. Set them to the robot's odometry accuracy; the
+    # simulated odometry is exact.
+    odometry_window: float = 2.0  # s.
+    odometry_translation: float = 0.05  # m.
+    odometry_yaw: float = 0.05  # rad.
+    odometry_rate: float = 0.05
 
     def validate(self):
-        for name in ("min_valid_fraction", "min_inlier_fraction", "level_rate", "inlier_drop",
+        if not 0.0 <= self.blank_valid_fraction <= self.min_valid_fraction:
+            raise ValueError(f"tracking health needs 0 <= blank_valid_fraction <= "
+                             f"min_valid_fraction, got {self.blank_valid_fraction} and "
+                             f"{self.min_valid_fraction}")
+        if not (np.isfinite(self.odometry_window) and self.odometry_window >= 0):
+            raise ValueError(f"tracking health odometry_window must be >= 0 s (0: off), got "
+                             f"{self.odometry_window}")
+        for name in ("min_valid_fraction", "odometry_rate", "min_inlier_fraction",
+                     "level_rate", "inlier_drop",
                      "relocalise_gain", "min_explained_points", "max_stale_fraction",
                      "adopt_max_stale_fraction", "min_mapped_points"):
             value = getattr(self, name)
@@ -134,7 +172,8 @@ class TrackingHealthConfig:
                 raise ValueError(f"tracking health {name} must be in [0, 1], got {value}")
         for name in ("inlier_threshold", "residual_ratio", "residual_floor",
                      "motion_translation", "motion_yaw", "agree_translation", "agree_yaw",
-                     "dead_reckoning_translation", "dead_reckoning_yaw"):
+                     "dead_reckoning_translation", "dead_reckoning_yaw",
+                     "odometry_translation", "odometry_yaw"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"tracking health {name} must be > 0, got {value}")
@@ -160,11 +199,44 @@ class StalenessConfig:
 
 def blank_frame(color: Optional[np.ndarray], depth: np.ndarray, min_valid_fraction: float
                 ) -> Tuple[bool, float]:
-    """(blank, valid fraction): too few depth returns, or an all-black colour image."""
+    """(blank, valid fraction): fewer than `min_valid_fraction` of the pixels measured (a
+    return, or +inf: nothing in range), or an all-black colour image; the valid fraction is
+    the share of pixels with a return."""
     depth = np.asarray(depth)
-    valid = float(np.mean(np.isfinite(depth) & (depth > 0))) if depth.size else 0.0
+    returns = np.isfinite(depth) & (depth > 0)
+    valid = float(np.mean(returns)) if depth.size else 0.0
+    measured = float(np.mean(returns | (depth == np.inf))) if depth.size else 0.0
     black = color is not None and np.asarray(color).size > 0 and not np.any(color)
-    return bool(valid < min_valid_fraction or black), valid
+    return bool(measured < min_valid_fraction or black), valid
+
+
+def planar_motion_disagreement(tracked_old, tracked_now, odometry_old, odometry_now
+                               ) -> Tuple[float, float]:
+    """(translation m, |yaw| rad) between two planar motions: the tracked one from pose
+    `tracked_old` to `tracked_now` and the odometry's from `odometry_old` to `odometry_now`,
+    each (x, y, z, yaw) and compared in its own start frame (so a yaw error made before the
+    window does not count as translation in it)."""
+    d_t = _in_frame(tracked_old, tracked_now)
+    d_o = _in_frame(odometry_old, odometry_now)
+    yaw = np.angle(np.exp(1j * ((tracked_now[3] - tracked_old[3]) -
+                                (odometry_now[3] - odometry_old[3]))))
+    return float(np.linalg.norm(d_t - d_o)), abs(float(yaw))
+
+
+def _in_frame(old, now):
+    """The planar displacement old -> now in old's heading frame."""
+    c, s = np.cos(old[3]), np.sin(old[3])
+    dx, dy = now[0] - old[0], now[1] - old[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy])
+
+
+def apply_planar_motion(tracked_old, odometry_old, odometry_now) -> np.ndarray:
+    """The (x, y, yaw) that `tracked_old` reaches with the odometry's motion from
+    `odometry_old` to `odometry_now` (the estimate of a frame that failed the odometry test)."""
+    d = _in_frame(odometry_old, odometry_now)
+    c, s = np.cos(tracked_old[3]), np.sin(tracked_old[3])
+    return np.array([tracked_old[0] + c * d[0] - s * d[1], tracked_old[1] + s * d[0] + c * d[1],
+                     tracked_old[3] + (odometry_now[3] - odometry_old[3])])
 
 
 def stale_pixels(observed: np.ndarray, rendered: np.ndarray, config: StalenessConfig,
@@ -220,12 +292,21 @@ class TrackingHealthMonitor:
         self.frame_ok = True
         self.fit_failed = False  # The last frame's alignment failed (update).
         self.unverified = False  # The last frame could not verify the pose (update).
+        self.drifted = False  # The last frame failed the odometry test (update).
 
     def suspicious(self, inlier_fraction: float) -> bool:
         """Whether the inlier fraction fell more than `inlier_drop` below its running level
         (the caller should relocalise; no level yet: not suspicious)."""
         return bool(np.isfinite(self.inlier_level) and
                     not inlier_fraction >= self.inlier_level - self.config.inlier_drop)
+
+    def odometry_drifted(self, translation: float, yaw: float, distance: float,
+                         turned: float) -> bool:
+        """Whether the tracked motion over the window differs from the odometry's beyond
+        the floors plus `odometry_rate` of the distance driven / the angle turned."""
+        c = self.config
+        return bool(not translation <= c.odometry_translation + c.odometry_rate * distance
+                    or not yaw <= c.odometry_yaw + c.odometry_rate * turned)
 
     def relocalisation_verdict(self, tracked_inliers: float, relocalised_inliers: float,
                                translation: float, yaw: float) -> Tuple[str, str]:
@@ -251,7 +332,9 @@ class TrackingHealthMonitor:
     def update(self, valid_fraction: float, blank: bool, inlier_fraction: float,
                residual: float, motion_error: float, motion_yaw_error: float,
                divergence: str = "", stale_fraction: float = 0.0, unverified: bool = False,
-               dead_reckoning: Tuple[float, float] = (0.0, 0.0)) -> bool:
+               dead_reckoning: Tuple[float, float] = (0.0, 0.0),
+               unverified_why: str = "it reaches beyond the mapped space",
+               odometry: Optional[Tuple[float, float, float, float, float]] = None) -> bool:
         """Judges one frame; returns `ok` after hysteresis and sets `reason` when not.
 
         `divergence`: a reason from `relocalisation_verdict` ("" when none) fails the frame.
@@ -259,17 +342,21 @@ class TrackingHealthMonitor:
         what reaches unexplored space). `unverified`: too little of the view lies in mapped
         space to judge the fit (`min_mapped_points`); the frame then passes while
         `dead_reckoning` (m, rad: the motion model's pose against the last verified frame's)
-        is within its limits, and neither counts toward recovery nor moves the levels."""
+        is within its limits, and neither counts toward recovery nor moves the levels;
+        `unverified_why` says why in the reason. `odometry`: (translation m, yaw rad, distance
+        driven m, angle turned rad, window s) of the odometry test (`planar_motion_
+        disagreement` over the window), None when it does not apply to this frame."""
         c = self.config
         reasons = [divergence] if divergence and not blank else []
         fit_failed = False
+        self.drifted = False
         self.unverified = bool(unverified and not blank)
         if blank:
             reasons.append(f"blank frame ({100 * valid_fraction:.0f} % depth returns)")
         elif self.unverified:
             distance, yaw = dead_reckoning
             if not (distance <= c.dead_reckoning_translation and yaw <= c.dead_reckoning_yaw):
-                reasons.append(f"view unverified (it reaches beyond the mapped space) after "
+                reasons.append(f"view unverified ({unverified_why}) after "
                                f"{100 * distance:.1f} cm / {yaw:.2f} rad of dead reckoning")
         else:
             if not inlier_fraction >= c.min_inlier_fraction:
@@ -285,6 +372,12 @@ class TrackingHealthMonitor:
                 reasons.append(f"pose {100 * motion_error:.1f} cm from the motion model")
             if not motion_yaw_error <= c.motion_yaw:
                 reasons.append(f"yaw {motion_yaw_error:.2f} rad from the motion model")
+            self.drifted = odometry is not None and self.odometry_drifted(*odometry[:4])
+            if self.drifted:
+                translation, yaw, distance, turned, window = odometry
+                reasons.append(f"pose drifted {100 * translation:.1f} cm / {yaw:.2f} rad from "
+                               f"the odometry over {window:.1f} s ({distance:.2f} m driven, "
+                               f"{turned:.2f} rad turned)")
             if stale_fraction > c.max_stale_fraction:
                 reasons.append(f"the map disagrees with {100 * stale_fraction:.0f} % of the "
                                "view")

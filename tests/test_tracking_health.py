@@ -15,6 +15,7 @@ from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES, VisualCbfFilter
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
 from nerfcbf_drake.tracking_health import (SLAM_HEALTH_NAMES, StalenessConfig,
                                            TrackingHealthConfig, TrackingHealthMonitor,
+                                           apply_planar_motion, planar_motion_disagreement,
                                            stale_pixels)
 from tests.test_nerf_slam_system import images
 
@@ -73,6 +74,66 @@ def test_an_unverified_view_passes_within_its_dead_reckoning_and_proves_nothing(
         TrackingHealthMonitor(TrackingHealthConfig(dead_reckoning_translation=0.0))
 
 
+def test_planar_motion_disagreement_compares_motions_in_their_own_start_frames():
+    # Tracked: 1 m ahead and 10 cm left, +0.05 rad, from the origin facing +x. Odometry: 1 m
+    # ahead from elsewhere, facing +y (the same motion in its own frame, less the 10 cm).
+    tracked_old, tracked_now = np.array([0.0, 0, 1, 0]), np.array([1.0, 0.1, 1, 0.05])
+    odo_old, odo_now = np.array([5.0, 5, 1, np.pi / 2]), np.array([5.0, 6, 1, np.pi / 2])
+    translation, yaw = planar_motion_disagreement(tracked_old, tracked_now, odo_old, odo_now)
+    np.testing.assert_allclose([translation, yaw], [0.1, 0.05], atol=1e-12)
+    # The odometry's motion applied to the tracked start: 1 m ahead along +x, no turn.
+    np.testing.assert_allclose(apply_planar_motion(tracked_old, odo_old, odo_now),
+                               [1.0, 0.0, 0.0], atol=1e-12)
+    # Yaw wraps: +pi - 0.01 against -pi + 0.01 is 0.02 apart.
+    _, yaw = planar_motion_disagreement(np.array([0, 0, 0, 0.0]),
+                                        np.array([0, 0, 0, np.pi - 0.01]),
+                                        np.array([0, 0, 0, 0.0]),
+                                        np.array([0, 0, 0, -np.pi + 0.01]))
+    np.testing.assert_allclose(yaw, 0.02, atol=1e-9)
+
+
+def test_blank_means_no_measurement_and_a_view_of_nothing_in_range_is_not_blank():
+    from nerfcbf_drake.tracking_health import blank_frame
+
+    live = np.full((4, 5, 3), 90, np.uint8)
+    depth = np.full((4, 5), 2.0, np.float32)
+    assert blank_frame(live, depth, 0.002) == (False, 1.0)
+    # Nothing within range (Drake's +inf): open space, a measurement, no return.
+    assert blank_frame(live, np.full_like(depth, np.inf), 0.002) == (False, 0.0)
+    # No data (0: nearer than the range or a dead sensor; NaN): blank.
+    assert blank_frame(live, np.zeros_like(depth), 0.002) == (True, 0.0)
+    assert blank_frame(live, np.full_like(depth, np.nan), 0.002) == (True, 0.0)
+    assert blank_frame(np.zeros_like(live), depth, 0.002) == (True, 1.0)  # Black colour.
+    some = np.zeros_like(depth)
+    some[0, 0] = 1.5
+    assert blank_frame(live, some, 0.002) == (False, 0.05)
+    assert blank_frame(live, some, 0.1)[0]
+
+
+def test_monitor_fails_a_frame_that_drifted_from_the_odometry():
+    c = TrackingHealthConfig(odometry_translation=0.05, odometry_yaw=0.05, odometry_rate=0.1)
+    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.9, residual=0.004,
+                motion_error=0.002, motion_yaw_error=0.001)
+    monitor = TrackingHealthMonitor(c)
+    # 5 cm + 10 % of 1 m driven = 15 cm allowed; 0.05 + 10 % of 0.5 rad = 0.1 rad.
+    assert monitor.update(**good, odometry=(0.149, 0.099, 1.0, 0.5, 2.0))
+    assert monitor.update(**good, odometry=None)  # Not applicable (a jump, the start).
+    assert not monitor.update(**good, odometry=(0.151, 0.0, 1.0, 0.5, 2.0))
+    assert ("pose drifted 15.1 cm / 0.00 rad from the odometry over 2.0 s (1.00 m driven"
+            in monitor.reason)
+    monitor = TrackingHealthMonitor(c)
+    assert not monitor.update(**good, odometry=(0.0, 0.101, 1.0, 0.5, 2.0))
+    assert monitor.odometry_drifted(0.0, 0.101, 1.0, 0.5)
+    assert not monitor.odometry_drifted(0.0, 0.099, 1.0, 0.5)
+    with pytest.raises(ValueError, match="odometry_window"):
+        TrackingHealthMonitor(TrackingHealthConfig(odometry_window=-1.0))
+    with pytest.raises(ValueError, match="odometry_yaw"):
+        TrackingHealthMonitor(TrackingHealthConfig(odometry_yaw=0.0))
+    with pytest.raises(ValueError, match="blank_valid_fraction"):
+        TrackingHealthMonitor(TrackingHealthConfig(blank_valid_fraction=0.1,
+                                                   min_valid_fraction=0.05))
+
+
 def test_stale_pixels_threshold_scales_with_depth():
     observed = np.array([[1.0, 1.0, 3.0, np.inf, 0.0, 2.0]])
     rendered = np.array([[1.02, 1.05, 3.10, 1.0, 1.0, np.inf]])
@@ -94,9 +155,10 @@ def box():
     return small_box_map(), SceneRenderer(small_box_scene(), camera), camera
 
 
-def run_slam(nerf_map, renderer, camera, poses, blank=(), **kwargs):
+def run_slam(nerf_map, renderer, camera, poses, blank=(), sparse=(), **kwargs):
     """Runs NerfSlam (mapping off; `kwargs` to its constructor) over true poses, the command
-    COMMAND applied every tick; frames in `blank` are all-zero depth and black colour.
+    COMMAND applied every tick; frames in `blank` are all-zero depth and black colour, frames
+    in `sparse` keep one depth return in 100 (the rest +inf: nothing in range, open sky).
     Returns (system, [(tracking_ok, state_estimate) per tick])."""
     system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
                       mapping="off", **kwargs)
@@ -109,6 +171,11 @@ def run_slam(nerf_map, renderer, camera, poses, blank=(), **kwargs):
         if k in blank:
             depth.get_mutable_value().mutable_data[:] = 0.0
             color.get_mutable_value().mutable_data[:, :, :3] = 0
+        if k in sparse:
+            data = depth.get_mutable_value().mutable_data
+            keep = np.zeros(data.shape, bool)
+            keep.reshape(-1)[::100] = True
+            data[~keep] = np.inf
         system.GetInputPort("color_image").FixValue(context, color)
         system.GetInputPort("depth_image").FixValue(context, depth)
         simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
@@ -163,6 +230,80 @@ def test_blanked_camera_is_unhealthy_while_blank_then_recovers(box):
     np.testing.assert_array_equal(rows[3:6, HEALTH["valid_fraction"]], 0.0)
     np.testing.assert_array_equal(ok[6:8], 0.0)  # Hysteresis: 3 good frames needed.
     np.testing.assert_array_equal(ok[8:], 1.0)
+
+
+def test_a_sparse_view_is_unverified_dead_reckoning_not_a_blank_fault(box):
+    """Frames with 1 % of the pixels returning (open sky) are not tracked: unverified, they
+    pass while the dead reckoning since the last verified frame stays within 10 cm (3 cm per
+    tick here), then fail; an all-zero frame is still blank."""
+    system, outputs = run_slam(*box, true_poses(12), blank=(10,), sparse=(3, 4, 5, 6, 7))
+    ok = np.array([o for o, _ in outputs])
+    rows = np.array(system.health_rows)
+    np.testing.assert_allclose(rows[3:8, HEALTH["valid_fraction"]], 0.01, atol=0.002)
+    np.testing.assert_array_equal(rows[3:8, HEALTH["unverified"]], 1.0)
+    # 3, 6 and 9 cm of dead reckoning pass; 12 and 15 cm fail.
+    np.testing.assert_array_equal(rows[3:8, HEALTH["frame_ok"]], [1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(ok[:6], 1.0)
+    np.testing.assert_array_equal(ok[6:8], 0.0)
+    assert rows[10, HEALTH["unverified"]] == 0.0 and rows[10, HEALTH["frame_ok"]] == 0.0
+    assert rows[10, HEALTH["valid_fraction"]] == 0.0
+    assert "blank frame" in system.health.reason
+    # The estimate over the sparse frames is the motion model's: the true poses.
+    for k in range(3, 8):
+        np.testing.assert_allclose(outputs[k][1][:2], true_poses(12)[k][:2], atol=0.01)
+
+
+def slid_poses(n, slide):
+    """True poses that slide `slide` m per tick sideways (world y) beyond COMMAND's motion:
+    what a tracker sees when the robot slips slowly, or what it reports when it drifts."""
+    poses = true_poses(n)
+    poses[:, 1] += slide * np.arange(n)
+    return poses
+
+
+def test_a_slow_slide_under_the_motion_test_is_caught_by_the_odometry(box, caplog):
+    """Tracked and odometry motion part by 2 cm per tick (the motion test allows 8 cm per
+    tick): the odometry test fails the frame once the window holds more than 5 cm plus 5 %
+    of the distance driven, and the estimate takes the odometry's motion. Here the images
+    are right (the robot slips): relocalisation finds the true pose again, the window starts
+    there, and the slide fails it again before three good frames could clear the fault, so
+    tracking stays unhealthy (the filter brakes) for as long as the two disagree. A straight
+    drive longer than the window raises no alarm."""
+    _, rows = drive(box, true_poses(26))
+    np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
+    assert np.nanmax(rows[:, HEALTH["odometry_error"]]) < 0.01
+    assert np.nanmax(rows[:, HEALTH["odometry_yaw_error"]]) < 0.01
+    assert np.isnan(rows[0, HEALTH["odometry_error"]])  # No window before the first frame.
+    poses = slid_poses(14, 0.02)
+    with caplog.at_level("WARNING", logger="nerfcbf_drake.nerf_slam"):
+        system, outputs = run_slam(*box, poses)
+    rows = np.array(system.health_rows)
+    assert rows[1, HEALTH["motion_error"]] < 0.03  # Each tick passes the motion test...
+    first = int(np.argmax(rows[:, HEALTH["frame_ok"]] == 0.0))
+    assert first == 3  # ...the window does not: 6 cm > 5 cm + 5 % of 9 cm at tick 3.
+    np.testing.assert_allclose(rows[first, HEALTH["odometry_error"]], 0.06, atol=0.01)
+    unhealthy = [r.getMessage() for r in caplog.records if "tracking unhealthy" in
+                 r.getMessage()]
+    assert len(unhealthy) == 1 and "from the odometry over 0.3 s" in unhealthy[0]
+    # The estimate at the failing frame is the odometry's, not the slid pose.
+    np.testing.assert_allclose(outputs[first][1][1], true_poses(14)[first][1], atol=0.01)
+    np.testing.assert_array_equal([ok for ok, _ in outputs][first:], 0.0)
+
+
+def test_a_jump_counts_only_where_the_view_supports_it(box):
+    """A tracked pose that jumped from the motion model's is kept (a kidnap) only when the map
+    explains clearly more of the view there than at the motion model's pose; otherwise the
+    jump is the tracker sliding (`NerfSlam._jump_supported`)."""
+    from nerfcbf_drake.camera import planar_poses_to_X_WC
+
+    poses = true_poses(3)
+    system, _ = run_slam(*box, poses)
+    X_true = planar_poses_to_X_WC(poses[-1][None])[0]
+    X_off = X_true.copy()
+    X_off[:3, 3] += np.array([0.0, 0.09, 0.0])
+    assert system._jump_supported(None, X_true, X_off)  # The robot moved: the view says so.
+    assert not system._jump_supported(None, X_off, X_true)  # The tracker slid off.
+    assert not system._jump_supported(None, X_true, X_true)  # No gain, no jump.
 
 
 def test_filter_brakes_and_flags_while_tracking_is_unhealthy(box):
