@@ -4,7 +4,8 @@
 None. By ground truth (the scene's triangles), never the map:
 
   * not four finite numbers;
-  * outside the scene's bounding box (below the floor, beyond a wall);
+  * outside the scene's bounding box (below the floor, beyond a wall; above a flat or low
+    scene, up to 2 * START_HEIGHT over its floor counts as inside);
   * the body sphere touches or cuts a surface (true clearance <= 0, `MeshDistance`);
   * enclosed by surfaces seen from behind, or open to the void: of START_RAYS rays cast from
     the centre, most leave the scene without a hit or first hit the back of a triangle. That
@@ -23,6 +24,7 @@ import numpy as np
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.collision import scene_distance
 from nerfcbf_drake.plants import BODY_RADIUS
+from nerfcbf_drake.scene import START_HEIGHT, default_start_pose
 
 START_RAYS = 64  # rays cast from a start pose (a Fibonacci sphere: even directions).
 TRIANGLE_CHUNK = 4096  # triangles per block of the ray cast (~6 MB per (ray, triangle) array).
@@ -99,7 +101,10 @@ def start_pose_problem(scene, pose, body_radius=BODY_RADIUS, distance=None):
     if position[2] < lo[2]:
         return (f"start pose {where} is below the floor of scene '{scene.name}' (its lowest "
                 f"point is z = {lo[2]:.3f} m)")
-    if np.any(position < lo) or np.any(position > hi):
+    # Above a flat or low scene (a ground plane) is inside it up to twice the default start
+    # height: there is nothing above its floor to bound it.
+    top = max(hi[2], lo[2] + 2.0 * START_HEIGHT)
+    if np.any(position < lo) or np.any(position[:2] > hi[:2]) or position[2] > top:
         return (f"start pose {where} is outside scene '{scene.name}' (bounds "
                 f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m)")
     distance = distance or scene_distance(scene)
@@ -118,8 +123,6 @@ def start_pose_problem(scene, pose, body_radius=BODY_RADIUS, distance=None):
 def _winding_usable(scene):
     """Whether the scene's triangles face its free space: its default start pose looks free."""
     if "winding_usable" not in scene.extra:
-        from nerfcbf_drake.scene import default_start_pose
-
         default = default_start_pose(scene)
         scene.extra["winding_usable"] = enclosed_fraction(scene, default[:3]) <= ENCLOSED_FRACTION
         if not scene.extra["winding_usable"]:

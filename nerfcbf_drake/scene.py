@@ -77,6 +77,7 @@ from nerfcbf_drake.scene_io import (
     glb_render_copy,
     obj_faces_lack_normals,
     obj_has_materials,
+    obj_textures_need_png,
     mesh_gltf_copy,
     obj_render_copy,
     read_mesh,
@@ -86,7 +87,7 @@ LOGGER = logging.getLogger(__name__)
 
 DEFAULT_SCENE_PATH = room1_dir() / "room1.obj"  # Package data, found installed or not.
 SCENE_SIDECAR = "scene.json"  # Optional file next to a mesh: start pose and metadata.
-CONVERTER_VERSION = "2"  # Bump to invalidate cached conversions.
+CONVERTER_VERSION = "3"  # Bump to invalidate cached conversions (3: PNG textures).
 SUPPORTED_SUFFIXES = MESH_SUFFIXES + (".sdf", ".urdf")
 VALID_ROLES = ("perception", "illustration")
 UP_AXES = ("z", "y")  # The file's up axis; "y" is rotated into Drake's z-up world.
@@ -96,6 +97,7 @@ FLOAT32_SAFE_COORDINATE = 1.0e4
 START_HEIGHT = 1.0  # meters above the floor for a default start pose.
 START_WALL_DISTANCE = 2.5  # meters from the wall a default start pose faces.
 START_CLEARANCE = 0.3  # meters of free space wanted around a default start pose's corridor.
+FLAT_SCENE_HEIGHT = 0.01  # meters; a scene less tall than this is a ground plane.
 PRIMITIVE_SEGMENTS = 32  # Tessellation of round primitives (SDF spheres, cylinders, ...).
 
 
@@ -215,7 +217,8 @@ def _mesh_geometry(filename, scale, X_WG, name, perception, illustration):
     salt = () if shift is None else (shift.tolist(),)
     stem = f"{filename.stem}-{_file_digest(filename, *salt)}"
     render = filename
-    if suffix == ".obj" and (shift is not None or obj_faces_lack_normals(filename)):
+    if suffix == ".obj" and (shift is not None or obj_faces_lack_normals(filename)
+                             or obj_textures_need_png(filename)):
         render = cache_dir() / f"{stem}.obj"
         if not render.is_file():
             obj_render_copy(filename, render, shift)
@@ -534,7 +537,12 @@ def default_start_pose(scene):
     from nerfcbf_drake.mesh_distance import MeshDistance
 
     lo, hi = scene.bounds
-    z = min(lo[2] + START_HEIGHT, 0.5 * (lo[2] + hi[2]) + 0.25 * (hi[2] - lo[2]))
+    # A low space keeps its start below the ceiling (three quarters up); a flat scene (a
+    # ground plane: pybullet's stadium.sdf) has nothing above its floor, and the start is
+    # START_HEIGHT above it, not in it.
+    flat = hi[2] - lo[2] < FLAT_SCENE_HEIGHT
+    z = lo[2] + START_HEIGHT if flat else min(lo[2] + START_HEIGHT,
+                                              0.5 * (lo[2] + hi[2]) + 0.25 * (hi[2] - lo[2]))
     distance = MeshDistance(scene.vertices, scene.triangles)
     best, best_score = None, -np.inf
     for axis in (0, 1):

@@ -8,6 +8,10 @@ The writers make the files Drake's RenderEngineVtk needs where it cannot render 
   * `obj_render_copy`: an OBJ whose every face references a normal (Drake refuses an OBJ with
     no normals, or with normals on only some faces). The file's own lines are kept (materials,
     texture coordinates, authored normals); faces without normals get their polygon's normal.
+    Its material library is copied with absolute texture paths, and a texture that is not a
+    PNG (Drake's VTK engine reads textures as PNG: a JPEG one logs VTK errors on every render
+    and shows no texture, e.g. pybullet's stadium) is converted to one
+    (`obj_textures_need_png`).
   * `mesh_gltf_copy`: a glTF of a PLY or STL (Drake renders neither), with a PLY's vertex
     colours as `COLOR_0` and an unlit material, so a scan (e.g. Replica) renders in its own
     colours.
@@ -19,6 +23,7 @@ origin is rendered from small, float32-exact coordinates (see `scene.FLOAT32_SAF
 Nothing here imports Drake; `nerfcbf_drake.scene` assembles scenes and registers them.
 """
 
+import hashlib
 import json
 import os
 import struct
@@ -250,14 +255,7 @@ def _corner_has_normal(corner):
 def obj_has_materials(path) -> bool:
     """Whether an OBJ file names a material library (`mtllib`) that exists beside it (or at
     the absolute path it gives): then Drake renders its materials."""
-    path = Path(path)
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for line in f:
-            if line.startswith("mtllib "):
-                mtl = Path(line.split(None, 1)[1].strip())
-                if (mtl if mtl.is_absolute() else path.parent / mtl).is_file():
-                    return True
-    return False
+    return bool(_obj_mtls(path))
 
 
 def obj_faces_lack_normals(path) -> bool:
@@ -274,15 +272,86 @@ def _polygon_normal(points):
     return n / length if length > 0 else np.array([0.0, 0.0, 1.0])
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _is_png(path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(len(PNG_SIGNATURE)) == PNG_SIGNATURE
+
+
+def _map_texture(mtl_path, tokens):
+    """The texture path (resolved against the MTL's folder) a `map_*` line's tokens name;
+    None for any other line."""
+    if len(tokens) > 1 and tokens[0].lower().startswith("map_"):
+        return (mtl_path.parent / tokens[-1]).resolve()
+    return None
+
+
+def _mtl_textures(mtl_path):
+    """The texture files (resolved, existing) an MTL's `map_*` lines name."""
+    textures = (_map_texture(mtl_path, line.split()) for line in
+                mtl_path.read_text(encoding="utf-8", errors="replace").splitlines())
+    return [t for t in textures if t is not None and t.is_file()]
+
+
+def _obj_mtls(path):
+    """The material libraries (existing files) an OBJ's `mtllib` lines name."""
+    path = Path(path)
+    out = []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if line.startswith("mtllib "):
+                mtl = Path(line.split(None, 1)[1].strip())
+                mtl = mtl if mtl.is_absolute() else path.parent / mtl
+                if mtl.is_file():
+                    out.append(mtl)
+    return out
+
+
+def obj_textures_need_png(path) -> bool:
+    """Whether an OBJ's materials use a texture that is not a PNG file (by its signature, not
+    its name), which Drake cannot render: its render copy converts it (`obj_render_copy`)."""
+    return any(not _is_png(t) for mtl in _obj_mtls(path) for t in _mtl_textures(mtl))
+
+
+def _png_texture(texture, out_dir):
+    """`texture` itself if it is a PNG, else a PNG copy of it in `out_dir` (named by its
+    content); an image OpenCV cannot read stays as it is (Drake then shows the diffuse
+    colour, with its own warning)."""
+    if _is_png(texture):
+        return texture
+    import cv2
+
+    data = Path(texture).read_bytes()
+    out = Path(out_dir) / f"{Path(texture).stem}-{hashlib.sha256(data).hexdigest()[:16]}.png"
+    if out.is_file():
+        return out
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        return texture
+    if image.dtype != np.uint8:  # 16-bit or float: Drake reads 8-bit channels.
+        image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        return texture
+    write_atomic(out, encoded.tobytes())
+    return out
+
+
 def _absolute_mtl(mtl_path, out_dir, digest):
-    """Copies an MTL into `out_dir` with texture paths made absolute; returns the copy's name."""
+    """Copies an MTL into `out_dir` with texture paths made absolute (and every texture a
+    PNG, `_png_texture`); returns the copy's name."""
     if not mtl_path.is_file():
         return str(mtl_path)
     lines = []
     for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
         tokens = line.split()
-        if tokens and tokens[0].lower().startswith("map_"):
-            tokens[-1] = str((mtl_path.parent / tokens[-1]).resolve())
+        texture = _map_texture(mtl_path, tokens)
+        if texture is not None:
+            if texture.is_file():
+                texture = _png_texture(texture, out_dir)
+            tokens[-1] = str(texture)
             line = " ".join(tokens)
         lines.append(line)
     out = Path(out_dir) / f"{mtl_path.stem}-{digest}.mtl"

@@ -55,6 +55,24 @@ def test_grid_covers_the_viewpoints_plus_the_sensor_range_below_the_view_cap(cor
     np.testing.assert_allclose(hi2[2], poses[:, 2, 3].max() + 3.0 * np.tan(VIEW_HALF_ANGLE))
 
 
+def test_over_a_flat_scene_the_grid_reaches_above_the_cameras(tmp_path):
+    """A ground plane's bounds are 0 m tall: cut to them, the grid held no free space around
+    the cameras (pybullet's stadium: the start lay outside the map, tracking judged the map to
+    disagree with 91 % of the view). It now reaches CAMERA_HEADROOM above them."""
+    from nerfcbf_drake.nerf.build import CAMERA_HEADROOM
+
+    path = tmp_path / "ground.obj"
+    path.write_text("v -30 -30 0\nv 30 -30 0\nv 30 30 0\nv -30 30 0\nvn 0 0 1\n"
+                    "f 1//1 2//1 3//1\nf 1//1 3//1 4//1\n")
+    ground = load_scene(path)
+    poses = plan_scan_poses(ground, ScanConfig(scan_radius=3.0, n_heights=1),
+                            start=[0.0, 0.0, 1.0, 0.0])
+    lo, hi = explored_bounds(ground, poses, 10.0, heights=[1.0])
+    np.testing.assert_allclose([lo[2], hi[2]], [0.0, 1.0 + CAMERA_HEADROOM])
+    m = NerfMap.for_scene(ground, build_field_config(), bounds=(lo, hi))
+    assert m.covers([0.0, 0.0, 1.0])
+
+
 def test_a_room_within_reach_keeps_its_exact_bounds_and_build(box_room):
     config = BuildConfig()
     poses, field_config, (lo, hi) = plan_build(box_room, config, progress=False)

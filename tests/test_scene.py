@@ -145,12 +145,16 @@ def _write_glb(path):
     return path
 
 
-def _write_textured_obj(directory, normals):
-    """The patch as a textured OBJ (left half of the texture red, right half blue)."""
+def _write_textured_obj(directory, normals, texture_file="patch.png", encoding=".png"):
+    """The patch as a textured OBJ (left half of the texture red, right half blue), its
+    texture `texture_file` encoded as `encoding` (whatever its name says)."""
     texture = np.zeros((8, 16, 3), np.uint8)
     texture[:, :8], texture[:, 8:] = RED[::-1], BLUE[::-1]  # cv2 writes BGR.
-    cv2.imwrite(str(directory / "patch.png"), texture)
-    (directory / "patch.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd patch.png\n")
+    ok, data = cv2.imencode(encoding, texture, [cv2.IMWRITE_JPEG_QUALITY, 100]
+                            if encoding == ".jpg" else [])
+    assert ok
+    (directory / texture_file).write_bytes(data.tobytes())
+    (directory / "patch.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {texture_file}\n")
     lines = ["mtllib patch.mtl", "usemtl m"]
     lines += ["v 2 1 -0.5", "v 2 -1 -0.5", "v 2 -1 0.5", "v 2 1 0.5"]
     lines += ["vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1"]
@@ -222,6 +226,47 @@ def test_obj_without_normals_gets_a_cached_copy(tmp_path, private_cache):
     assert scene.render_path.parent == private_cache
     assert scene.extra["render_copy"] is True
     _assert_patch_rendered(scene)  # Texture still found through the rewritten material.
+
+
+@pytest.mark.parametrize("texture_file", ["patch.jpg", "patch.png"])
+def test_an_obj_with_a_jpeg_texture_renders_it_from_a_png_copy(tmp_path, private_cache,
+                                                                 texture_file, capfd):
+    """Drake's VTK engine reads textures as PNG: a JPEG one (pybullet's stadium grass) logged
+    VTK errors on every render and showed no texture. The render copy converts it, whatever
+    the file's name says (a JPEG named .png too)."""
+    from nerfcbf_drake.scene_io import obj_textures_need_png
+
+    obj = _write_textured_obj(tmp_path, normals=True, texture_file=texture_file,
+                              encoding=".jpg")
+    assert obj_textures_need_png(obj)
+    scene = load_scene(obj)
+    assert scene.render_path.parent == private_cache and scene.extra["render_copy"]
+    mtl = next(private_cache.glob("patch-*.mtl")).read_text()
+    png = Path(mtl.split("map_Kd ")[1].split()[0])
+    assert png.suffix == ".png" and png.parent == private_cache
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    _assert_patch_rendered(scene)
+    assert "not a PNG" not in capfd.readouterr().err
+    # A PNG texture needs no copy.
+    assert not obj_textures_need_png(_write_textured_obj(tmp_path, normals=True))
+
+
+def test_a_flat_scene_starts_above_its_floor(tmp_path):
+    """A ground plane (pybullet's stadium.sdf is one) has nothing above its floor: the default
+    start is START_HEIGHT above it (it was in it), and a start up to 2 m above counts as
+    inside the scene."""
+    from nerfcbf_drake.preflight import start_pose_problem
+
+    path = tmp_path / "ground.obj"
+    path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nvn 0 0 1\n"
+                    "f 1//1 2//1 3//1\nf 1//1 3//1 4//1\n")
+    scene = load_scene(path)
+    pose = default_start_pose(scene)
+    assert pose[2] == pytest.approx(1.0)
+    assert start_pose_problem(scene, pose) is None
+    assert start_pose_problem(scene, [*pose[:2], 1.9, 0.0]) is None
+    assert "outside scene" in start_pose_problem(scene, [*pose[:2], 2.1, 0.0])
+    assert "below the floor" in start_pose_problem(scene, [*pose[:2], -0.1, 0.0])
 
 
 @pytest.mark.parametrize("kind", ["ascii", "binary_le", "binary_be_mixed"])

@@ -102,6 +102,7 @@ BASE_BYTES = 600 * 2 ** 20
 # deg): a level camera at the robot's height sees nothing within depth_max above
 # height + depth_max * tan of it, so the grid stops there.
 VIEW_HALF_ANGLE = np.radians(40.0)
+CAMERA_HEADROOM = 0.5  # m of map kept above the robot's cameras, whatever the scene's top.
 MIN_FRAMES = 100  # A frame budget below this would not observe a region.
 
 def robot_heights(scene):
@@ -118,15 +119,20 @@ def explored_bounds(scene, poses, sensor_range, heights=()):
     range around them (in the plane), from the floor up to what a level robot camera at
     `heights` can see within that range (`VIEW_HALF_ANGLE`), cut to the scene's bounds.
 
-    A scene that lies within that reach (a room) gets exactly its own bounds, as before."""
+    A scene that lies within that reach (a room) gets exactly its own bounds, as before. Over
+    a flat or low scene (a ground plane) the box reaches at least `CAMERA_HEADROOM` above the
+    robot's cameras, so the free space they move in is in the map (not outside its grid)."""
     lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
     positions = np.asarray(poses)[:, :3, 3]
     # The robot's own height where known (the scan's higher views add nothing the robot's
     # cameras need), else the scan's highest viewpoint.
-    top = max(list(heights) or [positions[:, 2].max()]) + sensor_range * np.tan(VIEW_HALF_ANGLE)
+    camera = max(list(heights) or [positions[:, 2].max()])
+    top = camera + sensor_range * np.tan(VIEW_HALF_ANGLE)
     want_lo = np.r_[positions[:, :2].min(0) - sensor_range, -np.inf]
     want_hi = np.r_[positions[:, :2].max(0) + sensor_range, top]
-    return np.maximum(lo, want_lo), np.minimum(hi, want_hi)
+    box_lo, box_hi = np.maximum(lo, want_lo), np.minimum(hi, want_hi)
+    box_hi[2] = max(box_hi[2], camera + CAMERA_HEADROOM)
+    return box_lo, box_hi
 
 
 def grid_vertices(lo, hi, field_config):

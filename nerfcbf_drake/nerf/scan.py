@@ -173,7 +173,10 @@ def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=F
     xs = xs[np.abs(xs - start[0]) <= radius]
     ys = ys[np.abs(ys - start[1]) <= radius]
     z_lo = max(lo[2] + c.height_margin, start[2] - c.height_band)
-    z_hi = min(hi[2] - c.height_margin, start[2] + c.height_band)
+    # Below a ceiling; over a scene whose top is below the start (a ground plane, low
+    # objects) nothing bounds the views but the band.
+    top = hi[2] - c.height_margin if hi[2] - c.height_margin >= start[2] else np.inf
+    z_hi = min(top, start[2] + c.height_band)
     zs = np.linspace(z_lo, z_hi, c.n_heights) if c.n_heights > 1 else np.array(
         [0.5 * (z_lo + z_hi)])
     zs = np.unique(np.concatenate([zs, np.asarray(extra_heights, np.float64)]))
