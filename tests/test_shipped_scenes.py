@@ -54,6 +54,18 @@ def test_each_scene_ships_its_map(name):
     assert nerf_map.observed is not None and nerf_map.calibrated_margin >= 0.0
 
 
+def test_room1_ships_its_map_compressed():
+    """Room1's map too is a compressed checkpoint (re-saved 2026-12-22: the same tensors,
+    metadata and checksum, 16.6 -> 6.1 MB)."""
+    from nerfcbf_drake.assets import room1_map_path
+    from nerfcbf_drake.nerf.checkpoint import read_payload
+
+    path = room1_map_path()
+    assert path.read_bytes()[:2] == b"\x1f\x8b" and path.stat().st_size < 8_000_000
+    assert read_payload(path)["checksum"] == \
+        "f00d04f9e151d36e39175c7b8b3fae13ccd62d12928c9476867058ab7e46057a"
+
+
 @pytest.mark.parametrize("name", SCENE_NAMES)
 def test_shipped_files_are_what_the_generator_writes(name, tmp_path):
     build_scene(name, tmp_path)
