@@ -177,6 +177,26 @@ def solid_unobserved(sdf, observed, truncation):
     return out
 
 
+def close_faces(sdf, closed, truncation):
+    """The (1, 1, nz, ny, nx) SDF with the outermost vertex layer of every closed face of the
+    grid box set to -truncation (a copy; `sdf` itself when no face is closed).
+
+    `closed` is (3, 2) bools, [axis x/y/z][low/high face]: a face behind which the scene goes
+    on (a map cut out of a larger scene, `NerfMap.closed_faces`). Beyond such a face nothing is
+    known, and unknown is occupied: rays stop there as at a wall, where they would otherwise
+    leave the grid into "free" space."""
+    if closed is None or not np.any(closed):
+        return sdf
+    out = sdf.detach().clone()
+    grid = out[0, 0]  # (z, y, x)
+    t = -float(truncation)
+    for axis, dim in ((0, 2), (1, 1), (2, 0)):
+        for side, index in ((0, 0), (1, -1)):
+            if closed[axis][side]:
+                grid.select(dim, index).fill_(t)
+    return out
+
+
 def _pose_batch(X_WC):
     """Camera poses as an (N, 4, 4) batch: a tensor stays a tensor, anything else float64."""
     X = X_WC if torch.is_tensor(X_WC) else np.asarray(X_WC, np.float64)
@@ -197,10 +217,12 @@ class FastDepthRenderer:
     as the field holds it (what tracking aligns to).
     """
 
-    def __init__(self, field, config=None, observed=None, previous=None):
+    def __init__(self, field, config=None, observed=None, previous=None, closed_faces=None):
         self.field = field
         self.config = config or FastRenderConfig()
         self.observed = observed
+        # (3, 2) bools: the grid faces behind which the scene goes on (`close_faces`).
+        self.closed_faces = None if closed_faces is None else np.asarray(closed_faces, bool)
         self.refresh(previous)
 
     @property
@@ -225,11 +247,15 @@ class FastDepthRenderer:
         band = BAND_BETAS * fc.beta
         with torch.no_grad():
             self.field_sdf = self.field.sdf.detach().clone()
+            # The snapshot's own origin: the map's window may move after it (`nerf.window`).
+            self.origin = self.field.origin.detach().clone()
             sdf = solid_unobserved(self.field_sdf, self.observed, fc.truncation)
+            sdf = close_faces(sdf, self.closed_faces, fc.truncation)
             self.skip_cells = None  # Cells the skip update visited (None: a full rebuild).
             if (previous is not None and getattr(previous, "_sdf_np", None) is not None
                     and sdf.device.type == "cpu" and kernel.available()
-                    and previous._sdf.shape == sdf.shape and previous.band == band):
+                    and previous._sdf.shape == sdf.shape and previous.band == band
+                    and torch.equal(previous.origin, self.origin)):
                 skip, self.skip_cells = update_skip_grid(previous._sdf_np, previous._skip_np,
                                                          sdf[0, 0].numpy(), band)
                 self._skip = previous._skip if skip is previous._skip_np else \
@@ -246,7 +272,7 @@ class FastDepthRenderer:
     def march_settings(self, camera_config) -> MarchSettings:
         """The marcher's settings for this field and camera (both backends read them)."""
         fc, c = self.field.config, self.config
-        origin = self.field.origin.detach().cpu().numpy().astype(np.float64)
+        origin = self.origin.cpu().numpy().astype(np.float64)
         return MarchSettings(
             origin=tuple(float(v) for v in origin), voxel_size=float(fc.voxel_size),
             beta=float(fc.beta), truncation=float(fc.truncation),
@@ -356,7 +382,7 @@ class FastDepthRenderer:
             self._observed_grid = self.observed.to(self.field.device,
                                                    torch.float32)[None, None]
         with torch.no_grad():
-            return self.field.query_grid(self._observed_grid, points.float(), 0.0)
+            return self.field.query_grid(self._observed_grid, points.float(), 0.0, self.origin)
 
     def cameras_in_solid(self, X_WC):
         """(N,) bool: whether each camera centre lies where the rendered snapshot is solid
@@ -365,7 +391,7 @@ class FastDepthRenderer:
         X = _numpy(_pose_batch(X_WC))
         p = torch.as_tensor(np.asarray(X[:, :3, 3], np.float32), device=self._sdf.device)
         with torch.no_grad():
-            return (self.field.query_sdf_from(self._sdf, p) < 0).cpu().numpy()
+            return (self.field.query_sdf_from(self._sdf, p, self.origin) < 0).cpu().numpy()
 
     def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) float64 minimum depth of each image, as `cbf.min_depth`
@@ -436,7 +462,12 @@ class FastDepthRenderer:
 
     # -- the same algorithm, vectorised over rays in PyTorch -----------------------------
     def _sdf_at(self, pts):
-        return self.field.query_sdf_from(self._sdf, pts)
+        return self.field.query_sdf_from(self._sdf, pts, self.origin)
+
+    def field_sdf_at(self, points):
+        """The snapshot's SDF as the field holds it (`field_sdf`: no solid stand-ins) at (...,
+        3) world points: what tracking aligns to."""
+        return self.field.query_sdf_from(self.field_sdf, points, self.origin)
 
     @torch.no_grad()
     def render_rays(self, origins, dirs, camera_config, num_threads=1, stop_transmittance=None):

@@ -133,11 +133,14 @@ class SdfGridField(torch.nn.Module):
         zz, yy, xx = torch.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
         return torch.stack([xx, yy, zz], dim=-1)
 
-    def _sample(self, grid, voxel_size, points, pad_value):
-        """Trilinear lookup of `grid` at (..., 3) points -> (..., C); outside reads pad_value."""
+    def _sample(self, grid, voxel_size, points, pad_value, origin=None):
+        """Trilinear lookup of `grid` at (..., 3) points -> (..., C); outside reads pad_value.
+        `origin` (default the field's) places a snapshot taken before the map's window moved
+        (`nerf.window`)."""
         shape = points.shape[:-1]
         extent = self.extent_of(grid, voxel_size)
-        g = (points.reshape(1, 1, 1, -1, 3) - self.origin) / extent * 2.0 - 1.0
+        origin = self.origin if origin is None else origin
+        g = (points.reshape(1, 1, 1, -1, 3) - origin) / extent * 2.0 - 1.0
         sink = sparse_grad.active_sink()
         if (sink is not None and torch.is_grad_enabled() and grid.requires_grad
                 and (grid is self.sdf or grid is self.color_grid)):
@@ -165,16 +168,17 @@ class SdfGridField(torch.nn.Module):
         """Signed distance (m) at (..., 3) world points -> (...)."""
         return self.query_sdf_from(self.sdf, points)
 
-    def query_sdf_from(self, sdf_grid, points):
-        """Signed distance from a snapshot `sdf_grid` shaped like `self.sdf` (renderer caches)."""
+    def query_sdf_from(self, sdf_grid, points, origin=None):
+        """Signed distance from a snapshot `sdf_grid` shaped like `self.sdf` (renderer caches),
+        its vertex (0, 0, 0) at `origin` (default the field's)."""
         return self._sample(sdf_grid, self.config.voxel_size, points,
-                            self.config.truncation)[..., 0]
+                            self.config.truncation, origin)[..., 0]
 
-    def query_grid(self, grid, points, pad_value):
+    def query_grid(self, grid, points, pad_value, origin=None):
         """Trilinear lookup of a (1, 1, nz, ny, nx) grid on the SDF's vertices (e.g. the
         observed grid as floats) at (..., 3) world points -> (...); outside reads
-        `pad_value`."""
-        return self._sample(grid, self.config.voxel_size, points, pad_value)[..., 0]
+        `pad_value`; `origin` as in `query_sdf_from`."""
+        return self._sample(grid, self.config.voxel_size, points, pad_value, origin)[..., 0]
 
     def query_density(self, points):
         """Density sigma (1/m) at (..., 3) world points -> (...)."""

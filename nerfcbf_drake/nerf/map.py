@@ -21,6 +21,7 @@ import torch
 from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.observed import observed_from_frames
+from nerfcbf_drake.nerf.window import MapWindow, closed_faces
 
 # Metadata key of the min-depth calibration (`nerf.calibration.calibrate_margin`).
 CALIBRATION_KEY = "min_depth_calibration"
@@ -78,6 +79,7 @@ class NerfMap:
         # The margin refreshed online from live frames (`nerf.online_margin`); None: the
         # checkpoint's calibrated margin.
         self.live_margin = None
+        self.window = None  # The `nerf.window.MapWindow` once the window has had to move.
 
     @classmethod
     def for_scene(cls, scene, field_config=None, device="cpu", bounds=None):
@@ -100,19 +102,45 @@ class NerfMap:
         return np.all((p >= lo) & (p <= hi), axis=1)
 
     @property
+    def closed_faces(self):
+        """(3, 2) bools [axis][low, high]: the grid's faces behind which the scene goes on
+        (`nerf.window.closed_faces`; none for a map that spans its scene); None without the
+        scene's bounds (synthetic fields). Renders read them as walls: unknown is occupied."""
+        if "bounds_lo" not in self.scene:
+            return None
+        lo, hi = self.field.bounds()
+        return closed_faces(lo, hi, self.scene["bounds_lo"], self.scene["bounds_hi"])
+
+    @property
     def renderer(self):
         with self.lock:
             if self._renderer is None:
                 self._renderer = FastDepthRenderer(self.field, self.render_config,
-                                                   self.observed)
+                                                   self.observed,
+                                                   closed_faces=self.closed_faces)
             return self._renderer
+
+    def follow(self, position, depth_max, config=None):
+        """Moves the map's window with a robot at `position` when it nears a closed face
+        (`nerf.window`; the caller holds off training and commits after). Returns (offset
+        (x, y, z) vertices, entered (nz, ny, nx) bool tensor) after a move, else None."""
+        if self.window is None:
+            closed = self.closed_faces
+            if closed is None or not closed.any():
+                return None
+            self.window = MapWindow(self, config)
+        offset = self.window.target_offset(position, self.window.config.reach or (
+            depth_max + self.field.config.truncation)) if self.window.config.follow else None
+        if offset is None or not offset.any():
+            return None
+        return offset, self.window.move(offset)
 
     def commit(self):
         """Publishes the field's current state to the renderer (after training steps)."""
         # Built outside the lock, from the last snapshot: the skip grid is updated over what
         # changed since (the same grid as a rebuild, see `fast_render.update_skip_grid`).
         renderer = FastDepthRenderer(self.field, self.render_config, self.observed,
-                                     previous=self._renderer)
+                                     previous=self._renderer, closed_faces=self.closed_faces)
         with self.lock:
             self._renderer = renderer
             self.version += 1

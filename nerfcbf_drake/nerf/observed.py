@@ -36,6 +36,7 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None):
     """
     lo, hi = field.construct_bounds
     scratch = SdfGridField(lo, hi, field.config, device=field.device)
+    scratch.origin.copy_(field.origin)  # Where the map's window is now (`nerf.window`).
     weights = fuse_frames(scratch, np.asarray(depths, np.float32), np.asarray(poses),
                           camera_config, max_weight=1.0)
     seen = weights > 0

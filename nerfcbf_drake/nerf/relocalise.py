@@ -74,12 +74,12 @@ def candidate_poses(X_WC, config):
 
 def coarse_costs(core, p_C, poses):
     """Mean truncated |sdf| (m) of the points `p_C` (N, 3) at each pose (G, 4, 4) -> (G,)."""
-    snapshot, field = core.map.renderer, core.map.field
+    snapshot = core.map.renderer
     R = torch.as_tensor(poses[:, :3, :3], dtype=torch.float64, device=p_C.device)
     t = torch.as_tensor(poses[:, :3, 3], dtype=torch.float64, device=p_C.device)
     with torch.no_grad():
         p_W = torch.einsum("gij,nj->gni", R, p_C) + t[:, None, :]
-        s = field.query_sdf_from(snapshot.field_sdf, p_W.float()).abs()
+        s = snapshot.field_sdf_at(p_W.float()).abs()
         return s.clamp(max=core.tracking.band).mean(dim=1).double().cpu().numpy()
 
 

@@ -29,6 +29,7 @@ import torch
 
 from nerfcbf_drake.nerf.render import pixel_rays_tensor
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
+from nerfcbf_drake.nerf.window import WindowConfig, shift_grid
 
 # Components of the world-frame twist (v, w) by name.
 DOF_INDEX = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
@@ -73,6 +74,8 @@ class MappingConfig:
     fuse_keyframes: bool = True  # fuse keyframe depth into the SDF at once.
     prior_weight: float = 8.0  # fusion weight the pretrained map counts for, per observed vertex.
     train: TrainConfig = dc_field(default_factory=lambda: TrainConfig(rays_per_batch=1024))
+    # How the map's window follows the robot past the build's box (`nerf.window`).
+    window_config: WindowConfig = dc_field(default_factory=WindowConfig)
 
 
 # An observed weight (`FastDepthRenderer.observed_weight`) at least this: all eight vertices
@@ -188,8 +191,7 @@ class NerfSlamCore:
         R = torch.as_tensor(X[:3, :3], dtype=torch.float64, device=p_C.device)
         t = torch.as_tensor(X[:3, 3], dtype=torch.float64, device=p_C.device)
         with torch.no_grad():
-            s = self.map.field.query_sdf_from(snapshot.field_sdf,
-                                              (p_C @ R.T + t).float()).abs().double()
+            s = snapshot.field_sdf_at((p_C @ R.T + t).float()).abs().double()
         inliers = s[s < self.inlier_threshold]
         return {
             "points": int(len(s)),
@@ -215,8 +217,7 @@ class NerfSlamCore:
         if pick.size:
             snapshot = self.map.renderer
             with torch.no_grad():
-                s = self.map.field.query_sdf_from(snapshot.field_sdf,
-                                                  self._pixel_points_W(pick, d[pick], X_WC))
+                s = snapshot.field_sdf_at(self._pixel_points_W(pick, d[pick], X_WC))
             far = self.map.field.config.truncation * (1.0 - 1e-3)
             out[pick] = (s >= far).cpu().numpy()
         return out.reshape(np.shape(depth))
@@ -253,7 +254,7 @@ class NerfSlamCore:
             R = torch.as_tensor(X[:3, :3], dtype=torch.float64, device=p_C.device)
             t = torch.as_tensor(X[:3, 3], dtype=torch.float64, device=p_C.device)
             p_W = (p_C @ R.T + t).float().requires_grad_(True)
-            s = field.query_sdf_from(snapshot.field_sdf, p_W)
+            s = snapshot.field_sdf_at(p_W)
             (grad,) = torch.autograd.grad(s.sum(), p_W)
             s, grad, p_W = s.detach().double(), grad.double(), p_W.detach().double()
             use = (s.abs() < c.band) & (grad.norm(dim=1) > 0.2)
@@ -373,9 +374,29 @@ class NerfSlamCore:
             losses = None
             for _ in range(iterations or self.mapping.iterations_per_call):
                 losses = self._trainer.step(self._keyframes, window)
-        if commit:
-            self.map.commit()
+            if commit:
+                # Within the lock: a window move (`follow`) never interleaves with a commit.
+                self.map.commit()
         return losses
+
+    def follow(self, X_WC):
+        """Moves the map's window with the camera at `X_WC` when it nears a face of the grid
+        behind which the scene goes on (`NerfMap.follow`, `nerf.window`), carrying the fusion
+        weights along, and commits. Returns whether the window moved."""
+        with self._map_lock:
+            moved = self.map.follow(np.asarray(X_WC)[:3, 3], self.camera_config.depth_max,
+                                    self.mapping.window_config)
+            if moved is None:
+                return False
+            offset, entered = moved
+            if self._weights is not None:
+                self._weights = shift_grid(self._weights, offset, 0.0)
+                # Vertices that come back from the archive count as the prior did.
+                self._weights[entered & self.map.observed] = self.mapping.prior_weight
+            # The optimiser's moments belong to the old window's vertices.
+            self._trainer = None
+            self.map.commit()
+        return True
 
     def process(self, color, depth, X_WC_guess, map_inline=True):
         """One NSUpdate: track, then maybe add a keyframe and (inline) run a mapping step.
@@ -391,6 +412,7 @@ class NerfSlamCore:
         inline, a mapping step). Returns whether a keyframe was added."""
         self.frame_count += 1
         self._frames_since_keyframe += 1
+        self.follow(X_WC)
         if not self.should_add_keyframe(X_WC):
             return False
         self.add_keyframe(color, depth, X_WC)

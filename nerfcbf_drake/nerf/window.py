@@ -1,0 +1,279 @@
+"""The map's window: a dense grid that follows the robot over sparse blocks of the world.
+
+A map built for a large scene covers the box its scan explored (`build.explored_bounds`), cut
+out of the scene. Two things follow for a robot that drives on past it:
+
+* **Beyond the box nothing is known, and unknown is occupied.** The grid faces behind which
+  the scene goes on are *closed* (`closed_faces`): the renderer and the min-depth query read
+  their outermost vertex layer as solid (`fast_render.close_faces`), so a ray that reaches one
+  stops there as at a wall, where it used to leave the grid into "free" space.
+* **The window moves.** When the robot comes within `WindowConfig.reach` of a closed face
+  (by default the camera's range plus one truncation), the dense grid -- SDF, observed mask,
+  colour features -- is re-centred on it, by whole blocks (`MapWindow.move`). What leaves the
+  window is kept in `BlockArchive`s: 8x8x8-vertex blocks of an unbounded lattice anchored at
+  the build's grid, stored only where something is known and not empty (a block that is all
+  observed free space is one set entry; unknown space is nothing). What enters is read back
+  from them: mapped space as it was left, space never observed as unknown (unobserved, so
+  solid to the renderer) until the live frames observe it -- online mapping then fuses and
+  carves it as it does inside the build's box. So the map grows with the robot's drive, in
+  memory that grows with what it observed, and the renderer, tracker and trainer work on a
+  dense grid of the build's size as before.
+
+The renderer snapshots the origin with the SDF (`FastDepthRenderer.origin`), so a snapshot
+taken before a move stays consistent. A checkpoint saved after a move holds the window only.
+"""
+
+from dataclasses import dataclass
+import logging
+import time
+
+import numpy as np
+import torch
+
+BLOCK = 8  # vertices per block edge.
+LOGGER = logging.getLogger(__name__)
+
+
+@dataclass
+class WindowConfig:
+    """How the map's window follows the robot."""
+
+    follow: bool = True  # move the window when the robot nears a closed face.
+    reach: float = 0.0  # m kept between the robot and a closed face; 0: depth_max + truncation.
+
+
+def closed_faces(grid_lo, grid_hi, scene_lo, scene_hi):
+    """(3, 2) bools [axis][low, high]: the grid faces behind which the scene goes on (its
+    bounds reach past them). A grid that spans the scene (a room's map: its bounds plus
+    padding) has none."""
+    grid_lo, grid_hi = np.asarray(grid_lo, np.float64), np.asarray(grid_hi, np.float64)
+    scene_lo, scene_hi = np.asarray(scene_lo, np.float64), np.asarray(scene_hi, np.float64)
+    tolerance = 1e-6
+    return np.stack([scene_lo < grid_lo - tolerance, scene_hi > grid_hi + tolerance], axis=1)
+
+
+class BlockArchive:
+    """C-channel vertex values of an unbounded (z, y, x) lattice, kept in 8^3 blocks.
+
+    A block is *stored* (values and known bits) when it holds something known that is not
+    `fill` (a surface, a mix of observed and unobserved vertices), *free* (one set entry) when
+    all of it is known and at `fill`, and absent when nothing in it is known."""
+
+    def __init__(self, channels: int, fill: float):
+        self.channels = int(channels)
+        self.fill = np.float32(fill)
+        self.blocks = {}  # (bz, by, bx) -> (values (C, 8, 8, 8) float32, known (8, 8, 8) bool)
+        self.free = set()
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the stored blocks take (values and known bits), plus the keys' tuples."""
+        per_block = BLOCK ** 3 * (4 * self.channels + 1)
+        return len(self.blocks) * per_block + (len(self.blocks) + len(self.free)) * 3 * 8
+
+    def _aligned(self, shape, start):
+        start = np.asarray(start, np.int64)
+        shape = np.asarray(shape, np.int64)
+        b0 = np.floor_divide(start, BLOCK)
+        b1 = np.floor_divide(start + shape - 1, BLOCK)
+        return b0, b1 - b0 + 1
+
+    def _load_aligned(self, b0, nb):
+        """(values (C, nbz*8, ...), known) of whole blocks b0 .. b0 + nb - 1."""
+        nbz, nby, nbx = (int(n) for n in nb)
+        values = np.full((self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK), self.fill,
+                         np.float32)
+        known = np.zeros((nbz, BLOCK, nby, BLOCK, nbx, BLOCK), bool)
+        lo, hi = b0, b0 + nb
+        # Walk whichever is smaller: the region's blocks or the archive's.
+        if len(self.blocks) + len(self.free) < nbz * nby * nbx:
+            candidates = list(self.blocks) + list(self.free)
+        else:
+            candidates = [(int(b0[0]) + z, int(b0[1]) + y, int(b0[2]) + x)
+                          for z in range(nbz) for y in range(nby) for x in range(nbx)]
+        for key in candidates:
+            if not (lo[0] <= key[0] < hi[0] and lo[1] <= key[1] < hi[1]
+                    and lo[2] <= key[2] < hi[2]):
+                continue
+            z, y, x = key[0] - lo[0], key[1] - lo[1], key[2] - lo[2]
+            block = self.blocks.get(key)
+            if block is not None:
+                values[:, z, :, y, :, x, :] = block[0]
+                known[z, :, y, :, x, :] = block[1]
+            elif key in self.free:
+                known[z, :, y, :, x, :] = True
+        n = tuple(int(v) * BLOCK for v in nb)
+        return values.reshape(self.channels, *n), known.reshape(n)
+
+    def load(self, shape, start):
+        """(values (C, nz, ny, nx) float32, known (nz, ny, nx) bool) of the lattice region of
+        `shape` (nz, ny, nx) whose first vertex is `start` (k, j, i): `fill` and unknown
+        where the archive holds nothing."""
+        b0, nb = self._aligned(shape, start)
+        values, known = self._load_aligned(b0, nb)
+        offset = np.asarray(start, np.int64) - b0 * BLOCK
+        region = tuple(slice(int(o), int(o) + int(n)) for o, n in zip(offset, shape))
+        return values[(slice(None),) + region].copy(), known[region].copy()
+
+    def store(self, values, known, start):
+        """Keeps a region (values (C, nz, ny, nx), known (nz, ny, nx)) whose first vertex is
+        `start` (k, j, i); it replaces what the archive held there."""
+        values = np.asarray(values, np.float32)
+        known = np.asarray(known, bool)
+        shape = known.shape
+        b0, nb = self._aligned(shape, start)
+        # Whole blocks: what the archive holds around the region, the region written over it.
+        av, ak = self._load_aligned(b0, nb)
+        offset = np.asarray(start, np.int64) - b0 * BLOCK
+        region = tuple(slice(int(o), int(o) + int(n)) for o, n in zip(offset, shape))
+        av[(slice(None),) + region] = values
+        ak[region] = known
+        nbz, nby, nbx = (int(n) for n in nb)
+        vb = av.reshape(self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK)
+        kb = ak.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK)
+        k_flat = kb.transpose(0, 2, 4, 1, 3, 5).reshape(nbz, nby, nbx, -1)
+        at_fill = (vb == self.fill).transpose(1, 3, 5, 0, 2, 4, 6).reshape(
+            nbz, nby, nbx, -1).all(-1)
+        any_known, all_known = k_flat.any(-1), k_flat.all(-1)
+        free = all_known & at_fill
+        for z, y, x in zip(*np.nonzero(any_known)):
+            key = (int(b0[0] + z), int(b0[1] + y), int(b0[2] + x))
+            if free[z, y, x]:
+                self.free.add(key)
+                self.blocks.pop(key, None)
+            else:
+                self.free.discard(key)
+                self.blocks[key] = (vb[:, z, :, y, :, x, :].copy(), kb[z, :, y, :, x, :].copy())
+
+
+def _color_ratio(field_config):
+    """SDF voxels per colour voxel edge (float): colour voxel size / SDF voxel size."""
+    return field_config.color_voxel_size / field_config.voxel_size
+
+
+def shift_grid(grid, offset, fill):
+    """A (nz, ny, nx) tensor moved with the window by `offset` (x, y, z) vertices: entry v of
+    the result is entry v + offset of `grid`, `fill` where that lies outside it."""
+    out = torch.full_like(grid, fill)
+    src, dst = [], []
+    for a, dim in ((2, 0), (1, 1), (0, 2)):
+        n, o = grid.shape[dim], int(offset[a])
+        src.append(slice(max(0, o), min(n, n + o)))
+        dst.append(slice(max(0, -o), min(n, n - o)))
+    if all(s.stop > s.start for s in src):
+        out[dst[0], dst[1], dst[2]] = grid[src[0], src[1], src[2]]
+    return out
+
+
+def move_step(field_config) -> int:
+    """SDF vertices per window move step: whole blocks, and a whole number of colour voxels
+    where one exists within four blocks (so the colour grid moves exactly with the SDF)."""
+    for blocks in range(1, 5):
+        colour = blocks * BLOCK / _color_ratio(field_config)
+        if abs(colour - round(colour)) < 1e-6:
+            return blocks * BLOCK
+    return BLOCK
+
+
+class MapWindow:
+    """Moves a `NerfMap`'s dense grids over an unbounded lattice kept in `BlockArchive`s."""
+
+    def __init__(self, nerf_map, config: WindowConfig | None = None):
+        self.map = nerf_map
+        self.config = config or WindowConfig()
+        field = nerf_map.field
+        fc = field.config
+        self.origin0 = field.origin.detach().cpu().numpy().astype(np.float64)
+        self.start = np.zeros(3, np.int64)  # (i, j, k) lattice index of the window's vertex 0.
+        self.step = move_step(fc)
+        self.sdf_archive = BlockArchive(1, fc.truncation)
+        self.color_archive = BlockArchive(field.color_grid.shape[1], 0.0)
+        self.moves = 0
+        self.last_move_s = 0.0
+
+    # -- where the window is ---------------------------------------------------------------
+    def _color_start(self, start):
+        return np.round(start / _color_ratio(self.map.field.config)).astype(np.int64)
+
+    def target_offset(self, position, reach):
+        """(3,) int vertex offset (x, y, z) that re-centres the window on `position` along the
+        axes where it is within `reach` (m) of a closed face or outside the grid, staying
+        within the scene's bounds (plus padding) where the window fits; zeros: stay."""
+        nerf_map = self.map
+        field = nerf_map.field
+        fc = field.config
+        scene = nerf_map.scene or {}
+        if "bounds_lo" not in scene:
+            return np.zeros(3, np.int64)
+        lo, hi = field.bounds()
+        closed = closed_faces(lo, hi, scene["bounds_lo"], scene["bounds_hi"])
+        p = np.asarray(position, np.float64)[:3]
+        offset = np.zeros(3, np.int64)
+        s_lo = np.asarray(scene["bounds_lo"], np.float64) - fc.padding
+        s_hi = np.asarray(scene["bounds_hi"], np.float64) + fc.padding
+        for a in range(3):
+            near = ((closed[a, 0] and p[a] - lo[a] < reach)
+                    or (closed[a, 1] and hi[a] - p[a] < reach)
+                    or not lo[a] <= p[a] <= hi[a])
+            if not near:
+                continue
+            extent = hi[a] - lo[a]
+            want = p[a] - 0.5 * extent
+            if extent < s_hi[a] - s_lo[a]:
+                want = min(max(want, s_lo[a]), s_hi[a] - extent)
+            steps = np.round((want - lo[a]) / (self.step * fc.voxel_size))
+            offset[a] = int(steps) * self.step
+        return offset
+
+    # -- moving ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def move(self, offset):
+        """Shifts the window by `offset` (x, y, z) SDF vertices (multiples of `step`): the
+        whole window goes into the archives, the new one comes out of them. Updates the
+        field's SDF, colour grid and origin and the map's observed mask in place (the caller
+        commits). Returns the (nz, ny, nx) bool tensor of the vertices that entered."""
+        t0 = time.perf_counter()
+        field = self.map.field
+        fc = field.config
+        offset = np.asarray(offset, np.int64)
+        if np.any(offset % self.step):
+            raise ValueError(f"window offset {offset.tolist()} is not a multiple of "
+                             f"{self.step} vertices")
+        device = field.device
+        if self.map.observed is None:
+            # Every vertex of a map without an observed grid counts as observed.
+            self.map.observed = torch.ones(field.sdf.shape[2:], dtype=torch.bool,
+                                           device=device)
+        old, new = self.start, self.start + offset
+        sdf = field.sdf.detach().cpu().numpy()[0]  # (1, nz, ny, nx)
+        observed = self.map.observed.cpu().numpy()
+        self.sdf_archive.store(sdf, observed, old[::-1])
+        values, known = self.sdf_archive.load(observed.shape, new[::-1])
+        colour = field.color_grid.detach().cpu().numpy()[0]  # (C, cz, cy, cx)
+        c_old, c_new = self._color_start(old), self._color_start(new)
+        colour_known = np.ones(colour.shape[1:], bool)
+        self.color_archive.store(colour, colour_known, c_old[::-1])
+        colour_values, _ = self.color_archive.load(colour.shape[1:], c_new[::-1])
+        field.sdf.data.copy_(torch.from_numpy(values[None]).to(device))
+        field.color_grid.data.copy_(torch.from_numpy(colour_values[None]).to(device))
+        origin = self.origin0 + new * fc.voxel_size
+        field.origin.copy_(torch.as_tensor(origin, dtype=torch.float32))
+        self.map.observed = torch.from_numpy(known).to(device)
+        self.start = new
+        # The vertices that were not in the old window.
+        n = np.array(observed.shape[::-1])  # (nx, ny, nz)
+        entered = np.ones(observed.shape, bool)
+        inner = []
+        for a in range(3):
+            lo_a = max(0, -int(offset[a]))
+            hi_a = min(int(n[a]), int(n[a]) - int(offset[a]))
+            inner.append(slice(lo_a, max(lo_a, hi_a)))
+        entered[inner[2], inner[1], inner[0]] = False
+        self.moves += 1
+        self.last_move_s = time.perf_counter() - t0
+        LOGGER.info("map window moved by %s m to %s .. %s (%d blocks stored, %d free, %.2f s)",
+                    np.round(offset * fc.voxel_size, 2).tolist(),
+                    np.round(field.bounds()[0], 2).tolist(),
+                    np.round(field.bounds()[1], 2).tolist(), len(self.sdf_archive.blocks),
+                    len(self.sdf_archive.free), self.last_move_s)
+        return torch.from_numpy(entered).to(device)

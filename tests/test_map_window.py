@@ -1,0 +1,191 @@
+"""The map's window (nerfcbf_drake/nerf/window.py): beyond a grid face behind which the scene
+goes on, renders stop as at a wall; the window moves with the robot over a block archive that
+gives back what left it, and unknown space comes in unknown."""
+
+import numpy as np
+import pytest
+import torch
+
+from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig, close_faces
+from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+from nerfcbf_drake.nerf.map import NerfMap
+from nerfcbf_drake.nerf.slam import MappingConfig, NerfSlamCore
+from nerfcbf_drake.nerf.window import (BLOCK, BlockArchive, MapWindow, closed_faces, move_step,
+                                       shift_grid)
+from nerfcbf_drake.camera import PinholeCameraConfig
+
+T = 0.12
+CONFIG = FieldConfig(voxel_size=0.1, color_voxel_size=0.2, padding=0.0, truncation=T,
+                     beta=0.01)
+CAMERA = PinholeCameraConfig(width=32, height=24, fx=20.0, fy=20.0, cx=16.0, cy=12.0,
+                            depth_max=3.0, far_clip=3.5)
+
+
+def test_block_archive_gives_back_what_it_kept_at_any_offset():
+    rng = np.random.default_rng(0)
+    archive = BlockArchive(2, fill=T)
+    values = rng.uniform(-T, T, (2, 13, 11, 19)).astype(np.float32)
+    known = rng.random((13, 11, 19)) < 0.7
+    start = (-5, 3, 17)  # Not block-aligned, negative indices included.
+    archive.store(values, known, start)
+    v, k = archive.load(known.shape, start)
+    np.testing.assert_array_equal(k, known)
+    np.testing.assert_array_equal(v, values)
+    # Around it: nothing known, the fill value.
+    v, k = archive.load((4, 4, 4), (100, 100, 100))
+    assert not k.any() and np.all(v == np.float32(T))
+    # A later store replaces the overlap and keeps the rest.
+    archive.store(np.zeros((2, 2, 2, 2), np.float32), np.ones((2, 2, 2), bool), (0, 4, 20))
+    v, k = archive.load(known.shape, start)
+    assert np.all(v[:, 5:7, 1:3, 3:5] == 0) and k[5:7, 1:3, 3:5].all()
+    rest = np.ones(known.shape, bool)
+    rest[5:7, 1:3, 3:5] = False
+    np.testing.assert_array_equal(v[:, rest], values[:, rest])
+
+
+def test_block_archive_keeps_free_space_as_set_entries_and_unknown_as_nothing():
+    archive = BlockArchive(1, fill=T)
+    n = 2 * BLOCK
+    values = np.full((1, n, n, n), T, np.float32)
+    known = np.ones((n, n, n), bool)
+    known[:BLOCK] = False  # The lower blocks in z: never observed.
+    values[0, -1, -1, -1] = 0.0  # One vertex near a surface: its block is stored.
+    archive.store(values, known, (0, 0, 0))
+    assert len(archive.blocks) == 1 and len(archive.free) == 3
+    v, k = archive.load((n, n, n), (0, 0, 0))
+    np.testing.assert_array_equal(k, known)
+    np.testing.assert_array_equal(v, values)
+    assert archive.nbytes < values.nbytes
+
+
+@pytest.mark.parametrize("offset", [(8, 0, 0), (-16, 8, 0), (0, 0, -8), (40, 0, 0)])
+def test_shift_grid_moves_entries_with_the_window(offset):
+    grid = torch.arange(4 * 20 * 30, dtype=torch.float32).reshape(4, 20, 30)  # (z, y, x)
+    out = shift_grid(grid, offset, -1.0)
+    ox, oy, oz = offset
+    for z, y, x in [(0, 0, 0), (3, 19, 29), (1, 10, 5), (2, 3, 20)]:
+        src = (z + oz, y + oy, x + ox)
+        inside = all(0 <= s < n for s, n in zip(src, grid.shape))
+        assert out[z, y, x] == (grid[src] if inside else -1.0)
+
+
+def test_closed_faces_are_those_the_scene_goes_on_behind():
+    # A room's map spans its bounds plus padding: no face closed.
+    assert not closed_faces([-0.1] * 3, [5.1, 4.1, 3.1], [0, 0, 0], [5, 4, 3]).any()
+    closed = closed_faces([10, -0.1, -0.1], [30, 4.1, 3.1], [0, 0, 0], [100, 4, 3])
+    np.testing.assert_array_equal(closed, [[True, True], [False, False], [False, False]])
+
+
+def _open_map(scene_hi_x):
+    """An observed, empty 4 x 3 x 2 m map at the origin; the scene reaches x = scene_hi_x."""
+    field = SdfGridField([0, 0, 0], [4.0, 3.0, 2.0], CONFIG)
+    observed = torch.ones(field.sdf.shape[2:], dtype=torch.bool)
+    scene = {"name": "open", "bounds_lo": [0.0, 0.0, 0.0], "bounds_hi": [scene_hi_x, 3.0, 2.0]}
+    return NerfMap(field, scene=scene, observed=observed)
+
+
+def _looking_along_x(x):
+    X = np.eye(4)
+    X[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # Camera z along world x.
+    X[:3, 3] = [x, 1.5, 1.0]
+    return X
+
+
+@pytest.mark.parametrize("backend", ["c", "torch"])
+def test_a_closed_face_renders_as_a_wall_and_an_open_one_as_nothing(backend):
+    X = _looking_along_x(2.0)
+    for scene_hi, expect in ((4.0, np.inf), (20.0, 2.0)):
+        nerf_map = _open_map(scene_hi)
+        nerf_map.render_config = FastRenderConfig(backend=backend)
+        depth = nerf_map.render_depth(X[None], CAMERA)[0]
+        centre = depth[CAMERA.height // 2, CAMERA.width // 2]
+        if np.isinf(expect):
+            assert np.isinf(depth).all()
+        else:
+            # The wall is the last vertex layer (x = 4.0 m), reached within a voxel.
+            assert 1.9 < centre < 2.0 + 1e-3
+            assert nerf_map.render_min_depth(X[None], CAMERA)[0] <= centre + 1e-5
+
+
+def test_close_faces_leaves_a_map_without_closed_faces_alone():
+    sdf = torch.full((1, 1, 3, 4, 5), T)
+    assert close_faces(sdf, np.zeros((3, 2), bool), T) is sdf
+    out = close_faces(sdf, [[False, True], [False, False], [True, False]], T)
+    assert torch.all(out[0, 0, :, :, -1] == -T) and torch.all(out[0, 0, 0] == -T)
+    assert torch.all(out[0, 0, 1:, :, :-1] == T)
+
+
+def test_move_step_keeps_the_colour_grid_on_its_lattice():
+    assert move_step(CONFIG) == BLOCK  # 8 SDF voxels are 4 colour voxels.
+    assert move_step(FieldConfig(voxel_size=0.04, color_voxel_size=0.12)) == 3 * BLOCK
+
+
+def test_the_window_moves_away_and_back_losing_nothing():
+    nerf_map = _open_map(40.0)
+    field = nerf_map.field
+    rng = np.random.default_rng(1)
+    with torch.no_grad():
+        field.sdf.uniform_(-T, T)
+        field.color_grid.normal_()
+    observed = torch.from_numpy(rng.random(field.sdf.shape[2:]) < 0.8)
+    nerf_map.observed = observed.clone()
+    before = (field.sdf.detach().clone(), field.color_grid.detach().clone(),
+              field.origin.clone())
+    probe = torch.tensor([[3.33, 1.2, 0.7], [2.05, 0.4, 1.9]])
+    sdf_before = nerf_map.sdf(probe)
+    window = MapWindow(nerf_map)
+    entered = window.move(np.array([16, 0, 0]))
+    np.testing.assert_allclose(field.origin.numpy(), [1.6, 0.0, 0.0], atol=1e-6)
+    # What stayed in the window reads the same at the same world points.
+    np.testing.assert_allclose(nerf_map.sdf(probe), sdf_before, atol=1e-6)
+    nx = field.grid_shape[0]
+    assert entered[:, :, nx - 16:].all() and not entered[:, :, :nx - 16].any()
+    # What entered was never observed: unknown.
+    assert not nerf_map.observed[entered].any()
+    assert torch.equal(nerf_map.observed[:, :, :nx - 16], observed[:, :, 16:])
+    window.move(np.array([-16, 0, 0]))
+    assert torch.equal(field.sdf.detach(), before[0])
+    assert torch.equal(field.color_grid.detach(), before[1])
+    assert torch.equal(field.origin, before[2])
+    assert torch.equal(nerf_map.observed, observed)
+    with pytest.raises(ValueError, match="multiple of 8"):
+        window.move(np.array([3, 0, 0]))
+
+
+def test_the_window_follows_a_robot_to_a_closed_face_only():
+    room = _open_map(4.0)
+    assert room.follow([3.9, 1.5, 1.0], depth_max=3.0) is None and room.window is None
+    nerf_map = _open_map(40.0)
+    assert nerf_map.follow([0.5, 1.5, 1.0], depth_max=0.5) is None  # Far from the x face.
+    offset, entered = nerf_map.follow([3.5, 1.5, 1.0], depth_max=3.0)
+    # Re-centred on the robot in x, by whole steps; y and z span the scene: unmoved.
+    assert offset[1] == offset[2] == 0 and offset[0] % BLOCK == 0 and offset[0] > 0
+    lo, hi = nerf_map.field.bounds()
+    assert abs(0.5 * (lo[0] + hi[0]) - 3.5) <= 0.5 * BLOCK * CONFIG.voxel_size
+    assert entered.any()
+    # Committed, the renderer sees the new window, its far face still closed.
+    nerf_map.commit()
+    assert torch.equal(nerf_map.renderer.origin, nerf_map.field.origin)
+    assert nerf_map.closed_faces[0].tolist() == [True, True]
+
+
+def test_slam_core_moves_the_window_and_carries_its_fusion_weights():
+    nerf_map = _open_map(40.0)
+    core = NerfSlamCore(nerf_map, CAMERA, mapping=MappingConfig(iterations_per_call=1))
+    depth = np.full((CAMERA.height, CAMERA.width), np.inf, np.float32)
+    color = np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8)
+    X = _looking_along_x(1.0)
+    core.add_keyframe(color, depth, X)
+    core.map_step()
+    assert core._trainer is not None
+    weights = core._weights.clone()
+    assert not core.follow(X)  # 3 m from the closed face at x = 4 m; reach is 3.12 m.
+    X2 = _looking_along_x(3.0)
+    assert core.follow(X2)
+    offset = nerf_map.window.start
+    assert offset[0] > 0 and core._trainer is None
+    # Weights move with their vertices; those that entered were never observed: weight 0.
+    assert torch.equal(core._weights, shift_grid(weights, offset, 0.0))
+    # The committed renderer is the moved window's.
+    assert torch.equal(nerf_map.renderer.origin, nerf_map.field.origin)
+    assert core.map_step() is not None  # Training goes on, with a fresh optimiser.
