@@ -189,3 +189,56 @@ def test_slam_core_moves_the_window_and_carries_its_fusion_weights():
     # The committed renderer is the moved window's.
     assert torch.equal(nerf_map.renderer.origin, nerf_map.field.origin)
     assert core.map_step() is not None  # Training goes on, with a fresh optimiser.
+
+
+def test_a_random_drive_of_window_moves_keeps_every_known_vertex_where_it_is():
+    """Whatever path the window takes, each vertex it holds reads the world's value at its
+    lattice position where the start window knew it, and unknown everywhere else."""
+    nerf_map = _open_map(400.0)
+    field = nerf_map.field
+    rng = np.random.default_rng(2)
+    nx, ny, nz = field.grid_shape
+    with torch.no_grad():
+        field.sdf.uniform_(-T, T)
+    truth = field.sdf.detach()[0, 0].clone()
+    observed = torch.from_numpy(rng.random((nz, ny, nx)) < 0.6)
+    nerf_map.observed = observed.clone()
+    window = MapWindow(nerf_map)
+    for _ in range(12):
+        offset = rng.integers(-3, 4, 3) * window.step
+        offset[2] = 0
+        window.move(offset)
+        i0, j0, _ = window.start
+        # Lattice index of each window vertex relative to the start window.
+        xs, ys = torch.arange(nx) + int(i0), torch.arange(ny) + int(j0)
+        inside_x, inside_y = (xs >= 0) & (xs < nx), (ys >= 0) & (ys < ny)
+        expect_known = torch.zeros((nz, ny, nx), dtype=torch.bool)
+        sub = observed[:, ys[inside_y]][:, :, xs[inside_x]]
+        expect_known[:, inside_y.nonzero()[:, 0][:, None], inside_x.nonzero()[:, 0]] = sub
+        assert torch.equal(nerf_map.observed, expect_known)
+        values = field.sdf.detach()[0, 0]
+        world = truth[:, ys[inside_y]][:, :, xs[inside_x]]
+        here = values[:, inside_y.nonzero()[:, 0][:, None], inside_x.nonzero()[:, 0]]
+        assert torch.equal(here[sub], world[sub])
+
+
+def test_the_archive_keeps_colour_at_surfaces_only():
+    """Colour features away from any surface (the empty map's) are not archived: they come
+    back as zeros, while the SDF (free space, observed) comes back as it left."""
+    nerf_map = _open_map(40.0)
+    field = nerf_map.field
+    with torch.no_grad():
+        field.color_grid.normal_()
+        field.sdf[0, 0, :, :, 5] = 0.0  # A wall at x = 0.5 m.
+    before = field.color_grid.detach().clone()
+    window = MapWindow(nerf_map)
+    window.move(np.array([24, 0, 0]))  # The wall leaves the window...
+    window.move(np.array([-24, 0, 0]))  # ...and comes back.
+    colour = field.color_grid.detach()[0]
+    # Colour vertices within a colour voxel of the wall (x = 0.4 .. 0.6 m: indices 1..3).
+    np.testing.assert_array_equal(colour[:, :, :, 1:4].numpy(), before[0, :, :, :, 1:4].numpy())
+    # x = 1.6 .. 2.2 m left the window too, in a colour block (8 colour vertices: indices
+    # 8..15) without a surface: dropped. (Indices 4..7 share the wall's block: kept with it.)
+    assert torch.all(colour[:, :, :, 8:12] == 0)
+    np.testing.assert_array_equal(colour[:, :, :, 4:8].numpy(), before[0, :, :, :, 4:8].numpy())
+    assert torch.all(field.sdf.detach()[0, 0, :, :, 5] == 0.0)

@@ -225,13 +225,31 @@ class MapWindow:
             offset[a] = int(steps) * self.step
         return offset
 
+    def _colour_kept(self, sdf, colour_shape):
+        """(cz, cy, cx) bool: the colour vertices worth archiving, those within a colour voxel
+        of an observed SDF vertex inside the truncation band (colour is read at surfaces;
+        elsewhere its features are training noise, and the archive drops them)."""
+        fc = self.map.field.config
+        near = (sdf.abs() < fc.truncation) & self.map.observed.to(sdf.device)
+        ratio = _color_ratio(fc)
+        r = int(np.ceil(ratio - 1e-6))
+        # Per axis (separable): colour vertex c keeps if an SDF vertex within a colour voxel
+        # of its nearest one, round(c * ratio) +- r, is near a surface.
+        for dim, c in zip((2, 1, 0), colour_shape[::-1]):
+            n = near.shape[dim]
+            centre = torch.round(torch.arange(c, device=sdf.device) * ratio).long()
+            near = torch.stack([near.index_select(dim, torch.clamp(centre + d, 0, n - 1))
+                                for d in range(-r, r + 1)]).any(0)
+        return near
+
     # -- moving ----------------------------------------------------------------------------
     @torch.no_grad()
     def move(self, offset):
-        """Shifts the window by `offset` (x, y, z) SDF vertices (multiples of `step`): the
-        whole window goes into the archives, the new one comes out of them. Updates the
-        field's SDF, colour grid and origin and the map's observed mask in place (the caller
-        commits). Returns the (nz, ny, nx) bool tensor of the vertices that entered."""
+        """Shifts the window by `offset` (x, y, z) SDF vertices (multiples of `step`): what
+        leaves it goes into the archives, what enters comes out of them, the rest moves in
+        memory. Updates the field's SDF, colour grid and origin and the map's observed mask
+        in place (the caller commits). Returns the (nz, ny, nx) bool tensor of the vertices
+        that entered."""
         t0 = time.perf_counter()
         field = self.map.field
         fc = field.config
@@ -245,35 +263,75 @@ class MapWindow:
             self.map.observed = torch.ones(field.sdf.shape[2:], dtype=torch.bool,
                                            device=device)
         old, new = self.start, self.start + offset
-        sdf = field.sdf.detach().cpu().numpy()[0]  # (1, nz, ny, nx)
-        observed = self.map.observed.cpu().numpy()
-        self.sdf_archive.store(sdf, observed, old[::-1])
-        values, known = self.sdf_archive.load(observed.shape, new[::-1])
-        colour = field.color_grid.detach().cpu().numpy()[0]  # (C, cz, cy, cx)
-        c_old, c_new = self._color_start(old), self._color_start(new)
-        colour_known = np.ones(colour.shape[1:], bool)
-        self.color_archive.store(colour, colour_known, c_old[::-1])
-        colour_values, _ = self.color_archive.load(colour.shape[1:], c_new[::-1])
-        field.sdf.data.copy_(torch.from_numpy(values[None]).to(device))
-        field.color_grid.data.copy_(torch.from_numpy(colour_values[None]).to(device))
-        origin = self.origin0 + new * fc.voxel_size
-        field.origin.copy_(torch.as_tensor(origin, dtype=torch.float32))
-        self.map.observed = torch.from_numpy(known).to(device)
+        sdf, observed = _move_grid(self.sdf_archive, field.sdf.detach()[0], self.map.observed,
+                                   old, offset)
+        colour_offset = self._color_start(new) - self._color_start(old)
+        colour = field.color_grid.detach()[0]
+        colour, _ = _move_grid(self.color_archive, colour,
+                               self._colour_kept(field.sdf.detach()[0, 0], colour.shape[1:]),
+                               self._color_start(old), colour_offset)
+        field.sdf.data.copy_(sdf[None])
+        field.color_grid.data.copy_(colour[None])
+        field.origin.copy_(torch.as_tensor(self.origin0 + new * fc.voxel_size,
+                                           dtype=torch.float32))
+        self.map.observed = observed
         self.start = new
-        # The vertices that were not in the old window.
-        n = np.array(observed.shape[::-1])  # (nx, ny, nz)
-        entered = np.ones(observed.shape, bool)
-        inner = []
-        for a in range(3):
-            lo_a = max(0, -int(offset[a]))
-            hi_a = min(int(n[a]), int(n[a]) - int(offset[a]))
-            inner.append(slice(lo_a, max(lo_a, hi_a)))
-        entered[inner[2], inner[1], inner[0]] = False
+        entered = torch.ones(observed.shape, dtype=torch.bool, device=device)
+        entered[_overlap(observed.shape, offset)] = False
         self.moves += 1
         self.last_move_s = time.perf_counter() - t0
-        LOGGER.info("map window moved by %s m to %s .. %s (%d blocks stored, %d free, %.2f s)",
-                    np.round(offset * fc.voxel_size, 2).tolist(),
-                    np.round(field.bounds()[0], 2).tolist(),
-                    np.round(field.bounds()[1], 2).tolist(), len(self.sdf_archive.blocks),
-                    len(self.sdf_archive.free), self.last_move_s)
-        return torch.from_numpy(entered).to(device)
+        lo, hi = field.bounds()
+        LOGGER.info("map window moved by %s m to %s .. %s (archive: %d blocks stored, %d free; "
+                    "%.2f s)", np.round(offset * fc.voxel_size, 2).tolist(),
+                    np.round(lo, 2).tolist(), np.round(hi, 2).tolist(),
+                    len(self.sdf_archive.blocks), len(self.sdf_archive.free), self.last_move_s)
+        return entered
+
+
+def _overlap(shape, offset):
+    """Index (z, y, x slices) of the vertices of a window of `shape` (nz, ny, nx) that the
+    window moved by `offset` (x, y, z) still holds, in the moved window's coordinates."""
+    out = []
+    for n, o in zip(shape, np.asarray(offset)[::-1]):
+        lo, hi = max(0, -int(o)), min(int(n), int(n) - int(o))
+        out.append(slice(lo, max(lo, hi)))
+    return tuple(out)
+
+
+def _slabs(shape, offset):
+    """Boxes (z, y, x slices) that together cover the vertices of a window of `shape` not in
+    the window moved by `offset` (x, y, z), in the first window's coordinates."""
+    remaining = [slice(0, int(n)) for n in shape]
+    out = []
+    for dim, o in enumerate(np.asarray(offset)[::-1].tolist()):
+        n = int(shape[dim])
+        if o > 0:
+            cut = min(o, n)
+            out.append(tuple(remaining[:dim] + [slice(0, cut)] + remaining[dim + 1:]))
+            remaining[dim] = slice(cut, n)
+        elif o < 0:
+            cut = max(n + o, 0)
+            out.append(tuple(remaining[:dim] + [slice(cut, n)] + remaining[dim + 1:]))
+            remaining[dim] = slice(0, cut)
+    return [box for box in out if all(s.stop > s.start for s in box)]
+
+
+def _move_grid(archive, values, known, start, offset):
+    """Moves a (C, nz, ny, nx) grid and its (nz, ny, nx) known mask, whose vertex 0 is the
+    lattice index `start` (x, y, z), by `offset`: stores what leaves in `archive`, loads what
+    enters from it. Returns the moved (values, known) on the grid's device."""
+    shape = tuple(known.shape)
+    device = values.device
+    for box in _slabs(shape, offset):
+        lo = np.array([b.start for b in box], np.int64)
+        archive.store(values[(slice(None),) + box].cpu().numpy(), known[box].cpu().numpy(),
+                      np.asarray(start)[::-1] + lo)
+    moved = torch.stack([shift_grid(v, offset, float(archive.fill)) for v in values])
+    moved_known = shift_grid(known, offset, False)
+    new_start = np.asarray(start)[::-1] + np.asarray(offset)[::-1]
+    for box in _slabs(shape, -np.asarray(offset)):
+        lo = np.array([b.start for b in box], np.int64)
+        v, k = archive.load(tuple(b.stop - b.start for b in box), new_start + lo)
+        moved[(slice(None),) + box] = torch.from_numpy(v).to(device)
+        moved_known[box] = torch.from_numpy(k).to(device)
+    return moved, moved_known
