@@ -62,6 +62,9 @@ def parse_args(argv=None):
     p.add_argument("--scan-radius", dest="scan_radius", type=float, metavar="M",
                    help="meters from the start a map build explores when the scene has no "
                         "map yet (default 0: the scene's diagonal, at most 15 m)")
+    p.add_argument("--fixed-map-window", dest="map_window", action="store_false", default=None,
+                   help="keep the NeRF map's grid where its build put it (default: it follows "
+                        "the robot past that region; beyond a fixed one the robot sees a wall)")
     p.add_argument("--map", help="NeRF map checkpoint (default: the scene's shipped map); one "
                    "built for an earlier version of the scene loads with a warning")
     p.add_argument("--scene-up", dest="scene_up", choices=UP_AXES,
@@ -80,7 +83,7 @@ def config_from_args(args):
     config = load_config(args.config)
     for key in ("headless", "duration", "dynamics", "policy", "predictor", "controller",
                 "mapping", "map", "rig", "seed", "scene", "scene_up", "scan_radius", "out",
-                "realtime_rate",
+                "realtime_rate", "map_window",
                 "allow_unsafe_start"):
         value = getattr(args, key)
         if value is not None:

@@ -12,6 +12,10 @@ into DIR/<name>/ (default: models/, the copies the package ships and `--scene NA
   a sofa block per room. Start in the corridor, 1.0 m up, looking along it.
 * `corridor_poles`: a 20 x 2.4 x 2.6 m corridor closed by an end wall, with 14 floor-to-ceiling
   poles of 2-4 cm diameter. Start 1 m from the open end, 1.0 m up, looking down the corridor.
+* `long_hall` (built on demand, not shipped: `--only long_hall`): a 60 x 3 x 2.6 m hall
+  closed at both ends, pilasters along both walls every 2 m, cabinets against the walls and
+  poles off the centre line. Start 1 m from the west end, looking along it. Longer than a
+  map's scan reaches, it is where the map's window has to follow the robot (`nerf.window`).
 * `office`: 8 x 6 x 2.7 m; four desks on 3 cm legs, four tall drafting chairs on 2 cm legs,
   two bookshelves, cardboard boxes (some stacked), a bin. The robot is low (camera 0.5 m above
   the floor, under the desk tops and the chair seats), so desk and chair legs, boxes and
@@ -49,7 +53,8 @@ WALL = 0.1  # meters; interior wall thickness.
 DOOR_WIDTH = 0.9  # meters.
 DOOR_HEIGHT = 2.1  # meters.
 FORMAT_VERSION = 1
-SCENE_NAMES = ("multiroom", "corridor_poles", "office")
+SCENE_NAMES = ("multiroom", "corridor_poles", "office")  # Shipped in models/.
+ON_DEMAND_SCENES = ("long_hall",)  # Built where asked for (`--only`), not shipped.
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 
 # (name, width px, height px, painter, physical tile size (w, h) in meters).
@@ -219,6 +224,32 @@ def _corridor_poles(m, rng):
     return lo, hi, start, description, extra
 
 
+def _long_hall(m, rng):
+    lo, hi = np.array([0.0, -1.5, 0.0]), np.array([60.0, 1.5, 2.6])
+    _shell(m, lo, hi, walls=("wall_a", "wall_b", "wall_a", "wall_b"))
+    # Pilasters (0.3 m wide, 0.2 m deep) along both walls, alternating, every 2 m: structure
+    # that pins the pose along the hall, where its flat walls alone would not.
+    for k, x in enumerate(np.arange(2.0, 59.0, 2.0)):
+        y0, y1 = (lo[1] + GAP, lo[1] + 0.2) if k % 2 else (hi[1] - 0.2, hi[1] - GAP)
+        _cabinet(m, [x - 0.15, y0, GAP], [x + 0.15, y1, hi[2] - GAP], f"pilaster_{k:02d}")
+    for k, x in enumerate(np.arange(5.0, 58.0, 7.0) + rng.uniform(-0.5, 0.5, 8)):
+        side = 1 if k % 2 else -1
+        y_in, y_wall = side * 0.9, side * (1.5 - 0.2 - GAP)
+        _cabinet(m, [x, min(y_in, y_wall), GAP], [x + 0.8, max(y_in, y_wall),
+                                                  rng.uniform(0.8, 1.8)], f"cabinet_{k:02d}")
+    poles = []
+    for k, x in enumerate(np.arange(9.0, 58.0, 6.0) + rng.uniform(-0.5, 0.5, 9)):
+        y = (1 if k % 2 else -1) * rng.uniform(0.6, 0.9)
+        _pole(m, x, y, 0.03, GAP, hi[2] - GAP, f"pole_{k:02d}")
+        poles.append([x, y])
+    start = [1.0, 0.0, 1.0, 0.0]
+    description = ("A 60 m hall, 3 m wide and 2.6 m high, closed at both ends; pilasters "
+                   "every 2 m, cabinets against the walls, 6 cm poles off the centre line "
+                   "(diagrams.scene_generators, built on demand).")
+    return lo, hi, start, description, {"poles": [{"x": round(float(x), 6),
+                                                    "y": round(float(y), 6)} for x, y in poles]}
+
+
 def _office(m, rng):
     lo, hi = np.array([0.0, 0.0, 0.0]), np.array([8.0, 6.0, 2.7])
     _shell(m, lo, hi)
@@ -247,7 +278,8 @@ def _office(m, rng):
     return lo, hi, start, description, {}
 
 
-_BUILDERS = {"multiroom": _multiroom, "corridor_poles": _corridor_poles, "office": _office}
+_BUILDERS = {"multiroom": _multiroom, "corridor_poles": _corridor_poles, "office": _office,
+             "long_hall": _long_hall}
 
 
 def _obj_text(name, m):
@@ -274,10 +306,12 @@ def _mtl_text(name):
 
 
 def build_scene(name, out_dir=MODELS_DIR):
-    """Writes scene `name` (one of SCENE_NAMES) into out_dir/name/; returns its OBJ path."""
+    """Writes scene `name` (one of SCENE_NAMES or ON_DEMAND_SCENES) into out_dir/name/;
+    returns its OBJ path."""
+    names = SCENE_NAMES + ON_DEMAND_SCENES
     if name not in _BUILDERS:
-        raise ValueError(f"unknown scene '{name}' (choose from {', '.join(SCENE_NAMES)})")
-    index = SCENE_NAMES.index(name)
+        raise ValueError(f"unknown scene '{name}' (choose from {', '.join(names)})")
+    index = names.index(name)
     atlas = TextureAtlas(_REGIONS, ATLAS_SIZE, SEED + index)
     m = _MeshBuilder(atlas)
     lo, hi, start, description, extra = _BUILDERS[name](m, np.random.default_rng([SEED, index]))
@@ -307,8 +341,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=MODELS_DIR,
                         help="parent directory of the scene folders (default: %(default)s)")
-    parser.add_argument("--only", action="append", choices=SCENE_NAMES,
-                        help="build only this scene (repeatable)")
+    parser.add_argument("--only", action="append", choices=SCENE_NAMES + ON_DEMAND_SCENES,
+                        help="build only this scene (repeatable; the on-demand "
+                             f"{', '.join(ON_DEMAND_SCENES)} only so)")
     args = parser.parse_args(argv)
     from nerfcbf_drake.scene import load_scene
 

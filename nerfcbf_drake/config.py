@@ -50,6 +50,9 @@ class TeleopConfig:
     # meters from the start that a map build explores (nerf.scan); 0: min(scene diagonal, 15).
     scan_radius: float = 0.0
     mapping: str = "thread"  # online mapping of the NeRF (registry.MAPPING_MODES).
+    # The NeRF map's window follows the robot past the region its build covered (nerf.window);
+    # False: it stays, and beyond it the robot sees a wall (unknown space).
+    map_window: bool = True
     controller: str = "visual-cbf"  # the safety system (registry.CONTROLLERS).
     # The depth cameras on the body (registry.RIGS): the full rig by default, so reversing and
     # strafing are filtered too; "front" is the paper's single camera (the paper experiments).

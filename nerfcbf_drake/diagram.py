@@ -166,7 +166,8 @@ def AddNerfSlam(builder: DiagramBuilder, station: Diagram, nerf_map: "NerfMap",
                 mapping: str = "thread", seed: int = 0, camera: str = CBF_CAMERA,
                 depth_image: Optional[OutputPort] = None, rig: Optional[CameraRig] = None,
                 rig_depth_images: Optional[Mapping[str, OutputPort]] = None,
-                depth_sigma: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> NerfSlam:
+                depth_sigma: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                map_window: bool = True) -> NerfSlam:
     """Adds `NerfSlam` (tracking + online mapping on `nerf_map`) reading the station's
     `<camera>` colour image and `depth_image` (default: the station's `<camera>.depth_image`;
     a sensor model's output with a real sensor). Its `applied_command` input is left for the
@@ -176,10 +177,14 @@ def AddNerfSlam(builder: DiagramBuilder, station: Diagram, nerf_map: "NerfMap",
     `rig_depth_images[name]` (default: the station's depth images).
     `AddSafetyFilter(..., tracking_ok=slam.GetOutputPort("tracking_ok"))` makes the filter brake
     while tracking is unhealthy. `depth_sigma` is the sensor model's axial noise sigma(z) for
-    the staleness threshold (None: a perfect sensor)."""
-    from nerfcbf_drake.nerf import NerfSlamCore
+    the staleness threshold (None: a perfect sensor). `map_window`: the map's window follows
+    the robot past the grid its build covered (`nerf.window`); False: it stays put, and what
+    lies beyond renders as a wall."""
+    from nerfcbf_drake.nerf import MappingConfig, NerfSlamCore
+    from nerfcbf_drake.nerf.window import WindowConfig
 
-    core = NerfSlamCore(nerf_map, camera_config, seed=seed)
+    core = NerfSlamCore(nerf_map, camera_config, seed=seed, mapping=MappingConfig(
+        window_config=WindowConfig(follow=map_window)))
     mounts = []
     if rig is not None and len(rig) > 1:
         X_BC0 = rig.cameras[0].X_BC()
@@ -331,7 +336,8 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
         slam = AddNerfSlam(builder, station, nerf_map, cbf_camera, start_state, config.mapping,
                            config.seed, depth_image=sensed_depth, rig=rig,
                            rig_depth_images=rig_sensed,
-                           depth_sigma=None if depth_sensor is None else depth_sensor.noise.sigma)
+                           depth_sigma=None if depth_sensor is None else depth_sensor.noise.sigma,
+                           map_window=config.map_window)
         estimate_port = slam.GetOutputPort("state_estimate")
         tracking_ok = slam.GetOutputPort("tracking_ok")
         frame_state = None

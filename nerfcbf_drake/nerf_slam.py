@@ -528,7 +528,8 @@ class NerfSlam(LeafSystem):
                         1.0 - explored.mean() if explored is not None and explored.size
                         else np.nan, float(unverified)] +
                        (list(odometry_error[:2]) if odometry_error is not None else
-                        [np.nan, np.nan]))
+                        [np.nan, np.nan]) +
+                       [float(self.core.map.window.moves if self.core.map.window else 0)])
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
         discrete_state.set_value(self._health_index, row)

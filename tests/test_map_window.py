@@ -242,3 +242,23 @@ def test_the_archive_keeps_colour_at_surfaces_only():
     assert torch.all(colour[:, :, :, 8:12] == 0)
     np.testing.assert_array_equal(colour[:, :, :, 4:8].numpy(), before[0, :, :, :, 4:8].numpy())
     assert torch.all(field.sdf.detach()[0, 0, :, :, 5] == 0.0)
+
+
+def test_the_long_hall_is_longer_than_a_build_explores(tmp_path):
+    """The on-demand `long_hall` scene (diagrams.scene_generators): its map's grid, planned
+    from the default start with the default 15 m radius, ends inside the hall, so that face
+    is closed and the window has to follow a robot that drives down it."""
+    from diagrams.scene_generators import build_scene
+    from nerfcbf_drake.nerf.build import explored_bounds, robot_heights
+    from nerfcbf_drake.nerf.scan import ScanConfig, plan_scan_poses
+    from nerfcbf_drake.scene import load_scene
+
+    scene = load_scene(build_scene("long_hall", tmp_path))
+    lo, hi = scene.bounds
+    np.testing.assert_allclose(hi - lo, [60.0, 3.0, 2.6], atol=1e-6)
+    poses = plan_scan_poses(scene, ScanConfig(), 0, robot_heights(scene))
+    box_lo, box_hi = explored_bounds(scene, poses, sensor_range=10.0, heights=robot_heights(scene))
+    # 15 m of scan radius plus 10 m of range from x = 1 m: the box ends near x = 26 m.
+    assert 20.0 < box_hi[0] < 27.0
+    closed = closed_faces(box_lo, box_hi, lo, hi)
+    assert closed[0].tolist() == [False, True] and not closed[1:].any()
