@@ -56,6 +56,16 @@ def test_block_archive_keeps_free_space_as_set_entries_and_unknown_as_nothing():
     np.testing.assert_array_equal(k, known)
     np.testing.assert_array_equal(v, values)
     assert archive.nbytes < values.nbytes
+    # With a tolerance, free space a hair below the fill is free too, and comes back at it.
+    tolerant = BlockArchive(1, fill=T, tolerance=1e-3)
+    near_fill = values.copy()
+    near_fill[0, BLOCK:, :BLOCK, :BLOCK] = T - 5e-4
+    near_fill[0, BLOCK:, BLOCK:, :BLOCK] = T - 2e-3  # Beyond the tolerance: stored.
+    tolerant.store(near_fill, known, (0, 0, 0))
+    assert len(tolerant.blocks) == 2 and len(tolerant.free) == 2
+    v, _ = tolerant.load((n, n, n), (0, 0, 0))
+    assert np.all(v[0, BLOCK:, :BLOCK, :BLOCK] == np.float32(T))
+    np.testing.assert_array_equal(v[0, BLOCK:, BLOCK:, :BLOCK], near_fill[0, BLOCK:, BLOCK:, :BLOCK])
 
 
 @pytest.mark.parametrize("offset", [(8, 0, 0), (-16, 8, 0), (0, 0, -8), (40, 0, 0)])

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 BLOCK = 8  # vertices per block edge.
+FREE_TOLERANCE = 0.01  # share of the truncation below it that an archived free block may read.
 LOGGER = logging.getLogger(__name__)
 
 
@@ -57,11 +58,13 @@ class BlockArchive:
 
     A block is *stored* (values and known bits) when it holds something known that is not
     `fill` (a surface, a mix of observed and unobserved vertices), *free* (one set entry) when
-    all of it is known and at `fill`, and absent when nothing in it is known."""
+    all of it is known and within `tolerance` below `fill` (it comes back at `fill`), and
+    absent when nothing in it is known."""
 
-    def __init__(self, channels: int, fill: float):
+    def __init__(self, channels: int, fill: float, tolerance: float = 0.0):
         self.channels = int(channels)
         self.fill = np.float32(fill)
+        self.tolerance = float(tolerance)
         self.blocks = {}  # (bz, by, bx) -> (values (C, 8, 8, 8) float32, known (8, 8, 8) bool)
         self.free = set()
 
@@ -132,8 +135,8 @@ class BlockArchive:
         vb = av.reshape(self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK)
         kb = ak.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK)
         k_flat = kb.transpose(0, 2, 4, 1, 3, 5).reshape(nbz, nby, nbx, -1)
-        at_fill = (vb == self.fill).transpose(1, 3, 5, 0, 2, 4, 6).reshape(
-            nbz, nby, nbx, -1).all(-1)
+        at_fill = ((vb >= self.fill - self.tolerance) & (vb <= self.fill)).transpose(
+            1, 3, 5, 0, 2, 4, 6).reshape(nbz, nby, nbx, -1).all(-1)
         any_known, all_known = k_flat.any(-1), k_flat.all(-1)
         free = all_known & at_fill
         for z, y, x in zip(*np.nonzero(any_known)):
@@ -186,7 +189,9 @@ class MapWindow:
         self.origin0 = field.origin.detach().cpu().numpy().astype(np.float64)
         self.start = np.zeros(3, np.int64)  # (i, j, k) lattice index of the window's vertex 0.
         self.step = move_step(fc)
-        self.sdf_archive = BlockArchive(1, fc.truncation)
+        # Free space a trained map holds within a hair of +truncation (a millimetre at 12 cm)
+        # is stored as free: half the hall's observed blocks more than at exactly +truncation.
+        self.sdf_archive = BlockArchive(1, fc.truncation, FREE_TOLERANCE * fc.truncation)
         self.color_archive = BlockArchive(field.color_grid.shape[1], 0.0)
         self.moves = 0
         self.last_move_s = 0.0
