@@ -71,6 +71,8 @@ COLUMNS = (
     ("unverified_steps", "int64", "steps whose view the tracker could not verify (it reached "
                                   "space the map never observed; dead reckoning); 0 with "
                                   "ground-truth foresight"),
+    ("window_moves", "int64", "times the NeRF map's window followed the robot past the grid "
+                              "its build covered (nerf.window); 0 with ground-truth foresight"),
     ("steps", "int64", "control steps logged"),
     ("step_ms_p50", "float64", "filter step time, median, ms"),
     ("step_ms_p95", "float64", "filter step time, 95th percentile, ms"),
@@ -156,6 +158,8 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         end_yaw=float(np.asarray(table["yaw"], float)[-1]),
         unverified_steps=int(np.sum(np.asarray(table.get(
             "slam_unverified", np.zeros(len(infeasible))), float) > 0.5)),
+        window_moves=int(np.nan_to_num(np.nanmax(np.r_[0.0, np.asarray(table.get(
+            "slam_window_moves", np.zeros(1)), float)]))),
         step_ms_p50=float(np.percentile(step_ms, 50)),
         step_ms_p95=float(np.percentile(step_ms, 95)),
         step_ms_p99=float(np.percentile(step_ms, 99)), step_ms_max=float(step_ms.max()),
