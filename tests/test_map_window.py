@@ -144,7 +144,7 @@ def test_the_window_moves_away_and_back_losing_nothing():
     probe = torch.tensor([[3.33, 1.2, 0.7], [2.05, 0.4, 1.9]])
     sdf_before = nerf_map.sdf(probe)
     window = MapWindow(nerf_map)
-    entered = window.move(np.array([16, 0, 0]))
+    entered = window.move(np.array([16, 0, 0])).entered
     np.testing.assert_allclose(field.origin.numpy(), [1.6, 0.0, 0.0], atol=1e-6)
     # What stayed in the window reads the same at the same world points.
     np.testing.assert_allclose(nerf_map.sdf(probe), sdf_before, atol=1e-6)
@@ -167,7 +167,8 @@ def test_the_window_follows_a_robot_to_a_closed_face_only():
     assert room.follow([3.9, 1.5, 1.0], depth_max=3.0) is None and room.window is None
     nerf_map = _open_map(40.0)
     assert nerf_map.follow([0.5, 1.5, 1.0], depth_max=0.5) is None  # Far from the x face.
-    offset, entered = nerf_map.follow([3.5, 1.5, 1.0], depth_max=3.0)
+    moved = nerf_map.follow([3.5, 1.5, 1.0], depth_max=3.0)
+    offset, entered = moved.offset, moved.entered
     # Re-centred on the robot in x, by whole steps; y and z span the scene: unmoved.
     assert offset[1] == offset[2] == 0 and offset[0] % BLOCK == 0 and offset[0] > 0
     lo, hi = nerf_map.field.bounds()
@@ -189,13 +190,21 @@ def test_slam_core_moves_the_window_and_carries_its_fusion_weights():
     core.map_step()
     assert core._trainer is not None
     weights = core._weights.clone()
+    with torch.no_grad():  # Moments to follow: distinct values everywhere.
+        core._trainer.grid_optimizers[0].state[0][0].uniform_(-1.0, 1.0)
+    moments = core._trainer.grid_optimizers[0].state[0][0].clone()
+    steps = core._trainer.grid_optimizers[0].steps
     assert not core.follow(X)  # 3 m from the closed face at x = 4 m; reach is 3.12 m.
     X2 = _looking_along_x(3.0)
     assert core.follow(X2)
     offset = nerf_map.window.start
-    assert offset[0] > 0 and core._trainer is None
+    assert offset[0] > 0
     # Weights move with their vertices; those that entered were never observed: weight 0.
     assert torch.equal(core._weights, shift_grid(weights, offset, 0.0))
+    # So do the optimiser's moments (a fresh Adam would jump every vertex it touched by lr).
+    m_after = core._trainer.grid_optimizers[0].state[0][0]
+    assert torch.equal(m_after[0, 0], shift_grid(moments[0, 0], offset, 0.0))
+    assert core._trainer.grid_optimizers[0].steps == steps
     # The committed renderer is the moved window's.
     assert torch.equal(nerf_map.renderer.origin, nerf_map.field.origin)
     assert core.map_step() is not None  # Training goes on, with a fresh optimiser.
@@ -272,3 +281,35 @@ def test_the_long_hall_is_longer_than_a_build_explores(tmp_path):
     assert 20.0 < box_hi[0] < 27.0
     closed = closed_faces(box_lo, box_hi, lo, hi)
     assert closed[0].tolist() == [False, True] and not closed[1:].any()
+
+
+@pytest.mark.slow
+def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path):
+    """End to end, ground truth judging: a quick map of the long hall's first metres (scan
+    radius 3 m: its grid ends near x = 14 m), the robot driving down the hall with NeRF
+    foresight and live tracking. The window moves ahead of it, the robot gets past the end
+    of the build's grid, and its swept body never touches the hall (true clearance > 0)."""
+    from diagrams.scene_generators import build_scene
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.nerf.build import BuildConfig, build_map
+    from nerfcbf_drake.nerf.checkpoint import save_map
+    from nerfcbf_drake.nerf.scan import ScanConfig
+    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.simulation import run_episode
+
+    obj = build_scene("long_hall", tmp_path)
+    scene = load_scene(obj)
+    nerf_map = build_map(scene, BuildConfig(scan=ScanConfig(scan_radius=3.0, max_frames=600),
+                                            minutes=1.5, max_iterations=300,
+                                            calibration_views=400, coverage_views=0),
+                         progress=False)
+    box_hi = nerf_map.field.bounds()[1][0]
+    assert nerf_map.closed_faces[0].tolist() == [False, True] and box_hi < 16.0
+    path = save_map(nerf_map, tmp_path / "hall_map.pt")
+    config = TeleopConfig(scene=str(obj), map=str(path), predictor="nerf", policy="forward",
+                          duration=22.0, headless=True, mapping="inline")
+    metrics, systems = run_episode(config.validate())
+    table = systems.logger.table()
+    assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0
+    assert np.nanmax(table["slam_window_moves"]) >= 1
+    assert np.max(table["x"]) > box_hi  # Past the grid the build made.

@@ -352,10 +352,11 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
     calibration = calibrate_margin(nerf_map, scene, heights[0], delta=config.margin_delta,
                                    n_views=config.calibration_views,
                                    confidence=config.margin_confidence or None,
-                                   progress=progress)
+                                   progress=progress, scan=config.scan)
     if config.coverage_views:
         calibration["coverage"] = coverage(nerf_map, scene, heights[0],
-                                           n_views=config.coverage_views, progress=progress)
+                                           n_views=config.coverage_views, progress=progress,
+                                           scan=config.scan)
     return calibration
 
 

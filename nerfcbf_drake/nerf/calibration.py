@@ -119,14 +119,15 @@ def _score_stats(scores):
 
 def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAULT_VIEWS,
                      seed=CALIBRATION_SEED, min_clearance=0.05, confidence=DEFAULT_CONFIDENCE,
-                     progress=False):
+                     progress=False, scan=None):
     """Calibrates the map's margin on n_views query-like views; stores it in the metadata
-    (`progress`: show a tqdm bar).
+    (`progress`: show a tqdm bar). `scan` is the ScanConfig the map was built with: the views
+    lie in the region it explored (its radius), not beyond the map.
 
     Returns:
         the calibration dict (also `nerf_map.metadata[CALIBRATION_KEY]`).
     """
-    X = query_poses(scene, n_views, height, seed, min_clearance=min_clearance)
+    X = query_poses(scene, n_views, height, seed, config=scan, min_clearance=min_clearance)
     scores = min_depth_scores(nerf_map, scene, X, progress=progress, desc="calibrate margin")
     bound = conformal_upper_bound(scores, delta, confidence)
     calibration = {"margin_m": max(bound, 0.0), "conformal_bound_m": bound, "delta": delta,
@@ -140,11 +141,11 @@ def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAU
 
 
 def coverage(nerf_map, scene, height, n_views=DEFAULT_VIEWS, seed=COVERAGE_SEED,
-             min_clearance=0.05, margin=None, progress=False):
+             min_clearance=0.05, margin=None, progress=False, scan=None):
     """Violation rate of the margin on fresh views: the fraction whose score exceeds it
-    (`progress`: show a tqdm bar)."""
+    (`progress`: show a tqdm bar; `scan` as in `calibrate_margin`)."""
     margin = nerf_map.calibrated_margin if margin is None else margin
-    X = query_poses(scene, n_views, height, seed, min_clearance=min_clearance)
+    X = query_poses(scene, n_views, height, seed, config=scan, min_clearance=min_clearance)
     scores = min_depth_scores(nerf_map, scene, X, progress=progress, desc="margin coverage")
     violations = int((scores > margin).sum())
     return {"margin_m": margin, "n_views": int(len(scores)), "seed": seed,

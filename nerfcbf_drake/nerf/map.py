@@ -122,8 +122,8 @@ class NerfMap:
 
     def follow(self, position, depth_max, config=None):
         """Moves the map's window with a robot at `position` when it nears a closed face
-        (`nerf.window`; the caller holds off training and commits after). Returns (offset
-        (x, y, z) vertices, entered (nz, ny, nx) bool tensor) after a move, else None."""
+        (`nerf.window`; the caller holds off training and commits after). Returns the
+        `window.WindowMove` after a move, else None."""
         if self.window is None:
             closed = self.closed_faces
             if closed is None or not closed.any():
@@ -133,7 +133,7 @@ class NerfMap:
             depth_max + self.field.config.truncation)) if self.window.config.follow else None
         if offset is None or not offset.any():
             return None
-        return offset, self.window.move(offset)
+        return self.window.move(offset)
 
     def commit(self):
         """Publishes the field's current state to the renderer (after training steps)."""
@@ -145,12 +145,13 @@ class NerfMap:
             self._renderer = renderer
             self.version += 1
 
-    def observe(self, depths, poses, camera_config):
+    def observe(self, depths, poses, camera_config, free_depth=0.0):
         """Marks the space that depth frames (N, h, w) seen from poses (N, 4, 4) observed
         (visible to renders after the next `commit`). A map without an observed grid starts
-        one from these frames: from then on, only what frames observed is free."""
+        one from these frames: from then on, only what frames observed is free.
+        `free_depth` as in `train.fuse_frames` (no-return pixels)."""
         self.observed = observed_from_frames(self.field, depths, poses, camera_config,
-                                             self.observed)
+                                             self.observed, free_depth=free_depth)
 
     @property
     def calibrated_margin(self):

@@ -18,7 +18,7 @@ from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.train import fuse_frames
 
 
-def observed_from_frames(field, depths, poses, camera_config, observed=None):
+def observed_from_frames(field, depths, poses, camera_config, observed=None, free_depth=0.0):
     """Vertices of `field`'s SDF grid that depth frames observed, OR-ed into `observed`.
 
     Fuses the frames into a scratch grid of the same shape (the field itself is untouched)
@@ -30,6 +30,8 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None):
         poses: (N, 4, 4) camera poses X_WC.
         camera_config: the frames' intrinsics.
         observed: optional (nz, ny, nx) bool tensor to extend.
+        free_depth: > 0: a pixel with no return (+inf) observes free space up to this z-depth
+            (`train.fuse_frames`).
 
     Returns:
         (nz, ny, nx) bool tensor on the field's device.
@@ -38,7 +40,7 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None):
     scratch = SdfGridField(lo, hi, field.config, device=field.device)
     scratch.origin.copy_(field.origin)  # Where the map's window is now (`nerf.window`).
     weights = fuse_frames(scratch, np.asarray(depths, np.float32), np.asarray(poses),
-                          camera_config, max_weight=1.0)
+                          camera_config, max_weight=1.0, free_depth=free_depth)
     seen = weights > 0
     return seen if observed is None else (observed.to(seen.device) | seen)
 

@@ -335,7 +335,8 @@ class NerfSlamCore:
                         self._weights[~self.map.observed.to(self.map.device)] = 0.0
                 self._weights = fuse_frames(self.map.field, depth[None], np.asarray(X_WC)[None],
                                             self.camera_config, weights=self._weights,
-                                            max_weight=m.train.max_fusion_weight)
+                                            max_weight=m.train.max_fusion_weight,
+                                            free_depth=self.free_depth)
             if self.map.observed is not None:
                 # What this keyframe saw is known from now on (renders: after the commit).
                 if m.fuse_keyframes and self._weights_cover_observed:
@@ -345,11 +346,22 @@ class NerfSlamCore:
                     self.map.observed = self.map.observed.to(self.map.device) | \
                         (self._weights > 0)
                 else:
-                    self.map.observe(depth[None], np.asarray(X_WC)[None], self.camera_config)
+                    self.map.observe(depth[None], np.asarray(X_WC)[None], self.camera_config,
+                                     free_depth=self.free_depth)
         if counts_for_policy:
             self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
             self._frames_since_keyframe = 0
             self.force_keyframe = False
+
+    @property
+    def free_depth(self) -> float:
+        """The z-depth up to which a keyframe pixel with no return (+inf: nothing within the
+        camera's range) is free space, as the map's build counted its scan's
+        (`BuildConfig.free_no_return`, on for a grid cut out of a larger scene); 0: no
+        evidence. A real sensor reports no return as 0 (`depth_noise`), never +inf."""
+        if not self.map.metadata.get("free_no_return"):
+            return 0.0
+        return float(self.camera_config.depth_max - self.map.field.config.truncation)
 
     @property
     def keyframe_count(self):
@@ -382,19 +394,20 @@ class NerfSlamCore:
     def follow(self, X_WC):
         """Moves the map's window with the camera at `X_WC` when it nears a face of the grid
         behind which the scene goes on (`NerfMap.follow`, `nerf.window`), carrying the fusion
-        weights along, and commits. Returns whether the window moved."""
+        weights and the optimiser's moments along, and commits. Returns whether it moved."""
         with self._map_lock:
             moved = self.map.follow(np.asarray(X_WC)[:3, 3], self.camera_config.depth_max,
                                     self.mapping.window_config)
             if moved is None:
                 return False
-            offset, entered = moved
             if self._weights is not None:
-                self._weights = shift_grid(self._weights, offset, 0.0)
+                self._weights = shift_grid(self._weights, moved.offset, 0.0)
                 # Vertices that come back from the archive count as the prior did.
-                self._weights[entered & self.map.observed] = self.mapping.prior_weight
-            # The optimiser's moments belong to the old window's vertices.
-            self._trainer = None
+                self._weights[moved.entered & self.map.observed] = self.mapping.prior_weight
+            if self._trainer is not None:
+                # The optimiser's moments move with their vertices: a fresh Adam would take
+                # full learning-rate steps on every vertex it touches next.
+                self._trainer.follow_window(moved.offset, moved.colour_offset)
             self.map.commit()
         return True
 

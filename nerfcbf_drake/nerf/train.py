@@ -23,6 +23,7 @@ import torch
 from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.render import pixel_rays_tensor, render_rays_train
+from nerfcbf_drake.nerf.window import shift_channels
 
 
 @dataclass
@@ -282,6 +283,17 @@ class MapTrainer:
         self.generator.manual_seed(seed)
         self._guide = None
         self._steps = 0
+
+    @torch.no_grad()
+    def follow_window(self, offset, colour_offset):
+        """Moves the grid optimisers' moments with the map's window (`nerf.window`: the SDF
+        grid moved by `offset`, the colour grid by `colour_offset`, x y z vertices); entries
+        that entered start at zero. The step count, and so the bias correction, goes on."""
+        for opt, o in zip(self.grid_optimizers, (offset, colour_offset)):
+            for m, v in opt.state:
+                m.copy_(shift_channels(m, o, 0.0))
+                v.copy_(shift_channels(v, o, 0.0))
+        self._guide = None  # A renderer of the old window.
 
     def step(self, frames, frame_indices=None):
         """One optimisation step on a random batch of rays; returns the loss terms (floats)."""

@@ -36,6 +36,16 @@ LOGGER = logging.getLogger(__name__)
 
 
 @dataclass
+class WindowMove:
+    """What a window move did: the offsets (x, y, z vertices) of the SDF and colour grids,
+    and the (nz, ny, nx) bool tensor of the SDF vertices that entered."""
+
+    offset: np.ndarray
+    colour_offset: np.ndarray
+    entered: torch.Tensor
+
+
+@dataclass
 class WindowConfig:
     """How the map's window follows the robot."""
 
@@ -202,8 +212,9 @@ class MapWindow:
 
     def target_offset(self, position, reach):
         """(3,) int vertex offset (x, y, z) that re-centres the window on `position` along the
-        axes where it is within `reach` (m) of a closed face or outside the grid, staying
-        within the scene's bounds (plus padding) where the window fits; zeros: stay."""
+        axes where it is within `reach` (m; at most half the window less a step) of a closed
+        face or outside the grid, staying within the scene's bounds (plus padding) where the
+        window fits; zeros: stay."""
         nerf_map = self.map
         field = nerf_map.field
         fc = field.config
@@ -217,12 +228,15 @@ class MapWindow:
         s_lo = np.asarray(scene["bounds_lo"], np.float64) - fc.padding
         s_hi = np.asarray(scene["bounds_hi"], np.float64) + fc.padding
         for a in range(3):
-            near = ((closed[a, 0] and p[a] - lo[a] < reach)
-                    or (closed[a, 1] and hi[a] - p[a] < reach)
+            extent = hi[a] - lo[a]
+            # A window narrower than twice the reach keeps the robot within a step of its
+            # centre instead (it cannot keep the face out of range; the robot sees it).
+            r = min(reach, 0.5 * extent - self.step * fc.voxel_size)
+            near = ((closed[a, 0] and p[a] - lo[a] < r)
+                    or (closed[a, 1] and hi[a] - p[a] < r)
                     or not lo[a] <= p[a] <= hi[a])
             if not near:
                 continue
-            extent = hi[a] - lo[a]
             want = p[a] - 0.5 * extent
             if extent < s_hi[a] - s_lo[a]:
                 want = min(max(want, s_lo[a]), s_hi[a] - extent)
@@ -253,8 +267,7 @@ class MapWindow:
         """Shifts the window by `offset` (x, y, z) SDF vertices (multiples of `step`): what
         leaves it goes into the archives, what enters comes out of them, the rest moves in
         memory. Updates the field's SDF, colour grid and origin and the map's observed mask
-        in place (the caller commits). Returns the (nz, ny, nx) bool tensor of the vertices
-        that entered."""
+        in place (the caller commits). Returns the `WindowMove`."""
         t0 = time.perf_counter()
         field = self.map.field
         fc = field.config
@@ -290,7 +303,12 @@ class MapWindow:
                     "%.2f s)", np.round(offset * fc.voxel_size, 2).tolist(),
                     np.round(lo, 2).tolist(), np.round(hi, 2).tolist(),
                     len(self.sdf_archive.blocks), len(self.sdf_archive.free), self.last_move_s)
-        return entered
+        return WindowMove(offset, colour_offset, entered)
+
+
+def shift_channels(grid, offset, fill):
+    """A (1, C, nz, ny, nx) tensor moved by `offset` as `shift_grid` moves each channel."""
+    return torch.stack([shift_grid(g, offset, fill) for g in grid[0]])[None]
 
 
 def _overlap(shape, offset):
