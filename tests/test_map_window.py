@@ -313,3 +313,36 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
     assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0
     assert np.nanmax(table["slam_window_moves"]) >= 1
     assert np.max(table["x"]) > box_hi  # Past the grid the build made.
+
+
+@pytest.mark.parametrize("free_no_return", [True, False])
+def test_no_return_pixels_open_unknown_space_only_where_the_build_counted_them(free_no_return):
+    """Down a long hall the centre pixels return nothing (+inf): where the map's build counted
+    such pixels as free (a grid cut out of a larger scene), a keyframe's no-return rays open
+    the unobserved space they cross, and never touch what the map holds."""
+    nerf_map = _open_map(40.0)
+    nerf_map.metadata["free_no_return"] = free_no_return
+    field = nerf_map.field
+    with torch.no_grad():
+        field.sdf.fill_(-T)
+        field.sdf[0, 0, :, :, :20] = 0.05  # Mapped: near a surface, x < 2 m.
+    observed = torch.zeros(field.sdf.shape[2:], dtype=torch.bool)
+    observed[:, :, :20] = True
+    nerf_map.observed = observed.clone()
+    core = NerfSlamCore(nerf_map, CAMERA)
+    assert core.free_depth == (pytest.approx(3.0 - T) if free_no_return else 0.0)
+    before = field.sdf.detach().clone()
+    depth = np.full((CAMERA.height, CAMERA.width), np.inf, np.float32)
+    core.add_keyframe(np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8), depth,
+                      _looking_along_x(0.5))
+    after = field.sdf.detach()[0, 0]
+    assert torch.equal(after[:, :, :20], before[0, 0, :, :, :20])  # What it held: untouched.
+    assert torch.equal(nerf_map.observed[:, :, :20], observed[:, :, :20])
+    opened = nerf_map.observed[:, :, 20:] & ~observed[:, :, 20:]
+    if free_no_return:
+        # Ahead within depth_max - truncation: opened as free space.
+        assert opened.any() and torch.all(after[:, :, 20:][opened] == T)
+        i = int(round((0.5 + 2.0 - 0.0) / CONFIG.voxel_size))  # 2 m ahead, on the axis.
+        assert nerf_map.observed[10, 15, i]
+    else:
+        assert not opened.any()

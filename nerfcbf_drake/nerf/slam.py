@@ -333,10 +333,7 @@ class NerfSlamCore:
                         # Unobserved vertices hold no evidence (+truncation by default):
                         # the first frame that sees them sets their distance outright.
                         self._weights[~self.map.observed.to(self.map.device)] = 0.0
-                self._weights = fuse_frames(self.map.field, depth[None], np.asarray(X_WC)[None],
-                                            self.camera_config, weights=self._weights,
-                                            max_weight=m.train.max_fusion_weight,
-                                            free_depth=self.free_depth)
+                self._fuse(depth, X_WC)
             if self.map.observed is not None:
                 # What this keyframe saw is known from now on (renders: after the commit).
                 if m.fuse_keyframes and self._weights_cover_observed:
@@ -353,10 +350,32 @@ class NerfSlamCore:
             self._frames_since_keyframe = 0
             self.force_keyframe = False
 
+    def _fuse(self, depth, X_WC):
+        """Fuses a keyframe into the SDF and the weights. With `free_depth`, its no-return
+        pixels then open the space they cross that nothing had observed (weight 0), and only
+        that: a ray that returns nothing passes beside thin things (poles) whose vertices
+        project into its pixel, and must not erase what the map holds."""
+        field, m = self.map.field, self.mapping
+        args = (depth[None], np.asarray(X_WC)[None], self.camera_config)
+        self._weights = fuse_frames(field, *args, weights=self._weights,
+                                    max_weight=m.train.max_fusion_weight)
+        if self.free_depth <= 0.0:
+            return
+        unknown = self._weights == 0
+        with torch.no_grad():
+            sdf = field.sdf.data[0, 0]
+            kept = sdf.clone()
+            opened = fuse_frames(field, *args, weights=self._weights.clone(),
+                                 max_weight=m.train.max_fusion_weight,
+                                 free_depth=self.free_depth)
+            opened_here = unknown & (opened > 0)
+            sdf.copy_(torch.where(opened_here, sdf, kept))
+            self._weights = torch.where(opened_here, opened, self._weights)
+
     @property
     def free_depth(self) -> float:
         """The z-depth up to which a keyframe pixel with no return (+inf: nothing within the
-        camera's range) is free space, as the map's build counted its scan's
+        camera's range) opens unobserved space as free, as the map's build counted its scan's
         (`BuildConfig.free_no_return`, on for a grid cut out of a larger scene); 0: no
         evidence. A real sensor reports no return as 0 (`depth_noise`), never +inf."""
         if not self.map.metadata.get("free_no_return"):
