@@ -19,9 +19,10 @@ observed vertex and the observed mask bit for bit, and the solid stand-in everyw
 (tested), and `query` is differentiable in the pool, so a trainer can optimise the pool as it
 does the dense grid.
 
-Not yet wired in: the map, the C renderer and min-depth query, fusion and training still use
-the dense grid (docs/nerf_map.md, "Sparse voxel blocks"). This module is the storage they
-will share.
+Not yet wired in: the C renderer and min-depth query, fusion and training still use a dense
+grid, the map's window (docs/nerf_map.md, "Sparse voxel blocks"); what leaves that window is
+kept in `nerf.window.BlockArchive`, an unbounded lattice without a differentiable query. This
+fixed-box storage, differentiable in its pool, is what the renderer and trainer would read.
 """
 
 from dataclasses import dataclass

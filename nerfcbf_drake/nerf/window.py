@@ -12,15 +12,18 @@ out of the scene. Two things follow for a robot that drives on past it:
   colour features -- is re-centred on it, by whole blocks (`MapWindow.move`). What leaves the
   window is kept in `BlockArchive`s: 8x8x8-vertex blocks of an unbounded lattice anchored at
   the build's grid, stored only where something is known and not empty (a block that is all
-  observed free space is one set entry; unknown space is nothing). What enters is read back
+  observed free space is one set entry; unknown space is nothing; colour is kept only near
+  surfaces). What enters is read back
   from them: mapped space as it was left, space never observed as unknown (unobserved, so
   solid to the renderer) until the live frames observe it -- online mapping then fuses and
   carves it as it does inside the build's box. So the map grows with the robot's drive, in
   memory that grows with what it observed, and the renderer, tracker and trainer work on a
   dense grid of the build's size as before.
 
-The renderer snapshots the origin with the SDF (`FastDepthRenderer.origin`), so a snapshot
-taken before a move stays consistent. A checkpoint saved after a move holds the window only.
+The caller (`NerfSlamCore.follow`) carries the fusion weights and the optimiser's moments
+along (`shift_grid`, `MapTrainer.follow_window`) and commits. The renderer snapshots the
+origin with the SDF (`FastDepthRenderer.origin`), so a snapshot taken before a move stays
+consistent. A checkpoint saved after a move holds the window only.
 """
 
 from dataclasses import dataclass
