@@ -120,20 +120,28 @@ class NerfMap:
                                                    closed_faces=self.closed_faces)
             return self._renderer
 
-    def follow(self, position, depth_max, config=None):
-        """Moves the map's window with a robot at `position` when it nears a closed face
-        (`nerf.window`; the caller holds off training and commits after). Returns the
-        `window.WindowMove` after a move, else None."""
+    def window_offset(self, position, depth_max, config=None):
+        """The (x, y, z) vertex offset the map's window should move by for a robot at
+        `position` (`nerf.window.MapWindow.target_offset`), or None: it stays (no closed
+        face, following off, or not near one). Reads only the grid's bounds: cheap, and no
+        lock needed by the thread that moves the window."""
         if self.window is None:
             closed = self.closed_faces
             if closed is None or not closed.any():
                 return None
             self.window = MapWindow(self, config)
-        offset = self.window.target_offset(position, self.window.config.reach or (
-            depth_max + self.field.config.truncation)) if self.window.config.follow else None
-        if offset is None or not offset.any():
+        if not self.window.config.follow:
             return None
-        return self.window.move(offset)
+        offset = self.window.target_offset(position, self.window.config.reach or (
+            depth_max + self.field.config.truncation))
+        return offset if offset.any() else None
+
+    def follow(self, position, depth_max, config=None):
+        """Moves the map's window with a robot at `position` when it nears a closed face
+        (`nerf.window`; the caller holds off training and commits after). Returns the
+        `window.WindowMove` after a move, else None."""
+        offset = self.window_offset(position, depth_max, config)
+        return None if offset is None else self.window.move(offset)
 
     def commit(self):
         """Publishes the field's current state to the renderer (after training steps)."""
