@@ -414,17 +414,14 @@ class NerfSlamCore:
         """Moves the map's window with the camera at `X_WC` when it nears a face of the grid
         behind which the scene goes on (`NerfMap.follow`, `nerf.window`), carrying the fusion
         weights and the optimiser's moments along, and commits. Returns whether it moved."""
-        position = np.asarray(X_WC)[:3, 3]
-        # Checked without the lock (only this thread moves the window): a background
+        # Decided without the lock (only this thread moves the window): a background
         # refinement holds it, and most frames need no move.
-        if self.map.window_offset(position, self.camera_config.depth_max,
-                                  self.mapping.window_config) is None:
+        offset = self.map.window_offset(np.asarray(X_WC)[:3, 3], self.camera_config.depth_max,
+                                        self.mapping.window_config)
+        if offset is None:
             return False
         with self._map_lock:
-            moved = self.map.follow(position, self.camera_config.depth_max,
-                                    self.mapping.window_config)
-            if moved is None:
-                return False
+            moved = self.map.window.move(offset)
             if self._weights is not None:
                 self._weights = shift_grid(self._weights, moved.offset, 0.0)
                 # Vertices that come back from the archive count as the prior did.

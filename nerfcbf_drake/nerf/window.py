@@ -207,7 +207,6 @@ class MapWindow:
         self.sdf_archive = BlockArchive(1, fc.truncation, FREE_TOLERANCE * fc.truncation)
         self.color_archive = BlockArchive(field.color_grid.shape[1], 0.0)
         self.moves = 0
-        self.last_move_s = 0.0
 
     # -- where the window is ---------------------------------------------------------------
     def _color_start(self, start):
@@ -225,7 +224,7 @@ class MapWindow:
         if "bounds_lo" not in scene:
             return np.zeros(3, np.int64)
         lo, hi = field.bounds()
-        closed = closed_faces(lo, hi, scene["bounds_lo"], scene["bounds_hi"])
+        closed = nerf_map.closed_faces
         p = np.asarray(position, np.float64)[:3]
         offset = np.zeros(3, np.int64)
         s_lo = np.asarray(scene["bounds_lo"], np.float64) - fc.padding
@@ -300,12 +299,12 @@ class MapWindow:
         entered = torch.ones(observed.shape, dtype=torch.bool, device=device)
         entered[_overlap(observed.shape, offset)] = False
         self.moves += 1
-        self.last_move_s = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
         lo, hi = field.bounds()
         LOGGER.info("map window moved by %s m to %s .. %s (archive: %d blocks stored, %d free; "
                     "%.2f s)", np.round(offset * fc.voxel_size, 2).tolist(),
                     np.round(lo, 2).tolist(), np.round(hi, 2).tolist(),
-                    len(self.sdf_archive.blocks), len(self.sdf_archive.free), self.last_move_s)
+                    len(self.sdf_archive.blocks), len(self.sdf_archive.free), seconds)
         return WindowMove(offset, colour_offset, entered)
 
 
@@ -352,7 +351,7 @@ def _move_grid(archive, values, known, start, offset):
         lo = np.array([b.start for b in box], np.int64)
         archive.store(values[(slice(None),) + box].cpu().numpy(), known[box].cpu().numpy(),
                       np.asarray(start)[::-1] + lo)
-    moved = torch.stack([shift_grid(v, offset, float(archive.fill)) for v in values])
+    moved = shift_channels(values[None], offset, float(archive.fill))[0]
     moved_known = shift_grid(known, offset, False)
     new_start = np.asarray(start)[::-1] + np.asarray(offset)[::-1]
     for box in _slabs(shape, -np.asarray(offset)):
