@@ -300,3 +300,45 @@ def test_kernel_loads_without_a_compiler_on_path():
     assert out.returncode == 0, out.stderr
     ok, centre = out.stdout.split()
     assert ok == "True" and abs(float(centre) - WALL_X) < 1e-3
+
+
+def test_no_return_pixels_open_only_unseen_vertices_when_asked(monkeypatch):
+    """free_unseen_only: a no-return pixel is free-space evidence only for vertices of weight
+    0; vertices something observed keep their value and weight, in both builds and torch."""
+    from nerfcbf_drake.nerf import train
+
+    kernel_or_skip()
+    X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])
+    depth = np.full((1,) + CAMERA.shape, np.inf, np.float32)
+    config = FieldConfig(voxel_size=0.1, color_voxel_size=0.2, padding=0.0)
+
+    def fuse(isa):
+        field = SdfGridField([-1.0, -3.0, -1.0], [5.0, 3.0, 3.0], config)
+        field.sdf.data.fill_(-0.05)
+        x = field.vertex_points()[..., 0]
+        w = torch.where(x < 1.0, 3.0, 0.0)  # Observed before: the first 2 m ahead.
+        if isa == "torch":
+            with monkeypatch.context() as m:
+                m.setattr(train.kernel, "available", lambda: False)
+                w = train.fuse_frames(field, depth, X, CAMERA, weights=w, free_depth=2.0,
+                                      free_unseen_only=True)
+        else:
+            kernel.fuse_depth(field.sdf.data[0, 0].numpy(), w.numpy(), depth[0], X[0],
+                              origin=tuple(field.origin.numpy().astype(float)),
+                              voxel_size=0.1, truncation=config.truncation, max_weight=64.0,
+                              fx=CAMERA.fx, fy=CAMERA.fy, cx=CAMERA.cx, cy=CAMERA.cy,
+                              depth_min=CAMERA.depth_min, free_depth=2.0,
+                              free_unseen_only=True, isa=isa)
+        return field.sdf.data[0, 0], w, x
+
+    isas = ["scalar", "torch"] + (["avx2"] if kernel.simd_available() else [])
+    first = None
+    for isa in isas:
+        sdf, w, x = fuse(isa)
+        before = x < 1.0
+        assert (w[before] == 3.0).all() and (sdf[before] == -0.05).all(), isa
+        opened = (w > 0) & ~before
+        assert opened.any() and (x[opened] <= 2.0 + 1e-6).all(), isa
+        np.testing.assert_allclose(sdf[opened].numpy(), config.truncation, err_msg=isa)
+        first = opened if first is None else first
+        np.testing.assert_array_equal(opened.numpy(), first.numpy(), err_msg=isa)

@@ -323,24 +323,27 @@ def chessboard_distance(active, cap):
 
 
 def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx,
-               fy, cx, cy, depth_min, free_depth=0.0, isa=None):
+               fy, cx, cy, depth_min, free_depth=0.0, free_unseen_only=False, isa=None):
     """Fuses one z-depth frame ((h, w); inf / 0 invalid) seen from X_WC into `sdf` and
     `weight` ((nz, ny, nx) C-contiguous float32 arrays, updated in place): the running mean
     of the truncated projective distances, weights capped at max_weight. fx, fy, cx, cy: the
     frame's intrinsics (pixel centres at integer + 0.5). free_depth > 0: a pixel with no
-    return (+inf) is free space (+truncation) up to that z-depth."""
+    return (+inf) is free space (+truncation) up to that z-depth; with free_unseen_only, only
+    for the vertices of weight 0."""
     ext = _require()
     # free_depth only when asked: an extension built before it existed still fuses as before.
     extra = {"free_depth": free_depth} if free_depth else {}
+    if free_depth and free_unseen_only:
+        extra["free_unseen_only"] = True
     try:
         ext.fuse_depth(sdf, weight, np.ascontiguousarray(depth, np.float32),
                        np.ascontiguousarray(X_WC, np.float64), origin=tuple(map(float, origin)),
                        voxel_size=voxel_size, truncation=truncation, max_weight=max_weight,
                        fx=fx, fy=fy, cx=cx, cy=cy, depth_min=depth_min, isa=_isa(isa), **extra)
     except TypeError as e:
-        if extra and "free_depth" in str(e):
-            raise RuntimeError("the compiled kernel predates fuse_depth's free_depth: rebuild it "
-                               "(python setup.py build_ext --inplace)") from None
+        if extra and any(key in str(e) for key in extra):
+            raise RuntimeError(f"the compiled kernel predates fuse_depth's {'/'.join(extra)}: "
+                               "rebuild it (python setup.py build_ext --inplace)") from None
         raise
 
 

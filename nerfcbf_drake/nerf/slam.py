@@ -352,25 +352,14 @@ class NerfSlamCore:
 
     def _fuse(self, depth, X_WC):
         """Fuses a keyframe into the SDF and the weights. With `free_depth`, its no-return
-        pixels then open the space they cross that nothing had observed (weight 0), and only
-        that: a ray that returns nothing passes beside thin things (poles) whose vertices
-        project into its pixel, and must not erase what the map holds."""
-        field, m = self.map.field, self.mapping
-        args = (depth[None], np.asarray(X_WC)[None], self.camera_config)
-        self._weights = fuse_frames(field, *args, weights=self._weights,
-                                    max_weight=m.train.max_fusion_weight)
-        if self.free_depth <= 0.0:
-            return
-        unknown = self._weights == 0
-        with torch.no_grad():
-            sdf = field.sdf.data[0, 0]
-            kept = sdf.clone()
-            opened = fuse_frames(field, *args, weights=self._weights.clone(),
-                                 max_weight=m.train.max_fusion_weight,
-                                 free_depth=self.free_depth)
-            opened_here = unknown & (opened > 0)
-            sdf.copy_(torch.where(opened_here, sdf, kept))
-            self._weights = torch.where(opened_here, opened, self._weights)
+        pixels also open the space they cross that nothing had observed (weight 0), and only
+        that (`fuse_frames(free_unseen_only=True)`): a ray that returns nothing passes beside
+        thin things (poles) whose vertices project into its pixel, and must not erase what
+        the map holds."""
+        self._weights = fuse_frames(self.map.field, depth[None], np.asarray(X_WC)[None],
+                                    self.camera_config, weights=self._weights,
+                                    max_weight=self.mapping.train.max_fusion_weight,
+                                    free_depth=self.free_depth, free_unseen_only=True)
 
     @property
     def free_depth(self) -> float:

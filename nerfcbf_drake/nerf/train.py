@@ -59,7 +59,7 @@ def _to_tensor(x, device, dtype=torch.float32):
 
 @torch.no_grad()
 def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64.0,
-                progress=None, free_depth=0.0):
+                progress=None, free_depth=0.0, free_unseen_only=False):
     """Projective truncated-SDF fusion of depth frames into the field's SDF grid.
 
     Args:
@@ -72,13 +72,16 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
         progress: optional tqdm-like object, `update(1)` per frame.
         free_depth: > 0: a pixel with no return (+inf, nothing within the sensor's range) is
             free space up to this z-depth (0: no evidence, as a pixel nearer than depth_min).
+        free_unseen_only: no-return pixels are that evidence only for vertices nothing has
+            observed yet (weight 0): they never change what the map holds (online mapping:
+            a ray that returns nothing passes beside thin things).
 
     Returns:
         (nz, ny, nx) weight tensor.
     """
     if field.device.type == "cpu" and kernel.available():
         return _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight,
-                              progress, free_depth)
+                              progress, free_depth, free_unseen_only)
     dev = field.device
     trunc = field.config.truncation
     points = field.vertex_points().reshape(-1, 3)
@@ -102,8 +105,10 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
         idx = torch.nonzero(ok).squeeze(1)
         d = D[v[idx], u[idx]]
         if free_depth > 0:  # No return: free up to free_depth, i.e. phi clamps to +trunc.
-            d = torch.where((d == float("inf")) & (z[idx] <= free_depth),
-                            z[idx] + 2 * trunc, d)
+            free = (d == float("inf")) & (z[idx] <= free_depth)
+            if free_unseen_only:
+                free &= weights[idx] == 0
+            d = torch.where(free, z[idx] + 2 * trunc, d)
         seen = torch.isfinite(d) & (d > 0)
         idx, d = idx[seen], d[seen]
         phi = d - z[idx]
@@ -121,7 +126,7 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
 
 
 def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, progress,
-                   free_depth=0.0):
+                   free_depth=0.0, free_unseen_only=False):
     """The same fusion with the C kernel (visits only each frame's frustum box)."""
     sdf = field.sdf.data[0, 0]
     if weights is None:
@@ -135,7 +140,8 @@ def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, pro
                           voxel_size=float(field.config.voxel_size),
                           truncation=float(field.config.truncation),
                           max_weight=float(max_weight), fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy,
-                          depth_min=c.depth_min, free_depth=float(free_depth))
+                          depth_min=c.depth_min, free_depth=float(free_depth),
+                          free_unseen_only=free_unseen_only)
         if progress is not None:
             progress.update(1)
     return weights

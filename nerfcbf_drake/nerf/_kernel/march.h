@@ -25,6 +25,7 @@ typedef struct {
 typedef struct {
   double origin[3], voxel_size, truncation, max_weight, fx, fy, cx, cy, depth_min;
   double free_depth; /* > 0: a no-return (+inf) pixel is free space up to this z-depth */
+  int free_unseen_only; /* 1: ...only for vertices of weight 0 (nothing observed them yet) */
 } FuseParams;
 
 /* One image render: n_poses x (height x width) rays, work units [u_begin, u_end) of

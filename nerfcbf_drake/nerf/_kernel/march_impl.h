@@ -81,7 +81,9 @@ static inline int index_hi(double x, int n) {
    X: camera pose X_WC, row-major 4x4. Only the vertices inside the axis-aligned box of the
    camera frustum (to the farthest valid depth) are visited. With free_depth > 0, a pixel with
    no return (+inf: nothing within the sensor's range) is evidence of free space up to
-   free_depth, which the frustum box then reaches too. */
+   free_depth, which the frustum box then reaches too; with free_unseen_only, only for the
+   vertices nothing has observed yet (weight 0): a no-return ray passes beside thin things
+   whose vertices project into its pixel. */
 void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
                         const FuseParams *fp, int width, int height, const float *depth,
                         const double *X) {
@@ -123,13 +125,14 @@ void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
         int u = (int)floor(fx * x / z + cx), v = (int)floor(fy * y / z + cy);
         if (u < 0 || u >= width || v < 0 || v >= height) continue;
         float d = depth[v * width + u];
+        size_t a = ((size_t)k * ny + j) * nx + i;
         double phi;
         if (isfinite(d) && d > 0.f) phi = d - z;
-        else if (d == INFINITY && z <= free_depth) phi = trunc;
+        else if (d == INFINITY && z <= free_depth &&
+                 !(fp->free_unseen_only && weight[a] > 0.f)) phi = trunc;
         else continue;
         if (phi <= -trunc) continue;
         if (phi > trunc) phi = trunc;
-        size_t a = ((size_t)k * ny + j) * nx + i;
         /* Behind the surface the evidence fades out linearly: occluded vertices near
            silhouettes would otherwise fatten objects. */
         double wn = phi >= 0.0 ? 1.0 : 1.0 + phi / trunc;

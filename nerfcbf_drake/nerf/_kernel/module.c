@@ -514,27 +514,28 @@ fail:
 
 PyDoc_STRVAR(fuse_depth_doc,
 "fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx, fy,\n"
-"           cx, cy, depth_min, free_depth=0, isa=None)\n"
+"           cx, cy, depth_min, free_depth=0, free_unseen_only=False, isa=None)\n"
 "--\n\n"
 "Projective truncated-SDF fusion of one z-depth frame ((h, w) float32, inf / 0 invalid) at\n"
 "camera pose X_WC ((4, 4) float64) into sdf and weight ((nz, ny, nx) float32, in place; a\n"
 "running mean with weights capped at max_weight). origin: world position of vertex\n"
 "(0, 0, 0); fx, fy, cx, cy: the frame's intrinsics (pixel centres at integer + 0.5).\n"
-"free_depth > 0: a pixel with no return (+inf) is free space up to that z-depth.");
+"free_depth > 0: a pixel with no return (+inf) is free space up to that z-depth;\n"
+"free_unseen_only: only for vertices of weight 0 (nothing observed them yet).");
 
 static PyObject *py_fuse_depth(PyObject *self, PyObject *args, PyObject *kw) {
   (void)self;
   static char *names[] = {"sdf", "weight", "depth", "X_WC", "origin", "voxel_size",
                           "truncation", "max_weight", "fx", "fy", "cx", "cy", "depth_min",
-                          "free_depth", "isa", NULL};
+                          "free_depth", "free_unseen_only", "isa", NULL};
   PyObject *sdf_o, *weight_o, *depth_o, *X_o, *origin_o = NULL;
-  PyObject *vals[9] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
+  PyObject *vals[10] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
   const char *isa = NULL;
   /* The settings are keyword-only; the C API makes those optional, so check them here. */
-  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOO|$OOOOOOOOOOz:fuse_depth", names, &sdf_o,
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOO|$OOOOOOOOOOOz:fuse_depth", names, &sdf_o,
                                    &weight_o, &depth_o, &X_o, &origin_o, &vals[0], &vals[1],
                                    &vals[2], &vals[3], &vals[4], &vals[5], &vals[6], &vals[7],
-                                   &vals[8], &isa))
+                                   &vals[8], &vals[9], &isa))
     return NULL;
   for (int i = 4; i < 13; ++i)
     if ((i == 4 ? origin_o : vals[i - 5]) == NULL) {
@@ -557,6 +558,12 @@ static PyObject *py_fuse_depth(PyObject *self, PyObject *args, PyObject *kw) {
   fp.free_depth = 0.0;
   if (vals[8] && get_number(a.fn, vals[8], "free_depth", 0.0, 0, NAN, &fp.free_depth) < 0)
     goto fail;
+  fp.free_unseen_only = 0;
+  if (vals[9]) {
+    const int flag = PyObject_IsTrue(vals[9]);
+    if (flag < 0) goto fail;
+    fp.free_unseen_only = flag;
+  }
   Py_buffer *sdf = get_array(&a, sdf_o, "sdf", 'f', 4, 3, 1);
   if (!sdf) goto fail;
   Py_buffer *weight = get_array(&a, weight_o, "weight", 'f', 4, 3, 1);
