@@ -17,6 +17,7 @@ from typing import Optional
 
 import numpy as np
 
+from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.plants import BODY_RADIUS
 
 _NEIGHBOURS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
@@ -63,8 +64,9 @@ class FreeSpace:
             xs = xs[np.abs(xs - self.seed_xy[0]) <= self.radius + spacing]
             ys = ys[np.abs(ys - self.seed_xy[1]) <= self.radius + spacing]
         if len(xs) == 0 or len(ys) == 0:
-            raise ValueError(f"scene {scene.name}: the fill's grid is empty (seed "
-                             f"{self.seed_xy.tolist()} outside the bounds?)")
+            raise UserError(f"scene {scene.name}: the free-space fill's grid is empty (start "
+                            f"{self.seed_xy.tolist()} outside the scene's bounds?); choose a "
+                            "start inside the scene (--start X Y Z YAW)")
         self.xs, self.ys = xs, ys
         shape = (len(xs), len(ys))
         self.clearance_grid = np.full(shape, np.nan)
@@ -133,8 +135,9 @@ class FreeSpace:
                 if covered or d.min() <= half:
                     return free[np.argmin(d)]
             elif covered:
-                raise ValueError(f"scene {name}: no free space with {self.margin} m clearance "
-                                 f"at height {self.z:.3f} m")
+                raise UserError(f"scene {name}: no free space with {self.margin} m clearance "
+                                f"at height {self.z:.3f} m within the scene's bounds; choose "
+                                "another start (--start X Y Z YAW)")
             half *= 2
 
     def _fill(self, seed):

@@ -40,12 +40,16 @@ directory (`nerfcbf_drake.cache`: `$NERFCBF_CACHE_DIR`, default `~/.cache/nerfcb
 keyed by the input's content hash, so a second load is fast.
 """
 
+import copy
 import hashlib
 import json
 import logging
+import re
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
+from xml.etree import ElementTree
 
 import numpy as np
 from pydrake.geometry import (
@@ -309,19 +313,155 @@ def shape_triangles(shape):
     return None  # HalfSpace and unknown shapes have no finite triangle soup.
 
 
+VECTOR_ATTRIBUTES = ("xyz", "rpy", "scale", "size")  # Three numbers each.
+MODEL_SEARCH_LEVELS = 3  # Folders above a model file searched for its meshes and packages.
+
+
+def _search_dirs(path):
+    folder = Path(path).resolve().parent
+    return [folder, *list(folder.parents)[:MODEL_SEARCH_LEVELS]]
+
+
+def _resolve_model_uri(uri, path):
+    """A mesh reference of model file `path` as an absolute path where one exists: relative
+    paths against the file's folder and then the folders above it (pybullet resolves them
+    from its data root), package://NAME/REST in a folder NAME beside or above the file. Other
+    URIs, and references found nowhere, come back unchanged."""
+    uri = uri.strip()
+    dirs = _search_dirs(path)
+    if uri.startswith("package://"):
+        name, _, rest = uri[len("package://"):].partition("/")
+        candidates = [d / name / rest for d in dirs] + [d / rest for d in dirs if d.name == name]
+    elif not uri or "://" in uri or Path(uri).is_absolute():
+        return uri
+    else:
+        candidates = [d / uri for d in dirs]
+    return next((str(c) for c in candidates if c.is_file()), uri)
+
+
+def _vector_text(text):
+    """"0.07, 0, -0.69" or "1 1 1 1" as "0.07 0 -0.69" / "1 1 1" (the first three numbers);
+    anything else (a xacro expression) unchanged."""
+    parts = text.replace(",", " ").split()
+    try:
+        [float(v) for v in parts[:3]]
+    except ValueError:
+        return text
+    return " ".join(parts[:3]) if len(parts) >= 3 else text
+
+
+def _read_model_xml(path):
+    """The model file's XML tree, or None where it is none (Drake then names the problem).
+    An XML declaration after leading comments, which Drake's reader accepts, is dropped."""
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+        text = re.sub(r"<\?xml[^>]*\?>", "", text)
+        return ElementTree.ElementTree(ElementTree.fromstring(text))
+    except (ElementTree.ParseError, OSError):
+        return None
+
+
+def _drake_would_abort(tree) -> bool:
+    """Joint limits with lower > upper (pybullet's way of saying "no limit") end Drake's
+    process (a failed DRAKE_DEMAND, not an exception), so such a file goes straight to the
+    lenient copy."""
+    for limit in tree.iter("limit"):
+        lower = limit.get("lower", limit.findtext("lower"))
+        upper = limit.get("upper", limit.findtext("upper"))
+        try:
+            if lower is not None and upper is not None and float(lower) > float(upper):
+                return True
+        except ValueError:
+            return True  # "-1.57." is no number either: leave it to the copy.
+    return False
+
+
+def _lenient_model_copy(tree, path, out_dir):
+    """A copy of the SDF/URDF `tree` (parsed from `path`) in `out_dir` that keeps only what a
+    scene uses, drawn as a viewer draws the file at its zero configuration.
+
+    Drake's parser is strict where simulators are not: a Gazebo-era attribute it does not
+    know, two collision elements of one name (pybullet's kiva_shelf/model.sdf has both), a
+    collision mesh it cannot hull, a URDF visual naming a material never defined, two models
+    of one name in a world, "1, 0, 0"
+    or four numbers where three belong, a joint type it does not model, or a mesh beside the
+    file's folder rather than in it: each rejects the whole file. A scene uses only the
+    visuals at the zero configuration, so the copy drops every <collision>, pybullet's
+    <contact> in a link, and every undefined bare material, renames repeated visual and model names, makes every joint fixed (its zero position),
+    keeps the first three numbers of vector attributes, and resolves mesh references to
+    absolute paths (`_resolve_model_uri`; the copy lives elsewhere)."""
+    tree = ElementTree.ElementTree(copy.deepcopy(tree.getroot()))
+    defined = set()
+    for parent in tree.iter():
+        names = set()
+        for child in list(parent):
+            if child.tag == "collision" or (child.tag == "contact" and parent.tag == "link"):
+                parent.remove(child)  # Collisions, and pybullet's contact parameters.
+            elif child.tag in ("visual", "model") and child.get("name") is not None:
+                name, k = child.get("name"), 1
+                while name in names:
+                    k += 1
+                    name = f"{child.get('name')}_{k}"
+                child.set("name", name)
+                names.add(name)
+            elif child.tag == "material":
+                if len(child):
+                    defined.add(child.get("name"))
+                elif child.get("name") not in defined and parent.tag == "visual":
+                    parent.remove(child)
+            elif child.tag == "joint" and child.get("type") is not None:
+                child.set("type", "fixed")
+                for part in list(child):
+                    if part.tag not in ("parent", "child", "origin", "pose"):
+                        child.remove(part)
+    for element in tree.iter():
+        for key in VECTOR_ATTRIBUTES:
+            if element.get(key) is not None:
+                element.set(key, _vector_text(element.get(key)))
+    for element in tree.iter("uri"):
+        if element.text:
+            element.text = _resolve_model_uri(element.text, path)
+    for element in tree.iter("mesh"):
+        if element.get("filename"):
+            element.set("filename", _resolve_model_uri(element.get("filename"), path))
+    out = Path(out_dir) / Path(path).name
+    tree.write(out, encoding="unicode")
+    return out
+
+
 def _model_geometries(path):
     """Parses an SDF/URDF with Drake and collects its visual geometries at their world poses."""
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import MultibodyPlant
 
-    scene_graph = SceneGraph()
-    plant = MultibodyPlant(0.0)
-    plant.RegisterAsSourceForSceneGraph(scene_graph)
-    try:
-        Parser(plant).AddModels(str(path))
+    def parse(model_path):
+        scene_graph = SceneGraph()
+        plant = MultibodyPlant(0.0)
+        plant.RegisterAsSourceForSceneGraph(scene_graph)
+        Parser(plant).AddModels(str(model_path))
         plant.Finalize()
-    except RuntimeError as e:
-        raise SceneError(f"model file {path} could not be parsed: {one_line(e)}") from None
+        return scene_graph, plant
+
+    tree = _read_model_xml(path)
+    error = None
+    if tree is not None and _drake_would_abort(tree):
+        error = "a joint's lower limit lies above its upper limit"
+    else:
+        try:
+            scene_graph, plant = parse(path)
+        except (RuntimeError, ValueError) as e:
+            error = one_line(e)
+    if error is not None:
+        if tree is None:
+            raise SceneError(f"model file {path} could not be parsed: {error}") from None
+        with tempfile.TemporaryDirectory(prefix="nerfcbf-model-") as tmp:
+            try:
+                scene_graph, plant = parse(_lenient_model_copy(tree, path, Path(tmp)))
+            except (RuntimeError, ValueError):
+                raise SceneError(f"model file {path} could not be parsed: {error}") from None
+        LOGGER.warning("Drake rejected model file %s (%s); loaded its visuals at the zero "
+                       "configuration from a lenient copy (nerfcbf_drake.scene."
+                       "_lenient_model_copy)", path, error)
     context = plant.CreateDefaultContext()
     inspector = scene_graph.model_inspector()
     geometries, skipped, extra = [], [], {}

@@ -54,6 +54,21 @@ def test_fill_measures_only_what_it_reaches(hall):
     assert 3.4 < ratio < 4.4, ratio
 
 
+def test_no_free_space_or_a_start_outside_is_a_one_line_user_error(tmp_path):
+    """A box 0.3 m wide has no cell with 0.1 m clearance for the body; a start beyond the
+    radius' reach of the bounds leaves the fill no grid. Both are the user's start (or scene)
+    and say so in one line, not as a traceback."""
+    from nerfcbf_drake.errors import UserError
+    closet = load_scene(write_box_room_obj(tmp_path, (0.0, 0.0, 0.0), (0.3, 0.3, 2.0),
+                                           boxes=[], name="closet"))
+    mesh = MeshDistance(closet.vertices, closet.triangles)
+    with pytest.raises(UserError, match=r"closet: no free space .*--start") as error:
+        FreeSpace(closet, mesh, [0.15, 0.15, 1.0, 0.0], 0.1, spacing=0.05)
+    assert "\n" not in str(error.value)
+    with pytest.raises(UserError, match=r"closet: the free-space fill's grid is empty"):
+        FreeSpace(closet, mesh, [9.0, 9.0, 1.0, 0.0], 0.1, spacing=0.05, radius=1.0)
+
+
 def test_fill_starts_from_the_nearest_free_cell_when_the_start_is_too_close(hall):
     mesh = MeshDistance(hall.vertices, hall.triangles)
     # 5 cm from the pillar's face: closer than body radius + margin.

@@ -559,6 +559,66 @@ def test_pybullet_monastery_urdf_and_bare_obj_agree():
     assert (np.abs(np.nan_to_num(depth_lying - depth_urdf, posinf=9.0)) > 0.1).mean() > 0.5
 
 
+def test_pybullet_kiva_shelf_sdf_loads_its_visual():
+    """pybullet's kiva_shelf/model.sdf has a Gazebo-era `concave` attribute and two collision
+    elements of one name: Drake rejects the file. Its one visual (an STL pod, rolled +90
+    degrees, the model 1 m along y) loads from the lenient copy, where it is in the file."""
+    scene = load_scene(_pybullet_data() / "kiva_shelf" / "model.sdf")
+    (geometry,) = scene.geometries
+    assert Path(geometry.shape.source().path()).suffix != ""  # The pod's mesh (or its copy).
+    lo, hi = scene.bounds
+    np.testing.assert_allclose(lo, [-0.44, 0.558, 0.0], atol=5e-3)
+    np.testing.assert_allclose(hi, [0.44, 1.442, 2.367], atol=5e-3)
+
+
+def _write_quirky_urdf(folder, limit='lower="1" upper="-1"', xyz="0.5, 0, 0",
+                       mesh="package://parts/patch.obj", joint="prismatic"):
+    """A URDF with what pybullet accepts and Drake does not, one quirk per argument: its mesh
+    in a folder `parts` beside the file's folder."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "quirky.urdf"
+    path.write_text(f"""<!-- written by a tool -->
+<?xml version="1.0"?>
+<robot name="quirky">
+  <link name="base"/>
+  <link name="slider">
+    <visual><origin rpy="0 0 0" xyz="{xyz}"/>
+      <geometry><mesh filename="{mesh}" scale="1 1 1 1"/></geometry>
+      <material name="undefined_here"/>
+    </visual>
+  </link>
+  <joint name="slide" type="{joint}">
+    <parent link="base"/><child link="slider"/><axis xyz="1 0 0"/>
+    <limit effort="0" lower="{limit.split('"')[1]}" upper="{limit.split('"')[3]}" velocity="1"/>
+  </joint>
+</robot>
+""")
+    return path
+
+
+def test_a_urdf_drake_rejects_or_would_abort_on_loads_at_its_zero_configuration(tmp_path):
+    """Joint limits lower > upper (pybullet's "no limit") end Drake's process with a failed
+    DRAKE_DEMAND: this test would not return if the file reached Drake's parser. With that,
+    an XML declaration after a comment, "0.5, 0, 0", a four-number scale, an undefined bare
+    material, a spherical joint and a package:// mesh found beside the file's folder, the
+    scene loads its visual at the zero configuration, 0.5 m along x."""
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    plain = load_scene(_write_textured_obj(parts, normals=True))
+    for kwargs in ({}, {"joint": "spherical", "limit": 'lower="-1" upper="1"'}):
+        scene = load_scene(_write_quirky_urdf(tmp_path / "robot", **kwargs))
+        (geometry,) = scene.geometries
+        np.testing.assert_allclose(np.array(scene.bounds), np.array(plain.bounds) + [0.5, 0, 0],
+                                   atol=1e-9)
+    with pytest.raises(SceneError, match=r"quirky.urdf could not be parsed: .*joint's lower "
+                                         r"limit lies above its upper limit"):
+        load_scene(_write_quirky_urdf(tmp_path / "gone", mesh="package://nowhere/patch.obj"))
+    with pytest.raises(SceneError, match=r"quirky.urdf could not be parsed: ") as error:
+        load_scene(_write_quirky_urdf(tmp_path / "xacro", limit='lower="-1" upper="1"',
+                                      xyz="$(arg x) 0 0"))  # A xacro expression: no copy helps.
+    assert "\n" not in str(error.value)
+
+
 # ---------------------------------------------------------------------------------------------
 # Far from the origin: float32 rendering.
 
