@@ -17,7 +17,7 @@ import json
 import logging
 import sys
 
-from nerfcbf_drake.config import load_config
+from nerfcbf_drake.config import MAP_STORAGES, load_config
 from nerfcbf_drake.depth_noise import PRESETS
 from nerfcbf_drake.dynamics import MODELS
 from nerfcbf_drake.errors import cli_main
@@ -65,6 +65,10 @@ def parse_args(argv=None):
     p.add_argument("--fixed-map-window", dest="map_window", action="store_false", default=None,
                    help="keep the NeRF map's grid where its build put it (default: it follows "
                         "the robot past that region; beyond a fixed one the robot sees a wall)")
+    p.add_argument("--map-storage", dest="map_storage", choices=MAP_STORAGES,
+                   help="what the NeRF renderer reads: the dense grid, or 8^3 blocks near "
+                        "surfaces (the same depths; less memory in open or large maps; "
+                        "default: dense)")
     p.add_argument("--map", help="NeRF map checkpoint (default: the scene's shipped map); one "
                    "built for an earlier version of the scene loads with a warning")
     p.add_argument("--scene-up", dest="scene_up", choices=UP_AXES,
@@ -83,7 +87,7 @@ def config_from_args(args):
     config = load_config(args.config)
     for key in ("headless", "duration", "dynamics", "policy", "predictor", "controller",
                 "mapping", "map", "rig", "seed", "scene", "scene_up", "scan_radius", "out",
-                "realtime_rate", "map_window",
+                "realtime_rate", "map_window", "map_storage",
                 "allow_unsafe_start"):
         value = getattr(args, key)
         if value is not None:

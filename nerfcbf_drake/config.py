@@ -34,6 +34,8 @@ from nerfcbf_drake.rig import make_rig
 from nerfcbf_drake.scene_boxes import SceneBox
 
 SCRIPT_POLICIES = ("scripted", "velocity-script", "key-script")  # They play `script`.
+# nerf.fast_render.STORAGES, named here so that a config loads without torch (tested equal).
+MAP_STORAGES = ("dense", "blocks")
 
 
 @dataclass
@@ -53,6 +55,10 @@ class TeleopConfig:
     # The NeRF map's window follows the robot past the region its build covered (nerf.window);
     # False: it stays, and beyond it the robot sees a wall (unknown space).
     map_window: bool = True
+    # What the NeRF renderer and min-depth query read (nerf.fast_render.STORAGES): "dense",
+    # the grid snapshot; "blocks", 8^3 blocks near surfaces (nerf.blocks.RenderBlocks: the
+    # same depths, less memory where the map is mostly open or unknown space).
+    map_storage: str = "dense"
     controller: str = "visual-cbf"  # the safety system (registry.CONTROLLERS).
     # The depth cameras on the body (registry.RIGS): the full rig by default, so reversing and
     # strafing are filtered too; "front" is the paper's single camera (the paper experiments).
@@ -127,6 +133,9 @@ class TeleopConfig:
             raise UserError(f"seed must lie in [0, 2^32), got {self.seed}")
         if self.scan_radius < 0.0:
             raise UserError(f"scan_radius must be >= 0 (0: the default), got {self.scan_radius}")
+        if self.map_storage not in MAP_STORAGES:
+            raise UserError(f"map_storage must be one of {', '.join(MAP_STORAGES)}, got "
+                            f"{self.map_storage!r}")
         if self.realtime_rate < 0.0:
             raise UserError(f"realtime_rate must be non-negative, got {self.realtime_rate}")
         for key in ("cbf", "limits"):

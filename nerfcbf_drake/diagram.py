@@ -326,6 +326,7 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
     slam = None
     if config.predictor == "nerf":
         nerf_map = load_nerf_map(scene, config.map, config.scan_radius)
+        nerf_map.use_storage(config.map_storage)
         if not nerf_map.covers(start_pose[:3])[0]:
             lo, hi = nerf_map.field.bounds()
             _log.warning("the start (%.2f, %.2f) lies outside the NeRF map's region %s..%s "

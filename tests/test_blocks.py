@@ -114,3 +114,118 @@ def test_allocation_grows_the_pool_with_the_blocks_state():
     assert grid.allocate([[1, 0, 0]]).tolist() == [slots[0].item()]  # Already there.
     assert grid.allocated == 2
     assert grid.stats().bytes == grid.stats().blocks * 9 + 2 * BLOCK ** 3 * 5
+
+
+# ---------------------------------------------------------------------------------------------
+# The C renderer and min-depth query on block storage (`RenderBlocks`).
+
+
+def _block_and_dense_renderers(field, observed, closed_faces=None):
+    from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+    dense = FastDepthRenderer(field, FastRenderConfig(backend="c"), observed,
+                              closed_faces=closed_faces)
+    blocks = FastDepthRenderer(field, FastRenderConfig(backend="c", storage="blocks"),
+                               observed, closed_faces=closed_faces)
+    return dense, blocks
+
+
+def _poses_around(rng, n, lo, hi):
+    from nerfcbf_drake.camera import planar_poses_to_X_WC
+    return planar_poses_to_X_WC(np.column_stack([rng.uniform(lo[0], hi[0], n),
+                                                 rng.uniform(lo[1], hi[1], n),
+                                                 rng.uniform(lo[2], hi[2], n),
+                                                 rng.uniform(-np.pi, np.pi, n)]))
+
+
+@pytest.mark.parametrize("isa", ["avx2", "scalar"])
+def test_block_storage_renders_the_dense_grids_depths_bit_for_bit(isa):
+    """Depth, opacity, minimum depth and camera-in-solid from the blocks equal the dense
+    snapshot's exactly (the same float reads in the same order), on a grid whose sizes are
+    not multiples of 8, with an unobserved slab and a closed face; both kernels."""
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.nerf import kernel
+    if not kernel.available() or (isa == "avx2" and not kernel.simd_available()):
+        pytest.skip("kernel (or its AVX2 build) not available")
+    field, observed = sphere_room_field()
+    assert any(n % BLOCK for n in field.grid_shape)
+    closed = np.zeros((3, 2), bool)
+    closed[1, 1] = True  # +y: the scene goes on there.
+    dense, blocks = _block_and_dense_renderers(field, observed, closed)
+    assert blocks.blocks is not None and blocks._sdf_np is None  # No dense copy kept.
+    cam = cbf_camera_config()
+    poses = _poses_around(np.random.default_rng(1), 24, (0.1, 0.1, 0.2), (2.2, 1.8, 1.3))
+    for r in (dense, blocks):
+        r.config.tile = 4
+    settings = dense.march_settings(cam)
+    rays = dense._rays(cam, "cpu").numpy()
+    a = kernel.render_depth(dense._sdf_np, dense._skip_np, settings, poses, rays,
+                            image_shape=cam.shape, tile=4, isa=isa)
+    b = kernel.render_depth(blocks.blocks, None, settings, poses, rays,
+                            image_shape=cam.shape, tile=4, isa=isa)
+    assert np.isfinite(a[0]).mean() > 0.3  # The views see the sphere and the walls.
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    ma = kernel.render_min_depth(dense._sdf_np, dense._skip_np, settings, poses, rays, 1,
+                                 cam.shape, 4, cam.depth_min, cam.depth_max, 0.5, isa=isa,
+                                 group=2)
+    mb = kernel.render_min_depth(blocks.blocks, None, settings, poses, rays, 1, cam.shape, 4,
+                                 cam.depth_min, cam.depth_max, 0.5, isa=isa, group=2)
+    np.testing.assert_array_equal(ma[0], mb[0])
+    np.testing.assert_array_equal(ma[1], mb[1])  # The same rays rendered, too.
+    np.testing.assert_array_equal(dense.render_min_depth(poses, cam),
+                                  blocks.render_min_depth(poses, cam))
+    inside = _poses_around(np.random.default_rng(2), 200, (-0.1, -0.1, 0.0), (2.4, 2.0, 1.6))
+    np.testing.assert_array_equal(dense.cameras_in_solid(inside), blocks.cameras_in_solid(inside))
+    assert blocks.cameras_in_solid(inside).any() and not blocks.cameras_in_solid(inside).all()
+
+
+def test_block_storage_shares_constant_blocks_and_holds_less_than_dense_in_open_space():
+    """A sphere in a large free box: the free blocks share one slot, so the SDF pool holds the
+    blocks near the sphere (plus the constant ones) and the storage is a fraction of dense."""
+    from nerfcbf_drake.nerf.blocks import RenderBlocks
+    from nerfcbf_drake.nerf.fast_render import BAND_BETAS, build_skip_grid
+    field = SdfGridField([0.0, 0.0, 0.0], [4.0, 4.0, 4.0],
+                         FieldConfig(voxel_size=0.05, padding=0.0, truncation=T))
+    with torch.no_grad():
+        d = (field.vertex_points() - 2.0).norm(dim=-1) - 0.3
+        field.sdf[0, 0] = d.clamp(-T, T)
+    sdf = field.sdf.detach()
+    skip = build_skip_grid(sdf, BAND_BETAS * field.config.beta)
+    rb = RenderBlocks.from_dense(sdf[0, 0].numpy(), skip.numpy())
+    nb = rb.sdf_table.size
+    # Blocks the sphere's shell (r 0.18 .. 0.42 m, 8 blocks of 0.4 m across) can touch.
+    assert rb.sdf_pool.shape[0] < 0.1 * nb
+    assert rb.nbytes < 0.25 * rb.dense_nbytes
+    pool = rb.sdf_pool.reshape(len(rb.sdf_pool), -1)
+    constant = np.flatnonzero(pool.min(axis=1) == pool.max(axis=1))
+    assert len(constant) <= 2  # One slot for +T (free), one for -T (inside the sphere).
+    free = rb.sdf_table[0, 0, 0]
+    np.testing.assert_array_equal(rb.sdf_pool[free], np.float32(T))
+    assert (rb.sdf_table == free).mean() > 0.9  # Shared by every free block.
+
+
+def test_bad_block_tables_are_refused_not_read():
+    """A slot past the pool, or a pool of the wrong block shape, is a ValueError from the
+    kernel, never a read out of bounds."""
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.nerf import kernel
+    from nerfcbf_drake.nerf.blocks import RenderBlocks
+    if not kernel.available():
+        pytest.skip("kernel not available")
+    field, observed = sphere_room_field()
+    _, r = _block_and_dense_renderers(field, observed)
+    cam = cbf_camera_config()
+    args = (r.march_settings(cam), _poses_around(np.random.default_rng(3), 1, (1, 1, 1),
+                                                 (1, 1, 1)), r._rays(cam, "cpu").numpy())
+    bad = RenderBlocks(r.blocks.shape, r.blocks.sdf_table.copy(), r.blocks.sdf_pool,
+                       r.blocks.skip_table, r.blocks.skip_pool)
+    bad.sdf_table[0, 0, 0] = len(bad.sdf_pool)
+    with pytest.raises(ValueError, match="sdf_table entry 0 is .* not a slot"):
+        kernel.render_depth(bad, None, *args, image_shape=cam.shape)
+    flat = RenderBlocks(r.blocks.shape, r.blocks.sdf_table, r.blocks.sdf_pool[:, :8, :8, :8]
+                        .copy(), r.blocks.skip_table, r.blocks.skip_pool)
+    with pytest.raises(ValueError, match="sdf_pool"):
+        kernel.render_depth(flat, None, *args, image_shape=cam.shape)
+    with pytest.raises(ValueError, match="storage must be one of dense, blocks"):
+        from nerfcbf_drake.nerf.fast_render import FastRenderConfig
+        FastRenderConfig(storage="hashed")

@@ -27,7 +27,8 @@ def test_unknown_key_is_named(tmp_path):
 @pytest.mark.parametrize("field, value, message", [
     ("dynamics", "hover", "unknown dynamics"), ("policy", "wander", "unknown policy"),
     ("predictor", "oracle", "unknown predictor"), ("start", [1.0, 2.0], "start must be"),
-    ("duration", 0.0, "duration must be positive")])
+    ("duration", 0.0, "duration must be positive"),
+    ("map_storage", "hashed", "map_storage must be one of dense, blocks, got 'hashed'")])
 def test_bad_values_are_named(field, value, message):
     config = TeleopConfig()
     setattr(config, field, value)
@@ -58,3 +59,10 @@ def test_d_c_range_depends_on_the_barrier():
     TeleopConfig(controller="density-cbf", cbf=CbfConfig(d_c=-30.0)).validate()
     with pytest.raises(UserError, match=r"cbf.d_c must lie in \[0, 10\) m"):
         TeleopConfig(controller="visual-cbf", cbf=CbfConfig(d_c=-30.0)).validate()
+
+
+def test_map_storages_are_the_renderers():
+    """The config names the renderer's storages without importing torch: the same tuple."""
+    from nerfcbf_drake.config import MAP_STORAGES
+    from nerfcbf_drake.nerf.fast_render import STORAGES
+    assert MAP_STORAGES == STORAGES

@@ -110,3 +110,24 @@ def test_bad_input_exits_with_a_named_error(tmp_path, capsys):
     assert "missing.obj" in capsys.readouterr().err
     assert main(["--headless", "--policy", "teleop", "--duration", "1"]) == 2
     assert "needs Meshcat" in capsys.readouterr().err
+
+
+def test_block_map_storage_drives_the_same_episode_as_the_dense_grid():
+    """`--map-storage blocks` renders the same depths as the dense grid, so with inline
+    mapping (no thread timing) the whole closed loop, map updates included, logs the same
+    numbers but for the measured step times."""
+    tables = {}
+    for storage in ("dense", "blocks"):
+        args = ["--headless", "--policy", "forward", "--duration", "3", "--mapping", "inline",
+                "--map-storage", storage]
+        metrics, systems = run_episode(config_from_args(parse_args(args)))
+        assert metrics["steps"] == 30 and not metrics["collided"]
+        tables[storage] = systems.logger.table()
+        renderer = systems.slam.core.map.renderer  # The snapshot after the last commit.
+        assert (renderer.blocks is not None) == (storage == "blocks")
+        assert systems.slam.core.map.version > 1  # The map was updated and re-snapshot.
+    dense, blocks = tables["dense"], tables["blocks"]
+    keys = [k for k in dense if k != "compute_ms"]
+    assert "min_depth" in keys and "est_x" in keys
+    for k in keys:
+        np.testing.assert_array_equal(np.asarray(dense[k]), np.asarray(blocks[k]), err_msg=k)

@@ -217,3 +217,108 @@ class BlockGrid:
                           unknown=int(states[UNKNOWN]),
                           bytes=blocks * (8 + 1) + self.allocated * per_block,
                           dense_bytes=nx * ny * nz * (4 + 1))
+
+
+def _blocks_of(grid, apron=0):
+    """(table shape, (n_blocks, (8 + apron)^3) rows) of a 3-D numpy grid cut into 8^3
+    blocks, each with the first `apron` layers of its + neighbours. Beyond its last vertex
+    the grid is padded with copies of its last layer: the kernel never reads padding (it
+    clamps to the grid), and a copy keeps a constant block constant."""
+    shape = tuple(-(-n // BLOCK) for n in grid.shape)
+    pad = [(0, b * BLOCK + apron - n) for b, n in zip(shape, grid.shape)]
+    padded = np.ascontiguousarray(np.pad(grid, pad, mode="edge"))
+    side = BLOCK + apron
+    s = padded.strides
+    view = np.lib.stride_tricks.as_strided(
+        padded, shape + (side, side, side), tuple(BLOCK * v for v in s) + s, writeable=False)
+    return shape, view.reshape(-1, side ** 3)
+
+
+def _share_constant_blocks(rows, dtype, side):
+    """(table, pool): one pool slot per distinct constant block value (shared by every block
+    of that value) and one per other block, in table order; the table is int32."""
+    constant = (rows == rows[:, :1]).all(axis=1)
+    values, which = np.unique(rows[constant, 0], return_inverse=True)
+    table = np.empty(len(rows), np.int32)
+    table[constant] = which
+    varied = np.flatnonzero(~constant)
+    table[varied] = len(values) + np.arange(len(varied))
+    pool = np.empty((len(values) + len(varied), side ** 3), dtype)
+    pool[:len(values)] = values[:, None]
+    pool[len(values):] = rows[varied]
+    return table, pool.reshape(-1, side, side, side)
+
+
+@dataclass
+class RenderBlocks:
+    """What the C renderer and min-depth query read in place of a dense snapshot
+    (`FastRenderConfig.storage = "blocks"`): the snapshot's vertex SDF and its skip grid, each
+    as a table of 8^3 blocks into a pool. An SDF pool slot holds 9^3 values, its block's and
+    the first vertex layer of its +x, +y and +z neighbours, so a cell's 8 corners are always
+    in one slot (one table fetch per sample, then the dense grid's 8 loads; without the
+    layer, a cell on a block's far face, 1 in 3, reads up to 8 blocks: measured 1.33x the
+    dense time for whole images). Every block whose values are all equal (free space at
+    +truncation, solid or unknown space at -truncation, open space far from any surface in
+    the skip grid) shares one pool slot with all others of its value, so the pools hold the
+    blocks near surfaces only, and reads are exactly the dense grid's (`from_dense`; tested
+    bit for bit).
+    """
+
+    shape: tuple  # (nz, ny, nx) vertices of the virtual grid.
+    sdf_table: np.ndarray  # (ceil(nz/8), ceil(ny/8), ceil(nx/8)) int32 slots.
+    sdf_pool: np.ndarray  # (n, 9, 9, 9) float32, (k, j, i) from the block's first vertex.
+    skip_table: np.ndarray  # the same over the (nz-1, ny-1, nx-1) cells.
+    skip_pool: np.ndarray  # (m, 8, 8, 8) uint8.
+
+    @classmethod
+    def from_dense(cls, sdf, skip) -> "RenderBlocks":
+        """The blocks of a (nz, ny, nx) float32 snapshot SDF and its (nz-1, ny-1, nx-1) uint8
+        skip grid (`fast_render.build_skip_grid`)."""
+        sdf = np.asarray(sdf, np.float32)
+        skip = np.asarray(skip, np.uint8)
+        if sdf.ndim != 3 or skip.shape != tuple(n - 1 for n in sdf.shape):
+            raise ValueError(f"RenderBlocks: skip {skip.shape} must have one cell per cell of "
+                             f"sdf {sdf.shape}")
+        vshape, vrows = _blocks_of(sdf, apron=1)
+        cshape, crows = _blocks_of(skip)
+        sdf_table, sdf_pool = _share_constant_blocks(vrows, np.float32, BLOCK + 1)
+        skip_table, skip_pool = _share_constant_blocks(crows, np.uint8, BLOCK)
+        return cls(tuple(sdf.shape), sdf_table.reshape(vshape), sdf_pool,
+                   skip_table.reshape(cshape), skip_pool)
+
+    def sdf_at(self, points, outside) -> np.ndarray:
+        """Trilinear SDF at (n, 3) grid coordinates (x, y, z in voxels from vertex (0, 0, 0))
+        as the kernel reads it; `outside` beyond the grid."""
+        p = np.atleast_2d(np.asarray(points, np.float64))
+        nz, ny, nx = self.shape
+        hi = np.array([nx - 1, ny - 1, nz - 1], np.float64)
+        inside = np.all((p >= 0) & (p <= hi), axis=1)
+        p = np.clip(p, 0, hi)
+        base = np.minimum(np.floor(p).astype(np.int64), (hi - 1).astype(np.int64))
+        f = p - base
+        i, j, k = base.T
+        slot = self.sdf_table[k >> 3, j >> 3, i >> 3]
+        li, lj, lk = i & 7, j & 7, k & 7
+        out = np.zeros(len(p))
+        for a in range(8):
+            dx, dy, dz = a & 1, a >> 1 & 1, a >> 2
+            v = self.sdf_pool[slot, lk + dz, lj + dy, li + dx].astype(np.float64)
+            out += v * np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1]) \
+                * np.where(dz, f[:, 2], 1 - f[:, 2])
+        return np.where(inside, out, outside)
+
+    @property
+    def kernel_blocks(self) -> tuple:
+        """The `blocks` argument of the C kernel's render calls."""
+        return (self.shape, self.sdf_table, self.sdf_pool, self.skip_table, self.skip_pool)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.sdf_table.nbytes + self.sdf_pool.nbytes + self.skip_table.nbytes
+                   + self.skip_pool.nbytes)
+
+    @property
+    def dense_nbytes(self) -> int:
+        """What the dense snapshot takes: float32 SDF plus the uint8 skip grid."""
+        nz, ny, nx = self.shape
+        return int(4 * nz * ny * nx + (nz - 1) * (ny - 1) * (nx - 1))

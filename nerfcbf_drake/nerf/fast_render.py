@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf import kernel
 from nerfcbf_drake.nerf.kernel import MarchSettings
 from nerfcbf_drake.nerf.render import (HIT_OPACITY, finalize_depth, pixel_rays_tensor,
@@ -45,6 +46,7 @@ MIN_TRANSMITTANCE = 5e-3  # A ray stops once less than this fraction of it survi
 SKIP_CAP = 24  # cells; largest empty-space distance stored (24 * 4 cm ~ 1 m jumps).
 # `update_skip_grid` rebuilds the whole grid when its box would cover this share of it.
 FULL_REBUILD_FRACTION = 0.6
+STORAGES = ("dense", "blocks")  # FastRenderConfig.storage
 
 
 @dataclass
@@ -57,6 +59,14 @@ class FastRenderConfig:
     max_step_voxels: float = 2.0  # longest step inside active cells, in voxels (thin parts).
     backend: str = "auto"  # "auto" (C kernel on CPU if available, else torch), "c", "torch".
     tile: int = 4  # pixels per tile side sharing a cone-marched start depth (1: off).
+    # What the C kernel reads: "dense" (the snapshot grid) or "blocks" (`blocks.RenderBlocks`:
+    # 8^3 blocks near surfaces, constant ones shared; the same depths bit for bit).
+    storage: str = "dense"
+
+    def __post_init__(self):
+        if self.storage not in STORAGES:
+            raise ValueError(f"FastRenderConfig.storage must be one of {', '.join(STORAGES)}, "
+                             f"got {self.storage!r}")
 
 
 def _cell_min(sdf):
@@ -253,6 +263,7 @@ class FastDepthRenderer:
             sdf = close_faces(sdf, self.closed_faces, fc.truncation)
             self.skip_cells = None  # Cells the skip update visited (None: a full rebuild).
             if (previous is not None and getattr(previous, "_sdf_np", None) is not None
+                    and self.config.storage == "dense"
                     and sdf.device.type == "cpu" and kernel.available()
                     and previous._sdf.shape == sdf.shape and previous.band == band
                     and torch.equal(previous.origin, self.origin)):
@@ -267,7 +278,18 @@ class FastDepthRenderer:
             if self._sdf.device.type == "cpu":
                 self._sdf_np = self._sdf[0, 0].numpy()
                 self._skip_np = self._skip.numpy()
+            self.blocks = None  # The kernel's block storage (storage "blocks").
+            if self.config.storage == "blocks" and self.backend == "c":
+                # The blocks replace the dense snapshot: only `field_sdf` (what tracking
+                # reads) stays dense, and the next snapshot rebuilds its skip grid whole.
+                self.blocks = RenderBlocks.from_dense(self._sdf_np, self._skip_np)
+                self._sdf = self._skip = self._sdf_np = self._skip_np = None
         self._rays_cache = {}
+
+    @property
+    def _grid(self):
+        """(sdf, skip) as the C kernel takes them: the dense snapshot, or its blocks."""
+        return (self._sdf_np, self._skip_np) if self.blocks is None else (self.blocks, None)
 
     def march_settings(self, camera_config) -> MarchSettings:
         """The marcher's settings for this field and camera (both backends read them)."""
@@ -354,7 +376,7 @@ class FastDepthRenderer:
         if self.backend == "c":
             rays = self._rays(camera_config, "cpu").numpy()
             threads = num_threads or torch.get_num_threads()
-            depth, acc = kernel.render_depth(self._sdf_np, self._skip_np,
+            depth, acc = kernel.render_depth(*self._grid,
                                              self.march_settings(camera_config), _numpy(X),
                                              rays, threads, image_shape=camera_config.shape,
                                              tile=self.config.tile,
@@ -389,6 +411,9 @@ class FastDepthRenderer:
         (SDF < 0), e.g. in unobserved space. A ray that starts there meets no surface
         crossing and renders as free; `NerfMap` reads such views as blocked instead."""
         X = _numpy(_pose_batch(X_WC))
+        if self.blocks is not None:
+            grid = (X[:, :3, 3] - self.origin.cpu().numpy()) / self.field.config.voxel_size
+            return self.blocks.sdf_at(grid, self.field.config.truncation) < 0
         p = torch.as_tensor(np.asarray(X[:, :3, 3], np.float32), device=self._sdf.device)
         with torch.no_grad():
             return (self.field.query_sdf_from(self._sdf, p, self.origin) < 0).cpu().numpy()
@@ -442,7 +467,7 @@ class FastDepthRenderer:
             rays = (self._unit_rays(camera_config) if use_range
                     else self._rays(camera_config, "cpu").numpy())
             mins, _ = kernel.render_min_depth(
-                self._sdf_np, self._skip_np, self.march_settings(camera_config), _numpy(X),
+                *self._grid, self.march_settings(camera_config), _numpy(X),
                 rays, num_threads or torch.get_num_threads(), camera_config.shape,
                 self.config.tile, camera_config.depth_min, camera_config.depth_max,
                 HIT_OPACITY, bundles=self._bundles(camera_config), group=group, bound=bound)
@@ -497,7 +522,7 @@ class FastDepthRenderer:
             X[:, :3, 3] = o.detach().cpu().numpy()
             X[:, 3, 3] = 1.0
             depth, acc = kernel.render_depth(
-                self._sdf_np, self._skip_np, settings, X,
+                *self._grid, settings, X,
                 np.array([[0.0, 0.0, 1.0]], np.float32), num_threads or 1, image_shape=(1, 1),
                 tile=1)
             return torch.from_numpy(depth[:, 0]), torch.from_numpy(acc[:, 0])

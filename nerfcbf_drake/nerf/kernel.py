@@ -176,9 +176,13 @@ def _render_inputs(sdf, skip, poses, rays, image_shape, tile, bundles):
     poses = np.ascontiguousarray(poses, np.float64)
     if poses.ndim == 2:
         poses = poses[None]
-    return (np.ascontiguousarray(sdf, np.float32), np.ascontiguousarray(skip, np.uint8),
-            poses, np.ascontiguousarray(rays, np.float32), int(h), int(w), tile,
-            None if bundles is None else np.ascontiguousarray(bundles, np.float32))
+    blocks = getattr(sdf, "kernel_blocks", None)  # nerf.blocks.RenderBlocks
+    if blocks is not None:
+        sdf = skip = None
+    else:
+        sdf, skip = np.ascontiguousarray(sdf, np.float32), np.ascontiguousarray(skip, np.uint8)
+    return (sdf, skip, blocks, poses, np.ascontiguousarray(rays, np.float32), int(h), int(w),
+            tile, None if bundles is None else np.ascontiguousarray(bundles, np.float32))
 
 
 def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1, steps=None,
@@ -186,7 +190,8 @@ def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1,
     """Renders expected z-depth images with the C kernel.
 
     Args:
-        sdf: (nz, ny, nx) float32 vertex SDF.
+        sdf: (nz, ny, nx) float32 vertex SDF, or a `nerf.blocks.RenderBlocks` holding the
+            SDF and the skip grid as 8^3 blocks (`skip` is then not read).
         skip: (nz-1, ny-1, nx-1) uint8 empty-space distance in cells.
         settings: the marcher's settings.
         poses: (N, 4, 4) camera poses X_WC.
@@ -208,17 +213,18 @@ def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1,
         RuntimeError: the kernel is not available.
     """
     ext = _require()
-    sdf, skip, poses, rays, h, w, tile, bundles = _render_inputs(sdf, skip, poses, rays,
-                                                                 image_shape, tile, bundles)
+    sdf, skip, blocks, poses, rays, h, w, tile, bundles = _render_inputs(
+        sdf, skip, poses, rays, image_shape, tile, bundles)
     n, p = poses.shape[0], rays.shape[0]
     depth = np.empty((n, p), np.float32)
     acc = np.empty((n, p), np.float32)
     units = n * (-(-w // tile)) * (-(-h // tile))
     isa = _isa(isa)
+    extra = {} if blocks is None else {"blocks": blocks}
 
     def run(begin, end):
         ext.render_depth(sdf, skip, settings, poses, rays, w, h, tile, bundles, depth, acc,
-                         out_steps=steps, begin=begin, end=end, isa=isa)
+                         out_steps=steps, begin=begin, end=end, isa=isa, **extra)
 
     threads = max(1, int(num_threads))
     if threads == 1 or n * p < 4096:
@@ -255,8 +261,9 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
         (N / group,) float32 minimum depths, (N / group,) int64 rays rendered per group.
     """
     ext = _require()
-    sdf, skip, poses, rays, h, w, tile, bundles = _render_inputs(sdf, skip, poses, rays,
-                                                                 image_shape, tile, bundles)
+    original = sdf
+    sdf, skip, blocks, poses, rays, h, w, tile, bundles = _render_inputs(
+        sdf, skip, poses, rays, image_shape, tile, bundles)
     group = int(group)
     if group < 1 or poses.shape[0] % group:
         raise ValueError(f"cannot split {poses.shape[0]} poses into groups of {group}")
@@ -271,13 +278,15 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     if grouped and not _has_groups(ext):
         # An extension built before pose groups: the same numbers from per-pose searches.
         per_pose, rays_per_pose = render_min_depth(
-            sdf, skip, settings, poses, rays, num_threads, (h, w), tile, depth_min, depth_max,
-            hit_opacity, bundles, isa)
+            original, skip, settings, poses, rays, num_threads, (h, w), tile, depth_min,
+            depth_max, hit_opacity, bundles, isa)
         mins = per_pose.reshape(n, group).min(axis=1)
         if bound is not None:
             mins = np.minimum(mins, bound)
         return mins, rays_per_pose.reshape(n, group).sum(axis=1)
     extra = {"group": group, "bound": bound} if grouped else {}
+    if blocks is not None:
+        extra["blocks"] = blocks
     mins = np.empty(n, np.float32)
     counts = np.zeros(n, np.int64)
     isa = _isa(isa)

@@ -10,6 +10,7 @@ space renders as occupied, `nerf.observed`) and the calibrated min-depth `margin
 (`nerf.calibration`, kept in the metadata).
 """
 
+import dataclasses
 import hashlib
 import json
 import threading
@@ -110,6 +111,17 @@ class NerfMap:
             return None
         lo, hi = self.field.bounds()
         return closed_faces(lo, hi, self.scene["bounds_lo"], self.scene["bounds_hi"])
+
+    def use_storage(self, storage: str):
+        """Renders from `storage` ("dense" or "blocks", `FastRenderConfig.storage`) from the
+        next snapshot on (now, if one is held)."""
+        with self.lock:
+            if storage != self.render_config.storage:
+                self.render_config = dataclasses.replace(self.render_config, storage=storage)
+                if self._renderer is not None:
+                    self._renderer = FastDepthRenderer(self.field, self.render_config,
+                                                       self.observed,
+                                                       closed_faces=self.closed_faces)
 
     @property
     def renderer(self):

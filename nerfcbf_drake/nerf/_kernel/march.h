@@ -31,8 +31,17 @@ typedef struct {
 /* One image render: n_poses x (height x width) rays, work units [u_begin, u_end) of
    tile * n_poses + pose. tiles may be NULL (every ray starts at t_near); out_steps too. */
 typedef struct {
-  const float *sdf;
-  const uint8_t *skip;
+  const float *sdf;     /* dense (nz, ny, nx) vertex SDF, or NULL with the block tables */
+  const uint8_t *skip;  /* dense (nz-1, ny-1, nx-1) skip grid, or NULL likewise */
+  /* Block storage (nerf.blocks.RenderBlocks), used where sdf is NULL: 8x8x8 blocks of
+     vertices (sdf_table, (ceil(nz/8), ceil(ny/8), ceil(nx/8)) slots into sdf_pool, each
+     slot 9^3 values: the block and the first layer of its +x, +y, +z neighbours, so a cell's
+     corners are in one slot) and of cells (skip_table over the (nz-1, ny-1, nx-1) cells,
+     slots of 8^3 values into skip_pool); every slot is valid (constant blocks share one), so
+     a read is one table fetch and the loads of the dense grid. */
+  const int32_t *sdf_table, *skip_table;
+  const float *sdf_pool;
+  const uint8_t *skip_pool;
   int nx, ny, nz;
   const double *poses;
   int n_poses;

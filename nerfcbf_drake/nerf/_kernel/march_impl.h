@@ -145,16 +145,24 @@ void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
 typedef struct {
   const float *sdf;
   const uint8_t *skip;
+  const int32_t *sdf_table, *skip_table;  /* block storage where sdf is NULL (march.h) */
+  const float *sdf_pool;
+  const uint8_t *skip_pool;
+  int bx, by, kx, ky;  /* blocks per row / column of the vertex and the cell tables */
   int nx, ny, nz, cx, cy, cz;
   float vox, inv_vox, beta, inv_beta, trunc, t_near, t_far, band_step, gain, t_min, margin,
       max_step, band, hi_x, hi_y, hi_z, ox, oy, oz;
   int inactive_full_step;
 } Ctx;
 
-static void make_ctx(Ctx *c, const MarchParams *p, const float *sdf, const uint8_t *skip,
-                     int nx, int ny, int nz) {
+static void make_ctx(Ctx *c, const MarchParams *p, const RenderJob *job) {
+  const int nx = job->nx, ny = job->ny, nz = job->nz;
   c->ox = (float)p->origin[0]; c->oy = (float)p->origin[1]; c->oz = (float)p->origin[2];
-  c->sdf = sdf; c->skip = skip; c->nx = nx; c->ny = ny; c->nz = nz;
+  c->sdf = job->sdf; c->skip = job->skip; c->nx = nx; c->ny = ny; c->nz = nz;
+  c->sdf_table = job->sdf_table; c->skip_table = job->skip_table;
+  c->sdf_pool = job->sdf_pool; c->skip_pool = job->skip_pool;
+  c->bx = (nx + 7) >> 3; c->by = (ny + 7) >> 3;
+  c->kx = (nx + 6) >> 3; c->ky = (ny + 6) >> 3;  /* nx - 1 cells */
   c->cx = nx - 1; c->cy = ny - 1; c->cz = nz - 1;
   c->vox = (float)p->voxel_size; c->inv_vox = 1.f / c->vox;
   c->beta = (float)p->beta; c->inv_beta = 1.f / c->beta;
@@ -164,6 +172,47 @@ static void make_ctx(Ctx *c, const MarchParams *p, const float *sdf, const uint8
   c->max_step = (float)p->max_step; c->band = (float)p->band;
   c->inactive_full_step = c->gain * (c->band - c->margin) >= c->max_step;
   c->hi_x = (nx - 1) * c->vox; c->hi_y = (ny - 1) * c->vox; c->hi_z = (nz - 1) * c->vox;
+}
+
+/* Block storage: the skip value of cell (i, j, k) and the SDF of vertex (i, j, k). */
+static inline int skip_block(const Ctx *c, int i, int j, int k) {
+  const int32_t s = c->skip_table[((size_t)(k >> 3) * c->ky + (j >> 3)) * c->kx + (i >> 3)];
+  return c->skip_pool[((size_t)s << 9) | (size_t)(((k & 7) << 6) | ((j & 7) << 3) | (i & 7))];
+}
+
+/* Vertex (i, j, k)'s cell corner in its block: a block of the SDF pool holds its 8^3
+   vertices and the first layer of its +x, +y and +z neighbours (9^3 values), so the 8 corners
+   of any cell lie in the block of its lowest corner. */
+static inline const float *vertex_block(const Ctx *c, int i, int j, int k) {
+  const int32_t s = c->sdf_table[((size_t)(k >> 3) * c->by + (j >> 3)) * c->bx + (i >> 3)];
+  return c->sdf_pool + (size_t)s * 729 + (size_t)((k & 7) * 81 + (j & 7) * 9 + (i & 7));
+}
+
+static inline void block_corners(const Ctx *c, int i, int j, int k, float v[8]) {
+  const float *p = vertex_block(c, i, j, k);
+  v[0] = p[0]; v[1] = p[1]; v[2] = p[9]; v[3] = p[10];
+  v[4] = p[81]; v[5] = p[82]; v[6] = p[90]; v[7] = p[91];
+}
+
+/* Trilinear SDF at voxel coordinates from the context's storage (dense or blocks). */
+static inline float ctx_sdf(const Ctx *c, float x, float y, float z, float outside) {
+  if (c->sdf) return sdf_at(c->sdf, c->nx, c->ny, c->nz, x, y, z, outside);
+  const int nx = c->nx, ny = c->ny, nz = c->nz;
+  if (!(x >= 0.f && y >= 0.f && z >= 0.f && x <= nx - 1 && y <= ny - 1 && z <= nz - 1))
+    return outside;
+  int i = (int)x, j = (int)y, k = (int)z;
+  if (i > nx - 2) i = nx - 2;
+  if (j > ny - 2) j = ny - 2;
+  if (k > nz - 2) k = nz - 2;
+  float fx = x - i, fy = y - j, fz = z - k, v[8];
+  block_corners(c, i, j, k, v);
+  float c00 = v[0] + fx * (v[1] - v[0]);
+  float c10 = v[2] + fx * (v[3] - v[2]);
+  float c01 = v[4] + fx * (v[5] - v[4]);
+  float c11 = v[6] + fx * (v[7] - v[6]);
+  float c0 = c00 + fy * (c10 - c00);
+  float c1 = c01 + fy * (c11 - c01);
+  return c0 + fz * (c1 - c0);
 }
 
 /* Skip-grid value of the cell holding grid point (x, y, z) (voxel units), clamped into the
@@ -177,6 +226,7 @@ static inline int skip_at(const Ctx *c, float x, float y, float z) {
   if (i >= c->cx) i = c->cx - 1;
   if (j >= c->cy) j = c->cy - 1;
   if (k >= c->cz) k = c->cz - 1;
+  if (c->skip_table) return skip_block(c, i, j, k);
   return c->skip[((size_t)k * c->cy + j) * c->cx + i];
 }
 
@@ -233,7 +283,7 @@ static inline int ray_step(const Ctx *c, Ray *q) {
   int lazy = 0;
   if (!q->have_s) {
     if (cells == 1 && c->inactive_full_step) lazy = 1;
-    else s = sdf_at(c->sdf, c->nx, c->ny, c->nz, x, y, z, trunc);
+    else s = ctx_sdf(c, x, y, z, trunc);
     q->have_terms = 0;
   }
   if (lazy) {
@@ -246,11 +296,11 @@ static inline int ray_step(const Ctx *c, Ray *q) {
   }
   float tn = t + dl * q->inv_dn;
   if (tn > q->t1) { tn = q->t1; dl = (tn - t) * q->dn; }
-  float s1 = sdf_at(c->sdf, c->nx, c->ny, c->nz, (px + tn * dx) * inv_vox,
-                    (py + tn * dy) * inv_vox, (pz + tn * dz) * inv_vox, trunc);
+  float s1 = ctx_sdf(c, (px + tn * dx) * inv_vox, (py + tn * dy) * inv_vox,
+                     (pz + tn * dz) * inv_vox, trunc);
   /* Both ends above the band: the segment's opacity is below exp(-band / beta). */
   if (s1 < band || (!lazy && s < band)) {
-    if (lazy) s = sdf_at(c->sdf, c->nx, c->ny, c->nz, x, y, z, trunc);
+    if (lazy) s = ctx_sdf(c, x, y, z, trunc);
     float c0 = q->c0, e0 = q->e0, e1;
     if (!q->have_terms) c0 = logistic_c(s, inv_beta, &e0);
     float c1 = logistic_c(s1, inv_beta, &e1);
@@ -580,16 +630,43 @@ static inline __m256 v8_sdf(const Ctx *c, __m256 x, __m256 y, __m256 z, int need
                          _mm256_set1_epi32(c->nx)), i);
   int idx[8] __attribute__((aligned(32)));
   float v[8][8] __attribute__((aligned(32)));
-  _mm256_store_si256((__m256i *)idx, base);
-  const size_t sy = (size_t)c->nx, sz = (size_t)c->nx * c->ny;
-  for (int l = 0; l < 8; ++l) {
-    if (!(need >> l & 1)) {
-      for (int a = 0; a < 8; ++a) v[a][l] = 0.f;
-      continue;
+  if (c->sdf) {
+    _mm256_store_si256((__m256i *)idx, base);
+    const size_t sy = (size_t)c->nx, sz = (size_t)c->nx * c->ny;
+    for (int l = 0; l < 8; ++l) {
+      if (!(need >> l & 1)) {
+        for (int a = 0; a < 8; ++a) v[a][l] = 0.f;
+        continue;
+      }
+      const float *p = c->sdf + (size_t)idx[l];
+      v[0][l] = p[0]; v[1][l] = p[1]; v[2][l] = p[sy]; v[3][l] = p[sy + 1];
+      v[4][l] = p[sz]; v[5][l] = p[sz + 1]; v[6][l] = p[sz + sy]; v[7][l] = p[sz + sy + 1];
     }
-    const float *p = c->sdf + (size_t)idx[l];
-    v[0][l] = p[0]; v[1][l] = p[1]; v[2][l] = p[sy]; v[3][l] = p[sy + 1];
-    v[4][l] = p[sz]; v[5][l] = p[sz + 1]; v[6][l] = p[sz + sy]; v[7][l] = p[sz + sy + 1];
+  } else {
+    /* Blocks: the table entry and the offset in the block per lane (vertex_block). */
+    const __m256i seven = _mm256_set1_epi32(7);
+    const __m256i entry = _mm256_add_epi32(
+        _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(k, 3),
+                                                               _mm256_set1_epi32(c->by)),
+                                            _mm256_srli_epi32(j, 3)),
+                           _mm256_set1_epi32(c->bx)),
+        _mm256_srli_epi32(i, 3));
+    const __m256i local = _mm256_add_epi32(
+        _mm256_add_epi32(_mm256_mullo_epi32(_mm256_and_si256(k, seven), _mm256_set1_epi32(81)),
+                         _mm256_mullo_epi32(_mm256_and_si256(j, seven), _mm256_set1_epi32(9))),
+        _mm256_and_si256(i, seven));
+    int ei[8] __attribute__((aligned(32)));
+    _mm256_store_si256((__m256i *)idx, local);
+    _mm256_store_si256((__m256i *)ei, entry);
+    for (int l = 0; l < 8; ++l) {
+      if (!(need >> l & 1)) {
+        for (int a = 0; a < 8; ++a) v[a][l] = 0.f;
+        continue;
+      }
+      const float *p = c->sdf_pool + (size_t)c->sdf_table[ei[l]] * 729 + (size_t)idx[l];
+      v[0][l] = p[0]; v[1][l] = p[1]; v[2][l] = p[9]; v[3][l] = p[10];
+      v[4][l] = p[81]; v[5][l] = p[82]; v[6][l] = p[90]; v[7][l] = p[91];
+    }
   }
   __m256 c00 = v8_lerp(_mm256_load_ps(v[0]), _mm256_load_ps(v[1]), fx);
   __m256 c10 = v8_lerp(_mm256_load_ps(v[2]), _mm256_load_ps(v[3]), fx);
@@ -650,8 +727,24 @@ static void march_v8(const Ctx *c, Source *src) {
     float kf[8] __attribute__((aligned(32)));
     _mm256_store_si256((__m256i *)cidx, cell);
     int jump = 0, need = 0;
+    int centry[8] __attribute__((aligned(32)));
+    if (c->skip_table) {  /* Blocks: cidx becomes the offset in the block, centry its entry. */
+      const __m256i seven = _mm256_set1_epi32(7);
+      _mm256_store_si256((__m256i *)centry, _mm256_add_epi32(
+          _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(ck, 3),
+                                                                 _mm256_set1_epi32(c->ky)),
+                                              _mm256_srli_epi32(cj, 3)),
+                             _mm256_set1_epi32(c->kx)),
+          _mm256_srli_epi32(ci, 3)));
+      _mm256_store_si256((__m256i *)cidx, _mm256_or_si256(
+          _mm256_or_si256(_mm256_slli_epi32(_mm256_and_si256(ck, seven), 6),
+                          _mm256_slli_epi32(_mm256_and_si256(cj, seven), 3)),
+          _mm256_and_si256(ci, seven)));
+    }
     for (int l = 0; l < 8; ++l) {
-      int kk = c->skip[(size_t)cidx[l]];
+      int kk = c->skip_table
+                   ? c->skip_pool[((size_t)c->skip_table[centry[l]] << 9) | (size_t)cidx[l]]
+                   : c->skip[(size_t)cidx[l]];
       kf[l] = (float)kk;
       if (kk >= 2) jump |= 1 << l;
     }
@@ -751,7 +844,7 @@ static void march(const Ctx *c, Source *src) {
 void NSK_FN(render_depth)(const MarchParams *p, const RenderJob *job, float *out_depth,
                           float *out_acc, int32_t *out_steps, long u_begin, long u_end) {
   Ctx ctx;
-  make_ctx(&ctx, p, job->sdf, job->skip, job->nx, job->ny, job->nz);
+  make_ctx(&ctx, p, job);
   const int width = job->width, height = job->height, n_poses = job->n_poses;
   const int tile = job->tile < 1 ? 1 : job->tile;
   const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;
@@ -775,7 +868,7 @@ int NSK_FN(render_min_depth)(const MarchParams *p, const RenderJob *job, int gro
                              float hit_opacity, float *out_min, int64_t *out_rays,
                              long g_begin, long g_end) {
   Ctx ctx;
-  make_ctx(&ctx, p, job->sdf, job->skip, job->nx, job->ny, job->nz);
+  make_ctx(&ctx, p, job);
   const int width = job->width, height = job->height;
   const int tile = job->tile < 1 ? 1 : job->tile;
   const int tw = (width + tile - 1) / tile, th = (height + tile - 1) / tile;

@@ -25,7 +25,7 @@ static int cpu_has_avx2 = 0; /* set at import */
 
 /* ---- argument checking ------------------------------------------------------------------ */
 
-#define MAX_VIEWS 8
+#define MAX_VIEWS 12
 
 typedef struct {
   const char *fn; /* the Python function, for messages */
@@ -287,22 +287,100 @@ static int choose_avx2(const char *fn, const char *isa) {
 }
 
 /* The grid, poses, rays and tile bundles shared by both render calls, checked. */
-static int get_render_job(Args *a, PyObject *sdf_o, PyObject *skip_o, PyObject *poses_o,
-                          PyObject *rays_o, int width, int height, int tile,
+/* A block table's entries, each a slot of a pool of n_slots blocks. */
+static int check_slots(const Args *a, const Py_buffer *table, Py_ssize_t n_slots,
+                       const char *name) {
+  const int32_t *t = (const int32_t *)table->buf;
+  const Py_ssize_t n = table->len / 4;
+  for (Py_ssize_t q = 0; q < n; ++q)
+    if (t[q] < 0 || t[q] >= n_slots) {
+      PyErr_Format(PyExc_ValueError, "%s: %s entry %zd is %d, not a slot of its %zd-block pool",
+                   a->fn, name, q, (int)t[q], n_slots);
+      return -1;
+    }
+  return 0;
+}
+
+/* blocks = (shape (nz, ny, nx), sdf_table, sdf_pool, skip_table, skip_pool): see RenderJob. */
+static int get_blocks(Args *a, PyObject *blocks_o, RenderJob *job) {
+  PyObject *shape_o, *st_o, *sp_o, *kt_o, *kp_o;
+  Py_ssize_t nz, ny, nx;
+  if (!PyTuple_Check(blocks_o) ||
+      !PyArg_ParseTuple(blocks_o, "(nnn)OOOO", &nz, &ny, &nx, &st_o, &sp_o, &kt_o, &kp_o)) {
+    PyErr_Format(PyExc_TypeError, "%s: blocks must be (shape, sdf_table, sdf_pool, "
+                 "skip_table, skip_pool)", a->fn);
+    return -1;
+  }
+  (void)shape_o;
+  if (nz < 2 || ny < 2 || nx < 2 || nz > INT_MAX - 8 || ny > INT_MAX - 8 || nx > INT_MAX - 8) {
+    PyErr_Format(PyExc_ValueError, "%s: the block grid must have 2 to 2^31 - 9 vertices per "
+                 "axis, got (%zd, %zd, %zd)", a->fn, nz, ny, nx);
+    return -1;
+  }
+  const Py_ssize_t vt[3] = {(nz + 7) / 8, (ny + 7) / 8, (nx + 7) / 8};
+  const Py_ssize_t ct[3] = {(nz + 6) / 8, (ny + 6) / 8, (nx + 6) / 8};
+  const Py_ssize_t pool[4] = {-1, 8, 8, 8}, apron[4] = {-1, 9, 9, 9};
+  Py_buffer *st = get_array(a, st_o, "sdf_table", 'i', 4, 3, 0);
+  if (!st || check_shape(a, st, "sdf_table (one slot per 8^3 vertex block)", vt) < 0) return -1;
+  Py_buffer *sp = get_array(a, sp_o, "sdf_pool", 'f', 4, 4, 0);
+  if (!sp || check_shape(a, sp, "sdf_pool (9^3: a block and its +x, +y, +z layer)", apron) < 0)
+    return -1;
+  Py_buffer *kt = get_array(a, kt_o, "skip_table", 'i', 4, 3, 0);
+  if (!kt || check_shape(a, kt, "skip_table (one slot per 8^3 cell block)", ct) < 0) return -1;
+  Py_buffer *kp = get_array(a, kp_o, "skip_pool", 'u', 1, 4, 0);
+  if (!kp || check_shape(a, kp, "skip_pool", pool) < 0) return -1;
+  if (check_slots(a, st, sp->shape[0], "sdf_table") < 0 ||
+      check_slots(a, kt, kp->shape[0], "skip_table") < 0)
+    return -1;
+  job->sdf = NULL;
+  job->skip = NULL;
+  job->sdf_table = (const int32_t *)st->buf;
+  job->sdf_pool = (const float *)sp->buf;
+  job->skip_table = (const int32_t *)kt->buf;
+  job->skip_pool = (const uint8_t *)kp->buf;
+  job->nz = (int)nz;
+  job->ny = (int)ny;
+  job->nx = (int)nx;
+  return 0;
+}
+
+static int get_render_job(Args *a, PyObject *sdf_o, PyObject *skip_o, PyObject *blocks_o,
+                          PyObject *poses_o, PyObject *rays_o, int width, int height, int tile,
                           PyObject *bundles_o, RenderJob *job) {
-  Py_buffer *sdf = get_array(a, sdf_o, "sdf", 'f', 4, 3, 0);
-  if (!sdf) return -1;
-  if (sdf->shape[0] < 2 || sdf->shape[1] < 2 || sdf->shape[2] < 2) {
-    PyErr_Format(PyExc_ValueError, "%s: sdf must have at least 2 vertices per axis", a->fn);
-    return -1;
+  job->sdf_table = job->skip_table = NULL;
+  job->sdf_pool = NULL;
+  job->skip_pool = NULL;
+  if (sdf_o == Py_None) {
+    if (blocks_o == Py_None) {
+      PyErr_Format(PyExc_ValueError, "%s: give sdf and skip, or blocks", a->fn);
+      return -1;
+    }
+    if (get_blocks(a, blocks_o, job) < 0) return -1;
+  } else {
+    if (blocks_o != Py_None) {
+      PyErr_Format(PyExc_ValueError, "%s: give sdf and skip, or blocks, not both", a->fn);
+      return -1;
+    }
+    Py_buffer *sdf = get_array(a, sdf_o, "sdf", 'f', 4, 3, 0);
+    if (!sdf) return -1;
+    if (sdf->shape[0] < 2 || sdf->shape[1] < 2 || sdf->shape[2] < 2) {
+      PyErr_Format(PyExc_ValueError, "%s: sdf must have at least 2 vertices per axis", a->fn);
+      return -1;
+    }
+    if (sdf->shape[0] * sdf->shape[1] * sdf->shape[2] > INT_MAX) {
+      PyErr_Format(PyExc_ValueError, "%s: sdf has more than 2^31 vertices", a->fn);
+      return -1;
+    }
+    const Py_ssize_t cells[3] = {sdf->shape[0] - 1, sdf->shape[1] - 1, sdf->shape[2] - 1};
+    Py_buffer *skip = get_array(a, skip_o, "skip", 'u', 1, 3, 0);
+    if (!skip || check_shape(a, skip, "skip (one value per cell of sdf)", cells) < 0)
+      return -1;
+    job->sdf = (const float *)sdf->buf;
+    job->skip = (const uint8_t *)skip->buf;
+    job->nz = (int)sdf->shape[0];
+    job->ny = (int)sdf->shape[1];
+    job->nx = (int)sdf->shape[2];
   }
-  if (sdf->shape[0] * sdf->shape[1] * sdf->shape[2] > INT_MAX) {
-    PyErr_Format(PyExc_ValueError, "%s: sdf has more than 2^31 vertices", a->fn);
-    return -1;
-  }
-  const Py_ssize_t cells[3] = {sdf->shape[0] - 1, sdf->shape[1] - 1, sdf->shape[2] - 1};
-  Py_buffer *skip = get_array(a, skip_o, "skip", 'u', 1, 3, 0);
-  if (!skip || check_shape(a, skip, "skip (one value per cell of sdf)", cells) < 0) return -1;
   Py_buffer *poses = get_array(a, poses_o, "poses", 'f', 8, 3, 0);
   const Py_ssize_t pose_shape[3] = {-1, 4, 4};
   if (!poses || check_shape(a, poses, "poses", pose_shape) < 0) return -1;
@@ -327,11 +405,6 @@ static int get_render_job(Args *a, PyObject *sdf_o, PyObject *skip_o, PyObject *
     if (!b || check_shape(a, b, "bundles (one row per pixel tile)", b_shape) < 0) return -1;
     job->tiles = (const float *)b->buf;
   }
-  job->sdf = (const float *)sdf->buf;
-  job->skip = (const uint8_t *)skip->buf;
-  job->nz = (int)sdf->shape[0];
-  job->ny = (int)sdf->shape[1];
-  job->nx = (int)sdf->shape[2];
   job->poses = (const double *)poses->buf;
   job->n_poses = (int)poses->shape[0];
   job->rays = (const float *)rays->buf;
@@ -355,29 +428,31 @@ static int check_range(const char *fn, Py_ssize_t begin, Py_ssize_t end, Py_ssiz
 
 PyDoc_STRVAR(render_depth_doc,
 "render_depth(sdf, skip, settings, poses, rays, width, height, tile, bundles, out_depth,\n"
-"             out_acc, out_steps=None, begin=0, end=-1, isa=None)\n"
+"             out_acc, out_steps=None, begin=0, end=-1, isa=None, blocks=None)\n"
 "--\n\n"
 "Renders expected z-depth and opacity of poses x (height x width) rays into out_depth,\n"
 "out_acc ((N, width * height) float32; depth inf where nothing was hit), for the work units\n"
 "[begin, end) (unit = tile index * N + pose; end -1: all). sdf (nz, ny, nx) float32, skip\n"
 "(nz-1, ny-1, nx-1) uint8, poses (N, 4, 4) float64 X_WC, rays (width * height, 3) float32,\n"
 "bundles (n_tiles, 3) float32 or None, out_steps (N, width * height) int32 or None.\n"
-"settings: a kernel.MarchSettings. isa: None/'auto', 'avx2' or 'scalar'.");
+"settings: a kernel.MarchSettings. isa: None/'auto', 'avx2' or 'scalar'. blocks: with sdf\n"
+"and skip None, the grid as 8^3 blocks: (shape (nz, ny, nx), sdf_table int32, sdf_pool\n"
+"(n, 9, 9, 9) float32, skip_table int32, skip_pool (m, 8, 8, 8) uint8) (nerf.blocks).");
 
 static PyObject *py_render_depth(PyObject *self, PyObject *args, PyObject *kw) {
   (void)self;
   static char *names[] = {"sdf", "skip", "settings", "poses", "rays", "width", "height",
                           "tile", "bundles", "out_depth", "out_acc", "out_steps", "begin",
-                          "end", "isa", NULL};
+                          "end", "isa", "blocks", NULL};
   PyObject *sdf, *skip, *settings, *poses, *rays, *bundles, *out_depth_o, *out_acc_o;
-  PyObject *out_steps_o = Py_None;
+  PyObject *out_steps_o = Py_None, *blocks = Py_None;
   int width, height, tile;
   Py_ssize_t begin = 0, end = -1;
   const char *isa = NULL;
-  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOiiiOOO|Onnz:render_depth", names, &sdf,
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOiiiOOO|OnnzO:render_depth", names, &sdf,
                                    &skip, &settings, &poses, &rays, &width, &height, &tile,
                                    &bundles, &out_depth_o, &out_acc_o, &out_steps_o, &begin,
-                                   &end, &isa))
+                                   &end, &isa, &blocks))
     return NULL;
   Args a = {"render_depth", {{0}}, 0};
   MarchParams p;
@@ -385,7 +460,7 @@ static PyObject *py_render_depth(PyObject *self, PyObject *args, PyObject *kw) {
   int32_t *out_steps = NULL;
   const int avx2 = choose_avx2(a.fn, isa);
   if (avx2 < 0 || get_march_params(a.fn, settings, &p) < 0 ||
-      get_render_job(&a, sdf, skip, poses, rays, width, height, tile, bundles, &job) < 0)
+      get_render_job(&a, sdf, skip, blocks, poses, rays, width, height, tile, bundles, &job) < 0)
     goto fail;
   const Py_ssize_t img[2] = {job.n_poses, (Py_ssize_t)width * height};
   Py_buffer *out_depth = get_array(&a, out_depth_o, "out_depth", 'f', 4, 2, 1);
@@ -421,7 +496,7 @@ fail:
 PyDoc_STRVAR(render_min_depth_doc,
 "render_min_depth(sdf, skip, settings, poses, rays, width, height, tile, bundles,\n"
 "                 depth_min, depth_max, hit_opacity, out_min, out_rays=None, begin=0,\n"
-"                 end=-1, isa=None, group=1, bound=None)\n"
+"                 end=-1, isa=None, group=1, bound=None, blocks=None)\n"
 "--\n\n"
 "For pose groups [begin, end) (end -1: all; group g holds poses [g * group, (g + 1) * group),\n"
 "N a multiple of group), the minimum over the group's images of the value the CBF reads from\n"
@@ -437,16 +512,17 @@ static PyObject *py_render_min_depth(PyObject *self, PyObject *args, PyObject *k
   static char *names[] = {"sdf", "skip", "settings", "poses", "rays", "width", "height",
                           "tile", "bundles", "depth_min", "depth_max", "hit_opacity",
                           "out_min", "out_rays", "begin", "end", "isa", "group", "bound",
-                          NULL};
+                          "blocks", NULL};
   PyObject *sdf, *skip, *settings, *poses, *rays, *bundles, *dmin_o, *dmax_o, *hit_o;
-  PyObject *out_min_o, *out_rays_o = Py_None, *bound_o = Py_None;
+  PyObject *out_min_o, *out_rays_o = Py_None, *bound_o = Py_None, *blocks = Py_None;
   int width, height, tile, group = 1;
   Py_ssize_t begin = 0, end = -1;
   const char *isa = NULL;
-  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOiiiOOOOO|OnnziO:render_min_depth", names,
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOiiiOOOOO|OnnziOO:render_min_depth", names,
                                    &sdf, &skip, &settings, &poses, &rays, &width, &height,
                                    &tile, &bundles, &dmin_o, &dmax_o, &hit_o, &out_min_o,
-                                   &out_rays_o, &begin, &end, &isa, &group, &bound_o))
+                                   &out_rays_o, &begin, &end, &isa, &group, &bound_o,
+                                   &blocks))
     return NULL;
   if (group < 1) {
     PyErr_Format(PyExc_ValueError, "render_min_depth: group must be >= 1, got %d", group);
@@ -463,7 +539,7 @@ static PyObject *py_render_min_depth(PyObject *self, PyObject *args, PyObject *k
       get_number(a.fn, dmin_o, "depth_min", 0.0, 0, NAN, &depth_min) < 0 ||
       get_number(a.fn, dmax_o, "depth_max", depth_min, 0, NAN, &depth_max) < 0 ||
       get_number(a.fn, hit_o, "hit_opacity", 0.0, 1, 1.0, &hit_opacity) < 0 ||
-      get_render_job(&a, sdf, skip, poses, rays, width, height, tile, bundles, &job) < 0)
+      get_render_job(&a, sdf, skip, blocks, poses, rays, width, height, tile, bundles, &job) < 0)
     goto fail;
   if (job.n_poses % group != 0) {
     PyErr_Format(PyExc_ValueError, "%s: %d poses do not split into groups of %d", a.fn,
