@@ -215,6 +215,7 @@ class NerfSlam(LeafSystem):
         self._work = threading.Event()
         self._stop = threading.Event()
         self._worker = None
+        self.bootstrapped = False  # Whether the map started from the first frame (unmapped).
 
     def set_initial_estimate(self, context, state):
         state = np.asarray(state, dtype=np.float64)
@@ -352,6 +353,8 @@ class NerfSlam(LeafSystem):
         # Some returns, too few to verify the pose (open sky): not tracked, unverified.
         sparse = not blank and valid_fraction < self.health.config.min_valid_fraction
         odometry = self._advance_odometry(frame_tick)
+        if first_tick and not (blank or sparse) and self.mapping != "off":
+            self._bootstrap_unmapped_start(context, color, depth, X_guess, frame_tick)
         if blank or sparse:  # Nothing to align: the motion model carries the estimate.
             X_WC = X_guess
             self.core.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": np.nan}
@@ -549,6 +552,53 @@ class NerfSlam(LeafSystem):
             new_object = self.core.in_free_space(depth, X_WC, ndimage.binary_propagation(
                 region, mask=differ, structure=np.ones((3, 3), bool)))
         return rendered, region, new_object
+
+    def unmapped_view(self, depth, X_WC) -> bool:
+        """Whether the map holds too little of the view at `X_WC` to track it: the camera lies
+        outside the map's grid or in space it never observed, or fewer than
+        `min_mapped_points` of the frame's returns reach mapped space (`NerfSlamCore.unexplored_pixels`). False for a map without an
+        observed grid (all of it counts as mapped)."""
+        nerf_map = self.core.map
+        if nerf_map.observed is None:
+            return False
+        if not nerf_map.covers(X_WC[:3, 3])[0] or nerf_map.renderer.cameras_in_solid(
+                X_WC[None])[0]:
+            return True  # Outside the grid, or in space it never observed (solid).
+        rendered = nerf_map.render_depth(X_WC[None], self.core.camera_config)[0]
+        unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
+        returns = np.isfinite(depth) & (depth > 0)
+        if not returns.any():
+            return False
+        return float((~unexplored[returns]).mean()) < self.health.config.min_mapped_points
+
+    def _bootstrap_unmapped_start(self, context, color, depth, X_start, frame_tick):
+        """At the first frame, where the map holds nothing of the start's view (a start
+        outside what the build explored, or in a region it never saw), the map starts from
+        this frame at the given start pose, as a SLAM system initialises: the window moves
+        onto the start when it lies outside the grid (`NerfSlamCore.follow`), and this frame
+        (and the rig's) are fused as the first keyframe and committed. Without it no frame
+        is ever verified there (each reaches beyond the mapped space), so tracking never
+        becomes healthy and the filter brakes for good. Everything the frame did not see
+        stays unknown (solid to the filter). Returns whether it bootstrapped."""
+        if not self.unmapped_view(depth, X_start):
+            return False
+        outside = not self.core.map.covers(X_start[:3, 3])[0]
+        moved = self.core.follow(X_start)  # Commits after a move.
+        self.core.add_keyframe(color, depth, X_start)
+        for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
+            if self._port_tick(time_port, context, self.period) not in (None, frame_tick):
+                continue
+            self.core.add_keyframe(np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
+                                   depth_image_to_array(depth_port.Eval(context)),
+                                   X_start @ X_C0Ck, counts_for_policy=False)
+        self.core.map.commit()  # The first tick: no mapping thread runs yet.
+        self.bootstrapped = True
+        LOGGER.warning("the start's view is not in the NeRF map (%s): the map starts from the "
+                       "first frame at the given start pose%s; what it did not see stays "
+                       "unknown", "the start lies outside its grid" if outside else
+                       "the view reaches only space its build never observed",
+                       "; the map's window moved onto the start" if moved else "")
+        return True
 
     def _judge_sample(self, X_WC, unexplored, new_object=None):
         """Judges tracking on the sampled points that the map should explain; returns which

@@ -167,3 +167,58 @@ def test_rig_cameras_are_mapped_at_the_tracked_pose_times_their_mount(box):
                                np.stack([X for _, X in mounts]), atol=1e-5)
     np.testing.assert_allclose(core._keyframes.depth[2].cpu().numpy().reshape(camera.shape),
                                renderer.render_depth(X_rig[2][None])[0], atol=1e-6)
+
+
+def _forget_half(nerf_map):
+    """A copy of the map that never observed x > 0 (as a build that explored only the other
+    half): those vertices unobserved, at the fusion prior (+truncation)."""
+    import copy
+    import torch
+    from nerfcbf_drake.nerf.map import NerfMap
+    field = copy.deepcopy(nerf_map.field)
+    unseen = field.vertex_points()[..., 0] > 0.0
+    with torch.no_grad():
+        field.sdf[0, 0][unseen] = field.config.truncation
+    return NerfMap(field, scene=nerf_map.scene, metadata=dict(nerf_map.metadata),
+                   observed=nerf_map.observed & ~unseen)
+
+
+@pytest.mark.parametrize("start_x", [1.2, -1.2])
+def test_a_start_in_space_the_map_never_observed_starts_the_map_from_its_first_frame(box,
+                                                                                     start_x):
+    """Facing a wall in the half of the box the map never observed, no frame is ever verified
+    (every view reaches beyond the mapped space) and tracking would brake the robot for good.
+    The first frame instead starts the map at the given start pose, as a SLAM system
+    initialises: it is fused (the wall ahead becomes observed, at its true depth) and the
+    following frames track and verify against it. A start in the observed half is tracked
+    as before, with no bootstrap."""
+    nerf_map, renderer, camera = box
+    forgot = _forget_half(nerf_map)
+    start = np.array([start_x, 0.0, 1.0, 0.0 if start_x > 0 else np.pi])  # Facing a wall.
+    X = planar_poses_to_X_WC(start[None])[0]
+    system = NerfSlam(make_model("single"), NerfSlamCore(forgot, camera), start,
+                      mapping="inline")
+    color, depth = images(renderer, start)
+    assert system.unmapped_view(depth.get_value().data[:, :, 0], X) == (start_x > 0)
+    context = system.CreateDefaultContext()
+    system.GetInputPort("color_image").FixValue(context, color)
+    system.GetInputPort("depth_image").FixValue(context, depth)
+    system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+    version = forgot.version
+    simulator = Simulator(system, context)
+    simulator.AdvanceTo(4.5 * CONTROL_PERIOD_S)
+    assert system.bootstrapped == (start_x > 0)
+    ok = system.GetOutputPort("tracking_ok").Eval(context)[0]
+    assert ok == 1.0
+    rows = np.array(system.health_rows)
+    assert rows[:, 1].all()  # Every frame passed (frame_ok), none unverified.
+    estimate = system.GetOutputPort("state_estimate").Eval(context)
+    assert np.linalg.norm(estimate[:2] - start[:2]) < 0.02
+    if start_x > 0:
+        assert forgot.version > version
+        # The wall ahead (x = 2 m) is mapped now, where it is.
+        true = depth.get_value().data[:, :, 0]
+        mapped = forgot.render_depth(X[None], camera)[0]
+        centre = np.isfinite(true) & np.isfinite(mapped)
+        assert centre.mean() > 0.5
+        assert np.median(np.abs(mapped[centre] - true[centre])) < 0.05
