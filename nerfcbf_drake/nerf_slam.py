@@ -109,6 +109,7 @@ from nerfcbf_drake.nerf.calibration import DEFAULT_CONFIDENCE, DEFAULT_DELTA
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY
 from nerfcbf_drake.nerf.online_margin import OnlineMargin, OnlineMarginConfig, live_score
 from nerfcbf_drake.nerf.relocalise import RelocalisationConfig, relocalise
+from nerfcbf_drake.plants import BODY_RADIUS
 from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.safety_filter import depth_image_to_array
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
@@ -119,6 +120,23 @@ from nerfcbf_drake.tracking_health import (RELOCALISE_CODES, SLAM_HEALTH_NAMES,
                                            stale_region)
 
 LOGGER = logging.getLogger(__name__)
+# A start the map knows nothing of (`NerfSlam._bootstrap_unmapped_start`): how far around it
+# the space no level camera sees, steeply above and below, counts as free (m; its rendered
+# stand-in surface then lies at least this far off, 10 d_c), and how much shallower than the
+# cameras' covered elevation that space begins (rad; a voxel's slack at the frustum edge).
+BOOTSTRAP_FREE_RADIUS = 1.0
+BOOTSTRAP_ELEVATION_MARGIN = np.radians(3.0)
+
+
+def covered_elevation(camera_config) -> float:
+    """The elevation (rad) up to which a level pinhole camera sees at every azimuth of its
+    image: the half-height angle shrinks towards the image's sides, to
+    atan(tan(half-height) cos(half-width)) at its corners (30.5 degrees for the 120 x 100
+    ring4-tall cameras, whose centre column reaches 39.8)."""
+    c = camera_config
+    half_width = np.arctan(0.5 * c.width / c.fx)
+    return float(np.arctan(0.5 * c.height / c.fy * np.cos(half_width)))
+
 STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
 MAPPING_THREAD_NICE = int(os.environ.get("NERFCBF_MAPPING_NICE", "10"))  # 0 disables it.
 
@@ -591,6 +609,12 @@ class NerfSlam(LeafSystem):
             self.core.add_keyframe(np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
                                    depth_image_to_array(depth_port.Eval(context)),
                                    X_start @ X_C0Ck, counts_for_policy=False)
+        # What no level camera of the ring sees, steeply above and below the start, is free
+        # for a planar robot (`NerfSlamCore.assume_free`); otherwise it renders as a surface
+        # centimetres ahead of every camera and no candidate, braking included, is safe.
+        self.core.assume_free(X_start[:3, 3], BOOTSTRAP_FREE_RADIUS,
+                              covered_elevation(self.core.camera_config)
+                              - BOOTSTRAP_ELEVATION_MARGIN, BODY_RADIUS)
         self.core.map.commit()  # The first tick: no mapping thread runs yet.
         self.bootstrapped = True
         LOGGER.warning("the start's view is not in the NeRF map (%s): the map starts from the "

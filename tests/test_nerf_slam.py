@@ -103,3 +103,39 @@ def test_a_commit_publishes_the_new_field_to_the_predictor():
     core.map_step(iterations=2)
     fresh = FastDepthRenderer(nerf_map.field, nerf_map.render_config).render_min_depth(X, cam)
     np.testing.assert_allclose(predictor.predict_min_depth(X), fresh, atol=1e-6)
+
+
+def test_assume_free_opens_only_unobserved_space_steeply_above_or_below_and_the_body():
+    """At a start the map knows nothing of, what no level camera sees (steeper than their
+    covered elevation, outside the body's slab) and the body's own cells become observed
+    free space at weight 0; everything observed, and the unobserved slab around the body
+    beyond it, stays as it was."""
+    import copy
+    import torch
+    from nerfcbf_drake.nerf.map import NerfMap
+    from nerfcbf_drake.nerf.synthetic import small_box_map
+    base = small_box_map()
+    field = copy.deepcopy(base.field)
+    observed = base.observed.clone()
+    points = field.vertex_points()
+    c = torch.tensor([0.3, 0.2, 1.0])
+    offset = points - c
+    d = offset.norm(dim=-1)
+    observed[d < 1.2] = False  # Nothing known around the start...
+    slab_far = (offset[..., 2].abs() < 0.02) & (d > 0.3) & (d < 0.9)
+    observed[slab_far & (offset[..., 0] > 0)] = True  # ...but part of the slab ahead.
+    before_sdf = field.sdf.detach().clone()
+    nerf_map = NerfMap(field, scene=base.scene, observed=observed.clone())
+    core = NerfSlamCore(nerf_map, cbf_camera_config())
+    n = core.assume_free(c.numpy(), 1.0, np.radians(27.5), 0.05)
+    now = nerf_map.observed
+    fc = field.config
+    steep = (offset[..., 2].abs() >= np.sin(np.radians(27.5)) * d) & \
+        (offset[..., 2].abs() > 0.05)
+    body = d <= 0.05 + np.sqrt(3.0) * fc.voxel_size
+    want = (d <= 1.0) & (steep | body) & ~observed
+    assert n == int(want.sum()) > 1000
+    assert torch.equal(now, observed | want)
+    np.testing.assert_allclose(field.sdf.detach()[0, 0][want].numpy(), fc.truncation)
+    assert torch.equal(field.sdf.detach()[0, 0][~want], before_sdf[0, 0][~want])
+    assert not now[slab_far & (offset[..., 0] < 0)].any()  # The unseen slab stays unknown.

@@ -350,6 +350,53 @@ class NerfSlamCore:
             self._frames_since_keyframe = 0
             self.force_keyframe = False
 
+    def assume_free(self, center, radius, min_elevation, body_radius) -> int:
+        """Marks what nothing has observed within `radius` of `center` and either steeper
+        than `min_elevation` (rad, up or down) or within `body_radius` of it as observed free
+        space (+truncation, fusion weight 0, so the first frame that sees a vertex sets its
+        distance outright); returns how many vertices.
+
+        `NerfSlam` does this at a start the map knows nothing of. A ring of level cameras
+        sees all around the robot but not steeply above or below it (beyond their vertical
+        half-angle), and that unknown (solid) space renders as a surface a few centimetres
+        ahead of every camera's top and bottom rows, so every candidate, braking included,
+        looked about to collide. A planar robot's body sweeps the horizontal slab of its
+        radius; a point steeper than the cameras' half-angle lies in that slab only within
+        body_radius / sin(min_elevation) of the camera (8 cm for 5 cm and 38 degrees), next to
+        the body the start check keeps off every surface."""
+        field = self.map.field
+        if self.map.observed is None:
+            return 0
+        fc = field.config
+        c = torch.as_tensor(np.asarray(center, np.float32)[:3], device=field.device)
+        n = torch.tensor(field.grid_shape, device=field.device)
+        lo = torch.floor((c - radius - field.origin) / fc.voxel_size).long().clamp(min=0)
+        hi = torch.minimum(torch.ceil((c + radius - field.origin) / fc.voxel_size).long() + 1,
+                           n)
+        if (hi <= lo).any():
+            return 0
+        (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+        axes = [torch.arange(a, b, device=field.device, dtype=torch.float32) * fc.voxel_size
+                + field.origin[i] for i, (a, b) in enumerate(((x0, x1), (y0, y1), (z0, z1)))]
+        zz, yy, xx = torch.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+        offset = torch.stack([xx, yy, zz], dim=-1) - c
+        distance = offset.norm(dim=-1)
+        dz = offset[..., 2].abs()
+        # Steep and above or below the body's slab, or the body and the cells it touches.
+        steep = (dz >= np.sin(min_elevation) * distance) & (dz > body_radius)
+        near = (distance <= radius) & (steep | (distance <= body_radius + np.sqrt(3.0) *
+                                                fc.voxel_size))
+        box = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
+        with self._map_lock, torch.no_grad():
+            observed = self.map.observed.to(field.device)
+            mark = near & ~observed[box]
+            field.sdf[0, 0][box][mark] = fc.truncation
+            observed[box] |= mark
+            self.map.observed = observed
+            if self._weights is not None:
+                self._weights[box][mark] = 0.0
+        return int(mark.sum())
+
     def _fuse(self, depth, X_WC):
         """Fuses a keyframe into the SDF and the weights. With `free_depth`, its no-return
         pixels also open the space they cross that nothing had observed (weight 0), and only
