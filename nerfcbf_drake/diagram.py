@@ -330,9 +330,10 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
         if not nerf_map.covers(start_pose[:3])[0]:
             lo, hi = nerf_map.field.bounds()
             _log.warning("the start (%.2f, %.2f) lies outside the NeRF map's region %s..%s "
-                         "(what its scan explored): its surroundings are unknown there",
+                         "(what its scan explored): its surroundings are unknown there%s",
                          start_state[0], start_state[1], lo.round(2).tolist(),
-                         hi.round(2).tolist())
+                         hi.round(2).tolist(), "" if config.mapping == "off" else
+                         ", and the map starts from the first frame (NerfSlam)")
         predictor = make_predictor("nerf", scene, cbf_camera, nerf_map)
         slam = AddNerfSlam(builder, station, nerf_map, cbf_camera, start_state, config.mapping,
                            config.seed, depth_image=sensed_depth, rig=rig,

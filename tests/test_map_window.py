@@ -288,7 +288,8 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
     """End to end, ground truth judging: a quick map of the long hall's first metres (scan
     radius 3 m: its grid ends near x = 14 m), the robot driving down the hall with NeRF
     foresight and live tracking. The window moves ahead of it, the robot gets past the end
-    of the build's grid, and its swept body never touches the hall (true clearance > 0)."""
+    of the build's grid, and its swept body never touches the hall (true clearance > 0).
+    From a start beyond that grid it drives too (the map starts from its first frame)."""
     from diagrams.scene_generators import build_scene
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.nerf.build import BuildConfig, build_map
@@ -313,6 +314,18 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
     assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0
     assert np.nanmax(table["slam_window_moves"]) >= 1
     assert np.max(table["x"]) > box_hi  # Past the grid the build made.
+    # A start beyond the grid (a cached map is reused whatever start built it): the map
+    # starts from the first frame there and the robot drives on, clear of the hall.
+    start_x = box_hi + 6.0
+    config = TeleopConfig(scene=str(obj), map=str(path), predictor="nerf", policy="forward",
+                          duration=8.0, headless=True, mapping="inline",
+                          start=[start_x, 0.0, 1.0, 0.0])
+    metrics, systems = run_episode(config.validate())
+    table = systems.logger.table()
+    assert systems.slam.bootstrapped
+    assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0
+    assert np.max(table["x"]) > start_x + 3.0
+    assert np.mean(table["slam_tracking_ok"]) > 0.8
 
 
 @pytest.mark.parametrize("free_no_return", [True, False])

@@ -1,4 +1,4 @@
-dynamics: single
+dynamics: double
 policy: velocity-script
 predictor: nerf
 map: ''
@@ -14,7 +14,7 @@ start: [50.7634893356882, 0.15204867619681112, 1.0, -3.03774645687452]
 duration: 20.0
 headless: true
 realtime_rate: 1.0
-seed: 0
+seed: 2
 out: ''
 allow_unsafe_start: false
 forward_magnitude: 1.0
