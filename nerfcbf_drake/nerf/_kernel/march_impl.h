@@ -16,27 +16,6 @@
 #define NSK_CAT(a, b) NSK_CAT2(a, b)
 #define NSK_FN(name) NSK_CAT(name, NSK_ISA)
 
-/* Trilinear SDF at voxel coordinates (x, y, z); outside the grid reads `outside`. */
-static inline float sdf_at(const float *g, int nx, int ny, int nz,
-                           float x, float y, float z, float outside) {
-  if (!(x >= 0.f && y >= 0.f && z >= 0.f && x <= nx - 1 && y <= ny - 1 && z <= nz - 1))
-    return outside;
-  int i = (int)x, j = (int)y, k = (int)z;
-  if (i > nx - 2) i = nx - 2;
-  if (j > ny - 2) j = ny - 2;
-  if (k > nz - 2) k = nz - 2;
-  float fx = x - i, fy = y - j, fz = z - k;
-  size_t sy = (size_t)nx, sz = (size_t)nx * ny;
-  const float *p = g + k * sz + j * sy + i;
-  float c00 = p[0] + fx * (p[1] - p[0]);
-  float c10 = p[sy] + fx * (p[sy + 1] - p[sy]);
-  float c01 = p[sz] + fx * (p[sz + 1] - p[sz]);
-  float c11 = p[sz + sy] + fx * (p[sz + sy + 1] - p[sz + sy]);
-  float c0 = c00 + fy * (c10 - c00);
-  float c1 = c01 + fy * (c11 - c01);
-  return c0 + fz * (c1 - c0);
-}
-
 /* Logistic CDF c = sigmoid(s / beta) and g = s * c - beta * softplus(s / beta), whose
    differences give the centroid of the logistic weight over a segment; one expf, one logf. */
 static inline void logistic_terms(float s, float beta, float inv_beta, float *c, float *g) {
@@ -194,9 +173,9 @@ static inline void block_corners(const Ctx *c, int i, int j, int k, float v[8]) 
   v[4] = p[81]; v[5] = p[82]; v[6] = p[90]; v[7] = p[91];
 }
 
-/* Trilinear SDF at voxel coordinates from the context's storage (dense or blocks). */
+/* Trilinear SDF at voxel coordinates (x, y, z) from the context's storage (dense or
+   blocks); outside the grid reads `outside`. */
 static inline float ctx_sdf(const Ctx *c, float x, float y, float z, float outside) {
-  if (c->sdf) return sdf_at(c->sdf, c->nx, c->ny, c->nz, x, y, z, outside);
   const int nx = c->nx, ny = c->ny, nz = c->nz;
   if (!(x >= 0.f && y >= 0.f && z >= 0.f && x <= nx - 1 && y <= ny - 1 && z <= nz - 1))
     return outside;
@@ -205,7 +184,14 @@ static inline float ctx_sdf(const Ctx *c, float x, float y, float z, float outsi
   if (j > ny - 2) j = ny - 2;
   if (k > nz - 2) k = nz - 2;
   float fx = x - i, fy = y - j, fz = z - k, v[8];
-  block_corners(c, i, j, k, v);
+  if (c->sdf) {
+    const size_t sy = (size_t)nx, sz = (size_t)nx * ny;
+    const float *p = c->sdf + k * sz + j * sy + i;
+    v[0] = p[0]; v[1] = p[1]; v[2] = p[sy]; v[3] = p[sy + 1];
+    v[4] = p[sz]; v[5] = p[sz + 1]; v[6] = p[sz + sy]; v[7] = p[sz + sy + 1];
+  } else {
+    block_corners(c, i, j, k, v);
+  }
   float c00 = v[0] + fx * (v[1] - v[0]);
   float c10 = v[2] + fx * (v[3] - v[2]);
   float c01 = v[4] + fx * (v[5] - v[4]);

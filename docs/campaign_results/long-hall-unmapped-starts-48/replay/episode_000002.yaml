@@ -1,0 +1,70 @@
+dynamics: double
+policy: velocity-script
+predictor: nerf
+map: ''
+scan_radius: 0.0
+mapping: inline
+map_window: true
+map_storage: dense
+controller: visual-cbf
+rig: ring4-tall
+scene: /work/campaigns/scenes/long_hall/long_hall.obj
+scene_up: z
+start: [50.7634893356882, 0.15204867619681112, 1.0, -3.03774645687452]
+duration: 20.0
+headless: true
+realtime_rate: 1.0
+seed: 2
+out: ''
+allow_unsafe_start: false
+forward_magnitude: 1.0
+script:
+- start: 0.0
+  command: [0.8888563427967384, 0.3025258481748753, 0.08530862061374389]
+- start: 2.0942448414759975
+  command: [0.9535547836181809, 0.043592512162401446, 0.2526828432972258]
+- start: 3.09835259173122
+  command: [0.30111450875000456, 0.11827387612719871, 0.1837243571439553]
+- start: 4.3618360226350585
+  command: [0.6305038631290294, 0.25206529921921017, -0.16023048757009217]
+- start: 5.995866854431546
+  command: [0.34074060835625913, -0.18347620289122543, 0.13649953175490426]
+- start: 7.966651121792921
+  command: [0.5644287056607373, 0.06853435037907817, 0.3977679486313689]
+- start: 10.437904129957266
+  command: [0.7411087880470537, 0.14583663000942912, 0.15075738445675202]
+- start: 12.021286265925921
+  command: [0.7469773448244262, -0.3001952822217726, 0.020283457980580732]
+- start: 13.486649079264355
+  command: [0.9225399846597138, -0.013685203086667774, 0.3472348127649998]
+- start: 15.02334187432796
+  command: [0.523835538808313, 0.03931190582995306, 0.07544002415975742]
+- start: 16.53020871258866
+  command: [0.9172524169257652, -0.10455409215451904, -0.21827392517329625]
+- start: 18.464989429617724
+  command: [0.8004009186018137, -0.37253736330777854, 0.22967864599094667]
+- start: 19.824043594107152
+  command: [0.31483752052079456, 0.13098364590269157, -0.13110635156347172]
+cbf:
+  d_c: 0.1
+  alpha: 0.5
+  beta: 1.0
+  batch_size: 10
+  max_batches: 5
+  candidate_std: 1.0
+  line_search_candidates: 5
+  max_invalid_fraction: 0.5
+  seed: 0
+  step_budget_ms: 3600000.0
+  robust_reference: true
+limits:
+  max_speed: 2.0
+  max_acceleration: 3.0
+  max_yaw_rate: 2.0
+depth_noise:
+  preset: none
+  frame_drop: 0.0
+  latency_ms: 0.0
+  max_frame_age_s: 0.25
+  near_margin_m: 0.05
+boxes: []

@@ -1,0 +1,70 @@
+dynamics: dubins
+policy: velocity-script
+predictor: nerf
+map: ''
+scan_radius: 0.0
+mapping: inline
+map_window: true
+map_storage: dense
+controller: visual-cbf
+rig: ring4-tall
+scene: /work/campaigns/scenes/long_hall/long_hall.obj
+scene_up: z
+start: [51.45528274143359, 0.7723824094079836, 1.0, 0.1713519376657091]
+duration: 20.0
+headless: true
+realtime_rate: 1.0
+seed: 23
+out: ''
+allow_unsafe_start: false
+forward_magnitude: 1.0
+script:
+- start: 0.0
+  command: [-0.8288369232860929, 0.21118107171319556, -0.2959539528452958]
+- start: 2.270110199552761
+  command: [-0.2727844462267216, 0.6521546625132906, -0.043714712964004754]
+- start: 3.452673790460915
+  command: [0.28329206825128594, 0.2199254192505459, -0.22600710871344898]
+- start: 4.777907652512462
+  command: [-0.5489721124267888, 0.5975557834506136, -0.1470440933487499]
+- start: 7.198445841634513
+  command: [-0.5617090075944028, 0.13717332116718026, -0.6314552361882866]
+- start: 8.5254826753283
+  command: [0.19661130011579633, 0.35142412017844044, -0.5138487668667415]
+- start: 10.445845852852933
+  command: [0.9672960667420437, -0.046340502257203986, -0.6710432662747664]
+- start: 11.716421219808353
+  command: [0.25107054356042935, -0.6701962050484567, 0.2935711725657335]
+- start: 13.178510331341426
+  command: [-0.06813608910043308, -0.7759978008067577, -0.5211728828630124]
+- start: 14.406375272648383
+  command: [0.5250668121766878, -0.6234450432928863, 0.754253788991673]
+- start: 15.547203162161601
+  command: [-0.5192314496169167, -0.27280277401688524, 0.428261385002181]
+- start: 17.088725972743198
+  command: [-0.5173197618505065, 0.22816184522867564, 0.3599664106755698]
+- start: 19.014356637135272
+  command: [0.7151466683325026, 0.26413193746447955, -0.7247908515170567]
+cbf:
+  d_c: 0.1
+  alpha: 0.5
+  beta: 1.0
+  batch_size: 10
+  max_batches: 5
+  candidate_std: 1.0
+  line_search_candidates: 5
+  max_invalid_fraction: 0.5
+  seed: 0
+  step_budget_ms: 3600000.0
+  robust_reference: true
+limits:
+  max_speed: 2.0
+  max_acceleration: 3.0
+  max_yaw_rate: 2.0
+depth_noise:
+  preset: none
+  frame_drop: 0.0
+  latency_ms: 0.0
+  max_frame_age_s: 0.25
+  near_margin_m: 0.05
+boxes: []
