@@ -154,10 +154,13 @@ def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(
     """The box room with its whole far half (x > 0, the table and the far wall) left out of
     the map, the robot at x = -1.2 facing it, forward at 1 m/s, NeRF foresight, live SLAM
     with inline mapping, front camera: the tracked view reaches only unexplored space at
-    first. Before this rule the inlier fraction was 0.02, tracking unhealthy from the first
-    frame and the robot braked at x = -1.2 for good; now the first frame is unverified (the
-    motion model holds the pose the robot was given), becomes a keyframe that opens the
-    region, and the robot drives on into it (to x > 0.5, true clearance > 0, no fault)."""
+    first. Before the unexplored-space rule the inlier fraction was 0.02, tracking unhealthy
+    from the first frame and the robot braked at x = -1.2 for good; then the first frame was
+    unverified (the motion model held the pose the robot was given) and became a keyframe
+    that opened the region. Now that frame starts the map before it is tracked
+    (`NerfSlam._bootstrap_unmapped_start`: fewer than `min_mapped_points` of its returns
+    reach mapped space), so it is tracked against what it fused and verified, and the robot
+    drives on into the region (to x > 0.5, true clearance > 0, no fault)."""
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.nerf.checkpoint import save_map
     from nerfcbf_drake.simulation import run_episode
@@ -173,7 +176,8 @@ def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(
     metrics, systems = run_episode(config, scene=small_box_scene())
     rows = np.array(systems.slam.health_rows)
     name = {n: i for i, n in enumerate(SLAM_HEALTH_NAMES)}
-    assert rows[0, name["unexplored_fraction"]] > 0.9 and rows[0, name["unverified"]] == 1.0
+    assert systems.slam.bootstrapped
+    assert rows[0, name["unexplored_fraction"]] < 0.2 and rows[0, name["unverified"]] == 0.0
     np.testing.assert_array_equal(rows[:, name["tracking_ok"]], 1.0)
     assert rows[-10:, name["unverified"]].max() == 0.0  # Verified again once mapped.
     assert metrics["fault_steps"] == 0 and not metrics["collided"]
