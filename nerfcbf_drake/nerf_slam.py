@@ -120,6 +120,8 @@ from nerfcbf_drake.tracking_health import (RELOCALISE_CODES, SLAM_HEALTH_NAMES,
                                            stale_region)
 
 LOGGER = logging.getLogger(__name__)
+STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
+MAPPING_THREAD_NICE = int(os.environ.get("NERFCBF_MAPPING_NICE", "10"))  # 0 disables it.
 # A start the map knows nothing of (`NerfSlam._bootstrap_unmapped_start`): how far around it
 # the space no level camera sees, steeply above and below, counts as free (m; its rendered
 # stand-in surface then lies at least this far off, 10 d_c), and how much shallower than the
@@ -136,9 +138,6 @@ def covered_elevation(camera_config) -> float:
     c = camera_config
     half_width = np.arctan(0.5 * c.width / c.fx)
     return float(np.arctan(0.5 * c.height / c.fy * np.cos(half_width)))
-
-STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
-MAPPING_THREAD_NICE = int(os.environ.get("NERFCBF_MAPPING_NICE", "10"))  # 0 disables it.
 
 
 def planar_pose_from_X_WC(X_WC):
@@ -574,8 +573,9 @@ class NerfSlam(LeafSystem):
     def unmapped_view(self, depth, X_WC) -> bool:
         """Whether the map holds too little of the view at `X_WC` to track it: the camera lies
         outside the map's grid or in space it never observed, or fewer than
-        `min_mapped_points` of the frame's returns reach mapped space (`NerfSlamCore.unexplored_pixels`). False for a map without an
-        observed grid (all of it counts as mapped)."""
+        `min_mapped_points` of the frame's returns reach mapped space
+        (`NerfSlamCore.unexplored_pixels`). False for a map without an observed grid (all of
+        it counts as mapped)."""
         nerf_map = self.core.map
         if nerf_map.observed is None:
             return False

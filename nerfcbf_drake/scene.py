@@ -387,9 +387,10 @@ def _lenient_model_copy(tree, path, out_dir):
     or four numbers where three belong, a joint type it does not model, or a mesh beside the
     file's folder rather than in it: each rejects the whole file. A scene uses only the
     visuals at the zero configuration, so the copy drops every <collision>, pybullet's
-    <contact> in a link, and every undefined bare material, renames repeated visual and model names, makes every joint fixed (its zero position),
-    keeps the first three numbers of vector attributes, and resolves mesh references to
-    absolute paths (`_resolve_model_uri`; the copy lives elsewhere)."""
+    <contact> in a link, and every undefined bare material, renames repeated visual and
+    model names, makes every joint fixed (its zero position), keeps the first three numbers
+    of vector attributes, and resolves mesh references to absolute paths
+    (`_resolve_model_uri`; the copy lives elsewhere)."""
     tree = ElementTree.ElementTree(copy.deepcopy(tree.getroot()))
     defined = set()
     for parent in tree.iter():
