@@ -233,6 +233,8 @@ class NerfSlam(LeafSystem):
         self._stop = threading.Event()
         self._worker = None
         self.bootstrapped = False  # Whether the map started from the first frame (unmapped).
+        self._bootstrap_open = True  # Until the first trackable frame.
+        self._start_X = planar_poses_to_X_WC(x0[None, :4])[0]
 
     def set_initial_estimate(self, context, state):
         state = np.asarray(state, dtype=np.float64)
@@ -242,6 +244,8 @@ class NerfSlam(LeafSystem):
         self._tracked_tick = -1
         self._commands = {}
         self._verified_X = planar_poses_to_X_WC(state[None, :4])[0]
+        self._start_X = self._verified_X.copy()
+        self._bootstrap_open = True
         self._reset_odometry(state)
 
     def _reset_odometry(self, state):
@@ -370,8 +374,18 @@ class NerfSlam(LeafSystem):
         # Some returns, too few to verify the pose (open sky): not tracked, unverified.
         sparse = not blank and valid_fraction < self.health.config.min_valid_fraction
         odometry = self._advance_odometry(frame_tick)
-        if first_tick and not (blank or sparse) and self.mapping != "off":
-            self._bootstrap_unmapped_start(context, color, depth, X_guess, frame_tick)
+        if self._bootstrap_open and not (blank or sparse) and self.mapping != "off":
+            # The first frame that can be tracked (a blank or sparse one before it, a sensor
+            # starting up, does not count), while the robot is still where it was told it
+            # starts: the start pose is what a bootstrap trusts.
+            self._bootstrap_open = False
+            c = self.health.config
+            moved = X_guess[:3, 3] - self._start_X[:3, 3]
+            turned = abs(float(np.angle(np.exp(1j * (
+                guess[3] - planar_pose_from_X_WC(self._start_X)[3])))))
+            if (np.linalg.norm(moved[:2]) <= c.dead_reckoning_translation
+                    and turned <= c.dead_reckoning_yaw):
+                self._bootstrap_unmapped_start(context, color, depth, X_guess, frame_tick)
         if blank or sparse:  # Nothing to align: the motion model carries the estimate.
             X_WC = X_guess
             self.core.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": np.nan}
@@ -590,9 +604,10 @@ class NerfSlam(LeafSystem):
         return float((~unexplored[returns]).mean()) < self.health.config.min_mapped_points
 
     def _bootstrap_unmapped_start(self, context, color, depth, X_start, frame_tick):
-        """At the first frame, where the map holds nothing of the start's view (a start
-        outside what the build explored, or in a region it never saw), the map starts from
-        this frame at the given start pose, as a SLAM system initialises: the window moves
+        """At the first trackable frame (neither blank nor sparse), while the robot is within
+        the dead-reckoning limit of its start, where the map holds nothing of the view (a
+        start outside what the build explored, or in a region it never saw), the map starts
+        from this frame at the motion model's pose from the given start, as a SLAM system initialises: the window moves
         onto the start when it lies outside the grid (`NerfSlamCore.follow`), and this frame
         (and the rig's) are fused as the first keyframe and committed. Without it no frame
         is ever verified there (each reaches beyond the mapped space), so tracking never
@@ -615,7 +630,7 @@ class NerfSlam(LeafSystem):
         self.core.assume_free(X_start[:3, 3], BOOTSTRAP_FREE_RADIUS,
                               covered_elevation(self.core.camera_config)
                               - BOOTSTRAP_ELEVATION_MARGIN, BODY_RADIUS)
-        self.core.map.commit()  # The first tick: no mapping thread runs yet.
+        self.core.commit()
         self.bootstrapped = True
         LOGGER.warning("the start's view is not in the NeRF map (%s): the map starts from the "
                        "first frame at the given start pose%s; what it did not see stays "

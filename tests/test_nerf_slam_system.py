@@ -222,3 +222,30 @@ def test_a_start_in_space_the_map_never_observed_starts_the_map_from_its_first_f
         centre = np.isfinite(true) & np.isfinite(mapped)
         assert centre.mean() > 0.5
         assert np.median(np.abs(mapped[centre] - true[centre])) < 0.05
+
+
+def test_a_blank_first_frame_defers_the_bootstrap_to_the_first_trackable_one(box):
+    """A sensor starting up (a blank first frame: no returns) does not use up the start: the
+    first frame that can be tracked, while the robot is still at its start, starts the map
+    there."""
+    nerf_map, renderer, camera = box
+    forgot = _forget_half(nerf_map)
+    start = np.array([1.2, 0.0, 1.0, 0.0])
+    system = NerfSlam(make_model("single"), NerfSlamCore(forgot, camera), start,
+                      mapping="inline")
+    context = system.CreateDefaultContext()
+    color, depth = images(renderer, start)
+    blank = ImageDepth32F(camera.width, camera.height)
+    blank.mutable_data[:] = 0.0  # "No data" everywhere.
+    system.GetInputPort("color_image").FixValue(context, color)
+    system.GetInputPort("depth_image").FixValue(context, AbstractValue.Make(blank))
+    system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+    simulator = Simulator(system, context)
+    simulator.AdvanceTo(0.5 * CONTROL_PERIOD_S)
+    assert not system.bootstrapped
+    system.GetInputPort("depth_image").FixValue(context, depth)
+    simulator.AdvanceTo(5.5 * CONTROL_PERIOD_S)
+    assert system.bootstrapped
+    assert system.GetOutputPort("tracking_ok").Eval(context)[0] == 1.0
+    estimate = system.GetOutputPort("state_estimate").Eval(context)
+    assert np.linalg.norm(estimate[:2] - start[:2]) < 0.02

@@ -350,6 +350,12 @@ class NerfSlamCore:
             self._frames_since_keyframe = 0
             self.force_keyframe = False
 
+    def commit(self):
+        """Publishes the map's current state to its renderer, between mapping steps (a
+        mapping thread may be running)."""
+        with self._map_lock:
+            self.map.commit()
+
     def assume_free(self, center, radius, min_elevation, body_radius) -> int:
         """Marks what nothing has observed within `radius` of `center` and either steeper
         than `min_elevation` (rad, up or down) or within `body_radius` of it as observed free
