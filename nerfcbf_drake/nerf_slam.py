@@ -234,7 +234,6 @@ class NerfSlam(LeafSystem):
         self._worker = None
         self.bootstrapped = False  # Whether the map started from the first frame (unmapped).
         self._bootstrap_open = True  # Until the first trackable frame.
-        self._start_X = planar_poses_to_X_WC(x0[None, :4])[0]
 
     def set_initial_estimate(self, context, state):
         state = np.asarray(state, dtype=np.float64)
@@ -244,7 +243,6 @@ class NerfSlam(LeafSystem):
         self._tracked_tick = -1
         self._commands = {}
         self._verified_X = planar_poses_to_X_WC(state[None, :4])[0]
-        self._start_X = self._verified_X.copy()
         self._bootstrap_open = True
         self._reset_odometry(state)
 
@@ -374,17 +372,19 @@ class NerfSlam(LeafSystem):
         # Some returns, too few to verify the pose (open sky): not tracked, unverified.
         sparse = not blank and valid_fraction < self.health.config.min_valid_fraction
         odometry = self._advance_odometry(frame_tick)
+        # The motion model's pose against the last verified frame's (the start until one is).
+        reckoned = X_guess[:3, 3] - self._verified_X[:3, 3]
+        dead_reckoning = (float(np.linalg.norm(reckoned[:2])), abs(float(np.angle(np.exp(
+            1j * (guess[3] - planar_pose_from_X_WC(self._verified_X)[3]))))))
         if self._bootstrap_open and not (blank or sparse) and self.mapping != "off":
             # The first frame that can be tracked (a blank or sparse one before it, a sensor
-            # starting up, does not count), while the robot is still where it was told it
-            # starts: the start pose is what a bootstrap trusts.
+            # starting up, does not count; neither verifies a pose, so dead reckoning still
+            # counts from the start), while the robot is still where it was told it starts:
+            # the start pose is what a bootstrap trusts.
             self._bootstrap_open = False
             c = self.health.config
-            moved = X_guess[:3, 3] - self._start_X[:3, 3]
-            turned = abs(float(np.angle(np.exp(1j * (
-                guess[3] - planar_pose_from_X_WC(self._start_X)[3])))))
-            if (np.linalg.norm(moved[:2]) <= c.dead_reckoning_translation
-                    and turned <= c.dead_reckoning_yaw):
+            if (dead_reckoning[0] <= c.dead_reckoning_translation
+                    and dead_reckoning[1] <= c.dead_reckoning_yaw):
                 self._bootstrap_unmapped_start(context, color, depth, X_guess, frame_tick)
         if blank or sparse:  # Nothing to align: the motion model carries the estimate.
             X_WC = X_guess
@@ -451,9 +451,6 @@ class NerfSlam(LeafSystem):
             stale_mask & ~unexplored
         stale_fraction = (float(judged_stale.sum()) / n_returns
                           if judged_stale is not None and n_returns > 0 else 0.0)
-        reckoned = X_guess[:3, 3] - self._verified_X[:3, 3]
-        dead_reckoning = (float(np.linalg.norm(reckoned[:2])), abs(float(np.angle(np.exp(
-            1j * (guess[3] - planar_pose_from_X_WC(self._verified_X)[3]))))))
         c = self.health.config
         # Slow drift (odometry agreement); a jump the motion test sees, or a relocalised
         # pose, is the tracker's correction: the window starts again there -- unless the map
@@ -527,14 +524,7 @@ class NerfSlam(LeafSystem):
                 self._margin_logged = self.margin.margin
         if self.mapping != "off" and self.health.frame_ok:
             if self.core.after_tracking(color, depth, X_WC, map_inline=self.mapping == "inline"):
-                for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
-                    if self._port_tick(time_port, context, self.period) not in (None,
-                                                                                frame_tick):
-                        continue  # That camera's frame shows another tick (dropped, late).
-                    self.core.add_keyframe(
-                        np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
-                        depth_image_to_array(depth_port.Eval(context)), X_WC @ X_C0Ck,
-                        counts_for_policy=False)
+                self._add_rig_keyframes(context, frame_tick, X_WC)
                 if self.mapping == "thread":
                     self._ensure_worker()
                     self._work.set()
@@ -584,6 +574,17 @@ class NerfSlam(LeafSystem):
                 region, mask=differ, structure=np.ones((3, 3), bool)))
         return rendered, region, new_object
 
+    def _add_rig_keyframes(self, context, frame_tick, X_WC):
+        """Adds the other rig cameras' frames of `frame_tick` as keyframes beside the tracked
+        camera's (at `X_WC`), skipping a camera whose frame shows another tick (dropped,
+        late)."""
+        for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
+            if self._port_tick(time_port, context, self.period) not in (None, frame_tick):
+                continue
+            self.core.add_keyframe(np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
+                                   depth_image_to_array(depth_port.Eval(context)),
+                                   X_WC @ X_C0Ck, counts_for_policy=False)
+
     def unmapped_view(self, depth, X_WC) -> bool:
         """Whether the map holds too little of the view at `X_WC` to track it: the camera lies
         outside the map's grid or in space it never observed, or fewer than
@@ -607,9 +608,10 @@ class NerfSlam(LeafSystem):
         """At the first trackable frame (neither blank nor sparse), while the robot is within
         the dead-reckoning limit of its start, where the map holds nothing of the view (a
         start outside what the build explored, or in a region it never saw), the map starts
-        from this frame at the motion model's pose from the given start, as a SLAM system initialises: the window moves
-        onto the start when it lies outside the grid (`NerfSlamCore.follow`), and this frame
-        (and the rig's) are fused as the first keyframe and committed. Without it no frame
+        from this frame at the motion model's pose from the given start, as a SLAM system
+        initialises: the window moves onto the start when it lies outside the grid
+        (`NerfSlamCore.follow`), and this frame (and the rig's) are fused as the first
+        keyframes and committed. Without it no frame
         is ever verified there (each reaches beyond the mapped space), so tracking never
         becomes healthy and the filter brakes for good. Everything the frame did not see
         stays unknown (solid to the filter). Returns whether it bootstrapped."""
@@ -618,12 +620,7 @@ class NerfSlam(LeafSystem):
         outside = not self.core.map.covers(X_start[:3, 3])[0]
         moved = self.core.follow(X_start)  # Commits after a move.
         self.core.add_keyframe(color, depth, X_start)
-        for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
-            if self._port_tick(time_port, context, self.period) not in (None, frame_tick):
-                continue
-            self.core.add_keyframe(np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
-                                   depth_image_to_array(depth_port.Eval(context)),
-                                   X_start @ X_C0Ck, counts_for_policy=False)
+        self._add_rig_keyframes(context, frame_tick, X_start)
         # What no level camera of the ring sees, steeply above and below the start, is free
         # for a planar robot (`NerfSlamCore.assume_free`); otherwise it renders as a surface
         # centimetres ahead of every camera and no candidate, braking included, is safe.

@@ -40,7 +40,6 @@ directory (`nerfcbf_drake.cache`: `$NERFCBF_CACHE_DIR`, default `~/.cache/nerfcb
 keyed by the input's content hash, so a second load is fast.
 """
 
-import copy
 import hashlib
 import json
 import logging
@@ -377,21 +376,20 @@ def _drake_would_abort(tree) -> bool:
 
 
 def _lenient_model_copy(tree, path, out_dir):
-    """A copy of the SDF/URDF `tree` (parsed from `path`) in `out_dir` that keeps only what a
-    scene uses, drawn as a viewer draws the file at its zero configuration.
+    """A copy of the SDF/URDF `tree` (parsed from `path`; edited in place) in `out_dir` that
+    keeps only what a scene uses, drawn as a viewer draws the file at its zero configuration.
 
     Drake's parser is strict where simulators are not: a Gazebo-era attribute it does not
     know, two collision elements of one name (pybullet's kiva_shelf/model.sdf has both), a
     collision mesh it cannot hull, a URDF visual naming a material never defined, two models
-    of one name in a world, "1, 0, 0"
-    or four numbers where three belong, a joint type it does not model, or a mesh beside the
-    file's folder rather than in it: each rejects the whole file. A scene uses only the
+    of one name in a world, "1, 0, 0" or four numbers where three belong, a joint type it
+    does not model, or a mesh beside the file's folder rather than in it: each rejects the
+    whole file. A scene uses only the
     visuals at the zero configuration, so the copy drops every <collision>, pybullet's
     <contact> in a link, and every undefined bare material, renames repeated visual and
     model names, makes every joint fixed (its zero position), keeps the first three numbers
     of vector attributes, and resolves mesh references to absolute paths
     (`_resolve_model_uri`; the copy lives elsewhere)."""
-    tree = ElementTree.ElementTree(copy.deepcopy(tree.getroot()))
     defined = set()
     for parent in tree.iter():
         names = set()

@@ -35,8 +35,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf import kernel
+from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf.kernel import MarchSettings
 from nerfcbf_drake.nerf.render import (HIT_OPACITY, finalize_depth, pixel_rays_tensor,
                                         segment_alpha, segment_fraction, world_rays)

@@ -303,7 +303,7 @@ static int check_slots(const Args *a, const Py_buffer *table, Py_ssize_t n_slots
 
 /* blocks = (shape (nz, ny, nx), sdf_table, sdf_pool, skip_table, skip_pool): see RenderJob. */
 static int get_blocks(Args *a, PyObject *blocks_o, RenderJob *job) {
-  PyObject *shape_o, *st_o, *sp_o, *kt_o, *kp_o;
+  PyObject *st_o, *sp_o, *kt_o, *kp_o;
   Py_ssize_t nz, ny, nx;
   if (!PyTuple_Check(blocks_o) ||
       !PyArg_ParseTuple(blocks_o, "(nnn)OOOO", &nz, &ny, &nx, &st_o, &sp_o, &kt_o, &kp_o)) {
@@ -311,7 +311,6 @@ static int get_blocks(Args *a, PyObject *blocks_o, RenderJob *job) {
                  "skip_table, skip_pool)", a->fn);
     return -1;
   }
-  (void)shape_o;
   if (nz < 2 || ny < 2 || nx < 2 || nz > INT_MAX - 8 || ny > INT_MAX - 8 || nx > INT_MAX - 8) {
     PyErr_Format(PyExc_ValueError, "%s: the block grid must have 2 to 2^31 - 9 vertices per "
                  "axis, got (%zd, %zd, %zd)", a->fn, nz, ny, nx);
