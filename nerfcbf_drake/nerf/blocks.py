@@ -69,6 +69,10 @@ class BlockGrid:
         self.state = torch.zeros((nbz, nby, nbx), dtype=torch.uint8, device=device)
         self.sdf = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.float32, device=device)
         self.observed = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.bool, device=device)
+        # Fusion's running weights (`nerf.block_fusion`): per vertex of an allocated block,
+        # and one per free block (the least of its vertices' when it was found free).
+        self.weight = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.float32, device=device)
+        self.block_weight = torch.zeros((nbz, nby, nbx), dtype=torch.float32, device=device)
 
     @property
     def device(self):
@@ -80,8 +84,9 @@ class BlockGrid:
 
     # -- building -----------------------------------------------------------------------
     @classmethod
-    def from_dense(cls, sdf, observed, origin, voxel_size, truncation):
-        """The block grid of a dense (nz, ny, nx) SDF and its observed mask (torch or numpy).
+    def from_dense(cls, sdf, observed, origin, voxel_size, truncation, weights=None):
+        """The block grid of a dense (nz, ny, nx) SDF and its observed mask (torch or numpy),
+        with fusion's (nz, ny, nx) `weights` if given (else 1 per observed vertex).
 
         A block is allocated when it holds a vertex that reads differently from a free or an
         unknown block: an observed vertex below +truncation, or observed and unobserved
@@ -116,6 +121,16 @@ class BlockGrid:
         grid.slot[index] = torch.arange(len(index[0]), device=sdf.device)
         grid.sdf = sb[index].contiguous().clone()
         grid.observed = ob[index].contiguous().clone()
+        if weights is None:
+            w = o.float() * real.float()
+        else:
+            w = torch.as_tensor(np.asarray(weights, np.float32)) if not torch.is_tensor(
+                weights) else weights.detach().float()
+            w = torch.nn.functional.pad(w.to(sdf.device), pad, value=0.0)
+        wb = w.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK).permute(0, 2, 4, 1, 3, 5)
+        grid.weight = wb[index].contiguous().clone()
+        least = torch.where(rb, wb, torch.full_like(wb, float("inf"))).flatten(3).amin(-1)
+        grid.block_weight = torch.where(grid.state == FREE, least, torch.zeros_like(least))
         return grid
 
     def allocate(self, blocks) -> torch.Tensor:
@@ -130,14 +145,32 @@ class BlockGrid:
             fx, fy, fz = fresh.unbind(-1)
             free = self.state[fz, fy, fx] == FREE
             n0, n = self.allocated, len(fresh)
-            value = torch.where(free, self.truncation, -self.truncation).float()
-            self.sdf = torch.cat([self.sdf, value.view(-1, 1, 1, 1).expand(
-                n, BLOCK, BLOCK, BLOCK).clone()])
-            self.observed = torch.cat([self.observed, free.view(-1, 1, 1, 1).expand(
-                n, BLOCK, BLOCK, BLOCK).clone()])
+            self._reserve(n0 + n)
+            self.sdf = self._pools[0][:n0 + n]
+            self.observed = self._pools[1][:n0 + n]
+            self.weight = self._pools[2][:n0 + n]
+            self.sdf[n0:] = torch.where(free, self.truncation, -self.truncation).view(-1, 1, 1, 1)
+            self.observed[n0:] = free.view(-1, 1, 1, 1)
+            self.weight[n0:] = torch.where(free, self.block_weight[fz, fy, fx],
+                                           0.0).view(-1, 1, 1, 1)
             self.slot[fz, fy, fx] = torch.arange(n0, n0 + n, device=self.device)
             self.state[fz, fy, fx] = ALLOCATED
         return self.slot[bz, by, bx]
+
+    def _reserve(self, n):
+        """Pools with room for n blocks: the pool attributes are views of buffers grown by
+        half again when full, so allocating block by block costs amortised O(1) copies."""
+        pools = getattr(self, "_pools", None)
+        if pools is not None and pools[0].shape[0] >= n and all(
+                b.data_ptr() == p.data_ptr() for b, p in zip(
+                    pools, (self.sdf, self.observed, self.weight))):
+            return
+        capacity = max(n, int(1.5 * self.allocated), 64)
+        current = (self.sdf, self.observed, self.weight)
+        self._pools = tuple(torch.empty((capacity,) + tuple(p.shape[1:]), dtype=p.dtype,
+                                        device=self.device) for p in current)
+        for buffer, p in zip(self._pools, current):
+            buffer[:p.shape[0]] = p
 
     # -- reading ------------------------------------------------------------------------
     def vertex_values(self, ijk, pool=None):
@@ -219,6 +252,80 @@ class BlockGrid:
                           dense_bytes=nx * ny * nz * (4 + 1))
 
 
+def _skip_blocks(block_active, own, own_active, cell_blocks, cells, cap, tile=16):
+    """(kz, ky, kx, 8, 8, 8) uint8 skip values of the cells, block by block: the dense
+    skip grid's (`fast_render.build_skip_grid`: L-inf distance in cells to the nearest active
+    cell, capped at `cap`), computed tile by tile over the tile plus a halo of `cap` cells
+    (all that a capped distance depends on), so no dense grid of the whole box is built.
+
+    block_active: (nbz, nby, nbx) activity of the blocks whose cells share one state;
+    own (K, 3) / own_active (K, 8, 8, 8): the others' cell by cell; cells: the grid's cell
+    counts (cells past them, in the last blocks, do not exist and are never active)."""
+    from nerfcbf_drake.nerf import kernel
+    kz, ky, kx = cell_blocks
+    halo = -(-cap // BLOCK)
+    own_index = -np.ones(block_active.shape, np.int64)
+    if len(own):
+        own_index[tuple(own.T)] = np.arange(len(own))
+    out = np.empty((kz, ky, kx, BLOCK, BLOCK, BLOCK), np.uint8)
+    for z0 in range(0, kz, tile):
+        for y0 in range(0, ky, tile):
+            for x0 in range(0, kx, tile):
+                lo = np.array([z0, y0, x0]) - halo
+                hi = np.minimum(np.array([z0, y0, x0]) + tile, (kz, ky, kx)) + halo
+                a0, a1 = np.maximum(lo, 0), np.minimum(hi, (kz, ky, kx))
+                n = hi - lo
+                act = np.zeros((*n, BLOCK, BLOCK, BLOCK), bool)  # (bz, by, bx, 8, 8, 8)
+                sub = tuple(slice(int(p), int(q)) for p, q in zip(a0, a1))
+                dst = tuple(slice(int(p - l), int(q - l)) for p, q, l in zip(a0, a1, lo))
+                act[dst] = block_active[sub][..., None, None, None]
+                idx = own_index[sub]
+                have = idx >= 0
+                region = act[dst]
+                region[have] = own_active[idx[have]]
+                act[dst] = region
+                cells_grid = act.transpose(0, 3, 1, 4, 2, 5).reshape(n * BLOCK)
+                # Cells past the grid's last one do not exist.
+                for axis in range(3):
+                    first_missing = cells[axis] - lo[axis] * BLOCK
+                    index = [slice(None)] * 3
+                    index[axis] = slice(max(int(first_missing), 0), None)
+                    cells_grid[tuple(index)] = False
+                    if lo[axis] < 0:
+                        index[axis] = slice(0, int(-lo[axis]) * BLOCK)
+                        cells_grid[tuple(index)] = False
+                if kernel.available():
+                    dist = kernel.chessboard_distance(cells_grid, cap)
+                else:
+                    dist = _chessboard_numpy(cells_grid, cap)
+                inner = dist.reshape(n[0], BLOCK, n[1], BLOCK, n[2], BLOCK).transpose(
+                    0, 2, 4, 1, 3, 5)
+                t0 = np.array([z0, y0, x0]) - lo
+                t1 = t0 + np.minimum(np.array([z0, y0, x0]) + tile, (kz, ky, kx)) - (z0, y0, x0)
+                out[z0:z0 + t1[0] - t0[0], y0:y0 + t1[1] - t0[1], x0:x0 + t1[2] - t0[2]] = \
+                    inner[t0[0]:t1[0], t0[1]:t1[1], t0[2]:t1[2]]
+    return out
+
+
+def _chessboard_numpy(active, cap):
+    """L-inf distance in cells to the nearest True cell, capped (the kernel's, in numpy)."""
+    dist = np.where(active, 0, cap).astype(np.uint8)
+    reached = active.copy()
+    for d in range(1, cap):
+        pad = np.pad(reached, 1)
+        grown = np.zeros_like(reached)
+        for dz in (0, 1, 2):
+            for dy in (0, 1, 2):
+                for dx in (0, 1, 2):
+                    grown |= pad[dz:dz + reached.shape[0], dy:dy + reached.shape[1],
+                                 dx:dx + reached.shape[2]]
+        dist[grown & ~reached] = d
+        if np.array_equal(grown, reached):
+            break
+        reached = grown
+    return dist
+
+
 def _blocks_of(grid, apron=0):
     """(table shape, (n_blocks, (8 + apron)^3) rows) of a 3-D numpy grid cut into 8^3
     blocks, each with the first `apron` layers of its + neighbours. Beyond its last vertex
@@ -285,6 +392,108 @@ class RenderBlocks:
         skip_table, skip_pool = _share_constant_blocks(crows, np.uint8, BLOCK)
         return cls(tuple(sdf.shape), sdf_table.reshape(vshape), sdf_pool,
                    skip_table.reshape(cshape), skip_pool)
+
+    @classmethod
+    def from_grid(cls, grid: "BlockGrid", band: float, cap: int, closed_faces=None,
+                  chunk: int = 1024) -> "RenderBlocks":
+        """The render blocks of a `BlockGrid`, without a dense copy of it: what the renderer
+        reads of the dense grid it stands for (unobserved vertices solid, the outermost
+        vertex layer of each closed face solid, `fast_render.solid_unobserved` and
+        `close_faces`) and its skip grid (`fast_render.build_skip_grid`, computed tile by
+        tile: `_skip_blocks`), so renders are the dense snapshot's bit for bit
+        (`tests/test_block_field.py`). Memory: the pools, one scratch tile, and per block of
+        the box a table entry and a flag.
+        """
+        nx, ny, nz = grid.shape
+        t = grid.truncation
+        nbx, nby, nbz = grid.block_shape
+        closed = np.zeros((3, 2), bool) if closed_faces is None else np.asarray(closed_faces,
+                                                                                bool)
+        slot = grid.slot.cpu().numpy()
+        state = grid.state.cpu().numpy()
+        pool = grid.sdf.detach().cpu().numpy()
+        observed = grid.observed.cpu().numpy()
+        solid = np.where(observed, pool, np.float32(-t)).astype(np.float32)  # (S, 8, 8, 8)
+
+        # The constant value of each block as the renderer reads it (NaN: not constant).
+        const = np.where(state == FREE, np.float32(t), np.float32(-t)).astype(np.float32)
+        have = slot >= 0
+        if have.any():
+            flat = solid.reshape(len(solid), -1)
+            same = (flat == flat[:, :1]).all(1)
+            const[have] = np.where(same[slot[have]], flat[slot[have], 0], np.nan)
+        # Blocks holding a vertex of a closed face's outer layer read -t there.
+        on_face = np.zeros(const.shape, bool)
+        for axis, (n, nb) in enumerate(((nx, nbx), (ny, nby), (nz, nbz))):
+            dim = 2 - axis  # (z, y, x) tables
+            for side, b in ((0, 0), (1, (n - 1) // BLOCK)):
+                if closed[axis][side]:
+                    index = [slice(None)] * 3
+                    index[dim] = b
+                    on_face[tuple(index)] = True
+        const[on_face & ~(const == -t)] = np.nan
+        # A block's 9^3 slot reaches the first layer of its +x, +y, +z neighbours (past the
+        # grid's end: its own last layer, the edge copy the kernel never reads).
+        def shifted(a, dz, dy, dx):
+            pad = np.pad(a, ((0, dz), (0, dy), (0, dx)), mode="edge")
+            return pad[dz:, dy:, dx:]
+        uniform = ~np.isnan(const)
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    if dz or dy or dx:
+                        other = shifted(const, dz, dy, dx)
+                        uniform &= other == const
+        # SDF pool: the distinct constants, then one slot per other block.
+        values = np.unique(const[uniform])
+        table = np.empty(const.shape, np.int32)
+        table[uniform] = np.searchsorted(values, const[uniform])
+        own = np.argwhere(~uniform)  # (K, 3) (bz, by, bx)
+        table[~uniform] = len(values) + np.arange(len(own))
+        sdf_pool = np.empty((len(values) + len(own), BLOCK + 1, BLOCK + 1, BLOCK + 1),
+                            np.float32)
+        sdf_pool[:len(values)] = values[:, None, None, None]
+        a = np.arange(BLOCK + 1)
+        # Cell activity per block (cell blocks over the (nz-1, ny-1, nx-1) cells lie on the
+        # vertex blocks): constant in uniform blocks, per cell in the others.
+        kx, ky, kz = -(-(nx - 1) // BLOCK), -(-(ny - 1) // BLOCK), -(-(nz - 1) // BLOCK)
+        block_active = np.zeros((nbz, nby, nbx), bool)
+        block_active[uniform] = values[table[uniform]] <= band
+        own_active = np.zeros((len(own), BLOCK, BLOCK, BLOCK), bool)
+        for start in range(0, len(own), chunk):
+            blocks = own[start:start + chunk]
+            # Vertex indices (K, 9, 9, 9) of each slot, clamped to the grid.
+            k = np.minimum(blocks[:, 0, None] * BLOCK + a, nz - 1)
+            j = np.minimum(blocks[:, 1, None] * BLOCK + a, ny - 1)
+            i = np.minimum(blocks[:, 2, None] * BLOCK + a, nx - 1)
+            K, J, I = (np.broadcast_to(v, (len(blocks), BLOCK + 1, BLOCK + 1, BLOCK + 1))
+                       for v in (k[:, :, None, None], j[:, None, :, None], i[:, None, None, :]))
+            bk, bj, bi = K // BLOCK, J // BLOCK, I // BLOCK
+            s = slot[bk, bj, bi]
+            v = np.where(state[bk, bj, bi] == FREE, np.float32(t), np.float32(-t))
+            inside = s >= 0
+            v[inside] = solid[s[inside], (K % BLOCK)[inside], (J % BLOCK)[inside],
+                              (I % BLOCK)[inside]]
+            face = np.zeros(v.shape, bool)
+            for axis, (idx, n) in enumerate(((I, nx), (J, ny), (K, nz))):
+                if closed[axis][0]:
+                    face |= idx == 0
+                if closed[axis][1]:
+                    face |= idx == n - 1
+            v[face] = -t
+            sdf_pool[len(values) + start:len(values) + start + len(blocks)] = v
+            # The 8^3 cells of the block: active where a corner is at or below band.
+            m = np.minimum(v[:, :-1], v[:, 1:])
+            m = np.minimum(m[:, :, :-1], m[:, :, 1:])
+            m = np.minimum(m[:, :, :, :-1], m[:, :, :, 1:])
+            own_active[start:start + len(blocks)] = m <= band
+        skip_rows = _skip_blocks(block_active, own, own_active, (kz, ky, kx),
+                                 (nz - 1, ny - 1, nx - 1), cap)
+        skip_shape = skip_rows.shape[:3]
+        skip_table, skip_pool = _share_constant_blocks(
+            skip_rows.reshape(-1, BLOCK ** 3), np.uint8, BLOCK)
+        skip_table = skip_table.reshape(skip_shape)
+        return cls((nz, ny, nx), table, sdf_pool, skip_table, skip_pool)
 
     def sdf_at(self, points, outside) -> np.ndarray:
         """Trilinear SDF at (n, 3) grid coordinates (x, y, z in voxels from vertex (0, 0, 0))

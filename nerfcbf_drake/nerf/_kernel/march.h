@@ -26,6 +26,11 @@ typedef struct {
   double origin[3], voxel_size, truncation, max_weight, fx, fy, cx, cy, depth_min;
   double free_depth; /* > 0: a no-return (+inf) pixel is free space up to this z-depth */
   int free_unseen_only; /* 1: ...only for vertices of weight 0 (nothing observed them yet) */
+  /* The arrays are a tile of a larger grid (nerf.blocks.fuse_blocks): their vertex (0, 0, 0)
+     is vertex offset (i, j, k) of a grid of full (nx, ny, nz) vertices at origin, so each
+     vertex is computed exactly as in that grid's own fusion. offset 0 and full = the arrays'
+     shape: the arrays are the grid. */
+  int offset[3], full[3];
 } FuseParams;
 
 /* One image render: n_poses x (height x width) rays, work units [u_begin, u_end) of

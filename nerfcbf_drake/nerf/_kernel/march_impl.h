@@ -88,14 +88,19 @@ void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
         if (p > hi[r]) hi[r] = p;
       }
     }
-  const int i0 = index_lo((lo[0] - o[0]) / vox), i1 = index_hi((hi[0] - o[0]) / vox, nx);
-  const int j0 = index_lo((lo[1] - o[1]) / vox), j1 = index_hi((hi[1] - o[1]) / vox, ny);
-  const int k0 = index_lo((lo[2] - o[2]) / vox), k1 = index_hi((hi[2] - o[2]) / vox, nz);
+  /* The box in the full grid's indices, then in the arrays' (a tile of it). */
+  const int *off = fp->offset, *full = fp->full;
+  int i0 = index_lo((lo[0] - o[0]) / vox), i1 = index_hi((hi[0] - o[0]) / vox, full[0]);
+  int j0 = index_lo((lo[1] - o[1]) / vox), j1 = index_hi((hi[1] - o[1]) / vox, full[1]);
+  int k0 = index_lo((lo[2] - o[2]) / vox), k1 = index_hi((hi[2] - o[2]) / vox, full[2]);
+  i0 = i0 - off[0] > 0 ? i0 - off[0] : 0; i1 = i1 - off[0] < nx - 1 ? i1 - off[0] : nx - 1;
+  j0 = j0 - off[1] > 0 ? j0 - off[1] : 0; j1 = j1 - off[1] < ny - 1 ? j1 - off[1] : ny - 1;
+  k0 = k0 - off[2] > 0 ? k0 - off[2] : 0; k1 = k1 - off[2] < nz - 1 ? k1 - off[2] : nz - 1;
   for (int k = k0; k <= k1; ++k)
     for (int j = j0; j <= j1; ++j)
       for (int i = i0; i <= i1; ++i) {
-        double wx = o[0] + i * vox - X[3], wy = o[1] + j * vox - X[7];
-        double wz = o[2] + k * vox - X[11];
+        double wx = o[0] + (i + off[0]) * vox - X[3], wy = o[1] + (j + off[1]) * vox - X[7];
+        double wz = o[2] + (k + off[2]) * vox - X[11];
         /* World -> camera: R^T (p - t). */
         double z = X[2] * wx + X[6] * wy + X[10] * wz;
         if (z <= dmin) continue;

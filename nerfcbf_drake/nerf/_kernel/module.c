@@ -589,28 +589,62 @@ fail:
 
 PyDoc_STRVAR(fuse_depth_doc,
 "fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx, fy,\n"
-"           cx, cy, depth_min, free_depth=0, free_unseen_only=False, isa=None)\n"
+"           cx, cy, depth_min, free_depth=0, free_unseen_only=False, offset=(0, 0, 0),\n"
+"           full=None, isa=None)\n"
 "--\n\n"
 "Projective truncated-SDF fusion of one z-depth frame ((h, w) float32, inf / 0 invalid) at\n"
 "camera pose X_WC ((4, 4) float64) into sdf and weight ((nz, ny, nx) float32, in place; a\n"
 "running mean with weights capped at max_weight). origin: world position of vertex\n"
 "(0, 0, 0); fx, fy, cx, cy: the frame's intrinsics (pixel centres at integer + 0.5).\n"
 "free_depth > 0: a pixel with no return (+inf) is free space up to that z-depth;\n"
-"free_unseen_only: only for vertices of weight 0 (nothing observed them yet).");
+"free_unseen_only: only for vertices of weight 0 (nothing observed them yet).\n"
+"offset, full: the arrays are a tile of a grid of full (nx, ny, nz) vertices at origin,\n"
+"their vertex (0, 0, 0) its vertex offset (i, j, k); each vertex fuses exactly as in that\n"
+"grid (default: the arrays are the grid).");
+
+/* Three ints (i, j, k) of at least `lo` each, e.g. a tile's offset or a grid's shape. */
+static int get_index3(const char *fn, PyObject *obj, const char *name, int lo, int out[3]) {
+  PyObject *seq = PySequence_Fast(obj, "");
+  if (!seq || PySequence_Fast_GET_SIZE(seq) != 3) {
+    Py_XDECREF(seq);
+    PyErr_Clear();
+    PyErr_Format(PyExc_TypeError, "%s: %s must be a sequence of 3 integers", fn, name);
+    return -1;
+  }
+  for (int i = 0; i < 3; ++i) {
+    const long v = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, i));
+    if (v == -1 && PyErr_Occurred()) {
+      Py_DECREF(seq);
+      PyErr_Clear();
+      PyErr_Format(PyExc_TypeError, "%s: %s must be a sequence of 3 integers", fn, name);
+      return -1;
+    }
+    if (v < lo || v > INT_MAX / 2) {
+      Py_DECREF(seq);
+      PyErr_Format(PyExc_ValueError, "%s: %s[%d] = %ld is out of range (>= %d)", fn, name, i,
+                   v, lo);
+      return -1;
+    }
+    out[i] = (int)v;
+  }
+  Py_DECREF(seq);
+  return 0;
+}
 
 static PyObject *py_fuse_depth(PyObject *self, PyObject *args, PyObject *kw) {
   (void)self;
   static char *names[] = {"sdf", "weight", "depth", "X_WC", "origin", "voxel_size",
                           "truncation", "max_weight", "fx", "fy", "cx", "cy", "depth_min",
-                          "free_depth", "free_unseen_only", "isa", NULL};
+                          "free_depth", "free_unseen_only", "offset", "full", "isa", NULL};
   PyObject *sdf_o, *weight_o, *depth_o, *X_o, *origin_o = NULL;
   PyObject *vals[10] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
+  PyObject *offset_o = NULL, *full_o = NULL;
   const char *isa = NULL;
   /* The settings are keyword-only; the C API makes those optional, so check them here. */
-  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOO|$OOOOOOOOOOOz:fuse_depth", names, &sdf_o,
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOO|$OOOOOOOOOOOOOz:fuse_depth", names, &sdf_o,
                                    &weight_o, &depth_o, &X_o, &origin_o, &vals[0], &vals[1],
                                    &vals[2], &vals[3], &vals[4], &vals[5], &vals[6], &vals[7],
-                                   &vals[8], &vals[9], &isa))
+                                   &vals[8], &vals[9], &offset_o, &full_o, &isa))
     return NULL;
   for (int i = 4; i < 13; ++i)
     if ((i == 4 ? origin_o : vals[i - 5]) == NULL) {
@@ -655,6 +689,13 @@ static PyObject *py_fuse_depth(PyObject *self, PyObject *args, PyObject *kw) {
   if (!X || check_shape(&a, X, "X_WC", four) < 0) goto fail;
   const int nz = (int)sdf->shape[0], ny = (int)sdf->shape[1], nx = (int)sdf->shape[2];
   const int h = (int)depth->shape[0], w = (int)depth->shape[1];
+  fp.offset[0] = fp.offset[1] = fp.offset[2] = 0;
+  fp.full[0] = nx; fp.full[1] = ny; fp.full[2] = nz;
+  if ((offset_o && offset_o != Py_None &&
+       get_index3(a.fn, offset_o, "offset", 0, fp.offset) < 0) ||
+      (full_o && full_o != Py_None && get_index3(a.fn, full_o, "full", 1, fp.full) < 0))
+    goto fail;
+  /* A tile may reach past the full grid (whole blocks): those vertices are never visited. */
   Py_BEGIN_ALLOW_THREADS
 #ifdef NSK_HAVE_AVX2
   if (avx2)
