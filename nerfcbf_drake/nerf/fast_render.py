@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from nerfcbf_drake.nerf import kernel
+from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf.kernel import MarchSettings
 from nerfcbf_drake.nerf.render import (HIT_OPACITY, finalize_depth, pixel_rays_tensor,
@@ -255,6 +256,9 @@ class FastDepthRenderer:
         the same grid as a rebuild, at a cost that follows the change)."""
         fc = self.field.config
         band = BAND_BETAS * fc.beta
+        if isinstance(self.field, BlockSdfField):
+            self._refresh_blocks(band)
+            return
         with torch.no_grad():
             self.field_sdf = self.field.sdf.detach().clone()
             # The snapshot's own origin: the map's window may move after it (`nerf.window`).
@@ -284,6 +288,25 @@ class FastDepthRenderer:
                 # reads) stays dense, and the next snapshot rebuilds its skip grid whole.
                 self.blocks = RenderBlocks.from_dense(self._sdf_np, self._skip_np)
                 self._sdf = self._skip = self._sdf_np = self._skip_np = None
+        self._rays_cache = {}
+
+    def _refresh_blocks(self, band):
+        """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): its render
+        blocks, built from the block grid without a dense copy (`RenderBlocks.from_grid`:
+        unobserved vertices solid as in `solid_unobserved`, a conservative skip grid). Only
+        the C kernel reads them; there is no dense `field_sdf`."""
+        if self.backend != "c":
+            raise ValueError("a map on sparse blocks renders with the C kernel only (CPU, "
+                             "the compiled extension)")
+        if self.observed is not None:
+            raise ValueError("a map on sparse blocks keeps its observed bits in the blocks: "
+                             "pass observed=None")
+        self.field_sdf = None
+        self.origin = self.field.origin.detach().clone()
+        self.band = band
+        self.skip_cells = None
+        self.blocks = RenderBlocks.from_grid(self.field.grid, band, SKIP_CAP, self.closed_faces)
+        self._sdf = self._skip = self._sdf_np = self._skip_np = None
         self._rays_cache = {}
 
     @property

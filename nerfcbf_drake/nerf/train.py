@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
+from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.render import pixel_rays_tensor, render_rays_train
 from nerfcbf_drake.nerf.window import shift_channels
@@ -51,6 +52,11 @@ class TrainConfig:
     # Record the grids' gradients sparsely (`nerf.sparse_grad`): the same losses, a step's
     # cost following the batch instead of the grid's size. False: autograd's dense gradients.
     sparse_grads: bool = True
+
+
+# A vertex and its six neighbours (x y z offsets), in the eikonal term's order.
+_NEIGHBOURS = torch.tensor([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
+                            [0, 0, 1], [0, 0, -1]])
 
 
 def _to_tensor(x, device, dtype=torch.float32):
@@ -277,6 +283,9 @@ class MapTrainer:
         self.seeded_ray_samples = seeded_ray_samples
         self.config = config or TrainConfig()
         c = self.config
+        if isinstance(field, BlockSdfField) and (c.w_color or c.n_guided):
+            raise ValueError("a map on sparse blocks learns geometry only: train it with "
+                             f"w_color = 0 and n_guided = 0 (got {c.w_color}, {c.n_guided})")
         trunc = field.config.truncation
         self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf, clip=(-trunc, trunc)),
                                 LazyAdam([field.color_grid], c.lr_color)]
@@ -363,10 +372,15 @@ class MapTrainer:
 
     def _eikonal(self):
         """(|grad sdf| - 1)^2 by central differences at random vertices near the surface."""
-        sdf = self.field.sdf[0, 0]
-        nz, ny, nx = sdf.shape
         n = self.config.eikonal_points
         g = self.generator
+        if isinstance(self.field, BlockSdfField):
+            # Vertices of allocated blocks (elsewhere the field is constant, outside the band).
+            ijk = self.field.random_vertex_indices(n, g)
+            values = self.field.sdf_at_ijk(ijk[None] + _NEIGHBOURS.to(ijk.device)[:, None])
+            return self._eikonal_of(values)
+        sdf = self.field.sdf[0, 0]
+        nz, ny, nx = sdf.shape
         k = torch.randint(1, nz - 1, (n,), device=sdf.device, generator=g)
         j = torch.randint(1, ny - 1, (n,), device=sdf.device, generator=g)
         i = torch.randint(1, nx - 1, (n,), device=sdf.device, generator=g)
@@ -374,7 +388,11 @@ class MapTrainer:
         flat = (k * ny + j) * nx + i
         offsets = torch.tensor([0, 1, -1, nx, -nx, nx * ny, -nx * ny], device=sdf.device)
         values = self.field.sdf_at_vertices((flat[None, :] + offsets[:, None]).reshape(-1))
-        center, xp, xm, yp, ym, zp, zm = values.reshape(7, n)
+        return self._eikonal_of(values.reshape(7, n))
+
+    def _eikonal_of(self, values):
+        """The eikonal loss of (7, n) SDF values: n vertices and their six neighbours."""
+        center, xp, xm, yp, ym, zp, zm = values
         trunc = self.field.config.truncation
         band = center.detach().abs() < 0.5 * trunc
         inv = 0.5 / self.field.config.voxel_size
