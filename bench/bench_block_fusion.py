@@ -72,6 +72,7 @@ def main():
     parser.add_argument("--scan-radius", type=float, default=None)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--skip-dense", action="store_true")
+    parser.add_argument("--tile", type=int, default=None, help="blocks per tile edge")
     parser.add_argument("--out", default="out/bench_block_fusion.json")
     args = parser.parse_args()
 
@@ -113,7 +114,8 @@ def main():
             grid = BlockGrid(origin, field_config.voxel_size, shape, field_config.truncation)
             t = time.perf_counter()
             stats = fuse_blocks(grid, depths, poses, cam, max_weight=MAX_WEIGHT,
-                                free_depth=free_depth, threads=threads)
+                                free_depth=free_depth, threads=threads,
+                                **({"tile": args.tile} if args.tile else {}))
             rows[f"blocks_{threads}"].append(time.perf_counter() - t)
             if not args.skip_dense and r == 0:
                 sdf, observed = grid.to_dense()

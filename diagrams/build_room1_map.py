@@ -36,8 +36,8 @@ from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
 from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.errors import UserError
-from nerfcbf_drake.nerf.build import (BuildConfig, build_map, calibrate_map, robot_heights,
-                                      unobserve_boxes)
+from nerfcbf_drake.nerf.build import (BUILD_STORAGES, BuildConfig, build_map, calibrate_map,
+                                      robot_heights, unobserve_boxes)
 from nerfcbf_drake.nerf.checkpoint import load_map, save_map
 from nerfcbf_drake.nerf.scan import (ExcludeBox, exclude_pixels, plan_scan_poses,
                                      scan_camera_config)
@@ -93,6 +93,12 @@ def main(argv=None):
                         type=float, default=[], metavar="V",
                         help="leave a box out of the build: CX CY CZ SX SY SZ [YAW] (world "
                              "frame, m, rad; repeatable)")
+    parser.add_argument("--map-storage", dest="map_storage", choices=BUILD_STORAGES,
+                        default="dense",
+                        help="what the map's SDF is stored in: one dense grid over the "
+                             "explored box (coarser voxels where it would not fit), or "
+                             "sparse voxel blocks near the observed surfaces at the "
+                             "configured voxel (geometry only; nerf.block_fusion)")
     args = parser.parse_args(argv)
     if args.max_frames < 0:
         raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got "
@@ -122,7 +128,8 @@ def main(argv=None):
                          margin_delta=args.margin_delta,
                          margin_confidence=args.margin_confidence,
                          calibration_views=args.calibration_views,
-                         coverage_views=args.coverage_views, memory_gib=args.memory_gib)
+                         coverage_views=args.coverage_views, memory_gib=args.memory_gib,
+                         storage=args.map_storage)
     config.scan.scan_radius = args.scan_radius
     config.scan.max_frames = args.max_frames
     config.scan.exclude_boxes = boxes

@@ -105,6 +105,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from nerfcbf_drake.camera import R_BC, planar_poses_to_X_WC
+from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.nerf.calibration import DEFAULT_CONFIDENCE, DEFAULT_DELTA
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY
 from nerfcbf_drake.nerf.online_margin import OnlineMargin, OnlineMarginConfig, live_score
@@ -168,6 +169,10 @@ class NerfSlam(LeafSystem):
                  depth_sigma=None, relocalisation=None, online_margin=None):
         super().__init__()
         MAPPING_MODES.check(mapping)
+        if core.map.on_blocks and mapping != "off":
+            raise UserError(f"this NeRF map is on sparse blocks (a block build), which track "
+                            f"but do not map online yet: run it with mapping 'off' "
+                            f"(--mapping off), not {mapping!r}")
         self.set_name("nerf_slam")
         self.model = model
         self.core = core
@@ -398,7 +403,7 @@ class NerfSlam(LeafSystem):
             # The map at the tracked pose: staleness, the margin's score and, first, the
             # points that a new object explains (tracking_health: "new objects").
             rendered, stale_mask, new_object = self._staleness(depth, X_WC)
-        if not (blank or sparse) and self.core.map.observed is not None:
+        if not (blank or sparse) and self.core.map.has_observed:
             # What reaches space the map never observed is judged by nothing (exploration).
             if rendered is None:
                 rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
@@ -592,7 +597,7 @@ class NerfSlam(LeafSystem):
         (`NerfSlamCore.unexplored_pixels`). False for a map without an observed grid (all of
         it counts as mapped)."""
         nerf_map = self.core.map
-        if nerf_map.observed is None:
+        if not nerf_map.has_observed:
             return False
         if not nerf_map.covers(X_WC[:3, 3])[0] or nerf_map.renderer.cameras_in_solid(
                 X_WC[None])[0]:

@@ -203,3 +203,119 @@ def test_closed_faces_render_as_walls_on_blocks_as_on_the_dense_grid():
     (o0, _, _, _), (o1, _, _, _) = _render_both(field, observed, blocks, X)
     np.testing.assert_array_equal(o1, o0)
     assert not np.array_equal(o1, d1)  # Closing the faces changed what the views see.
+
+
+# -- a map built on blocks, saved and loaded ------------------------------------------------
+
+def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(tmp_path):
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.nerf.build import BuildConfig, build_map
+    from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, read_payload, \
+        save_map
+    from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
+    from nerfcbf_drake.nerf.synthetic import small_box_scene
+    from nerfcbf_drake.rendering import SceneRenderer
+    scene = small_box_scene()
+    config = BuildConfig(minutes=1.0, max_iterations=60, eval_every=30, storage="blocks",
+                         calibration_views=60, coverage_views=0)
+    nerf_map = build_map(scene, config, progress=False)
+    assert isinstance(nerf_map.field, BlockSdfField) and nerf_map.observed is None
+    meta = nerf_map.metadata
+    assert meta["storage"] == "blocks" and meta["iterations"] == 60
+    assert 0.5 < meta["observed_fraction"] < 1.0
+    # Judged against Drake's true depth at views the scan never took.
+    cam = cbf_camera_config()
+    X = heldout_poses(scene, 8, seed=11)
+    m = depth_metrics(nerf_map.render_depth(X, cam), SceneRenderer(scene, cam).render_depth(X),
+                      cam)
+    assert m["depth_l1"] < 0.03 and m["hole_fraction"] < 0.05, m
+    path = save_map(nerf_map, tmp_path / "blocks.pt")
+    loaded = load_map(path, scene=scene)
+    assert isinstance(loaded.field, BlockSdfField)
+    np.testing.assert_array_equal(loaded.render_depth(X, cam), nerf_map.render_depth(X, cam))
+    np.testing.assert_array_equal(loaded.render_min_depth(X, cam),
+                                  nerf_map.render_min_depth(X, cam))
+    assert loaded.calibrated_margin == nerf_map.calibrated_margin
+    # A tampered pool is refused, as a dense checkpoint's tensors are.
+    import gzip
+    import io
+    payload = read_payload(path)
+    payload["state_dict"]["sdf"][0, 0, 0, 0] += 0.01
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    (tmp_path / "bad.pt").write_bytes(gzip.compress(buffer.getvalue()))
+    with pytest.raises(MapCheckpointError, match="checksum mismatch"):
+        load_map(tmp_path / "bad.pt", scene=scene)
+
+
+def test_a_block_build_refuses_left_out_regions_and_an_unknown_storage():
+    from nerfcbf_drake.errors import UserError
+    from nerfcbf_drake.nerf.build import BuildConfig, build_map, plan_build
+    from nerfcbf_drake.nerf.scan import ExcludeBox
+    from nerfcbf_drake.nerf.synthetic import small_box_scene
+    scene = small_box_scene()
+    config = BuildConfig(storage="blocks", minutes=0.2)
+    config.scan.exclude_boxes = [ExcludeBox(center=[0.0, 0.0, 1.0], size=[0.5, 0.5, 0.5])]
+    with pytest.raises(UserError, match="cannot leave regions out"):
+        build_map(scene, config, progress=False)
+    with pytest.raises(ValueError, match="storage must be one of dense, blocks"):
+        plan_build(scene, BuildConfig(storage="voxels"), progress=False)
+
+
+# -- tracking on a map on blocks (episodes with mapping off) --------------------------------
+
+def test_tracking_on_blocks_finds_the_pose_tracking_on_the_same_dense_map_finds():
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.nerf.map import NerfMap
+    from nerfcbf_drake.nerf.slam import NerfSlamCore
+    field, weights, grid, _ = fused_pair(16, seed=4)
+    blocks_map = NerfMap(BlockSdfField(grid, CONFIG))
+    sdf, observed = grid.to_dense()
+    with torch.no_grad():
+        field.sdf[0, 0] = sdf
+    dense_map = NerfMap(field, observed=observed)
+    assert blocks_map.has_observed and blocks_map.on_blocks and not dense_map.on_blocks
+    depth, X, _ = room_frames(16, seed=4)
+    cam = cbf_camera_config()
+    rng = np.random.default_rng(0)
+    errors = []
+    for n in range(4, 10):
+        guess = X[n].copy()
+        guess[:3, 3] += rng.normal(0, 0.03, 3) * [1, 1, 0]
+        poses = []
+        for nerf_map in (dense_map, blocks_map):
+            core = NerfSlamCore(nerf_map, cam, seed=n)
+            poses.append(core.track(None, depth[n], guess))
+            fit = core.last_fit
+            assert fit["points"] > 0
+        errors.append(np.linalg.norm(poses[1][:3, 3] - X[n][:3, 3]))
+        np.testing.assert_allclose(poses[1], poses[0], atol=2e-4)
+    assert np.median(errors) < 0.02  # ...and it finds the true pose, not merely the same.
+    # Unexplored pixels and observed weights read the blocks' observed bits.
+    w_dense = dense_map.renderer.observed_weight(torch.rand(500, 3) * 4)
+    w_blocks = blocks_map.renderer.observed_weight(torch.rand(500, 3) * 4)
+    assert w_dense.shape == w_blocks.shape
+    p = torch.rand(2000, 3) * torch.tensor([4.1, 2.9, 1.7])
+    np.testing.assert_allclose(blocks_map.renderer.observed_weight(p).numpy(),
+                               dense_map.renderer.observed_weight(p).numpy(), atol=1e-5)
+
+
+def test_a_map_on_blocks_refuses_online_mapping_with_a_one_line_error():
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.dynamics import SingleIntegratorModel
+    from nerfcbf_drake.errors import UserError
+    from nerfcbf_drake.nerf.map import NerfMap
+    from nerfcbf_drake.nerf.slam import NerfSlamCore
+    from nerfcbf_drake.nerf_slam import NerfSlam
+    _, _, grid, _ = fused_pair(4)
+    nerf_map = NerfMap(BlockSdfField(grid, CONFIG),
+                       scene={"bounds_lo": [-5.0, -5.0, -1.0], "bounds_hi": [9.0, 9.0, 3.0]})
+    assert nerf_map.closed_faces.any() and nerf_map.window_offset([2.0, 1.0, 1.0], 10.0) is None
+    core = NerfSlamCore(nerf_map, cbf_camera_config())
+    model = SingleIntegratorModel()
+    for mode in ("thread", "inline"):
+        with pytest.raises(UserError, match="mapping 'off'"):
+            NerfSlam(model, core, np.zeros(model.state_size), mapping=mode)
+    NerfSlam(model, core, np.zeros(model.state_size), mapping="off")
+    with pytest.raises(RuntimeError, match="does not map online"):
+        core.after_tracking(None, np.zeros((68, 120), np.float32), np.eye(4))

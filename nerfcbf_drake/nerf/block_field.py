@@ -21,10 +21,11 @@ gradient), so train it with `TrainConfig.w_color = 0` and without map-guided sam
 (`n_guided = 0`: the guide renderer reads a dense grid); `MapTrainer` refuses otherwise.
 """
 
+import numpy as np
 import torch
 
 from nerfcbf_drake.nerf import sparse_grad
-from nerfcbf_drake.nerf.blocks import BLOCK, BlockGrid
+from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
 from nerfcbf_drake.nerf.field import FieldConfig, sdf_to_density
 
 _CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
@@ -94,8 +95,9 @@ class BlockSdfField(torch.nn.Module):
         return out.index_put((has,), values)
 
     # -- queries (SdfGridField's) --------------------------------------------------------
-    def query_sdf(self, points):
-        """Signed distance (m) at (..., 3) world points -> (...), trilinear."""
+    def query_sdf(self, points, detach_pool=False):
+        """Signed distance (m) at (..., 3) world points -> (...), trilinear; differentiable
+        in the points, and in the pool unless `detach_pool` (tracking reads it so)."""
         shape = points.shape[:-1]
         p = (points.reshape(-1, 3) - self.origin) / self.grid.voxel_size
         n = self._n.to(p.dtype)
@@ -105,11 +107,41 @@ class BlockSdfField(torch.nn.Module):
         frac = p - base
         corners = base[:, None, :] + _CORNERS.to(self.device)[None]  # (N, 8, 3)
         flat, has = self._flat_slots(corners)
-        values = self._read(flat.reshape(-1), has.reshape(-1)).reshape(-1, 8)
+        if detach_pool:
+            values = torch.full(flat.shape, self.config.truncation, device=self.device)
+            values[has] = self.sdf.detach().reshape(-1)[flat[has]]
+        else:
+            values = self._read(flat.reshape(-1), has.reshape(-1)).reshape(-1, 8)
         c = _CORNERS.to(self.device, p.dtype)
         w = torch.where(c[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
         out = (w * values).sum(-1)
         out = torch.where(inside, out, torch.full_like(out, self.config.truncation))
+        return out.reshape(shape)
+
+    @torch.no_grad()
+    def observed_weight(self, points):
+        """(...) trilinear share of observed vertices around (..., 3) world points: 1 where
+        all eight are observed, 0 deep in unknown space and outside the grid (as
+        `FastDepthRenderer.observed_weight` reads a dense map's observed grid)."""
+        shape = points.shape[:-1]
+        p = (points.reshape(-1, 3).float() - self.origin) / self.grid.voxel_size
+        n = self._n.to(p.dtype)
+        inside = ((p >= 0) & (p <= n - 1)).all(-1)
+        p = torch.minimum(p.clamp(min=0), n - 1)
+        base = torch.minimum(p.floor().long(), (self._n - 2).clamp(min=0))
+        frac = p - base
+        corners = base[:, None, :] + _CORNERS.to(self.device)[None]
+        i, j, k = corners.unbind(-1)
+        g = self.grid
+        b = (k // BLOCK, j // BLOCK, i // BLOCK)
+        slot, state = g.slot[b], g.state[b]
+        local = (k % BLOCK, j % BLOCK, i % BLOCK)
+        bits = (state == FREE).float()
+        has = slot >= 0
+        bits[has] = g.observed[slot[has], local[0][has], local[1][has], local[2][has]].float()
+        c = _CORNERS.to(self.device, p.dtype)
+        w = torch.where(c[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
+        out = torch.where(inside, (w * bits).sum(-1), torch.zeros(len(p), device=self.device))
         return out.reshape(shape)
 
     def query_density(self, points):
@@ -144,6 +176,27 @@ class BlockSdfField(torch.nn.Module):
             out[self.grid.slot[index[:, 0], index[:, 1], index[:, 2]]] = index.flip(-1)
             self._slot_blocks = out
         return self._slot_blocks
+
+    def observed_fraction(self) -> float:
+        """Share of the virtual grid's vertices that are observed (free blocks and the
+        observed bits of allocated ones, the last blocks' overhang left out)."""
+        g = self.grid
+        nx, ny, nz = g.shape
+        counts = [np.minimum(BLOCK, n - BLOCK * np.arange(nb)) for n, nb in
+                  zip((nz, ny, nx), g.block_shape[::-1])]
+        real = counts[0][:, None, None] * counts[1][None, :, None] * counts[2][None, None, :]
+        state = g.state.cpu().numpy()
+        total = float(real[state == FREE].sum())
+        if g.allocated:
+            index = (g.slot >= 0).nonzero()
+            slots = g.slot[index[:, 0], index[:, 1], index[:, 2]]
+            b = index.cpu().numpy()
+            local = np.arange(BLOCK)
+            inside = ((local[None, :, None, None] < (nz - BLOCK * b[:, 0])[:, None, None, None])
+                      & (local[None, None, :, None] < (ny - BLOCK * b[:, 1])[:, None, None, None])
+                      & (local[None, None, None, :] < (nx - BLOCK * b[:, 2])[:, None, None, None]))
+            total += float((g.observed[slots].cpu().numpy() & inside).sum())
+        return total / float(nx * ny * nz)
 
     def clamp_(self):
         with torch.no_grad():

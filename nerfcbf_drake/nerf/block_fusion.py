@@ -29,7 +29,7 @@ from tqdm import tqdm
 from nerfcbf_drake.nerf import kernel
 from nerfcbf_drake.nerf.blocks import ALLOCATED, BLOCK, FREE, BlockGrid
 
-DEFAULT_TILE = 16  # blocks per tile edge: 128 vertices (5.1 m at 4 cm), 16 MB of scratch.
+DEFAULT_TILE = 8  # blocks per tile edge: 64 vertices (2.6 m at 4 cm), 2 MB of scratch.
 
 
 @dataclass
@@ -164,7 +164,8 @@ def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: fl
         sdf, weight = _unpack(grid, b0, b1)
         offset = (int(b0[2]) * BLOCK, int(b0[1]) * BLOCK, int(b0[0]) * BLOCK)
         for f in tiles[key]:
-            kernel.fuse_depth(sdf, weight, depths[f], poses[f], offset=offset, **settings)
+            kernel.fuse_depth(sdf, weight, depths[f], poses[f], offset=offset, far=fars[f],
+                              **settings)
         return key, sdf, weight
 
     before = grid.allocated

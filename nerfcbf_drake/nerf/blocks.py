@@ -19,10 +19,12 @@ observed vertex and the observed mask bit for bit, and the solid stand-in everyw
 (tested), and `query` is differentiable in the pool, so a trainer can optimise the pool as it
 does the dense grid.
 
-Not yet wired in: the C renderer and min-depth query, fusion and training still use a dense
-grid, the map's window (docs/nerf_map.md, "Sparse voxel blocks"); what leaves that window is
-kept in `nerf.window.BlockArchive`, an unbounded lattice without a differentiable query. This
-fixed-box storage, differentiable in its pool, is what the renderer and trainer would read.
+Where it is used (docs/nerf_map.md, "Sparse voxel blocks"): a block build
+(`build.BuildConfig.storage = "blocks"`) fuses its scan into a BlockGrid
+(`nerf.block_fusion`), trains its pool (`nerf.block_field.BlockSdfField`) and renders it
+through `RenderBlocks.from_grid`; `RenderBlocks.from_dense` gives the C renderer blocks of a
+dense map's snapshot (`FastRenderConfig.storage = "blocks"`). A dense map's window keeps what
+leaves it in `nerf.window.BlockArchive` (an unbounded lattice without a query).
 """
 
 from dataclasses import dataclass

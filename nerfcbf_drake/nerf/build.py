@@ -26,7 +26,10 @@ from nerfcbf_drake.nerf.calibration import (DEFAULT_CONFIDENCE, DEFAULT_DELTA, D
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
 from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
 from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig
-from nerfcbf_drake.nerf.map import NerfMap, file_sha256
+from nerfcbf_drake.nerf.block_field import BlockSdfField
+from nerfcbf_drake.nerf.block_fusion import fuse_blocks
+from nerfcbf_drake.nerf.blocks import BlockGrid
+from nerfcbf_drake.nerf.map import NerfMap, file_sha256, scene_info
 from nerfcbf_drake.nerf.scan import (ScanConfig, exclude_pixels, in_excluded_boxes,
                                      plan_scan_poses, render_frames, scan_camera_config)
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
@@ -87,8 +90,23 @@ class BuildConfig:
     # larger scene (outdoors the sky would otherwise stay unknown, i.e. solid, around every
     # view), False for a scene within the scan's reach, whose build stays as it was.
     free_no_return: Optional[bool] = None
+    # What the map's SDF is stored in: "dense", one grid over the explored box (coarser voxels
+    # where it would not fit); "blocks", sparse 8^3 voxel blocks near what the scan observed
+    # (`nerf.block_fusion`, `nerf.block_field`) at the configured voxel whatever the box's
+    # size, geometry only (no colour). BUILD_STORAGES.
+    storage: str = "dense"
 
 
+BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage
+# Bytes a block build holds per allocated 8^3 block: the pool's SDF, weights and observed
+# bits, Adam's two moments, the sparse gradient's accumulator, mark and vertex list, and the
+# renderer's 9^3 slot and skip block (x2 during a commit); and per block of the box (the
+# tables of the grid and of the renderer).
+BYTES_PER_BLOCK = 512 * (4 + 4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512)
+BYTES_PER_BOX_BLOCK = 8 + 1 + 4 + 2 * (4 + 4) + 1
+# Share of a block build's memory budget kept for the blocks (the frames get the rest):
+# the allocated blocks are known only once the frames are fused.
+BLOCK_SHARE = 0.35
 # Peak bytes the build holds per SDF vertex: the grid, its gradient and LazyAdam's two
 # moments, the fusion weights and observed bits, the renderer's snapshot, its solid copy and
 # skip grid (twice during a commit), the trainer's guide renderer and the colour grid (8
@@ -172,17 +190,25 @@ def plan_build(scene, config, seed=0, progress=True):
     """
     if not config.memory_gib > 0:
         raise ValueError(f"memory_gib must be > 0, got {config.memory_gib}")
+    if config.storage not in BUILD_STORAGES:
+        raise ValueError(f"BuildConfig.storage must be one of {', '.join(BUILD_STORAGES)}, "
+                         f"got {config.storage!r}")
     heights = robot_heights(scene)
     scan_cam = scan_camera_config(config.scan)
     budget = config.memory_gib * 2 ** 30
     poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=heights,
                             progress=progress)
     lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
-    field_config = explored_field_config(config.field, lo, hi,
-                                         int(0.5 * budget / BYTES_PER_VERTEX))
+    if config.storage == "blocks":
+        field_config = config.field  # The configured voxel: memory follows the surface.
+        grid_bytes = BLOCK_SHARE * budget
+    else:
+        field_config = explored_field_config(config.field, lo, hi,
+                                             int(0.5 * budget / BYTES_PER_VERTEX))
+        grid_bytes = BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
     if not config.scan.max_frames:
         frame_bytes = scan_cam.width * scan_cam.height * (4 + 3)  # z-depth + RGB.
-        left = budget - BASE_BYTES - BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
+        left = budget - BASE_BYTES - grid_bytes
         max_frames = int(left // frame_bytes)
         if max_frames < MIN_FRAMES:
             raise ValueError(f"memory_gib {config.memory_gib} leaves room for {max(max_frames, 0)}"
@@ -238,26 +264,34 @@ def build_map(scene, config=None, seed=0, progress=True):
         depths[excluded] = 0.0
     t_scan = time.perf_counter() - start
 
-    nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
     cropped = not (np.array_equal(lo, scene.bounds[0]) and np.array_equal(hi, scene.bounds[1]))
     free_no_return = cropped if config.free_no_return is None else config.free_no_return
-    if boxes:
-        # Recorded first: a map with regions left out reads views from inside unobserved
-        # space as blocked (`NerfMap.blocks_inside_unobserved`), in its checks too.
-        nerf_map.metadata["exclude_boxes"] = [dataclasses.asdict(b) for b in boxes]
-    with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
-        weights = fuse_frames(nerf_map.field, depths, poses, scan_cam,
-                              max_weight=config.train.max_fusion_weight, progress=bar,
-                              free_depth=(scan_cam.depth_max - field_config.truncation
-                                          if free_no_return else 0.0))
-    # The vertices fusion updated are the ones the scan observed (nerf.observed): the rest
-    # renders as occupied from the first commit on.
-    nerf_map.observed = weights > 0
-    if boxes:
-        # Fusion also updates vertices up to a truncation behind a surface and within a
-        # pixel's footprint of a ray: inside an excluded box none may count as observed.
-        unobserve_boxes(nerf_map, boxes)
-    del weights
+    free_depth = scan_cam.depth_max - field_config.truncation if free_no_return else 0.0
+    train_config = config.train
+    if config.storage == "blocks":
+        nerf_map = _fuse_block_map(scene, field_config, (lo, hi), depths, poses, scan_cam,
+                                   config, free_depth, progress)
+        # Geometry only, and no map-guided samples (their renderer reads a dense grid).
+        train_config = dataclasses.replace(config.train, w_color=0.0, n_guided=0)
+    else:
+        nerf_map = NerfMap.for_scene(scene, field_config, device=config.device,
+                                     bounds=(lo, hi))
+        if boxes:
+            # Recorded first: a map with regions left out reads views from inside unobserved
+            # space as blocked (`NerfMap.blocks_inside_unobserved`), in its checks too.
+            nerf_map.metadata["exclude_boxes"] = [dataclasses.asdict(b) for b in boxes]
+        with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
+            weights = fuse_frames(nerf_map.field, depths, poses, scan_cam,
+                                  max_weight=config.train.max_fusion_weight, progress=bar,
+                                  free_depth=free_depth)
+        # The vertices fusion updated are the ones the scan observed (nerf.observed): the
+        # rest renders as occupied from the first commit on.
+        nerf_map.observed = weights > 0
+        if boxes:
+            # Fusion also updates vertices up to a truncation behind a surface and within a
+            # pixel's footprint of a ray: inside an excluded box none may count as observed.
+            unobserve_boxes(nerf_map, boxes)
+        del weights
     t_fuse = time.perf_counter() - start - t_scan
 
     X_held, true_held, cam = _heldout(scene, config, seed)
@@ -265,7 +299,7 @@ def build_map(scene, config=None, seed=0, progress=True):
     history = [{"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held,
                                                 cam)}]
     frames = FrameSet(depths, colors, poses, scan_cam, device=config.device, excluded=excluded)
-    trainer = MapTrainer(nerf_map.field, config.train, seed=seed)
+    trainer = MapTrainer(nerf_map.field, train_config, seed=seed)
     # Leave time for the final check and saving.
     deadline = start + budget_s - 15.0
     iteration = 0
@@ -301,6 +335,7 @@ def build_map(scene, config=None, seed=0, progress=True):
         "scan_frames": int(len(poses)),
         "grid_bounds": [[float(v) for v in lo], [float(v) for v in hi]],
         "grid_vertices": int(np.prod(nerf_map.field.grid_shape)),
+        "storage": config.storage,
         "free_no_return": bool(free_no_return),
         "scan_resolution": [scan_cam.width, scan_cam.height],
         "iterations": iteration,
@@ -309,7 +344,7 @@ def build_map(scene, config=None, seed=0, progress=True):
         "time_refine_s": round(t_refine, 2),
         "time_checks_s": round(t_checks, 2),
         "time_calibration_s": round(t_calibration, 2),
-        "observed_fraction": float(nerf_map.observed.float().mean()),
+        "observed_fraction": _observed_fraction(nerf_map),
         "time_total_s": round(time.perf_counter() - start, 2),
         "heldout_depth_l1_m": final["depth_l1"],
         "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
@@ -320,6 +355,40 @@ def build_map(scene, config=None, seed=0, progress=True):
     if boxes:
         nerf_map.metadata["excluded_pixel_fraction"] = float(excluded.mean())
     return nerf_map
+
+
+def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config, free_depth,
+                    progress):
+    """A map on sparse blocks (`BuildConfig.storage = "blocks"`): the scan's frames fused
+    into a `BlockGrid` over the explored box at the configured voxel, its pool the trainable
+    SDF of a `BlockSdfField`."""
+    if config.scan.exclude_boxes:
+        raise UserError("a map on sparse blocks cannot leave regions out yet (exclude_boxes): "
+                        "build it with storage 'dense'")
+    if torch.device(config.device).type != "cpu":
+        raise UserError(f"a map on sparse blocks is fused and rendered on the CPU; got device "
+                        f"{config.device!r}")
+    # The grid an SdfGridField over the box would have: the same vertices, in blocks.
+    lo = np.asarray(bounds[0], np.float64) - field_config.padding
+    hi = np.asarray(bounds[1], np.float64) + field_config.padding
+    shape = tuple(int(np.ceil(e / field_config.voxel_size)) + 1 for e in hi - lo)
+    grid = BlockGrid(torch.tensor(lo, dtype=torch.float32), field_config.voxel_size, shape,
+                     field_config.truncation)
+    fuse_blocks(grid, depths, poses, scan_cam, max_weight=config.train.max_fusion_weight,
+                free_depth=free_depth, progress=progress)
+    if grid.allocated == 0:
+        raise UserError(f"the scan of scene '{scene.name}' observed no surface to map (no "
+                        "block allocated): check the start pose and the scan radius")
+    field = BlockSdfField(grid, field_config)
+    field.construct_bounds = ([float(v) for v in bounds[0]], [float(v) for v in bounds[1]])
+    return NerfMap(field, scene=scene_info(scene))
+
+
+def _observed_fraction(nerf_map):
+    """Share of the grid's vertices the scan observed."""
+    if isinstance(nerf_map.field, BlockSdfField):
+        return nerf_map.field.observed_fraction()
+    return float(nerf_map.observed.float().mean())
 
 
 def unobserve_boxes(nerf_map, boxes):

@@ -14,6 +14,11 @@ A checkpoint is a gzip-compressed `torch.save` file (an uncompressed one, as wri
     scene: {name, file, sha256, bounds_lo, bounds_hi},
     metadata: {training time, held-out depth L1, scan size, ...}.
 
+A map on sparse blocks (a block build, `block_field.BlockSdfField`) is saved with
+`storage: "blocks"`, its block grid's origin and shape, and as tensors the block table
+(slot, state, free-block weight) and the pool of allocated blocks (SDF, observed bits packed);
+its fusion weights are not kept.
+
 Loading raises `MapCheckpointError` with a message that says what is wrong and what to do:
 an unreadable or truncated file, another format, another version, a checksum mismatch, or a
 map built for a scene whose bounds do not overlap the one given (a map built for another version
@@ -33,6 +38,8 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.errors import UserError
+from nerfcbf_drake.nerf.block_field import BlockSdfField
+from nerfcbf_drake.nerf.blocks import BLOCK, BlockGrid
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.map import NerfMap, scene_info
 from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
@@ -62,11 +69,73 @@ def _checksum(payload):
     return h.hexdigest()
 
 
+def _block_payload(nerf_map):
+    """The entries of a map on sparse blocks (`block_field.BlockSdfField`): the block grid's
+    tables and its pool of allocated blocks (SDF, observed bits), not its fusion weights (a
+    loaded map resumes fusion at weight 1 per observed vertex, `BlockGrid.from_dense`'s
+    convention)."""
+    field = nerf_map.field
+    g = field.grid
+    state = {"slot": g.slot.cpu().to(torch.int32).clone(), "state": g.state.cpu().clone(),
+             "block_weight": g.block_weight.cpu().clone(), "sdf": g.sdf.detach().cpu().clone()}
+    observed, observed_shape = pack_observed(g.observed)
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "storage": "blocks",
+        "field_config": dataclasses.asdict(field.config),
+        "construct_lo": field.construct_bounds[0],
+        "construct_hi": field.construct_bounds[1],
+        "origin": [float(v) for v in g.origin.cpu()],
+        "grid_shape": list(g.shape),
+        "state_dict": state,
+        "observed": observed, "observed_shape": observed_shape,
+        "scene": json.loads(json.dumps(nerf_map.scene)),
+        "metadata": json.loads(json.dumps(nerf_map.metadata, default=str)),
+    }
+
+
+def _load_blocks(payload, path):
+    """The BlockSdfField of a block checkpoint (`_block_payload`), validated."""
+    names = {f.name for f in dataclasses.fields(FieldConfig)}
+    config = FieldConfig(**{k: v for k, v in payload["field_config"].items() if k in names})
+    state = payload["state_dict"]
+    grid = BlockGrid(payload["origin"], config.voxel_size, payload["grid_shape"],
+                     config.truncation)
+    slot, block_state = state["slot"].to(torch.int64), state["state"]
+    sdf = state["sdf"]
+    if tuple(slot.shape) != tuple(grid.slot.shape) or slot.shape != block_state.shape:
+        raise MapCheckpointError(f"map checkpoint {path}: block table shape "
+                                 f"{tuple(slot.shape)} does not match the grid's "
+                                 f"{tuple(grid.slot.shape)}")
+    n = sdf.shape[0]
+    used = slot[slot >= 0]
+    if (sdf.dim() != 4 or tuple(sdf.shape[1:]) != (BLOCK,) * 3 or int(slot.max()) >= n
+            or len(used) != n or len(torch.unique(used)) != n):
+        raise MapCheckpointError(f"map checkpoint {path}: its block table and pool of "
+                                 f"{n} blocks do not agree")
+    observed = unpack_observed(payload["observed"], payload["observed_shape"])
+    if tuple(observed.shape) != tuple(sdf.shape):
+        raise MapCheckpointError(f"map checkpoint {path}: observed bits "
+                                 f"{tuple(observed.shape)} do not match the pool")
+    grid.slot, grid.state = slot, block_state.to(torch.uint8)
+    grid.block_weight = state["block_weight"].float()
+    grid.sdf, grid.observed = sdf.float().contiguous(), observed
+    grid.weight = observed.float()
+    field = BlockSdfField(grid, config)
+    field.construct_bounds = (payload["construct_lo"], payload["construct_hi"])
+    return field
+
+
 def save_map(nerf_map, path):
     """Writes `nerf_map` to `path` (atomically: a crash never leaves half a checkpoint)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     field = nerf_map.field
+    if isinstance(field, BlockSdfField):
+        payload = _block_payload(nerf_map)
+        payload["checksum"] = _checksum(payload)
+        return _write(payload, path)
     state = {k: v.detach().cpu().clone() for k, v in field.state_dict().items()}
     payload = {
         "format": FORMAT_NAME,
@@ -84,6 +153,10 @@ def save_map(nerf_map, path):
     if nerf_map.observed is not None:
         payload["observed"], payload["observed_shape"] = pack_observed(nerf_map.observed)
     payload["checksum"] = _checksum(payload)
+    return _write(payload, path)
+
+
+def _write(payload, path):
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     tmp = path.with_name(path.name + ".tmp")
@@ -191,6 +264,18 @@ def load_map(path, scene=None, device="cpu"):
     """
     payload = _read(path)
     _check_scene(payload, scene, path)
+    if payload.get("storage", "dense") == "blocks":
+        if torch.device(device).type != "cpu":
+            raise MapCheckpointError(f"map checkpoint {path} is on sparse blocks, which load "
+                                     f"on the CPU only (device {device!r})")
+        try:
+            field = _load_blocks(payload, path)
+        except MapCheckpointError:
+            raise
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise MapCheckpointError(f"map checkpoint {path} is incomplete or malformed: "
+                                     f"{e}") from e
+        return NerfMap(field, scene=payload.get("scene"), metadata=payload.get("metadata"))
     try:
         names = {f.name for f in dataclasses.fields(FieldConfig)}
         config = FieldConfig(**{k: v for k, v in payload["field_config"].items() if k in names})

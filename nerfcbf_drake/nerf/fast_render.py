@@ -415,12 +415,20 @@ class FastDepthRenderer:
         depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
         return depth.reshape(shape), acc.reshape(shape)
 
+    @property
+    def has_observed(self) -> bool:
+        """Whether the map tells observed from unobserved space (an `observed` grid, or a map
+        on blocks, which keeps its observed bits in the blocks)."""
+        return self.observed is not None or isinstance(self.field, BlockSdfField)
+
     def observed_weight(self, points):
         """(N,) trilinear share of observed SDF vertices around world points (N, 3) (a
         tensor): 1 where all eight neighbours are observed (the snapshot's SDF there is a
         measurement), less next to unobserved space, 0 deep inside it and outside the grid;
         1 everywhere without an `observed` grid."""
         points = torch.as_tensor(points)
+        if isinstance(self.field, BlockSdfField):
+            return self.field.observed_weight(points)
         if self.observed is None:
             return torch.ones(points.shape[0], dtype=torch.float32, device=points.device)
         if getattr(self, "_observed_grid", None) is None:
@@ -514,7 +522,10 @@ class FastDepthRenderer:
 
     def field_sdf_at(self, points):
         """The snapshot's SDF as the field holds it (`field_sdf`: no solid stand-ins) at (...,
-        3) world points: what tracking aligns to."""
+        3) world points: what tracking aligns to. A map on blocks does not train online
+        (`NerfSlam` runs it with mapping off), so its field is its snapshot."""
+        if isinstance(self.field, BlockSdfField):
+            return self.field.query_sdf(points, detach_pool=True)
         return self.field.query_sdf_from(self.field_sdf, points, self.origin)
 
     @torch.no_grad()

@@ -333,7 +333,7 @@ def chessboard_distance(active, cap):
 
 def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx,
                fy, cx, cy, depth_min, free_depth=0.0, free_unseen_only=False, offset=None,
-               full=None, isa=None):
+               full=None, far=0.0, isa=None):
     """Fuses one z-depth frame ((h, w); inf / 0 invalid) seen from X_WC into `sdf` and
     `weight` ((nz, ny, nx) C-contiguous float32 arrays, updated in place): the running mean
     of the truncated projective distances, weights capped at max_weight. fx, fy, cx, cy: the
@@ -341,7 +341,9 @@ def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_
     return (+inf) is free space (+truncation) up to that z-depth; with free_unseen_only, only
     for the vertices of weight 0. offset (i, j, k) and full (nx, ny, nz): the arrays are a
     tile of a grid of `full` vertices at `origin`, starting at its vertex `offset`; each of
-    their vertices fuses exactly as it would in that grid (`nerf.block_fusion`)."""
+    their vertices fuses exactly as it would in that grid (`nerf.block_fusion`). far > 0:
+    the frame's farthest z-depth to fuse (`block_fusion.frustum_boxes`), which the kernel
+    otherwise finds by scanning the image."""
     ext = _require()
     # free_depth only when asked: an extension built before it existed still fuses as before.
     extra = {"free_depth": free_depth} if free_depth else {}
@@ -351,6 +353,8 @@ def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_
         nz, ny, nx = np.shape(sdf)
         extra["offset"] = tuple(int(v) for v in (offset if offset is not None else (0, 0, 0)))
         extra["full"] = tuple(int(v) for v in (full if full is not None else (nx, ny, nz)))
+    if far:
+        extra["far"] = float(far)
     try:
         ext.fuse_depth(sdf, weight, np.ascontiguousarray(depth, np.float32),
                        np.ascontiguousarray(X_WC, np.float64), origin=tuple(map(float, origin)),

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.observed import observed_from_frames
@@ -94,6 +95,18 @@ class NerfMap:
     def device(self):
         return self.field.device
 
+    @property
+    def on_blocks(self) -> bool:
+        """Whether the field is on sparse blocks (`block_field.BlockSdfField`, a block build):
+        it renders, tracks and is saved, but does not map online or move a window."""
+        return isinstance(self.field, BlockSdfField)
+
+    @property
+    def has_observed(self) -> bool:
+        """Whether the map tells observed from unobserved space: an `observed` grid, or the
+        observed bits a map on blocks keeps in its blocks."""
+        return self.observed is not None or self.on_blocks
+
     def covers(self, points) -> np.ndarray:
         """(P,) bool: which world points (P, 3) lie inside the map's grid. A map built for a
         large scene covers only what its scan explored (`nerf.build.explored_bounds`);
@@ -137,6 +150,8 @@ class NerfMap:
         `position` (`nerf.window.MapWindow.target_offset`), or None: it stays (no closed
         face, following off, or not near one). Reads only the grid's bounds: cheap, and no
         lock needed by the thread that moves the window."""
+        if self.on_blocks:
+            return None  # Its blocks span the explored box; no window moves over them.
         if self.window is None:
             closed = self.closed_faces
             if closed is None or not closed.any():

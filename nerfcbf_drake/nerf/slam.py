@@ -231,7 +231,7 @@ class NerfSlamCore:
         not a tracking fault or staleness. A render that meets a mapped surface first is not
         unexplored, whatever lies behind it (a wrong pose shows its points there). None for a
         map without an observed grid (every vertex counts as observed)."""
-        if self.map.observed is None:
+        if not self.map.has_observed:
             return None
         d = np.asarray(depth, np.float32).reshape(-1)
         r = np.asarray(rendered, np.float32).reshape(-1)
@@ -258,7 +258,7 @@ class NerfSlamCore:
             (grad,) = torch.autograd.grad(s.sum(), p_W)
             s, grad, p_W = s.detach().double(), grad.double(), p_W.detach().double()
             use = (s.abs() < c.band) & (grad.norm(dim=1) > 0.2)
-            if snapshot.observed is not None:
+            if snapshot.has_observed:
                 # Next to unobserved space the SDF holds the solid stand-in (-truncation),
                 # not a measurement: its zero crossing is the boundary of what the map has
                 # seen, no surface to align to.
@@ -487,6 +487,8 @@ class NerfSlamCore:
     def after_tracking(self, color, depth, X_WC, map_inline=True):
         """The mapping half of `process` for a frame tracked at `X_WC`: maybe a keyframe (and,
         inline, a mapping step). Returns whether a keyframe was added."""
+        if self.map.on_blocks:
+            raise RuntimeError("a map on sparse blocks does not map online (mapping 'off')")
         self.frame_count += 1
         self._frames_since_keyframe += 1
         self.follow(X_WC)

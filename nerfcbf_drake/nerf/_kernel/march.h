@@ -31,6 +31,9 @@ typedef struct {
      vertex is computed exactly as in that grid's own fusion. offset 0 and full = the arrays'
      shape: the arrays are the grid. */
   int offset[3], full[3];
+  /* > 0: the frame's farthest z-depth to fuse (its farthest return or free_depth, plus one
+     truncation), known to the caller: the kernel then does not scan the image for it. */
+  double far;
 } FuseParams;
 
 /* One image render: n_poses x (height x width) rays, work units [u_begin, u_end) of

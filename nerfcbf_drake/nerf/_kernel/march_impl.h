@@ -69,13 +69,16 @@ void NSK_FN(fuse_depth)(float *sdf, float *weight, int nx, int ny, int nz,
   const double vox = fp->voxel_size, trunc = fp->truncation, max_w = fp->max_weight;
   const double fx = fp->fx, fy = fp->fy, cx = fp->cx, cy = fp->cy, dmin = fp->depth_min;
   const double *o = fp->origin, free_depth = fp->free_depth;
-  double far = 0.0;
-  for (int a = 0; a < width * height; ++a) {
-    if (isfinite(depth[a]) && depth[a] > far) far = depth[a];
-    if (free_depth > 0.0 && depth[a] == INFINITY && free_depth > far) far = free_depth;
+  double far = fp->far;
+  if (!(far > 0.0)) {
+    far = 0.0;
+    for (int a = 0; a < width * height; ++a) {
+      if (isfinite(depth[a]) && depth[a] > far) far = depth[a];
+      if (free_depth > 0.0 && depth[a] == INFINITY && free_depth > far) far = free_depth;
+    }
+    if (far <= 0.0) return;
+    far += trunc;
   }
-  if (far <= 0.0) return;
-  far += trunc;
   /* Frustum corners in the world -> index box. */
   double lo[3] = {X[3], X[7], X[11]}, hi[3] = {X[3], X[7], X[11]};
   double us[2] = {0.0, (double)width}, vs[2] = {0.0, (double)height};

@@ -590,7 +590,7 @@ fail:
 PyDoc_STRVAR(fuse_depth_doc,
 "fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx, fy,\n"
 "           cx, cy, depth_min, free_depth=0, free_unseen_only=False, offset=(0, 0, 0),\n"
-"           full=None, isa=None)\n"
+"           full=None, far=0, isa=None)\n"
 "--\n\n"
 "Projective truncated-SDF fusion of one z-depth frame ((h, w) float32, inf / 0 invalid) at\n"
 "camera pose X_WC ((4, 4) float64) into sdf and weight ((nz, ny, nx) float32, in place; a\n"
@@ -600,7 +600,8 @@ PyDoc_STRVAR(fuse_depth_doc,
 "free_unseen_only: only for vertices of weight 0 (nothing observed them yet).\n"
 "offset, full: the arrays are a tile of a grid of full (nx, ny, nz) vertices at origin,\n"
 "their vertex (0, 0, 0) its vertex offset (i, j, k); each vertex fuses exactly as in that\n"
-"grid (default: the arrays are the grid).");
+"grid (default: the arrays are the grid). far > 0: the frame's farthest z-depth to fuse\n"
+"(its farthest return or free_depth, plus truncation), so the image is not scanned for it.");
 
 /* Three ints (i, j, k) of at least `lo` each, e.g. a tile's offset or a grid's shape. */
 static int get_index3(const char *fn, PyObject *obj, const char *name, int lo, int out[3]) {
@@ -635,16 +636,16 @@ static PyObject *py_fuse_depth(PyObject *self, PyObject *args, PyObject *kw) {
   (void)self;
   static char *names[] = {"sdf", "weight", "depth", "X_WC", "origin", "voxel_size",
                           "truncation", "max_weight", "fx", "fy", "cx", "cy", "depth_min",
-                          "free_depth", "free_unseen_only", "offset", "full", "isa", NULL};
+                          "free_depth", "free_unseen_only", "offset", "full", "far", "isa", NULL};
   PyObject *sdf_o, *weight_o, *depth_o, *X_o, *origin_o = NULL;
   PyObject *vals[10] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
-  PyObject *offset_o = NULL, *full_o = NULL;
+  PyObject *offset_o = NULL, *full_o = NULL, *far_o = NULL;
   const char *isa = NULL;
   /* The settings are keyword-only; the C API makes those optional, so check them here. */
-  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOO|$OOOOOOOOOOOOOz:fuse_depth", names, &sdf_o,
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOO|$OOOOOOOOOOOOOOz:fuse_depth", names, &sdf_o,
                                    &weight_o, &depth_o, &X_o, &origin_o, &vals[0], &vals[1],
                                    &vals[2], &vals[3], &vals[4], &vals[5], &vals[6], &vals[7],
-                                   &vals[8], &vals[9], &offset_o, &full_o, &isa))
+                                   &vals[8], &vals[9], &offset_o, &full_o, &far_o, &isa))
     return NULL;
   for (int i = 4; i < 13; ++i)
     if ((i == 4 ? origin_o : vals[i - 5]) == NULL) {
@@ -666,6 +667,9 @@ static PyObject *py_fuse_depth(PyObject *self, PyObject *args, PyObject *kw) {
     goto fail;
   fp.free_depth = 0.0;
   if (vals[8] && get_number(a.fn, vals[8], "free_depth", 0.0, 0, NAN, &fp.free_depth) < 0)
+    goto fail;
+  fp.far = 0.0;
+  if (far_o && far_o != Py_None && get_number(a.fn, far_o, "far", 0.0, 0, NAN, &fp.far) < 0)
     goto fail;
   fp.free_unseen_only = 0;
   if (vals[9]) {
