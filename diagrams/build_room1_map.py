@@ -61,6 +61,9 @@ def main(argv=None):
                         help="torch threads during refinement (default: same as --threads)")
     parser.add_argument("--voxel", type=float, default=None,
                         help="SDF grid spacing in meters (default: the build's, 4 cm)")
+    parser.add_argument("--truncation", type=float, default=None,
+                        help="SDF truncation band, m (default 0.12; about 3 voxels suits "
+                             "tracking: its convergence basin ends where the SDF saturates)")
     parser.add_argument("--beta", type=float, default=None,
                         help="logistic scale of the opacity in meters (default: the build's)")
     parser.add_argument("--margin-delta", dest="margin_delta", type=float,
@@ -144,6 +147,12 @@ def main(argv=None):
         config.field.voxel_size = args.voxel
     if args.beta is not None:
         config.field.beta = args.beta
+    if args.truncation is not None:
+        config.field.truncation = args.truncation
+    try:
+        config.field.validate()
+    except ValueError as e:
+        raise UserError(f"--voxel / --beta / --truncation: {e}") from None
     nerf_map = build_map(scene, config, seed=args.seed)
     save_map(nerf_map, out)
     summary = {k: v for k, v in nerf_map.metadata.items() if k != "heldout_history"}
