@@ -232,6 +232,9 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     path = save_map(nerf_map, tmp_path / "blocks.pt")
     loaded = load_map(path, scene=scene)
     assert isinstance(loaded.field, BlockSdfField)
+    assert loaded.field.grid.weight is None  # Not saved; made again if fusion continues.
+    assert meta["blocks_allocated"] == loaded.field.grid.allocated > 0
+    assert meta["block_training_bytes_estimate"] > 0
     np.testing.assert_array_equal(loaded.render_depth(X, cam), nerf_map.render_depth(X, cam))
     np.testing.assert_array_equal(loaded.render_min_depth(X, cam),
                                   nerf_map.render_min_depth(X, cam))

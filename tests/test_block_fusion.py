@@ -145,3 +145,20 @@ def test_bad_arguments_are_one_line_errors():
                           truncation=T, max_weight=64.0, fx=cam.fx, fy=cam.fy, cx=cam.cx,
                           cy=cam.cy, depth_min=cam.depth_min, offset=(0, -1, 0),
                           full=(8, 8, 8))
+
+
+def test_dropped_weights_come_back_as_one_per_observed_vertex_when_fusion_continues():
+    depth, X, cam = room_frames(8, seed=2)
+    nx, ny, nz = SdfGridField(LO, HI, CONFIG).grid_shape
+    grid = BlockGrid(torch.zeros(3), CONFIG.voxel_size, (nx, ny, nz), T)
+    fuse_blocks(grid, depth[:4], X[:4], cam)
+    observed = grid.observed.clone()
+    grid.drop_weights()
+    assert grid.weight is None
+    torch.testing.assert_close(grid.ensure_weights(), observed.float())
+    grid.drop_weights()
+    fuse_blocks(grid, depth[4:], X[4:], cam)  # Continues from 1 per observed vertex.
+    assert grid.weight is not None and grid.weight.shape == grid.sdf.shape
+    before = grid.weight[:len(observed)]  # The blocks the first call allocated.
+    assert bool((before[observed] >= 1.0).all())  # 1, plus what the second call added.
+    assert bool((grid.weight[~grid.observed] == 0.0).all())

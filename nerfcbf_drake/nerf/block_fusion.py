@@ -141,6 +141,7 @@ def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: fl
     if len(depths) != len(poses):
         raise ValueError(f"fuse_blocks: {len(depths)} depth images but {len(poses)} poses")
     t = grid.truncation
+    grid.ensure_weights()  # Dropped after a build: 1 per observed vertex.
     fars = np.zeros(len(depths))
     boxes = frustum_boxes(depths, poses, camera_config, t, free_depth, fars)
     tiles = _tiles_of_frames(grid, boxes, tile, poses, camera_config, fars)

@@ -72,7 +72,9 @@ class BlockGrid:
         self.sdf = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.float32, device=device)
         self.observed = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.bool, device=device)
         # Fusion's running weights (`nerf.block_fusion`): per vertex of an allocated block,
-        # and one per free block (the least of its vertices' when it was found free).
+        # and one per free block (the least of its vertices' when it was found free). None
+        # once dropped (`drop_weights`: a trained or loaded map): 1 per observed vertex then,
+        # made again when fusion next needs them.
         self.weight = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.float32, device=device)
         self.block_weight = torch.zeros((nbz, nby, nbx), dtype=torch.float32, device=device)
 
@@ -147,6 +149,7 @@ class BlockGrid:
             fx, fy, fz = fresh.unbind(-1)
             free = self.state[fz, fy, fx] == FREE
             n0, n = self.allocated, len(fresh)
+            self.ensure_weights()
             self._reserve(n0 + n)
             self.sdf = self._pools[0][:n0 + n]
             self.observed = self._pools[1][:n0 + n]
@@ -158,6 +161,20 @@ class BlockGrid:
             self.slot[fz, fy, fx] = torch.arange(n0, n0 + n, device=self.device)
             self.state[fz, fy, fx] = ALLOCATED
         return self.slot[bz, by, bx]
+
+    def drop_weights(self):
+        """Frees the per-vertex fusion weights (4 bytes a vertex of the allocated blocks):
+        a map that is only trained, rendered and tracked on does not read them."""
+        self.weight = None
+        self._pools = None
+
+    def ensure_weights(self):
+        """The per-vertex weights, made from the observed bits (1 per observed vertex) if
+        they were dropped."""
+        if self.weight is None:
+            self.weight = self.observed.float()
+            self._pools = None
+        return self.weight
 
     def _reserve(self, n):
         """Pools with room for n blocks: the pool attributes are views of buffers grown by

@@ -98,11 +98,11 @@ class BuildConfig:
 
 
 BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage
-# Bytes a block build holds per allocated 8^3 block: the pool's SDF, weights and observed
-# bits, Adam's two moments, the sparse gradient's accumulator, mark and vertex list, and the
-# renderer's 9^3 slot and skip block (x2 during a commit); and per block of the box (the
-# tables of the grid and of the renderer).
-BYTES_PER_BLOCK = 512 * (4 + 4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512)
+# Bytes a block build holds per allocated 8^3 block while it trains: the pool's SDF and
+# observed bits (the fusion weights are dropped after fusion), Adam's two moments, the sparse
+# gradient's accumulator, mark and vertex list, and the renderer's 9^3 slot and skip block
+# (x2 during a commit); and per block of the box (the tables of the grid and the renderer).
+BYTES_PER_BLOCK = 512 * (4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512)
 BYTES_PER_BOX_BLOCK = 8 + 1 + 4 + 2 * (4 + 4) + 1
 # Share of a block build's memory budget kept for the blocks (the frames get the rest):
 # the allocated blocks are known only once the frames are fused.
@@ -376,12 +376,27 @@ def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config
                      field_config.truncation)
     fuse_blocks(grid, depths, poses, scan_cam, max_weight=config.train.max_fusion_weight,
                 free_depth=free_depth, progress=progress)
+    grid.drop_weights()  # Training, checks and the checkpoint do not read them.
     if grid.allocated == 0:
         raise UserError(f"the scan of scene '{scene.name}' observed no surface to map (no "
                         "block allocated): check the start pose and the scan radius")
+    # What training will hold, now that the blocks are known: over their share of the
+    # budget, the build goes on (the frames are already in memory) but says so.
+    need = BYTES_PER_BLOCK * grid.allocated + BYTES_PER_BOX_BLOCK * grid.state.numel()
+    share = BLOCK_SHARE * config.memory_gib * 2 ** 30
+    if need > share:
+        _log.warning("the map's %d blocks need about %.2f GiB to train, over the %.2f GiB "
+                     "the build kept for them (%.0f %% of memory_gib %.1f): expect a peak "
+                     "above memory_gib; a coarser --voxel or a narrower --truncation "
+                     "allocates fewer", grid.allocated, need / 2 ** 30, share / 2 ** 30,
+                     100 * BLOCK_SHARE, config.memory_gib)
     field = BlockSdfField(grid, field_config)
     field.construct_bounds = ([float(v) for v in bounds[0]], [float(v) for v in bounds[1]])
-    return NerfMap(field, scene=scene_info(scene))
+    nerf_map = NerfMap(field, scene=scene_info(scene))
+    nerf_map.metadata.update({"blocks_allocated": int(grid.allocated),
+                              "blocks_total": int(grid.state.numel()),
+                              "block_training_bytes_estimate": int(need)})
+    return nerf_map
 
 
 def _observed_fraction(nerf_map):

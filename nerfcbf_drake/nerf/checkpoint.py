@@ -17,7 +17,7 @@ A checkpoint is a gzip-compressed `torch.save` file (an uncompressed one, as wri
 A map on sparse blocks (a block build, `block_field.BlockSdfField`) is saved with
 `storage: "blocks"`, its block grid's origin and shape, and as tensors the block table
 (slot, state, free-block weight) and the pool of allocated blocks (SDF, observed bits packed);
-its fusion weights are not kept.
+its fusion weights are not kept (a loaded map resumes fusion at 1 per observed vertex).
 
 Loading raises `MapCheckpointError` with a message that says what is wrong and what to do:
 an unreadable or truncated file, another format, another version, a checksum mismatch, or a
@@ -121,7 +121,7 @@ def _load_blocks(payload, path):
     grid.slot, grid.state = slot, block_state.to(torch.uint8)
     grid.block_weight = state["block_weight"].float()
     grid.sdf, grid.observed = sdf.float().contiguous(), observed
-    grid.weight = observed.float()
+    grid.drop_weights()  # Made from the observed bits if fusion ever continues.
     field = BlockSdfField(grid, config)
     field.construct_bounds = (payload["construct_lo"], payload["construct_hi"])
     return field
