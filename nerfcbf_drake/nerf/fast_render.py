@@ -225,7 +225,9 @@ class FastDepthRenderer:
     the field changes (online mapping does this after each map update). With an `observed`
     grid, the snapshot it renders holds -truncation (solid) at every unobserved vertex
     (`nerf.observed`): rays stop where the observed space ends. `field_sdf` is the snapshot
-    as the field holds it (what tracking aligns to).
+    as the field holds it (what tracking aligns to). A field on sparse blocks
+    (`block_field.BlockSdfField`) renders from its blocks (`RenderBlocks.from_grid`, the C
+    kernel only), with its own observed bits and no dense `field_sdf`.
     """
 
     def __init__(self, field, config=None, observed=None, previous=None, closed_faces=None):
