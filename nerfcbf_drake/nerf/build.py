@@ -243,6 +243,7 @@ def build_map(scene, config=None, seed=0, progress=True):
     """
     config = config or BuildConfig()
     check_exclude_boxes(config.scan.exclude_boxes)
+    _check_block_build(config)
     start = time.perf_counter()
     torch.manual_seed(seed)
     budget_s = 60.0 * config.minutes
@@ -362,12 +363,6 @@ def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config
     """A map on sparse blocks (`BuildConfig.storage = "blocks"`): the scan's frames fused
     into a `BlockGrid` over the explored box at the configured voxel, its pool the trainable
     SDF of a `BlockSdfField`."""
-    if config.scan.exclude_boxes:
-        raise UserError("a map on sparse blocks cannot leave regions out yet (exclude_boxes): "
-                        "build it with storage 'dense'")
-    if torch.device(config.device).type != "cpu":
-        raise UserError(f"a map on sparse blocks is fused and rendered on the CPU; got device "
-                        f"{config.device!r}")
     # The grid an SdfGridField over the box would have: the same vertices, in blocks.
     lo = np.asarray(bounds[0], np.float64) - field_config.padding
     hi = np.asarray(bounds[1], np.float64) + field_config.padding
@@ -397,6 +392,18 @@ def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config
                               "blocks_total": int(grid.state.numel()),
                               "block_training_bytes_estimate": int(need)})
     return nerf_map
+
+
+def _check_block_build(config):
+    """What a block build cannot do yet, refused before the scan starts."""
+    if config.storage != "blocks":
+        return
+    if config.scan.exclude_boxes:
+        raise UserError("a map on sparse blocks cannot leave regions out yet (exclude_boxes): "
+                        "build it with storage 'dense'")
+    if torch.device(config.device).type != "cpu":
+        raise UserError(f"a map on sparse blocks is fused and rendered on the CPU; got device "
+                        f"{config.device!r}")
 
 
 def _observed_fraction(nerf_map):

@@ -1,0 +1,117 @@
+"""Benchmark: a refinement step on sparse blocks (`nerf.block_field.BlockSdfField`) against the
+same step on the dense grid, for the same map.
+
+    python bench/bench_block_step.py [--map FILE --scene SCENE ...] [--steps 20] [--rounds 3]
+                                     [--rays 2048] [--json out.json]
+
+Per map (default: the shipped Room1 map; more with --map/--scene pairs): the dense field and
+a block field of the same SDF and observed mask (`BlockGrid.from_dense`) are trained, in the
+same process and alternating, with the block build's settings (geometry only: `w_color = 0`,
+no map-guided samples; the opacity loss on; `rays` rays a step) on the same Drake frames
+around the scene's default start, both with sparse gradients. Reported: the median and p90 ms
+of a step, their ratio, and what each field's parameter, Adam moments and gradient buffers
+hold (the dense grid's SDF and colour grids against the block pool). The load average before
+and after is printed: compare runs of one invocation only.
+"""
+
+import argparse
+import copy
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from nerfcbf_drake.assets import room1_map_path  # noqa: E402
+from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC  # noqa: E402
+from nerfcbf_drake.nerf.block_field import BlockSdfField  # noqa: E402
+from nerfcbf_drake.nerf.blocks import BlockGrid  # noqa: E402
+from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
+from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig  # noqa: E402
+from nerfcbf_drake.rendering import SceneRenderer  # noqa: E402
+from nerfcbf_drake.scene import default_start_pose, load_scene  # noqa: E402
+
+
+def trained_bytes(param):
+    """Parameter + two Adam moments + the sparse accumulator (value, mark, list entry)."""
+    n = param.numel()
+    return n * (4 + 8 + 4) + (n // param.shape[1]) * (1 + 4)
+
+
+def step_times(nerf_map, scene, steps, rounds, rays):
+    cam = cbf_camera_config()
+    start = default_start_pose(scene)
+    poses = np.stack([start + [0.05 * k, 0.0, 0.0, 0.4 * k] for k in range(8)])
+    X = planar_poses_to_X_WC(poses)
+    renderer = SceneRenderer(scene, cam)
+    frames = FrameSet(renderer.render_depth(X), renderer.render_color(X), X, cam)
+    config = TrainConfig(rays_per_batch=rays, w_color=0.0, n_guided=0, w_opacity=1.0)
+    field = nerf_map.field
+    observed = (nerf_map.observed if nerf_map.observed is not None
+                else torch.ones(field.sdf.shape[2:], dtype=torch.bool))
+    grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], observed, field.origin,
+                                field.config.voxel_size, field.config.truncation)
+    times = {"dense": [], "blocks": []}
+    for _ in range(rounds):
+        for path in ("dense", "blocks"):
+            if path == "dense":
+                f = copy.deepcopy(field)
+            else:
+                g = copy.deepcopy(grid)
+                f = BlockSdfField(g, field.config)
+            trainer = MapTrainer(f, config, seeded_ray_samples=True)
+            assert trainer.sink is not None
+            trainer.step(frames)  # warm-up (the sparse accumulators are allocated here)
+            for _ in range(steps):
+                t = time.perf_counter()
+                trainer.step(frames)
+                times[path].append(1e3 * (time.perf_counter() - t))
+    dense, blocks = np.median(times["dense"]), np.median(times["blocks"])
+    block_param = BlockSdfField(grid, field.config).sdf
+    return {"vertices": int(field.sdf.numel()), "blocks_allocated": int(grid.allocated),
+            "dense_step_ms_median": float(dense), "blocks_step_ms_median": float(blocks),
+            "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
+            "blocks_step_ms_p90": float(np.percentile(times["blocks"], 90)),
+            "blocks_over_dense": float(blocks / dense),
+            "dense_trained_bytes": int(trained_bytes(field.sdf)
+                                       + trained_bytes(field.color_grid)),
+            "blocks_trained_bytes": int(trained_bytes(block_param))}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--map", action="append", default=[])
+    parser.add_argument("--scene", action="append", default=[])
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rays", type=int, default=2048)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    if len(args.map) != len(args.scene):
+        raise SystemExit("give --map and --scene in pairs")
+    pairs = [(str(room1_map_path()), None)] + list(zip(args.map, args.scene))
+    print(f"load average before: {os.getloadavg()[0]:.2f}")
+    out = {}
+    for map_path, scene_path in pairs:
+        scene = load_scene(scene_path)
+        r = step_times(load_map(map_path, scene=scene), scene, args.steps, args.rounds,
+                       args.rays)
+        out[scene.name] = r
+        print(f"{scene.name}: {r['vertices'] / 1e6:.1f} M vertices, {r['blocks_allocated']} "
+              f"blocks allocated; step dense {r['dense_step_ms_median']:.1f} ms (p90 "
+              f"{r['dense_step_ms_p90']:.1f}), blocks {r['blocks_step_ms_median']:.1f} ms (p90 "
+              f"{r['blocks_step_ms_p90']:.1f}): {r['blocks_over_dense']:.2f}x; trained state "
+              f"dense {r['dense_trained_bytes'] / 1e6:.0f} MB, blocks "
+              f"{r['blocks_trained_bytes'] / 1e6:.0f} MB", flush=True)
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
