@@ -19,7 +19,6 @@ import copy
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +26,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench_map_step import start_frames, time_steps  # noqa: E402  (this folder)
 from nerfcbf_drake.assets import room1_map_path  # noqa: E402
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC  # noqa: E402
 from nerfcbf_drake.nerf.block_field import BlockSdfField  # noqa: E402
 from nerfcbf_drake.nerf.blocks import BlockGrid  # noqa: E402
 from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
-from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig  # noqa: E402
-from nerfcbf_drake.rendering import SceneRenderer  # noqa: E402
-from nerfcbf_drake.scene import default_start_pose, load_scene  # noqa: E402
+from nerfcbf_drake.nerf.train import MapTrainer, TrainConfig  # noqa: E402
+from nerfcbf_drake.scene import load_scene  # noqa: E402
 
 
 def trained_bytes(param):
@@ -44,12 +42,7 @@ def trained_bytes(param):
 
 
 def step_times(nerf_map, scene, steps, rounds, rays):
-    cam = cbf_camera_config()
-    start = default_start_pose(scene)
-    poses = np.stack([start + [0.05 * k, 0.0, 0.0, 0.4 * k] for k in range(8)])
-    X = planar_poses_to_X_WC(poses)
-    renderer = SceneRenderer(scene, cam)
-    frames = FrameSet(renderer.render_depth(X), renderer.render_color(X), X, cam)
+    frames = start_frames(scene)
     config = TrainConfig(rays_per_batch=rays, w_color=0.0, n_guided=0, w_opacity=1.0)
     field = nerf_map.field
     observed = (nerf_map.observed if nerf_map.observed is not None
@@ -66,11 +59,7 @@ def step_times(nerf_map, scene, steps, rounds, rays):
                 f = BlockSdfField(g, field.config)
             trainer = MapTrainer(f, config, seeded_ray_samples=True)
             assert trainer.sink is not None
-            trainer.step(frames)  # warm-up (the sparse accumulators are allocated here)
-            for _ in range(steps):
-                t = time.perf_counter()
-                trainer.step(frames)
-                times[path].append(1e3 * (time.perf_counter() - t))
+            times[path] += time_steps(trainer, frames, steps)
     dense, blocks = np.median(times["dense"]), np.median(times["blocks"])
     block_param = BlockSdfField(grid, field.config).sdf
     return {"vertices": int(field.sdf.numel()), "blocks_allocated": int(grid.allocated),

@@ -54,13 +54,30 @@ def dense_gradients():
         sparse_grad.available = original
 
 
-def step_times(nerf_map, scene, steps, rounds):
+def start_frames(scene):
+    """Drake RGB-D frames at 8 poses around the scene's default start (the CBF camera)."""
     cam = cbf_camera_config()
     start = default_start_pose(scene)
     poses = np.stack([start + [0.05 * k, 0.0, 0.0, 0.4 * k] for k in range(8)])
     X = planar_poses_to_X_WC(poses)
     renderer = SceneRenderer(scene, cam)
-    frames = FrameSet(renderer.render_depth(X), renderer.render_color(X), X, cam)
+    return FrameSet(renderer.render_depth(X), renderer.render_color(X), X, cam)
+
+
+def time_steps(trainer, frames, steps):
+    """ms of each of `steps` training steps, after one warm-up step (the sparse
+    accumulators are allocated there)."""
+    trainer.step(frames)
+    out = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        trainer.step(frames)
+        out.append(1e3 * (time.perf_counter() - t))
+    return out
+
+
+def step_times(nerf_map, scene, steps, rounds):
+    frames = start_frames(scene)
     times = {"dense": [], "sparse": []}
     for _ in range(rounds):
         for path in ("dense", "sparse"):
@@ -69,11 +86,7 @@ def step_times(nerf_map, scene, steps, rounds):
                 trainer = MapTrainer(field, TrainConfig(rays_per_batch=1024),
                                      seeded_ray_samples=True)
             assert (trainer.sink is None) == (path == "dense")
-            trainer.step(frames)  # warm-up (the sparse accumulators are allocated here)
-            for _ in range(steps):
-                t = time.perf_counter()
-                trainer.step(frames)
-                times[path].append(1e3 * (time.perf_counter() - t))
+            times[path] += time_steps(trainer, frames, steps)
     dense, sparse = np.median(times["dense"]), np.median(times["sparse"])
     sdf = nerf_map.field.sdf.detach()
     active = _cell_min(sdf[0, 0].numpy()) <= BAND_BETAS * nerf_map.field.config.beta
