@@ -204,7 +204,7 @@ def _calibrate_only(scene, path, out, config):
     nerf_map = load_map(path, scene=scene)
     out = out or path
     check_writable(out.parent, "output directory of --out")
-    if nerf_map.observed is None:
+    if not nerf_map.has_observed:  # A map on blocks keeps its observed bits in them.
         print(f"{path}: no observed grid yet; carving one from the map's own scan")
         carve_from_own_scan(nerf_map, scene, config)
     nerf_map.commit()

@@ -239,6 +239,12 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     np.testing.assert_array_equal(loaded.render_min_depth(X, cam),
                                   nerf_map.render_min_depth(X, cam))
     assert loaded.calibrated_margin == nerf_map.calibrated_margin
+    # Recalibrating a block map (build_room1_map --calibrate-only) keeps it on blocks.
+    from diagrams.build_room1_map import _calibrate_only
+    assert _calibrate_only(scene, path, tmp_path / "recalibrated.pt", config) == 0
+    again = load_map(tmp_path / "recalibrated.pt", scene=scene)
+    assert again.on_blocks and again.calibrated_margin == loaded.calibrated_margin
+    np.testing.assert_array_equal(again.render_depth(X, cam), loaded.render_depth(X, cam))
     # A tampered pool is refused, as a dense checkpoint's tensors are.
     import gzip
     import io
