@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks  # noqa: E402
 from nerfcbf_drake.nerf.blocks import BLOCK, BlockGrid  # noqa: E402
 from nerfcbf_drake.nerf.build import BuildConfig, plan_build  # noqa: E402
-from nerfcbf_drake.nerf.field import SdfGridField  # noqa: E402
+from nerfcbf_drake.nerf.field import SdfGridField, grid_layout  # noqa: E402
 from nerfcbf_drake.nerf.scan import render_frames, scan_camera_config  # noqa: E402
 from nerfcbf_drake.nerf.train import fuse_frames  # noqa: E402
 from nerfcbf_drake.rendering import SceneRenderer  # noqa: E402
@@ -92,9 +92,7 @@ def main():
     free_depth = cam.depth_max - field_config.truncation if cropped else 0.0
 
     # The grid an SdfGridField over the box would have (without allocating it).
-    g_lo = np.asarray(lo, np.float64) - field_config.padding
-    g_hi = np.asarray(hi, np.float64) + field_config.padding
-    shape = tuple(int(np.ceil(e / field_config.voxel_size)) + 1 for e in g_hi - g_lo)
+    g_lo, shape = grid_layout(lo, hi, field_config)
     origin = torch.tensor(g_lo, dtype=torch.float32)
     rows = {"dense": [], "blocks_1": [], "blocks_2": []}
     dense_bytes = None

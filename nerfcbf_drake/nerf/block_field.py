@@ -81,39 +81,44 @@ class BlockSdfField(torch.nn.Module):
         has = slot >= 0
         return torch.where(has, slot * BLOCK ** 3 + local, torch.zeros_like(slot)), has
 
-    def _read(self, flat, has):
+    def _read(self, flat, has, detach=False):
         """Values at pool indices where `has`, +truncation elsewhere; within
-        `sparse_grad.collecting`, the pool's gradient goes to the sink."""
+        `sparse_grad.collecting` (and unless `detach`), the pool's gradient goes to the sink."""
         t = self.config.truncation
         out = torch.full(flat.shape, t, dtype=self.sdf.dtype, device=self.device)
         index = flat[has]
         sink = sparse_grad.active_sink()
-        if sink is not None and torch.is_grad_enabled() and self.sdf.requires_grad:
+        if detach:
+            values = self.sdf.detach().reshape(-1)[index]
+        elif sink is not None and torch.is_grad_enabled() and self.sdf.requires_grad:
             values = sparse_grad.gather(self.sdf, index, sink)[:, 0]
         else:
             values = self.sdf.reshape(-1)[index]
         return out.index_put((has,), values)
+
+    def _cell_corners(self, points):
+        """The trilinear stencil of (N, 3) world points: their cells' (N, 8, 3) corner vertex
+        indices, the (N, 8) corner weights (differentiable in the points) and (N,) whether
+        each point lies inside the grid."""
+        p = (points - self.origin) / self.grid.voxel_size
+        n = self._n.to(p.dtype)
+        inside = ((p >= 0) & (p <= n - 1)).all(-1)
+        p = torch.minimum(p.clamp(min=0), n - 1)
+        base = torch.minimum(p.detach().floor().long(), (self._n - 2).clamp(min=0))
+        frac = p - base
+        corners = base[:, None, :] + _CORNERS.to(self.device)[None]
+        c = _CORNERS.to(self.device, p.dtype)
+        w = torch.where(c[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
+        return corners, w, inside
 
     # -- queries (SdfGridField's) --------------------------------------------------------
     def query_sdf(self, points, detach_pool=False):
         """Signed distance (m) at (..., 3) world points -> (...), trilinear; differentiable
         in the points, and in the pool unless `detach_pool` (tracking reads it so)."""
         shape = points.shape[:-1]
-        p = (points.reshape(-1, 3) - self.origin) / self.grid.voxel_size
-        n = self._n.to(p.dtype)
-        inside = ((p >= 0) & (p <= n - 1)).all(-1)
-        p = torch.minimum(p.clamp(min=0), n - 1)
-        base = torch.minimum(p.detach().floor().long(), (self._n - 2).clamp(min=0))
-        frac = p - base
-        corners = base[:, None, :] + _CORNERS.to(self.device)[None]  # (N, 8, 3)
+        corners, w, inside = self._cell_corners(points.reshape(-1, 3))
         flat, has = self._flat_slots(corners)
-        if detach_pool:
-            values = torch.full(flat.shape, self.config.truncation, device=self.device)
-            values[has] = self.sdf.detach().reshape(-1)[flat[has]]
-        else:
-            values = self._read(flat.reshape(-1), has.reshape(-1)).reshape(-1, 8)
-        c = _CORNERS.to(self.device, p.dtype)
-        w = torch.where(c[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
+        values = self._read(flat.reshape(-1), has.reshape(-1), detach_pool).reshape(-1, 8)
         out = (w * values).sum(-1)
         out = torch.where(inside, out, torch.full_like(out, self.config.truncation))
         return out.reshape(shape)
@@ -124,24 +129,12 @@ class BlockSdfField(torch.nn.Module):
         all eight are observed, 0 deep in unknown space and outside the grid (as
         `FastDepthRenderer.observed_weight` reads a dense map's observed grid)."""
         shape = points.shape[:-1]
-        p = (points.reshape(-1, 3).float() - self.origin) / self.grid.voxel_size
-        n = self._n.to(p.dtype)
-        inside = ((p >= 0) & (p <= n - 1)).all(-1)
-        p = torch.minimum(p.clamp(min=0), n - 1)
-        base = torch.minimum(p.floor().long(), (self._n - 2).clamp(min=0))
-        frac = p - base
-        corners = base[:, None, :] + _CORNERS.to(self.device)[None]
+        corners, w, inside = self._cell_corners(points.reshape(-1, 3).float())
+        flat, has = self._flat_slots(corners)
         i, j, k = corners.unbind(-1)
-        g = self.grid
-        b = (k // BLOCK, j // BLOCK, i // BLOCK)
-        slot, state = g.slot[b], g.state[b]
-        local = (k % BLOCK, j % BLOCK, i % BLOCK)
-        bits = (state == FREE).float()
-        has = slot >= 0
-        bits[has] = g.observed[slot[has], local[0][has], local[1][has], local[2][has]].float()
-        c = _CORNERS.to(self.device, p.dtype)
-        w = torch.where(c[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
-        out = torch.where(inside, (w * bits).sum(-1), torch.zeros(len(p), device=self.device))
+        bits = (self.grid.state[k // BLOCK, j // BLOCK, i // BLOCK] == FREE).float()
+        bits[has] = self.grid.observed.reshape(-1)[flat[has]].float()
+        out = torch.where(inside, (w * bits).sum(-1), torch.zeros(len(w), device=self.device))
         return out.reshape(shape)
 
     def query_density(self, points):

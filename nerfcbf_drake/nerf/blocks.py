@@ -304,45 +304,20 @@ def _skip_blocks(block_active, own, own_active, cell_blocks, cells, cap, tile=16
                 region[have] = own_active[idx[have]]
                 act[dst] = region
                 cells_grid = act.transpose(0, 3, 1, 4, 2, 5).reshape(n * BLOCK)
-                # Cells past the grid's last one do not exist.
+                # Cells past the grid's last one do not exist (those before its first were
+                # never filled).
                 for axis in range(3):
-                    first_missing = cells[axis] - lo[axis] * BLOCK
                     index = [slice(None)] * 3
-                    index[axis] = slice(max(int(first_missing), 0), None)
+                    index[axis] = slice(max(int(cells[axis] - lo[axis] * BLOCK), 0), None)
                     cells_grid[tuple(index)] = False
-                    if lo[axis] < 0:
-                        index[axis] = slice(0, int(-lo[axis]) * BLOCK)
-                        cells_grid[tuple(index)] = False
-                if kernel.available():
-                    dist = kernel.chessboard_distance(cells_grid, cap)
-                else:
-                    dist = _chessboard_numpy(cells_grid, cap)
+                dist = kernel.chessboard_distance(cells_grid, cap)
                 inner = dist.reshape(n[0], BLOCK, n[1], BLOCK, n[2], BLOCK).transpose(
                     0, 2, 4, 1, 3, 5)
-                t0 = np.array([z0, y0, x0]) - lo
-                t1 = t0 + np.minimum(np.array([z0, y0, x0]) + tile, (kz, ky, kx)) - (z0, y0, x0)
-                out[z0:z0 + t1[0] - t0[0], y0:y0 + t1[1] - t0[1], x0:x0 + t1[2] - t0[2]] = \
-                    inner[t0[0]:t1[0], t0[1]:t1[1], t0[2]:t1[2]]
+                ez, ey, ex = np.minimum(np.array([z0, y0, x0]) + tile, (kz, ky, kx)) - (
+                    z0, y0, x0)
+                out[z0:z0 + ez, y0:y0 + ey, x0:x0 + ex] = \
+                    inner[halo:halo + ez, halo:halo + ey, halo:halo + ex]
     return out
-
-
-def _chessboard_numpy(active, cap):
-    """L-inf distance in cells to the nearest True cell, capped (the kernel's, in numpy)."""
-    dist = np.where(active, 0, cap).astype(np.uint8)
-    reached = active.copy()
-    for d in range(1, cap):
-        pad = np.pad(reached, 1)
-        grown = np.zeros_like(reached)
-        for dz in (0, 1, 2):
-            for dy in (0, 1, 2):
-                for dx in (0, 1, 2):
-                    grown |= pad[dz:dz + reached.shape[0], dy:dy + reached.shape[1],
-                                 dx:dx + reached.shape[2]]
-        dist[grown & ~reached] = d
-        if np.array_equal(grown, reached):
-            break
-        reached = grown
-    return dist
 
 
 def _blocks_of(grid, apron=0):

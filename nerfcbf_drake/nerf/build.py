@@ -25,7 +25,7 @@ from nerfcbf_drake.nerf.calibration import (DEFAULT_CONFIDENCE, DEFAULT_DELTA, D
                                             coverage)
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
 from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
-from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig
+from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig, grid_layout
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import BlockGrid
@@ -364,11 +364,9 @@ def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config
     into a `BlockGrid` over the explored box at the configured voxel, its pool the trainable
     SDF of a `BlockSdfField`."""
     # The grid an SdfGridField over the box would have: the same vertices, in blocks.
-    lo = np.asarray(bounds[0], np.float64) - field_config.padding
-    hi = np.asarray(bounds[1], np.float64) + field_config.padding
-    shape = tuple(int(np.ceil(e / field_config.voxel_size)) + 1 for e in hi - lo)
-    grid = BlockGrid(torch.tensor(lo, dtype=torch.float32), field_config.voxel_size, shape,
-                     field_config.truncation)
+    origin, shape = grid_layout(bounds[0], bounds[1], field_config)
+    grid = BlockGrid(torch.tensor(origin, dtype=torch.float32), field_config.voxel_size,
+                     shape, field_config.truncation)
     fuse_blocks(grid, depths, poses, scan_cam, max_weight=config.train.max_fusion_weight,
                 free_depth=free_depth, progress=progress)
     grid.drop_weights()  # Training, checks and the checkpoint do not read them.

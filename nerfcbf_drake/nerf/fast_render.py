@@ -295,8 +295,8 @@ class FastDepthRenderer:
     def _refresh_blocks(self, band):
         """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): its render
         blocks, built from the block grid without a dense copy (`RenderBlocks.from_grid`:
-        unobserved vertices solid as in `solid_unobserved`, a conservative skip grid). Only
-        the C kernel reads them; there is no dense `field_sdf`."""
+        unobserved vertices solid as in `solid_unobserved`, the dense snapshot's skip grid).
+        Only the C kernel reads them; there is no dense `field_sdf`."""
         if self.backend != "c":
             raise ValueError("a map on sparse blocks renders with the C kernel only (CPU, "
                              "the compiled extension)")

@@ -76,6 +76,15 @@ def _grid_shape(extent, voxel):
     return tuple(int(math.ceil(e / voxel)) + 1 for e in extent)
 
 
+def grid_layout(lo, hi, config):
+    """(origin, (nx, ny, nz)): the (3,) float64 world position of vertex (0, 0, 0) and the
+    vertex counts of the SDF grid that an `SdfGridField` over [lo, hi] with `config` holds
+    (the bounds plus padding); a block grid of the same vertices uses it too."""
+    lo = np.asarray(lo, np.float64) - config.padding
+    hi = np.asarray(hi, np.float64) + config.padding
+    return lo, _grid_shape(hi - lo, config.voxel_size)
+
+
 class SdfGridField(torch.nn.Module):
     """Dense SDF grid + colour feature grid + colour decoder, on any torch device."""
 
@@ -92,10 +101,9 @@ class SdfGridField(torch.nn.Module):
         c = self.config
         # Kept so that a checkpoint can rebuild exactly this grid.
         self.construct_bounds = ([float(v) for v in lo], [float(v) for v in hi])
-        lo = np.asarray(lo, np.float64) - c.padding
-        hi = np.asarray(hi, np.float64) + c.padding
-        nx, ny, nz = _grid_shape(hi - lo, c.voxel_size)
-        cnx, cny, cnz = _grid_shape(hi - lo, c.color_voxel_size)
+        lo, (nx, ny, nz) = grid_layout(lo, hi, c)
+        cnx, cny, cnz = _grid_shape(np.asarray(hi, np.float64) + c.padding - lo,
+                                    c.color_voxel_size)
         self.register_buffer("origin", torch.tensor(lo, dtype=torch.float32))
         self.sdf = torch.nn.Parameter(torch.full((1, 1, nz, ny, nx), c.truncation))
         self.color_grid = torch.nn.Parameter(torch.zeros(1, c.color_features, cnz, cny, cnx))
