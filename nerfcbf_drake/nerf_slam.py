@@ -169,10 +169,6 @@ class NerfSlam(LeafSystem):
                  depth_sigma=None, relocalisation=None, online_margin=None):
         super().__init__()
         MAPPING_MODES.check(mapping)
-        if core.map.on_blocks and mapping != "off":
-            raise UserError(f"this NeRF map is on sparse blocks (a block build), which track "
-                            f"but do not map online yet: run it with mapping 'off' "
-                            f"(--mapping off), not {mapping!r}")
         self.set_name("nerf_slam")
         self.model = model
         self.core = core

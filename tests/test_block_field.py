@@ -309,10 +309,9 @@ def test_tracking_on_blocks_finds_the_pose_tracking_on_the_same_dense_map_finds(
                                dense_map.renderer.observed_weight(p).numpy(), atol=1e-5)
 
 
-def test_a_map_on_blocks_refuses_online_mapping_with_a_one_line_error():
+def test_a_map_on_blocks_maps_online_in_every_mode_and_moves_no_window():
     from nerfcbf_drake.camera import cbf_camera_config
     from nerfcbf_drake.dynamics import SingleIntegratorModel
-    from nerfcbf_drake.errors import UserError
     from nerfcbf_drake.nerf.map import NerfMap
     from nerfcbf_drake.nerf.slam import NerfSlamCore
     from nerfcbf_drake.nerf_slam import NerfSlam
@@ -322,9 +321,10 @@ def test_a_map_on_blocks_refuses_online_mapping_with_a_one_line_error():
     assert nerf_map.closed_faces.any() and nerf_map.window_offset([2.0, 1.0, 1.0], 10.0) is None
     core = NerfSlamCore(nerf_map, cbf_camera_config())
     model = SingleIntegratorModel()
-    for mode in ("thread", "inline"):
-        with pytest.raises(UserError, match="mapping 'off'"):
-            NerfSlam(model, core, np.zeros(model.state_size), mapping=mode)
-    NerfSlam(model, core, np.zeros(model.state_size), mapping="off")
-    with pytest.raises(RuntimeError, match="does not map online"):
-        core.after_tracking(None, np.zeros((68, 120), np.float32), np.eye(4))
+    for mode in ("thread", "inline", "off"):
+        NerfSlam(model, core, np.zeros(model.state_size), mapping=mode)
+    depth, X, _ = room_frames(6, seed=2)
+    version = nerf_map.version
+    color = np.zeros(depth.shape[1:] + (3,), np.uint8)
+    assert core.after_tracking(color, depth[5], X[5])  # The first frame is a keyframe...
+    assert nerf_map.version > version  # ...fused, refined and committed inline.

@@ -21,9 +21,8 @@ LO, HI = np.array([0.0, 0.0, 0.0]), np.array([4.1, 2.9, 1.7])
 CONFIG = FieldConfig(voxel_size=0.05, padding=0.0, truncation=T)
 
 
-def room_frames(n=10, seed=0):
-    """Depth frames of an analytic room (walls, floor, ceiling, a sphere and a pillar)
-    rendered from a dense field of it, with blank, dropped-out and no-return pixels."""
+def room_truth():
+    """A dense field of the analytic room (walls, floor, ceiling, a sphere and a pillar)."""
     truth = SdfGridField(LO, HI, CONFIG)
     with torch.no_grad():
         p = truth.vertex_points()
@@ -33,6 +32,13 @@ def room_frames(n=10, seed=0):
         sphere = (p - torch.tensor([1.2, 1.5, 0.6])).norm(dim=-1) - 0.4
         pillar = (p[..., :2] - torch.tensor([3.0, 0.8])).norm(dim=-1) - 0.15
         truth.sdf[0, 0] = torch.minimum(torch.minimum(walls, sphere), pillar).clamp(-T, T)
+    return truth
+
+
+def room_frames(n=10, seed=0):
+    """Depth frames of the analytic room (`room_truth`) rendered from a dense field of it,
+    with blank, dropped-out and no-return pixels."""
+    truth = room_truth()
     rng = np.random.default_rng(seed)
     X = planar_poses_to_X_WC(np.column_stack([rng.uniform(0.4, 3.7, n), rng.uniform(0.4, 2.5, n),
                                               rng.uniform(0.3, 1.4, n),

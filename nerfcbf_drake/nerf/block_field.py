@@ -36,7 +36,7 @@ class BlockSdfField(torch.nn.Module):
 
     Args:
         grid: a CPU or GPU BlockGrid (e.g. from `block_fusion.fuse_blocks`); its pool is the
-            parameter, so do not allocate blocks while training.
+            parameter: after allocating blocks or growing the grid, call `sync`.
         config: the field's FieldConfig (voxel size and truncation must be the grid's).
     """
 
@@ -58,6 +58,29 @@ class BlockSdfField(torch.nn.Module):
         self.decoder = torch.nn.Linear(1, 1).to(grid.device)  # Colour is not learned here.
         nx, ny, nz = grid.shape
         self._n = torch.tensor([nx, ny, nz], device=grid.device)
+
+    def sync(self) -> bool:
+        """Follows the grid after fusion allocated blocks or grew its box
+        (`BlockGrid.allocate`, `BlockGrid.extend`): the parameter becomes a view of the grown
+        pool (same slots, the values it held), and the origin and shape the grid's. Returns
+        whether the parameter changed (a trainer's optimiser then follows it,
+        `train.MapTrainer`)."""
+        g = self.grid
+        if tuple(self._n.tolist()) != tuple(g.shape) or not torch.equal(self.origin, g.origin):
+            self.origin.copy_(g.origin)
+            self._n = torch.tensor(list(g.shape), device=g.device)
+            self._slot_blocks = None  # Block indices moved with the origin.
+        if self.sdf.data_ptr() == g.sdf.data_ptr() and self.sdf.shape[2] == g.allocated:
+            return False
+        self.sdf = torch.nn.Parameter(g.sdf.view(1, 1, g.allocated, BLOCK, BLOCK ** 2),
+                                      requires_grad=self.sdf.requires_grad)
+        self._slot_blocks = None
+        return True
+
+    def frozen(self) -> "BlockSdfField":
+        """A copy on a frozen snapshot of the grid (`BlockGrid.snapshot`), for readers that
+        must see one consistent map while this one trains (tracking, the renderer)."""
+        return BlockSdfField(self.grid.snapshot(), self.config)
 
     @property
     def device(self):

@@ -168,13 +168,93 @@ class BlockGrid:
         self.weight = None
         self._pools = None
 
-    def ensure_weights(self):
-        """The per-vertex weights, made from the observed bits (1 per observed vertex) if
-        they were dropped."""
+    def ensure_weights(self, prior: float = 1.0):
+        """The per-vertex weights, made from the observed bits (`prior` per observed vertex)
+        if they were dropped."""
         if self.weight is None:
-            self.weight = self.observed.float()
+            self.weight = self.observed.float() * float(prior)
             self._pools = None
         return self.weight
+
+    def snapshot(self) -> "BlockGrid":
+        """A frozen copy of the tables and the pool (SDF, observed bits; no weights): what a
+        reader (the renderer, tracking) holds while training and fusion change this grid."""
+        out = BlockGrid.__new__(BlockGrid)
+        out.origin = self.origin.clone()
+        out.voxel_size, out.shape, out.truncation = self.voxel_size, self.shape, self.truncation
+        out.block_shape = self.block_shape
+        out.slot, out.state = self.slot.clone(), self.state.clone()
+        out.block_weight = self.block_weight.clone()
+        out.sdf, out.observed = self.sdf.detach().clone(), self.observed.clone()
+        out.weight, out._pools = None, None
+        return out
+
+    def extend(self, low, high):
+        """Grows the box by whole blocks: `low` (bx, by, bz) blocks before its first, `high`
+        after its last (non-negative ints). The new blocks are unknown; allocated blocks keep
+        their slots (the pool is untouched) and the origin moves back by 8 `low` voxels. A
+        grown axis's new vertex count is a whole number of blocks, so the old last blocks'
+        overhang (vertices past the old grid, never fused or read) becomes real: it is made
+        unobserved (-truncation, weight 0), allocating a free last block whose real part is
+        observed (it holds observed and unobserved vertices now)."""
+        low = np.asarray(low, np.int64).reshape(3)
+        high = np.asarray(high, np.int64).reshape(3)
+        if (low < 0).any() or (high < 0).any():
+            raise ValueError(f"BlockGrid.extend: block counts must be >= 0, got {low}, {high}")
+        if not (low.any() or high.any()):
+            return
+        self._unhide_overhang(high > 0)
+        nb = np.array(self.block_shape)  # (x, y, z)
+        new_nb = nb + low + high
+        shape = [n + BLOCK * int(lo) for n, lo in zip(self.shape, low)]
+        shape = [BLOCK * int(b) if h else n for n, b, h in zip(shape, new_nb, high)]
+        dev = self.device
+        zyx = tuple(int(v) for v in new_nb[::-1])
+        at = tuple(slice(int(a), int(a + b)) for a, b in zip(low[::-1], nb[::-1]))
+        for name, fill in (("slot", -1), ("state", 0), ("block_weight", 0)):
+            old = getattr(self, name)
+            grown = torch.full(zyx, fill, dtype=old.dtype, device=dev)
+            grown[at] = old
+            setattr(self, name, grown)
+        self.origin = self.origin - torch.as_tensor(low * BLOCK * self.voxel_size,
+                                                    dtype=self.origin.dtype, device=dev)
+        self.shape = tuple(int(n) for n in shape)
+        self.block_shape = tuple(int(b) for b in new_nb)
+
+    def _unhide_overhang(self, axes):
+        """Makes the last blocks' overhang along `axes` ((3,) bools, x y z) unobserved (see
+        `extend`)."""
+        nb = self.block_shape
+        for axis in range(3):
+            n = self.shape[axis]
+            keep = n - BLOCK * (nb[axis] - 1)  # real vertices in the last block layer.
+            if not axes[axis] or keep == BLOCK:
+                continue
+            dim = 2 - axis  # tables are (z, y, x)
+            index = [slice(None)] * 3
+            index[dim] = nb[axis] - 1
+            layer = tuple(index)
+            free = (self.state[layer] == FREE).nonzero()  # (m, 2) in the layer's other dims.
+            if len(free):
+                blocks = torch.zeros((len(free), 3), dtype=torch.int64, device=self.device)
+                others = [d for d in range(3) if d != dim]
+                blocks[:, axis] = nb[axis] - 1
+                for col, d in zip(free.unbind(-1), others):
+                    blocks[:, 2 - d] = col
+                self.allocate(blocks)
+            slots = self.slot[layer]
+            slots = slots[slots >= 0]
+            if not len(slots):
+                continue
+            # Pool blocks are (k, j, i): the axis's local index is dim 1 + dim.
+            local = [slice(None)] * 4
+            local[0] = slots
+            local[1 + dim] = slice(keep, None)
+            local = tuple(local)
+            self.sdf.data[local] = -self.truncation
+            self.observed[local] = False
+            if self.weight is not None:
+                self.weight[local] = 0.0
 
     def _reserve(self, n):
         """Pools with room for n blocks: the pool attributes are views of buffers grown by

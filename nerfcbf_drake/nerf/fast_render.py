@@ -293,10 +293,12 @@ class FastDepthRenderer:
         self._rays_cache = {}
 
     def _refresh_blocks(self, band):
-        """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): its render
-        blocks, built from the block grid without a dense copy (`RenderBlocks.from_grid`:
-        unobserved vertices solid as in `solid_unobserved`, the dense snapshot's skip grid).
-        Only the C kernel reads them; there is no dense `field_sdf`."""
+        """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): a frozen
+        copy of its block grid (`field_view`: what tracking reads while online mapping trains
+        and grows the field) and its render blocks, built from that copy without a dense grid
+        (`RenderBlocks.from_grid`: unobserved vertices solid as in `solid_unobserved`, the
+        dense snapshot's skip grid). Only the C kernel reads them; there is no dense
+        `field_sdf`."""
         if self.backend != "c":
             raise ValueError("a map on sparse blocks renders with the C kernel only (CPU, "
                              "the compiled extension)")
@@ -304,10 +306,13 @@ class FastDepthRenderer:
             raise ValueError("a map on sparse blocks keeps its observed bits in the blocks: "
                              "pass observed=None")
         self.field_sdf = None
-        self.origin = self.field.origin.detach().clone()
+        with torch.no_grad():
+            self.field_view = self.field.frozen()
+        self.origin = self.field_view.origin.detach().clone()
         self.band = band
         self.skip_cells = None
-        self.blocks = RenderBlocks.from_grid(self.field.grid, band, SKIP_CAP, self.closed_faces)
+        self.blocks = RenderBlocks.from_grid(self.field_view.grid, band, SKIP_CAP,
+                                             self.closed_faces)
         self._sdf = self._skip = self._sdf_np = self._skip_np = None
         self._rays_cache = {}
 
@@ -430,7 +435,7 @@ class FastDepthRenderer:
         1 everywhere without an `observed` grid."""
         points = torch.as_tensor(points)
         if isinstance(self.field, BlockSdfField):
-            return self.field.observed_weight(points)
+            return self.field_view.observed_weight(points)
         if self.observed is None:
             return torch.ones(points.shape[0], dtype=torch.float32, device=points.device)
         if getattr(self, "_observed_grid", None) is None:
@@ -524,10 +529,9 @@ class FastDepthRenderer:
 
     def field_sdf_at(self, points):
         """The snapshot's SDF as the field holds it (`field_sdf`: no solid stand-ins) at (...,
-        3) world points: what tracking aligns to. A map on blocks does not train online
-        (`NerfSlam` runs it with mapping off), so its field is its snapshot."""
+        3) world points: what tracking aligns to (a map on blocks: its frozen copy)."""
         if isinstance(self.field, BlockSdfField):
-            return self.field.query_sdf(points, detach_pool=True)
+            return self.field_view.query_sdf(points, detach_pool=True)
         return self.field.query_sdf_from(self.field_sdf, points, self.origin)
 
     @torch.no_grad()

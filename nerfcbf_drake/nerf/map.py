@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.nerf.block_field import BlockSdfField
+from nerfcbf_drake.nerf.blocks import BLOCK
 from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.observed import observed_from_frames
@@ -98,7 +99,8 @@ class NerfMap:
     @property
     def on_blocks(self) -> bool:
         """Whether the field is on sparse blocks (`block_field.BlockSdfField`, a block build):
-        it renders, tracks and is saved, but does not map online or move a window."""
+        online mapping fuses into its blocks and grows its grid (`grow_blocks`); no window
+        moves over it."""
         return isinstance(self.field, BlockSdfField)
 
     @property
@@ -106,6 +108,37 @@ class NerfMap:
         """Whether the map tells observed from unobserved space: an `observed` grid, or the
         observed bits a map on blocks keeps in its blocks."""
         return self.observed is not None or self.on_blocks
+
+    def grow_blocks(self, lo, hi) -> bool:
+        """Grows a block map's grid (`BlockGrid.extend`, whole blocks) to cover the world box
+        lo .. hi (a live frame's frustum) as far as the scene's bounds reach, so online fusion
+        allocates blocks where the build never looked; what the grid gains is unknown (solid
+        to renders) until a frame observes it. Returns whether it grew (the caller fuses,
+        then `BlockSdfField.sync`s and commits). A dense map, or one without the scene's
+        bounds, never grows here (a dense map's window moves instead, `follow`)."""
+        if not self.on_blocks or "bounds_lo" not in self.scene:
+            return False
+        grid = self.field.grid
+        v = grid.voxel_size
+        lo = np.maximum(np.asarray(lo, np.float64), np.asarray(self.scene["bounds_lo"]))
+        hi = np.minimum(np.asarray(hi, np.float64), np.asarray(self.scene["bounds_hi"]))
+        if np.any(lo > hi):
+            return False
+        origin = grid.origin.cpu().double().numpy()
+        nb = np.array(grid.block_shape)
+        side = BLOCK * v
+        tol = 1e-6
+        low = np.maximum(np.ceil((origin - lo) / side - tol), 0).astype(np.int64)
+        origin = origin - low * side
+        top = origin + (np.array(grid.shape) + BLOCK * low - 1) * v
+        # A grown axis ends on a whole block: its last vertex is 8 (blocks) - 1 voxels on.
+        high = np.where(hi > top + tol,
+                        np.maximum(np.ceil(((hi - origin) / v + 1) / BLOCK - tol) - nb - low,
+                                   0), 0).astype(np.int64)
+        if not (low.any() or high.any()):
+            return False
+        grid.extend(low, high)
+        return True
 
     def covers(self, points) -> np.ndarray:
         """(P,) bool: which world points (P, 3) lie inside the map's grid. A map built for a
@@ -151,7 +184,7 @@ class NerfMap:
         face, following off, or not near one). Reads only the grid's bounds: cheap, and no
         lock needed by the thread that moves the window."""
         if self.on_blocks:
-            return None  # Its blocks span the explored box; no window moves over them.
+            return None  # Its grid grows instead (`grow_blocks`); no window moves over it.
         if self.window is None:
             closed = self.closed_faces
             if closed is None or not closed.any():

@@ -17,16 +17,22 @@ Online mapping fuses each keyframe's depth into the SDF (C kernel, ~5 ms) and ru
 volume-rendering refinement steps over a window of recent keyframes per `map_step` call.
 Each keyframe also carves the space it observed into the map's observed grid (unknown space
 renders as occupied, `nerf.observed`), so an unmapped region opens up once it has been seen.
+A map on sparse blocks (a block build) fuses into its blocks instead, allocating blocks where a
+keyframe finds surfaces and growing its grid to the keyframe's frustum within the scene
+(`NerfMap.grow_blocks`): the map grows as the robot drives beyond what its build covered.
 Tracking reads the last *committed* snapshot of the map, so a mapping step running on another
 thread never exposes a half-updated grid to the tracker or the predictor.
 """
 
+import dataclasses
 import threading
 from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 import torch
 
+from nerfcbf_drake.nerf.block_fusion import frustum_boxes, fuse_blocks
+from nerfcbf_drake.nerf.blocks import BLOCK
 from nerfcbf_drake.nerf.render import pixel_rays_tensor
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
 from nerfcbf_drake.nerf.window import WindowConfig, shift_grid
@@ -324,7 +330,10 @@ class NerfSlamCore:
                                            self.camera_config, device=self.map.device)
             else:
                 self._keyframes.add(depth, color, X_WC)
-            if m.fuse_keyframes:
+            if self.map.on_blocks:
+                # Observed bits live in the blocks: a block map always fuses its keyframes.
+                self._fuse_blocks(depth, X_WC)
+            elif m.fuse_keyframes:
                 if self._weights is None:
                     self._weights = torch.full(self.map.field.sdf.shape[2:], m.prior_weight,
                                                device=self.map.device)
@@ -371,7 +380,7 @@ class NerfSlamCore:
         body_radius / sin(min_elevation) of the camera (8 cm for 5 cm and 38 degrees), next to
         the body the start check keeps off every surface."""
         field = self.map.field
-        if self.map.observed is None:
+        if not self.map.has_observed:
             return 0
         fc = field.config
         c = torch.as_tensor(np.asarray(center, np.float32)[:3], device=field.device)
@@ -393,6 +402,8 @@ class NerfSlamCore:
         near = (distance <= radius) & (steep | (distance <= body_radius + np.sqrt(3.0) *
                                                 fc.voxel_size))
         box = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
+        if self.map.on_blocks:
+            return self._assume_free_blocks(near, (x0, y0, z0))
         with self._map_lock, torch.no_grad():
             observed = self.map.observed.to(field.device)
             mark = near & ~observed[box]
@@ -402,6 +413,32 @@ class NerfSlamCore:
             if self._weights is not None:
                 self._weights[box][mark] = 0.0
         return int(mark.sum())
+
+    def _assume_free_blocks(self, near, start) -> int:
+        """`assume_free` on a map on sparse blocks: the (nz, ny, nx) box `near` (vertex
+        indices from `start`, x y z) marks what to open; its unobserved vertices are written
+        into their blocks (allocated if need be) as observed free space at weight 0."""
+        field = self.map.field
+        grid = field.grid
+        k, j, i = near.nonzero(as_tuple=True)
+        ijk = torch.stack([i + start[0], j + start[1], k + start[2]], -1)
+        if not len(ijk):
+            return 0
+        with self._map_lock, torch.no_grad():
+            _, observed = grid.vertex_values(ijk)
+            ijk = ijk[~observed]
+            if not len(ijk):
+                return 0
+            grid.ensure_weights(self.mapping.prior_weight)
+            grid.allocate(torch.unique(ijk // BLOCK, dim=0))
+            bx, by, bz = (ijk // BLOCK).unbind(-1)
+            slot = grid.slot[bz, by, bx]
+            li, lj, lk = (ijk % BLOCK).unbind(-1)
+            grid.sdf[slot, lk, lj, li] = grid.truncation
+            grid.observed[slot, lk, lj, li] = True
+            grid.weight[slot, lk, lj, li] = 0.0
+            field.sync()
+        return int(len(ijk))
 
     def _fuse(self, depth, X_WC):
         """Fuses a keyframe into the SDF and the weights. With `free_depth`, its no-return
@@ -413,6 +450,25 @@ class NerfSlamCore:
                                     self.camera_config, weights=self._weights,
                                     max_weight=self.mapping.train.max_fusion_weight,
                                     free_depth=self.free_depth, free_unseen_only=True)
+
+    def _fuse_blocks(self, depth, X_WC):
+        """`_fuse` on a map on sparse blocks (`nerf.block_fusion`): the grid first grows to
+        the frame's frustum within the scene (`NerfMap.grow_blocks`), fusion allocates the
+        blocks the frame finds surfaces in, and the field (and so its trainer) follows the
+        grown pool. The build's weights were dropped: each observed vertex resumes at
+        `prior_weight`, as on a dense map."""
+        field = self.map.field
+        grid = field.grid
+        grid.ensure_weights(self.mapping.prior_weight)
+        X = np.asarray(X_WC, np.float64)[None]
+        box = frustum_boxes(depth[None], X, self.camera_config, grid.truncation,
+                            self.free_depth)[0]
+        if np.all(box[0] <= box[1]):
+            self.map.grow_blocks(box[0], box[1])
+        fuse_blocks(grid, depth[None], X, self.camera_config,
+                    max_weight=self.mapping.train.max_fusion_weight,
+                    free_depth=self.free_depth, free_unseen_only=True, threads=1)
+        field.sync()
 
     @property
     def free_depth(self) -> float:
@@ -440,8 +496,10 @@ class NerfSlamCore:
             if self._trainer is None:
                 # Seeded ray samples: online mapping, and so a NeRF episode, is a function
                 # of its inputs, not of torch's (randomly seeded) global RNG.
-                self._trainer = MapTrainer(self.map.field, self.mapping.train,
-                                           seeded_ray_samples=True)
+                train = self.mapping.train
+                if self.map.on_blocks:  # Geometry only (`block_field`).
+                    train = dataclasses.replace(train, w_color=0.0, n_guided=0)
+                self._trainer = MapTrainer(self.map.field, train, seeded_ray_samples=True)
             n = len(self._keyframes)
             window = list(range(max(0, n - self.mapping.window), n))
             losses = None
@@ -487,8 +545,6 @@ class NerfSlamCore:
     def after_tracking(self, color, depth, X_WC, map_inline=True):
         """The mapping half of `process` for a frame tracked at `X_WC`: maybe a keyframe (and,
         inline, a mapping step). Returns whether a keyframe was added."""
-        if self.map.on_blocks:
-            raise RuntimeError("a map on sparse blocks does not map online (mapping 'off')")
         self.frame_count += 1
         self._frames_since_keyframe += 1
         self.follow(X_WC)

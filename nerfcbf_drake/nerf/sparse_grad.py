@@ -78,6 +78,13 @@ class GradSink:
             self._grads[id(param)] = entry
         return entry[1]
 
+    def forget(self, param):
+        """Drops `param`'s accumulator (a parameter replaced by a larger one: a block field's
+        grown pool)."""
+        entry = self._grads.get(id(param))
+        if entry is not None and entry[0] is param:
+            del self._grads[id(param)]
+
     def pending(self, param) -> int:
         """Vertices of `param` holding gradient now."""
         grad = self.gradient(param, create=False)

@@ -101,13 +101,14 @@ def small_box_scene():
     return _SMALL_MAP_CACHE["scene"]
 
 
-def small_box_map(iterations=40):
-    """A quickly trained map of `small_box_scene()` (a few seconds; cached per process).
+def small_box_map(iterations=40, storage="dense"):
+    """A quickly trained map of `small_box_scene()` (a few seconds; cached per process), on a
+    dense grid or on sparse blocks (`storage`, `BuildConfig.storage`).
 
     Scanned at the CBF resolution on a coarse grid of viewpoints: good enough for tests of
     the renderers, tracking and I/O, not a measure of the shipped map's accuracy.
     """
-    key = ("map", iterations)
+    key = ("map", iterations, storage)
     if key not in _SMALL_MAP_CACHE:
         from nerfcbf_drake.nerf.build import BuildConfig, build_map
         from nerfcbf_drake.nerf.scan import ScanConfig
@@ -118,6 +119,7 @@ def small_box_map(iterations=40):
                              # 100 views: the marginal rank (the largest score); the
                              # calibration-conditional one needs more views than that at
                              # delta = 1 % and would certify nothing (an infinite margin).
-                             calibration_views=100, coverage_views=0, margin_confidence=0.0)
+                             calibration_views=100, coverage_views=0, margin_confidence=0.0,
+                             storage=storage)
         _SMALL_MAP_CACHE[key] = build_map(small_box_scene(), config, progress=False)
     return _SMALL_MAP_CACHE[key]

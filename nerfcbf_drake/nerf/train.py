@@ -310,9 +310,34 @@ class MapTrainer:
                 v.copy_(shift_channels(v, o, 0.0))
         self._guide = None  # A renderer of the old window.
 
+    @torch.no_grad()
+    def follow_pool(self):
+        """Takes a block field's grown pool (fusion allocated blocks, `BlockSdfField.sync`)
+        as the SDF optimiser's parameter: slots keep their index, so the moments carry over
+        and the new blocks' start at zero (as a window's entering vertices do)."""
+        opt = self.grid_optimizers[0]
+        p, old = self.field.sdf, opt.params[0]
+        if p is old:
+            return
+        if p.shape[:2] != old.shape[:2] or p.shape[3:] != old.shape[3:] or \
+                p.shape[2] < old.shape[2]:
+            raise ValueError(f"the block pool shrank or changed layout: {tuple(old.shape)} -> "
+                             f"{tuple(p.shape)}")
+        n = old.shape[2]
+        moments = []
+        for a in opt.state[0]:
+            grown = torch.zeros_like(p)
+            grown[:, :, :n] = a
+            moments.append(grown)
+        if self.sink is not None:
+            self.sink.forget(old)
+        opt.params[0], opt.state[0] = p, tuple(moments)
+
     def step(self, frames, frame_indices=None):
         """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
         c, field = self.config, self.field
+        if isinstance(field, BlockSdfField):
+            self.follow_pool()
         o, d, depth, rgb = frames.sample(c.rays_per_batch, self.generator, frame_indices)
         cam = frames.camera_config
         guide = None

@@ -1,0 +1,192 @@
+"""Online mapping on a map on sparse blocks (issue "Maps that scale with the world", step 3):
+the grid grows by whole blocks to what live frames see within the scene (`BlockGrid.extend`,
+`NerfMap.grow_blocks`), fusion continues there as the dense fusion would, the trainer follows
+the grown pool, and renders of what the build never covered come to match the truth."""
+
+import numpy as np
+import pytest
+import torch
+
+from nerfcbf_drake.camera import planar_poses_to_X_WC
+from nerfcbf_drake.nerf import kernel
+from nerfcbf_drake.nerf.block_field import BlockSdfField
+from nerfcbf_drake.nerf.block_fusion import fuse_blocks
+from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
+from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.field import SdfGridField
+from nerfcbf_drake.nerf.map import NerfMap
+from nerfcbf_drake.nerf.slam import MappingConfig, NerfSlamCore
+from nerfcbf_drake.nerf.train import TrainConfig, fuse_frames
+
+from test_block_fusion import CONFIG, HI, LO, T, room_frames, room_truth
+
+pytestmark = pytest.mark.skipif(not kernel.available(), reason="needs the compiled kernel")
+
+SMALL_NX = 37  # vertices along x of the "build's" grid: x <= 1.8 m of the 4.1 m room.
+
+
+def test_extend_reindexes_the_blocks_and_makes_the_old_overhang_unknown():
+    depth, X, cam = room_frames(10)
+    full = SdfGridField(LO, HI, CONFIG)
+    nx, ny, nz = full.grid_shape
+    assert nx % BLOCK and ny % BLOCK and nz % BLOCK  # Every axis has an overhang.
+    grid = BlockGrid(full.origin, CONFIG.voxel_size, (nx, ny, nz), T)
+    fuse_blocks(grid, depth, X, cam)
+    # A free block in the last x layer (observed empty space reaching the grid's end).
+    bx = grid.block_shape[0] - 1
+    last = tuple((grid.slot[:, :, bx] < 0).nonzero()[0].tolist()) + (bx,)  # (bz, by, bx)
+    grid.state[last], grid.block_weight[last] = FREE, 3.0
+    sdf0, obs0 = grid.to_dense()
+    n0, origin0 = grid.allocated, grid.origin.clone()
+    grid.extend((1, 0, 2), (2, 1, 0))
+    # The origin moved back by whole blocks; x and y grew to whole blocks, z kept its count.
+    v = CONFIG.voxel_size
+    np.testing.assert_allclose(grid.origin.numpy(), origin0.numpy() - [8 * v, 0, 16 * v],
+                               atol=1e-6)
+    nbx, nby, nbz = -(-nx // BLOCK), -(-ny // BLOCK), -(-nz // BLOCK)
+    assert grid.block_shape == (nbx + 3, nby + 1, nbz + 2)
+    assert grid.shape == (8 * (nbx + 3), 8 * (nby + 1), nz + 16)
+    sdf1, obs1 = grid.to_dense()
+    inner = (slice(16, 16 + nz), slice(0, ny), slice(8, 8 + nx))
+    assert torch.equal(obs1[inner], obs0)
+    assert torch.equal(sdf1[inner][obs0], sdf0[obs0])
+    assert int(obs1.sum()) == int(obs0.sum())  # Nothing outside the old grid is observed...
+    # ...and renders read it solid (the old overhang included: vertices nx .. 8 nbx - 1).
+    p = torch.tensor([[(nx + 1.5) * v, 1.0, 1.0], [-0.2, 1.0, 1.0], [1.0, 1.0, -0.5]])
+    np.testing.assert_allclose(grid.query(p).numpy(), -T, atol=1e-6)
+    # The free block was allocated: its real part stays observed free space (its weight),
+    # its overhang (now real vertices) is unknown.
+    assert grid.allocated == n0 + 1
+    slot = grid.slot[last[0] + 2, last[1], last[2] + 1]
+    keep = nx - BLOCK * (nbx - 1)
+    assert bool(grid.observed[slot][:, :, :keep].all()) and not grid.observed[slot][:, :, keep:].any()
+    assert bool((grid.sdf[slot][:, :, :keep] == T).all())
+    assert bool((grid.weight[slot][:, :, :keep] == 3.0).all())
+    assert bool((grid.weight[slot][:, :, keep:] == 0.0).all())
+
+
+def test_fusion_after_growing_continues_as_the_dense_fusion_of_the_whole_room_would():
+    """Fusion is per vertex: fusing frames into the small grid, growing it and fusing more
+    holds what the dense fusion of the room holds when the first frames' fusion beyond the
+    small grid is forgotten."""
+    depth, X, cam = room_frames(10)
+    full = SdfGridField(LO, HI, CONFIG)
+    nx, ny, nz = full.grid_shape
+    grid = BlockGrid(full.origin, CONFIG.voxel_size, (SMALL_NX, ny, nz), T)
+    fuse_blocks(grid, depth[:5], X[:5], cam)
+    grid.extend((0, 0, 0), (-(-nx // BLOCK) - grid.block_shape[0], 0, 0))
+    fuse_blocks(grid, depth[5:], X[5:], cam)
+    weights = fuse_frames(full, depth[:5], X[:5], cam, max_weight=64.0)
+    with torch.no_grad():
+        full.sdf[0, 0][:, :, SMALL_NX:] = T
+    weights[:, :, SMALL_NX:] = 0.0
+    weights = fuse_frames(full, depth[5:], X[5:], cam, weights=weights, max_weight=64.0)
+    sdf, observed = grid.to_dense()
+    assert grid.shape[0] >= nx
+    sdf, observed = sdf[:, :, :nx], observed[:, :, :nx]
+    seen = weights > 0
+    assert bool(seen[:, :, SMALL_NX:].any())
+    assert torch.equal(observed, seen)
+    assert torch.equal(sdf[seen], full.sdf.detach()[0, 0][seen])
+
+
+def _views_along_x(n, seed):
+    """Poses in the small grid's part of the room looking +x, into the part it lacks."""
+    rng = np.random.default_rng(seed)
+    return planar_poses_to_X_WC(np.column_stack([
+        rng.uniform(0.5, 1.2, n), rng.uniform(0.7, 2.2, n), rng.uniform(0.5, 1.2, n),
+        rng.uniform(-0.35, 0.35, n)]))
+
+
+def test_online_mapping_on_blocks_grows_the_map_into_what_its_build_did_not_cover():
+    depth, X, cam = room_frames(12, seed=1)
+    truth = FastDepthRenderer(room_truth(), FastRenderConfig())
+    full = SdfGridField(LO, HI, CONFIG)
+    _, ny, nz = full.grid_shape
+    grid = BlockGrid(full.origin, CONFIG.voxel_size, (SMALL_NX, ny, nz), T)
+    fuse_blocks(grid, depth, X, cam)  # The "build": what its frames saw of x <= 1.8 m.
+    grid.drop_weights()  # As a built or loaded map holds it.
+    field = BlockSdfField(grid, CONFIG)
+    nerf_map = NerfMap(field, scene={"bounds_lo": LO.tolist(), "bounds_hi": HI.tolist()})
+    assert nerf_map.closed_faces[0][1]  # The room goes on past the grid's +x face.
+    held_out = _views_along_x(6, seed=7)
+    true_depth = truth.render(held_out, cam)[0].numpy()
+
+    def error():
+        d = nerf_map.render_depth(held_out, cam)
+        ok = np.isfinite(true_depth)
+        return float(np.median(np.abs(d[ok] - true_depth[ok])))
+
+    before = error()
+    assert before > 0.5  # The closed face stands where the room goes on.
+    core = NerfSlamCore(nerf_map, cam, mapping=MappingConfig(
+        window=8, train=TrainConfig(rays_per_batch=1024)))
+    live = _views_along_x(8, seed=3)
+    live_depth = truth.render(live, cam)[0].numpy().astype(np.float32)
+    n0 = grid.allocated
+    for d, X_WC in zip(live_depth, live):
+        core.add_keyframe(np.zeros(d.shape + (3,), np.uint8), d, X_WC)
+        core.map_step(iterations=5)
+    # The grid grew to the room's end, the blocks of what the frames saw were allocated and
+    # the trainer took the grown pool.
+    assert field.bounds()[1][0] >= HI[0] - 1e-6
+    assert not nerf_map.closed_faces[0][1]
+    assert grid.allocated > n0 and field.sdf.shape[2] == grid.allocated
+    assert core._trainer.grid_optimizers[0].params[0] is field.sdf
+    after = error()
+    print("median |depth error| before", before, "after", after)
+    assert after < 0.03, (before, after)
+    # Training moved the blocks it owns: the field is not merely the fusion.
+    assert float(core.map_step(iterations=1)["depth"]) < 0.05
+
+
+def test_assume_free_on_blocks_opens_what_it_opens_on_the_dense_map():
+    """The bootstrap's assumption (`NerfSlamCore.assume_free`) on a map on blocks marks the
+    vertices it marks on the same map dense, allocating the blocks they lie in."""
+    import copy
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.nerf.synthetic import small_box_map
+    base = small_box_map()
+    field = copy.deepcopy(base.field)
+    observed = base.observed.clone()
+    c = torch.tensor([0.3, 0.2, 1.0])
+    observed[(field.vertex_points() - c).norm(dim=-1) < 1.2] = False
+    fc = field.config
+    grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], observed, field.origin,
+                                fc.voxel_size, fc.truncation)
+    grid.drop_weights()
+    blocks_map = NerfMap(BlockSdfField(grid, fc), scene=base.scene)
+    dense_map = NerfMap(field, scene=base.scene, observed=observed.clone())
+    counts = [NerfSlamCore(m, cbf_camera_config()).assume_free(c.numpy(), 1.0,
+                                                                np.radians(27.5), 0.05)
+              for m in (dense_map, blocks_map)]
+    assert counts[0] == counts[1] > 1000
+    sdf, now = grid.to_dense()
+    assert torch.equal(now, dense_map.observed)
+    assert torch.equal(sdf[now], field.sdf.detach()[0, 0][now])
+    assert blocks_map.field.sdf.shape[2] == grid.allocated  # The field took the new blocks.
+    opened = now & ~observed
+    k, j, i = opened.nonzero().unbind(-1)
+    slots = grid.slot[k // BLOCK, j // BLOCK, i // BLOCK]
+    assert bool((grid.weight[slots, k % BLOCK, j % BLOCK, i % BLOCK] == 0).all())
+
+
+@pytest.mark.parametrize("mapping", ["inline", "thread"])
+def test_a_block_map_drives_a_closed_loop_episode_with_online_mapping(tmp_path, mapping):
+    """The whole diagram on a map on blocks with online mapping (inline and on the worker
+    thread): the map is fused, refined and re-committed in the loop, and the robot, driven
+    at a wall, is kept off it by ground truth."""
+    from diagrams.room1_teleop import config_from_args, parse_args
+    from nerfcbf_drake.nerf.checkpoint import save_map
+    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
+    from nerfcbf_drake.simulation import run_episode
+    path = save_map(small_box_map(storage="blocks"), tmp_path / "box_blocks.pt")
+    args = ["--headless", "--scene", str(small_box_scene().path), "--predictor", "nerf",
+            "--map", str(path), "--policy", "forward", "--duration", "4",
+            "--mapping", mapping, "--rig", "front"]
+    metrics, systems = run_episode(config_from_args(parse_args(args)))
+    nerf_map = systems.slam.core.map
+    assert nerf_map.on_blocks and systems.slam.core.keyframe_count > 0
+    assert nerf_map.version > 1  # Keyframes were fused and refined, and the map re-committed.
+    assert nerf_map.renderer.blocks is not None
+    assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0, metrics
