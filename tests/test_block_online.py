@@ -190,3 +190,61 @@ def test_a_block_map_drives_a_closed_loop_episode_with_online_mapping(tmp_path, 
     assert nerf_map.version > 1  # Keyframes were fused and refined, and the map re-committed.
     assert nerf_map.renderer.blocks is not None
     assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0, metrics
+
+
+def _decoded_skip(blocks):
+    return blocks.skip_pool[blocks.skip_table]
+
+
+def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_renders():
+    """`RenderBlocks.from_grid(previous=...)` (each commit of a map on blocks): after
+    training steps, a keyframe's fusion and the bootstrap's assumption, its SDF table and
+    pool equal a full rebuild's, its skip grid reads the same, and renders are equal bit for
+    bit; after the grid grows it rebuilds in full."""
+    from nerfcbf_drake.camera import cbf_camera_config
+    depth, X, cam = room_frames(12, seed=5)
+    full = SdfGridField(LO, HI, CONFIG)
+    _, ny, nz = full.grid_shape
+    nx = full.grid_shape[0]
+    grid = BlockGrid(full.origin, CONFIG.voxel_size, (nx, ny, nz), T)
+    fuse_blocks(grid, depth[:8], X[:8], cam)
+    grid.drop_weights()
+    nerf_map = NerfMap(BlockSdfField(grid, CONFIG),
+                       scene={"bounds_lo": LO.tolist(), "bounds_hi": HI.tolist()})
+    core = NerfSlamCore(nerf_map, cbf_camera_config(), mapping=MappingConfig(
+        train=TrainConfig(rays_per_batch=256)))
+    color = np.zeros(depth.shape[1:] + (3,), np.uint8)
+    views = _views_along_x(4, seed=9)
+
+    def check(expect_update):
+        nerf_map.commit()
+        now = nerf_map.renderer
+        fresh = FastDepthRenderer(nerf_map.field, nerf_map.render_config, None,
+                                  closed_faces=nerf_map.closed_faces)
+        a, b = now.blocks, fresh.blocks
+        np.testing.assert_array_equal(a.sdf_table, b.sdf_table)
+        np.testing.assert_array_equal(a.sdf_pool, b.sdf_pool)
+        np.testing.assert_array_equal(_decoded_skip(a), _decoded_skip(b))
+        np.testing.assert_array_equal(now.render(views, cam)[0].numpy(),
+                                      fresh.render(views, cam)[0].numpy())
+        np.testing.assert_array_equal(now.render_min_depth(views, cam),
+                                      fresh.render_min_depth(views, cam))
+        assert a.updated == expect_update and not b.updated
+        return a
+
+    nerf_map.commit()
+    shape = grid.shape
+    for step in range(3):  # A keyframe's fusion and training steps...
+        core.add_keyframe(color, depth[8 + step], X[8 + step])
+        core.map_step(iterations=2, commit=False)
+        check(True)
+    core.map_step(iterations=1, commit=False)  # ...training alone...
+    check(True)
+    core.assume_free([1.0, 1.2, 0.8], 0.5, np.radians(30.0), 0.05)  # ...the bootstrap's...
+    check(True)
+    assert grid.shape == shape  # (The grid spans the room: it never grew.)
+    # ...and after growing, a full rebuild.
+    grid.extend((0, 0, 0), (1, 0, 0))
+    nerf_map.field.sync()
+    check(False)
+

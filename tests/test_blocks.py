@@ -229,3 +229,27 @@ def test_bad_block_tables_are_refused_not_read():
     with pytest.raises(ValueError, match="storage must be one of dense, blocks"):
         from nerfcbf_drake.nerf.fast_render import FastRenderConfig
         FastRenderConfig(storage="hashed")
+
+
+def test_block_slots_refuses_a_table_past_its_pool_and_blocks_outside_it():
+    """The C kernel that builds a block grid's render slots (`kernel.block_slots`) checks
+    what it reads: a slot past the pool or a block outside the table is a ValueError."""
+    from nerfcbf_drake.nerf import kernel
+    if not kernel.available():
+        pytest.skip("needs the compiled kernel")
+    slot = np.full((2, 2, 2), -1, np.int64)
+    state = np.zeros((2, 2, 2), np.uint8)
+    solid = np.zeros((1, 8, 8, 8), np.float32)
+    slot[0, 0, 0] = 0
+    rows, active = kernel.block_slots(slot, state, solid, [[0, 0, 0]], (12, 12, 12), 0.1, 0.0,
+                                      np.zeros((3, 2), bool), 1)
+    assert rows.shape == (1, 9, 9, 9) and active.shape == (1, 8, 8, 8)
+    np.testing.assert_array_equal(rows[0, :8, :8, :8], 0.0)
+    np.testing.assert_array_equal(rows[0, 8], np.float32(-0.1))  # The unknown +z neighbour's first layer.
+    slot[1, 1, 1] = 5
+    with pytest.raises(ValueError, match="past the pool"):
+        kernel.block_slots(slot, state, solid, [[1, 1, 1]], (12, 12, 12), 0.1, 0.0,
+                           np.zeros((3, 2), bool), 1)
+    with pytest.raises(ValueError, match="outside the table"):
+        kernel.block_slots(slot, state, solid, [[2, 0, 0]], (12, 12, 12), 0.1, 0.0,
+                           np.zeros((3, 2), bool), 1)

@@ -33,6 +33,9 @@ import numpy as np
 import torch
 
 BLOCK = 8  # vertices per block edge.
+# Cells of the scratch array the skip grid of a whole box is computed in at once (1 byte
+# each, plus the kernel's output); a larger box is done in tiles with halos.
+SKIP_SCRATCH_CELLS = 1 << 25
 UNKNOWN, FREE, ALLOCATED = 0, 1, 2  # block states.
 
 
@@ -351,53 +354,100 @@ class BlockGrid:
                           dense_bytes=nx * ny * nz * (4 + 1))
 
 
-def _skip_blocks(block_active, own, own_active, cell_blocks, cells, cap, tile=16):
-    """(kz, ky, kx, 8, 8, 8) uint8 skip values of the cells, block by block: the dense
-    skip grid's (`fast_render.build_skip_grid`: L-inf distance in cells to the nearest active
-    cell, capped at `cap`), computed tile by tile over the tile plus a halo of `cap` cells
-    (all that a capped distance depends on), so no dense grid of the whole box is built.
+def _skip_region(block_active, own_index, own_active, cells, cap, lo, hi):
+    """(hi - lo) blocks of (.., 8, 8, 8) uint8 skip values of the cell blocks lo .. hi - 1
+    ((bz, by, bx)): the dense skip grid's there (`fast_render.build_skip_grid`: L-inf distance
+    in cells to the nearest active cell, capped at `cap`), computed over the region plus a
+    halo of `cap` cells (all that a capped distance depends on), so no dense grid of the
+    whole box is built.
 
     block_active: (nbz, nby, nbx) activity of the blocks whose cells share one state;
-    own (K, 3) / own_active (K, 8, 8, 8): the others' cell by cell; cells: the grid's cell
-    counts (cells past them, in the last blocks, do not exist and are never active)."""
+    own_index (nbz, nby, nbx): the row of `own_active` ((K, 8, 8, 8), cell by cell) of the
+    others, -1 for the former; cells: the grid's cell counts (cells past them, in the last
+    blocks, do not exist and are never active)."""
     from nerfcbf_drake.nerf import kernel
-    kz, ky, kx = cell_blocks
+    full = np.array(own_index.shape)
     halo = -(-cap // BLOCK)
-    own_index = -np.ones(block_active.shape, np.int64)
-    if len(own):
-        own_index[tuple(own.T)] = np.arange(len(own))
-    out = np.empty((kz, ky, kx, BLOCK, BLOCK, BLOCK), np.uint8)
-    for z0 in range(0, kz, tile):
-        for y0 in range(0, ky, tile):
-            for x0 in range(0, kx, tile):
-                lo = np.array([z0, y0, x0]) - halo
-                hi = np.minimum(np.array([z0, y0, x0]) + tile, (kz, ky, kx)) + halo
-                a0, a1 = np.maximum(lo, 0), np.minimum(hi, (kz, ky, kx))
-                n = hi - lo
-                act = np.zeros((*n, BLOCK, BLOCK, BLOCK), bool)  # (bz, by, bx, 8, 8, 8)
-                sub = tuple(slice(int(p), int(q)) for p, q in zip(a0, a1))
-                dst = tuple(slice(int(p - l), int(q - l)) for p, q, l in zip(a0, a1, lo))
-                act[dst] = block_active[sub][..., None, None, None]
-                idx = own_index[sub]
-                have = idx >= 0
-                region = act[dst]
-                region[have] = own_active[idx[have]]
-                act[dst] = region
-                cells_grid = act.transpose(0, 3, 1, 4, 2, 5).reshape(n * BLOCK)
-                # Cells past the grid's last one do not exist (those before its first were
-                # never filled).
-                for axis in range(3):
-                    index = [slice(None)] * 3
-                    index[axis] = slice(max(int(cells[axis] - lo[axis] * BLOCK), 0), None)
-                    cells_grid[tuple(index)] = False
-                dist = kernel.chessboard_distance(cells_grid, cap)
-                inner = dist.reshape(n[0], BLOCK, n[1], BLOCK, n[2], BLOCK).transpose(
-                    0, 2, 4, 1, 3, 5)
-                ez, ey, ex = np.minimum(np.array([z0, y0, x0]) + tile, (kz, ky, kx)) - (
-                    z0, y0, x0)
-                out[z0:z0 + ez, y0:y0 + ey, x0:x0 + ex] = \
-                    inner[halo:halo + ez, halo:halo + ey, halo:halo + ex]
-    return out
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    a, b = lo - halo, hi + halo
+    a0, a1 = np.maximum(a, 0), np.minimum(b, full)
+    n = b - a
+    act = np.zeros((*n, BLOCK, BLOCK, BLOCK), bool)  # (bz, by, bx, 8, 8, 8)
+    sub = tuple(slice(int(p), int(q)) for p, q in zip(a0, a1))
+    dst = tuple(slice(int(p - l), int(q - l)) for p, q, l in zip(a0, a1, a))
+    act[dst] = block_active[sub][..., None, None, None]
+    idx = own_index[sub]
+    have = idx >= 0
+    region = act[dst]
+    region[have] = own_active[idx[have]]
+    act[dst] = region
+    cells_grid = act.transpose(0, 3, 1, 4, 2, 5).reshape(n * BLOCK)
+    # Cells past the grid's last one do not exist (those before its first were never filled).
+    for axis in range(3):
+        index = [slice(None)] * 3
+        index[axis] = slice(max(int(cells[axis] - a[axis] * BLOCK), 0), None)
+        cells_grid[tuple(index)] = False
+    dist = kernel.chessboard_distance(cells_grid, cap)
+    inner = dist.reshape(n[0], BLOCK, n[1], BLOCK, n[2], BLOCK).transpose(0, 2, 4, 1, 3, 5)
+    e = hi - lo
+    return inner[halo:halo + e[0], halo:halo + e[1], halo:halo + e[2]]
+
+
+class _SkipTable:
+    """The skip grid's block table and pool as they are built region by region: a block whose
+    cells all hold one value takes that value's shared slot, any other a slot of its own,
+    appended. Started from an earlier table and pool (`RenderBlocks.from_grid`'s update),
+    the slots of the blocks rewritten stay in the pool, unreferenced."""
+
+    def __init__(self, shape, previous=None):
+        if previous is None:
+            self.table = np.zeros(shape, np.int32)
+            self.chunks, self.rows = [], 0
+            self.constant = -np.ones(256, np.int64)  # value -> slot
+        else:
+            self.table = previous.skip_table.copy()
+            self.chunks, self.rows = [previous.skip_pool], len(previous.skip_pool)
+            self.constant = previous._skip_constant.copy()
+
+    def put(self, lo, rows):
+        """Writes the (ez, ey, ex, 8, 8, 8) rows of the blocks from `lo` ((bz, by, bx))."""
+        e = rows.shape[:3]
+        flat = rows.reshape(-1, BLOCK ** 3)
+        same = (flat == flat[:, :1]).all(1)
+        slots = np.empty(len(flat), np.int64)
+        values = flat[same, 0]
+        for v in np.unique(values):
+            if self.constant[v] < 0:
+                self.constant[v] = self.rows
+                self.chunks.append(np.full((1, BLOCK, BLOCK, BLOCK), v, np.uint8))
+                self.rows += 1
+        slots[same] = self.constant[values]
+        varied = np.flatnonzero(~same)
+        slots[varied] = self.rows + np.arange(len(varied))
+        if len(varied):
+            self.chunks.append(flat[varied].reshape(-1, BLOCK, BLOCK, BLOCK).copy())
+            self.rows += len(varied)
+        self.table[tuple(slice(int(l), int(l) + int(n)) for l, n in zip(lo, e))] = \
+            slots.reshape(e)
+
+    def pool(self):
+        return np.concatenate(self.chunks) if len(self.chunks) != 1 else self.chunks[0]
+
+    def compact(self):
+        """Drops the pool slots no table entry reads once they outnumber the live ones."""
+        live = np.unique(self.table)
+        if self.rows - len(live) <= max(len(live), 64):
+            return
+        pool = self.pool()[live]
+        self.table = np.searchsorted(live, self.table).astype(np.int32)
+        self.chunks, self.rows = [pool], len(pool)
+        remap = -np.ones(256, np.int64)
+        shared = self.constant >= 0
+        where = np.searchsorted(live, self.constant[shared])
+        ok = (where < len(live)) & (live[np.minimum(where, len(live) - 1)] ==
+                                    self.constant[shared])
+        remap[np.flatnonzero(shared)[ok]] = where[ok]
+        self.constant = remap
 
 
 def _blocks_of(grid, apron=0):
@@ -428,6 +478,73 @@ def _share_constant_blocks(rows, dtype, side):
     pool[:len(values)] = values[:, None]
     pool[len(values):] = rows[varied]
     return table, pool.reshape(-1, side, side, side)
+
+
+def _tiles(lo, hi, tile):
+    """(lo, hi) block ranges of `tile`-block tiles covering lo .. hi - 1."""
+    lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+    for z in range(int(lo[0]), int(hi[0]), tile):
+        for y in range(int(lo[1]), int(hi[1]), tile):
+            for x in range(int(lo[2]), int(hi[2]), tile):
+                a = np.array([z, y, x])
+                yield a, np.minimum(a + tile, hi)
+
+
+def _skip_tile(extent, halo) -> int:
+    """Tile edge (blocks) to compute the skip grid of `extent` blocks in: all at once when
+    that fits `SKIP_SCRATCH_CELLS` (no halos between tiles to pay for), else 16."""
+    extent = np.asarray(extent, np.int64)
+    whole = int(np.prod(extent + 2 * halo)) * BLOCK ** 3
+    return int(extent.max()) if whole <= SKIP_SCRATCH_CELLS else 16
+
+
+def _dilate(mask, r):
+    """(nz, ny, nx) bool `mask` grown by r cells along each axis (an L-inf ball)."""
+    out = mask.copy()
+    for axis in range(3):
+        grown = out.copy()
+        n = out.shape[axis]
+        for d in range(1, r + 1):
+            if d >= n:
+                break
+            a = [slice(None)] * 3
+            b = [slice(None)] * 3
+            a[axis], b[axis] = slice(d, None), slice(None, n - d)
+            grown[tuple(a)] |= out[tuple(b)]
+            grown[tuple(b)] |= out[tuple(a)]
+        out = grown
+    return out
+
+
+def _affected_blocks(previous, grid, closed, band, cap, slot, state):
+    """(nbz, nby, nbx) bool: the blocks whose render slot can differ from `previous`'s
+    ((RenderBlocks, BlockGrid) of an earlier snapshot): those whose state, slot or stored
+    values (SDF, observed bits) changed, and the -x, -y, -z neighbours whose 9^3 slots reach
+    their first layer. None where nothing can be reused: another grid shape or origin, slots
+    that moved, other settings."""
+    blocks, old = previous
+    if (getattr(blocks, "_settings", None) != (closed.tobytes(), float(band), int(cap))
+            or old.shape != grid.shape or not torch.equal(old.origin.cpu(), grid.origin.cpu())):
+        return None
+    old_slot = old.slot.cpu().numpy()
+    both = (old_slot >= 0) & (slot >= 0)
+    if (old_slot[both] != slot[both]).any() or (old_slot[slot < 0] >= 0).any():
+        return None
+    changed = (old.state.cpu().numpy() != state) | ((old_slot >= 0) != (slot >= 0))
+    n = old.allocated
+    if n:
+        new_sdf, new_obs = grid.sdf.detach().cpu().numpy()[:n], grid.observed.cpu().numpy()[:n]
+        differs = ((new_sdf != old.sdf.detach().cpu().numpy()).reshape(n, -1).any(1)
+                   | (new_obs != old.observed.cpu().numpy()).reshape(n, -1).any(1))
+        changed[both] |= differs[slot[both]]
+    affected = changed.copy()
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                if dz or dy or dx:
+                    nz_, ny_, nx_ = changed.shape
+                    affected[:nz_ - dz, :ny_ - dy, :nx_ - dx] |= changed[dz:, dy:, dx:]
+    return affected
 
 
 @dataclass
@@ -469,14 +586,22 @@ class RenderBlocks:
 
     @classmethod
     def from_grid(cls, grid: "BlockGrid", band: float, cap: int, closed_faces=None,
-                  chunk: int = 1024) -> "RenderBlocks":
+                  chunk: int = 1024, previous=None) -> "RenderBlocks":
         """The render blocks of a `BlockGrid`, without a dense copy of it: what the renderer
         reads of the dense grid it stands for (unobserved vertices solid, the outermost
         vertex layer of each closed face solid, `fast_render.solid_unobserved` and
-        `close_faces`) and its skip grid (`fast_render.build_skip_grid`, computed tile by
-        tile: `_skip_blocks`), so renders are the dense snapshot's bit for bit
-        (`tests/test_block_field.py`). Memory: the pools, one scratch tile, and per block of
-        the box a table entry and a flag.
+        `close_faces`) and its skip grid (`fast_render.build_skip_grid`, computed region by
+        region over a halo of its cap: `_skip_region`), so renders are the dense snapshot's
+        bit for bit (`tests/test_block_field.py`). Memory: the pools, one scratch region,
+        and per block of the box a table entry and a flag.
+
+        previous: (RenderBlocks, BlockGrid) of an earlier snapshot of the same grid (online
+        mapping's last commit): only the blocks whose values or state changed since, and
+        the neighbours whose slots reach them, are rebuilt, and the skip grid only within
+        its cap of them; the rest is copied. The SDF table and pool come out equal to a full
+        rebuild's, the skip grid reads the same (its pool keeps the slots it replaced until
+        they outnumber the live ones; tested). A grid that grew, or other settings, rebuild
+        in full.
         """
         nx, ny, nz = grid.shape
         t = grid.truncation
@@ -527,47 +652,74 @@ class RenderBlocks:
         sdf_pool = np.empty((len(values) + len(own), BLOCK + 1, BLOCK + 1, BLOCK + 1),
                             np.float32)
         sdf_pool[:len(values)] = values[:, None, None, None]
-        a = np.arange(BLOCK + 1)
         # Cell activity per block (cell blocks over the (nz-1, ny-1, nx-1) cells lie on the
         # vertex blocks): constant in uniform blocks, per cell in the others.
         kx, ky, kz = -(-(nx - 1) // BLOCK), -(-(ny - 1) // BLOCK), -(-(nz - 1) // BLOCK)
         block_active = np.zeros((nbz, nby, nbx), bool)
         block_active[uniform] = values[table[uniform]] <= band
         own_active = np.zeros((len(own), BLOCK, BLOCK, BLOCK), bool)
-        for start in range(0, len(own), chunk):
-            blocks = own[start:start + chunk]
-            # Vertex indices (K, 9, 9, 9) of each slot, clamped to the grid.
-            k = np.minimum(blocks[:, 0, None] * BLOCK + a, nz - 1)
-            j = np.minimum(blocks[:, 1, None] * BLOCK + a, ny - 1)
-            i = np.minimum(blocks[:, 2, None] * BLOCK + a, nx - 1)
-            K, J, I = (np.broadcast_to(v, (len(blocks), BLOCK + 1, BLOCK + 1, BLOCK + 1))
-                       for v in (k[:, :, None, None], j[:, None, :, None], i[:, None, None, :]))
-            bk, bj, bi = K // BLOCK, J // BLOCK, I // BLOCK
-            s = slot[bk, bj, bi]
-            v = np.where(state[bk, bj, bi] == FREE, np.float32(t), np.float32(-t))
-            inside = s >= 0
-            v[inside] = solid[s[inside], (K % BLOCK)[inside], (J % BLOCK)[inside],
-                              (I % BLOCK)[inside]]
-            face = np.zeros(v.shape, bool)
-            for axis, (idx, n) in enumerate(((I, nx), (J, ny), (K, nz))):
-                if closed[axis][0]:
-                    face |= idx == 0
-                if closed[axis][1]:
-                    face |= idx == n - 1
-            v[face] = -t
-            sdf_pool[len(values) + start:len(values) + start + len(blocks)] = v
-            # The 8^3 cells of the block: active where a corner is at or below band.
-            m = np.minimum(v[:, :-1], v[:, 1:])
-            m = np.minimum(m[:, :, :-1], m[:, :, 1:])
-            m = np.minimum(m[:, :, :, :-1], m[:, :, :, 1:])
-            own_active[start:start + len(blocks)] = m <= band
-        skip_rows = _skip_blocks(block_active, own, own_active, (kz, ky, kx),
-                                 (nz - 1, ny - 1, nx - 1), cap)
-        skip_shape = skip_rows.shape[:3]
-        skip_table, skip_pool = _share_constant_blocks(
-            skip_rows.reshape(-1, BLOCK ** 3), np.uint8, BLOCK)
-        skip_table = skip_table.reshape(skip_shape)
-        return cls((nz, ny, nx), table, sdf_pool, skip_table, skip_pool)
+        own_index = -np.ones(const.shape, np.int64)
+        own_index[tuple(own.T)] = np.arange(len(own))
+
+        affected = None
+        if previous is not None:
+            affected = _affected_blocks(previous, grid, closed, band, cap, slot, state)
+        todo = np.arange(len(own))
+        if affected is not None:
+            before, _ = previous
+            keep = ~affected[tuple(own.T)]
+            old_slot = before.sdf_table[tuple(own[keep].T)].astype(np.int64)
+            first = len(before._sdf_values)
+            if (old_slot < first).any():
+                affected = None  # Unchanged but shared before: cannot be (rebuild in full).
+            else:
+                sdf_pool[len(values) + np.flatnonzero(keep)] = before.sdf_pool[old_slot]
+                own_active[keep] = before._own_active[old_slot - first]
+                todo = np.flatnonzero(~keep)
+        if len(todo):
+            from nerfcbf_drake.nerf import kernel
+            rows, active = kernel.block_slots(slot, state, solid, own[todo], (nx, ny, nz), t,
+                                              band, closed, FREE)
+            sdf_pool[len(values) + todo] = rows
+            own_active[todo] = active
+
+        cells = (nz - 1, ny - 1, nx - 1)
+        cell_blocks = np.array([kz, ky, kx])
+        halo = -(-cap // BLOCK)
+        # Blocks within the cap of an active cell: elsewhere every cell reads `cap`.
+        any_active = block_active.copy()
+        any_active[tuple(own.T)] = own_active.reshape(len(own), -1).any(1)
+        reach = _dilate(any_active[:kz, :ky, :kx], halo)
+
+        def put(skip, lo_, hi_):
+            box = tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))
+            if reach[box].any():
+                skip.put(lo_, _skip_region(block_active, own_index, own_active, cells, cap,
+                                           lo_, hi_))
+            else:
+                skip.put(lo_, np.full(tuple(hi_ - lo_) + (BLOCK,) * 3, cap, np.uint8))
+
+        if affected is not None:
+            # Cells whose capped distance can change: within the cap of an affected block.
+            skip = _SkipTable(tuple(cell_blocks), previous[0])
+            near = _dilate(affected[:kz, :ky, :kx], halo)
+            hit = np.argwhere(near)
+            if len(hit):
+                lo, hi = hit.min(0), hit.max(0) + 1
+                for lo_, hi_ in _tiles(lo, hi, _skip_tile(hi - lo, halo)):
+                    if near[tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))].any():
+                        put(skip, lo_, hi_)
+            skip.compact()
+        else:
+            skip = _SkipTable(tuple(cell_blocks))
+            for lo_, hi_ in _tiles(np.zeros(3, np.int64), cell_blocks,
+                                   _skip_tile(cell_blocks, halo)):
+                put(skip, lo_, hi_)
+        out = cls((nz, ny, nx), table, sdf_pool, skip.table, skip.pool())
+        out._sdf_values, out._own_active, out._skip_constant = values, own_active, skip.constant
+        out._settings = (closed.tobytes(), float(band), int(cap))
+        out.updated = affected is not None  # Rebuilt from `previous` (else in full).
+        return out
 
     def sdf_at(self, points, outside) -> np.ndarray:
         """Trilinear SDF at (n, 3) grid coordinates (x, y, z in voxels from vertex (0, 0, 0))

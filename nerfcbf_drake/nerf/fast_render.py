@@ -259,7 +259,7 @@ class FastDepthRenderer:
         fc = self.field.config
         band = BAND_BETAS * fc.beta
         if isinstance(self.field, BlockSdfField):
-            self._refresh_blocks(band)
+            self._refresh_blocks(band, previous)
             return
         with torch.no_grad():
             self.field_sdf = self.field.sdf.detach().clone()
@@ -292,13 +292,14 @@ class FastDepthRenderer:
                 self._sdf = self._skip = self._sdf_np = self._skip_np = None
         self._rays_cache = {}
 
-    def _refresh_blocks(self, band):
+    def _refresh_blocks(self, band, previous=None):
         """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): a frozen
         copy of its block grid (`field_view`: what tracking reads while online mapping trains
         and grows the field) and its render blocks, built from that copy without a dense grid
         (`RenderBlocks.from_grid`: unobserved vertices solid as in `solid_unobserved`, the
         dense snapshot's skip grid). Only the C kernel reads them; there is no dense
-        `field_sdf`."""
+        `field_sdf`. With `previous` (the last snapshot of this field) only what changed
+        since is rebuilt (`RenderBlocks.from_grid`'s update: the same renders)."""
         if self.backend != "c":
             raise ValueError("a map on sparse blocks renders with the C kernel only (CPU, "
                              "the compiled extension)")
@@ -311,8 +312,13 @@ class FastDepthRenderer:
         self.origin = self.field_view.origin.detach().clone()
         self.band = band
         self.skip_cells = None
+        before = None
+        if (previous is not None and previous.field is self.field
+                and getattr(previous, "blocks", None) is not None
+                and getattr(previous, "field_view", None) is not None):
+            before = (previous.blocks, previous.field_view.grid)
         self.blocks = RenderBlocks.from_grid(self.field_view.grid, band, SKIP_CAP,
-                                             self.closed_faces)
+                                             self.closed_faces, previous=before)
         self._sdf = self._skip = self._sdf_np = self._skip_np = None
         self._rays_cache = {}
 

@@ -331,6 +331,22 @@ def chessboard_distance(active, cap):
     return out
 
 
+def block_slots(slot, state, solid, blocks, shape, truncation, band, closed, free_state):
+    """The 9^3 render slots (K, 9, 9, 9) float32 and 8^3 cell activities (K, 8, 8, 8) bool of
+    the (K, 3) (bz, by, bx) `blocks` of a block grid (`blocks.RenderBlocks.from_grid`): slot /
+    state its (nbz, nby, nbx) tables, solid its (S, 8, 8, 8) pool with unobserved vertices at
+    -truncation, shape its (nx, ny, nz) vertices, closed its (3, 2) closed faces."""
+    ext = _require()
+    blocks = np.ascontiguousarray(blocks, np.int64).reshape(-1, 3)
+    out = np.empty((len(blocks), 9, 9, 9), np.float32)
+    active = np.empty((len(blocks), 8, 8, 8), np.uint8)
+    ext.block_slots(np.ascontiguousarray(slot, np.int64), np.ascontiguousarray(state, np.uint8),
+                    np.ascontiguousarray(solid, np.float32), blocks, out, active,
+                    tuple(int(n) for n in shape), float(truncation), float(band),
+                    tuple(int(c) for c in np.asarray(closed, bool).reshape(-1)), int(free_state))
+    return out, active.view(bool)
+
+
 def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx,
                fy, cx, cy, depth_min, free_depth=0.0, free_unseen_only=False, offset=None,
                full=None, far=0.0, isa=None):

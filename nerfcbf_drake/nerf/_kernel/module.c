@@ -834,6 +834,133 @@ fail:
   return NULL;
 }
 
+/* ---- render slots of a block grid (nerf.blocks.RenderBlocks.from_grid) -------------------
+   Each listed block's 9^3 render slot: its vertices and the first layer of its +x, +y, +z
+   neighbours (clamped to the grid), read as the renderer reads the dense grid (an allocated
+   block's stored value, unobserved already solid in `solid`; a free block +t, an unknown one
+   -t; the outer vertex layer of a closed face -t), and the activity of its 8^3 cells (the
+   least of a cell's 8 corners at or below `band`). */
+static int block_slots(const int64_t *slot, const uint8_t *state, int nbx, int nby, int nbz,
+                       const float *solid, int64_t n_solid, const int64_t *blocks, int64_t n,
+                       int nx, int ny, int nz, float t, float band, const int *closed,
+                       int free_state, float *out, uint8_t *active) {
+  enum { S = 9, C = 8 };
+  for (int64_t b = 0; b < n; ++b) {
+    const int64_t bz = blocks[3 * b], by = blocks[3 * b + 1], bx = blocks[3 * b + 2];
+    if (bz < 0 || by < 0 || bx < 0 || bz >= nbz || by >= nby || bx >= nbx) return -2;
+    float *o = out + (size_t)b * S * S * S;
+    for (int dk = 0; dk < S; ++dk) {
+      int k = (int)(bz * 8 + dk);
+      if (k > nz - 1) k = nz - 1;
+      for (int dj = 0; dj < S; ++dj) {
+        int j = (int)(by * 8 + dj);
+        if (j > ny - 1) j = ny - 1;
+        for (int di = 0; di < S; ++di) {
+          int i = (int)(bx * 8 + di);
+          if (i > nx - 1) i = nx - 1;
+          const size_t cell = ((size_t)(k >> 3) * nby + (size_t)(j >> 3)) * nbx + (size_t)(i >> 3);
+          const int64_t s = slot[cell];
+          float v;
+          if (s >= 0) {
+            if (s >= n_solid) return -3;
+            v = solid[(size_t)s * 512 + ((size_t)(k & 7) * 8 + (size_t)(j & 7)) * 8 + (size_t)(i & 7)];
+          } else {
+            v = state[cell] == free_state ? t : -t;
+          }
+          if ((closed[0] && i == 0) || (closed[1] && i == nx - 1) || (closed[2] && j == 0) ||
+              (closed[3] && j == ny - 1) || (closed[4] && k == 0) || (closed[5] && k == nz - 1))
+            v = -t;
+          o[(dk * S + dj) * S + di] = v;
+        }
+      }
+    }
+    uint8_t *a = active + (size_t)b * C * C * C;
+    for (int ck = 0; ck < C; ++ck)
+      for (int cj = 0; cj < C; ++cj)
+        for (int ci = 0; ci < C; ++ci) {
+          float m = o[(ck * S + cj) * S + ci];
+          for (int c = 1; c < 8; ++c) {
+            const float w = o[((ck + (c >> 2)) * S + cj + ((c >> 1) & 1)) * S + ci + (c & 1)];
+            if (w < m) m = w;
+          }
+          a[(ck * C + cj) * C + ci] = m <= band;
+        }
+  }
+  return 0;
+}
+
+PyDoc_STRVAR(block_slots_doc,
+"block_slots(slot, state, solid, blocks, out, active, shape, truncation, band, closed,\n"
+"            free_state)\n"
+"--\n\n"
+"Render slots of a block grid's blocks (nerf.blocks.RenderBlocks.from_grid): slot (nbz,\n"
+"nby, nbx) int64 pool slots (-1: none), state (nbz, nby, nbx) uint8, solid (S, 8, 8, 8)\n"
+"float32 stored values (unobserved made -truncation), blocks (K, 3) int64 (bz, by, bx);\n"
+"out (K, 9, 9, 9) float32 and active (K, 8, 8, 8) uint8 are written. shape: (nx, ny, nz)\n"
+"vertices; closed: six ints (x low, x high, y low, y high, z low, z high).");
+
+static PyObject *py_block_slots(PyObject *self, PyObject *args, PyObject *kw) {
+  (void)self;
+  static char *names[] = {"slot", "state", "solid", "blocks", "out", "active", "shape",
+                          "truncation", "band", "closed", "free_state", NULL};
+  PyObject *slot_o, *state_o, *solid_o, *blocks_o, *out_o, *active_o;
+  int nx, ny, nz, free_state;
+  float t, band;
+  int closed[6];
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOOOO(iii)ff(iiiiii)i:block_slots", names,
+                                   &slot_o, &state_o, &solid_o, &blocks_o, &out_o, &active_o,
+                                   &nx, &ny, &nz, &t, &band, &closed[0], &closed[1],
+                                   &closed[2], &closed[3], &closed[4], &closed[5],
+                                   &free_state))
+    return NULL;
+  Args a = {"block_slots", {{0}}, 0};
+  Py_buffer *slot = get_array(&a, slot_o, "slot", 'i', 8, 3, 0);
+  if (!slot) goto fail;
+  Py_buffer *state = get_array(&a, state_o, "state", 'u', 1, 3, 0);
+  if (!state || check_shape(&a, state, "state (the shape of slot)", slot->shape) < 0) goto fail;
+  Py_buffer *solid = get_array(&a, solid_o, "solid", 'f', 4, 4, 0);
+  if (!solid) goto fail;
+  Py_buffer *blocks = get_array(&a, blocks_o, "blocks", 'i', 8, 2, 0);
+  if (!blocks) goto fail;
+  Py_buffer *out = get_array(&a, out_o, "out", 'f', 4, 4, 1);
+  if (!out) goto fail;
+  Py_buffer *active = get_array(&a, active_o, "active", 'u', 1, 4, 1);
+  if (!active) goto fail;
+  const int64_t n = blocks->shape[0];
+  if (blocks->shape[1] != 3 || out->shape[0] != n || out->shape[1] != 9 || out->shape[2] != 9 ||
+      out->shape[3] != 9 || active->shape[0] != n || active->shape[1] != 8 ||
+      active->shape[2] != 8 || active->shape[3] != 8 || solid->shape[1] != 8 ||
+      solid->shape[2] != 8 || solid->shape[3] != 8) {
+    PyErr_Format(PyExc_ValueError, "%s: blocks must be (K, 3), out (K, 9, 9, 9), active (K, 8, "
+                 "8, 8) and solid (S, 8, 8, 8)", a.fn);
+    goto fail;
+  }
+  const int nbz = (int)slot->shape[0], nby = (int)slot->shape[1], nbx = (int)slot->shape[2];
+  if (nx < 2 || ny < 2 || nz < 2 || (nx + 7) / 8 != nbx || (ny + 7) / 8 != nby ||
+      (nz + 7) / 8 != nbz) {
+    PyErr_Format(PyExc_ValueError, "%s: shape (%d, %d, %d) does not fit the block table", a.fn,
+                 nx, ny, nz);
+    goto fail;
+  }
+  int status;
+  Py_BEGIN_ALLOW_THREADS
+  status = block_slots((const int64_t *)slot->buf, (const uint8_t *)state->buf, nbx, nby, nbz,
+                       (const float *)solid->buf, solid->shape[0], (const int64_t *)blocks->buf,
+                       n, nx, ny, nz, t, band, closed, free_state, (float *)out->buf,
+                       (uint8_t *)active->buf);
+  Py_END_ALLOW_THREADS
+  if (status < 0) {
+    PyErr_Format(PyExc_ValueError, "%s: %s", a.fn, status == -2 ? "a block lies outside the "
+                 "table" : "a table entry points past the pool");
+    goto fail;
+  }
+  release(&a);
+  Py_RETURN_NONE;
+fail:
+  release(&a);
+  return NULL;
+}
+
 /* ---- sparse gradients of the field's grids (nerf.sparse_grad) ---------------------------
    A training batch touches a few percent of a grid's vertices; autograd's dense gradient of
    grid_sample costs the whole grid per step. These keep a persistent dense accumulator that
@@ -1159,6 +1286,8 @@ static PyMethodDef methods[] = {
      fuse_depth_doc},
     {"chessboard_distance", (PyCFunction)(void (*)(void))py_chessboard_distance,
      METH_VARARGS | METH_KEYWORDS, chessboard_distance_doc},
+    {"block_slots", (PyCFunction)(void (*)(void))py_block_slots, METH_VARARGS | METH_KEYWORDS,
+     block_slots_doc},
     {"grid_scatter", (PyCFunction)(void (*)(void))py_grid_scatter,
      METH_VARARGS | METH_KEYWORDS, grid_scatter_doc},
     {"index_scatter", (PyCFunction)(void (*)(void))py_index_scatter,
