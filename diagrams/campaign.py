@@ -31,7 +31,7 @@ from nerfcbf_drake.campaign.runner import check_settings
 from nerfcbf_drake.campaign.suite import shipped_suites
 from nerfcbf_drake.dynamics import MODELS
 from nerfcbf_drake.errors import cli_main
-from nerfcbf_drake.config import TeleopConfig
+from nerfcbf_drake.config import MAP_STORAGES, TeleopConfig
 from nerfcbf_drake.depth_noise import PRESETS
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, PREDICTORS, RIGS
 from nerfcbf_drake.scene import UP_AXES
@@ -104,6 +104,9 @@ def parse_args(argv=None):
     p.add_argument("--mapping", choices=MAPPING_MODES.names,
                    help="online mapping of the NeRF: " + MAPPING_MODES.help_text())
     p.add_argument("--map", help="NeRF checkpoint (default: the scene's shipped map)")
+    p.add_argument("--map-storage", dest="map_storage", choices=MAP_STORAGES,
+                   help="what the NeRF renderer reads (default: dense); a map built on first "
+                        "use with 'blocks' is a block build, cached apart")
     p.add_argument("--rig", choices=RIGS.names, help="depth cameras on the body (default: "
                    f"{TeleopConfig().rig}): " + RIGS.help_text())
     p.add_argument("--depth-noise", dest="depth_noise", choices=sorted(PRESETS),
@@ -134,7 +137,7 @@ def config_from_args(args):
         value = getattr(args, key)
         if value is not None:
             setattr(config.run.cbf, key, value)
-    for key in ("mapping", "map", "rig", "scene_up", "scan_radius"):
+    for key in ("mapping", "map", "map_storage", "rig", "scene_up", "scan_radius"):
         value = getattr(args, key)
         if value is not None:
             setattr(config.run, key, value)

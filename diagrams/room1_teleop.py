@@ -68,7 +68,8 @@ def parse_args(argv=None):
     p.add_argument("--map-storage", dest="map_storage", choices=MAP_STORAGES,
                    help="what the NeRF renderer reads: the dense grid, or 8^3 blocks near "
                         "surfaces (the same depths; less memory in open or large maps; "
-                        "default: dense)")
+                        "default: dense); a map built on first use with 'blocks' is a block "
+                        "build (geometry only), cached apart")
     p.add_argument("--map", help="NeRF map checkpoint (default: the scene's shipped map); one "
                    "built for an earlier version of the scene loads with a warning")
     p.add_argument("--scene-up", dest="scene_up", choices=UP_AXES,

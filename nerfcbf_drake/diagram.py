@@ -76,22 +76,25 @@ class TeleopSystems:
     rig: Optional[CameraRig] = None  # The depth cameras the filter sees through.
 
 
-def nerf_map_source(scene: Scene, map_path: str = "") -> Path:
+def nerf_map_source(scene: Scene, map_path: str = "", storage: str = "dense") -> Path:
     """The file `load_nerf_map` reads for `scene`: `map_path`, else the map shipped beside the
-    scene file if there is one, else the map cache's file for the scene (which a build
-    writes; `nerf.build.cached_map_path`)."""
+    scene file if there is one, else the map cache's file for the scene and `storage` (which
+    a build writes; `nerf.build.cached_map_path`)."""
     from nerfcbf_drake.nerf.build import cached_map_path
 
     if map_path:
         return Path(map_path)
     shipped = Path(scene.path).with_name(f"{scene.name}_map.pt")
-    return shipped if shipped.is_file() else cached_map_path(scene)
+    return shipped if shipped.is_file() else cached_map_path(scene, storage=storage)
 
 
-def load_nerf_map(scene: Scene, map_path: str = "", scan_radius: float = 0.0) -> "NerfMap":
+def load_nerf_map(scene: Scene, map_path: str = "", scan_radius: float = 0.0,
+                  storage: str = "dense") -> "NerfMap":
     """The NeRF map for `scene`: `map_path`, else the map shipped beside the scene file, else
     one built from an exploration scan out to `scan_radius` (0: the default) and cached (with
-    progress bars; minutes). A cached map is reused whatever radius built it."""
+    progress bars; minutes). A cached map is reused whatever radius built it. `storage`
+    ("blocks": `TeleopConfig.map_storage`) builds that map on sparse blocks, at the voxel a
+    dense grid of the explored box would get (`BuildConfig.fit_voxel`), cached apart."""
     from nerfcbf_drake.nerf import ensure_map, load_map
     from nerfcbf_drake.nerf.build import BuildConfig
     from nerfcbf_drake.nerf.scan import ScanConfig
@@ -104,7 +107,8 @@ def load_nerf_map(scene: Scene, map_path: str = "", scan_radius: float = 0.0) ->
     # A scene with boxes added after mapping (scene_boxes) is mapped without them: that map
     # is what the robot had before the world changed.
     before = scene.extra.get("scene_before_boxes", scene)
-    return ensure_map(before, config=BuildConfig(scan=ScanConfig(scan_radius=scan_radius)))
+    return ensure_map(before, config=BuildConfig(scan=ScanConfig(scan_radius=scan_radius),
+                                                 storage=storage, fit_voxel=True))
 
 
 def make_predictor(name: str, scene: Scene, camera_config: PinholeCameraConfig,
@@ -325,7 +329,7 @@ def build_teleop_diagram(config: TeleopConfig, meshcat: Optional[Meshcat] = None
 
     slam = None
     if config.predictor == "nerf":
-        nerf_map = load_nerf_map(scene, config.map, config.scan_radius)
+        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
         nerf_map.use_storage(config.map_storage)
         if not nerf_map.covers(start_pose[:3])[0]:
             lo, hi = nerf_map.field.bounds()

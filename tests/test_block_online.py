@@ -248,3 +248,31 @@ def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_ren
     nerf_map.field.sync()
     check(False)
 
+
+
+def test_a_map_built_on_first_use_with_block_storage_is_a_block_build_cached_apart(
+        tmp_path, monkeypatch):
+    """`--map-storage blocks` without a map file: the first use builds on blocks, at the
+    voxel a dense grid of the explored box gets (`BuildConfig.fit_voxel`), into its own cache
+    file; the dense map of the scene stays another file. (The build is a stub.)"""
+    import nerfcbf_drake.nerf.build as build
+    from nerfcbf_drake.cache import CACHE_ENV
+    from nerfcbf_drake.diagram import load_nerf_map, nerf_map_source
+    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+    scene = small_box_scene()
+    configs = []
+    built = {storage: small_box_map(storage=storage) for storage in ("dense", "blocks")}
+
+    def fake_build(scene, config=None, seed=0, progress=True):
+        configs.append(config)
+        return built[config.storage]
+
+    monkeypatch.setattr(build, "build_map", fake_build)
+    blocks = load_nerf_map(scene, storage="blocks")
+    assert blocks.on_blocks and configs[-1].storage == "blocks" and configs[-1].fit_voxel
+    dense_path, blocks_path = (nerf_map_source(scene, storage=s) for s in ("dense", "blocks"))
+    assert blocks_path.name.endswith("_blocks.pt") and blocks_path.is_file()
+    assert dense_path != blocks_path and not dense_path.is_file()
+    assert load_nerf_map(scene, storage="blocks").on_blocks and len(configs) == 1  # Cached.
+    assert not load_nerf_map(scene).on_blocks and configs[-1].storage == "dense"

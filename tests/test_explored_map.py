@@ -129,6 +129,15 @@ def test_build_plan_fits_the_memory_budget(hall):
             <= 1.5 * 2 ** 30)
     full = plan_scan_poses(hall, config.scan, extra_heights=robot_heights(hall))
     assert MIN_FRAMES <= len(poses) < len(full)
+    # A block build keeps the configured voxel, unless it takes the dense grid's fit
+    # (`fit_voxel`: a map built on first use).
+    for fit, voxel in ((False, config.field.voxel_size), (True, field_config.voxel_size)):
+        blocks = BuildConfig(scan=ScanConfig(scan_radius=5.0), memory_gib=1.5,
+                             storage="blocks", fit_voxel=fit)
+        _, block_config, _ = plan_build(hall, blocks, progress=False)
+        assert block_config.voxel_size == pytest.approx(voxel)
+        assert block_config.truncation == pytest.approx(
+            config.field.truncation * voxel / config.field.voxel_size)
     with pytest.raises(ValueError, match="memory_gib 0.7 leaves room"):
         plan_build(hall, BuildConfig(scan=ScanConfig(scan_radius=5.0), memory_gib=0.7),
                    progress=False)

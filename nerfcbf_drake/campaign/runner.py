@@ -336,7 +336,7 @@ def map_sources(config: CampaignConfig, scenes: Optional[SceneCache] = None) -> 
     from nerfcbf_drake.diagram import nerf_map_source
 
     scenes = scenes or SceneCache(config.run.scene_up)
-    return {path: nerf_map_source(scenes.scene(path), config.run.map)
+    return {path: nerf_map_source(scenes.scene(path), config.run.map, config.run.map_storage)
             for path in (list(config.scenes) or [""])}
 
 
@@ -367,7 +367,7 @@ def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
             print(f"NeRF map {k}/{len(paths)}, scene '{scene.name}': {source} ({state})",
                   flush=True)
         start = time.perf_counter()
-        load_nerf_map(scene, config.run.map, config.run.scan_radius)
+        load_nerf_map(scene, config.run.map, config.run.scan_radius, config.run.map_storage)
         if not source.is_file():
             raise RuntimeError(f"the NeRF map built for scene '{scene.name}' could not be "
                                f"cached at {source} (see the warnings); pass it as the map "

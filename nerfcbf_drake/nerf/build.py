@@ -95,6 +95,12 @@ class BuildConfig:
     # (`nerf.block_fusion`, `nerf.block_field`) at the configured voxel whatever the box's
     # size, geometry only (no colour). BUILD_STORAGES.
     storage: str = "dense"
+    # Blocks only: build at the voxel a dense grid of the explored box would get within the
+    # memory budget (the configured one where that fits, else coarser, with truncation,
+    # colour spacing and padding scaled alike: `explored_field_config`), not the configured
+    # one whatever the box. A map built on first use (`ensure_map` from the diagram) takes
+    # this: nothing there picks a voxel for the scene.
+    fit_voxel: bool = False
 
 
 BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage
@@ -200,7 +206,10 @@ def plan_build(scene, config, seed=0, progress=True):
                             progress=progress)
     lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
     if config.storage == "blocks":
-        field_config = config.field  # The configured voxel: memory follows the surface.
+        # The configured voxel (memory follows the surface), or the dense grid's fit.
+        field_config = explored_field_config(
+            config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX)) if config.fit_voxel \
+            else config.field
         grid_bytes = BLOCK_SHARE * budget
     else:
         field_config = explored_field_config(config.field, lo, hi,
@@ -454,10 +463,12 @@ def default_cache_dir():
     return cache_root() / "maps"
 
 
-def cached_map_path(scene, cache_dir=None):
-    """Where `ensure_map` keeps the map of a scene: named by its content hash."""
+def cached_map_path(scene, cache_dir=None, storage="dense"):
+    """Where `ensure_map` keeps the map of a scene: named by its content hash (and, for a
+    map on blocks, `BuildConfig.storage`, so the two builds of a scene are kept apart)."""
     digest = file_sha256(scene.path)[:16]
-    return Path(cache_dir or default_cache_dir()) / f"{scene.name}_{digest}.pt"
+    suffix = "" if storage == "dense" else f"_{storage}"
+    return Path(cache_dir or default_cache_dir()) / f"{scene.name}_{digest}{suffix}.pt"
 
 
 def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device="cpu"):
@@ -468,7 +479,7 @@ def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device
     build, the map is kept: saved to the temporary directory (with a warning naming the file),
     or returned from memory.
     """
-    path = cached_map_path(scene, cache_dir)
+    path = cached_map_path(scene, cache_dir, (config or BuildConfig()).storage)
     if path.is_file():
         try:
             return load_map(path, scene=scene, device=device)
