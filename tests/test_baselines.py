@@ -282,6 +282,38 @@ def test_density_for_uses_the_maps_own_differentiable_density():
         b.density_for(object(), scene=None, z_center=0.0)
 
 
+def test_density_on_a_map_on_blocks_reads_a_frozen_copy_of_its_grid():
+    from nerfcbf_drake.nerf.block_field import BlockSdfField
+    from nerfcbf_drake.nerf.blocks import BlockGrid
+    from nerfcbf_drake.nerf.field import FieldConfig
+
+    config = FieldConfig(voxel_size=0.1, truncation=0.3)
+    sdf = torch.full((16, 16, 16), 0.02)
+    grid = BlockGrid.from_dense(sdf, torch.ones_like(sdf, dtype=torch.bool),
+                                torch.zeros(3), config.voxel_size, config.truncation)
+    field_obj = BlockSdfField(grid, config)
+
+    class FakeMapPredictor:
+        pass
+
+    predictor = FakeMapPredictor()
+    predictor.map = FakeMapPredictor()
+    predictor.map.field = field_obj
+    density = b.density_for(predictor, scene=None, z_center=0.0)
+    density.freeze()
+    p = torch.tensor([[0.5, 0.5, 0.5], [0.7, 0.6, 0.4]], requires_grad=True)
+    out = density.density(p)
+    with torch.no_grad():
+        field_obj.sdf.add_(0.05)  # Online mapping trains the pool meanwhile.
+    out.sum().backward()
+    assert p.grad is not None and torch.all(torch.isfinite(p.grad))
+    np.testing.assert_allclose(out.detach().numpy(), b.sdf_to_density(np.full(2, 0.02),
+                                                                      density.beta), rtol=1e-5)
+    density.freeze()  # The next plan sees the trained pool.
+    np.testing.assert_allclose(density.density(p).detach().numpy(),
+                               b.sdf_to_density(np.full(2, 0.07), density.beta), rtol=1e-5)
+
+
 def test_baselines_import_without_the_map_builder():
     # The density constants come from nerf.field; importing the baselines must not pull in
     # nerf.build (which imports the evaluation and rendering stack).

@@ -140,6 +140,13 @@ class FieldDensity(DensityField):
         self._frozen = None
 
     def freeze(self):
+        if hasattr(self.field, "frozen"):  # A map on blocks: a frozen copy of its grid.
+            if self.lock is not None:
+                with self.lock:
+                    self._frozen = self.field.frozen()
+            else:
+                self._frozen = self.field.frozen()
+            return
         if not hasattr(self.field, "query_sdf_from"):
             return
         if self.lock is not None:
@@ -151,6 +158,9 @@ class FieldDensity(DensityField):
     def density(self, points):
         if isinstance(points, torch.Tensor):
             points = points.to(self.field.device)
+            if hasattr(self.field, "frozen"):
+                frozen = self._frozen if self._frozen is not None else self.field.frozen()
+                return sdf_to_density(frozen.query_sdf(points, detach_pool=True), self.beta)
             if hasattr(self.field, "query_sdf_from"):
                 grid = self._frozen if self._frozen is not None else (
                     self.field.sdf.detach().clone())
