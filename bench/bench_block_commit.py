@@ -3,14 +3,15 @@
 the same snapshot, in the same run.
 
     python bench/bench_block_commit.py --map BLOCK_MAP [--keyframes 6] [--iterations 3]
-                                       [--json out.json]
+                                       [--range R] [--json out.json]
 
 The map (a block build's checkpoint) is loaded and committed once. Then, per round, one
 keyframe is added (`NerfSlamCore.add_keyframe`: fusion into the blocks, growth if its frustum
 reaches past the grid) and refined (`map_step`), and the new snapshot is built both ways:
 incrementally from the last commit and in full. The keyframes are the map's own renders at
 poses around the grid's centre (turning by 0.4 rad and stepping 0.3 m each), scaled by 0.98
-so that fusion and training change the field. Each round checks that both ways give the same
+so that fusion and training change the field; `--range R` drops returns beyond R m (a view
+at a wall nearby: fusion and training change only what lies within R). Each round checks that both ways give the same
 SDF table and pool, the same skip grid and the same depth images. Reported: per round the
 seconds of each and the blocks allocated; medians and their ratio. The load average before
 and after is printed: compare runs of one invocation only.
@@ -38,6 +39,8 @@ def main(argv=None):
     p.add_argument("--map", required=True, help="a map on blocks (a block build)")
     p.add_argument("--keyframes", type=int, default=6)
     p.add_argument("--iterations", type=int, default=3, help="refinement steps per keyframe")
+    p.add_argument("--range", type=float, default=0.0,
+                   help="drop keyframe returns beyond this many m (0: keep all)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     nerf_map = load_map(args.map)
@@ -53,6 +56,8 @@ def main(argv=None):
     X = planar_poses_to_X_WC([[c[0] + 0.3 * k, c[1], z, 0.4 * k]
                               for k in range(args.keyframes)])
     depth = nerf_map.render_depth(X, cam) * np.float32(0.98)
+    if args.range > 0:
+        depth[depth > args.range] = 0.0  # No return: no evidence beyond the range.
     core = NerfSlamCore(nerf_map, cam)
     rows = []
     for k in range(args.keyframes):

@@ -276,3 +276,48 @@ def test_a_map_built_on_first_use_with_block_storage_is_a_block_build_cached_apa
     assert dense_path != blocks_path and not dense_path.is_file()
     assert load_nerf_map(scene, storage="blocks").on_blocks and len(configs) == 1  # Cached.
     assert not load_nerf_map(scene).on_blocks and configs[-1].storage == "dense"
+
+
+def test_near_surface_eikonal_changes_only_blocks_the_batch_saw():
+    """Online mapping on blocks regularises around the batch's surface points
+    (`TrainConfig.eikonal_near_surface`), not at random vertices of the whole map, so a step
+    changes only blocks within the frames' frusta (and none without a valid ray)."""
+    from nerfcbf_drake.nerf.block_fusion import frustum_boxes
+    from nerfcbf_drake.nerf.train import FrameSet, MapTrainer
+    depth, X, cam = room_frames(10, seed=6)
+    full = SdfGridField(LO, HI, CONFIG)
+    grid = BlockGrid(full.origin, CONFIG.voxel_size, full.grid_shape, T)
+    fuse_blocks(grid, depth, X, cam)
+    field = BlockSdfField(grid, CONFIG)
+    one = [5]
+    frames = FrameSet(depth, np.zeros(depth.shape + (3,), np.uint8), X, cam)
+    box = frustum_boxes(depth[one], X[one], cam, T)[0]
+    changed = {}
+    for near in (False, True):
+        config = TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=256, w_depth=0.0,
+                             w_sdf=0.0, w_free=0.0, w_opacity=0.0, w_eikonal=1.0,
+                             eikonal_near_surface=near)
+        trainer = MapTrainer(field, config, seed=1)
+        before = grid.sdf.clone()
+        trainer.step(frames, one)
+        slots = (grid.sdf != before).flatten(1).any(1).nonzero().squeeze(1)
+        with torch.no_grad():
+            grid.sdf.copy_(before)
+        index = (grid.slot >= 0).nonzero()  # (S, 3) (bz, by, bx)
+        where = torch.empty((grid.allocated, 3), dtype=torch.int64)
+        where[grid.slot[index[:, 0], index[:, 1], index[:, 2]]] = index.flip(-1)
+        lo = grid.origin.numpy() + where[slots].numpy() * BLOCK * CONFIG.voxel_size
+        changed[near] = (len(slots), lo)
+    assert changed[True][0] > 0 and changed[False][0] > 2 * changed[True][0]
+    side = BLOCK * CONFIG.voxel_size
+    reach = 3 * CONFIG.voxel_size
+    assert np.all(changed[True][1] + side >= box[0] - reach)
+    assert np.all(changed[True][1] <= box[1] + reach)
+    # No valid ray in the batch: the near-surface term is zero, nothing else moves.
+    blank = FrameSet(np.zeros_like(depth[:1]), np.zeros((1,) + depth.shape[1:] + (3,), np.uint8),
+                     X[:1], cam)
+    trainer = MapTrainer(field, TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=64,
+                                            eikonal_near_surface=True), seed=2)
+    before = grid.sdf.clone()
+    terms = trainer.step(blank)
+    assert terms["eikonal"] == 0.0 and torch.equal(grid.sdf, before)

@@ -178,6 +178,15 @@ class BlockSdfField(torch.nn.Module):
                                            local // BLOCK ** 2], -1)
         return torch.minimum(ijk.clamp(min=1), self._n - 2)
 
+    def vertex_indices_near(self, points, n, reach, generator):
+        """(n, 3) random (i, j, k) vertex indices within `reach` voxels (per axis) of random
+        ones of the (P, 3) world `points`, away from the grid's faces."""
+        pick = torch.randint(0, len(points), (n,), device=self.device, generator=generator)
+        base = torch.round((points[pick] - self.origin) / self.grid.voxel_size).long()
+        offset = torch.randint(-reach, reach + 1, (n, 3), device=self.device,
+                               generator=generator)
+        return torch.minimum((base + offset).clamp(min=1), self._n - 2)
+
     def sdf_at_ijk(self, ijk):
         """SDF values at (..., 3) vertex indices (read as `query_sdf` reads vertices)."""
         flat, has = self._flat_slots(ijk)

@@ -706,7 +706,9 @@ class RenderBlocks:
             hit = np.argwhere(near)
             if len(hit):
                 lo, hi = hit.min(0), hit.max(0) + 1
-                for lo_, hi_ in _tiles(lo, hi, _skip_tile(hi - lo, halo)):
+                # Tiles of 8 blocks: the affected blocks of a few keyframes lie scattered
+                # over their views, and one region around all of them is mostly unchanged.
+                for lo_, hi_ in _tiles(lo, hi, BLOCK):
                     if near[tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))].any():
                         put(skip, lo_, hi_)
             skip.compact()

@@ -497,8 +497,12 @@ class NerfSlamCore:
                 # Seeded ray samples: online mapping, and so a NeRF episode, is a function
                 # of its inputs, not of torch's (randomly seeded) global RNG.
                 train = self.mapping.train
-                if self.map.on_blocks:  # Geometry only (`block_field`).
-                    train = dataclasses.replace(train, w_color=0.0, n_guided=0)
+                if self.map.on_blocks:
+                    # Geometry only (`block_field`), and regularised where the rays saw
+                    # surfaces: a step changes only blocks near them, so a commit rebuilds
+                    # only those.
+                    train = dataclasses.replace(train, w_color=0.0, n_guided=0,
+                                                eikonal_near_surface=True)
                 self._trainer = MapTrainer(self.map.field, train, seeded_ray_samples=True)
             n = len(self._keyframes)
             window = list(range(max(0, n - self.mapping.window), n))

@@ -44,6 +44,11 @@ class TrainConfig:
     w_free: float = 0.5
     w_eikonal: float = 0.05
     eikonal_points: int = 8192  # random vertices per step for the eikonal term.
+    # Map on blocks only: the eikonal vertices lie around the batch's observed surface points
+    # (within `EIKONAL_REACH` voxels) instead of anywhere in the allocated blocks, so a step
+    # changes only blocks near what its rays saw (online mapping: a commit then rebuilds only
+    # those, `blocks.RenderBlocks.from_grid(previous=...)`).
+    eikonal_near_surface: bool = False
     max_fusion_weight: float = 64.0  # cap on the running-average weight of each vertex.
     w_opacity: float = 0.0  # weight of the opacity loss: a ray must be opaque at its depth.
     n_guided: int = 0  # samples per ray where the map's own first surface lies (see step).
@@ -54,6 +59,8 @@ class TrainConfig:
     sparse_grads: bool = True
 
 
+# Voxels around a surface point within which `eikonal_near_surface` draws its vertices.
+EIKONAL_REACH = 3
 # A vertex and its six neighbours (x y z offsets), in the eikonal term's order.
 _NEIGHBOURS = torch.tensor([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
                             [0, 0, 1], [0, 0, -1]])
@@ -382,7 +389,7 @@ class MapTrainer:
         loss_sdf = (((sdf - phi) ** 2) * near_surface).sum() / near_surface.sum().clamp_min(1)
         trunc = field.config.truncation
         loss_free = (((sdf - trunc).clamp(max=0.0) ** 2) * free).sum() / free.sum().clamp_min(1)
-        loss_eik = self._eikonal()
+        loss_eik = self._eikonal(o + d * gt[:, None], valid)
         # Opacity: every valid ray must be opaque by the end of its surface band. The depth L1
         # alone misses a half-transparent thin part: it only sees the band's own weights.
         loss_opacity = (((1.0 - out["acc"]).clamp_min(0.0) * valid).sum()
@@ -395,13 +402,21 @@ class MapTrainer:
                  "free": loss_free, "eikonal": loss_eik, "opacity": loss_opacity}
         return loss, terms
 
-    def _eikonal(self):
-        """(|grad sdf| - 1)^2 by central differences at random vertices near the surface."""
+    def _eikonal(self, surface=None, valid=None):
+        """(|grad sdf| - 1)^2 by central differences at random vertices near the surface
+        (on blocks with `eikonal_near_surface`: around the batch's (R, 3) `surface` points
+        where `valid`)."""
         n = self.config.eikonal_points
         g = self.generator
         if isinstance(self.field, BlockSdfField):
-            # Vertices of allocated blocks (elsewhere the field is constant, outside the band).
-            ijk = self.field.random_vertex_indices(n, g)
+            if self.config.eikonal_near_surface and surface is not None:
+                if not bool(valid.any()):  # No surface in this batch: nothing to regularise.
+                    return torch.zeros((), device=self.field.device)
+                ijk = self.field.vertex_indices_near(surface[valid].detach(), n, EIKONAL_REACH,
+                                                     g)
+            else:
+                # Vertices of allocated blocks (elsewhere the field is constant).
+                ijk = self.field.random_vertex_indices(n, g)
             values = self.field.sdf_at_ijk(ijk[None] + _NEIGHBOURS.to(ijk.device)[:, None])
             return self._eikonal_of(values)
         sdf = self.field.sdf[0, 0]
