@@ -234,6 +234,9 @@ class NerfSlam(LeafSystem):
         self._stop = threading.Event()
         self._worker = None
         self.bootstrapped = False  # Whether the map started from the first frame (unmapped).
+        # The rig camera tracked in place of this one while it sees too little (None: this
+        # one; `_tracking_view`).
+        self.tracking_camera = None
         self._bootstrap_open = True  # Until the first trackable frame.
 
     def set_initial_estimate(self, context, state):
@@ -387,31 +390,53 @@ class NerfSlam(LeafSystem):
             if (dead_reckoning[0] <= c.dead_reckoning_translation
                     and dead_reckoning[1] <= c.dead_reckoning_yaw):
                 self._bootstrap_unmapped_start(context, color, depth, X_guess, frame_tick)
+        # The tracked camera sees too little to align (open sky, the edge of the world, a
+        # failed sensor): the rig camera with the most returns at this tick is tracked
+        # instead (`_tracking_view`), and everything judged on the view below is judged on
+        # that camera's image at its pose. Mapping still takes this camera's frame.
+        view_depth, X_mount = depth, None
+        if (blank or sparse) and self._rig_ports:
+            other = self._tracking_view(context, frame_tick)
+            if other is not None:
+                view_color, view_depth, X_mount, valid_fraction = other
+                blank = sparse = False
+        self._log_tracking_view(X_mount, context.get_time())
+
+        def view(X):  # A pose of this camera -> the tracking view's camera.
+            return X if X_mount is None else X @ X_mount
+
+        def unview(X):  # ...and back.
+            return X if X_mount is None else X @ np.linalg.inv(X_mount)
+
         if blank or sparse:  # Nothing to align: the motion model carries the estimate.
             X_WC = X_guess
             self.core.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": np.nan}
-        else:
+        elif X_mount is None:
             X_WC = self.core.track(color, depth, X_guess)
+        else:
+            X_WC = unview(self.core.track(view_color, view_depth, view(X_guess)))
         verdict, divergence, relocalised_distance = "", "", np.nan
         rendered = stale_mask = new_object = unexplored = None
-        n_returns = valid_fraction * depth.size
+        n_returns = valid_fraction * view_depth.size
         if not (blank or sparse) and self.staleness.enabled:
             # The map at the tracked pose: staleness, the margin's score and, first, the
             # points that a new object explains (tracking_health: "new objects").
-            rendered, stale_mask, new_object = self._staleness(depth, X_WC)
+            rendered, stale_mask, new_object = self._staleness(view_depth, view(X_WC))
         if not (blank or sparse) and self.core.map.has_observed:
             # What reaches space the map never observed is judged by nothing (exploration).
             if rendered is None:
-                rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
-            unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
-        explored = None if sparse else self._judge_sample(X_WC, unexplored)
+                rendered = self.core.map.render_depth(view(X_WC)[None],
+                                                      self.core.camera_config)[0]
+            unexplored = self.core.unexplored_pixels(view_depth, rendered, view(X_WC))
+        explored = None if sparse else self._judge_sample(view(X_WC), unexplored)
         unverified = bool(sparse or (not blank and explored is not None and explored.mean() <
                                      self.health.config.min_mapped_points))
         if (not blank and not unverified and self.relocalisation.enabled
                 and self.core.last_points is not None
                 and self.health.suspicious(self.core.last_fit["inlier_fraction"])):
-            X_R, fit_R = relocalise(self.core, self._explored_points(explored), X_WC,
+            X_R, fit_R = relocalise(self.core, self._explored_points(explored), view(X_WC),
                                     self.relocalisation)
+            X_R = unview(X_R)
             relocalised_distance = float(np.linalg.norm(X_R[:3, 3] - X_WC[:3, 3]))
             yaw_R = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_R)[3] -
                                               planar_pose_from_X_WC(X_WC)[3]))))
@@ -423,7 +448,7 @@ class NerfSlam(LeafSystem):
                 # The relocalised pose must also make the map agree with the view better: on
                 # a view filled by something new (a box face) the search fits its points to
                 # some mapped wall elsewhere, where the map's render disagrees with the image.
-                staleness_R = self._staleness(depth, X_R)
+                staleness_R = self._staleness(view_depth, view(X_R))
                 n_R, n_T = int(staleness_R[1].sum()), int(stale_mask.sum())
                 if n_R > n_T or n_R > self.health.config.adopt_max_stale_fraction * n_returns:
                     verdict = "lost"
@@ -436,14 +461,15 @@ class NerfSlam(LeafSystem):
                 if staleness_R is not None:  # Judged at the adopted pose.
                     rendered, stale_mask, new_object = staleness_R
                     if unexplored is not None:
-                        unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
+                        unexplored = self.core.unexplored_pixels(view_depth, rendered,
+                                                                 view(X_WC))
             # "lost": nothing explains the view (a new object fills it, or a kidnap beyond the
             # search); the tracked pose stays (a lost search's best pose is no estimate) and
             # the frame fails.
         if verdict in ("", "confirmed") and not unverified and new_object is not None:
             # A pose that relocalisation confirmed (or that was never in doubt) is judged on
             # the points the map should explain; a jump is relocalised first, on the raw fit.
-            self._judge_sample(X_WC, unexplored, new_object)
+            self._judge_sample(view(X_WC), unexplored, new_object)
         fit = self.core.last_fit
         motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
         yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
@@ -460,7 +486,7 @@ class NerfSlam(LeafSystem):
         # a drift (the tracker pulling back to its drifted pose), which the window judges.
         jump = not (motion <= c.motion_translation and yaw_error <= c.motion_yaw)
         unsupported = (jump and verdict != "diverged" and not (blank or unverified)
-                       and not self._jump_supported(explored, X_WC, X_guess))
+                       and not self._jump_supported(explored, view(X_WC), view(X_guess)))
         jumped = verdict == "diverged" or (jump and not unsupported and
                                            not self._odometry_drifted)
         judged = X_guess if unsupported else X_WC
@@ -499,7 +525,7 @@ class NerfSlam(LeafSystem):
         # The live margin scores the map at a verified pose only.
         refresh = self.health.frame_ok and not unverified and self.margin.config.enabled
         if refresh and rendered is None:
-            rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
+            rendered = self.core.map.render_depth(view(X_WC)[None], self.core.camera_config)[0]
         if self.health.frame_ok and stale_mask is not None:
             self.last_stale_mask = stale_mask
             n_stale = int(stale_mask.sum())
@@ -515,7 +541,8 @@ class NerfSlam(LeafSystem):
         if refresh:
             # A new object is the world's change, not the map's error (online_margin).
             ignore = new_object if self.margin.config.skip_new_objects else None
-            score = live_score(rendered, depth, self.core.camera_config.depth_max, ignore)
+            score = live_score(rendered, view_depth, self.core.camera_config.depth_max,
+                               ignore)
             self.core.map.live_margin = self.margin.update(score)
             if self.margin.margin >= self._margin_logged + 0.01:
                 LOGGER.warning("t=%.2f s: the map's margin rises to %.1f cm (checkpoint %.1f "
@@ -574,6 +601,39 @@ class NerfSlam(LeafSystem):
             new_object = self.core.in_free_space(depth, X_WC, ndimage.binary_propagation(
                 region, mask=differ, structure=np.ones((3, 3), bool)))
         return rendered, region, new_object
+
+    def _tracking_view(self, context, frame_tick):
+        """(color, depth, X_C0Ck, valid fraction) of the rig camera with the most returns at
+        `frame_tick` (its frame_time port unconnected, or naming that tick) among those
+        neither blank nor sparse (`tracking_health.blank_frame`), or None: the camera tracked
+        when the tracked one sees too little. Its intrinsics are the tracked camera's (the
+        rig's cameras share one configuration)."""
+        best = None
+        c = self.health.config
+        for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
+            if self._port_tick(time_port, context, self.period) not in (None, frame_tick):
+                continue
+            depth = depth_image_to_array(depth_port.Eval(context))
+            if depth.shape != self.core.camera_config.shape:
+                continue
+            color = np.array(color_port.Eval(context).data, copy=True)[:, :, :3]
+            blank, valid = blank_frame(color, depth, c.blank_valid_fraction)
+            if blank or valid < c.min_valid_fraction:
+                continue
+            if best is None or valid > best[3]:
+                best = (color, depth, X_C0Ck, valid)
+        return best
+
+    def _log_tracking_view(self, X_mount, time_s):
+        """Logs when tracking moves to another rig camera's view, or back."""
+        name = None
+        if X_mount is not None:
+            name = next(n for n, X in self.rig_mounts if X is X_mount)
+        if name != self.tracking_camera:
+            LOGGER.warning("t=%.2f s: %s", time_s,
+                           f"the tracked camera sees too little: tracking on rig camera "
+                           f"'{name}'" if name else "tracking on the tracked camera again")
+            self.tracking_camera = name
 
     def _add_rig_keyframes(self, context, frame_tick, X_WC):
         """Adds the other rig cameras' frames of `frame_tick` as keyframes beside the tracked

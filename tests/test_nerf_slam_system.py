@@ -249,3 +249,43 @@ def test_a_blank_first_frame_defers_the_bootstrap_to_the_first_trackable_one(box
     assert system.GetOutputPort("tracking_ok").Eval(context)[0] == 1.0
     estimate = system.GetOutputPort("state_estimate").Eval(context)
     assert np.linalg.norm(estimate[:2] - start[:2]) < 0.02
+
+
+def test_a_tracked_camera_that_sees_nothing_hands_tracking_to_a_rig_camera_that_does(box):
+    """Facing out of the world (every pixel +inf: nothing in range), the tracked camera's
+    frame cannot be aligned; the rig camera with the most returns at that tick is tracked
+    instead, through its mount, and the estimate is verified; without such a camera the
+    motion model carries it, unverified."""
+    nerf_map, renderer, camera = box
+    model = make_model("single")
+    start_guess = TRUE_START + np.array([0.03, -0.03, 0.0, 0.035])
+    X_front = planar_poses_to_X_WC(TRUE_START[None])[0]
+    back = TRUE_START + np.array([0.0, 0.0, 0.0, np.pi])
+    X_C0C1 = np.linalg.inv(X_front) @ planar_poses_to_X_WC(back[None])[0]
+    nothing = ImageDepth32F(camera.width, camera.height)
+    nothing.mutable_data[:] = np.inf
+    color, _ = images(renderer, TRUE_START)
+    estimates = {}
+    for mounts in ([], [("back", X_C0C1)]):
+        system = NerfSlam(model, NerfSlamCore(nerf_map, camera), start_guess, mapping="off",
+                          rig_mounts=mounts)
+        context = system.CreateDefaultContext()
+        system.GetInputPort("color_image").FixValue(context, color)
+        system.GetInputPort("depth_image").FixValue(context, AbstractValue.Make(nothing))
+        if mounts:
+            back_color, back_depth = images(renderer, back)
+            system.GetInputPort("color_image_back").FixValue(context, back_color)
+            system.GetInputPort("depth_image_back").FixValue(context, back_depth)
+        system.GetInputPort("applied_command").FixValue(context, np.zeros(3))
+        Simulator(system, context).AdvanceTo(0.5 * CONTROL_PERIOD_S)
+        estimates[len(mounts)] = system.GetOutputPort("state_estimate").Eval(context).copy()
+        health = system.health_rows[-1]
+        if mounts:
+            assert system.tracking_camera == "back"
+            assert system.GetOutputPort("tracking_ok").Eval(context)[0] == 1.0
+            assert health[-4] == 0.0  # Verified.
+        else:
+            assert system.tracking_camera is None and health[-4] == 1.0  # Unverified.
+    np.testing.assert_allclose(estimates[0][:4], start_guess, atol=1e-9)  # The motion model.
+    assert np.linalg.norm(estimates[1][:2] - TRUE_START[:2]) < 0.01  # Tracked from behind.
+    assert abs(estimates[1][3] - TRUE_START[3]) < np.radians(0.5)
