@@ -233,11 +233,17 @@ def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_ren
         return a
 
     nerf_map.commit()
+    # Nothing maps online yet: the snapshot reads the live grid (one copy of the pool).
+    assert nerf_map.renderer.field_view is nerf_map.field
     shape = grid.shape
     for step in range(3):  # A keyframe's fusion and training steps...
         core.add_keyframe(color, depth[8 + step], X[8 + step])
         core.map_step(iterations=2, commit=False)
+        # From the first keyframe on, snapshots are frozen copies (the first fusion commits
+        # one at once, built in full: its predecessor read the live grid); commits after it
+        # are updates.
         check(True)
+        assert nerf_map.renderer.field_view is not nerf_map.field
     core.map_step(iterations=1, commit=False)  # ...training alone...
     check(True)
     core.assume_free([1.0, 1.2, 0.8], 0.5, np.radians(30.0), 0.05)  # ...the bootstrap's...

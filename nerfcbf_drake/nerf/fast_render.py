@@ -230,8 +230,12 @@ class FastDepthRenderer:
     kernel only), with its own observed bits and no dense `field_sdf`.
     """
 
-    def __init__(self, field, config=None, observed=None, previous=None, closed_faces=None):
+    def __init__(self, field, config=None, observed=None, previous=None, closed_faces=None,
+                 freeze=False):
+        """`freeze`: a field on blocks is snapshot as a frozen copy of its grid (online
+        mapping changes the live one; `NerfMap.frozen_snapshots`), else read live."""
         self.field = field
+        self.freeze = bool(freeze)
         self.config = config or FastRenderConfig()
         self.observed = observed
         # (3, 2) bools: the grid faces behind which the scene goes on (`close_faces`).
@@ -293,9 +297,11 @@ class FastDepthRenderer:
         self._rays_cache = {}
 
     def _refresh_blocks(self, band, previous=None):
-        """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): a frozen
-        copy of its block grid (`field_view`: what tracking reads while online mapping trains
-        and grows the field) and its render blocks, built from that copy without a dense grid
+        """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): with
+        `freeze`, a frozen copy of its block grid (`field_view`: what tracking reads while
+        online mapping trains and grows the field; without, the field itself: a map nothing
+        maps online keeps one copy of its pool) and its render blocks, built from that grid
+        without a dense grid
         (`RenderBlocks.from_grid`: unobserved vertices solid as in `solid_unobserved`, the
         dense snapshot's skip grid). Only the C kernel reads them; there is no dense
         `field_sdf`. With `previous` (the last snapshot of this field) only what changed
@@ -308,12 +314,13 @@ class FastDepthRenderer:
                              "pass observed=None")
         self.field_sdf = None
         with torch.no_grad():
-            self.field_view = self.field.frozen()
+            self.field_view = self.field.frozen() if self.freeze else self.field
         self.origin = self.field_view.origin.detach().clone()
         self.band = band
         self.skip_cells = None
         before = None
-        if (previous is not None and previous.field is self.field
+        if (self.freeze and previous is not None and previous.field is self.field
+                and getattr(previous, "freeze", False)
                 and getattr(previous, "blocks", None) is not None
                 and getattr(previous, "field_view", None) is not None):
             before = (previous.blocks, previous.field_view.grid)

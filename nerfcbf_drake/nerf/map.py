@@ -83,6 +83,10 @@ class NerfMap:
         # checkpoint's calibrated margin.
         self.live_margin = None
         self.window = None  # The `nerf.window.MapWindow` once the window has had to move.
+        # A map on blocks that online mapping changes snapshots frozen copies of its grid
+        # (`FastDepthRenderer(freeze=True)`, set by `NerfSlamCore` once it writes into it);
+        # until then its renderer reads the live grid, with one copy of the pool in memory.
+        self.frozen_snapshots = False
 
     @classmethod
     def for_scene(cls, scene, field_config=None, device="cpu", bounds=None):
@@ -167,7 +171,8 @@ class NerfMap:
                 if self._renderer is not None:
                     self._renderer = FastDepthRenderer(self.field, self.render_config,
                                                        self.observed,
-                                                       closed_faces=self.closed_faces)
+                                                       closed_faces=self.closed_faces,
+                                                   freeze=self.frozen_snapshots)
 
     @property
     def renderer(self):
@@ -175,7 +180,8 @@ class NerfMap:
             if self._renderer is None:
                 self._renderer = FastDepthRenderer(self.field, self.render_config,
                                                    self.observed,
-                                                   closed_faces=self.closed_faces)
+                                                   closed_faces=self.closed_faces,
+                                                   freeze=self.frozen_snapshots)
             return self._renderer
 
     def window_offset(self, position, depth_max, config=None):
@@ -208,7 +214,8 @@ class NerfMap:
         # Built outside the lock, from the last snapshot: the skip grid is updated over what
         # changed since (the same grid as a rebuild, see `fast_render.update_skip_grid`).
         renderer = FastDepthRenderer(self.field, self.render_config, self.observed,
-                                     previous=self._renderer, closed_faces=self.closed_faces)
+                                     previous=self._renderer, closed_faces=self.closed_faces,
+                                     freeze=self.frozen_snapshots)
         with self.lock:
             self._renderer = renderer
             self.version += 1

@@ -424,6 +424,7 @@ class NerfSlamCore:
         ijk = torch.stack([i + start[0], j + start[1], k + start[2]], -1)
         if not len(ijk):
             return 0
+        self.map.frozen_snapshots = True
         with self._map_lock, torch.no_grad():
             _, observed = grid.vertex_values(ijk)
             ijk = ijk[~observed]
@@ -459,6 +460,10 @@ class NerfSlamCore:
         `prior_weight`, as on a dense map."""
         field = self.map.field
         grid = field.grid
+        # Readers must not see the grid change under them: from the first fusion on, every
+        # snapshot is a frozen copy, and the live one is replaced by such a copy at once.
+        first = not self.map.frozen_snapshots
+        self.map.frozen_snapshots = True
         grid.ensure_weights(self.mapping.prior_weight)
         X = np.asarray(X_WC, np.float64)[None]
         box = frustum_boxes(depth[None], X, self.camera_config, grid.truncation,
@@ -469,6 +474,8 @@ class NerfSlamCore:
                     max_weight=self.mapping.train.max_fusion_weight,
                     free_depth=self.free_depth, free_unseen_only=True, threads=1)
         field.sync()
+        if first:
+            self.map.commit()
 
     @property
     def free_depth(self) -> float:
