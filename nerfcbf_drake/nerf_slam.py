@@ -394,13 +394,13 @@ class NerfSlam(LeafSystem):
         # failed sensor): the rig camera with the most returns at this tick is tracked
         # instead (`_tracking_view`), and everything judged on the view below is judged on
         # that camera's image at its pose. Mapping still takes this camera's frame.
-        view_depth, X_mount = depth, None
+        view_depth, X_mount, view_name = depth, None, None
         if (blank or sparse) and self._rig_ports:
             other = self._tracking_view(context, frame_tick)
             if other is not None:
-                view_color, view_depth, X_mount, valid_fraction = other
+                view_name, view_color, view_depth, X_mount, valid_fraction = other
                 blank = sparse = False
-        self._log_tracking_view(X_mount, context.get_time())
+        self._log_tracking_view(view_name, context.get_time())
 
         def view(X):  # A pose of this camera -> the tracking view's camera.
             return X if X_mount is None else X @ X_mount
@@ -603,16 +603,14 @@ class NerfSlam(LeafSystem):
         return rendered, region, new_object
 
     def _tracking_view(self, context, frame_tick):
-        """(color, depth, X_C0Ck, valid fraction) of the rig camera with the most returns at
+        """(name, color, depth, X_C0Ck, valid fraction) of the rig camera with the most returns at
         `frame_tick` (its frame_time port unconnected, or naming that tick) among those
         neither blank nor sparse (`tracking_health.blank_frame`), or None: the camera tracked
         when the tracked one sees too little. Its intrinsics are the tracked camera's (the
         rig's cameras share one configuration)."""
         best = None
         c = self.health.config
-        for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
-            if self._port_tick(time_port, context, self.period) not in (None, frame_tick):
-                continue
+        for name, color_port, depth_port, X_C0Ck in self._rig_cameras_at(context, frame_tick):
             depth = depth_image_to_array(depth_port.Eval(context))
             if depth.shape != self.core.camera_config.shape:
                 continue
@@ -620,28 +618,32 @@ class NerfSlam(LeafSystem):
             blank, valid = blank_frame(color, depth, c.blank_valid_fraction)
             if blank or valid < c.min_valid_fraction:
                 continue
-            if best is None or valid > best[3]:
-                best = (color, depth, X_C0Ck, valid)
+            if best is None or valid > best[4]:
+                best = (name, color, depth, X_C0Ck, valid)
         return best
 
-    def _log_tracking_view(self, X_mount, time_s):
-        """Logs when tracking moves to another rig camera's view, or back."""
-        name = None
-        if X_mount is not None:
-            name = next(n for n, X in self.rig_mounts if X is X_mount)
+    def _log_tracking_view(self, name, time_s):
+        """Logs when tracking moves to another rig camera's view (`name`), or back (None)."""
         if name != self.tracking_camera:
             LOGGER.warning("t=%.2f s: %s", time_s,
                            f"the tracked camera sees too little: tracking on rig camera "
                            f"'{name}'" if name else "tracking on the tracked camera again")
             self.tracking_camera = name
 
+    def _rig_cameras_at(self, context, frame_tick):
+        """(name, color port, depth port, X_C0Ck) of the other rig cameras whose frame shows
+        `frame_tick` (or whose frame_time is unconnected): a dropped or late one is left
+        out."""
+        for (name, _), (color_port, depth_port, X_C0Ck, time_port) in zip(self.rig_mounts,
+                                                                          self._rig_ports):
+            if self._port_tick(time_port, context, self.period) in (None, frame_tick):
+                yield name, color_port, depth_port, X_C0Ck
+
     def _add_rig_keyframes(self, context, frame_tick, X_WC):
         """Adds the other rig cameras' frames of `frame_tick` as keyframes beside the tracked
         camera's (at `X_WC`), skipping a camera whose frame shows another tick (dropped,
         late)."""
-        for color_port, depth_port, X_C0Ck, time_port in self._rig_ports:
-            if self._port_tick(time_port, context, self.period) not in (None, frame_tick):
-                continue
+        for _, color_port, depth_port, X_C0Ck in self._rig_cameras_at(context, frame_tick):
             self.core.add_keyframe(np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
                                    depth_image_to_array(depth_port.Eval(context)),
                                    X_WC @ X_C0Ck, counts_for_policy=False)

@@ -10,6 +10,7 @@ points (..., 3) as numpy or torch (torch results keep the autograd graph). Imple
   * `FieldDensity`: wraps the learned map's `query_density`.
 """
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -141,19 +142,13 @@ class FieldDensity(DensityField):
 
     def freeze(self):
         if hasattr(self.field, "frozen"):  # A map on blocks: a frozen copy of its grid.
-            if self.lock is not None:
-                with self.lock:
-                    self._frozen = self.field.frozen()
-            else:
-                self._frozen = self.field.frozen()
-            return
-        if not hasattr(self.field, "query_sdf_from"):
-            return
-        if self.lock is not None:
-            with self.lock:
-                self._frozen = self.field.sdf.detach().clone()
+            copy = self.field.frozen
+        elif hasattr(self.field, "query_sdf_from"):
+            copy = self.field.sdf.detach().clone
         else:
-            self._frozen = self.field.sdf.detach().clone()
+            return
+        with self.lock if self.lock is not None else contextlib.nullcontext():
+            self._frozen = copy()
 
     def density(self, points):
         if isinstance(points, torch.Tensor):

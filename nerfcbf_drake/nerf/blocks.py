@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.ndimage import maximum_filter
 
 BLOCK = 8  # vertices per block edge.
 # Cells of the scratch array the skip grid of a whole box is computed in at once (1 byte
@@ -500,20 +501,7 @@ def _skip_tile(extent, halo) -> int:
 
 def _dilate(mask, r):
     """(nz, ny, nx) bool `mask` grown by r cells along each axis (an L-inf ball)."""
-    out = mask.copy()
-    for axis in range(3):
-        grown = out.copy()
-        n = out.shape[axis]
-        for d in range(1, r + 1):
-            if d >= n:
-                break
-            a = [slice(None)] * 3
-            b = [slice(None)] * 3
-            a[axis], b[axis] = slice(d, None), slice(None, n - d)
-            grown[tuple(a)] |= out[tuple(b)]
-            grown[tuple(b)] |= out[tuple(a)]
-        out = grown
-    return out
+    return maximum_filter(mask, size=2 * r + 1, mode="constant", cval=False)
 
 
 def _affected_blocks(previous, grid, closed, band, cap, slot, state):
@@ -586,7 +574,7 @@ class RenderBlocks:
 
     @classmethod
     def from_grid(cls, grid: "BlockGrid", band: float, cap: int, closed_faces=None,
-                  chunk: int = 1024, previous=None) -> "RenderBlocks":
+                  previous=None) -> "RenderBlocks":
         """The render blocks of a `BlockGrid`, without a dense copy of it: what the renderer
         reads of the dense grid it stands for (unobserved vertices solid, the outermost
         vertex layer of each closed face solid, `fast_render.solid_unobserved` and

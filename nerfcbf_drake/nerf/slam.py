@@ -431,9 +431,7 @@ class NerfSlamCore:
             if not len(ijk):
                 return 0
             grid.ensure_weights(self.mapping.prior_weight)
-            grid.allocate(torch.unique(ijk // BLOCK, dim=0))
-            bx, by, bz = (ijk // BLOCK).unbind(-1)
-            slot = grid.slot[bz, by, bx]
+            slot = grid.allocate(ijk // BLOCK)  # Each vertex's block's slot.
             li, lj, lk = (ijk % BLOCK).unbind(-1)
             grid.sdf[slot, lk, lj, li] = grid.truncation
             grid.observed[slot, lk, lj, li] = True
