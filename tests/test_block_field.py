@@ -1,18 +1,21 @@
-"""Training the map's SDF on sparse voxel blocks (nerfcbf_drake/nerf/block_field.py): reads and
-gradients are the dense grid's, `MapTrainer` trains it as it trains the dense grid, and the
-pool it updates is the block grid's."""
+"""Training the map's SDF and colour on sparse voxel blocks (nerfcbf_drake/nerf/block_field.py):
+reads and gradients are the dense grids', `MapTrainer` trains it as it trains the dense grid,
+and the pool it updates is the block grid's."""
+
+import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
-from nerfcbf_drake.nerf import sparse_grad
+from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import ALLOCATED, BLOCK, BlockGrid
+from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig
 
-from test_block_fusion import CONFIG, T, dense_fusion, room_frames
+from test_block_fusion import CONFIG, HI, LO, T, dense_fusion, room_frames
 
 pytestmark = pytest.mark.skipif(not sparse_grad.available("cpu"),
                                 reason="needs the compiled kernel")
@@ -123,17 +126,176 @@ def test_the_eikonal_term_on_blocks_is_zero_on_a_distance_field_and_counts_a_ste
         np.testing.assert_allclose(float(trainer._eikonal().detach()), expect, atol=1e-4)
 
 
-def test_a_block_field_refuses_colour_guided_samples_and_a_foreign_grid():
+def test_a_block_field_refuses_guided_samples_colour_without_a_pool_and_a_foreign_grid():
     _, _, grid, _ = fused_pair(4)
     blocks = BlockSdfField(grid, CONFIG)
-    with pytest.raises(ValueError, match="learns geometry only"):
-        MapTrainer(blocks, TrainConfig())
-    import dataclasses
+    with pytest.raises(ValueError, match="map-guided samples"):
+        MapTrainer(blocks, TrainConfig(n_guided=4))
+    MapTrainer(blocks, TrainConfig())  # Colour is learned on blocks.
+    with pytest.raises(ValueError, match="geometry only"):
+        MapTrainer(BlockSdfField(grid, CONFIG, color=False), TrainConfig(w_color=0.2))
     with pytest.raises(ValueError, match="must be the grid's"):
         BlockSdfField(grid, dataclasses.replace(CONFIG, voxel_size=0.04))
     empty = BlockGrid(torch.zeros(3), CONFIG.voxel_size, (9, 9, 9), T)
     with pytest.raises(ValueError, match="no allocated block"):
         BlockSdfField(empty, CONFIG)
+
+
+# -- colour on blocks --------------------------------------------------------------------
+COLOR_CONFIG = dataclasses.replace(CONFIG, color_voxel_size=2 * CONFIG.voxel_size)
+
+
+def colour_pair(seed=0):
+    """A dense field with random colour features and its block field (every block
+    allocated) holding the same features and decoder."""
+    field, weights, _, _ = fused_pair(4)
+    dense = SdfGridField(LO, HI, COLOR_CONFIG)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        dense.sdf.copy_(field.sdf)
+        dense.color_grid.copy_(torch.randn(dense.color_grid.shape, generator=gen))
+    blocks = BlockSdfField(every_block_allocated(field, weights), COLOR_CONFIG)
+    blocks.color_from_dense(dense.color_grid)
+    blocks.decoder.load_state_dict(dense.decoder.state_dict())
+    return dense, blocks, gen
+
+
+def test_colour_reads_and_their_pool_gradients_are_the_dense_grids():
+    dense, blocks, gen = colour_pair()
+    assert blocks.color_voxel_size == pytest.approx(dense.config.color_voxel_size)
+    # Points whose colour cell lies inside the dense colour grid (its extent ends within a
+    # colour voxel of the SDF grid's; past it the dense grid reads zero features).
+    cz, cy, cx = dense.color_grid.shape[2:]
+    top = (torch.tensor([cx, cy, cz]) - 1) * dense.config.color_voxel_size
+    points = torch.rand(20000, 3, generator=gen) * top + dense.origin
+    np.testing.assert_allclose(blocks.query_color(points).detach().numpy(),
+                               dense.query_color(points).detach().numpy(), atol=1e-5)
+    # The features' gradient (the decoder's ReLUs would flip on float rounding).
+    w = torch.randn(len(points), dense.color_grid.shape[1], generator=gen)
+    dense_features = dense._sample(dense.color_grid, dense.config.color_voxel_size, points, 0.0)
+    sinks = sparse_grad.GradSink(), sparse_grad.GradSink()
+    for features, sink in zip((lambda: dense._sample(dense.color_grid,
+                                                     dense.config.color_voxel_size, points,
+                                                     0.0),
+                               lambda: blocks.color_features(points)), sinks):
+        with sparse_grad.collecting(sink):
+            (features() * w).sum().backward()
+    np.testing.assert_allclose(blocks.color_features(points).detach().numpy(),
+                               dense_features.detach().numpy(), atol=5e-5)
+    g_dense = sinks[0].gradient(dense.color_grid).dense()  # (C, cz*cy*cx)
+    g_blocks = sinks[1].gradient(blocks.color_grid).dense()  # (C, S * side^3)
+    # Each block colour vertex's gradient is its dense vertex's.
+    side = blocks.color_side
+    slots = blocks._block_of_slot()
+    r = torch.arange(side)
+    kk, jj, ii = torch.meshgrid(r, r, r, indexing="ij")
+    ijk = slots[:, None, :] * side + torch.stack([ii, jj, kk], -1).reshape(1, -1, 3)
+    ijk = ijk.reshape(-1, 3)
+    inside = (ijk < torch.tensor([cx, cy, cz])).all(-1)
+    flat = (ijk[:, 2] * cy + ijk[:, 1]) * cx + ijk[:, 0]
+    np.testing.assert_allclose(g_blocks[:, inside.numpy()], g_dense[:, flat[inside].numpy()],
+                               atol=5e-5)
+    assert np.abs(g_blocks[:, ~inside.numpy()]).max() == 0.0  # Nothing reaches past it.
+
+
+def test_colour_outside_allocated_blocks_reads_zero_features_and_takes_no_gradient():
+    # 3^3 blocks: a sphere in block (0, 0, 0) (allocated), block (2, 2, 2) never observed
+    # (unknown), the rest observed empty space (free).
+    v = COLOR_CONFIG.voxel_size
+    ijk = torch.stack(torch.meshgrid(*[torch.arange(24)] * 3, indexing="ij"), -1).float()
+    sdf = ((ijk - 3.5).norm(dim=-1) * v - 0.1).clamp(-T, T)  # (z, y, x) order; symmetric.
+    observed = torch.ones_like(sdf, dtype=torch.bool)
+    observed[16:, 16:, 16:] = False
+    grid = BlockGrid.from_dense(sdf, observed, torch.zeros(3), v, T)
+    assert grid.state[0, 0, 0] == ALLOCATED and grid.allocated == 1
+    blocks = BlockSdfField(grid, COLOR_CONFIG)
+    with torch.no_grad():
+        blocks.color_grid.fill_(1.0)
+    centre = torch.tensor([3.3, 3.3, 3.3]) * v
+    points = torch.stack([centre, centre + 8 * v,  # allocated, free
+                          centre + 16 * v,  # unknown
+                          torch.full((3,), -1.0)])  # past the grid
+    sink = sparse_grad.GradSink()
+    with sparse_grad.collecting(sink):
+        features = blocks.color_features(points)
+        features.sum().backward()
+    np.testing.assert_allclose(features.detach().numpy()[0], 1.0, atol=1e-6)
+    np.testing.assert_allclose(features.detach().numpy()[1:], 0.0)
+    assert sink.pending(blocks.color_grid) == 8  # Only the allocated block's corners.
+    # A geometry-only field reads grey, without gradient.
+    grey = BlockSdfField(grid, COLOR_CONFIG, color=False).query_color(points)
+    np.testing.assert_allclose(grey.numpy(), 0.5)
+
+
+def test_colour_is_learned_on_blocks_and_follows_the_grown_pool():
+    depth, X, cam = room_frames(6)
+    grid = BlockGrid(torch.zeros(3), CONFIG.voxel_size, (83, 59, 35), T)
+    fuse_blocks(grid, depth[:3], X[:3], cam)
+    blocks = BlockSdfField(grid, COLOR_CONFIG)
+    rgb = np.zeros(depth.shape + (3,), np.uint8)
+    rgb[..., 0] = 200  # A red room.
+    frames = FrameSet(depth, rgb, X, cam)
+    trainer = MapTrainer(blocks, TrainConfig(n_guided=0, rays_per_batch=512, w_color=1.0))
+    first = trainer.step(frames)["color"]
+    for _ in range(40):
+        last = trainer.step(frames)["color"]
+    assert last < 0.6 * first
+    # Fusion allocates more blocks: the colour pool grows with the SDF's, keeps what it
+    # learned, and training goes on over the new slots.
+    n0 = grid.allocated
+    learned = blocks.color_grid.detach().clone()
+    fuse_blocks(grid, depth[3:], X[3:], cam)
+    assert grid.allocated > n0 and blocks.sync()
+    assert blocks.color_grid.shape[2] == grid.allocated
+    assert torch.equal(blocks.color_grid.detach()[:, :, :n0], learned)
+    assert float(blocks.color_grid.detach()[:, :, n0:].abs().max()) == 0.0
+    for _ in range(5):
+        trainer.step(frames, [3, 4, 5])
+    assert trainer.grid_optimizers[1].params[0] is blocks.color_grid
+    assert float(blocks.color_grid.detach()[:, :, n0:].abs().max()) > 0.0
+
+
+@pytest.mark.skipif(not kernel.has_block_lookup(), reason="needs the block lookup kernel")
+def test_the_kernel_lookups_are_the_torch_ones_with_their_gradients():
+    """SDF and colour reads by the C kernel against the torch reference: values, pool
+    gradients (through sinks) and point gradients, at points inside, outside, at the far
+    faces and in blocks without a slot, and with blocks allocated after the colour pool."""
+    _, _, grid, _ = fused_pair(4)
+    blocks = BlockSdfField(grid, COLOR_CONFIG)
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        blocks.color_grid.normal_(generator=gen)
+    extra = (grid.state != ALLOCATED).nonzero()[:3].flip(-1)  # newest slots: no colour yet.
+    grid.allocate(extra)
+    lo, hi = blocks.bounds()
+    span = torch.tensor(hi - lo, dtype=torch.float32)
+    points = torch.rand(5000, 3, generator=gen) * (span + 0.4) + torch.tensor(
+        lo - 0.2, dtype=torch.float32)
+    faces = torch.tensor(lo, dtype=torch.float32) + span * torch.tensor([1.0, 0.5, 1.0])
+    points = torch.cat([points, faces[None], torch.tensor(lo, dtype=torch.float32)[None]])
+    for read, reference, pool in (
+            (blocks.color_features, blocks._color_features_torch, lambda: blocks.color_grid),
+            (blocks.query_sdf, blocks._query_sdf_torch, lambda: blocks.sdf)):
+        if read == blocks.query_sdf:
+            assert blocks.sync()  # The SDF reads the grown pool (the colour read it as 0).
+        results = []
+        for f in (read, reference):
+            p = points.clone().requires_grad_(True)
+            sink = sparse_grad.GradSink()
+            with sparse_grad.collecting(sink):
+                out = f(p)
+                w = torch.randn(out.shape, generator=torch.Generator().manual_seed(5))
+                (out * w).sum().backward()
+            results.append((out.detach().numpy(), p.grad.numpy(),
+                            sink.gradient(pool()).dense()))
+        (a, ga, pa), (b, gb, pb) = results
+        np.testing.assert_allclose(a, b, atol=2e-6)
+        np.testing.assert_allclose(ga, gb, atol=2e-4, rtol=1e-4)
+        np.testing.assert_allclose(pa, pb, atol=2e-6)
+    # Tracking's read: no pool gradient, points' only.
+    p = points.clone().requires_grad_(True)
+    blocks.query_sdf(p, detach_pool=True).sum().backward()
+    assert p.grad is not None and blocks.sdf.grad is None
 
 
 # -- rendering a field on blocks (`RenderBlocks.from_grid`) ---------------------------------
@@ -229,6 +391,9 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     m = depth_metrics(nerf_map.render_depth(X, cam), SceneRenderer(scene, cam).render_depth(X),
                       cam)
     assert m["depth_l1"] < 0.03 and m["hole_fraction"] < 0.05, m
+    # Colour is learned on the blocks: the held-out colour beats a grey map's by far.
+    assert nerf_map.field.has_color
+    assert meta["heldout_color_l1"] < 0.6 * meta["heldout_color_l1_grey"], meta
     path = save_map(nerf_map, tmp_path / "blocks.pt")
     loaded = load_map(path, scene=scene)
     assert isinstance(loaded.field, BlockSdfField)
@@ -238,6 +403,8 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     np.testing.assert_array_equal(loaded.render_depth(X, cam), nerf_map.render_depth(X, cam))
     np.testing.assert_array_equal(loaded.render_min_depth(X, cam),
                                   nerf_map.render_min_depth(X, cam))
+    np.testing.assert_array_equal(loaded.render_color(X[:2], cam),
+                                  nerf_map.render_color(X[:2], cam))
     assert loaded.calibrated_margin == nerf_map.calibrated_margin
     # Recalibrating a block map (build_room1_map --calibrate-only) keeps it on blocks.
     from diagrams.build_room1_map import _calibrate_only

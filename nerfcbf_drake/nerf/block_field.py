@@ -16,19 +16,72 @@ is allocated, a training step moves the same vertices by the same steps as on th
 to float rounding (tested), and on a sparse one it differs only where the dense step would
 move vertices of free blocks.
 
-Geometry only: the field has no colour grid (`query_color` is a constant grey, without
-gradient), so train it with `TrainConfig.w_color = 0` and without map-guided samples
-(`n_guided = 0`: the guide renderer reads a dense grid); `MapTrainer` refuses otherwise.
+Colour lives in the blocks too: each allocated block holds the colour features of its share
+of a coarser vertex grid (`color_ratio` SDF voxels per colour voxel, the power of two 1, 2, 4
+or 8 nearest `color_voxel_size / voxel_size`: 2 with the default 8 cm over 4 cm, so 4^3
+colour vertices of `color_features` channels a block), decoded by the dense field's
+`ColorDecoder`. Colour vertex (ci, cj, ck) sits at `origin + (ci, cj, ck) * color_ratio *
+voxel_size` and belongs to the block holding SDF vertex `color_ratio * (ci, cj, ck)`, so a
+colour cell crossing a block face reads the neighbour block's first layer, as the SDF does.
+Colour vertices of free and unknown blocks (and past the grid) read zero features, the dense
+grid's initial value, and take no gradient: colour is only read where rays meet surfaces,
+which lie in allocated blocks. The colour pool is the field's own parameter (not the
+grid's: renderers and tracking never read it), grown by `sync` with the grid's pool and
+trained like the SDF through the sparse-gradient sink. Built with `color=False` (a map
+checkpointed before colour was kept on blocks, a frozen copy), the field is geometry only:
+`query_color` is a constant grey without gradient, and `MapTrainer` refuses `w_color > 0`.
+Map-guided samples (`n_guided`) are refused either way: the guide renderer reads a dense
+grid.
 """
+
+import dataclasses
 
 import numpy as np
 import torch
 
-from nerfcbf_drake.nerf import sparse_grad
+from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
-from nerfcbf_drake.nerf.field import FieldConfig, sdf_to_density
+from nerfcbf_drake.nerf.field import ColorDecoder, FieldConfig, sdf_to_density
 
 _CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+
+
+class _PoolLookup(torch.autograd.Function):
+    """Trilinear lookups of a block pool by the C kernel (`kernel.block_lookup`): the
+    pool's gradient goes to a sparse-gradient sink, the points' flows as usual. `layout`:
+    (pool shape (C, S, side, side, side), slot table, origin, spacing, vertex shape, fill,
+    outside, clamp)."""
+
+    @staticmethod
+    def forward(ctx, points, pool, layout, sink):
+        shape5, slot, origin, spacing, vertices, fill, outside, clamp = layout
+        want_index = ctx.needs_input_grad[1]
+        out, flat, weight, jac = kernel.block_lookup(
+            pool.detach().reshape(shape5).numpy(), slot, points.detach().contiguous().numpy(),
+            origin, spacing, vertices, fill, outside, clamp, want_index=want_index,
+            want_jac=ctx.needs_input_grad[0])
+        ctx.pool, ctx.sink, ctx.saved = pool, sink, (flat, weight, jac)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        flat, weight, jac = ctx.saved
+        grad_out = grad_out.contiguous()
+        if flat is not None:
+            acc = ctx.sink.gradient(ctx.pool)
+            acc.count = kernel.block_scatter(acc.grad, acc.mark, acc.touched, acc.count, flat,
+                                             weight, grad_out.numpy())
+        grad_points = None
+        if jac is not None:
+            grad_points = torch.einsum("nc,nca->na", grad_out, torch.from_numpy(jac))
+        return grad_points, None, None, None
+
+
+def color_ratio(config: FieldConfig) -> int:
+    """SDF voxels per colour voxel on blocks: the power of two in 1, 2, 4, 8 nearest (in log
+    scale) the config's `color_voxel_size / voxel_size`, so colour blocks tile SDF blocks."""
+    ratio = config.color_voxel_size / config.voxel_size
+    return int(2 ** int(np.clip(np.round(np.log2(ratio)), 0, 3)))
 
 
 class BlockSdfField(torch.nn.Module):
@@ -38,11 +91,16 @@ class BlockSdfField(torch.nn.Module):
         grid: a CPU or GPU BlockGrid (e.g. from `block_fusion.fuse_blocks`); its pool is the
             parameter: after allocating blocks or growing the grid, call `sync`.
         config: the field's FieldConfig (voxel size and truncation must be the grid's).
+        color: learn colour on the blocks (a colour pool of zeros and a fresh decoder);
+            False: geometry only (see the module docstring).
     """
 
-    def __init__(self, grid: BlockGrid, config: FieldConfig):
+    def __init__(self, grid: BlockGrid, config: FieldConfig, color: bool = True):
         super().__init__()
-        self.config = config.validate()
+        # The config states the colour spacing the blocks use (`color_ratio`).
+        config = dataclasses.replace(config.validate(), color_voxel_size=color_ratio(
+            config) * config.voxel_size)
+        self.config = config
         if abs(config.voxel_size - grid.voxel_size) > 1e-9 or abs(
                 config.truncation - grid.truncation) > 1e-9:
             raise ValueError(f"BlockSdfField: the config's voxel {config.voxel_size} m and "
@@ -54,10 +112,25 @@ class BlockSdfField(torch.nn.Module):
         # (1, 1, S, 8, 64): the (1, C, ...) layout of a grid parameter, over the pool's memory.
         self.sdf = torch.nn.Parameter(grid.sdf.view(1, 1, grid.allocated, BLOCK, BLOCK ** 2))
         self.register_buffer("origin", grid.origin.clone())
-        self.color_grid = torch.nn.Parameter(torch.zeros(1, 1, 1, 1, 1, device=grid.device))
-        self.decoder = torch.nn.Linear(1, 1).to(grid.device)  # Colour is not learned here.
+        self.has_color = bool(color)
+        self.color_ratio = color_ratio(config)  # The spacing is exact: a whole ratio.
+        self.color_side = BLOCK // self.color_ratio  # colour vertices per block edge.
+        side = self.color_side
+        channels = config.color_features if color else 1
+        # (1, C, S, side, side^2): slot s's colour vertices, channels first (the layout the
+        # sparse-gradient kernels and LazyAdam take). Zero: the dense grid's initial value.
+        self.color_grid = torch.nn.Parameter(torch.zeros(
+            1, channels, grid.allocated if color else 0, side, side * side,
+            device=grid.device))
+        self.decoder = (ColorDecoder(config.color_features, config.color_hidden) if color
+                        else torch.nn.Linear(1, 1)).to(grid.device)
         nx, ny, nz = grid.shape
         self._n = torch.tensor([nx, ny, nz], device=grid.device)
+
+    @property
+    def color_voxel_size(self) -> float:
+        """The colour vertices' spacing (m) on these blocks (see `color_ratio`)."""
+        return self.color_ratio * self.grid.voxel_size
 
     def sync(self) -> bool:
         """Follows the grid after fusion allocated blocks or grew its box
@@ -74,13 +147,21 @@ class BlockSdfField(torch.nn.Module):
             return False
         self.sdf = torch.nn.Parameter(g.sdf.view(1, 1, g.allocated, BLOCK, BLOCK ** 2),
                                       requires_grad=self.sdf.requires_grad)
+        if self.has_color and self.color_grid.shape[2] < g.allocated:
+            # New slots come last (`BlockGrid.allocate`): their colour starts at zero.
+            old = self.color_grid.detach()
+            grown = old.new_zeros(old.shape[:2] + (g.allocated,) + old.shape[3:])
+            grown[:, :, :old.shape[2]] = old
+            self.color_grid = torch.nn.Parameter(grown,
+                                                 requires_grad=self.color_grid.requires_grad)
         self._slot_blocks = None
         return True
 
     def frozen(self) -> "BlockSdfField":
-        """A copy on a frozen snapshot of the grid (`BlockGrid.snapshot`), for readers that
-        must see one consistent map while this one trains (tracking, the renderer)."""
-        return BlockSdfField(self.grid.snapshot(), self.config)
+        """A geometry-only copy on a frozen snapshot of the grid (`BlockGrid.snapshot`), for
+        readers that must see one consistent map while this one trains (tracking, the
+        renderer, density baselines: none reads colour)."""
+        return BlockSdfField(self.grid.snapshot(), self.config, color=False)
 
     @property
     def device(self):
@@ -135,9 +216,33 @@ class BlockSdfField(torch.nn.Module):
         return corners, w, inside
 
     # -- queries (SdfGridField's) --------------------------------------------------------
+    def _kernel_pool(self, pool, detach):
+        """(pool or None, sink): the pool as `_PoolLookup` takes it (detached unless its
+        gradient goes to this thread's sink), or None where the C kernel cannot do the
+        lookup (no kernel, not on the CPU, or a pool gradient wanted without a sink: the
+        torch path's autograd gradient)."""
+        if pool.device.type != "cpu" or not kernel.has_block_lookup():
+            return None, None
+        sink = sparse_grad.active_sink()
+        wants = not detach and torch.is_grad_enabled() and pool.requires_grad
+        if wants and sink is None:
+            return None, None
+        return (pool if wants else pool.detach()), sink
+
     def query_sdf(self, points, detach_pool=False):
         """Signed distance (m) at (..., 3) world points -> (...), trilinear; differentiable
         in the points, and in the pool unless `detach_pool` (tracking reads it so)."""
+        pool, sink = self._kernel_pool(self.sdf, detach_pool)
+        if pool is not None:
+            t = self.config.truncation
+            layout = ((1, pool.shape[2], BLOCK, BLOCK, BLOCK), self.grid.slot.numpy(),
+                      self.origin.tolist(), self.grid.voxel_size, self.grid.shape, t, t, True)
+            out = _PoolLookup.apply(points.reshape(-1, 3).float(), pool, layout, sink)
+            return out.reshape(points.shape[:-1]).to(points.dtype)
+        return self._query_sdf_torch(points, detach_pool)
+
+    def _query_sdf_torch(self, points, detach_pool=False):
+        """`query_sdf` in torch ops (any device; the kernel's reference)."""
         shape = points.shape[:-1]
         corners, w, inside = self._cell_corners(points.reshape(-1, 3))
         flat, has = self._flat_slots(corners)
@@ -164,8 +269,79 @@ class BlockSdfField(torch.nn.Module):
         return sdf_to_density(self.query_sdf(points), self.config.beta)
 
     def query_color(self, points):
-        """A constant grey (no colour is learned on blocks)."""
-        return torch.full((*points.shape[:-1], 3), 0.5, device=self.device)
+        """RGB in [0, 1] at (..., 3) world points -> (..., 3): the decoded trilinear colour
+        features (zero at colour vertices outside allocated blocks); a constant grey on a
+        geometry-only field."""
+        if not self.has_color:
+            return torch.full((*points.shape[:-1], 3), 0.5, device=self.device)
+        return self.decoder(self.color_features(points))
+
+    def color_features(self, points):
+        """(..., C) trilinear colour features at (..., 3) world points; within
+        `sparse_grad.collecting`, the colour pool's gradient goes to the sink."""
+        pool, sink = self._kernel_pool(self.color_grid, False)
+        if pool is not None:
+            side, channels = self.color_side, pool.shape[1]
+            vertices = tuple(max(2, side * b) for b in self.grid.block_shape)
+            layout = ((channels, pool.shape[2], side, side, side), self.grid.slot.numpy(),
+                      self.origin.tolist(), self.color_voxel_size, vertices, 0.0, 0.0, False)
+            out = _PoolLookup.apply(points.reshape(-1, 3).float(), pool, layout, sink)
+            return out.reshape(*points.shape[:-1], channels)
+        return self._color_features_torch(points)
+
+    def _color_features_torch(self, points):
+        """`color_features` in torch ops (any device; the kernel's reference)."""
+        shape = points.shape[:-1]
+        side, pool = self.color_side, self.color_grid
+        channels = pool.shape[1]
+        p = (points.reshape(-1, 3) - self.origin) / self.color_voxel_size
+        base = p.detach().floor().long()
+        frac = p - base
+        c = _CORNERS.to(self.device)
+        corners = base[:, None, :] + c[None]  # (N, 8, 3) colour vertex indices.
+        w = torch.where(c[None].bool(), frac[:, None, :], 1 - frac[:, None, :]).prod(-1)
+        block = torch.div(corners, side, rounding_mode="floor")
+        nb = torch.tensor(self.grid.block_shape, device=self.device)
+        inside = ((block >= 0) & (block < nb)).all(-1)
+        b = torch.where(inside[..., None], block, torch.zeros_like(block))
+        slot = torch.where(inside, self.grid.slot[b[..., 2], b[..., 1], b[..., 0]], -1)
+        # Blocks allocated after the last `sync` have no colour slot yet: zero.
+        has = (slot >= 0) & (slot < pool.shape[2])
+        li, lj, lk = (corners - block * side).unbind(-1)
+        flat = slot.clamp(min=0) * side ** 3 + (lk * side + lj) * side + li
+        index = flat[has]
+        sink = sparse_grad.active_sink()
+        if sink is not None and torch.is_grad_enabled() and pool.requires_grad:
+            values = sparse_grad.gather(pool, index, sink)
+        else:
+            values = pool.reshape(channels, -1)[:, index].t()
+        out = torch.zeros((*has.shape, channels), dtype=pool.dtype, device=self.device)
+        out = out.index_put((has,), values)
+        return (w[..., None] * out).sum(1).reshape(*shape, channels)
+
+    @torch.no_grad()
+    def color_from_dense(self, color_grid: torch.Tensor):
+        """Fills the colour pool from a dense (1, C, cz, cy, cx) colour feature grid on the
+        same origin at this field's colour spacing (`SdfGridField.color_grid` where its
+        `color_voxel_size` is `color_voxel_size` here): each allocated block's colour
+        vertices take the dense grid's values, zero past its end."""
+        if not self.has_color:
+            raise ValueError("color_from_dense: this block field is geometry only")
+        dense = color_grid.detach().to(self.device)
+        if dense.dim() != 5 or dense.shape[1] != self.color_grid.shape[1]:
+            raise ValueError(f"color_from_dense: expected (1, {self.color_grid.shape[1]}, "
+                             f"cz, cy, cx) features, got {tuple(dense.shape)}")
+        side = self.color_side
+        blocks = self._block_of_slot()  # (S, 3) (bx, by, bz)
+        r = torch.arange(side, device=self.device)
+        kk, jj, ii = torch.meshgrid(r, r, r, indexing="ij")
+        ijk = blocks[:, None, :] * side + torch.stack([ii, jj, kk], -1).reshape(1, -1, 3)
+        cz, cy, cx = dense.shape[2:]
+        inside = (ijk < torch.tensor([cx, cy, cz], device=self.device)).all(-1)
+        i, j, k = ijk.clamp(min=0).unbind(-1)
+        values = dense[0][:, k.clamp(max=cz - 1), j.clamp(max=cy - 1), i.clamp(max=cx - 1)]
+        values = values * inside.to(values.dtype)
+        self.color_grid.data.copy_(values.reshape(self.color_grid.shape))
 
     def random_vertex_indices(self, n, generator):
         """(n, 3) random (i, j, k) vertex indices of allocated blocks, away from the grid's

@@ -24,7 +24,7 @@ from nerfcbf_drake.nerf.calibration import (DEFAULT_CONFIDENCE, DEFAULT_DELTA, D
                                              calibrate_margin,
                                             coverage)
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
-from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
+from nerfcbf_drake.nerf.evaluation import color_metrics, depth_metrics, heldout_poses
 from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig, grid_layout
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
@@ -92,8 +92,8 @@ class BuildConfig:
     free_no_return: Optional[bool] = None
     # What the map's SDF is stored in: "dense", one grid over the explored box (coarser voxels
     # where it would not fit); "blocks", sparse 8^3 voxel blocks near what the scan observed
-    # (`nerf.block_fusion`, `nerf.block_field`) at the configured voxel whatever the box's
-    # size, geometry only (no colour). BUILD_STORAGES.
+    # (`nerf.block_fusion`, `nerf.block_field`, colour in the blocks too) at the configured
+    # voxel whatever the box's size. BUILD_STORAGES.
     storage: str = "dense"
     # Blocks only: build at the voxel a dense grid of the explored box would get within the
     # memory budget (the configured one where that fits, else coarser, with truncation,
@@ -107,8 +107,11 @@ BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage
 # Bytes a block build holds per allocated 8^3 block while it trains: the pool's SDF and
 # observed bits (the fusion weights are dropped after fusion), Adam's two moments, the sparse
 # gradient's accumulator, mark and vertex list, and the renderer's 9^3 slot and skip block
-# (x2 during a commit); and per block of the box (the tables of the grid and the renderer).
-BYTES_PER_BLOCK = 512 * (4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512)
+# (x2 during a commit); its colour pool (8 channels on 4^3 vertices at the default spacing)
+# with its moments, accumulator, mark and list; and per block of the box (the tables of the
+# grid and the renderer).
+BYTES_PER_BLOCK = (512 * (4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512)
+                   + 64 * (8 * (4 + 8 + 4) + 1 + 4))
 BYTES_PER_BOX_BLOCK = 8 + 1 + 4 + 2 * (4 + 4) + 1
 # Share of a block build's memory budget kept for the blocks (the frames get the rest):
 # the allocated blocks are known only once the frames are fused.
@@ -238,6 +241,12 @@ def _heldout(scene, config, seed):
     return X, SceneRenderer(scene, cam).render_depth(X), cam
 
 
+def _heldout_color(nerf_map, scene, X, true_depth, cam):
+    """Colour metrics of the map at the held-out views (`evaluation.color_metrics`)."""
+    true = SceneRenderer(scene, cam).render_color(X)
+    return color_metrics(nerf_map.render_color(X, cam), true, true_depth)
+
+
 def build_map(scene, config=None, seed=0, progress=True):
     """Scans `scene` with Drake and trains a map of it.
 
@@ -281,8 +290,8 @@ def build_map(scene, config=None, seed=0, progress=True):
     if config.storage == "blocks":
         nerf_map = _fuse_block_map(scene, field_config, (lo, hi), depths, poses, scan_cam,
                                    config, free_depth, progress)
-        # Geometry only, and no map-guided samples (their renderer reads a dense grid).
-        train_config = dataclasses.replace(config.train, w_color=0.0, n_guided=0)
+        # No map-guided samples (their renderer reads a dense grid); colour as configured.
+        train_config = dataclasses.replace(config.train, n_guided=0)
     else:
         nerf_map = NerfMap.for_scene(scene, field_config, device=config.device,
                                      bounds=(lo, hi))
@@ -337,6 +346,7 @@ def build_map(scene, config=None, seed=0, progress=True):
     nerf_map.commit()
     final = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
     history.append({"iteration": iteration, **final})
+    colour = _heldout_color(nerf_map, scene, X_held, true_held, cam)
     t_calibration = time.perf_counter()
     calibrate_map(nerf_map, scene, config, progress)
     t_calibration = time.perf_counter() - t_calibration
@@ -358,6 +368,9 @@ def build_map(scene, config=None, seed=0, progress=True):
         "time_total_s": round(time.perf_counter() - start, 2),
         "heldout_depth_l1_m": final["depth_l1"],
         "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
+        "heldout_color_l1": colour["color_l1"],
+        "heldout_color_psnr_db": colour["color_psnr_db"],
+        "heldout_color_l1_grey": colour["color_l1_grey"],
         "heldout_history": history,
         "torch_version": str(torch.__version__),
         "threads": torch.get_num_threads(),

@@ -16,8 +16,10 @@ A checkpoint is a gzip-compressed `torch.save` file (an uncompressed one, as wri
 
 A map on sparse blocks (a block build, `block_field.BlockSdfField`) is saved with
 `storage: "blocks"`, its block grid's origin and shape, and as tensors the block table
-(slot, state, free-block weight) and the pool of allocated blocks (SDF, observed bits packed);
-its fusion weights are not kept (a loaded map resumes fusion at 1 per observed vertex).
+(slot, state, free-block weight), the pool of allocated blocks (SDF, observed bits packed)
+and, where the field keeps colour, its colour pool and decoder (`color_grid`, `decoder.*`; a
+block checkpoint written before colour was kept loads geometry only); its fusion weights are
+not kept (a loaded map resumes fusion at 1 per observed vertex).
 
 Loading raises `MapCheckpointError` with a message that says what is wrong and what to do:
 an unreadable or truncated file, another format, another version, a checksum mismatch, or a
@@ -78,6 +80,14 @@ def _block_payload(nerf_map):
     g = field.grid
     state = {"slot": g.slot.cpu().to(torch.int32).clone(), "state": g.state.cpu().clone(),
              "block_weight": g.block_weight.cpu().clone(), "sdf": g.sdf.detach().cpu().clone()}
+    if field.has_color:
+        color = field.color_grid.detach().cpu()
+        if color.shape[2] < g.allocated:  # Blocks allocated since the last sync: zero.
+            color = torch.cat([color, color.new_zeros(
+                color.shape[:2] + (g.allocated - color.shape[2],) + color.shape[3:])], 2)
+        state["color_grid"] = color.clone()
+        state.update({f"decoder.{k}": v.detach().cpu().clone()
+                      for k, v in field.decoder.state_dict().items()})
     observed, observed_shape = pack_observed(g.observed)
     return {
         "format": FORMAT_NAME,
@@ -122,7 +132,16 @@ def _load_blocks(payload, path):
     grid.block_weight = state["block_weight"].float()
     grid.sdf, grid.observed = sdf.float().contiguous(), observed
     grid.drop_weights()  # Made from the observed bits if fusion ever continues.
-    field = BlockSdfField(grid, config)
+    color = "color_grid" in state
+    field = BlockSdfField(grid, config, color=color)
+    if color:
+        if tuple(state["color_grid"].shape) != tuple(field.color_grid.shape):
+            raise MapCheckpointError(f"map checkpoint {path}: colour pool "
+                                     f"{tuple(state['color_grid'].shape)} does not match "
+                                     f"the block pool's {tuple(field.color_grid.shape)}")
+        field.color_grid.data.copy_(state["color_grid"])
+        field.decoder.load_state_dict({k[len("decoder."):]: v for k, v in state.items()
+                                       if k.startswith("decoder.")})
     field.construct_bounds = (payload["construct_lo"], payload["construct_hi"])
     return field
 

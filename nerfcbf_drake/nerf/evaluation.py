@@ -69,6 +69,32 @@ def depth_metrics(pred, true, camera_config):
     }
 
 
+def color_metrics(pred, true, true_depth):
+    """Accuracy of predicted colour images (`NerfMap.render_color`) against true ones.
+
+    Args:
+        pred: (N, h, w, 3) RGB in [0, 1].
+        true: (N, h, w, 3) uint8 RGB.
+        true_depth: (N, h, w) true z-depth: only pixels that see a surface count.
+
+    Returns:
+        dict of floats: color_l1 (mean |pred - true| per channel, in [0, 1]), color_psnr_db,
+        and color_l1_grey, the same L1 of a constant mid-grey image (what a map that learned
+        no colour scores).
+    """
+    pred = np.asarray(pred, np.float64)
+    true = np.asarray(true, np.float64) / 255.0
+    valid = np.isfinite(true_depth) & (true_depth > 0)
+    if not valid.any():
+        return {"color_l1": float("nan"), "color_psnr_db": float("nan"),
+                "color_l1_grey": float("nan")}
+    err = pred[valid] - true[valid]
+    mse = float((err ** 2).mean())
+    return {"color_l1": float(np.abs(err).mean()),
+            "color_psnr_db": float(10 * np.log10(1.0 / max(mse, 1e-12))),
+            "color_l1_grey": float(np.abs(0.5 - true[valid]).mean())}
+
+
 def min_depth_errors(pred, true, camera_config):
     """Signed per-view min-depth error (m): min predicted - min true depth.
 

@@ -410,3 +410,33 @@ def sparse_adam(param, m, v, grad, mark, touched, count, *, lr, beta1, beta2, bi
     return _require().sparse_adam(param, m, v, grad, mark, touched, int(count), lr=lr,
                                   beta1=beta1, beta2=beta2, bias1=bias1, bias2=bias2, eps=eps,
                                   lo=float(lo), hi=float(hi))
+
+
+def has_block_lookup() -> bool:
+    """Whether the compiled kernel has the block pool lookups (`block_field`; an extension
+    built before them lacks them: the field then reads its pools with torch ops)."""
+    return available() and hasattr(_nskernel, "block_lookup")
+
+
+def block_lookup(pool, slot, points, origin, spacing, shape, fill, outside, clamp, *,
+                 want_index=False, want_jac=False):
+    """Trilinear lookups of a (C, S, side, side, side) float32 block pool at (N, 3) float32
+    points through the (nbz, nby, nbx) int64 slot table (see the C docstring): returns out
+    (N, C), and (flat (N, 8) int64, weight (N, 8)) with `want_index`, jac (N, C, 3) with
+    `want_jac` (None otherwise)."""
+    n, channels = len(points), pool.shape[0]
+    out = np.empty((n, channels), np.float32)
+    flat = np.empty((n, 8), np.int64) if want_index else None
+    weight = np.empty((n, 8), np.float32) if want_index else None
+    jac = np.empty((n, channels, 3), np.float32) if want_jac else None
+    _require().block_lookup(pool, slot, points, tuple(float(v) for v in origin), float(spacing),
+                            tuple(int(v) for v in shape), float(fill), float(outside),
+                            bool(clamp), out, flat, weight, jac)
+    return out, flat, weight, jac
+
+
+def block_scatter(grad, mark, touched, count, flat, weight, grad_out) -> int:
+    """Adds the pool gradient of `block_lookup` (its flat indices and weights, the output's
+    gradient (N, C)) into a sparse accumulator; returns the new count."""
+    return _require().block_scatter(grad, mark, touched, int(count), flat, weight,
+                                    np.ascontiguousarray(grad_out, np.float32))

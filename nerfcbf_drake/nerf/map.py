@@ -284,6 +284,27 @@ class NerfMap:
         return mins
 
     @torch.no_grad()
+    def render_color(self, X_WC, camera_config, num_threads=None, chunk=1 << 16):
+        """(N, 4, 4) poses -> (N, h, w, 3) float32 RGB in [0, 1]: the map's colour at the
+        surface each pixel renders (`render_depth`), black where it renders none. For
+        display and colour checks; the safety filter never reads it."""
+        depth = self.render_depth(X_WC, camera_config, num_threads)
+        rays = np.asarray(camera_config.pixel_rays(), np.float64).reshape(-1, 3)  # unit z.
+        X = np.asarray(X_WC, np.float64).reshape(-1, 4, 4)
+        out = np.zeros(depth.shape + (3,), np.float32)
+        for n in range(len(X)):
+            d = depth[n].reshape(-1)
+            hit = np.isfinite(d) & (d > 0)
+            points = (rays[hit] * d[hit, None]) @ X[n, :3, :3].T + X[n, :3, 3]
+            colors = np.empty((len(points), 3), np.float32)
+            for k in range(0, len(points), chunk):
+                p = torch.as_tensor(points[k:k + chunk], dtype=torch.float32,
+                                    device=self.device)
+                colors[k:k + chunk] = self.field.query_color(p).cpu().numpy()
+            out[n].reshape(-1, 3)[hit] = colors
+        return out
+
+    @torch.no_grad()
     def density(self, points):
         """Density sigma (1/m) at (..., 3) world points (numpy or tensor) -> numpy."""
         p = torch.as_tensor(np.asarray(points), dtype=torch.float32, device=self.device)

@@ -503,11 +503,12 @@ class NerfSlamCore:
                 # of its inputs, not of torch's (randomly seeded) global RNG.
                 train = self.mapping.train
                 if self.map.on_blocks:
-                    # Geometry only (`block_field`), and regularised where the rays saw
-                    # surfaces: a step changes only blocks near them, so a commit rebuilds
-                    # only those.
-                    train = dataclasses.replace(train, w_color=0.0, n_guided=0,
-                                                eikonal_near_surface=True)
+                    # No guided samples (`block_field`), colour only where the blocks hold
+                    # it, and regularised where the rays saw surfaces: a step changes only
+                    # blocks near them, so a commit rebuilds only those.
+                    train = dataclasses.replace(
+                        train, n_guided=0, eikonal_near_surface=True,
+                        w_color=train.w_color if self.map.field.has_color else 0.0)
                 self._trainer = MapTrainer(self.map.field, train, seeded_ray_samples=True)
             n = len(self._keyframes)
             window = list(range(max(0, n - self.mapping.window), n))

@@ -290,9 +290,13 @@ class MapTrainer:
         self.seeded_ray_samples = seeded_ray_samples
         self.config = config or TrainConfig()
         c = self.config
-        if isinstance(field, BlockSdfField) and (c.w_color or c.n_guided):
-            raise ValueError("a map on sparse blocks learns geometry only: train it with "
-                             f"w_color = 0 and n_guided = 0 (got {c.w_color}, {c.n_guided})")
+        if isinstance(field, BlockSdfField) and c.n_guided:
+            raise ValueError("a map on sparse blocks trains without map-guided samples (their "
+                             f"renderer reads a dense grid): set n_guided = 0 (got {c.n_guided})")
+        if isinstance(field, BlockSdfField) and c.w_color and not field.has_color:
+            raise ValueError("this map on sparse blocks is geometry only (no colour pool, "
+                             f"e.g. an older checkpoint): train it with w_color = 0 (got "
+                             f"{c.w_color})")
         trunc = field.config.truncation
         self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf, clip=(-trunc, trunc)),
                                 LazyAdam([field.color_grid], c.lr_color)]
@@ -319,26 +323,27 @@ class MapTrainer:
 
     @torch.no_grad()
     def follow_pool(self):
-        """Takes a block field's grown pool (fusion allocated blocks, `BlockSdfField.sync`)
-        as the SDF optimiser's parameter: slots keep their index, so the moments carry over
-        and the new blocks' start at zero (as a window's entering vertices do)."""
-        opt = self.grid_optimizers[0]
-        p, old = self.field.sdf, opt.params[0]
-        if p is old:
-            return
-        if p.shape[:2] != old.shape[:2] or p.shape[3:] != old.shape[3:] or \
-                p.shape[2] < old.shape[2]:
-            raise ValueError(f"the block pool shrank or changed layout: {tuple(old.shape)} -> "
-                             f"{tuple(p.shape)}")
-        n = old.shape[2]
-        moments = []
-        for a in opt.state[0]:
-            grown = torch.zeros_like(p)
-            grown[:, :, :n] = a
-            moments.append(grown)
-        if self.sink is not None:
-            self.sink.forget(old)
-        opt.params[0], opt.state[0] = p, tuple(moments)
+        """Takes a block field's grown pools (fusion allocated blocks, `BlockSdfField.sync`)
+        as the grid optimisers' parameters, the SDF's and the colour's: slots keep their
+        index, so the moments carry over and the new blocks' start at zero (as a window's
+        entering vertices do)."""
+        for opt, p in zip(self.grid_optimizers, (self.field.sdf, self.field.color_grid)):
+            old = opt.params[0]
+            if p is old:
+                continue
+            if p.shape[:2] != old.shape[:2] or p.shape[3:] != old.shape[3:] or \
+                    p.shape[2] < old.shape[2]:
+                raise ValueError(f"the block pool shrank or changed layout: "
+                                 f"{tuple(old.shape)} -> {tuple(p.shape)}")
+            n = old.shape[2]
+            moments = []
+            for a in opt.state[0]:
+                grown = torch.zeros_like(p)
+                grown[:, :, :n] = a
+                moments.append(grown)
+            if self.sink is not None:
+                self.sink.forget(old)
+            opt.params[0], opt.state[0] = p, tuple(moments)
 
     def step(self, frames, frame_indices=None):
         """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
@@ -375,12 +380,15 @@ class MapTrainer:
         c, field = self.config, self.field
         out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
                                 near=cam.depth_min, far=cam.depth_max,
-                                guide_depth=guide, n_guided=c.n_guided,
+                                with_color=c.w_color > 0, guide_depth=guide,
+                                n_guided=c.n_guided,
                                 generator=self.generator if self.seeded_ray_samples else None)
         valid = torch.isfinite(depth) & (depth > 0)
         gt = torch.where(valid, depth, torch.zeros_like(depth))
         loss_depth = ((out["depth"] - gt).abs() * valid).sum() / valid.sum().clamp_min(1)
-        loss_color = (out["color"] - rgb).abs().mean()
+        # Not rendered when it has no weight (geometry-only training skips the lookups).
+        loss_color = (out["color"] - rgb).abs().mean() if out["color"] is not None else \
+            torch.zeros((), device=depth.device)
         # SDF targets from the observed depth (z-units; truncated).
         t, sdf = out["t"], out["sdf"]
         phi = gt[:, None] - t

@@ -1181,6 +1181,218 @@ fail:
   return NULL;
 }
 
+/* ---- trilinear lookups of a block pool (nerf.block_field) ---------------------------------
+   A virtual vertex grid stored in blocks of side^3 vertices: vertex (i, j, k) lives in pool
+   slot slot[k / side][j / side][i / side] at local (k % side, j % side, i % side); a vertex
+   whose block has no slot (-1) or a slot past the pool reads `fill`. With `clamp` (the SDF):
+   a point outside the grid's [0, n - 1] reads `outside` with no gradient and the cell is
+   the last one at the far faces; without (colour): corners past the grid read `fill`. */
+static void block_lookup(const float *pool, Py_ssize_t C, Py_ssize_t S, int side,
+                         const int64_t *slot, const int nb[3], const int n[3],
+                         const float *points, Py_ssize_t N, const float origin[3],
+                         float spacing, float fill, float outside, int clamp, float *out,
+                         int64_t *flat, float *weight, float *jac) {
+  const int64_t per = (int64_t)side * side * side;
+  const int64_t V = (int64_t)S * per;
+  for (Py_ssize_t p = 0; p < N; ++p) {
+    float u[3];
+    int inside = 1, finite = 1;
+    for (int a = 0; a < 3; ++a) {
+      u[a] = (points[3 * p + a] - origin[a]) / spacing;
+      if (!isfinite(u[a])) finite = 0;
+      else if (!(u[a] >= 0.0f && u[a] <= (float)(n[a] - 1))) inside = 0;
+    }
+    float *o = out + p * C;
+    float *jp = jac ? jac + p * C * 3 : NULL;
+    int64_t *fp = flat ? flat + p * 8 : NULL;
+    float *wp = weight ? weight + p * 8 : NULL;
+    if (!finite || (clamp && !inside)) {
+      for (Py_ssize_t c = 0; c < C; ++c) o[c] = clamp ? outside : fill;
+      if (jp) memset(jp, 0, sizeof(float) * C * 3);
+      if (fp) for (int k = 0; k < 8; ++k) fp[k] = -1;
+      if (wp) memset(wp, 0, sizeof(float) * 8);
+      continue;
+    }
+    int base[3];
+    float f[3];
+    for (int a = 0; a < 3; ++a) {
+      float fl = floorf(u[a]);
+      int b = (int)fl;
+      if (clamp && b > n[a] - 2) b = n[a] - 2 > 0 ? n[a] - 2 : 0;
+      base[a] = b;
+      f[a] = u[a] - (float)b;
+    }
+    for (Py_ssize_t c = 0; c < C; ++c) o[c] = 0.0f;
+    if (jp) memset(jp, 0, sizeof(float) * C * 3);
+    for (int k = 0; k < 8; ++k) {
+      const int cx = k & 1, cy = (k >> 1) & 1, cz = (k >> 2) & 1;
+      const int i = base[0] + cx, j = base[1] + cy, kk = base[2] + cz;
+      const float wx = cx ? f[0] : 1.0f - f[0], wy = cy ? f[1] : 1.0f - f[1],
+                  wz = cz ? f[2] : 1.0f - f[2];
+      const float w = (wx * wy) * wz;
+      int64_t e = -1;
+      if (i >= 0 && j >= 0 && kk >= 0 && i < n[0] && j < n[1] && kk < n[2]) {
+        const int bx = i / side, by = j / side, bz = kk / side;
+        if (bx < nb[0] && by < nb[1] && bz < nb[2]) {
+          const int64_t s = slot[((int64_t)bz * nb[1] + by) * nb[0] + bx];
+          if (s >= 0 && s < S)
+            e = s * per + ((int64_t)(kk % side) * side + (j % side)) * side + (i % side);
+        }
+      }
+      if (fp) fp[k] = e;
+      if (wp) wp[k] = w;
+      const float dx = (cx ? 1.0f : -1.0f) * wy * wz, dy = wx * (cy ? 1.0f : -1.0f) * wz,
+                  dz = wx * wy * (cz ? 1.0f : -1.0f);
+      for (Py_ssize_t c = 0; c < C; ++c) {
+        const float v = e >= 0 ? pool[c * V + e] : fill;
+        o[c] += w * v;
+        if (jp) {
+          jp[3 * c] += v * dx / spacing;
+          jp[3 * c + 1] += v * dy / spacing;
+          jp[3 * c + 2] += v * dz / spacing;
+        }
+      }
+    }
+  }
+}
+
+PyDoc_STRVAR(block_lookup_doc,
+"block_lookup(pool, slot, points, origin, spacing, shape, fill, outside, clamp, out,\n"
+"             flat=None, weight=None, jac=None)\n"
+"--\n\n"
+"Trilinear lookups of a block pool (nerf.block_field): pool (C, S, side, side, side)\n"
+"float32, slot (nbz, nby, nbx) int64 table (-1: no slot; a slot >= S reads as none), points\n"
+"(N, 3) float32 world points, origin (3 floats), spacing (m), shape (nx, ny, nz) vertices of\n"
+"the virtual grid; a vertex without a slot reads fill; clamp: points outside the grid read\n"
+"`outside` (the SDF), else corners outside read fill (colour). Writes out (N, C) and, where\n"
+"given, flat (N, 8) int64 pool indices (-1: none), weight (N, 8) and jac (N, C, 3), the\n"
+"derivative of out in the point.");
+
+static PyObject *py_block_lookup(PyObject *self, PyObject *args, PyObject *kw) {
+  (void)self;
+  static char *names[] = {"pool", "slot", "points", "origin", "spacing", "shape", "fill",
+                          "outside", "clamp", "out", "flat", "weight", "jac", NULL};
+  PyObject *pool_o, *slot_o, *points_o, *out_o, *flat_o = Py_None, *weight_o = Py_None,
+           *jac_o = Py_None;
+  float origin[3], spacing, fill, outside;
+  int n[3], clamp;
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOO(fff)f(iii)ffpO|OOO:block_lookup", names,
+                                   &pool_o, &slot_o, &points_o, &origin[0], &origin[1],
+                                   &origin[2], &spacing, &n[0], &n[1], &n[2], &fill, &outside,
+                                   &clamp, &out_o, &flat_o, &weight_o, &jac_o))
+    return NULL;
+  Args a = {"block_lookup", {{0}}, 0};
+  Py_buffer *pool = get_array(&a, pool_o, "pool", 'f', 4, 5, 0);
+  if (!pool) goto fail;
+  const Py_ssize_t C = pool->shape[0], S = pool->shape[1];
+  const int side = (int)pool->shape[2];
+  if (side < 1 || pool->shape[3] != side || pool->shape[4] != side || C < 1) {
+    PyErr_Format(PyExc_ValueError, "%s: pool must be (C, S, side, side, side)", a.fn);
+    goto fail;
+  }
+  Py_buffer *slot = get_array(&a, slot_o, "slot", 'i', 8, 3, 0);
+  if (!slot) goto fail;
+  const int nb[3] = {(int)slot->shape[2], (int)slot->shape[1], (int)slot->shape[0]};
+  if (!(spacing > 0.0f) || n[0] < 2 || n[1] < 2 || n[2] < 2) {
+    PyErr_Format(PyExc_ValueError, "%s: spacing must be > 0 and the grid at least 2 vertices "
+                 "a side", a.fn);
+    goto fail;
+  }
+  Py_buffer *points = get_array(&a, points_o, "points", 'f', 4, 2, 0);
+  const Py_ssize_t p_shape[2] = {-1, 3};
+  if (!points || check_shape(&a, points, "points", p_shape) < 0) goto fail;
+  const Py_ssize_t N = points->shape[0];
+  Py_buffer *out = get_array(&a, out_o, "out", 'f', 4, 2, 1);
+  const Py_ssize_t o_shape[2] = {N, C};
+  if (!out || check_shape(&a, out, "out (N, C)", o_shape) < 0) goto fail;
+  int64_t *flat_v = NULL;
+  float *weight_v = NULL, *jac_v = NULL;
+  const Py_ssize_t e_shape[2] = {N, 8};
+  if (flat_o != Py_None) {
+    Py_buffer *flat = get_array(&a, flat_o, "flat", 'i', 8, 2, 1);
+    if (!flat || check_shape(&a, flat, "flat (N, 8)", e_shape) < 0) goto fail;
+    flat_v = (int64_t *)flat->buf;
+  }
+  if (weight_o != Py_None) {
+    Py_buffer *weight = get_array(&a, weight_o, "weight", 'f', 4, 2, 1);
+    if (!weight || check_shape(&a, weight, "weight (N, 8)", e_shape) < 0) goto fail;
+    weight_v = (float *)weight->buf;
+  }
+  if (jac_o != Py_None) {
+    Py_buffer *jac = get_array(&a, jac_o, "jac", 'f', 4, 3, 1);
+    const Py_ssize_t j_shape[3] = {N, C, 3};
+    if (!jac || check_shape(&a, jac, "jac (N, C, 3)", j_shape) < 0) goto fail;
+    jac_v = (float *)jac->buf;
+  }
+  Py_BEGIN_ALLOW_THREADS
+  block_lookup((const float *)pool->buf, C, S, side, (const int64_t *)slot->buf, nb, n,
+               (const float *)points->buf, N, origin, spacing, fill, outside, clamp,
+               (float *)out->buf, flat_v, weight_v, jac_v);
+  Py_END_ALLOW_THREADS
+  release(&a);
+  Py_RETURN_NONE;
+fail:
+  release(&a);
+  return NULL;
+}
+
+PyDoc_STRVAR(block_scatter_doc,
+"block_scatter(grad, mark, touched, count, flat, weight, grad_out) -> count\n"
+"--\n\n"
+"The pool gradient of block_lookup: adds weight[p, k] * grad_out[p, c] at flat (N, 8) int64\n"
+"pool indices (-1: skipped) into the accumulator grad (C, S, side, side^2), marking and\n"
+"listing vertices as grid_scatter does. Returns the new count.");
+
+static PyObject *py_block_scatter(PyObject *self, PyObject *args, PyObject *kw) {
+  (void)self;
+  static char *names[] = {"grad", "mark", "touched", "count", "flat", "weight", "grad_out",
+                          NULL};
+  PyObject *grad_o, *mark_o, *touched_o, *flat_o, *weight_o, *go_o;
+  Py_ssize_t count;
+  if (!PyArg_ParseTupleAndKeywords(args, kw, "OOOnOOO:block_scatter", names, &grad_o, &mark_o,
+                                   &touched_o, &count, &flat_o, &weight_o, &go_o))
+    return NULL;
+  Args a = {"block_scatter", {{0}}, 0};
+  Accumulator acc;
+  if (get_accumulator(&a, grad_o, mark_o, touched_o, count, 1, &acc) < 0) goto fail;
+  const Py_ssize_t C = acc.C, V = acc.V;
+  Py_buffer *flat = get_array(&a, flat_o, "flat", 'i', 8, 2, 0);
+  const Py_ssize_t e_shape[2] = {-1, 8};
+  if (!flat || check_shape(&a, flat, "flat (N, 8)", e_shape) < 0) goto fail;
+  const Py_ssize_t N = flat->shape[0];
+  const Py_ssize_t w_shape[2] = {N, 8}, g_shape[2] = {N, C};
+  Py_buffer *weight = get_array(&a, weight_o, "weight", 'f', 4, 2, 0);
+  if (!weight || check_shape(&a, weight, "weight (N, 8)", w_shape) < 0) goto fail;
+  Py_buffer *go = get_array(&a, go_o, "grad_out", 'f', 4, 2, 0);
+  if (!go || check_shape(&a, go, "grad_out (N, C)", g_shape) < 0) goto fail;
+  const int64_t *fv = (const int64_t *)flat->buf;
+  for (Py_ssize_t i = 0; i < N * 8; ++i)
+    if (fv[i] >= V) {
+      PyErr_Format(PyExc_ValueError, "%s: flat index %lld is outside the %zd vertices", a.fn,
+                   (long long)fv[i], V);
+      goto fail;
+    }
+  float *sum = acc.acc;
+  uint8_t *mk = acc.mark;
+  int32_t *tl = acc.touched;
+  const float *wv = (const float *)weight->buf, *gov = (const float *)go->buf;
+  Py_BEGIN_ALLOW_THREADS
+  for (Py_ssize_t p = 0; p < N; ++p)
+    for (int k = 0; k < 8; ++k) {
+      const int64_t e = fv[8 * p + k];
+      if (e < 0) continue;
+      const float w = wv[8 * p + k];
+      for (Py_ssize_t c = 0; c < C; ++c) sum[c * V + e] += w * gov[p * C + c];
+      touch(mk, tl, &count, V, e);
+    }
+  Py_END_ALLOW_THREADS
+  release(&a);
+  return PyLong_FromSsize_t(count);
+fail:
+  release(&a);
+  return NULL;
+}
+
 PyDoc_STRVAR(sparse_adam_doc,
 "sparse_adam(param, m, v, grad, mark, touched, count, *, lr, beta1, beta2, bias1, bias2,\n"
 "            eps, lo=-inf, hi=inf) -> updated\n"
@@ -1292,6 +1504,10 @@ static PyMethodDef methods[] = {
      METH_VARARGS | METH_KEYWORDS, grid_scatter_doc},
     {"index_scatter", (PyCFunction)(void (*)(void))py_index_scatter,
      METH_VARARGS | METH_KEYWORDS, index_scatter_doc},
+    {"block_lookup", (PyCFunction)(void (*)(void))py_block_lookup,
+     METH_VARARGS | METH_KEYWORDS, block_lookup_doc},
+    {"block_scatter", (PyCFunction)(void (*)(void))py_block_scatter,
+     METH_VARARGS | METH_KEYWORDS, block_scatter_doc},
     {"sparse_adam", (PyCFunction)(void (*)(void))py_sparse_adam,
      METH_VARARGS | METH_KEYWORDS, sparse_adam_doc},
     {"kernel_info", py_kernel_info, METH_NOARGS, kernel_info_doc},
