@@ -5,13 +5,16 @@ same step on the dense grid, for the same map.
                                      [--rays 2048] [--json out.json]
 
 Per map (default: the shipped Room1 map; more with --map/--scene pairs): the dense field and
-a block field of the same SDF and observed mask (`BlockGrid.from_dense`) are trained, in the
-same process and alternating, with the block build's settings (geometry only: `w_color = 0`,
-no map-guided samples; the opacity loss on; `rays` rays a step) on the same Drake frames
-around the scene's default start, both with sparse gradients. Reported: the median and p90 ms
-of a step, their ratio, and what each field's parameter, Adam moments and gradient buffers
-hold (the dense grid's SDF and colour grids against the block pool). The load average before
-and after is printed: compare runs of one invocation only.
+a block field of the same SDF, observed mask and colour features (`BlockGrid.from_dense`,
+`BlockSdfField.color_from_dense` where the colour spacing is twice the voxel, as by default;
+else the block colour starts at zero) are trained, in the same process and alternating, on
+the same Drake frames around the scene's default start, both with sparse gradients, without
+map-guided samples and with the opacity loss on, `rays` rays a step, in two settings:
+geometry only (`w_color = 0`) and with the colour loss (`w_color = 0.2`, the default).
+Reported per setting: the median and p90 ms of a step and their ratio; and what each field's
+parameters, Adam moments and gradient buffers hold (the dense SDF and colour grids against
+the block SDF and colour pools). The load average before and after is printed: compare runs
+of one invocation only.
 """
 
 import argparse
@@ -43,33 +46,41 @@ def trained_bytes(param):
 
 def step_times(nerf_map, scene, steps, rounds, rays):
     frames = start_frames(scene)
-    config = TrainConfig(rays_per_batch=rays, w_color=0.0, n_guided=0, w_opacity=1.0)
     field = nerf_map.field
     observed = (nerf_map.observed if nerf_map.observed is not None
                 else torch.ones(field.sdf.shape[2:], dtype=torch.bool))
     grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], observed, field.origin,
                                 field.config.voxel_size, field.config.truncation)
-    times = {"dense": [], "blocks": []}
-    for _ in range(rounds):
-        for path in ("dense", "blocks"):
-            if path == "dense":
-                f = copy.deepcopy(field)
-            else:
-                g = copy.deepcopy(grid)
-                f = BlockSdfField(g, field.config)
-            trainer = MapTrainer(f, config, seeded_ray_samples=True)
-            assert trainer.sink is not None
-            times[path] += time_steps(trainer, frames, steps)
-    dense, blocks = np.median(times["dense"]), np.median(times["blocks"])
-    block_param = BlockSdfField(grid, field.config).sdf
-    return {"vertices": int(field.sdf.numel()), "blocks_allocated": int(grid.allocated),
-            "dense_step_ms_median": float(dense), "blocks_step_ms_median": float(blocks),
-            "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
-            "blocks_step_ms_p90": float(np.percentile(times["blocks"], 90)),
-            "blocks_over_dense": float(blocks / dense),
-            "dense_trained_bytes": int(trained_bytes(field.sdf)
-                                       + trained_bytes(field.color_grid)),
-            "blocks_trained_bytes": int(trained_bytes(block_param))}
+    reference = BlockSdfField(grid, field.config)
+    same_colour = abs(reference.color_voxel_size - field.config.color_voxel_size) < 1e-9
+    out = {"vertices": int(field.sdf.numel()), "blocks_allocated": int(grid.allocated),
+           "colour_copied": bool(same_colour),
+           "dense_trained_bytes": int(trained_bytes(field.sdf)
+                                      + trained_bytes(field.color_grid)),
+           "blocks_trained_bytes": int(trained_bytes(reference.sdf)
+                                       + trained_bytes(reference.color_grid))}
+    for name, w_color in (("geometry", 0.0), ("colour", 0.2)):
+        config = TrainConfig(rays_per_batch=rays, w_color=w_color, n_guided=0, w_opacity=1.0)
+        times = {"dense": [], "blocks": []}
+        for _ in range(rounds):
+            for path in ("dense", "blocks"):
+                if path == "dense":
+                    f = copy.deepcopy(field)
+                else:
+                    f = BlockSdfField(copy.deepcopy(grid), field.config)
+                    if same_colour:
+                        f.color_from_dense(field.color_grid)
+                        f.decoder.load_state_dict(field.decoder.state_dict())
+                trainer = MapTrainer(f, config, seeded_ray_samples=True)
+                assert trainer.sink is not None
+                times[path] += time_steps(trainer, frames, steps)
+        dense, blocks = np.median(times["dense"]), np.median(times["blocks"])
+        out[name] = {"dense_step_ms_median": float(dense),
+                     "blocks_step_ms_median": float(blocks),
+                     "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
+                     "blocks_step_ms_p90": float(np.percentile(times["blocks"], 90)),
+                     "blocks_over_dense": float(blocks / dense)}
+    return out
 
 
 def main():
@@ -92,11 +103,14 @@ def main():
                        args.rays)
         out[scene.name] = r
         print(f"{scene.name}: {r['vertices'] / 1e6:.1f} M vertices, {r['blocks_allocated']} "
-              f"blocks allocated; step dense {r['dense_step_ms_median']:.1f} ms (p90 "
-              f"{r['dense_step_ms_p90']:.1f}), blocks {r['blocks_step_ms_median']:.1f} ms (p90 "
-              f"{r['blocks_step_ms_p90']:.1f}): {r['blocks_over_dense']:.2f}x; trained state "
-              f"dense {r['dense_trained_bytes'] / 1e6:.0f} MB, blocks "
-              f"{r['blocks_trained_bytes'] / 1e6:.0f} MB", flush=True)
+              f"blocks allocated; trained state dense {r['dense_trained_bytes'] / 1e6:.0f} MB, "
+              f"blocks {r['blocks_trained_bytes'] / 1e6:.0f} MB", flush=True)
+        for name in ("geometry", "colour"):
+            t = r[name]
+            print(f"  {name}: step dense {t['dense_step_ms_median']:.1f} ms (p90 "
+                  f"{t['dense_step_ms_p90']:.1f}), blocks {t['blocks_step_ms_median']:.1f} ms "
+                  f"(p90 {t['blocks_step_ms_p90']:.1f}): {t['blocks_over_dense']:.2f}x",
+                  flush=True)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))

@@ -101,7 +101,7 @@ def main(argv=None):
                         help="what the map's SDF is stored in: one dense grid over the "
                              "explored box (coarser voxels where it would not fit), or "
                              "sparse voxel blocks near the observed surfaces at the "
-                             "configured voxel (geometry only; nerf.block_fusion)")
+                             "configured voxel (SDF and colour; nerf.block_fusion)")
     args = parser.parse_args(argv)
     if args.max_frames < 0:
         raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got "

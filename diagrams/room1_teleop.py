@@ -69,7 +69,7 @@ def parse_args(argv=None):
                    help="what the NeRF renderer reads: the dense grid, or 8^3 blocks near "
                         "surfaces (the same depths; less memory in open or large maps; "
                         "default: dense); a map built on first use with 'blocks' is a block "
-                        "build (geometry only), cached apart")
+                        "build (SDF and colour on blocks), cached apart")
     p.add_argument("--map", help="NeRF map checkpoint (default: the scene's shipped map); one "
                    "built for an earlier version of the scene loads with a warning")
     p.add_argument("--scene-up", dest="scene_up", choices=UP_AXES,

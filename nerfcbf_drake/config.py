@@ -59,7 +59,7 @@ class TeleopConfig:
     # the grid snapshot; "blocks", 8^3 blocks near surfaces (nerf.blocks.RenderBlocks: the
     # same depths, less memory where the map is mostly open or unknown space). A map built on
     # first use with "blocks" is a block build (`nerf.build.BuildConfig.storage`: fused,
-    # trained and grown online on blocks, geometry only), cached apart from the dense one.
+    # trained and grown online on blocks, colour included), cached apart from the dense one.
     map_storage: str = "dense"
     controller: str = "visual-cbf"  # the safety system (registry.CONTROLLERS).
     # The depth cameras on the body (registry.RIGS): the full rig by default, so reversing and

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
-from nerfcbf_drake.nerf.block_field import BlockSdfField
+from nerfcbf_drake.nerf.block_field import BlockSdfField, color_ratio
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import ALLOCATED, BLOCK, BlockGrid
 from nerfcbf_drake.nerf.field import SdfGridField
@@ -145,6 +145,20 @@ def test_a_block_field_refuses_guided_samples_colour_without_a_pool_and_a_foreig
 COLOR_CONFIG = dataclasses.replace(CONFIG, color_voxel_size=2 * CONFIG.voxel_size)
 
 
+@pytest.mark.parametrize("voxel, colour, ratio", [(0.04, 0.08, 2), (0.09, 0.08, 2),
+                                                   (0.04, 0.16, 4), (0.04, 0.3, 8),
+                                                   (0.04, 1.0, 8), (0.05, 0.04, 2)])
+def test_the_colour_spacing_on_blocks_is_a_power_of_two_of_the_voxel(voxel, colour, ratio):
+    config = dataclasses.replace(CONFIG, voxel_size=voxel, color_voxel_size=colour)
+    assert color_ratio(config) == ratio
+    grid = BlockGrid(torch.zeros(3), voxel, (20, 20, 20), T)
+    grid.allocate([[0, 0, 0]])
+    field = BlockSdfField(grid, config)
+    assert field.config.color_voxel_size == pytest.approx(ratio * voxel)  # What it uses.
+    assert tuple(field.color_grid.shape) == (1, config.color_features, 1, BLOCK // ratio,
+                                             (BLOCK // ratio) ** 2)
+
+
 def colour_pair(seed=0):
     """A dense field with random colour features and its block field (every block
     allocated) holding the same features and decoder."""
@@ -272,7 +286,8 @@ def test_the_kernel_lookups_are_the_torch_ones_with_their_gradients():
     points = torch.rand(5000, 3, generator=gen) * (span + 0.4) + torch.tensor(
         lo - 0.2, dtype=torch.float32)
     faces = torch.tensor(lo, dtype=torch.float32) + span * torch.tensor([1.0, 0.5, 1.0])
-    points = torch.cat([points, faces[None], torch.tensor(lo, dtype=torch.float32)[None]])
+    far = torch.tensor([[1e9, 0.0, 0.0], [0.0, -1e9, 0.5]])  # far outside: fill, no gradient
+    points = torch.cat([points, faces[None], torch.tensor(lo, dtype=torch.float32)[None], far])
     for read, reference, pool in (
             (blocks.color_features, blocks._color_features_torch, lambda: blocks.color_grid),
             (blocks.query_sdf, blocks._query_sdf_torch, lambda: blocks.sdf)):

@@ -17,8 +17,8 @@ to float rounding (tested), and on a sparse one it differs only where the dense 
 move vertices of free blocks.
 
 Colour lives in the blocks too: each allocated block holds the colour features of its share
-of a coarser vertex grid (`color_ratio` SDF voxels per colour voxel, the power of two 1, 2, 4
-or 8 nearest `color_voxel_size / voxel_size`: 2 with the default 8 cm over 4 cm, so 4^3
+of a coarser vertex grid (`color_ratio` SDF voxels per colour voxel, the power of two 2, 4 or
+8 nearest `color_voxel_size / voxel_size`: 2 with the default 8 cm over 4 cm, so 4^3
 colour vertices of `color_features` channels a block), decoded by the dense field's
 `ColorDecoder`. Colour vertex (ci, cj, ck) sits at `origin + (ci, cj, ck) * color_ratio *
 voxel_size` and belongs to the block holding SDF vertex `color_ratio * (ci, cj, ck)`, so a
@@ -78,10 +78,13 @@ class _PoolLookup(torch.autograd.Function):
 
 
 def color_ratio(config: FieldConfig) -> int:
-    """SDF voxels per colour voxel on blocks: the power of two in 1, 2, 4, 8 nearest (in log
-    scale) the config's `color_voxel_size / voxel_size`, so colour blocks tile SDF blocks."""
+    """SDF voxels per colour voxel on blocks: the power of two in 2, 4, 8 nearest (in log
+    scale) the config's `color_voxel_size / voxel_size`, so colour blocks tile SDF blocks.
+    At least 2: colour is the coarser grid (FieldConfig's default ratio), also where a
+    finer SDF voxel was given alone (`--voxel 0.09` keeps the 8 cm colour spacing: ratio
+    0.89), which at ratio 1 would cost 8x the colour memory per block."""
     ratio = config.color_voxel_size / config.voxel_size
-    return int(2 ** int(np.clip(np.round(np.log2(ratio)), 0, 3)))
+    return int(2 ** int(np.clip(np.round(np.log2(ratio)), 1, 3)))
 
 
 class BlockSdfField(torch.nn.Module):
@@ -236,7 +239,8 @@ class BlockSdfField(torch.nn.Module):
         if pool is not None:
             t = self.config.truncation
             layout = ((1, pool.shape[2], BLOCK, BLOCK, BLOCK), self.grid.slot.numpy(),
-                      self.origin.tolist(), self.grid.voxel_size, self.grid.shape, t, t, True)
+                      self.origin.tolist(), self.grid.voxel_size, tuple(self._n.tolist()), t, t,
+                      True)
             out = _PoolLookup.apply(points.reshape(-1, 3).float(), pool, layout, sink)
             return out.reshape(points.shape[:-1]).to(points.dtype)
         return self._query_sdf_torch(points, detach_pool)

@@ -405,7 +405,8 @@ def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config
                      "above memory_gib; a coarser --voxel or a narrower --truncation "
                      "allocates fewer", grid.allocated, need / 2 ** 30, share / 2 ** 30,
                      100 * BLOCK_SHARE, config.memory_gib)
-    field = BlockSdfField(grid, field_config)
+    # Colour on the blocks where the build trains it (`w_color = 0`: geometry only, no pool).
+    field = BlockSdfField(grid, field_config, color=config.train.w_color > 0)
     field.construct_bounds = ([float(v) for v in bounds[0]], [float(v) for v in bounds[1]])
     nerf_map = NerfMap(field, scene=scene_info(scene))
     nerf_map.metadata.update({"blocks_allocated": int(grid.allocated),

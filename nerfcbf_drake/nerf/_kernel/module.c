@@ -1196,17 +1196,20 @@ static void block_lookup(const float *pool, Py_ssize_t C, Py_ssize_t S, int side
   const int64_t V = (int64_t)S * per;
   for (Py_ssize_t p = 0; p < N; ++p) {
     float u[3];
-    int inside = 1, finite = 1;
+    int inside = 1, finite = 1, near = 1;
     for (int a = 0; a < 3; ++a) {
       u[a] = (points[3 * p + a] - origin[a]) / spacing;
       if (!isfinite(u[a])) finite = 0;
       else if (!(u[a] >= 0.0f && u[a] <= (float)(n[a] - 1))) inside = 0;
+      /* Beyond a cell of the grid every corner is outside (and the cast below stays in
+         range): the point reads fill. */
+      if (!(u[a] >= -1.0f && u[a] <= (float)n[a])) near = 0;
     }
     float *o = out + p * C;
     float *jp = jac ? jac + p * C * 3 : NULL;
     int64_t *fp = flat ? flat + p * 8 : NULL;
     float *wp = weight ? weight + p * 8 : NULL;
-    if (!finite || (clamp && !inside)) {
+    if (!finite || (clamp && !inside) || !near) {
       for (Py_ssize_t c = 0; c < C; ++c) o[c] = clamp ? outside : fill;
       if (jp) memset(jp, 0, sizeof(float) * C * 3);
       if (fp) for (int k = 0; k < 8; ++k) fp[k] = -1;
