@@ -439,6 +439,27 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
         load_map(tmp_path / "bad.pt", scene=scene)
 
 
+def test_a_block_build_without_the_colour_loss_makes_no_colour_pool():
+    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.nerf.build import BuildConfig, _fuse_block_map
+    from nerfcbf_drake.nerf.evaluation import heldout_poses
+    from nerfcbf_drake.nerf.field import FieldConfig
+    from nerfcbf_drake.nerf.synthetic import small_box_scene
+    from nerfcbf_drake.rendering import SceneRenderer
+    scene = small_box_scene()
+    cam = cbf_camera_config()
+    X = heldout_poses(scene, 4, seed=3)
+    depths = SceneRenderer(scene, cam).render_depth(X)
+    for w_color, has in ((0.2, True), (0.0, False)):
+        config = BuildConfig(storage="blocks")
+        config.train = dataclasses.replace(config.train, w_color=w_color)
+        nerf_map = _fuse_block_map(scene, FieldConfig(), scene.bounds, depths, X, cam, config,
+                                   0.0, False)
+        field = nerf_map.field
+        assert field.has_color == has
+        assert field.color_grid.shape[2] == (field.grid.allocated if has else 0)
+
+
 def test_a_block_build_refuses_left_out_regions_and_an_unknown_storage():
     from nerfcbf_drake.errors import UserError
     from nerfcbf_drake.nerf.build import BuildConfig, build_map, plan_build
