@@ -100,9 +100,9 @@ class BlockSdfField(torch.nn.Module):
 
     def __init__(self, grid: BlockGrid, config: FieldConfig, color: bool = True):
         super().__init__()
-        # The config states the colour spacing the blocks use (`color_ratio`).
-        config = dataclasses.replace(config.validate(), color_voxel_size=color_ratio(
-            config) * config.voxel_size)
+        ratio = color_ratio(config.validate())
+        # The config states the colour spacing the blocks use (exact: a whole ratio).
+        config = dataclasses.replace(config, color_voxel_size=ratio * config.voxel_size)
         self.config = config
         if abs(config.voxel_size - grid.voxel_size) > 1e-9 or abs(
                 config.truncation - grid.truncation) > 1e-9:
@@ -116,7 +116,7 @@ class BlockSdfField(torch.nn.Module):
         self.sdf = torch.nn.Parameter(grid.sdf.view(1, 1, grid.allocated, BLOCK, BLOCK ** 2))
         self.register_buffer("origin", grid.origin.clone())
         self.has_color = bool(color)
-        self.color_ratio = color_ratio(config)  # The spacing is exact: a whole ratio.
+        self.color_ratio = ratio
         self.color_side = BLOCK // self.color_ratio  # colour vertices per block edge.
         side = self.color_side
         channels = config.color_features if color else 1
@@ -151,14 +151,19 @@ class BlockSdfField(torch.nn.Module):
         self.sdf = torch.nn.Parameter(g.sdf.view(1, 1, g.allocated, BLOCK, BLOCK ** 2),
                                       requires_grad=self.sdf.requires_grad)
         if self.has_color and self.color_grid.shape[2] < g.allocated:
-            # New slots come last (`BlockGrid.allocate`): their colour starts at zero.
-            old = self.color_grid.detach()
-            grown = old.new_zeros(old.shape[:2] + (g.allocated,) + old.shape[3:])
-            grown[:, :, :old.shape[2]] = old
-            self.color_grid = torch.nn.Parameter(grown,
+            self.color_grid = torch.nn.Parameter(self.color_pool(),
                                                  requires_grad=self.color_grid.requires_grad)
         self._slot_blocks = None
         return True
+
+    def color_pool(self) -> torch.Tensor:
+        """The colour pool (detached) over every allocated block of the grid: slots
+        allocated since the last `sync` come last (`BlockGrid.allocate`) and read zero."""
+        pool = self.color_grid.detach()
+        missing = self.grid.allocated - pool.shape[2]
+        if missing <= 0:
+            return pool
+        return torch.cat([pool, pool.new_zeros(pool.shape[:2] + (missing,) + pool.shape[3:])], 2)
 
     def frozen(self) -> "BlockSdfField":
         """A geometry-only copy on a frozen snapshot of the grid (`BlockGrid.snapshot`), for

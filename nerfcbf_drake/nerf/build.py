@@ -235,16 +235,13 @@ def plan_build(scene, config, seed=0, progress=True):
 
 
 def _heldout(scene, config, seed):
+    """The held-out views: poses, Drake's true depth and colour there (one renderer), and
+    the camera."""
     cam = cbf_camera_config()
     X = heldout_poses(scene, config.n_heldout, seed=seed + 777, config=config.scan,
                       heights=robot_heights(scene))
-    return X, SceneRenderer(scene, cam).render_depth(X), cam
-
-
-def _heldout_color(nerf_map, scene, X, true_depth, cam):
-    """Colour metrics of the map at the held-out views (`evaluation.color_metrics`)."""
-    true = SceneRenderer(scene, cam).render_color(X)
-    return color_metrics(nerf_map.render_color(X, cam), true, true_depth)
+    renderer = SceneRenderer(scene, cam)
+    return X, renderer.render_depth(X), renderer.render_color(X), cam
 
 
 def build_map(scene, config=None, seed=0, progress=True):
@@ -313,7 +310,7 @@ def build_map(scene, config=None, seed=0, progress=True):
         del weights
     t_fuse = time.perf_counter() - start - t_scan
 
-    X_held, true_held, cam = _heldout(scene, config, seed)
+    X_held, true_held, true_held_color, cam = _heldout(scene, config, seed)
     nerf_map.commit()
     history = [{"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held,
                                                 cam)}]
@@ -346,7 +343,7 @@ def build_map(scene, config=None, seed=0, progress=True):
     nerf_map.commit()
     final = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
     history.append({"iteration": iteration, **final})
-    colour = _heldout_color(nerf_map, scene, X_held, true_held, cam)
+    colour = color_metrics(nerf_map.render_color(X_held, cam), true_held_color, true_held)
     t_calibration = time.perf_counter()
     calibrate_map(nerf_map, scene, config, progress)
     t_calibration = time.perf_counter() - t_calibration

@@ -81,11 +81,7 @@ def _block_payload(nerf_map):
     state = {"slot": g.slot.cpu().to(torch.int32).clone(), "state": g.state.cpu().clone(),
              "block_weight": g.block_weight.cpu().clone(), "sdf": g.sdf.detach().cpu().clone()}
     if field.has_color:
-        color = field.color_grid.detach().cpu()
-        if color.shape[2] < g.allocated:  # Blocks allocated since the last sync: zero.
-            color = torch.cat([color, color.new_zeros(
-                color.shape[:2] + (g.allocated - color.shape[2],) + color.shape[3:])], 2)
-        state["color_grid"] = color.clone()
+        state["color_grid"] = field.color_pool().cpu().clone()
         state.update({f"decoder.{k}": v.detach().cpu().clone()
                       for k, v in field.decoder.state_dict().items()})
     observed, observed_shape = pack_observed(g.observed)
