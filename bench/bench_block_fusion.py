@@ -42,8 +42,8 @@ from nerfcbf_drake.nerf.build import BuildConfig, plan_build  # noqa: E402
 from nerfcbf_drake.nerf.field import SdfGridField, grid_layout  # noqa: E402
 from nerfcbf_drake.nerf.scan import render_frames, scan_camera_config  # noqa: E402
 from nerfcbf_drake.nerf.train import fuse_frames  # noqa: E402
-from nerfcbf_drake.rendering import SceneRenderer  # noqa: E402
-from nerfcbf_drake.scene import load_scene  # noqa: E402
+from nerfcbf_drake.scenes.scene import load_scene  # noqa: E402
+from nerfcbf_drake.sensing.drake_render import SceneRenderer  # noqa: E402
 
 MAX_WEIGHT = 64.0
 
@@ -61,7 +61,7 @@ def block_bytes(grid):
     """Tables (int64 slot, uint8 state, float32 free weight per block) + pools (float32 SDF
     and weight, one byte per observed bit, per vertex of each allocated block)."""
     blocks = grid.state.numel()
-    return blocks * (8 + 1 + 4) + grid.allocated * BLOCK ** 3 * (4 + 4 + 1)
+    return blocks * (8 + 1 + 4) + grid.allocated * BLOCK**3 * (4 + 4 + 1)
 
 
 def main():
@@ -81,9 +81,10 @@ def main():
     if args.scan_radius is not None:
         config.scan = dataclasses.replace(config.scan, scan_radius=args.scan_radius)
     poses, _, (lo, hi) = plan_build(scene, config, progress=True)
-    poses = poses[::args.every]
-    field_config = dataclasses.replace(config.field, voxel_size=args.voxel,
-                                       truncation=3 * args.voxel)
+    poses = poses[:: args.every]
+    field_config = dataclasses.replace(
+        config.field, voxel_size=args.voxel, truncation=3 * args.voxel
+    )
     cam = scan_camera_config(config.scan)
     t0 = time.perf_counter()
     depths, _ = render_frames(SceneRenderer(scene, cam), poses)
@@ -102,8 +103,9 @@ def main():
             field = SdfGridField(lo, hi, field_config)
             assert field.grid_shape == shape and torch.equal(field.origin, origin)
             t = time.perf_counter()
-            weights = fuse_frames(field, depths, poses, cam, max_weight=MAX_WEIGHT,
-                                  free_depth=free_depth)
+            weights = fuse_frames(
+                field, depths, poses, cam, max_weight=MAX_WEIGHT, free_depth=free_depth
+            )
             rows["dense"].append(time.perf_counter() - t)
             dense_bytes = 8 * int(np.prod(shape))
             dense_sdf, seen = field.sdf.detach()[0, 0], weights > 0
@@ -111,9 +113,16 @@ def main():
         for threads in (1, 2):
             grid = BlockGrid(origin, field_config.voxel_size, shape, field_config.truncation)
             t = time.perf_counter()
-            stats = fuse_blocks(grid, depths, poses, cam, max_weight=MAX_WEIGHT,
-                                free_depth=free_depth, threads=threads,
-                                **({"tile": args.tile} if args.tile else {}))
+            stats = fuse_blocks(
+                grid,
+                depths,
+                poses,
+                cam,
+                max_weight=MAX_WEIGHT,
+                free_depth=free_depth,
+                threads=threads,
+                **({"tile": args.tile} if args.tile else {}),
+            )
             rows[f"blocks_{threads}"].append(time.perf_counter() - t)
             if not args.skip_dense and r == 0:
                 sdf, observed = grid.to_dense()
@@ -126,28 +135,44 @@ def main():
     area = surface_in_box(scene, lo, hi)
     s = grid.stats()
     result = {
-        "scene": scene.name, "frames": len(poses), "voxel_m": args.voxel,
-        "grid_vertices": int(np.prod(shape)), "box_lo": lo.tolist(), "box_hi": hi.tolist(),
-        "surface_m2": area, "blocks": s.blocks, "allocated": s.allocated, "free": s.free,
-        "unknown": s.unknown, "tiles": stats.tiles, "tile_frame_calls": stats.calls,
-        "blocks_bytes": block_bytes(grid), "dense_bytes": dense_bytes,
+        "scene": scene.name,
+        "frames": len(poses),
+        "voxel_m": args.voxel,
+        "grid_vertices": int(np.prod(shape)),
+        "box_lo": lo.tolist(),
+        "box_hi": hi.tolist(),
+        "surface_m2": area,
+        "blocks": s.blocks,
+        "allocated": s.allocated,
+        "free": s.free,
+        "unknown": s.unknown,
+        "tiles": stats.tiles,
+        "tile_frame_calls": stats.calls,
+        "blocks_bytes": block_bytes(grid),
+        "dense_bytes": dense_bytes,
         "time_s": {k: [round(v, 3) for v in vals] for k, vals in rows.items()},
         "free_depth": free_depth,
     }
     best = {k: min(v) for k, v in rows.items() if v}
-    print(f"\n{scene.name}: {len(poses)} frames, {result['grid_vertices'] / 1e6:.1f} M vertices "
-          f"at {100 * args.voxel:.0f} cm, {area:.0f} m² of surface in the box")
+    print(
+        f"\n{scene.name}: {len(poses)} frames, {result['grid_vertices'] / 1e6:.1f} M vertices "
+        f"at {100 * args.voxel:.0f} cm, {area:.0f} m² of surface in the box"
+    )
     print(f"  blocks: {s.allocated} allocated, {s.free} free, {s.unknown} unknown of {s.blocks}")
     mem = f"  memory: blocks {result['blocks_bytes'] / 1e6:.1f} MB"
     if dense_bytes:
-        mem += (f", dense {dense_bytes / 1e6:.1f} MB "
-                f"({result['blocks_bytes'] / dense_bytes:.2f}x)")
-    print(mem + f"; blocks {result['blocks_bytes'] / area / 1e3:.1f} kB per m²"
-          + (f", dense {dense_bytes / area / 1e3:.1f} kB per m²" if dense_bytes else ""))
+        mem += f", dense {dense_bytes / 1e6:.1f} MB ({result['blocks_bytes'] / dense_bytes:.2f}x)"
+    print(
+        mem
+        + f"; blocks {result['blocks_bytes'] / area / 1e3:.1f} kB per m²"
+        + (f", dense {dense_bytes / area / 1e3:.1f} kB per m²" if dense_bytes else "")
+    )
     line = "  time (best of rounds): " + ", ".join(f"{k} {v:.2f} s" for k, v in best.items())
     if "dense" in best:
-        line += (f"; blocks/dense {best['blocks_1'] / best['dense']:.2f}x (1 thread), "
-                 f"{best['blocks_2'] / best['dense']:.2f}x (2 threads)")
+        line += (
+            f"; blocks/dense {best['blocks_1'] / best['dense']:.2f}x (1 thread), "
+            f"{best['blocks_2'] / best['dense']:.2f}x (2 threads)"
+        )
     print(line)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -26,13 +26,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.bench_nerf import candidate_poses  # noqa: E402
 from nerfcbf_drake.assets import room1_map_path  # noqa: E402
-from nerfcbf_drake.camera import cbf_camera_config  # noqa: E402
+from nerfcbf_drake.nerf.accuracy import heldout_poses  # noqa: E402
 from nerfcbf_drake.nerf.blocks import RenderBlocks  # noqa: E402
 from nerfcbf_drake.nerf.build import robot_heights  # noqa: E402
 from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
-from nerfcbf_drake.nerf.evaluation import heldout_poses  # noqa: E402
-from nerfcbf_drake.nerf.fast_render import FastDepthRenderer  # noqa: E402
-from nerfcbf_drake.scene import load_scene  # noqa: E402
+from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer  # noqa: E402
+from nerfcbf_drake.scenes.scene import load_scene  # noqa: E402
+from nerfcbf_drake.sensing.camera import cbf_camera_config  # noqa: E402
 
 
 def _cpu_ms(fn, repeats):
@@ -57,12 +57,19 @@ def main(argv=None):
     scene = load_scene(args.scene)
     nerf_map = load_map(args.map, scene=scene)
     cam = cbf_camera_config()
-    dense = FastDepthRenderer(nerf_map.field, nerf_map.render_config, nerf_map.observed,
-                              closed_faces=nerf_map.closed_faces)
+    dense = FastDepthRenderer(
+        nerf_map.field,
+        nerf_map.render_config,
+        nerf_map.observed,
+        closed_faces=nerf_map.closed_faces,
+    )
     t = time.perf_counter()
-    blocks = FastDepthRenderer(nerf_map.field, dataclasses.replace(nerf_map.render_config,
-                                                                   storage="blocks"),
-                               nerf_map.observed, closed_faces=nerf_map.closed_faces)
+    blocks = FastDepthRenderer(
+        nerf_map.field,
+        dataclasses.replace(nerf_map.render_config, storage="blocks"),
+        nerf_map.observed,
+        closed_faces=nerf_map.closed_faces,
+    )
     snapshot_s = time.perf_counter() - t
     t = time.perf_counter()
     RenderBlocks.from_dense(dense._sdf_np, dense._skip_np)
@@ -73,17 +80,22 @@ def main(argv=None):
     centres = heldout_poses(scene, args.centres, seed=7, heights=robot_heights(scene))
     poses = {}
     for n in (1, 10, 100):
-        poses[n] = [candidate_poses(np.r_[X[:3, 3], np.arctan2(X[1, 2], X[0, 2])], n, rng)
-                    for X in centres]
+        poses[n] = [
+            candidate_poses(np.r_[X[:3, 3], np.arctan2(X[1, 2], X[0, 2])], n, rng) for X in centres
+        ]
     # Same numbers first: a faster wrong renderer is no result.
     for n, batches in poses.items():
         for X in batches:
             a, b = dense.render(X, cam, num_threads=1), blocks.render(X, cam, num_threads=1)
-            if not (np.array_equal(a[0].numpy(), b[0].numpy())
-                    and np.array_equal(a[1].numpy(), b[1].numpy())):
+            if not (
+                np.array_equal(a[0].numpy(), b[0].numpy())
+                and np.array_equal(a[1].numpy(), b[1].numpy())
+            ):
                 raise SystemExit(f"blocks and dense images differ ({n} candidates)")
-            if not np.array_equal(dense.render_min_depth(X, cam, num_threads=1),
-                                  blocks.render_min_depth(X, cam, num_threads=1)):
+            if not np.array_equal(
+                dense.render_min_depth(X, cam, num_threads=1),
+                blocks.render_min_depth(X, cam, num_threads=1),
+            ):
                 raise SystemExit(f"blocks and dense minimum depths differ ({n} candidates)")
     load0 = os.getloadavg()[0]
     samples = {}
@@ -94,34 +106,48 @@ def main(argv=None):
                     key = (what, n, name)
                     samples.setdefault(key, [])
                     for X in batches:
-                        samples[key] += _cpu_ms(lambda: fn(X, cam, num_threads=1),
-                                                args.repeats)
+                        samples[key] += _cpu_ms(lambda: fn(X, cam, num_threads=1), args.repeats)
     load1 = os.getloadavg()[0]
     rows = []
     for what in ("min_query", "images"):
         for n in poses:
             d = float(np.median(samples[(what, n, "dense")]))
             b = float(np.median(samples[(what, n, "blocks")]))
-            rows.append({"query": what, "candidates": n, "dense_ms": d, "blocks_ms": b,
-                         "ratio": b / d})
+            rows.append(
+                {"query": what, "candidates": n, "dense_ms": d, "blocks_ms": b, "ratio": b / d}
+            )
     rb = blocks.blocks
-    memory = {"dense_bytes": rb.dense_nbytes, "blocks_bytes": rb.nbytes,
-              "sdf_pool_blocks": int(rb.sdf_pool.shape[0]),
-              "skip_pool_blocks": int(rb.skip_pool.shape[0]),
-              "sdf_table_blocks": int(rb.sdf_table.size),
-              "skip_table_blocks": int(rb.skip_table.size)}
-    result = {"map": args.map, "rows": rows, "memory": memory,
-              "block_snapshot_s": snapshot_s, "block_convert_s": convert_s,
-              "load": [load0, load1], "centres": args.centres, "rounds": args.rounds,
-              "repeats": args.repeats}
+    memory = {
+        "dense_bytes": rb.dense_nbytes,
+        "blocks_bytes": rb.nbytes,
+        "sdf_pool_blocks": int(rb.sdf_pool.shape[0]),
+        "skip_pool_blocks": int(rb.skip_pool.shape[0]),
+        "sdf_table_blocks": int(rb.sdf_table.size),
+        "skip_table_blocks": int(rb.skip_table.size),
+    }
+    result = {
+        "map": args.map,
+        "rows": rows,
+        "memory": memory,
+        "block_snapshot_s": snapshot_s,
+        "block_convert_s": convert_s,
+        "load": [load0, load1],
+        "centres": args.centres,
+        "rounds": args.rounds,
+        "repeats": args.repeats,
+    }
     print(f"{'query':>10} {'n':>4} {'dense ms':>9} {'blocks ms':>9} {'ratio':>6}")
     for r in rows:
-        print(f"{r['query']:>10} {r['candidates']:>4} {r['dense_ms']:9.3f} "
-              f"{r['blocks_ms']:9.3f} {r['ratio']:6.3f}")
-    print(f"storage: dense {memory['dense_bytes'] / 1e6:.2f} MB, blocks "
-          f"{memory['blocks_bytes'] / 1e6:.2f} MB ({memory['sdf_pool_blocks']} SDF and "
-          f"{memory['skip_pool_blocks']} skip pool blocks of {memory['sdf_table_blocks']}); "
-          f"conversion {1e3 * convert_s:.1f} ms; load {load0:.2f} -> {load1:.2f}")
+        print(
+            f"{r['query']:>10} {r['candidates']:>4} {r['dense_ms']:9.3f} "
+            f"{r['blocks_ms']:9.3f} {r['ratio']:6.3f}"
+        )
+    print(
+        f"storage: dense {memory['dense_bytes'] / 1e6:.2f} MB, blocks "
+        f"{memory['blocks_bytes'] / 1e6:.2f} MB ({memory['sdf_pool_blocks']} SDF and "
+        f"{memory['skip_pool_blocks']} skip pool blocks of {memory['sdf_table_blocks']}); "
+        f"conversion {1e3 * convert_s:.1f} ms; load {load0:.2f} -> {load1:.2f}"
+    )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
 

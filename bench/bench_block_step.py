@@ -30,12 +30,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench_map_step import start_frames, time_steps  # noqa: E402  (this folder)
+
 from nerfcbf_drake.assets import room1_map_path  # noqa: E402
 from nerfcbf_drake.nerf.block_field import BlockSdfField  # noqa: E402
 from nerfcbf_drake.nerf.blocks import BlockGrid  # noqa: E402
 from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
 from nerfcbf_drake.nerf.train import MapTrainer, TrainConfig  # noqa: E402
-from nerfcbf_drake.scene import load_scene  # noqa: E402
+from nerfcbf_drake.scenes.scene import load_scene  # noqa: E402
 
 
 def trained_bytes(param):
@@ -47,18 +48,29 @@ def trained_bytes(param):
 def step_times(nerf_map, scene, steps, rounds, rays):
     frames = start_frames(scene)
     field = nerf_map.field
-    observed = (nerf_map.observed if nerf_map.observed is not None
-                else torch.ones(field.sdf.shape[2:], dtype=torch.bool))
-    grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], observed, field.origin,
-                                field.config.voxel_size, field.config.truncation)
+    observed = (
+        nerf_map.observed
+        if nerf_map.observed is not None
+        else torch.ones(field.sdf.shape[2:], dtype=torch.bool)
+    )
+    grid = BlockGrid.from_dense(
+        field.sdf.detach()[0, 0],
+        observed,
+        field.origin,
+        field.config.voxel_size,
+        field.config.truncation,
+    )
     reference = BlockSdfField(grid, field.config)
     same_colour = abs(reference.color_voxel_size - field.config.color_voxel_size) < 1e-9
-    out = {"vertices": int(field.sdf.numel()), "blocks_allocated": int(grid.allocated),
-           "colour_copied": bool(same_colour),
-           "dense_trained_bytes": int(trained_bytes(field.sdf)
-                                      + trained_bytes(field.color_grid)),
-           "blocks_trained_bytes": int(trained_bytes(reference.sdf)
-                                       + trained_bytes(reference.color_grid))}
+    out = {
+        "vertices": int(field.sdf.numel()),
+        "blocks_allocated": int(grid.allocated),
+        "colour_copied": bool(same_colour),
+        "dense_trained_bytes": int(trained_bytes(field.sdf) + trained_bytes(field.color_grid)),
+        "blocks_trained_bytes": int(
+            trained_bytes(reference.sdf) + trained_bytes(reference.color_grid)
+        ),
+    }
     for name, w_color in (("geometry", 0.0), ("colour", 0.2)):
         config = TrainConfig(rays_per_batch=rays, w_color=w_color, n_guided=0, w_opacity=1.0)
         times = {"dense": [], "blocks": []}
@@ -75,11 +87,13 @@ def step_times(nerf_map, scene, steps, rounds, rays):
                 assert trainer.sink is not None
                 times[path] += time_steps(trainer, frames, steps)
         dense, blocks = np.median(times["dense"]), np.median(times["blocks"])
-        out[name] = {"dense_step_ms_median": float(dense),
-                     "blocks_step_ms_median": float(blocks),
-                     "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
-                     "blocks_step_ms_p90": float(np.percentile(times["blocks"], 90)),
-                     "blocks_over_dense": float(blocks / dense)}
+        out[name] = {
+            "dense_step_ms_median": float(dense),
+            "blocks_step_ms_median": float(blocks),
+            "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
+            "blocks_step_ms_p90": float(np.percentile(times["blocks"], 90)),
+            "blocks_over_dense": float(blocks / dense),
+        }
     return out
 
 
@@ -99,18 +113,22 @@ def main():
     out = {}
     for map_path, scene_path in pairs:
         scene = load_scene(scene_path)
-        r = step_times(load_map(map_path, scene=scene), scene, args.steps, args.rounds,
-                       args.rays)
+        r = step_times(load_map(map_path, scene=scene), scene, args.steps, args.rounds, args.rays)
         out[scene.name] = r
-        print(f"{scene.name}: {r['vertices'] / 1e6:.1f} M vertices, {r['blocks_allocated']} "
-              f"blocks allocated; trained state dense {r['dense_trained_bytes'] / 1e6:.0f} MB, "
-              f"blocks {r['blocks_trained_bytes'] / 1e6:.0f} MB", flush=True)
+        print(
+            f"{scene.name}: {r['vertices'] / 1e6:.1f} M vertices, {r['blocks_allocated']} "
+            f"blocks allocated; trained state dense {r['dense_trained_bytes'] / 1e6:.0f} MB, "
+            f"blocks {r['blocks_trained_bytes'] / 1e6:.0f} MB",
+            flush=True,
+        )
         for name in ("geometry", "colour"):
             t = r[name]
-            print(f"  {name}: step dense {t['dense_step_ms_median']:.1f} ms (p90 "
-                  f"{t['dense_step_ms_p90']:.1f}), blocks {t['blocks_step_ms_median']:.1f} ms "
-                  f"(p90 {t['blocks_step_ms_p90']:.1f}): {t['blocks_over_dense']:.2f}x",
-                  flush=True)
+            print(
+                f"  {name}: step dense {t['dense_step_ms_median']:.1f} ms (p90 "
+                f"{t['dense_step_ms_p90']:.1f}), blocks {t['blocks_step_ms_median']:.1f} ms "
+                f"(p90 {t['blocks_step_ms_p90']:.1f}): {t['blocks_over_dense']:.2f}x",
+                flush=True,
+            )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))

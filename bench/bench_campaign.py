@@ -39,23 +39,27 @@ def uncached_episode(config, spec, scenes):
 
     from nerfcbf_drake.campaign.generator import teleop_config
     from nerfcbf_drake.campaign.results import episode_row
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.sim.episode import run_episode
 
     start = _time.perf_counter()
     metrics, systems = run_episode(teleop_config(config, spec), scene=scenes.scene(spec.scene))
-    return episode_row(spec, config.controller, metrics, systems.logger.table(),
-                       _time.perf_counter() - start)
+    return episode_row(
+        spec, config.controller, metrics, systems.logger.table(), _time.perf_counter() - start
+    )
 
 
 def one(mode, workers, episodes, seconds, root):
-    config = CampaignConfig(episodes=episodes, episode_seconds=seconds, workers=workers,
-                            dynamics=["single", "double"], predictors=["ground-truth"],
-                            out=os.path.join(root, f"{mode}{workers}_{time.time_ns()}")
-                            ).validate()
+    config = CampaignConfig(
+        episodes=episodes,
+        episode_seconds=seconds,
+        workers=workers,
+        dynamics=["single", "double"],
+        predictors=["ground-truth"],
+        out=os.path.join(root, f"{mode}{workers}_{time.time_ns()}"),
+    ).validate()
     load_before = os.getloadavg()[0]
     start = time.perf_counter()
-    run_campaign(config, progress=False,
-                 episode_fn=uncached_episode if mode == "before" else None)
+    run_campaign(config, progress=False, episode_fn=uncached_episode if mode == "before" else None)
     wall = time.perf_counter() - start
     rows = read_results(config.out).to_pylist()
     ok = [r for r in rows if r["status"] == "ok"]
@@ -63,19 +67,29 @@ def one(mode, workers, episodes, seconds, root):
     rate = 60.0 * (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else float("nan")
     overhead = np.array([r["wall_seconds"] - r["sim_wall_seconds"] for r in ok])
     sim = np.array([r["sim_wall_seconds"] for r in ok])
-    return {"mode": mode, "workers": workers, "episodes": len(rows), "ok": len(ok),
-            "wall_s": wall, "episodes_per_min_steady": rate,
-            "episodes_per_min_total": 60.0 * len(ok) / wall,
-            "overhead_s_median": float(np.median(overhead)),
-            "overhead_s_quartiles": [float(np.percentile(overhead, q)) for q in (25, 75)],
-            "sim_wall_s_median": float(np.median(sim)),
-            "load_before": load_before, "load_after": os.getloadavg()[0],
-            "rows": {r["episode_id"]: {k: r[k] for k in ("collided", "min_true_clearance_m",
-                                                         "mean_intervention", "steps")}
-                     for r in ok},
-            # Episodes with a filter step over 2 s (the filter's default wall-clock budget,
-            # past which it brakes): their rows depend on the load.
-            "over_budget": sorted(r["episode_id"] for r in ok if r["step_ms_max"] > 2000.0)}
+    return {
+        "mode": mode,
+        "workers": workers,
+        "episodes": len(rows),
+        "ok": len(ok),
+        "wall_s": wall,
+        "episodes_per_min_steady": rate,
+        "episodes_per_min_total": 60.0 * len(ok) / wall,
+        "overhead_s_median": float(np.median(overhead)),
+        "overhead_s_quartiles": [float(np.percentile(overhead, q)) for q in (25, 75)],
+        "sim_wall_s_median": float(np.median(sim)),
+        "load_before": load_before,
+        "load_after": os.getloadavg()[0],
+        "rows": {
+            r["episode_id"]: {
+                k: r[k] for k in ("collided", "min_true_clearance_m", "mean_intervention", "steps")
+            }
+            for r in ok
+        },
+        # Episodes with a filter step over 2 s (the filter's default wall-clock budget,
+        # past which it brakes): their rows depend on the load.
+        "over_budget": sorted(r["episode_id"] for r in ok if r["step_ms_max"] > 2000.0),
+    }
 
 
 def main():
@@ -90,36 +104,54 @@ def main():
         for mode, workers in plan:
             runs.append(one(mode, workers, args.episodes, args.episode_seconds, root))
             r = runs[-1]
-            print(f"{r['mode']:6s} x{r['workers']}: {r['ok']}/{r['episodes']} ok in "
-                  f"{r['wall_s']:.1f} s; {r['episodes_per_min_steady']:.1f} episodes/min "
-                  f"steady, {r['episodes_per_min_total']:.1f} with start-up; overhead median "
-                  f"{r['overhead_s_median']:.3f} s (quartiles "
-                  f"{r['overhead_s_quartiles'][0]:.3f}-{r['overhead_s_quartiles'][1]:.3f}), "
-                  f"simulation {r['sim_wall_s_median']:.2f} s; load {r['load_before']:.1f} -> "
-                  f"{r['load_after']:.1f}; episodes with a step over 2 s: "
-                  f"{r['over_budget']}", flush=True)
+            print(
+                f"{r['mode']:6s} x{r['workers']}: {r['ok']}/{r['episodes']} ok in "
+                f"{r['wall_s']:.1f} s; {r['episodes_per_min_steady']:.1f} episodes/min "
+                f"steady, {r['episodes_per_min_total']:.1f} with start-up; overhead median "
+                f"{r['overhead_s_median']:.3f} s (quartiles "
+                f"{r['overhead_s_quartiles'][0]:.3f}-{r['overhead_s_quartiles'][1]:.3f}), "
+                f"simulation {r['sim_wall_s_median']:.2f} s; load {r['load_before']:.1f} -> "
+                f"{r['load_after']:.1f}; episodes with a step over 2 s: "
+                f"{r['over_budget']}",
+                flush=True,
+            )
     before = [r for r in runs if r["mode"] == "before"]
     warm1 = [r for r in runs if r["mode"] == "warm" and r["workers"] == 1]
     (warm2,) = [r for r in runs if r["workers"] == 2]
     same = all(r["rows"] == runs[0]["rows"] for r in runs)
     differ = sorted({i for r in runs for i in r["rows"] if r["rows"][i] != runs[0]["rows"][i]})
     ratio = warm2["episodes_per_min_steady"] / np.mean(
-        [r["episodes_per_min_steady"] for r in warm1])
+        [r["episodes_per_min_steady"] for r in warm1]
+    )
     overhead_before = np.mean([r["overhead_s_median"] for r in before])
     overhead_warm = np.mean([r["overhead_s_median"] for r in warm1])
     rate_ratio = np.mean([r["episodes_per_min_steady"] for r in warm1]) / np.mean(
-        [r["episodes_per_min_steady"] for r in before])
+        [r["episodes_per_min_steady"] for r in before]
+    )
     print(f"2 workers / 1 worker (steady rate, warm): {ratio:.2f}x")
-    print(f"per-episode overhead, 1 worker: before {overhead_before:.3f} s, warm "
-          f"{overhead_warm:.3f} s ({overhead_before / overhead_warm:.1f}x less); steady rate "
-          f"warm / before {rate_ratio:.2f}x")
-    print(f"every run gave the same rows (collided, min clearance, mean intervention, steps): "
-          f"{same}; episodes that differ between runs: {differ}")
+    print(
+        f"per-episode overhead, 1 worker: before {overhead_before:.3f} s, warm "
+        f"{overhead_warm:.3f} s ({overhead_before / overhead_warm:.1f}x less); steady rate "
+        f"warm / before {rate_ratio:.2f}x"
+    )
+    print(
+        f"every run gave the same rows (collided, min clearance, mean intervention, steps): "
+        f"{same}; episodes that differ between runs: {differ}"
+    )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"runs": runs, "ratio_2_over_1": ratio, "overhead_before_s":
-                       overhead_before, "overhead_warm_s": overhead_warm,
-                       "same_rows": same}, f, indent=2, default=str)
+            json.dump(
+                {
+                    "runs": runs,
+                    "ratio_2_over_1": ratio,
+                    "overhead_before_s": overhead_before,
+                    "overhead_warm_s": overhead_warm,
+                    "same_rows": same,
+                },
+                f,
+                indent=2,
+                default=str,
+            )
 
 
 if __name__ == "__main__":

@@ -16,11 +16,11 @@ import json
 
 import numpy as np
 
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.depth_noise import DepthNoise, DepthNoiseConfig
-from nerfcbf_drake.depth_validity import DepthPixelRules, near_depth
-from nerfcbf_drake.predictors import GroundTruthPredictor
-from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.safety.predictors import GroundTruthPredictor
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.depth_noise import DepthNoise, DepthNoiseConfig
+from nerfcbf_drake.sensing.depth_validity import DepthPixelRules, near_depth
 from nerfcbf_drake.timing import sample_ms
 
 
@@ -52,8 +52,9 @@ def main():
         results[preset] = timed(lambda: noise.corrupt(image, rng), args.repeats)
     d435 = DepthNoise(DepthNoiseConfig(preset="d435"), camera)
     frame = d435.corrupt(image, rng)
-    rules = DepthPixelRules(camera.shape, d435.min_range, near_depth(d435.min_range, 0.1, 0.5,
-                                                                     0.05))
+    rules = DepthPixelRules(
+        camera.shape, d435.min_range, near_depth(d435.min_range, 0.1, 0.5, 0.05)
+    )
 
     def pixel_rules():
         rules.interpret(frame)
@@ -61,11 +62,15 @@ def main():
 
     results["pixel_rules"] = timed(pixel_rules, args.repeats)
     base = results["bare_render"][0]
-    report = {name: {"median_ms": m, "p95_ms": p95, "ratio_to_render": m / base}
-              for name, (m, p95) in results.items()}
+    report = {
+        name: {"median_ms": m, "p95_ms": p95, "ratio_to_render": m / base}
+        for name, (m, p95) in results.items()
+    }
     for name, row in report.items():
-        print(f"{name:12s} median {row['median_ms']:.3f} ms  p95 {row['p95_ms']:.3f} ms  "
-              f"x{row['ratio_to_render']:.2f} of a bare render")
+        print(
+            f"{name:12s} median {row['median_ms']:.3f} ms  p95 {row['p95_ms']:.3f} ms  "
+            f"x{row['ratio_to_render']:.2f} of a bare render"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)

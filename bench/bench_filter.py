@@ -16,11 +16,11 @@ import time
 
 import numpy as np
 
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig, VisualCbf
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.predictors import GroundTruthPredictor
-from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.safety.predictors import GroundTruthPredictor
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.timing import sample_ms
 
 
@@ -44,8 +44,9 @@ def main():
     start = np.asarray(default_start_pose(scene), dtype=float)
     heading = np.array([np.cos(start[3]), np.sin(start[3]), 0.0, 0.0])
     # Distance to the wall straight ahead (the image centre; the floor is nearer at the bottom).
-    centre = predictor.predict_depth(planar_poses_to_X_WC(start[None]))[0][camera.height // 2,
-                                                                          camera.width // 2]
+    centre = predictor.predict_depth(planar_poses_to_X_WC(start[None]))[0][
+        camera.height // 2, camera.width // 2
+    ]
     wall_distance = float(centre)
     near = start + heading * (wall_distance - 0.2)
     u0 = np.array([1.0, 0.0, 0.0])
@@ -75,19 +76,25 @@ def main():
             samples.append(ms)
             candidates.append(r.candidates)
         if np.median(candidates) != expected:
-            raise RuntimeError(f"{name}: expected {expected} predicted images per step, "
-                               f"got median {np.median(candidates)}")
-        results[name] = {"median_ms": float(np.median(samples)),
-                         "p95_ms": float(np.percentile(samples, 95)),
-                         "predicted_images": int(np.median(candidates))}
+            raise RuntimeError(
+                f"{name}: expected {expected} predicted images per step, "
+                f"got median {np.median(candidates)}"
+            )
+        results[name] = {
+            "median_ms": float(np.median(samples)),
+            "p95_ms": float(np.percentile(samples, 95)),
+            "predicted_images": int(np.median(candidates)),
+        }
     results["bare_render_120x68"] = {"median_ms": render_ms[0], "p95_ms": render_ms[1]}
     results["scene"] = scene.name
     results["triangles"] = int(len(scene.triangles))
     print(f"{'case':<22}{'median ms':>12}{'p95 ms':>10}{'x render':>10}")
     for name in ("bare_render_120x68", "nominal_safe", "batch_10"):
         r = results[name]
-        print(f"{name:<22}{r['median_ms']:>12.2f}{r['p95_ms']:>10.2f}"
-              f"{r['median_ms'] / render_ms[0]:>10.1f}")
+        print(
+            f"{name:<22}{r['median_ms']:>12.2f}{r['p95_ms']:>10.2f}"
+            f"{r['median_ms'] / render_ms[0]:>10.1f}"
+        )
     print("paper (RTX 3090, NICE-SLAM): nominal safe 10 ms, 10-candidate batch 95 ms")
     if args.json:
         with open(args.json, "w") as f:

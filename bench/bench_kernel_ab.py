@@ -28,12 +28,12 @@ CHILD = r"""
 import json, sys, time
 import numpy as np
 import nerfcbf_drake
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.build import robot_heights
 from nerfcbf_drake.nerf.checkpoint import load_map
-from nerfcbf_drake.nerf.evaluation import heldout_poses
+from nerfcbf_drake.nerf.accuracy import heldout_poses
 from nerfcbf_drake.nerf.predictor import NerfPredictor
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.scenes.scene import load_scene
 
 root, repeats = sys.argv[1], int(sys.argv[2])
 assert nerfcbf_drake.__file__.startswith(root), nerfcbf_drake.__file__
@@ -73,10 +73,16 @@ print("RESULT " + json.dumps(out))
 
 def _run(checkout, repeats):
     env = {**os.environ, "PYTHONPATH": str(checkout)}
-    out = subprocess.run([sys.executable, "-c", CHILD, str(checkout), str(repeats)],
-                         cwd=checkout, env=env, capture_output=True, text=True, check=True)
-    line = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, str(checkout), str(repeats)],
+        cwd=checkout,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    line = [s for s in out.stdout.splitlines() if s.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :])
 
 
 def main(argv=None):
@@ -91,8 +97,9 @@ def main(argv=None):
     samples = {"old": {}, "new": {}}
     loads = [os.getloadavg()]
     for r in range(args.rounds):
-        for label, checkout in (("old", old), ("new", new)) if r % 2 == 0 else (
-                ("new", new), ("old", old)):
+        for label, checkout in (
+            (("old", old), ("new", new)) if r % 2 == 0 else (("new", new), ("old", old))
+        ):
             result = _run(checkout, args.repeats)
             if result.pop("backend") != "c":
                 sys.exit(f"{checkout}: the predictor did not use the C kernel")
@@ -100,21 +107,34 @@ def main(argv=None):
                 samples[label].setdefault(k, []).extend(v)
             loads.append(os.getloadavg())
     rows = {}
-    print(f"{'row':>14} {'wall: old ms':>12} {'new ms':>8} {'new/old':>8}   "
-          f"{'1-thread CPU: old ms':>20} {'new ms':>8} {'new/old':>8}")
+    print(
+        f"{'row':>14} {'wall: old ms':>12} {'new ms':>8} {'new/old':>8}   "
+        f"{'1-thread CPU: old ms':>20} {'new ms':>8} {'new/old':>8}"
+    )
     for k in [k for k in samples["old"] if not k.endswith("_cpu")]:
         o, n = np.median(samples["old"][k]), np.median(samples["new"][k])
         oc, nc = np.median(samples["old"][k + "_cpu"]), np.median(samples["new"][k + "_cpu"])
-        rows[k] = {"old_ms_median": float(o), "new_ms_median": float(n),
-                   "ratio_new_over_old": float(n / o), "old_cpu_ms_median": float(oc),
-                   "new_cpu_ms_median": float(nc), "cpu_ratio_new_over_old": float(nc / oc),
-                   "samples": len(samples["old"][k])}
-        print(f"{k:>14} {o:>12.1f} {n:>8.1f} {n / o:>8.3f}   {oc:>20.1f} {nc:>8.1f} "
-              f"{nc / oc:>8.3f}")
-    one_minute = [l[0] for l in loads]
+        rows[k] = {
+            "old_ms_median": float(o),
+            "new_ms_median": float(n),
+            "ratio_new_over_old": float(n / o),
+            "old_cpu_ms_median": float(oc),
+            "new_cpu_ms_median": float(nc),
+            "cpu_ratio_new_over_old": float(nc / oc),
+            "samples": len(samples["old"][k]),
+        }
+        print(
+            f"{k:>14} {o:>12.1f} {n:>8.1f} {n / o:>8.3f}   {oc:>20.1f} {nc:>8.1f} {nc / oc:>8.3f}"
+        )
+    one_minute = [load[0] for load in loads]
     print(f"load average (1 min) over the run: {min(one_minute):.1f} to {max(one_minute):.1f}")
-    result = {"old": str(old), "new": str(new), "rounds": args.rounds, "rows": rows,
-              "load_averages": loads}
+    result = {
+        "old": str(old),
+        "new": str(new),
+        "rounds": args.rounds,
+        "rows": rows,
+        "load_averages": loads,
+    }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))

@@ -34,13 +34,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from nerfcbf_drake.assets import room1_map_path  # noqa: E402
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC  # noqa: E402
 from nerfcbf_drake.nerf import kernel, sparse_grad  # noqa: E402
 from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
-from nerfcbf_drake.nerf.fast_render import BAND_BETAS, SKIP_CAP, _cell_min  # noqa: E402
+from nerfcbf_drake.nerf.depth_renderer import BAND_BETAS, SKIP_CAP, _cell_min  # noqa: E402
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig  # noqa: E402
-from nerfcbf_drake.rendering import SceneRenderer  # noqa: E402
-from nerfcbf_drake.scene import default_start_pose, load_scene  # noqa: E402
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene  # noqa: E402
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC  # noqa: E402
+from nerfcbf_drake.sensing.drake_render import SceneRenderer  # noqa: E402
 
 
 @contextlib.contextmanager
@@ -83,8 +83,9 @@ def step_times(nerf_map, scene, steps, rounds):
         for path in ("dense", "sparse"):
             field = copy.deepcopy(nerf_map.field)
             with dense_gradients() if path == "dense" else contextlib.nullcontext():
-                trainer = MapTrainer(field, TrainConfig(rays_per_batch=1024),
-                                     seeded_ray_samples=True)
+                trainer = MapTrainer(
+                    field, TrainConfig(rays_per_batch=1024), seeded_ray_samples=True
+                )
             assert (trainer.sink is None) == (path == "dense")
             times[path] += time_steps(trainer, frames, steps)
     dense, sparse = np.median(times["dense"]), np.median(times["sparse"])
@@ -95,23 +96,31 @@ def step_times(nerf_map, scene, steps, rounds):
         t = time.perf_counter()
         kernel.chessboard_distance(active, SKIP_CAP)
         cb.append(1e3 * (time.perf_counter() - t))
-    return {"vertices": int(sdf.numel()),
-            "color_entries": int(nerf_map.field.color_grid.numel()),
-            "dense_step_ms_median": float(dense), "sparse_step_ms_median": float(sparse),
-            "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
-            "sparse_step_ms_p90": float(np.percentile(times["sparse"], 90)),
-            "speedup": float(dense / sparse),
-            "chessboard_ms_median": float(np.median(cb))}
+    return {
+        "vertices": int(sdf.numel()),
+        "color_entries": int(nerf_map.field.color_grid.numel()),
+        "dense_step_ms_median": float(dense),
+        "sparse_step_ms_median": float(sparse),
+        "dense_step_ms_p90": float(np.percentile(times["dense"], 90)),
+        "sparse_step_ms_p90": float(np.percentile(times["sparse"], 90)),
+        "speedup": float(dense / sparse),
+        "chessboard_ms_median": float(np.median(cb)),
+    }
 
 
 def episode_times(n_episodes, rounds):
     from nerfcbf_drake.campaign.config import CampaignConfig
     from nerfcbf_drake.campaign.generator import EpisodeGenerator, teleop_config
-    from nerfcbf_drake.nerf.slam import NerfSlamCore
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.sim.episode import run_episode
+    from nerfcbf_drake.slam.core import NerfSlamCore
 
-    config = CampaignConfig(predictors=["nerf"], dynamics=["single"], families=["any"],
-                            episodes=max(n_episodes, 1), episode_seconds=5.0)
+    config = CampaignConfig(
+        predictors=["nerf"],
+        dynamics=["single"],
+        families=["any"],
+        episodes=max(n_episodes, 1),
+        episode_seconds=5.0,
+    )
     generator = EpisodeGenerator(config)
     scene = load_scene()
     step = NerfSlamCore.map_step
@@ -134,23 +143,32 @@ def episode_times(n_episodes, rounds):
                     spent.clear()
                     with dense_gradients() if path == "dense" else contextlib.nullcontext():
                         t = time.perf_counter()
-                        metrics, _ = run_episode(teleop_config(config, generator.spec(i)),
-                                                 scene=scene)
+                        metrics, _ = run_episode(
+                            teleop_config(config, generator.spec(i)), scene=scene
+                        )
                         wall = time.perf_counter() - t
-                    rows.append({"path": path, "episode": i, "wall_s": wall,
-                                 "map_steps_s": float(np.sum(spent)),
-                                 "collided": bool(metrics["collided"])})
+                    rows.append(
+                        {
+                            "path": path,
+                            "episode": i,
+                            "wall_s": wall,
+                            "map_steps_s": float(np.sum(spent)),
+                            "collided": bool(metrics["collided"]),
+                        }
+                    )
     finally:
         NerfSlamCore.map_step = step
     out = {}
     for path in ("dense", "sparse"):
         mine = [r for r in rows if r["path"] == path]
-        out[path] = {"wall_s_total": float(sum(r["wall_s"] for r in mine)),
-                     "map_steps_s_total": float(sum(r["map_steps_s"] for r in mine)),
-                     "collided": sum(r["collided"] for r in mine), "episodes": len(mine)}
+        out[path] = {
+            "wall_s_total": float(sum(r["wall_s"] for r in mine)),
+            "map_steps_s_total": float(sum(r["map_steps_s"] for r in mine)),
+            "collided": sum(r["collided"] for r in mine),
+            "episodes": len(mine),
+        }
     out["wall_ratio"] = out["dense"]["wall_s_total"] / out["sparse"]["wall_s_total"]
-    out["map_step_ratio"] = (out["dense"]["map_steps_s_total"]
-                             / out["sparse"]["map_steps_s_total"])
+    out["map_step_ratio"] = out["dense"]["map_steps_s_total"] / out["sparse"]["map_steps_s_total"]
     return out
 
 
@@ -166,8 +184,10 @@ def main():
     if len(args.map) != len(args.scene):
         p.error("give one --scene per --map")
     if not kernel.has_sparse_grad():
-        p.error("the compiled kernel lacks the sparse-gradient functions: "
-                "python setup.py build_ext --inplace")
+        p.error(
+            "the compiled kernel lacks the sparse-gradient functions: "
+            "python setup.py build_ext --inplace"
+        )
     torch.set_num_threads(1)
     result = {"load_average_before": os.getloadavg(), "threads": 1, "maps": {}}
     maps = [(str(room1_map_path()), "")] + list(zip(args.map, args.scene))
@@ -176,23 +196,29 @@ def main():
         nerf_map = load_map(path, scene=scene)
         r = step_times(nerf_map, scene, args.steps, args.rounds)
         result["maps"][scene.name] = r
-        print(f"{scene.name:>16}: {r['vertices'] / 1e6:.2f} M SDF vertices, "
-              f"{r['color_entries'] / 1e6:.2f} M colour entries; step dense "
-              f"{r['dense_step_ms_median']:.1f} ms (p90 {r['dense_step_ms_p90']:.1f}), sparse "
-              f"{r['sparse_step_ms_median']:.1f} ms (p90 {r['sparse_step_ms_p90']:.1f}): "
-              f"{r['speedup']:.2f}x; skip-grid distance {r['chessboard_ms_median']:.1f} ms",
-              flush=True)
+        print(
+            f"{scene.name:>16}: {r['vertices'] / 1e6:.2f} M SDF vertices, "
+            f"{r['color_entries'] / 1e6:.2f} M colour entries; step dense "
+            f"{r['dense_step_ms_median']:.1f} ms (p90 {r['dense_step_ms_p90']:.1f}), sparse "
+            f"{r['sparse_step_ms_median']:.1f} ms (p90 {r['sparse_step_ms_p90']:.1f}): "
+            f"{r['speedup']:.2f}x; skip-grid distance {r['chessboard_ms_median']:.1f} ms",
+            flush=True,
+        )
     if args.episodes > 0:
         e = episode_times(args.episodes, max(1, args.rounds // 3))
         result["episodes"] = e
-        print(f"campaign episodes (Room1, {e['dense']['episodes']} per path): wall dense "
-              f"{e['dense']['wall_s_total']:.1f} s, sparse {e['sparse']['wall_s_total']:.1f} s "
-              f"({e['wall_ratio']:.2f}x); in mapping steps {e['dense']['map_steps_s_total']:.1f}"
-              f" s vs {e['sparse']['map_steps_s_total']:.1f} s ({e['map_step_ratio']:.2f}x); "
-              f"collisions {e['dense']['collided']} / {e['sparse']['collided']}")
+        print(
+            f"campaign episodes (Room1, {e['dense']['episodes']} per path): wall dense "
+            f"{e['dense']['wall_s_total']:.1f} s, sparse {e['sparse']['wall_s_total']:.1f} s "
+            f"({e['wall_ratio']:.2f}x); in mapping steps {e['dense']['map_steps_s_total']:.1f}"
+            f" s vs {e['sparse']['map_steps_s_total']:.1f} s ({e['map_step_ratio']:.2f}x); "
+            f"collisions {e['dense']['collided']} / {e['sparse']['collided']}"
+        )
     result["load_average_after"] = os.getloadavg()
-    print(f"load average before {result['load_average_before'][0]:.2f}, after "
-          f"{result['load_average_after'][0]:.2f}")
+    print(
+        f"load average before {result['load_average_before'][0]:.2f}, after "
+        f"{result['load_average_after'][0]:.2f}"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
 

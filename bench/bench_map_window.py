@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from nerfcbf_drake.nerf.checkpoint import load_map
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.scenes.scene import load_scene
 
 
 def surface_behind(scene, axis, limit, sign):
@@ -61,13 +61,17 @@ def main(argv=None):
     axis = int(np.argmax(np.abs(end - start)))
     sign = 1.0 if end[axis] >= start[axis] else -1.0
     area = surface_behind(scene, axis, lo[axis] if sign > 0 else hi[axis], sign)
-    print(f"map grid {nerf_map.field.grid_shape} at {100 * nerf_map.field.config.voxel_size:.0f}"
-          f" cm; {window.moves} moves, move {1e3 * np.min(moves):.0f}-{1e3 * np.max(moves):.0f}"
-          f" ms, commit {1e3 * np.min(commits):.0f}-{1e3 * np.max(commits):.0f} ms")
+    print(
+        f"map grid {nerf_map.field.grid_shape} at {100 * nerf_map.field.config.voxel_size:.0f}"
+        f" cm; {window.moves} moves, move {1e3 * np.min(moves):.0f}-{1e3 * np.max(moves):.0f}"
+        f" ms, commit {1e3 * np.min(commits):.0f}-{1e3 * np.max(commits):.0f} ms"
+    )
     for name, archive in (("SDF", window.sdf_archive), ("colour", window.color_archive)):
-        print(f"{name} archive: {len(archive.blocks)} blocks stored, {len(archive.free)} free, "
-              f"{archive.nbytes / 1e6:.2f} MB, {archive.nbytes / max(area, 1e-9) / 1e3:.1f} kB "
-              f"per m² of the {area:.1f} m² of surface behind the window")
+        print(
+            f"{name} archive: {len(archive.blocks)} blocks stored, {len(archive.free)} free, "
+            f"{archive.nbytes / 1e6:.2f} MB, {archive.nbytes / max(area, 1e-9) / 1e3:.1f} kB "
+            f"per m² of the {area:.1f} m² of surface behind the window"
+        )
     return 0
 
 

@@ -12,18 +12,27 @@ import time
 
 import numpy as np
 
-from nerfcbf_drake.mesh_distance import MeshDistance
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import load_scene
 
 
 def sphere_room(n_triangles, rng):
     lo, hi = np.array([-5.403, -3.039, -1.408]), np.array([1.244, 2.689, 1.345])
-    lat, lon = np.meshgrid(np.linspace(0, np.pi, 10), np.linspace(0, 2 * np.pi, 20, endpoint=False),
-                           indexing="ij")
+    lat, lon = np.meshgrid(
+        np.linspace(0, np.pi, 10), np.linspace(0, 2 * np.pi, 20, endpoint=False), indexing="ij"
+    )
     unit = np.stack([np.sin(lat) * np.cos(lon), np.sin(lat) * np.sin(lon), np.cos(lat)], -1)
     rows, cols = lon.shape
-    quads = [(j * cols + i, j * cols + (i + 1) % cols, (j + 1) * cols + (i + 1) % cols,
-              (j + 1) * cols + i) for j in range(rows - 1) for i in range(cols)]
+    quads = [
+        (
+            j * cols + i,
+            j * cols + (i + 1) % cols,
+            (j + 1) * cols + (i + 1) % cols,
+            (j + 1) * cols + i,
+        )
+        for j in range(rows - 1)
+        for i in range(cols)
+    ]
     tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
     vertices, triangles, count = [], [], 0
     while count == 0 or sum(len(t) for t in triangles) < n_triangles:
@@ -51,8 +60,10 @@ def main():
     args = p.parse_args()
     rng = np.random.default_rng(0)
     room1 = load_scene()
-    cases = [("room1 stand-in", room1.vertices, room1.triangles, *room1.bounds),
-             ("sphere room", *sphere_room(args.triangles, rng))]
+    cases = [
+        ("room1 stand-in", room1.vertices, room1.triangles, *room1.bounds),
+        ("sphere room", *sphere_room(args.triangles, rng)),
+    ]
     print(f"{'mesh':<16}{'triangles':>10}{'grid ms':>10}{'brute ms':>10}{'speed-up':>10}")
     for name, vertices, triangles, lo, hi in cases:
         md = MeshDistance(vertices, triangles)

@@ -26,14 +26,14 @@ import time
 
 import numpy as np
 
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.barrier import OBSERVATION_SLACK, VisualBarrier
-from nerfcbf_drake.camera import planar_poses_to_X_WC
-from nerfcbf_drake.dynamics import make_model
 from nerfcbf_drake.registry import PREDICTORS
-from nerfcbf_drake.rig import RIG_NAMES, make_rig
-from nerfcbf_drake.rig_barrier import RigBarrier
-from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.barrier import OBSERVATION_SLACK, VisualBarrier
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.safety.rig_barrier import RigBarrier
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+from nerfcbf_drake.sensing.rig import RIG_NAMES, make_rig
 from nerfcbf_drake.timing import sample_ms
 
 
@@ -44,15 +44,20 @@ def timed(fn, repeats):
         start = time.process_time()
         fn()
         cpu[i] = 1e3 * (time.process_time() - start)
-    return {"median_ms": float(np.median(samples)), "p95_ms": float(np.percentile(samples, 95)),
-            "cpu_median_ms": float(np.median(cpu))}
+    return {
+        "median_ms": float(np.median(samples)),
+        "p95_ms": float(np.percentile(samples, 95)),
+        "cpu_median_ms": float(np.median(cpu)),
+    }
 
 
 def unshared_predict(barrier, state, next_states, depth_now):
     """`RigBarrier.predict` before the shared bound: N x K separate minima, capped, crossing
     check (tests/test_rig_foresight.py checks it gives the same h)."""
-    mins = np.minimum(barrier.predict_minima(next_states),
-                      barrier.observed_bound(depth_now, state, next_states) + OBSERVATION_SLACK)
+    mins = np.minimum(
+        barrier.predict_minima(next_states),
+        barrier.observed_bound(depth_now, state, next_states) + OBSERVATION_SLACK,
+    )
     h = barrier._h(mins.min(axis=1), next_states)
     return np.where(barrier.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
 
@@ -81,7 +86,8 @@ def main():
     results = {}
     for predictor_name in predictors:
         if predictor_name == "nerf" and nerf_map is None:
-            from nerfcbf_drake.diagram import load_nerf_map
+            from nerfcbf_drake.sim.diagram import load_nerf_map
+
             nerf_map = load_nerf_map(scene)
         rows = {}
         for rig_name in RIG_NAMES:
@@ -102,17 +108,19 @@ def main():
                     if rig_name != "front":
                         barrier._terms_key = None
                     return fn()
+
                 return call
 
             for n, u in commands.items():
                 nxt = model.step(state, u, 0.1)
                 barrier.predict(state, nxt, depth_now)  # Warm up.
-                row[f"predict_{n}"] = timed(cold(lambda: barrier.predict(state, nxt, depth_now)),
-                                            args.repeats)
+                row[f"predict_{n}"] = timed(
+                    cold(lambda: barrier.predict(state, nxt, depth_now)), args.repeats
+                )
                 if rig_name != "front":
                     row[f"predict_{n}_unshared"] = timed(
-                        cold(lambda: unshared_predict(barrier, state, nxt, depth_now)),
-                        args.repeats)
+                        cold(lambda: unshared_predict(barrier, state, nxt, depth_now)), args.repeats
+                    )
             nxt = model.step(state, commands[10], 0.1)
             if rig_name == "front":
                 X = planar_poses_to_X_WC(model.planar_pose(nxt))
@@ -122,24 +130,32 @@ def main():
                 call = lambda: predictor.predict_min_range(X)  # noqa: E731
             row["predictor_call_10"] = timed(call, args.repeats)
             if rig_name != "front":
-                upper = (barrier.observed_bound(depth_now, state, nxt)
-                         + OBSERVATION_SLACK).min(axis=1)
-                row["group_call_10"] = timed(lambda: predictor.predict_group_min(
-                    X, len(rig), True, upper), args.repeats)
+                upper = (barrier.observed_bound(depth_now, state, nxt) + OBSERVATION_SLACK).min(
+                    axis=1
+                )
+                row["group_call_10"] = timed(
+                    lambda: predictor.predict_group_min(X, len(rig), True, upper), args.repeats
+                )
             rows[rig_name] = row
-        for rig_name, row in rows.items():
+        for row in rows.values():
             for key, value in row.items():
-                base = {"group_call_10": "predictor_call_10"}.get(
-                    key, key.replace("_unshared", ""))
+                base = {"group_call_10": "predictor_call_10"}.get(key, key.replace("_unshared", ""))
                 value["ratio_to_front"] = value["median_ms"] / rows["front"][base]["median_ms"]
-                value["cpu_ratio_to_front"] = (value["cpu_median_ms"]
-                                               / rows["front"][base]["cpu_median_ms"])
+                value["cpu_ratio_to_front"] = (
+                    value["cpu_median_ms"] / rows["front"][base]["cpu_median_ms"]
+                )
         results[predictor_name] = rows
         for rig_name, row in rows.items():
-            print(f"{predictor_name:12s} {rig_name:10s} " + "  ".join(
-                f"{k} {v['median_ms']:7.1f} ms (p95 {v['p95_ms']:6.1f}, x{v['ratio_to_front']:.2f};"
-                f" cpu {v['cpu_median_ms']:.1f} ms, x{v['cpu_ratio_to_front']:.2f})"
-                for k, v in row.items()), flush=True)
+            print(
+                f"{predictor_name:12s} {rig_name:10s} "
+                + "  ".join(
+                    f"{k} {v['median_ms']:7.1f} ms (p95 {v['p95_ms']:6.1f}, "
+                    f"x{v['ratio_to_front']:.2f};"
+                    f" cpu {v['cpu_median_ms']:.1f} ms, x{v['cpu_ratio_to_front']:.2f})"
+                    for k, v in row.items()
+                ),
+                flush=True,
+            )
     print(f"load average after: {os.getloadavg()[0]:.1f}")
     if args.json:
         with open(args.json, "w") as f:

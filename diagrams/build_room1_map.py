@@ -34,15 +34,19 @@ import torch
 
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import cli_main
-from nerfcbf_drake.errors import UserError
-from nerfcbf_drake.nerf.build import (BUILD_STORAGES, BuildConfig, build_map, calibrate_map,
-                                      robot_heights, unobserve_boxes)
+from nerfcbf_drake.errors import UserError, cli_main
+from nerfcbf_drake.nerf.build import (
+    BUILD_STORAGES,
+    BuildConfig,
+    build_map,
+    calibrate_map,
+    robot_heights,
+    unobserve_boxes,
+)
 from nerfcbf_drake.nerf.checkpoint import load_map, save_map
-from nerfcbf_drake.nerf.scan import (ExcludeBox, exclude_pixels, plan_scan_poses,
-                                     scan_camera_config)
-from nerfcbf_drake.rendering import SceneRenderer
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.nerf.scan import ExcludeBox, exclude_pixels, plan_scan_poses, scan_camera_config
+from nerfcbf_drake.scenes.scene import load_scene
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 DEFAULT_OUT = room1_map_path()
 
@@ -52,66 +56,135 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scene", default=None, help="scene file (default: shipped Room1)")
     parser.add_argument("--out", default=None, help="checkpoint to write")
-    parser.add_argument("--minutes", type=float, default=BuildConfig.minutes,
-                        help="wall-clock budget of the whole build")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=BuildConfig.minutes,
+        help="wall-clock budget of the whole build",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch / kernel threads (default: torch's choice, all cores)")
-    parser.add_argument("--train-threads", type=int, default=0,
-                        help="torch threads during refinement (default: same as --threads)")
-    parser.add_argument("--voxel", type=float, default=None,
-                        help="SDF grid spacing in meters (default: the build's, 4 cm)")
-    parser.add_argument("--truncation", type=float, default=None,
-                        help="SDF truncation band, m (default 0.12; about 3 voxels suits "
-                             "tracking: its convergence basin ends where the SDF saturates)")
-    parser.add_argument("--beta", type=float, default=None,
-                        help="logistic scale of the opacity in meters (default: the build's)")
-    parser.add_argument("--margin-delta", dest="margin_delta", type=float,
-                        default=BuildConfig.margin_delta,
-                        help="risk level of the calibrated min-depth margin (default 0.01)")
-    parser.add_argument("--margin-confidence", dest="margin_confidence", type=float,
-                        default=BuildConfig.margin_confidence,
-                        help="probability over calibration sets that the margin's risk is <= "
-                             "delta (default 0.95; 0: the marginal split-conformal rank)")
-    parser.add_argument("--calibration-views", dest="calibration_views", type=int,
-                        default=BuildConfig.calibration_views)
-    parser.add_argument("--coverage-views", dest="coverage_views", type=int,
-                        default=BuildConfig.coverage_views,
-                        help="fresh views the margin's coverage is reported on (0: none)")
-    parser.add_argument("--calibrate-only", dest="calibrate_only", action="store_true",
-                        help="recalibrate an existing map (--map) instead of building one")
-    parser.add_argument("--map", default=None,
-                        help="map to recalibrate with --calibrate-only (default: shipped)")
-    parser.add_argument("--scan-radius", type=float, default=0.0,
-                        help="meters from the start the scan explores (default 0: the "
-                             "scene's diagonal, at most 15 m)")
-    parser.add_argument("--max-frames", dest="max_frames", type=int, default=0,
-                        help="scan frames at most (default 0: what --memory-gib leaves after "
-                             "the grid; over it the viewpoint grid is planned coarser)")
-    parser.add_argument("--memory-gib", dest="memory_gib", type=float,
-                        default=BuildConfig.memory_gib,
-                        help="memory the build sizes its grid and frames to (default 3.5; a "
-                             "region too large for the voxel size gets coarser voxels)")
-    parser.add_argument("--exclude-box", dest="exclude_boxes", action="append", nargs="+",
-                        type=float, default=[], metavar="V",
-                        help="leave a box out of the build: CX CY CZ SX SY SZ [YAW] (world "
-                             "frame, m, rad; repeatable)")
-    parser.add_argument("--map-storage", dest="map_storage", choices=BUILD_STORAGES,
-                        default="dense",
-                        help="what the map's SDF is stored in: one dense grid over the "
-                             "explored box (coarser voxels where it would not fit), or "
-                             "sparse voxel blocks near the observed surfaces at the "
-                             "configured voxel (SDF and colour; nerf.block_fusion)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch / kernel threads (default: torch's choice, all cores)",
+    )
+    parser.add_argument(
+        "--train-threads",
+        type=int,
+        default=0,
+        help="torch threads during refinement (default: same as --threads)",
+    )
+    parser.add_argument(
+        "--voxel",
+        type=float,
+        default=None,
+        help="SDF grid spacing in meters (default: the build's, 4 cm)",
+    )
+    parser.add_argument(
+        "--truncation",
+        type=float,
+        default=None,
+        help="SDF truncation band, m (default 0.12; about 3 voxels suits "
+        "tracking: its convergence basin ends where the SDF saturates)",
+    )
+    parser.add_argument(
+        "--beta",
+        type=float,
+        default=None,
+        help="logistic scale of the opacity in meters (default: the build's)",
+    )
+    parser.add_argument(
+        "--margin-delta",
+        dest="margin_delta",
+        type=float,
+        default=BuildConfig.margin_delta,
+        help="risk level of the calibrated min-depth margin (default 0.01)",
+    )
+    parser.add_argument(
+        "--margin-confidence",
+        dest="margin_confidence",
+        type=float,
+        default=BuildConfig.margin_confidence,
+        help="probability over calibration sets that the margin's risk is <= "
+        "delta (default 0.95; 0: the marginal split-conformal rank)",
+    )
+    parser.add_argument(
+        "--calibration-views",
+        dest="calibration_views",
+        type=int,
+        default=BuildConfig.calibration_views,
+    )
+    parser.add_argument(
+        "--coverage-views",
+        dest="coverage_views",
+        type=int,
+        default=BuildConfig.coverage_views,
+        help="fresh views the margin's coverage is reported on (0: none)",
+    )
+    parser.add_argument(
+        "--calibrate-only",
+        dest="calibrate_only",
+        action="store_true",
+        help="recalibrate an existing map (--map) instead of building one",
+    )
+    parser.add_argument(
+        "--map", default=None, help="map to recalibrate with --calibrate-only (default: shipped)"
+    )
+    parser.add_argument(
+        "--scan-radius",
+        type=float,
+        default=0.0,
+        help="meters from the start the scan explores (default 0: the "
+        "scene's diagonal, at most 15 m)",
+    )
+    parser.add_argument(
+        "--max-frames",
+        dest="max_frames",
+        type=int,
+        default=0,
+        help="scan frames at most (default 0: what --memory-gib leaves after "
+        "the grid; over it the viewpoint grid is planned coarser)",
+    )
+    parser.add_argument(
+        "--memory-gib",
+        dest="memory_gib",
+        type=float,
+        default=BuildConfig.memory_gib,
+        help="memory the build sizes its grid and frames to (default 3.5; a "
+        "region too large for the voxel size gets coarser voxels)",
+    )
+    parser.add_argument(
+        "--exclude-box",
+        dest="exclude_boxes",
+        action="append",
+        nargs="+",
+        type=float,
+        default=[],
+        metavar="V",
+        help="leave a box out of the build: CX CY CZ SX SY SZ [YAW] (world "
+        "frame, m, rad; repeatable)",
+    )
+    parser.add_argument(
+        "--map-storage",
+        dest="map_storage",
+        choices=BUILD_STORAGES,
+        default="dense",
+        help="what the map's SDF is stored in: one dense grid over the "
+        "explored box (coarser voxels where it would not fit), or "
+        "sparse voxel blocks near the observed surfaces at the "
+        "configured voxel (SDF and colour; nerf.block_fusion)",
+    )
     args = parser.parse_args(argv)
     if args.max_frames < 0:
-        raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got "
-                        f"{args.max_frames}")
+        raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got {args.max_frames}")
     if not (math.isfinite(args.memory_gib) and args.memory_gib > 0.0):
         raise UserError(f"--memory-gib must be a finite number > 0, got {args.memory_gib}")
     boxes = parse_exclude_boxes(args.exclude_boxes)
     if not (math.isfinite(args.scan_radius) and args.scan_radius >= 0.0):
-        raise UserError(f"--scan-radius must be a finite number >= 0 (0: the default), got "
-                        f"{args.scan_radius}")
+        raise UserError(
+            f"--scan-radius must be a finite number >= 0 (0: the default), got {args.scan_radius}"
+        )
     if not 0.0 < args.margin_delta < 1.0:
         raise UserError(f"--margin-delta must lie in (0, 1), got {args.margin_delta}")
     if not 0.0 <= args.margin_confidence < 1.0:
@@ -127,21 +200,31 @@ def main(argv=None):
         out = DEFAULT_OUT
     else:
         out = Path(scene.path).with_name(f"{scene.name}_map.pt")
-    config = BuildConfig(minutes=args.minutes, train_threads=args.train_threads,
-                         margin_delta=args.margin_delta,
-                         margin_confidence=args.margin_confidence,
-                         calibration_views=args.calibration_views,
-                         coverage_views=args.coverage_views, memory_gib=args.memory_gib,
-                         storage=args.map_storage)
+    config = BuildConfig(
+        minutes=args.minutes,
+        train_threads=args.train_threads,
+        margin_delta=args.margin_delta,
+        margin_confidence=args.margin_confidence,
+        calibration_views=args.calibration_views,
+        coverage_views=args.coverage_views,
+        memory_gib=args.memory_gib,
+        storage=args.map_storage,
+    )
     config.scan.scan_radius = args.scan_radius
     config.scan.max_frames = args.max_frames
     config.scan.exclude_boxes = boxes
     if args.calibrate_only:
         if boxes:
-            raise UserError("--exclude-box applies to a build, not to --calibrate-only (the "
-                            "map keeps the boxes it was built with)")
-        return _calibrate_only(scene, Path(args.map) if args.map else DEFAULT_OUT,
-                               Path(args.out) if args.out else None, config)
+            raise UserError(
+                "--exclude-box applies to a build, not to --calibrate-only (the "
+                "map keeps the boxes it was built with)"
+            )
+        return _calibrate_only(
+            scene,
+            Path(args.map) if args.map else DEFAULT_OUT,
+            Path(args.out) if args.out else None,
+            config,
+        )
     check_writable(out.parent, "output directory of --out")  # Before a build of minutes.
     if args.voxel is not None:
         config.field.voxel_size = args.voxel
@@ -165,10 +248,13 @@ def parse_exclude_boxes(values):
     boxes = []
     for k, v in enumerate(values):
         if len(v) not in (6, 7):
-            raise UserError(f"--exclude-box #{k + 1} needs 6 or 7 numbers (CX CY CZ SX SY SZ "
-                            f"[YAW]), got {len(v)}: {' '.join(f'{x:g}' for x in v)}")
-        box = ExcludeBox(center=list(v[:3]), size=list(v[3:6]),
-                         yaw=float(v[6]) if len(v) == 7 else 0.0)
+            raise UserError(
+                f"--exclude-box #{k + 1} needs 6 or 7 numbers (CX CY CZ SX SY SZ "
+                f"[YAW]), got {len(v)}: {' '.join(f'{x:g}' for x in v)}"
+            )
+        box = ExcludeBox(
+            center=list(v[:3]), size=list(v[3:6]), yaw=float(v[6]) if len(v) == 7 else 0.0
+        )
         try:
             box.check()
         except ValueError as e:
@@ -184,14 +270,16 @@ def carve_from_own_scan(nerf_map, scene, config):
     poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=robot_heights(scene))
     expected = nerf_map.metadata.get("scan_frames")
     if expected is not None and int(expected) != len(poses):
-        raise UserError(f"the map's scan had {expected} frames, the planned one {len(poses)}: "
-                        "cannot re-create its observed grid; rebuild the map")
+        raise UserError(
+            f"the map's scan had {expected} frames, the planned one {len(poses)}: "
+            "cannot re-create its observed grid; rebuild the map"
+        )
     scan_cam = scan_camera_config(config.scan)
     renderer = SceneRenderer(scene, scan_cam)
     # The regions its build left out stay left out.
     boxes = [ExcludeBox(**b) for b in nerf_map.metadata.get("exclude_boxes", [])]
     for start in range(0, len(poses), 64):  # In chunks: 3504 frames do not fit at once.
-        X = poses[start:start + 64]
+        X = poses[start : start + 64]
         depths = renderer.render_depth(X)
         depths[exclude_pixels(depths, X, scan_cam, boxes)] = 0.0
         nerf_map.observe(depths, X, scan_cam)

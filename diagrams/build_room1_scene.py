@@ -1,7 +1,7 @@
 """Builds the Room1 stand-in assets: `python -m diagrams.build_room1_scene [--out DIR]`.
 
 Writes room1.obj, room1.mtl, room1_atlas.png and scene.json (default: models/room1/, the
-copy the repository ships and `nerfcbf_drake.scene.load_scene()` loads) and prints a summary.
+copy the repository ships and `nerfcbf_drake.scenes.scene.load_scene()` loads) and prints a summary.
 """
 
 import argparse
@@ -11,14 +11,18 @@ from pathlib import Path
 
 from diagrams.room1_generator import build_room1, room1_files
 from nerfcbf_drake.errors import cli_main
-from nerfcbf_drake.scene import DEFAULT_SCENE_PATH, load_scene
+from nerfcbf_drake.scenes.scene import DEFAULT_SCENE_PATH, load_scene
 
 
 @cli_main
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=DEFAULT_SCENE_PATH.parent,
-                        help="output directory (default: %(default)s)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_SCENE_PATH.parent,
+        help="output directory (default: %(default)s)",
+    )
     args = parser.parse_args(argv)
     obj = build_room1(args.out)
     scene = load_scene(obj)

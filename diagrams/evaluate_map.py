@@ -1,4 +1,5 @@
-"""Evaluates a map against ground truth and writes JSON (`nerfcbf_drake.map_evaluation`).
+"""Evaluates a map against ground truth and writes JSON
+(`nerfcbf_drake.experiments.map_evaluation`).
 
     python -m diagrams.evaluate_map [--map FILE] [--scene PATH] [--views N] [--out FILE]
                                     [--tracking-seconds S] [--no-mapping] [--seed S]
@@ -25,10 +26,10 @@ from pathlib import Path
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
 from nerfcbf_drake.errors import cli_main
-from nerfcbf_drake.evaluation import json_safe, write_json
-from nerfcbf_drake.map_evaluation import evaluate_map
+from nerfcbf_drake.evaluation.metrics import json_safe, write_json
+from nerfcbf_drake.experiments.map_evaluation import evaluate_map
 from nerfcbf_drake.nerf.checkpoint import load_map
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.scenes.scene import load_scene
 
 DEFAULT_MAP = room1_map_path()
 
@@ -41,10 +42,17 @@ def main(argv=None):
     parser.add_argument("--views", type=int, default=100)
     parser.add_argument("--tracking-seconds", type=float, default=60.0)
     parser.add_argument("--no-mapping", action="store_true")
-    parser.add_argument("--worst-case-seconds", type=float, default=10.0,
-                        help="length of each worst-case run (10 Hz ticks)")
-    parser.add_argument("--no-worst-case", action="store_true",
-                        help="skip the worst-case section (two closed-loop runs)")
+    parser.add_argument(
+        "--worst-case-seconds",
+        type=float,
+        default=10.0,
+        help="length of each worst-case run (10 Hz ticks)",
+    )
+    parser.add_argument(
+        "--no-worst-case",
+        action="store_true",
+        help="skip the worst-case section (two closed-loop runs)",
+    )
     parser.add_argument("--seed", type=int, default=2024)
     parser.add_argument("--out", default="out/nerf_eval.json")
     args = parser.parse_args(argv)
@@ -52,10 +60,17 @@ def main(argv=None):
     check_writable(out.parent, "output directory of --out")  # Before minutes of evaluation.
     scene = load_scene(args.scene)
     nerf_map = load_map(args.map, scene=scene)
-    result = evaluate_map(nerf_map, scene, args.views, args.seed,
-                          0.0 if args.no_worst_case else args.worst_case_seconds,
-                          args.tracking_seconds, not args.no_mapping, map_name=args.map,
-                          progress=True)
+    result = evaluate_map(
+        nerf_map,
+        scene,
+        args.views,
+        args.seed,
+        0.0 if args.no_worst_case else args.worst_case_seconds,
+        args.tracking_seconds,
+        not args.no_mapping,
+        map_name=args.map,
+        progress=True,
+    )
     write_json(out, result)  # Strict JSON (NaN as null), written atomically.
     print(json.dumps(json_safe(result), indent=1))
 

@@ -20,13 +20,18 @@ from nerfcbf_drake.registry import PREDICTORS
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[1],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--quick", action="store_true", help="one short run of each experiment")
     p.add_argument("--out", default="out/paper", help="output directory (default: out/paper)")
-    p.add_argument("--predictor", choices=PREDICTORS.names, default=None,
-                   help="foresight of the 'ours' rows (default: nerf when available, else "
-                        "ground-truth); ground-truth rows are always run as the reference")
+    p.add_argument(
+        "--predictor",
+        choices=PREDICTORS.names,
+        default=None,
+        help="foresight of the 'ours' rows (default: nerf when available, else "
+        "ground-truth); ground-truth rows are always run as the reference",
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed (run k uses seed + k)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
@@ -37,18 +42,28 @@ def main(argv=None):
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.predictor is not None and args.predictor not in PREDICTORS:
-        print(f"error: predictor '{args.predictor}' is not available in this checkout "
-              f"(available: {', '.join(PREDICTORS)})", file=sys.stderr)
+        print(
+            f"error: predictor '{args.predictor}' is not available in this checkout "
+            f"(available: {', '.join(PREDICTORS)})",
+            file=sys.stderr,
+        )
         return 2
     if args.seed < 0:
         raise UserError(f"--seed must be non-negative, got {args.seed}")
     check_writable(args.out, "output directory (--out)")
     from nerfcbf_drake.experiments.paper import run_all
 
-    summary = run_all(args.out, quick=args.quick, predictor=args.predictor, seed=args.seed,
-                      show_progress=not args.no_progress)
-    print(f"wrote {args.out}/REPORT.md, {args.out}/summary.json and {args.out}/figures/ "
-          f"in {summary['wall_seconds']:.0f} s")
+    summary = run_all(
+        args.out,
+        quick=args.quick,
+        predictor=args.predictor,
+        seed=args.seed,
+        show_progress=not args.no_progress,
+    )
+    print(
+        f"wrote {args.out}/REPORT.md, {args.out}/summary.json and {args.out}/figures/ "
+        f"in {summary['wall_seconds']:.0f} s"
+    )
     return 0
 
 

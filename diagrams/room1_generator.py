@@ -34,17 +34,29 @@ CEILING_Z = float(ROOM_MAX[2])  # meters.
 
 CAMERA_HEIGHT = 1.0  # meters above the floor.
 START_WALL_DISTANCE = 2.5  # meters from the camera to the north wall.
-START_POSE = np.array([
-    0.5 * (ROOM_MIN[0] + ROOM_MAX[0]),  # Centred on the north wall.
-    ROOM_MAX[1] - START_WALL_DISTANCE,
-    FLOOR_Z + CAMERA_HEIGHT,
-    0.5 * np.pi,  # Facing +y, perpendicular to the north wall.
-])
+START_POSE = np.array(
+    [
+        0.5 * (ROOM_MIN[0] + ROOM_MAX[0]),  # Centred on the north wall.
+        ROOM_MAX[1] - START_WALL_DISTANCE,
+        FLOOR_Z + CAMERA_HEIGHT,
+        0.5 * np.pi,  # Facing +y, perpendicular to the north wall.
+    ]
+)
 VIEW_HALF_ANGLE_H = np.deg2rad(45.0)  # radians; half the camera's horizontal field of view.
 VIEW_CONE_MARGIN = 0.15  # meters of extra clearance kept around the start view cone.
 # Objects allowed in the start view: the north wall and what lies flat on it or the floor.
-START_VIEW_ALLOWED = ("floor", "ceiling", "wall_north", "wall_east", "wall_west", "wall_south",
-                      "baseboards", "socket", "picture_0", "picture_1")
+START_VIEW_ALLOWED = (
+    "floor",
+    "ceiling",
+    "wall_north",
+    "wall_east",
+    "wall_west",
+    "wall_south",
+    "baseboards",
+    "socket",
+    "picture_0",
+    "picture_1",
+)
 
 LAMP_POLE_RADIUS = 0.0125  # meters; a 2.5 cm pole, thinner than a CBF-camera pixel at 3 m.
 LAMP_POSITION = (0.85, -2.6)  # meters; x, y of the standing lamp's pole axis.
@@ -88,7 +100,7 @@ def _fbm(rng, height, width, base_cells=4, octaves=4, gain=0.5):
     total, weight, norm = np.zeros((height, width)), 1.0, 0.0
     aspect = width / height
     for octave in range(octaves):
-        cy = base_cells * 2 ** octave
+        cy = base_cells * 2**octave
         cx = max(1, int(round(cy * aspect)))
         total += weight * _value_noise(rng, height, width, cy, cx)
         norm += weight
@@ -161,8 +173,12 @@ def _paint_painting(rng, h, w):
             mask = (yy - cy) ** 2 + (xx - cx) ** 2 < r * r
         else:
             y0, x0 = rng.random() * h, rng.random() * w
-            mask = ((yy > y0) & (yy < y0 + rng.random() * h * 0.4)
-                    & (xx > x0) & (xx < x0 + rng.random() * w * 0.4))
+            mask = (
+                (yy > y0)
+                & (yy < y0 + rng.random() * h * 0.4)
+                & (xx > x0)
+                & (xx < x0 + rng.random() * w * 0.4)
+            )
         img[mask] = color
     return img * (0.85 + 0.15 * _fbm(rng, h, w, 6, 3))[:, :, None]
 
@@ -174,11 +190,11 @@ def _paint_books(rng, h, w):
     while x < w:
         width = int(rng.integers(6, 20))
         color = 0.2 + 0.75 * rng.random(3)
-        img[:, x:x + width] = color
+        img[:, x : x + width] = color
         for _ in range(int(rng.integers(1, 4))):
             y0 = int(rng.integers(0, h - 8))
-            img[y0:y0 + int(rng.integers(3, 8)), x + 1:x + width - 1] = rng.random(3)
-        img[:, x:x + 1] *= 0.4  # Dark gap between books.
+            img[y0 : y0 + int(rng.integers(3, 8)), x + 1 : x + width - 1] = rng.random(3)
+        img[:, x : x + 1] *= 0.4  # Dark gap between books.
         x += width
     return img * (0.85 + 0.2 * _fbm(rng, h, w, 8, 2))[:, :, None]
 
@@ -186,8 +202,10 @@ def _paint_books(rng, h, w):
 def _paint_sky(rng, h, w):
     """The view through the window: sky with clouds over a band of trees."""
     yy = np.mgrid[0:h, 0:w][0].astype(np.float64) / h
-    sky = np.array([0.45, 0.65, 0.95]) * (1 - yy[:, :, None]) + np.array([0.8, 0.9, 1.0]) * (
-        yy[:, :, None])
+    sky = (
+        np.array([0.45, 0.65, 0.95]) * (1 - yy[:, :, None])
+        + np.array([0.8, 0.9, 1.0]) * (yy[:, :, None])
+    )
     clouds = np.clip((_fbm(rng, h, w, 3, 5) - 0.5) * 3.0, 0.0, 1.0)[:, :, None]
     img = sky * (1 - clouds) + clouds
     canopy = 0.62 + 0.12 * _fbm(rng, 1, w, 1, 5)[0]  # Tree line height, per column.
@@ -237,55 +255,133 @@ _SIZE = ROOM_MAX - ROOM_MIN  # meters.
 # Atlas regions: (name, width px, height px, painter, physical tile size (w, h) in meters).
 # The tile size sets how many meters one region spans on a face (see `TextureAtlas.uv`).
 _REGIONS = [
-    ("wall_north", _room_px(_SIZE[0]), _room_px(_SIZE[2]),
-     lambda r, h, w: _paint_wall(r, h, w, [0.85, 0.8, 0.68], [0.55, 0.42, 0.3]),
-     (_SIZE[0], _SIZE[2])),
-    ("wall_south", _room_px(_SIZE[0]), _room_px(_SIZE[2]),
-     lambda r, h, w: _paint_wall(r, h, w, [0.72, 0.8, 0.85], [0.3, 0.42, 0.55]),
-     (_SIZE[0], _SIZE[2])),
-    ("floor", _room_px(_SIZE[0]), _room_px(_SIZE[1]),
-     lambda r, h, w: _paint_planks(r, h, w, [0.62, 0.42, 0.25]), (_SIZE[0], _SIZE[1])),
-    ("wall_east", _room_px(_SIZE[1]), _room_px(_SIZE[2]),
-     lambda r, h, w: _paint_wall(r, h, w, [0.8, 0.85, 0.72], [0.4, 0.52, 0.3]),
-     (_SIZE[1], _SIZE[2])),
-    ("wall_west", _room_px(_SIZE[1]), _room_px(_SIZE[2]),
-     lambda r, h, w: _paint_wall(r, h, w, [0.88, 0.78, 0.78], [0.55, 0.3, 0.35]),
-     (_SIZE[1], _SIZE[2])),
-    ("ceiling", _room_px(_SIZE[0]) // 2, _room_px(_SIZE[1]) // 2,
-     lambda r, h, w: _paint_plain(r, h, w, [0.95, 0.94, 0.9], 0.08), (_SIZE[0], _SIZE[1])),
+    (
+        "wall_north",
+        _room_px(_SIZE[0]),
+        _room_px(_SIZE[2]),
+        lambda r, h, w: _paint_wall(r, h, w, [0.85, 0.8, 0.68], [0.55, 0.42, 0.3]),
+        (_SIZE[0], _SIZE[2]),
+    ),
+    (
+        "wall_south",
+        _room_px(_SIZE[0]),
+        _room_px(_SIZE[2]),
+        lambda r, h, w: _paint_wall(r, h, w, [0.72, 0.8, 0.85], [0.3, 0.42, 0.55]),
+        (_SIZE[0], _SIZE[2]),
+    ),
+    (
+        "floor",
+        _room_px(_SIZE[0]),
+        _room_px(_SIZE[1]),
+        lambda r, h, w: _paint_planks(r, h, w, [0.62, 0.42, 0.25]),
+        (_SIZE[0], _SIZE[1]),
+    ),
+    (
+        "wall_east",
+        _room_px(_SIZE[1]),
+        _room_px(_SIZE[2]),
+        lambda r, h, w: _paint_wall(r, h, w, [0.8, 0.85, 0.72], [0.4, 0.52, 0.3]),
+        (_SIZE[1], _SIZE[2]),
+    ),
+    (
+        "wall_west",
+        _room_px(_SIZE[1]),
+        _room_px(_SIZE[2]),
+        lambda r, h, w: _paint_wall(r, h, w, [0.88, 0.78, 0.78], [0.55, 0.3, 0.35]),
+        (_SIZE[1], _SIZE[2]),
+    ),
+    (
+        "ceiling",
+        _room_px(_SIZE[0]) // 2,
+        _room_px(_SIZE[1]) // 2,
+        lambda r, h, w: _paint_plain(r, h, w, [0.95, 0.94, 0.9], 0.08),
+        (_SIZE[0], _SIZE[1]),
+    ),
     ("rug", 384, 256, _paint_rug, (3.0, 2.0)),
-    ("sofa_fabric", 256, 256, lambda r, h, w: _paint_fabric(r, h, w, [0.25, 0.35, 0.6]),
-     (1.0, 1.0)),
-    ("armchair_fabric", 256, 256, lambda r, h, w: _paint_fabric(r, h, w, [0.7, 0.35, 0.2]),
-     (1.0, 1.0)),
-    ("pillow_fabric", 128, 128, lambda r, h, w: _paint_fabric(r, h, w, [0.9, 0.75, 0.2], 3),
-     (0.5, 0.5)),
-    ("oak", 256, 256, lambda r, h, w: _paint_planks(r, h, w, [0.75, 0.55, 0.33], 64, 2.0),
-     (1.0, 1.0)),
-    ("walnut", 256, 256, lambda r, h, w: _paint_planks(r, h, w, [0.45, 0.28, 0.17], 64, 2.0),
-     (1.0, 1.0)),
-    ("white_paint", 128, 128, lambda r, h, w: _paint_plain(r, h, w, [0.92, 0.92, 0.9], 0.06),
-     (1.0, 1.0)),
-    ("black_metal", 64, 128, lambda r, h, w: _paint_brushed(r, h, w, [0.18, 0.18, 0.2]),
-     (0.2, 1.0)),
+    (
+        "sofa_fabric",
+        256,
+        256,
+        lambda r, h, w: _paint_fabric(r, h, w, [0.25, 0.35, 0.6]),
+        (1.0, 1.0),
+    ),
+    (
+        "armchair_fabric",
+        256,
+        256,
+        lambda r, h, w: _paint_fabric(r, h, w, [0.7, 0.35, 0.2]),
+        (1.0, 1.0),
+    ),
+    (
+        "pillow_fabric",
+        128,
+        128,
+        lambda r, h, w: _paint_fabric(r, h, w, [0.9, 0.75, 0.2], 3),
+        (0.5, 0.5),
+    ),
+    (
+        "oak",
+        256,
+        256,
+        lambda r, h, w: _paint_planks(r, h, w, [0.75, 0.55, 0.33], 64, 2.0),
+        (1.0, 1.0),
+    ),
+    (
+        "walnut",
+        256,
+        256,
+        lambda r, h, w: _paint_planks(r, h, w, [0.45, 0.28, 0.17], 64, 2.0),
+        (1.0, 1.0),
+    ),
+    (
+        "white_paint",
+        128,
+        128,
+        lambda r, h, w: _paint_plain(r, h, w, [0.92, 0.92, 0.9], 0.06),
+        (1.0, 1.0),
+    ),
+    (
+        "black_metal",
+        64,
+        128,
+        lambda r, h, w: _paint_brushed(r, h, w, [0.18, 0.18, 0.2]),
+        (0.2, 1.0),
+    ),
     ("brass", 64, 128, lambda r, h, w: _paint_brushed(r, h, w, [0.8, 0.65, 0.3]), (0.2, 1.0)),
-    ("lampshade", 256, 128, lambda r, h, w: _paint_fabric(r, h, w, [0.95, 0.88, 0.7], 2),
-     (1.5, 0.4)),
+    (
+        "lampshade",
+        256,
+        128,
+        lambda r, h, w: _paint_fabric(r, h, w, [0.95, 0.88, 0.7], 2),
+        (1.5, 0.4),
+    ),
     ("books", 512, 128, _paint_books, (1.6, 0.32)),
     ("leaf", 128, 128, _paint_leaf, (0.5, 0.5)),
-    ("terracotta", 128, 128, lambda r, h, w: _paint_plain(r, h, w, [0.72, 0.38, 0.25], 0.25),
-     (1.2, 0.5)),
-    ("ceramic_blue", 128, 64, lambda r, h, w: _paint_plain(r, h, w, [0.2, 0.35, 0.7], 0.2),
-     (0.6, 0.3)),
+    (
+        "terracotta",
+        128,
+        128,
+        lambda r, h, w: _paint_plain(r, h, w, [0.72, 0.38, 0.25], 0.25),
+        (1.2, 0.5),
+    ),
+    (
+        "ceramic_blue",
+        128,
+        64,
+        lambda r, h, w: _paint_plain(r, h, w, [0.2, 0.35, 0.7], 0.2),
+        (0.6, 0.3),
+    ),
     ("soil", 64, 64, lambda r, h, w: _paint_plain(r, h, w, [0.25, 0.17, 0.1], 0.5), (0.5, 0.5)),
     ("sky", 320, 224, _paint_sky, (1.8, 1.4)),
-    ("door", 128, 256, lambda r, h, w: _paint_planks(r, h, w, [0.85, 0.82, 0.75], 256, 3.0),
-     (0.85, 2.05)),
-    ("curtain", 128, 256, lambda r, h, w: _paint_fabric(r, h, w, [0.55, 0.2, 0.3], 2),
-     (0.5, 2.5)),
-] + [
-    (f"painting_{i}", 256, 192, _paint_painting, (1.0, 0.75)) for i in range(6)
-]
+    (
+        "door",
+        128,
+        256,
+        lambda r, h, w: _paint_planks(r, h, w, [0.85, 0.82, 0.75], 256, 3.0),
+        (0.85, 2.05),
+    ),
+    ("curtain", 128, 256, lambda r, h, w: _paint_fabric(r, h, w, [0.55, 0.2, 0.3], 2), (0.5, 2.5)),
+] + [(f"painting_{i}", 256, 192, _paint_painting, (1.0, 0.75)) for i in range(6)]
 
 
 class TextureAtlas:
@@ -312,7 +408,7 @@ class TextureAtlas:
             if y + h > size:
                 raise RuntimeError(f"texture atlas overflow at region {name}")
             rng = np.random.default_rng([seed, index])
-            self.image[y:y + h, x:x + w] = painter(rng, h, w)
+            self.image[y : y + h, x : x + w] = painter(rng, h, w)
             self.rects[name] = (x, y, w, h)
             self.tiles[name] = tile
             x, row_h = x + w, max(row_h, h)
@@ -423,8 +519,18 @@ class _MeshBuilder:
             p0 = pivot + R @ (np.asarray(corner) - pivot)
             self.quad(p0, R @ u, R @ v, material, obj)
 
-    def cylinder(self, base, axis, radius, length, material, obj, radius_top=None,
-                 segments=16, caps=(True, True)):
+    def cylinder(
+        self,
+        base,
+        axis,
+        radius,
+        length,
+        material,
+        obj,
+        radius_top=None,
+        segments=16,
+        caps=(True, True),
+    ):
         """A (possibly tapered) cylinder from `base` along unit `axis`; smooth side normals."""
         base = np.asarray(base, dtype=np.float64)
         axis = _unit(np.asarray(axis, dtype=np.float64))
@@ -447,18 +553,23 @@ class _MeshBuilder:
         faces = []
         for i in range(segments):
             faces += [[i, i + 1, n + i + 1], [i, n + i + 1, n + i]]
-        self.add(np.vstack([bottom, top]), np.vstack([uv_bottom, uv_top]),
-                 np.vstack([side_normals, side_normals]), faces, obj)
+        self.add(
+            np.vstack([bottom, top]),
+            np.vstack([uv_bottom, uv_top]),
+            np.vstack([side_normals, side_normals]),
+            faces,
+            obj,
+        )
         for is_top, (enabled, ring, r) in enumerate(
-                zip(caps, (bottom[:-1], top[:-1]), (radius, radius_top))):
+            zip(caps, (bottom[:-1], top[:-1]), (radius, radius_top))
+        ):
             if not enabled or r <= 0:
                 continue
             centre = base + (length * axis if is_top else 0.0)
             normal = axis if is_top else -axis
             points = np.vstack([centre, ring])
             local = np.stack([(points - centre) @ e1, (points - centre) @ e2], axis=1) + r
-            uvs = self.atlas.uv(material, local[:, 0], local[:, 1], 2 * r, 2 * r,
-                                self._next_key())
+            uvs = self.atlas.uv(material, local[:, 0], local[:, 1], 2 * r, 2 * r, self._next_key())
             fan = [[0, 1 + i, 1 + (i + 1) % segments] for i in range(segments)]
             if not is_top:
                 fan = [[a, c, b] for a, b, c in fan]
@@ -480,9 +591,14 @@ class _MeshBuilder:
         normals = normals.reshape(-1, 3) @ R.T
         width = 2 * np.pi * radii[:2].max()
         height = np.pi * radii[2]
-        uvs = self.atlas.uv(material, (LON / (2 * np.pi) * width).ravel(),
-                            ((LAT / np.pi + 0.5) * height).ravel(), width, height,
-                            self._next_key())
+        uvs = self.atlas.uv(
+            material,
+            (LON / (2 * np.pi) * width).ravel(),
+            ((LAT / np.pi + 0.5) * height).ravel(),
+            width,
+            height,
+            self._next_key(),
+        )
         row = n_lon + 1
         faces = []
         for j in range(n_lat):
@@ -516,14 +632,26 @@ def _shell(m):
 def _baseboards(m):
     """Skirting boards, 8 cm tall and 1.5 cm deep, along every wall."""
     h, d = 0.08, 0.015  # meters.
-    m.box([X0 + GAP, Y1 - d, Z0], [X1 - GAP, Y1 - GAP, Z0 + h], "white_paint", "baseboards",
-          skip=("-z",))
-    m.box([X0 + GAP, Y0 + GAP, Z0], [X1 - GAP, Y0 + d, Z0 + h], "white_paint", "baseboards",
-          skip=("-z",))
-    m.box([X1 - d, Y0 + d, Z0], [X1 - GAP, Y1 - d, Z0 + h], "white_paint", "baseboards",
-          skip=("-z",))
-    m.box([X0 + GAP, Y0 + d, Z0], [X0 + d, Y1 - d, Z0 + h], "white_paint", "baseboards",
-          skip=("-z",))
+    m.box(
+        [X0 + GAP, Y1 - d, Z0],
+        [X1 - GAP, Y1 - GAP, Z0 + h],
+        "white_paint",
+        "baseboards",
+        skip=("-z",),
+    )
+    m.box(
+        [X0 + GAP, Y0 + GAP, Z0],
+        [X1 - GAP, Y0 + d, Z0 + h],
+        "white_paint",
+        "baseboards",
+        skip=("-z",),
+    )
+    m.box(
+        [X1 - d, Y0 + d, Z0], [X1 - GAP, Y1 - d, Z0 + h], "white_paint", "baseboards", skip=("-z",)
+    )
+    m.box(
+        [X0 + GAP, Y0 + d, Z0], [X0 + d, Y1 - d, Z0 + h], "white_paint", "baseboards", skip=("-z",)
+    )
 
 
 def _window(m):
@@ -541,16 +669,34 @@ def _window(m):
     yc, zc = 0.5 * (y_lo + y_hi), 0.5 * (z_lo + z_hi)
     m.box([xs[0], yc - 0.02, z_lo], [X0 + 0.05, yc + 0.02, z_hi], "white_paint", "window")
     m.box([xs[0], y_lo, zc - 0.02], [X0 + 0.05, y_hi, zc + 0.02], "white_paint", "window")
-    m.box([X0 + GAP, y_lo - 0.1, z_lo - f - 0.04], [X0 + 0.2, y_hi + 0.1, z_lo - f],
-          "white_paint", "window")
+    m.box(
+        [X0 + GAP, y_lo - 0.1, z_lo - f - 0.04],
+        [X0 + 0.2, y_hi + 0.1, z_lo - f],
+        "white_paint",
+        "window",
+    )
     # Curtains: a row of touching vertical cylinders looks like folded cloth.
     for side, y_start in ((-1, y_lo - 0.08), (1, y_hi + 0.08)):
         for k in range(6):
             y = y_start + side * k * 0.07
-            m.cylinder([X0 + 0.14, y, Z0 + 0.02], [0, 0, 1], 0.045, Z1 - Z0 - 0.12,
-                       "curtain", "curtains", segments=10)
-    m.cylinder([X0 + 0.14, y_lo - 0.6, Z1 - 0.08], [0, 1, 0], 0.015, (y_hi - y_lo) + 1.2,
-               "brass", "curtains", segments=8)
+            m.cylinder(
+                [X0 + 0.14, y, Z0 + 0.02],
+                [0, 0, 1],
+                0.045,
+                Z1 - Z0 - 0.12,
+                "curtain",
+                "curtains",
+                segments=10,
+            )
+    m.cylinder(
+        [X0 + 0.14, y_lo - 0.6, Z1 - 0.08],
+        [0, 1, 0],
+        0.015,
+        (y_hi - y_lo) + 1.2,
+        "brass",
+        "curtains",
+        segments=8,
+    )
 
 
 def _door(m):
@@ -558,13 +704,24 @@ def _door(m):
     x_lo, x_hi, h = -5.05, -4.2, 2.05  # meters.
     m.box([x_lo, Y0 + GAP, Z0], [x_hi, Y0 + 0.025, Z0 + h], "door", "door", skip=("-z",))
     f = 0.06  # Frame width, meters.
-    m.box([x_lo - f, Y0 + GAP, Z0], [x_lo, Y0 + 0.035, Z0 + h + f], "white_paint", "door",
-          skip=("-z",))
-    m.box([x_hi, Y0 + GAP, Z0], [x_hi + f, Y0 + 0.035, Z0 + h + f], "white_paint", "door",
-          skip=("-z",))
+    m.box(
+        [x_lo - f, Y0 + GAP, Z0],
+        [x_lo, Y0 + 0.035, Z0 + h + f],
+        "white_paint",
+        "door",
+        skip=("-z",),
+    )
+    m.box(
+        [x_hi, Y0 + GAP, Z0],
+        [x_hi + f, Y0 + 0.035, Z0 + h + f],
+        "white_paint",
+        "door",
+        skip=("-z",),
+    )
     m.box([x_lo, Y0 + GAP, Z0 + h], [x_hi, Y0 + 0.035, Z0 + h + f], "white_paint", "door")
-    m.cylinder([x_hi - 0.08, Y0 + 0.025, Z0 + 1.0], [0, 1, 0], 0.03, 0.05, "brass", "door",
-               segments=10)
+    m.cylinder(
+        [x_hi - 0.08, Y0 + 0.025, Z0 + 1.0], [0, 1, 0], 0.03, 0.05, "brass", "door", segments=10
+    )
 
 
 def _sofa(m):
@@ -585,10 +742,20 @@ def _sofa(m):
         xb = xa + seat_w - 0.01
         m.box([xa, y_lo + 0.42, Z0 + 0.42], [xb, y_hi - 0.01, Z0 + 0.55], fab, "sofa")
         m.box([xa, y_lo + 0.22, Z0 + 0.42], [xb, y_lo + 0.42, Z0 + 0.84], fab, "sofa")
-    m.box([x_lo + 0.25, y_lo + 0.42, Z0 + 0.55], [x_lo + 0.65, y_lo + 0.56, Z0 + 0.9],
-          "pillow_fabric", "sofa", yaw=0.25)
-    m.box([x_hi - 0.65, y_lo + 0.42, Z0 + 0.55], [x_hi - 0.25, y_lo + 0.56, Z0 + 0.9],
-          "pillow_fabric", "sofa", yaw=-0.3)
+    m.box(
+        [x_lo + 0.25, y_lo + 0.42, Z0 + 0.55],
+        [x_lo + 0.65, y_lo + 0.56, Z0 + 0.9],
+        "pillow_fabric",
+        "sofa",
+        yaw=0.25,
+    )
+    m.box(
+        [x_hi - 0.65, y_lo + 0.42, Z0 + 0.55],
+        [x_hi - 0.25, y_lo + 0.56, Z0 + 0.9],
+        "pillow_fabric",
+        "sofa",
+        yaw=-0.3,
+    )
 
 
 def _armchair(m, centre, yaw, obj):
@@ -599,16 +766,14 @@ def _armchair(m, centre, yaw, obj):
     def part(lo, hi, material):
         # Parts are laid out facing +x around the chair centre, then yawed into place.
         lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-        m.box(lo + [cx, cy, 0], hi + [cx, cy, 0], material, obj, yaw=yaw,
-              pivot=[cx, cy, 0.0])
+        m.box(lo + [cx, cy, 0], hi + [cx, cy, 0], material, obj, yaw=yaw, pivot=[cx, cy, 0.0])
 
     half = 0.42  # meters.
     fab = "armchair_fabric"
     for x in (-half + 0.04, half - 0.04):
         for y in (-half + 0.04, half - 0.04):
             base = np.array([cx, cy, Z0]) + R @ np.array([x, y, 0.0])
-            m.cylinder(base, [0, 0, 1], 0.018, 0.16, "oak", obj, segments=10,
-                       caps=(False, True))
+            m.cylinder(base, [0, 0, 1], 0.018, 0.16, "oak", obj, segments=10, caps=(False, True))
     part([-half, -half, Z0 + 0.16], [half, half, Z0 + 0.4], fab)
     part([-half + 0.1, -half + 0.14, Z0 + 0.4], [half, half - 0.14, Z0 + 0.5], fab)
     part([-half, -half, Z0 + 0.4], [-half + 0.18, half, Z0 + 0.92], fab)
@@ -621,20 +786,50 @@ def _coffee_table(m):
     x_lo, x_hi, y_lo, y_hi = -2.65, -1.55, -1.65, -1.05  # meters.
     top = Z0 + 0.42
     m.box([x_lo, y_lo, top - 0.04], [x_hi, y_hi, top], "oak", "coffee_table")
-    m.box([x_lo + 0.04, y_lo + 0.04, Z0 + 0.1], [x_hi - 0.04, y_hi - 0.04, Z0 + 0.12], "oak",
-          "coffee_table")
+    m.box(
+        [x_lo + 0.04, y_lo + 0.04, Z0 + 0.1],
+        [x_hi - 0.04, y_hi - 0.04, Z0 + 0.12],
+        "oak",
+        "coffee_table",
+    )
     for x in (x_lo + 0.02, x_hi - 0.06):
         for y in (y_lo + 0.02, y_hi - 0.06):
-            m.box([x, y, Z0], [x + 0.04, y + 0.04, top - 0.04], "walnut", "coffee_table",
-                  skip=("-z",))
-    m.box([x_lo + 0.1, y_lo + 0.1, top], [x_lo + 0.4, y_lo + 0.32, top + 0.03], "books",
-          "coffee_table", yaw=0.2)
-    m.box([x_lo + 0.12, y_lo + 0.12, top + 0.03], [x_lo + 0.36, y_lo + 0.3, top + 0.055],
-          "painting_5", "coffee_table", yaw=0.1)
-    m.cylinder([x_hi - 0.3, y_lo + 0.3, top], [0, 0, 1], 0.07, 0.08, "ceramic_blue",
-               "coffee_table", radius_top=0.13, segments=16)
-    m.cylinder([x_hi - 0.12, y_hi - 0.15, top], [0, 0, 1], 0.04, 0.09, "white_paint",
-               "coffee_table", segments=12)
+            m.box(
+                [x, y, Z0], [x + 0.04, y + 0.04, top - 0.04], "walnut", "coffee_table", skip=("-z",)
+            )
+    m.box(
+        [x_lo + 0.1, y_lo + 0.1, top],
+        [x_lo + 0.4, y_lo + 0.32, top + 0.03],
+        "books",
+        "coffee_table",
+        yaw=0.2,
+    )
+    m.box(
+        [x_lo + 0.12, y_lo + 0.12, top + 0.03],
+        [x_lo + 0.36, y_lo + 0.3, top + 0.055],
+        "painting_5",
+        "coffee_table",
+        yaw=0.1,
+    )
+    m.cylinder(
+        [x_hi - 0.3, y_lo + 0.3, top],
+        [0, 0, 1],
+        0.07,
+        0.08,
+        "ceramic_blue",
+        "coffee_table",
+        radius_top=0.13,
+        segments=16,
+    )
+    m.cylinder(
+        [x_hi - 0.12, y_hi - 0.15, top],
+        [0, 0, 1],
+        0.04,
+        0.09,
+        "white_paint",
+        "coffee_table",
+        segments=12,
+    )
 
 
 def _potted_plant(m, base, height, spread, obj, n_leaves, rng, reach):
@@ -645,10 +840,27 @@ def _potted_plant(m, base, height, spread, obj, n_leaves, rng, reach):
     """
     pot_r = 0.12 + 0.1 * spread
     pot_h = 0.15 + 0.25 * spread
-    m.cylinder(base, [0, 0, 1], pot_r * 0.8, pot_h, "terracotta", obj, radius_top=pot_r,
-               segments=16, caps=(False, False))
-    m.cylinder(np.asarray(base) + [0, 0, pot_h - 0.03], [0, 0, 1], pot_r * 0.97, 0.01, "soil",
-               obj, segments=16, caps=(False, True))
+    m.cylinder(
+        base,
+        [0, 0, 1],
+        pot_r * 0.8,
+        pot_h,
+        "terracotta",
+        obj,
+        radius_top=pot_r,
+        segments=16,
+        caps=(False, False),
+    )
+    m.cylinder(
+        np.asarray(base) + [0, 0, pot_h - 0.03],
+        [0, 0, 1],
+        pot_r * 0.97,
+        0.01,
+        "soil",
+        obj,
+        segments=16,
+        caps=(False, True),
+    )
     crown = np.asarray(base) + [0, 0, pot_h]
     for k in range(n_leaves):
         yaw = 2 * np.pi * k / n_leaves + 0.3 * rng.random()
@@ -658,11 +870,27 @@ def _potted_plant(m, base, height, spread, obj, n_leaves, rng, reach):
         rise = (0.2 + 0.8 * rng.random()) * (height - pot_h)
         direction = np.array([np.cos(yaw) * np.cos(up), np.sin(yaw) * np.cos(up), np.sin(up)])
         stem_top = crown + [0, 0, rise * 0.6]
-        m.cylinder(crown, stem_top - crown, 0.006, float(np.linalg.norm(stem_top - crown)),
-                   "leaf", obj, segments=5, caps=(False, False))
+        m.cylinder(
+            crown,
+            stem_top - crown,
+            0.006,
+            float(np.linalg.norm(stem_top - crown)),
+            "leaf",
+            obj,
+            segments=5,
+            caps=(False, False),
+        )
         centre = stem_top + 0.5 * length * direction
-        m.ellipsoid(centre, [0.5 * length, 0.09 * length + 0.03, 0.012], "leaf", obj,
-                    yaw=yaw, pitch=-up, n_lon=10, n_lat=5)
+        m.ellipsoid(
+            centre,
+            [0.5 * length, 0.09 * length + 0.03, 0.012],
+            "leaf",
+            obj,
+            yaw=yaw,
+            pitch=-up,
+            n_lon=10,
+            n_lat=5,
+        )
 
 
 def _shelving(m, rng):
@@ -677,14 +905,23 @@ def _shelving(m, rng):
     levels = np.linspace(Z0 + 0.06, Z0 + height - board, 5)
     for z in levels:
         m.box([x_lo, y_lo + board, z], [x_hi - 0.01, y_hi - board, z + board], "oak", obj)
-    m.box([x_lo, y_lo + board, Z0], [x_lo + 0.02, y_hi - board, Z0 + 0.06], "oak", obj,
-          skip=("-z",))
+    m.box(
+        [x_lo, y_lo + board, Z0], [x_lo + 0.02, y_hi - board, Z0 + 0.06], "oak", obj, skip=("-z",)
+    )
     for z in levels[:-1]:
         y = y_lo + board + 0.01
         while y < y_hi - board - 0.05:
             if rng.random() < 0.1:  # A gap with a small vase now and then.
-                m.cylinder([x_lo + 0.18, y + 0.07, z + board], [0, 0, 1], 0.05, 0.18,
-                           "ceramic_blue", obj, radius_top=0.035, segments=12)
+                m.cylinder(
+                    [x_lo + 0.18, y + 0.07, z + board],
+                    [0, 0, 1],
+                    0.05,
+                    0.18,
+                    "ceramic_blue",
+                    obj,
+                    radius_top=0.035,
+                    segments=12,
+                )
                 y += 0.16
                 continue
             width = 0.02 + 0.035 * rng.random()
@@ -693,8 +930,7 @@ def _shelving(m, rng):
             tall = 0.18 + 0.14 * rng.random()
             deep = 0.16 + 0.1 * rng.random()
             front = x_lo + 0.03 + 0.02 * rng.random()  # Spines face the room (-x).
-            m.box([front, y, z + board], [front + deep, y + width, z + board + tall], "books",
-                  obj)
+            m.box([front, y, z + board], [front + deep, y + width, z + board + tall], "books", obj)
             y += width + 0.002
 
 
@@ -702,12 +938,22 @@ def _standing_lamp(m):
     """A floor lamp in the south-east corner: disc base, 2.5 cm pole, tapered shade."""
     x, y = LAMP_POSITION
     obj = "standing_lamp"
-    m.cylinder([x, y, Z0], [0, 0, 1], 0.16, 0.03, "black_metal", obj, segments=20,
-               caps=(False, True))
-    m.cylinder([x, y, Z0 + 0.03], [0, 0, 1], LAMP_POLE_RADIUS, 1.45, "black_metal", obj,
-               segments=12, caps=(False, False))
-    m.cylinder([x, y, Z0 + 1.45], [0, 0, 1], 0.23, 0.32, "lampshade", obj, radius_top=0.15,
-               segments=24)
+    m.cylinder(
+        [x, y, Z0], [0, 0, 1], 0.16, 0.03, "black_metal", obj, segments=20, caps=(False, True)
+    )
+    m.cylinder(
+        [x, y, Z0 + 0.03],
+        [0, 0, 1],
+        LAMP_POLE_RADIUS,
+        1.45,
+        "black_metal",
+        obj,
+        segments=12,
+        caps=(False, False),
+    )
+    m.cylinder(
+        [x, y, Z0 + 1.45], [0, 0, 1], 0.23, 0.32, "lampshade", obj, radius_top=0.15, segments=24
+    )
 
 
 def _dining(m):
@@ -718,10 +964,16 @@ def _dining(m):
     m.box([x_lo, y_lo, top - 0.03], [x_hi, y_hi, top], "walnut", obj)
     for x in (x_lo + 0.04, x_hi - 0.04 - THIN_LEG):
         for y in (y_lo + 0.04, y_hi - 0.04 - THIN_LEG):
-            m.box([x, y, Z0], [x + THIN_LEG, y + THIN_LEG, top - 0.03], "black_metal", obj,
-                  skip=("-z", "+z"))
-    m.cylinder([-4.5, 0.6, top], [0, 0, 1], 0.05, 0.2, "ceramic_blue", obj, radius_top=0.03,
-               segments=12)
+            m.box(
+                [x, y, Z0],
+                [x + THIN_LEG, y + THIN_LEG, top - 0.03],
+                "black_metal",
+                obj,
+                skip=("-z", "+z"),
+            )
+    m.cylinder(
+        [-4.5, 0.6, top], [0, 0, 1], 0.05, 0.2, "ceramic_blue", obj, radius_top=0.03, segments=12
+    )
     for k, (cy, yaw) in enumerate(((y_lo - 0.2, 0.5 * np.pi), (y_hi + 0.2, -0.5 * np.pi))):
         _chair(m, (-4.575, cy), yaw, f"chair_{k}")
 
@@ -734,18 +986,36 @@ def _chair(m, centre, yaw, obj):
     seat = Z0 + 0.45
     for x in (-half, half - THIN_LEG):
         for y in (-half, half - THIN_LEG):
-            corner = np.array([cx, cy, 0.0]) + R @ np.array([x + THIN_LEG / 2, y + THIN_LEG / 2,
-                                                             0.0])
+            corner = np.array([cx, cy, 0.0]) + R @ np.array(
+                [x + THIN_LEG / 2, y + THIN_LEG / 2, 0.0]
+            )
             top = seat + (0.45 if x < 0 else 0.0)  # Back legs rise into the backrest.
             lo = corner - [THIN_LEG / 2, THIN_LEG / 2, 0.0]
-            m.box([lo[0], lo[1], Z0], [lo[0] + THIN_LEG, lo[1] + THIN_LEG, top], "oak", obj,
-                  yaw=yaw, skip=("-z",))
+            m.box(
+                [lo[0], lo[1], Z0],
+                [lo[0] + THIN_LEG, lo[1] + THIN_LEG, top],
+                "oak",
+                obj,
+                yaw=yaw,
+                skip=("-z",),
+            )
     pivot = [cx, cy, 0.0]
-    m.box([cx - half, cy - half, seat - 0.03], [cx + half, cy + half, seat], "oak", obj,
-          yaw=yaw, pivot=pivot)
-    m.box([cx - half, cy - half + THIN_LEG, seat + 0.25],
-          [cx - half + 0.02, cy + half - THIN_LEG, seat + 0.43], "oak", obj, yaw=yaw,
-          pivot=pivot)
+    m.box(
+        [cx - half, cy - half, seat - 0.03],
+        [cx + half, cy + half, seat],
+        "oak",
+        obj,
+        yaw=yaw,
+        pivot=pivot,
+    )
+    m.box(
+        [cx - half, cy - half + THIN_LEG, seat + 0.25],
+        [cx - half + 0.02, cy + half - THIN_LEG, seat + 0.43],
+        "oak",
+        obj,
+        yaw=yaw,
+        pivot=pivot,
+    )
 
 
 def _side_table(m, rng):
@@ -753,8 +1023,9 @@ def _side_table(m, rng):
     x, y = -3.6, -2.62  # meters.
     obj = "side_table"
     m.cylinder([x, y, Z0], [0, 0, 1], 0.16, 0.02, "walnut", obj, segments=20, caps=(False, True))
-    m.cylinder([x, y, Z0 + 0.02], [0, 0, 1], 0.025, 0.51, "brass", obj, segments=10,
-               caps=(False, False))
+    m.cylinder(
+        [x, y, Z0 + 0.02], [0, 0, 1], 0.025, 0.51, "brass", obj, segments=10, caps=(False, False)
+    )
     m.cylinder([x, y, Z0 + 0.53], [0, 0, 1], 0.25, 0.025, "walnut", obj, segments=24)
     _potted_plant(m, [x + 0.05, y, Z0 + 0.555], 0.35, 0.1, "plant_small", 7, rng, 0.25)
 
@@ -776,26 +1047,50 @@ def _pictures(m):
         if wall == "north":
             x0 = along - w / 2
             m.box([x0, Y1 - depth, z0], [x0 + w, Y1 - GAP, z0 + h], "black_metal", obj)
-            m.quad([x0 + f, Y1 - depth - 0.001, z0 + f], [w - 2 * f, 0, 0], [0, 0, h - 2 * f],
-                   art, obj)
+            m.quad(
+                [x0 + f, Y1 - depth - 0.001, z0 + f], [w - 2 * f, 0, 0], [0, 0, h - 2 * f], art, obj
+            )
         elif wall == "south":
             x0 = along - w / 2
             m.box([x0, Y0 + GAP, z0], [x0 + w, Y0 + depth, z0 + h], "oak", obj)
-            m.quad([x0 + w - f, Y0 + depth + 0.001, z0 + f], [-(w - 2 * f), 0, 0],
-                   [0, 0, h - 2 * f], art, obj)
+            m.quad(
+                [x0 + w - f, Y0 + depth + 0.001, z0 + f],
+                [-(w - 2 * f), 0, 0],
+                [0, 0, h - 2 * f],
+                art,
+                obj,
+            )
         else:
             y0 = along - w / 2
             m.box([X1 - depth, y0, z0], [X1 - GAP, y0 + w, z0 + h], "walnut", obj)
-            m.quad([X1 - depth - 0.001, y0 + w - f, z0 + f], [0, -(w - 2 * f), 0],
-                   [0, 0, h - 2 * f], art, obj)
+            m.quad(
+                [X1 - depth - 0.001, y0 + w - f, z0 + f],
+                [0, -(w - 2 * f), 0],
+                [0, 0, h - 2 * f],
+                art,
+                obj,
+            )
 
 
 def _rug_and_ceiling_light(m):
     m.box([-3.7, -2.3, Z0], [-0.6, -0.5, Z0 + 0.008], "rug", "rug", skip=("-z",))
-    m.cylinder([-2.1, -1.0, Z1 - 0.06], [0, 0, 1], 0.22, 0.06, "white_paint", "ceiling_light",
-               radius_top=0.25, segments=24, caps=(True, False))
-    m.box([START_POSE[0] - 1.9, Y1 - 0.012, Z0 + 0.3], [START_POSE[0] - 1.8, Y1 - GAP,
-                                                        Z0 + 0.37], "white_paint", "socket")
+    m.cylinder(
+        [-2.1, -1.0, Z1 - 0.06],
+        [0, 0, 1],
+        0.22,
+        0.06,
+        "white_paint",
+        "ceiling_light",
+        radius_top=0.25,
+        segments=24,
+        caps=(True, False),
+    )
+    m.box(
+        [START_POSE[0] - 1.9, Y1 - 0.012, Z0 + 0.3],
+        [START_POSE[0] - 1.8, Y1 - GAP, Z0 + 0.37],
+        "white_paint",
+        "socket",
+    )
 
 
 def _build_mesh():
@@ -840,8 +1135,10 @@ def _check_layout(m):
         # Sample the box outline densely, so a long box crossing the cone is caught too.
         s = np.linspace(0.0, 1.0, 21)
         xs, ys = lo[0] + s * (hi[0] - lo[0]), lo[1] + s * (hi[1] - lo[1])
-        outline = np.vstack([np.stack([xs, np.full_like(xs, v)], 1) for v in (lo[1], hi[1])]
-                            + [np.stack([np.full_like(ys, u), ys], 1) for u in (lo[0], hi[0])])
+        outline = np.vstack(
+            [np.stack([xs, np.full_like(xs, v)], 1) for v in (lo[1], hi[1])]
+            + [np.stack([np.full_like(ys, u), ys], 1) for u in (lo[0], hi[0])]
+        )
         rel = outline - [x, y]
         ahead, side = rel @ forward, np.abs(rel @ left)
         reach = np.tan(VIEW_HALF_ANGLE_H) * np.maximum(ahead, 0.0) + VIEW_CONE_MARGIN
@@ -905,11 +1202,12 @@ def _scene_json(m):
         "description": "Procedural stand-in for Replica room1 (diagrams.room1_generator).",
         "bounds": {"min": ROOM_MIN.tolist(), "max": ROOM_MAX.tolist()},
         "start_pose": [round(float(v), 6) for v in START_POSE],
-        "start_pose_note": ("x, y, z (m), yaw (rad): 1.0 m above the floor, 2.5 m from the "
-                            "north wall and facing it; the view cone holds only that wall and "
-                            "the floor."),
-        "lamp_pole": {"x": LAMP_POSITION[0], "y": LAMP_POSITION[1],
-                      "radius": LAMP_POLE_RADIUS},
+        "start_pose_note": (
+            "x, y, z (m), yaw (rad): 1.0 m above the floor, 2.5 m from the "
+            "north wall and facing it; the view cone holds only that wall and "
+            "the floor."
+        ),
+        "lamp_pole": {"x": LAMP_POSITION[0], "y": LAMP_POSITION[1], "radius": LAMP_POLE_RADIUS},
         "objects": objects,
     }
     return json.dumps(doc, indent=1, sort_keys=True) + "\n"
@@ -933,8 +1231,9 @@ def build_room1(out_dir):
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     m, atlas = _build_mesh()
-    ok, png = cv2.imencode(".png", atlas.as_uint8_bgr(),
-                           [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    ok, png = cv2.imencode(
+        ".png", atlas.as_uint8_bgr(), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
+    )
     if not ok:
         raise RuntimeError("could not encode the Room1 texture atlas as PNG")
     contents = {

@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from diagrams.room1_generator import (
+    TextureAtlas,
     _fmt_rows,
     _MeshBuilder,
     _paint_books,
@@ -43,7 +44,6 @@ from diagrams.room1_generator import (
     _paint_plain,
     _paint_planks,
     _paint_wall,
-    TextureAtlas,
 )
 
 ATLAS_SIZE = 512  # pixels; one small atlas per scene keeps each scene well under 1 MB.
@@ -60,18 +60,43 @@ MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 # (name, width px, height px, painter, physical tile size (w, h) in meters).
 _REGIONS = [
     ("floor", 256, 256, lambda r, h, w: _paint_planks(r, h, w, [0.6, 0.45, 0.3]), (4.0, 4.0)),
-    ("wall_a", 256, 128, lambda r, h, w: _paint_wall(r, h, w, [0.85, 0.8, 0.68],
-                                                     [0.55, 0.42, 0.3], 24), (4.0, 2.5)),
-    ("wall_b", 256, 128, lambda r, h, w: _paint_wall(r, h, w, [0.72, 0.8, 0.85],
-                                                     [0.3, 0.42, 0.55], 24), (4.0, 2.5)),
-    ("ceiling", 128, 128, lambda r, h, w: _paint_plain(r, h, w, [0.95, 0.94, 0.9], 0.1),
-     (4.0, 4.0)),
-    ("wood", 128, 128, lambda r, h, w: _paint_planks(r, h, w, [0.75, 0.55, 0.33], 32, 2.0),
-     (1.0, 1.0)),
+    (
+        "wall_a",
+        256,
+        128,
+        lambda r, h, w: _paint_wall(r, h, w, [0.85, 0.8, 0.68], [0.55, 0.42, 0.3], 24),
+        (4.0, 2.5),
+    ),
+    (
+        "wall_b",
+        256,
+        128,
+        lambda r, h, w: _paint_wall(r, h, w, [0.72, 0.8, 0.85], [0.3, 0.42, 0.55], 24),
+        (4.0, 2.5),
+    ),
+    (
+        "ceiling",
+        128,
+        128,
+        lambda r, h, w: _paint_plain(r, h, w, [0.95, 0.94, 0.9], 0.1),
+        (4.0, 4.0),
+    ),
+    (
+        "wood",
+        128,
+        128,
+        lambda r, h, w: _paint_planks(r, h, w, [0.75, 0.55, 0.33], 32, 2.0),
+        (1.0, 1.0),
+    ),
     ("metal", 64, 128, lambda r, h, w: _paint_brushed(r, h, w, [0.35, 0.35, 0.4]), (0.2, 1.0)),
     ("fabric", 128, 128, lambda r, h, w: _paint_fabric(r, h, w, [0.25, 0.35, 0.6]), (1.0, 1.0)),
-    ("cardboard", 128, 128, lambda r, h, w: _paint_plain(r, h, w, [0.7, 0.52, 0.3], 0.35),
-     (0.6, 0.6)),
+    (
+        "cardboard",
+        128,
+        128,
+        lambda r, h, w: _paint_plain(r, h, w, [0.7, 0.52, 0.3], 0.35),
+        (0.6, 0.6),
+    ),
     ("books", 192, 64, _paint_books, (1.0, 0.3)),
 ]
 
@@ -135,8 +160,7 @@ def _desk(m, x, y, obj, size=(1.4, 0.7), top=0.75, leg=0.03):
     m.box([x, y, top - 0.03], [x + w, y + d, top], "wood", obj)
     for lx in (x + 0.03, x + w - 0.03 - leg):
         for ly in (y + 0.03, y + d - 0.03 - leg):
-            m.box([lx, ly, 0.0], [lx + leg, ly + leg, top - 0.03], "metal", obj,
-                  skip=("-z", "+z"))
+            m.box([lx, ly, 0.0], [lx + leg, ly + leg, top - 0.03], "metal", obj, skip=("-z", "+z"))
 
 
 def _chair(m, cx, cy, yaw, obj, leg=0.02, half=0.22, seat=0.68):
@@ -146,13 +170,33 @@ def _chair(m, cx, cy, yaw, obj, leg=0.02, half=0.22, seat=0.68):
     for px in (-half + 0.02, half - 0.02 - leg):
         for py in (-half + 0.02, half - 0.02 - leg):
             p = np.array([cx, cy]) + R @ np.array([px + 0.5 * leg, py + 0.5 * leg])
-            m.cylinder([p[0], p[1], 0.0], [0, 0, 1], 0.5 * leg, seat - 0.03, "metal", obj,
-                       segments=8, caps=(False, False))
+            m.cylinder(
+                [p[0], p[1], 0.0],
+                [0, 0, 1],
+                0.5 * leg,
+                seat - 0.03,
+                "metal",
+                obj,
+                segments=8,
+                caps=(False, False),
+            )
     pivot = [cx, cy, 0.0]
-    m.box([cx - half, cy - half, seat - 0.03], [cx + half, cy + half, seat], "fabric", obj,
-          yaw=yaw, pivot=pivot)
-    m.box([cx - half, cy - half, seat], [cx - half + 0.03, cy + half, seat + 0.45], "fabric",
-          obj, yaw=yaw, pivot=pivot)
+    m.box(
+        [cx - half, cy - half, seat - 0.03],
+        [cx + half, cy + half, seat],
+        "fabric",
+        obj,
+        yaw=yaw,
+        pivot=pivot,
+    )
+    m.box(
+        [cx - half, cy - half, seat],
+        [cx - half + 0.03, cy + half, seat + 0.45],
+        "fabric",
+        obj,
+        yaw=yaw,
+        pivot=pivot,
+    )
 
 
 def _shelf(m, lo, hi, obj, boards=5):
@@ -165,8 +209,12 @@ def _shelf(m, lo, hi, obj, boards=5):
         z = z0 + k * (z1 - z0 - t) / (boards - 1)
         m.box([x0 + t, y0, z], [x1 - t, y1, z + t], "wood", obj)
         if k < boards - 1:  # A row of books on every board but the top one.
-            m.box([x0 + t + GAP, y0 + 0.03, z + t], [x1 - t - GAP, y1 - 0.03, z + t + 0.25],
-                  "books", obj)
+            m.box(
+                [x0 + t + GAP, y0 + 0.03, z + t],
+                [x1 - t - GAP, y1 - 0.03, z + t + 0.25],
+                "books",
+                obj,
+            )
 
 
 # ============================================================================================
@@ -181,10 +229,19 @@ def _multiroom(m, rng):
     _wall(m, 0, 0.0, 0.0 + GAP, 12.0 - GAP, z1, doors=(3.0, 9.0), material="wall_b")
     _wall(m, 1, 6.0, 1.65, 5.6 - GAP, z1, doors=(3.6,))
     _wall(m, 1, 6.0, -4.0 + GAP, -0.05, z1)
-    rooms = {"corridor": [1.0, 0.8], "room_nw": [3.0, 3.6], "room_ne": [9.0, 3.6],
-             "room_sw": [3.0, -2.0], "room_se": [9.0, -2.0]}
-    for name, (x0, y0) in (("room_nw", (0.0, 1.65)), ("room_ne", (6.05, 1.65)),
-                           ("room_sw", (0.0, -4.0)), ("room_se", (6.05, -4.0))):
+    rooms = {
+        "corridor": [1.0, 0.8],
+        "room_nw": [3.0, 3.6],
+        "room_ne": [9.0, 3.6],
+        "room_sw": [3.0, -2.0],
+        "room_se": [9.0, -2.0],
+    }
+    for name, (x0, y0) in (
+        ("room_nw", (0.0, 1.65)),
+        ("room_ne", (6.05, 1.65)),
+        ("room_sw", (0.0, -4.0)),
+        ("room_se", (6.05, -4.0)),
+    ):
         north = y0 > 0
         # A tall cabinet against the outer wall, a sofa block, a lamp pole in a corner.
         cx = x0 + 0.6 + rng.uniform(0.0, 1.5)
@@ -196,11 +253,21 @@ def _multiroom(m, rng):
         px = x0 + 5.6 if x0 > 1 else x0 + 0.4
         py = y0 + 3.6 if north else y0 + 0.4
         _pole(m, px, py, 0.0125, 0.0, 1.7, f"{name}_lamp")
-        m.cylinder([px, py, 1.7], [0, 0, 1], 0.18, 0.25, "fabric", f"{name}_lamp",
-                   radius_top=0.12, segments=12)
+        m.cylinder(
+            [px, py, 1.7],
+            [0, 0, 1],
+            0.18,
+            0.25,
+            "fabric",
+            f"{name}_lamp",
+            radius_top=0.12,
+            segments=12,
+        )
     start = [1.0, 0.8, 1.0, 0.0]
-    description = ("Four 6 x 4 m rooms either side of a 12 m corridor, joined by 0.9 m "
-                   "doorways (diagrams.scene_generators).")
+    description = (
+        "Four 6 x 4 m rooms either side of a 12 m corridor, joined by 0.9 m "
+        "doorways (diagrams.scene_generators)."
+    )
     return lo, hi, start, description, {"rooms": rooms}
 
 
@@ -217,10 +284,13 @@ def _corridor_poles(m, rng):
     for k, (x, y, r) in enumerate(poles):
         _pole(m, x, y, r, GAP, hi[2] - GAP, f"pole_{k:02d}")
     start = [1.0, 0.0, 1.0, 0.0]
-    description = ("A 20 m corridor, 2.4 m wide, closed by an end wall at x = 20 m, with 14 "
-                   "floor-to-ceiling poles of 2-4 cm diameter (diagrams.scene_generators).")
-    extra = {"poles": [{"x": round(x, 6), "y": round(y, 6), "radius": round(r, 6)}
-                       for x, y, r in poles]}
+    description = (
+        "A 20 m corridor, 2.4 m wide, closed by an end wall at x = 20 m, with 14 "
+        "floor-to-ceiling poles of 2-4 cm diameter (diagrams.scene_generators)."
+    )
+    extra = {
+        "poles": [{"x": round(x, 6), "y": round(y, 6), "radius": round(r, 6)} for x, y, r in poles]
+    }
     return lo, hi, start, description, extra
 
 
@@ -235,19 +305,30 @@ def _long_hall(m, rng):
     for k, x in enumerate(np.arange(5.0, 58.0, 7.0) + rng.uniform(-0.5, 0.5, 8)):
         side = 1 if k % 2 else -1
         y_in, y_wall = side * 0.9, side * (1.5 - 0.2 - GAP)
-        _cabinet(m, [x, min(y_in, y_wall), GAP], [x + 0.8, max(y_in, y_wall),
-                                                  rng.uniform(0.8, 1.8)], f"cabinet_{k:02d}")
+        _cabinet(
+            m,
+            [x, min(y_in, y_wall), GAP],
+            [x + 0.8, max(y_in, y_wall), rng.uniform(0.8, 1.8)],
+            f"cabinet_{k:02d}",
+        )
     poles = []
     for k, x in enumerate(np.arange(9.0, 58.0, 6.0) + rng.uniform(-0.5, 0.5, 9)):
         y = (1 if k % 2 else -1) * rng.uniform(0.6, 0.9)
         _pole(m, x, y, 0.03, GAP, hi[2] - GAP, f"pole_{k:02d}")
         poles.append([x, y])
     start = [1.0, 0.0, 1.0, 0.0]
-    description = ("A 60 m hall, 3 m wide and 2.6 m high, closed at both ends; pilasters "
-                   "every 2 m, cabinets against the walls, 6 cm poles off the centre line "
-                   "(diagrams.scene_generators, built on demand).")
-    return lo, hi, start, description, {"poles": [{"x": round(float(x), 6),
-                                                    "y": round(float(y), 6)} for x, y in poles]}
+    description = (
+        "A 60 m hall, 3 m wide and 2.6 m high, closed at both ends; pilasters "
+        "every 2 m, cabinets against the walls, 6 cm poles off the centre line "
+        "(diagrams.scene_generators, built on demand)."
+    )
+    return (
+        lo,
+        hi,
+        start,
+        description,
+        {"poles": [{"x": round(float(x), 6), "y": round(float(y), 6)} for x, y in poles]},
+    )
 
 
 def _office(m, rng):
@@ -256,53 +337,81 @@ def _office(m, rng):
     for k, (x, y) in enumerate(((2.5, 1.0), (4.6, 1.0), (2.5, 4.0), (4.6, 4.0))):
         _desk(m, x, y, f"desk_{k}")
         cy = y - 0.45 if y < 3 else y + 0.7 + 0.45
-        _chair(m, x + 0.7 + rng.uniform(-0.2, 0.2), cy, np.pi / 2 if y < 3 else -np.pi / 2,
-               f"chair_{k}")
+        _chair(
+            m,
+            x + 0.7 + rng.uniform(-0.2, 0.2),
+            cy,
+            np.pi / 2 if y < 3 else -np.pi / 2,
+            f"chair_{k}",
+        )
     _shelf(m, [7.6, 1.0, 0.0], [7.6 + 0.35, 2.0, 1.9], "shelf_0")
     _shelf(m, [3.0, 6.0 - 0.37, 0.0], [4.0, 6.0 - GAP, 1.9], "shelf_1")
-    boxes = [((6.3, 4.6), (0.5, 0.4, 0.6)), ((6.9, 4.7), (0.6, 0.5, 0.45)),
-             ((6.4, 0.3), (0.4, 0.4, 0.3)), ((1.4, 5.2), (0.5, 0.5, 0.55)),
-             ((0.3, 0.4), (0.45, 0.6, 0.7))]
+    boxes = [
+        ((6.3, 4.6), (0.5, 0.4, 0.6)),
+        ((6.9, 4.7), (0.6, 0.5, 0.45)),
+        ((6.4, 0.3), (0.4, 0.4, 0.3)),
+        ((1.4, 5.2), (0.5, 0.5, 0.55)),
+        ((0.3, 0.4), (0.45, 0.6, 0.7)),
+    ]
     for k, ((x, y), (w, d, h)) in enumerate(boxes):
         m.box([x, y, 0.0], [x + w, y + d, h], "cardboard", f"box_{k}", skip=("-z",))
         if k in (1, 3):  # Stacked: a smaller box on top, turned a little.
-            m.box([x + 0.05, y + 0.05, h], [x + w - 0.1, y + d - 0.1, h + 0.3], "cardboard",
-                  f"box_{k}", yaw=rng.uniform(-0.3, 0.3))
-    m.cylinder([7.5, 5.5, 0.0], [0, 0, 1], 0.15, 0.6, "metal", "bin", segments=16,
-               caps=(False, False))
+            m.box(
+                [x + 0.05, y + 0.05, h],
+                [x + w - 0.1, y + d - 0.1, h + 0.3],
+                "cardboard",
+                f"box_{k}",
+                yaw=rng.uniform(-0.3, 0.3),
+            )
+    m.cylinder(
+        [7.5, 5.5, 0.0], [0, 0, 1], 0.15, 0.6, "metal", "bin", segments=16, caps=(False, False)
+    )
     start = [1.0, 3.0, 0.5, 0.0]
-    description = ("A cluttered 8 x 6 m office for a low robot (camera 0.5 m up, under the "
-                   "desk tops and chair seats): desks on 3 cm legs, drafting chairs on 2 cm "
-                   "legs, bookshelves, boxes, a bin "
-                   "(diagrams.scene_generators).")
+    description = (
+        "A cluttered 8 x 6 m office for a low robot (camera 0.5 m up, under the "
+        "desk tops and chair seats): desks on 3 cm legs, drafting chairs on 2 cm "
+        "legs, bookshelves, boxes, a bin "
+        "(diagrams.scene_generators)."
+    )
     return lo, hi, start, description, {}
 
 
-_BUILDERS = {"multiroom": _multiroom, "corridor_poles": _corridor_poles, "office": _office,
-             "long_hall": _long_hall}
+_BUILDERS = {
+    "multiroom": _multiroom,
+    "corridor_poles": _corridor_poles,
+    "office": _office,
+    "long_hall": _long_hall,
+}
 
 
 def _obj_text(name, m):
     positions, uvs = np.vstack(m.positions), np.vstack(m.uvs)
     normals, faces = np.vstack(m.normals), np.vstack(m.faces) + 1
-    return "\n".join([
-        f"# {name}: generated by diagrams.scene_generators (deterministic; do not edit).",
-        f"# {len(positions)} vertices, {len(faces)} triangles.",
-        f"mtllib {name}.mtl",
-        f"o {name}",
-        _fmt_rows("v %.5f %.5f %.5f", positions),
-        _fmt_rows("vt %.5f %.5f", uvs),
-        _fmt_rows("vn %.4f %.4f %.4f", normals),
-        f"usemtl {name}",
-        "s off",
-        "\n".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in faces),
-    ]) + "\n"
+    return (
+        "\n".join(
+            [
+                f"# {name}: generated by diagrams.scene_generators (deterministic; do not edit).",
+                f"# {len(positions)} vertices, {len(faces)} triangles.",
+                f"mtllib {name}.mtl",
+                f"o {name}",
+                _fmt_rows("v %.5f %.5f %.5f", positions),
+                _fmt_rows("vt %.5f %.5f", uvs),
+                _fmt_rows("vn %.4f %.4f %.4f", normals),
+                f"usemtl {name}",
+                "s off",
+                "\n".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in faces),
+            ]
+        )
+        + "\n"
+    )
 
 
 def _mtl_text(name):
-    return (f"# {name} material (generated).\nnewmtl {name}\nKa 0.000 0.000 0.000\n"
-            "Kd 1.000 1.000 1.000\nKs 0.000 0.000 0.000\nd 1.0\nillum 1\n"
-            f"map_Kd {name}_atlas.png\n")
+    return (
+        f"# {name} material (generated).\nnewmtl {name}\nKa 0.000 0.000 0.000\n"
+        "Kd 1.000 1.000 1.000\nKs 0.000 0.000 0.000\nd 1.0\nillum 1\n"
+        f"map_Kd {name}_atlas.png\n"
+    )
 
 
 def build_scene(name, out_dir=MODELS_DIR):
@@ -315,19 +424,29 @@ def build_scene(name, out_dir=MODELS_DIR):
     atlas = TextureAtlas(_REGIONS, ATLAS_SIZE, SEED + index)
     m = _MeshBuilder(atlas)
     lo, hi, start, description, extra = _BUILDERS[name](m, np.random.default_rng([SEED, index]))
-    objects = {k: {"min": [round(float(v), 5) for v in a], "max": [round(float(v), 5) for v in b]}
-               for k, (a, b) in sorted(m.objects.items())}
-    doc = {"format_version": FORMAT_VERSION, "name": name, "mesh": f"{name}.obj",
-           "description": description,
-           "bounds": {"min": lo.tolist(), "max": hi.tolist()},
-           "start_pose": [float(v) for v in start],
-           "start_pose_note": "x, y, z (m), yaw (rad); z is the robot camera's height.",
-           "objects": objects, **extra}
+    objects = {
+        k: {"min": [round(float(v), 5) for v in a], "max": [round(float(v), 5) for v in b]}
+        for k, (a, b) in sorted(m.objects.items())
+    }
+    doc = {
+        "format_version": FORMAT_VERSION,
+        "name": name,
+        "mesh": f"{name}.obj",
+        "description": description,
+        "bounds": {"min": lo.tolist(), "max": hi.tolist()},
+        "start_pose": [float(v) for v in start],
+        "start_pose_note": "x, y, z (m), yaw (rad); z is the robot camera's height.",
+        "objects": objects,
+        **extra,
+    }
     directory = Path(out_dir) / name
     directory.mkdir(parents=True, exist_ok=True)
-    contents = {f"{name}_atlas.png": _atlas_png(atlas), f"{name}.mtl": _mtl_text(name).encode(),
-                "scene.json": (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode(),
-                f"{name}.obj": _obj_text(name, m).encode()}  # Last: marks a complete build.
+    contents = {
+        f"{name}_atlas.png": _atlas_png(atlas),
+        f"{name}.mtl": _mtl_text(name).encode(),
+        "scene.json": (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode(),
+        f"{name}.obj": _obj_text(name, m).encode(),
+    }  # Last: marks a complete build.
     for filename, data in contents.items():
         fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{filename}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as f:
@@ -339,21 +458,31 @@ def build_scene(name, out_dir=MODELS_DIR):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=MODELS_DIR,
-                        help="parent directory of the scene folders (default: %(default)s)")
-    parser.add_argument("--only", action="append", choices=SCENE_NAMES + ON_DEMAND_SCENES,
-                        help="build only this scene (repeatable; the on-demand "
-                             f"{', '.join(ON_DEMAND_SCENES)} only so)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=MODELS_DIR,
+        help="parent directory of the scene folders (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--only",
+        action="append",
+        choices=SCENE_NAMES + ON_DEMAND_SCENES,
+        help="build only this scene (repeatable; the on-demand "
+        f"{', '.join(ON_DEMAND_SCENES)} only so)",
+    )
     args = parser.parse_args(argv)
-    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.scenes.scene import load_scene
 
     for name in args.only or SCENE_NAMES:
         obj = build_scene(name, args.out)
         scene = load_scene(obj)
         size = sum(p.stat().st_size for p in obj.parent.iterdir()) / 1e6
         lo, hi = scene.bounds
-        print(f"{name}: {len(scene.triangles)} triangles, {size:.2f} MB, bounds "
-              f"{lo.round(3).tolist()} .. {hi.round(3).tolist()} m -> {obj.parent}")
+        print(
+            f"{name}: {len(scene.triangles)} triangles, {size:.2f} MB, bounds "
+            f"{lo.round(3).tolist()} .. {hi.round(3).tolist()} m -> {obj.parent}"
+        )
 
 
 if __name__ == "__main__":

@@ -24,14 +24,14 @@ from typing import List, Optional, Union
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.depth_noise import DepthNoiseConfig
-from nerfcbf_drake.dynamics import MODELS, PlantLimits, make_model
 from nerfcbf_drake.errors import UserError, one_line
-from nerfcbf_drake.policies import ScriptSegment
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
-from nerfcbf_drake.rig import make_rig
-from nerfcbf_drake.scene_boxes import SceneBox
+from nerfcbf_drake.robots.dynamics import MODELS, PlantLimits, make_model
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.scenes.boxes import SceneBox
+from nerfcbf_drake.sensing.depth_noise import DepthNoiseConfig
+from nerfcbf_drake.sensing.rig import make_rig
+from nerfcbf_drake.sim.policies import ScriptSegment
 
 SCRIPT_POLICIES = ("scripted", "velocity-script", "key-script")  # They play `script`.
 # nerf.fast_render.STORAGES, named here so that a config loads without torch (tested equal).
@@ -83,7 +83,7 @@ class TeleopConfig:
     # The CBF camera's depth as a real sensor delivers it (depth_noise; default: Drake's render).
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     # Boxes added to the scene (the world changed since the map was built: the map is stale
-    # there; nerfcbf_drake.scene_boxes). Empty: the scene as its file describes it.
+    # there; nerfcbf_drake.scenes.boxes). Empty: the scene as its file describes it.
     boxes: List[SceneBox] = field(default_factory=list)
 
     def validate(self):
@@ -109,17 +109,20 @@ class TeleopConfig:
         if not self.duration > 0:
             raise ValueError(f"duration must be positive, got {self.duration}")
         if self.policy in SCRIPT_POLICIES and not self.script:
-            raise UserError(f"policy '{self.policy}' needs a non-empty 'script' list in the "
-                            "config")
+            raise UserError(f"policy '{self.policy}' needs a non-empty 'script' list in the config")
         # A script holds plant commands, but velocity and key scripts hold [forward, left, yaw].
         three = self.policy in ("velocity-script", "key-script")
         command_size = 3 if three else make_model(self.dynamics).command_size
         for i, segment in enumerate(self.script):
             if len(segment.command) != command_size:
-                raise UserError(f"script[{i}].command has {len(segment.command)} entries; "
-                                + (f"policy '{self.policy}' segments have 3 [forward, left, "
-                                   "yaw]" if three else
-                                   f"'{self.dynamics}' commands have {command_size}"))
+                raise UserError(
+                    f"script[{i}].command has {len(segment.command)} entries; "
+                    + (
+                        f"policy '{self.policy}' segments have 3 [forward, left, yaw]"
+                        if three
+                        else f"'{self.dynamics}' commands have {command_size}"
+                    )
+                )
         for key, value in _numbers(self):
             if not (math.isfinite(value) or (key == "duration" and value == math.inf)):
                 raise UserError(f"{key} must be a finite number, got {value}")
@@ -127,17 +130,20 @@ class TeleopConfig:
         # d_c is meters of clearance for the visual barrier (and NeRF-Navigation's diagnostic
         # h); the density CBF's d_c is a density level in 1/m, negative in the paper (-20..-40).
         if self.controller != "density-cbf" and not 0.0 <= self.cbf.d_c < depth_max:
-            raise UserError(f"cbf.d_c must lie in [0, {depth_max:g}) m (depth_max of rig "
-                            f"'{self.rig}'), got {self.cbf.d_c}")
+            raise UserError(
+                f"cbf.d_c must lie in [0, {depth_max:g}) m (depth_max of rig "
+                f"'{self.rig}'), got {self.cbf.d_c}"
+            )
         if self.cbf.beta < 0.0:
             raise UserError(f"cbf.beta must be non-negative, got {self.cbf.beta}")
-        if not 0 <= self.seed < 2 ** 32:
+        if not 0 <= self.seed < 2**32:
             raise UserError(f"seed must lie in [0, 2^32), got {self.seed}")
         if self.scan_radius < 0.0:
             raise UserError(f"scan_radius must be >= 0 (0: the default), got {self.scan_radius}")
         if self.map_storage not in MAP_STORAGES:
-            raise UserError(f"map_storage must be one of {', '.join(MAP_STORAGES)}, got "
-                            f"{self.map_storage!r}")
+            raise UserError(
+                f"map_storage must be one of {', '.join(MAP_STORAGES)}, got {self.map_storage!r}"
+            )
         if self.realtime_rate < 0.0:
             raise UserError(f"realtime_rate must be non-negative, got {self.realtime_rate}")
         for key in ("cbf", "limits"):
@@ -162,8 +168,11 @@ def _numbers(config, prefix=""):
             elif isinstance(item, (int, float)) and not isinstance(item, bool):
                 yield item_key, item
             elif isinstance(item, list):
-                yield from ((f"{item_key}[{j}]", v) for j, v in enumerate(item)
-                            if isinstance(v, (int, float)) and not isinstance(v, bool))
+                yield from (
+                    (f"{item_key}[{j}]", v)
+                    for j, v in enumerate(item)
+                    if isinstance(v, (int, float)) and not isinstance(v, bool)
+                )
 
 
 def load_config(path: Optional[Union[str, os.PathLike]] = None) -> TeleopConfig:
@@ -194,8 +203,9 @@ def _explain(path, error):
         return what
     for key, value in data.items():
         try:
-            yaml_load_typed(schema=TeleopConfig, data=yaml.safe_dump({key: value}),
-                            defaults=TeleopConfig())
+            yaml_load_typed(
+                schema=TeleopConfig, data=yaml.safe_dump({key: value}), defaults=TeleopConfig()
+            )
         except Exception:
             return f"key '{key}' (value {value!r}): {what}"
     return what

@@ -79,15 +79,15 @@ class Registry:
 
 # ------------------------------------------------------------------------------------------
 # Controllers: the system between the nominal policy and the plant. Every factory takes
-# (config, model, predictor, scene) and returns a `safety_filter.SafetyController` (the ports
+# (config, model, predictor, scene) and returns a `safety.filter.SafetyController` (the ports
 # of `VisualCbfFilter`).
 
 CONTROLLERS = Registry("controller")
 
 
 def _visual_cbf(config, model, predictor, scene):
-    from nerfcbf_drake.rig import make_rig
-    from nerfcbf_drake.safety_filter import RigCbfFilter, VisualCbfFilter
+    from nerfcbf_drake.safety.filter import RigCbfFilter, VisualCbfFilter
+    from nerfcbf_drake.sensing.rig import make_rig
 
     cbf = dataclasses.replace(config.cbf, seed=config.seed)
     rig = make_rig(getattr(config, "rig", "front"))
@@ -103,10 +103,16 @@ def _baseline(config, model, predictor, scene):
 
 
 CONTROLLERS.add("visual-cbf", "the paper's discrete-time CBF on depth images", _visual_cbf)
-CONTROLLERS.add("density-cbf", "baseline: a CBF on the map's density at the estimated "
-                "position (d_c in 1/m)", _baseline)
-CONTROLLERS.add("nerf-navigation", "baseline: NeRF-Navigation's receding-horizon trajectory "
-                "optimisation on the density", _baseline)
+CONTROLLERS.add(
+    "density-cbf",
+    "baseline: a CBF on the map's density at the estimated position (d_c in 1/m)",
+    _baseline,
+)
+CONTROLLERS.add(
+    "nerf-navigation",
+    "baseline: NeRF-Navigation's receding-horizon trajectory optimisation on the density",
+    _baseline,
+)
 
 # ------------------------------------------------------------------------------------------
 # Nominal policies. Every factory takes (config, model, meshcat) and returns a LeafSystem with
@@ -116,34 +122,35 @@ POLICIES = Registry("policy")
 
 
 def _teleop(config, model, meshcat):
-    from nerfcbf_drake.policies import TeleopPolicy
+    from nerfcbf_drake.sim.policies import TeleopPolicy
 
     if meshcat is None:
-        raise UserError("policy 'teleop' needs Meshcat; use --policy forward (or scripted) "
-                         "with --headless")
+        raise UserError(
+            "policy 'teleop' needs Meshcat; use --policy forward (or scripted) with --headless"
+        )
     return TeleopPolicy(model, meshcat)
 
 
 def _forward(config, model, meshcat):
-    from nerfcbf_drake.policies import forward_policy
+    from nerfcbf_drake.sim.policies import forward_policy
 
     return forward_policy(model, config.forward_magnitude)
 
 
 def _scripted(config, model, meshcat):
-    from nerfcbf_drake.policies import ScriptedPolicy
+    from nerfcbf_drake.sim.policies import ScriptedPolicy
 
     return ScriptedPolicy(model, config.script)
 
 
 def _velocity_script(config, model, meshcat):
-    from nerfcbf_drake.policies import VelocityScriptPolicy
+    from nerfcbf_drake.sim.policies import VelocityScriptPolicy
 
     return VelocityScriptPolicy(model, config.script)
 
 
 def _key_script(config, model, meshcat):
-    from nerfcbf_drake.policies import KeyScriptPolicy
+    from nerfcbf_drake.sim.policies import KeyScriptPolicy
 
     return KeyScriptPolicy(model, config.script)
 
@@ -151,7 +158,7 @@ def _key_script(config, model, meshcat):
 def _stop(config, model, meshcat):
     import numpy as np
 
-    from nerfcbf_drake.policies import ConstantPolicy
+    from nerfcbf_drake.sim.policies import ConstantPolicy
 
     return ConstantPolicy(model, np.zeros(model.command_size), name="stop_policy")
 
@@ -160,15 +167,22 @@ POLICIES.add("teleop", "Meshcat keys and buttons", _teleop)
 POLICIES.add("forward", "straight ahead at forward_magnitude (the paper's worst case)", _forward)
 POLICIES.add("scripted", "the config's piecewise-constant 'script'", _scripted)
 POLICIES.add("stop", "always zero", _stop)
-POLICIES.add("velocity-script", "the config's 'script' of desired body velocities [forward, "
-             "left, yaw_rate], tracked like the teleop keys", _velocity_script)
-POLICIES.add("key-script", "the teleop keys pressed and released by the config's 'script' "
-             "(synthetic teleop)", _key_script)
+POLICIES.add(
+    "velocity-script",
+    "the config's 'script' of desired body velocities [forward, "
+    "left, yaw_rate], tracked like the teleop keys",
+    _velocity_script,
+)
+POLICIES.add(
+    "key-script",
+    "the teleop keys pressed and released by the config's 'script' (synthetic teleop)",
+    _key_script,
+)
 
 # ------------------------------------------------------------------------------------------
 # Foresight models. Every factory takes (scene, camera_config, nerf_map=None,
 # render_engine=None) and returns a `predictors.ObservationPredictor`; render_engine is the
-# scene's loaded meshes (`rendering.make_scene_render_engine`) for a predictor that renders.
+# scene's loaded meshes (`drake_render.make_scene_render_engine`) for a predictor that renders.
 
 PREDICTORS = Registry("predictor")
 
@@ -182,14 +196,15 @@ def _nerf(scene, camera_config, nerf_map=None, render_engine=None):
 
 
 def _ground_truth(scene, camera_config, nerf_map=None, render_engine=None):
-    from nerfcbf_drake.predictors import GroundTruthPredictor
+    from nerfcbf_drake.safety.predictors import GroundTruthPredictor
 
     return GroundTruthPredictor(scene, camera_config, render_engine)
 
 
 PREDICTORS.add("nerf", "the NeRF map with live tracking (the robot's own map and pose)", _nerf)
-PREDICTORS.add("ground-truth", "renders the true room at the true state (the reference)",
-               _ground_truth)
+PREDICTORS.add(
+    "ground-truth", "renders the true room at the true state (the reference)", _ground_truth
+)
 
 # ------------------------------------------------------------------------------------------
 # Camera rigs (`rig.make_rig`): the depth cameras on the body the filter sees through.
@@ -199,21 +214,31 @@ RIGS = Registry("rig")
 
 def _rig(name):
     def factory():
-        from nerfcbf_drake.rig import make_rig
+        from nerfcbf_drake.sensing.rig import make_rig
 
         return make_rig(name)
+
     return factory
 
 
-RIGS.add("front", "the paper's one forward camera (120x68, ~90x59 deg; z-depth barrier)",
-         _rig("front"))
-RIGS.add("ring4", "four of the paper's cameras at 0/90/180/270 deg yaw (range barrier; "
-         "vertical view at the seams 21.8 deg)", _rig("ring4"))
-RIGS.add("ring4-tall", "four 120x100 cameras (fx 60, ~90x80 deg) at 90 deg steps (range "
-         "barrier; the body at d_c fits in every direction)", _rig("ring4-tall"))
+RIGS.add(
+    "front", "the paper's one forward camera (120x68, ~90x59 deg; z-depth barrier)", _rig("front")
+)
+RIGS.add(
+    "ring4",
+    "four of the paper's cameras at 0/90/180/270 deg yaw (range barrier; "
+    "vertical view at the seams 21.8 deg)",
+    _rig("ring4"),
+)
+RIGS.add(
+    "ring4-tall",
+    "four 120x100 cameras (fx 60, ~90x80 deg) at 90 deg steps (range "
+    "barrier; the body at d_c fits in every direction)",
+    _rig("ring4-tall"),
+)
 
 # ------------------------------------------------------------------------------------------
-# Online mapping of the NeRF (`nerf_slam.NerfSlam`'s `mapping`): modes, no factories.
+# Online mapping of the NeRF (`slam.system.NerfSlam`'s `mapping`): modes, no factories.
 
 MAPPING_MODES = Registry("mapping mode")
 MAPPING_MODES.add("thread", "map refinement on a worker thread (the loop never waits for it)")

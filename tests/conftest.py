@@ -4,9 +4,10 @@ import os
 
 import numpy as np
 import pytest
+from box_rooms import write_box_room_obj
 
-from nerfcbf_drake.camera import cbf_camera_config
-from nerfcbf_drake.predictors import ObservationPredictor
+from nerfcbf_drake.safety.predictors import ObservationPredictor
+from nerfcbf_drake.sensing.camera import cbf_camera_config
 
 
 class WallPredictor(ObservationPredictor):
@@ -51,32 +52,9 @@ def camera():
 
 
 def write_box_room(path, lo=(-3.0, -2.0, 0.0), hi=(3.0, 2.0, 2.5)):
-    """Writes a closed box room as an OBJ (inward normals, CCW seen from inside)."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    lines, v = [], 0
-    for axis in range(3):
-        for side, normal_sign in ((lo, 1.0), (hi, -1.0)):
-            a, b = [k for k in range(3) if k != axis]
-            corners = []
-            for ca, cb in ((0, 0), (1, 0), (1, 1), (0, 1)):
-                p = np.empty(3)
-                p[axis] = side[axis]
-                p[a] = (lo, hi)[ca][a]
-                p[b] = (lo, hi)[cb][b]
-                corners.append(p)
-            n = np.zeros(3)
-            n[axis] = normal_sign
-            e1, e2 = corners[1] - corners[0], corners[2] - corners[0]
-            if np.dot(np.cross(e1, e2), n) < 0:
-                corners = corners[::-1]
-            lines += [f"v {p[0]} {p[1]} {p[2]}" for p in corners]
-            lines.append(f"vn {n[0]} {n[1]} {n[2]}")
-            k = axis * 2 + (0 if normal_sign > 0 else 1) + 1
-            lines.append(f"f {v+1}//{k} {v+2}//{k} {v+3}//{k}")
-            lines.append(f"f {v+1}//{k} {v+3}//{k} {v+4}//{k}")
-            v += 4
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    """Writes an empty closed box room as `path` (an OBJ, inward normals, CCW seen from
+    inside; one colour per face in a .mtl beside it)."""
+    return write_box_room_obj(path.parent, lo, hi, boxes=[], name=path.stem)
 
 
 @pytest.fixture
@@ -89,6 +67,7 @@ def kernel_or_skip(skip=True):
     (skip=False: returns False), except under NERFCBF_REQUIRE_KERNEL=1 (CI, where installing
     the package builds it), where a missing kernel fails the test."""
     from nerfcbf_drake.nerf import kernel
+
     if kernel.available():
         return True
     reason = f"C render kernel unavailable: {kernel.unavailable_reason()}"

@@ -3,17 +3,17 @@
 import numpy as np
 import pytest
 import torch
+from conftest import WallPredictor
 from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F
 
-from conftest import WallPredictor
 from nerfcbf_drake import baselines as b
-from nerfcbf_drake.camera import planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 from nerfcbf_drake.timing import FILTER_OFFSET_S
 
 WALL_X = 3.0  # meters; the analytic wall is the plane x = WALL_X, free space at x < WALL_X.
@@ -22,8 +22,12 @@ Z = 0.0
 
 def wall_density(voxel=0.02):
     """density of a 2 m thick wall x >= WALL_X (analytic SDF WALL_X - x) on a grid."""
-    return b.GridDensity.from_function(lambda p: WALL_X - p[:, 0], lo=(-1.0, -1.0, Z - 0.06),
-                                       hi=(WALL_X + 2.0, 1.0, Z + 0.06), voxel=voxel)
+    return b.GridDensity.from_function(
+        lambda p: WALL_X - p[:, 0],
+        lo=(-1.0, -1.0, Z - 0.06),
+        hi=(WALL_X + 2.0, 1.0, Z + 0.06),
+        voxel=voxel,
+    )
 
 
 def depth_image(array):
@@ -63,15 +67,14 @@ def test_density_values_inverse_and_agreement_with_the_map():
     np.testing.assert_allclose(b.density_at_distance(d), 1.0 / beta / (1.0 + np.exp(d / beta)))
     np.testing.assert_allclose(b.distance_at_density(b.density_at_distance(d)), d, rtol=1e-9)
     t = torch.tensor([0.0, 0.03])
-    np.testing.assert_allclose(b.sdf_to_density(t).numpy(), b.sdf_to_density(t.numpy()),
-                               rtol=1e-6)
+    np.testing.assert_allclose(b.sdf_to_density(t).numpy(), b.sdf_to_density(t.numpy()), rtol=1e-6)
     # Ground truth and the learned map must share one density scale.
     from nerfcbf_drake.nerf import field
 
     s = torch.linspace(-0.2, 0.2, 41)
-    np.testing.assert_allclose(b.sdf_to_density(s).numpy(),
-                               field.sdf_to_density(s, beta).numpy(),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        b.sdf_to_density(s).numpy(), field.sdf_to_density(s, beta).numpy(), rtol=1e-5
+    )
     from nerfcbf_drake.nerf.build import build_field_config
 
     built = build_field_config()  # The shipped map's field, and any map build_room1_map makes.
@@ -81,8 +84,9 @@ def test_density_values_inverse_and_agreement_with_the_map():
 def test_grid_density_matches_analytic_wall_and_has_gradients():
     density = wall_density()
     rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(2.8, WALL_X, 200), rng.uniform(-0.5, 0.5, 200),
-                           np.full(200, Z)])
+    pts = np.column_stack(
+        [rng.uniform(2.8, WALL_X, 200), rng.uniform(-0.5, 0.5, 200), np.full(200, Z)]
+    )
     trunc = b.DENSITY_TRUNCATION
     expected = b.sdf_to_density(np.clip(WALL_X - pts[:, 0], -trunc, trunc))
     np.testing.assert_allclose(density.density(pts), expected, rtol=1e-3, atol=1e-3)
@@ -93,18 +97,22 @@ def test_grid_density_matches_analytic_wall_and_has_gradients():
     assert p.grad[0, 0] > 0  # Density rises towards the wall.
 
 
+@pytest.mark.slow
 def test_ground_truth_density_of_a_box_room(tmp_path):
     from conftest import write_box_room
-    from nerfcbf_drake.scene import load_scene
 
-    scene = load_scene(write_box_room(tmp_path / "room.obj", lo=(-1.0, -1.0, 0.0),
-                                      hi=(1.0, 1.0, 2.0)))
+    from nerfcbf_drake.scenes.scene import load_scene
+
+    scene = load_scene(
+        write_box_room(tmp_path / "room.obj", lo=(-1.0, -1.0, 0.0), hi=(1.0, 1.0, 2.0))
+    )
     density = b.ground_truth_density(scene, z_center=1.0, voxel=0.01, cache_dir=tmp_path)
     pts = np.array([[0.9, 0.0, 1.0], [0.97, 0.5, 1.02], [0.0, 0.0, 1.0], [-0.95, 0.3, 0.98]])
     expected_sdf = np.minimum([0.1, 0.03, 1.0, 0.05], b.DENSITY_TRUNCATION)
     np.testing.assert_allclose(density.sdf(pts), expected_sdf, atol=2e-3)
-    np.testing.assert_allclose(density.density(pts), b.sdf_to_density(expected_sdf),
-                               rtol=0.1, atol=1e-4)
+    np.testing.assert_allclose(
+        density.density(pts), b.sdf_to_density(expected_sdf), rtol=0.1, atol=1e-4
+    )
     assert list(tmp_path.glob("gt_sdf_*.npz"))  # Cached...
     again = b.ground_truth_density(scene, z_center=1.0, voxel=0.01, cache_dir=tmp_path)
     np.testing.assert_array_equal(again.sdf(pts), density.sdf(pts))  # ...and read back.
@@ -130,8 +138,9 @@ def test_density_cbf_barrier_is_d_c_plus_density():
     cbf = system.cbf
     commands = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
     next_x = WALL_X - 0.02 + commands[:, 0] * 0.1
-    np.testing.assert_allclose(cbf.predict_barrier(state, commands),
-                               -30.0 + b.sdf_to_density(WALL_X - next_x), rtol=1e-3)
+    np.testing.assert_allclose(
+        cbf.predict_barrier(state, commands), -30.0 + b.sdf_to_density(WALL_X - next_x), rtol=1e-3
+    )
 
 
 def test_density_cbf_driving_into_a_wall_keeps_h_nonpositive_but_the_body_hits():
@@ -160,18 +169,19 @@ def test_density_cbf_driving_into_a_wall_keeps_h_nonpositive_but_the_body_hits()
 
 def block_density():
     """A 0.4 x 0.4 m block centred at (1, 0): density of its box SDF."""
+
     def sdf(p):
         q = np.abs(p[:, :2] - [1.0, 0.0]) - 0.2
         outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
         return outside + np.minimum(q.max(axis=1), 0.0)
 
-    return b.GridDensity.from_function(sdf, lo=(-0.5, -1.0, -0.05), hi=(2.5, 1.0, 0.05),
-                                       voxel=0.02)
+    return b.GridDensity.from_function(sdf, lo=(-0.5, -1.0, -0.05), hi=(2.5, 1.0, 0.05), voxel=0.02)
 
 
 def test_astar_goes_around_an_occupied_block():
-    grid = b.OccupancyGrid(block_density(), (-0.5, -1.0), (2.5, 1.0), 0.0, cell=0.05,
-                           threshold=1.0, inflate=0.05)
+    grid = b.OccupancyGrid(
+        block_density(), (-0.5, -1.0), (2.5, 1.0), 0.0, cell=0.05, threshold=1.0, inflate=0.05
+    )
     start, goal = grid.cell_of((0.0, 0.0)), grid.cell_of((2.0, 0.0))
     straight = [grid.cell_of((x, 0.0)) for x in np.linspace(0.0, 2.0, 41)]
     assert any(not grid.free(c) for c in straight)  # The straight line is blocked...
@@ -184,8 +194,9 @@ def test_astar_goes_around_an_occupied_block():
 
 
 def test_astar_to_an_occupied_goal_stops_at_the_nearest_reachable_cell():
-    grid = b.OccupancyGrid(block_density(), (-0.5, -1.0), (2.5, 1.0), 0.0, cell=0.05,
-                           threshold=1.0, inflate=0.05)
+    grid = b.OccupancyGrid(
+        block_density(), (-0.5, -1.0), (2.5, 1.0), 0.0, cell=0.05, threshold=1.0, inflate=0.05
+    )
     path = b.astar(grid, grid.cell_of((0.0, 0.0)), grid.cell_of((1.0, 0.0)))  # Inside.
     assert all(grid.free(c) for c in path)
     goal = np.array([1.0, 0.0])
@@ -197,8 +208,7 @@ def test_astar_to_an_occupied_goal_stops_at_the_nearest_reachable_cell():
 
 def make_planner(dynamics="single", **overrides):
     model = make_model(dynamics)
-    config = b.NerfNavConfig(horizon_s=1.0, first_iterations=60, replan_iterations=10,
-                             **overrides)
+    config = b.NerfNavConfig(horizon_s=1.0, first_iterations=60, replan_iterations=10, **overrides)
     bounds = ((-1.0, -1.0), (WALL_X + 0.3, 1.0))
     return b.NerfNavigationPlanner(model, wall_density(), config, bounds), model
 
@@ -219,9 +229,11 @@ def test_nerf_navigation_optimiser_lowers_the_cost_of_a_plan_into_the_wall(dynam
     assert len(history) == 81
     assert history[-1] < 0.5 * history[0]
     assert collision < 0.5 * float(collision0)
-    assert np.all(np.linalg.norm(U[:, :2], axis=1) <= (
-        model.limits.max_speed if dynamics == "single" else model.limits.max_acceleration)
-        + 1e-6)
+    assert np.all(
+        np.linalg.norm(U[:, :2], axis=1)
+        <= (model.limits.max_speed if dynamics == "single" else model.limits.max_acceleration)
+        + 1e-6
+    )
 
 
 def test_nerf_navigation_astar_initialisation_stops_short_of_the_wall():
@@ -265,8 +277,7 @@ def test_density_for_uses_the_maps_own_differentiable_density():
     density = b.density_for(predictor, scene=None, z_center=0.0)
     assert isinstance(density, b.FieldDensity)
     sigma = density.density(np.zeros((4, 3)))
-    np.testing.assert_allclose(sigma, b.sdf_to_density(np.full(4, 0.02), density.beta),
-                               rtol=1e-5)
+    np.testing.assert_allclose(sigma, b.sdf_to_density(np.full(4, 0.02), density.beta), rtol=1e-5)
     # Torch queries are differentiable in the points, on a frozen copy of the grid, so a
     # mapping thread may update the field in place meanwhile.
     density.freeze()
@@ -289,8 +300,13 @@ def test_density_on_a_map_on_blocks_reads_a_frozen_copy_of_its_grid():
 
     config = FieldConfig(voxel_size=0.1, truncation=0.3)
     sdf = torch.full((16, 16, 16), 0.02)
-    grid = BlockGrid.from_dense(sdf, torch.ones_like(sdf, dtype=torch.bool),
-                                torch.zeros(3), config.voxel_size, config.truncation)
+    grid = BlockGrid.from_dense(
+        sdf,
+        torch.ones_like(sdf, dtype=torch.bool),
+        torch.zeros(3),
+        config.voxel_size,
+        config.truncation,
+    )
     field_obj = BlockSdfField(grid, config)
 
     class FakeMapPredictor:
@@ -307,24 +323,32 @@ def test_density_on_a_map_on_blocks_reads_a_frozen_copy_of_its_grid():
         field_obj.sdf.add_(0.05)  # Online mapping trains the pool meanwhile.
     out.sum().backward()
     assert p.grad is not None and torch.all(torch.isfinite(p.grad))
-    np.testing.assert_allclose(out.detach().numpy(), b.sdf_to_density(np.full(2, 0.02),
-                                                                      density.beta), rtol=1e-5)
+    np.testing.assert_allclose(
+        out.detach().numpy(), b.sdf_to_density(np.full(2, 0.02), density.beta), rtol=1e-5
+    )
     density.freeze()  # The next plan sees the trained pool.
-    np.testing.assert_allclose(density.density(p).detach().numpy(),
-                               b.sdf_to_density(np.full(2, 0.07), density.beta), rtol=1e-5)
+    np.testing.assert_allclose(
+        density.density(p).detach().numpy(),
+        b.sdf_to_density(np.full(2, 0.07), density.beta),
+        rtol=1e-5,
+    )
 
 
+@pytest.mark.slow
 def test_baselines_import_without_the_map_builder():
     # The density constants come from nerf.field; importing the baselines must not pull in
     # nerf.build (which imports the evaluation and rendering stack).
     import subprocess
     import sys
 
-    code = ("import sys; import nerfcbf_drake.baselines as b; "
-            "assert 'nerfcbf_drake.nerf.build' not in sys.modules, 'nerf.build imported'; "
-            "print(b.DENSITY_BETA, b.DENSITY_TRUNCATION)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.split()
+    code = (
+        "import sys; import nerfcbf_drake.baselines as b; "
+        "assert 'nerfcbf_drake.nerf.build' not in sys.modules, 'nerf.build imported'; "
+        "print(b.DENSITY_BETA, b.DENSITY_TRUNCATION)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
     from nerfcbf_drake.nerf.build import build_field_config
 
     assert [float(v) for v in out] == [build_field_config().beta, build_field_config().truncation]
@@ -335,8 +359,7 @@ def test_nerf_navigation_rollout_of_the_dubins_car_matches_the_model():
     model = make_model("dubins")
     U = np.tile([1.0, 0.5], (5, 1))
     x0 = np.array([0.0, 0.0, 0.2, 0.3])
-    positions, yaws, speed = b.rollout_torch(model, x0, torch.tensor(U, dtype=torch.float32),
-                                             0.1)
+    positions, yaws, speed = b.rollout_torch(model, x0, torch.tensor(U, dtype=torch.float32), 0.1)
     states, expected = x0[None], []
     for u in U:
         states = model.step(states, u[None], 0.1)

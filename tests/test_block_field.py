@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from test_block_fusion import CONFIG, HI, LO, T, dense_fusion, room_frames
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.block_field import BlockSdfField, color_ratio
@@ -15,13 +16,11 @@ from nerfcbf_drake.nerf.blocks import ALLOCATED, BLOCK, BlockGrid
 from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig
 
-from test_block_fusion import CONFIG, HI, LO, T, dense_fusion, room_frames
+pytestmark = pytest.mark.skipif(
+    not sparse_grad.available("cpu"), reason="needs the compiled kernel"
+)
 
-pytestmark = pytest.mark.skipif(not sparse_grad.available("cpu"),
-                                reason="needs the compiled kernel")
-
-TRAIN = TrainConfig(w_color=0.0, n_guided=0, w_opacity=1.0, rays_per_batch=512,
-                    eikonal_points=0)
+TRAIN = TrainConfig(w_color=0.0, n_guided=0, w_opacity=1.0, rays_per_batch=512, eikonal_points=0)
 
 
 def fused_pair(n=10, seed=0):
@@ -39,8 +38,14 @@ def fused_pair(n=10, seed=0):
 def every_block_allocated(field, weights):
     """A block grid of the dense field with every block allocated (all vertices observed, so
     its stored values are the dense grid's everywhere)."""
-    grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], torch.ones_like(weights, dtype=bool),
-                                field.origin, CONFIG.voxel_size, T, weights=weights)
+    grid = BlockGrid.from_dense(
+        field.sdf.detach()[0, 0],
+        torch.ones_like(weights, dtype=bool),
+        field.origin,
+        CONFIG.voxel_size,
+        T,
+        weights=weights,
+    )
     nbx, nby, nbz = grid.block_shape
     grid.allocate(torch.cartesian_prod(torch.arange(nbx), torch.arange(nby), torch.arange(nbz)))
     assert bool((grid.state == ALLOCATED).all())
@@ -54,10 +59,14 @@ def test_reads_and_their_pool_gradients_are_the_dense_grids():
     gen = torch.Generator().manual_seed(1)
     lo, hi = field.bounds()
     span = torch.tensor(hi - lo + 0.4, dtype=torch.float32)
-    points = torch.rand(30000, 3, generator=gen) * span + torch.tensor(lo - 0.2,
-                                                                       dtype=torch.float32)
-    np.testing.assert_allclose(blocks.query_sdf(points).detach().numpy(),
-                               field.query_sdf(points).detach().numpy(), atol=2e-6)
+    points = torch.rand(30000, 3, generator=gen) * span + torch.tensor(
+        lo - 0.2, dtype=torch.float32
+    )
+    np.testing.assert_allclose(
+        blocks.query_sdf(points).detach().numpy(),
+        field.query_sdf(points).detach().numpy(),
+        atol=2e-6,
+    )
     # The gradient each vertex receives, through the sparse sinks of both fields.
     w = torch.randn(len(points), generator=gen)
     sinks = sparse_grad.GradSink(), sparse_grad.GradSink()
@@ -66,7 +75,8 @@ def test_reads_and_their_pool_gradients_are_the_dense_grids():
             (w * f.query_sdf(points)).sum().backward()
     dense_grad = torch.from_numpy(sinks[0].gradient(field.sdf).grad[0])
     pool_grad = torch.from_numpy(sinks[1].gradient(blocks.sdf).grad[0]).reshape(
-        -1, BLOCK, BLOCK, BLOCK)
+        -1, BLOCK, BLOCK, BLOCK
+    )
     grid.sdf.copy_(pool_grad)  # The pool's layout: read the gradient back as a grid.
     got, _ = grid.to_dense()
     assert float(dense_grad.abs().sum()) > 0
@@ -100,8 +110,9 @@ def test_training_on_the_fused_blocks_lowers_the_loss_and_moves_only_allocated_b
     before = grid.sdf.clone()
     table = grid.slot.clone()
     blocks = BlockSdfField(grid, CONFIG)
-    trainer = MapTrainer(blocks, TrainConfig(w_color=0.0, n_guided=0, w_opacity=1.0,
-                                             rays_per_batch=512), seed=0)
+    trainer = MapTrainer(
+        blocks, TrainConfig(w_color=0.0, n_guided=0, w_opacity=1.0, rays_per_batch=512), seed=0
+    )
     first = [trainer.step(frames)["loss"] for _ in range(5)]
     for _ in range(60):
         trainer.step(frames)
@@ -115,14 +126,14 @@ def test_training_on_the_fused_blocks_lowers_the_loss_and_moves_only_allocated_b
 def test_the_eikonal_term_on_blocks_is_zero_on_a_distance_field_and_counts_a_steeper_one():
     nx = ny = nz = 24
     v = CONFIG.voxel_size
-    k, j, i = torch.meshgrid(torch.arange(nz), torch.arange(ny), torch.arange(nx),
-                             indexing="ij")
-    plane = (i.float() * v - 0.6)  # |grad| = 1: a wall at x = 0.6 m.
+    k, j, i = torch.meshgrid(torch.arange(nz), torch.arange(ny), torch.arange(nx), indexing="ij")
+    plane = i.float() * v - 0.6  # |grad| = 1: a wall at x = 0.6 m.
     for scale, expect in ((1.0, 0.0), (2.0, 1.0)):
         sdf = (scale * plane).clamp(-T, T)
         grid = BlockGrid.from_dense(sdf, torch.ones_like(sdf, dtype=bool), torch.zeros(3), v, T)
-        trainer = MapTrainer(BlockSdfField(grid, CONFIG),
-                             TrainConfig(w_color=0.0, n_guided=0, eikonal_points=4096))
+        trainer = MapTrainer(
+            BlockSdfField(grid, CONFIG), TrainConfig(w_color=0.0, n_guided=0, eikonal_points=4096)
+        )
         np.testing.assert_allclose(float(trainer._eikonal().detach()), expect, atol=1e-4)
 
 
@@ -145,9 +156,17 @@ def test_a_block_field_refuses_guided_samples_colour_without_a_pool_and_a_foreig
 COLOR_CONFIG = dataclasses.replace(CONFIG, color_voxel_size=2 * CONFIG.voxel_size)
 
 
-@pytest.mark.parametrize("voxel, colour, ratio", [(0.04, 0.08, 2), (0.09, 0.08, 2),
-                                                   (0.04, 0.16, 4), (0.04, 0.3, 8),
-                                                   (0.04, 1.0, 8), (0.05, 0.04, 2)])
+@pytest.mark.parametrize(
+    "voxel, colour, ratio",
+    [
+        (0.04, 0.08, 2),
+        (0.09, 0.08, 2),
+        (0.04, 0.16, 4),
+        (0.04, 0.3, 8),
+        (0.04, 1.0, 8),
+        (0.05, 0.04, 2),
+    ],
+)
 def test_the_colour_spacing_on_blocks_is_a_power_of_two_of_the_voxel(voxel, colour, ratio):
     config = dataclasses.replace(CONFIG, voxel_size=voxel, color_voxel_size=colour)
     assert color_ratio(config) == ratio
@@ -155,8 +174,13 @@ def test_the_colour_spacing_on_blocks_is_a_power_of_two_of_the_voxel(voxel, colo
     grid.allocate([[0, 0, 0]])
     field = BlockSdfField(grid, config)
     assert field.config.color_voxel_size == pytest.approx(ratio * voxel)  # What it uses.
-    assert tuple(field.color_grid.shape) == (1, config.color_features, 1, BLOCK // ratio,
-                                             (BLOCK // ratio) ** 2)
+    assert tuple(field.color_grid.shape) == (
+        1,
+        config.color_features,
+        1,
+        BLOCK // ratio,
+        (BLOCK // ratio) ** 2,
+    )
 
 
 def colour_pair(seed=0):
@@ -182,20 +206,27 @@ def test_colour_reads_and_their_pool_gradients_are_the_dense_grids():
     cz, cy, cx = dense.color_grid.shape[2:]
     top = (torch.tensor([cx, cy, cz]) - 1) * dense.config.color_voxel_size
     points = torch.rand(20000, 3, generator=gen) * top + dense.origin
-    np.testing.assert_allclose(blocks.query_color(points).detach().numpy(),
-                               dense.query_color(points).detach().numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        blocks.query_color(points).detach().numpy(),
+        dense.query_color(points).detach().numpy(),
+        atol=1e-5,
+    )
     # The features' gradient (the decoder's ReLUs would flip on float rounding).
     w = torch.randn(len(points), dense.color_grid.shape[1], generator=gen)
     dense_features = dense._sample(dense.color_grid, dense.config.color_voxel_size, points, 0.0)
     sinks = sparse_grad.GradSink(), sparse_grad.GradSink()
-    for features, sink in zip((lambda: dense._sample(dense.color_grid,
-                                                     dense.config.color_voxel_size, points,
-                                                     0.0),
-                               lambda: blocks.color_features(points)), sinks):
+    for features, sink in zip(
+        (
+            lambda: dense._sample(dense.color_grid, dense.config.color_voxel_size, points, 0.0),
+            lambda: blocks.color_features(points),
+        ),
+        sinks,
+    ):
         with sparse_grad.collecting(sink):
             (features() * w).sum().backward()
-    np.testing.assert_allclose(blocks.color_features(points).detach().numpy(),
-                               dense_features.detach().numpy(), atol=5e-5)
+    np.testing.assert_allclose(
+        blocks.color_features(points).detach().numpy(), dense_features.detach().numpy(), atol=5e-5
+    )
     g_dense = sinks[0].gradient(dense.color_grid).dense()  # (C, cz*cy*cx)
     g_blocks = sinks[1].gradient(blocks.color_grid).dense()  # (C, S * side^3)
     # Each block colour vertex's gradient is its dense vertex's.
@@ -207,8 +238,9 @@ def test_colour_reads_and_their_pool_gradients_are_the_dense_grids():
     ijk = ijk.reshape(-1, 3)
     inside = (ijk < torch.tensor([cx, cy, cz])).all(-1)
     flat = (ijk[:, 2] * cy + ijk[:, 1]) * cx + ijk[:, 0]
-    np.testing.assert_allclose(g_blocks[:, inside.numpy()], g_dense[:, flat[inside].numpy()],
-                               atol=5e-5)
+    np.testing.assert_allclose(
+        g_blocks[:, inside.numpy()], g_dense[:, flat[inside].numpy()], atol=5e-5
+    )
     assert np.abs(g_blocks[:, ~inside.numpy()]).max() == 0.0  # Nothing reaches past it.
 
 
@@ -226,9 +258,14 @@ def test_colour_outside_allocated_blocks_reads_zero_features_and_takes_no_gradie
     with torch.no_grad():
         blocks.color_grid.fill_(1.0)
     centre = torch.tensor([3.3, 3.3, 3.3]) * v
-    points = torch.stack([centre, centre + 8 * v,  # allocated, free
-                          centre + 16 * v,  # unknown
-                          torch.full((3,), -1.0)])  # past the grid
+    points = torch.stack(
+        [
+            centre,
+            centre + 8 * v,  # allocated, free
+            centre + 16 * v,  # unknown
+            torch.full((3,), -1.0),
+        ]
+    )  # past the grid
     sink = sparse_grad.GradSink()
     with sparse_grad.collecting(sink):
         features = blocks.color_features(points)
@@ -284,13 +321,15 @@ def test_the_kernel_lookups_are_the_torch_ones_with_their_gradients():
     lo, hi = blocks.bounds()
     span = torch.tensor(hi - lo, dtype=torch.float32)
     points = torch.rand(5000, 3, generator=gen) * (span + 0.4) + torch.tensor(
-        lo - 0.2, dtype=torch.float32)
+        lo - 0.2, dtype=torch.float32
+    )
     faces = torch.tensor(lo, dtype=torch.float32) + span * torch.tensor([1.0, 0.5, 1.0])
     far = torch.tensor([[1e9, 0.0, 0.0], [0.0, -1e9, 0.5]])  # far outside: fill, no gradient
     points = torch.cat([points, faces[None], torch.tensor(lo, dtype=torch.float32)[None], far])
     for read, reference, pool in (
-            (blocks.color_features, blocks._color_features_torch, lambda: blocks.color_grid),
-            (blocks.query_sdf, blocks._query_sdf_torch, lambda: blocks.sdf)):
+        (blocks.color_features, blocks._color_features_torch, lambda: blocks.color_grid),
+        (blocks.query_sdf, blocks._query_sdf_torch, lambda: blocks.sdf),
+    ):
         if read == blocks.query_sdf:
             assert blocks.sync()  # The SDF reads the grown pool (the colour read it as 0).
         results = []
@@ -301,8 +340,7 @@ def test_the_kernel_lookups_are_the_torch_ones_with_their_gradients():
                 out = f(p)
                 w = torch.randn(out.shape, generator=torch.Generator().manual_seed(5))
                 (out * w).sum().backward()
-            results.append((out.detach().numpy(), p.grad.numpy(),
-                            sink.gradient(pool()).dense()))
+            results.append((out.detach().numpy(), p.grad.numpy(), sink.gradient(pool()).dense()))
         (a, ga, pa), (b, gb, pb) = results
         np.testing.assert_allclose(a, b, atol=2e-6)
         np.testing.assert_allclose(ga, gb, atol=2e-4, rtol=1e-4)
@@ -315,17 +353,27 @@ def test_the_kernel_lookups_are_the_torch_ones_with_their_gradients():
 
 # -- rendering a field on blocks (`RenderBlocks.from_grid`) ---------------------------------
 
+
 def _views(n, seed):
-    from nerfcbf_drake.camera import planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+
     rng = np.random.default_rng(seed)
-    return planar_poses_to_X_WC(np.column_stack([
-        rng.uniform(0.4, 3.7, n), rng.uniform(0.4, 2.5, n), rng.uniform(0.3, 1.4, n),
-        rng.uniform(-np.pi, np.pi, n)]))
+    return planar_poses_to_X_WC(
+        np.column_stack(
+            [
+                rng.uniform(0.4, 3.7, n),
+                rng.uniform(0.4, 2.5, n),
+                rng.uniform(0.3, 1.4, n),
+                rng.uniform(-np.pi, np.pi, n),
+            ]
+        )
+    )
 
 
 def _render_both(dense_field, observed, block_field, X, closed=None):
-    from nerfcbf_drake.camera import cbf_camera_config
-    from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+    from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+
     cam = cbf_camera_config()
     config = FastRenderConfig(backend="c")
     dense = FastDepthRenderer(dense_field, config, observed, closed_faces=closed)
@@ -334,16 +382,14 @@ def _render_both(dense_field, observed, block_field, X, closed=None):
     out = []
     for r in (dense, blocks):
         depth, acc = r.render(X, cam)
-        out.append((depth.numpy(), acc.numpy(), r.render_min_depth(X, cam),
-                    r.cameras_in_solid(X)))
+        out.append((depth.numpy(), acc.numpy(), r.render_min_depth(X, cam), r.cameras_in_solid(X)))
     return out
 
 
 def test_a_trained_block_field_renders_the_dense_snapshot_bit_for_bit():
     field, weights, grid, frames = fused_pair()
     blocks = BlockSdfField(grid, CONFIG)
-    trainer = MapTrainer(blocks, TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=256),
-                         seed=0)
+    trainer = MapTrainer(blocks, TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=256), seed=0)
     for _ in range(10):
         trainer.step(frames)
     # The dense grid holding what the blocks hold (unobserved vertices as the blocks store
@@ -362,17 +408,25 @@ def test_a_trained_block_field_renders_the_dense_snapshot_bit_for_bit():
 
 def test_closed_faces_render_as_walls_on_blocks_as_on_the_dense_grid():
     from test_blocks import sphere_room_field
+
     field, observed = sphere_room_field()  # Open: no walls, a slab never observed.
     sdf = field.sdf.detach()[0, 0]
     grid = BlockGrid.from_dense(sdf, observed, field.origin, 0.05, T)
     config = type(CONFIG)(voxel_size=0.05, padding=0.0, truncation=T)
     blocks = BlockSdfField(grid, config)
-    from nerfcbf_drake.camera import planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+
     rng = np.random.default_rng(2)
-    X = planar_poses_to_X_WC(np.column_stack([rng.uniform(0.2, 1.5, 20),
-                                              rng.uniform(0.2, 1.7, 20),
-                                              rng.uniform(0.2, 1.3, 20),
-                                              rng.uniform(-np.pi, np.pi, 20)]))
+    X = planar_poses_to_X_WC(
+        np.column_stack(
+            [
+                rng.uniform(0.2, 1.5, 20),
+                rng.uniform(0.2, 1.7, 20),
+                rng.uniform(0.2, 1.3, 20),
+                rng.uniform(-np.pi, np.pi, 20),
+            ]
+        )
+    )
     closed = np.array([[True, False], [False, True], [True, True]])
     (d0, a0, m0, _), (d1, a1, m1, _) = _render_both(field, observed, blocks, X, closed)
     np.testing.assert_array_equal(d1, d0)
@@ -384,17 +438,26 @@ def test_closed_faces_render_as_walls_on_blocks_as_on_the_dense_grid():
 
 # -- a map built on blocks, saved and loaded ------------------------------------------------
 
+
+@pytest.mark.slow
 def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(tmp_path):
-    from nerfcbf_drake.camera import cbf_camera_config
+    from box_rooms import small_box_scene
+
+    from nerfcbf_drake.nerf.accuracy import depth_metrics, heldout_poses
     from nerfcbf_drake.nerf.build import BuildConfig, build_map
-    from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, read_payload, \
-        save_map
-    from nerfcbf_drake.nerf.evaluation import depth_metrics, heldout_poses
-    from nerfcbf_drake.nerf.synthetic import small_box_scene
-    from nerfcbf_drake.rendering import SceneRenderer
+    from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, read_payload, save_map
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer
+
     scene = small_box_scene()
-    config = BuildConfig(minutes=1.0, max_iterations=60, eval_every=30, storage="blocks",
-                         calibration_views=60, coverage_views=0)
+    config = BuildConfig(
+        minutes=1.0,
+        max_iterations=60,
+        eval_every=30,
+        storage="blocks",
+        calibration_views=60,
+        coverage_views=0,
+    )
     nerf_map = build_map(scene, config, progress=False)
     assert isinstance(nerf_map.field, BlockSdfField) and nerf_map.observed is None
     meta = nerf_map.metadata
@@ -403,8 +466,7 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     # Judged against Drake's true depth at views the scan never took.
     cam = cbf_camera_config()
     X = heldout_poses(scene, 8, seed=11)
-    m = depth_metrics(nerf_map.render_depth(X, cam), SceneRenderer(scene, cam).render_depth(X),
-                      cam)
+    m = depth_metrics(nerf_map.render_depth(X, cam), SceneRenderer(scene, cam).render_depth(X), cam)
     assert m["depth_l1"] < 0.03 and m["hole_fraction"] < 0.05, m
     # Colour is learned on the blocks: the held-out colour beats a grey map's by far.
     assert nerf_map.field.has_color
@@ -416,13 +478,16 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     assert meta["blocks_allocated"] == loaded.field.grid.allocated > 0
     assert meta["block_training_bytes_estimate"] > 0
     np.testing.assert_array_equal(loaded.render_depth(X, cam), nerf_map.render_depth(X, cam))
-    np.testing.assert_array_equal(loaded.render_min_depth(X, cam),
-                                  nerf_map.render_min_depth(X, cam))
-    np.testing.assert_array_equal(loaded.render_color(X[:2], cam),
-                                  nerf_map.render_color(X[:2], cam))
+    np.testing.assert_array_equal(
+        loaded.render_min_depth(X, cam), nerf_map.render_min_depth(X, cam)
+    )
+    np.testing.assert_array_equal(
+        loaded.render_color(X[:2], cam), nerf_map.render_color(X[:2], cam)
+    )
     assert loaded.calibrated_margin == nerf_map.calibrated_margin
     # Recalibrating a block map (build_room1_map --calibrate-only) keeps it on blocks.
     from diagrams.build_room1_map import _calibrate_only
+
     assert _calibrate_only(scene, path, tmp_path / "recalibrated.pt", config) == 0
     again = load_map(tmp_path / "recalibrated.pt", scene=scene)
     assert again.on_blocks and again.calibrated_margin == loaded.calibrated_margin
@@ -430,6 +495,7 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
     # A tampered pool is refused, as a dense checkpoint's tensors are.
     import gzip
     import io
+
     payload = read_payload(path)
     payload["state_dict"]["sdf"][0, 0, 0, 0] += 0.01
     buffer = io.BytesIO()
@@ -440,12 +506,14 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
 
 
 def test_a_block_build_without_the_colour_loss_makes_no_colour_pool():
-    from nerfcbf_drake.camera import cbf_camera_config
+    from box_rooms import small_box_scene
+
+    from nerfcbf_drake.nerf.accuracy import heldout_poses
     from nerfcbf_drake.nerf.build import BuildConfig, _fuse_block_map
-    from nerfcbf_drake.nerf.evaluation import heldout_poses
     from nerfcbf_drake.nerf.field import FieldConfig
-    from nerfcbf_drake.nerf.synthetic import small_box_scene
-    from nerfcbf_drake.rendering import SceneRenderer
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer
+
     scene = small_box_scene()
     cam = cbf_camera_config()
     X = heldout_poses(scene, 4, seed=3)
@@ -453,18 +521,21 @@ def test_a_block_build_without_the_colour_loss_makes_no_colour_pool():
     for w_color, has in ((0.2, True), (0.0, False)):
         config = BuildConfig(storage="blocks")
         config.train = dataclasses.replace(config.train, w_color=w_color)
-        nerf_map = _fuse_block_map(scene, FieldConfig(), scene.bounds, depths, X, cam, config,
-                                   0.0, False)
+        nerf_map = _fuse_block_map(
+            scene, FieldConfig(), scene.bounds, depths, X, cam, config, 0.0, False
+        )
         field = nerf_map.field
         assert field.has_color == has
         assert field.color_grid.shape[2] == (field.grid.allocated if has else 0)
 
 
 def test_a_block_build_refuses_left_out_regions_and_an_unknown_storage():
+    from box_rooms import small_box_scene
+
     from nerfcbf_drake.errors import UserError
     from nerfcbf_drake.nerf.build import BuildConfig, build_map, plan_build
     from nerfcbf_drake.nerf.scan import ExcludeBox
-    from nerfcbf_drake.nerf.synthetic import small_box_scene
+
     scene = small_box_scene()
     config = BuildConfig(storage="blocks", minutes=0.2)
     config.scan.exclude_boxes = [ExcludeBox(center=[0.0, 0.0, 1.0], size=[0.5, 0.5, 0.5])]
@@ -476,10 +547,12 @@ def test_a_block_build_refuses_left_out_regions_and_an_unknown_storage():
 
 # -- tracking on a map on blocks (episodes with mapping off) --------------------------------
 
+
 def test_tracking_on_blocks_finds_the_pose_tracking_on_the_same_dense_map_finds():
-    from nerfcbf_drake.camera import cbf_camera_config
     from nerfcbf_drake.nerf.map import NerfMap
-    from nerfcbf_drake.nerf.slam import NerfSlamCore
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+    from nerfcbf_drake.slam.core import NerfSlamCore
+
     field, weights, grid, _ = fused_pair(16, seed=4)
     blocks_map = NerfMap(BlockSdfField(grid, CONFIG))
     sdf, observed = grid.to_dense()
@@ -508,19 +581,25 @@ def test_tracking_on_blocks_finds_the_pose_tracking_on_the_same_dense_map_finds(
     w_blocks = blocks_map.renderer.observed_weight(torch.rand(500, 3) * 4)
     assert w_dense.shape == w_blocks.shape
     p = torch.rand(2000, 3) * torch.tensor([4.1, 2.9, 1.7])
-    np.testing.assert_allclose(blocks_map.renderer.observed_weight(p).numpy(),
-                               dense_map.renderer.observed_weight(p).numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        blocks_map.renderer.observed_weight(p).numpy(),
+        dense_map.renderer.observed_weight(p).numpy(),
+        atol=1e-5,
+    )
 
 
 def test_a_map_on_blocks_maps_online_in_every_mode_and_moves_no_window():
-    from nerfcbf_drake.camera import cbf_camera_config
-    from nerfcbf_drake.dynamics import SingleIntegratorModel
     from nerfcbf_drake.nerf.map import NerfMap
-    from nerfcbf_drake.nerf.slam import NerfSlamCore
-    from nerfcbf_drake.nerf_slam import NerfSlam
+    from nerfcbf_drake.robots.dynamics import SingleIntegratorModel
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+    from nerfcbf_drake.slam.core import NerfSlamCore
+    from nerfcbf_drake.slam.system import NerfSlam
+
     _, _, grid, _ = fused_pair(4)
-    nerf_map = NerfMap(BlockSdfField(grid, CONFIG),
-                       scene={"bounds_lo": [-5.0, -5.0, -1.0], "bounds_hi": [9.0, 9.0, 3.0]})
+    nerf_map = NerfMap(
+        BlockSdfField(grid, CONFIG),
+        scene={"bounds_lo": [-5.0, -5.0, -1.0], "bounds_hi": [9.0, 9.0, 3.0]},
+    )
     assert nerf_map.closed_faces.any() and nerf_map.window_offset([2.0, 1.0, 1.0], 10.0) is None
     core = NerfSlamCore(nerf_map, cbf_camera_config())
     model = SingleIntegratorModel()

@@ -1,4 +1,4 @@
-"""Online mapping on a map on sparse blocks (issue "Maps that scale with the world", step 3):
+"""Online mapping on a map on sparse blocks:
 the grid grows by whole blocks to what live frames see within the scene (`BlockGrid.extend`,
 `NerfMap.grow_blocks`), fusion continues there as the dense fusion would, the trainer follows
 the grown pool, and renders of what the build never covered come to match the truth."""
@@ -6,19 +6,18 @@ the grown pool, and renders of what the build never covered come to match the tr
 import numpy as np
 import pytest
 import torch
+from test_block_fusion import CONFIG, HI, LO, T, room_frames, room_truth
 
-from nerfcbf_drake.camera import planar_poses_to_X_WC
 from nerfcbf_drake.nerf import kernel
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
-from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.map import NerfMap
-from nerfcbf_drake.nerf.slam import MappingConfig, NerfSlamCore
 from nerfcbf_drake.nerf.train import TrainConfig, fuse_frames
-
-from test_block_fusion import CONFIG, HI, LO, T, room_frames, room_truth
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+from nerfcbf_drake.slam.core import MappingConfig, NerfSlamCore
 
 pytestmark = pytest.mark.skipif(not kernel.available(), reason="needs the compiled kernel")
 
@@ -41,8 +40,7 @@ def test_extend_reindexes_the_blocks_and_makes_the_old_overhang_unknown():
     grid.extend((1, 0, 2), (2, 1, 0))
     # The origin moved back by whole blocks; x and y grew to whole blocks, z kept its count.
     v = CONFIG.voxel_size
-    np.testing.assert_allclose(grid.origin.numpy(), origin0.numpy() - [8 * v, 0, 16 * v],
-                               atol=1e-6)
+    np.testing.assert_allclose(grid.origin.numpy(), origin0.numpy() - [8 * v, 0, 16 * v], atol=1e-6)
     nbx, nby, nbz = -(-nx // BLOCK), -(-ny // BLOCK), -(-nz // BLOCK)
     assert grid.block_shape == (nbx + 3, nby + 1, nbz + 2)
     assert grid.shape == (8 * (nbx + 3), 8 * (nby + 1), nz + 16)
@@ -59,7 +57,9 @@ def test_extend_reindexes_the_blocks_and_makes_the_old_overhang_unknown():
     assert grid.allocated == n0 + 1
     slot = grid.slot[last[0] + 2, last[1], last[2] + 1]
     keep = nx - BLOCK * (nbx - 1)
-    assert bool(grid.observed[slot][:, :, :keep].all()) and not grid.observed[slot][:, :, keep:].any()
+    assert (
+        bool(grid.observed[slot][:, :, :keep].all()) and not grid.observed[slot][:, :, keep:].any()
+    )
     assert bool((grid.sdf[slot][:, :, :keep] == T).all())
     assert bool((grid.weight[slot][:, :, :keep] == 3.0).all())
     assert bool((grid.weight[slot][:, :, keep:] == 0.0).all())
@@ -93,11 +93,19 @@ def test_fusion_after_growing_continues_as_the_dense_fusion_of_the_whole_room_wo
 def _views_along_x(n, seed):
     """Poses in the small grid's part of the room looking +x, into the part it lacks."""
     rng = np.random.default_rng(seed)
-    return planar_poses_to_X_WC(np.column_stack([
-        rng.uniform(0.5, 1.2, n), rng.uniform(0.7, 2.2, n), rng.uniform(0.5, 1.2, n),
-        rng.uniform(-0.35, 0.35, n)]))
+    return planar_poses_to_X_WC(
+        np.column_stack(
+            [
+                rng.uniform(0.5, 1.2, n),
+                rng.uniform(0.7, 2.2, n),
+                rng.uniform(0.5, 1.2, n),
+                rng.uniform(-0.35, 0.35, n),
+            ]
+        )
+    )
 
 
+@pytest.mark.slow
 def test_online_mapping_on_blocks_grows_the_map_into_what_its_build_did_not_cover():
     depth, X, cam = room_frames(12, seed=1)
     truth = FastDepthRenderer(room_truth(), FastRenderConfig())
@@ -119,8 +127,9 @@ def test_online_mapping_on_blocks_grows_the_map_into_what_its_build_did_not_cove
 
     before = error()
     assert before > 0.5  # The closed face stands where the room goes on.
-    core = NerfSlamCore(nerf_map, cam, mapping=MappingConfig(
-        window=8, train=TrainConfig(rays_per_batch=1024)))
+    core = NerfSlamCore(
+        nerf_map, cam, mapping=MappingConfig(window=8, train=TrainConfig(rays_per_batch=1024))
+    )
     live = _views_along_x(8, seed=3)
     live_depth = truth.render(live, cam)[0].numpy().astype(np.float32)
     n0 = grid.allocated
@@ -140,26 +149,32 @@ def test_online_mapping_on_blocks_grows_the_map_into_what_its_build_did_not_cove
     assert float(core.map_step(iterations=1)["depth"]) < 0.05
 
 
+@pytest.mark.slow
 def test_assume_free_on_blocks_opens_what_it_opens_on_the_dense_map():
     """The bootstrap's assumption (`NerfSlamCore.assume_free`) on a map on blocks marks the
     vertices it marks on the same map dense, allocating the blocks they lie in."""
     import copy
-    from nerfcbf_drake.camera import cbf_camera_config
-    from nerfcbf_drake.nerf.synthetic import small_box_map
+
+    from box_rooms import small_box_map
+
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+
     base = small_box_map()
     field = copy.deepcopy(base.field)
     observed = base.observed.clone()
     c = torch.tensor([0.3, 0.2, 1.0])
     observed[(field.vertex_points() - c).norm(dim=-1) < 1.2] = False
     fc = field.config
-    grid = BlockGrid.from_dense(field.sdf.detach()[0, 0], observed, field.origin,
-                                fc.voxel_size, fc.truncation)
+    grid = BlockGrid.from_dense(
+        field.sdf.detach()[0, 0], observed, field.origin, fc.voxel_size, fc.truncation
+    )
     grid.drop_weights()
     blocks_map = NerfMap(BlockSdfField(grid, fc), scene=base.scene)
     dense_map = NerfMap(field, scene=base.scene, observed=observed.clone())
-    counts = [NerfSlamCore(m, cbf_camera_config()).assume_free(c.numpy(), 1.0,
-                                                                np.radians(27.5), 0.05)
-              for m in (dense_map, blocks_map)]
+    counts = [
+        NerfSlamCore(m, cbf_camera_config()).assume_free(c.numpy(), 1.0, np.radians(27.5), 0.05)
+        for m in (dense_map, blocks_map)
+    ]
     assert counts[0] == counts[1] > 1000
     sdf, now = grid.to_dense()
     assert torch.equal(now, dense_map.observed)
@@ -171,19 +186,36 @@ def test_assume_free_on_blocks_opens_what_it_opens_on_the_dense_map():
     assert bool((grid.weight[slots, k % BLOCK, j % BLOCK, i % BLOCK] == 0).all())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mapping", ["inline", "thread"])
 def test_a_block_map_drives_a_closed_loop_episode_with_online_mapping(tmp_path, mapping):
     """The whole diagram on a map on blocks with online mapping (inline and on the worker
     thread): the map is fused, refined and re-committed in the loop, and the robot, driven
     at a wall, is kept off it by ground truth."""
+    from box_rooms import small_box_map, small_box_scene
+
     from diagrams.room1_teleop import config_from_args, parse_args
     from nerfcbf_drake.nerf.checkpoint import save_map
-    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.sim.episode import run_episode
+
     path = save_map(small_box_map(storage="blocks"), tmp_path / "box_blocks.pt")
-    args = ["--headless", "--scene", str(small_box_scene().path), "--predictor", "nerf",
-            "--map", str(path), "--policy", "forward", "--duration", "4",
-            "--mapping", mapping, "--rig", "front"]
+    args = [
+        "--headless",
+        "--scene",
+        str(small_box_scene().path),
+        "--predictor",
+        "nerf",
+        "--map",
+        str(path),
+        "--policy",
+        "forward",
+        "--duration",
+        "4",
+        "--mapping",
+        mapping,
+        "--rig",
+        "front",
+    ]
     metrics, systems = run_episode(config_from_args(parse_args(args)))
     nerf_map = systems.slam.core.map
     assert nerf_map.on_blocks and systems.slam.core.keyframe_count > 0
@@ -201,7 +233,8 @@ def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_ren
     training steps, a keyframe's fusion and the bootstrap's assumption, its SDF table and
     pool equal a full rebuild's, its skip grid reads the same, and renders are equal bit for
     bit; after the grid grows it rebuilds in full."""
-    from nerfcbf_drake.camera import cbf_camera_config
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+
     depth, X, cam = room_frames(12, seed=5)
     full = SdfGridField(LO, HI, CONFIG)
     _, ny, nz = full.grid_shape
@@ -209,26 +242,31 @@ def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_ren
     grid = BlockGrid(full.origin, CONFIG.voxel_size, (nx, ny, nz), T)
     fuse_blocks(grid, depth[:8], X[:8], cam)
     grid.drop_weights()
-    nerf_map = NerfMap(BlockSdfField(grid, CONFIG),
-                       scene={"bounds_lo": LO.tolist(), "bounds_hi": HI.tolist()})
-    core = NerfSlamCore(nerf_map, cbf_camera_config(), mapping=MappingConfig(
-        train=TrainConfig(rays_per_batch=256)))
+    nerf_map = NerfMap(
+        BlockSdfField(grid, CONFIG), scene={"bounds_lo": LO.tolist(), "bounds_hi": HI.tolist()}
+    )
+    core = NerfSlamCore(
+        nerf_map, cbf_camera_config(), mapping=MappingConfig(train=TrainConfig(rays_per_batch=256))
+    )
     color = np.zeros(depth.shape[1:] + (3,), np.uint8)
     views = _views_along_x(4, seed=9)
 
     def check(expect_update):
         nerf_map.commit()
         now = nerf_map.renderer
-        fresh = FastDepthRenderer(nerf_map.field, nerf_map.render_config, None,
-                                  closed_faces=nerf_map.closed_faces)
+        fresh = FastDepthRenderer(
+            nerf_map.field, nerf_map.render_config, None, closed_faces=nerf_map.closed_faces
+        )
         a, b = now.blocks, fresh.blocks
         np.testing.assert_array_equal(a.sdf_table, b.sdf_table)
         np.testing.assert_array_equal(a.sdf_pool, b.sdf_pool)
         np.testing.assert_array_equal(_decoded_skip(a), _decoded_skip(b))
-        np.testing.assert_array_equal(now.render(views, cam)[0].numpy(),
-                                      fresh.render(views, cam)[0].numpy())
-        np.testing.assert_array_equal(now.render_min_depth(views, cam),
-                                      fresh.render_min_depth(views, cam))
+        np.testing.assert_array_equal(
+            now.render(views, cam)[0].numpy(), fresh.render(views, cam)[0].numpy()
+        )
+        np.testing.assert_array_equal(
+            now.render_min_depth(views, cam), fresh.render_min_depth(views, cam)
+        )
         assert a.updated == expect_update and not b.updated
         return a
 
@@ -255,16 +293,18 @@ def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_ren
     check(False)
 
 
-
 def test_a_map_built_on_first_use_with_block_storage_is_a_block_build_cached_apart(
-        tmp_path, monkeypatch):
+    tmp_path, monkeypatch
+):
     """`--map-storage blocks` without a map file: the first use builds on blocks, at the
     voxel a dense grid of the explored box gets (`BuildConfig.fit_voxel`), into its own cache
     file; the dense map of the scene stays another file. (The build is a stub.)"""
+    from box_rooms import small_box_map, small_box_scene
+
     import nerfcbf_drake.nerf.build as build
     from nerfcbf_drake.cache import CACHE_ENV
-    from nerfcbf_drake.diagram import load_nerf_map, nerf_map_source
-    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
+    from nerfcbf_drake.sim.diagram import load_nerf_map, nerf_map_source
+
     monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
     scene = small_box_scene()
     configs = []
@@ -290,6 +330,7 @@ def test_near_surface_eikonal_changes_only_blocks_the_batch_saw():
     changes only blocks within the frames' frusta (and none without a valid ray)."""
     from nerfcbf_drake.nerf.block_fusion import frustum_boxes
     from nerfcbf_drake.nerf.train import FrameSet, MapTrainer
+
     depth, X, cam = room_frames(10, seed=6)
     full = SdfGridField(LO, HI, CONFIG)
     grid = BlockGrid(full.origin, CONFIG.voxel_size, full.grid_shape, T)
@@ -300,9 +341,17 @@ def test_near_surface_eikonal_changes_only_blocks_the_batch_saw():
     box = frustum_boxes(depth[one], X[one], cam, T)[0]
     changed = {}
     for near in (False, True):
-        config = TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=256, w_depth=0.0,
-                             w_sdf=0.0, w_free=0.0, w_opacity=0.0, w_eikonal=1.0,
-                             eikonal_near_surface=near)
+        config = TrainConfig(
+            w_color=0.0,
+            n_guided=0,
+            rays_per_batch=256,
+            w_depth=0.0,
+            w_sdf=0.0,
+            w_free=0.0,
+            w_opacity=0.0,
+            w_eikonal=1.0,
+            eikonal_near_surface=near,
+        )
         trainer = MapTrainer(field, config, seed=1)
         before = grid.sdf.clone()
         trainer.step(frames, one)
@@ -320,10 +369,14 @@ def test_near_surface_eikonal_changes_only_blocks_the_batch_saw():
     assert np.all(changed[True][1] + side >= box[0] - reach)
     assert np.all(changed[True][1] <= box[1] + reach)
     # No valid ray in the batch: the near-surface term is zero, nothing else moves.
-    blank = FrameSet(np.zeros_like(depth[:1]), np.zeros((1,) + depth.shape[1:] + (3,), np.uint8),
-                     X[:1], cam)
-    trainer = MapTrainer(field, TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=64,
-                                            eikonal_near_surface=True), seed=2)
+    blank = FrameSet(
+        np.zeros_like(depth[:1]), np.zeros((1,) + depth.shape[1:] + (3,), np.uint8), X[:1], cam
+    )
+    trainer = MapTrainer(
+        field,
+        TrainConfig(w_color=0.0, n_guided=0, rays_per_batch=64, eikonal_near_surface=True),
+        seed=2,
+    )
     before = grid.sdf.clone()
     terms = trainer.step(blank)
     assert terms["eikonal"] == 0.0 and torch.equal(grid.sdf, before)

@@ -35,9 +35,16 @@ pytestmark = pytest.mark.browser
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = [
-    "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
 ]
 VIEWPORT = {"width": 1024, "height": 640}  # pixels.
 BOX_START = [-1.5, 0.0, 1.0, 0.0]  # x, y, z, yaw in the test box room (4.5 m from a wall).
@@ -64,8 +71,12 @@ def browser(tmp_path_factory):
         _fail_or_skip("Playwright for Python is not installed (pip install playwright)")
     with sync_playwright() as p:
         context = p.chromium.launch_persistent_context(
-            str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM,
-            args=CHROMIUM_FLAGS, headless=True, viewport=VIEWPORT)
+            str(tmp_path_factory.mktemp("chromium-profile")),
+            executable_path=CHROMIUM,
+            args=CHROMIUM_FLAGS,
+            headless=True,
+            viewport=VIEWPORT,
+        )
         try:
             yield context
         finally:
@@ -99,10 +110,14 @@ JS_POSITION = f"""(path) => {{
 }}"""
 # Meshcat renders on demand: a texture that finishes loading after the last scene message
 # stays undrawn until something marks the view dirty, so mark it before waiting two frames.
-JS_TWO_FRAMES = ("() => new Promise(r => { viewer.set_dirty(); "
-                 "requestAnimationFrame(() => requestAnimationFrame(r)); })")
-JS_CONNECTED = ("() => typeof viewer !== 'undefined' && viewer.connection !== undefined && "
-                "viewer.connection.readyState === 1")
+JS_TWO_FRAMES = (
+    "() => new Promise(r => { viewer.set_dirty(); "
+    "requestAnimationFrame(() => requestAnimationFrame(r)); })"
+)
+JS_CONNECTED = (
+    "() => typeof viewer !== 'undefined' && viewer.connection !== undefined && "
+    "viewer.connection.readyState === 1"
+)
 
 
 def open_meshcat(context, url, room_name):
@@ -110,8 +125,11 @@ def open_meshcat(context, url, room_name):
     page = context.new_page()
     page.goto(url)
     page.wait_for_function(JS_CONNECTED, timeout=PAGE_TIMEOUT_MS)
-    for path in (["drake", "visualizer", room_name], ["drake", "visualizer", "robot_body"],
-                 ["drake", "safety_filter", "robot", "frustum"]):
+    for path in (
+        ["drake", "visualizer", room_name],
+        ["drake", "visualizer", "robot_body"],
+        ["drake", "safety_filter", "robot", "frustum"],
+    ):
         page.wait_for_function(JS_HAS_MESH, arg=path, timeout=PAGE_TIMEOUT_MS)
     page.evaluate(JS_TWO_FRAMES)
     page.evaluate(JS_TWO_FRAMES)
@@ -135,8 +153,7 @@ def screenshot_with_hidden(page, meshcat, path, png):
         return screenshot_rgb(page, png)
     finally:
         meshcat.SetProperty(path, "visible", True)
-        page.wait_for_function(f"(path) => ({JS_NODE})(path).object.visible === true",
-                               arg=names)
+        page.wait_for_function(f"(path) => ({JS_NODE})(path).object.visible === true", arg=names)
 
 
 def blue_pixels(rgb):
@@ -153,28 +170,41 @@ def robot_xy_in_page(page):
 
 def js_near(xy, distance):
     """A page predicate: the robot body is within `distance` meters of `xy`."""
-    return (f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
-            f"return p !== null && Math.hypot(p[0] - ({xy[0]}), p[1] - ({xy[1]})) < "
-            f"{distance}; }}")
+    return (
+        f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
+        f"return p !== null && Math.hypot(p[0] - ({xy[0]}), p[1] - ({xy[1]})) < "
+        f"{distance}; }}"
+    )
 
 
 def js_moved_from(xy, distance):
     """A page predicate: the robot body is more than `distance` meters from `xy`."""
-    return (f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
-            f"return Math.hypot(p[0] - ({xy[0]}), p[1] - ({xy[1]})) > {distance}; }}")
+    return (
+        f"() => {{ const p = ({JS_POSITION})(['drake', 'visualizer', 'robot_body']); "
+        f"return Math.hypot(p[0] - ({xy[0]}), p[1] - ({xy[1]})) > {distance}; }}"
+    )
 
 
 @pytest.fixture
 def scene(box_room):
     """(TeleopConfig fields, CLI arguments, scene name): Room1 when built, else a test box."""
-    from nerfcbf_drake.scene import DEFAULT_SCENE_PATH
+    from nerfcbf_drake.scenes.scene import DEFAULT_SCENE_PATH
 
     if DEFAULT_SCENE_PATH.is_file():
         return {}, [], DEFAULT_SCENE_PATH.stem
     # The test box has no shipped map: ground-truth foresight, rather than a map build.
-    return ({"scene": str(box_room), "start": BOX_START, "predictor": "ground-truth"},
-            ["--scene", str(box_room), "--start", *[str(v) for v in BOX_START],
-             "--predictor", "ground-truth"], box_room.stem)
+    return (
+        {"scene": str(box_room), "start": BOX_START, "predictor": "ground-truth"},
+        [
+            "--scene",
+            str(box_room),
+            "--start",
+            *[str(v) for v in BOX_START],
+            "--predictor",
+            "ground-truth",
+        ],
+        box_room.stem,
+    )
 
 
 def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
@@ -182,8 +212,8 @@ def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
     from pydrake.systems.analysis import Simulator
 
     from nerfcbf_drake.config import TeleopConfig
-    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
-    from nerfcbf_drake.visualization import VIEW_PATH
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.sim.visualization import VIEW_PATH
 
     fields, _, scene_name = scene
     meshcat = Meshcat()
@@ -228,7 +258,8 @@ def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
     page.wait_for_function(js_moved_from(before, MIN_MOVE_M), timeout=PAGE_TIMEOUT_MS)
     np.testing.assert_allclose(robot_xy_in_page(page), after[:2], atol=1e-6)
     np.testing.assert_allclose(
-        page.evaluate(JS_POSITION, ["drake", "safety_filter", "robot"])[:2], after[:2], atol=1e-6)
+        page.evaluate(JS_POSITION, ["drake", "safety_filter", "robot"])[:2], after[:2], atol=1e-6
+    )
     assert page.evaluate(JS_HAS_MESH, ["drake", "safety_filter", "trail", "pass", "0"])
     screenshot_rgb(page, tmp_path / "meshcat_moved.png")
     keep_screenshot(tmp_path / "meshcat_moved.png")
@@ -246,13 +277,26 @@ def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
     out = tmp_path / "run"
     # No --duration: the interactive default, real time until Ctrl-C.
     process = subprocess.Popen(
-        [sys.executable, "-u", "-m", "diagrams.room1_teleop", "--policy", "teleop",
-         *scene_args, "--out", str(out)],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-u",
+            "-m",
+            "diagrams.room1_teleop",
+            "--policy",
+            "teleop",
+            *scene_args,
+            "--out",
+            str(out),
+        ],
+        cwd=REPO_ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         # A test run started in the background inherits SIGINT ignored (POSIX job control),
         # and Python then installs no Ctrl-C handler: give the child the default back, so
         # the SIGINT below is the user's Ctrl-C.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     lines, output = queue.Queue(), []
     threading.Thread(target=_read_lines, args=(process.stdout, lines), daemon=True).start()
     try:
@@ -324,13 +368,16 @@ def test_a_nan_slider_value_shows_as_nan_not_the_last_value(browser):
         page.close()
 
 
-BACK_KEYS = (("ArrowDown", "Back (Down)", [-2.0, 0.0, 1.0, 0.0], (-1.0, 0.0)),  # wall x = -3.
-             ("KeyA", "Strafe left (A)", [0.0, 1.0, 1.0, 0.0], (0.0, 1.0)))  # wall y = +2.
+BACK_KEYS = (
+    ("ArrowDown", "Back (Down)", [-2.0, 0.0, 1.0, 0.0], (-1.0, 0.0)),  # wall x = -3.
+    ("KeyA", "Strafe left (A)", [0.0, 1.0, 1.0, 0.0], (0.0, 1.0)),
+)  # wall y = +2.
 
 
 @pytest.mark.parametrize("key,button,start,direction", BACK_KEYS, ids=["back", "strafe"])
-def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(browser, box_room, tmp_path,
-                                                                key, button, start, direction):
+def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(
+    browser, box_room, tmp_path, key, button, start, direction
+):
     """The default (full) rig in the real page: holding Back, or Strafe left, 1 m from a wall
     the front camera cannot see drives the robot towards it and the filter stops it short,
     judged by the true clearance (the evaluator's mesh distance, never the filter's view)."""
@@ -338,11 +385,12 @@ def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(browser, box_roo
     from pydrake.systems.analysis import Simulator
 
     from nerfcbf_drake.config import TeleopConfig
-    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
 
     meshcat = Meshcat()
-    config = TeleopConfig(policy="teleop", scene=str(box_room), start=start,
-                          predictor="ground-truth")
+    config = TeleopConfig(
+        policy="teleop", scene=str(box_room), start=start, predictor="ground-truth"
+    )
     assert config.rig != "front"  # The teleop default is the full rig.
     diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
     simulator = Simulator(diagram, create_context(diagram, systems))

@@ -4,13 +4,13 @@ import logging
 import os
 
 import pytest
+from box_rooms import write_box_room_obj
 
 from nerfcbf_drake import cache
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.nerf import build
 from nerfcbf_drake.nerf.map import NerfMap
-from nerfcbf_drake.nerf.synthetic import write_box_room_obj
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.scenes.scene import load_scene
 
 ROOT = os.geteuid() == 0  # Root writes into read-only (mode 0o555) directories anyway.
 
@@ -22,7 +22,8 @@ def clean_env(monkeypatch):
 
 
 def test_one_variable_names_the_root_and_the_old_one_is_a_deprecated_alias(
-        tmp_path, monkeypatch, caplog):
+    tmp_path, monkeypatch, caplog
+):
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     assert cache.cache_root() == tmp_path / "home" / ".cache" / "nerfcbf_drake"
     monkeypatch.setenv(cache.DEPRECATED_CACHE_ENV, str(tmp_path / "old"))
@@ -68,8 +69,11 @@ def test_a_directory_that_refuses_writes_is_a_user_error(tmp_path, monkeypatch):
 
     monkeypatch.setenv(cache.CACHE_ENV, str(tmp_path / "cache"))
     monkeypatch.setattr(tempfile, "TemporaryFile", refuse)
-    with pytest.raises(UserError, match=r"cache directory .* is not writable \(Permission "
-                                        f"denied\\); set {cache.CACHE_ENV}"):
+    with pytest.raises(
+        UserError,
+        match=r"cache directory .* is not writable \(Permission "
+        f"denied\\); set {cache.CACHE_ENV}",
+    ):
         cache.cache_dir("maps")
 
 

@@ -22,15 +22,15 @@ from nerfcbf_drake.campaign.generator import EpisodeGenerator, teleop_config
 from nerfcbf_drake.campaign.report import clopper_pearson_upper, summarize, write_report
 from nerfcbf_drake.campaign.results import episode_row, read_results
 from nerfcbf_drake.campaign.runner import run_campaign
-from nerfcbf_drake.mesh_distance import MeshDistance
-from nerfcbf_drake.plants import BODY_RADIUS
+from nerfcbf_drake.robots.plants import BODY_RADIUS
 
 
 def _box_faces(lo, hi, inward):
     """Quads of an axis-aligned box as OBJ lines (vertex offset handled by the caller)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     if inward:
         quads = [q[::-1] for q in quads]
@@ -40,8 +40,10 @@ def _box_faces(lo, hi, inward):
 def write_room_with_block(path):
     """A 6 x 4 x 2.5 m room with a closed 1.2 x 1.2 x 2 m block (furniture) inside."""
     lines, offset = [], 0
-    for lo, hi, inward in (((-3, -2, 0), (3, 2, 2.5), True), ((0.5, -0.6, 0), (1.7, 0.6, 2.0),
-                                                                False)):
+    for lo, hi, inward in (
+        ((-3, -2, 0), (3, 2, 2.5), True),
+        ((0.5, -0.6, 0), (1.7, 0.6, 2.0), False),
+    ):
         corners, quads = _box_faces(lo, hi, inward)
         lines += [f"v {x} {y} {z}" for x, y, z in corners]
         for q in quads:
@@ -58,8 +60,14 @@ def block_room(tmp_path):
 
 
 def _config(tmp_path, **kwargs):
-    base = dict(out=str(tmp_path / "campaign"), workers=0, episode_seconds=1.0,
-                dynamics=["single"], families=["forward"], episodes=4)
+    base = dict(
+        out=str(tmp_path / "campaign"),
+        workers=0,
+        episode_seconds=1.0,
+        dynamics=["single"],
+        families=["forward"],
+        episodes=4,
+    )
     base.update(kwargs)
     return CampaignConfig(**base).validate()
 
@@ -68,17 +76,32 @@ def _config(tmp_path, **kwargs):
 # Generator.
 
 
+@pytest.mark.slow
 def test_generator_is_reproducible_and_starts_in_the_connected_free_space(tmp_path, block_room):
-    config = _config(tmp_path, scenes=[block_room], episodes=140,
-                     dynamics=["single", "double"], families=list(FAMILIES), start_margin=0.2)
+    config = _config(
+        tmp_path,
+        scenes=[block_room],
+        episodes=140,
+        dynamics=["single", "double"],
+        families=list(FAMILIES),
+        start_margin=0.2,
+    )
     a, b = EpisodeGenerator(config), EpisodeGenerator(config)
     specs = [a.spec(i) for i in range(config.episodes)]
     # Episode i depends only on the settings, the seed and i: any order, any generator.
     for i in (139, 0, 77, 5):
         assert b.spec(i) == specs[i]
-    other = EpisodeGenerator(_config(tmp_path, scenes=[block_room], episodes=140,
-                                     dynamics=["single", "double"], families=list(FAMILIES),
-                                     start_margin=0.2, seed=1))
+    other = EpisodeGenerator(
+        _config(
+            tmp_path,
+            scenes=[block_room],
+            episodes=140,
+            dynamics=["single", "double"],
+            families=list(FAMILIES),
+            start_margin=0.2,
+            seed=1,
+        )
+    )
     assert other.spec(3).start != specs[3].start
     # Plants share the start and script of a (scene, family, repetition).
     assert specs[0].dynamics != specs[7].dynamics and specs[0].family == specs[7].family
@@ -88,7 +111,7 @@ def test_generator_is_reproducible_and_starts_in_the_connected_free_space(tmp_pa
     starts = np.array([s.start for s in specs])
     clearance = distance.distance(starts[:, :3]) - BODY_RADIUS
     assert np.all(clearance >= 0.2)
-    inside_block = ((starts[:, 0] > 0.5) & (starts[:, 0] < 1.7) & (np.abs(starts[:, 1]) < 0.6))
+    inside_block = (starts[:, 0] > 0.5) & (starts[:, 0] < 1.7) & (np.abs(starts[:, 1]) < 0.6)
     assert not inside_block.any()
     assert np.all(np.abs(starts[:, 0]) < 3.0) and np.all(np.abs(starts[:, 1]) < 2.0)
     np.testing.assert_allclose(starts[:, 2], 1.0)  # The scene's default start height.
@@ -101,23 +124,33 @@ def test_generator_is_reproducible_and_starts_in_the_connected_free_space(tmp_pa
     # The fill is lazy: it never measured the block's interior.
     assert np.isnan(free.clearance_grid[i, j])
     # About the room's free area minus the block's, at 0.25 m clearance from every wall.
-    np.testing.assert_allclose(free.area_m2, (6 - 0.5) * (4 - 0.5) - (1.2 + 0.5) ** 2,
-                               rtol=0.05)
+    np.testing.assert_allclose(free.area_m2, (6 - 0.5) * (4 - 0.5) - (1.2 + 0.5) ** 2, rtol=0.05)
 
 
+@pytest.mark.slow
 def test_starts_reproduce_the_committed_campaign_and_start_radius_limits_them(tmp_path):
     """start_radius 0 (the default) keeps the starts of the committed 336-episode campaign over
     the four shipped scenes, digit for digit; a radius keeps every start that close to the
     scene's default start (planar distance; the jitter stays inside the fill's cells)."""
     import pyarrow.parquet as pq
 
-    from nerfcbf_drake.scene import default_start_pose, load_scene
+    from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
 
-    committed = os.path.join(os.path.dirname(__file__), "..", "docs", "campaign_results",
-                             "gt336_ring4tall")
+    committed = os.path.join(
+        os.path.dirname(__file__), "..", "docs", "campaign_results", "gt336_ring4tall"
+    )
     settings = json.loads(open(os.path.join(committed, "campaign.json")).read())
-    keys = ("scenes", "episodes", "dynamics", "predictors", "families", "seed",
-            "episode_seconds", "start_margin", "speed")
+    keys = (
+        "scenes",
+        "episodes",
+        "dynamics",
+        "predictors",
+        "families",
+        "seed",
+        "episode_seconds",
+        "start_margin",
+        "speed",
+    )
     config = CampaignConfig(**{k: settings[k] for k in keys}, out=str(tmp_path)).validate()
     assert config.start_radius == 0.0
     rows = pq.read_table(os.path.join(committed, "results.parquet")).to_pylist()
@@ -125,14 +158,22 @@ def test_starts_reproduce_the_committed_campaign_and_start_radius_limits_them(tm
     gen = EpisodeGenerator(config)
     for row in rows:
         spec = gen.spec(row["episode_id"])
-        assert spec.start == [row["start_x"], row["start_y"], row["start_z"],
-                              row["start_yaw"]], row["episode_id"]
-        assert (spec.scene_name, spec.dynamics, spec.family) == (row["scene"], row["plant"],
-                                                                 row["family"])
+        assert spec.start == [row["start_x"], row["start_y"], row["start_z"], row["start_yaw"]], (
+            row["episode_id"]
+        )
+        assert (spec.scene_name, spec.dynamics, spec.family) == (
+            row["scene"],
+            row["plant"],
+            row["family"],
+        )
 
-    near = EpisodeGenerator(CampaignConfig(**{**{k: settings[k] for k in keys},
-                                              "scenes": ["multiroom"]},
-                                           start_radius=1.5, out=str(tmp_path)).validate())
+    near = EpisodeGenerator(
+        CampaignConfig(
+            **{**{k: settings[k] for k in keys}, "scenes": ["multiroom"]},
+            start_radius=1.5,
+            out=str(tmp_path),
+        ).validate()
+    )
     seed_xy = default_start_pose(load_scene("multiroom"))[:2]
     starts = np.array([near.spec(i).start for i in range(60)])
     far = np.array([[r["start_x"], r["start_y"]] for r in rows if r["scene"] == "multiroom"])
@@ -142,8 +183,9 @@ def test_starts_reproduce_the_committed_campaign_and_start_radius_limits_them(tm
 
 
 def test_families_ask_for_what_they_say(tmp_path, block_room):
-    config = _config(tmp_path, scenes=[block_room], episodes=70, families=list(FAMILIES),
-                     episode_seconds=8.0)
+    config = _config(
+        tmp_path, scenes=[block_room], episodes=70, families=list(FAMILIES), episode_seconds=8.0
+    )
     gen = EpisodeGenerator(config)
     by_family = {}
     for i in range(config.episodes):
@@ -152,9 +194,15 @@ def test_families_ask_for_what_they_say(tmp_path, block_room):
         assert spec.script[0][0] == 0.0
         assert all(b[0] > a[0] for a, b in zip(spec.script, spec.script[1:]))
         teleop_config(config, spec)  # Every episode is a valid run.
-    heading = {f: np.degrees(np.arctan2([r[2] for s in by_family[f] for r in s.script],
-                                        [r[1] for s in by_family[f] for r in s.script]))
-               for f in ("forward", "reverse", "strafe")}
+    heading = {
+        f: np.degrees(
+            np.arctan2(
+                [r[2] for s in by_family[f] for r in s.script],
+                [r[1] for s in by_family[f] for r in s.script],
+            )
+        )
+        for f in ("forward", "reverse", "strafe")
+    }
     assert np.all(np.abs(heading["forward"]) <= 30.0 + 1e-9)
     assert np.all(np.abs(heading["reverse"]) >= 150.0 - 1e-9)
     assert np.all(np.abs(np.abs(heading["strafe"]) - 90.0) <= 20.0 + 1e-9)
@@ -163,6 +211,7 @@ def test_families_ask_for_what_they_say(tmp_path, block_room):
     keys = [r[1:] for s in by_family["teleop"] for r in s.script]
     assert all(set(k) <= {-1.0, 0.0, 1.0} for k in keys)
     assert all(s.policy == "key-script" for s in by_family["teleop"])
+
     # adversarial: straight at the nearest surface at the robot's height: the planar distance
     # to the walls and the block drops at full rate that way.
     def planar(x, y):
@@ -173,12 +222,12 @@ def test_families_ask_for_what_they_say(tmp_path, block_room):
     for spec in by_family["adversarial"]:
         x, y, z, yaw = spec.start
         fwd, left = spec.script[0][1:3]
-        world = np.array([math.cos(yaw) * fwd - math.sin(yaw) * left,
-                          math.sin(yaw) * fwd + math.cos(yaw) * left])
+        world = np.array(
+            [math.cos(yaw) * fwd - math.sin(yaw) * left, math.sin(yaw) * fwd + math.cos(yaw) * left]
+        )
         np.testing.assert_allclose(np.linalg.norm(world), config.speed)
         step = 0.05 * world / np.linalg.norm(world)
-        np.testing.assert_allclose(planar(x, y) - planar(x + step[0], y + step[1]), 0.05,
-                                   atol=1e-3)
+        np.testing.assert_allclose(planar(x, y) - planar(x + step[0], y + step[1]), 0.05, atol=1e-3)
 
 
 # ------------------------------------------------------------------------------------------
@@ -188,26 +237,40 @@ def test_families_ask_for_what_they_say(tmp_path, block_room):
 def test_velocity_script_tracks_velocities_and_key_script_plays_keys():
     from pydrake.systems.framework import DiagramBuilder  # noqa: F401 (Drake importable)
 
-    from nerfcbf_drake.dynamics import make_model
-    from nerfcbf_drake.policies import (KEY_REPEAT_DELAY_S, TELEOP_HOLD_S, TELEOP_SPEED,
-                                        TELEOP_VELOCITY_GAIN, KeyScriptPolicy, ScriptSegment,
-                                        ScriptedKeyboard, VelocityScriptPolicy)
+    from nerfcbf_drake.robots.dynamics import make_model
+    from nerfcbf_drake.sim.policies import (
+        KEY_REPEAT_DELAY_S,
+        TELEOP_HOLD_S,
+        TELEOP_SPEED,
+        TELEOP_VELOCITY_GAIN,
+        KeyScriptPolicy,
+        ScriptedKeyboard,
+        ScriptSegment,
+        VelocityScriptPolicy,
+    )
 
     double = make_model("double")
     policy = VelocityScriptPolicy(double, [ScriptSegment(0.0, [0.5, -0.2, 0.3])])
     context = policy.CreateDefaultContext()
     # Facing +y, moving at 0.1 m/s along +y: the body-frame velocity error is (0.4, -0.2).
     policy.get_input_port(0).FixValue(context, [0, 0, 1, math.pi / 2, 0.0, 0.1])
-    np.testing.assert_allclose(policy.get_output_port(0).Eval(context),
-                               [TELEOP_VELOCITY_GAIN * 0.4, TELEOP_VELOCITY_GAIN * -0.2, 0.3],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        policy.get_output_port(0).Eval(context),
+        [TELEOP_VELOCITY_GAIN * 0.4, TELEOP_VELOCITY_GAIN * -0.2, 0.3],
+        atol=1e-12,
+    )
     dubins = VelocityScriptPolicy(make_model("dubins"), [ScriptSegment(0.0, [0.5, -0.2, 0.3])])
     dctx = dubins.CreateDefaultContext()
     dubins.get_input_port(0).FixValue(dctx, np.zeros(4))
     np.testing.assert_allclose(dubins.get_output_port(0).Eval(dctx), [0.5, 0.3])
 
-    keyboard = ScriptedKeyboard([ScriptSegment(0.0, [1, 0, 0]), ScriptSegment(1.0, [0, 0, 0]),
-                                 ScriptSegment(2.0, [0, -1, 1])])
+    keyboard = ScriptedKeyboard(
+        [
+            ScriptSegment(0.0, [1, 0, 0]),
+            ScriptSegment(1.0, [0, 0, 0]),
+            ScriptSegment(2.0, [0, -1, 1]),
+        ]
+    )
     keyboard.now = 0.0
     assert keyboard.GetButtonClicks("Forward (Up)") == 1
     keyboard.now = KEY_REPEAT_DELAY_S - 0.01
@@ -221,8 +284,7 @@ def test_velocity_script_tracks_velocities_and_key_script_plays_keys():
         ScriptedKeyboard([ScriptSegment(0.0, [0.5, 0, 0])])
 
     single = make_model("single")
-    keys = KeyScriptPolicy(single, [ScriptSegment(0.0, [1, 0, 0]),
-                                    ScriptSegment(1.0, [0, 0, 0])])
+    keys = KeyScriptPolicy(single, [ScriptSegment(0.0, [1, 0, 0]), ScriptSegment(1.0, [0, 0, 0])])
     # The real TeleopPolicy logic, polled every control step: driving while held and for the
     # hold time after the last auto-repeat click, then nothing.
     times = np.round(np.arange(0.0, 2.5, 0.1), 10)
@@ -239,18 +301,34 @@ def test_velocity_script_tracks_velocities_and_key_script_plays_keys():
 
 def fake_row(config, spec, collided=False, clearance=0.3):
     n = 10
-    table = {"compute_ms": np.linspace(1.0, 10.0, n), "intervened": np.r_[np.ones(2), np.zeros(8)],
-             "true_min_depth": np.full(n, 1.0), "t": 0.1 * np.arange(n),
-             "infeasible": np.r_[np.zeros(n - 1), 1.0], "fault": np.zeros(n),
-             "x": 0.1 * np.arange(n), "y": np.zeros(n), "z": np.zeros(n),
-             "yaw": np.zeros(n)}
-    metrics = {"collided": collided, "first_collision_t": 0.5 if collided else None,
-               "min_true_clearance_m": -0.01 if collided else clearance,
-               "tick_min_true_clearance_m": clearance, "min_true_depth_m": 0.2,
-               "mean_intervention": 0.1, "max_intervention": 0.5,
-               "max_intervention_while_far": 0.2, "infeasible_steps": 1, "steps": n,
-               "tracking_ate_rmse_m": 0.0, "tracking_max_error_m": 0.0, "sim_seconds": 1.0,
-               "wall_seconds": 0.01}
+    table = {
+        "compute_ms": np.linspace(1.0, 10.0, n),
+        "intervened": np.r_[np.ones(2), np.zeros(8)],
+        "true_min_depth": np.full(n, 1.0),
+        "t": 0.1 * np.arange(n),
+        "infeasible": np.r_[np.zeros(n - 1), 1.0],
+        "fault": np.zeros(n),
+        "x": 0.1 * np.arange(n),
+        "y": np.zeros(n),
+        "z": np.zeros(n),
+        "yaw": np.zeros(n),
+    }
+    metrics = {
+        "collided": collided,
+        "first_collision_t": 0.5 if collided else None,
+        "min_true_clearance_m": -0.01 if collided else clearance,
+        "tick_min_true_clearance_m": clearance,
+        "min_true_depth_m": 0.2,
+        "mean_intervention": 0.1,
+        "max_intervention": 0.5,
+        "max_intervention_while_far": 0.2,
+        "infeasible_steps": 1,
+        "steps": n,
+        "tracking_ate_rmse_m": 0.0,
+        "tracking_max_error_m": 0.0,
+        "sim_seconds": 1.0,
+        "wall_seconds": 0.01,
+    }
     return episode_row(spec, config.controller, metrics, table, 0.01)
 
 
@@ -259,8 +337,11 @@ def test_an_episode_row_says_how_far_the_robot_drove_and_where_it_ended(tmp_path
     config = _config(tmp_path, episodes=1, scenes=[block_room])
     spec = EpisodeGenerator(config).spec(0)
     row = fake_row(config, spec)
-    np.testing.assert_allclose([row["path_length_m"], row["end_x"], row["end_y"],
-                                row["end_yaw"]], [0.9, 0.9, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(
+        [row["path_length_m"], row["end_x"], row["end_y"], row["end_yaw"]],
+        [0.9, 0.9, 0.0, 0.0],
+        atol=1e-12,
+    )
     assert row["unverified_steps"] == 0
 
 
@@ -292,8 +373,11 @@ def test_resume_skips_finished_and_redoes_failed(tmp_path, block_room):
     assert [r["status"] for r in rows] == ["ok"] * 6
     # A resume with other settings is refused (it would mix two campaigns).
     with pytest.raises(ValueError, match="other settings.*seed"):
-        run_campaign(_config(tmp_path, episodes=6, seed=3, scenes=[block_room]),
-                     progress=False, episode_fn=flaky)
+        run_campaign(
+            _config(tmp_path, episodes=6, seed=3, scenes=[block_room]),
+            progress=False,
+            episode_fn=flaky,
+        )
 
 
 def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_path):
@@ -304,8 +388,14 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
 
     from nerfcbf_drake.campaign.runner import SETTINGS_FILE, check_settings
 
-    committed = os.path.join(os.path.dirname(__file__), "..", "docs", "campaign_results",
-                             "gt336_ring4tall", SETTINGS_FILE)
+    committed = os.path.join(
+        os.path.dirname(__file__),
+        "..",
+        "docs",
+        "campaign_results",
+        "gt336_ring4tall",
+        SETTINGS_FILE,
+    )
     old = json.loads(open(committed).read())
     # As an older version wrote it: no start_radius, and two run keys (at their defaults) gone.
     old.pop("start_radius", None)
@@ -315,8 +405,12 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
     (out / SETTINGS_FILE).write_text(json.dumps(old))
 
     def config(**changes):
-        c = yaml_load_typed(schema=CampaignConfig, data=json.dumps(old),
-                            defaults=CampaignConfig(), allow_schema_with_no_yaml=True)
+        c = yaml_load_typed(
+            schema=CampaignConfig,
+            data=json.dumps(old),
+            defaults=CampaignConfig(),
+            allow_schema_with_no_yaml=True,
+        )
         for key, value in changes.items():
             target = c
             *path, last = key.split(".")
@@ -325,15 +419,19 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
             setattr(target, last, value)
         return c.validate()
 
-    assert config().run.cbf.line_search_candidates == CampaignConfig().run.cbf.line_search_candidates
+    assert (
+        config().run.cbf.line_search_candidates == CampaignConfig().run.cbf.line_search_candidates
+    )
     check_settings(config(), out)  # Resumes (and leaves the old file as it was).
     assert json.loads((out / SETTINGS_FILE).read_text()) == old
     check_settings(config(workers=1, timeout_s=20.0), out)  # Not identity settings.
-    for key, value, name in (("seed", 12, "seed"), ("run.cbf.d_c", 0.2, "run.cbf.d_c"),
-                             ("start_radius", 2.0, "start_radius"),
-                             ("run.cbf.line_search_candidates", 9,
-                              "run.cbf.line_search_candidates"),
-                             ("run.scene_up", "y", "run.scene_up")):
+    for key, value, name in (
+        ("seed", 12, "seed"),
+        ("run.cbf.d_c", 0.2, "run.cbf.d_c"),
+        ("start_radius", 2.0, "start_radius"),
+        ("run.cbf.line_search_candidates", 9, "run.cbf.line_search_candidates"),
+        ("run.scene_up", "y", "run.scene_up"),
+    ):
         with pytest.raises(ValueError, match=rf"other settings \({name}\)"):
             check_settings(config(**{key: value}), out)
 
@@ -345,8 +443,9 @@ def test_a_nerf_navigation_campaign_resumes_and_refuses_other_nerf_nav_settings(
     from nerfcbf_drake.campaign.runner import SETTINGS_FILE, check_settings
 
     def config(**nav):
-        c = CampaignConfig(controller="nerf-navigation", scenes=["room1"], episodes=2,
-                           families=["paper"])
+        c = CampaignConfig(
+            controller="nerf-navigation", scenes=["room1"], episodes=2, families=["paper"]
+        )
         for key, value in nav.items():
             setattr(c.nerf_nav, key, value)
         return c.validate()
@@ -390,21 +489,29 @@ def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
 # Warm workers.
 
 
-
 def test_a_campaign_lifts_the_filters_wall_clock_watchdog(tmp_path):
     """Teleop brakes a step over 2 s of wall clock; a campaign must not (its rows would depend
     on the machine's load: the committed full campaign's ground-truth rows that differ from a
     quiet rerun each had a step over 2 s). YAML overrides keep it lifted."""
     from nerfcbf_drake.campaign.config import CAMPAIGN_STEP_BUDGET_MS
-    from nerfcbf_drake.cbf import CbfConfig
+    from nerfcbf_drake.safety.cbf import CbfConfig
 
     assert CbfConfig().step_budget_ms == 2000.0
     assert CampaignConfig().run.cbf.step_budget_ms == CAMPAIGN_STEP_BUDGET_MS >= 3.6e6
     assert _config(tmp_path).run.cbf.step_budget_ms == CAMPAIGN_STEP_BUDGET_MS
 
+
 # Columns that time the run or name who ran it; every other column is the episode itself.
-TIMING_COLUMNS = {"wall_seconds", "sim_wall_seconds", "step_ms_p50", "step_ms_p95",
-                  "step_ms_p99", "step_ms_max", "worker", "finished_at"}
+TIMING_COLUMNS = {
+    "wall_seconds",
+    "sim_wall_seconds",
+    "step_ms_p50",
+    "step_ms_p95",
+    "step_ms_p99",
+    "step_ms_max",
+    "worker",
+    "finished_at",
+}
 
 
 def _episode(row):
@@ -413,11 +520,12 @@ def _episode(row):
 
 def _uncached_row(config, spec):
     """The episode as `room1_teleop` runs it: its own scene load, meshes registered anew."""
-    from nerfcbf_drake.scene import load_scene
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.scenes.scene import load_scene
+    from nerfcbf_drake.sim.episode import run_episode
 
-    metrics, systems = run_episode(teleop_config(config, spec),
-                                   scene=load_scene(spec.scene or None))
+    metrics, systems = run_episode(
+        teleop_config(config, spec), scene=load_scene(spec.scene or None)
+    )
     return episode_row(spec, config.controller, metrics, systems.logger.table(), 0.0)
 
 
@@ -430,14 +538,20 @@ def _assert_same_episode(a, b):
             assert a[key] == b[key], (key, a[key], b[key])
 
 
+@pytest.mark.slow
 def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
     """An episode run by a worker that ran others before (other scenes and plants, the scene
     meshes cached: `runner.SceneCache`) gives the row, timings aside, of the same episode run
     alone by a fresh worker, and of it run with nothing cached (as room1_teleop does)."""
     from nerfcbf_drake.campaign.runner import EpisodeWorker
 
-    config = _config(tmp_path, scenes=[block_room, ""], dynamics=["single", "double"],
-                     families=["any"], episodes=5)
+    config = _config(
+        tmp_path,
+        scenes=[block_room, ""],
+        dynamics=["single", "double"],
+        families=["any"],
+        episodes=5,
+    )
     gen = EpisodeGenerator(config)
     specs = [gen.spec(i) for i in (0, 3, 2, 1, 4)]  # Scenes and plants interleaved.
     warm = EpisodeWorker(config)
@@ -445,8 +559,11 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
     rows = [warm.run(dataclasses.asdict(s)) for s in specs]
     assert [r["status"] for r in rows] == ["ok"] * 5, [r["error"] for r in rows]
     assert {(r["scene"], r["plant"]) for r in rows} == {
-        ("block_room", "single"), ("block_room", "double"), ("room1", "single"),
-        ("room1", "double")}
+        ("block_room", "single"),
+        ("block_room", "double"),
+        ("room1", "single"),
+        ("room1", "double"),
+    }
     assert all(r["steps"] == 10 for r in rows)
     for spec, row in zip(specs, rows):
         _assert_same_episode(_episode(row), _episode(_uncached_row(config, spec)))
@@ -462,17 +579,23 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map(tmp_path):
     after others in one worker gives the row of it run alone in a fresh one. (Online
     mapping's ray samples come from a seeded generator: torch's global RNG, seeded at random
     per process, made NeRF episodes differ between any two runs.)"""
+    from box_rooms import small_box_map, small_box_scene
+
     from nerfcbf_drake.campaign.runner import EpisodeWorker
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.nerf.checkpoint import save_map
-    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
 
     save_map(small_box_map(), tmp_path / "box_map.pt")
     config = CampaignConfig(
-        scenes=[str(small_box_scene().path)], episodes=3, episode_seconds=1.0, workers=0,
-        predictors=["nerf"], dynamics=["single", "double"], families=["any"],
+        scenes=[str(small_box_scene().path)],
+        episodes=3,
+        episode_seconds=1.0,
+        workers=0,
+        predictors=["nerf"],
+        dynamics=["single", "double"],
+        families=["any"],
         out=str(tmp_path / "unused"),
-        run=TeleopConfig(mapping="inline", rig="front", map=str(tmp_path / "box_map.pt"))
+        run=TeleopConfig(mapping="inline", rig="front", map=str(tmp_path / "box_map.pt")),
     )
     config.validate()
     gen = EpisodeGenerator(config)
@@ -484,8 +607,10 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map(tmp_path):
     _assert_same_episode(_episode(cold), _episode(rows[2]))
 
 
+@pytest.mark.slow
 def test_the_driver_makes_each_scenes_nerf_map_once_before_any_episode(
-        tmp_path, monkeypatch, capsys):
+    tmp_path, monkeypatch, capsys
+):
     """With predictor nerf, `run_campaign` builds a missing map once per scene, before the
     first episode (workers only load maps), with progress lines; a rerun builds nothing. The
     build is a stub (an empty coarse map of the scene: a real build takes minutes)."""
@@ -495,7 +620,7 @@ def test_the_driver_makes_each_scenes_nerf_map_once_before_any_episode(
     from nerfcbf_drake.cache import CACHE_ENV
     from nerfcbf_drake.nerf.field import FieldConfig
     from nerfcbf_drake.nerf.map import NerfMap
-    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.scenes.scene import load_scene
 
     monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
     scenes = [str(write_room_with_block(tmp_path / f"{name}.obj")) for name in ("box_a", "box_b")]
@@ -514,20 +639,27 @@ def test_the_driver_makes_each_scenes_nerf_map_once_before_any_episode(
     config = _config(tmp_path, scenes=scenes, predictors=["nerf"], episodes=4)
     run_campaign(config, progress=True, episode_fn=episode)
     assert events[:2] == [("build", "box_a"), ("build", "box_b")]
-    assert sorted(events[2:]) == [("episode", "box_a", True)] * 2 + [
-        ("episode", "box_b", True)] * 2
+    assert sorted(events[2:]) == [("episode", "box_a", True)] * 2 + [("episode", "box_b", True)] * 2
     out = capsys.readouterr().out
     assert "NeRF map 1/2, scene 'box_a'" in out and "(building it)" in out
     assert "NeRF map 2/2, scene 'box_b': ready" in out
     events.clear()
-    run_campaign(_config(tmp_path, scenes=scenes, predictors=["nerf"], episodes=4,
-                         out=str(tmp_path / "again")), progress=False, episode_fn=episode)
+    run_campaign(
+        _config(
+            tmp_path, scenes=scenes, predictors=["nerf"], episodes=4, out=str(tmp_path / "again")
+        ),
+        progress=False,
+        episode_fn=episode,
+    )
     assert [e[0] for e in events] == ["episode"] * 4  # Cached: nothing built.
     # Ground-truth campaigns need no map: nothing is built or loaded.
     shutil.rmtree(tmp_path / "cache")
     events.clear()
-    run_campaign(_config(tmp_path, scenes=scenes, episodes=2, out=str(tmp_path / "gt")),
-                 progress=False, episode_fn=episode)
+    run_campaign(
+        _config(tmp_path, scenes=scenes, episodes=2, out=str(tmp_path / "gt")),
+        progress=False,
+        episode_fn=episode,
+    )
     assert [e[0] for e in events] == ["episode"] * 2
 
 
@@ -544,12 +676,14 @@ def test_clopper_pearson_upper_bound():
         clopper_pearson_upper(3, 2)
 
 
+@pytest.mark.slow
 def test_report_on_a_tiny_campaign(tmp_path, block_room):
     def two_collisions(config, spec, scenes):
         if spec.episode_id == 5:
             raise RuntimeError("boom")
-        return fake_row(config, spec, collided=spec.episode_id in (1, 3),
-                        clearance=0.1 + 0.01 * spec.episode_id)
+        return fake_row(
+            config, spec, collided=spec.episode_id in (1, 3), clearance=0.1 + 0.01 * spec.episode_id
+        )
 
     config = _config(tmp_path, episodes=8, dynamics=["single", "double"], scenes=[block_room])
     run_campaign(config, progress=False, episode_fn=two_collisions)
@@ -560,15 +694,17 @@ def test_report_on_a_tiny_campaign(tmp_path, block_room):
     # Episodes alternate plants: single 0, 2, 4, 6; double 1, 3, 5 (failed), 7.
     assert (single["episodes"], single["collisions"], single["failed"]) == (4, 0, 0)
     assert (double["episodes"], double["collisions"], double["failed"]) == (3, 2, 1)
-    np.testing.assert_allclose(single["upper95"], 1 - 0.025 ** 0.25)
+    np.testing.assert_allclose(single["upper95"], 1 - 0.025**0.25)
     np.testing.assert_allclose(single["intervened_fraction"], 0.2)
     np.testing.assert_allclose(single["step_ms_max"], 10.0)
     np.testing.assert_allclose(single["infeasible_rate"], 0.1)
     path = write_report(config, rows, config.out, command="python -m diagrams.campaign test")
     text = path.read_text()
     assert "| block_room | double | ground-truth | forward | 3 | 2 | 99.16 % |" in text
-    assert f"| block_room | single | ground-truth | forward | 4 | 0 | " \
-           f"{100 * (1 - 0.025 ** 0.25):.2f} % |" in text
+    assert (
+        f"| block_room | single | ground-truth | forward | 4 | 0 | "
+        f"{100 * (1 - 0.025**0.25):.2f} % |" in text
+    )
     assert "2 collisions in 7" in text and "episode 5 (single" not in text
     assert "RuntimeError: boom" in text
     # The worst episodes come with a command that reruns them alone, collisions first.
@@ -579,6 +715,7 @@ def test_report_on_a_tiny_campaign(tmp_path, block_room):
     assert (tmp_path / "campaign" / "min_clearance.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_replay_config_reruns_the_episode(tmp_path):
     """An episode run by the campaign and its replay YAML run alone give the same numbers."""
     from diagrams.room1_teleop import main as teleop_main
@@ -618,9 +755,26 @@ def test_cli_config_file_and_flags_override(tmp_path):
 
     path = tmp_path / "c.yaml"
     path.write_text("episodes: 12\nseed: 4\nfamilies: [forward, any]\nrun: {cbf: {d_c: 0.2}}\n")
-    config = config_from_args(parse_args(["--config", str(path), "--seed", "9", "--alpha",
-                                          "0.3", "--dynamics", "double", "--out", "x",
-                                          "--rig", "front", "--depth-noise", "d435"]))
+    config = config_from_args(
+        parse_args(
+            [
+                "--config",
+                str(path),
+                "--seed",
+                "9",
+                "--alpha",
+                "0.3",
+                "--dynamics",
+                "double",
+                "--out",
+                "x",
+                "--rig",
+                "front",
+                "--depth-noise",
+                "d435",
+            ]
+        )
+    )
     assert (config.run.rig, config.run.depth_noise.preset) == ("front", "d435")
     assert (config.episodes, config.seed, config.families) == (12, 9, ["forward", "any"])
     assert config.dynamics == ["double"]
@@ -628,6 +782,7 @@ def test_cli_config_file_and_flags_override(tmp_path):
     assert load_campaign_config(None).episodes == CampaignConfig().episodes
 
 
+@pytest.mark.slow
 def test_campaign_scenes_take_room1_teleops_scene_options(tmp_path, block_room):
     """--scene-up (and run.scene_up in the YAML) and URDF scenes work for campaign scenes:
     the block room written y-up, loaded with scene_up y, is the z-up room, so its episode
@@ -637,20 +792,39 @@ def test_campaign_scenes_take_room1_teleops_scene_options(tmp_path, block_room):
 
     text = open(block_room).read().splitlines()
     yup = tmp_path / "block_room_yup.obj"  # World (x, y, z) is the file's (x, -z, y).
-    yup.write_text("\n".join(
-        f"v {float(x)} {float(z)} {-float(y)}" if line.startswith("v ") else line
-        for line in text for x, y, z in [line.split()[1:4] if line.startswith("v ") else
-                                          (0, 0, 0)]) + "\n")
+    yup.write_text(
+        "\n".join(
+            f"v {float(x)} {float(z)} {-float(y)}" if line.startswith("v ") else line
+            for line in text
+            for x, y, z in [line.split()[1:4] if line.startswith("v ") else (0, 0, 0)]
+        )
+        + "\n"
+    )
     urdf = tmp_path / "block_room.urdf"
-    urdf.write_text('<?xml version="1.0"?><robot name="room"><link name="base"><visual>'
-                    '<geometry><mesh filename="block_room.obj"/></geometry></visual></link>'
-                    '</robot>\n')
+    urdf.write_text(
+        '<?xml version="1.0"?><robot name="room"><link name="base"><visual>'
+        '<geometry><mesh filename="block_room.obj"/></geometry></visual></link>'
+        "</robot>\n"
+    )
     (tmp_path / "c.yaml").write_text("run: {scene_up: y}\n")
-    args = ["--workers", "0", "--episodes", "1", "--episode-seconds", "1", "--families",
-            "any", "--dynamics", "single"]
-    runs = {"z": ["--scene", block_room], "y": ["--scene", str(yup), "--scene-up", "y"],
-            "yaml": ["--config", str(tmp_path / "c.yaml"), "--scene", str(yup)],
-            "urdf": ["--scene", str(urdf)]}
+    args = [
+        "--workers",
+        "0",
+        "--episodes",
+        "1",
+        "--episode-seconds",
+        "1",
+        "--families",
+        "any",
+        "--dynamics",
+        "single",
+    ]
+    runs = {
+        "z": ["--scene", block_room],
+        "y": ["--scene", str(yup), "--scene-up", "y"],
+        "yaml": ["--config", str(tmp_path / "c.yaml"), "--scene", str(yup)],
+        "urdf": ["--scene", str(urdf)],
+    }
     rows = {}
     for name, extra in runs.items():
         config = config_from_args(parse_args(args + extra + ["--out", str(tmp_path / name)]))
@@ -659,24 +833,47 @@ def test_campaign_scenes_take_room1_teleops_scene_options(tmp_path, block_room):
         (rows[name],) = read_results(config.out).to_pylist()
         assert rows[name]["status"] == "ok", (name, rows[name]["error"])
     start = [rows["z"][k] for k in ("start_x", "start_y", "start_z", "start_yaw")]
-    for name, row in rows.items():
-        np.testing.assert_allclose([row[k] for k in ("start_x", "start_y", "start_z",
-                                                     "start_yaw")], start, atol=1e-9)
-        np.testing.assert_allclose(row["min_true_clearance_m"],
-                                   rows["z"]["min_true_clearance_m"], atol=1e-6)
+    for row in rows.values():
+        np.testing.assert_allclose(
+            [row[k] for k in ("start_x", "start_y", "start_z", "start_yaw")], start, atol=1e-9
+        )
+        np.testing.assert_allclose(
+            row["min_true_clearance_m"], rows["z"]["min_true_clearance_m"], atol=1e-6
+        )
     # Read z-up, the y-up file is a room on its side: its start lies elsewhere.
-    sideways = EpisodeGenerator(config_from_args(parse_args(
-        args + ["--scene", str(yup), "--out", str(tmp_path / "side")]))).spec(0)
+    sideways = EpisodeGenerator(
+        config_from_args(parse_args(args + ["--scene", str(yup), "--out", str(tmp_path / "side")]))
+    ).spec(0)
     assert not np.allclose(sideways.start[:3], start[:3], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_in_process(tmp_path):
     from diagrams.campaign import main
 
     out = tmp_path / "c"
-    assert main(["--workers", "0", "--episodes", "3", "--episode-seconds", "1", "--families",
-                 "forward", "--families", "teleop", "--dynamics", "double", "--out", str(out),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "--workers",
+                "0",
+                "--episodes",
+                "3",
+                "--episode-seconds",
+                "1",
+                "--families",
+                "forward",
+                "--families",
+                "teleop",
+                "--dynamics",
+                "double",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     rows = read_results(out).to_pylist()
     assert [r["status"] for r in rows] == ["ok"] * 3
     assert [r["family"] for r in rows] == ["forward", "teleop", "forward"]
@@ -688,8 +885,11 @@ def test_cli_end_to_end_in_process(tmp_path):
 def test_quick_end_to_end(tmp_path):
     out = tmp_path / "cq"
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "diagrams.campaign", "--quick", "--out", str(out),
-                    "--no-progress"], check=True, timeout=600)
+    subprocess.run(
+        [sys.executable, "-m", "diagrams.campaign", "--quick", "--out", str(out), "--no-progress"],
+        check=True,
+        timeout=600,
+    )
     rows = read_results(out).to_pylist()
     assert len(rows) == 21 and all(r["status"] == "ok" for r in rows)
     assert {r["family"] for r in rows} == set(FAMILIES)
@@ -724,7 +924,8 @@ def _ray_faults(config, spec, scenes):
 
 @pytest.mark.slow
 def test_ray_records_raising_hanging_and_crashing_episodes_and_completes(
-        tmp_path, block_room, ray_pickles_this_module):
+    tmp_path, block_room, ray_pickles_this_module
+):
     config = _config(tmp_path, episodes=7, workers=2, timeout_s=8.0, scenes=[block_room])
     start = time.perf_counter()
     run_campaign(config, progress=False, episode_fn=_ray_faults)
@@ -739,8 +940,9 @@ def test_ray_records_raising_hanging_and_crashing_episodes_and_completes(
 
 
 @pytest.mark.slow
-def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
-                                                        ray_pickles_this_module):
+def test_ray_workers_are_replaced_after_worker_episodes(
+    tmp_path, block_room, ray_pickles_this_module
+):
     config = _config(tmp_path, episodes=6, workers=1, worker_episodes=2, scenes=[block_room])
     run_campaign(config, progress=False, episode_fn=pid_row)
     rows = sorted(read_results(config.out).to_pylist(), key=lambda r: r["episode_id"])
@@ -752,8 +954,9 @@ def test_ray_workers_are_replaced_after_worker_episodes(tmp_path, block_room,
 
 
 @pytest.mark.slow
-def test_ray_workers_over_the_memory_limit_are_replaced(tmp_path, block_room,
-                                                        ray_pickles_this_module):
+def test_ray_workers_over_the_memory_limit_are_replaced(
+    tmp_path, block_room, ray_pickles_this_module
+):
     # A 1 MB limit: every worker is over it after its first episode.
     config = _config(tmp_path, episodes=3, workers=1, worker_memory_mb=1.0, scenes=[block_room])
     run_campaign(config, progress=False, episode_fn=pid_row)
@@ -808,7 +1011,8 @@ def _journal(out):
 
 @pytest.mark.slow
 def test_a_worker_killed_mid_episode_loses_nothing_and_its_episode_runs_again(
-        tmp_path, block_room, ray_pickles_this_module, monkeypatch):
+    tmp_path, block_room, ray_pickles_this_module, monkeypatch
+):
     """12 real episodes of 1 s on 2 Ray workers; another process SIGKILLs the worker running
     episode 5 a tenth of a second into it. The campaign completes with an ok row for every episode:
     episode 5's failure ("worker died ... run again") is journaled, then it runs again on a
@@ -816,10 +1020,17 @@ def test_a_worker_killed_mid_episode_loses_nothing_and_its_episode_runs_again(
     starts = tmp_path / "starts.txt"
     monkeypatch.setenv("CAMPAIGN_TEST_STARTS", str(starts))  # Ray workers inherit it.
     monkeypatch.setenv("CAMPAIGN_TEST_VICTIM", "5")
-    config = _config(tmp_path, episodes=12, workers=2, scenes=[block_room],
-                     dynamics=["single", "double"], families=["forward", "any"])
-    killer = subprocess.Popen([sys.executable, "-c", KILLER, str(starts), "5"],
-                              stdout=subprocess.PIPE, text=True)
+    config = _config(
+        tmp_path,
+        episodes=12,
+        workers=2,
+        scenes=[block_room],
+        dynamics=["single", "double"],
+        families=["forward", "any"],
+    )
+    killer = subprocess.Popen(
+        [sys.executable, "-c", KILLER, str(starts), "5"], stdout=subprocess.PIPE, text=True
+    )
     try:
         run_campaign(config, progress=False, episode_fn=_announced_episode)
     finally:
@@ -845,15 +1056,42 @@ def test_a_killed_driver_resumes_and_completes(tmp_path, block_room):
     rerunning the same command skips what finished (those rows stay as written) and completes
     the campaign, one ok row per episode."""
     out = tmp_path / "c"
-    command = [sys.executable, "-m", "diagrams.campaign", "--scene", block_room,
-               "--episodes", "12", "--episode-seconds", "1", "--families", "forward",
-               "--dynamics", "single", "--dynamics", "double", "--workers", "2",
-               "--out", str(out), "--no-progress"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
-        + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
-    driver = subprocess.Popen(command, env=env, start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    command = [
+        sys.executable,
+        "-m",
+        "diagrams.campaign",
+        "--scene",
+        block_room,
+        "--episodes",
+        "12",
+        "--episode-seconds",
+        "1",
+        "--families",
+        "forward",
+        "--dynamics",
+        "single",
+        "--dynamics",
+        "double",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))]
+            + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        ),
+    }
+    driver = subprocess.Popen(
+        command,
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.time() + 300
         while not (out / "episodes.jsonl").is_file() or len(_journal(out)) < 3:
@@ -869,8 +1107,9 @@ def test_a_killed_driver_resumes_and_completes(tmp_path, block_room):
     before = {r["episode_id"]: r for r in _journal(out) if r["status"] == "ok"}
     assert 3 <= len(before) < 12
     assert not (out / "REPORT.md").exists()
-    subprocess.run(command, env=env, check=True, timeout=600, stdout=subprocess.DEVNULL,
-                   start_new_session=True)
+    subprocess.run(
+        command, env=env, check=True, timeout=600, stdout=subprocess.DEVNULL, start_new_session=True
+    )
     journal = _journal(out)
     ok = [r["episode_id"] for r in journal if r["status"] == "ok"]
     assert sorted(ok) == list(range(12))  # Each once: what had finished did not run again.
@@ -893,13 +1132,26 @@ def test_campaign_on_a_ray_start_head_cluster(tmp_path, block_room, ray_pickles_
     port = _free_port()
     temp = f"/tmp/ray_campaign_test_{port}"
     head = subprocess.Popen(
-        ["ray", "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
-         "--node-ip-address=127.0.0.1", "--include-dashboard=false", f"--temp-dir={temp}",
-         "--disable-usage-stats"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        [
+            "ray",
+            "start",
+            "--head",
+            "--block",
+            f"--port={port}",
+            "--num-cpus=2",
+            "--node-ip-address=127.0.0.1",
+            "--include-dashboard=false",
+            f"--temp-dir={temp}",
+            "--disable-usage-stats",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
-        config = _config(tmp_path, episodes=4, workers=2, address=f"127.0.0.1:{port}",
-                         scenes=[block_room])
+        config = _config(
+            tmp_path, episodes=4, workers=2, address=f"127.0.0.1:{port}", scenes=[block_room]
+        )
         deadline = time.time() + 60
         while True:  # Wait for the head's GCS to listen.
             try:
@@ -928,8 +1180,11 @@ def test_docs_list_the_results_schema():
 
     text = (Path(__file__).resolve().parent.parent / "docs" / "campaigns.md").read_text()
     rows = [line.split("|")[1:4] for line in text.splitlines() if line.startswith("| `")]
-    documented = [(n.strip().strip("`"), t.strip(), d.strip()) for n, t, d in rows
-                  if t.strip() in ("int64", "float64", "string", "bool")]
+    documented = [
+        (n.strip().strip("`"), t.strip(), d.strip())
+        for n, t, d in rows
+        if t.strip() in ("int64", "float64", "string", "bool")
+    ]
     assert documented == [tuple(c) for c in COLUMNS]
 
 

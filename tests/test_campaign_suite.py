@@ -23,12 +23,11 @@ from nerfcbf_drake.campaign.results import TIMING_COLUMNS, compare, compare_dirs
 from nerfcbf_drake.campaign.runner import _settings, deterministic_torch
 from nerfcbf_drake.campaign.suite import (
     load_suite,
-    part_configs,
     paired_comparison,
+    part_configs,
     run_suite,
     shipped_suites,
 )
-
 from tests.test_campaign import fake_row
 
 # The lead's ground-truth campaign (/work/campaigns/full_gt.yaml), which `full` must resume.
@@ -55,11 +54,10 @@ def test_full_suite_resumes_the_ground_truth_campaign(tmp_path):
     assert (part.name, nerf.name) == ("ground-truth", "nerf")
     assert _identity(gt_part) == _identity(gt)  # Same episodes: the campaign resumes.
     assert gt_part.out == str(tmp_path / "out" / "ground-truth")
-    assert (gt_part.dynamics, gt_part.families) == (["single", "double", "dubins"],
-                                                    list(FAMILIES))
+    assert (gt_part.dynamics, gt_part.families) == (["single", "double", "dubins"], list(FAMILIES))
     assert gt_part.run.mapping == "inline" and gt_part.controller == "visual-cbf"
     # The NeRF part: same scenes, plants and families, at least 7 episodes in every cell
-    # (the issue's >= 600 NeRF episodes).
+    # (>= 600 NeRF episodes).
     assert nerf_part.predictors == ["nerf"] and nerf_part.episodes == 600
     cells = len(nerf_part.scenes) * len(nerf_part.dynamics) * len(nerf_part.families)
     assert nerf_part.episodes >= 7 * cells
@@ -75,39 +73,51 @@ def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
     want = {("single", "visual-cbf", 0.1, 0.5), ("double", "visual-cbf", 0.1, 0.5)}
     want |= {("single", "visual-cbf", dc, 0.5) for dc in DC_SWEEP}
     want |= {("single", "visual-cbf", 0.1, a) for a in ALPHA_SWEEP}
-    want |= {("single", "density-cbf", dc, 0.5)
-             for dc in list(PAPER_DENSITY_DC) + [density_margin()[1]]}
-    got = {(c.dynamics[0], c.controller, c.run.cbf.d_c, c.run.cbf.alpha)
-           for c in configs.values() if c.controller != "nerf-navigation"}
+    want |= {
+        ("single", "density-cbf", dc, 0.5) for dc in list(PAPER_DENSITY_DC) + [density_margin()[1]]
+    }
+    got = {
+        (c.dynamics[0], c.controller, c.run.cbf.d_c, c.run.cbf.alpha)
+        for c in configs.values()
+        if c.controller != "nerf-navigation"
+    }
     assert got == want
     nav = [c for c in configs.values() if c.controller == "nerf-navigation"]
     assert sorted(c.dynamics[0] for c in nav) == ["double", "single"]
     for c in nav:
         assert (c.nerf_nav.first_iterations, c.nerf_nav.replan_iterations) == (
-            Plan().nav.first_iterations, Plan().nav.replan_iterations)
+            Plan().nav.first_iterations,
+            Plan().nav.replan_iterations,
+        )
     assert configs["di-cbf"].run.cbf.beta == 1.0
     for c in configs.values():
         assert c.episodes >= 50 and c.families == ["paper"] and len(c.dynamics) == 1
-        assert (c.run.rig, c.run.forward_magnitude, c.episode_seconds) == ("front", 1.0,
-                                                                           Plan().duration)
+        assert (c.run.rig, c.run.forward_magnitude, c.episode_seconds) == (
+            "front",
+            1.0,
+            Plan().duration,
+        )
         assert c.run.mapping == "inline"
         # Rows are a function of the seed: no wall-clock step budget fires (within the
         # episode timeout), however loaded the machine.
         assert c.run.cbf.step_budget_ms >= 1000.0 * c.timeout_s
 
 
-@pytest.mark.parametrize("text, message", [
-    ("parts:\n  - name: a\n    episodez: 3\n", "episodez"),
-    ("parts: []\n", "at least one part"),
-    ("parts:\n  - episodes: 3\n", "part 0: name ''"),
-    ("parts:\n  - name: a/b\n", "name 'a/b'"),
-    ("parts:\n  - name: a\n  - name: a\n", "two parts are named 'a'"),
-    ("parts:\n  - name: a\n    families: [nope]\n", "part 'a': unknown family 'nope'"),
-    ("parts:\n  - name: a\n    out: /tmp/x\n", "'out' is not a part key"),
-    ("parts: {name: a\n", "bad suite file"),
-    ("parts:\n  - name: a\n    compare_with: b\n", "compare_with 'b' is not a part"),
-    ("parts:\n  - name: a\n    compare_with: a\n", "compare_with names the part itself"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("parts:\n  - name: a\n    episodez: 3\n", "episodez"),
+        ("parts: []\n", "at least one part"),
+        ("parts:\n  - episodes: 3\n", "part 0: name ''"),
+        ("parts:\n  - name: a/b\n", "name 'a/b'"),
+        ("parts:\n  - name: a\n  - name: a\n", "two parts are named 'a'"),
+        ("parts:\n  - name: a\n    families: [nope]\n", "part 'a': unknown family 'nope'"),
+        ("parts:\n  - name: a\n    out: /tmp/x\n", "'out' is not a part key"),
+        ("parts: {name: a\n", "bad suite file"),
+        ("parts:\n  - name: a\n    compare_with: b\n", "compare_with 'b' is not a part"),
+        ("parts:\n  - name: a\n    compare_with: a\n", "compare_with names the part itself"),
+    ],
+)
 def test_bad_suite_file_is_one_line_naming_it(tmp_path, text, message):
     path = tmp_path / "s.yaml"
     path.write_text(text)
@@ -146,6 +156,7 @@ parts:
 """
 
 
+@pytest.mark.slow
 def test_tiny_suite_end_to_end_resumes_each_part(tmp_path):
     from tests.test_campaign import write_room_with_block
 
@@ -160,34 +171,46 @@ def test_tiny_suite_end_to_end_resumes_each_part(tmp_path):
         return fake_row(config, spec, collided=spec.episode_id == 1)
 
     out = tmp_path / "out"
-    report = run_suite(suite, out, workers=0, progress=False, command="cmd", log=lambda m: None,
-                       episode_fn=episode)
-    assert sorted(calls) == sorted([(str(out / "first"), i) for i in range(3)]
-                                   + [(str(out / "second"), i) for i in range(2)])
+    report = run_suite(
+        suite, out, workers=0, progress=False, command="cmd", log=lambda m: None, episode_fn=episode
+    )
+    assert sorted(calls) == sorted(
+        [(str(out / "first"), i) for i in range(3)] + [(str(out / "second"), i) for i in range(2)]
+    )
     assert [r["plant"] for r in read_results(out / "second").to_pylist()] == ["double"] * 2
     text = report.read_text()
-    rows = [line for line in text.splitlines() if line.startswith("| first")
-            or line.startswith("| second")]
+    rows = [
+        line
+        for line in text.splitlines()
+        if line.startswith("| first") or line.startswith("| second")
+    ]
     assert len(rows) == 2
     first = rows[0].split(" | ")
     # n, collisions and the bound of each part: 1 collision in 3, 1 in 2.
     assert first[2:5] == ["3 of 3", "1", f"{100 * clopper_pearson_upper(1, 3):.2f} %"]
-    assert rows[1].split(" | ")[2:5] == ["2 of 2", "1",
-                                         f"{100 * clopper_pearson_upper(1, 2):.2f} %"]
+    assert rows[1].split(" | ")[2:5] == [
+        "2 of 2",
+        "1",
+        f"{100 * clopper_pearson_upper(1, 2):.2f} %",
+    ]
     assert "[REPORT.md](first/REPORT.md)" in rows[0]
     assert (out / "first" / "REPORT.md").is_file() and (out / "second" / "REPORT.md").is_file()
     # Resume: nothing runs again; other settings in a part's directory are refused.
     calls.clear()
     run_suite(suite, out, workers=0, progress=False, log=lambda m: None, episode_fn=episode)
     assert calls == []
-    resumed = [line.split(" | ") for line in (out / "REPORT.md").read_text().splitlines()
-               if line.startswith("| first") or line.startswith("| second")]
+    resumed = [
+        line.split(" | ")
+        for line in (out / "REPORT.md").read_text().splitlines()
+        if line.startswith("| first") or line.startswith("| second")
+    ]
     assert [r[2:4] for r in resumed] == [["3 of 3", "1"], ["2 of 2", "1"]]
     assert [r[-2] for r in resumed] == ["n/a", "n/a"]  # Nothing ran: no wall time claimed.
     path.write_text(TINY.format(scene=scene).replace("episodes: 2", "episodes: 4"))
     with pytest.raises(ValueError, match="other settings"):
-        run_suite(load_suite(path), out, workers=0, progress=False, log=lambda m: None,
-                  episode_fn=episode)
+        run_suite(
+            load_suite(path), out, workers=0, progress=False, log=lambda m: None, episode_fn=episode
+        )
     assert calls == []  # Refused before any part ran.
 
 
@@ -199,21 +222,29 @@ def test_quick_suite_of_real_episodes_through_the_cli(tmp_path):
 
     scene = write_room_with_block(tmp_path / "room.obj")
     path = tmp_path / "tiny.yaml"
-    path.write_text(TINY.format(scene=scene).replace("episode_seconds: 1.0",
-                                                     "episode_seconds: 8.0"))
+    path.write_text(
+        TINY.format(scene=scene).replace("episode_seconds: 1.0", "episode_seconds: 8.0")
+    )
     out = tmp_path / "out"
-    assert main(["--suite", str(path), "--out", str(out), "--workers", "0", "--quick",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            ["--suite", str(path), "--out", str(out), "--workers", "0", "--quick", "--no-progress"]
+        )
+        == 0
+    )
     first, second = (read_results(out / p).to_pylist() for p in ("first", "second"))
     assert len(first) == 1 and len(second) == 2  # One per cell.
-    assert all(r["status"] == "ok" and r["sim_seconds"] == pytest.approx(3.0, abs=0.11)
-               for r in first + second)
+    assert all(
+        r["status"] == "ok" and r["sim_seconds"] == pytest.approx(3.0, abs=0.11)
+        for r in first + second
+    )
     assert "| first |" in (out / "REPORT.md").read_text()
 
 
 def test_compare_lists_differing_columns_timings_aside(tmp_path):
-    config = CampaignConfig(workers=0, dynamics=["single"], families=["forward"], episodes=3,
-                            out=str(tmp_path)).validate()
+    config = CampaignConfig(
+        workers=0, dynamics=["single"], families=["forward"], episodes=3, out=str(tmp_path)
+    ).validate()
     generator = EpisodeGenerator(config)
     a = [fake_row(config, generator.spec(i)) for i in range(3)]
     b = [dict(r) for r in a]
@@ -231,6 +262,7 @@ def test_compare_lists_differing_columns_timings_aside(tmp_path):
     assert set(TIMING_COLUMNS) >= {"wall_seconds", "step_ms_p50", "finished_at"}
 
 
+@pytest.mark.slow
 def test_compare_dirs_of_two_suites_part_by_part(tmp_path):
     import shutil
 
@@ -240,8 +272,14 @@ def test_compare_dirs_of_two_suites_part_by_part(tmp_path):
     scene = write_room_with_block(tmp_path / "room.obj")
     path = tmp_path / "tiny.yaml"
     path.write_text(TINY.format(scene=scene))
-    run_suite(load_suite(path), tmp_path / "a", workers=0, progress=False, log=lambda m: None,
-              episode_fn=lambda c, s, _: fake_row(c, s))
+    run_suite(
+        load_suite(path),
+        tmp_path / "a",
+        workers=0,
+        progress=False,
+        log=lambda m: None,
+        episode_fn=lambda c, s, _: fake_row(c, s),
+    )
     for name in ("b", "c"):
         shutil.copytree(tmp_path / "a", tmp_path / name)
     for part, episode in (("first", 0), ("second", 1)):  # c: one episode differs per part.
@@ -254,10 +292,12 @@ def test_compare_dirs_of_two_suites_part_by_part(tmp_path):
     assert compare_dirs(tmp_path / "a", tmp_path / "b") == []
     assert compare_dirs(tmp_path / "a", tmp_path / "c") == [
         "part first: episode 0: collided: False vs True",
-        "part second: episode 1: collided: False vs True"]
+        "part second: episode 1: collided: False vs True",
+    ]
     shutil.rmtree(tmp_path / "b" / "second")
     assert compare_dirs(tmp_path / "a", tmp_path / "b") == [
-        f"part second: only in {tmp_path / 'a'}"]
+        f"part second: only in {tmp_path / 'a'}"
+    ]
     assert compare_dirs(tmp_path / "a", tmp_path / "b", common_only=True) == []
     from diagrams.campaign import main
 
@@ -266,12 +306,18 @@ def test_compare_dirs_of_two_suites_part_by_part(tmp_path):
     assert main(["--compare", str(tmp_path / "a"), str(tmp_path / "nope")]) == 2
 
 
+@pytest.mark.slow
 def test_paper_family_starts_near_the_paper_start_facing_the_wall(tmp_path):
-    from nerfcbf_drake.scene import default_start_pose, load_scene
+    from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
 
-    config = CampaignConfig(workers=0, dynamics=["single", "double"], families=["paper"],
-                            episodes=80, out=str(tmp_path), run=dataclasses.replace(
-                                CampaignConfig().run, rig="front")).validate()
+    config = CampaignConfig(
+        workers=0,
+        dynamics=["single", "double"],
+        families=["paper"],
+        episodes=80,
+        out=str(tmp_path),
+        run=dataclasses.replace(CampaignConfig().run, rig="front"),
+    ).validate()
     generator = EpisodeGenerator(config)
     specs = [generator.spec(i) for i in range(config.episodes)]
     paper = default_start_pose(load_scene(None))
@@ -282,7 +328,8 @@ def test_paper_family_starts_near_the_paper_start_facing_the_wall(tmp_path):
     assert np.all(offset[:, 2] == 0.0)
     # Spread over the ranges (uniform), not all at the nominal start.
     assert np.ptp(offset[:, 0]) > PAPER_START_XY_M and np.ptp(offset[:, 3]) > math.radians(
-        PAPER_START_YAW_DEG)
+        PAPER_START_YAW_DEG
+    )
     # Both plants of one repetition share the start; the start depends on the seed.
     np.testing.assert_array_equal(starts[0], starts[1])
     assert not np.array_equal(starts[0], starts[2])
@@ -297,8 +344,14 @@ def test_paper_family_starts_near_the_paper_start_facing_the_wall(tmp_path):
 def test_baselines_get_their_settings_and_deterministic_torch(tmp_path):
     import torch
 
-    config = CampaignConfig(workers=0, dynamics=["single"], families=["paper"], episodes=1,
-                            controller="nerf-navigation", out=str(tmp_path)).validate()
+    config = CampaignConfig(
+        workers=0,
+        dynamics=["single"],
+        families=["paper"],
+        episodes=1,
+        controller="nerf-navigation",
+        out=str(tmp_path),
+    ).validate()
     config.nerf_nav.first_iterations = 123
     run = teleop_config(config, EpisodeGenerator(config).spec(0))
     assert run.nerf_nav.first_iterations == 123 and run.cache_dir
@@ -314,6 +367,7 @@ def test_baselines_get_their_settings_and_deterministic_torch(tmp_path):
     assert torch.are_deterministic_algorithms_enabled() == deterministic
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
     from tests.test_campaign import write_room_with_block
 
@@ -330,22 +384,34 @@ def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
 
     out = tmp_path / "out"
     with pytest.raises(KeyboardInterrupt, match="part 'first'"):
-        run_suite(load_suite(path), out, workers=0, progress=False, log=lambda m: None,
-                  episode_fn=interrupted)
+        run_suite(
+            load_suite(path),
+            out,
+            workers=0,
+            progress=False,
+            log=lambda m: None,
+            episode_fn=interrupted,
+        )
     assert calls == [(str(out / "first"), 0), (str(out / "first"), 1)]  # second never ran.
     assert len(read_results(out / "first")) == 1
     text = (out / "REPORT.md").read_text()
     assert "| first |" in text and "| second |" in text and "not run yet" in text
 
 
+@pytest.mark.slow
 def test_paired_comparison_pairs_identical_episodes_only(tmp_path):
     """Part A against part B: only the episodes both ran identically (same id, cell, start,
     seed, boxes; both ok) pair; the differences and their confidence half-width are the
     per-pair ones; a suite with `compare_with` reports them."""
     from tests.test_campaign import write_room_with_block
 
-    config = CampaignConfig(scenes=[str(write_room_with_block(tmp_path / "room.obj"))],
-                            episodes=4, dynamics=["single"], families=["forward"], workers=0)
+    config = CampaignConfig(
+        scenes=[str(write_room_with_block(tmp_path / "room.obj"))],
+        episodes=4,
+        dynamics=["single"],
+        families=["forward"],
+        workers=0,
+    )
     gen = EpisodeGenerator(config)
     a = [fake_row(config, gen.spec(i)) for i in range(4)]
     b = [dict(r) for r in a]
@@ -360,12 +426,21 @@ def test_paired_comparison_pairs_identical_episodes_only(tmp_path):
     np.testing.assert_allclose(half, 1.96 * np.std([0.1, 0.2], ddof=1) / np.sqrt(2))
 
     path = tmp_path / "pair.yaml"
-    path.write_text(TINY.format(scene=config.scenes[0]).replace(
-        "  - name: second", "    compare_with: second\n  - name: second").replace(
-        "episodes: 2", "episodes: 3").replace("dynamics: [double]", "dynamics: [single]")
-        .replace("families: [reverse, any]", "families: [forward]"))
-    report = run_suite(load_suite(path), tmp_path / "out", workers=0, progress=False,
-                       log=lambda m: None, episode_fn=lambda c, s, scenes: fake_row(c, s))
+    path.write_text(
+        TINY.format(scene=config.scenes[0])
+        .replace("  - name: second", "    compare_with: second\n  - name: second")
+        .replace("episodes: 2", "episodes: 3")
+        .replace("dynamics: [double]", "dynamics: [single]")
+        .replace("families: [reverse, any]", "families: [forward]")
+    )
+    report = run_suite(
+        load_suite(path),
+        tmp_path / "out",
+        workers=0,
+        progress=False,
+        log=lambda m: None,
+        episode_fn=lambda c, s, scenes: fake_row(c, s),
+    )
     text = report.read_text()
     assert "### first (A) against second (B)" in text
     assert "3 paired episodes; collisions: A 0, B 0." in text
@@ -379,7 +454,7 @@ def _fake_map_build(configs):
     from pathlib import Path as _Path
 
     from nerfcbf_drake.campaign.runner import SceneCache
-    from nerfcbf_drake.diagram import nerf_map_source
+    from nerfcbf_drake.sim.diagram import nerf_map_source
 
     marker = _Path(os.environ["FAKE_MAP_MARKER"])
     marker.write_text(f"{_time.time()}\n")
@@ -396,17 +471,19 @@ def _fake_map_build(configs):
         f.write(f"{_time.time()}\n")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fail", [False, True])
 def test_later_parts_maps_are_built_in_the_background_while_earlier_parts_run(
-        tmp_path, monkeypatch, fail):
+    tmp_path, monkeypatch, fail
+):
     """A suite whose NeRF part comes after a ground-truth part builds the NeRF part's missing
     maps in a background process while the ground-truth part runs, and waits for it before
     the NeRF part; a build that fails is logged and the NeRF part builds the maps itself."""
     import time
 
     import nerfcbf_drake.campaign.runner as runner
-    from nerfcbf_drake.diagram import nerf_map_source
-    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.scenes.scene import load_scene
+    from nerfcbf_drake.sim.diagram import nerf_map_source
     from tests.test_campaign import write_room_with_block
 
     scene = write_room_with_block(tmp_path / "room.obj")
@@ -417,8 +494,11 @@ def test_later_parts_maps_are_built_in_the_background_while_earlier_parts_run(
     target = nerf_map_source(load_scene(scene))
     assert not target.exists()
     path = tmp_path / "two.yaml"
-    path.write_text(TINY.format(scene=scene).replace(
-        "  - name: second\n", "  - name: second\n    predictors: [nerf]\n"))
+    path.write_text(
+        TINY.format(scene=scene).replace(
+            "  - name: second\n", "  - name: second\n    predictors: [nerf]\n"
+        )
+    )
     prepared = []  # (part directory, map there when the part's own preparation ran)
 
     def prepare(config, progress=True):
@@ -438,8 +518,15 @@ def test_later_parts_maps_are_built_in_the_background_while_earlier_parts_run(
         return fake_row(config, spec)
 
     logs = []
-    run_suite(load_suite(path), tmp_path / "out", workers=0, progress=False, log=logs.append,
-              episode_fn=episode, map_job=_fake_map_build)
+    run_suite(
+        load_suite(path),
+        tmp_path / "out",
+        workers=0,
+        progress=False,
+        log=logs.append,
+        episode_fn=episode,
+        map_job=_fake_map_build,
+    )
     assert seen == [True]  # The build started while the first part ran.
     assert any("in the background" in m for m in logs)
     if fail:
@@ -453,6 +540,13 @@ def test_later_parts_maps_are_built_in_the_background_while_earlier_parts_run(
     logs.clear()
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text("placeholder map")
-    run_suite(load_suite(path), tmp_path / "out2", workers=0, progress=False, log=logs.append,
-              episode_fn=episode, map_job=_fake_map_build)
+    run_suite(
+        load_suite(path),
+        tmp_path / "out2",
+        workers=0,
+        progress=False,
+        log=logs.append,
+        episode_fn=episode,
+        map_job=_fake_map_build,
+    )
     assert not any("background" in m for m in logs)

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-
 from conftest import ConstantDepthPredictor, WallPredictor
-from nerfcbf_drake.cbf import CbfConfig, VisualCbf, barrier, min_depth
-from nerfcbf_drake.dynamics import make_model
+
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf, barrier, min_depth
 
 DEPTH_MAX = 10.0
 
@@ -42,7 +42,7 @@ def wall_filter(dynamics="single", wall_x=3.0, **cfg):
 
 
 def wall_image(predictor, state):
-    from nerfcbf_drake.camera import planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 
     return predictor.predict_depth(planar_poses_to_X_WC(np.atleast_2d(state)[:, :4]))[0]
 
@@ -138,8 +138,16 @@ def test_candidate_draw_is_reproducible_per_step():
     np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("bad", [dict(alpha=1.0), dict(alpha=0.0), dict(batch_size=0),
-                                 dict(line_search_candidates=11), dict(beta=-1.0)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(alpha=1.0),
+        dict(alpha=0.0),
+        dict(batch_size=0),
+        dict(line_search_candidates=11),
+        dict(beta=-1.0),
+    ],
+)
 def test_bad_config_is_named(bad):
     with pytest.raises(ValueError, match=list(bad)[0]):
         CbfConfig(**bad).validate()
@@ -210,8 +218,9 @@ def test_candidate_draw_depends_on_the_step_index():
     img = wall_image(predictor, state)
     commands = [cbf.solve(img, [1.0, 0.0, 0.0], state, step_index=k).command for k in range(4)]
     assert len({tuple(np.round(c, 9)) for c in commands}) == 4
-    np.testing.assert_array_equal(commands[2], cbf.solve(img, [1.0, 0.0, 0.0], state,
-                                                         step_index=2).command)
+    np.testing.assert_array_equal(
+        commands[2], cbf.solve(img, [1.0, 0.0, 0.0], state, step_index=2).command
+    )
 
 
 class BlindPredictor(ConstantDepthPredictor):
@@ -288,8 +297,9 @@ def test_min_depth_equals_the_pixel_rules_on_random_batches(dtype):
         if trial % 7 == 0:
             depth[0] = np.nan
         limit = float(rng.choice([0.0, 0.5, 1.0]))
-        np.testing.assert_array_equal(min_depth(depth, DEPTH_MAX, limit),
-                                      _min_depth_reference(depth, DEPTH_MAX, limit))
+        np.testing.assert_array_equal(
+            min_depth(depth, DEPTH_MAX, limit), _min_depth_reference(depth, DEPTH_MAX, limit)
+        )
 
 
 class FixedMinimum(WallPredictor):
@@ -329,8 +339,9 @@ def test_max_invalid_fraction_reaches_the_current_image_and_the_predictions():
     cbf = VisualCbf(make_model("single"), HoledPredictor(3.0), cfg)
     nxt = cbf.model.step(state, [1.0, 0.0, 0.0], 0.1)
     assert cbf.barrier.predict(state, nxt)[0] == np.inf
-    assert np.isfinite(VisualCbf(make_model("single"), HoledPredictor(3.0)).barrier.predict(
-        state, nxt)[0])
+    assert np.isfinite(
+        VisualCbf(make_model("single"), HoledPredictor(3.0)).barrier.predict(state, nxt)[0]
+    )
 
 
 def test_normal_steps_carry_no_fault():
@@ -368,8 +379,9 @@ class StepPredictor(ConstantDepthPredictor):
     def predict_depth(self, X_WC):
         moved = np.linalg.norm(np.asarray(X_WC)[:, :3, 3] - self.origin, axis=1)
         values = np.where(moved < self.radius, self.near, self.far).astype(np.float32)
-        return np.broadcast_to(values[:, None, None], (len(X_WC),) + self.camera_config.shape
-                               ).copy()
+        return np.broadcast_to(
+            values[:, None, None], (len(X_WC),) + self.camera_config.shape
+        ).copy()
 
 
 def test_a_prediction_exactly_at_alpha_h_is_certified():
@@ -402,8 +414,9 @@ def test_candidate_batches():
     first = cbf.candidate_batch(rng, u0, u_brake, first=True)
     np.testing.assert_allclose(first[:4], [0.75 * u0, 0.5 * u0, 0.25 * u0, u_brake])
     later = cbf.candidate_batch(np.random.default_rng(1), u0, u_brake, first=False)
-    np.testing.assert_allclose(later, cbf.model.clip_command(
-        np.random.default_rng(1).normal(0.0, 1.0, size=(5, 3))))  # No line in later batches.
+    np.testing.assert_allclose(
+        later, cbf.model.clip_command(np.random.default_rng(1).normal(0.0, 1.0, size=(5, 3)))
+    )  # No line in later batches.
     cbf, _ = wall_filter(batch_size=4000, line_search_candidates=0, candidate_std=0.1)
     draw = cbf.candidate_batch(np.random.default_rng(2), u0, u_brake, first=True)
     np.testing.assert_allclose(draw.mean(axis=0), 0.0, atol=0.01)
@@ -442,7 +455,7 @@ def test_braking_wins_a_tie_with_an_earlier_candidate():
 
 
 def test_a_brake_that_is_not_finite_or_raises_becomes_zero():
-    from nerfcbf_drake.dynamics import SingleIntegratorModel
+    from nerfcbf_drake.robots.dynamics import SingleIntegratorModel
 
     class NanBrake(SingleIntegratorModel):
         def brake_command(self, state, dt):
@@ -506,14 +519,19 @@ def test_nan_patch_check_looks_where_each_move_heads():
     img = wall_image(WallPredictor(3.0), state)
     img[31:36, 57:62] = np.nan  # The 5x5 patch around the centre pixel (59, 33).
     img[31:36, 93:98] = np.nan  # And around pixel (95, 33), right of centre.
-    moves = np.array([[1.0, 0.0, 0.0],     # straight ahead: into the centre patch;
-                      [1.0, -0.59, 0.0],   # forward-right: x_n = 0.59, pixel u = 95;
-                      [1.0, 0.59, 0.0],    # forward-left: pixel u = 24, measured;
-                      [-1.0, 0.0, 0.0],    # backing away: not ahead, not checked;
-                      [1.0, -0.3, 0.0]])   # forward-right to pixel u = 77, measured.
+    moves = np.array(
+        [
+            [1.0, 0.0, 0.0],  # straight ahead: into the centre patch;
+            [1.0, -0.59, 0.0],  # forward-right: x_n = 0.59, pixel u = 95;
+            [1.0, 0.59, 0.0],  # forward-left: pixel u = 24, measured;
+            [-1.0, 0.0, 0.0],  # backing away: not ahead, not checked;
+            [1.0, -0.3, 0.0],
+        ]
+    )  # forward-right to pixel u = 77, measured.
     nxt = cbf.model.step(state, moves, 0.1)
-    np.testing.assert_array_equal(cbf.barrier.crosses_observed_surface(img, state, nxt),
-                                  [True, True, False, False, False])
+    np.testing.assert_array_equal(
+        cbf.barrier.crosses_observed_surface(img, state, nxt), [True, True, False, False, False]
+    )
     img[30, 59] = np.nan  # NaN just outside the 5x5 patch does not matter; one measured pixel
     for corner in ((35, 61), (31, 57)):  # inside it (its last or first row and column) does.
         holed = img.copy()
@@ -525,28 +543,31 @@ def test_nan_patch_check_looks_where_each_move_heads():
     nxt = cbf.model.step(state, moves, 0.1)
     np.testing.assert_array_equal(
         cbf.barrier.crosses_observed_surface(image(np.nan), state, nxt),
-        [True, True, True, False, True, True])
+        [True, True, True, False, True, True],
+    )
 
 
 def test_a_large_margin_still_lets_a_move_towards_a_far_wall_pass():
     cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig(d_c=0.45))
     state = np.array([1.0, 0.0, 0.0, 0.0])  # 2 m from the wall.
     nxt = cbf.model.step(state, [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], 0.1)
-    crosses = cbf.barrier.crosses_observed_surface(wall_image(WallPredictor(3.0), state), state,
-                                                   nxt)
+    crosses = cbf.barrier.crosses_observed_surface(
+        wall_image(WallPredictor(3.0), state), state, nxt
+    )
     np.testing.assert_array_equal(crosses, [False, False])
     state = np.array([2.4, 0.0, 0.0, 0.0])  # 0.6 m: 0.2 m + 0.45 m would reach it.
     nxt = cbf.model.step(state, [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], 0.1)
-    crosses = cbf.barrier.crosses_observed_surface(wall_image(WallPredictor(3.0), state), state,
-                                                   nxt)
+    crosses = cbf.barrier.crosses_observed_surface(
+        wall_image(WallPredictor(3.0), state), state, nxt
+    )
     np.testing.assert_array_equal(crosses, [False, True])
 
 
 def test_another_barrier_plugs_into_the_search():
     # The search only needs current() and predict(); a barrier's NaN predictions are +inf
     # (never certified) and the step brakes without a fault.
-    from nerfcbf_drake.barrier import Barrier
-    from nerfcbf_drake.search import CandidateSearch
+    from nerfcbf_drake.safety.barrier import Barrier
+    from nerfcbf_drake.safety.search import CandidateSearch
 
     class NanBarrier(Barrier):
         def current(self, depth, state):
@@ -583,9 +604,14 @@ def test_robust_reference_counts_a_maps_margin_once_and_stays_safe(dynamics):
     r = robust.solve(image(0.3), u0, state)
     assert not r.infeasible and not r.intervened and r.candidates == 2  # here + the nominal.
     np.testing.assert_allclose([r.h, r.h_next], [-0.2, -0.05], atol=1e-6)
-    for cbf in (VisualCbf(make_model(dynamics), ConstantDepthPredictor(0.15), cfg),  # No margin.
-                VisualCbf(make_model(dynamics), MarginPredictor(0.15, 0.15),
-                          CbfConfig(d_c=0.1, alpha=0.5, beta=0.0, robust_reference=False))):
+    for cbf in (
+        VisualCbf(make_model(dynamics), ConstantDepthPredictor(0.15), cfg),  # No margin.
+        VisualCbf(
+            make_model(dynamics),
+            MarginPredictor(0.15, 0.15),
+            CbfConfig(d_c=0.1, alpha=0.5, beta=0.0, robust_reference=False),
+        ),
+    ):
         assert cbf.solve(image(0.3), u0, state).infeasible  # The paper's condition.
     unsafe_here = VisualCbf(make_model(dynamics), MarginPredictor(0.05, 0.2), cfg)
     r = unsafe_here.solve(image(0.3), u0, state)

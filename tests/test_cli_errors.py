@@ -7,14 +7,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from box_rooms import write_box_room_obj
 
 from diagrams import build_room1_map, campaign, evaluate_map, paper_experiments
 from diagrams.room1_teleop import main
 from nerfcbf_drake.cache import CACHE_ENV, DEPRECATED_CACHE_ENV
 from nerfcbf_drake.nerf.checkpoint import read_payload, save_map
 from nerfcbf_drake.nerf.map import NerfMap
-from nerfcbf_drake.nerf.synthetic import write_box_room_obj
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.scenes.scene import load_scene
 
 RUN = ["--headless", "--policy", "forward", "--predictor", "ground-truth", "--duration", "0.2"]
 ROOT = os.geteuid() == 0  # Root writes into read-only (mode 0o555) directories anyway.
@@ -39,39 +39,45 @@ def private_cache(tmp_path, monkeypatch):
     monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
 
 
-@pytest.mark.parametrize("flags, needles", [
-    (["--seed", "-1"], ["seed", "-1"]),
-    (["--d-c", "-0.5"], ["cbf.d_c", "-0.5"]),
-    (["--d-c", "nan"], ["cbf.d_c", "nan"]),
-    (["--d-c", "10"], ["cbf.d_c", "depth_max"]),
-    (["--beta", "nan"], ["cbf.beta", "nan"]),
-    (["--duration", "0"], ["duration", "0"]),
-    (["--duration", "nan"], ["duration", "nan"]),
-    (["--realtime-rate", "-1"], ["realtime_rate", "-1"]),
-    (["--batch-size", "0"], ["cbf:", "batch_size", "0"]),
-    (["--alpha", "1"], ["cbf:", "alpha", "1"]),
-    (["--start", "nan", "0", "0", "0"], ["start[0]", "nan"]),
-    (["--start", "-2.1", "-2.6", "-1.2", "0"], ["inside an object", "--allow-unsafe-start"]),
-    (["--start", "-2", "2.66", "0", "0"], ["into a surface", "clearance"]),  # In the wall.
-    (["--start", "-2", "2.9", "0", "0"], ["outside scene", "room1"]),
-    (["--start", "1e300", "0", "0", "0"], ["outside scene", "1e+300"]),
-    (["--start", "-2", "0", "-1.5", "0"], ["below the floor"]),
-])
+@pytest.mark.parametrize(
+    "flags, needles",
+    [
+        (["--seed", "-1"], ["seed", "-1"]),
+        (["--d-c", "-0.5"], ["cbf.d_c", "-0.5"]),
+        (["--d-c", "nan"], ["cbf.d_c", "nan"]),
+        (["--d-c", "10"], ["cbf.d_c", "depth_max"]),
+        (["--beta", "nan"], ["cbf.beta", "nan"]),
+        (["--duration", "0"], ["duration", "0"]),
+        (["--duration", "nan"], ["duration", "nan"]),
+        (["--realtime-rate", "-1"], ["realtime_rate", "-1"]),
+        (["--batch-size", "0"], ["cbf:", "batch_size", "0"]),
+        (["--alpha", "1"], ["cbf:", "alpha", "1"]),
+        (["--start", "nan", "0", "0", "0"], ["start[0]", "nan"]),
+        (["--start", "-2.1", "-2.6", "-1.2", "0"], ["inside an object", "--allow-unsafe-start"]),
+        (["--start", "-2", "2.66", "0", "0"], ["into a surface", "clearance"]),  # In the wall.
+        (["--start", "-2", "2.9", "0", "0"], ["outside scene", "room1"]),
+        (["--start", "1e300", "0", "0", "0"], ["outside scene", "1e+300"]),
+        (["--start", "-2", "0", "-1.5", "0"], ["below the floor"]),
+    ],
+)
 def test_bad_flag_values(capsys, flags, needles):
     assert main(RUN + flags) == 2
     one_error_line(capsys, *needles)
 
 
-@pytest.mark.parametrize("text, needles", [
-    ("a: [\n", ["run.yaml", "line 2"]),  # Malformed YAML.
-    ("start: 5\n", ["run.yaml", "'start'", "5"]),
-    ("speling: 1\n", ["run.yaml", "speling"]),
-    ("cbf: 3\n", ["run.yaml", "'cbf'"]),
-    ("forward_magnitude: .nan\n", ["forward_magnitude", "nan"]),
-    ("limits: {max_speed: .inf}\n", ["limits.max_speed", "inf"]),
-    ("cbf: {d_c: .nan}\n", ["cbf.d_c", "nan"]),
-    ("policy: scripted\nscript: [{start: 0.0, command: [1.0]}]\n", ["script[0].command", "3"]),
-])
+@pytest.mark.parametrize(
+    "text, needles",
+    [
+        ("a: [\n", ["run.yaml", "line 2"]),  # Malformed YAML.
+        ("start: 5\n", ["run.yaml", "'start'", "5"]),
+        ("speling: 1\n", ["run.yaml", "speling"]),
+        ("cbf: 3\n", ["run.yaml", "'cbf'"]),
+        ("forward_magnitude: .nan\n", ["forward_magnitude", "nan"]),
+        ("limits: {max_speed: .inf}\n", ["limits.max_speed", "inf"]),
+        ("cbf: {d_c: .nan}\n", ["cbf.d_c", "nan"]),
+        ("policy: scripted\nscript: [{start: 0.0, command: [1.0]}]\n", ["script[0].command", "3"]),
+    ],
+)
 def test_bad_config_files(tmp_path, capsys, text, needles):
     path = tmp_path / "run.yaml"
     path.write_text(text)
@@ -119,14 +125,17 @@ def map_config(tmp_path, map_path):
     return ["--headless", "--policy", "forward", "--duration", "0.2", "--config", str(path)]
 
 
-@pytest.mark.parametrize("damage, needles", [
-    ("missing", ["not found"]),
-    ("empty", ["corrupt"]),
-    ("truncated", ["corrupt"]),
-    ("flipped", ["corrupt"]),
-    ("beta", ["checksum"]),  # An edited field config.
-    ("other scene", ["built for scene 'far_room'", "does not overlap", "room1"]),
-])
+@pytest.mark.parametrize(
+    "damage, needles",
+    [
+        ("missing", ["not found"]),
+        ("empty", ["corrupt"]),
+        ("truncated", ["corrupt"]),
+        ("flipped", ["corrupt"]),
+        ("beta", ["checksum"]),  # An edited field config.
+        ("other scene", ["built for scene 'far_room'", "does not overlap", "room1"]),
+    ],
+)
 def test_map_checkpoint_errors(tmp_path, capsys, box_map, damage, needles):
     path = tmp_path / "map.pt"
     data = box_map.read_bytes()
@@ -146,9 +155,15 @@ def test_map_checkpoint_errors(tmp_path, capsys, box_map, damage, needles):
         # Intact, but built for a room elsewhere than the run's Room1 (a map of an earlier
         # version of Room1 would load with a warning: test_nerf_checkpoint).
         directory = tmp_path / "far"
-        far = load_scene(write_box_room_obj(directory, room_lo=(50.0, 50.0, 0.0),
-                                            room_hi=(54.0, 53.0, 2.5), boxes=[],
-                                            name="far_room"))
+        far = load_scene(
+            write_box_room_obj(
+                directory,
+                room_lo=(50.0, 50.0, 0.0),
+                room_hi=(54.0, 53.0, 2.5),
+                boxes=[],
+                name="far_room",
+            )
+        )
         save_map(NerfMap.for_scene(far), path)
     assert main(map_config(tmp_path, path)) == 2
     one_error_line(capsys, "map checkpoint", *needles)
@@ -159,8 +174,9 @@ def test_unusable_cache_before_a_map_build(tmp_path, monkeypatch, capsys):
     blocker = tmp_path / "cache_file"
     blocker.write_text("")
     monkeypatch.setenv(CACHE_ENV, str(blocker))
-    assert main(["--headless", "--policy", "forward", "--duration", "0.2", "--scene",
-                 str(scene)]) == 2
+    assert (
+        main(["--headless", "--policy", "forward", "--duration", "0.2", "--scene", str(scene)]) == 2
+    )
     one_error_line(capsys, str(blocker), CACHE_ENV)
 
 
@@ -186,8 +202,12 @@ def test_other_clis_report_user_errors_in_one_line(tmp_path, capsys):
     one_error_line(capsys, "--max-frames", "-3")
     assert build_room1_map.main(["--memory-gib", "nan"]) == 2
     one_error_line(capsys, "--memory-gib", "nan")
-    assert evaluate_map.main(["--map", str(tmp_path / "nope.pt"),
-                              "--out", str(tmp_path / "eval.json")]) == 2
+    assert (
+        evaluate_map.main(
+            ["--map", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "eval.json")]
+        )
+        == 2
+    )
     one_error_line(capsys, "nope.pt", "not found")
     assert evaluate_map.main(["--out", str(a_file / "eval.json")]) == 2
     one_error_line(capsys, str(a_file))
@@ -201,12 +221,28 @@ def test_other_clis_report_user_errors_in_one_line(tmp_path, capsys):
     one_error_line(capsys, "seed", "-1")
 
 
+@pytest.mark.slow
 def test_a_user_error_in_a_subprocess_prints_no_traceback(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "diagrams.room1_teleop", *RUN, "--start", "-2", "0", "-1.5", "0",
-         "--out", str(tmp_path / "run")],
-        cwd=REPO_ROOT, capture_output=True, text=True, timeout=120,
-        env={**os.environ, CACHE_ENV: str(tmp_path / "cache")})
+        [
+            sys.executable,
+            "-m",
+            "diagrams.room1_teleop",
+            *RUN,
+            "--start",
+            "-2",
+            "0",
+            "-1.5",
+            "0",
+            "--out",
+            str(tmp_path / "run"),
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, CACHE_ENV: str(tmp_path / "cache")},
+    )
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]

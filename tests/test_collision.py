@@ -4,20 +4,36 @@ the same verdict through `compute_metrics` and a closed-loop episode."""
 import numpy as np
 import pytest
 
-from nerfcbf_drake.collision import (
+from nerfcbf_drake.evaluation.collision import (
     segment_mesh_distances,
     segment_segment_distances,
     swept_check,
 )
-from nerfcbf_drake.mesh_distance import MeshDistance
-from nerfcbf_drake.plants import BODY_RADIUS
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 
 
 def _box(lo, hi):
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])], dtype=float)
-    tris = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])],
+        dtype=float,
+    )
+    tris = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return corners, tris
 
 
@@ -42,8 +58,9 @@ def test_segment_segment_distances_match_closed_forms():
     q1 = np.array([[0.5, 1, 1], [3, 0, 0], [1, 1, 0], [1, 1, 0], [0, 0, 0]], float)
     # Skew crossing 1 apart; collinear with a gap of 1; parallel 1 apart; point to segment;
     # point to point.
-    np.testing.assert_allclose(segment_segment_distances(p0, p1, q0, q1),
-                               [1.0, 1.0, 1.0, 1.0, np.sqrt(3.0)], atol=1e-12)
+    np.testing.assert_allclose(
+        segment_segment_distances(p0, p1, q0, q1), [1.0, 1.0, 1.0, 1.0, np.sqrt(3.0)], atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -104,17 +121,28 @@ def test_one_state_and_bad_shapes():
 
 
 def test_compute_metrics_reports_the_swept_collision():
-    from nerfcbf_drake.evaluation import compute_metrics
+    from nerfcbf_drake.evaluation.metrics import compute_metrics
 
     mesh = _thin_wall()
     x = np.array([0.51, 0.71, 0.91, 1.11, 1.31])
     n = len(x)
     d = mesh.distance(np.stack([x, np.zeros(n), np.ones(n)], axis=1))
-    table = {"t": np.arange(n) * 0.1, "x": x, "y": np.zeros(n), "z": np.ones(n),
-             "est_x": x, "est_y": np.zeros(n), "est_z": np.ones(n),
-             "intervention": np.zeros(n), "intervened": np.zeros(n), "infeasible": np.zeros(n),
-             "compute_ms": np.ones(n), "candidates": np.ones(n),
-             "true_min_depth": d, "true_clearance": d - BODY_RADIUS}
+    table = {
+        "t": np.arange(n) * 0.1,
+        "x": x,
+        "y": np.zeros(n),
+        "z": np.ones(n),
+        "est_x": x,
+        "est_y": np.zeros(n),
+        "est_z": np.ones(n),
+        "intervention": np.zeros(n),
+        "intervened": np.zeros(n),
+        "infeasible": np.zeros(n),
+        "compute_ms": np.ones(n),
+        "candidates": np.ones(n),
+        "true_min_depth": d,
+        "true_clearance": d - BODY_RADIUS,
+    }
     m = compute_metrics(table, mesh)
     assert m["collided"] is True
     np.testing.assert_allclose(m["first_collision_t"], 0.2)

@@ -8,9 +8,11 @@ from nerfcbf_drake.config import TeleopConfig, load_config
 
 def test_yaml_round_trip(tmp_path):
     path = tmp_path / "run.yaml"
-    path.write_text("dynamics: double\npolicy: forward\nduration: 3.5\n"
-                    "cbf: {d_c: 0.5, alpha: 0.25}\nlimits: {max_speed: 1.5}\n"
-                    "start: [1.0, 2.0, 0.5, 3.0]\n")
+    path.write_text(
+        "dynamics: double\npolicy: forward\nduration: 3.5\n"
+        "cbf: {d_c: 0.5, alpha: 0.25}\nlimits: {max_speed: 1.5}\n"
+        "start: [1.0, 2.0, 0.5, 3.0]\n"
+    )
     config = load_config(path).validate()
     assert (config.dynamics, config.policy, config.duration) == ("double", "forward", 3.5)
     assert (config.cbf.d_c, config.cbf.alpha, config.cbf.beta) == (0.5, 0.25, 1.0)
@@ -24,11 +26,17 @@ def test_unknown_key_is_named(tmp_path):
         load_config(path)
 
 
-@pytest.mark.parametrize("field, value, message", [
-    ("dynamics", "hover", "unknown dynamics"), ("policy", "wander", "unknown policy"),
-    ("predictor", "oracle", "unknown predictor"), ("start", [1.0, 2.0], "start must be"),
-    ("duration", 0.0, "duration must be positive"),
-    ("map_storage", "hashed", "map_storage must be one of dense, blocks, got 'hashed'")])
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("dynamics", "hover", "unknown dynamics"),
+        ("policy", "wander", "unknown policy"),
+        ("predictor", "oracle", "unknown predictor"),
+        ("start", [1.0, 2.0], "start must be"),
+        ("duration", 0.0, "duration must be positive"),
+        ("map_storage", "hashed", "map_storage must be one of dense, blocks, got 'hashed'"),
+    ],
+)
 def test_bad_values_are_named(field, value, message):
     config = TeleopConfig()
     setattr(config, field, value)
@@ -44,17 +52,32 @@ def test_scripted_policy_needs_a_script():
 def test_flags_override_the_config_file(tmp_path):
     path = tmp_path / "run.yaml"
     path.write_text("dynamics: double\ncbf: {d_c: 0.5}\n")
-    config = config_from_args(parse_args(
-        ["--config", str(path), "--d-c", "0.9", "--headless", "--start", "1", "2", "3", "0.5",
-         "--batch-size", "20"]))
+    config = config_from_args(
+        parse_args(
+            [
+                "--config",
+                str(path),
+                "--d-c",
+                "0.9",
+                "--headless",
+                "--start",
+                "1",
+                "2",
+                "3",
+                "0.5",
+                "--batch-size",
+                "20",
+            ]
+        )
+    )
     assert config.dynamics == "double" and config.cbf.d_c == 0.9 and config.headless
     assert config.start == [1.0, 2.0, 3.0, 0.5] and config.cbf.batch_size == 20
 
 
 def test_d_c_range_depends_on_the_barrier():
     # Meters for the visual CBF; a density level (1/m, negative in the paper) for the density CBF.
-    from nerfcbf_drake.cbf import CbfConfig
     from nerfcbf_drake.errors import UserError
+    from nerfcbf_drake.safety.cbf import CbfConfig
 
     TeleopConfig(controller="density-cbf", cbf=CbfConfig(d_c=-30.0)).validate()
     with pytest.raises(UserError, match=r"cbf.d_c must lie in \[0, 10\) m"):
@@ -64,5 +87,6 @@ def test_d_c_range_depends_on_the_barrier():
 def test_map_storages_are_the_renderers():
     """The config names the renderer's storages without importing torch: the same tuple."""
     from nerfcbf_drake.config import MAP_STORAGES
-    from nerfcbf_drake.nerf.fast_render import STORAGES
+    from nerfcbf_drake.nerf.depth_renderer import STORAGES
+
     assert MAP_STORAGES == STORAGES

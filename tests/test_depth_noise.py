@@ -10,8 +10,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
-from nerfcbf_drake.camera import cbf_camera_config
-from nerfcbf_drake.depth_noise import (
+from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sensing.depth_noise import (
     AddDepthSensorModel,
     DepthNoise,
     DepthNoiseConfig,
@@ -38,8 +38,10 @@ class TickImage(LeafSystem):
     def __init__(self):
         super().__init__()
         self.DeclareAbstractOutputPort(
-            "depth", lambda: AbstractValue.Make(ImageDepth32F(CAMERA.width, CAMERA.height)),
-            self._calc)
+            "depth",
+            lambda: AbstractValue.Make(ImageDepth32F(CAMERA.width, CAMERA.height)),
+            self._calc,
+        )
 
     @staticmethod
     def tick(t):
@@ -69,8 +71,7 @@ def run_model(config, ticks, seed=0):
 def test_ports_and_sizes():
     model = DepthSensorModel(DepthNoiseConfig(preset="d435"), CAMERA)
     assert model.get_input_port(0).get_name() == "depth_image"
-    assert [model.get_output_port(i).get_name() for i in range(2)] == ["depth_image",
-                                                                        "frame_time"]
+    assert [model.get_output_port(i).get_name() for i in range(2)] == ["depth_image", "frame_time"]
     context = model.CreateDefaultContext()
     image = ImageDepth32F(CAMERA.width, CAMERA.height)
     image.mutable_data[:, :, 0] = 2.0
@@ -83,8 +84,9 @@ def test_ports_and_sizes():
     assert 1.9 < np.median(np.asarray(out.data)) < 2.1
 
 
-@pytest.mark.parametrize("preset,z", [("d435", 1.0), ("d435", 3.0), ("kinect-v1", 1.0),
-                                      ("kinect-v1", 3.0)])
+@pytest.mark.parametrize(
+    "preset,z", [("d435", 1.0), ("d435", 3.0), ("kinect-v1", 1.0), ("kinect-v1", 3.0)]
+)
 def test_axial_sigma_on_a_flat_wall(preset, z):
     noise = DepthNoise(DepthNoiseConfig(preset=preset, dropout=0.0), CAMERA)
     out = frames(noise, wall(z), 5)
@@ -140,8 +142,16 @@ def test_edge_holes_and_flying_pixels_at_a_step_edge():
 def test_lateral_jitter_moves_edge_pixels_only():
     image = wall(1.0)
     image[:, 60:] = 2.0
-    noise = DepthNoise(DepthNoiseConfig(preset="d435", lateral_sigma_px=7.0, edge_hole_prob=0.0,
-                                        flying_pixel_prob=0.0, dropout=0.0), CAMERA)
+    noise = DepthNoise(
+        DepthNoiseConfig(
+            preset="d435",
+            lateral_sigma_px=7.0,
+            edge_hole_prob=0.0,
+            flying_pixel_prob=0.0,
+            dropout=0.0,
+        ),
+        CAMERA,
+    )
     assert noise.lateral_sigma == pytest.approx(7.0 * 120 / 848)
     out = frames(noise, image, 10)
     swapped = (np.abs(out - 2.0) < 0.1)[:, :, :60].mean(axis=(0, 1))
@@ -157,7 +167,8 @@ def test_reproducible_per_seed_and_tick():
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     other, _ = DepthSensorModel(DepthNoiseConfig(preset="kinect-v1"), CAMERA, seed=8).frame(
-        wall(2.0), 5)
+        wall(2.0), 5
+    )
     assert not np.array_equal(a, other)
 
 
@@ -201,9 +212,11 @@ def test_frame_drop_keeps_the_last_delivered_frame():
 
 
 def test_config_yaml_presets_and_validation():
-    config = yaml_load_typed(schema=DepthNoiseConfig,
-                             data="{preset: d435, frame_drop: 0.1, dropout: 0.05}",
-                             defaults=DepthNoiseConfig())
+    config = yaml_load_typed(
+        schema=DepthNoiseConfig,
+        data="{preset: d435, frame_drop: 0.1, dropout: 0.05}",
+        defaults=DepthNoiseConfig(),
+    )
     resolved = config.resolved()
     assert (resolved.frame_drop, resolved.dropout, resolved.subpixel) == (0.1, 0.05, 0.08)
     assert DepthNoiseConfig().is_identity and not config.is_identity
@@ -225,8 +238,9 @@ def test_config_yaml_presets_and_validation():
 def test_default_inserts_nothing():
     builder = DiagramBuilder()
     source = builder.AddSystem(TickImage())
-    assert AddDepthSensorModel(builder, source.get_output_port(), DepthNoiseConfig(),
-                               CAMERA) is None
+    assert (
+        AddDepthSensorModel(builder, source.get_output_port(), DepthNoiseConfig(), CAMERA) is None
+    )
     assert builder.GetSystems() == [source]
 
 

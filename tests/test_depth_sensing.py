@@ -8,15 +8,27 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.room1_teleop import config_from_args, main, parse_args
 from nerfcbf_drake.config import TeleopConfig
-from nerfcbf_drake.diagram import build_teleop_diagram
-from nerfcbf_drake.simulation import run_episode
+from nerfcbf_drake.sim.diagram import build_teleop_diagram
+from nerfcbf_drake.sim.episode import run_episode
 
 
 def run(*args):
     # The paper's camera: these runs measure one sensor's model (a rig draws an independent
     # frame-drop stream per camera, and brakes when any camera's frame is stale).
-    config = config_from_args(parse_args(["--headless", "--predictor", "ground-truth",
-                                          "--policy", "forward", "--rig", "front", *args]))
+    config = config_from_args(
+        parse_args(
+            [
+                "--headless",
+                "--predictor",
+                "ground-truth",
+                "--policy",
+                "forward",
+                "--rig",
+                "front",
+                *args,
+            ]
+        )
+    )
     metrics, systems = run_episode(config)
     return metrics, systems
 
@@ -26,17 +38,22 @@ def system_names(diagram):
 
 
 def test_default_inserts_no_sensor_model():
-    diagram, systems = build_teleop_diagram(TeleopConfig(predictor="ground-truth",
-                                                         policy="forward", headless=True))
+    diagram, systems = build_teleop_diagram(
+        TeleopConfig(predictor="ground-truth", policy="forward", headless=True)
+    )
     assert systems.depth_sensor is None and systems.depth_validity is None
     assert not {"depth_sensor_model", "depth_validity"} & system_names(diagram)
 
 
 def test_flags_and_yaml_keys(tmp_path):
-    config = config_from_args(parse_args(["--depth-noise", "kinect-v1", "--frame-drop", "0.1",
-                                          "--latency-ms", "50"]))
-    assert (config.depth_noise.preset, config.depth_noise.frame_drop,
-            config.depth_noise.latency_ms) == ("kinect-v1", 0.1, 50.0)
+    config = config_from_args(
+        parse_args(["--depth-noise", "kinect-v1", "--frame-drop", "0.1", "--latency-ms", "50"])
+    )
+    assert (
+        config.depth_noise.preset,
+        config.depth_noise.frame_drop,
+        config.depth_noise.latency_ms,
+    ) == ("kinect-v1", 0.1, 50.0)
     path = tmp_path / "run.yaml"
     path.write_text("depth_noise: {preset: d435, max_frame_age_s: 0.5, dropout: 0.02}\n")
     config = config_from_args(parse_args(["--config", str(path), "--latency-ms", "300"]))
@@ -73,8 +90,9 @@ def test_d435_forward_run_does_not_collide():
 def test_stale_frames_brake_exactly_when_too_old():
     """Latency one period, half the frames dropped: the filter brakes (fault flagged) at the
     ticks whose newest delivered frame is older than max_frame_age_s (0.25 s), and only then."""
-    metrics, systems = run("--latency-ms", "100", "--frame-drop", "0.5", "--duration", "3",
-                           "--seed", "3")
+    metrics, systems = run(
+        "--latency-ms", "100", "--frame-drop", "0.5", "--duration", "3", "--seed", "3"
+    )
     table = systems.logger.table()
     model = systems.depth_sensor
     dropped = [model.frame(np.ones(model.camera.shape, np.float32), k)[1] for k in range(30)]

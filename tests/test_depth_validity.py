@@ -4,15 +4,20 @@ import math
 
 import numpy as np
 import pytest
+from conftest import ConstantDepthPredictor, WallPredictor
 from pydrake.systems.sensors import ImageDepth32F
 
-from conftest import ConstantDepthPredictor, WallPredictor
-from nerfcbf_drake.barrier import min_depth
-from nerfcbf_drake.camera import cbf_camera_config
-from nerfcbf_drake.cbf import CbfConfig, VisualCbf
-from nerfcbf_drake.depth_noise import DepthNoise, DepthNoiseConfig
-from nerfcbf_drake.depth_validity import STATUS_NAMES, DepthPixelRules, DepthValidity, near_depth
-from nerfcbf_drake.dynamics import SingleIntegratorModel
+from nerfcbf_drake.robots.dynamics import SingleIntegratorModel
+from nerfcbf_drake.safety.barrier import min_depth
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sensing.depth_noise import DepthNoise, DepthNoiseConfig
+from nerfcbf_drake.sensing.depth_validity import (
+    STATUS_NAMES,
+    DepthPixelRules,
+    DepthValidity,
+    near_depth,
+)
 
 CAMERA = cbf_camera_config()
 D435 = DepthNoise(DepthNoiseConfig(preset="d435"), CAMERA)

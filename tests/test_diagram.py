@@ -7,18 +7,37 @@ import numpy as np
 import pytest
 
 from diagrams.room1_teleop import config_from_args, main, parse_args
-from nerfcbf_drake.simulation import run_episode
+from nerfcbf_drake.sim.episode import run_episode
 
-REQUIRED_METRICS = ("collided", "min_true_clearance_m", "min_true_depth_m", "max_intervention",
-                    "mean_intervention", "intervened_steps", "infeasible_steps", "steps",
-                    "step_ms_median", "step_ms_p95")
+REQUIRED_METRICS = (
+    "collided",
+    "min_true_clearance_m",
+    "min_true_depth_m",
+    "max_intervention",
+    "mean_intervention",
+    "intervened_steps",
+    "infeasible_steps",
+    "steps",
+    "step_ms_median",
+    "step_ms_p95",
+)
 
 
 def worst_case(dynamics, *extra, predictor="ground-truth"):
     """The paper's worst case: full speed at the wall ahead. Ground-truth foresight by
     default, so these tests judge the filter itself, apart from any map's errors."""
-    args = ["--headless", "--dynamics", dynamics, "--policy", "forward", "--duration", "10",
-            "--predictor", predictor, *extra]
+    args = [
+        "--headless",
+        "--dynamics",
+        dynamics,
+        "--policy",
+        "forward",
+        "--duration",
+        "10",
+        "--predictor",
+        predictor,
+        *extra,
+    ]
     metrics, systems = run_episode(config_from_args(parse_args(args)))
     return metrics, systems.logger.table()
 
@@ -45,7 +64,7 @@ def test_paper_worst_case_is_safe_and_not_timid(dynamics):
 @pytest.mark.slow
 @pytest.mark.parametrize("dynamics", ["single", "double"])
 def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
-    """Issue 3's closed-loop target: the robot's own map and tracked pose in the loop, judged
+    """The closed-loop target: the robot's own map and tracked pose in the loop, judged
     by ground truth: no collision and min true depth >= d_c - 0.03 m."""
     d_c = 0.1
     metrics, table = worst_case(dynamics, predictor="nerf")
@@ -56,12 +75,13 @@ def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
     # off along the longest pixel ray, and with the robust reference (search.py) the margin
     # enters the stopping distance once, so the robot parks near d_c + that (0.30 m with the
     # shipped map's 10.9 cm calibration-conditional margin), never much farther.
-    from nerfcbf_drake.diagram import load_nerf_map
-    from nerfcbf_drake.rig import make_rig, range_factors
-    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.scenes.scene import load_scene
+    from nerfcbf_drake.sensing.rig import make_rig, range_factors
+    from nerfcbf_drake.sim.diagram import load_nerf_map
 
-    margin = load_nerf_map(load_scene(None)).margin * float(range_factors(
-        make_rig("ring4-tall").camera).max())
+    margin = load_nerf_map(load_scene(None)).margin * float(
+        range_factors(make_rig("ring4-tall").camera).max()
+    )
     assert metrics["final_true_depth_m"] <= d_c + margin + 0.08
     # The filter ran on the tracked pose, which stayed near the truth (parked at a flat wall
     # included, where sliding along it is unobservable).
@@ -87,9 +107,23 @@ def test_cli_writes_metrics_and_log(tmp_path, capsys):
     with open(out / "log.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == metrics["steps"] == 10
-    for column in ("t", "x", "y", "yaw", "vel_x", "vel_y", "nominal_v_forward", "command_v_forward", "h", "h_next",
-                   "intervention", "true_min_depth", "true_clearance", "candidates",
-                   "compute_ms"):
+    for column in (
+        "t",
+        "x",
+        "y",
+        "yaw",
+        "vel_x",
+        "vel_y",
+        "nominal_v_forward",
+        "command_v_forward",
+        "h",
+        "h_next",
+        "intervention",
+        "true_min_depth",
+        "true_clearance",
+        "candidates",
+        "compute_ms",
+    ):
         assert column in rows[0], column
     np.testing.assert_allclose([float(r["t"]) for r in rows], np.arange(10) * 0.1, atol=1e-9)
     # The command applied over [t_k, t_k+1) comes from the image at t_k: no extra delay.
@@ -98,8 +132,7 @@ def test_cli_writes_metrics_and_log(tmp_path, capsys):
 
 
 def test_scene_flag_and_start_pose(box_room):
-    metrics, table = worst_case("single", "--scene", str(box_room), "--start", "0.5", "0", "1",
-                                "0")
+    metrics, table = worst_case("single", "--scene", str(box_room), "--start", "0.5", "0", "1", "0")
     assert metrics["scene"] == "box_room" and not metrics["collided"]
     np.testing.assert_allclose(table["x"][0], 0.5)
     assert metrics["final_true_depth_m"] <= 0.25
@@ -112,14 +145,24 @@ def test_bad_input_exits_with_a_named_error(tmp_path, capsys):
     assert "needs Meshcat" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_block_map_storage_drives_the_same_episode_as_the_dense_grid():
     """`--map-storage blocks` renders the same depths as the dense grid, so with inline
     mapping (no thread timing) the whole closed loop, map updates included, logs the same
     numbers but for the measured step times."""
     tables = {}
     for storage in ("dense", "blocks"):
-        args = ["--headless", "--policy", "forward", "--duration", "3", "--mapping", "inline",
-                "--map-storage", storage]
+        args = [
+            "--headless",
+            "--policy",
+            "forward",
+            "--duration",
+            "3",
+            "--mapping",
+            "inline",
+            "--map-storage",
+            storage,
+        ]
         metrics, systems = run_episode(config_from_args(parse_args(args)))
         assert metrics["steps"] == 30 and not metrics["collided"]
         tables[storage] = systems.logger.table()

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nerfcbf_drake.dynamics import PlantLimits, make_model
+from nerfcbf_drake.robots.dynamics import PlantLimits, make_model
 
 DT = 0.1
 
@@ -25,8 +25,7 @@ def test_single_integrator_arc_is_exact():
     for _ in range(10):
         x = m.step(x, [v, 0.0, w], DT)[0]
     yaw = w * 10 * DT
-    np.testing.assert_allclose(x[:2], [np.sin(yaw) * v / w, (1 - np.cos(yaw)) * v / w],
-                               atol=1e-12)
+    np.testing.assert_allclose(x[:2], [np.sin(yaw) * v / w, (1 - np.cos(yaw)) * v / w], atol=1e-12)
     np.testing.assert_allclose(x[3], yaw)
 
 
@@ -94,17 +93,22 @@ def test_applied_velocity_is_world_frame():
     yaw = np.pi / 2
     single, dubins, double = make_model("single"), make_model("dubins"), make_model("double")
     np.testing.assert_allclose(
-        single.applied_velocity_world([0, 0, 0, yaw], [1.0, 0.5, 0.3]), [[-0.5, 1.0]], atol=1e-12)
+        single.applied_velocity_world([0, 0, 0, yaw], [1.0, 0.5, 0.3]), [[-0.5, 1.0]], atol=1e-12
+    )
     np.testing.assert_allclose(
-        dubins.applied_velocity_world([0, 0, 0, yaw], [1.0, 0.3]), [[0.0, 1.0]], atol=1e-12)
+        dubins.applied_velocity_world([0, 0, 0, yaw], [1.0, 0.3]), [[0.0, 1.0]], atol=1e-12
+    )
     np.testing.assert_allclose(
-        double.applied_velocity_world([0, 0, 0, yaw, 0.2, -0.1], [1.0, 0, 0]), [[0.2, -0.1]])
+        double.applied_velocity_world([0, 0, 0, yaw, 0.2, -0.1], [1.0, 0, 0]), [[0.2, -0.1]]
+    )
 
 
 def test_capabilities_are_properties_of_the_model():
     # What the filter, the policies and the baselines read instead of the model's name.
-    caps = {name: (make_model(name).has_velocity_state, make_model(name).can_strafe)
-            for name in ("single", "double", "dubins")}
+    caps = {
+        name: (make_model(name).has_velocity_state, make_model(name).can_strafe)
+        for name in ("single", "double", "dubins")
+    }
     assert caps == {"single": (False, True), "double": (True, True), "dubins": (False, False)}
     for name in caps:
         m = make_model(name)

@@ -13,10 +13,15 @@ def synthetic_table(intervention, depth, t=None):
     n = len(intervention)
     t = np.arange(n) * 0.1 if t is None else t
     intervention = np.asarray(intervention, float)
-    return {"t": t, "intervention": intervention, "intervened": (intervention > 0) * 1.0,
-            "true_min_depth": np.asarray(depth, float),
-            "true_clearance": np.asarray(depth, float) - 0.05, "h": 0.1 - np.asarray(depth),
-            "compute_ms": np.full(n, 2.0)}
+    return {
+        "t": t,
+        "intervention": intervention,
+        "intervened": (intervention > 0) * 1.0,
+        "true_min_depth": np.asarray(depth, float),
+        "true_clearance": np.asarray(depth, float) - 0.05,
+        "h": 0.1 - np.asarray(depth),
+        "compute_ms": np.full(n, 2.0),
+    }
 
 
 def test_run_metrics_finds_the_first_intervention_and_the_sharpest_rise():
@@ -32,7 +37,7 @@ def test_run_metrics_finds_the_first_intervention_and_the_sharpest_rise():
 
 
 def test_segments_crossing_a_wall_are_found(box_room):
-    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.scenes.scene import load_scene
 
     scene = load_scene(box_room)  # Box (-3, -2, 0) to (3, 2, 2.5).
     p0 = np.array([[2.95, 0.0, 1.0], [2.0, 0.0, 1.0], [2.9, 1.9, 1.0]])
@@ -78,7 +83,6 @@ def test_runs_are_reproducible_and_seeds_differ(tmp_path):
     assert (tmp_path / "raw" / "a" / "ground-truth" / "run1" / "log.csv").is_file()
 
 
-
 @pytest.mark.slow
 @pytest.mark.parametrize("dynamics", ["single", "double"])
 def test_nerf_navigation_runs_repeat_exactly(tmp_path, dynamics):
@@ -108,12 +112,25 @@ def test_nerf_navigation_runs_repeat_exactly(tmp_path, dynamics):
     assert np.max(a.table["intervention"]) > 0.05
 
 
-SECTIONS = ["## 1. Single integrator", "## 2. Double integrator", "## 3. NeRF-Navigation",
-            "## 4. Runtime", "## 5. Parameter sweeps", "## 6. Ablation: density CBF",
-            "## Issue checklist"]
-FIGURES = ["fig3_render_strip.png", "fig4a_single_cbf.png", "fig4b_single_nerf_nav.png",
-           "fig5a_double_cbf.png", "fig5b_double_nerf_nav.png", "fig6_sweeps.png",
-           "fig7a_density_cbf.png", "fig7b_density_slice.png"]
+SECTIONS = [
+    "## 1. Single integrator",
+    "## 2. Double integrator",
+    "## 3. NeRF-Navigation",
+    "## 4. Runtime",
+    "## 5. Parameter sweeps",
+    "## 6. Ablation: density CBF",
+    "## Issue checklist",
+]
+FIGURES = [
+    "fig3_render_strip.png",
+    "fig4a_single_cbf.png",
+    "fig4b_single_nerf_nav.png",
+    "fig5a_double_cbf.png",
+    "fig5b_double_nerf_nav.png",
+    "fig6_sweeps.png",
+    "fig7a_density_cbf.png",
+    "fig7b_density_slice.png",
+]
 
 
 @pytest.mark.slow
@@ -121,8 +138,7 @@ def test_quick_end_to_end(tmp_path):
     from diagrams.paper_experiments import main
 
     out = tmp_path / "paper"
-    assert main(["--quick", "--out", str(out), "--predictor", "ground-truth",
-                 "--no-progress"]) == 0
+    assert main(["--quick", "--out", str(out), "--predictor", "ground-truth", "--no-progress"]) == 0
     report = (out / "REPORT.md").read_text()
     for figure in FIGURES:
         path = out / "figures" / figure
@@ -136,16 +152,31 @@ def test_quick_end_to_end(tmp_path):
     assert positions == sorted(positions)
     for start, end in zip(positions, positions[1:] + [len(report)]):
         body = report[start:end]
-        rows = [line for line in body.splitlines() if line.startswith("| ")
-                and not line.startswith("| predictor") and re.search(r"\d\.\d", line)]
-        assert rows or "[x]" in body or "[ ]" in body, report[start:start + 80]
+        rows = [
+            line
+            for line in body.splitlines()
+            if line.startswith("| ")
+            and not line.startswith("| predictor")
+            and re.search(r"\d\.\d", line)
+        ]
+        assert rows or "[x]" in body or "[ ]" in body, report[start : start + 80]
     # The numbers come from the runs: the report's SI row matches the raw metrics.
-    metrics = json.loads((out / "raw" / "si_cbf" / "ground-truth" / "run0" /
-                          "metrics.json").read_text())
-    assert f"| ground-truth | {0 if metrics['collided'] else 1}/1 | 0/1 | " \
-           f"{metrics['min_true_depth_m']:.3f} |" in report
-    for key in ("si_cbf", "di_cbf", "nav_si", "nav_di", "sweep_dc_0.5", "sweep_alpha_0.25",
-                "density_cbf_-30"):
+    metrics = json.loads(
+        (out / "raw" / "si_cbf" / "ground-truth" / "run0" / "metrics.json").read_text()
+    )
+    assert (
+        f"| ground-truth | {0 if metrics['collided'] else 1}/1 | 0/1 | "
+        f"{metrics['min_true_depth_m']:.3f} |" in report
+    )
+    for key in (
+        "si_cbf",
+        "di_cbf",
+        "nav_si",
+        "nav_di",
+        "sweep_dc_0.5",
+        "sweep_alpha_0.25",
+        "density_cbf_-30",
+    ):
         assert summary["settings"][key]["ground-truth"]["runs"] == 1
     runtime = summary["runtime"]["ground-truth"]
     assert runtime["batch_10_candidates"] == 11 and runtime["nominal_safe_candidates"] == 1

@@ -1,4 +1,4 @@
-"""The filter's own guards (issue: faults and bad input never unsafe), with synthetic predictors.
+"""The filter's own guards (faults and bad input are never unsafe), with synthetic predictors.
 
 Each safety defect found on the old filter has a regression test here that failed on it: a blind
 (+inf) prediction certified up to the wall, a map hole/near-clip render certified through it,
@@ -11,17 +11,17 @@ import time
 
 import numpy as np
 import pytest
+from conftest import ConstantDepthPredictor, WallPredictor
 from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F
 
-from conftest import ConstantDepthPredictor, WallPredictor
-from nerfcbf_drake.camera import planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig, VisualCbf
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.predictors import ObservationPredictor
-from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES, VisualCbfFilter
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, VisualCbfFilter
+from nerfcbf_drake.safety.predictors import ObservationPredictor
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 WALL_X = 3.0
@@ -111,7 +111,7 @@ def test_blind_prediction_with_inertia_brakes_in_time():
     assert distance.min() > BODY_RADIUS
     # Like a correct prediction, less the observation slack: depth - beta * speed stays above
     # d_c - slack, up to the discrete-time overshoot of alpha.
-    from nerfcbf_drake.barrier import OBSERVATION_SLACK
+    from nerfcbf_drake.safety.barrier import OBSERVATION_SLACK
 
     speed = np.linalg.norm(states[:, 4:6], axis=1)
     assert np.all(distance - cbf.config.beta * speed > cbf.config.d_c - OBSERVATION_SLACK - 0.02)
@@ -164,15 +164,31 @@ def test_infeasible_ties_brake_instead_of_driving_on(dynamics):
     r = cbf.solve(sensor(state), [1.0, 0.0, 0.0], state)
     assert r.infeasible
     np.testing.assert_allclose(r.command, model.brake_command(state, DT))
-    np.testing.assert_allclose(r.h_next, cbf.config.d_c + (1.0 if dynamics == "double" else 0)
-                               * np.linalg.norm(model.step(state, r.command, DT)[0, 4:6]))
+    np.testing.assert_allclose(
+        r.h_next,
+        cbf.config.d_c
+        + (1.0 if dynamics == "double" else 0)
+        * np.linalg.norm(model.step(state, r.command, DT)[0, 4:6]),
+    )
 
 
-@pytest.mark.parametrize("bad", [dict(d_c=-0.5), dict(d_c=np.nan), dict(d_c=10.0),
-                                 dict(d_c=25.0), dict(beta=np.nan), dict(beta=-1.0),
-                                 dict(alpha=np.nan), dict(candidate_std=np.inf),
-                                 dict(seed=-1), dict(step_budget_ms=0.0),
-                                 dict(step_budget_ms=np.nan), dict(batch_size=2.5)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(d_c=-0.5),
+        dict(d_c=np.nan),
+        dict(d_c=10.0),
+        dict(d_c=25.0),
+        dict(beta=np.nan),
+        dict(beta=-1.0),
+        dict(alpha=np.nan),
+        dict(candidate_std=np.inf),
+        dict(seed=-1),
+        dict(step_budget_ms=0.0),
+        dict(step_budget_ms=np.nan),
+        dict(batch_size=2.5),
+    ],
+)
 def test_bad_numbers_are_refused_before_any_step(bad):
     # Old filter: d_c = -0.5, NaN d_c, d_c >= depth_max and NaN beta were accepted.
     with pytest.raises(ValueError, match=list(bad)[0]):
@@ -189,12 +205,17 @@ def test_config_validation_helpers():
         CbfConfig(d_c=-30.0).validate_for_camera()
 
 
-@pytest.mark.parametrize("image, message", [
-    (np.full((680, 1200), 0.05, np.float32), "depth image is 1200x680 but the predictor renders "
-                                             "120x68"),
-    (np.full((68, 120, 1), 0.05, np.float32), r"shape \(68, 120, 1\)"),
-    (np.full((68, 120), 50, np.uint16), "dtype uint16"),
-])
+@pytest.mark.parametrize(
+    "image, message",
+    [
+        (
+            np.full((680, 1200), 0.05, np.float32),
+            "depth image is 1200x680 but the predictor renders 120x68",
+        ),
+        (np.full((68, 120, 1), 0.05, np.float32), r"shape \(68, 120, 1\)"),
+        (np.full((68, 120), 50, np.uint16), "dtype uint16"),
+    ],
+)
 def test_malformed_current_image_is_refused(image, message):
     # Old VisualCbf.solve: a 1200x680 image passed the 2 m/s nominal 5 cm from a wall, a
     # (68, 120, 1) image was read as 68 images, uint16 millimetres as metres.
@@ -253,7 +274,7 @@ def test_infinite_predicted_minima_count_as_depth_max():
     nxt = cbf.model.step(state, [1.0, 0.0, 0.0], DT)
     np.testing.assert_allclose(cbf.barrier.predict(state, nxt), [0.1 - 10.0])  # Not -inf.
     # With the current image, the observed wall 1.9 m ahead of the next pose caps it.
-    from nerfcbf_drake.barrier import OBSERVATION_SLACK
+    from nerfcbf_drake.safety.barrier import OBSERVATION_SLACK
 
     r = cbf.solve(sensor(state), [1.0, 0.0, 0.0], state)
     np.testing.assert_allclose(r.h_next, 0.1 - 1.9 - OBSERVATION_SLACK, atol=1e-6)
@@ -268,8 +289,11 @@ def test_a_step_over_its_time_budget_brakes(caplog):
     assert r.infeasible and "over its budget of 10 ms" in r.fault
     assert "step 4" in caplog.text and "budget" in caplog.text
     # The default budget never trips on a normal step.
-    assert not VisualCbf(make_model("single"), WallPredictor(WALL_X)).solve(
-        sensor(state), [1.0, 0.0, 0.0], state).infeasible
+    assert (
+        not VisualCbf(make_model("single"), WallPredictor(WALL_X))
+        .solve(sensor(state), [1.0, 0.0, 0.0], state)
+        .infeasible
+    )
 
 
 def test_nan_nominal_counts_as_intervened():

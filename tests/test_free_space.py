@@ -5,32 +5,46 @@ import time
 
 import numpy as np
 import pytest
+from box_rooms import write_box_room_obj
 
-from nerfcbf_drake.free_space import FreeSpace
-from nerfcbf_drake.mesh_distance import MeshDistance
-from nerfcbf_drake.nerf.scan import (DEFAULT_MAX_SCAN_RADIUS, ScanConfig, default_scan_radius,
-                                     plan_scan_poses, plan_viewpoints, scan_radius)
-from nerfcbf_drake.nerf.synthetic import write_box_room_obj
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.nerf.scan import (
+    DEFAULT_MAX_SCAN_RADIUS,
+    ScanConfig,
+    default_scan_radius,
+    plan_scan_poses,
+    plan_viewpoints,
+    scan_radius,
+)
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.scenes.free_space import FreeSpace
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import load_scene
 
 
 @pytest.fixture(scope="module")
 def corridor(tmp_path_factory):
     """A 60 m long, 3 m wide, empty corridor: the explored area grows linearly with the
     radius until the radius reaches the far end."""
-    path = write_box_room_obj(tmp_path_factory.mktemp("corridor"), (-30.0, -1.5, 0.0),
-                              (30.0, 1.5, 2.5), boxes=[], name="corridor")
+    path = write_box_room_obj(
+        tmp_path_factory.mktemp("corridor"),
+        (-30.0, -1.5, 0.0),
+        (30.0, 1.5, 2.5),
+        boxes=[],
+        name="corridor",
+    )
     return load_scene(path)
 
 
 @pytest.fixture(scope="module")
 def hall(tmp_path_factory):
     """A 200 x 200 m hall with one 1 x 1 m pillar: a bounding box of 4 million 10 cm cells."""
-    path = write_box_room_obj(tmp_path_factory.mktemp("hall"), (-100.0, -100.0, 0.0),
-                              (100.0, 100.0, 3.0),
-                              boxes=[((1.0, -0.5, 0.0), (2.0, 0.5, 3.0), (0.5, 0.5, 0.5))],
-                              name="hall")
+    path = write_box_room_obj(
+        tmp_path_factory.mktemp("hall"),
+        (-100.0, -100.0, 0.0),
+        (100.0, 100.0, 3.0),
+        boxes=[((1.0, -0.5, 0.0), (2.0, 0.5, 3.0), (0.5, 0.5, 0.5))],
+        name="hall",
+    )
     return load_scene(path)
 
 
@@ -59,8 +73,10 @@ def test_no_free_space_or_a_start_outside_is_a_one_line_user_error(tmp_path):
     radius' reach of the bounds leaves the fill no grid. Both are the user's start (or scene)
     and say so in one line, not as a traceback."""
     from nerfcbf_drake.errors import UserError
-    closet = load_scene(write_box_room_obj(tmp_path, (0.0, 0.0, 0.0), (0.3, 0.3, 2.0),
-                                           boxes=[], name="closet"))
+
+    closet = load_scene(
+        write_box_room_obj(tmp_path, (0.0, 0.0, 0.0), (0.3, 0.3, 2.0), boxes=[], name="closet")
+    )
     mesh = MeshDistance(closet.vertices, closet.triangles)
     with pytest.raises(UserError, match=r"closet: no free space .*--start") as error:
         FreeSpace(closet, mesh, [0.15, 0.15, 1.0, 0.0], 0.1, spacing=0.05)
@@ -116,7 +132,7 @@ def test_monastery_scan_plans_its_neighbourhood_not_its_bounding_box():
     from pathlib import Path
 
     from nerfcbf_drake.nerf.build import robot_heights
-    from nerfcbf_drake.scene import default_start_pose
+    from nerfcbf_drake.scenes.scene import default_start_pose
 
     pybullet_data = pytest.importorskip("pybullet_data")
     scene = load_scene(Path(pybullet_data.getDataPath()) / "samurai.urdf")

@@ -35,7 +35,7 @@ def import_graph(root, package="nerfcbf_drake"):
             elif isinstance(node, ast.ImportFrom):
                 if node.level:  # Relative: resolve against this module's package.
                     base = name.split(".") if is_package else name.split(".")[:-1]
-                    base = base[:len(base) - (node.level - 1)]
+                    base = base[: len(base) - (node.level - 1)]
                     source = ".".join(base + ([node.module] if node.module else []))
                 else:
                     source = node.module or ""
@@ -113,14 +113,17 @@ def _write_package(root, files):
 
 
 def test_the_check_finds_function_level_cycles_and_entry_points(tmp_path):
-    _write_package(tmp_path, {
-        "__init__.py": "",
-        "a.py": "from pkg import b\n",
-        "b.py": "def f():\n    from pkg.sub import c\n",
-        "sub/__init__.py": "from .c import thing\n",
-        "sub/c.py": "def g():\n    from ..a import x\n    import diagrams.cli\n",
-        "d.py": "import pkg.a\n",  # Depends on the cycle but is not part of it.
-    })
+    _write_package(
+        tmp_path,
+        {
+            "__init__.py": "",
+            "a.py": "from pkg import b\n",
+            "b.py": "def f():\n    from pkg.sub import c\n",
+            "sub/__init__.py": "from .c import thing\n",
+            "sub/c.py": "def g():\n    from ..a import x\n    import diagrams.cli\n",
+            "d.py": "import pkg.a\n",  # Depends on the cycle but is not part of it.
+        },
+    )
     edges, entry_point_imports = import_graph(tmp_path, package="pkg")
     assert edges["pkg.sub"] == {"pkg.sub.c"}
     assert edges["pkg.sub.c"] == {"pkg.a"}

@@ -4,15 +4,15 @@ tested in tests/test_tracking_health.py (it needs the box map)."""
 
 import numpy as np
 import pytest
-from pydrake.systems.analysis import Simulator
-
 from conftest import WallPredictor
-from nerfcbf_drake.camera import planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig, VisualCbf
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.frame_state import FrameStateHistory
-from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
+from pydrake.systems.analysis import Simulator
 from test_filter_guards import WALL_X, BlindPredictor
+
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+from nerfcbf_drake.sensing.frame_state import FrameStateHistory
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 DT = CONTROL_PERIOD_S
 
@@ -30,16 +30,18 @@ def test_a_late_image_is_placed_from_where_it_was_taken():
     frame_state = state - [0.3, 0.0, 0.0, 0.0]
     old_image = wall_image(frame_state)  # Shows the wall 1.3 m away.
     move = np.array([[0.5, 0.0, 0.0]])  # 5 cm towards the wall: truly 0.95 m after.
-    from nerfcbf_drake.barrier import OBSERVATION_SLACK
+    from nerfcbf_drake.safety.barrier import OBSERVATION_SLACK
+
     d_c = cbf.config.d_c
     stale = cbf.predict_barrier(state, move, old_image)
     np.testing.assert_allclose(stale, d_c - (1.25 + OBSERVATION_SLACK), atol=1e-6)
     placed = cbf.predict_barrier(state, move, old_image, frame_state=frame_state)
     np.testing.assert_allclose(placed, d_c - (0.95 + OBSERVATION_SLACK), atol=1e-6)
     # The same frame when it is current: frame_state = state changes nothing.
-    np.testing.assert_array_equal(cbf.predict_barrier(state, move, wall_image(state)),
-                                  cbf.predict_barrier(state, move, wall_image(state),
-                                                      frame_state=state))
+    np.testing.assert_array_equal(
+        cbf.predict_barrier(state, move, wall_image(state)),
+        cbf.predict_barrier(state, move, wall_image(state), frame_state=state),
+    )
 
 
 def test_a_late_image_stops_the_blind_filter_short_of_the_wall():
@@ -52,8 +54,13 @@ def test_a_late_image_stops_the_blind_filter_short_of_the_wall():
         states = [np.array([WALL_X - 1.0, 0.0, 0.0, 0.0])]
         for k in range(steps):
             j = max(k - latency, 0)
-            r = cbf.solve(wall_image(states[j]), [1.0, 0.0, 0.0], states[-1], step_index=k,
-                          frame_state=states[j] if use_frame_state else None)
+            r = cbf.solve(
+                wall_image(states[j]),
+                [1.0, 0.0, 0.0],
+                states[-1],
+                step_index=k,
+                frame_state=states[j] if use_frame_state else None,
+            )
             states.append(model.step(states[-1], r.command[None], DT)[0])
         return WALL_X - np.array(states)[:, 0]
 

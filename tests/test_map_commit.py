@@ -7,17 +7,17 @@ import copy
 import numpy as np
 import pytest
 import torch
-
+from box_rooms import small_box_map, small_box_scene
 from conftest import kernel_or_skip
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.nerf import fast_render
-from nerfcbf_drake.nerf.fast_render import BAND_BETAS, build_skip_grid, update_skip_grid
+
+from nerfcbf_drake.nerf import depth_renderer
+from nerfcbf_drake.nerf.depth_renderer import BAND_BETAS, build_skip_grid, update_skip_grid
 from nerfcbf_drake.nerf.map import NerfMap
 from nerfcbf_drake.nerf.observed import observed_from_frames
-from nerfcbf_drake.nerf.slam import NerfSlamCore
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
-from nerfcbf_drake.rendering import SceneRenderer
-from nerfcbf_drake.tracking_health import StalenessConfig, stale_region
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.slam.core import NerfSlamCore
+from nerfcbf_drake.slam.health import StalenessConfig, stale_region
 
 BAND = 0.027
 
@@ -39,7 +39,7 @@ def test_incremental_skip_grid_equals_the_rebuild_on_random_updates(seed):
     kernel_or_skip()
     rng = np.random.default_rng(seed)
     shape = tuple(int(n) for n in rng.integers(6, 48, 3))
-    cap = int(rng.choice([1, 2, 5, fast_render.SKIP_CAP]))
+    cap = int(rng.choice([1, 2, 5, depth_renderer.SKIP_CAP]))
     sdf = _random_sdf(rng, shape)
     skip = _full(sdf, cap)
     flips = 0
@@ -96,13 +96,17 @@ def test_commit_updates_the_skip_grid_of_the_last_snapshot():
     full rebuild of its snapshot, and it visited fewer cells than the grid has."""
     kernel_or_skip()
     base = small_box_map()
-    nerf_map = NerfMap(copy.deepcopy(base.field), scene=base.scene,
-                       observed=torch.zeros(base.field.sdf.shape[2:], dtype=torch.bool))
+    nerf_map = NerfMap(
+        copy.deepcopy(base.field),
+        scene=base.scene,
+        observed=torch.zeros(base.field.sdf.shape[2:], dtype=torch.bool),
+    )
     camera = cbf_camera_config()
     core = NerfSlamCore(nerf_map, camera)
     renderer = SceneRenderer(small_box_scene(), camera)
-    poses = planar_poses_to_X_WC(np.array([[-0.8, -0.6, 1.0, 0.6], [-0.75, -0.6, 1.0, 0.65],
-                                           [0.2, 0.5, 1.1, 2.4]]))
+    poses = planar_poses_to_X_WC(
+        np.array([[-0.8, -0.6, 1.0, 0.6], [-0.75, -0.6, 1.0, 0.65], [0.2, 0.5, 1.1, 2.4]])
+    )
     nerf_map.renderer  # The first snapshot: a full build.
     band = BAND_BETAS * nerf_map.field.config.beta
     for X in poses:
@@ -111,8 +115,9 @@ def test_commit_updates_the_skip_grid_of_the_last_snapshot():
         nerf_map.commit()
         snapshot = nerf_map.renderer
         assert snapshot.skip_cells is not None  # Updated, not rebuilt.
-        np.testing.assert_array_equal(snapshot._skip.numpy(),
-                                      build_skip_grid(snapshot._sdf, band).numpy())
+        np.testing.assert_array_equal(
+            snapshot._skip.numpy(), build_skip_grid(snapshot._sdf, band).numpy()
+        )
     assert 0 < snapshot.skip_cells <= snapshot._skip.numel()
 
 

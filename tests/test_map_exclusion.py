@@ -3,16 +3,22 @@ an obstacle for the filter until online mapping sees it."""
 
 import numpy as np
 import pytest
+from box_rooms import small_box_scene
 
 from diagrams import build_room1_map
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.nerf.build import BuildConfig, build_map
-from nerfcbf_drake.nerf.scan import (ExcludeBox, ScanConfig, camera_pose, exclude_pixels,
-                                     in_excluded_boxes, scan_camera_config)
-from nerfcbf_drake.nerf.slam import NerfSlamCore
-from nerfcbf_drake.nerf.synthetic import small_box_scene
-from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.nerf.scan import (
+    ExcludeBox,
+    ScanConfig,
+    camera_pose,
+    exclude_pixels,
+    in_excluded_boxes,
+    scan_camera_config,
+)
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.slam.core import NerfSlamCore
 
 # Around the box room's table (x 0.8..1.4, y -0.6..0.2, z 0..0.75), axis-aligned.
 TABLE_REGION = ExcludeBox(center=[1.1, -0.2, 0.65], size=[1.2, 1.4, 1.3])
@@ -20,10 +26,18 @@ TABLE_REGION = ExcludeBox(center=[1.1, -0.2, 0.65], size=[1.2, 1.4, 1.3])
 
 def _small_build(boxes):
     """The test map of `synthetic.small_box_map` (same scan and budget), with `boxes`."""
-    config = BuildConfig(minutes=2.0, max_iterations=40, eval_every=10 ** 6, n_heldout=4,
-                         scan=ScanConfig(spacing=0.6, n_yaws=6, width=120, height=68, fx=60.0,
-                                         exclude_boxes=list(boxes)),
-                         calibration_views=100, coverage_views=0, margin_confidence=0.0)
+    config = BuildConfig(
+        minutes=2.0,
+        max_iterations=40,
+        eval_every=10**6,
+        n_heldout=4,
+        scan=ScanConfig(
+            spacing=0.6, n_yaws=6, width=120, height=68, fx=60.0, exclude_boxes=list(boxes)
+        ),
+        calibration_views=100,
+        coverage_views=0,
+        margin_confidence=0.0,
+    )
     return build_map(small_box_scene(), config, progress=False), config
 
 
@@ -39,11 +53,15 @@ def test_exclude_pixels_are_the_rays_that_enter_the_box():
     """Against a brute-force march (5 mm steps from the camera to the measured depth): every
     marched ray inside the (yawed) box is excluded, and the slab test adds only grazing rays;
     a camera inside the box loses every pixel; no box excludes nothing."""
-    scene, cam = small_box_scene(), scan_camera_config(ScanConfig(width=120, height=68,
-                                                                   fx=60.0))
+    scene, cam = small_box_scene(), scan_camera_config(ScanConfig(width=120, height=68, fx=60.0))
     box = ExcludeBox(center=[1.1, -0.2, 0.6], size=[0.8, 1.0, 1.0], yaw=0.4)
-    X = np.stack([camera_pose([-1.0, 0.1, 1.0], 0.0, 0.2), camera_pose([1.8, 1.0, 1.2], -2.4),
-                  camera_pose([1.1, -0.2, 0.6], 1.0)])  # The last one inside the box.
+    X = np.stack(
+        [
+            camera_pose([-1.0, 0.1, 1.0], 0.0, 0.2),
+            camera_pose([1.8, 1.0, 1.2], -2.4),
+            camera_pose([1.1, -0.2, 0.6], 1.0),
+        ]
+    )  # The last one inside the box.
     depths = SceneRenderer(scene, cam).render_depth(X)
     excluded = exclude_pixels(depths, X, cam, [box])
     rays = cam.pixel_rays().reshape(-1, 3)
@@ -56,8 +74,9 @@ def test_exclude_pixels_are_the_rays_that_enter_the_box():
 
     for k in range(2):
         n = depths[k].size
-        inside = np.concatenate([marched(k, np.arange(i, min(i + 2048, n)), 0.005)
-                                 for i in range(0, n, 2048)])
+        inside = np.concatenate(
+            [marched(k, np.arange(i, min(i + 2048, n)), 0.005) for i in range(0, n, 2048)]
+        )
         flat = excluded[k].reshape(-1)
         assert inside.sum() > 200  # The box is well in view of both cameras.
         assert not (inside & ~flat).any()
@@ -69,9 +88,12 @@ def test_exclude_pixels_are_the_rays_that_enter_the_box():
     assert excluded[2].all()
     assert not exclude_pixels(depths, X, cam, []).any()
     assert in_excluded_boxes(np.array([box.center, [0.0, 0.0, 0.0]]), [box]).tolist() == [
-        True, False]
+        True,
+        False,
+    ]
 
 
+@pytest.mark.slow
 def test_a_build_leaves_the_region_unobserved_and_the_rest_as_it_was(maps):
     full, region, _ = maps
     points = region.field.vertex_points().numpy()
@@ -86,7 +108,8 @@ def test_a_build_leaves_the_region_unobserved_and_the_rest_as_it_was(maps):
     far = points[..., 0] < -0.5
     assert observed[far].sum() >= 0.995 * observed_full[far].sum()
     assert region.metadata["exclude_boxes"] == [
-        {"center": [1.1, -0.2, 0.65], "size": [1.2, 1.4, 1.3], "yaw": 0.0}]
+        {"center": [1.1, -0.2, 0.65], "size": [1.2, 1.4, 1.3], "yaw": 0.0}
+    ]
     assert 0.0 < region.metadata["excluded_pixel_fraction"] < 0.5
 
 
@@ -109,8 +132,9 @@ def test_a_camera_inside_the_left_out_region_sees_an_obstacle_at_the_lens(maps):
     assert mins[1] == region.renderer.render_min_depth(X[1:], cam)[0] > 0.5  # Unchanged.
     assert region.render_min_range(X, cam)[0] == 0.0
     np.testing.assert_array_equal(region.render_min_depth(X, cam, group=2), [0.0])
-    np.testing.assert_array_equal(full.render_depth(X, cam),
-                                  full.renderer.render(X, cam)[0].numpy())
+    np.testing.assert_array_equal(
+        full.render_depth(X, cam), full.renderer.render(X, cam)[0].numpy()
+    )
 
 
 def test_recarving_keeps_the_region_left_out(maps):
@@ -146,10 +170,10 @@ def test_pixels_that_reach_the_left_out_region_are_unexplored_and_a_wrong_pose_i
     full_core = NerfSlamCore(full, cam)
     assert not full_core.unexplored_pixels(depth, full.render_depth(X, cam)[0], X[0]).any()
     wrong = planar_poses_to_X_WC([[-1.0, 0.0, 0.5, 0.0]])
-    assert not full_core.unexplored_pixels(depth, full.render_depth(wrong, cam)[0],
-                                           wrong[0]).any()
+    assert not full_core.unexplored_pixels(depth, full.render_depth(wrong, cam)[0], wrong[0]).any()
 
 
+@pytest.mark.slow
 def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(tmp_path):
     """The box room with its whole far half (x > 0, the table and the far wall) left out of
     the map, the robot at x = -1.2 facing it, forward at 1 m/s, NeRF foresight, live SLAM
@@ -163,16 +187,23 @@ def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(
     drives on into the region (to x > 0.5, true clearance > 0, no fault)."""
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.nerf.checkpoint import save_map
-    from nerfcbf_drake.simulation import run_episode
-    from nerfcbf_drake.tracking_health import SLAM_HEALTH_NAMES
+    from nerfcbf_drake.sim.episode import run_episode
+    from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
 
     far_half = ExcludeBox(center=[1.25, 0.0, 1.25], size=[2.5, 3.4, 2.8])
     region, _ = _small_build([far_half])
     observed_before = float(region.observed.float().mean())
-    config = TeleopConfig(policy="forward", scene=str(small_box_scene().path),
-                          map=str(save_map(region, tmp_path / "far_half.pt")),
-                          mapping="inline", rig="front", start=[-1.2, -0.2, 1.0, 0.0],
-                          dynamics="single", headless=True, duration=3.0)
+    config = TeleopConfig(
+        policy="forward",
+        scene=str(small_box_scene().path),
+        map=str(save_map(region, tmp_path / "far_half.pt")),
+        mapping="inline",
+        rig="front",
+        start=[-1.2, -0.2, 1.0, 0.0],
+        dynamics="single",
+        headless=True,
+        duration=3.0,
+    )
     metrics, systems = run_episode(config, scene=small_box_scene())
     rows = np.array(systems.slam.health_rows)
     name = {n: i for i, n in enumerate(SLAM_HEALTH_NAMES)}
@@ -190,7 +221,8 @@ def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(
 
 def test_the_left_out_region_is_an_obstacle_until_online_mapping_sees_it(maps):
     """Looking +x at the table from x = -1: the full map predicts the table (~1.8 m), the map
-    without the region its boundary (at or before x = 0.5, 1.5 m), never farther than the truth; once
+    without the region its boundary (at or before x = 0.5, 1.5 m), never farther than the truth;
+    once
     SLAM keyframes have seen it, the table again. (Runs last: it maps into the fixture's map.)"""
     full, region, _ = maps
     scene, cam = small_box_scene(), cbf_camera_config()
@@ -214,17 +246,26 @@ def test_the_left_out_region_is_an_obstacle_until_online_mapping_sees_it(maps):
     assert region.render_depth(query, cam)[0][centre] == pytest.approx(true[centre], abs=0.05)
 
 
-@pytest.mark.parametrize("values, needle", [
-    (["1", "2", "3", "1", "1"], "needs 6 or 7 numbers"),
-    (["1", "2", "3", "1", "0", "1"], "size must be 3 finite numbers > 0"),
-    (["1", "2", "nan", "1", "1", "1"], "center must be 3 finite numbers"),
-    (["1", "2", "3", "1", "1", "1", "inf"], "yaw must be finite"),
-])
+@pytest.mark.parametrize(
+    "values, needle",
+    [
+        (["1", "2", "3", "1", "1"], "needs 6 or 7 numbers"),
+        (["1", "2", "3", "1", "0", "1"], "size must be 3 finite numbers > 0"),
+        (["1", "2", "nan", "1", "1", "1"], "center must be 3 finite numbers"),
+        (["1", "2", "3", "1", "1", "1", "inf"], "yaw must be finite"),
+    ],
+)
 def test_bad_exclude_boxes_are_one_line_errors(tmp_path, capsys, values, needle):
-    assert build_room1_map.main(["--exclude-box", *values, "--out",
-                                 str(tmp_path / "m.pt")]) == 2
+    assert build_room1_map.main(["--exclude-box", *values, "--out", str(tmp_path / "m.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --exclude-box #1") and needle in err and "\n" not in err
     with pytest.raises(UserError, match=r"scan.exclude_boxes\[0\]"):
-        build_map(small_box_scene(), BuildConfig(scan=ScanConfig(exclude_boxes=[
-            ExcludeBox(center=[0.0, 0.0, 0.0], size=[1.0, -1.0, 1.0])])), progress=False)
+        build_map(
+            small_box_scene(),
+            BuildConfig(
+                scan=ScanConfig(
+                    exclude_boxes=[ExcludeBox(center=[0.0, 0.0, 0.0], size=[1.0, -1.0, 1.0])]
+                )
+            ),
+            progress=False,
+        )

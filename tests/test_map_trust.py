@@ -5,21 +5,24 @@ import copy
 import numpy as np
 import pytest
 import torch
+from box_rooms import small_box_map, small_box_scene
 
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.build import build_field_config
-from nerfcbf_drake.nerf.calibration import (calibrate_margin, conformal_rank,
-                                            conformal_upper_bound, coverage,
-                                            query_poses)
-from nerfcbf_drake.nerf.checkpoint import (MapCheckpointError, load_map, read_payload,
-                                         save_map)
+from nerfcbf_drake.nerf.calibration import (
+    calibrate_margin,
+    conformal_rank,
+    conformal_upper_bound,
+    coverage,
+    query_poses,
+)
+from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, read_payload, save_map
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY, NerfMap
 from nerfcbf_drake.nerf.predictor import NerfPredictor
 from nerfcbf_drake.nerf.scan import point_triangle_distance
-from nerfcbf_drake.nerf.slam import NerfSlamCore
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
 from nerfcbf_drake.nerf.train import fuse_frames
-from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.slam.core import NerfSlamCore
 
 
 def test_marginal_conformal_bound_is_the_ceil_n_plus_1_quantile():
@@ -67,8 +70,9 @@ def test_query_poses_are_level_at_the_height_and_clear():
 
 def test_calibration_bounds_fresh_views_and_travels_in_the_checkpoint(tmp_path):
     scene, base = small_box_scene(), small_box_map()
-    nerf_map = NerfMap(base.field, scene=base.scene, metadata=dict(base.metadata),
-                       observed=base.observed)
+    nerf_map = NerfMap(
+        base.field, scene=base.scene, metadata=dict(base.metadata), observed=base.observed
+    )
     cal = calibrate_margin(nerf_map, scene, 1.0, delta=0.1, n_views=200, seed=5)
     assert cal["n_views"] == 200 and cal["delta"] == 0.1
     assert nerf_map.margin == max(cal["conformal_bound_m"], 0.0) > 0.0
@@ -94,8 +98,9 @@ def test_calibration_bounds_fresh_views_and_travels_in_the_checkpoint(tmp_path):
 
 def test_predictor_takes_the_margin_off_depths_and_minima_alike():
     cam = cbf_camera_config()
-    X = planar_poses_to_X_WC([[-0.7, -0.4, 1.0, 0.5], [0.3, 0.5, 1.2, -2.2],
-                              [5.0, 0.0, 1.0, 0.0]])  # The last one looks at nothing.
+    X = planar_poses_to_X_WC(
+        [[-0.7, -0.4, 1.0, 0.5], [0.3, 0.5, 1.2, -2.2], [5.0, 0.0, 1.0, 0.0]]
+    )  # The last one looks at nothing.
     base = small_box_map()
     raw = NerfPredictor(base, cam, margin=0.0)
     shifted = NerfPredictor(base, cam, margin=0.05)
@@ -104,8 +109,9 @@ def test_predictor_takes_the_margin_off_depths_and_minima_alike():
     np.testing.assert_allclose(mins[:2], mins_raw[:2] - 0.05, atol=1e-6)
     assert mins[2] == cam.depth_max  # Nothing in range stays "nothing in range".
     images = shifted.predict_depth(X)
-    np.testing.assert_allclose(mins, np.minimum(images.reshape(3, -1), cam.depth_max).min(1),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        mins, np.minimum(images.reshape(3, -1), cam.depth_max).min(1), atol=1e-6
+    )
     with pytest.raises(ValueError, match="margin"):
         NerfPredictor(base, cam, margin=-0.01)
 

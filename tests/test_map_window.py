@@ -6,19 +6,25 @@ import numpy as np
 import pytest
 import torch
 
-from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig, close_faces
+from nerfcbf_drake.nerf.depth_renderer import FastRenderConfig, close_faces
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.map import NerfMap
-from nerfcbf_drake.nerf.slam import MappingConfig, NerfSlamCore
-from nerfcbf_drake.nerf.window import (BLOCK, BlockArchive, MapWindow, closed_faces, move_step,
-                                       shift_grid)
-from nerfcbf_drake.camera import PinholeCameraConfig
+from nerfcbf_drake.nerf.window import (
+    BLOCK,
+    BlockArchive,
+    MapWindow,
+    closed_faces,
+    move_step,
+    shift_grid,
+)
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
+from nerfcbf_drake.slam.core import MappingConfig, NerfSlamCore
 
 T = 0.12
-CONFIG = FieldConfig(voxel_size=0.1, color_voxel_size=0.2, padding=0.0, truncation=T,
-                     beta=0.01)
-CAMERA = PinholeCameraConfig(width=32, height=24, fx=20.0, fy=20.0, cx=16.0, cy=12.0,
-                            depth_max=3.0, far_clip=3.5)
+CONFIG = FieldConfig(voxel_size=0.1, color_voxel_size=0.2, padding=0.0, truncation=T, beta=0.01)
+CAMERA = PinholeCameraConfig(
+    width=32, height=24, fx=20.0, fy=20.0, cx=16.0, cy=12.0, depth_max=3.0, far_clip=3.5
+)
 
 
 def test_block_archive_gives_back_what_it_kept_at_any_offset():
@@ -65,7 +71,9 @@ def test_block_archive_keeps_free_space_as_set_entries_and_unknown_as_nothing():
     assert len(tolerant.blocks) == 2 and len(tolerant.free) == 2
     v, _ = tolerant.load((n, n, n), (0, 0, 0))
     assert np.all(v[0, BLOCK:, :BLOCK, :BLOCK] == np.float32(T))
-    np.testing.assert_array_equal(v[0, BLOCK:, BLOCK:, :BLOCK], near_fill[0, BLOCK:, BLOCK:, :BLOCK])
+    np.testing.assert_array_equal(
+        v[0, BLOCK:, BLOCK:, :BLOCK], near_fill[0, BLOCK:, BLOCK:, :BLOCK]
+    )
 
 
 @pytest.mark.parametrize("offset", [(8, 0, 0), (-16, 8, 0), (0, 0, -8), (40, 0, 0)])
@@ -139,8 +147,7 @@ def test_the_window_moves_away_and_back_losing_nothing():
         field.color_grid.normal_()
     observed = torch.from_numpy(rng.random(field.sdf.shape[2:]) < 0.8)
     nerf_map.observed = observed.clone()
-    before = (field.sdf.detach().clone(), field.color_grid.detach().clone(),
-              field.origin.clone())
+    before = (field.sdf.detach().clone(), field.color_grid.detach().clone(), field.origin.clone())
     probe = torch.tensor([[3.33, 1.2, 0.7], [2.05, 0.4, 1.9]])
     sdf_before = nerf_map.sdf(probe)
     window = MapWindow(nerf_map)
@@ -149,10 +156,10 @@ def test_the_window_moves_away_and_back_losing_nothing():
     # What stayed in the window reads the same at the same world points.
     np.testing.assert_allclose(nerf_map.sdf(probe), sdf_before, atol=1e-6)
     nx = field.grid_shape[0]
-    assert entered[:, :, nx - 16:].all() and not entered[:, :, :nx - 16].any()
+    assert entered[:, :, nx - 16 :].all() and not entered[:, :, : nx - 16].any()
     # What entered was never observed: unknown.
     assert not nerf_map.observed[entered].any()
-    assert torch.equal(nerf_map.observed[:, :, :nx - 16], observed[:, :, 16:])
+    assert torch.equal(nerf_map.observed[:, :, : nx - 16], observed[:, :, 16:])
     window.move(np.array([-16, 0, 0]))
     assert torch.equal(field.sdf.detach(), before[0])
     assert torch.equal(field.color_grid.detach(), before[1])
@@ -270,7 +277,7 @@ def test_the_long_hall_is_longer_than_a_build_explores(tmp_path):
     from diagrams.scene_generators import build_scene
     from nerfcbf_drake.nerf.build import explored_bounds, robot_heights
     from nerfcbf_drake.nerf.scan import ScanConfig, plan_scan_poses
-    from nerfcbf_drake.scene import load_scene
+    from nerfcbf_drake.scenes.scene import load_scene
 
     scene = load_scene(build_scene("long_hall", tmp_path))
     lo, hi = scene.bounds
@@ -295,20 +302,34 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
     from nerfcbf_drake.nerf.build import BuildConfig, build_map
     from nerfcbf_drake.nerf.checkpoint import save_map
     from nerfcbf_drake.nerf.scan import ScanConfig
-    from nerfcbf_drake.scene import load_scene
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.scenes.scene import load_scene
+    from nerfcbf_drake.sim.episode import run_episode
 
     obj = build_scene("long_hall", tmp_path)
     scene = load_scene(obj)
-    nerf_map = build_map(scene, BuildConfig(scan=ScanConfig(scan_radius=3.0, max_frames=600),
-                                            minutes=1.5, max_iterations=300,
-                                            calibration_views=400, coverage_views=0),
-                         progress=False)
+    nerf_map = build_map(
+        scene,
+        BuildConfig(
+            scan=ScanConfig(scan_radius=3.0, max_frames=600),
+            minutes=1.5,
+            max_iterations=300,
+            calibration_views=400,
+            coverage_views=0,
+        ),
+        progress=False,
+    )
     box_hi = nerf_map.field.bounds()[1][0]
     assert nerf_map.closed_faces[0].tolist() == [False, True] and box_hi < 16.0
     path = save_map(nerf_map, tmp_path / "hall_map.pt")
-    config = TeleopConfig(scene=str(obj), map=str(path), predictor="nerf", policy="forward",
-                          duration=22.0, headless=True, mapping="inline")
+    config = TeleopConfig(
+        scene=str(obj),
+        map=str(path),
+        predictor="nerf",
+        policy="forward",
+        duration=22.0,
+        headless=True,
+        mapping="inline",
+    )
     metrics, systems = run_episode(config.validate())
     table = systems.logger.table()
     assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0
@@ -317,9 +338,16 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
     # A start beyond the grid (a cached map is reused whatever start built it): the map
     # starts from the first frame there and the robot drives on, clear of the hall.
     start_x = box_hi + 6.0
-    config = TeleopConfig(scene=str(obj), map=str(path), predictor="nerf", policy="forward",
-                          duration=8.0, headless=True, mapping="inline",
-                          start=[start_x, 0.0, 1.0, 0.0])
+    config = TeleopConfig(
+        scene=str(obj),
+        map=str(path),
+        predictor="nerf",
+        policy="forward",
+        duration=8.0,
+        headless=True,
+        mapping="inline",
+        start=[start_x, 0.0, 1.0, 0.0],
+    )
     metrics, systems = run_episode(config.validate())
     table = systems.logger.table()
     assert systems.slam.bootstrapped
@@ -346,8 +374,9 @@ def test_no_return_pixels_open_unknown_space_only_where_the_build_counted_them(f
     assert core.free_depth == (pytest.approx(3.0 - T) if free_no_return else 0.0)
     before = field.sdf.detach().clone()
     depth = np.full((CAMERA.height, CAMERA.width), np.inf, np.float32)
-    core.add_keyframe(np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8), depth,
-                      _looking_along_x(0.5))
+    core.add_keyframe(
+        np.zeros((CAMERA.height, CAMERA.width, 3), np.uint8), depth, _looking_along_x(0.5)
+    )
     after = field.sdf.detach()[0, 0]
     assert torch.equal(after[:, :, :20], before[0, 0, :, :, :20])  # What it held: untouched.
     assert torch.equal(nerf_map.observed[:, :, :20], observed[:, :, :20])

@@ -1,10 +1,9 @@
 """MeshDistance: exact against an independent brute force and analytic boxes; fast enough."""
 
-
 import numpy as np
 import pytest
 
-from nerfcbf_drake.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 
 
 def _reference_to_triangle(points, a, b, c):
@@ -30,10 +29,26 @@ def _reference(points, vertices, triangles):
 
 
 def _box_mesh(lo, hi):
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])], dtype=float)
-    tris = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])],
+        dtype=float,
+    )
+    tris = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return corners, tris
 
 
@@ -46,10 +61,15 @@ def test_random_soup_matches_brute_force(seed):
     triangles = np.arange(3 * n_tris).reshape(-1, 3)
     points = rng.uniform(-3, 3, (150, 3))
     md = MeshDistance(vertices, triangles)
-    np.testing.assert_allclose(md.distance(points), _reference(points, vertices, triangles),
-                               rtol=0, atol=1e-9)
-    np.testing.assert_allclose(md.brute_force_distance(points[:20]),
-                               _reference(points[:20], vertices, triangles), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        md.distance(points), _reference(points, vertices, triangles), rtol=0, atol=1e-9
+    )
+    np.testing.assert_allclose(
+        md.brute_force_distance(points[:20]),
+        _reference(points[:20], vertices, triangles),
+        rtol=0,
+        atol=1e-9,
+    )
 
 
 def test_small_cells_and_far_points_still_exact():
@@ -58,8 +78,9 @@ def test_small_cells_and_far_points_still_exact():
     triangles = rng.integers(0, 90, (40, 3))
     md = MeshDistance(vertices, triangles, cell_size=0.08)  # Forces long searches.
     points = np.vstack([rng.uniform(-1.5, 1.5, (60, 3)), rng.normal(scale=30.0, size=(20, 3))])
-    np.testing.assert_allclose(md.distance(points), _reference(points, vertices, triangles),
-                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        md.distance(points), _reference(points, vertices, triangles), rtol=0, atol=1e-9
+    )
 
 
 def test_box_faces_edges_corners_and_inside():
@@ -82,8 +103,9 @@ def test_degenerate_triangles():
     vertices = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 0, 0]], dtype=float)
     triangles = np.array([[0, 1, 2], [0, 3, 3]])  # A sliver and a point.
     md = MeshDistance(vertices, triangles)
-    np.testing.assert_allclose(md.distance([[1.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [3, 0, 0]]),
-                               [1.0, 1.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(
+        md.distance([[1.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [3, 0, 0]]), [1.0, 1.0, 1.0], atol=1e-12
+    )
 
 
 def test_shapes_and_validation():
@@ -112,8 +134,16 @@ def _room_like_mesh(n_spheres, rng):
     lon, lat = np.meshgrid(np.linspace(0, 2 * np.pi, 21)[:-1], np.linspace(-1.5, 1.5, 11))
     unit = np.stack([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)], -1)
     rows, cols = lon.shape
-    quads = [(j * cols + i, j * cols + (i + 1) % cols, (j + 1) * cols + (i + 1) % cols,
-              (j + 1) * cols + i) for j in range(rows - 1) for i in range(cols)]
+    quads = [
+        (
+            j * cols + i,
+            j * cols + (i + 1) % cols,
+            (j + 1) * cols + (i + 1) % cols,
+            (j + 1) * cols + i,
+        )
+        for j in range(rows - 1)
+        for i in range(cols)
+    ]
     tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
     for _ in range(n_spheres):
         centre = lo + rng.random(3) * (hi - lo)
@@ -130,8 +160,9 @@ def test_exact_on_a_50k_triangle_room():
     assert 45_000 <= len(triangles) <= 55_000
     md = MeshDistance(vertices, triangles)
     points = lo + rng.random((25, 3)) * (hi - lo)
-    np.testing.assert_allclose(md.distance(points), md.brute_force_distance(points),
-                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        md.distance(points), md.brute_force_distance(points), rtol=0, atol=1e-9
+    )
 
 
 def test_hollow_finely_tessellated_room_is_exact():

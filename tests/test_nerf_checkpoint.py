@@ -3,12 +3,18 @@
 import numpy as np
 import pytest
 import torch
+from box_rooms import small_box_map, small_box_scene, write_box_room_obj
 
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.nerf.checkpoint import (FORMAT_VERSION, MapCheckpointError, load_map,
-                                           read_metadata, read_payload, save_map)
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene, write_box_room_obj
-from nerfcbf_drake.scene import load_scene
+from nerfcbf_drake.nerf.checkpoint import (
+    FORMAT_VERSION,
+    MapCheckpointError,
+    load_map,
+    read_metadata,
+    read_payload,
+    save_map,
+)
+from nerfcbf_drake.scenes.scene import load_scene
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +31,8 @@ def test_round_trip_preserves_field_metadata_and_renders(saved):
     assert torch.equal(loaded.field.color_grid, original.field.color_grid)
     assert loaded.scene["sha256"] == original.scene["sha256"]
     assert loaded.metadata["heldout_depth_l1_m"] == pytest.approx(
-        original.metadata["heldout_depth_l1_m"])
+        original.metadata["heldout_depth_l1_m"]
+    )
     X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3]])
     cam = cbf_camera_config()
     np.testing.assert_array_equal(loaded.render_depth(X, cam), original.render_depth(X, cam))
@@ -56,12 +63,15 @@ def test_tampered_tensor_fails_checksum(saved, tmp_path):
         load_map(bad)
 
 
-@pytest.mark.parametrize("entry, edit", [
-    ("field_config", lambda c: c.update(beta=2.0 * c["beta"])),  # Moves predicted depths.
-    ("metadata", lambda m: m.update(heldout_depth_l1_m=0.0)),
-    ("scene", lambda s: s.update(name="renamed")),
-    ("construct_lo", lambda lo: lo.__setitem__(0, lo[0] - 0.04)),
-])
+@pytest.mark.parametrize(
+    "entry, edit",
+    [
+        ("field_config", lambda c: c.update(beta=2.0 * c["beta"])),  # Moves predicted depths.
+        ("metadata", lambda m: m.update(heldout_depth_l1_m=0.0)),
+        ("scene", lambda s: s.update(name="renamed")),
+        ("construct_lo", lambda lo: lo.__setitem__(0, lo[0] - 0.04)),
+    ],
+)
 def test_tampered_config_or_metadata_fails_checksum(saved, tmp_path, entry, edit):
     payload = read_payload(saved)
     edit(payload[entry])
@@ -89,8 +99,9 @@ def test_empty_file_and_flipped_byte_are_reported(saved, tmp_path):
 def test_checkpoint_errors_are_user_errors():
     from nerfcbf_drake.errors import UserError
 
-    assert issubclass(MapCheckpointError, UserError) and issubclass(MapCheckpointError,
-                                                                   RuntimeError)
+    assert issubclass(MapCheckpointError, UserError) and issubclass(
+        MapCheckpointError, RuntimeError
+    )
 
 
 def test_wrong_version_is_reported(saved, tmp_path):
@@ -128,8 +139,11 @@ def test_same_scene_loads_without_a_warning(saved, caplog):
 
 
 def test_scene_with_disjoint_bounds_is_rejected(saved, tmp_path):
-    far = load_scene(write_box_room_obj(tmp_path, room_lo=(10.0, 10.0, 0.0),
-                                        room_hi=(12.0, 12.0, 2.5), boxes=[], name="far"))
+    far = load_scene(
+        write_box_room_obj(
+            tmp_path, room_lo=(10.0, 10.0, 0.0), room_hi=(12.0, 12.0, 2.5), boxes=[], name="far"
+        )
+    )
     with pytest.raises(MapCheckpointError, match="does not overlap scene 'far'"):
         load_map(saved, scene=far)
 

@@ -4,16 +4,16 @@ construction."""
 
 import numpy as np
 import pytest
+from box_rooms import small_box_scene
 
-from nerfcbf_drake import map_evaluation
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.nerf.evaluation import depth_metrics, min_depth_errors, signed_min_depth_stats
-from nerfcbf_drake.nerf.synthetic import small_box_scene
-from nerfcbf_drake.predictors import GroundTruthPredictor
-from nerfcbf_drake.rendering import SceneRenderer
-from nerfcbf_drake.scene import default_start_pose
-from nerfcbf_drake.simulation import worst_case_trajectories
+from nerfcbf_drake.experiments import map_evaluation
+from nerfcbf_drake.nerf.accuracy import depth_metrics, min_depth_errors, signed_min_depth_stats
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.safety.predictors import GroundTruthPredictor
+from nerfcbf_drake.scenes.scene import default_start_pose
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.sim.episode import worst_case_trajectories
 
 TICK_S = 0.1
 
@@ -93,7 +93,7 @@ def test_worst_case_runs_drive_from_the_start_into_the_wall_and_stop_short(box_r
     # Before the filter acts (2 m from the wall) the forward policy runs at full magnitude:
     # 1 m/s for the single integrator, 1 m/s^2 from rest for the double one.
     t = TICK_S * np.arange(6)
-    for name, expected in (("single", 1.0 * t), ("double", 0.5 * 1.0 * t ** 2)):
+    for name, expected in (("single", 1.0 * t), ("double", 0.5 * 1.0 * t**2)):
         X = runs[name]
         np.testing.assert_allclose((X[:6, :3, 3] - X0[:3, 3]) @ X0[:3, 2], expected, atol=1e-6)
     # The single integrator reaches the wall within 4 s and stays at the clearance d_c.
@@ -114,8 +114,9 @@ class _OffsetTruth(GroundTruthPredictor):
 def test_evaluate_worst_case_on_exact_maps(monkeypatch, offset):
     scene = small_box_scene()
     monkeypatch.setattr(_OffsetTruth, "offset", offset)
-    monkeypatch.setattr(map_evaluation, "NerfPredictor",
-                        lambda nerf_map, cam, margin=None: _OffsetTruth(scene, cam))
+    monkeypatch.setattr(
+        map_evaluation, "NerfPredictor", lambda nerf_map, cam, margin=None: _OffsetTruth(scene, cam)
+    )
     result = map_evaluation.evaluate_worst_case(None, scene, seconds=2.0)
     assert result["single"]["n_views"] == result["double"]["n_views"] == 20
     pooled = result["pooled"]

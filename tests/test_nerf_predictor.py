@@ -2,18 +2,19 @@
 
 import numpy as np
 import pytest
+from box_rooms import small_box_map, small_box_scene
 
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.predictor import NerfPredictor
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
-from nerfcbf_drake.predictors import GroundTruthPredictor, ObservationPredictor
+from nerfcbf_drake.safety.predictors import GroundTruthPredictor, ObservationPredictor
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
 
 
 def test_shapes_dtype_and_single_pose():
     predictor = NerfPredictor(small_box_map())
     assert isinstance(predictor, ObservationPredictor)
-    X = planar_poses_to_X_WC(np.c_[np.linspace(-1, 0.5, 7), np.zeros(7), np.ones(7),
-                                   np.linspace(-3, 3, 7)])
+    X = planar_poses_to_X_WC(
+        np.c_[np.linspace(-1, 0.5, 7), np.zeros(7), np.ones(7), np.linspace(-3, 3, 7)]
+    )
     depth = predictor.predict_depth(X)
     assert depth.shape == (7, 68, 120) and depth.dtype == np.float32
     single = predictor.predict_depth(X[0])
@@ -34,8 +35,14 @@ def test_inf_where_nothing_is_hit():
 def test_matches_true_depth_on_the_box_room():
     scene = small_box_scene()
     cam = cbf_camera_config()
-    X = planar_poses_to_X_WC([[-0.7, -0.4, 1.0, 0.5], [0.3, 0.5, 1.2, -2.2],
-                              [-1.1, 0.8, 0.8, -0.9], [0.0, -0.9, 1.5, 1.6]])
+    X = planar_poses_to_X_WC(
+        [
+            [-0.7, -0.4, 1.0, 0.5],
+            [0.3, 0.5, 1.2, -2.2],
+            [-1.1, 0.8, 0.8, -0.9],
+            [0.0, -0.9, 1.5, 1.6],
+        ]
+    )
     pred = NerfPredictor(small_box_map(), cam, margin=0.0).predict_depth(X)  # The raw map.
     true = GroundTruthPredictor(scene, cam).predict_depth(X)
     valid = np.isfinite(true) & (true > 0)

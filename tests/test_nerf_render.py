@@ -5,15 +5,18 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-
-from nerfcbf_drake.camera import PinholeCameraConfig, cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.nerf import kernel
-from nerfcbf_drake.nerf.fast_render import (MIN_TRANSMITTANCE, FastDepthRenderer,
-                                            FastRenderConfig)
-from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
-from nerfcbf_drake.nerf.render import render_depth_full, render_depth_nice
-from nerfcbf_drake.nerf.synthetic import small_box_map
+from box_rooms import small_box_map
 from conftest import kernel_or_skip
+
+from nerfcbf_drake.nerf import kernel
+from nerfcbf_drake.nerf.depth_renderer import MIN_TRANSMITTANCE, FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+from nerfcbf_drake.nerf.volume_render import render_depth_full, render_depth_nice
+from nerfcbf_drake.sensing.camera import (
+    PinholeCameraConfig,
+    cbf_camera_config,
+    planar_poses_to_X_WC,
+)
 
 SMALL_CAMERA = PinholeCameraConfig(width=40, height=24, fx=20.0, fy=20.0, cx=19.95, cy=11.95)
 
@@ -57,7 +60,8 @@ def test_plane_renders_its_distance(distance):
     np.testing.assert_allclose(full.numpy(), true, atol=1e-3)
     for backend in _backends():
         fast, _ = FastDepthRenderer(field, FastRenderConfig(backend=backend)).render(
-            X, SMALL_CAMERA)
+            X, SMALL_CAMERA
+        )
         np.testing.assert_allclose(fast.numpy(), true, atol=1e-3, err_msg=backend)
 
 
@@ -66,7 +70,8 @@ def test_empty_map_and_rays_leaving_the_map_read_inf():
     X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])
     for backend in _backends():
         depth, acc = FastDepthRenderer(field, FastRenderConfig(backend=backend)).render(
-            X, SMALL_CAMERA)
+            X, SMALL_CAMERA
+        )
         assert depth.dtype == torch.float32
         assert torch.isinf(depth).all() and (acc < 1e-3).all()
     # Looking away from a wall at x = 1.5 (yaw pi): nothing in range.
@@ -79,8 +84,9 @@ def test_empty_map_and_rays_leaving_the_map_read_inf():
 
 
 def test_beyond_depth_max_reads_inf():
-    camera = PinholeCameraConfig(width=40, height=24, fx=20.0, fy=20.0, cx=19.95, cy=11.95,
-                          depth_max=1.0, far_clip=2.0)
+    camera = PinholeCameraConfig(
+        width=40, height=24, fx=20.0, fy=20.0, cx=19.95, cy=11.95, depth_max=1.0, far_clip=2.0
+    )
     field = _plane_field(1.5)
     X = planar_poses_to_X_WC([[0.0, 0.0, 1.0, 0.0]])
     depth, _ = FastDepthRenderer(field).render(X, camera)
@@ -103,8 +109,9 @@ def test_accelerated_renderer_matches_full_volume_render():
     """The accelerated renderer must agree with the full render within the accuracy targets."""
     field = small_box_map().field
     cam = cbf_camera_config()
-    X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0],
-                              [-1.2, 0.9, 0.7, -0.8]])
+    X = planar_poses_to_X_WC(
+        [[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0], [-1.2, 0.9, 0.7, -0.8]]
+    )
     fast, _ = FastDepthRenderer(field).render(X, cam)
     full, _ = render_depth_full(field, X, cam, step=0.003)
     fast, full = fast.numpy(), full.numpy()
@@ -123,9 +130,11 @@ def test_tile_start_keeps_the_depths():
     X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0]])
     for backend in _backends():
         per_ray, _ = FastDepthRenderer(field, FastRenderConfig(backend=backend, tile=1)).render(
-            X, cam)
+            X, cam
+        )
         tiled, _ = FastDepthRenderer(field, FastRenderConfig(backend=backend, tile=4)).render(
-            X, cam)
+            X, cam
+        )
         assert (torch.isfinite(per_ray) != torch.isfinite(tiled)).float().mean() < 1e-3
         both = torch.isfinite(per_ray) & torch.isfinite(tiled)
         assert (per_ray[both] - tiled[both]).abs().mean() < 2e-3, backend
@@ -134,10 +143,17 @@ def test_tile_start_keeps_the_depths():
     if "c" in _backends():
         renderer = FastDepthRenderer(field, FastRenderConfig(backend="c"))
         with pytest.raises(ValueError, match="bundles"):  # Bundles of another tile size.
-            kernel.render_depth(renderer._sdf_np, renderer._skip_np,
-                                renderer.march_settings(cam), X,
-                                renderer._rays(cam, "cpu").numpy(), 1, image_shape=cam.shape,
-                                tile=8, bundles=renderer._bundles(cam))
+            kernel.render_depth(
+                renderer._sdf_np,
+                renderer._skip_np,
+                renderer.march_settings(cam),
+                X,
+                renderer._rays(cam, "cpu").numpy(),
+                1,
+                image_shape=cam.shape,
+                tile=8,
+                bundles=renderer._bundles(cam),
+            )
 
 
 def test_render_rays_matches_the_image_render():
@@ -157,8 +173,9 @@ def test_render_rays_matches_the_image_render():
         assert torch.equal(hit, image_acc >= 0.5), backend
         assert (depth[hit] - image[hit]).abs().max() < 1e-4, backend
         # Stopping at 90% transmittance gives where the first surface begins: never behind.
-        first, first_acc = renderer.render_rays(origins[::7], dirs[::7], cam,
-                                                stop_transmittance=0.9)
+        first, first_acc = renderer.render_rays(
+            origins[::7], dirs[::7], cam, stop_transmittance=0.9
+        )
         assert (first_acc[hit] >= 0.1).all() and (first[hit] <= depth[hit] + 1e-4).all()
 
 
@@ -198,7 +215,8 @@ def test_device_argument_is_respected():
 
 def _image_min(depth, cam):
     """cbf.min_depth of finalized images: what the filter reads from a full render."""
-    from nerfcbf_drake.cbf import min_depth
+    from nerfcbf_drake.safety.cbf import min_depth
+
     return min_depth(depth.numpy(), cam.depth_max)
 
 
@@ -210,10 +228,17 @@ def test_simd_and_scalar_kernels_agree():
         pytest.skip("no AVX2/FMA on this CPU: only the scalar kernel exists")
     renderer = FastDepthRenderer(small_box_map().field, FastRenderConfig(backend="c"))
     cam = cbf_camera_config()
-    X = planar_poses_to_X_WC([[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0],
-                              [-1.2, 0.9, 0.7, -0.8]])
-    args = (renderer._sdf_np, renderer._skip_np, renderer.march_settings(cam), X,
-            renderer._rays(cam, "cpu").numpy(), 1)
+    X = planar_poses_to_X_WC(
+        [[-0.8, -0.5, 1.0, 0.4], [0.5, 0.6, 1.3, -2.0], [-1.2, 0.9, 0.7, -0.8]]
+    )
+    args = (
+        renderer._sdf_np,
+        renderer._skip_np,
+        renderer.march_settings(cam),
+        X,
+        renderer._rays(cam, "cpu").numpy(),
+        1,
+    )
     kw = dict(image_shape=cam.shape, tile=4)
     steps_v, steps_s = (np.zeros((3, cam.width * cam.height), np.int32) for _ in range(2))
     d_v, a_v = kernel.render_depth(*args, steps=steps_v, isa="avx2", **kw)
@@ -246,14 +271,20 @@ def test_min_depth_query_equals_the_minimum_of_the_full_image(simd, monkeypatch)
     # A 2 cm near range, so that the view 4 mm from the wall (1.6 cm expected depth) reads 0.
     cam = dataclasses.replace(cbf_camera_config(), depth_min=0.02).validate()
     rng = np.random.default_rng(3)
-    poses = np.c_[rng.uniform(-1.3, 1.3, (30, 2)), rng.uniform(0.4, 1.6, 30),
-                  rng.uniform(-np.pi, np.pi, 30)]
+    poses = np.c_[
+        rng.uniform(-1.3, 1.3, (30, 2)), rng.uniform(0.4, 1.6, 30), rng.uniform(-np.pi, np.pi, 30)
+    ]
     lo, hi = (np.asarray(b, float) for b in field.bounds())
     near = planar_poses_to_X_WC([[hi[0] - 0.3, 0.0, 1.0, 0.0]])
     wall = _image_min(renderer.render(near, cam)[0], cam)[0]  # The +x wall, straight ahead.
-    poses = np.r_[poses, [[hi[0] - 0.3 + wall - 0.05, 0.0, 1.0, 0.0],  # 5 cm from the wall.
-                          [hi[0] + 0.6, 0.0, 1.0, 0.0],  # Outside the map, looking out.
-                          [hi[0] - 0.3 + wall - 0.004, 0.0, 1.0, 0.0]]]  # < depth_min: 0.
+    poses = np.r_[
+        poses,
+        [
+            [hi[0] - 0.3 + wall - 0.05, 0.0, 1.0, 0.0],  # 5 cm from the wall.
+            [hi[0] + 0.6, 0.0, 1.0, 0.0],  # Outside the map, looking out.
+            [hi[0] - 0.3 + wall - 0.004, 0.0, 1.0, 0.0],
+        ],
+    ]  # < depth_min: 0.
     X = planar_poses_to_X_WC(poses)
     # The renderer picks its kernel from the environment; the direct call below is explicit.
     if simd:
@@ -264,9 +295,19 @@ def test_min_depth_query_equals_the_minimum_of_the_full_image(simd, monkeypatch)
     expected = _image_min(full, cam)
     got = renderer.render_min_depth(X, cam)
     _, rays = kernel.render_min_depth(
-        renderer._sdf_np, renderer._skip_np, renderer.march_settings(cam), X,
-        renderer._rays(cam, "cpu").numpy(), 1, cam.shape, 4, cam.depth_min, cam.depth_max,
-        0.5, isa="avx2" if simd else "scalar")
+        renderer._sdf_np,
+        renderer._skip_np,
+        renderer.march_settings(cam),
+        X,
+        renderer._rays(cam, "cpu").numpy(),
+        1,
+        cam.shape,
+        4,
+        cam.depth_min,
+        cam.depth_max,
+        0.5,
+        isa="avx2" if simd else "scalar",
+    )
     np.testing.assert_array_equal(got, expected.astype(np.float32).astype(np.float64))
     assert 0.02 < expected[-3] < 0.08, expected[-3]
     assert expected[-2] == cam.depth_max and expected[-1] == 0.0
@@ -275,11 +316,13 @@ def test_min_depth_query_equals_the_minimum_of_the_full_image(simd, monkeypatch)
 
 def test_predictor_min_depth_matches_its_images():
     from nerfcbf_drake.nerf.predictor import NerfPredictor
+
     predictor = NerfPredictor(small_box_map(), cbf_camera_config())
     X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3], [0.4, -0.6, 0.9, 2.5]])
     np.testing.assert_array_equal(
         predictor.predict_min_depth(X),
-        _image_min(torch.from_numpy(predictor.predict_depth(X)), predictor.camera_config))
+        _image_min(torch.from_numpy(predictor.predict_depth(X)), predictor.camera_config),
+    )
     assert predictor.predict_min_depth(np.zeros((0, 4, 4))).shape == (0,)
 
 
@@ -288,10 +331,10 @@ def test_min_depth_on_the_torch_backend():
     kernel's branch and bound to the backends' usual tolerance."""
     field = small_box_map().field
     cam = SMALL_CAMERA  # The torch marcher is slow on CPU; a small image keeps this quick.
-    X = planar_poses_to_X_WC([[-0.5, 0.2, 1.0, 0.3], [0.4, -0.6, 0.9, 2.5],
-                              [3.0, 0.0, 1.0, 0.0]])  # The last one looks out of the map.
-    torch_min = FastDepthRenderer(field, FastRenderConfig(backend="torch")).render_min_depth(
-        X, cam)
+    X = planar_poses_to_X_WC(
+        [[-0.5, 0.2, 1.0, 0.3], [0.4, -0.6, 0.9, 2.5], [3.0, 0.0, 1.0, 0.0]]
+    )  # The last one looks out of the map.
+    torch_min = FastDepthRenderer(field, FastRenderConfig(backend="torch")).render_min_depth(X, cam)
     assert torch_min.shape == (3,) and torch_min[2] == cam.depth_max
     if "c" in _backends():
         c_min = FastDepthRenderer(field, FastRenderConfig(backend="c")).render_min_depth(X, cam)

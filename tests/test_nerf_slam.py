@@ -3,16 +3,20 @@
 import copy
 
 import numpy as np
+from box_rooms import small_box_map, small_box_scene
 
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.map import NerfMap
-from nerfcbf_drake.nerf.slam import NerfSlamCore, se3_exp_left
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
-from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.slam.core import NerfSlamCore, se3_exp_left
 
 # Views that see at least two walls or furniture, so that every planar DoF is observable.
-POSES = [[-0.8, -0.6, 1.0, 0.6], [0.2, 0.5, 1.1, 2.4], [-1.0, 0.7, 0.9, -0.7],
-         [0.4, -0.8, 1.2, -2.6]]
+POSES = [
+    [-0.8, -0.6, 1.0, 0.6],
+    [0.2, 0.5, 1.1, 2.4],
+    [-1.0, 0.7, 0.9, -0.7],
+    [0.4, -0.8, 1.2, -2.6],
+]
 
 
 def _frames(poses):
@@ -76,7 +80,7 @@ def test_mapping_step_updates_and_commits():
 
 def test_a_commit_publishes_the_new_field_to_the_predictor():
     """What the safety filter's predictor renders follows the commits, and only them."""
-    from nerfcbf_drake.nerf.fast_render import FastDepthRenderer
+    from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer
     from nerfcbf_drake.nerf.predictor import NerfPredictor
 
     base = small_box_map()
@@ -111,9 +115,12 @@ def test_assume_free_opens_only_unobserved_space_steeply_above_or_below_and_the_
     free space at weight 0; everything observed, and the unobserved slab around the body
     beyond it, stays as it was."""
     import copy
+
     import torch
+    from box_rooms import small_box_map
+
     from nerfcbf_drake.nerf.map import NerfMap
-    from nerfcbf_drake.nerf.synthetic import small_box_map
+
     base = small_box_map()
     field = copy.deepcopy(base.field)
     observed = base.observed.clone()
@@ -130,8 +137,7 @@ def test_assume_free_opens_only_unobserved_space_steeply_above_or_below_and_the_
     n = core.assume_free(c.numpy(), 1.0, np.radians(27.5), 0.05)
     now = nerf_map.observed
     fc = field.config
-    steep = (offset[..., 2].abs() >= np.sin(np.radians(27.5)) * d) & \
-        (offset[..., 2].abs() > 0.05)
+    steep = (offset[..., 2].abs() >= np.sin(np.radians(27.5)) * d) & (offset[..., 2].abs() > 0.05)
     body = d <= 0.05 + np.sqrt(3.0) * fc.voxel_size
     want = (d <= 1.0) & (steep | body) & ~observed
     assert n == int(want.sum()) > 1000

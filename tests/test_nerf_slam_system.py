@@ -2,20 +2,20 @@
 
 import numpy as np
 import pytest
+from box_rooms import small_box_map, small_box_scene
 from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from diagrams.room1_teleop import config_from_args, parse_args
-from nerfcbf_drake.simulation import run_episode
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.dynamics import make_model
 from nerfcbf_drake.nerf.checkpoint import load_map, save_map
 from nerfcbf_drake.nerf.predictor import NerfPredictor
-from nerfcbf_drake.nerf.slam import NerfSlamCore
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
-from nerfcbf_drake.nerf_slam import NerfSlam, planar_pose_from_X_WC
-from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.sim.episode import run_episode
+from nerfcbf_drake.slam.core import NerfSlamCore
+from nerfcbf_drake.slam.system import NerfSlam, planar_pose_from_X_WC
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
 
 TRUE_START = np.array([-0.8, -0.6, 1.0, 0.6])
@@ -51,8 +51,12 @@ def test_ports_and_tracking_with_the_motion_model(box):
     system = NerfSlam(model, NerfSlamCore(nerf_map, camera), start_guess, mapping="off")
     assert system.GetInputPort("applied_command").size() == 3
     assert system.GetOutputPort("state_estimate").size() == 4
-    assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] \
-        == ["state_estimate", "frame_state_estimate", "tracking_ok", "tracking_health"]
+    assert [system.get_output_port(i).get_name() for i in range(system.num_output_ports())] == [
+        "state_estimate",
+        "frame_state_estimate",
+        "tracking_ok",
+        "tracking_health",
+    ]
     context = system.CreateDefaultContext()
     color, depth = images(renderer, TRUE_START)
     system.GetInputPort("color_image").FixValue(context, color)
@@ -82,8 +86,9 @@ def test_inline_mapping_updates_the_map_the_predictor_renders(box, tmp_path):
     nerf_map = load_map(save_map(box[0], tmp_path / "box_map.pt"))  # A copy: box[0] is shared.
     _, renderer, camera = box
     predictor = NerfPredictor(nerf_map, camera)
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), TRUE_START,
-                      mapping="inline")
+    system = NerfSlam(
+        make_model("single"), NerfSlamCore(nerf_map, camera), TRUE_START, mapping="inline"
+    )
     X = planar_poses_to_X_WC(np.array([TRUE_START, TRUE_START + [0.2, 0.1, 0.0, -0.4]]))
     before, version = predictor.predict_depth(X), nerf_map.version
     context = system.CreateDefaultContext()
@@ -109,8 +114,9 @@ def test_bad_arguments_are_named(box):
 
 @pytest.mark.slow
 def test_headless_run_with_nerf_foresight_and_live_tracking():
-    config = config_from_args(parse_args(
-        ["--headless", "--predictor", "nerf", "--policy", "forward", "--duration", "3"]))
+    config = config_from_args(
+        parse_args(["--headless", "--predictor", "nerf", "--policy", "forward", "--duration", "3"])
+    )
     config.mapping = "inline"  # Deterministic for the test.
     metrics, systems = run_episode(config)
     assert systems.slam is not None and metrics["predictor"] == "nerf"
@@ -128,23 +134,31 @@ def test_headless_run_with_nerf_foresight_and_live_tracking():
 def test_rig_cameras_are_mapped_at_the_tracked_pose_times_their_mount(box):
     """With a rig, each keyframe of the tracked (front) camera adds one keyframe per further
     camera at the tracked pose times that camera's mount, with that camera's own images."""
-    from nerfcbf_drake.nerf.slam import MappingConfig
-    from nerfcbf_drake.rig import make_rig
+    from nerfcbf_drake.sensing.rig import make_rig
+    from nerfcbf_drake.slam.core import MappingConfig
+
     nerf_map, renderer, camera = box
     rig = make_rig("ring4")
     X_BC0 = rig.cameras[0].X_BC()
-    mounts = [(c.name, X_BC0.inverse().multiply(c.X_BC()).GetAsMatrix4())
-              for c in rig.cameras[1:]]
+    mounts = [(c.name, X_BC0.inverse().multiply(c.X_BC()).GetAsMatrix4()) for c in rig.cameras[1:]]
     # No fusion and no refinement: the module's shared map stays as it is.
-    core = NerfSlamCore(nerf_map, camera,
-                        mapping=MappingConfig(fuse_keyframes=False, iterations_per_call=0))
-    system = NerfSlam(make_model("single"), core, TRUE_START, mapping="thread",
-                      rig_mounts=mounts)
+    core = NerfSlamCore(
+        nerf_map, camera, mapping=MappingConfig(fuse_keyframes=False, iterations_per_call=0)
+    )
+    system = NerfSlam(make_model("single"), core, TRUE_START, mapping="thread", rig_mounts=mounts)
     names = [system.get_input_port(i).get_name() for i in range(system.num_input_ports())]
-    assert names[3:] == ["frame_time", "color_image_left", "depth_image_left",
-                         "frame_time_left", "color_image_back", "depth_image_back",
-                         "frame_time_back", "color_image_right", "depth_image_right",
-                         "frame_time_right"]
+    assert names[3:] == [
+        "frame_time",
+        "color_image_left",
+        "depth_image_left",
+        "frame_time_left",
+        "color_image_back",
+        "depth_image_back",
+        "frame_time_back",
+        "color_image_right",
+        "depth_image_right",
+        "frame_time_right",
+    ]
     context = system.CreateDefaultContext()
     color, depth = images(renderer, TRUE_START)
     system.GetInputPort("color_image").FixValue(context, color)
@@ -163,29 +177,39 @@ def test_rig_cameras_are_mapped_at_the_tracked_pose_times_their_mount(box):
         system.stop()
     assert core.keyframe_count == 4
     poses = core._keyframes.poses.cpu().numpy().astype(np.float64)
-    np.testing.assert_allclose(np.linalg.inv(poses[0]) @ poses[1:],
-                               np.stack([X for _, X in mounts]), atol=1e-5)
-    np.testing.assert_allclose(core._keyframes.depth[2].cpu().numpy().reshape(camera.shape),
-                               renderer.render_depth(X_rig[2][None])[0], atol=1e-6)
+    np.testing.assert_allclose(
+        np.linalg.inv(poses[0]) @ poses[1:], np.stack([X for _, X in mounts]), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        core._keyframes.depth[2].cpu().numpy().reshape(camera.shape),
+        renderer.render_depth(X_rig[2][None])[0],
+        atol=1e-6,
+    )
 
 
 def _forget_half(nerf_map):
     """A copy of the map that never observed x > 0 (as a build that explored only the other
     half): those vertices unobserved, at the fusion prior (+truncation)."""
     import copy
+
     import torch
+
     from nerfcbf_drake.nerf.map import NerfMap
+
     field = copy.deepcopy(nerf_map.field)
     unseen = field.vertex_points()[..., 0] > 0.0
     with torch.no_grad():
         field.sdf[0, 0][unseen] = field.config.truncation
-    return NerfMap(field, scene=nerf_map.scene, metadata=dict(nerf_map.metadata),
-                   observed=nerf_map.observed & ~unseen)
+    return NerfMap(
+        field,
+        scene=nerf_map.scene,
+        metadata=dict(nerf_map.metadata),
+        observed=nerf_map.observed & ~unseen,
+    )
 
 
 @pytest.mark.parametrize("start_x", [1.2, -1.2])
-def test_a_start_in_space_the_map_never_observed_starts_the_map_from_its_first_frame(box,
-                                                                                     start_x):
+def test_a_start_in_space_the_map_never_observed_starts_the_map_from_its_first_frame(box, start_x):
     """Facing a wall in the half of the box the map never observed, no frame is ever verified
     (every view reaches beyond the mapped space) and tracking would brake the robot for good.
     The first frame instead starts the map at the given start pose, as a SLAM system
@@ -196,8 +220,7 @@ def test_a_start_in_space_the_map_never_observed_starts_the_map_from_its_first_f
     forgot = _forget_half(nerf_map)
     start = np.array([start_x, 0.0, 1.0, 0.0 if start_x > 0 else np.pi])  # Facing a wall.
     X = planar_poses_to_X_WC(start[None])[0]
-    system = NerfSlam(make_model("single"), NerfSlamCore(forgot, camera), start,
-                      mapping="inline")
+    system = NerfSlam(make_model("single"), NerfSlamCore(forgot, camera), start, mapping="inline")
     color, depth = images(renderer, start)
     assert system.unmapped_view(depth.get_value().data[:, :, 0], X) == (start_x > 0)
     context = system.CreateDefaultContext()
@@ -231,8 +254,7 @@ def test_a_blank_first_frame_defers_the_bootstrap_to_the_first_trackable_one(box
     nerf_map, renderer, camera = box
     forgot = _forget_half(nerf_map)
     start = np.array([1.2, 0.0, 1.0, 0.0])
-    system = NerfSlam(make_model("single"), NerfSlamCore(forgot, camera), start,
-                      mapping="inline")
+    system = NerfSlam(make_model("single"), NerfSlamCore(forgot, camera), start, mapping="inline")
     context = system.CreateDefaultContext()
     color, depth = images(renderer, start)
     blank = ImageDepth32F(camera.width, camera.height)
@@ -267,8 +289,9 @@ def test_a_tracked_camera_that_sees_nothing_hands_tracking_to_a_rig_camera_that_
     color, _ = images(renderer, TRUE_START)
     estimates = {}
     for mounts in ([], [("back", X_C0C1)]):
-        system = NerfSlam(model, NerfSlamCore(nerf_map, camera), start_guess, mapping="off",
-                          rig_mounts=mounts)
+        system = NerfSlam(
+            model, NerfSlamCore(nerf_map, camera), start_guess, mapping="off", rig_mounts=mounts
+        )
         context = system.CreateDefaultContext()
         system.GetInputPort("color_image").FixValue(context, color)
         system.GetInputPort("depth_image").FixValue(context, AbstractValue.Make(nothing))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nerfcbf_drake.nerf.calibration import conformal_rank
-from nerfcbf_drake.nerf.online_margin import OnlineMargin, OnlineMarginConfig, live_score
+from nerfcbf_drake.slam.online_margin import OnlineMargin, OnlineMarginConfig, live_score
 
 
 def test_live_score_uses_the_pixels_with_a_return():
@@ -13,10 +13,12 @@ def test_live_score_uses_the_pixels_with_a_return():
     # Holes (0, inf, NaN) in the frame say nothing: the map's 0.05-0.2 m there is not compared.
     np.testing.assert_allclose(live_score(rendered, observed, 10.0), 0.9 - 0.8)
     # Capped at depth_max like the barrier; a NaN render counts as 0 (the unsafe side).
-    np.testing.assert_allclose(live_score(np.full((1, 2), 50.0), np.array([[20.0, 30.0]]), 10.0),
-                               0.0)
-    np.testing.assert_allclose(live_score(np.array([[np.nan, 2.0]]), np.array([[1.0, 2.0]]),
-                                          10.0), -1.0)
+    np.testing.assert_allclose(
+        live_score(np.full((1, 2), 50.0), np.array([[20.0, 30.0]]), 10.0), 0.0
+    )
+    np.testing.assert_allclose(
+        live_score(np.array([[np.nan, 2.0]]), np.array([[1.0, 2.0]]), 10.0), -1.0
+    )
     assert np.isnan(live_score(rendered, np.zeros_like(observed), 10.0))
 
 

@@ -6,13 +6,15 @@ from pydrake.geometry import SceneGraph
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from nerfcbf_drake.dynamics import PlantLimits
-from nerfcbf_drake.plants import DoubleIntegrator, DubinsCar, SingleIntegrator, make_plant
+from nerfcbf_drake.robots.dynamics import PlantLimits
+from nerfcbf_drake.robots.plants import DoubleIntegrator, DubinsCar, SingleIntegrator, make_plant
 from nerfcbf_drake.timing import PLANT_OFFSET_S
 
 
-@pytest.mark.parametrize("cls, state_size, command_size", [
-    (SingleIntegrator, 4, 3), (DoubleIntegrator, 6, 3), (DubinsCar, 4, 2)])
+@pytest.mark.parametrize(
+    "cls, state_size, command_size",
+    [(SingleIntegrator, 4, 3), (DoubleIntegrator, 6, 3), (DubinsCar, 4, 2)],
+)
 def test_ports_and_sizes(cls, state_size, command_size):
     plant = cls()
     context = plant.CreateDefaultContext()
@@ -57,8 +59,9 @@ def test_scene_graph_pose_follows_state():
     builder = DiagramBuilder()
     scene_graph = builder.AddSystem(SceneGraph())
     plant = builder.AddSystem(make_plant("single", scene_graph=scene_graph))
-    builder.Connect(plant.GetOutputPort("geometry_pose"),
-                    scene_graph.get_source_pose_port(plant.source_id))
+    builder.Connect(
+        plant.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(plant.source_id)
+    )
     builder.ExportInput(plant.GetInputPort("command"), "command")
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
@@ -68,8 +71,9 @@ def test_scene_graph_pose_follows_state():
     X_WB = query.GetPoseInWorld(plant.body_frame_id)
     np.testing.assert_allclose(X_WB.translation(), [1.0, -2.0, 0.5])
     np.testing.assert_allclose(X_WB.rotation().matrix()[:, 0], [0, 1, 0], atol=1e-12)
-    np.testing.assert_allclose(plant.GetOutputPort("pose").Eval(plant_context).GetAsMatrix4(),
-                               X_WB.GetAsMatrix4())
+    np.testing.assert_allclose(
+        plant.GetOutputPort("pose").Eval(plant_context).GetAsMatrix4(), X_WB.GetAsMatrix4()
+    )
 
 
 def test_bad_state_and_dynamics_are_named():

@@ -4,12 +4,17 @@ import logging
 
 import numpy as np
 import pytest
+from box_rooms import write_box_room_obj
 
 from nerfcbf_drake.errors import UserError
-from nerfcbf_drake.nerf.synthetic import write_box_room_obj
-from nerfcbf_drake.preflight import (check_start_pose, enclosed_fraction, first_hits,
-                                     sphere_directions, start_pose_problem)
-from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+from nerfcbf_drake.sim.preflight import (
+    check_start_pose,
+    enclosed_fraction,
+    first_hits,
+    sphere_directions,
+    start_pose_problem,
+)
 
 
 @pytest.fixture(scope="module")
@@ -19,16 +24,19 @@ def room1():
 
 # Room1's object boxes (models/room1/scene.json): the sofa spans x -3.2..-1.0,
 # y -2.989..-2.089, z -1.408..-0.508; its base is a closed block. The north wall is y = 2.689.
-@pytest.mark.parametrize("pose, reason", [
-    ([-2.1, -2.6, -1.2, 0.0], "inside an object or outside the room"),  # In the sofa's base.
-    ([1.053, 0.514, -0.458, 0.0], "into a surface"),  # Mid-shelf: the body cuts a board.
-    ([-2.0, 2.66, 0.0, 0.0], "into a surface"),  # 8 mm from the north wall: body in it.
-    ([-2.0, 2.9, 0.0, 0.0], "outside scene"),  # Behind the north wall.
-    ([-2.0, 0.0, -1.5, 0.0], "below the floor"),
-    ([-2.0, 0.0, -1.38, 0.0], "into a surface"),  # Centre above the floor, body through it.
-    ([np.nan, 0.0, 0.0, 0.0], "four finite numbers"),
-    ([0.0, 0.0, 0.0, np.inf], "four finite numbers"),
-])
+@pytest.mark.parametrize(
+    "pose, reason",
+    [
+        ([-2.1, -2.6, -1.2, 0.0], "inside an object or outside the room"),  # In the sofa's base.
+        ([1.053, 0.514, -0.458, 0.0], "into a surface"),  # Mid-shelf: the body cuts a board.
+        ([-2.0, 2.66, 0.0, 0.0], "into a surface"),  # 8 mm from the north wall: body in it.
+        ([-2.0, 2.9, 0.0, 0.0], "outside scene"),  # Behind the north wall.
+        ([-2.0, 0.0, -1.5, 0.0], "below the floor"),
+        ([-2.0, 0.0, -1.38, 0.0], "into a surface"),  # Centre above the floor, body through it.
+        ([np.nan, 0.0, 0.0, 0.0], "four finite numbers"),
+        ([0.0, 0.0, 0.0, np.inf], "four finite numbers"),
+    ],
+)
 def test_unusable_start_poses_are_named(room1, pose, reason):
     problem = start_pose_problem(room1, pose)
     assert problem is not None and reason in problem and "\n" not in problem
@@ -36,12 +44,15 @@ def test_unusable_start_poses_are_named(room1, pose, reason):
         check_start_pose(room1, pose)
 
 
-@pytest.mark.parametrize("pose", [
-    None,  # The scene's default.
-    [-2.1, -1.35, -1.2, 0.0],  # Under the coffee table, between its legs: free space.
-    [-2.0, 0.0, -1.408 + 0.06, 1.0],  # 1 cm of air below the body.
-    [-2.08, 2.6, -0.408, 0.0],  # 1.8 cm of air between the body and the north wall.
-])
+@pytest.mark.parametrize(
+    "pose",
+    [
+        None,  # The scene's default.
+        [-2.1, -1.35, -1.2, 0.0],  # Under the coffee table, between its legs: free space.
+        [-2.0, 0.0, -1.408 + 0.06, 1.0],  # 1 cm of air below the body.
+        [-2.08, 2.6, -0.408, 0.0],  # 1.8 cm of air between the body and the north wall.
+    ],
+)
 def test_free_start_poses_pass(room1, pose):
     pose = default_start_pose(room1) if pose is None else pose
     assert start_pose_problem(room1, pose) is None
@@ -57,8 +68,11 @@ def test_allow_unsafe_start_warns_instead(room1, caplog):
 def test_ray_hits_and_facing():
     # One triangle in the plane x = 1, CCW seen from the origin (its normal points at -x).
     vertices = np.array([[1.0, -1.0, -1.0], [1.0, 1.0, -1.0], [1.0, 0.0, 1.0]])
-    vertices = vertices[[0, 2, 1]] if np.cross(vertices[1] - vertices[0],
-                                               vertices[2] - vertices[0])[0] > 0 else vertices
+    vertices = (
+        vertices[[0, 2, 1]]
+        if np.cross(vertices[1] - vertices[0], vertices[2] - vertices[0])[0] > 0
+        else vertices
+    )
     triangles = np.array([[0, 1, 2]])
     directions = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.6, 0.8, 0.0]])
     distance, back = first_hits(vertices, triangles, np.zeros(3), directions)
@@ -85,8 +99,9 @@ def test_scene_with_flipped_winding_falls_back_to_bounds_and_clearance(tmp_path)
 
 def test_ray_cast_in_triangle_blocks_matches_one_block(room1):
     origin = np.asarray(default_start_pose(room1)[:3])
-    whole = first_hits(room1.vertices, room1.triangles, origin, sphere_directions(),
-                       chunk=len(room1.triangles))
+    whole = first_hits(
+        room1.vertices, room1.triangles, origin, sphere_directions(), chunk=len(room1.triangles)
+    )
     blocks = first_hits(room1.vertices, room1.triangles, origin, sphere_directions(), chunk=700)
     np.testing.assert_array_equal(whole[0], blocks[0])
     np.testing.assert_array_equal(whole[1], blocks[1])

@@ -2,17 +2,16 @@
 
 import numpy as np
 import pytest
-
 from conftest import WallPredictor
+
 from diagrams.room1_teleop import parse_args
 from nerfcbf_drake.config import SCRIPT_POLICIES, TeleopConfig
-from nerfcbf_drake.diagram import make_controller, make_policy
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.nerf_slam import NerfSlam
-from nerfcbf_drake.policies import ConstantPolicy, ScriptSegment, ScriptedPolicy
-from nerfcbf_drake.registry import (CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS,
-                                    Registry)
-from nerfcbf_drake.safety_filter import VisualCbfFilter
+from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, Registry
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.filter import VisualCbfFilter
+from nerfcbf_drake.sim.diagram import make_controller, make_policy
+from nerfcbf_drake.sim.policies import ConstantPolicy, ScriptedPolicy, ScriptSegment
+from nerfcbf_drake.slam.system import NerfSlam
 
 
 def test_registry_basics():
@@ -23,8 +22,11 @@ def test_registry_basics():
     assert "plain" in r and "sprinkles" not in r
     assert r.create("plain", 3) == ("plain", 3)
     assert r.help_text() == "plain: no topping; bare: no factory"
-    with pytest.raises(ValueError, match=r"unknown flavour 'sprinkles'; choose one of "
-                                         r"\['plain', 'bare'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"unknown flavour 'sprinkles'; choose one of "
+        r"\['plain', 'bare'\]",
+    ):
         r.check("sprinkles")
     with pytest.raises(ValueError, match="has no factory"):
         r.create("bare")
@@ -32,9 +34,15 @@ def test_registry_basics():
         r.add("plain", "again")
 
 
-@pytest.mark.parametrize("registry, field", [
-    (POLICIES, "policy"), (PREDICTORS, "predictor"), (CONTROLLERS, "controller"),
-    (MAPPING_MODES, "mapping")])
+@pytest.mark.parametrize(
+    "registry, field",
+    [
+        (POLICIES, "policy"),
+        (PREDICTORS, "predictor"),
+        (CONTROLLERS, "controller"),
+        (MAPPING_MODES, "mapping"),
+    ],
+)
 def test_config_and_argparse_read_the_registry(registry, field, monkeypatch):
     for name in registry:  # Every registered name validates ...
         config = TeleopConfig(**{field: name})
@@ -76,8 +84,9 @@ def test_controller_factory_and_mapping_mode():
     controller = make_controller(config, model, WallPredictor(2.0), scene=None)
     assert type(controller) is VisualCbfFilter  # The paper's camera: the paper's filter.
     assert controller.cbf.config.seed == 7 and config.cbf.seed != 7  # The run's seed, a copy.
-    from nerfcbf_drake.rig import make_rig
-    from nerfcbf_drake.safety_filter import RigCbfFilter
+    from nerfcbf_drake.safety.filter import RigCbfFilter
+    from nerfcbf_drake.sensing.rig import make_rig
+
     rig_config = TeleopConfig(controller="visual-cbf", seed=7)  # The default: the full rig.
     rig_camera = make_rig(rig_config.rig).camera
     controller = make_controller(rig_config, model, WallPredictor(2.0, rig_camera), scene=None)

@@ -8,13 +8,18 @@ import numpy as np
 import pytest
 from conftest import ConstantDepthPredictor, WallPredictor
 
-from nerfcbf_drake.camera import planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig, VisualCbf
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.rig import (RIG_NAMES, CameraRig, make_rig, range_factors,
-                               vertical_coverage_deg)
-from nerfcbf_drake.rig_barrier import RigBarrier, RigVisualCbf
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.safety.rig_barrier import RigBarrier, RigVisualCbf
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+from nerfcbf_drake.sensing.rig import (
+    RIG_NAMES,
+    CameraRig,
+    make_rig,
+    range_factors,
+    vertical_coverage_deg,
+)
 
 D_C = CbfConfig().d_c
 
@@ -42,8 +47,9 @@ def _motion_directions(dynamics, n=1441):
         w = model.limits.max_yaw_rate * np.concatenate([np.sin(a), np.sin(a)])
         commands = np.stack([v, w], axis=1)
     else:
-        scale = model.limits.max_acceleration if model.has_velocity_state else \
-            model.limits.max_speed
+        scale = (
+            model.limits.max_acceleration if model.has_velocity_state else model.limits.max_speed
+        )
         commands = np.stack([scale * np.cos(a), scale * np.sin(a), np.zeros(n)], axis=1)
     state = np.zeros(model.state_size)
     delta = model.step(state, commands, 0.1)[:, :2]
@@ -69,6 +75,7 @@ def _body_points_at_d_c(directions):
 @pytest.mark.parametrize("dynamics", ["single", "double", "dubins"])
 def test_default_rig_sees_every_motion_direction_and_the_body_at_d_c(dynamics):
     from nerfcbf_drake.config import TeleopConfig
+
     rig = make_rig(TeleopConfig().rig)
     directions = _motion_directions(dynamics)
     assert _seen_by_some_camera(rig, directions * 3.0 * D_C).all()
@@ -90,9 +97,11 @@ def test_ring4_covers_the_plane_but_not_the_body_at_its_seams():
     assert seen[off_axis < 20.0, :3].all()
     assert not seen[off_axis > 44.0, :3].all()
     assert not seen[:, 3:].any()
-    np.testing.assert_allclose(vertical_coverage_deg(rig, 45.0),
-                               math.degrees(math.atan(33.95 / 60 * math.cos(math.pi / 4))),
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        vertical_coverage_deg(rig, 45.0),
+        math.degrees(math.atan(33.95 / 60 * math.cos(math.pi / 4))),
+        rtol=1e-9,
+    )
 
 
 def test_front_rig_is_the_paper_camera_and_blind_behind():
@@ -141,10 +150,15 @@ def test_default_range_prediction_matches_the_images():
     predictor = WallPredictor(1.5, rig.camera)
     X = rig.X_WC([[0.0, 0.3, 1.0, 0.2], [0.5, 0.0, 1.0, 2.9]]).reshape(-1, 4, 4)
     depth = predictor.predict_depth(X).astype(np.float64)
-    expected = np.nanmin(np.where(np.isinf(depth), rig.camera.depth_max,
-                                  depth * range_factors(rig.camera)).reshape(len(X), -1), axis=1)
-    np.testing.assert_allclose(predictor.predict_min_range(X), np.minimum(expected, 10.0),
-                               rtol=1e-6)
+    expected = np.nanmin(
+        np.where(np.isinf(depth), rig.camera.depth_max, depth * range_factors(rig.camera)).reshape(
+            len(X), -1
+        ),
+        axis=1,
+    )
+    np.testing.assert_allclose(
+        predictor.predict_min_range(X), np.minimum(expected, 10.0), rtol=1e-6
+    )
 
 
 def _reverse_toward_wall(cbf, rig_images):
@@ -156,8 +170,9 @@ def test_rig_filters_reversing_into_a_wall_the_front_camera_cannot_see():
     model = make_model("single")
     rig = make_rig("ring4-tall")
     images = _rig_images(rig, -0.25, [0.0, 0.0, 1.0, 0.0])
-    result = _reverse_toward_wall(RigVisualCbf(model, WallPredictor(-0.25, rig.camera), rig),
-                                  images)
+    result = _reverse_toward_wall(
+        RigVisualCbf(model, WallPredictor(-0.25, rig.camera), rig), images
+    )
     assert result.intervened and not result.infeasible
     # The applied command keeps the predicted clearance within the CBF's rate.
     next_x = model.step(np.zeros(4), result.command, 0.1)[0, 0]
@@ -167,8 +182,11 @@ def test_rig_filters_reversing_into_a_wall_the_front_camera_cannot_see():
     # The paper's single camera sees nothing ahead and certifies the reverse unchanged.
     front = make_rig("front")
     paper = VisualCbf(model, WallPredictor(-0.25, front.camera))
-    paper_result = paper.solve(_rig_images(front, -0.25, [0.0, 0.0, 1.0, 0.0])[0],
-                               np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0, 0.0]))
+    paper_result = paper.solve(
+        _rig_images(front, -0.25, [0.0, 0.0, 1.0, 0.0])[0],
+        np.array([-1.0, 0.0, 0.0]),
+        np.array([0.0, 0.0, 1.0, 0.0]),
+    )
     assert not paper_result.intervened
 
 
@@ -208,18 +226,28 @@ def test_rig_barrier_unusable_camera_and_bad_images():
 def test_rig_filter_system_ports_and_min_camera():
     from pydrake.systems.sensors import ImageDepth32F
 
-    from nerfcbf_drake.safety_filter import RigCbfFilter
+    from nerfcbf_drake.safety.filter import RigCbfFilter
+
     model = make_model("single")
     rig = make_rig("ring4")
     system = RigCbfFilter(model, WallPredictor(-0.25, rig.camera), rig)
     names = [system.get_input_port(i).get_name() for i in range(system.num_input_ports())]
-    assert names == ["depth_image", "nominal_command", "state_estimate", "tracking_ok",
-                     "frame_state", "depth_image_left",
-                     "depth_image_back", "depth_image_right"]
+    assert names == [
+        "depth_image",
+        "nominal_command",
+        "state_estimate",
+        "tracking_ok",
+        "frame_state",
+        "depth_image_left",
+        "depth_image_back",
+        "depth_image_right",
+    ]
     context = system.CreateDefaultContext()
     state = np.array([0.0, 0.0, 1.0, 0.0])
-    for port, image in zip(["depth_image", "depth_image_left", "depth_image_back",
-                            "depth_image_right"], _rig_images(rig, -0.25, state)):
+    for port, image in zip(
+        ["depth_image", "depth_image_left", "depth_image_back", "depth_image_right"],
+        _rig_images(rig, -0.25, state),
+    ):
         value = ImageDepth32F(rig.camera.width, rig.camera.height)
         value.mutable_data[:, :, 0] = image
         system.GetInputPort(port).FixValue(context, value)
@@ -236,10 +264,12 @@ def test_nerf_min_range_matches_its_range_images():
     """The C kernel on unit-length rays: the minimum range of each view equals the minimum of
     the rendered z-depth image times each pixel's ray length, to the quadrature's ~1 cm (the
     march steps differ with the ray parametrisation)."""
-    from nerfcbf_drake.camera import PinholeCameraConfig
+    from box_rooms import small_box_map
+
     from nerfcbf_drake.nerf.predictor import NerfPredictor
-    from nerfcbf_drake.nerf.synthetic import small_box_map
-    from nerfcbf_drake.barrier import min_depth
+    from nerfcbf_drake.safety.barrier import min_depth
+    from nerfcbf_drake.sensing.camera import PinholeCameraConfig
+
     cam = PinholeCameraConfig(width=40, height=32, fx=20.0, fy=20.0, cx=19.95, cy=15.95)
     # The raw map (margin 0): the two kernel paths must agree. The test map's calibrated
     # margin (~0.8 m) is taken off differently by the two (see below).
@@ -278,8 +308,11 @@ def _crossing_reference(barrier, depth_now, state, next_states, window=2):
         visible = ahead & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
         observed |= visible
         for i in np.flatnonzero(visible & ~crosses):
-            patch = depth_now[k, max(v[i] - window, 0):v[i] + window + 1,
-                              max(u[i] - window, 0):u[i] + window + 1]
+            patch = depth_now[
+                k,
+                max(v[i] - window, 0) : v[i] + window + 1,
+                max(u[i] - window, 0) : u[i] + window + 1,
+            ]
             if np.all(np.isnan(patch)):
                 crosses[i] = True
                 continue

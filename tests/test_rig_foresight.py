@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from conftest import kernel_or_skip
 
-from nerfcbf_drake.barrier import OBSERVATION_SLACK
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.dynamics import make_model
 from nerfcbf_drake.nerf import kernel
-from nerfcbf_drake.rig import make_rig
-from nerfcbf_drake.rig_barrier import RigBarrier
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.barrier import OBSERVATION_SLACK
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.safety.rig_barrier import RigBarrier
+from nerfcbf_drake.sensing.rig import make_rig
 
 RIG = make_rig("ring4-tall")
 
@@ -19,11 +19,13 @@ RIG = make_rig("ring4-tall")
 def _room1_map():
     from nerfcbf_drake.assets import room1_map_path
     from nerfcbf_drake.nerf import load_map
+
     return load_map(room1_map_path())
 
 
 def _box_map():
-    from nerfcbf_drake.nerf.synthetic import small_box_map
+    from box_rooms import small_box_map
+
     return small_box_map()
 
 
@@ -41,8 +43,12 @@ def _random_rig_poses(nerf_map, n, seed):
     """(n, K, 4, 4) rig poses at random planar poses inside the map's bounds."""
     lo, hi = (np.asarray(b, float) for b in nerf_map.renderer.field.bounds())
     rng = np.random.default_rng(seed)
-    poses = np.c_[rng.uniform(lo[0] + 0.2, hi[0] - 0.2, n), rng.uniform(lo[1] + 0.2, hi[1] - 0.2, n),
-                  rng.uniform(0.4, 1.4, n), rng.uniform(-np.pi, np.pi, n)]
+    poses = np.c_[
+        rng.uniform(lo[0] + 0.2, hi[0] - 0.2, n),
+        rng.uniform(lo[1] + 0.2, hi[1] - 0.2, n),
+        rng.uniform(0.4, 1.4, n),
+        rng.uniform(-np.pi, np.pi, n),
+    ]
     return RIG.X_WC(poses)
 
 
@@ -56,8 +62,9 @@ def _isa(request_isa, monkeypatch):
         monkeypatch.setenv("NERFCBF_SCALAR_KERNEL", "1")
 
 
-@pytest.mark.parametrize("map_name", [
-    "room1", pytest.param("box", marks=pytest.mark.slow)])  # box: builds the test map.
+@pytest.mark.parametrize(
+    "map_name", ["room1", pytest.param("box", marks=pytest.mark.slow)]
+)  # box: builds the test map.
 @pytest.mark.parametrize("isa", ["avx2", "scalar"])
 def test_grouped_bounded_search_equals_the_per_camera_minima(map_name, isa, monkeypatch):
     """One branch and bound over a candidate's four cameras, started from a bound, returns
@@ -81,9 +88,19 @@ def test_grouped_bounded_search_equals_the_per_camera_minima(map_name, isa, monk
         assert np.any(bound < expected) and np.any(bound > expected)
     # The rays rendered: fewer with the shared search (these random poses include views
     # that see nothing in range, where only a bound prunes).
-    args = (renderer._sdf_np, renderer._skip_np, renderer.march_settings(cam), X,
-            renderer._unit_rays(cam), 1, cam.shape, renderer.config.tile, cam.depth_min,
-            cam.depth_max, 0.5)
+    args = (
+        renderer._sdf_np,
+        renderer._skip_np,
+        renderer.march_settings(cam),
+        X,
+        renderer._unit_rays(cam),
+        1,
+        cam.shape,
+        renderer.config.tile,
+        cam.depth_min,
+        cam.depth_max,
+        0.5,
+    )
     _, alone = kernel.render_min_depth(*args, bundles=renderer._bundles(cam))
     _, shared = kernel.render_min_depth(*args, bundles=renderer._bundles(cam), group=4)
     assert shared.sum() < alone.reshape(-1, 4).sum(), (shared.sum(), alone.sum())
@@ -94,12 +111,15 @@ def test_nerf_group_query_equals_the_unshared_query_with_the_margin(isa, monkeyp
     """The predictor adds its calibrated margin to the bound: min(upper, group minimum of
     the margin-reduced minima), exactly, whatever the upper bounds."""
     from nerfcbf_drake.nerf.predictor import NerfPredictor
+
     _isa(isa, monkeypatch)
     predictor = NerfPredictor(_map("room1"), RIG.camera)
     assert predictor.margin > 0.0  # The shipped map is calibrated.
     X = _random_rig_poses(predictor.map, 16, seed=11).reshape(-1, 4, 4)
-    for use_range, query in ((True, predictor.predict_min_range),
-                             (False, predictor.predict_min_depth)):
+    for use_range, query in (
+        (True, predictor.predict_min_range),
+        (False, predictor.predict_min_depth),
+    ):
         expected = query(X).reshape(-1, 4).min(axis=1)
         rng = np.random.default_rng(2)
         upper = expected + rng.uniform(-0.5, 0.5, len(expected))
@@ -114,8 +134,9 @@ def _unshared_predict(barrier, state, next_states, depth_now):
     """`RigBarrier.predict` as it was before the shared bound: every camera of every candidate
     predicted on its own, then capped, then the crossing check."""
     mins = barrier.predict_minima(next_states)
-    mins = np.minimum(mins, barrier.observed_bound(depth_now, state, next_states)
-                      + OBSERVATION_SLACK)
+    mins = np.minimum(
+        mins, barrier.observed_bound(depth_now, state, next_states) + OBSERVATION_SLACK
+    )
     h = barrier._h(mins.min(axis=1), next_states)
     return np.where(barrier.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
 
@@ -127,10 +148,12 @@ def test_rig_barrier_predict_equals_the_unshared_prediction(predictor_name):
     once (one barrier through changing images and states) gives the same h, bit for bit."""
     kernel_or_skip()
     from nerfcbf_drake.registry import PREDICTORS
-    from nerfcbf_drake.scene import default_start_pose, load_scene
+    from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+
     scene = load_scene(None)
-    predictor = PREDICTORS.create(predictor_name, scene, RIG.camera,
-                                  _map("room1") if predictor_name == "nerf" else None)
+    predictor = PREDICTORS.create(
+        predictor_name, scene, RIG.camera, _map("room1") if predictor_name == "nerf" else None
+    )
     rng = np.random.default_rng(4)
     start = np.asarray(default_start_pose(scene), dtype=float)
     heading = np.array([np.cos(start[3]), np.sin(start[3]), 0.0, 0.0])
@@ -155,9 +178,10 @@ def test_rig_barrier_predict_equals_the_unshared_prediction(predictor_name):
             expected = _unshared_predict(fresh, state, next_states, depth_now)
             np.testing.assert_array_equal(got, expected)
             np.testing.assert_array_equal(again, expected[::-1])
-            np.testing.assert_array_equal(barrier.predict(state, next_states),
-                                          barrier._h(barrier.predict_minima(next_states)
-                                                     .min(axis=1), next_states))
+            np.testing.assert_array_equal(
+                barrier.predict(state, next_states),
+                barrier._h(barrier.predict_minima(next_states).min(axis=1), next_states),
+            )
             checked += np.isfinite(got).sum()
             refused += np.isinf(got).sum()
     assert checked > 0 and refused > 0  # Both branches ran.
@@ -171,10 +195,21 @@ def test_group_query_errors():
     with pytest.raises(ValueError, match="groups of 3"):
         renderer.render_min_range(X, cam, group=3)
     with pytest.raises(ValueError, match="one per group"):
-        kernel.render_min_depth(renderer._sdf_np, renderer._skip_np,
-                                renderer.march_settings(cam), X, renderer._unit_rays(cam), 1,
-                                cam.shape, 4, cam.depth_min, cam.depth_max, 0.5,
-                                group=4, bound=np.ones(3, np.float32))
+        kernel.render_min_depth(
+            renderer._sdf_np,
+            renderer._skip_np,
+            renderer.march_settings(cam),
+            X,
+            renderer._unit_rays(cam),
+            1,
+            cam.shape,
+            4,
+            cam.depth_min,
+            cam.depth_max,
+            0.5,
+            group=4,
+            bound=np.ones(3, np.float32),
+        )
     with pytest.raises(ValueError, match="NaN"):
         renderer.render_min_range(X, cam, group=4, bound=np.array([1.0, np.nan]))
 
@@ -215,5 +250,7 @@ def test_an_extension_built_before_groups_gives_the_same_minima(monkeypatch):
     np.testing.assert_array_equal(renderer.render_min_range(X, cam, group=4, bound=bound), got)
     np.testing.assert_array_equal(got, expected)
     assert len(warnings) == 1 and "predates pose groups" in warnings[0], warnings
-    np.testing.assert_array_equal(renderer.render_min_range(X, cam),  # Plain calls still work.
-                                  renderer.render_min_range(X, cam, group=1))
+    np.testing.assert_array_equal(
+        renderer.render_min_range(X, cam),  # Plain calls still work.
+        renderer.render_min_range(X, cam, group=1),
+    )

@@ -10,20 +10,20 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 
 from diagrams import room1_generator as room1
-from nerfcbf_drake.camera import (
-    cbf_camera_config,
-    display_camera_config,
-    planar_poses_to_X_WC,
-)
-from nerfcbf_drake.mesh_distance import MeshDistance
-from nerfcbf_drake.rendering import SceneRenderer
-from nerfcbf_drake.scene import (
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import (
     DEFAULT_SCENE_PATH,
     add_scene_geometry,
     default_start_pose,
     load_scene,
     scene_render_engine_params,
 )
+from nerfcbf_drake.sensing.camera import (
+    cbf_camera_config,
+    display_camera_config,
+    planar_poses_to_X_WC,
+)
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 REPLICA_MIN = np.array([-5.403, -3.039, -1.408])  # meters.
 REPLICA_MAX = np.array([1.244, 2.689, 1.345])  # meters.
@@ -49,11 +49,13 @@ def _read_obj_faces(path):
         elif line.startswith("vn "):
             vn.append([float(t) for t in line.split()[1:]])
         elif line.startswith("f "):
-            faces.append([[int(c.split("/")[0]) - 1, int(c.split("/")[2]) - 1]
-                          for c in line.split()[1:]])
+            faces.append(
+                [[int(c.split("/")[0]) - 1, int(c.split("/")[2]) - 1] for c in line.split()[1:]]
+            )
     return np.array(v), np.array(vn), np.array(faces)
 
 
+@pytest.mark.slow
 def test_build_is_deterministic(built, tmp_path):
     again = room1.build_room1(tmp_path)
     for name, path in room1.room1_files(built.parent).items():
@@ -63,13 +65,15 @@ def test_build_is_deterministic(built, tmp_path):
 def test_shipped_assets_are_up_to_date(built):
     for name, path in room1.room1_files(DEFAULT_SCENE_PATH.parent).items():
         assert path.is_file(), (
-            f"shipped asset {path} missing: run python -m diagrams.build_room1_scene")
+            f"shipped asset {path} missing: run python -m diagrams.build_room1_scene"
+        )
         fresh = built.parent / name
         if name.endswith(".png"):  # Compare pixels: PNG bytes depend on the zlib build.
             np.testing.assert_array_equal(cv2.imread(str(path)), cv2.imread(str(fresh)))
         else:
             assert path.read_bytes() == fresh.read_bytes(), (
-                f"{path} is stale: run python -m diagrams.build_room1_scene")
+                f"{path} is stale: run python -m diagrams.build_room1_scene"
+            )
 
 
 def test_extents_match_replica_room1(scene):
@@ -112,7 +116,9 @@ def test_objects_stay_inside_and_out_of_the_start_view(scene):
         lo, hi = np.array(box["min"]), np.array(box["max"])
         assert np.all(lo >= REPLICA_MIN - 1e-6) and np.all(hi <= REPLICA_MAX + 1e-6), name
         if name.startswith(("wall", "floor", "ceiling", "baseboards", "socket")) or name in (
-                "picture_0", "picture_1"):
+            "picture_0",
+            "picture_1",
+        ):
             continue  # The north wall and what hangs flat on it may be seen.
         # Plan-view test against the 90 degree cone toward +y (with a 15 cm margin).
         corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
@@ -167,7 +173,7 @@ def test_thin_lamp_pole_shows_in_display_depth(scene):
     config = display_camera_config()
     depth = SceneRenderer(scene, config).render_depth(planar_poses_to_X_WC([pose]))[0]
     centre = int(config.cx)
-    row = depth[config.height // 2, centre - 12:centre + 13]  # The pole is straight ahead.
+    row = depth[config.height // 2, centre - 12 : centre + 13]  # The pole is straight ahead.
     hits = np.flatnonzero(np.abs(row - (distance - lamp["radius"])) < 0.02)
     # A 2.5 cm pole at 2.3 m spans about 2.6 pixels at fx = 240; behind it is the far wall.
     assert 1 <= len(hits) <= 4, row
@@ -183,19 +189,26 @@ def _render_colour_lit(scene, poses, config):
     context = diagram.CreateDefaultContext()
     query = scene_graph.get_query_output_port().Eval(scene_graph.GetMyContextFromRoot(context))
     camera = config.color_camera()
-    return np.array([np.asarray(query.RenderColorImage(camera, scene_graph.world_frame_id(),
-                                                       RigidTransform(X)).data)[:, :, :3]
-                     for X in planar_poses_to_X_WC(poses)])
+    return np.array(
+        [
+            np.asarray(
+                query.RenderColorImage(camera, scene_graph.world_frame_id(), RigidTransform(X)).data
+            )[:, :, :3]
+            for X in planar_poses_to_X_WC(poses)
+        ]
+    )
 
 
-VIEWS = np.array([
-    [-2.0795, 0.189, CAMERA_Z, np.pi / 2],  # The start view.
-    [-2.0, -0.2, CAMERA_Z, -np.pi / 2],  # The sofa.
-    [-2.0, 0.5, CAMERA_Z, np.pi],  # The window wall.
-    [-3.0, 0.0, CAMERA_Z, 0.0],  # The shelves.
-    [-1.5, 1.0, CAMERA_Z, -2.3],
-    [-3.5, 1.5, CAMERA_Z, -0.8],
-])
+VIEWS = np.array(
+    [
+        [-2.0795, 0.189, CAMERA_Z, np.pi / 2],  # The start view.
+        [-2.0, -0.2, CAMERA_Z, -np.pi / 2],  # The sofa.
+        [-2.0, 0.5, CAMERA_Z, np.pi],  # The window wall.
+        [-3.0, 0.0, CAMERA_Z, 0.0],  # The shelves.
+        [-1.5, 1.0, CAMERA_Z, -2.3],
+        [-3.5, 1.5, CAMERA_Z, -0.8],
+    ]
+)
 
 
 def test_colour_views_are_lit_and_textured(scene):

@@ -13,9 +13,15 @@ import numpy as np
 import pytest
 
 from diagrams.room1_teleop import main
-from nerfcbf_drake import plants
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.evaluation import PARTIAL_SUFFIX, StepLogger, format_row, json_safe, write_json
+from nerfcbf_drake.evaluation.metrics import (
+    PARTIAL_SUFFIX,
+    StepLogger,
+    format_row,
+    json_safe,
+    write_json,
+)
+from nerfcbf_drake.robots import plants
+from nerfcbf_drake.robots.dynamics import make_model
 
 RUN = ["--headless", "--policy", "forward", "--predictor", "ground-truth"]
 
@@ -24,6 +30,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 
 def strict_json(path):
     """Parses `path`, refusing NaN and Infinity (which are not JSON)."""
+
     def refuse(token):
         raise ValueError(f"{path} holds {token}, which is not JSON")
 
@@ -37,11 +44,20 @@ def read_log(path):
 
 
 def test_json_has_no_nan_or_inf(tmp_path):
-    data = {"a": float("nan"), "b": [1.0, float("inf"), -float("inf")], "c": np.float64(2.5),
-            "d": {"e": np.float32("nan"), "f": np.int64(3), "g": np.bool_(True)},
-            "h": np.array([[0.5, np.nan]])}
-    assert json_safe(data) == {"a": None, "b": [1.0, None, None], "c": 2.5,
-                               "d": {"e": None, "f": 3, "g": True}, "h": [[0.5, None]]}
+    data = {
+        "a": float("nan"),
+        "b": [1.0, float("inf"), -float("inf")],
+        "c": np.float64(2.5),
+        "d": {"e": np.float32("nan"), "f": np.int64(3), "g": np.bool_(True)},
+        "h": np.array([[0.5, np.nan]]),
+    }
+    assert json_safe(data) == {
+        "a": None,
+        "b": [1.0, None, None],
+        "c": 2.5,
+        "d": {"e": None, "f": 3, "g": True},
+        "h": [[0.5, None]],
+    }
     write_json(tmp_path / "m.json", data)
     assert strict_json(tmp_path / "m.json")["b"] == [1.0, None, None]
     assert [p.name for p in tmp_path.iterdir()] == ["m.json"]  # No temporary file left.
@@ -107,12 +123,24 @@ def test_an_error_mid_run_still_writes_the_steps_simulated(tmp_path, monkeypatch
 def start_long_run(out):
     """A headless 600 s run, returned once ~2 s of simulated steps are on disk."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "diagrams.room1_teleop", *RUN, "--duration", "600",
-         "--out", str(out)],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "diagrams.room1_teleop",
+            *RUN,
+            "--duration",
+            "600",
+            "--out",
+            str(out),
+        ],
+        cwd=REPO_ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
         # A test run started in the background inherits SIGINT ignored: give the child the
         # default back, so the test's SIGINT is a user's Ctrl-C.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     partial = out / ("log.csv" + PARTIAL_SUFFIX)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -132,8 +160,7 @@ def test_a_killed_run_keeps_the_rows_streamed_so_far(tmp_path):
     proc.communicate(timeout=60)
     header, data = read_log(partial)
     assert len(data) >= 20 and data.shape[1] == len(header)  # Whole rows only.
-    np.testing.assert_allclose(data[:, header.index("t")], 0.1 * np.arange(len(data)),
-                               atol=1e-9)
+    np.testing.assert_allclose(data[:, header.index("t")], 0.1 * np.arange(len(data)), atol=1e-9)
 
 
 @pytest.mark.slow

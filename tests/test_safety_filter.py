@@ -2,15 +2,15 @@
 
 import numpy as np
 import pytest
+from conftest import WallPredictor
 from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F
 
-from conftest import WallPredictor
-from nerfcbf_drake.camera import planar_poses_to_X_WC
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES, VisualCbfFilter
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, VisualCbfFilter
+from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 from nerfcbf_drake.timing import FILTER_OFFSET_S
 
 

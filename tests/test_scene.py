@@ -10,16 +10,16 @@ import cv2
 import numpy as np
 import pytest
 
-from nerfcbf_drake.camera import display_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.rendering import SceneRenderer
 from nerfcbf_drake.cache import CACHE_ENV
-from nerfcbf_drake.scene import (
+from nerfcbf_drake.scenes.scene import (
     DEFAULT_SCENE_PATH,
     SceneError,
     add_scene_geometry,
     default_start_pose,
     load_scene,
 )
+from nerfcbf_drake.sensing.camera import display_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 ORIGIN_FACING_X = planar_poses_to_X_WC([[0.0, 0.0, 0.0, 0.0]])  # Camera looks along +x.
 RED, BLUE = (230, 30, 30), (20, 40, 220)
@@ -64,16 +64,20 @@ def _ply_rows():
     return vertices, faces
 
 
-PLY_VERTEX_HEADER = ("property float x\nproperty float y\nproperty float z\n"
-                     "property float nx\nproperty float ny\nproperty float nz\n"
-                     "property uchar red\nproperty uchar green\nproperty uchar blue\n")
+PLY_VERTEX_HEADER = (
+    "property float x\nproperty float y\nproperty float z\n"
+    "property float nx\nproperty float ny\nproperty float nz\n"
+    "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+)
 
 
 def _write_ply_ascii(path):
     vertices, faces = _ply_rows()
-    text = (f"ply\nformat ascii 1.0\ncomment test\nelement vertex {len(vertices)}\n"
-            f"{PLY_VERTEX_HEADER}element face {len(faces)}\n"
-            "property list uchar int vertex_indices\nend_header\n")
+    text = (
+        f"ply\nformat ascii 1.0\ncomment test\nelement vertex {len(vertices)}\n"
+        f"{PLY_VERTEX_HEADER}element face {len(faces)}\n"
+        "property list uchar int vertex_indices\nend_header\n"
+    )
     text += "".join(" ".join(f"{x:g}" for x in v) + "\n" for v in vertices)
     text += "".join(f"{len(f)} " + " ".join(map(str, f)) + "\n" for f in faces)
     path.write_text(text)
@@ -86,11 +90,14 @@ def _write_ply_binary(path, order="<", mixed=False):
     if mixed:  # The blue quad as two triangles, to exercise variable-length face lists.
         faces = [faces[0], faces[1][:3], [faces[1][0], faces[1][2], faces[1][3]]]
     fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
-    header = (f"ply\nformat {fmt} 1.0\nelement vertex {len(vertices)}\n{PLY_VERTEX_HEADER}"
-              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    header = (
+        f"ply\nformat {fmt} 1.0\nelement vertex {len(vertices)}\n{PLY_VERTEX_HEADER}"
+        f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     body = b"".join(struct.pack(order + "6f3B", *v) for v in vertices)
-    body += b"".join(struct.pack(order + "B", len(f)) + struct.pack(order + f"{len(f)}i", *f)
-                     for f in faces)
+    body += b"".join(
+        struct.pack(order + "B", len(f)) + struct.pack(order + f"{len(f)}i", *f) for f in faces
+    )
     path.write_bytes(header.encode() + body)
     return path
 
@@ -114,11 +121,18 @@ def _gltf_doc(binary):
         "scene": 0,
         "scenes": [{"nodes": [0]}],
         "nodes": [{"translation": [0.5, 0.0, 0.0], "children": [1]}, {"mesh": 0}],
-        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1},
-                                    "indices": 2, "mode": 4}]}],
+        "meshes": [
+            {"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1}, "indices": 2, "mode": 4}]}
+        ],
         "accessors": [
-            {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
-             "min": pos.min(0).tolist(), "max": pos.max(0).tolist()},
+            {
+                "bufferView": 0,
+                "componentType": 5126,
+                "count": len(pos),
+                "type": "VEC3",
+                "min": pos.min(0).tolist(),
+                "max": pos.max(0).tolist(),
+            },
             {"bufferView": 1, "componentType": 5126, "count": len(pos), "type": "VEC3"},
             {"bufferView": 2, "componentType": 5123, "count": len(idx), "type": "SCALAR"},
         ],
@@ -130,8 +144,9 @@ def _gltf_doc(binary):
         "buffers": [{"byteLength": len(blob)}],
     }
     if not binary:
-        doc["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
-                                    + base64.b64encode(blob).decode())
+        doc["buffers"][0]["uri"] = (
+            "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+        )
     return doc, blob
 
 
@@ -150,8 +165,9 @@ def _write_textured_obj(directory, normals, texture_file="patch.png", encoding="
     texture `texture_file` encoded as `encoding` (whatever its name says)."""
     texture = np.zeros((8, 16, 3), np.uint8)
     texture[:, :8], texture[:, 8:] = RED[::-1], BLUE[::-1]  # cv2 writes BGR.
-    ok, data = cv2.imencode(encoding, texture, [cv2.IMWRITE_JPEG_QUALITY, 100]
-                            if encoding == ".jpg" else [])
+    ok, data = cv2.imencode(
+        encoding, texture, [cv2.IMWRITE_JPEG_QUALITY, 100] if encoding == ".jpg" else []
+    )
     assert ok
     (directory / texture_file).write_bytes(data.tobytes())
     (directory / "patch.mtl").write_text(f"newmtl m\nKd 1 1 1\nmap_Kd {texture_file}\n")
@@ -183,7 +199,7 @@ def test_default_scene_is_room1():
 
 def test_missing_default_scene_is_an_error_not_a_build(tmp_path, monkeypatch):
     """The library never builds Room1 (that is tooling, in diagrams/): it says how to."""
-    import nerfcbf_drake.scene as scene_module
+    import nerfcbf_drake.scenes.scene as scene_module
 
     target = tmp_path / "models" / "room1" / "room1.obj"
     monkeypatch.setattr(scene_module, "DEFAULT_SCENE_PATH", target)
@@ -200,14 +216,14 @@ def test_default_start_pose_without_scene_json(tmp_path):
     x, y, z, yaw = default_start_pose(scene)
     lo, hi = scene.bounds
     assert z == pytest.approx(lo[2] + 1.0)
-    assert np.isclose(np.cos(yaw) ** 2, 0, atol=1e-9) or np.isclose(np.sin(yaw) ** 2, 0,
-                                                                      atol=1e-9)
+    assert np.isclose(np.cos(yaw) ** 2, 0, atol=1e-9) or np.isclose(np.sin(yaw) ** 2, 0, atol=1e-9)
     direction = np.round([np.cos(yaw), np.sin(yaw)]).astype(int)
     axis = int(np.argmax(np.abs(direction)))
     wall = hi[axis] if direction[axis] > 0 else lo[axis]
     assert abs(wall - (x, y)[axis]) == pytest.approx(2.5, abs=1e-6)
     depth = SceneRenderer(scene, display_camera_config()).render_depth(
-        planar_poses_to_X_WC([[x, y, z, yaw]]))[0]
+        planar_poses_to_X_WC([[x, y, z, yaw]])
+    )[0]
     assert depth[100, 240] == pytest.approx(2.5, abs=0.03)  # The wall straight ahead.
 
 
@@ -229,15 +245,15 @@ def test_obj_without_normals_gets_a_cached_copy(tmp_path, private_cache):
 
 
 @pytest.mark.parametrize("texture_file", ["patch.jpg", "patch.png"])
-def test_an_obj_with_a_jpeg_texture_renders_it_from_a_png_copy(tmp_path, private_cache,
-                                                                 texture_file, capfd):
+def test_an_obj_with_a_jpeg_texture_renders_it_from_a_png_copy(
+    tmp_path, private_cache, texture_file, capfd
+):
     """Drake's VTK engine reads textures as PNG: a JPEG one (pybullet's stadium grass) logged
     VTK errors on every render and showed no texture. The render copy converts it, whatever
     the file's name says (a JPEG named .png too)."""
-    from nerfcbf_drake.scene_io import obj_textures_need_png
+    from nerfcbf_drake.scenes.io import obj_textures_need_png
 
-    obj = _write_textured_obj(tmp_path, normals=True, texture_file=texture_file,
-                              encoding=".jpg")
+    obj = _write_textured_obj(tmp_path, normals=True, texture_file=texture_file, encoding=".jpg")
     assert obj_textures_need_png(obj)
     scene = load_scene(obj)
     assert scene.render_path.parent == private_cache and scene.extra["render_copy"]
@@ -255,11 +271,13 @@ def test_a_flat_scene_starts_above_its_floor(tmp_path):
     """A ground plane (pybullet's stadium.sdf is one) has nothing above its floor: the default
     start is START_HEIGHT above it (it was in it), and a start up to 2 m above counts as
     inside the scene."""
-    from nerfcbf_drake.preflight import start_pose_problem
+    from nerfcbf_drake.sim.preflight import start_pose_problem
 
     path = tmp_path / "ground.obj"
-    path.write_text("v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nvn 0 0 1\n"
-                    "f 1//1 2//1 3//1\nf 1//1 3//1 4//1\n")
+    path.write_text(
+        "v -10 -10 0\nv 10 -10 0\nv 10 10 0\nv -10 10 0\nvn 0 0 1\n"
+        "f 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"
+    )
     scene = load_scene(path)
     pose = default_start_pose(scene)
     assert pose[2] == pytest.approx(1.0)
@@ -291,9 +309,11 @@ def test_ply_with_vertex_colours(tmp_path, private_cache, kind):
 
 def test_ply_without_colours_renders_grey(tmp_path):
     vertices, faces = _ply_rows()
-    text = (f"ply\nformat ascii 1.0\nelement vertex {len(vertices)}\nproperty double x\n"
-            "property double y\nproperty double z\nelement face 2\n"
-            "property list uchar uint vertex_index\nend_header\n")
+    text = (
+        f"ply\nformat ascii 1.0\nelement vertex {len(vertices)}\nproperty double x\n"
+        "property double y\nproperty double z\nelement face 2\n"
+        "property list uchar uint vertex_index\nend_header\n"
+    )
     text += "".join(f"{v[0]} {v[1]} {v[2]}\n" for v in vertices)
     text += "".join(f"4 {' '.join(map(str, f))}\n" for f in faces)
     (tmp_path / "grey.ply").write_text(text)
@@ -395,23 +415,34 @@ def test_directory_without_scene_json(tmp_path):
         load_scene(tmp_path)
 
 
-@pytest.mark.parametrize("name, content, message", [
-    ("room.fbx", b"Kaydara\n", r"unsupported scene format '\.fbx'"),
-    ("bad.stl", b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0\n", "holds no triangles"),
-    ("empty.obj", b"", "is empty"),
-    ("points.obj", b"v 0 0 0\nv 1 0 0\n", "has no faces"),
-    ("bad.obj", b"v 0 0 zero\n", "corrupt"),
-    ("range.obj", b"v 0 0 0\nvn 0 0 1\nf 1 2 3\n", "corrupt.*out of bounds"),
-    ("bad.ply", b"hello\n", "Not a ply file"),
-    ("cloud.ply", b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
-                  b"property float y\nproperty float z\nend_header\n0 0 0\n", "no faces"),
-    ("short.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
-                  b"property float y\nproperty float z\nend_header\n\0\0\0\0", "truncated"),
-    ("odd.ply", b"ply\nformat binary_middle_endian 1.0\nend_header\n", "holds no triangles"),
-    ("bad.gltf", b"{not json", "corrupt"),
-    ("bad.glb", b"GLTF0000000000000000", "incorrect header"),
-    ("bad.sdf", b"<sdf version='1.9'><model name='m'><link name='l'>", "could not be parsed"),
-])
+@pytest.mark.parametrize(
+    "name, content, message",
+    [
+        ("room.fbx", b"Kaydara\n", r"unsupported scene format '\.fbx'"),
+        ("bad.stl", b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0\n", "holds no triangles"),
+        ("empty.obj", b"", "is empty"),
+        ("points.obj", b"v 0 0 0\nv 1 0 0\n", "has no faces"),
+        ("bad.obj", b"v 0 0 zero\n", "corrupt"),
+        ("range.obj", b"v 0 0 0\nvn 0 0 1\nf 1 2 3\n", "corrupt.*out of bounds"),
+        ("bad.ply", b"hello\n", "Not a ply file"),
+        (
+            "cloud.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
+            b"property float y\nproperty float z\nend_header\n0 0 0\n",
+            "no faces",
+        ),
+        (
+            "short.ply",
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+            b"property float y\nproperty float z\nend_header\n\0\0\0\0",
+            "truncated",
+        ),
+        ("odd.ply", b"ply\nformat binary_middle_endian 1.0\nend_header\n", "holds no triangles"),
+        ("bad.gltf", b"{not json", "corrupt"),
+        ("bad.glb", b"GLTF0000000000000000", "incorrect header"),
+        ("bad.sdf", b"<sdf version='1.9'><model name='m'><link name='l'>", "could not be parsed"),
+    ],
+)
 def test_clear_errors(tmp_path, name, content, message):
     path = tmp_path / name
     path.write_bytes(content)
@@ -434,13 +465,17 @@ def test_obj_with_partial_normals(tmp_path, private_cache):
     """One face with an authored normal, one without (negative indices): the copy keeps the
     authored normal, gives the other face its own, and renders."""
     path = tmp_path / "partial.obj"
-    path.write_text("v 2 1 -0.5\nv 2 -1 -0.5\nv 2 -1 0.5\nv 2 1 0.5\nvn -1 0 0\n"
-                    "f 1//1 2//1 3//1\nf -4 -2 -1\n")
+    path.write_text(
+        "v 2 1 -0.5\nv 2 -1 -0.5\nv 2 -1 0.5\nv 2 1 0.5\nvn -1 0 0\nf 1//1 2//1 3//1\nf -4 -2 -1\n"
+    )
     scene = load_scene(path)
     assert scene.extra["render_copy"] and scene.render_path.parent == private_cache
     copy = scene.render_path
-    normals = [list(map(float, line.split()[1:])) for line in copy.read_text().splitlines()
-               if line.startswith("vn ")]
+    normals = [
+        list(map(float, line.split()[1:]))
+        for line in copy.read_text().splitlines()
+        if line.startswith("vn ")
+    ]
     faces = _obj_faces(copy)
     assert all(len(c.split("/")) == 3 and c.split("/")[2] for f in faces for c in f)
     authored, computed = ({int(c.split("/")[2]) for c in f} for f in faces)
@@ -450,7 +485,8 @@ def test_obj_with_partial_normals(tmp_path, private_cache):
     depth, _ = _render(scene)
     assert depth[136, 240] == pytest.approx(2.0, abs=1e-3)
     assert depth[136, 200] == pytest.approx(2.0, abs=1e-3) and depth[136, 280] == pytest.approx(
-        2.0, abs=1e-3)  # Both triangles drawn.
+        2.0, abs=1e-3
+    )  # Both triangles drawn.
 
 
 def _write_urdf(path, mesh, rpy="0 0 0"):
@@ -500,8 +536,11 @@ def test_stl_alone_and_in_a_urdf(tmp_path, private_cache):
     """STL (common in URDFs; Drake does not render it) is shown through a grey glTF copy."""
     import trimesh
 
-    patch = trimesh.Trimesh(np.vstack([corners for corners, _ in QUADS]),
-                            [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], process=False)
+    patch = trimesh.Trimesh(
+        np.vstack([corners for corners, _ in QUADS]),
+        [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]],
+        process=False,
+    )
     (tmp_path / "patch.stl").write_bytes(trimesh.exchange.stl.export_stl(patch))
     for path in (tmp_path / "patch.stl", _write_urdf(tmp_path / "stl.urdf", "patch.stl")):
         scene = load_scene(path)
@@ -571,8 +610,13 @@ def test_pybullet_kiva_shelf_sdf_loads_its_visual():
     np.testing.assert_allclose(hi, [0.44, 1.442, 2.367], atol=5e-3)
 
 
-def _write_quirky_urdf(folder, limit='lower="1" upper="-1"', xyz="0.5, 0, 0",
-                       mesh="package://parts/patch.obj", joint="prismatic"):
+def _write_quirky_urdf(
+    folder,
+    limit='lower="1" upper="-1"',
+    xyz="0.5, 0, 0",
+    mesh="package://parts/patch.obj",
+    joint="prismatic",
+):
     """A URDF with what pybullet accepts and Drake does not, one quirk per argument: its mesh
     in a folder `parts` beside the file's folder."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -608,14 +652,19 @@ def test_a_urdf_drake_rejects_or_would_abort_on_loads_at_its_zero_configuration(
     for kwargs in ({}, {"joint": "spherical", "limit": 'lower="-1" upper="1"'}):
         scene = load_scene(_write_quirky_urdf(tmp_path / "robot", **kwargs))
         (geometry,) = scene.geometries
-        np.testing.assert_allclose(np.array(scene.bounds), np.array(plain.bounds) + [0.5, 0, 0],
-                                   atol=1e-9)
-    with pytest.raises(SceneError, match=r"quirky.urdf could not be parsed: .*joint's lower "
-                                         r"limit lies above its upper limit"):
+        np.testing.assert_allclose(
+            np.array(scene.bounds), np.array(plain.bounds) + [0.5, 0, 0], atol=1e-9
+        )
+    with pytest.raises(
+        SceneError,
+        match=r"quirky.urdf could not be parsed: .*joint's lower "
+        r"limit lies above its upper limit",
+    ):
         load_scene(_write_quirky_urdf(tmp_path / "gone", mesh="package://nowhere/patch.obj"))
     with pytest.raises(SceneError, match=r"quirky.urdf could not be parsed: ") as error:
-        load_scene(_write_quirky_urdf(tmp_path / "xacro", limit='lower="-1" upper="1"',
-                                      xyz="$(arg x) 0 0"))  # A xacro expression: no copy helps.
+        load_scene(
+            _write_quirky_urdf(tmp_path / "xacro", limit='lower="-1" upper="1"', xyz="$(arg x) 0 0")
+        )  # A xacro expression: no copy helps.
     assert "\n" not in str(error.value)
 
 
@@ -628,13 +677,21 @@ def _write_box_room(path, centre, half=2.0):
     double-precision PLY."""
     c = np.asarray(centre, float)
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half
-    quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2],
-             [1, 3, 7, 5]]  # -x, +x, -y, +y, -z, +z walls, normals pointing in.
+    quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ]  # -x, +x, -y, +y, -z, +z walls, normals pointing in.
     rows = [f"{p[0]:.6f} {p[1]:.6f} {p[2]:.6f}" for p in corners + c]
     if path.suffix == ".ply":
-        text = ("ply\nformat ascii 1.0\nelement vertex 8\nproperty double x\n"
-                "property double y\nproperty double z\nelement face 6\n"
-                "property list uchar int vertex_indices\nend_header\n")
+        text = (
+            "ply\nformat ascii 1.0\nelement vertex 8\nproperty double x\n"
+            "property double y\nproperty double z\nelement face 6\n"
+            "property list uchar int vertex_indices\nend_header\n"
+        )
         text += "".join(r + "\n" for r in rows)
         text += "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads)
     else:
@@ -656,8 +713,9 @@ def test_far_scene_is_recentred_and_renders_exact_depth(tmp_path, suffix):
     assert np.abs(scene.vertices).max() < 4.0
     c = centre - scene.offset  # The room's centre in the (recentred) world frame.
     steps = np.linspace(-2.0, 2.5, 10)
-    depth, _ = _render(scene, planar_poses_to_X_WC([[c[0] + dx, c[1] + 0.1, 0.2, 0.0]
-                                                     for dx in steps]))
+    depth, _ = _render(
+        scene, planar_poses_to_X_WC([[c[0] + dx, c[1] + 0.1, 0.2, 0.0] for dx in steps])
+    )
     np.testing.assert_allclose(depth[:, 136, 240], 3.0 - steps, atol=1e-3)  # The +x wall.
 
 
@@ -668,20 +726,40 @@ def test_far_scene_run_reports_its_offset(tmp_path):
     centre = np.array([1234567.89, -987654.32, 0.0])
     room = _write_box_room(tmp_path / "far.obj", centre, half=3.0)
     start = centre - np.round(centre) + [0.5, 0.0, 0.0]
-    assert main(["--headless", "--predictor", "ground-truth", "--policy", "stop", "--duration",
-                 "0.2", "--scene", str(room), "--out", str(tmp_path / "run"), "--start",
-                 *map(str, start), "0"]) == 0
+    assert (
+        main(
+            [
+                "--headless",
+                "--predictor",
+                "ground-truth",
+                "--policy",
+                "stop",
+                "--duration",
+                "0.2",
+                "--scene",
+                str(room),
+                "--out",
+                str(tmp_path / "run"),
+                "--start",
+                *map(str, start),
+                "0",
+            ]
+        )
+        == 0
+    )
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     np.testing.assert_allclose(metrics["scene_offset_m"], np.round(centre))
-    np.testing.assert_allclose(np.add(metrics["start"][:3], metrics["scene_offset_m"]),
-                               centre + [0.5, 0.0, 0.0], atol=1e-6)  # Back in the file's frame.
+    np.testing.assert_allclose(
+        np.add(metrics["start"][:3], metrics["scene_offset_m"]), centre + [0.5, 0.0, 0.0], atol=1e-6
+    )  # Back in the file's frame.
 
 
 def test_far_scene_json_start_pose_follows_the_offset(tmp_path):
     centre = np.array([5.0e5, 0.0, 0.0])
     _write_box_room(tmp_path / "far.obj", centre)
-    (tmp_path / "scene.json").write_text(json.dumps(
-        {"mesh": "far.obj", "start_pose": [5.0e5 + 1.0, 0.5, 0.0, 0.0]}))
+    (tmp_path / "scene.json").write_text(
+        json.dumps({"mesh": "far.obj", "start_pose": [5.0e5 + 1.0, 0.5, 0.0, 0.0]})
+    )
     scene = load_scene(tmp_path)
     np.testing.assert_allclose(scene.start_pose, [1.0, 0.5, 0.0, 0.0])
 
@@ -699,15 +777,20 @@ def test_far_sdf_primitives_are_recentred(tmp_path):
     assert depth[136, 240] == pytest.approx(1.9, abs=1e-3)
 
 
-@pytest.mark.parametrize("name, message", [
-    ("wide.obj", "spans 6e\\+04 m, more than float32"),
-    ("far.gltf", "glTF file .*far.gltf lies .* from its origin"),
-])
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("wide.obj", "spans 6e\\+04 m, more than float32"),
+        ("far.gltf", "glTF file .*far.gltf lies .* from its origin"),
+    ],
+)
 def test_scenes_float32_cannot_hold_are_refused(tmp_path, name, message):
     path = tmp_path / name
     if name == "wide.obj":  # Two triangles 60 km apart: no shift brings both near 0.
-        path.write_text("v -3e4 0 0\nv -3e4 1 0\nv -3e4 0 1\nv 3e4 0 0\nv 3e4 1 0\nv 3e4 0 1\n"
-                        "f 1 2 3\nf 4 5 6\n")
+        path.write_text(
+            "v -3e4 0 0\nv -3e4 1 0\nv -3e4 0 1\nv 3e4 0 0\nv 3e4 1 0\nv 3e4 0 1\n"
+            "f 1 2 3\nf 4 5 6\n"
+        )
     else:
         doc, _ = _gltf_doc(binary=False)
         doc["nodes"][0]["translation"] = [2.0e6, 0.0, 0.0]
@@ -756,8 +839,20 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, capsys, case):
         scene = _write_textured_obj(tmp_path, normals=True)
         (tmp_path / "c.yaml").write_text("scene_up: x\n")
         extra = ["--config", str(tmp_path / "c.yaml")]
-    code = main(["--headless", "--predictor", "ground-truth", "--policy", "stop",
-                 "--duration", "0.1", "--scene", str(scene)] + extra)
+    code = main(
+        [
+            "--headless",
+            "--predictor",
+            "ground-truth",
+            "--policy",
+            "stop",
+            "--duration",
+            "0.1",
+            "--scene",
+            str(scene),
+        ]
+        + extra
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert len(err) == 1 and err[0].startswith("error: "), err
@@ -770,8 +865,22 @@ def test_cli_scene_up_reaches_the_run(tmp_path, capsys):
     from diagrams.room1_teleop import main
 
     room = _write_box_room(tmp_path / "yup_room.obj", [0.0, 1.5, 0.0], half=np.array([2, 1.5, 5]))
-    args = ["--headless", "--predictor", "ground-truth", "--policy", "stop", "--duration", "0.2",
-            "--scene", str(room), "--start", "0", "4", "1.5", "0"]
+    args = [
+        "--headless",
+        "--predictor",
+        "ground-truth",
+        "--policy",
+        "stop",
+        "--duration",
+        "0.2",
+        "--scene",
+        str(room),
+        "--start",
+        "0",
+        "4",
+        "1.5",
+        "0",
+    ]
     assert main(args + ["--scene-up", "y"]) == 0
     assert main(args) == 2
     assert "outside" in capsys.readouterr().err

@@ -9,10 +9,10 @@ import pytest
 
 from diagrams.scene_generators import SCENE_NAMES, build_scene
 from nerfcbf_drake.assets import SHIPPED_SCENES, models_dir, shipped_scene_dir
-from nerfcbf_drake.collision import scene_distance
-from nerfcbf_drake.free_space import FreeSpace
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.evaluation.collision import scene_distance
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.scenes.free_space import FreeSpace
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
 
 MAX_SCENE_BYTES = 1_000_000
 MAX_MAP_BYTES = 20_000_000
@@ -41,9 +41,9 @@ def test_scene_loads_by_name_and_starts_in_free_space(name):
 def test_each_scene_ships_its_map(name):
     """Each test scene ships a NeRF map beside it (so a campaign on a fresh machine builds
     none), compressed, for the scene as shipped."""
-    from nerfcbf_drake.diagram import nerf_map_source
     from nerfcbf_drake.nerf.checkpoint import load_map
     from nerfcbf_drake.nerf.map import scene_info
+    from nerfcbf_drake.sim.diagram import nerf_map_source
 
     scene = load_scene(name)
     path = nerf_map_source(scene)
@@ -62,8 +62,10 @@ def test_room1_ships_its_map_compressed():
 
     path = room1_map_path()
     assert path.read_bytes()[:2] == b"\x1f\x8b" and path.stat().st_size < 8_000_000
-    assert read_payload(path)["checksum"] == \
-        "f00d04f9e151d36e39175c7b8b3fae13ccd62d12928c9476867058ab7e46057a"
+    assert (
+        read_payload(path)["checksum"]
+        == "f00d04f9e151d36e39175c7b8b3fae13ccd62d12928c9476867058ab7e46057a"
+    )
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
 from conftest import kernel_or_skip
+
 from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.train import LazyAdam
 
@@ -24,8 +24,9 @@ def test_accumulated_gradient_equals_grid_sample_gradient(channels):
     grid = torch.randn(1, channels, 5, 6, 7, generator=gen, requires_grad=True)
     # Inside, outside (border padding), and exactly on the far faces and corners.
     g = torch.rand(1, 1, 1, 300, 3, generator=gen) * 2.6 - 1.3
-    g[0, 0, 0, :4] = torch.tensor([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [1.0, 0.3, -1.0],
-                                   [0.0, 1.0, 0.5]])
+    g[0, 0, 0, :4] = torch.tensor(
+        [[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [1.0, 0.3, -1.0], [0.0, 1.0, 0.5]]
+    )
     g.requires_grad_(True)
     weight = torch.randn(1, channels, 1, 1, 300, generator=gen)
     dense = F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True)
@@ -36,8 +37,9 @@ def test_accumulated_gradient_equals_grid_sample_gradient(channels):
     np.testing.assert_array_equal(out.detach().numpy(), dense.detach().numpy())
     (out * weight).sum().backward()
     acc = sink.gradient(grid)
-    np.testing.assert_allclose(acc.dense(), grid.grad.reshape(channels, -1).numpy(),
-                               atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(
+        acc.dense(), grid.grad.reshape(channels, -1).numpy(), atol=1e-5, rtol=1e-5
+    )
     # The points' gradient (zero along a clipped axis) as grid_sample's.
     np.testing.assert_allclose(g.grad.numpy(), dense_g.numpy(), atol=1e-4, rtol=1e-5)
     assert float(dense_g.abs().sum()) > 0
@@ -69,25 +71,38 @@ def test_kernel_rejects_bad_counts_and_indices_by_name():
     grad = np.zeros((1, 2, 2, 2), np.float32)
     mark, touched = np.zeros((2, 2, 2), np.uint8), np.zeros(8, np.int32)
     with pytest.raises(ValueError, match="count = 9 must be in"):
-        kernel.grid_scatter(grad, mark, touched, 9, np.zeros((1, 3), np.float32),
-                            np.zeros((1, 1), np.float32))
+        kernel.grid_scatter(
+            grad, mark, touched, 9, np.zeros((1, 3), np.float32), np.zeros((1, 1), np.float32)
+        )
     with pytest.raises(ValueError, match=r"index\[1\] = 8 is outside"):
         kernel.index_scatter(grad, mark, touched, 0, [0, 8], np.zeros((2, 1), np.float32))
     with pytest.raises(ValueError, match="grad_out"):
-        kernel.grid_scatter(grad, mark, touched, 0, np.zeros((2, 3), np.float32),
-                            np.zeros((1, 1), np.float32))
+        kernel.grid_scatter(
+            grad, mark, touched, 0, np.zeros((2, 3), np.float32), np.zeros((1, 1), np.float32)
+        )
     # A non-finite coordinate adds nothing (and no gradient in it).
     out = np.full((1, 3), 7.0, np.float32)
-    count = kernel.grid_scatter(grad, mark, touched, 0, np.full((1, 3), np.nan, np.float32),
-                                np.ones((1, 1), np.float32), grad[0:1] * 0, out)
+    count = kernel.grid_scatter(
+        grad,
+        mark,
+        touched,
+        0,
+        np.full((1, 3), np.nan, np.float32),
+        np.ones((1, 1), np.float32),
+        grad[0:1] * 0,
+        out,
+    )
     assert count == 0 and not grad.any() and not out.any()
 
 
 def _field():
     from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 
-    field = SdfGridField(np.array([0.0, 0.0, 0.0]), np.array([0.6, 0.5, 0.4]),
-                         FieldConfig(voxel_size=0.05, color_voxel_size=0.1))
+    field = SdfGridField(
+        np.array([0.0, 0.0, 0.0]),
+        np.array([0.6, 0.5, 0.4]),
+        FieldConfig(voxel_size=0.05, color_voxel_size=0.1),
+    )
     with torch.no_grad():
         gen = torch.Generator().manual_seed(1)
         field.sdf.copy_(torch.rand(field.sdf.shape, generator=gen) * 0.2 - 0.1)
@@ -139,7 +154,7 @@ def test_lazy_adam_on_the_sink_takes_the_dense_step():
     clip = (-1.5, 1.5)
     opt_a, opt_b = LazyAdam([a], 0.1, clip=clip), LazyAdam([b], 0.1, clip=clip)
     sink = sparse_grad.GradSink()
-    for step in range(3):
+    for _ in range(3):
         g = torch.rand(1, 1, 1, 40, 3, generator=gen) * 2 - 1
         w = torch.randn(1, 3, 1, 1, 40, generator=gen)
         (F.grid_sample(a, g, align_corners=True, padding_mode="border") * w).sum().backward()
@@ -151,10 +166,10 @@ def test_lazy_adam_on_the_sink_takes_the_dense_step():
         opt_a.zero_grad()
         # float32 arithmetic in another order: within 1e-5 of steps of lr = 0.1.
         np.testing.assert_allclose(b.detach().numpy(), a.detach().numpy(), atol=1e-5)
-        for name, (ma, va), (mb, vb) in zip("ab", opt_a.state, opt_b.state):
+        for (ma, va), (mb, vb) in zip(opt_a.state, opt_b.state):
             np.testing.assert_allclose(mb.numpy(), ma.numpy(), atol=1e-6)
             np.testing.assert_allclose(vb.numpy(), va.numpy(), atol=1e-6)
-    moved = (b.detach() != start)
+    moved = b.detach() != start
     assert 0 < int(moved.sum()) < moved.numel()  # Untouched entries kept their values.
     assert float(b.detach()[moved].abs().max()) <= 1.5  # Each updated entry clipped.
     assert float(start.abs().max()) > 1.5  # (The start had entries beyond it.)
@@ -163,10 +178,11 @@ def test_lazy_adam_on_the_sink_takes_the_dense_step():
 def test_map_trainer_steps_agree_with_the_dense_path():
     """The same refinement steps with sparse and dense gradients: the same losses at the first
     step (the same forward pass) and nearly the same field after five."""
-    from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-    from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
+    from box_rooms import small_box_map, small_box_scene
+
     from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig
-    from nerfcbf_drake.rendering import SceneRenderer
+    from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
     base = small_box_map()
     camera = cbf_camera_config()
@@ -176,15 +192,15 @@ def test_map_trainer_steps_agree_with_the_dense_path():
     fields, losses = {}, {}
     for sparse in (False, True):
         field = copy.deepcopy(base.field)
-        trainer = MapTrainer(field, TrainConfig(rays_per_batch=256, sparse_grads=sparse),
-                             seeded_ray_samples=True)
+        trainer = MapTrainer(
+            field, TrainConfig(rays_per_batch=256, sparse_grads=sparse), seeded_ray_samples=True
+        )
         assert (trainer.sink is not None) == sparse
         losses[sparse] = [trainer.step(frames) for _ in range(5)]
         fields[sparse] = field
     assert losses[True][0] == losses[False][0]
     for k in losses[True][1]:
-        np.testing.assert_allclose(losses[True][-1][k], losses[False][-1][k], rtol=2e-3,
-                                   atol=1e-7)
+        np.testing.assert_allclose(losses[True][-1][k], losses[False][-1][k], rtol=2e-3, atol=1e-7)
     lr = {"sdf": TrainConfig().lr_sdf, "color_grid": TrainConfig().lr_color}
     for name in ("sdf", "color_grid"):
         a, b = getattr(fields[True], name).detach(), getattr(fields[False], name).detach()

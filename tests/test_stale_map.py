@@ -1,8 +1,8 @@
 """A world that changed since mapping: Room1 plus a box, with the shipped Room1 map (built before
 the box). The staleness monitor flags the box from the first frame."""
 
-from pathlib import Path
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,18 +11,18 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.assets import room1_dir, room1_map_path
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-from nerfcbf_drake.dynamics import make_model
 from nerfcbf_drake.nerf.checkpoint import load_map
-from nerfcbf_drake.nerf.slam import NerfSlamCore
-from nerfcbf_drake.nerf_slam import NerfSlam
-from nerfcbf_drake.rendering import SceneRenderer
-from nerfcbf_drake.scene import default_start_pose, load_scene
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.slam.core import NerfSlamCore
+from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
+from nerfcbf_drake.slam.system import NerfSlam
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
-from nerfcbf_drake.tracking_health import SLAM_HEALTH_NAMES
 from tests.test_nerf_slam_system import images
 
-BOX_SIZE = (0.5, 0.2, 0.8)  # x, y, z (m): the issue's box.
+BOX_SIZE = (0.5, 0.2, 0.8)  # x, y, z (m): a box put down after mapping.
 BOX_AHEAD = 1.1  # m from the start to the box's near face.
 
 
@@ -42,18 +42,32 @@ def write_room1_with_box(directory: Path) -> Path:
     text = (source / "room1.obj").read_text()
     n_v = sum(1 for line in text.splitlines() if line.startswith("v "))
     n_n = sum(1 for line in text.splitlines() if line.startswith("vn "))
-    corners = [(lo[0] if i & 1 == 0 else hi[0], lo[1] if i & 2 == 0 else hi[1],
-                lo[2] if i & 4 == 0 else hi[2]) for i in range(8)]
+    corners = [
+        (
+            lo[0] if i & 1 == 0 else hi[0],
+            lo[1] if i & 2 == 0 else hi[1],
+            lo[2] if i & 4 == 0 else hi[2],
+        )
+        for i in range(8)
+    ]
     # Faces as corner indices (counter-clockwise seen from outside) and their normals.
-    quads = [((0, 2, 6, 4), (-1, 0, 0)), ((1, 5, 7, 3), (1, 0, 0)), ((0, 4, 5, 1), (0, -1, 0)),
-             ((2, 3, 7, 6), (0, 1, 0)), ((0, 1, 3, 2), (0, 0, -1)), ((4, 6, 7, 5), (0, 0, 1))]
+    quads = [
+        ((0, 2, 6, 4), (-1, 0, 0)),
+        ((1, 5, 7, 3), (1, 0, 0)),
+        ((0, 4, 5, 1), (0, -1, 0)),
+        ((2, 3, 7, 6), (0, 1, 0)),
+        ((0, 1, 3, 2), (0, 0, -1)),
+        ((4, 6, 7, 5), (0, 0, 1)),
+    ]
     lines = ["", "o new_box"] + [f"v {a:.5f} {b:.5f} {c:.5f}" for a, b, c in corners]
     lines += [f"vn {a} {b} {c}" for _, (a, b, c) in quads]
     for k, (q, _) in enumerate(quads):
         v = [n_v + 1 + i for i in q]
         n = n_n + 1 + k
-        lines += [f"f {v[0]}/1/{n} {v[1]}/1/{n} {v[2]}/1/{n}",
-                  f"f {v[0]}/1/{n} {v[2]}/1/{n} {v[3]}/1/{n}"]
+        lines += [
+            f"f {v[0]}/1/{n} {v[1]}/1/{n} {v[2]}/1/{n}",
+            f"f {v[0]}/1/{n} {v[2]}/1/{n} {v[3]}/1/{n}",
+        ]
     path = directory / "room1.obj"
     path.write_text(text + "\n".join(lines) + "\n")
     return path
@@ -67,8 +81,7 @@ def changed_room1(tmp_path_factory):
 def standing_slam(nerf_map, camera, start, color, depth):
     """NerfSlam (mapping off) at `start`, standing still, fed the same frame on every tick:
     (system, context)."""
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), start,
-                      mapping="off")
+    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), start, mapping="off")
     context = system.CreateDefaultContext()
     system.GetInputPort("color_image").FixValue(context, color)
     system.GetInputPort("depth_image").FixValue(context, depth)
@@ -84,7 +97,8 @@ def test_the_monitor_flags_the_box_from_the_first_frame(changed_room1, caplog):
     start = default_start_pose(changed_room1)
     color, depth = images(SceneRenderer(changed_room1, camera), start)
     before = SceneRenderer(load_scene(room1_dir() / "room1.obj"), camera).render_depth(
-        planar_poses_to_X_WC(start[None]))[0]
+        planar_poses_to_X_WC(start[None])
+    )[0]
     now = depth.get_value().data[:, :, 0]
     box = now < before - 0.05  # Where the box hides the room, by ground truth.
     assert box.sum() > 100
@@ -135,11 +149,18 @@ def test_closed_loop_the_robot_does_not_drive_into_the_box(changed_room1):
     """NeRF foresight with the stale map, live tracking (inline mapping: deterministic), forward
     policy, rig `front`: by ground truth the robot stays clear of the box."""
     from nerfcbf_drake.config import TeleopConfig
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.sim.episode import run_episode
 
-    config = TeleopConfig(policy="forward", scene=str(changed_room1.path),
-                          map=str(room1_map_path()), mapping="inline", rig="front",
-                          dynamics="single", duration=3.0, headless=True)
+    config = TeleopConfig(
+        policy="forward",
+        scene=str(changed_room1.path),
+        map=str(room1_map_path()),
+        mapping="inline",
+        rig="front",
+        dynamics="single",
+        duration=3.0,
+        headless=True,
+    )
     metrics, systems = run_episode(config, scene=changed_room1)
     assert not metrics["collided"]
     assert metrics["min_true_clearance_m"] > 0.05

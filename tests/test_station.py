@@ -7,11 +7,17 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
-from nerfcbf_drake.camera import PinholeCameraConfig
-from nerfcbf_drake.plants import PlanarRobotPlant
-from nerfcbf_drake.scene import load_scene
-from nerfcbf_drake.station import (CBF_CAMERA, DISPLAY_CAMERA, MakeRoomStation, station_camera,
-                                   station_plant, station_scene_graph)
+from nerfcbf_drake.robots.plants import PlanarRobotPlant
+from nerfcbf_drake.scenes.scene import load_scene
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
+from nerfcbf_drake.sim.station import (
+    CBF_CAMERA,
+    DISPLAY_CAMERA,
+    MakeRoomStation,
+    station_camera,
+    station_plant,
+    station_scene_graph,
+)
 
 # Box room: x in [-3, 3], y in [-2, 2], z in [0, 2.5] (conftest.write_box_room).
 START = [0.5, 0.0, 1.0, 0.0]  # 2.5 m from the +x wall, facing it.
@@ -29,9 +35,14 @@ def test_default_station_ports(box_room, dynamics, n, m):
     assert station.get_name() == "room_station"
     assert _port_names(station, "input") == ["command"]
     assert _port_names(station, "output") == [
-        "state", "body_pose", "query_object",
-        f"{CBF_CAMERA}.depth_image", f"{CBF_CAMERA}.color_image",
-        f"{DISPLAY_CAMERA}.depth_image", f"{DISPLAY_CAMERA}.color_image"]
+        "state",
+        "body_pose",
+        "query_object",
+        f"{CBF_CAMERA}.depth_image",
+        f"{CBF_CAMERA}.color_image",
+        f"{DISPLAY_CAMERA}.depth_image",
+        f"{DISPLAY_CAMERA}.color_image",
+    ]
     assert station.GetInputPort("command").size() == m
     assert station.GetOutputPort("state").size() == n
     plant = station_plant(station)
@@ -42,10 +53,15 @@ def test_default_station_ports(box_room, dynamics, n, m):
 def test_station_ports_carry_the_room_seen_from_the_robot(box_room):
     small = PinholeCameraConfig(width=32, height=20, fx=16.0, fy=16.0, cx=15.95, cy=9.95)
     wide = PinholeCameraConfig(width=64, height=40, fx=32.0, fy=32.0, cx=31.95, cy=19.95)
-    station = MakeRoomStation(load_scene(box_room), "single", cameras={"a": small, "b": wide},
-                              initial_state=START)
+    station = MakeRoomStation(
+        load_scene(box_room), "single", cameras={"a": small, "b": wide}, initial_state=START
+    )
     assert _port_names(station, "output")[3:] == [
-        "a.depth_image", "a.color_image", "b.depth_image", "b.color_image"]
+        "a.depth_image",
+        "a.color_image",
+        "b.depth_image",
+        "b.color_image",
+    ]
     context = station.CreateDefaultContext()
     station.GetInputPort("command").FixValue(context, [1.0, 0.0, 0.0])
 
@@ -63,8 +79,13 @@ def test_station_ports_carry_the_room_seen_from_the_robot(box_room):
         # The centre pixel looks straight at the +x wall, 2.5 m ahead (z-depth).
         centre = np.asarray(depth.data)[config.height // 2, config.width // 2, 0]
         assert centre == pytest.approx(2.5, abs=0.01)
-    assert station_camera(station, "a").depth_image_32F_output_port().Eval(
-        station_camera(station, "a").GetMyContextFromRoot(context)).width() == small.width
+    assert (
+        station_camera(station, "a")
+        .depth_image_32F_output_port()
+        .Eval(station_camera(station, "a").GetMyContextFromRoot(context))
+        .width()
+        == small.width
+    )
 
     # One control tick at 1 m/s forward: the exported state and the camera follow the command.
     simulator = Simulator(station, context)
@@ -73,39 +94,59 @@ def test_station_ports_carry_the_room_seen_from_the_robot(box_room):
     np.testing.assert_allclose(state, [0.6, 0.0, 1.0, 0.0], atol=1e-9)
     depth = station.GetOutputPort("a.depth_image").Eval(simulator.get_context())
     assert np.asarray(depth.data)[small.height // 2, small.width // 2, 0] == pytest.approx(
-        2.4, abs=0.01)
+        2.4, abs=0.01
+    )
 
 
 def test_stations_sharing_one_render_engine_see_what_a_fresh_station_sees(box_room):
-    """`rendering.make_scene_render_engine`: stations (and SceneRenderers) that clone one
+    """`drake_render.make_scene_render_engine`: stations (and SceneRenderers) that clone one
     engine holding the room render the same depth and colour images, bit for bit, as ones
     that register the room themselves, in a textured scene (Room1) and a plain one; and a
     clone rendered in one station leaves the others unchanged."""
-    from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-    from nerfcbf_drake.rendering import SceneRenderer, make_scene_render_engine
-    from nerfcbf_drake.scene import default_start_pose
+    from nerfcbf_drake.scenes.scene import default_start_pose
+    from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer, make_scene_render_engine
 
     cam = PinholeCameraConfig(width=48, height=40, fx=24.0, fy=24.0, cx=23.95, cy=19.95)
     for path in (None, box_room):
         scene = load_scene(path)
         engine = make_scene_render_engine(scene)
         start = np.asarray(default_start_pose(scene))
-        poses = [start + [dx, dy, 0.0, yaw] for dx, dy, yaw in
-                 ((0.0, 0.0, 0.0), (0.3, -0.2, 1.0), (-0.4, 0.3, 2.5), (0.1, 0.4, -2.0))]
+        poses = [
+            start + [dx, dy, 0.0, yaw]
+            for dx, dy, yaw in (
+                (0.0, 0.0, 0.0),
+                (0.3, -0.2, 1.0),
+                (-0.4, 0.3, 2.5),
+                (0.1, 0.4, -2.0),
+            )
+        ]
 
         def images(render_engine):
-            station = MakeRoomStation(scene, "double", cameras={"a": cam},
-                                      initial_state=list(poses[0]) + [0.0, 0.0],
-                                      render_engine=render_engine)
+            station = MakeRoomStation(
+                scene,
+                "double",
+                cameras={"a": cam},
+                initial_state=list(poses[0]) + [0.0, 0.0],
+                render_engine=render_engine,
+            )
             out = []
             for pose in poses:
                 context = station.CreateDefaultContext()
                 station_plant(station).set_state(
                     station_plant(station).GetMyMutableContextFromRoot(context),
-                    np.r_[pose, 0.0, 0.0])
-                out.append((np.asarray(station.GetOutputPort("a.depth_image").Eval(
-                    context).data).copy(), np.asarray(station.GetOutputPort(
-                        "a.color_image").Eval(context).data).copy()))
+                    np.r_[pose, 0.0, 0.0],
+                )
+                out.append(
+                    (
+                        np.asarray(
+                            station.GetOutputPort("a.depth_image").Eval(context).data
+                        ).copy(),
+                        np.asarray(
+                            station.GetOutputPort("a.color_image").Eval(context).data
+                        ).copy(),
+                    )
+                )
             return out
 
         fresh = images(None)
@@ -117,7 +158,11 @@ def test_stations_sharing_one_render_engine_see_what_a_fresh_station_sees(box_ro
                 np.testing.assert_array_equal(c1, c0)
         X = planar_poses_to_X_WC(poses)
         cbf = cbf_camera_config()
-        np.testing.assert_array_equal(SceneRenderer(scene, cbf, engine).render_depth(X),
-                                      SceneRenderer(scene, cbf).render_depth(X))
-        np.testing.assert_array_equal(SceneRenderer(scene, cam, engine).render_color(X),
-                                      SceneRenderer(scene, cam).render_color(X))
+        np.testing.assert_array_equal(
+            SceneRenderer(scene, cbf, engine).render_depth(X),
+            SceneRenderer(scene, cbf).render_depth(X),
+        )
+        np.testing.assert_array_equal(
+            SceneRenderer(scene, cam, engine).render_color(X),
+            SceneRenderer(scene, cam).render_color(X),
+        )

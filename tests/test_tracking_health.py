@@ -2,21 +2,26 @@
 
 import numpy as np
 import pytest
+from box_rooms import small_box_map, small_box_scene
 from pydrake.systems.analysis import Simulator
 
-from nerfcbf_drake.camera import cbf_camera_config
-from nerfcbf_drake.dynamics import make_model
-from nerfcbf_drake.nerf.slam import NerfSlamCore
-from nerfcbf_drake.nerf.synthetic import small_box_map, small_box_scene
-from nerfcbf_drake.nerf_slam import NerfSlam
-from nerfcbf_drake.predictors import GroundTruthPredictor
-from nerfcbf_drake.rendering import SceneRenderer
-from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES, VisualCbfFilter
+from nerfcbf_drake.robots.dynamics import make_model
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, VisualCbfFilter
+from nerfcbf_drake.safety.predictors import GroundTruthPredictor
+from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.slam.core import NerfSlamCore
+from nerfcbf_drake.slam.health import (
+    SLAM_HEALTH_NAMES,
+    StalenessConfig,
+    TrackingHealthConfig,
+    TrackingHealthMonitor,
+    apply_planar_motion,
+    planar_motion_disagreement,
+    stale_pixels,
+)
+from nerfcbf_drake.slam.system import NerfSlam
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
-from nerfcbf_drake.tracking_health import (SLAM_HEALTH_NAMES, StalenessConfig,
-                                           TrackingHealthConfig, TrackingHealthMonitor,
-                                           apply_planar_motion, planar_motion_disagreement,
-                                           stale_pixels)
 from tests.test_nerf_slam_system import images
 
 START = np.array([-0.8, -0.6, 1.0, 0.6])
@@ -26,8 +31,14 @@ HEALTH = {name: i for i, name in enumerate(SLAM_HEALTH_NAMES)}
 
 def test_monitor_hysteresis_and_reasons():
     monitor = TrackingHealthMonitor(TrackingHealthConfig(recover_frames=3))
-    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.9, residual=0.004,
-                motion_error=0.002, motion_yaw_error=0.001)
+    good = dict(
+        valid_fraction=0.9,
+        blank=False,
+        inlier_fraction=0.9,
+        residual=0.004,
+        motion_error=0.002,
+        motion_yaw_error=0.001,
+    )
     assert all(monitor.update(**good) for _ in range(5))
     np.testing.assert_allclose(monitor.level, 0.004)
     assert not monitor.update(**{**good, "motion_error": 0.2})
@@ -52,13 +63,26 @@ def test_an_unverified_view_passes_within_its_dead_reckoning_and_proves_nothing(
     """A view that reaches mostly unexplored space (`unverified`) passes while the dead
     reckoning since the last verified frame is within its limits, fails beyond; it neither
     moves the levels nor clears a fault."""
-    c = TrackingHealthConfig(recover_frames=2, dead_reckoning_translation=0.1,
-                             dead_reckoning_yaw=0.15)
+    c = TrackingHealthConfig(
+        recover_frames=2, dead_reckoning_translation=0.1, dead_reckoning_yaw=0.15
+    )
     monitor = TrackingHealthMonitor(c)
-    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.9, residual=0.004,
-                motion_error=0.002, motion_yaw_error=0.001)
-    unverified = {**good, "inlier_fraction": 0.0, "residual": np.nan, "motion_error": 0.5,
-                  "stale_fraction": 1.0, "unverified": True}
+    good = dict(
+        valid_fraction=0.9,
+        blank=False,
+        inlier_fraction=0.9,
+        residual=0.004,
+        motion_error=0.002,
+        motion_yaw_error=0.001,
+    )
+    unverified = {
+        **good,
+        "inlier_fraction": 0.0,
+        "residual": np.nan,
+        "motion_error": 0.5,
+        "stale_fraction": 1.0,
+        "unverified": True,
+    }
     assert monitor.update(**good)
     assert monitor.update(**unverified, dead_reckoning=(0.09, 0.1)) and monitor.frame_ok
     assert monitor.unverified and monitor.inlier_level == 0.9 and monitor.level == 0.004
@@ -82,18 +106,21 @@ def test_planar_motion_disagreement_compares_motions_in_their_own_start_frames()
     translation, yaw = planar_motion_disagreement(tracked_old, tracked_now, odo_old, odo_now)
     np.testing.assert_allclose([translation, yaw], [0.1, 0.05], atol=1e-12)
     # The odometry's motion applied to the tracked start: 1 m ahead along +x, no turn.
-    np.testing.assert_allclose(apply_planar_motion(tracked_old, odo_old, odo_now),
-                               [1.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(
+        apply_planar_motion(tracked_old, odo_old, odo_now), [1.0, 0.0, 0.0], atol=1e-12
+    )
     # Yaw wraps: +pi - 0.01 against -pi + 0.01 is 0.02 apart.
-    _, yaw = planar_motion_disagreement(np.array([0, 0, 0, 0.0]),
-                                        np.array([0, 0, 0, np.pi - 0.01]),
-                                        np.array([0, 0, 0, 0.0]),
-                                        np.array([0, 0, 0, -np.pi + 0.01]))
+    _, yaw = planar_motion_disagreement(
+        np.array([0, 0, 0, 0.0]),
+        np.array([0, 0, 0, np.pi - 0.01]),
+        np.array([0, 0, 0, 0.0]),
+        np.array([0, 0, 0, -np.pi + 0.01]),
+    )
     np.testing.assert_allclose(yaw, 0.02, atol=1e-9)
 
 
 def test_blank_means_no_measurement_and_a_view_of_nothing_in_range_is_not_blank():
-    from nerfcbf_drake.tracking_health import blank_frame
+    from nerfcbf_drake.slam.health import blank_frame
 
     live = np.full((4, 5, 3), 90, np.uint8)
     depth = np.full((4, 5), 2.0, np.float32)
@@ -112,15 +139,23 @@ def test_blank_means_no_measurement_and_a_view_of_nothing_in_range_is_not_blank(
 
 def test_monitor_fails_a_frame_that_drifted_from_the_odometry():
     c = TrackingHealthConfig(odometry_translation=0.05, odometry_yaw=0.05, odometry_rate=0.1)
-    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.9, residual=0.004,
-                motion_error=0.002, motion_yaw_error=0.001)
+    good = dict(
+        valid_fraction=0.9,
+        blank=False,
+        inlier_fraction=0.9,
+        residual=0.004,
+        motion_error=0.002,
+        motion_yaw_error=0.001,
+    )
     monitor = TrackingHealthMonitor(c)
     # 5 cm + 10 % of 1 m driven = 15 cm allowed; 0.05 + 10 % of 0.5 rad = 0.1 rad.
     assert monitor.update(**good, odometry=(0.149, 0.099, 1.0, 0.5, 2.0))
     assert monitor.update(**good, odometry=None)  # Not applicable (a jump, the start).
     assert not monitor.update(**good, odometry=(0.151, 0.0, 1.0, 0.5, 2.0))
-    assert ("pose drifted 15.1 cm / 0.00 rad from the odometry over 2.0 s (1.00 m driven"
-            in monitor.reason)
+    assert (
+        "pose drifted 15.1 cm / 0.00 rad from the odometry over 2.0 s (1.00 m driven"
+        in monitor.reason
+    )
     monitor = TrackingHealthMonitor(c)
     assert not monitor.update(**good, odometry=(0.0, 0.101, 1.0, 0.5, 2.0))
     assert monitor.odometry_drifted(0.0, 0.101, 1.0, 0.5)
@@ -130,8 +165,9 @@ def test_monitor_fails_a_frame_that_drifted_from_the_odometry():
     with pytest.raises(ValueError, match="odometry_yaw"):
         TrackingHealthMonitor(TrackingHealthConfig(odometry_yaw=0.0))
     with pytest.raises(ValueError, match="blank_valid_fraction"):
-        TrackingHealthMonitor(TrackingHealthConfig(blank_valid_fraction=0.1,
-                                                   min_valid_fraction=0.05))
+        TrackingHealthMonitor(
+            TrackingHealthConfig(blank_valid_fraction=0.1, min_valid_fraction=0.05)
+        )
 
 
 def test_stale_pixels_threshold_scales_with_depth():
@@ -140,13 +176,15 @@ def test_stale_pixels_threshold_scales_with_depth():
     config = StalenessConfig(floor=0.03, sigmas=3.0)
     # Perfect sensor: the 3 cm floor; holes (inf, 0) say nothing; a surface the map lacks is
     # stale.
-    np.testing.assert_array_equal(stale_pixels(observed, rendered, config),
-                                  [[False, True, True, False, False, True]])
+    np.testing.assert_array_equal(
+        stale_pixels(observed, rendered, config), [[False, True, True, False, False, True]]
+    )
     # sigma(z) = 0.005 z^2: 3 sigma is 1.5 cm at 1 m (the floor holds), 13.5 cm at 3 m (the
     # 10 cm disagreement is noise there).
     np.testing.assert_array_equal(
-        stale_pixels(observed, rendered, config, sigma=lambda z: 0.005 * z ** 2),
-        [[False, True, False, False, False, True]])
+        stale_pixels(observed, rendered, config, sigma=lambda z: 0.005 * z**2),
+        [[False, True, False, False, False, True]],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -160,8 +198,9 @@ def run_slam(nerf_map, renderer, camera, poses, blank=(), sparse=(), **kwargs):
     COMMAND applied every tick; frames in `blank` are all-zero depth and black colour, frames
     in `sparse` keep one depth return in 100 (the rest +inf: nothing in range, open sky).
     Returns (system, [(tracking_ok, state_estimate) per tick])."""
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
-                      mapping="off", **kwargs)
+    system = NerfSlam(
+        make_model("single"), NerfSlamCore(nerf_map, camera), poses[0], mapping="off", **kwargs
+    )
     context = system.CreateDefaultContext()
     system.GetInputPort("applied_command").FixValue(context, COMMAND)
     simulator = Simulator(system, context)
@@ -179,10 +218,15 @@ def run_slam(nerf_map, renderer, camera, poses, blank=(), sparse=(), **kwargs):
         system.GetInputPort("color_image").FixValue(context, color)
         system.GetInputPort("depth_image").FixValue(context, depth)
         simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
-        np.testing.assert_array_equal(system.GetOutputPort("tracking_health").Eval(context),
-                                      system.health_rows[-1])
-        outputs.append((system.GetOutputPort("tracking_ok").Eval(context)[0],
-                        system.GetOutputPort("state_estimate").Eval(context).copy()))
+        np.testing.assert_array_equal(
+            system.GetOutputPort("tracking_health").Eval(context), system.health_rows[-1]
+        )
+        outputs.append(
+            (
+                system.GetOutputPort("tracking_ok").Eval(context)[0],
+                system.GetOutputPort("state_estimate").Eval(context).copy(),
+            )
+        )
     return system, outputs
 
 
@@ -275,15 +319,14 @@ def test_a_slow_slide_under_the_motion_test_is_caught_by_the_odometry(box, caplo
     assert np.nanmax(rows[:, HEALTH["odometry_yaw_error"]]) < 0.01
     assert np.isnan(rows[0, HEALTH["odometry_error"]])  # No window before the first frame.
     poses = slid_poses(14, 0.02)
-    with caplog.at_level("WARNING", logger="nerfcbf_drake.nerf_slam"):
+    with caplog.at_level("WARNING", logger="nerfcbf_drake.slam.system"):
         system, outputs = run_slam(*box, poses)
     rows = np.array(system.health_rows)
     assert rows[1, HEALTH["motion_error"]] < 0.03  # Each tick passes the motion test...
     first = int(np.argmax(rows[:, HEALTH["frame_ok"]] == 0.0))
     assert first == 3  # ...the window does not: 6 cm > 5 cm + 5 % of 9 cm at tick 3.
     np.testing.assert_allclose(rows[first, HEALTH["odometry_error"]], 0.06, atol=0.01)
-    unhealthy = [r.getMessage() for r in caplog.records if "tracking unhealthy" in
-                 r.getMessage()]
+    unhealthy = [r.getMessage() for r in caplog.records if "tracking unhealthy" in r.getMessage()]
     assert len(unhealthy) == 1 and "from the odometry over 0.3 s" in unhealthy[0]
     # The estimate at the failing frame is the odometry's, not the slid pose.
     np.testing.assert_allclose(outputs[first][1][1], true_poses(14)[first][1], atol=0.01)
@@ -294,7 +337,7 @@ def test_a_jump_counts_only_where_the_view_supports_it(box):
     """A tracked pose that jumped from the motion model's is kept (a kidnap) only when the map
     explains clearly more of the view there than at the motion model's pose; otherwise the
     jump is the tracker sliding (`NerfSlam._jump_supported`)."""
-    from nerfcbf_drake.camera import planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 
     poses = true_poses(3)
     system, _ = run_slam(*box, poses)
@@ -322,8 +365,9 @@ def test_filter_brakes_and_flags_while_tracking_is_unhealthy(box):
     assert system.GetOutputPort("diagnostics").Eval(context)[fault] == 0.0
     system.GetInputPort("tracking_ok").FixValue(context, [0.0])
     simulator.AdvanceTo(2.0 * CONTROL_PERIOD_S)
-    np.testing.assert_allclose(system.GetOutputPort("command").Eval(context),
-                               model.brake_command(START, CONTROL_PERIOD_S))
+    np.testing.assert_allclose(
+        system.GetOutputPort("command").Eval(context), model.brake_command(START, CONTROL_PERIOD_S)
+    )
     diagnostics = system.GetOutputPort("diagnostics").Eval(context)
     assert diagnostics[fault] == 1.0 and np.isfinite(diagnostics[0])  # h still reported.
     system.GetInputPort("tracking_ok").FixValue(context, [1.0])
@@ -337,17 +381,24 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
     teleported 20 cm sideways between two ticks, later SLAM's depth blanked (all zero) for 3
     ticks; the filter brakes with the fault flag on the very tick, and drives again after
     recovery."""
-    from nerfcbf_drake import nerf_slam
     from nerfcbf_drake.config import TeleopConfig
-    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
     from nerfcbf_drake.nerf.checkpoint import save_map
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.slam import system as slam_system
     from nerfcbf_drake.timing import FILTER_OFFSET_S, PLANT_OFFSET_S
 
     scene = small_box_scene()
     map_path = save_map(small_box_map(), tmp_path / "box_map.pt")
-    config = TeleopConfig(policy="forward", scene=str(scene.path), map=str(map_path),
-                          mapping="off", rig="front", start=[-1.6, 0.0, 1.0, 0.0],
-                          dynamics="single", headless=True)
+    config = TeleopConfig(
+        policy="forward",
+        scene=str(scene.path),
+        map=str(map_path),
+        mapping="off",
+        rig="front",
+        start=[-1.6, 0.0, 1.0, 0.0],
+        dynamics="single",
+        headless=True,
+    )
     diagram, systems = build_teleop_diagram(config, scene=scene)
     context = create_context(diagram, systems)
     simulator = Simulator(diagram, context)
@@ -355,9 +406,12 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
     filter_context = systems.safety_filter.GetMyContextFromRoot(context)
     fault = DIAGNOSTIC_NAMES.index("fault")
     blinded = {"on": False}
-    read = nerf_slam.depth_image_to_array
-    monkeypatch.setattr(nerf_slam, "depth_image_to_array",
-                        lambda image: np.zeros_like(read(image)) if blinded["on"] else read(image))
+    read = slam_system.depth_image_to_array
+    monkeypatch.setattr(
+        slam_system,
+        "depth_image_to_array",
+        lambda image: np.zeros_like(read(image)) if blinded["on"] else read(image),
+    )
     faults, speeds = [], []
     for k in range(20):
         if k == 4:  # Teleported between ticks 3 and 4.
@@ -366,8 +420,9 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
             plant_context.SetDiscreteState(x)
         blinded["on"] = k in (12, 13, 14)
         simulator.AdvanceTo(k * CONTROL_PERIOD_S + 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S))
-        faults.append(systems.safety_filter.GetOutputPort("diagnostics").Eval(
-            filter_context)[fault])
+        faults.append(
+            systems.safety_filter.GetOutputPort("diagnostics").Eval(filter_context)[fault]
+        )
         speeds.append(systems.safety_filter.GetOutputPort("command").Eval(filter_context)[0])
     faults, speeds = np.array(faults), np.array(speeds)
     np.testing.assert_array_equal(faults[:4], 0.0)  # No false alarm before.
@@ -380,8 +435,14 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
 
 def test_suspicious_frames_and_relocalisation_verdicts():
     monitor = TrackingHealthMonitor(TrackingHealthConfig(inlier_drop=0.15))
-    good = dict(valid_fraction=0.9, blank=False, inlier_fraction=0.98, residual=0.004,
-                motion_error=0.002, motion_yaw_error=0.001)
+    good = dict(
+        valid_fraction=0.9,
+        blank=False,
+        inlier_fraction=0.98,
+        residual=0.004,
+        motion_error=0.002,
+        motion_yaw_error=0.001,
+    )
     assert not monitor.suspicious(0.1)  # No running level yet: nothing to compare with.
     monitor.update(**good)
     np.testing.assert_allclose(monitor.inlier_level, 0.98)
@@ -404,8 +465,8 @@ def test_suspicious_frames_and_relocalisation_verdicts():
 def test_relocalisation_recovers_a_jump_beyond_the_trackers_basin(box):
     """A 20 cm sideways offset of the guess: Gauss-Newton stays near the guess (its outlier
     band is 12 cm), the grid search + refinement lands on the true pose."""
-    from nerfcbf_drake.camera import planar_poses_to_X_WC
-    from nerfcbf_drake.nerf.relocalise import RelocalisationConfig, candidate_poses, relocalise
+    from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+    from nerfcbf_drake.slam.relocalise import RelocalisationConfig, candidate_poses, relocalise
 
     nerf_map, renderer, camera = box
     core = NerfSlamCore(nerf_map, camera)
@@ -421,7 +482,7 @@ def test_relocalisation_recovers_a_jump_beyond_the_trackers_basin(box):
     assert fit["inlier_fraction"] > core.last_fit["inlier_fraction"] + 0.1
     # The grid: 7 x 7 offsets x 7 yaws by default, the tracked pose among them.
     poses = candidate_poses(X_tracked, RelocalisationConfig())
-    assert len(poses) == 7 ** 3
+    assert len(poses) == 7**3
     assert np.min(np.abs(poses - X_tracked).reshape(len(poses), -1).max(axis=1)) < 1e-12
     with pytest.raises(ValueError, match="step"):
         RelocalisationConfig(step=0.0).validate()
@@ -433,8 +494,9 @@ def test_jump_is_relocalised_on_its_own_tick(box):
     # Facing the far wall: the floor, ceiling and side walls fit the sideways-jumped pose.
     poses = true_poses(8, jump_at=4, jump=(0.0, 0.2), start=[-1.6, 0.0, 1.0, 0.0])
     system, outputs = run_slam(*box, poses)
-    errors = [np.linalg.norm(estimate[:2] - pose[:2]) for (_, estimate), pose in
-              zip(outputs, poses)]
+    errors = [
+        np.linalg.norm(estimate[:2] - pose[:2]) for (_, estimate), pose in zip(outputs, poses)
+    ]
     rows = np.array(system.health_rows)
     assert rows[4, HEALTH["frame_ok"]] == 0.0
     np.testing.assert_array_less(np.array(errors), 0.02)  # Including the jump's tick.
@@ -448,8 +510,7 @@ def drive_late(box, poses, latency, connect_frame_time, drop=()):
     all-zero frame at -inf); ticks in `drop` deliver no new frame (the previous one again).
     Returns (estimate errors, frame-state errors, health rows)."""
     nerf_map, renderer, camera = box
-    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0],
-                      mapping="off")
+    system = NerfSlam(make_model("single"), NerfSlamCore(nerf_map, camera), poses[0], mapping="off")
     context = system.CreateDefaultContext()
     system.GetInputPort("applied_command").FixValue(context, COMMAND)
     simulator = Simulator(system, context)
@@ -464,13 +525,18 @@ def drive_late(box, poses, latency, connect_frame_time, drop=()):
         system.GetInputPort("depth_image").FixValue(context, depth)
         if connect_frame_time:
             system.GetInputPort("frame_time").FixValue(
-                context, [shown * CONTROL_PERIOD_S if shown >= 0 else -np.inf])
+                context, [shown * CONTROL_PERIOD_S if shown >= 0 else -np.inf]
+            )
         simulator.AdvanceTo((k + 0.5) * CONTROL_PERIOD_S)
-        errors.append(np.linalg.norm(
-            system.GetOutputPort("state_estimate").Eval(context)[:2] - pose[:2]))
-        frame_errors.append(np.linalg.norm(
-            system.GetOutputPort("frame_state_estimate").Eval(context)[:2] -
-            poses[max(shown, 0)][:2]))
+        errors.append(
+            np.linalg.norm(system.GetOutputPort("state_estimate").Eval(context)[:2] - pose[:2])
+        )
+        frame_errors.append(
+            np.linalg.norm(
+                system.GetOutputPort("frame_state_estimate").Eval(context)[:2]
+                - poses[max(shown, 0)][:2]
+            )
+        )
     return np.array(errors), np.array(frame_errors), np.array(system.health_rows)
 
 
@@ -511,8 +577,9 @@ def test_a_map_with_injected_error_raises_the_margin_online(box, tmp_path, error
     np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)
     scores = rows[:, HEALTH["margin_score"]]
     # The envelope of the live scores (too few for a 1 % bound), never below 2 cm.
-    np.testing.assert_allclose(rows[:, HEALTH["margin"]],
-                               np.maximum(0.02, np.maximum.accumulate(scores)))
+    np.testing.assert_allclose(
+        rows[:, HEALTH["margin"]], np.maximum(0.02, np.maximum.accumulate(scores))
+    )
     assert copy.calibrated_margin == 0.02
     if error:
         assert scores.min() > 0.03 and copy.margin > 0.04
@@ -523,22 +590,29 @@ def test_a_map_with_injected_error_raises_the_margin_online(box, tmp_path, error
 
 @pytest.mark.parametrize("skip_new_objects", [True, False])
 def test_a_box_put_down_after_mapping_is_neither_map_error_nor_a_tracking_fault(
-        box, tmp_path, skip_new_objects):
+    box, tmp_path, skip_new_objects
+):
     """The box room's map, then a 0.4 x 0.4 x 1.6 m box put down 0.9 m ahead of the robot:
     the staleness monitor flags it, but it is the world's change, not the map's error: the
     live margin stays at the checkpoint's 2 cm and tracking stays healthy with its inlier
     fraction judged on the points the map should explain. Scoring the box in (the old rule,
     `skip_new_objects=False`) raises the whole map's margin by decimetres."""
-    from nerfcbf_drake.nerf.online_margin import OnlineMarginConfig
-    from nerfcbf_drake.scene_boxes import SceneBox, add_boxes
+    from nerfcbf_drake.scenes.boxes import SceneBox, add_boxes
+    from nerfcbf_drake.slam.online_margin import OnlineMarginConfig
 
     camera = box[2]
     copy = map_with_margin(box, tmp_path, 0.02)
     ahead = START[:2] + 0.9 * np.array([np.cos(START[3]), np.sin(START[3])])
-    changed = add_boxes(small_box_scene(), [SceneBox([ahead[0], ahead[1], 0.8],
-                                                     [0.4, 0.4, 1.6], float(START[3]))])
-    system, _ = run_slam(copy, SceneRenderer(changed, camera), camera, true_poses(8),
-                         online_margin=OnlineMarginConfig(skip_new_objects=skip_new_objects))
+    changed = add_boxes(
+        small_box_scene(), [SceneBox([ahead[0], ahead[1], 0.8], [0.4, 0.4, 1.6], float(START[3]))]
+    )
+    system, _ = run_slam(
+        copy,
+        SceneRenderer(changed, camera),
+        camera,
+        true_poses(8),
+        online_margin=OnlineMarginConfig(skip_new_objects=skip_new_objects),
+    )
     rows = np.array(system.health_rows)
     assert rows[:, HEALTH["stale_pixels"]].min() >= 200  # The box is seen, flagged stale.
     np.testing.assert_array_equal(rows[:, HEALTH["tracking_ok"]], 1.0)

@@ -9,10 +9,14 @@ import pytest
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
-from nerfcbf_drake import visualization as viz
-from nerfcbf_drake.camera import cbf_camera_config
-from nerfcbf_drake.dynamics import DoubleIntegratorModel, DubinsCarModel, SingleIntegratorModel
-from nerfcbf_drake.safety_filter import DIAGNOSTIC_NAMES
+from nerfcbf_drake.robots.dynamics import (
+    DoubleIntegratorModel,
+    DubinsCarModel,
+    SingleIntegratorModel,
+)
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES
+from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sim import visualization as viz
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
 
 
@@ -31,9 +35,17 @@ def meshcat(meshcat_server):
 
 
 def diagnostics(h=-1.0, h_next=-0.8, intervention=0.0, intervened=False, infeasible=False):
-    values = dict(h=h, h_next=h_next, intervention=intervention, intervened=float(intervened),
-                  infeasible=float(infeasible), candidates=1.0, compute_ms=1.0,
-                  min_depth=0.1 - h, fault=0.0)
+    values = dict(
+        h=h,
+        h_next=h_next,
+        intervention=intervention,
+        intervened=float(intervened),
+        infeasible=float(infeasible),
+        candidates=1.0,
+        compute_ms=1.0,
+        min_depth=0.1 - h,
+        fault=0.0,
+    )
     return np.array([values[name] for name in DIAGNOSTIC_NAMES])
 
 
@@ -42,18 +54,26 @@ class ViewerRig:
 
     def __init__(self, meshcat, model=None, d_c=0.1, **kwargs):
         self.model = model or SingleIntegratorModel()
-        self.viewer = viz.SafetyFilterViewer(meshcat, self.model, cbf_camera_config(), d_c,
-                                             **kwargs)
+        self.viewer = viz.SafetyFilterViewer(
+            meshcat, self.model, cbf_camera_config(), d_c, **kwargs
+        )
         self.simulator = Simulator(self.viewer)
         self.context = self.simulator.get_mutable_context()
         self.ticks = 0
-        self.set(state=np.r_[0.0, 0.0, 1.0, 0.0, np.zeros(self.model.state_size - 4)],
-                 nominal=np.zeros(self.model.command_size),
-                 command=np.zeros(self.model.command_size), diag=diagnostics())
+        self.set(
+            state=np.r_[0.0, 0.0, 1.0, 0.0, np.zeros(self.model.state_size - 4)],
+            nominal=np.zeros(self.model.command_size),
+            command=np.zeros(self.model.command_size),
+            diag=diagnostics(),
+        )
 
     def set(self, state=None, nominal=None, command=None, diag=None):
-        for name, value in (("state", state), ("nominal_command", nominal), ("command", command),
-                            ("diagnostics", diag)):
+        for name, value in (
+            ("state", state),
+            ("nominal_command", nominal),
+            ("command", command),
+            ("diagnostics", diag),
+        ):
             if value is not None:
                 self.viewer.GetInputPort(name).FixValue(self.context, np.asarray(value, float))
 
@@ -75,10 +95,16 @@ def test_frustum_corners_match_the_cbf_camera_field_of_view():
     corners = viz.frustum_corners_B(camera, 2.0)
     # Body frame: x forward, y left, z up; the image's top-left corner is up and to the left.
     np.testing.assert_allclose(corners[:, 0], 2.0)
-    np.testing.assert_allclose(corners[0, 1:], [2.0 * camera.cx / camera.fx,
-                                                2.0 * camera.cy / camera.fy])
-    np.testing.assert_allclose(corners[2, 1:], [-2.0 * (camera.width - camera.cx) / camera.fx,
-                                                -2.0 * (camera.height - camera.cy) / camera.fy])
+    np.testing.assert_allclose(
+        corners[0, 1:], [2.0 * camera.cx / camera.fx, 2.0 * camera.cy / camera.fy]
+    )
+    np.testing.assert_allclose(
+        corners[2, 1:],
+        [
+            -2.0 * (camera.width - camera.cx) / camera.fx,
+            -2.0 * (camera.height - camera.cy) / camera.fy,
+        ],
+    )
     half_fov_deg = np.degrees(np.arctan2(corners[0, 1], 2.0))
     assert 44.0 < half_fov_deg < 46.0  # About 90 degrees across.
     (start, end), (dc_start, dc_end) = viz.frustum_segments(camera, 2.0, 0.1)
@@ -114,14 +140,19 @@ def test_ribbon_mesh_covers_each_segment():
 def test_command_vectors_in_the_world_frame():
     yaw90 = [0.0, 0.0, 1.0, np.pi / 2]
     np.testing.assert_allclose(
-        viz.command_vector_world(SingleIntegratorModel(), yaw90, [1.0, 0.5, 0.3]), [-0.5, 1.0],
-        atol=1e-12)
+        viz.command_vector_world(SingleIntegratorModel(), yaw90, [1.0, 0.5, 0.3]),
+        [-0.5, 1.0],
+        atol=1e-12,
+    )
     np.testing.assert_allclose(
-        viz.command_vector_world(DubinsCarModel(), yaw90, [2.0, 0.3]), [0.0, 2.0], atol=1e-12)
+        viz.command_vector_world(DubinsCarModel(), yaw90, [2.0, 0.3]), [0.0, 2.0], atol=1e-12
+    )
     # Double integrator: the commanded acceleration, not the velocity in the state.
     np.testing.assert_allclose(
         viz.command_vector_world(DoubleIntegratorModel(), yaw90 + [5.0, 0.0], [1.0, 0.0, 0.0]),
-        [0.0, 1.0], atol=1e-12)
+        [0.0, 1.0],
+        atol=1e-12,
+    )
     assert viz.ARROW_QUANTITY["double"] == "acceleration"
 
 
@@ -150,7 +181,11 @@ def test_viewer_ports_and_timing(meshcat):
     rig = ViewerRig(meshcat)
     v = rig.viewer
     assert [v.get_input_port(i).get_name() for i in range(v.num_input_ports())] == [
-        "state", "nominal_command", "command", "diagnostics"]
+        "state",
+        "nominal_command",
+        "command",
+        "diagnostics",
+    ]
     assert v.num_output_ports() == 0
     assert v.GetInputPort("diagnostics").size() == len(DIAGNOSTIC_NAMES)
     assert FILTER_OFFSET_S < viz.VIEW_OFFSET_S < PLANT_OFFSET_S
@@ -164,8 +199,13 @@ def test_viewer_draws_static_parts_on_initialization(meshcat):
     rig = ViewerRig(meshcat)
     rig.simulator.Initialize()
     p = viz.VIEW_PATH
-    for path in ("robot/frustum/lines", "robot/frustum/d_c", "robot/frustum/faces",
-                 "robot/h_gauge/back", "robot/h_gauge/zero"):
+    for path in (
+        "robot/frustum/lines",
+        "robot/frustum/d_c",
+        "robot/frustum/faces",
+        "robot/h_gauge/back",
+        "robot/h_gauge/zero",
+    ):
         assert meshcat.HasPath(f"{p}/{path}"), path
     assert not meshcat.HasPath(f"{p}/trail/pass/0")
     for label, _, _ in viz.SLIDERS:
@@ -174,8 +214,9 @@ def test_viewer_draws_static_parts_on_initialization(meshcat):
 
 def test_viewer_shows_h_and_switches_colour_with_intervened(meshcat):
     rig = ViewerRig(meshcat)
-    frame = rig.tick(nominal=[1.0, 0.0, 0.0], command=[1.0, 0.0, 0.0],
-                     diag=diagnostics(h=-0.9, h_next=-0.8))
+    frame = rig.tick(
+        nominal=[1.0, 0.0, 0.0], command=[1.0, 0.0, 0.0], diag=diagnostics(h=-0.9, h_next=-0.8)
+    )
     assert frame.gauge_color == viz.PASS_COLOR and not frame.intervened
     assert frame.gauge_fill == pytest.approx(viz.gauge_fill(-0.9)) and frame.gauge_fill < 0
     assert meshcat.HasPath(f"{viz.VIEW_PATH}/robot/h_gauge/fill")
@@ -183,8 +224,11 @@ def test_viewer_shows_h_and_switches_colour_with_intervened(meshcat):
     assert meshcat.GetSliderValue(viz.SLIDERS[1][0]) == pytest.approx(-0.8, abs=1e-3)
     np.testing.assert_allclose(frame.nominal_vector, frame.filtered_vector)
 
-    frame = rig.tick(nominal=[1.0, 0.0, 0.0], command=[0.2, 0.3, 0.0],
-                     diag=diagnostics(h=-0.05, h_next=-0.03, intervention=0.86, intervened=True))
+    frame = rig.tick(
+        nominal=[1.0, 0.0, 0.0],
+        command=[0.2, 0.3, 0.0],
+        diag=diagnostics(h=-0.05, h_next=-0.03, intervention=0.86, intervened=True),
+    )
     assert frame.gauge_color == viz.INTERVENE_COLOR and frame.intervened
     assert frame.gauge_fill == pytest.approx(viz.gauge_fill(-0.05))
     assert meshcat.GetSliderValue(viz.SLIDERS[2][0]) == pytest.approx(0.86, abs=1e-3)
@@ -193,8 +237,9 @@ def test_viewer_shows_h_and_switches_colour_with_intervened(meshcat):
     for which in ("nominal", "filtered"):
         assert meshcat.HasPath(f"{viz.VIEW_PATH}/arrows/{which}/arrow")
 
-    frame = rig.tick(diag=diagnostics(h=0.2, h_next=0.1, intervention=1.0, intervened=True,
-                                      infeasible=True))
+    frame = rig.tick(
+        diag=diagnostics(h=0.2, h_next=0.1, intervention=1.0, intervened=True, infeasible=True)
+    )
     assert frame.gauge_color == viz.INFEASIBLE_COLOR and frame.gauge_fill > 0
     assert meshcat.GetSliderValue(viz.SLIDERS[0][0]) == pytest.approx(0.2, abs=1e-3)
     # A NaN h (no decision yet) neither crashes nor leaves a stale slider value.
@@ -247,17 +292,24 @@ def test_viewer_tick_is_cheap(meshcat):
     rig = ViewerRig(meshcat)
     times = []
     for k in range(30):
-        frame = rig.tick(state=[0.05 * k, 0.0, 1.0, 0.0], nominal=[1.0, 0.0, 0.0],
-                         command=[0.5, 0.1, 0.0],
-                         diag=diagnostics(h=-1.0 + 0.03 * k, intervened=k % 2 == 1))
+        frame = rig.tick(
+            state=[0.05 * k, 0.0, 1.0, 0.0],
+            nominal=[1.0, 0.0, 0.0],
+            command=[0.5, 0.1, 0.0],
+            diag=diagnostics(h=-1.0 + 0.03 * k, intervened=k % 2 == 1),
+        )
         times.append(frame.publish_ms)
     assert np.median(times) < 5.0, times  # A few ms at most (measured ~0.5 ms).
 
 
 def test_double_integrator_viewer_draws_accelerations(meshcat):
     rig = ViewerRig(meshcat, model=DoubleIntegratorModel())
-    frame = rig.tick(state=[0.0, 0.0, 1.0, 0.0, 0.8, 0.0], nominal=[1.0, 0.0, 0.0],
-                     command=[-2.0, 0.0, 0.0], diag=diagnostics(intervened=True))
+    frame = rig.tick(
+        state=[0.0, 0.0, 1.0, 0.0, 0.8, 0.0],
+        nominal=[1.0, 0.0, 0.0],
+        command=[-2.0, 0.0, 0.0],
+        diag=diagnostics(intervened=True),
+    )
     np.testing.assert_allclose(frame.nominal_vector, [1.0, 0.0])
     np.testing.assert_allclose(frame.filtered_vector, [-2.0, 0.0])
 
@@ -275,10 +327,11 @@ def test_initial_camera_stays_inside_the_room(meshcat):
 
 def test_add_meshcat_views_in_the_teleop_diagram(meshcat, box_room):
     from nerfcbf_drake.config import TeleopConfig
-    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
 
-    config = TeleopConfig(policy="forward", scene=str(box_room), start=[-1.5, 0.0, 1.0, 0.0],
-                          predictor="ground-truth")
+    config = TeleopConfig(
+        policy="forward", scene=str(box_room), start=[-1.5, 0.0, 1.0, 0.0], predictor="ground-truth"
+    )
     diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
     views = systems.visualizer
     assert isinstance(views, viz.MeshcatViews)
@@ -303,10 +356,15 @@ def test_rig_frustums_and_the_camera_that_set_the_minimum(meshcat, box_room):
     """A rig draws one frustum per camera, and the viewer follows the filter's `min_camera`:
     0.4 m in front of the wall behind (the side walls 2 m away), it is the back camera."""
     from nerfcbf_drake.config import TeleopConfig
-    from nerfcbf_drake.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
 
-    config = TeleopConfig(policy="stop", scene=str(box_room), start=[-2.6, 0.0, 1.0, 0.0],
-                          predictor="ground-truth", rig="ring4")
+    config = TeleopConfig(
+        policy="stop",
+        scene=str(box_room),
+        start=[-2.6, 0.0, 1.0, 0.0],
+        predictor="ground-truth",
+        rig="ring4",
+    )
     diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
     viewer = systems.visualizer.safety_filter_viewer
     Simulator(diagram, create_context(diagram, systems)).AdvanceTo(0.3)
@@ -333,7 +391,7 @@ def test_depth_strip_lays_the_images_out_and_colours_by_depth():
 
 
 def test_slam_health_viewer_shows_staleness_and_tracking(meshcat):
-    from nerfcbf_drake.tracking_health import SLAM_HEALTH_NAMES
+    from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
 
     viewer = viz.SlamHealthViewer(meshcat, min_stale_pixels=40)
     context = viewer.CreateDefaultContext()

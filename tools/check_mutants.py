@@ -1,5 +1,5 @@
 """Injects known deliberate bugs into a scratch copy of the repository and runs the tests that
-must catch them (issue 9's M1-M4 and the filter's other guards).
+must catch them (M1-M4, the filter's known failure modes, and its other guards).
 
     python tools/check_mutants.py            # all mutants
     python tools/check_mutants.py M1 M4      # some
@@ -22,57 +22,76 @@ FAST = ["tests/test_cbf.py", "tests/test_filter_guards.py", "tests/test_safety_f
 # name: (file, original text, mutated text, tests, what the bug is)
 MUTANTS = {
     "M1-most-unsafe": (
-        "nerfcbf_drake/search.py",
+        "nerfcbf_drake/safety/search.py",
         "                k = int(np.argmin(h_next))\n                if h_next[k] < best_h:",
-        "                k = int(np.argmax(h_next))\n                if h_next[k] > best_h or best_h == np.inf:",
-        FAST, "the infeasible fallback keeps the most unsafe candidate"),
+        "                k = int(np.argmax(h_next))\n"
+        "                if h_next[k] > best_h or best_h == np.inf:",
+        FAST,
+        "the infeasible fallback keeps the most unsafe candidate",
+    ),
     "M1-no-brake": (
-        "nerfcbf_drake/search.py",
+        "nerfcbf_drake/safety/search.py",
         "        if h_brake <= best_h + TIE_TOLERANCE or not np.isfinite(best_h):",
         "        if not np.isfinite(best_h):",
-        FAST, "the infeasible fallback never weighs braking"),
+        FAST,
+        "the infeasible fallback never weighs braking",
+    ),
     "ties": (
-        "nerfcbf_drake/search.py",
+        "nerfcbf_drake/safety/search.py",
         "h_brake <= best_h + TIE_TOLERANCE",
         "h_brake < best_h",
-        FAST, "braking loses ties (the first candidate, 0.8 u0, wins)"),
+        FAST,
+        "braking loses ties (the first candidate, 0.8 u0, wins)",
+    ),
     "M2": (
         "nerfcbf_drake/nerf/map.py",
         "            self._renderer = renderer\n",
         "            pass\n",
         ["tests/test_nerf_slam.py::test_a_commit_publishes_the_new_field_to_the_predictor"],
-        "a mapping commit bumps the version but never publishes the new renderer"),
+        "a mapping commit bumps the version but never publishes the new renderer",
+    ),
     "M3-no-axis-branch": (
-        "nerfcbf_drake/barrier.py",
+        "nerfcbf_drake/safety/barrier.py",
         "        crosses = ahead & (delta_C[:, 2] + self.margin >= nearest)",
         "        crosses = np.zeros(len(delta_C), dtype=bool)",
-        FAST, "the crossing check without its optical-axis branch"),
+        FAST,
+        "the crossing check without its optical-axis branch",
+    ),
     "M3-nan-patch-free": (
-        "nerfcbf_drake/barrier.py",
+        "nerfcbf_drake/safety/barrier.py",
         "            crosses[i] = bool(np.all(np.isnan(patch)))",
         "            crosses[i] = False",
-        FAST, "an all-NaN patch read as free"),
+        FAST,
+        "an all-NaN patch read as free",
+    ),
     "M4": (
-        "nerfcbf_drake/search.py",
+        "nerfcbf_drake/safety/search.py",
         "np.random.default_rng([cfg.seed, int(step_index)])",
         "np.random.default_rng([cfg.seed])",
-        FAST, "the candidate seed ignores the step index"),
+        FAST,
+        "the candidate seed ignores the step index",
+    ),
     "no-margin": (
-        "nerfcbf_drake/barrier.py",
+        "nerfcbf_drake/safety/barrier.py",
         "        self.margin = max(self.d_c, self.body_radius)",
         "        self.margin = 0.0",
-        FAST, "the crossing check ignores body radius and d_c (the old check)"),
+        FAST,
+        "the crossing check ignores body radius and d_c (the old check)",
+    ),
     "no-observation-cap": (
-        "nerfcbf_drake/barrier.py",
+        "nerfcbf_drake/safety/barrier.py",
         "            mins = np.minimum(mins, bound + OBSERVATION_SLACK)",
         "            pass",
-        FAST, "predictions are not capped by the observed surfaces"),
+        FAST,
+        "predictions are not capped by the observed surfaces",
+    ),
     "nan-brake": (
-        "nerfcbf_drake/dynamics.py",
+        "nerfcbf_drake/robots/dynamics.py",
         "        if not np.all(np.isfinite(state[3:6])):",
         "        if False:",
         ["tests/test_filter_guards.py", "tests/test_dynamics.py"],
-        "the double integrator's brake is computed from a NaN velocity"),
+        "the double integrator's brake is computed from a NaN velocity",
+    ),
 }
 
 
@@ -81,13 +100,18 @@ def run(name, scratch):
     target = scratch / path
     text = target.read_text()
     if text.count(original) != 1:
-        raise SystemExit(f"{name}: the original text occurs {text.count(original)} times in "
-                         f"{path}; update the mutant")
+        raise SystemExit(
+            f"{name}: the original text occurs {text.count(original)} times in "
+            f"{path}; update the mutant"
+        )
     target.write_text(text.replace(original, mutated))
     try:
-        result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p",
-                                 "no:cacheprovider", *tests], cwd=scratch, capture_output=True,
-                                text=True)
+        result = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
+            cwd=scratch,
+            capture_output=True,
+            text=True,
+        )
     finally:
         target.write_text(text)
     caught = result.returncode != 0
@@ -102,8 +126,13 @@ def main():
     names = parser.parse_args().names or list(MUTANTS)
     with tempfile.TemporaryDirectory(prefix="mutants-") as tmp:
         scratch = Path(tmp) / "repo"
-        shutil.copytree(ROOT, scratch, ignore=shutil.ignore_patterns(
-            ".git", "__pycache__", "*.egg-info", "build", ".pytest_cache", "mutants"))
+        shutil.copytree(
+            ROOT,
+            scratch,
+            ignore=shutil.ignore_patterns(
+                ".git", "__pycache__", "*.egg-info", "build", ".pytest_cache", "mutants"
+            ),
+        )
         caught = [run(name, scratch) for name in names]
     print(f"{sum(caught)}/{len(caught)} mutants caught")
     return 0 if all(caught) else 1

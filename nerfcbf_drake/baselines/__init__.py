@@ -1,8 +1,8 @@
 """Baselines the paper compares against: a density CBF and NeRF-Navigation adapted to teleop.
 
-Both are `safety_filter.SafetyController`s, with `VisualCbfFilter`'s ports (inputs `depth_image`,
+Both are `safety.filter.SafetyController`s, with `VisualCbfFilter`'s ports (inputs `depth_image`,
 `nominal_command`, `state_estimate`; outputs `command`, `diagnostics` named by
-`safety_filter.DIAGNOSTIC_NAMES`), updating at the filter phase of the control tick, so the
+`safety.filter.DIAGNOSTIC_NAMES`), updating at the filter phase of the control tick, so the
 diagram, the step logger and the viewer work unchanged.
 
 Modules:
@@ -46,13 +46,35 @@ from nerfcbf_drake.baselines.nerf_navigation import (
 )
 
 __all__ = [
-    "DENSITY_BETA", "DENSITY_TRUNCATION", "GT_SLAB_HALF_HEIGHT", "GT_VOXEL", "DensityField",
-    "FieldDensity", "GridDensity", "density_at_distance", "density_for", "density_slice",
-    "distance_at_density", "ground_truth_density", "mesh_density_slice", "sdf_to_density",
-    "DensityBarrier", "DensityCbfFilter", "make_density_cbf", "OccupancyGrid", "astar",
-    "PUBLISHED_FIRST_ITERATIONS", "PUBLISHED_REPLAN_ITERATIONS", "NerfNavConfig",
-    "NerfNavigationController", "NerfNavigationPlanner", "PlanInfo", "body_points",
-    "rollout_torch", "scene_bounds_xy", "make_baseline_controller",
+    "DENSITY_BETA",
+    "DENSITY_TRUNCATION",
+    "GT_SLAB_HALF_HEIGHT",
+    "GT_VOXEL",
+    "DensityField",
+    "FieldDensity",
+    "GridDensity",
+    "density_at_distance",
+    "density_for",
+    "density_slice",
+    "distance_at_density",
+    "ground_truth_density",
+    "mesh_density_slice",
+    "sdf_to_density",
+    "DensityBarrier",
+    "DensityCbfFilter",
+    "make_density_cbf",
+    "OccupancyGrid",
+    "astar",
+    "PUBLISHED_FIRST_ITERATIONS",
+    "PUBLISHED_REPLAN_ITERATIONS",
+    "NerfNavConfig",
+    "NerfNavigationController",
+    "NerfNavigationPlanner",
+    "PlanInfo",
+    "body_points",
+    "rollout_torch",
+    "scene_bounds_xy",
+    "make_baseline_controller",
 ]
 
 
@@ -69,18 +91,20 @@ def make_baseline_controller(config, model, predictor, scene, density=None):
     density CBF d_c is in 1/m); NeRF-Navigation's settings come from `config.nerf_nav` when the
     config carries one (e.g. `experiments.runner.ExperimentConfig`), else `NerfNavConfig()`.
     """
-    from nerfcbf_drake.scene import default_start_pose
+    from nerfcbf_drake.scenes.scene import default_start_pose
 
     cbf_config = dataclasses.replace(config.cbf, seed=config.seed)
     z = float(config.start[2]) if config.start else float(default_start_pose(scene)[2])
     if density is None:
-        density = density_for(predictor, scene, z,
-                              cache_dir=getattr(config, "cache_dir", None) or None)
+        density = density_for(
+            predictor, scene, z, cache_dir=getattr(config, "cache_dir", None) or None
+        )
     if config.controller == "density-cbf":
         return DensityCbfFilter(model, predictor, density, cbf_config)
     if config.controller == "nerf-navigation":
-        nav = dataclasses.replace(getattr(config, "nerf_nav", None) or NerfNavConfig(),
-                                  seed=config.seed)
+        nav = dataclasses.replace(
+            getattr(config, "nerf_nav", None) or NerfNavConfig(), seed=config.seed
+        )
         planner = NerfNavigationPlanner(model, density, nav, scene_bounds_xy(scene))
         return NerfNavigationController(model, planner, predictor.camera_config, cbf_config)
     raise ValueError(f"not a baseline controller: '{config.controller}'")

@@ -30,8 +30,8 @@ class OccupancyGrid:
                 for di in range(-r, r + 1):
                     if di * di + dj * dj > r * r:
                         continue
-                    src = occupied[max(-dj, 0):ny - max(dj, 0), max(-di, 0):nx - max(di, 0)]
-                    grown[max(dj, 0):ny - max(-dj, 0), max(di, 0):nx - max(-di, 0)] |= src
+                    src = occupied[max(-dj, 0) : ny - max(dj, 0), max(-di, 0) : nx - max(di, 0)]
+                    grown[max(dj, 0) : ny - max(-dj, 0), max(di, 0) : nx - max(-di, 0)] |= src
             occupied = grown
         self.occupied = occupied
 
@@ -52,8 +52,9 @@ class OccupancyGrid:
         return not self.occupied[cell[1], cell[0]]
 
 
-_NEIGHBOURS = [(di, dj, math.hypot(di, dj)) for di in (-1, 0, 1) for dj in (-1, 0, 1)
-               if (di, dj) != (0, 0)]
+_NEIGHBOURS = [
+    (di, dj, math.hypot(di, dj)) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)
+]
 
 
 def astar(grid, start, goal):

@@ -80,16 +80,16 @@ class GridDensity(DensityField):
     def __init__(self, sdf, origin, voxel, beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION):
         sdf = np.asarray(sdf, dtype=np.float32)
         if sdf.ndim != 3 or min(sdf.shape) < 2:
-            raise ValueError(f"sdf grid must be (nz, ny, nx) with every size >= 2, got "
-                             f"{sdf.shape}")
+            raise ValueError(f"sdf grid must be (nz, ny, nx) with every size >= 2, got {sdf.shape}")
         self.sdf_grid = torch.from_numpy(np.ascontiguousarray(sdf))[None, None]
         self.origin = torch.as_tensor(np.asarray(origin, np.float32))
         self.voxel = float(voxel)
         self.beta = float(beta)
         self.truncation = float(truncation)
         nz, ny, nx = sdf.shape
-        self.extent = torch.tensor([(nx - 1) * voxel, (ny - 1) * voxel, (nz - 1) * voxel],
-                                   dtype=torch.float32)
+        self.extent = torch.tensor(
+            [(nx - 1) * voxel, (ny - 1) * voxel, (nz - 1) * voxel], dtype=torch.float32
+        )
 
     @property
     def bounds(self):
@@ -102,8 +102,9 @@ class GridDensity(DensityField):
         p = torch.as_tensor(np.asarray(points, np.float32)) if as_numpy else points.float()
         shape = p.shape[:-1]
         g = (p.reshape(1, 1, 1, -1, 3) - self.origin) / self.extent * 2.0 - 1.0
-        out = F.grid_sample(self.sdf_grid, g, mode="bilinear", padding_mode="border",
-                            align_corners=True).reshape(-1)
+        out = F.grid_sample(
+            self.sdf_grid, g, mode="bilinear", padding_mode="border", align_corners=True
+        ).reshape(-1)
         inside = (g.reshape(-1, 3).abs() <= 1.0).all(dim=-1)
         out = torch.where(inside, out, torch.full_like(out, self.truncation)).reshape(shape)
         return out.detach().numpy().astype(np.float64) if as_numpy else out
@@ -112,8 +113,7 @@ class GridDensity(DensityField):
         return sdf_to_density(self.sdf(points), self.beta)
 
     @classmethod
-    def from_function(cls, sdf_fn, lo, hi, voxel, beta=DENSITY_BETA,
-                      truncation=DENSITY_TRUNCATION):
+    def from_function(cls, sdf_fn, lo, hi, voxel, beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION):
         """Samples an analytic `sdf_fn(points (N, 3)) -> (N,)` on a grid covering [lo, hi]."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         n = np.ceil((hi - lo) / voxel).astype(int) + 1
@@ -157,8 +157,9 @@ class FieldDensity(DensityField):
                 frozen = self._frozen if self._frozen is not None else self.field.frozen()
                 return sdf_to_density(frozen.query_sdf(points, detach_pool=True), self.beta)
             if hasattr(self.field, "query_sdf_from"):
-                grid = self._frozen if self._frozen is not None else (
-                    self.field.sdf.detach().clone())
+                grid = (
+                    self._frozen if self._frozen is not None else (self.field.sdf.detach().clone())
+                )
                 return sdf_to_density(self.field.query_sdf_from(grid, points), self.beta)
             return self.field.query_density(points)
         p = torch.as_tensor(np.asarray(points, np.float32), device=self.field.device)
@@ -194,8 +195,15 @@ def _unsigned_distance_grid(distance, lo, n, voxel, truncation, coarse_factor=4)
     return out
 
 
-def ground_truth_density(scene, z_center, half_height=GT_SLAB_HALF_HEIGHT, voxel=GT_VOXEL,
-                         beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION, cache_dir=None):
+def ground_truth_density(
+    scene,
+    z_center,
+    half_height=GT_SLAB_HALF_HEIGHT,
+    voxel=GT_VOXEL,
+    beta=DENSITY_BETA,
+    truncation=DENSITY_TRUNCATION,
+    cache_dir=None,
+):
     """The true scene's density on a slab z_center +- half_height around a planar robot.
 
     The SDF is the exact *unsigned* distance to the mesh (a triangle soup has no inside). In free
@@ -207,7 +215,7 @@ def ground_truth_density(scene, z_center, half_height=GT_SLAB_HALF_HEIGHT, voxel
         z_center: height (m) of the robot's plane.
         cache_dir: if given, the grid is cached there (keyed by the mesh and the parameters).
     """
-    from nerfcbf_drake.mesh_distance import MeshDistance
+    from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 
     lo, hi = scene.bounds
     lo = np.array([lo[0] - 0.1, lo[1] - 0.1, z_center - half_height])
@@ -224,8 +232,7 @@ def ground_truth_density(scene, z_center, half_height=GT_SLAB_HALF_HEIGHT, voxel
         cache = Path(cache_dir) / f"gt_sdf_{key.hexdigest()[:16]}.npz"
         if cache.is_file():
             data = np.load(cache)
-            return GridDensity(data["sdf"], data["origin"], float(data["voxel"]), beta,
-                               truncation)
+            return GridDensity(data["sdf"], data["origin"], float(data["voxel"]), beta, truncation)
     distance = MeshDistance(scene.vertices, scene.triangles).distance
     sdf = _unsigned_distance_grid(distance, lo, n, voxel, truncation)
     if cache is not None:
@@ -242,7 +249,7 @@ def density_for(predictor, scene, z_center, cache_dir=None):
     foresight pairs with the true scene's density (`ground_truth_density`). Any other
     predictor without a density is an error, never silently replaced by ground truth.
     """
-    from nerfcbf_drake.predictors import GroundTruthPredictor
+    from nerfcbf_drake.safety.predictors import GroundTruthPredictor
 
     nerf_map = getattr(predictor, "map", None)
     for owner in (nerf_map, predictor):
@@ -251,8 +258,10 @@ def density_for(predictor, scene, z_center, cache_dir=None):
             return FieldDensity(field_obj, lock=getattr(owner, "lock", None))
     if isinstance(predictor, GroundTruthPredictor):
         return ground_truth_density(scene, z_center, cache_dir=cache_dir)
-    raise ValueError(f"{type(predictor).__name__} exposes no density (need `map.field` or "
-                     "`field` with `query_density`)")
+    raise ValueError(
+        f"{type(predictor).__name__} exposes no density (need `map.field` or "
+        "`field` with `query_density`)"
+    )
 
 
 def density_slice(density, lo_xy, hi_xy, z, resolution):
@@ -264,14 +273,20 @@ def density_slice(density, lo_xy, hi_xy, z, resolution):
     return xs, ys, np.asarray(density(pts)).reshape(len(ys), len(xs))
 
 
-def mesh_density_slice(scene, lo_xy, hi_xy, z, resolution, beta=DENSITY_BETA,
-                       truncation=DENSITY_TRUNCATION):
+def mesh_density_slice(
+    scene, lo_xy, hi_xy, z, resolution, beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION
+):
     """Ground-truth density on a horizontal slice straight from exact mesh distances."""
-    from nerfcbf_drake.mesh_distance import MeshDistance
+    from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 
     xs = np.arange(lo_xy[0], hi_xy[0] + 1e-9, resolution)
     ys = np.arange(lo_xy[1], hi_xy[1] + 1e-9, resolution)
     lo = np.array([xs[0], ys[0], z])
-    sdf = _unsigned_distance_grid(MeshDistance(scene.vertices, scene.triangles).distance, lo,
-                                  [len(xs), len(ys), 2], resolution, truncation)[0]
+    sdf = _unsigned_distance_grid(
+        MeshDistance(scene.vertices, scene.triangles).distance,
+        lo,
+        [len(xs), len(ys), 2],
+        resolution,
+        truncation,
+    )[0]
     return xs, ys, sdf_to_density(sdf, beta)

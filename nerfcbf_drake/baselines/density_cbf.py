@@ -9,10 +9,10 @@ meters (the paper's d_c in {-20, -30, -40}).
 
 import numpy as np
 
-from nerfcbf_drake.barrier import Barrier, check_depth_image, min_depth
-from nerfcbf_drake.cbf import CbfConfig
-from nerfcbf_drake.search import CandidateSearch
-from nerfcbf_drake.safety_filter import CbfFilter
+from nerfcbf_drake.safety.barrier import Barrier, check_depth_image, min_depth
+from nerfcbf_drake.safety.cbf import CbfConfig
+from nerfcbf_drake.safety.filter import CbfFilter
+from nerfcbf_drake.safety.search import CandidateSearch
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 
@@ -38,8 +38,9 @@ class DensityBarrier(Barrier):
         """h for states (N, S); +inf where the position or its density is not finite."""
         positions = np.atleast_2d(np.asarray(states, dtype=np.float64))[:, :3]
         finite = np.all(np.isfinite(positions), axis=1)
-        sigma = np.asarray(self.density(np.where(finite[:, None], positions, 0.0)),
-                           dtype=np.float64).reshape(-1)
+        sigma = np.asarray(
+            self.density(np.where(finite[:, None], positions, 0.0)), dtype=np.float64
+        ).reshape(-1)
         if sigma.shape != (len(positions),):
             raise ValueError(f"density returned shape {sigma.shape} for {len(positions)} points")
         h = self.d_c + sigma
@@ -71,8 +72,19 @@ class DensityCbfFilter(CbfFilter):
         config: a `cbf.CbfConfig`.
     """
 
-    def __init__(self, model, predictor, density, config=None, period=CONTROL_PERIOD_S,
-                 offset=FILTER_OFFSET_S):
+    def __init__(
+        self,
+        model,
+        predictor,
+        density,
+        config=None,
+        period=CONTROL_PERIOD_S,
+        offset=FILTER_OFFSET_S,
+    ):
         camera = predictor.camera_config
-        super().__init__(make_density_cbf(model, density, config or CbfConfig(), camera, period),
-                         "density_cbf_filter", period, offset)
+        super().__init__(
+            make_density_cbf(model, density, config or CbfConfig(), camera, period),
+            "density_cbf_filter",
+            period,
+            offset,
+        )

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.baselines.astar import OccupancyGrid, astar
-from nerfcbf_drake.barrier import min_depth
-from nerfcbf_drake.safety_filter import SafetyController
+from nerfcbf_drake.safety.barrier import min_depth
+from nerfcbf_drake.safety.filter import SafetyController
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 PUBLISHED_FIRST_ITERATIONS = 2500  # Adam iterations of NeRF-Navigation's first plan.
@@ -69,8 +69,10 @@ def body_points(config):
     """(P, 3) body-frame points filling the robot body box (x forward, y left, z up)."""
     nx, ny, nz = config.body_points
     sx, sy, sz = config.body_box
-    axes = [np.linspace(-s / 2, s / 2, n) if n > 1 else np.zeros(1)
-            for s, n in ((sx, nx), (sy, ny), (sz, nz))]
+    axes = [
+        np.linspace(-s / 2, s / 2, n) if n > 1 else np.zeros(1)
+        for s, n in ((sx, nx), (sy, ny), (sz, nz))
+    ]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     return grid
 
@@ -94,8 +96,9 @@ def rollout_torch(model, x0, U, dt):
     yaw_start = x0[3] + torch.cumsum(yaw_rate, dim=0) * dt - yaw_rate * dt  # heading at step k.
     yaws = yaw_start + yaw_rate * dt
     # Body-frame (forward, left) part of the command: velocity or acceleration.
-    planar = U[:, :2] if model.can_strafe else torch.stack(
-        [U[:, 0], torch.zeros_like(U[:, 0])], dim=-1)
+    planar = (
+        U[:, :2] if model.can_strafe else torch.stack([U[:, 0], torch.zeros_like(U[:, 0])], dim=-1)
+    )
     if model.has_velocity_state:
         a_world = _rotate_t(yaw_start, planar)
         v_next = x0[4:6] + torch.cumsum(a_world * dt, dim=0)
@@ -163,8 +166,15 @@ class NerfNavigationPlanner:
             if self.bounds_xy is None:
                 raise ValueError("A* needs bounds_xy for its occupancy grid")
             c = self.config
-            self.grid = OccupancyGrid(self.density, self.bounds_xy[0], self.bounds_xy[1], z,
-                                      c.astar_cell, c.occupancy_density, c.astar_inflate)
+            self.grid = OccupancyGrid(
+                self.density,
+                self.bounds_xy[0],
+                self.bounds_xy[1],
+                z,
+                c.astar_cell,
+                c.occupancy_density,
+                c.astar_inflate,
+            )
         return self.grid
 
     def astar_initialisation(self, state, u0):
@@ -182,8 +192,9 @@ class NerfNavigationPlanner:
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
         arc = np.concatenate([[0.0], np.cumsum(seg)])
         targets = np.minimum(np.cumsum(advance), arc[-1])
-        waypoints = np.stack([np.interp(targets, arc, path[:, 0]),
-                              np.interp(targets, arc, path[:, 1])], axis=1)
+        waypoints = np.stack(
+            [np.interp(targets, arc, path[:, 0]), np.interp(targets, arc, path[:, 1])], axis=1
+        )
         U = self._commands_through(state, waypoints, u0)
         return U, path
 
@@ -214,25 +225,31 @@ class NerfNavigationPlanner:
         positions, yaws, speed = rollout_torch(self.model, state, U, self.dt)
         cy, sy = torch.cos(yaws), torch.sin(yaws)
         b = self._body
-        offsets = torch.stack([cy[:, None] * b[None, :, 0] - sy[:, None] * b[None, :, 1],
-                               sy[:, None] * b[None, :, 0] + cy[:, None] * b[None, :, 1],
-                               b[None, :, 2].expand(len(yaws), -1)], dim=-1)
+        offsets = torch.stack(
+            [
+                cy[:, None] * b[None, :, 0] - sy[:, None] * b[None, :, 1],
+                sy[:, None] * b[None, :, 0] + cy[:, None] * b[None, :, 1],
+                b[None, :, 2].expand(len(yaws), -1),
+            ],
+            dim=-1,
+        )
         pts = positions[:, None, :] + offsets  # (H, P, 3)
         sigma = self.density(pts.reshape(-1, 3)).reshape(pts.shape[:2]).float()
-        collision = c.w_collision * ((sigma ** 2).mean(dim=1) * speed).sum()
+        collision = c.w_collision * ((sigma**2).mean(dim=1) * speed).sum()
         u0_t = torch.as_tensor(u0, dtype=torch.float32)
         track = c.w_track * ((U - u0_t) ** 2).sum()
-        effort = c.w_effort * (U ** 2).sum()
+        effort = c.w_effort * (U**2).sum()
         total = collision + track + effort
         if self.model.has_velocity_state:
             over = torch.relu(speed - self.model.limits.max_speed)
-            total = total + c.w_speed_limit * (over ** 2).sum()
+            total = total + c.w_speed_limit * (over**2).sum()
         return total, collision, sigma.max()
 
     def _project(self, U):
         with torch.no_grad():
-            U.copy_(torch.as_tensor(self.model.clip_command(U.detach().numpy()),
-                                    dtype=torch.float32))
+            U.copy_(
+                torch.as_tensor(self.model.clip_command(U.detach().numpy()), dtype=torch.float32)
+            )
 
     def optimise(self, state, u0, U_init, iterations):
         previous = torch.get_num_threads()
@@ -261,7 +278,7 @@ class NerfNavigationPlanner:
             with torch.no_grad():
                 m.mul_(b1).add_(grad, alpha=1.0 - b1)
                 v.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
-                step = lr * (m / (1.0 - b1 ** k)) / ((v / (1.0 - b2 ** k)).sqrt() + eps)
+                step = lr * (m / (1.0 - b1**k)) / ((v / (1.0 - b2**k)).sqrt() + eps)
                 U.sub_(step)
             self._project(U)
         with torch.no_grad():
@@ -289,10 +306,14 @@ class NerfNavigationPlanner:
         if not np.all(np.isfinite(U)):
             U = np.tile(self.model.brake_command(state, self.dt), (self.horizon, 1))
         self._plan = U
-        info = PlanInfo(iterations=iterations, cost_history=history, final_collision=collision,
-                        max_body_density=sigma_max,
-                        compute_ms=1e3 * (time.perf_counter() - start),
-                        astar_path=[list(map(float, p)) for p in path])
+        info = PlanInfo(
+            iterations=iterations,
+            cost_history=history,
+            final_collision=collision,
+            max_body_density=sigma_max,
+            compute_ms=1e3 * (time.perf_counter() - start),
+            astar_path=[list(map(float, p)) for p in path],
+        )
         self.history.append(info)
         return self.model.clip_command(U[0])[0], info
 
@@ -308,8 +329,15 @@ class NerfNavigationController(SafetyController):
     density (the planner itself believes the plan collides).
     """
 
-    def __init__(self, model, planner, camera_config, cbf_config, period=CONTROL_PERIOD_S,
-                 offset=FILTER_OFFSET_S):
+    def __init__(
+        self,
+        model,
+        planner,
+        camera_config,
+        cbf_config,
+        period=CONTROL_PERIOD_S,
+        offset=FILTER_OFFSET_S,
+    ):
         super().__init__(model, "nerf_navigation", period, offset)
         self.planner = planner
         self._camera = camera_config
@@ -327,14 +355,25 @@ class NerfNavigationController(SafetyController):
         fault = not (nominal_ok and np.all(np.isfinite(state)))
         if not fault:
             command, info = self.planner.plan(state, u0)
-            iterations, flagged = info.iterations, (
-                info.max_body_density > self.planner.config.occupancy_density)
+            iterations, flagged = (
+                info.iterations,
+                (info.max_body_density > self.planner.config.occupancy_density),
+            )
         else:
             # Not a safety fallback (the method has none): nothing to plan from or for.
             command, iterations, flagged = self.model.brake_command(state, self.period), 0, True
         u0_exec = self.model.clip_command(u0)[0] if nominal_ok else np.zeros_like(u0)
         intervention = float(np.linalg.norm(command - u0_exec))
-        return command, np.array([
-            h, np.nan, intervention, float(intervention > 1e-9 or not nominal_ok),
-            float(flagged), iterations, 1e3 * (time.perf_counter() - start), observed,
-            float(fault)])
+        return command, np.array(
+            [
+                h,
+                np.nan,
+                intervention,
+                float(intervention > 1e-9 or not nominal_ok),
+                float(flagged),
+                iterations,
+                1e3 * (time.perf_counter() - start),
+                observed,
+                float(fault),
+            ]
+        )

@@ -4,7 +4,7 @@
   * `generator`: reproducible episodes (start poses in the room's connected free space, nominal
     families); episode i depends only on the campaign's settings, its seed and i.
   * `runner`: Ray actors that keep scenes (and maps) warm and run episodes through
-    `simulation.run_episode`; timeouts, crashes and resume.
+    `episode.run_episode`; timeouts, crashes and resume.
   * `results`: the results table (Parquet), its journal, and comparing two runs.
   * `report`: REPORT.md and figures with Clopper-Pearson bounds on the collision probability.
   * `suite`: suites, named lists of campaigns run in turn with one report (shipped: suites/).

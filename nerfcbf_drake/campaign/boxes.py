@@ -11,7 +11,7 @@ ROOM_GAP_M inside the floor and ceiling), footprint sides uniform in FOOTPRINT_M
 so a planar robot flying at that height can pass neither over nor under it. In Room1 (robot
 1.0 m above the floor, ceiling 2.75 m) a box is 0.5 to 1.9 m tall, from 0.1-0.7 m above the
 floor up to 1.2-2.0 m. It need not rest on the floor (Room1's rugs and furniture would leave
-few spots a floor-standing box fits; the issue's own box floats too): what the robot meets
+few spots a floor-standing box fits; a box floating above the floor would too): what the robot meets
 at its height is the same.
 
   * The first box is *in the robot's way*: its centre lies AHEAD_M along the nominal path (the
@@ -34,9 +34,9 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.policies import TELEOP_SPEED, TELEOP_YAW_RATE
-from nerfcbf_drake.scene_boxes import SceneBox, footprint_distance
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.scenes.boxes import SceneBox, footprint_distance
+from nerfcbf_drake.sim.policies import TELEOP_SPEED, TELEOP_YAW_RATE
 
 BOX_STREAM = 0xB0E5  # The boxes' entry in the episode's seed sequence.
 FOOTPRINT_M = (0.2, 0.8)  # Footprint side lengths, m.
@@ -50,8 +50,9 @@ PATH_DT_S = 0.05  # Time step of the nominal path.
 PLACE_TRIES = 60  # Draws per box before it is left out.
 
 
-def nominal_path(policy: str, script: Sequence[Sequence[float]], start, duration: float,
-                 dt: float = PATH_DT_S) -> np.ndarray:
+def nominal_path(
+    policy: str, script: Sequence[Sequence[float]], start, duration: float, dt: float = PATH_DT_S
+) -> np.ndarray:
     """(N, 2) planar positions of a kinematic body playing the episode's script from `start`.
 
     A velocity script is [t, forward, left, yaw rate]; a key script's intents in {-1, 0, 1}
@@ -60,8 +61,11 @@ def nominal_path(policy: str, script: Sequence[Sequence[float]], start, duration
     goes", the same for every plant.
     """
     rows = sorted((list(map(float, r)) for r in script), key=lambda r: r[0])
-    scale = (np.array([TELEOP_SPEED, TELEOP_SPEED, TELEOP_YAW_RATE]) if policy == "key-script"
-             else np.ones(3))
+    scale = (
+        np.array([TELEOP_SPEED, TELEOP_SPEED, TELEOP_YAW_RATE])
+        if policy == "key-script"
+        else np.ones(3)
+    )
     times = np.array([r[0] for r in rows])
     commands = np.array([r[1:4] for r in rows]) * scale
     x, y, yaw = float(start[0]), float(start[1]), float(start[3])
@@ -88,19 +92,19 @@ def clear_of_room(box: SceneBox, vertices, triangles, gap: float = ROOM_GAP_M) -
     reach = np.abs(R.T) @ half  # The grown box's world-axis half extents.
     centre = np.asarray(box.center, float)
     tri = np.asarray(vertices, float)[np.asarray(triangles)]  # (F, 3, 3).
-    near = np.all((tri.min(axis=1) <= centre + reach) & (tri.max(axis=1) >= centre - reach),
-                  axis=1)
+    near = np.all((tri.min(axis=1) <= centre + reach) & (tri.max(axis=1) >= centre - reach), axis=1)
     if not near.any():
         return True
     local = (tri[near] - centre) @ R.T  # (F, 3 vertices, 3), the box axis-aligned at 0.
     edges = np.roll(local, -1, axis=1) - local  # (F, 3, 3).
     normal = np.cross(edges[:, 0], edges[:, 1])[:, None, :]
     crossed = np.cross(np.eye(3)[None, :, None, :], edges[:, None, :, :]).reshape(-1, 9, 3)
-    axes = np.concatenate([np.broadcast_to(np.eye(3), (len(local), 3, 3)), normal, crossed],
-                          axis=1)  # (F, 13, 3).
+    axes = np.concatenate(
+        [np.broadcast_to(np.eye(3), (len(local), 3, 3)), normal, crossed], axis=1
+    )  # (F, 13, 3).
     projected = np.einsum("fak,fvk->fav", axes, local)  # (F, 13, 3 vertices).
     radius = np.abs(axes) @ half  # (F, 13).
-    separated = ((projected.min(axis=2) > radius) | (projected.max(axis=2) < -radius))
+    separated = (projected.min(axis=2) > radius) | (projected.max(axis=2) < -radius)
     degenerate = np.einsum("fak,fak->fa", axes, axes) < 1e-24  # Parallel edge: no axis.
     separated &= ~degenerate
     return bool(np.all(separated.any(axis=1)))
@@ -130,9 +134,11 @@ class BoxPlacer:
         bottom = max(self.z - rng.uniform(*BOTTOM_BELOW_ROBOT_M), self.floor_z + ROOM_GAP_M)
         if top <= self.z + BODY_RADIUS or bottom >= self.z - BODY_RADIUS:
             return None  # A room too low for a box spanning the robot's height.
-        return SceneBox(center=[float(xy[0]), float(xy[1]), 0.5 * (top + bottom)],
-                        size=[float(sx), float(sy), float(top - bottom)],
-                        yaw=float(rng.uniform(-math.pi, math.pi)))
+        return SceneBox(
+            center=[float(xy[0]), float(xy[1]), 0.5 * (top + bottom)],
+            size=[float(sx), float(sy), float(top - bottom)],
+            yaw=float(rng.uniform(-math.pi, math.pi)),
+        )
 
     def _fits(self, box, start, placed) -> bool:
         if footprint_distance(box, np.asarray(start[:2]))[0] < self.start_margin + BODY_RADIUS:
@@ -149,7 +155,7 @@ class BoxPlacer:
         z = np.full((len(path), 1), self.z)
         clearance = self.mesh.distance(np.hstack([path, z])) - BODY_RADIUS
         hit = np.flatnonzero(clearance <= 0.0)
-        return path[:hit[0]] if len(hit) else path
+        return path[: hit[0]] if len(hit) else path
 
     def _in_way_box(self, rng, start, path, placed) -> Optional[SceneBox]:
         if len(path) < 2:
@@ -163,13 +169,14 @@ class BoxPlacer:
             k = min(int(np.searchsorted(arc, s)), len(path) - 1)
             tangent = path[min(k + 1, len(path) - 1)] - path[max(k - 1, 0)]
             norm = np.linalg.norm(tangent)
-            side = (np.array([-tangent[1], tangent[0]]) / norm if norm > 0 else np.zeros(2))
+            side = np.array([-tangent[1], tangent[0]]) / norm if norm > 0 else np.zeros(2)
             box = self._random_box(rng, path[k] + side * rng.uniform(-LATERAL_M, LATERAL_M))
             if box is None:
                 return None
             # In the way: the body on the nominal path (up to the box) would touch it.
-            if (footprint_distance(box, path[:k + 1]).min() <= BODY_RADIUS
-                    and self._fits(box, start, placed)):
+            if footprint_distance(box, path[: k + 1]).min() <= BODY_RADIUS and self._fits(
+                box, start, placed
+            ):
                 return box
         return None
 

@@ -23,11 +23,11 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from nerfcbf_drake.baselines.nerf_navigation import NerfNavConfig
-from nerfcbf_drake.cbf import CbfConfig
 from nerfcbf_drake.config import TeleopConfig
-from nerfcbf_drake.dynamics import MODELS
 from nerfcbf_drake.errors import one_line
 from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS
+from nerfcbf_drake.robots.dynamics import MODELS
+from nerfcbf_drake.safety.cbf import CbfConfig
 
 # The filter's step watchdog in a campaign (ms; `CbfConfig.step_budget_ms`, 2 s in teleop):
 # an hour, i.e. never. At 2 s it braked steps of the committed full campaign's ground-truth
@@ -83,8 +83,11 @@ class CampaignConfig:
     # fast a mapping thread got CPU (the reason the paper experiments map inline too); the
     # filter's wall-clock step watchdog is lifted (CAMPAIGN_STEP_BUDGET_MS) for the same
     # reason: a campaign scores the filter's decisions, its step times are reported.
-    run: TeleopConfig = field(default_factory=lambda: TeleopConfig(
-        mapping="inline", cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS)))
+    run: TeleopConfig = field(
+        default_factory=lambda: TeleopConfig(
+            mapping="inline", cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS)
+        )
+    )
     # NeRF-Navigation's settings (controller nerf-navigation only; part of its identity then).
     nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
 
@@ -100,48 +103,65 @@ class CampaignConfig:
             PREDICTORS.check(p)
         for f in self.families:
             if f not in FAMILIES + EXTRA_FAMILIES:
-                raise ValueError(f"unknown family '{f}'; choose one of "
-                                 f"{list(FAMILIES + EXTRA_FAMILIES)}")
-        for name, values in (("scenes", self.scenes), ("dynamics", self.dynamics),
-                             ("predictors", self.predictors), ("families", self.families)):
+                raise ValueError(
+                    f"unknown family '{f}'; choose one of {list(FAMILIES + EXTRA_FAMILIES)}"
+                )
+        for name, values in (
+            ("scenes", self.scenes),
+            ("dynamics", self.dynamics),
+            ("predictors", self.predictors),
+            ("families", self.families),
+        ):
             if len(set(values)) != len(values):
                 raise ValueError(f"{name} lists a value twice: {values}")
         CONTROLLERS.check(self.controller)
         if not (self.episode_seconds > 0 and math.isfinite(self.episode_seconds)):
-            raise ValueError(f"episode_seconds must be positive and finite, got "
-                             f"{self.episode_seconds}")
+            raise ValueError(
+                f"episode_seconds must be positive and finite, got {self.episode_seconds}"
+            )
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {self.timeout_s}")
         if self.start_margin < 0:
             raise ValueError(f"start_margin must be >= 0, got {self.start_margin}")
         if not (self.start_radius >= 0 and math.isfinite(self.start_radius)):
-            raise ValueError(f"start_radius must be >= 0 and finite (0: the whole reachable "
-                             f"free space), got {self.start_radius}")
+            raise ValueError(
+                f"start_radius must be >= 0 and finite (0: the whole reachable "
+                f"free space), got {self.start_radius}"
+            )
         if not self.speed > 0:
             raise ValueError(f"speed must be positive, got {self.speed}")
-        if self.boxes and (len(self.boxes) != 2 or not 1 <= self.boxes[0] <= self.boxes[1]
-                           or self.boxes[1] > MAX_BOXES):
-            raise ValueError(f"boxes must be [min, max] with 1 <= min <= max <= {MAX_BOXES} "
-                             f"(or empty: none), got {self.boxes}")
+        if self.boxes and (
+            len(self.boxes) != 2
+            or not 1 <= self.boxes[0] <= self.boxes[1]
+            or self.boxes[1] > MAX_BOXES
+        ):
+            raise ValueError(
+                f"boxes must be [min, max] with 1 <= min <= max <= {MAX_BOXES} "
+                f"(or empty: none), got {self.boxes}"
+            )
         if self.run.boxes:
-            raise ValueError("run.boxes: a campaign draws each episode's boxes itself; use "
-                             "boxes: [min, max]")
+            raise ValueError(
+                "run.boxes: a campaign draws each episode's boxes itself; use boxes: [min, max]"
+            )
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
         if not self.worker_memory_mb >= 0:
-            raise ValueError(f"worker_memory_mb must be >= 0 (0: no limit), got "
-                             f"{self.worker_memory_mb}")
+            raise ValueError(
+                f"worker_memory_mb must be >= 0 (0: no limit), got {self.worker_memory_mb}"
+            )
         if self.worker_episodes < 0:
-            raise ValueError(f"worker_episodes must be >= 0 (0: never replace), got "
-                             f"{self.worker_episodes}")
+            raise ValueError(
+                f"worker_episodes must be >= 0 (0: never replace), got {self.worker_episodes}"
+            )
         if not self.out:
             raise ValueError("out must name a directory")
-        if not 0 <= self.seed < 2 ** 32:
+        if not 0 <= self.seed < 2**32:
             raise ValueError(f"seed must lie in [0, 2^32), got {self.seed}")
         # The per-episode keys (policy, script, start, ...) are the generator's; the rest of
         # `run` must make a valid run.
-        dataclasses.replace(self.run, policy="stop", controller=self.controller,
-                            duration=self.episode_seconds).validate()
+        dataclasses.replace(
+            self.run, policy="stop", controller=self.controller, duration=self.episode_seconds
+        ).validate()
         return self
 
 
@@ -150,7 +170,6 @@ def load_campaign_config(path=None):
     if path is None:
         return CampaignConfig()
     try:
-        return yaml_load_typed(schema=CampaignConfig, filename=str(path),
-                               defaults=CampaignConfig())
+        return yaml_load_typed(schema=CampaignConfig, filename=str(path), defaults=CampaignConfig())
     except (RuntimeError, yaml.YAMLError) as e:  # Wrong keys or types; broken YAML.
         raise ValueError(f"bad campaign config file {path}: {one_line(e)}") from None

@@ -31,11 +31,11 @@ from typing import List, Optional
 
 import numpy as np
 
-from nerfcbf_drake import free_space
 from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
-from nerfcbf_drake.plants import BODY_RADIUS
-from nerfcbf_drake.policies import ScriptSegment
-from nerfcbf_drake.scene_boxes import SceneBox
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.scenes import free_space
+from nerfcbf_drake.scenes.boxes import SceneBox
+from nerfcbf_drake.sim.policies import ScriptSegment
 
 FREE_GRID_M = 0.05  # Spacing of the free-space grid.
 SEGMENT_S = (1.0, 2.5)  # A person changes the command every 1 to 2.5 s.
@@ -55,21 +55,21 @@ PAPER_START_YAW_DEG = 5.0
 
 FAMILY_HELP = {
     "forward": "mostly forward (within 30 deg of straight ahead, inside the camera's view), "
-               "speed 0.3-1 x speed, small yaw rates; new command every 1-2.5 s",
+    "speed 0.3-1 x speed, small yaw rates; new command every 1-2.5 s",
     "any": "any planar direction and yaw rate (|yaw rate| <= 0.8 rad/s); every 1-2.5 s",
     "reverse": "backing up (within 30 deg of straight back), small yaw rates; every 1-2.5 s",
     "strafe": "sideways (within 20 deg of left or right), small yaw rates; every 1-2.5 s "
-              "(the Dubins car keeps only the forward part)",
+    "(the Dubins car keeps only the forward part)",
     "spin-and-go": "spin in place 0.8-2 s at 0.8-1.6 rad/s, then drive forward 1-2.5 s; repeat",
     "adversarial": "drive at full speed at the nearest obstacle at the robot's height "
-                   "(direction from ground truth at the start; ground truth chooses the "
-                   "nominal only, never what the filter sees)",
+    "(direction from ground truth at the start; ground truth chooses the "
+    "nominal only, never what the filter sees)",
     "teleop": "the real TeleopPolicy fed synthetic key presses (0.3-2.5 s, auto-repeat) and "
-              "releases (0.1-0.8 s pauses): forward, back, strafe, turn, forward+turn",
+    "releases (0.1-0.8 s pauses): forward, back, strafe, turn, forward+turn",
     "paper": f"the paper's manoeuvre: the scene's default start (Room1: 2.5 m from the wall, "
-             f"facing it) moved uniformly within +-{PAPER_START_XY_M:g} m in x and y and "
-             f"+-{PAPER_START_YAW_DEG:g} deg in yaw, then straight ahead at "
-             f"run.forward_magnitude (policy forward); not in the default families",
+    f"facing it) moved uniformly within +-{PAPER_START_XY_M:g} m in x and y and "
+    f"+-{PAPER_START_YAW_DEG:g} deg in yaw, then straight ahead at "
+    f"run.forward_magnitude (policy forward); not in the default families",
 }
 
 
@@ -93,7 +93,7 @@ class EpisodeSpec:
 
 
 class FreeSpace(free_space.FreeSpace):
-    """The connected free space of a scene at one height (`nerfcbf_drake.free_space`), with
+    """The connected free space of a scene at one height (`nerfcbf_drake.scenes.free_space`), with
     the start sampling and the nearest-obstacle direction the families need.
 
     Args:
@@ -104,10 +104,8 @@ class FreeSpace(free_space.FreeSpace):
         radius: meters from the seed the fill may reach (None: the whole bounding box).
     """
 
-    def __init__(self, scene, mesh_distance, seed_pose, margin, spacing=FREE_GRID_M,
-                 radius=None):
-        super().__init__(scene, mesh_distance, seed_pose, margin, spacing=spacing,
-                         radius=radius)
+    def __init__(self, scene, mesh_distance, seed_pose, margin, spacing=FREE_GRID_M, radius=None):
+        super().__init__(scene, mesh_distance, seed_pose, margin, spacing=spacing, radius=radius)
 
     def sample(self, rng):
         """A uniform start (x, y) in the reachable free cells, with exact clearance >= margin."""
@@ -117,8 +115,7 @@ class FreeSpace(free_space.FreeSpace):
             point = np.array([[xy[0], xy[1], self.z]])
             if self.mesh.distance(point)[0] - BODY_RADIUS >= self.margin:
                 return xy
-        raise RuntimeError("no start pose with the required clearance after "
-                           f"{START_TRIES} tries")
+        raise RuntimeError(f"no start pose with the required clearance after {START_TRIES} tries")
 
     def nearest_obstacle_direction(self, xy):
         """Unit world-frame (x, y) direction from `xy` to the nearest surface point at the
@@ -128,8 +125,11 @@ class FreeSpace(free_space.FreeSpace):
         if len(a) == 0:
             return np.array([1.0, 0.0])
         ab = b - a
-        t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(
-            np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
+        t = np.clip(
+            np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18),
+            0.0,
+            1.0,
+        )
         closest = a + t[:, None] * ab
         gap = closest - xy
         k = int(np.argmin(np.einsum("ij,ij->i", gap, gap)))
@@ -143,9 +143,10 @@ class FreeSpace(free_space.FreeSpace):
             side = tri[:, :, 2] - self.z
             points = []
             for i, j in ((0, 1), (1, 2), (2, 0)):
-                crosses = (side[:, i] * side[:, j] < 0.0)
-                t = np.where(crosses, side[:, i] / np.where(crosses, side[:, i] - side[:, j],
-                                                             1.0), 0.0)
+                crosses = side[:, i] * side[:, j] < 0.0
+                t = np.where(
+                    crosses, side[:, i] / np.where(crosses, side[:, i] - side[:, j], 1.0), 0.0
+                )
                 p = tri[:, i, :2] + t[:, None] * (tri[:, j, :2] - tri[:, i, :2])
                 points.append(np.where(crosses[:, None], p, np.nan))
             points = np.stack(points, axis=1)  # (F, 3 edges, 2); NaN where no crossing.
@@ -171,6 +172,7 @@ def _direction_draw(speed, centre_deg, cone_deg, yaw_max, either_side=False):
         angle = math.radians(centre + rng.uniform(-cone_deg, cone_deg))
         v = speed * rng.uniform(MIN_SPEED_FRACTION, 1.0)
         return [v * math.cos(angle), v * math.sin(angle), rng.uniform(-yaw_max, yaw_max)]
+
     return draw
 
 
@@ -178,17 +180,22 @@ def family_script(family: str, rng, duration: float, speed: float, start, free_s
     """(policy name, script rows [[t, c0, c1, c2], ...]) of one episode of `family`."""
     if family == "forward":
         return "velocity-script", _segments(
-            rng, duration, _direction_draw(speed, 0.0, FORWARD_CONE_DEG, 0.5 * YAW_RATE_MAX))
+            rng, duration, _direction_draw(speed, 0.0, FORWARD_CONE_DEG, 0.5 * YAW_RATE_MAX)
+        )
     if family == "any":
         return "velocity-script", _segments(
-            rng, duration, _direction_draw(speed, 0.0, 180.0, YAW_RATE_MAX))
+            rng, duration, _direction_draw(speed, 0.0, 180.0, YAW_RATE_MAX)
+        )
     if family == "reverse":
         return "velocity-script", _segments(
-            rng, duration, _direction_draw(speed, 180.0, FORWARD_CONE_DEG, 0.5 * YAW_RATE_MAX))
+            rng, duration, _direction_draw(speed, 180.0, FORWARD_CONE_DEG, 0.5 * YAW_RATE_MAX)
+        )
     if family == "strafe":
         return "velocity-script", _segments(
-            rng, duration, _direction_draw(speed, 90.0, STRAFE_CONE_DEG, 0.25 * YAW_RATE_MAX,
-                                           either_side=True))
+            rng,
+            duration,
+            _direction_draw(speed, 90.0, STRAFE_CONE_DEG, 0.25 * YAW_RATE_MAX, either_side=True),
+        )
     if family == "spin-and-go":
         rows, t = [], 0.0
         while t < duration:
@@ -204,8 +211,16 @@ def family_script(family: str, rng, duration: float, speed: float, start, free_s
         return "velocity-script", [[0.0, speed * body[0], speed * body[1], 0.0]]
     if family == "teleop":
         # Key intents [forward, left, yaw] in {-1, 0, 1}; [0, 0, 0] is every key released.
-        choices = ([1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
-                   [1, 0, 1], [1, 0, -1])
+        choices = (
+            [1, 0, 0],
+            [-1, 0, 0],
+            [0, 1, 0],
+            [0, -1, 0],
+            [0, 0, 1],
+            [0, 0, -1],
+            [1, 0, 1],
+            [1, 0, -1],
+        )
         weights = np.array([0.35, 0.12, 0.08, 0.08, 0.08, 0.08, 0.105, 0.105])
         rows, t = [], 0.0
         while t < duration:
@@ -219,7 +234,7 @@ def family_script(family: str, rng, duration: float, speed: float, start, free_s
 
 def paper_start(scene, rng) -> List[float]:
     """The `paper` family's start: the scene's default start pose, perturbed (module top)."""
-    from nerfcbf_drake.scene import default_start_pose
+    from nerfcbf_drake.scenes.scene import default_start_pose
 
     x, y, z, yaw = (float(v) for v in default_start_pose(scene))
     dx, dy = rng.uniform(-PAPER_START_XY_M, PAPER_START_XY_M, 2)
@@ -236,8 +251,13 @@ class EpisodeGenerator:
     def __init__(self, config: CampaignConfig):
         self.config = config
         self.scenes = list(config.scenes) or [""]
-        self.cells = [(s, d, p, f) for s in range(len(self.scenes)) for d in config.dynamics
-                      for p in config.predictors for f in config.families]
+        self.cells = [
+            (s, d, p, f)
+            for s in range(len(self.scenes))
+            for d in config.dynamics
+            for p in config.predictors
+            for f in config.families
+        ]
         self._loaded = {}
         self._placers = {}
 
@@ -256,13 +276,18 @@ class EpisodeGenerator:
     def scene(self, index):
         """(Scene, MeshDistance, FreeSpace) of scene `index`, loaded once."""
         if index not in self._loaded:
-            from nerfcbf_drake.collision import scene_distance
-            from nerfcbf_drake.scene import default_start_pose, load_scene
+            from nerfcbf_drake.evaluation.collision import scene_distance
+            from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
 
             scene = load_scene(self.scenes[index] or None, up=self.config.run.scene_up)
             distance = scene_distance(scene)
-            free = FreeSpace(scene, distance, default_start_pose(scene), self.config.start_margin,
-                             radius=self.config.start_radius or None)
+            free = FreeSpace(
+                scene,
+                distance,
+                default_start_pose(scene),
+                self.config.start_margin,
+                radius=self.config.start_radius or None,
+            )
             self._loaded[index] = (scene, distance, free)
         return self._loaded[index]
 
@@ -279,26 +304,41 @@ class EpisodeGenerator:
         else:
             xy = free.sample(rng)
             start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
-            policy, script = family_script(family, rng, self.config.episode_seconds,
-                                           self.config.speed, start, free)
+            policy, script = family_script(
+                family, rng, self.config.episode_seconds, self.config.speed, start, free
+            )
         boxes = []
         if self.config.boxes:
             # Their own stream: the start and script are those of the campaign without boxes.
             from nerfcbf_drake.campaign.boxes import BOX_STREAM
 
             box_rng = np.random.default_rng(
-                [self.config.seed, scene_index, family_index, repetition, BOX_STREAM])
+                [self.config.seed, scene_index, family_index, repetition, BOX_STREAM]
+            )
             count = int(box_rng.integers(self.config.boxes[0], self.config.boxes[1] + 1))
             # The paper's `forward` policy drives straight ahead at its magnitude.
-            path_script = (script if policy != "forward" else
-                           [[0.0, self.config.run.forward_magnitude, 0.0, 0.0]])
-            boxes = self.placer(scene_index).draw(box_rng, count, start, policy, path_script,
-                                                  self.config.episode_seconds)
+            path_script = (
+                script
+                if policy != "forward"
+                else [[0.0, self.config.run.forward_magnitude, 0.0, 0.0]]
+            )
+            boxes = self.placer(scene_index).draw(
+                box_rng, count, start, policy, path_script, self.config.episode_seconds
+            )
         return EpisodeSpec(
-            episode_id=i, scene=self.scenes[scene_index], scene_name=scene.name,
-            dynamics=dynamics, predictor=predictor, family=family, repetition=repetition,
-            seed=int((self.config.seed * 1_000_003 + i) % 2 ** 31), start=start, policy=policy,
-            script=[[float(v) for v in row] for row in script], boxes=boxes)
+            episode_id=i,
+            scene=self.scenes[scene_index],
+            scene_name=scene.name,
+            dynamics=dynamics,
+            predictor=predictor,
+            family=family,
+            repetition=repetition,
+            seed=int((self.config.seed * 1_000_003 + i) % 2**31),
+            start=start,
+            policy=policy,
+            script=[[float(v) for v in row] for row in script],
+            boxes=boxes,
+        )
 
 
 def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""):
@@ -311,13 +351,23 @@ def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] 
         from nerfcbf_drake.cache import cache_root
         from nerfcbf_drake.experiments.runner import ExperimentConfig
 
-        run = ExperimentConfig(**{f.name: getattr(run, f.name)
-                                  for f in dataclasses.fields(type(run))},
-                               nerf_nav=config.nerf_nav, cache_dir=str(cache_root() / "density"))
+        run = ExperimentConfig(
+            **{f.name: getattr(run, f.name) for f in dataclasses.fields(type(run))},
+            nerf_nav=config.nerf_nav,
+            cache_dir=str(cache_root() / "density"),
+        )
     return dataclasses.replace(
-        run, dynamics=spec.dynamics, predictor=spec.predictor,
-        controller=config.controller, scene=str(spec.scene), start=list(spec.start),
-        duration=config.episode_seconds, headless=True, seed=spec.seed, out=out or "",
+        run,
+        dynamics=spec.dynamics,
+        predictor=spec.predictor,
+        controller=config.controller,
+        scene=str(spec.scene),
+        start=list(spec.start),
+        duration=config.episode_seconds,
+        headless=True,
+        seed=spec.seed,
+        out=out or "",
         policy=spec.policy,
         script=[ScriptSegment(row[0], list(row[1:])) for row in spec.script],
-        boxes=[SceneBox(b["center"], b["size"], b["yaw"]) for b in spec.boxes]).validate()
+        boxes=[SceneBox(b["center"], b["size"], b["yaw"]) for b in spec.boxes],
+    ).validate()

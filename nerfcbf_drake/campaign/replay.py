@@ -20,7 +20,7 @@ def write_html_replay(config, spec, path):
     """
     from pydrake.geometry import Meshcat, MeshcatParams
 
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.sim.episode import run_episode
 
     params = MeshcatParams()
     params.host = "localhost"

@@ -62,18 +62,27 @@ def summarize(rows):
         step = {q: col(f"step_ms_{q}") for q in ("p50", "p95", "p99", "max")}
         steps = col("steps")
         out[key] = {
-            "episodes": n, "failed": len(group) - n, "collisions": k,
-            "rate": k / n if n else math.nan, "upper95": clopper_pearson_upper(k, n),
+            "episodes": n,
+            "failed": len(group) - n,
+            "collisions": k,
+            "rate": k / n if n else math.nan,
+            "upper95": clopper_pearson_upper(k, n),
             "clearance": clearance,
             "mean_intervention": float(np.mean(col("mean_intervention"))) if n else math.nan,
             "intervened_fraction": float(np.mean(col("intervened_fraction"))) if n else math.nan,
-            "far_intervened_fraction": (float(np.nanmean(col("far_intervened_fraction")))
-                                        if n and np.any(np.isfinite(
-                                            col("far_intervened_fraction"))) else math.nan),
-            "max_intervention_while_far": (float(np.max(col("max_intervention_while_far")))
-                                           if n else math.nan),
-            "infeasible_rate": (float(col("infeasible_steps").sum() / steps.sum())
-                                if n and steps.sum() else math.nan),
+            "far_intervened_fraction": (
+                float(np.nanmean(col("far_intervened_fraction")))
+                if n and np.any(np.isfinite(col("far_intervened_fraction")))
+                else math.nan
+            ),
+            "max_intervention_while_far": (
+                float(np.max(col("max_intervention_while_far"))) if n else math.nan
+            ),
+            "infeasible_rate": (
+                float(col("infeasible_steps").sum() / steps.sum())
+                if n and steps.sum()
+                else math.nan
+            ),
             # Step-time quantiles over episodes: median episode's p50, worst episode's p99/max.
             "step_ms_p50": float(np.median(step["p50"])) if n else math.nan,
             "step_ms_p95": float(np.median(step["p95"])) if n else math.nan,
@@ -115,8 +124,10 @@ def write_replay_config(config, row, out_dir, generator=None):
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(yaml_dump_typed(run, schema=TeleopConfig))
     os.replace(tmp, path)
-    command = (f"python -m diagrams.room1_teleop --config {path} --headless "
-               f"--out {directory / f'episode_{spec.episode_id:06d}'}")
+    command = (
+        f"python -m diagrams.room1_teleop --config {path} --headless "
+        f"--out {directory / f'episode_{spec.episode_id:06d}'}"
+    )
     return path, command
 
 
@@ -128,15 +139,20 @@ def _ending_lines(ok):
     tracking lost)."""
     if not ok:
         return []
-    lines = ["## Boxes and how episodes ended", "",
-             "*Boxes*: mean boxes placed; *in way*: episodes with a box the body on the "
-             "nominal path would touch, and the collisions among them. *Ended braked*: the "
-             "last step braked (no certified candidate, or a fault); *stopped*: moved less "
-             f"than {100 * STOPPED_M:g} cm in the last second; *tracking lost*: episodes with "
-             "any step whose tracker health said not ok; *fault steps*: share of steps "
-             "braked on a fault (tracking, image, timing).", "",
-             "| plant | predictor | n | boxes | in way (collided) | ended braked | stopped | "
-             "tracking lost | fault steps | infeasible steps |", "|" + "---|" * 10]
+    lines = [
+        "## Boxes and how episodes ended",
+        "",
+        "*Boxes*: mean boxes placed; *in way*: episodes with a box the body on the "
+        "nominal path would touch, and the collisions among them. *Ended braked*: the "
+        "last step braked (no certified candidate, or a fault); *stopped*: moved less "
+        f"than {100 * STOPPED_M:g} cm in the last second; *tracking lost*: episodes with "
+        "any step whose tracker health said not ok; *fault steps*: share of steps "
+        "braked on a fault (tracking, image, timing).",
+        "",
+        "| plant | predictor | n | boxes | in way (collided) | ended braked | stopped | "
+        "tracking lost | fault steps | infeasible steps |",
+        "|" + "---|" * 10,
+    ]
     groups = {}
     for r in ok:
         groups.setdefault((r["plant"], r["predictor"]), []).append(r)
@@ -149,16 +165,29 @@ def _ending_lines(ok):
         def share(count):
             return f"{count} ({100.0 * count / n:.1f} %)"
 
-        stopped = sum(1 for r in g if r.get("last_second_travel_m") is not None
-                      and r["last_second_travel_m"] < STOPPED_M)
-        lines.append("| " + " | ".join([
-            plant, predictor, str(n), _f(float(np.mean([r.get("boxes") or 0 for r in g])), 2),
-            f"{len(in_way)} ({sum(bool(r['collided']) for r in in_way)})",
-            share(sum(bool(r.get("ended_braked")) for r in g)), share(stopped),
-            share(sum(1 for r in g if (r.get("tracking_lost_steps") or 0) > 0)),
-            _pct(sum(r.get("fault_steps") or 0 for r in g) / steps if steps else math.nan),
-            _pct(sum(r["infeasible_steps"] or 0 for r in g) / steps if steps else math.nan),
-        ]) + " |")
+        stopped = sum(
+            1
+            for r in g
+            if r.get("last_second_travel_m") is not None and r["last_second_travel_m"] < STOPPED_M
+        )
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    plant,
+                    predictor,
+                    str(n),
+                    _f(float(np.mean([r.get("boxes") or 0 for r in g])), 2),
+                    f"{len(in_way)} ({sum(bool(r['collided']) for r in in_way)})",
+                    share(sum(bool(r.get("ended_braked")) for r in g)),
+                    share(stopped),
+                    share(sum(1 for r in g if (r.get("tracking_lost_steps") or 0) > 0)),
+                    _pct(sum(r.get("fault_steps") or 0 for r in g) / steps if steps else math.nan),
+                    _pct(sum(r["infeasible_steps"] or 0 for r in g) / steps if steps else math.nan),
+                ]
+            )
+            + " |"
+        )
     lines.append("")
     return lines
 
@@ -178,12 +207,18 @@ def _figures(rows, summary, out_dir):
     data = [summary[k]["clearance"] for k in keys]
     ax.boxplot(data, showfliers=True)
     for i, d in enumerate(data, start=1):
-        ax.scatter(np.full(len(d), i) + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)),
-                   d, s=6, alpha=0.5, color="tab:blue")
+        ax.scatter(
+            np.full(len(d), i) + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)),
+            d,
+            s=6,
+            alpha=0.5,
+            color="tab:blue",
+        )
     ax.axhline(0.0, color="tab:red", lw=1, label="contact (clearance 0)")
     ax.set_xticks(range(1, len(keys) + 1))
-    ax.set_xticklabels(["/".join((k[1], k[2][:5], k[3])) for k in keys], rotation=60,
-                       ha="right", fontsize=7)
+    ax.set_xticklabels(
+        ["/".join((k[1], k[2][:5], k[3])) for k in keys], rotation=60, ha="right", fontsize=7
+    )
     ax.set_ylabel("min true clearance along the path (m)")
     ax.set_title("Swept-path min clearance per episode")
     ax.legend(loc="upper right", fontsize=7)
@@ -194,15 +229,30 @@ def _figures(rows, summary, out_dir):
 
     fig, ax = plt.subplots(figsize=(6.0, 3.5))
     for predictor in sorted({r["predictor"] for r in rows}):
-        values = np.sort([r["step_ms_max"] for r in rows if r["status"] == "ok"
-                          and r["predictor"] == predictor])
+        values = np.sort(
+            [r["step_ms_max"] for r in rows if r["status"] == "ok" and r["predictor"] == predictor]
+        )
         if len(values):
-            ax.step(values, np.arange(1, len(values) + 1) / len(values), where="post",
-                    label=f"{predictor}: per-episode max")
-            p50 = np.sort([r["step_ms_p50"] for r in rows if r["status"] == "ok"
-                           and r["predictor"] == predictor])
-            ax.step(p50, np.arange(1, len(p50) + 1) / len(p50), where="post", ls="--",
-                    label=f"{predictor}: per-episode median")
+            ax.step(
+                values,
+                np.arange(1, len(values) + 1) / len(values),
+                where="post",
+                label=f"{predictor}: per-episode max",
+            )
+            p50 = np.sort(
+                [
+                    r["step_ms_p50"]
+                    for r in rows
+                    if r["status"] == "ok" and r["predictor"] == predictor
+                ]
+            )
+            ax.step(
+                p50,
+                np.arange(1, len(p50) + 1) / len(p50),
+                where="post",
+                ls="--",
+                label=f"{predictor}: per-episode median",
+            )
     ax.set_xscale("log")
     ax.set_xlabel("filter step time (ms)")
     ax.set_ylabel("fraction of episodes")
@@ -235,56 +285,105 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     lines = ["# Campaign report", ""]
     if command:
         lines += ["Made by:", "", "```bash", command, "```", ""]
-    lines.append(f"{len(rows)} of {config.episodes} episodes recorded: {len(ok)} ok, "
-                 f"{len(failed)} failed; {config.episode_seconds:g} s each, controller "
-                 f"`{config.controller}`, seed {config.seed}, start clearance >= "
-                 f"{config.start_margin:g} m, top nominal speed {config.speed:g} m/s, "
-                 f"d_c = {config.run.cbf.d_c:g} m, alpha = {config.run.cbf.alpha:g}, "
-                 f"beta = {config.run.cbf.beta:g}, rig `{config.run.rig}`, depth noise "
-                 f"`{config.run.depth_noise.preset}`, "
-                 + (f"boxes {config.boxes[0]}-{config.boxes[1]} per episode put in after "
-                    "mapping (the NeRF map is the one built before them: stale)."
-                    if config.boxes else "no boxes.")
-                 + (f" Wall time {wall_seconds:.0f} s." if wall_seconds else ""))
-    lines += ["", f"**All ok episodes: {k_all} collisions in {len(ok)}; 95 % upper bound on the "
-              f"collision probability {_pct(clopper_pearson_upper(k_all, len(ok)))}.**", "",
-              "A *collision* is the swept-path one (`nerfcbf_drake/collision.py`): the 5 cm "
-              "body sphere swept along the straight path between consecutive logged states "
-              "touched the mesh. Clearances are ground truth (exact distance to the mesh minus "
-              "the body radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
-              "`beta.ppf(0.975, k + 1, n - k)` (k = 0: 1 - 0.025^(1/n)). *Intervened* is the "
-              "mean over episodes of the fraction of steps where the filter changed the "
-              "nominal; *far* steps have a true min depth > 0.5 m. Step times: the median "
-              "episode's p50 and p95, the worst episode's p99 and max.", ""]
-    header = ["scene", "plant", "predictor", "family", "n", "collisions", "95 % upper",
-              "min clearance (m): min / p5 / median", "mean ‖u−u0‖", "intervened",
-              "intervened while far", "max ‖u−u0‖ while far", "infeasible rate",
-              "step ms p50 / p95 / p99 / max", "failed"]
+    lines.append(
+        f"{len(rows)} of {config.episodes} episodes recorded: {len(ok)} ok, "
+        f"{len(failed)} failed; {config.episode_seconds:g} s each, controller "
+        f"`{config.controller}`, seed {config.seed}, start clearance >= "
+        f"{config.start_margin:g} m, top nominal speed {config.speed:g} m/s, "
+        f"d_c = {config.run.cbf.d_c:g} m, alpha = {config.run.cbf.alpha:g}, "
+        f"beta = {config.run.cbf.beta:g}, rig `{config.run.rig}`, depth noise "
+        f"`{config.run.depth_noise.preset}`, "
+        + (
+            f"boxes {config.boxes[0]}-{config.boxes[1]} per episode put in after "
+            "mapping (the NeRF map is the one built before them: stale)."
+            if config.boxes
+            else "no boxes."
+        )
+        + (f" Wall time {wall_seconds:.0f} s." if wall_seconds else "")
+    )
+    lines += [
+        "",
+        f"**All ok episodes: {k_all} collisions in {len(ok)}; 95 % upper bound on the "
+        f"collision probability {_pct(clopper_pearson_upper(k_all, len(ok)))}.**",
+        "",
+        "A *collision* is the swept-path one (`nerfcbf_drake/evaluation/collision.py`): the 5 cm "
+        "body sphere swept along the straight path between consecutive logged states "
+        "touched the mesh. Clearances are ground truth (exact distance to the mesh minus "
+        "the body radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
+        "`beta.ppf(0.975, k + 1, n - k)` (k = 0: 1 - 0.025^(1/n)). *Intervened* is the "
+        "mean over episodes of the fraction of steps where the filter changed the "
+        "nominal; *far* steps have a true min depth > 0.5 m. Step times: the median "
+        "episode's p50 and p95, the worst episode's p99 and max.",
+        "",
+    ]
+    header = [
+        "scene",
+        "plant",
+        "predictor",
+        "family",
+        "n",
+        "collisions",
+        "95 % upper",
+        "min clearance (m): min / p5 / median",
+        "mean ‖u−u0‖",
+        "intervened",
+        "intervened while far",
+        "max ‖u−u0‖ while far",
+        "infeasible rate",
+        "step ms p50 / p95 / p99 / max",
+        "failed",
+    ]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for (scene, plant, predictor, family), s in summary.items():
         c = s["clearance"]
-        dist = (" / ".join(_f(v) for v in (c.min(), np.percentile(c, 5), np.median(c)))
-                if len(c) else "n/a")
-        lines.append("| " + " | ".join([
-            scene, plant, predictor, family, str(s["episodes"]), str(s["collisions"]),
-            _pct(s["upper95"]), dist, _f(s["mean_intervention"]),
-            _pct(s["intervened_fraction"]), _pct(s["far_intervened_fraction"]),
-            _f(s["max_intervention_while_far"]), _pct(s["infeasible_rate"]),
-            " / ".join(_f(s[f"step_ms_{q}"], 1) for q in ("p50", "p95", "p99", "max")),
-            str(s["failed"])]) + " |")
+        dist = (
+            " / ".join(_f(v) for v in (c.min(), np.percentile(c, 5), np.median(c)))
+            if len(c)
+            else "n/a"
+        )
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    scene,
+                    plant,
+                    predictor,
+                    family,
+                    str(s["episodes"]),
+                    str(s["collisions"]),
+                    _pct(s["upper95"]),
+                    dist,
+                    _f(s["mean_intervention"]),
+                    _pct(s["intervened_fraction"]),
+                    _pct(s["far_intervened_fraction"]),
+                    _f(s["max_intervention_while_far"]),
+                    _pct(s["infeasible_rate"]),
+                    " / ".join(_f(s[f"step_ms_{q}"], 1) for q in ("p50", "p95", "p99", "max")),
+                    str(s["failed"]),
+                ]
+            )
+            + " |"
+        )
     lines.append("")
     figures = _figures(rows, summary, out_dir)
     for name in figures:
         lines += [f"![{name}]({name})", ""]
     lines += _ending_lines(ok)
-    lines += ["## The worst episodes", "",
-              "Least swept clearance first (collisions before near misses). Each reruns alone "
-              "with its command (the YAML is the episode's full `TeleopConfig`).", ""]
+    lines += [
+        "## The worst episodes",
+        "",
+        "Least swept clearance first (collisions before near misses). Each reruns alone "
+        "with its command (the YAML is the episode's full `TeleopConfig`).",
+        "",
+    ]
     if config.controller == "nerf-navigation":
-        lines += ["NeRF-Navigation's own settings (`nerf_nav`: "
-                  f"{config.nerf_nav.first_iterations}/{config.nerf_nav.replan_iterations} "
-                  "iterations here) are not part of a `TeleopConfig`: `room1_teleop` reruns "
-                  "these episodes with the default `NerfNavConfig`, not exactly.", ""]
+        lines += [
+            "NeRF-Navigation's own settings (`nerf_nav`: "
+            f"{config.nerf_nav.first_iterations}/{config.nerf_nav.replan_iterations} "
+            "iterations here) are not part of a `TeleopConfig`: `room1_teleop` reruns "
+            "these episodes with the default `NerfNavConfig`, not exactly.",
+            "",
+        ]
     from nerfcbf_drake.campaign.generator import EpisodeGenerator
 
     generator = EpisodeGenerator(config)
@@ -297,19 +396,33 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
             name = f"{REPLAY_DIR}/episode_{int(row['episode_id']):06d}.html"
             write_html_replay(config, generator.spec(int(row["episode_id"])), out_dir / name)
             replay = f" [Meshcat replay]({name})"
-        verdict = (f"**collided** at t = {_f(row['first_collision_t'], 1)} s"
-                   if row["collided"] else "no collision")
-        boxes = (f", {row['boxes']} boxes ({row.get('boxes_in_way') or 0} in the way)"
-                 if row.get("boxes") else "")
-        lines += [f"- episode {row['episode_id']} ({row['scene']}, {row['plant']}, "
-                  f"{row['predictor']}, {row['family']}): {verdict}, min clearance "
-                  f"{_f(row['min_true_clearance_m'])} m, start "
-                  f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, yaw "
-                  f"{_f(row['start_yaw'], 2)}){boxes}{replay}", "", f"  `{command_line}`", ""]
+        verdict = (
+            f"**collided** at t = {_f(row['first_collision_t'], 1)} s"
+            if row["collided"]
+            else "no collision"
+        )
+        boxes = (
+            f", {row['boxes']} boxes ({row.get('boxes_in_way') or 0} in the way)"
+            if row.get("boxes")
+            else ""
+        )
+        lines += [
+            f"- episode {row['episode_id']} ({row['scene']}, {row['plant']}, "
+            f"{row['predictor']}, {row['family']}): {verdict}, min clearance "
+            f"{_f(row['min_true_clearance_m'])} m, start "
+            f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, yaw "
+            f"{_f(row['start_yaw'], 2)}){boxes}{replay}",
+            "",
+            f"  `{command_line}`",
+            "",
+        ]
     if failed:
         lines += ["## Failed episodes", ""]
-        lines += [f"- episode {r['episode_id']} ({r['plant']}, {r['predictor']}, {r['family']}): "
-                  f"{r['error']}" for r in failed[:50]]
+        lines += [
+            f"- episode {r['episode_id']} ({r['plant']}, {r['predictor']}, {r['family']}): "
+            f"{r['error']}"
+            for r in failed[:50]
+        ]
         if len(failed) > 50:
             lines.append(f"- ... and {len(failed) - 50} more (see results.parquet)")
         lines.append("")

@@ -37,49 +37,78 @@ COLUMNS = (
     ("start_z", "float64", "start pose z, m"),
     ("start_yaw", "float64", "start yaw, rad"),
     ("boxes", "int64", "boxes put into the scene after mapping (campaign.boxes; 0: none)"),
-    ("boxes_in_way", "int64", "of them, in the robot's way (the body on the nominal path "
-                              "would touch them)"),
-    ("boxes_json", "string", "the boxes, JSON: [{center, size, yaw, in_way}, ...] ('[]': "
-                             "none)"),
+    (
+        "boxes_in_way",
+        "int64",
+        "of them, in the robot's way (the body on the nominal path would touch them)",
+    ),
+    ("boxes_json", "string", "the boxes, JSON: [{center, size, yaw, in_way}, ...] ('[]': none)"),
     ("status", "string", "ok, or failed (error says why: exception, timeout, crash)"),
     ("error", "string", "the failure's message ('' when ok)"),
-    ("collided", "bool", "swept-path collision (the body sphere along the path between "
-                         "logged states touched the mesh); null when failed"),
+    (
+        "collided",
+        "bool",
+        "swept-path collision (the body sphere along the path between "
+        "logged states touched the mesh); null when failed",
+    ),
     ("first_collision_t", "float64", "time of the first colliding step, s (NaN if none)"),
     ("min_true_clearance_m", "float64", "least true clearance along the swept path, m"),
     ("tick_min_true_clearance_m", "float64", "least true clearance at the logged ticks, m"),
     ("min_true_depth_m", "float64", "least true min depth of the camera image, m"),
     ("mean_intervention", "float64", "mean ‖u − u0‖ over the steps"),
     ("max_intervention", "float64", "max ‖u − u0‖"),
-    ("max_intervention_while_far", "float64", "max ‖u − u0‖ while the true min depth "
-                                              "> 0.5 m"),
+    ("max_intervention_while_far", "float64", "max ‖u − u0‖ while the true min depth > 0.5 m"),
     ("intervened_fraction", "float64", "fraction of steps where the filter changed u0"),
-    ("far_intervened_fraction", "float64", "fraction of the steps with true min depth > 0.5 m "
-                                           "where the filter changed u0 (NaN if none)"),
+    (
+        "far_intervened_fraction",
+        "float64",
+        "fraction of the steps with true min depth > 0.5 m "
+        "where the filter changed u0 (NaN if none)",
+    ),
     ("infeasible_steps", "int64", "steps where no candidate satisfied the CBF (braked)"),
-    ("fault_steps", "int64", "steps braked on a fault (tracking unhealthy, bad image, late "
-                             "frame, ...)"),
-    ("tracking_lost_steps", "int64", "steps where the tracker's health said not ok (0 with "
-                                     "ground-truth foresight)"),
+    (
+        "fault_steps",
+        "int64",
+        "steps braked on a fault (tracking unhealthy, bad image, late frame, ...)",
+    ),
+    (
+        "tracking_lost_steps",
+        "int64",
+        "steps where the tracker's health said not ok (0 with ground-truth foresight)",
+    ),
     ("ended_braked", "bool", "the last step braked (infeasible or a fault)"),
-    ("last_second_travel_m", "float64", "true path length of the last 1 s, m (near 0: the "
-                                        "robot ended stopped)"),
+    (
+        "last_second_travel_m",
+        "float64",
+        "true path length of the last 1 s, m (near 0: the robot ended stopped)",
+    ),
     ("path_length_m", "float64", "true path length of the whole episode, m"),
     ("end_x", "float64", "true pose x at the last logged step, m"),
     ("end_y", "float64", "true pose y at the last logged step, m"),
     ("end_yaw", "float64", "true yaw at the last logged step, rad"),
-    ("unverified_steps", "int64", "steps whose view the tracker could not verify (it reached "
-                                  "space the map never observed; dead reckoning); 0 with "
-                                  "ground-truth foresight"),
-    ("window_moves", "int64", "times the NeRF map's window followed the robot past the grid "
-                              "its build covered (nerf.window); 0 with ground-truth foresight"),
+    (
+        "unverified_steps",
+        "int64",
+        "steps whose view the tracker could not verify (it reached "
+        "space the map never observed; dead reckoning); 0 with "
+        "ground-truth foresight",
+    ),
+    (
+        "window_moves",
+        "int64",
+        "times the NeRF map's window followed the robot past the grid "
+        "its build covered (nerf.window); 0 with ground-truth foresight",
+    ),
     ("steps", "int64", "control steps logged"),
     ("step_ms_p50", "float64", "filter step time, median, ms"),
     ("step_ms_p95", "float64", "filter step time, 95th percentile, ms"),
     ("step_ms_p99", "float64", "filter step time, 99th percentile, ms"),
     ("step_ms_max", "float64", "filter step time, max, ms"),
-    ("tracking_ate_rmse_m", "float64", "position error of the state estimate, RMSE, m "
-                                       "(0 with ground-truth foresight)"),
+    (
+        "tracking_ate_rmse_m",
+        "float64",
+        "position error of the state estimate, RMSE, m (0 with ground-truth foresight)",
+    ),
     ("tracking_max_error_m", "float64", "position error of the state estimate, max, m"),
     ("sim_seconds", "float64", "simulated seconds"),
     ("sim_wall_seconds", "float64", "wall seconds of the simulation alone"),
@@ -94,8 +123,12 @@ LAST_SECOND_S = 1.0  # The window of `last_second_travel_m`.
 def schema():
     import pyarrow as pa
 
-    types = {"int64": pa.int64(), "float64": pa.float64(), "string": pa.string(),
-             "bool": pa.bool_()}
+    types = {
+        "int64": pa.int64(),
+        "float64": pa.float64(),
+        "string": pa.string(),
+        "bool": pa.bool_(),
+    }
     return pa.schema([(name, types[kind]) for name, kind, _ in COLUMNS])
 
 
@@ -104,21 +137,33 @@ def worker_name():
 
 
 def _base_row(spec):
-    return {"episode_id": spec.episode_id, "scene": spec.scene_name, "scene_path": spec.scene,
-            "plant": spec.dynamics, "predictor": spec.predictor, "family": spec.family,
-            "repetition": spec.repetition, "seed": spec.seed,
-            "start_x": spec.start[0], "start_y": spec.start[1], "start_z": spec.start[2],
-            "start_yaw": spec.start[3], "boxes": len(spec.boxes),
-            "boxes_in_way": sum(bool(b.get("in_way")) for b in spec.boxes),
-            "boxes_json": json.dumps(spec.boxes), "worker": worker_name()}
+    return {
+        "episode_id": spec.episode_id,
+        "scene": spec.scene_name,
+        "scene_path": spec.scene,
+        "plant": spec.dynamics,
+        "predictor": spec.predictor,
+        "family": spec.family,
+        "repetition": spec.repetition,
+        "seed": spec.seed,
+        "start_x": spec.start[0],
+        "start_y": spec.start[1],
+        "start_z": spec.start[2],
+        "start_yaw": spec.start[3],
+        "boxes": len(spec.boxes),
+        "boxes_in_way": sum(bool(b.get("in_way")) for b in spec.boxes),
+        "boxes_json": json.dumps(spec.boxes),
+        "worker": worker_name(),
+    }
 
 
 def failed_row(spec, controller, error, wall_seconds=math.nan):
     """The row of an episode that did not finish."""
     row = {name: None for name, _, _ in COLUMNS}
     row.update(_base_row(spec))
-    row.update(controller=controller, status="failed", error=str(error)[:2000],
-               wall_seconds=wall_seconds)
+    row.update(
+        controller=controller, status="failed", error=str(error)[:2000], wall_seconds=wall_seconds
+    )
     return row
 
 
@@ -128,8 +173,11 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
     intervened = np.asarray(table["intervened"], float) > 0.5
     far = np.asarray(table["true_min_depth"], float) > FAR_DEPTH_M
     infeasible = np.asarray(table["infeasible"], float) > 0.5
-    fault = (np.asarray(table["fault"], float) > 0.5 if "fault" in table
-             else np.zeros(len(infeasible), bool))
+    fault = (
+        np.asarray(table["fault"], float) > 0.5
+        if "fault" in table
+        else np.zeros(len(infeasible), bool)
+    )
     health = np.asarray(table.get("slam_tracking_ok", np.full(len(infeasible), np.nan)), float)
     t = np.asarray(table["t"], float)
     xyz = np.stack([np.asarray(table[k], float) for k in ("x", "y", "z")], axis=1)
@@ -138,7 +186,9 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
     row.update(_base_row(spec))
     t_hit = metrics.get("first_collision_t")
     row.update(
-        controller=controller, status="ok", error="",
+        controller=controller,
+        status="ok",
+        error="",
         collided=bool(metrics["collided"]),
         first_collision_t=math.nan if t_hit is None else float(t_hit),
         min_true_clearance_m=metrics["min_true_clearance_m"],
@@ -149,24 +199,36 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         max_intervention_while_far=metrics["max_intervention_while_far"],
         intervened_fraction=float(intervened.mean()),
         far_intervened_fraction=float(intervened[far].mean()) if far.any() else math.nan,
-        infeasible_steps=int(metrics["infeasible_steps"]), steps=int(metrics["steps"]),
-        fault_steps=int(fault.sum()), tracking_lost_steps=int(np.sum(health < 0.5)),
+        infeasible_steps=int(metrics["infeasible_steps"]),
+        steps=int(metrics["steps"]),
+        fault_steps=int(fault.sum()),
+        tracking_lost_steps=int(np.sum(health < 0.5)),
         ended_braked=bool(infeasible[-1] or fault[-1]),
         last_second_travel_m=float(np.linalg.norm(np.diff(xyz[last], axis=0), axis=1).sum()),
         path_length_m=float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()),
-        end_x=float(xyz[-1, 0]), end_y=float(xyz[-1, 1]),
+        end_x=float(xyz[-1, 0]),
+        end_y=float(xyz[-1, 1]),
         end_yaw=float(np.asarray(table["yaw"], float)[-1]),
-        unverified_steps=int(np.sum(np.asarray(table.get(
-            "slam_unverified", np.zeros(len(infeasible))), float) > 0.5)),
-        window_moves=int(np.nan_to_num(np.nanmax(np.r_[0.0, np.asarray(table.get(
-            "slam_window_moves", np.zeros(1)), float)]))),
+        unverified_steps=int(
+            np.sum(np.asarray(table.get("slam_unverified", np.zeros(len(infeasible))), float) > 0.5)
+        ),
+        window_moves=int(
+            np.nan_to_num(
+                np.nanmax(
+                    np.r_[0.0, np.asarray(table.get("slam_window_moves", np.zeros(1)), float)]
+                )
+            )
+        ),
         step_ms_p50=float(np.percentile(step_ms, 50)),
         step_ms_p95=float(np.percentile(step_ms, 95)),
-        step_ms_p99=float(np.percentile(step_ms, 99)), step_ms_max=float(step_ms.max()),
+        step_ms_p99=float(np.percentile(step_ms, 99)),
+        step_ms_max=float(step_ms.max()),
         tracking_ate_rmse_m=metrics["tracking_ate_rmse_m"],
         tracking_max_error_m=metrics["tracking_max_error_m"],
-        sim_seconds=metrics["sim_seconds"], sim_wall_seconds=metrics["wall_seconds"],
-        wall_seconds=wall_seconds)
+        sim_seconds=metrics["sim_seconds"],
+        sim_wall_seconds=metrics["wall_seconds"],
+        wall_seconds=wall_seconds,
+    )
     return row
 
 
@@ -248,8 +310,16 @@ def read_results(out_dir):
 
 
 # Columns that depend on the machine's load or the run, not on the episode.
-TIMING_COLUMNS = ("step_ms_p50", "step_ms_p95", "step_ms_p99", "step_ms_max",
-                  "sim_wall_seconds", "wall_seconds", "worker", "finished_at")
+TIMING_COLUMNS = (
+    "step_ms_p50",
+    "step_ms_p95",
+    "step_ms_p99",
+    "step_ms_max",
+    "sim_wall_seconds",
+    "wall_seconds",
+    "worker",
+    "finished_at",
+)
 
 
 def _same(a, b):
@@ -279,8 +349,9 @@ def compare(a_rows, b_rows, ignore=TIMING_COLUMNS, common_only=False):
         out += [(i, None, "missing", "present") for i in sorted(set(b) - set(a))]
     columns = [name for name, _, _ in COLUMNS if name not in ignore]
     for i in sorted(set(a) & set(b)):
-        out += [(i, c, a[i].get(c), b[i].get(c)) for c in columns
-                if not _same(a[i].get(c), b[i].get(c))]
+        out += [
+            (i, c, a[i].get(c), b[i].get(c)) for c in columns if not _same(a[i].get(c), b[i].get(c))
+        ]
     return out
 
 
@@ -296,19 +367,32 @@ def compare_dirs(a_dir, b_dir, common_only=False):
     def campaigns(d):
         if (d / TABLE).is_file() or (d / JOURNAL).is_file():
             return {".": d}
-        return {p.name: p for p in sorted(d.iterdir())
-                if (p / TABLE).is_file() or (p / JOURNAL).is_file()}
+        return {
+            p.name: p
+            for p in sorted(d.iterdir())
+            if (p / TABLE).is_file() or (p / JOURNAL).is_file()
+        }
 
     a_parts, b_parts = campaigns(a_dir), campaigns(b_dir)
     if not a_parts and not b_parts:
         raise ValueError(f"neither {a_dir} nor {b_dir} holds a campaign results table")
-    lines = [] if common_only else (
-        [f"part {name}: only in {a_dir}" for name in sorted(set(a_parts) - set(b_parts))]
-        + [f"part {name}: only in {b_dir}" for name in sorted(set(b_parts) - set(a_parts))])
+    lines = (
+        []
+        if common_only
+        else (
+            [f"part {name}: only in {a_dir}" for name in sorted(set(a_parts) - set(b_parts))]
+            + [f"part {name}: only in {b_dir}" for name in sorted(set(b_parts) - set(a_parts))]
+        )
+    )
     for name in sorted(set(a_parts) & set(b_parts)):
-        differences = compare(read_results(a_parts[name]).to_pylist(),
-                              read_results(b_parts[name]).to_pylist(), common_only=common_only)
-        lines += [f"part {name}: episode {i}: " + (f"{va} in A, {vb} in B" if c is None else
-                                                   f"{c}: {va!r} vs {vb!r}")
-                  for i, c, va, vb in differences]
+        differences = compare(
+            read_results(a_parts[name]).to_pylist(),
+            read_results(b_parts[name]).to_pylist(),
+            common_only=common_only,
+        )
+        lines += [
+            f"part {name}: episode {i}: "
+            + (f"{va} in A, {vb} in B" if c is None else f"{c}: {va!r} vs {vb!r}")
+            for i, c, va, vb in differences
+        ]
     return lines

@@ -1,22 +1,22 @@
 """Runs a campaign's episodes on Ray (or in this process) and streams their rows to a store.
 
-  * An `EpisodeWorker` actor per worker keeps what is immutable per scene warm between
-    episodes (`SceneCache`: the loaded scene, its mesh distance, and its meshes loaded into a
-    VTK render engine that the station and the ground-truth predictor clone); every episode
-    builds its diagram and runs through `simulation.run_episode`, so an episode here is the
-    same as one from `room1_teleop`, and no per-episode state outlives its episode.
-  * The driver keeps one episode in flight per actor and collects them with `ray.wait` as
-    they finish (a tqdm bar shows episodes done, collisions so far and the ETA).
-  * An episode that raises is recorded `failed` with its error by the worker; one whose
-    worker dies (crash, out of memory, a kill) or that runs past `timeout_s` is recorded
-    `failed` by the driver, which kills the actor and starts a fresh one; the campaign goes
-    on. An episode whose worker died runs again once on the fresh worker
-    (`WORKER_DEATH_RETRIES`): its failed row stays in the journal and the rerun's row, the
-    last, is its row in the table.
-  * Resume: episodes whose last row is ok are skipped, failed ones run again. Ctrl-C stops,
-    and the table is written for everything that finished.
-  * With predictor nerf, the driver makes sure each scene's map exists before any worker
-    starts (`prepare_maps`), so workers load maps and never build them.
+* An `EpisodeWorker` actor per worker keeps what is immutable per scene warm between
+  episodes (`SceneCache`: the loaded scene, its mesh distance, and its meshes loaded into a
+  VTK render engine that the station and the ground-truth predictor clone); every episode
+  builds its diagram and runs through `episode.run_episode`, so an episode here is the
+  same as one from `room1_teleop`, and no per-episode state outlives its episode.
+* The driver keeps one episode in flight per actor and collects them with `ray.wait` as
+  they finish (a tqdm bar shows episodes done, collisions so far and the ETA).
+* An episode that raises is recorded `failed` with its error by the worker; one whose
+  worker dies (crash, out of memory, a kill) or that runs past `timeout_s` is recorded
+  `failed` by the driver, which kills the actor and starts a fresh one; the campaign goes
+  on. An episode whose worker died runs again once on the fresh worker
+  (`WORKER_DEATH_RETRIES`): its failed row stays in the journal and the rerun's row, the
+  last, is its row in the table.
+* Resume: episodes whose last row is ok are skipped, failed ones run again. Ctrl-C stops,
+  and the table is written for everything that finished.
+* With predictor nerf, the driver makes sure each scene's map exists before any worker
+  starts (`prepare_maps`), so workers load maps and never build them.
 """
 
 import contextlib
@@ -36,9 +36,21 @@ from nerfcbf_drake.campaign.results import ResultStore, episode_row, failed_row
 SETTINGS_FILE = "campaign.json"
 # Settings that change which episodes exist or what they mean; the rest (workers, address,
 # timeout, out) may change between a run and its resume.
-IDENTITY_KEYS = ("scenes", "episodes", "dynamics", "predictors", "families", "controller",
-                 "seed", "episode_seconds", "start_margin", "start_radius", "speed", "run",
-                 "boxes")
+IDENTITY_KEYS = (
+    "scenes",
+    "episodes",
+    "dynamics",
+    "predictors",
+    "families",
+    "controller",
+    "seed",
+    "episode_seconds",
+    "start_margin",
+    "start_radius",
+    "speed",
+    "run",
+    "boxes",
+)
 BOX_VARIANTS = 64  # Scenes with boxes a worker keeps (one per (scene, family, repetition)).
 TABLE_EVERY_S = 10.0  # Rewrite results.parquet at most this often while running.
 RSS_KEY = "_worker_rss_mb"  # Set on a row by the worker, taken off by the driver.
@@ -77,7 +89,7 @@ _STALE_MAP_ONCE = _StaleMapOnce()
 class SceneCache:
     """What a worker keeps per scene between episodes, loaded on first use: the `Scene`
     (its `MeshDistance` is cached with it, `collision.scene_distance`) and a render engine
-    holding its meshes (`rendering.make_scene_render_engine`). Both are immutable once
+    holding its meshes (`drake_render.make_scene_render_engine`). Both are immutable once
     built: an episode reads them and clones the engine, so nothing of one episode reaches
     the next.
 
@@ -94,7 +106,7 @@ class SceneCache:
     def scene(self, path: str):
         """The loaded scene of `path` ('' for the shipped Room1)."""
         if path not in self._scenes:
-            from nerfcbf_drake.scene import load_scene
+            from nerfcbf_drake.scenes.scene import load_scene
 
             self._scenes[path] = load_scene(path or None, up=self.scene_up)
         return self._scenes[path]
@@ -102,30 +114,39 @@ class SceneCache:
     def render_engine(self, path: str):
         """The render engine holding the meshes of scene `path`."""
         if path not in self._engines:
-            from nerfcbf_drake.rendering import make_scene_render_engine
+            from nerfcbf_drake.sensing.drake_render import make_scene_render_engine
 
             self._engines[path] = make_scene_render_engine(self.scene(path))
         return self._engines[path]
 
     def with_boxes(self, path: str, boxes):
         """(scene, render engine) of scene `path` with `boxes` added ([{center, size, yaw,
-        ...}, ...]): the scene copied with the boxes (`scene_boxes.add_boxes`) and the room's
+        ...}, ...]): the scene copied with the boxes (`scenes.boxes.add_boxes`) and the room's
         engine cloned with the boxes registered into it (no mesh is loaded again). The last
         BOX_VARIANTS are kept: the plants and predictors of one (scene, family, repetition)
         meet the same boxes, within one round of the cells."""
-        key = (path, json.dumps([{k: b[k] for k in ("center", "size", "yaw")} for b in boxes],
-                                sort_keys=True))
+        key = (
+            path,
+            json.dumps(
+                [{k: b[k] for k in ("center", "size", "yaw")} for b in boxes], sort_keys=True
+            ),
+        )
         if key not in self._variants:
             from pydrake.geometry import GeometryId, PerceptionProperties
 
-            from nerfcbf_drake.scene_boxes import add_boxes
+            from nerfcbf_drake.scenes.boxes import add_boxes
 
             room = self.scene(path)
             scene = add_boxes(room, json.loads(key[1]))
             engine = self.render_engine(path).Clone()
-            for g in scene.geometries[len(room.geometries):]:
-                engine.RegisterVisual(GeometryId.get_new_id(), g.shape,
-                                      PerceptionProperties(g.perception), g.X_WG, False)
+            for g in scene.geometries[len(room.geometries) :]:
+                engine.RegisterVisual(
+                    GeometryId.get_new_id(),
+                    g.shape,
+                    PerceptionProperties(g.perception),
+                    g.X_WG,
+                    False,
+                )
             self._variants[key] = (scene, engine)
             while len(self._variants) > BOX_VARIANTS:
                 self._variants.popitem(last=False)
@@ -135,7 +156,7 @@ class SceneCache:
 
 def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> dict:
     """Runs one episode; returns its results row. `scenes` keeps what is immutable per scene."""
-    from nerfcbf_drake.simulation import run_episode
+    from nerfcbf_drake.sim.episode import run_episode
 
     start = time.perf_counter()
     if spec.boxes:
@@ -146,14 +167,16 @@ def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> d
     else:
         scene, engine = scenes.scene(spec.scene), scenes.render_engine(spec.scene)
     with deterministic_torch(config.controller in BASELINE_CONTROLLERS):
-        metrics, systems = run_episode(teleop_config(config, spec), scene=scene,
-                                       render_engine=engine)
+        metrics, systems = run_episode(
+            teleop_config(config, spec), scene=scene, render_engine=engine
+        )
     if metrics.get("status", "completed") == "interrupted":
         raise KeyboardInterrupt  # Ctrl-C (or SIGTERM) stops the campaign, not one episode.
     if not systems.logger.rows:
         raise RuntimeError("the episode logged no control steps")
-    return episode_row(spec, config.controller, metrics, systems.logger.table(),
-                       time.perf_counter() - start)
+    return episode_row(
+        spec, config.controller, metrics, systems.logger.table(), time.perf_counter() - start
+    )
 
 
 @contextlib.contextmanager
@@ -207,7 +230,7 @@ class EpisodeWorker:
         """Loads the campaign's scenes and their meshes (and imports Drake) before the first
         episode."""
         if self.episode_fn is run_spec:
-            import nerfcbf_drake.simulation  # noqa: F401 (Drake and the diagram code)
+            import nerfcbf_drake.sim.episode  # noqa: F401 (Drake and the diagram code)
 
             for path in self.config.scenes or [""]:
                 self.scenes.render_engine(path)
@@ -221,8 +244,12 @@ class EpisodeWorker:
         try:
             row = self.episode_fn(self.config, spec, self.scenes)
         except Exception as e:  # noqa: BLE001 (any fault of one episode is recorded)
-            row = failed_row(spec, self.config.controller, f"{type(e).__name__}: {e}",
-                             time.perf_counter() - start)
+            row = failed_row(
+                spec,
+                self.config.controller,
+                f"{type(e).__name__}: {e}",
+                time.perf_counter() - start,
+            )
         return {**row, RSS_KEY: resident_mb()} if report_memory else row
 
 
@@ -254,9 +281,12 @@ def _changed_keys(old, new, default, prefix=""):
         elif key not in new:
             changed.append(name)
         elif isinstance(old[key], dict) and isinstance(new[key], dict):
-            changed += _changed_keys(old[key], new[key],
-                                     default.get(key) if isinstance(default, dict) else None,
-                                     name + ".")
+            changed += _changed_keys(
+                old[key],
+                new[key],
+                default.get(key) if isinstance(default, dict) else None,
+                name + ".",
+            )
         elif old[key] != new[key]:
             changed.append(name)
     return changed
@@ -273,11 +303,14 @@ def check_settings(config: CampaignConfig, out_dir) -> None:
         old = json.loads(path.read_text())
         # Every setting's default, nerf_nav's included (_settings drops it for other controllers).
         default = json.loads(json.dumps(dataclasses.asdict(CampaignConfig())))
-        changed = _changed_keys({k: old[k] for k in IDENTITY_KEYS + ("nerf_nav",) if k in old},
-                                settings, default)
+        changed = _changed_keys(
+            {k: old[k] for k in IDENTITY_KEYS + ("nerf_nav",) if k in old}, settings, default
+        )
         if changed:
-            raise ValueError(f"{out_dir} holds a campaign with other settings ({', '.join(changed)}"
-                             "); use another --out or the same settings to resume")
+            raise ValueError(
+                f"{out_dir} holds a campaign with other settings ({', '.join(changed)}"
+                "); use another --out or the same settings to resume"
+            )
         return
     tmp = path.with_name(f".{SETTINGS_FILE}.tmp")
     tmp.write_text(json.dumps(settings, indent=2, sort_keys=True))
@@ -317,15 +350,29 @@ def _init_ray(config):
         return False
     repo = str(Path(__file__).resolve().parents[2])
     # Workers import this checkout's package whatever their working directory.
-    runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
-        [repo] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}}
+    runtime_env = {
+        "env_vars": {
+            "PYTHONPATH": os.pathsep.join(
+                [repo] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+            )
+        }
+    }
     if config.address:
-        ray.init(address=config.address, log_to_driver=False, runtime_env=runtime_env,
-                 logging_level=logging.WARNING)
+        ray.init(
+            address=config.address,
+            log_to_driver=False,
+            runtime_env=runtime_env,
+            logging_level=logging.WARNING,
+        )
     else:
-        ray.init(num_cpus=max(config.workers, 1), include_dashboard=False, log_to_driver=False,
-                 _node_ip_address="127.0.0.1", runtime_env=runtime_env,
-                 logging_level=logging.WARNING)
+        ray.init(
+            num_cpus=max(config.workers, 1),
+            include_dashboard=False,
+            log_to_driver=False,
+            _node_ip_address="127.0.0.1",
+            runtime_env=runtime_env,
+            logging_level=logging.WARNING,
+        )
     return True
 
 
@@ -333,11 +380,13 @@ def map_sources(config: CampaignConfig, scenes: Optional[SceneCache] = None) -> 
     """{scene path: the map file a NeRF episode of `config` reads for it}: `run.map` if
     given, else the map shipped beside the scene, else the map cache's file (which
     `prepare_maps` builds when it is missing; `diagram.nerf_map_source`)."""
-    from nerfcbf_drake.diagram import nerf_map_source
+    from nerfcbf_drake.sim.diagram import nerf_map_source
 
     scenes = scenes or SceneCache(config.run.scene_up)
-    return {path: nerf_map_source(scenes.scene(path), config.run.map, config.run.map_storage)
-            for path in (list(config.scenes) or [""])}
+    return {
+        path: nerf_map_source(scenes.scene(path), config.run.map, config.run.map_storage)
+        for path in (list(config.scenes) or [""])
+    }
 
 
 def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
@@ -353,7 +402,7 @@ def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
     """
     if "nerf" not in config.predictors:
         return {}
-    from nerfcbf_drake.diagram import load_nerf_map
+    from nerfcbf_drake.sim.diagram import load_nerf_map
 
     scenes = SceneCache(config.run.scene_up)
     sources = map_sources(config, scenes)
@@ -364,23 +413,30 @@ def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
         source = sources[path]
         if progress:
             state = "building it" if not source.is_file() else "found"
-            print(f"NeRF map {k}/{len(paths)}, scene '{scene.name}': {source} ({state})",
-                  flush=True)
+            print(
+                f"NeRF map {k}/{len(paths)}, scene '{scene.name}': {source} ({state})", flush=True
+            )
         start = time.perf_counter()
         load_nerf_map(scene, config.run.map, config.run.scan_radius, config.run.map_storage)
         if not source.is_file():
-            raise RuntimeError(f"the NeRF map built for scene '{scene.name}' could not be "
-                               f"cached at {source} (see the warnings); pass it as the map "
-                               "file (run.map, --map) or set a writable cache directory")
+            raise RuntimeError(
+                f"the NeRF map built for scene '{scene.name}' could not be "
+                f"cached at {source} (see the warnings); pass it as the map "
+                "file (run.map, --map) or set a writable cache directory"
+            )
         if progress:
-            print(f"NeRF map {k}/{len(paths)}, scene '{scene.name}': ready "
-                  f"({time.perf_counter() - start:.1f} s)", flush=True)
+            print(
+                f"NeRF map {k}/{len(paths)}, scene '{scene.name}': ready "
+                f"({time.perf_counter() - start:.1f} s)",
+                flush=True,
+            )
         found[path] = str(source)
     return found
 
 
-def run_campaign(config: CampaignConfig, progress: bool = True,
-                 episode_fn: Optional[Callable] = None) -> ResultStore:
+def run_campaign(
+    config: CampaignConfig, progress: bool = True, episode_fn: Optional[Callable] = None
+) -> ResultStore:
     """Runs (or resumes) a campaign; returns the `ResultStore` of its directory.
 
     Args:
@@ -420,8 +476,7 @@ def run_campaign(config: CampaignConfig, progress: bool = True,
         elif todo:
             _run_on_ray(config, generator, todo, record, episode_fn)
     except KeyboardInterrupt:
-        log.warning("interrupted: the table keeps the %d episodes that finished",
-                    len(store.rows))
+        log.warning("interrupted: the table keeps the %d episodes that finished", len(store.rows))
     finally:
         bar.close()
         store.write_table()
@@ -478,9 +533,11 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                     row = ray.get(ref)
                     rss = row.pop(RSS_KEY, None)
                     runs[slot] += 1
-                    if ((config.worker_episodes and runs[slot] >= config.worker_episodes) or
-                            (config.worker_memory_mb and rss is not None and
-                             rss > config.worker_memory_mb)):
+                    if (config.worker_episodes and runs[slot] >= config.worker_episodes) or (
+                        config.worker_memory_mb
+                        and rss is not None
+                        and rss > config.worker_memory_mb
+                    ):
                         replace(slot)  # A fresh process: frees what Drake kept alive.
                     else:
                         idle.append(slot)
@@ -491,11 +548,13 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                     i = spec.episode_id
                     deaths[i] = deaths.get(i, 0) + 1
                     retry = deaths[i] <= WORKER_DEATH_RETRIES
-                    row = failed_row(spec, config.controller,
-                                     f"worker died: {type(e).__name__}: {first}"
-                                     + (" (run again)" if retry else
-                                        f" (on {deaths[i]} tries)"),
-                                     time.monotonic() - submitted)
+                    row = failed_row(
+                        spec,
+                        config.controller,
+                        f"worker died: {type(e).__name__}: {first}"
+                        + (" (run again)" if retry else f" (on {deaths[i]} tries)"),
+                        time.monotonic() - submitted,
+                    )
                     replace(slot)
                     if retry:  # Journaled as failed, then redone on a fresh worker.
                         record(row, final=False)
@@ -504,17 +563,21 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
                 record(row)
             now = time.monotonic()
             start_limit = max(config.timeout_s, START_TIMEOUT_S)
-            for ref, (slot, since) in starting.items():
+            for _slot, since in starting.values():
                 if now - since > start_limit:
-                    raise RuntimeError(f"a campaign worker did not start within "
-                                       f"{start_limit:g} s")
+                    raise RuntimeError(f"a campaign worker did not start within {start_limit:g} s")
             for ref, (slot, spec, submitted) in list(inflight.items()):
                 if now - submitted > config.timeout_s:
                     del inflight[ref]
                     replace(slot)  # Killing the actor ends the hung task (and its process).
-                    record(failed_row(spec, config.controller,
-                                      f"timeout: still running after {config.timeout_s:g} s",
-                                      now - submitted))
+                    record(
+                        failed_row(
+                            spec,
+                            config.controller,
+                            f"timeout: still running after {config.timeout_s:g} s",
+                            now - submitted,
+                        )
+                    )
     finally:
         for actor in slots:
             if actor is not None:

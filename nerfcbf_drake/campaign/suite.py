@@ -73,8 +73,10 @@ def suite_path(name_or_file) -> Path:
     shipped = SUITES_DIR / f"{name_or_file}.yaml"
     if shipped.is_file():
         return shipped
-    raise ValueError(f"unknown suite '{name_or_file}': not a file and not a shipped suite "
-                     f"({', '.join(shipped_suites())})")
+    raise ValueError(
+        f"unknown suite '{name_or_file}': not a file and not a shipped suite "
+        f"({', '.join(shipped_suites())})"
+    )
 
 
 def load_suite(name_or_file) -> SuiteConfig:
@@ -97,16 +99,20 @@ def validate_suite(suite: SuiteConfig) -> SuiteConfig:
     default_out = CampaignConfig().out
     for k, part in enumerate(suite.parts):
         if not PART_NAME.match(part.name or ""):
-            raise ValueError(f"part {k}: name '{part.name}' must be non-empty letters, digits, "
-                             "'.', '_' or '-' (it names the part's directory)")
+            raise ValueError(
+                f"part {k}: name '{part.name}' must be non-empty letters, digits, "
+                "'.', '_' or '-' (it names the part's directory)"
+            )
         if part.name in seen:
             raise ValueError(f"two parts are named '{part.name}'")
         seen.add(part.name)
         if part.compare_with == part.name:
             raise ValueError(f"part '{part.name}': compare_with names the part itself")
         if part.out != default_out:
-            raise ValueError(f"part '{part.name}': 'out' is not a part key (a part runs into "
-                             "OUT/<name>/ of the suite's --out)")
+            raise ValueError(
+                f"part '{part.name}': 'out' is not a part key (a part runs into "
+                "OUT/<name>/ of the suite's --out)"
+            )
         try:
             campaign_config(part, "unused").validate()
         except ValueError as e:
@@ -114,13 +120,20 @@ def validate_suite(suite: SuiteConfig) -> SuiteConfig:
     names = [p.name for p in suite.parts]
     for part in suite.parts:
         if part.compare_with and part.compare_with not in names:
-            raise ValueError(f"part '{part.name}': compare_with '{part.compare_with}' is not a "
-                             f"part of the suite ({', '.join(names)})")
+            raise ValueError(
+                f"part '{part.name}': compare_with '{part.compare_with}' is not a "
+                f"part of the suite ({', '.join(names)})"
+            )
     return suite
 
 
-def campaign_config(part: SuitePart, out_dir, workers: Optional[int] = None,
-                    address: Optional[str] = None, quick: bool = False) -> CampaignConfig:
+def campaign_config(
+    part: SuitePart,
+    out_dir,
+    workers: Optional[int] = None,
+    address: Optional[str] = None,
+    quick: bool = False,
+) -> CampaignConfig:
     """The `CampaignConfig` of `part` run into `out_dir`/<name> (`workers`, `address` override
     the part's; `quick` keeps one episode per cell of at most QUICK_SECONDS)."""
     values = {f.name: getattr(part, f.name) for f in dataclasses.fields(CampaignConfig)}
@@ -131,8 +144,12 @@ def campaign_config(part: SuitePart, out_dir, workers: Optional[int] = None,
     if address is not None:
         config.address = address
     if quick:
-        cells = (max(len(config.scenes), 1) * len(config.dynamics) * len(config.predictors)
-                 * len(config.families))
+        cells = (
+            max(len(config.scenes), 1)
+            * len(config.dynamics)
+            * len(config.predictors)
+            * len(config.families)
+        )
         config.episodes = min(config.episodes, cells)
         config.episode_seconds = min(config.episode_seconds, QUICK_SECONDS)
     return config
@@ -140,8 +157,10 @@ def campaign_config(part: SuitePart, out_dir, workers: Optional[int] = None,
 
 def part_configs(suite: SuiteConfig, out_dir, workers=None, address=None, quick=False):
     """[(part, CampaignConfig)] of every part, validated."""
-    return [(part, campaign_config(part, out_dir, workers, address, quick).validate())
-            for part in suite.parts]
+    return [
+        (part, campaign_config(part, out_dir, workers, address, quick).validate())
+        for part in suite.parts
+    ]
 
 
 MAP_LOG = "map_build.log"  # OUT/map_build.log: the background map build's output.
@@ -153,8 +172,12 @@ def missing_maps(configs) -> List[CampaignConfig]:
     `runner.prepare_maps` would build, for minutes per scene, before the part's first episode."""
     from nerfcbf_drake.campaign.runner import map_sources
 
-    return [config for config in configs if "nerf" in config.predictors
-            and any(not source.is_file() for source in map_sources(config).values())]
+    return [
+        config
+        for config in configs
+        if "nerf" in config.predictors
+        and any(not source.is_file() for source in map_sources(config).values())
+    ]
 
 
 def build_maps(configs) -> None:
@@ -209,8 +232,11 @@ class BackgroundMaps:
 
         self.log_path = Path(log_path)
         self.process = multiprocessing.get_context("spawn").Process(
-            target=_background_build, args=(job, list(configs), str(self.log_path)),
-            name="nerf-map-build", daemon=True)
+            target=_background_build,
+            args=(job, list(configs), str(self.log_path)),
+            name="nerf-map-build",
+            daemon=True,
+        )
         self.process.start()
         self.started = time.perf_counter()
         self.done = False
@@ -223,11 +249,15 @@ class BackgroundMaps:
             self.process.join()
             self.done = True
             if self.process.exitcode == 0:
-                log(f"background NeRF map build done "
-                    f"({time.perf_counter() - self.started:.0f} s after it started)")
+                log(
+                    f"background NeRF map build done "
+                    f"({time.perf_counter() - self.started:.0f} s after it started)"
+                )
             else:
-                log(f"background NeRF map build failed (exit code {self.process.exitcode}; "
-                    f"see {self.log_path}): the part builds its maps itself")
+                log(
+                    f"background NeRF map build failed (exit code {self.process.exitcode}; "
+                    f"see {self.log_path}): the part builds its maps itself"
+                )
         return self.process.exitcode == 0
 
     def stop(self):
@@ -236,10 +266,20 @@ class BackgroundMaps:
             self.process.join(5.0)
 
 
-def run_suite(suite: SuiteConfig, out_dir, workers: Optional[int] = None,
-              address: Optional[str] = None, quick: bool = False, progress: bool = True,
-              command: str = "", html_replays: bool = False, log=print,
-              episode_fn=None, background_maps: bool = True, map_job=build_maps) -> Path:
+def run_suite(
+    suite: SuiteConfig,
+    out_dir,
+    workers: Optional[int] = None,
+    address: Optional[str] = None,
+    quick: bool = False,
+    progress: bool = True,
+    command: str = "",
+    html_replays: bool = False,
+    log=print,
+    episode_fn=None,
+    background_maps: bool = True,
+    map_job=build_maps,
+) -> Path:
     """Runs (or resumes) every part in order; returns OUT/REPORT.md.
 
     `episode_fn` replaces `runner.run_spec` (tests inject cheap episodes with it).
@@ -265,18 +305,20 @@ def run_suite(suite: SuiteConfig, out_dir, workers: Optional[int] = None,
         later = missing_maps([c for _, c in configs])
         if later:
             builder = BackgroundMaps(later, out_dir / MAP_LOG, job=map_job)
-            log(f"building the NeRF maps of {len(later)} later part(s) in the background "
-                f"(log: {out_dir / MAP_LOG})")
+            log(
+                f"building the NeRF maps of {len(later)} later part(s) in the background "
+                f"(log: {out_dir / MAP_LOG})"
+            )
     try:
-        return _run_parts(suite, configs, out_dir, progress, command, html_replays, log,
-                          episode_fn, builder)
+        return _run_parts(
+            suite, configs, out_dir, progress, command, html_replays, log, episode_fn, builder
+        )
     finally:
         if builder is not None:
             builder.stop()
 
 
-def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, episode_fn,
-               builder):
+def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, episode_fn, builder):
     from nerfcbf_drake.campaign.report import write_report
     from nerfcbf_drake.campaign.results import read_results
     from nerfcbf_drake.campaign.runner import run_campaign
@@ -293,9 +335,14 @@ def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, ep
         if any(before.get(r["episode_id"]) != r["finished_at"] for r in rows):
             # (A resumed part that ran nothing has no wall time of its own.)
             walls[part.name] = time.perf_counter() - start
-        write_report(config, rows, config.out,
-                     command=f"{command}  # part {part.name}" if command else "",
-                     wall_seconds=walls.get(part.name), html_replays=html_replays)
+        write_report(
+            config,
+            rows,
+            config.out,
+            command=f"{command}  # part {part.name}" if command else "",
+            wall_seconds=walls.get(part.name),
+            html_replays=html_replays,
+        )
         write_suite_report(suite, configs, out_dir, command=command, walls=walls)
         if len(rows) < config.episodes:
             # Every episode gets a row, ok or failed, unless the campaign was interrupted
@@ -310,15 +357,19 @@ def settings_text(part: SuitePart, config: CampaignConfig) -> str:
 
     cbf = config.run.cbf
     scenes = ", ".join(Path(s).stem for s in config.scenes) if config.scenes else "room1"
-    families = ("all 7 families" if list(config.families) == list(FAMILIES)
-                else "/".join(config.families))
-    text = (f"{config.controller}; {'/'.join(config.dynamics)}; "
-            f"{'/'.join(config.predictors)}; {scenes}; {families}; "
-            f"{config.episode_seconds:g} s; rig {config.run.rig}; d_c {cbf.d_c:g}, "
-            f"α {cbf.alpha:g}" + (f", β {cbf.beta:g}" if "double" in config.dynamics else ""))
+    families = (
+        "all 7 families" if list(config.families) == list(FAMILIES) else "/".join(config.families)
+    )
+    text = (
+        f"{config.controller}; {'/'.join(config.dynamics)}; "
+        f"{'/'.join(config.predictors)}; {scenes}; {families}; "
+        f"{config.episode_seconds:g} s; rig {config.run.rig}; d_c {cbf.d_c:g}, "
+        f"α {cbf.alpha:g}" + (f", β {cbf.beta:g}" if "double" in config.dynamics else "")
+    )
     if config.controller == "nerf-navigation":
-        text += (f"; {config.nerf_nav.first_iterations}/{config.nerf_nav.replan_iterations} "
-                 "iterations")
+        text += (
+            f"; {config.nerf_nav.first_iterations}/{config.nerf_nav.replan_iterations} iterations"
+        )
     return f"{part.description}: {text}" if part.description else text
 
 
@@ -339,30 +390,48 @@ def part_summary(rows) -> dict:
         values = values[np.isfinite(values)]
         return float(fn(values)) if len(values) else math.nan
 
-    return {"episodes": n, "failed": len(rows) - n, "collisions": k,
-            "upper95": clopper_pearson_upper(k, n),
-            "min_clearance": stat(np.min, "min_true_clearance_m"),
-            "median_clearance": stat(np.median, "min_true_clearance_m"),
-            "min_depth": stat(np.min, "min_true_depth_m"),
-            "mean_intervention": stat(np.mean, "mean_intervention"),
-            "intervened_fraction": stat(np.mean, "intervened_fraction"),
-            "far_intervened_fraction": stat(np.mean, "far_intervened_fraction"),
-            "infeasible_steps": int(col("infeasible_steps").sum()) if n else 0,
-            "step_ms_p50": stat(np.median, "step_ms_p50"),
-            "step_ms_max": stat(np.max, "step_ms_max")}
+    return {
+        "episodes": n,
+        "failed": len(rows) - n,
+        "collisions": k,
+        "upper95": clopper_pearson_upper(k, n),
+        "min_clearance": stat(np.min, "min_true_clearance_m"),
+        "median_clearance": stat(np.median, "min_true_clearance_m"),
+        "min_depth": stat(np.min, "min_true_depth_m"),
+        "mean_intervention": stat(np.mean, "mean_intervention"),
+        "intervened_fraction": stat(np.mean, "intervened_fraction"),
+        "far_intervened_fraction": stat(np.mean, "far_intervened_fraction"),
+        "infeasible_steps": int(col("infeasible_steps").sum()) if n else 0,
+        "step_ms_p50": stat(np.median, "step_ms_p50"),
+        "step_ms_max": stat(np.max, "step_ms_max"),
+    }
 
 
 # Episode fields that must agree for two parts' rows to be the same episode run two ways.
-PAIR_KEYS = ("episode_id", "scene", "plant", "predictor", "family", "controller", "seed",
-             "start_x", "start_y", "start_z", "start_yaw", "boxes_json")
+PAIR_KEYS = (
+    "episode_id",
+    "scene",
+    "plant",
+    "predictor",
+    "family",
+    "controller",
+    "seed",
+    "start_x",
+    "start_y",
+    "start_z",
+    "start_yaw",
+    "boxes_json",
+)
 # (results column, report label) of each metric `paired_comparison` compares.
-PAIRED_METRICS = (("mean_intervention", "mean ‖u−u0‖"),
-                  ("intervened_fraction", "intervened (fraction of steps)"),
-                  ("far_intervened_fraction", "intervened while far"),
-                  ("infeasible_steps", "infeasible steps"),
-                  ("fault_steps", "fault steps"),
-                  ("min_true_clearance_m", "min true clearance (m)"),
-                  ("min_true_depth_m", "min true depth (m)"))
+PAIRED_METRICS = (
+    ("mean_intervention", "mean ‖u−u0‖"),
+    ("intervened_fraction", "intervened (fraction of steps)"),
+    ("far_intervened_fraction", "intervened while far"),
+    ("infeasible_steps", "infeasible steps"),
+    ("fault_steps", "fault steps"),
+    ("min_true_clearance_m", "min true clearance (m)"),
+    ("min_true_depth_m", "min true depth (m)"),
+)
 
 
 def paired_comparison(rows_a, rows_b) -> dict:
@@ -377,23 +446,34 @@ def paired_comparison(rows_a, rows_b) -> dict:
         return tuple(r.get(k) for k in PAIR_KEYS)
 
     b_by_key = {key(r): r for r in rows_b if r["status"] == "ok"}
-    pairs = [(a, b_by_key[key(a)]) for a in rows_a
-             if a["status"] == "ok" and key(a) in b_by_key]
-    out = {"n": len(pairs), "collisions_a": sum(bool(a["collided"]) for a, _ in pairs),
-           "collisions_b": sum(bool(b["collided"]) for _, b in pairs), "metrics": {}}
+    pairs = [(a, b_by_key[key(a)]) for a in rows_a if a["status"] == "ok" and key(a) in b_by_key]
+    out = {
+        "n": len(pairs),
+        "collisions_a": sum(bool(a["collided"]) for a, _ in pairs),
+        "collisions_b": sum(bool(b["collided"]) for _, b in pairs),
+        "metrics": {},
+    }
     for column, _ in PAIRED_METRICS:
-        values = np.array([(a[column], b[column]) for a, b in pairs
-                           if a.get(column) is not None and b.get(column) is not None],
-                          dtype=float).reshape(-1, 2)
+        values = np.array(
+            [
+                (a[column], b[column])
+                for a, b in pairs
+                if a.get(column) is not None and b.get(column) is not None
+            ],
+            dtype=float,
+        ).reshape(-1, 2)
         values = values[np.all(np.isfinite(values), axis=1)]
         if not len(values):
             out["metrics"][column] = (math.nan,) * 4
             continue
         diff = values[:, 0] - values[:, 1]
-        half = (1.96 * float(diff.std(ddof=1)) / math.sqrt(len(diff))
-                if len(diff) > 1 else math.nan)
-        out["metrics"][column] = (float(values[:, 0].mean()), float(values[:, 1].mean()),
-                                  float(diff.mean()), half)
+        half = 1.96 * float(diff.std(ddof=1)) / math.sqrt(len(diff)) if len(diff) > 1 else math.nan
+        out["metrics"][column] = (
+            float(values[:, 0].mean()),
+            float(values[:, 1].mean()),
+            float(diff.mean()),
+            half,
+        )
     return out
 
 
@@ -409,23 +489,30 @@ def _comparison_lines(suite, configs):
             continue
         a_dir, b_dir = outs[part.name], outs[part.compare_with]
         if not lines:
-            lines += ["## Paired comparisons", "",
-                      "Each pair: the same episode (same id, cell, start pose, seed and boxes) "
-                      "run by both parts; A − B is the mean per-episode difference with its "
-                      "95 % confidence half-width (normal approximation over the pairs).", ""]
+            lines += [
+                "## Paired comparisons",
+                "",
+                "Each pair: the same episode (same id, cell, start pose, seed and boxes) "
+                "run by both parts; A − B is the mean per-episode difference with its "
+                "95 % confidence half-width (normal approximation over the pairs).",
+                "",
+            ]
         title = f"### {part.name} (A) against {part.compare_with} (B)"
         if not ((a_dir / TABLE).is_file() and (b_dir / TABLE).is_file()):
             lines += [title, "", "Not run yet.", ""]
             continue
-        c = paired_comparison(read_results(a_dir).to_pylist(),
-                              read_results(b_dir).to_pylist())
-        lines += [title, "", f"{c['n']} paired episodes; collisions: A {c['collisions_a']}, "
-                  f"B {c['collisions_b']}.", "", "| metric | A | B | A − B (95 %) |",
-                  "|---|---|---|---|"]
+        c = paired_comparison(read_results(a_dir).to_pylist(), read_results(b_dir).to_pylist())
+        lines += [
+            title,
+            "",
+            f"{c['n']} paired episodes; collisions: A {c['collisions_a']}, B {c['collisions_b']}.",
+            "",
+            "| metric | A | B | A − B (95 %) |",
+            "|---|---|---|---|",
+        ]
         for column, label in PAIRED_METRICS:
             mean_a, mean_b, diff, half = c["metrics"][column]
-            lines.append(f"| {label} | {_f(mean_a)} | {_f(mean_b)} | {_f(diff)} ± "
-                         f"{_f(half)} |")
+            lines.append(f"| {label} | {_f(mean_a)} | {_f(mean_b)} | {_f(diff)} ± {_f(half)} |")
         lines.append("")
     return lines
 
@@ -443,27 +530,46 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
         lines += [suite.description.strip(), ""]
     if command:
         lines += ["Made by:", "", "```bash", command, "```", ""]
-    lines += ["One row per part; each part is a campaign in its own directory with its own "
-              "REPORT.md (per cell: scene × plant × predictor × family) and figures. *n* is the "
-              "part's ok episodes; *collisions* are swept-path ones, scored by ground truth; the "
-              "bound is the two-sided 95 % Clopper-Pearson upper limit on the collision "
-              "probability. Clearance and depth are true ones (min over the part's episodes, "
-              "then the median episode's). *Intervened* is the mean over episodes of the "
-              "fraction of steps the filter changed the nominal; *far*: of those with true min "
-              "depth > 0.5 m. Step ms: the median episode's p50 and the worst step. Timings "
-              "(step ms, wall) depend on the machine's load; nothing else does.", ""]
-    header = ["part", "settings", "n", "collisions", "95 % upper", "min clearance (m): min / "
-              "median", "min true depth (m)", "mean ‖u−u0‖", "intervened", "intervened while "
-              "far", "infeasible steps", "step ms p50 / max", "failed", "wall s (this run)",
-              "report"]
+    lines += [
+        "One row per part; each part is a campaign in its own directory with its own "
+        "REPORT.md (per cell: scene × plant × predictor × family) and figures. *n* is the "
+        "part's ok episodes; *collisions* are swept-path ones, scored by ground truth; the "
+        "bound is the two-sided 95 % Clopper-Pearson upper limit on the collision "
+        "probability. Clearance and depth are true ones (min over the part's episodes, "
+        "then the median episode's). *Intervened* is the mean over episodes of the "
+        "fraction of steps the filter changed the nominal; *far*: of those with true min "
+        "depth > 0.5 m. Step ms: the median episode's p50 and the worst step. Timings "
+        "(step ms, wall) depend on the machine's load; nothing else does.",
+        "",
+    ]
+    header = [
+        "part",
+        "settings",
+        "n",
+        "collisions",
+        "95 % upper",
+        "min clearance (m): min / median",
+        "min true depth (m)",
+        "mean ‖u−u0‖",
+        "intervened",
+        "intervened while far",
+        "infeasible steps",
+        "step ms p50 / max",
+        "failed",
+        "wall s (this run)",
+        "report",
+    ]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for part, config in configs:
         part_dir = Path(config.out)
         rel = os.path.relpath(part_dir, out_dir)
         settings = settings_text(part, config)
         if not (part_dir / TABLE).is_file():
-            lines.append(f"| {part.name} | {settings} | " + " | ".join(
-                ["not run yet"] + [""] * (len(header) - 4)) + " |")
+            lines.append(
+                f"| {part.name} | {settings} | "
+                + " | ".join(["not run yet"] + [""] * (len(header) - 4))
+                + " |"
+            )
             continue
         s = part_summary(read_results(part_dir).to_pylist())
         links = f"[REPORT.md]({rel}/{REPORT})"
@@ -471,13 +577,29 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
             if (part_dir / fig).is_file():
                 links += f", [{fig}]({rel}/{fig})"
         wall = walls.get(part.name)
-        lines.append("| " + " | ".join([
-            part.name, settings, f"{s['episodes']} of {config.episodes}", str(s["collisions"]),
-            _pct(s["upper95"]), f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
-            _f(s["min_depth"]), _f(s["mean_intervention"]), _pct(s["intervened_fraction"]),
-            _pct(s["far_intervened_fraction"]), str(s["infeasible_steps"]),
-            f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}", str(s["failed"]),
-            f"{wall:.0f}" if wall is not None else "n/a", links]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    part.name,
+                    settings,
+                    f"{s['episodes']} of {config.episodes}",
+                    str(s["collisions"]),
+                    _pct(s["upper95"]),
+                    f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
+                    _f(s["min_depth"]),
+                    _f(s["mean_intervention"]),
+                    _pct(s["intervened_fraction"]),
+                    _pct(s["far_intervened_fraction"]),
+                    str(s["infeasible_steps"]),
+                    f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}",
+                    str(s["failed"]),
+                    f"{wall:.0f}" if wall is not None else "n/a",
+                    links,
+                ]
+            )
+            + " |"
+        )
     lines.append("")
     lines += _comparison_lines(suite, configs)
     out_dir.mkdir(parents=True, exist_ok=True)

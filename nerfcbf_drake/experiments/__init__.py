@@ -15,7 +15,7 @@ number comes from ground truth (the true depth image's minimum and the true Eucl
 of the body sphere to the room mesh), never from a map.
 
 Modules:
-  * `runner`: the plan, `ExperimentRunner` (closed-loop runs through `simulation.run_episode`),
+  * `runner`: the plan, `ExperimentRunner` (closed-loop runs through `episode.run_episode`),
     per-run metrics and across-run statistics;
   * `runtime`: step times of the filter and NeRF-Navigation outside the loop;
   * `figures`: the figures and the video;

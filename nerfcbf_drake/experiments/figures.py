@@ -1,10 +1,10 @@
 """The report's figures and the video, from `runner.RunResult`s (matplotlib, Agg; OpenCV).
 
-  * `plot_time_series`: h, intervention, speed and true distance over time, mean and range
-    over runs (Fig. 4, 5);
-  * `render_frames`, `plot_render_strip`, `write_video`: ground-truth renders at the logged
-    poses with the CBF bar (`draw_cbf_bar`, Fig. 3);
-  * `plot_sweeps` (Fig. 6), `plot_density_cbf` and `plot_density_slices` (Fig. 7).
+* `plot_time_series`: h, intervention, speed and true distance over time, mean and range
+  over runs (Fig. 4, 5);
+* `render_frames`, `plot_render_strip`, `write_video`: ground-truth renders at the logged
+  poses with the CBF bar (`draw_cbf_bar`, Fig. 3);
+* `plot_sweeps` (Fig. 6), `plot_density_cbf` and `plot_density_slices` (Fig. 7).
 """
 
 import math
@@ -24,9 +24,17 @@ def _plt():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update({"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9,
-                         "legend.fontsize": 8, "figure.dpi": 150, "axes.grid": True,
-                         "grid.alpha": 0.3})
+    plt.rcParams.update(
+        {
+            "font.size": 9,
+            "axes.titlesize": 10,
+            "axes.labelsize": 9,
+            "legend.fontsize": 8,
+            "figure.dpi": 150,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+        }
+    )
     return plt
 
 
@@ -47,8 +55,9 @@ def _band(ax, t, data, color, label, ls="-"):
     mean = np.nanmean(data, axis=0)
     ax.plot(t, mean, color=color, lw=1.5, ls=ls, label=label)
     if data.shape[0] > 1:
-        ax.fill_between(t, np.nanmin(data, axis=0), np.nanmax(data, axis=0), color=color,
-                        alpha=0.25, lw=0)
+        ax.fill_between(
+            t, np.nanmin(data, axis=0), np.nanmax(data, axis=0), color=color, alpha=0.25, lw=0
+        )
 
 
 PANELS = {
@@ -59,8 +68,17 @@ PANELS = {
 }
 
 
-def plot_time_series(path, title, groups, columns, hlines=None, reference=None,
-                     predictor_labels=None, h_label=None, command_unit="m/s"):
+def plot_time_series(
+    path,
+    title,
+    groups,
+    columns,
+    hlines=None,
+    reference=None,
+    predictor_labels=None,
+    h_label=None,
+    command_unit="m/s",
+):
     """Mean and min-max range over runs of each column, one panel per column.
 
     Args:
@@ -85,18 +103,31 @@ def plot_time_series(path, title, groups, columns, hlines=None, reference=None,
             t, data = _series(results, column)
             runs = f"mean and range of {len(results)} runs" if len(results) > 1 else "1 run"
             # The reference dashed, so that it stays visible where the curves coincide.
-            _band(ax, t, data, color, f"{label} ({runs})",
-                  ls="--" if predictor == "ground-truth" and len(groups) > 1 else "-")
+            _band(
+                ax,
+                t,
+                data,
+                color,
+                f"{label} ({runs})",
+                ls="--" if predictor == "ground-truth" and len(groups) > 1 else "-",
+            )
             if column == "true_min_depth":
                 t, clr = _series(results, "true_clearance")
-                ax.plot(t, np.nanmean(clr, axis=0), color=color, lw=1.0, ls=":",
-                        label=f"{label}: true body clearance (mean)")
+                ax.plot(
+                    t,
+                    np.nanmean(clr, axis=0),
+                    color=color,
+                    lw=1.0,
+                    ls=":",
+                    label=f"{label}: true body clearance (mean)",
+                )
         if reference is not None:
             ref_label, ref_groups = reference
             results = next(iter(ref_groups.values()))
             t, data = _series(results, column)
-            ax.plot(t, np.nanmean(data, axis=0), color=COLORS["cbf"], lw=1.0, ls="--",
-                    label=ref_label)
+            ax.plot(
+                t, np.nanmean(data, axis=0), color=COLORS["cbf"], lw=1.0, ls="--", label=ref_label
+            )
         for y, label in (hlines or {}).get(column, []):
             ax.axhline(y, color="k", lw=0.8, ls="-.", alpha=0.6, label=label)
         if column == "true_min_depth":
@@ -131,8 +162,9 @@ def draw_cbf_bar(image, h, intervened, width=None):
     height = image.shape[0]
     width = width or max(8, image.shape[1] // 16)
     bar = np.full((height, width, 3), 235, np.uint8)
-    frac = (np.clip(h, -BAR_RANGE, BAR_RANGE) + BAR_RANGE) / (2 * BAR_RANGE) if np.isfinite(
-        h) else 1.0
+    frac = (
+        (np.clip(h, -BAR_RANGE, BAR_RANGE) + BAR_RANGE) / (2 * BAR_RANGE) if np.isfinite(h) else 1.0
+    )
     top = int(round(height * (1.0 - frac)))
     color = (220, 40, 40) if intervened else (40, 90, 220)
     bar[top:, 2:-2] = color
@@ -143,8 +175,8 @@ def draw_cbf_bar(image, h, intervened, width=None):
 
 def render_frames(scene, table, every_s=None):
     """Ground-truth depth and colour at logged poses: list of (t, depth, rgb, h, intervened)."""
-    from nerfcbf_drake.camera import display_camera_config, planar_poses_to_X_WC
-    from nerfcbf_drake.rendering import SceneRenderer
+    from nerfcbf_drake.sensing.camera import display_camera_config, planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
     renderer = SceneRenderer(scene, display_camera_config())
     t = table["t"]
@@ -157,15 +189,22 @@ def render_frames(scene, table, every_s=None):
     X_WC = planar_poses_to_X_WC(poses)
     depth = renderer.render_depth(X_WC)
     rgb = renderer.render_color(X_WC)
-    return [(float(t[i]), depth[k], rgb[k], float(table["h"][i]),
-             bool(table["intervened"][i] > 0.5)) for k, i in enumerate(idx)]
+    return [
+        (float(t[i]), depth[k], rgb[k], float(table["h"][i]), bool(table["intervened"][i] > 0.5))
+        for k, i in enumerate(idx)
+    ]
 
 
 def _frame_image(depth, rgb, h, intervened):
     grey = _depth_to_grey(depth)
-    return np.concatenate([draw_cbf_bar(np.repeat(grey[:, :, None], 3, axis=2), h, intervened),
-                           np.full((grey.shape[0], 4, 3), 255, np.uint8),
-                           draw_cbf_bar(rgb, h, intervened)], axis=1)
+    return np.concatenate(
+        [
+            draw_cbf_bar(np.repeat(grey[:, :, None], 3, axis=2), h, intervened),
+            np.full((grey.shape[0], 4, 3), 255, np.uint8),
+            draw_cbf_bar(rgb, h, intervened),
+        ],
+        axis=1,
+    )
 
 
 def until_stopped(frames, table, still_m=1e-3):
@@ -193,8 +232,11 @@ def plot_render_strip(path, frames, title):
         ax.axis("off")
     for ax, (t, depth, rgb, h, intervened) in zip(axes.ravel(), frames):
         ax.imshow(_frame_image(depth, rgb, h, intervened))
-        ax.set_title(f"t = {t:.1f} s, h = {h:+.2f} m" + (" (intervening)" if intervened else ""),
-                     fontsize=7, color="#c0392b" if intervened else "#1f4e9c")
+        ax.set_title(
+            f"t = {t:.1f} s, h = {h:+.2f} m" + (" (intervening)" if intervened else ""),
+            fontsize=7,
+            color="#c0392b" if intervened else "#1f4e9c",
+        )
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
@@ -210,16 +252,23 @@ def write_video(path, frames, fps=10):
         img = _frame_image(depth, rgb, h, intervened)
         img = np.ascontiguousarray(img[:, :, ::-1])  # BGR for OpenCV.
         label = f"t={t:4.1f}s  h={h:+.2f}m  " + ("INTERVENING" if intervened else "passing")
-        cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    (0, 0, 255) if intervened else (255, 80, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            label,
+            (6, 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (0, 0, 255) if intervened else (255, 80, 0),
+            1,
+            cv2.LINE_AA,
+        )
         images.append(img)
     height, width = images[0].shape[:2]
     width -= width % 2
     height -= height % 2
     for suffix, fourcc in ((".mp4", "mp4v"), (".avi", "MJPG")):
         target = Path(path).with_suffix(suffix)
-        writer = cv2.VideoWriter(str(target), cv2.VideoWriter_fourcc(*fourcc), fps,
-                                 (width, height))
+        writer = cv2.VideoWriter(str(target), cv2.VideoWriter_fourcc(*fourcc), fps, (width, height))
         if not writer.isOpened():
             continue
         for img in images:
@@ -234,20 +283,24 @@ def plot_sweeps(path, dc_rows, alpha_rows):
     """Fig. 6: mean and max intervention and min true depth per setting (mean, range bars)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2))
-    for ax, rows, name, fixed in ((axes[0], dc_rows, "d_c", "α = 0.5"),
-                                  (axes[1], alpha_rows, "α", "d_c = 0.1 m")):
+    for ax, rows, name, fixed in (
+        (axes[0], dc_rows, "d_c", "α = 0.5"),
+        (axes[1], alpha_rows, "α", "d_c = 0.1 m"),
+    ):
         labels = [f"{name}={r['value']:g}" for r in rows]
         x = np.arange(len(rows))
         width = 0.26
-        for j, (metric, label, color) in enumerate((
+        for j, (metric, label, color) in enumerate(
+            (
                 ("mean_intervention", "mean intervention", "#1f77b4"),
                 ("max_intervention", "max intervention", "#ff7f0e"),
-                ("min_true_depth_m", "min true depth (m)", "#2ca02c"))):
+                ("min_true_depth_m", "min true depth (m)", "#2ca02c"),
+            )
+        ):
             s = [r[metric] for r in rows]
             mean = np.array([v["mean"] for v in s])
             err = np.array([[v["mean"] - v["min"] for v in s], [v["max"] - v["mean"] for v in s]])
-            ax.bar(x + (j - 1) * width, mean, width, yerr=err, capsize=2, color=color,
-                   label=label)
+            ax.bar(x + (j - 1) * width, mean, width, yerr=err, capsize=2, color=color, label=label)
         if name == "d_c":
             for xi, r in zip(x, rows):
                 ax.plot([xi + 0.5 * width, xi + 1.5 * width], [r["value"]] * 2, "k-", lw=1.2)
@@ -301,12 +354,23 @@ def plot_density_slices(path, slices, start):
     plt = _plt()
     fig, axes = plt.subplots(1, len(slices), figsize=(4.2 * len(slices), 3.8), squeeze=False)
     for ax, (title, xs, ys, sigma) in zip(axes[0], slices):
-        im = ax.imshow(np.log10(np.maximum(sigma, 1e-6)), origin="lower",
-                       extent=[xs[0], xs[-1], ys[0], ys[-1]], cmap="magma", vmin=-5,
-                       vmax=math.log10(1.0 / DENSITY_BETA))
+        im = ax.imshow(
+            np.log10(np.maximum(sigma, 1e-6)),
+            origin="lower",
+            extent=[xs[0], xs[-1], ys[0], ys[-1]],
+            cmap="magma",
+            vmin=-5,
+            vmax=math.log10(1.0 / DENSITY_BETA),
+        )
         ax.plot(start[0], start[1], "c^", ms=6, label="start")
-        ax.arrow(start[0], start[1], 0.4 * math.cos(start[3]), 0.4 * math.sin(start[3]),
-                 color="c", width=0.02)
+        ax.arrow(
+            start[0],
+            start[1],
+            0.4 * math.cos(start[3]),
+            0.4 * math.sin(start[3]),
+            color="c",
+            width=0.02,
+        )
         ax.set_title(title, fontsize=8)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -316,4 +380,3 @@ def plot_density_slices(path, slices, start):
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-

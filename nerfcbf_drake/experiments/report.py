@@ -13,45 +13,44 @@ from nerfcbf_drake.baselines.nerf_navigation import (
     PUBLISHED_REPLAN_ITERATIONS,
 )
 from nerfcbf_drake.experiments.runner import PAPER_DENSITY_DC
-from nerfcbf_drake.plants import BODY_RADIUS
-
+from nerfcbf_drake.robots.plants import BODY_RADIUS
 
 # The paper's statements, quoted or paraphrased from Section V (nerf_cbf_paper.tex).
 PAPER = {
     "si": "No collision; the filter does not intervene until the robot is within ~0.25 m of "
-          "the wall, then brings it to a smooth stop (Fig. 3, 4a).",
+    "the wall, then brings it to a smooth stop (Fig. 3, 4a).",
     "di": "Does not intervene until h approaches 0, then decelerates and stops just before "
-          "the wall (Fig. 5a).",
+    "the wall (Fig. 5a).",
     "nav_si": "NeRF-Navigation applies non-zero intervention even more than 1 m from the wall "
-              "and does not prevent the collision (0 m minimum separation) (Fig. 4b).",
+    "and does not prevent the collision (0 m minimum separation) (Fig. 4b).",
     "nav_di": "NeRF-Navigation stays safe only by large interventions; it does not let the "
-              "robot approach the wall at all (Fig. 5b).",
+    "robot approach the wall at all (Fig. 5b).",
     "runtime": "CBF: 0.01 s per step with a safe nominal, 0.095 s for a batch of 10 candidates; "
-               "NeRF-Navigation: > 80 s per trajectory (RTX 3090 desktop).",
+    "NeRF-Navigation: > 80 s per trajectory (RTX 3090 desktop).",
     "dc_sweep": "The minimum distance in each trial closely matches d_c (Fig. 6 left).",
     "alpha_sweep": "Smaller alpha needs larger maximum interventions (Fig. 6 right). (The text "
-                   "says the alpha sweep used d_c = 0.5, the caption d_c = 0.1; we use 0.1 as "
-                   "the caption and the issue do.)",
+    "says the alpha sweep used d_c = 0.5, the caption d_c = 0.1; we use 0.1 as "
+    "the caption and the issue do.)",
     "density": "The density CBF with d_c = -30 does not intervene even as the distance to the "
-               "wall drops to 0; d_c = -40 similar; d_c = -20 finds no safe action. The density "
-               "slice at z = 0.5 m peaks at obstacles but is not high at the walls (Fig. 7).",
+    "wall drops to 0; d_c = -40 similar; d_c = -20 finds no safe action. The density "
+    "slice at z = 0.5 m peaks at obstacles but is not high at the walls (Fig. 7).",
 }
-
 
 
 def fmt(s, digits=3, unit=""):
     """'mean [min, max]' of a `runner.summary_stats` dict."""
     if s is None or s["n"] == 0:
         return "n/a"
-    if s["n"] == 1 or abs(s["max"] - s["min"]) < 10 ** -digits:
+    if s["n"] == 1 or abs(s["max"] - s["min"]) < 10**-digits:
         return f"{s['mean']:.{digits}f}{unit}"
     return f"{s['mean']:.{digits}f}{unit} [{s['min']:.{digits}f}, {s['max']:.{digits}f}]"
 
 
 def label(predictor):
     """How the report and the figures name a predictor's rows."""
-    return {"ground-truth": "ground-truth foresight (reference)",
-            "nerf": "NeRF map"}.get(predictor, predictor)
+    return {"ground-truth": "ground-truth foresight (reference)", "nerf": "NeRF map"}.get(
+        predictor, predictor
+    )
 
 
 def _verdict(ok):
@@ -69,8 +68,11 @@ def _mapping_note(P, plan):
     """How the NeRF rows mapped online (when the summary records it and there are NeRF rows)."""
     if P != "nerf" or "mapping" not in plan:
         return ""
-    why = (" (inside the tick that adds the keyframe, not on a thread racing the loop)"
-           if plan["mapping"] == "inline" else "")
+    why = (
+        " (inside the tick that adds the keyframe, not on a thread racing the loop)"
+        if plan["mapping"] == "inline"
+        else ""
+    )
     return f"The NeRF rows map online with `mapping = {plan['mapping']}`{why}. "
 
 
@@ -89,20 +91,35 @@ def _table(rows, header):
 def _row_cbf(st, key, p, extra=()):
     """One closed-loop table row (`HEAD`'s columns, then `extra` metrics)."""
     g = st[key][p]
-    r = [p, f"{g['runs'] - g['collisions']}/{g['runs']}",
-         f"{g['passed_through']}/{g['runs']}", fmt(g["min_true_depth_m"]),
-         fmt(g["min_true_clearance_m"]), fmt(g.get("first_intervention_true_depth")),
-         fmt(g["max_intervention"], 2), fmt(g["mean_intervention"], 3),
-         fmt(g.get("max_intervention_beyond_1m"), 2), fmt(g["infeasible_steps"], 0)]
+    r = [
+        p,
+        f"{g['runs'] - g['collisions']}/{g['runs']}",
+        f"{g['passed_through']}/{g['runs']}",
+        fmt(g["min_true_depth_m"]),
+        fmt(g["min_true_clearance_m"]),
+        fmt(g.get("first_intervention_true_depth")),
+        fmt(g["max_intervention"], 2),
+        fmt(g["mean_intervention"], 3),
+        fmt(g.get("max_intervention_beyond_1m"), 2),
+        fmt(g["infeasible_steps"], 0),
+    ]
     for k in extra:
         r.append(fmt(g.get(k), 2))
     return r
 
 
-HEAD = ["predictor", "no collision", "went through a surface", "min true depth (m)",
-        "min true clearance (m)",
-        "true depth at 1st intervention (m)", "max ||u-u0||", "mean ||u-u0||",
-        "max ||u-u0|| while > 1 m", "infeasible steps"]
+HEAD = [
+    "predictor",
+    "no collision",
+    "went through a surface",
+    "min true depth (m)",
+    "min true clearance (m)",
+    "true depth at 1st intervention (m)",
+    "max ||u-u0||",
+    "mean ||u-u0||",
+    "max ||u-u0|| while > 1 m",
+    "infeasible steps",
+]
 
 
 def header_section(s):
@@ -112,21 +129,28 @@ def header_section(s):
     L = []
     add = L.append
     add("# NeRF-CBF paper experiments: measured here vs the paper's claims\n")
-    add(f"Generated by `python -m diagrams.paper_experiments{' --quick' if s['quick'] else ''} "
+    add(
+        f"Generated by `python -m diagrams.paper_experiments{' --quick' if s['quick'] else ''} "
         f"--predictor {P} --seed {s['seed']}` in {s['wall_seconds']:.0f} s wall-clock on "
         f"{s['machine']['cpus']} CPU cores ({s['machine']['processor']}, "
-        f"{s['machine']['platform']}{_torch_kernels(s['machine'])}); no GPU.\n")
+        f"{s['machine']['platform']}{_torch_kernels(s['machine'])}); no GPU.\n"
+    )
     if s["quick"]:
-        add("> **Quick mode**: one short run of each setting "
+        add(
+            "> **Quick mode**: one short run of each setting "
             f"({plan['duration']:g} s instead of 10 s, 1 run instead of 5, NeRF-Navigation "
             f"with {plan['nav']['first_iterations']}/{plan['nav']['replan_iterations']} "
-            "iterations). Numbers check the pipeline, not the paper.\n")
+            "iterations). Numbers check the pipeline, not the paper.\n"
+        )
     if P == "ground-truth":
-        add("> **Predictor: ground-truth foresight** (the true room rendered by Drake at the "
+        add(
+            "> **Predictor: ground-truth foresight** (the true room rendered by Drake at the "
             "candidate poses, the true pose as state estimate). The NeRF predictor was not "
             "used for these rows, so every 'ours' row below is the upper bound a learned map "
-            "is measured against, not the paper's NeRF-in-the-loop result.\n")
-    add("Protocol (paper Section V-A): start about 2.5 m from a wall, facing it "
+            "is measured against, not the paper's NeRF-in-the-loop result.\n"
+        )
+    add(
+        "Protocol (paper Section V-A): start about 2.5 m from a wall, facing it "
         f"(start pose {np.round(s['start_pose'], 3).tolist()} [x, y, z, yaw]); nominal straight "
         "at the wall, 1 m/s (single integrator) or 1 m/s² (double integrator); "
         f"{plan['duration']:g} s at 10 Hz; {plan['runs']} runs per setting, seeds "
@@ -144,7 +168,8 @@ def header_section(s):
         "10 m far range, nothing in view). A run *collides* when the body sphere swept along the "
         "straight path between consecutive logged states touches the mesh (exact "
         "segment-to-mesh distance <= the radius; going through a surface is one such case); "
-        "'no collision' counts the others.\n")
+        "'no collision' counts the others.\n"
+    )
     add("Rows: " + ", ".join(f"`{p}` = {label(p)}" for p in preds) + ".\n")
     return L
 
@@ -160,15 +185,19 @@ def single_integrator_section(s):
     add(_table([_row_cbf(st, "si_cbf", p) for p in preds], HEAD))
     g = st["si_cbf"][P]
     fi = g.get("first_intervention_true_depth")
-    add(f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} runs without collision; "
+    add(
+        f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} runs without collision; "
         f"the first intervention came at a true min depth of {fmt(fi)} m (paper: ~0.25 m); the "
         f"robot stopped with a true min depth of {fmt(g['min_true_depth_m'])} m "
-        f"(d_c = 0.1 m).\n")
+        f"(d_c = 0.1 m).\n"
+    )
     add("![Fig. 4a](figures/fig4a_single_cbf.png)\n")
     add("![Fig. 3](figures/fig3_render_strip.png)\n")
     if s.get("video"):
-        add(f"Video of run 0: [{s['video']}]({s['video']}) (depth | RGB with the CBF bar, "
-            "ground-truth renders at 480x272, one frame per control step).\n")
+        add(
+            f"Video of run 0: [{s['video']}]({s['video']}) (depth | RGB with the CBF bar, "
+            "ground-truth renders at 480x272, one frame per control step).\n"
+        )
     return L
 
 
@@ -180,16 +209,22 @@ def double_integrator_section(s):
     add = L.append
     add("## 2. Double integrator, visual CBF, β = 1 (Fig. 5a)\n")
     add(f"*Paper:* {PAPER['di']}\n")
-    add(_table([_row_cbf(st, "di_cbf", p, ("max_speed", "final_speed")) for p in preds],
-              HEAD + ["max speed (m/s)", "final speed (m/s)"]))
+    add(
+        _table(
+            [_row_cbf(st, "di_cbf", p, ("max_speed", "final_speed")) for p in preds],
+            HEAD + ["max speed (m/s)", "final speed (m/s)"],
+        )
+    )
     g = st["di_cbf"][P]
-    add(f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} without collision; "
+    add(
+        f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} without collision; "
         f"first intervention at true min depth {fmt(g.get('first_intervention_true_depth'))} m "
         f"and h = {fmt(g.get('first_intervention_h'))} m (the barrier d_c - depth + β·speed "
         "with β = 1 s; the step is unsafe when the predicted h exceeds α·h, so the filter "
         "can act while h is still well below 0); min true depth "
         f"{fmt(g['min_true_depth_m'])} m; peak speed "
-        f"{fmt(g.get('max_speed'), 2)} m/s, final speed {fmt(g.get('final_speed'), 3)} m/s.\n")
+        f"{fmt(g.get('max_speed'), 2)} m/s, final speed {fmt(g.get('final_speed'), 3)} m/s.\n"
+    )
     add("![Fig. 5a](figures/fig5a_double_cbf.png)\n")
     return L
 
@@ -198,7 +233,8 @@ def _nav_method(nav):
     """The reimplementation's cost, initialisation and iteration counts, from the plan."""
     L = []
     add = L.append
-    add("Reimplementation (`nerfcbf_drake/baselines/nerf_navigation.py`, DESIGN.md §7): every "
+    add(
+        "Reimplementation (`nerfcbf_drake/baselines/nerf_navigation.py`, DESIGN.md §7): every "
         "0.1 s, Adam "
         f"(lr {nav['learning_rate']:g}) over the commands of a {nav['horizon_s']:g} s horizon of "
         "the plant's own dynamics, cost = "
@@ -215,7 +251,8 @@ def _nav_method(nav):
         "cost at the published counts is in the runtime table). Density: the map's own for "
         "the NeRF row, the true mesh's density (exact distances, β = "
         f"{DENSITY_BETA * 100:g} cm) for the reference row. No safety fallback (the method has "
-        "none).\n")
+        "none).\n"
+    )
     return L
 
 
@@ -228,25 +265,36 @@ def _nav_plant(s, key, dyn):
     add = L.append
     extra = ("max_speed", "final_speed") if dyn == "double" else ()
     add(f"**{dyn} integrator**\n")
-    add(_table([_row_cbf(st, key, p, extra) + [fmt(s["nav_plan_ms"][key][p], 0),
-                                                fmt(s["nav_first_plan_ms"][key][p], 0)]
-               for p in preds],
-              HEAD + (["max speed (m/s)", "final speed (m/s)"] if extra else [])
-              + ["ms per replan", "ms first plan"]))
+    add(
+        _table(
+            [
+                _row_cbf(st, key, p, extra)
+                + [fmt(s["nav_plan_ms"][key][p], 0), fmt(s["nav_first_plan_ms"][key][p], 0)]
+                for p in preds
+            ],
+            HEAD
+            + (["max speed (m/s)", "final speed (m/s)"] if extra else [])
+            + ["ms per replan", "ms first plan"],
+        )
+    )
     for p in preds:
         c0, c1 = s["nav_first_cost"][key][p]
-        add(f"- `{p}`: first-plan cost {c0:.4g} -> {c1:.4g} over "
-            f"{nav['first_iterations']} iterations.")
+        add(
+            f"- `{p}`: first-plan cost {c0:.4g} -> {c1:.4g} over "
+            f"{nav['first_iterations']} iterations."
+        )
     add("")
     g = st[key][P]
     gc = st["si_cbf" if dyn == "single" else "di_cbf"][P]
-    add(f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} without collision "
+    add(
+        f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} without collision "
         f"({g['passed_through']} went through a surface; "
         f"CBF: {gc['runs'] - gc['collisions']}/{gc['runs']}); first intervention at t = "
         f"{fmt(g.get('first_intervention_t'), 1)} s; max intervention while the "
         f"wall is more than 1 m away {fmt(g.get('max_intervention_beyond_1m'), 2)} (CBF: "
         f"{fmt(gc.get('max_intervention_beyond_1m'), 2)}); min true depth "
-        f"{fmt(g['min_true_depth_m'])} m (CBF: {fmt(gc['min_true_depth_m'])} m).\n")
+        f"{fmt(g['min_true_depth_m'])} m (CBF: {fmt(gc['min_true_depth_m'])} m).\n"
+    )
     return L
 
 
@@ -258,50 +306,102 @@ def _nav_published(s):
     add = L.append
     pub = [k for k in ("nav_published_single", "nav_published_double") if k in st]
     if pub:
-        add(f"**At the published iteration counts** ({PUBLISHED_FIRST_ITERATIONS} first, "
+        add(
+            f"**At the published iteration counts** ({PUBLISHED_FIRST_ITERATIONS} first, "
             f"{PUBLISHED_REPLAN_ITERATIONS} per replan), one run (seed {s['seed']}) per plant, "
             f"ground-truth density, {plan['published_nav_run_s']:g} s: does the scaled-down "
-            "count change the outcome?\n")
-        add(_table([[k.split("_")[-1]] + _row_cbf(st, k, "ground-truth")[1:] + [
-            fmt(st[k]["ground-truth"]["median_step_ms"], 0)] for k in pub],
-            ["plant"] + HEAD[1:] + ["median ms per step"]))
+            "count change the outcome?\n"
+        )
+        add(
+            _table(
+                [
+                    [k.split("_")[-1]]
+                    + _row_cbf(st, k, "ground-truth")[1:]
+                    + [fmt(st[k]["ground-truth"]["median_step_ms"], 0)]
+                    for k in pub
+                ],
+                ["plant"] + HEAD[1:] + ["median ms per step"],
+            )
+        )
     return L
 
 
 def nerf_navigation_section(s):
     """3. The NeRF-Navigation baseline (Fig. 4b, 5b)."""
-    L = ["## 3. NeRF-Navigation baseline (Fig. 4b, Fig. 5b)\n",
-         f"*Paper:* {PAPER['nav_si']} {PAPER['nav_di']}\n"]
+    L = [
+        "## 3. NeRF-Navigation baseline (Fig. 4b, Fig. 5b)\n",
+        f"*Paper:* {PAPER['nav_si']} {PAPER['nav_di']}\n",
+    ]
     L += _nav_method(s["plan"]["nav"])
     for key, dyn in (("nav_si", "single"), ("nav_di", "double")):
         L += _nav_plant(s, key, dyn)
     L += _nav_published(s)
-    L += ["![Fig. 4b](figures/fig4b_single_nerf_nav.png)\n",
-          "![Fig. 5b](figures/fig5b_double_nerf_nav.png)\n"]
+    L += [
+        "![Fig. 4b](figures/fig4b_single_nerf_nav.png)\n",
+        "![Fig. 5b](figures/fig5b_double_nerf_nav.png)\n",
+    ]
     return L
 
 
 def _runtime_rows(r, p):
     """The runtime table's rows of predictor `p` (its `measure_runtime` entry `r`)."""
-    rows = [[f"visual CBF, nominal safe ({r['nominal_safe_candidates']} image)", p,
-             f"{r['nominal_safe']['median_ms']:.1f} / {r['nominal_safe']['p95_ms']:.1f}", "10"],
-            [f"visual CBF, 10-candidate batch ({r['batch_10_candidates']} images)", p,
-             f"{r['batch_10']['median_ms']:.1f} / {r['batch_10']['p95_ms']:.1f}", "95"],
-            ["one predicted 120x68 depth image", p,
-             f"{r['render_1']['median_ms']:.1f} / {r['render_1']['p95_ms']:.1f}", "-"]]
+    rows = [
+        [
+            f"visual CBF, nominal safe ({r['nominal_safe_candidates']} image)",
+            p,
+            f"{r['nominal_safe']['median_ms']:.1f} / {r['nominal_safe']['p95_ms']:.1f}",
+            "10",
+        ],
+        [
+            f"visual CBF, 10-candidate batch ({r['batch_10_candidates']} images)",
+            p,
+            f"{r['batch_10']['median_ms']:.1f} / {r['batch_10']['p95_ms']:.1f}",
+            "95",
+        ],
+        [
+            "one predicted 120x68 depth image",
+            p,
+            f"{r['render_1']['median_ms']:.1f} / {r['render_1']['p95_ms']:.1f}",
+            "-",
+        ],
+    ]
     for dyn in ("single", "double"):
         e = r[f"nerf_nav_{dyn}"]
-        rows.append([f"NeRF-Navigation {dyn}: replan, {e['replan_iterations']} it (ours)", p,
-                     f"{e['replan_median_ms']:.0f}", "-"])
-        rows.append([f"NeRF-Navigation {dyn}: first plan, {e['first_iterations']} it "
-                     "(ours)", p, f"{e['first_plan_ms']:.0f}", "-"])
+        rows.append(
+            [
+                f"NeRF-Navigation {dyn}: replan, {e['replan_iterations']} it (ours)",
+                p,
+                f"{e['replan_median_ms']:.0f}",
+                "-",
+            ]
+        )
+        rows.append(
+            [
+                f"NeRF-Navigation {dyn}: first plan, {e['first_iterations']} it (ours)",
+                p,
+                f"{e['first_plan_ms']:.0f}",
+                "-",
+            ]
+        )
         if "published_first_plan_ms" in e:
-            rows.append([f"NeRF-Navigation {dyn}: first plan, "
-                         f"{e['published_first_iterations']} it, 2 s horizon", p,
-                         f"{e['published_first_plan_ms']:.0f}", "> 80000"])
-            rows.append([f"NeRF-Navigation {dyn}: replan, "
-                         f"{e['published_replan_iterations']} it, 2 s horizon", p,
-                         f"{e['published_replan_ms']:.0f}", "-"])
+            rows.append(
+                [
+                    f"NeRF-Navigation {dyn}: first plan, "
+                    f"{e['published_first_iterations']} it, 2 s horizon",
+                    p,
+                    f"{e['published_first_plan_ms']:.0f}",
+                    "> 80000",
+                ]
+            )
+            rows.append(
+                [
+                    f"NeRF-Navigation {dyn}: replan, "
+                    f"{e['published_replan_iterations']} it, 2 s horizon",
+                    p,
+                    f"{e['published_replan_ms']:.0f}",
+                    "-",
+                ]
+            )
     return rows
 
 
@@ -315,14 +415,18 @@ def _loop_times(s):
         loop = s["loop_step_ms"].get(p, {})
         for what, k in (("1 image (nominal certified)", "1"), ("11 images (one batch)", "11")):
             if k in loop:
-                add(f"- in-loop `si_cbf` [{p}], steps that rendered {what}: median "
+                add(
+                    f"- in-loop `si_cbf` [{p}], steps that rendered {what}: median "
                     f"{loop[k]['median']:.1f} ms, p95 {loop[k]['p95']:.1f} ms over "
-                    f"{loop[k]['n']} steps.")
+                    f"{loop[k]['n']} steps."
+                )
     for key in ("si_cbf", "nav_si", "nav_di"):
         for p in preds:
             g = st[key][p]
-            add(f"- in-loop `{key}` [{p}]: median {fmt(g['median_step_ms'], 1)} ms, p95 "
-                f"{fmt(g['p95_step_ms'], 1)} ms, max {fmt(g['max_step_ms'], 1)} ms per step.")
+            add(
+                f"- in-loop `{key}` [{p}]: median {fmt(g['median_step_ms'], 1)} ms, p95 "
+                f"{fmt(g['p95_step_ms'], 1)} ms, max {fmt(g['max_step_ms'], 1)} ms per step."
+            )
     return L
 
 
@@ -330,14 +434,18 @@ def runtime_section(s):
     """4. Runtime on this machine beside the paper's."""
     P, preds = _predictors(s)
     rows = [row for p in preds for row in _runtime_rows(s["runtime"][p], p)]
-    L = ["## 4. Runtime on this machine (paper: RTX 3090 desktop)\n",
-         f"*Paper:* {PAPER['runtime']}\n",
-         _table(rows, ["what", "predictor", "ms (median / p95)", "paper ms"])]
+    L = [
+        "## 4. Runtime on this machine (paper: RTX 3090 desktop)\n",
+        f"*Paper:* {PAPER['runtime']}\n",
+        _table(rows, ["what", "predictor", "ms (median / p95)", "paper ms"]),
+    ]
     L += _loop_times(s)
-    L.append("\nThe paper's NeRF-Navigation time is per trajectory with its own NeRF on a GPU; "
-             "ours queries a dense SDF grid's density (trilinear, ~5k-10k points per cost "
-             "evaluation) on the CPU, which is far cheaper than a NeRF MLP, so the gap to the "
-             "paper's > 80 s says little about the method and much about the density model.\n")
+    L.append(
+        "\nThe paper's NeRF-Navigation time is per trajectory with its own NeRF on a GPU; "
+        "ours queries a dense SDF grid's density (trilinear, ~5k-10k points per cost "
+        "evaluation) on the CPU, which is far cheaper than a NeRF MLP, so the gap to the "
+        "paper's > 80 s says little about the method and much about the density model.\n"
+    )
     return L
 
 
@@ -349,11 +457,16 @@ def sweep_verdicts(s):
     alphas = sorted(a)
     pairs = list(zip(alphas, alphas[1:]))
     tol = 1e-6
-    return {"dc_ok": all(g <= 0.05 for g in dc_gap), "dc_worst": max(dc_gap),
-            "alphas": alphas, "max_intervention": a, "jump": jump,
-            "alpha_ok": all(a[x] > a[y] + tol for x, y in pairs),  # strictly.
-            "alpha_tied": all(abs(a[x] - a[y]) <= tol for x, y in pairs),
-            "jump_ok": all(jump[x] > jump[y] + tol for x, y in pairs)}
+    return {
+        "dc_ok": all(g <= 0.05 for g in dc_gap),
+        "dc_worst": max(dc_gap),
+        "alphas": alphas,
+        "max_intervention": a,
+        "jump": jump,
+        "alpha_ok": all(a[x] > a[y] + tol for x, y in pairs),  # strictly.
+        "alpha_tied": all(abs(a[x] - a[y]) <= tol for x, y in pairs),
+        "jump_ok": all(jump[x] > jump[y] + tol for x, y in pairs),
+    }
 
 
 def sweeps_section(s):
@@ -366,19 +479,30 @@ def sweeps_section(s):
     for rows_key, name in (("dc_sweep", "d_c (α = 0.5)"), ("alpha_sweep", "α (d_c = 0.1 m)")):
         rows = []
         for r in s[rows_key]:
-            row = [f"{r['value']:g}", f"{r['runs'] - r['collisions']}/{r['runs']}",
-                   fmt(r["mean_intervention"]), fmt(r["max_intervention"], 2),
-                   fmt(r["max_intervention_jump"], 2),
-                   fmt(r["min_true_depth_m"]), fmt(r["min_true_clearance_m"])]
+            row = [
+                f"{r['value']:g}",
+                f"{r['runs'] - r['collisions']}/{r['runs']}",
+                fmt(r["mean_intervention"]),
+                fmt(r["max_intervention"], 2),
+                fmt(r["max_intervention_jump"], 2),
+                fmt(r["min_true_depth_m"]),
+                fmt(r["min_true_clearance_m"]),
+            ]
             if rows_key == "dc_sweep":
                 row.append(f"{r['min_true_depth_m']['mean'] - r['value']:+.3f}")
             ref = r.get("reference")
             if ref is not None:
                 row.append(f"{fmt(ref['max_intervention'], 2)} / {fmt(ref['min_true_depth_m'])}")
             rows.append(row)
-        header = [name, "no collision", "mean ||u-u0||", "max ||u-u0||",
-                  "max step-to-step rise of ||u-u0||", "min true depth (m)",
-                  "min true clearance (m)"]
+        header = [
+            name,
+            "no collision",
+            "mean ||u-u0||",
+            "max ||u-u0||",
+            "max step-to-step rise of ||u-u0||",
+            "min true depth (m)",
+            "min true clearance (m)",
+        ]
         if rows_key == "dc_sweep":
             header.append("min depth - d_c (m)")
         if P != "ground-truth":
@@ -387,18 +511,24 @@ def sweeps_section(s):
         add(_table(rows, header))
     v = sweep_verdicts(s)
     a, jump, alphas = v["max_intervention"], v["jump"], v["alphas"]
-    add(f"*Measured:* min true depth within 0.05 m of d_c for every d_c: {_verdict(v['dc_ok'])} "
+    add(
+        f"*Measured:* min true depth within 0.05 m of d_c for every d_c: {_verdict(v['dc_ok'])} "
         f"(largest |min depth - d_c| = {v['dc_worst']:.3f} m). Max intervention by α: "
         f"{', '.join(f'α={x:g}: {a[x]:.3f}' for x in alphas)}; strictly decreasing with α as "
-        f"the paper says: {_verdict(v['alpha_ok'])}.")
+        f"the paper says: {_verdict(v['alpha_ok'])}."
+    )
     if v["alpha_tied"]:
-        add(" All three are equal: in every setting the robot ends parked in front of the "
+        add(
+            " All three are equal: in every setting the robot ends parked in front of the "
             "wall with u = 0 while the nominal still asks for 1 m/s, so the maximum "
             "intervention is ||u0|| = 1 whatever α is; the paper's metric cannot separate α "
-            "here.")
-    add(f" The sharpness of the braking the paper's explanation is about (largest rise of "
+            "here."
+        )
+    add(
+        f" The sharpness of the braking the paper's explanation is about (largest rise of "
         f"||u-u0|| in one step): {', '.join(f'α={x:g}: {jump[x]:.3f}' for x in alphas)}; "
-        f"strictly decreasing with α: {_verdict(v['jump_ok'])}.\n")
+        f"strictly decreasing with α: {_verdict(v['jump_ok'])}.\n"
+    )
     add("![Fig. 6](figures/fig6_sweeps.png)\n")
     return L
 
@@ -411,7 +541,8 @@ def density_cbf_section(s):
     add = L.append
     add("## 6. Ablation: density CBF h = d_c + σ(x̂) (Fig. 7)\n")
     add(f"*Paper:* {PAPER['density']}\n")
-    add("Our densities use the learned map's conversion σ = (1/β)·sigmoid(-sdf/β) with "
+    add(
+        "Our densities use the learned map's conversion σ = (1/β)·sigmoid(-sdf/β) with "
         f"β = {s['density_beta'] * 100:g} cm (`nerf.field`; the reference row applies it to "
         "the true "
         f"mesh's exact distances): {0.5 / DENSITY_BETA:.1f} /m on a surface, "
@@ -427,31 +558,60 @@ def density_cbf_section(s):
         f"{s['density_margin_dc']:.3g} /m, the density "
         f"{(s['density_margin_m'] - BODY_RADIUS) * 100:.1f} cm beyond the body radius (at "
         "most 10 cm, 5 β, or as far as the truncation allows), to test whether the failure "
-        "lies in the density or in the choice of d_c.\n")
+        "lies in the density or in the choice of d_c.\n"
+    )
     rows = []
     for dc in s["density_dcs"]:
         key = f"density_cbf_{dc:g}"
         for p in preds:
             g = st[key][p]
-            rows.append([f"{dc:.3g}" + ("" if dc in PAPER_DENSITY_DC else " (ours)"), p,
-                         f"{g['runs'] - g['collisions']}/{g['runs']}",
-                         f"{g['passed_through']}/{g['runs']}",
-                         fmt(g["min_true_depth_m"]), fmt(g["min_true_clearance_m"]),
-                         fmt(g.get("first_intervention_true_depth")),
-                         fmt(g["max_intervention"], 2), fmt(g["infeasible_steps"], 0)])
-    add(_table(rows, ["d_c (1/m)", "predictor", "no collision", "went through a surface",
-                     "min true depth (m)",
-                     "min true clearance (m)", "true depth at 1st intervention (m)",
-                     "max ||u-u0||", "infeasible steps"]))
-    add("How a run can go through the wall: the barrier is evaluated only at the robot's "
+            rows.append(
+                [
+                    f"{dc:.3g}" + ("" if dc in PAPER_DENSITY_DC else " (ours)"),
+                    p,
+                    f"{g['runs'] - g['collisions']}/{g['runs']}",
+                    f"{g['passed_through']}/{g['runs']}",
+                    fmt(g["min_true_depth_m"]),
+                    fmt(g["min_true_clearance_m"]),
+                    fmt(g.get("first_intervention_true_depth")),
+                    fmt(g["max_intervention"], 2),
+                    fmt(g["infeasible_steps"], 0),
+                ]
+            )
+    add(
+        _table(
+            rows,
+            [
+                "d_c (1/m)",
+                "predictor",
+                "no collision",
+                "went through a surface",
+                "min true depth (m)",
+                "min true clearance (m)",
+                "true depth at 1st intervention (m)",
+                "max ||u-u0||",
+                "infeasible steps",
+            ],
+        )
+    )
+    add(
+        "How a run can go through the wall: the barrier is evaluated only at the robot's "
         "positions, 0.1 m apart at 1 m/s, while the density rises within a centimetre or two "
         "of a surface; a candidate whose next position lies beyond a single-surface wall, "
         "where the density is low again (nothing is there, in the true scene or in a map that "
-        "never saw behind the wall), is certified safe.\n")
+        "never saw behind the wall), is certified safe.\n"
+    )
     add("![Fig. 7a](figures/fig7a_density_cbf.png)\n")
     add("Density slices (log scale):\n")
-    add(_table([[d["title"], f"{d['max']:.3g}", f"{d['p99']:.3g}", f"{d['median']:.3g}"]
-               for d in s["density_slices"]], ["slice", "max σ (1/m)", "99th pct", "median"]))
+    add(
+        _table(
+            [
+                [d["title"], f"{d['max']:.3g}", f"{d['p99']:.3g}", f"{d['median']:.3g}"]
+                for d in s["density_slices"]
+            ],
+            ["slice", "max σ (1/m)", "99th pct", "median"],
+        )
+    )
     add("![Fig. 7b](figures/fig7b_density_slice.png)\n")
     return L
 
@@ -467,22 +627,44 @@ def checklist_section(s):
     checks = []
     for key, name in (("si_cbf", "single"), ("di_cbf", "double")):
         g = st[key][P]
-        checks.append((f"{name} integrator, CBF: no collision in {g['runs']}/{g['runs']} runs",
-                       g["collisions"] == 0))
+        checks.append(
+            (
+                f"{name} integrator, CBF: no collision in {g['runs']}/{g['runs']} runs",
+                g["collisions"] == 0,
+            )
+        )
     fi = st["si_cbf"][P].get("first_intervention_true_depth")
-    checks.append(("single integrator: no intervention until within ~0.25-0.5 m of the wall "
-                   f"(first at {fmt(fi)} m)", fi is not None and fi["n"] > 0 and
-                   fi["max"] <= 0.5 + 1e-9))
-    checks.append(("d_c sweep: min true depth within 0.05 m of d_c "
-                   f"(worst {v['dc_worst']:.3f} m)", v["dc_ok"]))
-    checks.append(("α sweep: max intervention strictly ordered as the paper says"
-                   + (" (tied: all equal ||u0||, see section 5)" if v["alpha_tied"] else ""),
-                   v["alpha_ok"]))
-    checks.append(("α sweep: largest one-step rise of the intervention strictly ordered "
-                   "(smaller α brakes more sharply)", v["jump_ok"]))
+    checks.append(
+        (
+            "single integrator: no intervention until within ~0.25-0.5 m of the wall "
+            f"(first at {fmt(fi)} m)",
+            fi is not None and fi["n"] > 0 and fi["max"] <= 0.5 + 1e-9,
+        )
+    )
+    checks.append(
+        (
+            f"d_c sweep: min true depth within 0.05 m of d_c (worst {v['dc_worst']:.3f} m)",
+            v["dc_ok"],
+        )
+    )
+    checks.append(
+        (
+            "α sweep: max intervention strictly ordered as the paper says"
+            + (" (tied: all equal ||u0||, see section 5)" if v["alpha_tied"] else ""),
+            v["alpha_ok"],
+        )
+    )
+    checks.append(
+        (
+            "α sweep: largest one-step rise of the intervention strictly ordered "
+            "(smaller α brakes more sharply)",
+            v["jump_ok"],
+        )
+    )
     add("\n".join(f"- [{'x' if ok else ' '}] {text}" for text, ok in checks) + "\n")
-    add("NeRF-Navigation and density-CBF rows are reported as measured above, whatever they "
-        "show.\n")
+    add(
+        "NeRF-Navigation and density-CBF rows are reported as measured above, whatever they show.\n"
+    )
     return L
 
 
@@ -491,14 +673,21 @@ def run_time_section(s):
     L = []
     add = L.append
     add("## Run time of this report\n")
-    add(_table([[k, f"{v:.1f}"] for k, v in s["section_seconds"].items()],
-              ["section", "seconds"]))
+    add(_table([[k, f"{v:.1f}"] for k, v in s["section_seconds"].items()], ["section", "seconds"]))
     return L
 
 
-REPORT_SECTIONS = (header_section, single_integrator_section, double_integrator_section,
-                   nerf_navigation_section, runtime_section, sweeps_section,
-                   density_cbf_section, checklist_section, run_time_section)
+REPORT_SECTIONS = (
+    header_section,
+    single_integrator_section,
+    double_integrator_section,
+    nerf_navigation_section,
+    runtime_section,
+    sweeps_section,
+    density_cbf_section,
+    checklist_section,
+    run_time_section,
+)
 
 
 def write_report(s):

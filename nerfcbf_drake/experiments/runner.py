@@ -1,11 +1,11 @@
 """Closed-loop runs of the paper's settings: the plan, the runner and per-run metrics.
 
 `ExperimentRunner.run_setting` runs one setting (plant, controller, CBF parameters) N times with
-each predictor through `simulation.run_episode` and keeps a `RunResult` per run. Run k of a
+each predictor through `episode.run_episode` and keeps a `RunResult` per run. Run k of a
 setting uses seed `seed + k`: it draws the CBF's random candidates and a small perturbation of
 the start pose (the paper starts "approximately 2.5 m" from the wall) of `start_jitter_m`
 meters in x and y and `start_jitter_deg` degrees in yaw. `run_metrics` adds what the report
-needs beyond `evaluation.compute_metrics`, all from ground truth; `summarize` gives the
+needs beyond `evaluation.metrics.compute_metrics`, all from ground truth; `summarize` gives the
 across-run statistics of one setting.
 """
 
@@ -47,8 +47,9 @@ class Plan:
     start_jitter_deg: float = 1.0  # degrees (std) in yaw.
     # NeRF-Navigation at 1/5 of the published 2500/250 iterations, so that its 20 runs (two
     # plants, ours and the reference) fit the 30-minute budget with the rest.
-    nav: NerfNavConfig = field(default_factory=lambda: NerfNavConfig(first_iterations=500,
-                                                                     replan_iterations=50))
+    nav: NerfNavConfig = field(
+        default_factory=lambda: NerfNavConfig(first_iterations=500, replan_iterations=50)
+    )
     runtime_repeats: int = 30
     published_nav_timing: bool = True  # also time one plan at the published iteration counts.
     # One closed-loop run per plant at the published 2500/250 iterations (ground-truth density),
@@ -66,12 +67,20 @@ def make_plan(quick):
     """The full run (the paper's protocol) or `--quick` (one short run of each)."""
     if not quick:
         return Plan()
-    return Plan(duration=4.0, runs=1, sweep_runs=1, nav_runs=1, density_runs=1,
-                reference_runs=1, nav=NerfNavConfig(horizon_s=1.0, first_iterations=20,
-                                                    replan_iterations=4),
-                runtime_repeats=5, published_nav_timing=False, published_nav_run_s=0.0,
-                slice_resolution=0.1,
-                video=True)
+    return Plan(
+        duration=4.0,
+        runs=1,
+        sweep_runs=1,
+        nav_runs=1,
+        density_runs=1,
+        reference_runs=1,
+        nav=NerfNavConfig(horizon_s=1.0, first_iterations=20, replan_iterations=4),
+        runtime_repeats=5,
+        published_nav_timing=False,
+        published_nav_run_s=0.0,
+        slice_resolution=0.1,
+        video=True,
+    )
 
 
 @dataclass
@@ -91,8 +100,13 @@ def summary_stats(values):
     values = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
     if len(values) == 0:
         return {"mean": math.nan, "min": math.nan, "max": math.nan, "std": math.nan, "n": 0}
-    return {"mean": float(values.mean()), "min": float(values.min()),
-            "max": float(values.max()), "std": float(values.std()), "n": int(len(values))}
+    return {
+        "mean": float(values.mean()),
+        "min": float(values.min()),
+        "max": float(values.max()),
+        "std": float(values.std()),
+        "n": int(len(values)),
+    }
 
 
 def segments_cross_mesh(vertices, triangles, p0, p1, eps=1e-9):
@@ -125,7 +139,7 @@ def segments_cross_mesh(vertices, triangles, p0, p1, eps=1e-9):
 
 
 def run_metrics(table, dynamics, scene=None):
-    """Per-run numbers beyond `evaluation.compute_metrics`, all from ground truth."""
+    """Per-run numbers beyond `evaluation.metrics.compute_metrics`, all from ground truth."""
     intervened = table["intervened"] > 0.5
     depth = table["true_min_depth"]
     clearance = table["true_clearance"]
@@ -142,8 +156,9 @@ def run_metrics(table, dynamics, scene=None):
         out["first_intervention_true_depth"] = math.nan
         out["first_intervention_true_clearance"] = math.nan
     far = depth > FAR_M
-    out["max_intervention_beyond_1m"] = float(np.max(table["intervention"][far])) if np.any(
-        far) else 0.0
+    out["max_intervention_beyond_1m"] = (
+        float(np.max(table["intervention"][far])) if np.any(far) else 0.0
+    )
     out["intervened_steps_beyond_1m"] = int(np.sum(intervened & far))
     # How sharply the filter brakes: the largest rise of the intervention from one step to the
     # next (the paper's reason why small alpha needs larger interventions).
@@ -176,7 +191,7 @@ class ExperimentRunner:
     """
 
     def __init__(self, out_dir, plan, predictor, seed=0, progress=None):
-        from nerfcbf_drake.scene import default_start_pose, load_scene
+        from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
 
         self.out_dir = Path(out_dir)
         self.plan = plan
@@ -194,8 +209,11 @@ class ExperimentRunner:
     @property
     def predictors(self):
         """The predictors each setting runs with: ours first, then the ground-truth reference."""
-        return [self.predictor] if self.predictor == "ground-truth" else [self.predictor,
-                                                                          "ground-truth"]
+        return (
+            [self.predictor]
+            if self.predictor == "ground-truth"
+            else [self.predictor, "ground-truth"]
+        )
 
     def runs_for(self, predictor, runs):
         return runs if predictor == self.predictor else min(runs, self.plan.reference_runs)
@@ -208,27 +226,38 @@ class ExperimentRunner:
         return start
 
     def config(self, dynamics, controller, predictor, seed, nav=None, duration=None, **cbf):
-        cfg = ExperimentConfig(dynamics=dynamics, policy="forward", predictor=predictor,
-                               controller=controller, duration=duration or self.plan.duration,
-                               headless=True, seed=seed, rig="front",  # The paper's camera.
-                               start=[float(v) for v in self.start_for(seed)],
-                               forward_magnitude=1.0, nerf_nav=nav or self.plan.nav,
-                               cache_dir=self.cache_dir, mapping=self.plan.mapping)
+        cfg = ExperimentConfig(
+            dynamics=dynamics,
+            policy="forward",
+            predictor=predictor,
+            controller=controller,
+            duration=duration or self.plan.duration,
+            headless=True,
+            seed=seed,
+            rig="front",  # The paper's camera.
+            start=[float(v) for v in self.start_for(seed)],
+            forward_magnitude=1.0,
+            nerf_nav=nav or self.plan.nav,
+            cache_dir=self.cache_dir,
+            mapping=self.plan.mapping,
+        )
         cfg.cbf = dataclasses.replace(cfg.cbf, **cbf)
         return cfg.validate()
 
-    def run_setting(self, key, dynamics, controller, runs, predictors=None, nav=None,
-                    duration=None, **cbf):
+    def run_setting(
+        self, key, dynamics, controller, runs, predictors=None, nav=None, duration=None, **cbf
+    ):
         """Runs one setting with each predictor; stores and returns {predictor: [RunResult]}."""
-        from nerfcbf_drake.simulation import run_episode
+        from nerfcbf_drake.sim.episode import run_episode
 
         out = {}
         for predictor in predictors or self.predictors:
             results = []
             for k in range(self.runs_for(predictor, runs)):
                 seed = self.seed + k
-                cfg = self.config(dynamics, controller, predictor, seed, nav=nav,
-                                  duration=duration, **cbf)
+                cfg = self.config(
+                    dynamics, controller, predictor, seed, nav=nav, duration=duration, **cbf
+                )
                 cfg.out = str(self.out_dir / "raw" / key / predictor / f"run{k}")
                 if self.progress is not None:
                     self.progress.set_description(f"{key} [{predictor}] run {k + 1}")
@@ -256,19 +285,37 @@ def planned_runs(plan, predictor):
     def n(runs):
         return runs * per["ours"] + min(runs, plan.reference_runs) * per["ref"]
 
-    return (n(plan.runs) * 2 + n(plan.nav_runs) * 2 + (2 if plan.published_nav_run_s else 0)
-            + n(plan.sweep_runs) * (len(DC_SWEEP) + len(ALPHA_SWEEP) - 2)
-            + n(plan.density_runs) * (len(PAPER_DENSITY_DC) + 1))
+    return (
+        n(plan.runs) * 2
+        + n(plan.nav_runs) * 2
+        + (2 if plan.published_nav_run_s else 0)
+        + n(plan.sweep_runs) * (len(DC_SWEEP) + len(ALPHA_SWEEP) - 2)
+        + n(plan.density_runs) * (len(PAPER_DENSITY_DC) + 1)
+    )
 
 
 def summarize(results):
     """Across-run statistics of one setting and predictor."""
     m = [r.metrics for r in results]
-    keys = ("min_true_depth_m", "min_true_clearance_m", "final_true_depth_m",
-            "max_intervention", "mean_intervention", "first_intervention_true_depth",
-            "first_intervention_t", "max_intervention_beyond_1m", "median_step_ms",
-            "p95_step_ms", "max_step_ms", "max_speed", "final_speed", "infeasible_steps",
-            "intervened_steps", "first_intervention_h", "max_intervention_jump")
+    keys = (
+        "min_true_depth_m",
+        "min_true_clearance_m",
+        "final_true_depth_m",
+        "max_intervention",
+        "mean_intervention",
+        "first_intervention_true_depth",
+        "first_intervention_t",
+        "max_intervention_beyond_1m",
+        "median_step_ms",
+        "p95_step_ms",
+        "max_step_ms",
+        "max_speed",
+        "final_speed",
+        "infeasible_steps",
+        "intervened_steps",
+        "first_intervention_h",
+        "max_intervention_jump",
+    )
     out = {k: summary_stats([x.get(k) for x in m]) for k in keys if any(k in x for x in m)}
     # A collision is the swept-path one of `metrics.json` (`collision.swept_check`: the body
     # sphere along the path between logged states touched the mesh); going through a surface
@@ -278,4 +325,3 @@ def summarize(results):
     out["runs"] = len(m)
     out["steps"] = int(m[0]["steps"]) if m else 0
     return out
-

@@ -19,27 +19,28 @@ from nerfcbf_drake.baselines.nerf_navigation import (
 def offline_predictor(name, scene, camera):
     """A predictor outside the diagram (runtime table, density slices): for "nerf", the map
     the diagram would load (`diagram.load_nerf_map`), without online mapping."""
-    from nerfcbf_drake import diagram
+    from nerfcbf_drake.sim import diagram
 
     if name == "nerf":
-        return diagram.make_predictor(name, scene, camera,
-                                      nerf_map=diagram.load_nerf_map(scene))
+        return diagram.make_predictor(name, scene, camera, nerf_map=diagram.load_nerf_map(scene))
     return diagram.make_predictor(name, scene, camera)
 
 
 def measure_runtime(runner, repeats):
     """Filter and NeRF-Navigation step times on this machine (median, p95 in ms)."""
-    from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
-    from nerfcbf_drake.cbf import CbfConfig, VisualCbf
-    from nerfcbf_drake.dynamics import make_model
-    from nerfcbf_drake.rendering import SceneRenderer
-
+    from nerfcbf_drake.robots.dynamics import make_model
+    from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+    from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer
     from nerfcbf_drake.timing import sample_ms
 
     def timed(fn, n):
         samples = sample_ms(fn, n)
-        return {"median_ms": float(np.median(samples)),
-                "p95_ms": float(np.percentile(samples, 95)), "n": n}
+        return {
+            "median_ms": float(np.median(samples)),
+            "p95_ms": float(np.percentile(samples, 95)),
+            "n": n,
+        }
 
     camera = cbf_camera_config()
     truth = SceneRenderer(runner.scene, camera)
@@ -59,32 +60,41 @@ def measure_runtime(runner, repeats):
         depth_near = truth.render_depth(planar_poses_to_X_WC(near[None]))[0]
         far_result = cbf.solve(depth_far, u0, start)
         near_result = cbf.solve(depth_near, u0, near)
-        row = {"nominal_safe": timed(lambda: cbf.solve(depth_far, u0, start), repeats),
-               "nominal_safe_candidates": far_result.candidates,
-               "batch_10": timed(lambda: cbf.solve(depth_near, u0, near), repeats),
-               "batch_10_candidates": near_result.candidates,
-               "render_1": timed(lambda: predictor.predict_depth(
-                   planar_poses_to_X_WC(start[None])), repeats)}
-        density = density_for(predictor, runner.scene, float(start[2]),
-                              cache_dir=runner.cache_dir)
+        row = {
+            "nominal_safe": timed(lambda: cbf.solve(depth_far, u0, start), repeats),
+            "nominal_safe_candidates": far_result.candidates,
+            "batch_10": timed(lambda: cbf.solve(depth_near, u0, near), repeats),
+            "batch_10_candidates": near_result.candidates,
+            "render_1": timed(
+                lambda: predictor.predict_depth(planar_poses_to_X_WC(start[None])), repeats
+            ),
+        }
+        density = density_for(predictor, runner.scene, float(start[2]), cache_dir=runner.cache_dir)
         for dynamics in ("single", "double"):
             nav_model = make_model(dynamics)
             x = np.zeros(nav_model.state_size)
             x[:4] = start
-            planner = NerfNavigationPlanner(nav_model, density, runner.plan.nav,
-                                            scene_bounds_xy(runner.scene))
+            planner = NerfNavigationPlanner(
+                nav_model, density, runner.plan.nav, scene_bounds_xy(runner.scene)
+            )
             _, first = planner.plan(x, u0)
             replans = [planner.plan(x, u0)[1].compute_ms for _ in range(max(3, repeats // 5))]
-            entry = {"first_plan_ms": first.compute_ms,
-                     "first_iterations": runner.plan.nav.first_iterations,
-                     "replan_median_ms": float(np.median(replans)),
-                     "replan_iterations": runner.plan.nav.replan_iterations}
+            entry = {
+                "first_plan_ms": first.compute_ms,
+                "first_iterations": runner.plan.nav.first_iterations,
+                "replan_median_ms": float(np.median(replans)),
+                "replan_iterations": runner.plan.nav.replan_iterations,
+            }
             if runner.plan.published_nav_timing:
                 published = dataclasses.replace(
-                    runner.plan.nav, first_iterations=PUBLISHED_FIRST_ITERATIONS,
-                    replan_iterations=PUBLISHED_REPLAN_ITERATIONS, horizon_s=2.0)
-                planner = NerfNavigationPlanner(nav_model, density, published,
-                                                scene_bounds_xy(runner.scene))
+                    runner.plan.nav,
+                    first_iterations=PUBLISHED_FIRST_ITERATIONS,
+                    replan_iterations=PUBLISHED_REPLAN_ITERATIONS,
+                    horizon_s=2.0,
+                )
+                planner = NerfNavigationPlanner(
+                    nav_model, density, published, scene_bounds_xy(runner.scene)
+                )
                 _, first = planner.plan(x, u0)
                 _, replan = planner.plan(x, u0)
                 entry["published_first_plan_ms"] = first.compute_ms
@@ -94,4 +104,3 @@ def measure_runtime(runner, repeats):
             row[f"nerf_nav_{dynamics}"] = entry
         out[predictor_name] = row
     return out
-

@@ -1,5 +1,4 @@
-"""The map's learned SDF on sparse voxel blocks, trainable by `train.MapTrainer` (issue "Maps
-that scale with the world", step 1).
+"""The map's learned SDF on sparse voxel blocks, trainable by `train.MapTrainer`.
 
 `field.SdfGridField` holds its SDF as one dense parameter over the map's box. `BlockSdfField`
 holds only the pool of a `blocks.BlockGrid`'s allocated blocks as its parameter (shared with
@@ -57,9 +56,18 @@ class _PoolLookup(torch.autograd.Function):
         shape5, slot, origin, spacing, vertices, fill, outside, clamp = layout
         want_index = ctx.needs_input_grad[1]
         out, flat, weight, jac = kernel.block_lookup(
-            pool.detach().reshape(shape5).numpy(), slot, points.detach().contiguous().numpy(),
-            origin, spacing, vertices, fill, outside, clamp, want_index=want_index,
-            want_jac=ctx.needs_input_grad[0])
+            pool.detach().reshape(shape5).numpy(),
+            slot,
+            points.detach().contiguous().numpy(),
+            origin,
+            spacing,
+            vertices,
+            fill,
+            outside,
+            clamp,
+            want_index=want_index,
+            want_jac=ctx.needs_input_grad[0],
+        )
         ctx.pool, ctx.sink, ctx.saved = pool, sink, (flat, weight, jac)
         return torch.from_numpy(out)
 
@@ -69,8 +77,9 @@ class _PoolLookup(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         if flat is not None:
             acc = ctx.sink.gradient(ctx.pool)
-            acc.count = kernel.block_scatter(acc.grad, acc.mark, acc.touched, acc.count, flat,
-                                             weight, grad_out.numpy())
+            acc.count = kernel.block_scatter(
+                acc.grad, acc.mark, acc.touched, acc.count, flat, weight, grad_out.numpy()
+            )
         grad_points = None
         if jac is not None:
             grad_points = torch.einsum("nc,nca->na", grad_out, torch.from_numpy(jac))
@@ -104,16 +113,20 @@ class BlockSdfField(torch.nn.Module):
         # The config states the colour spacing the blocks use (exact: a whole ratio).
         config = dataclasses.replace(config, color_voxel_size=ratio * config.voxel_size)
         self.config = config
-        if abs(config.voxel_size - grid.voxel_size) > 1e-9 or abs(
-                config.truncation - grid.truncation) > 1e-9:
-            raise ValueError(f"BlockSdfField: the config's voxel {config.voxel_size} m and "
-                             f"truncation {config.truncation} m must be the grid's "
-                             f"({grid.voxel_size} m, {grid.truncation} m)")
+        if (
+            abs(config.voxel_size - grid.voxel_size) > 1e-9
+            or abs(config.truncation - grid.truncation) > 1e-9
+        ):
+            raise ValueError(
+                f"BlockSdfField: the config's voxel {config.voxel_size} m and "
+                f"truncation {config.truncation} m must be the grid's "
+                f"({grid.voxel_size} m, {grid.truncation} m)"
+            )
         if grid.allocated == 0:
             raise ValueError("BlockSdfField: the block grid has no allocated block to train")
         self.grid = grid
         # (1, 1, S, 8, 64): the (1, C, ...) layout of a grid parameter, over the pool's memory.
-        self.sdf = torch.nn.Parameter(grid.sdf.view(1, 1, grid.allocated, BLOCK, BLOCK ** 2))
+        self.sdf = torch.nn.Parameter(grid.sdf.view(1, 1, grid.allocated, BLOCK, BLOCK**2))
         self.register_buffer("origin", grid.origin.clone())
         self.has_color = bool(color)
         self.color_ratio = ratio
@@ -122,11 +135,16 @@ class BlockSdfField(torch.nn.Module):
         channels = config.color_features if color else 1
         # (1, C, S, side, side^2): slot s's colour vertices, channels first (the layout the
         # sparse-gradient kernels and LazyAdam take). Zero: the dense grid's initial value.
-        self.color_grid = torch.nn.Parameter(torch.zeros(
-            1, channels, grid.allocated if color else 0, side, side * side,
-            device=grid.device))
-        self.decoder = (ColorDecoder(config.color_features, config.color_hidden) if color
-                        else torch.nn.Linear(1, 1)).to(grid.device)
+        self.color_grid = torch.nn.Parameter(
+            torch.zeros(
+                1, channels, grid.allocated if color else 0, side, side * side, device=grid.device
+            )
+        )
+        self.decoder = (
+            ColorDecoder(config.color_features, config.color_hidden)
+            if color
+            else torch.nn.Linear(1, 1)
+        ).to(grid.device)
         nx, ny, nz = grid.shape
         self._n = torch.tensor([nx, ny, nz], device=grid.device)
 
@@ -148,11 +166,13 @@ class BlockSdfField(torch.nn.Module):
             self._slot_blocks = None  # Block indices moved with the origin.
         if self.sdf.data_ptr() == g.sdf.data_ptr() and self.sdf.shape[2] == g.allocated:
             return False
-        self.sdf = torch.nn.Parameter(g.sdf.view(1, 1, g.allocated, BLOCK, BLOCK ** 2),
-                                      requires_grad=self.sdf.requires_grad)
+        self.sdf = torch.nn.Parameter(
+            g.sdf.view(1, 1, g.allocated, BLOCK, BLOCK**2), requires_grad=self.sdf.requires_grad
+        )
         if self.has_color and self.color_grid.shape[2] < g.allocated:
-            self.color_grid = torch.nn.Parameter(self.color_pool(),
-                                                 requires_grad=self.color_grid.requires_grad)
+            self.color_grid = torch.nn.Parameter(
+                self.color_pool(), requires_grad=self.color_grid.requires_grad
+            )
         self._slot_blocks = None
         return True
 
@@ -191,7 +211,7 @@ class BlockSdfField(torch.nn.Module):
         slot = self.grid.slot[k // BLOCK, j // BLOCK, i // BLOCK]
         local = ((k % BLOCK) * BLOCK + (j % BLOCK)) * BLOCK + (i % BLOCK)
         has = slot >= 0
-        return torch.where(has, slot * BLOCK ** 3 + local, torch.zeros_like(slot)), has
+        return torch.where(has, slot * BLOCK**3 + local, torch.zeros_like(slot)), has
 
     def _read(self, flat, has, detach=False):
         """Values at pool indices where `has`, +truncation elsewhere; within
@@ -243,9 +263,16 @@ class BlockSdfField(torch.nn.Module):
         pool, sink = self._kernel_pool(self.sdf, detach_pool)
         if pool is not None:
             t = self.config.truncation
-            layout = ((1, pool.shape[2], BLOCK, BLOCK, BLOCK), self.grid.slot.numpy(),
-                      self.origin.tolist(), self.grid.voxel_size, tuple(self._n.tolist()), t, t,
-                      True)
+            layout = (
+                (1, pool.shape[2], BLOCK, BLOCK, BLOCK),
+                self.grid.slot.numpy(),
+                self.origin.tolist(),
+                self.grid.voxel_size,
+                tuple(self._n.tolist()),
+                t,
+                t,
+                True,
+            )
             out = _PoolLookup.apply(points.reshape(-1, 3).float(), pool, layout, sink)
             return out.reshape(points.shape[:-1]).to(points.dtype)
         return self._query_sdf_torch(points, detach_pool)
@@ -292,8 +319,16 @@ class BlockSdfField(torch.nn.Module):
         if pool is not None:
             side, channels = self.color_side, pool.shape[1]
             vertices = tuple(max(2, side * b) for b in self.grid.block_shape)
-            layout = ((channels, pool.shape[2], side, side, side), self.grid.slot.numpy(),
-                      self.origin.tolist(), self.color_voxel_size, vertices, 0.0, 0.0, False)
+            layout = (
+                (channels, pool.shape[2], side, side, side),
+                self.grid.slot.numpy(),
+                self.origin.tolist(),
+                self.color_voxel_size,
+                vertices,
+                0.0,
+                0.0,
+                False,
+            )
             out = _PoolLookup.apply(points.reshape(-1, 3).float(), pool, layout, sink)
             return out.reshape(*points.shape[:-1], channels)
         return self._color_features_torch(points)
@@ -317,7 +352,7 @@ class BlockSdfField(torch.nn.Module):
         # Blocks allocated after the last `sync` have no colour slot yet: zero.
         has = (slot >= 0) & (slot < pool.shape[2])
         li, lj, lk = (corners - block * side).unbind(-1)
-        flat = slot.clamp(min=0) * side ** 3 + (lk * side + lj) * side + li
+        flat = slot.clamp(min=0) * side**3 + (lk * side + lj) * side + li
         index = flat[has]
         sink = sparse_grad.active_sink()
         if sink is not None and torch.is_grad_enabled() and pool.requires_grad:
@@ -338,8 +373,10 @@ class BlockSdfField(torch.nn.Module):
             raise ValueError("color_from_dense: this block field is geometry only")
         dense = color_grid.detach().to(self.device)
         if dense.dim() != 5 or dense.shape[1] != self.color_grid.shape[1]:
-            raise ValueError(f"color_from_dense: expected (1, {self.color_grid.shape[1]}, "
-                             f"cz, cy, cx) features, got {tuple(dense.shape)}")
+            raise ValueError(
+                f"color_from_dense: expected (1, {self.color_grid.shape[1]}, "
+                f"cz, cy, cx) features, got {tuple(dense.shape)}"
+            )
         side = self.color_side
         blocks = self._block_of_slot()  # (S, 3) (bx, by, bz)
         r = torch.arange(side, device=self.device)
@@ -355,12 +392,14 @@ class BlockSdfField(torch.nn.Module):
     def random_vertex_indices(self, n, generator):
         """(n, 3) random (i, j, k) vertex indices of allocated blocks, away from the grid's
         faces (the eikonal term's central differences reach one vertex beyond)."""
-        cells = torch.randint(0, self.grid.allocated * BLOCK ** 3, (n,), device=self.device,
-                              generator=generator)
-        slot, local = cells // BLOCK ** 3, cells % BLOCK ** 3
+        cells = torch.randint(
+            0, self.grid.allocated * BLOCK**3, (n,), device=self.device, generator=generator
+        )
+        slot, local = cells // BLOCK**3, cells % BLOCK**3
         block = self._block_of_slot()[slot]  # (n, 3) (bx, by, bz)
-        ijk = block * BLOCK + torch.stack([local % BLOCK, (local // BLOCK) % BLOCK,
-                                           local // BLOCK ** 2], -1)
+        ijk = block * BLOCK + torch.stack(
+            [local % BLOCK, (local // BLOCK) % BLOCK, local // BLOCK**2], -1
+        )
         return torch.minimum(ijk.clamp(min=1), self._n - 2)
 
     def vertex_indices_near(self, points, n, reach, generator):
@@ -368,8 +407,7 @@ class BlockSdfField(torch.nn.Module):
         ones of the (P, 3) world `points`, away from the grid's faces."""
         pick = torch.randint(0, len(points), (n,), device=self.device, generator=generator)
         base = torch.round((points[pick] - self.origin) / self.grid.voxel_size).long()
-        offset = torch.randint(-reach, reach + 1, (n, 3), device=self.device,
-                               generator=generator)
+        offset = torch.randint(-reach, reach + 1, (n, 3), device=self.device, generator=generator)
         return torch.minimum((base + offset).clamp(min=1), self._n - 2)
 
     def sdf_at_ijk(self, ijk):
@@ -379,8 +417,10 @@ class BlockSdfField(torch.nn.Module):
 
     def _block_of_slot(self):
         """(S, 3) (bx, by, bz) of each pool slot."""
-        if getattr(self, "_slot_blocks", None) is None or len(self._slot_blocks) != \
-                self.grid.allocated:
+        if (
+            getattr(self, "_slot_blocks", None) is None
+            or len(self._slot_blocks) != self.grid.allocated
+        ):
             index = (self.grid.slot >= 0).nonzero()  # (S, 3) (bz, by, bx)
             out = torch.empty((self.grid.allocated, 3), dtype=torch.int64, device=self.device)
             out[self.grid.slot[index[:, 0], index[:, 1], index[:, 2]]] = index.flip(-1)
@@ -392,8 +432,10 @@ class BlockSdfField(torch.nn.Module):
         observed bits of allocated ones, the last blocks' overhang left out)."""
         g = self.grid
         nx, ny, nz = g.shape
-        counts = [np.minimum(BLOCK, n - BLOCK * np.arange(nb)) for n, nb in
-                  zip((nz, ny, nx), g.block_shape[::-1])]
+        counts = [
+            np.minimum(BLOCK, n - BLOCK * np.arange(nb))
+            for n, nb in zip((nz, ny, nx), g.block_shape[::-1])
+        ]
         real = counts[0][:, None, None] * counts[1][None, :, None] * counts[2][None, None, :]
         state = g.state.cpu().numpy()
         total = float(real[state == FREE].sum())
@@ -402,9 +444,11 @@ class BlockSdfField(torch.nn.Module):
             slots = g.slot[index[:, 0], index[:, 1], index[:, 2]]
             b = index.cpu().numpy()
             local = np.arange(BLOCK)
-            inside = ((local[None, :, None, None] < (nz - BLOCK * b[:, 0])[:, None, None, None])
-                      & (local[None, None, :, None] < (ny - BLOCK * b[:, 1])[:, None, None, None])
-                      & (local[None, None, None, :] < (nx - BLOCK * b[:, 2])[:, None, None, None]))
+            inside = (
+                (local[None, :, None, None] < (nz - BLOCK * b[:, 0])[:, None, None, None])
+                & (local[None, None, :, None] < (ny - BLOCK * b[:, 1])[:, None, None, None])
+                & (local[None, None, None, :] < (nx - BLOCK * b[:, 2])[:, None, None, None])
+            )
             total += float((g.observed[slots].cpu().numpy() & inside).sum())
         return total / float(nx * ny * nz)
 

@@ -1,4 +1,4 @@
-"""TSDF fusion into sparse voxel blocks (issue "Maps that scale with the world", step 1).
+"""TSDF fusion into sparse voxel blocks.
 
 `train.fuse_frames` fuses into the dense grid of the map's whole box: 8 bytes per vertex for
 the SDF and weights alone, however much of the box is air. `fuse_blocks` fuses the same frames
@@ -22,12 +22,13 @@ peak memory is the pools plus one scratch tile per thread and one being packed.
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from nerfcbf_drake.nerf import kernel
-from nerfcbf_drake.nerf.blocks import ALLOCATED, BLOCK, FREE, BlockGrid
+from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
 
 DEFAULT_TILE = 8  # blocks per tile edge: 64 vertices (2.6 m at 4 cm), 2 MB of scratch.
 
@@ -50,8 +51,13 @@ def frustum_boxes(depths, poses, camera_config, truncation, free_depth=0.0, fars
     c = camera_config
     out = np.empty((len(depths), 2, 3))
     fars = np.zeros(len(depths)) if fars is None else fars
-    corners = np.array([[(u - c.cx) / c.fx, (v - c.cy) / c.fy, 1.0]
-                        for u in (0.0, c.width) for v in (0.0, c.height)])
+    corners = np.array(
+        [
+            [(u - c.cx) / c.fx, (v - c.cy) / c.fy, 1.0]
+            for u in (0.0, c.width)
+            for v in (0.0, c.height)
+        ]
+    )
     for n, (depth, X) in enumerate(zip(depths, poses)):
         d = np.asarray(depth, np.float32)
         finite = d[np.isfinite(d)]
@@ -97,8 +103,7 @@ def _tiles_of_frames(grid, boxes, tile, poses, camera_config, fars):
         a = np.clip(a, 0, shape - 1).astype(np.int64)
         b = np.clip(b, 0, shape - 1).astype(np.int64)
         t0, t1 = a // side, np.minimum(b // side, n_tiles - 1)
-        tz, ty, tx = np.meshgrid(*(np.arange(t0[d], t1[d] + 1) for d in (2, 1, 0)),
-                                 indexing="ij")
+        tz, ty, tx = np.meshgrid(*(np.arange(t0[d], t1[d] + 1) for d in (2, 1, 0)), indexing="ij")
         cand = np.stack([tx.ravel(), ty.ravel(), tz.ravel()], -1)  # (C, 3) x y z tiles
         # Each candidate tile's vertex box, corners in the camera frame.
         v_lo = cand * side
@@ -107,18 +112,32 @@ def _tiles_of_frames(grid, boxes, tile, poses, camera_config, fars):
         X = np.asarray(poses[f], np.float64)
         p = (corners - X[:3, 3]) @ X[:3, :3]  # (C, 8, 3): R^T (p - t).
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
-        outside = ((z <= c.depth_min + slack).all(-1) | (z > fars[f] + slack).all(-1)
-                   | (x < u0 * z - slack).all(-1) | (x > u1 * z + slack).all(-1)
-                   | (y < v0 * z - slack).all(-1) | (y > v1 * z + slack).all(-1))
+        outside = (
+            (z <= c.depth_min + slack).all(-1)
+            | (z > fars[f] + slack).all(-1)
+            | (x < u0 * z - slack).all(-1)
+            | (x > u1 * z + slack).all(-1)
+            | (y < v0 * z - slack).all(-1)
+            | (y > v1 * z + slack).all(-1)
+        )
         for tx_, ty_, tz_ in cand[~outside]:
             tiles.setdefault((int(tz_), int(ty_), int(tx_)), []).append(f)
     return tiles
 
 
-def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: float = 64.0,
-                free_depth: float = 0.0, free_unseen_only: bool = False,
-                tile: int = DEFAULT_TILE, threads: int = 2,
-                progress: bool = False) -> FusionStats:
+def fuse_blocks(
+    grid: BlockGrid,
+    depths,
+    poses,
+    camera_config,
+    *,
+    max_weight: float = 64.0,
+    free_depth: float = 0.0,
+    free_unseen_only: bool = False,
+    tile: int = DEFAULT_TILE,
+    threads: int = 2,
+    progress: bool = False,
+) -> FusionStats:
     """Projective truncated-SDF fusion of depth frames into `grid` (in place), as
     `train.fuse_frames` does into a dense grid (its arguments; module docstring).
 
@@ -134,8 +153,9 @@ def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: fl
     if grid.device.type != "cpu":
         raise ValueError(f"fuse_blocks: the block grid must be on the CPU, not {grid.device}")
     if not kernel.available():
-        raise RuntimeError("fuse_blocks needs the compiled kernel "
-                           "(python setup.py build_ext --inplace)")
+        raise RuntimeError(
+            "fuse_blocks needs the compiled kernel (python setup.py build_ext --inplace)"
+        )
     if tile < 1 or threads < 1:
         raise ValueError(f"fuse_blocks: tile and threads must be >= 1, got {tile}, {threads}")
     if len(depths) != len(poses):
@@ -148,10 +168,20 @@ def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: fl
     c = camera_config
     origin = tuple(float(v) for v in grid.origin.cpu().numpy().astype(np.float64))
     nbx, nby, nbz = grid.block_shape
-    settings = dict(origin=origin, voxel_size=grid.voxel_size, truncation=t,
-                    max_weight=float(max_weight), fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy,
-                    depth_min=c.depth_min, free_depth=float(free_depth),
-                    free_unseen_only=free_unseen_only, full=grid.shape)
+    settings = dict(
+        origin=origin,
+        voxel_size=grid.voxel_size,
+        truncation=t,
+        max_weight=float(max_weight),
+        fx=c.fx,
+        fy=c.fy,
+        cx=c.cx,
+        cy=c.cy,
+        depth_min=c.depth_min,
+        free_depth=float(free_depth),
+        free_unseen_only=free_unseen_only,
+        full=grid.shape,
+    )
     depths = [np.ascontiguousarray(d, np.float32) for d in depths]
     poses = [np.ascontiguousarray(X, np.float64) for X in poses]
 
@@ -165,8 +195,9 @@ def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: fl
         sdf, weight = _unpack(grid, b0, b1)
         offset = (int(b0[2]) * BLOCK, int(b0[1]) * BLOCK, int(b0[0]) * BLOCK)
         for f in tiles[key]:
-            kernel.fuse_depth(sdf, weight, depths[f], poses[f], offset=offset, far=fars[f],
-                              **settings)
+            kernel.fuse_depth(
+                sdf, weight, depths[f], poses[f], offset=offset, far=fars[f], **settings
+            )
         return key, sdf, weight
 
     before = grid.allocated
@@ -186,9 +217,12 @@ def fuse_blocks(grid: BlockGrid, depths, poses, camera_config, *, max_weight: fl
                 bar.update(1)
     finally:
         bar.close()
-    return FusionStats(frames=len(depths), tiles=len(keys),
-                       calls=sum(len(v) for v in tiles.values()),
-                       new_blocks=grid.allocated - before)
+    return FusionStats(
+        frames=len(depths),
+        tiles=len(keys),
+        calls=sum(len(v) for v in tiles.values()),
+        new_blocks=grid.allocated - before,
+    )
 
 
 def _unpack(grid, b0, b1):
@@ -210,8 +244,10 @@ def _unpack(grid, b0, b1):
         weight[have] = grid.weight[s].numpy()
     # (bz, by, bx, 8, 8, 8) -> (nz, ny, nx), C order for the kernel.
     shape = tuple(int(n) * BLOCK for n in nb)
-    return (np.ascontiguousarray(sdf.transpose(0, 3, 1, 4, 2, 5).reshape(shape)),
-            np.ascontiguousarray(weight.transpose(0, 3, 1, 4, 2, 5).reshape(shape)))
+    return (
+        np.ascontiguousarray(sdf.transpose(0, 3, 1, 4, 2, 5).reshape(shape)),
+        np.ascontiguousarray(weight.transpose(0, 3, 1, 4, 2, 5).reshape(shape)),
+    )
 
 
 def _pack(grid, b0, b1, sdf, weight):
@@ -223,7 +259,7 @@ def _pack(grid, b0, b1, sdf, weight):
     # Vertices past the grid's last one (the last blocks' overhang) are never fused or read.
     nx, ny, nz = grid.shape
     real = np.zeros(sdf.shape, bool)
-    real[:nz - b0[0] * BLOCK, :ny - b0[1] * BLOCK, :nx - b0[2] * BLOCK] = True
+    real[: nz - b0[0] * BLOCK, : ny - b0[1] * BLOCK, : nx - b0[2] * BLOCK] = True
 
     def blocks(a):
         return a.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).transpose(0, 2, 4, 1, 3, 5)

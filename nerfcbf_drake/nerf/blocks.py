@@ -1,5 +1,5 @@
 """Sparse voxel blocks: a vertex grid stored as 8x8x8-vertex blocks, allocated only where the
-map holds a surface (issue "Maps that scale with the world", step 1).
+map holds a surface.
 
 The dense map (`field.SdfGridField`) keeps a float for every vertex of the explored box, so its
 memory grows with the box's volume: mostly air, sky and the inside of walls in a large scene.
@@ -10,7 +10,7 @@ as a table of blocks, each in one of three states:
 * **free**: observed, and no surface within the truncation band anywhere in it: every vertex
   reads +truncation, observed (what fusion writes in empty space);
 * **unknown**: never observed: every vertex reads -truncation, unobserved (the solid stand-in
-  the dense renderer gives unobserved vertices, `fast_render.solid_unobserved`).
+  the dense renderer gives unobserved vertices, `depth_renderer.solid_unobserved`).
 
 So memory grows with the observed surface (allocated blocks) plus one byte and one int per
 block of the box for the table. Lookups (`vertex_values`, `query`) read exactly what the dense
@@ -102,8 +102,11 @@ class BlockGrid:
         free padding and never read.
         """
         sdf = torch.as_tensor(np.asarray(sdf, np.float32)) if not torch.is_tensor(sdf) else sdf
-        observed = (torch.as_tensor(np.asarray(observed, bool)) if not torch.is_tensor(observed)
-                    else observed.bool())
+        observed = (
+            torch.as_tensor(np.asarray(observed, bool))
+            if not torch.is_tensor(observed)
+            else observed.bool()
+        )
         nz, ny, nx = sdf.shape
         grid = cls(origin, voxel_size, (nx, ny, nz), truncation, device=sdf.device)
         nbx, nby, nbz = grid.block_shape
@@ -116,8 +119,9 @@ class BlockGrid:
         sb = s.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK).permute(0, 2, 4, 1, 3, 5)
         ob = o.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK).permute(0, 2, 4, 1, 3, 5)
         # Unobserved vertices in a real block (not padding) are what make it unknown.
-        real = torch.nn.functional.pad(torch.ones((nz, ny, nx), dtype=torch.bool,
-                                                  device=sdf.device), pad, value=False)
+        real = torch.nn.functional.pad(
+            torch.ones((nz, ny, nx), dtype=torch.bool, device=sdf.device), pad, value=False
+        )
         rb = real.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK).permute(0, 2, 4, 1, 3, 5)
         any_obs = (ob & rb).flatten(3).any(-1)
         any_unobs = (~ob & rb).flatten(3).any(-1)
@@ -132,8 +136,11 @@ class BlockGrid:
         if weights is None:
             w = o.float() * real.float()
         else:
-            w = torch.as_tensor(np.asarray(weights, np.float32)) if not torch.is_tensor(
-                weights) else weights.detach().float()
+            w = (
+                torch.as_tensor(np.asarray(weights, np.float32))
+                if not torch.is_tensor(weights)
+                else weights.detach().float()
+            )
             w = torch.nn.functional.pad(w.to(sdf.device), pad, value=0.0)
         wb = w.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK).permute(0, 2, 4, 1, 3, 5)
         grid.weight = wb[index].contiguous().clone()
@@ -155,13 +162,14 @@ class BlockGrid:
             n0, n = self.allocated, len(fresh)
             self.ensure_weights()
             self._reserve(n0 + n)
-            self.sdf = self._pools[0][:n0 + n]
-            self.observed = self._pools[1][:n0 + n]
-            self.weight = self._pools[2][:n0 + n]
+            self.sdf = self._pools[0][: n0 + n]
+            self.observed = self._pools[1][: n0 + n]
+            self.weight = self._pools[2][: n0 + n]
             self.sdf[n0:] = torch.where(free, self.truncation, -self.truncation).view(-1, 1, 1, 1)
             self.observed[n0:] = free.view(-1, 1, 1, 1)
-            self.weight[n0:] = torch.where(free, self.block_weight[fz, fy, fx],
-                                           0.0).view(-1, 1, 1, 1)
+            self.weight[n0:] = torch.where(free, self.block_weight[fz, fy, fx], 0.0).view(
+                -1, 1, 1, 1
+            )
             self.slot[fz, fy, fx] = torch.arange(n0, n0 + n, device=self.device)
             self.state[fz, fy, fx] = ALLOCATED
         return self.slot[bz, by, bx]
@@ -220,8 +228,9 @@ class BlockGrid:
             grown = torch.full(zyx, fill, dtype=old.dtype, device=dev)
             grown[at] = old
             setattr(self, name, grown)
-        self.origin = self.origin - torch.as_tensor(low * BLOCK * self.voxel_size,
-                                                    dtype=self.origin.dtype, device=dev)
+        self.origin = self.origin - torch.as_tensor(
+            low * BLOCK * self.voxel_size, dtype=self.origin.dtype, device=dev
+        )
         self.shape = tuple(int(n) for n in shape)
         self.block_shape = tuple(int(b) for b in new_nb)
 
@@ -264,16 +273,23 @@ class BlockGrid:
         """Pools with room for n blocks: the pool attributes are views of buffers grown by
         half again when full, so allocating block by block costs amortised O(1) copies."""
         pools = getattr(self, "_pools", None)
-        if pools is not None and pools[0].shape[0] >= n and all(
-                b.data_ptr() == p.data_ptr() for b, p in zip(
-                    pools, (self.sdf, self.observed, self.weight))):
+        if (
+            pools is not None
+            and pools[0].shape[0] >= n
+            and all(
+                b.data_ptr() == p.data_ptr()
+                for b, p in zip(pools, (self.sdf, self.observed, self.weight))
+            )
+        ):
             return
         capacity = max(n, int(1.5 * self.allocated), 64)
         current = (self.sdf, self.observed, self.weight)
-        self._pools = tuple(torch.empty((capacity,) + tuple(p.shape[1:]), dtype=p.dtype,
-                                        device=self.device) for p in current)
+        self._pools = tuple(
+            torch.empty((capacity,) + tuple(p.shape[1:]), dtype=p.dtype, device=self.device)
+            for p in current
+        )
         for buffer, p in zip(self._pools, current):
-            buffer[:p.shape[0]] = p
+            buffer[: p.shape[0]] = p
 
     # -- reading ------------------------------------------------------------------------
     def vertex_values(self, ijk, pool=None):
@@ -302,7 +318,7 @@ class BlockGrid:
 
     def query(self, points, pool=None):
         """Trilinear SDF at (..., 3) world points -> (...), reading what the dense grid with
-        its unobserved vertices made solid reads (`fast_render.solid_unobserved`); points
+        its unobserved vertices made solid reads (`depth_renderer.solid_unobserved`); points
         outside the grid read +truncation (as `SdfGridField.query_sdf`). Differentiable in
         `pool` (default `self.sdf`)."""
         shape = points.shape[:-1]
@@ -318,11 +334,12 @@ class BlockGrid:
                 for dz in (0, 1):
                     corner = base + torch.tensor([dx, dy, dz], device=self.device)
                     value, observed = self.vertex_values(corner, pool)
-                    value = torch.where(observed, value, torch.full_like(value,
-                                                                         -self.truncation))
-                    w = ((frac[:, 0] if dx else 1 - frac[:, 0]) *
-                         (frac[:, 1] if dy else 1 - frac[:, 1]) *
-                         (frac[:, 2] if dz else 1 - frac[:, 2]))
+                    value = torch.where(observed, value, torch.full_like(value, -self.truncation))
+                    w = (
+                        (frac[:, 0] if dx else 1 - frac[:, 0])
+                        * (frac[:, 1] if dy else 1 - frac[:, 1])
+                        * (frac[:, 2] if dz else 1 - frac[:, 2])
+                    )
                     out = out + w * value
         out = torch.where(inside, out, torch.full_like(out, self.truncation))
         return out.reshape(shape)
@@ -334,8 +351,7 @@ class BlockGrid:
         nbx, nby, nbz = self.block_shape
         t = self.truncation
         fill = torch.where(self.state == FREE, t, -t).float()
-        sb = fill.view(nbz, nby, nbx, 1, 1, 1).expand(nbz, nby, nbx, BLOCK, BLOCK,
-                                                       BLOCK).clone()
+        sb = fill.view(nbz, nby, nbx, 1, 1, 1).expand(nbz, nby, nbx, BLOCK, BLOCK, BLOCK).clone()
         ob = (self.state == FREE).view(nbz, nby, nbx, 1, 1, 1).expand_as(sb).clone()
         index = (self.slot >= 0).nonzero(as_tuple=True)
         sb[index] = self.sdf[self.slot[index]]
@@ -347,17 +363,21 @@ class BlockGrid:
     def stats(self) -> BlockStats:
         states = torch.bincount(self.state.flatten().long(), minlength=3)
         blocks = int(self.state.numel())
-        per_block = BLOCK ** 3 * (4 + 1)  # float32 SDF + one byte per observed bit.
+        per_block = BLOCK**3 * (4 + 1)  # float32 SDF + one byte per observed bit.
         nx, ny, nz = self.shape
-        return BlockStats(blocks=blocks, allocated=self.allocated, free=int(states[FREE]),
-                          unknown=int(states[UNKNOWN]),
-                          bytes=blocks * (8 + 1) + self.allocated * per_block,
-                          dense_bytes=nx * ny * nz * (4 + 1))
+        return BlockStats(
+            blocks=blocks,
+            allocated=self.allocated,
+            free=int(states[FREE]),
+            unknown=int(states[UNKNOWN]),
+            bytes=blocks * (8 + 1) + self.allocated * per_block,
+            dense_bytes=nx * ny * nz * (4 + 1),
+        )
 
 
 def _skip_region(block_active, own_index, own_active, cells, cap, lo, hi):
     """(hi - lo) blocks of (.., 8, 8, 8) uint8 skip values of the cell blocks lo .. hi - 1
-    ((bz, by, bx)): the dense skip grid's there (`fast_render.build_skip_grid`: L-inf distance
+    ((bz, by, bx)): the dense skip grid's there (`depth_renderer.build_skip_grid`: L-inf distance
     in cells to the nearest active cell, capped at `cap`), computed over the region plus a
     halo of `cap` cells (all that a capped distance depends on), so no dense grid of the
     whole box is built.
@@ -367,6 +387,7 @@ def _skip_region(block_active, own_index, own_active, cells, cap, lo, hi):
     others, -1 for the former; cells: the grid's cell counts (cells past them, in the last
     blocks, do not exist and are never active)."""
     from nerfcbf_drake.nerf import kernel
+
     full = np.array(own_index.shape)
     halo = -(-cap // BLOCK)
     lo, hi = np.asarray(lo), np.asarray(hi)
@@ -375,7 +396,7 @@ def _skip_region(block_active, own_index, own_active, cells, cap, lo, hi):
     n = b - a
     act = np.zeros((*n, BLOCK, BLOCK, BLOCK), bool)  # (bz, by, bx, 8, 8, 8)
     sub = tuple(slice(int(p), int(q)) for p, q in zip(a0, a1))
-    dst = tuple(slice(int(p - l), int(q - l)) for p, q, l in zip(a0, a1, a))
+    dst = tuple(slice(int(p - o), int(q - o)) for p, q, o in zip(a0, a1, a))
     act[dst] = block_active[sub][..., None, None, None]
     idx = own_index[sub]
     have = idx >= 0
@@ -391,7 +412,7 @@ def _skip_region(block_active, own_index, own_active, cells, cap, lo, hi):
     dist = kernel.chessboard_distance(cells_grid, cap)
     inner = dist.reshape(n[0], BLOCK, n[1], BLOCK, n[2], BLOCK).transpose(0, 2, 4, 1, 3, 5)
     e = hi - lo
-    return inner[halo:halo + e[0], halo:halo + e[1], halo:halo + e[2]]
+    return inner[halo : halo + e[0], halo : halo + e[1], halo : halo + e[2]]
 
 
 class _SkipTable:
@@ -413,7 +434,7 @@ class _SkipTable:
     def put(self, lo, rows):
         """Writes the (ez, ey, ex, 8, 8, 8) rows of the blocks from `lo` ((bz, by, bx))."""
         e = rows.shape[:3]
-        flat = rows.reshape(-1, BLOCK ** 3)
+        flat = rows.reshape(-1, BLOCK**3)
         same = (flat == flat[:, :1]).all(1)
         slots = np.empty(len(flat), np.int64)
         values = flat[same, 0]
@@ -428,8 +449,7 @@ class _SkipTable:
         if len(varied):
             self.chunks.append(flat[varied].reshape(-1, BLOCK, BLOCK, BLOCK).copy())
             self.rows += len(varied)
-        self.table[tuple(slice(int(l), int(l) + int(n)) for l, n in zip(lo, e))] = \
-            slots.reshape(e)
+        self.table[tuple(slice(int(s), int(s) + int(n)) for s, n in zip(lo, e))] = slots.reshape(e)
 
     def pool(self):
         return np.concatenate(self.chunks) if len(self.chunks) != 1 else self.chunks[0]
@@ -445,8 +465,7 @@ class _SkipTable:
         remap = -np.ones(256, np.int64)
         shared = self.constant >= 0
         where = np.searchsorted(live, self.constant[shared])
-        ok = (where < len(live)) & (live[np.minimum(where, len(live) - 1)] ==
-                                    self.constant[shared])
+        ok = (where < len(live)) & (live[np.minimum(where, len(live) - 1)] == self.constant[shared])
         remap[np.flatnonzero(shared)[ok]] = where[ok]
         self.constant = remap
 
@@ -462,8 +481,9 @@ def _blocks_of(grid, apron=0):
     side = BLOCK + apron
     s = padded.strides
     view = np.lib.stride_tricks.as_strided(
-        padded, shape + (side, side, side), tuple(BLOCK * v for v in s) + s, writeable=False)
-    return shape, view.reshape(-1, side ** 3)
+        padded, shape + (side, side, side), tuple(BLOCK * v for v in s) + s, writeable=False
+    )
+    return shape, view.reshape(-1, side**3)
 
 
 def _share_constant_blocks(rows, dtype, side):
@@ -475,9 +495,9 @@ def _share_constant_blocks(rows, dtype, side):
     table[constant] = which
     varied = np.flatnonzero(~constant)
     table[varied] = len(values) + np.arange(len(varied))
-    pool = np.empty((len(values) + len(varied), side ** 3), dtype)
-    pool[:len(values)] = values[:, None]
-    pool[len(values):] = rows[varied]
+    pool = np.empty((len(values) + len(varied), side**3), dtype)
+    pool[: len(values)] = values[:, None]
+    pool[len(values) :] = rows[varied]
     return table, pool.reshape(-1, side, side, side)
 
 
@@ -495,7 +515,7 @@ def _skip_tile(extent, halo) -> int:
     """Tile edge (blocks) to compute the skip grid of `extent` blocks in: all at once when
     that fits `SKIP_SCRATCH_CELLS` (no halos between tiles to pay for), else 16."""
     extent = np.asarray(extent, np.int64)
-    whole = int(np.prod(extent + 2 * halo)) * BLOCK ** 3
+    whole = int(np.prod(extent + 2 * halo)) * BLOCK**3
     return int(extent.max()) if whole <= SKIP_SCRATCH_CELLS else 16
 
 
@@ -511,8 +531,11 @@ def _affected_blocks(previous, grid, closed, band, cap, slot, state):
     their first layer. None where nothing can be reused: another grid shape or origin, slots
     that moved, other settings."""
     blocks, old = previous
-    if (getattr(blocks, "_settings", None) != (closed.tobytes(), float(band), int(cap))
-            or old.shape != grid.shape or not torch.equal(old.origin.cpu(), grid.origin.cpu())):
+    if (
+        getattr(blocks, "_settings", None) != (closed.tobytes(), float(band), int(cap))
+        or old.shape != grid.shape
+        or not torch.equal(old.origin.cpu(), grid.origin.cpu())
+    ):
         return None
     old_slot = old.slot.cpu().numpy()
     both = (old_slot >= 0) & (slot >= 0)
@@ -522,8 +545,9 @@ def _affected_blocks(previous, grid, closed, band, cap, slot, state):
     n = old.allocated
     if n:
         new_sdf, new_obs = grid.sdf.detach().cpu().numpy()[:n], grid.observed.cpu().numpy()[:n]
-        differs = ((new_sdf != old.sdf.detach().cpu().numpy()).reshape(n, -1).any(1)
-                   | (new_obs != old.observed.cpu().numpy()).reshape(n, -1).any(1))
+        differs = (new_sdf != old.sdf.detach().cpu().numpy()).reshape(n, -1).any(1) | (
+            new_obs != old.observed.cpu().numpy()
+        ).reshape(n, -1).any(1)
         changed[both] |= differs[slot[both]]
     affected = changed.copy()
     for dz in (0, 1):
@@ -531,7 +555,7 @@ def _affected_blocks(previous, grid, closed, band, cap, slot, state):
             for dx in (0, 1):
                 if dz or dy or dx:
                     nz_, ny_, nx_ = changed.shape
-                    affected[:nz_ - dz, :ny_ - dy, :nx_ - dx] |= changed[dz:, dy:, dx:]
+                    affected[: nz_ - dz, : ny_ - dy, : nx_ - dx] |= changed[dz:, dy:, dx:]
     return affected
 
 
@@ -559,26 +583,33 @@ class RenderBlocks:
     @classmethod
     def from_dense(cls, sdf, skip) -> "RenderBlocks":
         """The blocks of a (nz, ny, nx) float32 snapshot SDF and its (nz-1, ny-1, nx-1) uint8
-        skip grid (`fast_render.build_skip_grid`)."""
+        skip grid (`depth_renderer.build_skip_grid`)."""
         sdf = np.asarray(sdf, np.float32)
         skip = np.asarray(skip, np.uint8)
         if sdf.ndim != 3 or skip.shape != tuple(n - 1 for n in sdf.shape):
-            raise ValueError(f"RenderBlocks: skip {skip.shape} must have one cell per cell of "
-                             f"sdf {sdf.shape}")
+            raise ValueError(
+                f"RenderBlocks: skip {skip.shape} must have one cell per cell of sdf {sdf.shape}"
+            )
         vshape, vrows = _blocks_of(sdf, apron=1)
         cshape, crows = _blocks_of(skip)
         sdf_table, sdf_pool = _share_constant_blocks(vrows, np.float32, BLOCK + 1)
         skip_table, skip_pool = _share_constant_blocks(crows, np.uint8, BLOCK)
-        return cls(tuple(sdf.shape), sdf_table.reshape(vshape), sdf_pool,
-                   skip_table.reshape(cshape), skip_pool)
+        return cls(
+            tuple(sdf.shape),
+            sdf_table.reshape(vshape),
+            sdf_pool,
+            skip_table.reshape(cshape),
+            skip_pool,
+        )
 
     @classmethod
-    def from_grid(cls, grid: "BlockGrid", band: float, cap: int, closed_faces=None,
-                  previous=None) -> "RenderBlocks":
+    def from_grid(
+        cls, grid: "BlockGrid", band: float, cap: int, closed_faces=None, previous=None
+    ) -> "RenderBlocks":
         """The render blocks of a `BlockGrid`, without a dense copy of it: what the renderer
         reads of the dense grid it stands for (unobserved vertices solid, the outermost
-        vertex layer of each closed face solid, `fast_render.solid_unobserved` and
-        `close_faces`) and its skip grid (`fast_render.build_skip_grid`, computed region by
+        vertex layer of each closed face solid, `depth_renderer.solid_unobserved` and
+        `close_faces`) and its skip grid (`depth_renderer.build_skip_grid`, computed region by
         region over a halo of its cap: `_skip_region`), so renders are the dense snapshot's
         bit for bit (`tests/test_block_field.py`). Memory: the pools, one scratch region,
         and per block of the box a table entry and a flag.
@@ -594,8 +625,7 @@ class RenderBlocks:
         nx, ny, nz = grid.shape
         t = grid.truncation
         nbx, nby, nbz = grid.block_shape
-        closed = np.zeros((3, 2), bool) if closed_faces is None else np.asarray(closed_faces,
-                                                                                bool)
+        closed = np.zeros((3, 2), bool) if closed_faces is None else np.asarray(closed_faces, bool)
         slot = grid.slot.cpu().numpy()
         state = grid.state.cpu().numpy()
         pool = grid.sdf.detach().cpu().numpy()
@@ -611,7 +641,7 @@ class RenderBlocks:
             const[have] = np.where(same[slot[have]], flat[slot[have], 0], np.nan)
         # Blocks holding a vertex of a closed face's outer layer read -t there.
         on_face = np.zeros(const.shape, bool)
-        for axis, (n, nb) in enumerate(((nx, nbx), (ny, nby), (nz, nbz))):
+        for axis, (n, _nb) in enumerate(((nx, nbx), (ny, nby), (nz, nbz))):
             dim = 2 - axis  # (z, y, x) tables
             for side, b in ((0, 0), (1, (n - 1) // BLOCK)):
                 if closed[axis][side]:
@@ -619,11 +649,13 @@ class RenderBlocks:
                     index[dim] = b
                     on_face[tuple(index)] = True
         const[on_face & ~(const == -t)] = np.nan
+
         # A block's 9^3 slot reaches the first layer of its +x, +y, +z neighbours (past the
         # grid's end: its own last layer, the edge copy the kernel never reads).
         def shifted(a, dz, dy, dx):
             pad = np.pad(a, ((0, dz), (0, dy), (0, dx)), mode="edge")
             return pad[dz:, dy:, dx:]
+
         uniform = ~np.isnan(const)
         for dz in (0, 1):
             for dy in (0, 1):
@@ -637,9 +669,8 @@ class RenderBlocks:
         table[uniform] = np.searchsorted(values, const[uniform])
         own = np.argwhere(~uniform)  # (K, 3) (bz, by, bx)
         table[~uniform] = len(values) + np.arange(len(own))
-        sdf_pool = np.empty((len(values) + len(own), BLOCK + 1, BLOCK + 1, BLOCK + 1),
-                            np.float32)
-        sdf_pool[:len(values)] = values[:, None, None, None]
+        sdf_pool = np.empty((len(values) + len(own), BLOCK + 1, BLOCK + 1, BLOCK + 1), np.float32)
+        sdf_pool[: len(values)] = values[:, None, None, None]
         # Cell activity per block (cell blocks over the (nz-1, ny-1, nx-1) cells lie on the
         # vertex blocks): constant in uniform blocks, per cell in the others.
         kx, ky, kz = -(-(nx - 1) // BLOCK), -(-(ny - 1) // BLOCK), -(-(nz - 1) // BLOCK)
@@ -666,8 +697,10 @@ class RenderBlocks:
                 todo = np.flatnonzero(~keep)
         if len(todo):
             from nerfcbf_drake.nerf import kernel
-            rows, active = kernel.block_slots(slot, state, solid, own[todo], (nx, ny, nz), t,
-                                              band, closed, FREE)
+
+            rows, active = kernel.block_slots(
+                slot, state, solid, own[todo], (nx, ny, nz), t, band, closed, FREE
+            )
             sdf_pool[len(values) + todo] = rows
             own_active[todo] = active
 
@@ -682,8 +715,9 @@ class RenderBlocks:
         def put(skip, lo_, hi_):
             box = tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))
             if reach[box].any():
-                skip.put(lo_, _skip_region(block_active, own_index, own_active, cells, cap,
-                                           lo_, hi_))
+                skip.put(
+                    lo_, _skip_region(block_active, own_index, own_active, cells, cap, lo_, hi_)
+                )
             else:
                 skip.put(lo_, np.full(tuple(hi_ - lo_) + (BLOCK,) * 3, cap, np.uint8))
 
@@ -702,8 +736,9 @@ class RenderBlocks:
             skip.compact()
         else:
             skip = _SkipTable(tuple(cell_blocks))
-            for lo_, hi_ in _tiles(np.zeros(3, np.int64), cell_blocks,
-                                   _skip_tile(cell_blocks, halo)):
+            for lo_, hi_ in _tiles(
+                np.zeros(3, np.int64), cell_blocks, _skip_tile(cell_blocks, halo)
+            ):
                 put(skip, lo_, hi_)
         out = cls((nz, ny, nx), table, sdf_pool, skip.table, skip.pool())
         out._sdf_values, out._own_active, out._skip_constant = values, own_active, skip.constant
@@ -728,8 +763,12 @@ class RenderBlocks:
         for a in range(8):
             dx, dy, dz = a & 1, a >> 1 & 1, a >> 2
             v = self.sdf_pool[slot, lk + dz, lj + dy, li + dx].astype(np.float64)
-            out += v * np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1]) \
+            out += (
+                v
+                * np.where(dx, f[:, 0], 1 - f[:, 0])
+                * np.where(dy, f[:, 1], 1 - f[:, 1])
                 * np.where(dz, f[:, 2], 1 - f[:, 2])
+            )
         return np.where(inside, out, outside)
 
     @property
@@ -739,8 +778,12 @@ class RenderBlocks:
 
     @property
     def nbytes(self) -> int:
-        return int(self.sdf_table.nbytes + self.sdf_pool.nbytes + self.skip_table.nbytes
-                   + self.skip_pool.nbytes)
+        return int(
+            self.sdf_table.nbytes
+            + self.sdf_pool.nbytes
+            + self.skip_table.nbytes
+            + self.skip_pool.nbytes
+        )
 
     @property
     def dense_nbytes(self) -> int:

@@ -9,7 +9,8 @@ import dataclasses
 import logging
 import tempfile
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Optional
 
@@ -18,22 +19,32 @@ import torch
 from tqdm import tqdm
 
 from nerfcbf_drake.cache import CACHE_ENV, cache_root, check_writable
-from nerfcbf_drake.camera import cbf_camera_config
 from nerfcbf_drake.errors import UserError
-from nerfcbf_drake.nerf.calibration import (DEFAULT_CONFIDENCE, DEFAULT_DELTA, DEFAULT_VIEWS,
-                                             calibrate_margin,
-                                            coverage)
-from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
-from nerfcbf_drake.nerf.evaluation import color_metrics, depth_metrics, heldout_poses
-from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig, grid_layout
+from nerfcbf_drake.nerf.accuracy import color_metrics, depth_metrics, heldout_poses
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import BlockGrid
+from nerfcbf_drake.nerf.calibration import (
+    DEFAULT_CONFIDENCE,
+    DEFAULT_DELTA,
+    DEFAULT_VIEWS,
+    calibrate_margin,
+    coverage,
+)
+from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
+from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig, grid_layout
 from nerfcbf_drake.nerf.map import NerfMap, file_sha256, scene_info
-from nerfcbf_drake.nerf.scan import (ScanConfig, exclude_pixels, in_excluded_boxes,
-                                     plan_scan_poses, render_frames, scan_camera_config)
+from nerfcbf_drake.nerf.scan import (
+    ScanConfig,
+    exclude_pixels,
+    in_excluded_boxes,
+    plan_scan_poses,
+    render_frames,
+    scan_camera_config,
+)
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
-from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 _log = logging.getLogger(__name__)
 
@@ -110,8 +121,9 @@ BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage
 # (x2 during a commit); its colour pool (8 channels on 4^3 vertices at the default spacing)
 # with its moments, accumulator, mark and list; and per block of the box (the tables of the
 # grid and the renderer).
-BYTES_PER_BLOCK = (512 * (4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512)
-                   + 64 * (8 * (4 + 8 + 4) + 1 + 4))
+BYTES_PER_BLOCK = (
+    512 * (4 + 1 + 8 + 4 + 1 + 4) + 2 * (729 * 4 + 512) + 64 * (8 * (4 + 8 + 4) + 1 + 4)
+)
 BYTES_PER_BOX_BLOCK = 8 + 1 + 4 + 2 * (4 + 4) + 1
 # Share of a block build's memory budget kept for the blocks (the frames get the rest):
 # the allocated blocks are known only once the frames are fused.
@@ -124,7 +136,7 @@ BLOCK_SHARE = 0.35
 # a 4-byte list entry per vertex of each grid (~6 bytes per SDF vertex).
 BYTES_PER_VERTEX = 70
 # Bytes the build holds besides the grid and frames: torch, Drake's renderer, the mesh.
-BASE_BYTES = 600 * 2 ** 20
+BASE_BYTES = 600 * 2**20
 # The widest vertical half-angle of the robot's cameras (ring4-tall: atan(50 / 60) = 39.8
 # deg): a level camera at the robot's height sees nothing within depth_max above
 # height + depth_max * tan of it, so the grid stops there.
@@ -132,10 +144,12 @@ VIEW_HALF_ANGLE = np.radians(40.0)
 CAMERA_HEADROOM = 0.5  # m of map kept above the robot's cameras, whatever the scene's top.
 MIN_FRAMES = 100  # A frame budget below this would not observe a region.
 
+
 def robot_heights(scene):
     """The robot camera's height in this scene (from its start pose), as a list."""
     try:
-        from nerfcbf_drake.scene import default_start_pose
+        from nerfcbf_drake.scenes.scene import default_start_pose
+
         return [float(default_start_pose(scene)[2])]
     except (ImportError, ValueError, RuntimeError, AttributeError):
         return []
@@ -179,10 +193,12 @@ def explored_field_config(field_config, lo, hi, max_vertices):
     while True:
         scale = voxel / base
         coarse = dataclasses.replace(
-            field_config, voxel_size=float(voxel),
+            field_config,
+            voxel_size=float(voxel),
             color_voxel_size=float(field_config.color_voxel_size * scale),
             truncation=float(field_config.truncation * scale),
-            padding=float(field_config.padding * scale))
+            padding=float(field_config.padding * scale),
+        )
         if grid_vertices(lo, hi, coarse) <= max_vertices:
             return coarse.validate()
         voxel = round(voxel + 0.01, 2)
@@ -200,36 +216,43 @@ def plan_build(scene, config, seed=0, progress=True):
     if not config.memory_gib > 0:
         raise ValueError(f"memory_gib must be > 0, got {config.memory_gib}")
     if config.storage not in BUILD_STORAGES:
-        raise ValueError(f"BuildConfig.storage must be one of {', '.join(BUILD_STORAGES)}, "
-                         f"got {config.storage!r}")
+        raise ValueError(
+            f"BuildConfig.storage must be one of {', '.join(BUILD_STORAGES)}, "
+            f"got {config.storage!r}"
+        )
     heights = robot_heights(scene)
     scan_cam = scan_camera_config(config.scan)
-    budget = config.memory_gib * 2 ** 30
-    poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=heights,
-                            progress=progress)
+    budget = config.memory_gib * 2**30
+    poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=heights, progress=progress)
     lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
     if config.storage == "blocks":
         # The configured voxel (memory follows the surface), or the dense grid's fit.
-        field_config = explored_field_config(
-            config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX)) if config.fit_voxel \
+        field_config = (
+            explored_field_config(config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX))
+            if config.fit_voxel
             else config.field
+        )
         grid_bytes = BLOCK_SHARE * budget
     else:
-        field_config = explored_field_config(config.field, lo, hi,
-                                             int(0.5 * budget / BYTES_PER_VERTEX))
+        field_config = explored_field_config(
+            config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX)
+        )
         grid_bytes = BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
     if not config.scan.max_frames:
         frame_bytes = scan_cam.width * scan_cam.height * (4 + 3)  # z-depth + RGB.
         left = budget - BASE_BYTES - grid_bytes
         max_frames = int(left // frame_bytes)
         if max_frames < MIN_FRAMES:
-            raise ValueError(f"memory_gib {config.memory_gib} leaves room for {max(max_frames, 0)}"
-                             f" scan frames of scene '{scene.name}' (at least {MIN_FRAMES}): "
-                             "raise it or lower the scan radius")
+            raise ValueError(
+                f"memory_gib {config.memory_gib} leaves room for {max(max_frames, 0)}"
+                f" scan frames of scene '{scene.name}' (at least {MIN_FRAMES}): "
+                "raise it or lower the scan radius"
+            )
         if len(poses) > max_frames:
             scan = dataclasses.replace(config.scan, max_frames=max_frames)
-            poses = plan_scan_poses(scene, scan, seed=seed, extra_heights=heights,
-                                    progress=progress)
+            poses = plan_scan_poses(
+                scene, scan, seed=seed, extra_heights=heights, progress=progress
+            )
             lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
     return poses, field_config, (lo, hi)
 
@@ -238,8 +261,9 @@ def _heldout(scene, config, seed):
     """The held-out views: poses, Drake's true depth and colour there (one renderer), and
     the camera."""
     cam = cbf_camera_config()
-    X = heldout_poses(scene, config.n_heldout, seed=seed + 777, config=config.scan,
-                      heights=robot_heights(scene))
+    X = heldout_poses(
+        scene, config.n_heldout, seed=seed + 777, config=config.scan, heights=robot_heights(scene)
+    )
     renderer = SceneRenderer(scene, cam)
     return X, renderer.render_depth(X), renderer.render_color(X), cam
 
@@ -248,7 +272,7 @@ def build_map(scene, config=None, seed=0, progress=True):
     """Scans `scene` with Drake and trains a map of it.
 
     Args:
-        scene: nerfcbf_drake.scene.Scene.
+        scene: nerfcbf_drake.scenes.scene.Scene.
         config: BuildConfig.
         seed: seeds the scan's yaw offsets, ray sampling and held-out views.
         progress: show tqdm progress bars.
@@ -265,9 +289,11 @@ def build_map(scene, config=None, seed=0, progress=True):
 
     poses, field_config, (lo, hi) = plan_build(scene, config, seed, progress)
     if progress and field_config is not config.field:
-        print(f"map grid: {lo.round(2)} .. {hi.round(2)} m at {100 * field_config.voxel_size:.0f}"
-              f" cm voxels (the configured {100 * config.field.voxel_size:.0f} cm would exceed "
-              f"half of memory_gib {config.memory_gib})")
+        print(
+            f"map grid: {lo.round(2)} .. {hi.round(2)} m at {100 * field_config.voxel_size:.0f}"
+            f" cm voxels (the configured {100 * config.field.voxel_size:.0f} cm would exceed "
+            f"half of memory_gib {config.memory_gib})"
+        )
     scan_cam = scan_camera_config(config.scan)
     with tqdm(total=len(poses), desc="scan (Drake render)", disable=not progress) as bar:
         depths, colors = render_frames(SceneRenderer(scene, scan_cam), poses, progress=bar)
@@ -285,21 +311,27 @@ def build_map(scene, config=None, seed=0, progress=True):
     free_depth = scan_cam.depth_max - field_config.truncation if free_no_return else 0.0
     train_config = config.train
     if config.storage == "blocks":
-        nerf_map = _fuse_block_map(scene, field_config, (lo, hi), depths, poses, scan_cam,
-                                   config, free_depth, progress)
+        nerf_map = _fuse_block_map(
+            scene, field_config, (lo, hi), depths, poses, scan_cam, config, free_depth, progress
+        )
         # No map-guided samples (their renderer reads a dense grid); colour as configured.
         train_config = dataclasses.replace(config.train, n_guided=0)
     else:
-        nerf_map = NerfMap.for_scene(scene, field_config, device=config.device,
-                                     bounds=(lo, hi))
+        nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
         if boxes:
             # Recorded first: a map with regions left out reads views from inside unobserved
             # space as blocked (`NerfMap.blocks_inside_unobserved`), in its checks too.
             nerf_map.metadata["exclude_boxes"] = [dataclasses.asdict(b) for b in boxes]
         with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
-            weights = fuse_frames(nerf_map.field, depths, poses, scan_cam,
-                                  max_weight=config.train.max_fusion_weight, progress=bar,
-                                  free_depth=free_depth)
+            weights = fuse_frames(
+                nerf_map.field,
+                depths,
+                poses,
+                scan_cam,
+                max_weight=config.train.max_fusion_weight,
+                progress=bar,
+                free_depth=free_depth,
+            )
         # The vertices fusion updated are the ones the scan observed (nerf.observed): the
         # rest renders as occupied from the first commit on.
         nerf_map.observed = weights > 0
@@ -312,8 +344,9 @@ def build_map(scene, config=None, seed=0, progress=True):
 
     X_held, true_held, true_held_color, cam = _heldout(scene, config, seed)
     nerf_map.commit()
-    history = [{"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held,
-                                                cam)}]
+    history = [
+        {"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)}
+    ]
     frames = FrameSet(depths, colors, poses, scan_cam, device=config.device, excluded=excluded)
     trainer = MapTrainer(nerf_map.field, train_config, seed=seed)
     # Leave time for the final check and saving.
@@ -335,8 +368,9 @@ def build_map(scene, config=None, seed=0, progress=True):
                 nerf_map.commit()
                 m = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
                 history.append({"iteration": iteration, **m})
-                bar.set_postfix(loss=f"{losses['loss']:.4f}",
-                                heldout_l1_cm=f"{100 * m['depth_l1']:.2f}")
+                bar.set_postfix(
+                    loss=f"{losses['loss']:.4f}", heldout_l1_cm=f"{100 * m['depth_l1']:.2f}"
+                )
                 t_checks += time.perf_counter() - t_check
     t_refine = time.perf_counter() - t_refine0 - t_checks
     torch.set_num_threads(saved_threads)
@@ -347,68 +381,94 @@ def build_map(scene, config=None, seed=0, progress=True):
     t_calibration = time.perf_counter()
     calibrate_map(nerf_map, scene, config, progress)
     t_calibration = time.perf_counter() - t_calibration
-    nerf_map.metadata.update({
-        "seed": seed,
-        "scan_frames": int(len(poses)),
-        "grid_bounds": [[float(v) for v in lo], [float(v) for v in hi]],
-        "grid_vertices": int(np.prod(nerf_map.field.grid_shape)),
-        "storage": config.storage,
-        "free_no_return": bool(free_no_return),
-        "scan_resolution": [scan_cam.width, scan_cam.height],
-        "iterations": iteration,
-        "time_scan_s": round(t_scan, 2),
-        "time_fuse_s": round(t_fuse, 2),
-        "time_refine_s": round(t_refine, 2),
-        "time_checks_s": round(t_checks, 2),
-        "time_calibration_s": round(t_calibration, 2),
-        "observed_fraction": _observed_fraction(nerf_map),
-        "time_total_s": round(time.perf_counter() - start, 2),
-        "heldout_depth_l1_m": final["depth_l1"],
-        "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
-        "heldout_color_l1": colour["color_l1"],
-        "heldout_color_psnr_db": colour["color_psnr_db"],
-        "heldout_color_l1_grey": colour["color_l1_grey"],
-        "heldout_history": history,
-        "torch_version": str(torch.__version__),
-        "threads": torch.get_num_threads(),
-    })
+    nerf_map.metadata.update(
+        {
+            "seed": seed,
+            "scan_frames": int(len(poses)),
+            "grid_bounds": [[float(v) for v in lo], [float(v) for v in hi]],
+            "grid_vertices": int(np.prod(nerf_map.field.grid_shape)),
+            "storage": config.storage,
+            "free_no_return": bool(free_no_return),
+            "scan_resolution": [scan_cam.width, scan_cam.height],
+            "iterations": iteration,
+            "time_scan_s": round(t_scan, 2),
+            "time_fuse_s": round(t_fuse, 2),
+            "time_refine_s": round(t_refine, 2),
+            "time_checks_s": round(t_checks, 2),
+            "time_calibration_s": round(t_calibration, 2),
+            "observed_fraction": _observed_fraction(nerf_map),
+            "time_total_s": round(time.perf_counter() - start, 2),
+            "heldout_depth_l1_m": final["depth_l1"],
+            "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
+            "heldout_color_l1": colour["color_l1"],
+            "heldout_color_psnr_db": colour["color_psnr_db"],
+            "heldout_color_l1_grey": colour["color_l1_grey"],
+            "heldout_history": history,
+            "torch_version": str(torch.__version__),
+            "threads": torch.get_num_threads(),
+        }
+    )
     if boxes:
         nerf_map.metadata["excluded_pixel_fraction"] = float(excluded.mean())
     return nerf_map
 
 
-def _fuse_block_map(scene, field_config, bounds, depths, poses, scan_cam, config, free_depth,
-                    progress):
+def _fuse_block_map(
+    scene, field_config, bounds, depths, poses, scan_cam, config, free_depth, progress
+):
     """A map on sparse blocks (`BuildConfig.storage = "blocks"`): the scan's frames fused
     into a `BlockGrid` over the explored box at the configured voxel, its pool the trainable
     SDF of a `BlockSdfField`."""
     # The grid an SdfGridField over the box would have: the same vertices, in blocks.
     origin, shape = grid_layout(bounds[0], bounds[1], field_config)
-    grid = BlockGrid(torch.tensor(origin, dtype=torch.float32), field_config.voxel_size,
-                     shape, field_config.truncation)
-    fuse_blocks(grid, depths, poses, scan_cam, max_weight=config.train.max_fusion_weight,
-                free_depth=free_depth, progress=progress)
+    grid = BlockGrid(
+        torch.tensor(origin, dtype=torch.float32),
+        field_config.voxel_size,
+        shape,
+        field_config.truncation,
+    )
+    fuse_blocks(
+        grid,
+        depths,
+        poses,
+        scan_cam,
+        max_weight=config.train.max_fusion_weight,
+        free_depth=free_depth,
+        progress=progress,
+    )
     grid.drop_weights()  # Training, checks and the checkpoint do not read them.
     if grid.allocated == 0:
-        raise UserError(f"the scan of scene '{scene.name}' observed no surface to map (no "
-                        "block allocated): check the start pose and the scan radius")
+        raise UserError(
+            f"the scan of scene '{scene.name}' observed no surface to map (no "
+            "block allocated): check the start pose and the scan radius"
+        )
     # What training will hold, now that the blocks are known: over their share of the
     # budget, the build goes on (the frames are already in memory) but says so.
     need = BYTES_PER_BLOCK * grid.allocated + BYTES_PER_BOX_BLOCK * grid.state.numel()
-    share = BLOCK_SHARE * config.memory_gib * 2 ** 30
+    share = BLOCK_SHARE * config.memory_gib * 2**30
     if need > share:
-        _log.warning("the map's %d blocks need about %.2f GiB to train, over the %.2f GiB "
-                     "the build kept for them (%.0f %% of memory_gib %.1f): expect a peak "
-                     "above memory_gib; a coarser --voxel or a narrower --truncation "
-                     "allocates fewer", grid.allocated, need / 2 ** 30, share / 2 ** 30,
-                     100 * BLOCK_SHARE, config.memory_gib)
+        _log.warning(
+            "the map's %d blocks need about %.2f GiB to train, over the %.2f GiB "
+            "the build kept for them (%.0f %% of memory_gib %.1f): expect a peak "
+            "above memory_gib; a coarser --voxel or a narrower --truncation "
+            "allocates fewer",
+            grid.allocated,
+            need / 2**30,
+            share / 2**30,
+            100 * BLOCK_SHARE,
+            config.memory_gib,
+        )
     # Colour on the blocks where the build trains it (`w_color = 0`: geometry only, no pool).
     field = BlockSdfField(grid, field_config, color=config.train.w_color > 0)
     field.construct_bounds = ([float(v) for v in bounds[0]], [float(v) for v in bounds[1]])
     nerf_map = NerfMap(field, scene=scene_info(scene))
-    nerf_map.metadata.update({"blocks_allocated": int(grid.allocated),
-                              "blocks_total": int(grid.state.numel()),
-                              "block_training_bytes_estimate": int(need)})
+    nerf_map.metadata.update(
+        {
+            "blocks_allocated": int(grid.allocated),
+            "blocks_total": int(grid.state.numel()),
+            "block_training_bytes_estimate": int(need),
+        }
+    )
     return nerf_map
 
 
@@ -417,11 +477,14 @@ def _check_block_build(config):
     if config.storage != "blocks":
         return
     if config.scan.exclude_boxes:
-        raise UserError("a map on sparse blocks cannot leave regions out yet (exclude_boxes): "
-                        "build it with storage 'dense'")
+        raise UserError(
+            "a map on sparse blocks cannot leave regions out yet (exclude_boxes): "
+            "build it with storage 'dense'"
+        )
     if torch.device(config.device).type != "cpu":
-        raise UserError(f"a map on sparse blocks is fused and rendered on the CPU; got device "
-                        f"{config.device!r}")
+        raise UserError(
+            f"a map on sparse blocks is fused and rendered on the CPU; got device {config.device!r}"
+        )
 
 
 def _observed_fraction(nerf_map):
@@ -455,17 +518,29 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
     config = config or BuildConfig()
     heights = robot_heights(scene)
     if not heights:
-        _log.warning("scene '%s' has no robot start pose: map left uncalibrated (margin 0)",
-                     scene.name)
+        _log.warning(
+            "scene '%s' has no robot start pose: map left uncalibrated (margin 0)", scene.name
+        )
         return None
-    calibration = calibrate_margin(nerf_map, scene, heights[0], delta=config.margin_delta,
-                                   n_views=config.calibration_views,
-                                   confidence=config.margin_confidence or None,
-                                   progress=progress, scan=config.scan)
+    calibration = calibrate_margin(
+        nerf_map,
+        scene,
+        heights[0],
+        delta=config.margin_delta,
+        n_views=config.calibration_views,
+        confidence=config.margin_confidence or None,
+        progress=progress,
+        scan=config.scan,
+    )
     if config.coverage_views:
-        calibration["coverage"] = coverage(nerf_map, scene, heights[0],
-                                           n_views=config.coverage_views, progress=progress,
-                                           scan=config.scan)
+        calibration["coverage"] = coverage(
+            nerf_map,
+            scene,
+            heights[0],
+            n_views=config.coverage_views,
+            progress=progress,
+            scan=config.scan,
+        )
     return calibration
 
 
@@ -500,8 +575,9 @@ def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device
     try:
         check_writable(path.parent, "map cache directory")
     except UserError as e:
-        raise UserError(f"{e}; set {CACHE_ENV} to a writable directory, or pass a map file "
-                        "(config key 'map')") from None
+        raise UserError(
+            f"{e}; set {CACHE_ENV} to a writable directory, or pass a map file (config key 'map')"
+        ) from None
     if progress:
         print(f"no map for scene '{scene.name}' yet: building one into {path}")
     nerf_map = build_map(scene, config, seed=seed, progress=progress)

@@ -29,11 +29,11 @@ import math
 import numpy as np
 from tqdm import tqdm
 
-from nerfcbf_drake.barrier import min_depth
-from nerfcbf_drake.camera import cbf_camera_config, planar_poses_to_X_WC
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY
 from nerfcbf_drake.nerf.scan import ScanConfig, plan_viewpoints, point_triangle_distance
-from nerfcbf_drake.rendering import SceneRenderer
+from nerfcbf_drake.safety.barrier import min_depth
+from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 DEFAULT_DELTA = 0.01
 DEFAULT_CONFIDENCE = 0.95  # Probability over calibration sets that the map's risk is <= delta.
@@ -68,8 +68,9 @@ def query_poses(scene, n, height, seed, config=None, min_clearance=0.05):
     return planar_poses_to_X_WC(poses[:n])
 
 
-def min_depth_scores(nerf_map, scene, X_WC, camera_config=None, batch=200, progress=False,
-                     desc="min-depth scores"):
+def min_depth_scores(
+    nerf_map, scene, X_WC, camera_config=None, batch=200, progress=False, desc="min-depth scores"
+):
     """Signed min-depth errors (n,): the map's min depth (as the filter queries it, before any
     margin) minus the true one (Drake), both with the barrier's pixel rules (`progress`: a
     tqdm bar named `desc`)."""
@@ -78,7 +79,7 @@ def min_depth_scores(nerf_map, scene, X_WC, camera_config=None, batch=200, progr
     scores = []
     with tqdm(total=len(X_WC), desc=desc, disable=not progress) as bar:
         for start in range(0, len(X_WC), batch):
-            X = X_WC[start:start + batch]
+            X = X_WC[start : start + batch]
             true = min_depth(renderer.render_depth(X), cam.depth_max)
             pred = np.minimum(nerf_map.render_min_depth(X, cam), cam.depth_max)
             scores.append(pred - true)
@@ -113,13 +114,24 @@ def conformal_upper_bound(scores, delta, confidence=DEFAULT_CONFIDENCE):
 
 
 def _score_stats(scores):
-    return {f"score_{name}_m": float(np.percentile(scores, q)) for name, q in
-            (("p50", 50), ("p95", 95), ("p99", 99), ("max", 100))}
+    return {
+        f"score_{name}_m": float(np.percentile(scores, q))
+        for name, q in (("p50", 50), ("p95", 95), ("p99", 99), ("max", 100))
+    }
 
 
-def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAULT_VIEWS,
-                     seed=CALIBRATION_SEED, min_clearance=0.05, confidence=DEFAULT_CONFIDENCE,
-                     progress=False, scan=None):
+def calibrate_margin(
+    nerf_map,
+    scene,
+    height,
+    delta=DEFAULT_DELTA,
+    n_views=DEFAULT_VIEWS,
+    seed=CALIBRATION_SEED,
+    min_clearance=0.05,
+    confidence=DEFAULT_CONFIDENCE,
+    progress=False,
+    scan=None,
+):
     """Calibrates the map's margin on n_views query-like views; stores it in the metadata
     (`progress`: show a tqdm bar). `scan` is the ScanConfig the map was built with: the views
     lie in the region it explored (its radius), not beyond the map.
@@ -130,24 +142,44 @@ def calibrate_margin(nerf_map, scene, height, delta=DEFAULT_DELTA, n_views=DEFAU
     X = query_poses(scene, n_views, height, seed, config=scan, min_clearance=min_clearance)
     scores = min_depth_scores(nerf_map, scene, X, progress=progress, desc="calibrate margin")
     bound = conformal_upper_bound(scores, delta, confidence)
-    calibration = {"margin_m": max(bound, 0.0), "conformal_bound_m": bound, "delta": delta,
-                   "confidence": confidence,
-                   "rank": conformal_rank(len(scores), delta, confidence),
-                   "n_views": int(len(scores)), "seed": seed, "height_m": float(height),
-                   "min_clearance_m": min_clearance,
-                   **_score_stats(scores)}
+    calibration = {
+        "margin_m": max(bound, 0.0),
+        "conformal_bound_m": bound,
+        "delta": delta,
+        "confidence": confidence,
+        "rank": conformal_rank(len(scores), delta, confidence),
+        "n_views": int(len(scores)),
+        "seed": seed,
+        "height_m": float(height),
+        "min_clearance_m": min_clearance,
+        **_score_stats(scores),
+    }
     nerf_map.metadata[CALIBRATION_KEY] = calibration
     return calibration
 
 
-def coverage(nerf_map, scene, height, n_views=DEFAULT_VIEWS, seed=COVERAGE_SEED,
-             min_clearance=0.05, margin=None, progress=False, scan=None):
+def coverage(
+    nerf_map,
+    scene,
+    height,
+    n_views=DEFAULT_VIEWS,
+    seed=COVERAGE_SEED,
+    min_clearance=0.05,
+    margin=None,
+    progress=False,
+    scan=None,
+):
     """Violation rate of the margin on fresh views: the fraction whose score exceeds it
     (`progress`: show a tqdm bar; `scan` as in `calibrate_margin`)."""
     margin = nerf_map.calibrated_margin if margin is None else margin
     X = query_poses(scene, n_views, height, seed, config=scan, min_clearance=min_clearance)
     scores = min_depth_scores(nerf_map, scene, X, progress=progress, desc="margin coverage")
     violations = int((scores > margin).sum())
-    return {"margin_m": margin, "n_views": int(len(scores)), "seed": seed,
-            "violations": violations, "violation_rate": violations / len(scores),
-            **_score_stats(scores)}
+    return {
+        "margin_m": margin,
+        "n_views": int(len(scores)),
+        "seed": seed,
+        "violations": violations,
+        "violation_rate": violations / len(scores),
+        **_score_stats(scores),
+    }

@@ -24,7 +24,8 @@ not kept (a loaded map resumes fusion at 1 per observed vertex).
 Loading raises `MapCheckpointError` with a message that says what is wrong and what to do:
 an unreadable or truncated file, another format, another version, a checksum mismatch, or a
 map built for a scene whose bounds do not overlap the one given (a map built for another version
-of the same scene, e.g. before a box was put down, loads with a warning naming both). `MapCheckpointError` is a `UserError` (the
+of the same scene, e.g. before a box was put down, loads with a warning naming both).
+`MapCheckpointError` is a `UserError` (the
 command-line tools print it as one line) and, as before, a `RuntimeError`.
 """
 
@@ -78,12 +79,20 @@ def _block_payload(nerf_map):
     convention)."""
     field = nerf_map.field
     g = field.grid
-    state = {"slot": g.slot.cpu().to(torch.int32).clone(), "state": g.state.cpu().clone(),
-             "block_weight": g.block_weight.cpu().clone(), "sdf": g.sdf.detach().cpu().clone()}
+    state = {
+        "slot": g.slot.cpu().to(torch.int32).clone(),
+        "state": g.state.cpu().clone(),
+        "block_weight": g.block_weight.cpu().clone(),
+        "sdf": g.sdf.detach().cpu().clone(),
+    }
     if field.has_color:
         state["color_grid"] = field.color_pool().cpu().clone()
-        state.update({f"decoder.{k}": v.detach().cpu().clone()
-                      for k, v in field.decoder.state_dict().items()})
+        state.update(
+            {
+                f"decoder.{k}": v.detach().cpu().clone()
+                for k, v in field.decoder.state_dict().items()
+            }
+        )
     observed, observed_shape = pack_observed(g.observed)
     return {
         "format": FORMAT_NAME,
@@ -95,7 +104,8 @@ def _block_payload(nerf_map):
         "origin": [float(v) for v in g.origin.cpu()],
         "grid_shape": list(g.shape),
         "state_dict": state,
-        "observed": observed, "observed_shape": observed_shape,
+        "observed": observed,
+        "observed_shape": observed_shape,
         "scene": json.loads(json.dumps(nerf_map.scene)),
         "metadata": json.loads(json.dumps(nerf_map.metadata, default=str)),
     }
@@ -106,24 +116,32 @@ def _load_blocks(payload, path):
     names = {f.name for f in dataclasses.fields(FieldConfig)}
     config = FieldConfig(**{k: v for k, v in payload["field_config"].items() if k in names})
     state = payload["state_dict"]
-    grid = BlockGrid(payload["origin"], config.voxel_size, payload["grid_shape"],
-                     config.truncation)
+    grid = BlockGrid(payload["origin"], config.voxel_size, payload["grid_shape"], config.truncation)
     slot, block_state = state["slot"].to(torch.int64), state["state"]
     sdf = state["sdf"]
     if tuple(slot.shape) != tuple(grid.slot.shape) or slot.shape != block_state.shape:
-        raise MapCheckpointError(f"map checkpoint {path}: block table shape "
-                                 f"{tuple(slot.shape)} does not match the grid's "
-                                 f"{tuple(grid.slot.shape)}")
+        raise MapCheckpointError(
+            f"map checkpoint {path}: block table shape "
+            f"{tuple(slot.shape)} does not match the grid's "
+            f"{tuple(grid.slot.shape)}"
+        )
     n = sdf.shape[0]
     used = slot[slot >= 0]
-    if (sdf.dim() != 4 or tuple(sdf.shape[1:]) != (BLOCK,) * 3 or int(slot.max()) >= n
-            or len(used) != n or len(torch.unique(used)) != n):
-        raise MapCheckpointError(f"map checkpoint {path}: its block table and pool of "
-                                 f"{n} blocks do not agree")
+    if (
+        sdf.dim() != 4
+        or tuple(sdf.shape[1:]) != (BLOCK,) * 3
+        or int(slot.max()) >= n
+        or len(used) != n
+        or len(torch.unique(used)) != n
+    ):
+        raise MapCheckpointError(
+            f"map checkpoint {path}: its block table and pool of {n} blocks do not agree"
+        )
     observed = unpack_observed(payload["observed"], payload["observed_shape"])
     if tuple(observed.shape) != tuple(sdf.shape):
-        raise MapCheckpointError(f"map checkpoint {path}: observed bits "
-                                 f"{tuple(observed.shape)} do not match the pool")
+        raise MapCheckpointError(
+            f"map checkpoint {path}: observed bits {tuple(observed.shape)} do not match the pool"
+        )
     grid.slot, grid.state = slot, block_state.to(torch.uint8)
     grid.block_weight = state["block_weight"].float()
     grid.sdf, grid.observed = sdf.float().contiguous(), observed
@@ -132,12 +150,15 @@ def _load_blocks(payload, path):
     field = BlockSdfField(grid, config, color=color)
     if color:
         if tuple(state["color_grid"].shape) != tuple(field.color_grid.shape):
-            raise MapCheckpointError(f"map checkpoint {path}: colour pool "
-                                     f"{tuple(state['color_grid'].shape)} does not match "
-                                     f"the block pool's {tuple(field.color_grid.shape)}")
+            raise MapCheckpointError(
+                f"map checkpoint {path}: colour pool "
+                f"{tuple(state['color_grid'].shape)} does not match "
+                f"the block pool's {tuple(field.color_grid.shape)}"
+            )
         field.color_grid.data.copy_(state["color_grid"])
-        field.decoder.load_state_dict({k[len("decoder."):]: v for k, v in state.items()
-                                       if k.startswith("decoder.")})
+        field.decoder.load_state_dict(
+            {k[len("decoder.") :]: v for k, v in state.items() if k.startswith("decoder.")}
+        )
     field.construct_bounds = (payload["construct_lo"], payload["construct_hi"])
     return field
 
@@ -196,30 +217,36 @@ def _read(path):
     if not path.is_file():
         raise MapCheckpointError(f"map checkpoint not found: {path}")
     if path.stat().st_size == 0:
-        raise MapCheckpointError(f"map checkpoint {path} is empty (corrupt); rebuild it with "
-                                 "`python -m diagrams.build_room1_map`")
+        raise MapCheckpointError(
+            f"map checkpoint {path} is empty (corrupt); rebuild it with "
+            "`python -m diagrams.build_room1_map`"
+        )
     try:
         payload = read_payload(path)  # Compressed (saved since 2026-12-22) or plain torch.
     except Exception as e:  # torch and gzip raise several types for damaged data.
         raise MapCheckpointError(
             f"map checkpoint {path} is corrupt or not a map file ({type(e).__name__}: {e}); "
-            "rebuild it with `python -m diagrams.build_room1_map`") from e
+            "rebuild it with `python -m diagrams.build_room1_map`"
+        ) from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
         raise MapCheckpointError(f"{path} is not a nerfcbf_drake map checkpoint")
     version = payload.get("version")
     if version != FORMAT_VERSION:
         raise MapCheckpointError(
             f"map checkpoint {path} has format version {version}, this code reads version "
-            f"{FORMAT_VERSION}; rebuild it with `python -m diagrams.build_room1_map`")
+            f"{FORMAT_VERSION}; rebuild it with `python -m diagrams.build_room1_map`"
+        )
     try:  # Before anything reads the entries (a tampered config could ask for a huge grid).
         intact = _checksum(payload) == payload["checksum"]
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise MapCheckpointError(
-            f"map checkpoint {path} is incomplete or malformed ({type(e).__name__}: {e})") from e
+            f"map checkpoint {path} is incomplete or malformed ({type(e).__name__}: {e})"
+        ) from e
     if not intact:
         raise MapCheckpointError(
             f"map checkpoint {path} is corrupt or was edited (checksum mismatch over its "
-            "tensors, config and metadata); rebuild it")
+            "tensors, config and metadata); rebuild it"
+        )
     return payload
 
 
@@ -252,13 +279,20 @@ def _check_scene(payload, scene, path):
             f"map checkpoint {path} was built for scene '{have.get('name')}' (bounds "
             f"{have.get('bounds_lo')}..{have.get('bounds_hi')}), which does not overlap scene "
             f"'{want['name']}' ({want['file']}, bounds {want['bounds_lo']}..{want['bounds_hi']}); "
-            "build a map for this scene with `python -m diagrams.build_room1_map --scene PATH`")
+            "build a map for this scene with `python -m diagrams.build_room1_map --scene PATH`"
+        )
     LOGGER.warning(
         "map checkpoint %s was built for scene '%s' (%s, sha256 %s), not for the loaded scene "
         "'%s' (%s, sha256 %s): using it as a map of an earlier version of this scene; where "
-        "the world changed the map is stale", path, have.get("name"), have.get("file"),
-        (have.get("sha256") or "none")[:12], want["name"], want["file"],
-        (want["sha256"] or "none")[:12])
+        "the world changed the map is stale",
+        path,
+        have.get("name"),
+        have.get("file"),
+        (have.get("sha256") or "none")[:12],
+        want["name"],
+        want["file"],
+        (want["sha256"] or "none")[:12],
+    )
 
 
 def load_map(path, scene=None, device="cpu"):
@@ -275,21 +309,25 @@ def load_map(path, scene=None, device="cpu"):
         NerfMap.
 
     Raises:
-        MapCheckpointError: unreadable, wrong format/version, corrupt tensors, another scene (bounds do not overlap).
+        MapCheckpointError: unreadable, wrong format/version, corrupt tensors, another scene
+        (bounds do not overlap).
     """
     payload = _read(path)
     _check_scene(payload, scene, path)
     if payload.get("storage", "dense") == "blocks":
         if torch.device(device).type != "cpu":
-            raise MapCheckpointError(f"map checkpoint {path} is on sparse blocks, which load "
-                                     f"on the CPU only (device {device!r})")
+            raise MapCheckpointError(
+                f"map checkpoint {path} is on sparse blocks, which load "
+                f"on the CPU only (device {device!r})"
+            )
         try:
             field = _load_blocks(payload, path)
         except MapCheckpointError:
             raise
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise MapCheckpointError(f"map checkpoint {path} is incomplete or malformed: "
-                                     f"{e}") from e
+            raise MapCheckpointError(
+                f"map checkpoint {path} is incomplete or malformed: {e}"
+            ) from e
         return NerfMap(field, scene=payload.get("scene"), metadata=payload.get("metadata"))
     try:
         names = {f.name for f in dataclasses.fields(FieldConfig)}
@@ -303,15 +341,21 @@ def load_map(path, scene=None, device="cpu"):
         if "observed" in payload:
             observed = unpack_observed(payload["observed"], payload["observed_shape"])
             if tuple(observed.shape) != tuple(field.sdf.shape[2:]):
-                raise MapCheckpointError(f"map checkpoint {path}: observed grid shape "
-                                         f"{tuple(observed.shape)} does not match the SDF grid")
+                raise MapCheckpointError(
+                    f"map checkpoint {path}: observed grid shape "
+                    f"{tuple(observed.shape)} does not match the SDF grid"
+                )
     except MapCheckpointError:
         raise
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise MapCheckpointError(f"map checkpoint {path} is incomplete or malformed: {e}") from e
     field.to(device)
-    return NerfMap(field, scene=payload.get("scene"), metadata=payload.get("metadata"),
-                   observed=None if observed is None else observed.to(device))
+    return NerfMap(
+        field,
+        scene=payload.get("scene"),
+        metadata=payload.get("metadata"),
+        observed=None if observed is None else observed.to(device),
+    )
 
 
 def read_metadata(path):

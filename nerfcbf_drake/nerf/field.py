@@ -27,7 +27,6 @@ import torch.nn.functional as F
 
 from nerfcbf_drake.nerf import sparse_grad
 
-
 # Logistic scale of a built map's field (`nerf.build.build_field_config`, the shipped map):
 # sharp, so silhouettes do not blend. The baselines' ground-truth density uses it too, so
 # learned and true densities share one scale.
@@ -65,8 +64,10 @@ class ColorDecoder(torch.nn.Module):
     def __init__(self, features, hidden):
         super().__init__()
         self.net = torch.nn.Sequential(
-            torch.nn.Linear(features, hidden), torch.nn.ReLU(inplace=True),
-            torch.nn.Linear(hidden, 3))
+            torch.nn.Linear(features, hidden),
+            torch.nn.ReLU(inplace=True),
+            torch.nn.Linear(hidden, 3),
+        )
 
     def forward(self, f):
         return torch.sigmoid(self.net(f))
@@ -102,8 +103,7 @@ class SdfGridField(torch.nn.Module):
         # Kept so that a checkpoint can rebuild exactly this grid.
         self.construct_bounds = ([float(v) for v in lo], [float(v) for v in hi])
         lo, (nx, ny, nz) = grid_layout(lo, hi, c)
-        cnx, cny, cnz = _grid_shape(np.asarray(hi, np.float64) + c.padding - lo,
-                                    c.color_voxel_size)
+        cnx, cny, cnz = _grid_shape(np.asarray(hi, np.float64) + c.padding - lo, c.color_voxel_size)
         self.register_buffer("origin", torch.tensor(lo, dtype=torch.float32))
         self.sdf = torch.nn.Parameter(torch.full((1, 1, nz, ny, nx), c.truncation))
         self.color_grid = torch.nn.Parameter(torch.zeros(1, c.color_features, cnz, cny, cnx))
@@ -124,8 +124,11 @@ class SdfGridField(torch.nn.Module):
     def extent_of(self, grid, voxel_size):
         """(3,) metric extent (x, y, z) of a (1, C, nz, ny, nx) grid with this spacing."""
         nz, ny, nx = grid.shape[2:]
-        return torch.tensor([(nx - 1) * voxel_size, (ny - 1) * voxel_size,
-                             (nz - 1) * voxel_size], dtype=torch.float32, device=grid.device)
+        return torch.tensor(
+            [(nx - 1) * voxel_size, (ny - 1) * voxel_size, (nz - 1) * voxel_size],
+            dtype=torch.float32,
+            device=grid.device,
+        )
 
     def bounds(self):
         """(lo, hi) of the SDF grid in meters, numpy float64."""
@@ -136,8 +139,10 @@ class SdfGridField(torch.nn.Module):
         """(nz, ny, nx, 3) world coordinates of the SDF grid vertices."""
         nx, ny, nz = self.grid_shape
         v = self.config.voxel_size
-        axes = [torch.arange(n, device=self.device, dtype=torch.float32) * v + self.origin[a]
-                for a, n in enumerate((nx, ny, nz))]
+        axes = [
+            torch.arange(n, device=self.device, dtype=torch.float32) * v + self.origin[a]
+            for a, n in enumerate((nx, ny, nz))
+        ]
         zz, yy, xx = torch.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
         return torch.stack([xx, yy, zz], dim=-1)
 
@@ -150,13 +155,16 @@ class SdfGridField(torch.nn.Module):
         origin = self.origin if origin is None else origin
         g = (points.reshape(1, 1, 1, -1, 3) - origin) / extent * 2.0 - 1.0
         sink = sparse_grad.active_sink()
-        if (sink is not None and torch.is_grad_enabled() and grid.requires_grad
-                and (grid is self.sdf or grid is self.color_grid)):
+        if (
+            sink is not None
+            and torch.is_grad_enabled()
+            and grid.requires_grad
+            and (grid is self.sdf or grid is self.color_grid)
+        ):
             # Training: the grid's gradient is recorded sparsely (`nerf.sparse_grad`).
             out = sparse_grad.sample(grid, g, sink)
         else:
-            out = F.grid_sample(grid, g, mode="bilinear", padding_mode="border",
-                                align_corners=True)
+            out = F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True)
         out = out.reshape(grid.shape[1], -1).t()
         if pad_value is not None:
             inside = (g.reshape(-1, 3).abs() <= 1.0).all(dim=-1, keepdim=True)
@@ -179,8 +187,9 @@ class SdfGridField(torch.nn.Module):
     def query_sdf_from(self, sdf_grid, points, origin=None):
         """Signed distance from a snapshot `sdf_grid` shaped like `self.sdf` (renderer caches),
         its vertex (0, 0, 0) at `origin` (default the field's)."""
-        return self._sample(sdf_grid, self.config.voxel_size, points,
-                            self.config.truncation, origin)[..., 0]
+        return self._sample(
+            sdf_grid, self.config.voxel_size, points, self.config.truncation, origin
+        )[..., 0]
 
     def query_grid(self, grid, points, pad_value, origin=None):
         """Trilinear lookup of a (1, 1, nz, ny, nx) grid on the SDF's vertices (e.g. the

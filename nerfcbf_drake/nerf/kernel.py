@@ -29,6 +29,7 @@ import numpy as np
 
 try:
     import nerfcbf_drake.nerf._nskernel as _nskernel
+
     _UNAVAILABLE = None
 except ImportError as e:  # Not built: an install from source always builds it.
     _nskernel = None
@@ -76,7 +77,8 @@ def available() -> bool:
                     "skip grid fall back to PyTorch, ~18x slower on CPU: the 10 Hz filter "
                     "loop may not keep up. Build it by installing the package "
                     "(pip install -e .) or with `python setup.py build_ext --inplace`.",
-                    reason)
+                    reason,
+                )
     return reason is None
 
 
@@ -105,12 +107,21 @@ def kernel_info() -> dict:
     """What runs: {'available', 'reason', 'compiled' (builds in the extension),
     'cpu_avx2_fma', 'isa' (what a call without `isa` uses now)}."""
     if not available():
-        return {"available": False, "reason": unavailable_reason(), "compiled": (),
-                "cpu_avx2_fma": False, "isa": None}
+        return {
+            "available": False,
+            "reason": unavailable_reason(),
+            "compiled": (),
+            "cpu_avx2_fma": False,
+            "isa": None,
+        }
     info = _nskernel.kernel_info()
-    return {"available": True, "reason": None, "compiled": info["compiled"],
-            "cpu_avx2_fma": info["cpu_avx2_fma"],
-            "isa": "scalar" if _isa(None) == "scalar" else info["default_isa"]}
+    return {
+        "available": True,
+        "reason": None,
+        "compiled": info["compiled"],
+        "cpu_avx2_fma": info["cpu_avx2_fma"],
+        "isa": "scalar" if _isa(None) == "scalar" else info["default_isa"],
+    }
 
 
 def simd_available() -> bool:
@@ -147,7 +158,7 @@ def tile_bundles(rays, image_shape, tile):
     out = []
     for v0 in range(0, h, tile):
         for u0 in range(0, w, tile):
-            block = rc[v0:v0 + tile, u0:u0 + tile].reshape(-1, 3)
+            block = rc[v0 : v0 + tile, u0 : u0 + tile].reshape(-1, 3)
             mean = block.mean(axis=0)
             mean[2] = 1.0
             rho = np.sqrt(((block - mean) ** 2).sum(axis=1)).max()
@@ -181,12 +192,32 @@ def _render_inputs(sdf, skip, poses, rays, image_shape, tile, bundles):
         sdf = skip = None
     else:
         sdf, skip = np.ascontiguousarray(sdf, np.float32), np.ascontiguousarray(skip, np.uint8)
-    return (sdf, skip, blocks, poses, np.ascontiguousarray(rays, np.float32), int(h), int(w),
-            tile, None if bundles is None else np.ascontiguousarray(bundles, np.float32))
+    return (
+        sdf,
+        skip,
+        blocks,
+        poses,
+        np.ascontiguousarray(rays, np.float32),
+        int(h),
+        int(w),
+        tile,
+        None if bundles is None else np.ascontiguousarray(bundles, np.float32),
+    )
 
 
-def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1, steps=None,
-                 image_shape=None, tile=1, bundles=None, isa=None):
+def render_depth(
+    sdf,
+    skip,
+    settings: MarchSettings,
+    poses,
+    rays,
+    num_threads=1,
+    steps=None,
+    image_shape=None,
+    tile=1,
+    bundles=None,
+    isa=None,
+):
     """Renders expected z-depth images with the C kernel.
 
     Args:
@@ -214,7 +245,8 @@ def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1,
     """
     ext = _require()
     sdf, skip, blocks, poses, rays, h, w, tile, bundles = _render_inputs(
-        sdf, skip, poses, rays, image_shape, tile, bundles)
+        sdf, skip, poses, rays, image_shape, tile, bundles
+    )
     n, p = poses.shape[0], rays.shape[0]
     depth = np.empty((n, p), np.float32)
     acc = np.empty((n, p), np.float32)
@@ -223,8 +255,24 @@ def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1,
     extra = {} if blocks is None else {"blocks": blocks}
 
     def run(begin, end):
-        ext.render_depth(sdf, skip, settings, poses, rays, w, h, tile, bundles, depth, acc,
-                         out_steps=steps, begin=begin, end=end, isa=isa, **extra)
+        ext.render_depth(
+            sdf,
+            skip,
+            settings,
+            poses,
+            rays,
+            w,
+            h,
+            tile,
+            bundles,
+            depth,
+            acc,
+            out_steps=steps,
+            begin=begin,
+            end=end,
+            isa=isa,
+            **extra,
+        )
 
     threads = max(1, int(num_threads))
     if threads == 1 or n * p < 4096:
@@ -236,13 +284,27 @@ def render_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads=1,
     return depth, acc
 
 
-def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_threads,
-                     image_shape, tile, depth_min, depth_max, hit_opacity, bundles=None,
-                     isa=None, group=1, bound=None):
+def render_min_depth(
+    sdf,
+    skip,
+    settings: MarchSettings,
+    poses,
+    rays,
+    num_threads,
+    image_shape,
+    tile,
+    depth_min,
+    depth_max,
+    hit_opacity,
+    bundles=None,
+    isa=None,
+    group=1,
+    bound=None,
+):
     """Per pose (or per group of poses), the minimum depth of its images, without rendering
     the images whole.
 
-    The value equals `cbf.min_depth` of the image `render_depth` + `render.finalize_depth`
+    The value equals `cbf.min_depth` of the image `render_depth` + `volume_render.finalize_depth`
     would give (depth_max where nothing is hit or beyond depth_max, 0 nearer than
     depth_min): tiles are rendered in order of their conservative start depth, which bounds
     every depth in the tile from below, and the search stops at the first tile whose bound
@@ -263,7 +325,8 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     ext = _require()
     original = sdf
     sdf, skip, blocks, poses, rays, h, w, tile, bundles = _render_inputs(
-        sdf, skip, poses, rays, image_shape, tile, bundles)
+        sdf, skip, poses, rays, image_shape, tile, bundles
+    )
     group = int(group)
     if group < 1 or poses.shape[0] % group:
         raise ValueError(f"cannot split {poses.shape[0]} poses into groups of {group}")
@@ -278,8 +341,20 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     if grouped and not _has_groups(ext):
         # An extension built before pose groups: the same numbers from per-pose searches.
         per_pose, rays_per_pose = render_min_depth(
-            original, skip, settings, poses, rays, num_threads, (h, w), tile, depth_min,
-            depth_max, hit_opacity, bundles, isa)
+            original,
+            skip,
+            settings,
+            poses,
+            rays,
+            num_threads,
+            (h, w),
+            tile,
+            depth_min,
+            depth_max,
+            hit_opacity,
+            bundles,
+            isa,
+        )
         mins = per_pose.reshape(n, group).min(axis=1)
         if bound is not None:
             mins = np.minimum(mins, bound)
@@ -292,9 +367,26 @@ def render_min_depth(sdf, skip, settings: MarchSettings, poses, rays, num_thread
     isa = _isa(isa)
 
     def run(begin, end):
-        ext.render_min_depth(sdf, skip, settings, poses, rays, w, h, tile, bundles,
-                             float(depth_min), float(depth_max), float(hit_opacity), mins,
-                             out_rays=counts, begin=begin, end=end, isa=isa, **extra)
+        ext.render_min_depth(
+            sdf,
+            skip,
+            settings,
+            poses,
+            rays,
+            w,
+            h,
+            tile,
+            bundles,
+            float(depth_min),
+            float(depth_max),
+            float(hit_opacity),
+            mins,
+            out_rays=counts,
+            begin=begin,
+            end=end,
+            isa=isa,
+            **extra,
+        )
 
     threads = max(1, min(int(num_threads), n))
     if threads == 1:
@@ -316,9 +408,11 @@ def _has_groups(ext):
     with _lock:
         if not _warned_groups:
             _warned_groups = True
-            _log.warning("the compiled render kernel predates pose groups: rig foresight "
-                         "searches each camera on its own (same values, slower). Rebuild it "
-                         "with `python setup.py build_ext --inplace` or reinstall the package.")
+            _log.warning(
+                "the compiled render kernel predates pose groups: rig foresight "
+                "searches each camera on its own (same values, slower). Rebuild it "
+                "with `python setup.py build_ext --inplace` or reinstall the package."
+            )
     return False
 
 
@@ -340,16 +434,44 @@ def block_slots(slot, state, solid, blocks, shape, truncation, band, closed, fre
     blocks = np.ascontiguousarray(blocks, np.int64).reshape(-1, 3)
     out = np.empty((len(blocks), 9, 9, 9), np.float32)
     active = np.empty((len(blocks), 8, 8, 8), np.uint8)
-    ext.block_slots(np.ascontiguousarray(slot, np.int64), np.ascontiguousarray(state, np.uint8),
-                    np.ascontiguousarray(solid, np.float32), blocks, out, active,
-                    tuple(int(n) for n in shape), float(truncation), float(band),
-                    tuple(int(c) for c in np.asarray(closed, bool).reshape(-1)), int(free_state))
+    ext.block_slots(
+        np.ascontiguousarray(slot, np.int64),
+        np.ascontiguousarray(state, np.uint8),
+        np.ascontiguousarray(solid, np.float32),
+        blocks,
+        out,
+        active,
+        tuple(int(n) for n in shape),
+        float(truncation),
+        float(band),
+        tuple(int(c) for c in np.asarray(closed, bool).reshape(-1)),
+        int(free_state),
+    )
     return out, active.view(bool)
 
 
-def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_weight, fx,
-               fy, cx, cy, depth_min, free_depth=0.0, free_unseen_only=False, offset=None,
-               full=None, far=0.0, isa=None):
+def fuse_depth(
+    sdf,
+    weight,
+    depth,
+    X_WC,
+    *,
+    origin,
+    voxel_size,
+    truncation,
+    max_weight,
+    fx,
+    fy,
+    cx,
+    cy,
+    depth_min,
+    free_depth=0.0,
+    free_unseen_only=False,
+    offset=None,
+    full=None,
+    far=0.0,
+    isa=None,
+):
     """Fuses one z-depth frame ((h, w); inf / 0 invalid) seen from X_WC into `sdf` and
     `weight` ((nz, ny, nx) C-contiguous float32 arrays, updated in place): the running mean
     of the truncated projective distances, weights capped at max_weight. fx, fy, cx, cy: the
@@ -372,14 +494,29 @@ def fuse_depth(sdf, weight, depth, X_WC, *, origin, voxel_size, truncation, max_
     if far:
         extra["far"] = float(far)
     try:
-        ext.fuse_depth(sdf, weight, np.ascontiguousarray(depth, np.float32),
-                       np.ascontiguousarray(X_WC, np.float64), origin=tuple(map(float, origin)),
-                       voxel_size=voxel_size, truncation=truncation, max_weight=max_weight,
-                       fx=fx, fy=fy, cx=cx, cy=cy, depth_min=depth_min, isa=_isa(isa), **extra)
+        ext.fuse_depth(
+            sdf,
+            weight,
+            np.ascontiguousarray(depth, np.float32),
+            np.ascontiguousarray(X_WC, np.float64),
+            origin=tuple(map(float, origin)),
+            voxel_size=voxel_size,
+            truncation=truncation,
+            max_weight=max_weight,
+            fx=fx,
+            fy=fy,
+            cx=cx,
+            cy=cy,
+            depth_min=depth_min,
+            isa=_isa(isa),
+            **extra,
+        )
     except TypeError as e:
         if extra and any(key in str(e) for key in extra):
-            raise RuntimeError(f"the compiled kernel predates fuse_depth's {'/'.join(extra)}: "
-                               "rebuild it (python setup.py build_ext --inplace)") from None
+            raise RuntimeError(
+                f"the compiled kernel predates fuse_depth's {'/'.join(extra)}: "
+                "rebuild it (python setup.py build_ext --inplace)"
+            ) from None
         raise
 
 
@@ -399,17 +536,48 @@ def grid_scatter(grad, mark, touched, count, g, grad_out, grid=None, grad_g=None
 
 def index_scatter(grad, mark, touched, count, index, values) -> int:
     """Adds values (M, C) at flat vertex indices (M,) into the accumulator grad."""
-    return _require().index_scatter(grad, mark, touched, int(count),
-                                    np.ascontiguousarray(index, np.int64), values)
+    return _require().index_scatter(
+        grad, mark, touched, int(count), np.ascontiguousarray(index, np.int64), values
+    )
 
 
-def sparse_adam(param, m, v, grad, mark, touched, count, *, lr, beta1, beta2, bias1, bias2,
-                eps, lo=-np.inf, hi=np.inf) -> int:
+def sparse_adam(
+    param,
+    m,
+    v,
+    grad,
+    mark,
+    touched,
+    count,
+    *,
+    lr,
+    beta1,
+    beta2,
+    bias1,
+    bias2,
+    eps,
+    lo=-np.inf,
+    hi=np.inf,
+) -> int:
     """Adam on the listed vertices' non-zero accumulated gradient entries of param (each
     clipped to [lo, hi]); clears the accumulator there. Returns the entries updated."""
-    return _require().sparse_adam(param, m, v, grad, mark, touched, int(count), lr=lr,
-                                  beta1=beta1, beta2=beta2, bias1=bias1, bias2=bias2, eps=eps,
-                                  lo=float(lo), hi=float(hi))
+    return _require().sparse_adam(
+        param,
+        m,
+        v,
+        grad,
+        mark,
+        touched,
+        int(count),
+        lr=lr,
+        beta1=beta1,
+        beta2=beta2,
+        bias1=bias1,
+        bias2=bias2,
+        eps=eps,
+        lo=float(lo),
+        hi=float(hi),
+    )
 
 
 def has_block_lookup() -> bool:
@@ -418,8 +586,20 @@ def has_block_lookup() -> bool:
     return available() and hasattr(_nskernel, "block_lookup")
 
 
-def block_lookup(pool, slot, points, origin, spacing, shape, fill, outside, clamp, *,
-                 want_index=False, want_jac=False):
+def block_lookup(
+    pool,
+    slot,
+    points,
+    origin,
+    spacing,
+    shape,
+    fill,
+    outside,
+    clamp,
+    *,
+    want_index=False,
+    want_jac=False,
+):
     """Trilinear lookups of a (C, S, side, side, side) float32 block pool at (N, 3) float32
     points through the (nbz, nby, nbx) int64 slot table (see the C docstring): returns out
     (N, C), and (flat (N, 8) int64, weight (N, 8)) with `want_index`, jac (N, C, 3) with
@@ -429,14 +609,27 @@ def block_lookup(pool, slot, points, origin, spacing, shape, fill, outside, clam
     flat = np.empty((n, 8), np.int64) if want_index else None
     weight = np.empty((n, 8), np.float32) if want_index else None
     jac = np.empty((n, channels, 3), np.float32) if want_jac else None
-    _require().block_lookup(pool, slot, points, tuple(float(v) for v in origin), float(spacing),
-                            tuple(int(v) for v in shape), float(fill), float(outside),
-                            bool(clamp), out, flat, weight, jac)
+    _require().block_lookup(
+        pool,
+        slot,
+        points,
+        tuple(float(v) for v in origin),
+        float(spacing),
+        tuple(int(v) for v in shape),
+        float(fill),
+        float(outside),
+        bool(clamp),
+        out,
+        flat,
+        weight,
+        jac,
+    )
     return out, flat, weight, jac
 
 
 def block_scatter(grad, mark, touched, count, flat, weight, grad_out) -> int:
     """Adds the pool gradient of `block_lookup` (its flat indices and weights, the output's
     gradient (N, C)) into a sparse accumulator; returns the new count."""
-    return _require().block_scatter(grad, mark, touched, int(count), flat, weight,
-                                    np.ascontiguousarray(grad_out, np.float32))
+    return _require().block_scatter(
+        grad, mark, touched, int(count), flat, weight, np.ascontiguousarray(grad_out, np.float32)
+    )

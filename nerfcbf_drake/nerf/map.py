@@ -21,7 +21,7 @@ import torch
 
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.blocks import BLOCK
-from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.observed import observed_from_frames
 from nerfcbf_drake.nerf.window import MapWindow, closed_faces
@@ -42,14 +42,18 @@ def file_sha256(path):
 def scene_info(scene):
     """What identifies a scene in a checkpoint: name, file name, content hash, bounds.
 
-    Boxes added after the file (`scene_boxes.add_boxes`, listed in `scene.extra["boxes"]`)
+    Boxes added after the file (`scenes.boxes.add_boxes`, listed in `scene.extra["boxes"]`)
     are part of the content: the hash mixes them in and the file name says how many, so a map
     of the room without them is one of an earlier version of this scene."""
     lo, hi = scene.bounds
     path = Path(scene.path)
-    info = {"name": scene.name, "file": path.name,
-            "sha256": file_sha256(path) if path.is_file() else "",
-            "bounds_lo": [float(v) for v in lo], "bounds_hi": [float(v) for v in hi]}
+    info = {
+        "name": scene.name,
+        "file": path.name,
+        "sha256": file_sha256(path) if path.is_file() else "",
+        "bounds_lo": [float(v) for v in lo],
+        "bounds_hi": [float(v) for v in hi],
+    }
     boxes = scene.extra.get("boxes") if isinstance(getattr(scene, "extra", None), dict) else None
     if boxes:
         h = hashlib.sha256(info["sha256"].encode())
@@ -64,12 +68,12 @@ class NerfMap:
 
     def __init__(self, field, scene=None, metadata=None, render_config=None, observed=None):
         """Args:
-            field: SdfGridField.
-            scene: dict from `scene_info` (or None for synthetic fields).
-            metadata: free-form dict (training time, held-out accuracy, ...).
-            render_config: FastRenderConfig of the accelerated renderer.
-            observed: (nz, ny, nx) bool tensor of observed SDF vertices (`nerf.observed`);
-                None: every vertex counts as observed (maps saved before the grid existed).
+        field: SdfGridField.
+        scene: dict from `scene_info` (or None for synthetic fields).
+        metadata: free-form dict (training time, held-out accuracy, ...).
+        render_config: FastRenderConfig of the accelerated renderer.
+        observed: (nz, ny, nx) bool tensor of observed SDF vertices (`nerf.observed`);
+            None: every vertex counts as observed (maps saved before the grid existed).
         """
         self.observed = observed
         self.field = field
@@ -93,8 +97,10 @@ class NerfMap:
         """An empty map sized to a scene's bounds, or to `bounds` (lo, hi) within it (the
         region an exploration scan covers, `nerf.build.explored_bounds`)."""
         lo, hi = scene.bounds if bounds is None else bounds
-        return cls(SdfGridField(lo, hi, field_config or FieldConfig(), device=device),
-                   scene=scene_info(scene))
+        return cls(
+            SdfGridField(lo, hi, field_config or FieldConfig(), device=device),
+            scene=scene_info(scene),
+        )
 
     @property
     def device(self):
@@ -136,9 +142,11 @@ class NerfMap:
         origin = origin - low * side
         top = origin + (np.array(grid.shape) + BLOCK * low - 1) * v
         # A grown axis ends on a whole block: its last vertex is 8 (blocks) - 1 voxels on.
-        high = np.where(hi > top + tol,
-                        np.maximum(np.ceil(((hi - origin) / v + 1) / BLOCK - tol) - nb - low,
-                                   0), 0).astype(np.int64)
+        high = np.where(
+            hi > top + tol,
+            np.maximum(np.ceil(((hi - origin) / v + 1) / BLOCK - tol) - nb - low, 0),
+            0,
+        ).astype(np.int64)
         if not (low.any() or high.any()):
             return False
         grid.extend(low, high)
@@ -169,19 +177,25 @@ class NerfMap:
             if storage != self.render_config.storage:
                 self.render_config = dataclasses.replace(self.render_config, storage=storage)
                 if self._renderer is not None:
-                    self._renderer = FastDepthRenderer(self.field, self.render_config,
-                                                       self.observed,
-                                                       closed_faces=self.closed_faces,
-                                                   freeze=self.frozen_snapshots)
+                    self._renderer = FastDepthRenderer(
+                        self.field,
+                        self.render_config,
+                        self.observed,
+                        closed_faces=self.closed_faces,
+                        freeze=self.frozen_snapshots,
+                    )
 
     @property
     def renderer(self):
         with self.lock:
             if self._renderer is None:
-                self._renderer = FastDepthRenderer(self.field, self.render_config,
-                                                   self.observed,
-                                                   closed_faces=self.closed_faces,
-                                                   freeze=self.frozen_snapshots)
+                self._renderer = FastDepthRenderer(
+                    self.field,
+                    self.render_config,
+                    self.observed,
+                    closed_faces=self.closed_faces,
+                    freeze=self.frozen_snapshots,
+                )
             return self._renderer
 
     def window_offset(self, position, depth_max, config=None):
@@ -198,8 +212,9 @@ class NerfMap:
             self.window = MapWindow(self, config)
         if not self.window.config.follow:
             return None
-        offset = self.window.target_offset(position, self.window.config.reach or (
-            depth_max + self.field.config.truncation))
+        offset = self.window.target_offset(
+            position, self.window.config.reach or (depth_max + self.field.config.truncation)
+        )
         return offset if offset.any() else None
 
     def follow(self, position, depth_max, config=None):
@@ -212,10 +227,15 @@ class NerfMap:
     def commit(self):
         """Publishes the field's current state to the renderer (after training steps)."""
         # Built outside the lock, from the last snapshot: the skip grid is updated over what
-        # changed since (the same grid as a rebuild, see `fast_render.update_skip_grid`).
-        renderer = FastDepthRenderer(self.field, self.render_config, self.observed,
-                                     previous=self._renderer, closed_faces=self.closed_faces,
-                                     freeze=self.frozen_snapshots)
+        # changed since (the same grid as a rebuild, see `depth_renderer.update_skip_grid`).
+        renderer = FastDepthRenderer(
+            self.field,
+            self.render_config,
+            self.observed,
+            previous=self._renderer,
+            closed_faces=self.closed_faces,
+            freeze=self.frozen_snapshots,
+        )
         with self.lock:
             self._renderer = renderer
             self.version += 1
@@ -225,8 +245,9 @@ class NerfMap:
         (visible to renders after the next `commit`). A map without an observed grid starts
         one from these frames: from then on, only what frames observed is free.
         `free_depth` as in `train.fuse_frames` (no-return pixels)."""
-        self.observed = observed_from_frames(self.field, depths, poses, camera_config,
-                                             self.observed, free_depth=free_depth)
+        self.observed = observed_from_frames(
+            self.field, depths, poses, camera_config, self.observed, free_depth=free_depth
+        )
 
     @property
     def calibrated_margin(self):
@@ -298,9 +319,8 @@ class NerfMap:
             points = (rays[hit] * d[hit, None]) @ X[n, :3, :3].T + X[n, :3, 3]
             colors = np.empty((len(points), 3), np.float32)
             for k in range(0, len(points), chunk):
-                p = torch.as_tensor(points[k:k + chunk], dtype=torch.float32,
-                                    device=self.device)
-                colors[k:k + chunk] = self.field.query_color(p).cpu().numpy()
+                p = torch.as_tensor(points[k : k + chunk], dtype=torch.float32, device=self.device)
+                colors[k : k + chunk] = self.field.query_color(p).cpu().numpy()
             out[n].reshape(-1, 3)[hit] = colors
         return out
 

@@ -6,7 +6,8 @@ keeps an *observed* grid (one bool per SDF vertex): a vertex is observed when a 
 ray passed through it or ended near it, i.e. exactly the vertices projective fusion updates
 (in a frame's frustum, in front of the measured surface or less than one truncation behind it;
 pixels with no return give no evidence). Before a renderer is built (`NerfMap.commit`) the
-SDF of every unobserved vertex is set to -truncation (solid; `fast_render.solid_unobserved`), so the unchanged renderer and
+SDF of every unobserved vertex is set to -truncation (solid; `depth_renderer.solid_unobserved`), so
+the unchanged renderer and
 min-depth query stop a ray at the boundary of the observed space, as at an obstacle. Online
 mapping carves each keyframe into the grid, so the region opens up as the robot observes it.
 """
@@ -39,8 +40,14 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None, fre
     lo, hi = field.construct_bounds
     scratch = SdfGridField(lo, hi, field.config, device=field.device)
     scratch.origin.copy_(field.origin)  # Where the map's window is now (`nerf.window`).
-    weights = fuse_frames(scratch, np.asarray(depths, np.float32), np.asarray(poses),
-                          camera_config, max_weight=1.0, free_depth=free_depth)
+    weights = fuse_frames(
+        scratch,
+        np.asarray(depths, np.float32),
+        np.asarray(poses),
+        camera_config,
+        max_weight=1.0,
+        free_depth=free_depth,
+    )
     seen = weights > 0
     return seen if observed is None else (observed.to(seen.device) | seen)
 

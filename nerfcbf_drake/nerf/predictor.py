@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from nerfcbf_drake.camera import cbf_camera_config
-from nerfcbf_drake.predictors import ObservationPredictor
-from nerfcbf_drake.rig import range_factors
+from nerfcbf_drake.safety.predictors import ObservationPredictor
+from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sensing.rig import range_factors
 
 
 class NerfPredictor(ObservationPredictor):
@@ -23,12 +23,12 @@ class NerfPredictor(ObservationPredictor):
 
     def __init__(self, nerf_map, camera_config=None, num_threads=None, margin=None):
         """Args:
-            nerf_map: NerfMap (online mapping, `NerfSlam`, updates the same object; renders
-                read its last committed snapshot).
-            camera_config: resolution to render at (default: the paper's 120x68 CBF camera).
-            num_threads: renderer threads (default: torch's thread count).
-            margin: meters taken off predicted depths (default: the map's calibrated
-                `NerfMap.margin`, read at each prediction, so a recalibration applies at once).
+        nerf_map: NerfMap (online mapping, `NerfSlam`, updates the same object; renders
+            read its last committed snapshot).
+        camera_config: resolution to render at (default: the paper's 120x68 CBF camera).
+        num_threads: renderer threads (default: torch's thread count).
+        margin: meters taken off predicted depths (default: the map's calibrated
+            `NerfMap.margin`, read at each prediction, so a recalibration applies at once).
         """
         if margin is not None and not margin >= 0.0:
             raise ValueError(f"margin must be >= 0 m, got {margin}")
@@ -41,6 +41,7 @@ class NerfPredictor(ObservationPredictor):
     def from_checkpoint(cls, path, scene=None, camera_config=None, device="cpu"):
         """A predictor on a saved map (validated against `scene` when given)."""
         from nerfcbf_drake.nerf.checkpoint import load_map
+
         return cls(load_map(path, scene=scene, device=device), camera_config)
 
     @property
@@ -72,8 +73,7 @@ class NerfPredictor(ObservationPredictor):
         X = self._poses(X_WC)
         if X.shape[0] == 0:
             return np.zeros((0,) + self.camera_config.shape, np.float32)
-        return self._with_margin(self.map.render_depth(X, self.camera_config,
-                                                       self.num_threads))
+        return self._with_margin(self.map.render_depth(X, self.camera_config, self.num_threads))
 
     def predict_min_depth(self, X_WC, max_invalid_fraction=0.5):
         """(N,) minimum depth of each predicted image, without rendering the images whole
@@ -82,8 +82,7 @@ class NerfPredictor(ObservationPredictor):
         X = self._poses(X_WC)
         if X.shape[0] == 0:
             return np.zeros(0)
-        return self._with_margin(self.map.render_min_depth(X, self.camera_config,
-                                                           self.num_threads))
+        return self._with_margin(self.map.render_min_depth(X, self.camera_config, self.num_threads))
 
     def predict_min_range(self, X_WC, max_invalid_fraction=0.5):
         """(N,) minimum range (distance along the ray) of each predicted image, without
@@ -94,8 +93,9 @@ class NerfPredictor(ObservationPredictor):
         if X.shape[0] == 0:
             return np.zeros(0)
         scale = float(np.max(range_factors(self.camera_config)))
-        return self._with_margin(self.map.render_min_range(X, self.camera_config,
-                                                           self.num_threads), scale)
+        return self._with_margin(
+            self.map.render_min_range(X, self.camera_config, self.num_threads), scale
+        )
 
     def predict_group_min(self, X_WC, group, use_range, upper=None, max_invalid_fraction=0.5):
         """`ObservationPredictor.predict_group_min` in one kernel search per group: the

@@ -1,7 +1,7 @@
 """Exploration scans: camera poses planned from a scene's free space, rendered with Drake.
 
 The scan explores from the robot's start (the scene's default start pose) the way a person
-steering it would: `nerfcbf_drake.free_space.FreeSpace` flood-fills the connected free plane
+steering it would: `nerfcbf_drake.scenes.free_space.FreeSpace` flood-fills the connected free plane
 at the robot's height (true clearance >= body radius + `reach_margin`) out to `scan_radius`
 (default: the scene's diagonal, at most DEFAULT_MAX_SCAN_RADIUS). Viewpoints sit on a regular
 grid over the disc of that radius, at a few heights within `height_band` of the start and
@@ -27,13 +27,12 @@ from dataclasses import dataclass, field
 from typing import List
 
 import numpy as np
-
 from scipy import ndimage
 from tqdm import tqdm
 
-from nerfcbf_drake.camera import R_BC, PinholeCameraConfig
-from nerfcbf_drake.free_space import FreeSpace
-from nerfcbf_drake.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.free_space import FreeSpace
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.sensing.camera import R_BC, PinholeCameraConfig
 
 DEFAULT_MAX_SCAN_RADIUS = 15.0  # meters; the default scan radius is the diagonal, up to this.
 PLAN_CHUNK = 4096  # Viewpoints measured per progress update.
@@ -103,8 +102,14 @@ class ScanConfig:
 def scan_camera_config(config=None):
     """The camera used for exploration scans (same field of view as the CBF camera)."""
     c = config or ScanConfig()
-    return PinholeCameraConfig(width=c.width, height=c.height, fx=c.fx, fy=c.fx,
-                               cx=c.width / 2 - 0.05, cy=c.height / 2 - 0.05)
+    return PinholeCameraConfig(
+        width=c.width,
+        height=c.height,
+        fx=c.fx,
+        fy=c.fx,
+        cx=c.width / 2 - 0.05,
+        cy=c.height / 2 - 0.05,
+    )
 
 
 def point_triangle_distance(points, vertices, triangles):
@@ -122,14 +127,16 @@ def scan_radius(scene, config=None) -> float:
     """The radius a scan explores: `config.scan_radius`, or the default when it is 0."""
     c = config or ScanConfig()
     if c.scan_radius < 0 or not np.isfinite(c.scan_radius):
-        raise ValueError(f"scan_radius must be a finite number >= 0 (0: default), got "
-                         f"{c.scan_radius}")
+        raise ValueError(
+            f"scan_radius must be a finite number >= 0 (0: default), got {c.scan_radius}"
+        )
     return float(c.scan_radius) or default_scan_radius(scene)
 
 
 def scan_start(scene) -> np.ndarray:
     """Where the exploration starts: the scene's default start pose [x, y, z, yaw]."""
-    from nerfcbf_drake.scene import default_start_pose
+    from nerfcbf_drake.scenes.scene import default_start_pose
+
     return np.asarray(default_start_pose(scene), dtype=np.float64)
 
 
@@ -139,17 +146,21 @@ def reachable_free_space(scene, config=None, start=None, mesh_distance=None, pro
     start = scan_start(scene) if start is None else np.asarray(start, dtype=np.float64)
     mesh = mesh_distance or MeshDistance(scene.vertices, scene.triangles)
     radius = scan_radius(scene, c)
-    with tqdm(desc="scan plan: flood fill", unit=" cells", disable=not progress,
-              total=int(np.pi * (radius / c.reach_spacing) ** 2)) as bar:
-        reach = FreeSpace(scene, mesh, start, c.reach_margin, spacing=c.reach_spacing,
-                          radius=radius, progress=bar)
+    with tqdm(
+        desc="scan plan: flood fill",
+        unit=" cells",
+        disable=not progress,
+        total=int(np.pi * (radius / c.reach_spacing) ** 2),
+    ) as bar:
+        reach = FreeSpace(
+            scene, mesh, start, c.reach_margin, spacing=c.reach_spacing, radius=radius, progress=bar
+        )
         bar.total = bar.n  # The disc was an upper bound; the fill stopped where it stopped.
         bar.refresh()
     return reach
 
 
-def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=False,
-                    reach=None):
+def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=False, reach=None):
     """Free-space viewpoints (M, 3) for a scene, explored from the robot's start.
 
     Args:
@@ -177,19 +188,26 @@ def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=F
     # objects) nothing bounds the views but the band.
     top = hi[2] - c.height_margin if hi[2] - c.height_margin >= start[2] else np.inf
     z_hi = min(top, start[2] + c.height_band)
-    zs = np.linspace(z_lo, z_hi, c.n_heights) if c.n_heights > 1 else np.array(
-        [0.5 * (z_lo + z_hi)])
+    zs = (
+        np.linspace(z_lo, z_hi, c.n_heights) if c.n_heights > 1 else np.array([0.5 * (z_lo + z_hi)])
+    )
     zs = np.unique(np.concatenate([zs, np.asarray(extra_heights, np.float64)]))
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     # Columns within the radius only: the cost grows with the explored disc, not the box.
     cols = np.argwhere(np.hypot(gx - start[0], gy - start[1]) <= radius)
-    points = np.stack([np.repeat(xs[cols[:, 0]], len(zs)), np.repeat(ys[cols[:, 1]], len(zs)),
-                       np.tile(zs, len(cols))], axis=1)
+    points = np.stack(
+        [
+            np.repeat(xs[cols[:, 0]], len(zs)),
+            np.repeat(ys[cols[:, 1]], len(zs)),
+            np.tile(zs, len(cols)),
+        ],
+        axis=1,
+    )
     dist = np.zeros(len(points))
     with tqdm(total=len(points), desc="scan plan: viewpoints", disable=not progress) as bar:
         for k in range(0, len(points), PLAN_CHUNK):
-            dist[k:k + PLAN_CHUNK] = mesh.distance(points[k:k + PLAN_CHUNK])
-            bar.update(len(dist[k:k + PLAN_CHUNK]))
+            dist[k : k + PLAN_CHUNK] = mesh.distance(points[k : k + PLAN_CHUNK])
+            bar.update(len(dist[k : k + PLAN_CHUNK]))
     free = np.zeros((len(xs), len(ys), len(zs)), dtype=bool)
     free[cols[:, 0], cols[:, 1]] = (dist >= c.clearance).reshape(len(cols), len(zs))
     # Keep the 6-connected parts of the viewpoint grid that hold a viewpoint at the robot's
@@ -201,8 +219,10 @@ def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=F
     keep = np.unique(labels[:, :, level][free[:, :, level] & reached])
     mask = np.isin(labels, keep[keep > 0])
     if not mask.any():
-        raise ValueError(f"no viewpoint of scene '{scene.name}' within {radius:.1f} m of the "
-                         f"start has {c.clearance} m clearance and reaches the start")
+        raise ValueError(
+            f"no viewpoint of scene '{scene.name}' within {radius:.1f} m of the "
+            f"start has {c.clearance} m clearance and reaches the start"
+        )
     grid = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), axis=-1)
     return grid[mask]
 
@@ -242,10 +262,13 @@ def plan_scan_poses(scene, config=None, seed=0, extra_heights=(), start=None, pr
         spacing *= 1.02 * np.sqrt(len(poses) / c.max_frames)
         coarse = dataclasses.replace(c, spacing=spacing)
         if progress:
-            print(f"scan plan: {len(poses)} frames > max_frames {c.max_frames}: viewpoint "
-                  f"spacing {c.spacing:.2f} -> {spacing:.2f} m")
-        poses = _poses_at(plan_viewpoints(scene, coarse, extra_heights, start, progress,
-                                          reach), coarse, seed)
+            print(
+                f"scan plan: {len(poses)} frames > max_frames {c.max_frames}: viewpoint "
+                f"spacing {c.spacing:.2f} -> {spacing:.2f} m"
+            )
+        poses = _poses_at(
+            plan_viewpoints(scene, coarse, extra_heights, start, progress, reach), coarse, seed
+        )
     return poses
 
 
@@ -314,12 +337,12 @@ def render_frames(renderer, poses, batch=64, progress=None):
     depths = colors = None  # Allocated once the first batch gives the image size: a list
     # of batches plus their concatenation would hold every frame twice.
     for start in range(0, len(poses), batch):
-        X = poses[start:start + batch]
+        X = poses[start : start + batch]
         depth, color = renderer.render_depth(X), renderer.render_color(X)
         if depths is None:
             depths = np.empty((len(poses),) + depth.shape[1:], depth.dtype)
             colors = np.empty((len(poses),) + color.shape[1:], color.dtype)
-        depths[start:start + len(X)], colors[start:start + len(X)] = depth, color
+        depths[start : start + len(X)], colors[start : start + len(X)] = depth, color
         if progress is not None:
             progress.update(len(X))
     return depths, colors

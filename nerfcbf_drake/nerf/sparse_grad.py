@@ -48,7 +48,7 @@ class GridGradient:
 
     def vertices(self) -> np.ndarray:
         """The flat indices of the vertices holding gradient (a copy)."""
-        return self.touched[:self.count].copy()
+        return self.touched[: self.count].copy()
 
     def dense(self) -> np.ndarray:
         """The gradient as a (C, nz*ny*nx) array (a copy)."""
@@ -56,7 +56,7 @@ class GridGradient:
 
     def clear(self):
         """Zeroes what was accumulated (without an optimiser step)."""
-        v = self.touched[:self.count]
+        v = self.touched[: self.count]
         self.grad.reshape(self.grad.shape[0], -1)[:, v] = 0.0
         self.mark.reshape(-1)[v] = 0
         self.count = 0
@@ -123,8 +123,9 @@ class _SampleSparse(torch.autograd.Function):
     def forward(ctx, grid, g, sink):
         ctx.save_for_backward(g)
         ctx.grid, ctx.sink = grid, sink
-        return F.grid_sample(grid.detach(), g, mode="bilinear", padding_mode="border",
-                             align_corners=True)
+        return F.grid_sample(
+            grid.detach(), g, mode="bilinear", padding_mode="border", align_corners=True
+        )
 
     @staticmethod
     def backward(ctx, grad_out):
@@ -135,8 +136,16 @@ class _SampleSparse(torch.autograd.Function):
         go = np.ascontiguousarray(_numpy(grad_out).reshape(channels, -1).T)
         # The gradient in g (where it is wanted) needs the grid's values at the corners.
         out = np.empty_like(points) if ctx.needs_input_grad[1] else None
-        acc.count = kernel.grid_scatter(acc.grad, acc.mark, acc.touched, acc.count, points, go,
-                                        None if out is None else _numpy(grid[0]), out)
+        acc.count = kernel.grid_scatter(
+            acc.grad,
+            acc.mark,
+            acc.touched,
+            acc.count,
+            points,
+            go,
+            None if out is None else _numpy(grid[0]),
+            out,
+        )
         return None, None if out is None else torch.from_numpy(out).reshape(g.shape), None
 
 
@@ -154,8 +163,14 @@ class _GatherSparse(torch.autograd.Function):
     def backward(ctx, grad_out):
         (index,) = ctx.saved_tensors
         acc = ctx.sink.gradient(ctx.grid)
-        acc.count = kernel.index_scatter(acc.grad, acc.mark, acc.touched, acc.count,
-                                         _numpy(index), np.ascontiguousarray(_numpy(grad_out)))
+        acc.count = kernel.index_scatter(
+            acc.grad,
+            acc.mark,
+            acc.touched,
+            acc.count,
+            _numpy(index),
+            np.ascontiguousarray(_numpy(grad_out)),
+        )
         return None, None, None
 
 

@@ -22,8 +22,8 @@ import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.block_field import BlockSdfField
-from nerfcbf_drake.nerf.fast_render import FastDepthRenderer, FastRenderConfig
-from nerfcbf_drake.nerf.render import pixel_rays_tensor, render_rays_train
+from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.volume_render import pixel_rays_tensor, render_rays_train
 from nerfcbf_drake.nerf.window import shift_channels
 
 
@@ -62,8 +62,9 @@ class TrainConfig:
 # Voxels around a surface point within which `eikonal_near_surface` draws its vertices.
 EIKONAL_REACH = 3
 # A vertex and its six neighbours (x y z offsets), in the eikonal term's order.
-_NEIGHBOURS = torch.tensor([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
-                            [0, 0, 1], [0, 0, -1]])
+_NEIGHBOURS = torch.tensor(
+    [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+)
 
 
 def _to_tensor(x, device, dtype=torch.float32):
@@ -71,8 +72,17 @@ def _to_tensor(x, device, dtype=torch.float32):
 
 
 @torch.no_grad()
-def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64.0,
-                progress=None, free_depth=0.0, free_unseen_only=False):
+def fuse_frames(
+    field,
+    depths,
+    poses,
+    camera_config,
+    weights=None,
+    max_weight=64.0,
+    progress=None,
+    free_depth=0.0,
+    free_unseen_only=False,
+):
     """Projective truncated-SDF fusion of depth frames into the field's SDF grid.
 
     Args:
@@ -93,8 +103,17 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
         (nz, ny, nx) weight tensor.
     """
     if field.device.type == "cpu" and kernel.available():
-        return _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight,
-                              progress, free_depth, free_unseen_only)
+        return _fuse_frames_c(
+            field,
+            depths,
+            poses,
+            camera_config,
+            weights,
+            max_weight,
+            progress,
+            free_depth,
+            free_unseen_only,
+        )
     dev = field.device
     trunc = field.config.truncation
     points = field.vertex_points().reshape(-1, 3)
@@ -138,8 +157,17 @@ def fuse_frames(field, depths, poses, camera_config, weights=None, max_weight=64
     return weights.view(field.sdf.shape[2:])
 
 
-def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, progress,
-                   free_depth=0.0, free_unseen_only=False):
+def _fuse_frames_c(
+    field,
+    depths,
+    poses,
+    camera_config,
+    weights,
+    max_weight,
+    progress,
+    free_depth=0.0,
+    free_unseen_only=False,
+):
     """The same fusion with the C kernel (visits only each frame's frustum box)."""
     sdf = field.sdf.data[0, 0]
     if weights is None:
@@ -149,12 +177,23 @@ def _fuse_frames_c(field, depths, poses, camera_config, weights, max_weight, pro
     sdf_np, w_np = sdf.numpy(), weights.numpy()  # Views: the kernel writes in place.
     for depth, X in zip(depths, poses):
         # Serial, ~10 ms per frame: fusion is not on the control path.
-        kernel.fuse_depth(sdf_np, w_np, depth, X, origin=origin,
-                          voxel_size=float(field.config.voxel_size),
-                          truncation=float(field.config.truncation),
-                          max_weight=float(max_weight), fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy,
-                          depth_min=c.depth_min, free_depth=float(free_depth),
-                          free_unseen_only=free_unseen_only)
+        kernel.fuse_depth(
+            sdf_np,
+            w_np,
+            depth,
+            X,
+            origin=origin,
+            voxel_size=float(field.config.voxel_size),
+            truncation=float(field.config.truncation),
+            max_weight=float(max_weight),
+            fx=c.fx,
+            fy=c.fy,
+            cx=c.cx,
+            cy=c.cy,
+            depth_min=c.depth_min,
+            free_depth=float(free_depth),
+            free_unseen_only=free_unseen_only,
+        )
         if progress is not None:
             progress.update(1)
     return weights
@@ -174,8 +213,9 @@ class FrameSet:
         self.rays_c = pixel_rays_tensor(camera_config, device)
         self.excluded = None
         if excluded is not None and np.asarray(excluded).any():
-            self.excluded = torch.as_tensor(np.asarray(excluded, bool), device=self.device
-                                            ).reshape(len(depths), -1)
+            self.excluded = torch.as_tensor(np.asarray(excluded, bool), device=self.device).reshape(
+                len(depths), -1
+            )
             if bool(self.excluded.all()):
                 raise ValueError("every pixel of the frames is excluded: nothing to train on")
 
@@ -185,8 +225,9 @@ class FrameSet:
     def add(self, depth, color, X_WC):
         """Appends one frame."""
         self.depth = torch.cat([self.depth, _to_tensor(depth, self.device).reshape(1, -1)])
-        self.color = torch.cat([self.color, _to_tensor(color, self.device, torch.uint8)
-                                .reshape(1, -1, 3)])
+        self.color = torch.cat(
+            [self.color, _to_tensor(color, self.device, torch.uint8).reshape(1, -1, 3)]
+        )
         self.poses = torch.cat([self.poses, _to_tensor(X_WC, self.device)[None]])
         if self.excluded is not None:
             self.excluded = torch.cat([self.excluded, torch.zeros_like(self.excluded[:1])])
@@ -197,15 +238,12 @@ class FrameSet:
         f = torch.randint(0, count, (n,), device=self.device, generator=generator)
         if frames is not None:
             f = torch.as_tensor(frames, device=self.device)[f]
-        pix = torch.randint(0, self.depth.shape[1], (n,), device=self.device,
-                            generator=generator)
+        pix = torch.randint(0, self.depth.shape[1], (n,), device=self.device, generator=generator)
         if self.excluded is not None:
             f, pix = self._redraw_excluded(f, pix, count, frames, generator)
         X = self.poses[f]
         dirs = torch.einsum("nij,nj->ni", X[:, :3, :3], self.rays_c[pix])
-        return (X[:, :3, 3], dirs, self.depth[f, pix],
-                self.color[f, pix].float() / 255.0)
-
+        return (X[:, :3, 3], dirs, self.depth[f, pix], self.color[f, pix].float() / 255.0)
 
     def _redraw_excluded(self, f, pix, count, frames, generator):
         """Redraws the excluded pixels among (f, pix) until none is left (rejection)."""
@@ -215,8 +253,9 @@ class FrameSet:
                 return f, pix
             k = torch.randint(0, count, (len(bad),), device=self.device, generator=generator)
             f[bad] = k if frames is None else torch.as_tensor(frames, device=self.device)[k]
-            pix[bad] = torch.randint(0, self.depth.shape[1], (len(bad),), device=self.device,
-                                     generator=generator)
+            pix[bad] = torch.randint(
+                0, self.depth.shape[1], (len(bad),), device=self.device, generator=generator
+            )
         raise RuntimeError("could not draw training rays outside the excluded pixels")
 
 
@@ -247,16 +286,29 @@ class LazyAdam:
         """One update; returns how many entries it changed."""
         self.steps += 1
         b1, b2 = self.betas
-        c1, c2 = 1 - b1 ** self.steps, 1 - b2 ** self.steps
+        c1, c2 = 1 - b1**self.steps, 1 - b2**self.steps
         lo, hi = self.clip if self.clip is not None else (-np.inf, np.inf)
         changed = 0
         for p, (m, v) in zip(self.params, self.state):
             acc = sink.gradient(p, create=False) if sink is not None else None
             if acc is not None and acc.count and p.grad is None:
                 changed += kernel.sparse_adam(
-                    p.data[0].numpy(), m[0].numpy(), v[0].numpy(), acc.grad, acc.mark,
-                    acc.touched, acc.count, lr=self.lr, beta1=b1, beta2=b2, bias1=c1,
-                    bias2=c2, eps=self.eps, lo=lo, hi=hi)
+                    p.data[0].numpy(),
+                    m[0].numpy(),
+                    v[0].numpy(),
+                    acc.grad,
+                    acc.mark,
+                    acc.touched,
+                    acc.count,
+                    lr=self.lr,
+                    beta1=b1,
+                    beta2=b2,
+                    bias1=c1,
+                    bias2=c2,
+                    eps=self.eps,
+                    lo=lo,
+                    hi=hi,
+                )
                 acc.count = 0
                 continue
             if p.grad is None:
@@ -273,7 +325,9 @@ class LazyAdam:
             mi = mf[idx].mul_(b1).add_(gi, alpha=1 - b1)
             vi = vf[idx].mul_(b2).addcmul_(gi, gi, value=1 - b2)
             mf[idx], vf[idx] = mi, vi
-            pf[idx] = (pf[idx] - self.lr * (mi / c1) / ((vi / c2).sqrt_() + self.eps)).clamp_(lo, hi)
+            pf[idx] = (pf[idx] - self.lr * (mi / c1) / ((vi / c2).sqrt_() + self.eps)).clamp_(
+                lo, hi
+            )
             changed += int(idx.numel())
         return changed
 
@@ -291,19 +345,28 @@ class MapTrainer:
         self.config = config or TrainConfig()
         c = self.config
         if isinstance(field, BlockSdfField) and c.n_guided:
-            raise ValueError("a map on sparse blocks trains without map-guided samples (their "
-                             f"renderer reads a dense grid): set n_guided = 0 (got {c.n_guided})")
+            raise ValueError(
+                "a map on sparse blocks trains without map-guided samples (their "
+                f"renderer reads a dense grid): set n_guided = 0 (got {c.n_guided})"
+            )
         if isinstance(field, BlockSdfField) and c.w_color and not field.has_color:
-            raise ValueError("this map on sparse blocks is geometry only (no colour pool, "
-                             f"e.g. an older checkpoint): train it with w_color = 0 (got "
-                             f"{c.w_color})")
+            raise ValueError(
+                "this map on sparse blocks is geometry only (no colour pool, "
+                f"e.g. an older checkpoint): train it with w_color = 0 (got "
+                f"{c.w_color})"
+            )
         trunc = field.config.truncation
-        self.grid_optimizers = [LazyAdam([field.sdf], c.lr_sdf, clip=(-trunc, trunc)),
-                                LazyAdam([field.color_grid], c.lr_color)]
+        self.grid_optimizers = [
+            LazyAdam([field.sdf], c.lr_sdf, clip=(-trunc, trunc)),
+            LazyAdam([field.color_grid], c.lr_color),
+        ]
         # Sparse grid gradients (`nerf.sparse_grad`) where the kernel has them; one sink, so
         # its accumulators are allocated once.
-        self.sink = sparse_grad.GradSink() if (
-            c.sparse_grads and sparse_grad.available(field.device)) else None
+        self.sink = (
+            sparse_grad.GradSink()
+            if (c.sparse_grads and sparse_grad.available(field.device))
+            else None
+        )
         self.optimizer = torch.optim.Adam(field.decoder.parameters(), lr=c.lr_decoder)
         self.generator = torch.Generator(device=field.device)
         self.generator.manual_seed(seed)
@@ -331,10 +394,15 @@ class MapTrainer:
             old = opt.params[0]
             if p is old:
                 continue
-            if p.shape[:2] != old.shape[:2] or p.shape[3:] != old.shape[3:] or \
-                    p.shape[2] < old.shape[2]:
-                raise ValueError(f"the block pool shrank or changed layout: "
-                                 f"{tuple(old.shape)} -> {tuple(p.shape)}")
+            if (
+                p.shape[:2] != old.shape[:2]
+                or p.shape[3:] != old.shape[3:]
+                or p.shape[2] < old.shape[2]
+            ):
+                raise ValueError(
+                    f"the block pool shrank or changed layout: "
+                    f"{tuple(old.shape)} -> {tuple(p.shape)}"
+                )
             n = old.shape[2]
             moments = []
             for a in opt.state[0]:
@@ -359,8 +427,7 @@ class MapTrainer:
             # almost never meet a thin false surface.
             if self._guide is None or self._steps % max(c.guide_refresh, 1) == 0:
                 self._guide = FastDepthRenderer(field, FastRenderConfig(tile=1))
-            guide, _ = self._guide.render_rays(o, d, cam,
-                                               stop_transmittance=c.guide_stop or None)
+            guide, _ = self._guide.render_rays(o, d, cam, stop_transmittance=c.guide_stop or None)
         self._steps += 1
         with sparse_grad.collecting(self.sink):  # None: autograd's dense gradients.
             loss, terms = self._loss(o, d, depth, rgb, cam, guide)
@@ -378,17 +445,30 @@ class MapTrainer:
     def _loss(self, o, d, depth, rgb, cam, guide):
         """The training loss of a batch of rays and its terms."""
         c, field = self.config, self.field
-        out = render_rays_train(field, o, d, depth, c.n_free, c.n_surface, c.surface_radius,
-                                near=cam.depth_min, far=cam.depth_max,
-                                with_color=c.w_color > 0, guide_depth=guide,
-                                n_guided=c.n_guided,
-                                generator=self.generator if self.seeded_ray_samples else None)
+        out = render_rays_train(
+            field,
+            o,
+            d,
+            depth,
+            c.n_free,
+            c.n_surface,
+            c.surface_radius,
+            near=cam.depth_min,
+            far=cam.depth_max,
+            with_color=c.w_color > 0,
+            guide_depth=guide,
+            n_guided=c.n_guided,
+            generator=self.generator if self.seeded_ray_samples else None,
+        )
         valid = torch.isfinite(depth) & (depth > 0)
         gt = torch.where(valid, depth, torch.zeros_like(depth))
         loss_depth = ((out["depth"] - gt).abs() * valid).sum() / valid.sum().clamp_min(1)
         # Not rendered when it has no weight (geometry-only training skips the lookups).
-        loss_color = (out["color"] - rgb).abs().mean() if out["color"] is not None else \
-            torch.zeros((), device=depth.device)
+        loss_color = (
+            (out["color"] - rgb).abs().mean()
+            if out["color"] is not None
+            else torch.zeros((), device=depth.device)
+        )
         # SDF targets from the observed depth (z-units; truncated).
         t, sdf = out["t"], out["sdf"]
         phi = gt[:, None] - t
@@ -400,14 +480,25 @@ class MapTrainer:
         loss_eik = self._eikonal(o + d * gt[:, None], valid)
         # Opacity: every valid ray must be opaque by the end of its surface band. The depth L1
         # alone misses a half-transparent thin part: it only sees the band's own weights.
-        loss_opacity = (((1.0 - out["acc"]).clamp_min(0.0) * valid).sum()
-                        / valid.sum().clamp_min(1))
-        loss = (c.w_depth * loss_depth + c.w_color * loss_color + c.w_sdf * loss_sdf
-                + c.w_free * loss_free + c.w_eikonal * loss_eik)
+        loss_opacity = ((1.0 - out["acc"]).clamp_min(0.0) * valid).sum() / valid.sum().clamp_min(1)
+        loss = (
+            c.w_depth * loss_depth
+            + c.w_color * loss_color
+            + c.w_sdf * loss_sdf
+            + c.w_free * loss_free
+            + c.w_eikonal * loss_eik
+        )
         if c.w_opacity > 0:
             loss = loss + c.w_opacity * loss_opacity
-        terms = {"loss": loss, "depth": loss_depth, "color": loss_color, "sdf": loss_sdf,
-                 "free": loss_free, "eikonal": loss_eik, "opacity": loss_opacity}
+        terms = {
+            "loss": loss,
+            "depth": loss_depth,
+            "color": loss_color,
+            "sdf": loss_sdf,
+            "free": loss_free,
+            "eikonal": loss_eik,
+            "opacity": loss_opacity,
+        }
         return loss, terms
 
     def _eikonal(self, surface=None, valid=None):
@@ -420,8 +511,7 @@ class MapTrainer:
             if self.config.eikonal_near_surface and surface is not None:
                 if not bool(valid.any()):  # No surface in this batch: nothing to regularise.
                     return torch.zeros((), device=self.field.device)
-                ijk = self.field.vertex_indices_near(surface[valid].detach(), n, EIKONAL_REACH,
-                                                     g)
+                ijk = self.field.vertex_indices_near(surface[valid].detach(), n, EIKONAL_REACH, g)
             else:
                 # Vertices of allocated blocks (elsewhere the field is constant).
                 ijk = self.field.random_vertex_indices(n, g)

@@ -5,7 +5,7 @@ out of the scene. Two things follow for a robot that drives on past it:
 
 * **Beyond the box nothing is known, and unknown is occupied.** The grid faces behind which
   the scene goes on are *closed* (`closed_faces`): the renderer and the min-depth query read
-  their outermost vertex layer as solid (`fast_render.close_faces`), so a ray that reaches one
+  their outermost vertex layer as solid (`depth_renderer.close_faces`), so a ray that reaches one
   stops there as at a wall, where it used to leave the grid into "free" space.
 * **The window moves.** When the robot comes within `WindowConfig.reach` of a closed face
   (by default the camera's range plus one truncation), the dense grid -- SDF, observed mask,
@@ -26,9 +26,9 @@ origin with the SDF (`FastDepthRenderer.origin`), so a snapshot taken before a m
 consistent. A checkpoint saved after a move holds the window only.
 """
 
-from dataclasses import dataclass
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -84,7 +84,7 @@ class BlockArchive:
     @property
     def nbytes(self) -> int:
         """Bytes the stored blocks take (values and known bits), plus the keys' tuples."""
-        per_block = BLOCK ** 3 * (4 * self.channels + 1)
+        per_block = BLOCK**3 * (4 * self.channels + 1)
         return len(self.blocks) * per_block + (len(self.blocks) + len(self.free)) * 3 * 8
 
     def _aligned(self, shape, start):
@@ -97,19 +97,23 @@ class BlockArchive:
     def _load_aligned(self, b0, nb):
         """(values (C, nbz*8, ...), known) of whole blocks b0 .. b0 + nb - 1."""
         nbz, nby, nbx = (int(n) for n in nb)
-        values = np.full((self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK), self.fill,
-                         np.float32)
+        values = np.full((self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK), self.fill, np.float32)
         known = np.zeros((nbz, BLOCK, nby, BLOCK, nbx, BLOCK), bool)
         lo, hi = b0, b0 + nb
         # Walk whichever is smaller: the region's blocks or the archive's.
         if len(self.blocks) + len(self.free) < nbz * nby * nbx:
             candidates = list(self.blocks) + list(self.free)
         else:
-            candidates = [(int(b0[0]) + z, int(b0[1]) + y, int(b0[2]) + x)
-                          for z in range(nbz) for y in range(nby) for x in range(nbx)]
+            candidates = [
+                (int(b0[0]) + z, int(b0[1]) + y, int(b0[2]) + x)
+                for z in range(nbz)
+                for y in range(nby)
+                for x in range(nbx)
+            ]
         for key in candidates:
-            if not (lo[0] <= key[0] < hi[0] and lo[1] <= key[1] < hi[1]
-                    and lo[2] <= key[2] < hi[2]):
+            if not (
+                lo[0] <= key[0] < hi[0] and lo[1] <= key[1] < hi[1] and lo[2] <= key[2] < hi[2]
+            ):
                 continue
             z, y, x = key[0] - lo[0], key[1] - lo[1], key[2] - lo[2]
             block = self.blocks.get(key)
@@ -148,8 +152,12 @@ class BlockArchive:
         vb = av.reshape(self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK)
         kb = ak.reshape(nbz, BLOCK, nby, BLOCK, nbx, BLOCK)
         k_flat = kb.transpose(0, 2, 4, 1, 3, 5).reshape(nbz, nby, nbx, -1)
-        at_fill = ((vb >= self.fill - self.tolerance) & (vb <= self.fill)).transpose(
-            1, 3, 5, 0, 2, 4, 6).reshape(nbz, nby, nbx, -1).all(-1)
+        at_fill = (
+            ((vb >= self.fill - self.tolerance) & (vb <= self.fill))
+            .transpose(1, 3, 5, 0, 2, 4, 6)
+            .reshape(nbz, nby, nbx, -1)
+            .all(-1)
+        )
         any_known, all_known = k_flat.any(-1), k_flat.all(-1)
         free = all_known & at_fill
         for z, y, x in zip(*np.nonzero(any_known)):
@@ -234,9 +242,11 @@ class MapWindow:
             # A window narrower than twice the reach keeps the robot within a step of its
             # centre instead (it cannot keep the face out of range; the robot sees it).
             r = min(reach, 0.5 * extent - self.step * fc.voxel_size)
-            near = ((closed[a, 0] and p[a] - lo[a] < r)
-                    or (closed[a, 1] and hi[a] - p[a] < r)
-                    or not lo[a] <= p[a] <= hi[a])
+            near = (
+                (closed[a, 0] and p[a] - lo[a] < r)
+                or (closed[a, 1] and hi[a] - p[a] < r)
+                or not lo[a] <= p[a] <= hi[a]
+            )
             if not near:
                 continue
             want = p[a] - 0.5 * extent
@@ -259,8 +269,12 @@ class MapWindow:
         for dim, c in zip((2, 1, 0), colour_shape[::-1]):
             n = near.shape[dim]
             centre = torch.round(torch.arange(c, device=sdf.device) * ratio).long()
-            near = torch.stack([near.index_select(dim, torch.clamp(centre + d, 0, n - 1))
-                                for d in range(-r, r + 1)]).any(0)
+            near = torch.stack(
+                [
+                    near.index_select(dim, torch.clamp(centre + d, 0, n - 1))
+                    for d in range(-r, r + 1)
+                ]
+            ).any(0)
         return near
 
     # -- moving ----------------------------------------------------------------------------
@@ -275,25 +289,29 @@ class MapWindow:
         fc = field.config
         offset = np.asarray(offset, np.int64)
         if np.any(offset % self.step):
-            raise ValueError(f"window offset {offset.tolist()} is not a multiple of "
-                             f"{self.step} vertices")
+            raise ValueError(
+                f"window offset {offset.tolist()} is not a multiple of {self.step} vertices"
+            )
         device = field.device
         if self.map.observed is None:
             # Every vertex of a map without an observed grid counts as observed.
-            self.map.observed = torch.ones(field.sdf.shape[2:], dtype=torch.bool,
-                                           device=device)
+            self.map.observed = torch.ones(field.sdf.shape[2:], dtype=torch.bool, device=device)
         old, new = self.start, self.start + offset
-        sdf, observed = _move_grid(self.sdf_archive, field.sdf.detach()[0], self.map.observed,
-                                   old, offset)
+        sdf, observed = _move_grid(
+            self.sdf_archive, field.sdf.detach()[0], self.map.observed, old, offset
+        )
         colour_offset = self._color_start(new) - self._color_start(old)
         colour = field.color_grid.detach()[0]
-        colour, _ = _move_grid(self.color_archive, colour,
-                               self._colour_kept(field.sdf.detach()[0, 0], colour.shape[1:]),
-                               self._color_start(old), colour_offset)
+        colour, _ = _move_grid(
+            self.color_archive,
+            colour,
+            self._colour_kept(field.sdf.detach()[0, 0], colour.shape[1:]),
+            self._color_start(old),
+            colour_offset,
+        )
         field.sdf.data.copy_(sdf[None])
         field.color_grid.data.copy_(colour[None])
-        field.origin.copy_(torch.as_tensor(self.origin0 + new * fc.voxel_size,
-                                           dtype=torch.float32))
+        field.origin.copy_(torch.as_tensor(self.origin0 + new * fc.voxel_size, dtype=torch.float32))
         self.map.observed = observed
         self.start = new
         entered = torch.ones(observed.shape, dtype=torch.bool, device=device)
@@ -301,10 +319,15 @@ class MapWindow:
         self.moves += 1
         seconds = time.perf_counter() - t0
         lo, hi = field.bounds()
-        LOGGER.info("map window moved by %s m to %s .. %s (archive: %d blocks stored, %d free; "
-                    "%.2f s)", np.round(offset * fc.voxel_size, 2).tolist(),
-                    np.round(lo, 2).tolist(), np.round(hi, 2).tolist(),
-                    len(self.sdf_archive.blocks), len(self.sdf_archive.free), seconds)
+        LOGGER.info(
+            "map window moved by %s m to %s .. %s (archive: %d blocks stored, %d free; %.2f s)",
+            np.round(offset * fc.voxel_size, 2).tolist(),
+            np.round(lo, 2).tolist(),
+            np.round(hi, 2).tolist(),
+            len(self.sdf_archive.blocks),
+            len(self.sdf_archive.free),
+            seconds,
+        )
         return WindowMove(offset, colour_offset, entered)
 
 
@@ -332,11 +355,11 @@ def _slabs(shape, offset):
         n = int(shape[dim])
         if o > 0:
             cut = min(o, n)
-            out.append(tuple(remaining[:dim] + [slice(0, cut)] + remaining[dim + 1:]))
+            out.append(tuple(remaining[:dim] + [slice(0, cut)] + remaining[dim + 1 :]))
             remaining[dim] = slice(cut, n)
         elif o < 0:
             cut = max(n + o, 0)
-            out.append(tuple(remaining[:dim] + [slice(cut, n)] + remaining[dim + 1:]))
+            out.append(tuple(remaining[:dim] + [slice(cut, n)] + remaining[dim + 1 :]))
             remaining[dim] = slice(0, cut)
     return [box for box in out if all(s.stop > s.start for s in box)]
 
@@ -349,8 +372,11 @@ def _move_grid(archive, values, known, start, offset):
     device = values.device
     for box in _slabs(shape, offset):
         lo = np.array([b.start for b in box], np.int64)
-        archive.store(values[(slice(None),) + box].cpu().numpy(), known[box].cpu().numpy(),
-                      np.asarray(start)[::-1] + lo)
+        archive.store(
+            values[(slice(None),) + box].cpu().numpy(),
+            known[box].cpu().numpy(),
+            np.asarray(start)[::-1] + lo,
+        )
     moved = shift_channels(values[None], offset, float(archive.fill))[0]
     moved_known = shift_grid(known, offset, False)
     new_start = np.asarray(start)[::-1] + np.asarray(offset)[::-1]

@@ -1,0 +1,288 @@
+"""Ground truth and run logs: how safe the robot really was, never fed back to control.
+
+  * `GroundTruthEvaluator` reads the true depth image (Drake's render of the real room) and the
+    true plant state, and reports the true minimum depth and the true Euclidean clearance from
+    the robot's body to the room mesh.
+  * `StepLogger` records one row per control step (after the filter has decided, before the
+    robot moves) and turns the rows into `metrics.json` and `log.csv`.
+
+No run is lost: `StepLogger.stream_to` writes each row to disk as it is recorded (flushed), so
+a run that crashes or is killed keeps its steps; `write_run_outputs` then renames the stream to
+`log.csv` and writes `metrics.json` atomically (temporary file + rename), with the run's
+`status` and never a NaN or inf (JSON has none: they are written as null). Numbers in log.csv
+are the shortest text that reads back to the same float64 (`%.6g` had 1 m resolution at
+10^6 m from the origin).
+
+A run *collided* when the body sphere swept along the straight path between consecutive logged
+states touches the mesh (`collision.swept_check`), not only when a logged state does: a fast
+robot can tunnel through a thin wall between two ticks.
+"""
+
+import csv
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+
+from nerfcbf_drake.evaluation.collision import scene_distance, swept_check
+from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.safety.barrier import min_depth
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, depth_image_to_array
+from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
+
+TRUTH_NAMES = ("true_min_depth", "true_clearance")
+PARTIAL_SUFFIX = ".partial"  # log.csv.partial: the rows streamed so far, renamed at the end.
+FAR_DEPTH_M = 0.5  # meters; "far from obstacles" for the no-intervention-when-far metric.
+
+
+class GroundTruthEvaluator(LeafSystem):
+    """Outputs `truth` = [true min depth (m), true clearance (m)] for the current state.
+
+    Args:
+        scene: the `scene.Scene` (its triangles give the true clearance).
+        depth_max: the sensor's far range; +inf pixels count as this far.
+        state_size: size of the plant state (the first three entries are the position).
+        body_radius: the robot body's radius; clearance is distance to the mesh minus this.
+    """
+
+    def __init__(self, scene, depth_max, state_size, body_radius=BODY_RADIUS):
+        super().__init__()
+        self.set_name("ground_truth_evaluator")
+        self.mesh_distance = scene_distance(scene)  # Shared by every run of `scene`.
+        self._depth_max = depth_max
+        self._body_radius = body_radius
+        self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareVectorInputPort("state", state_size)
+        self.DeclareVectorOutputPort("truth", len(TRUTH_NAMES), self._calc)
+
+    def clearance(self, position):
+        return float(
+            self.mesh_distance.distance(np.asarray(position)[None, :3])[0] - self._body_radius
+        )
+
+    def _calc(self, context, output):
+        depth = depth_image_to_array(self.get_input_port(0).Eval(context))
+        x = self.get_input_port(1).Eval(context)
+        # The true image has no NaN pixels; any NaN would be a renderer fault, so count it as 0.
+        true_min = float(min_depth(np.nan_to_num(depth, nan=0.0), self._depth_max)[0])
+        output.SetFromVector([true_min, self.clearance(x[:3])])
+
+
+class StepLogger(LeafSystem):
+    """Records a row per control step: state, nominal and filtered command, diagnostics, truth.
+
+    The rows live in `self.rows` (a plain list: logging is a side effect, not system state);
+    after `stream_to(path)` each row is also written to `path` as it is recorded.
+    """
+
+    def __init__(self, model, period=CONTROL_PERIOD_S):
+        super().__init__()
+        self.set_name("step_logger")
+        self.model = model
+        self.period = period
+        self.rows = []
+        self._stream = None  # (file, csv.writer) while streaming rows to disk.
+        self.DeclareVectorInputPort("state", model.state_size)
+        self.DeclareVectorInputPort("nominal_command", model.command_size)
+        self.DeclareVectorInputPort("command", model.command_size)
+        self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
+        self.DeclareVectorInputPort("truth", len(TRUTH_NAMES))
+        self.DeclareVectorInputPort("state_estimate", model.state_size)
+        # SLAM's tracking health and map staleness (`slam_*` columns; NaN when unconnected).
+        self._health_port = self.DeclareVectorInputPort("slam_health", len(SLAM_HEALTH_NAMES))
+        # Between the filter's decision and the robot's move.
+        offset = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)
+        self.DeclarePeriodicPublishEvent(period, offset, self._record)
+
+    def columns(self):
+        m = self.model
+        return (
+            ["t"]
+            + list(m.state_names)
+            + ["vel_x", "vel_y"]
+            + [f"nominal_{n}" for n in m.command_names]
+            + [f"command_{n}" for n in m.command_names]
+            + list(DIAGNOSTIC_NAMES)
+            + list(TRUTH_NAMES)
+            + [f"est_{n}" for n in m.state_names]
+            + [f"slam_{n}" for n in SLAM_HEALTH_NAMES]
+        )
+
+    def _record(self, context):
+        t = round(round(context.get_time() / self.period) * self.period, 9)  # 0.3, not 0.30..04.
+        values = [np.atleast_1d(self.get_input_port(i).Eval(context)) for i in range(6)]
+        values.append(
+            np.asarray(self._health_port.Eval(context))
+            if self._health_port.HasValue(context)
+            else np.full(len(SLAM_HEALTH_NAMES), np.nan)
+        )
+        # World-frame velocity over the coming step (the state's own for the double integrator).
+        velocity = self.model.applied_velocity_world(values[0], values[2])[0]
+        self.rows.append(np.concatenate([[t], values[0], velocity] + values[1:]))
+        if self._stream is not None:
+            self._stream[1].writerow(format_row(self.rows[-1]))
+            self._stream[0].flush()  # On disk (page cache) before the next step: kill-safe.
+
+    def stream_to(self, path):
+        """Writes the header and the rows so far to `path`, then each new row as it comes."""
+        self.close_stream()
+        f = open(path, "w", newline="")
+        writer = csv.writer(f)
+        writer.writerow(self.columns())
+        writer.writerows(format_row(row) for row in self.rows)
+        f.flush()
+        self._stream = (f, writer)
+
+    @property
+    def stream_path(self):
+        return Path(self._stream[0].name) if self._stream is not None else None
+
+    def close_stream(self):
+        if self._stream is not None:
+            self._stream[0].close()
+            self._stream = None
+
+    def table(self):
+        """All rows as a dict column name -> array."""
+        data = np.array(self.rows) if self.rows else np.zeros((0, len(self.columns())))
+        return {name: data[:, i] for i, name in enumerate(self.columns())}
+
+    def write_csv(self, path):
+        """Writes all rows to `path` atomically (a temporary file renamed over it)."""
+        with _atomic_writer(path) as f:
+            writer = csv.writer(f)
+            writer.writerow(self.columns())
+            writer.writerows(format_row(row) for row in self.rows)
+
+
+def format_row(row):
+    """CSV cells: the shortest text that reads back to the same float64 ('nan', 'inf' too)."""
+    return [repr(float(v)) for v in row]
+
+
+class _atomic_writer:
+    """`with _atomic_writer(path) as f:` writes a temporary file beside `path` and renames it
+    over `path` on success (readers never see half a file); on an exception, removes it."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def __enter__(self):
+        fd, self.tmp = tempfile.mkstemp(
+            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
+        )
+        self.file = os.fdopen(fd, "w", newline="")
+        return self.file
+
+    def __exit__(self, kind, value, traceback):
+        self.file.close()
+        if kind is None:
+            os.chmod(self.tmp, 0o644)
+            os.replace(self.tmp, self.path)
+        else:
+            os.unlink(self.tmp)
+        return False
+
+
+def json_safe(value):
+    """`value` with every NaN or infinite float replaced by None (JSON has no NaN or inf)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def write_json(path, data):
+    """Writes `data` as strict JSON (non-finite numbers as null), atomically."""
+    with _atomic_writer(path) as f:
+        json.dump(json_safe(data), f, indent=2, sort_keys=True, allow_nan=False)
+        f.write("\n")
+
+
+def compute_metrics(table, mesh_distance, far_depth=FAR_DEPTH_M, body_radius=BODY_RADIUS):
+    """Summary metrics of a run from `StepLogger.table()`.
+
+    Args:
+        table: the logged columns.
+        mesh_distance: the scene's `MeshDistance` (e.g. `GroundTruthEvaluator.mesh_distance`),
+            for the swept-path collision check.
+        far_depth: true min depth (m) beyond which the robot counts as far from everything.
+        body_radius: the body sphere's radius, meters.
+    """
+    steps = len(table["t"])
+    if steps == 0:
+        raise ValueError("the run logged no control steps")
+    swept = swept_check(
+        mesh_distance, np.stack([table[k] for k in ("x", "y", "z")], axis=1), body_radius
+    )
+    intervention = table["intervention"]
+    step_ms = table["compute_ms"]
+    far = table["true_min_depth"] > far_depth
+    position_error = np.linalg.norm(
+        np.stack([table[f"est_{k}"] - table[k] for k in ("x", "y", "z")], axis=1), axis=1
+    )
+    return {
+        # Swept path: the body between consecutive logged states (see `collision`).
+        "collided": swept.collided,
+        "min_true_clearance_m": swept.min_clearance,
+        "first_collision_t": (
+            float(table["t"][swept.first_collision_index]) if swept.collided else None
+        ),
+        "tick_min_true_clearance_m": swept.tick_min_clearance,
+        "min_true_depth_m": float(np.min(table["true_min_depth"])),
+        "final_true_depth_m": float(table["true_min_depth"][-1]),
+        "final_true_clearance_m": float(table["true_clearance"][-1]),
+        "max_intervention": float(np.max(intervention)),
+        "mean_intervention": float(np.mean(intervention)),
+        "max_intervention_while_far": float(np.max(intervention[far])) if np.any(far) else 0.0,
+        "far_depth_m": far_depth,
+        "intervened_steps": int(np.sum(table["intervened"] > 0.5)),
+        "infeasible_steps": int(np.sum(table["infeasible"] > 0.5)),
+        # Steps that braked on a fault (state, nominal, image, predictor, time budget).
+        "fault_steps": int(np.sum(table["fault"] > 0.5)) if "fault" in table else 0,
+        "steps": steps,
+        "step_ms_median": float(np.median(step_ms)),
+        "step_ms_p95": float(np.percentile(step_ms, 95)),
+        "max_candidates": int(np.max(table["candidates"])),
+        # Zero when the filter is handed the true state (ground-truth foresight).
+        "tracking_ate_rmse_m": float(np.sqrt(np.mean(position_error**2))),
+        "tracking_max_error_m": float(np.max(position_error)),
+    }
+
+
+def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
+    """Writes `metrics.json` and `log.csv` into `out_dir`; returns the metrics dict.
+
+    A run that logged no step still gets a metrics.json (`steps` 0, plus `extra`, e.g. its
+    status). A `log.csv.partial` the logger streamed rows into is removed once log.csv is in
+    place.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # The log first (a fault in the metrics cannot lose it), from the rows in memory, which are
+    # complete even if a streamed write failed; the stream is dropped once log.csv is in place.
+    stream = logger.stream_path
+    logger.close_stream()
+    logger.write_csv(out_dir / "log.csv")
+    if stream is not None and stream.name.endswith(PARTIAL_SUFFIX):
+        stream.unlink(missing_ok=True)
+    metrics = compute_metrics(logger.table(), mesh_distance) if logger.rows else {"steps": 0}
+    metrics.update(extra or {})
+    write_json(out_dir / "metrics.json", metrics)
+    return metrics

@@ -1,0 +1,2 @@
+"""Simulation: the room station, the teleop diagram and its builders, policies, one episode,
+Meshcat views."""

@@ -1,0 +1,233 @@
+"""One episode of the teleop safety-filter loop: build the diagram, simulate it, collect metrics.
+
+The command-line tools (`diagrams.room1_teleop`), the paper experiments, the map evaluation's
+worst-case runs (`worst_case_trajectories`) and campaigns all run episodes through
+`run_episode`, so an episode means the same thing everywhere.
+
+Before anything is built, `run_episode` checks what a user can get wrong and a long build
+would only find out later: the start pose lies in the scene's free space
+(`preflight.check_start_pose`) and `--out` is a writable directory. While it runs, the log
+rows stream into `out/log.csv.partial`; whatever ends the simulation (its duration, Ctrl-C,
+SIGTERM under `terminate_as_interrupt`, an exception) the steps simulated so far are written
+with metrics.json, whose `status` says which: `completed`, `interrupted` (with
+`interrupted_by`: SIGINT or SIGTERM) or `error` (with `error`: the message), beside the
+requested and the reached duration. An exception is raised
+again after the outputs are written.
+"""
+
+import contextlib
+import logging
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+from nerfcbf_drake.errors import one_line
+
+if TYPE_CHECKING:  # The diagram is imported when an episode runs, not with this module.
+    from pydrake.geometry import Meshcat, RenderEngine
+
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.scenes.scene import Scene
+    from nerfcbf_drake.sim.diagram import TeleopSystems
+
+STATUS_COMPLETED = "completed"
+STATUS_INTERRUPTED = "interrupted"  # Ctrl-C or SIGTERM.
+STATUS_ERROR = "error"  # An exception stopped the simulation.
+
+_log = logging.getLogger(__name__)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt (see `terminate_as_interrupt`)."""
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt():
+    """Within the block, SIGTERM stops the run like Ctrl-C (raises `Terminated`), so a killed
+    run still writes its outputs. Only the main thread can install signal handlers; elsewhere
+    this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_episode(
+    config: "TeleopConfig",
+    meshcat: Optional["Meshcat"] = None,
+    on_started: Optional[Callable[["TeleopSystems"], None]] = None,
+    scene: Optional["Scene"] = None,
+    render_engine: Optional["RenderEngine"] = None,
+) -> Tuple[dict, "TeleopSystems"]:
+    """Checks, builds and simulates the diagram; returns (metrics dict, TeleopSystems).
+
+    `scene`, an already loaded `scene.Scene`, saves re-reading `config.scene`;
+    `render_engine`, `drake_render.make_scene_render_engine(scene)`, saves loading its meshes
+    (see `diagram.build_teleop_diagram`).
+
+    Raises:
+        UserError: a bad start pose or `--out`, before anything is built.
+        Exception: whatever stopped the simulation, after the outputs were written.
+    """
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.cache import check_writable
+    from nerfcbf_drake.evaluation.metrics import PARTIAL_SUFFIX, compute_metrics, write_run_outputs
+    from nerfcbf_drake.scenes.boxes import scene_with_boxes
+    from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.sim.preflight import check_start_pose
+
+    config.validate()
+    loaded = scene or load_scene(config.scene or None, up=config.scene_up)
+    scene = scene_with_boxes(loaded, config.boxes)
+    if scene is not loaded:
+        render_engine = None  # An engine of the scene without the boxes would not show them.
+    check_start_pose(
+        scene,
+        config.start if config.start else default_start_pose(scene),
+        allow_unsafe=config.allow_unsafe_start,
+    )
+    if config.out:
+        check_writable(config.out, "output directory (--out)")
+
+    diagram, systems = build_teleop_diagram(
+        config, meshcat=meshcat, scene=scene, render_engine=render_engine
+    )
+    if config.out:
+        systems.logger.stream_to(Path(config.out) / ("log.csv" + PARTIAL_SUFFIX))
+    simulator = Simulator(diagram, create_context(diagram, systems))
+    simulator.set_target_realtime_rate(0.0 if config.headless else config.realtime_rate)
+    status, failure = STATUS_COMPLETED, None
+    wall_start = time.perf_counter()
+    try:
+        simulator.Initialize()
+        if on_started is not None:
+            on_started(systems)
+        wall_start = time.perf_counter()
+        if math.isfinite(config.duration):
+            simulator.AdvanceTo(config.duration)
+        else:
+            while True:  # Until Ctrl-C.
+                simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
+    except KeyboardInterrupt as e:
+        status = STATUS_INTERRUPTED
+        stopped_by = "SIGTERM" if isinstance(e, Terminated) else "SIGINT"  # SIGINT: Ctrl-C.
+        print("\nterminated" if isinstance(e, Terminated) else "\nstopped", flush=True)
+    except Exception as e:
+        status, failure = STATUS_ERROR, e
+    finally:
+        if systems.slam is not None:
+            systems.slam.stop()  # Let the mapping thread finish its step before exit.
+    wall_s = time.perf_counter() - wall_start
+    sim_s = simulator.get_context().get_time()
+    extra = {
+        "status": status,
+        "duration_requested_s": config.duration,  # inf (until stopped) is written as null.
+        "duration_reached_s": sim_s,
+        "dynamics": config.dynamics,
+        "policy": config.policy,
+        "predictor": config.predictor,
+        "controller": config.controller,
+        "depth_noise": config.depth_noise.preset,
+        "frame_drop": config.depth_noise.frame_drop,
+        "latency_ms": config.depth_noise.latency_ms,
+        "d_c": config.cbf.d_c,
+        "alpha": config.cbf.alpha,
+        "beta": config.cbf.beta,
+        "batch_size": config.cbf.batch_size,
+        "seed": config.seed,
+        "scene": systems.scene.name,
+        # The world (and so `start` and log.csv) is the scene file's frame minus this offset.
+        "scene_offset_m": [float(v) for v in systems.scene.offset],
+        "start": [float(v) for v in systems.start_state[:4]],
+        "sim_seconds": sim_s,
+        "wall_seconds": wall_s,
+        "real_time_factor": sim_s / wall_s if wall_s > 0 else math.inf,
+    }
+    if status == STATUS_INTERRUPTED:
+        extra["interrupted_by"] = stopped_by
+    if failure is not None:
+        extra["error"] = f"{type(failure).__name__}: {one_line(failure)}"
+    if systems.slam is not None and systems.slam.update_ms:
+        extra["slam_update_ms_median"] = float(np.median(systems.slam.update_ms))
+        extra["map_version"] = int(systems.slam.core.map.version)
+        margin = systems.slam.margin  # The online margin refresh (nerf.online_margin).
+        extra["margin_checkpoint_m"] = margin.checkpoint_margin
+        extra["margin_final_m"] = float(systems.slam.core.map.margin)
+        extra["margin_max_m"] = margin.max_margin
+        extra["margin_live_scores"] = len(margin.scores)
+    if config.out:
+        metrics = write_run_outputs(
+            config.out, systems.logger, systems.evaluator.mesh_distance, extra
+        )
+    elif systems.logger.rows:
+        metrics = compute_metrics(systems.logger.table(), systems.evaluator.mesh_distance)
+        metrics.update(extra)
+    else:
+        metrics = {"steps": 0, **extra}
+    if failure is not None:
+        if config.out:
+            _log.warning(
+                "the simulation stopped at t = %.2f s with an error; the %d steps "
+                "simulated are in %s",
+                sim_s,
+                len(systems.logger.rows),
+                config.out,
+            )
+        raise failure
+    return metrics, systems
+
+
+def worst_case_trajectories(
+    scene: "Scene",
+    dynamics: Sequence[str] = ("single", "double"),
+    duration: float = 10.0,
+    magnitude: float = 1.0,
+    seed: int = 0,
+) -> Dict[str, np.ndarray]:
+    """True CBF-camera poses along the paper's worst-case runs, one run per dynamics model.
+
+    Each run is `python -m diagrams.room1_teleop --headless --policy forward`: from the
+    scene's default start pose, full `magnitude` (m/s, or m/s^2 when accelerating) straight
+    at the wall it faces, filtered by the visual CBF with ground-truth foresight (so the path
+    does not depend on the map under test). One pose per control tick, taken where the logger
+    records the state: the pose the CBF camera saw when the filter decided. The map
+    evaluation (`diagrams.evaluate_map`) compares a map with the truth along these poses.
+
+    Returns:
+        dict dynamics name -> (N, 4, 4) X_WC, N = duration * 10 Hz.
+    """
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+
+    out = {}
+    for name in dynamics:
+        config = TeleopConfig(
+            dynamics=name,
+            policy="forward",
+            predictor="ground-truth",
+            duration=duration,
+            headless=True,
+            seed=seed,
+            rig="front",
+            forward_magnitude=magnitude,
+        )
+        _, systems = run_episode(config, scene=scene)
+        table = systems.logger.table()
+        poses = np.stack([table[k] for k in ("x", "y", "z", "yaw")], axis=1)
+        out[name] = planar_poses_to_X_WC(poses)
+    return out

@@ -1,0 +1,770 @@
+"""Meshcat views of the teleop loop: what the safety filter sees, decides and does.
+
+`AddMeshcatViews` adds two systems around a room station (`station.MakeRoomStation`):
+
+  * Drake's `MeshcatVisualizer` for the illustration role: the room and the robot body sphere,
+    published once per control tick (the plant only moves at ticks).
+  * `SafetyFilterViewer`, which publishes once per tick right after the filter has decided
+    (between `timing.FILTER_OFFSET_S` and `timing.PLANT_OFFSET_S`) and draws, under
+    `VIEW_PATH`:
+
+      robot/frustum        the CBF camera's view frustum (lines, translucent faces) and the
+                           d_c plane (the depth below which a pixel is unsafe), moving with
+                           the robot;
+      robot/h_gauge        the CBF value h as a vertical bar beside the robot, like the paper's
+                           Fig. 3: the white tick in the middle is h = 0; the fill runs down
+                           from it while h < 0 (safe margin) and up while h > 0, its length
+                           tanh(|h| / GAUGE_H_SCALE) of the half height; blue when the
+                           nominal command passed, red when the filter intervened, magenta
+                           when no safe command was found (fallback applied);
+      arrows/nominal       the nominal command (yellow, NOMINAL_ARROW_RAISE above) and
+      arrows/filtered      the filtered command (blue/red like the gauge), both from the
+                           robot, in the world frame: the commanded velocity for the single
+                           integrator and the Dubins car, the commanded acceleration for the
+                           double integrator (ARROW_SCALE meters per m/s or m/s^2; yaw rate
+                           is not drawn);
+      trail/pass/<k>       the robot's path, blue where the command passed unchanged and
+      trail/intervene/<k>  red where the filter intervened, in chunks of TRAIL_CHUNK_SEGMENTS
+                           segments so a tick re-sends one small mesh.
+
+    Three sliders in the "Open Controls" panel show the numbers (display only: the viewer
+    overwrites them every tick): h now, predicted h next, and the intervention |u - u0|.
+    A NaN (no decision yet) is shown as NaN, never as the previous tick's value.
+    (Short labels: the panel cuts labels at about 19 characters.)
+  * With NerfSlam, `SlamHealthViewer`: sliders "SLAM tracking ok" and "Stale map fraction"
+    (the share of the depth pixels where the map disagrees with the image beyond the noise)
+    and an orange marker above the robot (`robot/stale_map`) while the map is stale.
+
+On initialization the viewer also hides Meshcat's grid and axes (the grid at z = 0 cuts
+through Replica's room, whose floor is at z = -1.4 m) and aims the view camera from behind and
+left of the robot, kept inside the room's bounds (rooms are closed: from outside one sees only
+walls).
+
+Meshcat calls happen in the constructor (the sliders, at build time) and in publish events,
+i.e. on the thread that builds and runs the simulator, which must be the thread that created
+the Meshcat instance. Headless runs never import this module.
+"""
+
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import (
+    Box,
+    Meshcat,
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    Rgba,
+    Role,
+    Sphere,
+)
+from pydrake.math import RigidTransform
+from pydrake.perception import BaseField, Fields, PointCloud
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+
+from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, SafetyController
+from nerfcbf_drake.sensing.camera import R_BC, cbf_camera_config, planar_pose_to_X_WB
+from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
+
+VIEW_PATH = "/drake/safety_filter"  # Meshcat path of everything SafetyFilterViewer draws.
+VIEW_OFFSET_S = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)  # seconds after the tick.
+
+FRUSTUM_DEPTH = 0.6  # meters; how far the drawn frustum reaches (at least 1.2 d_c).
+TRAIL_WIDTH = 0.025  # meters; the trail is a ribbon (WebGL draws lines 1 px wide).
+TRAIL_CHUNK_SEGMENTS = 50  # segments per Meshcat object; bounds the per-tick message.
+TRAIL_MAX_SEGMENTS = 20000  # segments kept; older chunks are deleted (~33 min at 10 Hz).
+TRAIL_MIN_STEP = 0.002  # meters; shorter moves are merged into the next segment.
+GAUGE_OFFSET = (0.0, 0.22, 0.0)  # meters, body frame: the bar stands to the robot's left.
+GAUGE_HALF_HEIGHT = 0.3  # meters; full scale on either side of h = 0.
+GAUGE_WIDTH = 0.035  # meters.
+GAUGE_H_SCALE = 0.5  # meters of h; the fill is tanh(|h| / GAUGE_H_SCALE) of the half height.
+GAUGE_MIN_FILL = 0.004  # meters; h = 0 still shows a sliver of colour.
+ARROW_SCALE = 0.6  # meters of arrow per m/s (per m/s^2 for the double integrator).
+ARROW_WIDTH = 0.03  # meters; shaft width of the command arrows.
+ARROW_MIN_LENGTH = 0.005  # meters; shorter arrows are hidden.
+NOMINAL_ARROW_RAISE = 0.07  # meters; the nominal arrow runs this far above the filtered one.
+CAMERA_BEHIND = 1.4  # meters; initial view camera distance behind the robot.
+CAMERA_LEFT = 0.8  # meters; and to its left (command arrows point away from a camera
+# straight behind, which hides them).
+CAMERA_ABOVE = 1.0  # meters; and above it.
+CAMERA_AHEAD = 1.0  # meters; the view camera looks at this point ahead of the robot.
+CAMERA_WALL_MARGIN = 0.3  # meters; the view camera stays this far inside the room's bounds.
+ROOM_DEFAULT_COLOR = Rgba(0.8, 0.78, 0.74, 1.0)  # rooms without materials (test boxes).
+
+PASS_COLOR = Rgba(0.1, 0.4, 1.0, 1.0)  # blue: the nominal command passed unchanged.
+INTERVENE_COLOR = Rgba(0.95, 0.1, 0.05, 1.0)  # red: the filter changed the command.
+INFEASIBLE_COLOR = Rgba(0.8, 0.1, 0.85, 1.0)  # magenta: no safe command found, fallback.
+UNKNOWN_COLOR = Rgba(0.5, 0.5, 0.5, 1.0)  # grey: h is NaN (no decision yet).
+NOMINAL_COLOR = Rgba(1.0, 0.8, 0.0, 1.0)  # yellow.
+FRUSTUM_LINE_COLOR = Rgba(0.05, 0.05, 0.1, 1.0)
+FRUSTUM_FACE_COLOR = Rgba(0.3, 0.65, 1.0, 0.15)
+MIN_CAMERA_FACE_COLOR = Rgba(1.0, 0.45, 0.1, 0.3)  # the rig camera that set this step's minimum.
+# The strip of the rig's depth images, drawn as coloured points on a plane above the robot (in
+# its body frame, facing the view camera behind it): every STRIP_STRIDE-th pixel, STRIP_WIDTH
+# meters per image, coloured from red (near) to blue (STRIP_FAR_M and beyond); no return grey.
+STRIP_STRIDE = 4
+STRIP_WIDTH = 0.3  # meters per camera image.
+STRIP_GAP = 0.02  # meters between images.
+STRIP_ORIGIN_B = (0.2, 0.0, 0.32)  # meters: the strip's centre in the body frame.
+STRIP_FAR_M = 3.0
+STRIP_POINT_SIZE = 0.012  # meters.
+D_C_COLOR = Rgba(0.95, 0.1, 0.05, 1.0)
+GAUGE_BACK_COLOR = Rgba(0.2, 0.2, 0.2, 0.35)
+GAUGE_TICK_COLOR = Rgba(1.0, 1.0, 1.0, 1.0)
+
+# Slider label, diagnostic shown, slider range.
+SLIDERS = (
+    ("CBF h now", "h", (-3.0, 3.0)),
+    ("CBF h next (pred.)", "h_next", (-3.0, 3.0)),
+    ("Intervention |u-u0|", "intervention", (0.0, 5.0)),
+)
+SLIDER_STEP = 0.001
+
+# What the command arrows show for each plant.
+ARROW_QUANTITY = {"single": "velocity", "dubins": "velocity", "double": "acceleration"}
+
+
+def _rgba_list(rgba):
+    return [rgba.r(), rgba.g(), rgba.b(), rgba.a()]
+
+
+def frustum_corners_B(camera_config, depth, R=None):
+    """The four image corners at z-depth `depth`, in the body frame, shape (4, 3).
+
+    Order: top-left, top-right, bottom-right, bottom-left as seen in the image. `R` is the
+    camera's rotation in the body (3x3; default `camera.R_BC`, the forward camera).
+    """
+    c = camera_config
+    corners_C = np.array(
+        [
+            [(u - c.cx) / c.fx * depth, (v - c.cy) / c.fy * depth, depth]
+            for u, v in ((0, 0), (c.width, 0), (c.width, c.height), (0, c.height))
+        ]
+    )
+    return corners_C @ (R_BC.matrix() if R is None else np.asarray(R)).T
+
+
+def frustum_segments(camera_config, depth, d_c, R=None):
+    """Line segments of the frustum (apex to far corners, far rectangle) and the d_c rectangle.
+
+    Returns:
+        ((start, end), (dc_start, dc_end)): 3xN arrays in the body frame.
+    """
+    far = frustum_corners_B(camera_config, depth, R)
+    near = frustum_corners_B(camera_config, d_c, R)
+    ring = [(i, (i + 1) % 4) for i in range(4)]
+    start = np.vstack([np.zeros((4, 3)), far[[i for i, _ in ring]]])
+    end = np.vstack([far, far[[j for _, j in ring]]])
+    return (start.T.copy(), end.T.copy()), (
+        near[[i for i, _ in ring]].T.copy(),
+        near[[j for _, j in ring]].T.copy(),
+    )
+
+
+def frustum_faces(camera_config, depth, R=None):
+    """The four side faces of the frustum as a triangle mesh (vertices 3x5, faces 3x4)."""
+    vertices = np.vstack([np.zeros((1, 3)), frustum_corners_B(camera_config, depth, R)])
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]], dtype=np.int32)
+    return vertices.T.copy(), faces.T.copy()
+
+
+def arrow_mesh(vector, width):
+    """A 3D arrow from the origin along a planar world vector, as two crossed flat arrows.
+
+    Args:
+        vector: (2,) or (3,) arrow in meters (z ignored: commands are planar).
+        width: shaft width in meters; the head is 2.5x wider and up to 40% of the length.
+
+    Returns:
+        (vertices 3x14, faces 3x6), or None when the vector is too short to draw.
+    """
+    v = np.zeros(3)
+    v[:2] = np.asarray(vector, dtype=np.float64)[:2]
+    length = np.linalg.norm(v)
+    if length < ARROW_MIN_LENGTH:
+        return None
+    along = v / length
+    head = min(0.4 * length, 4.0 * width)
+    shaft = length - head
+    vertices, faces = [], []
+    for side in (np.array([-along[1], along[0], 0.0]), np.array([0.0, 0.0, 1.0])):
+        w, hw = 0.5 * width * side, 1.25 * width * side
+        k = len(vertices)
+        vertices += [
+            w,
+            shaft * along + w,
+            shaft * along - w,
+            -w,
+            shaft * along + hw,
+            v,
+            shaft * along - hw,
+        ]
+        faces += [[k, k + 1, k + 2], [k, k + 2, k + 3], [k + 4, k + 5, k + 6]]
+    return np.array(vertices).T.copy(), np.array(faces, dtype=np.int32).T.copy()
+
+
+def ribbon_mesh(starts, ends, width):
+    """Segments as crossed ribbons (a horizontal and a vertical strip each).
+
+    Args:
+        starts, ends: (N, 3) segment end points in meters.
+        width: ribbon width in meters.
+
+    Returns:
+        (vertices 3x8N, faces 3x4N).
+    """
+    starts, ends = np.atleast_2d(starts), np.atleast_2d(ends)
+    d = ends - starts
+    planar = np.linalg.norm(d[:, :2], axis=1, keepdims=True)
+    lateral = np.zeros_like(d)
+    lateral[:, 0], lateral[:, 1] = -d[:, 1], d[:, 0]
+    lateral = np.where(planar > 1e-12, lateral / np.maximum(planar, 1e-12), [[0.0, 1.0, 0.0]])
+    up = np.broadcast_to([0.0, 0.0, 1.0], d.shape)
+    quads = []
+    for offset in (0.5 * width * lateral, 0.5 * width * up):
+        quads.append(
+            np.stack([starts + offset, ends + offset, ends - offset, starts - offset], axis=1)
+        )
+    vertices = np.concatenate(quads, axis=1).reshape(-1, 3)  # (N * 8, 3)
+    base = 8 * np.arange(len(starts))[:, None]
+    quad_faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    faces = (base[:, None, :] + quad_faces[None]).reshape(-1, 3)
+    return vertices.T.copy(), faces.T.astype(np.int32).copy()
+
+
+def command_vector_world(model, state, command):
+    """The planar world-frame vector an arrow shows for `command` at `state`.
+
+    Velocity (m/s) for the single integrator and the Dubins car, acceleration (m/s^2) for the
+    double integrator: in each case the body-frame command rotated by the yaw.
+    """
+    command = np.asarray(command, dtype=np.float64)
+    body = np.array([command[0], 0.0]) if not model.can_strafe else command[:2]
+    c, s = np.cos(state[3]), np.sin(state[3])
+    return np.array([c * body[0] - s * body[1], s * body[0] + c * body[1]])
+
+
+def gauge_fill(h):
+    """Signed fill length (meters) of the h gauge: + up (unsafe side), - down; NaN for NaN."""
+    if np.isnan(h):
+        return np.nan
+    length = (
+        GAUGE_HALF_HEIGHT * np.tanh(abs(h) / GAUGE_H_SCALE) if np.isfinite(h) else GAUGE_HALF_HEIGHT
+    )
+    return float(np.copysign(max(length, GAUGE_MIN_FILL), h))
+
+
+def decision_color(intervened, infeasible, h=0.0):
+    """Colour of a decision: blue passed, red intervened, magenta infeasible, grey unknown."""
+    if np.isnan(h):
+        return UNKNOWN_COLOR
+    if infeasible:
+        return INFEASIBLE_COLOR
+    return INTERVENE_COLOR if intervened else PASS_COLOR
+
+
+def depth_strip_points(
+    images, stride=STRIP_STRIDE, width=STRIP_WIDTH, gap=STRIP_GAP, far=STRIP_FAR_M
+):
+    """The rig's depth images (K, h, w) as a strip of coloured points in the body frame.
+
+    Images are laid left to right in rig order (as the cameras would be seen from behind the
+    robot: front, left, back, right), each `width` meters wide, in the body's y-z plane at
+    `STRIP_ORIGIN_B`. Returns (xyz 3xP float32, rgb 3xP uint8)."""
+    images = np.asarray(images, dtype=np.float64)[:, ::stride, ::stride]
+    k, h, w = images.shape
+    pitch = width / w
+    total = k * width + (k - 1) * gap
+    cols = np.arange(w) * pitch
+    u = (np.arange(k)[:, None] * (width + gap) + cols[None, :]).reshape(k, 1, w)
+    u = np.broadcast_to(u, (k, h, w))
+    v = np.broadcast_to((np.arange(h) * pitch)[None, :, None], (k, h, w))
+    x0, y0, z0 = STRIP_ORIGIN_B
+    xyz = np.stack(
+        [np.full(u.size, x0), y0 + 0.5 * total - u.ravel(), z0 + 0.5 * h * pitch - v.ravel()]
+    ).astype(np.float32)
+    d = images.ravel()
+    t = np.clip(np.where(np.isfinite(d), d, far) / far, 0.0, 1.0)
+    rgb = np.stack([255 * (1 - t), 80 * np.ones_like(t), 255 * t])
+    rgb[:, ~np.isfinite(d) | (d <= 0)] = 90  # no return (inf), too near (0), NaN: grey.
+    return xyz, rgb.astype(np.uint8)
+
+
+class TrailPainter:
+    """The robot's path as blue/red ribbon chunks in Meshcat.
+
+    Segments accumulate per colour in an open chunk that is re-sent as one mesh when it
+    grows; a full chunk is left as it is and a new one opens, so a tick costs one small message
+    however long the trail gets. Beyond `max_segments` the oldest chunks are deleted.
+
+    Attributes:
+        segment_counts: {"pass": n, "intervene": n} segments drawn since the last reset.
+    """
+
+    KINDS = ("pass", "intervene")
+
+    def __init__(
+        self,
+        meshcat,
+        path,
+        width=TRAIL_WIDTH,
+        chunk_segments=TRAIL_CHUNK_SEGMENTS,
+        max_segments=TRAIL_MAX_SEGMENTS,
+    ):
+        self._meshcat = meshcat
+        self.path = path
+        self._width = width
+        self._chunk_segments = chunk_segments
+        self._max_segments = max_segments
+        self.reset()
+
+    def reset(self):
+        """Forgets and deletes every segment."""
+        self._meshcat.Delete(self.path)
+        self._open = {kind: [] for kind in self.KINDS}  # Open chunk: list of (start, end).
+        self._chunk_index = {kind: 0 for kind in self.KINDS}
+        self._closed = deque()  # (path, segments) of full chunks, oldest first.
+        self._kept = 0  # Segments currently in Meshcat.
+        self.segment_counts = {kind: 0 for kind in self.KINDS}
+
+    def chunk_path(self, kind, index):
+        return f"{self.path}/{kind}/{index}"
+
+    def add(self, start, end, intervened):
+        """Draws the segment start -> end, red if `intervened` else blue."""
+        kind = "intervene" if intervened else "pass"
+        segments = self._open[kind]
+        segments.append((np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64)))
+        color = INTERVENE_COLOR if intervened else PASS_COLOR
+        path = self.chunk_path(kind, self._chunk_index[kind])
+        vertices, faces = ribbon_mesh(
+            np.array([s for s, _ in segments]), np.array([e for _, e in segments]), self._width
+        )
+        self._meshcat.SetTriangleMesh(path, vertices, faces, color)
+        self.segment_counts[kind] += 1
+        self._kept += 1
+        if len(segments) >= self._chunk_segments:
+            self._closed.append((path, len(segments)))
+            self._open[kind] = []
+            self._chunk_index[kind] += 1
+        while self._kept > self._max_segments and self._closed:
+            old_path, n = self._closed.popleft()
+            self._meshcat.Delete(old_path)
+            self._kept -= n
+
+
+@dataclass
+class ViewFrame:
+    """What `SafetyFilterViewer` drew at its last tick (for tests and tools)."""
+
+    t: float
+    position: np.ndarray  # robot position, meters.
+    h: float
+    h_next: float
+    intervention: float
+    intervened: bool
+    infeasible: bool
+    gauge_fill: float  # signed bar length in meters (+ up: h > 0).
+    gauge_color: Rgba
+    nominal_vector: np.ndarray  # world-frame planar vector of the nominal arrow (m/s or m/s^2).
+    filtered_vector: np.ndarray
+    publish_ms: float  # wall-clock time of the tick's Meshcat calls.
+    min_camera: int = -1  # the rig camera whose image held the minimum (-1: none / no rig).
+    strip_points: int = 0  # points of the depth-image strip drawn (0: no strip).
+
+
+class SafetyFilterViewer(LeafSystem):
+    """Draws the safety filter's view in Meshcat once per control tick.
+
+    Args:
+        meshcat: the Meshcat instance (calls happen on the simulator's thread).
+        model: the plant's `dynamics.PlanarModel`.
+        camera_config: the CBF camera (`camera.PinholeCameraConfig`) whose frustum is drawn.
+        d_c: the CBF's minimum safe clearance in meters, drawn inside the frustum; None (or
+            not positive, e.g. the density CBF's d_c in 1/m) draws no d_c plane.
+        period, offset: publish timing in seconds; the default offset falls after the
+            filter's decision and before the plant moves.
+        set_camera: whether to aim the view camera at the robot when the simulation starts.
+        room_bounds: (lo, hi) corners of the room in meters; keeps that view camera inside
+            the room (rooms are closed meshes: from outside one sees only walls).
+        rig: a `rig.CameraRig` of several cameras: one frustum each (the first at
+            `robot/frustum`, the others at `robot/frustum_<name>`), an input `min_camera`
+            whose camera's faces are drawn in `MIN_CAMERA_FACE_COLOR`, and inputs
+            `depth_image_<name>` drawn as a strip of the rig's depth images above the robot
+            (`robot/depth_strip`, `depth_strip_points`) when connected; None: the CBF camera.
+
+    Ports:
+        input `state`            the plant state [x, y, z, yaw, ...];
+        input `nominal_command`  the nominal the filter decided on;
+        input `command`          the filtered command;
+        input `diagnostics`      the filter's diagnostics (`safety.filter.DIAGNOSTIC_NAMES`).
+
+    Attributes:
+        trail: the `TrailPainter`.
+        last: the `ViewFrame` drawn at the last tick (None before the first).
+    """
+
+    def __init__(
+        self,
+        meshcat,
+        model,
+        camera_config,
+        d_c,
+        period=CONTROL_PERIOD_S,
+        offset=VIEW_OFFSET_S,
+        set_camera=True,
+        room_bounds=None,
+        path=VIEW_PATH,
+        rig=None,
+    ):
+        super().__init__()
+        self.set_name("safety_filter_viewer")
+        self._meshcat = meshcat
+        self.model = model
+        self._camera_config = camera_config
+        self._d_c = float(d_c) if d_c is not None and d_c > 0 else None
+        self._frustum_depth = max(FRUSTUM_DEPTH, 1.2 * (self._d_c or 0.0))
+        self._set_camera = set_camera
+        self._room_bounds = (
+            None
+            if room_bounds is None
+            else (
+                np.asarray(room_bounds[0], dtype=np.float64),
+                np.asarray(room_bounds[1], np.float64),
+            )
+        )
+        self.path = path
+        self._diag = {name: i for i, name in enumerate(DIAGNOSTIC_NAMES)}
+        self.DeclareVectorInputPort("state", model.state_size)
+        self.DeclareVectorInputPort("nominal_command", model.command_size)
+        self.DeclareVectorInputPort("command", model.command_size)
+        self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
+        # (path, rotation in the body) of each frustum drawn; the rig's depth images, if any.
+        self._strip_ports = []
+        if rig is not None and len(rig) > 1:
+            self._frustums = [
+                (
+                    f"{self.robot_path}/frustum"
+                    if i == 0
+                    else f"{self.robot_path}/frustum_{c.name}",
+                    c.X_BC().rotation().matrix(),
+                )
+                for i, c in enumerate(rig.cameras)
+            ]
+            self.DeclareVectorInputPort("min_camera", 1)
+            self._strip_ports = [
+                self.DeclareAbstractInputPort(
+                    f"depth_image_{c.name}", AbstractValue.Make(ImageDepth32F())
+                )
+                for c in rig.cameras
+            ]
+        else:
+            self._frustums = [(f"{self.robot_path}/frustum", None)]
+        self._drawn_min_camera = None
+        self.DeclareInitializationPublishEvent(self._initialize)
+        self.DeclarePeriodicPublishEvent(period, offset, self._draw)
+        self.trail = TrailPainter(meshcat, f"{path}/trail")
+        self.last = None
+        self._previous = None  # (position, intervened) at the previous tick.
+        for label, _, (lo, hi) in SLIDERS:
+            if label in meshcat.GetSliderNames():
+                meshcat.DeleteSlider(label)
+            meshcat.AddSlider(label, lo, hi, SLIDER_STEP, 0.0)
+
+    @property
+    def robot_path(self):
+        return f"{self.path}/robot"
+
+    @property
+    def gauge_path(self):
+        return f"{self.path}/robot/h_gauge"
+
+    def arrow_path(self, which):
+        return f"{self.path}/arrows/{which}"
+
+    def _initialize(self, context):
+        m = self._meshcat
+        m.Delete(self.path)
+        self.trail.reset()
+        self._previous = None
+        self.last = None
+        # The grid sits at z = 0, which cuts through rooms whose floor is elsewhere (Replica).
+        m.SetProperty("/Grid", "visible", False)
+        m.SetProperty("/Axes", "visible", False)
+        for frustum_path, R in self._frustums:
+            (start, end), (dc_start, dc_end) = frustum_segments(
+                self._camera_config, self._frustum_depth, self._d_c or 0.0, R
+            )
+            m.SetLineSegments(f"{frustum_path}/lines", start, end, 2.0, FRUSTUM_LINE_COLOR)
+            if self._d_c is not None:
+                m.SetLineSegments(f"{frustum_path}/d_c", dc_start, dc_end, 2.0, D_C_COLOR)
+        self._drawn_min_camera = None
+        self._draw_faces(-1)
+        m.SetTransform(self.gauge_path, RigidTransform(GAUGE_OFFSET))
+        m.SetObject(
+            f"{self.gauge_path}/back",
+            Box(GAUGE_WIDTH * 1.6, GAUGE_WIDTH * 1.6, 2 * GAUGE_HALF_HEIGHT),
+            GAUGE_BACK_COLOR,
+        )
+        m.SetObject(
+            f"{self.gauge_path}/zero",
+            Box(GAUGE_WIDTH * 2.4, GAUGE_WIDTH * 2.4, 0.006),
+            GAUGE_TICK_COLOR,
+        )
+        state = self.get_input_port(0).Eval(context)
+        m.SetTransform(self.robot_path, planar_pose_to_X_WB(state))
+        if self._set_camera:
+            m.SetCameraPose(*self.initial_camera_pose(state))
+
+    def _draw_faces(self, min_camera):
+        """The frustums' faces, the one of camera `min_camera` highlighted (only on change)."""
+        if min_camera == self._drawn_min_camera:
+            return
+        for k, (frustum_path, R) in enumerate(self._frustums):
+            vertices, faces = frustum_faces(self._camera_config, self._frustum_depth, R)
+            color = (
+                MIN_CAMERA_FACE_COLOR
+                if (k == min_camera and len(self._frustums) > 1)
+                else FRUSTUM_FACE_COLOR
+            )
+            self._meshcat.SetTriangleMesh(f"{frustum_path}/faces", vertices, faces, color)
+        self._drawn_min_camera = min_camera
+
+    def initial_camera_pose(self, state):
+        """(camera position, target) behind and above the robot, inside the room's bounds."""
+        p = np.asarray(state[:3], dtype=np.float64)
+        forward = np.array([np.cos(state[3]), np.sin(state[3]), 0.0])
+        left = np.array([-forward[1], forward[0], 0.0])
+        camera = p - CAMERA_BEHIND * forward + CAMERA_LEFT * left + [0.0, 0.0, CAMERA_ABOVE]
+        if self._room_bounds is not None:
+            lo, hi = (
+                self._room_bounds[0] + CAMERA_WALL_MARGIN,
+                self._room_bounds[1] - CAMERA_WALL_MARGIN,
+            )
+            camera = np.clip(camera, np.minimum(lo, hi), np.maximum(lo, hi))
+        target = p + CAMERA_AHEAD * forward
+        if np.linalg.norm(camera - target) < 1e-3:
+            camera = target + [0.0, 0.0, CAMERA_ABOVE]
+        return camera, target
+
+    def _draw(self, context):
+        wall_start = time.perf_counter()
+        m = self._meshcat
+        state = self.get_input_port(0).Eval(context)
+        u0 = self.get_input_port(1).Eval(context)
+        u = self.get_input_port(2).Eval(context)
+        diagnostics = self.get_input_port(3).Eval(context)
+        h, h_next = diagnostics[self._diag["h"]], diagnostics[self._diag["h_next"]]
+        intervention = diagnostics[self._diag["intervention"]]
+        intervened = bool(diagnostics[self._diag["intervened"]] > 0.5)
+        infeasible = bool(diagnostics[self._diag["infeasible"]] > 0.5)
+        position = np.array(state[:3], dtype=np.float64)
+
+        m.SetTransform(self.robot_path, planar_pose_to_X_WB(state))
+        min_camera = -1
+        if len(self._frustums) > 1:
+            min_camera = int(self.GetInputPort("min_camera").Eval(context)[0])
+            self._draw_faces(min_camera)
+        strip_points = 0
+        if self._strip_ports and all(p.HasValue(context) for p in self._strip_ports):
+            images = np.stack(
+                [np.array(p.Eval(context).data, copy=False)[:, :, 0] for p in self._strip_ports]
+            )
+            xyz, rgb = depth_strip_points(images)
+            cloud = PointCloud(xyz.shape[1], Fields(BaseField.kXYZs | BaseField.kRGBs))
+            cloud.mutable_xyzs()[:] = xyz
+            cloud.mutable_rgbs()[:] = rgb
+            m.SetObject(f"{self.robot_path}/depth_strip", cloud, STRIP_POINT_SIZE)
+            strip_points = xyz.shape[1]
+
+        # Trail: the move from the previous tick's position to this one was driven by the
+        # previous tick's decision.
+        if self._previous is None:
+            self._previous = (position, intervened)
+        elif np.linalg.norm(position - self._previous[0]) >= TRAIL_MIN_STEP:
+            self.trail.add(self._previous[0], position, self._previous[1])
+            self._previous = (position, intervened)
+        else:
+            self._previous = (self._previous[0], intervened)
+
+        fill = gauge_fill(h)
+        color = decision_color(intervened, infeasible, h)
+        fill_path = f"{self.gauge_path}/fill"
+        if np.isnan(fill):
+            m.SetProperty(fill_path, "visible", False)
+        else:
+            m.SetObject(fill_path, Box(GAUGE_WIDTH, GAUGE_WIDTH, abs(fill)), color)
+            m.SetTransform(fill_path, RigidTransform([0.0, 0.0, 0.5 * fill]))
+            m.SetProperty(fill_path, "visible", True)
+
+        nominal_vector = command_vector_world(self.model, state, u0)
+        filtered_vector = command_vector_world(self.model, state, u)
+        for which, vector, raise_z, rgba in (
+            ("nominal", nominal_vector, NOMINAL_ARROW_RAISE, NOMINAL_COLOR),
+            ("filtered", filtered_vector, 0.0, color),
+        ):
+            path = self.arrow_path(which)
+            mesh = arrow_mesh(ARROW_SCALE * vector, ARROW_WIDTH)
+            if mesh is None:
+                m.SetProperty(path, "visible", False)
+                continue
+            m.SetTriangleMesh(f"{path}/arrow", mesh[0], mesh[1], rgba)
+            m.SetTransform(path, RigidTransform(position + [0.0, 0.0, raise_z]))
+            m.SetProperty(path, "visible", True)
+
+        for label, name, (lo, hi) in SLIDERS:
+            # +-inf shows as the end of the range; NaN (no decision yet) is sent as NaN, so a
+            # slider never keeps the previous tick's value as if it were current.
+            m.SetSliderValue(label, float(np.clip(diagnostics[self._diag[name]], lo, hi)))
+        self.last = ViewFrame(
+            t=context.get_time(),
+            position=position,
+            h=float(h),
+            h_next=float(h_next),
+            intervention=float(intervention),
+            intervened=intervened,
+            infeasible=infeasible,
+            gauge_fill=fill,
+            gauge_color=color,
+            nominal_vector=nominal_vector,
+            filtered_vector=filtered_vector,
+            publish_ms=1e3 * (time.perf_counter() - wall_start),
+            min_camera=min_camera,
+            strip_points=strip_points,
+        )
+
+
+# Slider label, `slam.health.SLAM_HEALTH_NAMES` entry shown, slider range.
+SLAM_SLIDERS = (
+    ("SLAM tracking ok", "tracking_ok", (0.0, 1.0)),
+    ("Stale map fraction", "stale_fraction", (0.0, 1.0)),
+)
+STALE_MARKER_PATH = "robot/stale_map"  # Under VIEW_PATH: shown while the map is stale.
+STALE_MARKER_COLOR = Rgba(1.0, 0.55, 0.0, 0.9)
+
+
+class SlamHealthViewer(LeafSystem):
+    """Shows `NerfSlam`'s health in Meshcat once per tick: the sliders `SLAM_SLIDERS` and an
+    orange marker above the robot (`VIEW_PATH/STALE_MARKER_PATH`) while the map is stale
+    there (at least `min_stale_pixels` pixels disagree with the image).
+
+    Ports:
+        input `slam.health`  `NerfSlam`'s output (`slam.health.SLAM_HEALTH_NAMES`).
+    """
+
+    def __init__(
+        self,
+        meshcat,
+        min_stale_pixels,
+        period=CONTROL_PERIOD_S,
+        offset=VIEW_OFFSET_S,
+        path=VIEW_PATH,
+    ):
+        super().__init__()
+        self.set_name("slam_health_viewer")
+        self._meshcat = meshcat
+        self.min_stale_pixels = min_stale_pixels
+        self.marker_path = f"{path}/{STALE_MARKER_PATH}"
+        self._index = {name: i for i, name in enumerate(SLAM_HEALTH_NAMES)}
+        self.DeclareVectorInputPort("tracking_health", len(SLAM_HEALTH_NAMES))
+        self.DeclarePeriodicPublishEvent(period, offset, self._draw)
+        self.stale_shown = False
+        for label, _, (lo, hi) in SLAM_SLIDERS:
+            if label in meshcat.GetSliderNames():
+                meshcat.DeleteSlider(label)
+            meshcat.AddSlider(label, lo, hi, SLIDER_STEP, 0.0)
+        meshcat.SetObject(self.marker_path, Sphere(0.06), STALE_MARKER_COLOR)
+        meshcat.SetTransform(self.marker_path, RigidTransform([0.0, 0.0, 0.35]))
+        meshcat.SetProperty(self.marker_path, "visible", False)
+
+    def _draw(self, context):
+        health = self.get_input_port(0).Eval(context)
+        for label, name, (lo, hi) in SLAM_SLIDERS:
+            self._meshcat.SetSliderValue(label, float(np.clip(health[self._index[name]], lo, hi)))
+        self.stale_shown = bool(health[self._index["stale_pixels"]] >= self.min_stale_pixels)
+        self._meshcat.SetProperty(self.marker_path, "visible", self.stale_shown)
+
+
+@dataclass
+class MeshcatViews:
+    """The Meshcat systems `AddMeshcatViews` added."""
+
+    visualizer: MeshcatVisualizer
+    safety_filter_viewer: SafetyFilterViewer
+    slam_viewer: Optional[SlamHealthViewer] = None  # With NerfSlam.
+
+
+def AddMeshcatViews(
+    builder: DiagramBuilder,
+    meshcat: Meshcat,
+    station: Diagram,
+    safety_filter: SafetyController,
+    room_bounds=None,
+    rig_depth_images=None,
+    slam=None,
+) -> MeshcatViews:
+    """Adds the room/robot view and the `SafetyFilterViewer` around a room station.
+
+    Args:
+        builder: the DiagramBuilder holding `station` and `safety.filter`, before Build().
+        meshcat: the Meshcat instance.
+        station: a `station.MakeRoomStation` diagram (reads its `query_object` and `state`).
+        safety_filter: the `safety.filter.SafetyController` (reads its `nominal_command`,
+            `command` and `diagnostics`).
+        room_bounds: (lo, hi) corners of the room, to keep the initial view inside it.
+        rig_depth_images: with a rig controller, the depth image port of each rig camera in rig
+            order (what the filter reads), drawn as a strip above the robot.
+        slam: a `slam.system.NerfSlam`, whose `slam.health` a `SlamHealthViewer` shows.
+
+    Returns:
+        MeshcatViews.
+    """
+    params = MeshcatVisualizerParams()
+    params.role = Role.kIllustration
+    # The plant moves only at ticks (t_k + PLANT_OFFSET_S); publishing at each tick (offset 0)
+    # shows the pose the filter is about to act from, in step with SafetyFilterViewer.
+    params.publish_period = CONTROL_PERIOD_S
+    params.default_color = ROOM_DEFAULT_COLOR
+    visualizer = MeshcatVisualizer.AddToBuilder(
+        builder, station.GetOutputPort("query_object"), meshcat, params
+    )
+    # The visual CBF (and the density-CBF baseline) carry their camera and d_c; other
+    # controllers with the same ports get the CBF camera and no d_c plane.
+    cbf = getattr(safety_filter, "cbf", None)
+    camera_config = getattr(getattr(cbf, "predictor", None), "camera_config", None)
+    d_c = getattr(getattr(cbf, "config", None), "d_c", None)
+    rig = getattr(safety_filter, "rig", None)  # A `safety.filter.RigCbfFilter`'s rig.
+    viewer = builder.AddSystem(
+        SafetyFilterViewer(
+            meshcat,
+            safety_filter.model,
+            camera_config or cbf_camera_config(),
+            d_c,
+            room_bounds=room_bounds,
+            rig=rig,
+        )
+    )
+    if rig is not None and len(rig) > 1:
+        builder.Connect(
+            safety_filter.GetOutputPort("min_camera"), viewer.GetInputPort("min_camera")
+        )
+        for c, port in zip(rig.cameras, rig_depth_images or []):
+            builder.Connect(port, viewer.GetInputPort(f"depth_image_{c.name}"))
+    builder.Connect(station.GetOutputPort("state"), viewer.GetInputPort("state"))
+    builder.Connect(
+        safety_filter.GetOutputPort("nominal_command"), viewer.GetInputPort("nominal_command")
+    )
+    builder.Connect(safety_filter.GetOutputPort("command"), viewer.GetInputPort("command"))
+    builder.Connect(safety_filter.GetOutputPort("diagnostics"), viewer.GetInputPort("diagnostics"))
+    slam_viewer = None
+    if slam is not None:
+        slam_viewer = builder.AddSystem(SlamHealthViewer(meshcat, slam.staleness.min_pixels))
+        builder.Connect(
+            slam.GetOutputPort("tracking_health"), slam_viewer.GetInputPort("tracking_health")
+        )
+    return MeshcatViews(visualizer=visualizer, safety_filter_viewer=viewer, slam_viewer=slam_viewer)

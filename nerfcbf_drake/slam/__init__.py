@@ -1,0 +1,1 @@
+"""NeRF SLAM: tracking against the map, online mapping, tracking health, the LeafSystem."""
