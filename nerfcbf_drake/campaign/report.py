@@ -192,6 +192,112 @@ def _ending_lines(ok):
     return lines
 
 
+# The clearance figure: small multiples readable at 100 % zoom.
+FIGURE_DPI = 100
+FIGURE_MAX_WIDTH_IN = 16.0  # 1600 px at FIGURE_DPI.
+FIGURE_FONT_PT = 10  # every label at least this, in points at the saved size.
+PLANT_ORDER = ("single", "double", "dubins")
+PLANT_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown")
+
+
+def _in_order(values, canonical=()) -> list:
+    """`values` without repeats: those in `canonical` first, in its order, then the rest in
+    order of first appearance."""
+    seen = list(dict.fromkeys(values))
+    return [v for v in canonical if v in seen] + [v for v in seen if v not in canonical]
+
+
+def clearance_figure(summary: dict):
+    """The swept-path min clearance of every episode as small multiples: one panel per
+    (scene, predictor), the nominal families along the x axis and, in each, one box with its
+    episodes per plant; the y axis is shared. Returns the matplotlib Figure, or None when no
+    cell has an episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from .config import EXTRA_FAMILIES, FAMILIES
+
+    keys = [k for k, s in summary.items() if s["episodes"]]
+    if not keys:
+        return None
+    panels = _in_order([(k[0], k[2]) for k in keys])
+    families = _in_order([k[3] for k in keys], FAMILIES + EXTRA_FAMILIES)
+    plants = _in_order([k[1] for k in keys], PLANT_ORDER)
+    color = {p: PLANT_COLORS[i % len(PLANT_COLORS)] for i, p in enumerate(plants)}
+
+    ncols = 1 if len(panels) == 1 else 2
+    nrows = math.ceil(len(panels) / ncols)
+    panel_w = min(max(1.2 + 0.32 * len(families) * len(plants), 4.5), 7.6)
+    fig_w = min(ncols * panel_w + 0.6, FIGURE_MAX_WIDTH_IN)
+    fig_h = 1.2 + 3.0 * nrows
+    with plt.rc_context({"font.size": FIGURE_FONT_PT}):
+        fig, axes = plt.subplots(
+            nrows,
+            ncols,
+            figsize=(fig_w, fig_h),
+            sharey=True,
+            squeeze=False,
+            dpi=FIGURE_DPI,
+        )
+        width = 0.8 / len(plants)
+        for ax, (scene, predictor) in zip(axes.flat, panels):
+            episodes = collisions = 0
+            for j, plant in enumerate(plants):
+                offset = (j - 0.5 * (len(plants) - 1)) * width
+                for i, family in enumerate(families):
+                    cell = summary.get((scene, plant, predictor, family))
+                    if not cell or not cell["episodes"]:
+                        continue
+                    episodes += cell["episodes"]
+                    collisions += cell["collisions"]
+                    data = np.asarray(cell["clearance"], dtype=float)
+                    if len(data) == 0:
+                        continue
+                    x = i + offset
+                    if len(data) >= 3:
+                        ax.boxplot(
+                            [data],
+                            positions=[x],
+                            widths=0.8 * width,
+                            showfliers=False,
+                            patch_artist=True,
+                            boxprops={"facecolor": color[plant], "alpha": 0.3},
+                            medianprops={"color": color[plant]},
+                            whiskerprops={"color": color[plant]},
+                            capprops={"color": color[plant]},
+                        )
+                    jitter = np.random.default_rng(i * 131 + j).uniform(-0.3, 0.3, len(data))
+                    ax.scatter(x + jitter * width, data, s=7, alpha=0.6, color=color[plant], lw=0)
+            ax.axhline(0.0, color="tab:red", lw=1)
+            ax.set_xticks(range(len(families)))
+            ax.set_xticklabels(families, rotation=25, ha="right")
+            ax.set_xlim(-0.6, len(families) - 0.4)
+            ax.set_title(
+                f"{scene}, {predictor}: {episodes} episodes, {collisions} collided",
+                fontsize=FIGURE_FONT_PT + 1,
+            )
+            ax.grid(axis="y", alpha=0.3)
+        for ax in axes[:, 0]:
+            ax.set_ylabel("min clearance (m)")
+        for ax in list(axes.flat)[len(panels) :]:
+            ax.set_visible(False)
+        handles: list = [Patch(color=color[p], alpha=0.6, label=p) for p in plants]
+        handles.append(plt.Line2D([], [], color="tab:red", lw=1, label="contact (clearance 0)"))
+        legend_rows = 1 if fig_w >= 7.0 else 2
+        fig.legend(
+            handles=handles,
+            loc="lower center",
+            ncol=math.ceil(len(handles) / legend_rows),
+            frameon=False,
+        )
+        fig.suptitle("Least true clearance along each episode's swept path")
+        fig.tight_layout(rect=(0, (0.1 + 0.25 * legend_rows) / fig_h, 1, 1 - 0.1 / fig_h))
+    return fig
+
+
 def _figures(rows, summary, out_dir):
     """min-clearance distribution per cell, and the step-time distribution; returns names."""
     import matplotlib
@@ -200,30 +306,10 @@ def _figures(rows, summary, out_dir):
     import matplotlib.pyplot as plt
 
     names = []
-    keys = [k for k, s in summary.items() if s["episodes"]]
-    if not keys:
+    fig = clearance_figure(summary)
+    if fig is None:
         return names
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * len(keys) + 2.0), 4.0))
-    data = [summary[k]["clearance"] for k in keys]
-    ax.boxplot(data, showfliers=True)
-    for i, d in enumerate(data, start=1):
-        ax.scatter(
-            np.full(len(d), i) + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)),
-            d,
-            s=6,
-            alpha=0.5,
-            color="tab:blue",
-        )
-    ax.axhline(0.0, color="tab:red", lw=1, label="contact (clearance 0)")
-    ax.set_xticks(range(1, len(keys) + 1))
-    ax.set_xticklabels(
-        ["/".join((k[1], k[2][:5], k[3])) for k in keys], rotation=60, ha="right", fontsize=7
-    )
-    ax.set_ylabel("min true clearance along the path (m)")
-    ax.set_title("Swept-path min clearance per episode")
-    ax.legend(loc="upper right", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(Path(out_dir) / "min_clearance.png", dpi=110)
+    fig.savefig(Path(out_dir) / "min_clearance.png", dpi=FIGURE_DPI)
     plt.close(fig)
     names.append("min_clearance.png")
 
