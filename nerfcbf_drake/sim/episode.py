@@ -165,7 +165,7 @@ def run_episode(
     if systems.slam is not None and systems.slam.update_ms:
         extra["slam_update_ms_median"] = float(np.median(systems.slam.update_ms))
         extra["map_version"] = int(systems.slam.core.map.version)
-        margin = systems.slam.margin  # The online margin refresh (nerf.online_margin).
+        margin = systems.slam.margin  # The online margin refresh (slam.online_margin).
         extra["margin_checkpoint_m"] = margin.checkpoint_margin
         extra["margin_final_m"] = float(systems.slam.core.map.margin)
         extra["margin_max_m"] = margin.max_margin

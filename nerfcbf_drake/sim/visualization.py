@@ -654,7 +654,7 @@ class SlamHealthViewer(LeafSystem):
     there (at least `min_stale_pixels` pixels disagree with the image).
 
     Ports:
-        input `slam.health`  `NerfSlam`'s output (`slam.health.SLAM_HEALTH_NAMES`).
+        input `tracking_health` `NerfSlam`'s output (`slam.health.SLAM_HEALTH_NAMES`).
     """
 
     def __init__(
@@ -711,7 +711,7 @@ def AddMeshcatViews(
     """Adds the room/robot view and the `SafetyFilterViewer` around a room station.
 
     Args:
-        builder: the DiagramBuilder holding `station` and `safety.filter`, before Build().
+        builder: the DiagramBuilder holding `station` and `safety_filter`, before Build().
         meshcat: the Meshcat instance.
         station: a `station.MakeRoomStation` diagram (reads its `query_object` and `state`).
         safety_filter: the `safety.filter.SafetyController` (reads its `nominal_command`,
@@ -719,7 +719,7 @@ def AddMeshcatViews(
         room_bounds: (lo, hi) corners of the room, to keep the initial view inside it.
         rig_depth_images: with a rig controller, the depth image port of each rig camera in rig
             order (what the filter reads), drawn as a strip above the robot.
-        slam: a `slam.system.NerfSlam`, whose `slam.health` a `SlamHealthViewer` shows.
+        slam: a `slam.system.NerfSlam`, whose `tracking_health` a `SlamHealthViewer` shows.
 
     Returns:
         MeshcatViews.

@@ -186,7 +186,7 @@ class NerfSlamCore:
 
     def refine(self, p_C, X_WC_guess):
         """Gauss-Newton from `X_WC_guess` on camera-frame points `p_C` (N, 3) -> (X, fit);
-        `track`'s optimisation, also used by relocalisation (`nerf.relocalise`)."""
+        `track`'s optimisation, also used by relocalisation (`slam.relocalise`)."""
         snapshot = self.map.renderer  # A consistent, committed SDF.
         field = self.map.field
         X = self._gauss_newton(p_C, np.array(X_WC_guess, dtype=np.float64), snapshot, field)

@@ -46,7 +46,7 @@
     tracker is right about) where the view supports the jump (`NerfSlam._jump_supported`);
   * relocalisation: a frame whose inlier fraction falls more than `inlier_drop` below its own
     running level (an exponential average over healthy frames, like the residual's) is
-    suspicious (`suspicious`), and the caller relocalises it (`nerf.relocalise`: a grid of
+    suspicious (`suspicious`), and the caller relocalises it (`slam.relocalise`: a grid of
     poses around the tracked one, then Gauss-Newton). `relocalisation_verdict` judges the
     result: a pose more than `agree_translation` / `agree_yaw` away that explains at least
     `relocalise_gain` more of the points is adopted, and the frame fails ("tracking
@@ -73,7 +73,7 @@ pixel off, and isolated flying pixels -- and then only its 8-connected component
 `min_pixels` pixels. The frame is stale when such a region exists (so at least `min_pixels`
 stale pixels): something the size of an object, not of an edge, disagrees.
 
-`SLAM_HEALTH_NAMES` names `NerfSlam`'s `slam.health` output (and the log's `slam_*`
+`SLAM_HEALTH_NAMES` names `NerfSlam`'s `tracking_health` output (and the log's `slam_*`
 columns).
 """
 
@@ -97,7 +97,7 @@ SLAM_HEALTH_NAMES = (
     "inlier_level",  # the inlier fraction's running level over healthy frames.
     "relocalised",  # 0 not tried, 1 confirmed the tracked pose, 2 adopted (diverged), 3 lost.
     "relocalise_distance",  # relocalised vs tracked translation (m); NaN when not tried.
-    "margin",  # the map's min-depth margin in effect (m; `nerf.online_margin`).
+    "margin",  # the map's min-depth margin in effect (m; `slam.online_margin`).
     "margin_score",  # this frame's live score: map min depth - observed min depth (m).
     "unexplored_fraction",  # sampled points reaching unobserved space; NaN: no observed grid.
     "unverified",  # 1 when the view could not verify the pose (dead reckoning), 0 when it did.
@@ -129,7 +129,7 @@ class TrackingHealthConfig:
     agree_yaw: float = 0.05  # rad: ...one.
     relocalise_gain: float = 0.05  # inlier fraction a relocalised pose must gain to be adopted.
     # Points on a new object (seen where the map holds free space) are left out of the inlier
-    # fraction when the rest are at least this share of the sample (nerf_slam: new objects).
+    # fraction when the rest are at least this share of the sample (slam.system: new objects).
     min_explained_points: float = 0.5
     # A frame whose stale region holds more than this share of its depth returns fails: the
     # map agrees with almost none of the view, so neither the pose nor the map is to trust.

@@ -55,12 +55,12 @@ Ports:
                              image was taken (`safety.filter.CbfFilter`'s `frame_state`);
   output `tracking_ok`       [1.0] while tracking is healthy, [0.0] while not
                              (`slam.health.TrackingHealthMonitor`, with hysteresis);
-  output `slam.health`   vector named by `slam.health.SLAM_HEALTH_NAMES` (the
+  output `tracking_health` vector named by `slam.health.SLAM_HEALTH_NAMES` (the
                              monitor's tests and the map staleness of this frame).
 
 Tracking health: each frame is judged (blank frame, inlier fraction, residual against its
 running level, tracked pose against the motion model). A frame whose inlier fraction falls
-well below its running level is relocalised (`nerf.relocalise`: a grid of poses around the
+well below its running level is relocalised (`slam.relocalise`: a grid of poses around the
 tracked one, then Gauss-Newton); a clearly better pose elsewhere replaces the tracked one and
 fails the frame ("tracking diverged", `slam.health.TrackingHealthMonitor`). A blank frame
 is not tracked (the estimate is the motion model's) and no unhealthy frame becomes a
@@ -82,13 +82,13 @@ of the world first; while the map stays stale, a further frame is forced only wh
 region grew (`StalenessConfig.regrow`: something new came into view), so a view that mapping
 cannot explain does not make every frame a keyframe.
 
-Online margin (`nerf.online_margin`): on each healthy frame the map's min depth at the tracked
+Online margin (`slam.online_margin`): on each healthy frame the map's min depth at the tracked
 pose (the staleness render) is compared with the frame's (over its pixels with a return, less
 those of its stale region seen in the map's free space: a new object is the world's change,
 not the map's error); the rolling bound of those live scores can only raise the margin in
 effect above the checkpoint's (`NerfMap.live_margin`, read by the predictor at once). A rise of 1
 cm or more over the
-largest so far is logged; `slam.health` carries the margin and the frame's score.
+largest so far is logged; `tracking_health` carries the margin and the frame's score.
 
 The map is not a port: the predictor and the baselines' density hold the same `NerfMap` object
 as `core.map` and read its committed snapshots (`NerfMap.commit`, `version`).
@@ -165,9 +165,9 @@ class NerfSlam(LeafSystem):
         staleness: a `slam.health.StalenessConfig`.
         depth_sigma: the depth sensor's axial noise sigma(z) (m) for the staleness threshold,
             e.g. `depth_noise.DepthNoise.sigma`; None: a perfect sensor (the 3 cm floor).
-        relocalisation: a `nerf.relocalise.RelocalisationConfig` (the search around a
+        relocalisation: a `slam.relocalise.RelocalisationConfig` (the search around a
             suspicious frame's tracked pose).
-        online_margin: a `nerf.online_margin.OnlineMarginConfig` (the live margin refresh).
+        online_margin: a `slam.online_margin.OnlineMarginConfig` (the live margin refresh).
     """
 
     def __init__(
