@@ -1,4 +1,4 @@
-# Trust under real conditions (issue "Trust under real conditions"): the NeRF map's foresight
+# Trust under real conditions: the NeRF map's foresight
 # in a world that changed since mapping, and with a real depth sensor's noise.
 #   python -m diagrams.campaign --suite trust --out out/trust
 # Every part: Room1, the shipped map, live tracking, mapping off (the map stays as it was
