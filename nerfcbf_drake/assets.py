@@ -24,7 +24,7 @@ def models_dir() -> Path:
         return Path(__file__).resolve().parent.parent / "models"
     # Drake and torch open files by name: the package must live on the file system (it does
     # for wheels and editable installs; a zipped install would not work).
-    return Path(os.fspath(root))
+    return Path(os.fspath(root))  # type: ignore[call-overload]  # A file-system Traversable is a PathLike.
 
 
 SHIPPED_SCENES = ("room1", "multiroom", "corridor_poles", "office")  # models/<name>/.

@@ -14,6 +14,7 @@ Units: meters, radians, seconds.
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 
 @dataclass
@@ -24,20 +25,20 @@ class PlantLimits:
     max_acceleration: float = 3.0  # m/s^2, norm of the planar acceleration (double integrator).
     max_yaw_rate: float = 2.0  # rad/s.
 
-    def validate(self):
+    def validate(self) -> "PlantLimits":
         for name in ("max_speed", "max_acceleration", "max_yaw_rate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"plant limit {name} must be positive, got {getattr(self, name)}")
         return self
 
 
-def _clip_norm(vectors, limit):
+def _clip_norm(vectors: np.ndarray, limit: float) -> np.ndarray:
     norms = np.linalg.norm(vectors, axis=-1, keepdims=True)
     scale = np.minimum(1.0, limit / np.maximum(norms, 1e-12))
     return vectors * scale
 
 
-def _rotate(yaw, vectors):
+def _rotate(yaw: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     """Rotates planar body-frame vectors (N, 2) by yaw (N,) into the world frame."""
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack(
@@ -45,7 +46,7 @@ def _rotate(yaw, vectors):
     )
 
 
-def _arc_displacement(v_body, yaw_rate, dt):
+def _arc_displacement(v_body: np.ndarray, yaw_rate: np.ndarray, dt: float) -> np.ndarray:
     """Body-frame displacement after dt at constant body velocity and yaw rate (exact arc)."""
     theta = yaw_rate * dt
     small = np.abs(theta) < 1e-6
@@ -61,25 +62,29 @@ def _arc_displacement(v_body, yaw_rate, dt):
 class PlanarModel:
     """Base class: a batched model x' = f(x, u) with saturation."""
 
-    name = ""
-    state_names = ()
-    command_names = ()
+    name: str = ""
+    state_names: tuple[str, ...] = ()
+    command_names: tuple[str, ...] = ()
     # Capabilities the filter, the baselines and the policies read (instead of the model's name).
-    has_velocity_state = False  # The state carries a velocity (the command is an acceleration).
-    can_strafe = True  # The command has a sideways component (v_left or a_left).
+    has_velocity_state: bool = (
+        False  # The state carries a velocity (the command is an acceleration).
+    )
+    can_strafe: bool = True  # The command has a sideways component (v_left or a_left).
 
-    def __init__(self, limits=None):
+    def __init__(self, limits: PlantLimits | None = None) -> None:
         self.limits = (limits or PlantLimits()).validate()
 
     @property
-    def state_size(self):
+    def state_size(self) -> int:
         return len(self.state_names)
 
     @property
-    def command_size(self):
+    def command_size(self) -> int:
         return len(self.command_names)
 
-    def _check(self, states, commands):
+    def _check(
+        self, states: npt.ArrayLike, commands: npt.ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray]:
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
         commands = np.atleast_2d(np.asarray(commands, dtype=np.float64))
         if states.shape[-1] != self.state_size:
@@ -101,29 +106,30 @@ class PlanarModel:
             raise ValueError(f"{self.name}: state or command contains NaN or inf")
         return states, commands
 
-    def step(self, states, commands, dt):
+    def step(self, states: npt.ArrayLike, commands: npt.ArrayLike, dt: float) -> np.ndarray:
         """Returns next states (N, S) for states (N or 1, S) and commands (N, C)."""
         raise NotImplementedError
 
-    def clip_command(self, commands):
+    def clip_command(self, commands: npt.ArrayLike) -> np.ndarray:
+        """Commands (N, C) saturated to the limits (a copy; one command becomes (1, C))."""
         raise NotImplementedError
 
-    def brake_command(self, state, dt):
+    def brake_command(self, state: npt.ArrayLike, dt: float) -> np.ndarray:
         """The command that stops the robot fastest (the filter's last-resort fallback).
 
         Always finite, whatever the state (a state estimate may hold NaN)."""
         return np.zeros(self.command_size)
 
     @staticmethod
-    def planar_pose(states):
+    def planar_pose(states: npt.ArrayLike) -> np.ndarray:
         """(N, S) -> (N, 4) [x, y, z, yaw]."""
         return np.atleast_2d(states)[:, :4]
 
-    def velocity_world(self, states):
+    def velocity_world(self, states: npt.ArrayLike) -> np.ndarray:
         """World-frame planar velocity (N, 2) carried by the state (zero for kinematic models)."""
         return np.zeros((np.atleast_2d(states).shape[0], 2))
 
-    def applied_velocity_world(self, states, commands):
+    def applied_velocity_world(self, states: npt.ArrayLike, commands: npt.ArrayLike) -> np.ndarray:
         """World-frame planar velocity (N, 2) at the start of a step under `commands`."""
         raise NotImplementedError
 
@@ -133,7 +139,7 @@ class SingleIntegratorModel(PlanarModel):
     state_names = ("x", "y", "z", "yaw")
     command_names = ("v_forward", "v_left", "yaw_rate")
 
-    def clip_command(self, commands):
+    def clip_command(self, commands: npt.ArrayLike) -> np.ndarray:
         commands = np.array(commands, dtype=np.float64, ndmin=2)
         commands[:, :2] = _clip_norm(commands[:, :2], self.limits.max_speed)
         commands[:, 2] = np.clip(
@@ -141,11 +147,11 @@ class SingleIntegratorModel(PlanarModel):
         )
         return commands
 
-    def applied_velocity_world(self, states, commands):
+    def applied_velocity_world(self, states: npt.ArrayLike, commands: npt.ArrayLike) -> np.ndarray:
         states, commands = self._check(states, commands)
         return _rotate(states[:, 3], self.clip_command(commands)[:, :2])
 
-    def step(self, states, commands, dt):
+    def step(self, states: npt.ArrayLike, commands: npt.ArrayLike, dt: float) -> np.ndarray:
         states, commands = self._check(states, commands)
         u = self.clip_command(commands)
         d_body = _arc_displacement(u[:, :2], u[:, 2], dt)
@@ -161,7 +167,7 @@ class DubinsCarModel(PlanarModel):
     command_names = ("v_forward", "yaw_rate")
     can_strafe = False
 
-    def clip_command(self, commands):
+    def clip_command(self, commands: npt.ArrayLike) -> np.ndarray:
         commands = np.array(commands, dtype=np.float64, ndmin=2)
         commands[:, 0] = np.clip(commands[:, 0], -self.limits.max_speed, self.limits.max_speed)
         commands[:, 1] = np.clip(
@@ -169,12 +175,12 @@ class DubinsCarModel(PlanarModel):
         )
         return commands
 
-    def applied_velocity_world(self, states, commands):
+    def applied_velocity_world(self, states: npt.ArrayLike, commands: npt.ArrayLike) -> np.ndarray:
         states, commands = self._check(states, commands)
         u = self.clip_command(commands)
         return _rotate(states[:, 3], np.stack([u[:, 0], np.zeros_like(u[:, 0])], axis=-1))
 
-    def step(self, states, commands, dt):
+    def step(self, states: npt.ArrayLike, commands: npt.ArrayLike, dt: float) -> np.ndarray:
         states, commands = self._check(states, commands)
         u = self.clip_command(commands)
         v_body = np.stack([u[:, 0], np.zeros_like(u[:, 0])], axis=-1)
@@ -190,7 +196,7 @@ class DoubleIntegratorModel(PlanarModel):
     command_names = ("a_forward", "a_left", "yaw_rate")
     has_velocity_state = True
 
-    def clip_command(self, commands):
+    def clip_command(self, commands: npt.ArrayLike) -> np.ndarray:
         commands = np.array(commands, dtype=np.float64, ndmin=2)
         commands[:, :2] = _clip_norm(commands[:, :2], self.limits.max_acceleration)
         commands[:, 2] = np.clip(
@@ -198,7 +204,7 @@ class DoubleIntegratorModel(PlanarModel):
         )
         return commands
 
-    def step(self, states, commands, dt):
+    def step(self, states: npt.ArrayLike, commands: npt.ArrayLike, dt: float) -> np.ndarray:
         states, commands = self._check(states, commands)
         u = self.clip_command(commands)
         # The body-frame acceleration is held in the world frame over the step (zero-order hold
@@ -213,7 +219,7 @@ class DoubleIntegratorModel(PlanarModel):
         out[:, 4:6] = v_next
         return out
 
-    def brake_command(self, state, dt):
+    def brake_command(self, state: npt.ArrayLike, dt: float) -> np.ndarray:
         state = np.asarray(state, dtype=np.float64).reshape(-1)
         if not np.all(np.isfinite(state[3:6])):
             # No velocity or heading to brake against: zero acceleration adds no speed (a NaN
@@ -225,21 +231,21 @@ class DoubleIntegratorModel(PlanarModel):
         a_body = np.array([c * a_world[0] + s * a_world[1], -s * a_world[0] + c * a_world[1]])
         return self.clip_command(np.array([a_body[0], a_body[1], 0.0]))[0]
 
-    def velocity_world(self, states):
+    def velocity_world(self, states: npt.ArrayLike) -> np.ndarray:
         return np.atleast_2d(states)[:, 4:6].copy()
 
-    def applied_velocity_world(self, states, commands):
+    def applied_velocity_world(self, states: npt.ArrayLike, commands: npt.ArrayLike) -> np.ndarray:
         return self.velocity_world(states)
 
 
-MODELS = {
+MODELS: dict[str, type[PlanarModel]] = {
     "single": SingleIntegratorModel,
     "double": DoubleIntegratorModel,
     "dubins": DubinsCarModel,
 }
 
 
-def make_model(dynamics, limits=None):
+def make_model(dynamics: str, limits: PlantLimits | None = None) -> PlanarModel:
     """Returns the model named `dynamics` ('single', 'double' or 'dubins')."""
     if dynamics not in MODELS:
         raise ValueError(f"unknown dynamics '{dynamics}'; choose one of {sorted(MODELS)}")

@@ -11,21 +11,30 @@ Ports:
   output `geometry_pose`  FramePoseVector for SceneGraph's source pose port.
 """
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
+import numpy.typing as npt
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
+    FrameId,
     FramePoseVector,
     GeometryFrame,
     GeometryInstance,
     MakePhongIllustrationProperties,
+    SceneGraph,
+    SourceId,
     Sphere,
 )
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, LeafSystem
 
 from nerfcbf_drake.robots.dynamics import (
     DoubleIntegratorModel,
     DubinsCarModel,
+    PlanarModel,
+    PlantLimits,
     SingleIntegratorModel,
 )
 from nerfcbf_drake.sensing.camera import planar_pose_to_X_WB
@@ -50,14 +59,14 @@ class PlanarRobotPlant(LeafSystem):
 
     def __init__(
         self,
-        model,
-        initial_state=None,
-        scene_graph=None,
-        period=CONTROL_PERIOD_S,
-        offset=PLANT_OFFSET_S,
-        body_radius=BODY_RADIUS,
-        name=None,
-    ):
+        model: PlanarModel,
+        initial_state: npt.ArrayLike | None = None,
+        scene_graph: SceneGraph | None = None,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = PLANT_OFFSET_S,
+        body_radius: float = BODY_RADIUS,
+        name: str | None = None,
+    ) -> None:
         super().__init__()
         self.model = model
         self.period = period
@@ -72,7 +81,8 @@ class PlanarRobotPlant(LeafSystem):
                 f"{model.name}: initial state must have {model.state_size} entries "
                 f"{model.state_names}, got shape {x0.shape}"
             )
-        self._state_index = self.DeclareDiscreteState(BasicVector(x0))
+        # pydrake's stubs mistype numpy arguments (the shape read as float64).
+        self._state_index = self.DeclareDiscreteState(BasicVector(x0))  # type: ignore[arg-type]
         self.DeclareVectorInputPort("command", model.command_size)
         self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._step)
         self.DeclareStateOutputPort("state", self._state_index)
@@ -82,15 +92,17 @@ class PlanarRobotPlant(LeafSystem):
             self._calc_pose,
             prerequisites_of_calc={self.xd_ticket()},
         )
-        self.source_id = None
-        self.body_frame_id = None
+        self.source_id: SourceId | None = None
+        self.body_frame_id: FrameId | None = None
         if scene_graph is not None:
             self.source_id = scene_graph.RegisterSource(self.get_name())
             self.body_frame_id = scene_graph.RegisterFrame(
                 self.source_id, GeometryFrame("robot_body")
             )
             body = GeometryInstance(RigidTransform(), Sphere(body_radius), "robot_body_sphere")
-            body.set_illustration_properties(MakePhongIllustrationProperties(BODY_COLOR))
+            # pydrake's stubs mistype numpy arguments (the shape read as float64).
+            rgba = np.asarray(BODY_COLOR)
+            body.set_illustration_properties(MakePhongIllustrationProperties(rgba))  # type: ignore[arg-type]
             scene_graph.RegisterGeometry(self.source_id, self.body_frame_id, body)
             self.DeclareAbstractOutputPort(
                 "geometry_pose",
@@ -99,7 +111,7 @@ class PlanarRobotPlant(LeafSystem):
                 prerequisites_of_calc={self.xd_ticket()},
             )
 
-    def set_state(self, context, state):
+    def set_state(self, context: Context, state: npt.ArrayLike) -> None:
         """Overwrites the plant's state in `context` (e.g. a start pose)."""
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (self.model.state_size,):
@@ -107,7 +119,8 @@ class PlanarRobotPlant(LeafSystem):
                 f"{self.model.name}: state must have {self.model.state_size} "
                 f"entries, got shape {state.shape}"
             )
-        context.SetDiscreteState(self._state_index, state)
+        # pydrake's stubs mistype numpy arguments and take no DiscreteStateIndex here.
+        context.SetDiscreteState(self._state_index, state)  # type: ignore[call-overload]
 
     def _step(self, context, discrete_state):
         x = context.get_discrete_state(self._state_index).get_value()
@@ -128,28 +141,32 @@ class PlanarRobotPlant(LeafSystem):
 class SingleIntegrator(PlanarRobotPlant):
     """Command: body-frame velocity (forward, left) and yaw rate. State: x, y, z, yaw."""
 
-    def __init__(self, limits=None, **kwargs):
+    def __init__(self, limits: PlantLimits | None = None, **kwargs: Any) -> None:
         super().__init__(SingleIntegratorModel(limits), **kwargs)
 
 
 class DoubleIntegrator(PlanarRobotPlant):
     """Command: body-frame acceleration (forward, left) and yaw rate. State adds vx, vy."""
 
-    def __init__(self, limits=None, **kwargs):
+    def __init__(self, limits: PlantLimits | None = None, **kwargs: Any) -> None:
         super().__init__(DoubleIntegratorModel(limits), **kwargs)
 
 
 class DubinsCar(PlanarRobotPlant):
     """Command: forward speed and yaw rate. State: x, y, z, yaw."""
 
-    def __init__(self, limits=None, **kwargs):
+    def __init__(self, limits: PlantLimits | None = None, **kwargs: Any) -> None:
         super().__init__(DubinsCarModel(limits), **kwargs)
 
 
-PLANTS = {"single": SingleIntegrator, "double": DoubleIntegrator, "dubins": DubinsCar}
+PLANTS: dict[str, Callable[..., PlanarRobotPlant]] = {
+    "single": SingleIntegrator,
+    "double": DoubleIntegrator,
+    "dubins": DubinsCar,
+}
 
 
-def make_plant(dynamics, limits=None, **kwargs):
+def make_plant(dynamics: str, limits: PlantLimits | None = None, **kwargs: Any) -> PlanarRobotPlant:
     """Returns the plant named `dynamics` ('single', 'double' or 'dubins')."""
     if dynamics not in PLANTS:
         raise ValueError(f"unknown dynamics '{dynamics}'; choose one of {sorted(PLANTS)}")

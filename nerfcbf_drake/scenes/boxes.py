@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import List, Sequence
 
 import numpy as np
+import numpy.typing as npt
 from pydrake.geometry import Box, IllustrationProperties, PerceptionProperties, Rgba
 from pydrake.math import RigidTransform, RollPitchYaw
 
@@ -35,7 +36,8 @@ class SceneBox:
     size: List[float] = field(default_factory=list)  # [sx, sy, sz] edge lengths, m.
     yaw: float = 0.0  # rotation about z, rad.
 
-    def validate(self, where="box"):
+    def validate(self, where: str = "box") -> "SceneBox":
+        """Checks the centre, size and yaw; raises ValueError naming `where` and the key."""
         if len(self.center) != 3 or not all(math.isfinite(v) for v in self.center):
             raise ValueError(f"{where}.center must be [x, y, z] (finite), got {self.center}")
         if len(self.size) != 3 or not all(math.isfinite(v) and v > 0 for v in self.size):
@@ -45,6 +47,7 @@ class SceneBox:
         return self
 
     def as_dict(self) -> dict:
+        """The box as plain YAML/JSON values."""
         return {
             "center": [float(v) for v in self.center],
             "size": [float(v) for v in self.size],
@@ -53,17 +56,27 @@ class SceneBox:
 
     @property
     def X_WB(self) -> RigidTransform:
-        return RigidTransform(RollPitchYaw(0.0, 0.0, self.yaw), np.asarray(self.center, float))
+        """The box frame in the world (its centre, yawed about z)."""
+        p_WB = np.asarray(self.center, float)
+        # pydrake's stub reads numpy.ndarray[numpy.float64[3, 1]] as an array of shape float64.
+        return RigidTransform(RollPitchYaw(0.0, 0.0, self.yaw), p_WB)  # type: ignore[arg-type]
 
 
-def box_triangles(box: SceneBox):
+def box_triangles(box: SceneBox) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (8, 3) in the world frame, triangles (12, 3)) of `box` (outward CCW faces)."""
-    vertices, triangles = shape_triangles(Box(*box.size))
+    vertices, triangles = _box_soup(box)
     X = box.X_WB
     return vertices @ X.rotation().matrix().T + X.translation(), np.asarray(triangles, np.int64)
 
 
-def footprint_distance(box: SceneBox, xy) -> np.ndarray:
+def _box_soup(box: SceneBox) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, triangles) of `box` in its own frame."""
+    soup = shape_triangles(Box(*box.size))
+    assert soup is not None  # A Box always has one.
+    return soup
+
+
+def footprint_distance(box: SceneBox, xy: npt.ArrayLike) -> np.ndarray:
     """Planar distance from points `xy` (n, 2) to the box's footprint (0 inside)."""
     xy = np.atleast_2d(np.asarray(xy, dtype=np.float64)) - np.asarray(box.center[:2])
     c, s = math.cos(box.yaw), math.sin(box.yaw)
@@ -91,7 +104,7 @@ def add_boxes(scene: Scene, boxes: Sequence[SceneBox]) -> Scene:
         perception.AddProperty("phong", "diffuse", Rgba(*BOX_RGBA))
         illustration = IllustrationProperties()
         illustration.AddProperty("phong", "diffuse", Rgba(*BOX_RGBA))
-        local_v, local_t = shape_triangles(Box(*box.size))
+        local_v, local_t = _box_soup(box)
         geometries.append(
             SceneGeometry(
                 f"box_{i}",

@@ -13,15 +13,26 @@ scan (`nerf.scan`): one flood fill for both.
 """
 
 import math
-from typing import Optional
+from collections.abc import Sequence
+from typing import Optional, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.robots.plants import BODY_RADIUS
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import Scene
 
 _NEIGHBOURS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
 SEED_WINDOW_CELLS = 8  # Half-width of the first window searched for a free seed cell.
+
+
+class Progress(Protocol):
+    """What the fill reports its measured cells to (a tqdm bar does)."""
+
+    def update(self, n: int) -> object:
+        """`n` more cells measured."""
 
 
 class FreeSpace:
@@ -29,7 +40,7 @@ class FreeSpace:
 
     Args:
         scene: a `scene.Scene` (its bounds set the grid's lattice and extent).
-        mesh_distance: its `MeshDistance` (anything with `.distance(points (P, 3)) -> (P,)`).
+        mesh_distance: its `MeshDistance`.
         seed_pose: where the fill starts ([x, y, z, ...]; z is the plane's height).
         margin: meters of true clearance required beyond `body_radius`.
         spacing: meters between grid cells.
@@ -49,15 +60,15 @@ class FreeSpace:
 
     def __init__(
         self,
-        scene,
-        mesh_distance,
-        seed_pose,
-        margin,
-        spacing=0.05,
+        scene: Scene,
+        mesh_distance: MeshDistance,
+        seed_pose: Sequence[float] | np.ndarray,
+        margin: float,
+        spacing: float = 0.05,
         radius: Optional[float] = None,
         body_radius: float = BODY_RADIUS,
-        progress=None,
-    ):
+        progress: Optional[Progress] = None,
+    ) -> None:
         self.mesh = mesh_distance
         self.margin = float(margin)
         self.body_radius = float(body_radius)
@@ -91,16 +102,17 @@ class FreeSpace:
 
     @property
     def area_m2(self) -> float:
+        """The reachable area (m^2)."""
         return len(self.cells) * self.spacing**2
 
-    def points(self, cells=None) -> np.ndarray:
+    def points(self, cells: npt.ArrayLike | None = None) -> np.ndarray:
         """World points (n, 3) of grid cells (default: the reachable ones)."""
         cells = self.cells if cells is None else np.asarray(cells)
         return np.stack(
             [self.xs[cells[:, 0]], self.ys[cells[:, 1]], np.full(len(cells), self.z)], axis=1
         )
 
-    def contains(self, xy) -> np.ndarray:
+    def contains(self, xy: npt.ArrayLike) -> np.ndarray:
         """Whether each (x, y) (n, 2) lies in a reachable cell."""
         xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
         i = np.round((xy[:, 0] - self.xs[0]) / self.spacing).astype(np.int64)
@@ -110,11 +122,11 @@ class FreeSpace:
         out[inside] = self.reachable[i[inside], j[inside]]
         return out
 
-    def _in_radius(self, cells):
+    def _in_radius(self, cells: np.ndarray) -> np.ndarray:
         d = np.hypot(self.xs[cells[:, 0]] - self.seed_xy[0], self.ys[cells[:, 1]] - self.seed_xy[1])
         return d <= self.radius
 
-    def _measure(self, cells):
+    def _measure(self, cells: np.ndarray) -> np.ndarray:
         """Measures the clearance of not yet measured cells; returns it (len(cells),)."""
         todo = np.isnan(self.clearance_grid[cells[:, 0], cells[:, 1]])
         if todo.any():
@@ -127,7 +139,7 @@ class FreeSpace:
                 self._progress.update(len(c))
         return self.clearance_grid[cells[:, 0], cells[:, 1]]
 
-    def _free_seed(self, seed, name):
+    def _free_seed(self, seed: np.ndarray, name: str) -> np.ndarray:
         """The seed cell, or the nearest free cell to it when the seed is too close to the mesh
         (a default start may sit closer than the margin)."""
         if self._measure(seed[None])[0] >= self.margin:
@@ -154,7 +166,7 @@ class FreeSpace:
                 )
             half *= 2
 
-    def _fill(self, seed):
+    def _fill(self, seed: np.ndarray) -> None:
         shape = np.array(self.reachable.shape)
         self.reachable[seed[0], seed[1]] = True
         frontier = seed[None]

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.errors import UserError, one_line
 
@@ -69,7 +70,7 @@ class MeshData:
     colors: Optional[np.ndarray] = None
 
 
-def write_atomic(path, data: bytes):
+def write_atomic(path: str | Path, data: bytes) -> None:
     """Writes bytes via a temporary file and a rename, so readers never see a partial file."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -83,7 +84,9 @@ def write_atomic(path, data: bytes):
 # Reading.
 
 
-def check_soup(vertices, triangles, path):
+def check_soup(
+    vertices: npt.ArrayLike, triangles: npt.ArrayLike, path: str | Path
+) -> tuple[np.ndarray, np.ndarray]:
     """Validates a triangle soup; raises SceneError naming the file and the problem."""
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -201,7 +204,7 @@ def _read_binary_ply_mixed(path):
     )
 
 
-def read_mesh(path) -> MeshData:
+def read_mesh(path: str | Path) -> MeshData:
     """Reads the triangles of an OBJ, PLY, STL, glTF or GLB file with trimesh.
 
     Polygons are triangulated; a glTF's node transforms are applied and its y-up frame is
@@ -211,6 +214,7 @@ def read_mesh(path) -> MeshData:
         SceneError: missing, empty, corrupt or unsupported file, or one without triangles.
     """
     import trimesh
+    from trimesh.visual import ColorVisuals
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -238,23 +242,24 @@ def read_mesh(path) -> MeshData:
         raise SceneError(f"{kind} file {path} has no faces (a point cloud or lines is not a scene)")
     if not parts:
         raise SceneError(f"scene file {path} holds no triangles")
-    vertices, triangles, count = [], [], 0
+    vertex_parts, triangle_parts, count = [], [], 0
     for mesh, transform in parts:
         v = np.asarray(mesh.vertices, np.float64)
         if not np.array_equal(transform, np.eye(4)):
             v = v @ transform[:3, :3].T + transform[:3, 3]
-        vertices.append(v)
-        triangles.append(np.asarray(mesh.faces, np.int64) + count)
+        vertex_parts.append(v)
+        triangle_parts.append(np.asarray(mesh.faces, np.int64) + count)
         count += len(v)
     join = (lambda arrays: arrays[0]) if len(parts) == 1 else np.concatenate
-    vertices, triangles = check_soup(join(vertices), join(triangles), path)
+    vertices, triangles = check_soup(join(vertex_parts), join(triangle_parts), path)
     normals = None
     if suffix in GLTF_COPY_SUFFIXES:  # One part: a PLY or STL holds one mesh.
         normals = np.asarray(parts[0][0].vertex_normals, np.float64)
         normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
     colors = None
-    if len(parts) == 1 and parts[0][0].visual.kind == "vertex":
-        colors = np.asarray(parts[0][0].visual.vertex_colors, np.uint8)[:, :3].copy()
+    visual = parts[0][0].visual
+    if len(parts) == 1 and isinstance(visual, ColorVisuals) and visual.kind == "vertex":
+        colors = np.asarray(visual.vertex_colors, np.uint8)[:, :3].copy()
     if suffix in (".gltf", ".glb"):
         vertices = vertices @ R_ZUP_FROM_YUP.T
     return MeshData(vertices, triangles, normals, colors)
@@ -269,13 +274,13 @@ def _corner_has_normal(corner):
     return len(parts) == 3 and parts[2] != ""
 
 
-def obj_has_materials(path) -> bool:
+def obj_has_materials(path: str | Path) -> bool:
     """Whether an OBJ file names a material library (`mtllib`) that exists beside it (or at
     the absolute path it gives): then Drake renders its materials."""
     return bool(_obj_mtls(path))
 
 
-def obj_faces_lack_normals(path) -> bool:
+def obj_faces_lack_normals(path: str | Path) -> bool:
     """Whether some face of an OBJ has a corner without a normal (Drake refuses such a file)."""
     with open(path, encoding="utf-8", errors="replace") as f:
         return any(
@@ -330,7 +335,7 @@ def _obj_mtls(path):
     return out
 
 
-def obj_textures_need_png(path) -> bool:
+def obj_textures_need_png(path: str | Path) -> bool:
     """Whether an OBJ's materials use a texture that is not a PNG file (by its signature, not
     its name), which Drake cannot render: its render copy converts it (`obj_render_copy`)."""
     return any(not _is_png(t) for mtl in _obj_mtls(path) for t in _mtl_textures(mtl))
@@ -380,7 +385,7 @@ def _absolute_mtl(mtl_path, out_dir, digest):
     return out.name
 
 
-def obj_render_copy(path, out, shift=None):
+def obj_render_copy(path: str | Path, out: str | Path, shift: npt.ArrayLike | None = None) -> Path:
     """Writes `out`: the OBJ at `path` with a normal on every face and `shift` subtracted from
     its vertices.
 
@@ -391,38 +396,42 @@ def obj_render_copy(path, out, shift=None):
     path, out = Path(path), Path(out)
     shift = np.zeros(3) if shift is None else np.asarray(shift, np.float64)
     lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    positions, new_normals, body = [], [], []
+    positions, new_normals = [], []
+    body: list[str | tuple[str, list[str]]] = []  # Lines; faces as (kind, corners).
     try:
         for line_no, line in enumerate(lines, 1):  # noqa: B007 (read by the except)
             tokens = line.split()
+            entry: str | tuple[str, list[str]] = line
             if line.startswith("v "):
                 p = np.array([float(t) for t in tokens[1:4]])
                 positions.append(p)
                 if shift.any():
                     q = p - shift
-                    line = " ".join(["v", f"{q[0]:.6f}", f"{q[1]:.6f}", f"{q[2]:.6f}"] + tokens[4:])
+                    entry = " ".join(
+                        ["v", f"{q[0]:.6f}", f"{q[1]:.6f}", f"{q[2]:.6f}"] + tokens[4:]
+                    )
             elif line.startswith("mtllib "):
                 # Point at the original material file; its textures resolve next to it.
-                line = "mtllib " + _absolute_mtl(
+                entry = "mtllib " + _absolute_mtl(
                     path.parent / line.split(None, 1)[1].strip(), out.parent, out.stem
                 )
             elif line.startswith("f "):
                 corners = tokens[1:]
                 if all(map(_corner_has_normal, corners)):
-                    line = ("f", corners)  # Renumbered below.
+                    entry = ("f", corners)  # Renumbered below.
                 else:
                     idx = [int(c.split("/")[0]) for c in corners]
                     idx = [i - 1 if i > 0 else len(positions) + i for i in idx]
                     new_normals.append(_polygon_normal(np.array([positions[i] for i in idx])))
                     vt = [(c.split("/") + [""])[1] for c in corners]
-                    line = (
+                    entry = (
                         "new",
                         [
                             f"{v}/{t}/{len(new_normals)}"
                             for v, t in zip((c.split("/")[0] for c in corners), vt)
                         ],
                     )
-            body.append(line)
+            body.append(entry)
     except (ValueError, IndexError) as e:
         raise SceneError(f"OBJ file {path} is corrupt at line {line_no}: {one_line(e)}") from None
     offset = len(new_normals)
@@ -436,16 +445,16 @@ def obj_render_copy(path, out, shift=None):
         f"# {path.name} for Drake: normals on every face, vertices shifted by {shift.tolist()}."
     ]
     text += [f"vn {n[0]:.6f} {n[1]:.6f} {n[2]:.6f}" for n in new_normals]
-    for line in body:
-        if isinstance(line, tuple):
-            kind, corners = line
-            line = "f " + " ".join(corners if kind == "new" else map(renumber, corners))
-        text.append(line)
+    for entry in body:
+        if isinstance(entry, tuple):
+            kind, corners = entry
+            entry = "f " + " ".join(corners if kind == "new" else map(renumber, corners))
+        text.append(entry)
     write_atomic(out, ("\n".join(text) + "\n").encode())
     return out
 
 
-def mesh_gltf_copy(mesh: MeshData, out, shift=None):
+def mesh_gltf_copy(mesh: MeshData, out: str | Path, shift: npt.ArrayLike | None = None) -> Path:
     """Writes `out` (.gltf + .bin): a z-up mesh (read from a PLY or STL) as glTF (y-up), so
     that Drake renders it where it is, with its vertex colours (unlit: scans bake their
     lighting into the colours)."""
@@ -511,7 +520,7 @@ def _split_glb(data, path):
     return doc, binary
 
 
-def glb_render_copy(path, out):
+def glb_render_copy(path: str | Path, out: str | Path) -> Path:
     """Writes `out` (.gltf, plus one .bin per embedded buffer): the GLB at `path` as glTF, with
     relative buffer and image paths made absolute."""
     path, out = Path(path), Path(out)

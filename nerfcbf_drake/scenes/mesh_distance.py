@@ -18,6 +18,7 @@ table holds) fall back to a culled brute-force search, which is also exact.
 """
 
 import numpy as np
+import numpy.typing as npt
 
 TARGET_TRIANGLES_PER_CELL = 2.0  # Grid sizing: mean triangle references per cell.
 MAX_GRID_CELLS = 400_000  # Upper bound on the grid size, to bound memory and set-up time.
@@ -107,7 +108,9 @@ class MeshDistance:
         cell_size: grid cell edge in meters; None picks one from the mesh's size and count.
     """
 
-    def __init__(self, vertices, triangles, cell_size=None):
+    def __init__(
+        self, vertices: npt.ArrayLike, triangles: npt.ArrayLike, cell_size: float | None = None
+    ) -> None:
         vertices = np.asarray(vertices, dtype=np.float64)
         triangles = np.asarray(triangles, dtype=np.int64)
         if vertices.ndim != 2 or vertices.shape[1] != 3:
@@ -227,7 +230,7 @@ class MeshDistance:
     # ----------------------------------------------------------------------------------------
     # Queries.
 
-    def distance(self, points):
+    def distance(self, points: npt.ArrayLike) -> np.ndarray:
         """Unsigned distance from each point to the nearest triangle.
 
         Args:
@@ -249,18 +252,20 @@ class MeshDistance:
             out[start : start + len(chunk)] = np.sqrt(self._squared_distance_chunk(chunk))
         return out
 
-    def squared_distances_to_triangles(self, points, tri):
+    def squared_distances_to_triangles(
+        self, points: npt.ArrayLike, tri: npt.ArrayLike
+    ) -> np.ndarray:
         """Exact squared distances between points[k] and triangle index tri[k] (paired)."""
         return self._tri.squared_distances(
             np.asarray(points, dtype=np.float64), np.asarray(tri, dtype=np.int64)
         )
 
     @property
-    def triangle_bounds(self):
+    def triangle_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi): each triangle's axis-aligned bounding box, (F, 3) arrays in meters."""
         return self._tri.lo, self._tri.hi
 
-    def brute_force_distance(self, points):
+    def brute_force_distance(self, points: npt.ArrayLike) -> np.ndarray:
         """Reference answer: the distance to every triangle (slow; for tests and far points)."""
         points = np.atleast_2d(np.asarray(points, dtype=np.float64))
         return np.sqrt(self._brute_force_squared(points))

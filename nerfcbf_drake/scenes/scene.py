@@ -46,9 +46,10 @@ import json
 import logging
 import re
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Any, List, Optional, Union
 from xml.etree import ElementTree
 
 import numpy as np
@@ -65,6 +66,8 @@ from pydrake.geometry import (
     PerceptionProperties,
     RenderEngineVtkParams,
     SceneGraph,
+    Shape,
+    SourceId,
     Sphere,
 )
 from pydrake.math import RigidTransform, RotationMatrix
@@ -119,7 +122,7 @@ class SceneGeometry:
     """
 
     name: str
-    shape: object
+    shape: Shape
     X_WG: RigidTransform
     perception: Optional[PerceptionProperties]
     illustration: Optional[IllustrationProperties]
@@ -149,7 +152,7 @@ class Scene:
     path: Path
     vertices: np.ndarray
     triangles: np.ndarray
-    render_path: Path = None
+    render_path: Optional[Path] = None
     extra: dict = field(default_factory=dict)
     start_pose: Optional[np.ndarray] = None
     geometries: List[SceneGeometry] = field(default_factory=list)
@@ -157,7 +160,7 @@ class Scene:
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
-    def bounds(self):
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(min xyz, max xyz) of the vertices, meters."""
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
@@ -311,7 +314,7 @@ def _box(size):
     return corners * np.asarray(size), np.asarray(tris)
 
 
-def shape_triangles(shape):
+def shape_triangles(shape: Shape) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Tessellates a Drake primitive in its own frame; returns (vertices, triangles) or None."""
     n = PRIMITIVE_SEGMENTS
     if isinstance(shape, Box):
@@ -538,7 +541,7 @@ def _model_geometries(path):
 # Public API.
 
 
-def _read_sidecar(directory, mesh_name=None):
+def _read_sidecar(directory: Union[str, Path], mesh_name: Optional[str] = None) -> Optional[dict]:
     """Reads `scene.json` in `directory` if it describes `mesh_name` (or any mesh if None)."""
     sidecar = Path(directory) / SCENE_SIDECAR
     if not sidecar.is_file():
@@ -554,7 +557,7 @@ def _read_sidecar(directory, mesh_name=None):
     return doc
 
 
-def _world_soup(geometries):
+def _world_soup(geometries: Sequence[SceneGeometry]) -> tuple[np.ndarray, np.ndarray]:
     vertices, triangles, count = [], [], 0
     for g in geometries:
         R, p = g.X_WG.rotation().matrix(), g.X_WG.translation()
@@ -564,7 +567,7 @@ def _world_soup(geometries):
     return np.vstack(vertices), np.vstack(triangles)
 
 
-def load_scene(path=None, up="z"):
+def load_scene(path: Union[str, Path, None] = None, up: str = "z") -> Scene:
     """Loads a room.
 
     Args:
@@ -597,13 +600,15 @@ def load_scene(path=None, up="z"):
                 "`python -m diagrams.build_room1_scene`"
             )
     path = Path(path)
-    if not path.exists() and shipped_scene_dir(str(path)) is not None:
-        path = shipped_scene_dir(str(path))  # A shipped scene by name: "multiroom".
+    shipped = None if path.exists() else shipped_scene_dir(str(path))
+    if shipped is not None:
+        path = shipped  # A shipped scene by name: "multiroom".
     if path.is_dir():
         doc = _read_sidecar(path)
         if doc is None or "mesh" not in doc:
             raise SceneError(f"scene directory {path} has no {SCENE_SIDECAR} naming a mesh")
-        path = path / doc["mesh"]
+        mesh: str = doc["mesh"]
+        path = path / mesh
     if not path.is_file():
         raise SceneError(f"scene file not found: {path}")
     suffix = path.suffix.lower()
@@ -619,7 +624,7 @@ def load_scene(path=None, up="z"):
             f"scene_up 'y' does not apply to {path}: glTF is y-up by its "
             "specification and is always converted to z-up"
         )
-    extra = {"format": suffix[1:]}
+    extra: dict[str, Any] = {"format": suffix[1:]}
     if suffix in MESH_SUFFIXES:
         geometry, mesh_extra = _mesh_geometry(
             path, 1.0, RigidTransform(), path.stem, PerceptionProperties(), IllustrationProperties()
@@ -632,7 +637,7 @@ def load_scene(path=None, up="z"):
         extra.update(model_extra)
         render_path = path
     if up == "y":
-        R_up = RigidTransform(RotationMatrix(R_ZUP_FROM_YUP), np.zeros(3))
+        R_up = RigidTransform(RotationMatrix(R_ZUP_FROM_YUP))
         for g in geometries:
             g.X_WG = R_up.multiply(g.X_WG)
     vertices, triangles = check_soup(*_world_soup(geometries), path)
@@ -677,7 +682,12 @@ def load_scene(path=None, up="z"):
     )
 
 
-def add_scene_geometry(scene_graph, scene, builder=None, roles=("perception", "illustration")):
+def add_scene_geometry(
+    scene_graph: SceneGraph,
+    scene: Scene,
+    builder: object = None,
+    roles: Sequence[str] = ("perception", "illustration"),
+) -> SourceId:
     """Registers the room as anchored geometry.
 
     Args:
@@ -706,7 +716,7 @@ def add_scene_geometry(scene_graph, scene, builder=None, roles=("perception", "i
     return source_id
 
 
-def scene_lights():
+def scene_lights() -> list[LightParameter]:
     """Lights for RenderEngineVtk that light a room evenly for a level camera.
 
     Drake's default light is a directional headlight along the optical axis, so a level camera
@@ -724,12 +734,12 @@ def scene_lights():
     ]
 
 
-def scene_render_engine_params():
+def scene_render_engine_params() -> RenderEngineVtkParams:
     """RenderEngineVtkParams with `scene_lights()`; pass to MakeRenderEngineVtk."""
     return RenderEngineVtkParams(lights=scene_lights())
 
 
-def default_start_pose(scene):
+def default_start_pose(scene: Scene) -> np.ndarray:
     """A default (x, y, z, yaw) for experiments in `scene`.
 
     Returns `scene.start_pose` when the scene file provides one. Otherwise searches poses
@@ -754,7 +764,8 @@ def default_start_pose(scene):
         else min(lo[2] + START_HEIGHT, 0.5 * (lo[2] + hi[2]) + 0.25 * (hi[2] - lo[2]))
     )
     distance = MeshDistance(scene.vertices, scene.triangles)
-    best, best_score = None, -np.inf
+    best: Optional[np.ndarray] = None
+    best_score = -np.inf
     for axis in (0, 1):
         for sign in (1.0, -1.0):
             wall = hi[axis] if sign > 0 else lo[axis]
@@ -776,5 +787,6 @@ def default_start_pose(scene):
                 score = free.min() + 0.1 * free.mean() - 0.2 * abs(frac - 0.5) + 0.05 * reach
                 if score > best_score:
                     best, best_score = pose, score
+    assert best is not None  # Clearances are finite: some pose scores above -inf.
     scene.extra["default_start_pose"] = best
     return best.copy()

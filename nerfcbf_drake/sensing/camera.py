@@ -10,9 +10,11 @@ Depth images are z-depth (distance along the optical axis) in meters, float32, s
 Drake marks pixels beyond the far range +inf and pixels nearer than the near range 0.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 from pydrake.geometry import (
     ClippingRange,
     ColorRenderCamera,
@@ -27,7 +29,7 @@ RENDERER_NAME = "vtk"
 
 # Rotation of the camera frame in the body frame: C.x = -B.y, C.y = -B.z, C.z = B.x.
 R_BC = RotationMatrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
-X_BC = RigidTransform(R_BC, np.zeros(3))
+X_BC = RigidTransform(R_BC)
 
 
 @dataclass
@@ -52,7 +54,8 @@ class PinholeCameraConfig:
     depth_min: float = 0.01  # meters; nearer pixels read 0.
     depth_max: float = 10.0  # meters; farther pixels read +inf.
 
-    def validate(self):
+    def validate(self) -> "PinholeCameraConfig":
+        """Checks the size, focal lengths and ranges; raises ValueError saying which is wrong."""
         if self.width <= 0 or self.height <= 0:
             raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
         if self.fx <= 0 or self.fy <= 0:
@@ -65,13 +68,16 @@ class PinholeCameraConfig:
         return self
 
     @property
-    def shape(self):
+    def shape(self) -> tuple[int, int]:
+        """(height, width) of the camera's images."""
         return (self.height, self.width)
 
-    def camera_info(self):
+    def camera_info(self) -> CameraInfo:
+        """Drake's intrinsics of this camera."""
         return CameraInfo(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
-    def render_core(self, X_BS=None):
+    def render_core(self, X_BS: RigidTransform | None = None) -> RenderCameraCore:
+        """Drake's render camera core (sensor pose `X_BS` in its body; identity if None)."""
         self.validate()
         return RenderCameraCore(
             RENDERER_NAME,
@@ -80,13 +86,15 @@ class PinholeCameraConfig:
             RigidTransform() if X_BS is None else X_BS,
         )
 
-    def depth_camera(self, X_BS=None):
+    def depth_camera(self, X_BS: RigidTransform | None = None) -> DepthRenderCamera:
+        """Drake's depth camera with this camera's optics and depth range."""
         return DepthRenderCamera(self.render_core(X_BS), DepthRange(self.depth_min, self.depth_max))
 
-    def color_camera(self, X_BS=None):
+    def color_camera(self, X_BS: RigidTransform | None = None) -> ColorRenderCamera:
+        """Drake's colour camera with this camera's optics."""
         return ColorRenderCamera(self.render_core(X_BS), False)
 
-    def pixel_rays(self):
+    def pixel_rays(self) -> np.ndarray:
         """Ray directions in C scaled to unit z, shape (h, w, 3): depth * ray = point in C."""
         u = np.arange(self.width, dtype=np.float64)
         v = np.arange(self.height, dtype=np.float64)
@@ -97,23 +105,24 @@ class PinholeCameraConfig:
         return np.stack([x, y, np.ones_like(x)], axis=-1)
 
 
-def cbf_camera_config():
+def cbf_camera_config() -> PinholeCameraConfig:
     """The paper's CBF camera: 120x68, fx = fy = 60 (about 90 x 59 degrees)."""
     return PinholeCameraConfig()
 
 
-def display_camera_config():
+def display_camera_config() -> PinholeCameraConfig:
     """A larger camera for RGB and visuals; same field of view as the CBF camera."""
     return PinholeCameraConfig(width=480, height=272, fx=240.0, fy=240.0, cx=239.8, cy=135.8)
 
 
-def planar_pose_to_X_WB(pose):
+def planar_pose_to_X_WB(pose: Sequence[float] | np.ndarray) -> RigidTransform:
     """(x, y, z, yaw) -> X_WB."""
     x, y, z, yaw = (float(v) for v in pose[:4])
-    return RigidTransform(RollPitchYaw(0.0, 0.0, yaw), [x, y, z])
+    # pydrake's stub types p as an ndarray only; any 3-vector is accepted.
+    return RigidTransform(RollPitchYaw(0.0, 0.0, yaw), [x, y, z])  # type: ignore[call-overload]
 
 
-def planar_poses_to_X_WC(poses):
+def planar_poses_to_X_WC(poses: npt.ArrayLike) -> np.ndarray:
     """Batched (N, 4) planar poses -> (N, 4, 4) camera poses X_WC as homogeneous matrices."""
     poses = np.atleast_2d(np.asarray(poses, dtype=np.float64))
     n = poses.shape[0]

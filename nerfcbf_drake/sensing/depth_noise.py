@@ -32,11 +32,15 @@ ports are evaluated.
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import (
+    DiagramBuilder,
+    LeafSystem,
+    OutputPort,
+)
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.sensing.camera import PinholeCameraConfig
@@ -46,7 +50,7 @@ SIGMA_LAWS = ("none", "stereo", "quadratic")
 D435_DISPARITY_RANGE_PX = 126  # MinZ = f_px * B / 126 (Intel tuning white paper).
 
 # Every field of `DepthNoiseConfig` a preset sets (None there means "the preset's value").
-PRESETS = {
+PRESETS: dict[str, dict[str, Any]] = {
     "none": dict(
         sigma_law="none",
         baseline_m=0.0,
@@ -140,7 +144,8 @@ class DepthNoiseConfig:
         }
         return dataclasses.replace(self, **values)
 
-    def validate_preset(self):
+    def validate_preset(self) -> None:
+        """Raises ValueError when `preset` names no known sensor."""
         if self.preset not in PRESETS:
             raise ValueError(
                 f"depth_noise.preset: unknown sensor '{self.preset}'; choose one of "
@@ -148,7 +153,7 @@ class DepthNoiseConfig:
             )
 
     @property
-    def is_identity(self):
+    def is_identity(self) -> bool:
         """True when the sensor delivers Drake's image as is, every tick (nothing to insert)."""
         return (
             self.preset == "none"
@@ -168,6 +173,7 @@ class DepthNoiseConfig:
         return any(getattr(resolved, k) != v for k, v in PRESETS["none"].items())
 
     def latency_ticks(self, period: float = CONTROL_PERIOD_S) -> int:
+        """The latency in whole control periods of `period` seconds, rounded up."""
         return int(math.ceil(self.latency_ms / (1e3 * period) - 1e-9))
 
     def validate(self, period: float = CONTROL_PERIOD_S) -> "DepthNoiseConfig":
@@ -201,6 +207,9 @@ class DepthNoiseConfig:
             raise ValueError(
                 f"depth_noise.max_frame_age_s must be positive, got {self.max_frame_age_s!r}"
             )
+        # resolved() took every parameter a preset sets (all but d435's min_range_m).
+        assert r.max_range_m is not None and r.baseline_m is not None
+        assert r.sensor_width_px is not None
         if r.min_range_m is not None and not r.max_range_m > r.min_range_m:
             raise ValueError(
                 f"depth_noise.max_range_m ({r.max_range_m}) must exceed "
@@ -228,11 +237,14 @@ class DepthNoise:
         camera_config: the `camera.PinholeCameraConfig` whose images are corrupted.
     """
 
-    def __init__(self, config: DepthNoiseConfig, camera_config: PinholeCameraConfig):
+    def __init__(self, config: DepthNoiseConfig, camera_config: PinholeCameraConfig) -> None:
         self.config = config.resolved()
         self.config.validate()
         self.camera = camera_config
         c = self.config
+        # resolved() took every parameter a preset sets (all but d435's min_range_m).
+        assert c.lateral_sigma_px is not None and c.baseline_m is not None
+        assert c.max_range_m is not None
         # The real sensor's focal length and our pixels per real-sensor pixel.
         scale = (c.sensor_width_px / camera_config.width) if c.sensor_width_px else 1.0
         self.f_px = camera_config.fx * scale
@@ -242,10 +254,11 @@ class DepthNoise:
         else:  # Stereo MinZ: the largest disparity the matcher searches.
             self.min_range = self.f_px * c.baseline_m / D435_DISPARITY_RANGE_PX
         self.max_range = float(c.max_range_m)
-        self._lateral = None  # (shift sizes, P(shift), their CDF, pixel rows, cols), lazily.
+        self._lateral: tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray] | None = None
+        # (shift sizes, P(shift), their CDF, pixel rows, cols), lazily.
 
     @property
-    def is_perfect(self):
+    def is_perfect(self) -> bool:
         """True when every sensor parameter is the perfect sensor's (the image passes as is)."""
         return all(getattr(self.config, k) == v for k, v in PRESETS["none"].items())
 
@@ -254,9 +267,12 @@ class DepthNoise:
         c = self.config
         z = np.asarray(z, dtype=np.float64)
         if c.sigma_law == "stereo":
+            assert c.subpixel is not None and c.baseline_m is not None  # resolved().
             return z**2 * c.subpixel / (self.f_px * c.baseline_m)
         if c.sigma_law == "quadratic":
-            return c.sigma_a_m + c.sigma_b_per_m * (z - c.sigma_z0_m) ** 2
+            a, b, z0 = c.sigma_a_m, c.sigma_b_per_m, c.sigma_z0_m
+            assert a is not None and b is not None and z0 is not None  # resolved().
+            return a + b * (z - z0) ** 2
         return np.zeros_like(z)
 
     def corrupt(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -270,6 +286,7 @@ class DepthNoise:
         if self.is_perfect:
             return depth.copy()
         c = self.config
+        assert c.depth_unit_m is not None and c.dropout is not None  # resolved().
         h, w = depth.shape
         z = depth.copy()
         if self.lateral_sigma > 0.0:  # Each pixel samples the scene a little off its centre.
@@ -305,7 +322,7 @@ class DepthNoise:
         data[_sparse_pixels(rng, h * w, c.dropout)] = False
         return np.where(data.reshape(h, w), z, 0.0).astype(np.float32)
 
-    def _lateral_source(self, rng, h, w):
+    def _lateral_source(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         """Flat index of the pixel each pixel reads: its own, shifted by the rounded Gaussian
         jitter (sigma = `lateral_sigma` px per axis) where a shift is drawn."""
         if self._lateral is None:
@@ -331,7 +348,7 @@ class DepthNoise:
         return rows * w + cols
 
 
-def _sparse_pixels(rng, n, p):
+def _sparse_pixels(rng: np.random.Generator, n: int, p: float) -> np.ndarray:
     """Flat indices of the pixels an event of probability p hits, each independently.
 
     A Poisson(n * -ln(1 - p)) number of uniform places: a pixel's hit count is then Poisson with
@@ -342,7 +359,7 @@ def _sparse_pixels(rng, n, p):
     return rng.integers(0, n, size=rng.poisson(-n * math.log1p(-min(p, 1.0 - 1e-12))))
 
 
-def _neighbour_min_max(zs, surface):
+def _neighbour_min_max(zs: np.ndarray, surface: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Min and max over each pixel's 3x3 neighbourhood of the surface depths (inf / -inf where
     there is none)."""
     h, w = zs.shape
@@ -383,7 +400,7 @@ class DepthSensorModel(LeafSystem):
         seed: int = 0,
         period: float = CONTROL_PERIOD_S,
         offset: float = SENSOR_CAPTURE_OFFSET_S,
-    ):
+    ) -> None:
         super().__init__()
         self.set_name("depth_sensor_model")
         config.validate(period)
@@ -472,6 +489,7 @@ def AddDepthSensorModel(
     (consumers then read `depth_port` itself, bit-identical to no model)."""
     if config.is_identity:
         return None
-    model = builder.AddSystem(DepthSensorModel(config, camera_config, seed=seed))
+    model = DepthSensorModel(config, camera_config, seed=seed)
+    builder.AddSystem(model)
     builder.Connect(depth_port, model.GetInputPort("depth_image"))
     return model

@@ -91,7 +91,8 @@ class DepthPixelRules:
         near_depth_m: float,
         zero_is_no_data: bool = True,
     ):
-        self.shape = tuple(shape)
+        h, w = shape
+        self.shape = (h, w)
         self.min_range = float(min_range_m)
         self.near_depth = float(near_depth_m)
         self.zero_is_no_data = bool(zero_is_no_data)
@@ -230,16 +231,15 @@ def AddDepthValidity(
     with `config` (its `DepthNoiseConfig`) and the filter's `cbf_config` (d_c, alpha); returns
     the system (the filter reads its `depth_image`)."""
     noise = sensor_model.noise
-    validity = builder.AddSystem(
-        DepthValidity(
-            sensor_model.camera,
-            noise.min_range,
-            near_depth(noise.min_range, cbf_config.d_c, cbf_config.alpha, config.near_margin_m),
-            config.max_frame_age_s,
-            zero_is_no_data=config.zero_is_no_data,
-            period=sensor_model.period,
-        )
+    validity = DepthValidity(
+        sensor_model.camera,
+        noise.min_range,
+        near_depth(noise.min_range, cbf_config.d_c, cbf_config.alpha, config.near_margin_m),
+        config.max_frame_age_s,
+        zero_is_no_data=config.zero_is_no_data,
+        period=sensor_model.period,
     )
+    builder.AddSystem(validity)
     builder.Connect(sensor_model.GetOutputPort("depth_image"), validity.GetInputPort("depth_image"))
     builder.Connect(sensor_model.GetOutputPort("frame_time"), validity.GetInputPort("frame_time"))
     return validity

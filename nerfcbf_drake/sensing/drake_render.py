@@ -12,13 +12,15 @@ an engine must not register the room with the perception role again (`add_scene_
 (`tests/test_station.py`).
 """
 
-from typing import Optional
+from typing import Optional, cast
 
 import numpy as np
+import numpy.typing as npt
 from pydrake.geometry import (
     GeometryId,
     MakeRenderEngineVtk,
     PerceptionProperties,
+    QueryObject,
     RenderEngine,
     SceneGraph,
 )
@@ -26,7 +28,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 
 from nerfcbf_drake.scenes.scene import Scene, add_scene_geometry, scene_render_engine_params
-from nerfcbf_drake.sensing.camera import RENDERER_NAME
+from nerfcbf_drake.sensing.camera import RENDERER_NAME, PinholeCameraConfig
 
 
 def make_scene_render_engine(scene: Scene) -> RenderEngine:
@@ -60,11 +62,17 @@ class SceneRenderer:
     (same images); None registers the scene here.
     """
 
-    def __init__(self, scene, camera_config, render_engine: Optional[RenderEngine] = None):
+    def __init__(
+        self,
+        scene: Scene,
+        camera_config: PinholeCameraConfig,
+        render_engine: Optional[RenderEngine] = None,
+    ) -> None:
         self.scene = scene
         self.camera_config = camera_config.validate()
         builder = DiagramBuilder()
-        scene_graph = builder.AddSystem(SceneGraph())
+        scene_graph = SceneGraph()
+        builder.AddSystem(scene_graph)
         add_renderer(scene_graph, render_engine)
         if render_engine is None:
             add_scene_geometry(scene_graph, scene, builder=builder, roles=("perception",))
@@ -72,13 +80,14 @@ class SceneRenderer:
         self._context = self._diagram.CreateDefaultContext()
         self._scene_graph = scene_graph
         sg_context = scene_graph.GetMyContextFromRoot(self._context)
-        self._query = scene_graph.get_query_output_port().Eval(sg_context)
+        # The port's value is a QueryObject (pydrake's stub says object).
+        self._query = cast(QueryObject, scene_graph.get_query_output_port().Eval(sg_context))
         self._world = scene_graph.world_frame_id()
         self._depth_camera = camera_config.depth_camera()
         self._color_camera = camera_config.color_camera()
 
     @staticmethod
-    def _as_transforms(X_WC):
+    def _as_transforms(X_WC: npt.ArrayLike) -> list[RigidTransform]:
         X_WC = np.asarray(X_WC, dtype=np.float64)
         if X_WC.shape == (4, 4):
             X_WC = X_WC[None]
@@ -88,7 +97,7 @@ class SceneRenderer:
             raise ValueError("camera poses contain NaN or inf")
         return [RigidTransform(X) for X in X_WC]
 
-    def render_depth(self, X_WC):
+    def render_depth(self, X_WC: npt.ArrayLike) -> np.ndarray:
         """(N, 4, 4) poses -> (N, h, w) float32 z-depth images (inf: beyond range, 0: too near)."""
         transforms = self._as_transforms(X_WC)
         out = np.empty((len(transforms),) + self.camera_config.shape, np.float32)
@@ -97,7 +106,7 @@ class SceneRenderer:
             out[i] = np.asarray(image.data)[:, :, 0]
         return out
 
-    def render_color(self, X_WC):
+    def render_color(self, X_WC: npt.ArrayLike) -> np.ndarray:
         """(N, 4, 4) poses -> (N, h, w, 3) uint8 RGB images."""
         transforms = self._as_transforms(X_WC)
         out = np.empty((len(transforms),) + self.camera_config.shape + (3,), np.uint8)

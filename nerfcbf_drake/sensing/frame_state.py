@@ -25,7 +25,11 @@ import math
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import (
+    DiagramBuilder,
+    LeafSystem,
+    OutputPort,
+)
 
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, SENSOR_MEMORY_OFFSET_S
 
@@ -39,7 +43,7 @@ class FrameStateHistory(LeafSystem):
         period: float = CONTROL_PERIOD_S,
         offset: float = SENSOR_MEMORY_OFFSET_S,
         max_ticks: int = 50,
-    ):
+    ) -> None:
         super().__init__()
         self.set_name("frame_state_history")
         if max_ticks < 1:
@@ -54,7 +58,7 @@ class FrameStateHistory(LeafSystem):
             "frame_state", state_size, self._calc, prerequisites_of_calc={self.all_sources_ticket()}
         )
 
-    def _tick(self, t):
+    def _tick(self, t: float) -> int:
         return int(math.floor(t / self.period + 1e-6))
 
     def _remember(self, context, state):
@@ -86,7 +90,8 @@ def AddFrameStateHistory(
     period: float = CONTROL_PERIOD_S,
 ) -> FrameStateHistory:
     """Adds a `FrameStateHistory` reading `state` and `frame_time`; returns it."""
-    system = builder.AddSystem(FrameStateHistory(state.size(), period))
+    system = FrameStateHistory(state.size(), period)
+    builder.AddSystem(system)
     builder.Connect(state, system.GetInputPort("state"))
     builder.Connect(frame_time, system.GetInputPort("frame_time"))
     return system

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import List
 
 import numpy as np
+import numpy.typing as npt
 from pydrake.math import RigidTransform, RollPitchYaw
 
 from nerfcbf_drake.sensing.camera import R_BC, PinholeCameraConfig, cbf_camera_config
@@ -45,7 +46,9 @@ class RigCamera:
     def X_BC(self) -> RigidTransform:
         """The camera frame C (Drake's: +z optical axis, +x right, +y down) in the body."""
         R_BM = RollPitchYaw(0.0, 0.0, math.radians(self.yaw_deg)).ToRotationMatrix()
-        return RigidTransform(R_BM.multiply(R_BC), np.asarray(self.offset, dtype=np.float64))
+        p_BC = np.asarray(self.offset, dtype=np.float64)
+        # pydrake's stub reads numpy.ndarray[numpy.float64[3, 1]] as an array of shape float64.
+        return RigidTransform(R_BM.multiply(R_BC), p_BC)  # type: ignore[arg-type]
 
 
 @dataclass
@@ -87,13 +90,14 @@ class CameraRig:
 
     @property
     def depth_max(self) -> float:
+        """The nearest far range of the rig's cameras (m)."""
         return min(c.camera.depth_max for c in self.cameras)
 
     def X_BC_matrices(self) -> np.ndarray:
         """(K, 4, 4) camera poses in the body."""
         return np.stack([c.X_BC().GetAsMatrix4() for c in self.cameras])
 
-    def X_WC(self, poses) -> np.ndarray:
+    def X_WC(self, poses: npt.ArrayLike) -> np.ndarray:
         """Planar body poses (N, 4) [x, y, z, yaw] -> (N, K, 4, 4) camera poses X_WC."""
         poses = np.atleast_2d(np.asarray(poses, dtype=np.float64))
         n = poses.shape[0]
@@ -111,7 +115,7 @@ def range_factors(camera: PinholeCameraConfig) -> np.ndarray:
     return np.linalg.norm(camera.pixel_rays(), axis=-1)
 
 
-def vertical_coverage_deg(rig: CameraRig, azimuth_deg) -> np.ndarray:
+def vertical_coverage_deg(rig: CameraRig, azimuth_deg: npt.ArrayLike) -> np.ndarray:
     """The largest elevation (degrees, up and down alike) that some camera of the rig sees in
     each planar direction `azimuth_deg` (body frame, 0 forward, 90 left); 0 where no camera
     sees the direction at all. Cameras are taken at the body origin (offsets ignored)."""
@@ -132,7 +136,7 @@ def vertical_coverage_deg(rig: CameraRig, azimuth_deg) -> np.ndarray:
     return best
 
 
-def _ring(name, camera, metric="range"):
+def _ring(name: str, camera: PinholeCameraConfig, metric: str = "range") -> CameraRig:
     return CameraRig(
         name,
         [
