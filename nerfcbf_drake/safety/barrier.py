@@ -37,10 +37,14 @@ predictor's camera (`check_depth_image`), and the predictor must return one mini
 (else ValueError, which the search turns into a flagged brake).
 """
 
-import numpy as np
+from typing import Protocol
 
+import numpy as np
+import numpy.typing as npt
+
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
-from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig, planar_poses_to_X_WC
 
 # Meters a predicted minimum depth may exceed the reprojected current observation (pixel
 # sampling: a reprojected point falls between the pixel centres of the candidate's image).
@@ -49,7 +53,25 @@ OBSERVATION_SLACK = 0.02
 OBSERVATION_TILE = 4
 
 
-def check_depth_image(depth, camera_config):
+class MinDepthPredictor(Protocol):
+    """What `VisualBarrier` asks of its foresight (`predictors.ObservationPredictor` has it)."""
+
+    camera_config: PinholeCameraConfig
+
+    def predict_min_depth(self, X_WC: np.ndarray, max_invalid_fraction: float = 0.5) -> np.ndarray:
+        """(N,) minimum depth of the image at each camera pose X_WC (N, 4, 4)."""
+        ...
+
+
+class BarrierConfig(Protocol):
+    """The barrier's parameters (a `cbf.CbfConfig` has them)."""
+
+    d_c: float
+    beta: float
+    max_invalid_fraction: float
+
+
+def check_depth_image(depth: npt.ArrayLike, camera_config: PinholeCameraConfig) -> np.ndarray:
     """Returns `depth` as a float64 (h, w) array, or raises ValueError saying what is wrong.
 
     The barrier compares the current image with predictions of `camera_config`'s camera: an
@@ -76,7 +98,9 @@ def check_depth_image(depth, camera_config):
     return array.astype(np.float64, copy=False)
 
 
-def observed_tile_points_C(depth, camera, depth_max):
+def observed_tile_points_C(
+    depth: npt.ArrayLike, camera: PinholeCameraConfig, depth_max: float
+) -> np.ndarray:
     """(P, 3) surface points of one depth image in its camera frame: the nearest pixel of each
     `OBSERVATION_TILE`-square tile (the ones that bound a minimum depth).
 
@@ -104,7 +128,9 @@ def observed_tile_points_C(depth, camera, depth_max):
     return rays * d[:, None]
 
 
-def min_depth(depth, depth_max, max_invalid_fraction=0.5):
+def min_depth(
+    depth: npt.ArrayLike, depth_max: float, max_invalid_fraction: float = 0.5
+) -> np.ndarray:
     """Minimum depth of each image (N, h, w) -> (N,), with the pixel rules of this module.
 
     Returns NaN for an unusable image (too many NaN pixels).
@@ -126,7 +152,9 @@ def min_depth(depth, depth_max, max_invalid_fraction=0.5):
     return np.where(unusable, np.nan, result)
 
 
-def barrier(min_depths, speeds, d_c, beta):
+def barrier(
+    min_depths: npt.ArrayLike, speeds: npt.ArrayLike, d_c: float, beta: float
+) -> np.ndarray:
     """h = d_c - min_depth + beta * speed; +inf where the image was unusable (NaN)."""
     h = d_c - np.asarray(min_depths, dtype=np.float64) + beta * np.asarray(speeds)
     return np.where(np.isnan(h), np.inf, h)
@@ -135,11 +163,13 @@ def barrier(min_depths, speeds, d_c, beta):
 class Barrier:
     """Interface of a barrier searched by `search.CandidateSearch` (h <= 0 is safe)."""
 
-    def current(self, depth, state):
+    def current(self, depth: np.ndarray, state: npt.ArrayLike) -> tuple[float, float]:
         """(h, min depth) from the current depth image (h, w) and state estimate (S,)."""
         raise NotImplementedError
 
-    def predict(self, state, next_states, depth_now):
+    def predict(
+        self, state: npt.ArrayLike, next_states: np.ndarray, depth_now: np.ndarray | None
+    ) -> np.ndarray:
         """Predicted h (N,) at candidate next states (N, S); `state` is where the current
         image `depth_now` was taken (the current state, or an older one for a late frame:
         its surfaces are placed from there, and moves are checked from there)."""
@@ -151,12 +181,19 @@ class VisualBarrier(Barrier):
 
     Args:
         model: a `dynamics.PlanarModel` (poses and velocities of states).
-        predictor: an `ObservationPredictor` (camera poses -> depth images).
-        config: a `cbf.CbfConfig` (d_c, beta, max_invalid_fraction).
+        predictor: an `ObservationPredictor` (camera poses -> depth images), or anything with
+            its `camera_config` and `predict_min_depth` (`MinDepthPredictor`).
+        config: a `cbf.CbfConfig` (d_c, beta, max_invalid_fraction: `BarrierConfig`).
         body_radius: radius (m) of the robot's body around the camera, for the crossing check.
     """
 
-    def __init__(self, model, predictor, config, body_radius=BODY_RADIUS):
+    def __init__(
+        self,
+        model: PlanarModel,
+        predictor: MinDepthPredictor,
+        config: BarrierConfig,
+        body_radius: float = BODY_RADIUS,
+    ) -> None:
         self.model = model
         self.predictor = predictor
         self.camera = predictor.camera_config
@@ -168,7 +205,7 @@ class VisualBarrier(Barrier):
         self.margin = max(self.d_c, self.body_radius)
         self._depth_max = self.camera.depth_max
 
-    def of_min_depths(self, mins, states):
+    def of_min_depths(self, mins: npt.ArrayLike, states: np.ndarray) -> np.ndarray:
         """h from the images' minimum depths (N,) seen from states (N, S).
 
         The minima get the pixel rules too (a predictor's +inf is depth_max, negative is 0,
@@ -179,17 +216,19 @@ class VisualBarrier(Barrier):
         speeds = np.linalg.norm(self.model.velocity_world(states), axis=-1)
         return barrier(mins, speeds, self.d_c, self.beta)
 
-    def of_images(self, depth, states):
+    def of_images(self, depth: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(h, minimum depths) of depth images (N, h, w) seen from states (N, S)."""
         mins = min_depth(depth, self._depth_max, self.max_invalid_fraction)
         return self.of_min_depths(mins, states), mins
 
-    def current(self, depth, state):
+    def current(self, depth: np.ndarray, state: npt.ArrayLike) -> tuple[float, float]:
         depth = check_depth_image(depth, self.camera)
         h, mins = self.of_images(depth, np.asarray(state, dtype=np.float64)[None])
         return float(h[0]), float(mins[0])
 
-    def predict(self, state, next_states, depth_now=None):
+    def predict(
+        self, state: npt.ArrayLike, next_states: np.ndarray, depth_now: np.ndarray | None = None
+    ) -> np.ndarray:
         X_WC = planar_poses_to_X_WC(self.model.planar_pose(next_states))
         # Only each image's minimum enters h: predictors may find it without whole images.
         mins = np.asarray(
@@ -208,7 +247,7 @@ class VisualBarrier(Barrier):
             h = np.where(self.crosses_observed_surface(depth_now, state, next_states), np.inf, h)
         return h
 
-    def observed_points_C(self, depth_now):
+    def observed_points_C(self, depth_now: np.ndarray) -> np.ndarray:
         """(P, 3) surface points of the current image in its camera frame: the nearest pixel
         of each `OBSERVATION_TILE`-square tile (the ones that bound a minimum depth).
 
@@ -217,7 +256,9 @@ class VisualBarrier(Barrier):
         """
         return observed_tile_points_C(depth_now, self.camera, self._depth_max)
 
-    def observed_min_depth_bound(self, depth_now, state, next_states):
+    def observed_min_depth_bound(
+        self, depth_now: np.ndarray, state: npt.ArrayLike, next_states: np.ndarray
+    ) -> np.ndarray:
         """(N,) z-depth of the nearest currently observed surface point inside each candidate's
         view (+inf where none is): the candidate's true minimum depth is at most this (what is
         seen now does not vanish; anything in front of it is nearer still)."""
@@ -238,7 +279,9 @@ class VisualBarrier(Barrier):
         in_view = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
         return np.where(in_view, z, np.inf).min(axis=1)
 
-    def crosses_observed_surface(self, depth_now, state, next_states, window=2):
+    def crosses_observed_surface(
+        self, depth_now: np.ndarray, state: npt.ArrayLike, next_states: np.ndarray, window: int = 2
+    ) -> np.ndarray:
         """True where the straight move state -> next state brings the body onto a surface of
         the current image: within `margin` = max(d_c, body radius) of it, or through it.
 

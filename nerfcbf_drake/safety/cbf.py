@@ -10,10 +10,16 @@ search's parameters. The pixel rules (`min_depth`) and the barrier formula (`bar
 import math
 import numbers
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Optional
 
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import VisualBarrier, barrier, min_depth  # noqa: F401 (re-exported)
 from nerfcbf_drake.safety.search import CandidateSearch, FilterResult  # noqa: F401 (re-exported)
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
+
+if TYPE_CHECKING:  # Annotations only: the predictors load scenes and renderers.
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
 
 
 @dataclass
@@ -40,7 +46,7 @@ class CbfConfig:
     # that is worse than the observation and still safe (search.py: "robust reference").
     robust_reference: bool = True
 
-    def validate(self):
+    def validate(self) -> "CbfConfig":
         """Checks every number (finite, in range); raises ValueError naming the key.
 
         d_c's range depends on the barrier (meters for the visual CBF, 1/m and negative for the
@@ -91,7 +97,9 @@ class CbfConfig:
             raise ValueError(f"step_budget_ms must be positive, got {self.step_budget_ms}")
         return self
 
-    def validate_for_camera(self, camera_config=None):
+    def validate_for_camera(
+        self, camera_config: Optional[PinholeCameraConfig] = None
+    ) -> "CbfConfig":
         """`validate`, plus the visual barrier's d_c (meters): 0 <= d_c < the camera's depth_max.
 
         A d_c at or beyond depth_max could never be met (every image reads at most depth_max);
@@ -119,7 +127,13 @@ class VisualCbf(CandidateSearch):
         dt: the control period in seconds.
     """
 
-    def __init__(self, model, predictor, config=None, dt=CONTROL_PERIOD_S):
+    def __init__(
+        self,
+        model: PlanarModel,
+        predictor: "ObservationPredictor",
+        config: Optional[CbfConfig] = None,
+        dt: float = CONTROL_PERIOD_S,
+    ) -> None:
         config = (config or CbfConfig()).validate_for_camera(predictor.camera_config)
         super().__init__(model, VisualBarrier(model, predictor, config), config, dt)
         self.predictor = predictor

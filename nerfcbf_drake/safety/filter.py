@@ -29,14 +29,21 @@ Ports:
 """
 
 import logging
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
-from nerfcbf_drake.safety.cbf import VisualCbf
+from nerfcbf_drake.robots.dynamics import PlanarModel
+from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.safety.search import CandidateSearch, FilterResult
+from nerfcbf_drake.sensing.rig import CameraRig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
+
+if TYPE_CHECKING:  # Annotations only: the predictors load scenes and renderers.
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
 
 LOGGER = logging.getLogger(__name__)
 
@@ -53,7 +60,7 @@ DIAGNOSTIC_NAMES = (
 )
 
 
-def depth_image_to_array(image):
+def depth_image_to_array(image: ImageDepth32F) -> np.ndarray:
     """ImageDepth32F -> (h, w) float32 array (a copy)."""
     return np.array(image.data, dtype=np.float32, copy=True)[:, :, 0]
 
@@ -66,7 +73,13 @@ class SafetyController(LeafSystem):
     stores the command, the nominal it was decided for, and the diagnostics.
     """
 
-    def __init__(self, model, name, period=CONTROL_PERIOD_S, offset=FILTER_OFFSET_S):
+    def __init__(
+        self,
+        model: PlanarModel,
+        name: str,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = FILTER_OFFSET_S,
+    ) -> None:
         super().__init__()
         self.set_name(name)
         self.model = model
@@ -80,17 +93,22 @@ class SafetyController(LeafSystem):
         self._nominal_index = self.DeclareDiscreteState(model.command_size)
         diagnostics0 = np.zeros(len(DIAGNOSTIC_NAMES))
         diagnostics0[DIAGNOSTIC_NAMES.index("min_depth")] = np.nan
-        self._diagnostics_index = self.DeclareDiscreteState(BasicVector(diagnostics0))
+        # pydrake's stubs mistype numpy arguments (the shape read as float64).
+        self._diagnostics_index = self.DeclareDiscreteState(BasicVector(diagnostics0))  # type: ignore[arg-type]
         self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
         self.DeclareStateOutputPort("command", self._command_index)
         self.DeclareStateOutputPort("nominal_command", self._nominal_index)
         self.DeclareStateOutputPort("diagnostics", self._diagnostics_index)
 
-    def decide(self, depth, u0, state, step_index):
+    def decide(
+        self, depth: np.ndarray, u0: np.ndarray, state: np.ndarray, step_index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Returns (command, diagnostics) for one tick."""
         raise NotImplementedError
 
-    def tracking_fault(self, depth, u0, state, step_index):
+    def tracking_fault(
+        self, depth: np.ndarray, u0: np.ndarray, state: np.ndarray, step_index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(command, diagnostics) of a tick whose state estimate is untrusted: braking, the
         step flagged infeasible and fault. Subclasses with a barrier report its h too."""
         try:
@@ -114,11 +132,12 @@ class SafetyController(LeafSystem):
             diagnostics[DIAGNOSTIC_NAMES.index(name)] = value
         return command, diagnostics
 
-    def tracking_ok(self, context) -> bool:
+    def tracking_ok(self, context: Context) -> bool:
         """The `tracking_ok` input (healthy when unconnected)."""
         if not self._tracking_port.HasValue(context):
             return True
-        return bool(self._tracking_port.Eval(context)[0] >= 0.5)
+        # A vector port's Eval gives an array (pydrake's stub says object).
+        return bool(self._tracking_port.Eval(context)[0] >= 0.5)  # type: ignore[index]
 
     def _decide_checked(self, context, depth):
         u0 = np.asarray(self.get_input_port(1).Eval(context), dtype=np.float64)
@@ -145,11 +164,17 @@ class CbfFilter(SafetyController):
         period, offset: the discrete update's timing in seconds.
     """
 
-    def __init__(self, search, name, period=CONTROL_PERIOD_S, offset=FILTER_OFFSET_S):
+    def __init__(
+        self,
+        search: CandidateSearch,
+        name: str,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = FILTER_OFFSET_S,
+    ) -> None:
         super().__init__(search.model, name, period, offset)
         self.cbf = search
         self._frame_state_port = self.DeclareVectorInputPort("frame_state", search.model.state_size)
-        self._frame_state = None
+        self._frame_state: Optional[np.ndarray] = None
 
     def _decide_checked(self, context, depth):
         self._frame_state = (
@@ -159,12 +184,16 @@ class CbfFilter(SafetyController):
         )
         return super()._decide_checked(context, depth)
 
-    def tracking_fault(self, depth, u0, state, step_index):
+    def tracking_fault(
+        self, depth: np.ndarray, u0: np.ndarray, state: np.ndarray, step_index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         return self._diagnose(
             self.cbf.solve(depth, u0, state, step_index=step_index, tracking_ok=False), step_index
         )
 
-    def decide(self, depth, u0, state, step_index):
+    def decide(
+        self, depth: np.ndarray, u0: np.ndarray, state: np.ndarray, step_index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         # The barrier checks the image (size, dtype, axes) against its camera; faults brake
         # and are logged by the search.
         return self._diagnose(
@@ -173,7 +202,7 @@ class CbfFilter(SafetyController):
         )
 
     @staticmethod
-    def _diagnose(result, step_index):
+    def _diagnose(result: FilterResult, step_index: int) -> tuple[np.ndarray, np.ndarray]:
         if result.infeasible and not result.fault:
             LOGGER.warning(
                 "step %d: no safe command found (h=%.3f); applying fallback %s (predicted h=%.3f)",
@@ -208,8 +237,13 @@ class VisualCbfFilter(CbfFilter):
     """
 
     def __init__(
-        self, model, predictor, config=None, period=CONTROL_PERIOD_S, offset=FILTER_OFFSET_S
-    ):
+        self,
+        model: PlanarModel,
+        predictor: "ObservationPredictor",
+        config: Optional[CbfConfig] = None,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = FILTER_OFFSET_S,
+    ) -> None:
         super().__init__(
             VisualCbf(model, predictor, config, dt=period), "visual_cbf_filter", period, offset
         )
@@ -232,8 +266,14 @@ class RigCbfFilter(CbfFilter):
     """
 
     def __init__(
-        self, model, predictor, rig, config=None, period=CONTROL_PERIOD_S, offset=FILTER_OFFSET_S
-    ):
+        self,
+        model: PlanarModel,
+        predictor: "ObservationPredictor",
+        rig: CameraRig,
+        config: Optional[CbfConfig] = None,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = FILTER_OFFSET_S,
+    ) -> None:
         from nerfcbf_drake.safety.rig_barrier import RigVisualCbf
 
         super().__init__(
@@ -249,7 +289,8 @@ class RigCbfFilter(CbfFilter):
             )
             for c in rig.cameras[1:]
         ]
-        self._min_camera_index = self.DeclareDiscreteState(BasicVector([-1.0]))
+        # pydrake's stub takes only an ndarray; any sequence of numbers works.
+        self._min_camera_index = self.DeclareDiscreteState(BasicVector([-1.0]))  # type: ignore[call-overload]
         self.DeclareStateOutputPort("min_camera", self._min_camera_index)
 
     def _update(self, context, discrete_state):

@@ -6,10 +6,15 @@ upper bound any learned map (the NeRF predictor) is measured against.
 """
 
 import abc
+from typing import Optional
 
 import numpy as np
+import numpy.typing as npt
+from pydrake.geometry import RenderEngine
 
 from nerfcbf_drake.safety.barrier import min_depth
+from nerfcbf_drake.scenes.scene import Scene
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
 from nerfcbf_drake.sensing.rig import range_factors
 
@@ -22,13 +27,13 @@ class ObservationPredictor(abc.ABC):
     the near range, NaN only where the prediction is genuinely undefined.
     """
 
-    camera_config = None
+    camera_config: PinholeCameraConfig  # Set by every implementation.
 
     @abc.abstractmethod
-    def predict_depth(self, X_WC):
+    def predict_depth(self, X_WC: np.ndarray) -> np.ndarray:
         """Returns (N, h, w) float32 depth images for camera poses X_WC (N, 4, 4)."""
 
-    def predict_min_depth(self, X_WC, max_invalid_fraction=0.5):
+    def predict_min_depth(self, X_WC: np.ndarray, max_invalid_fraction: float = 0.5) -> np.ndarray:
         """(N,) minimum depth of the image at each pose, with `barrier.min_depth`'s pixel rules
         (NaN for an unusable image). The CBF needs only this; a predictor that can find it
         without rendering whole images overrides it and must return the same numbers.
@@ -44,7 +49,7 @@ class ObservationPredictor(abc.ABC):
             )
         return min_depth(depth, self.camera_config.depth_max, max_invalid_fraction)
 
-    def predict_min_range(self, X_WC, max_invalid_fraction=0.5):
+    def predict_min_range(self, X_WC: np.ndarray, max_invalid_fraction: float = 0.5) -> np.ndarray:
         """(N,) minimum *range* (distance along the pixel ray, not z-depth) of the image at
         each pose, with `barrier.min_depth`'s pixel rules (+inf reads depth_max, 0 reads 0):
         what a rig's barrier reads (`rig_barrier`). A predictor that can find it without
@@ -62,7 +67,14 @@ class ObservationPredictor(abc.ABC):
             max_invalid_fraction,
         )
 
-    def predict_group_min(self, X_WC, group, use_range, upper=None, max_invalid_fraction=0.5):
+    def predict_group_min(
+        self,
+        X_WC: npt.ArrayLike,
+        group: int,
+        use_range: bool,
+        upper: Optional[np.ndarray] = None,
+        max_invalid_fraction: float = 0.5,
+    ) -> np.ndarray:
         """(N / group,) minimum over each group of `group` consecutive poses (a rig's cameras
         at one candidate) of `predict_min_range` (`use_range`) or `predict_min_depth`, and no
         more than `upper` ((N / group,), optional): NaN where an image of the group is
@@ -84,9 +96,14 @@ class GroundTruthPredictor(ObservationPredictor):
     `render_engine`: `drake_render.make_scene_render_engine(scene)` to reuse the scene's loaded
     meshes (same images); None loads them here."""
 
-    def __init__(self, scene, camera_config, render_engine=None):
+    def __init__(
+        self,
+        scene: Scene,
+        camera_config: PinholeCameraConfig,
+        render_engine: Optional[RenderEngine] = None,
+    ) -> None:
         self.camera_config = camera_config
         self._renderer = SceneRenderer(scene, camera_config, render_engine)
 
-    def predict_depth(self, X_WC):
+    def predict_depth(self, X_WC: np.ndarray) -> np.ndarray:
         return self._renderer.render_depth(np.asarray(X_WC))

@@ -28,9 +28,13 @@
 The current image is a (K, h, w) stack of the rig's z-depth images, in the rig's camera order.
 """
 
+from typing import TYPE_CHECKING, Any, Optional
+
 import numpy as np
+import numpy.typing as npt
 from scipy.ndimage import maximum_filter, minimum_filter
 
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.barrier import (
     OBSERVATION_SLACK,
@@ -41,15 +45,18 @@ from nerfcbf_drake.safety.barrier import (
 )
 from nerfcbf_drake.safety.cbf import CbfConfig
 from nerfcbf_drake.safety.search import CandidateSearch
-from nerfcbf_drake.sensing.rig import range_factors
+from nerfcbf_drake.sensing.rig import CameraRig, range_factors
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
+
+if TYPE_CHECKING:  # Annotations only: the predictors load scenes and renderers.
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
 
 # The observation cap projects at most this many of the current images' points (the nearest)
 # into the candidates' cameras: its cost is candidates x cameras x points.
 OBSERVED_POINTS = 256
 
 
-def check_rig_images(depth, rig):
+def check_rig_images(depth: npt.ArrayLike, rig: CameraRig) -> np.ndarray:
     """`depth` as a float64 (K, h, w) stack of the rig's images, or ValueError saying why."""
     array = np.asarray(depth)
     k, (h, w) = len(rig), rig.camera.shape
@@ -76,7 +83,14 @@ class RigBarrier(Barrier):
         body_radius: radius (m) of the body around the cameras, for the crossing check.
     """
 
-    def __init__(self, model, predictor, config, rig, body_radius=BODY_RADIUS):
+    def __init__(
+        self,
+        model: PlanarModel,
+        predictor: "ObservationPredictor",
+        config: CbfConfig,
+        rig: CameraRig,
+        body_radius: float = BODY_RADIUS,
+    ) -> None:
         self.model = model
         self.predictor = predictor
         self.rig = rig.validate()
@@ -97,23 +111,23 @@ class RigBarrier(Barrier):
         self.last_min_camera = -1  # the camera holding the current image's minimum (-1: none).
         # The search predicts several batches from one image and state per step: what depends
         # on them alone is computed once (`_image_terms`).
-        self._terms_key = None
-        self._terms = None
+        self._terms_key: Optional[tuple[np.ndarray, np.ndarray, int]] = None
+        self._terms: dict[str, Any] = {}
 
     # -- the pixel metric ------------------------------------------------------------------
-    def camera_minima(self, depth):
+    def camera_minima(self, depth: np.ndarray) -> np.ndarray:
         """(K,) minimum of each camera image's metric, with `barrier.min_depth`'s rules."""
         return min_depth(
             np.asarray(depth) * self._factors, self._depth_max, self.max_invalid_fraction
         )
 
-    def _h(self, mins, states):
+    def _h(self, mins: npt.ArrayLike, states: np.ndarray) -> np.ndarray:
         mins = np.asarray(mins, dtype=np.float64)
         mins = np.where(mins < 0.0, 0.0, np.minimum(mins, self._depth_max))
         speeds = np.linalg.norm(self.model.velocity_world(states), axis=-1)
         return barrier(mins, speeds, self.d_c, self.beta)
 
-    def current(self, depth, state):
+    def current(self, depth: np.ndarray, state: npt.ArrayLike) -> tuple[float, float]:
         depth = check_rig_images(depth, self.rig)
         per_camera = self.camera_minima(depth)
         if np.any(np.isnan(per_camera)):
@@ -124,11 +138,11 @@ class RigBarrier(Barrier):
         h = self._h(per_camera[k : k + 1], np.asarray(state, dtype=np.float64)[None])
         return float(h[0]), float(per_camera[k])
 
-    def candidate_X_WC(self, states):
+    def candidate_X_WC(self, states: np.ndarray) -> np.ndarray:
         """(N, K, 4, 4) camera poses of the rig at states (N, S)."""
         return self.rig.X_WC(self.model.planar_pose(states))
 
-    def predict_minima(self, next_states):
+    def predict_minima(self, next_states: np.ndarray) -> np.ndarray:
         """(N, K) predicted minimum metric of each camera at each candidate: one batched
         predictor call for all N * K poses."""
         X = self.candidate_X_WC(next_states)
@@ -143,7 +157,9 @@ class RigBarrier(Barrier):
             raise ValueError(f"predictor returned minima of shape {mins.shape} for {n * k} poses")
         return mins.reshape(n, k)
 
-    def predict_rig_minima(self, next_states, upper=None):
+    def predict_rig_minima(
+        self, next_states: np.ndarray, upper: Optional[np.ndarray] = None
+    ) -> np.ndarray:
         """(N,) predicted minimum metric over the rig's cameras at each candidate, and no more
         than `upper` ((N,), optional): one batched predictor call
         (`ObservationPredictor.predict_group_min`), in which a candidate's cameras share
@@ -151,7 +167,7 @@ class RigBarrier(Barrier):
         Equal to `predict_minima(next_states).min(axis=1)`, then min with `upper`."""
         return self._rig_minima_at(self.candidate_X_WC(next_states), upper)
 
-    def _rig_minima_at(self, X, upper):
+    def _rig_minima_at(self, X: np.ndarray, upper: Optional[np.ndarray]) -> np.ndarray:
         n, k = X.shape[:2]
         mins = self.predictor.predict_group_min(
             X.reshape(n * k, 4, 4), k, self.use_range, upper, self.max_invalid_fraction
@@ -163,7 +179,9 @@ class RigBarrier(Barrier):
             )
         return mins
 
-    def predict(self, state, next_states, depth_now=None):
+    def predict(
+        self, state: npt.ArrayLike, next_states: np.ndarray, depth_now: Optional[np.ndarray] = None
+    ) -> np.ndarray:
         next_states = np.atleast_2d(np.asarray(next_states, dtype=np.float64))
         if depth_now is None:
             return self._h(self.predict_rig_minima(next_states), next_states)
@@ -182,7 +200,9 @@ class RigBarrier(Barrier):
         return np.where(crosses, np.inf, h)
 
     # -- what the current images give, once per image and state ------------------------------
-    def _image_terms(self, depth_now, state, window):
+    def _image_terms(
+        self, depth_now: np.ndarray, state: npt.ArrayLike, window: int
+    ) -> dict[str, Any]:
         """The cap's points and the crossing check's per-camera images for `depth_now` at
         `state`, computed once for an image and state (the search predicts several batches
         per step from the same ones) and reused while both are equal."""
@@ -230,7 +250,7 @@ class RigBarrier(Barrier):
         return self._terms
 
     # -- the observation cap over the rig --------------------------------------------------
-    def _points_W(self, depth_now, X_WC):
+    def _points_W(self, depth_now: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
         cam = self.camera
         out = []
         for k, depth in enumerate(np.asarray(depth_now, dtype=np.float64)):
@@ -238,13 +258,15 @@ class RigBarrier(Barrier):
             out.append(points_C @ X_WC[k, :3, :3].T + X_WC[k, :3, 3])
         return np.concatenate(out) if out else np.zeros((0, 3))
 
-    def observed_points_W(self, depth_now, state):
+    def observed_points_W(self, depth_now: np.ndarray, state: npt.ArrayLike) -> np.ndarray:
         """(P, 3) world points of the current images: each camera's nearest pixel per
         `OBSERVATION_TILE`-square tile (`barrier.observed_tile_points_C`)."""
         X_WC = self.candidate_X_WC(np.asarray(state, dtype=np.float64)[None])[0]
         return self._points_W(depth_now, X_WC)
 
-    def observed_bound(self, depth_now, state, next_states):
+    def observed_bound(
+        self, depth_now: np.ndarray, state: npt.ArrayLike, next_states: np.ndarray
+    ) -> np.ndarray:
         """(N, K) metric of the nearest currently observed point inside each candidate camera's
         view (+inf where none): what is seen now does not vanish after the move."""
         points_W = self._image_terms(depth_now, state, 2)["points_W"]
@@ -277,7 +299,9 @@ class RigBarrier(Barrier):
         return np.where(in_view, metric, np.inf).reshape(n, -1, k).min(axis=1)
 
     # -- the crossing check over the rig ---------------------------------------------------
-    def crosses_observed_surface(self, depth_now, state, next_states, window=2):
+    def crosses_observed_surface(
+        self, depth_now: np.ndarray, state: npt.ArrayLike, next_states: np.ndarray, window: int = 2
+    ) -> np.ndarray:
         """True where the straight move state -> next state may bring the body onto a surface
         seen now by some rig camera, or heads where no current camera observes (see the
         module docstring; per camera the tests of `VisualBarrier.crosses_observed_surface`)."""
@@ -319,7 +343,14 @@ class RigVisualCbf(CandidateSearch):
         dt: the control period in seconds.
     """
 
-    def __init__(self, model, predictor, rig, config=None, dt=CONTROL_PERIOD_S):
+    def __init__(
+        self,
+        model: PlanarModel,
+        predictor: "ObservationPredictor",
+        rig: CameraRig,
+        config: Optional[CbfConfig] = None,
+        dt: float = CONTROL_PERIOD_S,
+    ) -> None:
         config = (config or CbfConfig()).validate_for_camera(predictor.camera_config)
         super().__init__(model, RigBarrier(model, predictor, config, rig), config, dt)
         self.predictor = predictor

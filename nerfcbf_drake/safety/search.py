@@ -36,15 +36,34 @@ states) is a separate piece: the visual CBF (`cbf.VisualCbf`) and the density CB
 import logging
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
+
+if TYPE_CHECKING:  # Annotations only: the search imports no Drake.
+    from nerfcbf_drake.robots.dynamics import PlanarModel
+    from nerfcbf_drake.safety.barrier import Barrier
 
 LOGGER = logging.getLogger(__name__)
 
 # Predicted h within this of the best candidate's counts as a tie, which braking wins.
 TIE_TOLERANCE = 1e-9
+
+
+class SearchConfig(Protocol):
+    """The search's parameters (a `cbf.CbfConfig` has them)."""
+
+    alpha: float
+    batch_size: int
+    max_batches: int
+    candidate_std: float
+    line_search_candidates: int
+    seed: int
+    step_budget_ms: float
+    robust_reference: bool
 
 
 @dataclass
@@ -69,17 +88,29 @@ class CandidateSearch:
     Args:
         model: a `dynamics.PlanarModel` for f(x, u), saturation and braking.
         barrier: a `barrier.Barrier`.
-        config: a `cbf.CbfConfig` (alpha and the search budget).
+        config: a `cbf.CbfConfig` (alpha and the search budget: `SearchConfig`).
         dt: the control period in seconds.
     """
 
-    def __init__(self, model, barrier, config, dt=CONTROL_PERIOD_S):
+    def __init__(
+        self,
+        model: "PlanarModel",
+        barrier: "Barrier",
+        config: SearchConfig,
+        dt: float = CONTROL_PERIOD_S,
+    ) -> None:
         self.model = model
         self.barrier = barrier
         self.config = config
         self.dt = dt
 
-    def predict_barrier(self, state, commands, depth_now=None, frame_state=None):
+    def predict_barrier(
+        self,
+        state: np.ndarray,
+        commands: np.ndarray,
+        depth_now: np.ndarray | None = None,
+        frame_state: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Predicted h after each command (N, C) from `state` (see `Barrier.predict`).
 
         `frame_state`: the state the current image `depth_now` was taken at, when older than
@@ -98,7 +129,9 @@ class CandidateSearch:
         except (TypeError, ValueError):
             return 0.0
 
-    def candidate_batch(self, rng, u0, u_brake, first):
+    def candidate_batch(
+        self, rng: np.random.Generator, u0: np.ndarray, u_brake: np.ndarray, first: bool
+    ) -> np.ndarray:
         """One batch of candidate commands (the first opens with the line search)."""
         cfg = self.config
         n_line = cfg.line_search_candidates if first else 0
@@ -107,7 +140,7 @@ class CandidateSearch:
         gaussian = rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size - n_line, u0.size))
         return self.model.clip_command(np.vstack([line, gaussian]))
 
-    def brake(self, state):
+    def brake(self, state: npt.ArrayLike) -> np.ndarray:
         """The braking command at `state`, finite whatever the state holds."""
         try:
             command = np.asarray(self.model.brake_command(state, self.dt), dtype=np.float64)
@@ -115,7 +148,15 @@ class CandidateSearch:
             command = np.zeros(self.model.command_size)
         return command if np.all(np.isfinite(command)) else np.zeros(self.model.command_size)
 
-    def solve(self, depth, u0, state, step_index=0, tracking_ok=True, frame_state=None):
+    def solve(
+        self,
+        depth: np.ndarray,
+        u0: npt.ArrayLike,
+        state: npt.ArrayLike,
+        step_index: int = 0,
+        tracking_ok: bool = True,
+        frame_state: npt.ArrayLike | None = None,
+    ) -> FilterResult:
         """Filters nominal command `u0` given the current depth image and state estimate.
 
         `step_index` seeds this step's candidate draw so runs are reproducible regardless of how
