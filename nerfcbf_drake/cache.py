@@ -13,6 +13,7 @@ import logging
 import os
 import tempfile
 from pathlib import Path
+from typing import Union
 
 from nerfcbf_drake.errors import UserError
 
@@ -20,10 +21,10 @@ CACHE_ENV = "NERFCBF_CACHE_DIR"
 DEPRECATED_CACHE_ENV = "NERFCBF_DRAKE_CACHE"  # Read only when CACHE_ENV is unset.
 
 _log = logging.getLogger(__name__)
-_warned = set()
+_warned: set[str] = set()
 
 
-def cache_root():
+def cache_root() -> Path:
     """The cache root directory (not created)."""
     root = os.environ.get(CACHE_ENV)
     if not root and os.environ.get(DEPRECATED_CACHE_ENV):
@@ -37,7 +38,7 @@ def cache_root():
     return Path(root)
 
 
-def check_writable(directory, what="directory"):
+def check_writable(directory: Union[str, Path], what: str = "directory") -> Path:
     """Creates `directory` if needed and proves it writable with a temporary file.
 
     Raises:
@@ -58,7 +59,7 @@ def check_writable(directory, what="directory"):
     return directory
 
 
-def cache_dir(sub=""):
+def cache_dir(sub: str = "") -> Path:
     """A writable directory under the cache root (created on demand).
 
     Raises:

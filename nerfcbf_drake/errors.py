@@ -11,6 +11,11 @@ keeps working.
 
 import functools
 import sys
+from collections.abc import Callable
+from typing import Optional
+
+# A CLI's entry point: main(argv=None) -> exit status (None: 0).
+CliMain = Callable[[Optional[list[str]]], Optional[int]]
 
 USAGE_EXIT_CODE = 2  # Like argparse's usage errors.
 
@@ -19,17 +24,17 @@ class UserError(ValueError):
     """Bad user input: one-line message, no traceback in a CLI."""
 
 
-def one_line(message):
+def one_line(message: object) -> str:
     """The message on one line (multi-line library messages joined with '; ')."""
     return "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
 
 
-def cli_main(main):
+def cli_main(main: CliMain) -> CliMain:
     """Decorates a CLI's `main(argv=None)`: a `UserError` (or a missing file) becomes
     `error: <one line>` on stderr and exit status 2."""
 
     @functools.wraps(main)
-    def wrapped(argv=None):
+    def wrapped(argv: Optional[list[str]] = None) -> Optional[int]:
         try:
             return main(argv)
         except (UserError, FileNotFoundError) as e:

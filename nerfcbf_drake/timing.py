@@ -19,6 +19,7 @@ a sample of delay. Staggering the phases by a millisecond makes the command appl
 """
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -30,7 +31,7 @@ SENSOR_MEMORY_OFFSET_S = 0.0015  # seconds after the tick (between filter and mo
 SENSOR_CAPTURE_OFFSET_S = 0.0025  # seconds after the tick (after the move).
 
 
-def sample_ms(fn, repeats, warmup=False):
+def sample_ms(fn: Callable[[], object], repeats: int, warmup: bool = False) -> np.ndarray:
     """Wall-clock times of `repeats` calls of fn() in milliseconds (for benchmarks).
 
     With `warmup`, one untimed call first (kernel loads, caches).

@@ -2,8 +2,13 @@
 
 import heapq
 import math
+from collections.abc import Callable, Sequence
+from typing import Optional
 
 import numpy as np
+import numpy.typing as npt
+
+Cell = tuple[int, int]  # (i, j): x index, y index.
 
 
 class OccupancyGrid:
@@ -12,7 +17,16 @@ class OccupancyGrid:
     Cell (i, j) covers x in [lo_x + i c, lo_x + (i+1) c), y likewise; `occupied[j, i]`.
     """
 
-    def __init__(self, density, lo_xy, hi_xy, z, cell, threshold, inflate):
+    def __init__(
+        self,
+        density: Callable[[np.ndarray], npt.ArrayLike],
+        lo_xy: Sequence[float] | np.ndarray,
+        hi_xy: Sequence[float] | np.ndarray,
+        z: float,
+        cell: float,
+        threshold: float,
+        inflate: float,
+    ) -> None:
         self.cell = float(cell)
         self.lo = np.asarray(lo_xy, dtype=np.float64)
         nx = int(np.ceil((hi_xy[0] - lo_xy[0]) / cell))
@@ -36,19 +50,23 @@ class OccupancyGrid:
         self.occupied = occupied
 
     @property
-    def shape(self):
+    def shape(self) -> tuple[int, ...]:
+        """(ny, nx) cells."""
         return self.occupied.shape
 
-    def cell_of(self, xy):
+    def cell_of(self, xy: Sequence[float] | np.ndarray) -> Cell:
+        """The cell holding planar point `xy` (clamped to the grid)."""
         i = int(np.floor((xy[0] - self.lo[0]) / self.cell))
         j = int(np.floor((xy[1] - self.lo[1]) / self.cell))
         ny, nx = self.shape
         return min(max(i, 0), nx - 1), min(max(j, 0), ny - 1)
 
-    def centre(self, cell):
+    def centre(self, cell: Cell) -> np.ndarray:
+        """World xy of the cell's centre."""
         return self.lo + (np.asarray(cell, dtype=np.float64) + 0.5) * self.cell
 
-    def free(self, cell):
+    def free(self, cell: Cell) -> bool:
+        """Whether the cell is not occupied."""
         return not self.occupied[cell[1], cell[0]]
 
 
@@ -57,7 +75,7 @@ _NEIGHBOURS = [
 ]
 
 
-def astar(grid, start, goal):
+def astar(grid: OccupancyGrid, start: Cell, goal: Cell) -> list[Cell]:
     """8-connected A* over free cells of `grid` from cell `start` to cell `goal`.
 
     If `goal` is occupied or unreachable, plans to the reachable free cell nearest to it.
@@ -65,12 +83,12 @@ def astar(grid, start, goal):
     """
     ny, nx = grid.shape
     g_cost = {start: 0.0}
-    parent = {start: None}
+    parent: dict[Cell, Optional[Cell]] = {start: None}
     gx, gy = goal
     heap = [(math.hypot(start[0] - gx, start[1] - gy), 0.0, start)]
     best = start
     best_h = math.hypot(start[0] - gx, start[1] - gy)
-    closed = set()
+    closed: set[Cell] = set()
     while heap:
         _, g, cell = heapq.heappop(heap)
         if cell in closed:
@@ -90,8 +108,9 @@ def astar(grid, start, goal):
                 g_cost[nb] = ng
                 parent[nb] = cell
                 heapq.heappush(heap, (ng + math.hypot(nb[0] - gx, nb[1] - gy), ng, nb))
-    path, cell = [], best
-    while cell is not None:
-        path.append(cell)
-        cell = parent[cell]
+    path: list[Cell] = []
+    node: Optional[Cell] = best
+    while node is not None:
+        path.append(node)
+        node = parent[node]
     return path[::-1]

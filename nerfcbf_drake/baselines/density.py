@@ -12,13 +12,23 @@ points (..., 3) as numpy or torch (torch results keep the autograd graph). Imple
 
 import contextlib
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Optional, Union, overload
 
 import numpy as np
+import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
 from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
+    from nerfcbf_drake.scenes.scene import Scene
+
+# Points (..., 3) or values (...): numpy in gives numpy out, torch in gives torch out.
+Points = Union[np.ndarray, torch.Tensor]
 
 # Density model shared by the ground truth and the learned map (a built map's field,
 # `nerf.build.build_field_config`).
@@ -28,7 +38,11 @@ GT_VOXEL = 0.02  # meters; spacing of the ground-truth SDF grid.
 GT_SLAB_HALF_HEIGHT = 0.04  # meters; the ground-truth grid covers z0 +- this (planar robots).
 
 
-def sdf_to_density(sdf, beta=DENSITY_BETA):
+@overload
+def sdf_to_density(sdf: torch.Tensor, beta: float = DENSITY_BETA) -> torch.Tensor: ...
+@overload
+def sdf_to_density(sdf: np.ndarray, beta: float = DENSITY_BETA) -> np.ndarray: ...
+def sdf_to_density(sdf: Points, beta: float = DENSITY_BETA) -> Points:
     """Point density (1/m) from signed distance (m), numpy or torch: (1/beta) sigmoid(-sdf/beta).
 
     The learned map's conversion (`nerf.field.sdf_to_density`): 0.5 / beta on the surface,
@@ -40,12 +54,12 @@ def sdf_to_density(sdf, beta=DENSITY_BETA):
     return 0.5 * (1.0 + np.tanh(-0.5 * sdf / beta)) / beta  # sigmoid, overflow-free.
 
 
-def density_at_distance(distance, beta=DENSITY_BETA):
+def density_at_distance(distance: float, beta: float = DENSITY_BETA) -> float:
     """The density at `distance` meters from a surface (free side), a float."""
     return float(sdf_to_density(np.array([distance]), beta)[0])
 
 
-def distance_at_density(sigma, beta=DENSITY_BETA):
+def distance_at_density(sigma: float, beta: float = DENSITY_BETA) -> float:
     """Inverse of `density_at_distance`: the distance (m) where the density is sigma (1/m)."""
     x = beta * sigma
     return float(beta * math.log((1.0 - x) / x))
@@ -57,12 +71,17 @@ class DensityField:
     Numpy in gives numpy out; torch in gives torch out with gradients where the field allows.
     """
 
-    beta = DENSITY_BETA
+    beta: float = DENSITY_BETA
 
-    def density(self, points):
+    def density(self, points: Points) -> Points:
+        """sigma (1/m) at points (..., 3): shape (...), numpy or torch like `points`."""
         raise NotImplementedError
 
-    def __call__(self, points):
+    @overload
+    def __call__(self, points: torch.Tensor) -> torch.Tensor: ...
+    @overload
+    def __call__(self, points: np.ndarray) -> np.ndarray: ...
+    def __call__(self, points: Points) -> Points:
         return self.density(points)
 
 
@@ -77,7 +96,14 @@ class GridDensity(DensityField):
         truncation: SDF read outside the grid (free space), meters.
     """
 
-    def __init__(self, sdf, origin, voxel, beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION):
+    def __init__(
+        self,
+        sdf: npt.ArrayLike,
+        origin: npt.ArrayLike,
+        voxel: float,
+        beta: float = DENSITY_BETA,
+        truncation: float = DENSITY_TRUNCATION,
+    ) -> None:
         sdf = np.asarray(sdf, dtype=np.float32)
         if sdf.ndim != 3 or min(sdf.shape) < 2:
             raise ValueError(f"sdf grid must be (nz, ny, nx) with every size >= 2, got {sdf.shape}")
@@ -92,14 +118,18 @@ class GridDensity(DensityField):
         )
 
     @property
-    def bounds(self):
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) corners (m) of the grid."""
         lo = self.origin.numpy().astype(np.float64)
         return lo, lo + self.extent.numpy()
 
-    def sdf(self, points):
+    def sdf(self, points: Points) -> Points:
         """Signed distance (m) at (..., 3) points, numpy or torch."""
         as_numpy = not isinstance(points, torch.Tensor)
-        p = torch.as_tensor(np.asarray(points, np.float32)) if as_numpy else points.float()
+        if isinstance(points, torch.Tensor):
+            p = points.float()
+        else:
+            p = torch.as_tensor(np.asarray(points, np.float32))
         shape = p.shape[:-1]
         g = (p.reshape(1, 1, 1, -1, 3) - self.origin) / self.extent * 2.0 - 1.0
         out = F.grid_sample(
@@ -109,11 +139,19 @@ class GridDensity(DensityField):
         out = torch.where(inside, out, torch.full_like(out, self.truncation)).reshape(shape)
         return out.detach().numpy().astype(np.float64) if as_numpy else out
 
-    def density(self, points):
+    def density(self, points: Points) -> Points:
         return sdf_to_density(self.sdf(points), self.beta)
 
     @classmethod
-    def from_function(cls, sdf_fn, lo, hi, voxel, beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION):
+    def from_function(
+        cls,
+        sdf_fn: Callable[[np.ndarray], np.ndarray],
+        lo: npt.ArrayLike,
+        hi: npt.ArrayLike,
+        voxel: float,
+        beta: float = DENSITY_BETA,
+        truncation: float = DENSITY_TRUNCATION,
+    ) -> "GridDensity":
         """Samples an analytic `sdf_fn(points (N, 3)) -> (N,)` on a grid covering [lo, hi]."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         n = np.ceil((hi - lo) / voxel).astype(int) + 1
@@ -133,14 +171,17 @@ class FieldDensity(DensityField):
     points only, until the next `freeze()`. NeRF-Navigation freezes once per plan.
     """
 
-    def __init__(self, field_obj, lock=None):
+    def __init__(
+        self, field_obj: Any, lock: Optional[contextlib.AbstractContextManager[Any]] = None
+    ) -> None:
         self.field = field_obj
         self.lock = lock
         config = getattr(field_obj, "config", None)
         self.beta = float(getattr(config, "beta", DENSITY_BETA))
-        self._frozen = None
+        self._frozen: Any = None  # A detached copy of the field's grid (`freeze`).
 
-    def freeze(self):
+    def freeze(self) -> None:
+        """Takes the copy torch queries read until the next `freeze` (class docstring)."""
         if hasattr(self.field, "frozen"):  # A map on blocks: a frozen copy of its grid.
             copy = self.field.frozen
         elif hasattr(self.field, "query_sdf_from"):
@@ -150,7 +191,7 @@ class FieldDensity(DensityField):
         with self.lock if self.lock is not None else contextlib.nullcontext():
             self._frozen = copy()
 
-    def density(self, points):
+    def density(self, points: Points) -> Points:
         if isinstance(points, torch.Tensor):
             points = points.to(self.field.device)
             if hasattr(self.field, "frozen"):
@@ -167,7 +208,14 @@ class FieldDensity(DensityField):
             return self.field.query_density(p).cpu().numpy().astype(np.float64)
 
 
-def _unsigned_distance_grid(distance, lo, n, voxel, truncation, coarse_factor=4):
+def _unsigned_distance_grid(
+    distance: Callable[[np.ndarray], np.ndarray],
+    lo: np.ndarray,
+    n: Sequence[int],
+    voxel: float,
+    truncation: float,
+    coarse_factor: int = 4,
+) -> np.ndarray:
     """Exact distances on a (nz, ny, nx) grid, clamped at `truncation`, skipping far cells.
 
     A coarse pass (every `coarse_factor` vertices in x and y) bounds the fine ones (distance is
@@ -196,14 +244,14 @@ def _unsigned_distance_grid(distance, lo, n, voxel, truncation, coarse_factor=4)
 
 
 def ground_truth_density(
-    scene,
-    z_center,
-    half_height=GT_SLAB_HALF_HEIGHT,
-    voxel=GT_VOXEL,
-    beta=DENSITY_BETA,
-    truncation=DENSITY_TRUNCATION,
-    cache_dir=None,
-):
+    scene: "Scene",
+    z_center: float,
+    half_height: float = GT_SLAB_HALF_HEIGHT,
+    voxel: float = GT_VOXEL,
+    beta: float = DENSITY_BETA,
+    truncation: float = DENSITY_TRUNCATION,
+    cache_dir: Union[str, Path, None] = None,
+) -> GridDensity:
     """The true scene's density on a slab z_center +- half_height around a planar robot.
 
     The SDF is the exact *unsigned* distance to the mesh (a triangle soup has no inside). In free
@@ -241,7 +289,12 @@ def ground_truth_density(
     return GridDensity(sdf, lo, voxel, beta, truncation)
 
 
-def density_for(predictor, scene, z_center, cache_dir=None):
+def density_for(
+    predictor: "ObservationPredictor",
+    scene: "Scene",
+    z_center: float,
+    cache_dir: Union[str, Path, None] = None,
+) -> DensityField:
     """The density a baseline uses with `predictor`: the map's own, or ground truth.
 
     A learned-map predictor brings its map's density: `predictor.map.field` (the NeRF map's
@@ -264,7 +317,13 @@ def density_for(predictor, scene, z_center, cache_dir=None):
     )
 
 
-def density_slice(density, lo_xy, hi_xy, z, resolution):
+def density_slice(
+    density: DensityField,
+    lo_xy: Sequence[float] | np.ndarray,
+    hi_xy: Sequence[float] | np.ndarray,
+    z: float,
+    resolution: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Density on a horizontal slice: returns (xs, ys, sigma (len(ys), len(xs)))."""
     xs = np.arange(lo_xy[0], hi_xy[0] + 1e-9, resolution)
     ys = np.arange(lo_xy[1], hi_xy[1] + 1e-9, resolution)
@@ -274,8 +333,14 @@ def density_slice(density, lo_xy, hi_xy, z, resolution):
 
 
 def mesh_density_slice(
-    scene, lo_xy, hi_xy, z, resolution, beta=DENSITY_BETA, truncation=DENSITY_TRUNCATION
-):
+    scene: "Scene",
+    lo_xy: Sequence[float] | np.ndarray,
+    hi_xy: Sequence[float] | np.ndarray,
+    z: float,
+    resolution: float,
+    beta: float = DENSITY_BETA,
+    truncation: float = DENSITY_TRUNCATION,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ground-truth density on a horizontal slice straight from exact mesh distances."""
     from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 

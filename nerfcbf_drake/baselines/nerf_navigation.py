@@ -14,14 +14,21 @@ fallback: the method has none.
 """
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from nerfcbf_drake.baselines.astar import OccupancyGrid, astar
+from nerfcbf_drake.baselines.density import DensityField
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import min_depth
+from nerfcbf_drake.safety.cbf import CbfConfig
 from nerfcbf_drake.safety.filter import SafetyController
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
 
 PUBLISHED_FIRST_ITERATIONS = 2500  # Adam iterations of NeRF-Navigation's first plan.
@@ -55,7 +62,8 @@ class NerfNavConfig:
     astar_inflate: float = 0.05  # meters; ...inflated by the body radius.
     seed: int = 0
 
-    def validate(self):
+    def validate(self) -> "NerfNavConfig":
+        """Checks the horizon, iteration counts and learning rate; raises ValueError."""
         if self.horizon_s < CONTROL_PERIOD_S:
             raise ValueError(f"horizon must be at least one control period, got {self.horizon_s}")
         if self.first_iterations < 0 or self.replan_iterations < 0:
@@ -65,7 +73,7 @@ class NerfNavConfig:
         return self
 
 
-def body_points(config):
+def body_points(config: NerfNavConfig) -> np.ndarray:
     """(P, 3) body-frame points filling the robot body box (x forward, y left, z up)."""
     nx, ny, nz = config.body_points
     sx, sy, sz = config.body_box
@@ -77,12 +85,14 @@ def body_points(config):
     return grid
 
 
-def _rotate_t(yaw, v):
+def _rotate_t(yaw: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     c, s = torch.cos(yaw), torch.sin(yaw)
     return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], dim=-1)
 
 
-def rollout_torch(model, x0, U, dt):
+def rollout_torch(
+    model: PlanarModel, x0: npt.ArrayLike, U: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable rollout of a planar `model` over a horizon of commands U (H, C).
 
     Same discretisation as `dynamics` except: kinematic models move along the heading of the
@@ -119,11 +129,13 @@ class PlanInfo:
     """What one NeRF-Navigation plan did."""
 
     iterations: int
-    cost_history: list  # total cost before each Adam step, then the final cost.
+    cost_history: list[float]  # total cost before each Adam step, then the final cost.
     final_collision: float  # collision term of the returned plan.
     max_body_density: float  # largest body-point density along the returned plan (1/m).
     compute_ms: float
-    astar_path: list = field(default_factory=list)  # world xy of the A* initialisation.
+    astar_path: list[list[float]] = field(
+        default_factory=list
+    )  # world xy of the A* initialisation.
 
 
 class NerfNavigationPlanner:
@@ -137,7 +149,14 @@ class NerfNavigationPlanner:
         dt: spacing of the plan's states (the control period).
     """
 
-    def __init__(self, model, density, config=None, bounds_xy=None, dt=CONTROL_PERIOD_S):
+    def __init__(
+        self,
+        model: PlanarModel,
+        density: DensityField,
+        config: Optional[NerfNavConfig] = None,
+        bounds_xy: Optional[tuple[Sequence[float], Sequence[float]]] = None,
+        dt: float = CONTROL_PERIOD_S,
+    ) -> None:
         self.model = model
         self.density = density
         self.config = (config or NerfNavConfig()).validate()
@@ -145,23 +164,26 @@ class NerfNavigationPlanner:
         self.horizon = max(1, int(round(self.config.horizon_s / dt)))
         self.bounds_xy = bounds_xy
         self._body = torch.as_tensor(body_points(self.config), dtype=torch.float32)
-        self._plan = None  # (H, C) warm start.
-        self.grid = None
-        self.history = []  # PlanInfo per step.
+        self._plan: Optional[np.ndarray] = None  # (H, C) warm start.
+        self.grid: Optional[OccupancyGrid] = None
+        self.history: list[PlanInfo] = []  # PlanInfo per step.
 
-    def reset(self):
+    def reset(self) -> None:
+        """Forgets the warm start and the plan history (a new episode)."""
         self._plan = None
         self.history = []
 
     # -- pieces --------------------------------------------------------------------------
-    def nominal_rollout(self, state, u0):
+    def nominal_rollout(self, state: npt.ArrayLike, u0: np.ndarray) -> np.ndarray:
+        """(H, S) states of the horizon under the nominal command held."""
         states, out = np.asarray(state, float)[None], []
         for _ in range(self.horizon):
             states = self.model.step(states, u0[None], self.dt)
             out.append(states[0])
         return np.array(out)
 
-    def occupancy(self, z):
+    def occupancy(self, z: float) -> OccupancyGrid:
+        """The A* occupancy grid at height z (built on first use)."""
         if self.grid is None:
             if self.bounds_xy is None:
                 raise ValueError("A* needs bounds_xy for its occupancy grid")
@@ -177,16 +199,18 @@ class NerfNavigationPlanner:
             )
         return self.grid
 
-    def astar_initialisation(self, state, u0):
+    def astar_initialisation(
+        self, state: npt.ArrayLike, u0: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Commands (H, C) following an A* path towards the nominal horizon's end point."""
         state = np.asarray(state, float)
         nominal = self.nominal_rollout(state, u0)
         grid = self.occupancy(state[2])
         path_cells = astar(grid, grid.cell_of(state[:2]), grid.cell_of(nominal[-1, :2]))
-        path = [state[:2]] + [grid.centre(c) for c in path_cells[1:]]
+        points = [state[:2]] + [grid.centre(c) for c in path_cells[1:]]
         if len(path_cells) > 1 and grid.cell_of(nominal[-1, :2]) == path_cells[-1]:
-            path[-1] = nominal[-1, :2]
-        path = np.array(path)
+            points[-1] = nominal[-1, :2]
+        path = np.array(points)
         # Walk the path at the nominal's pace (its per-step advance), stopping at its end.
         advance = np.linalg.norm(np.diff(np.vstack([state[:2], nominal[:, :2]]), axis=0), axis=1)
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -198,7 +222,9 @@ class NerfNavigationPlanner:
         U = self._commands_through(state, waypoints, u0)
         return U, path
 
-    def _commands_through(self, state, waypoints, u0):
+    def _commands_through(
+        self, state: np.ndarray, waypoints: np.ndarray, u0: np.ndarray
+    ) -> np.ndarray:
         """Commands whose rollout passes (approximately) through planar waypoints (H, 2)."""
         m = self.model
         U = np.tile(np.asarray(u0, float), (self.horizon, 1))
@@ -219,7 +245,9 @@ class NerfNavigationPlanner:
             U[:, :2] = body
         return m.clip_command(U)
 
-    def cost_terms(self, state, U, u0):
+    def cost_terms(
+        self, state: np.ndarray, U: torch.Tensor, u0: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(total, collision, max body density) for commands U (H, C) (torch)."""
         c = self.config
         positions, yaws, speed = rollout_torch(self.model, state, U, self.dt)
@@ -245,13 +273,17 @@ class NerfNavigationPlanner:
             total = total + c.w_speed_limit * (over**2).sum()
         return total, collision, sigma.max()
 
-    def _project(self, U):
+    def _project(self, U: torch.Tensor) -> None:
         with torch.no_grad():
             U.copy_(
                 torch.as_tensor(self.model.clip_command(U.detach().numpy()), dtype=torch.float32)
             )
 
-    def optimise(self, state, u0, U_init, iterations):
+    def optimise(
+        self, state: np.ndarray, u0: np.ndarray, U_init: np.ndarray, iterations: int
+    ) -> tuple[np.ndarray, list[float], float, float]:
+        """(commands (H, C), cost history, collision term, max body density) after
+        `iterations` Adam steps from `U_init`, with torch on `torch_threads` threads."""
         previous = torch.get_num_threads()
         if self.config.torch_threads > 0:
             torch.set_num_threads(self.config.torch_threads)
@@ -260,7 +292,9 @@ class NerfNavigationPlanner:
         finally:
             torch.set_num_threads(previous)
 
-    def _optimise(self, state, u0, U_init, iterations):
+    def _optimise(
+        self, state: np.ndarray, u0: np.ndarray, U_init: np.ndarray, iterations: int
+    ) -> tuple[np.ndarray, list[float], float, float]:
         """Adam (Kingma & Ba; torch.optim.Adam's defaults) with projection onto the limits.
 
         Written out rather than torch.optim.Adam, whose first construction imports torch's
@@ -287,12 +321,12 @@ class NerfNavigationPlanner:
         return U.detach().numpy().astype(np.float64), history, float(collision), float(sigma_max)
 
     # -- one control step -----------------------------------------------------------------
-    def plan(self, state, u0):
+    def plan(self, state: npt.ArrayLike, u0: npt.ArrayLike) -> tuple[np.ndarray, PlanInfo]:
         """Plans from `state` for nominal `u0`; returns (first command, PlanInfo)."""
         start = time.perf_counter()
         state = np.asarray(state, dtype=np.float64).reshape(-1)
         u0 = self.model.clip_command(np.asarray(u0, dtype=np.float64).reshape(-1))[0]
-        path = []
+        path: list[np.ndarray] | np.ndarray = []  # The A* path (first plans only).
         freeze = getattr(self.density, "freeze", None)
         if freeze is not None:
             freeze()  # One consistent snapshot of a map that is being updated online.
@@ -331,19 +365,21 @@ class NerfNavigationController(SafetyController):
 
     def __init__(
         self,
-        model,
-        planner,
-        camera_config,
-        cbf_config,
-        period=CONTROL_PERIOD_S,
-        offset=FILTER_OFFSET_S,
-    ):
+        model: PlanarModel,
+        planner: NerfNavigationPlanner,
+        camera_config: PinholeCameraConfig,
+        cbf_config: CbfConfig,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = FILTER_OFFSET_S,
+    ) -> None:
         super().__init__(model, "nerf_navigation", period, offset)
         self.planner = planner
         self._camera = camera_config
         self._cbf = cbf_config
 
-    def decide(self, depth, u0, state, step_index):
+    def decide(
+        self, depth: np.ndarray, u0: np.ndarray, state: np.ndarray, step_index: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         if step_index == 0:
             self.planner.reset()
         start = time.perf_counter()

@@ -24,19 +24,23 @@ the chord differs from the arc by its sagitta, L * yaw_rate * dt / 8 (5 mm at 2 
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import Scene
 
 PAIR_CHUNK = 20_000  # (segment, triangle) pairs per vectorised batch.
 PARALLEL_EPS = 1e-12  # Relative threshold below which two directions count as parallel.
 
 
-def _dot(a, b):
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("...j,...j->...", a, b)
 
 
-def segment_segment_distances(p0, p1, q0, q1):
+def segment_segment_distances(
+    p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
+) -> np.ndarray:
     """Exact distances between paired segments p0[k]p1[k] and q0[k]q1[k] (Ericson 5.1.9).
 
     Degenerate segments (points) are handled; all arrays are (M, 3).
@@ -64,7 +68,9 @@ def segment_segment_distances(p0, p1, q0, q1):
     return np.sqrt(_dot(diff, diff))
 
 
-def _segments_cross_triangles(p0, p1, a, b, c):
+def _segments_cross_triangles(
+    p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
     """True where segment p0p1 passes through the interior of triangle abc (paired, (M, 3))."""
     n = np.cross(b - a, c - a)
     sa, sb = _dot(n, p0 - a), _dot(n, p1 - a)
@@ -77,7 +83,9 @@ def _segments_cross_triangles(p0, p1, a, b, c):
     return straddle & inside & (_dot(n, n) > 0.0)
 
 
-def segment_triangle_distances(mesh, p0, p1, tri):
+def segment_triangle_distances(
+    mesh: MeshDistance, p0: np.ndarray, p1: np.ndarray, tri: np.ndarray
+) -> np.ndarray:
     """Exact distances between segments p0[k]p1[k] and triangles tri[k] of `mesh` (paired)."""
     verts = mesh.vertices[mesh.triangles[tri]]  # (M, 3, 3).
     a, b, c = verts[:, 0], verts[:, 1], verts[:, 2]
@@ -90,7 +98,9 @@ def segment_triangle_distances(mesh, p0, p1, tri):
     return np.where(_segments_cross_triangles(p0, p1, a, b, c), 0.0, best)
 
 
-def segment_mesh_distances(mesh: MeshDistance, p0, p1, cutoff=np.inf) -> np.ndarray:
+def segment_mesh_distances(
+    mesh: MeshDistance, p0: npt.ArrayLike, p1: npt.ArrayLike, cutoff: npt.ArrayLike = np.inf
+) -> np.ndarray:
     """Distance from each segment p0[k]p1[k] to `mesh`, exact where it is below `cutoff`.
 
     A segment farther than `cutoff` gets some value >= `cutoff` (an upper bound from its ends).
@@ -146,7 +156,9 @@ class SweptCheck:
     tick_min_clearance: float
 
 
-def swept_check(mesh: MeshDistance, positions, radius: float = BODY_RADIUS) -> SweptCheck:
+def swept_check(
+    mesh: MeshDistance, positions: npt.ArrayLike, radius: float = BODY_RADIUS
+) -> SweptCheck:
     """Checks the body sphere swept along the polyline through `positions` ((N, 3), N >= 1)."""
     positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
     if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) == 0:
@@ -169,7 +181,7 @@ def swept_check(mesh: MeshDistance, positions, radius: float = BODY_RADIUS) -> S
     )
 
 
-def scene_distance(scene):
+def scene_distance(scene: Scene) -> MeshDistance:
     """The `MeshDistance` of a `scene.Scene`, built on first use and kept in `scene.extra`, so
     every episode of a loaded scene (the evaluator, the start-pose check) shares one."""
     if "mesh_distance" not in scene.extra:

@@ -156,7 +156,8 @@ class TrackingHealthConfig:
     odometry_yaw: float = 0.05  # rad.
     odometry_rate: float = 0.05
 
-    def validate(self):
+    def validate(self) -> None:
+        """Raises ValueError naming the key of a value out of range."""
         if not 0.0 <= self.blank_valid_fraction <= self.min_valid_fraction:
             raise ValueError(
                 f"tracking health needs 0 <= blank_valid_fraction <= "
@@ -235,7 +236,10 @@ def blank_frame(
 
 
 def planar_motion_disagreement(
-    tracked_old, tracked_now, odometry_old, odometry_now
+    tracked_old: np.ndarray,
+    tracked_now: np.ndarray,
+    odometry_old: np.ndarray,
+    odometry_now: np.ndarray,
 ) -> Tuple[float, float]:
     """(translation m, |yaw| rad) between two planar motions: the tracked one from pose
     `tracked_old` to `tracked_now` and the odometry's from `odometry_old` to `odometry_now`,
@@ -249,14 +253,16 @@ def planar_motion_disagreement(
     return float(np.linalg.norm(d_t - d_o)), abs(float(yaw))
 
 
-def _in_frame(old, now):
+def _in_frame(old: np.ndarray, now: np.ndarray) -> np.ndarray:
     """The planar displacement old -> now in old's heading frame."""
     c, s = np.cos(old[3]), np.sin(old[3])
     dx, dy = now[0] - old[0], now[1] - old[1]
     return np.array([c * dx + s * dy, -s * dx + c * dy])
 
 
-def apply_planar_motion(tracked_old, odometry_old, odometry_now) -> np.ndarray:
+def apply_planar_motion(
+    tracked_old: np.ndarray, odometry_old: np.ndarray, odometry_now: np.ndarray
+) -> np.ndarray:
     """The (x, y, yaw) that `tracked_old` reaches with the odometry's motion from
     `odometry_old` to `odometry_now` (the estimate of a frame that failed the odometry test)."""
     d = _in_frame(odometry_old, odometry_now)
@@ -314,7 +320,7 @@ def stale_region(differ: np.ndarray, config: StalenessConfig) -> np.ndarray:
 class TrackingHealthMonitor:
     """The tests of the module docstring with hysteresis; plain Python state."""
 
-    def __init__(self, config: Optional[TrackingHealthConfig] = None):
+    def __init__(self, config: Optional[TrackingHealthConfig] = None) -> None:
         self.config = config or TrackingHealthConfig()
         self.config.validate()
         self.ok = True
@@ -429,7 +435,7 @@ class TrackingHealthMonitor:
             if not motion_yaw_error <= c.motion_yaw:
                 reasons.append(f"yaw {motion_yaw_error:.2f} rad from the motion model")
             self.drifted = odometry is not None and self.odometry_drifted(*odometry[:4])
-            if self.drifted:
+            if self.drifted and odometry is not None:
                 translation, yaw, distance, turned, window = odometry
                 reasons.append(
                     f"pose drifted {100 * translation:.1f} cm / {yaw:.2f} rad from "

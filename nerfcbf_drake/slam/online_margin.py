@@ -59,7 +59,8 @@ class OnlineMarginConfig:
     # (module docstring).
     skip_new_objects: bool = True
 
-    def validate(self):
+    def validate(self) -> None:
+        """Raises ValueError naming the key of a value out of range."""
         if self.window < 1:
             raise ValueError(f"online margin window must be >= 1, got {self.window}")
         if self.min_scores_to_lower < 1:
@@ -100,16 +101,16 @@ class OnlineMargin:
         config: Optional[OnlineMarginConfig] = None,
         delta: float = DEFAULT_DELTA,
         confidence: Optional[float] = DEFAULT_CONFIDENCE,
-    ):
+    ) -> None:
         self.config = config or OnlineMarginConfig()
         self.config.validate()
         self.checkpoint_margin = float(checkpoint_margin)
         self.delta, self.confidence = delta, confidence
-        self.scores = deque(maxlen=self.config.window)
+        self.scores: deque[float] = deque(maxlen=self.config.window)
         self.bound = float("nan")  # The window's bound (NaN until a score arrives).
         self.margin = self.checkpoint_margin
         self.max_margin = self.checkpoint_margin
-        self._ranks = {}  # n -> conformal rank (the window is mostly full: one n).
+        self._ranks: dict[int, int] = {}  # n -> conformal rank (the window is mostly full: one n).
 
     def update(self, score: float) -> float:
         """Adds one live score (NaN is ignored); returns the margin in effect."""

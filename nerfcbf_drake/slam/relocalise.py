@@ -20,9 +20,14 @@ rules in `slam.health`).
 """
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
+import numpy.typing as npt
 import torch
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.slam.core import NerfSlamCore
 
 
 @dataclass
@@ -37,7 +42,8 @@ class RelocalisationConfig:
     refine: int = 3  # best grid poses refined by Gauss-Newton.
     enabled: bool = True
 
-    def validate(self):
+    def validate(self) -> None:
+        """Raises ValueError naming the key of a value out of range."""
         for name in ("radius", "step", "yaw_radius", "yaw_step"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
@@ -48,17 +54,17 @@ class RelocalisationConfig:
             raise ValueError("relocalisation coarse_points and refine must be >= 1")
 
 
-def _offsets(radius, step):
+def _offsets(radius: float, step: float) -> np.ndarray:
     n = int(np.floor(radius / step + 1e-9))
     return step * np.arange(-n, n + 1)
 
 
-def _rot_z(yaw):
+def _rot_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def candidate_poses(X_WC, config):
+def candidate_poses(X_WC: npt.ArrayLike, config: RelocalisationConfig) -> np.ndarray:
     """(G, 4, 4) grid poses around X_WC: world x/y offsets, yaw about the camera centre."""
     X_WC = np.asarray(X_WC, np.float64)
     poses = []
@@ -72,7 +78,7 @@ def candidate_poses(X_WC, config):
     return np.array(poses)
 
 
-def coarse_costs(core, p_C, poses):
+def coarse_costs(core: "NerfSlamCore", p_C: torch.Tensor, poses: np.ndarray) -> np.ndarray:
     """Mean truncated |sdf| (m) of the points `p_C` (N, 3) at each pose (G, 4, 4) -> (G,)."""
     snapshot = core.map.renderer
     R = torch.as_tensor(poses[:, :3, :3], dtype=torch.float64, device=p_C.device)
@@ -83,7 +89,12 @@ def coarse_costs(core, p_C, poses):
         return s.clamp(max=core.tracking.band).mean(dim=1).double().cpu().numpy()
 
 
-def relocalise(core, p_C, X_WC, config=None):
+def relocalise(
+    core: "NerfSlamCore",
+    p_C: torch.Tensor,
+    X_WC: npt.ArrayLike,
+    config: Optional[RelocalisationConfig] = None,
+) -> tuple[np.ndarray, dict[str, Any]]:
     """Searches around X_WC for the pose that best explains the points `p_C` (camera frame).
 
     Args:
@@ -101,10 +112,11 @@ def relocalise(core, p_C, X_WC, config=None):
     if len(p_C) > config.coarse_points:  # An even subsample: the points are already random.
         coarse = p_C[torch.linspace(0, len(p_C) - 1, config.coarse_points).long()]
     costs = coarse_costs(core, coarse, poses)
-    best = None
+    best: Optional[tuple[tuple[float, float], np.ndarray, dict[str, Any]]] = None
     for index in np.argsort(costs, kind="stable")[: config.refine]:
         X, fit = core.refine(p_C, poses[index])
         key = (fit["inlier_fraction"], -np.nan_to_num(fit["residual"], nan=np.inf))
         if best is None or key > best[0]:
             best = (key, X, fit)
+    assert best is not None  # refine >= 1 and the grid holds X_WC itself.
     return best[1], best[2]
