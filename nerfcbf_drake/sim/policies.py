@@ -13,11 +13,14 @@ integrator's teleop to turn desired velocities into accelerations) and output `c
     `ScriptedKeyboard` stands in for Meshcat), for campaigns of teleop-like episodes.
 """
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Protocol
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
+
+from nerfcbf_drake.robots.dynamics import PlanarModel
 
 TELEOP_SPEED = 0.5  # m/s per key.
 TELEOP_YAW_RATE = 0.8  # rad/s per key.
@@ -40,8 +43,18 @@ KEY_REPEAT_DELAY_S = 0.5  # A held key's first auto-repeat (typical OS default).
 KEY_REPEAT_PERIOD_S = 1.0 / 30.0  # Auto-repeat rate of a held key.
 
 
+class Buttons(Protocol):
+    """Meshcat's button API, as `TeleopPolicy` reads it (a `ScriptedKeyboard` has it too)."""
+
+    def AddButton(self, name: str, keycode: str = "") -> None:  # noqa: N802 (Meshcat's API)
+        """Adds a button `name`, clicked by the key `keycode` too."""
+
+    def GetButtonClicks(self, name: str) -> int:  # noqa: N802 (Meshcat's API)
+        """How often button `name` was clicked so far."""
+
+
 class _PolicyBase(LeafSystem):
-    def __init__(self, model, name):
+    def __init__(self, model: PlanarModel, name: str) -> None:
         super().__init__()
         self.set_name(name)
         self.model = model
@@ -52,7 +65,7 @@ class _PolicyBase(LeafSystem):
         raise NotImplementedError
 
 
-def body_command(model, forward, left, yaw_rate):
+def body_command(model: PlanarModel, forward: float, left: float, yaw_rate: float) -> np.ndarray:
     """Maps a (forward, left, yaw) intent onto `model`'s command layout."""
     if not model.can_strafe:  # e.g. the Dubins car: no sideways motion.
         return np.array([forward, yaw_rate], dtype=np.float64)
@@ -62,7 +75,12 @@ def body_command(model, forward, left, yaw_rate):
 class ConstantPolicy(_PolicyBase):
     """Always asks for the same command."""
 
-    def __init__(self, model, command, name="constant_policy"):
+    def __init__(
+        self,
+        model: PlanarModel,
+        command: Sequence[float] | np.ndarray,
+        name: str = "constant_policy",
+    ) -> None:
         super().__init__(model, name)
         self._command = np.asarray(command, dtype=np.float64)
         if self._command.shape != (model.command_size,):
@@ -75,7 +93,7 @@ class ConstantPolicy(_PolicyBase):
         output.SetFromVector(self._command)
 
 
-def forward_policy(model, magnitude=1.0):
+def forward_policy(model: PlanarModel, magnitude: float = 1.0) -> ConstantPolicy:
     """The paper's worst case: full magnitude straight ahead (m/s, or m/s^2 when accelerating)."""
     return ConstantPolicy(model, body_command(model, magnitude, 0.0, 0.0), name="forward_policy")
 
@@ -94,7 +112,13 @@ class _PiecewiseConstant:
     `size_error(start, n)` words the one-line error for a segment with n entries, not `size`.
     """
 
-    def __init__(self, segments, size, what, size_error):
+    def __init__(
+        self,
+        segments: Sequence[ScriptSegment],
+        size: int,
+        what: str,
+        size_error: Callable[[float, int], str],
+    ) -> None:
         segments = sorted(segments, key=lambda s: s.start)
         if not segments:
             raise ValueError(f"{what} needs at least one segment")
@@ -105,7 +129,7 @@ class _PiecewiseConstant:
         self._values = np.array([s.command for s in segments], dtype=np.float64)
         self._size = size
 
-    def at(self, t):
+    def at(self, t: float) -> np.ndarray:
         k = np.searchsorted(self._starts, t + 1e-9, side="right") - 1
         return self._values[k] if k >= 0 else np.zeros(self._size)
 
@@ -113,7 +137,9 @@ class _PiecewiseConstant:
 class ScriptedPolicy(_PolicyBase):
     """Piecewise-constant commands; zero before the first segment."""
 
-    def __init__(self, model, segments, name="scripted_policy"):
+    def __init__(
+        self, model: PlanarModel, segments: Sequence[ScriptSegment], name: str = "scripted_policy"
+    ) -> None:
         super().__init__(model, name)
         self._script = _PiecewiseConstant(
             segments,
@@ -129,7 +155,9 @@ class ScriptedPolicy(_PolicyBase):
         output.SetFromVector(self._script.at(context.get_time()))
 
 
-def velocity_tracking_command(model, state, forward, left, yaw_rate):
+def velocity_tracking_command(
+    model: PlanarModel, state: np.ndarray, forward: float, left: float, yaw_rate: float
+) -> np.ndarray:
     """The command that asks `model` for body velocity (forward, left) and `yaw_rate`.
 
     Kinematic plants take the velocity itself; a plant with velocity state (the double
@@ -148,7 +176,12 @@ class VelocityScriptPolicy(_PolicyBase):
     """Piecewise-constant desired body velocities [forward, left, yaw_rate] (m/s, rad/s), zero
     before the first segment, whatever the plant (the Dubins car ignores `left`)."""
 
-    def __init__(self, model, segments, name="velocity_script_policy"):
+    def __init__(
+        self,
+        model: PlanarModel,
+        segments: Sequence[ScriptSegment],
+        name: str = "velocity_script_policy",
+    ) -> None:
         super().__init__(model, name)
         self._script = _PiecewiseConstant(
             segments,
@@ -176,13 +209,13 @@ class TeleopPolicy(_PolicyBase):
 
     def __init__(
         self,
-        model,
-        meshcat,
-        speed=TELEOP_SPEED,
-        yaw_rate=TELEOP_YAW_RATE,
-        hold_s=TELEOP_HOLD_S,
-        name="teleop_policy",
-    ):
+        model: PlanarModel,
+        meshcat: Buttons,
+        speed: float = TELEOP_SPEED,
+        yaw_rate: float = TELEOP_YAW_RATE,
+        hold_s: float = TELEOP_HOLD_S,
+        name: str = "teleop_policy",
+    ) -> None:
         super().__init__(model, name)
         self._meshcat = meshcat
         self._speed, self._yaw_rate, self._hold_s = speed, yaw_rate, hold_s
@@ -193,9 +226,10 @@ class TeleopPolicy(_PolicyBase):
         self._clicks = {label: 0 for label in labels}
         self._active_until = {label: -np.inf for label in self._clicks}
         # The command reads the outside world (button clicks): never serve a cached value.
-        self._output.disable_caching_by_default()
+        # The port is a LeafOutputPort (pydrake's stub for DeclareVectorOutputPort says OutputPort).
+        self._output.disable_caching_by_default()  # type: ignore[attr-defined]
 
-    def _poll(self, now):
+    def _poll(self, now: float) -> None:
         for label in self._clicks:
             clicks = self._meshcat.GetButtonClicks(label)
             if clicks != self._clicks[label]:
@@ -205,7 +239,7 @@ class TeleopPolicy(_PolicyBase):
             # Stop cancels every motion key pressed before it.
             self._active_until = {label: -np.inf for label in self._active_until}
 
-    def desired_velocity(self, now):
+    def desired_velocity(self, now: float) -> np.ndarray:
         """(forward, left, yaw_rate) the keys ask for at time `now`."""
         self._poll(now)
         intent = np.zeros(3)
@@ -239,9 +273,9 @@ class ScriptedKeyboard:
     seen are those up to `now` (set by the policy before it polls).
     """
 
-    def __init__(self, segments):
+    def __init__(self, segments: Sequence[ScriptSegment]) -> None:
         segments = sorted(segments, key=lambda s: s.start)
-        clicks = {}
+        clicks: dict[str, list[float]] = {}
         for k, segment in enumerate(segments):
             intent = np.asarray(segment.command, dtype=np.float64)
             if intent.shape != (3,) or not np.all(np.isin(intent, (-1.0, 0.0, 1.0))):
@@ -252,7 +286,7 @@ class ScriptedKeyboard:
                 )
             end = segments[k + 1].start if k + 1 < len(segments) else np.inf
             first_repeat = segment.start + KEY_REPEAT_DELAY_S
-            repeats = (
+            repeats: np.ndarray | list[float] = (
                 np.arange(first_repeat, min(end, first_repeat + 3600.0), KEY_REPEAT_PERIOD_S)
                 if first_repeat < end
                 else []
@@ -262,13 +296,15 @@ class ScriptedKeyboard:
                     label = plus if component > 0 else minus
                     clicks.setdefault(label, []).extend([segment.start, *repeats])
         self._clicks = {label: np.sort(np.asarray(t)) for label, t in clicks.items()}
-        self.buttons = []
+        self.buttons: list[tuple[str, str]] = []
         self.now = -np.inf
 
-    def AddButton(self, name, keycode=""):  # noqa: N802 (Meshcat's API)
+    def AddButton(self, name: str, keycode: str = "") -> None:  # noqa: N802 (Meshcat's API)
+        """Records the button (the script, not clicks, drives it)."""
         self.buttons.append((name, keycode))
 
-    def GetButtonClicks(self, name):  # noqa: N802 (Meshcat's API)
+    def GetButtonClicks(self, name: str) -> int:  # noqa: N802 (Meshcat's API)
+        """Clicks of button `name` up to `now`."""
         times = self._clicks.get(name)
         return 0 if times is None else int(np.searchsorted(times, self.now + 1e-9, side="right"))
 
@@ -276,12 +312,14 @@ class ScriptedKeyboard:
 class KeyScriptPolicy(TeleopPolicy):
     """`TeleopPolicy` driven by a `ScriptedKeyboard` playing `segments` (synthetic teleop)."""
 
-    def __init__(self, model, segments, name="key_script_policy"):
+    def __init__(
+        self, model: PlanarModel, segments: Sequence[ScriptSegment], name: str = "key_script_policy"
+    ) -> None:
         if not segments:
             raise ValueError("a key script needs at least one segment")
         self.keyboard = ScriptedKeyboard(segments)
         super().__init__(model, self.keyboard, name=name)
 
-    def desired_velocity(self, now):
+    def desired_velocity(self, now: float) -> np.ndarray:
         self.keyboard.now = now
         return super().desired_velocity(now)

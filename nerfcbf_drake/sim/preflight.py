@@ -18,13 +18,16 @@ run allows unsafe starts (`--allow-unsafe-start`, config key `allow_unsafe_start
 """
 
 import logging
+from typing import Optional
 
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.evaluation.collision import scene_distance
 from nerfcbf_drake.robots.plants import BODY_RADIUS
-from nerfcbf_drake.scenes.scene import START_HEIGHT, default_start_pose
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import START_HEIGHT, Scene, default_start_pose
 
 START_RAYS = 64  # rays cast from a start pose (a Fibonacci sphere: even directions).
 TRIANGLE_CHUNK = 4096  # triangles per block of the ray cast (~6 MB per (ray, triangle) array).
@@ -33,7 +36,7 @@ ENCLOSED_FRACTION = 0.5  # more than this share of rays escaping or seeing back 
 _log = logging.getLogger(__name__)
 
 
-def sphere_directions(n=START_RAYS):
+def sphere_directions(n: int = START_RAYS) -> np.ndarray:
     """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
     k = np.arange(n) + 0.5
     z = 1.0 - 2.0 * k / n
@@ -42,7 +45,13 @@ def sphere_directions(n=START_RAYS):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def first_hits(vertices, triangles, origin, directions, chunk=TRIANGLE_CHUNK):
+def first_hits(
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    origin: np.ndarray,
+    directions: npt.ArrayLike,
+    chunk: int = TRIANGLE_CHUNK,
+) -> tuple[np.ndarray, np.ndarray]:
     """For rays from `origin`: (distance to the first triangle hit, inf for none; whether that
     triangle is seen from its back, i.e. its CCW normal points along the ray).
 
@@ -76,7 +85,7 @@ def first_hits(vertices, triangles, origin, directions, chunk=TRIANGLE_CHUNK):
     return best, back & np.isfinite(best)
 
 
-def enclosed_fraction(scene, position):
+def enclosed_fraction(scene: Scene, position: npt.ArrayLike) -> float:
     """Share of START_RAYS rays from `position` that escape the scene or see a back face."""
     distance, back = first_hits(
         scene.vertices, scene.triangles, np.asarray(position, float), sphere_directions()
@@ -84,7 +93,12 @@ def enclosed_fraction(scene, position):
     return float(np.mean(~np.isfinite(distance) | back))
 
 
-def start_pose_problem(scene, pose, body_radius=BODY_RADIUS, distance=None):
+def start_pose_problem(
+    scene: Scene,
+    pose: npt.ArrayLike,
+    body_radius: float = BODY_RADIUS,
+    distance: Optional[MeshDistance] = None,
+) -> Optional[str]:
     """Why `pose` = (x, y, z, yaw) is no place to start in `scene`, in one line; None if it is.
 
     Args:
@@ -129,7 +143,7 @@ def start_pose_problem(scene, pose, body_radius=BODY_RADIUS, distance=None):
     return None
 
 
-def _winding_usable(scene):
+def _winding_usable(scene: Scene) -> bool:
     """Whether the scene's triangles face its free space: its default start pose looks free."""
     if "winding_usable" not in scene.extra:
         default = default_start_pose(scene)
@@ -143,7 +157,9 @@ def _winding_usable(scene):
     return scene.extra["winding_usable"]
 
 
-def check_start_pose(scene, pose, allow_unsafe=False, body_radius=BODY_RADIUS):
+def check_start_pose(
+    scene: Scene, pose: npt.ArrayLike, allow_unsafe: bool = False, body_radius: float = BODY_RADIUS
+) -> Optional[str]:
     """Raises `UserError` when `pose` is no place to start (see `start_pose_problem`); with
     `allow_unsafe`, logs the problem as a WARNING instead. Returns the problem or None."""
     problem = start_pose_problem(scene, pose, body_radius)

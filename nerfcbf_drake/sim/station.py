@@ -21,7 +21,7 @@ Ports (sizes for a plant with n states and m commands):
   output `<camera>.color_image`  ImageRgba8U from the same camera.
 """
 
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Optional, Sequence, cast
 
 from pydrake.geometry import RenderEngine, SceneGraph
 from pydrake.math import RigidTransform
@@ -45,7 +45,7 @@ CBF_CAMERA = "cbf_camera"  # The camera the safety filter and SLAM read.
 DISPLAY_CAMERA = "display_camera"  # A larger camera with the same field of view, for views.
 
 
-def default_cameras() -> dict:
+def default_cameras() -> dict[str, PinholeCameraConfig]:
     """The project's two body cameras: the paper's CBF camera and the display camera."""
     return {CBF_CAMERA: cbf_camera_config(), DISPLAY_CAMERA: display_camera_config()}
 
@@ -60,14 +60,14 @@ def add_rgbd_sensor(
 ) -> RgbdSensor:
     """Mounts an RgbdSensor on the robot body at X_BS (default `camera.X_BC`: optical centre
     at the body origin, looking along +x)."""
-    sensor = builder.AddSystem(
-        RgbdSensor(
-            plant.body_frame_id,
-            X_BC if X_BS is None else X_BS,
-            camera_config.color_camera(),
-            camera_config.depth_camera(),
-        )
+    assert plant.body_frame_id is not None  # A plant built with a scene_graph has one.
+    sensor = RgbdSensor(
+        plant.body_frame_id,
+        X_BC if X_BS is None else X_BS,
+        camera_config.color_camera(),
+        camera_config.depth_camera(),
     )
+    builder.AddSystem(sensor)
     sensor.set_name(name)
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
     return sensor
@@ -105,7 +105,8 @@ def MakeRoomStation(
     """
     cameras = default_cameras() if cameras is None else dict(cameras)
     builder = DiagramBuilder()
-    scene_graph = builder.AddSystem(SceneGraph())
+    scene_graph = SceneGraph()
+    builder.AddSystem(scene_graph)
     scene_graph.set_name(SCENE_GRAPH_NAME)
     add_renderer(scene_graph, render_engine)
     # An engine that holds the room already renders it: the room's perception role here
@@ -120,6 +121,7 @@ def MakeRoomStation(
     # with it the robot's path in Meshcat.
     plant = make_plant(dynamics, limits, initial_state=initial_state, scene_graph=scene_graph)
     builder.AddSystem(plant)
+    assert plant.source_id is not None  # Registered with scene_graph just above.
     builder.Connect(
         plant.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(plant.source_id)
     )
@@ -150,9 +152,9 @@ def station_plant(station: Diagram) -> PlanarRobotPlant:
 
 def station_scene_graph(station: Diagram) -> SceneGraph:
     """The SceneGraph inside a `MakeRoomStation` diagram."""
-    return station.GetSubsystemByName(SCENE_GRAPH_NAME)
+    return cast(SceneGraph, station.GetSubsystemByName(SCENE_GRAPH_NAME))
 
 
 def station_camera(station: Diagram, name: str) -> RgbdSensor:
     """The RgbdSensor `name` inside a `MakeRoomStation` diagram."""
-    return station.GetSubsystemByName(name)
+    return cast(RgbdSensor, station.GetSubsystemByName(name))

@@ -47,10 +47,12 @@ the Meshcat instance. Headless runs never import this module.
 
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
+import numpy.typing as npt
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     Box,
@@ -63,13 +65,23 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
-from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, InputPort, LeafSystem, OutputPort
 from pydrake.systems.sensors import ImageDepth32F
 
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, SafetyController
-from nerfcbf_drake.sensing.camera import R_BC, cbf_camera_config, planar_pose_to_X_WB
+from nerfcbf_drake.sensing.camera import (
+    R_BC,
+    PinholeCameraConfig,
+    cbf_camera_config,
+    planar_pose_to_X_WB,
+)
+from nerfcbf_drake.sensing.rig import CameraRig
 from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.slam.system import NerfSlam
 
 VIEW_PATH = "/drake/safety_filter"  # Meshcat path of everything SafetyFilterViewer draws.
 VIEW_OFFSET_S = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)  # seconds after the tick.
@@ -129,11 +141,13 @@ SLIDER_STEP = 0.001
 ARROW_QUANTITY = {"single": "velocity", "dubins": "velocity", "double": "acceleration"}
 
 
-def _rgba_list(rgba):
+def _rgba_list(rgba: Rgba) -> list[float]:
     return [rgba.r(), rgba.g(), rgba.b(), rgba.a()]
 
 
-def frustum_corners_B(camera_config, depth, R=None):
+def frustum_corners_B(
+    camera_config: PinholeCameraConfig, depth: float, R: Optional[npt.ArrayLike] = None
+) -> np.ndarray:
     """The four image corners at z-depth `depth`, in the body frame, shape (4, 3).
 
     Order: top-left, top-right, bottom-right, bottom-left as seen in the image. `R` is the
@@ -149,7 +163,12 @@ def frustum_corners_B(camera_config, depth, R=None):
     return corners_C @ (R_BC.matrix() if R is None else np.asarray(R)).T
 
 
-def frustum_segments(camera_config, depth, d_c, R=None):
+def frustum_segments(
+    camera_config: PinholeCameraConfig,
+    depth: float,
+    d_c: float,
+    R: Optional[npt.ArrayLike] = None,
+) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """Line segments of the frustum (apex to far corners, far rectangle) and the d_c rectangle.
 
     Returns:
@@ -166,14 +185,16 @@ def frustum_segments(camera_config, depth, d_c, R=None):
     )
 
 
-def frustum_faces(camera_config, depth, R=None):
+def frustum_faces(
+    camera_config: PinholeCameraConfig, depth: float, R: Optional[npt.ArrayLike] = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The four side faces of the frustum as a triangle mesh (vertices 3x5, faces 3x4)."""
     vertices = np.vstack([np.zeros((1, 3)), frustum_corners_B(camera_config, depth, R)])
     faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]], dtype=np.int32)
     return vertices.T.copy(), faces.T.copy()
 
 
-def arrow_mesh(vector, width):
+def arrow_mesh(vector: npt.ArrayLike, width: float) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """A 3D arrow from the origin along a planar world vector, as two crossed flat arrows.
 
     Args:
@@ -191,7 +212,8 @@ def arrow_mesh(vector, width):
     along = v / length
     head = min(0.4 * length, 4.0 * width)
     shaft = length - head
-    vertices, faces = [], []
+    vertices: list[np.ndarray] = []
+    faces: list[list[int]] = []
     for side in (np.array([-along[1], along[0], 0.0]), np.array([0.0, 0.0, 1.0])):
         w, hw = 0.5 * width * side, 1.25 * width * side
         k = len(vertices)
@@ -208,7 +230,9 @@ def arrow_mesh(vector, width):
     return np.array(vertices).T.copy(), np.array(faces, dtype=np.int32).T.copy()
 
 
-def ribbon_mesh(starts, ends, width):
+def ribbon_mesh(
+    starts: npt.ArrayLike, ends: npt.ArrayLike, width: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Segments as crossed ribbons (a horizontal and a vertical strip each).
 
     Args:
@@ -237,7 +261,9 @@ def ribbon_mesh(starts, ends, width):
     return vertices.T.copy(), faces.T.astype(np.int32).copy()
 
 
-def command_vector_world(model, state, command):
+def command_vector_world(
+    model: PlanarModel, state: np.ndarray, command: npt.ArrayLike
+) -> np.ndarray:
     """The planar world-frame vector an arrow shows for `command` at `state`.
 
     Velocity (m/s) for the single integrator and the Dubins car, acceleration (m/s^2) for the
@@ -249,7 +275,7 @@ def command_vector_world(model, state, command):
     return np.array([c * body[0] - s * body[1], s * body[0] + c * body[1]])
 
 
-def gauge_fill(h):
+def gauge_fill(h: float) -> float:
     """Signed fill length (meters) of the h gauge: + up (unsafe side), - down; NaN for NaN."""
     if np.isnan(h):
         return np.nan
@@ -259,7 +285,7 @@ def gauge_fill(h):
     return float(np.copysign(max(length, GAUGE_MIN_FILL), h))
 
 
-def decision_color(intervened, infeasible, h=0.0):
+def decision_color(intervened: bool, infeasible: bool, h: float = 0.0) -> Rgba:
     """Colour of a decision: blue passed, red intervened, magenta infeasible, grey unknown."""
     if np.isnan(h):
         return UNKNOWN_COLOR
@@ -269,8 +295,12 @@ def decision_color(intervened, infeasible, h=0.0):
 
 
 def depth_strip_points(
-    images, stride=STRIP_STRIDE, width=STRIP_WIDTH, gap=STRIP_GAP, far=STRIP_FAR_M
-):
+    images: npt.ArrayLike,
+    stride: int = STRIP_STRIDE,
+    width: float = STRIP_WIDTH,
+    gap: float = STRIP_GAP,
+    far: float = STRIP_FAR_M,
+) -> tuple[np.ndarray, np.ndarray]:
     """The rig's depth images (K, h, w) as a strip of coloured points in the body frame.
 
     Images are laid left to right in rig order (as the cameras would be seen from behind the
@@ -306,16 +336,16 @@ class TrailPainter:
         segment_counts: {"pass": n, "intervene": n} segments drawn since the last reset.
     """
 
-    KINDS = ("pass", "intervene")
+    KINDS: tuple[str, ...] = ("pass", "intervene")
 
     def __init__(
         self,
-        meshcat,
-        path,
-        width=TRAIL_WIDTH,
-        chunk_segments=TRAIL_CHUNK_SEGMENTS,
-        max_segments=TRAIL_MAX_SEGMENTS,
-    ):
+        meshcat: Meshcat,
+        path: str,
+        width: float = TRAIL_WIDTH,
+        chunk_segments: int = TRAIL_CHUNK_SEGMENTS,
+        max_segments: int = TRAIL_MAX_SEGMENTS,
+    ) -> None:
         self._meshcat = meshcat
         self.path = path
         self._width = width
@@ -323,19 +353,21 @@ class TrailPainter:
         self._max_segments = max_segments
         self.reset()
 
-    def reset(self):
+    def reset(self) -> None:
         """Forgets and deletes every segment."""
         self._meshcat.Delete(self.path)
-        self._open = {kind: [] for kind in self.KINDS}  # Open chunk: list of (start, end).
+        # Open chunk: list of (start, end).
+        self._open: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {k: [] for k in self.KINDS}
         self._chunk_index = {kind: 0 for kind in self.KINDS}
-        self._closed = deque()  # (path, segments) of full chunks, oldest first.
+        self._closed: deque[tuple[str, int]] = deque()  # (path, segments) of full chunks.
         self._kept = 0  # Segments currently in Meshcat.
         self.segment_counts = {kind: 0 for kind in self.KINDS}
 
-    def chunk_path(self, kind, index):
+    def chunk_path(self, kind: str, index: int) -> str:
+        """The Meshcat path of chunk `index` of `kind` (\"pass\" or \"intervene\")."""
         return f"{self.path}/{kind}/{index}"
 
-    def add(self, start, end, intervened):
+    def add(self, start: npt.ArrayLike, end: npt.ArrayLike, intervened: bool) -> None:
         """Draws the segment start -> end, red if `intervened` else blue."""
         kind = "intervene" if intervened else "pass"
         segments = self._open[kind]
@@ -345,7 +377,8 @@ class TrailPainter:
         vertices, faces = ribbon_mesh(
             np.array([s for s, _ in segments]), np.array([e for _, e in segments]), self._width
         )
-        self._meshcat.SetTriangleMesh(path, vertices, faces, color)
+        # pydrake's stubs mistype numpy arguments (the shape read as float64).
+        self._meshcat.SetTriangleMesh(path, vertices, faces, color)  # type: ignore[arg-type]
         self.segment_counts[kind] += 1
         self._kept += 1
         if len(segments) >= self._chunk_segments:
@@ -411,17 +444,17 @@ class SafetyFilterViewer(LeafSystem):
 
     def __init__(
         self,
-        meshcat,
-        model,
-        camera_config,
-        d_c,
-        period=CONTROL_PERIOD_S,
-        offset=VIEW_OFFSET_S,
-        set_camera=True,
-        room_bounds=None,
-        path=VIEW_PATH,
-        rig=None,
-    ):
+        meshcat: Meshcat,
+        model: PlanarModel,
+        camera_config: PinholeCameraConfig,
+        d_c: Optional[float],
+        period: float = CONTROL_PERIOD_S,
+        offset: float = VIEW_OFFSET_S,
+        set_camera: bool = True,
+        room_bounds: Optional[tuple[npt.ArrayLike, npt.ArrayLike]] = None,
+        path: str = VIEW_PATH,
+        rig: Optional[CameraRig] = None,
+    ) -> None:
         super().__init__()
         self.set_name("safety_filter_viewer")
         self._meshcat = meshcat
@@ -445,10 +478,12 @@ class SafetyFilterViewer(LeafSystem):
         self.DeclareVectorInputPort("command", model.command_size)
         self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
         # (path, rotation in the body) of each frustum drawn; the rig's depth images, if any.
-        self._strip_ports = []
+        self._strip_ports: list[InputPort] = []
+        self._frustums: list[tuple[str, Optional[np.ndarray]]]
         if rig is not None and len(rig) > 1:
+            # pydrake's stubs type RotationMatrix.matrix() as an array of shape float64.
             self._frustums = [
-                (
+                (  # type: ignore[misc]
                     f"{self.robot_path}/frustum"
                     if i == 0
                     else f"{self.robot_path}/frustum_{c.name}",
@@ -465,26 +500,30 @@ class SafetyFilterViewer(LeafSystem):
             ]
         else:
             self._frustums = [(f"{self.robot_path}/frustum", None)]
-        self._drawn_min_camera = None
+        self._drawn_min_camera: Optional[int] = None
         self.DeclareInitializationPublishEvent(self._initialize)
         self.DeclarePeriodicPublishEvent(period, offset, self._draw)
         self.trail = TrailPainter(meshcat, f"{path}/trail")
-        self.last = None
-        self._previous = None  # (position, intervened) at the previous tick.
+        self.last: Optional[ViewFrame] = None
+        # (position, intervened) at the previous tick.
+        self._previous: Optional[tuple[np.ndarray, bool]] = None
         for label, _, (lo, hi) in SLIDERS:
             if label in meshcat.GetSliderNames():
                 meshcat.DeleteSlider(label)
             meshcat.AddSlider(label, lo, hi, SLIDER_STEP, 0.0)
 
     @property
-    def robot_path(self):
+    def robot_path(self) -> str:
+        """Meshcat path of the robot's frame (frustums, gauge, strip)."""
         return f"{self.path}/robot"
 
     @property
-    def gauge_path(self):
+    def gauge_path(self) -> str:
+        """Meshcat path of the h gauge."""
         return f"{self.path}/robot/h_gauge"
 
-    def arrow_path(self, which):
+    def arrow_path(self, which: str) -> str:
+        """Meshcat path of the command arrow `which` (\"nominal\" or \"filtered\")."""
         return f"{self.path}/arrows/{which}"
 
     def _initialize(self, context):
@@ -535,7 +574,7 @@ class SafetyFilterViewer(LeafSystem):
             self._meshcat.SetTriangleMesh(f"{frustum_path}/faces", vertices, faces, color)
         self._drawn_min_camera = min_camera
 
-    def initial_camera_pose(self, state):
+    def initial_camera_pose(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(camera position, target) behind and above the robot, inside the room's bounds."""
         p = np.asarray(state[:3], dtype=np.float64)
         forward = np.array([np.cos(state[3]), np.sin(state[3]), 0.0])
@@ -659,12 +698,12 @@ class SlamHealthViewer(LeafSystem):
 
     def __init__(
         self,
-        meshcat,
-        min_stale_pixels,
-        period=CONTROL_PERIOD_S,
-        offset=VIEW_OFFSET_S,
-        path=VIEW_PATH,
-    ):
+        meshcat: Meshcat,
+        min_stale_pixels: int,
+        period: float = CONTROL_PERIOD_S,
+        offset: float = VIEW_OFFSET_S,
+        path: str = VIEW_PATH,
+    ) -> None:
         super().__init__()
         self.set_name("slam_health_viewer")
         self._meshcat = meshcat
@@ -679,7 +718,9 @@ class SlamHealthViewer(LeafSystem):
                 meshcat.DeleteSlider(label)
             meshcat.AddSlider(label, lo, hi, SLIDER_STEP, 0.0)
         meshcat.SetObject(self.marker_path, Sphere(0.06), STALE_MARKER_COLOR)
-        meshcat.SetTransform(self.marker_path, RigidTransform([0.0, 0.0, 0.35]))
+        # pydrake's stub takes p as an ndarray only; any 3-vector is accepted.
+        marker_pose = RigidTransform([0.0, 0.0, 0.35])  # type: ignore[call-overload]
+        meshcat.SetTransform(self.marker_path, marker_pose)
         meshcat.SetProperty(self.marker_path, "visible", False)
 
     def _draw(self, context):
@@ -704,9 +745,9 @@ def AddMeshcatViews(
     meshcat: Meshcat,
     station: Diagram,
     safety_filter: SafetyController,
-    room_bounds=None,
-    rig_depth_images=None,
-    slam=None,
+    room_bounds: Optional[tuple[npt.ArrayLike, npt.ArrayLike]] = None,
+    rig_depth_images: Optional[Sequence[OutputPort]] = None,
+    slam: Optional["NerfSlam"] = None,
 ) -> MeshcatViews:
     """Adds the room/robot view and the `SafetyFilterViewer` around a room station.
 
@@ -739,16 +780,15 @@ def AddMeshcatViews(
     camera_config = getattr(getattr(cbf, "predictor", None), "camera_config", None)
     d_c = getattr(getattr(cbf, "config", None), "d_c", None)
     rig = getattr(safety_filter, "rig", None)  # A `safety.filter.RigCbfFilter`'s rig.
-    viewer = builder.AddSystem(
-        SafetyFilterViewer(
-            meshcat,
-            safety_filter.model,
-            camera_config or cbf_camera_config(),
-            d_c,
-            room_bounds=room_bounds,
-            rig=rig,
-        )
+    viewer = SafetyFilterViewer(
+        meshcat,
+        safety_filter.model,
+        camera_config or cbf_camera_config(),
+        d_c,
+        room_bounds=room_bounds,
+        rig=rig,
     )
+    builder.AddSystem(viewer)
     if rig is not None and len(rig) > 1:
         builder.Connect(
             safety_filter.GetOutputPort("min_camera"), viewer.GetInputPort("min_camera")
@@ -763,7 +803,8 @@ def AddMeshcatViews(
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), viewer.GetInputPort("diagnostics"))
     slam_viewer = None
     if slam is not None:
-        slam_viewer = builder.AddSystem(SlamHealthViewer(meshcat, slam.staleness.min_pixels))
+        slam_viewer = SlamHealthViewer(meshcat, slam.staleness.min_pixels)
+        builder.AddSystem(slam_viewer)
         builder.Connect(
             slam.GetOutputPort("tracking_health"), slam_viewer.GetInputPort("tracking_health")
         )
