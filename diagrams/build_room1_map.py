@@ -26,7 +26,6 @@ its own scan (same scan config and seed as its build). The file is re-saved in p
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -45,10 +44,28 @@ from nerfcbf_drake.nerf.build import (
 )
 from nerfcbf_drake.nerf.checkpoint import load_map, save_map
 from nerfcbf_drake.nerf.scan import ExcludeBox, exclude_pixels, plan_scan_poses, scan_camera_config
+from nerfcbf_drake.options import Range, check_number
 from nerfcbf_drake.scenes.scene import load_scene
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 DEFAULT_OUT = room1_map_path()
+# (flag, range, integer): every number the build takes, checked before any work.
+RANGES = (
+    ("--minutes", "(0, 1e4]", False),
+    ("--seed", "[0, 4294967296)", True),
+    ("--threads", "[1, 1024]", True),
+    ("--train-threads", "[0, 1024]", True),
+    ("--voxel", "(0, 10]", False),
+    ("--truncation", "(0, 10]", False),
+    ("--beta", "(0, 10]", False),
+    ("--margin-delta", "(0, 1)", False),
+    ("--margin-confidence", "[0, 1)", False),
+    ("--calibration-views", "[1, 100000]", True),
+    ("--coverage-views", "[0, 100000]", True),
+    ("--scan-radius", "[0, 1e4]", False),
+    ("--max-frames", "[0, 10000000]", True),
+    ("--memory-gib", "(0, 1e5]", False),
+)
 
 
 @cli_main
@@ -176,21 +193,11 @@ def main(argv=None):
         "configured voxel (SDF and colour; nerf.block_fusion)",
     )
     args = parser.parse_args(argv)
-    if args.max_frames < 0:
-        raise UserError(f"--max-frames must be >= 0 (0: from --memory-gib), got {args.max_frames}")
-    if not (math.isfinite(args.memory_gib) and args.memory_gib > 0.0):
-        raise UserError(f"--memory-gib must be a finite number > 0, got {args.memory_gib}")
+    for flag, allowed, integer in RANGES:
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is not None:
+            check_number(flag, value, Range.parse(allowed), integer)
     boxes = parse_exclude_boxes(args.exclude_boxes)
-    if not (math.isfinite(args.scan_radius) and args.scan_radius >= 0.0):
-        raise UserError(
-            f"--scan-radius must be a finite number >= 0 (0: the default), got {args.scan_radius}"
-        )
-    if not 0.0 < args.margin_delta < 1.0:
-        raise UserError(f"--margin-delta must lie in (0, 1), got {args.margin_delta}")
-    if not 0.0 <= args.margin_confidence < 1.0:
-        raise UserError(f"--margin-confidence must lie in [0, 1), got {args.margin_confidence}")
-    if args.calibration_views < 1 or args.coverage_views < 0:
-        raise UserError("--calibration-views must be >= 1 and --coverage-views >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
     scene = load_scene(args.scene)

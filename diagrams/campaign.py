@@ -20,21 +20,26 @@ aside, and exits 1 if any row differs.
 
 import argparse
 import logging
+import os
 import shlex
 import sys
 import time
 from pathlib import Path
+from typing import List, Tuple
 
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.campaign.config import EXTRA_FAMILIES, FAMILIES, load_campaign_config
+from nerfcbf_drake.campaign.config import (
+    FAMILIES,
+    NOT_CAMPAIGN_FLAGS,
+    CampaignConfig,
+    load_campaign_config,
+)
 from nerfcbf_drake.campaign.runner import check_settings
 from nerfcbf_drake.campaign.suite import shipped_suites
-from nerfcbf_drake.config import MAP_STORAGES, TeleopConfig
-from nerfcbf_drake.errors import cli_main
-from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, PREDICTORS, RIGS
-from nerfcbf_drake.robots.dynamics import MODELS
-from nerfcbf_drake.scenes.scene import UP_AXES
-from nerfcbf_drake.sensing.depth_noise import PRESETS
+from nerfcbf_drake.errors import UserError, cli_main
+from nerfcbf_drake.options import FlagBinding, OptionSpec, add_flags, apply_flags
+
+log = logging.getLogger("nerfcbf_drake.campaign")
 
 # --quick: every family and plant once with ground truth, 3 s episodes.
 QUICK = {
@@ -46,7 +51,15 @@ QUICK = {
 }
 
 
-def parse_args(argv=None):
+def is_campaign_flag(spec: OptionSpec) -> bool:
+    """The campaign's own options, and the run options no episode sets (`run.<key>`)."""
+    parts = spec.key.split(".")
+    return parts[0] != "run" or parts[1] not in NOT_CAMPAIGN_FLAGS
+
+
+def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
+    """The command line: the actions (--config, --suite, --compare, --quick, ...), then every
+    flagged `CampaignConfig` option and the shared run options' flags (options.py)."""
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -77,186 +90,39 @@ def parse_args(argv=None):
         f"{QUICK['episode_seconds']:g} s (every family and plant)",
     )
     p.add_argument(
-        "--scene",
-        action="append",
-        dest="scenes",
-        metavar="PATH",
-        help="scene file or shipped scene name (room1, multiroom, corridor_poles, "
-        "office; repeatable; default: Room1)",
-    )
-    p.add_argument(
-        "--scene-up",
-        dest="scene_up",
-        choices=UP_AXES,
-        help="the scene files' up axis; y rotates y-up files into z-up (default: z; "
-        "applies to every --scene)",
-    )
-    p.add_argument(
-        "--scan-radius",
-        dest="scan_radius",
-        type=float,
-        metavar="M",
-        help="meters from the start a map build explores for a scene with no map "
-        "yet (predictor nerf; default 0: the scene's diagonal, at most 15 m)",
-    )
-    p.add_argument("--episodes", type=int, help="episodes in total, dealt over the cells")
-    p.add_argument("--dynamics", action="append", choices=sorted(MODELS), help="repeatable")
-    p.add_argument(
-        "--predictor",
-        action="append",
-        dest="predictors",
-        choices=PREDICTORS.names,
-        help="repeatable; " + PREDICTORS.help_text(),
-    )
-    p.add_argument(
-        "--families",
-        action="append",
-        choices=FAMILIES + EXTRA_FAMILIES,
-        metavar="FAMILY",
-        help=f"nominal family (repeatable): {', '.join(FAMILIES)}"
-        f" (default: all), or {', '.join(EXTRA_FAMILIES)}",
-    )
-    p.add_argument("--controller", choices=CONTROLLERS.names, help=CONTROLLERS.help_text())
-    p.add_argument("--seed", type=int)
-    p.add_argument("--out", help="campaign directory (resumed if it exists)")
-    p.add_argument("--address", help="Ray cluster address (default: a private local Ray)")
-    p.add_argument("--workers", type=int, help="parallel episodes (0: in this process)")
-    p.add_argument(
-        "--worker-episodes",
-        dest="worker_episodes",
-        type=int,
-        help="episodes a Ray worker runs before a fresh process replaces it (default 50; 0: never)",
-    )
-    p.add_argument(
-        "--worker-memory-mb",
-        dest="worker_memory_mb",
-        type=float,
-        help="replace a Ray worker whose resident memory exceeds this after an "
-        "episode (default 3000; 0: no limit)",
-    )
-    p.add_argument("--episode-seconds", dest="episode_seconds", type=float)
-    p.add_argument(
-        "--timeout",
-        dest="timeout_s",
-        type=float,
-        help="wall seconds before an episode counts as failed",
-    )
-    p.add_argument(
-        "--start-margin", dest="start_margin", type=float, help="true clearance of a start pose, m"
-    )
-    p.add_argument(
-        "--start-radius",
-        dest="start_radius",
-        type=float,
-        help="start poses within this distance of the scene's default start, m "
-        "(default 0: anywhere in its reachable free space)",
-    )
-    p.add_argument("--speed", type=float, help="top nominal speed of the scripts, m/s")
-    p.add_argument(
-        "--boxes",
-        type=int,
-        nargs=2,
-        metavar=("MIN", "MAX"),
-        help="put MIN..MAX boxes into the scene per episode after mapping (one in "
-        "the robot's way; the NeRF map is stale there; docs/campaigns.md)",
-    )
-    # Run options shared by every episode (TeleopConfig).
-    p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
-    p.add_argument("--alpha", type=float, help="CBF rate in (0, 1)")
-    p.add_argument("--beta", type=float, help="velocity weight of the double-integrator CBF")
-    p.add_argument("--batch-size", dest="batch_size", type=int, help="candidates per batch")
-    p.add_argument(
-        "--mapping",
-        choices=MAPPING_MODES.names,
-        help="online mapping of the NeRF: " + MAPPING_MODES.help_text(),
-    )
-    p.add_argument("--map", help="NeRF checkpoint (default: the scene's shipped map)")
-    p.add_argument(
-        "--map-storage",
-        dest="map_storage",
-        choices=MAP_STORAGES,
-        help="what the NeRF renderer reads (default: dense); a map built on first "
-        "use with 'blocks' is a block build, cached apart",
-    )
-    p.add_argument(
-        "--rig",
-        choices=RIGS.names,
-        help=f"depth cameras on the body (default: {TeleopConfig().rig}): " + RIGS.help_text(),
-    )
-    p.add_argument(
-        "--depth-noise",
-        dest="depth_noise",
-        choices=sorted(PRESETS),
-        help="the CBF camera as a real depth sensor (default: none, Drake's render)",
-    )
-    p.add_argument(
-        "--frame-drop",
-        dest="frame_drop",
-        type=float,
-        metavar="P",
-        help="probability that a depth frame is never delivered",
-    )
-    p.add_argument(
-        "--latency-ms",
-        dest="latency_ms",
-        type=float,
-        metavar="MS",
-        help="depth frame delivery delay",
-    )
-    p.add_argument(
         "--html-replays",
         action="store_true",
         help="rerun the 5 worst episodes with Meshcat and save HTML replays",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+    return p, add_flags(p, CampaignConfig, keys=is_campaign_flag)
 
 
-def config_from_args(args):
+def parse_args(argv=None) -> argparse.Namespace:
+    return make_parser()[0].parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> CampaignConfig:
+    """The config file's `CampaignConfig` (or the defaults), --quick's presets, then the flags
+    given; validated."""
     config = load_campaign_config(args.config)
     if args.quick:
         for key, value in QUICK.items():
             setattr(config, key, value)
-    for key in (
-        "scenes",
-        "episodes",
-        "dynamics",
-        "predictors",
-        "families",
-        "controller",
-        "seed",
-        "out",
-        "address",
-        "workers",
-        "worker_episodes",
-        "worker_memory_mb",
-        "episode_seconds",
-        "timeout_s",
-        "start_margin",
-        "start_radius",
-        "speed",
-        "boxes",
-    ):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config, key, value)
-    for key in ("d_c", "alpha", "beta", "batch_size"):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config.run.cbf, key, value)
-    for key in ("mapping", "map", "map_storage", "rig", "scene_up", "scan_radius"):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config.run, key, value)
-    for key, field_name in (
-        ("depth_noise", "preset"),
-        ("frame_drop", "frame_drop"),
-        ("latency_ms", "latency_ms"),
-    ):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config.run.depth_noise, field_name, value)
-    return config.validate()
+    return apply_flags(args, config, make_parser()[1]).validate()
+
+
+def warn_about_workers(workers: int, address: str) -> None:
+    """More local Ray actors than cores share them: allowed (a stated cap, MAX_WORKERS), but
+    said, since episodes then take longer and the per-episode timeout counts wall time."""
+    cores = os.cpu_count() or 1
+    if not address and workers > cores:
+        log.warning(
+            "workers: %d episodes in flight on this machine's %d cores share them (each runs "
+            "slower; --timeout counts wall seconds)",
+            workers,
+            cores,
+        )
 
 
 def check_scenes(scenes, up="z"):
@@ -285,34 +151,31 @@ SUITE_FLAGS = (
 )
 
 
-def suite_main(args, argv):
+def suite_main(args: argparse.Namespace, argv: List[str]) -> int:
     from nerfcbf_drake.campaign.suite import load_suite, part_configs, run_suite
 
-    others = sorted(k for k, v in vars(args).items() if k not in SUITE_FLAGS and v is not None)
-    try:
-        if others:
-            raise ValueError(
-                f"--suite takes only --out, --workers, --address, --quick, "
-                f"--no-progress and --html-replays; the suite's parts set "
-                f"{', '.join('--' + k.replace('_', '-') for k in others)}"
-            )
-        if not args.out:
-            raise ValueError("--suite needs --out DIR")
-        if args.workers is not None and args.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {args.workers}")
-        suite = load_suite(args.suite)
-        configs = part_configs(suite, args.out, args.workers, args.address, args.quick)
-        for up in sorted({c.run.scene_up for _, c in configs}):
-            check_scenes(
-                sorted({s for _, c in configs for s in c.scenes if c.run.scene_up == up}), up
-            )
-        check_writable(args.out, "suite directory (--out)")
-        for _, config in configs:  # Any part with other settings stops the suite now.
-            check_writable(config.out, f"part directory {config.out}")
-            check_settings(config, config.out)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    flags = {b.dest: b.flag for b in make_parser()[1]}
+    others = sorted(
+        flags.get(k, "--" + k.replace("_", "-"))
+        for k, v in vars(args).items()
+        if k not in SUITE_FLAGS and v is not None
+    )
+    if others:
+        raise UserError(
+            f"--suite takes only --out, --workers, --address, --quick, --no-progress and "
+            f"--html-replays; the suite's parts set {', '.join(others)}"
+        )
+    if not args.out:
+        raise UserError("--suite needs --out DIR")
+    suite = load_suite(args.suite)
+    configs = part_configs(suite, args.out, args.workers, args.address, args.quick)
+    for up in sorted({c.run.scene_up for _, c in configs}):
+        check_scenes(sorted({s for _, c in configs for s in c.scenes if c.run.scene_up == up}), up)
+    check_writable(args.out, "suite directory (--out)")
+    for _, config in configs:  # Any part with other settings stops the suite now.
+        check_writable(config.out, f"part directory {config.out}")
+        check_settings(config, config.out)
+    warn_about_workers(max(c.workers for _, c in configs), configs[0][1].address)
     command = "python -m diagrams.campaign " + " ".join(shlex.quote(a) for a in argv)
     start = time.perf_counter()
     try:
@@ -326,7 +189,7 @@ def suite_main(args, argv):
             command=command,
             html_replays=args.html_replays,
         )
-    except RuntimeError as e:
+    except RuntimeError as e:  # A fault, not bad input: exit 1.
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:
@@ -339,14 +202,10 @@ def suite_main(args, argv):
     return 0
 
 
-def compare_main(a, b, common_only=False):
+def compare_main(a: str, b: str, common_only: bool = False) -> int:
     from nerfcbf_drake.campaign.results import compare_dirs
 
-    try:
-        differences = compare_dirs(a, b, common_only=common_only)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    differences = compare_dirs(a, b, common_only=common_only)
     for line in differences:
         print(line)
     print(
@@ -365,20 +224,17 @@ def main(argv=None):
         return compare_main(*args.compare, common_only=args.common_only)
     if args.suite:
         return suite_main(args, argv)
-    try:
-        config = config_from_args(args)
-        check_scenes(config.scenes, config.run.scene_up)
-        check_writable(config.out, "campaign directory (--out)")
-        check_settings(config, config.out)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    config = config_from_args(args)
+    check_scenes(config.scenes, config.run.scene_up)
+    check_writable(config.out, "campaign directory (--out)")
+    check_settings(config, config.out)
+    warn_about_workers(config.workers, config.address)
     from nerfcbf_drake.campaign.report import clopper_pearson_upper, write_report
     from nerfcbf_drake.campaign.results import read_results
     from nerfcbf_drake.campaign.runner import run_campaign
 
     if config.boxes and "nerf" in config.predictors:
-        logging.getLogger("nerfcbf_drake.campaign").warning(
+        log.warning(
             "boxes: %d-%d per episode are put into the scene after mapping; NeRF foresight "
             "uses the map built before them (%s), which is stale where they stand",
             config.boxes[0],

@@ -29,6 +29,7 @@ from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe, write_json
 from nerfcbf_drake.experiments.map_evaluation import evaluate_map
 from nerfcbf_drake.nerf.checkpoint import load_map
+from nerfcbf_drake.options import Range, check_number
 from nerfcbf_drake.scenes.scene import load_scene
 
 DEFAULT_MAP = room1_map_path()
@@ -39,14 +40,19 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--map", default=str(DEFAULT_MAP))
     parser.add_argument("--scene", default=None)
-    parser.add_argument("--views", type=int, default=100)
-    parser.add_argument("--tracking-seconds", type=float, default=60.0)
+    parser.add_argument("--views", type=int, default=100, help="held-out views (>= 1)")
+    parser.add_argument(
+        "--tracking-seconds",
+        type=float,
+        default=60.0,
+        help="length of the tracking run (0: no tracking section)",
+    )
     parser.add_argument("--no-mapping", action="store_true")
     parser.add_argument(
         "--worst-case-seconds",
         type=float,
         default=10.0,
-        help="length of each worst-case run (10 Hz ticks)",
+        help="length of each worst-case run (10 Hz ticks; 0: no worst-case section)",
     )
     parser.add_argument(
         "--no-worst-case",
@@ -56,6 +62,10 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=2024)
     parser.add_argument("--out", default="out/nerf_eval.json")
     args = parser.parse_args(argv)
+    check_number("--views", args.views, Range.parse("[1, 100000]"), integer=True)
+    check_number("--tracking-seconds", args.tracking_seconds, Range.parse("[0, 1e5]"))
+    check_number("--worst-case-seconds", args.worst_case_seconds, Range.parse("[0, 1e5]"))
+    check_number("--seed", args.seed, Range.parse("[0, 4294967296)"), integer=True)
     out = Path(args.out)
     check_writable(out.parent, "output directory of --out")  # Before minutes of evaluation.
     scene = load_scene(args.scene)

@@ -15,7 +15,8 @@ import logging
 import sys
 
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import UserError, cli_main
+from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.options import Range, check_number
 from nerfcbf_drake.registry import PREDICTORS
 
 
@@ -41,15 +42,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if args.predictor is not None and args.predictor not in PREDICTORS:
-        print(
-            f"error: predictor '{args.predictor}' is not available in this checkout "
-            f"(available: {', '.join(PREDICTORS)})",
-            file=sys.stderr,
-        )
-        return 2
-    if args.seed < 0:
-        raise UserError(f"--seed must be non-negative, got {args.seed}")
+    check_number("--seed", args.seed, Range.parse("[0, 4294967296)"), integer=True)
     check_writable(args.out, "output directory (--out)")
     from nerfcbf_drake.experiments.paper import run_all
 

@@ -13,176 +13,64 @@ error), the steps simulated are written to --out, and metrics.json's `status` sa
 """
 
 import argparse
+import ipaddress
 import json
 import logging
 import sys
+from typing import List, Tuple
 
-from nerfcbf_drake.config import MAP_STORAGES, load_config
+from nerfcbf_drake.config import TeleopConfig, load_config
 from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe
-from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
-from nerfcbf_drake.robots.dynamics import MODELS
-from nerfcbf_drake.scenes.scene import UP_AXES
-from nerfcbf_drake.sensing.depth_noise import PRESETS
+from nerfcbf_drake.options import FlagBinding, add_flags, apply_flags
 from nerfcbf_drake.sim.episode import run_episode, terminate_as_interrupt
 
+log = logging.getLogger("nerfcbf_drake.teleop")
 
-def parse_args(argv=None):
+
+def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
+    """The command line: --config, then every flagged `TeleopConfig` option (options.py)."""
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--config", help="YAML file with a TeleopConfig")
-    p.add_argument(
-        "--headless", action="store_true", default=None, help="no Meshcat, no real-time pacing"
-    )
-    p.add_argument("--duration", type=float, help="seconds of simulated time (default: forever)")
-    p.add_argument("--dynamics", choices=sorted(MODELS))
-    p.add_argument("--policy", choices=POLICIES.names, help=POLICIES.help_text())
-    p.add_argument(
-        "--predictor", choices=PREDICTORS.names, help="foresight: " + PREDICTORS.help_text()
-    )
-    p.add_argument(
-        "--controller",
-        choices=CONTROLLERS.names,
-        help="safety system between the policy and the plant: " + CONTROLLERS.help_text(),
-    )
-    p.add_argument(
-        "--mapping",
-        choices=MAPPING_MODES.names,
-        help="online mapping of the NeRF: " + MAPPING_MODES.help_text(),
-    )
-    p.add_argument(
-        "--rig",
-        choices=RIGS.names,
-        help="depth cameras on the body (default: ring4-tall): " + RIGS.help_text(),
-    )
-    p.add_argument("--d-c", dest="d_c", type=float, help="minimum safe clearance, meters")
-    p.add_argument("--alpha", type=float, help="CBF rate in (0, 1)")
-    p.add_argument("--beta", type=float, help="velocity weight of the double-integrator CBF")
-    p.add_argument("--batch-size", dest="batch_size", type=int, help="candidates per batch")
-    p.add_argument("--seed", type=int)
-    p.add_argument(
-        "--depth-noise",
-        dest="depth_noise",
-        choices=sorted(PRESETS),
-        help="the CBF camera as a real depth sensor (default: none, Drake's render)",
-    )
-    p.add_argument(
-        "--frame-drop",
-        dest="frame_drop",
-        type=float,
-        metavar="P",
-        help="probability that a depth frame is never delivered",
-    )
-    p.add_argument(
-        "--latency-ms",
-        dest="latency_ms",
-        type=float,
-        metavar="MS",
-        help="depth frame delivery delay (taken in whole 100 ms periods, rounded up)",
-    )
-    p.add_argument(
-        "--scene",
-        help="room file: OBJ, PLY, STL, glTF/GLB, SDF or URDF, or a "
-        "shipped scene's name: room1, multiroom, corridor_poles, office "
-        "(default: Room1)",
-    )
-    p.add_argument(
-        "--scan-radius",
-        dest="scan_radius",
-        type=float,
-        metavar="M",
-        help="meters from the start a map build explores when the scene has no "
-        "map yet (default 0: the scene's diagonal, at most 15 m)",
-    )
-    p.add_argument(
-        "--fixed-map-window",
-        dest="map_window",
-        action="store_false",
-        default=None,
-        help="keep the NeRF map's grid where its build put it (default: it follows "
-        "the robot past that region; beyond a fixed one the robot sees a wall)",
-    )
-    p.add_argument(
-        "--map-storage",
-        dest="map_storage",
-        choices=MAP_STORAGES,
-        help="what the NeRF renderer reads: the dense grid, or 8^3 blocks near "
-        "surfaces (the same depths; less memory in open or large maps; "
-        "default: dense); a map built on first use with 'blocks' is a block "
-        "build (SDF and colour on blocks), cached apart",
-    )
-    p.add_argument(
-        "--map",
-        help="NeRF map checkpoint (default: the scene's shipped map); one "
-        "built for an earlier version of the scene loads with a warning",
-    )
-    p.add_argument(
-        "--scene-up",
-        dest="scene_up",
-        choices=UP_AXES,
-        help="the scene file's up axis; y rotates a y-up file into z-up (default: z)",
-    )
-    p.add_argument(
-        "--start",
-        type=float,
-        nargs=4,
-        metavar=("X", "Y", "Z", "YAW"),
-        help="start pose (default: the scene's, ~2.5 m from a wall, facing it)",
-    )
-    p.add_argument("--out", help="directory for metrics.json and log.csv")
-    p.add_argument("--realtime-rate", dest="realtime_rate", type=float)
-    p.add_argument(
-        "--allow-unsafe-start",
-        dest="allow_unsafe_start",
-        action="store_true",
-        default=None,
-        help="start even if the start pose is not in free space "
-        "(inside furniture, a wall, outside the room): a warning, not an error",
-    )
-    return p.parse_args(argv)
+    return p, add_flags(p, TeleopConfig)
 
 
-def config_from_args(args):
-    config = load_config(args.config)
-    for key in (
-        "headless",
-        "duration",
-        "dynamics",
-        "policy",
-        "predictor",
-        "controller",
-        "mapping",
-        "map",
-        "rig",
-        "seed",
-        "scene",
-        "scene_up",
-        "scan_radius",
-        "out",
-        "realtime_rate",
-        "map_window",
-        "map_storage",
-        "allow_unsafe_start",
-    ):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config, key, value)
-    if args.start is not None:
-        config.start = list(args.start)
-    for key in ("d_c", "alpha", "beta", "batch_size"):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config.cbf, key, value)
-    for key, field_name in (
-        ("depth_noise", "preset"),
-        ("frame_drop", "frame_drop"),
-        ("latency_ms", "latency_ms"),
-    ):
-        value = getattr(args, key)
-        if value is not None:
-            setattr(config.depth_noise, field_name, value)
-    return config.validate()
+def parse_args(argv=None) -> argparse.Namespace:
+    return make_parser()[0].parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> TeleopConfig:
+    """The config file's `TeleopConfig` (or the defaults) with the flags given, validated."""
+    return apply_flags(args, load_config(args.config), make_parser()[1]).validate()
+
+
+def is_loopback(host: str) -> bool:
+    """True for an interface only this machine reaches (localhost, 127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # A host name, or "*" (every interface).
+        return False
+
+
+def start_meshcat(host: str):
+    """Meshcat listening on `host` only; any other than loopback is logged as a warning."""
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    params = MeshcatParams()
+    params.host = host
+    meshcat = Meshcat(params)
+    if not is_loopback(host):
+        log.warning(
+            "Meshcat listens on %s (port %d): anyone who can reach this machine there can "
+            "open the page and drive the robot",
+            "every interface" if host in ("*", "0.0.0.0", "::") else host,
+            meshcat.port(),
+        )
+    return meshcat
 
 
 @cli_main
@@ -193,9 +81,7 @@ def main(argv=None):
     config = config_from_args(parse_args(argv))
     meshcat = None
     if not config.headless:
-        from pydrake.geometry import Meshcat
-
-        meshcat = Meshcat()
+        meshcat = start_meshcat(config.meshcat_host)
         print(f"Meshcat is at {meshcat.web_url()} (open it in a browser)", flush=True)
     try:
         with terminate_as_interrupt():  # SIGTERM stops the run like Ctrl-C; outputs are kept.

@@ -45,6 +45,7 @@ from diagrams.room1_generator import (
     _paint_planks,
     _paint_wall,
 )
+from nerfcbf_drake.errors import cli_main
 
 ATLAS_SIZE = 512  # pixels; one small atlas per scene keeps each scene well under 1 MB.
 SEED = 7  # Base seed of every random choice.
@@ -456,6 +457,7 @@ def build_scene(name, out_dir=MODELS_DIR):
     return directory / f"{name}.obj"
 
 
+@cli_main
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(

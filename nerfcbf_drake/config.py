@@ -1,6 +1,6 @@
-"""Run configuration of the teleop diagram, loadable from YAML with Drake's `yaml_load_typed`.
+"""Run configuration of the teleop diagram (`TeleopConfig`), loadable from YAML.
 
-Example YAML (every key optional; unknown keys are an error):
+Example YAML (every key optional; unknown and repeated keys are an error):
 
     dynamics: double
     policy: forward
@@ -11,80 +11,166 @@ Example YAML (every key optional; unknown keys are an error):
     start: [-2.0, 0.0, -0.4, 3.14159]
     depth_noise: {preset: d435, frame_drop: 0.05, latency_ms: 100}
 
-`validate()` and `load_config` raise `errors.UserError` naming the file, key and value: every
-number must be finite (only `duration` may be .inf) and in range, before anything is built.
+Each option is declared once, as a field made by `options.option` with its help, choices and
+range; the YAML schema, the teleop and campaign flags, the validation and the option tables
+(README, docs/options.md) are derived from it. Adding a run option is one field:
+
+    wheel_slip: float = option(
+        0.0, help="fraction of a command lost to slip", range="[0, 1)", flag=True
+    )
+
+reads `wheel_slip: 0.1` from YAML, takes `--wheel-slip 0.1` in the teleop and the campaign
+(`run.wheel_slip`), refuses 1.5 with one line, and shows up in the tables after
+`python -m diagrams.options --write`. `validate()` and `load_config` raise `errors.UserError`
+naming the file, key and value, before anything is built.
 """
 
-import dataclasses
 import math
 import os
-from dataclasses import dataclass, field
-from typing import List, Optional, Union
+import typing
+from dataclasses import dataclass
+from typing import List, Literal, Optional, Union
 
-import yaml
-from pydrake.common.yaml import yaml_load_typed
-
+from nerfcbf_drake.baselines.settings import NerfNavConfig
 from nerfcbf_drake.errors import UserError, one_line
+from nerfcbf_drake.options import check_options, load_yaml, option
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
 from nerfcbf_drake.robots.dynamics import MODELS, PlantLimits, make_model
 from nerfcbf_drake.safety.cbf import CbfConfig
 from nerfcbf_drake.scenes.boxes import SceneBox
+from nerfcbf_drake.scenes.scene import UP_AXES
 from nerfcbf_drake.sensing.depth_noise import DepthNoiseConfig
 from nerfcbf_drake.sensing.rig import make_rig
 from nerfcbf_drake.sim.policies import ScriptSegment
 
 SCRIPT_POLICIES = ("scripted", "velocity-script", "key-script")  # They play `script`.
-# nerf.fast_render.STORAGES, named here so that a config loads without torch (tested equal).
-MAP_STORAGES = ("dense", "blocks")
+# nerf.depth_renderer.STORAGES, named here so that a config loads without torch (tested equal).
+MapStorage = Literal["dense", "blocks"]
+MAP_STORAGES = typing.get_args(MapStorage)
+MAX_YAW = 1e3  # rad: a start yaw beyond this is a typo, not a heading.
 
 
 @dataclass
 class TeleopConfig:
     """Everything `diagrams.room1_teleop` needs; the command-line flags override these."""
 
-    dynamics: str = "single"  # single | double | dubins.
-    policy: str = "teleop"  # a name in registry.POLICIES.
-    # Foresight: the NeRF map with live tracking (the robot's own map and pose), or ground
-    # truth (renders the true room at the true state: the reference a map is measured
-    # against).
-    predictor: str = "nerf"  # a name in registry.PREDICTORS.
-    map: str = ""  # NeRF checkpoint; empty: the scene's shipped map, else build and cache one.
-    # meters from the start that a map build explores (nerf.scan); 0: min(scene diagonal, 15).
-    scan_radius: float = 0.0
-    mapping: str = "thread"  # online mapping of the NeRF (registry.MAPPING_MODES).
-    # The NeRF map's window follows the robot past the region its build covered (nerf.window);
-    # False: it stays, and beyond it the robot sees a wall (unknown space).
-    map_window: bool = True
-    # What the NeRF renderer and min-depth query read (nerf.fast_render.STORAGES): "dense",
-    # the grid snapshot; "blocks", 8^3 blocks near surfaces (nerf.blocks.RenderBlocks: the
-    # same depths, less memory where the map is mostly open or unknown space). A map built on
-    # first use with "blocks" is a block build (`nerf.build.BuildConfig.storage`: fused,
-    # trained and grown online on blocks, colour included), cached apart from the dense one.
-    map_storage: str = "dense"
-    controller: str = "visual-cbf"  # the safety system (registry.CONTROLLERS).
-    # The depth cameras on the body (registry.RIGS): the full rig by default, so reversing and
-    # strafing are filtered too; "front" is the paper's single camera (the paper experiments).
-    rig: str = "ring4-tall"
-    scene: str = ""  # mesh or SDF file; empty: the shipped Room1 stand-in.
-    scene_up: str = "z"  # the scene file's up axis: z, or y (rotated into z-up).
-    start: List[float] = field(default_factory=list)  # [x, y, z, yaw]; empty: scene default.
-    duration: float = math.inf  # seconds of simulated time; inf runs until stopped.
-    headless: bool = False  # no Meshcat, no real-time pacing.
-    realtime_rate: float = 1.0  # target real-time rate when not headless.
-    seed: int = 0
-    out: str = ""  # directory for metrics.json and log.csv; empty: write nothing.
-    # Start even where the robot's body is not in free space (inside furniture, a wall, outside
-    # the room): a warning instead of an error, for experiments that need such starts.
-    allow_unsafe_start: bool = False
-    forward_magnitude: float = 1.0  # m/s (or m/s^2 for the double integrator).
-    script: List[ScriptSegment] = field(default_factory=list)  # for policy "scripted".
-    cbf: CbfConfig = field(default_factory=CbfConfig)
-    limits: PlantLimits = field(default_factory=PlantLimits)
-    # The CBF camera's depth as a real sensor delivers it (depth_noise; default: Drake's render).
-    depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
-    # Boxes added to the scene (the world changed since the map was built: the map is stale
-    # there; nerfcbf_drake.scenes.boxes). Empty: the scene as its file describes it.
-    boxes: List[SceneBox] = field(default_factory=list)
+    dynamics: str = option("single", help="the plant", choices=MODELS, flag=True)
+    policy: str = option("teleop", help="the nominal command", choices=POLICIES, flag=True)
+    # The NeRF map with live tracking (the robot's own map and pose), or ground truth (renders
+    # the true room at the true state: the reference a map is measured against).
+    predictor: str = option("nerf", help="foresight", choices=PREDICTORS, flag=True)
+    map: str = option(
+        "",
+        help="NeRF map checkpoint (empty: the scene's shipped map, else one built and cached "
+        "on first use); one built for an earlier version of the scene loads with a warning",
+        flag=True,
+    )
+    scan_radius: float = option(
+        0.0,
+        help="meters from the start a map build explores when the scene has no map yet "
+        "(0: the scene's diagonal, at most 15 m)",
+        range="[0, 1e4]",
+        flag=True,
+        metavar="M",
+    )
+    mapping: str = option(
+        "thread", help="online mapping of the NeRF", choices=MAPPING_MODES, flag=True
+    )
+    map_window: bool = option(
+        True,
+        help="keep the NeRF map's grid where its build put it (default: it follows the robot "
+        "past that region; beyond a fixed one the robot sees a wall)",
+        flag="--fixed-map-window",
+    )
+    # "blocks": nerf.blocks.RenderBlocks, the same depths with less memory where the map is
+    # mostly open or unknown space; `nerf.build.BuildConfig.storage` for a map built with it.
+    map_storage: MapStorage = option(
+        "dense",
+        help="what the NeRF renderer reads: the dense grid, or 8^3 blocks near surfaces; a map "
+        "built on first use with 'blocks' is a block build (SDF and colour on blocks), cached "
+        "apart",
+        flag=True,
+    )
+    controller: str = option(
+        "visual-cbf",
+        help="the safety system between the policy and the plant",
+        choices=CONTROLLERS,
+        flag=True,
+    )
+    # The full rig by default, so reversing and strafing are filtered too; "front" is the
+    # paper's single camera (the paper experiments).
+    rig: str = option("ring4-tall", help="depth cameras on the body", choices=RIGS, flag=True)
+    scene: str = option(
+        "",
+        help="room file (OBJ, PLY, STL, glTF/GLB, SDF or URDF) or a shipped scene's name: "
+        "room1, multiroom, corridor_poles, office (empty: Room1)",
+        flag=True,
+    )
+    scene_up: str = option(
+        "z",
+        help="the scene file's up axis; y rotates a y-up file into z-up",
+        choices=UP_AXES,
+        flag=True,
+    )
+    start: List[float] = option(
+        default_factory=list,
+        help="start pose [x, y, z, yaw] (m, rad; empty: the scene's, ~2.5 m from a wall, "
+        "facing it)",
+        flag=True,
+        metavar=("X", "Y", "Z", "YAW"),
+    )
+    duration: float = option(
+        math.inf,
+        help="seconds of simulated time (.inf: until stopped)",
+        range="(0, inf]",
+        flag=True,
+    )
+    headless: bool = option(False, help="no Meshcat, no real-time pacing", flag=True)
+    realtime_rate: float = option(
+        1.0,
+        help="target real-time rate when not headless (0: as fast as it goes)",
+        range="[0, 1e3]",
+        flag=True,
+    )
+    meshcat_host: str = option(
+        "localhost",
+        help="the interface Meshcat listens on; any other than loopback lets everyone who can "
+        "reach it on that network open the page and drive the robot",
+        flag=True,
+    )
+    seed: int = option(0, help="seed of the run", range="[0, 4294967296)", flag=True)
+    out: str = option(
+        "", help="directory for metrics.json and log.csv (empty: write nothing)", flag=True
+    )
+    allow_unsafe_start: bool = option(
+        False,
+        help="start even if the start pose is not in free space (inside furniture, a wall, "
+        "outside the room): a warning, not an error",
+        flag=True,
+    )
+    forward_magnitude: float = option(
+        1.0,
+        help="policy forward's command: m/s (m/s^2 for the double integrator)",
+        range="[-100, 100]",
+    )
+    script: List[ScriptSegment] = option(
+        default_factory=list,
+        help="piecewise-constant commands of the policies scripted, velocity-script and key-script",
+    )
+    cbf: CbfConfig = option(default_factory=CbfConfig, help="the barrier and its candidate search")
+    limits: PlantLimits = option(default_factory=PlantLimits, help="the plant's actuation limits")
+    depth_noise: DepthNoiseConfig = option(
+        default_factory=DepthNoiseConfig,
+        help="the CBF camera's depth as a real sensor delivers it (default: Drake's render)",
+    )
+    # The world changed since the map was built: the map is stale there.
+    boxes: List[SceneBox] = option(
+        default_factory=list, help="boxes added to the scene (empty: the scene as its file has it)"
+    )
+    nerf_nav: NerfNavConfig = option(
+        default_factory=NerfNavConfig,
+        help="NeRF-Navigation's settings (controller nerf-navigation)",
+    )
 
     def validate(self):
         """Returns self; raises `UserError` naming the key and the value that is wrong."""
@@ -97,17 +183,13 @@ class TeleopConfig:
         return self
 
     def _validate(self):
-        if self.dynamics not in MODELS:
-            raise ValueError(f"unknown dynamics '{self.dynamics}'; choose one of {sorted(MODELS)}")
-        POLICIES.check(self.policy)
-        PREDICTORS.check(self.predictor)
-        CONTROLLERS.check(self.controller)
-        MAPPING_MODES.check(self.mapping)
-        RIGS.check(self.rig)
+        check_options(self)  # Every option's type, choices and range.
         if self.start and len(self.start) != 4:
             raise ValueError(f"start must be [x, y, z, yaw], got {self.start}")
-        if not self.duration > 0:
-            raise ValueError(f"duration must be positive, got {self.duration}")
+        if self.start and not abs(self.start[3]) <= MAX_YAW:
+            raise UserError(
+                f"start yaw must lie in [-{MAX_YAW:g}, {MAX_YAW:g}] rad, got {self.start[3]:g}"
+            )
         if self.policy in SCRIPT_POLICIES and not self.script:
             raise UserError(f"policy '{self.policy}' needs a non-empty 'script' list in the config")
         # A script holds plant commands, but velocity and key scripts hold [forward, left, yaw].
@@ -123,9 +205,6 @@ class TeleopConfig:
                         else f"'{self.dynamics}' commands have {command_size}"
                     )
                 )
-        for key, value in _numbers(self):
-            if not (math.isfinite(value) or (key == "duration" and value == math.inf)):
-                raise UserError(f"{key} must be a finite number, got {value}")
         depth_max = make_rig(self.rig).depth_max  # The nearest far range of its cameras.
         # d_c is meters of clearance for the visual barrier (and NeRF-Navigation's diagnostic
         # h); the density CBF's d_c is a density level in 1/m, negative in the paper (-20..-40).
@@ -134,19 +213,7 @@ class TeleopConfig:
                 f"cbf.d_c must lie in [0, {depth_max:g}) m (depth_max of rig "
                 f"'{self.rig}'), got {self.cbf.d_c}"
             )
-        if self.cbf.beta < 0.0:
-            raise UserError(f"cbf.beta must be non-negative, got {self.cbf.beta}")
-        if not 0 <= self.seed < 2**32:
-            raise UserError(f"seed must lie in [0, 2^32), got {self.seed}")
-        if self.scan_radius < 0.0:
-            raise UserError(f"scan_radius must be >= 0 (0: the default), got {self.scan_radius}")
-        if self.map_storage not in MAP_STORAGES:
-            raise UserError(
-                f"map_storage must be one of {', '.join(MAP_STORAGES)}, got {self.map_storage!r}"
-            )
-        if self.realtime_rate < 0.0:
-            raise UserError(f"realtime_rate must be non-negative, got {self.realtime_rate}")
-        for key in ("cbf", "limits"):
+        for key in ("cbf", "limits", "nerf_nav"):  # Their checks across options.
             try:
                 getattr(self, key).validate()
             except ValueError as e:
@@ -156,56 +223,12 @@ class TeleopConfig:
             box.validate(f"boxes[{i}]")
 
 
-def _numbers(config, prefix=""):
-    """(dotted key, value) of every number in a dataclass config, nested ones included."""
-    for f in dataclasses.fields(config):
-        value, key = getattr(config, f.name), prefix + f.name
-        items = list(enumerate(value)) if isinstance(value, list) else [(None, value)]
-        for i, item in items:
-            item_key = key if i is None else f"{key}[{i}]"
-            if dataclasses.is_dataclass(item):
-                yield from _numbers(item, item_key + ".")
-            elif isinstance(item, (int, float)) and not isinstance(item, bool):
-                yield item_key, item
-            elif isinstance(item, list):
-                yield from (
-                    (f"{item_key}[{j}]", v)
-                    for j, v in enumerate(item)
-                    if isinstance(v, (int, float)) and not isinstance(v, bool)
-                )
-
-
 def load_config(path: Optional[Union[str, os.PathLike]] = None) -> TeleopConfig:
-    """Reads a `TeleopConfig` from YAML (defaults for missing keys); None gives the defaults."""
+    """Reads a `TeleopConfig` from YAML (defaults for missing keys); None gives the defaults.
+
+    Raises:
+        UserError: one line naming the file, line and key (`options.load_yaml`).
+    """
     if path is None:
         return TeleopConfig()
-    try:
-        return yaml_load_typed(schema=TeleopConfig, filename=str(path), defaults=TeleopConfig())
-    except Exception as e:  # yaml, Drake's loader and type conversions raise many types.
-        raise UserError(f"bad config file {path}: {_explain(path, e)}") from None
-
-
-def _explain(path, error):
-    """One line on what is wrong in a config file: the offending key when one can be found."""
-    if isinstance(error, AssertionError):  # Drake's loader asserts on a wrong node type.
-        what = "wrong type of value for this key"
-    elif isinstance(error, (RuntimeError, OSError)):
-        what = one_line(error)
-    else:
-        what = f"{type(error).__name__}: {one_line(error)}"
-
-    try:
-        with open(path) as f:
-            data = yaml.safe_load(f)
-    except Exception:
-        return what  # Unreadable, or not YAML: the loader's message says where.
-    if not isinstance(data, dict):
-        return what
-    for key, value in data.items():
-        try:
-            yaml_load_typed(
-                schema=TeleopConfig, data=yaml.safe_dump({key: value}), defaults=TeleopConfig()
-            )
-        except Exception:
-            return f"key '{key}' (value {value!r}): {what}"
-    return what
+    return load_yaml(TeleopConfig, path)

@@ -90,28 +90,35 @@ def _visual_cbf(config, model, predictor, scene):
     from nerfcbf_drake.sensing.rig import make_rig
 
     cbf = dataclasses.replace(config.cbf, seed=config.seed)
-    rig = make_rig(getattr(config, "rig", "front"))
+    rig = make_rig(config.rig)
     if len(rig) == 1 and rig.metric == "z-depth":
         return VisualCbfFilter(model, predictor, cbf)  # The paper's barrier, unchanged.
     return RigCbfFilter(model, predictor, rig, cbf)
 
 
-def _baseline(config, model, predictor, scene):
-    from nerfcbf_drake.baselines import make_baseline_controller
+def _density_cbf(config, model, predictor, scene):
+    from nerfcbf_drake.baselines import make_density_cbf_controller
 
-    return make_baseline_controller(config, model, predictor, scene)
+    return make_density_cbf_controller(config, model, predictor, scene)
+
+
+def _nerf_navigation(config, model, predictor, scene):
+    from nerfcbf_drake.baselines import make_nerf_navigation_controller
+
+    return make_nerf_navigation_controller(config, model, predictor, scene)
 
 
 CONTROLLERS.add("visual-cbf", "the paper's discrete-time CBF on depth images", _visual_cbf)
 CONTROLLERS.add(
     "density-cbf",
     "baseline: a CBF on the map's density at the estimated position (d_c in 1/m)",
-    _baseline,
+    _density_cbf,
 )
 CONTROLLERS.add(
     "nerf-navigation",
-    "baseline: NeRF-Navigation's receding-horizon trajectory optimisation on the density",
-    _baseline,
+    "baseline: NeRF-Navigation's receding-horizon trajectory optimisation on the density "
+    "(settings: nerf_nav)",
+    _nerf_navigation,
 )
 
 # ------------------------------------------------------------------------------------------

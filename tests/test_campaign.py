@@ -384,9 +384,8 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
     """campaign.json from an older version lacks the settings added since: they are no change
     while they hold their default now; a real change, or a new setting off its default, is
     still refused (named with its dotted key)."""
-    from pydrake.common.yaml import yaml_load_typed
-
     from nerfcbf_drake.campaign.runner import SETTINGS_FILE, check_settings
+    from nerfcbf_drake.options import load_yaml
 
     committed = os.path.join(
         os.path.dirname(__file__),
@@ -405,12 +404,7 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
     (out / SETTINGS_FILE).write_text(json.dumps(old))
 
     def config(**changes):
-        c = yaml_load_typed(
-            schema=CampaignConfig,
-            data=json.dumps(old),
-            defaults=CampaignConfig(),
-            allow_schema_with_no_yaml=True,
-        )
+        c = load_yaml(CampaignConfig, text=json.dumps(old))
         for key, value in changes.items():
             target = c
             *path, last = key.split(".")
@@ -741,7 +735,7 @@ def test_cli_rejects_bad_input_with_one_line(tmp_path, capsys):
     from diagrams.campaign import main
 
     assert main(["--families", "forward", "--episodes", "0", "--out", str(tmp_path)]) == 2
-    assert "episodes must be >= 1" in capsys.readouterr().err
+    assert "episodes must lie in [1, 10000000], got 0" in capsys.readouterr().err
     assert main(["--scene", str(tmp_path / "nope.obj"), "--out", str(tmp_path / "a")]) == 2
     assert "does not exist" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"

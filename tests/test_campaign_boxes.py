@@ -264,7 +264,7 @@ def test_campaign_config_rejects_bad_boxes(tmp_path, capsys):
     from diagrams.campaign import main
 
     for bad in ([3, 1], [0, 2], [1], [1, 99]):
-        with pytest.raises(ValueError, match="boxes must be"):
+        with pytest.raises(ValueError, match=r"boxes(\[\d\])? must"):
             CampaignConfig(boxes=bad).validate()
     from nerfcbf_drake.config import TeleopConfig
 

@@ -111,7 +111,10 @@ def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
         ("parts:\n  - episodes: 3\n", "part 0: name ''"),
         ("parts:\n  - name: a/b\n", "name 'a/b'"),
         ("parts:\n  - name: a\n  - name: a\n", "two parts are named 'a'"),
-        ("parts:\n  - name: a\n    families: [nope]\n", "part 'a': unknown family 'nope'"),
+        (
+            "parts:\n  - name: a\n    families: [nope]\n",
+            "line 3: key 'parts[0].families[0]': 'nope' is not one of forward, any",
+        ),
         ("parts:\n  - name: a\n    out: /tmp/x\n", "'out' is not a part key"),
         ("parts: {name: a\n", "bad suite file"),
         ("parts:\n  - name: a\n    compare_with: b\n", "compare_with 'b' is not a part"),
@@ -354,7 +357,7 @@ def test_baselines_get_their_settings_and_deterministic_torch(tmp_path):
     ).validate()
     config.nerf_nav.first_iterations = 123
     run = teleop_config(config, EpisodeGenerator(config).spec(0))
-    assert run.nerf_nav.first_iterations == 123 and run.cache_dir
+    assert run.nerf_nav.first_iterations == 123
     assert _settings(config)["nerf_nav"]["first_iterations"] == 123
     assert "nerf_nav" not in _settings(dataclasses.replace(config, controller="visual-cbf"))
     threads = torch.get_num_threads()

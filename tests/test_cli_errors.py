@@ -50,8 +50,9 @@ def private_cache(tmp_path, monkeypatch):
         (["--duration", "0"], ["duration", "0"]),
         (["--duration", "nan"], ["duration", "nan"]),
         (["--realtime-rate", "-1"], ["realtime_rate", "-1"]),
-        (["--batch-size", "0"], ["cbf:", "batch_size", "0"]),
-        (["--alpha", "1"], ["cbf:", "alpha", "1"]),
+        (["--batch-size", "0"], ["cbf.batch_size", "[1, 10000]", "0"]),
+        (["--batch-size", "1000000000"], ["cbf.batch_size", "[1, 10000]", "1000000000"]),
+        (["--alpha", "1"], ["cbf.alpha", "(0, 1)", "1"]),
         (["--start", "nan", "0", "0", "0"], ["start[0]", "nan"]),
         (["--start", "-2.1", "-2.6", "-1.2", "0"], ["inside an object", "--allow-unsafe-start"]),
         (["--start", "-2", "2.66", "0", "0"], ["into a surface", "clearance"]),  # In the wall.

@@ -29,11 +29,11 @@ def test_unknown_key_is_named(tmp_path):
 @pytest.mark.parametrize(
     "field, value, message",
     [
-        ("dynamics", "hover", "unknown dynamics"),
+        ("dynamics", "hover", "dynamics must be one of single, double, dubins, got 'hover'"),
         ("policy", "wander", "unknown policy"),
         ("predictor", "oracle", "unknown predictor"),
         ("start", [1.0, 2.0], "start must be"),
-        ("duration", 0.0, "duration must be positive"),
+        ("duration", 0.0, r"duration must lie in \(0, inf\], got 0"),
         ("map_storage", "hashed", "map_storage must be one of dense, blocks, got 'hashed'"),
     ],
 )

@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 from pydrake.common.value import AbstractValue
-from pydrake.common.yaml import yaml_load_typed
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
+from nerfcbf_drake.options import load_yaml
 from nerfcbf_drake.sensing.camera import cbf_camera_config
 from nerfcbf_drake.sensing.depth_noise import (
     AddDepthSensorModel,
@@ -212,11 +212,7 @@ def test_frame_drop_keeps_the_last_delivered_frame():
 
 
 def test_config_yaml_presets_and_validation():
-    config = yaml_load_typed(
-        schema=DepthNoiseConfig,
-        data="{preset: d435, frame_drop: 0.1, dropout: 0.05}",
-        defaults=DepthNoiseConfig(),
-    )
+    config = load_yaml(DepthNoiseConfig, text="{preset: d435, frame_drop: 0.1, dropout: 0.05}")
     resolved = config.resolved()
     assert (resolved.frame_drop, resolved.dropout, resolved.subpixel) == (0.1, 0.05, 0.08)
     assert DepthNoiseConfig().is_identity and not config.is_identity

@@ -4,10 +4,10 @@ true render and the true clearance."""
 import math
 
 import numpy as np
-from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from diagrams.room1_teleop import config_from_args, main, parse_args
 from nerfcbf_drake.config import TeleopConfig
+from nerfcbf_drake.options import dump_yaml, load_yaml
 from nerfcbf_drake.sim.diagram import build_teleop_diagram
 from nerfcbf_drake.sim.episode import run_episode
 
@@ -60,9 +60,8 @@ def test_flags_and_yaml_keys(tmp_path):
     assert config.depth_noise.resolved().dropout == 0.02
     assert config.depth_noise.latency_ms == 300.0
     # A campaign writes each episode's config back as YAML: it must reload the same.
-    text = yaml_dump_typed(config, schema=TeleopConfig)
-    again = yaml_load_typed(schema=TeleopConfig, data=text, defaults=TeleopConfig())
-    assert again.depth_noise == config.depth_noise
+    again = load_yaml(TeleopConfig, text=dump_yaml(config))
+    assert again.depth_noise == config.depth_noise and again == config
 
 
 def test_bad_values_exit_with_a_named_error(capsys):

@@ -20,49 +20,14 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.baselines.astar import OccupancyGrid, astar
+from nerfcbf_drake.baselines.settings import (  # noqa: F401 (re-exported)
+    PUBLISHED_FIRST_ITERATIONS,
+    PUBLISHED_REPLAN_ITERATIONS,
+    NerfNavConfig,
+)
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.filter import SafetyController
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
-
-PUBLISHED_FIRST_ITERATIONS = 2500  # Adam iterations of NeRF-Navigation's first plan.
-PUBLISHED_REPLAN_ITERATIONS = 250  # per MPC replan.
-
-
-@dataclass
-class NerfNavConfig:
-    """NeRF-Navigation's settings (published values noted where ours differ)."""
-
-    horizon_s: float = 2.0  # seconds; ~2 s as published, at the control period's spacing.
-    first_iterations: int = 250  # Adam iterations of the first plan (published: 2500).
-    replan_iterations: int = 25  # Adam iterations per receding-horizon replan (published: 250).
-    learning_rate: float = 1e-2  # Adam step (published range 1e-3..1e-2).
-    w_collision: float = 1e6  # weight of mean sigma^2 * speed over body points (published).
-    w_track: float = 1.0  # weight of ||u - u0||^2: stay close to the human's command.
-    w_effort: float = 0.1  # weight of ||u||^2: control effort.
-    w_speed_limit: float = 100.0  # penalty on planned speed above the plant's limit (DI).
-    # Robot body points: the published 10 x 10 x 5 grid in a 0.1 x 0.1 x 0.04 m box; its
-    # 0.1 m sides span our body sphere's diameter.
-    body_points: tuple = (10, 10, 5)
-    body_box: tuple = (0.1, 0.1, 0.04)  # meters.
-    # A* initialisation.
-    astar_cell: float = 0.05  # meters.
-    # Threads torch may use while optimising. The tensors are small (~10k points), so thread
-    # hand-off dominates: measured 4.4 ms per iteration with 1 thread against 21 ms with 2 on
-    # these 2 shared cores. Restored after each plan.
-    torch_threads: int = 1
-    occupancy_density: float = 1.0  # 1/m; occupied where sigma exceeds this (~4.6 cm from a
-    # surface with the map's beta = 1 cm)...
-    astar_inflate: float = 0.05  # meters; ...inflated by the body radius.
-    seed: int = 0
-
-    def validate(self):
-        if self.horizon_s < CONTROL_PERIOD_S:
-            raise ValueError(f"horizon must be at least one control period, got {self.horizon_s}")
-        if self.first_iterations < 0 or self.replan_iterations < 0:
-            raise ValueError("iteration counts must be non-negative")
-        if not self.learning_rate > 0:
-            raise ValueError("learning rate must be positive")
-        return self
 
 
 def body_points(config):

@@ -1,6 +1,6 @@
-"""What a campaign runs: `CampaignConfig`, loadable from YAML with Drake's `yaml_load_typed`.
+"""What a campaign runs: `CampaignConfig`, loadable from YAML (`options.load_yaml`).
 
-Example YAML (every key optional; unknown keys are an error):
+Example YAML (every key optional; unknown and repeated keys are an error):
 
     scenes: [models/room1/room1.obj]
     episodes: 300
@@ -14,17 +14,14 @@ Example YAML (every key optional; unknown keys are an error):
 """
 
 import dataclasses
-import math
-import os
-from dataclasses import dataclass, field
-from typing import List
+import typing
+from dataclasses import dataclass
+from typing import List, Literal, Optional
 
-import yaml
-from pydrake.common.yaml import yaml_load_typed
-
-from nerfcbf_drake.baselines.nerf_navigation import NerfNavConfig
+from nerfcbf_drake.baselines.settings import NerfNavConfig
 from nerfcbf_drake.config import TeleopConfig
-from nerfcbf_drake.errors import one_line
+from nerfcbf_drake.errors import UserError
+from nerfcbf_drake.options import check_options, load_yaml, option
 from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS
 from nerfcbf_drake.robots.dynamics import MODELS
 from nerfcbf_drake.safety.cbf import CbfConfig
@@ -35,77 +32,167 @@ from nerfcbf_drake.safety.cbf import CbfConfig
 # machine, each only where a step had taken over 2 s (docs/campaigns.md).
 CAMPAIGN_STEP_BUDGET_MS = 3.6e6
 
-# Families of nominal commands (see generator.FAMILY_HELP), in report order: the default.
 MAX_BOXES = 10  # Boxes per episode at most.
-FAMILIES = ("forward", "any", "reverse", "strafe", "spin-and-go", "adversarial", "teleop")
-# Families a campaign may name but does not run by default: `paper` is the paper's one
+MAX_WORKERS = 1024  # Ray actors at most (more than this machine's cores: a warning).
+# Families of nominal commands (see generator.FAMILY_HELP), in report order: the default...
+DefaultFamily = Literal[
+    "forward", "any", "reverse", "strafe", "spin-and-go", "adversarial", "teleop"
+]
+# ...and those a campaign may name but does not run by default: `paper` is the paper's one
 # manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite.
-EXTRA_FAMILIES = ("paper",)
+ExtraFamily = Literal["paper"]
+Family = Literal[DefaultFamily, ExtraFamily]
+FAMILIES = typing.get_args(DefaultFamily)
+EXTRA_FAMILIES = typing.get_args(ExtraFamily)
 # Controllers whose settings beyond `run` live in the campaign (`nerf_nav`).
 BASELINE_CONTROLLERS = ("nerf-navigation", "density-cbf")
+# The run options each episode's spec sets (`generator.teleop_config`), and those a headless
+# campaign with starts drawn in free space has no use for: the campaign's command line offers
+# every other run option's flag (`run.<key>`).
+EPISODE_KEYS = (
+    "dynamics",
+    "predictor",
+    "controller",
+    "scene",
+    "start",
+    "duration",
+    "headless",
+    "seed",
+    "out",
+    "policy",
+    "script",
+    "boxes",
+)
+NOT_CAMPAIGN_FLAGS = EPISODE_KEYS + ("realtime_rate", "meshcat_host", "allow_unsafe_start")
+
+
+def _campaign_run() -> TeleopConfig:
+    # NeRF mapping runs inline, so an episode never depends on how fast a mapping thread got
+    # CPU (the reason the paper experiments map inline too); the filter's wall-clock step
+    # watchdog is lifted (CAMPAIGN_STEP_BUDGET_MS) for the same reason: a campaign scores the
+    # filter's decisions, its step times are reported.
+    return TeleopConfig(mapping="inline", cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS))
+
+
+def _one_per_core() -> int:
+    import os
+
+    return os.cpu_count() or 1
 
 
 @dataclass
 class CampaignConfig:
     """A campaign: the cells (scene x plant x predictor x family) and how each episode runs."""
 
-    scenes: List[str] = field(default_factory=list)  # scene files; empty: the shipped Room1.
-    episodes: int = 210  # in total, dealt round-robin over the cells.
-    dynamics: List[str] = field(default_factory=lambda: ["single", "double", "dubins"])
-    predictors: List[str] = field(default_factory=lambda: ["ground-truth"])
-    families: List[str] = field(default_factory=lambda: list(FAMILIES))
-    controller: str = "visual-cbf"
-    seed: int = 0
-    episode_seconds: float = 8.0  # simulated seconds per episode.
-    timeout_s: float = 300.0  # wall seconds an episode may take before it counts as failed.
-    start_margin: float = 0.3  # meters of true clearance a start pose has at least.
-    # meters: starts lie within this planar distance of the scene's default start (a big
-    # scene's neighbourhood); 0: anywhere in the reachable free space.
-    start_radius: float = 0.0
-    speed: float = 1.0  # m/s: the top nominal speed of the scripted families.
-    out: str = "out/campaign"
-    address: str = ""  # a Ray cluster to join ("auto", "HOST:PORT"); empty: start one here.
-    # [min, max] boxes put into the scene per episode after mapping (campaign.boxes): the
-    # world changed since the map was built. Empty: no boxes.
-    boxes: List[int] = field(default_factory=list)
-    # Ray actors (episodes in flight), default one per core; 0: run in this process, no Ray.
-    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
-    # Episodes a Ray worker runs before it is replaced by a fresh process (0: never). Drake
-    # keeps every diagram built from Python LeafSystems alive (pydrake's reference cycles; see
-    # docs/campaigns.md), ~25 MB per 5 s episode, so a long-lived worker grows until the
-    # machine runs out of memory; a fresh process frees it. Results do not depend on it.
-    worker_episodes: int = 50
-    # ... or as soon as its resident memory exceeds this many MB after an episode (0: no
-    # limit). A NeRF episode leaks its map's working copy with the diagram (~200 MB measured),
-    # so NeRF workers reach this first.
-    worker_memory_mb: float = 3000.0
-    # Shared by every episode. NeRF mapping runs inline, so an episode never depends on how
-    # fast a mapping thread got CPU (the reason the paper experiments map inline too); the
-    # filter's wall-clock step watchdog is lifted (CAMPAIGN_STEP_BUDGET_MS) for the same
-    # reason: a campaign scores the filter's decisions, its step times are reported.
-    run: TeleopConfig = field(
-        default_factory=lambda: TeleopConfig(
-            mapping="inline", cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS)
-        )
+    scenes: List[str] = option(
+        default_factory=list,
+        help="scene files or shipped scene names (room1, multiroom, corridor_poles, office; "
+        "empty: Room1)",
+        flag="--scene",
+        metavar="PATH",
     )
-    # NeRF-Navigation's settings (controller nerf-navigation only; part of its identity then).
-    nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
+    episodes: int = option(
+        210,
+        help="episodes in total, dealt round-robin over the cells",
+        range="[1, 10000000]",
+        flag=True,
+    )
+    dynamics: List[str] = option(
+        default_factory=lambda: ["single", "double", "dubins"],
+        help="plants",
+        choices=MODELS,
+        flag=True,
+    )
+    predictors: List[str] = option(
+        default_factory=lambda: ["ground-truth"],
+        help="foresight models",
+        choices=PREDICTORS,
+        flag="--predictor",
+    )
+    families: List[Family] = option(
+        default_factory=lambda: list(FAMILIES),
+        help="nominal command families (paper: only when named)",
+        flag=True,
+        metavar="FAMILY",
+    )
+    controller: str = option("visual-cbf", help="the safety system", choices=CONTROLLERS, flag=True)
+    seed: int = option(0, help="seed of the campaign", range="[0, 4294967296)", flag=True)
+    episode_seconds: float = option(
+        8.0, help="simulated seconds per episode", range="(0, 1e5]", flag=True
+    )
+    timeout_s: float = option(
+        300.0,
+        help="wall seconds an episode may take before it counts as failed",
+        range="(0, 1e6]",
+        flag="--timeout",
+    )
+    start_margin: float = option(
+        0.3, help="true clearance of a start pose at least, m", range="[0, 100]", flag=True
+    )
+    start_radius: float = option(
+        0.0,
+        help="starts lie within this planar distance of the scene's default start, m (0: "
+        "anywhere in its reachable free space)",
+        range="[0, 1e4]",
+        flag=True,
+    )
+    speed: float = option(
+        1.0, help="top nominal speed of the scripted families, m/s", range="(0, 100]", flag=True
+    )
+    out: str = option("out/campaign", help="campaign directory (resumed if it exists)", flag=True)
+    address: str = option(
+        "", help="Ray cluster to join (auto, HOST:PORT; empty: a private local Ray)", flag=True
+    )
+    # The world changed since the map was built (campaign.boxes).
+    boxes: List[int] = option(
+        default_factory=list,
+        help="put MIN..MAX boxes into the scene per episode after mapping, one in the robot's "
+        "way (the NeRF map is stale there; empty: none)",
+        range=f"[1, {MAX_BOXES}]",
+        flag=True,
+        metavar=("MIN", "MAX"),
+    )
+    workers: int = option(
+        default_factory=_one_per_core,
+        help="parallel episodes, Ray actors (0: in this process)",
+        range=f"[0, {MAX_WORKERS}]",
+        flag=True,
+        shown="one per core",
+    )
+    # Drake keeps every diagram built from Python LeafSystems alive (pydrake's reference
+    # cycles; see docs/campaigns.md), ~25 MB per 5 s episode, so a long-lived worker grows
+    # until the machine runs out of memory; a fresh process frees it. Results do not depend
+    # on it.
+    worker_episodes: int = option(
+        50,
+        help="episodes a Ray worker runs before a fresh process replaces it (0: never)",
+        range="[0, 1000000]",
+        flag=True,
+    )
+    # A NeRF episode leaks its map's working copy with the diagram (~200 MB measured), so
+    # NeRF workers reach this first.
+    worker_memory_mb: float = option(
+        3000.0,
+        help="replace a Ray worker whose resident memory exceeds this after an episode, MB "
+        "(0: no limit)",
+        range="[0, 1e7]",
+        flag=True,
+    )
+    run: TeleopConfig = option(
+        default_factory=_campaign_run,
+        help="run options every episode shares (mapping inline and no step watchdog by default)",
+    )
+    nerf_nav: NerfNavConfig = option(
+        default_factory=NerfNavConfig,
+        help="NeRF-Navigation's settings (controller nerf-navigation only; part of its "
+        "identity then)",
+    )
 
-    def validate(self):
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+    def validate(self) -> "CampaignConfig":
+        """Returns self; raises `UserError` naming the key and the value that is wrong."""
+        check_options(self)
         if not self.dynamics or not self.predictors or not self.families:
-            raise ValueError("dynamics, predictors and families must each name at least one")
-        for d in self.dynamics:
-            if d not in MODELS:
-                raise ValueError(f"unknown dynamics '{d}'; choose one of {sorted(MODELS)}")
-        for p in self.predictors:
-            PREDICTORS.check(p)
-        for f in self.families:
-            if f not in FAMILIES + EXTRA_FAMILIES:
-                raise ValueError(
-                    f"unknown family '{f}'; choose one of {list(FAMILIES + EXTRA_FAMILIES)}"
-                )
+            raise UserError("dynamics, predictors and families must each name at least one")
         for name, values in (
             ("scenes", self.scenes),
             ("dynamics", self.dynamics),
@@ -113,63 +200,38 @@ class CampaignConfig:
             ("families", self.families),
         ):
             if len(set(values)) != len(values):
-                raise ValueError(f"{name} lists a value twice: {values}")
-        CONTROLLERS.check(self.controller)
-        if not (self.episode_seconds > 0 and math.isfinite(self.episode_seconds)):
-            raise ValueError(
-                f"episode_seconds must be positive and finite, got {self.episode_seconds}"
-            )
-        if not self.timeout_s > 0:
-            raise ValueError(f"timeout_s must be positive, got {self.timeout_s}")
-        if self.start_margin < 0:
-            raise ValueError(f"start_margin must be >= 0, got {self.start_margin}")
-        if not (self.start_radius >= 0 and math.isfinite(self.start_radius)):
-            raise ValueError(
-                f"start_radius must be >= 0 and finite (0: the whole reachable "
-                f"free space), got {self.start_radius}"
-            )
-        if not self.speed > 0:
-            raise ValueError(f"speed must be positive, got {self.speed}")
-        if self.boxes and (
-            len(self.boxes) != 2
-            or not 1 <= self.boxes[0] <= self.boxes[1]
-            or self.boxes[1] > MAX_BOXES
-        ):
-            raise ValueError(
+                raise UserError(f"{name} lists a value twice: {values}")
+        if self.boxes and (len(self.boxes) != 2 or not self.boxes[0] <= self.boxes[1]):
+            raise UserError(
                 f"boxes must be [min, max] with 1 <= min <= max <= {MAX_BOXES} "
                 f"(or empty: none), got {self.boxes}"
             )
         if self.run.boxes:
-            raise ValueError(
+            raise UserError(
                 "run.boxes: a campaign draws each episode's boxes itself; use boxes: [min, max]"
             )
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
-        if not self.worker_memory_mb >= 0:
-            raise ValueError(
-                f"worker_memory_mb must be >= 0 (0: no limit), got {self.worker_memory_mb}"
-            )
-        if self.worker_episodes < 0:
-            raise ValueError(
-                f"worker_episodes must be >= 0 (0: never replace), got {self.worker_episodes}"
+        if self.run.nerf_nav != NerfNavConfig():
+            raise UserError(
+                "run.nerf_nav: a campaign's NeRF-Navigation settings are its nerf_nav "
+                "(part of its identity)"
             )
         if not self.out:
-            raise ValueError("out must name a directory")
-        if not 0 <= self.seed < 2**32:
-            raise ValueError(f"seed must lie in [0, 2^32), got {self.seed}")
+            raise UserError("out must name a directory")
         # The per-episode keys (policy, script, start, ...) are the generator's; the rest of
         # `run` must make a valid run.
         dataclasses.replace(
             self.run, policy="stop", controller=self.controller, duration=self.episode_seconds
         ).validate()
+        self.nerf_nav.validate()
         return self
 
 
-def load_campaign_config(path=None):
-    """Reads a `CampaignConfig` from YAML (defaults for missing keys); None gives the defaults."""
+def load_campaign_config(path: Optional[str] = None) -> CampaignConfig:
+    """Reads a `CampaignConfig` from YAML (defaults for missing keys); None gives the defaults.
+
+    Raises:
+        UserError: one line naming the file, line and key (`options.load_yaml`).
+    """
     if path is None:
         return CampaignConfig()
-    try:
-        return yaml_load_typed(schema=CampaignConfig, filename=str(path), defaults=CampaignConfig())
-    except (RuntimeError, yaml.YAMLError) as e:  # Wrong keys or types; broken YAML.
-        raise ValueError(f"bad campaign config file {path}: {one_line(e)}") from None
+    return load_yaml(CampaignConfig, path, what="campaign config file")

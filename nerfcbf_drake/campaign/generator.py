@@ -31,7 +31,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
+from nerfcbf_drake.campaign.config import CampaignConfig
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes import free_space
 from nerfcbf_drake.scenes.boxes import SceneBox
@@ -342,22 +342,11 @@ class EpisodeGenerator:
 
 
 def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""):
-    """The `TeleopConfig` of one episode: the campaign's shared `run` options plus the spec.
-
-    For a baseline controller it is an `experiments.runner.ExperimentConfig` that also carries
-    the campaign's `nerf_nav` and the shared ground-truth density cache."""
-    run = config.run
-    if config.controller in BASELINE_CONTROLLERS:
-        from nerfcbf_drake.cache import cache_root
-        from nerfcbf_drake.experiments.runner import ExperimentConfig
-
-        run = ExperimentConfig(
-            **{f.name: getattr(run, f.name) for f in dataclasses.fields(type(run))},
-            nerf_nav=config.nerf_nav,
-            cache_dir=str(cache_root() / "density"),
-        )
+    """The `TeleopConfig` of one episode: the campaign's shared `run` options (with its
+    `nerf_nav`) plus the spec."""
     return dataclasses.replace(
-        run,
+        config.run,
+        nerf_nav=config.nerf_nav,
         dynamics=spec.dynamics,
         predictor=spec.predictor,
         controller=config.controller,

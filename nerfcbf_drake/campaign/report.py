@@ -110,10 +110,8 @@ def worst_episodes(rows, count=WORST):
 
 def write_replay_config(config, row, out_dir, generator=None):
     """Writes the episode's TeleopConfig as YAML; returns (path, command line to rerun it)."""
-    from pydrake.common.yaml import yaml_dump_typed
-
     from nerfcbf_drake.campaign.generator import EpisodeGenerator, teleop_config
-    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.options import dump_yaml
 
     generator = generator or EpisodeGenerator(config)
     spec = generator.spec(int(row["episode_id"]))
@@ -122,7 +120,7 @@ def write_replay_config(config, row, out_dir, generator=None):
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"episode_{spec.episode_id:06d}.yaml"
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml_dump_typed(run, schema=TeleopConfig))
+    tmp.write_text(dump_yaml(run))
     os.replace(tmp, path)
     command = (
         f"python -m diagrams.room1_teleop --config {path} --headless "

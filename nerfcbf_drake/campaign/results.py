@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfcbf_drake.errors import UserError
+
 JOURNAL = "episodes.jsonl"
 TABLE = "results.parquet"
 
@@ -375,7 +377,7 @@ def compare_dirs(a_dir, b_dir, common_only=False):
 
     a_parts, b_parts = campaigns(a_dir), campaigns(b_dir)
     if not a_parts and not b_parts:
-        raise ValueError(f"neither {a_dir} nor {b_dir} holds a campaign results table")
+        raise UserError(f"neither {a_dir} nor {b_dir} holds a campaign results table")
     lines = (
         []
         if common_only

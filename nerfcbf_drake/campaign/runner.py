@@ -32,6 +32,7 @@ from typing import Callable, Optional
 from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
 from nerfcbf_drake.campaign.generator import EpisodeGenerator, EpisodeSpec, teleop_config
 from nerfcbf_drake.campaign.results import ResultStore, episode_row, failed_row
+from nerfcbf_drake.errors import UserError
 
 SETTINGS_FILE = "campaign.json"
 # Settings that change which episodes exist or what they mean; the rest (workers, address,
@@ -307,7 +308,7 @@ def check_settings(config: CampaignConfig, out_dir) -> None:
             {k: old[k] for k in IDENTITY_KEYS + ("nerf_nav",) if k in old}, settings, default
         )
         if changed:
-            raise ValueError(
+            raise UserError(
                 f"{out_dir} holds a campaign with other settings ({', '.join(changed)}"
                 "); use another --out or the same settings to resume"
             )

@@ -1,7 +1,8 @@
 """Campaign suites: a named list of campaign parts, run one after another, with one report.
 
-A suite is YAML loaded with `yaml_load_typed` (unknown keys are an error; `compare_with: NAME`
-makes the report compare a part with another episode by episode, `paired_comparison`):
+A suite is YAML loaded with `options.load_yaml` (unknown and repeated keys are an error;
+`compare_with: NAME` makes the report compare a part with another episode by episode,
+`paired_comparison`):
 
     description: what the suite is for
     parts:
@@ -23,15 +24,13 @@ import math
 import os
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
-import yaml
-from pydrake.common.yaml import yaml_load_typed
-
 from nerfcbf_drake.campaign.config import CampaignConfig
-from nerfcbf_drake.errors import one_line
+from nerfcbf_drake.errors import UserError, one_line
+from nerfcbf_drake.options import load_yaml, option
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 REPORT = "REPORT.md"
@@ -45,19 +44,20 @@ class SuitePart(CampaignConfig):
     """One campaign of a suite: a `CampaignConfig` (its `out` comes from the suite's) and a
     name, the directory under the suite's output it runs into."""
 
-    name: str = ""
-    description: str = ""  # one line for the suite report's settings column.
-    # Another part's name: the suite report compares this part with it episode by episode
-    # over the episodes both ran identically (same id, cell, start, seed and boxes).
-    compare_with: str = ""
+    name: str = option("", help="the part's directory under the suite's output")
+    description: str = option("", help="one line for the suite report's settings column")
+    # Over the episodes both ran identically (same id, cell, start, seed and boxes).
+    compare_with: str = option(
+        "", help="another part's name: the suite report compares the two episode by episode"
+    )
 
 
 @dataclass
 class SuiteConfig:
     """A suite: its parts, run in order."""
 
-    description: str = ""
-    parts: List[SuitePart] = field(default_factory=list)
+    description: str = option("", help="what the suite is for")
+    parts: List[SuitePart] = option(default_factory=list, help="the campaigns, run in order")
 
 
 def shipped_suites() -> List[str]:
@@ -73,23 +73,20 @@ def suite_path(name_or_file) -> Path:
     shipped = SUITES_DIR / f"{name_or_file}.yaml"
     if shipped.is_file():
         return shipped
-    raise ValueError(
+    raise UserError(
         f"unknown suite '{name_or_file}': not a file and not a shipped suite "
         f"({', '.join(shipped_suites())})"
     )
 
 
 def load_suite(name_or_file) -> SuiteConfig:
-    """Reads and validates a suite; a bad file raises ValueError with one line naming it."""
+    """Reads and validates a suite; a bad file raises `UserError` with one line naming it."""
     path = suite_path(name_or_file)
-    try:
-        suite = yaml_load_typed(schema=SuiteConfig, filename=str(path), defaults=SuiteConfig())
-    except (RuntimeError, yaml.YAMLError) as e:  # Wrong keys or types; broken YAML.
-        raise ValueError(f"bad suite file {path}: {one_line(e)}") from None
+    suite = load_yaml(SuiteConfig, path, what="suite file")
     try:
         return validate_suite(suite)
     except ValueError as e:
-        raise ValueError(f"suite file {path}: {one_line(e)}") from None
+        raise UserError(f"suite file {path}: {one_line(e)}") from None
 
 
 def validate_suite(suite: SuiteConfig) -> SuiteConfig:

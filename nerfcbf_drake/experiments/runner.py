@@ -26,14 +26,6 @@ FAR_M = 1.0  # meters; "far from the wall" for NeRF-Navigation's early-intervent
 
 
 @dataclass
-class ExperimentConfig(TeleopConfig):
-    """`TeleopConfig` plus the baselines' settings (read by `make_baseline_controller`)."""
-
-    nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
-    cache_dir: str = ""  # where the ground-truth density grid is cached; empty: no cache.
-
-
-@dataclass
 class Plan:
     """How much of everything to run."""
 
@@ -226,7 +218,7 @@ class ExperimentRunner:
         return start
 
     def config(self, dynamics, controller, predictor, seed, nav=None, duration=None, **cbf):
-        cfg = ExperimentConfig(
+        cfg = TeleopConfig(
             dynamics=dynamics,
             policy="forward",
             predictor=predictor,
@@ -238,7 +230,6 @@ class ExperimentRunner:
             start=[float(v) for v in self.start_for(seed)],
             forward_magnitude=1.0,
             nerf_nav=nav or self.plan.nav,
-            cache_dir=self.cache_dir,
             mapping=self.plan.mapping,
         )
         cfg.cbf = dataclasses.replace(cfg.cbf, **cbf)

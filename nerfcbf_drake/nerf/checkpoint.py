@@ -214,6 +214,8 @@ def read_payload(path):
 
 def _read(path):
     path = Path(path)
+    if path.is_dir():
+        raise MapCheckpointError(f"map checkpoint {path} is a directory, not a checkpoint file")
     if not path.is_file():
         raise MapCheckpointError(f"map checkpoint not found: {path}")
     if path.stat().st_size == 0:

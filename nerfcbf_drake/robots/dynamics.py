@@ -15,20 +15,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nerfcbf_drake.options import check_options, option
+
 
 @dataclass
 class PlantLimits:
     """Actuation limits; commands are saturated to these before they act."""
 
-    max_speed: float = 2.0  # m/s, norm of the planar velocity.
-    max_acceleration: float = 3.0  # m/s^2, norm of the planar acceleration (double integrator).
-    max_yaw_rate: float = 2.0  # rad/s.
+    max_speed: float = option(2.0, help="norm of the planar velocity, m/s", range="(0, 100]")
+    max_acceleration: float = option(
+        3.0, help="norm of the planar acceleration (double integrator), m/s^2", range="(0, 1000]"
+    )
+    max_yaw_rate: float = option(2.0, help="yaw rate, rad/s", range="(0, 100]")
 
     def validate(self):
-        for name in ("max_speed", "max_acceleration", "max_yaw_rate"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"plant limit {name} must be positive, got {getattr(self, name)}")
-        return self
+        return check_options(self)
 
 
 def _clip_norm(vectors, limit):

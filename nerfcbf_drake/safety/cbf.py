@@ -7,10 +7,9 @@ search's parameters. The pixel rules (`min_depth`) and the barrier formula (`bar
 `barrier`; they are importable from here too.
 """
 
-import math
-import numbers
 from dataclasses import dataclass
 
+from nerfcbf_drake.options import check_options, option
 from nerfcbf_drake.safety.barrier import VisualBarrier, barrier, min_depth  # noqa: F401 (re-exported)
 from nerfcbf_drake.safety.search import CandidateSearch, FilterResult  # noqa: F401 (re-exported)
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
@@ -20,25 +19,56 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S
 class CbfConfig:
     """Parameters of the barrier and of the candidate search (paper defaults)."""
 
-    d_c: float = 0.1  # meters; minimum safe clearance.
-    alpha: float = 0.5  # in (0, 1); allowed rate of approach to the boundary.
-    beta: float = 1.0  # seconds; velocity weight of the double-integrator barrier.
-    batch_size: int = 10  # candidates rendered per batch.
-    max_batches: int = 5  # search budget: at most this many batches per step.
-    candidate_std: float = 1.0  # candidates ~ N(0, candidate_std^2 I), as in the paper.
+    d_c: float = option(
+        0.1,
+        help="minimum safe clearance, m (the density CBF: a density level in 1/m, negative)",
+        flag=True,
+    )
+    alpha: float = option(
+        0.5, help="allowed rate of approach to the boundary", range="(0, 1)", flag=True
+    )
+    beta: float = option(
+        1.0,
+        help="velocity weight of the double-integrator barrier, s",
+        range="[0, 1e3]",
+        flag=True,
+    )
+    batch_size: int = option(
+        10, help="candidate commands rendered per batch", range="[1, 10000]", flag=True
+    )
+    max_batches: int = option(
+        5, help="search budget: batches per filter step at most", range="[1, 1000]"
+    )
+    candidate_std: float = option(
+        1.0, help="candidates ~ N(0, candidate_std^2 I), as in the paper", range="(0, 1e3]"
+    )
     # Of the first batch, this many candidates lie on the segment from the nominal command to the
     # braking command (evenly spaced, braking last). They find the least intervention along the
     # most natural direction (slow down) so the search rarely needs a second batch.
-    line_search_candidates: int = 5
-    max_invalid_fraction: float = 0.5  # images with more NaN pixels than this are unusable.
-    seed: int = 0
-    # Wall-clock budget of one filter step (ms): a step that overruns it brakes and is flagged
-    # (a watchdog, not a real-time target: generous enough for a loaded 2-core machine).
-    step_budget_ms: float = 2000.0
+    line_search_candidates: int = option(
+        5,
+        help="candidates of the first batch on the line from the nominal command to braking "
+        "(at most batch_size)",
+        range="[0, 10000]",
+    )
+    max_invalid_fraction: float = option(
+        0.5, help="an image with more NaN pixels than this is unusable", range="[0, 1)"
+    )
+    seed: int = option(0, help="seed of the candidate draws", range="[0, 4294967296)")
+    # A watchdog, not a real-time target: generous enough for a loaded 2-core machine.
+    step_budget_ms: float = option(
+        2000.0,
+        help="wall-clock budget of one filter step, ms: a step that overruns it brakes (flagged)",
+        range="(0, 1e9]",
+    )
     # With a predictor that takes a margin off its depths (the NeRF map), the rate condition
     # is on the predicted barrier: its reference is the prediction at the current state when
     # that is worse than the observation and still safe (search.py: "robust reference").
-    robust_reference: bool = True
+    robust_reference: bool = option(
+        True,
+        help="with a margin-taking predictor, the rate condition's reference is the "
+        "prediction at the current state when that is worse and still safe",
+    )
 
     def validate(self):
         """Checks every number (finite, in range); raises ValueError naming the key.
@@ -46,49 +76,12 @@ class CbfConfig:
         d_c's range depends on the barrier (meters for the visual CBF, 1/m and negative for the
         density CBF): `validate_for_camera` checks it for the visual barrier.
         """
-        for name in (
-            "d_c",
-            "alpha",
-            "beta",
-            "candidate_std",
-            "max_invalid_fraction",
-            "step_budget_ms",
-        ):
-            value = getattr(self, name)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, numbers.Real)
-                or not math.isfinite(value)
-            ):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-        for name in ("batch_size", "max_batches", "line_search_candidates", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-                raise ValueError(f"{name} must be an integer, got {value!r}")
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"alpha must lie in (0, 1), got {self.alpha}")
-        if self.beta < 0.0:
-            raise ValueError(f"beta must be non-negative, got {self.beta}")
-        if self.batch_size < 1 or self.max_batches < 1:
-            raise ValueError(
-                f"batch_size and max_batches must be >= 1, got {self.batch_size}, "
-                f"{self.max_batches}"
-            )
-        if not 0 <= self.line_search_candidates <= self.batch_size:
+        check_options(self)
+        if not self.line_search_candidates <= self.batch_size:
             raise ValueError(
                 "line_search_candidates must lie in [0, batch_size], got "
                 f"{self.line_search_candidates}"
             )
-        if self.candidate_std <= 0.0:
-            raise ValueError(f"candidate_std must be positive, got {self.candidate_std}")
-        if not 0.0 <= self.max_invalid_fraction < 1.0:
-            raise ValueError(
-                f"max_invalid_fraction must lie in [0, 1), got {self.max_invalid_fraction}"
-            )
-        if self.seed < 0:
-            raise ValueError(f"seed must be non-negative, got {self.seed}")
-        if not self.step_budget_ms > 0.0:
-            raise ValueError(f"step_budget_ms must be positive, got {self.step_budget_ms}")
         return self
 
     def validate_for_camera(self, camera_config=None):

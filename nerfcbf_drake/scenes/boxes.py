@@ -15,13 +15,14 @@ sy, sz], yaw: 0.3}]`), so a run or a campaign episode with boxes reruns from its
 import copy
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import List, Sequence
 
 import numpy as np
 from pydrake.geometry import Box, IllustrationProperties, PerceptionProperties, Rgba
 from pydrake.math import RigidTransform, RollPitchYaw
 
+from nerfcbf_drake.options import check_options, option
 from nerfcbf_drake.scenes.scene import Scene, SceneGeometry, shape_triangles
 
 BOX_RGBA = (0.72, 0.55, 0.36, 1.0)  # Cardboard brown.
@@ -31,11 +32,14 @@ BOX_RGBA = (0.72, 0.55, 0.36, 1.0)  # Cardboard brown.
 class SceneBox:
     """An upright box in the world frame."""
 
-    center: List[float] = field(default_factory=list)  # [x, y, z] of its centre, m.
-    size: List[float] = field(default_factory=list)  # [sx, sy, sz] edge lengths, m.
-    yaw: float = 0.0  # rotation about z, rad.
+    center: List[float] = option(default_factory=list, help="[x, y, z] of its centre, m")
+    size: List[float] = option(
+        default_factory=list, help="[sx, sy, sz] edge lengths, m", range="(0, 1e4]"
+    )
+    yaw: float = option(0.0, help="rotation about z, rad", range="[-1e3, 1e3]")
 
     def validate(self, where="box"):
+        check_options(self, f"{where}.")
         if len(self.center) != 3 or not all(math.isfinite(v) for v in self.center):
             raise ValueError(f"{where}.center must be [x, y, z] (finite), got {self.center}")
         if len(self.size) != 3 or not all(math.isfinite(v) and v > 0 for v in self.size):

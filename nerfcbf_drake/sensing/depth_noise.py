@@ -39,6 +39,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.sensors import ImageDepth32F
 
+from nerfcbf_drake.options import check_options, option
 from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, SENSOR_CAPTURE_OFFSET_S
 
@@ -108,28 +109,73 @@ class DepthNoiseConfig:
     Every sensor parameter left None takes the preset's value; `resolved()` fills them in.
     """
 
-    preset: str = "none"  # none | d435 | kinect-v1.
-    frame_drop: float = 0.0  # probability that a frame is never delivered.
-    latency_ms: float = 0.0  # delivery delay, taken in whole control periods (rounded up).
+    preset: str = option(
+        "none",
+        help="the depth sensor simulated (none: Drake's render as is)",
+        choices=PRESETS,
+        flag="--depth-noise",
+    )
+    frame_drop: float = option(
+        0.0,
+        help="probability that a depth frame is never delivered",
+        range="[0, 1)",
+        flag=True,
+        metavar="P",
+    )
+    latency_ms: float = option(
+        0.0,
+        help="depth frame delivery delay, ms (taken in whole control periods, rounded up)",
+        range="[0, 1e4]",
+        flag=True,
+        metavar="MS",
+    )
     # The filter's reading of this sensor (see `depth_validity`):
-    max_frame_age_s: float = 0.25  # an older frame makes the filter brake (flagged).
-    near_margin_m: float = 0.05  # slack on the depth below which a hole counts as too near.
+    max_frame_age_s: float = option(
+        0.25, help="an older frame makes the filter brake (flagged), s", range="(0, 1e3]"
+    )
+    near_margin_m: float = option(
+        0.05, help="slack on the depth below which a hole counts as too near, m", range="[0, 10]"
+    )
     # Sensor parameters (None: the preset's).
-    sigma_law: Optional[str] = None  # none | stereo | quadratic.
-    baseline_m: Optional[float] = None  # stereo baseline B.
-    subpixel: Optional[float] = None  # stereo disparity RMS (px of the real sensor).
-    sensor_width_px: Optional[int] = None  # the real sensor's horizontal resolution.
-    sigma_a_m: Optional[float] = None  # quadratic law: sigma = a + b (z - z0)^2.
-    sigma_b_per_m: Optional[float] = None
-    sigma_z0_m: Optional[float] = None
-    lateral_sigma_px: Optional[float] = None  # lateral jitter, px of the real sensor.
-    min_range_m: Optional[float] = None  # nearer pixels read 0.
-    max_range_m: Optional[float] = None  # farther pixels (and +inf) read 0.
-    dropout: Optional[float] = None  # probability that any pixel reads 0.
-    edge_hole_prob: Optional[float] = None  # far-side pixels of a depth edge that read 0.
-    flying_pixel_prob: Optional[float] = None  # edge pixels that read between the two sides.
-    edge_jump_rel: Optional[float] = None  # a neighbour differing by this fraction is an edge.
-    depth_unit_m: Optional[float] = None  # quantisation step of the driver's depth.
+    sigma_law: Optional[str] = option(
+        None, help="axial noise law (null: the preset's)", choices=SIGMA_LAWS
+    )
+    baseline_m: Optional[float] = option(None, help="stereo baseline B, m", range="[0, 10]")
+    subpixel: Optional[float] = option(
+        None, help="stereo disparity RMS, px of the real sensor", range="[0, 100]"
+    )
+    sensor_width_px: Optional[int] = option(
+        None, help="the real sensor's horizontal resolution, px", range="[0, 100000]"
+    )
+    sigma_a_m: Optional[float] = option(
+        None, help="quadratic law: sigma = a + b (z - z0)^2; a, m", range="[0, 10]"
+    )
+    sigma_b_per_m: Optional[float] = option(None, help="quadratic law's b, 1/m", range="[0, 10]")
+    sigma_z0_m: Optional[float] = option(None, help="quadratic law's z0, m", range="[0, 100]")
+    lateral_sigma_px: Optional[float] = option(
+        None, help="lateral jitter, px of the real sensor", range="[0, 100]"
+    )
+    min_range_m: Optional[float] = option(
+        None, help="nearer pixels read 0, m (null: the preset's)", range="[0, 1e3]"
+    )
+    max_range_m: Optional[float] = option(
+        None, help="farther pixels (and +inf) read 0, m", range="(0, inf]"
+    )
+    dropout: Optional[float] = option(
+        None, help="probability that any pixel reads 0", range="[0, 1)"
+    )
+    edge_hole_prob: Optional[float] = option(
+        None, help="far-side pixels of a depth edge that read 0", range="[0, 1)"
+    )
+    flying_pixel_prob: Optional[float] = option(
+        None, help="edge pixels that read between the two sides", range="[0, 1)"
+    )
+    edge_jump_rel: Optional[float] = option(
+        None, help="a neighbour differing by this fraction is an edge", range="[0, 100]"
+    )
+    depth_unit_m: Optional[float] = option(
+        None, help="quantisation step of the driver's depth, m", range="[0, 1]"
+    )
 
     def resolved(self) -> "DepthNoiseConfig":
         """A copy with every None sensor parameter set from the preset."""
@@ -141,11 +187,7 @@ class DepthNoiseConfig:
         return dataclasses.replace(self, **values)
 
     def validate_preset(self):
-        if self.preset not in PRESETS:
-            raise ValueError(
-                f"depth_noise.preset: unknown sensor '{self.preset}'; choose one of "
-                f"{sorted(PRESETS)}"
-            )
+        check_options(self, "depth_noise.")
 
     @property
     def is_identity(self):
@@ -172,35 +214,8 @@ class DepthNoiseConfig:
 
     def validate(self, period: float = CONTROL_PERIOD_S) -> "DepthNoiseConfig":
         """Raises ValueError naming the key when a value is out of range."""
+        check_options(self, "depth_noise.")
         r = self.resolved()
-        if r.sigma_law not in SIGMA_LAWS:
-            raise ValueError(
-                f"depth_noise.sigma_law must be one of {SIGMA_LAWS}, got '{r.sigma_law}'"
-            )
-        for key in ("frame_drop", "dropout", "edge_hole_prob", "flying_pixel_prob"):
-            value = getattr(r, key)
-            if not (isinstance(value, (int, float)) and 0.0 <= value < 1.0):
-                raise ValueError(f"depth_noise.{key} must lie in [0, 1), got {value!r}")
-        for key in (
-            "latency_ms",
-            "near_margin_m",
-            "baseline_m",
-            "subpixel",
-            "sigma_a_m",
-            "sigma_b_per_m",
-            "sigma_z0_m",
-            "lateral_sigma_px",
-            "min_range_m",
-            "edge_jump_rel",
-            "depth_unit_m",
-        ):
-            value = getattr(r, key)
-            if value is not None and not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"depth_noise.{key} must be a finite number >= 0, got {value!r}")
-        if not (math.isfinite(self.max_frame_age_s) and self.max_frame_age_s > 0.0):
-            raise ValueError(
-                f"depth_noise.max_frame_age_s must be positive, got {self.max_frame_age_s!r}"
-            )
         if r.min_range_m is not None and not r.max_range_m > r.min_range_m:
             raise ValueError(
                 f"depth_noise.max_range_m ({r.max_range_m}) must exceed "

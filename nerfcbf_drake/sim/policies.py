@@ -13,11 +13,13 @@ integrator's teleop to turn desired velocities into accelerations) and output `c
     `ScriptedKeyboard` stands in for Meshcat), for campaigns of teleop-like episodes.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import List
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
+
+from nerfcbf_drake.options import option
 
 TELEOP_SPEED = 0.5  # m/s per key.
 TELEOP_YAW_RATE = 0.8  # rad/s per key.
@@ -84,8 +86,11 @@ def forward_policy(model, magnitude=1.0):
 class ScriptSegment:
     """From `start` seconds on, ask for `command` (until the next segment starts)."""
 
-    start: float = 0.0
-    command: List[float] = field(default_factory=list)
+    start: float = option(0.0, help="seconds from the start of the run", range="[0, 1e6]")
+    command: List[float] = option(
+        default_factory=list,
+        help="the plant's command (velocity and key scripts: [forward, left, yaw])",
+    )
 
 
 class _PiecewiseConstant:
