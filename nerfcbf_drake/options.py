@@ -191,6 +191,7 @@ class _Converter:
         self.loader = loader
         self.what = what  # "config file", "suite file": how messages name the file.
         self.nodes = 0
+        self.key_line = 1  # The line of the mapping key whose value is being read.
 
     def fail(self, node: yaml.Node, key: str, what: str) -> UserError:
         named = f"key '{key}': " if key else ""
@@ -199,9 +200,11 @@ class _Converter:
     def convert(self, node: yaml.Node, tp: Any, key: str, current: Any, depth: int = 0) -> Any:
         self.nodes += 1
         if self.nodes > MAX_YAML_NODES or depth > MAX_YAML_DEPTH:
+            # An aliased node keeps the line of its anchor: name the key being read instead.
             raise UserError(
-                f"bad {self.what} {_where(self.path, node)}: the document expands to more "
-                f"than {MAX_YAML_NODES} values or {MAX_YAML_DEPTH} levels (an alias bomb?)"
+                f"bad {self.what} {self.path}, line {self.key_line}: key '{key}': the "
+                f"document expands to more than {MAX_YAML_NODES} values or {MAX_YAML_DEPTH} "
+                "levels (an alias bomb?)"
             )
         inner = _optional_of(tp)
         if inner is not None:
@@ -294,6 +297,7 @@ class _Converter:
                     f"twice (first at line {seen[name].start_mark.line + 1})"
                 )
             seen[name] = key_node
+            self.key_line = key_node.start_mark.line + 1
             value = self.convert(
                 value_node, field_types[name], dotted, getattr(result, name), depth + 1
             )
@@ -339,7 +343,8 @@ def load_yaml(
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         line = f", line {mark.line + 1}" if mark is not None else ""
-        raise UserError(f"bad {what} {name}{line}: {one_line(e.problem or e)}") from None
+        problem = "; ".join(p for p in (e.context, e.problem) if p) or one_line(e)
+        raise UserError(f"bad {what} {name}{line}: {problem}") from None
     except yaml.YAMLError as e:  # A scalar its tag cannot construct, a stream error.
         raise UserError(f"bad {what} {name}: {one_line(e)}") from None
     finally:
@@ -627,21 +632,34 @@ def default_text(spec: OptionSpec) -> str:
 
 
 def allowed(spec: OptionSpec) -> str:
-    """The option's choices or range, as the table shows them."""
-    if spec.info.choices is not None:
-        return ", ".join(_choice_names(spec.info.choices))
+    """The option's type with its choices or range, as the tables show them: `float in
+    [0, 1)`, `one of a, b`, `list of float (finite)`, `mapping`."""
     tp = spec.type
-    item = typing.get_args(tp)[0] if typing.get_origin(tp) in (list, List) else tp
-    if typing.get_origin(item) is typing.Literal:
-        return ", ".join(typing.get_args(item))
-    if spec.info.range is not None:
-        return str(spec.info.range)
+    listed = typing.get_origin(tp) in (list, List)
+    item = typing.get_args(tp)[0] if listed else tp
     base = _optional_of(item) or item
-    if base in (int, float) or (
-        typing.get_origin(base) in (tuple, Tuple) and typing.get_args(base)[0] in (int, float)
-    ):
-        return "finite"
-    return ""
+    names = (
+        _choice_names(spec.info.choices)
+        if spec.info.choices is not None
+        else list(typing.get_args(base))
+        if typing.get_origin(base) is typing.Literal
+        else None
+    )
+    if names is not None:
+        text = "one of " + ", ".join(names)
+    elif base in (int, float):
+        rng = spec.info.range
+        text = f"{base.__name__} in {rng}" if rng is not None else f"{base.__name__} (finite)"
+    elif typing.get_origin(base) in (tuple, Tuple):
+        rng = spec.info.range
+        text = type_name(base) + (f" in {rng}" if rng is not None else "")
+    else:
+        text = type_name(base)
+    if _optional_of(item) is not None:
+        text += " or null"
+    if not listed:
+        return text
+    return "list, each " + text if names is not None else "list of " + text
 
 
 def markdown_cell(text: str) -> str:
