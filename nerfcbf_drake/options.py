@@ -21,6 +21,7 @@ and a list of numbers takes one value per `metavar` entry.
 
 import argparse
 import dataclasses
+import functools
 import math
 import numbers
 import types
@@ -126,8 +127,9 @@ def info_of(f: dataclasses.Field) -> OptionInfo:
 # Types.
 
 
+@functools.lru_cache(maxsize=None)
 def hints(schema: type) -> Dict[str, Any]:
-    """The resolved type of every field of dataclass `schema`."""
+    """The resolved type of every field of dataclass `schema` (cached: classes do not change)."""
     return typing.get_type_hints(schema)
 
 

@@ -85,16 +85,19 @@ def test_runs_are_reproducible_and_seeds_differ(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dynamics", ["single", "double"])
-def test_nerf_navigation_runs_repeat_exactly(tmp_path, dynamics):
+def test_nerf_navigation_runs_repeat_exactly(tmp_path, monkeypatch, dynamics):
     """The baseline is a function of its seed: the same short NeRF-Navigation episode twice
     (ground-truth density, the --quick plan) gives the same commands bit for bit, whether the
     density grid is built (cold cache) or loaded (warm), and whatever torch's thread count."""
     import torch
 
+    from nerfcbf_drake.cache import CACHE_ENV, DEPRECATED_CACHE_ENV
+
+    monkeypatch.delenv(DEPRECATED_CACHE_ENV, raising=False)
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))  # Cold: the first run builds the grid.
     plan = runner.make_plan(quick=True)
     plan.duration = 2.5  # From 2.5 m at the wall: the planner feels it within the horizon.
     runs = runner.ExperimentRunner(tmp_path, plan, "ground-truth", seed=1)
-    runs.cache_dir = str(tmp_path / "density")  # Cold: the first run builds the grid.
     threads = torch.get_num_threads()
     try:
         a = runs.run_setting("a", dynamics, "nerf-navigation", 1)["ground-truth"][0]

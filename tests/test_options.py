@@ -578,3 +578,18 @@ def test_shipped_suites_load():
     for name in ("full", "paper", "trust"):
         suite = load_suite(name)
         assert isinstance(suite, SuiteConfig) and suite.parts
+
+
+def test_every_documented_config_and_replay_loads_and_validates():
+    """The campaign configs and episode replays committed under docs/ load with the loader
+    (written by Drake's yaml_dump_typed before it) and make valid runs."""
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parent.parent / "docs" / "campaign_results"
+    configs = sorted(docs.glob("**/config.yaml"))
+    replays = sorted(docs.glob("**/replay/*.yaml"))
+    assert configs and len(replays) > 100
+    for path in configs:
+        load_campaign_config(path).validate()
+    for path in replays:
+        load_config(path).validate()

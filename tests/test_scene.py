@@ -835,7 +835,8 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, capsys, case):
         scene.write_bytes(b"v 0 0 zero\nf 1 2 3\n")
     elif case == "urdf_mesh":
         scene = _write_urdf(tmp_path / "room.urdf", "nowhere.obj")
-    elif case == "scene_up":  # The YAML key (the flag's choices are argparse's).
+    elif case == "scene_up":  # The YAML key (the flag's choices are argparse's): the config's
+        # validation names it before the scene is read.
         scene = _write_textured_obj(tmp_path, normals=True)
         (tmp_path / "c.yaml").write_text("scene_up: x\n")
         extra = ["--config", str(tmp_path / "c.yaml")]
@@ -856,7 +857,8 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, capsys, case):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert len(err) == 1 and err[0].startswith("error: "), err
-    assert scene.name in err[0] and "Traceback" not in err[0]
+    named = "scene_up must be one of z, y, got 'x'" if case == "scene_up" else scene.name
+    assert named in err[0] and "Traceback" not in err[0]
 
 
 def test_cli_scene_up_reaches_the_run(tmp_path, capsys):

@@ -1,6 +1,6 @@
 """Evaluation campaigns: many randomized episodes per scene, run on Ray, scored by ground truth.
 
-  * `config`: `CampaignConfig`, what a campaign runs (YAML via `yaml_load_typed`).
+  * `config`: `CampaignConfig`, what a campaign runs (YAML via `options.load_yaml`).
   * `generator`: reproducible episodes (start poses in the room's connected free space, nominal
     families); episode i depends only on the campaign's settings, its seed and i.
   * `runner`: Ray actors that keep scenes (and maps) warm and run episodes through
