@@ -181,6 +181,13 @@ class StrictLoader(yaml.SafeLoader):
     bounded), and a mapping's keys are checked (unknown, repeated) with their line numbers."""
 
 
+# The scalar tags a config may hold (resolved from plain text, or written out, or "!" for a
+# quoted string); any other (python/object, a custom one) is refused, never constructed.
+_PLAIN_TAGS = {"!"} | {
+    f"tag:yaml.org,2002:{t}" for t in ("str", "int", "float", "bool", "timestamp")
+}
+
+
 def _where(path: str, node: yaml.Node) -> str:
     return f"{path}, line {node.start_mark.line + 1}"
 
@@ -234,9 +241,17 @@ class _Converter:
         if not isinstance(node, yaml.ScalarNode):
             kind = "a mapping" if isinstance(node, yaml.MappingNode) else "a list"
             raise self.fail(node, key, f"expected {type_name(tp)}, got {kind}")
-        value = self.loader.construct_object(node, deep=True)
-        plain = node.style is None
-        if tp is float and isinstance(value, str) and plain:
+        if self._is_null(node):
+            raise self.fail(node, key, f"expected {type_name(tp)}, got null")
+        if node.tag not in _PLAIN_TAGS:
+            raise self.fail(node, key, f"tag {node.tag} is not supported")
+        if tp is str:  # The text as written: `mapping: off`, `description: 2021` are names.
+            return node.value
+        try:
+            value = self.loader.construct_object(node, deep=True)
+        except (yaml.YAMLError, ValueError, OverflowError) as e:  # `!!float x`, a bad date.
+            raise self.fail(node, key, one_line(getattr(e, "problem", None) or e)) from None
+        if tp is float and isinstance(value, str) and node.style is None:
             # YAML 1.2 reads 3.6e6 as a number (PyYAML's 1.1 as text), JSON writes Infinity.
             try:
                 return float(value)
@@ -244,8 +259,6 @@ class _Converter:
                 pass
         if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
-        if tp is str and plain and isinstance(value, (int, float)) and not isinstance(value, bool):
-            return node.value  # A name written as a number (`description: 2021`).
         if isinstance(value, tp) and not (tp is int and isinstance(value, bool)):
             return value
         raise self.fail(node, key, f"expected {type_name(tp)}, got {node.value!r}")

@@ -81,6 +81,9 @@ def test_yaml_reads_every_kind_of_field_and_keeps_nested_defaults(tmp_path):
     # YAML 1.2 numbers PyYAML reads as text, and JSON's Infinity, are numbers for a float key.
     assert load_yaml(Inner, text="gain: 3.6e6").gain == 3.6e6
     assert load_yaml(Toy, text='{"rate": Infinity}').rate == math.inf
+    # A str option takes the text as written, where YAML 1.1 would read a bool or a number.
+    assert load_yaml(TeleopConfig, text="mapping: off\nmap: 2021\n").mapping == "off"
+    assert load_yaml(TeleopConfig, text="mapping: off\nmap: 2021\n").map == "2021"
 
 
 def test_dump_yaml_reads_back_the_same_config():
@@ -108,6 +111,13 @@ def test_dump_yaml_reads_back_the_same_config():
         ("a: [\n", ["line 2"]),
         ("inner: {<<: {gain: 3}}\n", ["line 1", "merge keys (<<) are not supported"]),
         ("count: 1\n---\ncount: 2\n", ["single document"]),
+        (
+            "mode: !!python/object:os.system x\n",
+            ["'mode'", "python/object:os.system", "not supported"],
+        ),
+        ("count: !custom 3\n", ["'count'", "tag !custom is not supported"]),
+        ("rate: !!float x\n", ["'rate'", "could not convert"]),
+        ("flavour:\n", ["'flavour'", "expected str, got null"]),
     ],
 )
 def test_yaml_errors_are_one_line_naming_the_file_line_and_key(text, needles):
