@@ -24,7 +24,6 @@ its own scan (same scan config and seed as its build). The file is re-saved in p
 --out).
 """
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -33,7 +32,7 @@ import torch
 
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import UserError, cli_main
+from nerfcbf_drake.errors import ArgumentParser, UserError, cli_main
 from nerfcbf_drake.nerf.build import (
     BUILD_STORAGES,
     BuildConfig,
@@ -70,7 +69,7 @@ RANGES = (
 
 @cli_main
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scene", default=None, help="scene file (default: shipped Room1)")
     parser.add_argument("--out", default=None, help="checkpoint to write")
     parser.add_argument(

@@ -4,19 +4,18 @@ Writes room1.obj, room1.mtl, room1_atlas.png and scene.json (default: models/roo
 copy the repository ships and `nerfcbf_drake.scenes.scene.load_scene()` loads) and prints a summary.
 """
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 from diagrams.room1_generator import build_room1, room1_files
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.scenes.scene import DEFAULT_SCENE_PATH, load_scene
 
 
 @cli_main
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--out",
         type=Path,

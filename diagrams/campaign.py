@@ -36,7 +36,7 @@ from nerfcbf_drake.campaign.config import (
 )
 from nerfcbf_drake.campaign.runner import check_settings
 from nerfcbf_drake.campaign.suite import shipped_suites
-from nerfcbf_drake.errors import UserError, cli_main
+from nerfcbf_drake.errors import ArgumentParser, UserError, cli_main
 from nerfcbf_drake.options import FlagBinding, OptionSpec, add_flags, apply_flags
 
 log = logging.getLogger("nerfcbf_drake.campaign")
@@ -60,7 +60,7 @@ def is_campaign_flag(spec: OptionSpec) -> bool:
 def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
     """The command line: the actions (--config, --suite, --compare, --quick, ...), then every
     flagged `CampaignConfig` option and the shared run options' flags (options.py)."""
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n", 2)[2],

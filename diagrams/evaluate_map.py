@@ -18,14 +18,13 @@
    signed min-depth error (pred - true; positive = the map thinks the wall is farther).
 """
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe, write_json
 from nerfcbf_drake.experiments.map_evaluation import evaluate_map
 from nerfcbf_drake.nerf.checkpoint import load_map
@@ -37,7 +36,7 @@ DEFAULT_MAP = room1_map_path()
 
 @cli_main
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--map", default=str(DEFAULT_MAP))
     parser.add_argument("--scene", default=None)
     parser.add_argument("--views", type=int, default=100, help="held-out views (>= 1)")

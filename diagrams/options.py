@@ -11,7 +11,6 @@ from the `options.option` fields (`config.TeleopConfig`, `campaign.config.Campai
 tests/test_options.py fails when a table, a parser and the YAML schema disagree.
 """
 
-import argparse
 import sys
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -20,7 +19,7 @@ from diagrams import campaign, room1_teleop
 from nerfcbf_drake.campaign.config import CampaignConfig
 from nerfcbf_drake.campaign.suite import SuiteConfig, SuitePart
 from nerfcbf_drake.config import TeleopConfig
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.options import (
     OptionSpec,
     allowed,
@@ -127,7 +126,7 @@ def stale() -> List[str]:
 
 @cli_main
 def main(argv: Optional[List[str]] = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(description=__doc__.split("\n")[0])
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--write", action="store_true", help="rewrite README.md and docs/options.md")
     mode.add_argument("--check", action="store_true", help="exit 1 if a table is out of date")

@@ -15,13 +15,13 @@ import logging
 import sys
 
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.options import Range, check_number
 from nerfcbf_drake.registry import PREDICTORS
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         description=__doc__.split("\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--quick", action="store_true", help="one short run of each experiment")

@@ -20,7 +20,7 @@ import sys
 from typing import List, Tuple
 
 from nerfcbf_drake.config import TeleopConfig, load_config
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe
 from nerfcbf_drake.options import FlagBinding, add_flags, apply_flags
 from nerfcbf_drake.sim.episode import run_episode, terminate_as_interrupt
@@ -30,7 +30,7 @@ log = logging.getLogger("nerfcbf_drake.teleop")
 
 def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
     """The command line: --config, then every flagged `TeleopConfig` option (options.py)."""
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         description=__doc__.split("\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--config", help="YAML file with a TeleopConfig")

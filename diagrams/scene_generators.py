@@ -24,7 +24,6 @@ into DIR/<name>/ (default: models/, the copies the package ships and `--scene NA
 Floors are at z = 0, walls are 10 cm thick boxes (seen from both sides).
 """
 
-import argparse
 import json
 import os
 import sys
@@ -45,7 +44,7 @@ from diagrams.room1_generator import (
     _paint_planks,
     _paint_wall,
 )
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 
 ATLAS_SIZE = 512  # pixels; one small atlas per scene keeps each scene well under 1 MB.
 SEED = 7  # Base seed of every random choice.
@@ -459,7 +458,7 @@ def build_scene(name, out_dir=MODELS_DIR):
 
 @cli_main
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--out",
         type=Path,

@@ -2,15 +2,17 @@
 
 Everything a user can get wrong raises a `UserError` whose message is one line naming the file,
 key or value and what is wrong with it. Command-line tools print that line as
-`error: <message>` and exit with status 2 (`cli_main`); any other exception is a bug and keeps
-its traceback.
+`error: <message>` and exit with status 2 (`cli_main`; their parsers are `ArgumentParser`s,
+whose usage errors read the same); any other exception is a bug and keeps its traceback.
 
 `UserError` subclasses `ValueError`, so code that already catches `ValueError` for bad values
 keeps working.
 """
 
+import argparse
 import functools
 import sys
+from typing import NoReturn
 
 USAGE_EXIT_CODE = 2  # Like argparse's usage errors.
 
@@ -37,3 +39,12 @@ def cli_main(main):
             return USAGE_EXIT_CODE
 
     return wrapped
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser whose usage errors (an unknown flag, `--batch-size 1.5`, a choice
+    not offered) are one `error:` line too, exit status 2, instead of the usage and a line."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"error: {one_line(message)} (--help lists the options)", file=sys.stderr, flush=True)
+        sys.exit(USAGE_EXIT_CODE)

@@ -21,6 +21,7 @@ and a list of numbers takes one value per `metavar` entry.
 
 import argparse
 import dataclasses
+import difflib
 import functools
 import math
 import numbers
@@ -187,6 +188,8 @@ _PLAIN_TAGS = {"!"} | {
     f"tag:yaml.org,2002:{t}" for t in ("str", "int", "float", "bool", "timestamp")
 }
 
+_COLLECTION_TAGS = {"tag:yaml.org,2002:seq", "tag:yaml.org,2002:map"}
+
 
 def _where(path: str, node: yaml.Node) -> str:
     return f"{path}, line {node.start_mark.line + 1}"
@@ -215,6 +218,8 @@ class _Converter:
                 f"document expands to more than {MAX_YAML_NODES} values or {MAX_YAML_DEPTH} "
                 "levels (an alias bomb?)"
             )
+        if not isinstance(node, yaml.ScalarNode) and node.tag not in _COLLECTION_TAGS:
+            raise self.fail(node, key, f"tag {node.tag} is not supported")
         inner = _optional_of(tp)
         if inner is not None:
             if self._is_null(node):
@@ -300,11 +305,12 @@ class _Converter:
             name = self.scalar(key_node, str, key) if key_node.tag.endswith(":str") else None
             dotted = f"{key}.{name}" if key else str(name)
             if name is None or name not in fields:
-                known = ", ".join(fields)
                 shown = name if name is not None else key_node.value
+                close = difflib.get_close_matches(str(shown), list(fields), n=1)
+                hint = f"did you mean '{close[0]}'?" if close else "keys: " + ", ".join(fields)
                 raise UserError(
                     f"bad {self.what} {_where(self.path, key_node)}: unknown key "
-                    f"'{(key + '.') if key else ''}{shown}' (keys of {tp.__name__}: {known})"
+                    f"'{(key + '.') if key else ''}{shown}' of {tp.__name__} ({hint})"
                 )
             if name in seen:
                 raise UserError(

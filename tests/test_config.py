@@ -1,4 +1,4 @@
-"""TeleopConfig: YAML loading with yaml_load_typed, validation, CLI overrides."""
+"""TeleopConfig: YAML loading (options.load_yaml), validation, CLI overrides."""
 
 import pytest
 

@@ -99,7 +99,9 @@ def test_dump_yaml_reads_back_the_same_config():
     [
         ("count: 1\ncount: 2\n", ["line 2", "'count' given twice", "first at line 1"]),
         ("inner:\n  gain: 1\n  gain: 2\n", ["line 3", "'inner.gain' given twice"]),
-        ("cuont: 1\n", ["line 1", "unknown key 'cuont'", "count, rate"]),
+        ("cuont: 1\n", ["line 1", "unknown key 'cuont' of Toy (did you mean 'count'?)"]),
+        ("zzz: 1\n", ["unknown key 'zzz' of Toy (keys: count, rate, mode"]),
+        ("pair: !!python/tuple [1, 2]\n", ["'pair'", "tag tag:yaml.org,2002:python/tuple"]),
         ("inner: {gian: 1}\n", ["line 1", "unknown key 'inner.gian'"]),
         ("count: 1.5\n", ["line 1", "'count'", "expected int", "1.5"]),
         ("count: true\n", ["'count'", "expected int"]),
