@@ -387,6 +387,14 @@ def test_an_alias_bomb_under_script_is_one_error_line_and_quick(tmp_path, capsys
     one_error_line(capsys, "bomb.yaml, line 2", "'script[0]'")
 
 
+def test_a_usage_error_is_one_error_line_too(capsys):
+    for cli, argv in ((room1_teleop, ["--batch-size", "1.5"]), (campaign, ["--boxes", "1"])):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert e.value.code == 2
+        one_error_line(capsys, argv[0], "--help lists the options")
+
+
 @pytest.mark.parametrize(
     "flags, needles",
     [
