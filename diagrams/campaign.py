@@ -25,7 +25,7 @@ import shlex
 import sys
 import time
 from pathlib import Path
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 from nerfcbf_drake.cache import check_writable
 from nerfcbf_drake.campaign.config import (
@@ -98,7 +98,7 @@ def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
     return p, add_flags(p, CampaignConfig, keys=is_campaign_flag)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     return make_parser()[0].parse_args(argv)
 
 
@@ -125,7 +125,7 @@ def warn_about_workers(workers: int, address: str) -> None:
         )
 
 
-def check_scenes(scenes, up="z"):
+def check_scenes(scenes: List[str], up: str = "z") -> None:
     """Loads each scene once (with the up axis `up`): a bad scene file is a one-line error
     now, not mid-campaign."""
     from nerfcbf_drake.assets import shipped_scene_dir

@@ -17,13 +17,16 @@ import ipaddress
 import json
 import logging
 import sys
-from typing import List, Tuple
+from typing import TYPE_CHECKING, List, Optional, Tuple
 
 from nerfcbf_drake.config import TeleopConfig, load_config
 from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe
 from nerfcbf_drake.options import FlagBinding, add_flags, apply_flags
 from nerfcbf_drake.sim.episode import run_episode, terminate_as_interrupt
+
+if TYPE_CHECKING:
+    from pydrake.geometry import Meshcat
 
 log = logging.getLogger("nerfcbf_drake.teleop")
 
@@ -37,7 +40,7 @@ def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
     return p, add_flags(p, TeleopConfig)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     return make_parser()[0].parse_args(argv)
 
 
@@ -56,7 +59,7 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def start_meshcat(host: str):
+def start_meshcat(host: str) -> "Meshcat":
     """Meshcat listening on `host` only; any other than loopback is logged as a warning."""
     from pydrake.geometry import Meshcat, MeshcatParams
 

@@ -172,7 +172,7 @@ class TeleopConfig:
         help="NeRF-Navigation's settings (controller nerf-navigation)",
     )
 
-    def validate(self):
+    def validate(self) -> "TeleopConfig":
         """Returns self; raises `UserError` naming the key and the value that is wrong."""
         try:
             self._validate()
@@ -182,7 +182,7 @@ class TeleopConfig:
             raise UserError(one_line(e)) from None
         return self
 
-    def _validate(self):
+    def _validate(self) -> None:
         check_options(self)  # Every option's type, choices and range.
         if self.start and len(self.start) != 4:
             raise ValueError(f"start must be [x, y, z, yaw], got {self.start}")

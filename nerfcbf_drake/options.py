@@ -471,7 +471,7 @@ def check_options(config: Any, prefix: str = "") -> Any:
     Raises:
         UserError: one line naming the dotted key (`cbf.batch_size`) and the value.
     """
-    types_ = hints(type(config))
+    types_ = hints(type(config))  # type: ignore[arg-type]  # A class is hashable.
     for f in dataclasses.fields(config):
         _check_value(prefix + f.name, getattr(config, f.name), types_[f.name], info_of(f))
     return config

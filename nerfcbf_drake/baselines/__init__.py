@@ -18,10 +18,20 @@ Modules:
 
 import dataclasses
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any, Optional, Tuple
 
 # Imported now (numpy only): the function `astar` must shadow its module's name.
 from nerfcbf_drake.baselines.astar import OccupancyGrid, astar
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.baselines.density import DensityField
+    from nerfcbf_drake.robots.dynamics import PlanarModel
+    from nerfcbf_drake.safety.filter import SafetyController
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
+    from nerfcbf_drake.scenes.scene import Scene
+
+# A `config.TeleopConfig` where a function takes `config: Any` (importing it here would make
+# an import cycle through the registry, which imports these factories).
 
 # Each public name and the module holding it, imported on first use (PEP 562): a run's
 # configuration reads `settings.NerfNavConfig` without loading torch.
@@ -78,13 +88,13 @@ def __getattr__(name: str) -> Any:
     return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
 
 
-def scene_bounds_xy(scene):
+def scene_bounds_xy(scene: "Scene") -> Tuple[Tuple[float, float], Tuple[float, float]]:
     """((x_lo, y_lo), (x_hi, y_hi)) of `scene` plus 0.1 m: NeRF-Navigation's A* grid."""
     lo, hi = scene.bounds
     return (float(lo[0]) - 0.1, float(lo[1]) - 0.1), (float(hi[0]) + 0.1, float(hi[1]) + 0.1)
 
 
-def _density(config, predictor, scene):
+def _density(config: Any, predictor: "ObservationPredictor", scene: "Scene") -> "DensityField":
     """The density a baseline reads with `predictor` at the run's start height; the ground
     truth's grid is cached under the cache root (`cache.cache_dir("density")`)."""
     from nerfcbf_drake.baselines.density import density_for
@@ -95,7 +105,13 @@ def _density(config, predictor, scene):
     return density_for(predictor, scene, z, cache_dir=cache_dir("density"))
 
 
-def make_density_cbf_controller(config, model, predictor, scene, density=None):
+def make_density_cbf_controller(
+    config: Any,
+    model: "PlanarModel",
+    predictor: "ObservationPredictor",
+    scene: "Scene",
+    density: Optional["DensityField"] = None,
+) -> "SafetyController":
     """The density CBF of a `TeleopConfig` (its `cbf`: d_c in 1/m, alpha, the search budget)."""
     from nerfcbf_drake.baselines.density_cbf import DensityCbfFilter
 
@@ -104,7 +120,13 @@ def make_density_cbf_controller(config, model, predictor, scene, density=None):
     return DensityCbfFilter(model, predictor, density, cbf_config)
 
 
-def make_nerf_navigation_controller(config, model, predictor, scene, density=None):
+def make_nerf_navigation_controller(
+    config: Any,
+    model: "PlanarModel",
+    predictor: "ObservationPredictor",
+    scene: "Scene",
+    density: Optional["DensityField"] = None,
+) -> "SafetyController":
     """NeRF-Navigation with a `TeleopConfig`'s `nerf_nav` settings (seeded by the run)."""
     from nerfcbf_drake.baselines.nerf_navigation import (
         NerfNavigationController,

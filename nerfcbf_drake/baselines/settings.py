@@ -62,7 +62,7 @@ class NerfNavConfig:
     )
     seed: int = option(0, help="seed of the optimiser", range="[0, 4294967296)")
 
-    def validate(self):
+    def validate(self) -> "NerfNavConfig":
         check_options(self, "nerf_nav.")
         if self.horizon_s < CONTROL_PERIOD_S:
             raise ValueError(f"horizon must be at least one control period, got {self.horizon_s}")

@@ -28,7 +28,7 @@ class PlantLimits:
     )
     max_yaw_rate: float = option(2.0, help="yaw rate, rad/s", range="(0, 100]")
 
-    def validate(self):
+    def validate(self) -> "PlantLimits":
         return check_options(self)
 
 

@@ -70,7 +70,7 @@ class CbfConfig:
         "prediction at the current state when that is worse and still safe",
     )
 
-    def validate(self):
+    def validate(self) -> "CbfConfig":
         """Checks every number (finite, in range); raises ValueError naming the key.
 
         d_c's range depends on the barrier (meters for the visual CBF, 1/m and negative for the

@@ -38,7 +38,7 @@ class SceneBox:
     )
     yaw: float = option(0.0, help="rotation about z, rad", range="[-1e3, 1e3]")
 
-    def validate(self, where="box"):
+    def validate(self, where: str = "box") -> "SceneBox":
         check_options(self, f"{where}.")
         if len(self.center) != 3 or not all(math.isfinite(v) for v in self.center):
             raise ValueError(f"{where}.center must be [x, y, z] (finite), got {self.center}")

@@ -186,7 +186,7 @@ class DepthNoiseConfig:
         }
         return dataclasses.replace(self, **values)
 
-    def validate_preset(self):
+    def validate_preset(self) -> None:
         check_options(self, "depth_noise.")
 
     @property
