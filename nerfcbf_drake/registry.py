@@ -65,7 +65,7 @@ class Registry:
     def get(self, name: str) -> Choice:
         return self._choices[self.check(name)]
 
-    def create(self, name: str, *args, **kwargs) -> Any:
+    def create(self, name: str, *args: Any, **kwargs: Any) -> Any:
         """Calls the factory registered for `name`."""
         choice = self.get(name)
         if choice.factory is None:

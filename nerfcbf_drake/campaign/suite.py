@@ -26,7 +26,7 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Union
 
 from nerfcbf_drake.campaign.config import CampaignConfig
 from nerfcbf_drake.errors import UserError, one_line
@@ -65,7 +65,7 @@ def shipped_suites() -> List[str]:
     return sorted(p.stem for p in SUITES_DIR.glob("*.yaml"))
 
 
-def suite_path(name_or_file) -> Path:
+def suite_path(name_or_file: Union[str, os.PathLike]) -> Path:
     """The YAML file of a suite given by file name, or by the name of a shipped one."""
     path = Path(name_or_file)
     if path.is_file():
@@ -79,7 +79,7 @@ def suite_path(name_or_file) -> Path:
     )
 
 
-def load_suite(name_or_file) -> SuiteConfig:
+def load_suite(name_or_file: Union[str, os.PathLike]) -> SuiteConfig:
     """Reads and validates a suite; a bad file raises `UserError` with one line naming it."""
     path = suite_path(name_or_file)
     suite = load_yaml(SuiteConfig, path, what="suite file")
