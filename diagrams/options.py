@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Dict, List, Optional
 
 from diagrams import campaign, room1_teleop
-from nerfcbf_drake.campaign.config import CampaignConfig
+from nerfcbf_drake.campaign.config import EPISODE_KEYS, CampaignConfig
 from nerfcbf_drake.campaign.suite import SuiteConfig, SuitePart
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.errors import ArgumentParser, cli_main
@@ -66,9 +66,8 @@ def readme_table() -> str:
     """Every run option with a flag or at the top level, then the campaign's own options."""
     teleop, camp = teleop_flags(), campaign_flags()
     lines = [
-        "Run options (`TeleopConfig`; in a campaign's YAML under `run:`, where the per-episode "
-        "keys dynamics, predictor, controller, scene, start, duration, seed and the policy's "
-        "are the campaign's):\n\n",
+        "Run options (`TeleopConfig`; in a campaign's YAML under `run:`, where each episode "
+        f"sets {', '.join(EPISODE_KEYS)} itself):\n\n",
         HEADER,
     ]
     for spec in walk(TeleopConfig):
