@@ -24,7 +24,6 @@ into DIR/<name>/ (default: models/, the copies the package ships and `--scene NA
 Floors are at z = 0, walls are 10 cm thick boxes (seen from both sides).
 """
 
-import argparse
 import json
 import os
 import sys
@@ -45,6 +44,7 @@ from diagrams.room1_generator import (
     _paint_planks,
     _paint_wall,
 )
+from nerfcbf_drake.errors import ArgumentParser, cli_main
 
 ATLAS_SIZE = 512  # pixels; one small atlas per scene keeps each scene well under 1 MB.
 SEED = 7  # Base seed of every random choice.
@@ -456,8 +456,9 @@ def build_scene(name, out_dir=MODELS_DIR):
     return directory / f"{name}.obj"
 
 
+@cli_main
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--out",
         type=Path,

@@ -14,12 +14,13 @@ integrator's teleop to turn desired velocities into accelerations) and output `c
 """
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import List, Protocol
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from nerfcbf_drake.options import option
 from nerfcbf_drake.robots.dynamics import PlanarModel
 
 TELEOP_SPEED = 0.5  # m/s per key.
@@ -102,8 +103,11 @@ def forward_policy(model: PlanarModel, magnitude: float = 1.0) -> ConstantPolicy
 class ScriptSegment:
     """From `start` seconds on, ask for `command` (until the next segment starts)."""
 
-    start: float = 0.0
-    command: List[float] = field(default_factory=list)
+    start: float = option(0.0, help="seconds from the start of the run", range="[0, 1e6]")
+    command: List[float] = option(
+        default_factory=list,
+        help="the plant's command (velocity and key scripts: [forward, left, yaw])",
+    )
 
 
 class _PiecewiseConstant:
