@@ -189,10 +189,11 @@ PREDICTORS = Registry("predictor")
 
 def _nerf(scene, camera_config, nerf_map=None, render_engine=None):
     from nerfcbf_drake.nerf import NerfPredictor
+    from nerfcbf_drake.thread_budget import current
 
     if nerf_map is None:
         raise ValueError("predictor 'nerf' needs a NeRF map")
-    return NerfPredictor(nerf_map, camera_config)
+    return NerfPredictor(nerf_map, camera_config, num_threads=current().foresight_threads)
 
 
 def _ground_truth(scene, camera_config, nerf_map=None, render_engine=None):

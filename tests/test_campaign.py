@@ -20,7 +20,7 @@ import pytest
 from nerfcbf_drake.campaign.config import FAMILIES, CampaignConfig, load_campaign_config
 from nerfcbf_drake.campaign.generator import EpisodeGenerator, teleop_config
 from nerfcbf_drake.campaign.report import clopper_pearson_upper, summarize, write_report
-from nerfcbf_drake.campaign.results import episode_row, read_results
+from nerfcbf_drake.campaign.results import COLUMNS, episode_row, read_results
 from nerfcbf_drake.campaign.runner import run_campaign
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 
@@ -509,6 +509,8 @@ TIMING_COLUMNS = {
     "step_ms_p95",
     "step_ms_p99",
     "step_ms_max",
+    *(name for name, _, _ in COLUMNS if name.startswith("loop_")),
+    "mapping_training_steps_per_s",
     "worker",
     "finished_at",
 }

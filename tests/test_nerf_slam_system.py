@@ -56,6 +56,7 @@ def test_ports_and_tracking_with_the_motion_model(box):
         "frame_state_estimate",
         "tracking_ok",
         "tracking_health",
+        "timing",
     ]
     context = system.CreateDefaultContext()
     color, depth = images(renderer, TRUE_START)

@@ -44,7 +44,8 @@ def test_ports_and_state():
     assert system.GetOutputPort("command").size() == 3
     assert system.GetOutputPort("diagnostics").size() == len(DIAGNOSTIC_NAMES)
     context = system.CreateDefaultContext()
-    assert context.num_discrete_state_groups() == 3  # command, nominal used, diagnostics.
+    # Command, nominal used, diagnostics, timing.
+    assert context.num_discrete_state_groups() == 4
     np.testing.assert_array_equal(system.GetOutputPort("command").Eval(context), np.zeros(3))
     assert system.GetOutputPort("nominal_command").size() == 3
 

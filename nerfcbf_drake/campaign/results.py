@@ -104,6 +104,28 @@ COLUMNS = (
     ("step_ms_p95", "float64", "filter step time, 95th percentile, ms"),
     ("step_ms_p99", "float64", "filter step time, 99th percentile, ms"),
     ("step_ms_max", "float64", "filter step time, max, ms"),
+    *(
+        (f"{part}_{stat}", "float64", f"{what}, {label}, ms{note}")
+        for part, what, note in (
+            ("loop_total_ms", "control step from sensing to command", ""),
+            ("loop_sensing_ms", "its image reads (renders)", ""),
+            ("loop_tracking_ms", "its tracking and health", " (null: ground truth)"),
+            ("loop_handoff_ms", "its keyframe hand-off", " (null: ground truth)"),
+            ("loop_foresight_ms", "its foresight renders", ""),
+            ("loop_search_ms", "its candidate search beside foresight", ""),
+        )
+        for stat, label in (("p50", "median"), ("p95", "p95"), ("p99", "p99"), ("max", "max"))
+    ),
+    (
+        "mapping_keyframes_fused",
+        "int64",
+        "keyframes the online map inserted and fused; 0 without online mapping",
+    ),
+    (
+        "mapping_training_steps_per_s",
+        "float64",
+        "online mapping's refinement steps per wall second of the simulation (null: none)",
+    ),
     (
         "tracking_ate_rmse_m",
         "float64",
@@ -116,6 +138,8 @@ COLUMNS = (
     ("worker", "string", "host:pid that ran the episode"),
     ("finished_at", "float64", "when the driver recorded the row, Unix seconds"),
 )
+# The control step's wall-clock columns (`timing.loop_timing_summary`'s keys).
+LOOP_COLUMNS = tuple(name for name, _, _ in COLUMNS if name.startswith("loop_"))
 FAR_DEPTH_M = 0.5  # As evaluation.FAR_DEPTH_M: "far from everything".
 LAST_SECOND_S = 1.0  # The window of `last_second_travel_m`.
 
@@ -223,6 +247,9 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         step_ms_p95=float(np.percentile(step_ms, 95)),
         step_ms_p99=float(np.percentile(step_ms, 99)),
         step_ms_max=float(step_ms.max()),
+        **{k: _or_nan(metrics.get(k)) for k in LOOP_COLUMNS},
+        mapping_keyframes_fused=int(metrics.get("mapping_keyframes_fused") or 0),
+        mapping_training_steps_per_s=_or_nan(metrics.get("mapping_training_steps_per_s")),
         tracking_ate_rmse_m=metrics["tracking_ate_rmse_m"],
         tracking_max_error_m=metrics["tracking_max_error_m"],
         sim_seconds=metrics["sim_seconds"],
@@ -230,6 +257,10 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         wall_seconds=wall_seconds,
     )
     return row
+
+
+def _or_nan(value):
+    return math.nan if value is None else float(value)
 
 
 def _clean(value):
@@ -315,6 +346,8 @@ TIMING_COLUMNS = (
     "step_ms_p95",
     "step_ms_p99",
     "step_ms_max",
+    *LOOP_COLUMNS,
+    "mapping_training_steps_per_s",
     "sim_wall_seconds",
     "wall_seconds",
     "worker",

@@ -222,9 +222,13 @@ class EpisodeWorker:
     """
 
     def __init__(self, config, episode_fn=None):
+        from nerfcbf_drake import thread_budget
+
         self.config = config
         self.episode_fn = episode_fn or run_spec
         self.scenes = SceneCache(config.run.scene_up)
+        # The cores are shared by the campaign's workers: each takes its share.
+        thread_budget.use(thread_budget.budget_for(max(config.workers, 1)))
 
     def warm(self):
         """Loads the campaign's scenes and their meshes (and imports Drake) before the first

@@ -35,7 +35,16 @@ from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, depth_image_to_array
 from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
-from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET_S
+from nerfcbf_drake.timing import (
+    CONTROL_PERIOD_S,
+    FILTER_OFFSET_S,
+    FILTER_TIMING_NAMES,
+    LOOP_TIMING_NAMES,
+    PLANT_OFFSET_S,
+    SLAM_TIMING_NAMES,
+    loop_timing,
+    loop_timing_summary,
+)
 
 TRUTH_NAMES = ("true_min_depth", "true_clearance")
 PARTIAL_SUFFIX = ".partial"  # log.csv.partial: the rows streamed so far, renamed at the end.
@@ -97,6 +106,11 @@ class StepLogger(LeafSystem):
         self.DeclareVectorInputPort("state_estimate", model.state_size)
         # SLAM's tracking health and map staleness (`slam_*` columns; NaN when unconnected).
         self._health_port = self.DeclareVectorInputPort("slam_health", len(SLAM_HEALTH_NAMES))
+        # The control step's wall-clock parts (`timing.loop_timing`: the `loop_*` columns).
+        self._slam_timing_port = self.DeclareVectorInputPort("slam_timing", len(SLAM_TIMING_NAMES))
+        self._filter_timing_port = self.DeclareVectorInputPort(
+            "filter_timing", len(FILTER_TIMING_NAMES)
+        )
         # Between the filter's decision and the robot's move.
         offset = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)
         self.DeclarePeriodicPublishEvent(period, offset, self._record)
@@ -113,7 +127,11 @@ class StepLogger(LeafSystem):
             + list(TRUTH_NAMES)
             + [f"est_{n}" for n in m.state_names]
             + [f"slam_{n}" for n in SLAM_HEALTH_NAMES]
+            + list(LOOP_TIMING_NAMES)
         )
+
+    def _optional(self, port, context):
+        return np.asarray(port.Eval(context)) if port.HasValue(context) else None
 
     def _record(self, context):
         t = round(round(context.get_time() / self.period) * self.period, 9)  # 0.3, not 0.30..04.
@@ -122,6 +140,12 @@ class StepLogger(LeafSystem):
             np.asarray(self._health_port.Eval(context))
             if self._health_port.HasValue(context)
             else np.full(len(SLAM_HEALTH_NAMES), np.nan)
+        )
+        values.append(
+            loop_timing(
+                self._optional(self._slam_timing_port, context),
+                self._optional(self._filter_timing_port, context),
+            )
         )
         # World-frame velocity over the coming step (the state's own for the double integrator).
         velocity = self.model.applied_velocity_world(values[0], values[2])[0]
@@ -238,6 +262,8 @@ def compute_metrics(table, mesh_distance, far_depth=FAR_DEPTH_M, body_radius=BOD
         np.stack([table[f"est_{k}"] - table[k] for k in ("x", "y", "z")], axis=1), axis=1
     )
     return {
+        # The control step from sensing to command and its parts (`timing.loop_timing`).
+        **loop_timing_summary(table),
         # Swept path: the body between consecutive logged states (see `collision`).
         "collided": swept.collided,
         "min_true_clearance_m": swept.min_clearance,

@@ -25,10 +25,13 @@ Ports:
   output `nominal_command`  the nominal this tick's decision was made for (the policy may
                             change between ticks, e.g. a key press; loggers and viewers read
                             this so they never pair a command with the wrong nominal);
-  output `diagnostics`      vector named by `DIAGNOSTIC_NAMES`.
+  output `diagnostics`      vector named by `DIAGNOSTIC_NAMES`;
+  output `timing`           the step's wall-clock parts, ms (`timing.FILTER_TIMING_NAMES`: the
+                            image reads, the foresight renders, the whole step).
 """
 
 import logging
+import time
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -36,7 +39,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.safety.cbf import VisualCbf
-from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, FILTER_TIMING_NAMES
 
 LOGGER = logging.getLogger(__name__)
 
@@ -85,6 +88,10 @@ class SafetyController(LeafSystem):
         self.DeclareStateOutputPort("command", self._command_index)
         self.DeclareStateOutputPort("nominal_command", self._nominal_index)
         self.DeclareStateOutputPort("diagnostics", self._diagnostics_index)
+        self._timing_index = self.DeclareDiscreteState(len(FILTER_TIMING_NAMES))
+        self.DeclareStateOutputPort("timing", self._timing_index)
+        # The foresight renders' share of the last `decide` (ms; NaN: not measured).
+        self.last_foresight_ms = np.nan
 
     def decide(self, depth, u0, state, step_index):
         """Returns (command, diagnostics) for one tick."""
@@ -128,12 +135,27 @@ class SafetyController(LeafSystem):
             return (*self.tracking_fault(depth, u0, state, step_index), u0)
         return (*self.decide(depth, u0, state, step_index), u0)
 
+    def read_depth(self, context):
+        """The depth image(s) this controller decides on (the first camera's here)."""
+        return depth_image_to_array(self.get_input_port(0).Eval(context))
+
     def _update(self, context, discrete_state):
-        depth = depth_image_to_array(self.get_input_port(0).Eval(context))
+        start = time.perf_counter()
+        depth = self.read_depth(context)  # Drake renders the image on its first read.
+        sensed = time.perf_counter()
+        self.last_foresight_ms = np.nan
         command, diagnostics, u0 = self._decide_checked(context, depth)
         discrete_state.set_value(self._command_index, command)
         discrete_state.set_value(self._nominal_index, u0)
         discrete_state.set_value(self._diagnostics_index, diagnostics)
+        discrete_state.set_value(
+            self._timing_index,
+            [
+                1e3 * (sensed - start),
+                self.last_foresight_ms,
+                1e3 * (time.perf_counter() - start),
+            ],
+        )
 
 
 class CbfFilter(SafetyController):
@@ -172,8 +194,8 @@ class CbfFilter(SafetyController):
             step_index,
         )
 
-    @staticmethod
-    def _diagnose(result, step_index):
+    def _diagnose(self, result, step_index):
+        self.last_foresight_ms = result.foresight_ms
         if result.infeasible and not result.fault:
             LOGGER.warning(
                 "step %d: no safe command found (h=%.3f); applying fallback %s (predicted h=%.3f)",
@@ -252,11 +274,11 @@ class RigCbfFilter(CbfFilter):
         self._min_camera_index = self.DeclareDiscreteState(BasicVector([-1.0]))
         self.DeclareStateOutputPort("min_camera", self._min_camera_index)
 
+    def read_depth(self, context):
+        """The rig's depth images (K, h, w), in rig order."""
+        return np.stack([depth_image_to_array(port.Eval(context)) for port in self._depth_ports])
+
     def _update(self, context, discrete_state):
-        depth = np.stack([depth_image_to_array(port.Eval(context)) for port in self._depth_ports])
         self.cbf.barrier.last_min_camera = -1
-        command, diagnostics, u0 = self._decide_checked(context, depth)
-        discrete_state.set_value(self._command_index, command)
-        discrete_state.set_value(self._nominal_index, u0)
-        discrete_state.set_value(self._diagnostics_index, diagnostics)
+        super()._update(context, discrete_state)
         discrete_state.set_value(self._min_camera_index, [float(self.cbf.barrier.last_min_camera)])

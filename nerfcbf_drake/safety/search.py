@@ -61,6 +61,7 @@ class FilterResult:
     compute_ms: float
     min_depth: float  # minimum depth of the current image (NaN if unusable).
     fault: str = ""  # why the step braked without a complete search; "" when it searched.
+    foresight_ms: float = 0.0  # wall-clock share of `compute_ms` in the barrier's predictions.
 
 
 class CandidateSearch:
@@ -143,6 +144,15 @@ class CandidateSearch:
         # the intervention is reported against 0 (and the step counts as intervened).
         u0 = self.model.clip_command(u0)[0] if nominal_ok else np.zeros_like(u0)
         evaluated = 0
+        foresight_s = 0.0
+
+        def foresee(predict_fn, *args):
+            nonlocal foresight_s
+            started = time.perf_counter()
+            try:
+                return predict_fn(*args)
+            finally:
+                foresight_s += time.perf_counter() - started
 
         def elapsed_ms():
             return 1e3 * (time.perf_counter() - start)
@@ -162,6 +172,7 @@ class CandidateSearch:
                 compute_ms=elapsed_ms(),
                 min_depth=observed_min,
                 fault=fault,
+                foresight_ms=1e3 * foresight_s,
             )
 
         def overran():
@@ -179,7 +190,8 @@ class CandidateSearch:
             nonlocal evaluated
             evaluated += len(commands)
             h = np.asarray(
-                self.predict_barrier(state, commands, depth, frame_state), dtype=np.float64
+                foresee(self.predict_barrier, state, commands, depth, frame_state),
+                dtype=np.float64,
             )
             if h.shape != (len(commands),):
                 raise ValueError(f"barrier returned shape {h.shape} for {len(commands)} candidates")
@@ -207,7 +219,7 @@ class CandidateSearch:
                 evaluated += 1
                 h_here = float(
                     np.asarray(
-                        self.barrier.predict(here, state[None], depth), dtype=np.float64
+                        foresee(self.barrier.predict, here, state[None], depth), dtype=np.float64
                     ).reshape(-1)[0]
                 )
                 if np.isfinite(h_here):

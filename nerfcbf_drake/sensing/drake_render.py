@@ -27,6 +27,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from nerfcbf_drake.scenes.scene import Scene, add_scene_geometry, scene_render_engine_params
 from nerfcbf_drake.sensing.camera import RENDERER_NAME
+from nerfcbf_drake.thread_budget import configure_rendering
 
 
 def make_scene_render_engine(scene: Scene) -> RenderEngine:
@@ -34,6 +35,7 @@ def make_scene_render_engine(scene: Scene) -> RenderEngine:
     (anchored, under ids of its own). Never rendered itself: `add_renderer` clones it into
     each SceneGraph, so it holds no per-episode state and one engine serves every episode of
     a scene."""
+    configure_rendering()  # Before the first engine: llvmpipe reads it at its first context.
     engine = MakeRenderEngineVtk(scene_render_engine_params())
     for g in scene.geometries:
         if g.perception is not None:
@@ -47,6 +49,7 @@ def add_renderer(scene_graph: SceneGraph, engine: Optional[RenderEngine] = None)
     """Adds the VTK renderer every camera of the project uses (with the room's lights): a
     clone of `engine` (from `make_scene_render_engine`, the room already in it), or an empty
     one."""
+    configure_rendering()
     scene_graph.AddRenderer(
         RENDERER_NAME,
         engine if engine is not None else MakeRenderEngineVtk(scene_render_engine_params()),

@@ -2,7 +2,7 @@
 
     policy ──nominal_command──> safety filter ──command──> ┌ room station ───────────────┐
       ^                          ^          ^               │ plant, SceneGraph (room),  │
-      │                          │          └─── depth ─────┤ cbf_camera, display_camera │
+      │                          │          └─── depth ─────┤ cbf_camera(s)              │
       └────────── state ─────────┼──────────────────────────┴────────────────────────────┘
                                  └── state_estimate: NerfSlam (the cbf_camera's RGB-D and the
                                      applied command), or the true state
@@ -44,9 +44,7 @@ from nerfcbf_drake.sensing.frame_state import AddFrameStateHistory
 from nerfcbf_drake.sensing.rig import CameraRig, make_rig
 from nerfcbf_drake.sim.station import (
     CBF_CAMERA,
-    DISPLAY_CAMERA,
     MakeRoomStation,
-    default_cameras,
     station_camera,
     station_plant,
     station_scene_graph,
@@ -71,7 +69,7 @@ class TeleopSystems:
     policy: LeafSystem  # A `policies` system: input `state`, output `command`.
     safety_filter: SafetyController  # The visual CBF or a baseline.
     cbf_sensor: RgbdSensor  # Inside the station.
-    display_sensor: RgbdSensor  # Inside the station.
+    display_sensor: Optional[RgbdSensor]  # None: the loop's station has no display camera.
     evaluator: GroundTruthEvaluator
     logger: StepLogger
     start_state: np.ndarray
@@ -154,10 +152,10 @@ def rig_camera_names(rig: CameraRig) -> List[str]:
 
 
 def rig_station_cameras(rig: CameraRig) -> Tuple[dict, dict]:
-    """(cameras, mounts) for `MakeRoomStation`: the rig's cameras and the display camera."""
+    """(cameras, mounts) for `MakeRoomStation`: the rig's cameras only. The station's display
+    camera is left out: nothing in the loop reads it (a sensor renders what is read)."""
     names = rig_camera_names(rig)
     cameras = {name: c.camera for name, c in zip(names, rig.cameras)}
-    cameras[DISPLAY_CAMERA] = default_cameras()[DISPLAY_CAMERA]
     mounts = {name: c.X_BC() for name, c in zip(names, rig.cameras)}
     return cameras, mounts
 
@@ -329,6 +327,7 @@ def AddGroundTruthLogging(
     )
     builder.Connect(safety_filter.GetOutputPort("command"), logger.GetInputPort("command"))
     builder.Connect(safety_filter.GetOutputPort("diagnostics"), logger.GetInputPort("diagnostics"))
+    builder.Connect(safety_filter.GetOutputPort("timing"), logger.GetInputPort("filter_timing"))
     builder.Connect(evaluator.GetOutputPort("truth"), logger.GetInputPort("truth"))
     builder.Connect(state_estimate, logger.GetInputPort("state_estimate"))
     return evaluator, logger
@@ -478,6 +477,7 @@ def build_teleop_diagram(
     )
     if slam is not None:
         builder.Connect(slam.GetOutputPort("tracking_health"), logger.GetInputPort("slam_health"))
+        builder.Connect(slam.GetOutputPort("timing"), logger.GetInputPort("slam_timing"))
 
     systems = TeleopSystems(
         scene=scene,
@@ -487,7 +487,7 @@ def build_teleop_diagram(
         policy=policy,
         safety_filter=safety_filter,
         cbf_sensor=station_camera(station, CBF_CAMERA),
-        display_sensor=station_camera(station, DISPLAY_CAMERA),
+        display_sensor=None,
         evaluator=evaluator,
         logger=logger,
         start_state=start_state,

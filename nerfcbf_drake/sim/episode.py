@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
+from nerfcbf_drake import thread_budget
 from nerfcbf_drake.errors import one_line
 
 if TYPE_CHECKING:  # The diagram is imported when an episode runs, not with this module.
@@ -113,6 +114,7 @@ def run_episode(
     simulator.set_target_realtime_rate(0.0 if config.headless else config.realtime_rate)
     status, failure = STATUS_COMPLETED, None
     wall_start = time.perf_counter()
+    restore_threads = thread_budget.enter_episode()  # Torch's threads, for the simulation.
     try:
         simulator.Initialize()
         if on_started is not None:
@@ -130,9 +132,12 @@ def run_episode(
     except Exception as e:
         status, failure = STATUS_ERROR, e
     finally:
+        wall_end = time.perf_counter()  # The simulation's end (not the mapping thread's).
         if systems.slam is not None:
             systems.slam.stop()  # Let the mapping thread finish its step before exit.
-    wall_s = time.perf_counter() - wall_start
+        stop_s = time.perf_counter() - wall_end
+        restore_threads()
+    wall_s = wall_end - wall_start
     sim_s = simulator.get_context().get_time()
     extra = {
         "status": status,
@@ -164,6 +169,10 @@ def run_episode(
         extra["error"] = f"{type(failure).__name__}: {one_line(failure)}"
     if systems.slam is not None and systems.slam.update_ms:
         extra["slam_update_ms_median"] = float(np.median(systems.slam.update_ms))
+        # The mapping side's throughput over the simulation's wall-clock time.
+        extra.update(systems.slam.core.stats.summary(wall_s))
+        extra["mapping_keyframes_dropped"] = systems.slam.core.inbox.dropped
+        extra["mapping_stop_s"] = stop_s  # Waiting for the mapping thread after the end.
         extra["map_version"] = int(systems.slam.core.map.version)
         margin = systems.slam.margin  # The online margin refresh (nerf.online_margin).
         extra["margin_checkpoint_m"] = margin.checkpoint_margin

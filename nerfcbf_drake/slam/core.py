@@ -23,10 +23,17 @@ keyframe finds surfaces and growing its grid to the keyframe's frustum within th
 (`NerfMap.grow_blocks`): the map grows as the robot drives beyond what its build covered.
 Tracking reads the last *committed* snapshot of the map, so a mapping step running on another
 thread never exposes a half-updated grid to the tracker or the predictor.
+
+Two ways to map (`after_tracking`): inline, everything in the caller's step (insertion,
+fusion, a refinement step, the commit: deterministic); or handed off (`map_inline=False`),
+where the caller only decides, queueing keyframes and window moves in `inbox`
+(`slam.handoff.MappingInbox`, never blocking), and the mapping thread applies them in order
+(`take_inbox`) before its next `map_step`. The map lock is then taken by that thread alone.
 """
 
 import dataclasses
 import threading
+import time
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 
@@ -38,6 +45,7 @@ from nerfcbf_drake.nerf.blocks import BLOCK
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
 from nerfcbf_drake.nerf.volume_render import pixel_rays_tensor
 from nerfcbf_drake.nerf.window import WindowConfig, shift_grid
+from nerfcbf_drake.slam.handoff import MappingInbox, MappingStats
 
 # Components of the world-frame twist (v, w) by name.
 DOF_INDEX = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
@@ -142,6 +150,8 @@ class NerfSlamCore:
         self._frames_since_keyframe = 0
         self._last_keyframe_pose = None
         self._map_lock = threading.Lock()  # One mapping step at a time.
+        self.inbox = MappingInbox()  # Keyframes and window moves handed to the mapping side.
+        self.stats = MappingStats()  # What mapping did (throughput in metrics.json).
         self.frame_count = 0
         # The last `track` call's fit: sampled points, inlier fraction, median inlier residual.
         self.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
@@ -364,16 +374,60 @@ class NerfSlamCore:
                         self.camera_config,
                         free_depth=self.free_depth,
                     )
+            self.stats.keyframes_fused += 1
         if counts_for_policy:
-            self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
-            self._frames_since_keyframe = 0
-            self.force_keyframe = False
+            self._count_keyframe(X_WC)
+
+    def _count_keyframe(self, X_WC):
+        """The keyframe policy's record of the tracked camera's last keyframe."""
+        self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
+        self._frames_since_keyframe = 0
+        self.force_keyframe = False
+
+    def hand_off_keyframe(self, color, depth, X_WC, counts_for_policy=True):
+        """`add_keyframe` on the mapping side: the frame is queued (`inbox`) and inserted
+        and fused by the mapping thread's next `take_inbox`; the keyframe policy counts it
+        now. Never waits for the mapping thread."""
+        self.inbox.put_keyframe(np.asarray(color)[..., :3], depth, X_WC)
+        if counts_for_policy:
+            self._count_keyframe(X_WC)
+
+    def request_follow(self, X_WC) -> bool:
+        """`follow` on the mapping side: when the window should move for a camera at `X_WC`
+        (read off the grid's bounds, without the lock), queues the move once; the mapping
+        thread moves it (and commits) at its next `take_inbox`. Returns whether it queued."""
+        if self.inbox.follow_pending:
+            return False
+        offset = self.map.window_offset(
+            np.asarray(X_WC)[:3, 3], self.camera_config.depth_max, self.mapping.window_config
+        )
+        if offset is None:
+            return False
+        self.inbox.put_follow(X_WC)
+        return True
+
+    def take_inbox(self) -> int:
+        """Applies what the control thread handed off, in order (window moves, keyframes);
+        the mapping thread's call before each `map_step`. Returns the keyframes added."""
+        start, added = time.perf_counter(), 0
+        for item in self.inbox.take():
+            added += item.apply(self)
+        self.stats.rounds += 1
+        self.stats.inbox_s += time.perf_counter() - start
+        return added
+
+    def _commit_map(self):
+        """`NerfMap.commit`, timed (`stats`); the caller holds the map lock."""
+        start = time.perf_counter()
+        self.map.commit()
+        self.stats.commits += 1
+        self.stats.commit_s += time.perf_counter() - start
 
     def commit(self):
         """Publishes the map's current state to its renderer, between mapping steps (a
         mapping thread may be running)."""
         with self._map_lock:
-            self.map.commit()
+            self._commit_map()
 
     def assume_free(self, center, radius, min_elevation, body_radius) -> int:
         """Marks what nothing has observed within `radius` of `center` and either steeper
@@ -542,10 +596,13 @@ class NerfSlamCore:
             window = list(range(max(0, n - self.mapping.window), n))
             losses = None
             for _ in range(iterations or self.mapping.iterations_per_call):
+                start = time.perf_counter()
                 losses = self._trainer.step(self._keyframes, window)
+                self.stats.training_steps += 1
+                self.stats.training_s += time.perf_counter() - start
             if commit:
                 # Within the lock: a window move (`follow`) never interleaves with a commit.
-                self.map.commit()
+                self._commit_map()
         return losses
 
     def follow(self, X_WC):
@@ -569,7 +626,8 @@ class NerfSlamCore:
                 # The optimiser's moments move with their vertices: a fresh Adam would take
                 # full learning-rate steps on every vertex it touches next.
                 self._trainer.follow_window(moved.offset, moved.colour_offset)
-            self.map.commit()
+            self._commit_map()
+            self.stats.window_moves += 1
         return True
 
     def process(self, color, depth, X_WC_guess, map_inline=True):
@@ -582,14 +640,21 @@ class NerfSlamCore:
         return X
 
     def after_tracking(self, color, depth, X_WC, map_inline=True):
-        """The mapping half of `process` for a frame tracked at `X_WC`: maybe a keyframe (and,
-        inline, a mapping step). Returns whether a keyframe was added."""
+        """The mapping half of `process` for a frame tracked at `X_WC`: maybe a keyframe.
+        Inline, the window follows, the keyframe is added and a mapping step runs, here;
+        otherwise both are handed to the mapping side (`request_follow`,
+        `hand_off_keyframe`), which the caller wakes. Returns whether it is a keyframe."""
         self.frame_count += 1
         self._frames_since_keyframe += 1
+        if not map_inline:
+            self.request_follow(X_WC)
+            if not self.should_add_keyframe(X_WC):
+                return False
+            self.hand_off_keyframe(color, depth, X_WC)
+            return True
         self.follow(X_WC)
         if not self.should_add_keyframe(X_WC):
             return False
         self.add_keyframe(color, depth, X_WC)
-        if map_inline:
-            self.map_step()
+        self.map_step()
         return True

@@ -6,18 +6,20 @@ camera against the map from the current RGB-D frame starting at that guess, and 
 tracked state as its discrete state. The safety filter reads that estimate; ground truth is
 only used to score it.
 
-Threading and timing model:
-  * Tracking runs inline in the discrete update (a few ms: Gauss-Newton on ~800 pixels, no
-    rendering), so the estimate is ready at +0 ms and the filter uses it at +1 ms.
-  * Keyframes (every few frames or after enough motion) are fused into the map inline
-    (projective TSDF fusion, a few ms).
-  * The volume-rendering refinement and the commit of a new renderer snapshot (~170 ms on
-    Room1) run on a worker thread (`mapping="thread"`, the default), or inline
-    (`mapping="inline"`, deterministic, slower), or not at all (`mapping="off"`). The worker
-    runs at nice 10 (env NERFCBF_MAPPING_NICE; 0 disables): A/B on an idle 2-core machine, the
-    worst-case single-integrator loop's step median fell from ~36 ms to ~28 ms. Tracking
-    and the predictor read only committed snapshots (`NerfMap.commit`), never a half-updated
-    grid.
+Threading and timing model (the control loop never waits for mapping):
+  * Tracking runs inline in the discrete update (Gauss-Newton on ~800 pixels, no rendering),
+    so the estimate is ready at +0 ms and the filter uses it at +1 ms.
+  * `mapping="thread"` (the default): the update only decides. Keyframes (every few frames or
+    after enough motion, the rig's beside the tracked camera's) and window moves are handed
+    to the mapping thread (`slam.handoff`: a queue, never a lock), which inserts and fuses
+    them, refines the map and commits a new snapshot; its priority is lowered
+    (`thread_budget`). `mapping="inline"`: all of that within the update, deterministic;
+    `mapping="off"`: none.
+  * Tracking and the predictor read only committed snapshots (`NerfMap.commit`: the grid
+    copied, swapped in under a lock held for the swap alone), never the grid being trained.
+  * The `timing` output times each update's parts (`timing.SLAM_TIMING_NAMES`: image reads,
+    tracking and health, the hand-off); with the filter's, the step logger adds them up into
+    the whole loop's (`timing.loop_timing`).
   * The heavy torch state (grids, optimiser, keyframes) lives in the `NerfSlamCore` member,
     not in Drake's state, which Drake copies on every event; only the small estimate is state.
 
@@ -55,8 +57,9 @@ Ports:
                              image was taken (`safety.filter.CbfFilter`'s `frame_state`);
   output `tracking_ok`       [1.0] while tracking is healthy, [0.0] while not
                              (`slam.health.TrackingHealthMonitor`, with hysteresis);
-  output `slam.health`   vector named by `slam.health.SLAM_HEALTH_NAMES` (the
-                             monitor's tests and the map staleness of this frame).
+  output `tracking_health`   vector named by `slam.health.SLAM_HEALTH_NAMES` (the
+                             monitor's tests and the map staleness of this frame);
+  output `timing`            the update's wall-clock parts, ms (`timing.SLAM_TIMING_NAMES`).
 
 Tracking health: each frame is judged (blank frame, inlier fraction, residual against its
 running level, tracked pose against the motion model). A frame whose inlier fraction falls
@@ -95,9 +98,10 @@ as `core.map` and read its committed snapshots (`NerfMap.commit`, `version`).
 """
 
 import logging
-import os
-import threading
 import time
+from dataclasses import dataclass
+from dataclasses import field as dc_field
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -108,13 +112,17 @@ from scipy import ndimage
 from nerfcbf_drake.nerf.calibration import DEFAULT_CONFIDENCE, DEFAULT_DELTA
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY
 from nerfcbf_drake.registry import MAPPING_MODES
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.filter import depth_image_to_array
 from nerfcbf_drake.sensing.camera import R_BC, planar_poses_to_X_WC
+from nerfcbf_drake.slam.core import NerfSlamCore
+from nerfcbf_drake.slam.handoff import MappingWorker
 from nerfcbf_drake.slam.health import (
     RELOCALISE_CODES,
     SLAM_HEALTH_NAMES,
     StalenessConfig,
+    TrackingHealthConfig,
     TrackingHealthMonitor,
     apply_planar_motion,
     blank_frame,
@@ -122,13 +130,11 @@ from nerfcbf_drake.slam.health import (
     stale_pixels,
     stale_region,
 )
-from nerfcbf_drake.slam.online_margin import OnlineMargin, live_score
+from nerfcbf_drake.slam.online_margin import OnlineMargin, OnlineMarginConfig, live_score
 from nerfcbf_drake.slam.relocalise import RelocalisationConfig, relocalise
-from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S
+from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S, SLAM_TIMING_NAMES
 
 LOGGER = logging.getLogger(__name__)
-STOP_TIMEOUT_S = 60.0  # seconds `stop` waits for the mapping thread's current step.
-MAPPING_THREAD_NICE = int(os.environ.get("NERFCBF_MAPPING_NICE", "10"))  # 0 disables it.
 # A start the map knows nothing of (`NerfSlam._bootstrap_unmapped_start`): how far around it
 # the space no level camera sees, steeply above and below, counts as free (m; its rendered
 # stand-in surface then lies at least this far off, 10 d_c), and how much shallower than the
@@ -153,6 +159,58 @@ def planar_pose_from_X_WC(X_WC):
     return np.array([X_WC[0, 3], X_WC[1, 3], X_WC[2, 3], np.arctan2(R_WB[1, 0], R_WB[0, 0])])
 
 
+@dataclass
+class _Frame:
+    """One tracked frame as `NerfSlam._update` judges it: what each phase found (the working
+    state of one NSUpdate, passed from phase to phase)."""
+
+    tick: int  # The current tick.
+    frame_tick: int  # The tick the frame shows.
+    guess: np.ndarray  # The motion model's state at the frame's tick.
+    X_guess: np.ndarray  # ...as a camera pose.
+    color: np.ndarray  # The tracked camera's images.
+    depth: np.ndarray
+    blank: bool  # Nothing to align (`slam.health.blank_frame`)...
+    sparse: bool  # ...or too few returns to verify a pose.
+    valid_fraction: float
+    odometry: tuple  # `NerfSlam._advance_odometry` at the frame's tick.
+    dead_reckoning: tuple  # (m, rad) of the guess from the last verified pose.
+    view_depth: np.ndarray  # The tracking view's depth (this camera's, or a rig camera's).
+    X_WC: np.ndarray  # The estimate as judged so far (the motion model's until tracked).
+    view_color: Optional[np.ndarray] = None  # A rig camera's colour when it is the view.
+    X_mount: Optional[np.ndarray] = None  # The tracking view's camera in this one's frame.
+    n_returns: float = 0.0
+    rendered: Optional[np.ndarray] = None  # The map's depth at the estimate.
+    stale_mask: Optional[np.ndarray] = None
+    new_object: Optional[np.ndarray] = None
+    unexplored: Optional[np.ndarray] = None
+    explored: Optional[np.ndarray] = None  # Which sampled points lie in explored space.
+    unverified: bool = False
+    verdict: str = ""  # Relocalisation's (`RELOCALISE_CODES`).
+    divergence: str = ""
+    relocalised_distance: float = np.nan
+    fit: dict = dc_field(default_factory=dict)
+    motion: float = np.nan
+    yaw_error: float = np.nan
+    jumped: bool = False
+    odometry_error: Optional[tuple] = None
+    ok: bool = True
+    n_stale: float = np.nan
+    score: float = np.nan
+
+    @property
+    def untracked(self) -> bool:
+        return self.blank or self.sparse
+
+    def view(self, X: np.ndarray) -> np.ndarray:
+        """A pose of this camera -> the tracking view's camera."""
+        return X if self.X_mount is None else X @ self.X_mount
+
+    def unview(self, X: np.ndarray) -> np.ndarray:
+        """...and back."""
+        return X if self.X_mount is None else X @ np.linalg.inv(self.X_mount)
+
+
 class NerfSlam(LeafSystem):
     """Tracks the robot against the NeRF map and keeps the map up to date.
 
@@ -172,19 +230,19 @@ class NerfSlam(LeafSystem):
 
     def __init__(
         self,
-        model,
-        core,
-        initial_state,
-        mapping="thread",
-        period=CONTROL_PERIOD_S,
-        offset=ESTIMATE_OFFSET_S,
-        rig_mounts=None,
-        health=None,
-        staleness=None,
-        depth_sigma=None,
-        relocalisation=None,
-        online_margin=None,
-    ):
+        model: PlanarModel,
+        core: NerfSlamCore,
+        initial_state: np.ndarray,
+        mapping: str = "thread",
+        period: float = CONTROL_PERIOD_S,
+        offset: float = ESTIMATE_OFFSET_S,
+        rig_mounts: Optional[Sequence[Tuple[str, np.ndarray]]] = None,
+        health: Optional[TrackingHealthConfig] = None,
+        staleness: Optional[StalenessConfig] = None,
+        depth_sigma: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+        relocalisation: Optional[RelocalisationConfig] = None,
+        online_margin: Optional[OnlineMarginConfig] = None,
+    ) -> None:
         super().__init__()
         MAPPING_MODES.check(mapping)
         self.set_name("nerf_slam")
@@ -192,9 +250,33 @@ class NerfSlam(LeafSystem):
         self.core = core
         self.period = period
         self.mapping = mapping
+        self._offset = offset
         x0 = np.asarray(initial_state, dtype=np.float64)
         if x0.shape != (model.state_size,):
             raise ValueError(f"initial state must have {model.state_size} entries, got {x0.shape}")
+        self._declare_ports(x0, rig_mounts)
+        self._init_health(health, staleness, depth_sigma, relocalisation, online_margin)
+        # Late frames: (tick, estimate) of the last tracked frame, the commands applied since
+        # (tick -> command over [tick, tick + 1]); plain Python state like the monitor's.
+        self._anchor = (0, x0.copy())
+        self._tracked_tick = -1
+        self._commands: Dict[int, np.ndarray] = {}
+        # The pose of the last frame that verified its estimate (the start: given).
+        self._verified_X = planar_poses_to_X_WC(x0[None, :4])[0]
+        self._reset_odometry(x0)
+        self.update_ms: List[float] = []  # Each NSUpdate's wall-clock time, images read.
+        self._sensing_s = self._handoff_s = 0.0  # This tick's image reads and hand-off.
+        # The mapping thread (`mapping="thread"`), started at the first keyframe.
+        self.worker = MappingWorker(core) if mapping == "thread" else None
+        self.bootstrapped = False  # Whether the map started from the first frame (unmapped).
+        # The rig camera tracked in place of this one while it sees too little (None: this
+        # one; `_tracking_view`).
+        self.tracking_camera: Optional[str] = None
+        self._bootstrap_open = True  # Until the first trackable frame.
+
+    def _declare_ports(self, x0, rig_mounts):
+        """The ports and discrete state (module docstring)."""
+        model = self.model
         self.DeclareAbstractInputPort("color_image", AbstractValue.Make(ImageRgba8U()))
         self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self.DeclareVectorInputPort("applied_command", model.command_size)
@@ -218,53 +300,40 @@ class NerfSlam(LeafSystem):
             for name, X in self.rig_mounts
         ]
         self._estimate_index = self.DeclareDiscreteState(BasicVector(x0))
-        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, self._offset, self._update)
         self.DeclareStateOutputPort("state_estimate", self._estimate_index)
         self._frame_state_index = self.DeclareDiscreteState(BasicVector(x0))
         self.DeclareStateOutputPort("frame_state_estimate", self._frame_state_index)
-        # Late frames: (tick, estimate) of the last tracked frame, the commands applied since
-        # (tick -> command over [tick, tick + 1]); plain Python state like the monitor's.
-        self._anchor = (0, x0.copy())
-        self._tracked_tick = -1
-        self._commands = {}
-        # The pose of the last frame that verified its estimate (the start: given).
-        self._verified_X = planar_poses_to_X_WC(x0[None, :4])[0]
-        self._reset_odometry(x0)
-        self.health = TrackingHealthMonitor(health)
-        self.staleness = staleness or StalenessConfig()
-        self.depth_sigma = depth_sigma
-        self.relocalisation = relocalisation or RelocalisationConfig()
-        self.relocalisation.validate()
-        calibration = core.map.metadata.get(CALIBRATION_KEY, {})
-        self.margin = OnlineMargin(
-            core.map.calibrated_margin,
-            online_margin,
-            delta=calibration.get("delta", DEFAULT_DELTA),
-            confidence=calibration.get("confidence", DEFAULT_CONFIDENCE),
-        )
-        self._margin_logged = self.margin.max_margin
         self._ok_index = self.DeclareDiscreteState(BasicVector([1.0]))
         health0 = np.full(len(SLAM_HEALTH_NAMES), np.nan)
         health0[:2] = 1.0
         self._health_index = self.DeclareDiscreteState(BasicVector(health0))
         self.DeclareStateOutputPort("tracking_ok", self._ok_index)
         self.DeclareStateOutputPort("tracking_health", self._health_index)
+        self._timing_index = self.DeclareDiscreteState(len(SLAM_TIMING_NAMES))
+        self.DeclareStateOutputPort("timing", self._timing_index)
+
+    def _init_health(self, health, staleness, depth_sigma, relocalisation, online_margin):
+        """The health monitor, staleness, relocalisation and online-margin state."""
+        self.health = TrackingHealthMonitor(health)
+        self.staleness = staleness or StalenessConfig()
+        self.depth_sigma = depth_sigma
+        self.relocalisation = relocalisation or RelocalisationConfig()
+        self.relocalisation.validate()
+        calibration = self.core.map.metadata.get(CALIBRATION_KEY, {})
+        self.margin = OnlineMargin(
+            self.core.map.calibrated_margin,
+            online_margin,
+            delta=calibration.get("delta", DEFAULT_DELTA),
+            confidence=calibration.get("confidence", DEFAULT_CONFIDENCE),
+        )
+        self._margin_logged = self.margin.max_margin
         self._stale = False  # Whether the last judged frame was stale (logs the start).
         # Smallest stale region (pixels) since the last keyframe forced by staleness; None:
         # none forced in this stale spell.
-        self._stale_reference = None
-        self.last_stale_mask = None  # (h, w) bool of the last checked frame, for the views.
-        self.health_rows = []  # SLAM_HEALTH_NAMES per update, for reports and tests.
-        self._offset = offset
-        self.update_ms = []  # Wall-clock time of each NSUpdate (tracking + fusion), for reports.
-        self._work = threading.Event()
-        self._stop = threading.Event()
-        self._worker = None
-        self.bootstrapped = False  # Whether the map started from the first frame (unmapped).
-        # The rig camera tracked in place of this one while it sees too little (None: this
-        # one; `_tracking_view`).
-        self.tracking_camera = None
-        self._bootstrap_open = True  # Until the first trackable frame.
+        self._stale_reference: Optional[int] = None
+        self.last_stale_mask: Optional[np.ndarray] = None  # The last checked frame's, (h, w).
+        self.health_rows: List[np.ndarray] = []  # SLAM_HEALTH_NAMES per update.
 
     def set_initial_estimate(self, context, state):
         state = np.asarray(state, dtype=np.float64)
@@ -335,42 +404,11 @@ class NerfSlam(LeafSystem):
         t = float(port.Eval(context)[0])
         return int(round(t / period)) if np.isfinite(t) else -1
 
-    def _ensure_worker(self):
-        if self._worker is None and self.mapping == "thread":
-            self._worker = threading.Thread(
-                target=self._mapping_loop, name="nerf-mapping", daemon=True
-            )
-            self._worker.start()
-
-    def _mapping_loop(self):
-        # Mapping is background work: on Linux a thread has its own nice value, so the control
-        # loop's tracking and rendering win the cores whenever both want them.
-        if MAPPING_THREAD_NICE and hasattr(os, "setpriority"):
-            try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), MAPPING_THREAD_NICE)
-            except OSError:
-                pass
-        while not self._stop.is_set():
-            if not self._work.wait(timeout=0.5):
-                continue
-            self._work.clear()
-            try:
-                self.core.map_step()
-            except Exception:  # A failed refinement must not take the robot's estimator down.
-                LOGGER.exception("mapping step failed; the map keeps its last snapshot")
-
-    def stop(self):
-        """Stops the mapping thread, waiting for its current step (at most STOP_TIMEOUT_S).
-
-        A daemon thread still inside torch when the interpreter exits aborts the process
-        ("terminate called without an active exception"); with the torch fallback renderer a
-        step took ~10 s on 2 loaded cores, longer than the 5 s this used to wait."""
-        self._stop.set()
-        if self._worker is not None:
-            self._worker.join(timeout=STOP_TIMEOUT_S)
-            if self._worker.is_alive():
-                LOGGER.warning("the mapping thread did not stop within %.0f s", STOP_TIMEOUT_S)
-            self._worker = None
+    def stop(self) -> None:
+        """Stops the mapping thread (`MappingWorker.stop`: waits for its current step, then
+        inserts the keyframes still queued)."""
+        if self.worker is not None:
+            self.worker.stop()
 
     def _stale_view_is_new(self, n_stale):
         """Whether a stale frame's region is news to mapping (see the module docstring):
@@ -386,7 +424,25 @@ class NerfSlam(LeafSystem):
         self._stale_reference = n_stale if new else reference
         return new
 
+    def _read_depth(self, port, context):
+        """A depth port's image (h, w) float32, its read timed as sensing."""
+        return self._timed_read(lambda: depth_image_to_array(port.Eval(context)))
+
+    def _read_color(self, port, context):
+        """A colour port's image (h, w, 3) uint8, its read timed as sensing."""
+        return self._timed_read(lambda: np.array(port.Eval(context).data, copy=True)[:, :, :3])
+
+    def _timed_read(self, read):
+        """`read()`, its wall-clock time added to this tick's sensing (Drake renders a
+        camera's image when it is first read in a tick)."""
+        start = time.perf_counter()
+        image = read()
+        self._sensing_s += time.perf_counter() - start
+        return image
+
     def _update(self, context, discrete_state):
+        start = time.perf_counter()
+        self._sensing_s = self._handoff_s = 0.0
         x_prev = context.get_discrete_state(self._estimate_index).get_value().copy()
         tick = int(round((context.get_time() - self._offset) / self.period))
         first_tick = context.get_time() < self._offset + 0.5 * self.period
@@ -397,30 +453,73 @@ class NerfSlam(LeafSystem):
             frame_tick, base_tick, base = tick, (tick if first_tick else tick - 1), x_prev
         elif frame_tick <= self._tracked_tick or frame_tick < 0 or frame_tick > tick:
             self._dead_reckoning(context, discrete_state, x_prev, tick, first_tick)
+            self._store_timing(discrete_state, start)
             return
         else:
             base_tick, base = self._anchor
-        # The motion model up to the frame's own tick.
-        guess = self._propagate(base, base_tick, frame_tick)
-        color = np.array(self.get_input_port(0).Eval(context).data, copy=True)[:, :, :3]
-        depth = depth_image_to_array(self.get_input_port(1).Eval(context))
+        f = self._read_frame(
+            context, tick, frame_tick, self._propagate(base, base_tick, frame_tick)
+        )
+        work_start = time.perf_counter()
+        self._track_frame(context, f)
+        self._judge_view(f)
+        if self._should_relocalise(f):
+            self._relocalise(f)
+        if f.verdict in ("", "confirmed") and not f.unverified and f.new_object is not None:
+            # A pose that relocalisation confirmed (or that was never in doubt) is judged on
+            # the points the map should explain; a jump is relocalised first, on the raw fit.
+            self._judge_sample(f.view(f.X_WC), f.unexplored, f.new_object)
+        self._judge_health(f, context.get_time())
+        self._judge_staleness(f, context.get_time())
+        self._map_frame(context, f)
+        self.update_ms.append(1e3 * (time.perf_counter() - work_start - self._sensing_s))
+        self._publish(discrete_state, f)
+        self._store_timing(discrete_state, start)
+
+    def _store_timing(self, discrete_state, start):
+        """This tick's `SLAM_TIMING_NAMES` from its start (`perf_counter`) on."""
+        total = time.perf_counter() - start
+        tracking = total - self._sensing_s - self._handoff_s
+        discrete_state.set_value(
+            self._timing_index,
+            1e3 * np.array([self._sensing_s, tracking, self._handoff_s, total]),
+        )
+
+    def _read_frame(self, context, tick, frame_tick, guess) -> _Frame:
+        """The frame's images, what they hold, the odometry and the motion model's pose
+        (`guess`, the state at the frame's tick) against the last verified one."""
+        color = self._read_color(self.get_input_port(0), context)
+        depth = self._read_depth(self.get_input_port(1), context)
         X_guess = planar_poses_to_X_WC(guess[None, :4])[0]
-        start = time.perf_counter()
-        blank, valid_fraction = blank_frame(color, depth, self.health.config.blank_valid_fraction)
-        # Some returns, too few to verify the pose (open sky): not tracked, unverified.
-        sparse = not blank and valid_fraction < self.health.config.min_valid_fraction
-        odometry = self._advance_odometry(frame_tick)
+        c = self.health.config
+        blank, valid_fraction = blank_frame(color, depth, c.blank_valid_fraction)
         # The motion model's pose against the last verified frame's (the start until one is).
         reckoned = X_guess[:3, 3] - self._verified_X[:3, 3]
-        dead_reckoning = (
-            float(np.linalg.norm(reckoned[:2])),
-            abs(
-                float(
-                    np.angle(np.exp(1j * (guess[3] - planar_pose_from_X_WC(self._verified_X)[3])))
-                )
+        verified_yaw = planar_pose_from_X_WC(self._verified_X)[3]
+        return _Frame(
+            tick=tick,
+            frame_tick=frame_tick,
+            guess=guess,
+            X_guess=X_guess,
+            color=color,
+            depth=depth,
+            blank=blank,
+            # Some returns, too few to verify the pose (open sky): not tracked, unverified.
+            sparse=not blank and valid_fraction < c.min_valid_fraction,
+            valid_fraction=valid_fraction,
+            odometry=self._advance_odometry(frame_tick),
+            view_depth=depth,
+            X_WC=X_guess,
+            dead_reckoning=(
+                float(np.linalg.norm(reckoned[:2])),
+                abs(float(np.angle(np.exp(1j * (guess[3] - verified_yaw))))),
             ),
         )
-        if self._bootstrap_open and not (blank or sparse) and self.mapping != "off":
+
+    def _track_frame(self, context, f: _Frame):
+        """Bootstraps an unmapped start at the first trackable frame, picks the tracking view
+        and tracks it from the motion model's pose (`f.X_WC`)."""
+        if self._bootstrap_open and not f.untracked and self.mapping != "off":
             # The first frame that can be tracked (a blank or sparse one before it, a sensor
             # starting up, does not count; neither verifies a pose, so dead reckoning still
             # counts from the start), while the robot is still where it was told it starts:
@@ -428,209 +527,231 @@ class NerfSlam(LeafSystem):
             self._bootstrap_open = False
             c = self.health.config
             if (
-                dead_reckoning[0] <= c.dead_reckoning_translation
-                and dead_reckoning[1] <= c.dead_reckoning_yaw
+                f.dead_reckoning[0] <= c.dead_reckoning_translation
+                and f.dead_reckoning[1] <= c.dead_reckoning_yaw
             ):
-                self._bootstrap_unmapped_start(context, color, depth, X_guess, frame_tick)
+                self._bootstrap_unmapped_start(context, f.color, f.depth, f.X_guess, f.frame_tick)
         # The tracked camera sees too little to align (open sky, the edge of the world, a
         # failed sensor): the rig camera with the most returns at this tick is tracked
         # instead (`_tracking_view`), and everything judged on the view below is judged on
         # that camera's image at its pose. Mapping still takes this camera's frame.
-        view_depth, X_mount, view_name = depth, None, None
-        if (blank or sparse) and self._rig_ports:
-            other = self._tracking_view(context, frame_tick)
+        view_name = None
+        if f.untracked and self._rig_ports:
+            other = self._tracking_view(context, f.frame_tick)
             if other is not None:
-                view_name, view_color, view_depth, X_mount, valid_fraction = other
-                blank = sparse = False
+                view_name, f.view_color, f.view_depth, f.X_mount, f.valid_fraction = other
+                f.blank = f.sparse = False
         self._log_tracking_view(view_name, context.get_time())
-
-        def view(X):  # A pose of this camera -> the tracking view's camera.
-            return X if X_mount is None else X @ X_mount
-
-        def unview(X):  # ...and back.
-            return X if X_mount is None else X @ np.linalg.inv(X_mount)
-
-        if blank or sparse:  # Nothing to align: the motion model carries the estimate.
-            X_WC = X_guess
+        if f.untracked:  # Nothing to align: the motion model carries the estimate.
             self.core.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": np.nan}
-        elif X_mount is None:
-            X_WC = self.core.track(color, depth, X_guess)
+        elif f.X_mount is None:
+            f.X_WC = self.core.track(f.color, f.depth, f.X_guess)
         else:
-            X_WC = unview(self.core.track(view_color, view_depth, view(X_guess)))
-        verdict, divergence, relocalised_distance = "", "", np.nan
-        rendered = stale_mask = new_object = unexplored = None
-        n_returns = valid_fraction * view_depth.size
-        if not (blank or sparse) and self.staleness.enabled:
+            f.X_WC = f.unview(self.core.track(f.view_color, f.view_depth, f.view(f.X_guess)))
+        f.n_returns = f.valid_fraction * f.view_depth.size
+
+    def _judge_view(self, f: _Frame):
+        """The map at the tracked pose: staleness, the new object, what reaches unexplored
+        space, and whether the view verifies the pose at all (`f.unverified`)."""
+        if not f.untracked and self.staleness.enabled:
             # The map at the tracked pose: staleness, the margin's score and, first, the
             # points that a new object explains (tracking_health: "new objects").
-            rendered, stale_mask, new_object = self._staleness(view_depth, view(X_WC))
-        if not (blank or sparse) and self.core.map.has_observed:
+            f.rendered, f.stale_mask, f.new_object = self._staleness(f.view_depth, f.view(f.X_WC))
+        if not f.untracked and self.core.map.has_observed:
             # What reaches space the map never observed is judged by nothing (exploration).
-            if rendered is None:
-                rendered = self.core.map.render_depth(view(X_WC)[None], self.core.camera_config)[0]
-            unexplored = self.core.unexplored_pixels(view_depth, rendered, view(X_WC))
-        explored = None if sparse else self._judge_sample(view(X_WC), unexplored)
-        unverified = bool(
-            sparse
+            if f.rendered is None:
+                f.rendered = self._render(f.view(f.X_WC))
+            f.unexplored = self.core.unexplored_pixels(f.view_depth, f.rendered, f.view(f.X_WC))
+        f.explored = None if f.sparse else self._judge_sample(f.view(f.X_WC), f.unexplored)
+        f.unverified = bool(
+            f.sparse
             or (
-                not blank
-                and explored is not None
-                and explored.mean() < self.health.config.min_mapped_points
+                not f.blank
+                and f.explored is not None
+                and f.explored.mean() < self.health.config.min_mapped_points
             )
         )
-        if (
-            not blank
-            and not unverified
+
+    def _render(self, X_WC):
+        """The committed map's depth image at camera pose `X_WC`."""
+        return self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
+
+    def _should_relocalise(self, f: _Frame) -> bool:
+        """Whether the frame's inlier fraction fell enough below its level to search."""
+        return (
+            not f.blank
+            and not f.unverified
             and self.relocalisation.enabled
             and self.core.last_points is not None
             and self.health.suspicious(self.core.last_fit["inlier_fraction"])
-        ):
-            X_R, fit_R = relocalise(
-                self.core, self._explored_points(explored), view(X_WC), self.relocalisation
+        )
+
+    def _relocalise(self, f: _Frame):
+        """Searches around the tracked pose (`nerf.relocalise`); a clearly better pose whose
+        map agrees with the view is adopted (verdict "diverged"), none is "lost"."""
+        X_R, fit_R = relocalise(
+            self.core, self._explored_points(f.explored), f.view(f.X_WC), self.relocalisation
+        )
+        X_R = f.unview(X_R)
+        f.relocalised_distance = float(np.linalg.norm(X_R[:3, 3] - f.X_WC[:3, 3]))
+        yaw_R = abs(
+            np.angle(
+                np.exp(1j * (planar_pose_from_X_WC(X_R)[3] - planar_pose_from_X_WC(f.X_WC)[3]))
             )
-            X_R = unview(X_R)
-            relocalised_distance = float(np.linalg.norm(X_R[:3, 3] - X_WC[:3, 3]))
-            yaw_R = abs(
-                np.angle(
-                    np.exp(1j * (planar_pose_from_X_WC(X_R)[3] - planar_pose_from_X_WC(X_WC)[3]))
+        )
+        f.verdict, f.divergence = self.health.relocalisation_verdict(
+            self.core.last_fit["inlier_fraction"],
+            fit_R["inlier_fraction"],
+            f.relocalised_distance,
+            yaw_R,
+        )
+        staleness_R = None
+        if f.verdict == "diverged" and f.stale_mask is not None:
+            # The relocalised pose must also make the map agree with the view better: on
+            # a view filled by something new (a box face) the search fits its points to
+            # some mapped wall elsewhere, where the map's render disagrees with the image.
+            staleness_R = self._staleness(f.view_depth, f.view(X_R))
+            n_R, n_T = int(staleness_R[1].sum()), int(f.stale_mask.sum())
+            if n_R > n_T or n_R > self.health.config.adopt_max_stale_fraction * f.n_returns:
+                f.verdict = "lost"
+                f.divergence = (
+                    f"tracking lost: a pose {100 * f.relocalised_distance:.1f} cm "
+                    f"away explains the points, but the map there disagrees "
+                    f"with {100 * n_R / max(f.n_returns, 1):.0f} % of the view"
                 )
-            )
-            verdict, divergence = self.health.relocalisation_verdict(
-                self.core.last_fit["inlier_fraction"],
-                fit_R["inlier_fraction"],
-                relocalised_distance,
-                yaw_R,
-            )
-            staleness_R = None
-            if verdict == "diverged" and stale_mask is not None:
-                # The relocalised pose must also make the map agree with the view better: on
-                # a view filled by something new (a box face) the search fits its points to
-                # some mapped wall elsewhere, where the map's render disagrees with the image.
-                staleness_R = self._staleness(view_depth, view(X_R))
-                n_R, n_T = int(staleness_R[1].sum()), int(stale_mask.sum())
-                if n_R > n_T or n_R > self.health.config.adopt_max_stale_fraction * n_returns:
-                    verdict = "lost"
-                    divergence = (
-                        f"tracking lost: a pose {100 * relocalised_distance:.1f} cm "
-                        f"away explains the points, but the map there disagrees "
-                        f"with {100 * n_R / max(n_returns, 1):.0f} % of the view"
+        if f.verdict == "diverged":  # The relocalised pose explains clearly more: adopted.
+            f.X_WC = X_R
+            self.core.last_fit = fit_R
+            if staleness_R is not None:  # Judged at the adopted pose.
+                f.rendered, f.stale_mask, f.new_object = staleness_R
+                if f.unexplored is not None:
+                    f.unexplored = self.core.unexplored_pixels(
+                        f.view_depth, f.rendered, f.view(f.X_WC)
                     )
-            if verdict == "diverged":  # The relocalised pose explains clearly more: adopted.
-                X_WC = X_R
-                self.core.last_fit = fit_R
-                if staleness_R is not None:  # Judged at the adopted pose.
-                    rendered, stale_mask, new_object = staleness_R
-                    if unexplored is not None:
-                        unexplored = self.core.unexplored_pixels(view_depth, rendered, view(X_WC))
-            # "lost": nothing explains the view (a new object fills it, or a kidnap beyond the
-            # search); the tracked pose stays (a lost search's best pose is no estimate) and
-            # the frame fails.
-        if verdict in ("", "confirmed") and not unverified and new_object is not None:
-            # A pose that relocalisation confirmed (or that was never in doubt) is judged on
-            # the points the map should explain; a jump is relocalised first, on the raw fit.
-            self._judge_sample(view(X_WC), unexplored, new_object)
-        fit = self.core.last_fit
-        motion = np.linalg.norm(X_WC[:3, 3] - X_guess[:3, 3])
-        yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(X_WC)[3] - guess[3]))))
-        was_ok = self.health.ok
-        judged_stale = (
-            stale_mask if unexplored is None or stale_mask is None else stale_mask & ~unexplored
-        )
-        stale_fraction = (
-            float(judged_stale.sum()) / n_returns
-            if judged_stale is not None and n_returns > 0
-            else 0.0
-        )
+        # "lost": nothing explains the view (a new object fills it, or a kidnap beyond the
+        # search); the tracked pose stays (a lost search's best pose is no estimate) and
+        # the frame fails.
+
+    def _judge_motion(self, f: _Frame):
+        """The tracked motion against the motion model's (`f.motion`, `f.yaw_error`,
+        `f.jumped`) and the odometry's (`f.odometry_error`). Returns (whether the jump is one
+        the view does not support, the odometry window's first entry)."""
         c = self.health.config
+        f.motion = float(np.linalg.norm(f.X_WC[:3, 3] - f.X_guess[:3, 3]))
+        f.yaw_error = abs(np.angle(np.exp(1j * (planar_pose_from_X_WC(f.X_WC)[3] - f.guess[3]))))
         # Slow drift (odometry agreement); a jump the motion test sees, or a relocalised
         # pose, is the tracker's correction: the window starts again there -- unless the map
         # explains the view at the motion model's pose about as well (`_jump_supported`: a
         # slide along a direction the view barely constrains, not a kidnap), or right after
         # a drift (the tracker pulling back to its drifted pose), which the window judges.
-        jump = not (motion <= c.motion_translation and yaw_error <= c.motion_yaw)
+        jump = not (f.motion <= c.motion_translation and f.yaw_error <= c.motion_yaw)
         unsupported = (
             jump
-            and verdict != "diverged"
-            and not (blank or unverified)
-            and not self._jump_supported(explored, view(X_WC), view(X_guess))
+            and f.verdict != "diverged"
+            and not (f.blank or f.unverified)
+            and not self._jump_supported(f.explored, f.view(f.X_WC), f.view(f.X_guess))
         )
-        jumped = verdict == "diverged" or (jump and not unsupported and not self._odometry_drifted)
-        judged = X_guess if unsupported else X_WC
-        odometry_error, window_start = (
+        f.jumped = f.verdict == "diverged" or (
+            jump and not unsupported and not self._odometry_drifted
+        )
+        judged = f.X_guess if unsupported else f.X_WC
+        f.odometry_error, window_start = (
             (None, None)
-            if (blank or unverified or jumped)
-            else self._odometry_test(frame_tick, planar_pose_from_X_WC(judged), odometry)
+            if (f.blank or f.unverified or f.jumped)
+            else self._odometry_test(f.frame_tick, planar_pose_from_X_WC(judged), f.odometry)
         )
-        ok = self.health.update(
-            valid_fraction,
-            blank,
-            fit["inlier_fraction"],
-            fit["residual"],
-            motion,
-            yaw_error,
-            divergence,
+        return unsupported, window_start
+
+    def _judge_health(self, f: _Frame, time_s: float):
+        """The health monitor's verdict on the frame (`f.ok`), and the estimate it leaves:
+        the odometry's after a drift, the motion model's after a failed alignment."""
+        f.fit = self.core.last_fit
+        unsupported, window_start = self._judge_motion(f)
+        judged_stale = (
+            f.stale_mask
+            if f.unexplored is None or f.stale_mask is None
+            else f.stale_mask & ~f.unexplored
+        )
+        stale_fraction = (
+            float(judged_stale.sum()) / f.n_returns
+            if judged_stale is not None and f.n_returns > 0
+            else 0.0
+        )
+        was_ok = self.health.ok
+        f.ok = self.health.update(
+            f.valid_fraction,
+            f.blank,
+            f.fit["inlier_fraction"],
+            f.fit["residual"],
+            f.motion,
+            f.yaw_error,
+            f.divergence,
             stale_fraction,
-            unverified,
-            dead_reckoning,
+            f.unverified,
+            f.dead_reckoning,
             unverified_why=(
-                f"{100 * valid_fraction:.1f} % depth returns"
-                if sparse
+                f"{100 * f.valid_fraction:.1f} % depth returns"
+                if f.sparse
                 else "it reaches beyond the mapped space"
             ),
-            odometry=odometry_error,
+            odometry=f.odometry_error,
         )
         self._odometry_drifted = self.health.drifted
         if self.health.drifted:
             # The tracker slid away from the odometry: the window's odometry motion from its
             # first frame's estimate is the estimate (drift bounded by the odometry's).
-            x, y, yaw = apply_planar_motion(window_start[1], window_start[2], odometry[0])
-            X_WC = planar_poses_to_X_WC(np.array([[x, y, guess[2], yaw]]))[0]
+            x, y, yaw = apply_planar_motion(window_start[1], window_start[2], f.odometry[0])
+            f.X_WC = planar_poses_to_X_WC(np.array([[x, y, f.guess[2], yaw]]))[0]
         elif (
-            self.health.fit_failed or verdict == "lost" or unverified or unsupported
-        ) and not blank:
+            self.health.fit_failed or f.verdict == "lost" or f.unverified or unsupported
+        ) and not f.blank:
             # A failed alignment is no measurement: the motion model carries the estimate
             # (a box face filling the view let Gauss-Newton slide 0.5 m while flagged); an
             # unverified view's few mapped points are none either, nor is a jump the view
             # does not support.
-            X_WC = X_guess
-        if self.health.frame_ok and not unverified and not blank:
-            self._verified_X = X_WC.copy()  # Dead reckoning counts from here.
-        time_s = context.get_time()
-        if was_ok and not ok:
+            f.X_WC = f.X_guess
+        if self.health.frame_ok and not f.unverified and not f.blank:
+            self._verified_X = f.X_WC.copy()  # Dead reckoning counts from here.
+        if was_ok and not f.ok:
             LOGGER.warning(
                 "t=%.2f s: tracking unhealthy (%s); the filter brakes until %d good frames",
                 time_s,
                 self.health.reason,
                 self.health.config.recover_frames,
             )
-        elif ok and not was_ok:
+        elif f.ok and not was_ok:
             LOGGER.warning("t=%.2f s: tracking healthy again", time_s)
-        n_stale, score = np.nan, np.nan
+
+    def _judge_staleness(self, f: _Frame, time_s: float):
+        """On a healthy frame: the stale region (forcing a keyframe when it is news) and the
+        live score that refreshes the map's online margin."""
         # The live margin scores the map at a verified pose only.
-        refresh = self.health.frame_ok and not unverified and self.margin.config.enabled
-        if refresh and rendered is None:
-            rendered = self.core.map.render_depth(view(X_WC)[None], self.core.camera_config)[0]
-        if self.health.frame_ok and stale_mask is not None:
-            self.last_stale_mask = stale_mask
-            n_stale = int(stale_mask.sum())
-            stale = n_stale >= max(self.staleness.min_pixels, 1)
+        refresh = self.health.frame_ok and not f.unverified and self.margin.config.enabled
+        if self.health.frame_ok and f.stale_mask is not None:
+            self.last_stale_mask = f.stale_mask
+            f.n_stale = int(f.stale_mask.sum())
+            stale = f.n_stale >= max(self.staleness.min_pixels, 1)
             if stale and not self._stale:
                 LOGGER.warning(
                     "t=%.2f s: the map is stale: a region of %d pixels disagrees "
                     "with the depth image beyond the noise; mapping takes this "
                     "frame first",
                     time_s,
-                    n_stale,
+                    f.n_stale,
                 )
             self._stale = stale
             if not stale:
                 self._stale_reference = None  # The spell ended: the next one is news.
-            self.core.force_keyframe = stale and self._stale_view_is_new(n_stale)
+            self.core.force_keyframe = stale and self._stale_view_is_new(f.n_stale)
         if refresh:
+            if f.rendered is None:
+                f.rendered = self._render(f.view(f.X_WC))
             # A new object is the world's change, not the map's error (online_margin).
-            ignore = new_object if self.margin.config.skip_new_objects else None
-            score = live_score(rendered, view_depth, self.core.camera_config.depth_max, ignore)
-            self.core.map.live_margin = self.margin.update(score)
+            ignore = f.new_object if self.margin.config.skip_new_objects else None
+            f.score = live_score(
+                f.rendered, f.view_depth, self.core.camera_config.depth_max, ignore
+            )
+            self.core.map.live_margin = self.margin.update(f.score)
             if self.margin.margin >= self._margin_logged + 0.01:
                 LOGGER.warning(
                     "t=%.2f s: the map's margin rises to %.1f cm (checkpoint %.1f "
@@ -638,58 +759,73 @@ class NerfSlam(LeafSystem):
                     time_s,
                     100 * self.margin.margin,
                     100 * self.margin.checkpoint_margin,
-                    100 * score,
+                    100 * f.score,
                 )
                 self._margin_logged = self.margin.margin
-        if self.mapping != "off" and self.health.frame_ok:
-            if self.core.after_tracking(color, depth, X_WC, map_inline=self.mapping == "inline"):
-                self._add_rig_keyframes(context, frame_tick, X_WC)
-                if self.mapping == "thread":
-                    self._ensure_worker()
-                    self._work.set()
-        self.update_ms.append(1e3 * (time.perf_counter() - start))
-        x_frame = guess.copy()
+
+    def _map_frame(self, context, f: _Frame):
+        """A healthy frame goes to mapping: inline, keyframes are added and refined here;
+        with the mapping thread, they (and window moves) are handed off and the thread is
+        woken, never waited for. Timed as the tick's hand-off."""
+        if self.mapping == "off" or not self.health.frame_ok:
+            return
+        start, sensed = time.perf_counter(), self._sensing_s
+        inline = self.mapping == "inline"
+        if self.core.after_tracking(f.color, f.depth, f.X_WC, map_inline=inline):
+            self._add_rig_keyframes(context, f.frame_tick, f.X_WC, hand_off=not inline)
+        if self.worker is not None and len(self.core.inbox):
+            self.worker.wake()
+        self._handoff_s += time.perf_counter() - start - (self._sensing_s - sensed)
+
+    def _publish(self, discrete_state, f: _Frame):
+        """The estimate at the frame's tick, propagated to this tick, and the health row."""
+        x_frame = f.guess.copy()
         # The tracker measures the pose; the double integrator's velocity follows the model.
-        x_frame[:4] = planar_pose_from_X_WC(X_WC)
-        self._anchor, self._tracked_tick = (frame_tick, x_frame.copy()), frame_tick
-        if jumped and not blank:
+        x_frame[:4] = planar_pose_from_X_WC(f.X_WC)
+        self._anchor, self._tracked_tick = (f.frame_tick, x_frame.copy()), f.frame_tick
+        if f.jumped and not f.blank:
             self._odometry_window = []
-        first = frame_tick - int(round(c.odometry_window / self.period))
+        first = f.frame_tick - int(round(self.health.config.odometry_window / self.period))
         self._odometry_window = [e for e in self._odometry_window if e[0] >= first] + [
-            (frame_tick, x_frame[:4].copy(), odometry[0], odometry[1], odometry[2])
+            (f.frame_tick, x_frame[:4].copy(), f.odometry[0], f.odometry[1], f.odometry[2])
         ]
-        self._commands = {i: u for i, u in self._commands.items() if i >= frame_tick}
+        self._commands = {i: u for i, u in self._commands.items() if i >= f.frame_tick}
         # ...then forward to this tick with the commands applied since the frame.
-        estimate = self._propagate(x_frame, frame_tick, tick)
+        estimate = self._propagate(x_frame, f.frame_tick, f.tick)
         discrete_state.set_value(self._estimate_index, estimate)
         discrete_state.set_value(self._frame_state_index, x_frame)
-        n_valid = valid_fraction * depth.size
-        row = np.array(
+        row = self._health_row(f)
+        self.health_rows.append(row)
+        discrete_state.set_value(self._ok_index, [float(f.ok)])
+        discrete_state.set_value(self._health_index, row)
+
+    def _health_row(self, f: _Frame) -> np.ndarray:
+        """The frame's `SLAM_HEALTH_NAMES` row."""
+        n_valid = f.valid_fraction * f.depth.size
+        explored = f.explored
+        return np.array(
             [
-                float(ok),
+                float(f.ok),
                 float(self.health.frame_ok),
-                valid_fraction,
-                fit["inlier_fraction"],
-                fit["residual"],
+                f.valid_fraction,
+                f.fit["inlier_fraction"],
+                f.fit["residual"],
                 self.health.level,
-                motion,
-                yaw_error,
-                n_stale,
-                n_stale / n_valid if n_valid else np.nan,
+                f.motion,
+                f.yaw_error,
+                f.n_stale,
+                f.n_stale / n_valid if n_valid else np.nan,
                 self.health.inlier_level,
-                RELOCALISE_CODES[verdict],
-                relocalised_distance,
+                RELOCALISE_CODES[f.verdict],
+                f.relocalised_distance,
                 self.core.map.margin,
-                score,
+                f.score,
                 1.0 - explored.mean() if explored is not None and explored.size else np.nan,
-                float(unverified),
+                float(f.unverified),
             ]
-            + (list(odometry_error[:2]) if odometry_error is not None else [np.nan, np.nan])
+            + (list(f.odometry_error[:2]) if f.odometry_error is not None else [np.nan, np.nan])
             + [float(self.core.map.window.moves if self.core.map.window else 0)]
         )
-        self.health_rows.append(row)
-        discrete_state.set_value(self._ok_index, [float(ok)])
-        discrete_state.set_value(self._health_index, row)
 
     def _staleness(self, depth, X_WC):
         """(rendered, stale region, new object) of a frame at pose X_WC: the map's depth
@@ -697,7 +833,7 @@ class NerfSlam(LeafSystem):
         pixels of the whole disagreement connected to the region that show something where
         the map holds free space (`NerfSlamCore.in_free_space`; None when there is no
         region)."""
-        rendered = self.core.map.render_depth(X_WC[None], self.core.camera_config)[0]
+        rendered = self._render(X_WC)
         differ = stale_pixels(depth, rendered, self.staleness, self.depth_sigma)
         region = stale_region(differ, self.staleness)
         new_object = None
@@ -719,10 +855,10 @@ class NerfSlam(LeafSystem):
         best = None
         c = self.health.config
         for name, color_port, depth_port, X_C0Ck in self._rig_cameras_at(context, frame_tick):
-            depth = depth_image_to_array(depth_port.Eval(context))
+            depth = self._read_depth(depth_port, context)
             if depth.shape != self.core.camera_config.shape:
                 continue
-            color = np.array(color_port.Eval(context).data, copy=True)[:, :, :3]
+            color = self._read_color(color_port, context)
             blank, valid = blank_frame(color, depth, c.blank_valid_fraction)
             if blank or valid < c.min_valid_fraction:
                 continue
@@ -752,16 +888,15 @@ class NerfSlam(LeafSystem):
             if self._port_tick(time_port, context, self.period) in (None, frame_tick):
                 yield name, color_port, depth_port, X_C0Ck
 
-    def _add_rig_keyframes(self, context, frame_tick, X_WC):
+    def _add_rig_keyframes(self, context, frame_tick, X_WC, hand_off=False):
         """Adds the other rig cameras' frames of `frame_tick` as keyframes beside the tracked
         camera's (at `X_WC`), skipping a camera whose frame shows another tick (dropped,
-        late)."""
+        late); with `hand_off`, queued for the mapping thread (`hand_off_keyframe`)."""
+        add = self.core.hand_off_keyframe if hand_off else self.core.add_keyframe
         for _, color_port, depth_port, X_C0Ck in self._rig_cameras_at(context, frame_tick):
-            self.core.add_keyframe(
-                np.array(color_port.Eval(context).data, copy=True)[:, :, :3],
-                depth_image_to_array(depth_port.Eval(context)),
-                X_WC @ X_C0Ck,
-                counts_for_policy=False,
+            color = self._read_color(color_port, context)
+            add(
+                color, self._read_depth(depth_port, context), X_WC @ X_C0Ck, counts_for_policy=False
             )
 
     def unmapped_view(self, depth, X_WC) -> bool:
@@ -775,8 +910,7 @@ class NerfSlam(LeafSystem):
             return False
         if not nerf_map.covers(X_WC[:3, 3])[0] or nerf_map.renderer.cameras_in_solid(X_WC[None])[0]:
             return True  # Outside the grid, or in space it never observed (solid).
-        rendered = nerf_map.render_depth(X_WC[None], self.core.camera_config)[0]
-        unexplored = self.core.unexplored_pixels(depth, rendered, X_WC)
+        unexplored = self.core.unexplored_pixels(depth, self._render(X_WC), X_WC)
         returns = np.isfinite(depth) & (depth > 0)
         if not returns.any():
             return False
