@@ -280,7 +280,10 @@ def test_trail_painter_chunks_and_forgets_the_oldest(meshcat):
     for k in range(10):
         trail.add([0.1 * k, 0.0, 0.0], [0.1 * (k + 1), 0.0, 0.0], intervened=False)
     assert trail.segment_counts["pass"] == 10
-    # Chunks of 3: 0, 1, 2 are full, 3 is open with 1 segment; keeping <= 7 dropped chunk 0.
+    # Chunks of 3: 0, 1, 2 are full (sent when they filled), 3 is open with 1 segment, sent
+    # at the next flush; keeping <= 7 dropped chunk 0.
+    assert not meshcat.HasPath(trail.chunk_path("pass", 3))
+    trail.flush()
     assert not meshcat.HasPath(trail.chunk_path("pass", 0))
     for k in (1, 2, 3):
         assert meshcat.HasPath(trail.chunk_path("pass", k))
@@ -405,3 +408,35 @@ def test_slam_health_viewer_shows_staleness_and_tracking(meshcat):
         assert meshcat.GetSliderValue("Stale map fraction") == pytest.approx(fraction, abs=1e-3)
         assert viewer.stale_shown == (stale_pixels >= 40)
     assert meshcat.HasPath(viewer.marker_path)
+
+
+def test_heavy_messages_are_throttled(meshcat):
+    """The depth strip goes out every STRIP_EVERY_TICKS ticks, the trail's open chunk every
+    TRAIL_FLUSH_TICKS; the robot's pose every tick."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.systems.sensors import ImageDepth32F
+
+    from nerfcbf_drake.sensing.rig import make_rig
+
+    rig = make_rig("ring4")
+    viewer_rig = ViewerRig(meshcat, rig=rig)
+    image = ImageDepth32F(rig.camera.width, rig.camera.height)
+    image.mutable_data[:] = 1.0
+    for c in rig.cameras:
+        viewer_rig.viewer.GetInputPort(f"depth_image_{c.name}").FixValue(
+            viewer_rig.context, AbstractValue.Make(image)
+        )
+    viewer_rig.viewer.GetInputPort("min_camera").FixValue(viewer_rig.context, [0.0])
+    strip = f"{viz.VIEW_PATH}/robot/depth_strip"
+    trail = f"{viz.VIEW_PATH}/trail/pass/0"
+    sent_strip, sent_trail = [], []
+    for k in range(2 * viz.TRAIL_FLUSH_TICKS):
+        meshcat.Delete(strip)
+        viewer_rig.tick(state=[0.1 * k, 0.0, 1.0, 0.0])
+        sent_strip.append(meshcat.HasPath(strip))
+        sent_trail.append(meshcat.HasPath(trail))
+        meshcat.Delete(trail)
+    assert sent_strip == [k % viz.STRIP_EVERY_TICKS == 0 for k in range(len(sent_strip))]
+    assert sent_trail == [(k + 1) % viz.TRAIL_FLUSH_TICKS == 0 for k in range(len(sent_trail))]
+    assert viewer_rig.viewer.last.strip_points == 4 * 17 * 30  # Still shown between sends.
+    assert viewer_rig.viewer.trail.segment_counts["pass"] == 2 * viz.TRAIL_FLUSH_TICKS - 1

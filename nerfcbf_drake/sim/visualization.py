@@ -25,7 +25,7 @@
                            is not drawn);
       trail/pass/<k>       the robot's path, blue where the command passed unchanged and
       trail/intervene/<k>  red where the filter intervened, in chunks of TRAIL_CHUNK_SEGMENTS
-                           segments so a tick re-sends one small mesh.
+                           segments so a re-send is one small mesh.
 
     Three sliders in the "Open Controls" panel show the numbers (display only: the viewer
     overwrites them every tick): h now, predicted h next, and the intervention |u - u0|.
@@ -42,7 +42,10 @@ walls).
 
 Meshcat calls happen in the constructor (the sliders, at build time) and in publish events,
 i.e. on the thread that builds and runs the simulator, which must be the thread that created
-the Meshcat instance. Headless runs never import this module.
+the Meshcat instance. That thread is the control loop's, so the heavy messages are throttled:
+the depth strip goes out every `STRIP_EVERY_TICKS` ticks and the trail's open chunks every
+`TRAIL_FLUSH_TICKS` ticks (a full chunk at once); the pose, gauge, arrows and sliders every
+tick. Headless runs never import this module.
 """
 
 import time
@@ -79,6 +82,10 @@ TRAIL_WIDTH = 0.025  # meters; the trail is a ribbon (WebGL draws lines 1 px wid
 TRAIL_CHUNK_SEGMENTS = 50  # segments per Meshcat object; bounds the per-tick message.
 TRAIL_MAX_SEGMENTS = 20000  # segments kept; older chunks are deleted (~33 min at 10 Hz).
 TRAIL_MIN_STEP = 0.002  # meters; shorter moves are merged into the next segment.
+# Throttles: the heavy messages are sent every few ticks, the rest every tick (the viewer runs
+# on the simulator's thread, the control loop's; Meshcat calls must stay on it).
+TRAIL_FLUSH_TICKS = 5  # ticks between re-sends of the trail's open chunks.
+STRIP_EVERY_TICKS = 3  # ticks between depth-strip point clouds.
 GAUGE_OFFSET = (0.0, 0.22, 0.0)  # meters, body frame: the bar stands to the robot's left.
 GAUGE_HALF_HEIGHT = 0.3  # meters; full scale on either side of h = 0.
 GAUGE_WIDTH = 0.035  # meters.
@@ -330,32 +337,48 @@ class TrailPainter:
         self._chunk_index = {kind: 0 for kind in self.KINDS}
         self._closed = deque()  # (path, segments) of full chunks, oldest first.
         self._kept = 0  # Segments currently in Meshcat.
+        self._dirty = set()  # Kinds whose open chunk gained segments since it was sent.
         self.segment_counts = {kind: 0 for kind in self.KINDS}
 
     def chunk_path(self, kind, index):
         return f"{self.path}/{kind}/{index}"
 
     def add(self, start, end, intervened):
-        """Draws the segment start -> end, red if `intervened` else blue."""
+        """Adds the segment start -> end, red if `intervened` else blue: sent when its chunk
+        is full, else at the next `flush`."""
         kind = "intervene" if intervened else "pass"
         segments = self._open[kind]
         segments.append((np.asarray(start, dtype=np.float64), np.asarray(end, dtype=np.float64)))
-        color = INTERVENE_COLOR if intervened else PASS_COLOR
-        path = self.chunk_path(kind, self._chunk_index[kind])
-        vertices, faces = ribbon_mesh(
-            np.array([s for s, _ in segments]), np.array([e for _, e in segments]), self._width
-        )
-        self._meshcat.SetTriangleMesh(path, vertices, faces, color)
+        self._dirty.add(kind)
         self.segment_counts[kind] += 1
         self._kept += 1
         if len(segments) >= self._chunk_segments:
-            self._closed.append((path, len(segments)))
+            self._send(kind)
+            self._closed.append((self.chunk_path(kind, self._chunk_index[kind]), len(segments)))
             self._open[kind] = []
             self._chunk_index[kind] += 1
         while self._kept > self._max_segments and self._closed:
             old_path, n = self._closed.popleft()
             self._meshcat.Delete(old_path)
             self._kept -= n
+
+    def flush(self):
+        """Sends the open chunks that gained segments since they were last sent."""
+        for kind in list(self._dirty):
+            self._send(kind)
+
+    def _send(self, kind):
+        segments = self._open[kind]
+        self._dirty.discard(kind)
+        if not segments:
+            return
+        vertices, faces = ribbon_mesh(
+            np.array([s for s, _ in segments]), np.array([e for _, e in segments]), self._width
+        )
+        color = INTERVENE_COLOR if kind == "intervene" else PASS_COLOR
+        self._meshcat.SetTriangleMesh(
+            self.chunk_path(kind, self._chunk_index[kind]), vertices, faces, color
+        )
 
 
 @dataclass
@@ -375,7 +398,7 @@ class ViewFrame:
     filtered_vector: np.ndarray
     publish_ms: float  # wall-clock time of the tick's Meshcat calls.
     min_camera: int = -1  # the rig camera whose image held the minimum (-1: none / no rig).
-    strip_points: int = 0  # points of the depth-image strip drawn (0: no strip).
+    strip_points: int = 0  # points of the depth-image strip shown (0: no strip).
 
 
 class SafetyFilterViewer(LeafSystem):
@@ -470,6 +493,8 @@ class SafetyFilterViewer(LeafSystem):
         self.DeclarePeriodicPublishEvent(period, offset, self._draw)
         self.trail = TrailPainter(meshcat, f"{path}/trail")
         self.last = None
+        self._ticks = 0  # Ticks drawn since initialization (the throttles count them).
+        self._strip_points = 0  # Points of the depth strip last sent.
         self._previous = None  # (position, intervened) at the previous tick.
         for label, _, (lo, hi) in SLIDERS:
             if label in meshcat.GetSliderNames():
@@ -493,6 +518,8 @@ class SafetyFilterViewer(LeafSystem):
         self.trail.reset()
         self._previous = None
         self.last = None
+        self._ticks = 0
+        self._strip_points = 0
         # The grid sits at z = 0, which cuts through rooms whose floor is elsewhere (Replica).
         m.SetProperty("/Grid", "visible", False)
         m.SetProperty("/Axes", "visible", False)
@@ -570,8 +597,13 @@ class SafetyFilterViewer(LeafSystem):
         if len(self._frustums) > 1:
             min_camera = int(self.GetInputPort("min_camera").Eval(context)[0])
             self._draw_faces(min_camera)
-        strip_points = 0
-        if self._strip_ports and all(p.HasValue(context) for p in self._strip_ports):
+        tick = self._ticks
+        self._ticks += 1
+        if (
+            tick % STRIP_EVERY_TICKS == 0
+            and self._strip_ports
+            and all(p.HasValue(context) for p in self._strip_ports)
+        ):
             images = np.stack(
                 [np.array(p.Eval(context).data, copy=False)[:, :, 0] for p in self._strip_ports]
             )
@@ -580,7 +612,7 @@ class SafetyFilterViewer(LeafSystem):
             cloud.mutable_xyzs()[:] = xyz
             cloud.mutable_rgbs()[:] = rgb
             m.SetObject(f"{self.robot_path}/depth_strip", cloud, STRIP_POINT_SIZE)
-            strip_points = xyz.shape[1]
+            self._strip_points = xyz.shape[1]
 
         # Trail: the move from the previous tick's position to this one was driven by the
         # previous tick's decision.
@@ -591,6 +623,8 @@ class SafetyFilterViewer(LeafSystem):
             self._previous = (position, intervened)
         else:
             self._previous = (self._previous[0], intervened)
+        if (tick + 1) % TRAIL_FLUSH_TICKS == 0:
+            self.trail.flush()
 
         fill = gauge_fill(h)
         color = decision_color(intervened, infeasible, h)
@@ -635,7 +669,7 @@ class SafetyFilterViewer(LeafSystem):
             filtered_vector=filtered_vector,
             publish_ms=1e3 * (time.perf_counter() - wall_start),
             min_camera=min_camera,
-            strip_points=strip_points,
+            strip_points=self._strip_points,
         )
 
 
