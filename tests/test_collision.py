@@ -7,6 +7,7 @@ import pytest
 from nerfcbf_drake.evaluation.collision import (
     segment_mesh_distances,
     segment_segment_distances,
+    surface_crossings,
     swept_check,
 )
 from nerfcbf_drake.robots.plants import BODY_RADIUS
@@ -110,6 +111,29 @@ def test_near_miss_passing_the_wall_end_does_not_collide():
     graze = swept_check(mesh, positions - [0.0, 0.02, 0.0])
     assert graze.collided
     np.testing.assert_allclose(graze.min_clearance, -0.01, atol=1e-12)
+
+
+def test_surface_crossings_are_the_segments_through_a_wall():
+    mesh = MeshDistance(*_box((-3.0, -2.0, 0.0), (3.0, 2.0, 2.5)))  # A closed box room.
+    positions = np.array(
+        [
+            [2.0, 0.0, 1.0],
+            [2.99, 0.0, 1.0],  # Up to 1 cm before the wall x = 3: no crossing.
+            [3.05, 0.0, 1.0],  # Through it.
+            [2.9, 1.9, 1.0],  # Back in through it.
+            [2.9, 2.1, 1.0],  # Out through the wall y = 2.
+            [2.9, 2.1, 1.0],  # Standing still.
+        ]
+    )
+    crossed = surface_crossings(mesh, positions)
+    np.testing.assert_array_equal(crossed, [False, True, True, True, False])
+    # Each crossing is a swept collision with the centre on the surface; the near miss is not.
+    d = segment_mesh_distances(mesh, positions[:-1], positions[1:])
+    np.testing.assert_allclose(d[crossed], 0.0, atol=1e-12)
+    np.testing.assert_allclose(d[0], 0.01, atol=1e-12)
+    assert surface_crossings(mesh, positions[:1]).shape == (0,)
+    with pytest.raises(ValueError, match="positions"):
+        surface_crossings(mesh, np.zeros((2, 2)))
 
 
 def test_one_state_and_bad_shapes():

@@ -169,6 +169,40 @@ def swept_check(mesh: MeshDistance, positions, radius: float = BODY_RADIUS) -> S
     )
 
 
+def surface_crossings(mesh: MeshDistance, positions) -> np.ndarray:
+    """True for each segment positions[k] -> positions[k+1] whose straight path passes through
+    a mesh triangle: the robot's centre went through a surface between two logged states (one
+    way to collide, which the swept check counts too; reports show it apart because after it
+    the true depth can read the far range, nothing in view).
+
+    Args:
+        mesh: a `MeshDistance`.
+        positions: (N, 3) logged positions, N >= 1.
+
+    Returns:
+        (N - 1,) bool.
+    """
+    positions = np.atleast_2d(np.asarray(positions, dtype=np.float64))
+    if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) == 0:
+        raise ValueError(f"positions must have shape (N, 3) with N >= 1, got {positions.shape}")
+    p0, p1 = positions[:-1], positions[1:]
+    out = np.zeros(len(p0), dtype=bool)
+    lo_box, hi_box = mesh.triangle_bounds
+    seg_lo, seg_hi = np.minimum(p0, p1), np.maximum(p0, p1)
+    for k in np.flatnonzero(np.any(p0 != p1, axis=1)):
+        # Only triangles whose bounding box meets the segment's can be crossed.
+        near = np.flatnonzero(np.all((lo_box <= seg_hi[k]) & (hi_box >= seg_lo[k]), axis=1))
+        if len(near) == 0:
+            continue
+        verts = mesh.vertices[mesh.triangles[near]]
+        rep0 = np.broadcast_to(p0[k], (len(near), 3))
+        rep1 = np.broadcast_to(p1[k], (len(near), 3))
+        out[k] = bool(
+            np.any(_segments_cross_triangles(rep0, rep1, verts[:, 0], verts[:, 1], verts[:, 2]))
+        )
+    return out
+
+
 def scene_distance(scene):
     """The `MeshDistance` of a `scene.Scene`, built on first use and kept in `scene.extra`, so
     every episode of a loaded scene (the evaluator, the start-pose check) shares one."""
