@@ -343,6 +343,18 @@ class NerfNavigationController(SafetyController):
         self._camera = camera_config
         self._cbf = cbf_config
 
+    def episode_metrics(self) -> dict:
+        """The plans of the episode: each plan's wall-clock ms and Adam iterations, and the
+        first plan's total cost before its first and after its last iteration."""
+        history = self.planner.history
+        return {
+            "plan_ms": [p.compute_ms for p in history],
+            "plan_iterations": [p.iterations for p in history],
+            "first_plan_cost": (
+                [history[0].cost_history[0], history[0].cost_history[-1]] if history else []
+            ),
+        }
+
     def decide(self, depth, u0, state, step_index):
         if step_index == 0:
             self.planner.reset()

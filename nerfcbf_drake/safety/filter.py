@@ -90,6 +90,12 @@ class SafetyController(LeafSystem):
         """Returns (command, diagnostics) for one tick."""
         raise NotImplementedError
 
+    def episode_metrics(self) -> dict:
+        """What the controller itself knows about the episode beyond the logged diagnostics
+        (JSON-able; `episode.run_episode` puts it in metrics.json under "controller").
+        None here; a baseline reports its planner's history."""
+        return {}
+
     def tracking_fault(self, depth, u0, state, step_index):
         """(command, diagnostics) of a tick whose state estimate is untrusted: braking, the
         step flagged infeasible and fault. Subclasses with a barrier report its h too."""

@@ -158,6 +158,9 @@ def run_episode(
         "wall_seconds": wall_s,
         "real_time_factor": sim_s / wall_s if wall_s > 0 else math.inf,
     }
+    controller = systems.safety_filter.episode_metrics()
+    if controller:
+        extra["controller"] = controller
     if status == STATUS_INTERRUPTED:
         extra["interrupted_by"] = stopped_by
     if failure is not None:
