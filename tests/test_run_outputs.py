@@ -20,6 +20,7 @@ from nerfcbf_drake.evaluation.metrics import (
     json_safe,
     write_json,
 )
+from nerfcbf_drake.evaluation.metrics import read_log as read_logged_table
 from nerfcbf_drake.robots import plants
 from nerfcbf_drake.robots.dynamics import make_model
 
@@ -68,6 +69,23 @@ def test_csv_cells_round_trip_float64_far_from_the_origin():
     cells = format_row(row)
     np.testing.assert_array_equal(np.array(cells, dtype=np.float64), row)
     assert cells[0] == "1000000.123456789"  # %.6g would have written 1e+06.
+
+
+def test_a_written_log_reads_back_as_the_loggers_table_exactly(tmp_path):
+    logger = StepLogger(make_model("double"))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        logger.rows.append(rng.normal(0.0, 1e3, len(logger.columns())))
+    logger.rows[1][2] = np.nan
+    logger.rows[2][3] = -np.inf
+    logger.write_csv(tmp_path / "log.csv")
+    table = read_logged_table(tmp_path / "log.csv")
+    assert list(table) == logger.columns()
+    for name, column in logger.table().items():
+        np.testing.assert_array_equal(table[name], column, err_msg=name)
+    empty = StepLogger(make_model("single"))
+    empty.write_csv(tmp_path / "empty.csv")
+    assert all(len(c) == 0 for c in read_logged_table(tmp_path / "empty.csv").values())
 
 
 def test_logger_streams_each_row_as_it_is_recorded(tmp_path):

@@ -162,6 +162,17 @@ class StepLogger(LeafSystem):
             writer.writerows(format_row(row) for row in self.rows)
 
 
+def read_log(path) -> dict:
+    """A log.csv written by `StepLogger` as a dict column name -> float64 array, the values
+    exactly as logged (`format_row` writes floats that read back to the same float64)."""
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        data = np.array([[float(v) for v in row] for row in reader], dtype=np.float64)
+    data = data.reshape(-1, len(header))
+    return {name: data[:, i] for i, name in enumerate(header)}
+
+
 def format_row(row):
     """CSV cells: the shortest text that reads back to the same float64 ('nan', 'inf' too)."""
     return [repr(float(v)) for v in row]
