@@ -1,15 +1,22 @@
-"""REPORT.md and figures of a campaign, from its results table alone.
+"""REPORT.md and figures of a campaign, from its results table alone; the Markdown writer
+every report uses.
 
 Per (scene, plant, predictor, family): episodes, collisions (swept path), the 95 %
 Clopper-Pearson upper bound on the collision probability, the min-clearance distribution,
 conservatism (mean ||u - u0||, fraction of steps intervened, intervention while far from
 everything), the infeasible rate and filter step times; then the five worst episodes, each
 with the command line that reruns it alone, and the failed episodes with their errors.
+
+A report is a list of lines from section renderers; `markdown_table` makes its tables and
+`write_markdown` writes it. The campaign report (`write_report`), the suite report
+(`suite.write_suite_report`) and the paper experiments' report (`experiments.report`, sections
+over the paper suite's rows) all go through these two.
 """
 
 import math
 import os
 from pathlib import Path
+from typing import Iterable, List, Sequence, Union
 
 import numpy as np
 
@@ -17,6 +24,24 @@ REPORT = "REPORT.md"
 REPLAY_DIR = "replay"
 CONFIDENCE = 0.95
 WORST = 5
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> List[str]:
+    """The lines of a Markdown table: the header, the rule, one line per row (cells str())."""
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
+        "| " + " | ".join(str(c) for c in row) + " |" for row in rows
+    ]
+
+
+def write_markdown(path, lines: Union[str, Sequence[str]]) -> Path:
+    """Writes a report (its text, or its lines joined by newlines) to `path` atomically: a
+    temporary file beside it renamed over it, so a reader never sees half a report."""
+    path = Path(path)
+    text = lines if isinstance(lines, str) else "\n".join(lines)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
 
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = CONFIDENCE) -> float:
@@ -149,10 +174,20 @@ def _ending_lines(ok):
         "any step whose tracker health said not ok; *fault steps*: share of steps "
         "braked on a fault (tracking, image, timing).",
         "",
-        "| plant | predictor | n | boxes | in way (collided) | ended braked | stopped | "
-        "tracking lost | fault steps | infeasible steps |",
-        "|" + "---|" * 10,
     ]
+    header = [
+        "plant",
+        "predictor",
+        "n",
+        "boxes",
+        "in way (collided)",
+        "ended braked",
+        "stopped",
+        "tracking lost",
+        "fault steps",
+        "infeasible steps",
+    ]
+    rows = []
     groups = {}
     for r in ok:
         groups.setdefault((r["plant"], r["predictor"]), []).append(r)
@@ -170,24 +205,21 @@ def _ending_lines(ok):
             for r in g
             if r.get("last_second_travel_m") is not None and r["last_second_travel_m"] < STOPPED_M
         )
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    plant,
-                    predictor,
-                    str(n),
-                    _f(float(np.mean([r.get("boxes") or 0 for r in g])), 2),
-                    f"{len(in_way)} ({sum(bool(r['collided']) for r in in_way)})",
-                    share(sum(bool(r.get("ended_braked")) for r in g)),
-                    share(stopped),
-                    share(sum(1 for r in g if (r.get("tracking_lost_steps") or 0) > 0)),
-                    _pct(sum(r.get("fault_steps") or 0 for r in g) / steps if steps else math.nan),
-                    _pct(sum(r["infeasible_steps"] or 0 for r in g) / steps if steps else math.nan),
-                ]
-            )
-            + " |"
+        rows.append(
+            [
+                plant,
+                predictor,
+                str(n),
+                _f(float(np.mean([r.get("boxes") or 0 for r in g])), 2),
+                f"{len(in_way)} ({sum(bool(r['collided']) for r in in_way)})",
+                share(sum(bool(r.get("ended_braked")) for r in g)),
+                share(stopped),
+                share(sum(1 for r in g if (r.get("tracking_lost_steps") or 0) > 0)),
+                _pct(sum(r.get("fault_steps") or 0 for r in g) / steps if steps else math.nan),
+                _pct(sum(r["infeasible_steps"] or 0 for r in g) / steps if steps else math.nan),
+            ]
         )
+    lines += markdown_table(header, rows)
     lines.append("")
     return lines
 
@@ -333,7 +365,7 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         "step ms p50 / p95 / p99 / max",
         "failed",
     ]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    cells = []
     for (scene, plant, predictor, family), s in summary.items():
         c = s["clearance"]
         dist = (
@@ -341,29 +373,26 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
             if len(c)
             else "n/a"
         )
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    scene,
-                    plant,
-                    predictor,
-                    family,
-                    str(s["episodes"]),
-                    str(s["collisions"]),
-                    _pct(s["upper95"]),
-                    dist,
-                    _f(s["mean_intervention"]),
-                    _pct(s["intervened_fraction"]),
-                    _pct(s["far_intervened_fraction"]),
-                    _f(s["max_intervention_while_far"]),
-                    _pct(s["infeasible_rate"]),
-                    " / ".join(_f(s[f"step_ms_{q}"], 1) for q in ("p50", "p95", "p99", "max")),
-                    str(s["failed"]),
-                ]
-            )
-            + " |"
+        cells.append(
+            [
+                scene,
+                plant,
+                predictor,
+                family,
+                str(s["episodes"]),
+                str(s["collisions"]),
+                _pct(s["upper95"]),
+                dist,
+                _f(s["mean_intervention"]),
+                _pct(s["intervened_fraction"]),
+                _pct(s["far_intervened_fraction"]),
+                _f(s["max_intervention_while_far"]),
+                _pct(s["infeasible_rate"]),
+                " / ".join(_f(s[f"step_ms_{q}"], 1) for q in ("p50", "p95", "p99", "max")),
+                str(s["failed"]),
+            ]
         )
+    lines += markdown_table(header, cells)
     lines.append("")
     figures = _figures(rows, summary, out_dir)
     for name in figures:
@@ -429,8 +458,4 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     lines += ["## Nominal families", ""]
     lines += [f"- `{name}`: {FAMILY_HELP[name]}" for name in config.families]
     lines.append("")
-    path = out_dir / REPORT
-    tmp = path.with_name(f".{REPORT}.tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
-    return path
+    return write_markdown(out_dir / REPORT, lines)

@@ -479,7 +479,7 @@ def paired_comparison(rows_a, rows_b) -> dict:
 
 def _comparison_lines(suite, configs):
     """The report's "Paired comparisons" section (empty without `compare_with`)."""
-    from nerfcbf_drake.campaign.report import _f
+    from nerfcbf_drake.campaign.report import _f, markdown_table
     from nerfcbf_drake.campaign.results import TABLE, read_results
 
     outs = {part.name: Path(config.out) for part, config in configs}
@@ -507,12 +507,12 @@ def _comparison_lines(suite, configs):
             "",
             f"{c['n']} paired episodes; collisions: A {c['collisions_a']}, B {c['collisions_b']}.",
             "",
-            "| metric | A | B | A − B (95 %) |",
-            "|---|---|---|---|",
         ]
+        rows = []
         for column, label in PAIRED_METRICS:
             mean_a, mean_b, diff, half = c["metrics"][column]
-            lines.append(f"| {label} | {_f(mean_a)} | {_f(mean_b)} | {_f(diff)} ± {_f(half)} |")
+            rows.append([label, _f(mean_a), _f(mean_b), f"{_f(diff)} ± {_f(half)}"])
+        lines += markdown_table(["metric", "A", "B", "A − B (95 %)"], rows)
         lines.append("")
     return lines
 
@@ -520,7 +520,7 @@ def _comparison_lines(suite, configs):
 def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=None) -> Path:
     """OUT/REPORT.md: one row per part (parts not run yet say so), with links to each part's
     REPORT.md and figures. Reads each part's results table, so it is right after a resume."""
-    from nerfcbf_drake.campaign.report import _f, _pct
+    from nerfcbf_drake.campaign.report import _f, _pct, markdown_table, write_markdown
     from nerfcbf_drake.campaign.results import TABLE, read_results
 
     out_dir = Path(out_dir)
@@ -559,17 +559,13 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
         "wall s (this run)",
         "report",
     ]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    rows = []
     for part, config in configs:
         part_dir = Path(config.out)
         rel = os.path.relpath(part_dir, out_dir)
         settings = settings_text(part, config)
         if not (part_dir / TABLE).is_file():
-            lines.append(
-                f"| {part.name} | {settings} | "
-                + " | ".join(["not run yet"] + [""] * (len(header) - 4))
-                + " |"
-            )
+            rows.append([part.name, settings, "not run yet"] + [""] * (len(header) - 3))
             continue
         s = part_summary(read_results(part_dir).to_pylist())
         links = f"[REPORT.md]({rel}/{REPORT})"
@@ -577,34 +573,27 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
             if (part_dir / fig).is_file():
                 links += f", [{fig}]({rel}/{fig})"
         wall = walls.get(part.name)
-        lines.append(
-            "| "
-            + " | ".join(
-                [
-                    part.name,
-                    settings,
-                    f"{s['episodes']} of {config.episodes}",
-                    str(s["collisions"]),
-                    _pct(s["upper95"]),
-                    f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
-                    _f(s["min_depth"]),
-                    _f(s["mean_intervention"]),
-                    _pct(s["intervened_fraction"]),
-                    _pct(s["far_intervened_fraction"]),
-                    str(s["infeasible_steps"]),
-                    f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}",
-                    str(s["failed"]),
-                    f"{wall:.0f}" if wall is not None else "n/a",
-                    links,
-                ]
-            )
-            + " |"
+        rows.append(
+            [
+                part.name,
+                settings,
+                f"{s['episodes']} of {config.episodes}",
+                str(s["collisions"]),
+                _pct(s["upper95"]),
+                f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
+                _f(s["min_depth"]),
+                _f(s["mean_intervention"]),
+                _pct(s["intervened_fraction"]),
+                _pct(s["far_intervened_fraction"]),
+                str(s["infeasible_steps"]),
+                f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}",
+                str(s["failed"]),
+                f"{wall:.0f}" if wall is not None else "n/a",
+                links,
+            ]
         )
+    lines += markdown_table(header, rows)
     lines.append("")
     lines += _comparison_lines(suite, configs)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / REPORT
-    tmp = path.with_name(f".{REPORT}.tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
-    return path
+    return write_markdown(out_dir / REPORT, lines)
