@@ -89,7 +89,7 @@ def make_baseline_controller(config, model, predictor, scene, density=None):
 
     `config` is a `TeleopConfig` (its `cbf` holds d_c, alpha and the search budget; for the
     density CBF d_c is in 1/m); NeRF-Navigation's settings come from `config.nerf_nav` when the
-    config carries one (e.g. `experiments.runner.ExperimentConfig`), else `NerfNavConfig()`.
+    config carries one (a campaign's `generator.BaselineRunConfig`), else `NerfNavConfig()`.
     """
     from nerfcbf_drake.scenes.scene import default_start_pose
 

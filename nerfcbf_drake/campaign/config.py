@@ -39,8 +39,9 @@ CAMPAIGN_STEP_BUDGET_MS = 3.6e6
 MAX_BOXES = 10  # Boxes per episode at most.
 FAMILIES = ("forward", "any", "reverse", "strafe", "spin-and-go", "adversarial", "teleop")
 # Families a campaign may name but does not run by default: `paper` is the paper's one
-# manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite.
-EXTRA_FAMILIES = ("paper",)
+# manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite;
+# `paper-runs` the same manoeuvre with the paper experiments' seeded runs.
+EXTRA_FAMILIES = ("paper", "paper-runs")
 # Controllers whose settings beyond `run` live in the campaign (`nerf_nav`).
 BASELINE_CONTROLLERS = ("nerf-navigation", "density-cbf")
 
@@ -90,6 +91,9 @@ class CampaignConfig:
     )
     # NeRF-Navigation's settings (controller nerf-navigation only; part of its identity then).
     nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
+    # Keep every episode's per-step log.csv and metrics.json in OUT/episodes/<id>/ (what the
+    # paper experiments' figures read; ~100 kB per 10 s episode). Not part of the identity.
+    episode_logs: bool = False
 
     def validate(self):
         if self.episodes < 1:

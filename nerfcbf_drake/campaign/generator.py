@@ -9,6 +9,10 @@ cells). Its random draws come from `numpy.random.default_rng([seed, scene, famil
   * the plants and predictors of one (scene, family, r) share the same start and script:
     their rows compare like with like.
 
+Episode i's run seed (the CBF's candidates, SLAM) is (seed * 1000003 + i) mod 2^31, except in
+the `paper-runs` family, the paper experiments' protocol, where repetition r of every cell runs
+with seed + r and that seed also draws the start's perturbation.
+
 **Start poses** are uniform in the room's connected free space at the robot's height (the
 scene's default start height): a 5 cm grid of that plane keeps the points whose true
 clearance (exact distance to the mesh minus the body radius) is at least `start_margin`,
@@ -31,7 +35,9 @@ from typing import List, Optional
 
 import numpy as np
 
+from nerfcbf_drake.baselines.nerf_navigation import NerfNavConfig
 from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
+from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes import free_space
 from nerfcbf_drake.scenes.boxes import SceneBox
@@ -52,6 +58,10 @@ START_TRIES = 200  # Rejection-sampling budget for one start pose.
 # uniformly within these in x and y, and turned uniformly within this in yaw.
 PAPER_START_XY_M = 0.10
 PAPER_START_YAW_DEG = 5.0
+# paper-runs: the paper experiments' protocol. Repetition r runs with seed `seed + r` (the
+# CBF's candidates), and that seed moves the default start by N(0, these) in x, y and yaw.
+PAPER_RUNS_JITTER_M = 0.02
+PAPER_RUNS_JITTER_DEG = 1.0
 
 FAMILY_HELP = {
     "forward": "mostly forward (within 30 deg of straight ahead, inside the camera's view), "
@@ -70,7 +80,20 @@ FAMILY_HELP = {
     f"facing it) moved uniformly within +-{PAPER_START_XY_M:g} m in x and y and "
     f"+-{PAPER_START_YAW_DEG:g} deg in yaw, then straight ahead at "
     f"run.forward_magnitude (policy forward); not in the default families",
+    "paper-runs": f"the paper experiments' runs (diagrams.paper_experiments): repetition r "
+    f"runs with seed `seed + r` (in every cell), which moves the scene's default start by "
+    f"N(0, {PAPER_RUNS_JITTER_M:g} m) in x and y and N(0, {PAPER_RUNS_JITTER_DEG:g} deg) in "
+    f"yaw and draws the CBF's candidates; then straight ahead at run.forward_magnitude "
+    f"(policy forward); not in the default families",
 }
+
+
+@dataclass
+class BaselineRunConfig(TeleopConfig):
+    """`TeleopConfig` plus the baselines' settings (read by `make_baseline_controller`)."""
+
+    nerf_nav: NerfNavConfig = field(default_factory=NerfNavConfig)
+    cache_dir: str = ""  # where the ground-truth density grid is cached; empty: no cache.
 
 
 @dataclass
@@ -242,6 +265,17 @@ def paper_start(scene, rng) -> List[float]:
     return [x + float(dx), y + float(dy), z, yaw + dyaw]
 
 
+def paper_run_start(scene, seed: int) -> List[float]:
+    """The `paper-runs` family's start of the run with `seed` (module top)."""
+    from nerfcbf_drake.scenes.scene import default_start_pose
+
+    rng = np.random.default_rng([seed, 7])
+    start = np.asarray(default_start_pose(scene), dtype=np.float64).copy()
+    start[:2] += rng.normal(0.0, PAPER_RUNS_JITTER_M, size=2)
+    start[3] += math.radians(rng.normal(0.0, PAPER_RUNS_JITTER_DEG))
+    return [float(v) for v in start]
+
+
 class EpisodeGenerator:
     """Episode i of a campaign, on demand (see the module docstring).
 
@@ -258,6 +292,7 @@ class EpisodeGenerator:
             for p in config.predictors
             for f in config.families
         ]
+        self._scenes = {}
         self._loaded = {}
         self._placers = {}
 
@@ -273,13 +308,23 @@ class EpisodeGenerator:
             self._placers[index] = BoxPlacer(scene, free, self.config.start_margin)
         return self._placers[index]
 
+    def loaded_scene(self, index):
+        """The `Scene` of scene `index`, loaded once (without its free space)."""
+        if index not in self._scenes:
+            from nerfcbf_drake.scenes.scene import load_scene
+
+            self._scenes[index] = load_scene(
+                self.scenes[index] or None, up=self.config.run.scene_up
+            )
+        return self._scenes[index]
+
     def scene(self, index):
-        """(Scene, MeshDistance, FreeSpace) of scene `index`, loaded once."""
+        """(Scene, MeshDistance, FreeSpace) of scene `index`, built once."""
         if index not in self._loaded:
             from nerfcbf_drake.evaluation.collision import scene_distance
-            from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+            from nerfcbf_drake.scenes.scene import default_start_pose
 
-            scene = load_scene(self.scenes[index] or None, up=self.config.run.scene_up)
+            scene = self.loaded_scene(index)
             distance = scene_distance(scene)
             free = FreeSpace(
                 scene,
@@ -298,10 +343,16 @@ class EpisodeGenerator:
         repetition = i // len(self.cells)
         family_index = list(self.config.families).index(family)
         rng = np.random.default_rng([self.config.seed, scene_index, family_index, repetition])
-        scene, _, free = self.scene(scene_index)
+        # The paper's families start from the default start: no free space to build.
+        scene = self.loaded_scene(scene_index)
+        seed = int((self.config.seed * 1_000_003 + i) % 2**31)
         if family == "paper":
             start, policy, script = paper_start(scene, rng), "forward", []
+        elif family == "paper-runs":
+            seed = int((self.config.seed + repetition) % 2**31)
+            start, policy, script = paper_run_start(scene, seed), "forward", []
         else:
+            _, _, free = self.scene(scene_index)
             xy = free.sample(rng)
             start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
             policy, script = family_script(
@@ -333,7 +384,7 @@ class EpisodeGenerator:
             predictor=predictor,
             family=family,
             repetition=repetition,
-            seed=int((self.config.seed * 1_000_003 + i) % 2**31),
+            seed=seed,
             start=start,
             policy=policy,
             script=[[float(v) for v in row] for row in script],
@@ -344,14 +395,13 @@ class EpisodeGenerator:
 def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""):
     """The `TeleopConfig` of one episode: the campaign's shared `run` options plus the spec.
 
-    For a baseline controller it is an `experiments.runner.ExperimentConfig` that also carries
-    the campaign's `nerf_nav` and the shared ground-truth density cache."""
+    For a baseline controller it is a `BaselineRunConfig` that also carries the campaign's
+    `nerf_nav` and the shared ground-truth density cache."""
     run = config.run
     if config.controller in BASELINE_CONTROLLERS:
         from nerfcbf_drake.cache import cache_root
-        from nerfcbf_drake.experiments.runner import ExperimentConfig
 
-        run = ExperimentConfig(
+        run = BaselineRunConfig(
             **{f.name: getattr(run, f.name) for f in dataclasses.fields(type(run))},
             nerf_nav=config.nerf_nav,
             cache_dir=str(cache_root() / "density"),

@@ -34,6 +34,7 @@ from nerfcbf_drake.campaign.generator import EpisodeGenerator, EpisodeSpec, tele
 from nerfcbf_drake.campaign.results import ResultStore, episode_row, failed_row
 
 SETTINGS_FILE = "campaign.json"
+EPISODES_DIR = "episodes"  # OUT/episodes/<id>/: an episode's log.csv and metrics.json.
 # Settings that change which episodes exist or what they mean; the rest (workers, address,
 # timeout, out) may change between a run and its resume.
 IDENTITY_KEYS = (
@@ -154,8 +155,16 @@ class SceneCache:
         return self._variants[key]
 
 
+def episode_dir(out_dir, episode_id: int) -> Path:
+    """Where episode `episode_id` of the campaign in `out_dir` keeps its log.csv and
+    metrics.json (`CampaignConfig.episode_logs`)."""
+    return Path(out_dir) / EPISODES_DIR / f"{int(episode_id):06d}"
+
+
 def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> dict:
-    """Runs one episode; returns its results row. `scenes` keeps what is immutable per scene."""
+    """Runs one episode; returns its results row. `scenes` keeps what is immutable per scene.
+    With `config.episode_logs` the episode also writes its log.csv and metrics.json
+    (`episode_dir`)."""
     from nerfcbf_drake.sim.episode import run_episode
 
     start = time.perf_counter()
@@ -167,8 +176,9 @@ def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> d
     else:
         scene, engine = scenes.scene(spec.scene), scenes.render_engine(spec.scene)
     with deterministic_torch(config.controller in BASELINE_CONTROLLERS):
+        out = str(episode_dir(config.out, spec.episode_id)) if config.episode_logs else ""
         metrics, systems = run_episode(
-            teleop_config(config, spec), scene=scene, render_engine=engine
+            teleop_config(config, spec, out), scene=scene, render_engine=engine
         )
     if metrics.get("status", "completed") == "interrupted":
         raise KeyboardInterrupt  # Ctrl-C (or SIGTERM) stops the campaign, not one episode.
