@@ -1,13 +1,17 @@
-"""Reproduce the paper's Section V experiments: figures, raw logs and REPORT.md.
+"""Reproduce the paper's Section V experiments: figures, the runs' campaign and REPORT.md.
 
     python -m diagrams.paper_experiments                 # full run (<= 30 min on 2 cores)
     python -m diagrams.paper_experiments --quick         # one short run of each (CI, ~1 min)
     python -m diagrams.paper_experiments --out DIR --predictor ground-truth --seed 0
+    python -m diagrams.paper_experiments --workers 2     # the episodes on a local Ray
 
-Writes DIR/REPORT.md (our numbers beside the paper's claims, all safety numbers by ground
-truth), DIR/summary.json, DIR/figures/*.png (+ a video) and DIR/raw/<experiment>/<predictor>/
-run<k>/{metrics.json,log.csv}. Seeded: the same command on the same machine gives the same
-numbers (timings aside); see docs/experiments.md, "Reproducibility", for across machines.
+The closed-loop runs are the paper suite, run and stored by the campaign engine into
+DIR/suite/ (one campaign per setting: its results.parquet, REPORT.md and per-run
+episodes/<id>/{log.csv,metrics.json}; a rerun into the same DIR resumes it). Writes
+DIR/REPORT.md (our numbers beside the paper's claims, all safety numbers by ground truth),
+DIR/summary.json and DIR/figures/*.png (+ a video). Seeded: the same command on the same
+machine gives the same numbers (timings aside); see docs/experiments.md, "Reproducibility",
+for across machines.
 """
 
 import argparse
@@ -33,6 +37,13 @@ def parse_args(argv=None):
         "ground-truth); ground-truth rows are always run as the reference",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (run k uses seed + k)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="run the episodes on a local Ray with this many workers (default 0: one after "
+        "another in this process, as the timings in the report assume)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
@@ -50,6 +61,8 @@ def main(argv=None):
         return 2
     if args.seed < 0:
         raise UserError(f"--seed must be non-negative, got {args.seed}")
+    if args.workers < 0:
+        raise UserError(f"--workers must be non-negative, got {args.workers}")
     check_writable(args.out, "output directory (--out)")
     from nerfcbf_drake.experiments.paper import run_all
 
@@ -59,6 +72,7 @@ def main(argv=None):
         predictor=args.predictor,
         seed=args.seed,
         show_progress=not args.no_progress,
+        workers=args.workers,
     )
     print(
         f"wrote {args.out}/REPORT.md, {args.out}/summary.json and {args.out}/figures/ "

@@ -65,42 +65,59 @@ def test_full_suite_resumes_the_ground_truth_campaign(tmp_path):
         assert getattr(nerf_part, key) == getattr(gt_part, key), key
 
 
-def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
-    from nerfcbf_drake.experiments.paper import density_margin
-    from nerfcbf_drake.experiments.runner import ALPHA_SWEEP, DC_SWEEP, PAPER_DENSITY_DC, Plan
+def test_paper_suite_is_the_paper_experiments_settings_with_50_starts(tmp_path):
+    """The shipped `paper` suite is `experiments.plan.paper_suite` (what
+    diagrams.paper_experiments runs) part by part, with 50 `paper`-family starts instead of
+    the 5 seeded runs; only the runs at the published iteration counts are left out."""
+    from nerfcbf_drake.experiments.plan import Plan, paper_suite
 
-    configs = {p.name: c for p, c in part_configs(load_suite("paper"), tmp_path)}
-    want = {("single", "visual-cbf", 0.1, 0.5), ("double", "visual-cbf", 0.1, 0.5)}
-    want |= {("single", "visual-cbf", dc, 0.5) for dc in DC_SWEEP}
-    want |= {("single", "visual-cbf", 0.1, a) for a in ALPHA_SWEEP}
-    want |= {
-        ("single", "density-cbf", dc, 0.5) for dc in list(PAPER_DENSITY_DC) + [density_margin()[1]]
-    }
-    got = {
-        (c.dynamics[0], c.controller, c.run.cbf.d_c, c.run.cbf.alpha)
-        for c in configs.values()
-        if c.controller != "nerf-navigation"
-    }
-    assert got == want
-    nav = [c for c in configs.values() if c.controller == "nerf-navigation"]
-    assert sorted(c.dynamics[0] for c in nav) == ["double", "single"]
-    for c in nav:
-        assert (c.nerf_nav.first_iterations, c.nerf_nav.replan_iterations) == (
-            Plan().nav.first_iterations,
-            Plan().nav.replan_iterations,
-        )
-    assert configs["di-cbf"].run.cbf.beta == 1.0
-    for c in configs.values():
-        assert c.episodes >= 50 and c.families == ["paper"] and len(c.dynamics) == 1
-        assert (c.run.rig, c.run.forward_magnitude, c.episode_seconds) == (
-            "front",
-            1.0,
-            Plan().duration,
-        )
+    shipped = {p.name: c for p, c in part_configs(load_suite("paper"), tmp_path)}
+    code = {p.name: c for p, c in part_configs(paper_suite(Plan(), "ground-truth", 0), tmp_path)}
+    assert set(code) - set(shipped) == {"nav-published-single", "nav-published-double"}
+    assert set(shipped) <= set(code)
+    differ = {"episodes", "families", "workers", "episode_logs"}
+    for name, c in shipped.items():
+        assert c.episodes >= 50 and c.families == ["paper"], name
+        for f in dataclasses.fields(CampaignConfig):
+            if f.name in differ or (f.name == "nerf_nav" and c.controller != "nerf-navigation"):
+                continue
+            assert getattr(c, f.name) == getattr(code[name], f.name), (name, f.name)
+    for c in shipped.values():
         assert c.run.mapping == "inline"
         # Rows are a function of the seed: no wall-clock step budget fires (within the
         # episode timeout), however loaded the machine.
         assert c.run.cbf.step_budget_ms >= 1000.0 * c.timeout_s
+
+
+@pytest.mark.slow
+def test_paper_runs_family_is_the_paper_experiments_seeded_protocol(tmp_path):
+    """`paper-runs`: repetition r of every cell runs with seed + r, which also moves the
+    default start by N(0, 2 cm) in x and y and N(0, 1 deg) in yaw, drawn from
+    default_rng([seed + r, 7]) (the protocol of the paper experiments' earlier runner)."""
+    from nerfcbf_drake.campaign.generator import PAPER_RUNS_JITTER_DEG, PAPER_RUNS_JITTER_M
+    from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+
+    config = CampaignConfig(
+        workers=0,
+        dynamics=["single", "double"],
+        families=["paper-runs"],
+        episodes=6,
+        seed=3,
+        out=str(tmp_path),
+    ).validate()
+    specs = [EpisodeGenerator(config).spec(i) for i in range(6)]
+    assert [s.seed for s in specs] == [3, 3, 4, 4, 5, 5]
+    paper = np.asarray(default_start_pose(load_scene(None)), float)
+    for spec in specs:
+        rng = np.random.default_rng([spec.seed, 7])
+        want = paper.copy()
+        want[:2] += rng.normal(0.0, PAPER_RUNS_JITTER_M, size=2)
+        want[3] += math.radians(rng.normal(0.0, PAPER_RUNS_JITTER_DEG))
+        np.testing.assert_array_equal(spec.start, want)
+        assert (spec.policy, spec.script) == ("forward", [])
+    assert specs[0].start == specs[1].start and specs[0].start != specs[2].start
+    assert (PAPER_RUNS_JITTER_M, PAPER_RUNS_JITTER_DEG) == (0.02, 1.0)
+    assert "paper-runs" not in CampaignConfig().families  # Not a default family.
 
 
 @pytest.mark.parametrize(

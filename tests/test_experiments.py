@@ -1,12 +1,18 @@
-"""The paper-experiments runner: pieces in isolation, and `--quick` end to end."""
+"""The paper experiments on the campaign engine: the pieces in isolation, seeded runs as
+campaign episodes read back from their logs, `--quick` end to end, the report and the row
+diff of two reports."""
 
+import importlib.util
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from nerfcbf_drake.experiments import figures, report, runner
+from nerfcbf_drake.experiments import figures, plan, report, runs
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def synthetic_table(intervention, depth, t=None):
@@ -26,32 +32,22 @@ def synthetic_table(intervention, depth, t=None):
 
 def test_run_metrics_finds_the_first_intervention_and_the_sharpest_rise():
     table = synthetic_table([0, 0, 0, 0.2, 0.8, 1.0], [2.0, 1.5, 0.9, 0.3, 0.2, 0.15])
-    m = runner.run_metrics(table, "single")
+    m = runs.run_metrics(table, "single")
     assert m["first_intervention_t"] == pytest.approx(0.3)
     assert m["first_intervention_true_depth"] == pytest.approx(0.3)
     assert m["first_intervention_h"] == pytest.approx(-0.2)
     assert m["max_intervention_jump"] == pytest.approx(0.6)
     assert m["max_intervention_beyond_1m"] == 0.0
-    never = runner.run_metrics(synthetic_table([0, 0], [2.0, 1.0]), "single")
+    never = runs.run_metrics(synthetic_table([0, 0], [2.0, 1.0]), "single")
     assert np.isnan(never["first_intervention_true_depth"])
 
 
-def test_segments_crossing_a_wall_are_found(box_room):
-    from nerfcbf_drake.scenes.scene import load_scene
-
-    scene = load_scene(box_room)  # Box (-3, -2, 0) to (3, 2, 2.5).
-    p0 = np.array([[2.95, 0.0, 1.0], [2.0, 0.0, 1.0], [2.9, 1.9, 1.0]])
-    p1 = np.array([[3.05, 0.0, 1.0], [2.99, 0.0, 1.0], [2.9, 2.1, 1.0]])
-    crossed = runner.segments_cross_mesh(scene.vertices, scene.triangles, p0, p1)
-    np.testing.assert_array_equal(crossed, [True, False, True])
-
-
 def test_summary_stats_and_format():
-    s = runner.summary_stats([1.0, 2.0, np.nan, 3.0])
+    s = runs.summary_stats([1.0, 2.0, np.nan, None, 3.0])
     assert (s["mean"], s["min"], s["max"], s["n"]) == (2.0, 1.0, 3.0, 3)
     assert report.fmt(s, 1) == "2.0 [1.0, 3.0]"
-    assert report.fmt(runner.summary_stats([0.5]), 2) == "0.50"
-    assert report.fmt(runner.summary_stats([]), 2) == "n/a"
+    assert report.fmt(runs.summary_stats([0.5]), 2) == "0.50"
+    assert report.fmt(runs.summary_stats([]), 2) == "n/a"
 
 
 def test_cbf_bar_centre_is_h_zero_and_colour_says_intervening():
@@ -69,45 +65,87 @@ def test_cbf_bar_centre_is_h_zero_and_colour_says_intervening():
     assert np.sum(np.all(low == (40, 90, 220), axis=1)) == 0  # Empty at the bottom of range.
 
 
-def test_runs_are_reproducible_and_seeds_differ(tmp_path):
-    plan = runner.make_plan(quick=True)
-    plan.duration = 1.0
-    runs = runner.ExperimentRunner(tmp_path, plan, "ground-truth", seed=3)
-    a = runs.run_setting("a", "single", "visual-cbf", 2)["ground-truth"]
-    b = runs.run_setting("b", "single", "visual-cbf", 2)["ground-truth"]
-    for ra, rb in zip(a, b):
+def _run_parts(out, the_plan, names, predictor="ground-truth", seed=0):
+    """Runs the paper suite's parts `names` into `out` in this process; their runs read back."""
+    from nerfcbf_drake.campaign.suite import SuiteConfig, run_suite
+    from nerfcbf_drake.evaluation.collision import scene_distance
+    from nerfcbf_drake.scenes.scene import load_scene
+
+    suite = plan.paper_suite(the_plan, predictor, seed)
+    suite = SuiteConfig(parts=[p for p in suite.parts if p.name in names])
+    run_suite(suite, out, workers=0, progress=False, log=lambda *a: None)
+    mesh = scene_distance(load_scene(None))
+    return {name: runs.read_part_runs(Path(out) / name, mesh) for name in names}
+
+
+@pytest.mark.slow
+def test_paper_runs_are_seeded_campaign_episodes_read_back_from_their_logs(tmp_path):
+    from nerfcbf_drake.campaign.generator import paper_run_start
+    from nerfcbf_drake.campaign.results import read_results
+    from nerfcbf_drake.scenes.scene import load_scene
+
+    the_plan = plan.make_plan(quick=True)
+    the_plan.duration, the_plan.runs = 1.0, 2
+    a = _run_parts(tmp_path / "a", the_plan, ["si-cbf"], seed=3)["si-cbf"]["ground-truth"]
+    b = _run_parts(tmp_path / "b", the_plan, ["si-cbf"], seed=3)["si-cbf"]["ground-truth"]
+    for ra, rb in zip(a, b, strict=True):
         for column in ("x", "y", "yaw", "command_v_forward", "h"):
             np.testing.assert_array_equal(ra.table[column], rb.table[column])
-    assert a[0].seed == 3 and a[1].seed == 4
+    assert [r.seed for r in a] == [3, 4]
     assert not np.array_equal(a[0].table["x"], a[1].table["x"])  # Different start jitter.
-    assert (tmp_path / "raw" / "a" / "ground-truth" / "run1" / "log.csv").is_file()
+    scene = load_scene(None)
+    for r in a:  # Each run starts where its seed puts it (the paper experiments' protocol).
+        np.testing.assert_allclose(
+            [r.table[k][0] for k in ("x", "y", "yaw")],
+            np.asarray(paper_run_start(scene, r.seed))[[0, 1, 3]],
+            atol=1e-9,
+        )
+    # The numbers are the campaign rows' and the logs': both are there, and they agree.
+    rows = read_results(tmp_path / "a" / "si-cbf").to_pylist()
+    assert [row["seed"] for row in rows] == [3, 4]
+    for row, r in zip(rows, a, strict=True):
+        assert r.metrics["min_true_depth_m"] == row["min_true_depth_m"]
+        assert r.metrics["steps"] == len(r.table["t"]) == 10
+        np.testing.assert_allclose(r.metrics["min_true_depth_m"], r.table["true_min_depth"].min())
+        episode = tmp_path / "a" / "si-cbf" / "episodes" / f"{row['episode_id']:06d}"
+        assert (episode / "log.csv").is_file() and (episode / "metrics.json").is_file()
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dynamics", ["single", "double"])
-def test_nerf_navigation_runs_repeat_exactly(tmp_path, dynamics):
+def test_nerf_navigation_runs_repeat_exactly(tmp_path, monkeypatch, dynamics):
     """The baseline is a function of its seed: the same short NeRF-Navigation episode twice
     (ground-truth density, the --quick plan) gives the same commands bit for bit, whether the
     density grid is built (cold cache) or loaded (warm), and whatever torch's thread count."""
     import torch
 
-    plan = runner.make_plan(quick=True)
-    plan.duration = 2.5  # From 2.5 m at the wall: the planner feels it within the horizon.
-    runs = runner.ExperimentRunner(tmp_path, plan, "ground-truth", seed=1)
-    runs.cache_dir = str(tmp_path / "density")  # Cold: the first run builds the grid.
+    from nerfcbf_drake.cache import CACHE_ENV
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))  # Cold: the first run builds it.
+    the_plan = plan.make_plan(quick=True)
+    the_plan.duration = 2.5  # From 2.5 m at the wall: the planner feels it within the horizon.
+    part = f"nav-{dynamics[0]}i"
     threads = torch.get_num_threads()
     try:
-        a = runs.run_setting("a", dynamics, "nerf-navigation", 1)["ground-truth"][0]
+        a = _run_parts(tmp_path / "a", the_plan, [part], seed=1)[part]["ground-truth"][0]
         torch.set_num_threads(1 if threads > 1 else 2)
-        b = runs.run_setting("b", dynamics, "nerf-navigation", 1)["ground-truth"][0]
+        b = _run_parts(tmp_path / "b", the_plan, [part], seed=1)[part]["ground-truth"][0]
     finally:
         torch.set_num_threads(threads)
-    assert any((tmp_path / "density").iterdir())  # The second run loaded the cached grid.
+    assert any((tmp_path / "cache" / "density").iterdir())  # The second run loaded the grid.
     columns = [c for c in a.table if c.startswith("command_")]
     assert len(columns) == 3
     for column in columns + ["x", "y", "yaw"]:
         np.testing.assert_array_equal(a.table[column], b.table[column], err_msg=column)
-    np.testing.assert_array_equal(a.extra["plan_iterations"], b.extra["plan_iterations"])
+    # The planner's own record (metrics.json "controller"): a plan per step, the first with
+    # the first-plan iterations, and its cost fell.
+    assert a.extra["plan_iterations"] == b.extra["plan_iterations"]
+    assert a.extra["plan_iterations"] == [the_plan.nav.first_iterations] + [
+        the_plan.nav.replan_iterations
+    ] * (len(a.table["t"]) - 1)
+    np.testing.assert_array_equal(a.table["candidates"], a.extra["plan_iterations"])
+    cost0, cost1 = a.extra["first_plan_cost"]
+    assert cost1 < cost0
     # It did plan around something: the planner moved the command off the nominal.
     assert np.max(a.table["intervention"]) > 0.05
 
@@ -119,7 +157,7 @@ SECTIONS = [
     "## 4. Runtime",
     "## 5. Parameter sweeps",
     "## 6. Ablation: density CBF",
-    "## Issue checklist",
+    "## Reproduction checklist",
 ]
 FIGURES = [
     "fig3_render_strip.png",
@@ -160,36 +198,40 @@ def test_quick_end_to_end(tmp_path):
             and re.search(r"\d\.\d", line)
         ]
         assert rows or "[x]" in body or "[ ]" in body, report[start : start + 80]
-    # The numbers come from the runs: the report's SI row matches the raw metrics.
+    # The numbers come from the runs: the report's SI row is the campaign row of its one run,
+    # whose log and metrics.json the campaign kept.
+    from nerfcbf_drake.campaign.results import read_results
+
+    (row,) = read_results(out / "suite" / "si-cbf").to_pylist()
+    assert (out / "suite" / "si-cbf" / "episodes" / "000000" / "log.csv").is_file()
     metrics = json.loads(
-        (out / "raw" / "si_cbf" / "ground-truth" / "run0" / "metrics.json").read_text()
+        (out / "suite" / "si-cbf" / "episodes" / "000000" / "metrics.json").read_text()
     )
+    assert metrics["min_true_depth_m"] == row["min_true_depth_m"]
     assert (
-        f"| ground-truth | {0 if metrics['collided'] else 1}/1 | 0/1 | "
-        f"{metrics['min_true_depth_m']:.3f} |" in report
+        f"| ground-truth | {0 if row['collided'] else 1}/1 | 0/1 | "
+        f"{row['min_true_depth_m']:.3f} |" in report
     )
-    for key in (
-        "si_cbf",
-        "di_cbf",
-        "nav_si",
-        "nav_di",
-        "sweep_dc_0.5",
-        "sweep_alpha_0.25",
-        "density_cbf_-30",
-    ):
+    parts = [p.name for p in plan.paper_suite(plan.make_plan(True), "ground-truth", 0).parts]
+    assert list(summary["settings"]) == parts
+    for key in parts:
         assert summary["settings"][key]["ground-truth"]["runs"] == 1
+    # The suite's own report: one row per part, each linking its campaign report.
+    suite_report = (out / summary["suite"]).read_text()
+    for key in parts:
+        assert f"| {key} |" in suite_report and f"({key}/REPORT.md)" in suite_report
     runtime = summary["runtime"]["ground-truth"]
     assert runtime["batch_10_candidates"] == 11 and runtime["nominal_safe_candidates"] == 1
 
 
 def test_report_is_its_sections_in_order():
-    """REPORT.md is a function of summary.json alone (here the committed full run's): one
-    function per section, each opening with its own heading, joined in the report's order."""
-    from pathlib import Path
-
-    docs = Path(__file__).resolve().parents[1] / "docs" / "paper_results"
+    """REPORT.md is a function of summary.json alone (here the committed run's, which it
+    reproduces): one function per section, each opening with its own heading, joined in the
+    report's order."""
+    docs = ROOT / "docs" / "paper_results"
     summary = json.loads((docs / "summary.json").read_text())
     text = report.write_report(summary)
+    assert text == (docs / "REPORT.md").read_text()
     parts = [report.REPORT_SECTIONS[0](summary)]
     for section, heading in zip(report.REPORT_SECTIONS[1:-1], SECTIONS, strict=True):
         lines = section(summary)
@@ -199,6 +241,36 @@ def test_report_is_its_sections_in_order():
     assert text == "\n".join(line for lines in parts for line in lines)
     assert text.startswith("# NeRF-CBF paper experiments")
     # The summary's numbers reach the report: the SI reference row's min true depth.
-    g = summary["settings"]["si_cbf"]["ground-truth"]
+    g = summary["settings"]["si-cbf"]["ground-truth"]
     assert f"| ground-truth | {g['runs'] - g['collisions']}/{g['runs']} |" in text
     assert report.fmt(g["min_true_depth_m"]) in text
+
+
+def _diff_tool():
+    spec = importlib.util.spec_from_file_location(
+        "diff_paper_reports", ROOT / "tools" / "diff_paper_reports.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_report_row_diff_finds_changed_numbers_and_ignores_timings():
+    """tools/diff_paper_reports.py, on the committed report and edited copies of it."""
+    tool = _diff_tool()
+    text = (ROOT / "docs" / "paper_results" / "REPORT.md").read_text()
+    assert tool.diff_reports(text, text) == []
+    row = next(line for line in text.splitlines() if line.startswith("| ground-truth | "))
+    cells = row.split(" | ")
+    cells[3] = "9.999"  # min true depth of the first table's reference row.
+    changed = tool.diff_reports(text, text.replace(row, " | ".join(cells), 1))
+    assert len(changed) == 1 and "min true depth (m): " in changed[0] and "9.999" in changed[0]
+    # Timings are left out: the runtime table and the in-loop step-time lines.
+    timing = next(line for line in text.splitlines() if line.startswith("| visual CBF, nominal"))
+    loop = next(line for line in text.splitlines() if line.startswith("- in-loop"))
+    edited = text.replace(timing, timing.replace(" / ", " / 1")).replace(loop, loop + "0")
+    assert tool.diff_reports(text, edited) == []
+    # A row in one report only is a difference; the checklist's old name matches the new.
+    assert tool.diff_reports(text, text.replace(row + "\n", "", 1))[0].startswith("only in OLD")
+    old_name = text.replace("## Reproduction checklist", "## Issue checklist")
+    assert tool.diff_reports(old_name, text) == []

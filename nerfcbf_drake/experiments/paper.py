@@ -1,5 +1,6 @@
-"""The paper's Section V experiments end to end: `run_all` runs every setting, then writes the
-figures, summary.json and REPORT.md (see the package docstring for the list)."""
+"""The paper's Section V experiments end to end: `run_all` runs the paper suite on the
+campaign engine, then writes the figures, summary.json and REPORT.md from its results (see the
+package docstring for the list)."""
 
 import dataclasses
 import json
@@ -7,6 +8,7 @@ import os
 import platform
 import time
 from pathlib import Path
+from typing import Any, Callable, Dict, List
 
 import numpy as np
 
@@ -14,15 +16,13 @@ from nerfcbf_drake.baselines import scene_bounds_xy
 from nerfcbf_drake.baselines.density import (
     DENSITY_BETA,
     DENSITY_TRUNCATION,
-    density_at_distance,
     density_for,
     density_slice,
     mesh_density_slice,
 )
-from nerfcbf_drake.baselines.nerf_navigation import (
-    PUBLISHED_FIRST_ITERATIONS,
-    PUBLISHED_REPLAN_ITERATIONS,
-)
+from nerfcbf_drake.campaign.generator import PAPER_RUNS_JITTER_DEG, PAPER_RUNS_JITTER_M
+from nerfcbf_drake.campaign.report import write_markdown
+from nerfcbf_drake.errors import UserError, one_line
 from nerfcbf_drake.experiments.figures import (
     STRIP_PERIOD_S,
     plot_density_cbf,
@@ -34,122 +34,110 @@ from nerfcbf_drake.experiments.figures import (
     until_stopped,
     write_video,
 )
-from nerfcbf_drake.experiments.report import label, write_report
-from nerfcbf_drake.experiments.runner import (
+from nerfcbf_drake.experiments.plan import (
     ALPHA_SWEEP,
     DC_SWEEP,
+    FAMILY,
     PAPER_DENSITY_DC,
-    ExperimentRunner,
+    PaperSetup,
+    density_margin,
+    density_part,
     make_plan,
-    planned_runs,
-    summarize,
-    summary_stats,
+    make_setup,
+    paper_suite,
+    sweep_part,
 )
+from nerfcbf_drake.experiments.report import label, write_report
+from nerfcbf_drake.experiments.runs import RunResult, read_part_runs, summarize, summary_stats
 from nerfcbf_drake.experiments.runtime import measure_runtime, offline_predictor
 from nerfcbf_drake.registry import PREDICTORS
-from nerfcbf_drake.robots.plants import BODY_RADIUS
 
 SLICE_Z = 0.5  # meters; the paper's density-slice height (Replica's frame, which is ours).
+SUITE_DIR = "suite"  # OUT/suite/: the campaign suite that ran every closed-loop setting.
 
 
-class _SectionTimer:
-    """Wall-clock seconds of each named part of the run, in the order they ran."""
-
-    def __init__(self):
-        self.seconds = {}
-
-    def __call__(self, name, fn):
-        t0 = time.perf_counter()
-        value = fn()
-        self.seconds[name] = time.perf_counter() - t0
-        return value
-
-
-def density_margin():
-    """(margin_m, d_c) of the density-CBF row of ours: the density 0.10 m beyond the body
-    radius, or as far as the SDF truncation allows, or at most 5 beta beyond the body: further
-    out a sharp density (beta = 3 mm) is ~1e-14 /m, down in the map's free-space floor, and
-    the level set means nothing."""
-    margin_m = min(
-        BODY_RADIUS + 0.10,
-        DENSITY_TRUNCATION - 2.0 * DENSITY_BETA,
-        BODY_RADIUS + 5.0 * DENSITY_BETA,
+def command_line(quick: bool, predictor: str, seed: int, out_dir, workers: int = 0) -> str:
+    """The command that makes this run (for the suite's reports)."""
+    return (
+        f"python -m diagrams.paper_experiments{' --quick' if quick else ''} "
+        f"--predictor {predictor} --seed {seed} --out {out_dir}"
+        + (f" --workers {workers}" if workers else "")
     )
-    return margin_m, -density_at_distance(margin_m)
 
 
-def run_settings(runner, timed):
-    """Runs every closed-loop setting, in the report's order; returns the groups by name."""
-    plan = runner.plan
-    g = {}
-    g["si"] = timed(
-        "si_cbf",
-        lambda: runner.run_setting("si_cbf", "single", "visual-cbf", plan.runs, d_c=0.1, alpha=0.5),
+def run_paper_suite(
+    setup: PaperSetup,
+    suite_dir,
+    quick: bool,
+    workers: int = 0,
+    show_progress: bool = True,
+    command: str = "",
+) -> Dict[str, Dict[str, List[RunResult]]]:
+    """Runs (or resumes) the paper suite into `suite_dir` with the campaign engine (in this
+    process with `workers` 0, else on a local Ray of that many workers) and reads its runs
+    back: {part name: {predictor: [RunResult]}}.
+
+    Raises:
+        UserError: `suite_dir` holds a run of other settings.
+    """
+    from nerfcbf_drake.campaign.runner import check_settings
+    from nerfcbf_drake.campaign.suite import part_configs, run_suite
+    from nerfcbf_drake.evaluation.collision import scene_distance
+
+    suite = paper_suite(setup.plan, setup.predictor, setup.seed)
+    suite_dir = Path(suite_dir).resolve()  # Ray workers write the logs: no relative paths.
+    for _, config in part_configs(suite, suite_dir, workers=workers):
+        Path(config.out).mkdir(parents=True, exist_ok=True)
+        try:
+            check_settings(config, config.out)
+        except ValueError as e:
+            raise UserError(
+                f"{suite_dir} holds an earlier paper run with other settings "
+                f"({one_line(e)}); use another --out"
+            ) from None
+    run_suite(
+        suite,
+        suite_dir,
+        workers=workers,
+        progress=show_progress,
+        command=command,
+        log=print if show_progress else (lambda *args, **kwargs: None),
+        background_maps=False,
     )
-    g["di"] = timed(
-        "di_cbf",
-        lambda: runner.run_setting(
-            "di_cbf", "double", "visual-cbf", plan.runs, d_c=0.1, alpha=0.5, beta=1.0
-        ),
-    )
-    g["nav_si"] = timed(
-        "nav_si", lambda: runner.run_setting("nav_si", "single", "nerf-navigation", plan.nav_runs)
-    )
-    g["nav_di"] = timed(
-        "nav_di", lambda: runner.run_setting("nav_di", "double", "nerf-navigation", plan.nav_runs)
-    )
-    if plan.published_nav_run_s:
-        published = dataclasses.replace(
-            plan.nav,
-            first_iterations=PUBLISHED_FIRST_ITERATIONS,
-            replan_iterations=PUBLISHED_REPLAN_ITERATIONS,
+    mesh = scene_distance(setup.scene)
+    return {
+        part.name: read_part_runs(suite_dir / part.name, mesh, setup.predictors)
+        for part in suite.parts
+    }
+
+
+def part_seconds(suite_dir, parts) -> Dict[str, float]:
+    """Wall seconds of each part: the sum of its episodes' (as the campaign rows record them;
+    on Ray, episodes overlap)."""
+    from nerfcbf_drake.campaign.results import read_results
+
+    return {
+        name: float(
+            sum(r["wall_seconds"] or 0.0 for r in read_results(Path(suite_dir) / name).to_pylist())
         )
-        for dyn in ("single", "double"):
-            timed(
-                f"nav_published_{dyn}",
-                lambda d=dyn: runner.run_setting(
-                    f"nav_published_{d}",
-                    d,
-                    "nerf-navigation",
-                    1,
-                    predictors=["ground-truth"],
-                    nav=published,
-                    duration=plan.published_nav_run_s,
-                ),
-            )
-    g["dc"], g["alpha"] = {}, {}
-    for dc in DC_SWEEP:
-        g["dc"][dc] = (
-            g["si"]
-            if dc == 0.1
-            else timed(
-                f"dc_{dc}",
-                lambda dc=dc: runner.run_setting(
-                    f"sweep_dc_{dc:g}", "single", "visual-cbf", plan.sweep_runs, d_c=dc, alpha=0.5
-                ),
-            )
-        )
-    for alpha in ALPHA_SWEEP:
-        g["alpha"][alpha] = (
-            g["si"]
-            if alpha == 0.5
-            else timed(
-                f"alpha_{alpha}",
-                lambda a=alpha: runner.run_setting(
-                    f"sweep_alpha_{a:g}", "single", "visual-cbf", plan.sweep_runs, d_c=0.1, alpha=a
-                ),
-            )
-        )
-    # Density CBF: the paper's d_c values, then one from a physical margin (ours).
-    g["density"] = {}
-    for dc in list(PAPER_DENSITY_DC) + [density_margin()[1]]:
-        g["density"][dc] = timed(
-            f"density_{dc:g}",
-            lambda dc=dc: runner.run_setting(
-                f"density_cbf_{dc:g}", "single", "density-cbf", plan.density_runs, d_c=dc, alpha=0.5
-            ),
-        )
-    return g
+        for name in parts
+    }
+
+
+def setting_groups(results: Dict[str, Dict[str, List[RunResult]]]) -> Dict[str, Any]:
+    """The runs by the report's settings: si, di, nav_si, nav_di, the sweeps by value and the
+    density CBF by d_c."""
+    return {
+        "si": results["si-cbf"],
+        "di": results["di-cbf"],
+        "nav_si": results["nav-si"],
+        "nav_di": results["nav-di"],
+        "dc": {dc: results[sweep_part("dc", dc)] for dc in DC_SWEEP},
+        "alpha": {a: results[sweep_part("alpha", a)] for a in ALPHA_SWEEP},
+        "density": {
+            dc: results[density_part(dc)] for dc in list(PAPER_DENSITY_DC) + [density_margin()[1]]
+        },
+    }
 
 
 def sweep_rows(groups, name, predictor):
@@ -224,14 +212,14 @@ def write_time_series_figures(fig_dir, g, labels):
     )
 
 
-def write_render_strip_and_video(out, runner, first):
+def write_render_strip_and_video(out: Path, setup: PaperSetup, first: RunResult):
     """Fig. 3 from the first single-integrator run, and its video; returns the video path."""
-    strip = render_frames(runner.scene, first.table, every_s=STRIP_PERIOD_S)
+    strip = render_frames(setup.scene, first.table, every_s=STRIP_PERIOD_S)
     strip, omitted = until_stopped(strip, first.table)
     plot_render_strip(
         out / "figures" / "fig3_render_strip.png",
         strip,
-        f"Single integrator, visual CBF, predictor {runner.predictor}, every "
+        f"Single integrator, visual CBF, predictor {setup.predictor}, every "
         f"{STRIP_PERIOD_S} s (ground-truth renders at the logged poses)"
         + (
             f"; from t = {omitted:.1f} s on the robot stands still and the frames repeat"
@@ -242,34 +230,32 @@ def write_render_strip_and_video(out, runner, first):
         "depth (grey: black = near, white >= 3 m) | RGB; bar = h over [-2.5, 2.5] "
         "m, centre line h = 0; blue: filter passes the command, red: intervenes",
     )
-    if not runner.plan.video:
+    if not setup.plan.video:
         return None
-    return write_video(
-        out / "figures" / "single_cbf_run0", render_frames(runner.scene, first.table)
-    )
+    return write_video(out / "figures" / "single_cbf_run0", render_frames(setup.scene, first.table))
 
 
-def density_slices(runner):
+def density_slices(setup: PaperSetup):
     """Fig. 7b's slices: the true density at the paper's z = 0.5 m and the robot's plane, and
     the map's density at both for a map predictor; returns [(title, xs, ys, sigma)]."""
-    plan, predictor = runner.plan, runner.predictor
-    lo_xy, hi_xy = scene_bounds_xy(runner.scene)
-    z_robot = float(runner.start[2])
+    plan, predictor = setup.plan, setup.predictor
+    lo_xy, hi_xy = scene_bounds_xy(setup.scene)
+    z_robot = float(setup.start[2])
     slices = [
         (
             f"ground truth (density of the mesh distance), z = {SLICE_Z} m",
-            *mesh_density_slice(runner.scene, lo_xy, hi_xy, SLICE_Z, plan.slice_resolution),
+            *mesh_density_slice(setup.scene, lo_xy, hi_xy, SLICE_Z, plan.slice_resolution),
         ),
         (
             f"ground truth, z = {z_robot:.3f} m (robot plane)",
-            *mesh_density_slice(runner.scene, lo_xy, hi_xy, z_robot, plan.slice_resolution),
+            *mesh_density_slice(setup.scene, lo_xy, hi_xy, z_robot, plan.slice_resolution),
         ),
     ]
     if predictor != "ground-truth":
         from nerfcbf_drake.sensing.camera import cbf_camera_config
 
-        pred = offline_predictor(predictor, runner.scene, cbf_camera_config())
-        dens = density_for(pred, runner.scene, z_robot, cache_dir=runner.cache_dir)
+        pred = offline_predictor(predictor, setup.scene, cbf_camera_config())
+        dens = density_for(pred, setup.scene, z_robot, cache_dir=setup.cache_dir)
         for z in (SLICE_Z, z_robot):
             slices.append(
                 (
@@ -280,9 +266,11 @@ def density_slices(runner):
     return slices
 
 
+NAV_PARTS = ("nav-si", "nav-di")
+
+
 def _nav_summary(results):
     """Plan times and the first plan's cost of the two NeRF-Navigation settings."""
-    keys = ("nav_si", "nav_di")
     return {
         "nav_plan_ms": {
             key: {
@@ -293,32 +281,48 @@ def _nav_summary(results):
                 )
                 for p, rs in results[key].items()
             }
-            for key in keys
+            for key in NAV_PARTS
         },
         "nav_first_plan_ms": {
             key: {
                 p: summary_stats([r.extra["plan_ms"][0] for r in rs])
                 for p, rs in results[key].items()
             }
-            for key in keys
+            for key in NAV_PARTS
         },
         "nav_first_cost": {
-            key: {
-                p: [rs[0].extra["first_cost_history"][0], rs[0].extra["first_cost_history"][-1]]
-                for p, rs in results[key].items()
-            }
-            for key in keys
+            key: {p: list(rs[0].extra["first_plan_cost"]) for p, rs in results[key].items()}
+            for key in NAV_PARTS
         },
     }
 
 
-def run_all(out_dir="out/paper", quick=False, predictor=None, seed=0, show_progress=True):
-    """Runs every experiment, writes figures, raw logs, summary.json and REPORT.md.
+class _SectionTimer:
+    """Wall-clock seconds of each named part of the run, in the order they ran."""
+
+    def __init__(self, seconds: Dict[str, float]):
+        self.seconds = seconds
+
+    def __call__(self, name: str, fn: Callable):
+        t0 = time.perf_counter()
+        value = fn()
+        self.seconds[name] = time.perf_counter() - t0
+        return value
+
+
+def run_all(
+    out_dir="out/paper",
+    quick: bool = False,
+    predictor=None,
+    seed: int = 0,
+    show_progress: bool = True,
+    workers: int = 0,
+) -> dict:
+    """Runs every experiment (the paper suite into OUT/suite/, resuming what a run of the
+    same settings there finished), writes figures, summary.json and REPORT.md.
 
     Returns the summary dict.
     """
-    from tqdm import tqdm
-
     if predictor is None:
         predictor = "nerf" if "nerf" in PREDICTORS else "ground-truth"
     if predictor not in PREDICTORS:
@@ -331,22 +335,22 @@ def run_all(out_dir="out/paper", quick=False, predictor=None, seed=0, show_progr
     fig_dir.mkdir(parents=True, exist_ok=True)
     plan = make_plan(quick)
     wall_start = time.perf_counter()
-    bar = tqdm(
-        total=planned_runs(plan, predictor),
-        unit="run",
-        disable=not show_progress,
-        dynamic_ncols=True,
+    setup = make_setup(plan, predictor, seed)
+    results = run_paper_suite(
+        setup,
+        out / SUITE_DIR,
+        quick,
+        workers=workers,
+        show_progress=show_progress,
+        command=command_line(quick, predictor, seed, out, workers),
     )
-    runner = ExperimentRunner(out, plan, predictor, seed, bar)
-    timed = _SectionTimer()
-    g = run_settings(runner, timed)
-    bar.set_description("runtime")
-    runtime = timed("runtime", lambda: measure_runtime(runner, plan.runtime_repeats))
-    bar.close()
+    timed = _SectionTimer(part_seconds(out / SUITE_DIR, results))
+    g = setting_groups(results)
+    runtime = timed("runtime", lambda: measure_runtime(setup, plan.runtime_repeats))
 
     t0 = time.perf_counter()
-    write_time_series_figures(fig_dir, g, {p: label(p) for p in runner.predictors})
-    video_path = write_render_strip_and_video(out, runner, g["si"][predictor][0])
+    write_time_series_figures(fig_dir, g, {p: label(p) for p in setup.predictors})
+    video_path = write_render_strip_and_video(out, setup, g["si"][predictor][0])
     dc_rows = sweep_rows(g["dc"], "d_c", predictor)
     alpha_rows = sweep_rows(g["alpha"], "alpha", predictor)
     plot_sweeps(fig_dir / "fig6_sweeps.png", dc_rows, alpha_rows)
@@ -360,8 +364,8 @@ def run_all(out_dir="out/paper", quick=False, predictor=None, seed=0, show_progr
         for dc in g["density"]
     }
     plot_density_cbf(fig_dir / "fig7a_density_cbf.png", g["density"], predictor, dc_labels)
-    slices = density_slices(runner)
-    plot_density_slices(fig_dir / "fig7b_density_slice.png", slices, runner.start)
+    slices = density_slices(setup)
+    plot_density_slices(fig_dir / "fig7b_density_slice.png", slices, setup.start)
     slice_stats = [
         {
             "title": title,
@@ -378,12 +382,15 @@ def run_all(out_dir="out/paper", quick=False, predictor=None, seed=0, show_progr
         "predictor": predictor,
         "seed": seed,
         "plan": dataclasses.asdict(plan),
-        "start_pose": runner.start.tolist(),
+        "family": FAMILY,
+        "start_jitter_m": PAPER_RUNS_JITTER_M,
+        "start_jitter_deg": PAPER_RUNS_JITTER_DEG,
+        "start_pose": setup.start.tolist(),
+        "suite": f"{SUITE_DIR}/REPORT.md",
         "settings": {
-            key: {p: summarize(rs) for p, rs in groups.items()}
-            for key, groups in runner.results.items()
+            key: {p: summarize(rs) for p, rs in groups.items()} for key, groups in results.items()
         },
-        **_nav_summary(runner.results),
+        **_nav_summary(results),
         "dc_sweep": dc_rows,
         "alpha_sweep": alpha_rows,
         "density_dcs": list(g["density"]),
@@ -401,7 +408,7 @@ def run_all(out_dir="out/paper", quick=False, predictor=None, seed=0, show_progr
     }
     with open(out / "summary.json", "w") as f:
         json.dump(summary, f, indent=1, default=_json_default)
-    (out / "REPORT.md").write_text(write_report(summary))
+    write_markdown(out / "REPORT.md", write_report(summary))
     return summary
 
 

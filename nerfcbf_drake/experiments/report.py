@@ -1,8 +1,11 @@
 """REPORT.md from a `paper.run_all` summary, written section by section.
 
 Each section is one function of the summary dict returning its lines (`REPORT_SECTIONS`, in
-order); `write_report` joins them. Every number comes from the summary (measured runs), every
-claim beside it from `PAPER`, the paper's Section V.
+order); `write_report` joins them, and `paper.run_all` writes the text with the campaign's
+Markdown writer (`campaign.report.write_markdown`; its tables are `markdown_table`'s). The
+summary's settings are the paper suite's parts, computed from their campaign rows and logs
+(`runs.read_part_runs`). Every number comes from the summary (measured runs), every claim
+beside it from `PAPER`, the paper's Section V.
 """
 
 import numpy as np
@@ -12,7 +15,8 @@ from nerfcbf_drake.baselines.nerf_navigation import (
     PUBLISHED_FIRST_ITERATIONS,
     PUBLISHED_REPLAN_ITERATIONS,
 )
-from nerfcbf_drake.experiments.runner import PAPER_DENSITY_DC
+from nerfcbf_drake.campaign.report import markdown_table
+from nerfcbf_drake.experiments.plan import PAPER_DENSITY_DC, density_part
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 
 # The paper's statements, quoted or paraphrased from Section V (nerf_cbf_paper.tex).
@@ -30,7 +34,7 @@ PAPER = {
     "dc_sweep": "The minimum distance in each trial closely matches d_c (Fig. 6 left).",
     "alpha_sweep": "Smaller alpha needs larger maximum interventions (Fig. 6 right). (The text "
     "says the alpha sweep used d_c = 0.5, the caption d_c = 0.1; we use 0.1 as "
-    "the caption and the issue do.)",
+    "the caption does.)",
     "density": "The density CBF with d_c = -30 does not intervene even as the distance to the "
     "wall drops to 0; d_c = -40 similar; d_c = -20 finds no safe action. The density "
     "slice at z = 0.5 m peaks at obstacles but is not high at the walls (Fig. 7).",
@@ -83,9 +87,7 @@ def _predictors(s):
 
 
 def _table(rows, header):
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out) + "\n"
+    return "\n".join(markdown_table(header, rows)) + "\n"
 
 
 def _row_cbf(st, key, p, extra=()):
@@ -155,7 +157,7 @@ def header_section(s):
         "at the wall, 1 m/s (single integrator) or 1 m/s² (double integrator); "
         f"{plan['duration']:g} s at 10 Hz; {plan['runs']} runs per setting, seeds "
         f"{s['seed']}..{s['seed'] + plan['runs'] - 1}; run k perturbs the start by "
-        f"N(0, {plan['start_jitter_m']} m) in x, y and N(0, {plan['start_jitter_deg']}°) in yaw "
+        f"N(0, {s['start_jitter_m']} m) in x, y and N(0, {s['start_jitter_deg']}°) in yaw "
         "and seeds the CBF's candidates. "
         + _mapping_note(P, plan)
         + "Candidates ~ N(0, I) in batches of 10 (5 of the first "
@@ -171,6 +173,13 @@ def header_section(s):
         "'no collision' counts the others.\n"
     )
     add("Rows: " + ", ".join(f"`{p}` = {label(p)}" for p in preds) + ".\n")
+    add(
+        "The runs are a campaign suite (`nerfcbf_drake/experiments/plan.py`, `paper_suite`: "
+        f"one part per setting, family `{s['family']}`), run and stored by the campaign "
+        f"engine: [{s['suite']}]({s['suite']}) has one row per part and links each part's "
+        "report; each part's `results.parquet` holds a row per run and `episodes/<id>/` its "
+        "log.csv and metrics.json. The tables below are computed from those rows and logs.\n"
+    )
     return L
 
 
@@ -182,8 +191,8 @@ def single_integrator_section(s):
     add = L.append
     add("## 1. Single integrator, visual CBF (Fig. 3, Fig. 4a)\n")
     add(f"*Paper:* {PAPER['si']}\n")
-    add(_table([_row_cbf(st, "si_cbf", p) for p in preds], HEAD))
-    g = st["si_cbf"][P]
+    add(_table([_row_cbf(st, "si-cbf", p) for p in preds], HEAD))
+    g = st["si-cbf"][P]
     fi = g.get("first_intervention_true_depth")
     add(
         f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} runs without collision; "
@@ -211,11 +220,11 @@ def double_integrator_section(s):
     add(f"*Paper:* {PAPER['di']}\n")
     add(
         _table(
-            [_row_cbf(st, "di_cbf", p, ("max_speed", "final_speed")) for p in preds],
+            [_row_cbf(st, "di-cbf", p, ("max_speed", "final_speed")) for p in preds],
             HEAD + ["max speed (m/s)", "final speed (m/s)"],
         )
     )
-    g = st["di_cbf"][P]
+    g = st["di-cbf"][P]
     add(
         f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} without collision; "
         f"first intervention at true min depth {fmt(g.get('first_intervention_true_depth'))} m "
@@ -285,7 +294,7 @@ def _nav_plant(s, key, dyn):
         )
     add("")
     g = st[key][P]
-    gc = st["si_cbf" if dyn == "single" else "di_cbf"][P]
+    gc = st["si-cbf" if dyn == "single" else "di-cbf"][P]
     add(
         f"*Measured ({P}):* {g['runs'] - g['collisions']}/{g['runs']} without collision "
         f"({g['passed_through']} went through a surface; "
@@ -304,7 +313,7 @@ def _nav_published(s):
     plan = s["plan"]
     L = []
     add = L.append
-    pub = [k for k in ("nav_published_single", "nav_published_double") if k in st]
+    pub = [k for k in ("nav-published-single", "nav-published-double") if k in st]
     if pub:
         add(
             f"**At the published iteration counts** ({PUBLISHED_FIRST_ITERATIONS} first, "
@@ -315,7 +324,7 @@ def _nav_published(s):
         add(
             _table(
                 [
-                    [k.split("_")[-1]]
+                    [k.split("-")[-1]]
                     + _row_cbf(st, k, "ground-truth")[1:]
                     + [fmt(st[k]["ground-truth"]["median_step_ms"], 0)]
                     for k in pub
@@ -333,7 +342,7 @@ def nerf_navigation_section(s):
         f"*Paper:* {PAPER['nav_si']} {PAPER['nav_di']}\n",
     ]
     L += _nav_method(s["plan"]["nav"])
-    for key, dyn in (("nav_si", "single"), ("nav_di", "double")):
+    for key, dyn in (("nav-si", "single"), ("nav-di", "double")):
         L += _nav_plant(s, key, dyn)
     L += _nav_published(s)
     L += [
@@ -416,11 +425,11 @@ def _loop_times(s):
         for what, k in (("1 image (nominal certified)", "1"), ("11 images (one batch)", "11")):
             if k in loop:
                 add(
-                    f"- in-loop `si_cbf` [{p}], steps that rendered {what}: median "
+                    f"- in-loop `si-cbf` [{p}], steps that rendered {what}: median "
                     f"{loop[k]['median']:.1f} ms, p95 {loop[k]['p95']:.1f} ms over "
                     f"{loop[k]['n']} steps."
                 )
-    for key in ("si_cbf", "nav_si", "nav_di"):
+    for key in ("si-cbf", "nav-si", "nav-di"):
         for p in preds:
             g = st[key][p]
             add(
@@ -562,7 +571,7 @@ def density_cbf_section(s):
     )
     rows = []
     for dc in s["density_dcs"]:
-        key = f"density_cbf_{dc:g}"
+        key = density_part(dc)
         for p in preds:
             g = st[key][p]
             rows.append(
@@ -617,15 +626,15 @@ def density_cbf_section(s):
 
 
 def checklist_section(s):
-    """The issue's done-when checklist, computed from the numbers above."""
+    """The reproduction checklist: the paper's claims that the numbers above confirm or not."""
     P = s["predictor"]
     st = s["settings"]
     v = sweep_verdicts(s)
     L = []
     add = L.append
-    add("## Issue checklist (computed from the numbers above)\n")
+    add("## Reproduction checklist (computed from the numbers above)\n")
     checks = []
-    for key, name in (("si_cbf", "single"), ("di_cbf", "double")):
+    for key, name in (("si-cbf", "single"), ("di-cbf", "double")):
         g = st[key][P]
         checks.append(
             (
@@ -633,7 +642,7 @@ def checklist_section(s):
                 g["collisions"] == 0,
             )
         )
-    fi = st["si_cbf"][P].get("first_intervention_true_depth")
+    fi = st["si-cbf"][P].get("first_intervention_true_depth")
     checks.append(
         (
             "single integrator: no intervention until within ~0.25-0.5 m of the wall "
@@ -673,6 +682,10 @@ def run_time_section(s):
     L = []
     add = L.append
     add("## Run time of this report\n")
+    add(
+        "Per part of the suite: the sum of its episodes' wall seconds (as the campaign rows "
+        "record them; with --workers they overlap); then the runtime table and the figures.\n"
+    )
     add(_table([[k, f"{v:.1f}"] for k, v in s["section_seconds"].items()], ["section", "seconds"]))
     return L
 

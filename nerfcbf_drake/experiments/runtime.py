@@ -4,6 +4,7 @@ Section V-B), measured outside the diagram with `timing.sample_ms`."""
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,6 +15,9 @@ from nerfcbf_drake.baselines.nerf_navigation import (
     PUBLISHED_REPLAN_ITERATIONS,
     NerfNavigationPlanner,
 )
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.experiments.plan import PaperSetup
 
 
 def offline_predictor(name, scene, camera):
@@ -26,8 +30,9 @@ def offline_predictor(name, scene, camera):
     return diagram.make_predictor(name, scene, camera)
 
 
-def measure_runtime(runner, repeats):
-    """Filter and NeRF-Navigation step times on this machine (median, p95 in ms)."""
+def measure_runtime(setup: "PaperSetup", repeats: int) -> dict:
+    """Filter and NeRF-Navigation step times on this machine (median, p95 in ms), outside the
+    diagram: micro-benchmarks, not episodes."""
     from nerfcbf_drake.robots.dynamics import make_model
     from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
     from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
@@ -43,9 +48,9 @@ def measure_runtime(runner, repeats):
         }
 
     camera = cbf_camera_config()
-    truth = SceneRenderer(runner.scene, camera)
+    truth = SceneRenderer(setup.scene, camera)
     model = make_model("single")
-    start = runner.start.copy()
+    start = setup.start.copy()
     heading = np.array([math.cos(start[3]), math.sin(start[3]), 0.0, 0.0])
     # The wall straight ahead: the centre pixel's depth (the image's minimum is the floor).
     ahead = truth.render_depth(planar_poses_to_X_WC(start[None]))[0]
@@ -53,8 +58,8 @@ def measure_runtime(runner, repeats):
     near = start + heading * (wall - 0.2)  # 0.2 m from the wall, nominal 1 m/s: unsafe.
     u0 = np.array([1.0, 0.0, 0.0])
     out = {}
-    for predictor_name in runner.predictors:
-        predictor = offline_predictor(predictor_name, runner.scene, camera)
+    for predictor_name in setup.predictors:
+        predictor = offline_predictor(predictor_name, setup.scene, camera)
         cbf = VisualCbf(model, predictor, CbfConfig())
         depth_far = truth.render_depth(planar_poses_to_X_WC(start[None]))[0]
         depth_near = truth.render_depth(planar_poses_to_X_WC(near[None]))[0]
@@ -69,31 +74,31 @@ def measure_runtime(runner, repeats):
                 lambda: predictor.predict_depth(planar_poses_to_X_WC(start[None])), repeats
             ),
         }
-        density = density_for(predictor, runner.scene, float(start[2]), cache_dir=runner.cache_dir)
+        density = density_for(predictor, setup.scene, float(start[2]), cache_dir=setup.cache_dir)
         for dynamics in ("single", "double"):
             nav_model = make_model(dynamics)
             x = np.zeros(nav_model.state_size)
             x[:4] = start
             planner = NerfNavigationPlanner(
-                nav_model, density, runner.plan.nav, scene_bounds_xy(runner.scene)
+                nav_model, density, setup.plan.nav, scene_bounds_xy(setup.scene)
             )
             _, first = planner.plan(x, u0)
             replans = [planner.plan(x, u0)[1].compute_ms for _ in range(max(3, repeats // 5))]
             entry = {
                 "first_plan_ms": first.compute_ms,
-                "first_iterations": runner.plan.nav.first_iterations,
+                "first_iterations": setup.plan.nav.first_iterations,
                 "replan_median_ms": float(np.median(replans)),
-                "replan_iterations": runner.plan.nav.replan_iterations,
+                "replan_iterations": setup.plan.nav.replan_iterations,
             }
-            if runner.plan.published_nav_timing:
+            if setup.plan.published_nav_timing:
                 published = dataclasses.replace(
-                    runner.plan.nav,
+                    setup.plan.nav,
                     first_iterations=PUBLISHED_FIRST_ITERATIONS,
                     replan_iterations=PUBLISHED_REPLAN_ITERATIONS,
                     horizon_s=2.0,
                 )
                 planner = NerfNavigationPlanner(
-                    nav_model, density, published, scene_bounds_xy(runner.scene)
+                    nav_model, density, published, scene_bounds_xy(setup.scene)
                 )
                 _, first = planner.plan(x, u0)
                 _, replan = planner.plan(x, u0)
