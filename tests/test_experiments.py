@@ -65,15 +65,16 @@ def test_cbf_bar_centre_is_h_zero_and_colour_says_intervening():
     assert np.sum(np.all(low == (40, 90, 220), axis=1)) == 0  # Empty at the bottom of range.
 
 
-def _run_parts(out, the_plan, names, predictor="ground-truth", seed=0):
-    """Runs the paper suite's parts `names` into `out` in this process; their runs read back."""
+def _run_parts(out, the_plan, names, predictor="ground-truth", seed=0, workers=0):
+    """Runs the paper suite's parts `names` into `out` (in this process with `workers` 0);
+    their runs read back."""
     from nerfcbf_drake.campaign.suite import SuiteConfig, run_suite
     from nerfcbf_drake.evaluation.collision import scene_distance
     from nerfcbf_drake.scenes.scene import load_scene
 
     suite = plan.paper_suite(the_plan, predictor, seed)
     suite = SuiteConfig(parts=[p for p in suite.parts if p.name in names])
-    run_suite(suite, out, workers=0, progress=False, log=lambda *a: None)
+    run_suite(suite, out, workers=workers, progress=False, log=lambda *a: None)
     mesh = scene_distance(load_scene(None))
     return {name: runs.read_part_runs(Path(out) / name, mesh) for name in names}
 
@@ -109,6 +110,21 @@ def test_paper_runs_are_seeded_campaign_episodes_read_back_from_their_logs(tmp_p
         np.testing.assert_allclose(r.metrics["min_true_depth_m"], r.table["true_min_depth"].min())
         episode = tmp_path / "a" / "si-cbf" / "episodes" / f"{row['episode_id']:06d}"
         assert (episode / "log.csv").is_file() and (episode / "metrics.json").is_file()
+
+
+@pytest.mark.slow
+def test_paper_runs_on_ray_are_the_runs_in_process(tmp_path, monkeypatch):
+    """`--workers 1`: the same runs on a local Ray worker, their logs written where the
+    driver reads them (a relative --out: the workers run in the driver's directory)."""
+    monkeypatch.chdir(tmp_path)
+    the_plan = plan.make_plan(quick=True)
+    the_plan.duration = 1.0
+    here = _run_parts("here", the_plan, ["di-cbf"], seed=2)["di-cbf"]["ground-truth"]
+    ray = _run_parts("ray", the_plan, ["di-cbf"], seed=2, workers=1)["di-cbf"]["ground-truth"]
+    assert (tmp_path / "ray" / "di-cbf" / "episodes" / "000000" / "log.csv").is_file()
+    for column in here[0].table:
+        if column != "compute_ms":
+            np.testing.assert_array_equal(here[0].table[column], ray[0].table[column], column)
 
 
 @pytest.mark.slow

@@ -292,9 +292,9 @@ class EpisodeGenerator:
             for p in config.predictors
             for f in config.families
         ]
-        self._scenes = {}
-        self._loaded = {}
-        self._placers = {}
+        self._scenes: dict = {}
+        self._loaded: dict = {}
+        self._placers: dict = {}
 
     def __len__(self):
         return self.config.episodes
@@ -346,11 +346,12 @@ class EpisodeGenerator:
         # The paper's families start from the default start: no free space to build.
         scene = self.loaded_scene(scene_index)
         seed = int((self.config.seed * 1_000_003 + i) % 2**31)
+        script: List[List[float]] = []
         if family == "paper":
-            start, policy, script = paper_start(scene, rng), "forward", []
+            start, policy = paper_start(scene, rng), "forward"
         elif family == "paper-runs":
             seed = int((self.config.seed + repetition) % 2**31)
-            start, policy, script = paper_run_start(scene, seed), "forward", []
+            start, policy = paper_run_start(scene, seed), "forward"
         else:
             _, _, free = self.scene(scene_index)
             xy = free.sample(rng)

@@ -85,7 +85,9 @@ def run_paper_suite(
     from nerfcbf_drake.evaluation.collision import scene_distance
 
     suite = paper_suite(setup.plan, setup.predictor, setup.seed)
-    suite_dir = Path(suite_dir).resolve()  # Ray workers write the logs: no relative paths.
+    # Relative paths stay relative (the reports' rerun commands read well): a local Ray's
+    # workers run in the driver's working directory.
+    suite_dir = Path(suite_dir)
     for _, config in part_configs(suite, suite_dir, workers=workers):
         Path(config.out).mkdir(parents=True, exist_ok=True)
         try:

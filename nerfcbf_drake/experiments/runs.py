@@ -12,7 +12,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -175,7 +175,9 @@ SUMMARY_KEYS = (
 def summarize(results: Sequence[RunResult]) -> dict:
     """Across-run statistics of one setting and predictor."""
     m = [r.metrics for r in results]
-    out = {k: summary_stats([x.get(k) for x in m]) for k in SUMMARY_KEYS if any(k in x for x in m)}
+    out: Dict[str, Any] = {
+        k: summary_stats([x.get(k) for x in m]) for k in SUMMARY_KEYS if any(k in x for x in m)
+    }
     # A collision is the swept-path one of the campaign row (`collision.swept_check`: the body
     # sphere along the path between logged states touched the mesh); going through a surface
     # is one way to collide, counted apart for the report.
