@@ -215,6 +215,15 @@ def test_other_clis_report_user_errors_in_one_line(tmp_path, capsys):
     one_error_line(capsys, str(a_file))
     assert paper_experiments.main(["--seed", "-1", "--out", str(tmp_path / "p")]) == 2
     one_error_line(capsys, "--seed", "-1")
+    assert paper_experiments.main(["--workers", "-2", "--out", str(tmp_path / "p")]) == 2
+    one_error_line(capsys, "--workers", "-2")
+    # An --out holding an earlier run of other settings is refused before anything runs.
+    earlier = tmp_path / "earlier" / "suite" / "si-cbf"
+    earlier.mkdir(parents=True)
+    (earlier / "campaign.json").write_text('{"episodes": 99}')
+    assert paper_experiments.main(["--quick", "--out", str(tmp_path / "earlier")]) == 2
+    one_error_line(capsys, str(tmp_path / "earlier" / "suite"), "other settings")
+    assert not (earlier / "results.parquet").exists()
     assert campaign.main(["--quick", "--out", str(a_file)]) == 2
     one_error_line(capsys, str(a_file), "is a file")
     assert campaign.main(["--quick", "--seed", "-1", "--out", str(tmp_path / "c")]) == 2
