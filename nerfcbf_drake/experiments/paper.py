@@ -93,10 +93,7 @@ def run_paper_suite(
         try:
             check_settings(config, config.out)
         except ValueError as e:
-            raise UserError(
-                f"{suite_dir} holds an earlier paper run with other settings "
-                f"({one_line(e)}); use another --out"
-            ) from None
+            raise UserError(f"an earlier paper run in {suite_dir}: {one_line(e)}") from None
     run_suite(
         suite,
         suite_dir,
