@@ -68,7 +68,6 @@ def command_line(quick: bool, predictor: str, seed: int, out_dir, workers: int =
 def run_paper_suite(
     setup: PaperSetup,
     suite_dir,
-    quick: bool,
     workers: int = 0,
     show_progress: bool = True,
     command: str = "",
@@ -338,7 +337,6 @@ def run_all(
     results = run_paper_suite(
         setup,
         out / SUITE_DIR,
-        quick,
         workers=workers,
         show_progress=show_progress,
         command=command_line(quick, predictor, seed, out, workers),
