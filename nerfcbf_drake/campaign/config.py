@@ -39,8 +39,9 @@ DefaultFamily = Literal[
     "forward", "any", "reverse", "strafe", "spin-and-go", "adversarial", "teleop"
 ]
 # ...and those a campaign may name but does not run by default: `paper` is the paper's one
-# manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite.
-ExtraFamily = Literal["paper"]
+# manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite;
+# `paper-runs` the same manoeuvre with the paper experiments' seeded runs.
+ExtraFamily = Literal["paper", "paper-runs"]
 Family = Literal[DefaultFamily, ExtraFamily]
 FAMILIES = typing.get_args(DefaultFamily)
 EXTRA_FAMILIES = typing.get_args(ExtraFamily)
@@ -186,6 +187,12 @@ class CampaignConfig:
         default_factory=NerfNavConfig,
         help="NeRF-Navigation's settings (controller nerf-navigation only; part of its "
         "identity then)",
+    )
+    episode_logs: bool = option(
+        False,
+        help="keep every episode's per-step log.csv and metrics.json in OUT/episodes/<id>/ "
+        "(what the paper experiments' figures read; ~100 kB per 10 s episode); not part of "
+        "the campaign's identity",
     )
 
     def validate(self) -> "CampaignConfig":

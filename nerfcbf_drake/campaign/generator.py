@@ -9,6 +9,10 @@ cells). Its random draws come from `numpy.random.default_rng([seed, scene, famil
   * the plants and predictors of one (scene, family, r) share the same start and script:
     their rows compare like with like.
 
+Episode i's run seed (the CBF's candidates, SLAM) is (seed * 1000003 + i) mod 2^31, except in
+the `paper-runs` family, the paper experiments' protocol, where repetition r of every cell runs
+with seed + r and that seed also draws the start's perturbation.
+
 **Start poses** are uniform in the room's connected free space at the robot's height (the
 scene's default start height): a 5 cm grid of that plane keeps the points whose true
 clearance (exact distance to the mesh minus the body radius) is at least `start_margin`,
@@ -52,6 +56,10 @@ START_TRIES = 200  # Rejection-sampling budget for one start pose.
 # uniformly within these in x and y, and turned uniformly within this in yaw.
 PAPER_START_XY_M = 0.10
 PAPER_START_YAW_DEG = 5.0
+# paper-runs: the paper experiments' protocol. Repetition r runs with seed `seed + r` (the
+# CBF's candidates), and that seed moves the default start by N(0, these) in x, y and yaw.
+PAPER_RUNS_JITTER_M = 0.02
+PAPER_RUNS_JITTER_DEG = 1.0
 
 FAMILY_HELP = {
     "forward": "mostly forward (within 30 deg of straight ahead, inside the camera's view), "
@@ -70,6 +78,11 @@ FAMILY_HELP = {
     f"facing it) moved uniformly within +-{PAPER_START_XY_M:g} m in x and y and "
     f"+-{PAPER_START_YAW_DEG:g} deg in yaw, then straight ahead at "
     f"run.forward_magnitude (policy forward); not in the default families",
+    "paper-runs": f"the paper experiments' runs (diagrams.paper_experiments): repetition r "
+    f"runs with seed `seed + r` (in every cell), which moves the scene's default start by "
+    f"N(0, {PAPER_RUNS_JITTER_M:g} m) in x and y and N(0, {PAPER_RUNS_JITTER_DEG:g} deg) in "
+    f"yaw and draws the CBF's candidates; then straight ahead at run.forward_magnitude "
+    f"(policy forward); not in the default families",
 }
 
 
@@ -242,6 +255,17 @@ def paper_start(scene, rng) -> List[float]:
     return [x + float(dx), y + float(dy), z, yaw + dyaw]
 
 
+def paper_run_start(scene, seed: int) -> List[float]:
+    """The `paper-runs` family's start of the run with `seed` (module top)."""
+    from nerfcbf_drake.scenes.scene import default_start_pose
+
+    rng = np.random.default_rng([seed, 7])
+    start = np.asarray(default_start_pose(scene), dtype=np.float64).copy()
+    start[:2] += rng.normal(0.0, PAPER_RUNS_JITTER_M, size=2)
+    start[3] += math.radians(rng.normal(0.0, PAPER_RUNS_JITTER_DEG))
+    return [float(v) for v in start]
+
+
 class EpisodeGenerator:
     """Episode i of a campaign, on demand (see the module docstring).
 
@@ -258,8 +282,9 @@ class EpisodeGenerator:
             for p in config.predictors
             for f in config.families
         ]
-        self._loaded = {}
-        self._placers = {}
+        self._scenes: dict = {}
+        self._loaded: dict = {}
+        self._placers: dict = {}
 
     def __len__(self):
         return self.config.episodes
@@ -273,13 +298,23 @@ class EpisodeGenerator:
             self._placers[index] = BoxPlacer(scene, free, self.config.start_margin)
         return self._placers[index]
 
+    def loaded_scene(self, index):
+        """The `Scene` of scene `index`, loaded once (without its free space)."""
+        if index not in self._scenes:
+            from nerfcbf_drake.scenes.scene import load_scene
+
+            self._scenes[index] = load_scene(
+                self.scenes[index] or None, up=self.config.run.scene_up
+            )
+        return self._scenes[index]
+
     def scene(self, index):
-        """(Scene, MeshDistance, FreeSpace) of scene `index`, loaded once."""
+        """(Scene, MeshDistance, FreeSpace) of scene `index`, built once."""
         if index not in self._loaded:
             from nerfcbf_drake.evaluation.collision import scene_distance
-            from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
+            from nerfcbf_drake.scenes.scene import default_start_pose
 
-            scene = load_scene(self.scenes[index] or None, up=self.config.run.scene_up)
+            scene = self.loaded_scene(index)
             distance = scene_distance(scene)
             free = FreeSpace(
                 scene,
@@ -298,10 +333,17 @@ class EpisodeGenerator:
         repetition = i // len(self.cells)
         family_index = list(self.config.families).index(family)
         rng = np.random.default_rng([self.config.seed, scene_index, family_index, repetition])
-        scene, _, free = self.scene(scene_index)
+        # The paper's families start from the default start: no free space to build.
+        scene = self.loaded_scene(scene_index)
+        seed = int((self.config.seed * 1_000_003 + i) % 2**31)
+        script: List[List[float]] = []
         if family == "paper":
-            start, policy, script = paper_start(scene, rng), "forward", []
+            start, policy = paper_start(scene, rng), "forward"
+        elif family == "paper-runs":
+            seed = int((self.config.seed + repetition) % 2**31)
+            start, policy = paper_run_start(scene, seed), "forward"
         else:
+            _, _, free = self.scene(scene_index)
             xy = free.sample(rng)
             start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
             policy, script = family_script(
@@ -333,7 +375,7 @@ class EpisodeGenerator:
             predictor=predictor,
             family=family,
             repetition=repetition,
-            seed=int((self.config.seed * 1_000_003 + i) % 2**31),
+            seed=seed,
             start=start,
             policy=policy,
             script=[[float(v) for v in row] for row in script],

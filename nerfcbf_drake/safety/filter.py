@@ -32,7 +32,7 @@ Ports:
 
 import logging
 import time
-from typing import TYPE_CHECKING, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -112,6 +112,12 @@ class SafetyController(LeafSystem):
     ) -> tuple[np.ndarray, np.ndarray]:
         """Returns (command, diagnostics) for one tick."""
         raise NotImplementedError
+
+    def episode_metrics(self) -> dict[str, Any]:
+        """What the controller itself knows about the episode beyond the logged diagnostics
+        (JSON-able; `episode.run_episode` puts it in metrics.json under "controller").
+        None here; a baseline reports its planner's history."""
+        return {}
 
     def tracking_fault(
         self, depth: np.ndarray, u0: np.ndarray, state: np.ndarray, step_index: int
