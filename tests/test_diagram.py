@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from diagrams.room1_teleop import config_from_args, main, parse_args
+from nerfcbf_drake.evaluation.metrics import LOG_TIMING_COLUMNS
 from nerfcbf_drake.sim.episode import run_episode
 
 REQUIRED_METRICS = (
@@ -170,7 +171,7 @@ def test_block_map_storage_drives_the_same_episode_as_the_dense_grid():
         assert (renderer.blocks is not None) == (storage == "blocks")
         assert systems.slam.core.map.version > 1  # The map was updated and re-snapshot.
     dense, blocks = tables["dense"], tables["blocks"]
-    keys = [k for k in dense if k != "compute_ms"]
+    keys = [k for k in dense if k not in LOG_TIMING_COLUMNS]
     assert "min_depth" in keys and "est_x" in keys
     for k in keys:
         np.testing.assert_array_equal(np.asarray(dense[k]), np.asarray(blocks[k]), err_msg=k)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nerfcbf_drake.evaluation.metrics import LOG_TIMING_COLUMNS
 from nerfcbf_drake.experiments import figures, plan, report, runs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,7 +124,7 @@ def test_paper_runs_on_ray_are_the_runs_in_process(tmp_path, monkeypatch):
     ray = _run_parts("ray", the_plan, ["di-cbf"], seed=2, workers=1)["di-cbf"]["ground-truth"]
     assert (tmp_path / "ray" / "di-cbf" / "episodes" / "000000" / "log.csv").is_file()
     for column in here[0].table:
-        if column != "compute_ms":
+        if column not in LOG_TIMING_COLUMNS:
             np.testing.assert_array_equal(here[0].table[column], ray[0].table[column], column)
 
 

@@ -51,6 +51,11 @@ PARTIAL_SUFFIX = ".partial"  # log.csv.partial: the rows streamed so far, rename
 FAR_DEPTH_M = 0.5  # meters; "far from obstacles" for the no-intervention-when-far metric.
 
 
+# log.csv columns that time the step on this machine (wall clock), not the episode: a rerun,
+# the same episode elsewhere or on a Ray worker differs in these and in nothing else.
+LOG_TIMING_COLUMNS = ("compute_ms", *LOOP_TIMING_NAMES)
+
+
 class GroundTruthEvaluator(LeafSystem):
     """Outputs `truth` = [true min depth (m), true clearance (m)] for the current state.
 
