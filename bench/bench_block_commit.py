@@ -29,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from nerfcbf_drake.nerf.block_field import BlockSdfField  # noqa: E402
 from nerfcbf_drake.nerf.checkpoint import load_map  # noqa: E402
 from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer  # noqa: E402
 from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC  # noqa: E402
@@ -49,7 +50,7 @@ def main(argv=None):
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
     nerf_map = load_map(args.map)
-    if not nerf_map.on_blocks:
+    if not isinstance(nerf_map.field, BlockSdfField):
         print(f"{args.map} is not on blocks (build it with --map-storage blocks)")
         return 2
     print(f"load average before: {os.getloadavg()}")

@@ -1,9 +1,11 @@
 """Benchmark: the NeRF map's window following a straight drive (nerfcbf_drake/nerf/window.py).
 
-Loads a built map, moves its window with a robot driven along a straight line (no online
-mapping: what the archive keeps is the build's map), and reports each move's time (the move
-itself and the commit that rebuilds the renderer) and the archive's memory per m² of the scene
-surface it holds (the mesh's triangle area behind the window, along the drive's axis).
+Loads a built dense map, moves its window with a robot driven along a straight line
+(`NerfMap.cover` of the box depth_max plus a truncation around it, as `NerfSlamCore.cover`
+asks; no online mapping: what the archive keeps is the build's map), and reports each move's
+time (the move itself and the commit that rebuilds the renderer) and the archive's memory per
+m² of the scene surface it holds (the mesh's triangle area behind the window, along the
+drive's axis).
 
     python bench/bench_map_window.py --scene long_hall.obj --map MAP.pt \
         --from 1 0 1 --to 32 0 1
@@ -15,6 +17,7 @@ import time
 import numpy as np
 
 from nerfcbf_drake.nerf.checkpoint import load_map
+from nerfcbf_drake.nerf.window import MapWindow
 from nerfcbf_drake.scenes.scene import load_scene
 
 
@@ -44,17 +47,22 @@ def main(argv=None):
     start, end = np.asarray(args.start), np.asarray(args.end)
     n = max(int(np.ceil(np.linalg.norm(end - start) / args.step)), 1)
     moves, commits = [], []
+    reach = args.depth_max + nerf_map.field.config.truncation
     for s in np.linspace(0.0, 1.0, n + 1):
         t0 = time.perf_counter()
-        moved = nerf_map.follow(start + s * (end - start), args.depth_max)
+        position = start + s * (end - start)
+        moved = nerf_map.cover(position - reach, position + reach)
         if moved is None:
             continue
         t1 = time.perf_counter()
         nerf_map.commit()
         moves.append(t1 - t0)
         commits.append(time.perf_counter() - t1)
-    window = nerf_map.window
-    if window is None or not window.moves:
+    window = nerf_map.grower
+    if not isinstance(window, MapWindow):
+        print(f"{args.map} is not a dense map: it grows its grid, no window moves")
+        return 2
+    if not window.moves:
         print("the window never moved (no closed face within reach along the drive)")
         return 0
     lo, hi = nerf_map.field.bounds()

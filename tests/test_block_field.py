@@ -490,7 +490,8 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
 
     assert _calibrate_only(scene, path, tmp_path / "recalibrated.pt", config) == 0
     again = load_map(tmp_path / "recalibrated.pt", scene=scene)
-    assert again.on_blocks and again.calibrated_margin == loaded.calibrated_margin
+    assert isinstance(again.field, BlockSdfField)
+    assert again.calibrated_margin == loaded.calibrated_margin
     np.testing.assert_array_equal(again.render_depth(X, cam), loaded.render_depth(X, cam))
     # A tampered pool is refused, as a dense checkpoint's tensors are.
     import gzip
@@ -559,7 +560,7 @@ def test_tracking_on_blocks_finds_the_pose_tracking_on_the_same_dense_map_finds(
     with torch.no_grad():
         field.sdf[0, 0] = sdf
     dense_map = NerfMap(field, observed=observed)
-    assert blocks_map.has_observed and blocks_map.on_blocks and not dense_map.on_blocks
+    assert blocks_map.has_observed and isinstance(blocks_map.field, BlockSdfField)
     depth, X, _ = room_frames(16, seed=4)
     cam = cbf_camera_config()
     rng = np.random.default_rng(0)
@@ -588,7 +589,7 @@ def test_tracking_on_blocks_finds_the_pose_tracking_on_the_same_dense_map_finds(
     )
 
 
-def test_a_map_on_blocks_maps_online_in_every_mode_and_moves_no_window():
+def test_a_map_on_blocks_maps_online_in_every_mode_and_grows_its_grid_instead_of_a_window():
     from nerfcbf_drake.nerf.map import NerfMap
     from nerfcbf_drake.robots.dynamics import SingleIntegratorModel
     from nerfcbf_drake.sensing.camera import cbf_camera_config
@@ -600,7 +601,8 @@ def test_a_map_on_blocks_maps_online_in_every_mode_and_moves_no_window():
         BlockSdfField(grid, CONFIG),
         scene={"bounds_lo": [-5.0, -5.0, -1.0], "bounds_hi": [9.0, 9.0, 3.0]},
     )
-    assert nerf_map.closed_faces.any() and nerf_map.window_offset([2.0, 1.0, 1.0], 10.0) is None
+    assert nerf_map.closed_faces.any()
+    shape = grid.shape
     core = NerfSlamCore(nerf_map, cbf_camera_config())
     model = SingleIntegratorModel()
     for mode in ("thread", "inline", "off"):
@@ -610,3 +612,7 @@ def test_a_map_on_blocks_maps_online_in_every_mode_and_moves_no_window():
     color = np.zeros(depth.shape[1:] + (3,), np.uint8)
     assert core.after_tracking(color, depth[5], X[5])  # The first frame is a keyframe...
     assert nerf_map.version > version  # ...fused, refined and committed inline.
+    # The map grew to the camera's surroundings by extending its grid (no window moved: the
+    # grid it has is the one it was built on, larger).
+    assert nerf_map.growths == 1 and nerf_map.field.grid is grid
+    assert all(n >= m for n, m in zip(grid.shape, shape)) and grid.shape != shape

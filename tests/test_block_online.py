@@ -1,7 +1,7 @@
-"""Online mapping on a map on sparse blocks:
-the grid grows by whole blocks to what live frames see within the scene (`BlockGrid.extend`,
-`NerfMap.grow_blocks`), fusion continues there as the dense fusion would, the trainer follows
-the grown pool, and renders of what the build never covered come to match the truth."""
+"""Online mapping on a map on sparse blocks: the grid grows by whole blocks to the camera's
+surroundings within the scene (`BlockGrid.extend`, `NerfMap.cover`), fusion continues there as
+the dense fusion would, the trainer follows the grown pool, and renders of what the build never
+covered come to match the truth."""
 
 import numpy as np
 import pytest
@@ -134,6 +134,7 @@ def test_online_mapping_on_blocks_grows_the_map_into_what_its_build_did_not_cove
     live_depth = truth.render(live, cam)[0].numpy().astype(np.float32)
     n0 = grid.allocated
     for d, X_WC in zip(live_depth, live):
+        core.cover(X_WC)  # As every tracked frame does (`after_tracking`).
         core.add_keyframe(np.zeros(d.shape + (3,), np.uint8), d, X_WC)
         core.map_step(iterations=5)
     # The grid grew to the room's end, the blocks of what the frames saw were allocated and
@@ -218,7 +219,7 @@ def test_a_block_map_drives_a_closed_loop_episode_with_online_mapping(tmp_path, 
     ]
     metrics, systems = run_episode(config_from_args(parse_args(args)))
     nerf_map = systems.slam.core.map
-    assert nerf_map.on_blocks and systems.slam.core.keyframe_count > 0
+    assert isinstance(nerf_map.field, BlockSdfField) and systems.slam.core.keyframe_count > 0
     assert nerf_map.version > 1  # Keyframes were fused and refined, and the map re-committed.
     assert nerf_map.renderer.blocks is not None
     assert not metrics["collided"] and metrics["min_true_clearance_m"] > 0.0, metrics
@@ -316,12 +317,15 @@ def test_a_map_built_on_first_use_with_block_storage_is_a_block_build_cached_apa
 
     monkeypatch.setattr(build, "build_map", fake_build)
     blocks = load_nerf_map(scene, storage="blocks")
-    assert blocks.on_blocks and configs[-1].storage == "blocks" and configs[-1].fit_voxel
+    assert isinstance(blocks.field, BlockSdfField)
+    assert configs[-1].storage == "blocks" and configs[-1].fit_voxel
     dense_path, blocks_path = (nerf_map_source(scene, storage=s) for s in ("dense", "blocks"))
     assert blocks_path.name.endswith("_blocks.pt") and blocks_path.is_file()
     assert dense_path != blocks_path and not dense_path.is_file()
-    assert load_nerf_map(scene, storage="blocks").on_blocks and len(configs) == 1  # Cached.
-    assert not load_nerf_map(scene).on_blocks and configs[-1].storage == "dense"
+    cached = load_nerf_map(scene, storage="blocks")
+    assert isinstance(cached.field, BlockSdfField) and len(configs) == 1  # Cached.
+    dense = load_nerf_map(scene)
+    assert isinstance(dense.field, SdfGridField) and configs[-1].storage == "dense"
 
 
 def test_near_surface_eikonal_changes_only_blocks_the_batch_saw():

@@ -169,12 +169,19 @@ def test_the_window_moves_away_and_back_losing_nothing():
         window.move(np.array([3, 0, 0]))
 
 
+def _cover(nerf_map, position, depth_max):
+    """`NerfMap.cover` of the box a camera at `position` needs (`NerfSlamCore.cover`)."""
+    reach = depth_max + nerf_map.field.config.truncation
+    p = np.asarray(position, np.float64)
+    return nerf_map.cover(p - reach, p + reach)
+
+
 def test_the_window_follows_a_robot_to_a_closed_face_only():
     room = _open_map(4.0)
-    assert room.follow([3.9, 1.5, 1.0], depth_max=3.0) is None and room.window is None
+    assert _cover(room, [3.9, 1.5, 1.0], depth_max=3.0) is None and room.growths == 0
     nerf_map = _open_map(40.0)
-    assert nerf_map.follow([0.5, 1.5, 1.0], depth_max=0.5) is None  # Far from the x face.
-    moved = nerf_map.follow([3.5, 1.5, 1.0], depth_max=3.0)
+    assert _cover(nerf_map, [0.5, 1.5, 1.0], depth_max=0.5) is None  # Far from the x face.
+    moved = _cover(nerf_map, [3.5, 1.5, 1.0], depth_max=3.0)
     offset, entered = moved.offset, moved.entered
     # Re-centred on the robot in x, by whole steps; y and z span the scene: unmoved.
     assert offset[1] == offset[2] == 0 and offset[0] % BLOCK == 0 and offset[0] > 0
@@ -196,18 +203,18 @@ def test_slam_core_moves_the_window_and_carries_its_fusion_weights():
     core.add_keyframe(color, depth, X)
     core.map_step()
     assert core._trainer is not None
-    weights = core._weights.clone()
+    weights = core.fusion.weights.clone()
     with torch.no_grad():  # Moments to follow: distinct values everywhere.
         core._trainer.grid_optimizers[0].state[0][0].uniform_(-1.0, 1.0)
     moments = core._trainer.grid_optimizers[0].state[0][0].clone()
     steps = core._trainer.grid_optimizers[0].steps
-    assert not core.follow(X)  # 3 m from the closed face at x = 4 m; reach is 3.12 m.
+    assert not core.cover(X)  # 3 m from the closed face at x = 4 m; reach is 3.12 m.
     X2 = _looking_along_x(3.0)
-    assert core.follow(X2)
-    offset = nerf_map.window.start
+    assert core.cover(X2)
+    offset = nerf_map.grower.start
     assert offset[0] > 0
     # Weights move with their vertices; those that entered were never observed: weight 0.
-    assert torch.equal(core._weights, shift_grid(weights, offset, 0.0))
+    assert torch.equal(core.fusion.weights, shift_grid(weights, offset, 0.0))
     # So do the optimiser's moments (a fresh Adam would jump every vertex it touched by lr).
     m_after = core._trainer.grid_optimizers[0].state[0][0]
     assert torch.equal(m_after[0, 0], shift_grid(moments[0, 0], offset, 0.0))

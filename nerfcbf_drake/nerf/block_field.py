@@ -31,18 +31,33 @@ checkpointed before colour was kept on blocks, a frozen copy), the field is geom
 `query_color` is a constant grey without gradient, and `MapTrainer` refuses `w_color > 0`.
 Map-guided samples (`n_guided`) are refused either way: the guide renderer reads a dense
 grid.
+
+`BlockSdfField` is the block storage of `map_field.MapField`: it keeps its observed bits in
+the blocks, its snapshot for readers is a frozen copy of the grid (or the live one until
+online mapping writes into it) with its render blocks (`BlockSnapshot`), keyframes fuse into
+its blocks (`BlockKeyframeFusion`), and it grows past its build by extending the grid
+(`BlockGrowth`).
 """
 
 import dataclasses
+from typing import ClassVar, Optional
 
 import numpy as np
 import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
-from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
-from nerfcbf_drake.nerf.field import ColorDecoder, FieldConfig, sdf_to_density
+from nerfcbf_drake.nerf.block_fusion import fuse_blocks
+from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid, RenderBlocks
+from nerfcbf_drake.nerf.depth_renderer import BAND_BETAS, SKIP_CAP
+from nerfcbf_drake.nerf.field import ColorDecoder, FieldConfig, field_config_from, sdf_to_density
+from nerfcbf_drake.nerf.map_field import CheckpointMismatch
+from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
 
 _CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+# A vertex and its six neighbours (x y z offsets), in the eikonal term's order.
+_NEIGHBOURS = torch.tensor(
+    [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+)
 
 
 class _PoolLookup(torch.autograd.Function):
@@ -97,7 +112,8 @@ def color_ratio(config: FieldConfig) -> int:
 
 
 class BlockSdfField(torch.nn.Module):
-    """Trainable SDF on a `BlockGrid`'s pool (see module docstring).
+    """Trainable SDF on a `BlockGrid`'s pool (see module docstring; the block
+    `map_field.MapField`).
 
     Args:
         grid: a CPU or GPU BlockGrid (e.g. from `block_fusion.fuse_blocks`); its pool is the
@@ -106,6 +122,9 @@ class BlockSdfField(torch.nn.Module):
         color: learn colour on the blocks (a colour pool of zeros and a fresh decoder);
             False: geometry only (see the module docstring).
     """
+
+    storage: ClassVar[str] = "blocks"
+    origin: torch.Tensor  # A buffer: (3,) world position of the grid's vertex (0, 0, 0).
 
     def __init__(self, grid: BlockGrid, config: FieldConfig, color: bool = True):
         super().__init__()
@@ -125,6 +144,11 @@ class BlockSdfField(torch.nn.Module):
         if grid.allocated == 0:
             raise ValueError("BlockSdfField: the block grid has no allocated block to train")
         self.grid = grid
+        # The box the field was built for (before padding; a build or checkpoint sets it):
+        # by default the grid's.
+        lo = grid.origin.double().cpu().numpy()
+        hi = lo + (np.asarray(grid.shape) - 1) * grid.voxel_size
+        self.construct_bounds: tuple = ([float(v) for v in lo], [float(v) for v in hi])
         # (1, 1, S, 8, 64): the (1, C, ...) layout of a grid parameter, over the pool's memory.
         self.sdf = torch.nn.Parameter(grid.sdf.view(1, 1, grid.allocated, BLOCK, BLOCK**2))
         self.register_buffer("origin", grid.origin.clone())
@@ -427,9 +451,11 @@ class BlockSdfField(torch.nn.Module):
             self._slot_blocks = out
         return self._slot_blocks
 
-    def observed_fraction(self) -> float:
+    def observed_fraction(self, observed: Optional[torch.Tensor] = None) -> float:
         """Share of the virtual grid's vertices that are observed (free blocks and the
-        observed bits of allocated ones, the last blocks' overhang left out)."""
+        observed bits of allocated ones, the last blocks' overhang left out); `observed`
+        must be None (the bits live in the blocks)."""
+        _no_mask_beside(observed)
         g = self.grid
         nx, ny, nz = g.shape
         counts = [
@@ -452,7 +478,344 @@ class BlockSdfField(torch.nn.Module):
             total += float((g.observed[slots].cpu().numpy() & inside).sum())
         return total / float(nx * ny * nz)
 
-    def clamp_(self):
+    def clamp_(self) -> None:
         with torch.no_grad():
             t = self.config.truncation
             self.sdf.clamp_(-t, t)
+
+    # -- the MapField interface ----------------------------------------------------------
+    def has_observed(self, observed: Optional[torch.Tensor]) -> bool:
+        """Always: the observed bits live in the blocks (`observed` must be None)."""
+        _no_mask_beside(observed)
+        return True
+
+    def render_snapshot(self, config, observed, closed_faces, previous, freeze, backend):
+        """The block snapshot (`BlockSnapshot`); `config.storage` does not apply (a field on
+        blocks renders from its blocks)."""
+        del config
+        _no_mask_beside(observed)
+        return BlockSnapshot(self, closed_faces, previous, freeze, backend)
+
+    def check_trainable(self, config) -> None:
+        """Refuses map-guided samples (their renderer reads a dense grid) and, on a
+        geometry-only field, the colour loss."""
+        if config.n_guided:
+            raise ValueError(
+                "a map on sparse blocks trains without map-guided samples (their "
+                f"renderer reads a dense grid): set n_guided = 0 (got {config.n_guided})"
+            )
+        if config.w_color and not self.has_color:
+            raise ValueError(
+                "this map on sparse blocks is geometry only (no colour pool, "
+                f"e.g. an older checkpoint): train it with w_color = 0 (got "
+                f"{config.w_color})"
+            )
+
+    def train_config(self, config, online: bool):
+        """No map-guided samples; online (keyframes) also colour only where the blocks hold
+        it, and the eikonal term near the batch's surface points, so a step changes only
+        blocks near what its rays saw (a commit then rebuilds only those)."""
+        config = dataclasses.replace(config, n_guided=0)
+        if online:
+            config = dataclasses.replace(
+                config,
+                eikonal_near_surface=True,
+                w_color=config.w_color if self.has_color else 0.0,
+            )
+        return config
+
+    def eikonal_values(self, n, generator, near=None, reach=3) -> torch.Tensor:
+        """(7, n) SDF values of n random vertices of allocated blocks (elsewhere the field is
+        constant), or within `reach` voxels of the world points `near`, and their six
+        neighbours."""
+        if near is None:
+            ijk = self.random_vertex_indices(n, generator)
+        else:
+            ijk = self.vertex_indices_near(near, n, reach, generator)
+        return self.sdf_at_ijk(ijk[None] + _NEIGHBOURS.to(ijk.device)[:, None])
+
+    def grower(self, nerf_map) -> "BlockGrowth":
+        return BlockGrowth(nerf_map)
+
+    def keyframe_fusion(self, nerf_map, prior_weight, max_weight, fuse) -> "BlockKeyframeFusion":
+        """Keyframes always fuse into the blocks (the observed bits live there: `fuse` is
+        not an option)."""
+        del fuse
+        return BlockKeyframeFusion(nerf_map, prior_weight, max_weight)
+
+    def checkpoint_state(self, observed: Optional[torch.Tensor]) -> dict:
+        """The block grid's tables (slot, state, free-block weight) and pool of allocated
+        blocks (SDF, observed bits packed), the colour pool and decoder where the field keeps
+        colour; not the fusion weights (a loaded map resumes fusion at weight 1 per observed
+        vertex, `BlockGrid.from_dense`'s convention)."""
+        _no_mask_beside(observed)
+        g = self.grid
+        state = {
+            "slot": g.slot.cpu().to(torch.int32).clone(),
+            "state": g.state.cpu().clone(),
+            "block_weight": g.block_weight.cpu().clone(),
+            "sdf": g.sdf.detach().cpu().clone(),
+        }
+        if self.has_color:
+            state["color_grid"] = self.color_pool().cpu().clone()
+            state.update(
+                {
+                    f"decoder.{k}": v.detach().cpu().clone()
+                    for k, v in self.decoder.state_dict().items()
+                }
+            )
+        bits, bits_shape = pack_observed(g.observed)
+        return {
+            "storage": self.storage,
+            "field_config": dataclasses.asdict(self.config),
+            "construct_lo": self.construct_bounds[0],
+            "construct_hi": self.construct_bounds[1],
+            "origin": [float(v) for v in g.origin.cpu()],
+            "grid_shape": list(g.shape),
+            "state_dict": state,
+            "observed": bits,
+            "observed_shape": bits_shape,
+        }
+
+    @classmethod
+    def from_checkpoint(cls, payload: dict, device: str):
+        """(field, None) of the entries `checkpoint_state` wrote, on the CPU only."""
+        if torch.device(device).type != "cpu":
+            raise CheckpointMismatch(
+                f"a map on sparse blocks loads on the CPU only (device {device!r})"
+            )
+        config = field_config_from(payload["field_config"])
+        state = payload["state_dict"]
+        grid = BlockGrid(
+            payload["origin"], config.voxel_size, payload["grid_shape"], config.truncation
+        )
+        slot, block_state = state["slot"].to(torch.int64), state["state"]
+        sdf = state["sdf"]
+        if tuple(slot.shape) != tuple(grid.slot.shape) or slot.shape != block_state.shape:
+            raise CheckpointMismatch(
+                f"block table shape {tuple(slot.shape)} does not match the grid's "
+                f"{tuple(grid.slot.shape)}"
+            )
+        n = sdf.shape[0]
+        used = slot[slot >= 0]
+        if (
+            sdf.dim() != 4
+            or tuple(sdf.shape[1:]) != (BLOCK,) * 3
+            or int(slot.max()) >= n
+            or len(used) != n
+            or len(torch.unique(used)) != n
+        ):
+            raise CheckpointMismatch(f"its block table and pool of {n} blocks do not agree")
+        observed = unpack_observed(payload["observed"], payload["observed_shape"])
+        if tuple(observed.shape) != tuple(sdf.shape):
+            raise CheckpointMismatch(f"observed bits {tuple(observed.shape)} do not match the pool")
+        grid.slot, grid.state = slot, block_state.to(torch.uint8)
+        grid.block_weight = state["block_weight"].float()
+        grid.sdf, grid.observed = sdf.float().contiguous(), observed
+        grid.drop_weights()  # Made from the observed bits if fusion ever continues.
+        color = "color_grid" in state
+        field = cls(grid, config, color=color)
+        if color:
+            if tuple(state["color_grid"].shape) != tuple(field.color_grid.shape):
+                raise CheckpointMismatch(
+                    f"colour pool {tuple(state['color_grid'].shape)} does not match "
+                    f"the block pool's {tuple(field.color_grid.shape)}"
+                )
+            field.color_grid.data.copy_(state["color_grid"])
+            field.decoder.load_state_dict(
+                {k[len("decoder.") :]: v for k, v in state.items() if k.startswith("decoder.")}
+            )
+        field.construct_bounds = (payload["construct_lo"], payload["construct_hi"])
+        return field, None
+
+
+def _no_mask_beside(observed) -> None:
+    if observed is not None:
+        raise ValueError(
+            "a map on sparse blocks keeps its observed bits in the blocks: pass observed=None"
+        )
+
+
+class BlockSnapshot:
+    """A block field's snapshot for readers (`map_field.RenderSnapshot`): with `freeze`, a
+    frozen copy of its block grid (`field_view`: what tracking reads while online mapping
+    trains and grows the field; without, the field itself: a map nothing maps online keeps
+    one copy of its pool) and its render blocks, built from that grid without a dense grid
+    (`RenderBlocks.from_grid`: unobserved vertices solid as in `solid_unobserved`, the dense
+    snapshot's skip grid). Only the C kernel reads them; there is no dense `field_sdf`.
+    With `previous` (the last snapshot of this field) only what changed since is rebuilt
+    (`RenderBlocks.from_grid`'s update: the same renders)."""
+
+    field_sdf = sdf = skip = sdf_np = skip_np = None  # No dense copy.
+
+    def __init__(self, field, closed_faces, previous, freeze, backend):
+        if backend != "c":
+            raise ValueError(
+                "a map on sparse blocks renders with the C kernel only (CPU, "
+                "the compiled extension)"
+            )
+        self.field = field
+        self.freeze = bool(freeze)
+        with torch.no_grad():
+            self.field_view = field.frozen() if self.freeze else field
+        self.origin = self.field_view.origin.detach().clone()
+        self.band = BAND_BETAS * field.config.beta
+        self.skip_cells: Optional[int] = None
+        before = None
+        if (
+            self.freeze
+            and previous is not None
+            and previous.field is field
+            and previous.freeze
+            and previous.blocks is not None
+        ):
+            before = (previous.blocks, previous.field_view.grid)
+        self.blocks = RenderBlocks.from_grid(
+            self.field_view.grid, self.band, SKIP_CAP, closed_faces, previous=before
+        )
+
+    @property
+    def kernel_grid(self) -> tuple:
+        return (self.blocks, None)
+
+    @property
+    def has_observed(self) -> bool:
+        return True
+
+    def field_sdf_at(self, points):
+        return self.field_view.query_sdf(points, detach_pool=True)
+
+    def observed_weight(self, points):
+        return self.field_view.observed_weight(points)
+
+    def cameras_in_solid(self, X_WC):
+        fc = self.field.config
+        grid = (X_WC[:, :3, 3] - self.origin.cpu().numpy()) / fc.voxel_size
+        return self.blocks.sdf_at(grid, fc.truncation) < 0
+
+
+class GridExtension:
+    """A block grid's growth (`map_field.Growth`): tables re-indexed, every allocated block in
+    its pool slot, so per-slot state stays as it is."""
+
+    def carry(self, values: torch.Tensor, colour: bool = False) -> torch.Tensor:
+        del colour
+        return values
+
+
+class BlockGrowth:
+    """How a map on blocks grows past its build (`map_field.MapGrowth`): its grid extends by
+    whole blocks (`BlockGrid.extend`) to the box asked for, as far as the scene's bounds
+    reach; allocated blocks keep their slots and the origin moves back by whole blocks."""
+
+    def __init__(self, nerf_map):
+        self.map = nerf_map
+
+    def _extension(self, lo, hi):
+        """(low, high) whole blocks (x, y, z) the grid grows by to cover lo .. hi within the
+        scene's bounds, or None: it covers them (or the map has no scene bounds)."""
+        scene = self.map.scene
+        if "bounds_lo" not in scene:
+            return None
+        grid = self.map.field.grid
+        v = grid.voxel_size
+        lo = np.maximum(np.asarray(lo, np.float64), np.asarray(scene["bounds_lo"]))
+        hi = np.minimum(np.asarray(hi, np.float64), np.asarray(scene["bounds_hi"]))
+        if np.any(lo > hi):
+            return None
+        origin = grid.origin.cpu().double().numpy()
+        nb = np.array(grid.block_shape)
+        side = BLOCK * v
+        tol = 1e-6
+        low = np.maximum(np.ceil((origin - lo) / side - tol), 0).astype(np.int64)
+        origin = origin - low * side
+        top = origin + (np.array(grid.shape) + BLOCK * low - 1) * v
+        # A grown axis ends on a whole block: its last vertex is 8 (blocks) - 1 voxels on.
+        high = np.where(
+            hi > top + tol,
+            np.maximum(np.ceil(((hi - origin) / v + 1) / BLOCK - tol) - nb - low, 0),
+            0,
+        ).astype(np.int64)
+        return (low, high) if low.any() or high.any() else None
+
+    def needs(self, lo, hi) -> bool:
+        return self._extension(lo, hi) is not None
+
+    def cover(self, lo, hi) -> Optional[GridExtension]:
+        """Grows the grid to cover the world box lo .. hi within the scene's bounds; what it
+        gains is unknown (solid to renders) until a frame observes it. The field follows
+        (`BlockSdfField.sync`); from the first growth on, snapshots are frozen copies (the
+        caller commits). None: the grid already covered the box, or the map has no scene
+        bounds."""
+        extension = self._extension(lo, hi)
+        if extension is None:
+            return None
+        # Readers must not see the grid change under them: from now on every snapshot is a
+        # frozen copy (the caller commits one after the growth).
+        self.map.frozen_snapshots = True
+        self.map.field.grid.extend(*extension)
+        self.map.field.sync()
+        return GridExtension()
+
+
+class BlockKeyframeFusion:
+    """Keyframe fusion into a map on blocks (`map_field.KeyframeFusion`, `nerf.block_fusion`):
+    each keyframe allocates blocks where it finds surfaces and marks observed empty space
+    free, with the no-return rule only for vertices nothing observed (as on a dense map); the
+    field (and so its trainer) follows the grown pool. The build's weights were dropped: each
+    observed vertex resumes at `prior_weight`, as on a dense map."""
+
+    def __init__(self, nerf_map, prior_weight: float, max_weight: float):
+        self.map = nerf_map
+        self.prior_weight = float(prior_weight)
+        self.max_weight = float(max_weight)
+
+    def fuse(self, depth, X_WC, camera_config, free_depth) -> None:
+        field = self.map.field
+        grid = field.grid
+        # Readers must not see the grid change under them: from the first fusion on, every
+        # snapshot is a frozen copy, and the live one is replaced by such a copy at once.
+        first = not self.map.frozen_snapshots
+        self.map.frozen_snapshots = True
+        grid.ensure_weights(self.prior_weight)
+        fuse_blocks(
+            grid,
+            depth[None],
+            np.asarray(X_WC, np.float64)[None],
+            camera_config,
+            max_weight=self.max_weight,
+            free_depth=free_depth,
+            free_unseen_only=True,
+            threads=1,
+        )
+        field.sync()
+        if first:
+            self.map.commit()
+
+    def assume_free(self, near, start) -> int:
+        """The unobserved vertices of `near` are written into their blocks (allocated if need
+        be) as observed free space at weight 0."""
+        field = self.map.field
+        grid = field.grid
+        k, j, i = near.nonzero(as_tuple=True)
+        ijk = torch.stack([i + start[0], j + start[1], k + start[2]], -1)
+        if not len(ijk):
+            return 0
+        self.map.frozen_snapshots = True
+        with torch.no_grad():
+            _, observed = grid.vertex_values(ijk)
+            ijk = ijk[~observed]
+            if not len(ijk):
+                return 0
+            grid.ensure_weights(self.prior_weight)
+            slot = grid.allocate(ijk // BLOCK)  # Each vertex's block's slot.
+            li, lj, lk = (ijk % BLOCK).unbind(-1)
+            grid.sdf[slot, lk, lj, li] = grid.truncation
+            grid.observed[slot, lk, lj, li] = True
+            grid.weight[slot, lk, lj, li] = 0.0
+            field.sync()
+        return int(len(ijk))
+
+    def follow(self, growth) -> None:
+        """Nothing to carry: fusion's weights live in the pool, which growth leaves alone."""
+        del growth

@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -114,7 +114,6 @@ class BuildConfig:
     fit_voxel: bool = False
 
 
-BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage
 # Bytes a block build holds per allocated 8^3 block while it trains: the pool's SDF and
 # observed bits (the fusion weights are dropped after fusion), Adam's two moments, the sparse
 # gradient's accumulator, mark and vertex list, and the renderer's 9^3 slot and skip block
@@ -176,6 +175,9 @@ def explored_bounds(scene, poses, sensor_range, heights=()):
     return box_lo, box_hi
 
 
+BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage (`_STORAGES`, below)
+
+
 def grid_vertices(lo, hi, field_config):
     """How many SDF vertices an `SdfGridField` over [lo, hi] with this config holds."""
     extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64) + 2 * field_config.padding
@@ -225,19 +227,7 @@ def plan_build(scene, config, seed=0, progress=True):
     budget = config.memory_gib * 2**30
     poses = plan_scan_poses(scene, config.scan, seed=seed, extra_heights=heights, progress=progress)
     lo, hi = explored_bounds(scene, poses, scan_cam.depth_max, heights)
-    if config.storage == "blocks":
-        # The configured voxel (memory follows the surface), or the dense grid's fit.
-        field_config = (
-            explored_field_config(config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX))
-            if config.fit_voxel
-            else config.field
-        )
-        grid_bytes = BLOCK_SHARE * budget
-    else:
-        field_config = explored_field_config(
-            config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX)
-        )
-        grid_bytes = BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
+    field_config, grid_bytes = _STORAGES[config.storage].plan(config, lo, hi, budget)
     if not config.scan.max_frames:
         frame_bytes = scan_cam.width * scan_cam.height * (4 + 3)  # z-depth + RGB.
         left = budget - BASE_BYTES - grid_bytes
@@ -282,7 +272,8 @@ def build_map(scene, config=None, seed=0, progress=True):
     """
     config = config or BuildConfig()
     check_exclude_boxes(config.scan.exclude_boxes)
-    _check_block_build(config)
+    if config.storage in _STORAGES:  # `plan_build` names the choices otherwise.
+        _STORAGES[config.storage].check(config)
     start = time.perf_counter()
     torch.manual_seed(seed)
     budget_s = 60.0 * config.minutes
@@ -309,37 +300,11 @@ def build_map(scene, config=None, seed=0, progress=True):
     cropped = not (np.array_equal(lo, scene.bounds[0]) and np.array_equal(hi, scene.bounds[1]))
     free_no_return = cropped if config.free_no_return is None else config.free_no_return
     free_depth = scan_cam.depth_max - field_config.truncation if free_no_return else 0.0
-    train_config = config.train
-    if config.storage == "blocks":
-        nerf_map = _fuse_block_map(
-            scene, field_config, (lo, hi), depths, poses, scan_cam, config, free_depth, progress
-        )
-        # No map-guided samples (their renderer reads a dense grid); colour as configured.
-        train_config = dataclasses.replace(config.train, n_guided=0)
-    else:
-        nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=(lo, hi))
-        if boxes:
-            # Recorded first: a map with regions left out reads views from inside unobserved
-            # space as blocked (`NerfMap.blocks_inside_unobserved`), in its checks too.
-            nerf_map.metadata["exclude_boxes"] = [dataclasses.asdict(b) for b in boxes]
-        with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
-            weights = fuse_frames(
-                nerf_map.field,
-                depths,
-                poses,
-                scan_cam,
-                max_weight=config.train.max_fusion_weight,
-                progress=bar,
-                free_depth=free_depth,
-            )
-        # The vertices fusion updated are the ones the scan observed (nerf.observed): the
-        # rest renders as occupied from the first commit on.
-        nerf_map.observed = weights > 0
-        if boxes:
-            # Fusion also updates vertices up to a truncation behind a surface and within a
-            # pixel's footprint of a ray: inside an excluded box none may count as observed.
-            unobserve_boxes(nerf_map, boxes)
-        del weights
+    nerf_map = _STORAGES[config.storage].fuse(
+        scene, field_config, (lo, hi), depths, poses, scan_cam, config, free_depth, progress
+    )
+    # Colour as configured; no map-guided samples where the field refuses them (on blocks).
+    train_config = nerf_map.field.train_config(config.train, online=False)
     t_fuse = time.perf_counter() - start - t_scan
 
     X_held, true_held, true_held_color, cam = _heldout(scene, config, seed)
@@ -396,7 +361,7 @@ def build_map(scene, config=None, seed=0, progress=True):
             "time_refine_s": round(t_refine, 2),
             "time_checks_s": round(t_checks, 2),
             "time_calibration_s": round(t_calibration, 2),
-            "observed_fraction": _observed_fraction(nerf_map),
+            "observed_fraction": nerf_map.observed_fraction(),
             "time_total_s": round(time.perf_counter() - start, 2),
             "heldout_depth_l1_m": final["depth_l1"],
             "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
@@ -411,6 +376,55 @@ def build_map(scene, config=None, seed=0, progress=True):
     if boxes:
         nerf_map.metadata["excluded_pixel_fraction"] = float(excluded.mean())
     return nerf_map
+
+
+def _fuse_dense_map(
+    scene, field_config, bounds, depths, poses, scan_cam, config, free_depth, progress
+):
+    """A dense map (`BuildConfig.storage = "dense"`): the scan's frames fused into one grid
+    over the explored box; the vertices fusion updated are the ones the scan observed."""
+    nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=bounds)
+    if config.scan.exclude_boxes:
+        # Recorded first: a map with regions left out reads views from inside unobserved
+        # space as blocked (`NerfMap.blocks_inside_unobserved`), in its checks too.
+        nerf_map.metadata["exclude_boxes"] = [
+            dataclasses.asdict(b) for b in config.scan.exclude_boxes
+        ]
+    with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
+        weights = fuse_frames(
+            nerf_map.field,
+            depths,
+            poses,
+            scan_cam,
+            max_weight=config.train.max_fusion_weight,
+            progress=bar,
+            free_depth=free_depth,
+        )
+    # The rest renders as occupied from the first commit on (`nerf.observed`).
+    nerf_map.observed = weights > 0
+    if config.scan.exclude_boxes:
+        # Fusion also updates vertices up to a truncation behind a surface and within a
+        # pixel's footprint of a ray: inside an excluded box none may count as observed.
+        unobserve_boxes(nerf_map, config.scan.exclude_boxes)
+    return nerf_map
+
+
+def _plan_dense(config, lo, hi, budget):
+    """(FieldConfig, grid bytes) of a dense build: the configured voxel, or the coarsest
+    whole centimetre that fits half the budget."""
+    field_config = explored_field_config(config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX))
+    return field_config, BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
+
+
+def _plan_blocks(config, lo, hi, budget):
+    """(FieldConfig, grid bytes) of a block build: the configured voxel (memory follows the
+    surface), or with `fit_voxel` the dense grid's; the blocks' share of the budget."""
+    field_config = (
+        explored_field_config(config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX))
+        if config.fit_voxel
+        else config.field
+    )
+    return field_config, BLOCK_SHARE * budget
 
 
 def _fuse_block_map(
@@ -472,10 +486,12 @@ def _fuse_block_map(
     return nerf_map
 
 
+def _check_dense_build(config):
+    """A dense build does whatever BuildConfig asks."""
+
+
 def _check_block_build(config):
     """What a block build cannot do yet, refused before the scan starts."""
-    if config.storage != "blocks":
-        return
     if config.scan.exclude_boxes:
         raise UserError(
             "a map on sparse blocks cannot leave regions out yet (exclude_boxes): "
@@ -487,11 +503,20 @@ def _check_block_build(config):
         )
 
 
-def _observed_fraction(nerf_map):
-    """Share of the grid's vertices the scan observed."""
-    if isinstance(nerf_map.field, BlockSdfField):
-        return nerf_map.field.observed_fraction()
-    return float(nerf_map.observed.float().mean())
+@dataclass(frozen=True)
+class _Storage:
+    """What a build does for one `BuildConfig.storage`."""
+
+    check: Callable  # (BuildConfig) -> None: refuses what this storage cannot build.
+    plan: Callable  # (BuildConfig, lo, hi, budget) -> (FieldConfig, grid bytes).
+    fuse: Callable  # (scene, FieldConfig, bounds, depths, poses, ...) -> the fused NerfMap.
+    cache_suffix: str  # of `cached_map_path`'s file name.
+
+
+_STORAGES = {
+    "dense": _Storage(_check_dense_build, _plan_dense, _fuse_dense_map, ""),
+    "blocks": _Storage(_check_block_build, _plan_blocks, _fuse_block_map, "_blocks"),
+}
 
 
 def unobserve_boxes(nerf_map, boxes):
@@ -553,7 +578,7 @@ def cached_map_path(scene, cache_dir=None, storage="dense"):
     """Where `ensure_map` keeps the map of a scene: named by its content hash (and, for a
     map on blocks, `BuildConfig.storage`, so the two builds of a scene are kept apart)."""
     digest = file_sha256(scene.path)[:16]
-    suffix = "" if storage == "dense" else f"_{storage}"
+    suffix = _STORAGES[storage].cache_suffix
     return Path(cache_dir or default_cache_dir()) / f"{scene.name}_{digest}{suffix}.pt"
 
 

@@ -5,6 +5,8 @@ A checkpoint is a gzip-compressed `torch.save` file (an uncompressed one, as wri
 `weights_only=True`, no pickled code):
 
     format: "nerfcbf_drake.nerf_map", version: FORMAT_VERSION,
+    storage: the field's storage ("dense", or absent in files written before the tag;
+        "blocks"), and what that storage writes (`MapField.checkpoint_state`):
     field_config: dict (FieldConfig), origin / grid shapes,
     state_dict: the field's tensors,
     observed (optional): the observed grid, bit-packed uint8, and observed_shape
@@ -14,8 +16,8 @@ A checkpoint is a gzip-compressed `torch.save` file (an uncompressed one, as wri
     scene: {name, file, sha256, bounds_lo, bounds_hi},
     metadata: {training time, held-out depth L1, scan size, ...}.
 
-A map on sparse blocks (a block build, `block_field.BlockSdfField`) is saved with
-`storage: "blocks"`, its block grid's origin and shape, and as tensors the block table
+A map on sparse blocks (a block build, `block_field.BlockSdfField`) is saved with its block
+grid's origin and shape, and as tensors the block table
 (slot, state, free-block weight), the pool of allocated blocks (SDF, observed bits packed)
 and, where the field keeps colour, its colour pool and decoder (`color_grid`, `decoder.*`; a
 block checkpoint written before colour was kept loads geometry only); its fusion weights are
@@ -29,7 +31,6 @@ of the same scene, e.g. before a box was put down, loads with a warning naming b
 command-line tools print it as one line) and, as before, a `RuntimeError`.
 """
 
-import dataclasses
 import gzip
 import hashlib
 import io
@@ -42,10 +43,9 @@ import torch
 
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.nerf.block_field import BlockSdfField
-from nerfcbf_drake.nerf.blocks import BLOCK, BlockGrid
-from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.map import NerfMap, scene_info
-from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
+from nerfcbf_drake.nerf.map_field import CheckpointMismatch
 
 LOGGER = logging.getLogger(__name__)
 FORMAT_NAME = "nerfcbf_drake.nerf_map"
@@ -72,122 +72,23 @@ def _checksum(payload):
     return h.hexdigest()
 
 
-def _block_payload(nerf_map):
-    """The entries of a map on sparse blocks (`block_field.BlockSdfField`): the block grid's
-    tables and its pool of allocated blocks (SDF, observed bits), not its fusion weights (a
-    loaded map resumes fusion at weight 1 per observed vertex, `BlockGrid.from_dense`'s
-    convention)."""
-    field = nerf_map.field
-    g = field.grid
-    state = {
-        "slot": g.slot.cpu().to(torch.int32).clone(),
-        "state": g.state.cpu().clone(),
-        "block_weight": g.block_weight.cpu().clone(),
-        "sdf": g.sdf.detach().cpu().clone(),
-    }
-    if field.has_color:
-        state["color_grid"] = field.color_pool().cpu().clone()
-        state.update(
-            {
-                f"decoder.{k}": v.detach().cpu().clone()
-                for k, v in field.decoder.state_dict().items()
-            }
-        )
-    observed, observed_shape = pack_observed(g.observed)
-    return {
-        "format": FORMAT_NAME,
-        "version": FORMAT_VERSION,
-        "storage": "blocks",
-        "field_config": dataclasses.asdict(field.config),
-        "construct_lo": field.construct_bounds[0],
-        "construct_hi": field.construct_bounds[1],
-        "origin": [float(v) for v in g.origin.cpu()],
-        "grid_shape": list(g.shape),
-        "state_dict": state,
-        "observed": observed,
-        "observed_shape": observed_shape,
-        "scene": json.loads(json.dumps(nerf_map.scene)),
-        "metadata": json.loads(json.dumps(nerf_map.metadata, default=str)),
-    }
-
-
-def _load_blocks(payload, path):
-    """The BlockSdfField of a block checkpoint (`_block_payload`), validated."""
-    names = {f.name for f in dataclasses.fields(FieldConfig)}
-    config = FieldConfig(**{k: v for k, v in payload["field_config"].items() if k in names})
-    state = payload["state_dict"]
-    grid = BlockGrid(payload["origin"], config.voxel_size, payload["grid_shape"], config.truncation)
-    slot, block_state = state["slot"].to(torch.int64), state["state"]
-    sdf = state["sdf"]
-    if tuple(slot.shape) != tuple(grid.slot.shape) or slot.shape != block_state.shape:
-        raise MapCheckpointError(
-            f"map checkpoint {path}: block table shape "
-            f"{tuple(slot.shape)} does not match the grid's "
-            f"{tuple(grid.slot.shape)}"
-        )
-    n = sdf.shape[0]
-    used = slot[slot >= 0]
-    if (
-        sdf.dim() != 4
-        or tuple(sdf.shape[1:]) != (BLOCK,) * 3
-        or int(slot.max()) >= n
-        or len(used) != n
-        or len(torch.unique(used)) != n
-    ):
-        raise MapCheckpointError(
-            f"map checkpoint {path}: its block table and pool of {n} blocks do not agree"
-        )
-    observed = unpack_observed(payload["observed"], payload["observed_shape"])
-    if tuple(observed.shape) != tuple(sdf.shape):
-        raise MapCheckpointError(
-            f"map checkpoint {path}: observed bits {tuple(observed.shape)} do not match the pool"
-        )
-    grid.slot, grid.state = slot, block_state.to(torch.uint8)
-    grid.block_weight = state["block_weight"].float()
-    grid.sdf, grid.observed = sdf.float().contiguous(), observed
-    grid.drop_weights()  # Made from the observed bits if fusion ever continues.
-    color = "color_grid" in state
-    field = BlockSdfField(grid, config, color=color)
-    if color:
-        if tuple(state["color_grid"].shape) != tuple(field.color_grid.shape):
-            raise MapCheckpointError(
-                f"map checkpoint {path}: colour pool "
-                f"{tuple(state['color_grid'].shape)} does not match "
-                f"the block pool's {tuple(field.color_grid.shape)}"
-            )
-        field.color_grid.data.copy_(state["color_grid"])
-        field.decoder.load_state_dict(
-            {k[len("decoder.") :]: v for k, v in state.items() if k.startswith("decoder.")}
-        )
-    field.construct_bounds = (payload["construct_lo"], payload["construct_hi"])
-    return field
+# The field type of each storage tag a checkpoint holds (`MapField.storage`); a file without
+# one is dense (written before the tag existed).
+FIELD_TYPES = {cls.storage: cls for cls in (SdfGridField, BlockSdfField)}
 
 
 def save_map(nerf_map, path):
     """Writes `nerf_map` to `path` (atomically: a crash never leaves half a checkpoint)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    field = nerf_map.field
-    if isinstance(field, BlockSdfField):
-        payload = _block_payload(nerf_map)
-        payload["checksum"] = _checksum(payload)
-        return _write(payload, path)
-    state = {k: v.detach().cpu().clone() for k, v in field.state_dict().items()}
     payload = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
-        "field_config": dataclasses.asdict(field.config),
-        # The constructor's bounds (before padding) rebuild the exact same grid.
-        "construct_lo": field.construct_bounds[0],
-        "construct_hi": field.construct_bounds[1],
-        "grid_shape": list(field.grid_shape),
-        "state_dict": state,
+        **nerf_map.field.checkpoint_state(nerf_map.observed),
         # JSON round trip: only plain types, so `weights_only` loading accepts the file.
         "scene": json.loads(json.dumps(nerf_map.scene)),
         "metadata": json.loads(json.dumps(nerf_map.metadata, default=str)),
     }
-    if nerf_map.observed is not None:
-        payload["observed"], payload["observed_shape"] = pack_observed(nerf_map.observed)
     payload["checksum"] = _checksum(payload)
     return _write(payload, path)
 
@@ -314,47 +215,20 @@ def load_map(path, scene=None, device="cpu"):
     """
     payload = _read(path)
     _check_scene(payload, scene, path)
-    if payload.get("storage", "dense") == "blocks":
-        if torch.device(device).type != "cpu":
-            raise MapCheckpointError(
-                f"map checkpoint {path} is on sparse blocks, which load "
-                f"on the CPU only (device {device!r})"
-            )
-        try:
-            field = _load_blocks(payload, path)
-        except MapCheckpointError:
-            raise
-        except (KeyError, TypeError, ValueError, RuntimeError) as e:
-            raise MapCheckpointError(
-                f"map checkpoint {path} is incomplete or malformed: {e}"
-            ) from e
-        return NerfMap(field, scene=payload.get("scene"), metadata=payload.get("metadata"))
+    storage = payload.get("storage", "dense")
+    if storage not in FIELD_TYPES:
+        raise MapCheckpointError(
+            f"map checkpoint {path} holds storage {storage!r}, this code reads "
+            f"{', '.join(FIELD_TYPES)}"
+        )
     try:
-        names = {f.name for f in dataclasses.fields(FieldConfig)}
-        config = FieldConfig(**{k: v for k, v in payload["field_config"].items() if k in names})
-        field = SdfGridField(payload["construct_lo"], payload["construct_hi"], config)
-        state = payload["state_dict"]
-        if list(field.grid_shape) != list(payload["grid_shape"]):
-            raise MapCheckpointError(f"map checkpoint {path}: grid shape does not match config")
-        field.load_state_dict(state)
-        observed = None
-        if "observed" in payload:
-            observed = unpack_observed(payload["observed"], payload["observed_shape"])
-            if tuple(observed.shape) != tuple(field.sdf.shape[2:]):
-                raise MapCheckpointError(
-                    f"map checkpoint {path}: observed grid shape "
-                    f"{tuple(observed.shape)} does not match the SDF grid"
-                )
-    except MapCheckpointError:
-        raise
+        field, observed = FIELD_TYPES[storage].from_checkpoint(payload, device)
+    except CheckpointMismatch as e:
+        raise MapCheckpointError(f"map checkpoint {path}: {e}") from e
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise MapCheckpointError(f"map checkpoint {path} is incomplete or malformed: {e}") from e
-    field.to(device)
     return NerfMap(
-        field,
-        scene=payload.get("scene"),
-        metadata=payload.get("metadata"),
-        observed=None if observed is None else observed.to(device),
+        field, scene=payload.get("scene"), metadata=payload.get("metadata"), observed=observed
     )
 
 

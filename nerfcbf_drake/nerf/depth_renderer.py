@@ -38,8 +38,6 @@ import torch
 import torch.nn.functional as F
 
 from nerfcbf_drake.nerf import kernel
-from nerfcbf_drake.nerf.block_field import BlockSdfField
-from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf.kernel import MarchSettings
 from nerfcbf_drake.nerf.volume_render import (
     HIT_OPACITY,
@@ -68,8 +66,9 @@ class FastRenderConfig:
     max_step_voxels: float = 2.0  # longest step inside active cells, in voxels (thin parts).
     backend: str = "auto"  # "auto" (C kernel on CPU if available, else torch), "c", "torch".
     tile: int = 4  # pixels per tile side sharing a cone-marched start depth (1: off).
-    # What the C kernel reads: "dense" (the snapshot grid) or "blocks" (`blocks.RenderBlocks`:
-    # 8^3 blocks near surfaces, constant ones shared; the same depths bit for bit).
+    # What the C kernel reads of a dense field's snapshot: "dense" (the snapshot grid) or
+    # "blocks" (`blocks.RenderBlocks`: 8^3 blocks near surfaces, constant ones shared; the same
+    # depths bit for bit). A field on blocks always renders from its blocks.
     storage: str = "dense"
 
     def __post_init__(self):
@@ -234,20 +233,22 @@ def _numpy(X):
 class FastDepthRenderer:
     """Renders expected z-depth images of a field at batches of camera poses, fast.
 
-    The renderer keeps a snapshot of the field's SDF and its skip grid; call `refresh()` after
-    the field changes (online mapping does this after each map update). With an `observed`
-    grid, the snapshot it renders holds -truncation (solid) at every unobserved vertex
-    (`nerf.observed`): rays stop where the observed space ends. `field_sdf` is the snapshot
-    as the field holds it (what tracking aligns to). A field on sparse blocks
-    (`block_field.BlockSdfField`) renders from its blocks (`RenderBlocks.from_grid`, the C
-    kernel only), with its own observed bits and no dense `field_sdf`.
+    The renderer keeps a snapshot of the field (`MapField.render_snapshot`: its SDF and skip
+    grid, unobserved space solid, `nerf.observed`: rays stop where the observed space ends);
+    call `refresh()` after the field changes (online mapping does this after each map
+    update). The snapshot is what tracking aligns to (`field_sdf_at`) and what the
+    unknown-space checks read (`observed_weight`, `cameras_in_solid`), whatever the storage:
+    a dense field's is a copy of its grid (the torch backend or the C kernel), a block
+    field's its blocks (`RenderBlocks.from_grid`, the C kernel only).
     """
 
     def __init__(
         self, field, config=None, observed=None, previous=None, closed_faces=None, freeze=False
     ):
-        """`freeze`: a field on blocks is snapshot as a frozen copy of its grid (online
-        mapping changes the live one; `NerfMap.frozen_snapshots`), else read live."""
+        """`field`: a `map_field.MapField`. `observed`: the map's observed mask beside the
+        field (`NerfMap.observed`; None for a field that keeps its own). `freeze`: the
+        snapshot must be a frozen copy (online mapping changes the field in place;
+        `NerfMap.frozen_snapshots`); a field whose snapshot is a copy anyway ignores it."""
         self.field = field
         self.freeze = bool(freeze)
         self.config = config or FastRenderConfig()
@@ -269,97 +270,72 @@ class FastDepthRenderer:
         return "c" if kernel.available() else "torch"
 
     def refresh(self, previous=None):
-        """Snapshots the field's SDF and rebuilds the skip grid.
+        """Snapshots the field (`MapField.render_snapshot`) and rebuilds the skip grid.
 
         With `previous` (an earlier snapshot of the same field, e.g. the map's last commit)
-        the skip grid is updated over the region that changed since (`update_skip_grid`:
-        the same grid as a rebuild, at a cost that follows the change)."""
-        fc = self.field.config
-        band = BAND_BETAS * fc.beta
-        if isinstance(self.field, BlockSdfField):
-            self._refresh_blocks(band, previous)
-            return
-        with torch.no_grad():
-            self.field_sdf = self.field.sdf.detach().clone()
-            # The snapshot's own origin: the map's window may move after it (`nerf.window`).
-            self.origin = self.field.origin.detach().clone()
-            sdf = solid_unobserved(self.field_sdf, self.observed, fc.truncation)
-            sdf = close_faces(sdf, self.closed_faces, fc.truncation)
-            self.skip_cells = None  # Cells the skip update visited (None: a full rebuild).
-            if (
-                previous is not None
-                and getattr(previous, "_sdf_np", None) is not None
-                and self.config.storage == "dense"
-                and sdf.device.type == "cpu"
-                and kernel.available()
-                and previous._sdf.shape == sdf.shape
-                and previous.band == band
-                and torch.equal(previous.origin, self.origin)
-            ):
-                skip, self.skip_cells = update_skip_grid(
-                    previous._sdf_np, previous._skip_np, sdf[0, 0].numpy(), band
-                )
-                self._skip = previous._skip if skip is previous._skip_np else torch.from_numpy(skip)
-            else:
-                self._skip = build_skip_grid(sdf, band)
-            self.band = band
-            self._sdf = sdf
-            if self._sdf.device.type == "cpu":
-                self._sdf_np = self._sdf[0, 0].numpy()
-                self._skip_np = self._skip.numpy()
-            self.blocks = None  # The kernel's block storage (storage "blocks").
-            if self.config.storage == "blocks" and self.backend == "c":
-                # The blocks replace the dense snapshot: only `field_sdf` (what tracking
-                # reads) stays dense, and the next snapshot rebuilds its skip grid whole.
-                self.blocks = RenderBlocks.from_dense(self._sdf_np, self._skip_np)
-                self._sdf = self._skip = self._sdf_np = self._skip_np = None
+        only the region that changed since is rebuilt (`update_skip_grid`, the block
+        snapshot's update: the same grid as a rebuild, at a cost that follows the change)."""
+        self.snapshot = self.field.render_snapshot(
+            self.config,
+            self.observed,
+            self.closed_faces,
+            None if previous is None else previous.snapshot,
+            self.freeze,
+            self.backend,
+        )
         self._rays_cache = {}
 
-    def _refresh_blocks(self, band, previous=None):
-        """The snapshot of a field on sparse blocks (`block_field.BlockSdfField`): with
-        `freeze`, a frozen copy of its block grid (`field_view`: what tracking reads while
-        online mapping trains and grows the field; without, the field itself: a map nothing
-        maps online keeps one copy of its pool) and its render blocks, built from that grid
-        without a dense grid
-        (`RenderBlocks.from_grid`: unobserved vertices solid as in `solid_unobserved`, the
-        dense snapshot's skip grid). Only the C kernel reads them; there is no dense
-        `field_sdf`. With `previous` (the last snapshot of this field) only what changed
-        since is rebuilt (`RenderBlocks.from_grid`'s update: the same renders)."""
-        if self.backend != "c":
-            raise ValueError(
-                "a map on sparse blocks renders with the C kernel only (CPU, "
-                "the compiled extension)"
-            )
-        if self.observed is not None:
-            raise ValueError(
-                "a map on sparse blocks keeps its observed bits in the blocks: pass observed=None"
-            )
-        self.field_sdf = None
-        with torch.no_grad():
-            self.field_view = self.field.frozen() if self.freeze else self.field
-        self.origin = self.field_view.origin.detach().clone()
-        self.band = band
-        self.skip_cells = None
-        before = None
-        if (
-            self.freeze
-            and previous is not None
-            and previous.field is self.field
-            and getattr(previous, "freeze", False)
-            and getattr(previous, "blocks", None) is not None
-            and getattr(previous, "field_view", None) is not None
-        ):
-            before = (previous.blocks, previous.field_view.grid)
-        self.blocks = RenderBlocks.from_grid(
-            self.field_view.grid, band, SKIP_CAP, self.closed_faces, previous=before
-        )
-        self._sdf = self._skip = self._sdf_np = self._skip_np = None
-        self._rays_cache = {}
+    # What the snapshot holds, by the names its readers use.
+    @property
+    def origin(self):
+        """(3,) world position of the snapshot's vertex (0, 0, 0) (a map's window may move
+        after the snapshot, `nerf.window`)."""
+        return self.snapshot.origin
+
+    @property
+    def band(self):
+        return self.snapshot.band
+
+    @property
+    def skip_cells(self):
+        """Cells the skip update visited (None: a full rebuild)."""
+        return self.snapshot.skip_cells
+
+    @property
+    def blocks(self):
+        """The kernel's block storage (`blocks.RenderBlocks`), or None: the dense arrays."""
+        return self.snapshot.blocks
+
+    @property
+    def field_sdf(self):
+        """The dense snapshot of the SDF as the field holds it (None on blocks)."""
+        return self.snapshot.field_sdf
+
+    @property
+    def field_view(self):
+        """The block field the snapshot reads (None for a dense field)."""
+        return self.snapshot.field_view
+
+    @property
+    def _sdf(self):
+        return self.snapshot.sdf
+
+    @property
+    def _skip(self):
+        return self.snapshot.skip
+
+    @property
+    def _sdf_np(self):
+        return self.snapshot.sdf_np
+
+    @property
+    def _skip_np(self):
+        return self.snapshot.skip_np
 
     @property
     def _grid(self):
         """(sdf, skip) as the C kernel takes them: the dense snapshot, or its blocks."""
-        return (self._sdf_np, self._skip_np) if self.blocks is None else (self.blocks, None)
+        return self.snapshot.kernel_grid
 
     def march_settings(self, camera_config) -> MarchSettings:
         """The marcher's settings for this field and camera (both backends read them)."""
@@ -492,34 +468,20 @@ class FastDepthRenderer:
     def has_observed(self) -> bool:
         """Whether the map tells observed from unobserved space (an `observed` grid, or a map
         on blocks, which keeps its observed bits in the blocks)."""
-        return self.observed is not None or isinstance(self.field, BlockSdfField)
+        return self.snapshot.has_observed
 
     def observed_weight(self, points):
         """(N,) trilinear share of observed SDF vertices around world points (N, 3) (a
         tensor): 1 where all eight neighbours are observed (the snapshot's SDF there is a
         measurement), less next to unobserved space, 0 deep inside it and outside the grid;
-        1 everywhere without an `observed` grid."""
-        points = torch.as_tensor(points)
-        if isinstance(self.field, BlockSdfField):
-            return self.field_view.observed_weight(points)
-        if self.observed is None:
-            return torch.ones(points.shape[0], dtype=torch.float32, device=points.device)
-        if getattr(self, "_observed_grid", None) is None:
-            self._observed_grid = self.observed.to(self.field.device, torch.float32)[None, None]
-        with torch.no_grad():
-            return self.field.query_grid(self._observed_grid, points.float(), 0.0, self.origin)
+        1 everywhere for a map that does not tell observed space apart."""
+        return self.snapshot.observed_weight(torch.as_tensor(points))
 
     def cameras_in_solid(self, X_WC):
         """(N,) bool: whether each camera centre lies where the rendered snapshot is solid
         (SDF < 0), e.g. in unobserved space. A ray that starts there meets no surface
         crossing and renders as free; `NerfMap` reads such views as blocked instead."""
-        X = _numpy(_pose_batch(X_WC))
-        if self.blocks is not None:
-            grid = (X[:, :3, 3] - self.origin.cpu().numpy()) / self.field.config.voxel_size
-            return self.blocks.sdf_at(grid, self.field.config.truncation) < 0
-        p = torch.as_tensor(np.asarray(X[:, :3, 3], np.float32), device=self._sdf.device)
-        with torch.no_grad():
-            return (self.field.query_sdf_from(self._sdf, p, self.origin) < 0).cpu().numpy()
+        return self.snapshot.cameras_in_solid(_numpy(_pose_batch(X_WC)))
 
     def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
         """(N, 4, 4) poses -> (N,) float64 minimum depth of each image, as `cbf.min_depth`
@@ -613,11 +575,9 @@ class FastDepthRenderer:
         return self.field.query_sdf_from(self._sdf, pts, self.origin)
 
     def field_sdf_at(self, points):
-        """The snapshot's SDF as the field holds it (`field_sdf`: no solid stand-ins) at (...,
-        3) world points: what tracking aligns to (a map on blocks: its frozen copy)."""
-        if isinstance(self.field, BlockSdfField):
-            return self.field_view.query_sdf(points, detach_pool=True)
-        return self.field.query_sdf_from(self.field_sdf, points, self.origin)
+        """The snapshot's SDF as the field holds it (no solid stand-ins) at (..., 3) world
+        points: what tracking aligns to (a map on blocks: its frozen copy)."""
+        return self.snapshot.field_sdf_at(points)
 
     @torch.no_grad()
     def render_rays(self, origins, dirs, camera_config, num_threads=1, stop_transmittance=None):

@@ -16,16 +16,35 @@ density-CBF ablation and the NeRF-Navigation baseline query it directly.
 Grid layout: `sdf` has shape (1, 1, nz, ny, nx) (torch's grid_sample order); vertex (i, j, k)
 sits at `origin + (i, j, k) * voxel_size`. Points outside the grid read as free space
 (sdf = truncation).
+
+`SdfGridField` is the dense storage of `map_field.MapField`: its observed mask lives beside
+it (`NerfMap.observed`), its snapshot for readers is a copy of the grid (`DenseSnapshot`),
+keyframes fuse into it with running weights kept beside it (`DenseKeyframeFusion`), and it
+grows past its build as a window moving over a block archive (`window.MapWindow`).
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar, Optional
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from nerfcbf_drake.nerf import sparse_grad
+from nerfcbf_drake.nerf import kernel, sparse_grad
+from nerfcbf_drake.nerf.blocks import RenderBlocks
+from nerfcbf_drake.nerf.depth_renderer import (
+    BAND_BETAS,
+    build_skip_grid,
+    close_faces,
+    solid_unobserved,
+    update_skip_grid,
+)
+from nerfcbf_drake.nerf.map_field import CheckpointMismatch
+from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
+from nerfcbf_drake.nerf.train import fuse_frames
+from nerfcbf_drake.nerf.window import MapWindow
 
 # Logistic scale of a built map's field (`nerf.build.build_field_config`, the shipped map):
 # sharp, so silhouettes do not blend. The baselines' ground-truth density uses it too, so
@@ -87,7 +106,10 @@ def grid_layout(lo, hi, config):
 
 
 class SdfGridField(torch.nn.Module):
-    """Dense SDF grid + colour feature grid + colour decoder, on any torch device."""
+    """Dense SDF grid + colour feature grid + colour decoder, on any torch device (the dense
+    `map_field.MapField`)."""
+
+    storage: ClassVar[str] = "dense"
 
     def __init__(self, lo, hi, config=None, device="cpu"):
         """Allocates an empty map (sdf = +truncation everywhere) covering [lo, hi] + padding.
@@ -206,8 +228,263 @@ class SdfGridField(torch.nn.Module):
         features = self._sample(self.color_grid, self.config.color_voxel_size, points, 0.0)
         return self.decoder(features)
 
-    def clamp_(self):
+    def clamp_(self) -> None:
         """Keeps the SDF inside the truncation band (call after optimiser steps)."""
         with torch.no_grad():
             t = self.config.truncation
             self.sdf.clamp_(-t, t)
+
+    # -- the MapField interface ----------------------------------------------------------
+    def has_observed(self, observed: Optional[torch.Tensor]) -> bool:
+        """Whether the map keeps an observed mask beside the grid (without one every vertex
+        counts as observed: maps saved before the mask existed)."""
+        return observed is not None
+
+    def observed_fraction(self, observed: Optional[torch.Tensor]) -> float:
+        """Share of the grid's vertices in `observed` (1.0 without a mask)."""
+        return 1.0 if observed is None else float(observed.float().mean())
+
+    def render_snapshot(
+        self, config, observed, closed_faces, previous, freeze, backend
+    ) -> "DenseSnapshot":
+        """A copy of the grid, unobserved vertices and closed faces solid (`DenseSnapshot`);
+        always a copy, so `freeze` changes nothing."""
+        del freeze
+        return DenseSnapshot(self, config, observed, closed_faces, previous, backend)
+
+    def check_trainable(self, config) -> None:
+        """Every `TrainConfig` trains a dense grid."""
+
+    def train_config(self, config, online: bool):
+        """`config` as it is: a dense grid trains with every option."""
+        del online
+        return config
+
+    def eikonal_values(self, n, generator, near=None, reach=3) -> torch.Tensor:
+        """(7, n) SDF values of n random inner vertices (around the world points `near`
+        within `reach` voxels, where given) and their six neighbours, one gather."""
+        sdf = self.sdf[0, 0]
+        nz, ny, nx = sdf.shape
+        dev = sdf.device
+        if near is None:
+            k = torch.randint(1, nz - 1, (n,), device=dev, generator=generator)
+            j = torch.randint(1, ny - 1, (n,), device=dev, generator=generator)
+            i = torch.randint(1, nx - 1, (n,), device=dev, generator=generator)
+        else:
+            pick = torch.randint(0, len(near), (n,), device=dev, generator=generator)
+            base = torch.round((near[pick] - self.origin) / self.config.voxel_size).long()
+            offset = torch.randint(-reach, reach + 1, (n, 3), device=dev, generator=generator)
+            top = torch.tensor([nx - 2, ny - 2, nz - 2], device=dev)
+            i, j, k = torch.minimum((base + offset).clamp(min=1), top).unbind(-1)
+        # One lookup of the centres and their six neighbours (flat vertex indices).
+        flat = (k * ny + j) * nx + i
+        offsets = torch.tensor([0, 1, -1, nx, -nx, nx * ny, -nx * ny], device=dev)
+        values = self.sdf_at_vertices((flat[None, :] + offsets[:, None]).reshape(-1))
+        return values.reshape(7, n)
+
+    def grower(self, nerf_map) -> MapWindow:
+        """A dense map grows past its build as a window that moves over a block archive
+        (`window.MapWindow`: the grid keeps its size; what leaves it is archived)."""
+        return MapWindow(nerf_map)
+
+    def keyframe_fusion(self, nerf_map, prior_weight, max_weight, fuse) -> "DenseKeyframeFusion":
+        return DenseKeyframeFusion(nerf_map, prior_weight, max_weight, fuse)
+
+    def checkpoint_state(self, observed: Optional[torch.Tensor]) -> dict:
+        """The grid's entries: its config, the constructor's bounds (they rebuild the exact
+        same grid), its shape, every tensor of the state dict, the observed mask packed."""
+        out = {
+            "storage": self.storage,
+            "field_config": dataclasses.asdict(self.config),
+            "construct_lo": self.construct_bounds[0],
+            "construct_hi": self.construct_bounds[1],
+            "grid_shape": list(self.grid_shape),
+            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+        }
+        if observed is not None:
+            out["observed"], out["observed_shape"] = pack_observed(observed)
+        return out
+
+    @classmethod
+    def from_checkpoint(cls, payload: dict, device: str):
+        """(field, observed mask or None) of the entries `checkpoint_state` wrote."""
+        config = field_config_from(payload["field_config"])
+        field = cls(payload["construct_lo"], payload["construct_hi"], config)
+        if list(field.grid_shape) != list(payload["grid_shape"]):
+            raise CheckpointMismatch("grid shape does not match config")
+        field.load_state_dict(payload["state_dict"])
+        observed = None
+        if "observed" in payload:
+            observed = unpack_observed(payload["observed"], payload["observed_shape"])
+            if tuple(observed.shape) != tuple(field.sdf.shape[2:]):
+                raise CheckpointMismatch(
+                    f"observed grid shape {tuple(observed.shape)} does not match the SDF grid"
+                )
+        field.to(device)
+        return field, None if observed is None else observed.to(device)
+
+
+def field_config_from(entries: dict) -> FieldConfig:
+    """The FieldConfig of a checkpoint's `field_config` dict (keys it does not know dropped)."""
+    names = {f.name for f in dataclasses.fields(FieldConfig)}
+    return FieldConfig(**{k: v for k, v in entries.items() if k in names})
+
+
+class DenseSnapshot:
+    """A dense field's snapshot for readers (`map_field.RenderSnapshot`): a copy of the SDF as
+    the field holds it (`field_sdf`, what tracking aligns to), the rendered copy with every
+    unobserved vertex and the closed faces solid (`sdf`), and its skip grid. With
+    `FastRenderConfig.storage = "blocks"` (C kernel) the rendered copy is held as
+    `RenderBlocks` instead (the same depths bit for bit) and only `field_sdf` stays dense.
+
+    With `previous` (the last snapshot of the same field) the skip grid is updated over the
+    region that changed since (`update_skip_grid`: the same grid as a rebuild)."""
+
+    field_view = None  # No block field to read: `field_sdf` is the copy.
+
+    def __init__(self, field, config, observed, closed_faces, previous, backend):
+        fc = field.config
+        band = BAND_BETAS * fc.beta
+        to_blocks = config.storage == "blocks" and backend == "c"
+        self.field = field
+        self.observed = observed
+        self._observed_grid = None
+        with torch.no_grad():
+            self.field_sdf = field.sdf.detach().clone()
+            # The snapshot's own origin: the map's window may move after it (`nerf.window`).
+            self.origin = field.origin.detach().clone()
+            sdf = solid_unobserved(self.field_sdf, observed, fc.truncation)
+            sdf = close_faces(sdf, closed_faces, fc.truncation)
+            self.skip_cells: Optional[int] = None
+            if (
+                previous is not None
+                and getattr(previous, "sdf_np", None) is not None
+                and not to_blocks
+                and sdf.device.type == "cpu"
+                and kernel.available()
+                and previous.sdf.shape == sdf.shape
+                and previous.band == band
+                and torch.equal(previous.origin, self.origin)
+            ):
+                skip, self.skip_cells = update_skip_grid(
+                    previous.sdf_np, previous.skip_np, sdf[0, 0].numpy(), band
+                )
+                self.skip = previous.skip if skip is previous.skip_np else torch.from_numpy(skip)
+            else:
+                self.skip = build_skip_grid(sdf, band)
+            self.band = band
+            self.sdf = sdf
+            self.sdf_np = self.skip_np = None
+            if sdf.device.type == "cpu":
+                self.sdf_np = sdf[0, 0].numpy()
+                self.skip_np = self.skip.numpy()
+            self.blocks = None
+            if to_blocks:
+                # The blocks replace the dense snapshot: only `field_sdf` (what tracking
+                # reads) stays dense, and the next snapshot rebuilds its skip grid whole.
+                self.blocks = RenderBlocks.from_dense(self.sdf_np, self.skip_np)
+                self.sdf = self.skip = self.sdf_np = self.skip_np = None
+
+    @property
+    def kernel_grid(self) -> tuple:
+        return (self.sdf_np, self.skip_np) if self.blocks is None else (self.blocks, None)
+
+    @property
+    def has_observed(self) -> bool:
+        return self.observed is not None
+
+    def field_sdf_at(self, points):
+        return self.field.query_sdf_from(self.field_sdf, points, self.origin)
+
+    def observed_weight(self, points):
+        if self.observed is None:
+            return torch.ones(points.shape[0], dtype=torch.float32, device=points.device)
+        if self._observed_grid is None:
+            self._observed_grid = self.observed.to(self.field.device, torch.float32)[None, None]
+        with torch.no_grad():
+            return self.field.query_grid(self._observed_grid, points.float(), 0.0, self.origin)
+
+    def cameras_in_solid(self, X_WC):
+        fc = self.field.config
+        if self.blocks is not None:
+            grid = (X_WC[:, :3, 3] - self.origin.cpu().numpy()) / fc.voxel_size
+            return self.blocks.sdf_at(grid, fc.truncation) < 0
+        p = torch.as_tensor(np.asarray(X_WC[:, :3, 3], np.float32), device=self.sdf.device)
+        with torch.no_grad():
+            return (self.field.query_sdf_from(self.sdf, p, self.origin) < 0).cpu().numpy()
+
+
+class DenseKeyframeFusion:
+    """Keyframe fusion into a dense map (`map_field.KeyframeFusion`): projective fusion into
+    the grid (C kernel, ~5 ms) with running weights kept here, one per vertex, and the map's
+    observed mask carved with what each keyframe observed.
+
+    The weights start at `prior_weight` per observed vertex (what the pretrained map counts
+    for) and 0 where nothing was observed, so the first frame that sees a vertex sets its
+    distance outright. `fuse` False: keyframes only mark what they observed."""
+
+    def __init__(self, nerf_map, prior_weight: float, max_weight: float, fuse: bool):
+        self.map = nerf_map
+        self.prior_weight = float(prior_weight)
+        self.max_weight = float(max_weight)
+        self.fuse_keyframes = bool(fuse)
+        self.weights: Optional[torch.Tensor] = None
+        self._weights_cover_observed = False  # Weights 0 exactly where nothing was observed.
+
+    def fuse(self, depth, X_WC, camera_config, free_depth) -> None:
+        """With `free_depth`, the keyframe's no-return pixels also open the space they cross
+        that nothing had observed (weight 0), and only that (`fuse_frames(free_unseen_only=
+        True)`): a ray that returns nothing passes beside thin things (poles) whose vertices
+        project into its pixel, and must not erase what the map holds."""
+        m = self.map
+        X = np.asarray(X_WC)[None]
+        if self.fuse_keyframes:
+            if self.weights is None:
+                self.weights = torch.full(m.field.sdf.shape[2:], self.prior_weight, device=m.device)
+                self._weights_cover_observed = m.observed is not None
+                if m.observed is not None:
+                    # Unobserved vertices hold no evidence (+truncation by default): the
+                    # first frame that sees them sets their distance outright.
+                    self.weights[~m.observed.to(m.device)] = 0.0
+            self.weights = fuse_frames(
+                m.field,
+                depth[None],
+                X,
+                camera_config,
+                weights=self.weights,
+                max_weight=self.max_weight,
+                free_depth=free_depth,
+                free_unseen_only=True,
+            )
+        if m.observed is not None:
+            # What this keyframe saw is known from now on (renders: after the commit).
+            if self.weights is not None and self._weights_cover_observed:
+                # The vertices this fusion updated are those `observe` would mark (the same
+                # kernel on the same frame; an unobserved vertex starts at weight 0 and gains
+                # > 0), so the fused weights say it without a second fusion.
+                m.observed = m.observed.to(m.device) | (self.weights > 0)
+            else:
+                m.observe(depth[None], X, camera_config, free_depth=free_depth)
+
+    def assume_free(self, near, start) -> int:
+        field = self.map.field
+        x0, y0, z0 = start
+        nz, ny, nx = near.shape
+        box = (slice(z0, z0 + nz), slice(y0, y0 + ny), slice(x0, x0 + nx))
+        with torch.no_grad():
+            observed = self.map.observed.to(field.device)
+            mark = near & ~observed[box]
+            field.sdf[0, 0][box][mark] = field.config.truncation
+            observed[box] |= mark
+            self.map.observed = observed
+            if self.weights is not None:
+                self.weights[box][mark] = 0.0
+        return int(mark.sum())
+
+    def follow(self, growth) -> None:
+        """The weights move with the window (`window.WindowMove`); vertices that come back
+        from the archive count as the prior did, those never observed 0."""
+        if self.weights is None:
+            return
+        self.weights = growth.carry(self.weights[None, None])[0, 0]
+        self.weights[growth.entered & self.map.observed] = self.prior_weight

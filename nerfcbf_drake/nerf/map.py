@@ -5,9 +5,14 @@ it), the predictor (which renders it at candidate poses) and checkpoint I/O. Its
 a snapshot of the SDF; writers call `commit()` after changing the field so readers see a
 consistent map, never a half-updated one (see docs/nerf_map.md, threading).
 
-The map also carries what makes its predictions trustworthy: the `observed` grid (unknown
-space renders as occupied, `nerf.observed`) and the calibrated min-depth `margin`
-(`nerf.calibration`, kept in the metadata).
+The map also carries what makes its predictions trustworthy: what it has observed (unknown
+space renders as occupied, `nerf.observed`: a dense field's `observed` grid beside it, a
+block field's bits in its blocks) and the calibrated min-depth `margin` (`nerf.calibration`,
+kept in the metadata).
+
+The field is a `map_field.MapField` (dense grid or sparse blocks); the map never asks which.
+It grows past its build by one call, `cover` (a dense map's window moves, a block map's grid
+extends; what it gains is unknown).
 """
 
 import dataclasses
@@ -15,19 +20,28 @@ import hashlib
 import json
 import threading
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
 
-from nerfcbf_drake.nerf.block_field import BlockSdfField
-from nerfcbf_drake.nerf.blocks import BLOCK
 from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
+from nerfcbf_drake.nerf.map_field import Growth, MapField, MapGrowth
 from nerfcbf_drake.nerf.observed import observed_from_frames
-from nerfcbf_drake.nerf.window import MapWindow, closed_faces
+from nerfcbf_drake.nerf.window import closed_faces
 
 # Metadata key of the min-depth calibration (`nerf.calibration.calibrate_margin`).
 CALIBRATION_KEY = "min_depth_calibration"
+
+
+@dataclasses.dataclass
+class GrowthConfig:
+    """How online mapping grows the map past its build (`NerfMap.cover`)."""
+
+    grow: bool = True  # False: the map does not grow (`TeleopConfig.map_window = False`).
+    # m around the camera the map holds (`NerfSlamCore.cover`); 0: depth_max + truncation.
+    reach: float = 0.0
 
 
 def file_sha256(path):
@@ -66,14 +80,22 @@ def scene_info(scene):
 class NerfMap:
     """A trained (or training) neural implicit map of one scene."""
 
-    def __init__(self, field, scene=None, metadata=None, render_config=None, observed=None):
+    def __init__(
+        self,
+        field: MapField,
+        scene: Optional[dict] = None,
+        metadata: Optional[dict] = None,
+        render_config: Optional[FastRenderConfig] = None,
+        observed: Optional[torch.Tensor] = None,
+    ):
         """Args:
-        field: SdfGridField.
+        field: the `map_field.MapField` (`SdfGridField` or `BlockSdfField`).
         scene: dict from `scene_info` (or None for synthetic fields).
         metadata: free-form dict (training time, held-out accuracy, ...).
         render_config: FastRenderConfig of the accelerated renderer.
-        observed: (nz, ny, nx) bool tensor of observed SDF vertices (`nerf.observed`);
-            None: every vertex counts as observed (maps saved before the grid existed).
+        observed: a dense field's (nz, ny, nx) bool tensor of observed SDF vertices
+            (`nerf.observed`); None: every vertex counts as observed (maps saved before the
+            grid existed), and always for a field on blocks (its bits are in the blocks).
         """
         self.observed = observed
         self.field = field
@@ -86,10 +108,14 @@ class NerfMap:
         # The margin refreshed online from live frames (`nerf.online_margin`); None: the
         # checkpoint's calibrated margin.
         self.live_margin = None
-        self.window = None  # The `nerf.window.MapWindow` once the window has had to move.
-        # A map on blocks that online mapping changes snapshots frozen copies of its grid
-        # (`FastDepthRenderer(freeze=True)`, set by `NerfSlamCore` once it writes into it);
-        # until then its renderer reads the live grid, with one copy of the pool in memory.
+        # How the field grows (`MapField.grower`: a dense map's `window.MapWindow`), made at
+        # the first `cover`.
+        self.grower: Optional[MapGrowth] = None
+        self.growths = 0  # Times the map grew past its box (`cover`).
+        # Snapshots are frozen copies of the field (`FastDepthRenderer(freeze=True)`), set by
+        # the writers of a field whose snapshot would otherwise read it live (a map on blocks
+        # once online mapping writes into it); until then such a renderer reads the live
+        # field, with one copy of its pool in memory.
         self.frozen_snapshots = False
 
     @classmethod
@@ -107,50 +133,39 @@ class NerfMap:
         return self.field.device
 
     @property
-    def on_blocks(self) -> bool:
-        """Whether the field is on sparse blocks (`block_field.BlockSdfField`, a block build):
-        online mapping fuses into its blocks and grows its grid (`grow_blocks`); no window
-        moves over it."""
-        return isinstance(self.field, BlockSdfField)
-
-    @property
     def has_observed(self) -> bool:
-        """Whether the map tells observed from unobserved space: an `observed` grid, or the
-        observed bits a map on blocks keeps in its blocks."""
-        return self.observed is not None or self.on_blocks
+        """Whether the map tells observed from unobserved space (`MapField.has_observed`: a
+        dense map's `observed` grid, the observed bits a map on blocks keeps in them)."""
+        return self.field.has_observed(self.observed)
 
-    def grow_blocks(self, lo, hi) -> bool:
-        """Grows a block map's grid (`BlockGrid.extend`, whole blocks) to cover the world box
-        lo .. hi (a live frame's frustum) as far as the scene's bounds reach, so online fusion
-        allocates blocks where the build never looked; what the grid gains is unknown (solid
-        to renders) until a frame observes it. Returns whether it grew (the caller fuses,
-        then `BlockSdfField.sync`s and commits). A dense map, or one without the scene's
-        bounds, never grows here (a dense map's window moves instead, `follow`)."""
-        if not self.on_blocks or "bounds_lo" not in self.scene:
-            return False
-        grid = self.field.grid
-        v = grid.voxel_size
-        lo = np.maximum(np.asarray(lo, np.float64), np.asarray(self.scene["bounds_lo"]))
-        hi = np.minimum(np.asarray(hi, np.float64), np.asarray(self.scene["bounds_hi"]))
-        if np.any(lo > hi):
-            return False
-        origin = grid.origin.cpu().double().numpy()
-        nb = np.array(grid.block_shape)
-        side = BLOCK * v
-        tol = 1e-6
-        low = np.maximum(np.ceil((origin - lo) / side - tol), 0).astype(np.int64)
-        origin = origin - low * side
-        top = origin + (np.array(grid.shape) + BLOCK * low - 1) * v
-        # A grown axis ends on a whole block: its last vertex is 8 (blocks) - 1 voxels on.
-        high = np.where(
-            hi > top + tol,
-            np.maximum(np.ceil(((hi - origin) / v + 1) / BLOCK - tol) - nb - low, 0),
-            0,
-        ).astype(np.int64)
-        if not (low.any() or high.any()):
-            return False
-        grid.extend(low, high)
-        return True
+    def observed_fraction(self) -> float:
+        """Share of the grid's vertices the map has observed."""
+        return self.field.observed_fraction(self.observed)
+
+    def cover(self, lo, hi) -> Optional[Growth]:
+        """Makes the map hold the world box lo .. hi (the space around a camera) as far as
+        the scene's bounds reach: a dense map's window moves to hold it where it reaches past
+        a closed face (`window.MapWindow`: the grid keeps its size, what leaves it is
+        archived), a map on blocks extends its grid by whole blocks (`block_field.BlockGrowth`).
+        What the map gains is unknown (solid to renders) until a frame observes it. Returns
+        the `map_field.Growth` (the caller carries per-vertex state along it and commits), or
+        None: nothing changed (the box was held, or the map has no scene bounds)."""
+        if "bounds_lo" not in self.scene:
+            return None
+        growth = self._grower().cover(lo, hi)
+        if growth is not None:
+            self.growths += 1
+        return growth
+
+    def needs_cover(self, lo, hi) -> bool:
+        """Whether `cover(lo, hi)` would change the map: cheap, and without the map's lock
+        (only the thread that grows the map changes what it reads)."""
+        return "bounds_lo" in self.scene and self._grower().needs(lo, hi)
+
+    def _grower(self) -> MapGrowth:
+        if self.grower is None:
+            self.grower = self.field.grower(self)
+        return self.grower
 
     def covers(self, points) -> np.ndarray:
         """(P,) bool: which world points (P, 3) lie inside the map's grid. A map built for a
@@ -198,32 +213,6 @@ class NerfMap:
                 )
             return self._renderer
 
-    def window_offset(self, position, depth_max, config=None):
-        """The (x, y, z) vertex offset the map's window should move by for a robot at
-        `position` (`nerf.window.MapWindow.target_offset`), or None: it stays (no closed
-        face, following off, or not near one). Reads only the grid's bounds: cheap, and no
-        lock needed by the thread that moves the window."""
-        if self.on_blocks:
-            return None  # Its grid grows instead (`grow_blocks`); no window moves over it.
-        if self.window is None:
-            closed = self.closed_faces
-            if closed is None or not closed.any():
-                return None
-            self.window = MapWindow(self, config)
-        if not self.window.config.follow:
-            return None
-        offset = self.window.target_offset(
-            position, self.window.config.reach or (depth_max + self.field.config.truncation)
-        )
-        return offset if offset.any() else None
-
-    def follow(self, position, depth_max, config=None):
-        """Moves the map's window with a robot at `position` when it nears a closed face
-        (`nerf.window`; the caller holds off training and commits after). Returns the
-        `window.WindowMove` after a move, else None."""
-        offset = self.window_offset(position, depth_max, config)
-        return None if offset is None else self.window.move(offset)
-
     def commit(self):
         """Publishes the field's current state to the renderer (after training steps)."""
         # Built outside the lock, from the last snapshot: the skip grid is updated over what
@@ -241,10 +230,11 @@ class NerfMap:
             self.version += 1
 
     def observe(self, depths, poses, camera_config, free_depth=0.0):
-        """Marks the space that depth frames (N, h, w) seen from poses (N, 4, 4) observed
-        (visible to renders after the next `commit`). A map without an observed grid starts
-        one from these frames: from then on, only what frames observed is free.
-        `free_depth` as in `train.fuse_frames` (no-return pixels)."""
+        """Marks the space that depth frames (N, h, w) seen from poses (N, 4, 4) observed in
+        a dense map's `observed` grid (visible to renders after the next `commit`). A map
+        without an observed grid starts one from these frames: from then on, only what
+        frames observed is free. `free_depth` as in `train.fuse_frames` (no-return pixels).
+        (A map on blocks marks what it observes as it fuses, `MapField.keyframe_fusion`.)"""
         self.observed = observed_from_frames(
             self.field, depths, poses, camera_config, self.observed, free_depth=free_depth
         )

@@ -15,7 +15,6 @@ mapping carves each keyframe into the grid, so the region opens up as the robot 
 import numpy as np
 import torch
 
-from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.train import fuse_frames
 
 
@@ -26,7 +25,7 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None, fre
     and reads which vertices the fusion updated.
 
     Args:
-        field: SdfGridField (only its grid geometry is used).
+        field: a dense `field.SdfGridField` (only its grid geometry is used).
         depths: (N, h, w) z-depth frames (inf / 0: no evidence).
         poses: (N, 4, 4) camera poses X_WC.
         camera_config: the frames' intrinsics.
@@ -38,7 +37,7 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None, fre
         (nz, ny, nx) bool tensor on the field's device.
     """
     lo, hi = field.construct_bounds
-    scratch = SdfGridField(lo, hi, field.config, device=field.device)
+    scratch = type(field)(lo, hi, field.config, device=field.device)
     scratch.origin.copy_(field.origin)  # Where the map's window is now (`nerf.window`).
     weights = fuse_frames(
         scratch,

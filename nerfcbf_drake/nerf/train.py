@@ -21,10 +21,8 @@ import numpy as np
 import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
-from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.volume_render import pixel_rays_tensor, render_rays_train
-from nerfcbf_drake.nerf.window import shift_channels
 
 
 @dataclass
@@ -44,10 +42,10 @@ class TrainConfig:
     w_free: float = 0.5
     w_eikonal: float = 0.05
     eikonal_points: int = 8192  # random vertices per step for the eikonal term.
-    # Map on blocks only: the eikonal vertices lie around the batch's observed surface points
-    # (within `EIKONAL_REACH` voxels) instead of anywhere in the allocated blocks, so a step
-    # changes only blocks near what its rays saw (online mapping: a commit then rebuilds only
-    # those, `blocks.RenderBlocks.from_grid(previous=...)`).
+    # The eikonal vertices lie around the batch's observed surface points (within
+    # `EIKONAL_REACH` voxels) instead of anywhere in the field, so a step changes only what
+    # its rays saw (online mapping on blocks sets it, `MapField.train_config`: a commit then
+    # rebuilds only those blocks, `blocks.RenderBlocks.from_grid(previous=...)`).
     eikonal_near_surface: bool = False
     max_fusion_weight: float = 64.0  # cap on the running-average weight of each vertex.
     w_opacity: float = 0.0  # weight of the opacity loss: a ray must be opaque at its depth.
@@ -61,10 +59,6 @@ class TrainConfig:
 
 # Voxels around a surface point within which `eikonal_near_surface` draws its vertices.
 EIKONAL_REACH = 3
-# A vertex and its six neighbours (x y z offsets), in the eikonal term's order.
-_NEIGHBOURS = torch.tensor(
-    [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
-)
 
 
 def _to_tensor(x, device, dtype=torch.float32):
@@ -333,7 +327,12 @@ class LazyAdam:
 
 
 class MapTrainer:
-    """Adam on the field through the differentiable renderer (pretraining and online mapping)."""
+    """Adam on the field through the differentiable renderer (pretraining and online mapping).
+
+    The field is any `map_field.MapField`: its `sdf` and `color_grid` parameters take
+    `LazyAdam` steps (gradients recorded sparsely where the kernel has them), its decoder
+    Adam's; the field draws the eikonal term's vertices (`MapField.eikonal_values`) and
+    refuses what it cannot train (`MapField.check_trainable`)."""
 
     def __init__(self, field, config=None, seed=0, seeded_ray_samples=False):
         """`seeded_ray_samples`: the renderer's stratified ray samples come from this
@@ -344,17 +343,7 @@ class MapTrainer:
         self.seeded_ray_samples = seeded_ray_samples
         self.config = config or TrainConfig()
         c = self.config
-        if isinstance(field, BlockSdfField) and c.n_guided:
-            raise ValueError(
-                "a map on sparse blocks trains without map-guided samples (their "
-                f"renderer reads a dense grid): set n_guided = 0 (got {c.n_guided})"
-            )
-        if isinstance(field, BlockSdfField) and c.w_color and not field.has_color:
-            raise ValueError(
-                "this map on sparse blocks is geometry only (no colour pool, "
-                f"e.g. an older checkpoint): train it with w_color = 0 (got "
-                f"{c.w_color})"
-            )
+        field.check_trainable(c)
         trunc = field.config.truncation
         self.grid_optimizers = [
             LazyAdam([field.sdf], c.lr_sdf, clip=(-trunc, trunc)),
@@ -374,22 +363,26 @@ class MapTrainer:
         self._steps = 0
 
     @torch.no_grad()
-    def follow_window(self, offset, colour_offset):
-        """Moves the grid optimisers' moments with the map's window (`nerf.window`: the SDF
-        grid moved by `offset`, the colour grid by `colour_offset`, x y z vertices); entries
-        that entered start at zero. The step count, and so the bias correction, goes on."""
-        for opt, o in zip(self.grid_optimizers, (offset, colour_offset)):
+    def follow_growth(self, growth):
+        """Carries the grid optimisers' moments along a growth of the map
+        (`map_field.Growth.carry`: moved with a dense map's window, entries that entered at
+        zero; a block map's pools stay in place, `follow_pool` takes new slots). The step
+        count, and so the bias correction, goes on."""
+        for opt, colour in zip(self.grid_optimizers, (False, True)):
             for m, v in opt.state:
-                m.copy_(shift_channels(m, o, 0.0))
-                v.copy_(shift_channels(v, o, 0.0))
-        self._guide = None  # A renderer of the old window.
+                for moment in (m, v):
+                    carried = growth.carry(moment, colour)
+                    if carried is not moment:
+                        moment.copy_(carried)
+        self._guide = None  # A renderer of the map before it grew.
 
     @torch.no_grad()
     def follow_pool(self):
-        """Takes a block field's grown pools (fusion allocated blocks, `BlockSdfField.sync`)
-        as the grid optimisers' parameters, the SDF's and the colour's: slots keep their
-        index, so the moments carry over and the new blocks' start at zero (as a window's
-        entering vertices do)."""
+        """Takes the field's parameters as the grid optimisers' where they changed (a block
+        field's grown pools after fusion allocated blocks, `BlockSdfField.sync`; a dense
+        grid's never change), the SDF's and the colour's: slots keep their index, so the
+        moments carry over and the new blocks' start at zero (as a window's entering
+        vertices do)."""
         for opt, p in zip(self.grid_optimizers, (self.field.sdf, self.field.color_grid)):
             old = opt.params[0]
             if p is old:
@@ -416,8 +409,7 @@ class MapTrainer:
     def step(self, frames, frame_indices=None):
         """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
         c, field = self.config, self.field
-        if isinstance(field, BlockSdfField):
-            self.follow_pool()
+        self.follow_pool()
         o, d, depth, rgb = frames.sample(c.rays_per_batch, self.generator, frame_indices)
         cam = frames.camera_config
         guide = None
@@ -503,30 +495,17 @@ class MapTrainer:
 
     def _eikonal(self, surface=None, valid=None):
         """(|grad sdf| - 1)^2 by central differences at random vertices near the surface
-        (on blocks with `eikonal_near_surface`: around the batch's (R, 3) `surface` points
-        where `valid`)."""
-        n = self.config.eikonal_points
-        g = self.generator
-        if isinstance(self.field, BlockSdfField):
-            if self.config.eikonal_near_surface and surface is not None:
-                if not bool(valid.any()):  # No surface in this batch: nothing to regularise.
-                    return torch.zeros((), device=self.field.device)
-                ijk = self.field.vertex_indices_near(surface[valid].detach(), n, EIKONAL_REACH, g)
-            else:
-                # Vertices of allocated blocks (elsewhere the field is constant).
-                ijk = self.field.random_vertex_indices(n, g)
-            values = self.field.sdf_at_ijk(ijk[None] + _NEIGHBOURS.to(ijk.device)[:, None])
-            return self._eikonal_of(values)
-        sdf = self.field.sdf[0, 0]
-        nz, ny, nx = sdf.shape
-        k = torch.randint(1, nz - 1, (n,), device=sdf.device, generator=g)
-        j = torch.randint(1, ny - 1, (n,), device=sdf.device, generator=g)
-        i = torch.randint(1, nx - 1, (n,), device=sdf.device, generator=g)
-        # One lookup of the centres and their six neighbours (flat vertex indices).
-        flat = (k * ny + j) * nx + i
-        offsets = torch.tensor([0, 1, -1, nx, -nx, nx * ny, -nx * ny], device=sdf.device)
-        values = self.field.sdf_at_vertices((flat[None, :] + offsets[:, None]).reshape(-1))
-        return self._eikonal_of(values.reshape(7, n))
+        (with `eikonal_near_surface`: around the batch's (R, 3) `surface` points where
+        `valid`)."""
+        near = None
+        if self.config.eikonal_near_surface and surface is not None:
+            if not bool(valid.any()):  # No surface in this batch: nothing to regularise.
+                return torch.zeros((), device=self.field.device)
+            near = surface[valid].detach()
+        values = self.field.eikonal_values(
+            self.config.eikonal_points, self.generator, near, EIKONAL_REACH
+        )
+        return self._eikonal_of(values)
 
     def _eikonal_of(self, values):
         """The eikonal loss of (7, n) SDF values: n vertices and their six neighbours."""

@@ -1,4 +1,4 @@
-"""The map's window: a dense grid that follows the robot over sparse blocks of the world.
+"""How a dense map grows past its build: a window that follows the robot over sparse blocks.
 
 A map built for a large scene covers the box its scan explored (`build.explored_bounds`), cut
 out of the scene. Two things follow for a robot that drives on past it:
@@ -7,8 +7,9 @@ out of the scene. Two things follow for a robot that drives on past it:
   the scene goes on are *closed* (`closed_faces`): the renderer and the min-depth query read
   their outermost vertex layer as solid (`depth_renderer.close_faces`), so a ray that reaches one
   stops there as at a wall, where it used to leave the grid into "free" space.
-* **The window moves.** When the robot comes within `WindowConfig.reach` of a closed face
-  (by default the camera's range plus one truncation), the dense grid -- SDF, observed mask,
+* **The window moves.** When the box the robot needs (`NerfMap.cover`: by default the
+  camera's range plus one truncation around it, `map.GrowthConfig.reach`) reaches past a
+  closed face, the dense grid -- SDF, observed mask,
   colour features -- is re-centred on it, by whole blocks (`MapWindow.move`). What leaves the
   window is kept in `BlockArchive`s: 8x8x8-vertex blocks of an unbounded lattice anchored at
   the build's grid, stored only where something is known and not empty (a block that is all
@@ -20,8 +21,8 @@ out of the scene. Two things follow for a robot that drives on past it:
   memory that grows with what it observed, and the renderer, tracker and trainer work on a
   dense grid of the build's size as before.
 
-The caller (`NerfSlamCore.follow`) carries the fusion weights and the optimiser's moments
-along (`shift_grid`, `MapTrainer.follow_window`) and commits. The renderer snapshots the
+The caller (`NerfSlamCore.cover`) carries the fusion weights and the optimiser's moments
+along (`WindowMove.carry`, `MapTrainer.follow_growth`) and commits. The renderer snapshots the
 origin with the SDF (`FastDepthRenderer.origin`), so a snapshot taken before a move stays
 consistent. A checkpoint saved after a move holds the window only.
 """
@@ -40,20 +41,18 @@ LOGGER = logging.getLogger(__name__)
 
 @dataclass
 class WindowMove:
-    """What a window move did: the offsets (x, y, z vertices) of the SDF and colour grids,
-    and the (nz, ny, nx) bool tensor of the SDF vertices that entered."""
+    """What a window move did (a dense map's `map_field.Growth`): the offsets (x, y, z
+    vertices) of the SDF and colour grids, and the (nz, ny, nx) bool tensor of the SDF
+    vertices that entered."""
 
     offset: np.ndarray
     colour_offset: np.ndarray
     entered: torch.Tensor
 
-
-@dataclass
-class WindowConfig:
-    """How the map's window follows the robot."""
-
-    follow: bool = True  # move the window when the robot nears a closed face.
-    reach: float = 0.0  # m kept between the robot and a closed face; 0: depth_max + truncation.
+    def carry(self, values: torch.Tensor, colour: bool = False) -> torch.Tensor:
+        """A (1, C, nz, ny, nx) tensor on the SDF (or `colour`: the colour) grid's vertices
+        moved with the window; what entered reads 0."""
+        return shift_channels(values, self.colour_offset if colour else self.offset, 0.0)
 
 
 def closed_faces(grid_lo, grid_hi, scene_lo, scene_hi):
@@ -78,8 +77,9 @@ class BlockArchive:
         self.channels = int(channels)
         self.fill = np.float32(fill)
         self.tolerance = float(tolerance)
-        self.blocks = {}  # (bz, by, bx) -> (values (C, 8, 8, 8) float32, known (8, 8, 8) bool)
-        self.free = set()
+        # (bz, by, bx) -> (values (C, 8, 8, 8) float32, known (8, 8, 8) bool)
+        self.blocks: dict[tuple, tuple] = {}
+        self.free: set[tuple] = set()
 
     @property
     def nbytes(self) -> int:
@@ -170,8 +170,9 @@ class BlockArchive:
                 self.blocks[key] = (vb[:, z, :, y, :, x, :].copy(), kb[z, :, y, :, x, :].copy())
 
 
-def _color_ratio(field_config):
-    """SDF voxels per colour voxel edge (float): colour voxel size / SDF voxel size."""
+def _color_scale(field_config):
+    """SDF voxels per colour voxel edge of the dense grids (float): colour voxel size / SDF
+    voxel size, as the config states it (a block field rounds it, `block_field.color_ratio`)."""
     return field_config.color_voxel_size / field_config.voxel_size
 
 
@@ -193,18 +194,18 @@ def move_step(field_config) -> int:
     """SDF vertices per window move step: whole blocks, and a whole number of colour voxels
     where one exists within four blocks (so the colour grid moves exactly with the SDF)."""
     for blocks in range(1, 5):
-        colour = blocks * BLOCK / _color_ratio(field_config)
+        colour = blocks * BLOCK / _color_scale(field_config)
         if abs(colour - round(colour)) < 1e-6:
             return blocks * BLOCK
     return BLOCK
 
 
 class MapWindow:
-    """Moves a `NerfMap`'s dense grids over an unbounded lattice kept in `BlockArchive`s."""
+    """Moves a `NerfMap`'s dense grids over an unbounded lattice kept in `BlockArchive`s (a
+    dense map's `map_field.MapGrowth`)."""
 
-    def __init__(self, nerf_map, config: WindowConfig | None = None):
+    def __init__(self, nerf_map):
         self.map = nerf_map
-        self.config = config or WindowConfig()
         field = nerf_map.field
         fc = field.config
         self.origin0 = field.origin.detach().cpu().numpy().astype(np.float64)
@@ -218,13 +219,33 @@ class MapWindow:
 
     # -- where the window is ---------------------------------------------------------------
     def _color_start(self, start):
-        return np.round(start / _color_ratio(self.map.field.config)).astype(np.int64)
+        return np.round(start / _color_scale(self.map.field.config)).astype(np.int64)
+
+    def cover(self, lo, hi) -> WindowMove | None:
+        """Moves the window so that it holds the world box lo .. hi (`NerfMap.cover`) where
+        the box reaches past a closed face: re-centred on the box's centre along those axes
+        (`target_offset`, the reach being the box's half-width). Returns the `WindowMove`, or
+        None where it stays (no closed face, or the box is held)."""
+        offset = self._cover_offset(lo, hi)
+        return None if offset is None else self.move(offset)
+
+    def needs(self, lo, hi) -> bool:
+        """Whether `cover` would move the window (reads only the grid's bounds)."""
+        return self._cover_offset(lo, hi) is not None
+
+    def _cover_offset(self, lo, hi):
+        closed = self.map.closed_faces
+        if closed is None or not closed.any():
+            return None
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        offset = self.target_offset(0.5 * (lo + hi), 0.5 * (hi - lo))
+        return offset if offset.any() else None
 
     def target_offset(self, position, reach):
         """(3,) int vertex offset (x, y, z) that re-centres the window on `position` along the
-        axes where it is within `reach` (m; at most half the window less a step) of a closed
-        face or outside the grid, staying within the scene's bounds (plus padding) where the
-        window fits; zeros: stay."""
+        axes where it is within `reach` (m, one or per axis; at most half the window less a
+        step) of a closed face or outside the grid, staying within the scene's bounds (plus
+        padding) where the window fits; zeros: stay."""
         nerf_map = self.map
         field = nerf_map.field
         fc = field.config
@@ -234,6 +255,7 @@ class MapWindow:
         lo, hi = field.bounds()
         closed = nerf_map.closed_faces
         p = np.asarray(position, np.float64)[:3]
+        reach = np.broadcast_to(np.asarray(reach, np.float64), (3,))
         offset = np.zeros(3, np.int64)
         s_lo = np.asarray(scene["bounds_lo"], np.float64) - fc.padding
         s_hi = np.asarray(scene["bounds_hi"], np.float64) + fc.padding
@@ -241,7 +263,7 @@ class MapWindow:
             extent = hi[a] - lo[a]
             # A window narrower than twice the reach keeps the robot within a step of its
             # centre instead (it cannot keep the face out of range; the robot sees it).
-            r = min(reach, 0.5 * extent - self.step * fc.voxel_size)
+            r = min(reach[a], 0.5 * extent - self.step * fc.voxel_size)
             near = (
                 (closed[a, 0] and p[a] - lo[a] < r)
                 or (closed[a, 1] and hi[a] - p[a] < r)
@@ -262,7 +284,7 @@ class MapWindow:
         elsewhere its features are training noise, and the archive drops them)."""
         fc = self.map.field.config
         near = (sdf.abs() < fc.truncation) & self.map.observed.to(sdf.device)
-        ratio = _color_ratio(fc)
+        ratio = _color_scale(fc)
         r = int(np.ceil(ratio - 1e-6))
         # Per axis (separable): colour vertex c keeps if an SDF vertex within a colour voxel
         # of its nearest one, round(c * ratio) +- r, is near a surface.

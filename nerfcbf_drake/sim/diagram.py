@@ -217,17 +217,17 @@ def AddNerfSlam(
     `rig_depth_images[name]` (default: the station's depth images).
     `AddSafetyFilter(..., tracking_ok=slam.GetOutputPort("tracking_ok"))` makes the filter brake
     while tracking is unhealthy. `depth_sigma` is the sensor model's axial noise sigma(z) for
-    the staleness threshold (None: a perfect sensor). `map_window`: the map's window follows
-    the robot past the grid its build covered (`nerf.window`); False: it stays put, and what
-    lies beyond renders as a wall."""
-    from nerfcbf_drake.nerf.window import WindowConfig
+    the staleness threshold (None: a perfect sensor). `map_window`: the map grows past the
+    grid its build covered (`NerfMap.cover`: a dense map's window follows the robot, a block
+    map's grid extends); False: it does not grow, and what lies beyond renders as a wall."""
+    from nerfcbf_drake.nerf.map import GrowthConfig
     from nerfcbf_drake.slam.core import MappingConfig, NerfSlamCore
 
     core = NerfSlamCore(
         nerf_map,
         camera_config,
         seed=seed,
-        mapping=MappingConfig(window_config=WindowConfig(follow=map_window)),
+        mapping=MappingConfig(growth=GrowthConfig(grow=map_window)),
     )
     mounts = []
     if rig is not None and len(rig) > 1:

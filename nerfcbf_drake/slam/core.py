@@ -16,16 +16,17 @@ would bias the pose (the option exists for scenes with other lighting).
 
 Online mapping fuses each keyframe's depth into the SDF (C kernel, ~5 ms) and runs a few
 volume-rendering refinement steps over a window of recent keyframes per `map_step` call.
-Each keyframe also carves the space it observed into the map's observed grid (unknown space
+Each keyframe also carves the space it observed into the map's observed space (unknown space
 renders as occupied, `nerf.observed`), so an unmapped region opens up once it has been seen.
-A map on sparse blocks (a block build) fuses into its blocks instead, allocating blocks where a
-keyframe finds surfaces and growing its grid to the keyframe's frustum within the scene
-(`NerfMap.grow_blocks`): the map grows as the robot drives beyond what its build covered.
+How a keyframe is fused is the field's (`MapField.keyframe_fusion`: a dense grid with running
+weights beside it, or sparse blocks that allocate where a keyframe finds surfaces). Every
+frame, the map grows to hold the camera's surroundings (`NerfMap.cover`: a dense map's
+window moves, a block map's grid extends), so it grows as the robot drives beyond what its
+build covered.
 Tracking reads the last *committed* snapshot of the map, so a mapping step running on another
 thread never exposes a half-updated grid to the tracker or the predictor.
 """
 
-import dataclasses
 import threading
 from dataclasses import dataclass
 from dataclasses import field as dc_field
@@ -33,11 +34,9 @@ from dataclasses import field as dc_field
 import numpy as np
 import torch
 
-from nerfcbf_drake.nerf.block_fusion import frustum_boxes, fuse_blocks
-from nerfcbf_drake.nerf.blocks import BLOCK
-from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
+from nerfcbf_drake.nerf.map import GrowthConfig
+from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig
 from nerfcbf_drake.nerf.volume_render import pixel_rays_tensor
-from nerfcbf_drake.nerf.window import WindowConfig, shift_grid
 
 # Components of the world-frame twist (v, w) by name.
 DOF_INDEX = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
@@ -82,8 +81,8 @@ class MappingConfig:
     fuse_keyframes: bool = True  # fuse keyframe depth into the SDF at once.
     prior_weight: float = 8.0  # fusion weight the pretrained map counts for, per observed vertex.
     train: TrainConfig = dc_field(default_factory=lambda: TrainConfig(rays_per_batch=1024))
-    # How the map's window follows the robot past the build's box (`nerf.window`).
-    window_config: WindowConfig = dc_field(default_factory=WindowConfig)
+    # How the map grows past the build's box (`NerfMap.cover`).
+    growth: GrowthConfig = dc_field(default_factory=GrowthConfig)
 
 
 # An observed weight (`FastDepthRenderer.observed_weight`) at least this: all eight vertices
@@ -137,8 +136,10 @@ class NerfSlamCore:
         self._rays = pixel_rays_tensor(camera_config, nerf_map.device)
         self._keyframes = None
         self._trainer = None
-        self._weights = None
-        self._weights_cover_observed = False  # Weights 0 exactly where nothing was observed.
+        m = self.mapping
+        self.fusion = nerf_map.field.keyframe_fusion(
+            nerf_map, m.prior_weight, m.train.max_fusion_weight, m.fuse_keyframes
+        )
         self._frames_since_keyframe = 0
         self._last_keyframe_pose = None
         self._map_lock = threading.Lock()  # One mapping step at a time.
@@ -318,11 +319,11 @@ class NerfSlamCore:
         return d > m.keyframe_translation or np.arccos(np.clip(cos, -1, 1)) > m.keyframe_rotation
 
     def add_keyframe(self, color, depth, X_WC, counts_for_policy=True):
-        """Stores a keyframe (and fuses its depth into the SDF when configured).
+        """Stores a keyframe and fuses its depth into the map (`MapField.keyframe_fusion`;
+        a dense map with `fuse_keyframes` off only marks what it observed).
 
         `counts_for_policy=False` (another rig camera's frame at the same instant) leaves the
         keyframe policy's last pose and frame count to the tracked camera's keyframe."""
-        m = self.mapping
         depth = np.asarray(depth, np.float32)
         color = np.asarray(color, np.uint8)[..., :3]
         with self._map_lock:
@@ -336,34 +337,7 @@ class NerfSlamCore:
                 )
             else:
                 self._keyframes.add(depth, color, X_WC)
-            if self.map.on_blocks:
-                # Observed bits live in the blocks: a block map always fuses its keyframes.
-                self._fuse_blocks(depth, X_WC)
-            elif m.fuse_keyframes:
-                if self._weights is None:
-                    self._weights = torch.full(
-                        self.map.field.sdf.shape[2:], m.prior_weight, device=self.map.device
-                    )
-                    self._weights_cover_observed = self.map.observed is not None
-                    if self.map.observed is not None:
-                        # Unobserved vertices hold no evidence (+truncation by default):
-                        # the first frame that sees them sets their distance outright.
-                        self._weights[~self.map.observed.to(self.map.device)] = 0.0
-                self._fuse(depth, X_WC)
-            if self.map.observed is not None:
-                # What this keyframe saw is known from now on (renders: after the commit).
-                if m.fuse_keyframes and self._weights_cover_observed:
-                    # The vertices this fusion updated are those `observe` would mark (the
-                    # same kernel on the same frame; an unobserved vertex starts at weight 0
-                    # and gains > 0), so the fused weights say it without a second fusion.
-                    self.map.observed = self.map.observed.to(self.map.device) | (self._weights > 0)
-                else:
-                    self.map.observe(
-                        depth[None],
-                        np.asarray(X_WC)[None],
-                        self.camera_config,
-                        free_depth=self.free_depth,
-                    )
+            self.fusion.fuse(depth, np.asarray(X_WC), self.camera_config, self.free_depth)
         if counts_for_policy:
             self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
             self._frames_since_keyframe = 0
@@ -414,91 +388,8 @@ class NerfSlamCore:
         near = (distance <= radius) & (
             steep | (distance <= body_radius + np.sqrt(3.0) * fc.voxel_size)
         )
-        box = (slice(z0, z1), slice(y0, y1), slice(x0, x1))
-        if self.map.on_blocks:
-            return self._assume_free_blocks(near, (x0, y0, z0))
-        with self._map_lock, torch.no_grad():
-            observed = self.map.observed.to(field.device)
-            mark = near & ~observed[box]
-            field.sdf[0, 0][box][mark] = fc.truncation
-            observed[box] |= mark
-            self.map.observed = observed
-            if self._weights is not None:
-                self._weights[box][mark] = 0.0
-        return int(mark.sum())
-
-    def _assume_free_blocks(self, near, start) -> int:
-        """`assume_free` on a map on sparse blocks: the (nz, ny, nx) box `near` (vertex
-        indices from `start`, x y z) marks what to open; its unobserved vertices are written
-        into their blocks (allocated if need be) as observed free space at weight 0."""
-        field = self.map.field
-        grid = field.grid
-        k, j, i = near.nonzero(as_tuple=True)
-        ijk = torch.stack([i + start[0], j + start[1], k + start[2]], -1)
-        if not len(ijk):
-            return 0
-        self.map.frozen_snapshots = True
-        with self._map_lock, torch.no_grad():
-            _, observed = grid.vertex_values(ijk)
-            ijk = ijk[~observed]
-            if not len(ijk):
-                return 0
-            grid.ensure_weights(self.mapping.prior_weight)
-            slot = grid.allocate(ijk // BLOCK)  # Each vertex's block's slot.
-            li, lj, lk = (ijk % BLOCK).unbind(-1)
-            grid.sdf[slot, lk, lj, li] = grid.truncation
-            grid.observed[slot, lk, lj, li] = True
-            grid.weight[slot, lk, lj, li] = 0.0
-            field.sync()
-        return int(len(ijk))
-
-    def _fuse(self, depth, X_WC):
-        """Fuses a keyframe into the SDF and the weights. With `free_depth`, its no-return
-        pixels also open the space they cross that nothing had observed (weight 0), and only
-        that (`fuse_frames(free_unseen_only=True)`): a ray that returns nothing passes beside
-        thin things (poles) whose vertices project into its pixel, and must not erase what
-        the map holds."""
-        self._weights = fuse_frames(
-            self.map.field,
-            depth[None],
-            np.asarray(X_WC)[None],
-            self.camera_config,
-            weights=self._weights,
-            max_weight=self.mapping.train.max_fusion_weight,
-            free_depth=self.free_depth,
-            free_unseen_only=True,
-        )
-
-    def _fuse_blocks(self, depth, X_WC):
-        """`_fuse` on a map on sparse blocks (`nerf.block_fusion`): the grid first grows to
-        the frame's frustum within the scene (`NerfMap.grow_blocks`), fusion allocates the
-        blocks the frame finds surfaces in, and the field (and so its trainer) follows the
-        grown pool. The build's weights were dropped: each observed vertex resumes at
-        `prior_weight`, as on a dense map."""
-        field = self.map.field
-        grid = field.grid
-        # Readers must not see the grid change under them: from the first fusion on, every
-        # snapshot is a frozen copy, and the live one is replaced by such a copy at once.
-        first = not self.map.frozen_snapshots
-        self.map.frozen_snapshots = True
-        grid.ensure_weights(self.mapping.prior_weight)
-        X = np.asarray(X_WC, np.float64)[None]
-        box = frustum_boxes(depth[None], X, self.camera_config, grid.truncation, self.free_depth)[0]
-        if np.all(box[0] <= box[1]):
-            self.map.grow_blocks(box[0], box[1])
-        fuse_blocks(
-            grid,
-            depth[None],
-            X,
-            self.camera_config,
-            max_weight=self.mapping.train.max_fusion_weight,
-            free_depth=self.free_depth,
-            free_unseen_only=True,
-            threads=1,
-        )
-        field.sync()
-        if first:
-            self.map.commit()
+        with self._map_lock:
+            return self.fusion.assume_free(near, (x0, y0, z0))
 
     @property
     def free_depth(self) -> float:
@@ -526,17 +417,7 @@ class NerfSlamCore:
             if self._trainer is None:
                 # Seeded ray samples: online mapping, and so a NeRF episode, is a function
                 # of its inputs, not of torch's (randomly seeded) global RNG.
-                train = self.mapping.train
-                if self.map.on_blocks:
-                    # No guided samples (`block_field`), colour only where the blocks hold
-                    # it, and regularised where the rays saw surfaces: a step changes only
-                    # blocks near them, so a commit rebuilds only those.
-                    train = dataclasses.replace(
-                        train,
-                        n_guided=0,
-                        eikonal_near_surface=True,
-                        w_color=train.w_color if self.map.field.has_color else 0.0,
-                    )
+                train = self.map.field.train_config(self.mapping.train, online=True)
                 self._trainer = MapTrainer(self.map.field, train, seeded_ray_samples=True)
             n = len(self._keyframes)
             window = list(range(max(0, n - self.mapping.window), n))
@@ -544,31 +425,38 @@ class NerfSlamCore:
             for _ in range(iterations or self.mapping.iterations_per_call):
                 losses = self._trainer.step(self._keyframes, window)
             if commit:
-                # Within the lock: a window move (`follow`) never interleaves with a commit.
+                # Within the lock: a growth (`cover`) never interleaves with a commit.
                 self.map.commit()
         return losses
 
-    def follow(self, X_WC):
-        """Moves the map's window with the camera at `X_WC` when it nears a face of the grid
-        behind which the scene goes on (`NerfMap.follow`, `nerf.window`), carrying the fusion
-        weights and the optimiser's moments along, and commits. Returns whether it moved."""
-        # Decided without the lock (only this thread moves the window): a background
-        # refinement holds it, and most frames need no move.
-        offset = self.map.window_offset(
-            np.asarray(X_WC)[:3, 3], self.camera_config.depth_max, self.mapping.window_config
+    def cover(self, X_WC) -> bool:
+        """Grows the map to hold the camera's surroundings at `X_WC` (`NerfMap.cover`: the
+        box of `GrowthConfig.reach`, by default depth_max plus a truncation, around the camera
+        centre; a dense map's window moves where that box reaches past a closed face, a block
+        map's grid extends to it), carries the fusion weights and the optimiser's moments
+        along, and commits. Nothing with `GrowthConfig.grow` off. Returns whether it grew."""
+        growth_config = self.mapping.growth
+        if not growth_config.grow:
+            return False
+        reach = growth_config.reach or (
+            self.camera_config.depth_max + self.map.field.config.truncation
         )
-        if offset is None:
+        centre = np.asarray(X_WC, np.float64)[:3, 3]
+        lo, hi = centre - reach, centre + reach
+        # Decided without the lock (only this thread grows the map): a background refinement
+        # holds it, and most frames need no growth.
+        if not self.map.needs_cover(lo, hi):
             return False
         with self._map_lock:
-            moved = self.map.window.move(offset)
-            if self._weights is not None:
-                self._weights = shift_grid(self._weights, moved.offset, 0.0)
-                # Vertices that come back from the archive count as the prior did.
-                self._weights[moved.entered & self.map.observed] = self.mapping.prior_weight
+            growth = self.map.cover(lo, hi)
+            if growth is None:
+                return False
+            self.fusion.follow(growth)
             if self._trainer is not None:
-                # The optimiser's moments move with their vertices: a fresh Adam would take
-                # full learning-rate steps on every vertex it touches next.
-                self._trainer.follow_window(moved.offset, moved.colour_offset)
+                # The optimiser's moments follow their vertices: a fresh Adam would take full
+                # learning-rate steps on every vertex it touches next.
+                self._trainer.follow_growth(growth)
+            # Within the lock: a growth never interleaves with a commit.
             self.map.commit()
         return True
 
@@ -586,7 +474,7 @@ class NerfSlamCore:
         inline, a mapping step). Returns whether a keyframe was added."""
         self.frame_count += 1
         self._frames_since_keyframe += 1
-        self.follow(X_WC)
+        self.cover(X_WC)
         if not self.should_add_keyframe(X_WC):
             return False
         self.add_keyframe(color, depth, X_WC)

@@ -103,7 +103,9 @@ SLAM_HEALTH_NAMES = (
     "unverified",  # 1 when the view could not verify the pose (dead reckoning), 0 when it did.
     "odometry_error",  # tracked vs odometry translation over the window (m).
     "odometry_yaw_error",  # likewise, yaw (rad).
-    "window_moves",  # times the map's window has followed the robot so far (`nerf.window`).
+    # times the map grew past its box so far (`NerfMap.cover`: a dense map's window moved with
+    # the robot, a block map's grid extended).
+    "window_moves",
 )
 RELOCALISE_CODES = {"": 0.0, "confirmed": 1.0, "diverged": 2.0, "lost": 3.0}
 

@@ -685,7 +685,7 @@ class NerfSlam(LeafSystem):
                 float(unverified),
             ]
             + (list(odometry_error[:2]) if odometry_error is not None else [np.nan, np.nan])
-            + [float(self.core.map.window.moves if self.core.map.window else 0)]
+            + [float(self.core.map.growths)]
         )
         self.health_rows.append(row)
         discrete_state.set_value(self._ok_index, [float(ok)])
@@ -787,16 +787,16 @@ class NerfSlam(LeafSystem):
         the dead-reckoning limit of its start, where the map holds nothing of the view (a
         start outside what the build explored, or in a region it never saw), the map starts
         from this frame at the motion model's pose from the given start, as a SLAM system
-        initialises: the window moves onto the start when it lies outside the grid
-        (`NerfSlamCore.follow`), and this frame (and the rig's) are fused as the first
-        keyframes and committed. Without it no frame
-        is ever verified there (each reaches beyond the mapped space), so tracking never
+        initialises: the map grows to hold the start's surroundings (`NerfSlamCore.cover`:
+        a dense map's window moves onto a start outside its grid), and this frame (and the
+        rig's) are fused as the first keyframes and committed. Without it no frame is ever
+        verified there (each reaches beyond the mapped space), so tracking never
         becomes healthy and the filter brakes for good. Everything the frame did not see
         stays unknown (solid to the filter). Returns whether it bootstrapped."""
         if not self.unmapped_view(depth, X_start):
             return False
         outside = not self.core.map.covers(X_start[:3, 3])[0]
-        moved = self.core.follow(X_start)  # Commits after a move.
+        moved = self.core.cover(X_start)  # Commits after a growth.
         self.core.add_keyframe(color, depth, X_start)
         self._add_rig_keyframes(context, frame_tick, X_start)
         # What no level camera of the ring sees, steeply above and below the start, is free
@@ -817,7 +817,7 @@ class NerfSlam(LeafSystem):
             "the start lies outside its grid"
             if outside
             else "the view reaches only space its build never observed",
-            "; the map's window moved onto the start" if moved else "",
+            "; the map grew to hold the start" if moved else "",
         )
         return True
 
