@@ -141,26 +141,19 @@ class FieldDensity(DensityField):
         self._frozen = None
 
     def freeze(self):
-        if hasattr(self.field, "frozen"):  # A map on blocks: a frozen copy of its grid.
-            copy = self.field.frozen
-        elif hasattr(self.field, "query_sdf_from"):
-            copy = self.field.sdf.detach().clone
-        else:
+        """Takes a frozen copy of a map's field (`MapField.frozen_sdf`); nothing for a field
+        that has no such copy (it only answers `query_density`)."""
+        if not hasattr(self.field, "frozen_sdf"):
             return
         with self.lock if self.lock is not None else contextlib.nullcontext():
-            self._frozen = copy()
+            self._frozen = self.field.frozen_sdf()
 
     def density(self, points):
         if isinstance(points, torch.Tensor):
             points = points.to(self.field.device)
-            if hasattr(self.field, "frozen"):
-                frozen = self._frozen if self._frozen is not None else self.field.frozen()
-                return sdf_to_density(frozen.query_sdf(points, detach_pool=True), self.beta)
-            if hasattr(self.field, "query_sdf_from"):
-                grid = (
-                    self._frozen if self._frozen is not None else (self.field.sdf.detach().clone())
-                )
-                return sdf_to_density(self.field.query_sdf_from(grid, points), self.beta)
+            if hasattr(self.field, "frozen_sdf"):
+                sdf = self._frozen if self._frozen is not None else self.field.frozen_sdf()
+                return sdf_to_density(sdf(points), self.beta)
             return self.field.query_density(points)
         p = torch.as_tensor(np.asarray(points, np.float32), device=self.field.device)
         with torch.no_grad():

@@ -40,7 +40,7 @@ its blocks (`BlockKeyframeFusion`), and it grows past its build by extending the
 """
 
 import dataclasses
-from typing import ClassVar, Optional
+from typing import Callable, ClassVar, Optional
 
 import numpy as np
 import torch
@@ -484,6 +484,11 @@ class BlockSdfField(torch.nn.Module):
             self.sdf.clamp_(-t, t)
 
     # -- the MapField interface ----------------------------------------------------------
+    def frozen_sdf(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The SDF of a frozen copy of the grid (`frozen`), its pool detached (`MapField`)."""
+        copy = self.frozen()
+        return lambda points: copy.query_sdf(points, detach_pool=True)
+
     def has_observed(self, observed: Optional[torch.Tensor]) -> bool:
         """Always: the observed bits live in the blocks (`observed` must be None)."""
         _no_mask_beside(observed)

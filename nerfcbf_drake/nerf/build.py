@@ -175,9 +175,6 @@ def explored_bounds(scene, poses, sensor_range, heights=()):
     return box_lo, box_hi
 
 
-BUILD_STORAGES = ("dense", "blocks")  # BuildConfig.storage (`_STORAGES`, below)
-
-
 def grid_vertices(lo, hi, field_config):
     """How many SDF vertices an `SdfGridField` over [lo, hi] with this config holds."""
     extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64) + 2 * field_config.padding
@@ -517,6 +514,7 @@ _STORAGES = {
     "dense": _Storage(_check_dense_build, _plan_dense, _fuse_dense_map, ""),
     "blocks": _Storage(_check_block_build, _plan_blocks, _fuse_block_map, "_blocks"),
 }
+BUILD_STORAGES = tuple(_STORAGES)  # BuildConfig.storage
 
 
 def unobserve_boxes(nerf_map, boxes):

@@ -26,7 +26,7 @@ grows past its build as a window moving over a block archive (`window.MapWindow`
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import Callable, ClassVar, Optional
 
 import numpy as np
 import torch
@@ -110,6 +110,7 @@ class SdfGridField(torch.nn.Module):
     `map_field.MapField`)."""
 
     storage: ClassVar[str] = "dense"
+    origin: torch.Tensor  # A buffer: (3,) world position of vertex (0, 0, 0).
 
     def __init__(self, lo, hi, config=None, device="cpu"):
         """Allocates an empty map (sdf = +truncation everywhere) covering [lo, hi] + padding.
@@ -235,6 +236,11 @@ class SdfGridField(torch.nn.Module):
             self.sdf.clamp_(-t, t)
 
     # -- the MapField interface ----------------------------------------------------------
+    def frozen_sdf(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The SDF of a detached copy of the grid at its current origin (`MapField`)."""
+        grid, origin = self.sdf.detach().clone(), self.origin.detach().clone()
+        return lambda points: self.query_sdf_from(grid, points, origin)
+
     def has_observed(self, observed: Optional[torch.Tensor]) -> bool:
         """Whether the map keeps an observed mask beside the grid (without one every vertex
         counts as observed: maps saved before the mask existed)."""

@@ -13,7 +13,7 @@ Per-storage state that lives beside the field (the dense map's observed mask) is
 as `observed`: None for a field that keeps it itself.
 """
 
-from typing import TYPE_CHECKING, Any, ClassVar, Optional, Protocol
+from typing import Any, Callable, ClassVar, Optional, Protocol
 
 import numpy as np
 import torch
@@ -23,11 +23,10 @@ class CheckpointMismatch(ValueError):
     """A checkpoint's entries do not agree with each other (`MapField.from_checkpoint`)."""
 
 
-if TYPE_CHECKING:
-    from nerfcbf_drake.nerf.depth_renderer import FastRenderConfig
-    from nerfcbf_drake.nerf.field import FieldConfig
-    from nerfcbf_drake.nerf.map import NerfMap
-    from nerfcbf_drake.nerf.train import TrainConfig
+# The interface names the types of the modules that implement and call it (FieldConfig,
+# FastRenderConfig, TrainConfig, NerfMap) as `Any`: importing them here, even for type
+# checking only, would make those modules and this one import each other.
+Config = Any
 
 
 class RenderSnapshot(Protocol):
@@ -113,7 +112,7 @@ class MapField(Protocol):
     checkpoint, whatever its storage (see the module docstring)."""
 
     storage: ClassVar[str]  # The checkpoint's storage tag ("dense", "blocks").
-    config: "FieldConfig"
+    config: Config  # field.FieldConfig
     origin: torch.Tensor  # (3,) world position of vertex (0, 0, 0).
     sdf: torch.nn.Parameter  # The SDF parameter the trainer's optimiser steps.
     color_grid: torch.nn.Parameter  # The colour features the trainer's optimiser steps.
@@ -139,6 +138,12 @@ class MapField(Protocol):
 
     def query_color(self, points: torch.Tensor) -> torch.Tensor: ...
 
+    def frozen_sdf(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The SDF of a frozen copy of the field (taken now), as a function of (..., 3) world
+        points differentiable in the points only: for a reader that must not see the field
+        change under it while another thread trains it (the density baselines)."""
+        ...
+
     # -- unknown space ---------------------------------------------------------------
     def has_observed(self, observed: Optional[torch.Tensor]) -> bool:
         """Whether the map tells observed from unobserved space (`observed`: the map's
@@ -152,7 +157,7 @@ class MapField(Protocol):
     # -- readers ---------------------------------------------------------------------
     def render_snapshot(
         self,
-        config: "FastRenderConfig",
+        config: Config,  # depth_renderer.FastRenderConfig
         observed: Optional[torch.Tensor],
         closed_faces: Optional[np.ndarray],
         previous: Optional[RenderSnapshot],
@@ -166,11 +171,11 @@ class MapField(Protocol):
         ...
 
     # -- training --------------------------------------------------------------------
-    def check_trainable(self, config: "TrainConfig") -> None:
+    def check_trainable(self, config: Config) -> None:
         """Raises ValueError for a training configuration this field cannot train."""
         ...
 
-    def train_config(self, config: "TrainConfig", online: bool) -> "TrainConfig":
+    def train_config(self, config: Config, online: bool) -> Config:
         """`config` as this field trains it, in a build or (`online`) on keyframes."""
         ...
 
@@ -191,12 +196,12 @@ class MapField(Protocol):
         ...
 
     # -- growth and fusion -----------------------------------------------------------
-    def grower(self, nerf_map: "NerfMap") -> MapGrowth:
+    def grower(self, nerf_map: Any) -> MapGrowth:
         """How `nerf_map`, holding this field, grows past its build."""
         ...
 
     def keyframe_fusion(
-        self, nerf_map: "NerfMap", prior_weight: float, max_weight: float, fuse: bool
+        self, nerf_map: Any, prior_weight: float, max_weight: float, fuse: bool
     ) -> KeyframeFusion:
         """Online keyframe fusion into `nerf_map` (`prior_weight`: the fusion weight each
         vertex the map observed before counts for; `fuse` False: keyframes only mark what
