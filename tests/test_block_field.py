@@ -616,3 +616,56 @@ def test_a_map_on_blocks_maps_online_in_every_mode_and_grows_its_grid_instead_of
     # grid it has is the one it was built on, larger).
     assert nerf_map.growths == 1 and nerf_map.field.grid is grid
     assert all(n >= m for n, m in zip(grid.shape, shape)) and grid.shape != shape
+
+
+def test_the_eikonal_vertices_near_surface_points_are_the_same_on_both_storages():
+    """`MapField.eikonal_values(near=...)`: from the same generator, the dense grid and its
+    blocks (every block allocated) draw the same vertices around the points, so their
+    values agree; the vertices lie within the reach of a point."""
+    field, weights, _, _ = fused_pair(4)
+    blocks = BlockSdfField(every_block_allocated(field, weights), CONFIG)
+    near = torch.tensor([[1.0, 1.2, 0.8], [2.5, 0.6, 1.1]])
+    a, b = (
+        f.eikonal_values(500, torch.Generator().manual_seed(3), near, 2) for f in (field, blocks)
+    )
+    assert a.shape == b.shape == (7, 500)
+    np.testing.assert_allclose(a.detach().numpy(), b.detach().numpy(), atol=1e-6)
+    # The centres (row 0) are vertices within 2 voxels (per axis) of a point.
+    v = CONFIG.voxel_size
+    points = field.vertex_points().reshape(-1, 3)
+    sdf = field.sdf.detach().reshape(-1)
+    gap = (points[:, None] - near[None]).abs().amax(-1).min(-1).values
+    within = set(np.round(sdf[gap <= 2.5 * v].numpy(), 6).tolist())
+    assert set(np.round(a[0].detach().numpy(), 6).tolist()) <= within
+    # Without points: vertices anywhere inside (the build's rule), others than near them.
+    anywhere = field.eikonal_values(500, torch.Generator().manual_seed(3))
+    assert anywhere.shape == (7, 500) and not torch.equal(anywhere, a)
+
+
+def test_a_map_that_may_not_grow_keeps_its_grid_and_one_that_may_grows_it():
+    """`GrowthConfig.grow = False` (`--fixed-map-window`): the map does not grow, on blocks as
+    on a dense map; with it, `NerfSlamCore.cover` extends a block map's grid to the
+    camera's surroundings within the scene."""
+    from nerfcbf_drake.nerf.map import GrowthConfig, NerfMap
+    from nerfcbf_drake.sensing.camera import cbf_camera_config
+    from nerfcbf_drake.slam.core import MappingConfig, NerfSlamCore
+
+    _, _, grid, _ = fused_pair(4)
+    nerf_map = NerfMap(
+        BlockSdfField(grid, CONFIG),
+        scene={"bounds_lo": [-5.0, -5.0, -1.0], "bounds_hi": [9.0, 9.0, 3.0]},
+    )
+    shape, X = grid.shape, room_frames(4)[1][0]
+    fixed = NerfSlamCore(
+        nerf_map, cbf_camera_config(), mapping=MappingConfig(growth=GrowthConfig(grow=False))
+    )
+    assert not fixed.cover(X) and grid.shape == shape and nerf_map.growths == 0
+    core = NerfSlamCore(nerf_map, cbf_camera_config())
+    assert core.cover(X) and nerf_map.growths == 1 and grid.shape != shape
+    lo, hi = nerf_map.field.bounds()
+    reach = cbf_camera_config().depth_max + CONFIG.truncation
+    want_lo = np.maximum(X[:3, 3] - reach, [-5.0, -5.0, -1.0])
+    want_hi = np.minimum(X[:3, 3] + reach, [9.0, 9.0, 3.0])
+    assert np.all(lo <= want_lo + 1e-6) and np.all(hi >= want_hi - 1e-6)
+    assert not core.cover(X)  # Held now: nothing more to grow.
+    assert nerf_map.renderer.field_view is not nerf_map.field  # Snapshots frozen from then on.

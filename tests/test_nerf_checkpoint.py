@@ -160,3 +160,27 @@ def test_saved_maps_are_compressed_and_plain_files_still_load(saved, tmp_path):
     for name, tensor in a.field.state_dict().items():
         assert torch.equal(tensor, b.field.state_dict()[name])
     assert torch.equal(a.observed, b.observed)
+
+
+def test_the_storage_tag_picks_the_field_and_a_file_without_one_is_dense(saved, tmp_path):
+    """A checkpoint names its field's storage (`MapField.storage`); a dense file written
+    before the tag existed (the shipped maps) loads as dense; an unknown one is refused."""
+    from nerfcbf_drake.nerf.checkpoint import _checksum
+    from nerfcbf_drake.nerf.field import SdfGridField
+
+    payload = read_payload(saved)
+    assert payload["storage"] == "dense"
+    original = load_map(saved)
+    for name, storage in (("untagged.pt", None), ("hashed.pt", "hashed")):
+        edited = dict(payload)
+        edited.pop("storage")
+        if storage is not None:
+            edited["storage"] = storage
+        edited["checksum"] = _checksum(edited)
+        torch.save(edited, tmp_path / name)
+    untagged = load_map(tmp_path / "untagged.pt")
+    assert isinstance(untagged.field, SdfGridField)
+    assert torch.equal(untagged.field.sdf, original.field.sdf)
+    assert torch.equal(untagged.observed, original.observed)
+    with pytest.raises(MapCheckpointError, match="storage 'hashed', this code reads dense, blocks"):
+        load_map(tmp_path / "hashed.pt")
