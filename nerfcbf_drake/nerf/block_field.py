@@ -654,7 +654,7 @@ class BlockSnapshot:
     field_sdf = sdf = skip = sdf_np = skip_np = None  # No dense copy.
 
     def __init__(self, field, closed_faces, previous, freeze, backend):
-        if backend != "c":
+        if backend() != "c":
             raise ValueError(
                 "a map on sparse blocks renders with the C kernel only (CPU, "
                 "the compiled extension)"

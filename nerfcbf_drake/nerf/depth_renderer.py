@@ -281,7 +281,7 @@ class FastDepthRenderer:
             self.closed_faces,
             None if previous is None else previous.snapshot,
             self.freeze,
-            self.backend,
+            lambda: self.backend,  # Asked only where it matters (it raises for a missing "c").
         )
         self._rays_cache = {}
 

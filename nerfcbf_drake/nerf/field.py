@@ -351,7 +351,7 @@ class DenseSnapshot:
     def __init__(self, field, config, observed, closed_faces, previous, backend):
         fc = field.config
         band = BAND_BETAS * fc.beta
-        to_blocks = config.storage == "blocks" and backend == "c"
+        to_blocks = config.storage == "blocks" and backend() == "c"
         self.field = field
         self.observed = observed
         self._observed_grid = None

@@ -162,9 +162,10 @@ class MapField(Protocol):
         closed_faces: Optional[np.ndarray],
         previous: Optional[RenderSnapshot],
         freeze: bool,
-        backend: str,
+        backend: Callable[[], str],
     ) -> RenderSnapshot:
-        """A snapshot for the renderer (`backend` "c" or "torch"): unobserved space and the
+        """A snapshot for the renderer (`backend()`: "c" or "torch", what it will march with;
+        asked only where the snapshot depends on it): unobserved space and the
         closed faces solid; `previous` (the last snapshot of this field) lets it rebuild
         only what changed; `freeze`: the snapshot must be a copy (a writer changes the
         field in place)."""
