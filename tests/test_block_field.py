@@ -661,6 +661,8 @@ def test_a_map_that_may_not_grow_keeps_its_grid_and_one_that_may_grows_it():
     )
     assert not fixed.cover(X) and grid.shape == shape and nerf_map.growths == 0
     core = NerfSlamCore(nerf_map, cbf_camera_config())
+    cam = cbf_camera_config()
+    before, version = nerf_map.render_depth(X[None], cam), nerf_map.version
     assert core.cover(X) and nerf_map.growths == 1 and grid.shape != shape
     lo, hi = nerf_map.field.bounds()
     reach = cbf_camera_config().depth_max + CONFIG.truncation
@@ -668,4 +670,9 @@ def test_a_map_that_may_not_grow_keeps_its_grid_and_one_that_may_grows_it():
     want_hi = np.minimum(X[:3, 3] + reach, [9.0, 9.0, 3.0])
     assert np.all(lo <= want_lo + 1e-6) and np.all(hi >= want_hi - 1e-6)
     assert not core.cover(X)  # Held now: nothing more to grow.
-    assert nerf_map.renderer.field_view is not nerf_map.field  # Snapshots frozen from then on.
+    # The last snapshot stays a consistent view of the map before it grew (no commit on the
+    # control thread: the next one, after fusion or training, shows the grown grid).
+    assert nerf_map.version == version
+    np.testing.assert_array_equal(nerf_map.render_depth(X[None], cam), before)
+    nerf_map.commit()
+    assert nerf_map.renderer.origin.tolist() == nerf_map.field.origin.tolist()

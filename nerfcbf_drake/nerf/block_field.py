@@ -701,7 +701,12 @@ class BlockSnapshot:
 
 class GridExtension:
     """A block grid's growth (`map_field.Growth`): tables re-indexed, every allocated block in
-    its pool slot, so per-slot state stays as it is."""
+    its pool slot, so per-slot state stays as it is. The last snapshot (a frozen copy, or the
+    live field before online mapping first fuses) stays consistent; the next commit, after
+    fusion or training, shows the grown grid (a full render-block rebuild, kept off the
+    control thread where mapping runs on its own)."""
+
+    commit_now = False
 
     def carry(self, values: torch.Tensor, colour: bool = False) -> torch.Tensor:
         del colour
@@ -749,15 +754,11 @@ class BlockGrowth:
     def cover(self, lo, hi) -> Optional[GridExtension]:
         """Grows the grid to cover the world box lo .. hi within the scene's bounds; what it
         gains is unknown (solid to renders) until a frame observes it. The field follows
-        (`BlockSdfField.sync`); from the first growth on, snapshots are frozen copies (the
-        caller commits). None: the grid already covered the box, or the map has no scene
-        bounds."""
+        (`BlockSdfField.sync`). None: the grid already covered the box, or the map has no
+        scene bounds."""
         extension = self._extension(lo, hi)
         if extension is None:
             return None
-        # Readers must not see the grid change under them: from now on every snapshot is a
-        # frozen copy (the caller commits one after the growth).
-        self.map.frozen_snapshots = True
         self.map.field.grid.extend(*extension)
         self.map.field.sync()
         return GridExtension()

@@ -65,6 +65,11 @@ class Growth(Protocol):
     """What one `MapGrowth.cover` changed, for the state kept per vertex beside the field
     (fusion weights, the optimiser's moments) to follow it."""
 
+    # Whether readers need a new snapshot at once (a dense map's window moved: its last
+    # snapshot shows the old window); False: the last snapshot stays a consistent view of
+    # the map before the growth, and the next commit shows what it gained (unknown space).
+    commit_now: bool
+
     def carry(self, values: torch.Tensor, colour: bool = False) -> torch.Tensor:
         """A (1, C, ...) per-vertex tensor of the SDF grid (`colour`: of the colour grid) as
         it reads after the growth: moved with a window, or `values` itself where the

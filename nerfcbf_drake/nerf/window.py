@@ -48,6 +48,7 @@ class WindowMove:
     offset: np.ndarray
     colour_offset: np.ndarray
     entered: torch.Tensor
+    commit_now: bool = True  # Renders must see the moved window at once.
 
     def carry(self, values: torch.Tensor, colour: bool = False) -> torch.Tensor:
         """A (1, C, nz, ny, nx) tensor on the SDF (or `colour`: the colour) grid's vertices

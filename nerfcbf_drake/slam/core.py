@@ -434,7 +434,8 @@ class NerfSlamCore:
         box of `GrowthConfig.reach`, by default depth_max plus a truncation, around the camera
         centre; a dense map's window moves where that box reaches past a closed face, a block
         map's grid extends to it), carries the fusion weights and the optimiser's moments
-        along, and commits. Nothing with `GrowthConfig.grow` off. Returns whether it grew."""
+        along, and commits where readers need it at once (`Growth.commit_now`: a moved
+        window). Nothing with `GrowthConfig.grow` off. Returns whether it grew."""
         growth_config = self.mapping.growth
         if not growth_config.grow:
             return False
@@ -456,8 +457,9 @@ class NerfSlamCore:
                 # The optimiser's moments follow their vertices: a fresh Adam would take full
                 # learning-rate steps on every vertex it touches next.
                 self._trainer.follow_growth(growth)
-            # Within the lock: a growth never interleaves with a commit.
-            self.map.commit()
+            if growth.commit_now:
+                # Within the lock: a growth never interleaves with a commit.
+                self.map.commit()
         return True
 
     def process(self, color, depth, X_WC_guess, map_inline=True):
