@@ -78,8 +78,9 @@ class TeleopConfig:
     )
     map_window: bool = option(
         True,
-        help="keep the NeRF map's grid where its build put it (default: it follows the robot "
-        "past that region; beyond a fixed one the robot sees a wall)",
+        help="keep the NeRF map's grid where its build put it (default: the map grows past "
+        "that region with what the robot sees, a dense map's window moving, a block map's grid "
+        "extending; beyond a fixed one the robot sees a wall)",
         flag="--fixed-map-window",
     )
     # "blocks": nerf.blocks.RenderBlocks, the same depths with less memory where the map is

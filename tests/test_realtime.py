@@ -116,12 +116,12 @@ def test_the_inbox_keeps_order_and_drops_the_oldest_keyframe_when_full():
     color, depth = np.zeros((2, 2, 3), np.uint8), np.ones((2, 2), np.float32)
     for k in range(3):
         inbox.put_keyframe(color, depth + k, np.eye(4))
-    inbox.put_follow(np.eye(4))
-    assert inbox.dropped == 1 and inbox.keyframes == 2 and inbox.follow_pending
+    inbox.put_cover(np.eye(4))
+    assert inbox.dropped == 1 and inbox.keyframes == 2 and inbox.cover_pending
     items = inbox.take()
     assert [item.keyframes for item in items] == [1, 1, 0]
     np.testing.assert_array_equal([item.depth[0, 0] for item in items[:2]], [2.0, 3.0])
-    assert inbox.keyframes == 0 and not inbox.follow_pending and len(inbox) == 0
+    assert inbox.keyframes == 0 and not inbox.cover_pending and len(inbox) == 0
 
 
 def test_loop_timing_adds_the_parts_up():

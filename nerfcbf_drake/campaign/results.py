@@ -98,8 +98,8 @@ COLUMNS = (
     (
         "window_moves",
         "int64",
-        "times the NeRF map's window followed the robot past the grid "
-        "its build covered (nerf.window); 0 with ground-truth foresight",
+        "times the NeRF map grew past the grid its build covered (a dense map's window "
+        "moved, a block map's grid extended: NerfMap.cover); 0 with ground-truth foresight",
     ),
     ("steps", "int64", "control steps logged"),
     ("step_ms_p50", "float64", "filter step time, median, ms"),

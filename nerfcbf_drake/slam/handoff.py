@@ -1,7 +1,7 @@
 """The hand-off from the control thread to the mapping side, and what the mapping side did.
 
 With `--mapping thread` the control thread never touches the live map: it decides which
-frames become keyframes and when the map's window should follow the camera, and puts those
+frames become keyframes and when the map must grow to hold the camera's surroundings, and puts those
 decisions into a `MappingInbox` (an append to a deque: O(1), no lock the mapping thread holds
 while it trains). The mapping thread takes everything queued, in order, before each
 refinement step: window moves, keyframe insertion and fusion, then training and the commit
@@ -39,8 +39,9 @@ class MappingCore(Protocol):
     def add_keyframe(self, color: Any, depth: Any, X_WC: Any, counts_for_policy: bool) -> None:
         """Inserts and fuses a keyframe (under the map lock)."""
 
-    def follow(self, X_WC: Any) -> bool:
-        """Moves the map's window with a camera at `X_WC` if need be (and commits)."""
+    def cover(self, X_WC: Any) -> bool:
+        """Grows the map to hold a camera at `X_WC`'s surroundings if need be (and commits
+        where readers need it)."""
 
     def take_inbox(self) -> int:
         """Applies the inbox; returns the keyframes added."""
@@ -67,22 +68,22 @@ class KeyframeItem:
 
 
 @dataclass
-class FollowItem:
-    """Move the map's window with a camera at `X_WC` if it nears a closed face."""
+class CoverItem:
+    """Grow the map to hold the surroundings of a camera at `X_WC` (`NerfSlamCore.cover`)."""
 
     X_WC: np.ndarray
     keyframes = 0
 
     def apply(self, core: MappingCore) -> int:
-        core.follow(self.X_WC)
+        core.cover(self.X_WC)
         return 0
 
 
-InboxItem = Union[KeyframeItem, FollowItem]
+InboxItem = Union[KeyframeItem, CoverItem]
 
 
 class MappingInbox:
-    """Keyframes and window-follow requests from the control thread, taken in order by the
+    """Keyframes and growth requests from the control thread, taken in order by the
     mapping side. Its lock guards the queue alone, held for an append or a swap (never while
     anything maps), so `put_*` never waits for mapping."""
 
@@ -102,8 +103,8 @@ class MappingInbox:
             return sum(item.keyframes for item in self._items)
 
     @property
-    def follow_pending(self) -> bool:
-        """Whether a window-follow request waits (the control thread asks once per move)."""
+    def cover_pending(self) -> bool:
+        """Whether a growth request waits (the control thread asks once per growth)."""
         with self._lock:
             return any(not item.keyframes for item in self._items)
 
@@ -116,9 +117,9 @@ class MappingInbox:
                 self.dropped += 1
             self._items.append(item)
 
-    def put_follow(self, X_WC: np.ndarray) -> None:
+    def put_cover(self, X_WC: np.ndarray) -> None:
         with self._lock:
-            self._items.append(FollowItem(np.array(X_WC, dtype=np.float64)))
+            self._items.append(CoverItem(np.array(X_WC, dtype=np.float64)))
 
     def take(self) -> List[InboxItem]:
         """Everything queued, oldest first (the mapping side's call)."""
