@@ -34,16 +34,17 @@ import torch
 
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import UserError, cli_main
+from nerfcbf_drake.errors import OutputError, UserError, cli_main, one_line
 from nerfcbf_drake.nerf.build import (
     BUILD_STORAGES,
     BuildConfig,
     build_map,
     calibrate_map,
     robot_heights,
+    save_built_map,
     unobserve_boxes,
 )
-from nerfcbf_drake.nerf.checkpoint import load_map, save_map
+from nerfcbf_drake.nerf.checkpoint import load_map
 from nerfcbf_drake.nerf.scan import ExcludeBox, exclude_pixels, plan_scan_poses, scan_camera_config
 from nerfcbf_drake.scenes.scene import load_scene
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
@@ -237,10 +238,21 @@ def main(argv=None):
     except ValueError as e:
         raise UserError(f"--voxel / --beta / --truncation: {e}") from None
     nerf_map = build_map(scene, config, seed=args.seed)
-    save_map(nerf_map, out)
+    save_or_fail(nerf_map, out)
     summary = {k: v for k, v in nerf_map.metadata.items() if k != "heldout_history"}
     print(json.dumps(summary, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+
+
+def save_or_fail(nerf_map, out):
+    """Saves the map at `out`; where that fails (a full disk), keeps it in the temporary
+    directory if it can and raises an `OutputError` naming both (exit status 1)."""
+    saved, error = save_built_map(nerf_map, out)
+    if saved == out:
+        return
+    reason = one_line(error) if error is not None else "unknown error"
+    kept = f"kept the map at {saved}" if saved is not None else "the map was not kept"
+    raise OutputError(f"could not write {out} ({reason}); {kept}")
 
 
 def parse_exclude_boxes(values):
@@ -297,7 +309,7 @@ def _calibrate_only(scene, path, out, config):
         carve_from_own_scan(nerf_map, scene, config)
     nerf_map.commit()
     calibration = calibrate_map(nerf_map, scene, config)
-    save_map(nerf_map, out)
+    save_or_fail(nerf_map, out)
     print(json.dumps(calibration, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0

@@ -30,7 +30,7 @@ from nerfcbf_drake.campaign.config import EXTRA_FAMILIES, FAMILIES, load_campaig
 from nerfcbf_drake.campaign.runner import check_settings
 from nerfcbf_drake.campaign.suite import shipped_suites
 from nerfcbf_drake.config import MAP_STORAGES, TeleopConfig
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import cli_main, interrupt_exit_code, interrupt_signal
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, PREDICTORS, RIGS
 from nerfcbf_drake.robots.dynamics import MODELS
 from nerfcbf_drake.scenes.scene import UP_AXES
@@ -329,9 +329,12 @@ def suite_main(args, argv):
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt as e:
-        print(f"{e or 'interrupted'}; rerun the same command to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # The reports of what finished are written.
+        print(
+            f"{e or 'interrupted'} by {interrupt_signal(e)}; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return interrupt_exit_code(e)
     print(
         f"suite {args.suite}: {len(configs)} parts in {time.perf_counter() - start:.0f} s; "
         f"wrote {report}"
@@ -386,11 +389,14 @@ def main(argv=None):
             config.run.map or "the scene's shipped map",
         )
     start = time.perf_counter()
+    interrupted = None
     try:
         run_campaign(config, progress=not args.no_progress)
     except RuntimeError as e:  # The campaign could not run (its table keeps what finished).
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the report of what finished, then 130/143.
+        interrupted = e
     wall = time.perf_counter() - start
     rows = read_results(config.out).to_pylist()
     command = "python -m diagrams.campaign " + " ".join(shlex.quote(a) for a in argv)
@@ -404,6 +410,12 @@ def main(argv=None):
         f"95 % upper bound {100 * clopper_pearson_upper(k, len(ok)):.2f} %; "
         f"{wall:.0f} s; wrote {report} and {config.out}/results.parquet"
     )
+    if interrupted is not None:
+        print(
+            f"interrupted by {interrupt_signal(interrupted)}; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return interrupt_exit_code(interrupted)
     return 0
 
 

@@ -29,6 +29,7 @@ from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe, write_json
 from nerfcbf_drake.experiments.map_evaluation import evaluate_map
 from nerfcbf_drake.nerf.checkpoint import load_map
+from nerfcbf_drake.outputs import full_disk_says
 from nerfcbf_drake.scenes.scene import load_scene
 
 DEFAULT_MAP = room1_map_path()
@@ -71,8 +72,9 @@ def main(argv=None):
         map_name=args.map,
         progress=True,
     )
-    write_json(out, result)  # Strict JSON (NaN as null), written atomically.
-    print(json.dumps(json_safe(result), indent=1))
+    print(json.dumps(json_safe(result), indent=1), flush=True)  # First: a full disk keeps it.
+    with full_disk_says(out, "the results printed above on stdout"):
+        write_json(out, result)  # Strict JSON (NaN as null), written atomically.
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ W/S to drive, A/D to strafe, Left/Right to turn, Space to stop. `--config FILE` 
 
 Bad input (a config value, file, start pose or --out) prints one line `error: ...` and exits
 with status 2 before anything is built. However a run ends (its duration, Ctrl-C, SIGTERM, an
-error), the steps simulated are written to --out, and metrics.json's `status` says which.
+error), the steps simulated are written to --out, and metrics.json's `status` says which; the
+exit status too: 0 completed, 130 Ctrl-C, 143 SIGTERM, 1 a fault (a full disk: one line
+naming what was kept).
 """
 
 import argparse
@@ -18,13 +20,13 @@ import logging
 import sys
 
 from nerfcbf_drake.config import MAP_STORAGES, load_config
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import cli_main, interrupt_exit_code
 from nerfcbf_drake.evaluation.metrics import json_safe
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
 from nerfcbf_drake.robots.dynamics import MODELS
 from nerfcbf_drake.scenes.scene import UP_AXES
 from nerfcbf_drake.sensing.depth_noise import PRESETS
-from nerfcbf_drake.sim.episode import run_episode, terminate_as_interrupt
+from nerfcbf_drake.sim.episode import EpisodeInterrupted, run_episode
 
 
 def parse_args(argv=None):
@@ -187,8 +189,9 @@ def config_from_args(args):
 
 @cli_main
 def main(argv=None):
-    """Exit status 0 (completed or stopped), 2 (a user error: one line on stderr), 130
-    (stopped before the simulation started, e.g. during a map build, so nothing was kept)."""
+    """Exit status 0 (completed), 1 (a fault: a full disk, or a bug with its traceback), 2 (a
+    user error: one line on stderr), 130 (Ctrl-C) or 143 (SIGTERM), after the outputs of the
+    steps simulated so far were written (`errors.cli_main`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     config = config_from_args(parse_args(argv))
     meshcat = None
@@ -198,15 +201,23 @@ def main(argv=None):
         meshcat = Meshcat()
         print(f"Meshcat is at {meshcat.web_url()} (open it in a browser)", flush=True)
     try:
-        with terminate_as_interrupt():  # SIGTERM stops the run like Ctrl-C; outputs are kept.
-            metrics, _ = run_episode(config, meshcat)
-    except KeyboardInterrupt:  # run_episode handles it once the simulation runs.
-        print("stopped before the run was simulated and written", file=sys.stderr)
-        return 130
+        metrics, _ = run_episode(config, meshcat)
+    except EpisodeInterrupted as e:  # Ctrl-C or SIGTERM once the simulation ran.
+        print_summary(config, e.metrics)
+        return e.exit_code
+    except KeyboardInterrupt as e:  # Before the simulation (e.g. during a map build).
+        print("stopped before the run was simulated: nothing was written", file=sys.stderr)
+        return interrupt_exit_code(e)
+    print_summary(config, metrics)
+    return 0
+
+
+def print_summary(config, metrics):
     summary = {
         k: metrics[k]
         for k in (
             "status",
+            "interrupted_by",
             "collided",
             "min_true_depth_m",
             "min_true_clearance_m",
@@ -219,10 +230,9 @@ def main(argv=None):
         )
         if k in metrics
     }
-    print(json.dumps(json_safe(summary), indent=2))
+    print(json.dumps(json_safe(summary), indent=2), flush=True)
     if config.out:
-        print(f"wrote {config.out}/metrics.json and {config.out}/log.csv")
-    return 0
+        print(f"wrote {config.out}/metrics.json and {config.out}/log.csv", flush=True)
 
 
 if __name__ == "__main__":

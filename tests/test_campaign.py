@@ -475,7 +475,8 @@ def test_ctrl_c_leaves_a_valid_table_of_what_finished(tmp_path, block_room):
         return fake_row(config, spec)
 
     config = _config(tmp_path, episodes=6, scenes=[block_room])
-    run_campaign(config, progress=False, episode_fn=interrupted)
+    with pytest.raises(KeyboardInterrupt):  # Raised on once the table is written.
+        run_campaign(config, progress=False, episode_fn=interrupted)
     table = pq.read_table(os.path.join(config.out, "results.parquet")).to_pylist()
     assert [r["episode_id"] for r in table] == [0, 1, 2]
     assert all(r["status"] == "ok" for r in table)

@@ -174,7 +174,7 @@ def test_sigterm_stops_the_run_like_ctrl_c_and_keeps_it(tmp_path, signum):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, stderr
+    assert proc.returncode == 128 + signum, stderr  # 143 SIGTERM, 130 SIGINT.
     assert "Traceback" not in stderr
     metrics = strict_json(out / "metrics.json")
     assert metrics["status"] == "interrupted"

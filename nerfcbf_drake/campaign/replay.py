@@ -7,10 +7,10 @@ Meshcat listens on localhost only while the episode runs.
 """
 
 import dataclasses
-import os
 from pathlib import Path
 
 from nerfcbf_drake.campaign.generator import teleop_config
+from nerfcbf_drake.outputs import write_text_atomic
 
 
 def write_html_replay(config, spec, path):
@@ -36,7 +36,5 @@ def write_html_replay(config, spec, path):
     visualizer.PublishRecording()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(meshcat.StaticHtml())
-    os.replace(tmp, path)
+    write_text_atomic(path, meshcat.StaticHtml())
     return metrics

@@ -7,11 +7,13 @@ everything), the infeasible rate and filter step times; then the five worst epis
 with the command line that reruns it alone, and the failed episodes with their errors.
 """
 
+import functools
 import math
-import os
 from pathlib import Path
 
 import numpy as np
+
+from nerfcbf_drake.outputs import atomic_writer, full_disk_says, write_text_atomic
 
 REPORT = "REPORT.md"
 REPLAY_DIR = "replay"
@@ -121,9 +123,7 @@ def write_replay_config(config, row, out_dir, generator=None):
     directory = Path(out_dir) / REPLAY_DIR
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"episode_{spec.episode_id:06d}.yaml"
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml_dump_typed(run, schema=TeleopConfig))
-    os.replace(tmp, path)
+    write_text_atomic(path, yaml_dump_typed(run, schema=TeleopConfig))
     command = (
         f"python -m diagrams.room1_teleop --config {path} --headless "
         f"--out {directory / f'episode_{spec.episode_id:06d}'}"
@@ -223,7 +223,8 @@ def _figures(rows, summary, out_dir):
     ax.set_title("Swept-path min clearance per episode")
     ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(Path(out_dir) / "min_clearance.png", dpi=110)
+    with atomic_writer(Path(out_dir) / "min_clearance.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     names.append("min_clearance.png")
 
@@ -258,12 +259,32 @@ def _figures(rows, summary, out_dir):
     ax.set_ylabel("fraction of episodes")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(Path(out_dir) / "step_time.png", dpi=110)
+    with atomic_writer(Path(out_dir) / "step_time.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     names.append("step_time.png")
     return names
 
 
+def _keeps_the_results_on_a_full_disk(write):
+    """A full disk while `write` writes the report (REPORT.md, figures, replay configs): one
+    `OutputError` saying the results are kept and the report is not up to date."""
+
+    @functools.wraps(write)
+    def wrapped(config, rows, out_dir, *args, **kwargs):
+        out_dir = Path(out_dir)
+        with full_disk_says(
+            out_dir / REPORT,
+            f"{out_dir / 'episodes.jsonl'} and {out_dir / 'results.parquet'} ({len(rows)} "
+            "episodes); rerun the same command once there is space to bring the report up "
+            "to date (finished episodes are skipped)",
+        ):
+            return write(config, rows, out_dir, *args, **kwargs)
+
+    return wrapped
+
+
+@_keeps_the_results_on_a_full_disk
 def write_report(config, rows, out_dir, command="", wall_seconds=None, html_replays=False):
     """Writes REPORT.md (and figures) into `out_dir`; returns its path.
 
@@ -430,7 +451,5 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     lines += [f"- `{name}`: {FAMILY_HELP[name]}" for name in config.families]
     lines.append("")
     path = out_dir / REPORT
-    tmp = path.with_name(f".{REPORT}.tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(lines))
     return path

@@ -3,13 +3,16 @@
 Every finished episode (ok or failed) is appended to `episodes.jsonl` at once (one JSON line,
 flushed and fsync'ed), so a killed driver loses nothing that finished; `results.parquet` is
 rewritten from all rows through a temporary file and an atomic rename, so it is always a
-complete table of what had finished when it was written. On resume the journal and the table
-are merged (the last row of an episode wins; a torn last journal line is ignored).
+complete table of what had finished when it was written. A full disk stops a write with an
+`OutputError` and loses nothing written before: the journal keeps whole lines only. On
+resume the journal and the table are merged (the last row of an episode wins; a torn last
+journal line is cut off).
 
 The columns (`SCHEMA`) are documented in docs/campaigns.md.
 """
 
 import json
+import logging
 import math
 import os
 import socket
@@ -18,8 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfcbf_drake.errors import OutputError, UserError, is_disk_full, one_line
+
 JOURNAL = "episodes.jsonl"
 TABLE = "results.parquet"
+
+_log = logging.getLogger(__name__)
 
 # (column, pyarrow type name, description); the docs table is generated from this list.
 COLUMNS = (
@@ -239,31 +246,27 @@ def _clean(value):
 
 
 class ResultStore:
-    """The rows of one campaign directory: journal + table (see the module docstring)."""
+    """The rows of one campaign directory: journal + table (see the module docstring).
+
+    A write that a full disk stops raises `OutputError` naming the file and what is kept: a
+    journal line is cut back off (the journal keeps whole lines only), a table's temporary
+    file is removed (results.parquet stays the last one written)."""
 
     def __init__(self, out_dir):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.rows = {}
-        self._load()
-        self._journal = open(self.out_dir / JOURNAL, "a", encoding="utf-8")
-
-    def _load(self):
-        table = self.out_dir / TABLE
-        if table.is_file():
-            import pyarrow.parquet as pq
-
-            for row in pq.read_table(table).to_pylist():
-                self.rows[int(row["episode_id"])] = row
+        self.rows = load_rows(self.out_dir)
         journal = self.out_dir / JOURNAL
-        if journal.is_file():
-            with open(journal, encoding="utf-8") as f:
-                for line in f:
-                    try:
-                        row = json.loads(line)
-                    except json.JSONDecodeError:
-                        continue  # A line torn by a kill mid-write.
-                    self.rows[int(row["episode_id"])] = row
+        self._journal = open(journal, "ab", buffering=0)
+        size = os.fstat(self._journal.fileno()).st_size
+        if size:
+            with open(journal, "rb") as f:
+                f.seek(size - 1)
+                torn = f.read(1) != b"\n"
+            if torn:  # A kill mid-write: cut the torn line off, so the next one starts clean.
+                with open(journal, "rb") as f:
+                    data = f.read()
+                os.ftruncate(self._journal.fileno(), data.rfind(b"\n") + 1)
 
     def finished(self):
         """Episode ids whose last row is ok (a resumed campaign skips them)."""
@@ -272,10 +275,24 @@ class ResultStore:
     def add(self, row):
         row = {k: _clean(v) for k, v in row.items()}
         row["finished_at"] = time.time()
-        self.rows[int(row["episode_id"])] = row
-        self._journal.write(json.dumps(row) + "\n")
-        self._journal.flush()
-        os.fsync(self._journal.fileno())
+        line = (json.dumps(row) + "\n").encode()
+        fd = self._journal.fileno()
+        size = os.fstat(fd).st_size
+        try:
+            view = memoryview(line)
+            while view:
+                view = view[self._journal.write(view) :]
+            os.fsync(fd)
+        except OSError as e:
+            os.ftruncate(fd, size)  # Whole lines only.
+            if is_disk_full(e):
+                raise OutputError(
+                    f"no space left on device writing {self.out_dir / JOURNAL} (episode "
+                    f"{row['episode_id']}); kept {self.out_dir / JOURNAL} with every episode "
+                    "before it; rerun the same command to resume once there is space"
+                ) from None
+            raise
+        self.rows[int(row["episode_id"])] = row  # Journaled: the table may hold it.
 
     def write_table(self):
         """Rewrites results.parquet atomically from every row; returns its path."""
@@ -288,24 +305,69 @@ class ResultStore:
         table = pa.table(columns, schema=schema())
         path = self.out_dir / TABLE
         tmp = path.with_name(f".{TABLE}.{os.getpid()}.tmp")
-        pq.write_table(table, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            pq.write_table(table, tmp)
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            if is_disk_full(e):
+                raise OutputError(
+                    f"no space left on device writing {path}; kept {self.out_dir / JOURNAL} "
+                    f"({len(self.rows)} episodes; {path} is the table written before)"
+                ) from None
+            raise
         return path
 
     def close(self):
         self._journal.close()
 
 
+def load_rows(out_dir):
+    """{episode id: row} of a campaign directory, read only: the table's rows, then the
+    journal's (the last row of an episode wins; a torn journal line is skipped)."""
+    out_dir = Path(out_dir)
+    rows = {}
+    table = out_dir / TABLE
+    if table.is_file():
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        try:
+            for row in pq.read_table(table).to_pylist():
+                rows[int(row["episode_id"])] = row
+        except (pa.ArrowException, KeyError, TypeError, ValueError) as e:
+            raise UserError(
+                f"{table} is not a campaign results table ({one_line(e)}); move it away and "
+                f"it is rebuilt from {JOURNAL}"
+            ) from None
+    journal = out_dir / JOURNAL
+    if journal.is_file():
+        skipped = 0
+        with open(journal, "rb") as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    row = None  # A line torn by a kill mid-write.
+                if not (isinstance(row, dict) and type(row.get("episode_id")) is int):
+                    skipped += line.strip() != b""
+                    continue
+                rows[row["episode_id"]] = row
+        if skipped:
+            _log.warning("%s: %d lines that are not episode rows were skipped", journal, skipped)
+    return rows
+
+
 def read_results(out_dir):
-    """The results table of a campaign directory as a pyarrow Table (journal rows merged)."""
+    """The results table of a campaign directory as a pyarrow Table (journal rows merged);
+    reads only."""
     import pyarrow as pa
 
-    store = ResultStore(out_dir)
-    store.close()
+    rows = load_rows(out_dir)
     names = [name for name, _, _ in COLUMNS]
-    ordered = [store.rows[i] for i in sorted(store.rows)]
+    ordered = [rows[i] for i in sorted(rows)]
     return pa.table({n: [row.get(n) for row in ordered] for n in names}, schema=schema())
 
 
@@ -374,8 +436,20 @@ def compare_dirs(a_dir, b_dir, common_only=False):
         }
 
     a_parts, b_parts = campaigns(a_dir), campaigns(b_dir)
-    if not a_parts and not b_parts:
-        raise ValueError(f"neither {a_dir} nor {b_dir} holds a campaign results table")
+    for d, parts in ((a_dir, a_parts), (b_dir, b_parts)):
+        if not parts:
+            raise UserError(
+                f"{d} is not a campaign or suite directory (no {TABLE} or {JOURNAL} in it "
+                "or in its subdirectories)"
+            )
+    if ("." in a_parts) != ("." in b_parts):
+        (campaign, _), (suite, parts) = sorted(
+            ((a_dir, a_parts), (b_dir, b_parts)), key=lambda d: "." not in d[1]
+        )
+        raise UserError(
+            f"{campaign} is a campaign and {suite} a suite (its parts: "
+            f"{', '.join(sorted(parts))}): compare the campaign with one part's directory"
+        )
     lines = (
         []
         if common_only

@@ -13,8 +13,12 @@
   on. An episode whose worker died runs again once on the fresh worker
   (`WORKER_DEATH_RETRIES`): its failed row stays in the journal and the rerun's row, the
   last, is its row in the table.
-* Resume: episodes whose last row is ok are skipped, failed ones run again. Ctrl-C stops,
-  and the table is written for everything that finished.
+* Resume: episodes whose last row is ok are skipped, failed ones run again. Ctrl-C or
+  SIGTERM stops the workers, the table is written for everything that finished, and the
+  interrupt is raised on; a full disk stops the campaign the same way with an `OutputError`.
+* At most one worker per episode left and per core (of this machine, or of the cluster at
+  `--address`); a private Ray listens on the loopback interface only, and an `--address`
+  where no cluster answers is a one-line error within 30 s.
 * With predictor nerf, the driver makes sure each scene's map exists before any worker
   starts (`prepare_maps`), so workers load maps and never build them.
 """
@@ -24,14 +28,26 @@ import dataclasses
 import json
 import logging
 import os
+import signal
+import socket
+import sys
+import threading
 import time
 from collections import OrderedDict, deque
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Iterator, Optional, Tuple
 
 from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
 from nerfcbf_drake.campaign.generator import EpisodeGenerator, EpisodeSpec, teleop_config
 from nerfcbf_drake.campaign.results import ResultStore, episode_row, failed_row
+from nerfcbf_drake.errors import (
+    USAGE_EXIT_CODE,
+    OutputError,
+    Terminated,
+    UserError,
+    interrupt_signal,
+    one_line,
+)
 
 SETTINGS_FILE = "campaign.json"
 # Settings that change which episodes exist or what they mean; the rest (workers, address,
@@ -62,6 +78,8 @@ START_TIMEOUT_S = 600.0
 # again on a fresh worker this many times in the same run; a hang (timeout) or an exception
 # does not (either would most likely repeat).
 WORKER_DEATH_RETRIES = 1
+# Joining a Ray cluster (`--address`) gives up after this many seconds.
+RAY_CONNECT_TIMEOUT_S = 25.0
 
 log = logging.getLogger(__name__)
 
@@ -166,12 +184,11 @@ def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> d
             checkpoint_log.addFilter(_STALE_MAP_ONCE)
     else:
         scene, engine = scenes.scene(spec.scene), scenes.render_engine(spec.scene)
+    # Ctrl-C (or SIGTERM) in the episode raises on: it stops the campaign, not one episode.
     with deterministic_torch(config.controller in BASELINE_CONTROLLERS):
         metrics, systems = run_episode(
             teleop_config(config, spec), scene=scene, render_engine=engine
         )
-    if metrics.get("status", "completed") == "interrupted":
-        raise KeyboardInterrupt  # Ctrl-C (or SIGTERM) stops the campaign, not one episode.
     if not systems.logger.rows:
         raise RuntimeError("the episode logged no control steps")
     return episode_row(
@@ -341,9 +358,93 @@ class _Progress:
             self.bar.close()
 
 
-def _init_ray(config):
-    """Joins `config.address`, or starts a private local Ray (loopback only). Returns True if
-    this call started Ray (so the caller shuts it down)."""
+def ray_address(address: str) -> Optional[Tuple[str, int]]:
+    """(host, port) of a Ray cluster address ("HOST:PORT", "[IPv6]:PORT", "ray://HOST:PORT"),
+    or None for "auto" / "local", which Ray resolves itself.
+
+    Raises:
+        UserError: not of that form.
+    """
+    if address in ("auto", "local"):
+        return None
+    rest = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = rest.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
+        raise UserError(
+            f"--address '{address}' is not HOST:PORT (a Ray cluster's GCS address, e.g. "
+            "127.0.0.1:6379), 'auto' or ray://HOST:PORT"
+        )
+    return host, int(port)
+
+
+def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
+    """Checks that something listens at a Ray cluster address before Ray is asked to join it
+    (Ray retries a refused address for over a minute).
+
+    Raises:
+        UserError: the address is malformed, its host unknown, or nothing listens there.
+    """
+    target = ray_address(address)
+    if target is None:
+        return
+    try:
+        socket.create_connection(target, timeout=timeout_s).close()
+    except OSError as e:
+        reason = "timed out" if isinstance(e, socket.timeout) else (e.strerror or str(e))
+        raise UserError(
+            f"--address {address}: no Ray cluster there ({reason}); start one with "
+            "`ray start --head --port=PORT` or leave --address out for a private local Ray"
+        ) from None
+
+
+@contextlib.contextmanager
+def _exit_if_stuck(what: str, timeout_s: float) -> Iterator[None]:
+    """Ends the process with one `error:` line and status 2 if the block runs past
+    `timeout_s`: joining a Ray cluster that is not one hangs inside Ray's C++ client, where
+    neither an exception nor a signal handler reaches it."""
+    done = threading.Event()
+
+    def watch():
+        if not done.wait(timeout_s):
+            print(f"error: {what}", file=sys.stderr, flush=True)
+            os._exit(USAGE_EXIT_CODE)
+
+    threading.Thread(target=watch, name="ray-connect-watchdog", daemon=True).start()
+    try:
+        yield
+    finally:
+        done.set()
+
+
+@contextlib.contextmanager
+def _loopback_only() -> Iterator[None]:
+    """Within: Ray's node address is the loopback one, so a private Ray's servers (GCS,
+    raylet, workers) listen on 127.0.0.1 only. Ray maps a node IP of 127.0.0.1 to the
+    machine's address (and so every interface) unless its "cluster" mode is off, as on
+    macOS and Windows; that switch is read when a node starts."""
+    from ray._private import ray_constants
+
+    previous = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        if previous is not None:
+            ray_constants.ENABLE_RAY_CLUSTER = previous
+
+
+def _init_ray(config, num_cpus=None):
+    """Joins `config.address`, or starts a private local Ray (loopback only) with `num_cpus`
+    CPUs. Returns True if this call started Ray (so the caller shuts it down).
+
+    Ray installs its own SIGTERM handler (exit at once); the one in place before (SIGTERM
+    stops the campaign like Ctrl-C, `errors.terminate_as_interrupt`) is put back.
+
+    Raises:
+        UserError: `config.address` is no Ray cluster (within RAY_CONNECT_TIMEOUT_S).
+        Terminated: SIGTERM while Ray started.
+    """
     import ray
 
     if ray.is_initialized():
@@ -357,22 +458,41 @@ def _init_ray(config):
             )
         }
     }
-    if config.address:
-        ray.init(
-            address=config.address,
-            log_to_driver=False,
-            runtime_env=runtime_env,
-            logging_level=logging.WARNING,
-        )
-    else:
-        ray.init(
-            num_cpus=max(config.workers, 1),
-            include_dashboard=False,
-            log_to_driver=False,
-            _node_ip_address="127.0.0.1",
-            runtime_env=runtime_env,
-            logging_level=logging.WARNING,
-        )
+    main_thread = threading.current_thread() is threading.main_thread()
+    sigterm = signal.getsignal(signal.SIGTERM) if main_thread else None
+    try:
+        if config.address:
+            check_ray_address(config.address)
+            with _exit_if_stuck(
+                f"--address {config.address}: no Ray cluster answered within "
+                f"{RAY_CONNECT_TIMEOUT_S:g} s (is it a Ray GCS port?)",
+                RAY_CONNECT_TIMEOUT_S,
+            ):
+                ray.init(
+                    address=config.address,
+                    log_to_driver=False,
+                    runtime_env=runtime_env,
+                    logging_level=logging.WARNING,
+                )
+        else:
+            with _loopback_only():
+                ray.init(
+                    num_cpus=max(num_cpus or config.workers, 1),
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    _node_ip_address="127.0.0.1",
+                    runtime_env=runtime_env,
+                    logging_level=logging.WARNING,
+                )
+    except SystemExit as e:  # Ray's own SIGTERM handler, while it started.
+        if e.code == signal.SIGTERM:
+            raise Terminated("SIGTERM while Ray started") from None
+        raise
+    except (ConnectionError, ValueError) as e:  # "auto" with no cluster, a bad address.
+        raise UserError(f"--address {config.address}: {one_line(e)}") from None
+    finally:
+        if sigterm is not None:
+            signal.signal(signal.SIGTERM, sigterm)
     return True
 
 
@@ -464,7 +584,10 @@ def run_campaign(
             store.write_table()
             last_table = time.monotonic()
 
+    full_disk = None
     try:
+        if todo and config.workers and config.address:
+            check_ray_address(config.address)  # Before minutes of map builds.
         if todo:
             prepare_maps(config, progress)  # Before any worker: workers never build maps.
         if config.workers == 0:
@@ -475,26 +598,69 @@ def run_campaign(
                 record(row)
         elif todo:
             _run_on_ray(config, generator, todo, record, episode_fn)
-    except KeyboardInterrupt:
-        log.warning("interrupted: the table keeps the %d episodes that finished", len(store.rows))
+    except OutputError as e:  # A full disk: stop, what is journaled stays.
+        full_disk = e
+        raise
+    except KeyboardInterrupt as e:
+        log.warning(
+            "interrupted by %s: the table keeps the %d episodes that finished",
+            interrupt_signal(e),
+            len(store.rows),
+        )
+        raise
     finally:
         bar.close()
-        store.write_table()
-        store.close()
+        try:
+            store.write_table()
+        except OutputError:
+            if full_disk is None:
+                raise
+        finally:
+            store.close()
     return store
+
+
+def worker_count(config: CampaignConfig, episodes: int, cores: int) -> int:
+    """How many Ray workers a campaign starts: `config.workers`, but no more than the
+    `episodes` left to run or the `cores` there are (more would only wait or share them)."""
+    count = max(1, min(config.workers, episodes, cores))
+    if count < config.workers:
+        log.warning(
+            "--workers %d: starting %d (%d episodes to run, %d cores%s)",
+            config.workers,
+            count,
+            episodes,
+            cores,
+            " in the cluster" if config.address else "",
+        )
+    return count
+
+
+def local_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # Not Linux.
+        return os.cpu_count() or 1
 
 
 def _run_on_ray(config, generator, todo, record, episode_fn):
     import ray
     from ray.exceptions import RayError
 
-    started_ray = _init_ray(config)
+    if config.address:
+        started_ray = _init_ray(config)
+        cores = int(ray.cluster_resources().get("CPU", config.workers))
+        workers = worker_count(config, len(todo), cores)
+    else:
+        workers = worker_count(config, len(todo), local_cores())
+        started_ray = _init_ray(config, num_cpus=workers)
     remote_worker = ray.remote(num_cpus=1, max_restarts=0)(EpisodeWorker)
-    slots = [None] * config.workers  # Actor per slot.
+    slots = [None] * workers  # Actor per slot.
     starting = {}  # warm() ref -> (slot, started at).
     idle = deque()
     inflight = {}  # run() ref -> (slot, spec, submitted at).
-    runs = [0] * config.workers  # Episodes the slot's current actor has finished.
+    runs = [0] * workers  # Episodes the slot's current actor has finished.
     deaths = {}  # episode id -> how often its worker died under it.
 
     def start(slot):
@@ -507,7 +673,7 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
         start(slot)
 
     try:
-        for slot in range(config.workers):
+        for slot in range(workers):
             start(slot)
         while todo or inflight:
             while idle and todo:

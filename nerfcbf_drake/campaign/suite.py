@@ -31,7 +31,8 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from nerfcbf_drake.campaign.config import CampaignConfig
-from nerfcbf_drake.errors import one_line
+from nerfcbf_drake.errors import Terminated, interrupt_signal, one_line
+from nerfcbf_drake.outputs import full_disk_says, write_text_atomic
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 REPORT = "REPORT.md"
@@ -330,7 +331,11 @@ def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, ep
         log(f"suite part '{part.name}': {config.episodes} episodes into {config.out}")
         before = {r["episode_id"]: r["finished_at"] for r in read_results(config.out).to_pylist()}
         start = time.perf_counter()
-        run_campaign(config, progress=progress, episode_fn=episode_fn)
+        interrupted = None
+        try:
+            run_campaign(config, progress=progress, episode_fn=episode_fn)
+        except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the reports, then stop.
+            interrupted = e
         rows = read_results(config.out).to_pylist()
         if any(before.get(r["episode_id"]) != r["finished_at"] for r in rows):
             # (A resumed part that ran nothing has no wall time of its own.)
@@ -344,10 +349,10 @@ def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, ep
             html_replays=html_replays,
         )
         write_suite_report(suite, configs, out_dir, command=command, walls=walls)
-        if len(rows) < config.episodes:
-            # Every episode gets a row, ok or failed, unless the campaign was interrupted
-            # (Ctrl-C): then the suite stops too, with the reports of what finished.
-            raise KeyboardInterrupt(f"suite interrupted in part '{part.name}'")
+        if interrupted is not None:
+            # The suite stops too, with the reports of what finished; the same signal.
+            stop = Terminated if interrupt_signal(interrupted) == "SIGTERM" else KeyboardInterrupt
+            raise stop(f"suite interrupted in part '{part.name}'")
     return out_dir / REPORT
 
 
@@ -604,7 +609,10 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
     lines += _comparison_lines(suite, configs)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / REPORT
-    tmp = path.with_name(f".{REPORT}.tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    with full_disk_says(
+        path,
+        "each part's episodes.jsonl and results.parquet; rerun the same command once there "
+        "is space to bring the reports up to date (finished episodes are skipped)",
+    ):
+        write_text_atomic(path, "\n".join(lines))
     return path

@@ -9,7 +9,9 @@
 No run is lost: `StepLogger.stream_to` writes each row to disk as it is recorded (flushed), so
 a run that crashes or is killed keeps its steps; `write_run_outputs` then renames the stream to
 `log.csv` and writes `metrics.json` atomically (temporary file + rename), with the run's
-`status` and never a NaN or inf (JSON has none: they are written as null). Numbers in log.csv
+`status` and never a NaN or inf (JSON has none: they are written as null). A full disk loses
+no more than it must: the streamed log is cut back to whole rows, metrics.json is written into
+space held back for it, and the `OutputError` names what was kept. Numbers in log.csv
 are the shortest text that reads back to the same float64 (`%.6g` had 1 m resolution at
 10^6 m from the origin).
 
@@ -19,10 +21,11 @@ robot can tunnel through a thin wall between two ticks.
 """
 
 import csv
+import io
 import json
+import logging
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +33,9 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
+from nerfcbf_drake.errors import OutputError, is_disk_full
 from nerfcbf_drake.evaluation.collision import scene_distance, swept_check
+from nerfcbf_drake.outputs import SpaceReserve, atomic_writer
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, depth_image_to_array
@@ -39,7 +44,11 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET
 
 TRUTH_NAMES = ("true_min_depth", "true_clearance")
 PARTIAL_SUFFIX = ".partial"  # log.csv.partial: the rows streamed so far, renamed at the end.
+# Space held for metrics.json while the log streams (`stream_run_outputs`).
+RESERVE = ".metrics.json.reserve"
 FAR_DEPTH_M = 0.5  # meters; "far from obstacles" for the no-intervention-when-far metric.
+
+_log = logging.getLogger(__name__)
 
 
 class GroundTruthEvaluator(LeafSystem):
@@ -88,7 +97,7 @@ class StepLogger(LeafSystem):
         self.model = model
         self.period = period
         self.rows = []
-        self._stream = None  # (file, csv.writer) while streaming rows to disk.
+        self._stream = None  # A _RowStream while streaming rows to disk.
         self.DeclareVectorInputPort("state", model.state_size)
         self.DeclareVectorInputPort("nominal_command", model.command_size)
         self.DeclareVectorInputPort("command", model.command_size)
@@ -127,26 +136,43 @@ class StepLogger(LeafSystem):
         velocity = self.model.applied_velocity_world(values[0], values[2])[0]
         self.rows.append(np.concatenate([[t], values[0], velocity] + values[1:]))
         if self._stream is not None:
-            self._stream[1].writerow(format_row(self.rows[-1]))
-            self._stream[0].flush()  # On disk (page cache) before the next step: kill-safe.
+            self._stream.append([self.rows[-1]])
 
     def stream_to(self, path):
-        """Writes the header and the rows so far to `path`, then each new row as it comes."""
+        """Writes the header and the rows so far to `path`, then each new row as it comes.
+
+        Raises:
+            OSError: `path` cannot be created or its first rows written (a full disk).
+        """
         self.close_stream()
-        f = open(path, "w", newline="")
-        writer = csv.writer(f)
-        writer.writerow(self.columns())
-        writer.writerows(format_row(row) for row in self.rows)
-        f.flush()
-        self._stream = (f, writer)
+        stream = _RowStream(path, self.columns())
+        try:
+            stream.append(self.rows)
+        except OSError:
+            stream.close()
+            raise
+        if stream.error is not None:
+            stream.close()
+            raise stream.error
+        self._stream = stream
 
     @property
     def stream_path(self):
-        return Path(self._stream[0].name) if self._stream is not None else None
+        return self._stream.path if self._stream is not None else None
+
+    @property
+    def stream_error(self):
+        """The OSError that stopped the stream (a full disk), or None: the stream then holds
+        the first `stream_rows` rows, whole, and the rest are in `rows` only."""
+        return self._stream.error if self._stream is not None else None
+
+    @property
+    def stream_rows(self):
+        return self._stream.rows if self._stream is not None else 0
 
     def close_stream(self):
         if self._stream is not None:
-            self._stream[0].close()
+            self._stream.close()
             self._stream = None
 
     def table(self):
@@ -156,39 +182,67 @@ class StepLogger(LeafSystem):
 
     def write_csv(self, path):
         """Writes all rows to `path` atomically (a temporary file renamed over it)."""
-        with _atomic_writer(path) as f:
+        with atomic_writer(path) as f:
             writer = csv.writer(f)
             writer.writerow(self.columns())
             writer.writerows(format_row(row) for row in self.rows)
 
 
+class _RowStream:
+    """CSV rows appended to a file, each written through to the OS at once (kill-safe). A write
+    that fails (a full disk) is cut back to the last whole row, so the file stays valid CSV,
+    and stops the stream: `error` holds it, `rows` counts the rows on disk."""
+
+    def __init__(self, path, columns):
+        self.path = Path(path)
+        self.error = None
+        self.rows = 0
+        self._file = open(self.path, "wb", buffering=0)
+        self._size = 0
+        try:
+            self._write(_csv_line(columns))
+        except OSError:
+            self.close()
+            raise
+
+    def _write(self, data):
+        view = memoryview(data)
+        while view:
+            view = view[self._file.write(view) :]
+        self._size += len(data)
+
+    def append(self, rows):
+        if self.error is not None:
+            return
+        for row in rows:
+            try:
+                self._write(_csv_line(format_row(row)))
+            except OSError as e:
+                self.error = e
+                os.ftruncate(self._file.fileno(), self._size)  # Back to whole rows.
+                _log.warning(
+                    "could not write to %s (%s): it keeps the first %d steps; the others are "
+                    "in memory until the run's outputs are written",
+                    self.path,
+                    e.strerror or e,
+                    self.rows,
+                )
+                return
+            self.rows += 1
+
+    def close(self):
+        self._file.close()
+
+
+def _csv_line(cells):
+    buffer = io.StringIO()
+    csv.writer(buffer).writerow(cells)
+    return buffer.getvalue().encode()
+
+
 def format_row(row):
     """CSV cells: the shortest text that reads back to the same float64 ('nan', 'inf' too)."""
     return [repr(float(v)) for v in row]
-
-
-class _atomic_writer:
-    """`with _atomic_writer(path) as f:` writes a temporary file beside `path` and renames it
-    over `path` on success (readers never see half a file); on an exception, removes it."""
-
-    def __init__(self, path):
-        self.path = Path(path)
-
-    def __enter__(self):
-        fd, self.tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
-        )
-        self.file = os.fdopen(fd, "w", newline="")
-        return self.file
-
-    def __exit__(self, kind, value, traceback):
-        self.file.close()
-        if kind is None:
-            os.chmod(self.tmp, 0o644)
-            os.replace(self.tmp, self.path)
-        else:
-            os.unlink(self.tmp)
-        return False
 
 
 def json_safe(value):
@@ -210,7 +264,7 @@ def json_safe(value):
 
 def write_json(path, data):
     """Writes `data` as strict JSON (non-finite numbers as null), atomically."""
-    with _atomic_writer(path) as f:
+    with atomic_writer(path) as f:
         json.dump(json_safe(data), f, indent=2, sort_keys=True, allow_nan=False)
         f.write("\n")
 
@@ -266,23 +320,84 @@ def compute_metrics(table, mesh_distance, far_depth=FAR_DEPTH_M, body_radius=BOD
     }
 
 
+def stream_run_outputs(out_dir, logger):
+    """Starts a run's outputs in `out_dir`: space for metrics.json is held back (`RESERVE`)
+    and the logger streams its rows to log.csv.partial from now on.
+
+    Raises:
+        OutputError: the disk is too full to start the log (nothing has run yet).
+    """
+    out_dir = Path(out_dir)
+    SpaceReserve(out_dir / RESERVE)
+    path = out_dir / ("log.csv" + PARTIAL_SUFFIX)
+    try:
+        logger.stream_to(path)
+    except OSError as e:
+        (out_dir / RESERVE).unlink(missing_ok=True)
+        path.unlink(missing_ok=True)
+        if is_disk_full(e):
+            raise OutputError(f"no space left on device writing {path}; nothing was run") from None
+        raise
+
+
 def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
-    """Writes `metrics.json` and `log.csv` into `out_dir`; returns the metrics dict.
+    """Writes `log.csv` and `metrics.json` into `out_dir`; returns the metrics dict.
 
     A run that logged no step still gets a metrics.json (`steps` 0, plus `extra`, e.g. its
-    status). A `log.csv.partial` the logger streamed rows into is removed once log.csv is in
-    place.
+    status). When every row reached the streamed `log.csv.partial`, it becomes log.csv by a
+    rename (no space needed); otherwise log.csv is written from the rows in memory and the
+    partial file removed. metrics.json is written last, into the space `stream_run_outputs`
+    held back, so it is written even when the log filled the disk.
+
+    Raises:
+        OutputError: a full disk: log.csv could not be written (log.csv.partial is kept,
+            whole rows only, and metrics.json says so: `log_file`, `log_steps`) or
+            metrics.json could not; the message names the path and what was kept.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    # The log first (a fault in the metrics cannot lose it), from the rows in memory, which are
-    # complete even if a streamed write failed; the stream is dropped once log.csv is in place.
-    stream = logger.stream_path
+    stream, streamed, stream_error = logger.stream_path, logger.stream_rows, logger.stream_error
     logger.close_stream()
-    logger.write_csv(out_dir / "log.csv")
-    if stream is not None and stream.name.endswith(PARTIAL_SUFFIX):
-        stream.unlink(missing_ok=True)
+    steps = len(logger.rows)
+    log_path = out_dir / "log.csv"
+    failed = []  # (path, error) of the writes a full disk stopped.
+    kept_log = f"{log_path} ({steps} steps)"
+    if stream is not None and stream_error is None and streamed == steps:
+        os.replace(stream, log_path)
+    else:
+        try:
+            logger.write_csv(log_path)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            failed.append((log_path, e))
+            kept_log = (
+                f"{stream} (the first {streamed} of {steps} steps)"
+                if stream is not None
+                else f"no log (the {steps} steps are lost)"
+            )
+        else:
+            if stream is not None and stream.name.endswith(PARTIAL_SUFFIX):
+                stream.unlink(missing_ok=True)
     metrics = compute_metrics(logger.table(), mesh_distance) if logger.rows else {"steps": 0}
     metrics.update(extra or {})
-    write_json(out_dir / "metrics.json", metrics)
+    if failed and stream is not None:
+        metrics.update(log_file=stream.name, log_steps=streamed)
+    (out_dir / RESERVE).unlink(missing_ok=True)  # Its space is metrics.json's.
+    metrics_path = out_dir / "metrics.json"
+    try:
+        write_json(metrics_path, metrics)
+        kept = [str(metrics_path), kept_log]
+    except OSError as e:
+        if not is_disk_full(e):
+            raise
+        failed.append((metrics_path, e))
+        kept = [kept_log]
+    if failed:
+        status = f"; the run was {metrics['status']}" if "status" in metrics else ""
+        raise OutputError(
+            f"no space left on device writing {', '.join(str(p) for p, _ in failed)}; kept "
+            + " and ".join(kept)
+            + status
+        )
     return metrics

@@ -581,15 +581,28 @@ def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device
     if progress:
         print(f"no map for scene '{scene.name}' yet: building one into {path}")
     nerf_map = build_map(scene, config, seed=seed, progress=progress)
+    saved, _ = save_built_map(nerf_map, path)
+    if saved is not None:
+        return load_map(saved, scene=scene, device=device)
+    _log.warning("the built map of scene '%s' lives only in memory for this run", scene.name)
+    nerf_map.field.to(device)
+    return nerf_map
+
+
+def save_built_map(nerf_map, path):
+    """Saves a map that took minutes to build at `path`, or where that fails (a full disk)
+    in the temporary directory, with a warning naming the file. Returns (where it was saved,
+    None if nowhere; the error that stopped the save at `path`, or None)."""
+    path = Path(path)
+    first_error = None
     for target in (path, Path(tempfile.gettempdir()) / path.name):
         try:
             save_map(nerf_map, target)
         except (OSError, RuntimeError) as e:  # torch.save raises RuntimeError for I/O too.
             _log.warning("could not save the built map to %s (%s)", target, e)
+            first_error = first_error or e
             continue
         if target != path:
             _log.warning("saved the built map to %s instead; pass it as the map file", target)
-        return load_map(target, scene=scene, device=device)
-    _log.warning("the built map of scene '%s' lives only in memory for this run", scene.name)
-    nerf_map.field.to(device)
-    return nerf_map
+        return target, first_error
+    return None, first_error

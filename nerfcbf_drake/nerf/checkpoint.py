@@ -198,8 +198,12 @@ def _write(payload, path):
     tmp = path.with_name(path.name + ".tmp")
     # gzip around torch's (uncompressed) zip: the SDF sits at +-truncation over most of the
     # grid, so the file shrinks ~3x (44 -> 14 MB for multiroom); loading reads either form.
-    tmp.write_bytes(gzip.compress(buffer.getvalue(), compresslevel=6, mtime=0))
-    tmp.replace(path)
+    try:
+        tmp.write_bytes(gzip.compress(buffer.getvalue(), compresslevel=6, mtime=0))
+        tmp.replace(path)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # A full disk: no half file left taking the space.
+        raise
     return path
 
 

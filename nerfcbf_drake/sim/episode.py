@@ -11,22 +11,20 @@ rows stream into `out/log.csv.partial`; whatever ends the simulation (its durati
 SIGTERM under `terminate_as_interrupt`, an exception) the steps simulated so far are written
 with metrics.json, whose `status` says which: `completed`, `interrupted` (with
 `interrupted_by`: SIGINT or SIGTERM) or `error` (with `error`: the message), beside the
-requested and the reached duration. An exception is raised
-again after the outputs are written.
+requested and the reached duration. An exception, or the interrupt (`EpisodeInterrupted`,
+carrying the metrics), is raised again after the outputs are written, so whoever runs
+episodes stops with it.
 """
 
-import contextlib
 import logging
 import math
-import signal
-import threading
 import time
-from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from nerfcbf_drake.errors import one_line
+from nerfcbf_drake.errors import Interrupted, Terminated, interrupt_signal, one_line
+from nerfcbf_drake.errors import terminate_as_interrupt as terminate_as_interrupt
 
 if TYPE_CHECKING:  # The diagram is imported when an episode runs, not with this module.
     from pydrake.geometry import Meshcat, RenderEngine
@@ -42,27 +40,14 @@ STATUS_ERROR = "error"  # An exception stopped the simulation.
 _log = logging.getLogger(__name__)
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt (see `terminate_as_interrupt`)."""
+class EpisodeInterrupted(Interrupted):
+    """An episode stopped by Ctrl-C or SIGTERM (`signal_name`), raised after its outputs were
+    written; `metrics` is what `run_episode` would have returned."""
 
-
-@contextlib.contextmanager
-def terminate_as_interrupt():
-    """Within the block, SIGTERM stops the run like Ctrl-C (raises `Terminated`), so a killed
-    run still writes its outputs. Only the main thread can install signal handlers; elsewhere
-    this does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise Terminated(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    def __init__(self, signal_name: str, metrics: dict) -> None:
+        super().__init__(f"episode interrupted by {signal_name}")
+        self.signal_name = signal_name
+        self.metrics = metrics
 
 
 def run_episode(
@@ -80,12 +65,19 @@ def run_episode(
 
     Raises:
         UserError: a bad start pose or `--out`, before anything is built.
+        OutputError: an output could not be written (a full disk); says what was kept.
+        EpisodeInterrupted: Ctrl-C or SIGTERM stopped the simulation, after the outputs
+            were written.
         Exception: whatever stopped the simulation, after the outputs were written.
     """
     from pydrake.systems.analysis import Simulator
 
     from nerfcbf_drake.cache import check_writable
-    from nerfcbf_drake.evaluation.metrics import PARTIAL_SUFFIX, compute_metrics, write_run_outputs
+    from nerfcbf_drake.evaluation.metrics import (
+        compute_metrics,
+        stream_run_outputs,
+        write_run_outputs,
+    )
     from nerfcbf_drake.scenes.boxes import scene_with_boxes
     from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
     from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
@@ -108,7 +100,7 @@ def run_episode(
         config, meshcat=meshcat, scene=scene, render_engine=render_engine
     )
     if config.out:
-        systems.logger.stream_to(Path(config.out) / ("log.csv" + PARTIAL_SUFFIX))
+        stream_run_outputs(config.out, systems.logger)
     simulator = Simulator(diagram, create_context(diagram, systems))
     simulator.set_target_realtime_rate(0.0 if config.headless else config.realtime_rate)
     status, failure = STATUS_COMPLETED, None
@@ -125,7 +117,7 @@ def run_episode(
                 simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
     except KeyboardInterrupt as e:
         status = STATUS_INTERRUPTED
-        stopped_by = "SIGTERM" if isinstance(e, Terminated) else "SIGINT"  # SIGINT: Ctrl-C.
+        stopped_by = interrupt_signal(e)  # SIGINT: Ctrl-C.
         print("\nterminated" if isinstance(e, Terminated) else "\nstopped", flush=True)
     except Exception as e:
         status, failure = STATUS_ERROR, e
@@ -179,6 +171,8 @@ def run_episode(
         metrics.update(extra)
     else:
         metrics = {"steps": 0, **extra}
+    if status == STATUS_INTERRUPTED:
+        raise EpisodeInterrupted(stopped_by, metrics)
     if failure is not None:
         if config.out:
             _log.warning(
