@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_campaign import _config, fake_row, pid_row, write_room_with_block
+from test_campaign import _config, fake_row, write_room_with_block
 from test_run_outputs import read_log, strict_json
 
 from diagrams import campaign as campaign_cli
@@ -482,18 +482,78 @@ def test_worker_count_caps_workers_at_episodes_and_cores(tmp_path, caplog):
     assert worker_count(_config(tmp_path, workers=2), episodes=5, cores=2) == 2
 
 
+def _fake_episode(config, spec, scenes):
+    return fake_row(config, spec)
+
+
 @pytest.fixture
 def ray_pickles_this_module():
+    """Ray workers cannot import the test modules: ship their functions by value."""
     from ray import cloudpickle
 
-    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    modules = [sys.modules[__name__], sys.modules["test_campaign"]]
+    for module in modules:
+        cloudpickle.register_pickle_by_value(module)
     yield
-    cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+    for module in modules:
+        cloudpickle.unregister_pickle_by_value(module)
+
+
+def _process_tree(root):
+    """`root` and every process below it (Linux /proc)."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue  # Gone meanwhile.
+            children.setdefault(ppid, []).append(int(entry))
+    tree, todo = {root}, [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in tree:
+                tree.add(child)
+                todo.append(child)
+    return tree
+
+
+def _listening_sockets(pids):
+    """[(ip, port, pid)] of the TCP sockets in LISTEN state that `pids` hold (Linux /proc)."""
+    listening = {}  # inode -> (ip, port)
+    for name, family in (("tcp", socket.AF_INET), ("tcp6", socket.AF_INET6)):
+        with open(f"/proc/net/{name}") as f:
+            for line in f.readlines()[1:]:
+                fields = line.split()
+                if fields[3] != "0A":  # TCP_LISTEN
+                    continue
+                address, port = fields[1].split(":")
+                raw = b"".join(
+                    bytes.fromhex(address[i : i + 8])[::-1] for i in range(0, len(address), 8)
+                )
+                listening[int(fields[9])] = (socket.inet_ntop(family, raw), int(port, 16))
+    found = []
+    for pid in pids:
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if link.startswith("socket:[") and int(link[8:-1]) in listening:
+                found.append((*listening[int(link[8:-1])], pid))
+    return found
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="reads Linux /proc")
 def test_a_private_ray_listens_on_loopback_only(tmp_path):
-    psutil = pytest.importorskip("psutil")
+    """Every TCP port the campaign's private Ray opens (GCS, raylet, object manager, the
+    driver's and the workers' core workers) is bound to the loopback interface."""
     import ray
 
     config = _config(tmp_path, workers=1)
@@ -505,15 +565,10 @@ def test_a_private_ray_listens_on_loopback_only(tmp_path):
             return os.getpid()
 
         worker = ray.get(pid.remote())  # A worker process is up.
-        me = psutil.Process()
-        pids = {me.pid} | {p.pid for p in me.children(recursive=True)}
-        assert worker in pids
-        listening = [
-            (c.laddr.ip, c.laddr.port, c.pid)
-            for c in psutil.net_connections("inet")
-            if c.status == psutil.CONN_LISTEN and c.pid in pids
-        ]
-        assert len({pid for _, _, pid in listening}) >= 3  # GCS, raylet, workers at least.
+        tree = _process_tree(os.getpid())
+        assert worker in tree
+        listening = _listening_sockets(tree)
+        assert len({pid for _, _, pid in listening}) >= 3, listening  # GCS, raylet, worker...
         loopback = ("127.0.0.1", "::1", "::ffff:127.0.0.1")
         assert all(ip in loopback for ip, _, _ in listening), listening
     finally:
@@ -526,7 +581,7 @@ def test_more_workers_than_episodes_start_one_actor(
 ):
     config = _config(tmp_path, episodes=1, workers=8, scenes=[block_room])
     with caplog.at_level(logging.WARNING, logger="nerfcbf_drake.campaign.runner"):
-        run_campaign(config, progress=False, episode_fn=pid_row)
+        run_campaign(config, progress=False, episode_fn=_fake_episode)
     assert "--workers 8: starting 1 (1 episodes to run" in caplog.text
     assert [r["status"] for r in read_results(config.out).to_pylist()] == ["ok"]
 

@@ -180,7 +180,8 @@ def test_sigterm_stops_the_run_like_ctrl_c_and_keeps_it(tmp_path, signum):
     assert metrics["status"] == "interrupted"
     assert metrics["interrupted_by"] == signal.Signals(signum).name
     assert metrics["duration_requested_s"] == 600.0
-    assert 2.0 <= metrics["duration_reached_s"] < 600.0
+    # The signal came once rows t = 0 ... 1.9 s were on disk (`start_long_run`).
+    assert 1.9 <= metrics["duration_reached_s"] < 600.0
     header, data = read_log(out / "log.csv")
     assert len(data) == metrics["steps"] >= 20
     np.testing.assert_allclose(np.diff(data[:, header.index("t")]), 0.1, atol=1e-9)
