@@ -226,7 +226,7 @@ def main(argv=None):
             Path(args.out) if args.out else None,
             config,
         )
-    check_writable(out.parent, "output directory of --out")  # Before a build of minutes.
+    check_out_file(out)  # Before a build of minutes.
     if args.voxel is not None:
         config.field.voxel_size = args.voxel
     if args.beta is not None:
@@ -242,6 +242,13 @@ def main(argv=None):
     summary = {k: v for k, v in nerf_map.metadata.items() if k != "heldout_history"}
     print(json.dumps(summary, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+
+
+def check_out_file(out):
+    """`--out` names a checkpoint file in a writable directory, not a directory."""
+    if out.is_dir():
+        raise UserError(f"--out {out} is a directory; name the checkpoint file (e.g. {out}/map.pt)")
+    check_writable(out.parent, "output directory of --out")
 
 
 def save_or_fail(nerf_map, out):
@@ -303,7 +310,7 @@ def carve_from_own_scan(nerf_map, scene, config):
 def _calibrate_only(scene, path, out, config):
     nerf_map = load_map(path, scene=scene)
     out = out or path
-    check_writable(out.parent, "output directory of --out")
+    check_out_file(out)
     if not nerf_map.has_observed:  # A map on blocks keeps its observed bits in them.
         print(f"{path}: no observed grid yet; carving one from the map's own scan")
         carve_from_own_scan(nerf_map, scene, config)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import cli_main
+from nerfcbf_drake.errors import UserError, cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe, write_json
 from nerfcbf_drake.experiments.map_evaluation import evaluate_map
 from nerfcbf_drake.nerf.checkpoint import load_map
@@ -58,6 +58,8 @@ def main(argv=None):
     parser.add_argument("--out", default="out/nerf_eval.json")
     args = parser.parse_args(argv)
     out = Path(args.out)
+    if out.is_dir():
+        raise UserError(f"--out {out} is a directory; name the JSON file (e.g. {out}/eval.json)")
     check_writable(out.parent, "output directory of --out")  # Before minutes of evaluation.
     scene = load_scene(args.scene)
     nerf_map = load_map(args.map, scene=scene)

@@ -4,13 +4,14 @@
   message is one line naming the file, key or value and what is wrong with it.
 * `OutputError`: an output could not be written (a full disk, a quota); its message names
   the path and what was kept.
-* `Interrupted` (a `KeyboardInterrupt`): Ctrl-C, or SIGTERM under `terminate_as_interrupt`
-  (then `Terminated`), so a killed run still writes its outputs on the way out.
+* `Interrupted` (a `KeyboardInterrupt`): Ctrl-C, or SIGTERM (then `Terminated`) or SIGHUP
+  under `terminate_as_interrupt`, so a killed run still writes its outputs on the way out.
 
 `cli_main` turns them into one `error:` line (or one line saying what stopped the run) and the
 exit status: 0 completed, 1 a fault (`OutputError`; any other exception is a bug and keeps its
 traceback, which Python also ends with 1), 2 a user error, 130 interrupted by SIGINT, 143 by
-SIGTERM (128 + the signal's number, as a shell reports a process a signal ended).
+SIGTERM, 129 by SIGHUP (128 + the signal's number, as a shell reports a process a signal
+ended).
 
 `UserError` subclasses `ValueError`, so code that already catches `ValueError` for bad values
 keeps working.
@@ -27,8 +28,6 @@ from typing import Callable, Iterator, Optional
 EXIT_OK = 0
 EXIT_FAULT = 1
 USAGE_EXIT_CODE = 2  # Like argparse's usage errors.
-EXIT_SIGINT = 128 + signal.SIGINT  # 130
-EXIT_SIGTERM = 128 + signal.SIGTERM  # 143
 # A write failed because the storage is full, not because of the path.
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 
@@ -43,14 +42,19 @@ class OutputError(Exception):
 
 
 class Interrupted(KeyboardInterrupt):
-    """The run was stopped by a signal (`signal_name`: SIGINT or SIGTERM); its outputs are
-    written before this is raised on."""
+    """The run was stopped by a signal (`signal_name`: SIGINT, SIGTERM or SIGHUP); its outputs
+    are written before this is raised on."""
 
     signal_name = "SIGINT"
 
+    def __init__(self, message: str = "", signal_name: Optional[str] = None) -> None:
+        super().__init__(message)
+        if signal_name is not None:
+            self.signal_name = signal_name
+
     @property
     def exit_code(self) -> int:
-        return EXIT_SIGTERM if self.signal_name == "SIGTERM" else EXIT_SIGINT
+        return interrupt_exit_code(self)
 
 
 class Terminated(Interrupted):
@@ -60,34 +64,41 @@ class Terminated(Interrupted):
 
 
 def interrupt_signal(e: BaseException) -> str:
-    """'SIGTERM' or 'SIGINT': the signal that raised the KeyboardInterrupt `e` (a plain one
-    comes from Python's own Ctrl-C handler)."""
+    """'SIGINT', 'SIGTERM' or 'SIGHUP': the signal that raised the KeyboardInterrupt `e` (a
+    plain one comes from Python's own Ctrl-C handler)."""
     return getattr(e, "signal_name", "SIGINT")
 
 
 def interrupt_exit_code(e: BaseException) -> int:
-    """130 for SIGINT, 143 for SIGTERM."""
-    return EXIT_SIGTERM if interrupt_signal(e) == "SIGTERM" else EXIT_SIGINT
+    """128 + the signal's number: 130 for SIGINT, 143 for SIGTERM, 129 for SIGHUP."""
+    return 128 + int(signal.Signals[interrupt_signal(e)])
 
 
 def raise_terminated(signum: int, frame: object) -> None:
-    """The SIGTERM handler of `terminate_as_interrupt`."""
-    raise Terminated(f"signal {signum}")
+    """The SIGTERM (and SIGHUP) handler of `terminate_as_interrupt`."""
+    if signum == signal.SIGTERM:
+        raise Terminated(f"signal {signum}")
+    raise Interrupted(f"signal {signum}", signal.Signals(signum).name)
 
 
 @contextlib.contextmanager
 def terminate_as_interrupt() -> Iterator[None]:
-    """Within the block, SIGTERM stops the run like Ctrl-C (raises `Terminated`), so a killed
-    run still writes its outputs. Only the main thread can install signal handlers; elsewhere
-    this does nothing."""
+    """Within the block, SIGTERM and SIGHUP (a closed terminal) stop the run like Ctrl-C
+    (raise `Interrupted`), so a killed run still writes its outputs. A signal that is ignored
+    (`nohup`) stays ignored. Only the main thread can install signal handlers; elsewhere this
+    does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    previous = {}
+    for signum in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            previous[signum] = signal.signal(signum, raise_terminated)
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def is_disk_full(e: BaseException) -> bool:
@@ -109,7 +120,8 @@ def cli_main(main: Callable[[Optional[list]], Optional[int]]) -> Callable:
     """Decorates a CLI's `main(argv=None)`: SIGTERM stops it like Ctrl-C; a `UserError` (or a
     missing file) becomes `error: <one line>` on stderr and exit status 2, an `OutputError` or
     a full disk `error: <one line>` and status 1, an interrupt that `main` did not handle one
-    line and status 130 (SIGINT) or 143 (SIGTERM). `main` returning None is status 0."""
+    line and status 130 (SIGINT), 143 (SIGTERM) or 129 (SIGHUP). `main` returning None is
+    status 0."""
 
     @functools.wraps(main)
     def wrapped(argv: Optional[list] = None) -> int:

@@ -73,7 +73,7 @@ class SpaceReserve:
     """Holds `size` bytes in a hidden file at `path` until `release()` (best effort: on a disk
     already too full to hold it, nothing is reserved)."""
 
-    def __init__(self, path: PathLike, size: int = 16 * 1024) -> None:
+    def __init__(self, path: PathLike, size: int = 8 * 1024) -> None:
         self.path = Path(path)
         try:
             with open(self.path, "wb") as f:

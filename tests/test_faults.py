@@ -133,20 +133,39 @@ def test_cli_main_maps_each_ending_to_its_exit_status(capsys):
         ending(PermissionError(errno.EACCES, "Permission denied"))
 
 
-def test_a_real_sigterm_ends_a_cli_with_143_and_restores_the_handler(capsys):
-    before = signal.getsignal(signal.SIGTERM)
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_a_real_signal_ends_a_cli_with_its_status_and_restores_the_handler(signum, code, capsys):
+    before = signal.getsignal(signum)
     reached = []
 
     @cli_main
     def main(argv=None):
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signum)
         time.sleep(5.0)  # The handler raises here.
         reached.append("after the signal")
 
     start = time.perf_counter()
-    assert main() == 143
+    assert main() == code
     assert time.perf_counter() - start < 4.0 and not reached
-    assert signal.getsignal(signal.SIGTERM) is before
+    assert f"interrupted by {signal.Signals(signum).name}" in capsys.readouterr().err
+    assert signal.getsignal(signum) is before
+
+
+def test_an_ignored_sighup_stays_ignored(monkeypatch):
+    """Under `nohup` SIGHUP is ignored: a CLI must not turn it back into an interrupt."""
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+
+        @cli_main
+        def main(argv=None):
+            os.kill(os.getpid(), signal.SIGHUP)
+            time.sleep(0.2)
+            return 0
+
+        assert main() == 0
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, previous)
 
 
 def test_is_disk_full_reads_errno_and_pyarrows_text():
@@ -289,8 +308,8 @@ def test_atomic_writer_leaves_nothing_when_a_write_fails(tmp_path):
 
 
 def test_a_real_full_disk_keeps_the_run(tiny_fs, capsys):
-    """A 24 KiB tmpfs: the 16 KiB held for metrics.json, the log fills the rest."""
-    out = tiny_fs(24) / "run"
+    """A 16 KiB tmpfs: 8 KiB held for metrics.json, the log (30 rows, 12 KB) fills the rest."""
+    out = tiny_fs(16) / "run"
     assert teleop_main(RUN + ["--duration", "3", "--out", str(out)]) == 1
     line = one_error_line(capsys.readouterr().err, f"writing {out / 'log.csv'}")
     written = strict_json(out / "metrics.json")

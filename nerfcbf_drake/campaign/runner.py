@@ -317,7 +317,15 @@ def check_settings(config: CampaignConfig, out_dir) -> None:
     path = Path(out_dir) / SETTINGS_FILE
     settings = json.loads(json.dumps(_settings(config)))
     if path.is_file():
-        old = json.loads(path.read_text())
+        try:
+            old = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            old = e
+        if not isinstance(old, dict):
+            raise UserError(
+                f"{path} is not a campaign's settings file ({one_line(old)}); use another "
+                "--out, or remove it to start the campaign in that directory afresh"
+            )
         # Every setting's default, nerf_nav's included (_settings drops it for other controllers).
         default = json.loads(json.dumps(dataclasses.asdict(CampaignConfig())))
         changed = _changed_keys(

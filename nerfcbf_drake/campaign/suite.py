@@ -31,7 +31,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from nerfcbf_drake.campaign.config import CampaignConfig
-from nerfcbf_drake.errors import Terminated, interrupt_signal, one_line
+from nerfcbf_drake.errors import Interrupted, interrupt_signal, one_line
 from nerfcbf_drake.outputs import full_disk_says, write_text_atomic
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
@@ -351,8 +351,9 @@ def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, ep
         write_suite_report(suite, configs, out_dir, command=command, walls=walls)
         if interrupted is not None:
             # The suite stops too, with the reports of what finished; the same signal.
-            stop = Terminated if interrupt_signal(interrupted) == "SIGTERM" else KeyboardInterrupt
-            raise stop(f"suite interrupted in part '{part.name}'")
+            raise Interrupted(
+                f"suite interrupted in part '{part.name}'", interrupt_signal(interrupted)
+            )
     return out_dir / REPORT
 
 

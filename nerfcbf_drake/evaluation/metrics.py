@@ -362,7 +362,7 @@ def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
     log_path = out_dir / "log.csv"
     failed = []  # (path, error) of the writes a full disk stopped.
     kept_log = f"{log_path} ({steps} steps)"
-    if stream is not None and stream_error is None and streamed == steps:
+    if stream is not None and stream_error is None and streamed == steps and stream.is_file():
         os.replace(stream, log_path)
     else:
         try:

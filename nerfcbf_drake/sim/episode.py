@@ -41,12 +41,11 @@ _log = logging.getLogger(__name__)
 
 
 class EpisodeInterrupted(Interrupted):
-    """An episode stopped by Ctrl-C or SIGTERM (`signal_name`), raised after its outputs were
-    written; `metrics` is what `run_episode` would have returned."""
+    """An episode stopped by Ctrl-C, SIGTERM or SIGHUP (`signal_name`), raised after its
+    outputs were written; `metrics` is what `run_episode` would have returned."""
 
     def __init__(self, signal_name: str, metrics: dict) -> None:
-        super().__init__(f"episode interrupted by {signal_name}")
-        self.signal_name = signal_name
+        super().__init__(f"episode interrupted by {signal_name}", signal_name)
         self.metrics = metrics
 
 
