@@ -28,6 +28,7 @@ from nerfcbf_drake.campaign.suite import (
     run_suite,
     shipped_suites,
 )
+from nerfcbf_drake.errors import Terminated, interrupt_exit_code
 from tests.test_campaign import fake_row
 
 # The lead's ground-truth campaign (/work/campaigns/full_gt.yaml), which `full` must resume.
@@ -368,7 +369,10 @@ def test_baselines_get_their_settings_and_deterministic_torch(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, Terminated])
+def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path, stop):
+    """Ctrl-C, or SIGTERM (`Terminated`), in a part: the reports of what finished, then the
+    suite stops with the same signal (the CLI's exit status 130 or 143)."""
     from tests.test_campaign import write_room_with_block
 
     scene = write_room_with_block(tmp_path / "room.obj")
@@ -379,11 +383,11 @@ def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
     def interrupted(config, spec, scenes):
         calls.append((config.out, spec.episode_id))
         if spec.episode_id == 1:
-            raise KeyboardInterrupt
+            raise stop()
         return fake_row(config, spec)
 
     out = tmp_path / "out"
-    with pytest.raises(KeyboardInterrupt, match="part 'first'"):
+    with pytest.raises(KeyboardInterrupt, match="part 'first'") as caught:
         run_suite(
             load_suite(path),
             out,
@@ -392,6 +396,7 @@ def test_ctrl_c_in_a_part_stops_the_suite_with_its_reports(tmp_path):
             log=lambda m: None,
             episode_fn=interrupted,
         )
+    assert interrupt_exit_code(caught.value) == (143 if stop is Terminated else 130)
     assert calls == [(str(out / "first"), 0), (str(out / "first"), 1)]  # second never ran.
     assert len(read_results(out / "first")) == 1
     text = (out / "REPORT.md").read_text()

@@ -763,3 +763,36 @@ def test_sigint_stops_the_paper_experiments_with_130(tmp_path):
     assert code == 130, stderr
     assert "Traceback" not in stderr and "interrupted by SIGINT" in stderr
     assert not (out / "REPORT.md").exists()
+
+
+def test_a_built_map_that_cannot_be_saved_is_kept_in_the_temporary_directory(tmp_path, monkeypatch):
+    """Minutes of build are not lost to a full disk at --out: the map goes to the temporary
+    directory, and the one error line says where (exit status 1)."""
+    import tempfile
+
+    from diagrams import build_room1_map
+    from nerfcbf_drake.nerf import build
+
+    full = {tmp_path / "out"}
+
+    def save(nerf_map, target):
+        if Path(target).parent in full:
+            raise enospc()
+        Path(target).write_bytes(b"a map")
+
+    monkeypatch.setattr(build, "save_map", save)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    out = tmp_path / "out" / "room.pt"
+    with pytest.raises(OutputError) as caught:
+        build_room1_map.save_or_fail(object(), out)
+    assert str(caught.value) == (
+        f"could not write {out} ([Errno 28] No space left on device); kept the map at "
+        f"{tmp_path / 'tmp' / 'room.pt'}"
+    )
+    assert (tmp_path / "tmp" / "room.pt").read_bytes() == b"a map"
+    full.add(tmp_path / "tmp")  # Full there too: nothing is kept, and the line says so.
+    with pytest.raises(OutputError, match="the map was not kept"):
+        build_room1_map.save_or_fail(object(), out)
+    build_room1_map.save_or_fail(object(), tmp_path / "room.pt")  # Space: no error.
+    assert (tmp_path / "room.pt").read_bytes() == b"a map"
