@@ -407,8 +407,12 @@ def main(argv=None):
     k = sum(bool(r["collided"]) for r in ok)
     print(
         f"{len(ok)} ok, {len(rows) - len(ok)} failed of {config.episodes}; {k} collisions, "
-        f"95 % upper bound {100 * clopper_pearson_upper(k, len(ok)):.2f} %; "
-        f"{wall:.0f} s; wrote {report} and {config.out}/results.parquet"
+        + (
+            f"95 % upper bound {100 * clopper_pearson_upper(k, len(ok)):.2f} %; "
+            if ok
+            else "no bound without an ok episode; "
+        )
+        + f"{wall:.0f} s; wrote {report} and {config.out}/results.parquet"
     )
     if interrupted is not None:
         print(

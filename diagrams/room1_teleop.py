@@ -20,7 +20,7 @@ import logging
 import sys
 
 from nerfcbf_drake.config import MAP_STORAGES, load_config
-from nerfcbf_drake.errors import cli_main, interrupt_exit_code
+from nerfcbf_drake.errors import cli_main, interrupt_exit_code, interrupt_signal
 from nerfcbf_drake.evaluation.metrics import json_safe
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
 from nerfcbf_drake.robots.dynamics import MODELS
@@ -206,7 +206,10 @@ def main(argv=None):
         print_summary(config, e.metrics)
         return e.exit_code
     except KeyboardInterrupt as e:  # Before the simulation (e.g. during a map build).
-        print("stopped before the run was simulated: nothing was written", file=sys.stderr)
+        print(
+            f"stopped by {interrupt_signal(e)} before the run's outputs were written",
+            file=sys.stderr,
+        )
         return interrupt_exit_code(e)
     print_summary(config, metrics)
     return 0

@@ -74,26 +74,54 @@ def interrupt_exit_code(e: BaseException) -> int:
     return 128 + int(signal.Signals[interrupt_signal(e)])
 
 
+_deferral = {"depth": 0, "pending": None}  # `signals_deferred` blocks open; a held signal.
+
+
 def raise_terminated(signum: int, frame: object) -> None:
-    """The SIGTERM (and SIGHUP) handler of `terminate_as_interrupt`."""
+    """The handler of `terminate_as_interrupt`: raises the signal's `Interrupted` (held
+    until the end of a `signals_deferred` block)."""
+    if _deferral["depth"]:
+        _deferral["pending"] = signum
+        return
     if signum == signal.SIGTERM:
         raise Terminated(f"signal {signum}")
     raise Interrupted(f"signal {signum}", signal.Signals(signum).name)
 
 
 @contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Within: a signal that `terminate_as_interrupt` handles is held and raised when the
+    block ends, for code that would swallow the interrupt (trimesh's imports catch
+    BaseException, so a Ctrl-C or SIGTERM during them was lost)."""
+    _deferral["depth"] += 1
+    try:
+        yield
+    finally:
+        _deferral["depth"] -= 1
+        pending = _deferral["pending"]
+        if not _deferral["depth"] and pending is not None:
+            _deferral["pending"] = None
+            raise_terminated(pending, None)
+
+
+@contextlib.contextmanager
 def terminate_as_interrupt() -> Iterator[None]:
     """Within the block, SIGTERM and SIGHUP (a closed terminal) stop the run like Ctrl-C
-    (raise `Interrupted`), so a killed run still writes its outputs. A signal that is ignored
-    (`nohup`) stays ignored. Only the main thread can install signal handlers; elsewhere this
-    does nothing."""
+    (raise `Interrupted`), so a killed run still writes its outputs; Ctrl-C itself raises
+    through the same handler (so `signals_deferred` holds it too). A signal that is ignored
+    (`nohup`, a background job's SIGINT) stays ignored. Only the main thread can install
+    signal handlers; elsewhere this does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = {}
-    for signum in (signal.SIGTERM, signal.SIGHUP):
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            previous[signum] = signal.signal(signum, raise_terminated)
+    for signum in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+        current = signal.getsignal(signum)
+        if current is signal.SIG_IGN or (
+            signum == signal.SIGINT and current is not signal.default_int_handler
+        ):
+            continue
+        previous[signum] = signal.signal(signum, raise_terminated)
     try:
         yield
     finally:

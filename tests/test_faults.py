@@ -151,6 +151,29 @@ def test_a_real_signal_ends_a_cli_with_its_status_and_restores_the_handler(signu
     assert signal.getsignal(signum) is before
 
 
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_within_code_that_swallows_interrupts_is_held_until_it_ends(signum, code):
+    """trimesh's imports catch BaseException: a Ctrl-C or SIGTERM during them was lost (a
+    campaign signalled while it loaded its first scene ran to the end and exited 0)."""
+    from nerfcbf_drake.errors import signals_deferred
+
+    swallowed, reached = [], []
+
+    @cli_main
+    def main(argv=None):
+        with signals_deferred():
+            try:
+                os.kill(os.getpid(), signum)
+                time.sleep(0.3)
+            except BaseException:  # noqa: BLE001 -- what trimesh does.
+                swallowed.append(True)
+            reached.append("the end of the block")
+        reached.append("after the block")
+
+    assert main() == code
+    assert swallowed == [] and reached == ["the end of the block"]
+
+
 def test_an_ignored_sighup_stays_ignored(monkeypatch):
     """Under `nohup` SIGHUP is ignored: a CLI must not turn it back into an interrupt."""
     previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)
@@ -703,6 +726,24 @@ def test_a_signal_to_a_campaign_with_workers_stops_it_with_its_report(tmp_path, 
     assert {r["episode_id"] for r in read_results(out).to_pylist()} == recorded
     report = (out / "REPORT.md").read_text()
     assert f"{len(recorded)} of 12 episodes recorded" in report
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_campaign_signalled_while_it_starts_stops(tmp_path, block_room, signum):
+    """The signal as soon as episodes.jsonl exists, while the in-process worker loads the scene
+    (trimesh's imports, which swallowed it): no episode runs on, exit 143 (130)."""
+    out = tmp_path / "c"
+    code, stderr = _signal_when(
+        [sys.executable, "-m", "diagrams.campaign"]
+        + campaign_args(block_room, out, "--episodes", "12", "--workers", "0"),
+        lambda: (out / JOURNAL).is_file(),
+        signum,
+        tmp_path,
+    )
+    assert code == 128 + signum, stderr
+    assert "Traceback" not in stderr
+    assert len(journal(out)) < 12 and (out / "REPORT.md").is_file()
 
 
 # ------------------------------------------------------------------------------------------

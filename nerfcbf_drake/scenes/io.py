@@ -34,7 +34,7 @@ from typing import Optional
 
 import numpy as np
 
-from nerfcbf_drake.errors import UserError, one_line
+from nerfcbf_drake.errors import UserError, one_line, signals_deferred
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".gltf", ".glb")
 _KIND = {".obj": "OBJ", ".ply": "PLY", ".stl": "STL", ".gltf": "glTF", ".glb": "GLB"}
@@ -69,6 +69,14 @@ class MeshData:
     colors: Optional[np.ndarray] = None
 
 
+def _import_trimesh():
+    """trimesh, imported with Ctrl-C and SIGTERM held (its imports catch BaseException and
+    would swallow them)."""
+    with signals_deferred():
+        import trimesh
+    return trimesh
+
+
 def write_atomic(path, data: bytes):
     """Writes bytes via a temporary file and a rename, so readers never see a partial file."""
     path = Path(path)
@@ -100,7 +108,7 @@ def check_soup(vertices, triangles, path):
 
 def _load_trimesh(path, kind):
     """trimesh's object for a file, its errors (of many types) turned into one SceneError."""
-    import trimesh
+    trimesh = _import_trimesh()
 
     if path.suffix.lower() == ".gltf":
         try:  # trimesh reports bad JSON as a missing file; say what it is.
@@ -144,7 +152,7 @@ _PLY_TYPES = {
 
 def _read_binary_ply_mixed(path):
     """A binary PLY with mixed-length face lists, as a trimesh.Trimesh (vertex colours kept)."""
-    import trimesh
+    trimesh = _import_trimesh()
 
     data = path.read_bytes()
     end = data.find(b"end_header")
@@ -210,7 +218,7 @@ def read_mesh(path) -> MeshData:
     Raises:
         SceneError: missing, empty, corrupt or unsupported file, or one without triangles.
     """
-    import trimesh
+    trimesh = _import_trimesh()
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -449,7 +457,7 @@ def mesh_gltf_copy(mesh: MeshData, out, shift=None):
     """Writes `out` (.gltf + .bin): a z-up mesh (read from a PLY or STL) as glTF (y-up), so
     that Drake renders it where it is, with its vertex colours (unlit: scans bake their
     lighting into the colours)."""
-    import trimesh
+    trimesh = _import_trimesh()
 
     out = Path(out)
     shift = np.zeros(3) if shift is None else np.asarray(shift, np.float64)
