@@ -315,7 +315,7 @@ def test_a_disk_full_before_the_run_runs_nothing(tmp_path, monkeypatch, capsys):
     disk_fills_after(monkeypatch, -1)  # Not even the header.
     out = tmp_path / "run"
     assert teleop_main(RUN + ["--duration", "0.3", "--out", str(out)]) == 1
-    one_error_line(capsys.readouterr().err, "log.csv.partial", "nothing was run")
+    one_error_line(capsys.readouterr().err, "log.csv.partial", "the run was not started")
     assert list(out.iterdir()) == []
 
 

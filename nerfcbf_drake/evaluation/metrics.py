@@ -336,7 +336,9 @@ def stream_run_outputs(out_dir, logger):
         (out_dir / RESERVE).unlink(missing_ok=True)
         path.unlink(missing_ok=True)
         if is_disk_full(e):
-            raise OutputError(f"no space left on device writing {path}; nothing was run") from None
+            raise OutputError(
+                f"no space left on device writing {path}; the run was not started"
+            ) from None
         raise
 
 
