@@ -333,7 +333,7 @@ def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
         if line is None:
             break
         output.append(line)
-    assert process.returncode == 0, "".join(output)
+    assert process.returncode == 130, "".join(output)  # Stopped by Ctrl-C, outputs written.
     assert any(line.strip() == "stopped" for line in output), "".join(output)
     with open(out / "log.csv") as f:
         rows = list(csv.DictReader(f))
