@@ -36,7 +36,13 @@ from nerfcbf_drake.campaign.config import (
 )
 from nerfcbf_drake.campaign.runner import check_settings
 from nerfcbf_drake.campaign.suite import shipped_suites
-from nerfcbf_drake.errors import ArgumentParser, UserError, cli_main
+from nerfcbf_drake.errors import (
+    ArgumentParser,
+    UserError,
+    cli_main,
+    interrupt_exit_code,
+    interrupt_signal,
+)
 from nerfcbf_drake.options import FlagBinding, OptionSpec, add_flags, apply_flags
 
 log = logging.getLogger("nerfcbf_drake.campaign")
@@ -192,9 +198,12 @@ def suite_main(args: argparse.Namespace, argv: List[str]) -> int:
     except RuntimeError as e:  # A fault, not bad input: exit 1.
         print(f"error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt as e:
-        print(f"{e or 'interrupted'}; rerun the same command to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # The reports of what finished are written.
+        print(
+            f"{e or 'interrupted'} by {interrupt_signal(e)}; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return interrupt_exit_code(e)
     print(
         f"suite {args.suite}: {len(configs)} parts in {time.perf_counter() - start:.0f} s; "
         f"wrote {report}"
@@ -203,11 +212,12 @@ def suite_main(args: argparse.Namespace, argv: List[str]) -> int:
 
 
 def compare_main(a: str, b: str, common_only: bool = False) -> int:
-    from nerfcbf_drake.campaign.results import compare_dirs
+    from nerfcbf_drake.campaign.results import NOTE, compare_dirs
 
-    differences = compare_dirs(a, b, common_only=common_only)
-    for line in differences:
+    lines = compare_dirs(a, b, common_only=common_only)
+    for line in lines:
         print(line)
+    differences = [line for line in lines if not line.startswith(NOTE)]
     print(
         f"{a} and {b}: "
         + (f"{len(differences)} differences" if differences else "every row agrees (timings aside)")
@@ -242,11 +252,14 @@ def main(argv=None):
             config.run.map or "the scene's shipped map",
         )
     start = time.perf_counter()
+    interrupted = None
     try:
         run_campaign(config, progress=not args.no_progress)
     except RuntimeError as e:  # The campaign could not run (its table keeps what finished).
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the report of what finished, then 130/143.
+        interrupted = e
     wall = time.perf_counter() - start
     rows = read_results(config.out).to_pylist()
     command = "python -m diagrams.campaign " + " ".join(shlex.quote(a) for a in argv)
@@ -257,9 +270,19 @@ def main(argv=None):
     k = sum(bool(r["collided"]) for r in ok)
     print(
         f"{len(ok)} ok, {len(rows) - len(ok)} failed of {config.episodes}; {k} collisions, "
-        f"95 % upper bound {100 * clopper_pearson_upper(k, len(ok)):.2f} %; "
-        f"{wall:.0f} s; wrote {report} and {config.out}/results.parquet"
+        + (
+            f"95 % upper bound {100 * clopper_pearson_upper(k, len(ok)):.2f} %; "
+            if ok
+            else "no bound without an ok episode; "
+        )
+        + f"{wall:.0f} s; wrote {report} and {config.out}/results.parquet"
     )
+    if interrupted is not None:
+        print(
+            f"interrupted by {interrupt_signal(interrupted)}; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return interrupt_exit_code(interrupted)
     return 0
 
 

@@ -24,11 +24,12 @@ from pathlib import Path
 
 from nerfcbf_drake.assets import room1_map_path
 from nerfcbf_drake.cache import check_writable
-from nerfcbf_drake.errors import ArgumentParser, cli_main
+from nerfcbf_drake.errors import ArgumentParser, UserError, cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe, write_json
 from nerfcbf_drake.experiments.map_evaluation import evaluate_map
 from nerfcbf_drake.nerf.checkpoint import load_map
 from nerfcbf_drake.options import Range, check_number
+from nerfcbf_drake.outputs import full_disk_says
 from nerfcbf_drake.scenes.scene import load_scene
 
 DEFAULT_MAP = room1_map_path()
@@ -66,6 +67,8 @@ def main(argv=None):
     check_number("--worst-case-seconds", args.worst_case_seconds, Range.parse("[0, 1e5]"))
     check_number("--seed", args.seed, Range.parse("[0, 4294967296)"), integer=True)
     out = Path(args.out)
+    if out.is_dir():
+        raise UserError(f"--out {out} is a directory; name the JSON file (e.g. {out}/eval.json)")
     check_writable(out.parent, "output directory of --out")  # Before minutes of evaluation.
     scene = load_scene(args.scene)
     nerf_map = load_map(args.map, scene=scene)
@@ -80,8 +83,9 @@ def main(argv=None):
         map_name=args.map,
         progress=True,
     )
-    write_json(out, result)  # Strict JSON (NaN as null), written atomically.
-    print(json.dumps(json_safe(result), indent=1))
+    print(json.dumps(json_safe(result), indent=1), flush=True)  # First: a full disk keeps it.
+    with full_disk_says(out, "the results printed above on stdout"):
+        write_json(out, result)  # Strict JSON (NaN as null), written atomically.
 
 
 if __name__ == "__main__":

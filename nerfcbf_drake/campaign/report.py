@@ -13,12 +13,14 @@ A report is a list of lines from section renderers; `markdown_table` makes its t
 over the paper suite's rows) all go through these two.
 """
 
+import functools
 import math
-import os
 from pathlib import Path
 from typing import Iterable, List, Sequence, Union
 
 import numpy as np
+
+from nerfcbf_drake.outputs import atomic_writer, full_disk_says, write_text_atomic
 
 REPORT = "REPORT.md"
 REPLAY_DIR = "replay"
@@ -36,12 +38,8 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> List[str]
 def write_markdown(path, lines: Union[str, Sequence[str]]) -> Path:
     """Writes a report (its text, or its lines joined by newlines) to `path` atomically: a
     temporary file beside it renamed over it, so a reader never sees half a report."""
-    path = Path(path)
     text = lines if isinstance(lines, str) else "\n".join(lines)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, text)
 
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = CONFIDENCE) -> float:
@@ -144,9 +142,7 @@ def write_replay_config(config, row, out_dir, generator=None):
     directory = Path(out_dir) / REPLAY_DIR
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"episode_{spec.episode_id:06d}.yaml"
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(dump_yaml(run))
-    os.replace(tmp, path)
+    write_text_atomic(path, dump_yaml(run))
     command = (
         f"python -m diagrams.room1_teleop --config {path} --headless "
         f"--out {directory / f'episode_{spec.episode_id:06d}'}"
@@ -339,7 +335,8 @@ def _figures(rows, summary, out_dir):
     fig = clearance_figure(summary)
     if fig is None:
         return names
-    fig.savefig(Path(out_dir) / "min_clearance.png", dpi=FIGURE_DPI)
+    with atomic_writer(Path(out_dir) / "min_clearance.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=FIGURE_DPI)
     plt.close(fig)
     names.append("min_clearance.png")
 
@@ -374,12 +371,32 @@ def _figures(rows, summary, out_dir):
     ax.set_ylabel("fraction of episodes")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(Path(out_dir) / "step_time.png", dpi=110)
+    with atomic_writer(Path(out_dir) / "step_time.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     names.append("step_time.png")
     return names
 
 
+def _keeps_the_results_on_a_full_disk(write):
+    """A full disk while `write` writes the report (REPORT.md, figures, replay configs): one
+    `OutputError` saying the results are kept and the report is not up to date."""
+
+    @functools.wraps(write)
+    def wrapped(config, rows, out_dir, *args, **kwargs):
+        out_dir = Path(out_dir)
+        with full_disk_says(
+            out_dir / REPORT,
+            f"{out_dir / 'episodes.jsonl'} and {out_dir / 'results.parquet'} ({len(rows)} "
+            "episodes); rerun the same command once there is space to bring the report up "
+            "to date (finished episodes are skipped)",
+        ):
+            return write(config, rows, out_dir, *args, **kwargs)
+
+    return wrapped
+
+
+@_keeps_the_results_on_a_full_disk
 def write_report(config, rows, out_dir, command="", wall_seconds=None, html_replays=False):
     """Writes REPORT.md (and figures) into `out_dir`; returns its path.
 

@@ -29,8 +29,9 @@ from pathlib import Path
 from typing import List, Optional, Union
 
 from nerfcbf_drake.campaign.config import CampaignConfig
-from nerfcbf_drake.errors import UserError, one_line
+from nerfcbf_drake.errors import Interrupted, UserError, interrupt_signal, one_line
 from nerfcbf_drake.options import load_yaml, option
+from nerfcbf_drake.outputs import full_disk_says
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 REPORT = "REPORT.md"
@@ -327,7 +328,11 @@ def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, ep
         log(f"suite part '{part.name}': {config.episodes} episodes into {config.out}")
         before = {r["episode_id"]: r["finished_at"] for r in read_results(config.out).to_pylist()}
         start = time.perf_counter()
-        run_campaign(config, progress=progress, episode_fn=episode_fn)
+        interrupted = None
+        try:
+            run_campaign(config, progress=progress, episode_fn=episode_fn)
+        except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the reports, then stop.
+            interrupted = e
         rows = read_results(config.out).to_pylist()
         if any(before.get(r["episode_id"]) != r["finished_at"] for r in rows):
             # (A resumed part that ran nothing has no wall time of its own.)
@@ -341,10 +346,11 @@ def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, ep
             html_replays=html_replays,
         )
         write_suite_report(suite, configs, out_dir, command=command, walls=walls)
-        if len(rows) < config.episodes:
-            # Every episode gets a row, ok or failed, unless the campaign was interrupted
-            # (Ctrl-C): then the suite stops too, with the reports of what finished.
-            raise KeyboardInterrupt(f"suite interrupted in part '{part.name}'")
+        if interrupted is not None:
+            # The suite stops too, with the reports of what finished; the same signal.
+            raise Interrupted(
+                f"suite interrupted in part '{part.name}'", interrupt_signal(interrupted)
+            )
     return out_dir / REPORT
 
 
@@ -593,4 +599,11 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
     lines.append("")
     lines += _comparison_lines(suite, configs)
     out_dir.mkdir(parents=True, exist_ok=True)
-    return write_markdown(out_dir / REPORT, lines)
+    path = out_dir / REPORT
+    with full_disk_says(
+        path,
+        "each part's episodes.jsonl and results.parquet; rerun the same command once there "
+        "is space to bring the reports up to date (finished episodes are skipped)",
+    ):
+        write_markdown(path, lines)
+    return path

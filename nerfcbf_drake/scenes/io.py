@@ -35,7 +35,7 @@ from typing import Optional
 import numpy as np
 import numpy.typing as npt
 
-from nerfcbf_drake.errors import UserError, one_line
+from nerfcbf_drake.errors import UserError, one_line, signals_deferred
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".gltf", ".glb")
 _KIND = {".obj": "OBJ", ".ply": "PLY", ".stl": "STL", ".gltf": "glTF", ".glb": "GLB"}
@@ -68,6 +68,14 @@ class MeshData:
     triangles: np.ndarray
     normals: Optional[np.ndarray] = None
     colors: Optional[np.ndarray] = None
+
+
+def _import_trimesh():
+    """trimesh, imported with Ctrl-C and SIGTERM held (its imports catch BaseException and
+    would swallow them)."""
+    with signals_deferred():
+        import trimesh
+    return trimesh
 
 
 def write_atomic(path: str | Path, data: bytes) -> None:
@@ -103,7 +111,7 @@ def check_soup(
 
 def _load_trimesh(path, kind):
     """trimesh's object for a file, its errors (of many types) turned into one SceneError."""
-    import trimesh
+    trimesh = _import_trimesh()
 
     if path.suffix.lower() == ".gltf":
         try:  # trimesh reports bad JSON as a missing file; say what it is.
@@ -147,7 +155,7 @@ _PLY_TYPES = {
 
 def _read_binary_ply_mixed(path):
     """A binary PLY with mixed-length face lists, as a trimesh.Trimesh (vertex colours kept)."""
-    import trimesh
+    trimesh = _import_trimesh()
 
     data = path.read_bytes()
     end = data.find(b"end_header")
@@ -213,7 +221,7 @@ def read_mesh(path: str | Path) -> MeshData:
     Raises:
         SceneError: missing, empty, corrupt or unsupported file, or one without triangles.
     """
-    import trimesh
+    trimesh = _import_trimesh()
     from trimesh.visual import ColorVisuals
 
     path = Path(path)
@@ -458,7 +466,7 @@ def mesh_gltf_copy(mesh: MeshData, out: str | Path, shift: npt.ArrayLike | None 
     """Writes `out` (.gltf + .bin): a z-up mesh (read from a PLY or STL) as glTF (y-up), so
     that Drake renders it where it is, with its vertex colours (unlit: scans bake their
     lighting into the colours)."""
-    import trimesh
+    trimesh = _import_trimesh()
 
     out = Path(out)
     shift = np.zeros(3) if shift is None else np.asarray(shift, np.float64)

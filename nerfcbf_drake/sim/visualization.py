@@ -368,7 +368,7 @@ class TrailPainter:
         self._chunk_index = {kind: 0 for kind in self.KINDS}
         self._closed: deque[tuple[str, int]] = deque()  # (path, segments) of full chunks.
         self._kept = 0  # Segments currently in Meshcat.
-        self._dirty = set()  # Kinds whose open chunk gained segments since it was sent.
+        self._dirty: set[str] = set()  # Kinds whose open chunk gained segments since sent.
         self.segment_counts = {kind: 0 for kind in self.KINDS}
 
     def chunk_path(self, kind: str, index: int) -> str:
