@@ -368,7 +368,7 @@ class TrailPainter:
         self._chunk_index = {kind: 0 for kind in self.KINDS}
         self._closed: deque[tuple[str, int]] = deque()  # (path, segments) of full chunks.
         self._kept = 0  # Segments currently in Meshcat.
-        self._dirty = set()  # Kinds whose open chunk gained segments since it was sent.
+        self._dirty: set[str] = set()  # Kinds whose open chunk gained segments since it was sent.
         self.segment_counts = {kind: 0 for kind in self.KINDS}
 
     def chunk_path(self, kind: str, index: int) -> str:
@@ -394,12 +394,12 @@ class TrailPainter:
             self._meshcat.Delete(old_path)
             self._kept -= n
 
-    def flush(self):
+    def flush(self) -> None:
         """Sends the open chunks that gained segments since they were last sent."""
         for kind in list(self._dirty):
             self._send(kind)
 
-    def _send(self, kind):
+    def _send(self, kind: str) -> None:
         segments = self._open[kind]
         self._dirty.discard(kind)
         if not segments:
@@ -408,9 +408,9 @@ class TrailPainter:
             np.array([s for s, _ in segments]), np.array([e for _, e in segments]), self._width
         )
         color = INTERVENE_COLOR if kind == "intervene" else PASS_COLOR
-        self._meshcat.SetTriangleMesh(
-            self.chunk_path(kind, self._chunk_index[kind]), vertices, faces, color
-        )
+        path = self.chunk_path(kind, self._chunk_index[kind])
+        # pydrake's stub types the arrays as ndarray[float64] (a dtype in the shape's place).
+        self._meshcat.SetTriangleMesh(path, vertices, faces, color)  # type: ignore[arg-type]
 
 
 @dataclass

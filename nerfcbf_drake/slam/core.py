@@ -36,6 +36,7 @@ import threading
 import time
 from dataclasses import dataclass
 from dataclasses import field as dc_field
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 import torch
@@ -46,6 +47,11 @@ from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_fra
 from nerfcbf_drake.nerf.volume_render import pixel_rays_tensor
 from nerfcbf_drake.nerf.window import WindowConfig, shift_grid
 from nerfcbf_drake.slam.handoff import MappingInbox, MappingStats
+
+if TYPE_CHECKING:  # For annotations only.
+    from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer
+    from nerfcbf_drake.nerf.map import NerfMap
+    from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 # Components of the world-frame twist (v, w) by name.
 DOF_INDEX = {"x": 0, "y": 1, "z": 2, "roll": 3, "pitch": 4, "yaw": 5}
@@ -99,11 +105,11 @@ class MappingConfig:
 OBSERVED_FULL = 0.999
 
 
-def _skew(v):
+def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def se3_exp_left(xi):
+def se3_exp_left(xi: np.ndarray) -> np.ndarray:
     """4x4 transform exp([v, w]) (left perturbation: applied in the world frame)."""
     v, w = np.asarray(xi[:3], float), np.asarray(xi[3:], float)
     theta = np.linalg.norm(w)
@@ -119,7 +125,7 @@ def se3_exp_left(xi):
     return T
 
 
-def _twist(X, X_ref):
+def _twist(X: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
     """Small-motion twist (v, w) taking X_ref to X by a left perturbation (first order)."""
     D = X @ np.linalg.inv(X_ref)
     W = 0.5 * (D[:3, :3] - D[:3, :3].T)
@@ -129,7 +135,14 @@ def _twist(X, X_ref):
 class NerfSlamCore:
     """Tracking + online mapping on a NerfMap (plain Python; the Drake system wraps it)."""
 
-    def __init__(self, nerf_map, camera_config, tracking=None, mapping=None, seed=0):
+    def __init__(
+        self,
+        nerf_map: "NerfMap",
+        camera_config: "PinholeCameraConfig",
+        tracking: Optional[TrackingConfig] = None,
+        mapping: Optional[MappingConfig] = None,
+        seed: int = 0,
+    ) -> None:
         """Args:
         nerf_map: NerfMap (shared with the predictor).
         camera_config: intrinsics of the incoming frames.
@@ -143,25 +156,27 @@ class NerfSlamCore:
         self.mapping = mapping or MappingConfig()
         self._rng = np.random.default_rng(seed)
         self._rays = pixel_rays_tensor(camera_config, nerf_map.device)
-        self._keyframes = None
-        self._trainer = None
-        self._weights = None
+        self._keyframes: Optional[FrameSet] = None
+        self._trainer: Optional[MapTrainer] = None
+        self._weights: Optional[torch.Tensor] = None  # Fusion weights of the dense grid.
         self._weights_cover_observed = False  # Weights 0 exactly where nothing was observed.
         self._frames_since_keyframe = 0
-        self._last_keyframe_pose = None
+        self._last_keyframe_pose: Optional[np.ndarray] = None
         self._map_lock = threading.Lock()  # One mapping step at a time.
         self.inbox = MappingInbox()  # Keyframes and window moves handed to the mapping side.
         self.stats = MappingStats()  # What mapping did (throughput in metrics.json).
         self.frame_count = 0
         # The last `track` call's fit: sampled points, inlier fraction, median inlier residual.
         self.last_fit = {"points": 0, "inlier_fraction": 0.0, "residual": float("nan")}
-        self.last_points = None  # The last `track` call's sampled points (N, 3), camera frame.
-        self.last_pixels = None  # ...and their flat pixel indices.
+        self.last_points: Optional[torch.Tensor] = (
+            None  # The last `track` call's sampled points (N, 3), camera frame.
+        )
+        self.last_pixels: Optional[np.ndarray] = None  # ...and their flat pixel indices.
         self.inlier_threshold = 0.05  # m; |sdf| below this after tracking: an inlier.
         self.force_keyframe = False  # The staleness monitor asks for the next frame.
 
     # -- tracking ----------------------------------------------------------------------
-    def _sample_points(self, depth):
+    def _sample_points(self, depth: np.ndarray) -> Optional[torch.Tensor]:
         d = torch.as_tensor(np.asarray(depth, np.float32).reshape(-1))
         valid = torch.nonzero(torch.isfinite(d) & (d > 0)).squeeze(1)
         if valid.numel() == 0:
@@ -172,7 +187,7 @@ class NerfSlamCore:
         dev = self.map.device
         return (d[pick].to(dev)[:, None] * self._rays[pick.to(dev)]).double()
 
-    def track(self, color, depth, X_WC_guess):
+    def track(self, color: np.ndarray, depth: np.ndarray, X_WC_guess: np.ndarray) -> np.ndarray:
         """Estimates the camera pose of an RGB-D frame, starting from a motion-model guess.
 
         Args:
@@ -194,7 +209,7 @@ class NerfSlamCore:
         X, self.last_fit = self.refine(p_C, X_guess)
         return X
 
-    def refine(self, p_C, X_WC_guess):
+    def refine(self, p_C: torch.Tensor, X_WC_guess: np.ndarray) -> tuple[np.ndarray, dict]:
         """Gauss-Newton from `X_WC_guess` on camera-frame points `p_C` (N, 3) -> (X, fit);
         `track`'s optimisation, also used by relocalisation (`slam.relocalise`)."""
         snapshot = self.map.renderer  # A consistent, committed SDF.
@@ -202,7 +217,9 @@ class NerfSlamCore:
         X = self._gauss_newton(p_C, np.array(X_WC_guess, dtype=np.float64), snapshot, field)
         return X, self.fit(p_C, X, snapshot)
 
-    def fit(self, p_C, X, snapshot=None):
+    def fit(
+        self, p_C: torch.Tensor, X: np.ndarray, snapshot: Optional["FastDepthRenderer"] = None
+    ) -> dict:
         """How well the map explains the points at pose X (tracking health): their count, the
         inlier fraction (|sdf| < `inlier_threshold`) and the inliers' median |sdf|."""
         snapshot = snapshot or self.map.renderer
@@ -217,7 +234,7 @@ class NerfSlamCore:
             "residual": float(inliers.median()) if len(inliers) else float("nan"),
         }
 
-    def _pixel_points_W(self, pick, z, X_WC):
+    def _pixel_points_W(self, pick: np.ndarray, z: np.ndarray, X_WC: np.ndarray) -> torch.Tensor:
         """World points (P, 3) float32 of flat pixel indices `pick` at z-depths `z` (P,) seen
         from pose `X_WC`."""
         rays = self._rays[torch.as_tensor(pick).to(self._rays.device)]
@@ -226,7 +243,7 @@ class NerfSlamCore:
         t = torch.as_tensor(X_WC[:3, 3], dtype=p_C.dtype, device=p_C.device)
         return p_C @ R.T + t
 
-    def in_free_space(self, depth, X_WC, mask):
+    def in_free_space(self, depth: np.ndarray, X_WC: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Bool (h, w): the pixels of `mask` with a return (finite, > 0) whose back-projected
         points at pose `X_WC` lie farther than the field's truncation from every surface of
         the committed map: something seen where the map holds free space (a new object)."""
@@ -241,7 +258,9 @@ class NerfSlamCore:
             out[pick] = (s >= far).cpu().numpy()
         return out.reshape(np.shape(depth))
 
-    def unexplored_pixels(self, depth, rendered, X_WC):
+    def unexplored_pixels(
+        self, depth: np.ndarray, rendered: np.ndarray, X_WC: np.ndarray
+    ) -> Optional[np.ndarray]:
         """Bool (h, w): the pixels with a return that reach beyond what the map has seen:
         the map's render at pose `X_WC` (`rendered`, the committed snapshot's depth) ends at
         the boundary of unobserved space -- its hit point lies next to unobserved vertices
@@ -316,7 +335,7 @@ class NerfSlamCore:
         return X
 
     # -- mapping -----------------------------------------------------------------------
-    def should_add_keyframe(self, X_WC):
+    def should_add_keyframe(self, X_WC: np.ndarray) -> bool:
         """Keyframe policy: every `keyframe_every` frames, or after enough motion."""
         m = self.mapping
         if self._last_keyframe_pose is None or self.force_keyframe:
@@ -325,9 +344,16 @@ class NerfSlamCore:
             return True
         d = np.linalg.norm(X_WC[:3, 3] - self._last_keyframe_pose[:3, 3])
         cos = (np.trace(self._last_keyframe_pose[:3, :3].T @ X_WC[:3, :3]) - 1) / 2
-        return d > m.keyframe_translation or np.arccos(np.clip(cos, -1, 1)) > m.keyframe_rotation
+        turned = np.arccos(np.clip(cos, -1, 1))
+        return bool(d > m.keyframe_translation or turned > m.keyframe_rotation)
 
-    def add_keyframe(self, color, depth, X_WC, counts_for_policy=True):
+    def add_keyframe(
+        self,
+        color: np.ndarray,
+        depth: np.ndarray,
+        X_WC: np.ndarray,
+        counts_for_policy: bool = True,
+    ) -> None:
         """Stores a keyframe (and fuses its depth into the SDF when configured).
 
         `counts_for_policy=False` (another rig camera's frame at the same instant) leaves the
@@ -362,7 +388,7 @@ class NerfSlamCore:
                 self._fuse(depth, X_WC)
             if self.map.observed is not None:
                 # What this keyframe saw is known from now on (renders: after the commit).
-                if m.fuse_keyframes and self._weights_cover_observed:
+                if m.fuse_keyframes and self._weights_cover_observed and self._weights is not None:
                     # The vertices this fusion updated are those `observe` would mark (the
                     # same kernel on the same frame; an unobserved vertex starts at weight 0
                     # and gains > 0), so the fused weights say it without a second fusion.
@@ -378,13 +404,19 @@ class NerfSlamCore:
         if counts_for_policy:
             self._count_keyframe(X_WC)
 
-    def _count_keyframe(self, X_WC):
+    def _count_keyframe(self, X_WC: np.ndarray) -> None:
         """The keyframe policy's record of the tracked camera's last keyframe."""
         self._last_keyframe_pose = np.array(X_WC, dtype=np.float64)
         self._frames_since_keyframe = 0
         self.force_keyframe = False
 
-    def hand_off_keyframe(self, color, depth, X_WC, counts_for_policy=True):
+    def hand_off_keyframe(
+        self,
+        color: np.ndarray,
+        depth: np.ndarray,
+        X_WC: np.ndarray,
+        counts_for_policy: bool = True,
+    ) -> None:
         """`add_keyframe` on the mapping side: the frame is queued (`inbox`) and inserted
         and fused by the mapping thread's next `take_inbox`; the keyframe policy counts it
         now. Never waits for the mapping thread."""
@@ -392,7 +424,7 @@ class NerfSlamCore:
         if counts_for_policy:
             self._count_keyframe(X_WC)
 
-    def request_follow(self, X_WC) -> bool:
+    def request_follow(self, X_WC: np.ndarray) -> bool:
         """`follow` on the mapping side: when the window should move for a camera at `X_WC`
         (read off the grid's bounds, without the lock), queues the move once; the mapping
         thread moves it (and commits) at its next `take_inbox`. Returns whether it queued."""
@@ -416,20 +448,22 @@ class NerfSlamCore:
         self.stats.inbox_s += time.perf_counter() - start
         return added
 
-    def _commit_map(self):
+    def _commit_map(self) -> None:
         """`NerfMap.commit`, timed (`stats`); the caller holds the map lock."""
         start = time.perf_counter()
         self.map.commit()
         self.stats.commits += 1
         self.stats.commit_s += time.perf_counter() - start
 
-    def commit(self):
+    def commit(self) -> None:
         """Publishes the map's current state to its renderer, between mapping steps (a
         mapping thread may be running)."""
         with self._map_lock:
             self._commit_map()
 
-    def assume_free(self, center, radius, min_elevation, body_radius) -> int:
+    def assume_free(
+        self, center: np.ndarray, radius: float, min_elevation: float, body_radius: float
+    ) -> int:
         """Marks what nothing has observed within `radius` of `center` and either steeper
         than `min_elevation` (rad, up or down) or within `body_radius` of it as observed free
         space (+truncation, fusion weight 0, so the first frame that sees a vertex sets its
@@ -565,10 +599,13 @@ class NerfSlamCore:
         return float(self.camera_config.depth_max - self.map.field.config.truncation)
 
     @property
-    def keyframe_count(self):
+    def keyframe_count(self) -> int:
+        """The keyframes stored so far (those the mapping thread has inserted)."""
         return 0 if self._keyframes is None else len(self._keyframes)
 
-    def map_step(self, iterations=None, commit=True):
+    def map_step(
+        self, iterations: Optional[int] = None, commit: bool = True
+    ) -> Optional[dict[str, float]]:
         """Refines the map on the recent keyframes; returns the last loss terms (or None).
 
         Safe to call from a worker thread: the renderer snapshot is swapped atomically at the
@@ -605,7 +642,7 @@ class NerfSlamCore:
                 self._commit_map()
         return losses
 
-    def follow(self, X_WC):
+    def follow(self, X_WC: np.ndarray) -> bool:
         """Moves the map's window with the camera at `X_WC` when it nears a face of the grid
         behind which the scene goes on (`NerfMap.follow`, `nerf.window`), carrying the fusion
         weights and the optimiser's moments along, and commits. Returns whether it moved."""
@@ -630,7 +667,9 @@ class NerfSlamCore:
             self.stats.window_moves += 1
         return True
 
-    def process(self, color, depth, X_WC_guess, map_inline=True):
+    def process(
+        self, color: np.ndarray, depth: np.ndarray, X_WC_guess: np.ndarray, map_inline: bool = True
+    ) -> np.ndarray:
         """One NSUpdate: track, then maybe add a keyframe and (inline) run a mapping step.
 
         Returns the pose estimate (4, 4).
@@ -639,7 +678,9 @@ class NerfSlamCore:
         self.after_tracking(color, depth, X, map_inline)
         return X
 
-    def after_tracking(self, color, depth, X_WC, map_inline=True):
+    def after_tracking(
+        self, color: np.ndarray, depth: np.ndarray, X_WC: np.ndarray, map_inline: bool = True
+    ) -> bool:
         """The mapping half of `process` for a frame tracked at `X_WC`: maybe a keyframe.
         Inline, the window follows, the keyframe is added and a mapping step runs, here;
         otherwise both are handed to the mapping side (`request_follow`,

@@ -105,7 +105,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 from scipy import ndimage
 
@@ -115,7 +115,7 @@ from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.filter import depth_image_to_array
-from nerfcbf_drake.sensing.camera import R_BC, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.camera import R_BC, PinholeCameraConfig, planar_poses_to_X_WC
 from nerfcbf_drake.slam.core import NerfSlamCore
 from nerfcbf_drake.slam.handoff import MappingWorker
 from nerfcbf_drake.slam.health import (
@@ -143,7 +143,7 @@ BOOTSTRAP_FREE_RADIUS = 1.0
 BOOTSTRAP_ELEVATION_MARGIN = np.radians(3.0)
 
 
-def covered_elevation(camera_config) -> float:
+def covered_elevation(camera_config: PinholeCameraConfig) -> float:
     """The elevation (rad) up to which a level pinhole camera sees at every azimuth of its
     image: the half-height angle shrinks towards the image's sides, to
     atan(tan(half-height) cos(half-width)) at its corners (30.5 degrees for the 120 x 100
@@ -153,7 +153,7 @@ def covered_elevation(camera_config) -> float:
     return float(np.arctan(0.5 * c.height / c.fy * np.cos(half_width)))
 
 
-def planar_pose_from_X_WC(X_WC):
+def planar_pose_from_X_WC(X_WC: np.ndarray) -> np.ndarray:
     """(4, 4) camera pose -> (x, y, z, yaw) of the body (camera at the body origin)."""
     R_WB = np.asarray(X_WC)[:3, :3] @ R_BC.matrix().T
     return np.array([X_WC[0, 3], X_WC[1, 3], X_WC[2, 3], np.arctan2(R_WB[1, 0], R_WB[0, 0])])
@@ -313,7 +313,14 @@ class NerfSlam(LeafSystem):
         self._timing_index = self.DeclareDiscreteState(len(SLAM_TIMING_NAMES))
         self.DeclareStateOutputPort("timing", self._timing_index)
 
-    def _init_health(self, health, staleness, depth_sigma, relocalisation, online_margin):
+    def _init_health(
+        self,
+        health: Optional[TrackingHealthConfig],
+        staleness: Optional[StalenessConfig],
+        depth_sigma: Optional[Callable[[np.ndarray], np.ndarray]],
+        relocalisation: Optional[RelocalisationConfig],
+        online_margin: Optional[OnlineMarginConfig],
+    ) -> None:
         """The health monitor, staleness, relocalisation and online-margin state."""
         self.health = TrackingHealthMonitor(health)
         self.staleness = staleness or StalenessConfig()
@@ -335,10 +342,12 @@ class NerfSlam(LeafSystem):
         self.last_stale_mask: Optional[np.ndarray] = None  # The last checked frame's, (h, w).
         self.health_rows: List[np.ndarray] = []  # SLAM_HEALTH_NAMES per update.
 
-    def set_initial_estimate(self, context, state):
+    def set_initial_estimate(self, context: Context, state: np.ndarray) -> None:
+        """Starts the estimate (and the frame state, the odometry) at `state` in `context`."""
         state = np.asarray(state, dtype=np.float64)
-        context.SetDiscreteState(self._estimate_index, state)
-        context.SetDiscreteState(self._frame_state_index, state)
+        # pydrake's stub types the value as ndarray[float64] (a dtype in the shape's place).
+        context.SetDiscreteState(self._estimate_index, state)  # type: ignore[arg-type]
+        context.SetDiscreteState(self._frame_state_index, state)  # type: ignore[arg-type]
         self._anchor = (0, state.copy())
         self._tracked_tick = -1
         self._commands = {}
@@ -547,6 +556,7 @@ class NerfSlam(LeafSystem):
         elif f.X_mount is None:
             f.X_WC = self.core.track(f.color, f.depth, f.X_guess)
         else:
+            assert f.view_color is not None  # `_tracking_view` sets both.
             f.X_WC = f.unview(self.core.track(f.view_color, f.view_depth, f.view(f.X_guess)))
         f.n_returns = f.valid_fraction * f.view_depth.size
 
@@ -899,7 +909,7 @@ class NerfSlam(LeafSystem):
                 color, self._read_depth(depth_port, context), X_WC @ X_C0Ck, counts_for_policy=False
             )
 
-    def unmapped_view(self, depth, X_WC) -> bool:
+    def unmapped_view(self, depth: np.ndarray, X_WC: np.ndarray) -> bool:
         """Whether the map holds too little of the view at `X_WC` to track it: the camera lies
         outside the map's grid or in space it never observed, or fewer than
         `min_mapped_points` of the frame's returns reach mapped space
@@ -911,6 +921,7 @@ class NerfSlam(LeafSystem):
         if not nerf_map.covers(X_WC[:3, 3])[0] or nerf_map.renderer.cameras_in_solid(X_WC[None])[0]:
             return True  # Outside the grid, or in space it never observed (solid).
         unexplored = self.core.unexplored_pixels(depth, self._render(X_WC), X_WC)
+        assert unexplored is not None  # The map has an observed grid.
         returns = np.isfinite(depth) & (depth > 0)
         if not returns.any():
             return False
