@@ -19,9 +19,9 @@ render, and never feed control.
 """
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, List, Mapping, Optional, Tuple
+from typing import TYPE_CHECKING, Callable, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 from pydrake.geometry import Meshcat, RenderEngine, SceneGraph
@@ -227,23 +227,24 @@ def AddNerfSlam(
         seed=seed,
         mapping=MappingConfig(window_config=WindowConfig(follow=map_window)),
     )
-    mounts = []
+    mounts: List[Tuple[str, np.ndarray]] = []
+    station_names: List[str] = []  # The station's name of each camera in `mounts`.
     if rig is not None and len(rig) > 1:
         X_BC0 = rig.cameras[0].X_BC()
         mounts = [
             (c.name, X_BC0.inverse().multiply(c.X_BC()).GetAsMatrix4()) for c in rig.cameras[1:]
         ]
-    slam = builder.AddSystem(
-        NerfSlam(
-            station_plant(station).model,
-            core,
-            initial_state,
-            mapping,
-            rig_mounts=mounts,
-            depth_sigma=depth_sigma,
-        )
+        station_names = rig_camera_names(rig)[1:]
+    slam = NerfSlam(
+        station_plant(station).model,
+        core,
+        initial_state,
+        mapping,
+        rig_mounts=mounts,
+        depth_sigma=depth_sigma,
     )
-    for (name, _), station_name in zip(mounts, rig_camera_names(rig)[1:] if mounts else []):
+    builder.AddSystem(slam)
+    for (name, _), station_name in zip(mounts, station_names):
         builder.Connect(
             station.GetOutputPort(f"{station_name}.color_image"),
             slam.GetInputPort(f"color_image_{name}"),
@@ -312,13 +313,15 @@ def AddGroundTruthLogging(
     from the station's own `<camera>.depth_image`, never a sensor model's) and the step logger
     of every decision. They watch; nothing reads them back."""
     model = safety_filter.model
-    evaluator = builder.AddSystem(GroundTruthEvaluator(scene, depth_max, model.state_size))
+    evaluator = GroundTruthEvaluator(scene, depth_max, model.state_size)
+    builder.AddSystem(evaluator)
     builder.Connect(
         station.GetOutputPort(f"{camera}.depth_image"), evaluator.GetInputPort("depth_image")
     )
     builder.Connect(station.GetOutputPort("state"), evaluator.GetInputPort("state"))
 
-    logger = builder.AddSystem(StepLogger(model))
+    logger = StepLogger(model)
+    builder.AddSystem(logger)
     builder.Connect(station.GetOutputPort("state"), logger.GetInputPort("state"))
     # Log the nominal the controller decided on, not the policy's later value: a teleop key
     # press between the decision and the log would otherwise pair u with the wrong u0.
@@ -331,6 +334,190 @@ def AddGroundTruthLogging(
     builder.Connect(evaluator.GetOutputPort("truth"), logger.GetInputPort("truth"))
     builder.Connect(state_estimate, logger.GetInputPort("state_estimate"))
     return evaluator, logger
+
+
+def _add_station(
+    builder: DiagramBuilder,
+    config: TeleopConfig,
+    scene: Scene,
+    rig: CameraRig,
+    render_engine: Optional[RenderEngine],
+) -> Tuple[Diagram, np.ndarray]:
+    """The room station with the rig's cameras, and the robot's start state in it
+    (`config.start`, else the scene's default start pose)."""
+    cameras, mounts = rig_station_cameras(rig)
+    station = MakeRoomStation(
+        scene, config.dynamics, config.limits, cameras, mounts=mounts, render_engine=render_engine
+    )
+    builder.AddSystem(station)
+    start_state = np.zeros(station_plant(station).model.state_size)
+    start_state[:4] = np.asarray(
+        config.start if config.start else default_start_pose(scene), dtype=np.float64
+    )
+    return station, start_state
+
+
+@dataclass
+class _DepthPorts:
+    """The depth each system of the loop reads, per rig camera (`add_depth_sensing`)."""
+
+    slam: OutputPort  # The first camera's depth as SLAM reads it...
+    filter: OutputPort  # ...and as the filter does.
+    sensor: Optional[DepthSensorModel]  # The first camera's sensor model (None: perfect).
+    validity: Optional[DepthValidity]
+    # The filter's input port of each further rig camera -> its depth.
+    rig_filter: Dict[str, OutputPort] = field(default_factory=dict)
+    rig_slam: Dict[str, OutputPort] = field(default_factory=dict)  # Camera name -> SLAM's depth.
+    rig_frame_time: Dict[str, OutputPort] = field(default_factory=dict)  # ...-> its frame_time.
+
+
+def _add_rig_depth_sensing(
+    builder: DiagramBuilder, station: Diagram, config: TeleopConfig, rig: CameraRig
+) -> _DepthPorts:
+    """`add_depth_sensing` for each camera of the rig, each with its own noise stream."""
+    cbf_camera = rig.camera
+    depth = _DepthPorts(
+        *add_depth_sensing(
+            builder, station.GetOutputPort(f"{CBF_CAMERA}.depth_image"), config, cbf_camera
+        )
+    )
+    for i, (rc, name) in enumerate(zip(rig.cameras[1:], rig_camera_names(rig)[1:]), start=1):
+        # Each further camera gets its own sensor model (its own noise stream).
+        sensed, port, sensor, validity = add_depth_sensing(
+            builder,
+            station.GetOutputPort(f"{name}.depth_image"),
+            config,
+            cbf_camera,
+            seed=config.seed + i,
+        )
+        for system in (sensor, validity):
+            if system is not None:
+                system.set_name(f"{system.get_name()}_{rc.name}")
+        depth.rig_filter[f"depth_image_{rc.name}"] = port
+        depth.rig_slam[rc.name] = sensed
+        if sensor is not None:
+            depth.rig_frame_time[rc.name] = sensor.GetOutputPort("frame_time")
+    return depth
+
+
+@dataclass
+class _StateEstimate:
+    """The foresight model and the state the filter reads, with what tracks it."""
+
+    predictor: ObservationPredictor
+    state: OutputPort  # NerfSlam's estimate, or the station's true state.
+    tracking_ok: Optional[OutputPort] = None  # NerfSlam's; None: nothing is tracked.
+    frame_state: Optional[OutputPort] = None  # The state at the tick the depth frame shows.
+    slam: Optional[NerfSlam] = None
+
+
+def _add_nerf_estimate(
+    builder: DiagramBuilder,
+    station: Diagram,
+    config: TeleopConfig,
+    scene: Scene,
+    rig: CameraRig,
+    depth: _DepthPorts,
+    nerf_map: "NerfMap",
+    start_state: np.ndarray,
+) -> _StateEstimate:
+    """NeRF foresight on `nerf_map` and `NerfSlam`'s estimate on the same map; late or
+    dropped frames (a real sensor) are tracked at their own time."""
+    if not nerf_map.covers(start_state[:3])[0]:
+        lo, hi = nerf_map.field.bounds()
+        _log.warning(
+            "the start (%.2f, %.2f) lies outside the NeRF map's region %s..%s "
+            "(what its scan explored): its surroundings are unknown there%s",
+            start_state[0],
+            start_state[1],
+            lo.round(2).tolist(),
+            hi.round(2).tolist(),
+            ""
+            if config.mapping == "off"
+            else ", and the map starts from the first frame (NerfSlam)",
+        )
+    predictor = make_predictor("nerf", scene, rig.camera, nerf_map)
+    slam = AddNerfSlam(
+        builder,
+        station,
+        nerf_map,
+        rig.camera,
+        start_state,
+        config.mapping,
+        config.seed,
+        depth_image=depth.slam,
+        rig=rig,
+        rig_depth_images=depth.rig_slam,
+        depth_sigma=None if depth.sensor is None else depth.sensor.noise.sigma,
+        map_window=config.map_window,
+    )
+    frame_state = None
+    if depth.sensor is not None:  # Late or dropped frames: tracked at their own time.
+        builder.Connect(depth.sensor.GetOutputPort("frame_time"), slam.GetInputPort("frame_time"))
+        for name, port in depth.rig_frame_time.items():
+            builder.Connect(port, slam.GetInputPort(f"frame_time_{name}"))
+        frame_state = slam.GetOutputPort("frame_state_estimate")
+    return _StateEstimate(
+        predictor,
+        slam.GetOutputPort("state_estimate"),
+        slam.GetOutputPort("tracking_ok"),
+        frame_state,
+        slam,
+    )
+
+
+def _add_true_estimate(
+    builder: DiagramBuilder,
+    station: Diagram,
+    config: TeleopConfig,
+    scene: Scene,
+    rig: CameraRig,
+    depth: _DepthPorts,
+    render_engine: Optional[RenderEngine],
+) -> _StateEstimate:
+    """The configured foresight with the true state, which needs no tracking health; with a
+    real sensor, the true state at the tick each frame shows."""
+    predictor = make_predictor(config.predictor, scene, rig.camera, render_engine=render_engine)
+    state = station.GetOutputPort("state")
+    frame_state = None
+    if depth.sensor is not None:  # The true state at the tick the frame shows.
+        frame_state = AddFrameStateHistory(
+            builder, state, depth.sensor.GetOutputPort("frame_time")
+        ).GetOutputPort("frame_state")
+    return _StateEstimate(predictor, state, frame_state=frame_state)
+
+
+def _close_slam_loop(
+    builder: DiagramBuilder, slam: NerfSlam, safety_filter: SafetyController, logger: StepLogger
+) -> None:
+    """SLAM's motion model reads the filtered command; the logger its health and timing."""
+    builder.Connect(safety_filter.GetOutputPort("command"), slam.GetInputPort("applied_command"))
+    builder.Connect(slam.GetOutputPort("tracking_health"), logger.GetInputPort("slam_health"))
+    builder.Connect(slam.GetOutputPort("timing"), logger.GetInputPort("slam_timing"))
+
+
+def _add_views(
+    builder: DiagramBuilder,
+    meshcat: Meshcat,
+    station: Diagram,
+    safety_filter: SafetyController,
+    scene: Scene,
+    rig: CameraRig,
+    depth: _DepthPorts,
+    slam: Optional[NerfSlam],
+) -> "MeshcatViews":
+    """The Meshcat views; with a rig of several cameras, the strip of the depth each camera's
+    filter input reads."""
+    from nerfcbf_drake.sim.visualization import AddMeshcatViews
+
+    strip = (
+        [depth.filter] + [depth.rig_filter[f"depth_image_{c.name}"] for c in rig.cameras[1:]]
+        if len(rig) > 1
+        else None
+    )
+    return AddMeshcatViews(
+        builder, meshcat, station, safety_filter, scene.bounds, rig_depth_images=strip, slam=slam
+    )
 
 
 def build_teleop_diagram(
@@ -358,126 +545,40 @@ def build_teleop_diagram(
     if scene is not loaded:
         render_engine = None  # An engine of the scene without the boxes would not show them.
     rig = make_rig(config.rig)
-    cbf_camera = rig.camera
-    cameras, mounts = rig_station_cameras(rig)
-    start_pose = np.asarray(
-        config.start if config.start else default_start_pose(scene), dtype=np.float64
-    )
     builder = DiagramBuilder()
-    station = builder.AddSystem(
-        MakeRoomStation(
-            scene,
-            config.dynamics,
-            config.limits,
-            cameras,
-            mounts=mounts,
-            render_engine=render_engine,
-        )
-    )
+    station, start_state = _add_station(builder, config, scene, rig, render_engine)
     plant = station_plant(station)
     model = plant.model
-    start_state = np.zeros(model.state_size)
-    start_state[:4] = start_pose
+    depth = _add_rig_depth_sensing(builder, station, config, rig)
 
-    sensed_depth, filter_depth, depth_sensor, depth_validity = add_depth_sensing(
-        builder, station.GetOutputPort(f"{CBF_CAMERA}.depth_image"), config, cbf_camera
-    )
-    rig_depth = {}  # The filter's input port of each further rig camera -> its depth.
-    rig_sensed = {}  # Each further rig camera's name -> the depth SLAM reads.
-    rig_frame_time = {}  # Each further rig camera's name -> its sensor model's frame_time.
-    for i, (rc, name) in enumerate(zip(rig.cameras[1:], rig_camera_names(rig)[1:]), start=1):
-        # Each further camera gets its own sensor model (its own noise stream).
-        sensed, port, sensor, validity = add_depth_sensing(
-            builder,
-            station.GetOutputPort(f"{name}.depth_image"),
-            config,
-            cbf_camera,
-            seed=config.seed + i,
-        )
-        for system in (sensor, validity):
-            if system is not None:
-                system.set_name(f"{system.get_name()}_{rc.name}")
-        rig_depth[f"depth_image_{rc.name}"] = port
-        rig_sensed[rc.name] = sensed
-        if sensor is not None:
-            rig_frame_time[rc.name] = sensor.GetOutputPort("frame_time")
-
-    policy = builder.AddSystem(make_policy(config, model, meshcat))
+    policy = make_policy(config, model, meshcat)
+    builder.AddSystem(policy)
     builder.Connect(station.GetOutputPort("state"), policy.GetInputPort("state"))
 
-    slam = None
     if config.predictor == "nerf":
         nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
         nerf_map.use_storage(config.map_storage)
-        if not nerf_map.covers(start_pose[:3])[0]:
-            lo, hi = nerf_map.field.bounds()
-            _log.warning(
-                "the start (%.2f, %.2f) lies outside the NeRF map's region %s..%s "
-                "(what its scan explored): its surroundings are unknown there%s",
-                start_state[0],
-                start_state[1],
-                lo.round(2).tolist(),
-                hi.round(2).tolist(),
-                ""
-                if config.mapping == "off"
-                else ", and the map starts from the first frame (NerfSlam)",
-            )
-        predictor = make_predictor("nerf", scene, cbf_camera, nerf_map)
-        slam = AddNerfSlam(
-            builder,
-            station,
-            nerf_map,
-            cbf_camera,
-            start_state,
-            config.mapping,
-            config.seed,
-            depth_image=sensed_depth,
-            rig=rig,
-            rig_depth_images=rig_sensed,
-            depth_sigma=None if depth_sensor is None else depth_sensor.noise.sigma,
-            map_window=config.map_window,
+        estimate = _add_nerf_estimate(
+            builder, station, config, scene, rig, depth, nerf_map, start_state
         )
-        estimate_port = slam.GetOutputPort("state_estimate")
-        tracking_ok = slam.GetOutputPort("tracking_ok")
-        frame_state = None
-        if depth_sensor is not None:  # Late or dropped frames: tracked at their own time.
-            builder.Connect(
-                depth_sensor.GetOutputPort("frame_time"), slam.GetInputPort("frame_time")
-            )
-            for name, port in rig_frame_time.items():
-                builder.Connect(port, slam.GetInputPort(f"frame_time_{name}"))
-            frame_state = slam.GetOutputPort("frame_state_estimate")
     else:
-        predictor = make_predictor(config.predictor, scene, cbf_camera, render_engine=render_engine)
-        # Ground-truth foresight goes with the true state, which needs no tracking health.
-        estimate_port = station.GetOutputPort("state")
-        tracking_ok = None
-        frame_state = None
-        if depth_sensor is not None:  # The true state at the tick the frame shows.
-            frame_state = AddFrameStateHistory(
-                builder, estimate_port, depth_sensor.GetOutputPort("frame_time")
-            ).GetOutputPort("frame_state")
+        estimate = _add_true_estimate(builder, station, config, scene, rig, depth, render_engine)
     safety_filter = AddSafetyFilter(
         builder,
         station,
-        make_controller(config, model, predictor, scene),
+        make_controller(config, model, estimate.predictor, scene),
         policy.GetOutputPort("command"),
-        estimate_port,
-        depth_image=filter_depth,
-        rig_depth_images=rig_depth,
-        tracking_ok=tracking_ok,
-        frame_state=frame_state,
+        estimate.state,
+        depth_image=depth.filter,
+        rig_depth_images=depth.rig_filter,
+        tracking_ok=estimate.tracking_ok,
+        frame_state=estimate.frame_state,
     )
-    if slam is not None:
-        builder.Connect(
-            safety_filter.GetOutputPort("command"), slam.GetInputPort("applied_command")
-        )
     evaluator, logger = AddGroundTruthLogging(
-        builder, station, scene, safety_filter, estimate_port, cbf_camera.depth_max
+        builder, station, scene, safety_filter, estimate.state, rig.camera.depth_max
     )
-    if slam is not None:
-        builder.Connect(slam.GetOutputPort("tracking_health"), logger.GetInputPort("slam_health"))
-        builder.Connect(slam.GetOutputPort("timing"), logger.GetInputPort("slam_timing"))
+    if estimate.slam is not None:
+        _close_slam_loop(builder, estimate.slam, safety_filter, logger)
 
     systems = TeleopSystems(
         scene=scene,
@@ -491,28 +592,15 @@ def build_teleop_diagram(
         evaluator=evaluator,
         logger=logger,
         start_state=start_state,
-        slam=slam,
+        slam=estimate.slam,
         nominal_port=safety_filter.GetOutputPort("nominal_command"),
-        depth_sensor=depth_sensor,
-        depth_validity=depth_validity,
+        depth_sensor=depth.sensor,
+        depth_validity=depth.validity,
         rig=rig,
     )
     if meshcat is not None:
-        from nerfcbf_drake.sim.visualization import AddMeshcatViews
-
-        strip = (
-            [filter_depth] + [rig_depth[f"depth_image_{c.name}"] for c in rig.cameras[1:]]
-            if len(rig) > 1
-            else None
-        )
-        systems.visualizer = AddMeshcatViews(
-            builder,
-            meshcat,
-            station,
-            safety_filter,
-            scene.bounds,
-            rig_depth_images=strip,
-            slam=slam,
+        systems.visualizer = _add_views(
+            builder, meshcat, station, safety_filter, scene, rig, depth, estimate.slam
         )
     diagram = builder.Build()
     diagram.set_name("room1_teleop")
