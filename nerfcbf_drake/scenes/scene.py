@@ -587,6 +587,45 @@ def load_scene(path: Union[str, Path, None] = None, up: str = "z") -> Scene:
             unsupported extension, empty or corrupt file, a file without triangles, a model
             file whose mesh is missing or unreadable, a bad `up`, a scene too large for float32.
     """
+    path = _scene_file(path, up)
+    suffix = path.suffix.lower()
+    extra: dict[str, Any] = {"format": suffix[1:]}
+    if suffix in MESH_SUFFIXES:
+        geometry, mesh_extra = _mesh_geometry(
+            path, 1.0, RigidTransform(), path.stem, PerceptionProperties(), IllustrationProperties()
+        )
+        geometries = [geometry]
+        extra.update(mesh_extra)
+        render_path = Path(geometry.shape.source().path())
+    else:
+        geometries, model_extra = _model_geometries(path)
+        extra.update(model_extra)
+        render_path = path
+    if up == "y":
+        R_up = RigidTransform(RotationMatrix(R_ZUP_FROM_YUP))
+        for g in geometries:
+            g.X_WG = R_up.multiply(g.X_WG)
+    vertices, triangles = check_soup(*_world_soup(geometries), path)
+    vertices, offset = _recentre(geometries, vertices, path)
+    start_pose = _read_scene_description(path, offset, extra)
+    return Scene(
+        name=path.stem,
+        path=path,
+        vertices=vertices,
+        triangles=triangles,
+        render_path=render_path,
+        extra=extra,
+        start_pose=start_pose,
+        geometries=geometries,
+        up=up,
+        offset=offset,
+    )
+
+
+def _scene_file(path: Union[str, Path, None], up: str) -> Path:
+    """The scene file `load_scene` reads for `path` (a file, a directory whose `scene.json`
+    names the mesh, a shipped scene's name, None: Room1), checked: it exists, is not empty,
+    has a supported format and `up` applies to it."""
     if up not in UP_AXES:
         raise SceneError(
             f"scene_up must be one of {', '.join(UP_AXES)}, got {up!r} (scene "
@@ -624,62 +663,48 @@ def load_scene(path: Union[str, Path, None] = None, up: str = "z") -> Scene:
             f"scene_up 'y' does not apply to {path}: glTF is y-up by its "
             "specification and is always converted to z-up"
         )
-    extra: dict[str, Any] = {"format": suffix[1:]}
-    if suffix in MESH_SUFFIXES:
-        geometry, mesh_extra = _mesh_geometry(
-            path, 1.0, RigidTransform(), path.stem, PerceptionProperties(), IllustrationProperties()
-        )
-        geometries = [geometry]
-        extra.update(mesh_extra)
-        render_path = Path(geometry.shape.source().path())
-    else:
-        geometries, model_extra = _model_geometries(path)
-        extra.update(model_extra)
-        render_path = path
-    if up == "y":
-        R_up = RigidTransform(RotationMatrix(R_ZUP_FROM_YUP))
-        for g in geometries:
-            g.X_WG = R_up.multiply(g.X_WG)
-    vertices, triangles = check_soup(*_world_soup(geometries), path)
+    return path
+
+
+def _recentre(
+    geometries: Sequence[SceneGeometry], vertices: np.ndarray, path: Path
+) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, offset): a scene too far from the origin for float32 rendering moved by
+    -offset (its geometries' poses too, in place); offset zero for any other."""
     offset = _float32_shift(vertices, f"scene {path}")
     if offset is None:
-        offset = np.zeros(3)
-    else:
-        for g in geometries:
-            g.X_WG = RigidTransform(-offset).multiply(g.X_WG)
-        vertices = vertices - offset
-        LOGGER.warning(
-            "scene %s lies %.3g m from the origin: recentred by %s m for float32 "
-            "rendering; poses are in the recentred frame (file = world + offset)",
-            path,
-            np.abs(offset).max(),
-            offset.tolist(),
-        )
-    doc = _read_sidecar(path.parent, path.name)
-    start_pose = None
-    if doc is not None:
-        if doc.get("start_pose") is not None:
-            start_pose = np.asarray(doc["start_pose"], dtype=np.float64)
-            if start_pose.shape != (4,) or not np.all(np.isfinite(start_pose)):
-                raise SceneError(
-                    f"{path.parent / SCENE_SIDECAR}: start_pose must be "
-                    "[x, y, z, yaw] (finite numbers)"
-                )
-            start_pose[:3] -= offset
-        extra["objects"] = doc.get("objects", {})
-        extra["scene_json"] = doc
-    return Scene(
-        name=path.stem,
-        path=path,
-        vertices=vertices,
-        triangles=triangles,
-        render_path=render_path,
-        extra=extra,
-        start_pose=start_pose,
-        geometries=geometries,
-        up=up,
-        offset=offset,
+        return vertices, np.zeros(3)
+    for g in geometries:
+        g.X_WG = RigidTransform(-offset).multiply(g.X_WG)
+    LOGGER.warning(
+        "scene %s lies %.3g m from the origin: recentred by %s m for float32 "
+        "rendering; poses are in the recentred frame (file = world + offset)",
+        path,
+        np.abs(offset).max(),
+        offset.tolist(),
     )
+    return vertices - offset, offset
+
+
+def _read_scene_description(
+    path: Path, offset: np.ndarray, extra: dict[str, Any]
+) -> Optional[np.ndarray]:
+    """The start pose the `scene.json` beside `path` gives (recentred by `offset`; None if
+    none); its objects and the description itself go into `extra`."""
+    doc = _read_sidecar(path.parent, path.name)
+    if doc is None:
+        return None
+    start_pose = None
+    if doc.get("start_pose") is not None:
+        start_pose = np.asarray(doc["start_pose"], dtype=np.float64)
+        if start_pose.shape != (4,) or not np.all(np.isfinite(start_pose)):
+            raise SceneError(
+                f"{path.parent / SCENE_SIDECAR}: start_pose must be [x, y, z, yaw] (finite numbers)"
+            )
+        start_pose[:3] -= offset
+    extra["objects"] = doc.get("objects", {})
+    extra["scene_json"] = doc
+    return start_pose
 
 
 def add_scene_geometry(
