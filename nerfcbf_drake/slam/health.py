@@ -78,7 +78,7 @@ columns).
 """
 
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
+from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 from scipy import ndimage
@@ -404,7 +404,6 @@ class TrackingHealthMonitor:
         `unverified_why` says why in the reason. `odometry`: (translation m, yaw rad, distance
         driven m, angle turned rad, window s) of the odometry test (`planar_motion_
         disagreement` over the window), None when it does not apply to this frame."""
-        c = self.config
         reasons = [divergence] if divergence and not blank else []
         fit_failed = False
         self.drifted = False
@@ -412,66 +411,102 @@ class TrackingHealthMonitor:
         if blank:
             reasons.append(f"blank frame ({100 * valid_fraction:.0f} % depth returns)")
         elif self.unverified:
-            distance, yaw = dead_reckoning
-            if not (distance <= c.dead_reckoning_translation and yaw <= c.dead_reckoning_yaw):
-                reasons.append(
-                    f"view unverified ({unverified_why}) after "
-                    f"{100 * distance:.1f} cm / {yaw:.2f} rad of dead reckoning"
-                )
+            reasons += self._dead_reckoning_reasons(dead_reckoning, unverified_why)
         else:
-            if not inlier_fraction >= c.min_inlier_fraction:
-                reasons.append(f"inlier fraction {inlier_fraction:.2f} < {c.min_inlier_fraction:g}")
-                fit_failed = True
-            limit = (
-                max(c.residual_floor, c.residual_ratio * self.level)
-                if np.isfinite(self.level)
-                else c.residual_floor * c.residual_ratio
+            fit_reasons, fit_failed = self._fit_reasons(
+                inlier_fraction, residual, motion_error, motion_yaw_error, stale_fraction, odometry
             )
-            if not residual <= limit:
-                reasons.append(f"residual {100 * residual:.1f} cm > {100 * limit:.1f} cm")
-                fit_failed = True
-            if not motion_error <= c.motion_translation:
-                reasons.append(f"pose {100 * motion_error:.1f} cm from the motion model")
-            if not motion_yaw_error <= c.motion_yaw:
-                reasons.append(f"yaw {motion_yaw_error:.2f} rad from the motion model")
-            self.drifted = odometry is not None and self.odometry_drifted(*odometry[:4])
-            if self.drifted and odometry is not None:
-                translation, yaw, distance, turned, window = odometry
-                reasons.append(
-                    f"pose drifted {100 * translation:.1f} cm / {yaw:.2f} rad from "
-                    f"the odometry over {window:.1f} s ({distance:.2f} m driven, "
-                    f"{turned:.2f} rad turned)"
-                )
-            if stale_fraction > c.max_stale_fraction:
-                reasons.append(f"the map disagrees with {100 * stale_fraction:.0f} % of the view")
-                fit_failed = True
+            reasons += fit_reasons
         # The alignment itself failed (not only the motion model's test): its pose is no
         # measurement, and the caller keeps the motion model's (NerfSlam, which does the
         # same for a "lost" relocalisation).
         self.fit_failed = fit_failed
         self.frames += 1
-        frame_ok = not reasons
-        self.frame_ok = frame_ok
-        if frame_ok and self.unverified:
+        self.frame_ok = not reasons
+        if self.frame_ok and self.unverified:
             pass  # No evidence either way: the verdict and the levels stand.
-        elif frame_ok:
-            self.level = (
-                residual
-                if not np.isfinite(self.level)
-                else (1 - c.level_rate) * self.level + c.level_rate * residual
-            )
-            self.inlier_level = (
-                inlier_fraction
-                if not np.isfinite(self.inlier_level)
-                else (1 - c.level_rate) * self.inlier_level + c.level_rate * inlier_fraction
-            )
-            self.good_run += 1
-            if not self.ok and self.good_run >= c.recover_frames:
-                self.ok = True
-                self.reason = ""
+        elif self.frame_ok:
+            self._healthy_frame(residual, inlier_fraction)
         else:
             self.bad_frames += 1
             self.good_run = 0
             self.ok = False
             self.reason = "; ".join(reasons)
         return self.ok
+
+    def _dead_reckoning_reasons(self, dead_reckoning: Tuple[float, float], why: str) -> List[str]:
+        """An unverified frame fails once dead reckoning went beyond its limits."""
+        c = self.config
+        distance, yaw = dead_reckoning
+        if distance <= c.dead_reckoning_translation and yaw <= c.dead_reckoning_yaw:
+            return []
+        return [
+            f"view unverified ({why}) after {100 * distance:.1f} cm / {yaw:.2f} rad of dead "
+            "reckoning"
+        ]
+
+    def _fit_reasons(
+        self,
+        inlier_fraction: float,
+        residual: float,
+        motion_error: float,
+        motion_yaw_error: float,
+        stale_fraction: float,
+        odometry: Optional[Tuple[float, float, float, float, float]],
+    ) -> Tuple[List[str], bool]:
+        """(reasons, whether the alignment itself failed) of a verified frame's tests: the
+        inlier fraction, the residual against its running level, the motion model, the
+        odometry and the staleness (the module docstring)."""
+        c = self.config
+        reasons, fit_failed = [], False
+        if not inlier_fraction >= c.min_inlier_fraction:
+            reasons.append(f"inlier fraction {inlier_fraction:.2f} < {c.min_inlier_fraction:g}")
+            fit_failed = True
+        limit = (
+            max(c.residual_floor, c.residual_ratio * self.level)
+            if np.isfinite(self.level)
+            else c.residual_floor * c.residual_ratio
+        )
+        if not residual <= limit:
+            reasons.append(f"residual {100 * residual:.1f} cm > {100 * limit:.1f} cm")
+            fit_failed = True
+        if not motion_error <= c.motion_translation:
+            reasons.append(f"pose {100 * motion_error:.1f} cm from the motion model")
+        if not motion_yaw_error <= c.motion_yaw:
+            reasons.append(f"yaw {motion_yaw_error:.2f} rad from the motion model")
+        reasons += self._odometry_reasons(odometry)
+        if stale_fraction > c.max_stale_fraction:
+            reasons.append(f"the map disagrees with {100 * stale_fraction:.0f} % of the view")
+            fit_failed = True
+        return reasons, fit_failed
+
+    def _odometry_reasons(
+        self, odometry: Optional[Tuple[float, float, float, float, float]]
+    ) -> List[str]:
+        """The odometry test of a verified frame (sets `drifted`)."""
+        self.drifted = odometry is not None and self.odometry_drifted(*odometry[:4])
+        if not self.drifted or odometry is None:
+            return []
+        translation, yaw, distance, turned, window = odometry
+        return [
+            f"pose drifted {100 * translation:.1f} cm / {yaw:.2f} rad from the odometry over "
+            f"{window:.1f} s ({distance:.2f} m driven, {turned:.2f} rad turned)"
+        ]
+
+    def _healthy_frame(self, residual: float, inlier_fraction: float) -> None:
+        """A passing verified frame moves the running levels and counts toward recovery."""
+        c = self.config
+        self.level = (
+            residual
+            if not np.isfinite(self.level)
+            else (1 - c.level_rate) * self.level + c.level_rate * residual
+        )
+        self.inlier_level = (
+            inlier_fraction
+            if not np.isfinite(self.inlier_level)
+            else (1 - c.level_rate) * self.inlier_level + c.level_rate * inlier_fraction
+        )
+        self.good_run += 1
+        if not self.ok and self.good_run >= c.recover_frames:
+            self.ok = True
+            self.reason = ""
