@@ -68,7 +68,14 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
-from pydrake.systems.framework import Diagram, DiagramBuilder, InputPort, LeafSystem, OutputPort
+from pydrake.systems.framework import (
+    Context,
+    Diagram,
+    DiagramBuilder,
+    InputPort,
+    LeafSystem,
+    OutputPort,
+)
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.robots.dynamics import PlanarModel
@@ -637,58 +644,15 @@ class SafetyFilterViewer(LeafSystem):
             self._draw_faces(min_camera)
         tick = self._ticks
         self._ticks += 1
-        if (
-            tick % STRIP_EVERY_TICKS == 0
-            and self._strip_ports
-            and all(p.HasValue(context) for p in self._strip_ports)
-        ):
-            images = np.stack(
-                [np.array(p.Eval(context).data, copy=False)[:, :, 0] for p in self._strip_ports]
-            )
-            xyz, rgb = depth_strip_points(images)
-            cloud = PointCloud(xyz.shape[1], Fields(BaseField.kXYZs | BaseField.kRGBs))
-            cloud.mutable_xyzs()[:] = xyz
-            cloud.mutable_rgbs()[:] = rgb
-            m.SetObject(f"{self.robot_path}/depth_strip", cloud, STRIP_POINT_SIZE)
-            self._strip_points = xyz.shape[1]
-
-        # Trail: the move from the previous tick's position to this one was driven by the
-        # previous tick's decision.
-        if self._previous is None:
-            self._previous = (position, intervened)
-        elif np.linalg.norm(position - self._previous[0]) >= TRAIL_MIN_STEP:
-            self.trail.add(self._previous[0], position, self._previous[1])
-            self._previous = (position, intervened)
-        else:
-            self._previous = (self._previous[0], intervened)
-        if (tick + 1) % TRAIL_FLUSH_TICKS == 0:
-            self.trail.flush()
-
+        if tick % STRIP_EVERY_TICKS == 0:
+            self._draw_strip(context)
+        self._draw_trail(position, intervened, tick)
         fill = gauge_fill(h)
         color = decision_color(intervened, infeasible, h)
-        fill_path = f"{self.gauge_path}/fill"
-        if np.isnan(fill):
-            m.SetProperty(fill_path, "visible", False)
-        else:
-            m.SetObject(fill_path, Box(GAUGE_WIDTH, GAUGE_WIDTH, abs(fill)), color)
-            m.SetTransform(fill_path, RigidTransform([0.0, 0.0, 0.5 * fill]))
-            m.SetProperty(fill_path, "visible", True)
-
+        self._draw_gauge(fill, color)
         nominal_vector = command_vector_world(self.model, state, u0)
         filtered_vector = command_vector_world(self.model, state, u)
-        for which, vector, raise_z, rgba in (
-            ("nominal", nominal_vector, NOMINAL_ARROW_RAISE, NOMINAL_COLOR),
-            ("filtered", filtered_vector, 0.0, color),
-        ):
-            path = self.arrow_path(which)
-            mesh = arrow_mesh(ARROW_SCALE * vector, ARROW_WIDTH)
-            if mesh is None:
-                m.SetProperty(path, "visible", False)
-                continue
-            m.SetTriangleMesh(f"{path}/arrow", mesh[0], mesh[1], rgba)
-            m.SetTransform(path, RigidTransform(position + [0.0, 0.0, raise_z]))
-            m.SetProperty(path, "visible", True)
-
+        self._draw_arrows(position, nominal_vector, filtered_vector, color)
         for label, name, (lo, hi) in SLIDERS:
             # +-inf shows as the end of the range; NaN (no decision yet) is sent as NaN, so a
             # slider never keeps the previous tick's value as if it were current.
@@ -709,6 +673,73 @@ class SafetyFilterViewer(LeafSystem):
             min_camera=min_camera,
             strip_points=self._strip_points,
         )
+
+    def _draw_strip(self, context: Context) -> None:
+        """The rig's depth strip, once every camera's image has a value."""
+        if not self._strip_ports or not all(p.HasValue(context) for p in self._strip_ports):
+            return
+        # pydrake's stubs type a port's value as object and BaseField's `|` as object.
+        images = np.stack(
+            [
+                np.array(p.Eval(context).data, copy=False)[:, :, 0]  # type: ignore[attr-defined]
+                for p in self._strip_ports
+            ]
+        )
+        xyz, rgb = depth_strip_points(images)
+        fields = Fields(BaseField.kXYZs | BaseField.kRGBs)  # type: ignore[arg-type]
+        cloud = PointCloud(xyz.shape[1], fields)
+        cloud.mutable_xyzs()[:] = xyz
+        cloud.mutable_rgbs()[:] = rgb
+        self._meshcat.SetObject(f"{self.robot_path}/depth_strip", cloud, STRIP_POINT_SIZE)
+        self._strip_points = xyz.shape[1]
+
+    def _draw_trail(self, position: np.ndarray, intervened: bool, tick: int) -> None:
+        """The trail: the move from the previous tick's position to this one was driven by
+        the previous tick's decision."""
+        if self._previous is None:
+            self._previous = (position, intervened)
+        elif np.linalg.norm(position - self._previous[0]) >= TRAIL_MIN_STEP:
+            self.trail.add(self._previous[0], position, self._previous[1])
+            self._previous = (position, intervened)
+        else:
+            self._previous = (self._previous[0], intervened)
+        if (tick + 1) % TRAIL_FLUSH_TICKS == 0:
+            self.trail.flush()
+
+    def _draw_gauge(self, fill: float, color: Rgba) -> None:
+        """The h gauge's fill (hidden while h is NaN)."""
+        m = self._meshcat
+        fill_path = f"{self.gauge_path}/fill"
+        if np.isnan(fill):
+            m.SetProperty(fill_path, "visible", False)
+            return
+        m.SetObject(fill_path, Box(GAUGE_WIDTH, GAUGE_WIDTH, abs(fill)), color)
+        # pydrake's stub takes p as an ndarray only; any 3-vector is accepted.
+        m.SetTransform(fill_path, RigidTransform([0.0, 0.0, 0.5 * fill]))  # type: ignore[call-overload]
+        m.SetProperty(fill_path, "visible", True)
+
+    def _draw_arrows(
+        self,
+        position: np.ndarray,
+        nominal_vector: np.ndarray,
+        filtered_vector: np.ndarray,
+        color: Rgba,
+    ) -> None:
+        """The nominal and filtered command arrows at `position` (hidden when zero)."""
+        m = self._meshcat
+        for which, vector, raise_z, rgba in (
+            ("nominal", nominal_vector, NOMINAL_ARROW_RAISE, NOMINAL_COLOR),
+            ("filtered", filtered_vector, 0.0, color),
+        ):
+            path = self.arrow_path(which)
+            mesh = arrow_mesh(ARROW_SCALE * vector, ARROW_WIDTH)
+            if mesh is None:
+                m.SetProperty(path, "visible", False)
+                continue
+            # pydrake's stub types the arrays as ndarray[float64] (a dtype in the shape's place).
+            m.SetTriangleMesh(f"{path}/arrow", mesh[0], mesh[1], rgba)  # type: ignore[arg-type]
+            m.SetTransform(path, RigidTransform(position + [0.0, 0.0, raise_z]))
+            m.SetProperty(path, "visible", True)
 
 
 # Slider label, `slam.health.SLAM_HEALTH_NAMES` entry shown, slider range.
