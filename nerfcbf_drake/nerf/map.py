@@ -107,7 +107,7 @@ class NerfMap:
         self.version = 0  # Increments at every commit, so users can tell maps apart.
         # The margin refreshed online from live frames (`nerf.online_margin`); None: the
         # checkpoint's calibrated margin.
-        self.live_margin = None
+        self.live_margin: Optional[float] = None
         # How the field grows (`MapField.grower`: a dense map's `window.MapWindow`), made at
         # the first `cover`.
         self.grower: Optional[MapGrowth] = None
