@@ -70,6 +70,8 @@ class PlanarModel:
         False  # The state carries a velocity (the command is an acceleration).
     )
     can_strafe: bool = True  # The command has a sideways component (v_left or a_left).
+    can_climb: bool = False  # The command has a vertical component (`toplevel`).
+    command_is_acceleration: bool = False  # The command's linear part is an acceleration.
 
     def __init__(self, limits: PlantLimits | None = None) -> None:
         self.limits = (limits or PlantLimits()).validate()
@@ -126,7 +128,8 @@ class PlanarModel:
         return np.atleast_2d(states)[:, :4]
 
     def velocity_world(self, states: npt.ArrayLike) -> np.ndarray:
-        """World-frame planar velocity (N, 2) carried by the state (zero for kinematic models)."""
+        """World-frame velocity (N, 2) carried by the state (zero for kinematic models); (N, 3)
+        for the 3-D models of `toplevel`."""
         return np.zeros((np.atleast_2d(states).shape[0], 2))
 
     def applied_velocity_world(self, states: npt.ArrayLike, commands: npt.ArrayLike) -> np.ndarray:
@@ -195,6 +198,7 @@ class DoubleIntegratorModel(PlanarModel):
     state_names = ("x", "y", "z", "yaw", "vx", "vy")
     command_names = ("a_forward", "a_left", "yaw_rate")
     has_velocity_state = True
+    command_is_acceleration = True
 
     def clip_command(self, commands: npt.ArrayLike) -> np.ndarray:
         commands = np.array(commands, dtype=np.float64, ndmin=2)
