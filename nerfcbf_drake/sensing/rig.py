@@ -1,8 +1,9 @@
 """Camera rigs: the depth cameras on the robot body the safety filter sees through.
 
 A `CameraRig` is a list of `RigCamera`s, each the optics of a `camera.PinholeCameraConfig` and
-its mount on the body B: a yaw about B's z axis (0 looks along B's +x, 90 along +y) and an
-offset of its optical centre. Named rigs (`make_rig`, `registry.RIGS`):
+its mount on the body B: a yaw about B's z axis (0 looks along B's +x, 90 along +y), a pitch
+(positive looks up, 90 straight up) and an offset of its optical centre. Named rigs
+(`make_rig`, `registry.RIGS`):
 
   * `front`: the paper's one forward camera (120x68, fx = fy = 60, ~90 x 59 degrees). The paper
     experiments use it, and its barrier is the paper's (z-depth): `metric` "z-depth".
@@ -13,6 +14,10 @@ offset of its optical centre. Named rigs (`make_rig`, `registry.RIGS`):
   * `ring4-tall`: four cameras with the paper's fx = fy = 60 and width, 100 rows (~90 x 80
     degrees): the body sphere at d_c fits in every direction, seams included, for 1.47x the
     pixels of `ring4`. The teleop default.
+  * `cube6`: six 122x122 cameras with the paper's fx = fy = 60 (~91 x 91 degrees) on the faces
+    of a cube (front, left, back, right, up, down): every direction of the sphere lies in some
+    camera's image (`unseen_directions`), for a robot that climbs and descends. 1.86x the
+    pixels of `ring4-tall`.
 
 A rig of several cameras reads *range* (distance along the pixel ray, `metric` "range"): the
 minimum over the rig is then the distance from the camera centre to the nearest surface it sees,
@@ -42,10 +47,13 @@ class RigCamera:
     camera: PinholeCameraConfig = field(default_factory=cbf_camera_config)
     yaw_deg: float = 0.0  # about the body's z axis; 0 looks forward (+x), 90 left (+y).
     offset: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # meters, in B.
+    pitch_deg: float = 0.0  # after the yaw; positive looks up, 90 straight up.
 
     def X_BC(self) -> RigidTransform:
         """The camera frame C (Drake's: +z optical axis, +x right, +y down) in the body."""
-        R_BM = RollPitchYaw(0.0, 0.0, math.radians(self.yaw_deg)).ToRotationMatrix()
+        # Drake's RollPitchYaw pitch turns +x towards -z: looking up is a negative pitch.
+        yaw, pitch = math.radians(self.yaw_deg), math.radians(self.pitch_deg)
+        R_BM = RollPitchYaw(0.0, -pitch, yaw).ToRotationMatrix()
         p_BC = np.asarray(self.offset, dtype=np.float64)
         # pydrake's stub reads numpy.ndarray[numpy.float64[3, 1]] as an array of shape float64.
         return RigidTransform(R_BM.multiply(R_BC), p_BC)  # type: ignore[arg-type]
@@ -77,6 +85,10 @@ class CameraRig:
             if len(c.offset) != 3 or not all(math.isfinite(v) for v in c.offset):
                 raise ValueError(
                     f"rig camera '{c.name}': offset must be 3 finite numbers, got {c.offset}"
+                )
+            if not -90.0 <= c.pitch_deg <= 90.0:
+                raise ValueError(
+                    f"rig camera '{c.name}': pitch_deg must be in [-90, 90], got {c.pitch_deg}"
                 )
         return self
 
@@ -115,40 +127,103 @@ def range_factors(camera: PinholeCameraConfig) -> np.ndarray:
     return np.linalg.norm(camera.pixel_rays(), axis=-1)
 
 
-def vertical_coverage_deg(rig: CameraRig, azimuth_deg: npt.ArrayLike) -> np.ndarray:
-    """The largest elevation (degrees, up and down alike) that some camera of the rig sees in
-    each planar direction `azimuth_deg` (body frame, 0 forward, 90 left); 0 where no camera
-    sees the direction at all. Cameras are taken at the body origin (offsets ignored)."""
-    az = np.radians(np.atleast_1d(np.asarray(azimuth_deg, dtype=np.float64)))
-    best = np.zeros(az.shape)
+def seen_directions(rig: CameraRig, directions_B: npt.ArrayLike) -> np.ndarray:
+    """(N,) True where the body-frame direction (N, 3) projects inside some camera's image
+    (cameras taken at the body origin, offsets ignored; an image spans [0, w) x [0, h))."""
+    d = np.atleast_2d(np.asarray(directions_B, dtype=np.float64))
+    seen = np.zeros(len(d), dtype=bool)
     for rc in rig.cameras:
         cam, R = rc.camera, rc.X_BC().rotation().matrix()
-        d_C = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], axis=1) @ R  # R_CB d_B.
+        d_C = d @ R  # R_CB d_B, row-wise.
         z = d_C[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = cam.fx * d_C[:, 0] / z + cam.cx
-        inside = (z > 1e-9) & (u >= 0.0) & (u < cam.width)
-        # A point at elevation e in that direction projects to y = -tan(e) / z (up) and
-        # tan(e) / z (down) in the unit-z image: the tighter of the image's two edges.
-        half = min(cam.cy, cam.height - cam.cy) / cam.fy
-        elevation = np.degrees(np.arctan(half * np.where(inside, z, 0.0)))
-        best = np.maximum(best, np.where(inside, elevation, 0.0))
-    return best
+            v = cam.fy * d_C[:, 1] / z + cam.cy
+        seen |= (z > 1e-12) & (u >= 0.0) & (u < cam.width) & (v >= 0.0) & (v < cam.height)
+    return seen
+
+
+def unseen_directions(rig: CameraRig, directions_B: npt.ArrayLike) -> np.ndarray:
+    """The rows of `directions_B` (N, 3) that no camera of the rig sees."""
+    d = np.atleast_2d(np.asarray(directions_B, dtype=np.float64))
+    return d[~seen_directions(rig, d)]
+
+
+def _elevation_directions(az: np.ndarray, elevation: np.ndarray) -> np.ndarray:
+    """(N, 3) unit directions at azimuths `az` (N,) and elevations (N,), radians."""
+    c = np.cos(elevation)
+    return np.stack([c * np.cos(az), c * np.sin(az), np.sin(elevation)], axis=1)
+
+
+def _first_unseen(rig: CameraRig, az: np.ndarray, sign: float, step_deg: float) -> np.ndarray:
+    """(A,) the smallest elevation magnitude (radians) in direction `sign` (up +1, down -1) at
+    each azimuth `az` (A,) that no camera sees, pi/2 where all are seen: a grid of
+    `step_deg`, then bisection of the first unseen cell to ~1e-15 rad."""
+    grid = np.radians(np.arange(0.0, 90.0 + step_deg, step_deg))
+    grid[-1] = math.pi / 2
+    a, g = np.meshgrid(az, grid, indexing="ij")
+    seen = seen_directions(rig, _elevation_directions(a.ravel(), sign * g.ravel()))
+    seen = seen.reshape(a.shape)
+    k = np.argmin(seen, axis=1)  # The first unseen cell (0 if all are seen: handled below).
+    all_seen = seen.all(axis=1)
+    lo, hi = grid[np.maximum(k - 1, 0)], grid[k]
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        ok = seen_directions(rig, _elevation_directions(az, sign * mid))
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return np.where(all_seen, math.pi / 2, np.where(k == 0, 0.0, hi))
+
+
+def vertical_coverage_deg(
+    rig: CameraRig, azimuth_deg: npt.ArrayLike, step_deg: float = 0.05
+) -> np.ndarray:
+    """The largest elevation E (degrees) such that some camera of the rig sees every direction
+    at that azimuth (body frame, 0 forward, 90 left) and elevation in [-E, E]: 90 where the
+    rig sees the whole vertical half-circle, 0 where no camera sees the horizontal direction.
+    Cameras are taken at the body origin (offsets ignored). The union of the cameras' views is
+    walked from the horizon up and down on a grid of `step_deg` (a gap narrower than that
+    could pass unseen; no pinhole rig of a few cameras has one) and its edges are found by
+    bisection."""
+    az_deg = np.asarray(azimuth_deg, dtype=np.float64)
+    az = np.radians(np.atleast_1d(az_deg).ravel())
+    up = _first_unseen(rig, az, 1.0, step_deg)
+    down = _first_unseen(rig, az, -1.0, step_deg)
+    return np.degrees(np.minimum(up, down)).reshape(np.atleast_1d(az_deg).shape)
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """(n, 3) unit directions spread evenly over the sphere (a Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z**2)
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+_RING = (("front", 0.0), ("left", 90.0), ("back", 180.0), ("right", 270.0))
 
 
 def _ring(name: str, camera: PinholeCameraConfig, metric: str = "range") -> CameraRig:
     return CameraRig(
-        name,
-        [
-            RigCamera(label, dataclasses.replace(camera), yaw)
-            for label, yaw in (("front", 0.0), ("left", 90.0), ("back", 180.0), ("right", 270.0))
-        ],
-        metric,
+        name, [RigCamera(label, dataclasses.replace(camera), yaw) for label, yaw in _RING], metric
     )
 
 
+def cube_camera_config() -> PinholeCameraConfig:
+    """A `cube6` face: the paper's fx = fy = 60, 122 x 122 pixels centred (cx = cy = 61), so
+    each half-view is atan(61 / 60) = 45.47 degrees, a little more than a cube face's 45."""
+    return dataclasses.replace(cbf_camera_config(), width=122, height=122, cx=61.0, cy=61.0)
+
+
+def _cube(name: str) -> CameraRig:
+    cams = [RigCamera(label, cube_camera_config(), yaw) for label, yaw in _RING]
+    cams.append(RigCamera("up", cube_camera_config(), 0.0, pitch_deg=90.0))
+    cams.append(RigCamera("down", cube_camera_config(), 0.0, pitch_deg=-90.0))
+    return CameraRig(name, cams, "range")
+
+
 def make_rig(name: str) -> CameraRig:
-    """The named rig (see the module docstring): front, ring4, ring4-tall."""
+    """The named rig (see the module docstring): front, ring4, ring4-tall, cube6."""
     paper = cbf_camera_config()
     if name == "front":
         return CameraRig("front", [RigCamera("front", paper, 0.0)], metric="z-depth").validate()
@@ -157,7 +232,9 @@ def make_rig(name: str) -> CameraRig:
     if name == "ring4-tall":
         tall = dataclasses.replace(paper, height=100, cy=49.95)
         return _ring("ring4-tall", tall).validate()
+    if name == "cube6":
+        return _cube("cube6").validate()
     raise ValueError(f"unknown rig '{name}'; choose one of {list(RIG_NAMES)}")
 
 
-RIG_NAMES = ("front", "ring4", "ring4-tall")
+RIG_NAMES = ("front", "ring4", "ring4-tall", "cube6")
