@@ -19,6 +19,7 @@ class FirstOrderTracker:
     error decays as e^{-k t}; its `control` is the velocity, its state the position."""
 
     control_period = 0.002
+    control_offset = 0.001
 
     def __init__(self, k: float = 5.0) -> None:
         self.k = k

@@ -84,6 +84,12 @@ class DiffDriveGains:
     def period(self) -> float:
         return 1.0 / self.rate_hz
 
+    @property
+    def offset(self) -> float:
+        """The first update's time: 1 ms before the end of the first period, so that no
+        update falls on a tick's phases (0-2.5 ms after it, `timing`) at these rates."""
+        return self.period - 0.001
+
 
 def derivatives(params: DiffDriveParams, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(N, 6) time derivatives for states (N, 6) and wheel torques (N, 2) [left, right]."""
@@ -222,10 +228,7 @@ class DiffDriveController(LeafSystem):
         self._index = self.DeclareDiscreteState(3)
         self.DeclareVectorInputPort("plant_state", STATE_SIZE)
         self.DeclareVectorInputPort("reference", 11)
-        # Half a period off the grid: never at the same instant as the 10 Hz latch.
-        self.DeclarePeriodicDiscreteUpdateEvent(
-            self.gains.period, 0.5 * self.gains.period, self._update
-        )
+        self.DeclarePeriodicDiscreteUpdateEvent(self.gains.period, self.gains.offset, self._update)
         self.DeclareVectorOutputPort(
             "wheel_torque", 2, self._calc_input, prerequisites_of_calc={self.xd_ticket()}
         )
@@ -255,6 +258,7 @@ class DiffDriveTracker:
         self.params = params
         self.gains = gains or DiffDriveGains()
         self.control_period = self.gains.period
+        self.control_offset = self.gains.offset
 
     def initial_state(self, reference: np.ndarray) -> np.ndarray:
         """On the reference's pose, moving with its forward speed and yaw rate."""

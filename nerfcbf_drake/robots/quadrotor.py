@@ -4,7 +4,7 @@ The plant is `pydrake.examples.QuadrotorPlant` (continuous, 12 states [x, y, z, 
 yaw] and their time derivatives, 4 propeller forces; "+" layout: rotor 0 on the body's +x arm,
 1 on +y, 2 on -x, 3 on -y). Its rotors are clamped to [0, `max_force_ratio` x hover] each.
 
-`QuadrotorController` (discrete, 500 Hz) tracks a reference [p, v, a, yaw, yaw_rate] (the
+`QuadrotorController` (discrete, 200 Hz) tracks a reference [p, v, a, yaw, yaw_rate] (the
 `reference.ReferenceGenerator`'s output) in three stages:
   1. position/velocity: a = a_ref + Kp (p_ref - p) + Kd (v_ref - v), the vertical thrust kept
      in a band and the horizontal part limited to the tilt limit (|f_xy| <= f_z tan(tilt));
@@ -109,7 +109,7 @@ class QuadrotorParams:
 class QuadrotorGains:
     """The cascaded controller's gains and limits."""
 
-    rate_hz: float = 500.0  # controller update rate.
+    rate_hz: float = 200.0  # controller update rate (docs/robots.md: 500 Hz tracks no better).
     tilt_max_deg: float = 35.0  # the thrust vector's largest angle from vertical.
     position_bandwidth_xy: float = 4.0  # rad/s; Kp = w^2, Kd = 2 zeta w.
     position_bandwidth_z: float = 5.0  # rad/s.
@@ -125,6 +125,12 @@ class QuadrotorGains:
     @property
     def period(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def offset(self) -> float:
+        """The first update's time: 1 ms before the end of the first period, so that no
+        update falls on a tick's phases (0-2.5 ms after it, `timing`) at these rates."""
+        return self.period - 0.001
 
 
 def rotor_positions(params: QuadrotorParams) -> np.ndarray:
@@ -298,10 +304,7 @@ class QuadrotorController(LeafSystem):
         self._index = self.DeclareDiscreteState(BasicVector(initial))  # type: ignore[arg-type]
         self.DeclareVectorInputPort("plant_state", STATE_SIZE)
         self.DeclareVectorInputPort("reference", 11)
-        # Half a period off the grid: never at the same instant as the 10 Hz latch.
-        self.DeclarePeriodicDiscreteUpdateEvent(
-            self.gains.period, 0.5 * self.gains.period, self._update
-        )
+        self.DeclarePeriodicDiscreteUpdateEvent(self.gains.period, self.gains.offset, self._update)
         self.DeclareVectorOutputPort(
             "propeller_force", N_ROTORS, self._calc_input, prerequisites_of_calc={self.xd_ticket()}
         )
@@ -406,6 +409,7 @@ class QuadrotorTracker:
         self.params = params
         self.gains = gains or QuadrotorGains()
         self.control_period = self.gains.period
+        self.control_offset = self.gains.offset
 
     def initial_state(self, reference: np.ndarray) -> np.ndarray:
         """At the reference's position, heading and velocity, level, rotors at hover."""

@@ -42,7 +42,8 @@ def reference_at(
     h = _FD_STEP_S
     if length >= 2.0 * h:
         c = min(max(tau, h), length - h)
-        lo, mid, hi = (model.step(states, commands, t) for t in (c - h, c, c + h))
+        mid = x if c == tau else model.step(states, commands, c)
+        lo, hi = model.step(states, commands, c - h), model.step(states, commands, c + h)
         out[:, 3:6] = (hi[:, :3] - lo[:, :3]) / (2.0 * h)
         out[:, 6:9] = (hi[:, :3] - 2.0 * mid[:, :3] + lo[:, :3]) / h**2
         out[:, 10] = (hi[:, 3] - lo[:, 3]) / (2.0 * h)

@@ -305,7 +305,7 @@ class QuadrotorRobot(_TrackedRobot):
     name = "quadrotor"
     description = (
         "Drake's QuadrotorPlant (12 states, 4 rotor forces in [0, 2.5 x hover]) under a "
-        "cascaded 500 Hz controller; rig on a level mount"
+        "cascaded 200 Hz controller; rig on a level mount"
     )
 
     def __init__(

@@ -11,7 +11,7 @@ distance from the true body to the top-level state, sampled finer than the contr
     direction at every change instead (the hardest case for a velocity command);
   * the reference is `reference.reference_at` (the model stepped from the latched command),
     the controller runs at its own rate on the Drake systems' schedule (`simulate`), and the
-    plant integrates with RK4 (`substeps` steps per controller period): the same batched
+    plant integrates with RK4 in 1 ms steps (`step_s`): the same batched
     functions the Drake systems call, so the numbers are the Drake diagram's (the tests
     compare both on the same commands).
 
@@ -40,6 +40,7 @@ class BatchedTracker(Protocol):
     """A robot's low level in batch: the plant's equations and its controller (numpy)."""
 
     control_period: float  # seconds between controller updates.
+    control_offset: float  # seconds to the first update (the Drake system's event offset).
 
     def initial_state(self, reference: np.ndarray) -> np.ndarray:
         """(E, n) plant states at rest on the references (E, 11)."""
@@ -77,7 +78,7 @@ class TrackingProtocol:
     segment_max_s: float = 2.0
     sample_hz: float = 100.0
     seed: int = 0
-    substeps: int = 2  # RK4 steps per controller period.
+    step_s: float = 0.001  # the RK4 integration step, seconds.
 
     def validate(self) -> "TrackingProtocol":
         if self.episodes < 1 or not 0 <= self.reversal_episodes <= self.episodes:
@@ -90,8 +91,8 @@ class TrackingProtocol:
                 f"segment lengths must satisfy 0 < min <= max, got {self.segment_min_s}, "
                 f"{self.segment_max_s}"
             )
-        if self.duration_s <= 0 or self.sample_hz <= 0 or self.substeps < 1:
-            raise ValueError("duration_s, sample_hz and substeps must be positive")
+        if self.duration_s <= 0 or self.sample_hz <= 0 or self.step_s <= 0:
+            raise ValueError("duration_s, sample_hz and step_s must be positive")
         return self
 
 
@@ -169,29 +170,30 @@ def simulate(
     commands: np.ndarray,
     initial_states: np.ndarray | None = None,
     sample_hz: float = 100.0,
-    substeps: int = 2,
+    step_s: float = 0.001,
 ) -> dict[str, np.ndarray]:
     """Runs commands (E, ticks, C) through reference, controller and plant, on the Drake
     systems' schedule: tick k's command latched at `PLANT_OFFSET_S` + k dt, the controller
-    updating half a period off its grid (at h/2 + j h, never at a latch), the plant
-    integrated by RK4 in `substeps` (even) steps per controller period.
+    updating at its offset + j h (never at a latch: see `quadrotor.QuadrotorGains`), the plant
+    integrated by RK4 in steps of `step_s` (the controller's period and offset must be
+    multiples of it).
 
     Returns `time` (T,), `error` (E, T) distance body - reference position at the sample
     times, `body` (E, T, 3) and `reference` (E, T, 11) there, `saturated` (E,) the number of
     saturated controller updates, `updates` the number of updates, `final_state` (E, n) the
     plants' states at the end, and the episode maxima of the tracker's diagnostics
     (`max_<name>`)."""
-    if substeps < 2 or substeps % 2:
-        raise ValueError(f"substeps must be even and >= 2, got {substeps}")
     n_ep, ticks, _ = commands.shape
     period = CONTROL_PERIOD_S
-    h = tracker.control_period
-    dt = h / substeps
+    dt = step_s
+    per_update = tracker.control_period / dt
+    offset = tracker.control_offset / dt
+    every = 1.0 / (sample_hz * dt)
+    for label, ratio in (("period", per_update), ("offset", offset), ("sample period", every)):
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < (0 if label == "offset" else 1):
+            raise ValueError(f"the {label} {ratio * dt} s is not a multiple of the {dt} s step")
+    per_update, offset, sample_every = int(round(per_update)), int(round(offset)), int(round(every))
     n_steps = int(round(ticks * period / dt))
-    sample_every = 1.0 / (sample_hz * dt)
-    if abs(sample_every - round(sample_every)) > 1e-9:
-        raise ValueError(f"samples at {sample_hz} Hz do not fall on the {dt} s integration grid")
-    sample_every = int(round(sample_every))
     x_ref = np.zeros((n_ep, model.state_size)) if initial_states is None else initial_states.copy()
     u_ref = np.zeros((n_ep, model.command_size))
     t_k, length, tick = 0.0, PLANT_OFFSET_S, 0
@@ -224,7 +226,7 @@ def simulate(
                 diag_max[name] = np.maximum(diag_max.get(name, value), value)
         if i == n_steps:
             break
-        if i % substeps == substeps // 2:
+        if i >= offset and (i - offset) % per_update == 0:
             u, sat = tracker.control(x, reference(t))
             saturated += sat
             updates += 1
@@ -255,9 +257,7 @@ def measure(
 ) -> TrackingResult:
     """The tracking-error statistics of `tracker` under `model`'s random commands."""
     commands, reversal = command_sequences(model, protocol)
-    run = simulate(
-        model, tracker, commands, sample_hz=protocol.sample_hz, substeps=protocol.substeps
-    )
+    run = simulate(model, tracker, commands, sample_hz=protocol.sample_hz, step_s=protocol.step_s)
     error = run["error"]
     if progress:
         progress(f"{robot}/{model.name}: {error.size} samples")
