@@ -136,3 +136,15 @@ def test_cli_measures_writes_json_and_refuses_bad_input(tmp_path, capsys):
         assert measure_tracking.main(bad) == 2
         err = capsys.readouterr().err
         assert err.startswith("error:") and needle in err and "Traceback" not in err
+
+
+def test_the_committed_table_is_package_data():
+    from pathlib import Path
+
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    setuptools = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    patterns = setuptools["package-data"]["nerfcbf_drake.robots"]
+    assert any(Path(tracking.TABLE_FILE).match(p) for p in patterns)
+    assert (Path(tracking.__file__).parent / tracking.TABLE_FILE).is_file()

@@ -1,1 +1,2 @@
-"""The robots: the filter's batched models and the Drake plants that step them."""
+"""The robots: the filter's batched models, the Drake plants that step them, and (`robot`)
+robots whose full dynamics track a simplified top-level model through a low-level controller."""

@@ -1,7 +1,9 @@
 """Batched discrete-time models of the planar robots the safety filter reasons about.
 
 The same model steps the Drake plant and predicts candidate next states inside the filter, so
-the filter's foresight and the simulated robot can never disagree about the dynamics.
+the filter's foresight and the simulated robot can never disagree about the dynamics. Robots
+whose dynamics are not the model (a quadrotor, a wheeled base) track it through a low-level
+controller instead (`robot`, `toplevel`).
 
 All robots move in a horizontal plane at a fixed height. State layouts:
   * single integrator: [x, y, z, yaw]; command [v_forward, v_left, yaw_rate] (body frame).
