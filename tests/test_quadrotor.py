@@ -79,7 +79,6 @@ def test_hover_holds():
     assert run["saturated"][0] == 0
 
 
-@pytest.mark.slow
 def test_velocity_step_is_tracked_and_settles():
     commands = np.zeros((20, 4))
     commands[:, 0] = 1.0  # 1 m/s forward for 2 s.
@@ -94,7 +93,6 @@ def test_velocity_step_is_tracked_and_settles():
     np.testing.assert_allclose(ref[-1, 0], 2.0 - 0.002, atol=1e-9)
 
 
-@pytest.mark.slow
 def test_acceleration_ramp_is_tracked_closely():
     commands = np.zeros((20, 4))
     commands[:10, 0] = 1.0  # 1 m/s^2 forward for 1 s, then coast at 1 m/s.
