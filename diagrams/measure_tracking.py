@@ -80,6 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=220)
     parser.add_argument("--reversals", type=int, default=20, help="full-reversal episodes")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per episode")
+    parser.add_argument(
+        "--segment",
+        type=float,
+        nargs=2,
+        default=[0.5, 2.0],
+        metavar=("MIN", "MAX"),
+        help="seconds each random command is held (0.1 0.1: a new one every tick)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--standard", action="store_true", help="every run of the table")
     parser.add_argument("--out", type=Path, help="write the results as JSON")
@@ -95,12 +103,14 @@ def main(argv: list[str] | None = None) -> int:
         episodes=args.episodes,
         reversal_episodes=args.reversals,
         duration_s=args.duration,
+        segment_min_s=args.segment[0],
+        segment_max_s=args.segment[1],
         seed=args.seed,
     )
     try:
         protocol.validate()
     except ValueError as e:
-        raise UserError(f"--episodes/--reversals/--duration: {e}") from None
+        raise UserError(f"--episodes/--reversals/--duration/--segment: {e}") from None
     if args.standard:
         robots = [_robot(r, m, v, a, None) for r, m, v, a in STANDARD]
     else:

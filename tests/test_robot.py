@@ -2,6 +2,7 @@
 planar plant's), the tracked robots' ports and frames behind the station's names, the
 collision body and the default d_c derived from the committed tracking measurement."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -201,3 +202,53 @@ def test_quadrotor_station_hovers_with_a_level_camera_mount_while_the_body_tilts
         [0.0, 0.0, 0.4],
         atol=1e-12,
     )
+
+
+def test_cameras_on_the_quadrotors_mount_see_the_room_level_whatever_the_attitude(box_room):
+    """RgbdSensors on `camera_frame_id` with cube6's mounts, in the box room (x in [-3, 3],
+    z in [0, 2.5]): from (0.5, 0, 1) the front camera's centre pixel reads the +x wall 2.5 m
+    away, the up camera the ceiling 1.5 m up, the down camera the floor 1 m down, and so they
+    do with the body rolled and pitched (the mount is level)."""
+    from pydrake.systems.sensors import RgbdSensor
+
+    from nerfcbf_drake.scenes.scene import add_scene_geometry, load_scene
+    from nerfcbf_drake.sensing.drake_render import add_renderer
+    from nerfcbf_drake.sensing.rig import make_rig
+
+    builder = DiagramBuilder()
+    scene_graph = SceneGraph()
+    builder.AddSystem(scene_graph)
+    add_renderer(scene_graph)
+    add_scene_geometry(scene_graph, load_scene(box_room))
+    robot = make_robot("quadrotor")
+    start = np.array([0.5, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    ports = robot.add_to_builder(builder, scene_graph, start)
+    source = ConstantVectorSource(np.zeros(4))
+    builder.AddSystem(source)
+    builder.Connect(source.get_output_port(), ports.command)
+    rig = make_rig("cube6")
+    small = dataclasses.replace(rig.camera, width=21, height=21, fx=10.0, fy=10.0, cx=10.5, cy=10.5)
+    sensors = {}
+    for camera in rig.cameras:
+        if camera.name in ("front", "up", "down"):
+            sensor = RgbdSensor(
+                ports.camera_frame_id,
+                camera.X_BC(),
+                small.color_camera(),
+                small.depth_camera(),
+            )
+            builder.AddSystem(sensor)
+            builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+            sensors[camera.name] = sensor
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    ports.initialize(context)
+    plant = ports.full_state.get_system()
+    for attitude in ([0.0, 0.0], [0.35, -0.25]):
+        x = plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
+        x[3:5] = attitude
+        plant.GetMyMutableContextFromRoot(context).SetContinuousState(x)
+        for name, expected in (("front", 2.5), ("up", 1.5), ("down", 1.0)):
+            sensor = sensors[name]
+            image = sensor.depth_image_32F_output_port().Eval(sensor.GetMyContextFromRoot(context))
+            np.testing.assert_allclose(np.asarray(image.data)[10, 10, 0], expected, rtol=1e-4)
