@@ -1,7 +1,9 @@
 """Batched discrete-time models of the planar robots the safety filter reasons about.
 
 The same model steps the Drake plant and predicts candidate next states inside the filter, so
-the filter's foresight and the simulated robot can never disagree about the dynamics.
+the filter's foresight and the simulated robot can never disagree about the dynamics. Robots
+whose dynamics are not the model (a quadrotor, a wheeled base) track it through a low-level
+controller instead (`robot`, `toplevel`).
 
 All robots move in a horizontal plane at a fixed height. State layouts:
   * single integrator: [x, y, z, yaw]; command [v_forward, v_left, yaw_rate] (body frame).
@@ -71,6 +73,8 @@ class PlanarModel:
         False  # The state carries a velocity (the command is an acceleration).
     )
     can_strafe: bool = True  # The command has a sideways component (v_left or a_left).
+    can_climb: bool = False  # The command has a vertical component (`toplevel`).
+    command_is_acceleration: bool = False  # The command's linear part is an acceleration.
 
     def __init__(self, limits: PlantLimits | None = None) -> None:
         self.limits = (limits or PlantLimits()).validate()
@@ -127,7 +131,8 @@ class PlanarModel:
         return np.atleast_2d(states)[:, :4]
 
     def velocity_world(self, states: npt.ArrayLike) -> np.ndarray:
-        """World-frame planar velocity (N, 2) carried by the state (zero for kinematic models)."""
+        """World-frame velocity (N, 2) carried by the state (zero for kinematic models); (N, 3)
+        for the 3-D models of `toplevel`."""
         return np.zeros((np.atleast_2d(states).shape[0], 2))
 
     def applied_velocity_world(self, states: npt.ArrayLike, commands: npt.ArrayLike) -> np.ndarray:
@@ -196,6 +201,7 @@ class DoubleIntegratorModel(PlanarModel):
     state_names = ("x", "y", "z", "yaw", "vx", "vy")
     command_names = ("a_forward", "a_left", "yaw_rate")
     has_velocity_state = True
+    command_is_acceleration = True
 
     def clip_command(self, commands: npt.ArrayLike) -> np.ndarray:
         commands = np.array(commands, dtype=np.float64, ndmin=2)
