@@ -5,7 +5,7 @@ import pytest
 from conftest import ConstantDepthPredictor, WallPredictor
 
 from nerfcbf_drake.robots.dynamics import make_model
-from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf, barrier, min_depth
+from nerfcbf_drake.safety.cbf import SEARCHES, CbfConfig, VisualCbf, barrier, min_depth
 
 DEPTH_MAX = 10.0
 
@@ -57,8 +57,9 @@ def test_safe_nominal_passes_unchanged_with_one_prediction():
     np.testing.assert_allclose(r.h_next, 0.1 - 2.9, atol=1e-5)
 
 
-def test_unsafe_nominal_is_replaced_by_nearest_certified_candidate():
-    cbf, predictor = wall_filter(d_c=0.1, alpha=0.5)
+@pytest.mark.parametrize("search", SEARCHES)
+def test_unsafe_nominal_is_replaced_by_nearest_certified_candidate(search):
+    cbf, predictor = wall_filter(d_c=0.1, alpha=0.5, search=search)
     state = np.array([2.8, 0.0, 0.0, 0.0])  # 0.2 m from the wall.
     u0 = np.array([1.0, 0.0, 0.0])
     r = cbf.solve(wall_image(predictor, state), u0, state)
@@ -67,15 +68,18 @@ def test_unsafe_nominal_is_replaced_by_nearest_certified_candidate():
     # Check the certificate against the analytic wall, not the filter's own number.
     true_next = wall_image(predictor, cbf.model.step(state, r.command, 0.1)[0])
     assert 0.1 - true_next.min() <= 0.5 * (0.1 - 0.2) + 1e-6
-    # The line search offers 0.8, 0.6, ... of the nominal; at most 0.5 m/s is allowed here.
+    # At most 0.5 m/s is allowed here (the paper's line search offers 0.8, 0.6, ... of the
+    # nominal; the boundary search finds 0.5 itself, certified at equality).
     assert r.command[0] <= 0.5 + 1e-9
     np.testing.assert_allclose(r.intervention, np.linalg.norm(r.command - u0))
-    assert r.candidates == 1 + cbf.config.batch_size
+    budget = cbf.config.batch_size * (1 if search == "paper" else cbf.config.max_batches)
+    assert r.candidates == 1 + budget if search == "paper" else r.candidates <= 1 + budget
 
 
-def test_search_is_bounded_and_infeasible_falls_back_to_lowest_h_not_nominal():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_search_is_bounded_and_infeasible_falls_back_to_lowest_h_not_nominal(search):
     # Already inside the margin and every prediction is worse: nothing can be certified.
-    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=3, line_search_candidates=2)
+    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=3, line_search_candidates=2, search=search)
     cbf = VisualCbf(make_model("single"), ConstantDepthPredictor(0.2), cfg)
     u0 = np.array([1.0, 0.0, 0.0])
     r = cbf.solve(image(0.3), u0, np.zeros(4))
@@ -86,7 +90,7 @@ def test_search_is_bounded_and_infeasible_falls_back_to_lowest_h_not_nominal():
 
 
 def test_infeasible_fallback_weighs_braking_without_line_search():
-    cfg = CbfConfig(d_c=0.5, batch_size=4, max_batches=2, line_search_candidates=0)
+    cfg = CbfConfig(d_c=0.5, batch_size=4, max_batches=2, line_search_candidates=0, search="paper")
     cbf = VisualCbf(make_model("single"), ConstantDepthPredictor(0.2), cfg)
     r = cbf.solve(image(0.3), [1.0, 0.0, 0.0], np.zeros(4))
     assert r.infeasible and r.candidates == 1 + 8 + 1
@@ -108,8 +112,9 @@ def test_nan_nominal_is_never_passed_through():
     np.testing.assert_allclose(r.command, np.zeros(3))
 
 
-def test_zero_depth_pixels_count_as_contact_and_force_backing_away():
-    cbf, predictor = wall_filter(d_c=0.1, alpha=0.5)
+@pytest.mark.parametrize("search", SEARCHES)
+def test_zero_depth_pixels_count_as_contact_and_force_backing_away(search):
+    cbf, predictor = wall_filter(d_c=0.1, alpha=0.5, search=search)
     state = np.array([2.995, 0.0, 0.0, 0.0])  # 5 mm from the wall: nearer than depth_min.
     img = wall_image(predictor, state)
     assert np.all(img == 0.0)
@@ -119,8 +124,9 @@ def test_zero_depth_pixels_count_as_contact_and_force_backing_away():
     assert not r.infeasible and r.command[0] < -0.45 + 1e-9
 
 
-def test_double_integrator_barrier_uses_speed():
-    cbf, predictor = wall_filter("double", beta=1.0)
+@pytest.mark.parametrize("search", SEARCHES)
+def test_double_integrator_barrier_uses_speed(search):
+    cbf, predictor = wall_filter("double", beta=1.0, search=search)
     state = np.array([1.0, 0.0, 0.0, 0.0, 1.5, 0.0])  # 2 m away at 1.5 m/s.
     r = cbf.solve(wall_image(predictor, state), [1.0, 0.0, 0.0], state)
     np.testing.assert_allclose(r.h, 0.1 - 2.0 + 1.5, atol=1e-5)
@@ -130,7 +136,7 @@ def test_double_integrator_barrier_uses_speed():
 
 
 def test_candidate_draw_is_reproducible_per_step():
-    cbf, predictor = wall_filter(line_search_candidates=0)
+    cbf, predictor = wall_filter(line_search_candidates=0, search="paper")
     state = np.array([2.8, 0.0, 0.0, 0.0])
     img = wall_image(predictor, state)
     a = cbf.solve(img, [1.0, 0.0, 0.0], state, step_index=7).command
@@ -153,9 +159,10 @@ def test_bad_config_is_named(bad):
         CbfConfig(**bad).validate()
 
 
-def test_move_through_a_single_sided_wall_is_not_certified():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_move_through_a_single_sided_wall_is_not_certified(search):
     # From behind, the analytic wall is invisible (+inf): a step through it would look safe.
-    cbf, predictor = wall_filter(d_c=0.1, alpha=0.5)
+    cbf, predictor = wall_filter(d_c=0.1, alpha=0.5, search=search)
     state = np.array([2.85, 0.0, 0.0, 0.0])  # 0.15 m from the wall.
     nominal = np.array([2.0, 0.0, 0.0])  # 0.2 m per step: ends up behind the wall.
     behind = cbf.model.step(state, nominal, 0.1)
@@ -182,9 +189,12 @@ class MotionPenaltyPredictor(ConstantDepthPredictor):
 
 
 @pytest.mark.parametrize("line_search", [0, 3])
-def test_infeasible_fallback_is_the_least_unsafe_and_weighs_braking(line_search):
+@pytest.mark.parametrize("search", SEARCHES)
+def test_infeasible_fallback_is_the_least_unsafe_and_weighs_braking(line_search, search):
     # M1: a fallback that picks the most unsafe candidate, or never weighs braking.
-    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=2, line_search_candidates=line_search)
+    cfg = CbfConfig(
+        d_c=0.5, batch_size=6, max_batches=2, line_search_candidates=line_search, search=search
+    )
     cbf = VisualCbf(make_model("single"), MotionPenaltyPredictor(0.3, [0.0, 0.0, 0.0]), cfg)
     r = cbf.solve(image(0.3), [1.0, 0.0, 0.0], np.zeros(4))
     assert r.infeasible
@@ -192,9 +202,10 @@ def test_infeasible_fallback_is_the_least_unsafe_and_weighs_braking(line_search)
     np.testing.assert_allclose(r.h_next, 0.5 - 0.3, atol=1e-6)
 
 
-def test_infeasible_fallback_prefers_a_candidate_better_than_braking():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_infeasible_fallback_prefers_a_candidate_better_than_braking(search):
     # Already too close (d_c = 5 m, wall 2 m away): backing away lowers h more than braking.
-    cbf, predictor = wall_filter(d_c=5.0, line_search_candidates=2)
+    cbf, predictor = wall_filter(d_c=5.0, line_search_candidates=2, search=search)
     state = np.array([1.0, 0.0, 0.0, 0.0])
     r = cbf.solve(wall_image(predictor, state), [1.0, 0.0, 0.0], state)
     h_brake = cbf.predict_barrier(state, np.zeros((1, 3)))[0]
@@ -202,9 +213,10 @@ def test_infeasible_fallback_prefers_a_candidate_better_than_braking():
     assert cbf.model.step(state, r.command, 0.1)[0, 0] < state[0] - 0.05  # It backs away.
 
 
-def test_infeasible_ties_brake():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_infeasible_ties_brake(search):
     # Every candidate predicts the same h: the first candidate (0.8 * u0) must not win.
-    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=2, line_search_candidates=3)
+    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=2, line_search_candidates=3, search=search)
     cbf = VisualCbf(make_model("single"), ConstantDepthPredictor(0.2), cfg)
     r = cbf.solve(image(0.3), [1.0, 0.0, 0.0], np.zeros(4))
     assert r.infeasible
@@ -213,7 +225,7 @@ def test_infeasible_ties_brake():
 
 def test_candidate_draw_depends_on_the_step_index():
     # M4: a seed that ignores the step index repeats one draw every step.
-    cbf, predictor = wall_filter(line_search_candidates=0)
+    cbf, predictor = wall_filter(line_search_candidates=0, search="paper")
     state = np.array([2.8, 0.0, 0.0, 0.0])
     img = wall_image(predictor, state)
     commands = [cbf.solve(img, [1.0, 0.0, 0.0], state, step_index=k).command for k in range(4)]
@@ -228,11 +240,12 @@ class BlindPredictor(ConstantDepthPredictor):
         super().__init__(np.inf)
 
 
-def test_sideways_move_out_of_view_through_a_wall_is_refused():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_sideways_move_out_of_view_through_a_wall_is_refused(search):
     # M3: the crossing check without its optical-axis branch. The move (0.14 m forward, 0.141 m
     # left) leaves the 90-degree image and passes the wall 0.12 m ahead, where the observed wall
     # is behind the camera (no observation cap) and the blind predictor sees nothing.
-    cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig())
+    cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig(search=search))
     predictor = WallPredictor(3.0)
     state = np.array([2.88, 0.0, 0.0, 0.0])
     nominal = np.array([1.4, 1.41, 0.0])
@@ -245,10 +258,11 @@ def test_sideways_move_out_of_view_through_a_wall_is_refused():
     assert cbf.model.step(state, r.command, 0.1)[0, 0] < 3.0 - cbf.barrier.margin + 1e-9
 
 
-def test_all_nan_patch_where_the_move_heads_is_an_obstacle():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_all_nan_patch_where_the_move_heads_is_an_obstacle(search):
     # M3: an all-NaN patch read as free. The wall is 2 m ahead, but nothing was measured where
     # the move heads; the blind predictor (and the observation cap) would certify it.
-    cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig())
+    cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig(search=search))
     state = np.array([1.0, 0.0, 0.0, 0.0])
     img = wall_image(WallPredictor(3.0), state)
     img[28:40, 54:66] = np.nan  # Around the image centre, where a forward move projects.
@@ -397,7 +411,14 @@ def test_a_prediction_exactly_at_alpha_h_is_certified():
 def test_the_first_batch_opens_with_the_line_search():
     # Only braking-like moves (< 1 cm) reach the threshold, exactly: the line search's last
     # point finds one in the first batch; Gaussian candidates (N(0, 1)) almost never would.
-    cfg = CbfConfig(d_c=0.125, alpha=0.5, batch_size=6, max_batches=3, line_search_candidates=3)
+    cfg = CbfConfig(
+        d_c=0.125,
+        alpha=0.5,
+        batch_size=6,
+        max_batches=3,
+        line_search_candidates=3,
+        search="paper",
+    )
     cbf = VisualCbf(make_model("single"), StepPredictor(np.zeros(3), 0.01, 0.1875, 0.1), cfg)
     r = cbf.solve(image(0.25), [1.0, 0.0, 0.0], np.zeros(4))
     assert not r.infeasible and r.candidates == 1 + 6 and r.h_next == -0.0625
@@ -424,18 +445,19 @@ def test_candidate_batches():
 
 
 def test_one_line_candidate_is_braking_and_is_not_rendered_twice():
-    cfg = CbfConfig(d_c=0.5, batch_size=4, max_batches=2, line_search_candidates=1)
+    cfg = CbfConfig(d_c=0.5, batch_size=4, max_batches=2, line_search_candidates=1, search="paper")
     cbf = VisualCbf(make_model("single"), ConstantDepthPredictor(0.2), cfg)
     r = cbf.solve(image(0.3), [1.0, 0.0, 0.0], np.zeros(4))
     assert r.infeasible and r.candidates == 1 + 4 * 2
     np.testing.assert_allclose(r.command, np.zeros(3))
 
 
-def test_braking_wins_a_tie_with_an_earlier_candidate():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_braking_wins_a_tie_with_an_earlier_candidate(search):
     # Braking and the far moves tie; the moves in between are worse. The tie must go to
     # braking, read at its own place in the batch (the line's last point), not to the first
     # candidate (0.8 u0). Backwards, so the observation cap stays above the predictions.
-    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=1, line_search_candidates=5)
+    cfg = CbfConfig(d_c=0.5, batch_size=6, max_batches=1, line_search_candidates=5, search=search)
 
     class TieAtRest(StepPredictor):
         def predict_depth(self, X_WC):

@@ -18,7 +18,7 @@ from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.robots.dynamics import make_model
 from nerfcbf_drake.robots.plants import BODY_RADIUS
-from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
+from nerfcbf_drake.safety.cbf import SEARCHES, CbfConfig, VisualCbf
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, VisualCbfFilter
 from nerfcbf_drake.safety.predictors import ObservationPredictor
 from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
@@ -81,11 +81,13 @@ def sensor(state):
 
 
 def drive(cbf, state, u0, steps):
-    """Closed loop with the true wall as the sensor; returns the states visited."""
-    states = [np.asarray(state, float)]
+    """Closed loop with the true wall as the sensor, each step warm-started from the last
+    command as the filter system does; returns the states visited."""
+    states, warm = [np.asarray(state, float)], None
     for k in range(steps):
-        r = cbf.solve(sensor(states[-1]), u0, states[-1], step_index=k)
+        r = cbf.solve(sensor(states[-1]), u0, states[-1], step_index=k, warm_start=warm)
         assert np.all(np.isfinite(r.command))
+        warm = r.command if r.candidates > 0 else None
         states.append(cbf.model.step(states[-1], r.command[None], DT)[0])
     return np.array(states)
 
@@ -93,19 +95,21 @@ def drive(cbf, state, u0, steps):
 # -- the five safety defects -----------------------------------------------------------------
 
 
-def test_blind_prediction_never_lets_the_body_reach_an_observed_wall():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_blind_prediction_never_lets_the_body_reach_an_observed_wall(search):
     # Old filter: every move short of the observed surface was certified; the body hit the wall.
-    cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig())
+    cbf = VisualCbf(make_model("single"), BlindPredictor(), CbfConfig(search=search))
     states = drive(cbf, [WALL_X - 1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 30)
     distance = WALL_X - states[:, 0]
     assert distance.min() > max(cbf.config.d_c, BODY_RADIUS) - 1e-9  # Never within d_c.
     assert distance[-1] < 0.25  # It still drove up to the wall (the filter is not just stuck).
 
 
-def test_blind_prediction_with_inertia_brakes_in_time():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_blind_prediction_with_inertia_brakes_in_time(search):
     # The double integrator cannot stop within one step: a one-step crossing check alone let it
     # reach the wall at 1.9 m/s and go through. The observed wall caps the blind prediction.
-    cbf = VisualCbf(make_model("double"), BlindPredictor(), CbfConfig())
+    cbf = VisualCbf(make_model("double"), BlindPredictor(), CbfConfig(search=search))
     states = drive(cbf, [WALL_X - 2.0, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 50)
     distance = WALL_X - states[:, 0]
     assert distance.min() > BODY_RADIUS
@@ -133,12 +137,13 @@ def test_observed_bound_is_the_reprojected_wall():
     assert np.all(np.isinf(cbf.barrier.observed_min_depth_bound(empty, state, next_states)))
 
 
-def test_a_move_into_a_near_clip_hole_is_never_certified():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_a_move_into_a_near_clip_hole_is_never_certified(search):
     # The Dubins case: 0.117 m from the wall at 30 degrees, the move ends the camera 4 mm from the
     # wall, where the predictor renders nothing. Old filter: the move (0.130 m) was shorter than
     # the observed range (0.133 m), its empty image gave h = -9.9 and it was certified.
     model = make_model("dubins")
-    cbf = VisualCbf(model, HoleNearWallPredictor(hole=0.01), CbfConfig())
+    cbf = VisualCbf(model, HoleNearWallPredictor(hole=0.01), CbfConfig(search=search))
     yaw = np.deg2rad(30.0)
     state = np.array([WALL_X - 0.135 * np.cos(yaw), 0.0, 0.0, yaw])
     u0 = np.array([1.30, 0.0])
@@ -152,11 +157,12 @@ def test_a_move_into_a_near_clip_hole_is_never_certified():
 
 
 @pytest.mark.parametrize("dynamics", ["single", "double"])
-def test_infeasible_ties_brake_instead_of_driving_on(dynamics):
+@pytest.mark.parametrize("search", SEARCHES)
+def test_infeasible_ties_brake_instead_of_driving_on(dynamics, search):
     # A predictor that gives every candidate the same h (all zeros: "touching everywhere").
     # Old filter: the first candidate won, 0.8 * u0, every step, into the wall.
     model = make_model(dynamics)
-    cbf = VisualCbf(model, ConstantDepthPredictor(0.0), CbfConfig())
+    cbf = VisualCbf(model, ConstantDepthPredictor(0.0), CbfConfig(search=search))
     state = np.zeros(model.state_size)
     state[0] = WALL_X - 0.5
     if dynamics == "double":

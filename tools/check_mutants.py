@@ -23,9 +23,9 @@ FAST = ["tests/test_cbf.py", "tests/test_filter_guards.py", "tests/test_safety_f
 MUTANTS = {
     "M1-most-unsafe": (
         "nerfcbf_drake/safety/search.py",
-        "                k = int(np.argmin(h_next))\n                if h_next[k] < best_h:",
-        "                k = int(np.argmax(h_next))\n"
-        "                if h_next[k] > best_h or best_h == np.inf:",
+        "        k = int(np.argmin(h_next))\n        if h_next[k] < self.best_h:",
+        "        k = int(np.argmax(h_next))\n"
+        "        if h_next[k] > self.best_h or self.best_h == np.inf:",
         FAST,
         "the infeasible fallback keeps the most unsafe candidate",
     ),
@@ -66,8 +66,8 @@ MUTANTS = {
     ),
     "M4": (
         "nerfcbf_drake/safety/search.py",
-        "np.random.default_rng([cfg.seed, int(step_index)])",
-        "np.random.default_rng([cfg.seed])",
+        "        rng = np.random.default_rng([cfg.seed, int(step_index)])\n        h_brake = None",
+        "        rng = np.random.default_rng([cfg.seed])\n        h_brake = None",
         FAST,
         "the candidate seed ignores the step index",
     ),

@@ -12,7 +12,11 @@ import numbers
 from dataclasses import dataclass
 
 from nerfcbf_drake.safety.barrier import VisualBarrier, barrier, min_depth  # noqa: F401 (re-exported)
-from nerfcbf_drake.safety.search import CandidateSearch, FilterResult  # noqa: F401 (re-exported)
+from nerfcbf_drake.safety.search import (  # noqa: F401 (re-exported)
+    SEARCHES,
+    CandidateSearch,
+    FilterResult,
+)
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
 
 
@@ -25,10 +29,17 @@ class CbfConfig:
     beta: float = 1.0  # seconds; velocity weight of the double-integrator barrier.
     batch_size: int = 10  # candidates rendered per batch.
     max_batches: int = 5  # search budget: at most this many batches per step.
+    # Which search proposes the candidates (search.SEARCHES): "boundary", deterministic and
+    # warm-started, refining towards the least certified change; or "paper", the paper's
+    # line and Gaussian batches (the paper experiments use it).
+    search: str = "boundary"
+    # The boundary search stops once its best certified change is within this fraction of
+    # max(||u0||, 0.1) of its model's lower bound; of the certified commands that near the
+    # best, the one nearest last tick's answer is applied.
+    refine_tolerance: float = 0.01
     candidate_std: float = 1.0  # candidates ~ N(0, candidate_std^2 I), as in the paper.
-    # Of the first batch, this many candidates lie on the segment from the nominal command to the
-    # braking command (evenly spaced, braking last). They find the least intervention along the
-    # most natural direction (slow down) so the search rarely needs a second batch.
+    # The paper search: of the first batch, this many candidates lie on the segment from the
+    # nominal command to the braking command (evenly spaced, braking last).
     line_search_candidates: int = 5
     max_invalid_fraction: float = 0.5  # images with more NaN pixels than this are unusable.
     seed: int = 0
@@ -51,6 +62,7 @@ class CbfConfig:
             "alpha",
             "beta",
             "candidate_std",
+            "refine_tolerance",
             "max_invalid_fraction",
             "step_budget_ms",
         ):
@@ -79,6 +91,10 @@ class CbfConfig:
                 "line_search_candidates must lie in [0, batch_size], got "
                 f"{self.line_search_candidates}"
             )
+        if self.search not in SEARCHES:
+            raise ValueError(f"search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
+        if self.refine_tolerance < 0.0:
+            raise ValueError(f"refine_tolerance must be non-negative, got {self.refine_tolerance}")
         if self.candidate_std <= 0.0:
             raise ValueError(f"candidate_std must be positive, got {self.candidate_std}")
         if not 0.0 <= self.max_invalid_fraction < 1.0:

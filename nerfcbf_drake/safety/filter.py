@@ -3,7 +3,8 @@
 At each tick's "filter" phase (see `timing`) a filter reads the current depth image, the nominal
 command and the state estimate, runs its `search.CandidateSearch` (`cbf.VisualCbf` for the
 visual CBF), and stores the filtered command and the step's diagnostics in its discrete state,
-so the plant applies it over the coming period. `SafetyController` is the ports/state/timing
+so the plant applies it over the coming period. The stored command is also the next tick's
+warm start of the search (`CbfFilter.warm_start`). `SafetyController` is the ports/state/timing
 base shared with the baselines.
 
 Ports:
@@ -149,7 +150,21 @@ class CbfFilter(SafetyController):
         super().__init__(search.model, name, period, offset)
         self.cbf = search
         self._frame_state_port = self.DeclareVectorInputPort("frame_state", search.model.state_size)
+        # Hand-offs from `_decide_checked` to `decide` within one update (read from the
+        # context there, never carried between updates).
         self._frame_state = None
+        self._warm_start = None
+
+    def warm_start(self, context):
+        """The search's warm start: the command this filter applied last tick, read from its
+        own discrete state, when a search decided it (the `candidates` diagnostic > 0); None
+        before the first decision and after a fault. Being context state, it resets with the
+        context (a new simulation starts cold) and never leaks between contexts, as a member
+        would."""
+        diagnostics = context.get_discrete_state(self._diagnostics_index).get_value()
+        if not diagnostics[DIAGNOSTIC_NAMES.index("candidates")] > 0:
+            return None
+        return np.array(context.get_discrete_state(self._command_index).get_value(), np.float64)
 
     def _decide_checked(self, context, depth):
         self._frame_state = (
@@ -157,6 +172,7 @@ class CbfFilter(SafetyController):
             if self._frame_state_port.HasValue(context)
             else None
         )
+        self._warm_start = self.warm_start(context)
         return super()._decide_checked(context, depth)
 
     def tracking_fault(self, depth, u0, state, step_index):
@@ -168,7 +184,14 @@ class CbfFilter(SafetyController):
         # The barrier checks the image (size, dtype, axes) against its camera; faults brake
         # and are logged by the search.
         return self._diagnose(
-            self.cbf.solve(depth, u0, state, step_index=step_index, frame_state=self._frame_state),
+            self.cbf.solve(
+                depth,
+                u0,
+                state,
+                step_index=step_index,
+                frame_state=self._frame_state,
+                warm_start=self._warm_start,
+            ),
             step_index,
         )
 

@@ -1,13 +1,30 @@
-"""The bounded candidate search of a discrete-time CBF (the paper's Algorithm 1), for any barrier.
+"""The bounded command search of a discrete-time CBF (the paper's Algorithm 1), for any barrier.
 
 A command u is safe when the predicted barrier after it satisfies h(x_t+1) <= alpha * h(x_t).
 `CandidateSearch.solve` checks the nominal command first (one prediction); if it is not safe,
-it evaluates at most `max_batches` batches of candidates (the first batch starts with a line
-search from the nominal towards braking, the rest are Gaussian) and applies the certified one
-nearest to the nominal. When no candidate is safe it returns the evaluated candidate with the
-lowest predicted h, braking always among them and winning ties (a predictor that gives every
-candidate the same h, or +inf to all, brakes), and flags the step infeasible. It never returns
-the unfiltered nominal command unless that command was certified safe.
+it evaluates at most `max_batches` batches of at most `batch_size` candidates and applies the
+certified one nearest to the nominal. Two searches propose the candidates
+(`CbfConfig.search`):
+
+  * `boundary` (the default, `BoundarySearch`): deterministic. The first batch holds braking,
+    the last tick's answer (the warm start, `solve(warm_start=)`), finite-difference probes of
+    h around it (or around the nominal) and points on the segment from the nominal to braking;
+    later batches project the nominal onto the cutting-plane model of the certified set built
+    from those probes (the least change the model allows), evaluate a short radial bracket
+    beyond that point and probe there again, until the best certified change is within
+    `refine_tolerance` of the model's bound or the budget is spent. Seeded Gaussian candidates
+    are drawn only when the model has nothing to offer (no finite gradient). The warm start
+    wins over a candidate that is not nearer by more than the tolerance, so a held nominal in
+    a fixed scene settles on one command.
+  * `paper` (`PaperSearch`): the paper's batches, unchanged: the first batch opens with
+    `line_search_candidates` points from the nominal towards braking, the rest are
+    N(0, candidate_std^2 I) draws seeded by (seed, step index); the first batch with a
+    certified candidate ends the search.
+
+When no candidate is safe the step returns the evaluated candidate with the lowest predicted
+h, braking always among them and winning ties (a predictor that gives every candidate the
+same h, or +inf to all, brakes), and is flagged infeasible. It never returns the unfiltered
+nominal command unless that command was certified safe.
 
 Faults brake, are flagged (`infeasible`, and `fault` says why) and logged, and the loop goes on:
 a state estimate or nominal that is not finite, a state estimate whose tracking is unhealthy
@@ -22,20 +39,22 @@ upper bound of the true one and the condition is h_pred(x_t+1) <= alpha * h_ref 
 h_ref = max(h(x_t), min(h_pred(x_t), 0)): the same prediction at the current state (no motion)
 when it is the worse and still safe. Safety is kept -- true h(x_t+1) <= h_pred(x_t+1) <=
 alpha * h_ref <= 0 -- and the margin enters the stopping distance once, not twice: against the
-observed h, even standing still predicts h + m (more with the rig's range scale), so the
-condition admitted nothing within (m + bias) / (1 - alpha) of d_c, and a double integrator
-resting near a surface (a step away from it means speed, which its barrier charges) found
-every candidate infeasible for the whole episode. Without a margin (ground-truth foresight)
-the condition is the paper's, on the observed h.
+observed h, even standing still predicts h + m, so the condition admitted nothing within
+(m + bias) / (1 - alpha) of d_c, and a double integrator resting near a surface (a step away
+from it means speed, which its barrier charges) found every candidate infeasible for the whole
+episode. Without a margin (ground-truth foresight) the condition is the paper's, on the
+observed h.
 
 The barrier (`barrier.Barrier`: h now from the observation, predicted h at candidate next
 states) is a separate piece: the visual CBF (`cbf.VisualCbf`) and the density CBF
 (`baselines.density_cbf`) are this search with different barriers.
 """
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -45,6 +64,16 @@ LOGGER = logging.getLogger(__name__)
 
 # Predicted h within this of the best candidate's counts as a tie, which braking wins.
 TIE_TOLERANCE = 1e-9
+# The searches `CbfConfig.search` names.
+SEARCHES = ("boundary", "paper")
+# Command step of the boundary search's finite-difference probes (m/s, m/s^2 or rad/s).
+PROBE_STEP = 0.02
+# Radial bracket of the boundary search: points u0 + (1 + tau) (q - u0) beyond the model's
+# projection q (tau 0: q itself). The model is an outer approximation of the certified set, so
+# q itself is often just outside it; the bracket finds the boundary along the same direction.
+BRACKET = (0.0, 0.01, 0.03, 0.1, 0.3)
+# The projection uses at most this many cutting planes (the most recent ones).
+MAX_CUTS = 8
 
 
 @dataclass
@@ -63,13 +92,304 @@ class FilterResult:
     fault: str = ""  # why the step braked without a complete search; "" when it searched.
 
 
+class _Overrun(Exception):
+    """A batch ended past the step's time budget."""
+
+
+class Evaluations:
+    """Every candidate a step's search has predicted: the nearest certified one, the least
+    unsafe one, and braking's h.
+
+    Args:
+        predict: commands (N, C) -> predicted h (N,) (NaN already read as +inf).
+        threshold: alpha * h_ref; a command with h <= threshold is certified.
+        u0: the (clipped) nominal, the point distances are measured from.
+        overran: () -> True once the step is over its time budget.
+    """
+
+    def __init__(
+        self,
+        predict: Callable[[np.ndarray], np.ndarray],
+        threshold: float,
+        u0: np.ndarray,
+        overran: Callable[[], bool],
+    ) -> None:
+        self._predict = predict
+        self._overran = overran
+        self.threshold = float(threshold)
+        self.u0 = u0
+        self.commands: List[np.ndarray] = []
+        self.h: List[float] = []
+        self.best_h, self.best_u = np.inf, None  # The least unsafe candidate so far.
+        self.safe_u: Optional[np.ndarray] = None  # The nearest certified candidate so far.
+        self.safe_h = np.inf
+        self.safe_distance = np.inf
+
+    def __call__(self, candidates: np.ndarray) -> np.ndarray:
+        """Predicts h for `candidates` (N, C) and records them; raises `_Overrun` past the
+        time budget."""
+        candidates = np.atleast_2d(candidates)
+        h_next = self._predict(candidates)
+        if self._overran():
+            raise _Overrun()
+        self.commands.extend(candidates)
+        self.h.extend(h_next)
+        k = int(np.argmin(h_next))
+        if h_next[k] < self.best_h:
+            self.best_h, self.best_u = h_next[k], candidates[k]
+        safe = h_next <= self.threshold
+        if np.any(safe):
+            distance = np.linalg.norm(candidates - self.u0[None, :], axis=1)
+            distance[~safe] = np.inf
+            k = int(np.argmin(distance))
+            if distance[k] < self.safe_distance:
+                self.safe_u, self.safe_h, self.safe_distance = candidates[k], h_next[k], distance[k]
+        return h_next
+
+
+class PaperSearch:
+    """The paper's search: a line towards braking in the first batch, then Gaussian batches;
+    the first batch with a certified candidate ends it (module docstring)."""
+
+    def __init__(self, model, config) -> None:
+        self.model = model
+        self.config = config
+
+    def candidate_batch(self, rng, u0, u_brake, first):
+        """One batch of candidate commands (the first opens with the line search)."""
+        cfg = self.config
+        n_line = cfg.line_search_candidates if first else 0
+        fractions = np.arange(1, n_line + 1) / max(n_line, 1)
+        line = u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :]
+        gaussian = rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size - n_line, u0.size))
+        return self.model.clip_command(np.vstack([line, gaussian]))
+
+    def search(self, evaluate, u0, u_brake, warm_start, step_index):
+        """Runs the batches through `evaluate` (`Evaluations`); returns braking's h."""
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, int(step_index)])
+        h_brake = None
+        for batch_index in range(cfg.max_batches):
+            first = batch_index == 0
+            candidates = self.candidate_batch(rng, u0, u_brake, first)
+            h_next = evaluate(candidates)
+            if first and cfg.line_search_candidates > 0:
+                h_brake = h_next[cfg.line_search_candidates - 1]  # The line ends at braking.
+            if evaluate.safe_u is not None:
+                return h_brake
+        if h_brake is None:
+            # Braking was not among the candidates: weigh it too before falling back.
+            h_brake = evaluate(u_brake[None])[0]
+        return h_brake
+
+
+def _project(
+    u0: np.ndarray, cuts: Sequence[Tuple[np.ndarray, float]], free: Optional[np.ndarray] = None
+) -> Optional[np.ndarray]:
+    """The point nearest `u0` with g . u <= b for every cut (g, b), moving only the `free`
+    axes (boolean mask; None: all), by enumerating the active sets of at most that many cuts
+    (exact for the few cuts of one step); None if there is none."""
+    if not cuts:
+        return None
+    free = np.ones(u0.size, bool) if free is None else np.asarray(free, bool)
+    G = np.array([g for g, _ in cuts])
+    b = np.array([b for _, b in cuts])
+    if np.all(G @ u0 <= b + 1e-12):
+        return u0.copy()
+    Gf = G[:, free]
+    best, best_d = None, np.inf
+    for size in range(1, min(len(cuts), int(free.sum())) + 1):
+        for active in itertools.combinations(range(len(cuts)), size):
+            A = Gf[list(active)]
+            gram = A @ A.T
+            if abs(np.linalg.det(gram)) < 1e-12:
+                continue
+            lam = np.linalg.solve(gram, G[list(active)] @ u0 - b[list(active)])
+            if np.any(lam < -1e-12):
+                continue
+            u = u0.copy()
+            u[free] -= A.T @ lam
+            if np.all(G @ u <= b + 1e-9):
+                d = float(np.linalg.norm(u - u0))
+                if d < best_d:
+                    best, best_d = u, d
+    return best
+
+
+def _key(u: np.ndarray) -> tuple:
+    """A command's identity within a step (rounded, so clipping noise is the same point)."""
+    return tuple(np.round(np.asarray(u, dtype=np.float64), 12).tolist())
+
+
+class BoundarySearch:
+    """Deterministic search on the certified boundary, warm-started (module docstring).
+
+    h is modelled by cutting planes: at an anchor p with finite h and a finite-difference
+    gradient g, h(u) >= h(p) + g (u - p) wherever h is convex (a minimum depth over planar
+    surfaces moved by the command, and a velocity norm, are), so the certified set lies inside
+    every cut's half-space and the projection q of u0 onto their intersection bounds the least
+    certified change from below. Each later batch evaluates q, its probes (the next cut), the
+    projection that keeps the nominal's yaw rate (a wall seen head-on makes min depth kinked
+    in yaw, where a linear model trades a little yaw for a lot of speed that the kink then
+    refuses) and short radial brackets beyond both. Where h is not convex the model only
+    proposes: every command applied is certified by its own prediction.
+
+    Among the certified candidates within `refine_tolerance` of the nearest, the one nearest
+    the warm start is applied: the distance to u0 is flat along the certified boundary near
+    its optimum, so without that rule near-equal commands far apart would alternate.
+    """
+
+    def __init__(self, model, config) -> None:
+        self.model = model
+        self.config = config
+        # The axes that move the robot (all but the yaw rate).
+        self.translation = np.array([n != "yaw_rate" for n in model.command_names])
+
+    def _clip(self, commands) -> np.ndarray:
+        return self.model.clip_command(np.atleast_2d(commands))
+
+    def _probes(self, p: np.ndarray) -> np.ndarray:
+        """Two probes per command axis, `PROBE_STEP` either side of p (central differences:
+        at a kink of h they give the mean slope, not one side's), clipped to the limits."""
+        steps = np.diag(np.full(p.size, PROBE_STEP))
+        return self._clip(np.vstack([p[None, :] + steps, p[None, :] - steps]))
+
+    @staticmethod
+    def _cut(p, h_p, probes, h_probes, threshold):
+        """The cut g . u <= b of the linear model through p and its probes, or None. An axis
+        with one probe refused (+inf, e.g. by the crossing check) takes the other side's
+        one-sided slope."""
+        if not np.isfinite(h_p):
+            return None
+        d = p.size
+        g = np.zeros(d)
+        for i in range(d):
+            sides = [
+                (probes[j, i] - p[i], h_probes[j])
+                for j in (i, i + d)
+                if np.isfinite(h_probes[j]) and abs(probes[j, i] - p[i]) > 1e-12
+            ]
+            if len(sides) == 2:
+                g[i] = (sides[0][1] - sides[1][1]) / (sides[0][0] - sides[1][0])
+            elif len(sides) == 1:
+                g[i] = (sides[0][1] - h_p) / sides[0][0]
+            else:
+                return None
+        if not np.all(np.isfinite(g)) or np.linalg.norm(g) < 1e-9:
+            return None
+        return g, float(threshold - h_p + g @ p)
+
+    def search(self, evaluate, u0, u_brake, warm_start, step_index):
+        """Runs the batches through `evaluate` (`Evaluations`); returns braking's h."""
+        cfg = self.config
+        budget = cfg.max_batches * cfg.batch_size
+        tolerance = cfg.refine_tolerance * max(float(np.linalg.norm(u0)), 0.1)
+        u_brake = self._clip(u_brake)[0]
+        known = {_key(u0): evaluate.h_nominal}  # Every h of this step; the nominal's too.
+        cuts: List[Tuple[np.ndarray, float]] = []
+        anchored = set()
+
+        def fresh(rows):
+            out, keys = [], set()
+            for u in self._clip(np.array(rows)) if len(rows) else []:
+                k = _key(u)
+                if k not in known and k not in keys and np.all(np.isfinite(u)):
+                    keys.add(k)
+                    out.append(u)
+            return out[:budget]
+
+        warm = None
+        if warm_start is not None:
+            w = np.asarray(warm_start, dtype=np.float64).reshape(-1)
+            if w.size == u0.size and np.all(np.isfinite(w)):
+                warm = self._clip(w)[0]
+        # Batch 1: braking, the warm start, probes around it (or around the nominal, whose h
+        # is known), and points on the segment from the nominal to braking.
+        anchor = warm if warm is not None else u0
+        rows = [u_brake] + ([warm] if warm is not None else []) + list(self._probes(anchor))
+        fractions = np.arange(1, 4) / 4.0
+        rows.extend(u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :])
+        batch = fresh(rows)
+        while batch:
+            h_next = evaluate(np.array(batch))
+            budget -= len(batch)
+            known.update((_key(u), h) for u, h in zip(batch, h_next))
+            if anchor is not None:
+                anchored.add(_key(anchor))
+                probes = self._probes(anchor)
+                h_probes = [known.get(_key(q)) for q in probes]
+                h_anchor = known.get(_key(anchor))
+                if h_anchor is not None and None not in h_probes:
+                    cut = self._cut(
+                        anchor, h_anchor, probes, np.array(h_probes), evaluate.threshold
+                    )
+                    if cut is not None:
+                        cuts.append(cut)
+            if budget <= 0:
+                break
+            q = _project(u0, cuts[-MAX_CUTS:])
+            if q is not None and evaluate.safe_u is not None:
+                if evaluate.safe_distance <= float(np.linalg.norm(q - u0)) + tolerance:
+                    break  # The best certified change is within tolerance of the bound.
+            target = evaluate.safe_u if evaluate.safe_u is not None else u_brake
+            if q is not None:
+                # The model's least change and its probes (the next cut); the same keeping
+                # the nominal's yaw rate; brackets beyond both along their directions, and a
+                # point towards the best certified one.
+                anchor = self._clip(q)[0]
+                rows = [anchor] + list(self._probes(anchor))
+                q_t = _project(u0, cuts[-MAX_CUTS:], self.translation)
+                if q_t is not None:
+                    rows.extend(u0 + (1.0 + tau) * (q_t - u0) for tau in BRACKET[:3])
+                rows.extend(u0 + (1.0 + tau) * (q - u0) for tau in BRACKET[1:])
+                rows.append(q + 0.5 * (target - q))
+            else:
+                # No model yet: a cut at the best point with a finite h, the segment towards
+                # the nearest certified point (or braking) and, as the fallback, the paper's
+                # seeded Gaussian draws.
+                anchor = None
+                for p in (evaluate.safe_u, evaluate.best_u):
+                    if p is not None and np.isfinite(known.get(_key(p), np.inf)):
+                        if _key(p) not in anchored:
+                            anchor = p
+                            break
+                rows = list(self._probes(anchor)) if anchor is not None else []
+                rows.extend(u0 + lam * (target - u0) for lam in (0.125, 0.25, 0.5, 0.75))
+                rng = np.random.default_rng([cfg.seed, int(step_index)])
+                rows.extend(rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size, u0.size)))
+                rows = rows[: cfg.batch_size + 2 * u0.size]
+            batch = fresh(rows)
+        self._settle(evaluate, warm, tolerance)
+        h_brake = known.get(_key(u_brake))
+        if h_brake is None:
+            h_brake = evaluate(u_brake[None])[0]
+        return h_brake
+
+    @staticmethod
+    def _settle(evaluate, warm, tolerance):
+        """Of the certified candidates within `tolerance` of the nearest, the nearest to the
+        warm start (the class docstring)."""
+        if evaluate.safe_u is None or warm is None:
+            return
+        commands = np.array(evaluate.commands)
+        h = np.array(evaluate.h)
+        distance = np.linalg.norm(commands - evaluate.u0[None, :], axis=1)
+        band = (h <= evaluate.threshold) & (distance <= evaluate.safe_distance + tolerance)
+        index = np.flatnonzero(band)
+        k = index[np.argmin(np.linalg.norm(commands[index] - warm[None, :], axis=1))]
+        evaluate.safe_u, evaluate.safe_h, evaluate.safe_distance = commands[k], h[k], distance[k]
+
+
+SEARCH_CLASSES = {"boundary": BoundarySearch, "paper": PaperSearch}
+
+
 class CandidateSearch:
     """Nominal first, bounded batches, fallback: the search half of a CBF safety filter.
 
     Args:
         model: a `dynamics.PlanarModel` for f(x, u), saturation and braking.
         barrier: a `barrier.Barrier`.
-        config: a `cbf.CbfConfig` (alpha and the search budget).
+        config: a `cbf.CbfConfig` (alpha, the search and its budget).
         dt: the control period in seconds.
     """
 
@@ -78,6 +398,7 @@ class CandidateSearch:
         self.barrier = barrier
         self.config = config
         self.dt = dt
+        self.strategy = SEARCH_CLASSES[getattr(config, "search", "boundary")](model, config)
 
     def predict_barrier(self, state, commands, depth_now=None, frame_state=None):
         """Predicted h after each command (N, C) from `state` (see `Barrier.predict`).
@@ -99,13 +420,8 @@ class CandidateSearch:
             return 0.0
 
     def candidate_batch(self, rng, u0, u_brake, first):
-        """One batch of candidate commands (the first opens with the line search)."""
-        cfg = self.config
-        n_line = cfg.line_search_candidates if first else 0
-        fractions = np.arange(1, n_line + 1) / max(n_line, 1)
-        line = u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :]
-        gaussian = rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size - n_line, u0.size))
-        return self.model.clip_command(np.vstack([line, gaussian]))
+        """One batch of the paper's candidates (`PaperSearch.candidate_batch`)."""
+        return PaperSearch(self.model, self.config).candidate_batch(rng, u0, u_brake, first)
 
     def brake(self, state):
         """The braking command at `state`, finite whatever the state holds."""
@@ -115,13 +431,42 @@ class CandidateSearch:
             command = np.zeros(self.model.command_size)
         return command if np.all(np.isfinite(command)) else np.zeros(self.model.command_size)
 
-    def solve(self, depth, u0, state, step_index=0, tracking_ok=True, frame_state=None):
+    def threshold(self, depth, state, frame_state=None):
+        """(alpha * h_ref, h now, predictions made) of the CBF condition at `state` with the
+        current image `depth` (the robust reference when the predictor has a margin)."""
+        h_now, _ = self.barrier.current(depth, state)
+        h_ref, made = h_now, 0
+        if self.config.robust_reference and self.prediction_margin() > 0.0:
+            # The rate condition on the robust prediction (module docstring).
+            here = frame_state if frame_state is not None else state
+            made = 1
+            h_here = float(
+                np.asarray(
+                    self.barrier.predict(here, state[None], depth), dtype=np.float64
+                ).reshape(-1)[0]
+            )
+            if np.isfinite(h_here):
+                h_ref = max(h_now, min(h_here, 0.0))
+        return self.config.alpha * h_ref, h_now, made
+
+    def solve(
+        self,
+        depth,
+        u0,
+        state,
+        step_index=0,
+        tracking_ok=True,
+        frame_state=None,
+        warm_start=None,
+    ):
         """Filters nominal command `u0` given the current depth image and state estimate.
 
         `step_index` seeds this step's candidate draw so runs are reproducible regardless of how
         often the filter is evaluated. `tracking_ok=False` (the estimator says its estimate is
         not to be trusted) brakes with the fault "tracking unhealthy". `frame_state`: the
         state estimate at the time the image shows (see `predict_barrier`; None: `state`).
+        `warm_start`: the command the filter applied last tick (the boundary search starts
+        from it; None: no previous decision).
         """
         start = time.perf_counter()
         cfg = self.config
@@ -200,46 +545,18 @@ class CandidateSearch:
             return finish(u_brake, np.inf, True, "current image is unusable")
 
         try:
-            h_ref = h_now
-            if cfg.robust_reference and self.prediction_margin() > 0.0:
-                # The rate condition on the robust prediction (module docstring).
-                here = frame_state if frame_state is not None else state
-                evaluated += 1
-                h_here = float(
-                    np.asarray(
-                        self.barrier.predict(here, state[None], depth), dtype=np.float64
-                    ).reshape(-1)[0]
-                )
-                if np.isfinite(h_here):
-                    h_ref = max(h_now, min(h_here, 0.0))
-            threshold = cfg.alpha * h_ref
+            threshold, _, made = self.threshold(depth, state, frame_state)
+            evaluated += made
             h_nominal = predict(u0[None])[0]
             if overran():
                 return overrun_brake()
             if h_nominal <= threshold:
                 return finish(u0, h_nominal, False)
-            rng = np.random.default_rng([cfg.seed, int(step_index)])
-            best_h, best_u, h_brake = np.inf, u_brake, None
-            for batch_index in range(cfg.max_batches):
-                first = batch_index == 0
-                candidates = self.candidate_batch(rng, u0, u_brake, first)
-                h_next = predict(candidates)
-                if first and cfg.line_search_candidates > 0:
-                    h_brake = h_next[cfg.line_search_candidates - 1]  # The line ends at braking.
-                if overran():
-                    return overrun_brake()
-                safe = h_next <= threshold
-                if np.any(safe):
-                    distance = np.linalg.norm(candidates - u0[None, :], axis=1)
-                    distance[~safe] = np.inf
-                    k = int(np.argmin(distance))
-                    return finish(candidates[k], h_next[k], False)
-                k = int(np.argmin(h_next))
-                if h_next[k] < best_h:
-                    best_h, best_u = h_next[k], candidates[k]
-            if h_brake is None:
-                # Braking was not among the candidates: weigh it too before falling back.
-                h_brake = predict(u_brake[None])[0]
+            evaluate = Evaluations(predict, threshold, u0, overran)
+            evaluate.h_nominal = h_nominal
+            h_brake = self.strategy.search(evaluate, u0, u_brake, warm_start, step_index)
+        except _Overrun:
+            return overrun_brake()
         except Exception as error:  # noqa: BLE001 -- any predictor fault brakes; the loop goes on.
             LOGGER.debug("step %d: prediction failed", step_index, exc_info=True)
             return finish(
@@ -247,8 +564,11 @@ class CandidateSearch:
             )
         if overran():
             return overrun_brake()
+        if evaluate.safe_u is not None:
+            return finish(evaluate.safe_u, evaluate.safe_h, False)
         # Infeasible within budget: the least unsafe candidate seen, braking winning ties (and
         # whenever nothing had a finite prediction), never the bare nominal.
+        best_h, best_u = evaluate.best_h, evaluate.best_u
         if h_brake <= best_h + TIE_TOLERANCE or not np.isfinite(best_h):
             return finish(u_brake, h_brake, True)
         return finish(best_u, best_h, True)
