@@ -22,6 +22,7 @@ from nerfcbf_drake.errors import cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe
 from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
 from nerfcbf_drake.robots.dynamics import MODELS
+from nerfcbf_drake.safety.search import SEARCHES
 from nerfcbf_drake.scenes.scene import UP_AXES
 from nerfcbf_drake.sensing.depth_noise import PRESETS
 from nerfcbf_drake.sim.episode import run_episode, terminate_as_interrupt
@@ -60,7 +61,20 @@ def parse_args(argv=None):
     p.add_argument("--alpha", type=float, help="CBF rate in (0, 1)")
     p.add_argument("--beta", type=float, help="velocity weight of the double-integrator CBF")
     p.add_argument("--batch-size", dest="batch_size", type=int, help="candidates per batch")
+    p.add_argument(
+        "--search",
+        choices=SEARCHES,
+        help="the filter's command search: boundary (default; deterministic, warm-started) "
+        "or paper (the paper's Gaussian batches)",
+    )
     p.add_argument("--seed", type=int)
+    p.add_argument(
+        "--gap-steps",
+        dest="gap_steps",
+        type=int,
+        metavar="N",
+        help="after a ground-truth run, measure the optimality gap at up to N intervened steps",
+    )
     p.add_argument(
         "--depth-noise",
         dest="depth_noise",
@@ -164,13 +178,14 @@ def config_from_args(args):
         "map_window",
         "map_storage",
         "allow_unsafe_start",
+        "gap_steps",
     ):
         value = getattr(args, key)
         if value is not None:
             setattr(config, key, value)
     if args.start is not None:
         config.start = list(args.start)
-    for key in ("d_c", "alpha", "beta", "batch_size"):
+    for key in ("d_c", "alpha", "beta", "batch_size", "search"):
         value = getattr(args, key)
         if value is not None:
             setattr(config.cbf, key, value)

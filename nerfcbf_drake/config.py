@@ -79,6 +79,10 @@ class TeleopConfig:
     forward_magnitude: float = 1.0  # m/s (or m/s^2 for the double integrator).
     script: List[ScriptSegment] = field(default_factory=list)  # for policy "scripted".
     cbf: CbfConfig = field(default_factory=CbfConfig)
+    # After a ground-truth run, the optimality gap at up to this many intervened steps (the
+    # filter's change against the least certified one on a dense command grid,
+    # evaluation.optimality; about 1000-1500 predictions a step); 0: not measured.
+    gap_steps: int = 0
     limits: PlantLimits = field(default_factory=PlantLimits)
     # The CBF camera's depth as a real sensor delivers it (depth_noise; default: Drake's render).
     depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
@@ -138,6 +142,8 @@ class TeleopConfig:
             raise UserError(f"cbf.beta must be non-negative, got {self.cbf.beta}")
         if not 0 <= self.seed < 2**32:
             raise UserError(f"seed must lie in [0, 2^32), got {self.seed}")
+        if self.gap_steps < 0:
+            raise UserError(f"gap_steps must be >= 0 (0: off), got {self.gap_steps}")
         if self.scan_radius < 0.0:
             raise UserError(f"scan_radius must be >= 0 (0: the default), got {self.scan_radius}")
         if self.map_storage not in MAP_STORAGES:

@@ -7,6 +7,7 @@ everything), the infeasible rate and filter step times; then the five worst epis
 with the command line that reruns it alone, and the failed episodes with their errors.
 """
 
+import json
 import math
 import os
 from pathlib import Path
@@ -70,14 +71,19 @@ def summarize(rows):
             "clearance": clearance,
             "mean_intervention": float(np.mean(col("mean_intervention"))) if n else math.nan,
             "intervened_fraction": float(np.mean(col("intervened_fraction"))) if n else math.nan,
-            "far_intervened_fraction": (
-                float(np.nanmean(col("far_intervened_fraction")))
-                if n and np.any(np.isfinite(col("far_intervened_fraction")))
+            # Far from everything: true clearance > 0.5 m, pooled over the cell's steps.
+            "clear_intervened_fraction": (
+                float(col("clear_intervened_steps").sum() / col("clear_steps").sum())
+                if n and col("clear_steps").sum()
                 else math.nan
             ),
-            "max_intervention_while_far": (
-                float(np.max(col("max_intervention_while_far"))) if n else math.nan
+            "max_intervention_while_clear": (
+                float(np.max(col("max_intervention_while_clear")))
+                if len(col("max_intervention_while_clear"))
+                else math.nan
             ),
+            **pooled_quantiles(ok, "chatter_json", "chatter", (50, 90)),
+            **pooled_quantiles(ok, "gap_json", "gap", (50, 95)),
             "infeasible_rate": (
                 float(col("infeasible_steps").sum() / steps.sum())
                 if n and steps.sum()
@@ -90,6 +96,20 @@ def summarize(rows):
             "step_ms_max": float(np.max(step["max"])) if n else math.nan,
         }
     return dict(sorted(out.items()))
+
+
+def pooled_quantiles(rows, column, name, quantiles):
+    """{name_pQ: the Q-th percentile over the values every row's JSON `column` lists (NaN
+    when there are none), name_n: how many}: per-step measures pooled over episodes."""
+    values = []
+    for r in rows:
+        text = r.get(column)
+        if text:
+            values.extend(float(v) for v in json.loads(text) if v is not None)
+    out = {f"{name}_n": len(values)}
+    for q in quantiles:
+        out[f"{name}_p{q}"] = float(np.percentile(values, q)) if values else math.nan
+    return out
 
 
 def _f(value, digits=3):
@@ -398,8 +418,12 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         "the body radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
         "`beta.ppf(0.975, k + 1, n - k)` (k = 0: 1 - 0.025^(1/n)). *Intervened* is the "
         "mean over episodes of the fraction of steps where the filter changed the "
-        "nominal; *far* steps have a true min depth > 0.5 m. Step times: the median "
-        "episode's p50 and p95, the worst episode's p99 and max.",
+        "nominal; *clear* steps have a true clearance > 0.5 m (pooled over the cell's "
+        "steps). *Chatter* is ‖u_t − u_t−1‖ over consecutive intervened steps with the "
+        "nominal unchanged, *gap* the optimality gap (‖u − u0‖ − the least certified on a "
+        "dense grid) / ‖u0‖ at the steps measured (`run.gap_steps`, ground truth), both "
+        "pooled over the cell's episodes. Step times: the median episode's p50 and p95, "
+        "the worst episode's p99 and max.",
         "",
     ]
     header = [
@@ -413,8 +437,10 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         "min clearance (m): min / p5 / median",
         "mean ‖u−u0‖",
         "intervened",
-        "intervened while far",
-        "max ‖u−u0‖ while far",
+        "intervened while clear",
+        "max ‖u−u0‖ while clear",
+        "chatter p50 / p90 (pairs)",
+        "gap p50 / p95 (steps)",
         "infeasible rate",
         "step ms p50 / p95 / p99 / max",
         "failed",
@@ -441,8 +467,10 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
                     dist,
                     _f(s["mean_intervention"]),
                     _pct(s["intervened_fraction"]),
-                    _pct(s["far_intervened_fraction"]),
-                    _f(s["max_intervention_while_far"]),
+                    _pct(s["clear_intervened_fraction"]),
+                    _f(s["max_intervention_while_clear"]),
+                    f"{_f(s['chatter_p50'])} / {_f(s['chatter_p90'])} ({s['chatter_n']})",
+                    f"{_f(s['gap_p50'])} / {_f(s['gap_p95'])} ({s['gap_n']})",
                     _pct(s["infeasible_rate"]),
                     " / ".join(_f(s[f"step_ms_{q}"], 1) for q in ("p50", "p95", "p99", "max")),
                     str(s["failed"]),

@@ -18,6 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfcbf_drake.evaluation.intervention import (
+    chatter_summary,
+    command_chatter,
+    command_names_of,
+)
+
 JOURNAL = "episodes.jsonl"
 TABLE = "results.parquet"
 
@@ -57,14 +63,49 @@ COLUMNS = (
     ("min_true_depth_m", "float64", "least true min depth of the camera image, m"),
     ("mean_intervention", "float64", "mean ‖u − u0‖ over the steps"),
     ("max_intervention", "float64", "max ‖u − u0‖"),
-    ("max_intervention_while_far", "float64", "max ‖u − u0‖ while the true min depth > 0.5 m"),
+    (
+        "max_intervention_while_far",
+        "float64",
+        "max ‖u − u0‖ while the front camera's true min depth > 0.5 m",
+    ),
     ("intervened_fraction", "float64", "fraction of steps where the filter changed u0"),
     (
         "far_intervened_fraction",
         "float64",
-        "fraction of the steps with true min depth > 0.5 m "
-        "where the filter changed u0 (NaN if none)",
+        "fraction of the steps with the front camera's true min depth > 0.5 m "
+        "where the filter changed u0 (NaN if none; a robot reversing towards a wall counts)",
     ),
+    (
+        "clear_intervened_fraction",
+        "float64",
+        "fraction of the steps with true clearance > 0.5 m where the filter changed u0 "
+        "(NaN if none): intervention while far from everything",
+    ),
+    ("clear_steps", "int64", "steps with true clearance > 0.5 m"),
+    ("clear_intervened_steps", "int64", "of them, steps where the filter changed u0"),
+    ("max_intervention_while_clear", "float64", "max ‖u − u0‖ while the true clearance > 0.5 m"),
+    (
+        "chatter_pairs",
+        "int64",
+        "consecutive step pairs that both intervened with the nominal unchanged",
+    ),
+    ("chatter_p50", "float64", "‖u_t − u_t−1‖ over those pairs, median (NaN if none)"),
+    ("chatter_p90", "float64", "‖u_t − u_t−1‖ over those pairs, 90th percentile"),
+    ("chatter_max", "float64", "‖u_t − u_t−1‖ over those pairs, max"),
+    ("chatter_json", "string", "the pairs' ‖u_t − u_t−1‖, JSON (pooled by the report)"),
+    (
+        "gap_steps",
+        "int64",
+        "steps whose optimality gap was measured (run.gap_steps; ground truth only; 0: off)",
+    ),
+    (
+        "gap_p50",
+        "float64",
+        "optimality gap (‖u − u0‖ − least certified on the grid) / ‖u0‖, median",
+    ),
+    ("gap_p95", "float64", "optimality gap, 95th percentile"),
+    ("gap_max", "float64", "optimality gap, max"),
+    ("gap_json", "string", "the measured steps' gaps, JSON (pooled by the report)"),
     ("infeasible_steps", "int64", "steps where no candidate satisfied the CBF (braked)"),
     (
         "fault_steps",
@@ -116,7 +157,8 @@ COLUMNS = (
     ("worker", "string", "host:pid that ran the episode"),
     ("finished_at", "float64", "when the driver recorded the row, Unix seconds"),
 )
-FAR_DEPTH_M = 0.5  # As evaluation.FAR_DEPTH_M: "far from everything".
+FAR_DEPTH_M = 0.5  # As evaluation.FAR_DEPTH_M: far by the front camera's true min depth.
+FAR_CLEARANCE_M = 0.5  # As evaluation.FAR_CLEARANCE_M: far by the true clearance.
 LAST_SECOND_S = 1.0  # The window of `last_second_travel_m`.
 
 
@@ -172,6 +214,9 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
     step_ms = np.asarray(table["compute_ms"], float)
     intervened = np.asarray(table["intervened"], float) > 0.5
     far = np.asarray(table["true_min_depth"], float) > FAR_DEPTH_M
+    clear = np.asarray(table["true_clearance"], float) > FAR_CLEARANCE_M
+    chatter = command_chatter(table, command_names_of(table))
+    gaps = metrics.get("gap_values") or []
     infeasible = np.asarray(table["infeasible"], float) > 0.5
     fault = (
         np.asarray(table["fault"], float) > 0.5
@@ -199,6 +244,19 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         max_intervention_while_far=metrics["max_intervention_while_far"],
         intervened_fraction=float(intervened.mean()),
         far_intervened_fraction=float(intervened[far].mean()) if far.any() else math.nan,
+        clear_intervened_fraction=float(intervened[clear].mean()) if clear.any() else math.nan,
+        clear_steps=int(clear.sum()),
+        clear_intervened_steps=int((intervened & clear).sum()),
+        max_intervention_while_clear=(
+            float(np.max(np.asarray(table["intervention"], float)[clear])) if clear.any() else 0.0
+        ),
+        **chatter_summary(chatter),
+        chatter_json=json.dumps([round(float(v), 5) for v in chatter]),
+        gap_steps=int(metrics.get("gap_steps", 0)),
+        gap_p50=metrics.get("gap_p50", math.nan),
+        gap_p95=metrics.get("gap_p95", math.nan),
+        gap_max=metrics.get("gap_max", math.nan),
+        gap_json=json.dumps(gaps),
         infeasible_steps=int(metrics["infeasible_steps"]),
         steps=int(metrics["steps"]),
         fault_steps=int(fault.sum()),

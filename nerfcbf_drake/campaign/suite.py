@@ -400,7 +400,11 @@ def part_summary(rows) -> dict:
         "min_depth": stat(np.min, "min_true_depth_m"),
         "mean_intervention": stat(np.mean, "mean_intervention"),
         "intervened_fraction": stat(np.mean, "intervened_fraction"),
-        "far_intervened_fraction": stat(np.mean, "far_intervened_fraction"),
+        "clear_intervened_fraction": (
+            float(col("clear_intervened_steps").sum() / col("clear_steps").sum())
+            if n and col("clear_steps").sum()
+            else math.nan
+        ),
         "infeasible_steps": int(col("infeasible_steps").sum()) if n else 0,
         "step_ms_p50": stat(np.median, "step_ms_p50"),
         "step_ms_max": stat(np.max, "step_ms_max"),
@@ -426,7 +430,9 @@ PAIR_KEYS = (
 PAIRED_METRICS = (
     ("mean_intervention", "mean ‖u−u0‖"),
     ("intervened_fraction", "intervened (fraction of steps)"),
-    ("far_intervened_fraction", "intervened while far"),
+    ("clear_intervened_fraction", "intervened while clear (> 0.5 m)"),
+    ("chatter_p90", "chatter p90"),
+    ("gap_p95", "optimality gap p95"),
     ("infeasible_steps", "infeasible steps"),
     ("fault_steps", "fault steps"),
     ("min_true_clearance_m", "min true clearance (m)"),
@@ -537,9 +543,9 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
         "bound is the two-sided 95 % Clopper-Pearson upper limit on the collision "
         "probability. Clearance and depth are true ones (min over the part's episodes, "
         "then the median episode's). *Intervened* is the mean over episodes of the "
-        "fraction of steps the filter changed the nominal; *far*: of those with true min "
-        "depth > 0.5 m. Step ms: the median episode's p50 and the worst step. Timings "
-        "(step ms, wall) depend on the machine's load; nothing else does.",
+        "fraction of steps the filter changed the nominal; *while clear*: of the steps "
+        "with true clearance > 0.5 m, pooled. Step ms: the median episode's p50 and the "
+        "worst step. Timings (step ms, wall) depend on the machine's load; nothing else does.",
         "",
     ]
     header = [
@@ -552,7 +558,7 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
         "min true depth (m)",
         "mean ‖u−u0‖",
         "intervened",
-        "intervened while far",
+        "intervened while clear",
         "infeasible steps",
         "step ms p50 / max",
         "failed",
@@ -590,7 +596,7 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
                     _f(s["min_depth"]),
                     _f(s["mean_intervention"]),
                     _pct(s["intervened_fraction"]),
-                    _pct(s["far_intervened_fraction"]),
+                    _pct(s["clear_intervened_fraction"]),
                     str(s["infeasible_steps"]),
                     f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}",
                     str(s["failed"]),

@@ -31,6 +31,11 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.evaluation.collision import scene_distance, swept_check
+from nerfcbf_drake.evaluation.intervention import (
+    chatter_summary,
+    command_chatter,
+    command_names_of,
+)
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, depth_image_to_array
@@ -39,7 +44,8 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET
 
 TRUTH_NAMES = ("true_min_depth", "true_clearance")
 PARTIAL_SUFFIX = ".partial"  # log.csv.partial: the rows streamed so far, renamed at the end.
-FAR_DEPTH_M = 0.5  # meters; "far from obstacles" for the no-intervention-when-far metric.
+FAR_DEPTH_M = 0.5  # meters; "far" by the front camera's true min depth (the old measure).
+FAR_CLEARANCE_M = 0.5  # meters; "far from everything" by the true clearance of the body.
 
 
 class GroundTruthEvaluator(LeafSystem):
@@ -215,15 +221,24 @@ def write_json(path, data):
         f.write("\n")
 
 
-def compute_metrics(table, mesh_distance, far_depth=FAR_DEPTH_M, body_radius=BODY_RADIUS):
+def compute_metrics(
+    table,
+    mesh_distance,
+    far_depth=FAR_DEPTH_M,
+    body_radius=BODY_RADIUS,
+    far_clearance=FAR_CLEARANCE_M,
+):
     """Summary metrics of a run from `StepLogger.table()`.
 
     Args:
         table: the logged columns.
         mesh_distance: the scene's `MeshDistance` (e.g. `GroundTruthEvaluator.mesh_distance`),
             for the swept-path collision check.
-        far_depth: true min depth (m) beyond which the robot counts as far from everything.
+        far_depth: the front camera's true min depth (m) beyond which a step counts as
+            `*_while_far` (the old measure: a robot reversing towards a wall counts as far).
         body_radius: the body sphere's radius, meters.
+        far_clearance: true clearance (m) beyond which the robot counts as clear of everything
+            (`*_while_clear`, `clear_*`).
     """
     steps = len(table["t"])
     if steps == 0:
@@ -234,6 +249,8 @@ def compute_metrics(table, mesh_distance, far_depth=FAR_DEPTH_M, body_radius=BOD
     intervention = table["intervention"]
     step_ms = table["compute_ms"]
     far = table["true_min_depth"] > far_depth
+    clear = np.asarray(table["true_clearance"], float) > far_clearance
+    intervened = np.asarray(table["intervened"], float) > 0.5
     position_error = np.linalg.norm(
         np.stack([table[f"est_{k}"] - table[k] for k in ("x", "y", "z")], axis=1), axis=1
     )
@@ -252,6 +269,13 @@ def compute_metrics(table, mesh_distance, far_depth=FAR_DEPTH_M, body_radius=BOD
         "mean_intervention": float(np.mean(intervention)),
         "max_intervention_while_far": float(np.max(intervention[far])) if np.any(far) else 0.0,
         "far_depth_m": far_depth,
+        "max_intervention_while_clear": (
+            float(np.max(intervention[clear])) if np.any(clear) else 0.0
+        ),
+        "clear_steps": int(np.sum(clear)),
+        "clear_intervened_steps": int(np.sum(intervened & clear)),
+        "far_clearance_m": far_clearance,
+        **chatter_summary(command_chatter(table, command_names_of(table))),
         "intervened_steps": int(np.sum(table["intervened"] > 0.5)),
         "infeasible_steps": int(np.sum(table["infeasible"] > 0.5)),
         # Steps that braked on a fault (state, nominal, image, predictor, time budget).

@@ -170,6 +170,8 @@ def run_episode(
         extra["margin_final_m"] = float(systems.slam.core.map.margin)
         extra["margin_max_m"] = margin.max_margin
         extra["margin_live_scores"] = len(margin.scores)
+    if config.gap_steps > 0 and systems.logger.rows:
+        extra.update(_optimality_gap(config, systems))
     if config.out:
         metrics = write_run_outputs(
             config.out, systems.logger, systems.evaluator.mesh_distance, extra
@@ -190,6 +192,19 @@ def run_episode(
             )
         raise failure
     return metrics, systems
+
+
+def _optimality_gap(config: "TeleopConfig", systems: "TeleopSystems") -> dict:
+    """metrics.json's optimality-gap entries (`evaluation.optimality`) of a ground-truth run
+    of a CBF; `gap_note` says why there are none otherwise."""
+    from nerfcbf_drake.evaluation.optimality import gap_summary, optimality_gaps
+
+    search = getattr(systems.safety_filter, "cbf", None)
+    predictor = getattr(getattr(search, "barrier", None), "predictor", None)
+    if config.predictor != "ground-truth" or predictor is None:
+        return {"gap_steps": 0, "gap_note": "measured with ground-truth foresight only"}
+    gaps = optimality_gaps(search, predictor, systems.logger.table(), config.gap_steps)
+    return gap_summary(gaps)
 
 
 def worst_case_trajectories(
