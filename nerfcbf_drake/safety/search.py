@@ -7,8 +7,9 @@ certified one nearest to the nominal. Two searches propose the candidates
 (`CbfConfig.search`):
 
   * `boundary` (the default, `BoundarySearch`): deterministic. The first batch holds braking,
-    the last tick's answer (the warm start, `solve(warm_start=)`), finite-difference probes of
-    h around it (or around the nominal) and points on the segment from the nominal to braking;
+    the last tick's answer (the warm start, `solve(warm_start=)`) and finite-difference probes
+    of h around it (without a warm start: probes around the nominal and points on the segment
+    from the nominal to braking);
     later batches project the nominal onto the cutting-plane model of the certified set built
     from those probes (the least change the model allows), evaluate a short radial bracket
     beyond that point and probe there again, until the best certified change is within
@@ -303,12 +304,13 @@ class BoundarySearch:
             w = np.asarray(warm_start, dtype=np.float64).reshape(-1)
             if w.size == u0.size and np.all(np.isfinite(w)):
                 warm = self._clip(w)[0]
-        # Batch 1: braking, the warm start, probes around it (or around the nominal, whose h
-        # is known), and points on the segment from the nominal to braking.
+        # Batch 1: braking, the warm start and probes around it; without a warm start, probes
+        # around the nominal (whose h is known) and points on the segment to braking.
         anchor = warm if warm is not None else u0
         rows = [u_brake] + ([warm] if warm is not None else []) + list(self._probes(anchor))
-        fractions = np.arange(1, 4) / 4.0
-        rows.extend(u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :])
+        if warm is None:
+            fractions = np.arange(1, 4) / 4.0
+            rows.extend(u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :])
         batch = fresh(rows)
         while batch:
             h_next = evaluate(np.array(batch))
