@@ -98,6 +98,7 @@ def test_paper_suite_has_every_setting_of_the_paper_experiments(tmp_path):
             Plan().duration,
         )
         assert c.run.mapping == "inline"
+        assert c.run.cbf.search == "paper"  # The paper's Gaussian batches, not the default.
         # Rows are a function of the seed: no wall-clock step budget fires (within the
         # episode timeout), however loaded the machine.
         assert c.run.cbf.step_budget_ms >= 1000.0 * c.timeout_s

@@ -83,6 +83,12 @@ def test_runs_are_reproducible_and_seeds_differ(tmp_path):
     assert (tmp_path / "raw" / "a" / "ground-truth" / "run1" / "log.csv").is_file()
 
 
+def test_the_paper_experiments_use_the_paper_search(tmp_path):
+    runs = runner.ExperimentRunner(tmp_path, runner.make_plan(quick=True), "ground-truth")
+    assert runs.config("single", "visual-cbf", "ground-truth", 0, d_c=0.5).cbf.search == "paper"
+    assert runs.config("single", "visual-cbf", "ground-truth", 0).cbf.d_c == 0.1
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("dynamics", ["single", "double"])
 def test_nerf_navigation_runs_repeat_exactly(tmp_path, dynamics):

@@ -241,7 +241,8 @@ class ExperimentRunner:
             cache_dir=self.cache_dir,
             mapping=self.plan.mapping,
         )
-        cfg.cbf = dataclasses.replace(cfg.cbf, **cbf)
+        # The paper's candidate search (Gaussian batches), unless a setting says otherwise.
+        cfg.cbf = dataclasses.replace(cfg.cbf, **{"search": "paper", **cbf})
         return cfg.validate()
 
     def run_setting(

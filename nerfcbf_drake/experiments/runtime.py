@@ -55,7 +55,7 @@ def measure_runtime(runner, repeats):
     out = {}
     for predictor_name in runner.predictors:
         predictor = offline_predictor(predictor_name, runner.scene, camera)
-        cbf = VisualCbf(model, predictor, CbfConfig())
+        cbf = VisualCbf(model, predictor, CbfConfig(search="paper"))
         depth_far = truth.render_depth(planar_poses_to_X_WC(start[None]))[0]
         depth_near = truth.render_depth(planar_poses_to_X_WC(near[None]))[0]
         far_result = cbf.solve(depth_far, u0, start)

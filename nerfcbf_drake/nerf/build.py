@@ -28,7 +28,9 @@ from nerfcbf_drake.nerf.calibration import (
     DEFAULT_CONFIDENCE,
     DEFAULT_DELTA,
     DEFAULT_VIEWS,
+    TABLE_RIGS,
     calibrate_margin,
+    calibrate_margin_table,
     coverage,
 )
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
@@ -45,6 +47,7 @@ from nerfcbf_drake.nerf.scan import (
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
 from nerfcbf_drake.sensing.camera import cbf_camera_config
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.sensing.rig import make_rig
 
 _log = logging.getLogger(__name__)
 
@@ -540,6 +543,18 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
             n_views=config.coverage_views,
             progress=progress,
             scan=config.scan,
+        )
+    for rig in TABLE_RIGS:  # Margins per range, in each shipped rig's own metric.
+        calibrate_margin_table(
+            nerf_map,
+            scene,
+            heights[0],
+            make_rig(rig),
+            delta=config.margin_delta,
+            views_per_bin=config.calibration_views,
+            confidence=config.margin_confidence or None,
+            scan=config.scan,
+            coverage_views=config.coverage_views,
         )
     return calibration
 

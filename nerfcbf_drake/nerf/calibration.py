@@ -25,6 +25,8 @@ the violation rate actually achieved on fresh views (another seed).
 """
 
 import math
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 from tqdm import tqdm
@@ -183,3 +185,266 @@ def coverage(
         "violation_rate": violations / len(scores),
         **_score_stats(scores),
     }
+
+
+# -- margins calibrated per range of the predicted minimum, in the barrier's own metric -------
+
+# Lower edges (m) of the bins of the map's raw predicted minimum a table is calibrated on;
+# the last bin is open. The near bin is where the filter stops the robot.
+RANGE_BIN_EDGES = (0.0, 0.2, 0.35, 0.6, 1.0)
+TABLES_KEY = "tables"  # Under CALIBRATION_KEY: table key -> `MarginTable.to_dict()`.
+# The rigs whose barrier queries a build calibrates a table for (sensing.rig.make_rig names).
+TABLE_RIGS = ("front", "ring4-tall")
+
+
+def table_key(metric: str, shape: Sequence[int]) -> str:
+    """The metadata key of the table for `metric` minima of cameras of image `shape` (h, w):
+    e.g. "range/100x120". One table per metric and image: it is calibrated on the minimum
+    over its rig's cameras (the barrier's query), and applied alike to one camera's minimum,
+    so that the minimum over cameras commutes with it."""
+    return f"{metric}/{int(shape[0])}x{int(shape[1])}"
+
+
+@dataclass
+class MarginTable:
+    """Margins by bin of the raw predicted minimum: a query whose raw minimum p falls in bin
+    i is corrected to g(p) = p - margins[i], through the non-decreasing envelope
+    G(p) = min over p' >= p of g(p') (<= g(p): never less conservative), floored at 0.
+
+    Non-decreasing, so the minimum over pixels or cameras commutes with it; values at or
+    beyond depth_max (nothing in range) stay as they are, as with one margin."""
+
+    metric: str
+    group: int
+    shape: Tuple[int, int]
+    edges: Tuple[float, ...]
+    margins: Tuple[float, ...]
+
+    @property
+    def key(self) -> str:
+        return table_key(self.metric, self.shape)
+
+    def to_dict(self) -> dict:
+        return {
+            "metric": self.metric,
+            "group": int(self.group),
+            "shape": [int(v) for v in self.shape],
+            "edges_m": [float(v) for v in self.edges],
+            "margins_m": [float(v) for v in self.margins],
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "MarginTable":
+        return cls(
+            data["metric"],
+            int(data["group"]),
+            tuple(int(v) for v in data["shape"]),
+            tuple(float(v) for v in data["edges_m"]),
+            tuple(float(v) for v in data["margins_m"]),
+        )
+
+    def shifted(self, extra: float) -> "MarginTable":
+        """The table with every margin raised by `extra` >= 0 (the online margin's rise)."""
+        return MarginTable(
+            self.metric,
+            self.group,
+            self.shape,
+            self.edges,
+            tuple(m + max(float(extra), 0.0) for m in self.margins),
+        )
+
+    def _tails(self) -> np.ndarray:
+        """(B,) min over the bins beyond bin i of (lower edge - margin): +inf for the last."""
+        e, m = np.asarray(self.edges), np.asarray(self.margins)
+        lows = np.r_[e[1:] - m[1:], np.inf]
+        return np.minimum.accumulate(lows[::-1])[::-1]
+
+    def bins(self, raw) -> np.ndarray:
+        return np.clip(np.searchsorted(self.edges, raw, side="right") - 1, 0, len(self.edges) - 1)
+
+    def apply(self, raw, depth_max: float) -> np.ndarray:
+        """G(raw), floored at 0, where raw < depth_max; the rest (and NaN) unchanged. In
+        float64, so that `raw_bound`'s guarantee holds exactly."""
+        raw = np.asarray(raw, dtype=np.float64)
+        values = np.nan_to_num(raw, nan=np.inf)
+        i = self.bins(values)
+        corrected = np.maximum(
+            np.minimum(values - np.asarray(self.margins)[i], self._tails()[i]), 0.0
+        )
+        return np.where(raw < depth_max, corrected, raw)
+
+    def raw_bound(self, upper) -> np.ndarray:
+        """The least raw value b with G(p) >= upper for every p >= b (elementwise, to the
+        float64 rounding of G, checked): a query told that raw minima beyond b do not
+        matter returns min(upper, G(min)) exactly."""
+        upper = np.asarray(upper, dtype=np.float64)
+        e, m, tails = np.asarray(self.edges), np.asarray(self.margins), self._tails()
+        out = np.full(upper.shape, np.inf)
+        # Bins from the last down: the bound is in the first bin whose tail holds upper and
+        # where p - margin reaches it before the bin ends.
+        for i in range(len(e) - 1, -1, -1):
+            hi = e[i + 1] if i + 1 < len(e) else np.inf
+            b = np.maximum(e[i], upper + m[i])
+            ok = (tails[i] >= upper) & (b < hi)
+            out = np.where(ok, b, out)
+        out = np.where(upper <= 0.0, 0.0, out)
+        for _ in range(8):  # (upper + m) - m can round below upper: step up to where it holds.
+            short = np.isfinite(out) & (self.apply(out, np.inf) < upper)
+            if not short.any():
+                break
+            out[short] = np.nextafter(out[short], np.inf)
+        return out
+
+
+def _planar(X_WC: np.ndarray) -> np.ndarray:
+    """(N, 4) [x, y, z, yaw] of level CBF-camera poses (the camera's z axis is forward)."""
+    forward = X_WC[:, :3, 2]
+    return np.c_[X_WC[:, :3, 3], np.arctan2(forward[:, 1], forward[:, 0])]
+
+
+def _rig_minima(nerf_map, X: np.ndarray, rig) -> np.ndarray:
+    """(N,) the map's raw minimum over each pose's rig cameras X (N, K, 4, 4), in the rig's
+    metric, as the filter queries it (before any margin), at most depth_max."""
+    n, k = X.shape[:2]
+    render = nerf_map.render_min_range if rig.metric == "range" else nerf_map.render_min_depth
+    raw = render(X.reshape(n * k, 4, 4), rig.camera, group=k)
+    return np.minimum(np.asarray(raw, np.float64), rig.camera.depth_max)
+
+
+def _true_rig_minima(renderer, X: np.ndarray, rig, batch: int = 50) -> np.ndarray:
+    from nerfcbf_drake.sensing.rig import range_factors
+
+    n, k = X.shape[:2]
+    factors = range_factors(rig.camera) if rig.metric == "range" else 1.0
+    out = []
+    for start in range(0, n, batch):
+        depth = renderer.render_depth(X[start : start + batch].reshape(-1, 4, 4))
+        mins = min_depth(depth * factors, rig.camera.depth_max)
+        out.append(mins.reshape(-1, k).min(axis=1))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def binned_views(
+    nerf_map,
+    scene,
+    height,
+    rig,
+    per_bin,
+    seed,
+    edges=RANGE_BIN_EDGES,
+    min_clearance=0.05,
+    scan=None,
+    max_draws=None,
+    chunk=2000,
+):
+    """Query-like views (`query_poses`) drawn until each bin of the map's raw rig minimum
+    holds `per_bin` (or `max_draws`, default 60 x per_bin, are spent): (X (n, K, 4, 4), raw
+    (n,), bin (n,)). Keeping the first `per_bin` of each bin keeps each bin's views an i.i.d.
+    sample of the query distribution given the bin."""
+    max_draws = max_draws or 60 * per_bin
+    table = MarginTable(rig.metric, len(rig), rig.camera.shape, tuple(edges), (0.0,) * len(edges))
+    kept_X, kept_raw, kept_bin = [], [], []
+    counts = np.zeros(len(edges), int)
+    drawn, index = 0, 0
+    while drawn < max_draws and counts.min() < per_bin:
+        n = min(chunk, max_draws - drawn)
+        X = rig.X_WC(_planar(query_poses(scene, n, height, [seed, index], scan, min_clearance)))
+        raw = _rig_minima(nerf_map, X, rig)
+        b = table.bins(raw)
+        for i in range(len(edges)):
+            take = np.flatnonzero(b == i)[: max(per_bin - counts[i], 0)]
+            counts[i] += len(take)
+            kept_X.append(X[take])
+            kept_raw.append(raw[take])
+            kept_bin.append(b[take])
+        drawn, index = drawn + n, index + 1
+    return np.concatenate(kept_X), np.concatenate(kept_raw), np.concatenate(kept_bin)
+
+
+def _bin_bounds(scores, bins, n_bins, delta, confidence):
+    """(bounds, views) per bin: the conformal bound of each bin's scores; a bin with too few
+    views for the rank is pooled with the bins above it until the pool has enough."""
+    bounds, views = np.full(n_bins, np.inf), np.zeros(n_bins, int)
+    i = 0
+    while i < n_bins:
+        j = i
+        while True:
+            pool = scores[(bins >= i) & (bins <= j)]
+            if conformal_rank(len(pool), delta, confidence) <= len(pool) or j == n_bins - 1:
+                break
+            j += 1
+        bounds[i : j + 1] = conformal_upper_bound(pool, delta, confidence)
+        views[i : j + 1] = len(pool)
+        i = j + 1
+    return bounds, views
+
+
+def calibrate_margin_table(
+    nerf_map,
+    scene,
+    height,
+    rig,
+    delta=DEFAULT_DELTA,
+    views_per_bin=DEFAULT_VIEWS,
+    seed=CALIBRATION_SEED,
+    edges=RANGE_BIN_EDGES,
+    min_clearance=0.05,
+    confidence=DEFAULT_CONFIDENCE,
+    scan=None,
+    coverage_views=DEFAULT_VIEWS,
+    coverage_seed=COVERAGE_SEED,
+):
+    """A `MarginTable` for `rig`'s barrier queries (its metric, the minimum over its cameras)
+    calibrated per bin of the raw minimum on `views_per_bin` query-like views each (split
+    conformal per bin: Mondrian, the bins set by the map's prediction alone), and its
+    violations on `coverage_views` fresh views per bin (another seed; 0: none). Stored under
+    the calibration's `TABLES_KEY`; returns the entry."""
+    renderer = SceneRenderer(scene, rig.camera)
+    X, raw, bins = binned_views(
+        nerf_map, scene, height, rig, views_per_bin, seed, edges, min_clearance, scan
+    )
+    scores = raw - _true_rig_minima(renderer, X, rig)
+    bounds, views = _bin_bounds(scores, bins, len(edges), delta, confidence)
+    table = MarginTable(
+        rig.metric,
+        len(rig),
+        tuple(rig.camera.shape),
+        tuple(float(e) for e in edges),
+        tuple(float(max(b, 0.0)) for b in bounds),
+    )
+    entry = {
+        **table.to_dict(),
+        "rig": rig.name,
+        "conformal_bounds_m": [float(b) for b in bounds],
+        "views": [int(v) for v in np.bincount(bins, minlength=len(edges))],
+        "pooled_views": [int(v) for v in views],
+        "delta": delta,
+        "confidence": confidence,
+        "seed": seed,
+        "score_max_m": [
+            float(scores[bins == i].max()) if np.any(bins == i) else None for i in range(len(edges))
+        ],
+    }
+    if coverage_views:
+        Xc, raw_c, bins_c = binned_views(
+            nerf_map, scene, height, rig, coverage_views, coverage_seed, edges, min_clearance, scan
+        )
+        scores_c = raw_c - _true_rig_minima(renderer, Xc, rig)
+        over = scores_c > np.asarray(table.margins)[bins_c]
+        entry["coverage"] = {
+            "seed": coverage_seed,
+            "views": [int(v) for v in np.bincount(bins_c, minlength=len(edges))],
+            "violations": [int(over[bins_c == i].sum()) for i in range(len(edges))],
+            "violation_rate": float(over.mean()) if len(over) else None,
+        }
+    calibration = nerf_map.metadata.setdefault(CALIBRATION_KEY, {})
+    calibration.setdefault(TABLES_KEY, {})[table.key] = entry
+    return entry
+
+
+def margin_table(nerf_map, metric: str, shape) -> Optional[MarginTable]:
+    """The map's calibrated table for these queries, or None (then one margin applies)."""
+    entry = (
+        nerf_map.metadata.get(CALIBRATION_KEY, {}).get(TABLES_KEY, {}).get(table_key(metric, shape))
+    )
+    return MarginTable.from_dict(entry) if entry else None

@@ -19,6 +19,14 @@ class NerfPredictor(ObservationPredictor):
     observation cap and crossing checks downstream only ever tighten it. Pixels with nothing
     in range stay +inf (read as depth_max). Pass `margin=0.0` to see the raw map (accuracy
     evaluation).
+
+    Where the map holds a margin table for a query's metric and image size
+    (`calibration.MarginTable`: calibrated per bin of the raw minimum, in the barrier's own
+    metric and over its cameras: z-depth for the front camera, the range minimum over the
+    default rig's cameras), the minimum queries take that bin's margin instead, raised by
+    however much the online margin rose above the checkpoint's (`NerfMap.margin` minus
+    `NerfMap.calibrated_margin`). Whole images (`predict_depth`) and queries without a table
+    keep the one margin (scaled by the longest ray on range).
     """
 
     def __init__(self, nerf_map, camera_config=None, num_threads=None, margin=None):
@@ -48,6 +56,18 @@ class NerfPredictor(ObservationPredictor):
     def margin(self):
         """Meters taken off each predicted depth (the map's calibrated margin by default)."""
         return self.map.margin if self._margin is None else self._margin
+
+    def margin_table(self, metric):
+        """The map's `calibration.MarginTable` for `metric` minima of this camera, raised by
+        the online margin's rise; None with an explicit margin or without a table."""
+        if self._margin is not None:
+            return None
+        from nerfcbf_drake.nerf.calibration import margin_table
+
+        table = margin_table(self.map, metric, self.camera_config.shape)
+        if table is None:
+            return None
+        return table.shifted(self.map.margin - self.map.calibrated_margin)
 
     def _with_margin(self, depth, scale=1.0, margin=None):
         """depth - scale * margin (or the given `margin`), floored at 0, where
@@ -82,20 +102,25 @@ class NerfPredictor(ObservationPredictor):
         X = self._poses(X_WC)
         if X.shape[0] == 0:
             return np.zeros(0)
-        return self._with_margin(self.map.render_min_depth(X, self.camera_config, self.num_threads))
+        raw = self.map.render_min_depth(X, self.camera_config, self.num_threads)
+        table = self.margin_table("z-depth")
+        if table is not None:
+            return table.apply(raw, self.camera_config.depth_max)
+        return self._with_margin(raw)
 
     def predict_min_range(self, X_WC, max_invalid_fraction=0.5):
         """(N,) minimum range (distance along the ray) of each predicted image, without
-        rendering the images whole (`FastDepthRenderer.render_min_range`). The margin,
-        calibrated on z-depth, is scaled by the longest pixel ray (an error e in a pixel's
-        z-depth is e times its ray length in range)."""
+        rendering the images whole (`FastDepthRenderer.render_min_range`). The map's range
+        table applies where it has one; else the margin, calibrated on z-depth, is scaled by
+        the longest pixel ray (an error e in a pixel's z-depth is e times its ray length)."""
         X = self._poses(X_WC)
         if X.shape[0] == 0:
             return np.zeros(0)
-        scale = float(np.max(range_factors(self.camera_config)))
-        return self._with_margin(
-            self.map.render_min_range(X, self.camera_config, self.num_threads), scale
-        )
+        raw = self.map.render_min_range(X, self.camera_config, self.num_threads)
+        table = self.margin_table("range")
+        if table is not None:
+            return table.apply(raw, self.camera_config.depth_max)
+        return self._with_margin(raw, float(np.max(range_factors(self.camera_config))))
 
     def predict_group_min(self, X_WC, group, use_range, upper=None, max_invalid_fraction=0.5):
         """`ObservationPredictor.predict_group_min` in one kernel search per group: the
@@ -107,19 +132,23 @@ class NerfPredictor(ObservationPredictor):
             raise ValueError(f"cannot split {len(X)} poses into groups of {group}")
         if X.shape[0] == 0:
             return np.zeros(0)
+        table = self.margin_table("range" if use_range else "z-depth")
         scale = float(np.max(range_factors(self.camera_config))) if use_range else 1.0
         margin = scale * self.margin  # Read once: the bound and the result use one margin.
         bound = None
         if upper is not None:
             upper = np.asarray(upper, dtype=np.float64)
-            # Any raw bound b with b - margin >= upper gives min(upper, result) exactly (the
-            # margin map is non-decreasing); float32 rounded up keeps b - margin >= upper.
-            wanted = upper + margin
+            # Any raw bound b with margin(b) >= upper gives min(upper, result) exactly (the
+            # margin map is non-decreasing); float32 rounded up keeps margin(b) >= upper.
+            wanted = upper + margin if table is None else table.raw_bound(upper)
             bound = wanted.astype(np.float32)
             low = bound.astype(np.float64) < wanted
             bound[low] = np.nextafter(bound[low], np.float32(np.inf))
             bound[np.isnan(upper)] = np.inf  # No bound; the result is NaN below, as upper.
         render = self.map.render_min_range if use_range else self.map.render_min_depth
         raw = render(X, self.camera_config, self.num_threads, group=group, bound=bound)
-        mins = self._with_margin(raw, margin=margin)
+        if table is not None:
+            mins = table.apply(raw, self.camera_config.depth_max)
+        else:
+            mins = self._with_margin(raw, margin=margin)
         return mins if upper is None else np.minimum(mins, upper)

@@ -227,6 +227,7 @@ def worst_case_trajectories(
         dict dynamics name -> (N, 4, 4) X_WC, N = duration * 10 Hz.
     """
     from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.safety.cbf import CbfConfig
     from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 
     out = {}
@@ -240,6 +241,7 @@ def worst_case_trajectories(
             seed=seed,
             rig="front",
             forward_magnitude=magnitude,
+            cbf=CbfConfig(search="paper"),  # The paper's runs, as the paper searched them.
         )
         _, systems = run_episode(config, scene=scene)
         table = systems.logger.table()

@@ -9,6 +9,8 @@
 # The filter's wall-clock step budget (CbfConfig.step_budget_ms, 2 s, a real-time guard that
 # brakes a step running longer) is lifted to an hour: on a loaded machine it fired from load
 # alone, so a part's rows depended on the machine, not only on the seed (docs/experiments.md).
+# Every part selects the paper's candidate search (CbfConfig.search: paper; the default,
+# boundary, is the deterministic warm-started search of docs/safety_filter.md).
 description: >-
   The paper's experiments (diagrams.paper_experiments' settings) as campaigns of 50 perturbed
   starts each: family `paper` (Room1's paper start moved uniformly within 0.1 m in x and y and
@@ -28,7 +30,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: 0.1, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: di-cbf
     description: visual CBF, double integrator
     dynamics: [double]
@@ -43,7 +45,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.5, beta: 1.0, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: 0.1, alpha: 0.5, beta: 1.0, step_budget_ms: 3.6e6}
   - name: nav-si
     description: NeRF-Navigation, single integrator
     dynamics: [single]
@@ -59,7 +61,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {step_budget_ms: 3.6e6}
+      cbf: {search: paper, step_budget_ms: 3.6e6}
   - name: nav-di
     description: NeRF-Navigation, double integrator
     dynamics: [double]
@@ -75,7 +77,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {step_budget_ms: 3.6e6}
+      cbf: {search: paper, step_budget_ms: 3.6e6}
   - name: density-cbf-20
     description: density CBF, d_c = -20.0 /m (paper)
     dynamics: [single]
@@ -90,7 +92,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -20.0, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: -20.0, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: density-cbf-30
     description: density CBF, d_c = -30.0 /m (paper)
     dynamics: [single]
@@ -105,7 +107,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -30.0, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: -30.0, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: density-cbf-40
     description: density CBF, d_c = -40.0 /m (paper)
     dynamics: [single]
@@ -120,7 +122,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -40.0, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: -40.0, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: density-cbf-margin
     description: density CBF, d_c = density 1.5 cm beyond the body (ours)
     dynamics: [single]
@@ -135,7 +137,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: -1.2976721549170142e-07, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: -1.2976721549170142e-07, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: sweep-dc-0.5
     description: d_c sweep, d_c = 0.5 m
     dynamics: [single]
@@ -150,7 +152,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.5, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: 0.5, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: sweep-dc-0.9
     description: d_c sweep, d_c = 0.9 m
     dynamics: [single]
@@ -165,7 +167,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.9, alpha: 0.5, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: 0.9, alpha: 0.5, step_budget_ms: 3.6e6}
   - name: sweep-alpha-0.25
     description: alpha sweep, alpha = 0.25
     dynamics: [single]
@@ -180,7 +182,7 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.25, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: 0.1, alpha: 0.25, step_budget_ms: 3.6e6}
   - name: sweep-alpha-0.75
     description: alpha sweep, alpha = 0.75
     dynamics: [single]
@@ -195,4 +197,4 @@ parts:
     run:
       rig: front
       forward_magnitude: 1.0
-      cbf: {d_c: 0.1, alpha: 0.75, step_budget_ms: 3.6e6}
+      cbf: {search: paper, d_c: 0.1, alpha: 0.75, step_budget_ms: 3.6e6}
