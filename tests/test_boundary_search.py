@@ -160,6 +160,18 @@ def test_the_warm_start_is_kept_while_it_is_as_good():
     assert r.intervention < np.linalg.norm(far - u0) - 0.1
 
 
+def test_an_uncertified_warm_start_is_never_applied():
+    """Last tick's answer that is no longer certified (the robot came closer) loses to a
+    certified command, however near the nominal it is."""
+    cbf, predictor = front()
+    state = np.array([WALL_X - 0.2, 0.0, 0.0, 0.0])
+    depth = image(predictor, state)
+    for warm in ([0.99, 0.3, 0.0], [0.6, 0.3, 0.0]):
+        r = cbf.solve(depth, [1.0, 0.3, 0.0], state, warm_start=warm)
+        assert not r.infeasible and r.h_next <= ALPHA * r.h
+        assert r.command[0] <= v_star(0.2) + 1e-9
+
+
 def _depth_image(array):
     out = ImageDepth32F(array.shape[1], array.shape[0])
     out.mutable_data[:] = array[:, :, None]

@@ -43,6 +43,14 @@ MUTANTS = {
         FAST,
         "braking loses ties (the first candidate, 0.8 u0, wins)",
     ),
+    "settle-uncertified": (
+        "nerfcbf_drake/safety/search.py",
+        "        band = (h <= evaluate.threshold) & (distance <= evaluate.safe_distance"
+        " + tolerance)",
+        "        band = distance <= evaluate.safe_distance + tolerance",
+        ["tests/test_boundary_search.py"] + FAST,
+        "the boundary search's warm-start rule applies a command that is not certified",
+    ),
     "M2": (
         "nerfcbf_drake/nerf/map.py",
         "            self._renderer = renderer\n",

@@ -154,6 +154,71 @@ def write_replay_config(config, row, out_dir, generator=None):
 STOPPED_M = 0.02  # Travelled less than this in the last second: the robot ended stopped.
 
 
+def predictor_pairs(rows):
+    """{(plant, predictor): [(ground-truth row, that predictor's row)]}: the episodes of one
+    campaign that drove the same start and script (scene, plant, family, repetition, start
+    and boxes equal) with ground-truth foresight and with another predictor."""
+    key = (
+        "scene",
+        "plant",
+        "family",
+        "repetition",
+        "start_x",
+        "start_y",
+        "start_yaw",
+        "boxes_json",
+    )
+    truth = {tuple(r[k] for k in key): r for r in rows if r["predictor"] == "ground-truth"}
+    out = {}
+    for r in rows:
+        twin = truth.get(tuple(r[k] for k in key))
+        if r["predictor"] != "ground-truth" and twin is not None:
+            out.setdefault((r["plant"], r["predictor"]), []).append((twin, r))
+    return dict(sorted(out.items()))
+
+
+def predictor_pair_lines(ok):
+    """A section comparing each predictor with ground truth, paired by episode (none when
+    the campaign ran one predictor)."""
+    pairs = predictor_pairs(ok)
+    if not pairs:
+        return []
+    lines = [
+        "## Against ground-truth foresight, paired by episode",
+        "",
+        "The same start and script with ground-truth foresight and with the map. Chatter and "
+        "gap pooled over the pairs' episodes (the gap is measured on ground truth only); "
+        "*intervened while clear* pooled over their steps with true clearance > 0.5 m; the "
+        "least swept clearance and the mean paired difference of each episode's least "
+        "clearance (map − truth).",
+        "",
+        "| plant | predictor | pairs | chatter p90: truth / map | gap p95: truth | "
+        "intervened while clear: truth / map | least clearance (m): truth / map | "
+        "mean Δ clearance (m) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (plant, predictor), group in pairs.items():
+        a = [t for t, _ in group]
+        b = [m for _, m in group]
+
+        def clear(rows):
+            steps = sum(r["clear_steps"] or 0 for r in rows)
+            hit = sum(r["clear_intervened_steps"] or 0 for r in rows)
+            return hit / steps if steps else math.nan
+
+        ca = np.array([r["min_true_clearance_m"] for r in a], float)
+        cb = np.array([r["min_true_clearance_m"] for r in b], float)
+        lines.append(
+            f"| {plant} | {predictor} | {len(group)} | "
+            f"{_f(pooled_quantiles(a, 'chatter_json', 'c', (90,))['c_p90'])} / "
+            f"{_f(pooled_quantiles(b, 'chatter_json', 'c', (90,))['c_p90'])} | "
+            f"{_f(pooled_quantiles(a, 'gap_json', 'g', (95,))['g_p95'])} | "
+            f"{_pct(clear(a))} / {_pct(clear(b))} | {_f(ca.min())} / {_f(cb.min())} | "
+            f"{_f(float(np.mean(cb - ca)))} |"
+        )
+    return lines + [""]
+
+
 def _ending_lines(ok):
     """Per plant and predictor: the boxes met, and how the episodes ended (braked, stopped,
     tracking lost)."""
@@ -483,6 +548,7 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     for name in figures:
         lines += [f"![{name}]({name})", ""]
     lines += _ending_lines(ok)
+    lines += predictor_pair_lines(ok)
     lines += [
         "## The worst episodes",
         "",

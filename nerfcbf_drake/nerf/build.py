@@ -25,6 +25,7 @@ from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import BlockGrid
 from nerfcbf_drake.nerf.calibration import (
+    COVERAGE_VIEWS_PER_BIN,
     DEFAULT_CONFIDENCE,
     DEFAULT_DELTA,
     DEFAULT_VIEWS,
@@ -554,7 +555,7 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
             views_per_bin=config.calibration_views,
             confidence=config.margin_confidence or None,
             scan=config.scan,
-            coverage_views=config.coverage_views,
+            coverage_views=min(config.coverage_views, COVERAGE_VIEWS_PER_BIN),
         )
     return calibration
 

@@ -195,6 +195,9 @@ RANGE_BIN_EDGES = (0.0, 0.2, 0.35, 0.6, 1.0)
 TABLES_KEY = "tables"  # Under CALIBRATION_KEY: table key -> `MarginTable.to_dict()`.
 # The rigs whose barrier queries a build calibrates a table for (sensing.rig.make_rig names).
 TABLE_RIGS = ("front", "ring4-tall")
+# Fresh views per bin a table's coverage is measured on (the near bins get fewer where the
+# draws run out): more than 1000 in all.
+COVERAGE_VIEWS_PER_BIN = 300
 
 
 def table_key(metric: str, shape: Sequence[int]) -> str:
@@ -338,10 +341,10 @@ def binned_views(
     chunk=2000,
 ):
     """Query-like views (`query_poses`) drawn until each bin of the map's raw rig minimum
-    holds `per_bin` (or `max_draws`, default 60 x per_bin, are spent): (X (n, K, 4, 4), raw
+    holds `per_bin` (or `max_draws`, default 20 x per_bin, are spent): (X (n, K, 4, 4), raw
     (n,), bin (n,)). Keeping the first `per_bin` of each bin keeps each bin's views an i.i.d.
     sample of the query distribution given the bin."""
-    max_draws = max_draws or 60 * per_bin
+    max_draws = max_draws or 20 * per_bin
     table = MarginTable(rig.metric, len(rig), rig.camera.shape, tuple(edges), (0.0,) * len(edges))
     kept_X, kept_raw, kept_bin = [], [], []
     counts = np.zeros(len(edges), int)
@@ -391,14 +394,14 @@ def calibrate_margin_table(
     min_clearance=0.05,
     confidence=DEFAULT_CONFIDENCE,
     scan=None,
-    coverage_views=DEFAULT_VIEWS,
+    coverage_views=COVERAGE_VIEWS_PER_BIN,
     coverage_seed=COVERAGE_SEED,
 ):
     """A `MarginTable` for `rig`'s barrier queries (its metric, the minimum over its cameras)
     calibrated per bin of the raw minimum on `views_per_bin` query-like views each (split
     conformal per bin: Mondrian, the bins set by the map's prediction alone), and its
-    violations on `coverage_views` fresh views per bin (another seed; 0: none). Stored under
-    the calibration's `TABLES_KEY`; returns the entry."""
+    violations on up to `coverage_views` fresh views per bin (another seed, at most 20 x that
+    many drawn; 0: none). Stored under the calibration's `TABLES_KEY`; returns the entry."""
     renderer = SceneRenderer(scene, rig.camera)
     X, raw, bins = binned_views(
         nerf_map, scene, height, rig, views_per_bin, seed, edges, min_clearance, scan
