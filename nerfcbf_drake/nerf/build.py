@@ -545,7 +545,7 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
             progress=progress,
             scan=config.scan,
         )
-    for rig in TABLE_RIGS:  # Margins per range, in each shipped rig's own metric.
+    for rig, draws in TABLE_RIGS.items():  # Margins per range, in each rig's own metric.
         calibrate_margin_table(
             nerf_map,
             scene,
@@ -556,6 +556,7 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
             confidence=config.margin_confidence or None,
             scan=config.scan,
             coverage_views=min(config.coverage_views, COVERAGE_VIEWS_PER_BIN),
+            draws_per_view=draws,
         )
     return calibration
 

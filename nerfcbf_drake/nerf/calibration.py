@@ -193,8 +193,10 @@ def coverage(
 # the last bin is open. The near bin is where the filter stops the robot.
 RANGE_BIN_EDGES = (0.0, 0.2, 0.35, 0.6, 1.0)
 TABLES_KEY = "tables"  # Under CALIBRATION_KEY: table key -> `MarginTable.to_dict()`.
-# The rigs whose barrier queries a build calibrates a table for (sensing.rig.make_rig names).
-TABLE_RIGS = ("front", "ring4-tall")
+# The rigs whose barrier queries a build calibrates a table for (sensing.rig.make_rig names),
+# with the most views drawn per calibration view of a bin: one camera's query is cheap, and
+# the near bin (a raw minimum under 0.2 m) is under 1 % of query-like views in Room1.
+TABLE_RIGS = {"front": 60, "ring4-tall": 20}
 # Fresh views per bin a table's coverage is measured on (the near bins get fewer where the
 # draws run out): more than 1000 in all.
 COVERAGE_VIEWS_PER_BIN = 300
@@ -396,15 +398,26 @@ def calibrate_margin_table(
     scan=None,
     coverage_views=COVERAGE_VIEWS_PER_BIN,
     coverage_seed=COVERAGE_SEED,
+    draws_per_view=20,
 ):
     """A `MarginTable` for `rig`'s barrier queries (its metric, the minimum over its cameras)
     calibrated per bin of the raw minimum on `views_per_bin` query-like views each (split
     conformal per bin: Mondrian, the bins set by the map's prediction alone), and its
-    violations on up to `coverage_views` fresh views per bin (another seed, at most 20 x that
-    many drawn; 0: none). Stored under the calibration's `TABLES_KEY`; returns the entry."""
+    violations on up to `coverage_views` fresh views per bin (another seed; 0: none), at most
+    `draws_per_view` x the views per bin drawn for each. Stored under the calibration's
+    `TABLES_KEY`; returns the entry."""
     renderer = SceneRenderer(scene, rig.camera)
     X, raw, bins = binned_views(
-        nerf_map, scene, height, rig, views_per_bin, seed, edges, min_clearance, scan
+        nerf_map,
+        scene,
+        height,
+        rig,
+        views_per_bin,
+        seed,
+        edges,
+        min_clearance,
+        scan,
+        max_draws=draws_per_view * views_per_bin,
     )
     scores = raw - _true_rig_minima(renderer, X, rig)
     bounds, views = _bin_bounds(scores, bins, len(edges), delta, confidence)
@@ -430,7 +443,16 @@ def calibrate_margin_table(
     }
     if coverage_views:
         Xc, raw_c, bins_c = binned_views(
-            nerf_map, scene, height, rig, coverage_views, coverage_seed, edges, min_clearance, scan
+            nerf_map,
+            scene,
+            height,
+            rig,
+            coverage_views,
+            coverage_seed,
+            edges,
+            min_clearance,
+            scan,
+            max_draws=draws_per_view * coverage_views,
         )
         scores_c = raw_c - _true_rig_minima(renderer, Xc, rig)
         over = scores_c > np.asarray(table.margins)[bins_c]

@@ -6,8 +6,9 @@ it evaluates at most `max_batches` batches of at most `batch_size` candidates an
 certified one nearest to the nominal. Two searches propose the candidates
 (`CbfConfig.search`):
 
-  * `boundary` (the default, `BoundarySearch`): deterministic. The first batch holds braking,
-    the last tick's answer (the warm start, `solve(warm_start=)`) and finite-difference probes
+  * `boundary` (the default, `BoundarySearch`): deterministic. The first batch holds braking
+    (and twice it: with a velocity state, the command that ends the step where it began), the
+    last tick's answer (the warm start, `solve(warm_start=)`) and finite-difference probes
     of h around it (without a warm start: probes around the nominal and points on the segment
     from the nominal to braking);
     later batches project the nominal onto the cutting-plane model of the certified set built
@@ -289,6 +290,7 @@ class BoundarySearch:
         known = {_key(u0): evaluate.h_nominal}  # Every h of this step; the nominal's too.
         cuts: List[Tuple[np.ndarray, float]] = []
         anchored = set()
+        lines = None  # Bisection lines from u0 towards the first certified point.
 
         def fresh(rows):
             out, keys = [], set()
@@ -307,7 +309,11 @@ class BoundarySearch:
         # Batch 1: braking, the warm start and probes around it; without a warm start, probes
         # around the nominal (whose h is known) and points on the segment to braking.
         anchor = warm if warm is not None else u0
-        rows = [u_brake] + ([warm] if warm is not None else []) + list(self._probes(anchor))
+        # Twice the braking command too: with a velocity state it reverses the velocity
+        # within the step, so the robot ends where it is (no move for the crossing check to
+        # refuse); without one it is braking again (dropped as a duplicate).
+        rows = [u_brake, 2.0 * u_brake] + ([warm] if warm is not None else [])
+        rows.extend(self._probes(anchor))
         if warm is None:
             fractions = np.arange(1, 4) / 4.0
             rows.extend(u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :])
@@ -330,25 +336,28 @@ class BoundarySearch:
             if budget <= 0:
                 break
             q = _project(u0, cuts[-MAX_CUTS:])
-            if q is not None and evaluate.safe_u is not None:
+            fooled = q is None or float(np.linalg.norm(q - u0)) <= 1e-9
+            if not fooled and evaluate.safe_u is not None:
                 if evaluate.safe_distance <= float(np.linalg.norm(q - u0)) + tolerance:
                     break  # The best certified change is within tolerance of the bound.
+            if fooled and lines is not None and self._narrow(lines, tolerance):
+                break  # No model to follow, and the lines are bisected to the tolerance.
             target = evaluate.safe_u if evaluate.safe_u is not None else u_brake
-            if q is not None:
+            if evaluate.safe_u is not None and lines is None:
+                lines = self._lines(u0, evaluate.safe_u)
+            rows = []
+            if not fooled:
                 # The model's least change and its probes (the next cut); the same keeping
-                # the nominal's yaw rate; brackets beyond both along their directions, and a
-                # point towards the best certified one.
+                # the nominal's yaw rate; short brackets beyond both along their directions.
                 anchor = self._clip(q)[0]
                 rows = [anchor] + list(self._probes(anchor))
                 q_t = _project(u0, cuts[-MAX_CUTS:], self.translation)
                 if q_t is not None:
-                    rows.extend(u0 + (1.0 + tau) * (q_t - u0) for tau in BRACKET[:3])
-                rows.extend(u0 + (1.0 + tau) * (q - u0) for tau in BRACKET[1:])
-                rows.append(q + 0.5 * (target - q))
+                    rows.extend(u0 + (1.0 + tau) * (q_t - u0) for tau in BRACKET[:2])
+                rows.extend(u0 + (1.0 + tau) * (q - u0) for tau in BRACKET[1:3])
             else:
-                # No model yet: a cut at the best point with a finite h, the segment towards
-                # the nearest certified point (or braking) and, as the fallback, the paper's
-                # seeded Gaussian draws.
+                # No model (or one that a refused region, e.g. the crossing check's, fools
+                # into offering the nominal): a cut at the best point with a finite h.
                 anchor = None
                 for p in (evaluate.safe_u, evaluate.best_u):
                     if p is not None and np.isfinite(known.get(_key(p), np.inf)):
@@ -356,6 +365,11 @@ class BoundarySearch:
                             anchor = p
                             break
                 rows = list(self._probes(anchor)) if anchor is not None else []
+            if lines is not None:
+                rows.extend(self._bisect(lines, u0, known, evaluate.threshold))
+            elif q is None:
+                # Nothing certified and no model: the segment towards braking and, as the
+                # fallback, the paper's seeded Gaussian draws.
                 rows.extend(u0 + lam * (target - u0) for lam in (0.125, 0.25, 0.5, 0.75))
                 rng = np.random.default_rng([cfg.seed, int(step_index)])
                 rows.extend(rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size, u0.size)))
@@ -366,6 +380,46 @@ class BoundarySearch:
         if h_brake is None:
             h_brake = evaluate(u_brake[None])[0]
         return h_brake
+
+    @staticmethod
+    def _lines(u0, target):
+        """Directions from u0 to a certified `target`: the whole change, and the change of
+        each axis alone (the rest at the nominal's), each with its bracket [0, 1] of the
+        fraction of the way (0: u0, not certified; 1: certified)."""
+        change = target - u0
+        directions = [change] + [
+            np.where(np.arange(u0.size) == i, change, 0.0)
+            for i in range(u0.size)
+            if abs(change[i]) > 1e-9
+        ]
+        return [[d, 0.0, 1.0] for d in directions]
+
+    @staticmethod
+    def _narrow(lines, tolerance):
+        """Whether every line's bracket is within `tolerance` of a change."""
+        return all((hi - lo) * float(np.linalg.norm(d)) <= tolerance for d, lo, hi in lines)
+
+    @staticmethod
+    def _bisect(lines, u0, known, threshold):
+        """Two points inside each line's bracket (a third and two thirds of the way), after
+        narrowing each bracket to what has been evaluated on it: the nearest certified point
+        along a line is found to 3^-k of its length in k batches, whatever the model says
+        (refused regions, kinks)."""
+        rows = []
+        for line in lines:
+            d, lo, hi = line
+            for lam in np.linspace(lo, hi, 4)[1:-1]:
+                h = known.get(_key(u0 + lam * d))
+                if h is None:
+                    continue
+                if h <= threshold:
+                    hi = min(hi, lam)
+                else:
+                    lo = max(lo, lam) if lam < hi else lo
+            line[1], line[2] = lo, hi
+            if hi - lo > 1e-3:
+                rows.extend(u0 + lam * d for lam in np.linspace(lo, hi, 4)[1:-1])
+        return rows
 
     @staticmethod
     def _settle(evaluate, warm, tolerance):
