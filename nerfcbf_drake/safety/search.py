@@ -306,6 +306,8 @@ class BoundarySearch:
             w = np.asarray(warm_start, dtype=np.float64).reshape(-1)
             if w.size == u0.size and np.all(np.isfinite(w)):
                 warm = self._clip(w)[0]
+            if warm is not None and _key(warm) == _key(u0):
+                warm = None  # Last tick applied this nominal unfiltered: nothing to start from.
         # Batch 1: braking, the warm start and probes around it; without a warm start, probes
         # around the nominal (whose h is known) and points on the segment to braking.
         anchor = warm if warm is not None else u0
