@@ -71,18 +71,19 @@ def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
     assert metrics["steps"] == 100 and metrics["predictor"] == "nerf"
     assert not metrics["collided"]
     assert metrics["min_true_depth_m"] >= d_c - 0.03
-    # It stops where the margin lets it: the rig's range barrier takes the calibrated margin
-    # off along the longest pixel ray, and with the robust reference (search.py) the margin
-    # enters the stopping distance once, so the robot parks near d_c + that (0.30 m with the
-    # shipped map's 10.9 cm calibration-conditional margin), never much farther.
+    # It stops where the margin lets it: the rig's range barrier takes the near bin's margin
+    # of the map's range table off (nerf.calibration.MarginTable), and with the robust
+    # reference (search.py) the margin enters the stopping distance once, so the robot parks
+    # near d_c + that (0.12 m with the shipped map's 2.0 cm), never much farther.
+    from nerfcbf_drake.nerf.calibration import margin_table
     from nerfcbf_drake.scenes.scene import load_scene
-    from nerfcbf_drake.sensing.rig import make_rig, range_factors
+    from nerfcbf_drake.sensing.rig import make_rig
     from nerfcbf_drake.sim.diagram import load_nerf_map
 
-    margin = load_nerf_map(load_scene(None)).margin * float(
-        range_factors(make_rig("ring4-tall").camera).max()
+    table = margin_table(
+        load_nerf_map(load_scene(None)), "range", make_rig("ring4-tall").camera.shape
     )
-    assert metrics["final_true_depth_m"] <= d_c + margin + 0.08
+    assert metrics["final_true_depth_m"] <= d_c + table.margins[0] + 0.05
     # The filter ran on the tracked pose, which stayed near the truth (parked at a flat wall
     # included, where sliding along it is unobservable).
     est_err = np.hypot(table["est_x"] - table["x"], table["est_y"] - table["y"])
