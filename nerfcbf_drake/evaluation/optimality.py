@@ -178,7 +178,7 @@ def current_images(search, predictor, state: np.ndarray) -> np.ndarray:
     return np.asarray(predictor.predict_depth(planar_poses_to_X_WC(state[None, :4])))[0]
 
 
-def gap_summary(gaps: Sequence[Dict[str, float]]) -> Dict[str, float]:
+def gap_summary(gaps: Sequence[Dict[str, float]]) -> Dict[str, object]:
     """metrics.json's optimality-gap entries from `optimality_gaps`' rows."""
     values = np.array([g["gap"] for g in gaps if np.isfinite(g["gap"])])
     return {

@@ -243,7 +243,7 @@ class MarginTable:
         return cls(
             data["metric"],
             int(data["group"]),
-            tuple(int(v) for v in data["shape"]),
+            (int(data["shape"][0]), int(data["shape"][1])),
             tuple(float(v) for v in data["edges_m"]),
             tuple(float(v) for v in data["margins_m"]),
         )
@@ -424,7 +424,7 @@ def calibrate_margin_table(
     table = MarginTable(
         rig.metric,
         len(rig),
-        tuple(rig.camera.shape),
+        (int(rig.camera.shape[0]), int(rig.camera.shape[1])),
         tuple(float(e) for e in edges),
         tuple(float(max(b, 0.0)) for b in bounds),
     )
