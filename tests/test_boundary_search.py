@@ -232,3 +232,28 @@ def test_chatter_counts_only_intervened_pairs_with_the_nominal_held():
     assert summary["chatter_pairs"] == 3
     np.testing.assert_allclose([summary["chatter_p50"], summary["chatter_max"]], [0.1, 0.1])
     assert np.isnan(chatter_summary([])["chatter_p90"])
+
+
+def test_the_gap_replays_a_log_at_its_intervened_steps():
+    """`optimality_gaps` on a logged drive at the wall: the boundary search's commands are
+    within 2 % of the grid's least change, the paper search's far from it."""
+    from nerfcbf_drake.evaluation.optimality import gap_summary, optimality_gaps
+
+    u0 = np.array([1.0, 0.3, 0.0])
+    summaries = {}
+    for search in ("boundary", "paper"):
+        cbf, predictor = front(search=search)
+        start = np.array([WALL_X - 0.6, 0.0, 0.0, 0.0])
+        commands, states = drive(cbf, predictor, start, u0, 8)
+        names = cbf.model.command_names
+        table = {"t": DT * np.arange(8), "fault": np.zeros(8)}
+        table.update({n: states[:-1, i] for i, n in enumerate(cbf.model.state_names)})
+        table.update({f"nominal_{n}": np.full(8, u0[i]) for i, n in enumerate(names)})
+        table.update({f"command_{n}": commands[:, i] for i, n in enumerate(names)})
+        table["intervened"] = (np.linalg.norm(commands - u0, axis=1) > 1e-9).astype(float)
+        gaps = optimality_gaps(cbf, predictor, table, steps=3)
+        assert len(gaps) == min(3, int(table["intervened"].sum())) > 0
+        assert all(g["certified"] and g["gap"] >= -1e-12 for g in gaps)
+        summaries[search] = gap_summary(gaps)
+    assert summaries["boundary"]["gap_max"] < 0.02
+    assert summaries["paper"]["gap_max"] > 0.05
