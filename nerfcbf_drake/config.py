@@ -159,6 +159,14 @@ class TeleopConfig:
         help="piecewise-constant commands of the policies scripted, velocity-script and key-script",
     )
     cbf: CbfConfig = option(default_factory=CbfConfig, help="the barrier and its candidate search")
+    gap_steps: int = option(
+        0,
+        help="after a ground-truth run, the optimality gap at up to this many intervened steps "
+        "(the filter's change against the least certified one on a dense command grid, "
+        "evaluation.optimality; about 1000-1500 predictions a step); 0: not measured",
+        range="[0, 100000]",
+        flag=True,
+    )
     limits: PlantLimits = option(default_factory=PlantLimits, help="the plant's actuation limits")
     depth_noise: DepthNoiseConfig = option(
         default_factory=DepthNoiseConfig,

@@ -85,6 +85,7 @@ def test_paper_suite_is_the_paper_experiments_settings_with_50_starts(tmp_path):
             assert getattr(c, f.name) == getattr(code[name], f.name), (name, f.name)
     for c in shipped.values():
         assert c.run.mapping == "inline"
+        assert c.run.cbf.search == "paper"  # The paper's Gaussian batches, not the default.
         # Rows are a function of the seed: no wall-clock step budget fires (within the
         # episode timeout), however loaded the machine.
         assert c.run.cbf.step_budget_ms >= 1000.0 * c.timeout_s

@@ -128,6 +128,15 @@ def test_paper_runs_on_ray_are_the_runs_in_process(tmp_path, monkeypatch):
             np.testing.assert_array_equal(here[0].table[column], ray[0].table[column], column)
 
 
+def test_the_paper_experiments_use_the_paper_search():
+    """Every part of the paper suite searches as the paper did (the default search is the
+    boundary one), the sweeps included, and keeps its own d_c."""
+    suite = plan.paper_suite(plan.make_plan(quick=True), "ground-truth", seed=0)
+    assert {p.run.cbf.search for p in suite.parts} == {"paper"}
+    by_name = {p.name: p for p in suite.parts}
+    assert by_name["si-cbf"].run.cbf.d_c == 0.1 and by_name["sweep-dc-0.5"].run.cbf.d_c == 0.5
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("dynamics", ["single", "double"])
 def test_nerf_navigation_runs_repeat_exactly(tmp_path, monkeypatch, dynamics):

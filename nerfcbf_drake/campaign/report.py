@@ -14,6 +14,7 @@ over the paper suite's rows) all go through these two.
 """
 
 import functools
+import json
 import math
 from pathlib import Path
 from typing import Iterable, List, Sequence, Union
@@ -93,14 +94,19 @@ def summarize(rows):
             "clearance": clearance,
             "mean_intervention": float(np.mean(col("mean_intervention"))) if n else math.nan,
             "intervened_fraction": float(np.mean(col("intervened_fraction"))) if n else math.nan,
-            "far_intervened_fraction": (
-                float(np.nanmean(col("far_intervened_fraction")))
-                if n and np.any(np.isfinite(col("far_intervened_fraction")))
+            # Far from everything: true clearance > 0.5 m, pooled over the cell's steps.
+            "clear_intervened_fraction": (
+                float(col("clear_intervened_steps").sum() / col("clear_steps").sum())
+                if n and col("clear_steps").sum()
                 else math.nan
             ),
-            "max_intervention_while_far": (
-                float(np.max(col("max_intervention_while_far"))) if n else math.nan
+            "max_intervention_while_clear": (
+                float(np.max(col("max_intervention_while_clear")))
+                if len(col("max_intervention_while_clear"))
+                else math.nan
             ),
+            **pooled_quantiles(ok, "chatter_json", "chatter", (50, 90)),
+            **pooled_quantiles(ok, "gap_json", "gap", (50, 95)),
             "infeasible_rate": (
                 float(col("infeasible_steps").sum() / steps.sum())
                 if n and steps.sum()
@@ -113,6 +119,20 @@ def summarize(rows):
             "step_ms_max": float(np.max(step["max"])) if n else math.nan,
         }
     return dict(sorted(out.items()))
+
+
+def pooled_quantiles(rows, column, name, quantiles):
+    """{name_pQ: the Q-th percentile over the values every row's JSON `column` lists (NaN
+    when there are none), name_n: how many}: per-step measures pooled over episodes."""
+    values = []
+    for r in rows:
+        text = r.get(column)
+        if text:
+            values.extend(float(v) for v in json.loads(text) if v is not None)
+    out = {f"{name}_n": len(values)}
+    for q in quantiles:
+        out[f"{name}_p{q}"] = float(np.percentile(values, q)) if values else math.nan
+    return out
 
 
 def _f(value, digits=3):
@@ -151,6 +171,71 @@ def write_replay_config(config, row, out_dir, generator=None):
 
 
 STOPPED_M = 0.02  # Travelled less than this in the last second: the robot ended stopped.
+
+
+def predictor_pairs(rows):
+    """{(plant, predictor): [(ground-truth row, that predictor's row)]}: the episodes of one
+    campaign that drove the same start and script (scene, plant, family, repetition, start
+    and boxes equal) with ground-truth foresight and with another predictor."""
+    key = (
+        "scene",
+        "plant",
+        "family",
+        "repetition",
+        "start_x",
+        "start_y",
+        "start_yaw",
+        "boxes_json",
+    )
+    truth = {tuple(r[k] for k in key): r for r in rows if r["predictor"] == "ground-truth"}
+    out = {}
+    for r in rows:
+        twin = truth.get(tuple(r[k] for k in key))
+        if r["predictor"] != "ground-truth" and twin is not None:
+            out.setdefault((r["plant"], r["predictor"]), []).append((twin, r))
+    return dict(sorted(out.items()))
+
+
+def predictor_pair_lines(ok):
+    """A section comparing each predictor with ground truth, paired by episode (none when
+    the campaign ran one predictor)."""
+    pairs = predictor_pairs(ok)
+    if not pairs:
+        return []
+    lines = [
+        "## Against ground-truth foresight, paired by episode",
+        "",
+        "The same start and script with ground-truth foresight and with the map. Chatter and "
+        "gap pooled over the pairs' episodes (the gap is measured on ground truth only); "
+        "*intervened while clear* pooled over their steps with true clearance > 0.5 m; the "
+        "least swept clearance and the mean paired difference of each episode's least "
+        "clearance (map − truth).",
+        "",
+        "| plant | predictor | pairs | chatter p90: truth / map | gap p95: truth | "
+        "intervened while clear: truth / map | least clearance (m): truth / map | "
+        "mean Δ clearance (m) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (plant, predictor), group in pairs.items():
+        a = [t for t, _ in group]
+        b = [m for _, m in group]
+
+        def clear(rows):
+            steps = sum(r["clear_steps"] or 0 for r in rows)
+            hit = sum(r["clear_intervened_steps"] or 0 for r in rows)
+            return hit / steps if steps else math.nan
+
+        ca = np.array([r["min_true_clearance_m"] for r in a], float)
+        cb = np.array([r["min_true_clearance_m"] for r in b], float)
+        lines.append(
+            f"| {plant} | {predictor} | {len(group)} | "
+            f"{_f(pooled_quantiles(a, 'chatter_json', 'c', (90,))['c_p90'])} / "
+            f"{_f(pooled_quantiles(b, 'chatter_json', 'c', (90,))['c_p90'])} | "
+            f"{_f(pooled_quantiles(a, 'gap_json', 'g', (95,))['g_p95'])} | "
+            f"{_pct(clear(a))} / {_pct(clear(b))} | {_f(ca.min())} / {_f(cb.min())} | "
+            f"{_f(float(np.mean(cb - ca)))} |"
+        )
+    return lines + [""]
 
 
 def _ending_lines(ok):
@@ -445,8 +530,12 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         "the body radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
         "`beta.ppf(0.975, k + 1, n - k)` (k = 0: 1 - 0.025^(1/n)). *Intervened* is the "
         "mean over episodes of the fraction of steps where the filter changed the "
-        "nominal; *far* steps have a true min depth > 0.5 m. Step times: the median "
-        "episode's p50 and p95, the worst episode's p99 and max.",
+        "nominal; *clear* steps have a true clearance > 0.5 m (pooled over the cell's "
+        "steps). *Chatter* is ‖u_t − u_t−1‖ over consecutive intervened steps with the "
+        "nominal unchanged, *gap* the optimality gap (‖u − u0‖ − the least certified on a "
+        "dense grid) / ‖u0‖ at the steps measured (`run.gap_steps`, ground truth), both "
+        "pooled over the cell's episodes. Step times: the median episode's p50 and p95, "
+        "the worst episode's p99 and max.",
         "",
     ]
     header = [
@@ -460,8 +549,10 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         "min clearance (m): min / p5 / median",
         "mean ‖u−u0‖",
         "intervened",
-        "intervened while far",
-        "max ‖u−u0‖ while far",
+        "intervened while clear",
+        "max ‖u−u0‖ while clear",
+        "chatter p50 / p90 (pairs)",
+        "gap p50 / p95 (steps)",
         "infeasible rate",
         "step ms p50 / p95 / p99 / max",
         "failed",
@@ -486,8 +577,10 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
                 dist,
                 _f(s["mean_intervention"]),
                 _pct(s["intervened_fraction"]),
-                _pct(s["far_intervened_fraction"]),
-                _f(s["max_intervention_while_far"]),
+                _pct(s["clear_intervened_fraction"]),
+                _f(s["max_intervention_while_clear"]),
+                f"{_f(s['chatter_p50'])} / {_f(s['chatter_p90'])} ({s['chatter_n']})",
+                f"{_f(s['gap_p50'])} / {_f(s['gap_p95'])} ({s['gap_n']})",
                 _pct(s["infeasible_rate"]),
                 " / ".join(_f(s[f"step_ms_{q}"], 1) for q in ("p50", "p95", "p99", "max")),
                 str(s["failed"]),
@@ -499,6 +592,7 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
     for name in figures:
         lines += [f"![{name}]({name})", ""]
     lines += _ending_lines(ok)
+    lines += predictor_pair_lines(ok)
     lines += [
         "## The worst episodes",
         "",

@@ -181,7 +181,8 @@ def _part(
             mapping=plan.mapping,
             rig="front",  # The paper's camera.
             forward_magnitude=1.0,
-            cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS, **cbf),
+            # The paper's candidate search (Gaussian batches), unless a setting says otherwise.
+            cbf=CbfConfig(**{"search": "paper", "step_budget_ms": CAMPAIGN_STEP_BUDGET_MS, **cbf}),
         ),
     )
 

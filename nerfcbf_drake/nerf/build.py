@@ -25,10 +25,13 @@ from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import BlockGrid
 from nerfcbf_drake.nerf.calibration import (
+    COVERAGE_VIEWS_PER_BIN,
     DEFAULT_CONFIDENCE,
     DEFAULT_DELTA,
     DEFAULT_VIEWS,
+    TABLE_RIGS,
     calibrate_margin,
+    calibrate_margin_table,
     coverage,
 )
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
@@ -45,6 +48,7 @@ from nerfcbf_drake.nerf.scan import (
 from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
 from nerfcbf_drake.sensing.camera import cbf_camera_config
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
+from nerfcbf_drake.sensing.rig import make_rig
 
 _log = logging.getLogger(__name__)
 
@@ -563,6 +567,19 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
             n_views=config.coverage_views,
             progress=progress,
             scan=config.scan,
+        )
+    for rig, draws in TABLE_RIGS.items():  # Margins per range, in each rig's own metric.
+        calibrate_margin_table(
+            nerf_map,
+            scene,
+            heights[0],
+            make_rig(rig),
+            delta=config.margin_delta,
+            views_per_bin=config.calibration_views,
+            confidence=config.margin_confidence or None,
+            scan=config.scan,
+            coverage_views=min(config.coverage_views, COVERAGE_VIEWS_PER_BIN),
+            draws_per_view=draws,
         )
     return calibration
 

@@ -13,7 +13,12 @@ from typing import TYPE_CHECKING, Optional
 from nerfcbf_drake.options import check_options, option
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import VisualBarrier, barrier, min_depth  # noqa: F401 (re-exported)
-from nerfcbf_drake.safety.search import CandidateSearch, FilterResult  # noqa: F401 (re-exported)
+from nerfcbf_drake.safety.search import (  # noqa: F401 (re-exported)
+    SEARCHES,
+    CandidateSearch,
+    FilterResult,
+    Search,
+)
 from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S
 
@@ -44,6 +49,20 @@ class CbfConfig:
     )
     max_batches: int = option(
         5, help="search budget: batches per filter step at most", range="[1, 1000]"
+    )
+    search: Search = option(
+        "boundary",
+        help="which search proposes the candidates: boundary, deterministic and warm-started, "
+        "refining towards the least certified change; or paper, the paper's line and Gaussian "
+        "batches (the paper experiments use it)",
+        flag=True,
+    )
+    refine_tolerance: float = option(
+        0.01,
+        help="the boundary search stops once its best certified change is within this fraction "
+        "of max(||u0||, 0.1) of its model's lower bound; of the certified commands that near "
+        "the best, the one nearest last tick's answer is applied",
+        range="[0, 1]",
     )
     candidate_std: float = option(
         1.0, help="candidates ~ N(0, candidate_std^2 I), as in the paper", range="(0, 1e3]"

@@ -173,6 +173,8 @@ def run_episode(
         extra["margin_final_m"] = float(systems.slam.core.map.margin)
         extra["margin_max_m"] = margin.max_margin
         extra["margin_live_scores"] = len(margin.scores)
+    if config.gap_steps > 0 and systems.logger.rows:
+        extra.update(_optimality_gap(config, systems))
     if config.out:
         metrics = write_run_outputs(
             config.out, systems.logger, systems.evaluator.mesh_distance, extra
@@ -197,6 +199,19 @@ def run_episode(
     return metrics, systems
 
 
+def _optimality_gap(config: "TeleopConfig", systems: "TeleopSystems") -> dict:
+    """metrics.json's optimality-gap entries (`evaluation.optimality`) of a ground-truth run
+    of a CBF; `gap_note` says why there are none otherwise."""
+    from nerfcbf_drake.evaluation.optimality import gap_summary, optimality_gaps
+
+    search = getattr(systems.safety_filter, "cbf", None)
+    predictor = getattr(getattr(search, "barrier", None), "predictor", None)
+    if config.predictor != "ground-truth" or predictor is None:
+        return {"gap_steps": 0, "gap_note": "measured with ground-truth foresight only"}
+    gaps = optimality_gaps(search, predictor, systems.logger.table(), config.gap_steps)
+    return gap_summary(gaps)
+
+
 def worst_case_trajectories(
     scene: "Scene",
     dynamics: Sequence[str] = ("single", "double"),
@@ -217,6 +232,7 @@ def worst_case_trajectories(
         dict dynamics name -> (N, 4, 4) X_WC, N = duration * 10 Hz.
     """
     from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.safety.cbf import CbfConfig
     from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
 
     out = {}
@@ -230,6 +246,7 @@ def worst_case_trajectories(
             seed=seed,
             rig="front",
             forward_magnitude=magnitude,
+            cbf=CbfConfig(search="paper"),  # The paper's runs, as the paper searched them.
         )
         _, systems = run_episode(config, scene=scene)
         table = systems.logger.table()
