@@ -248,6 +248,7 @@ RIGS.add(
 # ------------------------------------------------------------------------------------------
 # Online mapping of the NeRF (`slam.system.NerfSlam`'s `mapping`): modes, no factories.
 
+# The names are `slam.modes.MAPPING_MODES` (tests/test_registry.py checks the two agree).
 MAPPING_MODES = Registry("mapping mode")
 MAPPING_MODES.add("thread", "map refinement on a worker thread (the loop never waits for it)")
 MAPPING_MODES.add("inline", "map refinement inside the step (deterministic, slower)")

@@ -129,3 +129,46 @@ def test_the_check_finds_function_level_cycles_and_entry_points(tmp_path):
     assert edges["pkg.sub.c"] == {"pkg.a"}
     assert import_cycles(edges) == [["pkg.a", "pkg.b", "pkg.sub.c"]]
     assert entry_point_imports == ["pkg.sub.c imports diagrams.cli"]
+
+
+# The library's floors, bottom up (README "Layout"): a module imports only from its own floor
+# or the floors below. The data path reads top to bottom: sensing -> map/SLAM -> barrier ->
+# search -> command -> plant, with evaluation only watching; config, the registry of named
+# choices and the simulation compose everything, campaigns and the paper's experiments run
+# on top.
+LAYERS = (
+    ("errors", "options", "outputs", "timing", "assets", "cache", "thread_budget"),
+    ("robots",),
+    ("scenes",),
+    ("sensing",),
+    ("safety",),
+    ("nerf",),
+    ("slam",),
+    ("evaluation",),
+    ("baselines",),
+    ("config", "registry", "sim"),
+    ("campaign",),
+    ("experiments",),
+)
+
+
+def _unit(module):
+    """The floor-level unit of a module: its sub-package, or its top-level module's name."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else parts[0]
+
+
+def test_every_import_points_to_the_same_floor_or_one_below():
+    edges, _ = import_graph(REPO)
+    floor = {unit: i for i, units in enumerate(LAYERS) for unit in units}
+    units = {_unit(m) for m in edges} - {"nerfcbf_drake"}
+    assert units - set(floor) == set(), "give each new sub-package or module a floor in LAYERS"
+    upward = sorted(
+        f"{module} imports {target}"
+        for module, targets in edges.items()
+        for target in targets
+        if _unit(module) in floor
+        and _unit(target) in floor
+        and floor[_unit(target)] > floor[_unit(module)]
+    )
+    assert upward == []

@@ -93,3 +93,10 @@ def test_controller_factory_and_mapping_mode():
     assert isinstance(controller, RigCbfFilter) and len(controller.rig) == 4
     with pytest.raises(ValueError, match="unknown mapping mode 'sometimes'"):
         NerfSlam(model, core=None, initial_state=np.zeros(4), mapping="sometimes")
+
+
+def test_the_mapping_modes_are_the_slam_systems_own():
+    from nerfcbf_drake.registry import MAPPING_MODES
+    from nerfcbf_drake.slam.modes import MAPPING_MODES as SLAM_MODES
+
+    assert tuple(MAPPING_MODES.names) == SLAM_MODES

@@ -37,7 +37,7 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, Context, LeafSystem
 
-from nerfcbf_drake.sensing.camera import planar_pose_to_X_WB
+from nerfcbf_drake.robots.pose import planar_pose_to_X_WB
 
 STATE_SIZE = 6  # [x, y, z, yaw, v, omega].
 BODY_COLOR = (0.3, 0.7, 0.3, 1.0)  # RGBA.

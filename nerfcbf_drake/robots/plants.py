@@ -37,7 +37,7 @@ from nerfcbf_drake.robots.dynamics import (
     PlantLimits,
     SingleIntegratorModel,
 )
-from nerfcbf_drake.sensing.camera import planar_pose_to_X_WB
+from nerfcbf_drake.robots.pose import planar_pose_to_X_WB
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, PLANT_OFFSET_S
 
 BODY_RADIUS = 0.05  # meters; the robot is a sphere around the camera's optical centre.

@@ -10,7 +10,6 @@ Depth images are z-depth (distance along the optical axis) in meters, float32, s
 Drake marks pixels beyond the far range +inf and pixels nearer than the near range 0.
 """
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,8 +21,10 @@ from pydrake.geometry import (
     DepthRenderCamera,
     RenderCameraCore,
 )
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.sensors import CameraInfo
+
+from nerfcbf_drake.robots.pose import planar_pose_to_X_WB  # noqa: F401 (re-exported)
 
 RENDERER_NAME = "vtk"
 
@@ -113,13 +114,6 @@ def cbf_camera_config() -> PinholeCameraConfig:
 def display_camera_config() -> PinholeCameraConfig:
     """A larger camera for RGB and visuals; same field of view as the CBF camera."""
     return PinholeCameraConfig(width=480, height=272, fx=240.0, fy=240.0, cx=239.8, cy=135.8)
-
-
-def planar_pose_to_X_WB(pose: Sequence[float] | np.ndarray) -> RigidTransform:
-    """(x, y, z, yaw) -> X_WB."""
-    x, y, z, yaw = (float(v) for v in pose[:4])
-    # pydrake's stub types p as an ndarray only; any 3-vector is accepted.
-    return RigidTransform(RollPitchYaw(0.0, 0.0, yaw), [x, y, z])  # type: ignore[call-overload]
 
 
 def planar_poses_to_X_WC(poses: npt.ArrayLike) -> np.ndarray:

@@ -44,7 +44,7 @@ With the perfect sensor (`zero_is_no_data=False`) pixels pass unchanged; only th
 
 import logging
 import math
-from typing import TYPE_CHECKING, Tuple
+from typing import TYPE_CHECKING, Protocol, Tuple
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -55,8 +55,16 @@ from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, SENSOR_MEMORY_OFFSET_S
 
 if TYPE_CHECKING:  # Annotations only: the builder reads them duck-typed.
-    from nerfcbf_drake.safety.cbf import CbfConfig
     from nerfcbf_drake.sensing.depth_noise import DepthNoiseConfig, DepthSensorModel
+
+
+class BarrierMargins(Protocol):
+    """What the pixel rules read of the filter's barrier (a `safety.cbf.CbfConfig`): sensing
+    sits below the filter and does not import it."""
+
+    d_c: float
+    alpha: float
+
 
 LOGGER = logging.getLogger(__name__)
 
@@ -225,7 +233,7 @@ def AddDepthValidity(
     builder: DiagramBuilder,
     sensor_model: "DepthSensorModel",
     config: "DepthNoiseConfig",
-    cbf_config: "CbfConfig",
+    cbf_config: BarrierMargins,
 ) -> DepthValidity:
     """Inserts a `DepthValidity` reading `sensor_model` (a `depth_noise.DepthSensorModel`)
     with `config` (its `DepthNoiseConfig`) and the filter's `cbf_config` (d_c, alpha); returns

@@ -109,9 +109,9 @@ from pydrake.systems.framework import BasicVector, Context, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 from scipy import ndimage
 
+from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.nerf.calibration import DEFAULT_CONFIDENCE, DEFAULT_DELTA
 from nerfcbf_drake.nerf.map import CALIBRATION_KEY
-from nerfcbf_drake.registry import MAPPING_MODES
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.filter import depth_image_to_array
@@ -130,6 +130,7 @@ from nerfcbf_drake.slam.health import (
     stale_pixels,
     stale_region,
 )
+from nerfcbf_drake.slam.modes import MAPPING_MODES
 from nerfcbf_drake.slam.online_margin import OnlineMargin, OnlineMarginConfig, live_score
 from nerfcbf_drake.slam.relocalise import RelocalisationConfig, relocalise
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, ESTIMATE_OFFSET_S, SLAM_TIMING_NAMES
@@ -244,7 +245,10 @@ class NerfSlam(LeafSystem):
         online_margin: Optional[OnlineMarginConfig] = None,
     ) -> None:
         super().__init__()
-        MAPPING_MODES.check(mapping)
+        if mapping not in MAPPING_MODES:
+            raise UserError(
+                f"unknown mapping mode '{mapping}'; choose one of {list(MAPPING_MODES)}"
+            )
         self.set_name("nerf_slam")
         self.model = model
         self.core = core
