@@ -55,8 +55,9 @@ def test_each_scene_ships_its_map(name):
 
 
 def test_room1_ships_its_map_compressed():
-    """Room1's map too is a compressed checkpoint (re-saved 2026-12-22: the same tensors,
-    metadata and checksum, 16.6 -> 6.1 MB)."""
+    """Room1's map too is a compressed checkpoint, and it is the one the docs measured: the
+    checksum changes only when the map is rebuilt or recalibrated on purpose (last: its
+    margin tables, `python -m diagrams.build_room1_map --calibrate-only`)."""
     from nerfcbf_drake.assets import room1_map_path
     from nerfcbf_drake.nerf.checkpoint import read_payload
 
@@ -64,7 +65,7 @@ def test_room1_ships_its_map_compressed():
     assert path.read_bytes()[:2] == b"\x1f\x8b" and path.stat().st_size < 8_000_000
     assert (
         read_payload(path)["checksum"]
-        == "f00d04f9e151d36e39175c7b8b3fae13ccd62d12928c9476867058ab7e46057a"
+        == "2f4e0d19142b58d7297320646aceb4c4e9c01e5e98383054f6dcfe9ea62ed24c"
     )
 
 

@@ -89,11 +89,17 @@ class NerfPredictor(ObservationPredictor):
         return X
 
     def predict_depth(self, X_WC):
-        """(N, 4, 4) camera poses -> (N, h, w) float32 depth images."""
+        """(N, 4, 4) camera poses -> (N, h, w) float32 depth images, each pixel corrected as
+        `predict_min_depth` corrects a minimum (the map's z-depth table where it has one; it
+        is non-decreasing, so the minimum of an image is `predict_min_depth`'s value)."""
         X = self._poses(X_WC)
         if X.shape[0] == 0:
             return np.zeros((0,) + self.camera_config.shape, np.float32)
-        return self._with_margin(self.map.render_depth(X, self.camera_config, self.num_threads))
+        raw = self.map.render_depth(X, self.camera_config, self.num_threads)
+        table = self.margin_table("z-depth")
+        if table is not None:
+            return table.apply(raw, self.camera_config.depth_max).astype(np.float32)
+        return self._with_margin(raw)
 
     def predict_min_depth(self, X_WC, max_invalid_fraction=0.5):
         """(N,) minimum depth of each predicted image, without rendering the images whole
