@@ -10,13 +10,26 @@ Metrics (all over pixels where the true depth is valid, i.e. finite and > 0):
   than it is, the unsafe direction.
 """
 
+from typing import TYPE_CHECKING, Optional, Sequence
+
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.nerf.scan import ScanConfig, plan_viewpoints, point_triangle_distance
-from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig, planar_poses_to_X_WC
+
+if TYPE_CHECKING:  # Annotations only: scenes load Drake.
+    from nerfcbf_drake.scenes.scene import Scene
 
 
-def heldout_poses(scene, n, seed=12345, config=None, heights=(), min_clearance=0.2):
+def heldout_poses(
+    scene: "Scene",
+    n: int,
+    seed: int = 12345,
+    config: Optional[ScanConfig] = None,
+    heights: Sequence[float] = (),
+    min_clearance: float = 0.2,
+) -> np.ndarray:
     """Up to n level robot-camera poses at random free-space points and yaws, off the scan grid.
 
     Half of them (when `heights` is given) sit at the robot's height(s), where the filter
@@ -39,7 +52,9 @@ def heldout_poses(scene, n, seed=12345, config=None, heights=(), min_clearance=0
     return planar_poses_to_X_WC(np.c_[pos, yaw])
 
 
-def depth_metrics(pred, true, camera_config):
+def depth_metrics(
+    pred: npt.ArrayLike, true: npt.ArrayLike, camera_config: PinholeCameraConfig
+) -> dict:
     """Accuracy of predicted depth images against true ones.
 
     Args:
@@ -69,7 +84,7 @@ def depth_metrics(pred, true, camera_config):
     }
 
 
-def color_metrics(pred, true, true_depth):
+def color_metrics(pred: npt.ArrayLike, true: npt.ArrayLike, true_depth: np.ndarray) -> dict:
     """Accuracy of predicted colour images (`NerfMap.render_color`) against true ones.
 
     Args:
@@ -100,7 +115,9 @@ def color_metrics(pred, true, true_depth):
     }
 
 
-def min_depth_errors(pred, true, camera_config):
+def min_depth_errors(
+    pred: npt.ArrayLike, true: npt.ArrayLike, camera_config: PinholeCameraConfig
+) -> np.ndarray:
     """Signed per-view min-depth error (m): min predicted - min true depth.
 
     Views without a valid true pixel are left out. The predicted minimum is over all pixels
@@ -121,7 +138,9 @@ def min_depth_errors(pred, true, camera_config):
     return (p_min - t_min)[keep]
 
 
-def signed_min_depth_stats(pred, true, camera_config):
+def signed_min_depth_stats(
+    pred: npt.ArrayLike, true: npt.ArrayLike, camera_config: PinholeCameraConfig
+) -> dict:
     """Percentiles of the signed min-depth error (pred - true, m; positive = unsafe)."""
     err = min_depth_errors(pred, true, camera_config)
     if not err.size:
@@ -136,8 +155,14 @@ def signed_min_depth_stats(pred, true, camera_config):
 
 
 def tracking_trajectory(
-    scene, seconds=60.0, rate_hz=10.0, speed=0.25, height=None, seed=0, config=None
-):
+    scene: "Scene",
+    seconds: float = 60.0,
+    rate_hz: float = 10.0,
+    speed: float = 0.25,
+    height: Optional[float] = None,
+    seed: int = 0,
+    config: Optional[ScanConfig] = None,
+) -> np.ndarray:
     """A smooth planar (x, y, z, yaw) path through the free space, for tracking runs.
 
     Walks the free viewpoint grid at one height from neighbour to neighbour (adjacent grid
@@ -154,9 +179,9 @@ def tracking_trajectory(
     layer = points[np.abs(points[:, 2] - z) < 1e-6]
     step = config.spacing
     current = layer[rng.integers(len(layer))]
-    path, heading = [current], rng.uniform(-np.pi, np.pi)
+    walk, heading = [current], rng.uniform(-np.pi, np.pi)
     length_needed = seconds * speed + step
-    while (len(path) - 1) * step < length_needed:
+    while (len(walk) - 1) * step < length_needed:
         near = layer[np.abs(np.linalg.norm(layer - current, axis=1) - step) < 1e-6]
         if len(near) == 0:
             break
@@ -165,9 +190,9 @@ def tracking_trajectory(
         score = np.cos(dirs - heading) + rng.uniform(0, 0.8, len(near))
         nxt = near[np.argmax(score)]
         heading = np.arctan2(nxt[1] - current[1], nxt[0] - current[0])
-        path.append(nxt)
+        walk.append(nxt)
         current = nxt
-    path = np.asarray(path)
+    path = np.asarray(walk)
     n = int(round(seconds * rate_hz))
     s = np.arange(n) * speed / rate_hz  # arc length at each tick.
     seg = np.minimum((s / step).astype(int), len(path) - 2)
@@ -182,7 +207,7 @@ def tracking_trajectory(
     return np.c_[pos, yaw]
 
 
-def ate_rmse(estimates, truths):
+def ate_rmse(estimates: npt.ArrayLike, truths: npt.ArrayLike) -> float:
     """Absolute trajectory error (RMSE of camera positions, m); poses share the world frame."""
     e = np.asarray(estimates)[:, :3, 3] - np.asarray(truths)[:, :3, 3]
     return float(np.sqrt((e**2).sum(axis=1).mean()))

@@ -32,13 +32,17 @@ where the extension is built, which installing the package does) and a vectorise
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
 from nerfcbf_drake.nerf import kernel
+from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf.kernel import MarchSettings
+from nerfcbf_drake.nerf.map_field import MapField, RenderSnapshot
 from nerfcbf_drake.nerf.volume_render import (
     HIT_OPACITY,
     finalize_depth,
@@ -47,6 +51,7 @@ from nerfcbf_drake.nerf.volume_render import (
     segment_fraction,
     world_rays,
 )
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 BAND_BETAS = 9.0  # Cells with SDF below this many beta somewhere are active.
 MIN_TRANSMITTANCE = 5e-3  # A ray stops once less than this fraction of it survives.
@@ -87,7 +92,7 @@ def _cell_min(sdf):
     return np.minimum(m[:, :, :-1], m[:, :, 1:])
 
 
-def build_skip_grid(sdf, band, cap=SKIP_CAP):
+def build_skip_grid(sdf: torch.Tensor, band: float, cap: int = SKIP_CAP) -> torch.Tensor:
     """Chebyshev distance in cells to the nearest active cell.
 
     Args:
@@ -137,7 +142,9 @@ def _box(bounds, pad, shape):
     )
 
 
-def update_skip_grid(old_sdf, old_skip, sdf, band, cap=SKIP_CAP):
+def update_skip_grid(
+    old_sdf: np.ndarray, old_skip: np.ndarray, sdf: np.ndarray, band: float, cap: int = SKIP_CAP
+) -> tuple[np.ndarray, int]:
     """The skip grid of `sdf` from that of an earlier snapshot, recomputing only the changed
     region; equal to `build_skip_grid(sdf, band, cap)` (CPU, C kernel).
 
@@ -190,7 +197,9 @@ def update_skip_grid(old_sdf, old_skip, sdf, band, cap=SKIP_CAP):
     return skip, int(distance.size)
 
 
-def solid_unobserved(sdf, observed, truncation):
+def solid_unobserved(
+    sdf: torch.Tensor, observed: Optional[torch.Tensor], truncation: float
+) -> torch.Tensor:
     """The (1, 1, nz, ny, nx) SDF with every unobserved vertex set to -truncation (a copy;
     `sdf` itself when `observed` is None: nothing to mask)."""
     if observed is None:
@@ -200,7 +209,9 @@ def solid_unobserved(sdf, observed, truncation):
     return out
 
 
-def close_faces(sdf, closed, truncation):
+def close_faces(
+    sdf: torch.Tensor, closed: Optional[np.ndarray | Sequence], truncation: float
+) -> torch.Tensor:
     """The (1, 1, nz, ny, nx) SDF with the outermost vertex layer of every closed face of the
     grid box set to -truncation (a copy; `sdf` itself when no face is closed).
 
@@ -243,7 +254,13 @@ class FastDepthRenderer:
     """
 
     def __init__(
-        self, field, config=None, observed=None, previous=None, closed_faces=None, freeze=False
+        self,
+        field: MapField,
+        config: Optional[FastRenderConfig] = None,
+        observed: Optional[torch.Tensor] = None,
+        previous: Optional["FastDepthRenderer"] = None,
+        closed_faces: Optional[npt.ArrayLike] = None,
+        freeze: bool = False,
     ):
         """`field`: a `map_field.MapField`. `observed`: the map's observed mask beside the
         field (`NerfMap.observed`; None for a field that keeps its own). `freeze`: the
@@ -258,7 +275,7 @@ class FastDepthRenderer:
         self.refresh(previous)
 
     @property
-    def backend(self):
+    def backend(self) -> str:
         """ "c" or "torch": what `render` will use."""
         choice = self.config.backend
         if choice == "torch" or self.field.device.type != "cpu":
@@ -269,13 +286,13 @@ class FastDepthRenderer:
             return "c"
         return "c" if kernel.available() else "torch"
 
-    def refresh(self, previous=None):
+    def refresh(self, previous: Optional["FastDepthRenderer"] = None) -> None:
         """Snapshots the field (`MapField.render_snapshot`) and rebuilds the skip grid.
 
         With `previous` (an earlier snapshot of the same field, e.g. the map's last commit)
         only the region that changed since is rebuilt (`update_skip_grid`, the block
         snapshot's update: the same grid as a rebuild, at a cost that follows the change)."""
-        self.snapshot = self.field.render_snapshot(
+        self.snapshot: RenderSnapshot = self.field.render_snapshot(
             self.config,
             self.observed,
             self.closed_faces,
@@ -283,36 +300,36 @@ class FastDepthRenderer:
             self.freeze,
             lambda: self.backend,  # Asked only where it matters (it raises for a missing "c").
         )
-        self._rays_cache = {}
+        self._rays_cache: dict[tuple, Any] = {}
 
     # What the snapshot holds, by the names its readers use.
     @property
-    def origin(self):
+    def origin(self) -> torch.Tensor:
         """(3,) world position of the snapshot's vertex (0, 0, 0) (a map's window may move
         after the snapshot, `nerf.window`)."""
         return self.snapshot.origin
 
     @property
-    def band(self):
+    def band(self) -> float:
         return self.snapshot.band
 
     @property
-    def skip_cells(self):
+    def skip_cells(self) -> Optional[int]:
         """Cells the skip update visited (None: a full rebuild)."""
         return self.snapshot.skip_cells
 
     @property
-    def blocks(self):
+    def blocks(self) -> Optional[RenderBlocks]:
         """The kernel's block storage (`blocks.RenderBlocks`), or None: the dense arrays."""
         return self.snapshot.blocks
 
     @property
-    def field_sdf(self):
+    def field_sdf(self) -> Optional[torch.Tensor]:
         """The dense snapshot of the SDF as the field holds it (None on blocks)."""
         return self.snapshot.field_sdf
 
     @property
-    def field_view(self):
+    def field_view(self) -> Any:
         """The block field the snapshot reads (None for a dense field)."""
         return self.snapshot.field_view
 
@@ -333,11 +350,11 @@ class FastDepthRenderer:
         return self.snapshot.skip_np
 
     @property
-    def _grid(self):
+    def _grid(self) -> tuple[Any, Any]:
         """(sdf, skip) as the C kernel takes them: the dense snapshot, or its blocks."""
         return self.snapshot.kernel_grid
 
-    def march_settings(self, camera_config) -> MarchSettings:
+    def march_settings(self, camera_config: PinholeCameraConfig) -> MarchSettings:
         """The marcher's settings for this field and camera (both backends read them)."""
         fc, c = self.field.config, self.config
         origin = self.origin.cpu().numpy().astype(np.float64)
@@ -433,7 +450,12 @@ class FastDepthRenderer:
         tile_of_pixel = ((v // tile) * (-(-w // tile)) + u // tile).reshape(-1)
         return t.reshape(n, nt)[:, tile_of_pixel].reshape(-1)
 
-    def render(self, X_WC, camera_config, num_threads=None):
+    def render(
+        self,
+        X_WC: npt.ArrayLike | torch.Tensor,
+        camera_config: PinholeCameraConfig,
+        num_threads: Optional[int] = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 4, 4) poses -> (N, h, w) float32 depth (sensor conventions), and opacity.
 
         Returns torch tensors on the field's device.
@@ -460,9 +482,9 @@ class FastDepthRenderer:
                 depth[depth > camera_config.depth_max] = np.inf
                 depth[depth < camera_config.depth_min] = 0.0
             return (torch.from_numpy(depth).reshape(shape), torch.from_numpy(acc).reshape(shape))
-        depth, acc = self._render_torch(X, camera_config)
-        depth = finalize_depth(depth.reshape(-1), acc.reshape(-1), camera_config)
-        return depth.reshape(shape), acc.reshape(shape)
+        depth_t, acc_t = self._render_torch(X, camera_config)
+        depth_t = finalize_depth(depth_t.reshape(-1), acc_t.reshape(-1), camera_config)
+        return depth_t.reshape(shape), acc_t.reshape(shape)
 
     @property
     def has_observed(self) -> bool:
@@ -470,20 +492,27 @@ class FastDepthRenderer:
         on blocks, which keeps its observed bits in the blocks)."""
         return self.snapshot.has_observed
 
-    def observed_weight(self, points):
+    def observed_weight(self, points: npt.ArrayLike | torch.Tensor) -> torch.Tensor:
         """(N,) trilinear share of observed SDF vertices around world points (N, 3) (a
         tensor): 1 where all eight neighbours are observed (the snapshot's SDF there is a
         measurement), less next to unobserved space, 0 deep inside it and outside the grid;
         1 everywhere for a map that does not tell observed space apart."""
         return self.snapshot.observed_weight(torch.as_tensor(points))
 
-    def cameras_in_solid(self, X_WC):
+    def cameras_in_solid(self, X_WC: npt.ArrayLike | torch.Tensor) -> np.ndarray:
         """(N,) bool: whether each camera centre lies where the rendered snapshot is solid
         (SDF < 0), e.g. in unobserved space. A ray that starts there meets no surface
         crossing and renders as free; `NerfMap` reads such views as blocked instead."""
         return self.snapshot.cameras_in_solid(_numpy(_pose_batch(X_WC)))
 
-    def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
+    def render_min_depth(
+        self,
+        X_WC: npt.ArrayLike | torch.Tensor,
+        camera_config: PinholeCameraConfig,
+        num_threads: Optional[int] = None,
+        group: int = 1,
+        bound: Optional[npt.ArrayLike] = None,
+    ) -> np.ndarray:
         """(N, 4, 4) poses -> (N,) float64 minimum depth of each image, as `cbf.min_depth`
         reads the image `render` would give (depth_max where nothing is hit, 0 nearer than
         depth_min), and exactly equal to it.
@@ -501,7 +530,14 @@ class FastDepthRenderer:
         """
         return self._min_query(X_WC, camera_config, num_threads, False, group, bound)
 
-    def render_min_range(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
+    def render_min_range(
+        self,
+        X_WC: npt.ArrayLike | torch.Tensor,
+        camera_config: PinholeCameraConfig,
+        num_threads: Optional[int] = None,
+        group: int = 1,
+        bound: Optional[npt.ArrayLike] = None,
+    ) -> np.ndarray:
         """(N, 4, 4) poses -> (N,) float64 minimum *range* (distance along the pixel ray) of
         each image, with render_min_depth's pixel rules (depth_max where nothing is hit, 0
         nearer than depth_min, both read on the range); `group` and `bound` as there.
@@ -574,13 +610,20 @@ class FastDepthRenderer:
     def _sdf_at(self, pts):
         return self.field.query_sdf_from(self._sdf, pts, self.origin)
 
-    def field_sdf_at(self, points):
+    def field_sdf_at(self, points: torch.Tensor) -> torch.Tensor:
         """The snapshot's SDF as the field holds it (no solid stand-ins) at (..., 3) world
         points: what tracking aligns to (a map on blocks: its frozen copy)."""
         return self.snapshot.field_sdf_at(points)
 
     @torch.no_grad()
-    def render_rays(self, origins, dirs, camera_config, num_threads=1, stop_transmittance=None):
+    def render_rays(
+        self,
+        origins: npt.ArrayLike | torch.Tensor,
+        dirs: npt.ArrayLike | torch.Tensor,
+        camera_config: PinholeCameraConfig,
+        num_threads: int = 1,
+        stop_transmittance: Optional[float] = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Expected depth and opacity of arbitrary rays (no sensor conventions applied).
 
         Args:

@@ -26,9 +26,10 @@ grows past its build as a window moving over a block archive (`window.MapWindow`
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Callable, ClassVar, Optional
+from typing import Any, Callable, ClassVar, Optional, Sequence, cast
 
 import numpy as np
+import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
@@ -36,15 +37,20 @@ from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.blocks import RenderBlocks
 from nerfcbf_drake.nerf.depth_renderer import (
     BAND_BETAS,
+    FastRenderConfig,
     build_skip_grid,
     close_faces,
     solid_unobserved,
     update_skip_grid,
 )
-from nerfcbf_drake.nerf.map_field import CheckpointMismatch
+from nerfcbf_drake.nerf.map_field import CheckpointMismatch, RenderSnapshot
 from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
-from nerfcbf_drake.nerf.train import fuse_frames
-from nerfcbf_drake.nerf.window import MapWindow
+from nerfcbf_drake.nerf.train import TrainConfig, fuse_frames
+from nerfcbf_drake.nerf.window import MapWindow, WindowMove
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
+
+# The map holding a field (`map.NerfMap`), which imports this module: named as `Any`.
+NerfMapLike = Any
 
 # Logistic scale of a built map's field (`nerf.build.build_field_config`, the shipped map):
 # sharp, so silhouettes do not blend. The baselines' ground-truth density uses it too, so
@@ -64,7 +70,7 @@ class FieldConfig:
     truncation: float = 0.12  # meters; SDF values are clamped to [-truncation, truncation].
     beta: float = 0.01  # meters; logistic scale of the SDF-to-opacity conversion.
 
-    def validate(self):
+    def validate(self) -> "FieldConfig":
         if self.voxel_size <= 0 or self.color_voxel_size <= 0:
             raise ValueError("voxel sizes must be positive")
         if not 0 < self.beta < self.truncation:
@@ -72,7 +78,7 @@ class FieldConfig:
         return self
 
 
-def sdf_to_density(sdf, beta):
+def sdf_to_density(sdf: torch.Tensor, beta: float) -> torch.Tensor:
     """Point density (1/m) from signed distance (m): (1/beta) * sigmoid(-sdf/beta)."""
     return torch.sigmoid(-sdf / beta) / beta
 
@@ -80,7 +86,7 @@ def sdf_to_density(sdf, beta):
 class ColorDecoder(torch.nn.Module):
     """Tiny MLP: colour features -> RGB in [0, 1]."""
 
-    def __init__(self, features, hidden):
+    def __init__(self, features: int, hidden: int):
         super().__init__()
         self.net = torch.nn.Sequential(
             torch.nn.Linear(features, hidden),
@@ -88,7 +94,7 @@ class ColorDecoder(torch.nn.Module):
             torch.nn.Linear(hidden, 3),
         )
 
-    def forward(self, f):
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.net(f))
 
 
@@ -96,7 +102,9 @@ def _grid_shape(extent, voxel):
     return tuple(int(math.ceil(e / voxel)) + 1 for e in extent)
 
 
-def grid_layout(lo, hi, config):
+def grid_layout(
+    lo: npt.ArrayLike, hi: npt.ArrayLike, config: FieldConfig
+) -> tuple[np.ndarray, tuple[int, ...]]:
     """(origin, (nx, ny, nz)): the (3,) float64 world position of vertex (0, 0, 0) and the
     vertex counts of the SDF grid that an `SdfGridField` over [lo, hi] with `config` holds
     (the bounds plus padding); a block grid of the same vertices uses it too."""
@@ -112,7 +120,13 @@ class SdfGridField(torch.nn.Module):
     storage: ClassVar[str] = "dense"
     origin: torch.Tensor  # A buffer: (3,) world position of vertex (0, 0, 0).
 
-    def __init__(self, lo, hi, config=None, device="cpu"):
+    def __init__(
+        self,
+        lo: Sequence[float] | np.ndarray,
+        hi: Sequence[float] | np.ndarray,
+        config: Optional[FieldConfig] = None,
+        device: str | torch.device = "cpu",
+    ):
         """Allocates an empty map (sdf = +truncation everywhere) covering [lo, hi] + padding.
 
         Args:
@@ -135,16 +149,16 @@ class SdfGridField(torch.nn.Module):
 
     # -- geometry of the grid ------------------------------------------------------------
     @property
-    def device(self):
+    def device(self) -> torch.device:
         return self.sdf.device
 
     @property
-    def grid_shape(self):
+    def grid_shape(self) -> tuple[int, int, int]:
         """(nx, ny, nz) vertex counts of the SDF grid."""
         nz, ny, nx = self.sdf.shape[2:]
         return nx, ny, nz
 
-    def extent_of(self, grid, voxel_size):
+    def extent_of(self, grid: torch.Tensor, voxel_size: float) -> torch.Tensor:
         """(3,) metric extent (x, y, z) of a (1, C, nz, ny, nx) grid with this spacing."""
         nz, ny, nx = grid.shape[2:]
         return torch.tensor(
@@ -153,12 +167,12 @@ class SdfGridField(torch.nn.Module):
             device=grid.device,
         )
 
-    def bounds(self):
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of the SDF grid in meters, numpy float64."""
         lo = self.origin.detach().cpu().numpy().astype(np.float64)
         return lo, lo + self.extent_of(self.sdf, self.config.voxel_size).cpu().numpy()
 
-    def vertex_points(self):
+    def vertex_points(self) -> torch.Tensor:
         """(nz, ny, nx, 3) world coordinates of the SDF grid vertices."""
         nx, ny, nz = self.grid_shape
         v = self.config.voxel_size
@@ -194,7 +208,7 @@ class SdfGridField(torch.nn.Module):
             out = torch.where(inside, out, torch.full_like(out, pad_value))
         return out.reshape(*shape, grid.shape[1])
 
-    def sdf_at_vertices(self, index):
+    def sdf_at_vertices(self, index: torch.Tensor) -> torch.Tensor:
         """SDF values (M,) at flat vertex indices (M,) of the (nz, ny, nx) grid; within
         `sparse_grad.collecting`, the gradient is recorded sparsely."""
         sink = sparse_grad.active_sink()
@@ -203,28 +217,36 @@ class SdfGridField(torch.nn.Module):
         return self.sdf.reshape(-1)[index]
 
     # -- queries -----------------------------------------------------------------------
-    def query_sdf(self, points):
+    def query_sdf(self, points: torch.Tensor) -> torch.Tensor:
         """Signed distance (m) at (..., 3) world points -> (...)."""
         return self.query_sdf_from(self.sdf, points)
 
-    def query_sdf_from(self, sdf_grid, points, origin=None):
+    def query_sdf_from(
+        self, sdf_grid: torch.Tensor, points: torch.Tensor, origin: Optional[torch.Tensor] = None
+    ) -> torch.Tensor:
         """Signed distance from a snapshot `sdf_grid` shaped like `self.sdf` (renderer caches),
         its vertex (0, 0, 0) at `origin` (default the field's)."""
         return self._sample(
             sdf_grid, self.config.voxel_size, points, self.config.truncation, origin
         )[..., 0]
 
-    def query_grid(self, grid, points, pad_value, origin=None):
+    def query_grid(
+        self,
+        grid: torch.Tensor,
+        points: torch.Tensor,
+        pad_value: Optional[float],
+        origin: Optional[torch.Tensor] = None,
+    ) -> torch.Tensor:
         """Trilinear lookup of a (1, 1, nz, ny, nx) grid on the SDF's vertices (e.g. the
         observed grid as floats) at (..., 3) world points -> (...); outside reads
         `pad_value`; `origin` as in `query_sdf_from`."""
         return self._sample(grid, self.config.voxel_size, points, pad_value, origin)[..., 0]
 
-    def query_density(self, points):
+    def query_density(self, points: torch.Tensor) -> torch.Tensor:
         """Density sigma (1/m) at (..., 3) world points -> (...)."""
         return sdf_to_density(self.query_sdf(points), self.config.beta)
 
-    def query_color(self, points):
+    def query_color(self, points: torch.Tensor) -> torch.Tensor:
         """RGB in [0, 1] at (..., 3) world points -> (..., 3)."""
         features = self._sample(self.color_grid, self.config.color_voxel_size, points, 0.0)
         return self.decoder(features)
@@ -251,22 +273,34 @@ class SdfGridField(torch.nn.Module):
         return 1.0 if observed is None else float(observed.float().mean())
 
     def render_snapshot(
-        self, config, observed, closed_faces, previous, freeze, backend
+        self,
+        config: FastRenderConfig,
+        observed: Optional[torch.Tensor],
+        closed_faces: Optional[np.ndarray],
+        previous: Optional[RenderSnapshot],
+        freeze: bool,
+        backend: Callable[[], str],
     ) -> "DenseSnapshot":
         """A copy of the grid, unobserved vertices and closed faces solid (`DenseSnapshot`);
         always a copy, so `freeze` changes nothing."""
         del freeze
         return DenseSnapshot(self, config, observed, closed_faces, previous, backend)
 
-    def check_trainable(self, config) -> None:
+    def check_trainable(self, config: TrainConfig) -> None:
         """Every `TrainConfig` trains a dense grid."""
 
-    def train_config(self, config, online: bool):
+    def train_config(self, config: TrainConfig, online: bool) -> TrainConfig:
         """`config` as it is: a dense grid trains with every option."""
         del online
         return config
 
-    def eikonal_values(self, n, generator, near=None, reach=3) -> torch.Tensor:
+    def eikonal_values(
+        self,
+        n: int,
+        generator: torch.Generator,
+        near: Optional[torch.Tensor] = None,
+        reach: int = 3,
+    ) -> torch.Tensor:
         """(7, n) SDF values of n random inner vertices (around the world points `near`
         within `reach` voxels, where given) and their six neighbours, one gather."""
         sdf = self.sdf[0, 0]
@@ -288,12 +322,14 @@ class SdfGridField(torch.nn.Module):
         values = self.sdf_at_vertices((flat[None, :] + offsets[:, None]).reshape(-1))
         return values.reshape(7, n)
 
-    def grower(self, nerf_map) -> MapWindow:
+    def grower(self, nerf_map: NerfMapLike) -> MapWindow:
         """A dense map grows past its build as a window that moves over a block archive
         (`window.MapWindow`: the grid keeps its size; what leaves it is archived)."""
         return MapWindow(nerf_map)
 
-    def keyframe_fusion(self, nerf_map, prior_weight, max_weight, fuse) -> "DenseKeyframeFusion":
+    def keyframe_fusion(
+        self, nerf_map: NerfMapLike, prior_weight: float, max_weight: float, fuse: bool
+    ) -> "DenseKeyframeFusion":
         return DenseKeyframeFusion(nerf_map, prior_weight, max_weight, fuse)
 
     def checkpoint_state(self, observed: Optional[torch.Tensor]) -> dict:
@@ -312,7 +348,9 @@ class SdfGridField(torch.nn.Module):
         return out
 
     @classmethod
-    def from_checkpoint(cls, payload: dict, device: str):
+    def from_checkpoint(
+        cls, payload: dict, device: str
+    ) -> tuple["SdfGridField", Optional[torch.Tensor]]:
         """(field, observed mask or None) of the entries `checkpoint_state` wrote."""
         config = field_config_from(payload["field_config"])
         field = cls(payload["construct_lo"], payload["construct_hi"], config)
@@ -347,14 +385,28 @@ class DenseSnapshot:
     region that changed since (`update_skip_grid`: the same grid as a rebuild)."""
 
     field_view = None  # No block field to read: `field_sdf` is the copy.
+    band: float  # SDF below which a cell is active (m).
+    origin: torch.Tensor  # (3,) world position of the snapshot's vertex (0, 0, 0).
 
-    def __init__(self, field, config, observed, closed_faces, previous, backend):
+    def __init__(
+        self,
+        field: SdfGridField,
+        config: FastRenderConfig,
+        observed: Optional[torch.Tensor],
+        closed_faces: Optional[np.ndarray],
+        previous: Optional[RenderSnapshot],
+        backend: Callable[[], str],
+    ):
         fc = field.config
         band = BAND_BETAS * fc.beta
         to_blocks = config.storage == "blocks" and backend() == "c"
         self.field = field
         self.observed = observed
-        self._observed_grid = None
+        self._observed_grid: Optional[torch.Tensor] = None
+        # The last snapshot of a dense field, when it holds dense arrays to update from.
+        old = (
+            cast(DenseSnapshot, previous) if getattr(previous, "sdf_np", None) is not None else None
+        )
         with torch.no_grad():
             self.field_sdf = field.sdf.detach().clone()
             # The snapshot's own origin: the map's window may move after it (`nerf.window`).
@@ -363,28 +415,32 @@ class DenseSnapshot:
             sdf = close_faces(sdf, closed_faces, fc.truncation)
             self.skip_cells: Optional[int] = None
             if (
-                previous is not None
-                and getattr(previous, "sdf_np", None) is not None
+                old is not None
                 and not to_blocks
                 and sdf.device.type == "cpu"
                 and kernel.available()
-                and previous.sdf.shape == sdf.shape
-                and previous.band == band
-                and torch.equal(previous.origin, self.origin)
+                and old.sdf is not None
+                and old.sdf.shape == sdf.shape
+                and old.band == band
+                and torch.equal(old.origin, self.origin)
             ):
+                # A dense snapshot with `sdf_np` holds all four arrays.
+                assert old.sdf_np is not None and old.skip_np is not None and old.skip is not None
                 skip, self.skip_cells = update_skip_grid(
-                    previous.sdf_np, previous.skip_np, sdf[0, 0].numpy(), band
+                    old.sdf_np, old.skip_np, sdf[0, 0].numpy(), band
                 )
-                self.skip = previous.skip if skip is previous.skip_np else torch.from_numpy(skip)
+                skip_grid = old.skip if skip is old.skip_np else torch.from_numpy(skip)
             else:
-                self.skip = build_skip_grid(sdf, band)
+                skip_grid = build_skip_grid(sdf, band)
             self.band = band
-            self.sdf = sdf
-            self.sdf_np = self.skip_np = None
+            self.sdf: Optional[torch.Tensor] = sdf
+            self.skip: Optional[torch.Tensor] = skip_grid
+            self.sdf_np: Optional[np.ndarray] = None
+            self.skip_np: Optional[np.ndarray] = None
             if sdf.device.type == "cpu":
                 self.sdf_np = sdf[0, 0].numpy()
-                self.skip_np = self.skip.numpy()
-            self.blocks = None
+                self.skip_np = skip_grid.numpy()
+            self.blocks: Optional[RenderBlocks] = None
             if to_blocks:
                 # The blocks replace the dense snapshot: only `field_sdf` (what tracking
                 # reads) stays dense, and the next snapshot rebuilds its skip grid whole.
@@ -399,10 +455,10 @@ class DenseSnapshot:
     def has_observed(self) -> bool:
         return self.observed is not None
 
-    def field_sdf_at(self, points):
+    def field_sdf_at(self, points: torch.Tensor) -> torch.Tensor:
         return self.field.query_sdf_from(self.field_sdf, points, self.origin)
 
-    def observed_weight(self, points):
+    def observed_weight(self, points: torch.Tensor) -> torch.Tensor:
         if self.observed is None:
             return torch.ones(points.shape[0], dtype=torch.float32, device=points.device)
         if self._observed_grid is None:
@@ -410,11 +466,12 @@ class DenseSnapshot:
         with torch.no_grad():
             return self.field.query_grid(self._observed_grid, points.float(), 0.0, self.origin)
 
-    def cameras_in_solid(self, X_WC):
+    def cameras_in_solid(self, X_WC: np.ndarray) -> np.ndarray:
         fc = self.field.config
         if self.blocks is not None:
             grid = (X_WC[:, :3, 3] - self.origin.cpu().numpy()) / fc.voxel_size
             return self.blocks.sdf_at(grid, fc.truncation) < 0
+        assert self.sdf is not None  # Dense: the rendered copy is kept.
         p = torch.as_tensor(np.asarray(X_WC[:, :3, 3], np.float32), device=self.sdf.device)
         with torch.no_grad():
             return (self.field.query_sdf_from(self.sdf, p, self.origin) < 0).cpu().numpy()
@@ -429,7 +486,7 @@ class DenseKeyframeFusion:
     for) and 0 where nothing was observed, so the first frame that sees a vertex sets its
     distance outright. `fuse` False: keyframes only mark what they observed."""
 
-    def __init__(self, nerf_map, prior_weight: float, max_weight: float, fuse: bool):
+    def __init__(self, nerf_map: NerfMapLike, prior_weight: float, max_weight: float, fuse: bool):
         self.map = nerf_map
         self.prior_weight = float(prior_weight)
         self.max_weight = float(max_weight)
@@ -437,7 +494,13 @@ class DenseKeyframeFusion:
         self.weights: Optional[torch.Tensor] = None
         self._weights_cover_observed = False  # Weights 0 exactly where nothing was observed.
 
-    def fuse(self, depth, X_WC, camera_config, free_depth) -> None:
+    def fuse(
+        self,
+        depth: np.ndarray,
+        X_WC: np.ndarray,
+        camera_config: PinholeCameraConfig,
+        free_depth: float,
+    ) -> None:
         """With `free_depth`, the keyframe's no-return pixels also open the space they cross
         that nothing had observed (weight 0), and only that (`fuse_frames(free_unseen_only=
         True)`): a ray that returns nothing passes beside thin things (poles) whose vertices
@@ -472,7 +535,7 @@ class DenseKeyframeFusion:
             else:
                 m.observe(depth[None], X, camera_config, free_depth=free_depth)
 
-    def assume_free(self, near, start) -> int:
+    def assume_free(self, near: torch.Tensor, start: Sequence[int]) -> int:
         field = self.map.field
         x0, y0, z0 = start
         nz, ny, nx = near.shape
@@ -487,7 +550,7 @@ class DenseKeyframeFusion:
                 self.weights[box][mark] = 0.0
         return int(mark.sum())
 
-    def follow(self, growth) -> None:
+    def follow(self, growth: WindowMove) -> None:
         """The weights move with the window (`window.WindowMove`); vertices that come back
         from the archive count as the prior did, those never observed 0."""
         if self.weights is None:

@@ -24,8 +24,10 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 try:
     import nerfcbf_drake.nerf._nskernel as _nskernel
@@ -39,8 +41,8 @@ _log = logging.getLogger(__name__)
 _lock = threading.Lock()
 _warned = False
 _warned_groups = False
-_pools = {}
-_bundle_cache = {}
+_pools: dict[int, ThreadPoolExecutor] = {}
+_bundle_cache: dict[tuple, np.ndarray] = {}
 
 
 @dataclass(frozen=True)
@@ -82,7 +84,7 @@ def available() -> bool:
     return reason is None
 
 
-def unavailable_reason():
+def unavailable_reason() -> Optional[str]:
     """Why the kernel cannot be used, or None when it can."""
     if os.environ.get("NERFCBF_DISABLE_C_KERNEL"):
         return "disabled by NERFCBF_DISABLE_C_KERNEL"
@@ -137,7 +139,7 @@ def _pool(threads):
         return _pools[threads]
 
 
-def tile_bundles(rays, image_shape, tile):
+def tile_bundles(rays: npt.ArrayLike, image_shape: Sequence[int], tile: int) -> np.ndarray:
     """Per pixel tile, the ray bundle the C kernel cone-marches: (n_tiles, 3) float32 rows
     (x, y of the tiles's mean camera ray (z = 1), the largest distance of one of its pixel
     rays from that mean), tiles in row-major order.
@@ -155,7 +157,7 @@ def tile_bundles(rays, image_shape, tile):
     with _lock:
         if key in _bundle_cache:
             return _bundle_cache[key]
-    out = []
+    rows = []
     for v0 in range(0, h, tile):
         for u0 in range(0, w, tile):
             block = rc[v0 : v0 + tile, u0 : u0 + tile].reshape(-1, 3)
@@ -163,8 +165,8 @@ def tile_bundles(rays, image_shape, tile):
             mean[2] = 1.0
             rho = np.sqrt(((block - mean) ** 2).sum(axis=1)).max()
             # Rounded up: the bundle radius must not be underestimated.
-            out.append((mean[0], mean[1], rho * 1.0001 + 1e-6))
-    out = np.asarray(out, np.float32)
+            rows.append((mean[0], mean[1], rho * 1.0001 + 1e-6))
+    out = np.asarray(rows, np.float32)
     out.flags.writeable = False
     with _lock:
         if len(_bundle_cache) >= 8:
@@ -173,7 +175,15 @@ def tile_bundles(rays, image_shape, tile):
     return out
 
 
-def _render_inputs(sdf, skip, poses, rays, image_shape, tile, bundles):
+def _render_inputs(
+    sdf: Any,
+    skip: Optional[npt.ArrayLike],
+    poses: npt.ArrayLike,
+    rays: npt.ArrayLike,
+    image_shape: Optional[Sequence[int]],
+    tile: int,
+    bundles: Optional[npt.ArrayLike],
+) -> tuple[Any, Any, Any, np.ndarray, np.ndarray, int, int, int, Optional[np.ndarray]]:
     """The inputs as contiguous arrays of the kernel's types (the kernel checks shapes)."""
     p = np.shape(rays)[0]
     h, w = image_shape if image_shape is not None else (1, p)
@@ -206,18 +216,18 @@ def _render_inputs(sdf, skip, poses, rays, image_shape, tile, bundles):
 
 
 def render_depth(
-    sdf,
-    skip,
+    sdf: Any,
+    skip: Optional[np.ndarray],
     settings: MarchSettings,
-    poses,
-    rays,
-    num_threads=1,
-    steps=None,
-    image_shape=None,
-    tile=1,
-    bundles=None,
-    isa=None,
-):
+    poses: npt.ArrayLike,
+    rays: npt.ArrayLike,
+    num_threads: int = 1,
+    steps: Optional[np.ndarray] = None,
+    image_shape: Optional[Sequence[int]] = None,
+    tile: int = 1,
+    bundles: Optional[np.ndarray] = None,
+    isa: Optional[str] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Renders expected z-depth images with the C kernel.
 
     Args:
@@ -285,22 +295,22 @@ def render_depth(
 
 
 def render_min_depth(
-    sdf,
-    skip,
+    sdf: Any,
+    skip: Optional[np.ndarray],
     settings: MarchSettings,
-    poses,
-    rays,
-    num_threads,
-    image_shape,
-    tile,
-    depth_min,
-    depth_max,
-    hit_opacity,
-    bundles=None,
-    isa=None,
-    group=1,
-    bound=None,
-):
+    poses: npt.ArrayLike,
+    rays: npt.ArrayLike,
+    num_threads: int,
+    image_shape: Sequence[int],
+    tile: int,
+    depth_min: float,
+    depth_max: float,
+    hit_opacity: float,
+    bundles: Optional[np.ndarray] = None,
+    isa: Optional[str] = None,
+    group: int = 1,
+    bound: Optional[npt.ArrayLike] = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per pose (or per group of poses), the minimum depth of its images, without rendering
     the images whole.
 
@@ -324,19 +334,10 @@ def render_min_depth(
     """
     ext = _require()
     original = sdf
-    sdf, skip, blocks, poses, rays, h, w, tile, bundles = _render_inputs(
-        sdf, skip, poses, rays, image_shape, tile, bundles
-    )
+    inputs = _render_inputs(sdf, skip, poses, rays, image_shape, tile, bundles)
+    skip, blocks, poses, rays, h, w, tile, bundles = inputs[1:]
     group = int(group)
-    if group < 1 or poses.shape[0] % group:
-        raise ValueError(f"cannot split {poses.shape[0]} poses into groups of {group}")
-    n = poses.shape[0] // group
-    if bound is not None:
-        bound = np.ascontiguousarray(bound, np.float32)
-        if bound.shape != (n,):
-            raise ValueError(f"bound has shape {bound.shape}; expected ({n},), one per group")
-        if np.any(np.isnan(bound)):
-            raise ValueError("bound holds NaN")
+    n, bound = _pose_groups(poses.shape[0], group, bound)
     grouped = group > 1 or bound is not None
     if grouped and not _has_groups(ext):
         # An extension built before pose groups: the same numbers from per-pose searches.
@@ -359,14 +360,50 @@ def render_min_depth(
         if bound is not None:
             mins = np.minimum(mins, bound)
         return mins, rays_per_pose.reshape(n, group).sum(axis=1)
-    extra = {"group": group, "bound": bound} if grouped else {}
+    extra: dict[str, Any] = {"group": group, "bound": bound} if grouped else {}
     if blocks is not None:
         extra["blocks"] = blocks
+    limits = (float(depth_min), float(depth_max), float(hit_opacity))
+    return _search_groups(ext, inputs, settings, limits, n, num_threads, _isa(isa), extra)
+
+
+def _pose_groups(
+    poses: int, group: int, bound: Optional[npt.ArrayLike]
+) -> tuple[int, Optional[np.ndarray]]:
+    """(groups, bound as the kernel takes it) of `poses` poses in groups of `group`; raises
+    ValueError where they do not split or the bound is not one number per group."""
+    if group < 1 or poses % group:
+        raise ValueError(f"cannot split {poses} poses into groups of {group}")
+    n = poses // group
+    if bound is None:
+        return n, None
+    out = np.ascontiguousarray(bound, np.float32)
+    if out.shape != (n,):
+        raise ValueError(f"bound has shape {out.shape}; expected ({n},), one per group")
+    if np.any(np.isnan(out)):
+        raise ValueError("bound holds NaN")
+    return n, out
+
+
+def _search_groups(
+    ext: Any,
+    inputs: tuple,
+    settings: MarchSettings,
+    limits: tuple[float, float, float],
+    n: int,
+    num_threads: int,
+    isa: str,
+    extra: dict[str, Any],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's min-depth search over n pose groups (`inputs`: `_render_inputs`'s; limits:
+    depth_min, depth_max, hit_opacity): on this thread, or in chunks of whole groups on the
+    pool. Returns (minima, rays rendered) per group."""
+    sdf, skip, _, poses, rays, h, w, tile, bundles = inputs
+    depth_min, depth_max, hit_opacity = limits
     mins = np.empty(n, np.float32)
     counts = np.zeros(n, np.int64)
-    isa = _isa(isa)
 
-    def run(begin, end):
+    def run(begin: int, end: int) -> None:
         ext.render_min_depth(
             sdf,
             skip,
@@ -377,9 +414,9 @@ def render_min_depth(
             h,
             tile,
             bundles,
-            float(depth_min),
-            float(depth_max),
-            float(hit_opacity),
+            depth_min,
+            depth_max,
+            hit_opacity,
             mins,
             out_rays=counts,
             begin=begin,
@@ -416,7 +453,7 @@ def _has_groups(ext):
     return False
 
 
-def chessboard_distance(active, cap):
+def chessboard_distance(active: npt.ArrayLike, cap: int) -> np.ndarray:
     """(nz, ny, nx) bool/uint8 array -> uint8 L-inf distance in cells to a nonzero cell."""
     ext = _require()
     active = np.ascontiguousarray(active, np.uint8)
@@ -425,7 +462,17 @@ def chessboard_distance(active, cap):
     return out
 
 
-def block_slots(slot, state, solid, blocks, shape, truncation, band, closed, free_state):
+def block_slots(
+    slot: np.ndarray,
+    state: np.ndarray,
+    solid: np.ndarray,
+    blocks: npt.ArrayLike,
+    shape: Sequence[int],
+    truncation: float,
+    band: float,
+    closed: npt.ArrayLike,
+    free_state: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """The 9^3 render slots (K, 9, 9, 9) float32 and 8^3 cell activities (K, 8, 8, 8) bool of
     the (K, 3) (bz, by, bx) `blocks` of a block grid (`blocks.RenderBlocks.from_grid`): slot /
     state its (nbz, nby, nbx) tables, solid its (S, 8, 8, 8) pool with unobserved vertices at
@@ -451,27 +498,27 @@ def block_slots(slot, state, solid, blocks, shape, truncation, band, closed, fre
 
 
 def fuse_depth(
-    sdf,
-    weight,
-    depth,
-    X_WC,
+    sdf: np.ndarray,
+    weight: np.ndarray,
+    depth: npt.ArrayLike,
+    X_WC: npt.ArrayLike,
     *,
-    origin,
-    voxel_size,
-    truncation,
-    max_weight,
-    fx,
-    fy,
-    cx,
-    cy,
-    depth_min,
-    free_depth=0.0,
-    free_unseen_only=False,
-    offset=None,
-    full=None,
-    far=0.0,
-    isa=None,
-):
+    origin: Sequence[float] | np.ndarray,
+    voxel_size: float,
+    truncation: float,
+    max_weight: float,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    depth_min: float,
+    free_depth: float = 0.0,
+    free_unseen_only: bool = False,
+    offset: Optional[Sequence[int]] = None,
+    full: Optional[Sequence[int]] = None,
+    far: float = 0.0,
+    isa: Optional[str] = None,
+) -> None:
     """Fuses one z-depth frame ((h, w); inf / 0 invalid) seen from X_WC into `sdf` and
     `weight` ((nz, ny, nx) C-contiguous float32 arrays, updated in place): the running mean
     of the truncated projective distances, weights capped at max_weight. fx, fy, cx, cy: the
@@ -484,7 +531,7 @@ def fuse_depth(
     otherwise finds by scanning the image."""
     ext = _require()
     # free_depth only when asked: an extension built before it existed still fuses as before.
-    extra = {"free_depth": free_depth} if free_depth else {}
+    extra: dict[str, Any] = {"free_depth": free_depth} if free_depth else {}
     if free_depth and free_unseen_only:
         extra["free_unseen_only"] = True
     if offset is not None or full is not None:
@@ -526,7 +573,16 @@ def has_sparse_grad() -> bool:
     return available() and hasattr(_nskernel, "sparse_adam")
 
 
-def grid_scatter(grad, mark, touched, count, g, grad_out, grid=None, grad_g=None) -> int:
+def grid_scatter(
+    grad: np.ndarray,
+    mark: np.ndarray,
+    touched: np.ndarray,
+    count: int,
+    g: np.ndarray,
+    grad_out: np.ndarray,
+    grid: Optional[np.ndarray] = None,
+    grad_g: Optional[np.ndarray] = None,
+) -> int:
     """Adds the gradient of trilinear lookups at normalised coordinates g (N, 3) with output
     gradient grad_out (N, C) into the accumulator grad (C, nz, ny, nx), listing newly reached
     vertices in touched after its first `count`; with grid and grad_g (N, 3), also the
@@ -534,7 +590,14 @@ def grid_scatter(grad, mark, touched, count, g, grad_out, grid=None, grad_g=None
     return _require().grid_scatter(grad, mark, touched, int(count), g, grad_out, grid, grad_g)
 
 
-def index_scatter(grad, mark, touched, count, index, values) -> int:
+def index_scatter(
+    grad: np.ndarray,
+    mark: np.ndarray,
+    touched: np.ndarray,
+    count: int,
+    index: npt.ArrayLike,
+    values: np.ndarray,
+) -> int:
     """Adds values (M, C) at flat vertex indices (M,) into the accumulator grad."""
     return _require().index_scatter(
         grad, mark, touched, int(count), np.ascontiguousarray(index, np.int64), values
@@ -542,22 +605,22 @@ def index_scatter(grad, mark, touched, count, index, values) -> int:
 
 
 def sparse_adam(
-    param,
-    m,
-    v,
-    grad,
-    mark,
-    touched,
-    count,
+    param: np.ndarray,
+    m: np.ndarray,
+    v: np.ndarray,
+    grad: np.ndarray,
+    mark: np.ndarray,
+    touched: np.ndarray,
+    count: int,
     *,
-    lr,
-    beta1,
-    beta2,
-    bias1,
-    bias2,
-    eps,
-    lo=-np.inf,
-    hi=np.inf,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    bias1: float,
+    bias2: float,
+    eps: float,
+    lo: float = -np.inf,
+    hi: float = np.inf,
 ) -> int:
     """Adam on the listed vertices' non-zero accumulated gradient entries of param (each
     clipped to [lo, hi]); clears the accumulator there. Returns the entries updated."""
@@ -587,19 +650,19 @@ def has_block_lookup() -> bool:
 
 
 def block_lookup(
-    pool,
-    slot,
-    points,
-    origin,
-    spacing,
-    shape,
-    fill,
-    outside,
-    clamp,
+    pool: np.ndarray,
+    slot: np.ndarray,
+    points: np.ndarray,
+    origin: Sequence[float],
+    spacing: float,
+    shape: Sequence[int],
+    fill: float,
+    outside: float,
+    clamp: bool,
     *,
-    want_index=False,
-    want_jac=False,
-):
+    want_index: bool = False,
+    want_jac: bool = False,
+) -> tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray], Optional[np.ndarray]]:
     """Trilinear lookups of a (C, S, side, side, side) float32 block pool at (N, 3) float32
     points through the (nbz, nby, nbx) int64 slot table (see the C docstring): returns out
     (N, C), and (flat (N, 8) int64, weight (N, 8)) with `want_index`, jac (N, C, 3) with
@@ -627,7 +690,15 @@ def block_lookup(
     return out, flat, weight, jac
 
 
-def block_scatter(grad, mark, touched, count, flat, weight, grad_out) -> int:
+def block_scatter(
+    grad: np.ndarray,
+    mark: np.ndarray,
+    touched: np.ndarray,
+    count: int,
+    flat: np.ndarray,
+    weight: np.ndarray,
+    grad_out: npt.ArrayLike,
+) -> int:
     """Adds the pool gradient of `block_lookup` (its flat indices and weights, the output's
     gradient (N, C)) into a sparse accumulator; returns the new count."""
     return _require().block_scatter(

@@ -13,10 +13,13 @@ Per-storage state that lives beside the field (the dense map's observed mask) is
 as `observed`: None for a field that keeps it itself.
 """
 
-from typing import Any, Callable, ClassVar, Optional, Protocol
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Optional, Protocol
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.nerf.blocks import RenderBlocks
 
 
 class CheckpointMismatch(ValueError):
@@ -45,6 +48,21 @@ class RenderSnapshot(Protocol):
     @property
     def has_observed(self) -> bool:
         """Whether the snapshot tells observed from unobserved space."""
+        ...
+
+    @property
+    def blocks(self) -> Optional["RenderBlocks"]:
+        """The render blocks the C kernel reads, or None: the dense arrays."""
+        ...
+
+    @property
+    def field_sdf(self) -> Optional[torch.Tensor]:
+        """A dense copy of the SDF as the field holds it (None on blocks)."""
+        ...
+
+    @property
+    def field_view(self) -> Any:
+        """The block field the snapshot reads (None for a dense field)."""
         ...
 
     def field_sdf_at(self, points: torch.Tensor) -> torch.Tensor:
@@ -95,7 +113,9 @@ class MapGrowth(Protocol):
 class KeyframeFusion(Protocol):
     """Online fusion of keyframes into a map (`NerfSlamCore`; the caller holds its lock)."""
 
-    def fuse(self, depth: np.ndarray, X_WC: np.ndarray, camera_config: Any, free_depth: float):
+    def fuse(
+        self, depth: np.ndarray, X_WC: np.ndarray, camera_config: Any, free_depth: float
+    ) -> None:
         """Fuses one (h, w) z-depth keyframe at pose `X_WC` into the SDF and marks what it
         observed (`free_depth` as in `train.fuse_frames`; no-return pixels open only what
         nothing observed)."""

@@ -12,13 +12,23 @@ min-depth query stop a ray at the boundary of the observed space, as at an obsta
 mapping carves each keyframe into the grid, so the region opens up as the robot observes it.
 """
 
+from typing import Optional, Sequence
+
 import numpy as np
 import torch
 
-from nerfcbf_drake.nerf.train import fuse_frames
+from nerfcbf_drake.nerf.train import DenseGrid, Frames, fuse_frames
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 
-def observed_from_frames(field, depths, poses, camera_config, observed=None, free_depth=0.0):
+def observed_from_frames(
+    field: DenseGrid,
+    depths: Frames,
+    poses: Frames,
+    camera_config: PinholeCameraConfig,
+    observed: Optional[torch.Tensor] = None,
+    free_depth: float = 0.0,
+) -> torch.Tensor:
     """Vertices of `field`'s SDF grid that depth frames observed, OR-ed into `observed`.
 
     Fuses the frames into a scratch grid of the same shape (the field itself is untouched)
@@ -51,13 +61,13 @@ def observed_from_frames(field, depths, poses, camera_config, observed=None, fre
     return seen if observed is None else (observed.to(seen.device) | seen)
 
 
-def pack_observed(observed):
+def pack_observed(observed: torch.Tensor) -> tuple[torch.Tensor, list[int]]:
     """(nz, ny, nx) bool tensor -> (uint8 bit-packed tensor, shape list) for a checkpoint."""
     bits = np.packbits(observed.detach().cpu().numpy().reshape(-1))
     return torch.from_numpy(bits), list(observed.shape)
 
 
-def unpack_observed(bits, shape):
+def unpack_observed(bits: torch.Tensor, shape: Sequence[int]) -> torch.Tensor:
     """Inverse of `pack_observed`."""
     n = int(np.prod(shape))
     flat = np.unpackbits(bits.cpu().numpy().astype(np.uint8))[:n]

@@ -18,7 +18,7 @@ tracker's or the predictor's lookups. CPU only, with the compiled kernel (`avail
 
 import contextlib
 import threading
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from nerfcbf_drake.nerf import kernel
 _active = threading.local()
 
 
-def available(device) -> bool:
+def available(device: str | torch.device) -> bool:
     """Whether sparse gradients can be used for grids on `device`."""
     return torch.device(device).type == "cpu" and kernel.has_sparse_grad()
 
@@ -54,7 +54,7 @@ class GridGradient:
         """The gradient as a (C, nz*ny*nx) array (a copy)."""
         return self.grad.reshape(self.grad.shape[0], -1).copy()
 
-    def clear(self):
+    def clear(self) -> None:
         """Zeroes what was accumulated (without an optimiser step)."""
         v = self.touched[: self.count]
         self.grad.reshape(self.grad.shape[0], -1)[:, v] = 0.0
@@ -66,10 +66,10 @@ class GradSink:
     """Per grid parameter, its `GridGradient` (made on first use; keep one sink per trainer so
     the accumulators are allocated once)."""
 
-    def __init__(self):
-        self._grads = {}
+    def __init__(self) -> None:
+        self._grads: dict[int, tuple[torch.Tensor, GridGradient]] = {}
 
-    def gradient(self, param, create=True) -> Optional[GridGradient]:
+    def gradient(self, param: torch.Tensor, create: bool = True) -> Optional[GridGradient]:
         entry = self._grads.get(id(param))
         if entry is None or entry[0] is not param:
             if not create:
@@ -78,25 +78,25 @@ class GradSink:
             self._grads[id(param)] = entry
         return entry[1]
 
-    def forget(self, param):
+    def forget(self, param: torch.Tensor) -> None:
         """Drops `param`'s accumulator (a parameter replaced by a larger one: a block field's
         grown pool)."""
         entry = self._grads.get(id(param))
         if entry is not None and entry[0] is param:
             del self._grads[id(param)]
 
-    def pending(self, param) -> int:
+    def pending(self, param: torch.Tensor) -> int:
         """Vertices of `param` holding gradient now."""
         grad = self.gradient(param, create=False)
         return 0 if grad is None else grad.count
 
-    def clear(self):
+    def clear(self) -> None:
         for _, grad in self._grads.values():
             grad.clear()
 
 
 @contextlib.contextmanager
-def collecting(sink: Optional[GradSink]):
+def collecting(sink: Optional[GradSink]) -> Iterator[Optional[GradSink]]:
     """Within: this thread's lookups of grid parameters add their gradient to `sink` (None:
     autograd's dense gradients, as outside)."""
     previous = getattr(_active, "sink", None)
@@ -174,12 +174,12 @@ class _GatherSparse(torch.autograd.Function):
         return None, None, None
 
 
-def sample(grid, g, sink):
+def sample(grid: torch.Tensor, g: torch.Tensor, sink: GradSink) -> torch.Tensor:
     """`F.grid_sample(grid, g, bilinear, border, align_corners=True)` with the gradient of
     `grid` added to `sink` (the gradient in `g` flows as usual)."""
     return _SampleSparse.apply(grid, g, sink)
 
 
-def gather(grid, index, sink):
+def gather(grid: torch.Tensor, index: torch.Tensor, sink: GradSink) -> torch.Tensor:
     """grid's values (M, C) at flat vertex indices (M,), the gradient added to `sink`."""
     return _GatherSparse.apply(grid, index, sink)

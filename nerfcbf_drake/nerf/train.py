@@ -16,13 +16,17 @@ mapping on keyframes.
 """
 
 from dataclasses import dataclass
+from typing import Any, Optional, Protocol, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
+from nerfcbf_drake.nerf.map_field import Growth, MapField
 from nerfcbf_drake.nerf.volume_render import pixel_rays_tensor, render_rays_train
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 
 @dataclass
@@ -60,6 +64,34 @@ class TrainConfig:
 # Voxels around a surface point within which `eikonal_near_surface` draws its vertices.
 EIKONAL_REACH = 3
 
+# N frames (depth images, poses, ...): one (N, ...) array or a sequence of N arrays.
+Frames = np.ndarray | Sequence[np.ndarray]
+
+
+class DenseGrid(Protocol):
+    """What `fuse_frames` and `observed.observed_from_frames` read and write of a dense field
+    (`field.SdfGridField`, which imports both modules: named by this protocol)."""
+
+    config: Any  # field.FieldConfig
+    origin: torch.Tensor  # (3,) world position of vertex (0, 0, 0).
+    sdf: torch.nn.Parameter  # (1, 1, nz, ny, nx) vertex SDF.
+    construct_bounds: tuple  # (lo, hi) lists the grid was built over (before padding).
+
+    def __init__(
+        self,
+        lo: Sequence[float] | np.ndarray,
+        hi: Sequence[float] | np.ndarray,
+        config: Any = None,
+        device: str | torch.device = "cpu",
+    ) -> None: ...
+
+    @property
+    def device(self) -> torch.device: ...
+
+    def vertex_points(self) -> torch.Tensor:
+        """(nz, ny, nx, 3) world coordinates of the grid's vertices."""
+        ...
+
 
 def _to_tensor(x, device, dtype=torch.float32):
     return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
@@ -67,16 +99,16 @@ def _to_tensor(x, device, dtype=torch.float32):
 
 @torch.no_grad()
 def fuse_frames(
-    field,
-    depths,
-    poses,
-    camera_config,
-    weights=None,
-    max_weight=64.0,
-    progress=None,
-    free_depth=0.0,
-    free_unseen_only=False,
-):
+    field: DenseGrid,
+    depths: Frames,
+    poses: Frames,
+    camera_config: PinholeCameraConfig,
+    weights: Optional[torch.Tensor] = None,
+    max_weight: float = 64.0,
+    progress: Any = None,
+    free_depth: float = 0.0,
+    free_unseen_only: bool = False,
+) -> torch.Tensor:
     """Projective truncated-SDF fusion of depth frames into the field's SDF grid.
 
     Args:
@@ -196,7 +228,15 @@ def _fuse_frames_c(
 class FrameSet:
     """RGB-D frames with poses, on the map's device, from which training rays are drawn."""
 
-    def __init__(self, depths, colors, poses, camera_config, device="cpu", excluded=None):
+    def __init__(
+        self,
+        depths: Frames,
+        colors: Frames,
+        poses: Frames,
+        camera_config: PinholeCameraConfig,
+        device: str | torch.device = "cpu",
+        excluded: Optional[np.ndarray] = None,
+    ):
         """`excluded`: optional (N, h, w) bool, pixels no ray is ever drawn from (a region
         left out of the scan: their colour must not train the field either)."""
         self.camera_config = camera_config
@@ -213,10 +253,10 @@ class FrameSet:
             if bool(self.excluded.all()):
                 raise ValueError("every pixel of the frames is excluded: nothing to train on")
 
-    def __len__(self):
+    def __len__(self) -> int:
         return self.depth.shape[0]
 
-    def add(self, depth, color, X_WC):
+    def add(self, depth: npt.ArrayLike, color: npt.ArrayLike, X_WC: npt.ArrayLike) -> None:
         """Appends one frame."""
         self.depth = torch.cat([self.depth, _to_tensor(depth, self.device).reshape(1, -1)])
         self.color = torch.cat(
@@ -226,7 +266,12 @@ class FrameSet:
         if self.excluded is not None:
             self.excluded = torch.cat([self.excluded, torch.zeros_like(self.excluded[:1])])
 
-    def sample(self, n, generator=None, frames=None):
+    def sample(
+        self,
+        n: int,
+        generator: Optional[torch.Generator] = None,
+        frames: Optional[Sequence[int] | torch.Tensor] = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """n random rays -> origins (n,3), dirs (n,3), depth (n,), rgb (n,3) in [0, 1]."""
         count = len(self) if frames is None else len(frames)
         f = torch.randint(0, count, (n,), device=self.device, generator=generator)
@@ -265,18 +310,27 @@ class LazyAdam:
     kept within it (the SDF's truncation band).
     """
 
-    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8, clip=None):
+    def __init__(
+        self,
+        params: Sequence[torch.Tensor],
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        clip: Optional[tuple[float, float]] = None,
+    ):
         self.params = list(params)
         self.lr, self.betas, self.eps, self.clip = lr, betas, eps, clip
-        self.state = [(torch.zeros_like(p), torch.zeros_like(p)) for p in self.params]
+        self.state: list[tuple[torch.Tensor, ...]] = [
+            (torch.zeros_like(p), torch.zeros_like(p)) for p in self.params
+        ]
         self.steps = 0
 
-    def zero_grad(self):
+    def zero_grad(self) -> None:
         for p in self.params:
             p.grad = None
 
     @torch.no_grad()
-    def step(self, sink=None):
+    def step(self, sink: Optional[sparse_grad.GradSink] = None) -> int:
         """One update; returns how many entries it changed."""
         self.steps += 1
         b1, b2 = self.betas
@@ -334,7 +388,13 @@ class MapTrainer:
     Adam's; the field draws the eikonal term's vertices (`MapField.eikonal_values`) and
     refuses what it cannot train (`MapField.check_trainable`)."""
 
-    def __init__(self, field, config=None, seed=0, seeded_ray_samples=False):
+    def __init__(
+        self,
+        field: MapField,
+        config: Optional[TrainConfig] = None,
+        seed: int = 0,
+        seeded_ray_samples: bool = False,
+    ):
         """`seeded_ray_samples`: the renderer's stratified ray samples come from this
         trainer's seeded generator too, not torch's global RNG (online mapping: an episode
         must not depend on what the process drew before; the map build seeds the global RNG
@@ -359,11 +419,11 @@ class MapTrainer:
         self.optimizer = torch.optim.Adam(field.decoder.parameters(), lr=c.lr_decoder)
         self.generator = torch.Generator(device=field.device)
         self.generator.manual_seed(seed)
-        self._guide = None
+        self._guide: Optional[FastDepthRenderer] = None
         self._steps = 0
 
     @torch.no_grad()
-    def follow_growth(self, growth):
+    def follow_growth(self, growth: Growth) -> None:
         """Carries the grid optimisers' moments along a growth of the map
         (`map_field.Growth.carry`: moved with a dense map's window, entries that entered at
         zero; a block map's pools stay in place, `follow_pool` takes new slots). The step
@@ -377,7 +437,7 @@ class MapTrainer:
         self._guide = None  # A renderer of the map before it grew.
 
     @torch.no_grad()
-    def follow_pool(self):
+    def follow_pool(self) -> None:
         """Takes the field's parameters as the grid optimisers' where they changed (a block
         field's grown pools after fusion allocated blocks, `BlockSdfField.sync`; a dense
         grid's never change), the SDF's and the colour's: slots keep their index, so the
@@ -406,7 +466,9 @@ class MapTrainer:
                 self.sink.forget(old)
             opt.params[0], opt.state[0] = p, tuple(moments)
 
-    def step(self, frames, frame_indices=None):
+    def step(
+        self, frames: FrameSet, frame_indices: Optional[Sequence[int] | torch.Tensor] = None
+    ) -> dict[str, float]:
         """One optimisation step on a random batch of rays; returns the loss terms (floats)."""
         c, field = self.config, self.field
         self.follow_pool()

@@ -21,19 +21,27 @@ Depth conventions (as Drake's sensor): accumulated opacity below `HIT_OPACITY` r
 (nothing hit), beyond `depth_max` +inf, nearer than `depth_min` 0.
 """
 
+from typing import Optional
+
+import numpy.typing as npt
 import torch
 import torch.nn.functional as F
+
+from nerfcbf_drake.nerf.map_field import MapField
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 HIT_OPACITY = 0.5  # A ray counts as hitting a surface once half of it has terminated.
 
 
-def pixel_rays_tensor(camera_config, device="cpu"):
+def pixel_rays_tensor(
+    camera_config: PinholeCameraConfig, device: str | torch.device = "cpu"
+) -> torch.Tensor:
     """(h*w, 3) float32 camera-frame ray directions with unit z."""
     rays = camera_config.pixel_rays().reshape(-1, 3)
     return torch.as_tensor(rays, dtype=torch.float32, device=device)
 
 
-def world_rays(X_WC, rays_c):
+def world_rays(X_WC: torch.Tensor, rays_c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Camera poses (N, 4, 4) and camera rays (P, 3) -> origins (N, 1, 3), directions (N, P, 3)."""
     R = X_WC[:, :3, :3]
     origins = X_WC[:, None, :3, 3]
@@ -50,13 +58,13 @@ def _centroid_antiderivative(s, beta):
     return s * torch.sigmoid(s / beta) - beta * F.softplus(s / beta)
 
 
-def segment_alpha(s0, s1, beta):
+def segment_alpha(s0: torch.Tensor, s1: torch.Tensor, beta: float) -> torch.Tensor:
     """NeuS opacity of segments whose SDF runs s0 -> s1: (Phi(s0) - Phi(s1)) / Phi(s0), >= 0."""
     c0, c1 = _logistic_cdf(s0, beta), _logistic_cdf(s1, beta)
     return ((c0 - c1) / c0.clamp_min(1e-10)).clamp(0.0, 1.0)
 
 
-def segment_fraction(s0, s1, beta):
+def segment_fraction(s0: torch.Tensor, s1: torch.Tensor, beta: float) -> torch.Tensor:
     """Where, as a fraction of the segment, its weight is centred (exact for a linear SDF).
 
     The NeuS weight along a ray through a plane is the logistic pdf of the SDF; its centroid
@@ -71,7 +79,9 @@ def segment_fraction(s0, s1, beta):
     return torch.where(ok, frac.clamp(0.0, 1.0), torch.full_like(ds, 0.5))
 
 
-def composite(t, sdf, beta):
+def composite(
+    t: torch.Tensor, sdf: torch.Tensor, beta: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Weights of the segments between sorted samples (NeuS quadrature).
 
     For a ray through a surface the transmittance is Phi(sdf) with Phi the logistic CDF of
@@ -96,7 +106,9 @@ def composite(t, sdf, beta):
     return weights, centre, survive[:, -1]
 
 
-def finalize_depth(depth, acc, camera_config):
+def finalize_depth(
+    depth: torch.Tensor, acc: torch.Tensor, camera_config: PinholeCameraConfig
+) -> torch.Tensor:
     """Applies the sensor conventions: no hit or beyond range -> inf, too near -> 0."""
     inf = torch.full_like(depth, float("inf"))
     depth = torch.where((acc < HIT_OPACITY) | ~torch.isfinite(depth), inf, depth)
@@ -136,7 +148,13 @@ def _flat_world_rays(field, X_WC, camera_config):
 
 
 @torch.no_grad()
-def render_depth_full(field, X_WC, camera_config, step=0.003, chunk=512):
+def render_depth_full(
+    field: MapField,
+    X_WC: npt.ArrayLike,
+    camera_config: PinholeCameraConfig,
+    step: float = 0.003,
+    chunk: int = 512,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Reference renderer: uniform samples every `step` (in z, meters) over the grid box.
 
     Returns (N, h, w) float32 z-depth with the sensor conventions, and (N, h, w) opacity.
@@ -186,7 +204,13 @@ def _sample_pdf(edges, weights, n_samples):
 
 
 @torch.no_grad()
-def render_depth_nice(field, X_WC, camera_config, n_uniform=32, n_importance=16):
+def render_depth_nice(
+    field: MapField,
+    X_WC: npt.ArrayLike,
+    camera_config: PinholeCameraConfig,
+    n_uniform: int = 32,
+    n_importance: int = 16,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Naive NICE-SLAM-style renderer: 32 uniform + 16 importance samples per ray.
 
     Samples span [near_clip, depth_max] like a renderer without empty-space knowledge.
@@ -210,24 +234,24 @@ def render_depth_nice(field, X_WC, camera_config, n_uniform=32, n_importance=16)
 
 
 def render_rays_train(
-    field,
-    origins,
-    dirs,
-    depth_gt,
-    n_free=8,
-    n_surface=16,
-    radius=0.08,
-    near=0.05,
-    far=8.0,
-    with_color=True,
-    guide_depth=None,
-    n_guided=0,
-    generator=None,
-):
+    field: MapField,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    depth_gt: torch.Tensor,
+    n_free: int = 8,
+    n_surface: int = 16,
+    radius: float = 0.08,
+    near: float = 0.05,
+    far: float = 8.0,
+    with_color: bool = True,
+    guide_depth: Optional[torch.Tensor] = None,
+    n_guided: int = 0,
+    generator: Optional[torch.Generator] = None,
+) -> dict:
     """Depth-guided stratified sampling and rendering of training rays.
 
     Args:
-        field: SdfGridField.
+        field: the map's field (`map_field.MapField`).
         origins, dirs: (R, 3) world ray origins and unit-z directions.
         depth_gt: (R,) observed z-depth (inf or 0 where the sensor saw nothing valid).
         n_free: stratified samples between `near` and the surface band.
