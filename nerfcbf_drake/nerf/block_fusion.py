@@ -22,6 +22,7 @@ peak memory is the pools plus one scratch tile per thread and one being packed.
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any, Optional
 
 import numpy as np
 import torch
@@ -29,6 +30,8 @@ from tqdm import tqdm
 
 from nerfcbf_drake.nerf import kernel
 from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid
+from nerfcbf_drake.nerf.train import Frames
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 DEFAULT_TILE = 8  # blocks per tile edge: 64 vertices (2.6 m at 4 cm), 2 MB of scratch.
 
@@ -43,7 +46,14 @@ class FusionStats:
     new_blocks: int  # blocks allocated.
 
 
-def frustum_boxes(depths, poses, camera_config, truncation, free_depth=0.0, fars=None):
+def frustum_boxes(
+    depths: Frames,
+    poses: Frames,
+    camera_config: PinholeCameraConfig,
+    truncation: float,
+    free_depth: float = 0.0,
+    fars: Optional[np.ndarray] = None,
+) -> np.ndarray:
     """(N, 2, 3) world boxes of the vertices each frame's fusion can change (the C kernel's
     frustum box: to the farthest valid depth, or `free_depth` where a pixel returned nothing,
     plus one truncation); an all-invalid frame gets an empty box (lo > hi). `fars`: an
@@ -127,9 +137,9 @@ def _tiles_of_frames(grid, boxes, tile, poses, camera_config, fars):
 
 def fuse_blocks(
     grid: BlockGrid,
-    depths,
-    poses,
-    camera_config,
+    depths: Frames,
+    poses: Frames,
+    camera_config: PinholeCameraConfig,
     *,
     max_weight: float = 64.0,
     free_depth: float = 0.0,
@@ -150,28 +160,16 @@ def fuse_blocks(
         threads: tiles fused at once.
         progress: a tqdm bar over the tiles.
     """
-    if grid.device.type != "cpu":
-        raise ValueError(f"fuse_blocks: the block grid must be on the CPU, not {grid.device}")
-    if not kernel.available():
-        raise RuntimeError(
-            "fuse_blocks needs the compiled kernel (python setup.py build_ext --inplace)"
-        )
-    if tile < 1 or threads < 1:
-        raise ValueError(f"fuse_blocks: tile and threads must be >= 1, got {tile}, {threads}")
-    if len(depths) != len(poses):
-        raise ValueError(f"fuse_blocks: {len(depths)} depth images but {len(poses)} poses")
-    t = grid.truncation
+    _check_fusion(grid, depths, poses, tile, threads)
     grid.ensure_weights()  # Dropped after a build: 1 per observed vertex.
     fars = np.zeros(len(depths))
-    boxes = frustum_boxes(depths, poses, camera_config, t, free_depth, fars)
+    boxes = frustum_boxes(depths, poses, camera_config, grid.truncation, free_depth, fars)
     tiles = _tiles_of_frames(grid, boxes, tile, poses, camera_config, fars)
     c = camera_config
-    origin = tuple(float(v) for v in grid.origin.cpu().numpy().astype(np.float64))
-    nbx, nby, nbz = grid.block_shape
     settings = dict(
-        origin=origin,
+        origin=tuple(float(v) for v in grid.origin.cpu().numpy().astype(np.float64)),
         voxel_size=grid.voxel_size,
-        truncation=t,
+        truncation=grid.truncation,
         max_weight=float(max_weight),
         fx=c.fx,
         fy=c.fy,
@@ -182,15 +180,57 @@ def fuse_blocks(
         free_unseen_only=free_unseen_only,
         full=grid.shape,
     )
-    depths = [np.ascontiguousarray(d, np.float32) for d in depths]
-    poses = [np.ascontiguousarray(X, np.float64) for X in poses]
+    frames = (
+        [np.ascontiguousarray(d, np.float32) for d in depths],
+        [np.ascontiguousarray(X, np.float64) for X in poses],
+        fars,
+    )
+    before = grid.allocated
+    _fuse_tiles(grid, tiles, tile, frames, settings, threads, progress)
+    return FusionStats(
+        frames=len(depths),
+        tiles=len(tiles),
+        calls=sum(len(v) for v in tiles.values()),
+        new_blocks=grid.allocated - before,
+    )
 
-    def block_range(key):
+
+def _check_fusion(grid: BlockGrid, depths: Frames, poses: Frames, tile: int, threads: int) -> None:
+    """Raises for what `fuse_blocks` cannot do: a grid off the CPU, no compiled kernel, bad
+    tile or thread counts, as many poses as depth images."""
+    if grid.device.type != "cpu":
+        raise ValueError(f"fuse_blocks: the block grid must be on the CPU, not {grid.device}")
+    if not kernel.available():
+        raise RuntimeError(
+            "fuse_blocks needs the compiled kernel (python setup.py build_ext --inplace)"
+        )
+    if tile < 1 or threads < 1:
+        raise ValueError(f"fuse_blocks: tile and threads must be >= 1, got {tile}, {threads}")
+    if len(depths) != len(poses):
+        raise ValueError(f"fuse_blocks: {len(depths)} depth images but {len(poses)} poses")
+
+
+def _fuse_tiles(
+    grid: BlockGrid,
+    tiles: dict[tuple[int, int, int], list[int]],
+    tile: int,
+    frames: tuple[list[np.ndarray], list[np.ndarray], np.ndarray],
+    settings: dict[str, Any],
+    threads: int,
+    progress: bool,
+) -> None:
+    """Fuses each tile's frames (`frames`: depths, poses and far z-depths) into a scratch tile
+    on `threads` threads and packs the tiles back into `grid` in key order (`settings`: the
+    kernel's, `kernel.fuse_depth`)."""
+    depths, poses, fars = frames
+    nbx, nby, nbz = grid.block_shape
+
+    def block_range(key: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
         b0 = np.array(key) * tile  # (bz, by, bx)
         b1 = np.minimum(b0 + tile, (nbz, nby, nbx))
         return b0, b1
 
-    def fuse_tile(key):
+    def fuse_tile(key: tuple[int, int, int]) -> tuple[tuple, np.ndarray, np.ndarray]:
         b0, b1 = block_range(key)
         sdf, weight = _unpack(grid, b0, b1)
         offset = (int(b0[2]) * BLOCK, int(b0[1]) * BLOCK, int(b0[0]) * BLOCK)
@@ -200,7 +240,6 @@ def fuse_blocks(
             )
         return key, sdf, weight
 
-    before = grid.allocated
     keys = sorted(tiles)
     bar = tqdm(total=len(keys), desc="fuse (blocks)", disable=not progress)
     try:
@@ -217,12 +256,6 @@ def fuse_blocks(
                 bar.update(1)
     finally:
         bar.close()
-    return FusionStats(
-        frames=len(depths),
-        tiles=len(keys),
-        calls=sum(len(v) for v in tiles.values()),
-        new_blocks=grid.allocated - before,
-    )
 
 
 def _unpack(grid, b0, b1):

@@ -27,9 +27,11 @@ dense map's snapshot (`FastRenderConfig.storage = "blocks"`). A dense map's wind
 leaves it in `nerf.window.BlockArchive` (an unbounded lattice without a query).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Iterator, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from scipy.ndimage import maximum_filter
 
@@ -63,13 +65,20 @@ class BlockGrid:
         device: torch device of the pool and tables.
     """
 
-    def __init__(self, origin, voxel_size, shape, truncation, device="cpu"):
+    def __init__(
+        self,
+        origin: npt.ArrayLike | torch.Tensor,
+        voxel_size: float,
+        shape: Sequence[int],
+        truncation: float,
+        device: str | torch.device = "cpu",
+    ):
         self.origin = torch.as_tensor(np.asarray(origin, np.float32), device=device)
         self.voxel_size = float(voxel_size)
         self.shape = tuple(int(n) for n in shape)
         self.truncation = float(truncation)
         nbx, nby, nbz = (-(-n // BLOCK) for n in self.shape)
-        self.block_shape = (nbx, nby, nbz)
+        self.block_shape: tuple[int, ...] = (nbx, nby, nbz)
         # Table and states in (z, y, x) order, like the dense grid's (nz, ny, nx).
         self.slot = torch.full((nbz, nby, nbx), -1, dtype=torch.int64, device=device)
         self.state = torch.zeros((nbz, nby, nbx), dtype=torch.uint8, device=device)
@@ -79,11 +88,14 @@ class BlockGrid:
         # and one per free block (the least of its vertices' when it was found free). None
         # once dropped (`drop_weights`: a trained or loaded map): 1 per observed vertex then,
         # made again when fusion next needs them.
-        self.weight = torch.zeros((0, BLOCK, BLOCK, BLOCK), dtype=torch.float32, device=device)
+        self.weight: Optional[torch.Tensor] = torch.zeros(
+            (0, BLOCK, BLOCK, BLOCK), dtype=torch.float32, device=device
+        )
         self.block_weight = torch.zeros((nbz, nby, nbx), dtype=torch.float32, device=device)
+        self._pools: Optional[tuple[torch.Tensor, ...]] = None
 
     @property
-    def device(self):
+    def device(self) -> torch.device:
         return self.slot.device
 
     @property
@@ -92,7 +104,15 @@ class BlockGrid:
 
     # -- building -----------------------------------------------------------------------
     @classmethod
-    def from_dense(cls, sdf, observed, origin, voxel_size, truncation, weights=None):
+    def from_dense(
+        cls,
+        sdf: npt.ArrayLike | torch.Tensor,
+        observed: npt.ArrayLike | torch.Tensor,
+        origin: npt.ArrayLike | torch.Tensor,
+        voxel_size: float,
+        truncation: float,
+        weights: Optional[npt.ArrayLike | torch.Tensor] = None,
+    ) -> "BlockGrid":
         """The block grid of a dense (nz, ny, nx) SDF and its observed mask (torch or numpy),
         with fusion's (nz, ny, nx) `weights` if given (else 1 per observed vertex).
 
@@ -148,7 +168,7 @@ class BlockGrid:
         grid.block_weight = torch.where(grid.state == FREE, least, torch.zeros_like(least))
         return grid
 
-    def allocate(self, blocks) -> torch.Tensor:
+    def allocate(self, blocks: npt.ArrayLike | torch.Tensor) -> torch.Tensor:
         """Allocates the (n, 3) (bx, by, bz) blocks not allocated yet (their vertices start as
         their state read: +truncation observed if free, -truncation unobserved if unknown);
         returns the slots of all n blocks."""
@@ -162,6 +182,7 @@ class BlockGrid:
             n0, n = self.allocated, len(fresh)
             self.ensure_weights()
             self._reserve(n0 + n)
+            assert self._pools is not None  # `_reserve` made them.
             self.sdf = self._pools[0][: n0 + n]
             self.observed = self._pools[1][: n0 + n]
             self.weight = self._pools[2][: n0 + n]
@@ -174,13 +195,13 @@ class BlockGrid:
             self.state[fz, fy, fx] = ALLOCATED
         return self.slot[bz, by, bx]
 
-    def drop_weights(self):
+    def drop_weights(self) -> None:
         """Frees the per-vertex fusion weights (4 bytes a vertex of the allocated blocks):
         a map that is only trained, rendered and tracked on does not read them."""
         self.weight = None
         self._pools = None
 
-    def ensure_weights(self, prior: float = 1.0):
+    def ensure_weights(self, prior: float = 1.0) -> torch.Tensor:
         """The per-vertex weights, made from the observed bits (`prior` per observed vertex)
         if they were dropped."""
         if self.weight is None:
@@ -201,7 +222,7 @@ class BlockGrid:
         out.weight, out._pools = None, None
         return out
 
-    def extend(self, low, high):
+    def extend(self, low: npt.ArrayLike, high: npt.ArrayLike) -> None:
         """Grows the box by whole blocks: `low` (bx, by, bz) blocks before its first, `high`
         after its last (non-negative ints). The new blocks are unknown; allocated blocks keep
         their slots (the pool is untouched) and the origin moves back by 8 `low` voxels. A
@@ -292,7 +313,9 @@ class BlockGrid:
             buffer[: p.shape[0]] = p
 
     # -- reading ------------------------------------------------------------------------
-    def vertex_values(self, ijk, pool=None):
+    def vertex_values(
+        self, ijk: npt.ArrayLike | torch.Tensor, pool: Optional[torch.Tensor] = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """SDF values and observed bits of (..., 3) integer vertex indices (i, j, k) inside
         the virtual grid; `pool` replaces `self.sdf` (a differentiable copy, e.g.)."""
         pool = self.sdf if pool is None else pool
@@ -316,7 +339,7 @@ class BlockGrid:
         observed = torch.where(has, stored_obs, state == FREE)
         return values, observed
 
-    def query(self, points, pool=None):
+    def query(self, points: torch.Tensor, pool: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Trilinear SDF at (..., 3) world points -> (...), reading what the dense grid with
         its unobserved vertices made solid reads (`depth_renderer.solid_unobserved`); points
         outside the grid read +truncation (as `SdfGridField.query_sdf`). Differentiable in
@@ -344,7 +367,7 @@ class BlockGrid:
         out = torch.where(inside, out, torch.full_like(out, self.truncation))
         return out.reshape(shape)
 
-    def to_dense(self):
+    def to_dense(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(sdf, observed): the (nz, ny, nx) dense SDF (unobserved vertices at the stored value
         of their block, -truncation in unknown blocks) and its observed mask."""
         nx, ny, nz = self.shape
@@ -501,7 +524,9 @@ def _share_constant_blocks(rows, dtype, side):
     return table, pool.reshape(-1, side, side, side)
 
 
-def _tiles(lo, hi, tile):
+def _tiles(
+    lo: npt.ArrayLike, hi: npt.ArrayLike, tile: int
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """(lo, hi) block ranges of `tile`-block tiles covering lo .. hi - 1."""
     lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
     for z in range(int(lo[0]), int(hi[0]), tile):
@@ -559,6 +584,141 @@ def _affected_blocks(previous, grid, closed, band, cap, slot, state):
     return affected
 
 
+def _block_constants(
+    grid: BlockGrid, slot: np.ndarray, state: np.ndarray, solid: np.ndarray, closed: np.ndarray
+) -> np.ndarray:
+    """(nbz, nby, nbx) float32: the constant value of each block as the renderer reads it
+    (`solid`: the pool with unobserved vertices at -truncation), NaN where it is not constant;
+    blocks holding a vertex of a closed face's outer layer read -truncation there."""
+    nx, ny, nz = grid.shape
+    t = grid.truncation
+    nbx, nby, nbz = grid.block_shape
+    const = np.where(state == FREE, np.float32(t), np.float32(-t)).astype(np.float32)
+    have = slot >= 0
+    if have.any():
+        flat = solid.reshape(len(solid), -1)
+        same = (flat == flat[:, :1]).all(1)
+        const[have] = np.where(same[slot[have]], flat[slot[have], 0], np.nan)
+    on_face = np.zeros(const.shape, bool)
+    for axis, (n, _nb) in enumerate(((nx, nbx), (ny, nby), (nz, nbz))):
+        dim = 2 - axis  # (z, y, x) tables
+        for side, b in ((0, 0), (1, (n - 1) // BLOCK)):
+            if closed[axis][side]:
+                index: list[slice | int] = [slice(None)] * 3
+                index[dim] = b
+                on_face[tuple(index)] = True
+    const[on_face & ~(const == -t)] = np.nan
+    return const
+
+
+def _uniform_blocks(const: np.ndarray) -> np.ndarray:
+    """(nbz, nby, nbx) bool: the blocks whose 9^3 render slot holds one value: constant, and so
+    are their +x, +y, +z neighbours, whose first layer the slot reaches (past the grid's end:
+    its own last layer, the edge copy the kernel never reads)."""
+
+    def shifted(a: np.ndarray, dz: int, dy: int, dx: int) -> np.ndarray:
+        pad = np.pad(a, ((0, dz), (0, dy), (0, dx)), mode="edge")
+        return pad[dz:, dy:, dx:]
+
+    uniform = ~np.isnan(const)
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                if dz or dy or dx:
+                    other = shifted(const, dz, dy, dx)
+                    uniform &= other == const
+    return uniform
+
+
+def _sdf_table(
+    const: np.ndarray, uniform: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(values, table, own, pool) of the SDF: the distinct constants of the uniform blocks,
+    each one shared pool slot, then one slot per other block ((K, 3) `own` (bz, by, bx), in
+    table order); the pool's own slots are left to fill."""
+    values = np.unique(const[uniform])
+    table = np.empty(const.shape, np.int32)
+    table[uniform] = np.searchsorted(values, const[uniform])
+    own = np.argwhere(~uniform)  # (K, 3) (bz, by, bx)
+    table[~uniform] = len(values) + np.arange(len(own))
+    pool = np.empty((len(values) + len(own), BLOCK + 1, BLOCK + 1, BLOCK + 1), np.float32)
+    pool[: len(values)] = values[:, None, None, None]
+    return values, table, own, pool
+
+
+def _reuse_slots(
+    before: "RenderBlocks",
+    affected: np.ndarray,
+    own: np.ndarray,
+    shared: int,
+    sdf_pool: np.ndarray,
+    own_active: np.ndarray,
+) -> Optional[np.ndarray]:
+    """Copies the SDF slots and cell activities of the `own` blocks that `affected` leaves
+    alone from `before` (slots past the `shared` constants of the new pool); returns the
+    rows of `own` still to build, or None where an unaffected block shared a constant slot
+    before (nothing can be reused)."""
+    keep = ~affected[tuple(own.T)]
+    old_slot = before.sdf_table[tuple(own[keep].T)].astype(np.int64)
+    assert before._sdf_values is not None and before._own_active is not None
+    first = len(before._sdf_values)
+    if (old_slot < first).any():
+        return None
+    sdf_pool[shared + np.flatnonzero(keep)] = before.sdf_pool[old_slot]
+    own_active[keep] = before._own_active[old_slot - first]
+    return np.flatnonzero(~keep)
+
+
+def _skip_blocks(
+    block_active: np.ndarray,
+    own: np.ndarray,
+    own_active: np.ndarray,
+    cells: tuple[int, int, int],
+    cap: int,
+    affected: Optional[np.ndarray],
+    previous: Optional[tuple["RenderBlocks", BlockGrid]],
+) -> "_SkipTable":
+    """The skip grid's blocks over the (nz-1, ny-1, nx-1) `cells`: in full, or with `affected`
+    (blocks changed since `previous`) only the cells within the cap of them, the rest kept
+    from the previous table. Regions no active cell reaches within the cap read `cap`."""
+    cell_blocks = np.array([-(-c // BLOCK) for c in cells])
+    kz, ky, kx = (int(b) for b in cell_blocks)
+    halo = -(-cap // BLOCK)
+    own_index = -np.ones(block_active.shape, np.int64)
+    own_index[tuple(own.T)] = np.arange(len(own))
+    # Blocks within the cap of an active cell: elsewhere every cell reads `cap`.
+    any_active = block_active.copy()
+    any_active[tuple(own.T)] = own_active.reshape(len(own), -1).any(1)
+    reach = _dilate(any_active[:kz, :ky, :kx], halo)
+
+    def put(skip: _SkipTable, lo_: np.ndarray, hi_: np.ndarray) -> None:
+        box = tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))
+        if reach[box].any():
+            skip.put(lo_, _skip_region(block_active, own_index, own_active, cells, cap, lo_, hi_))
+        else:
+            skip.put(lo_, np.full(tuple(hi_ - lo_) + (BLOCK,) * 3, cap, np.uint8))
+
+    if affected is None:
+        skip = _SkipTable(tuple(cell_blocks))
+        for lo_, hi_ in _tiles(np.zeros(3, np.int64), cell_blocks, _skip_tile(cell_blocks, halo)):
+            put(skip, lo_, hi_)
+        return skip
+    assert previous is not None
+    # Cells whose capped distance can change: within the cap of an affected block.
+    skip = _SkipTable(tuple(cell_blocks), previous[0])
+    near = _dilate(affected[:kz, :ky, :kx], halo)
+    hit = np.argwhere(near)
+    if len(hit):
+        lo, hi = hit.min(0), hit.max(0) + 1
+        # Tiles of 8 blocks: the affected blocks of a few keyframes lie scattered over their
+        # views, and one region around all of them is mostly unchanged.
+        for lo_, hi_ in _tiles(lo, hi, BLOCK):
+            if near[tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))].any():
+                put(skip, lo_, hi_)
+    skip.compact()
+    return skip
+
+
 @dataclass
 class RenderBlocks:
     """What the C renderer and min-depth query read in place of a dense snapshot
@@ -579,9 +739,19 @@ class RenderBlocks:
     sdf_pool: np.ndarray  # (n, 9, 9, 9) float32, (k, j, i) from the block's first vertex.
     skip_table: np.ndarray  # the same over the (nz-1, ny-1, nx-1) cells.
     skip_pool: np.ndarray  # (m, 8, 8, 8) uint8.
+    # What an update from these blocks reuses (`from_grid` sets them; None from `from_dense`):
+    # the shared SDF constants, the cell activities of the other blocks, the skip pool's
+    # shared slots (value -> slot) and the settings they were built with.
+    _sdf_values: Optional[np.ndarray] = field(default=None, init=False, repr=False, compare=False)
+    _own_active: Optional[np.ndarray] = field(default=None, init=False, repr=False, compare=False)
+    _skip_constant: Optional[np.ndarray] = field(
+        default=None, init=False, repr=False, compare=False
+    )
+    _settings: Optional[tuple] = field(default=None, init=False, repr=False, compare=False)
+    updated: bool = field(default=False, init=False, compare=False)  # `from_grid`'s update.
 
     @classmethod
-    def from_dense(cls, sdf, skip) -> "RenderBlocks":
+    def from_dense(cls, sdf: npt.ArrayLike, skip: npt.ArrayLike) -> "RenderBlocks":
         """The blocks of a (nz, ny, nx) float32 snapshot SDF and its (nz-1, ny-1, nx-1) uint8
         skip grid (`depth_renderer.build_skip_grid`)."""
         sdf = np.asarray(sdf, np.float32)
@@ -604,7 +774,12 @@ class RenderBlocks:
 
     @classmethod
     def from_grid(
-        cls, grid: "BlockGrid", band: float, cap: int, closed_faces=None, previous=None
+        cls,
+        grid: "BlockGrid",
+        band: float,
+        cap: int,
+        closed_faces: Optional[npt.ArrayLike] = None,
+        previous: Optional[tuple["RenderBlocks", "BlockGrid"]] = None,
     ) -> "RenderBlocks":
         """The render blocks of a `BlockGrid`, without a dense copy of it: what the renderer
         reads of the dense grid it stands for (unobserved vertices solid, the outermost
@@ -623,130 +798,49 @@ class RenderBlocks:
         in full.
         """
         nx, ny, nz = grid.shape
-        t = grid.truncation
-        nbx, nby, nbz = grid.block_shape
         closed = np.zeros((3, 2), bool) if closed_faces is None else np.asarray(closed_faces, bool)
         slot = grid.slot.cpu().numpy()
         state = grid.state.cpu().numpy()
         pool = grid.sdf.detach().cpu().numpy()
         observed = grid.observed.cpu().numpy()
-        solid = np.where(observed, pool, np.float32(-t)).astype(np.float32)  # (S, 8, 8, 8)
-
-        # The constant value of each block as the renderer reads it (NaN: not constant).
-        const = np.where(state == FREE, np.float32(t), np.float32(-t)).astype(np.float32)
-        have = slot >= 0
-        if have.any():
-            flat = solid.reshape(len(solid), -1)
-            same = (flat == flat[:, :1]).all(1)
-            const[have] = np.where(same[slot[have]], flat[slot[have], 0], np.nan)
-        # Blocks holding a vertex of a closed face's outer layer read -t there.
-        on_face = np.zeros(const.shape, bool)
-        for axis, (n, _nb) in enumerate(((nx, nbx), (ny, nby), (nz, nbz))):
-            dim = 2 - axis  # (z, y, x) tables
-            for side, b in ((0, 0), (1, (n - 1) // BLOCK)):
-                if closed[axis][side]:
-                    index = [slice(None)] * 3
-                    index[dim] = b
-                    on_face[tuple(index)] = True
-        const[on_face & ~(const == -t)] = np.nan
-
-        # A block's 9^3 slot reaches the first layer of its +x, +y, +z neighbours (past the
-        # grid's end: its own last layer, the edge copy the kernel never reads).
-        def shifted(a, dz, dy, dx):
-            pad = np.pad(a, ((0, dz), (0, dy), (0, dx)), mode="edge")
-            return pad[dz:, dy:, dx:]
-
-        uniform = ~np.isnan(const)
-        for dz in (0, 1):
-            for dy in (0, 1):
-                for dx in (0, 1):
-                    if dz or dy or dx:
-                        other = shifted(const, dz, dy, dx)
-                        uniform &= other == const
-        # SDF pool: the distinct constants, then one slot per other block.
-        values = np.unique(const[uniform])
-        table = np.empty(const.shape, np.int32)
-        table[uniform] = np.searchsorted(values, const[uniform])
-        own = np.argwhere(~uniform)  # (K, 3) (bz, by, bx)
-        table[~uniform] = len(values) + np.arange(len(own))
-        sdf_pool = np.empty((len(values) + len(own), BLOCK + 1, BLOCK + 1, BLOCK + 1), np.float32)
-        sdf_pool[: len(values)] = values[:, None, None, None]
+        solid = np.where(observed, pool, np.float32(-grid.truncation)).astype(np.float32)
+        const = _block_constants(grid, slot, state, solid, closed)
+        uniform = _uniform_blocks(const)
+        values, table, own, sdf_pool = _sdf_table(const, uniform)
         # Cell activity per block (cell blocks over the (nz-1, ny-1, nx-1) cells lie on the
         # vertex blocks): constant in uniform blocks, per cell in the others.
-        kx, ky, kz = -(-(nx - 1) // BLOCK), -(-(ny - 1) // BLOCK), -(-(nz - 1) // BLOCK)
-        block_active = np.zeros((nbz, nby, nbx), bool)
+        block_active = np.zeros(const.shape, bool)
         block_active[uniform] = values[table[uniform]] <= band
         own_active = np.zeros((len(own), BLOCK, BLOCK, BLOCK), bool)
-        own_index = -np.ones(const.shape, np.int64)
-        own_index[tuple(own.T)] = np.arange(len(own))
-
         affected = None
         if previous is not None:
             affected = _affected_blocks(previous, grid, closed, band, cap, slot, state)
         todo = np.arange(len(own))
         if affected is not None:
-            before, _ = previous
-            keep = ~affected[tuple(own.T)]
-            old_slot = before.sdf_table[tuple(own[keep].T)].astype(np.int64)
-            first = len(before._sdf_values)
-            if (old_slot < first).any():
+            assert previous is not None
+            rest = _reuse_slots(previous[0], affected, own, len(values), sdf_pool, own_active)
+            if rest is None:
                 affected = None  # Unchanged but shared before: cannot be (rebuild in full).
             else:
-                sdf_pool[len(values) + np.flatnonzero(keep)] = before.sdf_pool[old_slot]
-                own_active[keep] = before._own_active[old_slot - first]
-                todo = np.flatnonzero(~keep)
+                todo = rest
         if len(todo):
             from nerfcbf_drake.nerf import kernel
 
             rows, active = kernel.block_slots(
-                slot, state, solid, own[todo], (nx, ny, nz), t, band, closed, FREE
+                slot, state, solid, own[todo], (nx, ny, nz), grid.truncation, band, closed, FREE
             )
             sdf_pool[len(values) + todo] = rows
             own_active[todo] = active
-
-        cells = (nz - 1, ny - 1, nx - 1)
-        cell_blocks = np.array([kz, ky, kx])
-        halo = -(-cap // BLOCK)
-        # Blocks within the cap of an active cell: elsewhere every cell reads `cap`.
-        any_active = block_active.copy()
-        any_active[tuple(own.T)] = own_active.reshape(len(own), -1).any(1)
-        reach = _dilate(any_active[:kz, :ky, :kx], halo)
-
-        def put(skip, lo_, hi_):
-            box = tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))
-            if reach[box].any():
-                skip.put(
-                    lo_, _skip_region(block_active, own_index, own_active, cells, cap, lo_, hi_)
-                )
-            else:
-                skip.put(lo_, np.full(tuple(hi_ - lo_) + (BLOCK,) * 3, cap, np.uint8))
-
-        if affected is not None:
-            # Cells whose capped distance can change: within the cap of an affected block.
-            skip = _SkipTable(tuple(cell_blocks), previous[0])
-            near = _dilate(affected[:kz, :ky, :kx], halo)
-            hit = np.argwhere(near)
-            if len(hit):
-                lo, hi = hit.min(0), hit.max(0) + 1
-                # Tiles of 8 blocks: the affected blocks of a few keyframes lie scattered
-                # over their views, and one region around all of them is mostly unchanged.
-                for lo_, hi_ in _tiles(lo, hi, BLOCK):
-                    if near[tuple(slice(int(p), int(q)) for p, q in zip(lo_, hi_))].any():
-                        put(skip, lo_, hi_)
-            skip.compact()
-        else:
-            skip = _SkipTable(tuple(cell_blocks))
-            for lo_, hi_ in _tiles(
-                np.zeros(3, np.int64), cell_blocks, _skip_tile(cell_blocks, halo)
-            ):
-                put(skip, lo_, hi_)
+        skip = _skip_blocks(
+            block_active, own, own_active, (nz - 1, ny - 1, nx - 1), cap, affected, previous
+        )
         out = cls((nz, ny, nx), table, sdf_pool, skip.table, skip.pool())
         out._sdf_values, out._own_active, out._skip_constant = values, own_active, skip.constant
         out._settings = (closed.tobytes(), float(band), int(cap))
         out.updated = affected is not None  # Rebuilt from `previous` (else in full).
         return out
 
-    def sdf_at(self, points, outside) -> np.ndarray:
+    def sdf_at(self, points: npt.ArrayLike, outside: float) -> np.ndarray:
         """Trilinear SDF at (n, 3) grid coordinates (x, y, z in voxels from vertex (0, 0, 0))
         as the kernel reads it; `outside` beyond the grid."""
         p = np.atleast_2d(np.asarray(points, np.float64))

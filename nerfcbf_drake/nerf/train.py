@@ -128,18 +128,34 @@ def fuse_frames(
     Returns:
         (nz, ny, nx) weight tensor.
     """
-    if field.device.type == "cpu" and kernel.available():
-        return _fuse_frames_c(
-            field,
-            depths,
-            poses,
-            camera_config,
-            weights,
-            max_weight,
-            progress,
-            free_depth,
-            free_unseen_only,
-        )
+    fuse = (
+        _fuse_frames_c if field.device.type == "cpu" and kernel.available() else _fuse_frames_torch
+    )
+    return fuse(
+        field,
+        depths,
+        poses,
+        camera_config,
+        weights,
+        max_weight,
+        progress,
+        free_depth,
+        free_unseen_only,
+    )
+
+
+def _fuse_frames_torch(
+    field: DenseGrid,
+    depths: Frames,
+    poses: Frames,
+    camera_config: PinholeCameraConfig,
+    weights: Optional[torch.Tensor],
+    max_weight: float,
+    progress: Any,
+    free_depth: float = 0.0,
+    free_unseen_only: bool = False,
+) -> torch.Tensor:
+    """The same fusion in torch ops (any device): every vertex projected into every frame."""
     dev = field.device
     trunc = field.config.truncation
     points = field.vertex_points().reshape(-1, 3)
@@ -184,16 +200,16 @@ def fuse_frames(
 
 
 def _fuse_frames_c(
-    field,
-    depths,
-    poses,
-    camera_config,
-    weights,
-    max_weight,
-    progress,
-    free_depth=0.0,
-    free_unseen_only=False,
-):
+    field: DenseGrid,
+    depths: Frames,
+    poses: Frames,
+    camera_config: PinholeCameraConfig,
+    weights: Optional[torch.Tensor],
+    max_weight: float,
+    progress: Any,
+    free_depth: float = 0.0,
+    free_unseen_only: bool = False,
+) -> torch.Tensor:
     """The same fusion with the C kernel (visits only each frame's frustum box)."""
     sdf = field.sdf.data[0, 0]
     if weights is None:
