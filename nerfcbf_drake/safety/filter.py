@@ -33,7 +33,7 @@ Ports:
 
 import logging
 import time
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any, Optional, cast
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -161,9 +161,9 @@ class SafetyController(LeafSystem):
             return (*self.tracking_fault(depth, u0, state, step_index), u0)
         return (*self.decide(depth, u0, state, step_index), u0)
 
-    def read_depth(self, context):
+    def read_depth(self, context: Context) -> np.ndarray:
         """The depth image(s) this controller decides on (the first camera's here)."""
-        return depth_image_to_array(self.get_input_port(0).Eval(context))
+        return depth_image_to_array(cast(ImageDepth32F, self.get_input_port(0).Eval(context)))
 
     def _update(self, context, discrete_state):
         start = time.perf_counter()
@@ -214,10 +214,13 @@ class CbfFilter(SafetyController):
         before the first decision and after a fault. Being context state, it resets with the
         context (a new simulation starts cold) and never leaks between contexts, as a member
         would."""
-        diagnostics = context.get_discrete_state(self._diagnostics_index).get_value()
+        # pydrake's stub takes an int; a DiscreteStateIndex is what Drake accepts.
+        index = self._diagnostics_index
+        diagnostics = context.get_discrete_state(index).get_value()  # type: ignore[call-overload]
         if not diagnostics[DIAGNOSTIC_NAMES.index("candidates")] > 0:
             return None
-        return np.array(context.get_discrete_state(self._command_index).get_value(), np.float64)
+        command = context.get_discrete_state(self._command_index)  # type: ignore[call-overload]
+        return np.array(command.get_value(), np.float64)
 
     def _decide_checked(self, context, depth):
         self._frame_state = (
@@ -344,9 +347,14 @@ class RigCbfFilter(CbfFilter):
         self._min_camera_index = self.DeclareDiscreteState(BasicVector([-1.0]))  # type: ignore[call-overload]
         self.DeclareStateOutputPort("min_camera", self._min_camera_index)
 
-    def read_depth(self, context):
+    def read_depth(self, context: Context) -> np.ndarray:
         """The rig's depth images (K, h, w), in rig order."""
-        return np.stack([depth_image_to_array(port.Eval(context)) for port in self._depth_ports])
+        return np.stack(
+            [
+                depth_image_to_array(cast(ImageDepth32F, port.Eval(context)))
+                for port in self._depth_ports
+            ]
+        )
 
     def _update(self, context, discrete_state):
         self.cbf.barrier.last_min_camera = -1

@@ -58,7 +58,19 @@ import time
 import typing
 from dataclasses import dataclass
 from functools import partial
-from typing import TYPE_CHECKING, Callable, List, Literal, Optional, Protocol, Sequence, Tuple
+from typing import (
+    TYPE_CHECKING,
+    Any,
+    Callable,
+    Dict,
+    List,
+    Literal,
+    Optional,
+    Protocol,
+    Sequence,
+    Set,
+    Tuple,
+)
 
 import numpy as np
 import numpy.typing as npt
@@ -99,6 +111,7 @@ class SearchConfig(Protocol):
     seed: int
     step_budget_ms: float
     robust_reference: bool
+    refine_tolerance: float
 
 
 @dataclass
@@ -131,6 +144,7 @@ class Evaluations:
         threshold: alpha * h_ref; a command with h <= threshold is certified.
         u0: the (clipped) nominal, the point distances are measured from.
         overran: () -> True once the step is over its time budget.
+        h_nominal: the nominal's predicted h (already known: the search does not repeat it).
     """
 
     def __init__(
@@ -139,14 +153,17 @@ class Evaluations:
         threshold: float,
         u0: np.ndarray,
         overran: Callable[[], bool],
+        h_nominal: float = np.nan,
     ) -> None:
         self._predict = predict
         self._overran = overran
         self.threshold = float(threshold)
         self.u0 = u0
+        self.h_nominal = h_nominal
         self.commands: List[np.ndarray] = []
         self.h: List[float] = []
-        self.best_h, self.best_u = np.inf, None  # The least unsafe candidate so far.
+        self.best_h: float = np.inf  # The least unsafe candidate so far.
+        self.best_u: Optional[np.ndarray] = None
         self.safe_u: Optional[np.ndarray] = None  # The nearest certified candidate so far.
         self.safe_h = np.inf
         self.safe_distance = np.inf
@@ -173,15 +190,33 @@ class Evaluations:
         return h_next
 
 
+class CommandSearch(Protocol):
+    """What proposes a step's candidates (`CbfConfig.search` picks one)."""
+
+    def search(
+        self,
+        evaluate: Evaluations,
+        u0: np.ndarray,
+        u_brake: np.ndarray,
+        warm_start: npt.ArrayLike | None,
+        step_index: int,
+    ) -> Optional[float]:
+        """Runs the batches through `evaluate`; returns braking's predicted h (None when a
+        certified candidate ended the search before braking was predicted)."""
+        ...
+
+
 class PaperSearch:
     """The paper's search: a line towards braking in the first batch, then Gaussian batches;
     the first batch with a certified candidate ends it (module docstring)."""
 
-    def __init__(self, model, config) -> None:
+    def __init__(self, model: "PlanarModel", config: SearchConfig) -> None:
         self.model = model
         self.config = config
 
-    def candidate_batch(self, rng, u0, u_brake, first):
+    def candidate_batch(
+        self, rng: np.random.Generator, u0: np.ndarray, u_brake: np.ndarray, first: bool
+    ) -> np.ndarray:
         """One batch of candidate commands (the first opens with the line search)."""
         cfg = self.config
         n_line = cfg.line_search_candidates if first else 0
@@ -190,8 +225,16 @@ class PaperSearch:
         gaussian = rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size - n_line, u0.size))
         return self.model.clip_command(np.vstack([line, gaussian]))
 
-    def search(self, evaluate, u0, u_brake, warm_start, step_index):
-        """Runs the batches through `evaluate` (`Evaluations`); returns braking's h."""
+    def search(
+        self,
+        evaluate: Evaluations,
+        u0: np.ndarray,
+        u_brake: np.ndarray,
+        warm_start: npt.ArrayLike | None,
+        step_index: int,
+    ) -> Optional[float]:
+        """Runs the batches through `evaluate` (`Evaluations`); returns braking's h (None when
+        a certified candidate ended the search before braking was predicted)."""
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, int(step_index)])
         h_brake = None
@@ -242,7 +285,13 @@ def _project(
     return best
 
 
-def _key(u: np.ndarray) -> tuple:
+# A command's identity within a step (`_key`).
+_Key = Tuple[float, ...]
+# A bisection line of the boundary search: [direction, lo, hi], its bracket narrowed in place.
+_Line = List[Any]
+
+
+def _key(u: np.ndarray) -> _Key:
     """A command's identity within a step (rounded, so clipping noise is the same point)."""
     return tuple(np.round(np.asarray(u, dtype=np.float64), 12).tolist())
 
@@ -265,13 +314,13 @@ class BoundarySearch:
     its optimum, so without that rule near-equal commands far apart would alternate.
     """
 
-    def __init__(self, model, config) -> None:
+    def __init__(self, model: "PlanarModel", config: SearchConfig) -> None:
         self.model = model
         self.config = config
         # The axes that move the robot (all but the yaw rate).
         self.translation = np.array([n != "yaw_rate" for n in model.command_names])
 
-    def _clip(self, commands) -> np.ndarray:
+    def _clip(self, commands: npt.ArrayLike) -> np.ndarray:
         return self.model.clip_command(np.atleast_2d(commands))
 
     def _probes(self, p: np.ndarray) -> np.ndarray:
@@ -281,7 +330,9 @@ class BoundarySearch:
         return self._clip(np.vstack([p[None, :] + steps, p[None, :] - steps]))
 
     @staticmethod
-    def _cut(p, h_p, probes, h_probes, threshold):
+    def _cut(
+        p: np.ndarray, h_p: float, probes: np.ndarray, h_probes: np.ndarray, threshold: float
+    ) -> Optional[Tuple[np.ndarray, float]]:
         """The cut g . u <= b of the linear model through p and its probes, or None. An axis
         with one probe refused (+inf, e.g. by the crossing check) takes the other side's
         one-sided slope."""
@@ -305,26 +356,71 @@ class BoundarySearch:
             return None
         return g, float(threshold - h_p + g @ p)
 
-    def search(self, evaluate, u0, u_brake, warm_start, step_index):
+    def search(
+        self,
+        evaluate: Evaluations,
+        u0: np.ndarray,
+        u_brake: np.ndarray,
+        warm_start: npt.ArrayLike | None,
+        step_index: int,
+    ) -> float:
         """Runs the batches through `evaluate` (`Evaluations`); returns braking's h."""
         cfg = self.config
         budget = cfg.max_batches * cfg.batch_size
         tolerance = cfg.refine_tolerance * max(float(np.linalg.norm(u0)), 0.1)
         u_brake = self._clip(u_brake)[0]
-        known = {_key(u0): evaluate.h_nominal}  # Every h of this step; the nominal's too.
+        known: Dict[_Key, float] = {_key(u0): evaluate.h_nominal}  # Every h of this step.
         cuts: List[Tuple[np.ndarray, float]] = []
-        anchored = set()
-        lines = None  # Bisection lines from u0 towards the first certified point.
+        anchored: Set[_Key] = set()
+        lines: Optional[List[_Line]] = None  # Bisection lines from u0 to the first certified.
+        warm = self._warm(warm_start, u0)
+        anchor: Optional[np.ndarray] = warm if warm is not None else u0
+        batch = self._fresh(self._first_rows(u0, u_brake, warm), known, budget)
+        while batch:
+            h_next = evaluate(np.array(batch))
+            budget -= len(batch)
+            known.update((_key(u), h) for u, h in zip(batch, h_next))
+            if anchor is not None:
+                anchored.add(_key(anchor))
+                cut = self._cut_at(anchor, known, evaluate.threshold)
+                if cut is not None:
+                    cuts.append(cut)
+            if budget <= 0:
+                break
+            q = _project(u0, cuts[-MAX_CUTS:])
+            fooled = q is None or float(np.linalg.norm(q - u0)) <= 1e-9
+            if q is not None and not fooled and evaluate.safe_u is not None:
+                if evaluate.safe_distance <= float(np.linalg.norm(q - u0)) + tolerance:
+                    break  # The best certified change is within tolerance of the bound.
+            if fooled and lines is not None and self._narrow(lines, tolerance):
+                break  # No model to follow, and the lines are bisected to the tolerance.
+            target = evaluate.safe_u if evaluate.safe_u is not None else u_brake
+            if evaluate.safe_u is not None and lines is None:
+                lines = self._lines(u0, evaluate.safe_u)
+            if q is not None and not fooled:
+                anchor = self._clip(q)[0]
+                rows = self._model_rows(u0, q, anchor, cuts)
+            else:
+                # No model (or one that a refused region, e.g. the crossing check's, fools
+                # into offering the nominal): a cut at the best point with a finite h.
+                anchor = self._fallback_anchor(evaluate, known, anchored)
+                rows = list(self._probes(anchor)) if anchor is not None else []
+            if lines is not None:
+                rows.extend(self._bisect(lines, u0, known, evaluate.threshold))
+            elif q is None:
+                # Nothing certified and no model: the segment towards braking and, as the
+                # fallback, the paper's seeded Gaussian draws.
+                rows.extend(self._untargeted_rows(u0, target, step_index))
+                rows = rows[: cfg.batch_size + 2 * u0.size]
+            batch = self._fresh(rows, known, budget)
+        self._settle(evaluate, warm, tolerance)
+        h_brake = known.get(_key(u_brake))
+        if h_brake is None:
+            h_brake = evaluate(u_brake[None])[0]
+        return h_brake
 
-        def fresh(rows):
-            out, keys = [], set()
-            for u in self._clip(np.array(rows)) if len(rows) else []:
-                k = _key(u)
-                if k not in known and k not in keys and np.all(np.isfinite(u)):
-                    keys.add(k)
-                    out.append(u)
-            return out[:budget]
-
+    def _warm(self, warm_start: npt.ArrayLike | None, u0: np.ndarray) -> Optional[np.ndarray]:
+        """Last tick's command, clipped; None without one (or when it was the nominal)."""
         warm = None
         if warm_start is not None:
             w = np.asarray(warm_start, dtype=np.float64).reshape(-1)
@@ -332,8 +428,13 @@ class BoundarySearch:
                 warm = self._clip(w)[0]
             if warm is not None and _key(warm) == _key(u0):
                 warm = None  # Last tick applied this nominal unfiltered: nothing to start from.
-        # Batch 1: braking, the warm start and probes around it; without a warm start, probes
-        # around the nominal (whose h is known) and points on the segment to braking.
+        return warm
+
+    def _first_rows(
+        self, u0: np.ndarray, u_brake: np.ndarray, warm: Optional[np.ndarray]
+    ) -> List[np.ndarray]:
+        """Batch 1: braking, the warm start and probes around it; without a warm start, probes
+        around the nominal (whose h is known) and points on the segment to braking."""
         anchor = warm if warm is not None else u0
         # Twice the braking command too: with a velocity state it reverses the velocity
         # within the step, so the robot ends where it is (no move for the crossing check to
@@ -343,72 +444,73 @@ class BoundarySearch:
         if warm is None:
             fractions = np.arange(1, 4) / 4.0
             rows.extend(u0[None, :] + fractions[:, None] * (u_brake - u0)[None, :])
-        batch = fresh(rows)
-        while batch:
-            h_next = evaluate(np.array(batch))
-            budget -= len(batch)
-            known.update((_key(u), h) for u, h in zip(batch, h_next))
-            if anchor is not None:
-                anchored.add(_key(anchor))
-                probes = self._probes(anchor)
-                h_probes = [known.get(_key(q)) for q in probes]
-                h_anchor = known.get(_key(anchor))
-                if h_anchor is not None and None not in h_probes:
-                    cut = self._cut(
-                        anchor, h_anchor, probes, np.array(h_probes), evaluate.threshold
-                    )
-                    if cut is not None:
-                        cuts.append(cut)
-            if budget <= 0:
-                break
-            q = _project(u0, cuts[-MAX_CUTS:])
-            fooled = q is None or float(np.linalg.norm(q - u0)) <= 1e-9
-            if not fooled and evaluate.safe_u is not None:
-                if evaluate.safe_distance <= float(np.linalg.norm(q - u0)) + tolerance:
-                    break  # The best certified change is within tolerance of the bound.
-            if fooled and lines is not None and self._narrow(lines, tolerance):
-                break  # No model to follow, and the lines are bisected to the tolerance.
-            target = evaluate.safe_u if evaluate.safe_u is not None else u_brake
-            if evaluate.safe_u is not None and lines is None:
-                lines = self._lines(u0, evaluate.safe_u)
-            rows = []
-            if not fooled:
-                # The model's least change and its probes (the next cut); the same keeping
-                # the nominal's yaw rate; short brackets beyond both along their directions.
-                anchor = self._clip(q)[0]
-                rows = [anchor] + list(self._probes(anchor))
-                q_t = _project(u0, cuts[-MAX_CUTS:], self.translation)
-                if q_t is not None:
-                    rows.extend(u0 + (1.0 + tau) * (q_t - u0) for tau in BRACKET[:2])
-                rows.extend(u0 + (1.0 + tau) * (q - u0) for tau in BRACKET[1:3])
-            else:
-                # No model (or one that a refused region, e.g. the crossing check's, fools
-                # into offering the nominal): a cut at the best point with a finite h.
-                anchor = None
-                for p in (evaluate.safe_u, evaluate.best_u):
-                    if p is not None and np.isfinite(known.get(_key(p), np.inf)):
-                        if _key(p) not in anchored:
-                            anchor = p
-                            break
-                rows = list(self._probes(anchor)) if anchor is not None else []
-            if lines is not None:
-                rows.extend(self._bisect(lines, u0, known, evaluate.threshold))
-            elif q is None:
-                # Nothing certified and no model: the segment towards braking and, as the
-                # fallback, the paper's seeded Gaussian draws.
-                rows.extend(u0 + lam * (target - u0) for lam in (0.125, 0.25, 0.5, 0.75))
-                rng = np.random.default_rng([cfg.seed, int(step_index)])
-                rows.extend(rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size, u0.size)))
-                rows = rows[: cfg.batch_size + 2 * u0.size]
-            batch = fresh(rows)
-        self._settle(evaluate, warm, tolerance)
-        h_brake = known.get(_key(u_brake))
-        if h_brake is None:
-            h_brake = evaluate(u_brake[None])[0]
-        return h_brake
+        return rows
+
+    def _fresh(
+        self, rows: Sequence[np.ndarray], known: Dict[_Key, float], budget: int
+    ) -> List[np.ndarray]:
+        """The clipped, finite `rows` not evaluated yet, without repeats, at most `budget`."""
+        out: List[np.ndarray] = []
+        keys: Set[_Key] = set()
+        for u in self._clip(np.array(rows)) if len(rows) else []:
+            k = _key(u)
+            if k not in known and k not in keys and np.all(np.isfinite(u)):
+                keys.add(k)
+                out.append(u)
+        return out[:budget]
+
+    def _cut_at(
+        self, anchor: np.ndarray, known: Dict[_Key, float], threshold: float
+    ) -> Optional[Tuple[np.ndarray, float]]:
+        """The cut through `anchor` once its h and its probes' are known, else None."""
+        probes = self._probes(anchor)
+        h_probes = [known.get(_key(q)) for q in probes]
+        h_anchor = known.get(_key(anchor))
+        if h_anchor is None or None in h_probes:
+            return None
+        return self._cut(anchor, h_anchor, probes, np.array(h_probes), threshold)
+
+    def _model_rows(
+        self,
+        u0: np.ndarray,
+        q: np.ndarray,
+        anchor: np.ndarray,
+        cuts: Sequence[Tuple[np.ndarray, float]],
+    ) -> List[np.ndarray]:
+        """The model's least change `q` (clipped: `anchor`) and its probes (the next cut); the
+        same keeping the nominal's yaw rate; short brackets beyond both along their
+        directions."""
+        rows = [anchor] + list(self._probes(anchor))
+        q_t = _project(u0, cuts[-MAX_CUTS:], self.translation)
+        if q_t is not None:
+            rows.extend(u0 + (1.0 + tau) * (q_t - u0) for tau in BRACKET[:2])
+        rows.extend(u0 + (1.0 + tau) * (q - u0) for tau in BRACKET[1:3])
+        return rows
 
     @staticmethod
-    def _lines(u0, target):
+    def _fallback_anchor(
+        evaluate: Evaluations, known: Dict[_Key, float], anchored: Set[_Key]
+    ) -> Optional[np.ndarray]:
+        """The nearest certified, else the least unsafe, candidate with a finite h that no cut
+        was anchored at yet; None if neither is."""
+        for p in (evaluate.safe_u, evaluate.best_u):
+            if p is not None and np.isfinite(known.get(_key(p), np.inf)):
+                if _key(p) not in anchored:
+                    return p
+        return None
+
+    def _untargeted_rows(
+        self, u0: np.ndarray, target: np.ndarray, step_index: int
+    ) -> List[np.ndarray]:
+        """Points on the segment from u0 to `target` and the paper's seeded Gaussian draws."""
+        cfg = self.config
+        rows = [u0 + lam * (target - u0) for lam in (0.125, 0.25, 0.5, 0.75)]
+        rng = np.random.default_rng([cfg.seed, int(step_index)])
+        rows.extend(rng.normal(0.0, cfg.candidate_std, size=(cfg.batch_size, u0.size)))
+        return rows
+
+    @staticmethod
+    def _lines(u0: np.ndarray, target: np.ndarray) -> List[_Line]:
         """Directions from u0 to a certified `target`: the whole change, and the change of
         each axis alone (the rest at the nominal's), each with its bracket [0, 1] of the
         fraction of the way (0: u0, not certified; 1: certified)."""
@@ -421,17 +523,19 @@ class BoundarySearch:
         return [[d, 0.0, 1.0] for d in directions]
 
     @staticmethod
-    def _narrow(lines, tolerance):
+    def _narrow(lines: Sequence[_Line], tolerance: float) -> bool:
         """Whether every line's bracket is within `tolerance` of a change."""
         return all((hi - lo) * float(np.linalg.norm(d)) <= tolerance for d, lo, hi in lines)
 
     @staticmethod
-    def _bisect(lines, u0, known, threshold):
+    def _bisect(
+        lines: Sequence[_Line], u0: np.ndarray, known: Dict[_Key, float], threshold: float
+    ) -> List[np.ndarray]:
         """Two points inside each line's bracket (a third and two thirds of the way), after
         narrowing each bracket to what has been evaluated on it: the nearest certified point
         along a line is found to 3^-k of its length in k batches, whatever the model says
         (refused regions, kinks)."""
-        rows = []
+        rows: List[np.ndarray] = []
         for line in lines:
             d, lo, hi = line
             for lam in np.linspace(lo, hi, 4)[1:-1]:
@@ -448,7 +552,7 @@ class BoundarySearch:
         return rows
 
     @staticmethod
-    def _settle(evaluate, warm, tolerance):
+    def _settle(evaluate: Evaluations, warm: Optional[np.ndarray], tolerance: float) -> None:
         """Of the certified candidates within `tolerance` of the nearest, the nearest to the
         warm start (the class docstring)."""
         if evaluate.safe_u is None or warm is None:
@@ -462,7 +566,81 @@ class BoundarySearch:
         evaluate.safe_u, evaluate.safe_h, evaluate.safe_distance = commands[k], h[k], distance[k]
 
 
-SEARCH_CLASSES = {"boundary": BoundarySearch, "paper": PaperSearch}
+SEARCH_CLASSES: Dict[str, Callable[["PlanarModel", SearchConfig], CommandSearch]] = {
+    "boundary": BoundarySearch,
+    "paper": PaperSearch,
+}
+
+
+class _Step:
+    """One `CandidateSearch.solve` call's accounting: its clock and time budget, the
+    predictions it made and their share of the time, and the `FilterResult` it ends with."""
+
+    def __init__(
+        self,
+        start: float,
+        step_index: int,
+        budget_ms: float,
+        u0: np.ndarray,
+        nominal_ok: bool,
+        h_now: float,
+        min_depth: float,
+    ) -> None:
+        self.start = start
+        self.step_index = step_index
+        self.budget_ms = budget_ms
+        self.u0 = u0  # The clipped nominal (zeros when it is not finite).
+        self.nominal_ok = nominal_ok
+        self.h_now = h_now
+        self.min_depth = min_depth
+        self.evaluated = 0  # Predicted images (the nominal's and the reference's included).
+        self.foresight_s = 0.0
+
+    def foresee(self, predict_fn: Callable[..., np.ndarray], *args: Any) -> np.ndarray:
+        """`predict_fn(*args)`, its wall-clock time added to the foresight share."""
+        started = time.perf_counter()
+        try:
+            return predict_fn(*args)
+        finally:
+            self.foresight_s += time.perf_counter() - started
+
+    def elapsed_ms(self) -> float:
+        """Milliseconds since the step began."""
+        return 1e3 * (time.perf_counter() - self.start)
+
+    def overran(self) -> bool:
+        """Whether the step is over its time budget."""
+        return self.elapsed_ms() > self.budget_ms
+
+    def finish(
+        self, command: np.ndarray, h_next: float, infeasible: bool, fault: str = ""
+    ) -> FilterResult:
+        """The step's result applying `command` (a fault is logged)."""
+        if fault:
+            LOGGER.warning("step %d: %s; braking", self.step_index, fault)
+        intervention = float(np.linalg.norm(command - self.u0))
+        return FilterResult(
+            command=np.asarray(command, dtype=np.float64),
+            h=self.h_now,
+            h_next=float(h_next),
+            intervention=intervention,
+            intervened=bool(intervention > 1e-9 or not self.nominal_ok),
+            infeasible=infeasible,
+            candidates=self.evaluated,
+            compute_ms=self.elapsed_ms(),
+            min_depth=self.min_depth,
+            fault=fault,
+            foresight_ms=1e3 * self.foresight_s,
+        )
+
+    def overrun_brake(self, u_brake: np.ndarray) -> FilterResult:
+        """Braking, flagged as over the time budget."""
+        return self.finish(
+            u_brake,
+            np.nan,
+            True,
+            f"step took {self.elapsed_ms():.0f} ms, over its budget of {self.budget_ms:g} ms",
+        )
 
 
 class CandidateSearch:
@@ -577,6 +755,67 @@ class CandidateSearch:
         """
         start = time.perf_counter()
         cfg = self.config
+        state, u0 = self._checked(state, u0)
+        h_now, observed_min = self.barrier.current(depth, state)  # Raises on a malformed image.
+        u_brake = self.brake(state)
+        nominal_ok = bool(np.all(np.isfinite(u0)))
+        # Saturation is the plant's business, not an intervention: compare against the command
+        # the plant would actually execute. A broken nominal has no distance to anything, so
+        # the intervention is reported against 0 (and the step counts as intervened).
+        u0 = self.model.clip_command(u0)[0] if nominal_ok else np.zeros_like(u0)
+        step = _Step(start, step_index, cfg.step_budget_ms, u0, nominal_ok, h_now, observed_min)
+        fault = self._input_fault(state, frame_state, nominal_ok, tracking_ok, h_now)
+        if fault is not None:
+            return step.finish(u_brake, fault[1], True, fault[0])
+        frame = None
+        if frame_state is not None:
+            frame = np.asarray(frame_state, dtype=np.float64).reshape(-1)
+
+        def predict(commands: np.ndarray) -> np.ndarray:
+            step.evaluated += len(commands)
+            h = np.asarray(
+                step.foresee(self.predict_barrier, state, commands, depth, frame),
+                dtype=np.float64,
+            )
+            if h.shape != (len(commands),):
+                raise ValueError(f"barrier returned shape {h.shape} for {len(commands)} candidates")
+            return np.where(np.isnan(h), np.inf, h)
+
+        try:
+            threshold, _, made = self.threshold(
+                depth, state, frame, h_now=h_now, timed=step.foresee
+            )
+            step.evaluated += made
+            h_nominal = predict(u0[None])[0]
+            if step.overran():
+                return step.overrun_brake(u_brake)
+            if h_nominal <= threshold:
+                return step.finish(u0, h_nominal, False)
+            evaluate = Evaluations(predict, threshold, u0, step.overran, h_nominal)
+            h_brake = self.strategy.search(evaluate, u0, u_brake, warm_start, step_index)
+        except _Overrun:
+            return step.overrun_brake(u_brake)
+        except Exception as error:  # noqa: BLE001 -- any predictor fault brakes; the loop goes on.
+            LOGGER.debug("step %d: prediction failed", step_index, exc_info=True)
+            return step.finish(
+                u_brake, np.nan, True, f"prediction failed ({type(error).__name__}: {error})"
+            )
+        if step.overran():
+            return step.overrun_brake(u_brake)
+        if evaluate.safe_u is not None:
+            return step.finish(evaluate.safe_u, evaluate.safe_h, False)
+        # Infeasible within budget: the least unsafe candidate seen, braking winning ties (and
+        # whenever nothing had a finite prediction), never the bare nominal.
+        best_h, best_u = evaluate.best_h, evaluate.best_u
+        assert h_brake is not None  # Without a certified candidate every search predicts it.
+        if h_brake <= best_h + TIE_TOLERANCE or not np.isfinite(best_h):
+            return step.finish(u_brake, h_brake, True)
+        assert best_u is not None  # A finite best_h came with its command.
+        return step.finish(best_u, best_h, True)
+
+    def _checked(self, state: npt.ArrayLike, u0: npt.ArrayLike) -> Tuple[np.ndarray, np.ndarray]:
+        """The state estimate and the nominal as flat float arrays; ValueError on a wrong
+        size (a wiring error)."""
         state = np.asarray(state, dtype=np.float64).reshape(-1)
         u0 = np.asarray(u0, dtype=np.float64).reshape(-1)
         if u0.size != self.model.command_size:
@@ -587,108 +826,29 @@ class CandidateSearch:
             raise ValueError(
                 f"state estimate must have {self.model.state_size} entries, got {state.size}"
             )
-        h_now, observed_min = self.barrier.current(depth, state)  # Raises on a malformed image.
-        u_brake = self.brake(state)
-        nominal_ok = bool(np.all(np.isfinite(u0)))
-        # Saturation is the plant's business, not an intervention: compare against the command
-        # the plant would actually execute. A broken nominal has no distance to anything, so
-        # the intervention is reported against 0 (and the step counts as intervened).
-        u0 = self.model.clip_command(u0)[0] if nominal_ok else np.zeros_like(u0)
-        evaluated = 0
-        foresight_s = 0.0
+        return state, u0
 
-        def foresee(predict_fn, *args):
-            nonlocal foresight_s
-            started = time.perf_counter()
-            try:
-                return predict_fn(*args)
-            finally:
-                foresight_s += time.perf_counter() - started
-
-        def elapsed_ms():
-            return 1e3 * (time.perf_counter() - start)
-
-        def finish(command, h_next, infeasible, fault=""):
-            if fault:
-                LOGGER.warning("step %d: %s; braking", step_index, fault)
-            intervention = float(np.linalg.norm(command - u0))
-            return FilterResult(
-                command=np.asarray(command, dtype=np.float64),
-                h=h_now,
-                h_next=float(h_next),
-                intervention=intervention,
-                intervened=bool(intervention > 1e-9 or not nominal_ok),
-                infeasible=infeasible,
-                candidates=evaluated,
-                compute_ms=elapsed_ms(),
-                min_depth=observed_min,
-                fault=fault,
-                foresight_ms=1e3 * foresight_s,
-            )
-
-        def overran():
-            return elapsed_ms() > cfg.step_budget_ms
-
-        def overrun_brake():
-            return finish(
-                u_brake,
-                np.nan,
-                True,
-                f"step took {elapsed_ms():.0f} ms, over its budget of {cfg.step_budget_ms:g} ms",
-            )
-
-        def predict(commands):
-            nonlocal evaluated
-            evaluated += len(commands)
-            h = np.asarray(
-                foresee(self.predict_barrier, state, commands, depth, frame_state),
-                dtype=np.float64,
-            )
-            if h.shape != (len(commands),):
-                raise ValueError(f"barrier returned shape {h.shape} for {len(commands)} candidates")
-            return np.where(np.isnan(h), np.inf, h)
-
+    @staticmethod
+    def _input_fault(
+        state: np.ndarray,
+        frame_state: npt.ArrayLike | None,
+        nominal_ok: bool,
+        tracking_ok: bool,
+        h_now: float,
+    ) -> Optional[Tuple[str, float]]:
+        """(fault, the h reported with it) when the step must brake before any prediction;
+        None when it can search."""
         if not np.all(np.isfinite(state)):
-            return finish(u_brake, np.nan, True, "state estimate is not finite")
+            return "state estimate is not finite", np.nan
         if frame_state is not None:
-            frame_state = np.asarray(frame_state, dtype=np.float64).reshape(-1)
-            if frame_state.size != state.size or not np.all(np.isfinite(frame_state)):
-                return finish(u_brake, np.nan, True, "frame state estimate is not finite")
+            frame = np.asarray(frame_state, dtype=np.float64).reshape(-1)
+            if frame.size != state.size or not np.all(np.isfinite(frame)):
+                return "frame state estimate is not finite", np.nan
         if not nominal_ok:
-            return finish(u_brake, np.nan, True, "nominal command is not finite")
+            return "nominal command is not finite", np.nan
         if not tracking_ok:
-            return finish(u_brake, np.nan, True, "tracking unhealthy")
+            return "tracking unhealthy", np.nan
         if not np.isfinite(h_now):
             # Nothing can be certified from an unusable image.
-            return finish(u_brake, np.inf, True, "current image is unusable")
-
-        try:
-            threshold, _, made = self.threshold(
-                depth, state, frame_state, h_now=h_now, timed=foresee
-            )
-            evaluated += made
-            h_nominal = predict(u0[None])[0]
-            if overran():
-                return overrun_brake()
-            if h_nominal <= threshold:
-                return finish(u0, h_nominal, False)
-            evaluate = Evaluations(predict, threshold, u0, overran)
-            evaluate.h_nominal = h_nominal
-            h_brake = self.strategy.search(evaluate, u0, u_brake, warm_start, step_index)
-        except _Overrun:
-            return overrun_brake()
-        except Exception as error:  # noqa: BLE001 -- any predictor fault brakes; the loop goes on.
-            LOGGER.debug("step %d: prediction failed", step_index, exc_info=True)
-            return finish(
-                u_brake, np.nan, True, f"prediction failed ({type(error).__name__}: {error})"
-            )
-        if overran():
-            return overrun_brake()
-        if evaluate.safe_u is not None:
-            return finish(evaluate.safe_u, evaluate.safe_h, False)
-        # Infeasible within budget: the least unsafe candidate seen, braking winning ties (and
-        # whenever nothing had a finite prediction), never the bare nominal.
-        best_h, best_u = evaluate.best_h, evaluate.best_u
-        if h_brake <= best_h + TIE_TOLERANCE or not np.isfinite(best_h):
-            return finish(u_brake, h_brake, True)
-        return finish(best_u, best_h, True)
+            return "current image is unusable", np.inf
+        return None
