@@ -9,11 +9,14 @@ Numpy only (the campaign tables import it without Drake).
 """
 
 import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 
-def command_chatter(table, command_names) -> np.ndarray:
+def command_chatter(table: Mapping[str, npt.ArrayLike], command_names: Sequence[str]) -> np.ndarray:
     """||u_t - u_t-1|| over consecutive steps that both intervened with the nominal unchanged
     (the filter's own jumps, not the person's), from `StepLogger.table()`."""
     if not len(command_names):
@@ -28,7 +31,7 @@ def command_chatter(table, command_names) -> np.ndarray:
     return np.linalg.norm(np.diff(u, axis=0), axis=1)[pairs]
 
 
-def chatter_summary(chatter) -> dict:
+def chatter_summary(chatter: npt.ArrayLike) -> dict[str, Any]:
     """metrics.json's chatter entries: p50, p90 and max of `command_chatter` (NaN when no
     pair of steps qualifies) and how many pairs there were."""
     chatter = np.asarray(chatter, float)
@@ -41,6 +44,6 @@ def chatter_summary(chatter) -> dict:
     }
 
 
-def command_names_of(table) -> list:
+def command_names_of(table: Iterable[str]) -> list[str]:
     """The command names of a logged table (its `command_<name>` columns)."""
     return [k[len("command_") :] for k in table if k.startswith("command_")]

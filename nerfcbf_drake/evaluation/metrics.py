@@ -26,9 +26,12 @@ import json
 import logging
 import math
 import os
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any, Optional
 
 import numpy as np
+import numpy.typing as npt
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
@@ -40,10 +43,13 @@ from nerfcbf_drake.evaluation.intervention import (
     command_chatter,
     command_names_of,
 )
-from nerfcbf_drake.outputs import SpaceReserve, atomic_writer
+from nerfcbf_drake.outputs import PathLike, SpaceReserve, atomic_writer
+from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, depth_image_to_array
+from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+from nerfcbf_drake.scenes.scene import Scene
 from nerfcbf_drake.slam.health import SLAM_HEALTH_NAMES
 from nerfcbf_drake.timing import (
     CONTROL_PERIOD_S,
@@ -81,7 +87,9 @@ class GroundTruthEvaluator(LeafSystem):
         body_radius: the robot body's radius; clearance is distance to the mesh minus this.
     """
 
-    def __init__(self, scene, depth_max, state_size, body_radius=BODY_RADIUS):
+    def __init__(
+        self, scene: Scene, depth_max: float, state_size: int, body_radius: float = BODY_RADIUS
+    ) -> None:
         super().__init__()
         self.set_name("ground_truth_evaluator")
         self.mesh_distance = scene_distance(scene)  # Shared by every run of `scene`.
@@ -91,7 +99,8 @@ class GroundTruthEvaluator(LeafSystem):
         self.DeclareVectorInputPort("state", state_size)
         self.DeclareVectorOutputPort("truth", len(TRUTH_NAMES), self._calc)
 
-    def clearance(self, position):
+    def clearance(self, position: npt.ArrayLike) -> float:
+        """The body's true clearance (m) at `position` (its first three entries)."""
         return float(
             self.mesh_distance.distance(np.asarray(position)[None, :3])[0] - self._body_radius
         )
@@ -111,13 +120,13 @@ class StepLogger(LeafSystem):
     after `stream_to(path)` each row is also written to `path` as it is recorded.
     """
 
-    def __init__(self, model, period=CONTROL_PERIOD_S):
+    def __init__(self, model: PlanarModel, period: float = CONTROL_PERIOD_S) -> None:
         super().__init__()
         self.set_name("step_logger")
         self.model = model
         self.period = period
-        self.rows = []
-        self._stream = None  # A _RowStream while streaming rows to disk.
+        self.rows: list[np.ndarray] = []
+        self._stream: Optional[_RowStream] = None  # While streaming rows to disk.
         self.DeclareVectorInputPort("state", model.state_size)
         self.DeclareVectorInputPort("nominal_command", model.command_size)
         self.DeclareVectorInputPort("command", model.command_size)
@@ -135,7 +144,8 @@ class StepLogger(LeafSystem):
         offset = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)
         self.DeclarePeriodicPublishEvent(period, offset, self._record)
 
-    def columns(self):
+    def columns(self) -> list[str]:
+        """The log's column names, in order."""
         m = self.model
         return (
             ["t"]
@@ -173,7 +183,7 @@ class StepLogger(LeafSystem):
         if self._stream is not None:
             self._stream.append([self.rows[-1]])
 
-    def stream_to(self, path):
+    def stream_to(self, path: PathLike) -> None:
         """Writes the header and the rows so far to `path`, then each new row as it comes.
 
         Raises:
@@ -192,30 +202,33 @@ class StepLogger(LeafSystem):
         self._stream = stream
 
     @property
-    def stream_path(self):
+    def stream_path(self) -> Optional[Path]:
+        """The file the rows stream to (None when not streaming)."""
         return self._stream.path if self._stream is not None else None
 
     @property
-    def stream_error(self):
+    def stream_error(self) -> Optional[OSError]:
         """The OSError that stopped the stream (a full disk), or None: the stream then holds
         the first `stream_rows` rows, whole, and the rest are in `rows` only."""
         return self._stream.error if self._stream is not None else None
 
     @property
-    def stream_rows(self):
+    def stream_rows(self) -> int:
+        """The rows on disk in the stream (0 when not streaming)."""
         return self._stream.rows if self._stream is not None else 0
 
-    def close_stream(self):
+    def close_stream(self) -> None:
+        """Closes the stream (the rows stay in memory)."""
         if self._stream is not None:
             self._stream.close()
             self._stream = None
 
-    def table(self):
+    def table(self) -> dict[str, np.ndarray]:
         """All rows as a dict column name -> array."""
         data = np.array(self.rows) if self.rows else np.zeros((0, len(self.columns())))
         return {name: data[:, i] for i, name in enumerate(self.columns())}
 
-    def write_csv(self, path):
+    def write_csv(self, path: PathLike) -> None:
         """Writes all rows to `path` atomically (a temporary file renamed over it)."""
         with atomic_writer(path) as f:
             writer = csv.writer(f)
@@ -223,7 +236,7 @@ class StepLogger(LeafSystem):
             writer.writerows(format_row(row) for row in self.rows)
 
 
-def read_log(path) -> dict:
+def read_log(path: PathLike) -> dict[str, np.ndarray]:
     """A log.csv written by `StepLogger` as a dict column name -> float64 array, the values
     exactly as logged (`format_row` writes floats that read back to the same float64)."""
     with open(path, newline="") as f:
@@ -239,9 +252,9 @@ class _RowStream:
     that fails (a full disk) is cut back to the last whole row, so the file stays valid CSV,
     and stops the stream: `error` holds it, `rows` counts the rows on disk."""
 
-    def __init__(self, path, columns):
+    def __init__(self, path: PathLike, columns: Iterable[str]) -> None:
         self.path = Path(path)
-        self.error = None
+        self.error: Optional[OSError] = None
         self.rows = 0
         self._file = open(self.path, "wb", buffering=0)
         self._size = 0
@@ -286,12 +299,12 @@ def _csv_line(cells):
     return buffer.getvalue().encode()
 
 
-def format_row(row):
+def format_row(row: Iterable[float]) -> list[str]:
     """CSV cells: the shortest text that reads back to the same float64 ('nan', 'inf' too)."""
     return [repr(float(v)) for v in row]
 
 
-def json_safe(value):
+def json_safe(value: Any) -> Any:
     """`value` with every NaN or infinite float replaced by None (JSON has no NaN or inf)."""
     if isinstance(value, dict):
         return {k: json_safe(v) for k, v in value.items()}
@@ -308,7 +321,7 @@ def json_safe(value):
     return value
 
 
-def write_json(path, data):
+def write_json(path: PathLike, data: Any) -> None:
     """Writes `data` as strict JSON (non-finite numbers as null), atomically."""
     with atomic_writer(path) as f:
         json.dump(json_safe(data), f, indent=2, sort_keys=True, allow_nan=False)
@@ -316,12 +329,12 @@ def write_json(path, data):
 
 
 def compute_metrics(
-    table,
-    mesh_distance,
-    far_depth=FAR_DEPTH_M,
-    body_radius=BODY_RADIUS,
-    far_clearance=FAR_CLEARANCE_M,
-):
+    table: Mapping[str, np.ndarray],
+    mesh_distance: MeshDistance,
+    far_depth: float = FAR_DEPTH_M,
+    body_radius: float = BODY_RADIUS,
+    far_clearance: float = FAR_CLEARANCE_M,
+) -> dict[str, Any]:
     """Summary metrics of a run from `StepLogger.table()`.
 
     Args:
@@ -386,7 +399,7 @@ def compute_metrics(
     }
 
 
-def stream_run_outputs(out_dir, logger):
+def stream_run_outputs(out_dir: PathLike, logger: StepLogger) -> None:
     """Starts a run's outputs in `out_dir`: space for metrics.json is held back (`RESERVE`)
     and the logger streams its rows to log.csv.partial from now on.
 
@@ -408,7 +421,12 @@ def stream_run_outputs(out_dir, logger):
         raise
 
 
-def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
+def write_run_outputs(
+    out_dir: PathLike,
+    logger: StepLogger,
+    mesh_distance: MeshDistance,
+    extra: Optional[Mapping[str, Any]] = None,
+) -> dict[str, Any]:
     """Writes `log.csv` and `metrics.json` into `out_dir`; returns the metrics dict.
 
     A run that logged no step still gets a metrics.json (`steps` 0, plus `extra`, e.g. its
@@ -447,7 +465,9 @@ def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
         else:
             if stream is not None and stream.name.endswith(PARTIAL_SUFFIX):
                 stream.unlink(missing_ok=True)
-    metrics = compute_metrics(logger.table(), mesh_distance) if logger.rows else {"steps": 0}
+    metrics: dict[str, Any] = (
+        compute_metrics(logger.table(), mesh_distance) if logger.rows else {"steps": 0}
+    )
     metrics.update(extra or {})
     if failed and stream is not None:
         metrics.update(log_file=stream.name, log_steps=streamed)

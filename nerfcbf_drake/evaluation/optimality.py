@@ -22,9 +22,14 @@ ground-truth predictor renders it again) and the step is reproduced exactly.
 
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence
+from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
+    from nerfcbf_drake.safety.search import CandidateSearch
 
 # The default lattice: 9 points per axis (729 in 3-D, about half of them inside the ball),
 # zoomed three times: a final cell of 2 rho / 8^4 per axis.
@@ -49,13 +54,13 @@ def _lattice(centre: np.ndarray, half_width: float, n: int) -> np.ndarray:
 
 
 def least_certified_change(
-    search,
-    depth,
-    u0,
-    state,
+    search: "CandidateSearch",
+    depth: np.ndarray,
+    u0: npt.ArrayLike,
+    state: npt.ArrayLike,
     radius: float,
-    frame_state=None,
-    incumbent=None,
+    frame_state: Optional[np.ndarray] = None,
+    incumbent: Optional[npt.ArrayLike] = None,
     grid: int = GRID_POINTS,
     zooms: int = GRID_ZOOMS,
     batch: int = GRID_BATCH,
@@ -70,8 +75,9 @@ def least_certified_change(
     u0 = search.model.clip_command(np.asarray(u0, dtype=np.float64))[0]
     state = np.asarray(state, dtype=np.float64)
     threshold, _, predictions = search.threshold(depth, state, frame_state)
-    best, best_d = None, math.inf
-    seen = set()
+    best: Optional[np.ndarray] = None
+    best_d = math.inf
+    seen: Set[Tuple[float, ...]] = set()
 
     def evaluate(points: np.ndarray, limit: float) -> None:
         nonlocal best, best_d, predictions
@@ -120,7 +126,11 @@ def _sample(indices: np.ndarray, n: int) -> np.ndarray:
 
 
 def optimality_gaps(
-    search, predictor, table: Dict[str, np.ndarray], steps: int, grid: int = GRID_POINTS
+    search: "CandidateSearch",
+    predictor: "ObservationPredictor",
+    table: Dict[str, np.ndarray],
+    steps: int,
+    grid: int = GRID_POINTS,
 ) -> List[Dict[str, float]]:
     """The gap at up to `steps` intervened, non-fault steps of a ground-truth run's log
     (`StepLogger.table()`), evenly spread; one dict per step (t, chosen and grid distance,
@@ -167,7 +177,9 @@ def optimality_gaps(
     return out
 
 
-def current_images(search, predictor, state: np.ndarray) -> np.ndarray:
+def current_images(
+    search: "CandidateSearch", predictor: "ObservationPredictor", state: np.ndarray
+) -> np.ndarray:
     """The depth image(s) the filter saw at `state`: its predictor rendered there (one image
     for the paper's camera, the (K, h, w) stack of a rig barrier's cameras)."""
     barrier = search.barrier
