@@ -30,13 +30,18 @@ A box that fails a test is redrawn (PLACE_TRIES per box); a box that never fits 
 """
 
 import math
-from typing import List, Optional, Sequence
+from typing import TYPE_CHECKING, List, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes.boxes import SceneBox, footprint_distance
 from nerfcbf_drake.sim.policies import TELEOP_SPEED, TELEOP_YAW_RATE
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.scenes.free_space import FreeSpace
+    from nerfcbf_drake.scenes.scene import Scene
 
 BOX_STREAM = 0xB0E5  # The boxes' entry in the episode's seed sequence.
 FOOTPRINT_M = (0.2, 0.8)  # Footprint side lengths, m.
@@ -51,7 +56,11 @@ PLACE_TRIES = 60  # Draws per box before it is left out.
 
 
 def nominal_path(
-    policy: str, script: Sequence[Sequence[float]], start, duration: float, dt: float = PATH_DT_S
+    policy: str,
+    script: Sequence[Sequence[float]],
+    start: Sequence[float],
+    duration: float,
+    dt: float = PATH_DT_S,
 ) -> np.ndarray:
     """(N, 2) planar positions of a kinematic body playing the episode's script from `start`.
 
@@ -81,7 +90,9 @@ def nominal_path(
     return np.array(out)
 
 
-def clear_of_room(box: SceneBox, vertices, triangles, gap: float = ROOM_GAP_M) -> bool:
+def clear_of_room(
+    box: SceneBox, vertices: npt.ArrayLike, triangles: npt.ArrayLike, gap: float = ROOM_GAP_M
+) -> bool:
     """Whether no triangle of the room touches `box` grown by `gap` on every side: an exact
     separating-axis test (the box's three axes, each triangle's normal and the nine cross
     products of box axes and triangle edges), over the triangles whose bounding boxes reach
@@ -119,7 +130,7 @@ class BoxPlacer:
         start_margin: meters of true clearance the start keeps.
     """
 
-    def __init__(self, scene, free_space, start_margin: float):
+    def __init__(self, scene: "Scene", free_space: "FreeSpace", start_margin: float) -> None:
         self.scene = scene
         self.free = free_space
         self.mesh = free_space.mesh
@@ -190,11 +201,20 @@ class BoxPlacer:
                 return box
         return None
 
-    def draw(self, rng, count: int, start, policy: str, script, duration: float) -> List[dict]:
+    def draw(
+        self,
+        rng: np.random.Generator,
+        count: int,
+        start: Sequence[float],
+        policy: str,
+        script: Sequence[Sequence[float]],
+        duration: float,
+    ) -> List[dict]:
         """Up to `count` boxes: [{center, size, yaw, in_way}, ...] (the first one in the way
         when the nominal path leaves room for it)."""
         path = self._reachable_path(nominal_path(policy, script, start, duration))
-        placed, out = [], []
+        placed: List[SceneBox] = []
+        out = []
         for n in range(count):
             box = self._in_way_box(rng, start, path, placed) if n == 0 else None
             if box is None:

@@ -30,8 +30,9 @@ the real `TeleopPolicy` (`policies.KeyScriptPolicy`).
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import TYPE_CHECKING, List, Optional, Tuple
 
 import numpy as np
 
@@ -40,6 +41,12 @@ from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes import free_space
 from nerfcbf_drake.scenes.boxes import SceneBox
 from nerfcbf_drake.sim.policies import ScriptSegment
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.campaign.boxes import BoxPlacer
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.scenes.mesh_distance import MeshDistance
+    from nerfcbf_drake.scenes.scene import Scene
 
 FREE_GRID_M = 0.05  # Spacing of the free-space grid.
 SEGMENT_S = (1.0, 2.5)  # A person changes the command every 1 to 2.5 s.
@@ -117,10 +124,18 @@ class FreeSpace(free_space.FreeSpace):
         radius: meters from the seed the fill may reach (None: the whole bounding box).
     """
 
-    def __init__(self, scene, mesh_distance, seed_pose, margin, spacing=FREE_GRID_M, radius=None):
+    def __init__(
+        self,
+        scene: "Scene",
+        mesh_distance: "MeshDistance",
+        seed_pose: Sequence[float] | np.ndarray,
+        margin: float,
+        spacing: float = FREE_GRID_M,
+        radius: Optional[float] = None,
+    ) -> None:
         super().__init__(scene, mesh_distance, seed_pose, margin, spacing=spacing, radius=radius)
 
-    def sample(self, rng):
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
         """A uniform start (x, y) in the reachable free cells, with exact clearance >= margin."""
         for _ in range(START_TRIES):
             i, j = self.cells[rng.integers(len(self.cells))]
@@ -130,7 +145,7 @@ class FreeSpace(free_space.FreeSpace):
                 return xy
         raise RuntimeError(f"no start pose with the required clearance after {START_TRIES} tries")
 
-    def nearest_obstacle_direction(self, xy):
+    def nearest_obstacle_direction(self, xy: Sequence[float] | np.ndarray) -> np.ndarray:
         """Unit world-frame (x, y) direction from `xy` to the nearest surface point at the
         robot's height: the closest point of the mesh's cross-section by the plane z = height
         (the floor and the ceiling are not obstacles one can drive at)."""
@@ -189,7 +204,14 @@ def _direction_draw(speed, centre_deg, cone_deg, yaw_max, either_side=False):
     return draw
 
 
-def family_script(family: str, rng, duration: float, speed: float, start, free_space):
+def family_script(
+    family: str,
+    rng: np.random.Generator,
+    duration: float,
+    speed: float,
+    start: Sequence[float],
+    free_space: FreeSpace,
+) -> Tuple[str, List[List[float]]]:
     """(policy name, script rows [[t, c0, c1, c2], ...]) of one episode of `family`."""
     if family == "forward":
         return "velocity-script", _segments(
@@ -245,7 +267,7 @@ def family_script(family: str, rng, duration: float, speed: float, start, free_s
     raise ValueError(f"unknown family '{family}'")
 
 
-def paper_start(scene, rng) -> List[float]:
+def paper_start(scene: "Scene", rng: np.random.Generator) -> List[float]:
     """The `paper` family's start: the scene's default start pose, perturbed (module top)."""
     from nerfcbf_drake.scenes.scene import default_start_pose
 
@@ -255,7 +277,7 @@ def paper_start(scene, rng) -> List[float]:
     return [x + float(dx), y + float(dy), z, yaw + dyaw]
 
 
-def paper_run_start(scene, seed: int) -> List[float]:
+def paper_run_start(scene: "Scene", seed: int) -> List[float]:
     """The `paper-runs` family's start of the run with `seed` (module top)."""
     from nerfcbf_drake.scenes.scene import default_start_pose
 
@@ -272,7 +294,7 @@ class EpisodeGenerator:
     Loads each scene once and builds its free space on first use.
     """
 
-    def __init__(self, config: CampaignConfig):
+    def __init__(self, config: CampaignConfig) -> None:
         self.config = config
         self.scenes = list(config.scenes) or [""]
         self.cells = [
@@ -286,10 +308,10 @@ class EpisodeGenerator:
         self._loaded: dict = {}
         self._placers: dict = {}
 
-    def __len__(self):
+    def __len__(self) -> int:
         return self.config.episodes
 
-    def placer(self, index):
+    def placer(self, index: int) -> "BoxPlacer":
         """The `boxes.BoxPlacer` of scene `index`, made once."""
         if index not in self._placers:
             from nerfcbf_drake.campaign.boxes import BoxPlacer
@@ -298,7 +320,7 @@ class EpisodeGenerator:
             self._placers[index] = BoxPlacer(scene, free, self.config.start_margin)
         return self._placers[index]
 
-    def loaded_scene(self, index):
+    def loaded_scene(self, index: int) -> "Scene":
         """The `Scene` of scene `index`, loaded once (without its free space)."""
         if index not in self._scenes:
             from nerfcbf_drake.scenes.scene import load_scene
@@ -308,7 +330,7 @@ class EpisodeGenerator:
             )
         return self._scenes[index]
 
-    def scene(self, index):
+    def scene(self, index: int) -> Tuple["Scene", "MeshDistance", FreeSpace]:
         """(Scene, MeshDistance, FreeSpace) of scene `index`, built once."""
         if index not in self._loaded:
             from nerfcbf_drake.evaluation.collision import scene_distance
@@ -326,7 +348,8 @@ class EpisodeGenerator:
             self._loaded[index] = (scene, distance, free)
         return self._loaded[index]
 
-    def spec(self, i) -> EpisodeSpec:
+    def spec(self, i: int) -> EpisodeSpec:
+        """Episode `i`'s spec (IndexError outside the campaign)."""
         if not 0 <= i < self.config.episodes:
             raise IndexError(f"episode {i} is outside 0..{self.config.episodes - 1}")
         scene_index, dynamics, predictor, family = self.cells[i % len(self.cells)]
@@ -383,7 +406,9 @@ class EpisodeGenerator:
         )
 
 
-def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""):
+def teleop_config(
+    config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] = ""
+) -> "TeleopConfig":
     """The `TeleopConfig` of one episode: the campaign's shared `run` options (with its
     `nerf_nav`) plus the spec."""
     return dataclasses.replace(

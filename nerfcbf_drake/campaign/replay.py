@@ -8,12 +8,19 @@ Meshcat listens on localhost only while the episode runs.
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Dict
 
 from nerfcbf_drake.campaign.generator import teleop_config
-from nerfcbf_drake.outputs import write_text_atomic
+from nerfcbf_drake.outputs import PathLike, write_text_atomic
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.campaign.config import CampaignConfig
+    from nerfcbf_drake.campaign.generator import EpisodeSpec
 
 
-def write_html_replay(config, spec, path):
+def write_html_replay(
+    config: "CampaignConfig", spec: "EpisodeSpec", path: PathLike
+) -> Dict[str, Any]:
     """Reruns episode `spec` of campaign `config` and writes its Meshcat replay to `path`.
 
     Returns the rerun's metrics dict.
@@ -31,6 +38,7 @@ def write_html_replay(config, spec, path):
         systems.visualizer.visualizer.StartRecording(set_transforms_while_recording=False)
 
     metrics, systems = run_episode(run, meshcat, start_recording)
+    assert systems.visualizer is not None  # Not headless: the Meshcat views exist.
     visualizer = systems.visualizer.visualizer
     visualizer.StopRecording()
     visualizer.PublishRecording()

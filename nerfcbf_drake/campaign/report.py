@@ -17,16 +17,43 @@ import functools
 import json
 import math
 from pathlib import Path
-from typing import Iterable, List, Sequence, Union
+from typing import (
+    TYPE_CHECKING,
+    Any,
+    Callable,
+    Dict,
+    Iterable,
+    List,
+    Optional,
+    Sequence,
+    Tuple,
+    TypeVar,
+    Union,
+    cast,
+)
 
 import numpy as np
 
-from nerfcbf_drake.outputs import atomic_writer, full_disk_says, write_text_atomic
+from nerfcbf_drake.outputs import PathLike, atomic_writer, full_disk_says, write_text_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from nerfcbf_drake.campaign.config import CampaignConfig
+    from nerfcbf_drake.campaign.generator import EpisodeGenerator
+    from nerfcbf_drake.campaign.results import Row
 
 REPORT = "REPORT.md"
 REPLAY_DIR = "replay"
 CONFIDENCE = 0.95
 WORST = 5
+# (scene, plant, predictor, family): a campaign's cell.
+Cell = Tuple[str, str, str, str]
+# `summarize`'s statistics per cell.
+Summary = Dict[Cell, Dict[str, Any]]
+_T = TypeVar("_T")
+_Write = TypeVar("_Write", bound=Callable[..., Path])
 
 
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> List[str]:
@@ -36,7 +63,7 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> List[str]
     ]
 
 
-def write_markdown(path, lines: Union[str, Sequence[str]]) -> Path:
+def write_markdown(path: PathLike, lines: Union[str, Sequence[str]]) -> Path:
     """Writes a report (its text, or its lines joined by newlines) to `path` atomically: a
     temporary file beside it renamed over it, so a reader never sees half a report."""
     text = lines if isinstance(lines, str) else "\n".join(lines)
@@ -63,17 +90,17 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = CONFIDENCE) -> flo
     return float(beta.ppf(1.0 - tail, k + 1, n - k))
 
 
-def _group_key(row):
+def _group_key(row: "Row") -> Cell:
     return (row["scene"], row["plant"], row["predictor"], row["family"])
 
 
-def summarize(rows):
+def summarize(rows: Iterable["Row"]) -> Summary:
     """Per-cell statistics: {(scene, plant, predictor, family): dict}. Failed episodes count
     in `failed` and in no other statistic."""
-    groups = {}
+    groups: Dict[Cell, List["Row"]] = {}
     for row in rows:
         groups.setdefault(_group_key(row), []).append(row)
-    out = {}
+    out: Summary = {}
     for key, group in groups.items():
         ok = [r for r in group if r["status"] == "ok"]
         n = len(ok)
@@ -121,37 +148,44 @@ def summarize(rows):
     return dict(sorted(out.items()))
 
 
-def pooled_quantiles(rows, column, name, quantiles):
+def pooled_quantiles(
+    rows: Iterable["Row"], column: str, name: str, quantiles: Sequence[int]
+) -> Dict[str, float]:
     """{name_pQ: the Q-th percentile over the values every row's JSON `column` lists (NaN
     when there are none), name_n: how many}: per-step measures pooled over episodes."""
-    values = []
+    values: List[float] = []
     for r in rows:
         text = r.get(column)
         if text:
             values.extend(float(v) for v in json.loads(text) if v is not None)
-    out = {f"{name}_n": len(values)}
+    out: Dict[str, float] = {f"{name}_n": len(values)}
     for q in quantiles:
         out[f"{name}_p{q}"] = float(np.percentile(values, q)) if values else math.nan
     return out
 
 
-def _f(value, digits=3):
+def _f(value: Optional[float], digits: int = 3) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "n/a"
     return f"{value:.{digits}f}"
 
 
-def _pct(value):
+def _pct(value: float) -> str:
     return "n/a" if not math.isfinite(value) else f"{100.0 * value:.2f} %"
 
 
-def worst_episodes(rows, count=WORST):
+def worst_episodes(rows: Iterable["Row"], count: int = WORST) -> List["Row"]:
     """The `count` ok episodes with the least swept clearance (collisions first)."""
     ok = [r for r in rows if r["status"] == "ok" and r["min_true_clearance_m"] is not None]
     return sorted(ok, key=lambda r: (not r["collided"], r["min_true_clearance_m"]))[:count]
 
 
-def write_replay_config(config, row, out_dir, generator=None):
+def write_replay_config(
+    config: "CampaignConfig",
+    row: "Row",
+    out_dir: PathLike,
+    generator: Optional["EpisodeGenerator"] = None,
+) -> Tuple[Path, str]:
     """Writes the episode's TeleopConfig as YAML; returns (path, command line to rerun it)."""
     from nerfcbf_drake.campaign.generator import EpisodeGenerator, teleop_config
     from nerfcbf_drake.options import dump_yaml
@@ -173,7 +207,7 @@ def write_replay_config(config, row, out_dir, generator=None):
 STOPPED_M = 0.02  # Travelled less than this in the last second: the robot ended stopped.
 
 
-def predictor_pairs(rows):
+def predictor_pairs(rows: Sequence["Row"]) -> Dict[Tuple[str, str], List[Tuple["Row", "Row"]]]:
     """{(plant, predictor): [(ground-truth row, that predictor's row)]}: the episodes of one
     campaign that drove the same start and script (scene, plant, family, repetition, start
     and boxes equal) with ground-truth foresight and with another predictor."""
@@ -188,7 +222,7 @@ def predictor_pairs(rows):
         "boxes_json",
     )
     truth = {tuple(r[k] for k in key): r for r in rows if r["predictor"] == "ground-truth"}
-    out = {}
+    out: Dict[Tuple[str, str], List[Tuple["Row", "Row"]]] = {}
     for r in rows:
         twin = truth.get(tuple(r[k] for k in key))
         if r["predictor"] != "ground-truth" and twin is not None:
@@ -196,7 +230,7 @@ def predictor_pairs(rows):
     return dict(sorted(out.items()))
 
 
-def predictor_pair_lines(ok):
+def predictor_pair_lines(ok: Sequence["Row"]) -> List[str]:
     """A section comparing each predictor with ground truth, paired by episode (none when
     the campaign ran one predictor)."""
     pairs = predictor_pairs(ok)
@@ -238,7 +272,7 @@ def predictor_pair_lines(ok):
     return lines + [""]
 
 
-def _ending_lines(ok):
+def _ending_lines(ok: List["Row"]) -> List[str]:
     """Per plant and predictor: the boxes met, and how the episodes ended (braked, stopped,
     tracking lost)."""
     if not ok:
@@ -267,7 +301,7 @@ def _ending_lines(ok):
         "infeasible steps",
     ]
     rows = []
-    groups = {}
+    groups: Dict[Tuple[str, str], List["Row"]] = {}
     for r in ok:
         groups.setdefault((r["plant"], r["predictor"]), []).append(r)
     groups[("all", "all")] = ok
@@ -311,14 +345,14 @@ PLANT_ORDER = ("single", "double", "dubins")
 PLANT_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown")
 
 
-def _in_order(values, canonical=()) -> list:
+def _in_order(values: Iterable[_T], canonical: Sequence[_T] = ()) -> List[_T]:
     """`values` without repeats: those in `canonical` first, in its order, then the rest in
     order of first appearance."""
     seen = list(dict.fromkeys(values))
     return [v for v in canonical if v in seen] + [v for v in seen if v not in canonical]
 
 
-def clearance_figure(summary: dict):
+def clearance_figure(summary: Summary) -> Optional["Figure"]:
     """The swept-path min clearance of every episode as small multiples: one panel per
     (scene, predictor), the nominal families along the x axis and, in each, one box with its
     episodes per plant; the y axis is shared. Returns the matplotlib Figure, or None when no
@@ -353,44 +387,8 @@ def clearance_figure(summary: dict):
             squeeze=False,
             dpi=FIGURE_DPI,
         )
-        width = 0.8 / len(plants)
         for ax, (scene, predictor) in zip(axes.flat, panels):
-            episodes = collisions = 0
-            for j, plant in enumerate(plants):
-                offset = (j - 0.5 * (len(plants) - 1)) * width
-                for i, family in enumerate(families):
-                    cell = summary.get((scene, plant, predictor, family))
-                    if not cell or not cell["episodes"]:
-                        continue
-                    episodes += cell["episodes"]
-                    collisions += cell["collisions"]
-                    data = np.asarray(cell["clearance"], dtype=float)
-                    if len(data) == 0:
-                        continue
-                    x = i + offset
-                    if len(data) >= 3:
-                        ax.boxplot(
-                            [data],
-                            positions=[x],
-                            widths=0.8 * width,
-                            showfliers=False,
-                            patch_artist=True,
-                            boxprops={"facecolor": color[plant], "alpha": 0.3},
-                            medianprops={"color": color[plant]},
-                            whiskerprops={"color": color[plant]},
-                            capprops={"color": color[plant]},
-                        )
-                    jitter = np.random.default_rng(i * 131 + j).uniform(-0.3, 0.3, len(data))
-                    ax.scatter(x + jitter * width, data, s=7, alpha=0.6, color=color[plant], lw=0)
-            ax.axhline(0.0, color="tab:red", lw=1)
-            ax.set_xticks(range(len(families)))
-            ax.set_xticklabels(families, rotation=25, ha="right")
-            ax.set_xlim(-0.6, len(families) - 0.4)
-            ax.set_title(
-                f"{scene}, {predictor}: {episodes} episodes, {collisions} collided",
-                fontsize=FIGURE_FONT_PT + 1,
-            )
-            ax.grid(axis="y", alpha=0.3)
+            _clearance_panel(ax, summary, scene, predictor, plants, families, color)
         for ax in axes[:, 0]:
             ax.set_ylabel("min clearance (m)")
         for ax in list(axes.flat)[len(panels) :]:
@@ -409,14 +407,63 @@ def clearance_figure(summary: dict):
     return fig
 
 
-def _figures(rows, summary, out_dir):
+def _clearance_panel(
+    ax: "Axes",
+    summary: Summary,
+    scene: str,
+    predictor: str,
+    plants: Sequence[str],
+    families: Sequence[str],
+    color: Dict[str, str],
+) -> None:
+    """One panel of `clearance_figure`: per family, a box and the episodes of each plant."""
+    width = 0.8 / len(plants)
+    episodes = collisions = 0
+    for j, plant in enumerate(plants):
+        offset = (j - 0.5 * (len(plants) - 1)) * width
+        for i, family in enumerate(families):
+            cell = summary.get((scene, plant, predictor, family))
+            if not cell or not cell["episodes"]:
+                continue
+            episodes += cell["episodes"]
+            collisions += cell["collisions"]
+            data = np.asarray(cell["clearance"], dtype=float)
+            if len(data) == 0:
+                continue
+            x = i + offset
+            if len(data) >= 3:
+                ax.boxplot(
+                    [data],
+                    positions=[x],
+                    widths=0.8 * width,
+                    showfliers=False,
+                    patch_artist=True,
+                    boxprops={"facecolor": color[plant], "alpha": 0.3},
+                    medianprops={"color": color[plant]},
+                    whiskerprops={"color": color[plant]},
+                    capprops={"color": color[plant]},
+                )
+            jitter = np.random.default_rng(i * 131 + j).uniform(-0.3, 0.3, len(data))
+            ax.scatter(x + jitter * width, data, s=7, alpha=0.6, color=color[plant], lw=0)
+    ax.axhline(0.0, color="tab:red", lw=1)
+    ax.set_xticks(range(len(families)))
+    ax.set_xticklabels(families, rotation=25, ha="right")
+    ax.set_xlim(-0.6, len(families) - 0.4)
+    ax.set_title(
+        f"{scene}, {predictor}: {episodes} episodes, {collisions} collided",
+        fontsize=FIGURE_FONT_PT + 1,
+    )
+    ax.grid(axis="y", alpha=0.3)
+
+
+def _figures(rows: Sequence["Row"], summary: Summary, out_dir: PathLike) -> List[str]:
     """min-clearance distribution per cell, and the step-time distribution; returns names."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = []
+    names: List[str] = []
     fig = clearance_figure(summary)
     if fig is None:
         return names
@@ -463,7 +510,7 @@ def _figures(rows, summary, out_dir):
     return names
 
 
-def _keeps_the_results_on_a_full_disk(write):
+def _keeps_the_results_on_a_full_disk(write: _Write) -> _Write:
     """A full disk while `write` writes the report (REPORT.md, figures, replay configs): one
     `OutputError` saying the results are kept and the report is not up to date."""
 
@@ -478,11 +525,18 @@ def _keeps_the_results_on_a_full_disk(write):
         ):
             return write(config, rows, out_dir, *args, **kwargs)
 
-    return wrapped
+    return cast(_Write, wrapped)  # The same signature: it passes every argument on.
 
 
 @_keeps_the_results_on_a_full_disk
-def write_report(config, rows, out_dir, command="", wall_seconds=None, html_replays=False):
+def write_report(
+    config: "CampaignConfig",
+    rows: Sequence["Row"],
+    out_dir: PathLike,
+    command: str = "",
+    wall_seconds: Optional[float] = None,
+    html_replays: bool = False,
+) -> Path:
     """Writes REPORT.md (and figures) into `out_dir`; returns its path.
 
     Args:
@@ -493,10 +547,31 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         html_replays: also rerun each worst episode with Meshcat and save its HTML replay
             (`replay.write_html_replay`; seconds per episode, a few MB each).
     """
-    from nerfcbf_drake.campaign.generator import FAMILY_HELP
-
     out_dir = Path(out_dir)
     summary = summarize(rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    failed = [r for r in rows if r["status"] != "ok"]
+    lines = _intro_lines(config, rows, command, wall_seconds)
+    lines += _cell_lines(summary)
+    figures = _figures(rows, summary, out_dir)
+    for name in figures:
+        lines += [f"![{name}]({name})", ""]
+    lines += _ending_lines(ok)
+    lines += predictor_pair_lines(ok)
+    lines += _worst_lines(config, rows, out_dir, html_replays)
+    lines += _failed_lines(failed)
+    lines += _family_lines(config)
+    return write_markdown(out_dir / REPORT, lines)
+
+
+def _intro_lines(
+    config: "CampaignConfig",
+    rows: Sequence["Row"],
+    command: str,
+    wall_seconds: Optional[float],
+) -> List[str]:
+    """The title, the command, the campaign's settings, the collision bound over every ok
+    episode, and what the table's columns mean."""
     ok = [r for r in rows if r["status"] == "ok"]
     failed = [r for r in rows if r["status"] != "ok"]
     k_all = sum(bool(r["collided"]) for r in ok)
@@ -538,25 +613,33 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         "the worst episode's p99 and max.",
         "",
     ]
-    header = [
-        "scene",
-        "plant",
-        "predictor",
-        "family",
-        "n",
-        "collisions",
-        "95 % upper",
-        "min clearance (m): min / p5 / median",
-        "mean ‖u−u0‖",
-        "intervened",
-        "intervened while clear",
-        "max ‖u−u0‖ while clear",
-        "chatter p50 / p90 (pairs)",
-        "gap p50 / p95 (steps)",
-        "infeasible rate",
-        "step ms p50 / p95 / p99 / max",
-        "failed",
-    ]
+    return lines
+
+
+# The campaign report's table: one row per (scene, plant, predictor, family).
+CELL_HEADER = (
+    "scene",
+    "plant",
+    "predictor",
+    "family",
+    "n",
+    "collisions",
+    "95 % upper",
+    "min clearance (m): min / p5 / median",
+    "mean ‖u−u0‖",
+    "intervened",
+    "intervened while clear",
+    "max ‖u−u0‖ while clear",
+    "chatter p50 / p90 (pairs)",
+    "gap p50 / p95 (steps)",
+    "infeasible rate",
+    "step ms p50 / p95 / p99 / max",
+    "failed",
+)
+
+
+def _cell_lines(summary: Summary) -> List[str]:
+    """The per-cell table (`CELL_HEADER`) of `summarize`'s statistics."""
     cells = []
     for (scene, plant, predictor, family), s in summary.items():
         c = s["clearance"]
@@ -586,14 +669,15 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
                 str(s["failed"]),
             ]
         )
-    lines += markdown_table(header, cells)
-    lines.append("")
-    figures = _figures(rows, summary, out_dir)
-    for name in figures:
-        lines += [f"![{name}]({name})", ""]
-    lines += _ending_lines(ok)
-    lines += predictor_pair_lines(ok)
-    lines += [
+    return markdown_table(CELL_HEADER, cells) + [""]
+
+
+def _worst_lines(
+    config: "CampaignConfig", rows: Sequence["Row"], out_dir: Path, html_replays: bool
+) -> List[str]:
+    """The worst episodes, each with the command that reruns it (its replay config written
+    beside the report) and, with `html_replays`, its Meshcat replay."""
+    lines = [
         "## The worst episodes",
         "",
         "Least swept clearance first (collisions before near misses). Each reruns alone "
@@ -640,17 +724,29 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
             f"  `{command_line}`",
             "",
         ]
-    if failed:
-        lines += ["## Failed episodes", ""]
-        lines += [
-            f"- episode {r['episode_id']} ({r['plant']}, {r['predictor']}, {r['family']}): "
-            f"{r['error']}"
-            for r in failed[:50]
-        ]
-        if len(failed) > 50:
-            lines.append(f"- ... and {len(failed) - 50} more (see results.parquet)")
-        lines.append("")
-    lines += ["## Nominal families", ""]
+    return lines
+
+
+def _failed_lines(failed: Sequence["Row"]) -> List[str]:
+    """The failed episodes with their errors (the first 50); none without failures."""
+    if not failed:
+        return []
+    lines = ["## Failed episodes", ""]
+    lines += [
+        f"- episode {r['episode_id']} ({r['plant']}, {r['predictor']}, {r['family']}): {r['error']}"
+        for r in failed[:50]
+    ]
+    if len(failed) > 50:
+        lines.append(f"- ... and {len(failed) - 50} more (see results.parquet)")
+    lines.append("")
+    return lines
+
+
+def _family_lines(config: "CampaignConfig") -> List[str]:
+    """What each of the campaign's nominal families does."""
+    from nerfcbf_drake.campaign.generator import FAMILY_HELP
+
+    lines = ["## Nominal families", ""]
     lines += [f"- `{name}`: {FAMILY_HELP[name]}" for name in config.families]
     lines.append("")
-    return write_markdown(out_dir / REPORT, lines)
+    return lines

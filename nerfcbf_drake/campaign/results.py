@@ -17,7 +17,9 @@ import math
 import os
 import socket
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
 
@@ -27,6 +29,12 @@ from nerfcbf_drake.evaluation.intervention import (
     command_chatter,
     command_names_of,
 )
+from nerfcbf_drake.outputs import PathLike
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+    from nerfcbf_drake.campaign.generator import EpisodeSpec
 
 JOURNAL = "episodes.jsonl"
 TABLE = "results.parquet"
@@ -190,9 +198,12 @@ LOOP_COLUMNS = tuple(name for name, _, _ in COLUMNS if name.startswith("loop_"))
 FAR_DEPTH_M = 0.5  # As evaluation.FAR_DEPTH_M: far by the front camera's true min depth.
 FAR_CLEARANCE_M = 0.5  # As evaluation.FAR_CLEARANCE_M: far by the true clearance.
 LAST_SECOND_S = 1.0  # The window of `last_second_travel_m`.
+# One results row: column name -> value (None: not recorded).
+Row = dict[str, Any]
 
 
-def schema():
+def schema() -> "pa.Schema":
+    """The results table's pyarrow schema (`COLUMNS`)."""
     import pyarrow as pa
 
     types = {
@@ -204,11 +215,12 @@ def schema():
     return pa.schema([(name, types[kind]) for name, kind, _ in COLUMNS])
 
 
-def worker_name():
+def worker_name() -> str:
+    """This process as host:pid (the `worker` column)."""
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _base_row(spec):
+def _base_row(spec: "EpisodeSpec") -> Row:
     return {
         "episode_id": spec.episode_id,
         "scene": spec.scene_name,
@@ -229,9 +241,11 @@ def _base_row(spec):
     }
 
 
-def failed_row(spec, controller, error, wall_seconds=math.nan):
+def failed_row(
+    spec: "EpisodeSpec", controller: str, error: object, wall_seconds: float = math.nan
+) -> Row:
     """The row of an episode that did not finish."""
-    row = {name: None for name, _, _ in COLUMNS}
+    row: Row = {name: None for name, _, _ in COLUMNS}
     row.update(_base_row(spec))
     row.update(
         controller=controller, status="failed", error=str(error)[:2000], wall_seconds=wall_seconds
@@ -239,25 +253,15 @@ def failed_row(spec, controller, error, wall_seconds=math.nan):
     return row
 
 
-def episode_row(spec, controller, metrics, table, wall_seconds):
+def episode_row(
+    spec: "EpisodeSpec",
+    controller: str,
+    metrics: Mapping[str, Any],
+    table: Mapping[str, np.ndarray],
+    wall_seconds: float,
+) -> Row:
     """The row of a finished episode from `run_episode`'s metrics and the logged table."""
-    step_ms = np.asarray(table["compute_ms"], float)
-    intervened = np.asarray(table["intervened"], float) > 0.5
-    far = np.asarray(table["true_min_depth"], float) > FAR_DEPTH_M
-    clear = np.asarray(table["true_clearance"], float) > FAR_CLEARANCE_M
-    chatter = command_chatter(table, command_names_of(table))
-    gaps = metrics.get("gap_values") or []
-    infeasible = np.asarray(table["infeasible"], float) > 0.5
-    fault = (
-        np.asarray(table["fault"], float) > 0.5
-        if "fault" in table
-        else np.zeros(len(infeasible), bool)
-    )
-    health = np.asarray(table.get("slam_tracking_ok", np.full(len(infeasible), np.nan)), float)
-    t = np.asarray(table["t"], float)
-    xyz = np.stack([np.asarray(table[k], float) for k in ("x", "y", "z")], axis=1)
-    last = t >= t[-1] - LAST_SECOND_S - 1e-9
-    row = {name: None for name, _, _ in COLUMNS}
+    row: Row = {name: None for name, _, _ in COLUMNS}
     row.update(_base_row(spec))
     t_hit = metrics.get("first_collision_t")
     row.update(
@@ -272,6 +276,22 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         mean_intervention=metrics["mean_intervention"],
         max_intervention=metrics["max_intervention"],
         max_intervention_while_far=metrics["max_intervention_while_far"],
+    )
+    row.update(_intervention_columns(metrics, table))
+    row.update(_run_columns(metrics, table))
+    row.update(_cost_columns(metrics, table, wall_seconds))
+    return row
+
+
+def _intervention_columns(metrics: Mapping[str, Any], table: Mapping[str, np.ndarray]) -> Row:
+    """How often and how much the filter intervened (near and clear of surfaces), its
+    chatter and its optimality gap."""
+    intervened = np.asarray(table["intervened"], float) > 0.5
+    far = np.asarray(table["true_min_depth"], float) > FAR_DEPTH_M
+    clear = np.asarray(table["true_clearance"], float) > FAR_CLEARANCE_M
+    chatter = command_chatter(table, command_names_of(table))
+    gaps = metrics.get("gap_values") or []
+    return dict(
         intervened_fraction=float(intervened.mean()),
         far_intervened_fraction=float(intervened[far].mean()) if far.any() else math.nan,
         clear_intervened_fraction=float(intervened[clear].mean()) if clear.any() else math.nan,
@@ -287,6 +307,23 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         gap_p95=metrics.get("gap_p95", math.nan),
         gap_max=metrics.get("gap_max", math.nan),
         gap_json=json.dumps(gaps),
+    )
+
+
+def _run_columns(metrics: Mapping[str, Any], table: Mapping[str, np.ndarray]) -> Row:
+    """How the run went: infeasible and fault steps, tracking losses, how it ended, where it
+    went, and the map's unverified steps and window moves."""
+    infeasible = np.asarray(table["infeasible"], float) > 0.5
+    fault = (
+        np.asarray(table["fault"], float) > 0.5
+        if "fault" in table
+        else np.zeros(len(infeasible), bool)
+    )
+    health = np.asarray(table.get("slam_tracking_ok", np.full(len(infeasible), np.nan)), float)
+    t = np.asarray(table["t"], float)
+    xyz = np.stack([np.asarray(table[k], float) for k in ("x", "y", "z")], axis=1)
+    last = t >= t[-1] - LAST_SECOND_S - 1e-9
+    return dict(
         infeasible_steps=int(metrics["infeasible_steps"]),
         steps=int(metrics["steps"]),
         fault_steps=int(fault.sum()),
@@ -307,6 +344,16 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
                 )
             )
         ),
+    )
+
+
+def _cost_columns(
+    metrics: Mapping[str, Any], table: Mapping[str, np.ndarray], wall_seconds: float
+) -> Row:
+    """What the run cost: the control step's times and parts, the mapping's work, the
+    estimate's error, the simulated and wall seconds."""
+    step_ms = np.asarray(table["compute_ms"], float)
+    return dict(
         step_ms_p50=float(np.percentile(step_ms, 50)),
         step_ms_p95=float(np.percentile(step_ms, 95)),
         step_ms_p99=float(np.percentile(step_ms, 99)),
@@ -320,10 +367,9 @@ def episode_row(spec, controller, metrics, table, wall_seconds):
         sim_wall_seconds=metrics["wall_seconds"],
         wall_seconds=wall_seconds,
     )
-    return row
 
 
-def _or_nan(value):
+def _or_nan(value: Optional[float]) -> float:
     return math.nan if value is None else float(value)
 
 
@@ -340,7 +386,7 @@ class ResultStore:
     journal line is cut back off (the journal keeps whole lines only), a table's temporary
     file is removed (results.parquet stays the last one written)."""
 
-    def __init__(self, out_dir):
+    def __init__(self, out_dir: PathLike) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.rows = load_rows(self.out_dir)
@@ -356,11 +402,12 @@ class ResultStore:
                     data = f.read()
                 os.ftruncate(self._journal.fileno(), data.rfind(b"\n") + 1)
 
-    def finished(self):
+    def finished(self) -> set[int]:
         """Episode ids whose last row is ok (a resumed campaign skips them)."""
         return {i for i, row in self.rows.items() if row.get("status") == "ok"}
 
-    def add(self, row):
+    def add(self, row: Mapping[str, Any]) -> None:
+        """Journals `row` (flushed and fsync'ed) and keeps it; `OutputError` on a full disk."""
         row = {k: _clean(v) for k, v in row.items()}
         row["finished_at"] = time.time()
         line = (json.dumps(row) + "\n").encode()
@@ -382,7 +429,7 @@ class ResultStore:
             raise
         self.rows[int(row["episode_id"])] = row  # Journaled: the table may hold it.
 
-    def write_table(self):
+    def write_table(self) -> Path:
         """Rewrites results.parquet atomically from every row; returns its path."""
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -408,15 +455,16 @@ class ResultStore:
             raise
         return path
 
-    def close(self):
+    def close(self) -> None:
+        """Closes the journal."""
         self._journal.close()
 
 
-def load_rows(out_dir):
+def load_rows(out_dir: PathLike) -> dict[int, Row]:
     """{episode id: row} of a campaign directory, read only: the table's rows, then the
     journal's (the last row of an episode wins; a torn journal line is skipped)."""
     out_dir = Path(out_dir)
-    rows = {}
+    rows: dict[int, Row] = {}
     table = out_dir / TABLE
     if table.is_file():
         import pyarrow as pa
@@ -448,7 +496,7 @@ def load_rows(out_dir):
     return rows
 
 
-def read_results(out_dir):
+def read_results(out_dir: PathLike) -> "pa.Table":
     """The results table of a campaign directory as a pyarrow Table (journal rows merged);
     reads only."""
     import pyarrow as pa
@@ -474,13 +522,18 @@ TIMING_COLUMNS = (
 )
 
 
-def _same(a, b):
+def _same(a: object, b: object) -> bool:
     if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
         return True
     return a == b
 
 
-def compare(a_rows, b_rows, ignore=TIMING_COLUMNS, common_only=False):
+def compare(
+    a_rows: Iterable[Mapping[str, Any]],
+    b_rows: Iterable[Mapping[str, Any]],
+    ignore: Sequence[str] = TIMING_COLUMNS,
+    common_only: bool = False,
+) -> list[tuple[int, Optional[str], Any, Any]]:
     """Differences between two campaigns' results, episode by episode, timings aside.
 
     Args:
@@ -495,7 +548,7 @@ def compare(a_rows, b_rows, ignore=TIMING_COLUMNS, common_only=False):
     """
     a = {int(r["episode_id"]): r for r in a_rows}
     b = {int(r["episode_id"]): r for r in b_rows}
-    out = []
+    out: list[tuple[int, Optional[str], Any, Any]] = []
     if not common_only:
         out += [(i, None, "present", "missing") for i in sorted(set(a) - set(b))]
         out += [(i, None, "missing", "present") for i in sorted(set(b) - set(a))]
@@ -509,16 +562,18 @@ def compare(a_rows, b_rows, ignore=TIMING_COLUMNS, common_only=False):
     return out
 
 
-def unrecorded_columns(a_rows, b_rows) -> dict:
+def unrecorded_columns(
+    a_rows: Iterable[Mapping[str, Any]], b_rows: Iterable[Mapping[str, Any]]
+) -> dict[str, str]:
     """{column: "A" or "B"}: the columns one run recorded in none of its rows while the other
     did in some (a run written before the column was added to the table), which `compare`
     leaves out."""
     a_rows, b_rows = list(a_rows), list(b_rows)
 
-    def recorded(rows, name):
+    def recorded(rows: list[Mapping[str, Any]], name: str) -> bool:
         return any(row.get(name) is not None for row in rows)
 
-    out = {}
+    out: dict[str, str] = {}
     for name, _, _ in COLUMNS:
         in_a, in_b = recorded(a_rows, name), recorded(b_rows, name)
         if in_a != in_b and a_rows and b_rows:
@@ -529,7 +584,7 @@ def unrecorded_columns(a_rows, b_rows) -> dict:
 NOTE = "note: "  # compare_dirs' lines that are not differences start with this.
 
 
-def compare_dirs(a_dir, b_dir, common_only=False):
+def compare_dirs(a_dir: PathLike, b_dir: PathLike, common_only: bool = False) -> list[str]:
     """`compare` of two campaign directories, or of two suite directories part by part
     (subdirectories holding a results table); returns one line per difference, and a line
     starting with `NOTE` per part where one run records columns the other predates. With
@@ -539,7 +594,7 @@ def compare_dirs(a_dir, b_dir, common_only=False):
         if not d.is_dir():
             raise FileNotFoundError(f"{d} is not a directory")
 
-    def campaigns(d):
+    def campaigns(d: Path) -> dict[str, Path]:
         if (d / TABLE).is_file() or (d / JOURNAL).is_file():
             return {".": d}
         return {

@@ -35,7 +35,7 @@ import threading
 import time
 from collections import OrderedDict, deque
 from pathlib import Path
-from typing import Callable, Iterator, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Deque, Dict, Iterator, List, Optional, Tuple
 
 from nerfcbf_drake.campaign.config import BASELINE_CONTROLLERS, CampaignConfig
 from nerfcbf_drake.campaign.generator import EpisodeGenerator, EpisodeSpec, teleop_config
@@ -48,6 +48,13 @@ from nerfcbf_drake.errors import (
     interrupt_signal,
     one_line,
 )
+from nerfcbf_drake.outputs import PathLike
+
+if TYPE_CHECKING:
+    from pydrake.geometry import RenderEngine
+
+    from nerfcbf_drake.campaign.results import Row
+    from nerfcbf_drake.scenes.scene import Scene
 
 SETTINGS_FILE = "campaign.json"
 EPISODES_DIR = "episodes"  # OUT/episodes/<id>/: an episode's log.csv and metrics.json.
@@ -83,6 +90,8 @@ WORKER_DEATH_RETRIES = 1
 RAY_CONNECT_TIMEOUT_S = 25.0
 
 log = logging.getLogger(__name__)
+# (config, spec, scenes) -> the episode's row: `run_spec`, or a test's fault injector.
+EpisodeFn = Callable[[CampaignConfig, EpisodeSpec, "SceneCache"], "Row"]
 
 
 class _StaleMapOnce(logging.Filter):
@@ -116,13 +125,14 @@ class SceneCache:
         scene_up: the scene files' up axis (`TeleopConfig.scene_up`).
     """
 
-    def __init__(self, scene_up: str = "z"):
+    def __init__(self, scene_up: str = "z") -> None:
         self.scene_up = scene_up
-        self._scenes = {}
-        self._engines = {}
-        self._variants = OrderedDict()  # (path, boxes JSON) -> (scene, engine), oldest first.
+        self._scenes: Dict[str, "Scene"] = {}
+        self._engines: Dict[str, "RenderEngine"] = {}
+        # (path, boxes JSON) -> (scene, engine), oldest first.
+        self._variants: OrderedDict[Tuple[str, str], Tuple["Scene", "RenderEngine"]] = OrderedDict()
 
-    def scene(self, path: str):
+    def scene(self, path: str) -> "Scene":
         """The loaded scene of `path` ('' for the shipped Room1)."""
         if path not in self._scenes:
             from nerfcbf_drake.scenes.scene import load_scene
@@ -130,7 +140,7 @@ class SceneCache:
             self._scenes[path] = load_scene(path or None, up=self.scene_up)
         return self._scenes[path]
 
-    def render_engine(self, path: str):
+    def render_engine(self, path: str) -> "RenderEngine":
         """The render engine holding the meshes of scene `path`."""
         if path not in self._engines:
             from nerfcbf_drake.sensing.drake_render import make_scene_render_engine
@@ -138,7 +148,7 @@ class SceneCache:
             self._engines[path] = make_scene_render_engine(self.scene(path))
         return self._engines[path]
 
-    def with_boxes(self, path: str, boxes):
+    def with_boxes(self, path: str, boxes: List[Dict[str, Any]]) -> Tuple["Scene", "RenderEngine"]:
         """(scene, render engine) of scene `path` with `boxes` added ([{center, size, yaw,
         ...}, ...]): the scene copied with the boxes (`scenes.boxes.add_boxes`) and the room's
         engine cloned with the boxes registered into it (no mesh is loaded again). The last
@@ -159,6 +169,7 @@ class SceneCache:
             scene = add_boxes(room, json.loads(key[1]))
             engine = self.render_engine(path).Clone()
             for g in scene.geometries[len(room.geometries) :]:
+                assert g.perception is not None  # A box is seen.
                 engine.RegisterVisual(
                     GeometryId.get_new_id(),
                     g.shape,
@@ -173,13 +184,13 @@ class SceneCache:
         return self._variants[key]
 
 
-def episode_dir(out_dir, episode_id: int) -> Path:
+def episode_dir(out_dir: PathLike, episode_id: int) -> Path:
     """Where episode `episode_id` of the campaign in `out_dir` keeps its log.csv and
     metrics.json (`CampaignConfig.episode_logs`)."""
     return Path(out_dir) / EPISODES_DIR / f"{int(episode_id):06d}"
 
 
-def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> dict:
+def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> "Row":
     """Runs one episode; returns its results row. `scenes` keeps what is immutable per scene.
     With `config.episode_logs` the episode also writes its log.csv and metrics.json
     (`episode_dir`)."""
@@ -207,7 +218,7 @@ def run_spec(config: CampaignConfig, spec: EpisodeSpec, scenes: SceneCache) -> d
 
 
 @contextlib.contextmanager
-def deterministic_torch(enabled: bool = True, threads: int = 1):
+def deterministic_torch(enabled: bool = True, threads: int = 1) -> Iterator[None]:
     """Within: torch on `threads` threads with deterministic algorithms, so an episode's float
     summation order does not depend on the process (Ray worker or driver) it runs in; the
     previous settings are restored after. The baselines optimise with torch, where the order
@@ -230,7 +241,7 @@ def deterministic_torch(enabled: bool = True, threads: int = 1):
         torch.use_deterministic_algorithms(old_deterministic, warn_only=old_warn)
 
 
-def resident_mb():
+def resident_mb() -> Optional[float]:
     """This process's resident memory in MB (Linux /proc), or None where unknown."""
     try:
         with open("/proc/self/statm") as f:
@@ -248,7 +259,7 @@ class EpisodeWorker:
         episode_fn: (config, spec, scenes) -> row; `run_spec` unless a test injects faults.
     """
 
-    def __init__(self, config, episode_fn=None):
+    def __init__(self, config: CampaignConfig, episode_fn: Optional[EpisodeFn] = None) -> None:
         from nerfcbf_drake import thread_budget
 
         self.config = config
@@ -257,7 +268,7 @@ class EpisodeWorker:
         # The cores are shared by the campaign's workers: each takes its share.
         thread_budget.use(thread_budget.budget_for(max(config.workers, 1)))
 
-    def warm(self):
+    def warm(self) -> int:
         """Loads the campaign's scenes and their meshes (and imports Drake) before the first
         episode."""
         if self.episode_fn is run_spec:
@@ -267,7 +278,7 @@ class EpisodeWorker:
                 self.scenes.render_engine(path)
         return os.getpid()
 
-    def run(self, spec_fields, report_memory=False):
+    def run(self, spec_fields: Dict[str, Any], report_memory: bool = False) -> "Row":
         """The episode's row; with `report_memory`, plus this process's resident MB under
         RSS_KEY (the Ray driver takes it off and recycles a worker grown too big)."""
         spec = EpisodeSpec(**spec_fields)
@@ -323,7 +334,7 @@ def _changed_keys(old, new, default, prefix=""):
     return changed
 
 
-def check_settings(config: CampaignConfig, out_dir) -> None:
+def check_settings(config: CampaignConfig, out_dir: PathLike) -> None:
     """Writes campaign.json, or checks that a resumed campaign asks for the same episodes.
 
     An older campaign.json that lacks a setting added since resumes when the setting has its
@@ -577,7 +588,7 @@ def prepare_maps(config: CampaignConfig, progress: bool = True) -> dict:
 
 
 def run_campaign(
-    config: CampaignConfig, progress: bool = True, episode_fn: Optional[Callable] = None
+    config: CampaignConfig, progress: bool = True, episode_fn: Optional[EpisodeFn] = None
 ) -> ResultStore:
     """Runs (or resumes) a campaign; returns the `ResultStore` of its directory.
 
@@ -666,9 +677,16 @@ def local_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _run_on_ray(config, generator, todo, record, episode_fn):
+def _run_on_ray(
+    config: CampaignConfig,
+    generator: EpisodeGenerator,
+    todo: Deque[int],
+    record: Callable[..., None],
+    episode_fn: Optional[EpisodeFn],
+) -> None:
+    """Runs the `todo` episodes on Ray workers, one in flight per worker, passing each row to
+    `record(row, final=True)` (the module docstring: retries, timeouts, recycling)."""
     import ray
-    from ray.exceptions import RayError
 
     if config.address:
         started_ray = _init_ray(config)
@@ -677,98 +695,140 @@ def _run_on_ray(config, generator, todo, record, episode_fn):
     else:
         workers = worker_count(config, len(todo), local_cores())
         started_ray = _init_ray(config, num_cpus=workers)
-    remote_worker = ray.remote(num_cpus=1, max_restarts=0)(EpisodeWorker)
-    slots = [None] * workers  # Actor per slot.
-    starting = {}  # warm() ref -> (slot, started at).
-    idle = deque()
-    inflight = {}  # run() ref -> (slot, spec, submitted at).
-    runs = [0] * workers  # Episodes the slot's current actor has finished.
-    deaths = {}  # episode id -> how often its worker died under it.
-
-    def start(slot):
-        slots[slot] = remote_worker.remote(config, episode_fn)
-        runs[slot] = 0
-        starting[slots[slot].warm.remote()] = (slot, time.monotonic())
-
-    def replace(slot):
-        ray.kill(slots[slot], no_restart=True)
-        start(slot)
-
+    pool = _RayWorkers(config, workers, episode_fn)
     try:
         for slot in range(workers):
-            start(slot)
-        while todo or inflight:
-            while idle and todo:
-                slot = idle.popleft()
-                spec = generator.spec(todo.popleft())
-                ref = slots[slot].run.remote(dataclasses.asdict(spec), report_memory=True)
-                inflight[ref] = (slot, spec, time.monotonic())
-            waiting = list(inflight) + list(starting)
+            pool.start(slot)
+        while todo or pool.inflight:
+            pool.submit(generator, todo)
+            waiting = list(pool.inflight) + list(pool.starting)
             if not waiting:
                 break
             ready, _ = ray.wait(waiting, num_returns=1, timeout=POLL_S)
             for ref in ready:
-                if ref in starting:
-                    slot, _ = starting.pop(ref)
-                    try:
-                        ray.get(ref)
-                        idle.append(slot)
-                    except RayError as e:
-                        raise RuntimeError(f"a campaign worker failed to start: {e}") from None
-                    continue
-                slot, spec, submitted = inflight.pop(ref)
-                try:
-                    row = ray.get(ref)
-                    rss = row.pop(RSS_KEY, None)
-                    runs[slot] += 1
-                    if (config.worker_episodes and runs[slot] >= config.worker_episodes) or (
-                        config.worker_memory_mb
-                        and rss is not None
-                        and rss > config.worker_memory_mb
-                    ):
-                        replace(slot)  # A fresh process: frees what Drake kept alive.
-                    else:
-                        idle.append(slot)
-                # Any Ray failure of this episode (actor died, out of memory, task error)
-                # fails the episode, not the campaign.
-                except RayError as e:
-                    first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-                    i = spec.episode_id
-                    deaths[i] = deaths.get(i, 0) + 1
-                    retry = deaths[i] <= WORKER_DEATH_RETRIES
-                    row = failed_row(
-                        spec,
-                        config.controller,
-                        f"worker died: {type(e).__name__}: {first}"
-                        + (" (run again)" if retry else f" (on {deaths[i]} tries)"),
-                        time.monotonic() - submitted,
-                    )
-                    replace(slot)
-                    if retry:  # Journaled as failed, then redone on a fresh worker.
-                        record(row, final=False)
-                        todo.append(i)
-                        continue
-                record(row)
-            now = time.monotonic()
-            start_limit = max(config.timeout_s, START_TIMEOUT_S)
-            for _slot, since in starting.values():
-                if now - since > start_limit:
-                    raise RuntimeError(f"a campaign worker did not start within {start_limit:g} s")
-            for ref, (slot, spec, submitted) in list(inflight.items()):
-                if now - submitted > config.timeout_s:
-                    del inflight[ref]
-                    replace(slot)  # Killing the actor ends the hung task (and its process).
-                    record(
-                        failed_row(
-                            spec,
-                            config.controller,
-                            f"timeout: still running after {config.timeout_s:g} s",
-                            now - submitted,
-                        )
-                    )
+                pool.collect(ref, todo, record)
+            pool.check_timeouts(record)
     finally:
-        for actor in slots:
-            if actor is not None:
-                ray.kill(actor, no_restart=True)
+        pool.kill_all()
         if started_ray:
             ray.shutdown()
+
+
+class _RayWorkers:
+    """The driver's view of its Ray workers: an `EpisodeWorker` actor per slot, the slots
+    starting, idle or running an episode, and each episode's worker deaths."""
+
+    def __init__(
+        self, config: CampaignConfig, workers: int, episode_fn: Optional[EpisodeFn]
+    ) -> None:
+        import ray
+
+        self.config = config
+        self.episode_fn = episode_fn
+        self.remote_worker = ray.remote(num_cpus=1, max_restarts=0)(EpisodeWorker)
+        self.slots: List[Any] = [None] * workers  # Actor per slot.
+        self.starting: Dict[Any, Tuple[int, float]] = {}  # warm() ref -> (slot, started at).
+        self.idle: Deque[int] = deque()
+        # run() ref -> (slot, spec, submitted at).
+        self.inflight: Dict[Any, Tuple[int, EpisodeSpec, float]] = {}
+        self.runs = [0] * workers  # Episodes the slot's current actor has finished.
+        self.deaths: Dict[int, int] = {}  # episode id -> how often its worker died under it.
+
+    def start(self, slot: int) -> None:
+        """A fresh actor in `slot`, warming up."""
+        self.slots[slot] = self.remote_worker.remote(self.config, self.episode_fn)
+        self.runs[slot] = 0
+        self.starting[self.slots[slot].warm.remote()] = (slot, time.monotonic())
+
+    def replace(self, slot: int) -> None:
+        """Kills the actor in `slot` and starts a fresh one."""
+        import ray
+
+        ray.kill(self.slots[slot], no_restart=True)
+        self.start(slot)
+
+    def submit(self, generator: EpisodeGenerator, todo: Deque[int]) -> None:
+        """Hands the next episodes of `todo` to the idle slots."""
+        while self.idle and todo:
+            slot = self.idle.popleft()
+            spec = generator.spec(todo.popleft())
+            ref = self.slots[slot].run.remote(dataclasses.asdict(spec), report_memory=True)
+            self.inflight[ref] = (slot, spec, time.monotonic())
+
+    def collect(self, ref: Any, todo: Deque[int], record: Callable[..., None]) -> None:
+        """Takes in a finished ref: a warmed-up slot turns idle; an episode's row is recorded
+        (its worker recycled when it ran its share or grew too big); an episode whose worker
+        died is recorded failed and, the first time, queued again."""
+        import ray
+        from ray.exceptions import RayError
+
+        config = self.config
+        if ref in self.starting:
+            slot, _ = self.starting.pop(ref)
+            try:
+                ray.get(ref)
+                self.idle.append(slot)
+            except RayError as e:
+                raise RuntimeError(f"a campaign worker failed to start: {e}") from None
+            return
+        slot, spec, submitted = self.inflight.pop(ref)
+        try:
+            row = ray.get(ref)
+            rss = row.pop(RSS_KEY, None)
+            self.runs[slot] += 1
+            if (config.worker_episodes and self.runs[slot] >= config.worker_episodes) or (
+                config.worker_memory_mb and rss is not None and rss > config.worker_memory_mb
+            ):
+                self.replace(slot)  # A fresh process: frees what Drake kept alive.
+            else:
+                self.idle.append(slot)
+        # Any Ray failure of this episode (actor died, out of memory, task error) fails the
+        # episode, not the campaign.
+        except RayError as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            i = spec.episode_id
+            self.deaths[i] = self.deaths.get(i, 0) + 1
+            retry = self.deaths[i] <= WORKER_DEATH_RETRIES
+            row = failed_row(
+                spec,
+                config.controller,
+                f"worker died: {type(e).__name__}: {first}"
+                + (" (run again)" if retry else f" (on {self.deaths[i]} tries)"),
+                time.monotonic() - submitted,
+            )
+            self.replace(slot)
+            if retry:  # Journaled as failed, then redone on a fresh worker.
+                record(row, final=False)
+                todo.append(i)
+                return
+        record(row)
+
+    def check_timeouts(self, record: Callable[..., None]) -> None:
+        """Fails the campaign on a worker that does not start; records an episode running past
+        the timeout as failed and replaces its worker."""
+        config = self.config
+        now = time.monotonic()
+        start_limit = max(config.timeout_s, START_TIMEOUT_S)
+        for _slot, since in self.starting.values():
+            if now - since > start_limit:
+                raise RuntimeError(f"a campaign worker did not start within {start_limit:g} s")
+        for ref, (slot, spec, submitted) in list(self.inflight.items()):
+            if now - submitted > config.timeout_s:
+                del self.inflight[ref]
+                self.replace(slot)  # Killing the actor ends the hung task (and its process).
+                record(
+                    failed_row(
+                        spec,
+                        config.controller,
+                        f"timeout: still running after {config.timeout_s:g} s",
+                        now - submitted,
+                    )
+                )
+
+    def kill_all(self) -> None:
+        """Kills every actor."""
+        import ray
+
+        for actor in self.slots:
+            if actor is not None:
+                ray.kill(actor, no_restart=True)

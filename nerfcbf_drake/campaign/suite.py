@@ -24,14 +24,18 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Union
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple, Union
 
 from nerfcbf_drake.campaign.config import CampaignConfig
 from nerfcbf_drake.errors import Interrupted, UserError, interrupt_signal, one_line
 from nerfcbf_drake.options import load_yaml, option
-from nerfcbf_drake.outputs import full_disk_says
+from nerfcbf_drake.outputs import PathLike, full_disk_says
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.campaign.runner import EpisodeFn
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 REPORT = "REPORT.md"
@@ -59,6 +63,14 @@ class SuiteConfig:
 
     description: str = option("", help="what the suite is for")
     parts: List[SuitePart] = option(default_factory=list, help="the campaigns, run in order")
+
+
+# A part and its validated campaign (`part_configs`).
+PartConfig = Tuple[SuitePart, CampaignConfig]
+# What builds maps in the background (`build_maps`; tests replace it).
+MapJob = Callable[[List[CampaignConfig]], None]
+# Where the suite's progress lines go.
+Log = Callable[[str], object]
 
 
 def shipped_suites() -> List[str]:
@@ -127,7 +139,7 @@ def validate_suite(suite: SuiteConfig) -> SuiteConfig:
 
 def campaign_config(
     part: SuitePart,
-    out_dir,
+    out_dir: PathLike,
     workers: Optional[int] = None,
     address: Optional[str] = None,
     quick: bool = False,
@@ -153,7 +165,13 @@ def campaign_config(
     return config
 
 
-def part_configs(suite: SuiteConfig, out_dir, workers=None, address=None, quick=False):
+def part_configs(
+    suite: SuiteConfig,
+    out_dir: PathLike,
+    workers: Optional[int] = None,
+    address: Optional[str] = None,
+    quick: bool = False,
+) -> List[PartConfig]:
     """[(part, CampaignConfig)] of every part, validated."""
     return [
         (part, campaign_config(part, out_dir, workers, address, quick).validate())
@@ -164,7 +182,7 @@ def part_configs(suite: SuiteConfig, out_dir, workers=None, address=None, quick=
 MAP_LOG = "map_build.log"  # OUT/map_build.log: the background map build's output.
 
 
-def missing_maps(configs) -> List[CampaignConfig]:
+def missing_maps(configs: Sequence[CampaignConfig]) -> List[CampaignConfig]:
     """The NeRF parts among `configs` (CampaignConfigs) with a scene whose map does not exist
     yet (neither `run.map`, nor shipped beside the scene, nor cached): what
     `runner.prepare_maps` would build, for minutes per scene, before the part's first episode."""
@@ -178,7 +196,7 @@ def missing_maps(configs) -> List[CampaignConfig]:
     ]
 
 
-def build_maps(configs) -> None:
+def build_maps(configs: Sequence[CampaignConfig]) -> None:
     """Builds (and caches) the maps of `configs` one scene after another
     (`runner.prepare_maps`); the background map build's default job."""
     from nerfcbf_drake.campaign.runner import prepare_maps
@@ -187,7 +205,7 @@ def build_maps(configs) -> None:
         prepare_maps(config, progress=True)
 
 
-def _background_build(job, configs, log_path):
+def _background_build(job: MapJob, configs: List[CampaignConfig], log_path: str) -> None:
     """Runs `job(configs)` in a fresh process with its output (tqdm bars included, which
     write to the file descriptors) in `log_path`; exits non-zero on any error."""
     import sys
@@ -225,7 +243,9 @@ class BackgroundMaps:
     depends on the background build succeeding.
     """
 
-    def __init__(self, configs, log_path, job=build_maps):
+    def __init__(
+        self, configs: Sequence[CampaignConfig], log_path: PathLike, job: MapJob = build_maps
+    ) -> None:
         import multiprocessing
 
         self.log_path = Path(log_path)
@@ -239,7 +259,7 @@ class BackgroundMaps:
         self.started = time.perf_counter()
         self.done = False
 
-    def wait(self, log=print) -> bool:
+    def wait(self, log: Log = print) -> bool:
         """Waits for the build; True if it succeeded."""
         if not self.done:
             if self.process.is_alive():
@@ -258,7 +278,8 @@ class BackgroundMaps:
                 )
         return self.process.exitcode == 0
 
-    def stop(self):
+    def stop(self) -> None:
+        """Ends the build if it still runs."""
         if self.process.is_alive():
             self.process.terminate()
             self.process.join(5.0)
@@ -266,17 +287,17 @@ class BackgroundMaps:
 
 def run_suite(
     suite: SuiteConfig,
-    out_dir,
+    out_dir: PathLike,
     workers: Optional[int] = None,
     address: Optional[str] = None,
     quick: bool = False,
     progress: bool = True,
     command: str = "",
     html_replays: bool = False,
-    log=print,
-    episode_fn=None,
+    log: Log = print,
+    episode_fn: Optional["EpisodeFn"] = None,
     background_maps: bool = True,
-    map_job=build_maps,
+    map_job: MapJob = build_maps,
 ) -> Path:
     """Runs (or resumes) every part in order; returns OUT/REPORT.md.
 
@@ -316,12 +337,22 @@ def run_suite(
             builder.stop()
 
 
-def _run_parts(suite, configs, out_dir, progress, command, html_replays, log, episode_fn, builder):
+def _run_parts(
+    suite: SuiteConfig,
+    configs: Sequence[PartConfig],
+    out_dir: Path,
+    progress: bool,
+    command: str,
+    html_replays: bool,
+    log: Log,
+    episode_fn: Optional["EpisodeFn"],
+    builder: Optional[BackgroundMaps],
+) -> Path:
     from nerfcbf_drake.campaign.report import write_report
     from nerfcbf_drake.campaign.results import read_results
     from nerfcbf_drake.campaign.runner import run_campaign
 
-    walls = {}
+    walls: Dict[str, float] = {}
     for part, config in configs:
         if builder is not None and "nerf" in config.predictors:
             builder.wait(log)
@@ -376,7 +407,7 @@ def settings_text(part: SuitePart, config: CampaignConfig) -> str:
     return f"{part.description}: {text}" if part.description else text
 
 
-def part_summary(rows) -> dict:
+def part_summary(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """A part's row of the suite report from its results rows (failed episodes apart)."""
     import numpy as np
 
@@ -443,7 +474,9 @@ PAIRED_METRICS = (
 )
 
 
-def paired_comparison(rows_a, rows_b) -> dict:
+def paired_comparison(
+    rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mapping[str, Any]]
+) -> Dict[str, Any]:
     """Part A against part B over the episodes both ran identically (`PAIR_KEYS` equal, both
     ok): per `PAIRED_METRICS` column the means of A and B and the mean difference A - B with
     its 95 % confidence half-width (normal approximation over the pairs), plus each part's
@@ -456,11 +489,12 @@ def paired_comparison(rows_a, rows_b) -> dict:
 
     b_by_key = {key(r): r for r in rows_b if r["status"] == "ok"}
     pairs = [(a, b_by_key[key(a)]) for a in rows_a if a["status"] == "ok" and key(a) in b_by_key]
+    metrics: Dict[str, Tuple[float, ...]] = {}
     out = {
         "n": len(pairs),
         "collisions_a": sum(bool(a["collided"]) for a, _ in pairs),
         "collisions_b": sum(bool(b["collided"]) for _, b in pairs),
-        "metrics": {},
+        "metrics": metrics,
     }
     for column, _ in PAIRED_METRICS:
         values = np.array(
@@ -473,11 +507,11 @@ def paired_comparison(rows_a, rows_b) -> dict:
         ).reshape(-1, 2)
         values = values[np.all(np.isfinite(values), axis=1)]
         if not len(values):
-            out["metrics"][column] = (math.nan,) * 4
+            metrics[column] = (math.nan,) * 4
             continue
         diff = values[:, 0] - values[:, 1]
         half = 1.96 * float(diff.std(ddof=1)) / math.sqrt(len(diff)) if len(diff) > 1 else math.nan
-        out["metrics"][column] = (
+        metrics[column] = (
             float(values[:, 0].mean()),
             float(values[:, 1].mean()),
             float(diff.mean()),
@@ -486,13 +520,13 @@ def paired_comparison(rows_a, rows_b) -> dict:
     return out
 
 
-def _comparison_lines(suite, configs):
+def _comparison_lines(suite: SuiteConfig, configs: Sequence[PartConfig]) -> List[str]:
     """The report's "Paired comparisons" section (empty without `compare_with`)."""
     from nerfcbf_drake.campaign.report import _f, markdown_table
     from nerfcbf_drake.campaign.results import TABLE, read_results
 
     outs = {part.name: Path(config.out) for part, config in configs}
-    lines = []
+    lines: List[str] = []
     for part in suite.parts:
         if not part.compare_with:
             continue
@@ -526,14 +560,57 @@ def _comparison_lines(suite, configs):
     return lines
 
 
-def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=None) -> Path:
+# The suite report's columns, one row per part.
+SUITE_HEADER = (
+    "part",
+    "settings",
+    "n",
+    "collisions",
+    "95 % upper",
+    "min clearance (m): min / median",
+    "min true depth (m)",
+    "mean ‖u−u0‖",
+    "intervened",
+    "intervened while clear",
+    "infeasible steps",
+    "step ms p50 / max",
+    "failed",
+    "wall s (this run)",
+    "report",
+)
+
+
+def write_suite_report(
+    suite: SuiteConfig,
+    configs: Sequence[PartConfig],
+    out_dir: PathLike,
+    command: str = "",
+    walls: Optional[Dict[str, float]] = None,
+) -> Path:
     """OUT/REPORT.md: one row per part (parts not run yet say so), with links to each part's
     REPORT.md and figures. Reads each part's results table, so it is right after a resume."""
-    from nerfcbf_drake.campaign.report import _f, _pct, markdown_table, write_markdown
-    from nerfcbf_drake.campaign.results import TABLE, read_results
+    from nerfcbf_drake.campaign.report import markdown_table, write_markdown
 
     out_dir = Path(out_dir)
     walls = walls or {}
+    lines = _suite_intro(suite, command)
+    rows = [_part_row(part, config, out_dir, walls.get(part.name)) for part, config in configs]
+    lines += markdown_table(SUITE_HEADER, rows)
+    lines.append("")
+    lines += _comparison_lines(suite, configs)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / REPORT
+    with full_disk_says(
+        path,
+        "each part's episodes.jsonl and results.parquet; rerun the same command once there "
+        "is space to bring the reports up to date (finished episodes are skipped)",
+    ):
+        write_markdown(path, lines)
+    return path
+
+
+def _suite_intro(suite: SuiteConfig, command: str) -> List[str]:
+    """The suite report's title, description, command and how to read its table."""
     lines = ["# Campaign suite report", ""]
     if suite.description:
         lines += [suite.description.strip(), ""]
@@ -551,65 +628,40 @@ def write_suite_report(suite: SuiteConfig, configs, out_dir, command="", walls=N
         "worst step. Timings (step ms, wall) depend on the machine's load; nothing else does.",
         "",
     ]
-    header = [
-        "part",
-        "settings",
-        "n",
-        "collisions",
-        "95 % upper",
-        "min clearance (m): min / median",
-        "min true depth (m)",
-        "mean ‖u−u0‖",
-        "intervened",
-        "intervened while clear",
-        "infeasible steps",
-        "step ms p50 / max",
-        "failed",
-        "wall s (this run)",
-        "report",
+    return lines
+
+
+def _part_row(
+    part: SuitePart, config: CampaignConfig, out_dir: Path, wall: Optional[float]
+) -> List[str]:
+    """A part's row of the suite report (`SUITE_HEADER`), from its results table."""
+    from nerfcbf_drake.campaign.report import _f, _pct
+    from nerfcbf_drake.campaign.results import TABLE, read_results
+
+    part_dir = Path(config.out)
+    rel = os.path.relpath(part_dir, out_dir)
+    settings = settings_text(part, config)
+    if not (part_dir / TABLE).is_file():
+        return [part.name, settings, "not run yet"] + [""] * (len(SUITE_HEADER) - 3)
+    s = part_summary(read_results(part_dir).to_pylist())
+    links = f"[REPORT.md]({rel}/{REPORT})"
+    for fig in ("min_clearance.png", "step_time.png"):
+        if (part_dir / fig).is_file():
+            links += f", [{fig}]({rel}/{fig})"
+    return [
+        part.name,
+        settings,
+        f"{s['episodes']} of {config.episodes}",
+        str(s["collisions"]),
+        _pct(s["upper95"]),
+        f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
+        _f(s["min_depth"]),
+        _f(s["mean_intervention"]),
+        _pct(s["intervened_fraction"]),
+        _pct(s["clear_intervened_fraction"]),
+        str(s["infeasible_steps"]),
+        f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}",
+        str(s["failed"]),
+        f"{wall:.0f}" if wall is not None else "n/a",
+        links,
     ]
-    rows = []
-    for part, config in configs:
-        part_dir = Path(config.out)
-        rel = os.path.relpath(part_dir, out_dir)
-        settings = settings_text(part, config)
-        if not (part_dir / TABLE).is_file():
-            rows.append([part.name, settings, "not run yet"] + [""] * (len(header) - 3))
-            continue
-        s = part_summary(read_results(part_dir).to_pylist())
-        links = f"[REPORT.md]({rel}/{REPORT})"
-        for fig in ("min_clearance.png", "step_time.png"):
-            if (part_dir / fig).is_file():
-                links += f", [{fig}]({rel}/{fig})"
-        wall = walls.get(part.name)
-        rows.append(
-            [
-                part.name,
-                settings,
-                f"{s['episodes']} of {config.episodes}",
-                str(s["collisions"]),
-                _pct(s["upper95"]),
-                f"{_f(s['min_clearance'])} / {_f(s['median_clearance'])}",
-                _f(s["min_depth"]),
-                _f(s["mean_intervention"]),
-                _pct(s["intervened_fraction"]),
-                _pct(s["clear_intervened_fraction"]),
-                str(s["infeasible_steps"]),
-                f"{_f(s['step_ms_p50'], 1)} / {_f(s['step_ms_max'], 1)}",
-                str(s["failed"]),
-                f"{wall:.0f}" if wall is not None else "n/a",
-                links,
-            ]
-        )
-    lines += markdown_table(header, rows)
-    lines.append("")
-    lines += _comparison_lines(suite, configs)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / REPORT
-    with full_disk_says(
-        path,
-        "each part's episodes.jsonl and results.parquet; rerun the same command once there "
-        "is space to bring the reports up to date (finished episodes are skipped)",
-    ):
-        write_markdown(path, lines)
-    return path
