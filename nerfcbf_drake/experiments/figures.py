@@ -8,11 +8,25 @@
 """
 
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, List, Optional, Tuple
 
 import numpy as np
 
 from nerfcbf_drake.baselines.density import DENSITY_BETA
+from nerfcbf_drake.outputs import PathLike
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.experiments.runs import RunResult
+    from nerfcbf_drake.scenes.scene import Scene
+
+# {predictor: its runs} of one setting.
+Groups = Mapping[str, Sequence["RunResult"]]
+# One render-strip frame: (t, depth, rgb, h, intervened).
+Frame = Tuple[float, np.ndarray, np.ndarray, float, bool]
+# One density slice: (title, xs, ys, sigma (len(xs), len(ys))).
+Slice = Tuple[str, np.ndarray, np.ndarray, np.ndarray]
 
 STRIP_PERIOD_S = 0.5  # seconds between render-strip frames (Fig. 3).
 BAR_RANGE = 2.5  # the CBF bar spans h in [-BAR_RANGE, BAR_RANGE], centre h = 0.
@@ -69,16 +83,16 @@ PANELS = {
 
 
 def plot_time_series(
-    path,
-    title,
-    groups,
-    columns,
-    hlines=None,
-    reference=None,
-    predictor_labels=None,
-    h_label=None,
-    command_unit="m/s",
-):
+    path: PathLike,
+    title: str,
+    groups: Groups,
+    columns: Sequence[str],
+    hlines: Optional[Mapping[str, Sequence[Tuple[float, str]]]] = None,
+    reference: Optional[Tuple[str, Groups]] = None,
+    predictor_labels: Optional[Mapping[str, str]] = None,
+    h_label: Optional[Tuple[str, str]] = None,
+    command_unit: str = "m/s",
+) -> None:
     """Mean and min-max range over runs of each column, one panel per column.
 
     Args:
@@ -151,7 +165,9 @@ def _depth_to_grey(depth, far=3.0):
     return (255 * g).astype(np.uint8)
 
 
-def draw_cbf_bar(image, h, intervened, width=None):
+def draw_cbf_bar(
+    image: np.ndarray, h: float, intervened: bool, width: Optional[int] = None
+) -> np.ndarray:
     """Appends the CBF bar to an RGB uint8 image (Fig. 3): blue = passes, red = intervenes.
 
     The bar spans h in [-BAR_RANGE, BAR_RANGE] bottom to top, its centre line is h = 0, and it
@@ -173,7 +189,9 @@ def draw_cbf_bar(image, h, intervened, width=None):
     return np.concatenate([image, bar], axis=1)
 
 
-def render_frames(scene, table, every_s=None):
+def render_frames(
+    scene: "Scene", table: Mapping[str, np.ndarray], every_s: Optional[float] = None
+) -> List[Frame]:
     """Ground-truth depth and colour at logged poses: list of (t, depth, rgb, h, intervened)."""
     from nerfcbf_drake.sensing.camera import display_camera_config, planar_poses_to_X_WC
     from nerfcbf_drake.sensing.drake_render import SceneRenderer
@@ -207,7 +225,9 @@ def _frame_image(depth, rgb, h, intervened):
     )
 
 
-def until_stopped(frames, table, still_m=1e-3):
+def until_stopped(
+    frames: List[Frame], table: Mapping[str, np.ndarray], still_m: float = 1e-3
+) -> Tuple[List[Frame], Optional[float]]:
     """Drops the strip's frames after the robot stopped for good (they all look the same).
 
     Returns (frames, time of the first dropped frame or None).
@@ -222,7 +242,8 @@ def until_stopped(frames, table, still_m=1e-3):
     return keep, frames[len(keep)][0]
 
 
-def plot_render_strip(path, frames, title):
+def plot_render_strip(path: PathLike, frames: Sequence[Frame], title: str) -> None:
+    """Fig. 3: the frames in rows of four, each titled with its t and h."""
     plt = _plt()
     cols = 4
     rows = int(math.ceil(len(frames) / cols))
@@ -243,7 +264,7 @@ def plot_render_strip(path, frames, title):
     plt.close(fig)
 
 
-def write_video(path, frames, fps=10):
+def write_video(path: PathLike, frames: Sequence[Frame], fps: int = 10) -> Path:
     """Writes frames (as `render_frames`) to an mp4 (mp4v), or an avi (MJPG) if mp4 fails."""
     import cv2
 
@@ -268,7 +289,7 @@ def write_video(path, frames, fps=10):
     height -= height % 2
     for suffix, fourcc in ((".mp4", "mp4v"), (".avi", "MJPG")):
         target = Path(path).with_suffix(suffix)
-        writer = cv2.VideoWriter(str(target), cv2.VideoWriter_fourcc(*fourcc), fps, (width, height))
+        writer = cv2.VideoWriter(str(target), cv2.VideoWriter.fourcc(*fourcc), fps, (width, height))
         if not writer.isOpened():
             continue
         for img in images:
@@ -279,7 +300,9 @@ def write_video(path, frames, fps=10):
     raise RuntimeError(f"OpenCV could not write a video to {path} (.mp4 or .avi)")
 
 
-def plot_sweeps(path, dc_rows, alpha_rows):
+def plot_sweeps(
+    path: PathLike, dc_rows: Sequence[Mapping[str, Any]], alpha_rows: Sequence[Mapping[str, Any]]
+) -> None:
     """Fig. 6: mean and max intervention and min true depth per setting (mean, range bars)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.2))
@@ -316,7 +339,12 @@ def plot_sweeps(path, dc_rows, alpha_rows):
     plt.close(fig)
 
 
-def plot_density_cbf(path, groups_by_dc, primary, labels):
+def plot_density_cbf(
+    path: PathLike,
+    groups_by_dc: Mapping[float, Groups],
+    primary: str,
+    labels: Mapping[float, str],
+) -> None:
     """Fig. 7 left: density-CBF h, intervention and true distance for each d_c (ours)."""
     plt = _plt()
     fig, axes = plt.subplots(3, 1, figsize=(6.4, 5.8), sharex=True)
@@ -349,7 +377,9 @@ def plot_density_cbf(path, groups_by_dc, primary, labels):
     plt.close(fig)
 
 
-def plot_density_slices(path, slices, start):
+def plot_density_slices(
+    path: PathLike, slices: Sequence[Slice], start: Sequence[float] | np.ndarray
+) -> None:
     """Fig. 7 right: log10 density on horizontal slices, with the start pose marked."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(slices), figsize=(4.2 * len(slices), 3.8), squeeze=False)

@@ -20,7 +20,7 @@ Not part of `nerfcbf_drake.nerf`: the worst case runs closed-loop episodes
 """
 
 import time
-from typing import Sequence
+from typing import Any, Dict, Sequence
 
 import numpy as np
 import torch
@@ -92,7 +92,8 @@ def evaluate_worst_case(
     renderer = SceneRenderer(scene, cam)
     predictor = NerfPredictor(nerf_map, cam, margin=0.0)
     runs = worst_case_trajectories(scene, dynamics, duration=seconds)
-    out, preds, trues = {"seconds": seconds}, [], []
+    out: Dict[str, Any] = {"seconds": seconds}
+    preds, trues = [], []
     for name, X in runs.items():
         true = renderer.render_depth(X)
         pred = predictor.predict_depth(X)

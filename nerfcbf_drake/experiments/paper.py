@@ -7,8 +7,10 @@ import json
 import os
 import platform
 import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List
+from typing import Any, Callable, Dict, List, Optional, TypeVar
 
 import numpy as np
 
@@ -25,6 +27,7 @@ from nerfcbf_drake.campaign.report import write_markdown
 from nerfcbf_drake.errors import UserError, one_line
 from nerfcbf_drake.experiments.figures import (
     STRIP_PERIOD_S,
+    Slice,
     plot_density_cbf,
     plot_density_slices,
     plot_render_strip,
@@ -50,13 +53,17 @@ from nerfcbf_drake.experiments.plan import (
 from nerfcbf_drake.experiments.report import label, write_report
 from nerfcbf_drake.experiments.runs import RunResult, read_part_runs, summarize, summary_stats
 from nerfcbf_drake.experiments.runtime import measure_runtime, offline_predictor
+from nerfcbf_drake.outputs import PathLike
 from nerfcbf_drake.registry import PREDICTORS
 
+_T = TypeVar("_T")
 SLICE_Z = 0.5  # meters; the paper's density-slice height (Replica's frame, which is ours).
 SUITE_DIR = "suite"  # OUT/suite/: the campaign suite that ran every closed-loop setting.
 
 
-def command_line(quick: bool, predictor: str, seed: int, out_dir, workers: int = 0) -> str:
+def command_line(
+    quick: bool, predictor: str, seed: int, out_dir: PathLike, workers: int = 0
+) -> str:
     """The command that makes this run (for the suite's reports)."""
     return (
         f"python -m diagrams.paper_experiments{' --quick' if quick else ''} "
@@ -67,7 +74,7 @@ def command_line(quick: bool, predictor: str, seed: int, out_dir, workers: int =
 
 def run_paper_suite(
     setup: PaperSetup,
-    suite_dir,
+    suite_dir: PathLike,
     workers: int = 0,
     show_progress: bool = True,
     command: str = "",
@@ -109,7 +116,7 @@ def run_paper_suite(
     }
 
 
-def part_seconds(suite_dir, parts) -> Dict[str, float]:
+def part_seconds(suite_dir: PathLike, parts: Iterable[str]) -> Dict[str, float]:
     """Wall seconds of each part: the sum of its episodes' (as the campaign rows record them;
     on Ray, episodes overlap)."""
     from nerfcbf_drake.campaign.results import read_results
@@ -138,7 +145,9 @@ def setting_groups(results: Dict[str, Dict[str, List[RunResult]]]) -> Dict[str, 
     }
 
 
-def sweep_rows(groups, name, predictor):
+def sweep_rows(
+    groups: Mapping[float, Mapping[str, Sequence[RunResult]]], name: str, predictor: str
+) -> List[Dict[str, Any]]:
     """One summary row per swept value (with the ground-truth reference for a map row)."""
     rows = []
     for value, g in groups.items():
@@ -167,7 +176,7 @@ def sweep_rows(groups, name, predictor):
     return rows
 
 
-def write_time_series_figures(fig_dir, g, labels):
+def write_time_series_figures(fig_dir: Path, g: Dict[str, Any], labels: Dict[str, str]) -> None:
     """Fig. 4a, 5a (the visual CBF) and 4b, 5b (NeRF-Navigation beside the CBF's mean)."""
     plot_time_series(
         fig_dir / "fig4a_single_cbf.png",
@@ -210,7 +219,7 @@ def write_time_series_figures(fig_dir, g, labels):
     )
 
 
-def write_render_strip_and_video(out: Path, setup: PaperSetup, first: RunResult):
+def write_render_strip_and_video(out: Path, setup: PaperSetup, first: RunResult) -> Optional[Path]:
     """Fig. 3 from the first single-integrator run, and its video; returns the video path."""
     strip = render_frames(setup.scene, first.table, every_s=STRIP_PERIOD_S)
     strip, omitted = until_stopped(strip, first.table)
@@ -233,13 +242,13 @@ def write_render_strip_and_video(out: Path, setup: PaperSetup, first: RunResult)
     return write_video(out / "figures" / "single_cbf_run0", render_frames(setup.scene, first.table))
 
 
-def density_slices(setup: PaperSetup):
+def density_slices(setup: PaperSetup) -> List[Slice]:
     """Fig. 7b's slices: the true density at the paper's z = 0.5 m and the robot's plane, and
     the map's density at both for a map predictor; returns [(title, xs, ys, sigma)]."""
     plan, predictor = setup.plan, setup.predictor
     lo_xy, hi_xy = scene_bounds_xy(setup.scene)
     z_robot = float(setup.start[2])
-    slices = [
+    slices: List[Slice] = [
         (
             f"ground truth (density of the mesh distance), z = {SLICE_Z} m",
             *mesh_density_slice(setup.scene, lo_xy, hi_xy, SLICE_Z, plan.slice_resolution),
@@ -267,7 +276,7 @@ def density_slices(setup: PaperSetup):
 NAV_PARTS = ("nav-si", "nav-di")
 
 
-def _nav_summary(results):
+def _nav_summary(results: Dict[str, Dict[str, List[RunResult]]]) -> Dict[str, Any]:
     """Plan times and the first plan's cost of the two NeRF-Navigation settings."""
     return {
         "nav_plan_ms": {
@@ -298,10 +307,10 @@ def _nav_summary(results):
 class _SectionTimer:
     """Wall-clock seconds of each named part of the run, in the order they ran."""
 
-    def __init__(self, seconds: Dict[str, float]):
+    def __init__(self, seconds: Dict[str, float]) -> None:
         self.seconds = seconds
 
-    def __call__(self, name: str, fn: Callable):
+    def __call__(self, name: str, fn: Callable[[], _T]) -> _T:
         t0 = time.perf_counter()
         value = fn()
         self.seconds[name] = time.perf_counter() - t0
@@ -309,13 +318,13 @@ class _SectionTimer:
 
 
 def run_all(
-    out_dir="out/paper",
+    out_dir: PathLike = "out/paper",
     quick: bool = False,
-    predictor=None,
+    predictor: Optional[str] = None,
     seed: int = 0,
     show_progress: bool = True,
     workers: int = 0,
-) -> dict:
+) -> Dict[str, Any]:
     """Runs every experiment (the paper suite into OUT/suite/, resuming what a run of the
     same settings there finished), writes figures, summary.json and REPORT.md.
 
@@ -329,8 +338,7 @@ def run_all(
             f"(available: {list(PREDICTORS)})"
         )
     out = Path(out_dir)
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
     plan = make_plan(quick)
     wall_start = time.perf_counter()
     setup = make_setup(plan, predictor, seed)
@@ -344,8 +352,59 @@ def run_all(
     timed = _SectionTimer(part_seconds(out / SUITE_DIR, results))
     g = setting_groups(results)
     runtime = timed("runtime", lambda: measure_runtime(setup, plan.runtime_repeats))
+    figures = timed("figures", lambda: write_figures(out, setup, g))
+    summary = {
+        "quick": quick,
+        "predictor": predictor,
+        "seed": seed,
+        "plan": dataclasses.asdict(plan),
+        "family": FAMILY,
+        "start_jitter_m": PAPER_RUNS_JITTER_M,
+        "start_jitter_deg": PAPER_RUNS_JITTER_DEG,
+        "start_pose": setup.start.tolist(),
+        "suite": f"{SUITE_DIR}/REPORT.md",
+        "settings": {
+            key: {p: summarize(rs) for p, rs in groups.items()} for key, groups in results.items()
+        },
+        **_nav_summary(results),
+        "dc_sweep": figures.dc_rows,
+        "alpha_sweep": figures.alpha_rows,
+        "density_dcs": list(g["density"]),
+        "density_margin_dc": figures.margin_dc,
+        "density_margin_m": figures.margin_m,
+        "density_beta": DENSITY_BETA,
+        "density_truncation": DENSITY_TRUNCATION,
+        "density_slices": figures.slice_stats,
+        "runtime": runtime,
+        "loop_step_ms": {p: loop_step_ms(rs) for p, rs in g["si"].items()},
+        "video": str(figures.video.relative_to(out)) if figures.video else None,
+        "section_seconds": timed.seconds,
+        "wall_seconds": time.perf_counter() - wall_start,
+        "machine": machine(),
+    }
+    with open(out / "summary.json", "w") as f:
+        json.dump(summary, f, indent=1, default=_json_default)
+    write_markdown(out / "REPORT.md", write_report(summary))
+    return summary
 
-    t0 = time.perf_counter()
+
+@dataclass
+class PaperFigures:
+    """What `write_figures` measured on the way, for summary.json."""
+
+    video: Optional[Path]  # The run's video (None without `plan.video`).
+    dc_rows: List[Dict[str, Any]]  # `sweep_rows` of the d_c sweep.
+    alpha_rows: List[Dict[str, Any]]  # and of the alpha sweep.
+    margin_m: float  # The density CBF's own d_c: the density at this distance (m),
+    margin_dc: float  # which is this d_c (`plan.density_margin`).
+    slice_stats: List[Dict[str, Any]]  # Per density slice: its title, max, p99, median.
+
+
+def write_figures(out: Path, setup: PaperSetup, g: Dict[str, Any]) -> PaperFigures:
+    """Every figure into OUT/figures/ (and the video) from the runs by setting
+    (`setting_groups`)."""
+    predictor = setup.predictor
+    fig_dir = out / "figures"
     write_time_series_figures(fig_dir, g, {p: label(p) for p in setup.predictors})
     video_path = write_render_strip_and_video(out, setup, g["si"][predictor][0])
     dc_rows = sweep_rows(g["dc"], "d_c", predictor)
@@ -372,44 +431,10 @@ def run_all(
         }
         for title, xs, ys, sigma in slices
     ]
-    timed.seconds["figures"] = time.perf_counter() - t0
-
-    summary = {
-        "quick": quick,
-        "predictor": predictor,
-        "seed": seed,
-        "plan": dataclasses.asdict(plan),
-        "family": FAMILY,
-        "start_jitter_m": PAPER_RUNS_JITTER_M,
-        "start_jitter_deg": PAPER_RUNS_JITTER_DEG,
-        "start_pose": setup.start.tolist(),
-        "suite": f"{SUITE_DIR}/REPORT.md",
-        "settings": {
-            key: {p: summarize(rs) for p, rs in groups.items()} for key, groups in results.items()
-        },
-        **_nav_summary(results),
-        "dc_sweep": dc_rows,
-        "alpha_sweep": alpha_rows,
-        "density_dcs": list(g["density"]),
-        "density_margin_dc": margin_dc,
-        "density_margin_m": margin_m,
-        "density_beta": DENSITY_BETA,
-        "density_truncation": DENSITY_TRUNCATION,
-        "density_slices": slice_stats,
-        "runtime": runtime,
-        "loop_step_ms": {p: loop_step_ms(rs) for p, rs in g["si"].items()},
-        "video": str(video_path.relative_to(out)) if video_path else None,
-        "section_seconds": timed.seconds,
-        "wall_seconds": time.perf_counter() - wall_start,
-        "machine": machine(),
-    }
-    with open(out / "summary.json", "w") as f:
-        json.dump(summary, f, indent=1, default=_json_default)
-    write_markdown(out / "REPORT.md", write_report(summary))
-    return summary
+    return PaperFigures(video_path, dc_rows, alpha_rows, margin_m, margin_dc, slice_stats)
 
 
-def machine():
+def machine() -> Dict[str, Any]:
     """What the numbers were measured on. The torch CPU kernel set is part of it: the same
     seed gives bit-identical runs on one machine, but NeRF-Navigation's outcome flips on
     last-bit rounding differences between kernel sets (docs/experiments.md, reproducibility)."""
@@ -424,11 +449,11 @@ def machine():
     }
 
 
-def loop_step_ms(results):
+def loop_step_ms(results: Sequence[RunResult]) -> Dict[str, Dict[str, float]]:
     """In-loop filter step times grouped by the number of predicted images of the step."""
     ms = np.concatenate([r.table["compute_ms"] for r in results])
     candidates = np.concatenate([r.table["candidates"] for r in results]).astype(int)
-    out = {}
+    out: Dict[str, Dict[str, float]] = {}
     for c in np.unique(candidates):
         sel = ms[candidates == c]
         out[str(int(c))] = {
@@ -439,7 +464,7 @@ def loop_step_ms(results):
     return out
 
 
-def _json_default(value):
+def _json_default(value: object) -> object:
     if isinstance(value, (np.floating, np.integer)):
         return value.item()
     if isinstance(value, np.ndarray):

@@ -8,6 +8,8 @@ summary's settings are the paper suite's parts, computed from their campaign row
 beside it from `PAPER`, the paper's Section V.
 """
 
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
 import numpy as np
 
 from nerfcbf_drake.baselines.density import DENSITY_BETA, density_at_distance, distance_at_density
@@ -18,6 +20,9 @@ from nerfcbf_drake.baselines.nerf_navigation import (
 from nerfcbf_drake.campaign.report import markdown_table
 from nerfcbf_drake.experiments.plan import PAPER_DENSITY_DC, density_part
 from nerfcbf_drake.robots.plants import BODY_RADIUS
+
+# A `paper.run_all` summary (summary.json).
+Summary = Dict[str, Any]
 
 # The paper's statements, quoted or paraphrased from Section V (nerf_cbf_paper.tex).
 PAPER = {
@@ -41,7 +46,7 @@ PAPER = {
 }
 
 
-def fmt(s, digits=3, unit=""):
+def fmt(s: Optional[Dict[str, float]], digits: int = 3, unit: str = "") -> str:
     """'mean [min, max]' of a `runner.summary_stats` dict."""
     if s is None or s["n"] == 0:
         return "n/a"
@@ -50,14 +55,14 @@ def fmt(s, digits=3, unit=""):
     return f"{s['mean']:.{digits}f}{unit} [{s['min']:.{digits}f}, {s['max']:.{digits}f}]"
 
 
-def label(predictor):
+def label(predictor: str) -> str:
     """How the report and the figures name a predictor's rows."""
     return {"ground-truth": "ground-truth foresight (reference)", "nerf": "NeRF map"}.get(
         predictor, predictor
     )
 
 
-def _verdict(ok):
+def _verdict(ok: bool) -> str:
     return "**yes**" if ok else "**no**"
 
 
@@ -80,13 +85,13 @@ def _mapping_note(P, plan):
     return f"The NeRF rows map online with `mapping = {plan['mapping']}`{why}. "
 
 
-def _predictors(s):
+def _predictors(s: Summary) -> Tuple[str, List[str]]:
     """The predictor of the 'ours' rows and the rows' predictors (ours first)."""
     P = s["predictor"]
     return P, ([P] if P == "ground-truth" else [P, "ground-truth"])
 
 
-def _table(rows, header):
+def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
     return "\n".join(markdown_table(header, rows)) + "\n"
 
 
@@ -124,11 +129,11 @@ HEAD = [
 ]
 
 
-def header_section(s):
+def header_section(s: Summary) -> List[str]:
     """Title, how the report was made, the protocol and the rows' legend."""
     P, preds = _predictors(s)
     plan = s["plan"]
-    L = []
+    L: List[str] = []
     add = L.append
     add("# NeRF-CBF paper experiments: measured here vs the paper's claims\n")
     add(
@@ -183,11 +188,11 @@ def header_section(s):
     return L
 
 
-def single_integrator_section(s):
+def single_integrator_section(s: Summary) -> List[str]:
     """1. Single integrator, visual CBF (Fig. 3, 4a)."""
     P, preds = _predictors(s)
     st = s["settings"]
-    L = []
+    L: List[str] = []
     add = L.append
     add("## 1. Single integrator, visual CBF (Fig. 3, Fig. 4a)\n")
     add(f"*Paper:* {PAPER['si']}\n")
@@ -210,11 +215,11 @@ def single_integrator_section(s):
     return L
 
 
-def double_integrator_section(s):
+def double_integrator_section(s: Summary) -> List[str]:
     """2. Double integrator, visual CBF, beta = 1 (Fig. 5a)."""
     P, preds = _predictors(s)
     st = s["settings"]
-    L = []
+    L: List[str] = []
     add = L.append
     add("## 2. Double integrator, visual CBF, β = 1 (Fig. 5a)\n")
     add(f"*Paper:* {PAPER['di']}\n")
@@ -240,7 +245,7 @@ def double_integrator_section(s):
 
 def _nav_method(nav):
     """The reimplementation's cost, initialisation and iteration counts, from the plan."""
-    L = []
+    L: List[str] = []
     add = L.append
     add(
         "Reimplementation (`nerfcbf_drake/baselines/nerf_navigation.py`, DESIGN.md §7): every "
@@ -270,7 +275,7 @@ def _nav_plant(s, key, dyn):
     P, preds = _predictors(s)
     st = s["settings"]
     nav = s["plan"]["nav"]
-    L = []
+    L: List[str] = []
     add = L.append
     extra = ("max_speed", "final_speed") if dyn == "double" else ()
     add(f"**{dyn} integrator**\n")
@@ -307,11 +312,11 @@ def _nav_plant(s, key, dyn):
     return L
 
 
-def _nav_published(s):
+def _nav_published(s: Summary) -> List[str]:
     """The one run per plant at the published iteration counts (full runs only)."""
     st = s["settings"]
     plan = s["plan"]
-    L = []
+    L: List[str] = []
     add = L.append
     pub = [k for k in ("nav-published-single", "nav-published-double") if k in st]
     if pub:
@@ -335,7 +340,7 @@ def _nav_published(s):
     return L
 
 
-def nerf_navigation_section(s):
+def nerf_navigation_section(s: Summary) -> List[str]:
     """3. The NeRF-Navigation baseline (Fig. 4b, 5b)."""
     L = [
         "## 3. NeRF-Navigation baseline (Fig. 4b, Fig. 5b)\n",
@@ -414,11 +419,11 @@ def _runtime_rows(r, p):
     return rows
 
 
-def _loop_times(s):
+def _loop_times(s: Summary) -> List[str]:
     """In-loop step times: by images per step (si_cbf), then per setting."""
     P, preds = _predictors(s)
     st = s["settings"]
-    L = []
+    L: List[str] = []
     add = L.append
     for p in preds:
         loop = s["loop_step_ms"].get(p, {})
@@ -439,7 +444,7 @@ def _loop_times(s):
     return L
 
 
-def runtime_section(s):
+def runtime_section(s: Summary) -> List[str]:
     """4. Runtime on this machine beside the paper's."""
     P, preds = _predictors(s)
     rows = [row for p in preds for row in _runtime_rows(s["runtime"][p], p)]
@@ -458,7 +463,7 @@ def runtime_section(s):
     return L
 
 
-def sweep_verdicts(s):
+def sweep_verdicts(s: Summary) -> Dict[str, Any]:
     """The sweeps' claims, checked: d_c met within 0.05 m, alpha orders the interventions."""
     dc_gap = [abs(r["min_true_depth_m"]["mean"] - r["value"]) for r in s["dc_sweep"]]
     a = {r["value"]: r["max_intervention"]["mean"] for r in s["alpha_sweep"]}
@@ -478,10 +483,10 @@ def sweep_verdicts(s):
     }
 
 
-def sweeps_section(s):
+def sweeps_section(s: Summary) -> List[str]:
     """5. The d_c and alpha sweeps, single integrator (Fig. 6)."""
     P = s["predictor"]
-    L = []
+    L: List[str] = []
     add = L.append
     add("## 5. Parameter sweeps, single integrator (Fig. 6)\n")
     add(f"*Paper:* {PAPER['dc_sweep']} {PAPER['alpha_sweep']}\n")
@@ -542,67 +547,14 @@ def sweeps_section(s):
     return L
 
 
-def density_cbf_section(s):
+def density_cbf_section(s: Summary) -> List[str]:
     """6. The density-CBF ablation and the density slices (Fig. 7)."""
-    P, preds = _predictors(s)
-    st = s["settings"]
-    L = []
+    L: List[str] = []
     add = L.append
     add("## 6. Ablation: density CBF h = d_c + σ(x̂) (Fig. 7)\n")
     add(f"*Paper:* {PAPER['density']}\n")
-    add(
-        "Our densities use the learned map's conversion σ = (1/β)·sigmoid(-sdf/β) with "
-        f"β = {s['density_beta'] * 100:g} cm (`nerf.field`; the reference row applies it to "
-        "the true "
-        f"mesh's exact distances): {0.5 / DENSITY_BETA:.1f} /m on a surface, "
-        f"{1 / DENSITY_BETA:.1f} /m deep inside, ~(1/β)·exp(-d/β) at a distance d outside, "
-        f"and {density_at_distance(s['density_truncation']):.1e} /m beyond the "
-        f"{s['density_truncation'] * 100:g} cm SDF truncation. The paper's "
-        "d_c values already lie inside this range, so they are used unscaled; note what they "
-        "mean here: the barrier's zero level sits where σ = -d_c, "
-        + ", ".join(f"{distance_at_density(-dc) * 100:.2f} cm" for dc in PAPER_DENSITY_DC)
-        + " from the surface for d_c = -20, -30, -40, inside the 5 cm body radius, so the "
-        "robot's body reaches the wall before the barrier can object. The last row (ours, not "
-        f"the paper's) sets d_c = -σ({s['density_margin_m']:.2f} m) = "
-        f"{s['density_margin_dc']:.3g} /m, the density "
-        f"{(s['density_margin_m'] - BODY_RADIUS) * 100:.1f} cm beyond the body radius (at "
-        "most 10 cm, 5 β, or as far as the truncation allows), to test whether the failure "
-        "lies in the density or in the choice of d_c.\n"
-    )
-    rows = []
-    for dc in s["density_dcs"]:
-        key = density_part(dc)
-        for p in preds:
-            g = st[key][p]
-            rows.append(
-                [
-                    f"{dc:.3g}" + ("" if dc in PAPER_DENSITY_DC else " (ours)"),
-                    p,
-                    f"{g['runs'] - g['collisions']}/{g['runs']}",
-                    f"{g['passed_through']}/{g['runs']}",
-                    fmt(g["min_true_depth_m"]),
-                    fmt(g["min_true_clearance_m"]),
-                    fmt(g.get("first_intervention_true_depth")),
-                    fmt(g["max_intervention"], 2),
-                    fmt(g["infeasible_steps"], 0),
-                ]
-            )
-    add(
-        _table(
-            rows,
-            [
-                "d_c (1/m)",
-                "predictor",
-                "no collision",
-                "went through a surface",
-                "min true depth (m)",
-                "min true clearance (m)",
-                "true depth at 1st intervention (m)",
-                "max ||u-u0||",
-                "infeasible steps",
-            ],
-        )
-    )
+    add(_density_meaning(s))
+    add(_density_table(s))
     add(
         "How a run can go through the wall: the barrier is evaluated only at the robot's "
         "positions, 0.1 m apart at 1 m/s, while the density rises within a centimetre or two "
@@ -625,12 +577,73 @@ def density_cbf_section(s):
     return L
 
 
-def checklist_section(s):
+def _density_meaning(s: Summary) -> str:
+    """What the densities and the paper's d_c values mean here, and why the last row."""
+    return (
+        "Our densities use the learned map's conversion σ = (1/β)·sigmoid(-sdf/β) with "
+        f"β = {s['density_beta'] * 100:g} cm (`nerf.field`; the reference row applies it to "
+        "the true "
+        f"mesh's exact distances): {0.5 / DENSITY_BETA:.1f} /m on a surface, "
+        f"{1 / DENSITY_BETA:.1f} /m deep inside, ~(1/β)·exp(-d/β) at a distance d outside, "
+        f"and {density_at_distance(s['density_truncation']):.1e} /m beyond the "
+        f"{s['density_truncation'] * 100:g} cm SDF truncation. The paper's "
+        "d_c values already lie inside this range, so they are used unscaled; note what they "
+        "mean here: the barrier's zero level sits where σ = -d_c, "
+        + ", ".join(f"{distance_at_density(-dc) * 100:.2f} cm" for dc in PAPER_DENSITY_DC)
+        + " from the surface for d_c = -20, -30, -40, inside the 5 cm body radius, so the "
+        "robot's body reaches the wall before the barrier can object. The last row (ours, not "
+        f"the paper's) sets d_c = -σ({s['density_margin_m']:.2f} m) = "
+        f"{s['density_margin_dc']:.3g} /m, the density "
+        f"{(s['density_margin_m'] - BODY_RADIUS) * 100:.1f} cm beyond the body radius (at "
+        "most 10 cm, 5 β, or as far as the truncation allows), to test whether the failure "
+        "lies in the density or in the choice of d_c.\n"
+    )
+
+
+def _density_table(s: Summary) -> str:
+    """The density CBF's runs: one row per d_c and predictor."""
+    _, preds = _predictors(s)
+    st = s["settings"]
+    rows = []
+    for dc in s["density_dcs"]:
+        key = density_part(dc)
+        for p in preds:
+            g = st[key][p]
+            rows.append(
+                [
+                    f"{dc:.3g}" + ("" if dc in PAPER_DENSITY_DC else " (ours)"),
+                    p,
+                    f"{g['runs'] - g['collisions']}/{g['runs']}",
+                    f"{g['passed_through']}/{g['runs']}",
+                    fmt(g["min_true_depth_m"]),
+                    fmt(g["min_true_clearance_m"]),
+                    fmt(g.get("first_intervention_true_depth")),
+                    fmt(g["max_intervention"], 2),
+                    fmt(g["infeasible_steps"], 0),
+                ]
+            )
+    return _table(
+        rows,
+        [
+            "d_c (1/m)",
+            "predictor",
+            "no collision",
+            "went through a surface",
+            "min true depth (m)",
+            "min true clearance (m)",
+            "true depth at 1st intervention (m)",
+            "max ||u-u0||",
+            "infeasible steps",
+        ],
+    )
+
+
+def checklist_section(s: Summary) -> List[str]:
     """The reproduction checklist: the paper's claims that the numbers above confirm or not."""
     P = s["predictor"]
     st = s["settings"]
     v = sweep_verdicts(s)
-    L = []
+    L: List[str] = []
     add = L.append
     add("## Reproduction checklist (computed from the numbers above)\n")
     checks = []
@@ -677,9 +690,9 @@ def checklist_section(s):
     return L
 
 
-def run_time_section(s):
+def run_time_section(s: Summary) -> List[str]:
     """How long each part of the run took."""
-    L = []
+    L: List[str] = []
     add = L.append
     add("## Run time of this report\n")
     add(
@@ -703,6 +716,6 @@ REPORT_SECTIONS = (
 )
 
 
-def write_report(s):
+def write_report(s: Summary) -> str:
     """REPORT.md text from a `paper.run_all` summary: the sections' lines, in order."""
     return "\n".join(line for section in REPORT_SECTIONS for line in section(s))

@@ -10,13 +10,18 @@ metrics the campaign row's (collision, clearance, depth, intervention, infeasibl
 
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
 from nerfcbf_drake.experiments.plan import FAR_M
+from nerfcbf_drake.outputs import PathLike
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 
 # Results-table columns a run's metrics take from its campaign row.
 ROW_METRICS = (
@@ -43,7 +48,7 @@ class RunResult:
     extra: dict = field(default_factory=dict)  # the controller's own (metrics.json "controller").
 
 
-def summary_stats(values) -> dict:
+def summary_stats(values: Iterable[Optional[float]]) -> Dict[str, float]:
     """mean, min, max, std and n of the finite values (NaN statistics and n = 0 if none)."""
     values = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
     if len(values) == 0:
@@ -57,7 +62,9 @@ def summary_stats(values) -> dict:
     }
 
 
-def run_metrics(table: dict, dynamics: str, mesh=None) -> dict:
+def run_metrics(
+    table: Dict[str, np.ndarray], dynamics: str, mesh: Optional["MeshDistance"] = None
+) -> Dict[str, Any]:
     """Per-run numbers beyond the campaign row's, all from ground truth: the first
     intervention, intervention while far, the sharpest braking, speeds (double integrator),
     surface crossings (`collision.surface_crossings`, with the scene's `MeshDistance`) and
@@ -67,7 +74,7 @@ def run_metrics(table: dict, dynamics: str, mesh=None) -> dict:
     intervened = table["intervened"] > 0.5
     depth = table["true_min_depth"]
     clearance = table["true_clearance"]
-    out = {}
+    out: Dict[str, Any] = {}
     if np.any(intervened):
         k = int(np.argmax(intervened))
         out["first_intervention_t"] = float(table["t"][k])
@@ -104,7 +111,9 @@ def run_metrics(table: dict, dynamics: str, mesh=None) -> dict:
 
 
 def read_part_runs(
-    part_dir, mesh, predictors: Optional[Sequence[str]] = None
+    part_dir: PathLike,
+    mesh: Optional["MeshDistance"],
+    predictors: Optional[Sequence[str]] = None,
 ) -> Dict[str, List[RunResult]]:
     """{predictor: [RunResult] in run order} of the campaign in `part_dir` (predictors in the
     order of `predictors` when given).

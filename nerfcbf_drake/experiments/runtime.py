@@ -18,9 +18,14 @@ from nerfcbf_drake.baselines.nerf_navigation import (
 
 if TYPE_CHECKING:
     from nerfcbf_drake.experiments.plan import PaperSetup
+    from nerfcbf_drake.safety.predictors import ObservationPredictor
+    from nerfcbf_drake.scenes.scene import Scene
+    from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 
-def offline_predictor(name, scene, camera):
+def offline_predictor(
+    name: str, scene: "Scene", camera: "PinholeCameraConfig"
+) -> "ObservationPredictor":
     """A predictor outside the diagram (runtime table, density slices): for "nerf", the map
     the diagram would load (`diagram.load_nerf_map`), without online mapping."""
     from nerfcbf_drake.sim import diagram

@@ -35,7 +35,7 @@ from pydrake.geometry import (
     SourceId,
 )
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import BasicVector, Context, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, ContinuousState, LeafSystem
 
 from nerfcbf_drake.sensing.camera import planar_pose_to_X_WB
 
@@ -195,9 +195,10 @@ class DiffDrivePlant(LeafSystem):
             raise ValueError(f"diff-drive state must have {STATE_SIZE} entries, got {state.shape}")
         context.SetContinuousState(state)  # type: ignore[arg-type]
 
-    def DoCalcTimeDerivatives(self, context, derivatives_out):
+    def DoCalcTimeDerivatives(self, context: Context, derivatives_out: ContinuousState) -> None:
+        """The base's state derivatives under the input wheel torques (Drake's callback)."""
         x = context.get_continuous_state_vector().CopyToVector()
-        u = self.get_input_port(0).Eval(context)
+        u = np.asarray(self.get_input_port(0).Eval(context))
         derivatives_out.get_mutable_vector().SetFromVector(
             derivatives(self.params, x[None, :], u[None, :])[0]
         )

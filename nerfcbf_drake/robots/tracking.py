@@ -186,13 +186,7 @@ def simulate(
     n_ep, ticks, _ = commands.shape
     period = CONTROL_PERIOD_S
     dt = step_s
-    per_update = tracker.control_period / dt
-    offset = tracker.control_offset / dt
-    every = 1.0 / (sample_hz * dt)
-    for label, ratio in (("period", per_update), ("offset", offset), ("sample period", every)):
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < (0 if label == "offset" else 1):
-            raise ValueError(f"the {label} {ratio * dt} s is not a multiple of the {dt} s step")
-    per_update, offset, sample_every = int(round(per_update)), int(round(offset)), int(round(every))
+    per_update, offset, sample_every = _step_counts(tracker, sample_hz, dt)
     n_steps = int(round(ticks * period / dt))
     x_ref = np.zeros((n_ep, model.state_size)) if initial_states is None else initial_states.copy()
     u_ref = np.zeros((n_ep, model.command_size))
@@ -230,11 +224,7 @@ def simulate(
             u, sat = tracker.control(x, reference(t))
             saturated += sat
             updates += 1
-        k1 = tracker.derivatives(x, u)
-        k2 = tracker.derivatives(x + 0.5 * dt * k1, u)
-        k3 = tracker.derivatives(x + 0.5 * dt * k2, u)
-        k4 = tracker.derivatives(x + dt * k3, u)
-        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = _rk4_step(tracker, x, u, dt)
     out = {
         "time": np.asarray(times),
         "error": np.stack(errors, axis=1),
@@ -246,6 +236,27 @@ def simulate(
     }
     out.update({f"max_{k}": v for k, v in diag_max.items()})
     return out
+
+
+def _step_counts(tracker: BatchedTracker, sample_hz: float, dt: float) -> tuple[int, int, int]:
+    """(integration steps per controller update, steps to the first update, steps per
+    sample); ValueError when a period is not a whole number of steps."""
+    per_update = tracker.control_period / dt
+    offset = tracker.control_offset / dt
+    every = 1.0 / (sample_hz * dt)
+    for label, ratio in (("period", per_update), ("offset", offset), ("sample period", every)):
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < (0 if label == "offset" else 1):
+            raise ValueError(f"the {label} {ratio * dt} s is not a multiple of the {dt} s step")
+    return int(round(per_update)), int(round(offset)), int(round(every))
+
+
+def _rk4_step(tracker: BatchedTracker, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """The plants' states `x` after one RK4 step of `dt` under the held input `u`."""
+    k1 = tracker.derivatives(x, u)
+    k2 = tracker.derivatives(x + 0.5 * dt * k1, u)
+    k3 = tracker.derivatives(x + 0.5 * dt * k2, u)
+    k4 = tracker.derivatives(x + dt * k3, u)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def measure(

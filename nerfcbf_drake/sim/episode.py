@@ -19,7 +19,8 @@ episodes stops with it.
 import logging
 import math
 import time
-from typing import TYPE_CHECKING, Callable, Dict, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -29,6 +30,7 @@ from nerfcbf_drake.errors import terminate_as_interrupt as terminate_as_interrup
 
 if TYPE_CHECKING:  # The diagram is imported when an episode runs, not with this module.
     from pydrake.geometry import Meshcat, RenderEngine
+    from pydrake.systems.framework import Diagram
 
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.scenes.scene import Scene
@@ -70,17 +72,57 @@ def run_episode(
             were written.
         Exception: whatever stopped the simulation, after the outputs were written.
     """
-    from pydrake.systems.analysis import Simulator
-
-    from nerfcbf_drake.cache import check_writable
     from nerfcbf_drake.evaluation.metrics import (
         compute_metrics,
         stream_run_outputs,
         write_run_outputs,
     )
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram
+
+    scene, render_engine = _checked_scene(config, scene, render_engine)
+    diagram, systems = build_teleop_diagram(
+        config, meshcat=meshcat, scene=scene, render_engine=render_engine
+    )
+    if config.out:
+        stream_run_outputs(config.out, systems.logger)
+    end = _simulate(config, diagram, systems, on_started)
+    extra = _episode_extra(config, systems, end)
+    if config.out:
+        metrics = write_run_outputs(
+            config.out, systems.logger, systems.evaluator.mesh_distance, extra
+        )
+    elif systems.logger.rows:
+        metrics = compute_metrics(systems.logger.table(), systems.evaluator.mesh_distance)
+        metrics.update(extra)
+    else:
+        metrics = {"steps": 0, **extra}
+    if end.status == STATUS_INTERRUPTED:
+        raise EpisodeInterrupted(end.stopped_by, metrics)
+    if end.failure is not None:
+        if config.out:
+            _log.warning(
+                "the simulation stopped at t = %.2f s with an error; the %d steps "
+                "simulated are in %s",
+                end.sim_s,
+                len(systems.logger.rows),
+                config.out,
+            )
+        raise end.failure
+    return metrics, systems
+
+
+def _checked_scene(
+    config: "TeleopConfig", scene: Optional["Scene"], render_engine: Optional["RenderEngine"]
+) -> Tuple["Scene", Optional["RenderEngine"]]:
+    """The episode's scene (with its boxes) and the render engine still valid for it, after
+    the checks a long build would only find out later: the config, the start pose, `--out`.
+
+    Raises:
+        UserError: a bad start pose or `--out`.
+    """
+    from nerfcbf_drake.cache import check_writable
     from nerfcbf_drake.scenes.boxes import scene_with_boxes
     from nerfcbf_drake.scenes.scene import default_start_pose, load_scene
-    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
     from nerfcbf_drake.sim.preflight import check_start_pose
 
     config.validate()
@@ -95,15 +137,36 @@ def run_episode(
     )
     if config.out:
         check_writable(config.out, "output directory (--out)")
+    return scene, render_engine
 
-    diagram, systems = build_teleop_diagram(
-        config, meshcat=meshcat, scene=scene, render_engine=render_engine
-    )
-    if config.out:
-        stream_run_outputs(config.out, systems.logger)
+
+@dataclass
+class _SimulationEnd:
+    """How and when an episode's simulation ended."""
+
+    status: str  # STATUS_COMPLETED, STATUS_INTERRUPTED or STATUS_ERROR.
+    failure: Optional[Exception]  # What stopped it (STATUS_ERROR).
+    stopped_by: str  # The signal that interrupted it (STATUS_INTERRUPTED), else "".
+    sim_s: float  # Simulated seconds reached.
+    wall_s: float  # Wall seconds of the simulation alone.
+    stop_s: float  # Wall seconds waiting for the mapping thread after the end.
+
+
+def _simulate(
+    config: "TeleopConfig",
+    diagram: "Diagram",
+    systems: "TeleopSystems",
+    on_started: Optional[Callable[["TeleopSystems"], None]],
+) -> _SimulationEnd:
+    """Simulates until `config.duration` (or Ctrl-C when it is infinite), catching what ends
+    it early (an interrupt or an exception: the outputs are written before it is raised)."""
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.sim.diagram import create_context
+
     simulator = Simulator(diagram, create_context(diagram, systems))
     simulator.set_target_realtime_rate(0.0 if config.headless else config.realtime_rate)
-    status, failure = STATUS_COMPLETED, None
+    status, failure, stopped_by = STATUS_COMPLETED, None, ""
     wall_start = time.perf_counter()
     restore_threads = thread_budget.enter_episode()  # Torch's threads, for the simulation.
     try:
@@ -128,10 +191,18 @@ def run_episode(
             systems.slam.stop()  # Let the mapping thread finish its step before exit.
         stop_s = time.perf_counter() - wall_end
         restore_threads()
-    wall_s = wall_end - wall_start
     sim_s = simulator.get_context().get_time()
-    extra = {
-        "status": status,
+    return _SimulationEnd(status, failure, stopped_by, sim_s, wall_end - wall_start, stop_s)
+
+
+def _episode_extra(
+    config: "TeleopConfig", systems: "TeleopSystems", end: _SimulationEnd
+) -> Dict[str, Any]:
+    """metrics.json's entries beside the log's metrics: how the episode ended, its settings,
+    its times, the controller's own, SLAM's and the optimality gap's."""
+    sim_s, wall_s = end.sim_s, end.wall_s
+    extra: Dict[str, Any] = {
+        "status": end.status,
         "duration_requested_s": config.duration,  # inf (until stopped) is written as null.
         "duration_reached_s": sim_s,
         "dynamics": config.dynamics,
@@ -157,16 +228,16 @@ def run_episode(
     controller = systems.safety_filter.episode_metrics()
     if controller:
         extra["controller"] = controller
-    if status == STATUS_INTERRUPTED:
-        extra["interrupted_by"] = stopped_by
-    if failure is not None:
-        extra["error"] = f"{type(failure).__name__}: {one_line(failure)}"
+    if end.status == STATUS_INTERRUPTED:
+        extra["interrupted_by"] = end.stopped_by
+    if end.failure is not None:
+        extra["error"] = f"{type(end.failure).__name__}: {one_line(end.failure)}"
     if systems.slam is not None and systems.slam.update_ms:
         extra["slam_update_ms_median"] = float(np.median(systems.slam.update_ms))
         # The mapping side's throughput over the simulation's wall-clock time.
         extra.update(systems.slam.core.stats.summary(wall_s))
         extra["mapping_keyframes_dropped"] = systems.slam.core.inbox.dropped
-        extra["mapping_stop_s"] = stop_s  # Waiting for the mapping thread after the end.
+        extra["mapping_stop_s"] = end.stop_s  # Waiting for the mapping thread after the end.
         extra["map_version"] = int(systems.slam.core.map.version)
         margin = systems.slam.margin  # The online margin refresh (slam.online_margin).
         extra["margin_checkpoint_m"] = margin.checkpoint_margin
@@ -175,28 +246,7 @@ def run_episode(
         extra["margin_live_scores"] = len(margin.scores)
     if config.gap_steps > 0 and systems.logger.rows:
         extra.update(_optimality_gap(config, systems))
-    if config.out:
-        metrics = write_run_outputs(
-            config.out, systems.logger, systems.evaluator.mesh_distance, extra
-        )
-    elif systems.logger.rows:
-        metrics = compute_metrics(systems.logger.table(), systems.evaluator.mesh_distance)
-        metrics.update(extra)
-    else:
-        metrics = {"steps": 0, **extra}
-    if status == STATUS_INTERRUPTED:
-        raise EpisodeInterrupted(stopped_by, metrics)
-    if failure is not None:
-        if config.out:
-            _log.warning(
-                "the simulation stopped at t = %.2f s with an error; the %d steps "
-                "simulated are in %s",
-                sim_s,
-                len(systems.logger.rows),
-                config.out,
-            )
-        raise failure
-    return metrics, systems
+    return extra
 
 
 def _optimality_gap(config: "TeleopConfig", systems: "TeleopSystems") -> dict:
@@ -206,7 +256,7 @@ def _optimality_gap(config: "TeleopConfig", systems: "TeleopSystems") -> dict:
 
     search = getattr(systems.safety_filter, "cbf", None)
     predictor = getattr(getattr(search, "barrier", None), "predictor", None)
-    if config.predictor != "ground-truth" or predictor is None:
+    if config.predictor != "ground-truth" or search is None or predictor is None:
         return {"gap_steps": 0, "gap_note": "measured with ground-truth foresight only"}
     gaps = optimality_gaps(search, predictor, systems.logger.table(), config.gap_steps)
     return gap_summary(gaps)
