@@ -98,6 +98,8 @@ class OptionInfo:
     flag: Union[bool, str] = False  # True: --<field name>; a str: that flag; False: none.
     metavar: Optional[Union[str, Tuple[str, ...]]] = None  # A tuple: one value per entry.
     shown: Optional[str] = None  # The default as the help and the tables word it.
+    # Older names of the option: each reads as the option in YAML and as a flag.
+    aliases: Tuple[str, ...] = ()
 
 
 def option(
@@ -110,10 +112,14 @@ def option(
     flag: Union[bool, str] = False,
     metavar: Optional[Union[str, Tuple[str, ...]]] = None,
     shown: Optional[str] = None,
+    aliases: Tuple[str, ...] = (),
 ) -> Any:
     """A dataclass field declaring a run option (see the module docstring); `shown` words a
-    default that differs between machines (`one per core`)."""
-    info = OptionInfo(help, Range.parse(range) if range else None, choices, flag, metavar, shown)
+    default that differs between machines (`one per core`); `aliases` are older names that
+    read as this option in YAML (giving both is a key given twice) and as flags."""
+    info = OptionInfo(
+        help, Range.parse(range) if range else None, choices, flag, metavar, shown, tuple(aliases)
+    )
     return dataclasses.field(
         default=default, default_factory=default_factory, metadata={OPTION: info}
     )
@@ -293,6 +299,7 @@ class _Converter:
             got = "a list" if isinstance(node, yaml.SequenceNode) else repr(node.value)
             raise self.fail(node, key, f"expected a mapping of {tp.__name__}'s keys, got {got}")
         fields = {f.name: f for f in dataclasses.fields(tp)}
+        aliases = {a: f.name for f in fields.values() for a in info_of(f).aliases}
         field_types = hints(tp)
         result = dataclasses.replace(current) if current is not None else tp()
         seen: Dict[str, yaml.Node] = {}
@@ -303,6 +310,7 @@ class _Converter:
                     "not supported; write the keys out"
                 )
             name = self.scalar(key_node, str, key) if key_node.tag.endswith(":str") else None
+            name = aliases.get(name, name) if name is not None else None
             dotted = f"{key}.{name}" if key else str(name)
             if name is None or name not in fields:
                 shown = name if name is not None else key_node.value
@@ -522,8 +530,11 @@ def walk(schema: type, prefix: str = "", default: Any = None) -> Iterator[Option
         tp = types_[f.name]
         spec = OptionSpec(prefix + f.name, tp, _default_of(f, default), info_of(f))
         yield spec
+        inner = _optional_of(tp)
         if is_dataclass_type(tp):
             yield from walk(tp, spec.key + ".", spec.default)
+        elif is_dataclass_type(inner):  # Optional: a null default lists the class's defaults.
+            yield from walk(inner, spec.key + ".", spec.default)
         elif typing.get_origin(tp) in (list, List) and dataclasses.is_dataclass(
             typing.get_args(tp)[0]
         ):
@@ -533,8 +544,10 @@ def walk(schema: type, prefix: str = "", default: Any = None) -> Iterator[Option
 def is_group(spec: OptionSpec) -> bool:
     """True for a nested dataclass or a list of them (its options are listed after it)."""
     tp = spec.type
-    return is_dataclass_type(tp) or (
-        typing.get_origin(tp) in (list, List) and is_dataclass_type(typing.get_args(tp)[0])
+    return (
+        is_dataclass_type(tp)
+        or is_dataclass_type(_optional_of(tp))
+        or (typing.get_origin(tp) in (list, List) and is_dataclass_type(typing.get_args(tp)[0]))
     )
 
 
@@ -565,6 +578,7 @@ def _flag_kwargs(spec: OptionSpec) -> Dict[str, Any]:
         return kwargs
     origin = typing.get_origin(tp)
     item = typing.get_args(tp)[0] if origin in (list, List) else tp
+    item = _optional_of(item) or item  # A flag gives a value, never null.
     if origin in (list, List):
         if isinstance(info.metavar, tuple):
             kwargs["nargs"] = len(info.metavar)
@@ -603,9 +617,15 @@ def add_flags(
         dest = spec.key.replace(".", "__")
         kwargs = _flag_kwargs(spec)
         kwargs["help"] = kwargs["help"].replace("%", "%%")  # argparse formats help with %.
-        parser.add_argument(spec.flag, dest=dest, **kwargs)
+        if spec.info.aliases:
+            kwargs["help"] += " (also " + ", ".join(_alias_flags(spec)) + ")"
+        parser.add_argument(spec.flag, *_alias_flags(spec), dest=dest, **kwargs)
         bindings.append(FlagBinding(spec.flag, dest, spec.key))
     return bindings
+
+
+def _alias_flags(spec: OptionSpec) -> List[str]:
+    return ["--" + a.replace("_", "-") for a in spec.info.aliases]
 
 
 def apply_flags(args: argparse.Namespace, config: Any, bindings: Iterable[FlagBinding]) -> Any:
