@@ -53,7 +53,7 @@ def one(mode, workers, episodes, seconds, root):
         episodes=episodes,
         episode_seconds=seconds,
         workers=workers,
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         predictors=["ground-truth"],
         out=os.path.join(root, f"{mode}{workers}_{time.time_ns()}"),
     ).validate()

@@ -8,7 +8,12 @@ Each case is one `python -m diagrams.room1_teleop --headless ...` episode in a c
 run from a checkout (so the child imports that checkout's package): `default` (the defaults:
 rig ring4-tall, NeRF foresight, mapping thread, forward), `default-reverse` (the same,
 reversing), `front-nerf` (the paper's front camera, NeRF foresight, forward) and `front-gt`
-(front camera, ground-truth foresight, forward); `--dynamics` runs each for several plants.
+(front camera, ground-truth foresight, forward), `default-gt` (the robot's default rig,
+ground-truth foresight, forward); `--dynamics` runs each for several robots (`--robot`'s older
+name, which older commits read too), e.g. the quadrotor beside the single integrator:
+
+    python bench/bench_control_loop.py --cases default-gt --dynamics single,quadrotor
+
 Per episode it reads metrics.json and log.csv: the real-time factor, the filter step
 (`compute_ms`: what older commits report as their step time), the whole loop from sensing to
 command (`loop_total_ms` and its parts, where the checkout logs them) and the child's CPU
@@ -41,6 +46,7 @@ CASES = {
     "default-reverse": ["--policy", "forward", "--config", "{reverse}"],
     "front-nerf": ["--policy", "forward", "--rig", "front"],
     "front-gt": ["--policy", "forward", "--rig", "front", "--predictor", "ground-truth"],
+    "default-gt": ["--policy", "forward", "--predictor", "ground-truth"],
 }
 PARTS = ("loop_total_ms", "loop_sensing_ms", "loop_tracking_ms", "loop_handoff_ms")
 PARTS += ("loop_foresight_ms", "loop_search_ms")

@@ -116,7 +116,7 @@ def episode_times(n_episodes, rounds):
 
     config = CampaignConfig(
         predictors=["nerf"],
-        dynamics=["single"],
+        robots=["single"],
         families=["any"],
         episodes=max(n_episodes, 1),
         episode_seconds=5.0,

@@ -153,7 +153,7 @@ def main():
     args = p.parse_args()
     config = CampaignConfig(
         predictors=["nerf"],
-        dynamics=["single"],
+        robots=["single"],
         families=["any"],
         episodes=args.episode + 1,
         episode_seconds=args.seconds,

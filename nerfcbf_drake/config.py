@@ -2,7 +2,7 @@
 
 Example YAML (every key optional; unknown and repeated keys are an error):
 
-    dynamics: double
+    robot: double         # (or `dynamics: double`, the older name)
     policy: forward
     rig: front
     duration: 10.0
@@ -25,36 +25,90 @@ reads `wheel_slip: 0.1` from YAML, takes `--wheel-slip 0.1` in the teleop and th
 naming the file, key and value, before anything is built.
 """
 
+import dataclasses
 import math
 import os
 import typing
 from dataclasses import dataclass
-from typing import List, Literal, Optional, Union
+from typing import TYPE_CHECKING, Iterator, List, Literal, Optional, Tuple, Union
 
 from nerfcbf_drake.baselines.settings import NerfNavConfig
 from nerfcbf_drake.errors import UserError, one_line
 from nerfcbf_drake.options import check_options, load_yaml, option
-from nerfcbf_drake.registry import CONTROLLERS, MAPPING_MODES, POLICIES, PREDICTORS, RIGS
-from nerfcbf_drake.robots.dynamics import MODELS, PlantLimits, make_model
+from nerfcbf_drake.registry import (
+    CONTROLLERS,
+    MAPPING_MODES,
+    POLICIES,
+    PREDICTORS,
+    RIGS,
+    ROBOTS,
+    Registry,
+)
+from nerfcbf_drake.robots.dynamics import PlantLimits
+from nerfcbf_drake.robots.robot import ROBOT_SPECS
 from nerfcbf_drake.safety.cbf import CbfConfig
 from nerfcbf_drake.scenes.boxes import SceneBox
 from nerfcbf_drake.scenes.scene import UP_AXES
 from nerfcbf_drake.sensing.depth_noise import DepthNoiseConfig
 from nerfcbf_drake.sensing.rig import make_rig
-from nerfcbf_drake.sim.policies import ScriptSegment
+from nerfcbf_drake.sim.policies import ScriptSegment, intent_names
 
 SCRIPT_POLICIES = ("scripted", "velocity-script", "key-script")  # They play `script`.
 # nerf.depth_renderer.STORAGES, named here so that a config loads without torch (tested equal).
 MapStorage = Literal["dense", "blocks"]
 MAP_STORAGES = typing.get_args(MapStorage)
 MAX_YAW = 1e3  # rad: a start yaw beyond this is a typo, not a heading.
+_MODEL_CHOICES = "; ".join(
+    f"{spec.name}: {', '.join(spec.models)}"
+    for spec in ROBOT_SPECS.values()
+    if len(spec.models) > 1
+)
+
+if TYPE_CHECKING:
+    from nerfcbf_drake.robots.robot import Robot
+
+
+class _OrEmpty:
+    """A registry's names and '' (the option's "default from elsewhere")."""
+
+    def __init__(self, registry: Registry) -> None:
+        self._registry = registry
+
+    @property
+    def names(self) -> Tuple[str, ...]:
+        return self._registry.names
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(("",) + self._registry.names)
+
+    def __contains__(self, name: object) -> bool:
+        return name == "" or name in self._registry
+
+    def check(self, name: str) -> str:
+        return name if name == "" else self._registry.check(name)
+
+    def help_text(self) -> str:
+        return self._registry.help_text()
 
 
 @dataclass
 class TeleopConfig:
     """Everything `diagrams.room1_teleop` needs; the command-line flags override these."""
 
-    dynamics: str = option("single", help="the plant", choices=MODELS, flag=True)
+    robot: str = option(
+        "single",
+        help="the robot: its plant, low-level controller and top-level model (single, double, "
+        "dubins: the planar model itself, stepped exactly)",
+        choices=ROBOTS,
+        flag=True,
+        aliases=("dynamics",),
+    )
+    model: str = option(
+        "",
+        help="the top-level model the filter reasons with, where the robot has several "
+        f"(empty: the robot's default); {_MODEL_CHOICES}",
+        flag=True,
+    )
     policy: str = option("teleop", help="the nominal command", choices=POLICIES, flag=True)
     # The NeRF map with live tracking (the robot's own map and pose), or ground truth (renders
     # the true room at the true state: the reference a map is measured against).
@@ -100,7 +154,13 @@ class TeleopConfig:
     )
     # The full rig by default, so reversing and strafing are filtered too; "front" is the
     # paper's single camera (the paper experiments).
-    rig: str = option("ring4-tall", help="depth cameras on the body", choices=RIGS, flag=True)
+    rig: str = option(
+        "",
+        help="depth cameras on the body (empty: the robot's default, ring4-tall, or cube6 for a "
+        "robot that climbs)",
+        choices=_OrEmpty(RIGS),
+        flag=True,
+    )
     scene: str = option(
         "",
         help="room file (OBJ, PLY, STL, glTF/GLB, SDF or URDF) or a shipped scene's name: "
@@ -158,7 +218,15 @@ class TeleopConfig:
         default_factory=list,
         help="piecewise-constant commands of the policies scripted, velocity-script and key-script",
     )
-    cbf: CbfConfig = option(default_factory=CbfConfig, help="the barrier and its candidate search")
+    cbf: CbfConfig = option(
+        default_factory=lambda: CbfConfig(d_c=None, beta=None),
+        help="the barrier and its candidate search (d_c, beta null: the robot's defaults)",
+    )
+    allow_small_d_c: bool = option(
+        False,
+        help="accept a cbf.d_c below the robot's body radius plus its measured tracking bound",
+        flag=True,
+    )
     gap_steps: int = option(
         0,
         help="after a ground-truth run, the optimality gap at up to this many intervened steps "
@@ -167,7 +235,11 @@ class TeleopConfig:
         range="[0, 100000]",
         flag=True,
     )
-    limits: PlantLimits = option(default_factory=PlantLimits, help="the plant's actuation limits")
+    limits: Optional[PlantLimits] = option(
+        None,
+        help="the top-level model's limits (null: the robot's, those its tracking bound was "
+        "measured for; the planar robots': PlantLimits' defaults)",
+    )
     depth_noise: DepthNoiseConfig = option(
         default_factory=DepthNoiseConfig,
         help="the CBF camera's depth as a real sensor delivers it (default: Drake's render)",
@@ -201,35 +273,88 @@ class TeleopConfig:
             )
         if self.policy in SCRIPT_POLICIES and not self.script:
             raise UserError(f"policy '{self.policy}' needs a non-empty 'script' list in the config")
-        # A script holds plant commands, but velocity and key scripts hold [forward, left, yaw].
-        three = self.policy in ("velocity-script", "key-script")
-        command_size = 3 if three else make_model(self.dynamics).command_size
+        robot = self.make_robot()
+        model = robot.model
+        if not robot.plant_is_model and self.controller != "visual-cbf":
+            raise UserError(
+                f"controller '{self.controller}' (a baseline) reasons with the planar models "
+                f"only; robot '{self.robot}' needs controller visual-cbf"
+            )
+        if model.can_climb and self.predictor == "nerf":
+            raise UserError(
+                f"predictor 'nerf' cannot protect robot '{self.robot}' yet: the maps were "
+                "scanned at the planar robots' height (space above and below they never saw "
+                "reads as solid) and NeRF SLAM tracks x, y and yaw only; use --predictor "
+                "ground-truth (docs/robots.md)"
+            )
+        # A script holds the model's commands; velocity and key scripts hold the intent
+        # [forward, left, yaw] ([forward, left, up, yaw] for a model that climbs).
+        intent = self.policy in ("velocity-script", "key-script")
+        command_size = len(intent_names(model)) if intent else model.command_size
         for i, segment in enumerate(self.script):
             if len(segment.command) != command_size:
                 raise UserError(
                     f"script[{i}].command has {len(segment.command)} entries; "
                     + (
-                        f"policy '{self.policy}' segments have 3 [forward, left, yaw]"
-                        if three
-                        else f"'{self.dynamics}' commands have {command_size}"
+                        f"policy '{self.policy}' segments for model '{model.name}' have "
+                        f"{command_size} [{', '.join(intent_names(model))}]"
+                        if intent
+                        else f"'{model.name}' commands have {command_size} "
+                        f"[{', '.join(model.command_names)}]"
                     )
                 )
-        depth_max = make_rig(self.rig).depth_max  # The nearest far range of its cameras.
+        rig = self.rig_name()
+        depth_max = make_rig(rig).depth_max  # The nearest far range of its cameras.
         # d_c is meters of clearance for the visual barrier (and NeRF-Navigation's diagnostic
         # h); the density CBF's d_c is a density level in 1/m, negative in the paper (-20..-40).
-        if self.controller != "density-cbf" and not 0.0 <= self.cbf.d_c < depth_max:
-            raise UserError(
-                f"cbf.d_c must lie in [0, {depth_max:g}) m (depth_max of rig "
-                f"'{self.rig}'), got {self.cbf.d_c}"
-            )
+        d_c = robot.default_d_c if self.cbf.d_c is None else self.cbf.d_c
+        if self.controller != "density-cbf":
+            if not 0.0 <= d_c < depth_max:
+                raise UserError(
+                    f"cbf.d_c must lie in [0, {depth_max:g}) m (depth_max of rig "
+                    f"'{rig}'), got {d_c}"
+                )
+            robot.check_d_c(d_c, self.allow_small_d_c)
+        beta = robot.default_beta if self.cbf.beta is None else self.cbf.beta
+        checked = {"cbf": dataclasses.replace(self.cbf, d_c=d_c, beta=beta)}
         for key in ("cbf", "limits", "nerf_nav"):  # Their checks across options.
             try:
-                getattr(self, key).validate()
+                value = checked.get(key, getattr(self, key))
+                if value is not None:
+                    value.validate()
             except ValueError as e:
                 raise UserError(f"{key}: {one_line(e)}") from None
         self.depth_noise.validate()  # Its messages name depth_noise.<key>.
         for i, box in enumerate(self.boxes):
             box.validate(f"boxes[{i}]")
+
+    def make_robot(self) -> "Robot":
+        """The robot with its top-level model and limits (`robots.robot.make_robot`)."""
+        return ROBOTS.create(self.robot, self.model or None, self.limits)
+
+    def rig_name(self) -> str:
+        """`rig`, or the robot's default: cube6 (sees up and down) for a model that climbs."""
+        if self.rig:
+            return self.rig
+        return "cube6" if self.make_robot().model.can_climb else "ring4-tall"
+
+    def resolved(self) -> "TeleopConfig":
+        """A copy with the robot's defaults written in: the model, its limits, the rig,
+        cbf.d_c (`Robot.default_d_c`, from the measured tracking bound) and cbf.beta
+        (`Robot.default_beta`). The config itself is not changed."""
+        robot = self.make_robot()
+        cbf = dataclasses.replace(
+            self.cbf,
+            d_c=robot.default_d_c if self.cbf.d_c is None else self.cbf.d_c,
+            beta=robot.default_beta if self.cbf.beta is None else self.cbf.beta,
+        )
+        return dataclasses.replace(
+            self,
+            model=robot.model.name,
+            limits=dataclasses.replace(robot.model.limits),
+            rig=self.rig_name(),
+            cbf=cbf,
+        )
 
 
 def load_config(path: Optional[Union[str, os.PathLike]] = None) -> TeleopConfig:

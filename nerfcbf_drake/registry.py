@@ -244,6 +244,37 @@ RIGS.add(
     "barrier; the body at d_c fits in every direction)",
     _rig("ring4-tall"),
 )
+RIGS.add(
+    "cube6",
+    "six 122x122 cameras (fx 60, ~91x91 deg) on a cube's faces (range barrier; every "
+    "direction of the sphere seen: for a robot that climbs)",
+    _rig("cube6"),
+)
+
+# ------------------------------------------------------------------------------------------
+# Robots (`robots.robot.ROBOT_SPECS`): a plant, its low-level controller and the top-level
+# model the filter reasons with. Every factory takes (model name or None, limits or None).
+
+ROBOTS = Registry("robot")
+
+
+def _robot_factory(name):
+    def factory(model=None, limits=None):
+        from nerfcbf_drake.robots.robot import make_robot
+
+        return make_robot(name, model, limits)
+
+    return factory
+
+
+def _add_robots() -> None:
+    from nerfcbf_drake.robots.robot import ROBOT_SPECS
+
+    for spec in ROBOT_SPECS.values():
+        ROBOTS.add(spec.name, spec.description, _robot_factory(spec.name))
+
+
+_add_robots()
 
 # ------------------------------------------------------------------------------------------
 # Online mapping of the NeRF (`slam.system.NerfSlam`'s `mapping`): modes, no factories.

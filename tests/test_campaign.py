@@ -64,7 +64,7 @@ def _config(tmp_path, **kwargs):
         out=str(tmp_path / "campaign"),
         workers=0,
         episode_seconds=1.0,
-        dynamics=["single"],
+        robots=["single"],
         families=["forward"],
         episodes=4,
     )
@@ -82,7 +82,7 @@ def test_generator_is_reproducible_and_starts_in_the_connected_free_space(tmp_pa
         tmp_path,
         scenes=[block_room],
         episodes=140,
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         families=list(FAMILIES),
         start_margin=0.2,
     )
@@ -96,7 +96,7 @@ def test_generator_is_reproducible_and_starts_in_the_connected_free_space(tmp_pa
             tmp_path,
             scenes=[block_room],
             episodes=140,
-            dynamics=["single", "double"],
+            robots=["single", "double"],
             families=list(FAMILIES),
             start_margin=0.2,
             seed=1,
@@ -549,7 +549,7 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one(tmp_path, block_room):
     config = _config(
         tmp_path,
         scenes=[block_room, ""],
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         families=["any"],
         episodes=5,
     )
@@ -593,7 +593,7 @@ def test_a_warm_worker_gives_the_rows_of_a_cold_one_with_the_nerf_map(tmp_path):
         episode_seconds=1.0,
         workers=0,
         predictors=["nerf"],
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         families=["any"],
         out=str(tmp_path / "unused"),
         run=TeleopConfig(mapping="inline", rig="front", map=str(tmp_path / "box_map.pt")),
@@ -686,7 +686,7 @@ def test_report_on_a_tiny_campaign(tmp_path, block_room):
             config, spec, collided=spec.episode_id in (1, 3), clearance=0.1 + 0.01 * spec.episode_id
         )
 
-    config = _config(tmp_path, episodes=8, dynamics=["single", "double"], scenes=[block_room])
+    config = _config(tmp_path, episodes=8, robots=["single", "double"], scenes=[block_room])
     run_campaign(config, progress=False, episode_fn=two_collisions)
     rows = read_results(config.out).to_pylist()
     stats = summarize(rows)
@@ -778,7 +778,7 @@ def test_cli_config_file_and_flags_override(tmp_path):
     )
     assert (config.run.rig, config.run.depth_noise.preset) == ("front", "d435")
     assert (config.episodes, config.seed, config.families) == (12, 9, ["forward", "any"])
-    assert config.dynamics == ["double"]
+    assert config.robots == ["double"]
     assert (config.run.cbf.d_c, config.run.cbf.alpha) == (0.2, 0.3)
     assert load_campaign_config(None).episodes == CampaignConfig().episodes
 
@@ -1026,7 +1026,7 @@ def test_a_worker_killed_mid_episode_loses_nothing_and_its_episode_runs_again(
         episodes=12,
         workers=2,
         scenes=[block_room],
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         families=["forward", "any"],
     )
     killer = subprocess.Popen(

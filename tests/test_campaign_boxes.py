@@ -156,7 +156,7 @@ def test_box_draws_are_reproducible_and_leave_starts_and_scripts_alone(tmp_path,
     kw = dict(
         scenes=[block_room],
         episodes=42,
-        dynamics=["single", "double", "dubins"],
+        robots=["single", "double", "dubins"],
         families=["forward", "any"],
         episode_seconds=4.0,
     )
@@ -191,7 +191,7 @@ def test_boxes_are_in_free_space_span_the_robot_and_one_is_in_the_way(tmp_path, 
         scenes=[block_room],
         episodes=35,
         boxes=[1, 3],
-        dynamics=["single"],
+        robots=["single"],
         families=list(FAMILIES),
         episode_seconds=5.0,
     )

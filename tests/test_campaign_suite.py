@@ -55,14 +55,14 @@ def test_full_suite_resumes_the_ground_truth_campaign(tmp_path):
     assert (part.name, nerf.name) == ("ground-truth", "nerf")
     assert _identity(gt_part) == _identity(gt)  # Same episodes: the campaign resumes.
     assert gt_part.out == str(tmp_path / "out" / "ground-truth")
-    assert (gt_part.dynamics, gt_part.families) == (["single", "double", "dubins"], list(FAMILIES))
+    assert (gt_part.robots, gt_part.families) == (["single", "double", "dubins"], list(FAMILIES))
     assert gt_part.run.mapping == "inline" and gt_part.controller == "visual-cbf"
     # The NeRF part: same scenes, plants and families, at least 7 episodes in every cell
     # (>= 600 NeRF episodes).
     assert nerf_part.predictors == ["nerf"] and nerf_part.episodes == 600
-    cells = len(nerf_part.scenes) * len(nerf_part.dynamics) * len(nerf_part.families)
+    cells = len(nerf_part.scenes) * len(nerf_part.robots) * len(nerf_part.families)
     assert nerf_part.episodes >= 7 * cells
-    for key in ("scenes", "dynamics", "families", "seed", "episode_seconds", "run"):
+    for key in ("scenes", "robots", "families", "seed", "episode_seconds", "run"):
         assert getattr(nerf_part, key) == getattr(gt_part, key), key
 
 
@@ -101,7 +101,7 @@ def test_paper_runs_family_is_the_paper_experiments_seeded_protocol(tmp_path):
 
     config = CampaignConfig(
         workers=0,
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         families=["paper-runs"],
         episodes=6,
         seed=3,
@@ -265,7 +265,7 @@ def test_quick_suite_of_real_episodes_through_the_cli(tmp_path):
 
 def test_compare_lists_differing_columns_timings_aside(tmp_path):
     config = CampaignConfig(
-        workers=0, dynamics=["single"], families=["forward"], episodes=3, out=str(tmp_path)
+        workers=0, robots=["single"], families=["forward"], episodes=3, out=str(tmp_path)
     ).validate()
     generator = EpisodeGenerator(config)
     a = [fake_row(config, generator.spec(i)) for i in range(3)]
@@ -334,7 +334,7 @@ def test_paper_family_starts_near_the_paper_start_facing_the_wall(tmp_path):
 
     config = CampaignConfig(
         workers=0,
-        dynamics=["single", "double"],
+        robots=["single", "double"],
         families=["paper"],
         episodes=80,
         out=str(tmp_path),
@@ -368,7 +368,7 @@ def test_baselines_get_their_settings_and_deterministic_torch(tmp_path):
 
     config = CampaignConfig(
         workers=0,
-        dynamics=["single"],
+        robots=["single"],
         families=["paper"],
         episodes=1,
         controller="nerf-navigation",
@@ -434,7 +434,7 @@ def test_paired_comparison_pairs_identical_episodes_only(tmp_path):
     config = CampaignConfig(
         scenes=[str(write_room_with_block(tmp_path / "room.obj"))],
         episodes=4,
-        dynamics=["single"],
+        robots=["single"],
         families=["forward"],
         workers=0,
     )

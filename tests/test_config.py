@@ -14,8 +14,10 @@ def test_yaml_round_trip(tmp_path):
         "start: [1.0, 2.0, 0.5, 3.0]\n"
     )
     config = load_config(path).validate()
-    assert (config.dynamics, config.policy, config.duration) == ("double", "forward", 3.5)
-    assert (config.cbf.d_c, config.cbf.alpha, config.cbf.beta) == (0.5, 0.25, 1.0)
+    assert (config.robot, config.policy, config.duration) == ("double", "forward", 3.5)
+    assert (config.cbf.d_c, config.cbf.alpha, config.cbf.beta) == (0.5, 0.25, None)
+    resolved = config.resolved()  # The planar double integrator keeps the paper's beta.
+    assert (resolved.cbf.d_c, resolved.cbf.beta, resolved.model) == (0.5, 1.0, "double")
     assert config.limits.max_speed == 1.5 and config.start == [1.0, 2.0, 0.5, 3.0]
 
 
@@ -29,7 +31,9 @@ def test_unknown_key_is_named(tmp_path):
 @pytest.mark.parametrize(
     "field, value, message",
     [
-        ("dynamics", "hover", "dynamics must be one of single, double, dubins, got 'hover'"),
+        ("robot", "hover", "unknown robot 'hover'"),
+        ("model", "double3d", "robot 'single' has no top-level model 'double3d'"),
+        ("rig", "ring9", "unknown rig 'ring9'"),
         ("policy", "wander", "unknown policy"),
         ("predictor", "oracle", "unknown predictor"),
         ("start", [1.0, 2.0], "start must be"),
@@ -70,7 +74,7 @@ def test_flags_override_the_config_file(tmp_path):
             ]
         )
     )
-    assert config.dynamics == "double" and config.cbf.d_c == 0.9 and config.headless
+    assert config.robot == "double" and config.cbf.d_c == 0.9 and config.headless
     assert config.start == [1.0, 2.0, 3.0, 0.5] and config.cbf.batch_size == 20
 
 

@@ -302,7 +302,15 @@ def test_readme_table_flags_are_the_clis_flags():
     rows = table_rows(option_tables.FILES["readme"].read_text())
     for cli, column, module in (("teleop", 1, room1_teleop), ("campaign", 2, campaign)):
         in_table = {row[column] for row in rows if row[column]}
-        assert in_table == parser_flags(module.make_parser()[0]) - ACTIONS[cli], cli
+        # An option's older names (`aliases`: --dynamics for --robot) are flags too, shown in
+        # its help, not as rows.
+        aliases = {
+            "--" + a.replace("_", "-")
+            for schema in (TeleopConfig, CampaignConfig)
+            for spec in walk(schema)
+            for a in spec.info.aliases
+        }
+        assert in_table == parser_flags(module.make_parser()[0]) - ACTIONS[cli] - aliases, cli
 
 
 def flatten(schema):
@@ -326,6 +334,10 @@ def test_docs_table_holds_every_yaml_key_and_each_loads():
         value = default
         for part in key.split("."):
             value = getattr(value, part)
+            if value is None:  # A null group (limits: the robot's): its keys make one.
+                break
+        if value is None and key.count(".") > 0:
+            continue
         text = dump_yaml_value(key, value)
         assert load_yaml(TeleopConfig, text=text) == default, key
 

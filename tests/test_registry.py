@@ -88,7 +88,7 @@ def test_controller_factory_and_mapping_mode():
     from nerfcbf_drake.sensing.rig import make_rig
 
     rig_config = TeleopConfig(controller="visual-cbf", seed=7)  # The default: the full rig.
-    rig_camera = make_rig(rig_config.rig).camera
+    rig_camera = make_rig(rig_config.rig_name()).camera
     controller = make_controller(rig_config, model, WallPredictor(2.0, rig_camera), scene=None)
     assert isinstance(controller, RigCbfFilter) and len(controller.rig) == 4
     with pytest.raises(ValueError, match="unknown mapping mode 'sometimes'"):

@@ -76,7 +76,7 @@ def _body_points_at_d_c(directions):
 def test_default_rig_sees_every_motion_direction_and_the_body_at_d_c(dynamics):
     from nerfcbf_drake.config import TeleopConfig
 
-    rig = make_rig(TeleopConfig().rig)
+    rig = make_rig(TeleopConfig(robot=dynamics).rig_name())  # The default: the robot's rig.
     directions = _motion_directions(dynamics)
     assert _seen_by_some_camera(rig, directions * 3.0 * D_C).all()
     points = _body_points_at_d_c(directions)

@@ -36,6 +36,8 @@ def test_default_station_ports(box_room, dynamics, n, m):
     assert _port_names(station, "input") == ["command"]
     assert _port_names(station, "output") == [
         "state",
+        "full_state",
+        "tracking_error",
         "body_pose",
         "query_object",
         f"{CBF_CAMERA}.depth_image",
@@ -56,7 +58,7 @@ def test_station_ports_carry_the_room_seen_from_the_robot(box_room):
     station = MakeRoomStation(
         load_scene(box_room), "single", cameras={"a": small, "b": wide}, initial_state=START
     )
-    assert _port_names(station, "output")[3:] == [
+    assert _port_names(station, "output")[5:] == [
         "a.depth_image",
         "a.color_image",
         "b.depth_image",

@@ -73,7 +73,7 @@ def rollout_torch(
     planar = (
         U[:, :2] if model.can_strafe else torch.stack([U[:, 0], torch.zeros_like(U[:, 0])], dim=-1)
     )
-    if model.has_velocity_state:
+    if model.command_is_acceleration:
         a_world = _rotate_t(yaw_start, planar)
         v_next = x0[4:6] + torch.cumsum(a_world * dt, dim=0)
         v_prev = torch.cat([x0[None, 4:6], v_next[:-1]], dim=0)
@@ -195,7 +195,7 @@ class NerfNavigationPlanner:
         prev = np.vstack([state[:2], waypoints[:-1]])
         v_world = (waypoints - prev) / self.dt
         yaw = state[3]
-        if m.has_velocity_state:
+        if m.command_is_acceleration:
             v_prev = np.vstack([state[4:6], v_world[:-1]])
             a_world = (v_world - v_prev) / self.dt
             vec = a_world
@@ -232,7 +232,7 @@ class NerfNavigationPlanner:
         track = c.w_track * ((U - u0_t) ** 2).sum()
         effort = c.w_effort * (U**2).sum()
         total = collision + track + effort
-        if self.model.has_velocity_state:
+        if self.model.command_is_acceleration:
             over = torch.relu(speed - self.model.limits.max_speed)
             total = total + c.w_speed_limit * (over**2).sum()
         return total, collision, sigma.max()

@@ -4,7 +4,7 @@ Example YAML (every key optional; unknown and repeated keys are an error):
 
     scenes: [models/room1/room1.obj]
     episodes: 300
-    dynamics: [single, double, dubins]
+    robots: [single, double, dubins]    # (or `dynamics:`, the older name)
     predictors: [ground-truth]
     families: [forward, any, reverse]
     boxes: [1, 3]             # 1 to 3 boxes per episode, put in after mapping (stale map)
@@ -22,8 +22,7 @@ from nerfcbf_drake.baselines.settings import NerfNavConfig
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.options import check_options, load_yaml, option
-from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS
-from nerfcbf_drake.robots.dynamics import MODELS
+from nerfcbf_drake.registry import CONTROLLERS, PREDICTORS, ROBOTS
 from nerfcbf_drake.safety.cbf import CbfConfig
 
 # The filter's step watchdog in a campaign (ms; `CbfConfig.step_budget_ms`, 2 s in teleop):
@@ -51,7 +50,8 @@ BASELINE_CONTROLLERS = ("nerf-navigation", "density-cbf")
 # campaign with starts drawn in free space has no use for: the campaign's command line offers
 # every other run option's flag (`run.<key>`).
 EPISODE_KEYS = (
-    "dynamics",
+    "robot",
+    "model",
     "predictor",
     "controller",
     "scene",
@@ -72,7 +72,10 @@ def _campaign_run() -> TeleopConfig:
     # CPU (the reason the paper experiments map inline too); the filter's wall-clock step
     # watchdog is lifted (CAMPAIGN_STEP_BUDGET_MS) for the same reason: a campaign scores the
     # filter's decisions, its step times are reported.
-    return TeleopConfig(mapping="inline", cbf=CbfConfig(step_budget_ms=CAMPAIGN_STEP_BUDGET_MS))
+    return TeleopConfig(
+        mapping="inline",
+        cbf=CbfConfig(d_c=None, beta=None, step_budget_ms=CAMPAIGN_STEP_BUDGET_MS),
+    )
 
 
 def _one_per_core() -> int:
@@ -98,11 +101,13 @@ class CampaignConfig:
         range="[1, 10000000]",
         flag=True,
     )
-    dynamics: List[str] = option(
+    robots: List[str] = option(
         default_factory=lambda: ["single", "double", "dubins"],
-        help="plants",
-        choices=MODELS,
-        flag=True,
+        help="robots, each with its default top-level model (single, double, dubins: the "
+        "planar plants)",
+        choices=ROBOTS,
+        flag="--robot",
+        aliases=("dynamics",),
     )
     predictors: List[str] = option(
         default_factory=lambda: ["ground-truth"],
@@ -198,11 +203,11 @@ class CampaignConfig:
     def validate(self) -> "CampaignConfig":
         """Returns self; raises `UserError` naming the key and the value that is wrong."""
         check_options(self)
-        if not self.dynamics or not self.predictors or not self.families:
-            raise UserError("dynamics, predictors and families must each name at least one")
+        if not self.robots or not self.predictors or not self.families:
+            raise UserError("robots, predictors and families must each name at least one")
         for name, values in (
             ("scenes", self.scenes),
-            ("dynamics", self.dynamics),
+            ("robots", self.robots),
             ("predictors", self.predictors),
             ("families", self.families),
         ):
@@ -231,6 +236,25 @@ class CampaignConfig:
         ).validate()
         self.nerf_nav.validate()
         return self
+
+
+def resolved_runs(config: CampaignConfig) -> List[TeleopConfig]:
+    """The campaign's `run` with each robot's defaults written in (`TeleopConfig.resolved`),
+    one per robot in `robots` order."""
+    return [dataclasses.replace(config.run, robot=r, model="").resolved() for r in config.robots]
+
+
+def per_robot(config: CampaignConfig, value: "typing.Callable[[TeleopConfig], object]") -> str:
+    """A run setting as reports word it: one value when every robot resolves it alike, else
+    `value (robot) / value (robot)`."""
+
+    def text(v: object) -> str:
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    values = [text(value(run)) for run in resolved_runs(config)]
+    if len(set(values)) == 1:
+        return values[0]
+    return " / ".join(f"{v} ({r})" for v, r in zip(values, config.robots))
 
 
 def load_campaign_config(path: Optional[str] = None) -> CampaignConfig:

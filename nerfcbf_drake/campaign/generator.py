@@ -278,7 +278,7 @@ class EpisodeGenerator:
         self.cells = [
             (s, d, p, f)
             for s in range(len(self.scenes))
-            for d in config.dynamics
+            for d in config.robots
             for p in config.predictors
             for f in config.families
         ]
@@ -389,7 +389,8 @@ def teleop_config(config: CampaignConfig, spec: EpisodeSpec, out: Optional[str] 
     return dataclasses.replace(
         config.run,
         nerf_nav=config.nerf_nav,
-        dynamics=spec.dynamics,
+        robot=spec.dynamics,
+        model="",  # The robot's default top-level model.
         predictor=spec.predictor,
         controller=config.controller,
         scene=str(spec.scene),

@@ -493,6 +493,7 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         html_replays: also rerun each worst episode with Meshcat and save its HTML replay
             (`replay.write_html_replay`; seconds per episode, a few MB each).
     """
+    from nerfcbf_drake.campaign.config import per_robot
     from nerfcbf_drake.campaign.generator import FAMILY_HELP
 
     out_dir = Path(out_dir)
@@ -508,8 +509,9 @@ def write_report(config, rows, out_dir, command="", wall_seconds=None, html_repl
         f"{len(failed)} failed; {config.episode_seconds:g} s each, controller "
         f"`{config.controller}`, seed {config.seed}, start clearance >= "
         f"{config.start_margin:g} m, top nominal speed {config.speed:g} m/s, "
-        f"d_c = {config.run.cbf.d_c:g} m, alpha = {config.run.cbf.alpha:g}, "
-        f"beta = {config.run.cbf.beta:g}, rig `{config.run.rig}`, depth noise "
+        f"d_c = {per_robot(config, lambda r: r.cbf.d_c)} m, alpha = {config.run.cbf.alpha:g}, "
+        f"beta = {per_robot(config, lambda r: r.cbf.beta)}, "
+        f"rig `{per_robot(config, lambda r: r.rig)}`, depth noise "
         f"`{config.run.depth_noise.preset}`, "
         + (
             f"boxes {config.boxes[0]}-{config.boxes[1]} per episode put in after "

@@ -56,7 +56,7 @@ EPISODES_DIR = "episodes"  # OUT/episodes/<id>/: an episode's log.csv and metric
 IDENTITY_KEYS = (
     "scenes",
     "episodes",
-    "dynamics",
+    "robots",
     "predictors",
     "families",
     "controller",
@@ -323,6 +323,37 @@ def _changed_keys(old, new, default, prefix=""):
     return changed
 
 
+def _renamed_settings(old: dict, config: CampaignConfig) -> dict:
+    """An older campaign.json in today's names: `dynamics` is `robots` (and `run.dynamics`
+    `run.robot`), and a run setting now left to the robot (null cbf.d_c and cbf.beta, an
+    empty rig, null limits) matches the value it held when that is what every robot of the
+    campaign resolves it to."""
+    old = json.loads(json.dumps(old))
+    if "dynamics" in old and "robots" not in old:
+        old["robots"] = old.pop("dynamics")
+    run = old.get("run")
+    if not isinstance(run, dict):
+        return old
+    if "dynamics" in run and "robot" not in run:
+        run["robot"] = run.pop("dynamics")
+    resolved = [
+        json.loads(
+            json.dumps(dataclasses.asdict(dataclasses.replace(config.run, robot=r).resolved()))
+        )
+        for r in config.robots
+    ]
+    now = json.loads(json.dumps(dataclasses.asdict(config.run)))
+    for owner, key in (("cbf", "d_c"), ("cbf", "beta"), (None, "rig"), (None, "limits")):
+        old_owner = run.get(owner) if owner else run
+        new_value = (now[owner] if owner else now).get(key)
+        if not isinstance(old_owner, dict) or key not in old_owner or new_value not in (None, ""):
+            continue
+        values = [(r[owner] if owner else r).get(key) for r in resolved]
+        if all(v == old_owner[key] for v in values):
+            old_owner[key] = new_value
+    return old
+
+
 def check_settings(config: CampaignConfig, out_dir) -> None:
     """Writes campaign.json, or checks that a resumed campaign asks for the same episodes.
 
@@ -340,6 +371,7 @@ def check_settings(config: CampaignConfig, out_dir) -> None:
                 f"{path} is not a campaign's settings file ({one_line(old)}); use another "
                 "--out, or remove it to start the campaign in that directory afresh"
             )
+        old = _renamed_settings(old, config)
         # Every setting's default, nerf_nav's included (_settings drops it for other controllers).
         default = json.loads(json.dumps(dataclasses.asdict(CampaignConfig())))
         changed = _changed_keys(

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional, Union
 
-from nerfcbf_drake.campaign.config import CampaignConfig
+from nerfcbf_drake.campaign.config import CampaignConfig, per_robot, resolved_runs
 from nerfcbf_drake.errors import Interrupted, UserError, interrupt_signal, one_line
 from nerfcbf_drake.options import load_yaml, option
 from nerfcbf_drake.outputs import full_disk_says
@@ -144,7 +144,7 @@ def campaign_config(
     if quick:
         cells = (
             max(len(config.scenes), 1)
-            * len(config.dynamics)
+            * len(config.robots)
             * len(config.predictors)
             * len(config.families)
         )
@@ -363,11 +363,22 @@ def settings_text(part: SuitePart, config: CampaignConfig) -> str:
     families = (
         "all 7 families" if list(config.families) == list(FAMILIES) else "/".join(config.families)
     )
+    # The robots whose barrier weighs the velocity (beta): their models carry one.
+    velocity = [
+        r
+        for r, run in zip(config.robots, resolved_runs(config))
+        if run.make_robot().model.has_velocity_state
+    ]
     text = (
-        f"{config.controller}; {'/'.join(config.dynamics)}; "
+        f"{config.controller}; {'/'.join(config.robots)}; "
         f"{'/'.join(config.predictors)}; {scenes}; {families}; "
-        f"{config.episode_seconds:g} s; rig {config.run.rig}; d_c {cbf.d_c:g}, "
-        f"α {cbf.alpha:g}" + (f", β {cbf.beta:g}" if "double" in config.dynamics else "")
+        f"{config.episode_seconds:g} s; rig {per_robot(config, lambda r: r.rig)}; "
+        f"d_c {per_robot(config, lambda r: r.cbf.d_c)}, α {cbf.alpha:g}"
+        + (
+            f", β {per_robot(dataclasses.replace(config, robots=velocity), lambda r: r.cbf.beta)}"
+            if velocity
+            else ""
+        )
     )
     if config.controller == "nerf-navigation":
         text += (

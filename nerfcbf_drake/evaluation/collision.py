@@ -16,11 +16,17 @@ The segment-to-mesh distance is exact (up to floating point):
     end points' point-triangle distances and the segment's distances to the three edges (for
     two disjoint convex sets one of the nearest points lies on a boundary feature).
 
+A robot whose body is several spheres (the quadrotor's hub and rotors) is checked the same way,
+each sphere along the path of its centre through the body poses sampled at 100 Hz by a
+ground-truth system (`swept_body_check`; `metrics.BodyTrajectory`): its plant moves
+continuously, not only at the ticks.
+
 The plants move along arcs when they turn (constant body velocity and yaw rate over a step);
 the chord differs from the arc by its sagitta, L * yaw_rate * dt / 8 (5 mm at 2 m/s and
 2 rad/s over 0.1 s), well inside the body's radius; the definition here is the chord.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,6 +184,32 @@ def swept_check(
         min_clearance=float(segment.min()) - radius,
         first_collision_index=int(hits[0]) if len(hits) else -1,
         tick_min_clearance=tick_min - radius,
+    )
+
+
+def swept_body_check(
+    mesh: MeshDistance,
+    X_WB: npt.ArrayLike,
+    spheres: Sequence[tuple[Sequence[float], float]],
+) -> SweptCheck:
+    """`swept_check` of a body of spheres along sampled poses: each sphere (centre in the body
+    frame, radius) swept along the polyline of its centre through the poses X_WB ((N, 4, 4),
+    N >= 1, sampled finely enough that a chord stands for the path between samples); the
+    body collides when any sphere does, its clearance is the least over the spheres, its
+    first collision the earliest."""
+    X = np.asarray(X_WB, dtype=np.float64).reshape(-1, 4, 4)
+    if not spheres:
+        raise ValueError("a collision body needs at least one sphere")
+    checks = []
+    for centre, radius in spheres:
+        c = np.asarray(centre, dtype=np.float64)
+        checks.append(swept_check(mesh, X[:, :3, :3] @ c + X[:, :3, 3], float(radius)))
+    hits = [c.first_collision_index for c in checks if c.collided]
+    return SweptCheck(
+        collided=bool(hits),
+        min_clearance=min(c.min_clearance for c in checks),
+        first_collision_index=min(hits) if hits else -1,
+        tick_min_clearance=min(c.tick_min_clearance for c in checks),
     )
 
 

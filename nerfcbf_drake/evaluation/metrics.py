@@ -17,7 +17,11 @@ are the shortest text that reads back to the same float64 (`%.6g` had 1 m resolu
 
 A run *collided* when the body sphere swept along the straight path between consecutive logged
 states touches the mesh (`collision.swept_check`), not only when a logged state does: a fast
-robot can tunnel through a thin wall between two ticks.
+robot can tunnel through a thin wall between two ticks. A robot whose plant is not its model
+(the quadrotor, the diff-drive base) moves between the ticks on its own: its true collision
+body (spheres at the body's full pose) is swept along the body poses a `BodyTrajectory`
+samples at 100 Hz (`collision.swept_body_check`), and its log adds the true body pose
+(`body_x` ... `body_yaw`, with roll and pitch) and the tracking error per step.
 """
 
 import csv
@@ -30,11 +34,12 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.errors import OutputError, is_disk_full
-from nerfcbf_drake.evaluation.collision import scene_distance, swept_check
+from nerfcbf_drake.evaluation.collision import scene_distance, swept_body_check, swept_check
 from nerfcbf_drake.evaluation.intervention import (
     chatter_summary,
     command_chatter,
@@ -57,6 +62,11 @@ from nerfcbf_drake.timing import (
 )
 
 TRUTH_NAMES = ("true_min_depth", "true_clearance")
+# A tracked robot's extra log.csv columns: its true body pose at the tick and the distance
+# from its body origin to the top-level model's position.
+BODY_NAMES = ("body_x", "body_y", "body_z", "body_roll", "body_pitch", "body_yaw")
+TRACKING_NAME = "tracking_error"
+BODY_SAMPLE_PERIOD_S = 0.01  # The true body's sampling for ground-truth scoring (100 Hz).
 PARTIAL_SUFFIX = ".partial"  # log.csv.partial: the rows streamed so far, renamed at the end.
 # Space held for metrics.json while the log streams (`stream_run_outputs`).
 RESERVE = ".metrics.json.reserve"
@@ -81,14 +91,19 @@ class GroundTruthEvaluator(LeafSystem):
         body_radius: the robot body's radius; clearance is distance to the mesh minus this.
     """
 
-    def __init__(self, scene, depth_max, state_size, body_radius=BODY_RADIUS):
+    def __init__(self, scene, depth_max, state_size, body_radius=BODY_RADIUS, collision=None):
         super().__init__()
         self.set_name("ground_truth_evaluator")
         self.mesh_distance = scene_distance(scene)  # Shared by every run of `scene`.
         self._depth_max = depth_max
         self._body_radius = body_radius
+        # A `robot.CollisionBody`: the clearance of its spheres at input `body_pose` (the
+        # true body), instead of a sphere of body_radius about the state's position.
+        self._collision = collision
         self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self.DeclareVectorInputPort("state", state_size)
+        if collision is not None:
+            self.DeclareAbstractInputPort("body_pose", AbstractValue.Make(RigidTransform()))
         self.DeclareVectorOutputPort("truth", len(TRUTH_NAMES), self._calc)
 
     def clearance(self, position):
@@ -101,7 +116,33 @@ class GroundTruthEvaluator(LeafSystem):
         x = self.get_input_port(1).Eval(context)
         # The true image has no NaN pixels; any NaN would be a renderer fault, so count it as 0.
         true_min = float(min_depth(np.nan_to_num(depth, nan=0.0), self._depth_max)[0])
-        output.SetFromVector([true_min, self.clearance(x[:3])])
+        if self._collision is None:
+            clearance = self.clearance(x[:3])
+        else:
+            X_WB = self.GetInputPort("body_pose").Eval(context).GetAsMatrix4()
+            clearance = float(self._collision.clearance(self.mesh_distance.distance, X_WB)[0])
+        output.SetFromVector([true_min, clearance])
+
+
+class BodyTrajectory(LeafSystem):
+    """Samples input `body_pose` (the true body, X_WB) every `period` seconds into `poses`
+    ((N, 4, 4)) and `times`: the continuous trajectory ground truth scores (a watcher)."""
+
+    def __init__(self, period=BODY_SAMPLE_PERIOD_S):
+        super().__init__()
+        self.set_name("body_trajectory")
+        self.times = []
+        self.poses = []
+        self.DeclareAbstractInputPort("body_pose", AbstractValue.Make(RigidTransform()))
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._sample)
+
+    def _sample(self, context):
+        self.times.append(context.get_time())
+        self.poses.append(self.get_input_port(0).Eval(context).GetAsMatrix4())
+
+    def array(self):
+        """(N, 4, 4) the sampled poses."""
+        return np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
 
 
 class StepLogger(LeafSystem):
@@ -111,11 +152,12 @@ class StepLogger(LeafSystem):
     after `stream_to(path)` each row is also written to `path` as it is recorded.
     """
 
-    def __init__(self, model, period=CONTROL_PERIOD_S):
+    def __init__(self, model, period=CONTROL_PERIOD_S, tracked=False):
         super().__init__()
         self.set_name("step_logger")
         self.model = model
         self.period = period
+        self.tracked = tracked  # Inputs `body_pose`, `tracking_error` (a tracked robot).
         self.rows = []
         self._stream = None  # A _RowStream while streaming rows to disk.
         self.DeclareVectorInputPort("state", model.state_size)
@@ -131,6 +173,11 @@ class StepLogger(LeafSystem):
         self._filter_timing_port = self.DeclareVectorInputPort(
             "filter_timing", len(FILTER_TIMING_NAMES)
         )
+        if tracked:
+            self._body_port = self.DeclareAbstractInputPort(
+                "body_pose", AbstractValue.Make(RigidTransform())
+            )
+            self._tracking_port = self.DeclareVectorInputPort(TRACKING_NAME, 1)
         # Between the filter's decision and the robot's move.
         offset = 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S)
         self.DeclarePeriodicPublishEvent(period, offset, self._record)
@@ -140,7 +187,8 @@ class StepLogger(LeafSystem):
         return (
             ["t"]
             + list(m.state_names)
-            + ["vel_x", "vel_y"]
+            + list(velocity_names(m))
+            + (list(BODY_NAMES) + [TRACKING_NAME] if self.tracked else [])
             + [f"nominal_{n}" for n in m.command_names]
             + [f"command_{n}" for n in m.command_names]
             + list(DIAGNOSTIC_NAMES)
@@ -169,7 +217,12 @@ class StepLogger(LeafSystem):
         )
         # World-frame velocity over the coming step (the state's own for the double integrator).
         velocity = self.model.applied_velocity_world(values[0], values[2])[0]
-        self.rows.append(np.concatenate([[t], values[0], velocity] + values[1:]))
+        body = []
+        if self.tracked:
+            X_WB = self._body_port.Eval(context)
+            rpy = RollPitchYaw(X_WB.rotation()).vector()
+            body = [X_WB.translation(), rpy, np.atleast_1d(self._tracking_port.Eval(context))]
+        self.rows.append(np.concatenate([[t], values[0], velocity] + body + values[1:]))
         if self._stream is not None:
             self._stream.append([self.rows[-1]])
 
@@ -315,12 +368,18 @@ def write_json(path, data):
         f.write("\n")
 
 
+def velocity_names(model):
+    """log.csv's columns of the world velocity over the coming step (3 for a 3-D model)."""
+    return ("vel_x", "vel_y", "vel_z") if model.can_climb else ("vel_x", "vel_y")
+
+
 def compute_metrics(
     table,
     mesh_distance,
     far_depth=FAR_DEPTH_M,
     body_radius=BODY_RADIUS,
     far_clearance=FAR_CLEARANCE_M,
+    body=None,
 ):
     """Summary metrics of a run from `StepLogger.table()`.
 
@@ -333,13 +392,26 @@ def compute_metrics(
         body_radius: the body sphere's radius, meters.
         far_clearance: true clearance (m) beyond which the robot counts as clear of everything
             (`*_while_clear`, `clear_*`).
+        body: (times (N,), X_WB (N, 4, 4), spheres [(centre, radius)]): a tracked robot's
+            true body poses sampled between the ticks (`BodyTrajectory`) and its collision
+            spheres, swept instead of the sphere of `body_radius` along the logged states.
     """
     steps = len(table["t"])
     if steps == 0:
         raise ValueError("the run logged no control steps")
-    swept = swept_check(
-        mesh_distance, np.stack([table[k] for k in ("x", "y", "z")], axis=1), body_radius
-    )
+    if body is not None and len(body[0]):
+        times, poses, spheres = body
+        swept = swept_body_check(mesh_distance, poses, spheres)
+        first_t = float(times[swept.first_collision_index]) if swept.collided else math.nan
+    else:
+        swept = swept_check(
+            mesh_distance, np.stack([table[k] for k in ("x", "y", "z")], axis=1), body_radius
+        )
+        first_t = float(table["t"][swept.first_collision_index]) if swept.collided else math.nan
+    tracking = {}
+    if TRACKING_NAME in table:
+        tracking["tracking_error_max_m"] = float(np.max(table[TRACKING_NAME]))
+        tracking["tracking_error_p99_m"] = float(np.percentile(table[TRACKING_NAME], 99))
     intervention = table["intervention"]
     step_ms = table["compute_ms"]
     far = table["true_min_depth"] > far_depth
@@ -354,9 +426,7 @@ def compute_metrics(
         # Swept path: the body between consecutive logged states (see `collision`).
         "collided": swept.collided,
         "min_true_clearance_m": swept.min_clearance,
-        "first_collision_t": (
-            float(table["t"][swept.first_collision_index]) if swept.collided else None
-        ),
+        "first_collision_t": first_t if swept.collided else None,
         "tick_min_true_clearance_m": swept.tick_min_clearance,
         "min_true_depth_m": float(np.min(table["true_min_depth"])),
         "final_true_depth_m": float(table["true_min_depth"][-1]),
@@ -383,6 +453,7 @@ def compute_metrics(
         # Zero when the filter is handed the true state (ground-truth foresight).
         "tracking_ate_rmse_m": float(np.sqrt(np.mean(position_error**2))),
         "tracking_max_error_m": float(np.max(position_error)),
+        **tracking,
     }
 
 
@@ -408,14 +479,15 @@ def stream_run_outputs(out_dir, logger):
         raise
 
 
-def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
+def write_run_outputs(out_dir, logger, mesh_distance, extra=None, body=None):
     """Writes `log.csv` and `metrics.json` into `out_dir`; returns the metrics dict.
 
     A run that logged no step still gets a metrics.json (`steps` 0, plus `extra`, e.g. its
     status). When every row reached the streamed `log.csv.partial`, it becomes log.csv by a
     rename (no space needed); otherwise log.csv is written from the rows in memory and the
     partial file removed. metrics.json is written last, into the space `stream_run_outputs`
-    held back, so it is written even when the log filled the disk.
+    held back, so it is written even when the log filled the disk. `body`: as
+    `compute_metrics`'s.
 
     Raises:
         OutputError: a full disk: log.csv could not be written (log.csv.partial is kept,
@@ -447,7 +519,9 @@ def write_run_outputs(out_dir, logger, mesh_distance, extra=None):
         else:
             if stream is not None and stream.name.endswith(PARTIAL_SUFFIX):
                 stream.unlink(missing_ok=True)
-    metrics = compute_metrics(logger.table(), mesh_distance) if logger.rows else {"steps": 0}
+    metrics = (
+        compute_metrics(logger.table(), mesh_distance, body=body) if logger.rows else {"steps": 0}
+    )
     metrics.update(extra or {})
     if failed and stream is not None:
         metrics.update(log_file=stream.name, log_steps=streamed)

@@ -166,7 +166,7 @@ def _part(
         name=name,
         description=description,
         scenes=[SCENE],
-        dynamics=[dynamics],
+        robots=[dynamics],
         controller=controller,
         predictors=list(predictors),
         families=[FAMILY],
@@ -181,8 +181,17 @@ def _part(
             mapping=plan.mapping,
             rig="front",  # The paper's camera.
             forward_magnitude=1.0,
-            # The paper's candidate search (Gaussian batches), unless a setting says otherwise.
-            cbf=CbfConfig(**{"search": "paper", "step_budget_ms": CAMPAIGN_STEP_BUDGET_MS, **cbf}),
+            # The paper's candidate search (Gaussian batches), unless a setting says otherwise;
+            # d_c and beta the robot's (the paper's 0.1 m and 1 s for the planar robots).
+            cbf=CbfConfig(
+                **{
+                    "d_c": None,
+                    "beta": None,
+                    "search": "paper",
+                    "step_budget_ms": CAMPAIGN_STEP_BUDGET_MS,
+                    **cbf,
+                }
+            ),
         ),
     )
 

@@ -51,6 +51,7 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S
 # What d_c = 0.1 m covers beyond the planar robots' 5 cm body (m): the 10 Hz motion between
 # ticks. Every robot's d_c adds its body's bounding radius and its tracking bound to it.
 BASE_CLEARANCE_M = 0.05
+PAPER_BETA_S = 1.0  # The paper's velocity weight of the double-integrator barrier.
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,19 @@ class Robot(ABC):
         """Bounding radius + tracking bound + `BASE_CLEARANCE_M`, up to the centimetre."""
         total = self.collision.bounding_radius() + self.tracking_bound_m + BASE_CLEARANCE_M
         return math.ceil(round(total * 100.0, 6)) / 100.0
+
+    @property
+    def default_beta(self) -> float:
+        """The barrier's velocity weight beta (s) for this robot's model.
+
+        The planar robots keep the paper's beta = 1 s. A tracked robot's velocity-state model
+        gets v_max / (2 a_max): then beta |v| >= v^2 / (2 a_max), the distance the model brakes
+        in from any speed up to v_max, so the barrier keeps the braking distance and no more
+        (the paper's 1 s keeps ratelimited3d 0.22 m beyond d_c where it brakes in 0.17 m)."""
+        limits = self.model.limits
+        if self.plant_is_model or not self.model.has_velocity_state:
+            return PAPER_BETA_S
+        return limits.max_speed / (2.0 * limits.max_acceleration)
 
     def check_d_c(self, d_c: float, allow_small: bool = False) -> float:
         """`d_c`, or UserError when it is below the body's radius plus its tracking bound

@@ -30,17 +30,23 @@ if TYPE_CHECKING:  # Annotations only: the predictors load scenes and renderers.
 class CbfConfig:
     """Parameters of the barrier and of the candidate search (paper defaults)."""
 
-    d_c: float = option(
+    # Optional: a run's config leaves both null, for its robot's defaults
+    # (`config.TeleopConfig.resolved`); a barrier is always given numbers.
+    d_c: Optional[float] = option(
         0.1,
-        help="minimum safe clearance, m (the density CBF: a density level in 1/m, negative)",
+        help="minimum safe clearance, m (the density CBF: a density level in 1/m, negative; "
+        "null: the robot's, from its body and measured tracking bound, 0.1 for the planar "
+        "robots)",
         flag=True,
     )
     alpha: float = option(
         0.5, help="allowed rate of approach to the boundary", range="(0, 1)", flag=True
     )
-    beta: float = option(
+    beta: Optional[float] = option(
         1.0,
-        help="velocity weight of the double-integrator barrier, s",
+        help="velocity weight of the barrier of a model with a velocity state, s (null: the "
+        "robot's, the paper's 1 for the planar double integrator, v_max / (2 a_max) for a "
+        "tracked robot's model)",
         range="[0, 1e3]",
         flag=True,
     )
@@ -102,6 +108,8 @@ class CbfConfig:
         density CBF): `validate_for_camera` checks it for the visual barrier.
         """
         check_options(self)
+        if self.d_c is None or self.beta is None:
+            raise ValueError("d_c and beta must be numbers here (a run's robot resolves null)")
         if not self.line_search_candidates <= self.batch_size:
             raise ValueError(
                 "line_search_candidates must lie in [0, batch_size], got "

@@ -29,10 +29,10 @@ from pydrake.systems.framework import Context, Diagram, DiagramBuilder, LeafSyst
 from pydrake.systems.sensors import RgbdSensor
 
 from nerfcbf_drake.config import TeleopConfig
-from nerfcbf_drake.evaluation.metrics import GroundTruthEvaluator, StepLogger
+from nerfcbf_drake.evaluation.metrics import BodyTrajectory, GroundTruthEvaluator, StepLogger
 from nerfcbf_drake.registry import CONTROLLERS, POLICIES, PREDICTORS
 from nerfcbf_drake.robots.dynamics import PlanarModel
-from nerfcbf_drake.robots.plants import PlanarRobotPlant
+from nerfcbf_drake.robots.robot import Robot
 from nerfcbf_drake.safety.filter import SafetyController
 from nerfcbf_drake.safety.predictors import ObservationPredictor
 from nerfcbf_drake.scenes.boxes import scene_with_boxes
@@ -45,8 +45,8 @@ from nerfcbf_drake.sensing.rig import CameraRig, make_rig
 from nerfcbf_drake.sim.station import (
     CBF_CAMERA,
     MakeRoomStation,
+    RoomStation,
     station_camera,
-    station_plant,
     station_scene_graph,
 )
 from nerfcbf_drake.slam.system import NerfSlam
@@ -63,9 +63,9 @@ class TeleopSystems:
     """Handles to the systems of a built teleop diagram."""
 
     scene: Scene
-    station: Diagram  # `station.MakeRoomStation`: plant, SceneGraph, cameras.
+    station: RoomStation  # `station.MakeRoomStation`: robot, SceneGraph, cameras.
     scene_graph: SceneGraph  # Inside the station.
-    plant: PlanarRobotPlant  # Inside the station.
+    robot: Robot  # The station's: plant, controller, top-level model, collision body.
     policy: LeafSystem  # A `policies` system: input `state`, output `command`.
     safety_filter: SafetyController  # The visual CBF or a baseline.
     cbf_sensor: RgbdSensor  # Inside the station.
@@ -79,6 +79,17 @@ class TeleopSystems:
     depth_sensor: Optional[DepthSensorModel] = None  # With a real depth sensor configured.
     depth_validity: Optional[DepthValidity] = None  # Ditto; the filter reads its output.
     rig: Optional[CameraRig] = None  # The depth cameras the filter sees through.
+    # The true body at 100 Hz, for ground-truth scoring (a robot whose plant is not its model).
+    body_trajectory: Optional[BodyTrajectory] = None
+
+    def scored_body(self) -> Optional[Tuple[np.ndarray, np.ndarray, list]]:
+        """`metrics.compute_metrics`'s `body`: the sampled true body poses and the robot's
+        collision spheres; None for a planar robot (its logged states are its path)."""
+        if self.body_trajectory is None:
+            return None
+        spheres = [(s.centre, s.radius) for s in self.robot.collision.spheres]
+        trajectory = self.body_trajectory
+        return np.asarray(trajectory.times), trajectory.array(), spheres
 
 
 def nerf_map_source(scene: Scene, map_path: str = "", storage: str = "dense") -> Path:
@@ -136,8 +147,8 @@ def make_controller(
     config: TeleopConfig, model: PlanarModel, predictor: ObservationPredictor, scene: Scene
 ) -> SafetyController:
     """The safety system named by `config.controller` (see `registry.CONTROLLERS`); all share
-    VisualCbfFilter's ports."""
-    return CONTROLLERS.create(config.controller, config, model, predictor, scene)
+    VisualCbfFilter's ports. The robot's defaults (d_c, beta, rig) are resolved first."""
+    return CONTROLLERS.create(config.controller, config.resolved(), model, predictor, scene)
 
 
 def make_policy(config: TeleopConfig, model: PlanarModel, meshcat: Optional[Meshcat]) -> LeafSystem:
@@ -193,7 +204,7 @@ def add_depth_sensing(
 
 def AddNerfSlam(
     builder: DiagramBuilder,
-    station: Diagram,
+    station: RoomStation,
     nerf_map: "NerfMap",
     camera_config: PinholeCameraConfig,
     initial_state: np.ndarray,
@@ -236,7 +247,7 @@ def AddNerfSlam(
         ]
         station_names = rig_camera_names(rig)[1:]
     slam = NerfSlam(
-        station_plant(station).model,
+        station.model,
         core,
         initial_state,
         mapping,
@@ -302,27 +313,44 @@ def AddSafetyFilter(
 
 def AddGroundTruthLogging(
     builder: DiagramBuilder,
-    station: Diagram,
+    station: RoomStation,
     scene: Scene,
     safety_filter: SafetyController,
     state_estimate: OutputPort,
     depth_max: float,
     camera: str = CBF_CAMERA,
-) -> Tuple[GroundTruthEvaluator, StepLogger]:
+) -> Tuple[GroundTruthEvaluator, StepLogger, Optional[BodyTrajectory]]:
     """Adds the ground-truth evaluator (true depth and clearance of the station's true state,
     from the station's own `<camera>.depth_image`, never a sensor model's) and the step logger
-    of every decision. They watch; nothing reads them back."""
+    of every decision; for a robot whose plant is not its model, the clearance of its true
+    collision body at its true pose, its body pose and tracking error in the log, and the
+    `BodyTrajectory` of its body at 100 Hz (None for a planar robot, whose plant moves only at
+    the ticks). They watch; nothing reads them back."""
     model = safety_filter.model
-    evaluator = GroundTruthEvaluator(scene, depth_max, model.state_size)
+    robot = station.robot
+    tracked = not robot.plant_is_model
+    evaluator = GroundTruthEvaluator(
+        scene, depth_max, model.state_size, collision=robot.collision if tracked else None
+    )
     builder.AddSystem(evaluator)
     builder.Connect(
         station.GetOutputPort(f"{camera}.depth_image"), evaluator.GetInputPort("depth_image")
     )
     builder.Connect(station.GetOutputPort("state"), evaluator.GetInputPort("state"))
 
-    logger = StepLogger(model)
+    logger = StepLogger(model, tracked=tracked)
     builder.AddSystem(logger)
     builder.Connect(station.GetOutputPort("state"), logger.GetInputPort("state"))
+    trajectory = None
+    if tracked:
+        builder.Connect(station.GetOutputPort("body_pose"), evaluator.GetInputPort("body_pose"))
+        builder.Connect(station.GetOutputPort("body_pose"), logger.GetInputPort("body_pose"))
+        builder.Connect(
+            station.GetOutputPort("tracking_error"), logger.GetInputPort("tracking_error")
+        )
+        trajectory = BodyTrajectory()
+        builder.AddSystem(trajectory)
+        builder.Connect(station.GetOutputPort("body_pose"), trajectory.GetInputPort("body_pose"))
     # Log the nominal the controller decided on, not the policy's later value: a teleop key
     # press between the decision and the log would otherwise pair u with the wrong u0.
     builder.Connect(
@@ -333,7 +361,7 @@ def AddGroundTruthLogging(
     builder.Connect(safety_filter.GetOutputPort("timing"), logger.GetInputPort("filter_timing"))
     builder.Connect(evaluator.GetOutputPort("truth"), logger.GetInputPort("truth"))
     builder.Connect(state_estimate, logger.GetInputPort("state_estimate"))
-    return evaluator, logger
+    return evaluator, logger, trajectory
 
 
 def _add_station(
@@ -342,18 +370,19 @@ def _add_station(
     scene: Scene,
     rig: CameraRig,
     render_engine: Optional[RenderEngine],
-) -> Tuple[Diagram, np.ndarray]:
-    """The room station with the rig's cameras, and the robot's start state in it
-    (`config.start`, else the scene's default start pose)."""
+) -> Tuple[RoomStation, np.ndarray]:
+    """The room station with the robot and the rig's cameras, and the robot's start state in
+    it (`config.start`, else the scene's default start pose; at rest)."""
     cameras, mounts = rig_station_cameras(rig)
-    station = MakeRoomStation(
-        scene, config.dynamics, config.limits, cameras, mounts=mounts, render_engine=render_engine
-    )
-    builder.AddSystem(station)
-    start_state = np.zeros(station_plant(station).model.state_size)
+    robot = config.make_robot()
+    start_state = np.zeros(robot.model.state_size)
     start_state[:4] = np.asarray(
         config.start if config.start else default_start_pose(scene), dtype=np.float64
     )
+    station = MakeRoomStation(
+        scene, robot, None, cameras, start_state, mounts=mounts, render_engine=render_engine
+    )
+    builder.AddSystem(station)
     return station, start_state
 
 
@@ -539,7 +568,7 @@ def build_teleop_diagram(
     Returns:
         (diagram, TeleopSystems).
     """
-    config.validate()
+    config = config.validate().resolved()
     loaded = scene or load_scene(config.scene or None, up=config.scene_up)
     scene = scene_with_boxes(loaded, config.boxes)
     if scene is not loaded:
@@ -547,8 +576,7 @@ def build_teleop_diagram(
     rig = make_rig(config.rig)
     builder = DiagramBuilder()
     station, start_state = _add_station(builder, config, scene, rig, render_engine)
-    plant = station_plant(station)
-    model = plant.model
+    model = station.model
     depth = _add_rig_depth_sensing(builder, station, config, rig)
 
     policy = make_policy(config, model, meshcat)
@@ -574,7 +602,7 @@ def build_teleop_diagram(
         tracking_ok=estimate.tracking_ok,
         frame_state=estimate.frame_state,
     )
-    evaluator, logger = AddGroundTruthLogging(
+    evaluator, logger, trajectory = AddGroundTruthLogging(
         builder, station, scene, safety_filter, estimate.state, rig.camera.depth_max
     )
     if estimate.slam is not None:
@@ -584,7 +612,8 @@ def build_teleop_diagram(
         scene=scene,
         station=station,
         scene_graph=station_scene_graph(station),
-        plant=plant,
+        robot=station.robot,
+        body_trajectory=trajectory,
         policy=policy,
         safety_filter=safety_filter,
         cbf_sensor=station_camera(station, CBF_CAMERA),
@@ -608,9 +637,9 @@ def build_teleop_diagram(
 
 
 def create_context(diagram: Diagram, systems: TeleopSystems) -> Context:
-    """A default context with the plant (and the estimator) at the start state."""
+    """A default context with the robot (and the estimator) at the start state."""
     context = diagram.CreateDefaultContext()
-    systems.plant.set_state(systems.plant.GetMyMutableContextFromRoot(context), systems.start_state)
+    systems.station.initialize(context, systems.start_state)
     if systems.slam is not None:
         systems.slam.set_initial_estimate(
             systems.slam.GetMyMutableContextFromRoot(context), systems.start_state

@@ -83,7 +83,7 @@ def run_episode(
     from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
     from nerfcbf_drake.sim.preflight import check_start_pose
 
-    config.validate()
+    config = config.validate().resolved()  # The robot's defaults written in.
     loaded = scene or load_scene(config.scene or None, up=config.scene_up)
     scene = scene_with_boxes(loaded, config.boxes)
     if scene is not loaded:
@@ -134,14 +134,15 @@ def run_episode(
         "status": status,
         "duration_requested_s": config.duration,  # inf (until stopped) is written as null.
         "duration_reached_s": sim_s,
-        "dynamics": config.dynamics,
+        "robot": config.robot,
+        "dynamics": config.model,  # The top-level model (for a planar robot, its name).
         "policy": config.policy,
         "predictor": config.predictor,
         "controller": config.controller,
         "depth_noise": config.depth_noise.preset,
         "frame_drop": config.depth_noise.frame_drop,
         "latency_ms": config.depth_noise.latency_ms,
-        "d_c": config.cbf.d_c,
+        "d_c": config.cbf.d_c,  # The robot's default (`Robot.default_d_c`) unless given.
         "alpha": config.cbf.alpha,
         "beta": config.cbf.beta,
         "batch_size": config.cbf.batch_size,
@@ -154,6 +155,10 @@ def run_episode(
         "wall_seconds": wall_s,
         "real_time_factor": sim_s / wall_s if wall_s > 0 else math.inf,
     }
+    # The robot's model, collision body, measured tracking bound and default d_c.
+    extra["robot_description"] = systems.robot.describe()
+    if systems.robot.plant_is_model:
+        extra["tracking_error_max_m"] = 0.0  # The plant is the model: tracking is exact.
     controller = systems.safety_filter.episode_metrics()
     if controller:
         extra["controller"] = controller
@@ -177,10 +182,16 @@ def run_episode(
         extra.update(_optimality_gap(config, systems))
     if config.out:
         metrics = write_run_outputs(
-            config.out, systems.logger, systems.evaluator.mesh_distance, extra
+            config.out,
+            systems.logger,
+            systems.evaluator.mesh_distance,
+            extra,
+            body=systems.scored_body(),
         )
     elif systems.logger.rows:
-        metrics = compute_metrics(systems.logger.table(), systems.evaluator.mesh_distance)
+        metrics = compute_metrics(
+            systems.logger.table(), systems.evaluator.mesh_distance, body=systems.scored_body()
+        )
         metrics.update(extra)
     else:
         metrics = {"steps": 0, **extra}
@@ -238,7 +249,7 @@ def worst_case_trajectories(
     out = {}
     for name in dynamics:
         config = TeleopConfig(
-            dynamics=name,
+            robot=name,
             policy="forward",
             predictor="ground-truth",
             duration=duration,

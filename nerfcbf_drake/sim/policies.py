@@ -1,7 +1,9 @@
 """Nominal policies: the command a human (or a script) asks for, before the safety filter.
 
-Every policy is a LeafSystem with input `state` (the plant state, used by the double
-integrator's teleop to turn desired velocities into accelerations) and output `command`.
+Every policy is a LeafSystem with input `state` (the top-level state, used by a model whose
+command is an acceleration to turn desired velocities into accelerations) and output `command`.
+An *intent* is the body velocity a person asks for: [forward, left, yaw] for the planar models,
+[forward, left, up, yaw] for a model that climbs (`intent_names`); teleop's R / F keys climb.
 
   * `ConstantPolicy` / `forward_policy`: the paper's worst case, straight at the wall
     (1 m/s, or 1 m/s^2 for the double integrator).
@@ -39,6 +41,8 @@ TELEOP_KEYS = (
     ("Turn left (Left)", "ArrowLeft", (0, 0, 1)),
     ("Turn right (Right)", "ArrowRight", (0, 0, -1)),
 )
+# For a model that climbs: label, key code and the vertical direction.
+TELEOP_CLIMB_KEYS = (("Up (R)", "KeyR", 1), ("Down (F)", "KeyF", -1))
 TELEOP_STOP = ("Stop (Space)", "Space")
 KEY_REPEAT_DELAY_S = 0.5  # A held key's first auto-repeat (typical OS default).
 KEY_REPEAT_PERIOD_S = 1.0 / 30.0  # Auto-repeat rate of a held key.
@@ -66,11 +70,30 @@ class _PolicyBase(LeafSystem):
         raise NotImplementedError
 
 
-def body_command(model: PlanarModel, forward: float, left: float, yaw_rate: float) -> np.ndarray:
-    """Maps a (forward, left, yaw) intent onto `model`'s command layout."""
+def intent_names(model: PlanarModel) -> tuple[str, ...]:
+    """The entries of an intent (a velocity or key script's command) for `model`."""
+    return ("forward", "left", "up", "yaw") if model.can_climb else ("forward", "left", "yaw")
+
+
+def body_command(
+    model: PlanarModel, forward: float, left: float, yaw_rate: float, up: float = 0.0
+) -> np.ndarray:
+    """Maps a (forward, left, yaw) intent, and `up` for a model that climbs, onto `model`'s
+    command layout."""
+    if model.can_climb:
+        return np.array([forward, left, up, yaw_rate], dtype=np.float64)
     if not model.can_strafe:  # e.g. the Dubins car: no sideways motion.
         return np.array([forward, yaw_rate], dtype=np.float64)
     return np.array([forward, left, yaw_rate], dtype=np.float64)
+
+
+def split_intent(model: PlanarModel, intent: Sequence[float]) -> tuple[float, float, float, float]:
+    """(forward, left, yaw, up) of an intent laid out as `intent_names(model)`."""
+    if model.can_climb:
+        forward, left, up, yaw = (float(v) for v in intent)
+        return forward, left, yaw, up
+    forward, left, yaw = (float(v) for v in intent)
+    return forward, left, yaw, 0.0
 
 
 class ConstantPolicy(_PolicyBase):
@@ -160,25 +183,36 @@ class ScriptedPolicy(_PolicyBase):
 
 
 def velocity_tracking_command(
-    model: PlanarModel, state: np.ndarray, forward: float, left: float, yaw_rate: float
+    model: PlanarModel,
+    state: np.ndarray,
+    forward: float,
+    left: float,
+    yaw_rate: float,
+    up: float = 0.0,
 ) -> np.ndarray:
-    """The command that asks `model` for body velocity (forward, left) and `yaw_rate`.
+    """The command that asks `model` for body velocity (forward, left, and up for a model
+    that climbs) and `yaw_rate`.
 
-    Kinematic plants take the velocity itself; a plant with velocity state (the double
-    integrator) gets the acceleration of a proportional law on the body-frame velocity error,
-    which is how a person's keys drive it.
+    A model whose command is a velocity takes it itself (the kinematic models, and the
+    rate-limited ones, whose velocity slews to it); one whose command is an acceleration (the
+    double integrators) gets the acceleration of a proportional law on the body-frame velocity
+    error, which is how a person's keys drive it.
     """
-    if model.has_velocity_state:  # The command is an acceleration.
+    if model.command_is_acceleration:
         c, s = np.cos(state[3]), np.sin(state[3])
         v_body = np.array([c * state[4] + s * state[5], -s * state[4] + c * state[5]])
+        if model.can_climb:
+            error = np.array([forward, left, up]) - np.append(v_body, state[6])
+            return np.append(TELEOP_VELOCITY_GAIN * error, yaw_rate)
         accel = TELEOP_VELOCITY_GAIN * (np.array([forward, left]) - v_body)
         return np.array([accel[0], accel[1], yaw_rate])
-    return body_command(model, forward, left, yaw_rate)
+    return body_command(model, forward, left, yaw_rate, up)
 
 
 class VelocityScriptPolicy(_PolicyBase):
-    """Piecewise-constant desired body velocities [forward, left, yaw_rate] (m/s, rad/s), zero
-    before the first segment, whatever the plant (the Dubins car ignores `left`)."""
+    """Piecewise-constant desired body velocities [forward, left, yaw_rate] (m/s, rad/s;
+    [forward, left, up, yaw_rate] for a model that climbs), zero before the first segment,
+    whatever the plant (the Dubins car ignores `left`)."""
 
     def __init__(
         self,
@@ -187,27 +221,29 @@ class VelocityScriptPolicy(_PolicyBase):
         name: str = "velocity_script_policy",
     ) -> None:
         super().__init__(model, name)
+        names = intent_names(model)
         self._script = _PiecewiseConstant(
             segments,
-            3,
+            len(names),
             "a velocity script",
             lambda start, n: (
-                f"velocity script segment at t={start} has {n} entries; it needs 3 "
-                "[forward, left, yaw_rate]"
+                f"velocity script segment at t={start} has {n} entries; {model.name} needs "
+                f"{len(names)} [{', '.join(names)}]"
             ),
         )
 
     def _calc(self, context, output):
-        v = self._script.at(context.get_time())
+        forward, left, yaw, up = split_intent(self.model, self._script.at(context.get_time()))
         x = self.get_input_port(0).Eval(context)
-        output.SetFromVector(velocity_tracking_command(self.model, x, *v))
+        output.SetFromVector(velocity_tracking_command(self.model, x, forward, left, yaw, up))
 
 
 class TeleopPolicy(_PolicyBase):
-    """Drive with Meshcat keys or buttons: arrows/WASD to drive, strafe and turn, Space stops.
+    """Drive with Meshcat keys or buttons: arrows/WASD to drive, strafe and turn, R / F to
+    climb and descend (a model that climbs), Space stops.
 
     Each press keeps its motion going for `hold_s` seconds (a held key repeats, so holding it
-    keeps driving). For the double integrator the keys ask for velocities, turned into
+    keeps driving). For the double integrators the keys ask for velocities, turned into
     accelerations by a proportional law on the velocity error.
     """
 
@@ -223,10 +259,11 @@ class TeleopPolicy(_PolicyBase):
         super().__init__(model, name)
         self._meshcat = meshcat
         self._speed, self._yaw_rate, self._hold_s = speed, yaw_rate, hold_s
-        for label, key, _ in TELEOP_KEYS:
+        self._climb_keys = TELEOP_CLIMB_KEYS if model.can_climb else ()
+        for label, key, _ in TELEOP_KEYS + self._climb_keys:
             meshcat.AddButton(label, key)
         meshcat.AddButton(*TELEOP_STOP)
-        labels = [label for label, _, _ in TELEOP_KEYS] + [TELEOP_STOP[0]]
+        labels = [label for label, _, _ in TELEOP_KEYS + self._climb_keys] + [TELEOP_STOP[0]]
         self._clicks = {label: 0 for label in labels}
         self._active_until = {label: -np.inf for label in self._clicks}
         # The command reads the outside world (button clicks): never serve a cached value.
@@ -244,27 +281,33 @@ class TeleopPolicy(_PolicyBase):
             self._active_until = {label: -np.inf for label in self._active_until}
 
     def desired_velocity(self, now: float) -> np.ndarray:
-        """(forward, left, yaw_rate) the keys ask for at time `now`."""
+        """The intent the keys ask for at time `now`: (forward, left, yaw_rate), or
+        (forward, left, up, yaw_rate) for a model that climbs (`intent_names`)."""
         self._poll(now)
         intent = np.zeros(3)
         for label, _, direction in TELEOP_KEYS:
             if self._active_until[label] > now:
                 intent += direction
-        intent = np.clip(intent, -1.0, 1.0)
-        return intent * np.array([self._speed, self._speed, self._yaw_rate])
+        intent = np.clip(intent, -1.0, 1.0) * np.array([self._speed, self._speed, self._yaw_rate])
+        if not self._climb_keys:
+            return intent
+        up = sum(d for label, _, d in self._climb_keys if self._active_until[label] > now)
+        return np.array([intent[0], intent[1], self._speed * float(np.clip(up, -1, 1)), intent[2]])
 
     def _calc(self, context, output):
-        forward, left, yaw_rate = self.desired_velocity(context.get_time())
+        forward, left, yaw, up = split_intent(self.model, self.desired_velocity(context.get_time()))
         x = self.get_input_port(0).Eval(context)
-        output.SetFromVector(velocity_tracking_command(self.model, x, forward, left, yaw_rate))
+        output.SetFromVector(velocity_tracking_command(self.model, x, forward, left, yaw, up))
 
 
-# Key labels held for each sign of a (forward, left, yaw) intent component.
+# Key labels held for each sign of a (forward, left, yaw) intent component...
 _INTENT_KEYS = (
     ("Forward (Up)", "Back (Down)"),
     ("Strafe left (A)", "Strafe right (D)"),
     ("Turn left (Left)", "Turn right (Right)"),
 )
+# ...and of a (forward, left, up, yaw) one.
+_CLIMB_INTENT_KEYS = _INTENT_KEYS[:2] + (("Up (R)", "Down (F)"),) + _INTENT_KEYS[2:]
 
 
 class ScriptedKeyboard:
@@ -272,9 +315,10 @@ class ScriptedKeyboard:
 
     Each script segment ScriptSegment(start, [forward, left, yaw]) with entries in {-1, 0, 1}
     holds the matching keys (Up/Down, A/D, Left/Right) from `start` to the next segment's start;
-    [0, 0, 0] releases everything. A held key clicks when pressed, then auto-repeats after
-    KEY_REPEAT_DELAY_S every KEY_REPEAT_PERIOD_S, as a browser's keydown events do. The clicks
-    seen are those up to `now` (set by the policy before it polls).
+    [0, 0, 0] releases everything. A segment of 4, [forward, left, up, yaw], also holds R / F.
+    A held key clicks when pressed, then auto-repeats after KEY_REPEAT_DELAY_S every
+    KEY_REPEAT_PERIOD_S, as a browser's keydown events do. The clicks seen are those up to
+    `now` (set by the policy before it polls).
     """
 
     def __init__(self, segments: Sequence[ScriptSegment]) -> None:
@@ -282,12 +326,13 @@ class ScriptedKeyboard:
         clicks: dict[str, list[float]] = {}
         for k, segment in enumerate(segments):
             intent = np.asarray(segment.command, dtype=np.float64)
-            if intent.shape != (3,) or not np.all(np.isin(intent, (-1.0, 0.0, 1.0))):
+            if intent.shape not in ((3,), (4,)) or not np.all(np.isin(intent, (-1.0, 0.0, 1.0))):
                 raise ValueError(
                     f"key script segment at t={segment.start}: command must be 3 "
-                    f"entries in {{-1, 0, 1}} [forward, left, yaw], got "
-                    f"{list(segment.command)}"
+                    f"entries in {{-1, 0, 1}} [forward, left, yaw] (4 with up: [forward, "
+                    f"left, up, yaw]), got {list(segment.command)}"
                 )
+            keys = _CLIMB_INTENT_KEYS if len(intent) == 4 else _INTENT_KEYS
             end = segments[k + 1].start if k + 1 < len(segments) else np.inf
             first_repeat = segment.start + KEY_REPEAT_DELAY_S
             repeats: np.ndarray | list[float] = (
@@ -295,7 +340,7 @@ class ScriptedKeyboard:
                 if first_repeat < end
                 else []
             )
-            for component, (plus, minus) in zip(intent, _INTENT_KEYS):
+            for component, (plus, minus) in zip(intent, keys):
                 if component != 0.0:
                     label = plus if component > 0 else minus
                     clicks.setdefault(label, []).extend([segment.start, *repeats])

@@ -1,35 +1,48 @@
-"""The room station: the room, the robot plant and its cameras as one sub-diagram.
+"""The room station: the room, the robot and its cameras as one sub-diagram.
 
 In the manner of Drake's `MakeHardwareStation` (RussTedrake/manipulation, station.py): what a
 real robot in a real room would give a controller is one Diagram with named ports, and the
 safety filter, the SLAM system, the ground-truth logging and the viewers are added around it by
 port name (`diagram.build_teleop_diagram` composes them).
 
-    MakeRoomStation(scene, "single", cameras={"cbf_camera": ..., "display_camera": ...})
+    MakeRoomStation(scene, "quadrotor", cameras={"cbf_camera": ..., "display_camera": ...})
 
-    command ─> plant ──> state, body_pose
-                 └─ geometry_pose ─> SceneGraph (room, VTK renderer) ─> query_object
-                                          └─> RgbdSensor per camera ─> <camera>.depth_image
-                                                                       <camera>.color_image
+    command ─> robot (`robots.robot.Robot`: plant, controller, reference) ──> state, body_pose,
+                 │                                                        full_state,
+                 │                                                        tracking_error
+                 └─ frames ─> SceneGraph (room, VTK renderer) ─> query_object
+                                   └─> RgbdSensor per camera ─> <camera>.depth_image
+                                                                <camera>.color_image
 
-Ports (sizes for a plant with n states and m commands):
-  input  `command`               vector, m: the command the plant applies at the next tick;
-  output `state`                 vector, n: the plant's true state [x, y, z, yaw(, vx, vy)];
-  output `body_pose`             RigidTransform X_WB of the robot body;
+The robot is any of `robots.robot.ROBOT_SPECS`: a planar robot is its model's plant (the
+ports are the plant's own), a tracked one (the quadrotor, the diff-drive base) adds its
+reference generator and low-level controller. The cameras hang on the robot's camera frame
+(the quadrotor's level mount). A context of the station (or of a diagram holding it) must be
+initialised with `RoomStation.initialize` (Drake's QuadrotorPlant starts at the origin).
+
+Ports (sizes for a top-level model with n states and m commands, a plant with p states):
+  input  `command`               vector, m: the top-level command the robot applies next tick;
+  output `state`                 vector, n: the top-level state [x, y, z, yaw, ...] the filter
+                                 reads (the planar plant's true state; a tracked robot's
+                                 reference, which its plant tracks);
+  output `full_state`            vector, p: the plant's own state (the planar: `state`);
+  output `tracking_error`        vector, 1: |body origin - top-level position| (m; 0 planar);
+  output `body_pose`             RigidTransform X_WB of the robot body (full attitude);
   output `query_object`          SceneGraph's QueryObject (for viewers and renders);
   output `<camera>.depth_image`  ImageDepth32F from each camera on the body;
   output `<camera>.color_image`  ImageRgba8U from the same camera.
 """
 
-from typing import Mapping, Optional, Sequence, cast
+from typing import Mapping, Optional, Sequence, Union, cast
 
-from pydrake.geometry import RenderEngine, SceneGraph
+from pydrake.geometry import FrameId, RenderEngine, SceneGraph
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.sensors import RgbdSensor
 
-from nerfcbf_drake.robots.dynamics import PlantLimits
-from nerfcbf_drake.robots.plants import PlanarRobotPlant, make_plant
+from nerfcbf_drake.robots.dynamics import PlanarModel, PlantLimits
+from nerfcbf_drake.robots.plants import PlanarRobotPlant
+from nerfcbf_drake.robots.robot import Robot, RobotPorts, make_robot
 from nerfcbf_drake.scenes.scene import Scene, add_scene_geometry
 from nerfcbf_drake.sensing.camera import (
     X_BC,
@@ -53,16 +66,15 @@ def default_cameras() -> dict[str, PinholeCameraConfig]:
 def add_rgbd_sensor(
     builder: DiagramBuilder,
     scene_graph: SceneGraph,
-    plant: PlanarRobotPlant,
+    frame_id: FrameId,
     camera_config: PinholeCameraConfig,
     name: str,
     X_BS: Optional[RigidTransform] = None,
 ) -> RgbdSensor:
-    """Mounts an RgbdSensor on the robot body at X_BS (default `camera.X_BC`: optical centre
-    at the body origin, looking along +x)."""
-    assert plant.body_frame_id is not None  # A plant built with a scene_graph has one.
+    """Mounts an RgbdSensor on the SceneGraph frame `frame_id` (the robot's camera frame) at
+    X_BS (default `camera.X_BC`: optical centre at the frame's origin, looking along +x)."""
     sensor = RgbdSensor(
-        plant.body_frame_id,
+        frame_id,
         X_BC if X_BS is None else X_BS,
         camera_config.color_camera(),
         camera_config.depth_camera(),
@@ -73,36 +85,62 @@ def add_rgbd_sensor(
     return sensor
 
 
+class RoomStation(Diagram):
+    """The station Diagram (`MakeRoomStation`), holding its robot and the robot's ports."""
+
+    def __init__(self, builder: DiagramBuilder, robot: Robot, ports: RobotPorts) -> None:
+        super().__init__()
+        builder.BuildInto(self)
+        self.robot = robot
+        self.robot_ports = ports
+
+    @property
+    def model(self) -> PlanarModel:
+        """The top-level model the filter reasons with."""
+        return self.robot.model
+
+    def initialize(self, root: Context, state: Optional[Sequence[float]] = None) -> None:
+        """Puts the robot at top-level `state` (default: the one it was built with) in `root`,
+        a fresh context of this station or of a diagram holding it."""
+        if state is None:
+            self.robot_ports.initialize(root)
+        else:
+            self.robot_ports.set_state(root, state)
+
+
 def MakeRoomStation(
     scene: Scene,
-    dynamics: str = "single",
+    robot: Union[Robot, str] = "single",
     limits: Optional[PlantLimits] = None,
     cameras: Optional[Mapping[str, PinholeCameraConfig]] = None,
     initial_state: Optional[Sequence[float]] = None,
     name: str = STATION_NAME,
     mounts: Optional[Mapping[str, RigidTransform]] = None,
     render_engine: Optional[RenderEngine] = None,
-) -> Diagram:
-    """The room (SceneGraph, VTK renderer, the scene's geometry), the plant and its cameras.
+) -> RoomStation:
+    """The room (SceneGraph, VTK renderer, the scene's geometry), the robot and its cameras.
 
     Args:
         scene: the loaded room (`scene.load_scene`).
-        dynamics: the plant, a name in `dynamics.MODELS` ("single", "double", "dubins").
-        limits: the plant's limits; None for the defaults.
-        cameras: camera name -> optics, each mounted at the body origin looking along +x;
-            None for `default_cameras()`. Names become port prefixes.
-        initial_state: the plant's default state; None for zeros.
+        robot: a `robots.robot.Robot`, or the name of one with its default model
+            ("single", "double", "dubins", "quadrotor", "diff-drive").
+        limits: with a robot's name, its model's limits; None for the robot's defaults.
+        cameras: camera name -> optics, each mounted at the camera frame's origin looking along
+            +x; None for `default_cameras()`. Names become port prefixes.
+        initial_state: the robot's top-level state to start at; None for zeros.
         name: the diagram's name.
-        mounts: camera name -> X_BS, its pose on the body (a `rig.CameraRig`'s mounts); a
-            camera not named here looks along +x from the body origin.
+        mounts: camera name -> X_BS, its pose on the camera frame (a `rig.CameraRig`'s
+            mounts); a camera not named here looks along +x from the frame's origin.
         render_engine: `drake_render.make_scene_render_engine(scene)`, the room's meshes loaded
             once for many stations (same images); None loads them here.
 
     Returns:
-        The station Diagram (ports in the module docstring). Its systems are reachable by
-        name: `station_plant(station)`, `station_scene_graph(station)`,
-        `station_camera(station, name)`.
+        The station (ports in the module docstring). Its systems are reachable by name:
+        `station_plant(station)` (a planar robot's), `station_scene_graph(station)`,
+        `station_camera(station, name)`; the robot as `station.robot`.
     """
+    if isinstance(robot, str):
+        robot = make_robot(robot, None, limits)
     cameras = default_cameras() if cameras is None else dict(cameras)
     builder = DiagramBuilder()
     scene_graph = SceneGraph()
@@ -117,36 +155,39 @@ def MakeRoomStation(
         roles=("perception", "illustration") if render_engine is None else ("illustration",),
     )
 
-    # The plant keeps its own name ("single_plant", ...): it names its SceneGraph source, and
-    # with it the robot's path in Meshcat.
-    plant = make_plant(dynamics, limits, initial_state=initial_state, scene_graph=scene_graph)
-    builder.AddSystem(plant)
-    assert plant.source_id is not None  # Registered with scene_graph just above.
-    builder.Connect(
-        plant.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(plant.source_id)
-    )
-    builder.ExportInput(plant.GetInputPort("command"), "command")
-    builder.ExportOutput(plant.GetOutputPort("state"), "state")
-    builder.ExportOutput(plant.GetOutputPort("pose"), "body_pose")
+    # A planar plant keeps its own name ("single_plant", ...): it names its SceneGraph source,
+    # and with it the robot's path in Meshcat (the quadrotor's source is "quadrotor").
+    ports = robot.add_to_builder(builder, scene_graph, initial_state)
+    builder.ExportInput(ports.command, "command")
+    builder.ExportOutput(ports.state, "state")
+    builder.ExportOutput(ports.full_state, "full_state")
+    builder.ExportOutput(ports.tracking_error, "tracking_error")
+    builder.ExportOutput(ports.body_pose, "body_pose")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
 
+    assert ports.camera_frame_id is not None  # Registered with scene_graph just above.
     for camera_name, camera_config in cameras.items():
         sensor = add_rgbd_sensor(
-            builder, scene_graph, plant, camera_config, camera_name, (mounts or {}).get(camera_name)
+            builder,
+            scene_graph,
+            ports.camera_frame_id,
+            camera_config,
+            camera_name,
+            (mounts or {}).get(camera_name),
         )
         builder.ExportOutput(sensor.depth_image_32F_output_port(), f"{camera_name}.depth_image")
         builder.ExportOutput(sensor.color_image_output_port(), f"{camera_name}.color_image")
 
-    station = builder.Build()
+    station = RoomStation(builder, robot, ports)
     station.set_name(name)
     return station
 
 
 def station_plant(station: Diagram) -> PlanarRobotPlant:
-    """The robot plant inside a `MakeRoomStation` diagram."""
+    """The planar robot plant inside a `MakeRoomStation` diagram (a planar robot's)."""
     plants = [s for s in station.GetSystems() if isinstance(s, PlanarRobotPlant)]
     if len(plants) != 1:
-        raise ValueError(f"{station.get_name()} holds {len(plants)} robot plants, not one")
+        raise ValueError(f"{station.get_name()} holds {len(plants)} planar plants, not one")
     return plants[0]
 
 
