@@ -472,6 +472,14 @@ def _check_value(key: str, value: Any, tp: Any, info: OptionInfo) -> None:
         check_choice(key, value, info, tp)
 
 
+def required(value: Optional[float], key: str) -> float:
+    """`value`, an Optional option that must be set by now (a default resolved from
+    elsewhere, e.g. the robot's d_c); ValueError naming `key` when it is still None."""
+    if value is None:
+        raise ValueError(f"{key} is not set (null is resolved from the run's robot first)")
+    return float(value)
+
+
 def check_options(config: Any, prefix: str = "") -> Any:
     """Checks every option of dataclass `config` against its declaration (type, choices,
     range; nested configs and lists of them too) and returns `config`.

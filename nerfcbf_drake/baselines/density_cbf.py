@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from nerfcbf_drake.baselines.density import DensityField
+from nerfcbf_drake.options import required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import Barrier, check_depth_image, min_depth
 from nerfcbf_drake.safety.cbf import CbfConfig
@@ -41,7 +42,7 @@ class DensityBarrier(Barrier):
         self, density: DensityField, config: CbfConfig, camera_config: PinholeCameraConfig
     ) -> None:
         self.density = density
-        self.d_c = config.d_c
+        self.d_c = required(config.d_c, "cbf.d_c")
         self.max_invalid_fraction = config.max_invalid_fraction
         self.camera = camera_config
 

@@ -29,6 +29,7 @@ from nerfcbf_drake.baselines.settings import (  # noqa: F401 (re-exported)
     PUBLISHED_REPLAN_ITERATIONS,
     NerfNavConfig,
 )
+from nerfcbf_drake.options import required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.cbf import CbfConfig
@@ -361,8 +362,8 @@ class NerfNavigationController(SafetyController):
         start = time.perf_counter()
         observed = float(min_depth(depth, self._camera.depth_max)[0])
         speed = float(np.linalg.norm(self.model.velocity_world(state[None])[0]))
-        beta = self._cbf.beta if self.model.has_velocity_state else 0.0
-        h = self._cbf.d_c - observed + beta * speed
+        beta = required(self._cbf.beta, "cbf.beta") if self.model.has_velocity_state else 0.0
+        h = required(self._cbf.d_c, "cbf.d_c") - observed + beta * speed
         nominal_ok = bool(np.all(np.isfinite(u0)))
         fault = not (nominal_ok and np.all(np.isfinite(state)))
         if not fault:

@@ -37,11 +37,12 @@ predictor's camera (`check_depth_image`), and the predictor must return one mini
 (else ValueError, which the search turns into a flagged brake).
 """
 
-from typing import Protocol
+from typing import Optional, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from nerfcbf_drake.options import required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.sensing.camera import PinholeCameraConfig, planar_poses_to_X_WC
@@ -66,8 +67,8 @@ class MinDepthPredictor(Protocol):
 class BarrierConfig(Protocol):
     """The barrier's parameters (a `cbf.CbfConfig` has them)."""
 
-    d_c: float
-    beta: float
+    d_c: Optional[float]  # Numbers by the time a barrier reads them (`options.required`).
+    beta: Optional[float]
     max_invalid_fraction: float
 
 
@@ -197,8 +198,8 @@ class VisualBarrier(Barrier):
         self.model = model
         self.predictor = predictor
         self.camera = predictor.camera_config
-        self.d_c = config.d_c
-        self.beta = config.beta if model.has_velocity_state else 0.0
+        self.d_c = required(config.d_c, "cbf.d_c")
+        self.beta = required(config.beta, "cbf.beta") if model.has_velocity_state else 0.0
         self.max_invalid_fraction = config.max_invalid_fraction
         self.body_radius = float(body_radius)
         # A move may not end nearer than this to a surface seen along it (crossing check).

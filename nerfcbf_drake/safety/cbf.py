@@ -10,7 +10,7 @@ search's parameters. The pixel rules (`min_depth`) and the barrier formula (`bar
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Optional
 
-from nerfcbf_drake.options import check_options, option
+from nerfcbf_drake.options import check_options, option, required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import VisualBarrier, barrier, min_depth  # noqa: F401 (re-exported)
 from nerfcbf_drake.safety.search import (  # noqa: F401 (re-exported)
@@ -127,9 +127,10 @@ class CbfConfig:
         is checked.
         """
         self.validate()
-        if self.d_c < 0.0:
+        d_c = required(self.d_c, "d_c")
+        if d_c < 0.0:
             raise ValueError(f"d_c must be non-negative (meters of clearance), got {self.d_c}")
-        if camera_config is not None and not self.d_c < camera_config.depth_max:
+        if camera_config is not None and not d_c < camera_config.depth_max:
             raise ValueError(
                 f"d_c must be below the camera's depth_max "
                 f"({camera_config.depth_max} m), got {self.d_c}"

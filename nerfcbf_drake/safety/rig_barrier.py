@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.ndimage import maximum_filter, minimum_filter
 
+from nerfcbf_drake.options import required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.safety.barrier import (
@@ -100,8 +101,8 @@ class RigBarrier(Barrier):
                 f"predictor renders {predictor.camera_config.shape} images but rig "
                 f"'{rig.name}' has {self.camera.shape}"
             )
-        self.d_c = config.d_c
-        self.beta = config.beta if model.has_velocity_state else 0.0
+        self.d_c = required(config.d_c, "cbf.d_c")
+        self.beta = required(config.beta, "cbf.beta") if model.has_velocity_state else 0.0
         self.max_invalid_fraction = config.max_invalid_fraction
         self.margin = max(self.d_c, float(body_radius))
         self._depth_max = rig.depth_max

@@ -51,6 +51,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
+from nerfcbf_drake.options import required
 from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, SENSOR_MEMORY_OFFSET_S
 
@@ -234,7 +235,12 @@ def AddDepthValidity(
     validity = DepthValidity(
         sensor_model.camera,
         noise.min_range,
-        near_depth(noise.min_range, cbf_config.d_c, cbf_config.alpha, config.near_margin_m),
+        near_depth(
+            noise.min_range,
+            required(cbf_config.d_c, "cbf.d_c"),
+            cbf_config.alpha,
+            config.near_margin_m,
+        ),
         config.max_frame_age_s,
         zero_is_no_data=config.zero_is_no_data,
         period=sensor_model.period,

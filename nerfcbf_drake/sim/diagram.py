@@ -442,7 +442,7 @@ class _StateEstimate:
 
 def _add_nerf_estimate(
     builder: DiagramBuilder,
-    station: Diagram,
+    station: RoomStation,
     config: TeleopConfig,
     scene: Scene,
     rig: CameraRig,

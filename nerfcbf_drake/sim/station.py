@@ -33,8 +33,9 @@ Ports (sizes for a top-level model with n states and m commands, a plant with p 
   output `<camera>.color_image`  ImageRgba8U from the same camera.
 """
 
-from typing import Mapping, Optional, Sequence, Union, cast
+from typing import Mapping, Optional, Union, cast
 
+import numpy.typing as npt
 from pydrake.geometry import FrameId, RenderEngine, SceneGraph
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder
@@ -99,7 +100,7 @@ class RoomStation(Diagram):
         """The top-level model the filter reasons with."""
         return self.robot.model
 
-    def initialize(self, root: Context, state: Optional[Sequence[float]] = None) -> None:
+    def initialize(self, root: Context, state: Optional[npt.ArrayLike] = None) -> None:
         """Puts the robot at top-level `state` (default: the one it was built with) in `root`,
         a fresh context of this station or of a diagram holding it."""
         if state is None:
@@ -113,7 +114,7 @@ def MakeRoomStation(
     robot: Union[Robot, str] = "single",
     limits: Optional[PlantLimits] = None,
     cameras: Optional[Mapping[str, PinholeCameraConfig]] = None,
-    initial_state: Optional[Sequence[float]] = None,
+    initial_state: Optional[npt.ArrayLike] = None,
     name: str = STATION_NAME,
     mounts: Optional[Mapping[str, RigidTransform]] = None,
     render_engine: Optional[RenderEngine] = None,
