@@ -29,6 +29,7 @@ from nerfcbf_drake.baselines.settings import (  # noqa: F401 (re-exported)
     PUBLISHED_REPLAN_ITERATIONS,
     NerfNavConfig,
 )
+from nerfcbf_drake.options import required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import min_depth
 from nerfcbf_drake.safety.cbf import CbfConfig
@@ -73,7 +74,7 @@ def rollout_torch(
     planar = (
         U[:, :2] if model.can_strafe else torch.stack([U[:, 0], torch.zeros_like(U[:, 0])], dim=-1)
     )
-    if model.has_velocity_state:
+    if model.command_is_acceleration:
         a_world = _rotate_t(yaw_start, planar)
         v_next = x0[4:6] + torch.cumsum(a_world * dt, dim=0)
         v_prev = torch.cat([x0[None, 4:6], v_next[:-1]], dim=0)
@@ -195,7 +196,7 @@ class NerfNavigationPlanner:
         prev = np.vstack([state[:2], waypoints[:-1]])
         v_world = (waypoints - prev) / self.dt
         yaw = state[3]
-        if m.has_velocity_state:
+        if m.command_is_acceleration:
             v_prev = np.vstack([state[4:6], v_world[:-1]])
             a_world = (v_world - v_prev) / self.dt
             vec = a_world
@@ -232,7 +233,7 @@ class NerfNavigationPlanner:
         track = c.w_track * ((U - u0_t) ** 2).sum()
         effort = c.w_effort * (U**2).sum()
         total = collision + track + effort
-        if self.model.has_velocity_state:
+        if self.model.command_is_acceleration:
             over = torch.relu(speed - self.model.limits.max_speed)
             total = total + c.w_speed_limit * (over**2).sum()
         return total, collision, sigma.max()
@@ -361,8 +362,8 @@ class NerfNavigationController(SafetyController):
         start = time.perf_counter()
         observed = float(min_depth(depth, self._camera.depth_max)[0])
         speed = float(np.linalg.norm(self.model.velocity_world(state[None])[0]))
-        beta = self._cbf.beta if self.model.has_velocity_state else 0.0
-        h = self._cbf.d_c - observed + beta * speed
+        beta = required(self._cbf.beta, "cbf.beta") if self.model.has_velocity_state else 0.0
+        h = required(self._cbf.d_c, "cbf.d_c") - observed + beta * speed
         nominal_ok = bool(np.all(np.isfinite(u0)))
         fault = not (nominal_ok and np.all(np.isfinite(state)))
         if not fault:

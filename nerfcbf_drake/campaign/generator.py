@@ -300,7 +300,7 @@ class EpisodeGenerator:
         self.cells = [
             (s, d, p, f)
             for s in range(len(self.scenes))
-            for d in config.dynamics
+            for d in config.robots
             for p in config.predictors
             for f in config.families
         ]
@@ -414,7 +414,8 @@ def teleop_config(
     return dataclasses.replace(
         config.run,
         nerf_nav=config.nerf_nav,
-        dynamics=spec.dynamics,
+        robot=spec.dynamics,
+        model="",  # The robot's default top-level model.
         predictor=spec.predictor,
         controller=config.controller,
         scene=str(spec.scene),

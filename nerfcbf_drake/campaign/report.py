@@ -572,6 +572,8 @@ def _intro_lines(
 ) -> List[str]:
     """The title, the command, the campaign's settings, the collision bound over every ok
     episode, and what the table's columns mean."""
+    from nerfcbf_drake.campaign.config import per_robot
+
     ok = [r for r in rows if r["status"] == "ok"]
     failed = [r for r in rows if r["status"] != "ok"]
     k_all = sum(bool(r["collided"]) for r in ok)
@@ -583,8 +585,9 @@ def _intro_lines(
         f"{len(failed)} failed; {config.episode_seconds:g} s each, controller "
         f"`{config.controller}`, seed {config.seed}, start clearance >= "
         f"{config.start_margin:g} m, top nominal speed {config.speed:g} m/s, "
-        f"d_c = {config.run.cbf.d_c:g} m, alpha = {config.run.cbf.alpha:g}, "
-        f"beta = {config.run.cbf.beta:g}, rig `{config.run.rig}`, depth noise "
+        f"d_c = {per_robot(config, lambda r: r.cbf.d_c)} m, alpha = {config.run.cbf.alpha:g}, "
+        f"beta = {per_robot(config, lambda r: r.cbf.beta)}, "
+        f"rig `{per_robot(config, lambda r: r.rig)}`, depth noise "
         f"`{config.run.depth_noise.preset}`, "
         + (
             f"boxes {config.boxes[0]}-{config.boxes[1]} per episode put in after "

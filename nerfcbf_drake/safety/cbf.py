@@ -10,7 +10,7 @@ search's parameters. The pixel rules (`min_depth`) and the barrier formula (`bar
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Optional
 
-from nerfcbf_drake.options import check_options, option
+from nerfcbf_drake.options import check_options, option, required
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.barrier import VisualBarrier, barrier, min_depth  # noqa: F401 (re-exported)
 from nerfcbf_drake.safety.search import (  # noqa: F401 (re-exported)
@@ -30,17 +30,23 @@ if TYPE_CHECKING:  # Annotations only: the predictors load scenes and renderers.
 class CbfConfig:
     """Parameters of the barrier and of the candidate search (paper defaults)."""
 
-    d_c: float = option(
+    # Optional: a run's config leaves both null, for its robot's defaults
+    # (`config.TeleopConfig.resolved`); a barrier is always given numbers.
+    d_c: Optional[float] = option(
         0.1,
-        help="minimum safe clearance, m (the density CBF: a density level in 1/m, negative)",
+        help="minimum safe clearance, m (the density CBF: a density level in 1/m, negative; "
+        "null: the robot's, from its body and measured tracking bound, 0.1 for the planar "
+        "robots)",
         flag=True,
     )
     alpha: float = option(
         0.5, help="allowed rate of approach to the boundary", range="(0, 1)", flag=True
     )
-    beta: float = option(
+    beta: Optional[float] = option(
         1.0,
-        help="velocity weight of the double-integrator barrier, s",
+        help="velocity weight of the barrier of a model with a velocity state, s (null: the "
+        "robot's, the paper's 1 for the planar double integrator, v_max / (2 a_max) for a "
+        "tracked robot's model)",
         range="[0, 1e3]",
         flag=True,
     )
@@ -102,6 +108,8 @@ class CbfConfig:
         density CBF): `validate_for_camera` checks it for the visual barrier.
         """
         check_options(self)
+        if self.d_c is None or self.beta is None:
+            raise ValueError("d_c and beta must be numbers here (a run's robot resolves null)")
         if not self.line_search_candidates <= self.batch_size:
             raise ValueError(
                 "line_search_candidates must lie in [0, batch_size], got "
@@ -119,9 +127,10 @@ class CbfConfig:
         is checked.
         """
         self.validate()
-        if self.d_c < 0.0:
+        d_c = required(self.d_c, "d_c")
+        if d_c < 0.0:
             raise ValueError(f"d_c must be non-negative (meters of clearance), got {self.d_c}")
-        if camera_config is not None and not self.d_c < camera_config.depth_max:
+        if camera_config is not None and not d_c < camera_config.depth_max:
             raise ValueError(
                 f"d_c must be below the camera's depth_max "
                 f"({camera_config.depth_max} m), got {self.d_c}"

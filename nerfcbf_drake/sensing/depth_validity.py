@@ -44,13 +44,14 @@ With the perfect sensor (`zero_is_no_data=False`) pixels pass unchanged; only th
 
 import logging
 import math
-from typing import TYPE_CHECKING, Protocol, Tuple
+from typing import TYPE_CHECKING, Optional, Protocol, Tuple
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
+from nerfcbf_drake.options import required
 from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, SENSOR_MEMORY_OFFSET_S
 
@@ -62,7 +63,7 @@ class BarrierMargins(Protocol):
     """What the pixel rules read of the filter's barrier (a `safety.cbf.CbfConfig`): sensing
     sits below the filter and does not import it."""
 
-    d_c: float
+    d_c: Optional[float]  # A number by the time the rules are built (`options.required`).
     alpha: float
 
 
@@ -242,7 +243,12 @@ def AddDepthValidity(
     validity = DepthValidity(
         sensor_model.camera,
         noise.min_range,
-        near_depth(noise.min_range, cbf_config.d_c, cbf_config.alpha, config.near_margin_m),
+        near_depth(
+            noise.min_range,
+            required(cbf_config.d_c, "cbf.d_c"),
+            cbf_config.alpha,
+            config.near_margin_m,
+        ),
         config.max_frame_age_s,
         zero_is_no_data=config.zero_is_no_data,
         period=sensor_model.period,

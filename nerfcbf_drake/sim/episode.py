@@ -79,6 +79,7 @@ def run_episode(
     )
     from nerfcbf_drake.sim.diagram import build_teleop_diagram
 
+    config = config.validate().resolved()  # The robot's defaults written in.
     scene, render_engine = _checked_scene(config, scene, render_engine)
     diagram, systems = build_teleop_diagram(
         config, meshcat=meshcat, scene=scene, render_engine=render_engine
@@ -89,10 +90,16 @@ def run_episode(
     extra = _episode_extra(config, systems, end)
     if config.out:
         metrics = write_run_outputs(
-            config.out, systems.logger, systems.evaluator.mesh_distance, extra
+            config.out,
+            systems.logger,
+            systems.evaluator.mesh_distance,
+            extra,
+            body=systems.scored_body(),
         )
     elif systems.logger.rows:
-        metrics = compute_metrics(systems.logger.table(), systems.evaluator.mesh_distance)
+        metrics = compute_metrics(
+            systems.logger.table(), systems.evaluator.mesh_distance, body=systems.scored_body()
+        )
         metrics.update(extra)
     else:
         metrics = {"steps": 0, **extra}
@@ -205,14 +212,15 @@ def _episode_extra(
         "status": end.status,
         "duration_requested_s": config.duration,  # inf (until stopped) is written as null.
         "duration_reached_s": sim_s,
-        "dynamics": config.dynamics,
+        "robot": config.robot,
+        "dynamics": config.model,  # The top-level model (for a planar robot, its name).
         "policy": config.policy,
         "predictor": config.predictor,
         "controller": config.controller,
         "depth_noise": config.depth_noise.preset,
         "frame_drop": config.depth_noise.frame_drop,
         "latency_ms": config.depth_noise.latency_ms,
-        "d_c": config.cbf.d_c,
+        "d_c": config.cbf.d_c,  # The robot's default (`Robot.default_d_c`) unless given.
         "alpha": config.cbf.alpha,
         "beta": config.cbf.beta,
         "batch_size": config.cbf.batch_size,
@@ -225,6 +233,10 @@ def _episode_extra(
         "wall_seconds": wall_s,
         "real_time_factor": sim_s / wall_s if wall_s > 0 else math.inf,
     }
+    # The robot's model, collision body, measured tracking bound and default d_c.
+    extra["robot_description"] = systems.robot.describe()
+    if systems.robot.plant_is_model:
+        extra["tracking_error_max_m"] = 0.0  # The plant is the model: tracking is exact.
     controller = systems.safety_filter.episode_metrics()
     if controller:
         extra["controller"] = controller
@@ -288,7 +300,7 @@ def worst_case_trajectories(
     out = {}
     for name in dynamics:
         config = TeleopConfig(
-            dynamics=name,
+            robot=name,
             policy="forward",
             predictor="ground-truth",
             duration=duration,
