@@ -294,6 +294,7 @@ def test_a_commit_rebuilds_only_what_changed_and_renders_what_a_full_rebuild_ren
     check(False)
 
 
+@pytest.mark.slow
 def test_a_map_built_on_first_use_with_block_storage_is_a_block_build_cached_apart(
     tmp_path, monkeypatch
 ):

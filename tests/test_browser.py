@@ -239,8 +239,8 @@ def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
     assert blue_pixels(room[overlay]) > 100, "the blue h gauge is not visible"
 
     # ArrowUp in the page (no focus needed): the Meshcat server counts a button click.
-    plant_context = systems.plant.GetMyContextFromRoot(simulator.get_context())
-    state_port = systems.plant.GetOutputPort("state")
+    plant_context = systems.station.GetMyContextFromRoot(simulator.get_context())
+    state_port = systems.station.GetOutputPort("state")
     before = state_port.Eval(plant_context).copy()
     np.testing.assert_allclose(robot_xy_in_page(page), before[:2], atol=1e-6)
     page.keyboard.press("ArrowUp")
@@ -272,6 +272,7 @@ def _read_lines(stream, lines):
     lines.put(None)
 
 
+@pytest.mark.slow
 def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
     _, scene_args, scene_name = scene
     out = tmp_path / "run"
@@ -348,6 +349,7 @@ def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
     assert metrics["collided"] is False
 
 
+@pytest.mark.slow
 def test_a_nan_slider_value_shows_as_nan_not_the_last_value(browser):
     from pydrake.geometry import Meshcat
 
@@ -374,6 +376,7 @@ BACK_KEYS = (
 )  # wall y = +2.
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("key,button,start,direction", BACK_KEYS, ids=["back", "strafe"])
 def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(
     browser, box_room, tmp_path, key, button, start, direction

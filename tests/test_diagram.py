@@ -133,6 +133,7 @@ def test_cli_writes_metrics_and_log(tmp_path, capsys):
     np.testing.assert_allclose(np.diff(x), 0.1, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_scene_flag_and_start_pose(box_room):
     metrics, table = worst_case("single", "--scene", str(box_room), "--start", "0.5", "0", "1", "0")
     assert metrics["scene"] == "box_room" and not metrics["collided"]

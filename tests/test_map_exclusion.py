@@ -113,6 +113,7 @@ def test_a_build_leaves_the_region_unobserved_and_the_rest_as_it_was(maps):
     assert 0.0 < region.metadata["excluded_pixel_fraction"] < 0.5
 
 
+@pytest.mark.slow
 def test_a_camera_inside_the_left_out_region_sees_an_obstacle_at_the_lens(maps):
     """A ray starting in unobserved (solid) space meets no surface crossing and would render
     as free; a map with regions left out reads such views as blocked (depth 0), image, min
@@ -137,6 +138,7 @@ def test_a_camera_inside_the_left_out_region_sees_an_obstacle_at_the_lens(maps):
     )
 
 
+@pytest.mark.slow
 def test_recarving_keeps_the_region_left_out(maps):
     """`--calibrate-only` on a map without an observed grid carves one from its own scan: for a
     map built with a region left out, the same grid as its build's."""
@@ -150,6 +152,7 @@ def test_recarving_keeps_the_region_left_out(maps):
         region.observed = built
 
 
+@pytest.mark.slow
 def test_pixels_that_reach_the_left_out_region_are_unexplored_and_a_wrong_pose_is_not(maps):
     """`NerfSlamCore.unexplored_pixels`: looking at the table region from x = -1, the pixels
     whose render ends at the region's boundary (no nearer than the true return) are
@@ -200,7 +203,7 @@ def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(
         mapping="inline",
         rig="front",
         start=[-1.2, -0.2, 1.0, 0.0],
-        dynamics="single",
+        robot="single",
         headless=True,
         duration=3.0,
     )
@@ -219,6 +222,7 @@ def test_driving_at_a_region_the_build_left_out_the_robot_maps_it_and_drives_on(
     assert float(systems.slam.core.map.observed.float().mean()) > observed_before + 0.1
 
 
+@pytest.mark.slow
 def test_the_left_out_region_is_an_obstacle_until_online_mapping_sees_it(maps):
     """Looking +x at the table from x = -1: the full map predicts the table (~1.8 m), the map
     without the region its boundary (at or before x = 0.5, 1.5 m), never farther than the truth;

@@ -157,7 +157,7 @@ def test_closed_loop_the_robot_does_not_drive_into_the_box(changed_room1):
         map=str(room1_map_path()),
         mapping="inline",
         rig="front",
-        dynamics="single",
+        robot="single",
         duration=3.0,
         headless=True,
     )

@@ -396,13 +396,13 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
         mapping="off",
         rig="front",
         start=[-1.6, 0.0, 1.0, 0.0],
-        dynamics="single",
+        robot="single",
         headless=True,
     )
     diagram, systems = build_teleop_diagram(config, scene=scene)
     context = create_context(diagram, systems)
     simulator = Simulator(diagram, context)
-    plant_context = systems.plant.GetMyMutableContextFromRoot(context)
+    station_context = systems.station.GetMyContextFromRoot(context)
     filter_context = systems.safety_filter.GetMyContextFromRoot(context)
     fault = DIAGNOSTIC_NAMES.index("fault")
     blinded = {"on": False}
@@ -415,9 +415,9 @@ def test_closed_loop_jump_and_blank_camera_brake_flagged_then_recover(tmp_path, 
     faults, speeds = [], []
     for k in range(20):
         if k == 4:  # Teleported between ticks 3 and 4.
-            x = plant_context.get_discrete_state_vector().get_value().copy()
+            x = systems.station.GetOutputPort("state").Eval(station_context).copy()
             x[1] += 0.2
-            plant_context.SetDiscreteState(x)
+            systems.station.initialize(context, x)
         blinded["on"] = k in (12, 13, 14)
         simulator.AdvanceTo(k * CONTROL_PERIOD_S + 0.5 * (FILTER_OFFSET_S + PLANT_OFFSET_S))
         faults.append(
