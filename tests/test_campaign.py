@@ -420,9 +420,15 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
     assert (
         config().run.cbf.line_search_candidates == CampaignConfig().run.cbf.line_search_candidates
     )
-    check_settings(config(), out)  # Resumes (and leaves the old file as it was).
+    assert "search" not in old["run"]["cbf"] and config().run.cbf.search == "boundary"
+    # The search option came with a new default: an older run used the paper's search, so
+    # the default now would mix two searches in one table.
+    with pytest.raises(ValueError, match=r"other settings \(run.cbf.search\)"):
+        check_settings(config(), out)
+    paper = {"run.cbf.search": "paper"}
+    check_settings(config(**paper), out)  # Resumes (and leaves the old file as it was).
     assert json.loads((out / SETTINGS_FILE).read_text()) == old
-    check_settings(config(workers=1, timeout_s=20.0), out)  # Not identity settings.
+    check_settings(config(workers=1, timeout_s=20.0, **paper), out)  # Not identity settings.
     for key, value, name in (
         ("seed", 12, "seed"),
         ("run.cbf.d_c", 0.2, "run.cbf.d_c"),
@@ -431,7 +437,7 @@ def test_resume_accepts_an_older_campaign_json_without_settings_added_since(tmp_
         ("run.scene_up", "y", "run.scene_up"),
     ):
         with pytest.raises(ValueError, match=rf"other settings \({name}\)"):
-            check_settings(config(**{key: value}), out)
+            check_settings(config(**{key: value, **paper}), out)
 
 
 def test_a_nerf_navigation_campaign_resumes_and_refuses_other_nerf_nav_settings(tmp_path):

@@ -334,11 +334,17 @@ def _changed_keys(old, new, default, prefix=""):
     return changed
 
 
+# Run settings added with a default other than what the versions before them did: a
+# campaign.json that lacks one ran with this value.
+_LEGACY_VALUES = {"cbf.search": "paper"}  # The paper's batches were the only search.
+
+
 def _renamed_settings(old: dict, config: CampaignConfig) -> dict:
     """An older campaign.json in today's names: `dynamics` is `robots` (and `run.dynamics`
     `run.robot`), and a run setting now left to the robot (null cbf.d_c and cbf.beta, an
     empty rig, null limits) matches the value it held when that is what every robot of the
-    campaign resolves it to."""
+    campaign resolves it to. A setting whose default changed when it was added holds what
+    the older version did (`_LEGACY_VALUES`), so resuming such a run asks for that value."""
     old = json.loads(json.dumps(old))
     if "dynamics" in old and "robots" not in old:
         old["robots"] = old.pop("dynamics")
@@ -347,6 +353,13 @@ def _renamed_settings(old: dict, config: CampaignConfig) -> dict:
         return old
     if "dynamics" in run and "robot" not in run:
         run["robot"] = run.pop("dynamics")
+    for dotted, value in _LEGACY_VALUES.items():
+        *owners, key = dotted.split(".")
+        target = run
+        for owner in owners:
+            target = target.get(owner) if isinstance(target, dict) else None
+        if isinstance(target, dict) and key not in target:
+            target[key] = value
     resolved = [
         json.loads(
             json.dumps(dataclasses.asdict(dataclasses.replace(config.run, robot=r).resolved()))
