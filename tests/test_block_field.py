@@ -451,7 +451,7 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
 
     scene = small_box_scene()
     config = BuildConfig(
-        minutes=1.0,
+        minutes=5.0,  # A bound, not the budget: 60 iterations end it (a loaded machine too).
         max_iterations=60,
         eval_every=30,
         storage="blocks",
