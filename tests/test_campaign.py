@@ -151,7 +151,11 @@ def test_starts_reproduce_the_committed_campaign_and_start_radius_limits_them(tm
         "start_margin",
         "speed",
     )
-    config = CampaignConfig(**{k: settings[k] for k in keys}, out=str(tmp_path)).validate()
+    # The committed file predates the robots option: its `dynamics` are today's `robots`.
+    renamed = {"dynamics": "robots"}
+    config = CampaignConfig(
+        **{renamed.get(k, k): settings[k] for k in keys}, out=str(tmp_path)
+    ).validate()
     assert config.start_radius == 0.0
     rows = pq.read_table(os.path.join(committed, "results.parquet")).to_pylist()
     assert len(rows) == 336
@@ -169,7 +173,7 @@ def test_starts_reproduce_the_committed_campaign_and_start_radius_limits_them(tm
 
     near = EpisodeGenerator(
         CampaignConfig(
-            **{**{k: settings[k] for k in keys}, "scenes": ["multiroom"]},
+            **{**{renamed.get(k, k): settings[k] for k in keys}, "scenes": ["multiroom"]},
             start_radius=1.5,
             out=str(tmp_path),
         ).validate()
