@@ -444,6 +444,8 @@ class DenseSnapshot:
             if to_blocks:
                 # The blocks replace the dense snapshot: only `field_sdf` (what tracking
                 # reads) stays dense, and the next snapshot rebuilds its skip grid whole.
+                # The C backend renders CPU fields only, so the numpy arrays exist.
+                assert self.sdf_np is not None and self.skip_np is not None
                 self.blocks = RenderBlocks.from_dense(self.sdf_np, self.skip_np)
                 self.sdf = self.skip = self.sdf_np = self.skip_np = None
 

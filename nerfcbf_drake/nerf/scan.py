@@ -24,15 +24,20 @@ is observed, fused or trained.
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import List
+from typing import TYPE_CHECKING, Any, List, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 from scipy import ndimage
 from tqdm import tqdm
 
 from nerfcbf_drake.scenes.free_space import FreeSpace
 from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 from nerfcbf_drake.sensing.camera import R_BC, PinholeCameraConfig
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.scenes.scene import Scene
+    from nerfcbf_drake.sensing.drake_render import SceneRenderer
 
 DEFAULT_MAX_SCAN_RADIUS = 15.0  # meters; the default scan radius is the diagonal, up to this.
 PLAN_CHUNK = 4096  # Viewpoints measured per progress update.
@@ -46,7 +51,7 @@ class ExcludeBox:
     size: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     yaw: float = 0.0
 
-    def check(self):
+    def check(self) -> None:
         """Raises ValueError naming the bad value (3 finite centre coordinates, 3 sizes > 0,
         a finite yaw)."""
         center = list(self.center)
@@ -58,16 +63,16 @@ class ExcludeBox:
         if not math.isfinite(float(self.yaw)):
             raise ValueError(f"exclude box yaw must be finite, got {self.yaw}")
 
-    def rotation(self):
+    def rotation(self) -> np.ndarray:
         """R_BW (3, 3): world vectors into the box frame."""
         return _rotation_z(self.yaw).T
 
-    def to_local(self, points):
+    def to_local(self, points: npt.ArrayLike) -> np.ndarray:
         """World points (..., 3) -> the box frame (centre at 0, axes along its edges)."""
         p = np.asarray(points, np.float64) - np.asarray(self.center, np.float64)
         return p @ self.rotation().T
 
-    def contains(self, points):
+    def contains(self, points: npt.ArrayLike) -> np.ndarray:
         """Whether world points (..., 3) lie inside the (closed) box."""
         half = 0.5 * np.asarray(self.size, np.float64)
         return np.all(np.abs(self.to_local(points)) <= half, axis=-1)
@@ -99,7 +104,7 @@ class ScanConfig:
     exclude_boxes: List[ExcludeBox] = field(default_factory=list)
 
 
-def scan_camera_config(config=None):
+def scan_camera_config(config: Optional["ScanConfig"] = None) -> PinholeCameraConfig:
     """The camera used for exploration scans (same field of view as the CBF camera)."""
     c = config or ScanConfig()
     return PinholeCameraConfig(
@@ -112,18 +117,21 @@ def scan_camera_config(config=None):
     )
 
 
-def point_triangle_distance(points, vertices, triangles):
+def point_triangle_distance(
+    points: npt.ArrayLike, vertices: npt.ArrayLike, triangles: npt.ArrayLike
+) -> np.ndarray:
     """Euclidean distance (P,) from points (P, 3) to the nearest triangle of a mesh."""
     return MeshDistance(vertices, triangles).distance(np.asarray(points, np.float64))
 
 
-def default_scan_radius(scene) -> float:
+def default_scan_radius(scene: "Scene") -> float:
     """The default exploration radius: the scene's diagonal, at most DEFAULT_MAX_SCAN_RADIUS."""
     lo, hi = scene.bounds
-    return float(min(np.linalg.norm(np.asarray(hi) - np.asarray(lo)), DEFAULT_MAX_SCAN_RADIUS))
+    diagonal = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
+    return min(diagonal, DEFAULT_MAX_SCAN_RADIUS)
 
 
-def scan_radius(scene, config=None) -> float:
+def scan_radius(scene: "Scene", config: Optional[ScanConfig] = None) -> float:
     """The radius a scan explores: `config.scan_radius`, or the default when it is 0."""
     c = config or ScanConfig()
     if c.scan_radius < 0 or not np.isfinite(c.scan_radius):
@@ -133,14 +141,20 @@ def scan_radius(scene, config=None) -> float:
     return float(c.scan_radius) or default_scan_radius(scene)
 
 
-def scan_start(scene) -> np.ndarray:
+def scan_start(scene: "Scene") -> np.ndarray:
     """Where the exploration starts: the scene's default start pose [x, y, z, yaw]."""
     from nerfcbf_drake.scenes.scene import default_start_pose
 
     return np.asarray(default_start_pose(scene), dtype=np.float64)
 
 
-def reachable_free_space(scene, config=None, start=None, mesh_distance=None, progress=False):
+def reachable_free_space(
+    scene: "Scene",
+    config: Optional[ScanConfig] = None,
+    start: Optional[npt.ArrayLike] = None,
+    mesh_distance: Optional[MeshDistance] = None,
+    progress: bool = False,
+) -> FreeSpace:
     """The `FreeSpace` the scan explores: flood-filled from `start` out to the scan radius."""
     c = config or ScanConfig()
     start = scan_start(scene) if start is None else np.asarray(start, dtype=np.float64)
@@ -160,7 +174,14 @@ def reachable_free_space(scene, config=None, start=None, mesh_distance=None, pro
     return reach
 
 
-def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=False, reach=None):
+def plan_viewpoints(
+    scene: "Scene",
+    config: Optional[ScanConfig] = None,
+    extra_heights: npt.ArrayLike = (),
+    start: Optional[npt.ArrayLike] = None,
+    progress: bool = False,
+    reach: Optional[FreeSpace] = None,
+) -> np.ndarray:
     """Free-space viewpoints (M, 3) for a scene, explored from the robot's start.
 
     Args:
@@ -227,17 +248,17 @@ def plan_viewpoints(scene, config=None, extra_heights=(), start=None, progress=F
     return grid[mask]
 
 
-def _rotation_z(yaw):
+def _rotation_z(yaw: float) -> np.ndarray:
     cy, sy = np.cos(yaw), np.sin(yaw)
     return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _rotation_y(pitch):
+def _rotation_y(pitch: float) -> np.ndarray:
     cp, sp = np.cos(pitch), np.sin(pitch)
     return np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
 
 
-def camera_pose(position, yaw, pitch=0.0):
+def camera_pose(position: npt.ArrayLike, yaw: float, pitch: float = 0.0) -> np.ndarray:
     """X_WC (4, 4) for a body at `position` with yaw and pitch (positive pitch looks down)."""
     X = np.eye(4)
     X[:3, :3] = _rotation_z(yaw) @ _rotation_y(pitch) @ R_BC.matrix()
@@ -245,7 +266,14 @@ def camera_pose(position, yaw, pitch=0.0):
     return X
 
 
-def plan_scan_poses(scene, config=None, seed=0, extra_heights=(), start=None, progress=False):
+def plan_scan_poses(
+    scene: "Scene",
+    config: Optional[ScanConfig] = None,
+    seed: int = 0,
+    extra_heights: npt.ArrayLike = (),
+    start: Optional[npt.ArrayLike] = None,
+    progress: bool = False,
+) -> np.ndarray:
     """Camera poses X_WC (N, 4, 4) covering the explored free space (see plan_viewpoints).
 
     With `config.max_frames`, a plan over the budget is replanned on a coarser viewpoint grid
@@ -272,7 +300,7 @@ def plan_scan_poses(scene, config=None, seed=0, extra_heights=(), start=None, pr
     return poses
 
 
-def _poses_at(points, c, seed):
+def _poses_at(points: np.ndarray, c: ScanConfig, seed: int) -> np.ndarray:
     """The scan's poses at viewpoints (M, 3): n_yaws each, plus the pitched share."""
     rng = np.random.default_rng(seed)
     poses = []
@@ -286,7 +314,7 @@ def _poses_at(points, c, seed):
     return np.stack(poses)
 
 
-def in_excluded_boxes(points, boxes):
+def in_excluded_boxes(points: npt.ArrayLike, boxes: Sequence[ExcludeBox]) -> np.ndarray:
     """Whether world points (..., 3) lie in any of `boxes` (ExcludeBox list)."""
     points = np.asarray(points, np.float64)
     inside = np.zeros(points.shape[:-1], dtype=bool)
@@ -295,7 +323,12 @@ def in_excluded_boxes(points, boxes):
     return inside
 
 
-def exclude_pixels(depths, poses, camera_config, boxes):
+def exclude_pixels(
+    depths: npt.ArrayLike,
+    poses: npt.ArrayLike,
+    camera_config: PinholeCameraConfig,
+    boxes: Sequence[ExcludeBox],
+) -> np.ndarray:
     """Pixels (N, h, w) whose ray enters an excluded box on its way to the measured surface.
 
     A pixel's ray runs from the camera centre to its measured depth; a pixel with no return
@@ -332,17 +365,26 @@ def exclude_pixels(depths, poses, camera_config, boxes):
     return excluded
 
 
-def render_frames(renderer, poses, batch=64, progress=None):
-    """Renders depth and colour at poses -> (depth (N,h,w) float32, color (N,h,w,3) uint8)."""
-    depths = colors = None  # Allocated once the first batch gives the image size: a list
-    # of batches plus their concatenation would hold every frame twice.
+def render_frames(
+    renderer: "SceneRenderer", poses: np.ndarray, batch: int = 64, progress: Optional[Any] = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Renders depth and colour at poses -> (depth (N,h,w) float32, color (N,h,w,3) uint8).
+
+    Raises ValueError for no poses (the image size comes from the first render)."""
+    if len(poses) == 0:
+        raise ValueError("render_frames: no poses to render")
+    # Allocated once the first batch gives the image size: a list of batches plus their
+    # concatenation would hold every frame twice.
+    depths: Optional[np.ndarray] = None
+    colors: Optional[np.ndarray] = None
     for start in range(0, len(poses), batch):
         X = poses[start : start + batch]
         depth, color = renderer.render_depth(X), renderer.render_color(X)
-        if depths is None:
+        if depths is None or colors is None:
             depths = np.empty((len(poses),) + depth.shape[1:], depth.dtype)
             colors = np.empty((len(poses),) + color.shape[1:], color.dtype)
         depths[start : start + len(X)], colors[start : start + len(X)] = depth, color
         if progress is not None:
             progress.update(len(X))
+    assert depths is not None and colors is not None  # At least one batch ran.
     return depths, colors
