@@ -164,7 +164,7 @@ class BlockSdfField(torch.nn.Module):
                 1, channels, grid.allocated if color else 0, side, side * side, device=grid.device
             )
         )
-        self.decoder = (
+        self.decoder: torch.nn.Module = (
             ColorDecoder(config.color_features, config.color_hidden)
             if color
             else torch.nn.Linear(1, 1)

@@ -43,7 +43,7 @@ from nerfcbf_drake.nerf.depth_renderer import (
     solid_unobserved,
     update_skip_grid,
 )
-from nerfcbf_drake.nerf.map_field import CheckpointMismatch, RenderSnapshot
+from nerfcbf_drake.nerf.map_field import CheckpointMismatch, Growth, RenderSnapshot
 from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
 from nerfcbf_drake.nerf.train import TrainConfig, fuse_frames
 from nerfcbf_drake.nerf.window import MapWindow, WindowMove
@@ -144,7 +144,7 @@ class SdfGridField(torch.nn.Module):
         self.register_buffer("origin", torch.tensor(lo, dtype=torch.float32))
         self.sdf = torch.nn.Parameter(torch.full((1, 1, nz, ny, nx), c.truncation))
         self.color_grid = torch.nn.Parameter(torch.zeros(1, c.color_features, cnz, cny, cnx))
-        self.decoder = ColorDecoder(c.color_features, c.color_hidden)
+        self.decoder: torch.nn.Module = ColorDecoder(c.color_features, c.color_hidden)
         self.to(device)
 
     # -- geometry of the grid ------------------------------------------------------------
@@ -552,10 +552,12 @@ class DenseKeyframeFusion:
                 self.weights[box][mark] = 0.0
         return int(mark.sum())
 
-    def follow(self, growth: WindowMove) -> None:
+    def follow(self, growth: Growth) -> None:
         """The weights move with the window (`window.WindowMove`); vertices that come back
         from the archive count as the prior did, those never observed 0."""
         if self.weights is None:
             return
+        # A dense map grows only by moving its window (`SdfGridField.grower`).
+        assert isinstance(growth, WindowMove), type(growth)
         self.weights = growth.carry(self.weights[None, None])[0, 0]
         self.weights[growth.entered & self.map.observed] = self.prior_weight

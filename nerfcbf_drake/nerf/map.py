@@ -20,16 +20,25 @@ import hashlib
 import json
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Any, Optional, Union, cast
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from nerfcbf_drake.nerf.depth_renderer import FastDepthRenderer, FastRenderConfig
 from nerfcbf_drake.nerf.field import FieldConfig, SdfGridField
 from nerfcbf_drake.nerf.map_field import Growth, MapField, MapGrowth
 from nerfcbf_drake.nerf.observed import observed_from_frames
+from nerfcbf_drake.nerf.train import DenseGrid, Frames
 from nerfcbf_drake.nerf.window import closed_faces
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.scenes.scene import Scene
+
+# Poses X_WC (N, 4, 4) as numpy (or anything array-like) or a torch tensor.
+Poses = Union[npt.ArrayLike, torch.Tensor]
 
 # Metadata key of the min-depth calibration (`nerf.calibration.calibrate_margin`).
 CALIBRATION_KEY = "min_depth_calibration"
@@ -44,7 +53,7 @@ class GrowthConfig:
     reach: float = 0.0
 
 
-def file_sha256(path):
+def file_sha256(path: Union[str, Path]) -> str:
     """Hex SHA-256 of a file's bytes."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -53,7 +62,7 @@ def file_sha256(path):
     return h.hexdigest()
 
 
-def scene_info(scene):
+def scene_info(scene: "Scene") -> dict[str, Any]:
     """What identifies a scene in a checkpoint: name, file name, content hash, bounds.
 
     Boxes added after the file (`scenes.boxes.add_boxes`, listed in `scene.extra["boxes"]`)
@@ -61,7 +70,7 @@ def scene_info(scene):
     of the room without them is one of an earlier version of this scene."""
     lo, hi = scene.bounds
     path = Path(scene.path)
-    info = {
+    info: dict[str, Any] = {
         "name": scene.name,
         "file": path.name,
         "sha256": file_sha256(path) if path.is_file() else "",
@@ -103,7 +112,7 @@ class NerfMap:
         self.metadata = dict(metadata or {})
         self.render_config = render_config or FastRenderConfig()
         self.lock = threading.RLock()  # Guards `commit` against concurrent renders.
-        self._renderer = None
+        self._renderer: Optional[FastDepthRenderer] = None
         self.version = 0  # Increments at every commit, so users can tell maps apart.
         # The margin refreshed online from live frames (`nerf.online_margin`); None: the
         # checkpoint's calibrated margin.
@@ -119,7 +128,13 @@ class NerfMap:
         self.frozen_snapshots = False
 
     @classmethod
-    def for_scene(cls, scene, field_config=None, device="cpu", bounds=None):
+    def for_scene(
+        cls,
+        scene: "Scene",
+        field_config: Optional[FieldConfig] = None,
+        device: Union[str, torch.device] = "cpu",
+        bounds: Optional[tuple[np.ndarray, np.ndarray]] = None,
+    ) -> "NerfMap":
         """An empty map sized to a scene's bounds, or to `bounds` (lo, hi) within it (the
         region an exploration scan covers, `nerf.build.explored_bounds`)."""
         lo, hi = scene.bounds if bounds is None else bounds
@@ -129,7 +144,7 @@ class NerfMap:
         )
 
     @property
-    def device(self):
+    def device(self) -> torch.device:
         return self.field.device
 
     @property
@@ -142,7 +157,7 @@ class NerfMap:
         """Share of the grid's vertices the map has observed."""
         return self.field.observed_fraction(self.observed)
 
-    def cover(self, lo, hi) -> Optional[Growth]:
+    def cover(self, lo: np.ndarray, hi: np.ndarray) -> Optional[Growth]:
         """Makes the map hold the world box lo .. hi (the space around a camera) as far as
         the scene's bounds reach: a dense map's window moves to hold it where it reaches past
         a closed face (`window.MapWindow`: the grid keeps its size, what leaves it is
@@ -157,7 +172,7 @@ class NerfMap:
             self.growths += 1
         return growth
 
-    def needs_cover(self, lo, hi) -> bool:
+    def needs_cover(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         """Whether `cover(lo, hi)` would change the map: cheap, and without the map's lock
         (only the thread that grows the map changes what it reads)."""
         return "bounds_lo" in self.scene and self._grower().needs(lo, hi)
@@ -167,16 +182,16 @@ class NerfMap:
             self.grower = self.field.grower(self)
         return self.grower
 
-    def covers(self, points) -> np.ndarray:
+    def covers(self, points: npt.ArrayLike) -> np.ndarray:
         """(P,) bool: which world points (P, 3) lie inside the map's grid. A map built for a
         large scene covers only what its scan explored (`nerf.build.explored_bounds`);
         outside the grid nothing is known."""
         lo, hi = self.field.bounds()
         p = np.atleast_2d(np.asarray(points, np.float64))
-        return np.all((p >= lo) & (p <= hi), axis=1)
+        return np.asarray(((p >= lo) & (p <= hi)).all(axis=1))
 
     @property
-    def closed_faces(self):
+    def closed_faces(self) -> Optional[np.ndarray]:
         """(3, 2) bools [axis][low, high]: the grid's faces behind which the scene goes on
         (`nerf.window.closed_faces`; none for a map that spans its scene); None without the
         scene's bounds (synthetic fields). Renders read them as walls: unknown is occupied."""
@@ -185,7 +200,7 @@ class NerfMap:
         lo, hi = self.field.bounds()
         return closed_faces(lo, hi, self.scene["bounds_lo"], self.scene["bounds_hi"])
 
-    def use_storage(self, storage: str):
+    def use_storage(self, storage: str) -> None:
         """Renders from `storage` ("dense" or "blocks", `FastRenderConfig.storage`) from the
         next snapshot on (now, if one is held)."""
         with self.lock:
@@ -201,7 +216,7 @@ class NerfMap:
                     )
 
     @property
-    def renderer(self):
+    def renderer(self) -> FastDepthRenderer:
         with self.lock:
             if self._renderer is None:
                 self._renderer = FastDepthRenderer(
@@ -213,7 +228,7 @@ class NerfMap:
                 )
             return self._renderer
 
-    def commit(self):
+    def commit(self) -> None:
         """Publishes the field's current state to the renderer (after training steps)."""
         # Built outside the lock, from the last snapshot: the skip grid is updated over what
         # changed since (the same grid as a rebuild, see `depth_renderer.update_skip_grid`).
@@ -229,30 +244,43 @@ class NerfMap:
             self._renderer = renderer
             self.version += 1
 
-    def observe(self, depths, poses, camera_config, free_depth=0.0):
+    def observe(
+        self,
+        depths: Frames,
+        poses: Frames,
+        camera_config: PinholeCameraConfig,
+        free_depth: float = 0.0,
+    ) -> None:
         """Marks the space that depth frames (N, h, w) seen from poses (N, 4, 4) observed in
         a dense map's `observed` grid (visible to renders after the next `commit`). A map
         without an observed grid starts one from these frames: from then on, only what
         frames observed is free. `free_depth` as in `train.fuse_frames` (no-return pixels).
         (A map on blocks marks what it observes as it fuses, `MapField.keyframe_fusion`.)"""
+        # Only a dense field keeps an observed grid beside it (a map on blocks marks its
+        # bits as it fuses), so the field here is a dense grid: named by its protocol.
         self.observed = observed_from_frames(
-            self.field, depths, poses, camera_config, self.observed, free_depth=free_depth
+            cast(DenseGrid, self.field),
+            depths,
+            poses,
+            camera_config,
+            self.observed,
+            free_depth=free_depth,
         )
 
     @property
-    def calibrated_margin(self):
+    def calibrated_margin(self) -> float:
         """Calibrated upper bound (m) on how much farther the map puts the nearest surface of
         a view than it is (`nerf.calibration`); 0.0 for an uncalibrated map."""
         return float(self.metadata.get(CALIBRATION_KEY, {}).get("margin_m", 0.0))
 
     @property
-    def margin(self):
+    def margin(self) -> float:
         """The margin in effect (m): the online one (`live_margin`, set by `NerfSlam` from
         live frames, `nerf.online_margin`) once there is one, else `calibrated_margin`."""
         return self.calibrated_margin if self.live_margin is None else float(self.live_margin)
 
     @property
-    def blocks_inside_unobserved(self):
+    def blocks_inside_unobserved(self) -> bool:
         """Whether a camera inside unobserved space sees an obstacle at the lens (depth 0).
 
         A ray starting in the solid that unobserved space renders as meets no surface
@@ -261,21 +289,30 @@ class NerfMap:
         blocked (0, "nearer than depth_min"); other maps render as before."""
         return bool(self.metadata.get("exclude_boxes")) and self.observed is not None
 
-    def _blocked(self, renderer, X_WC, group=1):
+    def _blocked(self, renderer: FastDepthRenderer, X_WC: Poses, group: int = 1) -> np.ndarray:
         """(N / group,) bool: views (or rig groups) with a camera inside unobserved space."""
         inside = renderer.cameras_in_solid(X_WC)
-        return inside.reshape(-1, group).any(axis=1)
+        return np.asarray(inside.reshape(-1, group).any(axis=1))
 
-    def render_depth(self, X_WC, camera_config, num_threads=None):
+    def render_depth(
+        self, X_WC: Poses, camera_config: PinholeCameraConfig, num_threads: Optional[int] = None
+    ) -> np.ndarray:
         """(N, 4, 4) poses -> (N, h, w) float32 numpy z-depth (accelerated renderer)."""
         renderer = self.renderer  # One consistent snapshot for the whole batch.
-        depth, _ = renderer.render(X_WC, camera_config, num_threads)
-        depth = depth.detach().cpu().numpy().astype(np.float32)
+        rendered, _ = renderer.render(X_WC, camera_config, num_threads)
+        depth = rendered.detach().cpu().numpy().astype(np.float32)
         if self.blocks_inside_unobserved:
             depth[self._blocked(renderer, X_WC)] = 0.0
         return depth
 
-    def render_min_depth(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
+    def render_min_depth(
+        self,
+        X_WC: Poses,
+        camera_config: PinholeCameraConfig,
+        num_threads: Optional[int] = None,
+        group: int = 1,
+        bound: Optional[npt.ArrayLike] = None,
+    ) -> np.ndarray:
         """(N, 4, 4) poses -> (N,) minimum depth of each image (FastDepthRenderer), equal to
         the minimum of `render_depth`'s images but without rendering them whole; per group of
         `group` poses, and no more than `bound`, as FastDepthRenderer.render_min_depth."""
@@ -285,7 +322,14 @@ class NerfMap:
             mins = np.where(self._blocked(renderer, X_WC, group), 0.0, mins)
         return mins
 
-    def render_min_range(self, X_WC, camera_config, num_threads=None, group=1, bound=None):
+    def render_min_range(
+        self,
+        X_WC: Poses,
+        camera_config: PinholeCameraConfig,
+        num_threads: Optional[int] = None,
+        group: int = 1,
+        bound: Optional[npt.ArrayLike] = None,
+    ) -> np.ndarray:
         """(N, 4, 4) poses -> (N,) minimum range (distance along the ray) of each image
         (FastDepthRenderer.render_min_range; `group` and `bound` as there)."""
         renderer = self.renderer
@@ -295,7 +339,13 @@ class NerfMap:
         return mins
 
     @torch.no_grad()
-    def render_color(self, X_WC, camera_config, num_threads=None, chunk=1 << 16):
+    def render_color(
+        self,
+        X_WC: Poses,
+        camera_config: PinholeCameraConfig,
+        num_threads: Optional[int] = None,
+        chunk: int = 1 << 16,
+    ) -> np.ndarray:
         """(N, 4, 4) poses -> (N, h, w, 3) float32 RGB in [0, 1]: the map's colour at the
         surface each pixel renders (`render_depth`), black where it renders none. For
         display and colour checks; the safety filter never reads it."""
@@ -315,13 +365,13 @@ class NerfMap:
         return out
 
     @torch.no_grad()
-    def density(self, points):
+    def density(self, points: Union[npt.ArrayLike, torch.Tensor]) -> np.ndarray:
         """Density sigma (1/m) at (..., 3) world points (numpy or tensor) -> numpy."""
         p = torch.as_tensor(np.asarray(points), dtype=torch.float32, device=self.device)
         return self.field.query_density(p).cpu().numpy()
 
     @torch.no_grad()
-    def sdf(self, points):
+    def sdf(self, points: Union[npt.ArrayLike, torch.Tensor]) -> np.ndarray:
         """Signed distance (m) at (..., 3) world points -> numpy."""
         p = torch.as_tensor(np.asarray(points), dtype=torch.float32, device=self.device)
         return self.field.query_sdf(p).cpu().numpy()
