@@ -40,18 +40,26 @@ its blocks (`BlockKeyframeFusion`), and it grows past its build by extending the
 """
 
 import dataclasses
-from typing import Callable, ClassVar, Optional
+from typing import Callable, ClassVar, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from nerfcbf_drake.nerf import kernel, sparse_grad
 from nerfcbf_drake.nerf.block_fusion import fuse_blocks
 from nerfcbf_drake.nerf.blocks import BLOCK, FREE, BlockGrid, RenderBlocks
 from nerfcbf_drake.nerf.depth_renderer import BAND_BETAS, SKIP_CAP
-from nerfcbf_drake.nerf.field import ColorDecoder, FieldConfig, field_config_from, sdf_to_density
-from nerfcbf_drake.nerf.map_field import CheckpointMismatch
+from nerfcbf_drake.nerf.field import (
+    ColorDecoder,
+    FieldConfig,
+    NerfMapLike,
+    field_config_from,
+    sdf_to_density,
+)
+from nerfcbf_drake.nerf.map_field import CheckpointMismatch, Config, Growth, RenderSnapshot
 from nerfcbf_drake.nerf.observed import pack_observed, unpack_observed
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig
 
 _CORNERS = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
 # A vertex and its six neighbours (x y z offsets), in the eikonal term's order.
@@ -187,7 +195,8 @@ class BlockSdfField(torch.nn.Module):
         if tuple(self._n.tolist()) != tuple(g.shape) or not torch.equal(self.origin, g.origin):
             self.origin.copy_(g.origin)
             self._n = torch.tensor(list(g.shape), device=g.device)
-            self._slot_blocks = None  # Block indices moved with the origin.
+            # Block indices moved with the origin.
+            self._slot_blocks: Optional[torch.Tensor] = None
         if self.sdf.data_ptr() == g.sdf.data_ptr() and self.sdf.shape[2] == g.allocated:
             return False
         self.sdf = torch.nn.Parameter(
@@ -216,19 +225,19 @@ class BlockSdfField(torch.nn.Module):
         return BlockSdfField(self.grid.snapshot(), self.config, color=False)
 
     @property
-    def device(self):
+    def device(self) -> torch.device:
         return self.sdf.device
 
     @property
-    def grid_shape(self):
+    def grid_shape(self) -> tuple:
         """(nx, ny, nz) vertex counts of the virtual grid."""
         return self.grid.shape
 
-    def bounds(self):
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lo = self.origin.cpu().double().numpy()
         return lo, lo + (self._n.cpu().numpy() - 1) * self.grid.voxel_size
 
-    def _flat_slots(self, ijk):
+    def _flat_slots(self, ijk: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(pool index (...,), allocated (...,)) of (..., 3) vertex indices in the grid: the
         flat index into the (S * 512) pool, and whether the vertex's block is allocated."""
         i, j, k = ijk.unbind(-1)
@@ -237,7 +246,7 @@ class BlockSdfField(torch.nn.Module):
         has = slot >= 0
         return torch.where(has, slot * BLOCK**3 + local, torch.zeros_like(slot)), has
 
-    def _read(self, flat, has, detach=False):
+    def _read(self, flat: torch.Tensor, has: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """Values at pool indices where `has`, +truncation elsewhere; within
         `sparse_grad.collecting` (and unless `detach`), the pool's gradient goes to the sink."""
         t = self.config.truncation
@@ -252,7 +261,9 @@ class BlockSdfField(torch.nn.Module):
             values = self.sdf.reshape(-1)[index]
         return out.index_put((has,), values)
 
-    def _cell_corners(self, points):
+    def _cell_corners(
+        self, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The trilinear stencil of (N, 3) world points: their cells' (N, 8, 3) corner vertex
         indices, the (N, 8) corner weights (differentiable in the points) and (N,) whether
         each point lies inside the grid."""
@@ -268,7 +279,9 @@ class BlockSdfField(torch.nn.Module):
         return corners, w, inside
 
     # -- queries (SdfGridField's) --------------------------------------------------------
-    def _kernel_pool(self, pool, detach):
+    def _kernel_pool(
+        self, pool: torch.Tensor, detach: bool
+    ) -> tuple[Optional[torch.Tensor], Optional[sparse_grad.GradSink]]:
         """(pool or None, sink): the pool as `_PoolLookup` takes it (detached unless its
         gradient goes to this thread's sink), or None where the C kernel cannot do the
         lookup (no kernel, not on the CPU, or a pool gradient wanted without a sink: the
@@ -281,7 +294,7 @@ class BlockSdfField(torch.nn.Module):
             return None, None
         return (pool if wants else pool.detach()), sink
 
-    def query_sdf(self, points, detach_pool=False):
+    def query_sdf(self, points: torch.Tensor, detach_pool: bool = False) -> torch.Tensor:
         """Signed distance (m) at (..., 3) world points -> (...), trilinear; differentiable
         in the points, and in the pool unless `detach_pool` (tracking reads it so)."""
         pool, sink = self._kernel_pool(self.sdf, detach_pool)
@@ -301,7 +314,7 @@ class BlockSdfField(torch.nn.Module):
             return out.reshape(points.shape[:-1]).to(points.dtype)
         return self._query_sdf_torch(points, detach_pool)
 
-    def _query_sdf_torch(self, points, detach_pool=False):
+    def _query_sdf_torch(self, points: torch.Tensor, detach_pool: bool = False) -> torch.Tensor:
         """`query_sdf` in torch ops (any device; the kernel's reference)."""
         shape = points.shape[:-1]
         corners, w, inside = self._cell_corners(points.reshape(-1, 3))
@@ -312,7 +325,7 @@ class BlockSdfField(torch.nn.Module):
         return out.reshape(shape)
 
     @torch.no_grad()
-    def observed_weight(self, points):
+    def observed_weight(self, points: torch.Tensor) -> torch.Tensor:
         """(...) trilinear share of observed vertices around (..., 3) world points: 1 where
         all eight are observed, 0 deep in unknown space and outside the grid (as
         `FastDepthRenderer.observed_weight` reads a dense map's observed grid)."""
@@ -325,10 +338,10 @@ class BlockSdfField(torch.nn.Module):
         out = torch.where(inside, (w * bits).sum(-1), torch.zeros(len(w), device=self.device))
         return out.reshape(shape)
 
-    def query_density(self, points):
+    def query_density(self, points: torch.Tensor) -> torch.Tensor:
         return sdf_to_density(self.query_sdf(points), self.config.beta)
 
-    def query_color(self, points):
+    def query_color(self, points: torch.Tensor) -> torch.Tensor:
         """RGB in [0, 1] at (..., 3) world points -> (..., 3): the decoded trilinear colour
         features (zero at colour vertices outside allocated blocks); a constant grey on a
         geometry-only field."""
@@ -336,7 +349,7 @@ class BlockSdfField(torch.nn.Module):
             return torch.full((*points.shape[:-1], 3), 0.5, device=self.device)
         return self.decoder(self.color_features(points))
 
-    def color_features(self, points):
+    def color_features(self, points: torch.Tensor) -> torch.Tensor:
         """(..., C) trilinear colour features at (..., 3) world points; within
         `sparse_grad.collecting`, the colour pool's gradient goes to the sink."""
         pool, sink = self._kernel_pool(self.color_grid, False)
@@ -357,7 +370,7 @@ class BlockSdfField(torch.nn.Module):
             return out.reshape(*points.shape[:-1], channels)
         return self._color_features_torch(points)
 
-    def _color_features_torch(self, points):
+    def _color_features_torch(self, points: torch.Tensor) -> torch.Tensor:
         """`color_features` in torch ops (any device; the kernel's reference)."""
         shape = points.shape[:-1]
         side, pool = self.color_side, self.color_grid
@@ -388,7 +401,7 @@ class BlockSdfField(torch.nn.Module):
         return (w[..., None] * out).sum(1).reshape(*shape, channels)
 
     @torch.no_grad()
-    def color_from_dense(self, color_grid: torch.Tensor):
+    def color_from_dense(self, color_grid: torch.Tensor) -> None:
         """Fills the colour pool from a dense (1, C, cz, cy, cx) colour feature grid on the
         same origin at this field's colour spacing (`SdfGridField.color_grid` where its
         `color_voxel_size` is `color_voxel_size` here): each allocated block's colour
@@ -413,7 +426,7 @@ class BlockSdfField(torch.nn.Module):
         values = values * inside.to(values.dtype)
         self.color_grid.data.copy_(values.reshape(self.color_grid.shape))
 
-    def random_vertex_indices(self, n, generator):
+    def random_vertex_indices(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """(n, 3) random (i, j, k) vertex indices of allocated blocks, away from the grid's
         faces (the eikonal term's central differences reach one vertex beyond)."""
         cells = torch.randint(
@@ -426,7 +439,9 @@ class BlockSdfField(torch.nn.Module):
         )
         return torch.minimum(ijk.clamp(min=1), self._n - 2)
 
-    def vertex_indices_near(self, points, n, reach, generator):
+    def vertex_indices_near(
+        self, points: torch.Tensor, n: int, reach: int, generator: torch.Generator
+    ) -> torch.Tensor:
         """(n, 3) random (i, j, k) vertex indices within `reach` voxels (per axis) of random
         ones of the (P, 3) world `points`, away from the grid's faces."""
         pick = torch.randint(0, len(points), (n,), device=self.device, generator=generator)
@@ -434,22 +449,20 @@ class BlockSdfField(torch.nn.Module):
         offset = torch.randint(-reach, reach + 1, (n, 3), device=self.device, generator=generator)
         return torch.minimum((base + offset).clamp(min=1), self._n - 2)
 
-    def sdf_at_ijk(self, ijk):
+    def sdf_at_ijk(self, ijk: torch.Tensor) -> torch.Tensor:
         """SDF values at (..., 3) vertex indices (read as `query_sdf` reads vertices)."""
         flat, has = self._flat_slots(ijk)
         return self._read(flat.reshape(-1), has.reshape(-1)).reshape(ijk.shape[:-1])
 
-    def _block_of_slot(self):
+    def _block_of_slot(self) -> torch.Tensor:
         """(S, 3) (bx, by, bz) of each pool slot."""
-        if (
-            getattr(self, "_slot_blocks", None) is None
-            or len(self._slot_blocks) != self.grid.allocated
-        ):
+        blocks: Optional[torch.Tensor] = getattr(self, "_slot_blocks", None)
+        if blocks is None or len(blocks) != self.grid.allocated:
             index = (self.grid.slot >= 0).nonzero()  # (S, 3) (bz, by, bx)
-            out = torch.empty((self.grid.allocated, 3), dtype=torch.int64, device=self.device)
-            out[self.grid.slot[index[:, 0], index[:, 1], index[:, 2]]] = index.flip(-1)
-            self._slot_blocks = out
-        return self._slot_blocks
+            blocks = torch.empty((self.grid.allocated, 3), dtype=torch.int64, device=self.device)
+            blocks[self.grid.slot[index[:, 0], index[:, 1], index[:, 2]]] = index.flip(-1)
+            self._slot_blocks = blocks
+        return blocks
 
     def observed_fraction(self, observed: Optional[torch.Tensor] = None) -> float:
         """Share of the virtual grid's vertices that are observed (free blocks and the
@@ -494,14 +507,22 @@ class BlockSdfField(torch.nn.Module):
         _no_mask_beside(observed)
         return True
 
-    def render_snapshot(self, config, observed, closed_faces, previous, freeze, backend):
+    def render_snapshot(
+        self,
+        config: Config,
+        observed: Optional[torch.Tensor],
+        closed_faces: Optional[np.ndarray],
+        previous: Optional[RenderSnapshot],
+        freeze: bool,
+        backend: Callable[[], str],
+    ) -> "BlockSnapshot":
         """The block snapshot (`BlockSnapshot`); `config.storage` does not apply (a field on
         blocks renders from its blocks)."""
         del config
         _no_mask_beside(observed)
         return BlockSnapshot(self, closed_faces, previous, freeze, backend)
 
-    def check_trainable(self, config) -> None:
+    def check_trainable(self, config: Config) -> None:
         """Refuses map-guided samples (their renderer reads a dense grid) and, on a
         geometry-only field, the colour loss."""
         if config.n_guided:
@@ -516,7 +537,7 @@ class BlockSdfField(torch.nn.Module):
                 f"{config.w_color})"
             )
 
-    def train_config(self, config, online: bool):
+    def train_config(self, config: Config, online: bool) -> Config:
         """No map-guided samples; online (keyframes) also colour only where the blocks hold
         it, and the eikonal term near the batch's surface points, so a step changes only
         blocks near what its rays saw (a commit then rebuilds only those)."""
@@ -529,7 +550,13 @@ class BlockSdfField(torch.nn.Module):
             )
         return config
 
-    def eikonal_values(self, n, generator, near=None, reach=3) -> torch.Tensor:
+    def eikonal_values(
+        self,
+        n: int,
+        generator: torch.Generator,
+        near: Optional[torch.Tensor] = None,
+        reach: int = 3,
+    ) -> torch.Tensor:
         """(7, n) SDF values of n random vertices of allocated blocks (elsewhere the field is
         constant), or within `reach` voxels of the world points `near`, and their six
         neighbours."""
@@ -539,10 +566,12 @@ class BlockSdfField(torch.nn.Module):
             ijk = self.vertex_indices_near(near, n, reach, generator)
         return self.sdf_at_ijk(ijk[None] + _NEIGHBOURS.to(ijk.device)[:, None])
 
-    def grower(self, nerf_map) -> "BlockGrowth":
+    def grower(self, nerf_map: NerfMapLike) -> "BlockGrowth":
         return BlockGrowth(nerf_map)
 
-    def keyframe_fusion(self, nerf_map, prior_weight, max_weight, fuse) -> "BlockKeyframeFusion":
+    def keyframe_fusion(
+        self, nerf_map: NerfMapLike, prior_weight: float, max_weight: float, fuse: bool
+    ) -> "BlockKeyframeFusion":
         """Keyframes always fuse into the blocks (the observed bits live there: `fuse` is
         not an option)."""
         del fuse
@@ -583,7 +612,9 @@ class BlockSdfField(torch.nn.Module):
         }
 
     @classmethod
-    def from_checkpoint(cls, payload: dict, device: str):
+    def from_checkpoint(
+        cls, payload: dict, device: str
+    ) -> tuple["BlockSdfField", Optional[torch.Tensor]]:
         """(field, None) of the entries `checkpoint_state` wrote, on the CPU only."""
         if torch.device(device).type != "cpu":
             raise CheckpointMismatch(
@@ -634,7 +665,7 @@ class BlockSdfField(torch.nn.Module):
         return field, None
 
 
-def _no_mask_beside(observed) -> None:
+def _no_mask_beside(observed: Optional[torch.Tensor]) -> None:
     if observed is not None:
         raise ValueError(
             "a map on sparse blocks keeps its observed bits in the blocks: pass observed=None"
@@ -652,8 +683,16 @@ class BlockSnapshot:
     (`RenderBlocks.from_grid`'s update: the same renders)."""
 
     field_sdf = sdf = skip = sdf_np = skip_np = None  # No dense copy.
+    blocks: RenderBlocks
 
-    def __init__(self, field, closed_faces, previous, freeze, backend):
+    def __init__(
+        self,
+        field: BlockSdfField,
+        closed_faces: Optional[np.ndarray],
+        previous: Optional[RenderSnapshot],
+        freeze: bool,
+        backend: Callable[[], str],
+    ):
         if backend() != "c":
             raise ValueError(
                 "a map on sparse blocks renders with the C kernel only (CPU, "
@@ -667,9 +706,10 @@ class BlockSnapshot:
         self.band = BAND_BETAS * field.config.beta
         self.skip_cells: Optional[int] = None
         before = None
+        # A block field's last snapshot is one of these (`BlockSdfField.render_snapshot`).
         if (
             self.freeze
-            and previous is not None
+            and isinstance(previous, BlockSnapshot)
             and previous.field is field
             and previous.freeze
             and previous.blocks is not None
@@ -687,13 +727,13 @@ class BlockSnapshot:
     def has_observed(self) -> bool:
         return True
 
-    def field_sdf_at(self, points):
+    def field_sdf_at(self, points: torch.Tensor) -> torch.Tensor:
         return self.field_view.query_sdf(points, detach_pool=True)
 
-    def observed_weight(self, points):
+    def observed_weight(self, points: torch.Tensor) -> torch.Tensor:
         return self.field_view.observed_weight(points)
 
-    def cameras_in_solid(self, X_WC):
+    def cameras_in_solid(self, X_WC: np.ndarray) -> np.ndarray:
         fc = self.field.config
         grid = (X_WC[:, :3, 3] - self.origin.cpu().numpy()) / fc.voxel_size
         return self.blocks.sdf_at(grid, fc.truncation) < 0
@@ -718,10 +758,12 @@ class BlockGrowth:
     whole blocks (`BlockGrid.extend`) to the box asked for, as far as the scene's bounds
     reach; allocated blocks keep their slots and the origin moves back by whole blocks."""
 
-    def __init__(self, nerf_map):
+    def __init__(self, nerf_map: NerfMapLike):
         self.map = nerf_map
 
-    def _extension(self, lo, hi):
+    def _extension(
+        self, lo: npt.ArrayLike, hi: npt.ArrayLike
+    ) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """(low, high) whole blocks (x, y, z) the grid grows by to cover lo .. hi within the
         scene's bounds, or None: it covers them (or the map has no scene bounds)."""
         scene = self.map.scene
@@ -748,10 +790,10 @@ class BlockGrowth:
         ).astype(np.int64)
         return (low, high) if low.any() or high.any() else None
 
-    def needs(self, lo, hi) -> bool:
+    def needs(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         return self._extension(lo, hi) is not None
 
-    def cover(self, lo, hi) -> Optional[GridExtension]:
+    def cover(self, lo: np.ndarray, hi: np.ndarray) -> Optional[GridExtension]:
         """Grows the grid to cover the world box lo .. hi within the scene's bounds; what it
         gains is unknown (solid to renders) until a frame observes it. The field follows
         (`BlockSdfField.sync`). None: the grid already covered the box, or the map has no
@@ -771,12 +813,18 @@ class BlockKeyframeFusion:
     field (and so its trainer) follows the grown pool. The build's weights were dropped: each
     observed vertex resumes at `prior_weight`, as on a dense map."""
 
-    def __init__(self, nerf_map, prior_weight: float, max_weight: float):
+    def __init__(self, nerf_map: NerfMapLike, prior_weight: float, max_weight: float):
         self.map = nerf_map
         self.prior_weight = float(prior_weight)
         self.max_weight = float(max_weight)
 
-    def fuse(self, depth, X_WC, camera_config, free_depth) -> None:
+    def fuse(
+        self,
+        depth: np.ndarray,
+        X_WC: np.ndarray,
+        camera_config: PinholeCameraConfig,
+        free_depth: float,
+    ) -> None:
         field = self.map.field
         grid = field.grid
         # Readers must not see the grid change under them: from the first fusion on, every
@@ -798,7 +846,7 @@ class BlockKeyframeFusion:
         if first:
             self.map.commit()
 
-    def assume_free(self, near, start) -> int:
+    def assume_free(self, near: torch.Tensor, start: Sequence[int]) -> int:
         """The unobserved vertices of `near` are written into their blocks (allocated if need
         be) as observed free space at weight 0."""
         field = self.map.field
@@ -822,6 +870,6 @@ class BlockKeyframeFusion:
             field.sync()
         return int(len(ijk))
 
-    def follow(self, growth) -> None:
+    def follow(self, growth: Growth) -> None:
         """Nothing to carry: fusion's weights live in the pool, which growth leaves alone."""
         del growth
