@@ -30,9 +30,14 @@ consistent. A checkpoint saved after a move holds the window only.
 import logging
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import torch
+
+if TYPE_CHECKING:  # Annotations only: the map imports this module through its field.
+    from nerfcbf_drake.nerf.map import NerfMap
 
 BLOCK = 8  # vertices per block edge.
 FREE_TOLERANCE = 0.01  # share of the truncation below it that an archived free block may read.
@@ -56,7 +61,9 @@ class WindowMove:
         return shift_channels(values, self.colour_offset if colour else self.offset, 0.0)
 
 
-def closed_faces(grid_lo, grid_hi, scene_lo, scene_hi):
+def closed_faces(
+    grid_lo: npt.ArrayLike, grid_hi: npt.ArrayLike, scene_lo: npt.ArrayLike, scene_hi: npt.ArrayLike
+) -> np.ndarray:
     """(3, 2) bools [axis][low, high]: the grid faces behind which the scene goes on (its
     bounds reach past them). A grid that spans the scene (a room's map: its bounds plus
     padding) has none."""
@@ -88,14 +95,14 @@ class BlockArchive:
         per_block = BLOCK**3 * (4 * self.channels + 1)
         return len(self.blocks) * per_block + (len(self.blocks) + len(self.free)) * 3 * 8
 
-    def _aligned(self, shape, start):
+    def _aligned(self, shape: npt.ArrayLike, start: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         start = np.asarray(start, np.int64)
         shape = np.asarray(shape, np.int64)
         b0 = np.floor_divide(start, BLOCK)
         b1 = np.floor_divide(start + shape - 1, BLOCK)
         return b0, b1 - b0 + 1
 
-    def _load_aligned(self, b0, nb):
+    def _load_aligned(self, b0: np.ndarray, nb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(values (C, nbz*8, ...), known) of whole blocks b0 .. b0 + nb - 1."""
         nbz, nby, nbx = (int(n) for n in nb)
         values = np.full((self.channels, nbz, BLOCK, nby, BLOCK, nbx, BLOCK), self.fill, np.float32)
@@ -126,7 +133,7 @@ class BlockArchive:
         n = tuple(int(v) * BLOCK for v in nb)
         return values.reshape(self.channels, *n), known.reshape(n)
 
-    def load(self, shape, start):
+    def load(self, shape: Sequence[int], start: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """(values (C, nz, ny, nx) float32, known (nz, ny, nx) bool) of the lattice region of
         `shape` (nz, ny, nx) whose first vertex is `start` (k, j, i): `fill` and unknown
         where the archive holds nothing."""
@@ -136,7 +143,7 @@ class BlockArchive:
         region = tuple(slice(int(o), int(o) + int(n)) for o, n in zip(offset, shape))
         return values[(slice(None),) + region].copy(), known[region].copy()
 
-    def store(self, values, known, start):
+    def store(self, values: npt.ArrayLike, known: npt.ArrayLike, start: npt.ArrayLike) -> None:
         """Keeps a region (values (C, nz, ny, nx), known (nz, ny, nx)) whose first vertex is
         `start` (k, j, i); it replaces what the archive held there."""
         values = np.asarray(values, np.float32)
@@ -160,7 +167,7 @@ class BlockArchive:
             .all(-1)
         )
         any_known, all_known = k_flat.any(-1), k_flat.all(-1)
-        free = all_known & at_fill
+        free = np.asarray(all_known & at_fill)
         for z, y, x in zip(*np.nonzero(any_known)):
             key = (int(b0[0] + z), int(b0[1] + y), int(b0[2] + x))
             if free[z, y, x]:
@@ -171,13 +178,13 @@ class BlockArchive:
                 self.blocks[key] = (vb[:, z, :, y, :, x, :].copy(), kb[z, :, y, :, x, :].copy())
 
 
-def _color_scale(field_config):
+def _color_scale(field_config: Any) -> float:
     """SDF voxels per colour voxel edge of the dense grids (float): colour voxel size / SDF
     voxel size, as the config states it (a block field rounds it, `block_field.color_ratio`)."""
     return field_config.color_voxel_size / field_config.voxel_size
 
 
-def shift_grid(grid, offset, fill):
+def shift_grid(grid: torch.Tensor, offset: Sequence[int] | np.ndarray, fill: float) -> torch.Tensor:
     """A (nz, ny, nx) tensor moved with the window by `offset` (x, y, z) vertices: entry v of
     the result is entry v + offset of `grid`, `fill` where that lies outside it."""
     out = torch.full_like(grid, fill)
@@ -191,7 +198,7 @@ def shift_grid(grid, offset, fill):
     return out
 
 
-def move_step(field_config) -> int:
+def move_step(field_config: Any) -> int:
     """SDF vertices per window move step: whole blocks, and a whole number of colour voxels
     where one exists within four blocks (so the colour grid moves exactly with the SDF)."""
     for blocks in range(1, 5):
@@ -205,7 +212,7 @@ class MapWindow:
     """Moves a `NerfMap`'s dense grids over an unbounded lattice kept in `BlockArchive`s (a
     dense map's `map_field.MapGrowth`)."""
 
-    def __init__(self, nerf_map):
+    def __init__(self, nerf_map: "NerfMap"):
         self.map = nerf_map
         field = nerf_map.field
         fc = field.config
@@ -219,10 +226,10 @@ class MapWindow:
         self.moves = 0
 
     # -- where the window is ---------------------------------------------------------------
-    def _color_start(self, start):
+    def _color_start(self, start: np.ndarray) -> np.ndarray:
         return np.round(start / _color_scale(self.map.field.config)).astype(np.int64)
 
-    def cover(self, lo, hi) -> WindowMove | None:
+    def cover(self, lo: npt.ArrayLike, hi: npt.ArrayLike) -> WindowMove | None:
         """Moves the window so that it holds the world box lo .. hi (`NerfMap.cover`) where
         the box reaches past a closed face: re-centred on the box's centre along those axes
         (`target_offset`, the reach being the box's half-width). Returns the `WindowMove`, or
@@ -230,11 +237,11 @@ class MapWindow:
         offset = self._cover_offset(lo, hi)
         return None if offset is None else self.move(offset)
 
-    def needs(self, lo, hi) -> bool:
+    def needs(self, lo: npt.ArrayLike, hi: npt.ArrayLike) -> bool:
         """Whether `cover` would move the window (reads only the grid's bounds)."""
         return self._cover_offset(lo, hi) is not None
 
-    def _cover_offset(self, lo, hi):
+    def _cover_offset(self, lo: npt.ArrayLike, hi: npt.ArrayLike) -> Optional[np.ndarray]:
         closed = self.map.closed_faces
         if closed is None or not closed.any():
             return None
@@ -242,7 +249,7 @@ class MapWindow:
         offset = self.target_offset(0.5 * (lo + hi), 0.5 * (hi - lo))
         return offset if offset.any() else None
 
-    def target_offset(self, position, reach):
+    def target_offset(self, position: npt.ArrayLike, reach: npt.ArrayLike) -> np.ndarray:
         """(3,) int vertex offset (x, y, z) that re-centres the window on `position` along the
         axes where it is within `reach` (m, one or per axis; at most half the window less a
         step) of a closed face or outside the grid, staying within the scene's bounds (plus
@@ -255,6 +262,7 @@ class MapWindow:
             return np.zeros(3, np.int64)
         lo, hi = field.bounds()
         closed = nerf_map.closed_faces
+        assert closed is not None  # A map with its scene's bounds has its closed faces.
         p = np.asarray(position, np.float64)[:3]
         reach = np.broadcast_to(np.asarray(reach, np.float64), (3,))
         offset = np.zeros(3, np.int64)
@@ -279,12 +287,14 @@ class MapWindow:
             offset[a] = int(steps) * self.step
         return offset
 
-    def _colour_kept(self, sdf, colour_shape):
+    def _colour_kept(self, sdf: torch.Tensor, colour_shape: Sequence[int]) -> torch.Tensor:
         """(cz, cy, cx) bool: the colour vertices worth archiving, those within a colour voxel
         of an observed SDF vertex inside the truncation band (colour is read at surfaces;
         elsewhere its features are training noise, and the archive drops them)."""
         fc = self.map.field.config
-        near = (sdf.abs() < fc.truncation) & self.map.observed.to(sdf.device)
+        observed = self.map.observed
+        assert observed is not None  # `move` gives a map without one its all-observed mask.
+        near = (sdf.abs() < fc.truncation) & observed.to(sdf.device)
         ratio = _color_scale(fc)
         r = int(np.ceil(ratio - 1e-6))
         # Per axis (separable): colour vertex c keeps if an SDF vertex within a colour voxel
@@ -302,7 +312,7 @@ class MapWindow:
 
     # -- moving ----------------------------------------------------------------------------
     @torch.no_grad()
-    def move(self, offset):
+    def move(self, offset: npt.ArrayLike) -> WindowMove:
         """Shifts the window by `offset` (x, y, z) SDF vertices (multiples of `step`): what
         leaves it goes into the archives, what enters comes out of them, the rest moves in
         memory. Updates the field's SDF, colour grid and origin and the map's observed mask
@@ -354,12 +364,14 @@ class MapWindow:
         return WindowMove(offset, colour_offset, entered)
 
 
-def shift_channels(grid, offset, fill):
+def shift_channels(
+    grid: torch.Tensor, offset: Sequence[int] | np.ndarray, fill: float
+) -> torch.Tensor:
     """A (1, C, nz, ny, nx) tensor moved by `offset` as `shift_grid` moves each channel."""
     return torch.stack([shift_grid(g, offset, fill) for g in grid[0]])[None]
 
 
-def _overlap(shape, offset):
+def _overlap(shape: Sequence[int], offset: npt.ArrayLike) -> tuple[slice, ...]:
     """Index (z, y, x slices) of the vertices of a window of `shape` (nz, ny, nx) that the
     window moved by `offset` (x, y, z) still holds, in the moved window's coordinates."""
     out = []
@@ -369,7 +381,7 @@ def _overlap(shape, offset):
     return tuple(out)
 
 
-def _slabs(shape, offset):
+def _slabs(shape: Sequence[int], offset: npt.ArrayLike) -> list[tuple[slice, ...]]:
     """Boxes (z, y, x slices) that together cover the vertices of a window of `shape` not in
     the window moved by `offset` (x, y, z), in the first window's coordinates."""
     remaining = [slice(0, int(n)) for n in shape]
@@ -387,7 +399,13 @@ def _slabs(shape, offset):
     return [box for box in out if all(s.stop > s.start for s in box)]
 
 
-def _move_grid(archive, values, known, start, offset):
+def _move_grid(
+    archive: BlockArchive,
+    values: torch.Tensor,
+    known: torch.Tensor,
+    start: np.ndarray,
+    offset: np.ndarray,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Moves a (C, nz, ny, nx) grid and its (nz, ny, nx) known mask, whose vertex 0 is the
     lattice index `start` (x, y, z), by `offset`: stores what leaves in `archive`, loads what
     enters from it. Returns the moved (values, known) on the grid's device."""
