@@ -12,9 +12,10 @@ import time
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence, Union, cast
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
@@ -38,6 +39,7 @@ from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
 from nerfcbf_drake.nerf.field import BUILT_MAP_BETA, FieldConfig, grid_layout
 from nerfcbf_drake.nerf.map import NerfMap, file_sha256, scene_info
 from nerfcbf_drake.nerf.scan import (
+    ExcludeBox,
     ScanConfig,
     exclude_pixels,
     in_excluded_boxes,
@@ -45,15 +47,18 @@ from nerfcbf_drake.nerf.scan import (
     render_frames,
     scan_camera_config,
 )
-from nerfcbf_drake.nerf.train import FrameSet, MapTrainer, TrainConfig, fuse_frames
-from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.nerf.train import DenseGrid, FrameSet, MapTrainer, TrainConfig, fuse_frames
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig, cbf_camera_config
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
 from nerfcbf_drake.sensing.rig import make_rig
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.scenes.scene import Scene
 
 _log = logging.getLogger(__name__)
 
 
-def build_field_config():
+def build_field_config() -> FieldConfig:
     """The field of a built map: FieldConfig's grid with a sharp beta = 3 mm.
 
     With beta = 1 cm, a pixel ray passing within ~1-2 cm of a silhouette collects a partial
@@ -63,7 +68,7 @@ def build_field_config():
     return FieldConfig(beta=BUILT_MAP_BETA)
 
 
-def build_train_config():
+def build_train_config() -> TrainConfig:
     """Refinement of a built map: TrainConfig plus the opacity loss and map-guided samples.
 
     The opacity loss makes every ray opaque at its observed depth, which thin parts and
@@ -148,7 +153,7 @@ CAMERA_HEADROOM = 0.5  # m of map kept above the robot's cameras, whatever the s
 MIN_FRAMES = 100  # A frame budget below this would not observe a region.
 
 
-def robot_heights(scene):
+def robot_heights(scene: "Scene") -> list[float]:
     """The robot camera's height in this scene (from its start pose), as a list."""
     try:
         from nerfcbf_drake.scenes.scene import default_start_pose
@@ -158,7 +163,9 @@ def robot_heights(scene):
         return []
 
 
-def explored_bounds(scene, poses, sensor_range, heights=()):
+def explored_bounds(
+    scene: "Scene", poses: npt.ArrayLike, sensor_range: float, heights: Sequence[float] = ()
+) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) the map of an exploration scan covers: the scan's viewpoints plus the sensor
     range around them (in the plane), from the floor up to what a level robot camera at
     `heights` can see within that range (`VIEW_HALF_ANGLE`), cut to the scene's bounds.
@@ -179,13 +186,15 @@ def explored_bounds(scene, poses, sensor_range, heights=()):
     return box_lo, box_hi
 
 
-def grid_vertices(lo, hi, field_config):
+def grid_vertices(lo: npt.ArrayLike, hi: npt.ArrayLike, field_config: FieldConfig) -> int:
     """How many SDF vertices an `SdfGridField` over [lo, hi] with this config holds."""
     extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64) + 2 * field_config.padding
     return int(np.prod(np.ceil(extent / field_config.voxel_size) + 1))
 
 
-def explored_field_config(field_config, lo, hi, max_vertices):
+def explored_field_config(
+    field_config: FieldConfig, lo: npt.ArrayLike, hi: npt.ArrayLike, max_vertices: int
+) -> FieldConfig:
     """`field_config`, or where its grid over [lo, hi] would hold more than `max_vertices`,
     the same field at the smallest whole-centimetre voxel that fits, with the colour spacing,
     truncation and padding scaled alike (so each stays the same number of voxels)."""
@@ -207,7 +216,9 @@ def explored_field_config(field_config, lo, hi, max_vertices):
         voxel = round(voxel + 0.01, 2)
 
 
-def plan_build(scene, config, seed=0, progress=True):
+def plan_build(
+    scene: "Scene", config: "BuildConfig", seed: int = 0, progress: bool = True
+) -> tuple[np.ndarray, FieldConfig, tuple[np.ndarray, np.ndarray]]:
     """The scan poses and field config of a build within `config.memory_gib`.
 
     The grid covers `explored_bounds`; it may take half the memory budget (coarser voxels
@@ -248,7 +259,9 @@ def plan_build(scene, config, seed=0, progress=True):
     return poses, field_config, (lo, hi)
 
 
-def _heldout(scene, config, seed):
+def _heldout(
+    scene: "Scene", config: BuildConfig, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, PinholeCameraConfig]:
     """The held-out views: poses, Drake's true depth and colour there (one renderer), and
     the camera."""
     cam = cbf_camera_config()
@@ -259,7 +272,9 @@ def _heldout(scene, config, seed):
     return X, renderer.render_depth(X), renderer.render_color(X), cam
 
 
-def build_map(scene, config=None, seed=0, progress=True):
+def build_map(
+    scene: "Scene", config: Optional[BuildConfig] = None, seed: int = 0, progress: bool = True
+) -> NerfMap:
     """Scans `scene` with Drake and trains a map of it.
 
     Args:
@@ -374,14 +389,22 @@ def build_map(scene, config=None, seed=0, progress=True):
             "threads": torch.get_num_threads(),
         }
     )
-    if boxes:
+    if excluded is not None:  # Exactly when the scan left boxes out.
         nerf_map.metadata["excluded_pixel_fraction"] = float(excluded.mean())
     return nerf_map
 
 
 def _fuse_dense_map(
-    scene, field_config, bounds, depths, poses, scan_cam, config, free_depth, progress
-):
+    scene: "Scene",
+    field_config: FieldConfig,
+    bounds: tuple[np.ndarray, np.ndarray],
+    depths: np.ndarray,
+    poses: np.ndarray,
+    scan_cam: PinholeCameraConfig,
+    config: BuildConfig,
+    free_depth: float,
+    progress: bool,
+) -> NerfMap:
     """A dense map (`BuildConfig.storage = "dense"`): the scan's frames fused into one grid
     over the explored box; the vertices fusion updated are the ones the scan observed."""
     nerf_map = NerfMap.for_scene(scene, field_config, device=config.device, bounds=bounds)
@@ -393,7 +416,7 @@ def _fuse_dense_map(
         ]
     with tqdm(total=len(poses), desc="fuse", disable=not progress) as bar:
         weights = fuse_frames(
-            nerf_map.field,
+            cast(DenseGrid, nerf_map.field),  # `for_scene` makes a dense `SdfGridField`.
             depths,
             poses,
             scan_cam,
@@ -410,14 +433,18 @@ def _fuse_dense_map(
     return nerf_map
 
 
-def _plan_dense(config, lo, hi, budget):
+def _plan_dense(
+    config: BuildConfig, lo: np.ndarray, hi: np.ndarray, budget: float
+) -> tuple[FieldConfig, float]:
     """(FieldConfig, grid bytes) of a dense build: the configured voxel, or the coarsest
     whole centimetre that fits half the budget."""
     field_config = explored_field_config(config.field, lo, hi, int(0.5 * budget / BYTES_PER_VERTEX))
     return field_config, BYTES_PER_VERTEX * grid_vertices(lo, hi, field_config)
 
 
-def _plan_blocks(config, lo, hi, budget):
+def _plan_blocks(
+    config: BuildConfig, lo: np.ndarray, hi: np.ndarray, budget: float
+) -> tuple[FieldConfig, float]:
     """(FieldConfig, grid bytes) of a block build: the configured voxel (memory follows the
     surface), or with `fit_voxel` the dense grid's; the blocks' share of the budget."""
     field_config = (
@@ -429,8 +456,16 @@ def _plan_blocks(config, lo, hi, budget):
 
 
 def _fuse_block_map(
-    scene, field_config, bounds, depths, poses, scan_cam, config, free_depth, progress
-):
+    scene: "Scene",
+    field_config: FieldConfig,
+    bounds: tuple[np.ndarray, np.ndarray],
+    depths: np.ndarray,
+    poses: np.ndarray,
+    scan_cam: PinholeCameraConfig,
+    config: BuildConfig,
+    free_depth: float,
+    progress: bool,
+) -> NerfMap:
     """A map on sparse blocks (`BuildConfig.storage = "blocks"`): the scan's frames fused
     into a `BlockGrid` over the explored box at the configured voxel, its pool the trainable
     SDF of a `BlockSdfField`."""
@@ -487,11 +522,11 @@ def _fuse_block_map(
     return nerf_map
 
 
-def _check_dense_build(config):
+def _check_dense_build(config: BuildConfig) -> None:
     """A dense build does whatever BuildConfig asks."""
 
 
-def _check_block_build(config):
+def _check_block_build(config: BuildConfig) -> None:
     """What a block build cannot do yet, refused before the scan starts."""
     if config.scan.exclude_boxes:
         raise UserError(
@@ -521,15 +556,18 @@ _STORAGES = {
 BUILD_STORAGES = tuple(_STORAGES)  # BuildConfig.storage
 
 
-def unobserve_boxes(nerf_map, boxes):
+def unobserve_boxes(nerf_map: NerfMap, boxes: Sequence[ExcludeBox]) -> None:
     """Marks every vertex of the map's grid inside one of `boxes` unobserved (renders see it
     after the next `commit`)."""
-    points = nerf_map.field.vertex_points().detach().cpu().numpy()
+    # Only a dense map keeps an observed grid (block builds refuse exclude boxes).
+    observed = nerf_map.observed
+    assert observed is not None, "unobserve_boxes: the map has no observed grid"
+    points = cast(DenseGrid, nerf_map.field).vertex_points().detach().cpu().numpy()
     inside = torch.from_numpy(in_excluded_boxes(points, boxes))
-    nerf_map.observed = nerf_map.observed & ~inside.to(nerf_map.observed.device)
+    nerf_map.observed = observed & ~inside.to(observed.device)
 
 
-def check_exclude_boxes(boxes):
+def check_exclude_boxes(boxes: Sequence[ExcludeBox]) -> None:
     """Validates a scan's exclude boxes; raises UserError naming the bad one."""
     for k, box in enumerate(boxes):
         try:
@@ -538,7 +576,12 @@ def check_exclude_boxes(boxes):
             raise UserError(f"scan.exclude_boxes[{k}]: {e}") from None
 
 
-def calibrate_map(nerf_map, scene, config=None, progress=False):
+def calibrate_map(
+    nerf_map: NerfMap,
+    scene: "Scene",
+    config: Optional[BuildConfig] = None,
+    progress: bool = False,
+) -> Optional[dict[str, Any]]:
     """Calibrates the map's min-depth margin at the robot's height (`nerf.calibration`) and,
     with `config.coverage_views`, measures its coverage on fresh views; both go into the
     metadata (`progress`: tqdm bars). Returns the calibration dict."""
@@ -584,12 +627,14 @@ def calibrate_map(nerf_map, scene, config=None, progress=False):
     return calibration
 
 
-def default_cache_dir():
+def default_cache_dir() -> Path:
     """The maps folder of the cache (`nerfcbf_drake.cache`: $NERFCBF_CACHE_DIR/maps)."""
     return cache_root() / "maps"
 
 
-def cached_map_path(scene, cache_dir=None, storage="dense"):
+def cached_map_path(
+    scene: "Scene", cache_dir: Optional[Union[str, Path]] = None, storage: str = "dense"
+) -> Path:
     """Where `ensure_map` keeps the map of a scene: named by its content hash (and, for a
     map on blocks, `BuildConfig.storage`, so the two builds of a scene are kept apart)."""
     digest = file_sha256(scene.path)[:16]
@@ -597,7 +642,14 @@ def cached_map_path(scene, cache_dir=None, storage="dense"):
     return Path(cache_dir or default_cache_dir()) / f"{scene.name}_{digest}{suffix}.pt"
 
 
-def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device="cpu"):
+def ensure_map(
+    scene: "Scene",
+    cache_dir: Optional[Union[str, Path]] = None,
+    config: Optional[BuildConfig] = None,
+    seed: int = 0,
+    progress: bool = True,
+    device: str = "cpu",
+) -> NerfMap:
     """Returns a map of `scene`, building and caching it first if none exists yet.
 
     A cached map that fails validation (corrupt, old version) is rebuilt. The cache folder
@@ -625,11 +677,15 @@ def ensure_map(scene, cache_dir=None, config=None, seed=0, progress=True, device
     if saved is not None:
         return load_map(saved, scene=scene, device=device)
     _log.warning("the built map of scene '%s' lives only in memory for this run", scene.name)
-    nerf_map.field.to(device)
+    field = nerf_map.field
+    assert isinstance(field, torch.nn.Module)  # Every storage is a torch module.
+    field.to(device)
     return nerf_map
 
 
-def save_built_map(nerf_map, path):
+def save_built_map(
+    nerf_map: NerfMap, path: Union[str, Path]
+) -> tuple[Optional[Path], Optional[Exception]]:
     """Saves a map that took minutes to build at `path`, or where that fails (a full disk)
     in the temporary directory, with a warning naming the file. Returns (where it was saved,
     None if nowhere; the error that stopped the save at `path`, or None)."""
