@@ -26,16 +26,28 @@ the violation rate actually achieved on fresh views (another seed).
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Optional, Sequence, Tuple, Union
 
 import numpy as np
+import numpy.typing as npt
 from tqdm import tqdm
 
-from nerfcbf_drake.nerf.map import CALIBRATION_KEY
+from nerfcbf_drake.nerf.map import CALIBRATION_KEY, NerfMap
 from nerfcbf_drake.nerf.scan import ScanConfig, plan_viewpoints, point_triangle_distance
 from nerfcbf_drake.safety.barrier import min_depth
-from nerfcbf_drake.sensing.camera import cbf_camera_config, planar_poses_to_X_WC
+from nerfcbf_drake.sensing.camera import (
+    PinholeCameraConfig,
+    cbf_camera_config,
+    planar_poses_to_X_WC,
+)
 from nerfcbf_drake.sensing.drake_render import SceneRenderer
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.scenes.scene import Scene
+    from nerfcbf_drake.sensing.rig import CameraRig
+
+# A seed for numpy's default_rng: one int, or several (a seed and a draw index).
+Seed = Union[int, Sequence[int]]
 
 DEFAULT_DELTA = 0.01
 DEFAULT_CONFIDENCE = 0.95  # Probability over calibration sets that the map's risk is <= delta.
@@ -44,7 +56,14 @@ CALIBRATION_SEED = 2024  # Seeds of the calibration views and the fresh coverage
 COVERAGE_SEED = 4048
 
 
-def query_poses(scene, n, height, seed, config=None, min_clearance=0.05):
+def query_poses(
+    scene: "Scene",
+    n: int,
+    height: float,
+    seed: Seed,
+    config: Optional[ScanConfig] = None,
+    min_clearance: float = 0.05,
+) -> np.ndarray:
     """n level camera poses (n, 4, 4) at `height`, like the filter's candidate poses.
 
     Positions: a free viewpoint of the scan grid at that height plus a uniform offset of up
@@ -71,8 +90,14 @@ def query_poses(scene, n, height, seed, config=None, min_clearance=0.05):
 
 
 def min_depth_scores(
-    nerf_map, scene, X_WC, camera_config=None, batch=200, progress=False, desc="min-depth scores"
-):
+    nerf_map: NerfMap,
+    scene: "Scene",
+    X_WC: np.ndarray,
+    camera_config: Optional[PinholeCameraConfig] = None,
+    batch: int = 200,
+    progress: bool = False,
+    desc: str = "min-depth scores",
+) -> np.ndarray:
     """Signed min-depth errors (n,): the map's min depth (as the filter queries it, before any
     margin) minus the true one (Drake), both with the barrier's pixel rules (`progress`: a
     tqdm bar named `desc`)."""
@@ -89,7 +114,7 @@ def min_depth_scores(
     return np.concatenate(scores)
 
 
-def conformal_rank(n, delta, confidence=DEFAULT_CONFIDENCE):
+def conformal_rank(n: int, delta: float, confidence: Optional[float] = DEFAULT_CONFIDENCE) -> int:
     """The rank k (1-based) of the calibration score that bounds a fresh view's score.
 
     confidence None: the marginal split-conformal rank ceil((n + 1)(1 - delta)). Otherwise the
@@ -108,14 +133,16 @@ def conformal_rank(n, delta, confidence=DEFAULT_CONFIDENCE):
     return int(ks[ok[0]]) if len(ok) else n + 1
 
 
-def conformal_upper_bound(scores, delta, confidence=DEFAULT_CONFIDENCE):
+def conformal_upper_bound(
+    scores: npt.ArrayLike, delta: float, confidence: Optional[float] = DEFAULT_CONFIDENCE
+) -> float:
     """The `conformal_rank`-th smallest score (+inf if that rank exceeds n)."""
     scores = np.sort(np.asarray(scores, np.float64))
     k = conformal_rank(len(scores), delta, confidence)
     return float(scores[k - 1]) if k <= len(scores) else float("inf")
 
 
-def _score_stats(scores):
+def _score_stats(scores: np.ndarray) -> dict[str, float]:
     return {
         f"score_{name}_m": float(np.percentile(scores, q))
         for name, q in (("p50", 50), ("p95", 95), ("p99", 99), ("max", 100))
@@ -123,17 +150,17 @@ def _score_stats(scores):
 
 
 def calibrate_margin(
-    nerf_map,
-    scene,
-    height,
-    delta=DEFAULT_DELTA,
-    n_views=DEFAULT_VIEWS,
-    seed=CALIBRATION_SEED,
-    min_clearance=0.05,
-    confidence=DEFAULT_CONFIDENCE,
-    progress=False,
-    scan=None,
-):
+    nerf_map: NerfMap,
+    scene: "Scene",
+    height: float,
+    delta: float = DEFAULT_DELTA,
+    n_views: int = DEFAULT_VIEWS,
+    seed: Seed = CALIBRATION_SEED,
+    min_clearance: float = 0.05,
+    confidence: Optional[float] = DEFAULT_CONFIDENCE,
+    progress: bool = False,
+    scan: Optional[ScanConfig] = None,
+) -> dict[str, Any]:
     """Calibrates the map's margin on n_views query-like views; stores it in the metadata
     (`progress`: show a tqdm bar). `scan` is the ScanConfig the map was built with: the views
     lie in the region it explored (its radius), not beyond the map.
@@ -161,16 +188,16 @@ def calibrate_margin(
 
 
 def coverage(
-    nerf_map,
-    scene,
-    height,
-    n_views=DEFAULT_VIEWS,
-    seed=COVERAGE_SEED,
-    min_clearance=0.05,
-    margin=None,
-    progress=False,
-    scan=None,
-):
+    nerf_map: NerfMap,
+    scene: "Scene",
+    height: float,
+    n_views: int = DEFAULT_VIEWS,
+    seed: Seed = COVERAGE_SEED,
+    min_clearance: float = 0.05,
+    margin: Optional[float] = None,
+    progress: bool = False,
+    scan: Optional[ScanConfig] = None,
+) -> dict[str, Any]:
     """Violation rate of the margin on fresh views: the fraction whose score exceeds it
     (`progress`: show a tqdm bar; `scan` as in `calibrate_margin`)."""
     margin = nerf_map.calibrated_margin if margin is None else margin
@@ -264,10 +291,10 @@ class MarginTable:
         lows = np.r_[e[1:] - m[1:], np.inf]
         return np.minimum.accumulate(lows[::-1])[::-1]
 
-    def bins(self, raw) -> np.ndarray:
+    def bins(self, raw: npt.ArrayLike) -> np.ndarray:
         return np.clip(np.searchsorted(self.edges, raw, side="right") - 1, 0, len(self.edges) - 1)
 
-    def apply(self, raw, depth_max: float) -> np.ndarray:
+    def apply(self, raw: npt.ArrayLike, depth_max: float) -> np.ndarray:
         """G(raw), floored at 0, where raw < depth_max; the rest (and NaN) unchanged. In
         float64, so that `raw_bound`'s guarantee holds exactly."""
         raw = np.asarray(raw, dtype=np.float64)
@@ -278,7 +305,7 @@ class MarginTable:
         )
         return np.where(raw < depth_max, corrected, raw)
 
-    def raw_bound(self, upper) -> np.ndarray:
+    def raw_bound(self, upper: npt.ArrayLike) -> np.ndarray:
         """The least raw value b with G(p) >= upper for every p >= b (elementwise, to the
         float64 rounding of G, checked): a query told that raw minima beyond b do not
         matter returns min(upper, G(min)) exactly."""
@@ -307,7 +334,7 @@ def _planar(X_WC: np.ndarray) -> np.ndarray:
     return np.c_[X_WC[:, :3, 3], np.arctan2(forward[:, 1], forward[:, 0])]
 
 
-def _rig_minima(nerf_map, X: np.ndarray, rig) -> np.ndarray:
+def _rig_minima(nerf_map: NerfMap, X: np.ndarray, rig: "CameraRig") -> np.ndarray:
     """(N,) the map's raw minimum over each pose's rig cameras X (N, K, 4, 4), in the rig's
     metric, as the filter queries it (before any margin), at most depth_max."""
     n, k = X.shape[:2]
@@ -316,7 +343,9 @@ def _rig_minima(nerf_map, X: np.ndarray, rig) -> np.ndarray:
     return np.minimum(np.asarray(raw, np.float64), rig.camera.depth_max)
 
 
-def _true_rig_minima(renderer, X: np.ndarray, rig, batch: int = 50) -> np.ndarray:
+def _true_rig_minima(
+    renderer: SceneRenderer, X: np.ndarray, rig: "CameraRig", batch: int = 50
+) -> np.ndarray:
     from nerfcbf_drake.sensing.rig import range_factors
 
     n, k = X.shape[:2]
@@ -330,18 +359,18 @@ def _true_rig_minima(renderer, X: np.ndarray, rig, batch: int = 50) -> np.ndarra
 
 
 def binned_views(
-    nerf_map,
-    scene,
-    height,
-    rig,
-    per_bin,
-    seed,
-    edges=RANGE_BIN_EDGES,
-    min_clearance=0.05,
-    scan=None,
-    max_draws=None,
-    chunk=2000,
-):
+    nerf_map: NerfMap,
+    scene: "Scene",
+    height: float,
+    rig: "CameraRig",
+    per_bin: int,
+    seed: int,
+    edges: Sequence[float] = RANGE_BIN_EDGES,
+    min_clearance: float = 0.05,
+    scan: Optional[ScanConfig] = None,
+    max_draws: Optional[int] = None,
+    chunk: int = 2000,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Query-like views (`query_poses`) drawn until each bin of the map's raw rig minimum
     holds `per_bin` (or `max_draws`, default 20 x per_bin, are spent): (X (n, K, 4, 4), raw
     (n,), bin (n,)). Keeping the first `per_bin` of each bin keeps each bin's views an i.i.d.
@@ -366,7 +395,13 @@ def binned_views(
     return np.concatenate(kept_X), np.concatenate(kept_raw), np.concatenate(kept_bin)
 
 
-def _bin_bounds(scores, bins, n_bins, delta, confidence):
+def _bin_bounds(
+    scores: np.ndarray,
+    bins: np.ndarray,
+    n_bins: int,
+    delta: float,
+    confidence: Optional[float],
+) -> tuple[np.ndarray, np.ndarray]:
     """(bounds, views) per bin: the conformal bound of each bin's scores; a bin with too few
     views for the rank is pooled with the bins above it until the pool has enough."""
     bounds, views = np.full(n_bins, np.inf), np.zeros(n_bins, int)
@@ -385,21 +420,21 @@ def _bin_bounds(scores, bins, n_bins, delta, confidence):
 
 
 def calibrate_margin_table(
-    nerf_map,
-    scene,
-    height,
-    rig,
-    delta=DEFAULT_DELTA,
-    views_per_bin=DEFAULT_VIEWS,
-    seed=CALIBRATION_SEED,
-    edges=RANGE_BIN_EDGES,
-    min_clearance=0.05,
-    confidence=DEFAULT_CONFIDENCE,
-    scan=None,
-    coverage_views=COVERAGE_VIEWS_PER_BIN,
-    coverage_seed=COVERAGE_SEED,
-    draws_per_view=20,
-):
+    nerf_map: NerfMap,
+    scene: "Scene",
+    height: float,
+    rig: "CameraRig",
+    delta: float = DEFAULT_DELTA,
+    views_per_bin: int = DEFAULT_VIEWS,
+    seed: int = CALIBRATION_SEED,
+    edges: Sequence[float] = RANGE_BIN_EDGES,
+    min_clearance: float = 0.05,
+    confidence: Optional[float] = DEFAULT_CONFIDENCE,
+    scan: Optional[ScanConfig] = None,
+    coverage_views: int = COVERAGE_VIEWS_PER_BIN,
+    coverage_seed: int = COVERAGE_SEED,
+    draws_per_view: int = 20,
+) -> dict[str, Any]:
     """A `MarginTable` for `rig`'s barrier queries (its metric, the minimum over its cameras)
     calibrated per bin of the raw minimum on `views_per_bin` query-like views each (split
     conformal per bin: Mondrian, the bins set by the map's prediction alone), and its
@@ -467,7 +502,7 @@ def calibrate_margin_table(
     return entry
 
 
-def margin_table(nerf_map, metric: str, shape) -> Optional[MarginTable]:
+def margin_table(nerf_map: NerfMap, metric: str, shape: Sequence[int]) -> Optional[MarginTable]:
     """The map's calibrated table for these queries, or None (then one margin applies)."""
     entry = (
         nerf_map.metadata.get(CALIBRATION_KEY, {}).get(TABLES_KEY, {}).get(table_key(metric, shape))
