@@ -37,6 +37,7 @@ import io
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Optional, Union
 
 import numpy as np
 import torch
@@ -46,6 +47,9 @@ from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.map import NerfMap, scene_info
 from nerfcbf_drake.nerf.map_field import CheckpointMismatch
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.scenes.scene import Scene
 
 LOGGER = logging.getLogger(__name__)
 FORMAT_NAME = "nerfcbf_drake.nerf_map"
@@ -57,7 +61,7 @@ class MapCheckpointError(UserError, RuntimeError):
     """A map checkpoint cannot be used (corrupt, wrong version, or for another scene)."""
 
 
-def _checksum(payload):
+def _checksum(payload: dict[str, Any]) -> str:
     """SHA-256 over the tensors' bytes and the canonical JSON of every other entry."""
     h = hashlib.sha256()
     state_dict = payload["state_dict"]
@@ -77,7 +81,7 @@ def _checksum(payload):
 FIELD_TYPES = {cls.storage: cls for cls in (SdfGridField, BlockSdfField)}
 
 
-def save_map(nerf_map, path):
+def save_map(nerf_map: NerfMap, path: Union[str, Path]) -> Path:
     """Writes `nerf_map` to `path` (atomically: a crash never leaves half a checkpoint)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -93,7 +97,7 @@ def save_map(nerf_map, path):
     return _write(payload, path)
 
 
-def _write(payload, path):
+def _write(payload: dict[str, Any], path: Path) -> Path:
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     tmp = path.with_name(path.name + ".tmp")
@@ -108,7 +112,7 @@ def _write(payload, path):
     return path
 
 
-def read_payload(path):
+def read_payload(path: Union[str, Path]) -> dict[str, Any]:
     """The raw dict a checkpoint holds (compressed or not), unvalidated: for tools and tests
     that inspect or edit a file; `load_map` is the way to use one."""
     data = Path(path).read_bytes()
@@ -117,7 +121,7 @@ def read_payload(path):
     return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
 
 
-def _read(path):
+def _read(path: Union[str, Path]) -> dict[str, Any]:
     path = Path(path)
     if path.is_dir():
         raise MapCheckpointError(f"map checkpoint {path} is a directory, not a checkpoint file")
@@ -157,7 +161,7 @@ def _read(path):
     return payload
 
 
-def _bounds_overlap(have, want):
+def _bounds_overlap(have: dict[str, Any], want: dict[str, Any]) -> bool:
     """Whether two axis-aligned boxes share a volume (touching faces do not count)."""
     try:
         lo = np.maximum(np.asarray(have["bounds_lo"], float), np.asarray(want["bounds_lo"], float))
@@ -167,7 +171,7 @@ def _bounds_overlap(have, want):
     return lo.shape == (3,) and bool(np.all(hi > lo))
 
 
-def _check_scene(payload, scene, path):
+def _check_scene(payload: dict[str, Any], scene: Optional["Scene"], path: Union[str, Path]) -> None:
     """A map built for another version of the scene (another file hash or bounds) is used with a
     WARNING naming both: the world changes after mapping (a box put down), and the staleness
     monitor and the live observation deal with it. Only a map whose bounds do not overlap the
@@ -202,7 +206,9 @@ def _check_scene(payload, scene, path):
     )
 
 
-def load_map(path, scene=None, device="cpu"):
+def load_map(
+    path: Union[str, Path], scene: Optional["Scene"] = None, device: str = "cpu"
+) -> NerfMap:
     """Loads and validates a map checkpoint.
 
     Args:
@@ -238,7 +244,7 @@ def load_map(path, scene=None, device="cpu"):
     )
 
 
-def read_metadata(path):
+def read_metadata(path: Union[str, Path]) -> tuple[dict[str, Any], dict[str, Any]]:
     """(scene, metadata) dicts of a checkpoint, validated for format and version."""
     payload = _read(path)
     return payload.get("scene", {}), payload.get("metadata", {})
