@@ -14,6 +14,8 @@ Public API:
 - `NerfPredictor`: NSPredict (tracking and online mapping are `nerfcbf_drake.slam`).
 """
 
+from typing import Any
+
 from nerfcbf_drake.nerf.block_field import BlockSdfField
 from nerfcbf_drake.nerf.blocks import BlockGrid
 from nerfcbf_drake.nerf.checkpoint import MapCheckpointError, load_map, save_map
@@ -45,14 +47,14 @@ __all__ = [
 ]
 
 
-def build_map(*args, **kwargs):
+def build_map(*args: Any, **kwargs: Any) -> NerfMap:
     """See nerfcbf_drake.nerf.build.build_map (imported lazily: it pulls in Drake rendering)."""
     from nerfcbf_drake.nerf.build import build_map as _build
 
     return _build(*args, **kwargs)
 
 
-def ensure_map(*args, **kwargs):
+def ensure_map(*args: Any, **kwargs: Any) -> NerfMap:
     """See nerfcbf_drake.nerf.build.ensure_map."""
     from nerfcbf_drake.nerf.build import ensure_map as _ensure
 

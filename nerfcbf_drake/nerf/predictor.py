@@ -1,10 +1,19 @@
 """NSPredict: the NeRF map behind the `ObservationPredictor` interface."""
 
+from pathlib import Path
+from typing import TYPE_CHECKING, Optional, Union
+
 import numpy as np
+import numpy.typing as npt
 
 from nerfcbf_drake.safety.predictors import ObservationPredictor
-from nerfcbf_drake.sensing.camera import cbf_camera_config
+from nerfcbf_drake.sensing.camera import PinholeCameraConfig, cbf_camera_config
 from nerfcbf_drake.sensing.rig import range_factors
+
+if TYPE_CHECKING:  # Annotations only.
+    from nerfcbf_drake.nerf.calibration import MarginTable
+    from nerfcbf_drake.nerf.map import NerfMap
+    from nerfcbf_drake.scenes.scene import Scene
 
 
 class NerfPredictor(ObservationPredictor):
@@ -29,7 +38,13 @@ class NerfPredictor(ObservationPredictor):
     keep the one margin (scaled by the longest ray on range).
     """
 
-    def __init__(self, nerf_map, camera_config=None, num_threads=None, margin=None):
+    def __init__(
+        self,
+        nerf_map: "NerfMap",
+        camera_config: Optional[PinholeCameraConfig] = None,
+        num_threads: Optional[int] = None,
+        margin: Optional[float] = None,
+    ):
         """Args:
         nerf_map: NerfMap (online mapping, `NerfSlam`, updates the same object; renders
             read its last committed snapshot).
@@ -46,18 +61,24 @@ class NerfPredictor(ObservationPredictor):
         self.num_threads = num_threads
 
     @classmethod
-    def from_checkpoint(cls, path, scene=None, camera_config=None, device="cpu"):
+    def from_checkpoint(
+        cls,
+        path: Union[str, Path],
+        scene: Optional["Scene"] = None,
+        camera_config: Optional[PinholeCameraConfig] = None,
+        device: str = "cpu",
+    ) -> "NerfPredictor":
         """A predictor on a saved map (validated against `scene` when given)."""
         from nerfcbf_drake.nerf.checkpoint import load_map
 
         return cls(load_map(path, scene=scene, device=device), camera_config)
 
     @property
-    def margin(self):
+    def margin(self) -> float:
         """Meters taken off each predicted depth (the map's calibrated margin by default)."""
         return self.map.margin if self._margin is None else self._margin
 
-    def margin_table(self, metric):
+    def margin_table(self, metric: str) -> Optional["MarginTable"]:
         """The map's `calibration.MarginTable` for `metric` minima of this camera, raised by
         the online margin's rise; None with an explicit margin or without a table."""
         if self._margin is not None:
@@ -69,7 +90,9 @@ class NerfPredictor(ObservationPredictor):
             return None
         return table.shifted(self.map.margin - self.map.calibrated_margin)
 
-    def _with_margin(self, depth, scale=1.0, margin=None):
+    def _with_margin(
+        self, depth: np.ndarray, scale: float = 1.0, margin: Optional[float] = None
+    ) -> np.ndarray:
         """depth - scale * margin (or the given `margin`), floored at 0, where
         depth < depth_max; the rest unchanged (a non-decreasing map, so the minimum of an
         image commutes with it)."""
@@ -80,7 +103,7 @@ class NerfPredictor(ObservationPredictor):
         return np.where(in_range, np.maximum(depth - margin, 0.0), depth).astype(depth.dtype)
 
     @staticmethod
-    def _poses(X_WC):
+    def _poses(X_WC: npt.ArrayLike) -> np.ndarray:
         X = np.asarray(X_WC, dtype=np.float64)
         if X.shape == (4, 4):
             X = X[None]
@@ -88,7 +111,7 @@ class NerfPredictor(ObservationPredictor):
             raise ValueError(f"camera poses must have shape (N, 4, 4), got {X.shape}")
         return X
 
-    def predict_depth(self, X_WC):
+    def predict_depth(self, X_WC: npt.ArrayLike) -> np.ndarray:
         """(N, 4, 4) camera poses -> (N, h, w) float32 depth images, each pixel corrected as
         `predict_min_depth` corrects a minimum (the map's z-depth table where it has one; it
         is non-decreasing, so the minimum of an image is `predict_min_depth`'s value)."""
@@ -101,7 +124,9 @@ class NerfPredictor(ObservationPredictor):
             return table.apply(raw, self.camera_config.depth_max).astype(np.float32)
         return self._with_margin(raw)
 
-    def predict_min_depth(self, X_WC, max_invalid_fraction=0.5):
+    def predict_min_depth(
+        self, X_WC: npt.ArrayLike, max_invalid_fraction: float = 0.5
+    ) -> np.ndarray:
         """(N,) minimum depth of each predicted image, without rendering the images whole
         (`FastDepthRenderer.render_min_depth`; equal to the minimum of `predict_depth`).
         Rendered images have no NaN pixels, so `max_invalid_fraction` never applies."""
@@ -114,7 +139,9 @@ class NerfPredictor(ObservationPredictor):
             return table.apply(raw, self.camera_config.depth_max)
         return self._with_margin(raw)
 
-    def predict_min_range(self, X_WC, max_invalid_fraction=0.5):
+    def predict_min_range(
+        self, X_WC: npt.ArrayLike, max_invalid_fraction: float = 0.5
+    ) -> np.ndarray:
         """(N,) minimum range (distance along the ray) of each predicted image, without
         rendering the images whole (`FastDepthRenderer.render_min_range`). The map's range
         table applies where it has one; else the margin, calibrated on z-depth, is scaled by
@@ -128,7 +155,14 @@ class NerfPredictor(ObservationPredictor):
             return table.apply(raw, self.camera_config.depth_max)
         return self._with_margin(raw, float(np.max(range_factors(self.camera_config))))
 
-    def predict_group_min(self, X_WC, group, use_range, upper=None, max_invalid_fraction=0.5):
+    def predict_group_min(
+        self,
+        X_WC: npt.ArrayLike,
+        group: int,
+        use_range: bool,
+        upper: Optional[np.ndarray] = None,
+        max_invalid_fraction: float = 0.5,
+    ) -> np.ndarray:
         """`ObservationPredictor.predict_group_min` in one kernel search per group: the
         group's cameras share one best-so-far, which starts from `upper` (plus the margin,
         rounded up to float32, so that the margin-reduced result is min(upper, the minimum)
