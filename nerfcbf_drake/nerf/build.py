@@ -292,7 +292,6 @@ def build_map(
         _STORAGES[config.storage].check(config)
     start = time.perf_counter()
     torch.manual_seed(seed)
-    budget_s = 60.0 * config.minutes
 
     poses, field_config, (lo, hi) = plan_build(scene, config, seed, progress)
     if progress and field_config is not config.field:
@@ -302,28 +301,18 @@ def build_map(
             f"half of memory_gib {config.memory_gib})"
         )
     scan_cam = scan_camera_config(config.scan)
-    with tqdm(total=len(poses), desc="scan (Drake render)", disable=not progress) as bar:
-        depths, colors = render_frames(SceneRenderer(scene, scan_cam), poses, progress=bar)
-    boxes = config.scan.exclude_boxes
-    excluded = None
-    if boxes:
-        # Regions left out of the map: the rays entering them are no data (never fused,
-        # never trained, colour included), as if the robot had never looked there.
-        excluded = exclude_pixels(depths, poses, scan_cam, boxes)
-        depths[excluded] = 0.0
+    depths, colors, excluded = _scan(scene, config, poses, scan_cam, progress)
     t_scan = time.perf_counter() - start
 
-    cropped = not (np.array_equal(lo, scene.bounds[0]) and np.array_equal(hi, scene.bounds[1]))
-    free_no_return = cropped if config.free_no_return is None else config.free_no_return
-    free_depth = scan_cam.depth_max - field_config.truncation if free_no_return else 0.0
-    nerf_map = _STORAGES[config.storage].fuse(
-        scene, field_config, (lo, hi), depths, poses, scan_cam, config, free_depth, progress
+    nerf_map, free_no_return = _fuse(
+        scene, config, field_config, (lo, hi), depths, poses, scan_cam, progress
     )
     # Colour as configured; no map-guided samples where the field refuses them (on blocks).
     train_config = nerf_map.field.train_config(config.train, online=False)
     t_fuse = time.perf_counter() - start - t_scan
 
-    X_held, true_held, true_held_color, cam = _heldout(scene, config, seed)
+    heldout = _heldout(scene, config, seed)
+    X_held, true_held, true_held_color, cam = heldout
     nerf_map.commit()
     history = [
         {"iteration": 0, **depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)}
@@ -331,30 +320,10 @@ def build_map(
     frames = FrameSet(depths, colors, poses, scan_cam, device=config.device, excluded=excluded)
     trainer = MapTrainer(nerf_map.field, train_config, seed=seed)
     # Leave time for the final check and saving.
-    deadline = start + budget_s - 15.0
-    iteration = 0
-    # Refinement runs many small ops; on a loaded 2-core machine OpenMP barriers across two
-    # threads cost more than they gain, hence the option to train single-threaded.
-    saved_threads = torch.get_num_threads()
-    if config.train_threads:
-        torch.set_num_threads(config.train_threads)
-    t_refine0, t_checks = time.perf_counter(), 0.0
-    with tqdm(total=config.max_iterations, desc="refine", disable=not progress) as bar:
-        while iteration < config.max_iterations and time.perf_counter() < deadline:
-            losses = trainer.step(frames)
-            iteration += 1
-            bar.update(1)
-            if iteration % config.eval_every == 0:
-                t_check = time.perf_counter()
-                nerf_map.commit()
-                m = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
-                history.append({"iteration": iteration, **m})
-                bar.set_postfix(
-                    loss=f"{losses['loss']:.4f}", heldout_l1_cm=f"{100 * m['depth_l1']:.2f}"
-                )
-                t_checks += time.perf_counter() - t_check
-    t_refine = time.perf_counter() - t_refine0 - t_checks
-    torch.set_num_threads(saved_threads)
+    deadline = start + 60.0 * config.minutes - 15.0
+    iteration, t_refine, t_checks = _refine(
+        nerf_map, trainer, frames, config, deadline, heldout, history, progress
+    )
     nerf_map.commit()
     final = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
     history.append({"iteration": iteration, **final})
@@ -379,12 +348,7 @@ def build_map(
             "time_calibration_s": round(t_calibration, 2),
             "observed_fraction": nerf_map.observed_fraction(),
             "time_total_s": round(time.perf_counter() - start, 2),
-            "heldout_depth_l1_m": final["depth_l1"],
-            "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
-            "heldout_color_l1": colour["color_l1"],
-            "heldout_color_psnr_db": colour["color_psnr_db"],
-            "heldout_color_l1_grey": colour["color_l1_grey"],
-            "heldout_history": history,
+            **_heldout_metadata(final, colour, history),
             "torch_version": str(torch.__version__),
             "threads": torch.get_num_threads(),
         }
@@ -392,6 +356,104 @@ def build_map(
     if excluded is not None:  # Exactly when the scan left boxes out.
         nerf_map.metadata["excluded_pixel_fraction"] = float(excluded.mean())
     return nerf_map
+
+
+def _scan(
+    scene: "Scene",
+    config: BuildConfig,
+    poses: np.ndarray,
+    scan_cam: PinholeCameraConfig,
+    progress: bool,
+) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
+    """The scan's frames rendered by Drake: (depths, colours, the excluded pixels or None
+    without exclude boxes). Excluded pixels read depth 0 (no data)."""
+    with tqdm(total=len(poses), desc="scan (Drake render)", disable=not progress) as bar:
+        depths, colors = render_frames(SceneRenderer(scene, scan_cam), poses, progress=bar)
+    boxes = config.scan.exclude_boxes
+    excluded = None
+    if boxes:
+        # Regions left out of the map: the rays entering them are no data (never fused,
+        # never trained, colour included), as if the robot had never looked there.
+        excluded = exclude_pixels(depths, poses, scan_cam, boxes)
+        depths[excluded] = 0.0
+    return depths, colors, excluded
+
+
+def _fuse(
+    scene: "Scene",
+    config: BuildConfig,
+    field_config: FieldConfig,
+    bounds: tuple[np.ndarray, np.ndarray],
+    depths: np.ndarray,
+    poses: np.ndarray,
+    scan_cam: PinholeCameraConfig,
+    progress: bool,
+) -> tuple[NerfMap, bool]:
+    """The scan's frames fused into a new map of `config.storage` over `bounds`, and whether
+    pixels with no return counted as free space up to depth_max (`BuildConfig.free_no_return`;
+    by default where the grid is cut out of a larger scene)."""
+    lo, hi = bounds
+    cropped = not (np.array_equal(lo, scene.bounds[0]) and np.array_equal(hi, scene.bounds[1]))
+    free_no_return = cropped if config.free_no_return is None else config.free_no_return
+    free_depth = scan_cam.depth_max - field_config.truncation if free_no_return else 0.0
+    nerf_map = _STORAGES[config.storage].fuse(
+        scene, field_config, bounds, depths, poses, scan_cam, config, free_depth, progress
+    )
+    return nerf_map, free_no_return
+
+
+def _refine(
+    nerf_map: NerfMap,
+    trainer: MapTrainer,
+    frames: FrameSet,
+    config: BuildConfig,
+    deadline: float,
+    heldout: tuple[np.ndarray, np.ndarray, np.ndarray, PinholeCameraConfig],
+    history: list[dict[str, Any]],
+    progress: bool,
+) -> tuple[int, float, float]:
+    """Refines the fused map until `config.max_iterations` or the `deadline`
+    (time.perf_counter), checking it on the held-out views every `config.eval_every` steps
+    (appended to `history`). Returns (steps, seconds training, seconds checking)."""
+    X_held, true_held, _, cam = heldout
+    iteration = 0
+    # Refinement runs many small ops; on a loaded 2-core machine OpenMP barriers across two
+    # threads cost more than they gain, hence the option to train single-threaded.
+    saved_threads = torch.get_num_threads()
+    if config.train_threads:
+        torch.set_num_threads(config.train_threads)
+    t_refine0, t_checks = time.perf_counter(), 0.0
+    with tqdm(total=config.max_iterations, desc="refine", disable=not progress) as bar:
+        while iteration < config.max_iterations and time.perf_counter() < deadline:
+            losses = trainer.step(frames)
+            iteration += 1
+            bar.update(1)
+            if iteration % config.eval_every == 0:
+                t_check = time.perf_counter()
+                nerf_map.commit()
+                m = depth_metrics(nerf_map.render_depth(X_held, cam), true_held, cam)
+                history.append({"iteration": iteration, **m})
+                bar.set_postfix(
+                    loss=f"{losses['loss']:.4f}", heldout_l1_cm=f"{100 * m['depth_l1']:.2f}"
+                )
+                t_checks += time.perf_counter() - t_check
+    t_refine = time.perf_counter() - t_refine0 - t_checks
+    torch.set_num_threads(saved_threads)
+    return iteration, t_refine, t_checks
+
+
+def _heldout_metadata(
+    final: dict[str, Any], colour: dict[str, Any], history: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The metadata entries of the final held-out check (depth and colour) and its history."""
+    return {
+        "heldout_depth_l1_m": final["depth_l1"],
+        "heldout_min_depth_err_p95_m": final["min_depth_err_p95"],
+        "heldout_color_l1": colour["color_l1"],
+        "heldout_color_psnr_db": colour["color_psnr_db"],
+        "heldout_color_l1_grey": colour["color_l1_grey"],
+        "heldout_history": history,
+    }
 
 
 def _fuse_dense_map(
