@@ -22,7 +22,7 @@ from nerfcbf_drake.nerf.build import (
 )
 from nerfcbf_drake.nerf.field import SdfGridField
 from nerfcbf_drake.nerf.map import NerfMap
-from nerfcbf_drake.nerf.scan import ScanConfig, plan_scan_poses
+from nerfcbf_drake.nerf.scan import ScanConfig, plan_scan_poses, render_frames
 from nerfcbf_drake.scenes.scene import load_scene
 
 
@@ -180,3 +180,27 @@ def test_map_covers_only_its_grid(corridor):
     )
     np.testing.assert_array_equal(inside, [True, True, False, False])
     assert m.covers([0.0, 0.0, 1.0]).shape == (1,)
+
+
+class _PoseRenderer:
+    """Renders each pose as images filled with its translation's x (depth) and y (colour)."""
+
+    def render_depth(self, X):
+        return np.broadcast_to(X[:, 0, 3, None, None], (len(X), 2, 3)).astype(np.float32)
+
+    def render_color(self, X):
+        values = np.broadcast_to(X[:, 1, 3, None, None, None], (len(X), 2, 3, 3))
+        return values.astype(np.uint8)
+
+
+def test_render_frames_puts_every_batch_at_its_poses_and_refuses_no_poses():
+    poses = np.tile(np.eye(4), (7, 1, 1))
+    poses[:, 0, 3] = np.arange(7) * 0.5
+    poses[:, 1, 3] = np.arange(7) + 10
+    depths, colors = render_frames(_PoseRenderer(), poses, batch=3)
+    assert depths.shape == (7, 2, 3) and depths.dtype == np.float32
+    assert colors.shape == (7, 2, 3, 3) and colors.dtype == np.uint8
+    np.testing.assert_allclose(depths[:, 0, 0], np.arange(7) * 0.5)
+    np.testing.assert_array_equal(colors[:, 1, 2, 0], np.arange(7) + 10)
+    with pytest.raises(ValueError, match="no poses"):
+        render_frames(_PoseRenderer(), np.zeros((0, 4, 4)))
