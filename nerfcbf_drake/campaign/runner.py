@@ -354,12 +354,12 @@ def _renamed_settings(old: dict, config: CampaignConfig) -> dict:
     if "dynamics" in run and "robot" not in run:
         run["robot"] = run.pop("dynamics")
     for dotted, value in _LEGACY_VALUES.items():
-        *owners, key = dotted.split(".")
-        target = run
-        for owner in owners:
-            target = target.get(owner) if isinstance(target, dict) else None
-        if isinstance(target, dict) and key not in target:
-            target[key] = value
+        *parents, leaf = dotted.split(".")
+        target: Any = run
+        for parent in parents:
+            target = target.get(parent) if isinstance(target, dict) else None
+        if isinstance(target, dict) and leaf not in target:
+            target[leaf] = value
     resolved = [
         json.loads(
             json.dumps(dataclasses.asdict(dataclasses.replace(config.run, robot=r).resolved()))
@@ -367,7 +367,13 @@ def _renamed_settings(old: dict, config: CampaignConfig) -> dict:
         for r in config.robots
     ]
     now = json.loads(json.dumps(dataclasses.asdict(config.run)))
-    for owner, key in (("cbf", "d_c"), ("cbf", "beta"), (None, "rig"), (None, "limits")):
+    left_to_robot: Tuple[Tuple[Optional[str], str], ...] = (
+        ("cbf", "d_c"),
+        ("cbf", "beta"),
+        (None, "rig"),
+        (None, "limits"),
+    )
+    for owner, key in left_to_robot:
         old_owner = run.get(owner) if owner else run
         new_value = (now[owner] if owner else now).get(key)
         if not isinstance(old_owner, dict) or key not in old_owner or new_value not in (None, ""):

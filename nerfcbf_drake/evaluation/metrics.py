@@ -149,11 +149,11 @@ class BodyTrajectory(LeafSystem):
     """Samples input `body_pose` (the true body, X_WB) every `period` seconds into `poses`
     ((N, 4, 4)) and `times`: the continuous trajectory ground truth scores (a watcher)."""
 
-    def __init__(self, period=BODY_SAMPLE_PERIOD_S):
+    def __init__(self, period: float = BODY_SAMPLE_PERIOD_S) -> None:
         super().__init__()
         self.set_name("body_trajectory")
-        self.times = []
-        self.poses = []
+        self.times: list[float] = []
+        self.poses: list[np.ndarray] = []
         self.DeclareAbstractInputPort("body_pose", AbstractValue.Make(RigidTransform()))
         self.DeclarePeriodicPublishEvent(period, 0.0, self._sample)
 
@@ -161,7 +161,7 @@ class BodyTrajectory(LeafSystem):
         self.times.append(context.get_time())
         self.poses.append(self.get_input_port(0).Eval(context).GetAsMatrix4())
 
-    def array(self):
+    def array(self) -> np.ndarray:
         """(N, 4, 4) the sampled poses."""
         return np.array(self.poses) if self.poses else np.zeros((0, 4, 4))
 
@@ -395,7 +395,7 @@ def write_json(path: PathLike, data: Any) -> None:
         f.write("\n")
 
 
-def velocity_names(model):
+def velocity_names(model: PlanarModel) -> tuple[str, ...]:
     """log.csv's columns of the world velocity over the coming step (3 for a 3-D model)."""
     return ("vel_x", "vel_y", "vel_z") if model.can_climb else ("vel_x", "vel_y")
 
