@@ -147,6 +147,7 @@ LAYERS = (
     ("evaluation",),
     ("baselines",),
     ("config", "registry", "sim"),
+    ("ros2",),
     ("campaign",),
     ("experiments",),
 )
