@@ -2,10 +2,13 @@
 
     python -m diagrams.room1_teleop                 # interactive: open the printed Meshcat URL
     python -m diagrams.room1_teleop --headless --policy forward --duration 10 --out out/run
+    python -m diagrams.room1_teleop --headless --policy forward --duration 10 --record run.mcap
 
 Interactive mode runs in real time until stopped (Ctrl-C). Keys in the Meshcat page: arrows or
 W/S to drive, A/D to strafe, Left/Right to turn, Space to stop. `--config FILE` reads a YAML
 `TeleopConfig` (see nerfcbf_drake/config.py); flags given on the command line override it.
+`--record run.mcap` records each tick as ROS 2 messages in an MCAP file (docs/ros2.md), also
+when the run is stopped early.
 
 Bad input (a config value, file, start pose or --out) prints one line `error: ...` and exits
 with status 2 before anything is built. However a run ends (its duration, Ctrl-C, SIGTERM, an
@@ -85,12 +88,19 @@ def main(argv=None):
     steps simulated so far were written (`errors.cli_main`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     config = config_from_args(parse_args(argv))
+    recording = None
+    if config.record:  # Checked before anything is built.
+        from nerfcbf_drake.ros2.record import TeleopRecording
+
+        recording = TeleopRecording(config.record, config)
     meshcat = None
     if not config.headless:
         meshcat = start_meshcat(config.meshcat_host)
         print(f"Meshcat is at {meshcat.web_url()} (open it in a browser)", flush=True)
     try:
-        metrics, _ = run_episode(config, meshcat)
+        metrics, _ = run_episode(
+            config, meshcat, watchers=[recording.add_to] if recording is not None else []
+        )
     except EpisodeInterrupted as e:  # Ctrl-C or SIGTERM once the simulation ran.
         print_summary(config, e.metrics)
         return e.exit_code
@@ -100,7 +110,12 @@ def main(argv=None):
             file=sys.stderr,
         )
         return interrupt_exit_code(e)
+    finally:
+        if recording is not None:
+            recording.close()
     print_summary(config, metrics)
+    if recording is not None and recording.recorder is not None:
+        print(f"recorded {recording.recorder.messages} messages in {config.record}", flush=True)
     return 0
 
 

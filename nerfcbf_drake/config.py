@@ -203,6 +203,13 @@ class TeleopConfig:
     out: str = option(
         "", help="directory for metrics.json and log.csv (empty: write nothing)", flag=True
     )
+    record: str = option(
+        "",
+        help="MCAP file recording each tick as ROS 2 messages: depth per camera, camera info, "
+        "odometry, nominal and filtered command, the filter's state (empty: none; "
+        "diagrams.room1_teleop, needs the ros2 extra)",
+        flag=True,
+    )
     allow_unsafe_start: bool = option(
         False,
         help="start even if the start pose is not in free space (inside furniture, a wall, "

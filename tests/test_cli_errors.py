@@ -59,6 +59,8 @@ def private_cache(tmp_path, monkeypatch):
         (["--start", "-2", "2.9", "0", "0"], ["outside scene", "room1"]),
         (["--start", "1e300", "0", "0", "0"], ["outside scene", "1e+300"]),
         (["--start", "-2", "0", "-1.5", "0"], ["below the floor"]),
+        (["--record", "run.bag"], ["--record", "run.bag", "*.mcap"]),
+        (["--record", "no/such/dir/run.mcap"], ["--record", "does not exist"]),
     ],
 )
 def test_bad_flag_values(capsys, flags, needles):

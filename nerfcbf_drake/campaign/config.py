@@ -64,7 +64,12 @@ EPISODE_KEYS = (
     "script",
     "boxes",
 )
-NOT_CAMPAIGN_FLAGS = EPISODE_KEYS + ("realtime_rate", "meshcat_host", "allow_unsafe_start")
+NOT_CAMPAIGN_FLAGS = EPISODE_KEYS + (
+    "realtime_rate",
+    "meshcat_host",
+    "allow_unsafe_start",
+    "record",
+)
 
 
 def _campaign_run() -> TeleopConfig:

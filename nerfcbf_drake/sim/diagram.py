@@ -21,7 +21,7 @@ render, and never feed control.
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Dict, List, Mapping, Optional, Tuple
+from typing import TYPE_CHECKING, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 from pydrake.geometry import Meshcat, RenderEngine, SceneGraph
@@ -554,6 +554,7 @@ def build_teleop_diagram(
     meshcat: Optional[Meshcat] = None,
     scene: Optional[Scene] = None,
     render_engine: Optional[RenderEngine] = None,
+    watchers: Sequence[Callable[[DiagramBuilder, TeleopSystems], None]] = (),
 ) -> Tuple[Diagram, TeleopSystems]:
     """Builds the safety-filter loop described by a validated `TeleopConfig`.
 
@@ -564,6 +565,8 @@ def build_teleop_diagram(
         render_engine: `drake_render.make_scene_render_engine(scene)`: the scene's meshes loaded
             once, for the station and the ground-truth predictor (same images, less build
             time when many episodes share a scene); None loads them for each.
+        watchers: each called with the builder and the systems before the diagram is built,
+            to add systems that watch the loop (e.g. `ros2.record.TeleopRecording.add_to`).
 
     Returns:
         (diagram, TeleopSystems).
@@ -631,6 +634,8 @@ def build_teleop_diagram(
         systems.visualizer = _add_views(
             builder, meshcat, station, safety_filter, scene, rig, depth, estimate.slam
         )
+    for watch in watchers:
+        watch(builder, systems)
     diagram = builder.Build()
     diagram.set_name("room1_teleop")
     return diagram, systems

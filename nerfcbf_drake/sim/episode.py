@@ -30,7 +30,7 @@ from nerfcbf_drake.errors import terminate_as_interrupt as terminate_as_interrup
 
 if TYPE_CHECKING:  # The diagram is imported when an episode runs, not with this module.
     from pydrake.geometry import Meshcat, RenderEngine
-    from pydrake.systems.framework import Diagram
+    from pydrake.systems.framework import Diagram, DiagramBuilder
 
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.scenes.scene import Scene
@@ -58,12 +58,13 @@ def run_episode(
     on_started: Optional[Callable[["TeleopSystems"], None]] = None,
     scene: Optional["Scene"] = None,
     render_engine: Optional["RenderEngine"] = None,
+    watchers: Sequence[Callable[["DiagramBuilder", "TeleopSystems"], None]] = (),
 ) -> Tuple[dict, "TeleopSystems"]:
     """Checks, builds and simulates the diagram; returns (metrics dict, TeleopSystems).
 
     `scene`, an already loaded `scene.Scene`, saves re-reading `config.scene`;
-    `render_engine`, `drake_render.make_scene_render_engine(scene)`, saves loading its meshes
-    (see `diagram.build_teleop_diagram`).
+    `render_engine`, `drake_render.make_scene_render_engine(scene)`, saves loading its meshes;
+    `watchers` add systems that watch the loop (see `diagram.build_teleop_diagram`).
 
     Raises:
         UserError: a bad start pose or `--out`, before anything is built.
@@ -82,7 +83,7 @@ def run_episode(
     config = config.validate().resolved()  # The robot's defaults written in.
     scene, render_engine = _checked_scene(config, scene, render_engine)
     diagram, systems = build_teleop_diagram(
-        config, meshcat=meshcat, scene=scene, render_engine=render_engine
+        config, meshcat=meshcat, scene=scene, render_engine=render_engine, watchers=watchers
     )
     if config.out:
         stream_run_outputs(config.out, systems.logger)
