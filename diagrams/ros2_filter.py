@@ -1,0 +1,148 @@
+"""The safety filter as a ROS 2 node: depth, odometry and cmd_vel_in in; cmd_vel_out out.
+
+    python -m diagrams.ros2_filter --config robot.yaml --predictor nerf --map map.pt
+    python -m diagrams.ros2_filter --predictor ground-truth --duration 60   # beside the simulator
+
+Subscribes `<camera>/depth/image_raw` (sensor_msgs/Image, 32FC1 or 16UC1; one per rig camera
+the filter reads, or `--depth-topic` repeated), `odom` (nav_msgs/Odometry) and `cmd_vel_in`
+(geometry_msgs/TwistStamped); publishes `cmd_vel_out` (TwistStamped) and
+`safety_filter/state` (diagnostic_msgs/DiagnosticArray) at the filter's 10 Hz, in real time.
+A depth or odometry source older than `--source-timeout` (or never received), stamps out of
+order, or an image that does not fit brakes the robot, and the state names the input; a
+nominal older than `--cmd-vel-timeout` reads as zero. DDS is bound to the loopback interface
+unless `--dds-interface` names another; `ROS_DOMAIN_ID` is honoured. `--config` reads a YAML
+TeleopConfig for the robot, rig, scene, map and filter settings (docs/ros2.md).
+"""
+
+import argparse
+import dataclasses
+import math
+import sys
+
+from nerfcbf_drake.errors import ArgumentParser, UserError, cli_main
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", help="YAML TeleopConfig: robot, rig, scene, map, cbf")
+    p.add_argument("--robot", help="the robot (default: the config's)")
+    p.add_argument("--rig", help="the depth camera rig (default: the config's)")
+    p.add_argument("--predictor", choices=("ground-truth", "nerf"), help="the foresight")
+    p.add_argument("--map", default="", help="NeRF map file (--predictor nerf)")
+    p.add_argument(
+        "--dds-interface",
+        default="lo",
+        help="network interface DDS binds to (default lo: this machine only; '' for "
+        "Cyclone's own configuration: CYCLONEDDS_URI, else every interface)",
+    )
+    p.add_argument("--source-timeout", type=float, default=0.15, help="seconds (depth, odom)")
+    p.add_argument("--cmd-vel-timeout", type=float, default=0.5, help="seconds (cmd_vel_in)")
+    p.add_argument("--depth-topic", action="append", default=[], help="per rig camera (repeat)")
+    p.add_argument(
+        "--camera-info", action="store_true", help="check <depth topic>/../camera_info too"
+    )
+    p.add_argument("--odom-topic", default="odom")
+    p.add_argument("--cmd-vel-in", default="cmd_vel_in")
+    p.add_argument("--cmd-vel-out", default="cmd_vel_out")
+    p.add_argument("--state-topic", default="safety_filter/state")
+    p.add_argument(
+        "--duration", type=float, default=math.inf, help="seconds (default: until Ctrl-C)"
+    )
+    return p
+
+
+@cli_main
+def main(argv=None):
+    """Exit status 0 (its duration), 130 (Ctrl-C), 2 (a bad flag or config: one line)."""
+    args = make_parser().parse_args(argv)
+    for name in ("source_timeout", "cmd_vel_timeout", "duration"):
+        value = getattr(args, name)
+        if not value > 0 or math.isnan(value):
+            raise UserError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.config import load_config
+    from nerfcbf_drake.ros2.dds import DdsInterface
+    from nerfcbf_drake.ros2.node import NodeTimeouts, NodeTopics, build_filter_node
+    from nerfcbf_drake.scenes.boxes import scene_with_boxes
+    from nerfcbf_drake.scenes.scene import load_scene
+    from nerfcbf_drake.sensing.rig import make_rig
+    from nerfcbf_drake.sim.diagram import (
+        load_nerf_map,
+        make_controller,
+        make_predictor,
+        rig_camera_names,
+    )
+
+    config = load_config(args.config)
+    if args.robot:
+        config = dataclasses.replace(config, robot=args.robot)
+    if args.rig:
+        config = dataclasses.replace(config, rig=args.rig)
+    if args.predictor:
+        config = dataclasses.replace(config, predictor=args.predictor)
+    if args.map:
+        config = dataclasses.replace(config, map=args.map)
+    config = config.validate().resolved()
+    rig = make_rig(config.rig)
+    model = config.make_robot().model
+    scene = scene_with_boxes(load_scene(config.scene or None, up=config.scene_up), config.boxes)
+    nerf_map = None
+    if config.predictor == "nerf":
+        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
+        nerf_map.use_storage(config.map_storage)
+    predictor = make_predictor(config.predictor, scene, rig.camera, nerf_map)
+    controller = make_controller(config, model, predictor, scene)
+    ports = ["depth_image"] + [f"depth_image_{c.name}" for c in rig.cameras[1:]]
+    used = [i for i, port in enumerate(ports) if controller.HasInputPort(port)]
+    names = rig_camera_names(rig)
+    depth = args.depth_topic or [f"{names[i]}/depth/image_raw" for i in used]
+    if len(depth) != len(used):
+        raise UserError(
+            f"--depth-topic: the filter reads {len(used)} camera(s) of rig {config.rig}, "
+            f"{len(depth)} topic(s) given"
+        )
+    topics = NodeTopics(
+        depth=depth,
+        camera_info=[t.rsplit("/", 1)[0] + "/camera_info" for t in depth]
+        if args.camera_info
+        else [],
+        odom=args.odom_topic,
+        cmd_vel_in=args.cmd_vel_in,
+        cmd_vel_out=args.cmd_vel_out,
+        state=args.state_topic,
+    )
+    interface = DdsInterface(args.dds_interface)
+    node = build_filter_node(
+        interface,
+        controller,
+        [rig.cameras[i].camera for i in used],
+        [ports[i] for i in used],
+        topics,
+        NodeTimeouts(args.source_timeout, args.cmd_vel_timeout),
+    )
+    print(
+        f"ros2_filter: domain {interface.domain_id} on {args.dds_interface or 'every interface'}; "
+        f"{', '.join(depth)}, {topics.odom}, {topics.cmd_vel_in} -> {topics.cmd_vel_out}, "
+        f"{topics.state}",
+        flush=True,
+    )
+    simulator = Simulator(node.diagram)
+    simulator.set_target_realtime_rate(1.0)
+    simulator.Initialize()
+    try:
+        if math.isfinite(args.duration):
+            simulator.AdvanceTo(args.duration)
+        else:
+            while True:
+                simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
+    except KeyboardInterrupt:
+        print("\nstopped", flush=True)
+        return 130
+    print(f"published {node.cmd_vel_out.published} commands", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
