@@ -15,7 +15,6 @@ filter's foresight is the recorded run's predictor unless `--predictor` names an
 import json
 import sys
 
-from nerfcbf_drake.cache import check_writable
 from nerfcbf_drake.errors import ArgumentParser, cli_main
 from nerfcbf_drake.evaluation.metrics import json_safe
 
@@ -47,8 +46,7 @@ def main(argv=None):
 
     from nerfcbf_drake.ros2.replay import ReplayTopics, bag_config, read_bag, replay
 
-    check_writable(args.out, "output directory (--out)")
-    bag = read_bag(args.bag)
+    bag = read_bag(args.bag)  # --out is made only once the bag's inputs are read.
     config = bag_config(bag, args.config)
     topics = None
     if args.depth_topic or args.odom_topic != "/odom" or args.cmd_vel_in_topic != "/cmd_vel_in":

@@ -65,6 +65,9 @@ def test_bags_that_cannot_be_read_or_lack_a_config(tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     with pytest.raises(UserError, match="not a readable MCAP file"):
         read_bag(tmp_path / "junk.mcap")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="empty: not a readable rosbag2"):
+        read_bag(tmp_path / "empty")
     write_bag(tmp_path / "b.mcap")
     with pytest.raises(UserError, match="holds no nerfcbf_drake config .*--config FILE"):
         bag_config(read_bag(tmp_path / "b.mcap"))
@@ -95,6 +98,7 @@ def test_replay_cli_errors_are_one_line(tmp_path, capsys):
     write_bag(tmp_path / "b.mcap")
     assert replay_main([str(tmp_path / "b.mcap"), "--out", str(tmp_path / "o")]) == 2
     assert "--config FILE" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # A refused input leaves nothing behind.
 
 
 @pytest.mark.slow

@@ -123,6 +123,20 @@ def cases(tmp):
     ]:
         out.append(("evaluate_map", label, argv, {}))
     out.append(("paper_experiments", "--seed -1", ["--seed", "-1", "--out", str(tmp / "p")], {}))
+    r = ["--out", str(tmp / "c")]  # The replay's --out: must not be made for a refused input.
+    for label, argv, files in [
+        ("BAG missing", ["missing.mcap"] + r, {}),
+        ("BAG not MCAP", ["junk.mcap"] + r, {"junk.mcap": "not an mcap file"}),
+        ("BAG a directory, not a rosbag2", [d] + r, {}),
+    ]:
+        out.append(("replay", label, argv, files))
+    for label, argv in [
+        ("--source-timeout 0", ["--source-timeout", "0"]),
+        ("--duration nan", ["--duration", "nan"]),
+        ("--rig back", ["--rig", "back"]),
+        ("--robot boat", ["--robot", "boat"]),
+    ]:
+        out.append(("ros2_filter", label, argv, {}))
     return out
 
 

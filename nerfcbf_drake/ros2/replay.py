@@ -110,7 +110,7 @@ def read_bag(path: "str | Path") -> Bag:
                 for connection, t, data in bag_reader.messages():
                     entry = topics.setdefault(connection.topic, (connection.msgtype, []))
                     entry[1].append((t, bytes(data)))
-        except ReaderError as e:
+        except (ReaderError, FileNotFoundError) as e:  # No metadata.yaml: not a rosbag2.
             raise UserError(f"bag {path}: not a readable rosbag2 ({e})") from None
     return Bag(bag_path, topics, metadata)
 
@@ -331,8 +331,9 @@ def replay(
     cameras = [rig.cameras[i].camera for i in used]
     inputs = replay_inputs(bag, topics, cameras, model.state_size, model.command_size)
 
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from nerfcbf_drake.cache import check_writable
+
+    out_dir = check_writable(out, "output directory (--out)")  # Made once the inputs read.
     recorder = McapRecorder(out_dir / "replay.mcap")
     builder = DiagramBuilder()
     source = BagSource(inputs, controller.period)
