@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import math
 import sys
+import time
 
 from nerfcbf_drake.errors import ArgumentParser, UserError, cli_main
 
@@ -121,6 +122,7 @@ def main(argv=None):
         [ports[i] for i in used],
         topics,
         NodeTimeouts(args.source_timeout, args.cmd_vel_timeout),
+        stamp=lambda t: time.time(),  # ROS time: the wall clock.
     )
     print(
         f"ros2_filter: domain {interface.domain_id} on {args.dds_interface or 'every interface'}; "

@@ -19,7 +19,7 @@ as a teleop that went quiet should.
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -213,10 +213,12 @@ class FilterStateEncoder(LeafSystem):
     """Output `message`: the filter's state (`messages.filter_state_to_diagnostics`) from its
     `diagnostics` and the guard's `health`."""
 
-    def __init__(self, hardware_id: str = "visual_cbf_filter") -> None:
+    def __init__(
+        self, stamp: Callable[[float], float], hardware_id: str = "visual_cbf_filter"
+    ) -> None:
         super().__init__()
         self.set_name("filter_state_encoder")
-        self.hardware_id = hardware_id
+        self.stamp, self.hardware_id = stamp, hardware_id
         self._diagnostics = self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
         self._health = self.DeclareAbstractInputPort("health", AbstractValue.Make("ok"))
         self.DeclareAbstractOutputPort("message", lambda: AbstractValue.Make(None), self._calc)  # type: ignore[arg-type]
@@ -228,8 +230,14 @@ class FilterStateEncoder(LeafSystem):
         state.health = str(self._health.Eval(context))
         if state.health != "ok":
             state.reason = f"braking: {state.health}"
-        tick = math.floor(context.get_time() / CONTROL_PERIOD_S) * CONTROL_PERIOD_S
-        output.set_value(m.filter_state_to_diagnostics(state, tick, self.hardware_id))
+        stamp = self.stamp(context.get_time())
+        output.set_value(m.filter_state_to_diagnostics(state, stamp, self.hardware_id))
+
+
+def tick_stamp(t: float) -> float:
+    """The header stamp of what is published at context time `t`: its tick (simulation time;
+    the CLI stamps with the wall clock instead, as ROS time)."""
+    return math.floor(t / CONTROL_PERIOD_S) * CONTROL_PERIOD_S
 
 
 # A best-effort reader matches best-effort and reliable writers (camera drivers differ); the
@@ -261,9 +269,11 @@ def build_filter_node(
     depth_ports: Sequence[str],
     topics: NodeTopics,
     timeouts: Optional[NodeTimeouts] = None,
+    stamp: Callable[[float], float] = tick_stamp,
 ) -> FilterNode:
     """The node's diagram around `controller` (`depth_ports`: its depth input port per camera,
-    in the order of `cameras` and `topics.depth`)."""
+    in the order of `cameras` and `topics.depth`; `stamp`: context time of a publication ->
+    its header stamp)."""
     builder = DiagramBuilder()
     model = controller.model
     guard = SourceGuard(topics, cameras, model.state_size, model.command_size, timeouts)
@@ -292,9 +302,7 @@ def build_filter_node(
 
     encoder = MessageEncoder(
         {"command": model.command_size},
-        lambda t, command: m.command_to_twist_stamped(
-            command, math.floor(t / CONTROL_PERIOD_S) * CONTROL_PERIOD_S
-        ),
+        lambda t, command: m.command_to_twist_stamped(command, stamp(t)),
         name="cmd_vel_out_encoder",
     )
     builder.AddSystem(encoder)
@@ -309,7 +317,7 @@ def build_filter_node(
     )
     builder.AddSystem(cmd_vel_out)
     builder.Connect(encoder.GetOutputPort("message"), cmd_vel_out.GetInputPort("message"))
-    state_encoder = FilterStateEncoder()
+    state_encoder = FilterStateEncoder(stamp)
     builder.AddSystem(state_encoder)
     builder.Connect(
         controller.GetOutputPort("diagnostics"), state_encoder.GetInputPort("diagnostics")
