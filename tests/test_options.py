@@ -547,6 +547,15 @@ def test_a_campaign_passes_its_nerf_nav_to_each_episode_and_refuses_one_under_ru
         config.validate()
 
 
+def test_a_campaign_refuses_to_record_rather_than_ignore_it(tmp_path):
+    """`record` is a single run's (room1_teleop --record); under a campaign's `run` it would
+    be dropped without a word, so it is refused naming the key."""
+    path = tmp_path / "campaign.yaml"
+    path.write_text(f"out: {tmp_path / 'out'}\nrun:\n  record: run.mcap\n")
+    with pytest.raises(UserError, match=r"run.record: a campaign records no episode"):
+        load_yaml(CampaignConfig, path=str(path)).validate()
+
+
 # ------------------------------------------------------------------------------------------
 # Meshcat listens on loopback by default.
 

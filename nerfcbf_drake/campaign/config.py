@@ -232,6 +232,11 @@ class CampaignConfig:
                 "run.nerf_nav: a campaign's NeRF-Navigation settings are its nerf_nav "
                 "(part of its identity)"
             )
+        if self.run.record:
+            raise UserError(
+                f"run.record: a campaign records no episode (got {self.run.record!r}); "
+                "rerun one with its replay config and room1_teleop --record"
+            )
         if not self.out:
             raise UserError("out must name a directory")
         # The per-episode keys (policy, script, start, ...) are the generator's; the rest of
