@@ -81,10 +81,11 @@ def test_paper_worst_case_with_the_nerf_map_and_live_tracking(dynamics):
     from nerfcbf_drake.sensing.rig import make_rig
     from nerfcbf_drake.sim.diagram import load_nerf_map
 
-    table = margin_table(
+    ranges = margin_table(
         load_nerf_map(load_scene(None)), "range", make_rig("ring4-tall").camera.shape
     )
-    assert metrics["final_true_depth_m"] <= d_c + table.margins[0] + 0.05
+    assert ranges is not None
+    assert metrics["final_true_depth_m"] <= d_c + ranges.margins[0] + 0.05
     # The filter ran on the tracked pose, which stayed near the truth (parked at a flat wall
     # included, where sliding along it is unobservable).
     est_err = np.hypot(table["est_x"] - table["x"], table["est_y"] - table["y"])
