@@ -8,6 +8,10 @@ they fail. Set NERFCBF_SCREENSHOT_DIR to keep the screenshots.
     test thread owns Meshcat and steps the simulator, so timing is deterministic); pixel
     checks on the screenshot; ArrowUp in the page, then the simulator advances and the robot
     must move, in the plant and in the page's scene tree.
+  * `test_quadrotor_flown_up_and_down_stops_short_of_ceiling_and_floor`: R then F held in the
+    page fly the quadrotor toward the box room's ceiling and floor; the logged true clearance of
+    its collision spheres (and of its 100 Hz body path) stays positive, and the page shows the
+    body where the simulation has it.
   * `test_cli_teleop_key_moves_the_robot`: `python -m diagrams.room1_teleop --policy teleop`
     as a user runs it (real time, until Ctrl-C); the test reads the printed URL, presses
     ArrowUp in the page, waits for the robot to move there, stops the run with SIGINT and
@@ -120,14 +124,15 @@ JS_CONNECTED = (
 )
 
 
-def open_meshcat(context, url, room_name):
-    """Opens the page and waits until it is connected and the room and robot are drawn."""
+def open_meshcat(context, url, room_name, body="robot_body"):
+    """Opens the page and waits until it is connected and the room and robot `body` (the
+    frame's name under /drake/visualizer) are drawn."""
     page = context.new_page()
     page.goto(url)
     page.wait_for_function(JS_CONNECTED, timeout=PAGE_TIMEOUT_MS)
     for path in (
         ["drake", "visualizer", room_name],
-        ["drake", "visualizer", "robot_body"],
+        ["drake", "visualizer", body],
         ["drake", "safety_filter", "robot", "frustum"],
     ):
         page.wait_for_function(JS_HAS_MESH, arg=path, timeout=PAGE_TIMEOUT_MS)
@@ -239,8 +244,8 @@ def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
     assert blue_pixels(room[overlay]) > 100, "the blue h gauge is not visible"
 
     # ArrowUp in the page (no focus needed): the Meshcat server counts a button click.
-    plant_context = systems.plant.GetMyContextFromRoot(simulator.get_context())
-    state_port = systems.plant.GetOutputPort("state")
+    plant_context = systems.station.GetMyContextFromRoot(simulator.get_context())
+    state_port = systems.station.GetOutputPort("state")
     before = state_port.Eval(plant_context).copy()
     np.testing.assert_allclose(robot_xy_in_page(page), before[:2], atol=1e-6)
     page.keyboard.press("ArrowUp")
@@ -421,4 +426,87 @@ def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(
     page.wait_for_function(js_moved_from(xy0, 0.5), timeout=PAGE_TIMEOUT_MS)
     page.wait_for_function(js_near(xy[-1], 0.06), timeout=PAGE_TIMEOUT_MS)
     np.testing.assert_allclose(robot_xy_in_page(page), xy[-1], atol=0.06)
+    page.close()
+
+
+QUADROTOR_START = [0.0, 0.0, 1.25, 0.0]  # Mid-height in the 2.5 m high test box room.
+
+
+def _hold_key(page, meshcat, simulator, key, button, presses, clicks):
+    """Presses `key` every 0.3 s of simulated time (a held key), `presses` times, the button
+    having `clicks` clicks before."""
+    for _ in range(presses):
+        page.keyboard.press(key)
+        clicks += 1
+        deadline = time.monotonic() + 5.0
+        while meshcat.GetButtonClicks(button) < clicks and time.monotonic() < deadline:
+            page.wait_for_timeout(10)
+        assert meshcat.GetButtonClicks(button) >= clicks, "the key press never reached Meshcat"
+        simulator.AdvanceTo(simulator.get_context().get_time() + 0.3)
+
+
+@pytest.mark.slow
+def test_quadrotor_flown_up_and_down_stops_short_of_ceiling_and_floor(browser, box_room):
+    """The quadrotor in the real page with ground truth: holding R (up) climbs it toward the
+    ceiling, then holding F (down) descends it toward the floor; the filter stops it short of
+    both, judged by the true clearance of its collision spheres (never the filter's view)."""
+    from pydrake.geometry import Meshcat
+    from pydrake.systems.analysis import Simulator
+
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
+
+    meshcat = Meshcat()
+    config = TeleopConfig(
+        robot="quadrotor",
+        policy="teleop",
+        scene=str(box_room),
+        start=QUADROTOR_START,
+        predictor="ground-truth",
+    )
+    diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
+    d_c = config.resolved().cbf.d_c
+    simulator = Simulator(diagram, create_context(diagram, systems))
+    simulator.Initialize()
+    simulator.AdvanceTo(0.2)
+    page = open_meshcat(browser, meshcat.web_url(), box_room.stem, body="quadrotor_body")
+    body_in_page = ["drake", "visualizer", "quadrotor_body"]
+    lo, hi = systems.scene.bounds
+    floor, ceiling = float(lo[2]), float(hi[2])
+
+    _hold_key(page, meshcat, simulator, "KeyR", "Up (R)", 12, 0)
+    up = systems.logger.table()
+    z_top = float(np.max(up["z"]))
+    assert z_top > QUADROTOR_START[2] + 0.5, f"R climbed only to z = {z_top:.2f} m"
+    # Stopped under the ceiling, within d_c + 0.15 m of it (camera centre to surface).
+    assert np.ptp(np.asarray(up["z"])[-10:]) < 0.03, "still climbing with R held"
+    assert ceiling - z_top < d_c + 0.15 and ceiling - z_top > 0.0
+    page.wait_for_function(
+        f"() => ({JS_POSITION})({json.dumps(body_in_page)})[2] > {z_top - 0.05}",
+        timeout=PAGE_TIMEOUT_MS,
+    )
+
+    _hold_key(page, meshcat, simulator, "KeyF", "Down (F)", 18, 0)
+    table = systems.logger.table()
+    z = np.asarray(table["z"])
+    z_bottom = float(z[len(up["z"]) :].min())
+    assert z_bottom < QUADROTOR_START[2] - 0.5, f"F descended only to z = {z_bottom:.2f} m"
+    assert np.ptp(z[-10:]) < 0.03, "still descending with F held"
+    assert z_bottom - floor < d_c + 0.15 and z_bottom - floor > 0.0
+    assert np.sum(table["intervened"]) > 0  # The filter acted, ...
+    clearance = np.asarray(table["true_clearance"])
+    assert clearance.min() > 0.0, f"true clearance reached {clearance.min():.3f} m"  # ... in time.
+    # The body's 100 Hz path, its five spheres at their full attitude, never touches either.
+    times, X_WB, spheres = systems.scored_body()
+    assert len(times) >= 10 * len(z)  # Sampled at 100 Hz, ten times the ticks.
+    distance = systems.evaluator.mesh_distance.distance
+    body_clearance = systems.robot.collision.clearance(distance, X_WB)
+    assert body_clearance.min() > 0.0, f"the body came {body_clearance.min():.3f} m close"
+    # The page shows the body where the simulation stopped it.
+    final = np.asarray(X_WB[-1])[:3, 3]
+    page.wait_for_function(
+        f"() => {{ const p = ({JS_POSITION})({json.dumps(body_in_page)}); "
+        f"return p !== null && Math.abs(p[2] - ({final[2]})) < 0.03; }}",
+        timeout=PAGE_TIMEOUT_MS,
+    )
     page.close()

@@ -124,6 +124,17 @@ def test_arrow_mesh_points_along_the_vector_and_vanishes_when_tiny():
     assert viz.arrow_mesh([1e-4, 0.0], 0.03) is None
 
 
+def test_arrow_mesh_points_up_or_down_for_a_vertical_vector():
+    """A robot that climbs: the arrow follows the vertical part, its flat arrows cross it."""
+    vertices, _ = viz.arrow_mesh([0.0, 0.0, -0.5], 0.03)
+    np.testing.assert_allclose(vertices[:, np.argmin(vertices[2])], [0.0, 0.0, -0.5], atol=1e-12)
+    assert vertices[2].max() == pytest.approx(0.0)
+    # Both flat arrows are 2.5 x 0.03 wide at the head: along world y and along world x.
+    np.testing.assert_allclose(np.abs(vertices[:2]).max(axis=1), [1.25 * 0.03] * 2, atol=1e-12)
+    slanted, _ = viz.arrow_mesh([0.3, 0.0, 0.4], 0.03)
+    np.testing.assert_allclose(slanted[:, np.argmax(slanted[2])], [0.3, 0.0, 0.4], atol=1e-12)
+
+
 def test_ribbon_mesh_covers_each_segment():
     starts = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
     ends = np.array([[1.0, 0.0, 1.0], [1.0, 2.0, 1.0]])
@@ -154,6 +165,15 @@ def test_command_vectors_in_the_world_frame():
         atol=1e-12,
     )
     assert viz.ARROW_QUANTITY["double"] == "acceleration"
+    # A model that climbs: [v_forward, v_left, v_up, yaw_rate] -> a 3-D world vector.
+    from nerfcbf_drake.robots.toplevel import RateLimitedVelocity3DModel
+
+    model = RateLimitedVelocity3DModel()
+    state = np.r_[yaw90, np.zeros(model.state_size - 4)]
+    np.testing.assert_allclose(
+        viz.command_vector_world(model, state, [1.0, 0.5, -0.4, 0.2]), [-0.5, 1.0, -0.4], atol=1e-12
+    )
+    assert viz.ARROW_QUANTITY["ratelimited3d"] == "velocity"  # Its command is a velocity target.
 
 
 def test_gauge_fill_is_centred_on_h_zero():
@@ -379,6 +399,57 @@ def test_rig_frustums_and_the_camera_that_set_the_minimum(meshcat, box_room):
     assert meshcat.HasPath(f"{viz.VIEW_PATH}/robot/depth_strip")
     assert viewer.last.strip_points == 4 * 17 * 30
     np.testing.assert_allclose(viewer.last.h, 0.1 - 0.4, atol=2e-3)  # d_c - true range.
+
+
+def test_quadrotor_body_and_its_six_frustums_follow_the_true_body(meshcat, box_room):
+    """The quadrotor: Meshcat draws its hub, arms and rotors (the source `quadrotor`), and the
+    viewer's robot frame (the cube6 rig's six
+    frustums) follows the body's level mount, not the top-level reference."""
+    from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
+    from nerfcbf_drake.sim.policies import ScriptSegment
+
+    config = TeleopConfig(
+        robot="quadrotor",
+        policy="scripted",
+        script=[ScriptSegment(0.0, [0.8, 0.0, 0.4, 0.0])],  # forward and up.
+        scene=str(box_room),
+        start=[-1.5, 0.0, 1.0, 0.0],
+        predictor="ground-truth",
+    )
+    diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
+    assert systems.rig.name == "cube6"
+    views = systems.visualizer
+    viewer = views.safety_filter_viewer
+    assert viewer.follow_body and viewer.HasInputPort("body_pose")
+    simulator = Simulator(diagram, create_context(diagram, systems))
+    t_draw = 0.9 + viz.VIEW_OFFSET_S
+    simulator.AdvanceTo(t_draw)
+    for part in ("hub", "arm_x", "arm_y", "rotor_0", "rotor_3"):
+        assert meshcat.HasPath(f"/drake/visualizer/quadrotor_body/{part}")
+    for name in ("frustum", "frustum_left", "frustum_back", "frustum_right"):
+        assert meshcat.HasPath(f"{viz.VIEW_PATH}/robot/{name}/lines")
+    for name in ("frustum_up", "frustum_down"):
+        assert meshcat.HasPath(f"{viz.VIEW_PATH}/robot/{name}/faces")
+    # The true body, which lags the reference by its tracking error, is where the view is.
+    context = simulator.get_context()
+    X_WB = systems.station.GetOutputPort("body_pose").Eval(
+        systems.station.GetMyContextFromRoot(context)
+    )
+    reference = systems.station.GetOutputPort("state").Eval(
+        systems.station.GetMyContextFromRoot(context)
+    )
+    assert viewer.last.t == pytest.approx(t_draw)
+    np.testing.assert_allclose(viewer.last.position, X_WB.translation(), atol=1e-12)
+    assert np.linalg.norm(X_WB.translation() - reference[:3]) > 1e-3
+    assert X_WB.translation()[2] > 1.1  # It climbed.
+    X_level = viewer.robot_frame_pose(viewer.GetMyContextFromRoot(context))
+    np.testing.assert_allclose(X_level.translation(), X_WB.translation(), atol=1e-12)
+    np.testing.assert_allclose(X_level.rotation().matrix()[2], [0.0, 0.0, 1.0], atol=1e-12)
+    # The arrows are 3-D: the climb shows.
+    assert viewer.last.nominal_vector.shape == (3,)
+    np.testing.assert_allclose(viewer.last.nominal_vector, [0.8, 0.0, 0.4], atol=1e-9)
+    assert views.visualizer is not None
 
 
 def test_depth_strip_lays_the_images_out_and_colours_by_depth():

@@ -528,7 +528,7 @@ def _close_slam_loop(
 def _add_views(
     builder: DiagramBuilder,
     meshcat: Meshcat,
-    station: Diagram,
+    station: RoomStation,
     safety_filter: SafetyController,
     scene: Scene,
     rig: CameraRig,
@@ -536,7 +536,7 @@ def _add_views(
     slam: Optional[NerfSlam],
 ) -> "MeshcatViews":
     """The Meshcat views; with a rig of several cameras, the strip of the depth each camera's
-    filter input reads."""
+    filter input reads; for a tracked robot (the quadrotor), its true body followed."""
     from nerfcbf_drake.sim.visualization import AddMeshcatViews
 
     strip = (
@@ -545,7 +545,14 @@ def _add_views(
         else None
     )
     return AddMeshcatViews(
-        builder, meshcat, station, safety_filter, scene.bounds, rig_depth_images=strip, slam=slam
+        builder,
+        meshcat,
+        station,
+        safety_filter,
+        scene.bounds,
+        rig_depth_images=strip,
+        slam=slam,
+        body_pose=None if station.robot.plant_is_model else station.GetOutputPort("body_pose"),
     )
 
 

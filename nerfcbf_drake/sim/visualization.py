@@ -2,15 +2,18 @@
 
 `AddMeshcatViews` adds two systems around a room station (`station.MakeRoomStation`):
 
-  * Drake's `MeshcatVisualizer` for the illustration role: the room and the robot body sphere,
-    published once per control tick (the plant only moves at ticks).
+  * Drake's `MeshcatVisualizer` for the illustration role: the room and the robot body (the
+    planar robot's sphere, published once per control tick since its plant only moves at
+    ticks; the quadrotor's hub, arms and rotors at their full attitude, which move between
+    ticks, every `BODY_PUBLISH_PERIOD_S`).
   * `SafetyFilterViewer`, which publishes once per tick right after the filter has decided
     (between `timing.FILTER_OFFSET_S` and `timing.PLANT_OFFSET_S`) and draws, under
     `VIEW_PATH`:
 
       robot/frustum        the CBF camera's view frustum (lines, translucent faces) and the
                            d_c plane (the depth below which a pixel is unsafe), moving with
-                           the robot;
+                           the robot (one per rig camera; a tracked robot's follow its true
+                           level mount, where its rig hangs, not the top-level state);
       robot/h_gauge        the CBF value h as a vertical bar beside the robot, like the paper's
                            Fig. 3: the white tick in the middle is h = 0; the fill runs down
                            from it while h < 0 (safe margin) and up while h > 0, its length
@@ -22,7 +25,7 @@
                            robot, in the world frame: the commanded velocity for the single
                            integrator and the Dubins car, the commanded acceleration for the
                            double integrator (ARROW_SCALE meters per m/s or m/s^2; yaw rate
-                           is not drawn);
+                           is not drawn; a model that climbs points them up or down too);
       trail/pass/<k>       the robot's path, blue where the command passed unchanged and
       trail/intervene/<k>  red where the filter intervened, in chunks of TRAIL_CHUNK_SEGMENTS
                            segments so a re-send is one small mesh.
@@ -66,7 +69,7 @@ from pydrake.geometry import (
     Role,
     Sphere,
 )
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.systems.framework import (
     Context,
@@ -121,6 +124,9 @@ CAMERA_ABOVE = 1.0  # meters; and above it.
 CAMERA_AHEAD = 1.0  # meters; the view camera looks at this point ahead of the robot.
 CAMERA_WALL_MARGIN = 0.3  # meters; the view camera stays this far inside the room's bounds.
 ROOM_DEFAULT_COLOR = Rgba(0.8, 0.78, 0.74, 1.0)  # rooms without materials (test boxes).
+# A robot whose plant is not its model moves between the ticks: the room and its body are
+# published, and the viewer's robot frame follows its level mount, at this period.
+BODY_PUBLISH_PERIOD_S = 0.04
 
 PASS_COLOR = Rgba(0.1, 0.4, 1.0, 1.0)  # blue: the nominal command passed unchanged.
 INTERVENE_COLOR = Rgba(0.95, 0.1, 0.05, 1.0)  # red: the filter changed the command.
@@ -152,7 +158,22 @@ SLIDERS = (
 SLIDER_STEP = 0.001
 
 # What the command arrows show for each plant.
-ARROW_QUANTITY = {"single": "velocity", "dubins": "velocity", "double": "acceleration"}
+ARROW_QUANTITY = {
+    "single": "velocity",
+    "dubins": "velocity",
+    "double": "acceleration",
+    "single3d": "velocity",
+    "double3d": "acceleration",
+    "ratelimited3d": "velocity",  # A velocity target.
+    "ratelimited-dubins": "velocity",
+}
+
+
+def level_pose_of(X_WB: RigidTransform) -> RigidTransform:
+    """The level pose of a body pose: its position and heading (yaw), no roll or pitch."""
+    R = X_WB.rotation().matrix()
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    return RigidTransform(RotationMatrix.MakeZRotation(yaw), X_WB.translation())
 
 
 def _rgba_list(rgba: Rgba) -> list[float]:
@@ -209,26 +230,32 @@ def frustum_faces(
 
 
 def arrow_mesh(vector: npt.ArrayLike, width: float) -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """A 3D arrow from the origin along a planar world vector, as two crossed flat arrows.
+    """A 3D arrow from the origin along a world vector, as two crossed flat arrows.
 
     Args:
-        vector: (2,) or (3,) arrow in meters (z ignored: commands are planar).
+        vector: (2,) planar or (3,) arrow in meters (a robot that climbs has a vertical part).
         width: shaft width in meters; the head is 2.5x wider and up to 40% of the length.
 
     Returns:
-        (vertices 3x14, faces 3x6), or None when the vector is too short to draw.
+        (vertices 3x14, faces 3x6), or None when the vector is too short to draw. One flat
+        arrow lies in the horizontal direction across the vector (world y for a vertical one),
+        the other across both.
     """
+    given = np.asarray(vector, dtype=np.float64).ravel()
     v = np.zeros(3)
-    v[:2] = np.asarray(vector, dtype=np.float64)[:2]
+    v[: min(len(given), 3)] = given[:3]
     length = np.linalg.norm(v)
     if length < ARROW_MIN_LENGTH:
         return None
     along = v / length
     head = min(0.4 * length, 4.0 * width)
     shaft = length - head
+    across = np.array([-along[1], along[0], 0.0])
+    planar = np.linalg.norm(across)
+    across = across / planar if planar > 1e-9 else np.array([0.0, 1.0, 0.0])
     vertices: list[np.ndarray] = []
     faces: list[list[int]] = []
-    for side in (np.array([-along[1], along[0], 0.0]), np.array([0.0, 0.0, 1.0])):
+    for side in (across, np.cross(along, across)):
         w, hw = 0.5 * width * side, 1.25 * width * side
         k = len(vertices)
         vertices += [
@@ -278,15 +305,18 @@ def ribbon_mesh(
 def command_vector_world(
     model: PlanarModel, state: np.ndarray, command: npt.ArrayLike
 ) -> np.ndarray:
-    """The planar world-frame vector an arrow shows for `command` at `state`.
+    """The world-frame vector an arrow shows for `command` at `state`: planar (2,), or (3,)
+    with the vertical part for a model that climbs.
 
-    Velocity (m/s) for the single integrator and the Dubins car, acceleration (m/s^2) for the
-    double integrator: in each case the body-frame command rotated by the yaw.
+    Velocity (m/s) for the single integrators, the Dubins car and the rate-limited models
+    (their command is a velocity target), acceleration (m/s^2) for the double integrators: in
+    each case the body-frame command rotated by the yaw.
     """
     command = np.asarray(command, dtype=np.float64)
     body = np.array([command[0], 0.0]) if not model.can_strafe else command[:2]
     c, s = np.cos(state[3]), np.sin(state[3])
-    return np.array([c * body[0] - s * body[1], s * body[0] + c * body[1]])
+    planar = np.array([c * body[0] - s * body[1], s * body[0] + c * body[1]])
+    return np.append(planar, command[2]) if model.can_climb else planar
 
 
 def gauge_fill(h: float) -> float:
@@ -425,7 +455,7 @@ class ViewFrame:
     """What `SafetyFilterViewer` drew at its last tick (for tests and tools)."""
 
     t: float
-    position: np.ndarray  # robot position, meters.
+    position: np.ndarray  # robot position, meters (a tracked robot's true body origin).
     h: float
     h_next: float
     intervention: float
@@ -433,7 +463,9 @@ class ViewFrame:
     infeasible: bool
     gauge_fill: float  # signed bar length in meters (+ up: h > 0).
     gauge_color: Rgba
-    nominal_vector: np.ndarray  # world-frame planar vector of the nominal arrow (m/s or m/s^2).
+    # World-frame vector of the nominal arrow (m/s or m/s^2): (2,), or (3,) for a model that
+    # climbs.
+    nominal_vector: np.ndarray
     filtered_vector: np.ndarray
     publish_ms: float  # wall-clock time of the tick's Meshcat calls.
     min_camera: int = -1  # the rig camera whose image held the minimum (-1: none / no rig).
@@ -459,12 +491,19 @@ class SafetyFilterViewer(LeafSystem):
             whose camera's faces are drawn in `MIN_CAMERA_FACE_COLOR`, and inputs
             `depth_image_<name>` drawn as a strip of the rig's depth images above the robot
             (`robot/depth_strip`, `depth_strip_points`) when connected; None: the CBF camera.
+        follow_body: for a robot whose plant is not its model (the quadrotor): an input
+            `body_pose`, and the robot frame (frustums, gauge, strip) drawn at the body's
+            level pose (position and heading, where its rig is mounted) every `body_period`
+            seconds, the trail and arrows from the body's position; False: the robot frame is
+            the top-level `state`, drawn once per tick (a planar plant moves only at ticks).
+        body_period: seconds between the robot frame's updates with `follow_body`.
 
     Ports:
         input `state`            the plant state [x, y, z, yaw, ...];
         input `nominal_command`  the nominal the filter decided on;
         input `command`          the filtered command;
-        input `diagnostics`      the filter's diagnostics (`safety.filter.DIAGNOSTIC_NAMES`).
+        input `diagnostics`      the filter's diagnostics (`safety.filter.DIAGNOSTIC_NAMES`);
+        input `body_pose`        with `follow_body`: X_WB of the true body (RigidTransform).
 
     Attributes:
         trail: the `TrailPainter`.
@@ -483,6 +522,8 @@ class SafetyFilterViewer(LeafSystem):
         room_bounds: Optional[tuple[npt.ArrayLike, npt.ArrayLike]] = None,
         path: str = VIEW_PATH,
         rig: Optional[CameraRig] = None,
+        follow_body: bool = False,
+        body_period: float = BODY_PUBLISH_PERIOD_S,
     ) -> None:
         super().__init__()
         self.set_name("safety_filter_viewer")
@@ -530,6 +571,10 @@ class SafetyFilterViewer(LeafSystem):
         else:
             self._frustums = [(f"{self.robot_path}/frustum", None)]
         self._drawn_min_camera: Optional[int] = None
+        self.follow_body = follow_body
+        if follow_body:
+            self.DeclareAbstractInputPort("body_pose", AbstractValue.Make(RigidTransform()))
+            self.DeclarePeriodicPublishEvent(body_period, 0.0, self._draw_robot_frame)
         self.DeclareInitializationPublishEvent(self._initialize)
         self.DeclarePeriodicPublishEvent(period, offset, self._draw)
         self.trail = TrailPainter(meshcat, f"{path}/trail")
@@ -589,9 +634,22 @@ class SafetyFilterViewer(LeafSystem):
             GAUGE_TICK_COLOR,
         )
         state = self.get_input_port(0).Eval(context)
-        m.SetTransform(self.robot_path, planar_pose_to_X_WB(state))
+        m.SetTransform(self.robot_path, self.robot_frame_pose(context))
         if self._set_camera:
             m.SetCameraPose(*self.initial_camera_pose(state))
+
+    def robot_frame_pose(self, context: Context) -> RigidTransform:
+        """X_W of the robot frame: the top-level pose, or with `follow_body` the body's level
+        pose (its position and heading: the quadrotor's camera mount)."""
+        if not self.follow_body:
+            state = np.asarray(self.get_input_port(0).Eval(context))
+            return planar_pose_to_X_WB(state)
+        X_WB = self.GetInputPort("body_pose").Eval(context)
+        assert isinstance(X_WB, RigidTransform)  # pydrake's stubs type a port's value as object.
+        return level_pose_of(X_WB)
+
+    def _draw_robot_frame(self, context: Context) -> None:
+        self._meshcat.SetTransform(self.robot_path, self.robot_frame_pose(context))
 
     def _draw_faces(self, min_camera):
         """The frustums' faces, the one of camera `min_camera` highlighted (only on change)."""
@@ -635,9 +693,10 @@ class SafetyFilterViewer(LeafSystem):
         intervention = diagnostics[self._diag["intervention"]]
         intervened = bool(diagnostics[self._diag["intervened"]] > 0.5)
         infeasible = bool(diagnostics[self._diag["infeasible"]] > 0.5)
-        position = np.array(state[:3], dtype=np.float64)
+        X_WR = self.robot_frame_pose(context)
+        position = np.array(X_WR.translation(), dtype=np.float64)
 
-        m.SetTransform(self.robot_path, planar_pose_to_X_WB(state))
+        m.SetTransform(self.robot_path, X_WR)
         min_camera = -1
         if len(self._frustums) > 1:
             min_camera = int(self.GetInputPort("min_camera").Eval(context)[0])
@@ -812,6 +871,7 @@ def AddMeshcatViews(
     room_bounds: Optional[tuple[npt.ArrayLike, npt.ArrayLike]] = None,
     rig_depth_images: Optional[Sequence[OutputPort]] = None,
     slam: Optional["NerfSlam"] = None,
+    body_pose: Optional[OutputPort] = None,
 ) -> MeshcatViews:
     """Adds the room/robot view and the `SafetyFilterViewer` around a room station.
 
@@ -825,15 +885,19 @@ def AddMeshcatViews(
         rig_depth_images: with a rig controller, the depth image port of each rig camera in rig
             order (what the filter reads), drawn as a strip above the robot.
         slam: a `slam.system.NerfSlam`, whose `tracking_health` a `SlamHealthViewer` shows.
+        body_pose: for a robot whose plant is not its model, the station's `body_pose`: the
+            room and body are published every `BODY_PUBLISH_PERIOD_S` (the body moves between
+            ticks) and the viewer's robot frame follows the body (`follow_body`).
 
     Returns:
         MeshcatViews.
     """
     params = MeshcatVisualizerParams()
     params.role = Role.kIllustration
-    # The plant moves only at ticks (t_k + PLANT_OFFSET_S); publishing at each tick (offset 0)
-    # shows the pose the filter is about to act from, in step with SafetyFilterViewer.
-    params.publish_period = CONTROL_PERIOD_S
+    # A planar plant moves only at ticks (t_k + PLANT_OFFSET_S); publishing at each tick
+    # (offset 0) shows the pose the filter is about to act from, in step with
+    # SafetyFilterViewer. A tracked body moves continuously: published faster.
+    params.publish_period = CONTROL_PERIOD_S if body_pose is None else BODY_PUBLISH_PERIOD_S
     params.default_color = ROOM_DEFAULT_COLOR
     visualizer = MeshcatVisualizer.AddToBuilder(
         builder, station.GetOutputPort("query_object"), meshcat, params
@@ -851,8 +915,11 @@ def AddMeshcatViews(
         d_c,
         room_bounds=room_bounds,
         rig=rig,
+        follow_body=body_pose is not None,
     )
     builder.AddSystem(viewer)
+    if body_pose is not None:
+        builder.Connect(body_pose, viewer.GetInputPort("body_pose"))
     if rig is not None and len(rig) > 1:
         builder.Connect(
             safety_filter.GetOutputPort("min_camera"), viewer.GetInputPort("min_camera")
