@@ -22,6 +22,7 @@ from nerfcbf_drake.campaign.generator import EpisodeGenerator, teleop_config
 from nerfcbf_drake.campaign.report import clopper_pearson_upper, summarize, write_report
 from nerfcbf_drake.campaign.results import COLUMNS, episode_row, read_results
 from nerfcbf_drake.campaign.runner import run_campaign
+from nerfcbf_drake.errors import UserError
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 
 
@@ -228,6 +229,128 @@ def test_families_ask_for_what_they_say(tmp_path, block_room):
         np.testing.assert_allclose(np.linalg.norm(world), config.speed)
         step = 0.05 * world / np.linalg.norm(world)
         np.testing.assert_allclose(planar(x, y) - planar(x + step[0], y + step[1]), 0.05, atol=1e-3)
+
+
+# Episode specs (start and script, boxes) of a planar campaign in the block room, hashed: the
+# digests main's generator (8b0e687, before the 3-D families and the free volume) gives.
+PLANAR_SPEC_DIGESTS = {
+    (): "58fda52ee9573248bc438a041e09c5e2d846090ff728a2d1822b2ecd41c513a3",
+    (1, 2): "7110e86ec4629591f196a63e30bfd2a3c7b780f01f6542503530c877d453cda0",
+}
+
+
+@pytest.mark.parametrize(
+    "boxes", [(), pytest.param((1, 2), marks=pytest.mark.slow)], ids=["no-boxes", "boxes"]
+)
+def test_planar_robots_episodes_are_bit_identical_to_before_the_3d_families(tmp_path, boxes):
+    """The planar robots' episodes (every family, boxes or not) are what the generator gave
+    before robots that climb got a free volume and 3-D families: same seed, same episodes."""
+    import hashlib
+
+    room = str(write_room_with_block(tmp_path / "block_room.obj"))
+    config = CampaignConfig(
+        scenes=[room],
+        robots=["single", "double", "dubins"],
+        families=list(FAMILIES) + ["paper"],
+        episodes=48,
+        boxes=list(boxes),
+        out=str(tmp_path / "out"),
+        workers=0,
+    ).validate()
+    gen = EpisodeGenerator(config)
+    specs = [dataclasses.asdict(gen.spec(i)) for i in range(config.episodes)]
+    for spec in specs:
+        spec["scene"] = ""  # The file's path, not part of what the episode does.
+    digest = hashlib.sha256(json.dumps(specs, sort_keys=True).encode()).hexdigest()
+    assert digest == PLANAR_SPEC_DIGESTS[boxes]
+
+
+@pytest.mark.slow
+def test_3d_families_fly_a_robot_that_climbs_from_random_heights(tmp_path, block_room):
+    """The quadrotor's starts fill the free volume (random heights, clear of the block and of
+    floor and ceiling by its bounding radius plus the margin); climb / descend / any-3d /
+    adversarial-3d ask for what they say; the planar families fly level (up = 0)."""
+    from nerfcbf_drake.campaign.config import CLIMB_FAMILIES
+    from nerfcbf_drake.robots.robot import make_robot
+
+    families = list(CLIMB_FAMILIES) + ["forward", "adversarial", "teleop"]
+    config = _config(
+        tmp_path,
+        scenes=[block_room],
+        robots=["quadrotor"],
+        families=families,
+        episodes=70,
+        episode_seconds=8.0,
+    )
+    gen = EpisodeGenerator(config)
+    radius = make_robot("quadrotor").collision.bounding_radius()
+    by_family = {}
+    for i in range(config.episodes):
+        spec = gen.spec(i)
+        by_family.setdefault(spec.family, []).append(spec)
+        teleop_config(config, spec)  # Every episode is a valid run.
+    specs = [s for f in families for s in by_family[f]]
+    starts = np.array([s.start for s in specs])
+    _, distance, _ = gen.scene(0)
+    clearance = distance.distance(starts[:, :3]) - radius
+    assert np.all(clearance >= config.start_margin)
+    assert np.all((starts[:, 2] > radius + 0.3 - 1e-9) & (starts[:, 2] < 2.5 - radius - 0.3 + 1e-9))
+    assert np.ptp(starts[:, 2]) > 1.0  # Random heights, not the default start's.
+    inside_block = ((starts[:, 0] > 0.5) & (starts[:, 0] < 1.7) & (np.abs(starts[:, 1]) < 0.6)) & (
+        starts[:, 2] < 2.0
+    )
+    assert not inside_block.any()
+    # Above the block (2.0 m high, ceiling 2.5 m) there is no room for the body: not reached.
+    volume = gen.free_space(0, "quadrotor")
+    assert volume.volume and volume.cells.shape[1] == 3
+    assert not volume.contains([[1.1, 0.0, 2.25]])[0]
+
+    def rows(family):
+        return np.array([r[1:4] for s in by_family[family] for r in s.script])
+
+    def up_angle(v):
+        return np.degrees(np.arccos(v[:, 2] / np.linalg.norm(v, axis=1)))
+
+    assert np.all(up_angle(rows("climb")) <= 30.0 + 1e-9)
+    assert np.all(up_angle(rows("descend")) >= 150.0 - 1e-9)
+    speeds = np.linalg.norm(rows("any-3d"), axis=1)
+    assert np.all((speeds >= 0.3 * config.speed - 1e-9) & (speeds <= config.speed + 1e-9))
+    assert rows("any-3d")[:, 2].min() < -0.3 and rows("any-3d")[:, 2].max() > 0.3
+    # adversarial-3d: full speed at the floor, the ceiling or the nearest surface in 3-D (the
+    # distance to the mesh drops at full rate that way).
+    targets = set()
+    for spec in by_family["adversarial-3d"]:
+        x, y, z, yaw = spec.start
+        assert len(spec.script) == 1 and len(spec.script[0]) == 5
+        fwd, left, up = spec.script[0][1:4]
+        world = np.array(
+            [
+                math.cos(yaw) * fwd - math.sin(yaw) * left,
+                math.sin(yaw) * fwd + math.cos(yaw) * left,
+                up,
+            ]
+        )
+        np.testing.assert_allclose(np.linalg.norm(world), config.speed)
+        if np.allclose(world, [0.0, 0.0, -config.speed], atol=1e-12):
+            targets.add("floor")
+        elif np.allclose(world, [0.0, 0.0, config.speed], atol=1e-12):
+            targets.add("ceiling")
+        else:
+            targets.add("nearest")
+            p = np.array([x, y, z])
+            step = 0.05 * world / config.speed
+            drop = distance.distance(p[None])[0] - distance.distance((p + step)[None])[0]
+            np.testing.assert_allclose(drop, 0.05, atol=1e-3)
+    assert targets == {"floor", "ceiling", "nearest"}
+    # The planar families fly level: [t, forward, left, up = 0, yaw_rate] (keys: R / F idle).
+    for family in ("forward", "adversarial", "teleop"):
+        assert all(len(r) == 5 and r[3] == 0.0 for s in by_family[family] for r in s.script)
+    assert all(s.policy == "key-script" for s in by_family["teleop"])
+
+
+def test_3d_families_are_refused_for_a_robot_that_moves_at_one_height(tmp_path):
+    with pytest.raises(UserError, match="climb.*robot 'single' moves at one height"):
+        _config(tmp_path, robots=["quadrotor", "single"], families=["forward", "climb"])
 
 
 # ------------------------------------------------------------------------------------------

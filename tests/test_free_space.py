@@ -68,6 +68,57 @@ def test_fill_measures_only_what_it_reaches(hall):
     assert 3.4 < ratio < 4.4, ratio
 
 
+def test_volume_fill_reaches_every_height_and_only_the_connected_free_volume(tmp_path):
+    """The same fill in 3-D (a robot that climbs): a 4 x 3 x 2.5 m room with a table (a
+    1 x 1 m slab 0.7-0.8 m high on no legs) and a closed cupboard: the free volume is the
+    room's free lattice cells, every height, above the table but not under it (no room for
+    the body there), and never the closed cupboard's inside, which it does not measure."""
+    path = write_box_room_obj(
+        tmp_path,
+        (0.0, 0.0, 0.0),
+        (4.0, 3.0, 2.5),
+        boxes=[
+            ((1.0, 1.0, 0.7), (2.0, 2.0, 0.8), (0.5, 0.5, 0.5)),  # The table top.
+            ((3.0, 0.0, 0.0), (4.0, 1.0, 2.5), (0.5, 0.5, 0.5)),  # A cupboard to the ceiling.
+        ],
+        name="table_room",
+    )
+    room = load_scene(path)
+    mesh = MeshDistance(room.vertices, room.triangles)
+    body, margin, spacing = 0.25, 0.1, 0.1
+    fill = FreeSpace(
+        room, mesh, [0.5, 2.5, 1.5, 0.0], margin, spacing=spacing, body_radius=body, volume=True
+    )
+    assert fill.reachable.ndim == 3 and fill.cells.shape[1] == 3
+    np.testing.assert_allclose(fill.zs[[0, -1]], [0.05, 2.45])
+    points = fill.points()
+    np.testing.assert_array_less(margin - 1e-9, mesh.distance(points) - body)
+    keep = body + margin  # 0.35 m from every surface.
+    # The lowest and highest layers are the first of the lattice at 0.35 m or more from the
+    # floor and the ceiling.
+    assert keep - 1e-9 <= points[:, 2].min() <= keep + spacing + 1e-9
+    assert 2.5 - keep - spacing - 1e-9 <= points[:, 2].max() <= 2.5 - keep + 1e-9
+    # Under the table (0.35 m from the floor and 0.35 m below the slab: no room at 0.7 m) and
+    # above it: the body fits above, not below (0.7 m < 2 x 0.35 m + a cell).
+    assert fill.contains([[1.5, 1.5, 1.3]])[0] and not fill.contains([[1.5, 1.5, 0.35]])[0]
+    # The cupboard's inside (a closed box) is never reached nor measured.
+    inside = np.array([[3.5, 0.5, 1.25]])
+    assert not fill.contains(inside)[0]
+    i, j, k = (np.argmin(np.abs(a - v)) for a, v in zip(fill.axes, inside[0]))
+    assert np.isnan(fill.clearance_grid[i, j, k])
+    # Exactly the lattice's free cells (by the clearance of every one) outside the cupboard:
+    # the fill misses none it can reach.
+    grid = np.stack(np.meshgrid(*fill.axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    free = mesh.distance(grid) - body >= margin
+    in_cupboard = (grid[:, 0] > 3.0) & (grid[:, 1] < 1.0)
+    np.testing.assert_array_equal(fill.reachable.ravel(), free & ~in_cupboard)
+    assert (free & in_cupboard).any()  # Free by distance, but closed off.
+    # The plane fill is the same fill at one height.
+    plane = FreeSpace(room, mesh, [0.5, 2.5, 1.45, 0.0], margin, spacing=spacing, body_radius=body)
+    layer = fill.cells[fill.cells[:, 2] == np.argmin(np.abs(fill.zs - 1.45))][:, :2]
+    np.testing.assert_array_equal(plane.cells, layer)
+
+
 def test_no_free_space_or_a_start_outside_is_a_one_line_user_error(tmp_path):
     """A box 0.3 m wide has no cell with 0.1 m clearance for the body; a start beyond the
     radius' reach of the bounds leaves the fill no grid. Both are the user's start (or scene)

@@ -41,9 +41,12 @@ DefaultFamily = Literal[
 # manoeuvre (perturbed starts facing the wall, straight ahead), for the paper suite;
 # `paper-runs` the same manoeuvre with the paper experiments' seeded runs.
 ExtraFamily = Literal["paper", "paper-runs"]
-Family = Literal[DefaultFamily, ExtraFamily]
+# ...and the 3-D families, for robots that climb only (their commands have a vertical part).
+ClimbFamily = Literal["climb", "descend", "any-3d", "adversarial-3d"]
+Family = Literal[DefaultFamily, ExtraFamily, ClimbFamily]
 FAMILIES = typing.get_args(DefaultFamily)
 EXTRA_FAMILIES = typing.get_args(ExtraFamily)
+CLIMB_FAMILIES = typing.get_args(ClimbFamily)
 # Controllers whose settings beyond `run` live in the campaign (`nerf_nav`).
 BASELINE_CONTROLLERS = ("nerf-navigation", "density-cbf")
 # The run options each episode's spec sets (`generator.teleop_config`), and those a headless
@@ -117,7 +120,8 @@ class CampaignConfig:
     )
     families: List[Family] = option(
         default_factory=lambda: list(FAMILIES),
-        help="nominal command families (paper: only when named)",
+        help="nominal command families (paper, paper-runs and the 3-D families climb, "
+        "descend, any-3d, adversarial-3d of robots that climb: only when named)",
         flag=True,
         metavar="FAMILY",
     )
@@ -213,6 +217,15 @@ class CampaignConfig:
         ):
             if len(set(values)) != len(values):
                 raise UserError(f"{name} lists a value twice: {values}")
+        climbing = [f for f in self.families if f in CLIMB_FAMILIES]
+        if climbing:
+            for robot in self.robots:
+                run = dataclasses.replace(self.run, robot=robot, model="")
+                if not run.make_robot().model.can_climb:
+                    raise UserError(
+                        f"families: {', '.join(climbing)} need a robot that climbs; robot "
+                        f"'{robot}' moves at one height (run it in a campaign of its own)"
+                    )
         if self.boxes and (len(self.boxes) != 2 or not self.boxes[0] <= self.boxes[1]):
             raise UserError(
                 f"boxes must be [min, max] with 1 <= min <= max <= {MAX_BOXES} "

@@ -20,12 +20,19 @@ flood-fills from the scene's default start (so nothing inside furniture or outsi
 picks a cell uniformly, jitters within it and re-checks the exact clearance. Yaw is uniform.
 With `start_radius` > 0 the fill stops that far (in the plane) from the default start, so a big
 scene's starts lie in its neighbourhood (and the fill costs a room's, not the scene's).
+A robot that climbs starts uniformly in the connected free *volume* instead (the same fill on
+a 10 cm cubic grid of the scene's whole height, `free_space.FreeSpace(volume=True)`, with the
+robot's bounding radius as its body), so at random heights; the planar robots' starts, and so
+their episodes, are what they were.
 
 **Nominal families** (`FAMILY_HELP`): scripts of desired body velocities [forward, left,
 yaw_rate] held piecewise constant (`policies.VelocityScriptPolicy`; the double integrator
 tracks them with the teleop keys' proportional law, the accelerations a person's keys
 produce; the Dubins car drops `left`), or, for `teleop`, key presses and releases played into
-the real `TeleopPolicy` (`policies.KeyScriptPolicy`).
+the real `TeleopPolicy` (`policies.KeyScriptPolicy`). For a robot that climbs the rows are
+[forward, left, up, yaw_rate]: the planar families keep up = 0 (level flight at the start's
+height), the 3-D families (`config.CLIMB_FAMILIES`, for robots that climb only) climb,
+descend, fly in any 3-D direction or at the floor, the ceiling or the nearest surface.
 """
 
 import dataclasses
@@ -36,7 +43,7 @@ from typing import TYPE_CHECKING, List, Optional, Tuple
 
 import numpy as np
 
-from nerfcbf_drake.campaign.config import CampaignConfig
+from nerfcbf_drake.campaign.config import CLIMB_FAMILIES, CampaignConfig
 from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes import free_space
 from nerfcbf_drake.scenes.boxes import SceneBox
@@ -45,10 +52,14 @@ from nerfcbf_drake.sim.policies import ScriptSegment
 if TYPE_CHECKING:
     from nerfcbf_drake.campaign.boxes import BoxPlacer
     from nerfcbf_drake.config import TeleopConfig
+    from nerfcbf_drake.robots.robot import Robot
     from nerfcbf_drake.scenes.mesh_distance import MeshDistance
     from nerfcbf_drake.scenes.scene import Scene
 
 FREE_GRID_M = 0.05  # Spacing of the free-space grid.
+FREE_GRID_3D_M = 0.10  # Spacing of the free-volume grid (a robot that climbs).
+CLIMB_CONE_DEG = 30.0  # climb / descend: directions within this of straight up / down.
+GRADIENT_STEP_M = 1e-3  # Central differences of the mesh distance (the nearest surface).
 SEGMENT_S = (1.0, 2.5)  # A person changes the command every 1 to 2.5 s.
 MIN_SPEED_FRACTION = 0.3  # Scripted speeds are uniform in [0.3, 1] x the campaign's speed.
 FORWARD_CONE_DEG = 30.0  # forward / reverse: directions within this of straight ahead / back.
@@ -85,6 +96,15 @@ FAMILY_HELP = {
     f"facing it) moved uniformly within +-{PAPER_START_XY_M:g} m in x and y and "
     f"+-{PAPER_START_YAW_DEG:g} deg in yaw, then straight ahead at "
     f"run.forward_magnitude (policy forward); not in the default families",
+    "climb": "climbing (within 30 deg of straight up), speed 0.3-1 x speed, small yaw rates; "
+    "every 1-2.5 s (robots that climb)",
+    "descend": "descending (within 30 deg of straight down), speed 0.3-1 x speed, small yaw "
+    "rates; every 1-2.5 s (robots that climb)",
+    "any-3d": "any 3-D direction (uniform on the sphere), speed 0.3-1 x speed, |yaw rate| <= "
+    "0.8 rad/s; every 1-2.5 s (robots that climb)",
+    "adversarial-3d": "fly at full speed at the floor (straight down), the ceiling (straight "
+    "up) or the nearest surface in 3-D (furniture, a wall), one of the three drawn uniformly "
+    "(ground truth chooses the nominal only; robots that climb)",
     "paper-runs": f"the paper experiments' runs (diagrams.paper_experiments): repetition r "
     f"runs with seed `seed + r` (in every cell), which moves the scene's default start by "
     f"N(0, {PAPER_RUNS_JITTER_M:g} m) in x and y and N(0, {PAPER_RUNS_JITTER_DEG:g} deg) in "
@@ -107,14 +127,15 @@ class EpisodeSpec:
     seed: int  # the episode's TeleopConfig seed (the CBF's candidates, SLAM).
     start: List[float]  # [x, y, z, yaw].
     policy: str  # velocity-script | key-script.
-    script: List[List[float]]  # [[start_s, c0, c1, c2], ...].
+    script: List[List[float]]  # [[start_s, c0, c1, c2], ...] ([.., c3] for a robot that climbs).
     # Boxes put in after mapping (campaign.boxes): [{center, size, yaw, in_way}, ...].
     boxes: List[dict] = field(default_factory=list)
 
 
 class FreeSpace(free_space.FreeSpace):
-    """The connected free space of a scene at one height (`nerfcbf_drake.scenes.free_space`), with
-    the start sampling and the nearest-obstacle direction the families need.
+    """The connected free space of a scene at one height, or its free volume
+    (`nerfcbf_drake.scenes.free_space`), with the start sampling and the nearest-obstacle
+    directions the families need.
 
     Args:
         scene: a `scene.Scene`.
@@ -122,6 +143,8 @@ class FreeSpace(free_space.FreeSpace):
         seed_pose: the pose the flood fill starts from ([x, y, z, yaw]; z is the height).
         margin: meters of true clearance required.
         radius: meters from the seed the fill may reach (None: the whole bounding box).
+        body_radius: meters; the body's radius the clearance is counted beyond.
+        volume: the free volume of a robot that climbs (module docstring).
     """
 
     def __init__(
@@ -132,24 +155,52 @@ class FreeSpace(free_space.FreeSpace):
         margin: float,
         spacing: float = FREE_GRID_M,
         radius: Optional[float] = None,
+        body_radius: float = BODY_RADIUS,
+        volume: bool = False,
     ) -> None:
-        super().__init__(scene, mesh_distance, seed_pose, margin, spacing=spacing, radius=radius)
+        super().__init__(
+            scene,
+            mesh_distance,
+            seed_pose,
+            margin,
+            spacing=spacing,
+            radius=radius,
+            body_radius=body_radius,
+            volume=volume,
+        )
+        self._section_cache: Optional[Tuple[np.ndarray, np.ndarray]] = None
+        self._section_z = math.nan
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
-        """A uniform start (x, y) in the reachable free cells, with exact clearance >= margin."""
+        """A uniform start in the reachable free cells, with exact clearance >= margin: (x, y)
+        in the plane, (x, y, z) in a volume."""
         for _ in range(START_TRIES):
-            i, j = self.cells[rng.integers(len(self.cells))]
-            xy = np.array([self.xs[i], self.ys[j]]) + rng.uniform(-0.5, 0.5, 2) * self.spacing
-            point = np.array([[xy[0], xy[1], self.z]])
-            if self.mesh.distance(point)[0] - BODY_RADIUS >= self.margin:
-                return xy
+            cell = self.cells[rng.integers(len(self.cells))]
+            centre = np.array([a[k] for a, k in zip(self.axes, cell)])
+            p = centre + rng.uniform(-0.5, 0.5, len(self.axes)) * self.spacing
+            point = np.array([[p[0], p[1], p[2] if self.volume else self.z]])
+            if self.mesh.distance(point)[0] - self.body_radius >= self.margin:
+                return p
         raise RuntimeError(f"no start pose with the required clearance after {START_TRIES} tries")
 
-    def nearest_obstacle_direction(self, xy: Sequence[float] | np.ndarray) -> np.ndarray:
-        """Unit world-frame (x, y) direction from `xy` to the nearest surface point at the
-        robot's height: the closest point of the mesh's cross-section by the plane z = height
-        (the floor and the ceiling are not obstacles one can drive at)."""
-        a, b = self._section()
+    def nearest_surface_direction(self, p: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Unit world-frame (x, y, z) direction from `p` to the nearest surface point in 3-D
+        (minus the mesh distance's gradient, by central differences)."""
+        p = np.asarray(p, dtype=np.float64)[:3]
+        steps = GRADIENT_STEP_M * np.vstack([np.eye(3), -np.eye(3)])
+        d = self.mesh.distance(p[None] + steps)
+        gradient = (d[:3] - d[3:]) / (2.0 * GRADIENT_STEP_M)
+        n = np.linalg.norm(gradient)
+        return -gradient / n if n > 0 else np.array([0.0, 0.0, -1.0])
+
+    def nearest_obstacle_direction(
+        self, xy: Sequence[float] | np.ndarray, z: Optional[float] = None
+    ) -> np.ndarray:
+        """Unit world-frame (x, y) direction from `xy` to the nearest surface point at height
+        `z` (default: the robot's, the plane's): the closest point of the mesh's
+        cross-section by the plane z = height (the floor and the ceiling are not obstacles
+        one can drive at)."""
+        a, b = self._section(self.z if z is None else float(z))
         if len(a) == 0:
             return np.array([1.0, 0.0])
         ab = b - a
@@ -164,20 +215,22 @@ class FreeSpace(free_space.FreeSpace):
         n = np.linalg.norm(gap[k])
         return gap[k] / n if n > 0 else np.array([1.0, 0.0])
 
-    def _section(self):
-        """2D segments (a, b) where the mesh's triangles cross the plane z = height."""
-        if getattr(self, "_section_cache", None) is None:
+    def _section(self, z: float) -> Tuple[np.ndarray, np.ndarray]:
+        """2D segments (a, b) where the mesh's triangles cross the plane z (the last height
+        asked for is kept)."""
+        if self._section_cache is None or self._section_z != z:
+            self._section_z = z
             tri = self.mesh.vertices[self.mesh.triangles]  # (F, 3, 3).
-            side = tri[:, :, 2] - self.z
-            points = []
+            side = tri[:, :, 2] - z
+            crossings = []
             for i, j in ((0, 1), (1, 2), (2, 0)):
                 crosses = side[:, i] * side[:, j] < 0.0
                 t = np.where(
                     crosses, side[:, i] / np.where(crosses, side[:, i] - side[:, j], 1.0), 0.0
                 )
                 p = tri[:, i, :2] + t[:, None] * (tri[:, j, :2] - tri[:, i, :2])
-                points.append(np.where(crosses[:, None], p, np.nan))
-            points = np.stack(points, axis=1)  # (F, 3 edges, 2); NaN where no crossing.
+                crossings.append(np.where(crosses[:, None], p, np.nan))
+            points = np.stack(crossings, axis=1)  # (F, 3 edges, 2); NaN where no crossing.
             ok = np.isfinite(points[:, :, 0])
             keep = ok.sum(axis=1) == 2  # A triangle crossing the plane crosses two edges.
             pairs = points[keep][ok[keep]].reshape(-1, 2, 2)
@@ -204,7 +257,34 @@ def _direction_draw(speed, centre_deg, cone_deg, yaw_max, either_side=False):
     return draw
 
 
-def family_script(
+def _cone_draw_3d(speed, axis_z, cone_deg, yaw_max):
+    """[forward, left, up, yaw_rate]: a direction uniform on the cap within `cone_deg` of
+    vertical (`axis_z` +1 up, -1 down; 180 deg: the whole sphere), speed 0.3-1 x `speed`."""
+
+    def draw(rng):
+        cos_theta = rng.uniform(math.cos(math.radians(cone_deg)), 1.0)
+        sin_theta = math.sqrt(max(0.0, 1.0 - cos_theta**2))
+        phi = rng.uniform(-math.pi, math.pi)
+        v = speed * rng.uniform(MIN_SPEED_FRACTION, 1.0)
+        return [
+            v * sin_theta * math.cos(phi),
+            v * sin_theta * math.sin(phi),
+            axis_z * v * cos_theta,
+            rng.uniform(-yaw_max, yaw_max),
+        ]
+
+    return draw
+
+
+def _body_frame(world: np.ndarray, yaw: float) -> np.ndarray:
+    """A world-frame (x, y[, z]) vector in the frame of a body at heading `yaw`."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    body = np.array(world, dtype=np.float64)
+    body[:2] = [c * world[0] + s * world[1], -s * world[0] + c * world[1]]
+    return body
+
+
+def climb_family_script(
     family: str,
     rng: np.random.Generator,
     duration: float,
@@ -212,7 +292,62 @@ def family_script(
     start: Sequence[float],
     free_space: FreeSpace,
 ) -> Tuple[str, List[List[float]]]:
-    """(policy name, script rows [[t, c0, c1, c2], ...]) of one episode of `family`."""
+    """(policy name, script rows [[t, forward, left, up, yaw_rate], ...]) of one episode of a
+    3-D family (`config.CLIMB_FAMILIES`)."""
+    if family == "climb":
+        return "velocity-script", _segments(
+            rng, duration, _cone_draw_3d(speed, 1.0, CLIMB_CONE_DEG, 0.5 * YAW_RATE_MAX)
+        )
+    if family == "descend":
+        return "velocity-script", _segments(
+            rng, duration, _cone_draw_3d(speed, -1.0, CLIMB_CONE_DEG, 0.5 * YAW_RATE_MAX)
+        )
+    if family == "any-3d":
+        return "velocity-script", _segments(
+            rng, duration, _cone_draw_3d(speed, 1.0, 180.0, YAW_RATE_MAX)
+        )
+    if family == "adversarial-3d":
+        target = ("floor", "ceiling", "nearest")[int(rng.integers(3))]
+        world = {
+            "floor": np.array([0.0, 0.0, -1.0]),
+            "ceiling": np.array([0.0, 0.0, 1.0]),
+        }.get(target)
+        if world is None:
+            world = free_space.nearest_surface_direction(start[:3])
+        body = speed * _body_frame(world, start[3])
+        return "velocity-script", [[0.0, *map(float, body), 0.0]]
+    raise ValueError(f"unknown 3-D family '{family}'")
+
+
+def family_script(
+    family: str,
+    rng: np.random.Generator,
+    duration: float,
+    speed: float,
+    start: Sequence[float],
+    free_space: FreeSpace,
+    climbs: bool = False,
+) -> Tuple[str, List[List[float]]]:
+    """(policy name, script rows [[t, c0, c1, c2], ...]) of one episode of `family`; for a
+    robot that `climbs`, rows [[t, forward, left, up, yaw], ...] (the planar families at
+    up = 0, the 3-D families' own)."""
+    if family in CLIMB_FAMILIES:
+        return climb_family_script(family, rng, duration, speed, start, free_space)
+    policy, rows = _planar_family_script(family, rng, duration, speed, start, free_space)
+    if climbs:  # Level flight: up = 0 (no R / F key held in a key script).
+        rows = [[*row[:3], 0.0, row[3]] for row in rows]
+    return policy, rows
+
+
+def _planar_family_script(
+    family: str,
+    rng: np.random.Generator,
+    duration: float,
+    speed: float,
+    start: Sequence[float],
+    free_space: FreeSpace,
+) -> Tuple[str, List[List[float]]]:
+    """(policy name, script rows [[t, c0, c1, c2], ...]) of one episode of a planar family."""
     if family == "forward":
         return "velocity-script", _segments(
             rng, duration, _direction_draw(speed, 0.0, FORWARD_CONE_DEG, 0.5 * YAW_RATE_MAX)
@@ -240,9 +375,8 @@ def family_script(
             t += rng.uniform(*SEGMENT_S)
         return "velocity-script", rows
     if family == "adversarial":
-        world = free_space.nearest_obstacle_direction(start[:2])
-        c, s = math.cos(start[3]), math.sin(start[3])
-        body = np.array([c * world[0] + s * world[1], -s * world[0] + c * world[1]])
+        world = free_space.nearest_obstacle_direction(start[:2], start[2])
+        body = _body_frame(world, start[3])
         return "velocity-script", [[0.0, speed * body[0], speed * body[1], 0.0]]
     if family == "teleop":
         # Key intents [forward, left, yaw] in {-1, 0, 1}; [0, 0, 0] is every key released.
@@ -307,6 +441,8 @@ class EpisodeGenerator:
         self._scenes: dict = {}
         self._loaded: dict = {}
         self._placers: dict = {}
+        self._volumes: dict = {}
+        self._robots: dict = {}
 
     def __len__(self) -> int:
         return self.config.episodes
@@ -348,6 +484,37 @@ class EpisodeGenerator:
             self._loaded[index] = (scene, distance, free)
         return self._loaded[index]
 
+    def robot(self, name: str) -> "Robot":
+        """The robot `name` with the campaign's run options (its default model), made once."""
+        if name not in self._robots:
+            run = dataclasses.replace(self.config.run, robot=name, model="")
+            self._robots[name] = run.make_robot()
+        return self._robots[name]
+
+    def free_space(self, index: int, robot: str) -> FreeSpace:
+        """Where episodes of `robot` start in scene `index`: the plane of `scene(index)`, or
+        for a robot that climbs the free volume for its bounding radius, built once."""
+        made = self.robot(robot)
+        if not made.model.can_climb:
+            return self.scene(index)[2]
+        radius = made.collision.bounding_radius()
+        key = (index, radius)
+        if key not in self._volumes:
+            from nerfcbf_drake.scenes.scene import default_start_pose
+
+            scene, distance, _ = self.scene(index)
+            self._volumes[key] = FreeSpace(
+                scene,
+                distance,
+                default_start_pose(scene),
+                self.config.start_margin,
+                spacing=FREE_GRID_3D_M,
+                radius=self.config.start_radius or None,
+                body_radius=radius,
+                volume=True,
+            )
+        return self._volumes[key]
+
     def spec(self, i: int) -> EpisodeSpec:
         """Episode `i`'s spec (IndexError outside the campaign)."""
         if not 0 <= i < self.config.episodes:
@@ -366,11 +533,18 @@ class EpisodeGenerator:
             seed = int((self.config.seed + repetition) % 2**31)
             start, policy = paper_run_start(scene, seed), "forward"
         else:
-            _, _, free = self.scene(scene_index)
-            xy = free.sample(rng)
-            start = [float(xy[0]), float(xy[1]), free.z, float(rng.uniform(-math.pi, math.pi))]
+            free = self.free_space(scene_index, dynamics)
+            p = free.sample(rng)
+            z = float(p[2]) if free.volume else free.z
+            start = [float(p[0]), float(p[1]), z, float(rng.uniform(-math.pi, math.pi))]
             policy, script = family_script(
-                family, rng, self.config.episode_seconds, self.config.speed, start, free
+                family,
+                rng,
+                self.config.episode_seconds,
+                self.config.speed,
+                start,
+                free,
+                climbs=free.volume,
             )
         boxes = []
         if self.config.boxes:

@@ -337,6 +337,53 @@ def _ending_lines(ok: List["Row"]) -> List[str]:
     return lines
 
 
+def tracking_lines(config: "CampaignConfig", ok: Sequence["Row"]) -> List[str]:
+    """Per robot whose plant tracks its model (the quadrotor, the diff-drive): the low-level
+    controller's tracking error over the episodes, beside the bound its d_c was derived
+    from; nothing when every robot is its own model."""
+    from nerfcbf_drake.campaign.config import resolved_runs
+
+    groups: Dict[str, List["Row"]] = {}
+    for r in ok:
+        if r.get("tracking_error_max_m") is not None:
+            groups.setdefault(r["plant"], []).append(r)
+    if not groups:
+        return []
+    runs = {run.robot: run for run in resolved_runs(config)}
+    lines = [
+        "## Tracking error of the robots that track their model",
+        "",
+        "The distance from the true body origin to the top-level model's position at the "
+        "logged ticks (`tracking_error_*` columns): *p99* is the 99th percentile over the "
+        "episodes of each episode's p99, *max* the largest of any tick; *bound* is the "
+        "committed tracking measurement's max for the robot's model and limits, which its "
+        "default d_c covers (`docs/robots.md`).",
+        "",
+    ]
+    rows = []
+    for plant in _in_order(groups):
+        g = groups[plant]
+        run = runs.get(plant)
+        bound = run.make_robot().tracking_bound_m if run is not None else math.nan
+        d_c = run.cbf.d_c if run is not None else None
+        rows.append(
+            [
+                plant,
+                run.model if run is not None else "",
+                str(len(g)),
+                _f(float(np.percentile([r["tracking_error_p99_m"] for r in g], 99))),
+                _f(float(max(r["tracking_error_max_m"] for r in g))),
+                _f(bound),
+                _f(d_c, 2),
+            ]
+        )
+    lines += markdown_table(
+        ["robot", "model", "n", "p99 (m)", "max (m)", "bound (m)", "d_c (m)"], rows
+    )
+    lines.append("")
+    return lines
+
+
 # The clearance figure: small multiples readable at 100 % zoom.
 FIGURE_DPI = 100
 FIGURE_MAX_WIDTH_IN = 16.0  # 1600 px at FIGURE_DPI.
@@ -557,6 +604,7 @@ def write_report(
     for name in figures:
         lines += [f"![{name}]({name})", ""]
     lines += _ending_lines(ok)
+    lines += tracking_lines(config, ok)
     lines += predictor_pair_lines(ok)
     lines += _worst_lines(config, rows, out_dir, html_replays)
     lines += _failed_lines(failed)

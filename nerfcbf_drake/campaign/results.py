@@ -187,6 +187,13 @@ COLUMNS = (
         "position error of the state estimate, RMSE, m (0 with ground-truth foresight)",
     ),
     ("tracking_max_error_m", "float64", "position error of the state estimate, max, m"),
+    (
+        "tracking_error_p99_m",
+        "float64",
+        "the low-level controller's tracking error (true body origin to the top-level "
+        "model's position) over the logged ticks, p99, m (null: a robot whose plant is its model)",
+    ),
+    ("tracking_error_max_m", "float64", "the low-level controller's tracking error, max, m"),
     ("sim_seconds", "float64", "simulated seconds"),
     ("sim_wall_seconds", "float64", "wall seconds of the simulation alone"),
     ("wall_seconds", "float64", "wall seconds of the episode (build, simulate, score)"),
@@ -363,6 +370,9 @@ def _cost_columns(
         mapping_training_steps_per_s=_or_nan(metrics.get("mapping_training_steps_per_s")),
         tracking_ate_rmse_m=metrics["tracking_ate_rmse_m"],
         tracking_max_error_m=metrics["tracking_max_error_m"],
+        # Only a robot that tracks its model has them (null otherwise, as in older runs).
+        tracking_error_p99_m=metrics.get("tracking_error_p99_m"),
+        tracking_error_max_m=metrics.get("tracking_error_max_m"),
         sim_seconds=metrics["sim_seconds"],
         sim_wall_seconds=metrics["wall_seconds"],
         wall_seconds=wall_seconds,

@@ -1,15 +1,16 @@
-"""The connected free space a robot can reach from a start, on a grid at its height.
+"""The connected free space a robot can reach from a start, on a grid at its height or in 3-D.
 
-`FreeSpace` flood-fills a square grid of the plane z = start height from the start: a cell is
-free when its true clearance (exact distance to the scene's mesh minus the body radius) is at
-least `margin`, and reachable when a chain of 4-connected free cells joins it to the start.
-The fill is lazy: it measures the distance only at the cells it reaches and at their border,
-so its cost grows with the free area reached, not with the scene's bounding box. An optional
-`radius` stops it that far (in the plane) from the start, which keeps a 100-metre scene as
-cheap as a room.
+`FreeSpace` flood-fills a square grid of the plane z = start height from the start (a robot
+that moves at one height), or with `volume` a cubic grid of the scene's whole height (a robot
+that climbs): a cell is free when its true clearance (exact distance to the scene's mesh minus
+the body radius) is at least `margin`, and reachable when a chain of face-connected free cells
+(4 neighbours in the plane, 6 in the volume) joins it to the start. The fill is lazy: it
+measures the distance only at the cells it reaches and at their border, so its cost grows with
+the free area (volume) reached, not with the scene's bounding box. An optional `radius` stops
+it that far (horizontally) from the start, which keeps a 100-metre scene as cheap as a room.
 
 Used by the campaign's start poses (`campaign.generator`) and by the map build's exploration
-scan (`nerf.scan`): one flood fill for both.
+scan (`nerf.scan`): one flood fill for both, the plane and the volume.
 """
 
 import math
@@ -24,7 +25,13 @@ from nerfcbf_drake.robots.plants import BODY_RADIUS
 from nerfcbf_drake.scenes.mesh_distance import MeshDistance
 from nerfcbf_drake.scenes.scene import Scene
 
-_NEIGHBOURS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
+# Face neighbours of a cell in the plane and in the volume.
+_NEIGHBOURS = {
+    2: np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64),
+    3: np.array(
+        [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64
+    ),
+}
 SEED_WINDOW_CELLS = 8  # Half-width of the first window searched for a free seed cell.
 
 
@@ -36,7 +43,7 @@ class Progress(Protocol):
 
 
 class FreeSpace:
-    """The connected free space of a scene at one height, reachable from a seed pose.
+    """The connected free space of a scene at one height (or in 3-D), reachable from a seed.
 
     Args:
         scene: a `scene.Scene` (its bounds set the grid's lattice and extent).
@@ -44,17 +51,22 @@ class FreeSpace:
         seed_pose: where the fill starts ([x, y, z, ...]; z is the plane's height).
         margin: meters of true clearance required beyond `body_radius`.
         spacing: meters between grid cells.
-        radius: meters; cells farther than this from the seed (in the plane) are not filled
+        radius: meters; cells farther than this from the seed (horizontally) are not filled
             (None or inf: the whole bounding box).
         body_radius: meters; subtracted from the distance to the mesh.
         progress: optional tqdm-like object; `update(n)` per batch of measured cells.
+        volume: fill the 3-D free space between the scene's lowest and highest bounds (a
+            robot that climbs) instead of the plane z = seed height.
 
     Attributes:
         xs, ys: the grid's cell centres (the lattice lo + (k + 1/2) spacing of the scene's
-            bounds, cut to the radius' square).
-        reachable: (len(xs), len(ys)) bool, the filled cells.
+            bounds, cut to the radius' square); zs: the heights, [z] for the plane.
+        z: the seed's height (the plane's).
+        axes: (xs, ys), or (xs, ys, zs) for a volume: one per grid index.
+        reachable: (len(xs), len(ys)) bool, the filled cells ((len(xs), len(ys), len(zs))
+            for a volume).
         clearance_grid: true clearance per cell (NaN where the fill never measured it).
-        cells: (n, 2) indices of the reachable cells, row-major.
+        cells: (n, 2) indices of the reachable cells, row-major ((n, 3) for a volume).
         n_measured: how many cells the fill measured (its cost).
     """
 
@@ -68,6 +80,7 @@ class FreeSpace:
         radius: Optional[float] = None,
         body_radius: float = BODY_RADIUS,
         progress: Optional[Progress] = None,
+        volume: bool = False,
     ) -> None:
         self.mesh = mesh_distance
         self.margin = float(margin)
@@ -89,37 +102,58 @@ class FreeSpace:
                 "start inside the scene (--start X Y Z YAW)"
             )
         self.xs, self.ys = xs, ys
-        shape = (len(xs), len(ys))
+        self.volume = volume
+        self.zs = np.arange(lo[2] + 0.5 * spacing, hi[2], spacing) if volume else np.array([self.z])
+        if len(self.zs) == 0:
+            raise UserError(f"scene {scene.name}: its bounds have no height to fill")
+        self.axes = (xs, ys, self.zs) if volume else (xs, ys)
+        shape = tuple(len(a) for a in self.axes)
         self.clearance_grid = np.full(shape, np.nan)
         self.reachable = np.zeros(shape, dtype=bool)
         self.n_measured = 0
         self._progress = progress
-        i = int(np.clip(np.round((self.seed_xy[0] - xs[0]) / spacing), 0, len(xs) - 1))
-        j = int(np.clip(np.round((self.seed_xy[1] - ys[0]) / spacing), 0, len(ys) - 1))
-        seed = self._free_seed(np.array([i, j]), scene.name)
+        seed_point = np.asarray(seed_pose[:3], dtype=np.float64)
+        seed = np.array(
+            [
+                int(np.clip(np.round((seed_point[k] - a[0]) / spacing), 0, len(a) - 1))
+                for k, a in enumerate(self.axes)
+            ]
+        )
+        seed = self._free_seed(seed, scene.name)
         self._fill(seed)
         self.cells = np.argwhere(self.reachable)
 
     @property
     def area_m2(self) -> float:
-        """The reachable area (m^2)."""
-        return len(self.cells) * self.spacing**2
+        """The reachable area (m^2; of the plane, or of the volume's horizontal cells)."""
+        n = len(np.unique(self.cells[:, :2], axis=0)) if self.volume else len(self.cells)
+        return n * self.spacing**2
+
+    @property
+    def volume_m3(self) -> float:
+        """The reachable volume (m^3; a plane's cells count one spacing high)."""
+        return len(self.cells) * self.spacing**3
 
     def points(self, cells: npt.ArrayLike | None = None) -> np.ndarray:
         """World points (n, 3) of grid cells (default: the reachable ones)."""
         cells = self.cells if cells is None else np.asarray(cells)
-        return np.stack(
-            [self.xs[cells[:, 0]], self.ys[cells[:, 1]], np.full(len(cells), self.z)], axis=1
-        )
+        z = self.zs[cells[:, 2]] if self.volume else np.full(len(cells), self.z)
+        return np.stack([self.xs[cells[:, 0]], self.ys[cells[:, 1]], z], axis=1)
 
-    def contains(self, xy: npt.ArrayLike) -> np.ndarray:
-        """Whether each (x, y) (n, 2) lies in a reachable cell."""
-        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
-        i = np.round((xy[:, 0] - self.xs[0]) / self.spacing).astype(np.int64)
-        j = np.round((xy[:, 1] - self.ys[0]) / self.spacing).astype(np.int64)
-        inside = (i >= 0) & (i < len(self.xs)) & (j >= 0) & (j < len(self.ys))
-        out = np.zeros(len(xy), dtype=bool)
-        out[inside] = self.reachable[i[inside], j[inside]]
+    def contains(self, p: npt.ArrayLike) -> np.ndarray:
+        """Whether each point lies in a reachable cell: (n, 2) (x, y) for the plane, (n, 3)
+        (x, y, z) for a volume."""
+        p = np.atleast_2d(np.asarray(p, dtype=np.float64))
+        index = np.stack(
+            [
+                np.round((p[:, k] - a[0]) / self.spacing).astype(np.int64)
+                for k, a in enumerate(self.axes)
+            ],
+            axis=1,
+        )
+        inside = np.all((index >= 0) & (index < self.reachable.shape), axis=1)
+        out = np.zeros(len(p), dtype=bool)
+        out[inside] = self.reachable[tuple(index[inside].T)]
         return out
 
     def _in_radius(self, cells: np.ndarray) -> np.ndarray:
@@ -128,16 +162,14 @@ class FreeSpace:
 
     def _measure(self, cells: np.ndarray) -> np.ndarray:
         """Measures the clearance of not yet measured cells; returns it (len(cells),)."""
-        todo = np.isnan(self.clearance_grid[cells[:, 0], cells[:, 1]])
+        todo = np.isnan(self.clearance_grid[tuple(cells.T)])
         if todo.any():
             c = cells[todo]
-            self.clearance_grid[c[:, 0], c[:, 1]] = (
-                self.mesh.distance(self.points(c)) - self.body_radius
-            )
+            self.clearance_grid[tuple(c.T)] = self.mesh.distance(self.points(c)) - self.body_radius
             self.n_measured += len(c)
             if self._progress is not None:
                 self._progress.update(len(c))
-        return self.clearance_grid[cells[:, 0], cells[:, 1]]
+        return self.clearance_grid[tuple(cells.T)]
 
     def _free_seed(self, seed: np.ndarray, name: str) -> np.ndarray:
         """The seed cell, or the nearest free cell to it when the seed is too close to the mesh
@@ -148,35 +180,37 @@ class FreeSpace:
         half = SEED_WINDOW_CELLS
         while True:
             lo, hi = np.maximum(seed - half, 0), np.minimum(seed + half + 1, shape)
-            gi, gj = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
-            window = np.stack([gi.ravel(), gj.ravel()], axis=1)
+            grids = np.meshgrid(*(np.arange(a, b) for a, b in zip(lo, hi)), indexing="ij")
+            window = np.stack([g.ravel() for g in grids], axis=1)
             window = window[self._in_radius(window)]
             free = window[self._measure(window) >= self.margin] if len(window) else window
             covered = np.all(lo == 0) and np.all(hi == shape)
             if len(free):
-                d = np.hypot(*(free - seed).T)
+                d = np.linalg.norm(free - seed, axis=1)
                 # Exact nearest once the window holds the whole disc of that distance.
                 if covered or d.min() <= half:
                     return free[np.argmin(d)]
             elif covered:
+                where = "" if self.volume else f"at height {self.z:.3f} m "
                 raise UserError(
                     f"scene {name}: no free space with {self.margin} m clearance "
-                    f"at height {self.z:.3f} m within the scene's bounds; choose "
+                    f"{where}within the scene's bounds; choose "
                     "another start (--start X Y Z YAW)"
                 )
             half *= 2
 
     def _fill(self, seed: np.ndarray) -> None:
         shape = np.array(self.reachable.shape)
-        self.reachable[seed[0], seed[1]] = True
+        dim = len(shape)
+        self.reachable[tuple(seed)] = True
         frontier = seed[None]
         while len(frontier):
-            nb = (frontier[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 2)
+            nb = (frontier[:, None, :] + _NEIGHBOURS[dim][None]).reshape(-1, dim)
             nb = nb[np.all((nb >= 0) & (nb < shape), axis=1)]
             nb = np.unique(nb, axis=0)
-            nb = nb[~self.reachable[nb[:, 0], nb[:, 1]]]
+            nb = nb[~self.reachable[tuple(nb.T)]]
             nb = nb[self._in_radius(nb)]
             if not len(nb):
                 break
             frontier = nb[self._measure(nb) >= self.margin]
-            self.reachable[frontier[:, 0], frontier[:, 1]] = True
+            self.reachable[tuple(frontier.T)] = True
