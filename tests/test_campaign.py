@@ -840,6 +840,45 @@ def test_report_on_a_tiny_campaign(tmp_path, block_room):
 
 
 @pytest.mark.slow
+def test_report_tracking_table_per_robot_that_tracks_its_model(tmp_path, block_room):
+    """The report's tracking table: per robot whose plant tracks its model, the 99th
+    percentile of the episodes' p99 and the largest error, beside the committed bound and
+    the d_c used; nothing for robots that are their own model (their rows have no error)."""
+    from nerfcbf_drake.campaign.config import resolved_runs
+    from nerfcbf_drake.campaign.report import tracking_lines
+
+    def tracked(config, spec, scenes):
+        row = fake_row(config, spec, collided=False, clearance=0.2)
+        if spec.dynamics == "quadrotor":
+            row.update(
+                tracking_error_p99_m=0.01 * (spec.episode_id + 1),
+                tracking_error_max_m=0.02 * (spec.episode_id + 1),
+            )
+        return row
+
+    config = _config(tmp_path, episodes=6, robots=["single", "quadrotor"], scenes=[block_room])
+    run_campaign(config, progress=False, episode_fn=tracked)
+    rows = read_results(config.out).to_pylist()
+    assert all(r["tracking_error_max_m"] is None for r in rows if r["plant"] == "single")
+    lines = tracking_lines(config, [r for r in rows if r["status"] == "ok"])
+    quad = [line for line in lines if line.startswith("| quadrotor |")]
+    assert len(quad) == 1 and not any(line.startswith("| single |") for line in lines)
+    run = {r.robot: r for r in resolved_runs(config)}["quadrotor"]
+    p99 = np.percentile([0.02, 0.04, 0.06], 99)  # Episodes 1, 3, 5 are the quadrotor's.
+    bound = run.make_robot().tracking_bound_m
+    cells = [c.strip() for c in quad[0].strip("|").split("|")]
+    assert cells[:3] == ["quadrotor", run.model, "3"]
+    np.testing.assert_allclose(
+        [float(c) for c in cells[3:7]], [p99, 0.12, bound, run.cbf.d_c], atol=6e-4
+    )
+    text = write_report(config, rows, config.out).read_text()
+    assert "## Tracking error of the robots that track their model" in text
+    planar = _config(tmp_path, episodes=2, out=str(tmp_path / "planar"), scenes=[block_room])
+    run_campaign(planar, progress=False, episode_fn=tracked)
+    assert tracking_lines(planar, read_results(planar.out).to_pylist()) == []
+
+
+@pytest.mark.slow
 def test_replay_config_reruns_the_episode(tmp_path):
     """An episode run by the campaign and its replay YAML run alone give the same numbers."""
     from diagrams.room1_teleop import main as teleop_main
