@@ -9,10 +9,14 @@ run from a checkout (so the child imports that checkout's package): `default` (t
 rig ring4-tall, NeRF foresight, mapping thread, forward), `default-reverse` (the same,
 reversing), `front-nerf` (the paper's front camera, NeRF foresight, forward) and `front-gt`
 (front camera, ground-truth foresight, forward), `default-gt` (the robot's default rig,
-ground-truth foresight, forward); `--dynamics` runs each for several robots (`--robot`'s older
-name, which older commits read too), e.g. the quadrotor beside the single integrator:
+ground-truth foresight, forward); `--robot` (older name `--dynamics`, which the child is
+given since older commits read it too) runs each for several robots in the same run, e.g. the
+quadrotor beside the single integrator as the baseline:
 
-    python bench/bench_control_loop.py --cases default-gt --dynamics single,quadrotor
+    python bench/bench_control_loop.py --cases default-gt --robot single,quadrotor
+
+A case a robot's configuration refuses (NeRF foresight for the quadrotor: the child exits 2
+with its one-line error) is skipped with that line, not counted.
 
 Per episode it reads metrics.json and log.csv: the real-time factor, the filter step
 (`compute_ms`: what older commits report as their step time), the whole loop from sensing to
@@ -86,6 +90,8 @@ def run_case(root, case, dynamics, duration, out_dir):
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     done = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode == 2:  # The configuration refused (errors.cli_main's one line).
+        return {"refused": done.stderr.strip().splitlines()[-1]}
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} (in {root}) failed:\n{done.stderr[-2000:]}")
     metrics = json.loads((out / "metrics.json").read_text())
@@ -129,7 +135,7 @@ def print_table(results, labels):
         print(f"\n{case}")
         print(f"  {'':22s}" + "".join(f"{label:>14s}" for label in labels))
         for key in keys:
-            values = [by_label[label].get(key) for label in labels]
+            values = [by_label.get(label, {}).get(key) for label in labels]
             if all(v is None for v in values):
                 continue
             cells = "".join(f"{v:14.2f}" if v is not None else f"{'-':>14s}" for v in values)
@@ -144,7 +150,13 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per episode")
     p.add_argument("--rounds", type=int, default=2, help="episodes per case and checkout")
     p.add_argument("--cases", default="default,front-nerf,front-gt", help=", ".join(CASES))
-    p.add_argument("--dynamics", default="single", help="comma-separated plants")
+    p.add_argument(
+        "--robot",
+        "--dynamics",
+        dest="robots",
+        default="single",
+        help="comma-separated robots, each run beside the others (e.g. single,quadrotor)",
+    )
     p.add_argument("--compare-commit", dest="compare", help="an older commit to run beside")
     p.add_argument("--out", help="JSON file for the summaries")
     args = p.parse_args(argv)
@@ -161,12 +173,14 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="bench_control_loop_") as tmp:
         for _ in range(args.rounds):
             for case in cases:
-                for dynamics in args.dynamics.split(","):
+                for robot in args.robots.split(","):
                     for label, root in roots.items():  # Alternating: both see the same load.
-                        key = f"{case} ({dynamics})"
-                        runs.setdefault(key, {}).setdefault(label, []).append(
-                            run_case(root, case, dynamics, args.duration, Path(tmp))
-                        )
+                        key = f"{case} ({robot})"
+                        run = run_case(root, case, robot, args.duration, Path(tmp))
+                        if "refused" in run:
+                            print(f"skipped {key} on {label}: {run['refused']}", flush=True)
+                            continue
+                        runs.setdefault(key, {}).setdefault(label, []).append(run)
                         print(f"ran {key} on {label}", flush=True)
     results = {case: {lb: summarize(r) for lb, r in by.items()} for case, by in runs.items()}
     print_table(results, labels)
