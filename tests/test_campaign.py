@@ -351,6 +351,9 @@ def test_3d_families_fly_a_robot_that_climbs_from_random_heights(tmp_path, block
 def test_3d_families_are_refused_for_a_robot_that_moves_at_one_height(tmp_path):
     with pytest.raises(UserError, match="climb.*robot 'single' moves at one height"):
         _config(tmp_path, robots=["quadrotor", "single"], families=["forward", "climb"])
+    # Boxes are placed in a planar robot's height band on its planar path.
+    with pytest.raises(UserError, match=r"boxes: \[1, 2\].*robot 'quadrotor' climbs"):
+        _config(tmp_path, robots=["quadrotor"], boxes=[1, 2])
 
 
 # ------------------------------------------------------------------------------------------

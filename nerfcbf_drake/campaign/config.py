@@ -218,14 +218,20 @@ class CampaignConfig:
             if len(set(values)) != len(values):
                 raise UserError(f"{name} lists a value twice: {values}")
         climbing = [f for f in self.families if f in CLIMB_FAMILIES]
-        if climbing:
-            for robot in self.robots:
-                run = dataclasses.replace(self.run, robot=robot, model="")
-                if not run.make_robot().model.can_climb:
-                    raise UserError(
-                        f"families: {', '.join(climbing)} need a robot that climbs; robot "
-                        f"'{robot}' moves at one height (run it in a campaign of its own)"
-                    )
+        for robot in self.robots:
+            can_climb = (
+                dataclasses.replace(self.run, robot=robot, model="").make_robot().model.can_climb
+            )
+            if climbing and not can_climb:
+                raise UserError(
+                    f"families: {', '.join(climbing)} need a robot that climbs; robot "
+                    f"'{robot}' moves at one height (run it in a campaign of its own)"
+                )
+            if self.boxes and can_climb:
+                raise UserError(
+                    f"boxes: {self.boxes} span a planar robot's height band on its planar path; "
+                    f"robot '{robot}' climbs (a campaign with boxes takes planar robots only)"
+                )
         if self.boxes and (len(self.boxes) != 2 or not self.boxes[0] <= self.boxes[1]):
             raise UserError(
                 f"boxes must be [min, max] with 1 <= min <= max <= {MAX_BOXES} "
