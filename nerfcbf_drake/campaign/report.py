@@ -650,10 +650,12 @@ def _intro_lines(
         f"**All ok episodes: {k_all} collisions in {len(ok)}; 95 % upper bound on the "
         f"collision probability {_pct(clopper_pearson_upper(k_all, len(ok)))}.**",
         "",
-        "A *collision* is the swept-path one (`nerfcbf_drake/evaluation/collision.py`): the 5 cm "
-        "body sphere swept along the straight path between consecutive logged states "
-        "touched the mesh. Clearances are ground truth (exact distance to the mesh minus "
-        "the body radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
+        "A *collision* is the swept-path one (`nerfcbf_drake/evaluation/collision.py`): the "
+        "robot's collision body touched the mesh (a planar robot's 5 cm sphere swept along "
+        "the straight path between consecutive logged states; a robot that tracks its model, "
+        "the quadrotor or the diff-drive, its collision spheres at the true body's pose swept "
+        "along its 100 Hz path). Clearances are ground truth (exact distance to the mesh "
+        "minus the body's radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
         "`beta.ppf(0.975, k + 1, n - k)` (k = 0: 1 - 0.025^(1/n)). *Intervened* is the "
         "mean over episodes of the fraction of steps where the filter changed the "
         "nominal; *clear* steps have a true clearance > 0.5 m (pooled over the cell's "
@@ -769,7 +771,7 @@ def _worst_lines(
             f"- episode {row['episode_id']} ({row['scene']}, {row['plant']}, "
             f"{row['predictor']}, {row['family']}): {verdict}, min clearance "
             f"{_f(row['min_true_clearance_m'])} m, start "
-            f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, yaw "
+            f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, {_f(row['start_z'], 2)}, yaw "
             f"{_f(row['start_yaw'], 2)}){boxes}{replay}",
             "",
             f"  `{command_line}`",
