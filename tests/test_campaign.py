@@ -239,9 +239,7 @@ PLANAR_SPEC_DIGESTS = {
 }
 
 
-@pytest.mark.parametrize(
-    "boxes", [(), pytest.param((1, 2), marks=pytest.mark.slow)], ids=["no-boxes", "boxes"]
-)
+@pytest.mark.parametrize("boxes", sorted(PLANAR_SPEC_DIGESTS), ids=["no-boxes", "boxes"])
 def test_planar_robots_episodes_are_bit_identical_to_before_the_3d_families(tmp_path, boxes):
     """The planar robots' episodes (every family, boxes or not) are what the generator gave
     before robots that climb got a free volume and 3-D families: same seed, same episodes."""
@@ -265,7 +263,6 @@ def test_planar_robots_episodes_are_bit_identical_to_before_the_3d_families(tmp_
     assert digest == PLANAR_SPEC_DIGESTS[boxes]
 
 
-@pytest.mark.slow
 def test_3d_families_fly_a_robot_that_climbs_from_random_heights(tmp_path, block_room):
     """The quadrotor's starts fill the free volume (random heights, clear of the block and of
     floor and ceiling by its bounding radius plus the margin); climb / descend / any-3d /
