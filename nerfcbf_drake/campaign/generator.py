@@ -39,7 +39,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, List, Optional, Tuple
+from typing import TYPE_CHECKING, Callable, List, Optional, Tuple
 
 import numpy as np
 
@@ -257,11 +257,13 @@ def _direction_draw(speed, centre_deg, cone_deg, yaw_max, either_side=False):
     return draw
 
 
-def _cone_draw_3d(speed, axis_z, cone_deg, yaw_max):
+def _cone_draw_3d(
+    speed: float, axis_z: float, cone_deg: float, yaw_max: float
+) -> Callable[[np.random.Generator], List[float]]:
     """[forward, left, up, yaw_rate]: a direction uniform on the cap within `cone_deg` of
     vertical (`axis_z` +1 up, -1 down; 180 deg: the whole sphere), speed 0.3-1 x `speed`."""
 
-    def draw(rng):
+    def draw(rng: np.random.Generator) -> List[float]:
         cos_theta = rng.uniform(math.cos(math.radians(cone_deg)), 1.0)
         sin_theta = math.sqrt(max(0.0, 1.0 - cos_theta**2))
         phi = rng.uniform(-math.pi, math.pi)
