@@ -46,7 +46,7 @@ COLUMNS = (
     ("episode_id", "int64", "episode index i in the campaign (0-based)"),
     ("scene", "string", "scene name (the file's stem)"),
     ("scene_path", "string", "scene file ('' for the shipped Room1)"),
-    ("plant", "string", "dynamics: single, double or dubins"),
+    ("plant", "string", "the robot: single, double, dubins, quadrotor or diff-drive"),
     ("predictor", "string", "foresight: ground-truth or nerf"),
     ("family", "string", "nominal family (docs/campaigns.md)"),
     ("controller", "string", "safety system (visual-cbf, ...)"),
