@@ -337,6 +337,53 @@ def _ending_lines(ok: List["Row"]) -> List[str]:
     return lines
 
 
+def tracking_lines(config: "CampaignConfig", ok: Sequence["Row"]) -> List[str]:
+    """Per robot whose plant tracks its model (the quadrotor, the diff-drive): the low-level
+    controller's tracking error over the episodes, beside the bound its d_c was derived
+    from; nothing when every robot is its own model."""
+    from nerfcbf_drake.campaign.config import resolved_runs
+
+    groups: Dict[str, List["Row"]] = {}
+    for r in ok:
+        if r.get("tracking_error_max_m") is not None:
+            groups.setdefault(r["plant"], []).append(r)
+    if not groups:
+        return []
+    runs = {run.robot: run for run in resolved_runs(config)}
+    lines = [
+        "## Tracking error of the robots that track their model",
+        "",
+        "The distance from the true body origin to the top-level model's position at the "
+        "logged ticks (`tracking_error_*` columns): *p99* is the 99th percentile over the "
+        "episodes of each episode's p99, *max* the largest of any tick; *bound* is the "
+        "committed tracking measurement's max for the robot's model and limits, which its "
+        "default d_c covers (`docs/robots.md`).",
+        "",
+    ]
+    rows = []
+    for plant in _in_order(groups):
+        g = groups[plant]
+        run = runs.get(plant)
+        bound = run.make_robot().tracking_bound_m if run is not None else math.nan
+        d_c = run.cbf.d_c if run is not None else None
+        rows.append(
+            [
+                plant,
+                run.model if run is not None else "",
+                str(len(g)),
+                _f(float(np.percentile([r["tracking_error_p99_m"] for r in g], 99))),
+                _f(float(max(r["tracking_error_max_m"] for r in g))),
+                _f(bound),
+                _f(d_c, 2),
+            ]
+        )
+    lines += markdown_table(
+        ["robot", "model", "n", "p99 (m)", "max (m)", "bound (m)", "d_c (m)"], rows
+    )
+    lines.append("")
+    return lines
+
+
 # The clearance figure: small multiples readable at 100 % zoom.
 FIGURE_DPI = 100
 FIGURE_MAX_WIDTH_IN = 16.0  # 1600 px at FIGURE_DPI.
@@ -557,6 +604,7 @@ def write_report(
     for name in figures:
         lines += [f"![{name}]({name})", ""]
     lines += _ending_lines(ok)
+    lines += tracking_lines(config, ok)
     lines += predictor_pair_lines(ok)
     lines += _worst_lines(config, rows, out_dir, html_replays)
     lines += _failed_lines(failed)
@@ -602,10 +650,12 @@ def _intro_lines(
         f"**All ok episodes: {k_all} collisions in {len(ok)}; 95 % upper bound on the "
         f"collision probability {_pct(clopper_pearson_upper(k_all, len(ok)))}.**",
         "",
-        "A *collision* is the swept-path one (`nerfcbf_drake/evaluation/collision.py`): the 5 cm "
-        "body sphere swept along the straight path between consecutive logged states "
-        "touched the mesh. Clearances are ground truth (exact distance to the mesh minus "
-        "the body radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
+        "A *collision* is the swept-path one (`nerfcbf_drake/evaluation/collision.py`): the "
+        "robot's collision body touched the mesh (a planar robot's 5 cm sphere swept along "
+        "the straight path between consecutive logged states; a robot that tracks its model, "
+        "the quadrotor or the diff-drive, its collision spheres at the true body's pose swept "
+        "along its 100 Hz path). Clearances are ground truth (exact distance to the mesh "
+        "minus the body's radius). The bound is the two-sided 95 % Clopper-Pearson upper limit, "
         "`beta.ppf(0.975, k + 1, n - k)` (k = 0: 1 - 0.025^(1/n)). *Intervened* is the "
         "mean over episodes of the fraction of steps where the filter changed the "
         "nominal; *clear* steps have a true clearance > 0.5 m (pooled over the cell's "
@@ -721,7 +771,7 @@ def _worst_lines(
             f"- episode {row['episode_id']} ({row['scene']}, {row['plant']}, "
             f"{row['predictor']}, {row['family']}): {verdict}, min clearance "
             f"{_f(row['min_true_clearance_m'])} m, start "
-            f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, yaw "
+            f"({_f(row['start_x'], 2)}, {_f(row['start_y'], 2)}, {_f(row['start_z'], 2)}, yaw "
             f"{_f(row['start_yaw'], 2)}){boxes}{replay}",
             "",
             f"  `{command_line}`",
