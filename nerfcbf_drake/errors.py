@@ -71,9 +71,16 @@ class Terminated(Interrupted):
 
 
 def interrupt_signal(e: BaseException) -> str:
-    """'SIGINT', 'SIGTERM' or 'SIGHUP': the signal that raised the KeyboardInterrupt `e` (a
-    plain one comes from Python's own Ctrl-C handler)."""
-    return getattr(e, "signal_name", "SIGINT")
+    """'SIGINT', 'SIGTERM' or 'SIGHUP': the signal that raised the KeyboardInterrupt `e`. A
+    plain KeyboardInterrupt is the last signal `terminate_as_interrupt`'s handler saw (Ray's
+    `ray.get` / `ray.wait` turn the handler's `Terminated` into a plain KeyboardInterrupt),
+    else Python's own Ctrl-C."""
+    name = getattr(e, "signal_name", None)
+    if name is not None:
+        return name
+    if _deferral.last is not None:
+        return signal.Signals(_deferral.last).name
+    return "SIGINT"
 
 
 def interrupt_exit_code(e: BaseException) -> int:
@@ -86,6 +93,7 @@ class _Deferral:
 
     depth = 0
     pending: Optional[int] = None
+    last: Optional[int] = None  # The last signal the handler raised, for `interrupt_signal`.
 
 
 _deferral = _Deferral()
@@ -97,6 +105,7 @@ def raise_terminated(signum: int, frame: object) -> None:
     if _deferral.depth:
         _deferral.pending = signum
         return
+    _deferral.last = signum
     if signum == signal.SIGTERM:
         raise Terminated(f"signal {signum}")
     raise Interrupted(f"signal {signum}", signal.Signals(signum).name)
@@ -129,6 +138,7 @@ def terminate_as_interrupt() -> Iterator[None]:
         yield
         return
     previous = {}
+    _deferral.last = None
     for signum in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
         current = signal.getsignal(signum)
         if current is signal.SIG_IGN or (

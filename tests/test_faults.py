@@ -151,6 +151,30 @@ def test_a_real_signal_ends_a_cli_with_its_status_and_restores_the_handler(signu
     assert signal.getsignal(signum) is before
 
 
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_a_signal_rewrapped_as_a_plain_keyboard_interrupt_keeps_its_name(signum, code, capsys):
+    """Ray's `ray.get` / `ray.wait` catch the handler's exception and raise a plain
+    KeyboardInterrupt: a SIGTERM that lands there still exits 143 and says SIGTERM (a loaded
+    machine's 2-worker campaign exited 130, 'interrupted by SIGINT')."""
+
+    @cli_main
+    def main(argv=None):
+        try:
+            os.kill(os.getpid(), signum)
+            time.sleep(5.0)
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt from None  # What Ray's check_signals does.
+
+    assert main() == code
+    assert f"interrupted by {signal.Signals(signum).name}" in capsys.readouterr().err
+
+    @cli_main
+    def plain(argv=None):  # A later run's own Ctrl-C is not taken for the old signal.
+        raise KeyboardInterrupt
+
+    assert plain() == 130
+
+
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_within_code_that_swallows_interrupts_is_held_until_it_ends(signum, code):
     """trimesh's imports catch BaseException: a Ctrl-C or SIGTERM during them was lost (a
