@@ -821,7 +821,8 @@ def test_sigint_stops_the_paper_experiments_with_130(tmp_path):
     code, stderr = _signal_when(
         [sys.executable, "-m", "diagrams.paper_experiments", "--quick", "--no-progress"]
         + ["--predictor", "ground-truth", "--out", str(out)],
-        lambda: any((out / "raw").rglob("metrics.json")) if (out / "raw").is_dir() else False,
+        # The experiments run as a campaign suite: signal once a part has an episode.
+        lambda: any(p.stat().st_size > 0 for p in out.glob("suite/*/episodes.jsonl")),
         signal.SIGINT,
         tmp_path,
     )
