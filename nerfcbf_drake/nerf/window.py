@@ -30,14 +30,24 @@ consistent. A checkpoint saved after a move holds the window only.
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Optional, Sequence
+from typing import Any, Optional, Protocol, Sequence
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-if TYPE_CHECKING:  # Annotations only: the map imports this module through its field.
-    from nerfcbf_drake.nerf.map import NerfMap
+
+class WindowedMap(Protocol):
+    """What a window reads of the `map.NerfMap` it moves (the map imports this module
+    through its field, so the window names the map by this Protocol, not by import)."""
+
+    field: Any  # The dense `field.SdfGridField` (which imports this module too).
+    scene: dict
+    observed: Optional[torch.Tensor]
+
+    @property
+    def closed_faces(self) -> Optional[np.ndarray]: ...
+
 
 BLOCK = 8  # vertices per block edge.
 FREE_TOLERANCE = 0.01  # share of the truncation below it that an archived free block may read.
@@ -212,7 +222,7 @@ class MapWindow:
     """Moves a `NerfMap`'s dense grids over an unbounded lattice kept in `BlockArchive`s (a
     dense map's `map_field.MapGrowth`)."""
 
-    def __init__(self, nerf_map: "NerfMap"):
+    def __init__(self, nerf_map: WindowedMap):
         self.map = nerf_map
         field = nerf_map.field
         fc = field.config
