@@ -849,6 +849,22 @@ def test_report_on_a_tiny_campaign(tmp_path, block_room):
     assert (tmp_path / "campaign" / "min_clearance.png").stat().st_size > 1000
 
 
+def test_the_tracking_table_leaves_out_the_rows_of_a_robot_that_is_its_own_model(tmp_path):
+    """A real planar episode records tracking_error_max_m 0 and no p99 (its plant is its
+    model): the table leaves it out rather than take a percentile of None (it stopped every
+    planar campaign's report)."""
+    from nerfcbf_drake.campaign.report import tracking_lines
+
+    config = CampaignConfig(robots=["single", "quadrotor"], out=str(tmp_path)).validate()
+    planar = {"plant": "single", "tracking_error_max_m": 0.0, "tracking_error_p99_m": None}
+    assert tracking_lines(config, [planar, dict(planar)]) == []
+    quad = {"plant": "quadrotor", "tracking_error_max_m": 0.04, "tracking_error_p99_m": 0.03}
+    lines = tracking_lines(config, [planar, quad])
+    assert [line.split("|")[1].strip() for line in lines if line.startswith("| ")][1:] == [
+        "quadrotor"
+    ]
+
+
 @pytest.mark.slow
 def test_report_tracking_table_per_robot_that_tracks_its_model(tmp_path, block_room):
     """The report's tracking table: per robot whose plant tracks its model, the 99th

@@ -345,7 +345,9 @@ def tracking_lines(config: "CampaignConfig", ok: Sequence["Row"]) -> List[str]:
 
     groups: Dict[str, List["Row"]] = {}
     for r in ok:
-        if r.get("tracking_error_max_m") is not None:
+        # A robot that tracks its model logs the error per tick (p99 and max); one that is
+        # its model records max 0 and no p99.
+        if r.get("tracking_error_p99_m") is not None:
             groups.setdefault(r["plant"], []).append(r)
     if not groups:
         return []
