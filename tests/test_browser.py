@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from loopback import loopback_meshcat
 
 pytestmark = pytest.mark.browser
 
@@ -213,7 +214,6 @@ def scene(box_room):
 
 
 def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
-    from pydrake.geometry import Meshcat
     from pydrake.systems.analysis import Simulator
 
     from nerfcbf_drake.config import TeleopConfig
@@ -221,7 +221,7 @@ def test_room_is_drawn_and_a_key_moves_the_robot(browser, scene, tmp_path):
     from nerfcbf_drake.sim.visualization import VIEW_PATH
 
     fields, _, scene_name = scene
-    meshcat = Meshcat()
+    meshcat = loopback_meshcat()
     config = TeleopConfig(policy="teleop", **fields)
     diagram, systems = build_teleop_diagram(config, meshcat=meshcat)
     simulator = Simulator(diagram, create_context(diagram, systems))
@@ -356,9 +356,8 @@ def test_cli_teleop_key_moves_the_robot(browser, scene, tmp_path):
 
 @pytest.mark.slow
 def test_a_nan_slider_value_shows_as_nan_not_the_last_value(browser):
-    from pydrake.geometry import Meshcat
 
-    meshcat = Meshcat()
+    meshcat = loopback_meshcat()
     label = "CBF h now"
     meshcat.AddSlider(label, -3.0, 3.0, 0.001, 0.0)
     meshcat.SetSliderValue(label, 1.5)
@@ -389,13 +388,12 @@ def test_holding_back_or_strafe_toward_a_wall_stops_short_of_it(
     """The default (full) rig in the real page: holding Back, or Strafe left, 1 m from a wall
     the front camera cannot see drives the robot towards it and the filter stops it short,
     judged by the true clearance (the evaluator's mesh distance, never the filter's view)."""
-    from pydrake.geometry import Meshcat
     from pydrake.systems.analysis import Simulator
 
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
 
-    meshcat = Meshcat()
+    meshcat = loopback_meshcat()
     config = TeleopConfig(
         policy="teleop", scene=str(box_room), start=start, predictor="ground-truth"
     )
@@ -453,13 +451,12 @@ def test_quadrotor_flown_up_and_down_stops_short_of_ceiling_and_floor(browser, b
     """The quadrotor in the real page with ground truth: holding R (up) climbs it toward the
     ceiling, then holding F (down) descends it toward the floor; the filter stops it short of
     both, judged by the true clearance of its collision spheres (never the filter's view)."""
-    from pydrake.geometry import Meshcat
     from pydrake.systems.analysis import Simulator
 
     from nerfcbf_drake.config import TeleopConfig
     from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
 
-    meshcat = Meshcat()
+    meshcat = loopback_meshcat()
     config = TeleopConfig(
         robot="quadrotor",
         policy="teleop",

@@ -623,6 +623,8 @@ def test_a_private_ray_listens_on_loopback_only(tmp_path):
     import ray
 
     config = _config(tmp_path, workers=1)
+    # What this process listened on before (a test's Meshcat, say) is not Ray's.
+    before = {(ip, port) for ip, port, _ in _listening_sockets(_process_tree(os.getpid()))}
     assert runner._init_ray(config, num_cpus=1)
     try:
 
@@ -633,7 +635,7 @@ def test_a_private_ray_listens_on_loopback_only(tmp_path):
         worker = ray.get(pid.remote())  # A worker process is up.
         tree = _process_tree(os.getpid())
         assert worker in tree
-        listening = _listening_sockets(tree)
+        listening = [s for s in _listening_sockets(tree) if (s[0], s[1]) not in before]
         assert len({pid for _, _, pid in listening}) >= 3, listening  # GCS, raylet, worker...
         loopback = ("127.0.0.1", "::1", "::ffff:127.0.0.1")
         assert all(ip in loopback for ip, _, _ in listening), listening

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from loopback import loopback_meshcat
 from pydrake.systems.analysis import Simulator
 
 from diagrams.room1_teleop import config_from_args, parse_args
@@ -308,12 +309,11 @@ def test_the_quadrotor_sent_at_the_floor_or_ceiling_stops_short(case):
 def test_meshcat_draws_the_quadrotor_and_its_rig(box_room):
     """The teleop diagram of the quadrotor in Meshcat: its shapes (SceneGraph source
     `quadrotor`), one frustum per cube6 camera, and the R / F buttons."""
-    from pydrake.geometry import Meshcat
 
     from nerfcbf_drake.sim import visualization as viz
     from nerfcbf_drake.sim.diagram import build_teleop_diagram, create_context
 
-    meshcat = Meshcat()
+    meshcat = loopback_meshcat()
     config = TeleopConfig(
         robot="quadrotor",
         policy="teleop",

@@ -6,7 +6,7 @@ A Meshcat server runs in-process; the tests check what the viewer sent with `Has
 
 import numpy as np
 import pytest
-from pydrake.geometry import Meshcat
+from loopback import loopback_meshcat
 from pydrake.systems.analysis import Simulator
 
 from nerfcbf_drake.robots.dynamics import (
@@ -22,7 +22,7 @@ from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, PLANT_OFFSET
 
 @pytest.fixture(scope="module")
 def meshcat_server():
-    return Meshcat()
+    return loopback_meshcat()
 
 
 @pytest.fixture
