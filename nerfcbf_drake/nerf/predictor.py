@@ -102,6 +102,14 @@ class NerfPredictor(ObservationPredictor):
         in_range = depth < self.camera_config.depth_max
         return np.where(in_range, np.maximum(depth - margin, 0.0), depth).astype(depth.dtype)
 
+    def _corrected(self, raw: np.ndarray, metric: str, scale: float = 1.0) -> np.ndarray:
+        """Raw `metric` depths (pixels or minima) corrected as the map says: its margin table
+        for `metric` where it has one, else `scale` times the one margin."""
+        table = self.margin_table(metric)
+        if table is not None:
+            return table.apply(raw, self.camera_config.depth_max)
+        return self._with_margin(raw, scale)
+
     @staticmethod
     def _poses(X_WC: npt.ArrayLike) -> np.ndarray:
         X = np.asarray(X_WC, dtype=np.float64)
@@ -119,10 +127,7 @@ class NerfPredictor(ObservationPredictor):
         if X.shape[0] == 0:
             return np.zeros((0,) + self.camera_config.shape, np.float32)
         raw = self.map.render_depth(X, self.camera_config, self.num_threads)
-        table = self.margin_table("z-depth")
-        if table is not None:
-            return table.apply(raw, self.camera_config.depth_max).astype(np.float32)
-        return self._with_margin(raw)
+        return self._corrected(raw, "z-depth").astype(np.float32)
 
     def predict_min_depth(
         self, X_WC: npt.ArrayLike, max_invalid_fraction: float = 0.5
@@ -134,10 +139,7 @@ class NerfPredictor(ObservationPredictor):
         if X.shape[0] == 0:
             return np.zeros(0)
         raw = self.map.render_min_depth(X, self.camera_config, self.num_threads)
-        table = self.margin_table("z-depth")
-        if table is not None:
-            return table.apply(raw, self.camera_config.depth_max)
-        return self._with_margin(raw)
+        return self._corrected(raw, "z-depth")
 
     def predict_min_range(
         self, X_WC: npt.ArrayLike, max_invalid_fraction: float = 0.5
@@ -150,10 +152,7 @@ class NerfPredictor(ObservationPredictor):
         if X.shape[0] == 0:
             return np.zeros(0)
         raw = self.map.render_min_range(X, self.camera_config, self.num_threads)
-        table = self.margin_table("range")
-        if table is not None:
-            return table.apply(raw, self.camera_config.depth_max)
-        return self._with_margin(raw, float(np.max(range_factors(self.camera_config))))
+        return self._corrected(raw, "range", float(np.max(range_factors(self.camera_config))))
 
     def predict_group_min(
         self,
