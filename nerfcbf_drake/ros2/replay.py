@@ -294,30 +294,14 @@ def replay(
     (ground-truth or nerf) replaces the recorded run's, `map_path` its NeRF map."""
     import dataclasses
 
-    from nerfcbf_drake.scenes.boxes import scene_with_boxes
-    from nerfcbf_drake.scenes.scene import load_scene
-    from nerfcbf_drake.sensing.rig import make_rig
-    from nerfcbf_drake.sim.diagram import (
-        load_nerf_map,
-        make_controller,
-        make_predictor,
-        rig_camera_names,
-    )
+    from nerfcbf_drake.cache import check_writable
+    from nerfcbf_drake.sim.diagram import rig_camera_names
 
     if predictor:
         config = dataclasses.replace(config, predictor=predictor).validate().resolved()
     if map_path:
         config = dataclasses.replace(config, map=map_path).validate().resolved()
-    rig = make_rig(config.rig)
-    model = config.make_robot().model
-    scene = scene_with_boxes(load_scene(config.scene or None, up=config.scene_up), config.boxes)
-    nerf_map = None
-    if config.predictor == "nerf":
-        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
-        nerf_map.use_storage(config.map_storage)
-    controller = make_controller(
-        config, model, make_predictor(config.predictor, scene, rig.camera, nerf_map), scene
-    )
+    rig, model, controller = _replay_controller(config)
     names = rig_camera_names(rig)
     depth_ports = ["depth_image"] + [f"depth_image_{c.name}" for c in rig.cameras[1:]]
     used = [i for i, p in enumerate(depth_ports) if controller.HasInputPort(p)]
@@ -331,20 +315,65 @@ def replay(
     cameras = [rig.cameras[i].camera for i in used]
     inputs = replay_inputs(bag, topics, cameras, model.state_size, model.command_size)
 
-    from nerfcbf_drake.cache import check_writable
-
     out_dir = check_writable(out, "output directory (--out)")  # Made once the inputs read.
+    publisher = _run_filter(
+        controller, inputs, [depth_ports[i] for i in used], model.command_size, out_dir
+    )
+    recorded = None
+    if CMD_VEL_OUT_TOPIC in bag.topics:
+        recorded = _recorded_commands(bag, inputs.times, model.command_size)
+    result = ReplayResult(
+        inputs.times,
+        np.array(publisher.nominals),
+        np.array(publisher.commands),
+        np.array(publisher.diagnostics),
+        recorded,
+        {},
+    )
+    result.summary = _summary(bag, config, result)
+    _write_outputs(out_dir, result, model.command_size)
+    return result
+
+
+def _replay_controller(config: TeleopConfig) -> Tuple[Any, Any, Any]:
+    """(rig, robot model, filter LeafSystem) of a resolved `config`, its foresight on the
+    config's scene (and map, for NeRF foresight)."""
+    from nerfcbf_drake.scenes.boxes import scene_with_boxes
+    from nerfcbf_drake.scenes.scene import load_scene
+    from nerfcbf_drake.sensing.rig import make_rig
+    from nerfcbf_drake.sim.diagram import load_nerf_map, make_controller, make_predictor
+
+    rig = make_rig(config.rig)
+    model = config.make_robot().model
+    scene = scene_with_boxes(load_scene(config.scene or None, up=config.scene_up), config.boxes)
+    nerf_map = None
+    if config.predictor == "nerf":
+        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
+        nerf_map.use_storage(config.map_storage)
+    controller = make_controller(
+        config, model, make_predictor(config.predictor, scene, rig.camera, nerf_map), scene
+    )
+    return rig, model, controller
+
+
+def _run_filter(
+    controller: Any,
+    inputs: "ReplayInputs",
+    depth_ports: Sequence[str],
+    command_size: int,
+    out_dir: Path,
+) -> "ReplayPublisher":
+    """Simulates `controller` fed by the bag's inputs (depth j into `depth_ports[j]`) and
+    returns the publisher that recorded its decisions to out_dir/replay.mcap."""
     recorder = McapRecorder(out_dir / "replay.mcap")
     builder = DiagramBuilder()
     source = BagSource(inputs, controller.period)
     builder.AddSystem(source)
     builder.AddSystem(controller)
-    publisher = ReplayPublisher(recorder, inputs.times, model.command_size)
+    publisher = ReplayPublisher(recorder, inputs.times, command_size)
     builder.AddSystem(publisher)
-    for j, i in enumerate(used):
-        builder.Connect(
-            source.GetOutputPort(f"depth_image_{j}"), controller.GetInputPort(depth_ports[i])
-        )
+    for j, port in enumerate(depth_ports):
+        builder.Connect(source.GetOutputPort(f"depth_image_{j}"), controller.GetInputPort(port))
     for name in ("state_estimate", "nominal_command"):
         builder.Connect(source.GetOutputPort(name), controller.GetInputPort(name))
     for name in ("command", "nominal_command", "diagnostics"):
@@ -354,25 +383,14 @@ def replay(
         simulator.AdvanceTo((len(inputs.times) - 1) * controller.period + RECORD_OFFSET_S + 1e-6)
     finally:
         recorder.close()
-    commands = np.array(publisher.commands)
-    diagnostics = np.array(publisher.diagnostics)
-    recorded = None
-    if CMD_VEL_OUT_TOPIC in bag.topics:
-        out_records = bag.messages(CMD_VEL_OUT_TOPIC, m.TWIST_STAMPED)
-        recorded = np.array(
-            [
-                m.twist_stamped_to_command(
-                    _newest_at(out_records, int(round(t * 1e9))), model.command_size
-                )[0]
-                for t in inputs.times
-            ]
-        )
-    result = ReplayResult(
-        inputs.times, np.array(publisher.nominals), commands, diagnostics, recorded, {}
-    )
-    result.summary = _summary(bag, config, result)
-    _write_outputs(out_dir, result, model.command_size)
-    return result
+    return publisher
+
+
+def _recorded_commands(bag: Bag, times: np.ndarray, command_size: int) -> np.ndarray:
+    """The recorded run's filtered command (cmd_vel_out) in force at each of `times`."""
+    out_records = bag.messages(CMD_VEL_OUT_TOPIC, m.TWIST_STAMPED)
+    newest = [_newest_at(out_records, int(round(t * 1e9))) for t in times]
+    return np.array([m.twist_stamped_to_command(msg, command_size)[0] for msg in newest])
 
 
 def _summary(bag: Bag, config: TeleopConfig, result: ReplayResult) -> Dict[str, Any]:

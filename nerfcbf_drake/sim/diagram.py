@@ -556,6 +556,27 @@ def _add_views(
     )
 
 
+def _add_estimate(
+    builder: DiagramBuilder,
+    station: RoomStation,
+    config: TeleopConfig,
+    scene: Scene,
+    rig: CameraRig,
+    depth: _DepthPorts,
+    start_state: np.ndarray,
+    render_engine: Optional[RenderEngine],
+) -> _StateEstimate:
+    """The filter's state estimate and foresight: NeRF SLAM on the run's map (NeRF
+    foresight), else the true state and the scene's renders."""
+    if config.predictor == "nerf":
+        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
+        nerf_map.use_storage(config.map_storage)
+        return _add_nerf_estimate(
+            builder, station, config, scene, rig, depth, nerf_map, start_state
+        )
+    return _add_true_estimate(builder, station, config, scene, rig, depth, render_engine)
+
+
 def build_teleop_diagram(
     config: TeleopConfig,
     meshcat: Optional[Meshcat] = None,
@@ -593,14 +614,9 @@ def build_teleop_diagram(
     builder.AddSystem(policy)
     builder.Connect(station.GetOutputPort("state"), policy.GetInputPort("state"))
 
-    if config.predictor == "nerf":
-        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
-        nerf_map.use_storage(config.map_storage)
-        estimate = _add_nerf_estimate(
-            builder, station, config, scene, rig, depth, nerf_map, start_state
-        )
-    else:
-        estimate = _add_true_estimate(builder, station, config, scene, rig, depth, render_engine)
+    estimate = _add_estimate(
+        builder, station, config, scene, rig, depth, start_state, render_engine
+    )
     safety_filter = AddSafetyFilter(
         builder,
         station,
