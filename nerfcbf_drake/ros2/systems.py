@@ -69,7 +69,7 @@ class DdsPublisherSystem(LeafSystem):
 
 class DdsSubscriberSystem(LeafSystem):
     """Takes what arrived on ROS 2 `topic` at every simulator step (or every `poll_period`
-    seconds) and keeps the newest message with the context time it was taken.
+    seconds, at `poll_offset` into each period) and keeps the newest message with the context time it was taken.
 
     Args: as `DdsPublisherSystem`'s (`qos` must be compatible with the publisher's: a best
     effort reader matches any writer, a reliable one only reliable writers).
@@ -82,6 +82,7 @@ class DdsSubscriberSystem(LeafSystem):
         msgtype: str,
         qos: Optional[Qos] = None,
         poll_period: float = 0.0,
+        poll_offset: float = 0.0,
     ) -> None:
         super().__init__()
         self.set_name(f"subscriber({topic})")
@@ -91,7 +92,7 @@ class DdsSubscriberSystem(LeafSystem):
         initial = BasicVector(np.array([math.nan, 0.0]))  # type: ignore[arg-type]
         self._received = self.DeclareDiscreteState(initial)
         if poll_period > 0:
-            self.DeclarePeriodicUnrestrictedUpdateEvent(poll_period, 0.0, self._poll)
+            self.DeclarePeriodicUnrestrictedUpdateEvent(poll_period, poll_offset, self._poll)
         else:
             self.DeclarePerStepUnrestrictedUpdateEvent(self._poll)
         self.DeclareAbstractOutputPort(
