@@ -59,7 +59,11 @@ def make_parser() -> Tuple[argparse.ArgumentParser, List[FlagBinding]]:
     p.add_argument("--cmd-vel-topic", default="cmd_vel_out", help="the command the robot takes")
     p.add_argument("--odom-topic", default="odom")
     p.add_argument(
-        "--cmd-vel-timeout", type=float, default=0.5, help="seconds; older -> brake (stop)"
+        "--cmd-vel-timeout",
+        type=float,
+        default=0.1,
+        help="seconds; older -> brake (default: one control period, each command moves the "
+        "robot once)",
     )
     return p, bindings
 

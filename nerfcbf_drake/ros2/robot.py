@@ -10,8 +10,12 @@ Each rig camera's depth (`32FC1`) and camera info and the odometry are published
 `publish_period` just after the plant moves (the image shows the state the odometry says);
 the command is taken just before the plant's tick. A command older than `cmd_vel_timeout` (or
 none yet) is the model's brake command (zero velocity for the single integrator), as a base
-driver's `cmd_vel_timeout` does. The true pose and the true clearance (the scene's mesh, the
-evaluator the in-process loop uses) are logged at each tick and never published.
+driver's `cmd_vel_timeout` does. The default is one control period: each command moves the
+robot once, so a command that misses a tick (the node's tick ran late) brakes that tick
+instead of the previous command moving the robot again from a state it was not decided for,
+and the late command then acts on the state it was decided for. The true pose and the true
+clearance (the scene's mesh, the evaluator the in-process loop uses) are logged at each tick
+and never published.
 """
 
 import csv
@@ -85,7 +89,8 @@ class DepthImageEncoder(LeafSystem):
         self.DeclareAbstractOutputPort("message", lambda: AbstractValue.Make(None), self._calc)  # type: ignore[arg-type]
 
     def _calc(self, context: Context, output: Any) -> None:
-        depth = depth_image_to_array(self._port.Eval(context))
+        image: Any = self._port.Eval(context)
+        depth = depth_image_to_array(image)
         output.set_value(m.depth_to_image(depth, self.stamp(context.get_time()), self.frame_id))
 
 
@@ -242,7 +247,7 @@ def MakeSimRobotDiagram(
     config: TeleopConfig,
     interface: DdsInterface,
     topics: Optional[SimRobotTopics] = None,
-    cmd_vel_timeout: float = 0.5,
+    cmd_vel_timeout: float = CONTROL_PERIOD_S,
     publish_period: float = CONTROL_PERIOD_S,
     stamp: Callable[[float], float] = lambda t: t,
     scene: Optional[Scene] = None,
@@ -265,9 +270,8 @@ def MakeSimRobotDiagram(
     start_state[:4] = np.asarray(config.start or default_start_pose(scene), np.float64)
 
     builder = DiagramBuilder()
-    station = builder.AddSystem(
-        MakeRoomStation(scene, robot, None, cameras, start_state, mounts=mounts)
-    )
+    station = MakeRoomStation(scene, robot, None, cameras, start_state, mounts=mounts)
+    builder.AddSystem(station)
     publishers: Dict[str, DdsPublisherSystem] = {}
 
     def publish(port: Any, topic: str, msgtype: str) -> None:
@@ -311,7 +315,8 @@ def MakeSimRobotDiagram(
         COMMAND_POLL_OFFSET_S,
     )
     builder.AddSystem(command)
-    watchdog = builder.AddSystem(CommandWatchdog(model, cmd_vel_timeout))
+    watchdog = CommandWatchdog(model, cmd_vel_timeout)
+    builder.AddSystem(watchdog)
     builder.Connect(command.GetOutputPort("message"), watchdog.GetInputPort("message"))
     builder.Connect(command.GetOutputPort("receive_time"), watchdog.GetInputPort("receive_time"))
     builder.Connect(station.GetOutputPort("state"), watchdog.GetInputPort("state"))
@@ -329,15 +334,17 @@ def MakeSimRobotDiagram(
         station.GetOutputPort(f"{names[0]}.depth_image"), evaluator.GetInputPort("depth_image")
     )
     builder.Connect(station.GetOutputPort("state"), evaluator.GetInputPort("state"))
-    log = builder.AddSystem(SimRobotLog(model.state_size))
+    log = SimRobotLog(model.state_size)
+    builder.AddSystem(log)
     builder.Connect(station.GetOutputPort("state"), log.GetInputPort("state"))
     builder.Connect(evaluator.GetOutputPort("truth"), log.GetInputPort("truth"))
     builder.Connect(watchdog.GetOutputPort("fresh"), log.GetInputPort("fresh"))
     builder.Connect(watchdog.GetOutputPort("age"), log.GetInputPort("age"))
-    trajectory = None
+    trajectory: Optional[BodyTrajectory] = None
     if tracked:
         builder.Connect(station.GetOutputPort("body_pose"), evaluator.GetInputPort("body_pose"))
-        trajectory = builder.AddSystem(BodyTrajectory())
+        trajectory = BodyTrajectory()
+        builder.AddSystem(trajectory)
         builder.Connect(station.GetOutputPort("body_pose"), trajectory.GetInputPort("body_pose"))
     diagram = builder.Build()
     diagram.set_name("room1_sim_robot")
