@@ -247,3 +247,23 @@ def test_the_node_brakes_when_the_robot_is_killed_and_resumes_when_it_restarts(t
         resumed = drive(120, until=lambda s: s.health == "ok")
         print(f"restarted: healthy again {resumed[-1][0] - restarted_at:.1f} s after the restart")
         assert resumed[-1][1].health == "ok" and resumed[-1][1].values["fault"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "flags, words",
+    [
+        (["--cmd-vel-timeout", "0"], "--cmd-vel-timeout must be > 0, got 0.0"),
+        (["--rig", "nope"], "invalid choice: 'nope'"),
+        (["--start", "100", "0", "0", "0"], "start pose"),
+    ],
+)
+def test_sim_robot_cli_errors_are_one_line(capsys, flags, words):
+    from diagrams.room1_sim_robot import main
+
+    try:
+        code = main(flags)
+    except SystemExit as e:  # argparse's usage errors exit from the parser.
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and words in err and "Traceback" not in err
