@@ -69,7 +69,8 @@ class DdsPublisherSystem(LeafSystem):
 
 class DdsSubscriberSystem(LeafSystem):
     """Takes what arrived on ROS 2 `topic` at every simulator step (or every `poll_period`
-    seconds, at `poll_offset` into each period) and keeps the newest message with the context time it was taken.
+    seconds, at `poll_offset` into each period) and keeps the newest message with the context
+    time it was taken.
 
     Args: as `DdsPublisherSystem`'s (`qos` must be compatible with the publisher's: a best
     effort reader matches any writer, a reliable one only reliable writers).
