@@ -137,6 +137,13 @@ def cases(tmp):
         ("--robot boat", ["--robot", "boat"]),
     ]:
         out.append(("ros2_filter", label, argv, {}))
+    for label, argv in [
+        ("--cmd-vel-timeout 0", ["--cmd-vel-timeout", "0"]),
+        ("--rig back", ["--rig", "back"]),
+        ("--start 100 0 0 0", ["--start", "100", "0", "0", "0"]),
+        ("--duration 0", ["--duration", "0"]),
+    ]:
+        out.append(("room1_sim_robot", label, argv, {}))
     return out
 
 
