@@ -65,7 +65,9 @@ class SimRobotTopics:
     cmd_vel: str = "cmd_vel_out"  # The filter node's output.
 
     @staticmethod
-    def for_cameras(names: List[str], odom: str = "odom", cmd_vel: str = "cmd_vel_out") -> Any:
+    def for_cameras(
+        names: List[str], odom: str = "odom", cmd_vel: str = "cmd_vel_out"
+    ) -> "SimRobotTopics":
         """`<camera>/depth/image_raw` and `<camera>/depth/camera_info` per camera name."""
         return SimRobotTopics(
             [f"{n}/depth/image_raw" for n in names],
