@@ -6,7 +6,9 @@
 Subscribes `<camera>/depth/image_raw` (sensor_msgs/Image, 32FC1 or 16UC1; one per rig camera
 the filter reads, or `--depth-topic` repeated), `odom` (nav_msgs/Odometry) and `cmd_vel_in`
 (geometry_msgs/TwistStamped); publishes `cmd_vel_out` (TwistStamped) and
-`safety_filter/state` (diagnostic_msgs/DiagnosticArray) at the filter's 10 Hz, in real time.
+`safety_filter/state` (diagnostic_msgs/DiagnosticArray) once per tick, each tick run as soon as
+a new frame of every camera and odometry have arrived (at most 20 Hz; without new frames,
+one period after the last tick: `ros2.node.run_on_arrival`).
 A depth or odometry source older than `--source-timeout` (or never received), stamps out of
 order, or an image that does not fit brakes the robot, and the state names the input; a
 nominal older than `--cmd-vel-timeout` reads as zero. DDS is bound to the loopback interface
@@ -65,7 +67,13 @@ def main(argv=None):
 
     from nerfcbf_drake.config import load_config
     from nerfcbf_drake.ros2.dds import DdsInterface
-    from nerfcbf_drake.ros2.node import NodeTimeouts, NodeTopics, build_filter_node
+    from nerfcbf_drake.ros2.node import (
+        NodeTimeouts,
+        NodeTopics,
+        build_filter_node,
+        run_on_arrival,
+        wall_clock,
+    )
     from nerfcbf_drake.scenes.boxes import scene_with_boxes
     from nerfcbf_drake.scenes.scene import load_scene
     from nerfcbf_drake.sensing.rig import make_rig
@@ -123,6 +131,7 @@ def main(argv=None):
         topics,
         NodeTimeouts(args.source_timeout, args.cmd_vel_timeout),
         stamp=lambda t: time.time(),  # ROS time: the wall clock.
+        clock=wall_clock,  # Ages on the wall clock: ticks follow the frames (run_on_arrival).
     )
     print(
         f"ros2_filter: domain {interface.domain_id} on {args.dds_interface or 'every interface'}; "
@@ -131,14 +140,9 @@ def main(argv=None):
         flush=True,
     )
     simulator = Simulator(node.diagram)
-    simulator.set_target_realtime_rate(1.0)
     simulator.Initialize()
     try:
-        if math.isfinite(args.duration):
-            simulator.AdvanceTo(args.duration)
-        else:
-            while True:
-                simulator.AdvanceTo(simulator.get_context().get_time() + 1.0)
+        run_on_arrival(node, simulator, args.duration)
     except KeyboardInterrupt:
         print("\nstopped", flush=True)
         return 130

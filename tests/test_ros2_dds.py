@@ -99,6 +99,25 @@ def test_the_idl_mirror_serializes_as_rosbags_does():
     assert dds.idl_type(m.IMAGE).__idl_typename__ == "sensor_msgs::msg::dds_::Image_"
 
 
+def test_a_reader_waits_for_a_sample_without_taking_it_and_a_clock_stamps_its_receipt():
+    a = dds.DdsInterface(domain_id=DOMAIN)
+    b = dds.DdsInterface(domain_id=DOMAIN)
+    writer = a.writer("test/wait", m.TWIST_STAMPED)
+    subscriber = DdsSubscriberSystem(b, "test/wait", m.TWIST_STAMPED, clock=lambda c: 123.5)
+    reader = subscriber.reader
+    assert writer.wait_for_readers(1)
+    start = time.monotonic()
+    assert reader.wait(0.05) is False and time.monotonic() - start >= 0.04  # Nothing yet.
+    writer.write(m.command_to_twist_stamped([0.5, 0.0, 0.0], 1.0))
+    assert reader.wait(5.0) is True
+    assert reader.wait(0.0) is True  # Still there: waiting took nothing.
+    simulator = Simulator(subscriber)
+    simulator.AdvanceTo(0.01)  # A step: the subscriber takes what arrived ...
+    assert reader.wait(0.0) is False  # ... and nothing new is left.
+    received = subscriber.GetOutputPort("receive_time").Eval(simulator.get_context())[0]
+    assert received == 123.5  # On the given clock, not the context's time.
+
+
 def test_publisher_and_subscriber_systems_carry_a_twist_between_participants():
     a = dds.DdsInterface(domain_id=DOMAIN)
     b = dds.DdsInterface(domain_id=DOMAIN)

@@ -13,7 +13,13 @@ from pydrake.systems.analysis import Simulator
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.ros2 import dds
 from nerfcbf_drake.ros2 import messages as m
-from nerfcbf_drake.ros2.node import NodeTimeouts, NodeTopics, build_filter_node
+from nerfcbf_drake.ros2.node import (
+    NodeTimeouts,
+    NodeTopics,
+    build_filter_node,
+    run_on_arrival,
+    wall_clock,
+)
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES
 from nerfcbf_drake.scenes.scene import load_scene
 from nerfcbf_drake.sensing.camera import planar_poses_to_X_WC
@@ -120,6 +126,67 @@ def test_the_node_filters_and_brakes_on_a_stale_out_of_order_or_bad_source():
     u, state, _ = tick(braked_at + 3, image=np.ones((10, 10), np.float32))
     assert "10x10, the camera's is 68x120" in state.health
     np.testing.assert_array_equal(u, [0.0, 0.0, 0.0])
+
+
+def test_run_on_arrival_ticks_when_the_frames_are_in_and_without_them_after_a_period():
+    """A node run by `run_on_arrival` (ages on the wall clock): with no frames it still ticks,
+    one period apart, braking on the never-received source; with a depth frame and odometry
+    in, it ticks without waiting and decides on them (healthy: the nominal passes)."""
+    from box_rooms import small_box_scene
+
+    config = TeleopConfig(robot="single", predictor="ground-truth", rig="front").validate()
+    config = config.resolved()
+    scene, rig = small_box_scene(), make_rig("front")
+    model = config.make_robot().model
+    predictor = make_predictor("ground-truth", scene, rig.camera)
+    controller = make_controller(config, model, predictor, scene)
+    prefix = f"arrival_test_{os.getpid()}"
+    topics = NodeTopics(
+        depth=[f"{prefix}/cbf_camera/depth/image_raw"],
+        odom=f"{prefix}/odom",
+        cmd_vel_in=f"{prefix}/cmd_vel_in",
+        cmd_vel_out=f"{prefix}/cmd_vel_out",
+        state=f"{prefix}/safety_filter/state",
+    )
+    node = build_filter_node(
+        dds.DdsInterface(domain_id=DOMAIN),
+        controller,
+        [rig.camera],
+        ["depth_image"],
+        topics,
+        clock=wall_clock,
+    )
+    robot = Robot(dds.DdsInterface(domain_id=DOMAIN), topics)
+    waits = []
+    for reader in node.frame_readers:
+
+        def wait(timeout_s, reader=reader, inner=reader.wait):
+            waits.append(inner(timeout_s))
+            return waits[-1]
+
+        reader.wait = wait
+    simulator = Simulator(node.diagram)
+    simulator.Initialize()
+
+    start = time.monotonic()
+    assert run_on_arrival(node, simulator, 0.2) == 3  # Ticks 0, 1 and 2.
+    assert time.monotonic() - start >= 0.2 and not any(waits)  # Two waits of a period.
+    state = m.diagnostics_to_filter_state(last(robot.state), DIAGNOSTIC_NAMES)
+    assert state.health == f"{topics.depth[0]}: never received"
+
+    pose = np.array([-0.5, -0.2, 1.0, math.pi])  # Facing a wall 0.9 m away: nothing to filter.
+    depth = predictor.predict_depth(planar_poses_to_X_WC(pose[None]))[0]
+    waits.clear()
+    now = time.time()
+    robot.depth.write(m.depth_to_image(depth, now, "cam"))
+    robot.odom.write(m.state_to_odometry(pose, now))
+    robot.cmd.write(m.command_to_twist_stamped([1.0, 0.0, 0.0], now))
+    assert run_on_arrival(node, simulator, 0.3) == 1
+    assert waits == [True, True]  # Both frames were in: no wait for the period.
+    state = m.diagnostics_to_filter_state(last(robot.state), DIAGNOSTIC_NAMES)
+    u = m.twist_stamped_to_command(last(robot.out), 3)[0]
+    assert state.health == "ok" and state.values["fault"] == 0.0
+    np.testing.assert_allclose(u, [1.0, 0.0, 0.0])  # The nominal, decided on these frames.
 
 
 @pytest.mark.parametrize(

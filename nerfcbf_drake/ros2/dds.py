@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple, Type
 
+from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
 from cyclonedds.domain import Domain, DomainParticipant
 from cyclonedds.idl import IdlStruct, make_idl_struct
 from cyclonedds.idl import types as idl_types
@@ -218,6 +219,17 @@ class RosReader:
         self.topic, self.msgtype = topic, msgtype
         self._topic = Topic(participant, ros_topic(topic), wire_type(msgtype), qos=qos)
         self._reader = DataReader(participant, self._topic, qos=qos)
+        self._participant = participant
+        self._waitset: Optional[WaitSet] = None
+
+    def wait(self, timeout_s: float) -> bool:
+        """Blocks until a sample not yet taken is here (True) or `timeout_s` passed (False);
+        takes nothing."""
+        if self._waitset is None:
+            mask = SampleState.NotRead | ViewState.Any | InstanceState.Any
+            self._waitset = WaitSet(self._participant)
+            self._waitset.attach(ReadCondition(self._reader, mask))
+        return self._waitset.wait(duration(seconds=max(0.0, float(timeout_s)))) > 0
 
     def take(self, n: int = 64) -> List[RosSample]:
         """Up to `n` samples received since the last take, oldest first (not decoded)."""

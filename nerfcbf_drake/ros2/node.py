@@ -8,6 +8,10 @@ publish the filtered command and the filter's state (`diagrams.ros2_filter`).
 
 Topic and parameter names follow Nav2's Collision Monitor where they mean the same thing
 (`cmd_vel_in`, `cmd_vel_out`, `source_timeout`, a state topic); frames follow REP 103 / 105.
+The node ticks when its inputs arrive (`run_on_arrival`): it waits for a new depth image of
+every camera and a new odometry, then runs one tick (latch, filter, publish) at once, so the
+command answers the newest frame instead of waiting for a fixed clock's next tick; with no new
+frame it ticks anyway after one period, and the inputs' ages (wall clock) decide.
 `SourceGuard` latches the inputs at each tick's estimate phase and decides whether the filter
 may trust them: a source older than `source_timeout` or never received, stamps out of order,
 an image whose encoding or size does not fit, a camera info whose intrinsics differ from the
@@ -18,16 +22,18 @@ as a teleop that went quiet should.
 """
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.ros2 import messages as m
-from nerfcbf_drake.ros2.dds import DdsInterface, command_qos, sensor_qos
+from nerfcbf_drake.ros2.dds import DdsInterface, RosReader, command_qos, sensor_qos
 from nerfcbf_drake.ros2.record import RECORD_OFFSET_S, filter_reason
 from nerfcbf_drake.ros2.systems import DdsPublisherSystem, DdsSubscriberSystem, MessageEncoder
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES, SafetyController
@@ -89,9 +95,11 @@ class SourceGuard(LeafSystem):
         command_size: int,
         timeouts: Optional[NodeTimeouts] = None,
         period: float = CONTROL_PERIOD_S,
+        clock: Optional[Callable[[Context], float]] = None,
     ) -> None:
         super().__init__()
         self.set_name("source_guard")
+        self.clock = clock  # Ages are read on it (None: the context's time), as receive times.
         self.topics, self.cameras = topics, list(cameras)
         self.state_size, self.command_size = state_size, command_size
         self.timeouts = timeouts or NodeTimeouts()
@@ -167,7 +175,7 @@ class SourceGuard(LeafSystem):
     def check(self, context: Any, stamps: Dict[str, float]) -> GuardedInputs:
         """The inputs at this tick, or a blank with the first fault found (`stamps`: the
         newest header stamp seen per source, updated)."""
-        now = context.get_time()
+        now = context.get_time() if self.clock is None else self.clock(context)
         messages: Dict[str, Any] = {}
         for source in self.sources:
             port, time_port = self._ports[source]
@@ -261,6 +269,15 @@ class FilterNode:
     cmd_vel_out: DdsPublisherSystem
     state: DdsPublisherSystem
 
+    @property
+    def frame_readers(self) -> List[RosReader]:
+        """The readers a tick waits for (`run_on_arrival`): each camera's depth, odometry."""
+        return [
+            self.subscribers[s].reader
+            for s in self.guard.sources
+            if s.startswith("depth_") or s == "odom"
+        ]
+
 
 def build_filter_node(
     interface: DdsInterface,
@@ -270,20 +287,24 @@ def build_filter_node(
     topics: NodeTopics,
     timeouts: Optional[NodeTimeouts] = None,
     stamp: Callable[[float], float] = tick_stamp,
+    clock: Optional[Callable[[Context], float]] = None,
 ) -> FilterNode:
     """The node's diagram around `controller` (`depth_ports`: its depth input port per camera,
     in the order of `cameras` and `topics.depth`; `stamp`: context time of a publication ->
-    its header stamp)."""
+    its header stamp; `clock`: what receive times and ages are read on, None for the
+    context's time, `wall_clock` for a node run by `run_on_arrival`)."""
     builder = DiagramBuilder()
     model = controller.model
-    guard = SourceGuard(topics, cameras, model.state_size, model.command_size, timeouts)
+    guard = SourceGuard(
+        topics, cameras, model.state_size, model.command_size, timeouts, clock=clock
+    )
     builder.AddSystem(guard)
     builder.AddSystem(controller)
     subscribers: Dict[str, DdsSubscriberSystem] = {}
     for source in guard.sources:
         msgtype, qos = _SOURCE_TYPES[source.rstrip("0123456789").rstrip("_")]
         subscriber = DdsSubscriberSystem(
-            interface, guard.topic(source), msgtype, qos(), POLL_PERIOD_S
+            interface, guard.topic(source), msgtype, qos(), POLL_PERIOD_S, clock=clock
         )
         subscriber.set_name(f"subscriber_{source}")
         builder.AddSystem(subscriber)
@@ -336,3 +357,41 @@ def build_filter_node(
     diagram = builder.Build()
     diagram.set_name("ros2_filter")
     return FilterNode(diagram, controller, guard, subscribers, cmd_vel_out, state)
+
+
+def wall_clock(context: Context) -> float:
+    """Seconds on the monotonic wall clock (a `build_filter_node` clock)."""
+    return time.monotonic()
+
+
+def run_on_arrival(
+    node: FilterNode,
+    simulator: Simulator,
+    duration: float,
+    period: float = CONTROL_PERIOD_S,
+) -> int:
+    """Runs `node` (built with `clock=wall_clock`) tick by tick as its frames arrive, until
+    its context reaches `duration`; returns the ticks run.
+
+    Each tick first waits for a new sample on every `node.frame_readers` reader, at most until
+    one `period` after the last tick began (a camera that stopped still gets ticks, and its
+    age brakes the robot within two periods), and no earlier than half a period after it (a
+    faster camera is decided on at most twice per period). The tick then runs at once, not
+    paced by a clock: the subscribers take what arrived, the guard latches it, the filter
+    decides and the command is published, so its latency is the filter's step, not the wait
+    for a fixed clock's next tick. The context's time counts ticks (one `period` each);
+    ages are read on the wall clock."""
+    context = simulator.get_context()
+    tick = int(math.ceil(context.get_time() / period - 1e-9))  # The next tick not yet run.
+    last = time.monotonic() - period
+    ticks = 0
+    while tick * period <= duration + 1e-9:
+        time.sleep(max(0.0, last + 0.5 * period - time.monotonic()))
+        deadline = last + period
+        for reader in node.frame_readers:
+            reader.wait(deadline - time.monotonic())
+        last = time.monotonic()
+        simulator.AdvanceTo(tick * period + RECORD_OFFSET_S + 1e-6)
+        tick += 1
+        ticks += 1
+    return ticks

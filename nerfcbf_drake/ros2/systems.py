@@ -69,8 +69,9 @@ class DdsPublisherSystem(LeafSystem):
 
 class DdsSubscriberSystem(LeafSystem):
     """Takes what arrived on ROS 2 `topic` at every simulator step (or every `poll_period`
-    seconds, at `poll_offset` into each period) and keeps the newest message with the context
-    time it was taken.
+    seconds, at `poll_offset` into each period) and keeps the newest message with the time it
+    was taken: the context's, or `clock(context)`'s (e.g. the wall clock, for a node whose
+    ticks follow its inputs' arrival rather than simulated time).
 
     Args: as `DdsPublisherSystem`'s (`qos` must be compatible with the publisher's: a best
     effort reader matches any writer, a reliable one only reliable writers).
@@ -84,10 +85,12 @@ class DdsSubscriberSystem(LeafSystem):
         qos: Optional[Qos] = None,
         poll_period: float = 0.0,
         poll_offset: float = 0.0,
+        clock: Optional[Callable[[Context], float]] = None,
     ) -> None:
         super().__init__()
         self.set_name(f"subscriber({topic})")
         self.reader = interface.reader(topic, msgtype, qos)
+        self.clock = clock
         self._message = self.DeclareAbstractState(AbstractValue.Make(None))
         # pydrake's stub types the array as float64 only; any array of numbers works.
         initial = BasicVector(np.array([math.nan, 0.0]))  # type: ignore[arg-type]
@@ -128,7 +131,7 @@ class DdsSubscriberSystem(LeafSystem):
             return
         state.get_mutable_abstract_state(self._message).set_value(samples[-1].message())
         received = state.get_mutable_discrete_state(self._received)
-        received.SetAtIndex(0, context.get_time())
+        received.SetAtIndex(0, context.get_time() if self.clock is None else self.clock(context))
         received.SetAtIndex(1, received.GetAtIndex(1) + len(samples))
 
 
