@@ -322,4 +322,7 @@ def test_a_raising_predictor_brakes_flags_and_the_simulation_goes_on(caplog):
     d = dict(zip(DIAGNOSTIC_NAMES, system.GetOutputPort("diagnostics").Eval(context)))
     np.testing.assert_array_equal(system.GetOutputPort("command").Eval(context), np.zeros(3))
     assert d["fault"] == 1.0 and d["infeasible"] == 1.0 and d["intervened"] == 1.0
-    assert caplog.text.count("prediction failed (RuntimeError: renderer lost its context)") == 4
+    # Logged when it starts, not on each of the four ticks (search.FaultLog): a lasting fault
+    # is said once a spell; each tick's diagnostics flag it.
+    assert caplog.text.count("prediction failed (RuntimeError: renderer lost its context)") == 1
+    assert "step 0: prediction failed" in caplog.text

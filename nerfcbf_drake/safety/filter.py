@@ -42,7 +42,7 @@ from pydrake.systems.sensors import ImageDepth32F
 
 from nerfcbf_drake.robots.dynamics import PlanarModel
 from nerfcbf_drake.safety.cbf import CbfConfig, VisualCbf
-from nerfcbf_drake.safety.search import CandidateSearch, FilterResult
+from nerfcbf_drake.safety.search import CandidateSearch, FaultLog, FilterResult
 from nerfcbf_drake.sensing.rig import CameraRig
 from nerfcbf_drake.timing import CONTROL_PERIOD_S, FILTER_OFFSET_S, FILTER_TIMING_NAMES
 
@@ -89,6 +89,7 @@ class SafetyController(LeafSystem):
         self.model = model
         self.period = period
         self._offset = offset
+        self._tracking_faults = FaultLog()  # "tracking unhealthy", said once per spell.
         self.DeclareAbstractInputPort("depth_image", AbstractValue.Make(ImageDepth32F()))
         self.DeclareVectorInputPort("nominal_command", model.command_size)
         self.DeclareVectorInputPort("state_estimate", model.state_size)
@@ -131,7 +132,7 @@ class SafetyController(LeafSystem):
             command = np.zeros(self.model.command_size)
         if not np.all(np.isfinite(command)):
             command = np.zeros(self.model.command_size)
-        LOGGER.warning("step %d: tracking unhealthy; braking", step_index)
+        self._tracking_faults.log(step_index, "tracking unhealthy")
         u = self.model.clip_command(u0)[0] if np.all(np.isfinite(u0)) else np.zeros_like(u0)
         diagnostics = np.full(len(DIAGNOSTIC_NAMES), np.nan)
         values = dict(
@@ -159,6 +160,7 @@ class SafetyController(LeafSystem):
         step_index = int(round((context.get_time() - self._offset) / self.period))
         if not self.tracking_ok(context):
             return (*self.tracking_fault(depth, u0, state, step_index), u0)
+        self._tracking_faults.clear()
         return (*self.decide(depth, u0, state, step_index), u0)
 
     def read_depth(self, context: Context) -> np.ndarray:

@@ -54,6 +54,7 @@ states) is a separate piece: the visual CBF (`cbf.VisualCbf`) and the density CB
 
 import itertools
 import logging
+import re
 import time
 import typing
 from dataclasses import dataclass
@@ -572,6 +573,35 @@ SEARCH_CLASSES: Dict[str, Callable[["PlanarModel", SearchConfig], CommandSearch]
 }
 
 
+class FaultLog:
+    """Logs a braking step's fault when it first appears and then every `every`-th repeat
+    with the count, so a fault that lasts (a sensor that never came, a node waiting for its
+    inputs) is said once a few seconds, not every tick. Faults that differ only in their
+    numbers (an age, a time) are one fault."""
+
+    def __init__(self, every: int = 50) -> None:
+        self.every = every
+        self.key = ""
+        self.repeats = 0
+
+    def log(self, step_index: int, fault: str) -> None:
+        """Logs `fault` of step `step_index` (braking) where it is news."""
+        key = re.sub(r"[-+]?[0-9][0-9.e+-]*", "#", fault)
+        if key != self.key:
+            self.key, self.repeats = key, 0
+            LOGGER.warning("step %d: %s; braking", step_index, fault)
+            return
+        self.repeats += 1
+        if self.repeats % self.every == 0:
+            LOGGER.warning(
+                "step %d: %s; braking (%d steps in a row)", step_index, fault, self.repeats + 1
+            )
+
+    def clear(self) -> None:
+        """A step without a fault: the next fault is news again."""
+        self.key, self.repeats = "", 0
+
+
 class _Step:
     """One `CandidateSearch.solve` call's accounting: its clock and time budget, the
     predictions it made and their share of the time, and the `FilterResult` it ends with."""
@@ -585,7 +615,9 @@ class _Step:
         nominal_ok: bool,
         h_now: float,
         min_depth: float,
+        faults: Optional[FaultLog] = None,
     ) -> None:
+        self.faults = faults or FaultLog()
         self.start = start
         self.step_index = step_index
         self.budget_ms = budget_ms
@@ -617,7 +649,9 @@ class _Step:
     ) -> FilterResult:
         """The step's result applying `command` (a fault is logged)."""
         if fault:
-            LOGGER.warning("step %d: %s; braking", self.step_index, fault)
+            self.faults.log(self.step_index, fault)
+        else:
+            self.faults.clear()
         intervention = float(np.linalg.norm(command - self.u0))
         return FilterResult(
             command=np.asarray(command, dtype=np.float64),
@@ -665,6 +699,7 @@ class CandidateSearch:
         self.config = config
         self.dt = dt
         self.strategy = SEARCH_CLASSES[getattr(config, "search", "boundary")](model, config)
+        self.faults = FaultLog()
 
     def predict_barrier(
         self,
@@ -763,7 +798,9 @@ class CandidateSearch:
         # the plant would actually execute. A broken nominal has no distance to anything, so
         # the intervention is reported against 0 (and the step counts as intervened).
         u0 = self.model.clip_command(u0)[0] if nominal_ok else np.zeros_like(u0)
-        step = _Step(start, step_index, cfg.step_budget_ms, u0, nominal_ok, h_now, observed_min)
+        step = _Step(
+            start, step_index, cfg.step_budget_ms, u0, nominal_ok, h_now, observed_min, self.faults
+        )
         fault = self._input_fault(state, frame_state, nominal_ok, tracking_ok, h_now)
         if fault is not None:
             return step.finish(u_brake, fault[1], True, fault[0])
