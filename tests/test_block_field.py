@@ -455,7 +455,7 @@ def test_a_block_build_maps_the_box_room_and_round_trips_through_its_checkpoint(
         max_iterations=60,
         eval_every=30,
         storage="blocks",
-        calibration_views=60,
+        calibration_views=20,  # The margin is not what this test checks.
         coverage_views=0,
     )
     nerf_map = build_map(scene, config, progress=False)

@@ -24,8 +24,10 @@ from nerfcbf_drake.slam.core import NerfSlamCore
 TABLE_REGION = ExcludeBox(center=[1.1, -0.2, 0.65], size=[1.2, 1.4, 1.3])
 
 
-def _small_build(boxes):
-    """The test map of `synthetic.small_box_map` (same scan and budget), with `boxes`."""
+def _small_build(boxes, calibration_views=100):
+    """The test map of `box_rooms.small_box_map` (same scan and budget), with `boxes`. A
+    left-out region makes the margin calibration's min-range renders slow: the tests that
+    read no margin take fewer views."""
     config = BuildConfig(
         minutes=2.0,
         max_iterations=40,
@@ -34,7 +36,7 @@ def _small_build(boxes):
         scan=ScanConfig(
             spacing=0.6, n_yaws=6, width=120, height=68, fx=60.0, exclude_boxes=list(boxes)
         ),
-        calibration_views=100,
+        calibration_views=calibration_views,
         coverage_views=0,
         margin_confidence=0.0,
     )
@@ -44,8 +46,8 @@ def _small_build(boxes):
 @pytest.fixture(scope="module")
 def maps():
     """(map without exclusion, map with TABLE_REGION left out, the latter's config)."""
-    full, _ = _small_build([])
-    region, config = _small_build([TABLE_REGION])
+    full, _ = _small_build([], calibration_views=30)
+    region, config = _small_build([TABLE_REGION], calibration_views=30)
     return full, region, config
 
 

@@ -319,7 +319,7 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
         BuildConfig(
             scan=ScanConfig(scan_radius=3.0, max_frames=600),
             minutes=1.5,
-            max_iterations=300,
+            max_iterations=100,
             calibration_views=400,
             coverage_views=0,
         ),
@@ -333,7 +333,7 @@ def test_closed_loop_the_robot_drives_on_past_the_build_and_stays_clear(tmp_path
         map=str(path),
         predictor="nerf",
         policy="forward",
-        duration=22.0,
+        duration=16.0,  # Past the grid's end (x 13.4 m) at 12.5 s, from x = 1 m.
         headless=True,
         mapping="inline",
     )
