@@ -1,7 +1,6 @@
 """`tools/annotation_coverage.py`: the library's public functions carry type hints.
 
-The checker reads sources with `ast` (imports nothing), so these tests are fast. ANNOTATED
-lists the parts of the library whose hints are complete; it grows until it is the library.
+The checker reads sources with `ast` (imports nothing), so these tests are fast.
 """
 
 import importlib.util
@@ -13,29 +12,6 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 LIBRARY = REPO / "nerfcbf_drake"
-
-ANNOTATED = [
-    "safety",
-    "robots",
-    "sensing",
-    "scenes",
-    "slam",
-    "baselines",
-    "evaluation/collision.py",
-    "config.py",
-    "options.py",
-    "registry.py",
-    "thread_budget.py",
-    "timing.py",
-    "assets.py",
-    "cache.py",
-    "errors.py",
-    "sim/diagram.py",
-    "sim/station.py",
-    "sim/policies.py",
-    "sim/preflight.py",
-    "sim/visualization.py",
-]
 
 
 @pytest.fixture(scope="module")
@@ -50,15 +26,15 @@ def coverage():
     del sys.modules[spec.name]
 
 
-def test_the_annotated_packages_reach_ninety_percent(coverage, capsys):
-    paths = [str(LIBRARY / p) for p in ANNOTATED]
-    status = coverage.main([*paths, "--min", "0.9", "--missing"])
+def test_every_public_function_of_the_library_is_annotated(coverage, capsys):
+    """The whole library is at 100 %: a public function added without type hints fails here,
+    named (`--missing`)."""
+    status = coverage.main([str(LIBRARY), "--min", "1.0", "--missing"])
     out = capsys.readouterr().out
     assert status == 0, out
     total = next(line for line in out.splitlines() if line.startswith("total"))
     done, count = (int(n) for n in total.split()[1].split("/"))
-    assert count > 250  # Every listed module was read.
-    assert done / count >= 0.9
+    assert count > 1000 and done == count  # Every module was read, and all are annotated.
 
 
 def _module(tmp_path, text):

@@ -1,7 +1,7 @@
 """Counts how many of the library's public functions carry full type annotations (read from the
 source with `ast`, nothing is imported) and prints the share per package.
 
-    python tools/annotation_coverage.py                          # the whole library, --min 0.9
+    python tools/annotation_coverage.py                          # the whole library, --min 1.0
     python tools/annotation_coverage.py nerfcbf_drake/safety --min 1.0 --missing
 
 Public: a module-level function or a method of a module-level (or nested) class whose name, and
@@ -101,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Prints the per-package share; returns 1 when the overall share is below --min."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("paths", nargs="*", type=Path, default=[LIBRARY])
-    parser.add_argument("--min", type=float, default=0.9, help="least overall share (0..1)")
+    parser.add_argument("--min", type=float, default=1.0, help="least overall share (0..1)")
     parser.add_argument("--missing", action="store_true", help="list the unannotated functions")
     args = parser.parse_args(argv)
     missing = [p for p in args.paths if not p.exists()]
