@@ -213,3 +213,28 @@ def test_a_diagnostic_array_without_the_filter_status_is_refused():
     msg.status[0].name = "other"
     with pytest.raises(m.MessageError, match="no status named"):
         m.diagnostics_to_filter_state(msg, ["h"])
+
+
+def test_transforms_cross_as_tf_messages_and_read_back():
+    """A TransformStamped of a RigidTransform or a planar pose, in a TFMessage, round trips
+    through rosbags' CDR to the same transform (frames kept)."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    X = RigidTransform(RollPitchYaw(0.1, -0.2, 0.3), [1.0, 2.0, 3.0])
+    msg = m.tf_message(
+        [
+            m.transform_stamped(X, 1.5, "base_link", "cam_optical_frame"),
+            m.transform_stamped([0.5, -1.0, 0.2, np.pi / 2], 1.5, "odom", "base_link"),
+        ]
+    )
+    back = m.deserialize(m.serialize(msg), m.TF_MESSAGE)
+    mount, base = back.transforms
+    assert (mount.header.frame_id, mount.child_frame_id) == ("base_link", "cam_optical_frame")
+    assert m.stamp_seconds(mount.header.stamp) == 1.5
+    np.testing.assert_allclose(
+        m.transform_stamped_to_X(mount).GetAsMatrix4(), X.GetAsMatrix4(), atol=1e-15
+    )
+    expected = RigidTransform(RollPitchYaw(0.0, 0.0, np.pi / 2), [0.5, -1.0, 0.2])
+    np.testing.assert_allclose(
+        m.transform_stamped_to_X(base).GetAsMatrix4(), expected.GetAsMatrix4(), atol=1e-15
+    )

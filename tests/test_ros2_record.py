@@ -15,6 +15,7 @@ from nerfcbf_drake.options import load_yaml
 from nerfcbf_drake.ros2 import messages as m
 from nerfcbf_drake.ros2 import record
 from nerfcbf_drake.safety.filter import DIAGNOSTIC_NAMES
+from nerfcbf_drake.sensing.rig import make_rig
 
 # Near the wall the default start faces, so the filter intervenes within the run.
 NEAR_WALL = ["--start", "-2.0795", "1.5", "-0.408", "1.570796"]
@@ -99,7 +100,10 @@ def test_teleop_record_holds_every_tick_as_the_log_does(tmp_path):
     expected = {
         "/cbf_camera/depth/image_raw": m.IMAGE,
         "/cbf_camera/depth/camera_info": m.CAMERA_INFO,
+        "/cbf_camera/color/image_raw": m.IMAGE,
         "/odom": m.ODOMETRY,
+        "/tf": m.TF_MESSAGE,
+        "/tf_static": m.TF_MESSAGE,
         "/ground_truth/pose": m.POSE_STAMPED,
         "/cmd_vel_in": m.TWIST_STAMPED,
         "/cmd_vel_out": m.TWIST_STAMPED,
@@ -107,16 +111,30 @@ def test_teleop_record_holds_every_tick_as_the_log_does(tmp_path):
     }
     assert {topic: records[0][1] for topic, records in topics.items()} == expected
     for topic, records in topics.items():
+        if topic == "/tf_static":  # Once, at the first tick: the camera's mount on the body.
+            assert [t for t, _, _ in records] == ticks[:1]
+            (mount,) = records[0][2].transforms
+            assert (mount.header.frame_id, mount.child_frame_id) == (
+                "base_link",
+                "cbf_camera_optical_frame",
+            )
+            np.testing.assert_allclose(
+                m.transform_stamped_to_X(mount).GetAsMatrix4(),
+                make_rig("front").cameras[0].X_BC().GetAsMatrix4(),
+                atol=1e-12,
+            )
+            continue
         assert [t for t, _, _ in records] == ticks, topic  # One per tick, at the tick.
     config = load_yaml(TeleopConfig, text=metadata[record.METADATA_NAME]["config"])
     assert (config.predictor, config.rig, config.duration) == ("ground-truth", "front", 1.5)
     intervened = 0
-    for row, (_, _, cmd_in), (_, _, cmd_out), (_, _, state), (_, _, odom) in zip(
+    for row, (_, _, cmd_in), (_, _, cmd_out), (_, _, state), (_, _, odom), (_, _, tf) in zip(
         rows,
         topics["/cmd_vel_in"],
         topics["/cmd_vel_out"],
         topics["/safety_filter/state"],
         topics["/odom"],
+        topics["/tf"],
     ):
         u0 = m.twist_stamped_to_command(cmd_in, 3)[0]
         u = m.twist_stamped_to_command(cmd_out, 3)[0]
@@ -130,6 +148,15 @@ def test_teleop_record_holds_every_tick_as_the_log_does(tmp_path):
         intervened += filter_state.intervened
         est = [float(row[f"est_{k}"]) for k in ("x", "y", "z", "yaw")]
         np.testing.assert_allclose(m.odometry_to_state(odom, 4), est, rtol=0, atol=1e-12)
+        (base,) = tf.transforms  # odom -> base_link: the same estimate.
+        assert (base.header.frame_id, base.child_frame_id) == ("odom", "base_link")
+        np.testing.assert_allclose(
+            m.transform_stamped_to_X(base).translation(), est[:3], rtol=0, atol=1e-12
+        )
     assert intervened > 0  # The run reached the barrier: the record shows the filter acting.
+    color = topics["/cbf_camera/color/image_raw"][0][2]
+    assert color.encoding == "rgb8" and color.header.frame_id == "cbf_camera_optical_frame"
+    rgb = m.image_to_color(color)
+    assert rgb.shape[:2] == (color.height, color.width) and rgb.std() > 0  # A real render.
     depth = m.image_to_depth(topics["/cbf_camera/depth/image_raw"][0][2])
     np.testing.assert_allclose(np.nanmin(depth), float(rows[0]["min_depth"]), rtol=1e-6)

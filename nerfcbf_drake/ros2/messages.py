@@ -42,6 +42,7 @@ TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
 DEPTH_ENCODINGS = ("32FC1", "16UC1")
 COLOR_ENCODINGS = ("rgb8", "rgba8", "bgr8", "bgra8")
@@ -365,6 +366,44 @@ def pose_to_pose_stamped(
         else _planar_pose_msg(np.asarray(pose, np.float64).reshape(-1))
     )
     return _T[POSE_STAMPED](header=header(t, frame_id), pose=body)
+
+
+def transform_stamped(
+    X_PC: "npt.ArrayLike | RigidTransform", t: float, parent: str, child: str
+) -> Any:
+    """`geometry_msgs/TransformStamped` of frame `child` in frame `parent`: a RigidTransform
+    X_PC or a planar pose (x, y, z, yaw) of the child in the parent."""
+    pose = (
+        _pose_msg(X_PC)
+        if isinstance(X_PC, RigidTransform)
+        else _planar_pose_msg(np.asarray(X_PC, np.float64).reshape(-1))
+    )
+    p = pose.position
+    return _T["geometry_msgs/msg/TransformStamped"](
+        header=header(t, parent),
+        child_frame_id=child,
+        transform=_T["geometry_msgs/msg/Transform"](
+            translation=_T["geometry_msgs/msg/Vector3"](x=p.x, y=p.y, z=p.z),
+            rotation=pose.orientation,
+        ),
+    )
+
+
+def tf_message(transforms: Sequence[Any]) -> Any:
+    """`tf2_msgs/TFMessage` of TransformStamped messages (what /tf and /tf_static carry)."""
+    return _T[TF_MESSAGE](transforms=list(transforms))
+
+
+def transform_stamped_to_X(msg: Any) -> RigidTransform:
+    """X_PC of a TransformStamped (P its header's frame, C its child frame)."""
+    tr = msg.transform
+    pose = _T["geometry_msgs/msg/Pose"](
+        position=_T["geometry_msgs/msg/Point"](
+            x=tr.translation.x, y=tr.translation.y, z=tr.translation.z
+        ),
+        orientation=tr.rotation,
+    )
+    return _pose_to_X_WB(pose, "TransformStamped.transform")
 
 
 def pose_stamped_to_X_WB(msg: Any) -> RigidTransform:

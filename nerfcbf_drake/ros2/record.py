@@ -10,7 +10,10 @@ tick's filter phase (the filter's inputs as it read them, its outputs as it deci
 
     /<camera>/depth/image_raw     sensor_msgs/Image 32FC1, per rig camera (what the filter read)
     /<camera>/depth/camera_info   sensor_msgs/CameraInfo
+    /<camera>/color/image_raw     sensor_msgs/Image rgb8, the same camera's colour image
     /odom                         nav_msgs/Odometry, the state estimate the filter read
+    /tf                           tf2_msgs/TFMessage: odom -> base_link, the same estimate
+    /tf_static                    (once) base_link -> <camera>_optical_frame, the rig's mounts
     /ground_truth/pose            geometry_msgs/PoseStamped, the true pose (simulation only)
     /cmd_vel_in                   geometry_msgs/TwistStamped, the nominal the filter decided on
     /cmd_vel_out                  geometry_msgs/TwistStamped, the filtered command
@@ -29,8 +32,9 @@ from typing import IO, Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from mcap.writer import Writer
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem, OutputPort
-from pydrake.systems.sensors import ImageDepth32F
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
 from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.errors import UserError
@@ -45,6 +49,8 @@ METADATA_NAME = "nerfcbf_drake"
 RECORD_OFFSET_S = 0.5 * (FILTER_OFFSET_S + SENSOR_MEMORY_OFFSET_S)
 
 ODOM_TOPIC = "/odom"
+TF_TOPIC = "/tf"
+TF_STATIC_TOPIC = "/tf_static"
 TRUE_POSE_TOPIC = "/ground_truth/pose"
 CMD_VEL_IN_TOPIC = "/cmd_vel_in"
 CMD_VEL_OUT_TOPIC = "/cmd_vel_out"
@@ -57,6 +63,10 @@ def depth_topic(camera: str) -> str:
 
 def camera_info_topic(camera: str) -> str:
     return f"/{camera}/depth/camera_info"
+
+
+def color_topic(camera: str) -> str:
+    return f"/{camera}/color/image_raw"
 
 
 def optical_frame(camera: str) -> str:
@@ -145,18 +155,21 @@ def filter_reason(values: Dict[str, float]) -> Tuple[str, str]:
 
 @dataclass
 class RecordedCamera:
-    """A camera the recording carries: its name (topics and frame) and optics."""
+    """A camera the recording carries: its name (topics and frame), optics and mount on the
+    body (None: not in /tf_static)."""
 
     name: str
     camera: PinholeCameraConfig
+    X_BC: Optional[RigidTransform] = None
 
 
 class McapRecordSystem(LeafSystem):
     """Records one control tick of the loop every `period` at `offset` (a publish event).
 
-    Ports (inputs): `depth_image_<i>` (ImageDepth32F) per camera in order, `state_estimate`,
-    `true_state` (optional), `nominal_command`, `command`, `diagnostics` (a
-    `SafetyController`'s outputs of those names).
+    Ports (inputs): `depth_image_<i>` (ImageDepth32F) and `color_image_<i>` (ImageRgba8U,
+    optional) per camera in order, `state_estimate`, `true_state` (optional),
+    `nominal_command`, `command`, `diagnostics` (a `SafetyController`'s outputs of those
+    names).
     """
 
     def __init__(
@@ -176,6 +189,10 @@ class McapRecordSystem(LeafSystem):
             self.DeclareAbstractInputPort(f"depth_image_{i}", AbstractValue.Make(ImageDepth32F()))
             for i in range(len(self.cameras))
         ]
+        self._color = [
+            self.DeclareAbstractInputPort(f"color_image_{i}", AbstractValue.Make(ImageRgba8U()))
+            for i in range(len(self.cameras))
+        ]
         self._estimate = self.DeclareVectorInputPort("state_estimate", state_size)
         self._true = self.DeclareVectorInputPort("true_state", state_size)
         self._nominal = self.DeclareVectorInputPort("nominal_command", command_size)
@@ -183,17 +200,26 @@ class McapRecordSystem(LeafSystem):
         self._diagnostics = self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
         self.DeclarePeriodicPublishEvent(period, offset, self._record)
         self._offset = offset
+        self._static_written = False
 
     def _record(self, context: Context) -> None:
         t = context.get_time() - self._offset  # The tick.
         t = max(t, 0.0)
         write = self.recorder.write
-        for camera, port in zip(self.cameras, self._depth):
+        if not self._static_written:
+            self._write_static(t)
+        for camera, port, color in zip(self.cameras, self._depth, self._color):
             depth = depth_image_to_array(port.Eval(context))  # type: ignore[arg-type]
             frame = optical_frame(camera.name)
             write(depth_topic(camera.name), m.depth_to_image(depth, t, frame), t)
             write(camera_info_topic(camera.name), m.camera_info(camera.camera, t, frame), t)
-        write(ODOM_TOPIC, m.state_to_odometry(_vector(self._estimate, context), t), t)
+            if color.HasValue(context):
+                rgba: Any = color.Eval(context)
+                write(color_topic(camera.name), m.color_to_image(rgba.data[:, :, :3], t, frame), t)
+        estimate = _vector(self._estimate, context)
+        write(ODOM_TOPIC, m.state_to_odometry(estimate, t), t)
+        odom_to_base = m.transform_stamped(estimate[:4], t, "odom", "base_link")
+        write(TF_TOPIC, m.tf_message([odom_to_base]), t)
         if self._true.HasValue(context):
             pose = _vector(self._true, context)[:4]
             write(TRUE_POSE_TOPIC, m.pose_to_pose_stamped(pose, t), t)
@@ -204,6 +230,17 @@ class McapRecordSystem(LeafSystem):
         state = m.filter_state_from_diagnostics(diagnostics, DIAGNOSTIC_NAMES)
         state.reason, state.health = filter_reason(state.values)
         write(STATE_TOPIC, m.filter_state_to_diagnostics(state, t, "visual_cbf_filter"), t)
+
+    def _write_static(self, t: float) -> None:
+        """/tf_static: each mounted camera's optical frame on the body, once."""
+        mounts = [
+            m.transform_stamped(c.X_BC, t, "base_link", optical_frame(c.name))
+            for c in self.cameras
+            if c.X_BC is not None
+        ]
+        if mounts:
+            self.recorder.write(TF_STATIC_TOPIC, m.tf_message(mounts), t)
+        self._static_written = True
 
 
 def _vector(port: Any, context: Context) -> np.ndarray:
@@ -243,7 +280,9 @@ class TeleopRecording:
             for c in rig.cameras[1:]
             if controller.HasInputPort(f"depth_image_{c.name}")
         ]
-        cameras = [RecordedCamera(n, c.camera) for n, c in zip(names, rig.cameras)][: len(ports)]
+        cameras = [RecordedCamera(n, c.camera, c.X_BC()) for n, c in zip(names, rig.cameras)][
+            : len(ports)
+        ]
         metadata = {
             "config": dump_yaml(self.config.validate().resolved()),
             "scene": systems.scene.name,
@@ -260,6 +299,12 @@ class TeleopRecording:
             upstream(builder, controller, "state_estimate"), system.GetInputPort("state_estimate")
         )
         builder.Connect(systems.station.GetOutputPort("state"), system.GetInputPort("true_state"))
+        for i, camera in enumerate(cameras):  # The station renders colour only for this.
+            port = f"{camera.name}.color_image"
+            if systems.station.HasOutputPort(port):
+                builder.Connect(
+                    systems.station.GetOutputPort(port), system.GetInputPort(f"color_image_{i}")
+                )
         for name in ("nominal_command", "command", "diagnostics"):
             builder.Connect(controller.GetOutputPort(name), system.GetInputPort(name))
         self.system = system
