@@ -146,7 +146,11 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("\nstopped", flush=True)
         return 130
-    print(f"published {node.cmd_vel_out.published} commands", flush=True)
+    print(
+        f"published {node.cmd_vel_out.published} commands, withheld {node.late.withheld} "
+        "decided too late",
+        flush=True,
+    )
     return 0
 
 

@@ -14,6 +14,7 @@ from nerfcbf_drake.config import TeleopConfig
 from nerfcbf_drake.ros2 import dds
 from nerfcbf_drake.ros2 import messages as m
 from nerfcbf_drake.ros2.node import (
+    LATE_HEALTH,
     NodeTimeouts,
     NodeTopics,
     build_filter_node,
@@ -182,11 +183,31 @@ def test_run_on_arrival_ticks_when_the_frames_are_in_and_without_them_after_a_pe
     robot.odom.write(m.state_to_odometry(pose, now))
     robot.cmd.write(m.command_to_twist_stamped([1.0, 0.0, 0.0], now))
     assert run_on_arrival(node, simulator, 0.3) == 1
-    assert waits == [True, True]  # Both frames were in: no wait for the period.
+    # Both frames were in: no wait for the period (then the late-decision checks: nothing
+    # newer came while it decided).
+    assert waits[:2] == [True, True] and not any(waits[2:])
     state = m.diagnostics_to_filter_state(last(robot.state), DIAGNOSTIC_NAMES)
     u = m.twist_stamped_to_command(last(robot.out), 3)[0]
     assert state.health == "ok" and state.values["fault"] == 0.0
     np.testing.assert_allclose(u, [1.0, 0.0, 0.0])  # The nominal, decided on these frames.
+
+    # A newer frame arrives while the tick decides: the decision answers a state the robot
+    # has left, so its command is withheld (the robot's own timeout brakes it), and said.
+    decide = node.controller.decide
+
+    def a_frame_arrives_while_it_decides(*args, **kwargs):
+        robot.depth.write(m.depth_to_image(depth, time.time(), "cam"))
+        time.sleep(0.05)  # Delivered before the command's publication.
+        return decide(*args, **kwargs)
+
+    node.controller.decide = a_frame_arrives_while_it_decides
+    now = time.time()
+    robot.depth.write(m.depth_to_image(depth, now, "cam"))
+    robot.odom.write(m.state_to_odometry(pose, now))
+    assert run_on_arrival(node, simulator, 0.4) == 1
+    state = m.diagnostics_to_filter_state(last(robot.state), DIAGNOSTIC_NAMES)
+    assert state.health == LATE_HEALTH and node.late.withheld == 1
+    assert robot.out.take_messages() == []  # No command for the state the robot has left.
 
 
 @pytest.mark.parametrize(

@@ -11,7 +11,9 @@ Topic and parameter names follow Nav2's Collision Monitor where they mean the sa
 The node ticks when its inputs arrive (`run_on_arrival`): it waits for a new depth image of
 every camera and a new odometry, then runs one tick (latch, filter, publish) at once, so the
 command answers the newest frame instead of waiting for a fixed clock's next tick; with no new
-frame it ticks anyway after one period, and the inputs' ages (wall clock) decide.
+frame it ticks anyway after one period, and the inputs' ages (wall clock) decide. A decision
+that ran past the next frame's arrival is withheld (`LateDecision`): it answers a state the
+robot has left, and the robot's command timeout brakes it instead.
 `SourceGuard` latches the inputs at each tick's estimate phase and decides whether the filter
 may trust them: a source older than `source_timeout` or never received, stamps out of order,
 an image whose encoding or size does not fit, a camera info whose intrinsics differ from the
@@ -217,16 +219,37 @@ class SourceGuard(LeafSystem):
         return GuardedInputs(depth, state, nominal)
 
 
+LATE_HEALTH = "decision late: a newer frame arrived while it ran; command withheld"
+
+
+class LateDecision:
+    """Whether the decision being published is late: a newer frame (depth or odometry) came
+    in after the inputs were latched, so the command answers a state the robot has left.
+    Published anyway, it would move the robot from a state it was not decided for, which the
+    discrete CBF does not allow; withheld, the robot's command timeout brakes it."""
+
+    def __init__(self, readers: Sequence[RosReader]) -> None:
+        self.readers = list(readers)
+        self.withheld = 0
+
+    def __call__(self) -> bool:
+        return any(reader.wait(0.0) for reader in self.readers)
+
+
 class FilterStateEncoder(LeafSystem):
     """Output `message`: the filter's state (`messages.filter_state_to_diagnostics`) from its
-    `diagnostics` and the guard's `health`."""
+    `diagnostics` and the guard's `health` (or `LATE_HEALTH` where `late()` says so)."""
 
     def __init__(
-        self, stamp: Callable[[float], float], hardware_id: str = "visual_cbf_filter"
+        self,
+        stamp: Callable[[float], float],
+        hardware_id: str = "visual_cbf_filter",
+        late: Optional[Callable[[], bool]] = None,
     ) -> None:
         super().__init__()
         self.set_name("filter_state_encoder")
         self.stamp, self.hardware_id = stamp, hardware_id
+        self.late = late
         self._diagnostics = self.DeclareVectorInputPort("diagnostics", len(DIAGNOSTIC_NAMES))
         self._health = self.DeclareAbstractInputPort("health", AbstractValue.Make("ok"))
         self.DeclareAbstractOutputPort("message", lambda: AbstractValue.Make(None), self._calc)  # type: ignore[arg-type]
@@ -236,6 +259,8 @@ class FilterStateEncoder(LeafSystem):
         state = m.filter_state_from_diagnostics(values, DIAGNOSTIC_NAMES)
         state.reason, _ = filter_reason(state.values)
         state.health = str(self._health.Eval(context))
+        if state.health == "ok" and self.late is not None and self.late():
+            state.health = LATE_HEALTH
         if state.health != "ok":
             state.reason = f"braking: {state.health}"
         stamp = self.stamp(context.get_time())
@@ -268,15 +293,12 @@ class FilterNode:
     subscribers: Dict[str, DdsSubscriberSystem]
     cmd_vel_out: DdsPublisherSystem
     state: DdsPublisherSystem
+    late: "LateDecision"
 
     @property
     def frame_readers(self) -> List[RosReader]:
         """The readers a tick waits for (`run_on_arrival`): each camera's depth, odometry."""
-        return [
-            self.subscribers[s].reader
-            for s in self.guard.sources
-            if s.startswith("depth_") or s == "odom"
-        ]
+        return self.late.readers
 
 
 def build_filter_node(
@@ -321,10 +343,18 @@ def build_filter_node(
         builder.Connect(guard.GetOutputPort(name), controller.GetInputPort(name))
     builder.Connect(guard.GetOutputPort("healthy"), controller.GetInputPort("tracking_ok"))
 
+    late = LateDecision(
+        [subscribers[s].reader for s in guard.sources if s.startswith("depth_") or s == "odom"]
+    )
+
+    def encode_command(t: float, command: np.ndarray) -> Any:
+        if late():
+            late.withheld += 1
+            return None  # Not published: the robot's command timeout brakes it.
+        return m.command_to_twist_stamped(command, stamp(t))
+
     encoder = MessageEncoder(
-        {"command": model.command_size},
-        lambda t, command: m.command_to_twist_stamped(command, stamp(t)),
-        name="cmd_vel_out_encoder",
+        {"command": model.command_size}, encode_command, name="cmd_vel_out_encoder"
     )
     builder.AddSystem(encoder)
     builder.Connect(controller.GetOutputPort("command"), encoder.GetInputPort("command"))
@@ -338,7 +368,7 @@ def build_filter_node(
     )
     builder.AddSystem(cmd_vel_out)
     builder.Connect(encoder.GetOutputPort("message"), cmd_vel_out.GetInputPort("message"))
-    state_encoder = FilterStateEncoder(stamp)
+    state_encoder = FilterStateEncoder(stamp, late=late)
     builder.AddSystem(state_encoder)
     builder.Connect(
         controller.GetOutputPort("diagnostics"), state_encoder.GetInputPort("diagnostics")
@@ -356,7 +386,7 @@ def build_filter_node(
     builder.Connect(state_encoder.GetOutputPort("message"), state.GetInputPort("message"))
     diagram = builder.Build()
     diagram.set_name("ros2_filter")
-    return FilterNode(diagram, controller, guard, subscribers, cmd_vel_out, state)
+    return FilterNode(diagram, controller, guard, subscribers, cmd_vel_out, state, late)
 
 
 def wall_clock(context: Context) -> float:
