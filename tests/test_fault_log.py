@@ -1,3 +1,4 @@
+"""The search's fault log (`safety.search.FaultLog`): a lasting fault is said once a spell."""
 
 
 def test_a_lasting_fault_is_logged_when_it_starts_and_then_every_fiftieth_step(caplog):
