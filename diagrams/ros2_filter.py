@@ -74,15 +74,7 @@ def main(argv=None):
         run_on_arrival,
         wall_clock,
     )
-    from nerfcbf_drake.scenes.boxes import scene_with_boxes
-    from nerfcbf_drake.scenes.scene import load_scene
-    from nerfcbf_drake.sensing.rig import make_rig
-    from nerfcbf_drake.sim.diagram import (
-        load_nerf_map,
-        make_controller,
-        make_predictor,
-        rig_camera_names,
-    )
+    from nerfcbf_drake.sim.diagram import filter_depth_ports, make_filter, rig_camera_names
 
     config = load_config(args.config)
     if args.robot:
@@ -94,17 +86,9 @@ def main(argv=None):
     if args.map:
         config = dataclasses.replace(config, map=args.map)
     config = config.validate().resolved()
-    rig = make_rig(config.rig)
-    model = config.make_robot().model
-    scene = scene_with_boxes(load_scene(config.scene or None, up=config.scene_up), config.boxes)
-    nerf_map = None
-    if config.predictor == "nerf":
-        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
-        nerf_map.use_storage(config.map_storage)
-    predictor = make_predictor(config.predictor, scene, rig.camera, nerf_map)
-    controller = make_controller(config, model, predictor, scene)
-    ports = ["depth_image"] + [f"depth_image_{c.name}" for c in rig.cameras[1:]]
-    used = [i for i, port in enumerate(ports) if controller.HasInputPort(port)]
+    rig, model, controller = make_filter(config)
+    read = filter_depth_ports(rig, controller)
+    used = [i for i, _ in read]
     names = rig_camera_names(rig)
     depth = args.depth_topic or [f"{names[i]}/depth/image_raw" for i in used]
     if len(depth) != len(used):
@@ -127,7 +111,7 @@ def main(argv=None):
         interface,
         controller,
         [rig.cameras[i].camera for i in used],
-        [ports[i] for i in used],
+        [port for _, port in read],
         topics,
         NodeTimeouts(args.source_timeout, args.cmd_vel_timeout),
         stamp=lambda t: time.time(),  # ROS time: the wall clock.

@@ -27,7 +27,7 @@ Times are the simulation's (log time = header stamp = the tick), as a bag record
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Dict, List, Optional, Sequence, Tuple
+from typing import IO, Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 from mcap.writer import Writer
@@ -270,18 +270,15 @@ class TeleopRecording:
     def add_to(self, builder: DiagramBuilder, systems: Any) -> None:
         """Adds the recorder to a teleop diagram being built (`systems`: its
         `sim.diagram.TeleopSystems`), reading the filter's inputs where it reads them."""
-        from nerfcbf_drake.sim.diagram import rig_camera_names
+        from nerfcbf_drake.sim.diagram import filter_depth_ports, rig_camera_names
 
         controller = systems.safety_filter
         rig = systems.rig
         names = rig_camera_names(rig)
-        ports: List[str] = ["depth_image"] + [
-            f"depth_image_{c.name}"
-            for c in rig.cameras[1:]
-            if controller.HasInputPort(f"depth_image_{c.name}")
-        ]
-        cameras = [RecordedCamera(n, c.camera, c.X_BC()) for n, c in zip(names, rig.cameras)][
-            : len(ports)
+        read = filter_depth_ports(rig, controller)
+        ports = [port for _, port in read]
+        cameras = [
+            RecordedCamera(names[i], rig.cameras[i].camera, rig.cameras[i].X_BC()) for i, _ in read
         ]
         metadata = {
             "config": dump_yaml(self.config.validate().resolved()),

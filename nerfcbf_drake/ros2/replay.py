@@ -295,16 +295,16 @@ def replay(
     import dataclasses
 
     from nerfcbf_drake.cache import check_writable
-    from nerfcbf_drake.sim.diagram import rig_camera_names
+    from nerfcbf_drake.sim.diagram import filter_depth_ports, make_filter, rig_camera_names
 
     if predictor:
         config = dataclasses.replace(config, predictor=predictor).validate().resolved()
     if map_path:
         config = dataclasses.replace(config, map=map_path).validate().resolved()
-    rig, model, controller = _replay_controller(config)
+    rig, model, controller = make_filter(config)
     names = rig_camera_names(rig)
-    depth_ports = ["depth_image"] + [f"depth_image_{c.name}" for c in rig.cameras[1:]]
-    used = [i for i, p in enumerate(depth_ports) if controller.HasInputPort(p)]
+    read = filter_depth_ports(rig, controller)
+    used = [i for i, _ in read]
     if topics is None:
         topics = ReplayTopics([depth_topic(names[i]) for i in used])
     if len(topics.depth) != len(used):
@@ -317,7 +317,7 @@ def replay(
 
     out_dir = check_writable(out, "output directory (--out)")  # Made once the inputs read.
     publisher = _run_filter(
-        controller, inputs, [depth_ports[i] for i in used], model.command_size, out_dir
+        controller, inputs, [port for _, port in read], model.command_size, out_dir
     )
     recorded = None
     if CMD_VEL_OUT_TOPIC in bag.topics:
@@ -333,27 +333,6 @@ def replay(
     result.summary = _summary(bag, config, result)
     _write_outputs(out_dir, result, model.command_size)
     return result
-
-
-def _replay_controller(config: TeleopConfig) -> Tuple[Any, Any, Any]:
-    """(rig, robot model, filter LeafSystem) of a resolved `config`, its foresight on the
-    config's scene (and map, for NeRF foresight)."""
-    from nerfcbf_drake.scenes.boxes import scene_with_boxes
-    from nerfcbf_drake.scenes.scene import load_scene
-    from nerfcbf_drake.sensing.rig import make_rig
-    from nerfcbf_drake.sim.diagram import load_nerf_map, make_controller, make_predictor
-
-    rig = make_rig(config.rig)
-    model = config.make_robot().model
-    scene = scene_with_boxes(load_scene(config.scene or None, up=config.scene_up), config.boxes)
-    nerf_map = None
-    if config.predictor == "nerf":
-        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
-        nerf_map.use_storage(config.map_storage)
-    controller = make_controller(
-        config, model, make_predictor(config.predictor, scene, rig.camera, nerf_map), scene
-    )
-    return rig, model, controller
 
 
 def _run_filter(

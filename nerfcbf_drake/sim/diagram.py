@@ -151,6 +151,28 @@ def make_controller(
     return CONTROLLERS.create(config.controller, config.resolved(), model, predictor, scene)
 
 
+def make_filter(config: TeleopConfig) -> Tuple[CameraRig, PlanarModel, SafetyController]:
+    """The filter of a resolved `config` on its own, without a station (a ROS 2 node, a
+    replay): (its rig, its robot's model, the controller), foresight on the config's scene
+    with its boxes, and on its map for NeRF foresight."""
+    rig = make_rig(config.rig)
+    model = config.make_robot().model
+    scene = scene_with_boxes(load_scene(config.scene or None, up=config.scene_up), config.boxes)
+    nerf_map = None
+    if config.predictor == "nerf":
+        nerf_map = load_nerf_map(scene, config.map, config.scan_radius, config.map_storage)
+        nerf_map.use_storage(config.map_storage)
+    predictor = make_predictor(config.predictor, scene, rig.camera, nerf_map)
+    return rig, model, make_controller(config, model, predictor, scene)
+
+
+def filter_depth_ports(rig: CameraRig, controller: SafetyController) -> List[Tuple[int, str]]:
+    """(camera index in the rig, the controller's depth input port) of each rig camera the
+    controller reads, in rig order (`depth_image` for the first, `depth_image_<name>` after)."""
+    ports = ["depth_image"] + [f"depth_image_{c.name}" for c in rig.cameras[1:]]
+    return [(i, port) for i, port in enumerate(ports) if controller.HasInputPort(port)]
+
+
 def make_policy(config: TeleopConfig, model: PlanarModel, meshcat: Optional[Meshcat]) -> LeafSystem:
     """The nominal policy named by `config.policy` (see `registry.POLICIES`)."""
     return POLICIES.create(config.policy, config, model, meshcat)
