@@ -61,15 +61,15 @@ def last(reader, timeout_s=2.0):
     raise AssertionError("the node published nothing")
 
 
-@pytest.mark.slow
-def test_the_node_filters_and_brakes_on_a_stale_out_of_order_or_bad_source():
+def front_node(scene, prefix, timeouts=None, clock=None):
+    """(node, its robot's side, the ground-truth predictor): a single-integrator filter node on
+    the front camera over `scene`, its topics under `prefix`."""
     config = TeleopConfig(robot="single", predictor="ground-truth", rig="front").validate()
     config = config.resolved()
-    scene, rig = load_scene(None), make_rig("front")
+    rig = make_rig("front")
     model = config.make_robot().model
     predictor = make_predictor("ground-truth", scene, rig.camera)
     controller = make_controller(config, model, predictor, scene)
-    prefix = f"node_test_{os.getpid()}"
     topics = NodeTopics(
         depth=[f"{prefix}/cbf_camera/depth/image_raw"],
         odom=f"{prefix}/odom",
@@ -83,9 +83,20 @@ def test_the_node_filters_and_brakes_on_a_stale_out_of_order_or_bad_source():
         [rig.camera],
         ["depth_image"],
         topics,
+        timeouts,
+        clock=clock,
+    )
+    return node, Robot(dds.DdsInterface(domain_id=DOMAIN), topics), predictor
+
+
+@pytest.mark.slow
+def test_the_node_filters_and_brakes_on_a_stale_out_of_order_or_bad_source():
+    node, robot, predictor = front_node(
+        load_scene(None),
+        f"node_test_{os.getpid()}",
         NodeTimeouts(source_timeout=0.15, cmd_vel_timeout=0.5),
     )
-    robot = Robot(dds.DdsInterface(domain_id=DOMAIN), topics)
+    topics = node.guard.topics
     simulator = Simulator(node.diagram)
     simulator.Initialize()
     depth = predictor.predict_depth(planar_poses_to_X_WC(POSE[None]))[0]
@@ -135,29 +146,10 @@ def test_run_on_arrival_ticks_when_the_frames_are_in_and_without_them_after_a_pe
     in, it ticks without waiting and decides on them (healthy: the nominal passes)."""
     from box_rooms import small_box_scene
 
-    config = TeleopConfig(robot="single", predictor="ground-truth", rig="front").validate()
-    config = config.resolved()
-    scene, rig = small_box_scene(), make_rig("front")
-    model = config.make_robot().model
-    predictor = make_predictor("ground-truth", scene, rig.camera)
-    controller = make_controller(config, model, predictor, scene)
-    prefix = f"arrival_test_{os.getpid()}"
-    topics = NodeTopics(
-        depth=[f"{prefix}/cbf_camera/depth/image_raw"],
-        odom=f"{prefix}/odom",
-        cmd_vel_in=f"{prefix}/cmd_vel_in",
-        cmd_vel_out=f"{prefix}/cmd_vel_out",
-        state=f"{prefix}/safety_filter/state",
+    node, robot, predictor = front_node(
+        small_box_scene(), f"arrival_test_{os.getpid()}", clock=wall_clock
     )
-    node = build_filter_node(
-        dds.DdsInterface(domain_id=DOMAIN),
-        controller,
-        [rig.camera],
-        ["depth_image"],
-        topics,
-        clock=wall_clock,
-    )
-    robot = Robot(dds.DdsInterface(domain_id=DOMAIN), topics)
+    topics = node.guard.topics
     waits = []
     for reader in node.frame_readers:
 
